@@ -1,0 +1,1 @@
+//! Client library for vendor drivers (issue 3).

@@ -1,0 +1,1 @@
+//! The wire contract (issue 3).

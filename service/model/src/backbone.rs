@@ -1,0 +1,210 @@
+//! Loading the frozen backbone: a Hugging Face CLIP directory (`config.json`,
+//! `model.safetensors`, `tokenizer.json`), a repo id found in the offline Hugging Face
+//! cache, or the seeded synthetic backbone embedded in the binary.
+
+use std::path::{Path, PathBuf};
+
+use candle_core::{Device, Tensor};
+use candle_nn::VarBuilder;
+
+use crate::clip::{ClipConfig, ClipText, ClipVision};
+use crate::error::{CandleContext, ModelError, Result};
+use crate::weights::{HostTensors, WeightFile};
+
+/// CLIP's start and end tokens.
+pub const SOT: u32 = 49406;
+pub const EOT: u32 = 49407;
+
+/// The real CLIP BPE tokenizer (`tokenizer.json` of openai/clip-vit-base-patch16, built
+/// from open_clip's vocabulary; MIT licence notice in assets/clip/LICENSE-open_clip).
+pub const CLIP_TOKENIZER_JSON: &[u8] = include_bytes!("../../../assets/clip/tokenizer.json");
+
+/// Where a backbone came from, shown wherever the model is reported.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum BackboneSource {
+    /// A directory in the Hugging Face layout.
+    Dir(PathBuf),
+    /// Random weights from a seed: not a trained model.
+    Synthetic { size: String, seed: u64 },
+}
+
+impl std::fmt::Display for BackboneSource {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Dir(p) => write!(f, "{}", p.display()),
+            Self::Synthetic { size, seed } => {
+                write!(f, "SYNTHETIC {size} backbone (seeded random CLIP weights, seed {seed}; not a trained model)")
+            }
+        }
+    }
+}
+
+/// CLIP tokenizer with MODEL.md's rules: start and end tokens, at most the context length,
+/// no empty text and no truncation.
+pub struct ClipTokenizer {
+    inner: tokenizers::Tokenizer,
+    max_tokens: usize,
+}
+
+impl ClipTokenizer {
+    pub fn from_bytes(bytes: &[u8], max_tokens: usize) -> Result<Self> {
+        let inner = tokenizers::Tokenizer::from_bytes(bytes)
+            .map_err(|e| ModelError::config("tokenizer.json", format!("not a tokenizer: {e}")))?;
+        let t = Self { inner, max_tokens };
+        // A tokenizer.json without CLIP's post-processor would silently drop the start and
+        // end tokens; refuse it at load time rather than at the first request.
+        let probe = t.encode("a").map_err(|e| ModelError::config("tokenizer.json", e.to_string()))?;
+        if probe.len() != 3 {
+            return Err(ModelError::config(
+                "tokenizer.json",
+                format!("'a' gives {probe:?}, expected [49406, id, 49407]"),
+            ));
+        }
+        Ok(t)
+    }
+
+    pub fn max_tokens(&self) -> usize {
+        self.max_tokens
+    }
+
+    /// Token ids, start and end tokens included.
+    pub fn encode(&self, text: &str) -> Result<Vec<u32>> {
+        if text.trim().is_empty() {
+            return Err(ModelError::Instruction("empty or whitespace-only".into()));
+        }
+        let enc = self.inner.encode(text, true).map_err(|e| ModelError::Instruction(format!("tokenizer: {e}")))?;
+        let ids = enc.get_ids().to_vec();
+        if ids.len() > self.max_tokens {
+            return Err(ModelError::Instruction(format!(
+                "{} tokens with <|startoftext|> and <|endoftext|>; the limit is {}",
+                ids.len(),
+                self.max_tokens
+            )));
+        }
+        if ids.first() != Some(&SOT) || ids.last() != Some(&EOT) || ids.len() < 3 {
+            return Err(ModelError::Instruction(format!(
+                "tokenizer gave {ids:?}, not <|startoftext|> text <|endoftext|>"
+            )));
+        }
+        Ok(ids)
+    }
+}
+
+/// The frozen CLIP backbone, resident once and shared by every checkpoint.
+pub struct Backbone {
+    pub config: ClipConfig,
+    pub vision: ClipVision,
+    pub text: ClipText,
+    pub tokenizer: ClipTokenizer,
+    pub source: BackboneSource,
+    pub device: Device,
+}
+
+impl std::fmt::Debug for Backbone {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Backbone").field("source", &self.source).field("block", &self.config.block()).finish()
+    }
+}
+
+/// Resolve `arg` to a backbone directory: an existing directory, or a Hugging Face repo id
+/// (`owner/name`) looked up offline in `$HF_HUB_CACHE`, `$HF_HOME/hub` or
+/// `~/.cache/huggingface/hub`.
+pub fn resolve_backbone_dir(arg: &str) -> Result<PathBuf> {
+    let p = Path::new(arg);
+    if p.is_dir() {
+        return Ok(p.to_path_buf());
+    }
+    let looks_like_repo = arg.split('/').count() == 2 && !arg.starts_with('.') && !arg.starts_with('/');
+    if !looks_like_repo {
+        return Err(ModelError::file(p, "no such backbone directory"));
+    }
+    let cache = hf_cache_dir()
+        .ok_or_else(|| ModelError::file(p, "not a directory, and no Hugging Face cache found (HOME unset)"))?;
+    let repo = cache.join(format!("models--{}", arg.replace('/', "--")));
+    let snapshots = repo.join("snapshots");
+    let rev = std::fs::read_to_string(repo.join("refs").join("main")).ok().map(|s| s.trim().to_string());
+    let dir = match rev {
+        Some(r) if snapshots.join(&r).is_dir() => snapshots.join(r),
+        _ => {
+            let mut dirs: Vec<PathBuf> = std::fs::read_dir(&snapshots)
+                .map_err(|e| ModelError::file(&snapshots, format!("repo '{arg}' not in the Hugging Face cache: {e}")))?
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|p| p.is_dir())
+                .collect();
+            dirs.sort();
+            match dirs.as_slice() {
+                [one] => one.clone(),
+                [] => return Err(ModelError::file(&snapshots, "no snapshot")),
+                _ => return Err(ModelError::file(&snapshots, "several snapshots and no refs/main to choose one")),
+            }
+        }
+    };
+    Ok(dir)
+}
+
+fn hf_cache_dir() -> Option<PathBuf> {
+    if let Some(c) = std::env::var_os("HF_HUB_CACHE") {
+        return Some(PathBuf::from(c));
+    }
+    if let Some(h) = std::env::var_os("HF_HOME") {
+        return Some(PathBuf::from(h).join("hub"));
+    }
+    std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache").join("huggingface").join("hub"))
+}
+
+impl Backbone {
+    /// Load from a Hugging Face directory or cached repo id.
+    pub fn load(arg: &str, device: &Device) -> Result<Self> {
+        let dir = resolve_backbone_dir(arg)?;
+        let cfg_path = dir.join("config.json");
+        let text = std::fs::read_to_string(&cfg_path).map_err(|e| ModelError::file(&cfg_path, e))?;
+        let config = ClipConfig::from_json_str(&text)?;
+        let st = dir.join("model.safetensors");
+        let tensors = WeightFile::open(&st)?.load(&config.spec(), |n| n.ends_with(".position_ids"))?;
+        let tok_path = dir.join("tokenizer.json");
+        let tok = std::fs::read(&tok_path).map_err(|e| ModelError::file(&tok_path, e))?;
+        Self::build(config, tensors, &tok, BackboneSource::Dir(dir), device)
+    }
+
+    /// The seeded synthetic backbone ("vit-b16" or "tiny"), generated in memory.
+    pub fn synthetic(size: &str, seed: u64, device: &Device) -> Result<Self> {
+        let config = match size {
+            "vit-b16" => ClipConfig::vit_b16(),
+            "tiny" => ClipConfig::tiny(),
+            other => return Err(ModelError::config("backbone size", format!("'{other}': expected vit-b16 or tiny"))),
+        };
+        let tensors = crate::generate::backbone_tensors(&config, seed);
+        let source = BackboneSource::Synthetic { size: size.into(), seed };
+        Self::build(config, tensors, CLIP_TOKENIZER_JSON, source, device)
+    }
+
+    fn build(
+        config: ClipConfig,
+        tensors: HostTensors,
+        tok: &[u8],
+        source: BackboneSource,
+        device: &Device,
+    ) -> Result<Self> {
+        let tokenizer = ClipTokenizer::from_bytes(tok, config.text_config.max_position_embeddings)?;
+        let map = tensors.into_device(device)?;
+        let vb = VarBuilder::from_tensors(map, candle_core::DType::F32, device);
+        Ok(Self {
+            vision: ClipVision::load(&vb, &config.vision_config)?,
+            text: ClipText::load(&vb, &config.text_config)?,
+            config,
+            tokenizer,
+            source,
+            device: device.clone(),
+        })
+    }
+
+    /// Vision `last_hidden_state` of `(10, 3, S, S)` pixel values.
+    pub fn vision_hidden(&self, pixel_values: &Tensor) -> Result<Tensor> {
+        self.vision.forward(pixel_values).ctx("CLIP vision forward")
+    }
+
+    /// Text `last_hidden_state` of token ids.
+    pub fn text_hidden(&self, ids: &[u32]) -> Result<Tensor> {
+        self.text.forward(ids).ctx("CLIP text forward")
+    }
+}

@@ -1,0 +1,97 @@
+//! DDIM sampling with epsilon prediction (MODEL.md section 7), f32 tables built in the
+//! same order of operations as diffusers' `DDIMScheduler` (`squaredcos_cap_v2`,
+//! "leading" spacing, `set_alpha_to_one`, eta = 0).
+
+/// The DDIM schedule of one configuration.
+#[derive(Debug, Clone)]
+pub struct Ddim {
+    alphas_cumprod: Vec<f32>,
+    stride: usize,
+    timesteps: Vec<usize>,
+    clip_sample: f32,
+}
+
+impl Ddim {
+    /// `inference_steps` must be in 1..=train_timesteps (the config validation checks it).
+    pub fn new(train_timesteps: usize, inference_steps: usize, clip_sample: f32) -> Self {
+        let t = train_timesteps as f64;
+        let f = |s: f64| ((s + 0.008) / 1.008 * std::f64::consts::FRAC_PI_2).cos().powi(2);
+        let mut alphas_cumprod = Vec::with_capacity(train_timesteps);
+        let mut acc = 1.0f32;
+        for i in 0..train_timesteps {
+            let beta = (1.0 - f((i + 1) as f64 / t) / f(i as f64 / t)).min(0.999) as f32;
+            acc *= 1.0f32 - beta;
+            alphas_cumprod.push(acc);
+        }
+        let stride = train_timesteps / inference_steps;
+        let timesteps = (0..inference_steps).rev().map(|i| i * stride).collect();
+        Self { alphas_cumprod, stride, timesteps, clip_sample }
+    }
+
+    /// `alpha_bar` for every training timestep.
+    pub fn alphas_cumprod(&self) -> &[f32] {
+        &self.alphas_cumprod
+    }
+
+    /// The inference timesteps, from noisiest to 0.
+    pub fn timesteps(&self) -> &[usize] {
+        &self.timesteps
+    }
+
+    /// One eta = 0 step from timestep `k`: updates `x` in place to `x_prev` and returns the
+    /// clipped `x0`. `eps` is not recomputed from the clipped `x0` (diffusers' behaviour).
+    pub fn step(&self, eps: &[f32], k: usize, x: &mut [f32]) -> Vec<f32> {
+        let ab = self.alphas_cumprod[k];
+        let ab_prev = if k >= self.stride { self.alphas_cumprod[k - self.stride] } else { 1.0 };
+        let (sqrt_ab, sqrt_1m_ab) = (ab.sqrt(), (1.0 - ab).sqrt());
+        let (sqrt_abp, sqrt_1m_abp) = (ab_prev.sqrt(), (1.0 - ab_prev).sqrt());
+        let c = self.clip_sample;
+        let mut x0 = Vec::with_capacity(x.len());
+        for (xi, &e) in x.iter_mut().zip(eps) {
+            let v = ((*xi - sqrt_1m_ab * e) / sqrt_ab).clamp(-c, c);
+            x0.push(v);
+            *xi = sqrt_abp * v + sqrt_1m_abp * e;
+        }
+        x0
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn alpha_bar_matches_model_md_reference_values() {
+        let d = Ddim::new(100, 10, 1.0);
+        let spec = [
+            (0, 9.99368727e-01f64),
+            (10, 9.66716647e-01),
+            (50, 4.78264570e-01),
+            (90, 1.95443742e-02),
+            (99, 2.42854071e-07),
+        ];
+        for (i, v) in spec {
+            let rel = (d.alphas_cumprod()[i] as f64 / v - 1.0).abs();
+            assert!(rel < 1e-6, "alpha_bar[{i}] = {} vs {v} (rel {rel:e})", d.alphas_cumprod()[i]);
+        }
+    }
+
+    #[test]
+    fn leading_spacing() {
+        assert_eq!(Ddim::new(100, 10, 1.0).timesteps(), &[90, 80, 70, 60, 50, 40, 30, 20, 10, 0]);
+        assert_eq!(Ddim::new(100, 8, 1.0).timesteps(), &[84, 72, 60, 48, 36, 24, 12, 0]);
+        assert_eq!(Ddim::new(100, 1, 1.0).timesteps(), &[0]);
+    }
+
+    #[test]
+    fn last_step_returns_clipped_x0_and_clip_range_is_used() {
+        let d = Ddim::new(100, 10, 0.5);
+        let mut x = vec![3.0f32, -3.0, 0.1];
+        let x0 = d.step(&[0.0, 0.0, 0.0], 0, &mut x);
+        // k = 0: ab_prev = 1, so x_prev = x0, clipped to [-0.5, 0.5].
+        assert_eq!(x0, x);
+        assert_eq!(x[0], 0.5);
+        assert_eq!(x[1], -0.5);
+        assert!((x[2] - 0.1 / d.alphas_cumprod()[0].sqrt()).abs() < 1e-6);
+    }
+}

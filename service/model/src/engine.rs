@@ -1,0 +1,363 @@
+//! One policy step end to end: preprocess, CLIP vision (10 views batched), cached CLIP
+//! text, LCVR, and the DDIM loop in which only the top-1 expert runs.
+//!
+//! The [`Engine`] owns the frozen backbone (shared by every checkpoint) and the text
+//! cache; a [`Policy`] (the swappable heads) is passed per call, so a caller can switch
+//! checkpoints between two steps.
+
+use std::num::NonZeroUsize;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use candle_core::{Device, Tensor};
+
+use crate::backbone::Backbone;
+use crate::checkpoint::Policy;
+use crate::config::N_VIEWS;
+use crate::error::{CandleContext, ModelError, Result};
+use crate::preprocess::{FrameRef, Preprocessor, Views};
+use crate::rng::SeededRng;
+use crate::weights::to_vec_f32;
+
+/// The picture of one step: a camera frame, or preprocessed `pixel_values` (10, 3, S, S).
+#[derive(Debug, Clone, Copy)]
+pub enum ImageInput<'a> {
+    Frame(FrameRef<'a>),
+    Pixels(&'a [f32]),
+}
+
+/// The initial DDIM sample `A^K`.
+#[derive(Debug, Clone)]
+pub enum Noise {
+    /// Given values, (L, Da) row-major.
+    Given(Vec<f32>),
+    /// Drawn from N(0, I) with [`SeededRng`] and this seed.
+    Seed(u64),
+}
+
+/// Draw the initial sample of a step from a seed (what `--noise-seed` and a request's
+/// noise seed mean).
+pub fn noise_from_seed(seed: u64, len: usize) -> Vec<f32> {
+    SeededRng::new(seed).normals(len)
+}
+
+/// One DDIM step's routing decision.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepInfo {
+    pub timestep: usize,
+    pub expert: usize,
+    pub gate: Vec<f32>,
+}
+
+/// Intermediates of one DDIM step, kept when tracing.
+#[derive(Debug, Clone, Default)]
+pub struct StepTrace {
+    pub time_emb: Vec<f32>,
+    pub memory: Vec<f32>,
+    pub x_feat: Vec<f32>,
+    pub expert_out: Vec<f32>,
+    pub components: Vec<usize>,
+    pub eps_pred: Vec<f32>,
+    pub x0: Vec<f32>,
+    pub sample: Vec<f32>,
+}
+
+/// Wall time of each stage of a step.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct StageTimings {
+    pub preprocess: Duration,
+    pub text: Duration,
+    pub vision: Duration,
+    pub lcvr: Duration,
+    pub denoise: Duration,
+    pub total: Duration,
+    /// Whether the text features came from the cache.
+    pub text_cached: bool,
+}
+
+/// The result of a step.
+#[derive(Debug, Clone)]
+pub struct StepOutput {
+    /// (L, Da) row-major, unnormalised (robot units).
+    pub actions: Vec<f32>,
+    /// (L, Da) row-major, normalised (`A^0`).
+    pub actions_norm: Vec<f32>,
+    pub horizon: usize,
+    pub action_dim: usize,
+    pub n_action_steps: usize,
+    pub steps: Vec<StepInfo>,
+    pub timings: StageTimings,
+}
+
+/// Everything a golden test compares, stage by stage.
+#[derive(Debug, Clone, Default)]
+pub struct Trace {
+    pub views: Option<Views>,
+    pub pixel_values: Vec<f32>,
+    pub input_ids: Vec<u32>,
+    pub vision_hidden: Vec<f32>,
+    pub text_hidden: Vec<f32>,
+    pub f_vision: Vec<f32>,
+    pub tokens_out: Vec<f32>,
+    pub z_lcvr: Vec<f32>,
+    pub cond_s: Vec<f32>,
+    pub noise: Vec<f32>,
+    pub steps: Vec<StepTrace>,
+}
+
+/// A step's non-image inputs.
+#[derive(Debug, Clone)]
+pub struct StepRequest<'a> {
+    pub image: ImageInput<'a>,
+    pub instruction: &'a str,
+    pub proprio: &'a [f32],
+    pub noise: Noise,
+}
+
+/// Text features of one instruction.
+#[derive(Debug, Clone)]
+struct TextEntry {
+    ids: Vec<u32>,
+    hidden: Tensor,
+}
+
+/// The frozen backbone, its preprocessor and the text cache.
+pub struct Engine {
+    backbone: Arc<Backbone>,
+    pre: Mutex<Preprocessor>,
+    text_cache: Mutex<lru::LruCache<String, TextEntry>>,
+}
+
+impl Engine {
+    /// `text_cache` bounds the number of distinct instructions whose features are kept.
+    pub fn new(backbone: Arc<Backbone>, text_cache: usize) -> Self {
+        let size = backbone.config.vision_config.image_size;
+        let cap = NonZeroUsize::new(text_cache.max(1)).expect("max(1) is non-zero");
+        Self { backbone, pre: Mutex::new(Preprocessor::new(size)), text_cache: Mutex::new(lru::LruCache::new(cap)) }
+    }
+
+    pub fn backbone(&self) -> &Arc<Backbone> {
+        &self.backbone
+    }
+
+    pub fn device(&self) -> &Device {
+        &self.backbone.device
+    }
+
+    /// Run a step.
+    pub fn step(&self, policy: &Policy, req: &StepRequest<'_>) -> Result<StepOutput> {
+        self.run(policy, req, None)
+    }
+
+    /// Run a step and record every intermediate.
+    pub fn step_traced(&self, policy: &Policy, req: &StepRequest<'_>) -> Result<(StepOutput, Trace)> {
+        let mut trace = Trace::default();
+        let out = self.run(policy, req, Some(&mut trace))?;
+        Ok((out, trace))
+    }
+
+    /// Validate the non-image inputs against a policy (cheap; before any compute).
+    pub fn check_inputs(&self, policy: &Policy, proprio: &[f32], noise: &Noise) -> Result<()> {
+        let c = &policy.config;
+        if proprio.len() != c.proprio_dim {
+            return Err(ModelError::Proprio(format!("{} values, the policy needs {}", proprio.len(), c.proprio_dim)));
+        }
+        if let Some(i) = proprio.iter().position(|v| !v.is_finite()) {
+            return Err(ModelError::Proprio(format!("value {i} is {}", proprio[i])));
+        }
+        if let Noise::Given(n) = noise {
+            let want = c.horizon * c.action_dim;
+            if n.len() != want {
+                return Err(ModelError::Noise(format!(
+                    "{} values, expected {} x {}",
+                    n.len(),
+                    c.horizon,
+                    c.action_dim
+                )));
+            }
+            if n.iter().any(|v| !v.is_finite()) {
+                return Err(ModelError::Noise("non-finite value".into()));
+            }
+        }
+        Ok(())
+    }
+
+    /// Token ids and text hidden states of an instruction, from the cache when present.
+    fn text(&self, instruction: &str) -> Result<(TextEntry, bool)> {
+        if let Some(e) = self.text_cache.lock().unwrap_or_else(|p| p.into_inner()).get(instruction) {
+            return Ok((e.clone(), true));
+        }
+        let ids = self.backbone.tokenizer.encode(instruction)?;
+        let hidden = self.backbone.text_hidden(&ids)?;
+        let e = TextEntry { ids, hidden };
+        self.text_cache.lock().unwrap_or_else(|p| p.into_inner()).put(instruction.to_string(), e.clone());
+        Ok((e, false))
+    }
+
+    fn run(&self, policy: &Policy, req: &StepRequest<'_>, mut trace: Option<&mut Trace>) -> Result<StepOutput> {
+        let t0 = Instant::now();
+        let c = &policy.config;
+        self.check_inputs(policy, req.proprio, &req.noise)?;
+        let dev = self.device().clone();
+        let s = self.backbone.config.vision_config.image_size;
+        // Tokenize first: a bad instruction costs no vision compute.
+        let (text, text_cached) = self.text(req.instruction)?;
+        let t_text = t0.elapsed();
+        let t1 = Instant::now();
+        let pixel_values: Vec<f32> = match req.image {
+            ImageInput::Frame(f) => {
+                let v = self.pre.lock().unwrap_or_else(|p| p.into_inner()).run(&f)?;
+                let px = v.pixel_values.clone();
+                if let Some(t) = trace.as_deref_mut() {
+                    t.views = Some(v);
+                }
+                px
+            }
+            ImageInput::Pixels(p) => {
+                if p.len() != N_VIEWS * 3 * s * s {
+                    return Err(ModelError::Frame(format!(
+                        "pixel_values has {} values, expected 10 x 3 x {s} x {s}",
+                        p.len()
+                    )));
+                }
+                if p.iter().any(|v| !v.is_finite()) {
+                    return Err(ModelError::Frame("pixel_values has non-finite values".into()));
+                }
+                p.to_vec()
+            }
+        };
+        let t_pre = t1.elapsed();
+        let out = dev.with_context(|| -> Result<_> {
+            let t2 = Instant::now();
+            let px = Tensor::from_vec(pixel_values, (N_VIEWS, 3, s, s), &dev).ctx("pixel values")?;
+            let vh = self.backbone.vision_hidden(&px)?;
+            // Force completion so the stage time is honest on asynchronous devices.
+            let vh_sync = vh.sum_all().and_then(|t| t.to_scalar::<f32>()).ctx("vision sync")?;
+            if !vh_sync.is_finite() {
+                return Err(ModelError::NonFinite("CLIP vision"));
+            }
+            let t_vis = t2.elapsed();
+            let t3 = Instant::now();
+            let (z, lt) = policy.heads.lcvr.forward(&vh, &text.hidden).ctx("LCVR forward")?;
+            let z_host = to_vec_f32(&z)?;
+            if z_host.iter().any(|v| !v.is_finite()) {
+                return Err(ModelError::NonFinite("LCVR"));
+            }
+            let t_lcvr = t3.elapsed();
+            if let Some(t) = trace.as_deref_mut() {
+                t.pixel_values = to_vec_f32(&px)?;
+                t.input_ids = text.ids.clone();
+                t.vision_hidden = to_vec_f32(&vh)?;
+                t.text_hidden = to_vec_f32(&text.hidden)?;
+                t.f_vision = to_vec_f32(&lt.f_vision)?;
+                t.tokens_out = to_vec_f32(&lt.tokens_out)?;
+                t.z_lcvr = z_host.clone();
+            }
+            let t4 = Instant::now();
+            let noise = match &req.noise {
+                Noise::Given(n) => n.clone(),
+                Noise::Seed(seed) => noise_from_seed(*seed, c.horizon * c.action_dim),
+            };
+            let (actions_norm, steps) = self.sample(policy, &z_host, req.proprio, noise, trace)?;
+            let t_den = t4.elapsed();
+            Ok((actions_norm, steps, t_vis, t_lcvr, t_den))
+        })?;
+        let (actions_norm, steps, vision, lcvr, denoise) = out;
+        let actions = policy.heads.normalizer.unnormalize_action(&actions_norm);
+        let timings =
+            StageTimings { preprocess: t_pre, text: t_text, vision, lcvr, denoise, total: t0.elapsed(), text_cached };
+        Ok(StepOutput {
+            actions,
+            actions_norm,
+            horizon: c.horizon,
+            action_dim: c.action_dim,
+            n_action_steps: c.n_action_steps,
+            steps,
+            timings,
+        })
+    }
+
+    /// The DDIM loop from `z_LCVR`: returns `A^0` (normalised) and the routing per step.
+    pub fn sample(
+        &self,
+        policy: &Policy,
+        z: &[f32],
+        proprio: &[f32],
+        noise: Vec<f32>,
+        mut trace: Option<&mut Trace>,
+    ) -> Result<(Vec<f32>, Vec<StepInfo>)> {
+        let c = &policy.config;
+        let (l, da, m) = (c.horizon, c.action_dim, c.moe.components);
+        let e_w = c.expert_out();
+        let h = &policy.heads;
+        let dev = self.device();
+        let mut s = z.to_vec();
+        s.extend(h.normalizer.normalize_proprio(proprio));
+        let s_len = s.len();
+        if let Some(t) = trace.as_deref_mut() {
+            t.cond_s = s.clone();
+            t.noise = noise.clone();
+        }
+        let cond_obs = Tensor::from_vec(s, s_len, dev).and_then(|s| h.denoiser.cond_obs(&s)).ctx("conditioning")?;
+        let mut x = noise;
+        let mut steps = Vec::with_capacity(policy.ddim.timesteps().len());
+        for &k in policy.ddim.timesteps() {
+            let sample = Tensor::from_slice(&x, (l, da), dev).ctx("sample")?;
+            let (memory, x_feat) = h.denoiser.forward(&sample, k, &cond_obs).ctx("denoiser forward")?;
+            let gate = to_vec_f32(&h.moe.gate_probs(&x_feat).ctx("gate")?)?;
+            if gate.iter().any(|v| !v.is_finite()) {
+                return Err(ModelError::NonFinite("gate"));
+            }
+            let expert = argmax(&gate);
+            let out = to_vec_f32(&h.moe.expert(expert, &x_feat).ctx("expert")?)?;
+            let mut eps = Vec::with_capacity(l * da);
+            let mut comps = Vec::with_capacity(l);
+            for t in 0..l {
+                let row = &out[t * e_w..(t + 1) * e_w];
+                let comp = argmax(&row[..m]);
+                comps.push(comp);
+                eps.extend_from_slice(&row[m + comp * da..m + (comp + 1) * da]);
+            }
+            if eps.iter().any(|v| !v.is_finite()) {
+                return Err(ModelError::NonFinite("MDN expert"));
+            }
+            let x0 = policy.ddim.step(&eps, k, &mut x);
+            if let Some(t) = trace.as_deref_mut() {
+                t.steps.push(StepTrace {
+                    time_emb: h.denoiser.time_embedding(k),
+                    memory: to_vec_f32(&memory)?,
+                    x_feat: to_vec_f32(&x_feat)?,
+                    expert_out: out.clone(),
+                    components: comps,
+                    eps_pred: eps,
+                    x0,
+                    sample: x.clone(),
+                });
+            }
+            steps.push(StepInfo { timestep: k, expert, gate });
+        }
+        Ok((x, steps))
+    }
+}
+
+/// Index of the largest value; ties go to the lowest index.
+pub fn argmax(v: &[f32]) -> usize {
+    let mut best = 0;
+    for (i, &x) in v.iter().enumerate() {
+        if x > v[best] {
+            best = i;
+        }
+    }
+    best
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn argmax_ties_go_to_the_lowest_index() {
+        assert_eq!(argmax(&[0.2, 0.5, 0.5, 0.1]), 1);
+        assert_eq!(argmax(&[1.0]), 0);
+    }
+}

@@ -1,0 +1,49 @@
+//! # lmoe-model
+//!
+//! The numerics of the LCVR + LMoE-DP policy, exactly as `MODEL.md` specifies them:
+//! preprocessing of a camera frame into 10 CLIP views, the frozen CLIP ViT-B/16 backbone
+//! in the Hugging Face layout, LCVR, the transformer denoiser, the sequence-level gate
+//! with MDN experts (only the top-1 expert runs), and DDIM sampling.
+//!
+//! This crate knows nothing about transport: it takes borrowed pixels and plain slices and
+//! returns plain vectors.
+//!
+//! ```no_run
+//! use std::sync::Arc;
+//! use lmoe_model::{Backbone, Engine, FrameRef, ImageInput, Noise, Policy, PolicyConfig, StepRequest};
+//!
+//! # fn main() -> lmoe_model::Result<()> {
+//! let dev = candle_core::Device::Cpu;
+//! let backbone = Arc::new(Backbone::synthetic("tiny", 0, &dev)?);
+//! let policy = Policy::synthetic(PolicyConfig::tiny(), "tiny", 1, backbone.tokenizer.max_tokens(), &dev)?;
+//! let engine = Engine::new(backbone, 64);
+//! let pixels = vec![128u8; 480 * 640 * 3];
+//! let out = engine.step(&policy, &StepRequest {
+//!     image: ImageInput::Frame(FrameRef::rgb(&pixels, 640, 480)),
+//!     instruction: "pick up the red cup",
+//!     proprio: &[0.0; 7],
+//!     noise: Noise::Seed(7),
+//! })?;
+//! assert_eq!(out.actions.len(), out.horizon * out.action_dim);
+//! # Ok(()) }
+//! ```
+
+pub mod backbone;
+pub mod checkpoint;
+pub mod clip;
+pub mod config;
+pub mod ddim;
+pub mod engine;
+pub mod error;
+pub mod generate;
+pub mod policy;
+pub mod preprocess;
+pub mod rng;
+pub mod weights;
+
+pub use backbone::{Backbone, BackboneSource, ClipTokenizer};
+pub use checkpoint::{CheckpointSource, Policy};
+pub use config::{PolicyConfig, N_VIEWS};
+pub use engine::{Engine, ImageInput, Noise, StageTimings, StepInfo, StepOutput, StepRequest, Trace};
+pub use error::{ModelError, Result};
+pub use preprocess::{FrameRef, PixelFormat, Preprocessor};

@@ -1,0 +1,106 @@
+//! Helpers shared by lmoe's cross-crate and multi-process tests.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+/// The repository root.
+pub fn repo_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("tests/ has a parent").to_path_buf()
+}
+
+/// `tests/fixtures/<name>`.
+pub fn fixture(name: &str) -> PathBuf {
+    repo_root().join("tests").join("fixtures").join(name)
+}
+
+/// A fresh temporary directory under the target dir, removed on drop.
+pub struct TempDir(pub PathBuf);
+
+impl TempDir {
+    pub fn new(tag: &str) -> Self {
+        let base = std::env::temp_dir().join(format!(
+            "lmoe-test-{tag}-{}-{:?}",
+            std::process::id(),
+            std::thread::current().id()
+        ));
+        let _ = std::fs::remove_dir_all(&base);
+        std::fs::create_dir_all(&base).expect("create temp dir");
+        Self(base)
+    }
+    pub fn path(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+/// Assemble a Hugging Face backbone directory from a fixture (model.safetensors and
+/// config.json) and the repo's CLIP tokenizer.json.
+pub fn backbone_dir(fixture_name: &str, into: &Path) -> PathBuf {
+    let d = into.join(format!("backbone-{fixture_name}"));
+    std::fs::create_dir_all(&d).expect("mkdir");
+    for f in ["model.safetensors", "config.json"] {
+        std::fs::copy(fixture(fixture_name).join(f), d.join(f)).expect("copy fixture");
+    }
+    std::fs::copy(repo_root().join("assets/clip/tokenizer.json"), d.join("tokenizer.json")).expect("copy tokenizer");
+    d
+}
+
+/// A golden file: tensors by name as f32 (u8 and i64 converted), with shapes.
+pub struct Golden {
+    pub tensors: HashMap<String, (Vec<usize>, Vec<f32>)>,
+    pub metadata: HashMap<String, String>,
+}
+
+impl Golden {
+    pub fn load(path: &Path) -> Self {
+        let bytes = std::fs::read(path).expect("read golden");
+        let st = safetensors::SafeTensors::deserialize(&bytes).expect("golden is safetensors");
+        let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).expect("metadata");
+        let mut tensors = HashMap::new();
+        for (name, view) in st.tensors() {
+            let d = view.data();
+            let vals: Vec<f32> = match view.dtype() {
+                safetensors::Dtype::F32 => {
+                    d.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect()
+                }
+                safetensors::Dtype::U8 => d.iter().map(|&b| b as f32).collect(),
+                safetensors::Dtype::I64 => {
+                    d.chunks_exact(8).map(|c| i64::from_le_bytes(c.try_into().unwrap()) as f32).collect()
+                }
+                other => panic!("unexpected dtype {other:?} for {name}"),
+            };
+            tensors.insert(name, (view.shape().to_vec(), vals));
+        }
+        Self { tensors, metadata: meta.metadata().clone().unwrap_or_default() }
+    }
+
+    pub fn get(&self, name: &str) -> &[f32] {
+        &self.tensors.get(name).unwrap_or_else(|| panic!("golden has no {name}")).1
+    }
+
+    pub fn shape(&self, name: &str) -> &[usize] {
+        &self.tensors.get(name).unwrap_or_else(|| panic!("golden has no {name}")).0
+    }
+
+    pub fn scalar(&self, name: &str) -> f32 {
+        self.get(name)[0]
+    }
+}
+
+/// Largest absolute difference.
+pub fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len(), "length mismatch");
+    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+}
+
+/// Assert `ours` is within `rel` of the golden's scale (`max(1, max |golden|)`).
+pub fn assert_close(what: &str, ours: &[f32], golden: &[f32], rel: f32) {
+    let scale = golden.iter().fold(1.0f32, |m, v| m.max(v.abs()));
+    let d = max_abs_diff(ours, golden);
+    assert!(d <= rel * scale, "{what}: max abs diff {d:e} exceeds {rel:e} x scale {scale}");
+}
