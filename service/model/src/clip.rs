@@ -9,6 +9,7 @@ use candle_core::{Device, Tensor, D};
 use candle_nn::VarBuilder;
 use serde::Deserialize;
 
+use crate::cpu::{self, with_cpu_f32, Act};
 use crate::error::{CandleContext, ModelError, Result};
 use crate::weights::TensorSpec;
 
@@ -278,16 +279,39 @@ impl Linear {
     }
 
     pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        self.forward_act(x, Act::None)
+    }
+
+    /// `act(x W^T + b)`; on CPU one fused pass (see [`crate::cpu`]), elsewhere candle ops.
+    pub fn forward_act(&self, x: &Tensor, act: Act) -> candle_core::Result<Tensor> {
         let dims = x.dims();
         let k = dims[dims.len() - 1];
         let rows = x.elem_count() / k;
+        let n = self.w.dim(0)?;
+        let mut out = dims.to_vec();
+        *out.last_mut().expect("rank >= 1") = n;
+        if x.device().is_cpu() {
+            let x = x.contiguous()?;
+            let fast = with_cpu_f32(&x, |xs| {
+                with_cpu_f32(&self.w, |ws| match &self.b {
+                    Some(b) => with_cpu_f32(b, |bs| cpu::linear(xs, rows, k, ws, n, Some(bs), act)),
+                    None => Some(cpu::linear(xs, rows, k, ws, n, None, act)),
+                })
+            });
+            if let Some(Some(Some(y))) = fast {
+                return Tensor::from_vec(y, out, x.device());
+            }
+        }
         let y = x.reshape((rows, k))?.matmul(&self.w.t()?)?;
         let y = match &self.b {
             Some(b) => y.broadcast_add(b)?,
             None => y,
         };
-        let mut out = dims.to_vec();
-        *out.last_mut().expect("rank >= 1") = self.w.dim(0)?;
+        let y = match act {
+            Act::None => y,
+            Act::QuickGelu => (&y * candle_nn::ops::sigmoid(&(&y * 1.702)?)?)?,
+            Act::GeluErf => y.gelu_erf()?,
+        };
         y.reshape(out)
     }
 }
@@ -385,8 +409,7 @@ impl ClipLayer {
         let scale = ((d / self.heads) as f64).powf(-0.5);
         let a = merge_heads(&attend(&q, &k, &v, scale, mask)?, b)?;
         let x = (x + self.out.forward(&a)?)?;
-        let h = self.fc1.forward(&self.ln2.forward(&x)?)?;
-        let h = (&h * candle_nn::ops::sigmoid(&(&h * 1.702)?)?)?; // quick_gelu
+        let h = self.fc1.forward_act(&self.ln2.forward(&x)?, Act::QuickGelu)?;
         x + self.fc2.forward(&h)?
     }
 }

@@ -32,6 +32,7 @@ pub mod backbone;
 pub mod checkpoint;
 pub mod clip;
 pub mod config;
+pub mod cpu;
 pub mod ddim;
 pub mod engine;
 pub mod error;

@@ -7,6 +7,7 @@ use candle_nn::VarBuilder;
 
 use crate::clip::{attend, causal_mask, LayerNorm, Linear};
 use crate::config::{PolicyConfig, N_VIEWS};
+use crate::cpu::Act;
 use crate::error::{CandleContext, Result};
 use crate::weights::TensorSpec;
 
@@ -314,7 +315,7 @@ impl Lcvr {
         let g = v.get(0)?;
         let l = v.narrow(0, 1, nv - 1)?.reshape(((nv - 1) * n, d))?;
         let f = (&g + self.fusion.cross_attn(&self.norm_q.forward(&g)?, &self.norm_kv.forward(&l)?)?)?;
-        let f_vision = (&f + self.ff2.forward(&self.ff1.forward(&self.norm_ff.forward(&f)?)?.gelu_erf()?)?)?;
+        let f_vision = (&f + self.ff2.forward(&self.ff1.forward_act(&self.norm_ff.forward(&f)?, Act::GeluErf)?)?)?;
         let f_lang = self.lang_proj.forward(text_hidden)?;
         let x = Tensor::cat(
             &[
@@ -435,13 +436,13 @@ impl Denoiser {
         for l in &self.encoder {
             let h = l.n1.forward(&m)?;
             m = (&m + l.attn.self_attn(&h, None)?)?;
-            m = (&m + l.l2.forward(&l.l1.forward(&l.n2.forward(&m)?)?.gelu_erf()?)?)?;
+            m = (&m + l.l2.forward(&l.l1.forward_act(&l.n2.forward(&m)?, Act::GeluErf)?)?)?;
         }
         let mut x = self.input_emb.forward(sample)?.add(&self.pos_emb)?;
         for l in &self.decoder {
             x = (&x + l.sa.self_attn(&l.n1.forward(&x)?, Some(&self.causal))?)?;
             x = (&x + l.ca.cross_attn(&l.n2.forward(&x)?, &m)?)?;
-            x = (&x + l.l2.forward(&l.l1.forward(&l.n3.forward(&x)?)?.gelu_erf()?)?)?;
+            x = (&x + l.l2.forward(&l.l1.forward_act(&l.n3.forward(&x)?, Act::GeluErf)?)?)?;
         }
         Ok((m, self.ln_f.forward(&x)?))
     }

@@ -1,0 +1,221 @@
+//! The model subcommands: generators, one-shot inference and parameter counts.
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use lmoe_model::clip::ClipConfig;
+use lmoe_model::engine::{ImageInput, Noise, StepRequest};
+use lmoe_model::policy::{is_normalizer, policy_spec};
+use lmoe_model::weights::{count_params, read_one_f32};
+use lmoe_model::{Engine, FrameRef};
+use serde_json::json;
+
+use crate::models;
+
+#[derive(Args)]
+pub struct MakeBackbone {
+    /// vit-b16 (openai/clip-vit-base-patch16 shapes, 600 MB) or tiny.
+    #[arg(long)]
+    size: String,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    #[arg(long)]
+    out: PathBuf,
+}
+
+pub fn make_backbone(a: MakeBackbone) -> Result<()> {
+    let cfg = match a.size.as_str() {
+        "vit-b16" => ClipConfig::vit_b16(),
+        "tiny" => ClipConfig::tiny(),
+        other => bail!("--size {other}: expected vit-b16 or tiny"),
+    };
+    let n = lmoe_model::generate::write_backbone_dir(&cfg, &a.size, a.seed, &a.out)?;
+    println!(
+        "wrote {}: SYNTHETIC {} backbone, seed {}, {n} parameters (model.safetensors, config.json, tokenizer.json)",
+        a.out.display(),
+        a.size,
+        a.seed
+    );
+    println!("policy config backbone block: {}", serde_json::to_string(&cfg.block())?);
+    Ok(())
+}
+
+#[derive(Args)]
+pub struct MakeCheckpoint {
+    /// default, tiny or a JSON config file.
+    #[arg(long, default_value = "default")]
+    config: String,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    #[arg(long)]
+    out: PathBuf,
+}
+
+pub fn make_checkpoint(a: MakeCheckpoint) -> Result<()> {
+    let cfg = models::policy_config(&a.config)?;
+    let n = lmoe_model::generate::write_checkpoint(&cfg, a.seed, &a.out, &format!("config {}", a.config))?;
+    println!("wrote {}: SYNTHETIC checkpoint, seed {}, {n} trainable parameters", a.out.display(), a.seed);
+    Ok(())
+}
+
+#[derive(Args)]
+pub struct Infer {
+    /// Backbone directory, Hugging Face repo id (offline cache), `default` or `tiny`
+    /// (seeded synthetic backbones).
+    #[arg(long, default_value = "default")]
+    backbone: String,
+    /// Checkpoint file, or `default` (seeded synthetic heads).
+    #[arg(long, default_value = "default")]
+    checkpoint: String,
+    /// An RGB image (PNG, JPEG).
+    #[arg(long, conflicts_with = "pixels", required_unless_present = "pixels")]
+    image: Option<PathBuf>,
+    /// A safetensors file with `pixel_values` (10 x 3 x S x S).
+    #[arg(long)]
+    pixels: Option<PathBuf>,
+    #[arg(long)]
+    instruction: String,
+    /// Comma-separated proprioception (use --proprio=-0.1,... for a leading minus).
+    #[arg(long, allow_hyphen_values = true)]
+    proprio: String,
+    /// A safetensors file with `noise` (L x Da), the initial DDIM sample.
+    #[arg(long, conflicts_with = "noise_seed")]
+    noise: Option<PathBuf>,
+    /// Draw the initial sample with the server's seeded generator.
+    #[arg(long)]
+    noise_seed: Option<u64>,
+    /// Print one JSON object instead of a table.
+    #[arg(long)]
+    json: bool,
+    #[arg(long, default_value = "cpu")]
+    device: String,
+}
+
+fn parse_proprio(s: &str) -> Result<Vec<f32>> {
+    s.split(',').map(|v| v.trim().parse::<f32>().with_context(|| format!("--proprio value '{v}'"))).collect()
+}
+
+fn ms(d: std::time::Duration) -> f64 {
+    d.as_secs_f64() * 1e3
+}
+
+pub fn infer(a: Infer) -> Result<()> {
+    let dev = models::device(&a.device)?;
+    let backbone = models::load_backbone(&a.backbone, &dev)?;
+    let policy = models::load_policy(&a.checkpoint, &backbone)?;
+    let proprio = parse_proprio(&a.proprio)?;
+    let c = policy.config.clone();
+    let noise = match (&a.noise, a.noise_seed) {
+        (Some(p), _) => {
+            let (shape, data) = read_one_f32(p, "noise")?;
+            if shape != [c.horizon, c.action_dim] {
+                bail!("--noise {}: shape {shape:?}, the policy needs [{}, {}]", p.display(), c.horizon, c.action_dim);
+            }
+            Noise::Given(data)
+        }
+        (None, Some(seed)) => Noise::Seed(seed),
+        (None, None) => Noise::Seed(0),
+    };
+    let rgb;
+    let pixels;
+    let image = match (&a.image, &a.pixels) {
+        (Some(p), _) => {
+            let img = image::open(p).with_context(|| format!("reading image {}", p.display()))?.to_rgb8();
+            let (w, h) = img.dimensions();
+            rgb = (img.into_raw(), w as usize, h as usize);
+            ImageInput::Frame(FrameRef::rgb(&rgb.0, rgb.1, rgb.2))
+        }
+        (None, Some(p)) => {
+            let (shape, data) = read_one_f32(p, "pixel_values")?;
+            let s = backbone.config.vision_config.image_size;
+            if shape != [10, 3, s, s] {
+                bail!("--pixels {}: shape {shape:?}, expected [10, 3, {s}, {s}]", p.display());
+            }
+            pixels = data;
+            ImageInput::Pixels(&pixels)
+        }
+        (None, None) => bail!("give --image or --pixels"),
+    };
+    let engine = Engine::new(backbone.clone(), 16);
+    let out = engine.step(&policy, &StepRequest { image, instruction: &a.instruction, proprio: &proprio, noise })?;
+    let rows: Vec<Vec<f32>> = out.actions.chunks(out.action_dim).map(<[f32]>::to_vec).collect();
+    let t = &out.timings;
+    if a.json {
+        let v = json!({
+            "actions": rows,
+            "n_action_steps": out.n_action_steps,
+            "steps": out.steps.iter().map(|s| json!({"timestep": s.timestep, "expert": s.expert, "gate": s.gate})).collect::<Vec<_>>(),
+            "timings_ms": {
+                "text": ms(t.text), "preprocess": ms(t.preprocess), "vision": ms(t.vision),
+                "lcvr": ms(t.lcvr), "denoise": ms(t.denoise), "total": ms(t.total),
+            },
+            "backbone": backbone.source.to_string(),
+            "checkpoint": policy.source.to_string(),
+            "content_hash": format!("{:016x}", policy.content_hash),
+        });
+        println!("{v}");
+    } else {
+        println!("backbone:   {}", backbone.source);
+        println!("checkpoint: {} (hash {:016x})", policy.source, policy.content_hash);
+        for s in &out.steps {
+            let g: Vec<String> = s.gate.iter().map(|v| format!("{v:.4}")).collect();
+            println!("  k={:3}  expert {}  gate [{}]", s.timestep, s.expert, g.join(", "));
+        }
+        println!("actions ({} x {}, execute the first {}):", out.horizon, out.action_dim, out.n_action_steps);
+        for r in &rows {
+            let v: Vec<String> = r.iter().map(|v| format!("{v:+.5}")).collect();
+            println!("  [{}]", v.join(", "));
+        }
+        println!(
+            "timings ms: text {:.1}  preprocess {:.1}  vision {:.1}  lcvr {:.1}  denoise {:.1}  total {:.1}",
+            ms(t.text),
+            ms(t.preprocess),
+            ms(t.vision),
+            ms(t.lcvr),
+            ms(t.denoise),
+            ms(t.total)
+        );
+    }
+    Ok(())
+}
+
+#[derive(Args)]
+pub struct Info {
+    /// A checkpoint file, or `default`.
+    #[arg(long, default_value = "default")]
+    checkpoint: String,
+}
+
+pub fn info(a: Info) -> Result<()> {
+    let cfg = if a.checkpoint == "default" {
+        lmoe_model::PolicyConfig::default_config()
+    } else {
+        let wf = lmoe_model::weights::WeightFile::open(std::path::Path::new(&a.checkpoint))?;
+        lmoe_model::checkpoint::read_config(&wf)?.0
+    };
+    let spec = policy_spec(&cfg);
+    let trainable: usize = spec.iter().filter(|s| !is_normalizer(&s.name)).map(|s| s.numel()).sum();
+    // The frozen part is the CLIP the checkpoint's backbone block describes; ViT-B/16's
+    // count is exact, other widths are counted from the tiny layout's depth.
+    let clip = if cfg.backbone == ClipConfig::vit_b16().block() {
+        Some(("CLIP ViT-B/16", ClipConfig::vit_b16()))
+    } else if cfg.backbone == ClipConfig::tiny().block() {
+        Some(("tiny CLIP", ClipConfig::tiny()))
+    } else {
+        None
+    };
+    println!("checkpoint: {}", a.checkpoint);
+    println!("trainable parameters: {trainable}");
+    match clip {
+        Some((name, c)) => {
+            let frozen = count_params(&c.spec());
+            println!("frozen parameters:    {frozen} ({name})");
+            println!("total parameters:     {}", trainable + frozen);
+        }
+        None => {
+            println!("frozen parameters:    unknown (backbone block {:?} is neither ViT-B/16 nor tiny)", cfg.backbone)
+        }
+    }
+    Ok(())
+}
