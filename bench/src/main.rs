@@ -36,10 +36,10 @@ struct ModelArgs {
     /// Timed runs per stage (after one warm-up).
     #[arg(long, default_value_t = 3)]
     runs: usize,
-    /// The PyTorch reference script; its `bench` runs in the same invocation when its
-    /// Python has torch. Set to `none` to skip.
-    #[arg(long, default_value = "../shared/reference/lmoe_reference.py")]
-    reference: String,
+    /// The PyTorch reference script (default: ../shared/reference/ beside the repo); its
+    /// `bench` runs in the same invocation when `--python` has torch. `none` skips it.
+    #[arg(long)]
+    reference: Option<String>,
     /// Python interpreter with torch for the reference.
     #[arg(long, default_value = "python3")]
     python: String,
@@ -186,11 +186,13 @@ fn model(a: ModelArgs) -> Result<(), String> {
 
 /// Run the PyTorch reference's f32 benchmark (2 threads) in this invocation.
 fn reference(a: &ModelArgs, ours_ms: f64) {
-    if a.reference == "none" {
+    let default = concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared/reference/lmoe_reference.py");
+    let reference = a.reference.clone().unwrap_or_else(|| default.to_string());
+    if reference == "none" {
         println!("reference: skipped (--reference none)");
         return;
     }
-    let path = PathBuf::from(&a.reference);
+    let path = PathBuf::from(&reference);
     if !path.exists() {
         println!("reference: {} not found; no PyTorch comparison in this run", path.display());
         return;

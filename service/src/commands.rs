@@ -206,16 +206,29 @@ pub fn info(a: Info) -> Result<()> {
         None
     };
     println!("checkpoint: {}", a.checkpoint);
-    println!("trainable parameters: {trainable}");
+    println!("trainable parameters: {}", group(trainable));
     match clip {
         Some((name, c)) => {
             let frozen = count_params(&c.spec());
-            println!("frozen parameters:    {frozen} ({name})");
-            println!("total parameters:     {}", trainable + frozen);
+            println!("frozen parameters:    {} ({name})", group(frozen));
+            println!("total parameters:     {}", group(trainable + frozen));
         }
         None => {
             println!("frozen parameters:    unknown (backbone block {:?} is neither ViT-B/16 nor tiny)", cfg.backbone)
         }
     }
     Ok(())
+}
+
+/// `208092717` -> `208,092,717`.
+fn group(n: usize) -> String {
+    let s = n.to_string();
+    let mut out = String::new();
+    for (i, c) in s.chars().enumerate() {
+        if i > 0 && (s.len() - i).is_multiple_of(3) {
+            out.push(',');
+        }
+        out.push(c);
+    }
+    out
 }

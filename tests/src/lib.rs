@@ -104,3 +104,59 @@ pub fn assert_close(what: &str, ours: &[f32], golden: &[f32], rel: f32) {
     let d = max_abs_diff(ours, golden);
     assert!(d <= rel * scale, "{what}: max abs diff {d:e} exceeds {rel:e} x scale {scale}");
 }
+
+/// Path of the `lmoe` binary of this build profile, built once on first use (the tests
+/// crate cannot depend on another package's binary directly).
+pub fn lmoe_bin() -> PathBuf {
+    static BUILT: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+    BUILT
+        .get_or_init(|| {
+            let exe = std::env::current_exe().expect("test exe path");
+            // target/<profile>/deps/<test> -> target/<profile>
+            let profile_dir = exe.parent().and_then(Path::parent).expect("target dir").to_path_buf();
+            let release = profile_dir.file_name().is_some_and(|n| n == "release");
+            let mut cmd = std::process::Command::new(env!("CARGO"));
+            cmd.args(["build", "-q", "-p", "lmoe", "--bin", "lmoe"]).current_dir(repo_root());
+            if release {
+                cmd.arg("--release");
+            }
+            let st = cmd.status().expect("cargo build -p lmoe");
+            assert!(st.success(), "building lmoe failed");
+            profile_dir.join("lmoe")
+        })
+        .clone()
+}
+
+/// Run `lmoe` with arguments; returns (status success, stdout, stderr).
+pub fn run_lmoe(args: &[&str], env: &[(&str, &str)]) -> (bool, String, String) {
+    let mut cmd = std::process::Command::new(lmoe_bin());
+    cmd.args(args).env("RUST_LOG", "warn");
+    for (k, v) in env {
+        cmd.env(k, v);
+    }
+    let out = cmd.output().expect("run lmoe");
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+/// Write f32 tensors to a safetensors file.
+pub fn write_f32(path: &Path, tensors: &[(&str, Vec<usize>, Vec<f32>)], meta: HashMap<String, String>) {
+    let owned: Vec<(String, Vec<usize>, Vec<f32>)> =
+        tensors.iter().map(|(n, s, d)| (n.to_string(), s.clone(), d.clone())).collect();
+    lmoe_model_write(path, &owned, meta);
+}
+
+fn lmoe_model_write(path: &Path, t: &[(String, Vec<usize>, Vec<f32>)], meta: HashMap<String, String>) {
+    let bytes: Vec<(String, Vec<usize>, Vec<u8>)> =
+        t.iter().map(|(n, s, d)| (n.clone(), s.clone(), d.iter().flat_map(|v| v.to_le_bytes()).collect())).collect();
+    let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = bytes
+        .iter()
+        .map(|(n, s, b)| {
+            (n.clone(), safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b).expect("view"))
+        })
+        .collect();
+    safetensors::serialize_to_file(views, Some(meta), path).expect("write safetensors");
+}

@@ -5,12 +5,13 @@
 //! Written out here instead of using candle-transformers' CLIP, which silently
 //! random-initialises missing weights and returns only pooled vision output.
 
-use candle_core::{Device, Tensor, D};
+use candle_core::{Tensor, D};
 use candle_nn::VarBuilder;
 use serde::Deserialize;
 
-use crate::cpu::{self, with_cpu_f32, Act};
+use crate::cpu::{self, with_cpu_f32, Act, HeadLayout};
 use crate::error::{CandleContext, ModelError, Result};
+use crate::layers::{attend, causal_mask, merge_heads, split_heads, LayerNorm, Linear};
 use crate::weights::TensorSpec;
 
 fn d_text_vocab() -> usize {
@@ -257,117 +258,6 @@ fn encoder_spec(s: &mut Vec<TensorSpec>, tower: &str, layers: usize, h: usize, i
 }
 
 // ------------------------------------------------------------------------------------
-// shared layers
-// ------------------------------------------------------------------------------------
-
-/// `y = x W^T + b` over the last dimension of a tensor of any rank.
-#[derive(Debug, Clone)]
-pub struct Linear {
-    w: Tensor,
-    b: Option<Tensor>,
-}
-
-impl Linear {
-    pub fn new(w: Tensor, b: Option<Tensor>) -> Self {
-        Self { w, b }
-    }
-
-    pub fn load(vb: &VarBuilder, name: &str, bias: bool) -> Result<Self> {
-        let w = vb.get_unchecked(&format!("{name}.weight")).ctx("loading a linear weight")?;
-        let b = if bias { Some(vb.get_unchecked(&format!("{name}.bias")).ctx("loading a linear bias")?) } else { None };
-        Ok(Self { w, b })
-    }
-
-    pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        self.forward_act(x, Act::None)
-    }
-
-    /// `act(x W^T + b)`; on CPU one fused pass (see [`crate::cpu`]), elsewhere candle ops.
-    pub fn forward_act(&self, x: &Tensor, act: Act) -> candle_core::Result<Tensor> {
-        let dims = x.dims();
-        let k = dims[dims.len() - 1];
-        let rows = x.elem_count() / k;
-        let n = self.w.dim(0)?;
-        let mut out = dims.to_vec();
-        *out.last_mut().expect("rank >= 1") = n;
-        if x.device().is_cpu() {
-            let x = x.contiguous()?;
-            let fast = with_cpu_f32(&x, |xs| {
-                with_cpu_f32(&self.w, |ws| match &self.b {
-                    Some(b) => with_cpu_f32(b, |bs| cpu::linear(xs, rows, k, ws, n, Some(bs), act)),
-                    None => Some(cpu::linear(xs, rows, k, ws, n, None, act)),
-                })
-            });
-            if let Some(Some(Some(y))) = fast {
-                return Tensor::from_vec(y, out, x.device());
-            }
-        }
-        let y = x.reshape((rows, k))?.matmul(&self.w.t()?)?;
-        let y = match &self.b {
-            Some(b) => y.broadcast_add(b)?,
-            None => y,
-        };
-        let y = match act {
-            Act::None => y,
-            Act::QuickGelu => (&y * candle_nn::ops::sigmoid(&(&y * 1.702)?)?)?,
-            Act::GeluErf => y.gelu_erf()?,
-        };
-        y.reshape(out)
-    }
-}
-
-/// LayerNorm over the last dimension (fused candle op).
-#[derive(Debug, Clone)]
-pub struct LayerNorm {
-    w: Tensor,
-    b: Tensor,
-    eps: f32,
-}
-
-impl LayerNorm {
-    pub fn load(vb: &VarBuilder, name: &str, eps: f64) -> Result<Self> {
-        Ok(Self {
-            w: vb.get_unchecked(&format!("{name}.weight")).ctx("loading a layer norm")?,
-            b: vb.get_unchecked(&format!("{name}.bias")).ctx("loading a layer norm")?,
-            eps: eps as f32,
-        })
-    }
-
-    pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        candle_nn::ops::layer_norm(&x.contiguous()?, &self.w, &self.b, self.eps)
-    }
-}
-
-/// `softmax(q k^T * scale + mask) v` for q (B, Sq, hd), k and v (B, Sk, hd).
-pub fn attend(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64, mask: Option<&Tensor>) -> candle_core::Result<Tensor> {
-    let w = (q.matmul(&k.t()?)? * scale)?;
-    let w = match mask {
-        Some(m) => w.broadcast_add(m)?,
-        None => w,
-    };
-    candle_nn::ops::softmax_last_dim(&w)?.matmul(v)
-}
-
-/// `(B, S, H*hd)` -> `(B*H, S, hd)` contiguous.
-pub fn split_heads(x: &Tensor, heads: usize) -> candle_core::Result<Tensor> {
-    let (b, s, d) = x.dims3()?;
-    x.reshape((b, s, heads, d / heads))?.transpose(1, 2)?.contiguous()?.reshape((b * heads, s, d / heads))
-}
-
-/// `(B*H, S, hd)` -> `(B, S, H*hd)`.
-pub fn merge_heads(x: &Tensor, b: usize) -> candle_core::Result<Tensor> {
-    let (bh, s, hd) = x.dims3()?;
-    let h = bh / b;
-    x.reshape((b, h, s, hd))?.transpose(1, 2)?.reshape((b, s, h * hd))
-}
-
-/// Causal mask `(S, S)`: 0 where j <= i, -inf above the diagonal.
-pub fn causal_mask(s: usize, device: &Device) -> candle_core::Result<Tensor> {
-    let m: Vec<f32> = (0..s * s).map(|i| if i % s > i / s { f32::NEG_INFINITY } else { 0.0 }).collect();
-    Tensor::from_vec(m, (s, s), device)
-}
-
-// ------------------------------------------------------------------------------------
 // CLIP encoder
 // ------------------------------------------------------------------------------------
 
@@ -400,14 +290,40 @@ impl ClipLayer {
         })
     }
 
-    fn forward(&self, x: &Tensor, mask: Option<&Tensor>) -> candle_core::Result<Tensor> {
-        let (b, _, d) = x.dims3()?;
+    /// One pre-LN block; `causal` masks future tokens (the text tower).
+    fn forward(&self, x: &Tensor, causal: bool) -> candle_core::Result<Tensor> {
+        let (b, s, d) = x.dims3()?;
         let qkv = self.qkv.forward(&self.ln1.forward(x)?)?;
+        let hd = d / self.heads;
+        if let Some(a) = with_cpu_f32(&qkv, |buf| {
+            let lay =
+                |off: usize| HeadLayout { offset: off, batch_stride: s * 3 * d, head_stride: hd, row_stride: 3 * d };
+            let scale = (hd as f32).powf(-0.5);
+            cpu::attention(
+                (buf, lay(0)),
+                (buf, lay(d)),
+                (buf, lay(2 * d)),
+                b,
+                self.heads,
+                self.heads,
+                s,
+                s,
+                hd,
+                scale,
+                causal,
+            )
+        }) {
+            let a = Tensor::from_vec(a, (b, s, d), qkv.device())?;
+            let x = (x + self.out.forward(&a)?)?;
+            let h = self.fc1.forward_act(&self.ln2.forward(&x)?, Act::QuickGelu)?;
+            return x + self.fc2.forward(&h)?;
+        }
         let q = split_heads(&qkv.narrow(D::Minus1, 0, d)?, self.heads)?;
         let k = split_heads(&qkv.narrow(D::Minus1, d, d)?, self.heads)?;
         let v = split_heads(&qkv.narrow(D::Minus1, 2 * d, d)?, self.heads)?;
         let scale = ((d / self.heads) as f64).powf(-0.5);
-        let a = merge_heads(&attend(&q, &k, &v, scale, mask)?, b)?;
+        let mask = if causal { Some(causal_mask(s, x.device())?) } else { None };
+        let a = merge_heads(&attend(&q, &k, &v, scale, mask.as_ref())?, b)?;
         let x = (x + self.out.forward(&a)?)?;
         let h = self.fc1.forward_act(&self.ln2.forward(&x)?, Act::QuickGelu)?;
         x + self.fc2.forward(&h)?
@@ -467,7 +383,7 @@ impl ClipVision {
         let x = Tensor::cat(&[&cls, &emb], 1)?.broadcast_add(&self.pos)?;
         let mut x = self.pre_ln.forward(&x)?;
         for l in &self.layers {
-            x = l.forward(&x, None)?;
+            x = l.forward(&x, false)?;
         }
         Ok(x)
     }
@@ -509,10 +425,9 @@ impl ClipText {
         let dev = self.tok.device();
         let idx = Tensor::new(ids, dev)?;
         let x = (self.tok.index_select(&idx, 0)? + self.pos.narrow(0, 0, t)?)?.unsqueeze(0)?;
-        let mask = causal_mask(t, dev)?;
         let mut x = x;
         for l in &self.layers {
-            x = l.forward(&x, Some(&mask))?;
+            x = l.forward(&x, true)?;
         }
         self.final_ln.forward(&x)?.squeeze(0)
     }

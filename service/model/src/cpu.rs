@@ -55,7 +55,19 @@ pub fn linear(x: &[f32], rows: usize, k: usize, w: &[f32], n: usize, b: Option<&
             }
             match act {
                 Act::None => {}
-                Act::QuickGelu => row.iter_mut().for_each(|z| *z *= 1.0 / (1.0 + (-1.702 * *z).exp())),
+                Act::QuickGelu => {
+                    let mut t = [0f32; 256];
+                    for c in row.chunks_mut(256) {
+                        let t = &mut t[..c.len()];
+                        for (ti, &z) in t.iter_mut().zip(c.iter()) {
+                            *ti = -1.702 * z;
+                        }
+                        exp_in_place(t);
+                        for (z, &e) in c.iter_mut().zip(t.iter()) {
+                            *z /= 1.0 + e;
+                        }
+                    }
+                }
                 Act::GeluErf => row.iter_mut().for_each(|z| *z = 0.5 * *z * (1.0 + erf(*z / std::f32::consts::SQRT_2))),
             }
         }
@@ -228,5 +240,272 @@ mod tests {
         // GELU(1) = 0.8413447460685429, GELU(-1) = -0.15865525393145707.
         assert!((linear(&[1.0], 1, 1, &w, 1, None, Act::GeluErf)[0] - 0.841_344_7).abs() < 1e-6);
         assert!((linear(&[-1.0], 1, 1, &w, 1, None, Act::GeluErf)[0] + 0.158_655_25).abs() < 1e-6);
+    }
+}
+
+// ------------------------------------------------------------------------------------
+// exp, softmax and attention
+// ------------------------------------------------------------------------------------
+
+/// `exp(x)`, Cephes' single-precision polynomial (relative error about 1e-7), written so
+/// that it vectorises; `exp_in_place` picks AVX-512 or AVX2 at run time.
+#[inline(always)]
+fn expf_poly(x: f32) -> f32 {
+    let x = x.clamp(-87.3, 88.7);
+    let fx = (x * std::f32::consts::LOG2_E + 0.5).floor();
+    let r = x - fx * 0.693_359_4 - fx * -2.121_944_4e-4;
+    let z = r * r;
+    let p = ((((1.987_569_1e-4f32 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r + 0.166_666_65)
+        * r
+        + 0.5;
+    let y = p * z + r + 1.0;
+    y * f32::from_bits((((fx as i32) + 127) as u32) << 23)
+}
+
+#[inline(always)]
+fn exp_body(xs: &mut [f32]) {
+    for x in xs {
+        *x = expf_poly(*x);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+unsafe fn exp_avx512(xs: &mut [f32]) {
+    exp_body(xs)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn exp_avx2(xs: &mut [f32]) {
+    exp_body(xs)
+}
+
+/// `x = exp(x)` element-wise.
+pub fn exp_in_place(xs: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if is_x86_feature_detected!("avx512f") {
+            // SAFETY: feature detected at run time.
+            return unsafe { exp_avx512(xs) };
+        }
+        if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+            // SAFETY: features detected at run time.
+            return unsafe { exp_avx2(xs) };
+        }
+    }
+    exp_body(xs)
+}
+
+/// In-place softmax of the first `valid` entries of `row`; the rest (masked) become 0.
+fn softmax_row(row: &mut [f32], valid: usize) {
+    let m = row[..valid].iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    for v in &mut row[..valid] {
+        *v -= m;
+    }
+    exp_in_place(&mut row[..valid]);
+    let s: f32 = row[..valid].iter().sum();
+    let inv = 1.0 / s;
+    for v in &mut row[..valid] {
+        *v *= inv;
+    }
+    for v in &mut row[valid..] {
+        *v = 0.0;
+    }
+}
+
+/// Where the heads of q, k or v live: element `(b, h, s, d)` is at
+/// `offset + b * batch_stride + h * head_stride + s * row_stride + d`.
+#[derive(Debug, Clone, Copy)]
+pub struct HeadLayout {
+    pub offset: usize,
+    pub batch_stride: usize,
+    pub head_stride: usize,
+    pub row_stride: usize,
+}
+
+struct SendPtr(*mut f32);
+// SAFETY: every task writes a disjoint set of output elements (its own batch and head).
+unsafe impl Send for SendPtr {}
+unsafe impl Sync for SendPtr {}
+
+/// Multi-head attention `softmax(q k^T * scale [+ causal mask]) v`, read in place and
+/// written as `(batch, sq, heads * hd)`. Query head `h` uses kv head `h / (heads /
+/// kv_heads)` (grouped-query attention when `kv_heads < heads`).
+#[allow(clippy::too_many_arguments)]
+pub fn attention(
+    q: (&[f32], HeadLayout),
+    k: (&[f32], HeadLayout),
+    v: (&[f32], HeadLayout),
+    batch: usize,
+    heads: usize,
+    kv_heads: usize,
+    sq: usize,
+    sk: usize,
+    hd: usize,
+    scale: f32,
+    causal: bool,
+) -> Vec<f32> {
+    let d_out = heads * hd;
+    let mut out = vec![0f32; batch * sq * d_out];
+    let dst = SendPtr(out.as_mut_ptr());
+    let rep = heads / kv_heads;
+    (0..batch * heads).into_par_iter().for_each_init(
+        || vec![0f32; sq * sk],
+        |scores, task| {
+            let (b, h) = (task / heads, task % heads);
+            let kvh = h / rep;
+            let at = |(_, l): (&[f32], HeadLayout), head: usize| l.offset + b * l.batch_stride + head * l.head_stride;
+            let (qo, ko, vo) = (at(q, h), at(k, kvh), at(v, kvh));
+            // SAFETY: offsets and strides stay inside q, k and v (the callers build them
+            // from the tensors' shapes); the output block (b, :, h*hd..(h+1)*hd) belongs to
+            // this task alone.
+            unsafe {
+                gemm::gemm(
+                    sq,
+                    sk,
+                    hd,
+                    scores.as_mut_ptr(),
+                    1,
+                    sk as isize,
+                    false,
+                    q.0.as_ptr().add(qo),
+                    1,
+                    q.1.row_stride as isize,
+                    k.0.as_ptr().add(ko),
+                    k.1.row_stride as isize,
+                    1,
+                    0.0f32,
+                    scale,
+                    false,
+                    false,
+                    false,
+                    gemm::Parallelism::None,
+                );
+            }
+            for (i, row) in scores.chunks_exact_mut(sk).enumerate() {
+                softmax_row(row, if causal { (i + 1).min(sk) } else { sk });
+            }
+            let dst = &dst;
+            unsafe {
+                gemm::gemm(
+                    sq,
+                    hd,
+                    sk,
+                    dst.0.add(b * sq * d_out + h * hd),
+                    1,
+                    d_out as isize,
+                    false,
+                    scores.as_ptr(),
+                    1,
+                    sk as isize,
+                    v.0.as_ptr().add(vo),
+                    1,
+                    v.1.row_stride as isize,
+                    0.0f32,
+                    1.0f32,
+                    false,
+                    false,
+                    false,
+                    gemm::Parallelism::None,
+                );
+            }
+        },
+    );
+    out
+}
+
+#[cfg(test)]
+mod attn_tests {
+    use super::*;
+
+    #[test]
+    fn exp_is_accurate() {
+        for i in -2000..2000 {
+            let x = i as f32 * 0.043;
+            let (a, b) = (expf_poly(x), x.exp());
+            assert!(((a - b) / b).abs() < 3e-7, "exp({x}) = {a} vs {b}");
+        }
+        assert_eq!(expf_poly(-1e30), expf_poly(-87.3));
+        assert!(expf_poly(-87.3) < 1e-37);
+    }
+
+    /// Naive attention over (b, h, s, d) contiguous q, k, v.
+    #[allow(clippy::too_many_arguments)]
+    fn naive(
+        q: &[f32],
+        k: &[f32],
+        v: &[f32],
+        b: usize,
+        h: usize,
+        kvh: usize,
+        sq: usize,
+        sk: usize,
+        hd: usize,
+        causal: bool,
+    ) -> Vec<f32> {
+        let mut out = vec![0f32; b * sq * h * hd];
+        let rep = h / kvh;
+        for bi in 0..b {
+            for hi in 0..h {
+                let kh = hi / rep;
+                for i in 0..sq {
+                    let lim = if causal { i + 1 } else { sk };
+                    let s: Vec<f64> = (0..lim)
+                        .map(|j| {
+                            (0..hd)
+                                .map(|d| {
+                                    q[((bi * h + hi) * sq + i) * hd + d] as f64
+                                        * k[((bi * kvh + kh) * sk + j) * hd + d] as f64
+                                })
+                                .sum::<f64>()
+                                / (hd as f64).sqrt()
+                        })
+                        .collect();
+                    let m = s.iter().cloned().fold(f64::MIN, f64::max);
+                    let e: Vec<f64> = s.iter().map(|x| (x - m).exp()).collect();
+                    let z: f64 = e.iter().sum();
+                    for d in 0..hd {
+                        let o: f64 = (0..lim).map(|j| e[j] / z * v[((bi * kvh + kh) * sk + j) * hd + d] as f64).sum();
+                        out[(bi * sq + i) * h * hd + hi * hd + d] = o as f32;
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn attention_matches_a_naive_one_with_gqa_and_causal_mask() {
+        let mut rng = crate::rng::SeededRng::new(11);
+        for (b, h, kvh, sq, sk, hd, causal) in
+            [(2, 4, 4, 7, 7, 8, true), (1, 6, 2, 5, 9, 4, false), (3, 2, 1, 11, 11, 16, false)]
+        {
+            let q = rng.normals(b * h * sq * hd);
+            let k = rng.normals(b * kvh * sk * hd);
+            let v = rng.normals(b * kvh * sk * hd);
+            let lay = |heads: usize, s: usize| HeadLayout {
+                offset: 0,
+                batch_stride: heads * s * hd,
+                head_stride: s * hd,
+                row_stride: hd,
+            };
+            let got = attention(
+                (&q, lay(h, sq)),
+                (&k, lay(kvh, sk)),
+                (&v, lay(kvh, sk)),
+                b,
+                h,
+                kvh,
+                sq,
+                sk,
+                hd,
+                1.0 / (hd as f32).sqrt(),
+                causal,
+            );
+            let want = naive(&q, &k, &v, b, h, kvh, sq, sk, hd, causal);
+            let d = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
+            assert!(d < 1e-5, "{b} {h} {kvh} {sq} {sk} {hd} {causal}: {d}");
+        }
     }
 }

@@ -37,6 +37,7 @@ pub mod ddim;
 pub mod engine;
 pub mod error;
 pub mod generate;
+pub mod layers;
 pub mod policy;
 pub mod preprocess;
 pub mod rng;

@@ -5,10 +5,10 @@
 use candle_core::Tensor;
 use candle_nn::VarBuilder;
 
-use crate::clip::{attend, causal_mask, LayerNorm, Linear};
 use crate::config::{PolicyConfig, N_VIEWS};
-use crate::cpu::Act;
+use crate::cpu::{self, with_cpu_f32, Act, HeadLayout};
 use crate::error::{CandleContext, Result};
+use crate::layers::{attend, causal_mask, LayerNorm, Linear};
 use crate::weights::TensorSpec;
 
 const LN_EPS: f64 = 1e-5;
@@ -145,18 +145,53 @@ impl PackedMha {
         self.out.forward(&y.transpose(0, 1)?.reshape((s, d))?)
     }
 
-    /// Self-attention: one matmul for q, k and v.
-    fn self_attn(&self, x: &Tensor, mask: Option<&Tensor>) -> candle_core::Result<Tensor> {
-        let d = x.dim(1)?;
+    /// Self-attention: one matmul for q, k and v; `causal` masks future tokens.
+    fn self_attn(&self, x: &Tensor, causal: Option<&Tensor>) -> candle_core::Result<Tensor> {
+        let (s, d) = x.dims2()?;
         let qkv = self.qkv.forward(x)?;
-        self.attend(&qkv.narrow(1, 0, d)?, &qkv.narrow(1, d, d)?, &qkv.narrow(1, 2 * d, d)?, mask)
+        let hd = d / self.heads;
+        let fused = with_cpu_f32(&qkv, |b| {
+            let lay = |off| HeadLayout { offset: off, batch_stride: 0, head_stride: hd, row_stride: 3 * d };
+            let scale = (hd as f32).powf(-0.5);
+            cpu::attention(
+                (b, lay(0)),
+                (b, lay(d)),
+                (b, lay(2 * d)),
+                1,
+                self.heads,
+                self.heads,
+                s,
+                s,
+                hd,
+                scale,
+                causal.is_some(),
+            )
+        });
+        match fused {
+            Some(y) => self.out.forward(&Tensor::from_vec(y, (s, d), x.device())?),
+            None => self.attend(&qkv.narrow(1, 0, d)?, &qkv.narrow(1, d, d)?, &qkv.narrow(1, 2 * d, d)?, causal),
+        }
     }
 
     /// Cross-attention: queries from `x_q`, keys and values from `x_kv`.
     fn cross_attn(&self, x_q: &Tensor, x_kv: &Tensor) -> candle_core::Result<Tensor> {
-        let d = x_q.dim(1)?;
+        let (sq, d) = x_q.dims2()?;
+        let sk = x_kv.dim(0)?;
+        let q = self.q.forward(x_q)?;
         let kv = self.kv.forward(x_kv)?;
-        self.attend(&self.q.forward(x_q)?, &kv.narrow(1, 0, d)?, &kv.narrow(1, d, d)?, None)
+        let hd = d / self.heads;
+        let fused = with_cpu_f32(&q, |qb| {
+            with_cpu_f32(&kv, |kb| {
+                let ql = HeadLayout { offset: 0, batch_stride: 0, head_stride: hd, row_stride: d };
+                let kl = |off| HeadLayout { offset: off, batch_stride: 0, head_stride: hd, row_stride: 2 * d };
+                let scale = (hd as f32).powf(-0.5);
+                cpu::attention((qb, ql), (kb, kl(0)), (kb, kl(d)), 1, self.heads, self.heads, sq, sk, hd, scale, false)
+            })
+        });
+        match fused {
+            Some(Some(y)) => self.out.forward(&Tensor::from_vec(y, (sq, d), x_q.device())?),
+            _ => self.attend(&q, &kv.narrow(1, 0, d)?, &kv.narrow(1, d, d)?, None),
+        }
     }
 }
 
@@ -226,10 +261,26 @@ impl LcvrLayer {
         let k = candle_nn::rotary_emb::rope(&k, cos, sin)?.squeeze(0)?;
         // Query head h uses kv head h / rep: the rep query heads of one group are adjacent,
         // so (q_heads, S, hd) is (kv_heads, rep * S, hd) without a copy.
-        let rep = self.q_heads / self.kv_heads;
-        let q = q.reshape((self.kv_heads, rep * s, hd))?;
-        let y = attend(&q, &k, &v, (hd as f64).powf(-0.5), None)?.reshape((self.q_heads, s, hd))?;
-        let x = (x + self.o.forward(&y.transpose(0, 1)?.reshape((s, d))?)?)?;
+        let fused = with_cpu_f32(&q, |qb| {
+            with_cpu_f32(&k, |kb| {
+                with_cpu_f32(&v, |vb| {
+                    let lay = HeadLayout { offset: 0, batch_stride: 0, head_stride: s * hd, row_stride: hd };
+                    let scale = (hd as f32).powf(-0.5);
+                    let (qh, kvh) = (self.q_heads, self.kv_heads);
+                    cpu::attention((qb, lay), (kb, lay), (vb, lay), 1, qh, kvh, s, s, hd, scale, false)
+                })
+            })
+        });
+        let merged = match fused {
+            Some(Some(Some(y))) => Tensor::from_vec(y, (s, d), x.device())?,
+            _ => {
+                let rep = self.q_heads / self.kv_heads;
+                let q = q.reshape((self.kv_heads, rep * s, hd))?;
+                let y = attend(&q, &k, &v, (hd as f64).powf(-0.5), None)?.reshape((self.q_heads, s, hd))?;
+                y.transpose(0, 1)?.reshape((s, d))?
+            }
+        };
+        let x = (x + self.o.forward(&merged)?)?;
         let gu = self.gate_up.forward(&self.ffn_norm.forward(&x)?)?;
         let g = gu.narrow(1, 0, self.hidden)?.silu()?;
         let u = gu.narrow(1, self.hidden, self.hidden)?;

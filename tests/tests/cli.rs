@@ -1,0 +1,326 @@
+//! The `lmoe` command line: generators, one-shot inference against the golden, the
+//! Hugging Face cache lookup, parameter counts and one-line errors.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use lmoe_tests::{assert_close, backbone_dir, fixture, run_lmoe, write_f32, Golden, TempDir};
+
+const INSTR: &str = "pick up the red cup and put it on the plate";
+const PROPRIO: &str = "--proprio=0.1,-0.2,0.3,-0.4,0.0,-1.0,0.05";
+
+fn json_of(stdout: &str) -> serde_json::Value {
+    let lines: Vec<&str> = stdout.lines().filter(|l| !l.trim().is_empty()).collect();
+    assert_eq!(lines.len(), 1, "--json prints exactly one JSON object, got:\n{stdout}");
+    serde_json::from_str(lines[0]).expect("valid JSON")
+}
+
+fn actions(v: &serde_json::Value) -> Vec<f32> {
+    v["actions"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|r| r.as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as f32))
+        .collect()
+}
+
+fn golden_noise(tmp: &TempDir, g: &Golden) -> String {
+    let p = tmp.path().join("noise.safetensors");
+    write_f32(&p, &[("noise", g.shape("noise").to_vec(), g.get("noise").to_vec())], HashMap::new());
+    p.to_str().unwrap().to_string()
+}
+
+#[test]
+fn infer_json_matches_the_golden_from_image_and_from_pixels() {
+    let tmp = TempDir::new("cli-infer");
+    let g = Golden::load(&fixture("tiny").join("golden.safetensors"));
+    let bb = backbone_dir("tiny", tmp.path());
+    let noise = golden_noise(&tmp, &g);
+    let ckpt = fixture("tiny").join("policy.safetensors");
+    let img = fixture("tiny").join("frame.png");
+    let base = [
+        "infer",
+        "--backbone",
+        bb.to_str().unwrap(),
+        "--checkpoint",
+        ckpt.to_str().unwrap(),
+        "--instruction",
+        INSTR,
+        PROPRIO,
+    ];
+    let mut args: Vec<&str> = base.to_vec();
+    args.extend(["--image", img.to_str().unwrap(), "--noise", &noise, "--json"]);
+    let (ok, out, err) = run_lmoe(&args, &[]);
+    assert!(ok, "{err}");
+    let v = json_of(&out);
+    let a = v["actions"].as_array().unwrap();
+    assert_eq!((a.len(), a[0].as_array().unwrap().len()), (8, 7), "L rows of Da values");
+    assert_close("infer --image actions", &actions(&v), g.get("actions"), 1e-4);
+    let steps = v["steps"].as_array().unwrap();
+    assert_eq!(steps.len(), 10);
+    for (j, s) in steps.iter().enumerate() {
+        assert_eq!(s["timestep"].as_u64().unwrap() as f32, g.scalar(&format!("step.{j}.timestep")));
+        assert_eq!(s["expert"].as_u64().unwrap() as f32, g.scalar(&format!("step.{j}.expert")));
+        assert_eq!(s["gate"].as_array().unwrap().len(), 3);
+    }
+    for k in ["preprocess", "vision", "text", "lcvr", "denoise", "total"] {
+        assert!(v["timings_ms"][k].as_f64().is_some(), "timings_ms.{k}");
+    }
+
+    let px = tmp.path().join("pixels.safetensors");
+    write_f32(
+        &px,
+        &[("pixel_values", g.shape("pixel_values").to_vec(), g.get("pixel_values").to_vec())],
+        HashMap::new(),
+    );
+    let mut args: Vec<&str> = base.to_vec();
+    args.extend(["--pixels", px.to_str().unwrap(), "--noise", &noise, "--json"]);
+    let (ok, out, err) = run_lmoe(&args, &[]);
+    assert!(ok, "{err}");
+    assert_close("infer --pixels actions", &actions(&json_of(&out)), g.get("actions"), 1e-4);
+}
+
+#[test]
+fn noise_seed_is_deterministic_and_matters() {
+    let run = |seed: &str| {
+        let (ok, out, err) = run_lmoe(
+            &[
+                "infer",
+                "--backbone",
+                "tiny",
+                "--image",
+                fixture("tiny").join("frame.png").to_str().unwrap(),
+                "--instruction",
+                INSTR,
+                PROPRIO,
+                "--noise-seed",
+                seed,
+                "--json",
+            ],
+            &[],
+        );
+        assert!(ok, "{err}");
+        let v = json_of(&out);
+        assert!(v["backbone"].as_str().unwrap().contains("SYNTHETIC"), "the embedded model says it is synthetic");
+        actions(&v)
+    };
+    let (a, b, c) = (run("5"), run("5"), run("6"));
+    assert_eq!(a, b);
+    assert_ne!(a, c);
+}
+
+fn write_hf_cache(root: &Path, src: &Path) {
+    let repo = root.join("models--openai--clip-vit-base-patch16");
+    let snap = repo.join("snapshots").join("0123abcd");
+    std::fs::create_dir_all(&snap).unwrap();
+    std::fs::create_dir_all(repo.join("refs")).unwrap();
+    std::fs::write(repo.join("refs").join("main"), "0123abcd\n").unwrap();
+    for f in ["model.safetensors", "config.json", "tokenizer.json"] {
+        std::fs::copy(src.join(f), snap.join(f)).unwrap();
+    }
+}
+
+#[test]
+fn backbone_found_offline_in_the_hugging_face_cache_by_repo_id() {
+    let tmp = TempDir::new("cli-hfcache");
+    let bb = backbone_dir("tiny", tmp.path());
+    let cache = tmp.path().join("hub");
+    write_hf_cache(&cache, &bb);
+    let ckpt = fixture("tiny").join("policy.safetensors");
+    let img = fixture("tiny").join("frame.png");
+    let args = |b: &str| -> Vec<String> {
+        [
+            "infer",
+            "--backbone",
+            b,
+            "--checkpoint",
+            ckpt.to_str().unwrap(),
+            "--image",
+            img.to_str().unwrap(),
+            "--instruction",
+            INSTR,
+            PROPRIO,
+            "--noise-seed",
+            "2",
+            "--json",
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect()
+    };
+    let a1 = args("openai/clip-vit-base-patch16");
+    let a1: Vec<&str> = a1.iter().map(String::as_str).collect();
+    let (ok, out_cache, err) = run_lmoe(&a1, &[("HF_HUB_CACHE", cache.to_str().unwrap())]);
+    assert!(ok, "{err}");
+    let a2 = args(bb.to_str().unwrap());
+    let a2: Vec<&str> = a2.iter().map(String::as_str).collect();
+    let (ok, out_dir, err) = run_lmoe(&a2, &[]);
+    assert!(ok, "{err}");
+    assert_eq!(actions(&json_of(&out_cache)), actions(&json_of(&out_dir)));
+    // HF_HOME/hub is the fallback; an uncached repo id is a clear error.
+    let home = tmp.path().join("hfhome");
+    write_hf_cache(&home.join("hub"), &bb);
+    let (ok, _, err) = run_lmoe(&a1, &[("HF_HOME", home.to_str().unwrap())]);
+    assert!(ok, "{err}");
+    let (ok, _, err) = run_lmoe(&a1, &[("HF_HUB_CACHE", tmp.path().join("empty").to_str().unwrap())]);
+    assert!(!ok && err.contains("not in the Hugging Face cache"), "{err}");
+}
+
+#[test]
+fn generators_are_seeded_and_their_output_loads() {
+    let tmp = TempDir::new("cli-gen");
+    let d = |n: &str| tmp.path().join(n).to_str().unwrap().to_string();
+    for (out, seed) in [("bb1", "3"), ("bb2", "3"), ("bb3", "4")] {
+        let (ok, stdout, err) = run_lmoe(&["make-backbone", "--size", "tiny", "--seed", seed, "--out", &d(out)], &[]);
+        assert!(ok && stdout.contains("SYNTHETIC"), "{err}");
+    }
+    let t = |dir: &str| Golden::load(&Path::new(&d(dir)).join("model.safetensors"));
+    let (b1, b2, b3) = (t("bb1"), t("bb2"), t("bb3"));
+    assert_eq!(b1.tensors.len(), 2 + lmoe_model::clip::ClipConfig::tiny().spec().len(), "HF layout with position_ids");
+    assert_eq!(b1.tensors, b2.tensors, "same seed, same tensors");
+    assert_ne!(b1.get("vision_model.embeddings.class_embedding"), b3.get("vision_model.embeddings.class_embedding"));
+    let cfg = tmp.path().join("cfg.json");
+    std::fs::write(&cfg, lmoe_model::PolicyConfig::tiny().to_json()).unwrap();
+    for (out, config, seed) in [
+        ("c1.safetensors", "tiny", "9"),
+        ("c2.safetensors", cfg.to_str().unwrap(), "9"),
+        ("c3.safetensors", "tiny", "8"),
+    ] {
+        let (ok, _, err) = run_lmoe(&["make-checkpoint", "--config", config, "--seed", seed, "--out", &d(out)], &[]);
+        assert!(ok, "{err}");
+    }
+    let hash = |ckpt: &str| {
+        let (ok, out, err) = run_lmoe(
+            &[
+                "infer",
+                "--backbone",
+                &d("bb1"),
+                "--checkpoint",
+                &d(ckpt),
+                "--image",
+                fixture("tiny").join("frame.png").to_str().unwrap(),
+                "--instruction",
+                "open the drawer",
+                PROPRIO,
+                "--json",
+            ],
+            &[],
+        );
+        assert!(ok, "{err}");
+        json_of(&out)["content_hash"].as_str().unwrap().to_string()
+    };
+    assert_eq!(hash("c1.safetensors"), hash("c2.safetensors"), "same config and seed, same tensors");
+    assert_ne!(hash("c1.safetensors"), hash("c3.safetensors"));
+}
+
+#[test]
+fn info_prints_model_md_counts() {
+    let (ok, out, err) = run_lmoe(&["info"], &[]);
+    assert!(ok, "{err}");
+    assert!(out.contains("trainable parameters: 58,471,980"), "{out}");
+    assert!(out.contains("frozen parameters:    149,620,737"), "{out}");
+    assert!(out.contains("total parameters:     208,092,717"), "{out}");
+    let (ok, out, _) =
+        run_lmoe(&["info", "--checkpoint", fixture("alt").join("policy.safetensors").to_str().unwrap()], &[]);
+    assert!(ok && out.contains("trainable parameters:"), "{out}");
+}
+
+#[test]
+fn bad_inputs_fail_in_one_line() {
+    let tmp = TempDir::new("cli-bad");
+    let garbage = tmp.path().join("bad.safetensors");
+    std::fs::write(&garbage, b"garbage").unwrap();
+    let img = fixture("tiny").join("frame.png");
+    let cases: Vec<(Vec<&str>, &str)> = vec![
+        (
+            vec![
+                "infer",
+                "--backbone",
+                "tiny",
+                "--checkpoint",
+                garbage.to_str().unwrap(),
+                "--image",
+                img.to_str().unwrap(),
+                "--instruction",
+                INSTR,
+                PROPRIO,
+            ],
+            "not a valid safetensors file",
+        ),
+        (
+            vec!["infer", "--backbone", "tiny", "--image", img.to_str().unwrap(), "--instruction", "  ", PROPRIO],
+            "empty",
+        ),
+        (
+            vec![
+                "infer",
+                "--backbone",
+                "tiny",
+                "--image",
+                img.to_str().unwrap(),
+                "--instruction",
+                INSTR,
+                "--proprio=1,2",
+            ],
+            "2 values, the policy needs 7",
+        ),
+        (
+            vec![
+                "infer",
+                "--backbone",
+                "tiny",
+                "--image",
+                img.to_str().unwrap(),
+                "--instruction",
+                INSTR,
+                "--proprio=1,2,3,4,5,6,NaN",
+            ],
+            "is NaN",
+        ),
+        (
+            vec![
+                "infer",
+                "--backbone",
+                "tiny",
+                "--image",
+                img.to_str().unwrap(),
+                "--instruction",
+                INSTR,
+                PROPRIO,
+                "--device",
+                "cuda",
+            ],
+            "cuda",
+        ),
+        (
+            vec![
+                "infer",
+                "--backbone",
+                "/nonexistent/dir",
+                "--image",
+                img.to_str().unwrap(),
+                "--instruction",
+                INSTR,
+                PROPRIO,
+            ],
+            "no such backbone directory",
+        ),
+        (
+            vec!["infer", "--backbone", "tiny", "--image", "/nonexistent.png", "--instruction", INSTR, PROPRIO],
+            "reading image",
+        ),
+    ];
+    let long = vec!["cup"; 100].join(" ");
+    let mut cases = cases;
+    cases.push((
+        vec!["infer", "--backbone", "tiny", "--image", img.to_str().unwrap(), "--instruction", &long, PROPRIO],
+        "the limit is 77",
+    ));
+    for (args, want) in cases {
+        let (ok, _, err) = run_lmoe(&args, &[]);
+        assert!(!ok, "{args:?} succeeded");
+        let lines: Vec<&str> = err.lines().filter(|l| !l.trim().is_empty()).collect();
+        assert_eq!(lines.len(), 1, "one line for {args:?}: {err}");
+        assert!(lines[0].starts_with("lmoe: error:") && lines[0].contains(want), "{args:?}: {err}");
+    }
+}
