@@ -9,7 +9,7 @@ use candle_core::{Tensor, D};
 use candle_nn::VarBuilder;
 use serde::Deserialize;
 
-use crate::cpu::{self, with_cpu_f32, Act, HeadLayout};
+use crate::cpu::{self, with_cpu_f32, Act};
 use crate::error::{CandleContext, ModelError, Result};
 use crate::layers::{attend, causal_mask, merge_heads, split_heads, LayerNorm, Linear};
 use crate::weights::TensorSpec;
@@ -294,25 +294,7 @@ impl ClipLayer {
     fn forward(&self, x: &Tensor, causal: bool) -> candle_core::Result<Tensor> {
         let (b, s, d) = x.dims3()?;
         let qkv = self.qkv.forward(&self.ln1.forward(x)?)?;
-        let hd = d / self.heads;
-        if let Some(a) = with_cpu_f32(&qkv, |buf| {
-            let lay =
-                |off: usize| HeadLayout { offset: off, batch_stride: s * 3 * d, head_stride: hd, row_stride: 3 * d };
-            let scale = (hd as f32).powf(-0.5);
-            cpu::attention(
-                (buf, lay(0)),
-                (buf, lay(d)),
-                (buf, lay(2 * d)),
-                b,
-                self.heads,
-                self.heads,
-                s,
-                s,
-                hd,
-                scale,
-                causal,
-            )
-        }) {
+        if let Some(a) = with_cpu_f32(&qkv, |buf| cpu::packed_self_attention(buf, b, s, d, self.heads, causal)) {
             let a = Tensor::from_vec(a, (b, s, d), qkv.device())?;
             let x = (x + self.out.forward(&a)?)?;
             let h = self.fc1.forward_act(&self.ln2.forward(&x)?, Act::QuickGelu)?;

@@ -415,6 +415,15 @@ pub fn attention(
     out
 }
 
+/// Self-attention over packed `[q | k | v]` rows, `(batch, s, 3 d)`, as produced by one
+/// fused projection; scale `1 / sqrt(head_dim)`.
+pub fn packed_self_attention(qkv: &[f32], batch: usize, s: usize, d: usize, heads: usize, causal: bool) -> Vec<f32> {
+    let hd = d / heads;
+    let lay = |offset| HeadLayout { offset, batch_stride: s * 3 * d, head_stride: hd, row_stride: 3 * d };
+    let scale = (hd as f32).powf(-0.5);
+    attention((qkv, lay(0)), (qkv, lay(d)), (qkv, lay(2 * d)), batch, heads, heads, s, s, hd, scale, causal)
+}
+
 #[cfg(test)]
 mod attn_tests {
     use super::*;

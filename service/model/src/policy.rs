@@ -149,24 +149,7 @@ impl PackedMha {
     fn self_attn(&self, x: &Tensor, causal: Option<&Tensor>) -> candle_core::Result<Tensor> {
         let (s, d) = x.dims2()?;
         let qkv = self.qkv.forward(x)?;
-        let hd = d / self.heads;
-        let fused = with_cpu_f32(&qkv, |b| {
-            let lay = |off| HeadLayout { offset: off, batch_stride: 0, head_stride: hd, row_stride: 3 * d };
-            let scale = (hd as f32).powf(-0.5);
-            cpu::attention(
-                (b, lay(0)),
-                (b, lay(d)),
-                (b, lay(2 * d)),
-                1,
-                self.heads,
-                self.heads,
-                s,
-                s,
-                hd,
-                scale,
-                causal.is_some(),
-            )
-        });
+        let fused = with_cpu_f32(&qkv, |b| cpu::packed_self_attention(b, 1, s, d, self.heads, causal.is_some()));
         match fused {
             Some(y) => self.out.forward(&Tensor::from_vec(y, (s, d), x.device())?),
             None => self.attend(&qkv.narrow(1, 0, d)?, &qkv.narrow(1, d, d)?, &qkv.narrow(1, 2 * d, d)?, causal),
