@@ -142,21 +142,9 @@ pub fn run_lmoe(args: &[&str], env: &[(&str, &str)]) -> (bool, String, String) {
     )
 }
 
-/// Write f32 tensors to a safetensors file.
+/// Write f32 tensors to a safetensors file (through the model crate's writer).
 pub fn write_f32(path: &Path, tensors: &[(&str, Vec<usize>, Vec<f32>)], meta: HashMap<String, String>) {
     let owned: Vec<(String, Vec<usize>, Vec<f32>)> =
         tensors.iter().map(|(n, s, d)| (n.to_string(), s.clone(), d.clone())).collect();
-    lmoe_model_write(path, &owned, meta);
-}
-
-fn lmoe_model_write(path: &Path, t: &[(String, Vec<usize>, Vec<f32>)], meta: HashMap<String, String>) {
-    let bytes: Vec<(String, Vec<usize>, Vec<u8>)> =
-        t.iter().map(|(n, s, d)| (n.clone(), s.clone(), d.iter().flat_map(|v| v.to_le_bytes()).collect())).collect();
-    let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = bytes
-        .iter()
-        .map(|(n, s, b)| {
-            (n.clone(), safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b).expect("view"))
-        })
-        .collect();
-    safetensors::serialize_to_file(views, Some(meta), path).expect("write safetensors");
+    lmoe_model::weights::write_safetensors(path, &owned, &[], meta).expect("write safetensors");
 }
