@@ -1,0 +1,184 @@
+/* lmoe wire contract, protocol version 1: a C mirror of the Rust crate lmoe-schema.
+ *
+ * Every struct is plain old data with no implicit padding. The iceoryx2 type names a C
+ * peer must register are given next to each struct. The layout is checked against the
+ * Rust definitions by tests/tests/wire_mirrors.rs; edit both together. */
+#ifndef LMOE_WIRE_H
+#define LMOE_WIRE_H
+
+#include <stdint.h>
+
+#define LMOE_PROTOCOL_VERSION 1
+#define LMOE_MAX_PROPRIO 32
+#define LMOE_MAX_INSTRUCTION 512
+#define LMOE_MAX_HORIZON 64
+#define LMOE_MAX_ACTION_DIM 16
+#define LMOE_MAX_ACTIONS (LMOE_MAX_HORIZON * LMOE_MAX_ACTION_DIM)
+#define LMOE_MAX_DDIM_STEPS 32
+#define LMOE_MAX_EXPERTS 16
+#define LMOE_MAX_ERROR 256
+#define LMOE_MAX_PATH 1024
+#define LMOE_MAX_RECORD_TEXT 192
+#define LMOE_MAX_HISTORY 16
+
+/* Pixel formats. */
+#define LMOE_PIXEL_RGB8 1u
+#define LMOE_PIXEL_BGR8 2u
+
+/* ActRequest.frame_selector */
+#define LMOE_FRAME_LATEST 0u
+#define LMOE_FRAME_AT_LEAST 1u
+
+/* Control operations. */
+#define LMOE_OP_STATUS 1u
+#define LMOE_OP_SWAP 2u
+
+/* Status codes. */
+#define LMOE_STATUS_OK 0u
+#define LMOE_STATUS_ACCEPTED 1u
+#define LMOE_STATUS_NO_FRAME 10u
+#define LMOE_STATUS_STALE_FRAME 11u
+#define LMOE_STATUS_BAD_FRAME 12u
+#define LMOE_STATUS_BAD_PROPRIO 20u
+#define LMOE_STATUS_BAD_INSTRUCTION 21u
+#define LMOE_STATUS_BAD_REQUEST 22u
+#define LMOE_STATUS_PROTOCOL_MISMATCH 23u
+#define LMOE_STATUS_MODEL_FAILURE 30u
+#define LMOE_STATUS_UNKNOWN_OPERATION 40u
+#define LMOE_STATUS_BAD_CHECKPOINT 41u
+#define LMOE_STATUS_PATH_NOT_ALLOWED 42u
+#define LMOE_STATUS_SWAP_BUSY 43u
+#define LMOE_STATUS_SHUTTING_DOWN 50u
+#define LMOE_STATUS_INTERNAL 51u
+
+/* Services of namespace NS: "NS/frames" (publish-subscribe, payload u8 slice, user
+ * header FrameHeader), "NS/server_wake" and "NS/client_wake" (events), "NS/act"
+ * (request-response ActRequest -> ActionChunk), "NS/control" (ControlRequest ->
+ * ControlResponse). Server wake event ids: */
+#define LMOE_WAKE_FRAME 1u
+#define LMOE_WAKE_ACT 2u
+#define LMOE_WAKE_CONTROL 3u
+
+/* iceoryx2 type name "lmoe::FrameHeader" */
+typedef struct FrameHeader {
+    uint32_t protocol;
+    uint32_t format;
+    uint64_t sequence;
+    uint64_t capture_ns;
+    uint64_t publish_ns;
+    uint32_t width;
+    uint32_t height;
+    uint32_t stride;
+    uint32_t _reserved;
+} FrameHeader;
+
+/* iceoryx2 type name "lmoe::ActRequest" */
+typedef struct ActRequest {
+    uint32_t protocol;
+    uint32_t frame_selector;
+    uint64_t request_id;
+    uint64_t sent_ns;
+    uint64_t min_frame_sequence;
+    uint64_t max_frame_age_ns;
+    uint64_t noise_seed;
+    uint32_t has_noise_seed;
+    uint32_t proprio_len;
+    uint32_t instruction_len;
+    uint32_t _reserved;
+    float proprio[LMOE_MAX_PROPRIO];
+    uint8_t instruction[LMOE_MAX_INSTRUCTION];
+} ActRequest;
+
+/* iceoryx2 type name "lmoe::StageStamps" (CLOCK_MONOTONIC ns) */
+typedef struct StageStamps {
+    uint64_t capture_ns;
+    uint64_t publish_ns;
+    uint64_t request_sent_ns;
+    uint64_t server_received_ns;
+    uint64_t preprocess_done_ns;
+    uint64_t vision_done_ns;
+    uint64_t lcvr_done_ns;
+    uint64_t denoise_done_ns;
+    uint64_t response_sent_ns;
+} StageStamps;
+
+/* iceoryx2 type name "lmoe::ActionChunk" */
+typedef struct ActionChunk {
+    uint32_t protocol;
+    uint32_t status;
+    uint64_t request_id;
+    uint64_t frame_sequence;
+    uint64_t checkpoint_version;
+    uint64_t checkpoint_hash;
+    StageStamps stamps;
+    uint32_t horizon;
+    uint32_t action_dim;
+    uint32_t n_action_steps;
+    uint32_t n_steps;
+    uint32_t n_experts;
+    uint32_t error_len;
+    uint32_t experts[LMOE_MAX_DDIM_STEPS];
+    uint32_t timesteps[LMOE_MAX_DDIM_STEPS];
+    float gate[LMOE_MAX_DDIM_STEPS][LMOE_MAX_EXPERTS];
+    float actions[LMOE_MAX_ACTIONS];
+    uint8_t error[LMOE_MAX_ERROR];
+} ActionChunk;
+
+/* iceoryx2 type name "lmoe::ControlRequest" */
+typedef struct ControlRequest {
+    uint32_t protocol;
+    uint32_t op;
+    uint64_t request_id;
+    uint32_t path_len;
+    uint32_t _reserved;
+    uint8_t path[LMOE_MAX_PATH];
+} ControlRequest;
+
+/* iceoryx2 type name "lmoe::LoadRecord" */
+typedef struct LoadRecord {
+    uint64_t ticket;
+    uint64_t version;
+    uint64_t hash;
+    uint64_t requested_ns;
+    uint64_t finished_ns;
+    uint32_t status;
+    uint32_t source_len;
+    uint32_t reason_len;
+    uint32_t _reserved;
+    uint8_t source[LMOE_MAX_RECORD_TEXT];
+    uint8_t reason[LMOE_MAX_RECORD_TEXT];
+} LoadRecord;
+
+/* iceoryx2 type name "lmoe::Counters" */
+typedef struct Counters {
+    uint64_t uptime_ns;
+    uint64_t frames_received;
+    uint64_t bad_frames;
+    uint64_t requests;
+    uint64_t responses_ok;
+    uint64_t responses_error;
+    uint64_t swaps_ok;
+    uint64_t swaps_failed;
+    uint64_t control_requests;
+    uint64_t dead_nodes_cleaned;
+} Counters;
+
+/* iceoryx2 type name "lmoe::ControlResponse" */
+typedef struct ControlResponse {
+    uint32_t protocol;
+    uint32_t status;
+    uint64_t request_id;
+    uint64_t ticket;
+    uint64_t live_version;
+    uint64_t live_hash;
+    Counters counters;
+    uint32_t final_response;
+    uint32_t message_len;
+    uint32_t live_source_len;
+    uint32_t n_history;
+    uint8_t message[LMOE_MAX_ERROR];
+    uint8_t live_source[LMOE_MAX_RECORD_TEXT];
+    LoadRecord history[LMOE_MAX_HISTORY];
+} ControlResponse;
+
+#endif /* LMOE_WIRE_H */

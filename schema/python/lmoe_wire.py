@@ -1,0 +1,228 @@
+"""lmoe wire contract, protocol version 1: a ctypes mirror of the Rust crate lmoe-schema.
+
+Use these classes as iceoryx2 payload and header types (each has the `type_name()`
+staticmethod the iceoryx2 Python package asks for). The layout is checked against the Rust
+definitions by tests/tests/wire_mirrors.rs; edit both together. Run this file to print the
+layout table.
+"""
+
+import ctypes
+import time
+
+PROTOCOL_VERSION = 1
+MAX_PROPRIO = 32
+MAX_INSTRUCTION = 512
+MAX_HORIZON = 64
+MAX_ACTION_DIM = 16
+MAX_ACTIONS = MAX_HORIZON * MAX_ACTION_DIM
+MAX_DDIM_STEPS = 32
+MAX_EXPERTS = 16
+MAX_ERROR = 256
+MAX_PATH = 1024
+MAX_RECORD_TEXT = 192
+MAX_HISTORY = 16
+
+PIXEL_RGB8 = 1
+PIXEL_BGR8 = 2
+FRAME_LATEST = 0
+FRAME_AT_LEAST = 1
+OP_STATUS = 1
+OP_SWAP = 2
+
+STATUS = {
+    0: "ok", 1: "accepted", 10: "no_frame", 11: "stale_frame", 12: "bad_frame",
+    20: "bad_proprio", 21: "bad_instruction", 22: "bad_request", 23: "protocol_mismatch",
+    30: "model_failure", 40: "unknown_operation", 41: "bad_checkpoint",
+    42: "path_not_allowed", 43: "swap_busy", 50: "shutting_down", 51: "internal",
+}
+
+WAKE_FRAME = 1
+WAKE_ACT = 2
+WAKE_CONTROL = 3
+
+
+def service_names(namespace="lmoe"):
+    """The service names of a namespace, as the Rust ServiceNames gives them."""
+    return {
+        "frames": f"{namespace}/frames",
+        "server_wake": f"{namespace}/server_wake",
+        "act": f"{namespace}/act",
+        "control": f"{namespace}/control",
+        "client_wake": f"{namespace}/client_wake",
+    }
+
+
+def monotonic_ns():
+    """CLOCK_MONOTONIC in ns, the clock of every timestamp on the wire."""
+    return time.clock_gettime_ns(time.CLOCK_MONOTONIC)
+
+
+class FrameHeader(ctypes.Structure):
+    _fields_ = [
+        ("protocol", ctypes.c_uint32),
+        ("format", ctypes.c_uint32),
+        ("sequence", ctypes.c_uint64),
+        ("capture_ns", ctypes.c_uint64),
+        ("publish_ns", ctypes.c_uint64),
+        ("width", ctypes.c_uint32),
+        ("height", ctypes.c_uint32),
+        ("stride", ctypes.c_uint32),
+        ("_reserved", ctypes.c_uint32),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "lmoe::FrameHeader"
+
+
+class ActRequest(ctypes.Structure):
+    _fields_ = [
+        ("protocol", ctypes.c_uint32),
+        ("frame_selector", ctypes.c_uint32),
+        ("request_id", ctypes.c_uint64),
+        ("sent_ns", ctypes.c_uint64),
+        ("min_frame_sequence", ctypes.c_uint64),
+        ("max_frame_age_ns", ctypes.c_uint64),
+        ("noise_seed", ctypes.c_uint64),
+        ("has_noise_seed", ctypes.c_uint32),
+        ("proprio_len", ctypes.c_uint32),
+        ("instruction_len", ctypes.c_uint32),
+        ("_reserved", ctypes.c_uint32),
+        ("proprio", ctypes.c_float * MAX_PROPRIO),
+        ("instruction", ctypes.c_uint8 * MAX_INSTRUCTION),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "lmoe::ActRequest"
+
+
+class StageStamps(ctypes.Structure):
+    _fields_ = [(n, ctypes.c_uint64) for n in (
+        "capture_ns", "publish_ns", "request_sent_ns", "server_received_ns", "preprocess_done_ns",
+        "vision_done_ns", "lcvr_done_ns", "denoise_done_ns", "response_sent_ns")]
+
+    @staticmethod
+    def type_name() -> str:
+        return "lmoe::StageStamps"
+
+
+class ActionChunk(ctypes.Structure):
+    _fields_ = [
+        ("protocol", ctypes.c_uint32),
+        ("status", ctypes.c_uint32),
+        ("request_id", ctypes.c_uint64),
+        ("frame_sequence", ctypes.c_uint64),
+        ("checkpoint_version", ctypes.c_uint64),
+        ("checkpoint_hash", ctypes.c_uint64),
+        ("stamps", StageStamps),
+        ("horizon", ctypes.c_uint32),
+        ("action_dim", ctypes.c_uint32),
+        ("n_action_steps", ctypes.c_uint32),
+        ("n_steps", ctypes.c_uint32),
+        ("n_experts", ctypes.c_uint32),
+        ("error_len", ctypes.c_uint32),
+        ("experts", ctypes.c_uint32 * MAX_DDIM_STEPS),
+        ("timesteps", ctypes.c_uint32 * MAX_DDIM_STEPS),
+        ("gate", (ctypes.c_float * MAX_EXPERTS) * MAX_DDIM_STEPS),
+        ("actions", ctypes.c_float * MAX_ACTIONS),
+        ("error", ctypes.c_uint8 * MAX_ERROR),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "lmoe::ActionChunk"
+
+    def error_text(self) -> str:
+        return bytes(self.error[: min(self.error_len, MAX_ERROR)]).decode("utf-8", "replace")
+
+    def action_rows(self):
+        d = self.action_dim
+        return [list(self.actions[r * d:(r + 1) * d]) for r in range(self.horizon)]
+
+
+class ControlRequest(ctypes.Structure):
+    _fields_ = [
+        ("protocol", ctypes.c_uint32),
+        ("op", ctypes.c_uint32),
+        ("request_id", ctypes.c_uint64),
+        ("path_len", ctypes.c_uint32),
+        ("_reserved", ctypes.c_uint32),
+        ("path", ctypes.c_uint8 * MAX_PATH),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "lmoe::ControlRequest"
+
+
+class LoadRecord(ctypes.Structure):
+    _fields_ = [
+        ("ticket", ctypes.c_uint64),
+        ("version", ctypes.c_uint64),
+        ("hash", ctypes.c_uint64),
+        ("requested_ns", ctypes.c_uint64),
+        ("finished_ns", ctypes.c_uint64),
+        ("status", ctypes.c_uint32),
+        ("source_len", ctypes.c_uint32),
+        ("reason_len", ctypes.c_uint32),
+        ("_reserved", ctypes.c_uint32),
+        ("source", ctypes.c_uint8 * MAX_RECORD_TEXT),
+        ("reason", ctypes.c_uint8 * MAX_RECORD_TEXT),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "lmoe::LoadRecord"
+
+
+class Counters(ctypes.Structure):
+    _fields_ = [(n, ctypes.c_uint64) for n in (
+        "uptime_ns", "frames_received", "bad_frames", "requests", "responses_ok", "responses_error",
+        "swaps_ok", "swaps_failed", "control_requests", "dead_nodes_cleaned")]
+
+    @staticmethod
+    def type_name() -> str:
+        return "lmoe::Counters"
+
+
+class ControlResponse(ctypes.Structure):
+    _fields_ = [
+        ("protocol", ctypes.c_uint32),
+        ("status", ctypes.c_uint32),
+        ("request_id", ctypes.c_uint64),
+        ("ticket", ctypes.c_uint64),
+        ("live_version", ctypes.c_uint64),
+        ("live_hash", ctypes.c_uint64),
+        ("counters", Counters),
+        ("final_response", ctypes.c_uint32),
+        ("message_len", ctypes.c_uint32),
+        ("live_source_len", ctypes.c_uint32),
+        ("n_history", ctypes.c_uint32),
+        ("message", ctypes.c_uint8 * MAX_ERROR),
+        ("live_source", ctypes.c_uint8 * MAX_RECORD_TEXT),
+        ("history", LoadRecord * MAX_HISTORY),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "lmoe::ControlResponse"
+
+
+ALL = [FrameHeader, ActRequest, StageStamps, ActionChunk, ControlRequest, LoadRecord, Counters,
+       ControlResponse]
+
+
+def render_layout() -> str:
+    """The layout table in the format of lmoe_schema::layout::render()."""
+    out = []
+    for t in ALL:
+        out.append(f"TYPE {t.__name__} {t.type_name()} {ctypes.sizeof(t)} {ctypes.alignment(t)}")
+        for name, _ in t._fields_:
+            f = getattr(t, name)
+            out.append(f"FIELD {t.__name__} {name} {f.offset} {f.size}")
+    return "\n".join(out) + "\n"
+
+
+if __name__ == "__main__":
+    print(render_layout(), end="")

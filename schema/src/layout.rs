@@ -1,0 +1,146 @@
+//! The byte layout of every wire type, as data: what the C header and the Python mirror
+//! are checked against.
+
+use core::mem::{align_of, offset_of, size_of};
+
+use crate::{ActRequest, ActionChunk, ControlRequest, ControlResponse, Counters, FrameHeader, LoadRecord, StageStamps};
+
+/// One field: name, byte offset and size.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Field {
+    pub name: &'static str,
+    pub offset: usize,
+    pub size: usize,
+}
+
+/// One wire type: its iceoryx2 type name, size, alignment and fields in order.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct TypeLayout {
+    /// The Rust (and C, and Python) struct name.
+    pub name: &'static str,
+    /// The iceoryx2 type name every peer must use.
+    pub type_name: &'static str,
+    pub size: usize,
+    pub align: usize,
+    pub fields: Vec<Field>,
+}
+
+fn field_size<T, F>(_: fn(&T) -> &F) -> usize {
+    size_of::<F>()
+}
+
+macro_rules! layout {
+    ($t:ident, $tn:literal; $($f:ident),* $(,)?) => {
+        TypeLayout {
+            name: stringify!($t),
+            type_name: $tn,
+            size: size_of::<$t>(),
+            align: align_of::<$t>(),
+            fields: vec![$(Field {
+                name: stringify!($f),
+                offset: offset_of!($t, $f),
+                size: field_size::<$t, _>(|x| &x.$f),
+            }),*],
+        }
+    };
+}
+
+/// Every wire type, in dependency order (a type comes after the types it contains).
+pub fn all() -> Vec<TypeLayout> {
+    vec![
+        layout!(FrameHeader, "lmoe::FrameHeader";
+            protocol, format, sequence, capture_ns, publish_ns, width, height, stride, _reserved),
+        layout!(ActRequest, "lmoe::ActRequest";
+            protocol, frame_selector, request_id, sent_ns, min_frame_sequence, max_frame_age_ns, noise_seed,
+            has_noise_seed, proprio_len, instruction_len, _reserved, proprio, instruction),
+        layout!(StageStamps, "lmoe::StageStamps";
+            capture_ns, publish_ns, request_sent_ns, server_received_ns, preprocess_done_ns, vision_done_ns,
+            lcvr_done_ns, denoise_done_ns, response_sent_ns),
+        layout!(ActionChunk, "lmoe::ActionChunk";
+            protocol, status, request_id, frame_sequence, checkpoint_version, checkpoint_hash, stamps, horizon,
+            action_dim, n_action_steps, n_steps, n_experts, error_len, experts, timesteps, gate, actions, error),
+        layout!(ControlRequest, "lmoe::ControlRequest"; protocol, op, request_id, path_len, _reserved, path),
+        layout!(LoadRecord, "lmoe::LoadRecord";
+            ticket, version, hash, requested_ns, finished_ns, status, source_len, reason_len, _reserved, source,
+            reason),
+        layout!(Counters, "lmoe::Counters";
+            uptime_ns, frames_received, bad_frames, requests, responses_ok, responses_error, swaps_ok,
+            swaps_failed, control_requests, dead_nodes_cleaned),
+        layout!(ControlResponse, "lmoe::ControlResponse";
+            protocol, status, request_id, ticket, live_version, live_hash, counters, final_response, message_len,
+            live_source_len, n_history, message, live_source, history),
+    ]
+}
+
+/// The layout table as text, one line per type and per field, in the form the C and
+/// Python layout printers write: `TYPE name type_name size align` then
+/// `FIELD type field offset size`.
+pub fn render() -> String {
+    let mut s = String::new();
+    for t in all() {
+        s.push_str(&format!("TYPE {} {} {} {}\n", t.name, t.type_name, t.size, t.align));
+        for f in &t.fields {
+            s.push_str(&format!("FIELD {} {} {} {}\n", t.name, f.name, f.offset, f.size));
+        }
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Sizes and alignments pinned: a change here is a protocol change.
+    #[test]
+    fn sizes_and_alignments_are_pinned() {
+        let got: Vec<_> = all().iter().map(|t| (t.name, t.size, t.align)).collect();
+        assert_eq!(
+            got,
+            vec![
+                ("FrameHeader", 48, 8),
+                ("ActRequest", 704, 8),
+                ("StageStamps", 72, 8),
+                ("ActionChunk", 6792, 8),
+                ("ControlRequest", 1048, 8),
+                ("LoadRecord", 440, 8),
+                ("Counters", 80, 8),
+                ("ControlResponse", 7624, 8),
+            ]
+        );
+    }
+
+    /// Fields are in declaration order, do not overlap and leave no implicit padding
+    /// (every byte is a named field), so C and Python cannot disagree about gaps.
+    #[test]
+    fn fields_are_packed_in_order_without_implicit_padding() {
+        for t in all() {
+            let mut end = 0;
+            for f in &t.fields {
+                assert_eq!(f.offset, end, "{}.{} starts at {} after a field ending at {end}", t.name, f.name, f.offset);
+                end = f.offset + f.size;
+            }
+            assert_eq!(end, t.size, "{} has {} bytes of tail padding", t.name, t.size - end);
+        }
+    }
+
+    #[test]
+    fn some_offsets_are_pinned() {
+        let off = |t: &str, f: &str| {
+            all().into_iter().find(|x| x.name == t).unwrap().fields.into_iter().find(|x| x.name == f).unwrap().offset
+        };
+        assert_eq!(off("FrameHeader", "sequence"), 8);
+        assert_eq!(off("FrameHeader", "stride"), 40);
+        assert_eq!(off("ActRequest", "proprio"), 64);
+        assert_eq!(off("ActRequest", "instruction"), 192);
+        assert_eq!(off("ActionChunk", "stamps"), 40);
+        assert_eq!(off("ActionChunk", "actions"), 2440);
+        assert_eq!(off("ControlResponse", "history"), 584);
+    }
+
+    #[test]
+    fn type_names_are_explicit_and_unique() {
+        let names: std::collections::BTreeSet<_> = all().iter().map(|t| t.type_name).collect();
+        assert_eq!(names.len(), all().len());
+        assert!(names.iter().all(|n| n.starts_with("lmoe::")));
+    }
+}

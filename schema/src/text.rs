@@ -1,0 +1,44 @@
+//! Bounded UTF-8 text fields: a fixed byte array plus a length.
+
+use crate::WireError;
+
+/// Write `text` into `buf`; an error when it does not fit. Returns the length.
+pub fn write_text(buf: &mut [u8], text: &str, field: &'static str) -> Result<usize, WireError> {
+    let b = text.as_bytes();
+    if b.len() > buf.len() {
+        let field = match field {
+            "instruction" => "instruction_len",
+            "path" => "path_len",
+            f => f,
+        };
+        return Err(WireError::Length { field, got: b.len() as u64, max: buf.len() as u64 });
+    }
+    buf[..b.len()].copy_from_slice(b);
+    buf[b.len()..].fill(0);
+    Ok(b.len())
+}
+
+/// Write as much of `text` as fits, cut at a character boundary. Returns the length.
+pub fn write_text_truncated(buf: &mut [u8], text: &str) -> usize {
+    let mut n = text.len().min(buf.len());
+    while !text.is_char_boundary(n) {
+        n -= 1;
+    }
+    buf[..n].copy_from_slice(&text.as_bytes()[..n]);
+    buf[n..].fill(0);
+    n
+}
+
+/// Read `len` bytes of `buf` as UTF-8, checking the bound.
+pub fn read_text<'a>(buf: &'a [u8], len: u32, field: &'static str) -> Result<&'a str, WireError> {
+    let n = len as usize;
+    if n > buf.len() {
+        let field = match field {
+            "instruction" => "instruction_len",
+            "path" => "path_len",
+            f => f,
+        };
+        return Err(WireError::Length { field, got: len as u64, max: buf.len() as u64 });
+    }
+    std::str::from_utf8(&buf[..n]).map_err(|_| WireError::Utf8 { field })
+}
