@@ -1,0 +1,143 @@
+//! Publishing camera frames: the driver writes pixels straight into shared memory.
+
+use std::mem::MaybeUninit;
+
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::prelude::*;
+use lmoe_schema::services::WAKE_FRAME;
+use lmoe_schema::{FrameHeader, PixelFormat, Pod, PROTOCOL_VERSION};
+
+use crate::clock::monotonic_ns;
+use crate::error::{ClientError, IpcContext, Result};
+use crate::ports::{notify, FrameService, IpcNotifier, Peer};
+
+/// Geometry of the frames a camera publishes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FrameGeometry {
+    pub width: u32,
+    pub height: u32,
+    /// Bytes per row, at least `3 * width`.
+    pub stride: u32,
+    pub format: PixelFormat,
+}
+
+impl FrameGeometry {
+    /// Tightly packed rows.
+    pub fn packed(width: u32, height: u32, format: PixelFormat) -> Self {
+        Self { width, height, stride: width * 3, format }
+    }
+
+    /// Payload bytes of one frame.
+    pub fn bytes(&self) -> usize {
+        self.stride as usize * self.height as usize
+    }
+}
+
+/// What a published frame was stamped with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Published {
+    pub sequence: u64,
+    pub capture_ns: u64,
+    pub publish_ns: u64,
+}
+
+/// A camera's publisher. Frames are loaned from shared memory, filled in place by the
+/// caller's closure and sent without a copy; the server is woken by an event.
+///
+/// ```no_run
+/// use lmoe_client::{CameraPublisher, FrameGeometry, Peer};
+/// use lmoe_schema::PixelFormat;
+/// let peer = Peer::new("lmoe", "camera")?;
+/// let geom = FrameGeometry::packed(640, 480, PixelFormat::Rgb8);
+/// let mut cam = CameraPublisher::new(&peer, geom.bytes())?;
+/// cam.publish(geom, None, |buf| buf.fill(std::mem::MaybeUninit::new(128)))?;
+/// # Ok::<(), lmoe_client::ClientError>(())
+/// ```
+pub struct CameraPublisher {
+    _service: FrameService,
+    publisher: Publisher<ipc::Service, [u8], FrameHeader>,
+    wake: IpcNotifier,
+    max_bytes: usize,
+    sequence: u64,
+}
+
+impl CameraPublisher {
+    /// A publisher for frames of at most `max_bytes` (shared memory is reserved for that).
+    pub fn new(peer: &Peer, max_bytes: usize) -> Result<Self> {
+        let service = peer.frames()?;
+        let publisher = service
+            .publisher_builder()
+            .initial_max_slice_len(max_bytes)
+            .allocation_strategy(AllocationStrategy::Static)
+            .max_loaned_samples(1)
+            .create()
+            .ipc("creating the frame publisher")?;
+        let wake = peer.server_wake()?.notifier_builder().create().ipc("creating the frame notifier")?;
+        Ok(Self { _service: service, publisher, wake, max_bytes, sequence: 0 })
+    }
+
+    /// Sequence number the next frame will get.
+    pub fn next_sequence(&self) -> u64 {
+        self.sequence + 1
+    }
+
+    /// Loan a frame of `geom`, let `fill` write its `stride * height` bytes in place, stamp
+    /// and send it. `capture_ns` defaults to now (CLOCK_MONOTONIC).
+    pub fn publish<F>(&mut self, geom: FrameGeometry, capture_ns: Option<u64>, fill: F) -> Result<Published>
+    where
+        F: FnOnce(&mut [MaybeUninit<u8>]),
+    {
+        let len = geom.bytes();
+        self.publish_raw(geom, len, capture_ns, fill)
+    }
+
+    /// Like [`publish`](Self::publish) with an explicit payload length, which may disagree
+    /// with the geometry (for drivers with padding, and for testing the server's checks).
+    pub fn publish_raw<F>(
+        &mut self,
+        geom: FrameGeometry,
+        len: usize,
+        capture_ns: Option<u64>,
+        fill: F,
+    ) -> Result<Published>
+    where
+        F: FnOnce(&mut [MaybeUninit<u8>]),
+    {
+        if len > self.max_bytes {
+            return Err(ClientError::FrameTooLarge { got: len, max: self.max_bytes });
+        }
+        let capture_ns = capture_ns.unwrap_or_else(monotonic_ns);
+        let mut sample = self.publisher.loan_slice_uninit(len).ipc("loaning a frame")?;
+        fill(sample.payload_mut());
+        self.sequence += 1;
+        let mut h = FrameHeader::zeroed();
+        h.protocol = PROTOCOL_VERSION;
+        h.format = geom.format as u32;
+        h.sequence = self.sequence;
+        h.capture_ns = capture_ns;
+        h.width = geom.width;
+        h.height = geom.height;
+        h.stride = geom.stride;
+        h.publish_ns = monotonic_ns();
+        *sample.user_header_mut() = h;
+        // SAFETY: `fill` was given the whole payload to write. The payload lives in a
+        // shared-memory mapping, whose bytes are always initialised (zero or an earlier
+        // frame), so bytes a driver leaves unwritten are stale pixels, never undefined.
+        let sample = unsafe { sample.assume_init() };
+        sample.send().ipc("sending a frame")?;
+        notify(&self.wake, WAKE_FRAME)?;
+        Ok(Published { sequence: self.sequence, capture_ns, publish_ns: h.publish_ns })
+    }
+
+    /// Send a frame with a hand-made header (tests of the server's checks use it).
+    pub fn publish_with_header(&mut self, header: FrameHeader, payload: &[u8]) -> Result<()> {
+        if payload.len() > self.max_bytes {
+            return Err(ClientError::FrameTooLarge { got: payload.len(), max: self.max_bytes });
+        }
+        let mut sample = self.publisher.loan_slice_uninit(payload.len()).ipc("loaning a frame")?;
+        *sample.user_header_mut() = header;
+        let sample = sample.write_from_slice(payload);
+        sample.send().ipc("sending a frame")?;
+        notify(&self.wake, WAKE_FRAME)
+    }
+}

@@ -1,0 +1,94 @@
+//! Control clients: `lmoe swap` and `lmoe status`.
+
+use std::time::{Duration, Instant};
+
+use iceoryx2::port::client::Client;
+use iceoryx2::prelude::*;
+use lmoe_schema::services::WAKE_CONTROL;
+use lmoe_schema::{ControlOp, ControlRequest, ControlResponse, Status};
+
+use crate::clock::monotonic_ns;
+use crate::error::{ClientError, IpcContext, Result};
+use crate::ports::{notify, ControlService, EventService, IpcListener, IpcNotifier, Peer};
+
+/// Talks to the server's control service.
+pub struct ControlClient<'p> {
+    peer: &'p Peer,
+    _service: ControlService,
+    client: Client<ipc::Service, ControlRequest, (), ControlResponse, ()>,
+    _wake_services: (EventService, EventService),
+    wake_server: IpcNotifier,
+    woken: IpcListener,
+}
+
+/// The answers to one swap.
+#[derive(Debug, Clone)]
+pub struct SwapOutcome {
+    /// `Accepted` with the ticket, or why the swap was refused at once.
+    pub first: Box<ControlResponse>,
+    /// The final answer when waited for and the swap was accepted.
+    pub last: Option<Box<ControlResponse>>,
+}
+
+impl<'p> ControlClient<'p> {
+    pub fn new(peer: &'p Peer) -> Result<Self> {
+        let service = peer.control()?;
+        let client = service.client_builder().create().ipc("creating the control client")?;
+        let sw = peer.server_wake()?;
+        let cw = peer.client_wake()?;
+        let wake_server = sw.notifier_builder().create().ipc("creating the control notifier")?;
+        let woken = cw.listener_builder().create().ipc("creating the control listener")?;
+        Ok(Self { peer, _service: service, client, _wake_services: (sw, cw), wake_server, woken })
+    }
+
+    /// Send a raw request and collect up to `want` responses (stopping at a final one).
+    pub fn call_raw(&self, req: ControlRequest, want: usize, timeout: Duration) -> Result<Vec<Box<ControlResponse>>> {
+        let pending = self.client.send_copy(req).ipc("sending a control request")?;
+        if pending.number_of_server_connections() == 0 {
+            self.peer.cleanup_dead_nodes();
+            return Err(ClientError::NoServer { what: "control request", namespace: self.peer.namespace.clone() });
+        }
+        notify(&self.wake_server, WAKE_CONTROL)?;
+        let end = Instant::now() + timeout;
+        let mut out = Vec::new();
+        loop {
+            while let Some(r) = pending.receive().ipc("receiving a control response")? {
+                let resp = Box::new(*r.payload());
+                resp.validate().map_err(|source| ClientError::Wire { what: "control response", source })?;
+                let done = resp.final_response == 1;
+                out.push(resp);
+                if done || out.len() >= want {
+                    return Ok(out);
+                }
+            }
+            let now = Instant::now();
+            if now >= end {
+                self.peer.cleanup_dead_nodes();
+                return Err(ClientError::Timeout { what: "control request", after: timeout });
+            }
+            self.woken.timed_wait(|_| {}, (end - now).min(Duration::from_millis(100))).ipc("waiting for control")?;
+        }
+    }
+
+    /// Live checkpoint, load history and counters.
+    pub fn status(&self, timeout: Duration) -> Result<Box<ControlResponse>> {
+        let req = ControlRequest::new(ControlOp::Status, monotonic_ns(), "")
+            .map_err(|source| ClientError::Wire { what: "status request", source })?;
+        let mut r = self.call_raw(req, 1, timeout)?;
+        Ok(r.remove(0))
+    }
+
+    /// Ask the server to load `path` and switch to it. With `wait`, also wait (up to
+    /// `timeout` in all) for the load's final answer.
+    pub fn swap(&self, path: &str, wait: bool, timeout: Duration) -> Result<SwapOutcome> {
+        let req = ControlRequest::new(ControlOp::Swap, monotonic_ns(), path)
+            .map_err(|source| ClientError::Wire { what: "swap request", source })?;
+        let mut r = self.call_raw(req, if wait { 2 } else { 1 }, timeout)?;
+        let first = r.remove(0);
+        let last = r.pop();
+        if wait && first.status() == Some(Status::Accepted) && last.is_none() {
+            return Err(ClientError::Timeout { what: "swap", after: timeout });
+        }
+        Ok(SwapOutcome { first, last })
+    }
+}

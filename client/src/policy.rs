@@ -1,0 +1,219 @@
+//! The robot side: ask the policy server for action chunks, with a deadline.
+
+use std::collections::VecDeque;
+use std::time::{Duration, Instant};
+
+use iceoryx2::pending_response::PendingResponse;
+use iceoryx2::port::client::Client;
+use iceoryx2::prelude::*;
+use lmoe_schema::services::WAKE_ACT;
+use lmoe_schema::{ActRequest, ActionChunk, FrameSelector, Status};
+
+use crate::clock::monotonic_ns;
+use crate::error::{ClientError, IpcContext, Result};
+use crate::ports::{notify, ActService, EventService, IpcListener, IpcNotifier, Peer};
+
+/// What a robot asks for.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ActQuery<'a> {
+    pub instruction: &'a str,
+    pub proprio: &'a [f32],
+    pub frame: FrameSelector,
+    /// Refuse frames older than this; `None`: the server's bound.
+    pub max_frame_age: Option<Duration>,
+    pub noise_seed: Option<u64>,
+}
+
+impl<'a> ActQuery<'a> {
+    pub fn new(instruction: &'a str, proprio: &'a [f32]) -> Self {
+        Self { instruction, proprio, frame: FrameSelector::Latest, max_frame_age: None, noise_seed: None }
+    }
+}
+
+/// A received chunk (copied out of shared memory: 6.8 KB) and when it arrived.
+#[derive(Debug, Clone)]
+pub struct Reply {
+    pub chunk: Box<ActionChunk>,
+    pub status: Status,
+    /// CLOCK_MONOTONIC ns when the client took it.
+    pub received_ns: u64,
+}
+
+impl Reply {
+    /// The chunk when its status is `Ok`, else the server's reason.
+    pub fn ok(self) -> Result<Box<ActionChunk>> {
+        if self.status == Status::Ok {
+            Ok(self.chunk)
+        } else {
+            Err(ClientError::Rejected { status: self.status, message: self.chunk.error_text().to_string() })
+        }
+    }
+}
+
+struct Outstanding {
+    request_id: u64,
+    sent: Instant,
+    pending: PendingResponse<ipc::Service, ActRequest, (), ActionChunk, ()>,
+}
+
+/// Request-response with the policy server for one robot.
+///
+/// Requests are sent without blocking ([`send`](Self::send)) and collected with
+/// [`poll`](Self::poll) or [`wait`](Self::wait), so a control loop never stalls; or in one
+/// call with [`request`](Self::request). A request that gets no answer within its deadline
+/// is dropped with [`ClientError::Timeout`]; dead peers are cleaned up then, so a
+/// restarted server is found again without restarting the robot.
+///
+/// ```no_run
+/// use std::time::Duration;
+/// use lmoe_client::{ActQuery, Peer, PolicyClient};
+/// let peer = Peer::new("lmoe", "robot")?;
+/// let mut policy = PolicyClient::new(&peer)?;
+/// let proprio = [0.0f32; 7];
+/// let reply = policy.request(&ActQuery::new("pick up the red block", &proprio), Duration::from_secs(5))?;
+/// println!("{} actions from checkpoint v{}", reply.chunk.horizon, reply.chunk.checkpoint_version);
+/// # Ok::<(), lmoe_client::ClientError>(())
+/// ```
+pub struct PolicyClient<'p> {
+    peer: &'p Peer,
+    _service: ActService,
+    client: Client<ipc::Service, ActRequest, (), ActionChunk, ()>,
+    _wake_services: (EventService, EventService),
+    wake_server: IpcNotifier,
+    woken: IpcListener,
+    outstanding: VecDeque<Outstanding>,
+    next_id: u64,
+}
+
+impl<'p> PolicyClient<'p> {
+    pub fn new(peer: &'p Peer) -> Result<Self> {
+        let service = peer.act()?;
+        let client = service.client_builder().create().ipc("creating the act client")?;
+        let sw = peer.server_wake()?;
+        let cw = peer.client_wake()?;
+        let wake_server = sw.notifier_builder().create().ipc("creating the act notifier")?;
+        let woken = cw.listener_builder().create().ipc("creating the act listener")?;
+        // Request ids start from the clock so that a restarted robot never reuses an id.
+        let next_id = monotonic_ns();
+        Ok(Self {
+            peer,
+            _service: service,
+            client,
+            _wake_services: (sw, cw),
+            wake_server,
+            woken,
+            outstanding: VecDeque::new(),
+            next_id,
+        })
+    }
+
+    /// Requests sent and not yet answered or timed out.
+    pub fn outstanding(&self) -> usize {
+        self.outstanding.len()
+    }
+
+    /// Send a request; returns its id. Fails at once when no server is connected.
+    pub fn send(&mut self, q: &ActQuery<'_>) -> Result<u64> {
+        let mut req = ActRequest::zeroed();
+        self.next_id += 1;
+        req.request_id = self.next_id;
+        req.set_instruction(q.instruction).map_err(|source| ClientError::Wire { what: "instruction", source })?;
+        req.set_proprio(q.proprio).map_err(|source| ClientError::Wire { what: "proprio", source })?;
+        req.set_frame(q.frame);
+        req.set_noise_seed(q.noise_seed);
+        req.max_frame_age_ns = q.max_frame_age.map_or(0, |d| d.as_nanos().min(u64::MAX as u128) as u64);
+        self.send_raw(req)
+    }
+
+    /// Send a request as given (only `request_id` of 0 is replaced, and `sent_ns` stamped):
+    /// for peers that build requests themselves, and for tests of the server's checks.
+    pub fn send_raw(&mut self, mut req: ActRequest) -> Result<u64> {
+        if req.request_id == 0 {
+            self.next_id += 1;
+            req.request_id = self.next_id;
+        }
+        let mut loan = self.client.loan_uninit().ipc("loaning a request")?;
+        req.sent_ns = monotonic_ns();
+        loan.payload_mut().write(req);
+        // SAFETY: the payload was just written whole.
+        let pending = unsafe { loan.assume_init() }.send().ipc("sending a request")?;
+        if pending.number_of_server_connections() == 0 {
+            self.peer.cleanup_dead_nodes();
+            return Err(ClientError::NoServer { what: "act request", namespace: self.peer.namespace.clone() });
+        }
+        notify(&self.wake_server, WAKE_ACT)?;
+        self.outstanding.push_back(Outstanding { request_id: req.request_id, sent: Instant::now(), pending });
+        Ok(req.request_id)
+    }
+
+    /// Take any response that has arrived, without blocking. Requests older than `deadline`
+    /// are dropped and reported as a timeout (one per call).
+    pub fn poll(&mut self, deadline: Duration) -> Result<Option<Reply>> {
+        let _ = self.woken.try_wait(|_| {});
+        for i in 0..self.outstanding.len() {
+            let o = &self.outstanding[i];
+            if let Some(resp) = o.pending.receive().ipc("receiving a response")? {
+                let received_ns = monotonic_ns();
+                let chunk = Box::new(*resp.payload());
+                drop(resp);
+                self.outstanding.remove(i);
+                let status = chunk.validate().map_err(|source| ClientError::Wire { what: "action chunk", source })?;
+                return Ok(Some(Reply { chunk, status, received_ns }));
+            }
+        }
+        if let Some(pos) = self.outstanding.iter().position(|o| o.sent.elapsed() > deadline) {
+            let o = self.outstanding.remove(pos).expect("position is in range");
+            drop(o);
+            // A server that died leaves its connection looking alive until someone
+            // removes the dead node; do it here so the next request finds a new server.
+            self.peer.cleanup_dead_nodes();
+            return Err(ClientError::Timeout { what: "act request", after: deadline });
+        }
+        Ok(None)
+    }
+
+    /// Wait up to `timeout` for a response to any outstanding request (deadline per
+    /// request: `deadline`).
+    pub fn wait(&mut self, timeout: Duration, deadline: Duration) -> Result<Option<Reply>> {
+        let end = Instant::now() + timeout;
+        loop {
+            if let Some(r) = self.poll(deadline)? {
+                return Ok(Some(r));
+            }
+            let now = Instant::now();
+            if now >= end || self.outstanding.is_empty() {
+                return Ok(None);
+            }
+            let oldest = self.outstanding.iter().map(|o| o.sent).min().expect("not empty");
+            let until_deadline = (oldest + deadline).saturating_duration_since(now);
+            let nap = (end - now).min(until_deadline).max(Duration::from_micros(50));
+            self.woken.timed_wait(|_| {}, nap).ipc("waiting for a response")?;
+        }
+    }
+
+    /// Send and wait for this request's response, at most `timeout`.
+    pub fn request(&mut self, q: &ActQuery<'_>, timeout: Duration) -> Result<Reply> {
+        let id = self.send(q)?;
+        self.wait_for(id, timeout)
+    }
+
+    /// Wait for the response to request `id`; responses to other requests that arrive
+    /// meanwhile are discarded.
+    pub fn wait_for(&mut self, id: u64, timeout: Duration) -> Result<Reply> {
+        let end = Instant::now() + timeout;
+        loop {
+            let left = end.saturating_duration_since(Instant::now());
+            match self.wait(left, timeout)? {
+                Some(r) if r.chunk.request_id == id => return Ok(r),
+                Some(_) => continue,
+                None => {
+                    if !self.outstanding.iter().any(|o| o.request_id == id) || Instant::now() >= end {
+                        self.outstanding.retain(|o| o.request_id != id);
+                        self.peer.cleanup_dead_nodes();
+                        return Err(ClientError::Timeout { what: "act request", after: timeout });
+                    }
+                }
+            }
+        }
+    }
+}
