@@ -1,11 +1,19 @@
 //! `lmoe`: the policy server and its tools. Every subcommand reports a failure in one line
 //! on stderr and exits with status 1.
 
+mod camera;
 mod commands;
+mod demo;
 mod models;
+mod report;
+mod robot;
+mod server;
 
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 
 use clap::{Parser, Subcommand};
 
@@ -26,6 +34,24 @@ enum Command {
     Infer(commands::Infer),
     /// Print parameter counts of a checkpoint (or the default model).
     Info(commands::Info),
+    /// Run the policy server on iceoryx2 shared memory.
+    Serve(server::Serve),
+    /// Publish camera frames (image, directory or synthetic scene) to a server.
+    Camera(camera::Camera),
+    /// Run a simulated arm that asks the server for action chunks and reports latency.
+    Robot(robot::Robot),
+    /// Run server, camera and robot as three processes for a bounded time and report.
+    Demo(demo::Demo),
+}
+
+/// A flag set by Ctrl-C or SIGTERM; the long-running subcommands stop cleanly on it.
+fn stop_flag() -> Arc<AtomicBool> {
+    let stop = Arc::new(AtomicBool::new(false));
+    let s = stop.clone();
+    if let Err(e) = ctrlc::set_handler(move || s.store(true, Ordering::SeqCst)) {
+        tracing::warn!(error = %e, "no Ctrl-C handler; stop with SIGKILL");
+    }
+    stop
 }
 
 fn main() {
@@ -33,12 +59,18 @@ fn main() {
         .with_writer(std::io::stderr)
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
         .init();
+    // iceoryx2 warns on every start that it uses its built-in defaults; only errors matter.
+    iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
     let cli = Cli::parse();
     let r = match cli.command {
         Command::MakeBackbone(a) => commands::make_backbone(a),
         Command::MakeCheckpoint(a) => commands::make_checkpoint(a),
         Command::Infer(a) => commands::infer(a),
         Command::Info(a) => commands::info(a),
+        Command::Serve(a) => server::run(a, stop_flag()),
+        Command::Camera(a) => camera::run(a, stop_flag()),
+        Command::Robot(a) => robot::run(a, stop_flag()),
+        Command::Demo(a) => demo::run(a, stop_flag()),
     };
     if let Err(e) = r {
         eprintln!("lmoe: error: {e:#}");

@@ -148,3 +148,96 @@ pub fn write_f32(path: &Path, tensors: &[(&str, Vec<usize>, Vec<f32>)], meta: Ha
         tensors.iter().map(|(n, s, d)| (n.to_string(), s.clone(), d.clone())).collect();
     lmoe_model::weights::write_safetensors(path, &owned, &[], meta).expect("write safetensors");
 }
+
+/// A child process killed (SIGKILL) and reaped on drop, so a failing test leaves nothing
+/// running.
+pub struct Proc {
+    pub child: std::process::Child,
+    pub name: String,
+}
+
+impl Proc {
+    /// Start `lmoe` with arguments; stdout and stderr go to files in `logs` named after
+    /// `name`.
+    pub fn lmoe(name: &str, args: &[&str], logs: &Path) -> Self {
+        let out = std::fs::File::create(logs.join(format!("{name}.out"))).expect("log file");
+        let err = std::fs::File::create(logs.join(format!("{name}.err"))).expect("log file");
+        let child = std::process::Command::new(lmoe_bin())
+            .args(args)
+            .env("RUST_LOG", "info")
+            .stdout(out)
+            .stderr(err)
+            .spawn()
+            .expect("spawn lmoe");
+        Self { child, name: name.to_string() }
+    }
+
+    /// Send a signal (SIGTERM, SIGKILL, ...).
+    pub fn signal(&self, sig: i32) {
+        // SAFETY: kill(2) on our own child.
+        unsafe { libc::kill(self.child.id() as i32, sig) };
+    }
+
+    /// Wait for exit up to `timeout`; None if still running.
+    pub fn wait_timeout(&mut self, timeout: std::time::Duration) -> Option<std::process::ExitStatus> {
+        let end = std::time::Instant::now() + timeout;
+        loop {
+            if let Ok(Some(s)) = self.child.try_wait() {
+                return Some(s);
+            }
+            if std::time::Instant::now() >= end {
+                return None;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(20));
+        }
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// A namespace no other test or run uses.
+pub fn unique_namespace(tag: &str) -> String {
+    static N: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    format!("t{}-{tag}-{}", std::process::id(), N.fetch_add(1, std::sync::atomic::Ordering::SeqCst))
+}
+
+/// Wait until a server answers a status request in `ns`; panics after `timeout`.
+pub fn wait_for_server(ns: &str, timeout: std::time::Duration) -> Box<lmoe_schema::ControlResponse> {
+    iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
+    let peer = lmoe_client::Peer::new(ns, "test-wait").expect("peer");
+    let ctl = lmoe_client::ControlClient::new(&peer).expect("control client");
+    let end = std::time::Instant::now() + timeout;
+    loop {
+        match ctl.status(std::time::Duration::from_millis(500)) {
+            Ok(r) => return r,
+            Err(e) => {
+                assert!(std::time::Instant::now() < end, "no server in {ns} within {timeout:?}: {e}");
+                std::thread::sleep(std::time::Duration::from_millis(50));
+            }
+        }
+    }
+}
+
+/// Read a JSON-lines file.
+pub fn read_jsonl(path: &Path) -> Vec<serde_json::Value> {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    text.lines().filter(|l| !l.trim().is_empty()).map(|l| serde_json::from_str(l).expect("JSON line")).collect()
+}
+
+/// Wait until the server in `ns` has received at least one frame; panics after `timeout`.
+pub fn wait_for_frames(ns: &str, timeout: std::time::Duration) {
+    let end = std::time::Instant::now() + timeout;
+    loop {
+        let s = wait_for_server(ns, timeout);
+        if s.counters.frames_received > 0 {
+            return;
+        }
+        assert!(std::time::Instant::now() < end, "no frame reached the server in {ns} within {timeout:?}");
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+}

@@ -114,6 +114,13 @@ pub struct StepRequest<'a> {
     pub noise: Noise,
 }
 
+/// Fixed backbone features for warm-up steps (see [`Engine::warm_up`]).
+#[derive(Debug, Clone)]
+pub struct WarmupFeatures {
+    vision: Tensor,
+    text: Tensor,
+}
+
 /// Text features of one instruction.
 #[derive(Debug, Clone)]
 struct TextEntry {
@@ -274,6 +281,42 @@ impl Engine {
             n_action_steps: c.n_action_steps,
             steps,
             timings,
+        })
+    }
+
+    /// Backbone features of a mid-grey frame and a fixed instruction: the inputs of
+    /// [`warm_up`](Self::warm_up), computed once per backbone.
+    pub fn warmup_features(&self) -> Result<WarmupFeatures> {
+        let s = self.backbone.config.vision_config.image_size;
+        let px = vec![0.0f32; N_VIEWS * 3 * s * s];
+        let dev = self.device().clone();
+        let ids = self.backbone.tokenizer.encode("warm up")?;
+        dev.with_context(|| {
+            let px = Tensor::from_vec(px, (N_VIEWS, 3, s, s), &dev).ctx("pixel values")?;
+            let vision = self.backbone.vision_hidden(&px)?;
+            let text = self.backbone.text_hidden(&ids)?;
+            Ok(WarmupFeatures { vision, text })
+        })
+    }
+
+    /// Run a policy's heads (LCVR and the whole DDIM loop) on fixed backbone features and
+    /// require finite actions: the check a checkpoint passes before it may serve.
+    pub fn warm_up(&self, policy: &Policy, f: &WarmupFeatures) -> Result<()> {
+        let c = &policy.config;
+        let dev = self.device().clone();
+        dev.with_context(|| {
+            let (z, _) = policy.heads.lcvr.forward(&f.vision, &f.text).ctx("LCVR forward")?;
+            let z = to_vec_f32(&z)?;
+            if z.iter().any(|v| !v.is_finite()) {
+                return Err(ModelError::NonFinite("LCVR"));
+            }
+            let proprio = vec![0.0f32; c.proprio_dim];
+            let noise = noise_from_seed(0, c.horizon * c.action_dim);
+            let (a, _) = self.sample(policy, &z, &proprio, noise, None)?;
+            if policy.heads.normalizer.unnormalize_action(&a).iter().any(|v| !v.is_finite()) {
+                return Err(ModelError::NonFinite("actions"));
+            }
+            Ok(())
         })
     }
 

@@ -1,0 +1,163 @@
+//! `lmoe demo`: server, camera and robot as three processes of this binary over shared
+//! memory, for a bounded time; prints the robot's latency report and stops all three.
+
+use std::io::{BufRead, BufReader};
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{mpsc, Arc};
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+
+#[derive(Args, Debug, Clone)]
+pub struct Demo {
+    /// default: the SYNTHETIC ViT-B/16 backbone with default heads (seconds per step on a
+    /// small CPU); tiny: the SYNTHETIC tiny model (milliseconds per step).
+    #[arg(long, default_value = "default")]
+    pub size: String,
+    /// How long the robot runs.
+    #[arg(long, default_value_t = 30.0)]
+    pub duration_s: f64,
+    #[arg(long, default_value_t = 50.0)]
+    pub rate_hz: f64,
+    #[arg(long, default_value_t = 30.0)]
+    pub fps: f64,
+    /// Camera source: `synthetic`, an image or a directory of images.
+    #[arg(long, default_value = "synthetic")]
+    pub source: String,
+    /// Namespace of the three processes (default: one of this demo's own).
+    #[arg(long)]
+    pub namespace: Option<String>,
+    /// Checkpoint for the server (default: the embedded SYNTHETIC heads).
+    #[arg(long, default_value = "default")]
+    pub checkpoint: String,
+    #[arg(long)]
+    pub ledger: Option<PathBuf>,
+    #[arg(long)]
+    pub plot: Option<PathBuf>,
+    /// Seconds to wait for the server to load its models.
+    #[arg(long, default_value_t = 300)]
+    pub startup_timeout_s: u64,
+}
+
+struct Kid {
+    name: &'static str,
+    child: Child,
+}
+
+impl Kid {
+    /// SIGTERM, then SIGKILL after `grace`. Returns whether it exited with status 0.
+    fn stop(&mut self, grace: Duration) -> Result<bool> {
+        if let Some(s) = self.child.try_wait()? {
+            return Ok(s.success());
+        }
+        // SAFETY: plain kill(2) on our own child's pid.
+        unsafe { libc::kill(self.child.id() as i32, libc::SIGTERM) };
+        let end = Instant::now() + grace;
+        while Instant::now() < end {
+            if let Some(s) = self.child.try_wait()? {
+                return Ok(s.success());
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        tracing::warn!(process = self.name, "did not stop on SIGTERM; killing");
+        let _ = self.child.kill();
+        self.child.wait()?;
+        Ok(false)
+    }
+}
+
+pub fn run(a: Demo, stop: Arc<AtomicBool>) -> Result<()> {
+    let backbone = match a.size.as_str() {
+        "default" => "default",
+        "tiny" => "tiny",
+        other => bail!("--size {other}: expected default or tiny"),
+    };
+    let exe = std::env::current_exe().context("finding this binary")?;
+    let ns = a.namespace.clone().unwrap_or_else(|| format!("demo{}", std::process::id()));
+    println!(
+        "demo: namespace {ns}; model: SYNTHETIC {backbone} (seeded random CLIP backbone and policy heads, not trained weights)"
+    );
+    let mut server = Kid {
+        name: "server",
+        child: Command::new(&exe)
+            .args(["serve", "--namespace", &ns, "--backbone", backbone, "--checkpoint", &a.checkpoint])
+            .stdout(Stdio::piped())
+            .spawn()
+            .context("starting the server")?,
+    };
+    // Wait for the server's ready line.
+    let out = server.child.stdout.take().context("server stdout")?;
+    let (tx, rx) = mpsc::channel();
+    std::thread::spawn(move || {
+        for line in BufReader::new(out).lines().map_while(|l| l.ok()) {
+            let ready = line.contains("ready");
+            println!("server: {line}");
+            if ready {
+                let _ = tx.send(());
+            }
+        }
+    });
+    let t0 = Instant::now();
+    loop {
+        if rx.recv_timeout(Duration::from_millis(200)).is_ok() {
+            break;
+        }
+        if let Some(s) = server.child.try_wait()? {
+            bail!("the server exited during start-up ({s})");
+        }
+        if stop.load(Ordering::SeqCst) || t0.elapsed() > Duration::from_secs(a.startup_timeout_s) {
+            server.stop(Duration::from_secs(5))?;
+            bail!("the server was not ready within {} s", a.startup_timeout_s);
+        }
+    }
+    println!("demo: server ready after {:.1} s", t0.elapsed().as_secs_f64());
+    let mut camera = Kid {
+        name: "camera",
+        child: Command::new(&exe)
+            .args(["camera", "--namespace", &ns, "--source", &a.source, "--fps", &a.fps.to_string()])
+            .spawn()
+            .context("starting the camera")?,
+    };
+    std::thread::sleep(Duration::from_millis(300));
+    let mut robot_cmd = Command::new(&exe);
+    robot_cmd.args([
+        "robot",
+        "--namespace",
+        &ns,
+        "--rate-hz",
+        &a.rate_hz.to_string(),
+        "--duration-s",
+        &a.duration_s.to_string(),
+    ]);
+    if let Some(p) = &a.ledger {
+        robot_cmd.arg("--ledger").arg(p);
+    }
+    if let Some(p) = &a.plot {
+        robot_cmd.arg("--plot").arg(p);
+    }
+    let mut robot = Kid { name: "robot", child: robot_cmd.spawn().context("starting the robot")? };
+    let robot_ok = loop {
+        if let Some(s) = robot.child.try_wait()? {
+            break s.success();
+        }
+        if stop.load(Ordering::SeqCst) {
+            break robot.stop(Duration::from_secs(15))?;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let camera_ok = camera.stop(Duration::from_secs(5))?;
+    let server_ok = server.stop(Duration::from_secs(15))?;
+    println!(
+        "demo: robot {}, camera {}, server {}",
+        if robot_ok { "ok" } else { "FAILED" },
+        if camera_ok { "stopped cleanly" } else { "FAILED" },
+        if server_ok { "stopped cleanly" } else { "FAILED" }
+    );
+    if !(robot_ok && camera_ok && server_ok) {
+        bail!("a demo process failed");
+    }
+    Ok(())
+}

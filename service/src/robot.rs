@@ -1,0 +1,263 @@
+//! `lmoe robot`: a simulated arm with a fixed-rate control loop. It sends proprioception
+//! and the instruction, executes each chunk step by step, asks for the next chunk early
+//! enough not to run dry given the measured latency, and reports latency per stage, the
+//! age of the observation behind each executed action, errors and timeouts.
+
+use std::collections::{BTreeMap, VecDeque};
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Result};
+use clap::Args;
+use lmoe_client::{monotonic_ns, ActQuery, ClientError, Peer, PolicyClient};
+use lmoe_schema::Status;
+
+use crate::report::{self, LedgerRow};
+
+#[derive(Args, Debug, Clone)]
+pub struct Robot {
+    #[arg(long, default_value = lmoe_schema::DEFAULT_NAMESPACE)]
+    pub namespace: String,
+    #[arg(long, default_value = "pick up the red block and place it in the bowl")]
+    pub instruction: String,
+    /// Control loop rate.
+    #[arg(long, default_value_t = 50.0)]
+    pub rate_hz: f64,
+    /// Run for this long (0: until stopped or --requests is reached).
+    #[arg(long, default_value_t = 0.0)]
+    pub duration_s: f64,
+    /// Stop after this many answered requests (0: no limit).
+    #[arg(long, default_value_t = 0)]
+    pub requests: u64,
+    /// Deadline of one request.
+    #[arg(long, default_value_t = 10_000)]
+    pub timeout_ms: u64,
+    /// Degrees of freedom of the simulated arm (the policy's proprio_dim).
+    #[arg(long, default_value_t = 7)]
+    pub dof: usize,
+    /// Seed request i's noise with SEED + i (reproducible chunks); else the server draws.
+    #[arg(long)]
+    pub noise_seed: Option<u64>,
+    /// Refuse frames older than this (ms); default: the server's bound.
+    #[arg(long)]
+    pub max_frame_age_ms: Option<u64>,
+    /// Write every request (CSV when the name ends in .csv, else JSON lines).
+    #[arg(long)]
+    pub ledger: Option<PathBuf>,
+    /// Draw the latency histogram and per-stage breakdown (SVG).
+    #[arg(long)]
+    pub plot: Option<PathBuf>,
+    /// Print the report as one JSON object.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// The simulated arm: each joint tracks its commanded position with a first-order lag.
+struct Arm {
+    q: Vec<f32>,
+}
+
+impl Arm {
+    fn apply(&mut self, action: &[f32]) {
+        for (q, a) in self.q.iter_mut().zip(action) {
+            if a.is_finite() {
+                *q += 0.2 * (a.clamp(-10.0, 10.0) - *q);
+            }
+        }
+    }
+}
+
+#[derive(Default)]
+struct Tally {
+    ok: u64,
+    errors: BTreeMap<String, u64>,
+    timeouts: u64,
+    no_server: u64,
+    starved_ticks: u64,
+    executed: u64,
+    ticks: u64,
+}
+
+pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
+    if !(a.rate_hz > 0.0 && a.rate_hz <= 2000.0) {
+        bail!("--rate-hz {}: expected 0 < rate <= 2000", a.rate_hz);
+    }
+    let peer = Peer::new(&a.namespace, "robot")?;
+    peer.cleanup_dead_nodes();
+    let mut client = PolicyClient::new(&peer)?;
+    let period = Duration::from_secs_f64(1.0 / a.rate_hz);
+    let deadline = Duration::from_millis(a.timeout_ms);
+    let mut arm = Arm { q: vec![0.0; a.dof] };
+    let mut queue: VecDeque<(Vec<f32>, u64)> = VecDeque::new();
+    let mut rows: Vec<LedgerRow> = Vec::new();
+    let mut tally = Tally::default();
+    let mut ages = report::histogram();
+    let mut recent: VecDeque<Duration> = VecDeque::new();
+    let mut sent = 0u64;
+    let mut sent_proprio: std::collections::HashMap<u64, Vec<f32>> = Default::default();
+    let mut retry_at = Instant::now();
+    let mut last_version = 0u64;
+    let mut versions_backwards = 0u64;
+    let start = Instant::now();
+    let run_for = (a.duration_s > 0.0).then(|| Duration::from_secs_f64(a.duration_s));
+    tracing::info!(rate_hz = a.rate_hz, instruction = %a.instruction, "robot running");
+    let answered = |t: &Tally| t.ok + t.errors.values().sum::<u64>() + t.timeouts;
+    loop {
+        tally.ticks += 1;
+        let tick_deadline = start + period.mul_f64(tally.ticks as f64);
+        // Until the next tick, wait for answers (woken by the server's event, so the
+        // measured latency is not rounded up to the control period).
+        loop {
+            let now = Instant::now();
+            let Some(left) = tick_deadline.checked_duration_since(now) else { break };
+            if client.outstanding() == 0 {
+                std::thread::sleep(left);
+                break;
+            }
+            match client.wait(left, deadline) {
+                Ok(Some(reply)) => {
+                    let c = &reply.chunk;
+                    let mut row = LedgerRow::from_chunk(c, reply.status.name(), reply.received_ns);
+                    row.proprio = sent_proprio.remove(&c.request_id).unwrap_or_default();
+                    if reply.status == Status::Ok {
+                        tally.ok += 1;
+                        if c.checkpoint_version < last_version {
+                            versions_backwards += 1;
+                        }
+                        last_version = c.checkpoint_version;
+                        let e2e = Duration::from_nanos(reply.received_ns.saturating_sub(c.stamps.request_sent_ns));
+                        recent.push_back(e2e);
+                        if recent.len() > 16 {
+                            recent.pop_front();
+                        }
+                        // A fresh observation supersedes what is left of the old chunk.
+                        queue.clear();
+                        for r in c.action_rows().unwrap_or_default().iter().take(c.n_action_steps as usize) {
+                            queue.push_back((r.to_vec(), c.stamps.capture_ns));
+                        }
+                    } else {
+                        *tally.errors.entry(reply.status.name().to_string()).or_default() += 1;
+                        tracing::warn!(status = reply.status.name(), error = c.error_text(), "request refused");
+                    }
+                    rows.push(row);
+                }
+                Ok(None) => {}
+                Err(ClientError::Timeout { .. }) => {
+                    tally.timeouts += 1;
+                    tracing::warn!(after_ms = a.timeout_ms, "request timed out (server busy, stopped or dead?)");
+                }
+                Err(e) => return Err(e.into()),
+            }
+        }
+        let finished = stop.load(Ordering::SeqCst)
+            || run_for.is_some_and(|d| start.elapsed() >= d)
+            || (a.requests > 0 && answered(&tally) >= a.requests);
+        if finished {
+            break;
+        }
+        // Execute one action per tick.
+        if let Some((act, capture_ns)) = queue.pop_front() {
+            arm.apply(&act);
+            tally.executed += 1;
+            let _ = ages.record((monotonic_ns().saturating_sub(capture_ns) / 1000).max(1));
+        } else {
+            tally.starved_ticks += 1;
+        }
+        // Ask early enough that the next chunk lands before the queue runs dry.
+        let lat = recent.iter().max().copied().unwrap_or(Duration::ZERO);
+        let left = period.mul_f64(queue.len() as f64);
+        let limit_reached = a.requests > 0 && sent >= a.requests;
+        if client.outstanding() == 0
+            && !limit_reached
+            && left <= lat.mul_f64(1.2) + period
+            && Instant::now() >= retry_at
+        {
+            let mut q = ActQuery::new(&a.instruction, &arm.q);
+            q.noise_seed = a.noise_seed.map(|s| s.wrapping_add(sent));
+            q.max_frame_age = a.max_frame_age_ms.map(Duration::from_millis);
+            match client.send(&q) {
+                Ok(id) => {
+                    sent += 1;
+                    sent_proprio.insert(id, arm.q.clone());
+                }
+                Err(ClientError::NoServer { .. }) => {
+                    tally.no_server += 1;
+                    retry_at = Instant::now() + Duration::from_millis(100);
+                    if tally.no_server == 1 || tally.no_server % 50 == 0 {
+                        tracing::warn!("no policy server in namespace '{}'; retrying", a.namespace);
+                    }
+                }
+                Err(e) => return Err(e.into()),
+            }
+        }
+    }
+    // Do not lose an answer that is on its way.
+    if client.outstanding() > 0 {
+        match client.wait(deadline, deadline) {
+            Ok(Some(reply)) => {
+                let mut row = LedgerRow::from_chunk(&reply.chunk, reply.status.name(), reply.received_ns);
+                row.proprio = sent_proprio.remove(&reply.chunk.request_id).unwrap_or_default();
+                if reply.status == Status::Ok {
+                    tally.ok += 1;
+                } else {
+                    *tally.errors.entry(reply.status.name().to_string()).or_default() += 1;
+                }
+                rows.push(row);
+            }
+            Ok(None) | Err(ClientError::Timeout { .. }) => tally.timeouts += client.outstanding().max(1) as u64,
+            Err(e) => return Err(e.into()),
+        }
+    }
+    let elapsed = start.elapsed();
+    if let Some(p) = &a.ledger {
+        report::write_ledger(p, &rows)?;
+    }
+    if let Some(p) = &a.plot {
+        report::write_svg(p, &format!("lmoe robot, namespace {}, {:.0} Hz", a.namespace, a.rate_hz), &rows)?;
+    }
+    let table = report::stage_table(&rows);
+    let age = report::pcts(&ages);
+    if a.json {
+        let stages: serde_json::Map<String, serde_json::Value> =
+            table.iter().map(|(n, p)| (n.clone(), serde_json::to_value(p).unwrap_or_default())).collect();
+        let j = serde_json::json!({
+            "elapsed_s": elapsed.as_secs_f64(),
+            "requests_sent": sent,
+            "ok": tally.ok,
+            "errors": tally.errors,
+            "timeouts": tally.timeouts,
+            "no_server": tally.no_server,
+            "ticks": tally.ticks,
+            "executed_actions": tally.executed,
+            "starved_ticks": tally.starved_ticks,
+            "versions_backwards": versions_backwards,
+            "stages_ms": stages,
+            "observation_age_at_execution_ms": age,
+        });
+        println!("{j}");
+    } else {
+        println!(
+            "robot: {:.1} s at {:.0} Hz: {} requests, {} ok, {} errors {:?}, {} timeouts, {} ticks without a server",
+            elapsed.as_secs_f64(),
+            a.rate_hz,
+            sent,
+            tally.ok,
+            tally.errors.values().sum::<u64>(),
+            tally.errors,
+            tally.timeouts,
+            tally.no_server
+        );
+        println!(
+            "robot: executed {} actions in {} ticks; {} ticks ran dry (no action left: the policy is slower than the chunk lasts)",
+            tally.executed, tally.ticks, tally.starved_ticks
+        );
+        print!("{}", report::format_table(&table));
+        println!(
+            "{:<24} {:>6} {:>10.3} {:>10.3} {:>10.3} {:>10.3}",
+            "obs age at execution", age.n, age.p50, age.p95, age.p99, age.max
+        );
+    }
+    Ok(())
+}

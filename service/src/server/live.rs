@@ -1,0 +1,245 @@
+//! The live checkpoint and how it is replaced: loads run on a background thread, are
+//! validated (every MODEL.md check plus a warm-up step), and switch in atomically between
+//! two requests. The frozen backbone is shared by every checkpoint; only heads load.
+
+use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{mpsc, Arc, Mutex};
+
+use arc_swap::ArcSwap;
+use lmoe_client::monotonic_ns;
+use lmoe_model::engine::WarmupFeatures;
+use lmoe_model::{Engine, Policy};
+use lmoe_schema::{LoadRecord, Pod, Status, MAX_HISTORY};
+
+/// A checkpoint that serves: its heads, version and where it came from.
+pub struct Live {
+    pub policy: Policy,
+    /// Monotonic per server, from 1.
+    pub version: u64,
+    pub hash: u64,
+    pub source: String,
+}
+
+/// What a finished load reports to the server loop.
+#[derive(Debug)]
+pub struct LoadDone {
+    pub ticket: u64,
+    /// The version it went live as, or why it did not.
+    pub outcome: Result<u64, (Status, String)>,
+}
+
+/// The live checkpoint, the load history and the loader.
+pub struct Models {
+    pub engine: Arc<Engine>,
+    live: Arc<ArcSwap<Live>>,
+    history: Arc<Mutex<VecDeque<LoadRecord>>>,
+    next_version: Arc<AtomicU64>,
+    next_ticket: u64,
+    loading: Option<u64>,
+    warmup: Arc<WarmupFeatures>,
+    allow_dir: Option<PathBuf>,
+    done_tx: mpsc::Sender<LoadDone>,
+    done_rx: mpsc::Receiver<LoadDone>,
+    /// Called by the loader thread when a load ends (wakes the server loop).
+    on_done: Arc<dyn Fn() + Send + Sync>,
+}
+
+fn record(ticket: u64, source: &str) -> LoadRecord {
+    let mut r = LoadRecord::zeroed();
+    r.ticket = ticket;
+    r.requested_ns = monotonic_ns();
+    r.status = Status::Accepted.code();
+    r.set_source(source);
+    r
+}
+
+fn update(history: &Mutex<VecDeque<LoadRecord>>, ticket: u64, f: impl FnOnce(&mut LoadRecord)) {
+    let mut h = history.lock().unwrap_or_else(|p| p.into_inner());
+    if let Some(r) = h.iter_mut().find(|r| r.ticket == ticket) {
+        f(r);
+    }
+}
+
+impl Models {
+    /// Start serving `policy` as version 1.
+    pub fn new(
+        engine: Arc<Engine>,
+        policy: Policy,
+        allow_dir: Option<PathBuf>,
+        on_done: Arc<dyn Fn() + Send + Sync>,
+    ) -> anyhow::Result<Self> {
+        fits_wire(&policy.config).map_err(|e| anyhow::anyhow!("{}: {e}", policy.source))?;
+        let warmup = Arc::new(engine.warmup_features()?);
+        engine.warm_up(&policy, &warmup)?;
+        let source = policy.source.to_string();
+        let mut rec = record(1, &source);
+        rec.version = 1;
+        rec.hash = policy.content_hash;
+        rec.status = Status::Ok.code();
+        rec.finished_ns = monotonic_ns();
+        rec.set_reason("start-up checkpoint");
+        let live = Live { hash: policy.content_hash, policy, version: 1, source };
+        let (done_tx, done_rx) = mpsc::channel();
+        let allow_dir = match allow_dir {
+            Some(d) => Some(d.canonicalize().map_err(|e| anyhow::anyhow!("--checkpoint-dir {}: {e}", d.display()))?),
+            None => None,
+        };
+        Ok(Self {
+            engine,
+            live: Arc::new(ArcSwap::from_pointee(live)),
+            history: Arc::new(Mutex::new(VecDeque::from([rec]))),
+            next_version: Arc::new(AtomicU64::new(2)),
+            next_ticket: 2,
+            loading: None,
+            warmup,
+            allow_dir,
+            done_tx,
+            done_rx,
+            on_done,
+        })
+    }
+
+    /// The checkpoint to use for the next request (an in-flight request keeps its own).
+    pub fn live(&self) -> Arc<Live> {
+        self.live.load_full()
+    }
+
+    /// Load records, oldest first.
+    pub fn history(&self) -> Vec<LoadRecord> {
+        self.history.lock().unwrap_or_else(|p| p.into_inner()).iter().copied().collect()
+    }
+
+    pub fn is_loading(&self) -> bool {
+        self.loading.is_some()
+    }
+
+    /// Finished loads since the last call.
+    pub fn finished(&mut self) -> Vec<LoadDone> {
+        let done: Vec<_> = self.done_rx.try_iter().collect();
+        if done.iter().any(|d| Some(d.ticket) == self.loading) {
+            self.loading = None;
+        }
+        done
+    }
+
+    /// Resolve a requested path against the allow-directory, if one is set.
+    fn resolve(&self, path: &str) -> Result<PathBuf, (Status, String)> {
+        let p = Path::new(path);
+        let Some(dir) = &self.allow_dir else {
+            return Ok(p.to_path_buf());
+        };
+        let p = if p.is_relative() { dir.join(p) } else { p.to_path_buf() };
+        let outside =
+            || (Status::PathNotAllowed, format!("{path}: outside the checkpoint directory {}", dir.display()));
+        // Resolve symlinks and `..`: of the file when it exists, else of its parent.
+        let resolved = match p.canonicalize() {
+            Ok(c) => c,
+            Err(_) => {
+                let parent = p.parent().and_then(|q| q.canonicalize().ok()).ok_or_else(outside)?;
+                parent.join(p.file_name().ok_or_else(outside)?)
+            }
+        };
+        if resolved.starts_with(dir) {
+            Ok(resolved)
+        } else {
+            Err(outside())
+        }
+    }
+
+    /// Start loading `path` on a background thread. Returns the ticket, or why not.
+    pub fn start_swap(&mut self, path: &str) -> Result<u64, (Status, String)> {
+        if let Some(t) = self.loading {
+            return Err((Status::SwapBusy, format!("load {t} is still running")));
+        }
+        let ticket = self.next_ticket;
+        self.next_ticket += 1;
+        let resolved = self.resolve(path);
+        {
+            let mut h = self.history.lock().unwrap_or_else(|p| p.into_inner());
+            h.push_back(record(ticket, path));
+            while h.len() > MAX_HISTORY {
+                h.pop_front();
+            }
+        }
+        let resolved = match resolved {
+            Ok(p) => p,
+            Err((status, reason)) => {
+                update(&self.history, ticket, |r| {
+                    r.status = status.code();
+                    r.finished_ns = monotonic_ns();
+                    r.set_reason(&reason);
+                });
+                return Err((status, reason));
+            }
+        };
+        self.loading = Some(ticket);
+        let (engine, warmup, live, history) =
+            (self.engine.clone(), self.warmup.clone(), self.live.clone(), self.history.clone());
+        let (next_version, tx, on_done) = (self.next_version.clone(), self.done_tx.clone(), self.on_done.clone());
+        let spawned = std::thread::Builder::new().name(format!("load-{ticket}")).spawn(move || {
+            let outcome = load_and_switch(&engine, &warmup, &live, &next_version, &resolved);
+            update(&history, ticket, |r| {
+                r.finished_ns = monotonic_ns();
+                match &outcome {
+                    Ok((v, hash)) => {
+                        r.status = Status::Ok.code();
+                        r.version = *v;
+                        r.hash = *hash;
+                        r.set_reason("live");
+                    }
+                    Err((s, why)) => {
+                        r.status = s.code();
+                        r.set_reason(why);
+                    }
+                }
+            });
+            let _ = tx.send(LoadDone { ticket, outcome: outcome.map(|(v, _)| v) });
+            on_done();
+        });
+        if let Err(e) = spawned {
+            self.loading = None;
+            return Err((Status::Internal, format!("starting the loader thread: {e}")));
+        }
+        Ok(ticket)
+    }
+}
+
+/// Whether a policy's outputs fit the wire's bounds (lmoe-schema), so it can serve.
+pub fn fits_wire(c: &lmoe_model::PolicyConfig) -> Result<(), String> {
+    use lmoe_schema::{MAX_ACTION_DIM, MAX_DDIM_STEPS, MAX_EXPERTS, MAX_HORIZON, MAX_PROPRIO};
+    for (field, v, max) in [
+        ("horizon", c.horizon, MAX_HORIZON),
+        ("action_dim", c.action_dim, MAX_ACTION_DIM),
+        ("proprio_dim", c.proprio_dim, MAX_PROPRIO),
+        ("moe.experts", c.moe.experts, MAX_EXPERTS),
+        ("diffusion.inference_steps", c.diffusion.inference_steps, MAX_DDIM_STEPS),
+    ] {
+        if v > max {
+            return Err(format!("config field '{field}': {v} is over the wire bound {max}"));
+        }
+    }
+    Ok(())
+}
+
+/// Load, validate, warm up; then switch. Returns (version, hash).
+fn load_and_switch(
+    engine: &Engine,
+    warmup: &WarmupFeatures,
+    live: &ArcSwap<Live>,
+    next_version: &AtomicU64,
+    path: &Path,
+) -> Result<(u64, u64), (Status, String)> {
+    let backbone = engine.backbone();
+    let bad = |e: &dyn std::fmt::Display| (Status::BadCheckpoint, e.to_string());
+    let policy = Policy::load(path, &backbone.config.block(), backbone.tokenizer.max_tokens(), engine.device())
+        .map_err(|e| bad(&e))?;
+    fits_wire(&policy.config).map_err(|e| (Status::BadCheckpoint, e))?;
+    engine.warm_up(&policy, warmup).map_err(|e| bad(&format!("warm-up step: {e}")))?;
+    let version = next_version.fetch_add(1, Ordering::SeqCst);
+    let hash = policy.content_hash;
+    let source = policy.source.to_string();
+    live.store(Arc::new(Live { policy, version, hash, source }));
+    Ok((version, hash))
+}

@@ -1,0 +1,471 @@
+//! `lmoe serve`: the policy server. One thread waits on an iceoryx2 WaitSet, takes the
+//! newest frame straight out of shared memory, validates each request and answers every
+//! one with a status. Checkpoints are swapped by a background loader (see [`live`]).
+
+pub mod live;
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, SystemTime};
+
+use anyhow::{Context, Result};
+use clap::Args;
+use iceoryx2::prelude::*;
+use lmoe_client::server::{drain_wake, ActiveAct, ActiveControl, ServerPorts};
+use lmoe_client::{monotonic_ns, Peer};
+use lmoe_model::engine::{ImageInput, Noise, StepRequest};
+use lmoe_model::{Engine, FrameRef, ModelError};
+use lmoe_schema::services::WAKE_INTERNAL;
+use lmoe_schema::{
+    ActionChunk, CheckedControl, ControlResponse, Counters, FrameSelector, PixelFormat, Status, MAX_ACTIONS,
+    MAX_DDIM_STEPS, MAX_EXPERTS, MAX_HISTORY,
+};
+
+use crate::models;
+use live::{LoadDone, Models};
+
+#[derive(Args, Debug, Clone)]
+pub struct Serve {
+    /// Namespace of the services (several robots can share a machine with different ones).
+    #[arg(long, default_value = lmoe_schema::DEFAULT_NAMESPACE)]
+    pub namespace: String,
+    /// Backbone directory, Hugging Face repo id (offline cache), `default` or `tiny`
+    /// (seeded SYNTHETIC backbones).
+    #[arg(long, default_value = "default")]
+    pub backbone: String,
+    /// Checkpoint file, or `default` (seeded SYNTHETIC heads).
+    #[arg(long, default_value = "default")]
+    pub checkpoint: String,
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    /// Refuse frames captured longer ago than this (a request may ask for less).
+    #[arg(long, default_value_t = 500)]
+    pub max_frame_age_ms: u64,
+    /// Only swap to checkpoints inside this directory (relative paths resolve in it).
+    #[arg(long)]
+    pub checkpoint_dir: Option<PathBuf>,
+    /// Swap to the newest valid `*.safetensors` that appears in this directory. Write
+    /// files elsewhere (or under a name not ending in .safetensors) and rename them in.
+    #[arg(long)]
+    pub watch: Option<PathBuf>,
+    /// Distinct instructions whose text features are cached.
+    #[arg(long, default_value_t = 64)]
+    pub text_cache: usize,
+    /// Housekeeping period (dead-node clean-up, watched directory, shutdown check).
+    #[arg(long, default_value_t = 250)]
+    pub tick_ms: u64,
+}
+
+/// Map a model error to the status a client sees.
+fn status_of(e: &ModelError) -> Status {
+    match e {
+        ModelError::Instruction(_) => Status::BadInstruction,
+        ModelError::Proprio(_) => Status::BadProprio,
+        ModelError::Frame(_) => Status::BadFrame,
+        ModelError::Noise(_) => Status::BadRequest,
+        ModelError::NonFinite(_) => Status::ModelFailure,
+        _ => Status::Internal,
+    }
+}
+
+struct Server {
+    ports: ServerPorts,
+    models: Models,
+    counters: Counters,
+    started_ns: u64,
+    max_frame_age_ns: u64,
+    /// Swap requests waiting for their load to end, by ticket.
+    pending_swaps: Vec<(u64, ActiveControl)>,
+    watch: Option<PathBuf>,
+    watch_seen: Option<(PathBuf, SystemTime)>,
+    noise_counter: u64,
+}
+
+pub fn run(a: Serve, stop: Arc<AtomicBool>) -> Result<()> {
+    let dev = models::device(&a.device)?;
+    let backbone = models::load_backbone(&a.backbone, &dev)?;
+    tracing::info!(backbone = %backbone.source, "backbone resident");
+    let policy = models::load_policy(&a.checkpoint, &backbone)?;
+    tracing::info!(checkpoint = %policy.source, hash = format!("{:016x}", policy.content_hash), "checkpoint v1");
+    let engine = Arc::new(Engine::new(backbone, a.text_cache));
+
+    let peer = Peer::new(&a.namespace, "server")?;
+    let cleaned = peer.cleanup_dead_nodes();
+    if cleaned > 0 {
+        tracing::info!(cleaned, "removed resources of dead nodes");
+    }
+    // The loader wakes the loop through the server's own wake-up event.
+    let ns = a.namespace.clone();
+    let on_done: Arc<dyn Fn() + Send + Sync> = Arc::new(move || {
+        if let Ok(p) = Peer::new(&ns, "loader") {
+            if let Ok(n) = p.server_wake().and_then(|s| {
+                s.notifier_builder().create().map_err(|e| lmoe_client::ClientError::Ipc {
+                    op: "loader notifier".into(),
+                    detail: format!("{e:?}"),
+                })
+            }) {
+                let _ = n.notify_with_custom_event_id(EventId::new(WAKE_INTERNAL));
+            }
+        }
+    });
+    let models =
+        Models::new(engine, policy, a.checkpoint_dir.clone(), on_done).context("warm-up of the start-up checkpoint")?;
+    let (ports, listener) = ServerPorts::open(peer)?;
+    let mut s = Server {
+        ports,
+        models,
+        counters: Counters { dead_nodes_cleaned: cleaned, ..Default::default() },
+        started_ns: monotonic_ns(),
+        max_frame_age_ns: a.max_frame_age_ms * 1_000_000,
+        pending_swaps: Vec::new(),
+        watch: a.watch.clone(),
+        watch_seen: None,
+        noise_counter: 0,
+    };
+
+    let ws = WaitSetBuilder::new()
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .map_err(|e| anyhow::anyhow!("creating the WaitSet: {e:?}"))?;
+    let _wake = ws.attach_notification(&listener).map_err(|e| anyhow::anyhow!("attaching to the WaitSet: {e:?}"))?;
+    let tick = ws
+        .attach_interval(Duration::from_millis(a.tick_ms.max(10)))
+        .map_err(|e| anyhow::anyhow!("attaching the tick: {e:?}"))?;
+    tracing::info!(namespace = %a.namespace, "serving; SYNTHETIC models are random weights, not a trained policy");
+    println!("lmoe serve: ready (namespace {})", a.namespace);
+
+    while !stop.load(Ordering::SeqCst) {
+        let mut ticked = false;
+        let r = ws.wait_and_process_once(|id| {
+            if id.has_event_from(&tick) {
+                ticked = true;
+            }
+            CallbackProgression::Continue
+        });
+        if let Err(e) = r {
+            // A signal during the wait can surface as an error on some kernels.
+            tracing::debug!(error = ?e, "wait interrupted");
+        }
+        if stop.load(Ordering::SeqCst) {
+            break;
+        }
+        drain_wake(&listener)?;
+        s.round(ticked)?;
+    }
+    s.shutdown();
+    tracing::info!(
+        requests = s.counters.requests,
+        ok = s.counters.responses_ok,
+        errors = s.counters.responses_error,
+        "stopped"
+    );
+    Ok(())
+}
+
+impl Server {
+    fn drain_frames(&mut self) -> Result<()> {
+        let n = self.ports.drain_frames()?;
+        self.counters.frames_received += n;
+        if n > 0 {
+            if let Some(f) = self.ports.latest_frame() {
+                if f.user_header().validate(f.payload().len()).is_err() {
+                    self.counters.bad_frames += 1;
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Handle everything that is ready: frames, finished loads, control, act requests.
+    fn round(&mut self, ticked: bool) -> Result<()> {
+        self.drain_frames()?;
+        for d in self.models.finished() {
+            self.finish_swap(d);
+        }
+        while let Some(req) = self.ports.receive_control()? {
+            self.control(req);
+        }
+        while let Some(req) = self.ports.receive_act()? {
+            // Take frames that arrived while the previous request was computed.
+            self.drain_frames()?;
+            self.act(&req);
+        }
+        if ticked {
+            let n = self.ports.cleanup_dead_nodes();
+            if n > 0 {
+                tracing::info!(cleaned = n, "removed resources of dead nodes");
+                self.counters.dead_nodes_cleaned += n;
+            }
+            self.poll_watch();
+        }
+        Ok(())
+    }
+
+    fn act(&mut self, req: &ActiveAct) {
+        let received = monotonic_ns();
+        self.counters.requests += 1;
+        let live = self.models.live();
+        let outcome = self.compute(req, received, &live);
+        let status = match &outcome {
+            Ok(_) => Status::Ok,
+            Err((s, _)) => *s,
+        };
+        let sent = self.ports.respond_act(req, |c| {
+            c.checkpoint_version = live.version;
+            c.checkpoint_hash = live.hash;
+            c.stamps.request_sent_ns = req.payload().sent_ns;
+            c.stamps.server_received_ns = received;
+            match outcome {
+                Ok(filled) => filled.write(c),
+                Err((s, msg)) => {
+                    if let Some(f) = self.ports.latest_frame() {
+                        c.frame_sequence = f.user_header().sequence;
+                    }
+                    c.set_error(s, &msg)
+                }
+            }
+        });
+        match sent {
+            Ok(_) if status == Status::Ok => self.counters.responses_ok += 1,
+            Ok(_) => {
+                self.counters.responses_error += 1;
+                tracing::debug!(status = status.name(), "request refused");
+            }
+            Err(e) => {
+                self.counters.responses_error += 1;
+                tracing::warn!(error = %e, "could not answer a request (client gone?)");
+            }
+        }
+    }
+
+    /// Validate a request and run the policy on the newest frame.
+    fn compute(&mut self, req: &ActiveAct, received: u64, live: &live::Live) -> Result<Filled, (Status, String)> {
+        let checked = req.payload().validate().map_err(|e| (e.status(), e.to_string()))?;
+        let frame = self
+            .ports
+            .latest_frame()
+            .ok_or((Status::NoFrame, "no frame has arrived from a camera since the server started".to_string()))?;
+        let h = *frame.user_header();
+        let info =
+            h.validate(frame.payload().len()).map_err(|e| (Status::BadFrame, format!("frame {}: {e}", h.sequence)))?;
+        let age = received.saturating_sub(h.capture_ns);
+        let bound = checked.max_frame_age_ns.unwrap_or(self.max_frame_age_ns).min(self.max_frame_age_ns);
+        if age > bound {
+            return Err((
+                Status::StaleFrame,
+                format!(
+                    "newest frame {} is {:.1} ms old, the bound is {:.1} ms (camera stopped?)",
+                    h.sequence,
+                    age as f64 / 1e6,
+                    bound as f64 / 1e6
+                ),
+            ));
+        }
+        if let FrameSelector::AtLeast(min) = checked.frame {
+            if h.sequence < min {
+                return Err((
+                    Status::StaleFrame,
+                    format!("newest frame is {}, the request wants at least {min}", h.sequence),
+                ));
+            }
+        }
+        let noise = match checked.noise_seed {
+            Some(s) => Noise::Seed(s),
+            None => {
+                self.noise_counter += 1;
+                Noise::Seed(received ^ self.noise_counter.wrapping_mul(0x9E37_79B9_7F4A_7C15))
+            }
+        };
+        let format = match info.format {
+            PixelFormat::Rgb8 => lmoe_model::PixelFormat::Rgb8,
+            PixelFormat::Bgr8 => lmoe_model::PixelFormat::Bgr8,
+        };
+        // The pixels are read in place from the shared-memory sample: no copy of the frame.
+        let image =
+            FrameRef { data: frame.payload(), width: info.width, height: info.height, stride: info.stride, format };
+        let step = StepRequest {
+            image: ImageInput::Frame(image),
+            instruction: checked.instruction,
+            proprio: checked.proprio,
+            noise,
+        };
+        let start = monotonic_ns();
+        let out = self.models.engine.step(&live.policy, &step).map_err(|e| (status_of(&e), e.to_string()))?;
+        if out.actions.len() > MAX_ACTIONS || out.steps.len() > MAX_DDIM_STEPS {
+            return Err((Status::Internal, "the chunk does not fit the wire bounds".into()));
+        }
+        let t = out.timings;
+        let ns = |d: Duration| d.as_nanos() as u64;
+        let pre_done = start + ns(t.text) + ns(t.preprocess);
+        let vis_done = pre_done + ns(t.vision);
+        let lcvr_done = vis_done + ns(t.lcvr);
+        Ok(Filled {
+            frame_sequence: h.sequence,
+            capture_ns: h.capture_ns,
+            publish_ns: h.publish_ns,
+            stamps: [pre_done, vis_done, lcvr_done, lcvr_done + ns(t.denoise)],
+            out,
+        })
+    }
+
+    fn status_response(&self) -> ControlResponse {
+        let mut r = lmoe_client::server::control_response();
+        let live = self.models.live();
+        r.live_version = live.version;
+        r.live_hash = live.hash;
+        r.set_live_source(&live.source);
+        let mut c = self.counters;
+        c.uptime_ns = monotonic_ns() - self.started_ns;
+        r.counters = c;
+        let h = self.models.history();
+        let skip = h.len().saturating_sub(MAX_HISTORY);
+        for (i, rec) in h.iter().skip(skip).enumerate() {
+            r.history[i] = *rec;
+        }
+        r.n_history = (h.len() - skip) as u32;
+        r
+    }
+
+    fn control(&mut self, req: ActiveControl) {
+        self.counters.control_requests += 1;
+        let mut r = self.status_response();
+        match req.payload().validate() {
+            Err(e) => {
+                r.final_response = 1;
+                r.set_message(e.status(), &e.to_string());
+            }
+            Ok(CheckedControl::Status) => {
+                r.final_response = 1;
+                r.set_message(Status::Ok, "status");
+            }
+            Ok(CheckedControl::Swap { path }) => {
+                let path = path.to_string();
+                match self.models.start_swap(&path) {
+                    Ok(ticket) => {
+                        tracing::info!(ticket, path = %path, "swap: loading");
+                        r.ticket = ticket;
+                        r.set_message(Status::Accepted, &format!("loading {path} as ticket {ticket}"));
+                        if let Err(e) = self.ports.respond_control(&req, r) {
+                            tracing::warn!(error = %e, "could not answer a swap request");
+                        }
+                        self.pending_swaps.push((ticket, req));
+                        return;
+                    }
+                    Err((s, why)) => {
+                        tracing::warn!(path = %path, reason = %why, "swap refused");
+                        self.counters.swaps_failed += 1;
+                        r = self.status_response();
+                        r.final_response = 1;
+                        r.set_message(s, &why);
+                    }
+                }
+            }
+        }
+        if let Err(e) = self.ports.respond_control(&req, r) {
+            tracing::warn!(error = %e, "could not answer a control request");
+        }
+    }
+
+    fn finish_swap(&mut self, d: LoadDone) {
+        match &d.outcome {
+            Ok(v) => {
+                self.counters.swaps_ok += 1;
+                tracing::info!(ticket = d.ticket, version = v, "swap: live");
+            }
+            Err((s, why)) => {
+                self.counters.swaps_failed += 1;
+                tracing::warn!(ticket = d.ticket, status = s.name(), reason = %why, "swap failed; the old checkpoint keeps serving");
+            }
+        }
+        let Some(pos) = self.pending_swaps.iter().position(|(t, _)| *t == d.ticket) else { return };
+        let (_, req) = self.pending_swaps.swap_remove(pos);
+        let mut r = self.status_response();
+        r.ticket = d.ticket;
+        r.final_response = 1;
+        match d.outcome {
+            Ok(v) => r.set_message(Status::Ok, &format!("ticket {} is live as version {v}", d.ticket)),
+            Err((s, why)) => r.set_message(s, &why),
+        }
+        if let Err(e) = self.ports.respond_control(&req, r) {
+            tracing::debug!(error = %e, "swap client gone before the load ended");
+        }
+    }
+
+    /// Swap to the newest `*.safetensors` in the watched directory when it changed.
+    fn poll_watch(&mut self) {
+        let Some(dir) = self.watch.clone() else { return };
+        if self.models.is_loading() {
+            return;
+        }
+        let Ok(entries) = std::fs::read_dir(&dir) else { return };
+        let newest = entries
+            .filter_map(|e| e.ok())
+            .filter(|e| {
+                let name = e.file_name();
+                let name = name.to_string_lossy();
+                name.ends_with(".safetensors") && !name.starts_with('.')
+            })
+            .filter_map(|e| Some((e.path(), e.metadata().ok()?.modified().ok()?)))
+            .max_by_key(|(p, t)| (*t, p.clone()));
+        let Some((path, mtime)) = newest else { return };
+        if self.watch_seen.as_ref() == Some(&(path.clone(), mtime)) {
+            return;
+        }
+        self.watch_seen = Some((path.clone(), mtime));
+        let p = path.to_string_lossy().to_string();
+        match self.models.start_swap(&p) {
+            Ok(ticket) => tracing::info!(ticket, path = %p, "watch: loading"),
+            Err((s, why)) => tracing::warn!(path = %p, status = s.name(), reason = %why, "watch: not loaded"),
+        }
+    }
+
+    fn shutdown(&mut self) {
+        for (ticket, req) in std::mem::take(&mut self.pending_swaps) {
+            let mut r = self.status_response();
+            r.ticket = ticket;
+            r.final_response = 1;
+            r.set_message(Status::ShuttingDown, "the server is stopping");
+            let _ = self.ports.respond_control(&req, r);
+        }
+        while let Ok(Some(req)) = self.ports.receive_act() {
+            let _ = self.ports.respond_act(&req, |c| c.set_error(Status::ShuttingDown, "the server is stopping"));
+        }
+    }
+}
+
+/// A computed chunk, ready to be written into a response.
+struct Filled {
+    frame_sequence: u64,
+    capture_ns: u64,
+    publish_ns: u64,
+    /// preprocess, vision, LCVR and denoise done.
+    stamps: [u64; 4],
+    out: lmoe_model::StepOutput,
+}
+
+impl Filled {
+    fn write(self, c: &mut ActionChunk) {
+        let o = &self.out;
+        c.status = Status::Ok.code();
+        c.frame_sequence = self.frame_sequence;
+        c.stamps.capture_ns = self.capture_ns;
+        c.stamps.publish_ns = self.publish_ns;
+        c.stamps.preprocess_done_ns = self.stamps[0];
+        c.stamps.vision_done_ns = self.stamps[1];
+        c.stamps.lcvr_done_ns = self.stamps[2];
+        c.stamps.denoise_done_ns = self.stamps[3];
+        c.horizon = o.horizon as u32;
+        c.action_dim = o.action_dim as u32;
+        c.n_action_steps = o.n_action_steps as u32;
+        c.actions[..o.actions.len()].copy_from_slice(&o.actions);
+        c.n_steps = o.steps.len() as u32;
+        let n_exp = o.steps.first().map_or(0, |s| s.gate.len()).min(MAX_EXPERTS);
+        c.n_experts = n_exp as u32;
+        for (i, s) in o.steps.iter().enumerate() {
+            c.experts[i] = s.expert as u32;
+            c.timesteps[i] = s.timestep as u32;
+            c.gate[i][..n_exp].copy_from_slice(&s.gate[..n_exp]);
+        }
+    }
+}

@@ -1,0 +1,100 @@
+"""A Python camera and robot for the Rust policy server, on the official iceoryx2 package.
+
+Publishes one frame (raw packed RGB8 bytes from a file) and sends act requests built with
+the repo's ctypes mirror (schema/python/lmoe_wire.py); prints one JSON object per answer.
+
+usage: peer.py NAMESPACE RAW_RGB WIDTH HEIGHT INSTRUCTION PROPRIO_CSV SEED N
+"""
+
+import ctypes
+import json
+import pathlib
+import sys
+import time
+
+import iceoryx2 as iox2
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[2] / "schema" / "python"))
+import lmoe_wire as w  # noqa: E402
+
+
+def main():
+    ns, raw_path, width, height, instruction, proprio_csv, seed, n = sys.argv[1:9]
+    width, height, seed, n = int(width), int(height), int(seed), int(n)
+    proprio = [float(v) for v in proprio_csv.split(",")]
+    pixels = pathlib.Path(raw_path).read_bytes()
+    assert len(pixels) == width * height * 3
+
+    iox2.set_log_level(iox2.LogLevel.Error)
+    names = w.service_names(ns)
+    node = (iox2.NodeBuilder.new()
+            .signal_handling_mode(iox2.SignalHandlingMode.Disabled)
+            .create(iox2.ServiceType.Ipc))
+
+    def svc(name):
+        return node.service_builder(iox2.ServiceName.new(names[name]))
+
+    frames = (svc("frames").publish_subscribe(iox2.Slice[ctypes.c_uint8])
+              .user_header(w.FrameHeader).open_or_create())
+    publisher = frames.publisher_builder().initial_max_slice_len(len(pixels)).create()
+    wake = svc("server_wake").event().open_or_create().notifier_builder().create()
+    woken = svc("client_wake").event().open_or_create().listener_builder().create()
+    act = svc("act").request_response(w.ActRequest, w.ActionChunk).open_or_create()
+    client = act.client_builder().create()
+
+    # Camera: write the pixels straight into the loaned slice, stamp the header, send.
+    sample = publisher.loan_slice_uninit(len(pixels))
+    ctypes.memmove(sample.payload().as_ptr(), pixels, len(pixels))
+    h = sample.user_header().contents
+    h.protocol = w.PROTOCOL_VERSION
+    h.format = w.PIXEL_RGB8
+    h.sequence = 1
+    h.capture_ns = w.monotonic_ns()
+    h.width, h.height, h.stride = width, height, width * 3
+    h.publish_ns = w.monotonic_ns()
+    sample.assume_init().send()
+    wake.notify_with_custom_event_id(iox2.EventId.new(w.WAKE_FRAME))
+
+    for i in range(n):
+        req = w.ActRequest()
+        req.protocol = w.PROTOCOL_VERSION
+        req.request_id = 1000 + i
+        req.frame_selector = w.FRAME_AT_LEAST
+        req.min_frame_sequence = 1
+        req.max_frame_age_ns = 600_000_000_000
+        req.has_noise_seed = 1
+        req.noise_seed = seed + i
+        req.proprio_len = len(proprio)
+        for j, v in enumerate(proprio):
+            req.proprio[j] = v
+        text = instruction.encode("utf-8")
+        req.instruction_len = len(text)
+        ctypes.memmove(req.instruction, text, len(text))
+        req.sent_ns = w.monotonic_ns()
+        pending = client.send_copy(req)
+        wake.notify_with_custom_event_id(iox2.EventId.new(w.WAKE_ACT))
+        deadline = time.monotonic() + 60
+        while True:
+            resp = pending.receive()
+            if resp is not None:
+                c = resp.payload().contents
+                print(json.dumps({
+                    "request_id": c.request_id,
+                    "status": w.STATUS.get(c.status, str(c.status)),
+                    "error": c.error_text(),
+                    "frame_sequence": c.frame_sequence,
+                    "checkpoint_version": c.checkpoint_version,
+                    "experts": list(c.experts[: c.n_steps]),
+                    "actions": c.action_rows(),
+                }), flush=True)
+                break
+            if time.monotonic() > deadline:
+                print(json.dumps({"request_id": req.request_id, "status": "timeout"}), flush=True)
+                return 1
+            woken.timed_wait_all(iox2.Duration.from_millis(100)) if hasattr(woken, "timed_wait_all") \
+                else woken.timed_wait(iox2.Duration.from_millis(100))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,91 @@
+//! A Python peer on the official `iceoryx2` PyPI package (same version as the Rust crate)
+//! and the repo's ctypes mirror, acting as camera and robot against the Rust server: its
+//! chunks equal `lmoe infer` on the same pixels and noise.
+//!
+//! Skips when Python with `iceoryx2` is missing, unless LMOE_REQUIRE_PYTHON is set (as
+//! `.ci/run` does), where it fails instead.
+
+use std::process::Command;
+use std::time::Duration;
+
+use lmoe_tests::{fixture, repo_root, run_lmoe, unique_namespace, wait_for_server, Proc, TempDir};
+
+fn python_with_iceoryx2() -> Option<String> {
+    let py = std::env::var("LMOE_PYTHON").unwrap_or_else(|_| "python3".into());
+    let probe = Command::new(&py).args(["-c", "import iceoryx2, sys; print(iceoryx2.__name__)"]).output();
+    if probe.is_ok_and(|o| o.status.success()) {
+        return Some(py);
+    }
+    assert!(
+        std::env::var("LMOE_REQUIRE_PYTHON").is_err(),
+        "LMOE_REQUIRE_PYTHON is set but '{py}' cannot import iceoryx2 (pip install iceoryx2==0.10.0)"
+    );
+    eprintln!("SKIPPED: '{py}' cannot import iceoryx2");
+    None
+}
+
+#[test]
+fn python_camera_and_robot_get_the_chunks_infer_computes() {
+    let Some(py) = python_with_iceoryx2() else { return };
+    let tmp = TempDir::new("python-peer");
+    let ns = unique_namespace("py");
+    // One frame serves every request: allow it to age (debug builds are slow).
+    let _server = Proc::lmoe(
+        "server",
+        &["serve", "--namespace", &ns, "--backbone", "tiny", "--max-frame-age-ms", "60000"],
+        tmp.path(),
+    );
+    wait_for_server(&ns, Duration::from_secs(60));
+    let png = fixture("tiny").join("frame.png");
+    let img = image::open(&png).unwrap().to_rgb8();
+    let (w, h) = img.dimensions();
+    let raw = tmp.path().join("frame.rgb");
+    std::fs::write(&raw, img.as_raw()).unwrap();
+    let instr = "stack the green cube on the blue one";
+    let proprio = "0.1,-0.2,0.3,0,0,0.5,-1";
+    let out = Command::new(&py)
+        .arg(repo_root().join("tests/python/peer.py"))
+        .args([&ns, raw.to_str().unwrap(), &w.to_string(), &h.to_string(), instr, proprio, "40", "3"])
+        .output()
+        .expect("run the Python peer");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "python peer failed:\n{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    let replies: Vec<serde_json::Value> = stdout.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(replies.len(), 3);
+    for (i, r) in replies.iter().enumerate() {
+        assert_eq!(r["status"], "ok", "{r}");
+        assert_eq!(r["request_id"], 1000 + i as u64);
+        assert_eq!(r["frame_sequence"], 1);
+        let seed = (40 + i).to_string();
+        let (ok, j, err) = run_lmoe(
+            &[
+                "infer",
+                "--backbone",
+                "tiny",
+                "--image",
+                png.to_str().unwrap(),
+                "--instruction",
+                instr,
+                &format!("--proprio={proprio}"),
+                "--noise-seed",
+                &seed,
+                "--json",
+            ],
+            &[],
+        );
+        assert!(ok, "{err}");
+        let j: serde_json::Value = serde_json::from_str(j.trim()).unwrap();
+        let flat = |v: &serde_json::Value| -> Vec<f64> {
+            v.as_array()
+                .unwrap()
+                .iter()
+                .flat_map(|row| row.as_array().unwrap().clone())
+                .map(|x| x.as_f64().unwrap())
+                .collect()
+        };
+        let (got, want) = (flat(&r["actions"]), flat(&j["actions"]));
+        assert_eq!(got.len(), want.len());
+        let diff = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+        assert!(diff < 1e-5, "request {i}: Python peer's chunk differs from infer by {diff}");
+    }
+}

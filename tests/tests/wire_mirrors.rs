@@ -1,0 +1,95 @@
+//! The C header and the Python ctypes mirror have exactly the Rust wire layout: every
+//! type's size, alignment and iceoryx2 type name, every field's offset and size.
+
+use std::process::Command;
+
+use lmoe_tests::{repo_root, TempDir};
+
+/// Python is optional on a user's machine; `.ci/run` sets LMOE_REQUIRE_PYTHON=1.
+fn python() -> Option<String> {
+    let py = std::env::var("LMOE_PYTHON").unwrap_or_else(|_| "python3".into());
+    let ok = Command::new(&py).arg("--version").output().is_ok_and(|o| o.status.success());
+    if ok {
+        return Some(py);
+    }
+    assert!(std::env::var("LMOE_REQUIRE_PYTHON").is_err(), "LMOE_REQUIRE_PYTHON is set but {py} does not run");
+    eprintln!("SKIPPED: no {py}");
+    None
+}
+
+#[test]
+fn python_ctypes_mirror_matches_the_rust_layout() {
+    let Some(py) = python() else { return };
+    let out = Command::new(py).arg(repo_root().join("schema/python/lmoe_wire.py")).output().expect("run python");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(String::from_utf8(out.stdout).unwrap(), lmoe_schema::layout::render());
+}
+
+#[test]
+fn c_header_matches_the_rust_layout() {
+    let tmp = TempDir::new("c-layout");
+    // A C program that prints the table in the same format, generated from the Rust
+    // table's field names (the offsets and sizes come from the C compiler).
+    let mut c = String::from("#include <stdio.h>\n#include <stddef.h>\n#include \"lmoe_wire.h\"\n");
+    c.push_str("#define SZ(t, f) sizeof(((t *)0)->f)\nint main(void) {\n");
+    for t in lmoe_schema::layout::all() {
+        c.push_str(&format!(
+            "  printf(\"TYPE {n} {tn} %zu %zu\\n\", sizeof({n}), _Alignof({n}));\n",
+            n = t.name,
+            tn = t.type_name
+        ));
+        for f in &t.fields {
+            c.push_str(&format!(
+                "  printf(\"FIELD {n} {f} %zu %zu\\n\", offsetof({n}, {f}), SZ({n}, {f}));\n",
+                n = t.name,
+                f = f.name
+            ));
+        }
+    }
+    c.push_str("  return 0;\n}\n");
+    let src = tmp.path().join("layout.c");
+    std::fs::write(&src, c).unwrap();
+    let exe = tmp.path().join("layout");
+    let cc = std::env::var("CC").unwrap_or_else(|_| "cc".into());
+    let st = Command::new(&cc)
+        .args(["-std=c11", "-Wall", "-Werror", "-I"])
+        .arg(repo_root().join("schema/include"))
+        .arg(&src)
+        .arg("-o")
+        .arg(&exe)
+        .status()
+        .expect("a C compiler (cc) is needed for this test");
+    assert!(st.success(), "the C header does not compile with the Rust field names");
+    let out = Command::new(&exe).output().unwrap();
+    assert_eq!(String::from_utf8(out.stdout).unwrap(), lmoe_schema::layout::render());
+}
+
+#[test]
+fn c_header_and_python_constants_match_rust() {
+    let h = std::fs::read_to_string(repo_root().join("schema/include/lmoe_wire.h")).unwrap();
+    let py = std::fs::read_to_string(repo_root().join("schema/python/lmoe_wire.py")).unwrap();
+    use lmoe_schema::*;
+    for (name, v) in [
+        ("PROTOCOL_VERSION", PROTOCOL_VERSION as usize),
+        ("MAX_PROPRIO", MAX_PROPRIO),
+        ("MAX_INSTRUCTION", MAX_INSTRUCTION),
+        ("MAX_HORIZON", MAX_HORIZON),
+        ("MAX_ACTION_DIM", MAX_ACTION_DIM),
+        ("MAX_DDIM_STEPS", MAX_DDIM_STEPS),
+        ("MAX_EXPERTS", MAX_EXPERTS),
+        ("MAX_ERROR", MAX_ERROR),
+        ("MAX_PATH", MAX_PATH),
+        ("MAX_RECORD_TEXT", MAX_RECORD_TEXT),
+        ("MAX_HISTORY", MAX_HISTORY),
+    ] {
+        let c_line = format!("#define LMOE_{name} {v}");
+        assert!(h.contains(&c_line), "C header lacks '{c_line}'");
+        let py_line = format!("{name} = {v}\n");
+        assert!(py.contains(&py_line), "Python mirror lacks '{py_line}'");
+    }
+    for s in Status::ALL {
+        let c_line = format!("#define LMOE_STATUS_{} {}u", s.name().to_uppercase(), s.code());
+        assert!(h.contains(&c_line), "C header lacks '{c_line}'");
+        assert!(py.contains(&format!("{}: \"{}\"", s.code(), s.name())), "Python mirror lacks status {}", s.name());
+    }
+}
