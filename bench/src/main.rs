@@ -1,19 +1,14 @@
-//! lmoe benchmarks. `lmoe-bench model` times one policy step per stage at the default (or
-//! tiny) size on a 480 x 640 frame, reports peak RSS, and runs the PyTorch reference's own
-//! benchmark in the same invocation when Python with torch is available, so that every
-//! speed claim is a ratio measured on the same machine in the same run.
+//! lmoe benchmarks. Every figure is a ratio against a baseline measured in the same run,
+//! or a percentile with its count; see `lmoe-bench --help`.
 
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
-use std::path::PathBuf;
-use std::process::Command;
-use std::time::{Duration, Instant};
+mod model;
+mod transport;
+mod util;
 
-use candle_core::{Device, Tensor};
 use clap::{Parser, Subcommand};
-use lmoe_model::engine::{ImageInput, Noise, StepRequest};
-use lmoe_model::{Backbone, Engine, FrameRef, Policy, PolicyConfig};
 
 #[derive(Parser)]
 #[command(name = "lmoe-bench")]
@@ -24,212 +19,28 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Cmd {
-    /// Per-stage latency of one policy step and peak RSS.
-    Model(ModelArgs),
-}
-
-#[derive(clap::Args)]
-struct ModelArgs {
-    /// default (ViT-B/16 + the MODEL.md heads) or tiny.
-    #[arg(long, default_value = "default")]
-    size: String,
-    /// Timed runs per stage (after one warm-up).
-    #[arg(long, default_value_t = 3)]
-    runs: usize,
-    /// The PyTorch reference script (default: ../shared/reference/ beside the repo); its
-    /// `bench` runs in the same invocation when `--python` has torch. `none` skips it.
-    #[arg(long)]
-    reference: Option<String>,
-    /// Python interpreter with torch for the reference.
-    #[arg(long, default_value = "python3")]
-    python: String,
-}
-
-struct Row {
-    name: &'static str,
-    median: Duration,
-    min: Duration,
-}
-
-fn time<T>(runs: usize, mut f: impl FnMut() -> T) -> (Duration, Duration) {
-    f();
-    let mut v: Vec<Duration> = (0..runs.max(1))
-        .map(|_| {
-            let t = Instant::now();
-            std::hint::black_box(f());
-            t.elapsed()
-        })
-        .collect();
-    v.sort();
-    (v[v.len() / 2], v[0])
-}
-
-/// Peak resident set size of this process (VmHWM), in MiB.
-fn peak_rss_mib() -> f64 {
-    std::fs::read_to_string("/proc/self/status")
-        .ok()
-        .and_then(|s| {
-            s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
-        })
-        .map_or(f64::NAN, |kb| kb / 1024.0)
-}
-
-/// Deterministic test frame: colour gradients and rectangles (like the reference's).
-fn synthetic_frame(h: usize, w: usize, seed: u64) -> Vec<u8> {
-    let mut rng = lmoe_model::rng::SeededRng::new(seed);
-    let mut img = vec![0u8; h * w * 3];
-    for y in 0..h {
-        for x in 0..w {
-            let p = &mut img[(y * w + x) * 3..(y * w + x) * 3 + 3];
-            p[0] = (255 * x / w) as u8;
-            p[1] = (255 * y / h) as u8;
-            p[2] = (255 * (x + y) / (h + w)) as u8;
-        }
-    }
-    for _ in 0..12 {
-        let (y0, x0) = ((rng.uniform() * (h - 8) as f64) as usize, (rng.uniform() * (w - 8) as f64) as usize);
-        let (hh, ww) = (8 + (rng.uniform() * (h / 3) as f64) as usize, 8 + (rng.uniform() * (w / 3) as f64) as usize);
-        let c = [(rng.uniform() * 255.0) as u8, (rng.uniform() * 255.0) as u8, (rng.uniform() * 255.0) as u8];
-        for y in y0..(y0 + hh).min(h) {
-            for x in x0..(x0 + ww).min(w) {
-                img[(y * w + x) * 3..(y * w + x) * 3 + 3].copy_from_slice(&c);
-            }
-        }
-    }
-    img
-}
-
-fn model(a: ModelArgs) -> Result<(), String> {
-    let dev = Device::Cpu;
-    let (bsize, cfg) = match a.size.as_str() {
-        "default" => ("vit-b16", PolicyConfig::default_config()),
-        "tiny" => ("tiny", PolicyConfig::tiny()),
-        o => return Err(format!("--size {o}: expected default or tiny")),
-    };
-    let t_load = Instant::now();
-    let backbone = std::sync::Arc::new(Backbone::synthetic(bsize, 0, &dev).map_err(|e| e.to_string())?);
-    let policy =
-        Policy::synthetic(cfg.clone(), &a.size, 1, backbone.tokenizer.max_tokens(), &dev).map_err(|e| e.to_string())?;
-    let load = t_load.elapsed();
-    let engine = Engine::new(backbone.clone(), 16);
-    let (h, w) = (480, 640);
-    let frame = synthetic_frame(h, w, 0);
-    let fr = FrameRef::rgb(&frame, w, h);
-    let instruction = "pick up the red cup and put it on the plate";
-    let proprio = vec![0.0f32; cfg.proprio_dim];
-    let noise = lmoe_model::engine::noise_from_seed(0, cfg.horizon * cfg.action_dim);
-    let s = cfg.backbone.image_size;
-    let mut pre = lmoe_model::Preprocessor::new(s);
-    let px = pre.run(&fr).map_err(|e| e.to_string())?.pixel_values;
-    let ids = backbone.tokenizer.encode(instruction).map_err(|e| e.to_string())?;
-    let mut rows = Vec::new();
-    let req = StepRequest {
-        image: ImageInput::Frame(fr),
-        instruction,
-        proprio: &proprio,
-        noise: Noise::Given(noise.clone()),
-    };
-    engine.step(&policy, &req).map_err(|e| e.to_string())?; // warms the text cache
-    dev.with_context(|| -> Result<(), String> {
-        let (m, n) = time(a.runs, || pre.run(&fr).map(|v| v.pixel_values.len()));
-        rows.push(Row { name: "preprocess (10 views, 480x640)", median: m, min: n });
-        let pxt = Tensor::from_slice(&px, (10, 3, s, s), &dev).map_err(|e| e.to_string())?;
-        let (m, n) = time(a.runs, || backbone.vision_hidden(&pxt).map(|t| t.dims().to_vec()));
-        rows.push(Row { name: "CLIP vision, 10 views batched", median: m, min: n });
-        let (m, n) = time(a.runs, || {
-            backbone.tokenizer.encode(instruction).and_then(|i| backbone.text_hidden(&i)).map(|t| t.dims().to_vec())
-        });
-        rows.push(Row { name: "CLIP text (tokenize + forward), uncached", median: m, min: n });
-        let vh = backbone.vision_hidden(&pxt).map_err(|e| e.to_string())?;
-        let th = backbone.text_hidden(&ids).map_err(|e| e.to_string())?;
-        let (m, n) = time(a.runs, || policy.heads.lcvr.forward(&vh, &th).map(|(z, _)| z.dims().to_vec()));
-        rows.push(Row { name: "LCVR", median: m, min: n });
-        let (z, _) = policy.heads.lcvr.forward(&vh, &th).map_err(|e| e.to_string())?;
-        let z = lmoe_model::weights::to_vec_f32(&z).map_err(|e| e.to_string())?;
-        let mut sv = z.clone();
-        sv.extend(policy.heads.normalizer.normalize_proprio(&proprio));
-        let svt = Tensor::from_vec(sv, z.len() + proprio.len(), &dev).map_err(|e| e.to_string())?;
-        let cond = policy.heads.denoiser.cond_obs(&svt).map_err(|e| e.to_string())?;
-        let sample = Tensor::from_slice(&noise, (cfg.horizon, cfg.action_dim), &dev).map_err(|e| e.to_string())?;
-        let k0 = policy.ddim.timesteps()[0];
-        let (m, n) = time(a.runs, || -> candle_core::Result<Vec<f32>> {
-            let (_, xf) = policy.heads.denoiser.forward(&sample, k0, &cond)?;
-            let g = policy.heads.moe.gate_probs(&xf)?.to_vec1::<f32>()?;
-            let i = lmoe_model::engine::argmax(&g);
-            policy.heads.moe.expert(i, &xf)?.flatten_all()?.to_vec1::<f32>()
-        });
-        rows.push(Row { name: "one denoiser step (denoiser + gate + 1 expert)", median: m, min: n });
-        let (m, n) = time(a.runs, || engine.sample(&policy, &z, &proprio, noise.clone(), None).map(|r| r.0.len()));
-        rows.push(Row { name: "DDIM loop (all steps)", median: m, min: n });
-        Ok(())
-    })?;
-    let (m, n) = time(a.runs, || engine.step(&policy, &req).map(|o| o.actions.len()));
-    rows.push(Row { name: "whole step, text cached", median: m, min: n });
-    let text_cached = engine.step(&policy, &req).map_err(|e| e.to_string())?.timings.text;
-    println!(
-        "lmoe model bench: size={} runs={} threads={} (candle CPU pool) backbone=SYNTHETIC seed 0; load {:.1} s",
-        a.size,
-        a.runs,
-        candle_core::utils::get_num_threads(),
-        load.as_secs_f64()
-    );
-    println!("{:<48} {:>10} {:>9}", "stage", "median ms", "min ms");
-    for r in &rows {
-        println!("{:<48} {:>10.1} {:>9.1}", r.name, r.median.as_secs_f64() * 1e3, r.min.as_secs_f64() * 1e3);
-    }
-    println!("{:<48} {:>10.3}", "CLIP text, cached (lookup)", text_cached.as_secs_f64() * 1e3);
-    println!("peak RSS: {:.0} MiB", peak_rss_mib());
-    let whole = rows.last().map_or(f64::NAN, |r| r.median.as_secs_f64() * 1e3);
-    reference(&a, whole);
-    Ok(())
-}
-
-/// Run the PyTorch reference's f32 benchmark (2 threads) in this invocation.
-fn reference(a: &ModelArgs, ours_ms: f64) {
-    let default = concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared/reference/lmoe_reference.py");
-    let reference = a.reference.clone().unwrap_or_else(|| default.to_string());
-    if reference == "none" {
-        println!("reference: skipped (--reference none)");
-        return;
-    }
-    let path = PathBuf::from(&reference);
-    if !path.exists() {
-        println!("reference: {} not found; no PyTorch comparison in this run", path.display());
-        return;
-    }
-    let has_torch = Command::new(&a.python).args(["-c", "import torch"]).output().is_ok_and(|o| o.status.success());
-    if !has_torch {
-        println!("reference: '{}' has no torch; no PyTorch comparison in this run", a.python);
-        return;
-    }
-    println!("\nPyTorch reference, same machine, same invocation:");
-    let args = ["bench", "--size", &a.size, "--dtype", "f32", "--threads", "2", "--runs", &a.runs.to_string()];
-    match Command::new(&a.python).arg(&path).args(args).output() {
-        Ok(o) => {
-            let text = String::from_utf8_lossy(&o.stdout);
-            print!("{text}");
-            let theirs = text
-                .lines()
-                .find(|l| l.starts_with("end-to-end step"))
-                .and_then(|l| l.split_whitespace().rev().nth(2)?.parse::<f64>().ok());
-            if let Some(t) = theirs {
-                println!(
-                    "\nwhole step: lmoe {ours_ms:.1} ms vs PyTorch f32 {t:.1} ms: ratio lmoe/PyTorch = {:.2}",
-                    ours_ms / t
-                );
-            }
-            if !o.status.success() {
-                println!("reference exited with {}: {}", o.status, String::from_utf8_lossy(&o.stderr));
-            }
-        }
-        Err(e) => println!("reference could not start: {e}"),
-    }
+    /// Per-stage latency of one policy step and peak RSS, next to the PyTorch reference.
+    Model(model::ModelArgs),
+    /// Frame transport: iceoryx2 against a Unix-socket copy and a memcpy.
+    Transport(transport::TransportArgs),
+    /// Request-response overhead without model compute (robot ledger, tiny model).
+    Rr(transport::RrArgs),
+    /// CPU use of an idle server.
+    Idle(transport::IdleArgs),
+    /// (internal) The receiving side of `transport`.
+    #[command(hide = true)]
+    Sink(transport::SinkArgs),
 }
 
 fn main() {
+    iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
     let cli = Cli::parse();
     let r = match cli.command {
-        Cmd::Model(a) => model(a),
+        Cmd::Model(a) => model::model(a),
+        Cmd::Transport(a) => transport::frames(&a).map(|_| ()),
+        Cmd::Rr(a) => transport::rr(&a).map(|_| ()),
+        Cmd::Idle(a) => transport::idle(&a).map(|_| ()),
+        Cmd::Sink(a) => transport::sink(a),
     };
     if let Err(e) = r {
         eprintln!("lmoe-bench: error: {e}");

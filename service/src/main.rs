@@ -3,6 +3,7 @@
 
 mod camera;
 mod commands;
+mod control;
 mod demo;
 mod models;
 mod report;
@@ -40,6 +41,10 @@ enum Command {
     Camera(camera::Camera),
     /// Run a simulated arm that asks the server for action chunks and reports latency.
     Robot(robot::Robot),
+    /// Swap the server's checkpoint without stopping it.
+    Swap(control::Swap),
+    /// Print the server's live checkpoint, load history and counters.
+    Status(control::StatusArgs),
     /// Run server, camera and robot as three processes for a bounded time and report.
     Demo(demo::Demo),
 }
@@ -71,6 +76,8 @@ fn main() {
         Command::Camera(a) => camera::run(a, stop_flag()),
         Command::Robot(a) => robot::run(a, stop_flag()),
         Command::Demo(a) => demo::run(a, stop_flag()),
+        Command::Swap(a) => control::swap(a),
+        Command::Status(a) => control::status(a),
     };
     if let Err(e) = r {
         eprintln!("lmoe: error: {e:#}");

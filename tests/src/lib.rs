@@ -241,3 +241,72 @@ pub fn wait_for_frames(ns: &str, timeout: std::time::Duration) {
         std::thread::sleep(std::time::Duration::from_millis(50));
     }
 }
+
+/// Write the tiny fixture checkpoint's tensors with `edit` applied (name, shape, data),
+/// and the fixture's metadata with `meta_edit` applied.
+pub fn edited_tiny_checkpoint(
+    path: &Path,
+    edit: impl Fn(&str, &mut Vec<usize>, &mut Vec<f32>),
+    meta_edit: impl Fn(&mut HashMap<String, String>),
+) {
+    let g = Golden::load(&fixture("tiny").join("policy.safetensors"));
+    let spec = lmoe_model::policy::policy_spec(&lmoe_model::PolicyConfig::tiny());
+    let mut t: Vec<(String, Vec<usize>, Vec<f32>)> =
+        spec.iter().map(|s| (s.name.clone(), g.shape(&s.name).to_vec(), g.get(&s.name).to_vec())).collect();
+    for (n, s, d) in t.iter_mut() {
+        edit(n, s, d);
+    }
+    let mut meta = g.metadata.clone();
+    meta_edit(&mut meta);
+    let refs: Vec<(&str, Vec<usize>, Vec<f32>)> =
+        t.iter().map(|(n, s, d)| (n.as_str(), s.clone(), d.clone())).collect();
+    write_f32(path, &refs, meta);
+}
+
+/// Checkpoints a server must refuse, for the tiny backbone, written into `dir`:
+/// (what is wrong, path). `outside` is a valid checkpoint placed outside `dir`.
+pub fn broken_checkpoints(dir: &Path, outside: &Path) -> Vec<(&'static str, PathBuf)> {
+    let good = fixture("tiny").join("policy.safetensors");
+    let bytes = std::fs::read(&good).expect("fixture");
+    let p = |n: &str| dir.join(n);
+    std::fs::write(p("truncated.safetensors"), &bytes[..bytes.len() / 2]).unwrap();
+    std::fs::write(p("garbage.safetensors"), b"this is not a checkpoint at all, just text").unwrap();
+    edited_tiny_checkpoint(
+        &p("misshaped.safetensors"),
+        |n, s, d| {
+            if n == "lcvr.view_embed" {
+                *s = vec![9, s[1]];
+                d.truncate(9 * s[1]);
+            }
+        },
+        |_| {},
+    );
+    edited_tiny_checkpoint(
+        &p("nan.safetensors"),
+        |n, _, d| {
+            if n == "denoiser.ln_f.bias" {
+                d.fill(f32::NAN)
+            }
+        },
+        |_| {},
+    );
+    edited_tiny_checkpoint(
+        &p("format.safetensors"),
+        |_, _, _| {},
+        |m| {
+            m.insert("lmoe.format".into(), "lmoe-policy-v999".into());
+        },
+    );
+    std::fs::copy(fixture("alt").join("policy.safetensors"), p("mismatch.safetensors")).unwrap();
+    std::fs::copy(&good, outside).unwrap();
+    vec![
+        ("truncated", p("truncated.safetensors")),
+        ("garbage", p("garbage.safetensors")),
+        ("mis-shaped", p("misshaped.safetensors")),
+        ("non-finite", p("nan.safetensors")),
+        ("wrong format version", p("format.safetensors")),
+        ("backbone mismatch", p("mismatch.safetensors")),
+        ("missing", p("missing.safetensors")),
+        ("outside the allowed directory", outside.to_path_buf()),
+    ]
+}

@@ -292,6 +292,8 @@ impl Server {
         };
         let start = monotonic_ns();
         let out = self.models.engine.step(&live.policy, &step).map_err(|e| (status_of(&e), e.to_string()))?;
+        // Model done: measured, so "respond" is only filling and sending the response.
+        let done = monotonic_ns();
         if out.actions.len() > MAX_ACTIONS || out.steps.len() > MAX_DDIM_STEPS {
             return Err((Status::Internal, "the chunk does not fit the wire bounds".into()));
         }
@@ -304,7 +306,7 @@ impl Server {
             frame_sequence: h.sequence,
             capture_ns: h.capture_ns,
             publish_ns: h.publish_ns,
-            stamps: [pre_done, vis_done, lcvr_done, lcvr_done + ns(t.denoise)],
+            stamps: [pre_done.min(done), vis_done.min(done), lcvr_done.min(done), done],
             out,
         })
     }

@@ -1,0 +1,341 @@
+//! Transport benchmarks: frame delivery over iceoryx2 against a Unix-socket copy and a
+//! memcpy of the same bytes; request-response overhead from the robot's ledger; the
+//! server's CPU use while idle. Each figure is measured against its baseline in one run.
+
+use std::io::{BufRead, BufReader, Read, Write};
+use std::os::unix::net::{UnixListener, UnixStream};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use lmoe_client::server::ServerPorts;
+use lmoe_client::{monotonic_ns, CameraPublisher, FrameGeometry, Peer};
+use lmoe_schema::PixelFormat;
+use serde_json::json;
+
+use crate::util::{cpu_seconds, spawn_lmoe, start_server, Kid, Pct};
+
+#[derive(clap::Args, Clone)]
+pub struct TransportArgs {
+    /// Frames per size and transport.
+    #[arg(long, default_value_t = 1000)]
+    pub frames: usize,
+    /// Publish rate (frames per second).
+    #[arg(long, default_value_t = 250.0)]
+    pub rate: f64,
+    /// Frame sizes WIDTHxHEIGHT (3 bytes per pixel).
+    #[arg(long, default_value = "640x480,1920x1080")]
+    pub sizes: String,
+}
+
+/// The receiving side, run as a child process of the benchmark (`lmoe-bench sink`).
+#[derive(clap::Args)]
+pub struct SinkArgs {
+    /// iox (namespace) or uds (socket path).
+    #[arg(long)]
+    pub mode: String,
+    #[arg(long)]
+    pub target: String,
+    #[arg(long)]
+    pub count: usize,
+    #[arg(long)]
+    pub bytes: usize,
+    /// Spin on the port instead of sleeping until woken.
+    #[arg(long)]
+    pub spin: bool,
+}
+
+fn parse_sizes(s: &str) -> Result<Vec<(u32, u32)>, String> {
+    s.split(',')
+        .map(|p| {
+            let (w, h) = p.split_once('x').ok_or(format!("size '{p}': expected WxH"))?;
+            Ok((w.parse().map_err(|_| format!("width '{w}'"))?, h.parse().map_err(|_| format!("height '{h}'"))?))
+        })
+        .collect()
+}
+
+/// Child: receive `count` frames and print their latencies (ns) as one JSON array.
+pub fn sink(a: SinkArgs) -> Result<(), String> {
+    let mut lat = Vec::with_capacity(a.count);
+    let mut sum = 0u64;
+    match a.mode.as_str() {
+        "iox" => {
+            // The server's own ports: what "server-visible" means.
+            let peer = Peer::new(&a.target, "bench-sink").map_err(|e| e.to_string())?;
+            let (mut ports, listener) = ServerPorts::open(peer).map_err(|e| e.to_string())?;
+            println!("ready");
+            std::io::stdout().flush().map_err(|e| e.to_string())?;
+            while lat.len() < a.count {
+                if !a.spin {
+                    listener.timed_wait(|_| {}, Duration::from_secs(5)).map_err(|e| format!("{e:?}"))?;
+                }
+                let n = ports.drain_frames().map_err(|e| e.to_string())?;
+                if n == 0 {
+                    continue;
+                }
+                if let Some(s) = ports.latest_frame() {
+                    let p = s.payload();
+                    // Visible: the header and pixels are readable in place.
+                    sum = sum.wrapping_add(p[0] as u64 + p[p.len() - 1] as u64);
+                    lat.push(monotonic_ns().saturating_sub(s.user_header().publish_ns));
+                }
+            }
+        }
+        "uds" => {
+            let listener = UnixListener::bind(&a.target).map_err(|e| format!("bind {}: {e}", a.target))?;
+            println!("ready");
+            std::io::stdout().flush().map_err(|e| e.to_string())?;
+            let (mut conn, _) = listener.accept().map_err(|e| e.to_string())?;
+            conn.set_nonblocking(a.spin).map_err(|e| e.to_string())?;
+            let mut buf = vec![0u8; a.bytes + 8];
+            while lat.len() < a.count {
+                let mut got = 0;
+                while got < buf.len() {
+                    match conn.read(&mut buf[got..]) {
+                        Ok(0) => return Err("socket closed".into()),
+                        Ok(n) => got += n,
+                        Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => std::hint::spin_loop(),
+                        Err(e) => return Err(format!("read: {e}")),
+                    }
+                }
+                let t = monotonic_ns();
+                let sent = u64::from_le_bytes(buf[..8].try_into().expect("8 bytes"));
+                sum = sum.wrapping_add(buf[8] as u64 + buf[buf.len() - 1] as u64);
+                lat.push(t.saturating_sub(sent));
+            }
+        }
+        other => return Err(format!("--mode {other}")),
+    }
+    std::hint::black_box(sum);
+    println!("{}", serde_json::to_string(&lat).map_err(|e| e.to_string())?);
+    Ok(())
+}
+
+fn spawn_sink(
+    mode: &str,
+    target: &str,
+    count: usize,
+    bytes: usize,
+    spin: bool,
+) -> Result<(Kid, BufReader<std::process::ChildStdout>), String> {
+    let me = std::env::current_exe().map_err(|e| e.to_string())?;
+    let mut cmd = Command::new(me);
+    cmd.args([
+        "sink",
+        "--mode",
+        mode,
+        "--target",
+        target,
+        "--count",
+        &count.to_string(),
+        "--bytes",
+        &bytes.to_string(),
+    ]);
+    if spin {
+        cmd.arg("--spin");
+    }
+    let mut child = cmd.stdout(Stdio::piped()).spawn().map_err(|e| format!("spawning the sink: {e}"))?;
+    let out = child.stdout.take().ok_or("sink stdout")?;
+    let mut r = BufReader::new(out);
+    let mut line = String::new();
+    r.read_line(&mut line).map_err(|e| e.to_string())?;
+    if !line.contains("ready") {
+        return Err(format!("sink did not start: {line}"));
+    }
+    Ok((Kid(child), r))
+}
+
+fn collect(mut kid: Kid, mut r: BufReader<std::process::ChildStdout>) -> Result<Vec<u64>, String> {
+    let mut line = String::new();
+    r.read_line(&mut line).map_err(|e| e.to_string())?;
+    let _ = kid.0.wait();
+    serde_json::from_str(&line).map_err(|e| format!("sink output: {e}: {line}"))
+}
+
+fn pace(start: Instant, i: usize, rate: f64) {
+    let next = start + Duration::from_secs_f64(i as f64 / rate);
+    if let Some(d) = next.checked_duration_since(Instant::now()) {
+        std::thread::sleep(d);
+    }
+}
+
+/// Publish -> server-visible over iceoryx2, for one frame size.
+fn iox_frames(w: u32, h: u32, a: &TransportArgs, spin: bool) -> Result<Vec<u64>, String> {
+    let ns = format!("bench{}x{}-{}-{}", w, h, spin as u8, std::process::id());
+    let geom = FrameGeometry::packed(w, h, PixelFormat::Rgb8);
+    let (kid, r) = spawn_sink("iox", &ns, a.frames, geom.bytes(), spin)?;
+    let peer = Peer::new(&ns, "bench-camera").map_err(|e| e.to_string())?;
+    let mut cam = CameraPublisher::new(&peer, geom.bytes()).map_err(|e| e.to_string())?;
+    std::thread::sleep(Duration::from_millis(200));
+    let start = Instant::now();
+    // A few extra frames: the sink may start counting after the first.
+    for i in 0..a.frames + 20 {
+        pace(start, i, a.rate);
+        cam.publish(geom, None, |buf| {
+            buf[0].write(i as u8);
+        })
+        .map_err(|e| e.to_string())?;
+    }
+    collect(kid, r)
+}
+
+/// The same bytes copied through a Unix-domain stream socket.
+fn uds_frames(bytes: usize, a: &TransportArgs, spin: bool) -> Result<Vec<u64>, String> {
+    let path = std::env::temp_dir().join(format!("lmoe-bench-{}-{bytes}-{}.sock", std::process::id(), spin as u8));
+    let _ = std::fs::remove_file(&path);
+    let p = path.to_string_lossy().to_string();
+    let (kid, r) = spawn_sink("uds", &p, a.frames, bytes, spin)?;
+    let mut conn = UnixStream::connect(&path).map_err(|e| format!("connect: {e}"))?;
+    let mut frame = vec![7u8; bytes + 8];
+    let start = Instant::now();
+    for i in 0..a.frames {
+        pace(start, i, a.rate);
+        frame[8] = i as u8;
+        frame[..8].copy_from_slice(&monotonic_ns().to_le_bytes());
+        conn.write_all(&frame).map_err(|e| format!("write: {e}"))?;
+    }
+    let out = collect(kid, r);
+    let _ = std::fs::remove_file(&path);
+    out
+}
+
+/// A plain memcpy of the same bytes, in process, between two warm buffers.
+fn memcpy_frames(bytes: usize, n: usize) -> Vec<u64> {
+    let src = vec![3u8; bytes];
+    let mut dst = vec![0u8; bytes];
+    (0..n)
+        .map(|i| {
+            let t = Instant::now();
+            dst.copy_from_slice(std::hint::black_box(&src));
+            std::hint::black_box(&mut dst)[i % bytes] ^= 1;
+            t.elapsed().as_nanos() as u64
+        })
+        .collect()
+}
+
+pub fn frames(a: &TransportArgs) -> Result<serde_json::Value, String> {
+    let mut out = Vec::new();
+    println!("frame transport, publish -> visible to the server ({} frames at {} Hz each)", a.frames, a.rate);
+    println!("receiver woken by an event (as the server is), or spinning on the port (transport alone)");
+    println!("{:<12} {:<22} {:>10} {:>10} {:>10}", "frame", "path", "p50 µs", "p99 µs", "max µs");
+    for (w, h) in parse_sizes(&a.sizes)? {
+        let bytes = (w * h * 3) as usize;
+        let mut row = json!({"width": w, "height": h, "bytes": bytes});
+        for spin in [false, true] {
+            let wake = if spin { "spin" } else { "event" };
+            let iox = Pct::of(&iox_frames(w, h, a, spin)?);
+            let uds = Pct::of(&uds_frames(bytes, a, spin)?);
+            for (name, p) in [("iceoryx2", iox), ("unix socket copy", uds)] {
+                println!(
+                    "{:<12} {:<22} {:>10.1} {:>10.1} {:>10.1}",
+                    format!("{w}x{h}x3"),
+                    format!("{name}, {wake}"),
+                    p.p50,
+                    p.p99,
+                    p.max
+                );
+            }
+            println!(
+                "{:<12} socket / iceoryx2 ({wake}): p50 {:.1}x, p99 {:.1}x",
+                "",
+                uds.p50 / iox.p50.max(1e-3),
+                uds.p99 / iox.p99.max(1e-3)
+            );
+            row[wake] = json!({"iceoryx2": iox.json(), "unix_socket": uds.json(),
+                "socket_over_iceoryx2_p50": uds.p50 / iox.p50.max(1e-3), "socket_over_iceoryx2_p99": uds.p99 / iox.p99.max(1e-3)});
+        }
+        let mem = Pct::of(&memcpy_frames(bytes, a.frames));
+        println!(
+            "{:<12} {:<22} {:>10.1} {:>10.1} {:>10.1}",
+            format!("{w}x{h}x3"),
+            "memcpy (in process)",
+            mem.p50,
+            mem.p99,
+            mem.max
+        );
+        row["memcpy"] = mem.json();
+        out.push(row);
+    }
+    Ok(json!(out))
+}
+
+#[derive(clap::Args, Clone)]
+pub struct RrArgs {
+    /// Requests in the run.
+    #[arg(long, default_value_t = 300)]
+    pub requests: u64,
+}
+
+/// Request-response overhead without model compute, from a tiny-model robot run's ledger.
+pub fn rr(a: &RrArgs) -> Result<serde_json::Value, String> {
+    let ns = format!("benchrr{}", std::process::id());
+    let mut server = start_server(&ns, "tiny", &[])?;
+    let mut camera = spawn_lmoe(&["camera", "--namespace", &ns, "--fps", "30"])?;
+    std::thread::sleep(Duration::from_millis(500));
+    let ledger = std::env::temp_dir().join(format!("lmoe-bench-rr-{}.jsonl", std::process::id()));
+    let st = Command::new(crate::util::lmoe_exe()?)
+        .args(["robot", "--namespace", &ns, "--requests", &a.requests.to_string(), "--ledger"])
+        .arg(&ledger)
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::null())
+        .status()
+        .map_err(|e| format!("robot: {e}"))?;
+    camera.terminate(Duration::from_secs(5));
+    server.terminate(Duration::from_secs(5));
+    if !st.success() {
+        return Err("the robot failed".into());
+    }
+    let text = std::fs::read_to_string(&ledger).map_err(|e| format!("ledger: {e}"))?;
+    let _ = std::fs::remove_file(&ledger);
+    let (mut req, mut fill, mut resp, mut total, mut e2e) = (vec![], vec![], vec![], vec![], vec![]);
+    let mut not_ok = 0;
+    for l in text.lines() {
+        let v: serde_json::Value = serde_json::from_str(l).map_err(|e| e.to_string())?;
+        if v["status"] != "ok" {
+            not_ok += 1;
+            continue;
+        }
+        let s: Vec<u64> = v["stamps_ns"].as_array().ok_or("stamps")?.iter().filter_map(|x| x.as_u64()).collect();
+        let (a1, a2, a3) = (s[3] - s[2], s[8] - s[7], s[9] - s[8]);
+        req.push(a1);
+        fill.push(a2);
+        resp.push(a3);
+        total.push(a1 + a2 + a3);
+        e2e.push(s[9] - s[2]);
+    }
+    let rows = [
+        ("request transport", Pct::of(&req)),
+        ("fill + send response", Pct::of(&fill)),
+        ("response transport", Pct::of(&resp)),
+        ("overhead (sum)", Pct::of(&total)),
+        ("end to end (tiny model)", Pct::of(&e2e)),
+    ];
+    println!("request-response overhead without model compute, {} requests ({not_ok} not ok)", a.requests);
+    println!("{:<26} {:>10} {:>10} {:>10}", "stage", "p50 µs", "p99 µs", "max µs");
+    for (n, p) in &rows {
+        println!("{:<26} {:>10.1} {:>10.1} {:>10.1}", n, p.p50, p.p99, p.max);
+    }
+    Ok(json!(rows.iter().map(|(n, p)| (n.to_string(), p.json())).collect::<serde_json::Map<_, _>>()))
+}
+
+#[derive(clap::Args, Clone)]
+pub struct IdleArgs {
+    #[arg(long, default_value_t = 10.0)]
+    pub seconds: f64,
+}
+
+/// CPU used by an idle server (no camera, no robot) over a window.
+pub fn idle(a: &IdleArgs) -> Result<serde_json::Value, String> {
+    let ns = format!("benchidle{}", std::process::id());
+    let mut server = start_server(&ns, "tiny", &[])?;
+    std::thread::sleep(Duration::from_millis(500));
+    let pid = server.0.id();
+    let c0 = cpu_seconds(pid)?;
+    let t0 = Instant::now();
+    std::thread::sleep(Duration::from_secs_f64(a.seconds));
+    let c1 = cpu_seconds(pid)?;
+    let wall = t0.elapsed().as_secs_f64();
+    server.terminate(Duration::from_secs(5));
+    let pct = 100.0 * (c1 - c0) / wall;
+    println!("idle server: {:.3} s of CPU in {wall:.1} s = {pct:.2}% of one core", c1 - c0);
+    Ok(json!({"seconds": wall, "cpu_seconds": c1 - c0, "percent_of_core": pct}))
+}

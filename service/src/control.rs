@@ -1,0 +1,127 @@
+//! `lmoe swap` and `lmoe status`: the control service from the command line.
+
+use std::time::Duration;
+
+use anyhow::{bail, Result};
+use clap::Args;
+use lmoe_client::{ControlClient, Peer};
+use lmoe_schema::{ControlResponse, Status};
+use serde_json::json;
+
+#[derive(Args, Debug, Clone)]
+pub struct Swap {
+    /// The checkpoint to switch to (resolved by the server; relative to its
+    /// --checkpoint-dir when it has one).
+    #[arg(long)]
+    pub checkpoint: String,
+    #[arg(long, default_value = lmoe_schema::DEFAULT_NAMESPACE)]
+    pub namespace: String,
+    /// Wait until the load has ended and report whether it went live.
+    #[arg(long)]
+    pub wait: bool,
+    #[arg(long, default_value_t = 120.0)]
+    pub timeout_s: f64,
+}
+
+#[derive(Args, Debug, Clone)]
+pub struct StatusArgs {
+    #[arg(long, default_value = lmoe_schema::DEFAULT_NAMESPACE)]
+    pub namespace: String,
+    /// Print one JSON object.
+    #[arg(long)]
+    pub json: bool,
+    #[arg(long, default_value_t = 5.0)]
+    pub timeout_s: f64,
+}
+
+fn status_name(code: u32) -> &'static str {
+    Status::from_code(code).map_or("unknown", |s| s.name())
+}
+
+pub fn swap(a: Swap) -> Result<()> {
+    let peer = Peer::new(&a.namespace, "swap")?;
+    let ctl = ControlClient::new(&peer)?;
+    // The path is sent as given; the server resolves it (the CLI may run elsewhere).
+    let out = ctl.swap(&a.checkpoint, a.wait, Duration::from_secs_f64(a.timeout_s))?;
+    let first = &out.first;
+    if first.status() != Some(Status::Accepted) {
+        bail!("swap refused ({}): {}", status_name(first.status), first.message_text());
+    }
+    println!("swap accepted: ticket {}: {}", first.ticket, first.message_text());
+    if let Some(last) = &out.last {
+        if last.status() != Some(Status::Ok) {
+            bail!(
+                "swap failed ({}): {}; version {} keeps serving",
+                status_name(last.status),
+                last.message_text(),
+                last.live_version
+            );
+        }
+        println!("swap done: {} (hash {:016x})", last.message_text(), last.live_hash);
+    }
+    Ok(())
+}
+
+fn history_json(r: &ControlResponse) -> serde_json::Value {
+    json!(r
+        .history()
+        .iter()
+        .map(|h| json!({
+            "ticket": h.ticket,
+            "version": h.version,
+            "hash": format!("{:016x}", h.hash),
+            "status": status_name(h.status),
+            "source": h.source_text(),
+            "reason": h.reason_text(),
+            "load_ms": if h.finished_ns > 0 { (h.finished_ns - h.requested_ns) as f64 / 1e6 } else { -1.0 },
+        }))
+        .collect::<Vec<_>>())
+}
+
+pub fn status(a: StatusArgs) -> Result<()> {
+    let peer = Peer::new(&a.namespace, "status")?;
+    let ctl = ControlClient::new(&peer)?;
+    let r = ctl.status(Duration::from_secs_f64(a.timeout_s))?;
+    let c = r.counters;
+    if a.json {
+        println!(
+            "{}",
+            json!({
+                "live": {"version": r.live_version, "hash": format!("{:016x}", r.live_hash), "source": r.live_source_text()},
+                "history": history_json(&r),
+                "counters": {
+                    "uptime_s": c.uptime_ns as f64 / 1e9, "frames_received": c.frames_received, "bad_frames": c.bad_frames,
+                    "requests": c.requests, "responses_ok": c.responses_ok, "responses_error": c.responses_error,
+                    "swaps_ok": c.swaps_ok, "swaps_failed": c.swaps_failed, "control_requests": c.control_requests,
+                    "dead_nodes_cleaned": c.dead_nodes_cleaned,
+                },
+            })
+        );
+        return Ok(());
+    }
+    println!("live checkpoint: version {} hash {:016x}: {}", r.live_version, r.live_hash, r.live_source_text());
+    println!("load history (oldest first):");
+    for h in r.history() {
+        println!(
+            "  ticket {:>3}  {:<16} version {:>3}  {}  ({})",
+            h.ticket,
+            status_name(h.status),
+            h.version,
+            h.source_text(),
+            h.reason_text()
+        );
+    }
+    println!(
+        "counters: uptime {:.1} s, frames {}, bad frames {}, requests {} ({} ok, {} errors), swaps {} ok / {} failed, dead nodes cleaned {}",
+        c.uptime_ns as f64 / 1e9,
+        c.frames_received,
+        c.bad_frames,
+        c.requests,
+        c.responses_ok,
+        c.responses_error,
+        c.swaps_ok,
+        c.swaps_failed,
+        c.dead_nodes_cleaned
+    );
+    Ok(())
+}

@@ -1,0 +1,183 @@
+//! Live checkpoint swap while the robot runs at full rate: 20 valid swaps (two checkpoints
+//! alternating) and broken ones in between. Nothing fails or goes missing, every response
+//! carries a version that was live when it was served, versions never go back, and after
+//! each swap the chunk equals `lmoe infer` with the new checkpoint and the same noise.
+
+use std::collections::HashMap;
+use std::time::Duration;
+
+use lmoe_client::{ControlClient, Peer};
+use lmoe_schema::Status;
+use lmoe_tests::{
+    broken_checkpoints, fixture, read_jsonl, run_lmoe, unique_namespace, wait_for_frames, wait_for_server, Proc,
+    TempDir,
+};
+
+const INSTR: &str = "open the drawer";
+
+#[test]
+fn twenty_swaps_under_load_lose_nothing_and_serve_the_live_version() {
+    let tmp = TempDir::new("swap");
+    let ckdir = tmp.path().join("checkpoints");
+    std::fs::create_dir_all(&ckdir).unwrap();
+    let (ok, _, e) = run_lmoe(
+        &[
+            "make-checkpoint",
+            "--config",
+            "tiny",
+            "--seed",
+            "11",
+            "--out",
+            ckdir.join("a.safetensors").to_str().unwrap(),
+        ],
+        &[],
+    );
+    assert!(ok, "{e}");
+    let (ok, _, e) = run_lmoe(
+        &[
+            "make-checkpoint",
+            "--config",
+            "tiny",
+            "--seed",
+            "12",
+            "--out",
+            ckdir.join("b.safetensors").to_str().unwrap(),
+        ],
+        &[],
+    );
+    assert!(ok, "{e}");
+    let broken = broken_checkpoints(&ckdir, &tmp.path().join("outside.safetensors"));
+
+    let ns = unique_namespace("swap");
+    let logs = tmp.path();
+    let _server = Proc::lmoe(
+        "server",
+        &["serve", "--namespace", &ns, "--backbone", "tiny", "--checkpoint-dir", ckdir.to_str().unwrap()],
+        logs,
+    );
+    wait_for_server(&ns, Duration::from_secs(60));
+    let frame = fixture("tiny").join("frame.png");
+    let _camera =
+        Proc::lmoe("camera", &["camera", "--namespace", &ns, "--source", frame.to_str().unwrap(), "--fps", "60"], logs);
+    wait_for_frames(&ns, Duration::from_secs(60));
+    let ledger = tmp.path().join("ledger.jsonl");
+    let mut robot = Proc::lmoe(
+        "robot",
+        &[
+            "robot",
+            "--namespace",
+            &ns,
+            "--instruction",
+            INSTR,
+            "--noise-seed",
+            "500",
+            "--ledger",
+            ledger.to_str().unwrap(),
+        ],
+        logs,
+    );
+    std::thread::sleep(Duration::from_millis(500));
+
+    let peer = Peer::new(&ns, "test-swap").unwrap();
+    let ctl = ControlClient::new(&peer).unwrap();
+    let mut bad = broken.iter().cycle();
+    let mut refused = 0;
+    for i in 0..20 {
+        let name = if i % 2 == 0 { "a.safetensors" } else { "b.safetensors" };
+        let out = ctl.swap(name, true, Duration::from_secs(60)).unwrap();
+        let last = out.last.expect("final answer");
+        assert_eq!(last.status(), Some(Status::Ok), "swap {i}: {}", last.message_text());
+        assert_eq!(last.live_version, i as u64 + 2, "versions count up by one per good swap");
+        std::thread::sleep(Duration::from_millis(150));
+        if i % 4 == 1 {
+            // A broken one: refused with its reason, the old version keeps serving.
+            let (what, path) = bad.next().unwrap();
+            let out = ctl.swap(path.to_str().unwrap(), true, Duration::from_secs(60)).unwrap();
+            let r = out.last.as_ref().unwrap_or(&out.first);
+            let want =
+                if *what == "outside the allowed directory" { Status::PathNotAllowed } else { Status::BadCheckpoint };
+            assert_eq!(r.status(), Some(want), "{what}: {}", r.message_text());
+            assert_eq!(r.live_version, i as u64 + 2, "{what}: the old checkpoint keeps serving");
+            refused += 1;
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+    assert_eq!(refused, 5);
+    let status = ctl.status(Duration::from_secs(5)).unwrap();
+    robot.signal(libc::SIGTERM);
+    let st = robot.wait_timeout(Duration::from_secs(30)).expect("robot stopped");
+    assert!(st.success(), "{}", std::fs::read_to_string(logs.join("robot.err")).unwrap_or_default());
+
+    // Went-live windows from the server's history: version -> (requested, finished, file).
+    let mut live: HashMap<u64, (u64, u64, String)> = HashMap::new();
+    for h in status.history() {
+        if h.status == Status::Ok.code() && h.version > 1 {
+            live.insert(h.version, (h.requested_ns, h.finished_ns, h.source_text().to_string()));
+        }
+    }
+    assert_eq!(status.live_version, 21);
+    let rows = read_jsonl(&ledger);
+    assert!(rows.len() > 40, "the robot kept running: {} responses", rows.len());
+    let mut last_v = 0;
+    let mut first_of: HashMap<u64, &serde_json::Value> = HashMap::new();
+    for r in &rows {
+        assert_eq!(r["status"], "ok", "no failed response during swaps: {r}");
+        let v = r["checkpoint_version"].as_u64().unwrap();
+        assert!(v >= last_v, "versions never go backwards for one client ({last_v} then {v})");
+        last_v = v;
+        let s: Vec<u64> = r["stamps_ns"].as_array().unwrap().iter().map(|x| x.as_u64().unwrap()).collect();
+        let (received, sent) = (s[3], s[8]);
+        if let Some((requested, _, _)) = live.get(&v) {
+            assert!(*requested <= sent, "version {v} served before its swap was requested");
+        }
+        if let Some((_, next_finished, _)) = live.get(&(v + 1)) {
+            assert!(received <= *next_finished, "version {v} served after version {} was live", v + 1);
+        }
+        first_of.entry(v).or_insert(r);
+    }
+    // The ledger holds only the history window's versions; check those we know the file of.
+    let mut checked = 0;
+    for (v, r) in &first_of {
+        let Some((_, _, file)) = live.get(v) else { continue };
+        let id_seed = r["proprio"].clone();
+        let i = rows.iter().position(|x| std::ptr::eq(x, *r)).unwrap();
+        let proprio: Vec<String> =
+            id_seed.as_array().unwrap().iter().map(|x| format!("{}", x.as_f64().unwrap() as f32)).collect();
+        // Request i (0-based, every request answered) was seeded 500 + i.
+        let seed = (500 + i).to_string();
+        let ck = ckdir.join(file);
+        let (ok, out, err) = run_lmoe(
+            &[
+                "infer",
+                "--backbone",
+                "tiny",
+                "--checkpoint",
+                ck.to_str().unwrap(),
+                "--image",
+                frame.to_str().unwrap(),
+                "--instruction",
+                INSTR,
+                &format!("--proprio={}", proprio.join(",")),
+                "--noise-seed",
+                &seed,
+                "--json",
+            ],
+            &[],
+        );
+        assert!(ok, "{err}");
+        let j: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+        let flat = |v: &serde_json::Value| -> Vec<f64> {
+            v.as_array()
+                .unwrap()
+                .iter()
+                .flat_map(|row| row.as_array().unwrap().clone())
+                .map(|x| x.as_f64().unwrap())
+                .collect()
+        };
+        let (got, want) = (flat(&r["actions"]), flat(&j["actions"]));
+        let diff = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+        assert!(diff < 1e-5, "version {v} ({file}): chunk differs from infer by {diff}");
+        checked += 1;
+    }
+    assert!(checked >= 8, "checked {checked} versions against infer");
+}
