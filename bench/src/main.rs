@@ -4,7 +4,11 @@
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
+mod all;
 mod model;
+mod plot;
+mod scaling;
+mod swap;
 mod transport;
 mod util;
 
@@ -19,6 +23,8 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Cmd {
+    /// Every benchmark, written to bench/results/ as Markdown, JSON and SVG plots.
+    All(all::AllArgs),
     /// Per-stage latency of one policy step and peak RSS, next to the PyTorch reference.
     Model(model::ModelArgs),
     /// Frame transport: iceoryx2 against a Unix-socket copy and a memcpy.
@@ -27,6 +33,8 @@ enum Cmd {
     Rr(transport::RrArgs),
     /// CPU use of an idle server.
     Idle(transport::IdleArgs),
+    /// Step latency and RSS around live checkpoint swaps.
+    Swap(swap::SwapArgs),
     /// (internal) The receiving side of `transport`.
     #[command(hide = true)]
     Sink(transport::SinkArgs),
@@ -36,10 +44,12 @@ fn main() {
     iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
     let cli = Cli::parse();
     let r = match cli.command {
-        Cmd::Model(a) => model::model(a),
+        Cmd::All(a) => all::all(a),
+        Cmd::Model(a) => model::model(a).map(|_| ()),
         Cmd::Transport(a) => transport::frames(&a).map(|_| ()),
         Cmd::Rr(a) => transport::rr(&a).map(|_| ()),
         Cmd::Idle(a) => transport::idle(&a).map(|_| ()),
+        Cmd::Swap(a) => swap::swap(&a).map(|_| ()),
         Cmd::Sink(a) => transport::sink(a),
     };
     if let Err(e) = r {

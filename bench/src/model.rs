@@ -15,17 +15,20 @@ use lmoe_model::{Backbone, Engine, FrameRef, Policy, PolicyConfig};
 pub struct ModelArgs {
     /// default (ViT-B/16 + the MODEL.md heads) or tiny.
     #[arg(long, default_value = "default")]
-    size: String,
+    pub size: String,
     /// Timed runs per stage (after one warm-up).
     #[arg(long, default_value_t = 3)]
-    runs: usize,
+    pub runs: usize,
     /// The PyTorch reference script (default: ../shared/reference/ beside the repo); its
     /// `bench` runs in the same invocation when `--python` has torch. `none` skips it.
     #[arg(long)]
-    reference: Option<String>,
+    pub reference: Option<String>,
     /// Python interpreter with torch for the reference.
     #[arg(long, default_value = "python3")]
-    python: String,
+    pub python: String,
+    /// Also write the figures as JSON here.
+    #[arg(long)]
+    pub json_out: Option<PathBuf>,
 }
 
 struct Row {
@@ -82,7 +85,7 @@ fn synthetic_frame(h: usize, w: usize, seed: u64) -> Vec<u8> {
     img
 }
 
-pub fn model(a: ModelArgs) -> Result<(), String> {
+pub fn model(a: ModelArgs) -> Result<serde_json::Value, String> {
     let dev = Device::Cpu;
     let (bsize, cfg) = match a.size.as_str() {
         "default" => ("vit-b16", PolicyConfig::default_config()),
@@ -163,27 +166,42 @@ pub fn model(a: ModelArgs) -> Result<(), String> {
     println!("{:<48} {:>10.3}", "CLIP text, cached (lookup)", text_cached.as_secs_f64() * 1e3);
     println!("peak RSS: {:.0} MiB", peak_rss_mib());
     let whole = rows.last().map_or(f64::NAN, |r| r.median.as_secs_f64() * 1e3);
-    reference(&a, whole);
-    Ok(())
+    let theirs = reference(&a, whole);
+    let v = serde_json::json!({
+        "size": a.size,
+        "runs": a.runs,
+        "threads": candle_core::utils::get_num_threads(),
+        "stages": rows.iter().map(|r| serde_json::json!({"name": r.name, "median_ms": r.median.as_secs_f64() * 1e3})).collect::<Vec<_>>(),
+        "text_cached_ms": text_cached.as_secs_f64() * 1e3,
+        "whole_step_ms": whole,
+        "peak_rss_mib": peak_rss_mib(),
+        "reference": theirs.as_ref().map(|(t, text)| serde_json::json!({"whole_step_ms": t, "output": text})),
+        "ratio_lmoe_over_pytorch": theirs.as_ref().map(|(t, _)| whole / t),
+    });
+    if let Some(p) = &a.json_out {
+        std::fs::write(p, v.to_string()).map_err(|e| format!("{}: {e}", p.display()))?;
+    }
+    Ok(v)
 }
 
-/// Run the PyTorch reference's f32 benchmark (2 threads) in this invocation.
-fn reference(a: &ModelArgs, ours_ms: f64) {
+/// Run the PyTorch reference's f32 benchmark (2 threads) in this invocation; its whole
+/// step (ms) and output.
+fn reference(a: &ModelArgs, ours_ms: f64) -> Option<(f64, String)> {
     let default = concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared/reference/lmoe_reference.py");
     let reference = a.reference.clone().unwrap_or_else(|| default.to_string());
     if reference == "none" {
         println!("reference: skipped (--reference none)");
-        return;
+        return None;
     }
     let path = PathBuf::from(&reference);
     if !path.exists() {
         println!("reference: {} not found; no PyTorch comparison in this run", path.display());
-        return;
+        return None;
     }
     let has_torch = Command::new(&a.python).args(["-c", "import torch"]).output().is_ok_and(|o| o.status.success());
     if !has_torch {
         println!("reference: '{}' has no torch; no PyTorch comparison in this run", a.python);
-        return;
+        return None;
     }
     println!("\nPyTorch reference, same machine, same invocation:");
     let args = ["bench", "--size", &a.size, "--dtype", "f32", "--threads", "2", "--runs", &a.runs.to_string()];
@@ -204,7 +222,11 @@ fn reference(a: &ModelArgs, ours_ms: f64) {
             if !o.status.success() {
                 println!("reference exited with {}: {}", o.status, String::from_utf8_lossy(&o.stderr));
             }
+            theirs.map(|t| (t, text.to_string()))
         }
-        Err(e) => println!("reference could not start: {e}"),
+        Err(e) => {
+            println!("reference could not start: {e}");
+            None
+        }
     }
 }

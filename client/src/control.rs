@@ -3,6 +3,7 @@
 use std::time::{Duration, Instant};
 
 use iceoryx2::port::client::Client;
+use iceoryx2::port::listener::ListenerWaitError;
 use iceoryx2::prelude::*;
 use lmoe_schema::services::WAKE_CONTROL;
 use lmoe_schema::{ControlOp, ControlRequest, ControlResponse, Status};
@@ -66,7 +67,10 @@ impl<'p> ControlClient<'p> {
                 self.peer.cleanup_dead_nodes();
                 return Err(ClientError::Timeout { what: "control request", after: timeout });
             }
-            self.woken.timed_wait(|_| {}, (end - now).min(Duration::from_millis(100))).ipc("waiting for control")?;
+            match self.woken.timed_wait(|_| {}, (end - now).min(Duration::from_millis(100))) {
+                Ok(_) | Err(ListenerWaitError::InterruptSignal) => {}
+                Err(e) => return Err(ClientError::ipc("waiting for control", e)),
+            }
         }
     }
 

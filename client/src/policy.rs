@@ -5,6 +5,7 @@ use std::time::{Duration, Instant};
 
 use iceoryx2::pending_response::PendingResponse;
 use iceoryx2::port::client::Client;
+use iceoryx2::port::listener::ListenerWaitError;
 use iceoryx2::prelude::*;
 use lmoe_schema::services::WAKE_ACT;
 use lmoe_schema::{ActRequest, ActionChunk, FrameSelector, Status};
@@ -187,7 +188,12 @@ impl<'p> PolicyClient<'p> {
             let oldest = self.outstanding.iter().map(|o| o.sent).min().expect("not empty");
             let until_deadline = (oldest + deadline).saturating_duration_since(now);
             let nap = (end - now).min(until_deadline).max(Duration::from_micros(50));
-            self.woken.timed_wait(|_| {}, nap).ipc("waiting for a response")?;
+            match self.woken.timed_wait(|_| {}, nap) {
+                Ok(_) => {}
+                // A signal (Ctrl-C, SIGTERM) ends the wait early; the caller decides.
+                Err(ListenerWaitError::InterruptSignal) => return Ok(None),
+                Err(e) => return Err(ClientError::ipc("waiting for a response", e)),
+            }
         }
     }
 

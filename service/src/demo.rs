@@ -37,6 +37,9 @@ pub struct Demo {
     pub ledger: Option<PathBuf>,
     #[arg(long)]
     pub plot: Option<PathBuf>,
+    /// Print the robot's report as one JSON object.
+    #[arg(long)]
+    pub json: bool,
     /// Seconds to wait for the server to load its models.
     #[arg(long, default_value_t = 300)]
     pub startup_timeout_s: u64,
@@ -137,6 +140,9 @@ pub fn run(a: Demo, stop: Arc<AtomicBool>) -> Result<()> {
     }
     if let Some(p) = &a.plot {
         robot_cmd.arg("--plot").arg(p);
+    }
+    if a.json {
+        robot_cmd.arg("--json");
     }
     let mut robot = Kid { name: "robot", child: robot_cmd.spawn().context("starting the robot")? };
     let robot_ok = loop {

@@ -310,3 +310,13 @@ pub fn broken_checkpoints(dir: &Path, outside: &Path) -> Vec<(&'static str, Path
         ("outside the allowed directory", outside.to_path_buf()),
     ]
 }
+
+/// Resident set size of a process in KiB (from /proc).
+pub fn rss_kib(pid: u32) -> u64 {
+    let s = std::fs::read_to_string(format!("/proc/{pid}/status")).expect("/proc status");
+    s.lines()
+        .find(|l| l.starts_with("VmRSS:"))
+        .and_then(|l| l.split_whitespace().nth(1))
+        .and_then(|v| v.parse().ok())
+        .expect("VmRSS")
+}

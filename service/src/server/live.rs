@@ -179,6 +179,7 @@ impl Models {
             (self.engine.clone(), self.warmup.clone(), self.live.clone(), self.history.clone());
         let (next_version, tx, on_done) = (self.next_version.clone(), self.done_tx.clone(), self.on_done.clone());
         let spawned = std::thread::Builder::new().name(format!("load-{ticket}")).spawn(move || {
+            lower_this_threads_priority();
             let outcome = load_and_switch(&engine, &warmup, &live, &next_version, &resolved);
             update(&history, ticket, |r| {
                 r.finished_ns = monotonic_ns();
@@ -203,6 +204,16 @@ impl Models {
             return Err((Status::Internal, format!("starting the loader thread: {e}")));
         }
         Ok(ticket)
+    }
+}
+
+/// Run the loader at nice 10, so that reading, hashing and checking a checkpoint yields
+/// the CPU to the inference thread on a small machine.
+fn lower_this_threads_priority() {
+    // SAFETY: gettid and setpriority have no memory preconditions; failure is harmless.
+    unsafe {
+        let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
+        libc::setpriority(libc::PRIO_PROCESS, tid, 10);
     }
 }
 

@@ -1,0 +1,151 @@
+//! Small SVG charts for the benchmark report: grouped bars (linear or log scale) and
+//! lines with points. Hand-written: a few rectangles and polylines need no plotting crate,
+//! and SVG text needs no font metrics on the machine.
+
+use std::fmt::Write;
+
+const COLORS: [&str; 6] = ["#4477aa", "#ee6677", "#228833", "#ccbb44", "#66ccee", "#aa3377"];
+
+fn esc(s: &str) -> String {
+    s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;")
+}
+
+fn header(w: f64, h: f64, title: &str) -> String {
+    format!(
+        "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w}\" height=\"{h}\" font-family=\"sans-serif\" font-size=\"12\">\n<rect width=\"100%\" height=\"100%\" fill=\"white\"/>\n<text x=\"16\" y=\"22\" font-size=\"15\">{}</text>\n",
+        esc(title)
+    )
+}
+
+/// Grouped horizontal bars: one group per label, one bar per series.
+pub fn bars(title: &str, unit: &str, labels: &[String], series: &[(&str, Vec<f64>)], log: bool) -> String {
+    let bar_h = 12.0;
+    let group_h = bar_h * series.len() as f64 + 10.0;
+    let (x0, y0, pw) = (230.0, 56.0, 560.0);
+    let h = y0 + group_h * labels.len() as f64 + 40.0;
+    let mut s = header(900.0, h, title);
+    let vmax = series.iter().flat_map(|(_, v)| v.iter().cloned()).filter(|v| v.is_finite()).fold(1e-9, f64::max);
+    let vmin = series
+        .iter()
+        .flat_map(|(_, v)| v.iter().cloned())
+        .filter(|v| v.is_finite() && *v > 0.0)
+        .fold(f64::INFINITY, f64::min);
+    let (lo, hi) = if log {
+        ((vmin.max(1e-9)).log10().floor(), vmax.log10().ceil().max(vmin.log10().floor() + 1.0))
+    } else {
+        (0.0, vmax * 1.05)
+    };
+    let scale = |v: f64| -> f64 {
+        if !v.is_finite() || v <= 0.0 {
+            return 0.0;
+        }
+        let f = if log { (v.log10() - lo) / (hi - lo) } else { v / hi };
+        pw * f.clamp(0.0, 1.0)
+    };
+    for (k, (name, _)) in series.iter().enumerate() {
+        let _ = writeln!(
+            s,
+            "<rect x=\"{}\" y=\"32\" width=\"10\" height=\"10\" fill=\"{}\"/><text x=\"{}\" y=\"41\">{}</text>",
+            x0 + 170.0 * k as f64,
+            COLORS[k % COLORS.len()],
+            x0 + 14.0 + 170.0 * k as f64,
+            esc(name)
+        );
+    }
+    for (i, label) in labels.iter().enumerate() {
+        let gy = y0 + group_h * i as f64;
+        let _ = writeln!(
+            s,
+            "<text x=\"{}\" y=\"{:.1}\" text-anchor=\"end\">{}</text>",
+            x0 - 8.0,
+            gy + group_h / 2.0,
+            esc(label)
+        );
+        for (k, (_, vals)) in series.iter().enumerate() {
+            let v = vals.get(i).copied().unwrap_or(f64::NAN);
+            let y = gy + bar_h * k as f64;
+            let _ = writeln!(
+                s,
+                "<rect x=\"{x0}\" y=\"{y:.1}\" width=\"{:.1}\" height=\"{:.1}\" fill=\"{}\"/><text x=\"{:.1}\" y=\"{:.1}\" font-size=\"10\">{}</text>",
+                scale(v),
+                bar_h - 2.0,
+                COLORS[k % COLORS.len()],
+                x0 + scale(v) + 4.0,
+                y + bar_h - 3.0,
+                if v.is_finite() { format!("{v:.3} {unit}") } else { "n/a".into() }
+            );
+        }
+    }
+    let axis = if log { format!("log scale, {unit}, 10^{lo} .. 10^{hi}") } else { format!("{unit}, 0 .. {hi:.3}") };
+    let _ = writeln!(s, "<text x=\"{x0}\" y=\"{:.1}\" fill=\"#555\">{}</text>\n</svg>", h - 12.0, esc(&axis));
+    s
+}
+
+/// Lines with points: one polyline per series over shared x values.
+pub fn lines(title: &str, xlabel: &str, ylabel: &str, xs: &[f64], series: &[(&str, Vec<f64>)]) -> String {
+    let (w, h) = (820.0, 460.0);
+    let (x0, y0, pw, ph) = (80.0, 60.0, 680.0, 320.0);
+    let mut s = header(w, h, title);
+    let xmax = xs.iter().cloned().fold(1e-9, f64::max);
+    let xmin = xs.iter().cloned().fold(f64::INFINITY, f64::min).min(0.0);
+    let ymax = series.iter().flat_map(|(_, v)| v.iter().cloned()).filter(|v| v.is_finite()).fold(1e-9, f64::max) * 1.1;
+    let px = |x: f64| x0 + pw * (x - xmin) / (xmax - xmin).max(1e-12);
+    let py = |y: f64| y0 + ph - ph * (y / ymax);
+    let _ = writeln!(
+        s,
+        "<line x1=\"{x0}\" y1=\"{}\" x2=\"{}\" y2=\"{}\" stroke=\"black\"/><line x1=\"{x0}\" y1=\"{y0}\" x2=\"{x0}\" y2=\"{}\" stroke=\"black\"/>",
+        y0 + ph,
+        x0 + pw,
+        y0 + ph,
+        y0 + ph
+    );
+    for t in 0..=4 {
+        let yv = ymax * t as f64 / 4.0;
+        let _ = writeln!(
+            s,
+            "<text x=\"{}\" y=\"{:.1}\" text-anchor=\"end\" font-size=\"10\">{yv:.2}</text>",
+            x0 - 6.0,
+            py(yv) + 4.0
+        );
+    }
+    for x in xs {
+        let _ = writeln!(
+            s,
+            "<text x=\"{:.1}\" y=\"{}\" text-anchor=\"middle\" font-size=\"10\">{x}</text>",
+            px(*x),
+            y0 + ph + 14.0
+        );
+    }
+    let _ = writeln!(
+        s,
+        "<text x=\"{:.1}\" y=\"{}\" text-anchor=\"middle\">{}</text><text x=\"16\" y=\"{}\" >{}</text>",
+        x0 + pw / 2.0,
+        y0 + ph + 32.0,
+        esc(xlabel),
+        y0 - 10.0,
+        esc(ylabel)
+    );
+    for (k, (name, ys)) in series.iter().enumerate() {
+        let c = COLORS[k % COLORS.len()];
+        let pts: Vec<String> = xs
+            .iter()
+            .zip(ys)
+            .filter(|(_, y)| y.is_finite())
+            .map(|(x, y)| format!("{:.1},{:.1}", px(*x), py(*y)))
+            .collect();
+        let _ = writeln!(s, "<polyline points=\"{}\" fill=\"none\" stroke=\"{c}\" stroke-width=\"2\"/>", pts.join(" "));
+        for p in &pts {
+            let (a, b) = p.split_once(',').unwrap_or(("0", "0"));
+            let _ = writeln!(s, "<circle cx=\"{a}\" cy=\"{b}\" r=\"3\" fill=\"{c}\"/>");
+        }
+        let _ = writeln!(
+            s,
+            "<rect x=\"{}\" y=\"32\" width=\"10\" height=\"10\" fill=\"{c}\"/><text x=\"{}\" y=\"41\">{}</text>",
+            x0 + 200.0 * k as f64,
+            x0 + 14.0 + 200.0 * k as f64,
+            esc(name)
+        );
+    }
+    s.push_str("</svg>\n");
+    s
+}

@@ -1,0 +1,98 @@
+//! Fuzzing the decoding and validation of every wire message: arbitrary bytes (biased to
+//! the current protocol and small lengths, so checks past the first are reached) never
+//! panic or hang. Cases per property: LMOE_FUZZ_CASES (default 100,000).
+
+use lmoe_schema::*;
+use proptest::prelude::*;
+
+fn cases() -> u32 {
+    std::env::var("LMOE_FUZZ_CASES").ok().and_then(|v| v.parse().ok()).unwrap_or(100_000)
+}
+
+/// A value of `T` from raw bytes (every bit pattern is a valid Pod value).
+fn from_bytes<T: Pod>(bytes: &[u8]) -> T {
+    let mut v = T::zeroed();
+    let n = bytes.len().min(std::mem::size_of::<T>());
+    // SAFETY: T is Pod: any bytes are a valid value; n is within both buffers.
+    unsafe { std::ptr::copy_nonoverlapping(bytes.as_ptr(), &mut v as *mut T as *mut u8, n) };
+    v
+}
+
+/// (bytes, force the current protocol, a small length, another small value)
+fn raw(max: usize) -> impl Strategy<Value = (Vec<u8>, bool, u32, u32)> {
+    (proptest::collection::vec(any::<u8>(), 0..max), any::<bool>(), 0u32..2000, 0u32..40)
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: cases(), failure_persistence: None, ..ProptestConfig::default() })]
+
+    #[test]
+    fn frame_header_never_panics((b, p, len, small) in raw(64), payload in 0usize..10_000_000) {
+        let mut h: FrameHeader = from_bytes(&b);
+        if p { h.protocol = PROTOCOL_VERSION; h.format = small % 3; h.width = len; h.height = small; }
+        if let Ok(info) = h.validate(payload) {
+            prop_assert!(info.stride >= info.width * 3);
+            prop_assert!(info.stride * (info.height - 1) + info.width * 3 <= payload);
+        }
+    }
+
+    #[test]
+    fn act_request_never_panics((b, p, len, small) in raw(800)) {
+        let mut r: ActRequest = from_bytes(&b);
+        if p { r.protocol = PROTOCOL_VERSION; r.instruction_len = len % 600; r.proprio_len = small; r.frame_selector = small % 3; r.has_noise_seed = small % 3; }
+        if let Ok(c) = r.validate() {
+            prop_assert!(c.proprio.len() <= MAX_PROPRIO);
+            prop_assert!(c.instruction.len() <= MAX_INSTRUCTION);
+            prop_assert_eq!(c.request_id, r.request_id);
+        }
+    }
+
+    #[test]
+    fn action_chunk_never_panics((b, p, len, small) in raw(7000)) {
+        let mut c: ActionChunk = from_bytes(&b);
+        if p { c.protocol = PROTOCOL_VERSION; c.status = small; c.horizon = small * 2; c.action_dim = small % 20; c.n_steps = small; c.n_experts = small % 20; c.error_len = len % 300; c.n_action_steps = small; }
+        let _ = c.error_text();
+        let _ = c.status();
+        if c.validate().is_ok() {
+            let rows = c.action_rows().expect("validated");
+            prop_assert_eq!(rows.len(), c.horizon as usize);
+        }
+    }
+
+    #[test]
+    fn control_messages_never_panic((b, p, len, small) in raw(8000)) {
+        let mut q: ControlRequest = from_bytes(&b);
+        let mut r: ControlResponse = from_bytes(&b);
+        if p { q.protocol = PROTOCOL_VERSION; q.op = small % 4; q.path_len = len; r.protocol = PROTOCOL_VERSION; r.n_history = small; r.message_len = len % 300; r.live_source_len = len % 200; r.status = small; }
+        if let Ok(CheckedControl::Swap { path }) = q.validate() {
+            prop_assert!(!path.is_empty() && path.len() <= MAX_PATH);
+        }
+        let _ = r.validate();
+        prop_assert!(r.history().len() <= MAX_HISTORY);
+        for h in r.history() { let _ = (h.source_text(), h.reason_text()); }
+        let _ = (r.message_text(), r.live_source_text());
+    }
+
+    #[test]
+    fn good_requests_round_trip(text in "\\PC{1,100}", proprio in proptest::collection::vec(-1e6f32..1e6, 0..=MAX_PROPRIO), seed in any::<Option<u64>>(), min in any::<u64>()) {
+        let mut r = ActRequest::zeroed();
+        r.set_instruction(&text).unwrap();
+        r.set_proprio(&proprio).unwrap();
+        r.set_noise_seed(seed);
+        r.set_frame(FrameSelector::AtLeast(min));
+        let c = r.validate().unwrap();
+        prop_assert_eq!(c.instruction, text.as_str());
+        prop_assert_eq!(c.proprio, &proprio[..]);
+        prop_assert_eq!(c.noise_seed, seed);
+        prop_assert_eq!(c.frame, FrameSelector::AtLeast(min));
+    }
+
+    #[test]
+    fn truncated_error_text_stays_utf8(text in "\\PC{0,400}") {
+        let mut c = ActionChunk::zeroed();
+        c.protocol = PROTOCOL_VERSION;
+        c.set_error(Status::BadFrame, &text);
+        prop_assert!(c.validate().is_ok());
+        prop_assert!(text.starts_with(c.error_text()));
+    }
+}
