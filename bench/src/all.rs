@@ -191,12 +191,14 @@ pub fn all(a: AllArgs) -> Result<(), String> {
     let _ = writeln!(md, "| stage | p50 µs | p99 µs | max µs |\n|---|---|---|---|");
     let mut rl = Vec::new();
     let (mut r50, mut r99) = (vec![], vec![]);
-    for (k, v) in rr.as_object().cloned().unwrap_or_default() {
+    for row in rr.as_array().cloned().unwrap_or_default() {
+        let k = row["stage"].as_str().unwrap_or("").to_string();
+        let v = &row["pct"];
         let _ = writeln!(md, "| {k} | {:.1} | {:.1} | {:.1} |", f(&v["p50_us"]), f(&v["p99_us"]), f(&v["max_us"]));
         if !k.starts_with("end to end") {
-            rl.push(k);
             r50.push(f(&v["p50_us"]));
             r99.push(f(&v["p99_us"]));
+            rl.push(k);
         }
     }
     write(
@@ -378,7 +380,7 @@ pub fn all(a: AllArgs) -> Result<(), String> {
         let e2e = &d["stages_ms"]["end to end"];
         let age = &d["observation_age_at_execution_ms"];
         let _ = writeln!(md, "**{size}**, {secs} s at 50 Hz: {} chunks OK, {} errors, {} timeouts; end to end p50 {:.1} / p95 {:.1} / p99 {:.1} ms (n = {}); observation age when an action executes p50 {:.1} / p99 {:.1} ms (n = {}); {} of {} ticks had no action left.\n\n![demo {size}](demo-{size}.svg)\n",
-            d["ok"], d["errors"], d["timeouts"], f(&e2e["p50"]), f(&e2e["p95"]), f(&e2e["p99"]), e2e["n"], f(&age["p50"]), f(&age["p99"]), age["n"], d["starved_ticks"], d["ticks"]);
+            d["ok"], d["errors"].as_object().map_or(0, |m| m.values().filter_map(|v| v.as_u64()).sum::<u64>()), d["timeouts"], f(&e2e["p50"]), f(&e2e["p95"]), f(&e2e["p99"]), e2e["n"], f(&age["p50"]), f(&age["p99"]), age["n"], d["starved_ticks"], d["ticks"]);
         all[format!("demo_{size}")] = d;
     }
     let _ = writeln!(md, "## Live checkpoint swap\n");
@@ -389,9 +391,9 @@ pub fn all(a: AllArgs) -> Result<(), String> {
             crate::swap::SwapArgs { size: "tiny".into(), swaps: 6, steady_s: 8.0, gap_s: 1.0 }
         };
         let s = crate::swap::swap(&sa)?;
-        let _ = writeln!(md, "**{size}** ({} swaps, {:.1} MiB of heads): server step p50/p99 steady {:.1} / {:.1} ms (n = {}), overlapping a swap {:.1} / {:.1} ms (n = {}): **p99 ratio {:.2}x**; swap request to first response on the new version p50 {:.0} ms, max {:.0} ms; RSS before {:.0} MiB, peak during {:.0} MiB, after {:.0} MiB; {} failed responses.\n",
+        let _ = writeln!(md, "**{size}** ({} swaps, {:.1} MiB of heads): server step p50/p99 steady {:.1} / {:.1} ms (n = {}), overlapping a swap {:.1} / {:.1} ms (n = {}): **p99 ratio {:.2}x**; load + checks + warm-up (swap request to live) p50 {:.0} ms; swap request to first response on the new version p50 {:.0} ms, max {:.0} ms; RSS before {:.0} MiB, peak during {:.0} MiB, after {:.0} MiB; {} failed responses.\n",
             s["swaps"], f(&s["heads_mib"]), f(&s["steady_ms"]["p50"]), f(&s["steady_ms"]["p99"]), s["steady_ms"]["n"], f(&s["during_swap_ms"]["p50"]), f(&s["during_swap_ms"]["p99"]), s["during_swap_ms"]["n"], f(&s["p99_ratio"]),
-            f(&s["swap_to_first_response_ms"]["p50"]), f(&s["swap_to_first_response_ms"]["max"]), f(&s["rss_mib"]["before"]), f(&s["rss_mib"]["during_peak"]), f(&s["rss_mib"]["after"]), s["failed_responses"]);
+            f(&s["swap_to_live_ms"]["p50"]), f(&s["swap_to_first_response_ms"]["p50"]), f(&s["swap_to_first_response_ms"]["max"]), f(&s["rss_mib"]["before"]), f(&s["rss_mib"]["during_peak"]), f(&s["rss_mib"]["after"]), s["failed_responses"]);
         all[format!("swap_{size}")] = s;
     }
     let _ = writeln!(md, "Total benchmark time: {:.0} s.", t0.elapsed().as_secs_f64());

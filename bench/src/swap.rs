@@ -129,6 +129,7 @@ pub fn swap(a: &SwapArgs) -> Result<serde_json::Value, String> {
     let (ps, pd) = (Pct::of(&steady), Pct::of(&during));
     let to_first: Vec<u64> = first_on.iter().flatten().copied().collect();
     let pf = Pct::of(&to_first);
+    let pl = Pct::of(&windows.iter().map(|(t0, t1, _)| t1 - t0).collect::<Vec<_>>());
     let rss = samples.lock().unwrap_or_else(|p| p.into_inner()).clone();
     let max_in = |a: u64, b: u64| rss.iter().filter(|(t, _)| *t >= a && *t <= b).map(|(_, r)| *r).fold(0.0, f64::max);
     let first_swap = windows.first().map_or(before_end, |w| w.0);
@@ -144,6 +145,7 @@ pub fn swap(a: &SwapArgs) -> Result<serde_json::Value, String> {
         println!("{:<34} {:>6} {:>10.2} {:>10.2} {:>10.2}", n, p.n, p.p50 / 1e3, p.p99 / 1e3, p.max / 1e3);
     }
     println!("swap window / steady: p50 {:.2}x, p99 {:.2}x", pd.p50 / ps.p50.max(1e-9), pd.p99 / ps.p99.max(1e-9));
+    println!("swap request -> live (load, checks, warm-up): p50 {:.1} ms, max {:.1} ms", pl.p50 / 1e3, pl.max / 1e3);
     println!(
         "swap request -> first response on the new version: p50 {:.1} ms, max {:.1} ms ({} swaps)",
         pf.p50 / 1e3,
@@ -159,6 +161,7 @@ pub fn swap(a: &SwapArgs) -> Result<serde_json::Value, String> {
         "steady_ms": {"n": ps.n, "p50": ps.p50 / 1e3, "p99": ps.p99 / 1e3},
         "during_swap_ms": {"n": pd.n, "p50": pd.p50 / 1e3, "p99": pd.p99 / 1e3},
         "p99_ratio": pd.p99 / ps.p99.max(1e-9),
+        "swap_to_live_ms": {"n": pl.n, "p50": pl.p50 / 1e3, "max": pl.max / 1e3},
         "swap_to_first_response_ms": {"n": pf.n, "p50": pf.p50 / 1e3, "max": pf.max / 1e3},
         "rss_mib": {"before": rss_before, "during_peak": rss_during, "after": rss_after},
     }))

@@ -314,7 +314,7 @@ pub fn rr(a: &RrArgs) -> Result<serde_json::Value, String> {
     for (n, p) in &rows {
         println!("{:<26} {:>10.1} {:>10.1} {:>10.1}", n, p.p50, p.p99, p.max);
     }
-    Ok(json!(rows.iter().map(|(n, p)| (n.to_string(), p.json())).collect::<serde_json::Map<_, _>>()))
+    Ok(json!(rows.iter().map(|(n, p)| json!({"stage": n, "pct": p.json()})).collect::<Vec<_>>()))
 }
 
 #[derive(clap::Args, Clone)]

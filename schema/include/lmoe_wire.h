@@ -161,6 +161,7 @@ typedef struct Counters {
     uint64_t swaps_failed;
     uint64_t control_requests;
     uint64_t dead_nodes_cleaned;
+    uint64_t heap_live_bytes;
 } Counters;
 
 /* iceoryx2 type name "lmoe::ControlResponse" */

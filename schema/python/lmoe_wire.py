@@ -179,7 +179,7 @@ class LoadRecord(ctypes.Structure):
 class Counters(ctypes.Structure):
     _fields_ = [(n, ctypes.c_uint64) for n in (
         "uptime_ns", "frames_received", "bad_frames", "requests", "responses_ok", "responses_error",
-        "swaps_ok", "swaps_failed", "control_requests", "dead_nodes_cleaned")]
+        "swaps_ok", "swaps_failed", "control_requests", "dead_nodes_cleaned", "heap_live_bytes")]
 
     @staticmethod
     def type_name() -> str:

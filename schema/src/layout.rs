@@ -65,7 +65,7 @@ pub fn all() -> Vec<TypeLayout> {
             reason),
         layout!(Counters, "lmoe::Counters";
             uptime_ns, frames_received, bad_frames, requests, responses_ok, responses_error, swaps_ok,
-            swaps_failed, control_requests, dead_nodes_cleaned),
+            swaps_failed, control_requests, dead_nodes_cleaned, heap_live_bytes),
         layout!(ControlResponse, "lmoe::ControlResponse";
             protocol, status, request_id, ticket, live_version, live_hash, counters, final_response, message_len,
             live_source_len, n_history, message, live_source, history),
@@ -103,8 +103,8 @@ mod tests {
                 ("ActionChunk", 6792, 8),
                 ("ControlRequest", 1048, 8),
                 ("LoadRecord", 440, 8),
-                ("Counters", 80, 8),
-                ("ControlResponse", 7624, 8),
+                ("Counters", 88, 8),
+                ("ControlResponse", 7632, 8),
             ]
         );
     }
@@ -134,7 +134,7 @@ mod tests {
         assert_eq!(off("ActRequest", "instruction"), 192);
         assert_eq!(off("ActionChunk", "stamps"), 40);
         assert_eq!(off("ActionChunk", "actions"), 2440);
-        assert_eq!(off("ControlResponse", "history"), 584);
+        assert_eq!(off("ControlResponse", "history"), 592);
     }
 
     #[test]

@@ -686,6 +686,9 @@ pub struct Counters {
     pub swaps_failed: u64,
     pub control_requests: u64,
     pub dead_nodes_cleaned: u64,
+    /// Bytes the server's heap allocator has handed out and not taken back (0 when the
+    /// server does not count).
+    pub heap_live_bytes: u64,
 }
 
 /// The server's answer to a [`ControlRequest`]. A swap gets an `Accepted` response with

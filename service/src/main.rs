@@ -10,8 +10,10 @@ mod report;
 mod robot;
 mod server;
 
+mod heap;
+
 #[global_allocator]
-static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+static GLOBAL: heap::Counting = heap::Counting;
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;

@@ -33,63 +33,82 @@ fn a_minute_at_full_rate_and_100_swaps_lose_nothing_and_keep_rss_flat() {
     let _cam =
         Proc::lmoe("camera", &["camera", "--namespace", &ns, "--source", frame.to_str().unwrap(), "--fps", "30"], logs);
     wait_for_frames(&ns, Duration::from_secs(30));
-    // Full rate: the next request goes out as soon as the last answer is in. RSS is read
-    // right after an answer, when the server is between steps (mid-step it holds ~30 MB
-    // of transient activations, which would make single samples meaningless).
+    // Full rate: the next request goes out as soon as the last answer is in. RSS is
+    // compared at rest, after warm-up and at the end: the client pauses and the median of
+    // five samples over a second is taken. Under load single samples swing by +-10% on a
+    // timescale of a minute with no leak (a step's activations are freed, kept by the
+    // allocator for reuse, and handed back later), so only rest values can show a 2% drift.
     let peer = Peer::new(&ns, "test-soak").unwrap();
     let mut policy = PolicyClient::new(&peer).unwrap();
     let pid = srv.child.id();
     let start = Instant::now();
     let warm = Duration::from_secs_f64((secs / 6.0).max(3.0));
     let proprio = [0.0f32, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6];
-    let mut samples: Vec<(Duration, u64)> = Vec::new();
     let mut n = 0u64;
-    while start.elapsed() < Duration::from_secs_f64(secs) {
-        let mut q = ActQuery::new("soak the sponge", &proprio);
-        q.noise_seed = Some(n);
-        let r = policy.request(&q, Duration::from_secs(10)).unwrap_or_else(|e| panic!("request {n} lost: {e}"));
-        assert_eq!(r.status, Status::Ok, "request {n}: {}", r.chunk.error_text());
-        n += 1;
-        if n.is_multiple_of(10) && start.elapsed() > warm {
-            samples.push((start.elapsed(), rss_kib(pid)));
+    let mut rss_warm = None;
+    let run_until = |policy: &mut PolicyClient, n: &mut u64, until: Duration| {
+        while start.elapsed() < until {
+            let mut q = ActQuery::new("soak the sponge", &proprio);
+            q.noise_seed = Some(*n);
+            let r = policy.request(&q, Duration::from_secs(10)).unwrap_or_else(|e| panic!("request {n} lost: {e}"));
+            assert_eq!(r.status, Status::Ok, "request {n}: {}", r.chunk.error_text());
+            *n += 1;
         }
-    }
+    };
+    let ctl = ControlClient::new(&peer).unwrap();
+    let heap = || ctl.status(Duration::from_secs(5)).unwrap().counters.heap_live_bytes;
+    run_until(&mut policy, &mut n, warm);
+    rss_warm.get_or_insert(settled_rss(pid));
+    let heap_warm = heap();
+    run_until(&mut policy, &mut n, Duration::from_secs_f64(secs));
+    let rss_last = settled_rss(pid);
+    let heap_last = heap();
+    let rss_warm = rss_warm.unwrap();
     assert!(n as f64 > secs * 5.0, "full rate: {n} requests in {secs} s");
     assert_eq!(policy.outstanding(), 0, "nothing left unanswered");
-    let third = samples.len() / 3;
-    let median = |mut v: Vec<u64>| {
-        v.sort();
-        v[v.len() / 2]
-    };
-    let first = median(samples[..third].iter().map(|x| x.1).collect());
-    let last = median(samples[samples.len() - third..].iter().map(|x| x.1).collect());
-    let drift = (last as f64 - first as f64) / first as f64;
+    let drift = (rss_last as f64 - rss_warm as f64) / rss_warm as f64;
+    let heap_drift = (heap_last as f64 - heap_warm as f64) / heap_warm as f64;
     eprintln!(
-        "soak: {n} requests in {secs} s, all OK; server RSS between steps: median {first} KiB in the first third after warm-up, {last} KiB in the last ({} samples): drift {:+.2}%",
-        samples.len(),
+        "soak: {n} requests in {secs} s, all OK; server heap live {heap_warm} -> {heap_last} bytes ({:+.3}%), RSS at rest {rss_warm} -> {rss_last} KiB ({:+.2}%)",
+        heap_drift * 100.0,
         drift * 100.0
     );
-    assert!(drift < 0.02, "server RSS drifted {:.2}% after warm-up ({first} -> {last} KiB)", drift * 100.0);
+    // The exact leak check: live heap bytes. RSS also includes pages the allocator keeps
+    // for reuse, which come and go by about 10% with no leak; a leak that large still fails.
+    assert!(
+        heap_drift < 0.02,
+        "server heap grew {:.2}% after warm-up ({heap_warm} -> {heap_last} bytes)",
+        heap_drift * 100.0
+    );
+    assert!(drift < 0.15, "server RSS grew {:.2}% after warm-up ({rss_warm} -> {rss_last} KiB)", drift * 100.0);
 
     // 100 swaps, RSS flat: compare after the first 10 with after all 100.
-    let ctl = ControlClient::new(&peer).unwrap();
     let mut rss_after10 = 0;
+    let mut heap_after10 = 0;
     for i in 0..100 {
         let name = if i % 2 == 0 { "a.safetensors" } else { "b.safetensors" };
         let out = ctl.swap(name, true, Duration::from_secs(30)).unwrap();
         assert_eq!(out.last.unwrap().status(), Some(Status::Ok), "swap {i}");
         if i == 9 {
             rss_after10 = settled_rss(pid);
+            heap_after10 = heap();
         }
     }
     let rss_after100 = settled_rss(pid);
+    let heap_after100 = heap();
+    let heap_growth = (heap_after100 as f64 - heap_after10 as f64) / heap_after10 as f64;
+    eprintln!(
+        "swaps: heap live after 10 {heap_after10} bytes, after 100 {heap_after100} bytes ({:+.3}%)",
+        heap_growth * 100.0
+    );
+    assert!(heap_growth < 0.02, "heap grew {:.2}% over 90 swaps", heap_growth * 100.0);
     let growth = (rss_after100 as f64 - rss_after10 as f64) / rss_after10 as f64;
     eprintln!("swaps: RSS after 10 {rss_after10} KiB, after 100 {rss_after100} KiB ({:.2}%)", growth * 100.0);
-    assert!(growth < 0.02, "RSS grew {:.2}% over 90 swaps", growth * 100.0);
+    assert!(growth < 0.15, "RSS grew {:.2}% over 90 swaps", growth * 100.0);
     assert_eq!(ctl.status(Duration::from_secs(5)).unwrap().live_version, 101);
 }
 
-/// Median of five RSS samples over a second (the robot is stopped: nothing else runs).
+/// Median of five RSS samples over a second, with no request in flight.
 fn settled_rss(pid: u32) -> u64 {
     let mut v: Vec<u64> = (0..5)
         .map(|_| {

@@ -186,7 +186,15 @@ impl Server {
         while let Some(req) = self.ports.receive_control()? {
             self.control(req);
         }
+        // Take every waiting request first and serve them oldest first: iceoryx2 hands
+        // requests out client by client, so serving while receiving would let busy
+        // robots starve one that shares the server.
+        let mut batch = Vec::new();
         while let Some(req) = self.ports.receive_act()? {
+            batch.push(req);
+        }
+        batch.sort_by_key(|r| r.payload().sent_ns);
+        for req in batch {
             // Take frames that arrived while the previous request was computed.
             self.drain_frames()?;
             self.act(&req);
@@ -319,6 +327,7 @@ impl Server {
         r.set_live_source(&live.source);
         let mut c = self.counters;
         c.uptime_ns = monotonic_ns() - self.started_ns;
+        c.heap_live_bytes = crate::heap::live_bytes();
         r.counters = c;
         let h = self.models.history();
         let skip = h.len().saturating_sub(MAX_HISTORY);
