@@ -320,3 +320,65 @@ pub fn rss_kib(pid: u32) -> u64 {
         .and_then(|v| v.parse().ok())
         .expect("VmRSS")
 }
+
+/// `lmoe infer --json` on the tiny backbone: `checkpoint` (default: the embedded heads),
+/// an image, an instruction, proprio as `--proprio` text and a noise seed. Panics on failure.
+pub fn infer_tiny(
+    checkpoint: Option<&Path>,
+    image: &Path,
+    instruction: &str,
+    proprio: &str,
+    seed: u64,
+) -> serde_json::Value {
+    let ck = checkpoint.map_or("default".to_string(), |p| p.to_string_lossy().to_string());
+    let seed = seed.to_string();
+    let args = [
+        "infer",
+        "--backbone",
+        "tiny",
+        "--checkpoint",
+        &ck,
+        "--image",
+        image.to_str().expect("UTF-8 path"),
+        "--instruction",
+        instruction,
+        &format!("--proprio={proprio}"),
+        "--noise-seed",
+        &seed,
+        "--json",
+    ];
+    let (ok, out, err) = run_lmoe(&args, &[]);
+    assert!(ok, "lmoe infer failed: {err}");
+    serde_json::from_str(out.trim()).expect("infer --json prints one object")
+}
+
+/// A ledger row's (or reply's) `proprio` array as `--proprio` text.
+pub fn proprio_text(v: &serde_json::Value) -> String {
+    let vals = v.as_array().expect("proprio array");
+    vals.iter().map(|x| format!("{}", x.as_f64().expect("number") as f32)).collect::<Vec<_>>().join(",")
+}
+
+/// The largest difference between two `actions` arrays of rows (same shape required).
+pub fn actions_diff(a: &serde_json::Value, b: &serde_json::Value) -> f64 {
+    let flat = |v: &serde_json::Value| -> Vec<f64> {
+        let rows = v.as_array().expect("rows");
+        rows.iter().flat_map(|r| r.as_array().expect("row").iter().map(|x| x.as_f64().expect("number"))).collect()
+    };
+    let (x, y) = (flat(a), flat(b));
+    assert_eq!(x.len(), y.len(), "action chunks of different shapes");
+    x.iter().zip(&y).map(|(p, q)| (p - q).abs()).fold(0.0, f64::max)
+}
+
+/// Write two seeded tiny checkpoints, `a.safetensors` and `b.safetensors`, into `dir`.
+pub fn two_tiny_checkpoints(dir: &Path, seeds: (u64, u64)) {
+    std::fs::create_dir_all(dir).expect("mkdir");
+    for (name, seed) in [("a", seeds.0), ("b", seeds.1)] {
+        let out = dir.join(format!("{name}.safetensors"));
+        let seed = seed.to_string();
+        let (ok, _, e) = run_lmoe(
+            &["make-checkpoint", "--config", "tiny", "--seed", &seed, "--out", out.to_str().expect("UTF-8")],
+            &[],
+        );
+        assert!(ok, "make-checkpoint: {e}");
+    }
+}

@@ -4,7 +4,10 @@
 
 use std::time::Duration;
 
-use lmoe_tests::{fixture, read_jsonl, run_lmoe, unique_namespace, wait_for_frames, wait_for_server, Proc, TempDir};
+use lmoe_tests::{
+    actions_diff, fixture, infer_tiny, proprio_text, read_jsonl, unique_namespace, wait_for_frames, wait_for_server,
+    Proc, TempDir,
+};
 
 const INSTR: &str = "pick up the red block and place it in the bowl";
 
@@ -63,43 +66,8 @@ fn n_requests_give_n_ok_chunks_equal_to_infer_on_the_camera_image() {
     }
     // Chunk i was drawn from noise seed 100 + i; infer must give the same actions.
     for (i, r) in rows.iter().enumerate().step_by(5) {
-        let proprio: Vec<String> =
-            r["proprio"].as_array().unwrap().iter().map(|v| format!("{}", v.as_f64().unwrap() as f32)).collect();
-        let seed = (100 + i).to_string();
-        let (ok, out, err) = run_lmoe(
-            &[
-                "infer",
-                "--backbone",
-                "tiny",
-                "--image",
-                frame.to_str().unwrap(),
-                "--instruction",
-                INSTR,
-                &format!("--proprio={}", proprio.join(",")),
-                "--noise-seed",
-                &seed,
-                "--json",
-            ],
-            &[],
-        );
-        assert!(ok, "infer failed: {err}");
-        let j: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
-        let want: Vec<f64> = j["actions"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .flat_map(|row| row.as_array().unwrap().clone())
-            .map(|v| v.as_f64().unwrap())
-            .collect();
-        let got: Vec<f64> = r["actions"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .flat_map(|row| row.as_array().unwrap().clone())
-            .map(|v| v.as_f64().unwrap())
-            .collect();
-        assert_eq!(got.len(), want.len());
-        let diff = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+        let j = infer_tiny(None, &frame, INSTR, &proprio_text(&r["proprio"]), 100 + i as u64);
+        let diff = actions_diff(&r["actions"], &j["actions"]);
         assert!(diff < 1e-5, "request {i}: server chunk differs from infer by {diff}");
         let experts: Vec<u64> = r["experts"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap()).collect();
         let want_experts: Vec<u64> =
@@ -121,4 +89,37 @@ fn sigterm_stops_server_and_camera_cleanly() {
         let st = p.wait_timeout(Duration::from_secs(10)).unwrap_or_else(|| panic!("{} ignored SIGTERM", p.name));
         assert!(st.success(), "{} exited with {st}", p.name);
     }
+}
+
+#[test]
+fn camera_loops_a_directory_of_images_of_different_sizes() {
+    let tmp = TempDir::new("camdir");
+    let dir = tmp.path().join("images");
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::copy(fixture("tiny").join("frame.png"), dir.join("0.png")).unwrap();
+    std::fs::copy(fixture("alt").join("frame.png"), dir.join("1.png")).unwrap();
+    std::fs::write(dir.join("notes.txt"), "not an image").unwrap();
+    let ns = unique_namespace("camdir");
+    let _server = Proc::lmoe("server", &["serve", "--namespace", &ns, "--backbone", "tiny"], tmp.path());
+    wait_for_server(&ns, Duration::from_secs(60));
+    let _camera = Proc::lmoe(
+        "camera",
+        &["camera", "--namespace", &ns, "--source", dir.to_str().unwrap(), "--fps", "50"],
+        tmp.path(),
+    );
+    wait_for_frames(&ns, Duration::from_secs(30));
+    let peer = lmoe_client::Peer::new(&ns, "test-camdir").unwrap();
+    let mut policy = lmoe_client::PolicyClient::new(&peer).unwrap();
+    let proprio = [0.0f32; 7];
+    let mut sizes = std::collections::BTreeSet::new();
+    for _ in 0..12 {
+        let r = policy.request(&lmoe_client::ActQuery::new(INSTR, &proprio), Duration::from_secs(30)).unwrap();
+        assert_eq!(r.status, lmoe_schema::Status::Ok, "{}", r.chunk.error_text());
+        sizes.insert(r.chunk.frame_sequence % 2);
+        std::thread::sleep(Duration::from_millis(30));
+    }
+    let s = wait_for_server(&ns, Duration::from_secs(5));
+    assert!(s.counters.frames_received >= 4, "frames keep coming: {}", s.counters.frames_received);
+    assert_eq!(s.counters.bad_frames, 0, "both sizes are valid frames");
+    assert_eq!(sizes.len(), 2, "chunks were computed from both images (odd and even sequence numbers)");
 }

@@ -8,7 +8,7 @@
 use std::process::Command;
 use std::time::Duration;
 
-use lmoe_tests::{fixture, repo_root, run_lmoe, unique_namespace, wait_for_server, Proc, TempDir};
+use lmoe_tests::{actions_diff, fixture, infer_tiny, repo_root, unique_namespace, wait_for_server, Proc, TempDir};
 
 fn python_with_iceoryx2() -> Option<String> {
     let py = std::env::var("LMOE_PYTHON").unwrap_or_else(|_| "python3".into());
@@ -56,36 +56,8 @@ fn python_camera_and_robot_get_the_chunks_infer_computes() {
         assert_eq!(r["status"], "ok", "{r}");
         assert_eq!(r["request_id"], 1000 + i as u64);
         assert_eq!(r["frame_sequence"], 1);
-        let seed = (40 + i).to_string();
-        let (ok, j, err) = run_lmoe(
-            &[
-                "infer",
-                "--backbone",
-                "tiny",
-                "--image",
-                png.to_str().unwrap(),
-                "--instruction",
-                instr,
-                &format!("--proprio={proprio}"),
-                "--noise-seed",
-                &seed,
-                "--json",
-            ],
-            &[],
-        );
-        assert!(ok, "{err}");
-        let j: serde_json::Value = serde_json::from_str(j.trim()).unwrap();
-        let flat = |v: &serde_json::Value| -> Vec<f64> {
-            v.as_array()
-                .unwrap()
-                .iter()
-                .flat_map(|row| row.as_array().unwrap().clone())
-                .map(|x| x.as_f64().unwrap())
-                .collect()
-        };
-        let (got, want) = (flat(&r["actions"]), flat(&j["actions"]));
-        assert_eq!(got.len(), want.len());
-        let diff = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+        let j = infer_tiny(None, &png, instr, proprio, 40 + i as u64);
+        let diff = actions_diff(&r["actions"], &j["actions"]);
         assert!(diff < 1e-5, "request {i}: Python peer's chunk differs from infer by {diff}");
     }
 }

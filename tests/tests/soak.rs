@@ -7,7 +7,9 @@ use std::time::{Duration, Instant};
 
 use lmoe_client::{ActQuery, ControlClient, Peer, PolicyClient};
 use lmoe_schema::Status;
-use lmoe_tests::{fixture, rss_kib, run_lmoe, unique_namespace, wait_for_frames, wait_for_server, Proc, TempDir};
+use lmoe_tests::{
+    fixture, rss_kib, two_tiny_checkpoints, unique_namespace, wait_for_frames, wait_for_server, Proc, TempDir,
+};
 
 #[test]
 fn a_minute_at_full_rate_and_100_swaps_lose_nothing_and_keep_rss_flat() {
@@ -15,13 +17,7 @@ fn a_minute_at_full_rate_and_100_swaps_lose_nothing_and_keep_rss_flat() {
     let tmp = TempDir::new("soak");
     let logs = tmp.path();
     let ckdir = tmp.path().join("ck");
-    std::fs::create_dir_all(&ckdir).unwrap();
-    for (n, seed) in [("a", "31"), ("b", "32")] {
-        let out = ckdir.join(format!("{n}.safetensors"));
-        let (ok, _, e) =
-            run_lmoe(&["make-checkpoint", "--config", "tiny", "--seed", seed, "--out", out.to_str().unwrap()], &[]);
-        assert!(ok, "{e}");
-    }
+    two_tiny_checkpoints(&ckdir, (31, 32));
     let ns = unique_namespace("soak");
     let srv = Proc::lmoe(
         "server",

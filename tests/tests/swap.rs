@@ -9,8 +9,8 @@ use std::time::Duration;
 use lmoe_client::{ControlClient, Peer};
 use lmoe_schema::Status;
 use lmoe_tests::{
-    broken_checkpoints, fixture, read_jsonl, run_lmoe, unique_namespace, wait_for_frames, wait_for_server, Proc,
-    TempDir,
+    actions_diff, broken_checkpoints, fixture, infer_tiny, proprio_text, read_jsonl, two_tiny_checkpoints,
+    unique_namespace, wait_for_frames, wait_for_server, Proc, TempDir,
 };
 
 const INSTR: &str = "open the drawer";
@@ -19,33 +19,7 @@ const INSTR: &str = "open the drawer";
 fn twenty_swaps_under_load_lose_nothing_and_serve_the_live_version() {
     let tmp = TempDir::new("swap");
     let ckdir = tmp.path().join("checkpoints");
-    std::fs::create_dir_all(&ckdir).unwrap();
-    let (ok, _, e) = run_lmoe(
-        &[
-            "make-checkpoint",
-            "--config",
-            "tiny",
-            "--seed",
-            "11",
-            "--out",
-            ckdir.join("a.safetensors").to_str().unwrap(),
-        ],
-        &[],
-    );
-    assert!(ok, "{e}");
-    let (ok, _, e) = run_lmoe(
-        &[
-            "make-checkpoint",
-            "--config",
-            "tiny",
-            "--seed",
-            "12",
-            "--out",
-            ckdir.join("b.safetensors").to_str().unwrap(),
-        ],
-        &[],
-    );
-    assert!(ok, "{e}");
+    two_tiny_checkpoints(&ckdir, (11, 12));
     let broken = broken_checkpoints(&ckdir, &tmp.path().join("outside.safetensors"));
 
     let ns = unique_namespace("swap");
@@ -139,45 +113,64 @@ fn twenty_swaps_under_load_lose_nothing_and_serve_the_live_version() {
     let mut checked = 0;
     for (v, r) in &first_of {
         let Some((_, _, file)) = live.get(v) else { continue };
-        let id_seed = r["proprio"].clone();
         let i = rows.iter().position(|x| std::ptr::eq(x, *r)).unwrap();
-        let proprio: Vec<String> =
-            id_seed.as_array().unwrap().iter().map(|x| format!("{}", x.as_f64().unwrap() as f32)).collect();
         // Request i (0-based, every request answered) was seeded 500 + i.
-        let seed = (500 + i).to_string();
-        let ck = ckdir.join(file);
-        let (ok, out, err) = run_lmoe(
-            &[
-                "infer",
-                "--backbone",
-                "tiny",
-                "--checkpoint",
-                ck.to_str().unwrap(),
-                "--image",
-                frame.to_str().unwrap(),
-                "--instruction",
-                INSTR,
-                &format!("--proprio={}", proprio.join(",")),
-                "--noise-seed",
-                &seed,
-                "--json",
-            ],
-            &[],
-        );
-        assert!(ok, "{err}");
-        let j: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
-        let flat = |v: &serde_json::Value| -> Vec<f64> {
-            v.as_array()
-                .unwrap()
-                .iter()
-                .flat_map(|row| row.as_array().unwrap().clone())
-                .map(|x| x.as_f64().unwrap())
-                .collect()
-        };
-        let (got, want) = (flat(&r["actions"]), flat(&j["actions"]));
-        let diff = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+        let j = infer_tiny(Some(&ckdir.join(file)), &frame, INSTR, &proprio_text(&r["proprio"]), 500 + i as u64);
+        let diff = actions_diff(&r["actions"], &j["actions"]);
         assert!(diff < 1e-5, "version {v} ({file}): chunk differs from infer by {diff}");
         checked += 1;
     }
     assert!(checked >= 8, "checked {checked} versions against infer");
+}
+
+#[test]
+fn watch_swaps_to_new_valid_checkpoints_renamed_into_the_directory() {
+    let tmp = TempDir::new("watch");
+    let src = tmp.path().join("made");
+    two_tiny_checkpoints(&src, (41, 42));
+    let watch = tmp.path().join("incoming");
+    std::fs::create_dir_all(&watch).unwrap();
+    let ns = unique_namespace("watch");
+    let _server = Proc::lmoe(
+        "server",
+        &["serve", "--namespace", &ns, "--backbone", "tiny", "--watch", watch.to_str().unwrap(), "--tick-ms", "50"],
+        tmp.path(),
+    );
+    wait_for_server(&ns, Duration::from_secs(60));
+    let live_after = |want: u64| {
+        let end = std::time::Instant::now() + Duration::from_secs(20);
+        loop {
+            let s = wait_for_server(&ns, Duration::from_secs(5));
+            if s.live_version >= want || std::time::Instant::now() > end {
+                return s;
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    };
+    // Written elsewhere, renamed in: picked up.
+    std::fs::copy(src.join("a.safetensors"), watch.join("a.part")).unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    assert_eq!(
+        wait_for_server(&ns, Duration::from_secs(5)).live_version,
+        1,
+        "a file not named *.safetensors is ignored"
+    );
+    std::fs::rename(watch.join("a.part"), watch.join("a.safetensors")).unwrap();
+    let s = live_after(2);
+    assert_eq!(s.live_version, 2, "the renamed-in checkpoint went live");
+    assert!(s.live_source_text().ends_with("a.safetensors"), "{}", s.live_source_text());
+    // A broken newest file is refused and the live one keeps serving.
+    std::thread::sleep(Duration::from_millis(20));
+    std::fs::write(watch.join("z.safetensors"), b"not a checkpoint").unwrap();
+    std::thread::sleep(Duration::from_millis(600));
+    let s = wait_for_server(&ns, Duration::from_secs(5));
+    assert_eq!(s.live_version, 2, "a broken file does not go live");
+    assert_eq!(s.counters.swaps_failed, 1, "and its load is recorded as failed");
+    // A newer valid one goes live.
+    std::thread::sleep(Duration::from_millis(20));
+    std::fs::copy(src.join("b.safetensors"), watch.join("b.part")).unwrap();
+    std::fs::rename(watch.join("b.part"), watch.join("c.safetensors")).unwrap();
+    let s = live_after(3);
+    assert_eq!(s.live_version, 3);
+    assert!(s.live_source_text().ends_with("c.safetensors"), "{}", s.live_source_text());
 }
