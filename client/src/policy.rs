@@ -163,8 +163,7 @@ impl<'p> PolicyClient<'p> {
             }
         }
         if let Some(pos) = self.outstanding.iter().position(|o| o.sent.elapsed() > deadline) {
-            let o = self.outstanding.remove(pos).expect("position is in range");
-            drop(o);
+            self.outstanding.remove(pos);
             // A server that died leaves its connection looking alive until someone
             // removes the dead node; do it here so the next request finds a new server.
             self.peer.cleanup_dead_nodes();

@@ -102,12 +102,12 @@ impl Peer {
 
     /// The server's wake-up event.
     pub fn server_wake(&self) -> Result<EventService> {
-        self.event(&self.names.server_wake.clone(), "opening the server wake-up event")
+        self.event(&self.names.server_wake, "opening the server wake-up event")
     }
 
     /// The clients' wake-up event (responses are ready).
     pub fn client_wake(&self) -> Result<EventService> {
-        self.event(&self.names.client_wake.clone(), "opening the client wake-up event")
+        self.event(&self.names.client_wake, "opening the client wake-up event")
     }
 
     /// Remove the resources of dead nodes (processes killed without clean-up). Returns how
@@ -117,7 +117,7 @@ impl Peer {
     }
 }
 
-/// Notify `id` on an event, ignoring "no listener" (nobody is waiting yet).
+/// Notify `id` on an event (with no listener yet, nobody is woken: not an error).
 pub(crate) fn notify(n: &IpcNotifier, id: usize) -> Result<()> {
     n.notify_with_custom_event_id(EventId::new(id)).map(|_| ()).ipc("notifying")
 }

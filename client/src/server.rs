@@ -9,7 +9,7 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
 use lmoe_schema::services::WAKE_ACT;
-use lmoe_schema::{ActRequest, ActionChunk, ControlRequest, ControlResponse, FrameHeader, Pod, PROTOCOL_VERSION};
+use lmoe_schema::{ActRequest, ActionChunk, ControlRequest, ControlResponse, FrameHeader, PROTOCOL_VERSION};
 
 use crate::clock::monotonic_ns;
 use crate::error::{IpcContext, Result};
@@ -121,13 +121,3 @@ impl ServerPorts {
 pub fn drain_wake(listener: &IpcListener) -> Result<u64> {
     listener.try_wait(|_| {}).ipc("draining wake-up events")
 }
-
-/// A zeroed control response of this protocol.
-pub fn control_response() -> ControlResponse {
-    let mut r = ControlResponse::zeroed();
-    r.protocol = PROTOCOL_VERSION;
-    r
-}
-
-#[allow(dead_code)]
-fn _assert_pod<T: Pod>() {}

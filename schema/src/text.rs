@@ -2,16 +2,20 @@
 
 use crate::WireError;
 
+/// The wire's length field of a text field (what a length error names).
+fn length_field(field: &'static str) -> &'static str {
+    match field {
+        "instruction" => "instruction_len",
+        "path" => "path_len",
+        f => f,
+    }
+}
+
 /// Write `text` into `buf`; an error when it does not fit. Returns the length.
 pub fn write_text(buf: &mut [u8], text: &str, field: &'static str) -> Result<usize, WireError> {
     let b = text.as_bytes();
     if b.len() > buf.len() {
-        let field = match field {
-            "instruction" => "instruction_len",
-            "path" => "path_len",
-            f => f,
-        };
-        return Err(WireError::Length { field, got: b.len() as u64, max: buf.len() as u64 });
+        return Err(WireError::Length { field: length_field(field), got: b.len() as u64, max: buf.len() as u64 });
     }
     buf[..b.len()].copy_from_slice(b);
     buf[b.len()..].fill(0);
@@ -33,12 +37,7 @@ pub fn write_text_truncated(buf: &mut [u8], text: &str) -> usize {
 pub fn read_text<'a>(buf: &'a [u8], len: u32, field: &'static str) -> Result<&'a str, WireError> {
     let n = len as usize;
     if n > buf.len() {
-        let field = match field {
-            "instruction" => "instruction_len",
-            "path" => "path_len",
-            f => f,
-        };
-        return Err(WireError::Length { field, got: len as u64, max: buf.len() as u64 });
+        return Err(WireError::Length { field: length_field(field), got: len as u64, max: buf.len() as u64 });
     }
     std::str::from_utf8(&buf[..n]).map_err(|_| WireError::Utf8 { field })
 }

@@ -3,7 +3,7 @@
 //! enough not to run dry given the measured latency, and reports latency per stage, the
 //! age of the observation behind each executed action, errors and timeouts.
 
-use std::collections::{BTreeMap, VecDeque};
+use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Result};
 use clap::Args;
-use lmoe_client::{monotonic_ns, ActQuery, ClientError, Peer, PolicyClient};
+use lmoe_client::{monotonic_ns, ActQuery, ClientError, Peer, PolicyClient, Reply};
 use lmoe_schema::Status;
 
 use crate::report::{self, LedgerRow};
@@ -80,6 +80,51 @@ struct Tally {
     ticks: u64,
 }
 
+/// Everything the robot learns from answers: the ledger, the tally, the actions to execute
+/// and the recent latencies that decide when to ask again.
+#[derive(Default)]
+struct Book {
+    tally: Tally,
+    rows: Vec<LedgerRow>,
+    /// The proprioception sent with each outstanding request, for the ledger.
+    sent_proprio: HashMap<u64, Vec<f32>>,
+    recent: VecDeque<Duration>,
+    /// Actions left to execute, with the capture time of the frame they came from.
+    queue: VecDeque<(Vec<f32>, u64)>,
+    last_version: u64,
+    versions_backwards: u64,
+}
+
+impl Book {
+    /// Record an answer; an OK chunk replaces what is left of the old one.
+    fn take(&mut self, reply: Reply) {
+        let c = &reply.chunk;
+        let mut row = LedgerRow::from_chunk(c, reply.status.name(), reply.received_ns);
+        row.proprio = self.sent_proprio.remove(&c.request_id).unwrap_or_default();
+        if reply.status == Status::Ok {
+            self.tally.ok += 1;
+            if c.checkpoint_version < self.last_version {
+                self.versions_backwards += 1;
+            }
+            self.last_version = c.checkpoint_version;
+            let e2e = Duration::from_nanos(reply.received_ns.saturating_sub(c.stamps.request_sent_ns));
+            self.recent.push_back(e2e);
+            if self.recent.len() > 16 {
+                self.recent.pop_front();
+            }
+            // A fresh observation supersedes what is left of the old chunk.
+            self.queue.clear();
+            for r in c.action_rows().unwrap_or_default().iter().take(c.n_action_steps as usize) {
+                self.queue.push_back((r.to_vec(), c.stamps.capture_ns));
+            }
+        } else {
+            *self.tally.errors.entry(reply.status.name().to_string()).or_default() += 1;
+            tracing::warn!(status = reply.status.name(), error = c.error_text(), "request refused");
+        }
+        self.rows.push(row);
+    }
+}
+
 pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
     if !(a.rate_hz > 0.0 && a.rate_hz <= 2000.0) {
         bail!("--rate-hz {}: expected 0 < rate <= 2000", a.rate_hz);
@@ -90,23 +135,17 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
     let period = Duration::from_secs_f64(1.0 / a.rate_hz);
     let deadline = Duration::from_millis(a.timeout_ms);
     let mut arm = Arm { q: vec![0.0; a.dof] };
-    let mut queue: VecDeque<(Vec<f32>, u64)> = VecDeque::new();
-    let mut rows: Vec<LedgerRow> = Vec::new();
-    let mut tally = Tally::default();
+    let mut book = Book::default();
     let mut ages = report::histogram();
-    let mut recent: VecDeque<Duration> = VecDeque::new();
     let mut sent = 0u64;
-    let mut sent_proprio: std::collections::HashMap<u64, Vec<f32>> = Default::default();
     let mut retry_at = Instant::now();
-    let mut last_version = 0u64;
-    let mut versions_backwards = 0u64;
     let start = Instant::now();
     let run_for = (a.duration_s > 0.0).then(|| Duration::from_secs_f64(a.duration_s));
     tracing::info!(rate_hz = a.rate_hz, instruction = %a.instruction, "robot running");
     let answered = |t: &Tally| t.ok + t.errors.values().sum::<u64>() + t.timeouts;
     loop {
-        tally.ticks += 1;
-        let tick_deadline = start + period.mul_f64(tally.ticks as f64);
+        book.tally.ticks += 1;
+        let tick_deadline = start + period.mul_f64(book.tally.ticks as f64);
         // Until the next tick, wait for answers (woken by the server's event, so the
         // measured latency is not rounded up to the control period).
         loop {
@@ -117,35 +156,10 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
                 break;
             }
             match client.wait(left, deadline) {
-                Ok(Some(reply)) => {
-                    let c = &reply.chunk;
-                    let mut row = LedgerRow::from_chunk(c, reply.status.name(), reply.received_ns);
-                    row.proprio = sent_proprio.remove(&c.request_id).unwrap_or_default();
-                    if reply.status == Status::Ok {
-                        tally.ok += 1;
-                        if c.checkpoint_version < last_version {
-                            versions_backwards += 1;
-                        }
-                        last_version = c.checkpoint_version;
-                        let e2e = Duration::from_nanos(reply.received_ns.saturating_sub(c.stamps.request_sent_ns));
-                        recent.push_back(e2e);
-                        if recent.len() > 16 {
-                            recent.pop_front();
-                        }
-                        // A fresh observation supersedes what is left of the old chunk.
-                        queue.clear();
-                        for r in c.action_rows().unwrap_or_default().iter().take(c.n_action_steps as usize) {
-                            queue.push_back((r.to_vec(), c.stamps.capture_ns));
-                        }
-                    } else {
-                        *tally.errors.entry(reply.status.name().to_string()).or_default() += 1;
-                        tracing::warn!(status = reply.status.name(), error = c.error_text(), "request refused");
-                    }
-                    rows.push(row);
-                }
+                Ok(Some(reply)) => book.take(reply),
                 Ok(None) => {}
                 Err(ClientError::Timeout { .. }) => {
-                    tally.timeouts += 1;
+                    book.tally.timeouts += 1;
                     tracing::warn!(after_ms = a.timeout_ms, "request timed out (server busy, stopped or dead?)");
                 }
                 Err(e) => return Err(e.into()),
@@ -153,21 +167,21 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
         }
         let finished = stop.load(Ordering::SeqCst)
             || run_for.is_some_and(|d| start.elapsed() >= d)
-            || (a.requests > 0 && answered(&tally) >= a.requests);
+            || (a.requests > 0 && answered(&book.tally) >= a.requests);
         if finished {
             break;
         }
         // Execute one action per tick.
-        if let Some((act, capture_ns)) = queue.pop_front() {
+        if let Some((act, capture_ns)) = book.queue.pop_front() {
             arm.apply(&act);
-            tally.executed += 1;
+            book.tally.executed += 1;
             let _ = ages.record((monotonic_ns().saturating_sub(capture_ns) / 1000).max(1));
         } else {
-            tally.starved_ticks += 1;
+            book.tally.starved_ticks += 1;
         }
         // Ask early enough that the next chunk lands before the queue runs dry.
-        let lat = recent.iter().max().copied().unwrap_or(Duration::ZERO);
-        let left = period.mul_f64(queue.len() as f64);
+        let lat = book.recent.iter().max().copied().unwrap_or(Duration::ZERO);
+        let left = period.mul_f64(book.queue.len() as f64);
         let limit_reached = a.requests > 0 && sent >= a.requests;
         if client.outstanding() == 0
             && !limit_reached
@@ -180,12 +194,12 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
             match client.send(&q) {
                 Ok(id) => {
                     sent += 1;
-                    sent_proprio.insert(id, arm.q.clone());
+                    book.sent_proprio.insert(id, arm.q.clone());
                 }
                 Err(ClientError::NoServer { .. }) => {
-                    tally.no_server += 1;
+                    book.tally.no_server += 1;
                     retry_at = Instant::now() + Duration::from_millis(100);
-                    if tally.no_server == 1 || tally.no_server % 50 == 0 {
+                    if book.tally.no_server == 1 || book.tally.no_server % 50 == 0 {
                         tracing::warn!("no policy server in namespace '{}'; retrying", a.namespace);
                     }
                 }
@@ -196,28 +210,19 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
     // Do not lose an answer that is on its way.
     if client.outstanding() > 0 {
         match client.wait(deadline, deadline) {
-            Ok(Some(reply)) => {
-                let mut row = LedgerRow::from_chunk(&reply.chunk, reply.status.name(), reply.received_ns);
-                row.proprio = sent_proprio.remove(&reply.chunk.request_id).unwrap_or_default();
-                if reply.status == Status::Ok {
-                    tally.ok += 1;
-                } else {
-                    *tally.errors.entry(reply.status.name().to_string()).or_default() += 1;
-                }
-                rows.push(row);
-            }
-            Ok(None) | Err(ClientError::Timeout { .. }) => tally.timeouts += client.outstanding().max(1) as u64,
+            Ok(Some(reply)) => book.take(reply),
+            Ok(None) | Err(ClientError::Timeout { .. }) => book.tally.timeouts += client.outstanding().max(1) as u64,
             Err(e) => return Err(e.into()),
         }
     }
     let elapsed = start.elapsed();
     if let Some(p) = &a.ledger {
-        report::write_ledger(p, &rows)?;
+        report::write_ledger(p, &book.rows)?;
     }
     if let Some(p) = &a.plot {
-        report::write_svg(p, &format!("lmoe robot, namespace {}, {:.0} Hz", a.namespace, a.rate_hz), &rows)?;
+        report::write_svg(p, &format!("lmoe robot, namespace {}, {:.0} Hz", a.namespace, a.rate_hz), &book.rows)?;
     }
-    let table = report::stage_table(&rows);
+    let table = report::stage_table(&book.rows);
     let age = report::pcts(&ages);
     if a.json {
         let stages: serde_json::Map<String, serde_json::Value> =
@@ -225,14 +230,14 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
         let j = serde_json::json!({
             "elapsed_s": elapsed.as_secs_f64(),
             "requests_sent": sent,
-            "ok": tally.ok,
-            "errors": tally.errors,
-            "timeouts": tally.timeouts,
-            "no_server": tally.no_server,
-            "ticks": tally.ticks,
-            "executed_actions": tally.executed,
-            "starved_ticks": tally.starved_ticks,
-            "versions_backwards": versions_backwards,
+            "ok": book.tally.ok,
+            "errors": book.tally.errors,
+            "timeouts": book.tally.timeouts,
+            "no_server": book.tally.no_server,
+            "ticks": book.tally.ticks,
+            "executed_actions": book.tally.executed,
+            "starved_ticks": book.tally.starved_ticks,
+            "versions_backwards": book.versions_backwards,
             "stages_ms": stages,
             "observation_age_at_execution_ms": age,
         });
@@ -243,15 +248,15 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
             elapsed.as_secs_f64(),
             a.rate_hz,
             sent,
-            tally.ok,
-            tally.errors.values().sum::<u64>(),
-            tally.errors,
-            tally.timeouts,
-            tally.no_server
+            book.tally.ok,
+            book.tally.errors.values().sum::<u64>(),
+            book.tally.errors,
+            book.tally.timeouts,
+            book.tally.no_server
         );
         println!(
             "robot: executed {} actions in {} ticks; {} ticks ran dry (no action left: the policy is slower than the chunk lasts)",
-            tally.executed, tally.ticks, tally.starved_ticks
+            book.tally.executed, book.tally.ticks, book.tally.starved_ticks
         );
         print!("{}", report::format_table(&table));
         println!(

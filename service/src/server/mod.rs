@@ -320,7 +320,7 @@ impl Server {
     }
 
     fn status_response(&self) -> ControlResponse {
-        let mut r = lmoe_client::server::control_response();
+        let mut r = ControlResponse::zeroed();
         let live = self.models.live();
         r.live_version = live.version;
         r.live_hash = live.hash;
