@@ -382,3 +382,22 @@ pub fn two_tiny_checkpoints(dir: &Path, seeds: (u64, u64)) {
         assert!(ok, "make-checkpoint: {e}");
     }
 }
+
+/// Start `lmoe serve --backbone tiny` in `ns` with `extra` arguments (logs in `logs`) and
+/// wait until it answers.
+pub fn tiny_server(ns: &str, extra: &[&str], logs: &Path) -> Proc {
+    let mut args = vec!["serve", "--namespace", ns, "--backbone", "tiny"];
+    args.extend_from_slice(extra);
+    let p = Proc::lmoe("server", &args, logs);
+    wait_for_server(ns, std::time::Duration::from_secs(60));
+    p
+}
+
+/// Start `lmoe camera` publishing `source` (an image or a directory) at `fps` in `ns`, and
+/// wait until the server has received a frame.
+pub fn camera_on(ns: &str, source: &Path, fps: &str, logs: &Path) -> Proc {
+    let src = source.to_str().expect("UTF-8 path");
+    let p = Proc::lmoe("camera", &["camera", "--namespace", ns, "--source", src, "--fps", fps], logs);
+    wait_for_frames(ns, std::time::Duration::from_secs(60));
+    p
+}

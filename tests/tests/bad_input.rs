@@ -7,7 +7,7 @@ use lmoe_client::{monotonic_ns, ActQuery, CameraPublisher, ControlClient, FrameG
 use lmoe_schema::{
     ActRequest, ControlOp, ControlRequest, FrameHeader, FrameSelector, PixelFormat, Pod, Status, PROTOCOL_VERSION,
 };
-use lmoe_tests::{broken_checkpoints, fixture, unique_namespace, wait_for_server, Proc, TempDir};
+use lmoe_tests::{broken_checkpoints, fixture, tiny_server, unique_namespace, TempDir};
 
 const GOOD: &str = "put the block in the bowl";
 const P7: [f32; 7] = [0.0, 0.1, -0.1, 0.2, 0.0, 0.3, -0.2];
@@ -82,22 +82,8 @@ fn each_bad_input_class_gets_its_status_and_the_next_request_is_served() {
     std::fs::create_dir_all(&ckdir).unwrap();
     let broken = broken_checkpoints(&ckdir, &tmp.path().join("outside.safetensors"));
     let ns = unique_namespace("bad");
-    let _server = Proc::lmoe(
-        "server",
-        &[
-            "serve",
-            "--namespace",
-            &ns,
-            "--backbone",
-            "tiny",
-            "--max-frame-age-ms",
-            "3000",
-            "--checkpoint-dir",
-            ckdir.to_str().unwrap(),
-        ],
-        tmp.path(),
-    );
-    wait_for_server(&ns, Duration::from_secs(60));
+    let _server =
+        tiny_server(&ns, &["--max-frame-age-ms", "3000", "--checkpoint-dir", ckdir.to_str().unwrap()], tmp.path());
     let peer = Peer::new(&ns, "test-bad").unwrap();
     let img = image::open(fixture("tiny").join("frame.png")).unwrap().to_rgb8();
     let geom = FrameGeometry::packed(img.width(), img.height(), PixelFormat::Rgb8);

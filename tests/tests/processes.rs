@@ -5,8 +5,8 @@
 use std::time::Duration;
 
 use lmoe_tests::{
-    actions_diff, fixture, infer_tiny, proprio_text, read_jsonl, unique_namespace, wait_for_frames, wait_for_server,
-    Proc, TempDir,
+    actions_diff, camera_on, fixture, infer_tiny, proprio_text, read_jsonl, tiny_server, unique_namespace,
+    wait_for_server, Proc, TempDir,
 };
 
 const INSTR: &str = "pick up the red block and place it in the bowl";
@@ -16,12 +16,9 @@ fn n_requests_give_n_ok_chunks_equal_to_infer_on_the_camera_image() {
     let tmp = TempDir::new("procs");
     let ns = unique_namespace("procs");
     let logs = tmp.path();
-    let _server = Proc::lmoe("server", &["serve", "--namespace", &ns, "--backbone", "tiny"], logs);
-    wait_for_server(&ns, Duration::from_secs(60));
+    let _server = tiny_server(&ns, &[], logs);
     let frame = fixture("tiny").join("frame.png");
-    let _camera =
-        Proc::lmoe("camera", &["camera", "--namespace", &ns, "--source", frame.to_str().unwrap(), "--fps", "60"], logs);
-    wait_for_frames(&ns, Duration::from_secs(60));
+    let _camera = camera_on(&ns, &frame, "60", logs);
     let ledger = tmp.path().join("ledger.jsonl");
     let n = 12;
     let mut robot = Proc::lmoe(
@@ -80,8 +77,7 @@ fn n_requests_give_n_ok_chunks_equal_to_infer_on_the_camera_image() {
 fn sigterm_stops_server_and_camera_cleanly() {
     let tmp = TempDir::new("sigterm");
     let ns = unique_namespace("sigterm");
-    let mut server = Proc::lmoe("server", &["serve", "--namespace", &ns, "--backbone", "tiny"], tmp.path());
-    wait_for_server(&ns, Duration::from_secs(60));
+    let mut server = tiny_server(&ns, &[], tmp.path());
     let mut camera = Proc::lmoe("camera", &["camera", "--namespace", &ns], tmp.path());
     std::thread::sleep(Duration::from_millis(300));
     for p in [&mut camera, &mut server] {
@@ -100,14 +96,8 @@ fn camera_loops_a_directory_of_images_of_different_sizes() {
     std::fs::copy(fixture("alt").join("frame.png"), dir.join("1.png")).unwrap();
     std::fs::write(dir.join("notes.txt"), "not an image").unwrap();
     let ns = unique_namespace("camdir");
-    let _server = Proc::lmoe("server", &["serve", "--namespace", &ns, "--backbone", "tiny"], tmp.path());
-    wait_for_server(&ns, Duration::from_secs(60));
-    let _camera = Proc::lmoe(
-        "camera",
-        &["camera", "--namespace", &ns, "--source", dir.to_str().unwrap(), "--fps", "50"],
-        tmp.path(),
-    );
-    wait_for_frames(&ns, Duration::from_secs(30));
+    let _server = tiny_server(&ns, &[], tmp.path());
+    let _camera = camera_on(&ns, &dir, "50", tmp.path());
     let peer = lmoe_client::Peer::new(&ns, "test-camdir").unwrap();
     let mut policy = lmoe_client::PolicyClient::new(&peer).unwrap();
     let proprio = [0.0f32; 7];

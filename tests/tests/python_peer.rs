@@ -6,9 +6,8 @@
 //! `.ci/run` does), where it fails instead.
 
 use std::process::Command;
-use std::time::Duration;
 
-use lmoe_tests::{actions_diff, fixture, infer_tiny, repo_root, unique_namespace, wait_for_server, Proc, TempDir};
+use lmoe_tests::{actions_diff, fixture, infer_tiny, repo_root, tiny_server, unique_namespace, TempDir};
 
 fn python_with_iceoryx2() -> Option<String> {
     let py = std::env::var("LMOE_PYTHON").unwrap_or_else(|_| "python3".into());
@@ -30,12 +29,7 @@ fn python_camera_and_robot_get_the_chunks_infer_computes() {
     let tmp = TempDir::new("python-peer");
     let ns = unique_namespace("py");
     // One frame serves every request: allow it to age (debug builds are slow).
-    let _server = Proc::lmoe(
-        "server",
-        &["serve", "--namespace", &ns, "--backbone", "tiny", "--max-frame-age-ms", "60000"],
-        tmp.path(),
-    );
-    wait_for_server(&ns, Duration::from_secs(60));
+    let _server = tiny_server(&ns, &["--max-frame-age-ms", "60000"], tmp.path());
     let png = fixture("tiny").join("frame.png");
     let img = image::open(&png).unwrap().to_rgb8();
     let (w, h) = img.dimensions();

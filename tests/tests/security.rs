@@ -7,14 +7,13 @@ use std::time::Duration;
 
 use lmoe_client::{ControlClient, Peer};
 use lmoe_schema::Status;
-use lmoe_tests::{fixture, unique_namespace, wait_for_server, Proc, TempDir};
+use lmoe_tests::{fixture, tiny_server, unique_namespace, TempDir};
 
 #[test]
 fn shared_memory_and_service_files_are_owner_only() {
     let tmp = TempDir::new("perm");
     let ns = unique_namespace("perm");
-    let _server = Proc::lmoe("server", &["serve", "--namespace", &ns, "--backbone", "tiny"], tmp.path());
-    wait_for_server(&ns, Duration::from_secs(60));
+    let _server = tiny_server(&ns, &[], tmp.path());
     // SAFETY: getuid has no preconditions.
     let me = unsafe { libc::getuid() };
     let mut checked = 0;
@@ -62,12 +61,7 @@ fn swaps_cannot_leave_the_checkpoint_directory() {
     std::os::unix::fs::symlink(&outside, ck.join("link.safetensors")).unwrap();
     std::os::unix::fs::symlink(tmp.path(), ck.join("up")).unwrap();
     let ns = unique_namespace("allow");
-    let _server = Proc::lmoe(
-        "server",
-        &["serve", "--namespace", &ns, "--backbone", "tiny", "--checkpoint-dir", ck.to_str().unwrap()],
-        tmp.path(),
-    );
-    wait_for_server(&ns, Duration::from_secs(60));
+    let _server = tiny_server(&ns, &["--checkpoint-dir", ck.to_str().unwrap()], tmp.path());
     let peer = Peer::new(&ns, "test-allow").unwrap();
     let ctl = ControlClient::new(&peer).unwrap();
     let outcome = |path: &str| {

@@ -7,9 +7,7 @@ use std::time::{Duration, Instant};
 
 use lmoe_client::{ActQuery, ControlClient, Peer, PolicyClient};
 use lmoe_schema::Status;
-use lmoe_tests::{
-    fixture, rss_kib, two_tiny_checkpoints, unique_namespace, wait_for_frames, wait_for_server, Proc, TempDir,
-};
+use lmoe_tests::{camera_on, fixture, rss_kib, tiny_server, two_tiny_checkpoints, unique_namespace, TempDir};
 
 #[test]
 fn a_minute_at_full_rate_and_100_swaps_lose_nothing_and_keep_rss_flat() {
@@ -19,16 +17,9 @@ fn a_minute_at_full_rate_and_100_swaps_lose_nothing_and_keep_rss_flat() {
     let ckdir = tmp.path().join("ck");
     two_tiny_checkpoints(&ckdir, (31, 32));
     let ns = unique_namespace("soak");
-    let srv = Proc::lmoe(
-        "server",
-        &["serve", "--namespace", &ns, "--backbone", "tiny", "--checkpoint-dir", ckdir.to_str().unwrap()],
-        logs,
-    );
-    wait_for_server(&ns, Duration::from_secs(60));
+    let srv = tiny_server(&ns, &["--checkpoint-dir", ckdir.to_str().unwrap()], logs);
     let frame = fixture("tiny").join("frame.png");
-    let _cam =
-        Proc::lmoe("camera", &["camera", "--namespace", &ns, "--source", frame.to_str().unwrap(), "--fps", "30"], logs);
-    wait_for_frames(&ns, Duration::from_secs(30));
+    let _cam = camera_on(&ns, &frame, "30", logs);
     // Full rate: the next request goes out as soon as the last answer is in. RSS is
     // compared at rest, after warm-up and at the end: the client pauses and the median of
     // five samples over a second is taken. Under load single samples swing by +-10% on a

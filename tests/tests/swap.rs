@@ -9,8 +9,8 @@ use std::time::Duration;
 use lmoe_client::{ControlClient, Peer};
 use lmoe_schema::Status;
 use lmoe_tests::{
-    actions_diff, broken_checkpoints, fixture, infer_tiny, proprio_text, read_jsonl, two_tiny_checkpoints,
-    unique_namespace, wait_for_frames, wait_for_server, Proc, TempDir,
+    actions_diff, broken_checkpoints, camera_on, fixture, infer_tiny, proprio_text, read_jsonl, tiny_server,
+    two_tiny_checkpoints, unique_namespace, wait_for_server, Proc, TempDir,
 };
 
 const INSTR: &str = "open the drawer";
@@ -24,16 +24,9 @@ fn twenty_swaps_under_load_lose_nothing_and_serve_the_live_version() {
 
     let ns = unique_namespace("swap");
     let logs = tmp.path();
-    let _server = Proc::lmoe(
-        "server",
-        &["serve", "--namespace", &ns, "--backbone", "tiny", "--checkpoint-dir", ckdir.to_str().unwrap()],
-        logs,
-    );
-    wait_for_server(&ns, Duration::from_secs(60));
+    let _server = tiny_server(&ns, &["--checkpoint-dir", ckdir.to_str().unwrap()], logs);
     let frame = fixture("tiny").join("frame.png");
-    let _camera =
-        Proc::lmoe("camera", &["camera", "--namespace", &ns, "--source", frame.to_str().unwrap(), "--fps", "60"], logs);
-    wait_for_frames(&ns, Duration::from_secs(60));
+    let _camera = camera_on(&ns, &frame, "60", logs);
     let ledger = tmp.path().join("ledger.jsonl");
     let mut robot = Proc::lmoe(
         "robot",
@@ -131,12 +124,7 @@ fn watch_swaps_to_new_valid_checkpoints_renamed_into_the_directory() {
     let watch = tmp.path().join("incoming");
     std::fs::create_dir_all(&watch).unwrap();
     let ns = unique_namespace("watch");
-    let _server = Proc::lmoe(
-        "server",
-        &["serve", "--namespace", &ns, "--backbone", "tiny", "--watch", watch.to_str().unwrap(), "--tick-ms", "50"],
-        tmp.path(),
-    );
-    wait_for_server(&ns, Duration::from_secs(60));
+    let _server = tiny_server(&ns, &["--watch", watch.to_str().unwrap(), "--tick-ms", "50"], tmp.path());
     let live_after = |want: u64| {
         let end = std::time::Instant::now() + Duration::from_secs(20);
         loop {
