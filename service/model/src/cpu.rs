@@ -127,24 +127,100 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
 }
 
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,fma")]
-unsafe fn block_avx512(x: &[f32], rows: usize, k: usize, w: &[f32], out: &mut [f32], n0: usize, n: usize) {
-    block_generic(x, rows, k, w, out, n0, n)
-}
-
-#[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn block_avx2(x: &[f32], rows: usize, k: usize, w: &[f32], out: &mut [f32], n0: usize, n: usize) {
-    block_generic(x, rows, k, w, out, n0, n)
+unsafe fn block_avx2(x: &[f32], rows: usize, k: usize, w: &[f32], out: &mut [f32], n0: usize) {
+    block_generic(x, rows, k, w, out, n0)
 }
 
 /// Output features `n0..n0 + out.len() / rows` (stored transposed: feature-major).
 #[inline(always)]
-fn block_generic(x: &[f32], rows: usize, k: usize, w: &[f32], out: &mut [f32], n0: usize, _n: usize) {
+fn block_generic(x: &[f32], rows: usize, k: usize, w: &[f32], out: &mut [f32], n0: usize) {
     for (j, o) in out.chunks_exact_mut(rows).enumerate() {
         let wr = &w[(n0 + j) * k..(n0 + j + 1) * k];
         for (r, v) in o.iter_mut().enumerate() {
             *v = dot(&x[r * k..(r + 1) * k], wr);
+        }
+    }
+}
+
+/// AVX-512 tiles of `F` features by `R` rows: `F * R` independent accumulators, so the
+/// FMA units are not left waiting on one dependency chain per dot product (a single
+/// 16-lane accumulator runs at a quarter of the FMA rate), and each loaded weight vector
+/// serves `R` rows.
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use std::arch::x86_64::*;
+
+    /// Dot products of weight rows `w[f]` with input rows `x[r]`, all `k` long.
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn tile<const F: usize, const R: usize>(w: [*const f32; F], x: [*const f32; R], k: usize) -> [[f32; R]; F] {
+        let mut acc = [[_mm512_setzero_ps(); R]; F];
+        let mut i = 0;
+        // SAFETY (whole body): every pointer addresses a row of at least `k` floats; the
+        // full loads stay below `k`, and the tail load is masked to the remaining lanes.
+        while i + 16 <= k {
+            let xv: [__m512; R] = std::array::from_fn(|r| unsafe { _mm512_loadu_ps(x[r].add(i)) });
+            for f in 0..F {
+                let wv = unsafe { _mm512_loadu_ps(w[f].add(i)) };
+                for r in 0..R {
+                    acc[f][r] = _mm512_fmadd_ps(wv, xv[r], acc[f][r]);
+                }
+            }
+            i += 16;
+        }
+        if i < k {
+            let m: __mmask16 = (1u32 << (k - i)) as u16 - 1;
+            let xv: [__m512; R] = std::array::from_fn(|r| unsafe { _mm512_maskz_loadu_ps(m, x[r].add(i)) });
+            for f in 0..F {
+                let wv = unsafe { _mm512_maskz_loadu_ps(m, w[f].add(i)) };
+                for r in 0..R {
+                    acc[f][r] = _mm512_fmadd_ps(wv, xv[r], acc[f][r]);
+                }
+            }
+        }
+        let mut out = [[0f32; R]; F];
+        for f in 0..F {
+            for r in 0..R {
+                out[f][r] = _mm512_reduce_add_ps(acc[f][r]);
+            }
+        }
+        out
+    }
+
+    /// Features `n0 .. n0 + out.len() / rows`, written feature-major into `out`.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn block(x: &[f32], rows: usize, k: usize, w: &[f32], out: &mut [f32], n0: usize) {
+        const F: usize = 4;
+        const R: usize = 4;
+        let nf = out.len() / rows;
+        assert!(x.len() >= rows * k && w.len() >= (n0 + nf) * k, "operands shorter than their shapes");
+        let xr = |r: usize| x[r * k..].as_ptr();
+        let wr = |f: usize| w[(n0 + f) * k..].as_ptr();
+        let mut f = 0;
+        while f < nf {
+            let fw = (nf - f).min(F);
+            let mut r = 0;
+            while r < rows {
+                let rw = (rows - r).min(R);
+                // SAFETY: rows r..r+rw of x and features f..f+fw of w exist (checked above).
+                unsafe {
+                    if fw == F && rw == R {
+                        let t = tile::<F, R>(std::array::from_fn(|a| wr(f + a)), std::array::from_fn(|b| xr(r + b)), k);
+                        for a in 0..F {
+                            out[(f + a) * rows + r..][..R].copy_from_slice(&t[a]);
+                        }
+                    } else {
+                        for a in 0..fw {
+                            for b in 0..rw {
+                                out[(f + a) * rows + r + b] = tile::<1, 1>([wr(f + a)], [xr(r + b)], k)[0][0];
+                            }
+                        }
+                    }
+                }
+                r += rw;
+            }
+            f += fw;
         }
     }
 }
@@ -162,13 +238,13 @@ fn small_rows(x: &[f32], rows: usize, k: usize, w: &[f32], n: usize) -> Vec<f32>
         {
             // SAFETY: the features were detected at run time.
             if v4 {
-                return unsafe { block_avx512(x, rows, k, w, out, n0, n) };
+                return unsafe { avx512::block(x, rows, k, w, out, n0) };
             }
             if v3 {
-                return unsafe { block_avx2(x, rows, k, w, out, n0, n) };
+                return unsafe { block_avx2(x, rows, k, w, out, n0) };
             }
         }
-        block_generic(x, rows, k, w, out, n0, n)
+        block_generic(x, rows, k, w, out, n0)
     });
     let mut y = vec![0f32; rows * n];
     for j in 0..n {
@@ -218,7 +294,7 @@ mod tests {
     #[test]
     fn both_kernels_match_a_naive_product() {
         let mut rng = crate::rng::SeededRng::new(3);
-        for (rows, k, n) in [(5, 37, 19), (16, 512, 70), (33, 64, 130), (200, 96, 48)] {
+        for (rows, k, n) in [(5, 37, 19), (16, 512, 70), (32, 100, 37), (33, 64, 130), (200, 96, 48)] {
             let x = rng.normals(rows * k);
             let w = rng.normals(n * k);
             let b = rng.normals(n);
@@ -251,7 +327,7 @@ mod tests {
 /// that it vectorises; `exp_in_place` picks AVX-512 or AVX2 at run time.
 #[inline(always)]
 fn expf_poly(x: f32) -> f32 {
-    let x = x.clamp(-87.3, 88.7);
+    let x = x.clamp(-87.3, 88.3);
     let fx = (x * std::f32::consts::LOG2_E + 0.5).floor();
     let r = x - fx * 0.693_359_4 - fx * -2.121_944_4e-4;
     let z = r * r;
@@ -259,7 +335,12 @@ fn expf_poly(x: f32) -> f32 {
         * r
         + 0.5;
     let y = p * z + r + 1.0;
-    y * f32::from_bits((((fx as i32) + 127) as u32) << 23)
+    // 2^fx without a float-to-int cast: `fx` is a small integer, so adding 1.5 * 2^23
+    // leaves it in the low mantissa bits (two's complement once the constant's bits are
+    // taken away). A saturating `as i32` cast would not vectorise, and this stays
+    // defined for NaN.
+    let n = (fx + 12_582_912.0).to_bits().wrapping_sub(0x4B40_0000);
+    y * f32::from_bits(n.wrapping_add(127) << 23)
 }
 
 #[inline(always)]
