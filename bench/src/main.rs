@@ -1,8 +1,12 @@
 //! lmoe benchmarks. Every figure is a ratio against a baseline measured in the same run,
 //! or a percentile with its count; see `lmoe-bench --help`.
 
+// The server's own allocator and its tuning, so in-process model figures are the server's.
+#[path = "../../service/src/heap.rs"]
+#[allow(dead_code)]
+mod heap;
 #[global_allocator]
-static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+static GLOBAL: heap::Counting = heap::Counting;
 
 mod all;
 mod model;
@@ -41,6 +45,7 @@ enum Cmd {
 }
 
 fn main() {
+    heap::tune();
     iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
     let cli = Cli::parse();
     let r = match cli.command {

@@ -3,6 +3,11 @@
 //! bytes live on the heap. RSS swings by about 10% on a timescale of a minute without a
 //! leak, because the allocator keeps freed pages and hands them back when it sees fit; the
 //! live count is exact, so `lmoe status` and the soak test can tell a leak from that.
+//!
+//! [`tune`] lengthens mimalloc's purge delay: with its default (1 s) the large activation
+//! buffers freed at the end of the CLIP vision pass are handed back to the kernel while
+//! the heads run, and the next step page-faults and zeroes them again (about 7% of a
+//! default-size step on this machine, `lmoe-bench model`).
 
 use std::alloc::{GlobalAlloc, Layout};
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -46,4 +51,42 @@ unsafe impl GlobalAlloc for Counting {
 /// Bytes allocated and not yet freed.
 pub fn live_bytes() -> u64 {
     LIVE.load(Ordering::Relaxed)
+}
+
+/// `mi_option_purge_delay` in mimalloc v3's `mi_option_e` (`mimalloc.h`); libmimalloc-sys
+/// exports the functions but not this constant.
+const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
+
+/// Freed memory stays mapped this long before mimalloc may return it to the OS: longer
+/// than a default-size step, so a busy server reuses its activation pages, while an idle
+/// one still gives them back.
+pub const PURGE_DELAY_MS: i64 = 10_000;
+
+/// Apply [`PURGE_DELAY_MS`] unless the user set `MIMALLOC_PURGE_DELAY` themselves.
+pub fn tune() {
+    if std::env::var_os("MIMALLOC_PURGE_DELAY").is_none() {
+        // SAFETY: mi_option_set only stores the value; any option id in range is valid.
+        unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, PURGE_DELAY_MS as _) };
+    }
+}
+
+/// mimalloc's current purge delay, in ms.
+#[cfg(test)]
+fn purge_delay_ms() -> i64 {
+    // SAFETY: reads an option value.
+    unsafe { libmimalloc_sys::mi_option_get(MI_OPTION_PURGE_DELAY) as i64 }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn the_option_id_is_mimallocs_purge_delay() {
+        // mimalloc v3's documented default purge delay is 1000 ms; no neighbouring option
+        // defaults to that, so this fails if the enum moved.
+        if std::env::var_os("MIMALLOC_PURGE_DELAY").is_none() {
+            assert_eq!(super::purge_delay_ms(), 1000);
+            super::tune();
+            assert_eq!(super::purge_delay_ms(), super::PURGE_DELAY_MS);
+        }
+    }
 }

@@ -62,6 +62,7 @@ fn stop_flag() -> Arc<AtomicBool> {
 }
 
 fn main() {
+    heap::tune();
     tracing_subscriber::fmt()
         .with_writer(std::io::stderr)
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
