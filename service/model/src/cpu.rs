@@ -13,6 +13,37 @@
 use candle_core::{CpuStorage, Storage, Tensor};
 use rayon::prelude::*;
 
+/// `$vis fn $name(args) -> R` that runs `$body(args)` compiled for AVX-512 or AVX2 + FMA
+/// when the CPU has them (detected at run time), and for the build's baseline otherwise.
+/// `$body` must be `#[inline(always)]` so each copy is vectorised for its own target.
+macro_rules! multiversion {
+    ($(#[$m:meta])* $vis:vis fn $name:ident($($a:ident: $t:ty),* $(,)?) $(-> $r:ty)? => $body:ident) => {
+        $(#[$m])*
+        $vis fn $name($($a: $t),*) $(-> $r)? {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f,fma")]
+                unsafe fn v4($($a: $t),*) $(-> $r)? {
+                    $body($($a),*)
+                }
+                #[target_feature(enable = "avx2,fma")]
+                unsafe fn v3($($a: $t),*) $(-> $r)? {
+                    $body($($a),*)
+                }
+                if is_x86_feature_detected!("avx512f") {
+                    // SAFETY: the features were detected at run time.
+                    return unsafe { v4($($a),*) };
+                }
+                if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+                    // SAFETY: the features were detected at run time.
+                    return unsafe { v3($($a),*) };
+                }
+            }
+            $body($($a),*)
+        }
+    };
+}
+
 /// Element-wise activation fused after a linear layer.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Act {
@@ -126,13 +157,12 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
     s
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn block_avx2(x: &[f32], rows: usize, k: usize, w: &[f32], out: &mut [f32], n0: usize) {
-    block_generic(x, rows, k, w, out, n0)
-}
+multiversion!(
+    /// Output features `n0..n0 + out.len() / rows` (stored transposed: feature-major),
+    /// one dot product at a time (CPUs without AVX-512).
+    fn block_fallback(x: &[f32], rows: usize, k: usize, w: &[f32], out: &mut [f32], n0: usize) => block_generic
+);
 
-/// Output features `n0..n0 + out.len() / rows` (stored transposed: feature-major).
 #[inline(always)]
 fn block_generic(x: &[f32], rows: usize, k: usize, w: &[f32], out: &mut [f32], n0: usize) {
     for (j, o) in out.chunks_exact_mut(rows).enumerate() {
@@ -230,21 +260,15 @@ fn small_rows(x: &[f32], rows: usize, k: usize, w: &[f32], n: usize) -> Vec<f32>
     let mut t = vec![0f32; n * rows];
     let per = 16usize;
     #[cfg(target_arch = "x86_64")]
-    let (v4, v3) =
-        (is_x86_feature_detected!("avx512f"), is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma"));
+    let v4 = is_x86_feature_detected!("avx512f");
     t.par_chunks_mut(per * rows).enumerate().for_each(|(ci, out)| {
         let n0 = ci * per;
         #[cfg(target_arch = "x86_64")]
-        {
-            // SAFETY: the features were detected at run time.
-            if v4 {
-                return unsafe { avx512::block(x, rows, k, w, out, n0) };
-            }
-            if v3 {
-                return unsafe { block_avx2(x, rows, k, w, out, n0) };
-            }
+        if v4 {
+            // SAFETY: the feature was detected at run time.
+            return unsafe { avx512::block(x, rows, k, w, out, n0) };
         }
-        block_generic(x, rows, k, w, out, n0)
+        block_fallback(x, rows, k, w, out, n0)
     });
     let mut y = vec![0f32; rows * n];
     for j in 0..n {
@@ -350,48 +374,154 @@ fn exp_body(xs: &mut [f32]) {
     }
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,fma")]
-unsafe fn exp_avx512(xs: &mut [f32]) {
-    exp_body(xs)
-}
+multiversion!(
+    /// `x = exp(x)` element-wise.
+    pub fn exp_in_place(xs: &mut [f32]) => exp_body
+);
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn exp_avx2(xs: &mut [f32]) {
-    exp_body(xs)
-}
-
-/// `x = exp(x)` element-wise.
-pub fn exp_in_place(xs: &mut [f32]) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if is_x86_feature_detected!("avx512f") {
-            // SAFETY: feature detected at run time.
-            return unsafe { exp_avx512(xs) };
-        }
-        if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
-            // SAFETY: features detected at run time.
-            return unsafe { exp_avx2(xs) };
+/// Largest value, over 16 independent lanes (a serial fold is one dependency chain).
+#[inline(always)]
+fn max_lanes(xs: &[f32]) -> f32 {
+    let mut acc = [f32::NEG_INFINITY; 16];
+    let (c, r) = xs.as_chunks::<16>();
+    for x in c {
+        for l in 0..16 {
+            acc[l] = acc[l].max(x[l]);
         }
     }
-    exp_body(xs)
+    r.iter().chain(acc.iter()).copied().fold(f32::NEG_INFINITY, f32::max)
 }
 
-/// In-place softmax of the first `valid` entries of `row`; the rest (masked) become 0.
-fn softmax_row(row: &mut [f32], valid: usize) {
-    let m = row[..valid].iter().copied().fold(f32::NEG_INFINITY, f32::max);
-    for v in &mut row[..valid] {
-        *v -= m;
+/// Sum over 16 independent lanes.
+#[inline(always)]
+fn sum_lanes(xs: &[f32]) -> f32 {
+    let mut acc = [0f32; 16];
+    let (c, r) = xs.as_chunks::<16>();
+    for x in c {
+        for l in 0..16 {
+            acc[l] += x[l];
+        }
     }
-    exp_in_place(&mut row[..valid]);
-    let s: f32 = row[..valid].iter().sum();
-    let inv = 1.0 / s;
-    for v in &mut row[..valid] {
-        *v *= inv;
+    acc.iter().sum::<f32>() + r.iter().sum::<f32>()
+}
+
+/// In-place softmax of the first `valid` entries of each `sk`-long row; the rest (masked)
+/// become 0. `causal` rows `i` keep `i + 1` entries.
+#[inline(always)]
+fn softmax_rows_body(scores: &mut [f32], sk: usize, causal: bool) {
+    for (i, row) in scores.chunks_exact_mut(sk).enumerate() {
+        let valid = if causal { (i + 1).min(sk) } else { sk };
+        let m = max_lanes(&row[..valid]);
+        for v in &mut row[..valid] {
+            *v = expf_poly(*v - m);
+        }
+        let inv = 1.0 / sum_lanes(&row[..valid]);
+        for v in &mut row[..valid] {
+            *v *= inv;
+        }
+        row[valid..].fill(0.0);
     }
-    for v in &mut row[valid..] {
-        *v = 0.0;
+}
+
+multiversion!(fn softmax_rows(scores: &mut [f32], sk: usize, causal: bool) => softmax_rows_body);
+
+// ------------------------------------------------------------------------------------
+// normalisation
+// ------------------------------------------------------------------------------------
+
+/// LayerNorm of each `d`-wide row: two-pass mean and variance (as PyTorch), over lanes.
+#[inline(always)]
+fn layer_norm_body(x: &[f32], y: &mut [f32], d: usize, w: &[f32], b: &[f32], eps: f32) {
+    for (xr, yr) in x.chunks_exact(d).zip(y.chunks_exact_mut(d)) {
+        let mean = sum_lanes(xr) / d as f32;
+        for (o, &v) in yr.iter_mut().zip(xr) {
+            *o = v - mean;
+        }
+        let mut acc = [0f32; 16];
+        let (c, r) = yr.as_chunks::<16>();
+        for v in c {
+            for l in 0..16 {
+                acc[l] = v[l].mul_add(v[l], acc[l]);
+            }
+        }
+        let var = (acc.iter().sum::<f32>() + r.iter().map(|v| v * v).sum::<f32>()) / d as f32;
+        let inv = 1.0 / (var + eps).sqrt();
+        for ((o, &g), &bb) in yr.iter_mut().zip(w).zip(b) {
+            *o = (*o * inv).mul_add(g, bb);
+        }
+    }
+}
+
+/// RMSNorm of each `d`-wide row: `x * rsqrt(mean(x^2) + eps) * w`.
+#[inline(always)]
+fn rms_norm_body(x: &[f32], y: &mut [f32], d: usize, w: &[f32], eps: f32) {
+    for (xr, yr) in x.chunks_exact(d).zip(y.chunks_exact_mut(d)) {
+        let mut acc = [0f32; 16];
+        let (c, r) = xr.as_chunks::<16>();
+        for v in c {
+            for l in 0..16 {
+                acc[l] = v[l].mul_add(v[l], acc[l]);
+            }
+        }
+        let ms = (acc.iter().sum::<f32>() + r.iter().map(|v| v * v).sum::<f32>()) / d as f32;
+        let inv = 1.0 / (ms + eps).sqrt();
+        for ((o, &v), &g) in yr.iter_mut().zip(xr).zip(w) {
+            *o = v * inv * g;
+        }
+    }
+}
+
+multiversion!(fn layer_norm_rows(x: &[f32], y: &mut [f32], d: usize, w: &[f32], b: &[f32], eps: f32) => layer_norm_body);
+multiversion!(fn rms_norm_rows(x: &[f32], y: &mut [f32], d: usize, w: &[f32], eps: f32) => rms_norm_body);
+
+/// Rows per parallel task: about 16 K values.
+fn norm_chunk(d: usize) -> usize {
+    d * (16_384 / d.max(1)).max(1)
+}
+
+/// LayerNorm over the last dimension of `x` (rows of `d`), weight `w`, bias `b`.
+pub fn layer_norm(x: &[f32], d: usize, w: &[f32], b: &[f32], eps: f32) -> Vec<f32> {
+    let mut y = vec![0f32; x.len()];
+    let c = norm_chunk(d);
+    y.par_chunks_mut(c).zip(x.par_chunks(c)).for_each(|(y, x)| layer_norm_rows(x, y, d, w, b, eps));
+    y
+}
+
+/// RMSNorm over the last dimension of `x` (rows of `d`), weight `w`.
+pub fn rms_norm(x: &[f32], d: usize, w: &[f32], eps: f32) -> Vec<f32> {
+    let mut y = vec![0f32; x.len()];
+    let c = norm_chunk(d);
+    y.par_chunks_mut(c).zip(x.par_chunks(c)).for_each(|(y, x)| rms_norm_rows(x, y, d, w, eps));
+    y
+}
+
+#[cfg(test)]
+mod norm_tests {
+    use super::*;
+
+    #[test]
+    fn norms_match_their_definitions_in_f64() {
+        let mut rng = crate::rng::SeededRng::new(5);
+        for d in [7usize, 16, 33, 768] {
+            let rows = 5;
+            let x: Vec<f32> = rng.normals(rows * d).iter().map(|v| v * 3.0 + 1.5).collect();
+            let w = rng.normals(d);
+            let b = rng.normals(d);
+            let ln = layer_norm(&x, d, &w, &b, 1e-5);
+            let rms = rms_norm(&x, d, &w, 1e-6);
+            for r in 0..rows {
+                let xr: Vec<f64> = x[r * d..(r + 1) * d].iter().map(|&v| v as f64).collect();
+                let m = xr.iter().sum::<f64>() / d as f64;
+                let var = xr.iter().map(|v| (v - m) * (v - m)).sum::<f64>() / d as f64;
+                let ms = xr.iter().map(|v| v * v).sum::<f64>() / d as f64;
+                for i in 0..d {
+                    let want_ln = (xr[i] - m) / (var + 1e-5).sqrt() * w[i] as f64 + b[i] as f64;
+                    let want_rms = xr[i] / (ms + 1e-6).sqrt() * w[i] as f64;
+                    assert!((ln[r * d + i] as f64 - want_ln).abs() < 1e-5, "ln d={d} r={r} i={i}");
+                    assert!((rms[r * d + i] as f64 - want_rms).abs() < 1e-5, "rms d={d} r={r} i={i}");
+                }
+            }
+        }
     }
 }
 
@@ -464,9 +594,7 @@ pub fn attention(
                     gemm::Parallelism::None,
                 );
             }
-            for (i, row) in scores.chunks_exact_mut(sk).enumerate() {
-                softmax_row(row, if causal { (i + 1).min(sk) } else { sk });
-            }
+            softmax_rows(scores, sk, causal);
             let dst = &dst;
             unsafe {
                 gemm::gemm(

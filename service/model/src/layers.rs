@@ -64,7 +64,7 @@ impl Linear {
     }
 }
 
-/// LayerNorm over the last dimension (fused candle op).
+/// LayerNorm over the last dimension: [`cpu::layer_norm`] on CPU, candle's fused op elsewhere.
 #[derive(Debug, Clone)]
 pub struct LayerNorm {
     w: Tensor,
@@ -82,7 +82,15 @@ impl LayerNorm {
     }
 
     pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        candle_nn::ops::layer_norm(&x.contiguous()?, &self.w, &self.b, self.eps)
+        let x = x.contiguous()?;
+        let d = self.w.elem_count();
+        let fast = with_cpu_f32(&x, |xs| {
+            with_cpu_f32(&self.w, |w| with_cpu_f32(&self.b, |b| cpu::layer_norm(xs, d, w, b, self.eps)))
+        });
+        match fast {
+            Some(Some(Some(y))) if x.dim(candle_core::D::Minus1)? == d => Tensor::from_vec(y, x.shape(), x.device()),
+            _ => candle_nn::ops::layer_norm(&x, &self.w, &self.b, self.eps),
+        }
     }
 }
 

@@ -189,7 +189,12 @@ impl RmsNorm {
         Ok(Self { w: get(vb, &format!("{n}.weight"))?, eps: eps as f32 })
     }
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        candle_nn::ops::rms_norm(&x.contiguous()?, &self.w, self.eps)
+        let x = x.contiguous()?;
+        let d = self.w.elem_count();
+        match with_cpu_f32(&x, |xs| with_cpu_f32(&self.w, |w| cpu::rms_norm(xs, d, w, self.eps))) {
+            Some(Some(y)) if x.dim(candle_core::D::Minus1)? == d => Tensor::from_vec(y, x.shape(), x.device()),
+            _ => candle_nn::ops::rms_norm(&x, &self.w, self.eps),
+        }
     }
 }
 
