@@ -237,9 +237,12 @@ pub fn all(a: AllArgs) -> Result<(), String> {
         }
         let _ = writeln!(
             md,
-            "| CLIP text, cached | {:.3} |\n\nPeak RSS {:.0} MiB.",
+            "| CLIP text, cached | {:.3} |\n\nPeak RSS {:.0} MiB. The same whole step on candle's ops alone \
+             (lmoe's CPU kernels off, the path other devices take): {:.1} ms, so the kernels give **{:.2}x**.",
             f(&mv["text_cached_ms"]),
-            f(&mv["peak_rss_mib"])
+            f(&mv["peak_rss_mib"]),
+            f(&mv["whole_step_portable_ms"]),
+            f(&mv["whole_step_portable_ms"]) / f(&mv["whole_step_ms"])
         );
         match mv["reference"]["whole_step_ms"].as_f64() {
             Some(t) => {

@@ -152,6 +152,11 @@ pub fn model(a: ModelArgs) -> Result<serde_json::Value, String> {
     let (m, n) = time(a.runs, || engine.step(&policy, &req).map(|o| o.actions.len()));
     rows.push(Row { name: "whole step, text cached", median: m, min: n });
     let text_cached = engine.step(&policy, &req).map_err(|e| e.to_string())?.timings.text;
+    // The same step on candle's ops alone (lmoe's CPU kernels off): what the kernels give,
+    // and the path other devices take.
+    lmoe_model::cpu::set_kernels(false);
+    let (portable, _) = time(a.runs.min(2), || engine.step(&policy, &req).map(|o| o.actions.len()));
+    lmoe_model::cpu::set_kernels(true);
     println!(
         "lmoe model bench: size={} runs={} threads={} (candle CPU pool) backbone=SYNTHETIC seed 0; load {:.1} s",
         a.size,
@@ -164,8 +169,15 @@ pub fn model(a: ModelArgs) -> Result<serde_json::Value, String> {
         println!("{:<48} {:>10.1} {:>9.1}", r.name, r.median.as_secs_f64() * 1e3, r.min.as_secs_f64() * 1e3);
     }
     println!("{:<48} {:>10.3}", "CLIP text, cached (lookup)", text_cached.as_secs_f64() * 1e3);
-    println!("peak RSS: {:.0} MiB", peak_rss_mib());
     let whole = rows.last().map_or(f64::NAN, |r| r.median.as_secs_f64() * 1e3);
+    let portable_ms = portable.as_secs_f64() * 1e3;
+    println!(
+        "{:<48} {:>10.1}   (kernels: {:.2}x faster)",
+        "whole step, candle ops only (kernels off)",
+        portable_ms,
+        portable_ms / whole
+    );
+    println!("peak RSS: {:.0} MiB", peak_rss_mib());
     let theirs = reference(&a, whole);
     let v = serde_json::json!({
         "size": a.size,
@@ -174,6 +186,7 @@ pub fn model(a: ModelArgs) -> Result<serde_json::Value, String> {
         "stages": rows.iter().map(|r| serde_json::json!({"name": r.name, "median_ms": r.median.as_secs_f64() * 1e3})).collect::<Vec<_>>(),
         "text_cached_ms": text_cached.as_secs_f64() * 1e3,
         "whole_step_ms": whole,
+        "whole_step_portable_ms": portable_ms,
         "peak_rss_mib": peak_rss_mib(),
         "reference": theirs.as_ref().map(|(t, text)| serde_json::json!({"whole_step_ms": t, "output": text})),
         "ratio_lmoe_over_pytorch": theirs.as_ref().map(|(t, _)| whole / t),

@@ -10,6 +10,8 @@
 //!
 //! Other devices (CUDA) use candle's ops.
 
+use std::sync::atomic::{AtomicBool, Ordering};
+
 use candle_core::{CpuStorage, Storage, Tensor};
 use rayon::prelude::*;
 
@@ -57,9 +59,26 @@ pub enum Act {
 /// Rows at or below this use the weight-streaming kernel.
 const SMALL_ROWS: usize = 32;
 
+static KERNELS: AtomicBool = AtomicBool::new(true);
+
+/// Turn this module's kernels off (or back on) for the whole process. Off, every layer runs
+/// candle's portable ops on CPU too: the code path other devices (CUDA) take, which the
+/// golden tests can then check on a machine without a GPU. On by default.
+pub fn set_kernels(enabled: bool) {
+    KERNELS.store(enabled, Ordering::Relaxed);
+}
+
+/// Whether the CPU kernels are in use (see [`set_kernels`]).
+pub fn kernels_enabled() -> bool {
+    KERNELS.load(Ordering::Relaxed)
+}
+
 /// Run `f` on the contiguous f32 data of a CPU tensor; `None` on other devices, dtypes or
-/// layouts.
+/// layouts, and when the kernels are off: the caller then uses candle's ops.
 pub fn with_cpu_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Option<R> {
+    if !kernels_enabled() {
+        return None;
+    }
     let (storage, layout) = t.storage_and_layout();
     match &*storage {
         Storage::Cpu(CpuStorage::F32(v)) => {
