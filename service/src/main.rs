@@ -83,7 +83,22 @@ fn main() {
         Command::Status(a) => control::status(a),
     };
     if let Err(e) = r {
-        eprintln!("lmoe: error: {e:#}");
+        eprintln!("lmoe: error: {}", one_line(&e));
         std::process::exit(1);
+    }
+}
+
+/// An error and its causes in one line: `a: b: c`, each cause cut at its first line break
+/// (candle appends a backtrace to its errors when `RUST_BACKTRACE` is set).
+fn one_line(e: &anyhow::Error) -> String {
+    e.chain().map(|c| c.to_string().lines().next().unwrap_or("").trim().to_string()).collect::<Vec<_>>().join(": ")
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn errors_print_in_one_line() {
+        let e = anyhow::anyhow!("backend failed\n   0: frame\n   1: frame").context("opening CUDA device 0");
+        assert_eq!(super::one_line(&e), "opening CUDA device 0: backend failed");
     }
 }

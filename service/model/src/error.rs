@@ -33,8 +33,9 @@ pub enum ModelError {
     /// A model output was not finite (a poisoned checkpoint or input).
     #[error("non-finite output in {0}")]
     NonFinite(&'static str),
-    /// An error inside candle, with the operation that raised it.
-    #[error("{context}: {source}")]
+    /// An error inside candle, with the operation that raised it (without the backtrace
+    /// candle attaches when `RUST_BACKTRACE` is set, so it still reads as one line).
+    #[error("{context}: {}", candle_message(source))]
     Candle {
         context: &'static str,
         #[source]
@@ -43,6 +44,15 @@ pub enum ModelError {
 }
 
 pub type Result<T, E = ModelError> = std::result::Result<T, E>;
+
+/// A candle error's message without its captured backtrace.
+pub fn candle_message(e: &candle_core::Error) -> String {
+    match e {
+        candle_core::Error::WithBacktrace { inner, .. } => candle_message(inner),
+        candle_core::Error::Context { inner, context } => format!("{context}: {}", candle_message(inner)),
+        e => e.to_string(),
+    }
+}
 
 impl ModelError {
     pub(crate) fn config(field: impl Into<String>, reason: impl Into<String>) -> Self {
@@ -64,5 +74,22 @@ pub(crate) trait CandleContext<T> {
 impl<T> CandleContext<T> for candle_core::Result<T> {
     fn ctx(self, context: &'static str) -> Result<T> {
         self.map_err(|source| ModelError::Candle { context, source })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn candle_errors_read_as_one_line_even_with_a_backtrace() {
+        let inner = candle_core::Error::Msg("no CUDA device".into());
+        let bt = candle_core::Error::WithBacktrace {
+            inner: Box::new(inner),
+            backtrace: Box::new(std::backtrace::Backtrace::force_capture()),
+        };
+        assert!(bt.to_string().contains('\n'), "candle prints the backtrace");
+        let e = ModelError::Candle { context: "opening the device", source: bt };
+        assert_eq!(e.to_string(), "opening the device: no CUDA device");
     }
 }
