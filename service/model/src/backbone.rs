@@ -90,6 +90,38 @@ impl ClipTokenizer {
     }
 }
 
+/// Arithmetic of the frozen backbone's linear layers.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Precision {
+    /// f32 throughout: exact to MODEL.md within the golden tolerance. The default.
+    #[default]
+    F32,
+    /// Opt-in: linear layers (patch embedding, qkv, out, fc1, fc2 of both towers) with
+    /// bf16 inputs and f32 sums on Intel AMX; attention and norms stay f32. Features stay
+    /// within cosine 0.999 of f32 (tested on the golden inputs).
+    Bf16,
+}
+
+impl std::str::FromStr for Precision {
+    type Err = ModelError;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "f32" => Ok(Self::F32),
+            "bf16" => Ok(Self::Bf16),
+            o => Err(ModelError::config("backbone precision", format!("'{o}': expected f32 or bf16"))),
+        }
+    }
+}
+
+impl std::fmt::Display for Precision {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Self::F32 => "f32",
+            Self::Bf16 => "bf16 (AMX, opt-in)",
+        })
+    }
+}
+
 /// The frozen CLIP backbone, resident once and shared by every checkpoint.
 pub struct Backbone {
     pub config: ClipConfig,
@@ -98,6 +130,7 @@ pub struct Backbone {
     pub tokenizer: ClipTokenizer,
     pub source: BackboneSource,
     pub device: Device,
+    precision: Precision,
 }
 
 impl std::fmt::Debug for Backbone {
@@ -195,7 +228,39 @@ impl Backbone {
             tokenizer,
             source,
             device: device.clone(),
+            precision: Precision::F32,
         })
+    }
+
+    pub fn precision(&self) -> Precision {
+        self.precision
+    }
+
+    /// Switch the backbone's linear layers to `p`. bf16 needs a CPU device with AMX-BF16
+    /// (Intel Sapphire Rapids or newer, Linux 5.16 or newer); anything else is an error.
+    pub fn set_precision(&mut self, p: Precision) -> Result<()> {
+        if p == self.precision {
+            return Ok(());
+        }
+        if p == Precision::F32 {
+            return Err(ModelError::config("backbone precision", "a bf16 backbone cannot go back to f32: reload it"));
+        }
+        if !self.device.is_cpu() {
+            return Err(ModelError::config(
+                "backbone precision",
+                "bf16 runs on CPU AMX tiles only; use f32 on this device",
+            ));
+        }
+        if !crate::amx::available() {
+            return Err(ModelError::config(
+                "backbone precision",
+                "bf16 needs AMX-BF16 (Intel Sapphire Rapids or newer, Linux 5.16+); this CPU or OS lacks it",
+            ));
+        }
+        self.vision.use_bf16()?;
+        self.text.use_bf16()?;
+        self.precision = p;
+        Ok(())
     }
 
     /// Vision `last_hidden_state` of `(10, 3, S, S)` pixel values.

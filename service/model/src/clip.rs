@@ -290,6 +290,13 @@ impl ClipLayer {
         })
     }
 
+    fn use_bf16(&mut self) -> Result<()> {
+        for l in [&mut self.qkv, &mut self.out, &mut self.fc1, &mut self.fc2] {
+            l.use_bf16()?;
+        }
+        Ok(())
+    }
+
     /// One pre-LN block; `causal` masks future tokens (the text tower).
     fn forward(&self, x: &Tensor, causal: bool) -> candle_core::Result<Tensor> {
         let (b, s, d) = x.dims3()?;
@@ -315,12 +322,12 @@ impl ClipLayer {
 /// The vision tower: `(B, 3, S, S)` pixel values to `last_hidden_state` `(B, N, Hv)`.
 #[derive(Debug, Clone)]
 pub struct ClipVision {
-    patch_w: Tensor, // (Hv, 3 P P)
-    class: Tensor,   // (1, 1, Hv)
-    pos: Tensor,     // (N, Hv)
+    patch: Linear, // (Hv, 3 P P), no bias
+    class: Tensor, // (1, 1, Hv)
+    pos: Tensor,   // (N, Hv)
     pre_ln: LayerNorm,
     layers: Vec<ClipLayer>,
-    patch: usize,
+    patch_size: usize,
     hidden: usize,
 }
 
@@ -339,28 +346,37 @@ impl ClipVision {
             })
             .collect::<Result<_>>()?;
         Ok(Self {
-            patch_w: g("embeddings.patch_embedding.weight")?
-                .reshape((h, c.num_channels * c.patch_size * c.patch_size))
-                .ctx("patch weight")?,
+            patch: Linear::new(
+                g("embeddings.patch_embedding.weight")?
+                    .reshape((h, c.num_channels * c.patch_size * c.patch_size))
+                    .ctx("patch weight")?,
+                None,
+            ),
             class: g("embeddings.class_embedding")?.reshape((1, 1, h)).ctx("class embedding")?,
             pos: g("embeddings.position_embedding.weight")?,
             pre_ln: LayerNorm::load(vb, "vision_model.pre_layrnorm", c.layer_norm_eps)?,
             layers,
-            patch: c.patch_size,
+            patch_size: c.patch_size,
             hidden: h,
         })
     }
 
+    /// Run the patch embedding and every block's linear layers in bf16 on AMX.
+    pub fn use_bf16(&mut self) -> Result<()> {
+        self.patch.use_bf16()?;
+        self.layers.iter_mut().try_for_each(ClipLayer::use_bf16)
+    }
+
     pub fn forward(&self, pixel_values: &Tensor) -> candle_core::Result<Tensor> {
         let (b, c, s, _) = pixel_values.dims4()?;
-        let (p, g) = (self.patch, s / self.patch);
+        let (p, g) = (self.patch_size, s / self.patch_size);
         // The patch convolution (stride = kernel, no bias) as one matmul over unfolded patches.
         let patches = pixel_values
             .reshape((b, c, g, p, g, p))?
             .permute((0, 2, 4, 1, 3, 5))?
             .contiguous()?
             .reshape((b * g * g, c * p * p))?;
-        let emb = patches.matmul(&self.patch_w.t()?)?.reshape((b, g * g, self.hidden))?;
+        let emb = self.patch.forward(&patches)?.reshape((b, g * g, self.hidden))?;
         let cls = self.class.broadcast_as((b, 1, self.hidden))?;
         let x = Tensor::cat(&[&cls, &emb], 1)?.broadcast_add(&self.pos)?;
         let mut x = self.pre_ln.forward(&x)?;
@@ -400,6 +416,11 @@ impl ClipText {
 
     pub fn max_tokens(&self) -> usize {
         self.max_pos
+    }
+
+    /// Run every block's linear layers in bf16 on AMX.
+    pub fn use_bf16(&mut self) -> Result<()> {
+        self.layers.iter_mut().try_for_each(ClipLayer::use_bf16)
     }
 
     pub fn forward(&self, ids: &[u32]) -> candle_core::Result<Tensor> {

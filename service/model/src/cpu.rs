@@ -92,8 +92,28 @@ pub fn with_cpu_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Option<R> {
 /// `y = act(x W^T + b)` for `x` (rows, k), `w` (n, k) row-major, `b` (n).
 pub fn linear(x: &[f32], rows: usize, k: usize, w: &[f32], n: usize, b: Option<&[f32]>, act: Act) -> Vec<f32> {
     let mut y = if rows <= SMALL_ROWS { small_rows(x, rows, k, w, n) } else { gemm_rows(x, rows, k, w, n) };
+    bias_act(&mut y, n, b, act);
+    y
+}
+
+/// [`linear`] with bf16 inputs on AMX tiles (f32 sums): see [`crate::amx`].
+pub fn linear_bf16(
+    x: &[f32],
+    rows: usize,
+    k: usize,
+    w: &crate::amx::PackedBf16,
+    b: Option<&[f32]>,
+    act: Act,
+) -> Vec<f32> {
+    let mut y = crate::amx::matmul(x, rows, k, w);
+    bias_act(&mut y, w.n(), b, act);
+    y
+}
+
+/// `y = act(y + b)` over rows of `n`, in one parallel pass.
+fn bias_act(y: &mut [f32], n: usize, b: Option<&[f32]>, act: Act) {
     if b.is_none() && act == Act::None {
-        return y;
+        return;
     }
     let rows_per_task = (4096 / n).max(1);
     y.par_chunks_mut(n * rows_per_task).for_each(|c| {
@@ -122,7 +142,6 @@ pub fn linear(x: &[f32], rows: usize, k: usize, w: &[f32], n: usize, b: Option<&
             }
         }
     });
-    y
 }
 
 fn gemm_rows(x: &[f32], rows: usize, k: usize, w: &[f32], n: usize) -> Vec<f32> {

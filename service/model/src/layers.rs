@@ -1,8 +1,11 @@
 //! Layers shared by the CLIP towers and the policy heads.
 
+use std::sync::Arc;
+
 use candle_core::{Device, Tensor};
 use candle_nn::VarBuilder;
 
+use crate::amx::PackedBf16;
 use crate::cpu::{self, with_cpu_f32, Act};
 use crate::error::{CandleContext, Result};
 
@@ -13,17 +16,28 @@ use crate::error::{CandleContext, Result};
 pub struct Linear {
     w: Tensor,
     b: Option<Tensor>,
+    /// The weight as bf16 AMX tiles, when the layer runs in bf16 ([`Self::use_bf16`]).
+    bf16: Option<Arc<PackedBf16>>,
 }
 
 impl Linear {
     pub fn new(w: Tensor, b: Option<Tensor>) -> Self {
-        Self { w, b }
+        Self { w, b, bf16: None }
     }
 
     pub fn load(vb: &VarBuilder, name: &str, bias: bool) -> Result<Self> {
         let w = vb.get_unchecked(&format!("{name}.weight")).ctx("loading a linear weight")?;
         let b = if bias { Some(vb.get_unchecked(&format!("{name}.bias")).ctx("loading a linear bias")?) } else { None };
-        Ok(Self { w, b })
+        Ok(Self::new(w, b))
+    }
+
+    /// Run this layer's product in bf16 on AMX from now on (CPU only; the caller checks
+    /// [`crate::amx::available`]). The f32 weight stays for the portable path.
+    pub fn use_bf16(&mut self) -> Result<()> {
+        let (n, k) = self.w.dims2().ctx("linear weight shape")?;
+        let w = crate::weights::to_vec_f32(&self.w)?;
+        self.bf16 = Some(Arc::new(PackedBf16::pack(&w, n, k)));
+        Ok(())
     }
 
     pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
@@ -40,12 +54,16 @@ impl Linear {
         *out.last_mut().expect("rank >= 1") = n;
         if x.device().is_cpu() {
             let x = x.contiguous()?;
-            let fast = with_cpu_f32(&x, |xs| {
-                with_cpu_f32(&self.w, |ws| match &self.b {
-                    Some(b) => with_cpu_f32(b, |bs| cpu::linear(xs, rows, k, ws, n, Some(bs), act)),
-                    None => Some(cpu::linear(xs, rows, k, ws, n, None, act)),
-                })
-            });
+            let bias = |f: &dyn Fn(Option<&[f32]>) -> Vec<f32>| match &self.b {
+                Some(b) => with_cpu_f32(b, |bs| f(Some(bs))),
+                None => Some(f(None)),
+            };
+            let fast = match &self.bf16 {
+                Some(p) => with_cpu_f32(&x, |xs| Some(bias(&|b| cpu::linear_bf16(xs, rows, k, p, b, act)))),
+                None => with_cpu_f32(&x, |xs| {
+                    with_cpu_f32(&self.w, |ws| bias(&|b| cpu::linear(xs, rows, k, ws, n, b, act)))
+                }),
+            };
             if let Some(Some(Some(y))) = fast {
                 return Tensor::from_vec(y, out, x.device());
             }

@@ -28,6 +28,7 @@
 //! # Ok(()) }
 //! ```
 
+pub mod amx;
 pub mod backbone;
 pub mod checkpoint;
 pub mod clip;
@@ -43,7 +44,7 @@ pub mod preprocess;
 pub mod rng;
 pub mod weights;
 
-pub use backbone::{Backbone, BackboneSource, ClipTokenizer};
+pub use backbone::{Backbone, BackboneSource, ClipTokenizer, Precision};
 pub use checkpoint::{CheckpointSource, Policy};
 pub use config::{PolicyConfig, N_VIEWS};
 pub use engine::{Engine, ImageInput, Noise, StageTimings, StepInfo, StepOutput, StepRequest, Trace};

@@ -1,0 +1,51 @@
+//! The opt-in bf16 backbone (AMX tiles): its vision and text features stay within cosine
+//! 0.999 of the f32 backbone's on the golden inputs of both fixtures. Needs a CPU with
+//! AMX-BF16; elsewhere the comparison skips (hardware, not software, so .ci/run cannot
+//! supply it) and only the refusal is checked.
+
+use candle_core::{Device, Tensor};
+use lmoe_model::{amx, Backbone, Precision};
+use lmoe_tests::golden::load;
+use lmoe_tests::{backbone_dir, TempDir};
+
+fn cosine(a: &[f32], b: &[f32]) -> f64 {
+    let dot: f64 = a.iter().zip(b).map(|(x, y)| *x as f64 * *y as f64).sum();
+    let na: f64 = a.iter().map(|x| (*x as f64).powi(2)).sum::<f64>().sqrt();
+    let nb: f64 = b.iter().map(|x| (*x as f64).powi(2)).sum::<f64>().sqrt();
+    dot / (na * nb)
+}
+
+#[test]
+fn bf16_features_stay_within_cosine_0999_of_f32() {
+    assert!("fp8".parse::<Precision>().is_err());
+    let tmp = TempDir::new("bf16");
+    for name in ["tiny", "alt"] {
+        let (f32_bb, _, g) = load(name, &tmp);
+        let mut bb = Backbone::load(backbone_dir(name, tmp.path()).to_str().unwrap(), &Device::Cpu).unwrap();
+        let r = bb.set_precision(Precision::Bf16);
+        if !amx::available() {
+            let e = r.expect_err("bf16 without AMX is refused").to_string();
+            assert!(e.contains("AMX"), "{e}");
+            eprintln!("SKIP: no AMX-BF16 on this CPU or OS; checked the refusal only");
+            return;
+        }
+        r.expect("bf16 backbone");
+        assert_eq!(bb.precision(), Precision::Bf16);
+        let s = bb.config.vision_config.image_size;
+        let px = Tensor::from_slice(g.get("pixel_values"), (10, 3, s, s), &Device::Cpu).unwrap();
+        let flat = |t: Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let (v32, v16) = (flat(f32_bb.vision_hidden(&px).unwrap()), flat(bb.vision_hidden(&px).unwrap()));
+        assert_ne!(v32, v16, "{name}: the bf16 path did not run");
+        let per_view = v32.len() / 10;
+        for (i, (a, b)) in v32.chunks(per_view).zip(v16.chunks(per_view)).enumerate() {
+            let c = cosine(a, b);
+            eprintln!("{name}: view {i} vision cosine {c:.6}");
+            assert!(c >= 0.999, "{name}: view {i} vision features cosine {c}");
+        }
+        let ids = bb.tokenizer.encode(&g.metadata["instruction"]).unwrap();
+        let (t32, t16) = (flat(f32_bb.text_hidden(&ids).unwrap()), flat(bb.text_hidden(&ids).unwrap()));
+        let c = cosine(&t32, &t16);
+        eprintln!("{name}: text cosine {c:.6}");
+        assert!(c >= 0.999, "{name}: text features cosine {c}");
+    }
+}
