@@ -90,6 +90,10 @@ pub struct Infer {
     json: bool,
     #[arg(long, default_value = "cpu")]
     device: String,
+    /// Backbone linear layers: `f32` (exact) or `bf16` (opt-in, Intel AMX; features within
+    /// cosine 0.999 of f32).
+    #[arg(long, default_value = "f32", value_parser = models::parse_precision)]
+    backbone_precision: lmoe_model::Precision,
 }
 
 fn parse_proprio(s: &str) -> Result<Vec<f32>> {
@@ -102,7 +106,7 @@ fn ms(d: std::time::Duration) -> f64 {
 
 pub fn infer(a: Infer) -> Result<()> {
     let dev = models::device(&a.device)?;
-    let backbone = models::load_backbone(&a.backbone, &dev)?;
+    let backbone = models::load_backbone(&a.backbone, &dev, a.backbone_precision)?;
     let policy = models::load_policy(&a.checkpoint, &backbone)?;
     let proprio = parse_proprio(&a.proprio)?;
     let c = policy.config.clone();

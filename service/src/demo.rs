@@ -33,6 +33,9 @@ pub struct Demo {
     /// Checkpoint for the server (default: the embedded SYNTHETIC heads).
     #[arg(long, default_value = "default")]
     pub checkpoint: String,
+    /// The server's backbone precision: `f32` or `bf16` (opt-in, Intel AMX).
+    #[arg(long, default_value = "f32")]
+    pub backbone_precision: String,
     #[arg(long)]
     pub ledger: Option<PathBuf>,
     #[arg(long)]
@@ -87,6 +90,7 @@ pub fn run(a: Demo, stop: Arc<AtomicBool>) -> Result<()> {
         name: "server",
         child: Command::new(&exe)
             .args(["serve", "--namespace", &ns, "--backbone", backbone, "--checkpoint", &a.checkpoint])
+            .args(["--backbone-precision", &a.backbone_precision])
             .stdout(Stdio::piped())
             .spawn()
             .context("starting the server")?,

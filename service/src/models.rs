@@ -6,7 +6,7 @@ use std::sync::Arc;
 
 use anyhow::{bail, Context, Result};
 use candle_core::Device;
-use lmoe_model::{Backbone, Policy, PolicyConfig};
+use lmoe_model::{Backbone, Policy, PolicyConfig, Precision};
 
 /// Seed of the embedded synthetic backbone.
 pub const DEFAULT_BACKBONE_SEED: u64 = 0;
@@ -35,13 +35,14 @@ fn cuda(_ordinal: &str) -> Result<Device> {
 
 /// `default` (synthetic ViT-B/16), `tiny` (synthetic tiny), a directory, or a Hugging
 /// Face repo id in the offline cache.
-pub fn load_backbone(arg: &str, device: &Device) -> Result<Arc<Backbone>> {
-    let b = match arg {
+pub fn load_backbone(arg: &str, device: &Device, precision: Precision) -> Result<Arc<Backbone>> {
+    let mut b = match arg {
         "default" => Backbone::synthetic("vit-b16", DEFAULT_BACKBONE_SEED, device),
         "tiny" => Backbone::synthetic("tiny", DEFAULT_BACKBONE_SEED, device),
         path => Backbone::load(path, device),
     }
     .with_context(|| format!("loading backbone '{arg}'"))?;
+    b.set_precision(precision).context("--backbone-precision")?;
     Ok(Arc::new(b))
 }
 
@@ -74,4 +75,9 @@ pub fn policy_config(arg: &str) -> Result<PolicyConfig> {
             PolicyConfig::from_json_str(&text).with_context(|| format!("config {path}"))?
         }
     })
+}
+
+/// `--backbone-precision`: `f32` (the default, exact to MODEL.md) or `bf16` (opt-in, AMX).
+pub fn parse_precision(s: &str) -> std::result::Result<Precision, String> {
+    s.parse().map_err(|e: lmoe_model::ModelError| e.to_string())
 }

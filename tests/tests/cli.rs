@@ -324,3 +324,41 @@ fn bad_inputs_fail_in_one_line() {
         assert!(lines[0].starts_with("lmoe: error:") && lines[0].contains(want), "{args:?}: {err}");
     }
 }
+
+#[test]
+fn backbone_precision_bf16_is_opt_in_and_close_to_f32() {
+    let tmp = TempDir::new("cli-bf16");
+    let bb = backbone_dir("tiny", tmp.path());
+    let ckpt = fixture("tiny").join("policy.safetensors");
+    let img = fixture("tiny").join("frame.png");
+    let base = vec![
+        "infer",
+        "--backbone",
+        bb.to_str().unwrap(),
+        "--checkpoint",
+        ckpt.to_str().unwrap(),
+        "--image",
+        img.to_str().unwrap(),
+        "--instruction",
+        INSTR,
+        PROPRIO,
+        "--noise-seed",
+        "5",
+        "--json",
+    ];
+    let (ok, out, err) = run_lmoe(&base, &[]);
+    assert!(ok, "{err}");
+    let f32_actions = actions(&json_of(&out));
+    let bf16_args: Vec<&str> = base.iter().copied().chain(["--backbone-precision", "bf16"]).collect();
+    let (ok, out, err) = run_lmoe(&bf16_args, &[]);
+    if lmoe_model::amx::available() {
+        assert!(ok, "{err}");
+        let d = lmoe_tests::max_abs_diff(&f32_actions, &actions(&json_of(&out)));
+        assert!(d > 0.0 && d < 0.05, "bf16 backbone actions differ from f32 by {d}");
+    } else {
+        assert!(!ok && err.lines().count() == 1 && err.contains("AMX"), "{err}");
+    }
+    let bad: Vec<&str> = base.iter().copied().chain(["--backbone-precision", "fp8"]).collect();
+    let (ok, _, err) = run_lmoe(&bad, &[]);
+    assert!(!ok && err.contains("expected f32 or bf16"), "{err}");
+}

@@ -39,6 +39,10 @@ pub struct Serve {
     pub checkpoint: String,
     #[arg(long, default_value = "cpu")]
     pub device: String,
+    /// Backbone linear layers: `f32` (exact) or `bf16` (opt-in, Intel AMX; features within
+    /// cosine 0.999 of f32).
+    #[arg(long, default_value = "f32", value_parser = crate::models::parse_precision)]
+    pub backbone_precision: lmoe_model::Precision,
     /// Refuse frames captured longer ago than this (a request may ask for less).
     #[arg(long, default_value_t = 500)]
     pub max_frame_age_ms: u64,
@@ -84,8 +88,8 @@ struct Server {
 
 pub fn run(a: Serve, stop: Arc<AtomicBool>) -> Result<()> {
     let dev = models::device(&a.device)?;
-    let backbone = models::load_backbone(&a.backbone, &dev)?;
-    tracing::info!(backbone = %backbone.source, "backbone resident");
+    let backbone = models::load_backbone(&a.backbone, &dev, a.backbone_precision)?;
+    tracing::info!(backbone = %backbone.source, precision = %backbone.precision(), "backbone resident");
     let policy = models::load_policy(&a.checkpoint, &backbone)?;
     tracing::info!(checkpoint = %policy.source, hash = format!("{:016x}", policy.content_hash), "checkpoint v1");
     let engine = Arc::new(Engine::new(backbone, a.text_cache));
