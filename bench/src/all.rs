@@ -224,7 +224,7 @@ pub fn all(a: AllArgs) -> Result<(), String> {
     }
     let _ = writeln!(md, "## Model, per stage (median), next to the PyTorch reference run in the same invocation\n");
     for size in &sizes {
-        let mv = model_child(&a, size, 3, out)?;
+        let mv = model_child(&a, size, 5, out)?;
         let _ = writeln!(md, "### {size} size ({} CPU threads)\n\n| stage | lmoe ms |\n|---|---|", mv["threads"]);
         let mut labels = Vec::new();
         let mut vals = Vec::new();
@@ -244,6 +244,20 @@ pub fn all(a: AllArgs) -> Result<(), String> {
             f(&mv["whole_step_portable_ms"]),
             f(&mv["whole_step_portable_ms"]) / f(&mv["whole_step_ms"])
         );
+        if mv["bf16"].is_object() {
+            let b = &mv["bf16"];
+            let _ = writeln!(
+                md,
+                " Opt-in bf16 backbone (`--backbone-precision bf16`, Intel AMX): CLIP vision {:.1} ms, whole step \
+                 {:.1} ms (**{:.2}x of f32**), vision features' lowest cosine to f32 over the 10 views {:.6}, \
+                 peak RSS with both weight copies resident {:.0} MiB.",
+                f(&b["vision_ms"]),
+                f(&b["whole_step_ms"]),
+                f(&b["whole_step_ms"]) / f(&mv["whole_step_ms"]),
+                f(&b["min_view_cosine"]),
+                f(&b["peak_rss_mib"])
+            );
+        }
         match mv["reference"]["whole_step_ms"].as_f64() {
             Some(t) => {
                 let _ = writeln!(

@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 
 use candle_core::{Device, Tensor};
 use lmoe_model::engine::{ImageInput, Noise, StepRequest};
-use lmoe_model::{Backbone, Engine, FrameRef, Policy, PolicyConfig};
+use lmoe_model::{Backbone, Engine, FrameRef, Policy, PolicyConfig, Precision};
 
 #[derive(clap::Args)]
 pub struct ModelArgs {
@@ -48,6 +48,12 @@ fn time<T>(runs: usize, mut f: impl FnMut() -> T) -> (Duration, Duration) {
         .collect();
     v.sort();
     (v[v.len() / 2], v[0])
+}
+
+fn cosine(a: &[f32], b: &[f32]) -> f64 {
+    let dot: f64 = a.iter().zip(b).map(|(x, y)| *x as f64 * *y as f64).sum();
+    let n = |v: &[f32]| v.iter().map(|x| (*x as f64).powi(2)).sum::<f64>().sqrt();
+    dot / (n(a) * n(b))
 }
 
 /// Peak resident set size of this process (VmHWM), in MiB.
@@ -93,7 +99,7 @@ pub fn model(a: ModelArgs) -> Result<serde_json::Value, String> {
         o => return Err(format!("--size {o}: expected default or tiny")),
     };
     let t_load = Instant::now();
-    let backbone = std::sync::Arc::new(Backbone::synthetic(bsize, 0, &dev).map_err(|e| e.to_string())?);
+    let mut backbone = std::sync::Arc::new(Backbone::synthetic(bsize, 0, &dev).map_err(|e| e.to_string())?);
     let policy =
         Policy::synthetic(cfg.clone(), &a.size, 1, backbone.tokenizer.max_tokens(), &dev).map_err(|e| e.to_string())?;
     let load = t_load.elapsed();
@@ -152,6 +158,8 @@ pub fn model(a: ModelArgs) -> Result<serde_json::Value, String> {
     let (m, n) = time(a.runs, || engine.step(&policy, &req).map(|o| o.actions.len()));
     rows.push(Row { name: "whole step, text cached", median: m, min: n });
     let text_cached = engine.step(&policy, &req).map_err(|e| e.to_string())?.timings.text;
+    // Peak RSS of the default path, before the comparisons below allocate their own.
+    let peak_rss = peak_rss_mib();
     // The same step on candle's ops alone (lmoe's CPU kernels off): what the kernels give,
     // and the path other devices take.
     lmoe_model::cpu::set_kernels(false);
@@ -177,7 +185,45 @@ pub fn model(a: ModelArgs) -> Result<serde_json::Value, String> {
         portable_ms,
         portable_ms / whole
     );
-    println!("peak RSS: {:.0} MiB", peak_rss_mib());
+    println!("peak RSS: {peak_rss:.0} MiB");
+    // The opt-in bf16 backbone (AMX): the same backbone converted in place, so the f32
+    // figures above are unaffected by its extra memory.
+    let vision_f32 = {
+        let pxt = Tensor::from_slice(&px, (10, 3, s, s), &dev).map_err(|e| e.to_string())?;
+        let f = backbone.vision_hidden(&pxt).map_err(|e| e.to_string())?;
+        (pxt, lmoe_model::weights::to_vec_f32(&f).map_err(|e| e.to_string())?)
+    };
+    drop(engine);
+    let bf16 = match std::sync::Arc::get_mut(&mut backbone).map(|b| b.set_precision(Precision::Bf16)) {
+        Some(Ok(())) => {
+            let engine = Engine::new(backbone.clone(), 16);
+            engine.step(&policy, &req).map_err(|e| e.to_string())?;
+            let (vis, _) =
+                dev.with_context(|| time(a.runs, || backbone.vision_hidden(&vision_f32.0).map(|t| t.dims().to_vec())));
+            let (step, _) = time(a.runs, || engine.step(&policy, &req).map(|o| o.actions.len()));
+            let f = backbone.vision_hidden(&vision_f32.0).map_err(|e| e.to_string())?;
+            let f = lmoe_model::weights::to_vec_f32(&f).map_err(|e| e.to_string())?;
+            let per = f.len() / 10;
+            let cos =
+                f.chunks(per).zip(vision_f32.1.chunks(per)).map(|(a, b)| cosine(a, b)).fold(f64::INFINITY, f64::min);
+            let (vis, step) = (vis.as_secs_f64() * 1e3, step.as_secs_f64() * 1e3);
+            println!("{:<48} {:>10.1}", "CLIP vision, bf16 backbone (AMX, opt-in)", vis);
+            println!(
+                "{:<48} {:>10.1}   ({:.2}x of f32)",
+                "whole step, bf16 backbone (AMX, opt-in)",
+                step,
+                step / whole
+            );
+            println!("bf16 vision features: lowest cosine to f32 over the 10 views {cos:.6}");
+            println!("peak RSS with both f32 and bf16 weights resident: {:.0} MiB", peak_rss_mib());
+            serde_json::json!({"vision_ms": vis, "whole_step_ms": step, "min_view_cosine": cos, "peak_rss_mib": peak_rss_mib()})
+        }
+        Some(Err(e)) => {
+            println!("bf16 backbone: not run ({e})");
+            serde_json::Value::Null
+        }
+        None => return Err("the backbone is still shared".into()),
+    };
     let theirs = reference(&a, whole);
     let v = serde_json::json!({
         "size": a.size,
@@ -187,7 +233,8 @@ pub fn model(a: ModelArgs) -> Result<serde_json::Value, String> {
         "text_cached_ms": text_cached.as_secs_f64() * 1e3,
         "whole_step_ms": whole,
         "whole_step_portable_ms": portable_ms,
-        "peak_rss_mib": peak_rss_mib(),
+        "peak_rss_mib": peak_rss,
+        "bf16": bf16,
         "reference": theirs.as_ref().map(|(t, text)| serde_json::json!({"whole_step_ms": t, "output": text})),
         "ratio_lmoe_over_pytorch": theirs.as_ref().map(|(t, _)| whole / t),
     });
