@@ -1,14 +1,15 @@
 //! CPU fast paths for the linear layers, exact in what they compute (the same f32 dot
 //! products, summed in another order):
 //!
-//! - many rows (CLIP, LCVR): one `gemm` call whose destination is pre-filled with the
-//!   bias, then the activation in one parallel pass, instead of candle's zero-filled
-//!   matmul, a broadcast add and two or three single-threaded element-wise passes;
+//! - many rows (CLIP, LCVR): one `gemm` call, then bias and activation in one parallel
+//!   pass, instead of candle's zero-filled matmul, a broadcast add and two or three
+//!   single-threaded element-wise passes;
 //! - few rows (the denoiser's 16-token sequences): `gemm` repacks the whole weight on
-//!   every call, which costs more than the product itself; a memory-bound kernel that
-//!   reads each weight row once, parallel over output features, does not.
+//!   every call, which costs more than the product itself; register-blocked AVX-512 tiles
+//!   that read each weight row once, parallel over output features, do not.
 //!
-//! Other devices (CUDA) use candle's ops.
+//! Also softmax attention, LayerNorm and RMSNorm over 16-lane reductions. Other devices
+//! (CUDA), and CPU with [`set_kernels`]`(false)`, use candle's ops.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 
@@ -475,14 +476,7 @@ fn layer_norm_body(x: &[f32], y: &mut [f32], d: usize, w: &[f32], b: &[f32], eps
         for (o, &v) in yr.iter_mut().zip(xr) {
             *o = v - mean;
         }
-        let mut acc = [0f32; 16];
-        let (c, r) = yr.as_chunks::<16>();
-        for v in c {
-            for l in 0..16 {
-                acc[l] = v[l].mul_add(v[l], acc[l]);
-            }
-        }
-        let var = (acc.iter().sum::<f32>() + r.iter().map(|v| v * v).sum::<f32>()) / d as f32;
+        let var = dot(yr, yr) / d as f32;
         let inv = 1.0 / (var + eps).sqrt();
         for ((o, &g), &bb) in yr.iter_mut().zip(w).zip(b) {
             *o = (*o * inv).mul_add(g, bb);
@@ -494,14 +488,7 @@ fn layer_norm_body(x: &[f32], y: &mut [f32], d: usize, w: &[f32], b: &[f32], eps
 #[inline(always)]
 fn rms_norm_body(x: &[f32], y: &mut [f32], d: usize, w: &[f32], eps: f32) {
     for (xr, yr) in x.chunks_exact(d).zip(y.chunks_exact_mut(d)) {
-        let mut acc = [0f32; 16];
-        let (c, r) = xr.as_chunks::<16>();
-        for v in c {
-            for l in 0..16 {
-                acc[l] = v[l].mul_add(v[l], acc[l]);
-            }
-        }
-        let ms = (acc.iter().sum::<f32>() + r.iter().map(|v| v * v).sum::<f32>()) / d as f32;
+        let ms = dot(xr, xr) / d as f32;
         let inv = 1.0 / (ms + eps).sqrt();
         for ((o, &v), &g) in yr.iter_mut().zip(xr).zip(w) {
             *o = v * inv * g;

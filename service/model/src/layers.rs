@@ -102,13 +102,15 @@ impl LayerNorm {
     pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         let x = x.contiguous()?;
         let d = self.w.elem_count();
-        let fast = with_cpu_f32(&x, |xs| {
-            with_cpu_f32(&self.w, |w| with_cpu_f32(&self.b, |b| cpu::layer_norm(xs, d, w, b, self.eps)))
-        });
-        match fast {
-            Some(Some(Some(y))) if x.dim(candle_core::D::Minus1)? == d => Tensor::from_vec(y, x.shape(), x.device()),
-            _ => candle_nn::ops::layer_norm(&x, &self.w, &self.b, self.eps),
+        if x.dim(candle_core::D::Minus1)? == d {
+            let fast = with_cpu_f32(&x, |xs| {
+                with_cpu_f32(&self.w, |w| with_cpu_f32(&self.b, |b| cpu::layer_norm(xs, d, w, b, self.eps)))
+            });
+            if let Some(Some(Some(y))) = fast {
+                return Tensor::from_vec(y, x.shape(), x.device());
+            }
         }
+        candle_nn::ops::layer_norm(&x, &self.w, &self.b, self.eps)
     }
 }
 

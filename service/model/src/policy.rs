@@ -191,10 +191,12 @@ impl RmsNorm {
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         let x = x.contiguous()?;
         let d = self.w.elem_count();
-        match with_cpu_f32(&x, |xs| with_cpu_f32(&self.w, |w| cpu::rms_norm(xs, d, w, self.eps))) {
-            Some(Some(y)) if x.dim(candle_core::D::Minus1)? == d => Tensor::from_vec(y, x.shape(), x.device()),
-            _ => candle_nn::ops::rms_norm(&x, &self.w, self.eps),
+        if x.dim(candle_core::D::Minus1)? == d {
+            if let Some(Some(y)) = with_cpu_f32(&x, |xs| with_cpu_f32(&self.w, |w| cpu::rms_norm(xs, d, w, self.eps))) {
+                return Tensor::from_vec(y, x.shape(), x.device());
+            }
         }
+        candle_nn::ops::rms_norm(&x, &self.w, self.eps)
     }
 }
 
