@@ -50,12 +50,6 @@ fn time<T>(runs: usize, mut f: impl FnMut() -> T) -> (Duration, Duration) {
     (v[v.len() / 2], v[0])
 }
 
-fn cosine(a: &[f32], b: &[f32]) -> f64 {
-    let dot: f64 = a.iter().zip(b).map(|(x, y)| *x as f64 * *y as f64).sum();
-    let n = |v: &[f32]| v.iter().map(|x| (*x as f64).powi(2)).sum::<f64>().sqrt();
-    dot / (n(a) * n(b))
-}
-
 /// Peak resident set size of this process (VmHWM), in MiB.
 fn peak_rss_mib() -> f64 {
     std::fs::read_to_string("/proc/self/status")
@@ -204,8 +198,11 @@ pub fn model(a: ModelArgs) -> Result<serde_json::Value, String> {
             let f = backbone.vision_hidden(&vision_f32.0).map_err(|e| e.to_string())?;
             let f = lmoe_model::weights::to_vec_f32(&f).map_err(|e| e.to_string())?;
             let per = f.len() / 10;
-            let cos =
-                f.chunks(per).zip(vision_f32.1.chunks(per)).map(|(a, b)| cosine(a, b)).fold(f64::INFINITY, f64::min);
+            let cos = f
+                .chunks(per)
+                .zip(vision_f32.1.chunks(per))
+                .map(|(a, b)| lmoe_model::amx::cosine(a, b))
+                .fold(f64::INFINITY, f64::min);
             let (vis, step) = (vis.as_secs_f64() * 1e3, step.as_secs_f64() * 1e3);
             println!("{:<48} {:>10.1}", "CLIP vision, bf16 backbone (AMX, opt-in)", vis);
             println!(

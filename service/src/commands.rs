@@ -92,7 +92,7 @@ pub struct Infer {
     device: String,
     /// Backbone linear layers: `f32` (exact) or `bf16` (opt-in, Intel AMX; features within
     /// cosine 0.999 of f32).
-    #[arg(long, default_value = "f32", value_parser = models::parse_precision)]
+    #[arg(long, default_value = "f32")]
     backbone_precision: lmoe_model::Precision,
 }
 

@@ -76,8 +76,3 @@ pub fn policy_config(arg: &str) -> Result<PolicyConfig> {
         }
     })
 }
-
-/// `--backbone-precision`: `f32` (the default, exact to MODEL.md) or `bf16` (opt-in, AMX).
-pub fn parse_precision(s: &str) -> std::result::Result<Precision, String> {
-    s.parse().map_err(|e: lmoe_model::ModelError| e.to_string())
-}

@@ -4,16 +4,10 @@
 //! supply it) and only the refusal is checked.
 
 use candle_core::{Device, Tensor};
-use lmoe_model::{amx, Backbone, Precision};
+use lmoe_model::amx::{self, cosine};
+use lmoe_model::{Backbone, Precision};
 use lmoe_tests::golden::load;
 use lmoe_tests::{backbone_dir, TempDir};
-
-fn cosine(a: &[f32], b: &[f32]) -> f64 {
-    let dot: f64 = a.iter().zip(b).map(|(x, y)| *x as f64 * *y as f64).sum();
-    let na: f64 = a.iter().map(|x| (*x as f64).powi(2)).sum::<f64>().sqrt();
-    let nb: f64 = b.iter().map(|x| (*x as f64).powi(2)).sum::<f64>().sqrt();
-    dot / (na * nb)
-}
 
 #[test]
 fn bf16_features_stay_within_cosine_0999_of_f32() {

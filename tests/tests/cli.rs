@@ -30,6 +30,30 @@ fn golden_noise(tmp: &TempDir, g: &Golden) -> String {
     p.to_str().unwrap().to_string()
 }
 
+/// `lmoe infer --json` on the tiny fixture's checkpoint and frame, with `backbone`, a noise
+/// seed and `extra` arguments.
+fn infer_tiny_fixture(backbone: &str, seed: &str, extra: &[&str], env: &[(&str, &str)]) -> (bool, String, String) {
+    let ckpt = fixture("tiny").join("policy.safetensors");
+    let img = fixture("tiny").join("frame.png");
+    let mut args = vec![
+        "infer",
+        "--backbone",
+        backbone,
+        "--checkpoint",
+        ckpt.to_str().unwrap(),
+        "--image",
+        img.to_str().unwrap(),
+        "--instruction",
+        INSTR,
+        PROPRIO,
+        "--noise-seed",
+        seed,
+        "--json",
+    ];
+    args.extend_from_slice(extra);
+    run_lmoe(&args, env)
+}
+
 #[test]
 fn infer_json_matches_the_golden_from_image_and_from_pixels() {
     let tmp = TempDir::new("cli-infer");
@@ -126,43 +150,19 @@ fn backbone_found_offline_in_the_hugging_face_cache_by_repo_id() {
     let bb = backbone_dir("tiny", tmp.path());
     let cache = tmp.path().join("hub");
     write_hf_cache(&cache, &bb);
-    let ckpt = fixture("tiny").join("policy.safetensors");
-    let img = fixture("tiny").join("frame.png");
-    let args = |b: &str| -> Vec<String> {
-        [
-            "infer",
-            "--backbone",
-            b,
-            "--checkpoint",
-            ckpt.to_str().unwrap(),
-            "--image",
-            img.to_str().unwrap(),
-            "--instruction",
-            INSTR,
-            PROPRIO,
-            "--noise-seed",
-            "2",
-            "--json",
-        ]
-        .iter()
-        .map(|s| s.to_string())
-        .collect()
-    };
-    let a1 = args("openai/clip-vit-base-patch16");
-    let a1: Vec<&str> = a1.iter().map(String::as_str).collect();
-    let (ok, out_cache, err) = run_lmoe(&a1, &[("HF_HUB_CACHE", cache.to_str().unwrap())]);
+    let repo = "openai/clip-vit-base-patch16";
+    let (ok, out_cache, err) = infer_tiny_fixture(repo, "2", &[], &[("HF_HUB_CACHE", cache.to_str().unwrap())]);
     assert!(ok, "{err}");
-    let a2 = args(bb.to_str().unwrap());
-    let a2: Vec<&str> = a2.iter().map(String::as_str).collect();
-    let (ok, out_dir, err) = run_lmoe(&a2, &[]);
+    let (ok, out_dir, err) = infer_tiny_fixture(bb.to_str().unwrap(), "2", &[], &[]);
     assert!(ok, "{err}");
     assert_eq!(actions(&json_of(&out_cache)), actions(&json_of(&out_dir)));
     // HF_HOME/hub is the fallback; an uncached repo id is a clear error.
     let home = tmp.path().join("hfhome");
     write_hf_cache(&home.join("hub"), &bb);
-    let (ok, _, err) = run_lmoe(&a1, &[("HF_HOME", home.to_str().unwrap())]);
+    let (ok, _, err) = infer_tiny_fixture(repo, "2", &[], &[("HF_HOME", home.to_str().unwrap())]);
     assert!(ok, "{err}");
-    let (ok, _, err) = run_lmoe(&a1, &[("HF_HUB_CACHE", tmp.path().join("empty").to_str().unwrap())]);
+    let (ok, _, err) =
+        infer_tiny_fixture(repo, "2", &[], &[("HF_HUB_CACHE", tmp.path().join("empty").to_str().unwrap())]);
     assert!(!ok && err.contains("not in the Hugging Face cache"), "{err}");
 }
 
@@ -329,28 +329,11 @@ fn bad_inputs_fail_in_one_line() {
 fn backbone_precision_bf16_is_opt_in_and_close_to_f32() {
     let tmp = TempDir::new("cli-bf16");
     let bb = backbone_dir("tiny", tmp.path());
-    let ckpt = fixture("tiny").join("policy.safetensors");
-    let img = fixture("tiny").join("frame.png");
-    let base = vec![
-        "infer",
-        "--backbone",
-        bb.to_str().unwrap(),
-        "--checkpoint",
-        ckpt.to_str().unwrap(),
-        "--image",
-        img.to_str().unwrap(),
-        "--instruction",
-        INSTR,
-        PROPRIO,
-        "--noise-seed",
-        "5",
-        "--json",
-    ];
-    let (ok, out, err) = run_lmoe(&base, &[]);
+    let bb = bb.to_str().unwrap();
+    let (ok, out, err) = infer_tiny_fixture(bb, "5", &[], &[]);
     assert!(ok, "{err}");
     let f32_actions = actions(&json_of(&out));
-    let bf16_args: Vec<&str> = base.iter().copied().chain(["--backbone-precision", "bf16"]).collect();
-    let (ok, out, err) = run_lmoe(&bf16_args, &[]);
+    let (ok, out, err) = infer_tiny_fixture(bb, "5", &["--backbone-precision", "bf16"], &[]);
     if lmoe_model::amx::available() {
         assert!(ok, "{err}");
         let d = lmoe_tests::max_abs_diff(&f32_actions, &actions(&json_of(&out)));
@@ -358,7 +341,6 @@ fn backbone_precision_bf16_is_opt_in_and_close_to_f32() {
     } else {
         assert!(!ok && err.lines().count() == 1 && err.contains("AMX"), "{err}");
     }
-    let bad: Vec<&str> = base.iter().copied().chain(["--backbone-precision", "fp8"]).collect();
-    let (ok, _, err) = run_lmoe(&bad, &[]);
+    let (ok, _, err) = infer_tiny_fixture(bb, "5", &["--backbone-precision", "fp8"], &[]);
     assert!(!ok && err.contains("expected f32 or bf16"), "{err}");
 }

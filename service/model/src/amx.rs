@@ -56,6 +56,14 @@ fn linux_tile_permission() -> bool {
     false
 }
 
+/// Cosine similarity, summed in f64: the measure the bf16 backbone's features are held to
+/// against f32's (at least 0.999).
+pub fn cosine(a: &[f32], b: &[f32]) -> f64 {
+    let dot: f64 = a.iter().zip(b).map(|(x, y)| *x as f64 * *y as f64).sum();
+    let norm = |v: &[f32]| v.iter().map(|x| (*x as f64).powi(2)).sum::<f64>().sqrt();
+    dot / (norm(a) * norm(b))
+}
+
 /// f32 to bf16, round to nearest, ties to even (finite inputs).
 #[inline(always)]
 pub fn to_bf16(x: f32) -> u16 {

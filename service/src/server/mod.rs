@@ -41,7 +41,7 @@ pub struct Serve {
     pub device: String,
     /// Backbone linear layers: `f32` (exact) or `bf16` (opt-in, Intel AMX; features within
     /// cosine 0.999 of f32).
-    #[arg(long, default_value = "f32", value_parser = crate::models::parse_precision)]
+    #[arg(long, default_value = "f32")]
     pub backbone_precision: lmoe_model::Precision,
     /// Refuse frames captured longer ago than this (a request may ask for less).
     #[arg(long, default_value_t = 500)]
