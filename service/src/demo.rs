@@ -2,7 +2,6 @@
 //! memory, for a bounded time; prints the robot's latency report and stops all three.
 
 use std::io::{BufRead, BufReader};
-use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{mpsc, Arc};
@@ -36,13 +35,9 @@ pub struct Demo {
     /// The server's backbone precision: `f32` or `bf16` (opt-in, Intel AMX).
     #[arg(long, default_value = "f32")]
     pub backbone_precision: String,
-    #[arg(long)]
-    pub ledger: Option<PathBuf>,
-    #[arg(long)]
-    pub plot: Option<PathBuf>,
-    /// Print the robot's report as one JSON object.
-    #[arg(long)]
-    pub json: bool,
+    /// The robot's report.
+    #[command(flatten)]
+    pub report: crate::report::ReportArgs,
     /// Seconds to wait for the server to load its models.
     #[arg(long, default_value_t = 300)]
     pub startup_timeout_s: u64,
@@ -139,15 +134,7 @@ pub fn run(a: Demo, stop: Arc<AtomicBool>) -> Result<()> {
         "--duration-s",
         &a.duration_s.to_string(),
     ]);
-    if let Some(p) = &a.ledger {
-        robot_cmd.arg("--ledger").arg(p);
-    }
-    if let Some(p) = &a.plot {
-        robot_cmd.arg("--plot").arg(p);
-    }
-    if a.json {
-        robot_cmd.arg("--json");
-    }
+    a.report.pass_to(&mut robot_cmd);
     let mut robot = Kid { name: "robot", child: robot_cmd.spawn().context("starting the robot")? };
     let robot_ok = loop {
         if let Some(s) = robot.child.try_wait()? {

@@ -1,12 +1,41 @@
 //! Latency ledger, percentiles and plots of the robot's requests.
 
 use std::io::Write;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use hdrhistogram::Histogram;
 use lmoe_schema::{ActionChunk, StageStamps};
 use serde::Serialize;
+
+/// Where the robot's report goes (`lmoe robot` takes these; `lmoe demo` passes them on).
+#[derive(clap::Args, Debug, Clone, Default)]
+pub struct ReportArgs {
+    /// Write every request (CSV when the name ends in .csv, else JSON lines).
+    #[arg(long)]
+    pub ledger: Option<PathBuf>,
+    /// Draw the latency histogram and per-stage breakdown (SVG).
+    #[arg(long)]
+    pub plot: Option<PathBuf>,
+    /// Print the report as one JSON object.
+    #[arg(long)]
+    pub json: bool,
+}
+
+impl ReportArgs {
+    /// The same flags, for a `lmoe robot` child process.
+    pub fn pass_to(&self, cmd: &mut std::process::Command) {
+        if let Some(p) = &self.ledger {
+            cmd.arg("--ledger").arg(p);
+        }
+        if let Some(p) = &self.plot {
+            cmd.arg("--plot").arg(p);
+        }
+        if self.json {
+            cmd.arg("--json");
+        }
+    }
+}
 
 /// One request as the robot saw it.
 #[derive(Debug, Clone, Serialize)]

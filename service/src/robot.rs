@@ -4,7 +4,6 @@
 //! age of the observation behind each executed action, errors and timeouts.
 
 use std::collections::{BTreeMap, HashMap, VecDeque};
-use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -43,15 +42,8 @@ pub struct Robot {
     /// Refuse frames older than this (ms); default: the server's bound.
     #[arg(long)]
     pub max_frame_age_ms: Option<u64>,
-    /// Write every request (CSV when the name ends in .csv, else JSON lines).
-    #[arg(long)]
-    pub ledger: Option<PathBuf>,
-    /// Draw the latency histogram and per-stage breakdown (SVG).
-    #[arg(long)]
-    pub plot: Option<PathBuf>,
-    /// Print the report as one JSON object.
-    #[arg(long)]
-    pub json: bool,
+    #[command(flatten)]
+    pub report: report::ReportArgs,
 }
 
 /// The simulated arm: each joint tracks its commanded position with a first-order lag.
@@ -216,15 +208,15 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
         }
     }
     let elapsed = start.elapsed();
-    if let Some(p) = &a.ledger {
+    if let Some(p) = &a.report.ledger {
         report::write_ledger(p, &book.rows)?;
     }
-    if let Some(p) = &a.plot {
+    if let Some(p) = &a.report.plot {
         report::write_svg(p, &format!("lmoe robot, namespace {}, {:.0} Hz", a.namespace, a.rate_hz), &book.rows)?;
     }
     let table = report::stage_table(&book.rows);
     let age = report::pcts(&ages);
-    if a.json {
+    if a.report.json {
         let stages: serde_json::Map<String, serde_json::Value> =
             table.iter().map(|(n, p)| (n.clone(), serde_json::to_value(p).unwrap_or_default())).collect();
         let j = serde_json::json!({
