@@ -10,16 +10,14 @@ use lmoe_schema::{ControlOp, ControlRequest, ControlResponse, Status};
 
 use crate::clock::monotonic_ns;
 use crate::error::{ClientError, IpcContext, Result};
-use crate::ports::{notify, ControlService, EventService, IpcListener, IpcNotifier, Peer};
+use crate::ports::{ClientWakeups, ControlService, Peer};
 
 /// Talks to the server's control service.
 pub struct ControlClient<'p> {
     peer: &'p Peer,
     _service: ControlService,
     client: Client<ipc::Service, ControlRequest, (), ControlResponse, ()>,
-    _wake_services: (EventService, EventService),
-    wake_server: IpcNotifier,
-    woken: IpcListener,
+    wakeups: ClientWakeups,
 }
 
 /// The answers to one swap.
@@ -35,11 +33,8 @@ impl<'p> ControlClient<'p> {
     pub fn new(peer: &'p Peer) -> Result<Self> {
         let service = peer.control()?;
         let client = service.client_builder().create().ipc("creating the control client")?;
-        let sw = peer.server_wake()?;
-        let cw = peer.client_wake()?;
-        let wake_server = sw.notifier_builder().create().ipc("creating the control notifier")?;
-        let woken = cw.listener_builder().create().ipc("creating the control listener")?;
-        Ok(Self { peer, _service: service, client, _wake_services: (sw, cw), wake_server, woken })
+        let wakeups = ClientWakeups::open(peer, "control", WAKE_CONTROL)?;
+        Ok(Self { peer, _service: service, client, wakeups })
     }
 
     /// Send a raw request and collect up to `want` responses (stopping at a final one).
@@ -49,7 +44,7 @@ impl<'p> ControlClient<'p> {
             self.peer.cleanup_dead_nodes();
             return Err(ClientError::NoServer { what: "control request", namespace: self.peer.namespace.clone() });
         }
-        notify(&self.wake_server, WAKE_CONTROL)?;
+        self.wakeups.wake_server()?;
         let end = Instant::now() + timeout;
         let mut out = Vec::new();
         loop {
@@ -67,7 +62,7 @@ impl<'p> ControlClient<'p> {
                 self.peer.cleanup_dead_nodes();
                 return Err(ClientError::Timeout { what: "control request", after: timeout });
             }
-            match self.woken.timed_wait(|_| {}, (end - now).min(Duration::from_millis(100))) {
+            match self.wakeups.listener.timed_wait(|_| {}, (end - now).min(Duration::from_millis(100))) {
                 Ok(_) | Err(ListenerWaitError::InterruptSignal) => {}
                 Err(e) => return Err(ClientError::ipc("waiting for control", e)),
             }

@@ -12,7 +12,7 @@ use lmoe_schema::{ActRequest, ActionChunk, FrameSelector, Status};
 
 use crate::clock::monotonic_ns;
 use crate::error::{ClientError, IpcContext, Result};
-use crate::ports::{notify, ActService, EventService, IpcListener, IpcNotifier, Peer};
+use crate::ports::{ActService, ClientWakeups, Peer};
 
 /// What a robot asks for.
 #[derive(Debug, Clone, PartialEq)]
@@ -79,9 +79,7 @@ pub struct PolicyClient<'p> {
     peer: &'p Peer,
     _service: ActService,
     client: Client<ipc::Service, ActRequest, (), ActionChunk, ()>,
-    _wake_services: (EventService, EventService),
-    wake_server: IpcNotifier,
-    woken: IpcListener,
+    wakeups: ClientWakeups,
     outstanding: VecDeque<Outstanding>,
     next_id: u64,
 }
@@ -90,22 +88,10 @@ impl<'p> PolicyClient<'p> {
     pub fn new(peer: &'p Peer) -> Result<Self> {
         let service = peer.act()?;
         let client = service.client_builder().create().ipc("creating the act client")?;
-        let sw = peer.server_wake()?;
-        let cw = peer.client_wake()?;
-        let wake_server = sw.notifier_builder().create().ipc("creating the act notifier")?;
-        let woken = cw.listener_builder().create().ipc("creating the act listener")?;
+        let wakeups = ClientWakeups::open(peer, "act", WAKE_ACT)?;
         // Request ids start from the clock so that a restarted robot never reuses an id.
         let next_id = monotonic_ns();
-        Ok(Self {
-            peer,
-            _service: service,
-            client,
-            _wake_services: (sw, cw),
-            wake_server,
-            woken,
-            outstanding: VecDeque::new(),
-            next_id,
-        })
+        Ok(Self { peer, _service: service, client, wakeups, outstanding: VecDeque::new(), next_id })
     }
 
     /// Requests sent and not yet answered or timed out.
@@ -142,7 +128,7 @@ impl<'p> PolicyClient<'p> {
             self.peer.cleanup_dead_nodes();
             return Err(ClientError::NoServer { what: "act request", namespace: self.peer.namespace.clone() });
         }
-        notify(&self.wake_server, WAKE_ACT)?;
+        self.wakeups.wake_server()?;
         self.outstanding.push_back(Outstanding { request_id: req.request_id, sent: Instant::now(), pending });
         Ok(req.request_id)
     }
@@ -150,7 +136,7 @@ impl<'p> PolicyClient<'p> {
     /// Take any response that has arrived, without blocking. Requests older than `deadline`
     /// are dropped and reported as a timeout (one per call).
     pub fn poll(&mut self, deadline: Duration) -> Result<Option<Reply>> {
-        let _ = self.woken.try_wait(|_| {});
+        let _ = self.wakeups.listener.try_wait(|_| {});
         for i in 0..self.outstanding.len() {
             let o = &self.outstanding[i];
             if let Some(resp) = o.pending.receive().ipc("receiving a response")? {
@@ -187,7 +173,7 @@ impl<'p> PolicyClient<'p> {
             let oldest = self.outstanding.iter().map(|o| o.sent).min().expect("not empty");
             let until_deadline = (oldest + deadline).saturating_duration_since(now);
             let nap = (end - now).min(until_deadline).max(Duration::from_micros(50));
-            match self.woken.timed_wait(|_| {}, nap) {
+            match self.wakeups.listener.timed_wait(|_| {}, nap) {
                 Ok(_) => {}
                 // A signal (Ctrl-C, SIGTERM) ends the wait early; the caller decides.
                 Err(ListenerWaitError::InterruptSignal) => return Ok(None),

@@ -117,6 +117,32 @@ impl Peer {
     }
 }
 
+/// A client's two wake-up events: it notifies the server with `id` on one and sleeps on
+/// the other until the server answers (request-response ports cannot join a WaitSet).
+pub(crate) struct ClientWakeups {
+    _services: (EventService, EventService),
+    id: usize,
+    notifier: IpcNotifier,
+    /// Woken by the server after it answers any client.
+    pub(crate) listener: IpcListener,
+}
+
+impl ClientWakeups {
+    /// `what` names the client in errors ("act", "control").
+    pub(crate) fn open(peer: &Peer, what: &str, id: usize) -> Result<Self> {
+        let sw = peer.server_wake()?;
+        let cw = peer.client_wake()?;
+        let notifier = sw.notifier_builder().create().ipc(&format!("creating the {what} notifier"))?;
+        let listener = cw.listener_builder().create().ipc(&format!("creating the {what} listener"))?;
+        Ok(Self { _services: (sw, cw), id, notifier, listener })
+    }
+
+    /// Wake the server.
+    pub(crate) fn wake_server(&self) -> Result<()> {
+        notify(&self.notifier, self.id)
+    }
+}
+
 /// Notify `id` on an event (with no listener yet, nobody is woken: not an error).
 pub(crate) fn notify(n: &IpcNotifier, id: usize) -> Result<()> {
     n.notify_with_custom_event_id(EventId::new(id)).map(|_| ()).ipc("notifying")
