@@ -68,7 +68,7 @@ pub fn sink(a: SinkArgs) -> Result<(), String> {
                 if !a.spin {
                     listener.timed_wait(|_| {}, Duration::from_secs(5)).map_err(|e| format!("{e:?}"))?;
                 }
-                let n = ports.drain_frames().map_err(|e| e.to_string())?;
+                let n = ports.drain_frames(monotonic_ns()).received;
                 if n == 0 {
                     continue;
                 }

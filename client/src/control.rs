@@ -1,5 +1,6 @@
 //! Control clients: `lmoe swap` and `lmoe status`.
 
+use std::cell::RefCell;
 use std::time::{Duration, Instant};
 
 use iceoryx2::port::client::Client;
@@ -10,11 +11,17 @@ use lmoe_schema::{ControlOp, ControlRequest, ControlResponse, Status};
 
 use crate::clock::monotonic_ns;
 use crate::error::{ClientError, IpcContext, Result};
+use crate::policy::DEAD_SERVER_CHECK;
 use crate::ports::{ClientWakeups, ControlService, Peer};
 
 /// Talks to the server's control service.
 pub struct ControlClient<'p> {
     peer: &'p Peer,
+    /// Opened on first use: the server creates the services, a client only opens them.
+    conn: RefCell<Option<Conn>>,
+}
+
+struct Conn {
     _service: ControlService,
     client: Client<ipc::Service, ControlRequest, (), ControlResponse, ()>,
     wakeups: ClientWakeups,
@@ -30,24 +37,38 @@ pub struct SwapOutcome {
 }
 
 impl<'p> ControlClient<'p> {
+    /// A client of the namespace's control service; it connects on first use, once a
+    /// server has created the services.
     pub fn new(peer: &'p Peer) -> Result<Self> {
-        let service = peer.control()?;
-        let client = service.client_builder().create().ipc("creating the control client")?;
-        let wakeups = ClientWakeups::open(peer, "control", WAKE_CONTROL)?;
-        Ok(Self { peer, _service: service, client, wakeups })
+        Ok(Self { peer, conn: RefCell::new(None) })
+    }
+
+    fn connected(&self) -> Result<std::cell::Ref<'_, Conn>> {
+        if self.conn.borrow().is_none() {
+            let service = self.peer.control()?;
+            let client = service.client_builder().create().ipc("creating the control client")?;
+            let wakeups = ClientWakeups::open(self.peer, "control", WAKE_CONTROL)?;
+            *self.conn.borrow_mut() = Some(Conn { _service: service, client, wakeups });
+        }
+        Ok(std::cell::Ref::map(self.conn.borrow(), |c| c.as_ref().expect("connected above")))
     }
 
     /// Send a raw request and collect up to `want` responses (stopping at a final one).
+    /// A server that dies meanwhile ends the call with [`ClientError::ServerGone`] within
+    /// about 200 ms, not at the timeout.
     pub fn call_raw(&self, req: ControlRequest, want: usize, timeout: Duration) -> Result<Vec<Box<ControlResponse>>> {
-        let pending = self.client.send_copy(req).ipc("sending a control request")?;
+        let conn = self.connected()?;
+        let pending = conn.client.send_copy(req).ipc("sending a control request")?;
         if pending.number_of_server_connections() == 0 {
             self.peer.cleanup_dead_nodes();
             return Err(ClientError::NoServer { what: "control request", namespace: self.peer.namespace.clone() });
         }
-        self.wakeups.wake_server()?;
+        conn.wakeups.wake_server()?;
         let end = Instant::now() + timeout;
+        let mut last_cleanup = Instant::now();
         let mut out = Vec::new();
         loop {
+            let connected = pending.is_connected();
             while let Some(r) = pending.receive().ipc("receiving a control response")? {
                 let resp = Box::new(*r.payload());
                 resp.validate().map_err(|source| ClientError::Wire { what: "control response", source })?;
@@ -57,12 +78,22 @@ impl<'p> ControlClient<'p> {
                     return Ok(out);
                 }
             }
+            if !connected {
+                return Err(ClientError::ServerGone {
+                    what: "control request",
+                    namespace: self.peer.namespace.clone(),
+                });
+            }
             let now = Instant::now();
             if now >= end {
                 self.peer.cleanup_dead_nodes();
                 return Err(ClientError::Timeout { what: "control request", after: timeout });
             }
-            match self.wakeups.listener.timed_wait(|_| {}, (end - now).min(Duration::from_millis(100))) {
+            if last_cleanup.elapsed() >= DEAD_SERVER_CHECK {
+                last_cleanup = now;
+                self.peer.cleanup_dead_nodes();
+            }
+            match conn.wakeups.listener.timed_wait(|_| {}, (end - now).min(DEAD_SERVER_CHECK)) {
                 Ok(_) | Err(ListenerWaitError::InterruptSignal) => {}
                 Err(e) => return Err(ClientError::ipc("waiting for control", e)),
             }

@@ -23,6 +23,9 @@ pub enum ClientError {
     /// No server is connected to the service.
     #[error("{what}: no policy server is running in namespace '{namespace}'")]
     NoServer { what: &'static str, namespace: String },
+    /// The server went away (stopped, or killed and cleaned up) before answering.
+    #[error("{what}: the policy server in namespace '{namespace}' went away before answering")]
+    ServerGone { what: &'static str, namespace: String },
     /// The server answered with an error status.
     #[error("server answered {}: {message}", status.name())]
     Rejected { status: Status, message: String },

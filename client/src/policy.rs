@@ -77,21 +77,49 @@ struct Outstanding {
 /// ```
 pub struct PolicyClient<'p> {
     peer: &'p Peer,
+    /// Opened on first use: the server creates the services, a client only opens them.
+    conn: Option<Conn>,
+    outstanding: VecDeque<Outstanding>,
+    next_id: u64,
+    last_cleanup: Instant,
+}
+
+struct Conn {
     _service: ActService,
     client: Client<ipc::Service, ActRequest, (), ActionChunk, ()>,
     wakeups: ClientWakeups,
-    outstanding: VecDeque<Outstanding>,
-    next_id: u64,
 }
 
+/// How often a client waiting on a request removes dead nodes, so that a killed server is
+/// noticed (iceoryx2 reports a dead peer's connection as alive until someone cleans up).
+pub(crate) const DEAD_SERVER_CHECK: Duration = Duration::from_millis(200);
+
 impl<'p> PolicyClient<'p> {
+    /// A client of the namespace's act service. It connects when the server has created
+    /// the services (now, or on a later [`send`](Self::send)).
     pub fn new(peer: &'p Peer) -> Result<Self> {
-        let service = peer.act()?;
-        let client = service.client_builder().create().ipc("creating the act client")?;
-        let wakeups = ClientWakeups::open(peer, "act", WAKE_ACT)?;
         // Request ids start from the clock so that a restarted robot never reuses an id.
         let next_id = monotonic_ns();
-        Ok(Self { peer, _service: service, client, wakeups, outstanding: VecDeque::new(), next_id })
+        let mut c = Self { peer, conn: None, outstanding: VecDeque::new(), next_id, last_cleanup: Instant::now() };
+        match c.connect() {
+            Ok(_) | Err(ClientError::NoServer { .. }) => Ok(c),
+            Err(e) => Err(e),
+        }
+    }
+
+    fn connect(&mut self) -> Result<&Conn> {
+        if self.conn.is_none() {
+            let service = self.peer.act()?;
+            let client = service.client_builder().create().ipc("creating the act client")?;
+            let wakeups = ClientWakeups::open(self.peer, "act", WAKE_ACT)?;
+            self.conn = Some(Conn { _service: service, client, wakeups });
+        }
+        Ok(self.conn.as_ref().expect("connected above"))
+    }
+
+    /// Whether the act service has been opened (a server created it at some point).
+    pub fn is_connected(&self) -> bool {
+        self.conn.is_some()
     }
 
     /// Requests sent and not yet answered or timed out.
@@ -119,7 +147,8 @@ impl<'p> PolicyClient<'p> {
             self.next_id += 1;
             req.request_id = self.next_id;
         }
-        let mut loan = self.client.loan_uninit().ipc("loaning a request")?;
+        let conn = self.connect()?;
+        let mut loan = conn.client.loan_uninit().ipc("loaning a request")?;
         req.sent_ns = monotonic_ns();
         loan.payload_mut().write(req);
         // SAFETY: the payload was just written whole.
@@ -128,17 +157,33 @@ impl<'p> PolicyClient<'p> {
             self.peer.cleanup_dead_nodes();
             return Err(ClientError::NoServer { what: "act request", namespace: self.peer.namespace.clone() });
         }
-        self.wakeups.wake_server()?;
+        conn.wakeups.wake_server()?;
         self.outstanding.push_back(Outstanding { request_id: req.request_id, sent: Instant::now(), pending });
         Ok(req.request_id)
+    }
+
+    /// Remove dead nodes at most every [`DEAD_SERVER_CHECK`] while a request has waited
+    /// that long, so a killed server's requests end as [`ClientError::ServerGone`].
+    fn check_for_dead_server(&mut self) {
+        let waited = self.outstanding.front().is_some_and(|o| o.sent.elapsed() >= DEAD_SERVER_CHECK);
+        if waited && self.last_cleanup.elapsed() >= DEAD_SERVER_CHECK {
+            self.last_cleanup = Instant::now();
+            self.peer.cleanup_dead_nodes();
+        }
     }
 
     /// Take any response that has arrived, without blocking. Requests older than `deadline`
     /// are dropped and reported as a timeout (one per call).
     pub fn poll(&mut self, deadline: Duration) -> Result<Option<Reply>> {
-        let _ = self.wakeups.listener.try_wait(|_| {});
+        if let Some(c) = &self.conn {
+            let _ = c.wakeups.listener.try_wait(|_| {});
+        }
+        self.check_for_dead_server();
         for i in 0..self.outstanding.len() {
             let o = &self.outstanding[i];
+            // Read the connection state first: a server answers, then lets go of the
+            // request, so a response sent before it let go is already here.
+            let connected = o.pending.is_connected();
             if let Some(resp) = o.pending.receive().ipc("receiving a response")? {
                 let received_ns = monotonic_ns();
                 let chunk = Box::new(*resp.payload());
@@ -146,6 +191,10 @@ impl<'p> PolicyClient<'p> {
                 self.outstanding.remove(i);
                 let status = chunk.validate().map_err(|source| ClientError::Wire { what: "action chunk", source })?;
                 return Ok(Some(Reply { chunk, status, received_ns }));
+            }
+            if !connected {
+                self.outstanding.remove(i);
+                return Err(ClientError::ServerGone { what: "act request", namespace: self.peer.namespace.clone() });
             }
         }
         if let Some(pos) = self.outstanding.iter().position(|o| o.sent.elapsed() > deadline) {
@@ -172,8 +221,9 @@ impl<'p> PolicyClient<'p> {
             }
             let oldest = self.outstanding.iter().map(|o| o.sent).min().expect("not empty");
             let until_deadline = (oldest + deadline).saturating_duration_since(now);
-            let nap = (end - now).min(until_deadline).max(Duration::from_micros(50));
-            match self.wakeups.listener.timed_wait(|_| {}, nap) {
+            let nap = (end - now).min(until_deadline).min(DEAD_SERVER_CHECK).max(Duration::from_micros(50));
+            let Some(conn) = &self.conn else { return Ok(None) };
+            match conn.wakeups.listener.timed_wait(|_| {}, nap) {
                 Ok(_) => {}
                 // A signal (Ctrl-C, SIGTERM) ends the wait early; the caller decides.
                 Err(ListenerWaitError::InterruptSignal) => return Ok(None),

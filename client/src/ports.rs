@@ -1,6 +1,6 @@
-//! Nodes and services of a namespace, opened with the contract's settings
-//! (`lmoe_schema::services`). Every role opens services the same way, so whichever process
-//! starts first creates them and the others attach.
+//! Nodes and services of a namespace. The policy server creates every service with the
+//! contract's settings (`lmoe_schema::services`); every other peer opens them, asking for
+//! no settings, and gets [`ClientError::NoServer`] until they exist.
 
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
@@ -46,74 +46,238 @@ impl Peer {
         ServiceName::new(s).ipc("service name")
     }
 
-    /// The frame stream: `[u8]` payloads under a `FrameHeader`.
+    fn builder(&self, name: &str) -> Result<iceoryx2::service::builder::Builder<ipc::Service>> {
+        Ok(self.node.service_builder(&self.service_name(name)?))
+    }
+
+    /// The frame stream (`[u8]` payloads under a `FrameHeader`), opened as a client: no
+    /// settings are requested, only the types must match.
     pub fn frames(&self) -> Result<FrameService> {
-        self.node
-            .service_builder(&self.service_name(&self.names.frames)?)
-            .publish_subscribe::<[u8]>()
-            .user_header::<FrameHeader>()
-            .enable_safe_overflow(true)
-            .subscriber_max_buffer_size(svc::FRAME_SUBSCRIBER_BUFFER)
-            .subscriber_max_borrowed_samples(svc::FRAME_SUBSCRIBER_BORROWED)
-            .history_size(0)
-            .max_subscribers(svc::FRAME_MAX_SUBSCRIBERS)
-            .max_publishers(svc::FRAME_MAX_PUBLISHERS)
-            .max_nodes(svc::MAX_NODES)
-            .open_or_create()
-            .ipc("opening the frame service")
+        let b = self.builder(&self.names.frames)?.publish_subscribe::<[u8]>().user_header::<FrameHeader>();
+        b.open().map_err(|e| open_error(&self.names.frames, &self.namespace, e))
     }
 
     pub fn act(&self) -> Result<ActService> {
-        self.node
-            .service_builder(&self.service_name(&self.names.act)?)
-            .request_response::<ActRequest, ActionChunk>()
-            .max_clients(svc::ACT_MAX_CLIENTS)
-            .max_servers(1)
-            .max_active_requests_per_client(svc::ACT_MAX_ACTIVE_PER_CLIENT)
-            .max_nodes(svc::MAX_NODES)
-            .open_or_create()
-            .ipc("opening the act service")
+        let b = self.builder(&self.names.act)?.request_response::<ActRequest, ActionChunk>();
+        b.open().map_err(|e| open_error(&self.names.act, &self.namespace, e))
     }
 
     pub fn control(&self) -> Result<ControlService> {
-        self.node
-            .service_builder(&self.service_name(&self.names.control)?)
-            .request_response::<ControlRequest, ControlResponse>()
-            .max_clients(svc::CONTROL_MAX_CLIENTS)
-            .max_servers(1)
-            .max_active_requests_per_client(2)
-            .max_response_buffer_size(4)
-            .max_nodes(svc::MAX_NODES)
-            .open_or_create()
-            .ipc("opening the control service")
+        let b = self.builder(&self.names.control)?.request_response::<ControlRequest, ControlResponse>();
+        b.open().map_err(|e| open_error(&self.names.control, &self.namespace, e))
     }
 
-    fn event(&self, name: &str, what: &str) -> Result<EventService> {
-        self.node
-            .service_builder(&self.service_name(name)?)
-            .event()
-            .event_id_max_value(svc::WAKE_MAX_EVENT_ID)
-            .max_nodes(svc::MAX_NODES)
-            .max_listeners(svc::MAX_NODES)
-            .max_notifiers(svc::MAX_NODES)
-            .open_or_create()
-            .ipc(what)
+    fn event(&self, name: &str) -> Result<EventService> {
+        self.builder(name)?.event().open().map_err(|e| open_error(name, &self.namespace, e))
     }
 
-    /// The server's wake-up event.
+    /// The server's wake-up event, opened as a client.
     pub fn server_wake(&self) -> Result<EventService> {
-        self.event(&self.names.server_wake, "opening the server wake-up event")
+        self.event(&self.names.server_wake)
     }
 
-    /// The clients' wake-up event (responses are ready).
+    /// The clients' wake-up event (responses are ready), opened as a client.
     pub fn client_wake(&self) -> Result<EventService> {
-        self.event(&self.names.client_wake, "opening the client wake-up event")
+        self.event(&self.names.client_wake)
+    }
+
+    /// Create every service of the namespace with the contract's settings, as the policy
+    /// server does; a service that already exists (a restarted server's clients keep it, or
+    /// a third party created it) is adopted, and each setting that differs from the contract
+    /// is described in `Created::differences`.
+    pub fn create_services(&self) -> Result<Created> {
+        let mut differences = Vec::new();
+        let n = &self.names;
+        let frames = create_or_adopt(
+            &n.frames,
+            || {
+                Ok(self
+                    .builder(&n.frames)?
+                    .publish_subscribe::<[u8]>()
+                    .user_header::<FrameHeader>()
+                    .enable_safe_overflow(true)
+                    .subscriber_max_buffer_size(svc::FRAME_SUBSCRIBER_BUFFER)
+                    .subscriber_max_borrowed_samples(svc::FRAME_SUBSCRIBER_BORROWED)
+                    .history_size(svc::FRAME_HISTORY)
+                    .max_subscribers(svc::FRAME_MAX_SUBSCRIBERS)
+                    .max_publishers(svc::FRAME_MAX_PUBLISHERS)
+                    .max_nodes(svc::MAX_NODES)
+                    .create())
+            },
+            || self.frames(),
+            |s: &FrameService| {
+                let c = s.static_config();
+                vec![
+                    ("safe overflow", c.has_safe_overflow() as usize, 1),
+                    ("subscriber_max_buffer_size", c.subscriber_max_buffer_size(), svc::FRAME_SUBSCRIBER_BUFFER),
+                    (
+                        "subscriber_max_borrowed_samples",
+                        c.subscriber_max_borrowed_samples(),
+                        svc::FRAME_SUBSCRIBER_BORROWED,
+                    ),
+                    ("history_size", c.history_size(), svc::FRAME_HISTORY),
+                    ("max_subscribers", c.max_subscribers(), svc::FRAME_MAX_SUBSCRIBERS),
+                    ("max_publishers", c.max_publishers(), svc::FRAME_MAX_PUBLISHERS),
+                    ("max_nodes", c.max_nodes(), svc::MAX_NODES),
+                ]
+            },
+            &mut differences,
+        )?;
+        let act = create_or_adopt(
+            &n.act,
+            || {
+                Ok(self
+                    .builder(&n.act)?
+                    .request_response::<ActRequest, ActionChunk>()
+                    .max_clients(svc::ACT_MAX_CLIENTS)
+                    .max_servers(svc::MAX_SERVERS)
+                    .max_active_requests_per_client(svc::ACT_MAX_ACTIVE_PER_CLIENT)
+                    .max_nodes(svc::MAX_NODES)
+                    .create())
+            },
+            || self.act(),
+            |s: &ActService| {
+                let c = s.static_config();
+                vec![
+                    ("max_clients", c.max_clients(), svc::ACT_MAX_CLIENTS),
+                    ("max_servers", c.max_servers(), svc::MAX_SERVERS),
+                    (
+                        "max_active_requests_per_client",
+                        c.max_active_requests_per_client(),
+                        svc::ACT_MAX_ACTIVE_PER_CLIENT,
+                    ),
+                    ("max_nodes", c.max_nodes(), svc::MAX_NODES),
+                ]
+            },
+            &mut differences,
+        )?;
+        let control = create_or_adopt(
+            &n.control,
+            || {
+                Ok(self
+                    .builder(&n.control)?
+                    .request_response::<ControlRequest, ControlResponse>()
+                    .max_clients(svc::CONTROL_MAX_CLIENTS)
+                    .max_servers(svc::MAX_SERVERS)
+                    .max_active_requests_per_client(svc::CONTROL_MAX_ACTIVE_PER_CLIENT)
+                    .max_response_buffer_size(svc::CONTROL_RESPONSE_BUFFER)
+                    .max_nodes(svc::MAX_NODES)
+                    .create())
+            },
+            || self.control(),
+            |s: &ControlService| {
+                let c = s.static_config();
+                vec![
+                    ("max_clients", c.max_clients(), svc::CONTROL_MAX_CLIENTS),
+                    ("max_servers", c.max_servers(), svc::MAX_SERVERS),
+                    (
+                        "max_active_requests_per_client",
+                        c.max_active_requests_per_client(),
+                        svc::CONTROL_MAX_ACTIVE_PER_CLIENT,
+                    ),
+                    ("max_response_buffer_size", c.max_response_buffer_size(), svc::CONTROL_RESPONSE_BUFFER),
+                    ("max_nodes", c.max_nodes(), svc::MAX_NODES),
+                ]
+            },
+            &mut differences,
+        )?;
+        let event = |name: &str, differences: &mut Vec<String>| {
+            create_or_adopt(
+                name,
+                || {
+                    Ok(self
+                        .builder(name)?
+                        .event()
+                        .event_id_max_value(svc::WAKE_MAX_EVENT_ID)
+                        .max_nodes(svc::MAX_NODES)
+                        .max_listeners(svc::MAX_NODES)
+                        .max_notifiers(svc::MAX_NODES)
+                        .create())
+                },
+                || self.event(name),
+                |s: &EventService| {
+                    let c = s.static_config();
+                    vec![
+                        ("event_id_max_value", c.event_id_max_value(), svc::WAKE_MAX_EVENT_ID),
+                        ("max_listeners", c.max_listeners(), svc::MAX_NODES),
+                        ("max_notifiers", c.max_notifiers(), svc::MAX_NODES),
+                        ("max_nodes", c.max_nodes(), svc::MAX_NODES),
+                    ]
+                },
+                differences,
+            )
+        };
+        let server_wake = event(&n.server_wake, &mut differences)?;
+        let client_wake = event(&n.client_wake, &mut differences)?;
+        Ok(Created { frames, act, control, server_wake, client_wake, differences })
     }
 
     /// Remove the resources of dead nodes (processes killed without clean-up). Returns how
     /// many were removed.
     pub fn cleanup_dead_nodes(&self) -> u64 {
         self.node.try_cleanup_dead_nodes().cleanups
+    }
+}
+
+/// The services of a namespace as its server created or adopted them.
+pub struct Created {
+    pub frames: FrameService,
+    pub act: ActService,
+    pub control: ControlService,
+    pub server_wake: EventService,
+    pub client_wake: EventService,
+    /// One line per setting of an adopted service that differs from the contract.
+    pub differences: Vec<String>,
+}
+
+/// Why opening a service failed: absent means no server has created it yet.
+fn open_error(service: &str, namespace: &str, e: impl std::fmt::Debug) -> ClientError {
+    let detail = format!("{e:?}");
+    if detail == "DoesNotExist" {
+        ClientError::NoServer { what: "opening a service", namespace: namespace.to_string() }
+    } else {
+        ClientError::Ipc { op: format!("opening {service}"), detail }
+    }
+}
+
+/// Create a service; when it exists already, open it and list how its settings differ from
+/// the contract's. A creation under way elsewhere is waited for (up to 2 s).
+fn create_or_adopt<S, E: std::fmt::Debug>(
+    name: &str,
+    create: impl Fn() -> Result<std::result::Result<S, E>>,
+    open: impl Fn() -> Result<S>,
+    settings: impl Fn(&S) -> Vec<(&'static str, usize, usize)>,
+    differences: &mut Vec<String>,
+) -> Result<S> {
+    let end = std::time::Instant::now() + std::time::Duration::from_secs(2);
+    loop {
+        let e = match create()? {
+            Ok(s) => return Ok(s),
+            Err(e) => e,
+        };
+        let detail = format!("{e:?}");
+        let retry = || std::thread::sleep(std::time::Duration::from_millis(20));
+        if detail == "AlreadyExists" {
+            match open() {
+                Ok(s) => {
+                    for (key, got, want) in settings(&s) {
+                        if got != want {
+                            differences.push(format!(
+                                "{name}: {key} is {got}, the contract says {want} (created by another process)"
+                            ));
+                        }
+                    }
+                    return Ok(s);
+                }
+                // Removed between our create and open (its last owner left): create again.
+                Err(ClientError::NoServer { .. }) if std::time::Instant::now() < end => retry(),
+                Err(e) => return Err(e),
+            }
+        } else if detail == "IsBeingCreatedByAnotherInstance" && std::time::Instant::now() < end {
+            retry();
+        } else {
+            return Err(ClientError::Ipc { op: format!("creating {name}"), detail });
+        }
     }
 }
 

@@ -6,13 +6,14 @@
 use iceoryx2::active_request::ActiveRequest;
 use iceoryx2::port::server::Server;
 use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::ReceiveError;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
 use lmoe_schema::services::WAKE_ACT;
 use lmoe_schema::{ActRequest, ActionChunk, ControlRequest, ControlResponse, FrameHeader, PROTOCOL_VERSION};
 
 use crate::clock::monotonic_ns;
-use crate::error::{IpcContext, Result};
+use crate::error::{ClientError, IpcContext, Result};
 use crate::ports::{notify, ActService, ControlService, EventService, FrameService, IpcListener, IpcNotifier, Peer};
 
 pub type FrameSample = Sample<ipc::Service, [u8], FrameHeader>;
@@ -29,38 +30,72 @@ pub struct ServerPorts {
     control: Server<ipc::Service, ControlRequest, (), ControlResponse, ()>,
     wake_clients: IpcNotifier,
     latest: Option<FrameSample>,
+    /// Settings of adopted services that differ from the contract (see [`Peer::create_services`]).
+    pub differences: Vec<String>,
+}
+
+/// What draining the frame subscriber found.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
+pub struct FrameIntake {
+    /// Frames taken (the newest is kept, the others released at once).
+    pub received: u64,
+    /// Of those, frames whose header does not describe their payload, or whose stamps lie
+    /// in the future of `now_ns`.
+    pub bad: u64,
+    /// Receive errors (each ends the drain; the next drain tries again).
+    pub errors: u64,
+}
+
+/// One receive on a request-response server.
+pub enum Intake<T> {
+    Request(T),
+    /// Nothing is waiting.
+    Empty,
+    /// Requests are waiting, but every client that sent them already has as many held by
+    /// this server as the service allows: answer some first.
+    AtBudget,
 }
 
 impl ServerPorts {
-    /// Open every service of the peer's namespace and create the server's ports.
+    /// Create (or adopt) every service of the peer's namespace and the server's ports.
     pub fn open(peer: Peer) -> Result<(Self, IpcListener)> {
-        let fs = peer.frames()?;
-        let acts = peer.act()?;
-        let cs = peer.control()?;
-        let sw = peer.server_wake()?;
-        let cw = peer.client_wake()?;
-        let frames = fs.subscriber_builder().create().ipc("creating the frame subscriber")?;
-        let act = acts.server_builder().create().ipc("creating the act server (is another server running?)")?;
-        let control = cs.server_builder().create().ipc("creating the control server")?;
-        let listener = sw.listener_builder().create().ipc("creating the wake-up listener")?;
-        let wake_clients = cw.notifier_builder().create().ipc("creating the response notifier")?;
+        let c = peer.create_services()?;
+        let frames = c.frames.subscriber_builder().create().ipc("creating the frame subscriber")?;
+        let act = c.act.server_builder().create().ipc("creating the act server (is another server running?)")?;
+        let control = c.control.server_builder().create().ipc("creating the control server")?;
+        let listener = c.server_wake.listener_builder().create().ipc("creating the wake-up listener")?;
+        let wake_clients = c.client_wake.notifier_builder().create().ipc("creating the response notifier")?;
+        let services = (c.frames, c.act, c.control, c.server_wake, c.client_wake);
+        let differences = c.differences;
         Ok((
-            Self { peer, _services: (fs, acts, cs, sw, cw), frames, act, control, wake_clients, latest: None },
+            Self { peer, _services: services, frames, act, control, wake_clients, latest: None, differences },
             listener,
         ))
     }
 
     /// Take every frame that has arrived and keep the newest (older ones are released at
-    /// once). Returns how many arrived.
-    pub fn drain_frames(&mut self) -> Result<u64> {
-        let mut n = 0;
-        while let Some(s) = self.frames.receive().ipc("receiving a frame")? {
-            // Drop the previous sample before holding the next: at most two are borrowed.
-            self.latest = None;
-            self.latest = Some(s);
-            n += 1;
+    /// once), checking each header against its payload and the clock `now_ns`.
+    pub fn drain_frames(&mut self, now_ns: u64) -> FrameIntake {
+        let mut n = FrameIntake::default();
+        loop {
+            match self.frames.receive() {
+                Ok(Some(s)) => {
+                    let h = s.user_header();
+                    if h.validate(s.payload().len()).is_err() || h.check_stamps(now_ns).is_err() {
+                        n.bad += 1;
+                    }
+                    // Drop the previous sample before holding the next: at most two are borrowed.
+                    self.latest = None;
+                    self.latest = Some(s);
+                    n.received += 1;
+                }
+                Ok(None) => return n,
+                Err(_) => {
+                    n.errors += 1;
+                    return n;
+                }
+            }
         }
-        Ok(n)
     }
 
     /// The newest frame received, if any: header and pixels in shared memory.
@@ -68,17 +103,14 @@ impl ServerPorts {
         self.latest.as_ref()
     }
 
-    /// Forget the newest frame (for example when it is known to be unusable).
-    pub fn release_frame(&mut self) {
-        self.latest = None;
+    /// Take the next act request. Every iceoryx2 error is a condition of one client's
+    /// connection, never of the server: callers count it and carry on.
+    pub fn receive_act(&self) -> Result<Intake<ActiveAct>> {
+        intake(self.act.receive(), "receiving an act request")
     }
 
-    pub fn receive_act(&self) -> Result<Option<ActiveAct>> {
-        self.act.receive().ipc("receiving an act request")
-    }
-
-    pub fn receive_control(&self) -> Result<Option<ActiveControl>> {
-        self.control.receive().ipc("receiving a control request")
+    pub fn receive_control(&self) -> Result<Intake<ActiveControl>> {
+        intake(self.control.receive(), "receiving a control request")
     }
 
     /// Answer an act request: the response is loaned, zeroed in place, given the protocol
@@ -114,6 +146,15 @@ impl ServerPorts {
     /// Remove resources of dead nodes; returns how many.
     pub fn cleanup_dead_nodes(&self) -> u64 {
         self.peer.cleanup_dead_nodes()
+    }
+}
+
+fn intake<T>(r: std::result::Result<Option<T>, ReceiveError>, op: &str) -> Result<Intake<T>> {
+    match r {
+        Ok(Some(t)) => Ok(Intake::Request(t)),
+        Ok(None) => Ok(Intake::Empty),
+        Err(ReceiveError::ExceedsMaxBorrows) => Ok(Intake::AtBudget),
+        Err(e) => Err(ClientError::ipc(op, e)),
     }
 }
 

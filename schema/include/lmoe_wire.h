@@ -1,4 +1,4 @@
-/* lmoe wire contract, protocol version 1: a C mirror of the Rust crate lmoe-schema.
+/* lmoe wire contract, protocol version 2: a C mirror of the Rust crate lmoe-schema.
  *
  * Every struct is plain old data with no implicit padding. The iceoryx2 type names a C
  * peer must register are given next to each struct. The layout is checked against the
@@ -8,7 +8,7 @@
 
 #include <stdint.h>
 
-#define LMOE_PROTOCOL_VERSION 1
+#define LMOE_PROTOCOL_VERSION 2
 #define LMOE_MAX_PROPRIO 32
 #define LMOE_MAX_INSTRUCTION 512
 #define LMOE_MAX_HORIZON 64
@@ -51,13 +51,55 @@
 #define LMOE_STATUS_SHUTTING_DOWN 50u
 #define LMOE_STATUS_INTERNAL 51u
 
-/* Services of namespace NS: "NS/frames" (publish-subscribe, payload u8 slice, user
- * header FrameHeader), "NS/server_wake" and "NS/client_wake" (events), "NS/act"
- * (request-response ActRequest -> ActionChunk), "NS/control" (ControlRequest ->
- * ControlResponse). Server wake event ids: */
+/* Services of namespace NS (1 to 64 characters of [A-Za-z0-9_-], parts joined by '/').
+ * The policy server CREATES all five with the settings below; every other peer only OPENS
+ * them, requesting no settings (iceoryx2 then checks the type names alone), and retries
+ * while they do not exist (no server yet). Never create them yourself: the creator's
+ * settings bind everyone.
+ *
+ *   "NS/frames"       publish-subscribe; payload: slice of uint8_t (iceoryx2 type name
+ *                     "u8"), user header FrameHeader; stride * height bytes, row-major.
+ *   "NS/act"          request-response ActRequest -> ActionChunk; request and response
+ *                     headers are iceoryx2's unit type "()".
+ *   "NS/control"      request-response ControlRequest -> ControlResponse (headers "()").
+ *                     A swap gets two responses: ACCEPTED with a ticket at once, then a
+ *                     final one (final_response = 1); status gets one final response.
+ *   "NS/server_wake"  event: notify it after publishing a frame or sending a request, with
+ *                     the ids below, or the server sees it only at its next 250 ms tick.
+ *   "NS/client_wake"  event: the server notifies LMOE_WAKE_ACT after each act response
+ *                     and LMOE_WAKE_CONTROL after each control response (to every client:
+ *                     check your own pending responses). */
 #define LMOE_WAKE_FRAME 1u
 #define LMOE_WAKE_ACT 2u
 #define LMOE_WAKE_CONTROL 3u
+#define LMOE_WAKE_MAX_EVENT_ID 8u
+
+/* The server's settings (what it creates the services with). */
+#define LMOE_FRAME_SUBSCRIBER_BUFFER 2u    /* safe overflow on: old frames are overwritten */
+#define LMOE_FRAME_SUBSCRIBER_BORROWED 2u
+#define LMOE_FRAME_MAX_SUBSCRIBERS 4u
+#define LMOE_FRAME_MAX_PUBLISHERS 2u
+#define LMOE_FRAME_HISTORY 0u
+#define LMOE_ACT_MAX_CLIENTS 16u
+#define LMOE_MAX_SERVERS 1u                /* act and control */
+#define LMOE_ACT_MAX_ACTIVE_PER_CLIENT 4u  /* also the server's per-client budget */
+#define LMOE_CONTROL_MAX_CLIENTS 8u
+#define LMOE_CONTROL_MAX_ACTIVE_PER_CLIENT 2u
+#define LMOE_CONTROL_RESPONSE_BUFFER 4u
+#define LMOE_MAX_NODES 32u                 /* per service; also listeners, notifiers */
+
+/* Field conventions: every message carries protocol = LMOE_PROTOCOL_VERSION; request_id
+ * is the client's own (unique per client; the response echoes it); stamps are
+ * CLOCK_MONOTONIC ns, the same clock in every process of a host, and a frame stamped more
+ * than LMOE_FUTURE_TOLERANCE_NS after the server's clock is refused (BAD_FRAME);
+ * max_frame_age_ns = 0 means the server's bound; has_noise_seed = 0 lets the server draw
+ * the noise. ActionChunk.actions holds horizon rows of action_dim values, row-major;
+ * gate[step][expert] holds n_steps rows of n_experts gate probabilities; experts[step] is
+ * the top-1 expert of each DDIM step. An instruction is UTF-8, at most LMOE_MAX_INSTRUCTION
+ * bytes, and at most 77 CLIP tokens with start and end (BAD_INSTRUCTION beyond). The
+ * checkpoint's proprio_dim is what proprio_len must be: a request with another length is
+ * answered BAD_PROPRIO with the expected length in the error text. */
+#define LMOE_FUTURE_TOLERANCE_NS 1000000u
 
 /* iceoryx2 type name "lmoe::FrameHeader" */
 typedef struct FrameHeader {
@@ -162,6 +204,10 @@ typedef struct Counters {
     uint64_t control_requests;
     uint64_t dead_nodes_cleaned;
     uint64_t heap_live_bytes;
+    uint64_t requests_abandoned;
+    uint64_t requests_waiting;
+    uint64_t ipc_errors;
+    uint64_t budget_waits;
 } Counters;
 
 /* iceoryx2 type name "lmoe::ControlResponse" */
@@ -177,6 +223,10 @@ typedef struct ControlResponse {
     uint32_t message_len;
     uint32_t live_source_len;
     uint32_t n_history;
+    uint32_t live_proprio_dim;
+    uint32_t live_action_dim;
+    uint32_t live_horizon;
+    uint32_t live_action_steps;
     uint8_t message[LMOE_MAX_ERROR];
     uint8_t live_source[LMOE_MAX_RECORD_TEXT];
     LoadRecord history[LMOE_MAX_HISTORY];

@@ -9,7 +9,7 @@ layout table.
 import ctypes
 import time
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
 MAX_PROPRIO = 32
 MAX_INSTRUCTION = 512
 MAX_HORIZON = 64
@@ -39,6 +39,22 @@ STATUS = {
 WAKE_FRAME = 1
 WAKE_ACT = 2
 WAKE_CONTROL = 3
+WAKE_MAX_EVENT_ID = 8
+
+# The server creates every service with these settings; other peers only open them.
+FRAME_SUBSCRIBER_BUFFER = 2
+FRAME_SUBSCRIBER_BORROWED = 2
+FRAME_MAX_SUBSCRIBERS = 4
+FRAME_MAX_PUBLISHERS = 2
+FRAME_HISTORY = 0
+ACT_MAX_CLIENTS = 16
+MAX_SERVERS = 1
+ACT_MAX_ACTIVE_PER_CLIENT = 4
+CONTROL_MAX_CLIENTS = 8
+CONTROL_MAX_ACTIVE_PER_CLIENT = 2
+CONTROL_RESPONSE_BUFFER = 4
+MAX_NODES = 32
+FUTURE_TOLERANCE_NS = 1_000_000
 
 
 def service_names(namespace="lmoe"):
@@ -179,7 +195,8 @@ class LoadRecord(ctypes.Structure):
 class Counters(ctypes.Structure):
     _fields_ = [(n, ctypes.c_uint64) for n in (
         "uptime_ns", "frames_received", "bad_frames", "requests", "responses_ok", "responses_error",
-        "swaps_ok", "swaps_failed", "control_requests", "dead_nodes_cleaned", "heap_live_bytes")]
+        "swaps_ok", "swaps_failed", "control_requests", "dead_nodes_cleaned", "heap_live_bytes",
+        "requests_abandoned", "requests_waiting", "ipc_errors", "budget_waits")]
 
     @staticmethod
     def type_name() -> str:
@@ -199,6 +216,10 @@ class ControlResponse(ctypes.Structure):
         ("message_len", ctypes.c_uint32),
         ("live_source_len", ctypes.c_uint32),
         ("n_history", ctypes.c_uint32),
+        ("live_proprio_dim", ctypes.c_uint32),
+        ("live_action_dim", ctypes.c_uint32),
+        ("live_horizon", ctypes.c_uint32),
+        ("live_action_steps", ctypes.c_uint32),
         ("message", ctypes.c_uint8 * MAX_ERROR),
         ("live_source", ctypes.c_uint8 * MAX_RECORD_TEXT),
         ("history", LoadRecord * MAX_HISTORY),

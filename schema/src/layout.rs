@@ -65,10 +65,12 @@ pub fn all() -> Vec<TypeLayout> {
             reason),
         layout!(Counters, "lmoe::Counters";
             uptime_ns, frames_received, bad_frames, requests, responses_ok, responses_error, swaps_ok,
-            swaps_failed, control_requests, dead_nodes_cleaned, heap_live_bytes),
+            swaps_failed, control_requests, dead_nodes_cleaned, heap_live_bytes, requests_abandoned,
+            requests_waiting, ipc_errors, budget_waits),
         layout!(ControlResponse, "lmoe::ControlResponse";
             protocol, status, request_id, ticket, live_version, live_hash, counters, final_response, message_len,
-            live_source_len, n_history, message, live_source, history),
+            live_source_len, n_history, live_proprio_dim, live_action_dim, live_horizon, live_action_steps,
+            message, live_source, history),
     ]
 }
 
@@ -103,8 +105,8 @@ mod tests {
                 ("ActionChunk", 6792, 8),
                 ("ControlRequest", 1048, 8),
                 ("LoadRecord", 440, 8),
-                ("Counters", 88, 8),
-                ("ControlResponse", 7632, 8),
+                ("Counters", 120, 8),
+                ("ControlResponse", 7680, 8),
             ]
         );
     }
@@ -134,7 +136,7 @@ mod tests {
         assert_eq!(off("ActRequest", "instruction"), 192);
         assert_eq!(off("ActionChunk", "stamps"), 40);
         assert_eq!(off("ActionChunk", "actions"), 2440);
-        assert_eq!(off("ControlResponse", "history"), 592);
+        assert_eq!(off("ControlResponse", "history"), 640);
     }
 
     #[test]

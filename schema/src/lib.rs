@@ -31,7 +31,7 @@ pub use text::{read_text, write_text};
 
 /// Version of every layout and code in this crate. A peer that sends another version gets
 /// [`Status::ProtocolMismatch`].
-pub const PROTOCOL_VERSION: u32 = 1;
+pub const PROTOCOL_VERSION: u32 = 2;
 /// Most proprioception values in a request.
 pub const MAX_PROPRIO: usize = 32;
 /// Most bytes of UTF-8 instruction in a request (CLIP's 77 tokens fit easily).
@@ -290,6 +290,29 @@ impl FrameHeader {
         Ok(FrameInfo { width: self.width as usize, height: self.height as usize, stride: self.stride as usize, format })
     }
 }
+
+impl FrameHeader {
+    /// Check the stamps against the receiver's clock (CLOCK_MONOTONIC `now_ns`, the same
+    /// clock on every process of a host): a frame captured or published later than
+    /// `now_ns + FUTURE_TOLERANCE_NS` is a lie (a broken driver or clock), and its age would
+    /// otherwise read as zero for as long as the lie lasts.
+    pub fn check_stamps(&self, now_ns: u64) -> Result<(), WireError> {
+        let limit = now_ns.saturating_add(FUTURE_TOLERANCE_NS);
+        for (field, t) in [("capture_ns", self.capture_ns), ("publish_ns", self.publish_ns)] {
+            if t > limit {
+                return Err(WireError::Value {
+                    field,
+                    reason: format!("is {:.3} ms in the future of the server's clock", (t - now_ns) as f64 / 1e6),
+                });
+            }
+        }
+        Ok(())
+    }
+}
+
+/// How far in the future of the receiver's clock a frame's stamps may be (clock reads on
+/// one host are ordered; this only absorbs the receiver's own stamp being taken first).
+pub const FUTURE_TOLERANCE_NS: u64 = 1_000_000;
 
 /// Which frame a request wants.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -689,6 +712,19 @@ pub struct Counters {
     /// Bytes the server's heap allocator has handed out and not taken back (0 when the
     /// server does not count).
     pub heap_live_bytes: u64,
+    /// Requests whose client had dropped its pending response (or vanished) by the time the
+    /// server got to them: not computed, or computed and not deliverable. Every received
+    /// request ends as exactly one of `responses_ok`, `responses_error`, this, or is still
+    /// waiting (`requests_waiting`).
+    pub requests_abandoned: u64,
+    /// Received requests not yet answered (a gauge, not a count).
+    pub requests_waiting: u64,
+    /// iceoryx2 errors on receiving frames, requests or events, and on sending responses
+    /// or wake-ups; each is counted and the server carries on.
+    pub ipc_errors: u64,
+    /// Times every client with queued requests was at its budget of requests held by the
+    /// server (`ACT_MAX_ACTIVE_PER_CLIENT`): the server answered before taking more.
+    pub budget_waits: u64,
 }
 
 /// The server's answer to a [`ControlRequest`]. A swap gets an `Accepted` response with
@@ -710,6 +746,14 @@ pub struct ControlResponse {
     pub message_len: u32,
     pub live_source_len: u32,
     pub n_history: u32,
+    /// The live checkpoint's shapes: what a request's `proprio_len` must be, and what a
+    /// chunk holds (`live_horizon` rows of `live_action_dim`). 0 in a response to a request
+    /// that failed to decode.
+    pub live_proprio_dim: u32,
+    pub live_action_dim: u32,
+    pub live_horizon: u32,
+    /// Actions per chunk meant to be executed (`n_action_steps`).
+    pub live_action_steps: u32,
     pub message: [u8; MAX_ERROR],
     pub live_source: [u8; MAX_RECORD_TEXT],
     /// Newest last; `n_history` are filled.

@@ -1,36 +1,58 @@
 //! Service names and their quality-of-service settings: part of the contract, because a
-//! peer that opens a service with other settings fails to connect.
+//! peer that creates a service with other settings decides them for everyone.
+//!
+//! # Who creates what
+//!
+//! The policy server creates all five services of its namespace, with exactly the settings
+//! below. Every other peer (camera, robot, control tool, a third party's client) only
+//! *opens* them, requesting no settings (iceoryx2 then checks the types alone), and retries
+//! while they do not exist yet. A server that finds a service already created by someone
+//! else adopts it, logs every setting that differs from these, and serves.
 
 use crate::WireError;
 
 /// Namespace used when none is given.
 pub const DEFAULT_NAMESPACE: &str = "lmoe";
 
-/// Event ids on the server's wake-up service: what the notifier wants looked at.
+/// Event ids on `NS/server_wake` (what the notifier wants looked at). A client that sends a
+/// request must notify `server_wake` with the matching id, or the request waits for the
+/// server's housekeeping tick (250 ms by default).
 pub const WAKE_FRAME: usize = 1;
 pub const WAKE_ACT: usize = 2;
 pub const WAKE_CONTROL: usize = 3;
 /// Used inside the server (a background load finished).
 pub const WAKE_INTERNAL: usize = 4;
-/// Largest event id on the wake-up services.
+/// Largest event id on both wake-up services (`event_id_max_value`).
 pub const WAKE_MAX_EVENT_ID: usize = 8;
+// On `NS/client_wake` the server notifies WAKE_ACT after each act response and WAKE_CONTROL
+// after each control response; every client wakes and looks at its own pending responses.
 
-/// Frames queued per subscriber. The server only wants the newest; older ones are
-/// overwritten (safe overflow), so a slow server never blocks the camera.
+/// `NS/frames`: frames queued per subscriber. The server only wants the newest; older ones
+/// are overwritten (safe overflow), so a slow server never blocks the camera.
 pub const FRAME_SUBSCRIBER_BUFFER: usize = 2;
-/// Frames a subscriber may hold at once (the newest it is using, plus one being received).
+/// `NS/frames`: frames a subscriber may hold at once (the newest in use plus one arriving).
 pub const FRAME_SUBSCRIBER_BORROWED: usize = 2;
-/// Frame subscribers (the server, a monitor, a benchmark).
+/// `NS/frames`: subscribers (the server, a monitor, a benchmark).
 pub const FRAME_MAX_SUBSCRIBERS: usize = 4;
-/// Camera publishers of one namespace.
+/// `NS/frames`: camera publishers of one namespace.
 pub const FRAME_MAX_PUBLISHERS: usize = 2;
-/// Robots (act clients) per namespace.
+/// `NS/frames`: samples replayed to a late subscriber (none: only live frames count).
+pub const FRAME_HISTORY: usize = 0;
+/// `NS/act`: robots (act clients) per namespace.
 pub const ACT_MAX_CLIENTS: usize = 16;
-/// Requests one robot may have outstanding.
+/// `NS/act` and `NS/control`: servers (one policy server per namespace).
+pub const MAX_SERVERS: usize = 1;
+/// `NS/act`: requests one client may have outstanding; also how many of one client's
+/// requests the server holds at once (its per-client budget).
 pub const ACT_MAX_ACTIVE_PER_CLIENT: usize = 4;
-/// Control clients (`lmoe swap`, `lmoe status`) at once.
+/// `NS/control`: control clients (`lmoe swap`, `lmoe status`) at once.
 pub const CONTROL_MAX_CLIENTS: usize = 8;
-/// Nodes per service (server, camera, robots, tools).
+/// `NS/control`: requests one control client may have outstanding.
+pub const CONTROL_MAX_ACTIVE_PER_CLIENT: usize = 2;
+/// `NS/control`: responses buffered per request (a swap gets two: accepted, then final).
+pub const CONTROL_RESPONSE_BUFFER: usize = 4;
+/// Nodes per service (server, camera, robots, tools); also listeners and notifiers per
+/// event service.
 pub const MAX_NODES: usize = 32;
 
 /// The service names of one namespace.

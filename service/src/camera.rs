@@ -145,7 +145,22 @@ pub fn run(a: Camera, stop: Arc<AtomicBool>) -> Result<()> {
     };
     let peer = Peer::new(&a.namespace, "camera")?;
     peer.cleanup_dead_nodes();
-    let mut cam = CameraPublisher::new(&peer, max_bytes)?;
+    // The server creates the services; a camera started first waits for it.
+    let mut waited = false;
+    let mut cam = loop {
+        match CameraPublisher::new(&peer, max_bytes) {
+            Ok(c) => break c,
+            Err(lmoe_client::ClientError::NoServer { .. }) if stop.load(Ordering::SeqCst) => return Ok(()),
+            Err(lmoe_client::ClientError::NoServer { .. }) => {
+                if !waited {
+                    tracing::info!(namespace = %a.namespace, "waiting for a policy server to create the services");
+                    waited = true;
+                }
+                std::thread::sleep(Duration::from_millis(100));
+            }
+            Err(e) => return Err(e.into()),
+        }
+    };
     let period = Duration::from_secs_f64(1.0 / a.fps);
     let start = Instant::now();
     let mut n = 0u64;

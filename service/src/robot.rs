@@ -66,6 +66,8 @@ struct Tally {
     ok: u64,
     errors: BTreeMap<String, u64>,
     timeouts: u64,
+    /// Requests whose server went away (killed, stopped) before answering.
+    server_gone: u64,
     no_server: u64,
     starved_ticks: u64,
     executed: u64,
@@ -134,7 +136,7 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
     let start = Instant::now();
     let run_for = (a.duration_s > 0.0).then(|| Duration::from_secs_f64(a.duration_s));
     tracing::info!(rate_hz = a.rate_hz, instruction = %a.instruction, "robot running");
-    let answered = |t: &Tally| t.ok + t.errors.values().sum::<u64>() + t.timeouts;
+    let answered = |t: &Tally| t.ok + t.errors.values().sum::<u64>() + t.timeouts + t.server_gone;
     loop {
         book.tally.ticks += 1;
         let tick_deadline = start + period.mul_f64(book.tally.ticks as f64);
@@ -153,6 +155,10 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
                 Err(ClientError::Timeout { .. }) => {
                     book.tally.timeouts += 1;
                     tracing::warn!(after_ms = a.timeout_ms, "request timed out (server busy, stopped or dead?)");
+                }
+                Err(ClientError::ServerGone { .. }) => {
+                    book.tally.server_gone += 1;
+                    tracing::warn!("the policy server went away before answering; retrying");
                 }
                 Err(e) => return Err(e.into()),
             }
@@ -204,6 +210,7 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
         match client.wait(deadline, deadline) {
             Ok(Some(reply)) => book.take(reply),
             Ok(None) | Err(ClientError::Timeout { .. }) => book.tally.timeouts += client.outstanding().max(1) as u64,
+            Err(ClientError::ServerGone { .. }) => book.tally.server_gone += 1,
             Err(e) => return Err(e.into()),
         }
     }
@@ -225,6 +232,7 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
             "ok": book.tally.ok,
             "errors": book.tally.errors,
             "timeouts": book.tally.timeouts,
+            "server_gone": book.tally.server_gone,
             "no_server": book.tally.no_server,
             "ticks": book.tally.ticks,
             "executed_actions": book.tally.executed,
@@ -236,7 +244,7 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
         println!("{j}");
     } else {
         println!(
-            "robot: {:.1} s at {:.0} Hz: {} requests, {} ok, {} errors {:?}, {} timeouts, {} ticks without a server",
+            "robot: {:.1} s at {:.0} Hz: {} requests, {} ok, {} errors {:?}, {} timeouts, {} server gone, {} ticks without a server",
             elapsed.as_secs_f64(),
             a.rate_hz,
             sent,
@@ -244,6 +252,7 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
             book.tally.errors.values().sum::<u64>(),
             book.tally.errors,
             book.tally.timeouts,
+            book.tally.server_gone,
             book.tally.no_server
         );
         println!(

@@ -35,11 +35,11 @@ def main():
         return node.service_builder(iox2.ServiceName.new(names[name]))
 
     frames = (svc("frames").publish_subscribe(iox2.Slice[ctypes.c_uint8])
-              .user_header(w.FrameHeader).open_or_create())
+              .user_header(w.FrameHeader).open())
     publisher = frames.publisher_builder().initial_max_slice_len(len(pixels)).create()
-    wake = svc("server_wake").event().open_or_create().notifier_builder().create()
-    woken = svc("client_wake").event().open_or_create().listener_builder().create()
-    act = svc("act").request_response(w.ActRequest, w.ActionChunk).open_or_create()
+    wake = svc("server_wake").event().open().notifier_builder().create()
+    woken = svc("client_wake").event().open().listener_builder().create()
+    act = svc("act").request_response(w.ActRequest, w.ActionChunk).open()
     client = act.client_builder().create()
 
     # Camera: write the pixels straight into the loaned slice, stamp the header, send.

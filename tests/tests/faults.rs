@@ -109,7 +109,10 @@ fn killed_peers_leave_survivors_running_and_recover() {
         }
     }
     let report = robot_report(&mut rob, logs);
-    assert!(report["timeouts"].as_u64().unwrap() >= 2, "a timeout per killed server: {report}");
+    // A killed server's request ends as a timeout, or as "server gone" once the robot's
+    // dead-node check has removed it (usually within 200 ms).
+    let lost = report["timeouts"].as_u64().unwrap() + report["server_gone"].as_u64().unwrap();
+    assert!(lost >= 2, "a lost request per killed server: {report}");
     assert!(report["ok"].as_u64().unwrap() > 20, "{report}");
     let errors = &report["errors"];
     assert!(errors["stale_frame"].as_u64().unwrap_or(0) >= 1, "stale frames reported: {report}");

@@ -87,6 +87,37 @@ fn c_header_and_python_constants_match_rust() {
         let py_line = format!("{name} = {v}\n");
         assert!(py.contains(&py_line), "Python mirror lacks '{py_line}'");
     }
+    // The service contract a third party must match (lmoe_schema::services).
+    use lmoe_schema::services as svc;
+    for (name, v) in [
+        ("WAKE_FRAME", svc::WAKE_FRAME),
+        ("WAKE_ACT", svc::WAKE_ACT),
+        ("WAKE_CONTROL", svc::WAKE_CONTROL),
+        ("WAKE_MAX_EVENT_ID", svc::WAKE_MAX_EVENT_ID),
+        ("FRAME_SUBSCRIBER_BUFFER", svc::FRAME_SUBSCRIBER_BUFFER),
+        ("FRAME_SUBSCRIBER_BORROWED", svc::FRAME_SUBSCRIBER_BORROWED),
+        ("FRAME_MAX_SUBSCRIBERS", svc::FRAME_MAX_SUBSCRIBERS),
+        ("FRAME_MAX_PUBLISHERS", svc::FRAME_MAX_PUBLISHERS),
+        ("FRAME_HISTORY", svc::FRAME_HISTORY),
+        ("ACT_MAX_CLIENTS", svc::ACT_MAX_CLIENTS),
+        ("MAX_SERVERS", svc::MAX_SERVERS),
+        ("ACT_MAX_ACTIVE_PER_CLIENT", svc::ACT_MAX_ACTIVE_PER_CLIENT),
+        ("CONTROL_MAX_CLIENTS", svc::CONTROL_MAX_CLIENTS),
+        ("CONTROL_MAX_ACTIVE_PER_CLIENT", svc::CONTROL_MAX_ACTIVE_PER_CLIENT),
+        ("CONTROL_RESPONSE_BUFFER", svc::CONTROL_RESPONSE_BUFFER),
+        ("MAX_NODES", svc::MAX_NODES),
+        ("FUTURE_TOLERANCE_NS", FUTURE_TOLERANCE_NS as usize),
+    ] {
+        let c_line = format!("#define LMOE_{name} {v}u");
+        assert!(h.contains(&c_line), "C header lacks '{c_line}'");
+        let py_v = if v >= 1_000_000 {
+            format!("{}_{:03}_{:03}", v / 1_000_000, v / 1000 % 1000, v % 1000)
+        } else {
+            v.to_string()
+        };
+        let py_line = format!("{name} = {py_v}\n");
+        assert!(py.contains(&py_line), "Python mirror lacks '{py_line}'");
+    }
     for s in Status::ALL {
         let c_line = format!("#define LMOE_STATUS_{} {}u", s.name().to_uppercase(), s.code());
         assert!(h.contains(&c_line), "C header lacks '{c_line}'");

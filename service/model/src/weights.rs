@@ -1,14 +1,15 @@
 //! Weight files: the expected tensor list of a model ("spec"), strict validation against
 //! it, and loading of safetensors files tensor by tensor.
 //!
-//! A file is memory-mapped, each tensor is copied out once and its pages are released
-//! right after, so loading a 600 MB backbone never holds the file and the copy at once.
+//! A file is read tensor by tensor with positional reads straight into the tensor's own
+//! buffer, so loading a 600 MB backbone never holds the file and the copy at once, and a
+//! file changed under the reader is refused instead of crashing it (see [`WeightFile`]).
 
 use std::collections::HashMap;
 use std::path::Path;
 
 use candle_core::{DType, Device, Tensor};
-use safetensors::{Dtype, SafeTensors};
+use safetensors::Dtype;
 
 use crate::error::{CandleContext, ModelError, Result};
 
@@ -52,83 +53,166 @@ impl HostTensors {
 }
 
 /// A safetensors file opened for validation and loading.
+///
+/// The file is never memory-mapped: a mapped file that another process truncates kills the
+/// reader with SIGBUS. It is opened without blocking (a FIFO or a device cannot stall the
+/// loader), must be a regular file, and is read with positional reads, one tensor at a
+/// time, into memory. Its identity, size and change times are compared before and after:
+/// a file rewritten or truncated while it was read is refused, never half-used.
 pub struct WeightFile {
     path: std::path::PathBuf,
-    mmap: memmap2::Mmap,
+    file: std::fs::File,
+    before: Identity,
+    /// Byte offset of the data section (8 + header length).
+    data_start: u64,
+    header: safetensors::tensor::Metadata,
 }
+
+/// What `fstat` says of a file, to notice a concurrent writer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct Identity {
+    dev: u64,
+    ino: u64,
+    len: u64,
+    mtime: (i64, i64),
+    ctime: (i64, i64),
+}
+
+impl Identity {
+    fn of(file: &std::fs::File) -> std::io::Result<Self> {
+        use std::os::unix::fs::MetadataExt;
+        let m = file.metadata()?;
+        Ok(Self {
+            dev: m.dev(),
+            ino: m.ino(),
+            len: m.len(),
+            mtime: (m.mtime(), m.mtime_nsec()),
+            ctime: (m.ctime(), m.ctime_nsec()),
+        })
+    }
+}
+
+/// Largest safetensors header accepted (the format's own bound).
+const MAX_HEADER: u64 = 100_000_000;
 
 impl WeightFile {
     pub fn open(path: &Path) -> Result<Self> {
-        let file = std::fs::File::open(path).map_err(|e| ModelError::file(path, e))?;
-        // SAFETY: the mapping is read-only and private to this process; a concurrent
-        // writer could change bytes under us, which the validation below tolerates (it
-        // checks shapes, dtypes and finiteness of what it copies).
-        let mmap = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| ModelError::file(path, e))?;
-        let wf = Self { path: path.to_path_buf(), mmap };
-        wf.parse()?;
-        Ok(wf)
-    }
-
-    fn parse(&self) -> Result<SafeTensors<'_>> {
-        SafeTensors::deserialize(&self.mmap)
-            .map_err(|e| ModelError::file(&self.path, format!("not a valid safetensors file: {e}")))
+        use std::os::unix::fs::{FileTypeExt, OpenOptionsExt};
+        let file = std::fs::OpenOptions::new()
+            .read(true)
+            // Opening a FIFO for reading would block until a writer appears.
+            .custom_flags(libc::O_NONBLOCK | libc::O_NOCTTY)
+            .open(path)
+            .map_err(|e| ModelError::file(path, e))?;
+        let kind = file.metadata().map_err(|e| ModelError::file(path, e))?.file_type();
+        if !kind.is_file() {
+            let what = if kind.is_dir() {
+                "a directory"
+            } else if kind.is_fifo() {
+                "a FIFO"
+            } else if kind.is_char_device() || kind.is_block_device() {
+                "a device"
+            } else if kind.is_socket() {
+                "a socket"
+            } else {
+                "a special file"
+            };
+            return Err(ModelError::file(path, format!("is {what}, not a regular file")));
+        }
+        let before = Identity::of(&file).map_err(|e| ModelError::file(path, e))?;
+        let bad = |why: String| ModelError::file(path, format!("not a valid safetensors file: {why}"));
+        let mut len8 = [0u8; 8];
+        read_at(&file, &mut len8, 0).map_err(|e| bad(format!("reading the header length: {e}")))?;
+        let n = u64::from_le_bytes(len8);
+        if n > MAX_HEADER || 8 + n > before.len {
+            return Err(bad(format!("header length {n} for a file of {} bytes", before.len)));
+        }
+        let mut text = vec![0u8; n as usize];
+        read_at(&file, &mut text, 8).map_err(|e| bad(format!("reading the header: {e}")))?;
+        let header: safetensors::tensor::Metadata =
+            serde_json::from_slice(&text).map_err(|e| bad(format!("header: {e}")))?;
+        let data_len = header.data_len() as u64;
+        if 8 + n + data_len != before.len {
+            return Err(bad(format!(
+                "the header describes {} bytes, the file has {} (truncated or padded?)",
+                8 + n + data_len,
+                before.len
+            )));
+        }
+        Ok(Self { path: path.to_path_buf(), file, before, data_start: 8 + n, header })
     }
 
     /// The `__metadata__` map (empty when absent).
     pub fn metadata(&self) -> Result<HashMap<String, String>> {
-        let (_, meta) = SafeTensors::read_metadata(&self.mmap)
-            .map_err(|e| ModelError::file(&self.path, format!("not a valid safetensors file: {e}")))?;
-        Ok(meta.metadata().clone().unwrap_or_default())
+        Ok(self.header.metadata().clone().unwrap_or_default())
     }
 
-    /// Names of all tensors in the file.
-    pub fn names(&self) -> Result<Vec<String>> {
-        Ok(self.parse()?.names().into_iter().map(str::to_string).collect())
+    /// Refuse the file if it changed since it was opened.
+    fn check_unchanged(&self) -> Result<()> {
+        let now = Identity::of(&self.file).map_err(|e| ModelError::file(&self.path, e))?;
+        if now != self.before {
+            return Err(ModelError::file(
+                &self.path,
+                "changed while it was being read (another process wrote, truncated or replaced it in place); \
+                 write checkpoints elsewhere and rename them in",
+            ));
+        }
+        Ok(())
     }
 
     /// Validate against `spec` and copy every tensor out. Tensors whose name satisfies
     /// `ignore` are skipped (HF's int64 `position_ids`). The first offending tensor, in spec
     /// order, then extras in sorted order, is named in the error.
     pub fn load(&self, spec: &[TensorSpec], ignore: impl Fn(&str) -> bool) -> Result<HostTensors> {
-        let st = self.parse()?;
         let mut out = HostTensors::default();
-        let base = self.mmap.as_ptr() as usize;
+        let infos = self.header.tensors();
         for s in spec {
-            let view = st.tensor(&s.name).map_err(|_| ModelError::tensor(&s.name, "missing"))?;
-            if view.dtype() != Dtype::F32 {
-                return Err(ModelError::tensor(&s.name, format!("dtype {:?}, expected F32", view.dtype())));
+            let info = infos.get(&s.name).ok_or_else(|| ModelError::tensor(&s.name, "missing"))?;
+            if info.dtype != Dtype::F32 {
+                return Err(ModelError::tensor(&s.name, format!("dtype {:?}, expected F32", info.dtype)));
             }
-            if view.shape() != s.shape.as_slice() {
-                return Err(ModelError::tensor(&s.name, format!("shape {:?}, expected {:?}", view.shape(), s.shape)));
+            if info.shape != s.shape {
+                return Err(ModelError::tensor(&s.name, format!("shape {:?}, expected {:?}", info.shape, s.shape)));
             }
-            let bytes = view.data();
-            let data: Vec<f32> = bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+            let data = self.read_f32(&s.name, info.data_offsets)?;
             if let Some(i) = data.iter().position(|v| !v.is_finite()) {
                 return Err(ModelError::tensor(&s.name, format!("non-finite value {} at index {i}", data[i])));
             }
-            release(&self.mmap, bytes.as_ptr() as usize - base, bytes.len());
             out.tensors.insert(s.name.clone(), (s.shape.clone(), data));
         }
         let known: std::collections::HashSet<&str> = spec.iter().map(|s| s.name.as_str()).collect();
-        let mut extra: Vec<&str> = st.names().into_iter().filter(|n| !known.contains(n) && !ignore(n)).collect();
+        let mut extra: Vec<&str> =
+            infos.keys().map(String::as_str).filter(|n| !known.contains(n) && !ignore(n)).collect();
         extra.sort_unstable();
         if let Some(name) = extra.first() {
             return Err(ModelError::tensor(*name, "not part of the model"));
         }
+        self.check_unchanged()?;
         Ok(out)
+    }
+
+    /// Read one f32 tensor's bytes (offsets relative to the data section).
+    fn read_f32(&self, name: &str, (start, end): (usize, usize)) -> Result<Vec<f32>> {
+        let n = (end - start) / 4;
+        let mut data = vec![0f32; n];
+        // SAFETY: the byte view covers exactly the vector's initialised storage, and every
+        // bit pattern is a valid f32, so filling it byte-wise is sound.
+        let bytes = unsafe { std::slice::from_raw_parts_mut(data.as_mut_ptr().cast::<u8>(), n * 4) };
+        read_at(&self.file, bytes, self.data_start + start as u64)
+            .map_err(|e| ModelError::file(&self.path, format!("reading tensor '{name}': {e}")))?;
+        if cfg!(target_endian = "big") {
+            for v in &mut data {
+                *v = f32::from_bits(u32::from_le(v.to_bits()));
+            }
+        }
+        Ok(data)
     }
 }
 
-/// Drop the pages of a copied range from this process's resident set.
-fn release(mmap: &memmap2::Mmap, offset: usize, len: usize) {
-    let page = 4096;
-    let start = offset.div_ceil(page) * page;
-    let end = (offset + len) / page * page;
-    if end > start {
-        // SAFETY: a read-only file mapping; DONTNEED only drops cached pages, which are
-        // re-read from the file if touched again.
-        let _ = unsafe { mmap.unchecked_advise_range(memmap2::UncheckedAdvice::DontNeed, start, end - start) };
-    }
+/// Fill `buf` from `offset`; a file that ends early (truncated meanwhile) is an error.
+fn read_at(file: &std::fs::File, buf: &mut [u8], offset: u64) -> std::io::Result<()> {
+    use std::os::unix::fs::FileExt;
+    file.read_exact_at(buf, offset)
 }
 
 /// Write f32 tensors (in the given order) and metadata to a safetensors file.
@@ -159,13 +243,13 @@ pub fn write_safetensors(
 /// Read one f32 tensor (any shape) from a small file such as `--noise` or `--pixels`.
 pub fn read_one_f32(path: &Path, name: &str) -> Result<(Vec<usize>, Vec<f32>)> {
     let wf = WeightFile::open(path)?;
-    let st = wf.parse()?;
-    let view = st.tensor(name).map_err(|_| ModelError::file(path, format!("no tensor '{name}'")))?;
-    let data: Vec<f32> = match view.dtype() {
-        Dtype::F32 => view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(),
-        other => return Err(ModelError::file(path, format!("tensor '{name}' is {other:?}, expected F32"))),
-    };
-    Ok((view.shape().to_vec(), data))
+    let info = wf.header.info(name).ok_or_else(|| ModelError::file(path, format!("no tensor '{name}'")))?;
+    if info.dtype != Dtype::F32 {
+        return Err(ModelError::file(path, format!("tensor '{name}' is {:?}, expected F32", info.dtype)));
+    }
+    let data = wf.read_f32(name, info.data_offsets)?;
+    wf.check_unchanged()?;
+    Ok((info.shape.clone(), data))
 }
 
 /// Copy a device tensor into a host vector of f32.

@@ -4,6 +4,7 @@
 
 pub mod live;
 
+use std::collections::VecDeque;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -12,7 +13,7 @@ use std::time::{Duration, SystemTime};
 use anyhow::{Context, Result};
 use clap::Args;
 use iceoryx2::prelude::*;
-use lmoe_client::server::{drain_wake, ActiveAct, ActiveControl, ServerPorts};
+use lmoe_client::server::{drain_wake, ActiveAct, ActiveControl, Intake, ServerPorts};
 use lmoe_client::{monotonic_ns, Peer};
 use lmoe_model::engine::{ImageInput, Noise, StepRequest};
 use lmoe_model::{Engine, FrameRef, ModelError};
@@ -84,6 +85,25 @@ struct Server {
     watch: Option<PathBuf>,
     watch_seen: Option<(PathBuf, SystemTime)>,
     noise_counter: u64,
+    /// Received act requests not yet answered, in arrival order. iceoryx2 bounds how many
+    /// of one client's requests the server may hold (ACT_MAX_ACTIVE_PER_CLIENT).
+    waiting: VecDeque<ActiveAct>,
+    /// Errors logged so far (the first few of a kind are logged, then every 1000th).
+    logged: Logged,
+}
+
+/// Rate-limited warnings, so that a peer that causes errors cannot flood the log.
+#[derive(Default)]
+struct Logged(std::collections::HashMap<&'static str, u64>);
+
+impl Logged {
+    fn warn(&mut self, what: &'static str, detail: &dyn std::fmt::Display) {
+        let n = self.0.entry(what).or_default();
+        *n += 1;
+        if *n <= 3 || n.is_multiple_of(1000) {
+            tracing::warn!(count = *n, "{what}: {detail}");
+        }
+    }
 }
 
 pub fn run(a: Serve, stop: Arc<AtomicBool>) -> Result<()> {
@@ -116,6 +136,9 @@ pub fn run(a: Serve, stop: Arc<AtomicBool>) -> Result<()> {
     let models =
         Models::new(engine, policy, a.checkpoint_dir.clone(), on_done).context("warm-up of the start-up checkpoint")?;
     let (ports, listener) = ServerPorts::open(peer)?;
+    for d in &ports.differences {
+        tracing::warn!("adopted a service another process created: {d}");
+    }
     let mut s = Server {
         ports,
         models,
@@ -126,6 +149,8 @@ pub fn run(a: Serve, stop: Arc<AtomicBool>) -> Result<()> {
         watch: a.watch.clone(),
         watch_seen: None,
         noise_counter: 0,
+        waiting: VecDeque::new(),
+        logged: Logged::default(),
     };
 
     let ws = WaitSetBuilder::new()
@@ -141,12 +166,17 @@ pub fn run(a: Serve, stop: Arc<AtomicBool>) -> Result<()> {
 
     while !stop.load(Ordering::SeqCst) {
         let mut ticked = false;
-        let r = ws.wait_and_process_once(|id| {
-            if id.has_event_from(&tick) {
-                ticked = true;
-            }
-            CallbackProgression::Continue
-        });
+        // With requests waiting, only look for ticks; else sleep until woken.
+        let timeout = if s.waiting.is_empty() { Duration::from_secs(3600) } else { Duration::ZERO };
+        let r = ws.wait_and_process_once_with_timeout(
+            |id| {
+                if id.has_event_from(&tick) {
+                    ticked = true;
+                }
+                CallbackProgression::Continue
+            },
+            timeout,
+        );
         if let Err(e) = r {
             // A signal during the wait can surface as an error on some kernels.
             tracing::debug!(error = ?e, "wait interrupted");
@@ -154,8 +184,11 @@ pub fn run(a: Serve, stop: Arc<AtomicBool>) -> Result<()> {
         if stop.load(Ordering::SeqCst) {
             break;
         }
-        drain_wake(&listener)?;
-        s.round(ticked)?;
+        if let Err(e) = drain_wake(&listener) {
+            s.counters.ipc_errors += 1;
+            s.logged.warn("draining wake-up events", &e);
+        }
+        s.round(ticked);
     }
     s.shutdown();
     tracing::info!(
@@ -168,41 +201,43 @@ pub fn run(a: Serve, stop: Arc<AtomicBool>) -> Result<()> {
 }
 
 impl Server {
-    fn drain_frames(&mut self) -> Result<()> {
-        let n = self.ports.drain_frames()?;
-        self.counters.frames_received += n;
-        if n > 0 {
-            if let Some(f) = self.ports.latest_frame() {
-                if f.user_header().validate(f.payload().len()).is_err() {
-                    self.counters.bad_frames += 1;
-                }
-            }
+    fn drain_frames(&mut self) {
+        let n = self.ports.drain_frames(monotonic_ns());
+        self.counters.frames_received += n.received;
+        self.counters.bad_frames += n.bad;
+        if n.errors > 0 {
+            self.counters.ipc_errors += n.errors;
+            self.logged.warn("receiving frames", &"iceoryx2 receive error");
         }
-        Ok(())
     }
 
-    /// Handle everything that is ready: frames, finished loads, control, act requests.
-    fn round(&mut self, ticked: bool) -> Result<()> {
-        self.drain_frames()?;
+    /// Handle everything that is ready: frames, finished loads, control, then one request
+    /// of each client that has one waiting (round robin, so no client can starve another).
+    fn round(&mut self, ticked: bool) {
+        self.drain_frames();
         for d in self.models.finished() {
             self.finish_swap(d);
         }
-        while let Some(req) = self.ports.receive_control()? {
-            self.control(req);
-        }
-        // Take every waiting request first and serve them oldest first: iceoryx2 hands
-        // requests out client by client, so serving while receiving would let busy
-        // robots starve one that shares the server.
-        let mut batch = Vec::new();
-        while let Some(req) = self.ports.receive_act()? {
-            batch.push(req);
-        }
-        batch.sort_by_key(|r| r.payload().sent_ns);
-        for req in batch {
+        self.take_control();
+        self.take_acts();
+        let mut served = std::collections::HashSet::new();
+        let mut i = 0;
+        while i < self.waiting.len() {
+            let origin = self.waiting[i].origin();
+            if !served.insert(origin) {
+                i += 1;
+                continue;
+            }
+            let req = self.waiting.remove(i).expect("index in range");
             // Take frames that arrived while the previous request was computed.
-            self.drain_frames()?;
+            self.drain_frames();
             self.act(&req);
+            drop(req);
+            // Status and swaps are answered between steps; new requests join the queue.
+            self.take_control();
+            self.take_acts();
         }
+        self.counters.requests_waiting = self.waiting.len() as u64;
         if ticked {
             let n = self.ports.cleanup_dead_nodes();
             if n > 0 {
@@ -211,12 +246,62 @@ impl Server {
             }
             self.poll_watch();
         }
-        Ok(())
+    }
+
+    fn take_control(&mut self) {
+        loop {
+            match self.ports.receive_control() {
+                Ok(Intake::Request(req)) => self.control(req),
+                Ok(Intake::Empty) => return,
+                // A control client at its budget: it gets answers before more is taken.
+                Ok(Intake::AtBudget) => return,
+                Err(e) => {
+                    self.counters.ipc_errors += 1;
+                    self.logged.warn("receiving a control request", &e);
+                    return;
+                }
+            }
+        }
+    }
+
+    /// Move every act request that can be taken into `waiting`; requests whose client has
+    /// already let go of its pending response are dropped at once, uncomputed.
+    fn take_acts(&mut self) {
+        loop {
+            match self.ports.receive_act() {
+                Ok(Intake::Request(req)) => {
+                    self.counters.requests += 1;
+                    if req.is_connected() {
+                        self.waiting.push_back(req);
+                    } else {
+                        self.counters.requests_abandoned += 1;
+                    }
+                }
+                Ok(Intake::Empty) => break,
+                Ok(Intake::AtBudget) => {
+                    self.counters.budget_waits += 1;
+                    break;
+                }
+                Err(e) => {
+                    self.counters.ipc_errors += 1;
+                    self.logged.warn("receiving an act request", &e);
+                    break;
+                }
+            }
+        }
+        // Clients that went away while their requests waited.
+        let before = self.waiting.len();
+        self.waiting.retain(|r| r.is_connected());
+        self.counters.requests_abandoned += (before - self.waiting.len()) as u64;
+        self.counters.requests_waiting = self.waiting.len() as u64;
     }
 
     fn act(&mut self, req: &ActiveAct) {
         let received = monotonic_ns();
-        self.counters.requests += 1;
+        if !req.is_connected() {
+            self.counters.requests_abandoned += 1;
+            return;
+        }
         let live = self.models.live();
         let outcome = self.compute(req, received, &live);
         let status = match &outcome {
@@ -239,14 +324,17 @@ impl Server {
             }
         });
         match sent {
+            // A response to a client that let go meanwhile is delivered to nobody.
+            Ok(_) if !req.is_connected() => self.counters.requests_abandoned += 1,
             Ok(_) if status == Status::Ok => self.counters.responses_ok += 1,
             Ok(_) => {
                 self.counters.responses_error += 1;
                 tracing::debug!(status = status.name(), "request refused");
             }
             Err(e) => {
-                self.counters.responses_error += 1;
-                tracing::warn!(error = %e, "could not answer a request (client gone?)");
+                self.counters.requests_abandoned += 1;
+                self.counters.ipc_errors += 1;
+                self.logged.warn("answering a request (client gone?)", &e);
             }
         }
     }
@@ -261,7 +349,10 @@ impl Server {
         let h = *frame.user_header();
         let info =
             h.validate(frame.payload().len()).map_err(|e| (Status::BadFrame, format!("frame {}: {e}", h.sequence)))?;
-        let age = received.saturating_sub(h.capture_ns);
+        // A frame stamped in the future would read as zero ms old for as long as the lie
+        // lasts, so a camera that then stopped would leave the server serving it.
+        h.check_stamps(received).map_err(|e| (Status::BadFrame, format!("frame {}: {e}", h.sequence)))?;
+        let age = received - h.capture_ns.min(received);
         let bound = checked.max_frame_age_ns.unwrap_or(self.max_frame_age_ns).min(self.max_frame_age_ns);
         if age > bound {
             return Err((
@@ -329,6 +420,9 @@ impl Server {
         r.live_version = live.version;
         r.live_hash = live.hash;
         r.set_live_source(&live.source);
+        let c = &live.policy.config;
+        (r.live_proprio_dim, r.live_action_dim, r.live_horizon, r.live_action_steps) =
+            (c.proprio_dim as u32, c.action_dim as u32, c.horizon as u32, c.n_action_steps as u32);
         let mut c = self.counters;
         c.uptime_ns = monotonic_ns() - self.started_ns;
         c.heap_live_bytes = crate::heap::live_bytes();
@@ -443,7 +537,8 @@ impl Server {
             r.set_message(Status::ShuttingDown, "the server is stopping");
             let _ = self.ports.respond_control(&req, r);
         }
-        while let Ok(Some(req)) = self.ports.receive_act() {
+        self.take_acts();
+        for req in std::mem::take(&mut self.waiting) {
             let _ = self.ports.respond_act(&req, |c| c.set_error(Status::ShuttingDown, "the server is stopping"));
         }
     }
