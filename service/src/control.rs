@@ -87,19 +87,29 @@ pub fn status(a: StatusArgs) -> Result<()> {
         println!(
             "{}",
             json!({
-                "live": {"version": r.live_version, "hash": format!("{:016x}", r.live_hash), "source": r.live_source_text()},
+                "live": {
+                    "version": r.live_version, "hash": format!("{:016x}", r.live_hash), "source": r.live_source_text(),
+                    "proprio_dim": r.live_proprio_dim, "action_dim": r.live_action_dim, "horizon": r.live_horizon,
+                    "action_steps": r.live_action_steps,
+                },
                 "history": history_json(&r),
                 "counters": {
                     "uptime_s": c.uptime_ns as f64 / 1e9, "frames_received": c.frames_received, "bad_frames": c.bad_frames,
                     "requests": c.requests, "responses_ok": c.responses_ok, "responses_error": c.responses_error,
                     "swaps_ok": c.swaps_ok, "swaps_failed": c.swaps_failed, "control_requests": c.control_requests,
-                    "dead_nodes_cleaned": c.dead_nodes_cleaned,
+                    "dead_nodes_cleaned": c.dead_nodes_cleaned, "heap_live_bytes": c.heap_live_bytes,
+                    "requests_abandoned": c.requests_abandoned, "requests_waiting": c.requests_waiting,
+                    "ipc_errors": c.ipc_errors, "budget_waits": c.budget_waits,
                 },
             })
         );
         return Ok(());
     }
     println!("live checkpoint: version {} hash {:016x}: {}", r.live_version, r.live_hash, r.live_source_text());
+    println!(
+        "shapes: proprio_dim {}, action_dim {}, horizon {} ({} executed per chunk)",
+        r.live_proprio_dim, r.live_action_dim, r.live_horizon, r.live_action_steps
+    );
     println!("load history (oldest first):");
     for h in r.history() {
         println!(
@@ -112,16 +122,22 @@ pub fn status(a: StatusArgs) -> Result<()> {
         );
     }
     println!(
-        "counters: uptime {:.1} s, frames {}, bad frames {}, requests {} ({} ok, {} errors), swaps {} ok / {} failed, dead nodes cleaned {}",
+        "counters: uptime {:.1} s, frames {}, bad frames {}, requests {} ({} ok, {} errors, {} abandoned, {} waiting), \
+         swaps {} ok / {} failed, dead nodes cleaned {}, ipc errors {}, budget waits {}, heap {:.1} MiB",
         c.uptime_ns as f64 / 1e9,
         c.frames_received,
         c.bad_frames,
         c.requests,
         c.responses_ok,
         c.responses_error,
+        c.requests_abandoned,
+        c.requests_waiting,
         c.swaps_ok,
         c.swaps_failed,
-        c.dead_nodes_cleaned
+        c.dead_nodes_cleaned,
+        c.ipc_errors,
+        c.budget_waits,
+        c.heap_live_bytes as f64 / (1 << 20) as f64
     );
     Ok(())
 }

@@ -2,6 +2,7 @@
 //! on stderr and exits with status 1.
 
 mod camera;
+mod chaos;
 mod commands;
 mod control;
 mod demo;
@@ -49,6 +50,8 @@ enum Command {
     Status(control::StatusArgs),
     /// Run server, camera and robot as three processes for a bounded time and report.
     Demo(demo::Demo),
+    /// A hostile peer: random actions against a running server, for fuzzing it.
+    Chaos(chaos::Chaos),
 }
 
 /// A flag set by Ctrl-C or SIGTERM; the long-running subcommands stop cleanly on it.
@@ -81,6 +84,7 @@ fn main() {
         Command::Demo(a) => demo::run(a, stop_flag()),
         Command::Swap(a) => control::swap(a),
         Command::Status(a) => control::status(a),
+        Command::Chaos(a) => chaos::run(a, stop_flag()),
     };
     if let Err(e) = r {
         eprintln!("lmoe: error: {}", one_line(&e));

@@ -113,6 +113,10 @@ fn killed_peers_leave_survivors_running_and_recover() {
     // dead-node check has removed it (usually within 200 ms).
     let lost = report["timeouts"].as_u64().unwrap() + report["server_gone"].as_u64().unwrap();
     assert!(lost >= 2, "a lost request per killed server: {report}");
+    assert!(
+        report["server_gone"].as_u64().unwrap() >= 1,
+        "the robot notices a dead server before its deadline: {report}"
+    );
     assert!(report["ok"].as_u64().unwrap() > 20, "{report}");
     let errors = &report["errors"];
     assert!(errors["stale_frame"].as_u64().unwrap_or(0) >= 1, "stale frames reported: {report}");

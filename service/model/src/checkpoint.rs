@@ -96,8 +96,18 @@ impl Policy {
     /// Load a checkpoint file for the resident backbone described by `resident` and
     /// `max_text_tokens`.
     pub fn load(path: &Path, resident: &BackboneBlock, max_text_tokens: usize, device: &Device) -> Result<Self> {
-        let wf = WeightFile::open(path)?;
-        let (config, meta) = read_config(&wf)?;
+        Self::load_opened(&WeightFile::open(path)?, path, resident, max_text_tokens, device)
+    }
+
+    /// [`load`](Self::load) from a file already opened (and checked to be a regular file).
+    pub fn load_opened(
+        wf: &WeightFile,
+        path: &Path,
+        resident: &BackboneBlock,
+        max_text_tokens: usize,
+        device: &Device,
+    ) -> Result<Self> {
+        let (config, meta) = read_config(wf)?;
         check_backbone(&config, resident)?;
         let tensors = wf.load(&policy_spec(&config), |_| false)?;
         let source = CheckpointSource::File(path.to_path_buf());

@@ -147,13 +147,19 @@ impl WeightFile {
         Ok(self.header.metadata().clone().unwrap_or_default())
     }
 
-    /// Refuse the file if it changed since it was opened.
+    /// Refuse the file if it changed since it was opened, or if its path now names another
+    /// file (replaced, by a rename or by a FIFO, directory or device, while it was read).
     fn check_unchanged(&self) -> Result<()> {
+        use std::os::unix::fs::MetadataExt;
+        let named = std::fs::metadata(&self.path).map(|m| (m.dev(), m.ino()));
+        if named.ok() != Some((self.before.dev, self.before.ino)) {
+            return Err(ModelError::file(&self.path, "was replaced by another file while it was being read"));
+        }
         let now = Identity::of(&self.file).map_err(|e| ModelError::file(&self.path, e))?;
         if now != self.before {
             return Err(ModelError::file(
                 &self.path,
-                "changed while it was being read (another process wrote, truncated or replaced it in place); \
+                "changed while it was being read (another process wrote or truncated it in place); \
                  write checkpoints elsewhere and rename them in",
             ));
         }

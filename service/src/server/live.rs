@@ -44,6 +44,8 @@ pub struct Models {
     done_rx: mpsc::Receiver<LoadDone>,
     /// Called by the loader thread when a load ends (wakes the server loop).
     on_done: Arc<dyn Fn() + Send + Sync>,
+    /// Tests only: how long a load waits between opening the file and reading it.
+    pub load_pause: std::time::Duration,
 }
 
 fn record(ticket: u64, source: &str) -> LoadRecord {
@@ -98,6 +100,7 @@ impl Models {
             done_tx,
             done_rx,
             on_done,
+            load_pause: std::time::Duration::ZERO,
         })
     }
 
@@ -178,9 +181,10 @@ impl Models {
         let (engine, warmup, live, history) =
             (self.engine.clone(), self.warmup.clone(), self.live.clone(), self.history.clone());
         let (next_version, tx, on_done) = (self.next_version.clone(), self.done_tx.clone(), self.on_done.clone());
+        let pause = self.load_pause;
         let spawned = std::thread::Builder::new().name(format!("load-{ticket}")).spawn(move || {
             lower_this_threads_priority();
-            let outcome = load_and_switch(&engine, &warmup, &live, &next_version, &resolved);
+            let outcome = load_and_switch(&engine, &warmup, &live, &next_version, &resolved, pause);
             update(&history, ticket, |r| {
                 r.finished_ns = monotonic_ns();
                 match &outcome {
@@ -241,11 +245,14 @@ fn load_and_switch(
     live: &ArcSwap<Live>,
     next_version: &AtomicU64,
     path: &Path,
+    pause: std::time::Duration,
 ) -> Result<(u64, u64), (Status, String)> {
     let backbone = engine.backbone();
     let bad = |e: &dyn std::fmt::Display| (Status::BadCheckpoint, e.to_string());
-    let policy = Policy::load(path, &backbone.config.block(), backbone.tokenizer.max_tokens(), engine.device())
-        .map_err(|e| bad(&e))?;
+    let wf = lmoe_model::weights::WeightFile::open(path).map_err(|e| bad(&e))?;
+    std::thread::sleep(pause);
+    let (block, tokens) = (backbone.config.block(), backbone.tokenizer.max_tokens());
+    let policy = Policy::load_opened(&wf, path, &block, tokens, engine.device()).map_err(|e| bad(&e))?;
     fits_wire(&policy.config).map_err(|e| (Status::BadCheckpoint, e))?;
     engine.warm_up(&policy, warmup).map_err(|e| bad(&format!("warm-up step: {e}")))?;
     let version = next_version.fetch_add(1, Ordering::SeqCst);

@@ -60,6 +60,10 @@ pub struct Serve {
     /// Housekeeping period (dead-node clean-up, watched directory, shutdown check).
     #[arg(long, default_value_t = 250)]
     pub tick_ms: u64,
+    /// Tests only: a checkpoint load waits this long between opening the file and reading
+    /// it, so a test can change the file during the load.
+    #[arg(long, default_value_t = 0, hide = true)]
+    pub test_load_pause_ms: u64,
 }
 
 /// Map a model error to the status a client sees.
@@ -92,16 +96,28 @@ struct Server {
     logged: Logged,
 }
 
-/// Rate-limited warnings, so that a peer that causes errors cannot flood the log.
+/// Rate-limited warnings, so that a peer that causes errors cannot flood the log: at most
+/// five lines per kind in any ten seconds, then a count of those left out.
 #[derive(Default)]
-struct Logged(std::collections::HashMap<&'static str, u64>);
+struct Logged(std::collections::HashMap<&'static str, (std::time::Instant, u32, u64)>);
 
 impl Logged {
     fn warn(&mut self, what: &'static str, detail: &dyn std::fmt::Display) {
-        let n = self.0.entry(what).or_default();
-        *n += 1;
-        if *n <= 3 || n.is_multiple_of(1000) {
-            tracing::warn!(count = *n, "{what}: {detail}");
+        let now = std::time::Instant::now();
+        let (since, shown, hidden) = self.0.entry(what).or_insert((now, 0, 0));
+        if now.duration_since(*since) >= Duration::from_secs(10) {
+            (*since, *shown) = (now, 0);
+        }
+        if *shown < 5 {
+            *shown += 1;
+            if *hidden > 0 {
+                tracing::warn!("{what}: {detail} ({hidden} more like this not logged)");
+                *hidden = 0;
+            } else {
+                tracing::warn!("{what}: {detail}");
+            }
+        } else {
+            *hidden += 1;
         }
     }
 }
@@ -133,8 +149,9 @@ pub fn run(a: Serve, stop: Arc<AtomicBool>) -> Result<()> {
             }
         }
     });
-    let models =
+    let mut models =
         Models::new(engine, policy, a.checkpoint_dir.clone(), on_done).context("warm-up of the start-up checkpoint")?;
+    models.load_pause = Duration::from_millis(a.test_load_pause_ms);
     let (ports, listener) = ServerPorts::open(peer)?;
     for d in &ports.differences {
         tracing::warn!("adopted a service another process created: {d}");
@@ -462,7 +479,7 @@ impl Server {
                         return;
                     }
                     Err((s, why)) => {
-                        tracing::warn!(path = %path, reason = %why, "swap refused");
+                        self.logged.warn("swap refused", &format!("{path}: {why}"));
                         self.counters.swaps_failed += 1;
                         r = self.status_response();
                         r.final_response = 1;
@@ -484,7 +501,8 @@ impl Server {
             }
             Err((s, why)) => {
                 self.counters.swaps_failed += 1;
-                tracing::warn!(ticket = d.ticket, status = s.name(), reason = %why, "swap failed; the old checkpoint keeps serving");
+                let detail = format!("ticket {} ({}): {why}", d.ticket, s.name());
+                self.logged.warn("swap failed; the old checkpoint keeps serving", &detail);
             }
         }
         let Some(pos) = self.pending_swaps.iter().position(|(t, _)| *t == d.ticket) else { return };
