@@ -9,6 +9,7 @@ mod heap;
 static GLOBAL: heap::Counting = heap::Counting;
 
 mod all;
+mod chaos;
 mod model;
 mod plot;
 mod scaling;
@@ -39,6 +40,8 @@ enum Cmd {
     Idle(transport::IdleArgs),
     /// Step latency and RSS around live checkpoint swaps.
     Swap(swap::SwapArgs),
+    /// A tiny server under random hostile peers (`lmoe chaos`) for minutes: it must survive.
+    Chaos(chaos::ChaosArgs),
     /// (internal) The receiving side of `transport`.
     #[command(hide = true)]
     Sink(transport::SinkArgs),
@@ -55,6 +58,7 @@ fn main() {
         Cmd::Rr(a) => transport::rr(&a).map(|_| ()),
         Cmd::Idle(a) => transport::idle(&a).map(|_| ()),
         Cmd::Swap(a) => swap::swap(&a).map(|_| ()),
+        Cmd::Chaos(a) => chaos::chaos(&a),
         Cmd::Sink(a) => transport::sink(a),
     };
     if let Err(e) = r {

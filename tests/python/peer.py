@@ -1,7 +1,10 @@
-"""A Python camera and robot for the Rust policy server, on the official iceoryx2 package.
+"""A Python camera and robot for the Rust policy server, on the official iceoryx2 package,
+written from the README's "Writing a client" section alone (and the ctypes mirror of the
+layouts, schema/python/lmoe_wire.py).
 
-Publishes one frame (raw packed RGB8 bytes from a file) and sends act requests built with
-the repo's ctypes mirror (schema/python/lmoe_wire.py); prints one JSON object per answer.
+Opens the server's services (never creates them), learns proprio_dim from a status request,
+publishes one frame (raw packed RGB8 bytes from a file) and sends act requests; prints one
+JSON object for the status and one per answer.
 
 usage: peer.py NAMESPACE RAW_RGB WIDTH HEIGHT INSTRUCTION PROPRIO_CSV SEED N
 """
@@ -41,6 +44,36 @@ def main():
     woken = svc("client_wake").event().open().listener_builder().create()
     act = svc("act").request_response(w.ActRequest, w.ActionChunk).open()
     client = act.client_builder().create()
+    control = svc("control").request_response(w.ControlRequest, w.ControlResponse).open()
+    ctl = control.client_builder().create()
+
+    def wait_for(pending, what):
+        """Wait for a response; clean up dead nodes meanwhile so a dead server is noticed."""
+        deadline = time.monotonic() + 60
+        while True:
+            resp = pending.receive()
+            if resp is not None:
+                return resp
+            if time.monotonic() > deadline:
+                raise SystemExit(f"{what}: no response within 60 s")
+            node.try_cleanup_dead_nodes()
+            if not pending.is_connected() and not pending.has_response():
+                raise SystemExit(f"{what}: the server went away")
+            woken.timed_wait(iox2.Duration.from_millis(100))
+
+    # What to send: the live checkpoint's shapes, from a status request.
+    st = w.ControlRequest()
+    st.protocol = w.PROTOCOL_VERSION
+    st.op = w.OP_STATUS
+    st.request_id = 1
+    pending = ctl.send_copy(st)
+    wake.notify_with_custom_event_id(iox2.EventId.new(w.WAKE_CONTROL))
+    status = wait_for(pending, "status").payload().contents
+    print(json.dumps({"status": w.STATUS.get(status.status, str(status.status)),
+                      "proprio_dim": status.live_proprio_dim, "action_dim": status.live_action_dim,
+                      "horizon": status.live_horizon}), flush=True)
+    if len(proprio) != status.live_proprio_dim:
+        raise SystemExit(f"the policy wants {status.live_proprio_dim} proprio values, got {len(proprio)}")
 
     # Camera: write the pixels straight into the loaned slice, stamp the header, send.
     sample = publisher.loan_slice_uninit(len(pixels))
@@ -73,26 +106,16 @@ def main():
         req.sent_ns = w.monotonic_ns()
         pending = client.send_copy(req)
         wake.notify_with_custom_event_id(iox2.EventId.new(w.WAKE_ACT))
-        deadline = time.monotonic() + 60
-        while True:
-            resp = pending.receive()
-            if resp is not None:
-                c = resp.payload().contents
-                print(json.dumps({
-                    "request_id": c.request_id,
-                    "status": w.STATUS.get(c.status, str(c.status)),
-                    "error": c.error_text(),
-                    "frame_sequence": c.frame_sequence,
-                    "checkpoint_version": c.checkpoint_version,
-                    "experts": list(c.experts[: c.n_steps]),
-                    "actions": c.action_rows(),
-                }), flush=True)
-                break
-            if time.monotonic() > deadline:
-                print(json.dumps({"request_id": req.request_id, "status": "timeout"}), flush=True)
-                return 1
-            woken.timed_wait_all(iox2.Duration.from_millis(100)) if hasattr(woken, "timed_wait_all") \
-                else woken.timed_wait(iox2.Duration.from_millis(100))
+        c = wait_for(pending, f"request {req.request_id}").payload().contents
+        print(json.dumps({
+            "request_id": c.request_id,
+            "status": w.STATUS.get(c.status, str(c.status)),
+            "error": c.error_text(),
+            "frame_sequence": c.frame_sequence,
+            "checkpoint_version": c.checkpoint_version,
+            "experts": list(c.experts[: c.n_steps]),
+            "actions": c.action_rows(),
+        }), flush=True)
     return 0
 
 

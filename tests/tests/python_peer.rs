@@ -44,8 +44,13 @@ fn python_camera_and_robot_get_the_chunks_infer_computes() {
         .expect("run the Python peer");
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "python peer failed:\n{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
-    let replies: Vec<serde_json::Value> = stdout.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
-    assert_eq!(replies.len(), 3);
+    let mut replies: Vec<serde_json::Value> = stdout.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(replies.len(), 4);
+    // The status request the README prescribes tells the peer what to send.
+    let status = replies.remove(0);
+    assert_eq!(status["status"], "ok", "{status}");
+    assert_eq!(status["proprio_dim"], 7, "{status}");
+    assert_eq!(status["action_dim"], 7, "{status}");
     for (i, r) in replies.iter().enumerate() {
         assert_eq!(r["status"], "ok", "{r}");
         assert_eq!(r["request_id"], 1000 + i as u64);

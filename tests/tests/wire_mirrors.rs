@@ -124,3 +124,42 @@ fn c_header_and_python_constants_match_rust() {
         assert!(py.contains(&format!("{}: \"{}\"", s.code(), s.name())), "Python mirror lacks status {}", s.name());
     }
 }
+
+/// The README's "Writing a client" section states every service setting a third party
+/// must match, with the value the server uses.
+#[test]
+fn readme_writing_a_client_states_every_service_setting() {
+    let readme = std::fs::read_to_string(repo_root().join("README.md")).unwrap();
+    let start = readme.find("## Writing a client").expect("README has a 'Writing a client' section");
+    let section = &readme[start..];
+    let section = &section[..section[3..].find("\n## ").map_or(section.len(), |i| i + 3)];
+    use lmoe_schema::services as svc;
+    for (name, v) in [
+        ("FRAME_SUBSCRIBER_BUFFER", svc::FRAME_SUBSCRIBER_BUFFER),
+        ("FRAME_SUBSCRIBER_BORROWED", svc::FRAME_SUBSCRIBER_BORROWED),
+        ("FRAME_MAX_SUBSCRIBERS", svc::FRAME_MAX_SUBSCRIBERS),
+        ("FRAME_MAX_PUBLISHERS", svc::FRAME_MAX_PUBLISHERS),
+        ("FRAME_HISTORY", svc::FRAME_HISTORY),
+        ("ACT_MAX_CLIENTS", svc::ACT_MAX_CLIENTS),
+        ("MAX_SERVERS", svc::MAX_SERVERS),
+        ("ACT_MAX_ACTIVE_PER_CLIENT", svc::ACT_MAX_ACTIVE_PER_CLIENT),
+        ("CONTROL_MAX_CLIENTS", svc::CONTROL_MAX_CLIENTS),
+        ("CONTROL_MAX_ACTIVE_PER_CLIENT", svc::CONTROL_MAX_ACTIVE_PER_CLIENT),
+        ("CONTROL_RESPONSE_BUFFER", svc::CONTROL_RESPONSE_BUFFER),
+        ("MAX_NODES", svc::MAX_NODES),
+        ("WAKE_MAX_EVENT_ID", svc::WAKE_MAX_EVENT_ID),
+    ] {
+        let row = format!("| `{name}` | {v} |");
+        assert!(section.contains(&row), "README 'Writing a client' lacks the row '{row}'");
+    }
+    for (name, v) in [("WAKE_FRAME", svc::WAKE_FRAME), ("WAKE_ACT", svc::WAKE_ACT), ("WAKE_CONTROL", svc::WAKE_CONTROL)]
+    {
+        let text = format!("`{name}` ({v})");
+        assert!(section.contains(&text), "README 'Writing a client' lacks '{text}'");
+    }
+    let proto = format!("`PROTOCOL_VERSION` ({})", lmoe_schema::PROTOCOL_VERSION);
+    assert!(section.contains(&proto), "README 'Writing a client' lacks '{proto}'");
+    for svc_name in ["NS/frames", "NS/act", "NS/control", "NS/server_wake", "NS/client_wake"] {
+        assert!(section.contains(&format!("`{svc_name}`")), "README 'Writing a client' lacks {svc_name}");
+    }
+}
