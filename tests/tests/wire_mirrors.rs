@@ -89,25 +89,14 @@ fn c_header_and_python_constants_match_rust() {
     }
     // The service contract a third party must match (lmoe_schema::services).
     use lmoe_schema::services as svc;
-    for (name, v) in [
+    let mut contract = service_settings();
+    contract.extend([
         ("WAKE_FRAME", svc::WAKE_FRAME),
         ("WAKE_ACT", svc::WAKE_ACT),
         ("WAKE_CONTROL", svc::WAKE_CONTROL),
-        ("WAKE_MAX_EVENT_ID", svc::WAKE_MAX_EVENT_ID),
-        ("FRAME_SUBSCRIBER_BUFFER", svc::FRAME_SUBSCRIBER_BUFFER),
-        ("FRAME_SUBSCRIBER_BORROWED", svc::FRAME_SUBSCRIBER_BORROWED),
-        ("FRAME_MAX_SUBSCRIBERS", svc::FRAME_MAX_SUBSCRIBERS),
-        ("FRAME_MAX_PUBLISHERS", svc::FRAME_MAX_PUBLISHERS),
-        ("FRAME_HISTORY", svc::FRAME_HISTORY),
-        ("ACT_MAX_CLIENTS", svc::ACT_MAX_CLIENTS),
-        ("MAX_SERVERS", svc::MAX_SERVERS),
-        ("ACT_MAX_ACTIVE_PER_CLIENT", svc::ACT_MAX_ACTIVE_PER_CLIENT),
-        ("CONTROL_MAX_CLIENTS", svc::CONTROL_MAX_CLIENTS),
-        ("CONTROL_MAX_ACTIVE_PER_CLIENT", svc::CONTROL_MAX_ACTIVE_PER_CLIENT),
-        ("CONTROL_RESPONSE_BUFFER", svc::CONTROL_RESPONSE_BUFFER),
-        ("MAX_NODES", svc::MAX_NODES),
         ("FUTURE_TOLERANCE_NS", FUTURE_TOLERANCE_NS as usize),
-    ] {
+    ]);
+    for (name, v) in contract {
         let c_line = format!("#define LMOE_{name} {v}u");
         assert!(h.contains(&c_line), "C header lacks '{c_line}'");
         let py_v = if v >= 1_000_000 {
@@ -134,21 +123,7 @@ fn readme_writing_a_client_states_every_service_setting() {
     let section = &readme[start..];
     let section = &section[..section[3..].find("\n## ").map_or(section.len(), |i| i + 3)];
     use lmoe_schema::services as svc;
-    for (name, v) in [
-        ("FRAME_SUBSCRIBER_BUFFER", svc::FRAME_SUBSCRIBER_BUFFER),
-        ("FRAME_SUBSCRIBER_BORROWED", svc::FRAME_SUBSCRIBER_BORROWED),
-        ("FRAME_MAX_SUBSCRIBERS", svc::FRAME_MAX_SUBSCRIBERS),
-        ("FRAME_MAX_PUBLISHERS", svc::FRAME_MAX_PUBLISHERS),
-        ("FRAME_HISTORY", svc::FRAME_HISTORY),
-        ("ACT_MAX_CLIENTS", svc::ACT_MAX_CLIENTS),
-        ("MAX_SERVERS", svc::MAX_SERVERS),
-        ("ACT_MAX_ACTIVE_PER_CLIENT", svc::ACT_MAX_ACTIVE_PER_CLIENT),
-        ("CONTROL_MAX_CLIENTS", svc::CONTROL_MAX_CLIENTS),
-        ("CONTROL_MAX_ACTIVE_PER_CLIENT", svc::CONTROL_MAX_ACTIVE_PER_CLIENT),
-        ("CONTROL_RESPONSE_BUFFER", svc::CONTROL_RESPONSE_BUFFER),
-        ("MAX_NODES", svc::MAX_NODES),
-        ("WAKE_MAX_EVENT_ID", svc::WAKE_MAX_EVENT_ID),
-    ] {
+    for (name, v) in service_settings() {
         let row = format!("| `{name}` | {v} |");
         assert!(section.contains(&row), "README 'Writing a client' lacks the row '{row}'");
     }
@@ -162,4 +137,24 @@ fn readme_writing_a_client_states_every_service_setting() {
     for svc_name in ["NS/frames", "NS/act", "NS/control", "NS/server_wake", "NS/client_wake"] {
         assert!(section.contains(&format!("`{svc_name}`")), "README 'Writing a client' lacks {svc_name}");
     }
+}
+
+/// Every setting the server creates its services with, by its constant's name.
+fn service_settings() -> Vec<(&'static str, usize)> {
+    use lmoe_schema::services as svc;
+    vec![
+        ("FRAME_SUBSCRIBER_BUFFER", svc::FRAME_SUBSCRIBER_BUFFER),
+        ("FRAME_SUBSCRIBER_BORROWED", svc::FRAME_SUBSCRIBER_BORROWED),
+        ("FRAME_MAX_SUBSCRIBERS", svc::FRAME_MAX_SUBSCRIBERS),
+        ("FRAME_MAX_PUBLISHERS", svc::FRAME_MAX_PUBLISHERS),
+        ("FRAME_HISTORY", svc::FRAME_HISTORY),
+        ("ACT_MAX_CLIENTS", svc::ACT_MAX_CLIENTS),
+        ("MAX_SERVERS", svc::MAX_SERVERS),
+        ("ACT_MAX_ACTIVE_PER_CLIENT", svc::ACT_MAX_ACTIVE_PER_CLIENT),
+        ("CONTROL_MAX_CLIENTS", svc::CONTROL_MAX_CLIENTS),
+        ("CONTROL_MAX_ACTIVE_PER_CLIENT", svc::CONTROL_MAX_ACTIVE_PER_CLIENT),
+        ("CONTROL_RESPONSE_BUFFER", svc::CONTROL_RESPONSE_BUFFER),
+        ("MAX_NODES", svc::MAX_NODES),
+        ("WAKE_MAX_EVENT_ID", svc::WAKE_MAX_EVENT_ID),
+    ]
 }
