@@ -34,7 +34,9 @@ struct Round {
     actions: serde_json::Value,
     server_alive: bool,
     probe_ok: bool,
+    probe_status: String,
     probe_ms: f64,
+    dead_nodes_unremovable: u64,
     rss_mib: f64,
     heap_live_mib: f64,
     requests: u64,
@@ -61,7 +63,7 @@ struct Summary {
 }
 
 /// One ordinary request on a frame published just before: what a robot would see.
-fn probe(ns: &str) -> Result<(bool, f64), String> {
+fn probe(ns: &str) -> Result<(Status, f64), String> {
     let peer = Peer::new(ns, "bench-probe").map_err(|e| e.to_string())?;
     let g = FrameGeometry::packed(64, 48, PixelFormat::Rgb8);
     let mut cam = CameraPublisher::new(&peer, g.bytes()).map_err(|e| e.to_string())?;
@@ -72,7 +74,7 @@ fn probe(ns: &str) -> Result<(bool, f64), String> {
     let r = c
         .request(&ActQuery::new("pick up the red block", &[0.0; 7]), Duration::from_secs(30))
         .map_err(|e| e.to_string())?;
-    Ok((r.status == Status::Ok, t.elapsed().as_secs_f64() * 1e3))
+    Ok((r.status, t.elapsed().as_secs_f64() * 1e3))
 }
 
 pub fn chaos(a: &ChaosArgs) -> Result<(), String> {
@@ -100,7 +102,7 @@ pub fn chaos(a: &ChaosArgs) -> Result<(), String> {
         let actions: serde_json::Value =
             serde_json::from_slice(&out.stdout).map_err(|e| format!("chaos summary: {e}"))?;
         let server_alive = matches!(server.0.try_wait(), Ok(None));
-        let (probe_ok, probe_ms) = if server_alive { probe(&ns)? } else { (false, f64::NAN) };
+        let (probe_status, probe_ms) = if server_alive { probe(&ns)? } else { (Status::Internal, f64::NAN) };
         let peer = Peer::new(&ns, "bench-status").map_err(|e| e.to_string())?;
         let s = ControlClient::new(&peer).and_then(|c| c.status(Duration::from_secs(10))).map_err(|e| e.to_string())?;
         let c = s.counters;
@@ -109,8 +111,10 @@ pub fn chaos(a: &ChaosArgs) -> Result<(), String> {
             seconds: t.elapsed().as_secs_f64(),
             actions,
             server_alive,
-            probe_ok,
+            probe_ok: probe_status == Status::Ok,
+            probe_status: probe_status.name().to_string(),
             probe_ms,
+            dead_nodes_unremovable: c.dead_nodes_unremovable,
             rss_mib: rss_mib(pid).unwrap_or(f64::NAN),
             heap_live_mib: c.heap_live_bytes as f64 / (1 << 20) as f64,
             requests: c.requests,
@@ -124,9 +128,9 @@ pub fn chaos(a: &ChaosArgs) -> Result<(), String> {
             control_requests: c.control_requests,
         };
         println!(
-            "round {i}: {:.0} s, alive {}, probe ok {} ({:.1} ms), requests {} ({} ok, {} errors, {} abandoned), RSS {:.1} MiB, heap {:.2} MiB",
-            r.seconds, r.server_alive, r.probe_ok, r.probe_ms, r.requests, r.responses_ok, r.responses_error,
-            r.requests_abandoned, r.rss_mib, r.heap_live_mib
+            "round {i}: {:.0} s, alive {}, probe {} ({:.1} ms), requests {} ({} ok, {} errors, {} abandoned), RSS {:.1} MiB, heap {:.2} MiB, unremovable dead nodes {}",
+            r.seconds, r.server_alive, r.probe_status, r.probe_ms, r.requests, r.responses_ok, r.responses_error,
+            r.requests_abandoned, r.rss_mib, r.heap_live_mib, r.dead_nodes_unremovable
         );
         rounds.push(r);
         if !server_alive {

@@ -27,7 +27,20 @@ pub struct Peer {
     pub node: IpcNode,
     pub names: ServiceNames,
     pub namespace: String,
+    sweeps: std::cell::Cell<Sweeps>,
 }
+
+/// The dead-node clean-up's bookkeeping: when it may run next and what it last found.
+#[derive(Debug, Clone, Copy)]
+struct Sweeps {
+    next: std::time::Instant,
+    unremovable: u64,
+}
+
+/// A dead-node scan lists every node of the machine, so its cost grows with them; nodes of
+/// processes killed while they were being created cannot be removed by iceoryx2 0.10 and
+/// stay in every later scan. Scans therefore run at most this fraction of the time.
+const SWEEP_DUTY: u32 = 20;
 
 impl Peer {
     /// Create a node named `role` (for `iox2 node list` and dead-node reports).
@@ -39,7 +52,8 @@ impl Peer {
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<ipc::Service>()
             .ipc("creating iceoryx2 node")?;
-        Ok(Self { node, names, namespace: namespace.to_string() })
+        let sweeps = std::cell::Cell::new(Sweeps { next: std::time::Instant::now(), unremovable: 0 });
+        Ok(Self { node, names, namespace: namespace.to_string(), sweeps })
     }
 
     fn service_name(&self, s: &str) -> Result<ServiceName> {
@@ -213,9 +227,26 @@ impl Peer {
     }
 
     /// Remove the resources of dead nodes (processes killed without clean-up). Returns how
-    /// many were removed.
+    /// many were removed. A call within 19 scan-durations of the last scan does nothing, so
+    /// however many nodes the machine holds, scanning takes at most 5% of this process's time.
     pub fn cleanup_dead_nodes(&self) -> u64 {
-        self.node.try_cleanup_dead_nodes().cleanups
+        let mut s = self.sweeps.get();
+        let start = std::time::Instant::now();
+        if start < s.next {
+            return 0;
+        }
+        let r = self.node.try_cleanup_dead_nodes();
+        s.next = std::time::Instant::now() + start.elapsed() * (SWEEP_DUTY - 1);
+        s.unremovable = r.failed_cleanups;
+        self.sweeps.set(s);
+        r.cleanups
+    }
+
+    /// Dead nodes the last scan could not remove. iceoryx2 0.10 cannot remove a node whose
+    /// process was killed while creating it; the remedy is to stop every iceoryx2 process of
+    /// the user and delete `/tmp/iceoryx2` and `/dev/shm/iox2_*`.
+    pub fn unremovable_dead_nodes(&self) -> u64 {
+        self.sweeps.get().unremovable
     }
 }
 

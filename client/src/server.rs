@@ -147,6 +147,11 @@ impl ServerPorts {
     pub fn cleanup_dead_nodes(&self) -> u64 {
         self.peer.cleanup_dead_nodes()
     }
+
+    /// Dead nodes the last clean-up could not remove.
+    pub fn unremovable_dead_nodes(&self) -> u64 {
+        self.peer.unremovable_dead_nodes()
+    }
 }
 
 fn intake<T>(r: std::result::Result<Option<T>, ReceiveError>, op: &str) -> Result<Intake<T>> {

@@ -208,6 +208,7 @@ typedef struct Counters {
     uint64_t requests_waiting;
     uint64_t ipc_errors;
     uint64_t budget_waits;
+    uint64_t dead_nodes_unremovable;
 } Counters;
 
 /* iceoryx2 type name "lmoe::ControlResponse" */

@@ -196,7 +196,8 @@ class Counters(ctypes.Structure):
     _fields_ = [(n, ctypes.c_uint64) for n in (
         "uptime_ns", "frames_received", "bad_frames", "requests", "responses_ok", "responses_error",
         "swaps_ok", "swaps_failed", "control_requests", "dead_nodes_cleaned", "heap_live_bytes",
-        "requests_abandoned", "requests_waiting", "ipc_errors", "budget_waits")]
+        "requests_abandoned", "requests_waiting", "ipc_errors", "budget_waits",
+        "dead_nodes_unremovable")]
 
     @staticmethod
     def type_name() -> str:

@@ -725,6 +725,9 @@ pub struct Counters {
     /// Times every client with queued requests was at its budget of requests held by the
     /// server (`ACT_MAX_ACTIVE_PER_CLIENT`): the server answered before taking more.
     pub budget_waits: u64,
+    /// Dead nodes the last clean-up could not remove (a gauge): iceoryx2 0.10 cannot remove
+    /// a node whose process was killed while creating it, and every scan pays for each.
+    pub dead_nodes_unremovable: u64,
 }
 
 /// The server's answer to a [`ControlRequest`]. A swap gets an `Accepted` response with

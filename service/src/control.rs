@@ -100,6 +100,7 @@ pub fn status(a: StatusArgs) -> Result<()> {
                     "dead_nodes_cleaned": c.dead_nodes_cleaned, "heap_live_bytes": c.heap_live_bytes,
                     "requests_abandoned": c.requests_abandoned, "requests_waiting": c.requests_waiting,
                     "ipc_errors": c.ipc_errors, "budget_waits": c.budget_waits,
+                    "dead_nodes_unremovable": c.dead_nodes_unremovable,
                 },
             })
         );
@@ -123,7 +124,7 @@ pub fn status(a: StatusArgs) -> Result<()> {
     }
     println!(
         "counters: uptime {:.1} s, frames {}, bad frames {}, requests {} ({} ok, {} errors, {} abandoned, {} waiting), \
-         swaps {} ok / {} failed, dead nodes cleaned {}, ipc errors {}, budget waits {}, heap {:.1} MiB",
+         swaps {} ok / {} failed, dead nodes cleaned {} ({} unremovable), ipc errors {}, budget waits {}, heap {:.1} MiB",
         c.uptime_ns as f64 / 1e9,
         c.frames_received,
         c.bad_frames,
@@ -135,6 +136,7 @@ pub fn status(a: StatusArgs) -> Result<()> {
         c.swaps_ok,
         c.swaps_failed,
         c.dead_nodes_cleaned,
+        c.dead_nodes_unremovable,
         c.ipc_errors,
         c.budget_waits,
         c.heap_live_bytes as f64 / (1 << 20) as f64

@@ -443,6 +443,7 @@ impl Server {
         let mut c = self.counters;
         c.uptime_ns = monotonic_ns() - self.started_ns;
         c.heap_live_bytes = crate::heap::live_bytes();
+        c.dead_nodes_unremovable = self.ports.unremovable_dead_nodes();
         r.counters = c;
         let h = self.models.history();
         let skip = h.len().saturating_sub(MAX_HISTORY);
