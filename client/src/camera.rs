@@ -9,7 +9,7 @@ use lmoe_schema::{FrameHeader, PixelFormat, Pod, PROTOCOL_VERSION};
 
 use crate::clock::monotonic_ns;
 use crate::error::{ClientError, IpcContext, Result};
-use crate::ports::{notify, FrameService, IpcNotifier, Peer};
+use crate::ports::{create_port, notify, FrameService, IpcNotifier, Peer};
 
 /// Geometry of the frames a camera publishes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -65,14 +65,16 @@ impl CameraPublisher {
     /// A publisher for frames of at most `max_bytes` (shared memory is reserved for that).
     pub fn new(peer: &Peer, max_bytes: usize) -> Result<Self> {
         let service = peer.frames()?;
-        let publisher = service
-            .publisher_builder()
-            .initial_max_slice_len(max_bytes)
-            .allocation_strategy(AllocationStrategy::Static)
-            .max_loaned_samples(1)
-            .create()
-            .ipc("creating the frame publisher")?;
-        let wake = peer.server_wake()?.notifier_builder().create().ipc("creating the frame notifier")?;
+        let publisher = create_port(peer, "creating the frame publisher", || {
+            service
+                .publisher_builder()
+                .initial_max_slice_len(max_bytes)
+                .allocation_strategy(AllocationStrategy::Static)
+                .max_loaned_samples(1)
+                .create()
+        })?;
+        let sw = peer.server_wake()?;
+        let wake = create_port(peer, "creating the frame notifier", || sw.notifier_builder().create())?;
         Ok(Self { _service: service, publisher, wake, max_bytes, sequence: 0 })
     }
 

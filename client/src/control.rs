@@ -12,7 +12,7 @@ use lmoe_schema::{ControlOp, ControlRequest, ControlResponse, Status};
 use crate::clock::monotonic_ns;
 use crate::error::{ClientError, IpcContext, Result};
 use crate::policy::DEAD_SERVER_CHECK;
-use crate::ports::{ClientWakeups, ControlService, Peer};
+use crate::ports::{create_port, ClientWakeups, ControlService, Peer};
 
 /// Talks to the server's control service.
 pub struct ControlClient<'p> {
@@ -46,7 +46,7 @@ impl<'p> ControlClient<'p> {
     fn connected(&self) -> Result<std::cell::Ref<'_, Conn>> {
         if self.conn.borrow().is_none() {
             let service = self.peer.control()?;
-            let client = service.client_builder().create().ipc("creating the control client")?;
+            let client = create_port(self.peer, "creating the control client", || service.client_builder().create())?;
             let wakeups = ClientWakeups::open(self.peer, "control", WAKE_CONTROL)?;
             *self.conn.borrow_mut() = Some(Conn { _service: service, client, wakeups });
         }

@@ -12,7 +12,7 @@ use lmoe_schema::{ActRequest, ActionChunk, FrameSelector, Status};
 
 use crate::clock::monotonic_ns;
 use crate::error::{ClientError, IpcContext, Result};
-use crate::ports::{ActService, ClientWakeups, Peer};
+use crate::ports::{create_port, ActService, ClientWakeups, Peer};
 
 /// What a robot asks for.
 #[derive(Debug, Clone, PartialEq)]
@@ -110,7 +110,7 @@ impl<'p> PolicyClient<'p> {
     fn connect(&mut self) -> Result<&Conn> {
         if self.conn.is_none() {
             let service = self.peer.act()?;
-            let client = service.client_builder().create().ipc("creating the act client")?;
+            let client = create_port(self.peer, "creating the act client", || service.client_builder().create())?;
             let wakeups = ClientWakeups::open(self.peer, "act", WAKE_ACT)?;
             self.conn = Some(Conn { _service: service, client, wakeups });
         }

@@ -27,20 +27,9 @@ pub struct Peer {
     pub node: IpcNode,
     pub names: ServiceNames,
     pub namespace: String,
-    sweeps: std::cell::Cell<Sweeps>,
+    /// Dead nodes the process's janitor had removed at this peer's last look.
+    cleaned_seen: std::cell::Cell<u64>,
 }
-
-/// The dead-node clean-up's bookkeeping: when it may run next and what it last found.
-#[derive(Debug, Clone, Copy)]
-struct Sweeps {
-    next: std::time::Instant,
-    unremovable: u64,
-}
-
-/// A dead-node scan lists every node of the machine, so its cost grows with them; nodes of
-/// processes killed while they were being created cannot be removed by iceoryx2 0.10 and
-/// stay in every later scan. Scans therefore run at most this fraction of the time.
-const SWEEP_DUTY: u32 = 20;
 
 impl Peer {
     /// Create a node named `role` (for `iox2 node list` and dead-node reports).
@@ -49,11 +38,12 @@ impl Peer {
         let name = NodeName::new(&format!("{namespace}:{role}")).ipc("node name")?;
         let node = NodeBuilder::new()
             .name(&name)
+            // No implicit dead-node clean-up (it can hang in iceoryx2 0.10): see `janitor`.
+            .config(crate::janitor::node_config())
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<ipc::Service>()
             .ipc("creating iceoryx2 node")?;
-        let sweeps = std::cell::Cell::new(Sweeps { next: std::time::Instant::now(), unremovable: 0 });
-        Ok(Self { node, names, namespace: namespace.to_string(), sweeps })
+        Ok(Self { node, names, namespace: namespace.to_string(), cleaned_seen: std::cell::Cell::new(0) })
     }
 
     fn service_name(&self, s: &str) -> Result<ServiceName> {
@@ -226,27 +216,31 @@ impl Peer {
         Ok(Created { frames, act, control, server_wake, client_wake, differences })
     }
 
-    /// Remove the resources of dead nodes (processes killed without clean-up). Returns how
-    /// many were removed. A call within 19 scan-durations of the last scan does nothing, so
-    /// however many nodes the machine holds, scanning takes at most 5% of this process's time.
+    /// Ask this process's janitor thread to remove the resources of dead nodes (processes
+    /// killed without clean-up); never blocks. Returns how many it removed since this peer's
+    /// last call. Scans take at most 5% of the process's time however many nodes the machine
+    /// holds (see [`crate::janitor`]).
     pub fn cleanup_dead_nodes(&self) -> u64 {
-        let mut s = self.sweeps.get();
-        let start = std::time::Instant::now();
-        if start < s.next {
-            return 0;
-        }
-        let r = self.node.try_cleanup_dead_nodes();
-        s.next = std::time::Instant::now() + start.elapsed() * (SWEEP_DUTY - 1);
-        s.unremovable = r.failed_cleanups;
-        self.sweeps.set(s);
-        r.cleanups
+        crate::janitor::request();
+        let total = crate::janitor::cleaned();
+        total - self.cleaned_seen.replace(total)
+    }
+
+    /// Like [`cleanup_dead_nodes`](Self::cleanup_dead_nodes), waiting up to `timeout` for a
+    /// scan to finish (a server at start-up, before it creates its ports). Returns how many
+    /// were removed, or `None` when no scan finished in time.
+    pub fn cleanup_dead_nodes_now(&self, timeout: std::time::Duration) -> Option<u64> {
+        let finished = crate::janitor::request_and_wait(timeout);
+        let total = crate::janitor::cleaned();
+        let n = total - self.cleaned_seen.replace(total);
+        finished.then_some(n)
     }
 
     /// Dead nodes the last scan could not remove. iceoryx2 0.10 cannot remove a node whose
     /// process was killed while creating it; the remedy is to stop every iceoryx2 process of
     /// the user and delete `/tmp/iceoryx2` and `/dev/shm/iox2_*`.
     pub fn unremovable_dead_nodes(&self) -> u64 {
-        self.sweeps.get().unremovable
+        crate::janitor::unremovable()
     }
 }
 
@@ -312,6 +306,22 @@ fn create_or_adopt<S, E: std::fmt::Debug>(
     }
 }
 
+/// Create a port; when that fails (a dead peer's port can hold the last slot of a service
+/// until dead nodes are cleaned up), wait up to 2 s for a clean-up and try once more.
+pub(crate) fn create_port<T, E: std::fmt::Debug>(
+    peer: &Peer,
+    what: &str,
+    create: impl Fn() -> std::result::Result<T, E>,
+) -> Result<T> {
+    match create() {
+        Ok(p) => Ok(p),
+        Err(_) => {
+            peer.cleanup_dead_nodes_now(std::time::Duration::from_secs(2));
+            create().ipc(what)
+        }
+    }
+}
+
 /// A client's two wake-up events: it notifies the server with `id` on one and sleeps on
 /// the other until the server answers (request-response ports cannot join a WaitSet).
 pub(crate) struct ClientWakeups {
@@ -327,8 +337,8 @@ impl ClientWakeups {
     pub(crate) fn open(peer: &Peer, what: &str, id: usize) -> Result<Self> {
         let sw = peer.server_wake()?;
         let cw = peer.client_wake()?;
-        let notifier = sw.notifier_builder().create().ipc(&format!("creating the {what} notifier"))?;
-        let listener = cw.listener_builder().create().ipc(&format!("creating the {what} listener"))?;
+        let notifier = create_port(peer, &format!("creating the {what} notifier"), || sw.notifier_builder().create())?;
+        let listener = create_port(peer, &format!("creating the {what} listener"), || cw.listener_builder().create())?;
         Ok(Self { _services: (sw, cw), id, notifier, listener })
     }
 

@@ -14,7 +14,9 @@ use lmoe_schema::{ActRequest, ActionChunk, ControlRequest, ControlResponse, Fram
 
 use crate::clock::monotonic_ns;
 use crate::error::{ClientError, IpcContext, Result};
-use crate::ports::{notify, ActService, ControlService, EventService, FrameService, IpcListener, IpcNotifier, Peer};
+use crate::ports::{
+    create_port, notify, ActService, ControlService, EventService, FrameService, IpcListener, IpcNotifier, Peer,
+};
 
 pub type FrameSample = Sample<ipc::Service, [u8], FrameHeader>;
 pub type ActiveAct = ActiveRequest<ipc::Service, ActRequest, (), ActionChunk, ()>;
@@ -60,11 +62,14 @@ impl ServerPorts {
     /// Create (or adopt) every service of the peer's namespace and the server's ports.
     pub fn open(peer: Peer) -> Result<(Self, IpcListener)> {
         let c = peer.create_services()?;
-        let frames = c.frames.subscriber_builder().create().ipc("creating the frame subscriber")?;
-        let act = c.act.server_builder().create().ipc("creating the act server (is another server running?)")?;
-        let control = c.control.server_builder().create().ipc("creating the control server")?;
-        let listener = c.server_wake.listener_builder().create().ipc("creating the wake-up listener")?;
-        let wake_clients = c.client_wake.notifier_builder().create().ipc("creating the response notifier")?;
+        let p = &peer;
+        let frames = create_port(p, "creating the frame subscriber", || c.frames.subscriber_builder().create())?;
+        let act =
+            create_port(p, "creating the act server (is another server running?)", || c.act.server_builder().create())?;
+        let control = create_port(p, "creating the control server", || c.control.server_builder().create())?;
+        let listener = create_port(p, "creating the wake-up listener", || c.server_wake.listener_builder().create())?;
+        let wake_clients =
+            create_port(p, "creating the response notifier", || c.client_wake.notifier_builder().create())?;
         let services = (c.frames, c.act, c.control, c.server_wake, c.client_wake);
         let differences = c.differences;
         Ok((

@@ -209,6 +209,7 @@ typedef struct Counters {
     uint64_t ipc_errors;
     uint64_t budget_waits;
     uint64_t dead_nodes_unremovable;
+    uint64_t dead_node_scan_running_ms;
 } Counters;
 
 /* iceoryx2 type name "lmoe::ControlResponse" */

@@ -197,7 +197,7 @@ class Counters(ctypes.Structure):
         "uptime_ns", "frames_received", "bad_frames", "requests", "responses_ok", "responses_error",
         "swaps_ok", "swaps_failed", "control_requests", "dead_nodes_cleaned", "heap_live_bytes",
         "requests_abandoned", "requests_waiting", "ipc_errors", "budget_waits",
-        "dead_nodes_unremovable")]
+        "dead_nodes_unremovable", "dead_node_scan_running_ms")]
 
     @staticmethod
     def type_name() -> str:

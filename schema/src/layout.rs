@@ -66,7 +66,8 @@ pub fn all() -> Vec<TypeLayout> {
         layout!(Counters, "lmoe::Counters";
             uptime_ns, frames_received, bad_frames, requests, responses_ok, responses_error, swaps_ok,
             swaps_failed, control_requests, dead_nodes_cleaned, heap_live_bytes, requests_abandoned,
-            requests_waiting, ipc_errors, budget_waits, dead_nodes_unremovable),
+            requests_waiting, ipc_errors, budget_waits, dead_nodes_unremovable,
+            dead_node_scan_running_ms),
         layout!(ControlResponse, "lmoe::ControlResponse";
             protocol, status, request_id, ticket, live_version, live_hash, counters, final_response, message_len,
             live_source_len, n_history, live_proprio_dim, live_action_dim, live_horizon, live_action_steps,
@@ -105,8 +106,8 @@ mod tests {
                 ("ActionChunk", 6792, 8),
                 ("ControlRequest", 1048, 8),
                 ("LoadRecord", 440, 8),
-                ("Counters", 128, 8),
-                ("ControlResponse", 7688, 8),
+                ("Counters", 136, 8),
+                ("ControlResponse", 7696, 8),
             ]
         );
     }
@@ -136,7 +137,7 @@ mod tests {
         assert_eq!(off("ActRequest", "instruction"), 192);
         assert_eq!(off("ActionChunk", "stamps"), 40);
         assert_eq!(off("ActionChunk", "actions"), 2440);
-        assert_eq!(off("ControlResponse", "history"), 648);
+        assert_eq!(off("ControlResponse", "history"), 656);
     }
 
     #[test]

@@ -728,6 +728,9 @@ pub struct Counters {
     /// Dead nodes the last clean-up could not remove (a gauge): iceoryx2 0.10 cannot remove
     /// a node whose process was killed while creating it, and every scan pays for each.
     pub dead_nodes_unremovable: u64,
+    /// How long the server's dead-node scan under way has been running (0: none). A scan
+    /// that never ends is an iceoryx2 hang confined to the server's janitor thread.
+    pub dead_node_scan_running_ms: u64,
 }
 
 /// The server's answer to a [`ControlRequest`]. A swap gets an `Accepted` response with

@@ -101,6 +101,7 @@ pub fn status(a: StatusArgs) -> Result<()> {
                     "requests_abandoned": c.requests_abandoned, "requests_waiting": c.requests_waiting,
                     "ipc_errors": c.ipc_errors, "budget_waits": c.budget_waits,
                     "dead_nodes_unremovable": c.dead_nodes_unremovable,
+                    "dead_node_scan_running_ms": c.dead_node_scan_running_ms,
                 },
             })
         );

@@ -131,7 +131,11 @@ pub fn run(a: Serve, stop: Arc<AtomicBool>) -> Result<()> {
     let engine = Arc::new(Engine::new(backbone, a.text_cache));
 
     let peer = Peer::new(&a.namespace, "server")?;
-    let cleaned = peer.cleanup_dead_nodes();
+    // The ports of a dead server must be gone before this one creates its own.
+    let cleaned = peer.cleanup_dead_nodes_now(Duration::from_secs(5)).unwrap_or_else(|| {
+        tracing::warn!("the dead-node clean-up did not finish in 5 s; starting without it");
+        0
+    });
     if cleaned > 0 {
         tracing::info!(cleaned, "removed resources of dead nodes");
     }
@@ -444,6 +448,7 @@ impl Server {
         c.uptime_ns = monotonic_ns() - self.started_ns;
         c.heap_live_bytes = crate::heap::live_bytes();
         c.dead_nodes_unremovable = self.ports.unremovable_dead_nodes();
+        c.dead_node_scan_running_ms = lmoe_client::janitor::running_for().as_millis() as u64;
         r.counters = c;
         let h = self.models.history();
         let skip = h.len().saturating_sub(MAX_HISTORY);
