@@ -13,6 +13,7 @@ mod chaos;
 mod model;
 mod plot;
 mod scaling;
+mod status;
 mod swap;
 mod transport;
 mod util;
@@ -40,6 +41,8 @@ enum Cmd {
     Idle(transport::IdleArgs),
     /// Step latency and RSS around live checkpoint swaps.
     Swap(swap::SwapArgs),
+    /// `lmoe status` latency while the server computes steps back to back, against idle.
+    Status(status::StatusArgs),
     /// A tiny server under random hostile peers (`lmoe chaos`) for minutes: it must survive.
     Chaos(chaos::ChaosArgs),
     /// (internal) The receiving side of `transport`.
@@ -59,6 +62,7 @@ fn main() {
         Cmd::Idle(a) => transport::idle(&a).map(|_| ()),
         Cmd::Swap(a) => swap::swap(&a).map(|_| ()),
         Cmd::Chaos(a) => chaos::chaos(&a),
+        Cmd::Status(a) => status::status(&a),
         Cmd::Sink(a) => transport::sink(a),
     };
     if let Err(e) = r {

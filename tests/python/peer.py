@@ -57,7 +57,7 @@ def main():
             if time.monotonic() > deadline:
                 raise SystemExit(f"{what}: no response within 60 s")
             node.try_cleanup_dead_nodes()
-            if not pending.is_connected() and not pending.has_response():
+            if not pending.is_connected and not pending.has_response:
                 raise SystemExit(f"{what}: the server went away")
             woken.timed_wait(iox2.Duration.from_millis(100))
 

@@ -163,6 +163,12 @@ impl Engine {
         Ok((out, trace))
     }
 
+    /// Preprocess a frame into `pixel_values` (10, 3, S, S), reading its pixels in place: a
+    /// server does this where the frame lives and hands the values to its inference thread.
+    pub fn preprocess(&self, frame: &FrameRef<'_>) -> Result<Vec<f32>> {
+        Ok(self.pre.lock().unwrap_or_else(|p| p.into_inner()).run(frame)?.pixel_values)
+    }
+
     /// Validate the non-image inputs against a policy (cheap; before any compute).
     pub fn check_inputs(&self, policy: &Policy, proprio: &[f32], noise: &Noise) -> Result<()> {
         let c = &policy.config;

@@ -22,6 +22,17 @@ pub struct Live {
     pub source: String,
 }
 
+impl Live {
+    /// Run one step of these heads, the error mapped to the status a client sees.
+    pub fn policy_step(
+        &self,
+        engine: &Engine,
+        step: &lmoe_model::engine::StepRequest<'_>,
+    ) -> Result<lmoe_model::StepOutput, (Status, String)> {
+        engine.step(&self.policy, step).map_err(|e| (super::status_of(&e), e.to_string()))
+    }
+}
+
 /// What a finished load reports to the server loop.
 #[derive(Debug)]
 pub struct LoadDone {

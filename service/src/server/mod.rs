@@ -2,16 +2,19 @@
 //! newest frame straight out of shared memory, validates each request and answers every
 //! one with a status. Checkpoints are swapped by a background loader (see [`live`]).
 
+pub mod admission;
 pub mod live;
 
-use std::collections::VecDeque;
+use std::collections::{HashMap, VecDeque};
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc;
 use std::sync::Arc;
 use std::time::{Duration, SystemTime};
 
 use anyhow::{Context, Result};
 use clap::Args;
+use iceoryx2::identifiers::UniqueClientId;
 use iceoryx2::prelude::*;
 use lmoe_client::server::{drain_wake, ActiveAct, ActiveControl, Intake, ServerPorts};
 use lmoe_client::{monotonic_ns, Peer};
@@ -19,11 +22,12 @@ use lmoe_model::engine::{ImageInput, Noise, StepRequest};
 use lmoe_model::{Engine, FrameRef, ModelError};
 use lmoe_schema::services::WAKE_INTERNAL;
 use lmoe_schema::{
-    ActionChunk, CheckedControl, ControlResponse, Counters, FrameSelector, PixelFormat, Status, MAX_ACTIONS,
-    MAX_DDIM_STEPS, MAX_EXPERTS, MAX_HISTORY,
+    ActionChunk, CheckedControl, ControlResponse, Counters, PixelFormat, Status, MAX_ACTIONS, MAX_DDIM_STEPS,
+    MAX_EXPERTS, MAX_HISTORY,
 };
 
 use crate::models;
+use admission::{admit, FrameView};
 use live::{LoadDone, Models};
 
 #[derive(Args, Debug, Clone)]
@@ -64,6 +68,9 @@ pub struct Serve {
     /// it, so a test can change the file during the load.
     #[arg(long, default_value_t = 0, hide = true)]
     pub test_load_pause_ms: u64,
+    /// Tests only: the inference thread sleeps this long before each step (a slow model).
+    #[arg(long, default_value_t = 0, hide = true)]
+    pub test_step_delay_ms: u64,
 }
 
 /// Map a model error to the status a client sees.
@@ -92,8 +99,80 @@ struct Server {
     /// Received act requests not yet answered, in arrival order. iceoryx2 bounds how many
     /// of one client's requests the server may hold (ACT_MAX_ACTIVE_PER_CLIENT).
     waiting: VecDeque<ActiveAct>,
-    /// Errors logged so far (the first few of a kind are logged, then every 1000th).
+    /// Peer-caused warnings, rate-limited.
     logged: Logged,
+    /// The inference thread: steps go in, finished steps come back (it wakes the loop).
+    jobs: mpsc::Sender<Job>,
+    results: mpsc::Receiver<Done>,
+    /// The request the inference thread is computing.
+    busy: Option<InFlight>,
+    /// When each client was last given a step, for round robin.
+    turns: HashMap<UniqueClientId, u64>,
+    turn: u64,
+}
+
+/// One step for the inference thread: everything it needs, owned.
+struct Job {
+    live: Arc<live::Live>,
+    pixels: Vec<f32>,
+    instruction: String,
+    proprio: Vec<f32>,
+    seed: u64,
+}
+
+/// A finished step: (output, start and end stamps), or why it failed.
+type Done = Result<(lmoe_model::StepOutput, u64, u64), (Status, String)>;
+
+/// What answering the request under computation needs.
+struct InFlight {
+    req: ActiveAct,
+    live: Arc<live::Live>,
+    received: u64,
+    header: lmoe_schema::FrameHeader,
+}
+
+/// The inference thread: runs each job's step on the engine and wakes the server loop
+/// (through its own node, so nothing of the loop's is shared across threads).
+fn spawn_inference(
+    engine: Arc<Engine>,
+    namespace: &str,
+    delay: Duration,
+) -> Result<(mpsc::Sender<Job>, mpsc::Receiver<Done>)> {
+    let (job_tx, job_rx) = mpsc::channel::<Job>();
+    let (done_tx, done_rx) = mpsc::channel::<Done>();
+    let ns = namespace.to_string();
+    std::thread::Builder::new().name("inference".into()).spawn(move || {
+        let wake = Peer::new(&ns, "inference").and_then(|p| {
+            let sw = p.server_wake()?;
+            let n = sw.notifier_builder().create().map_err(|e| lmoe_client::ClientError::Ipc {
+                op: "inference notifier".into(),
+                detail: format!("{e:?}"),
+            })?;
+            Ok((p, sw, n))
+        });
+        if let Err(e) = &wake {
+            tracing::warn!(error = %e, "the inference thread cannot wake the server; answers wait for its tick");
+        }
+        for job in job_rx {
+            std::thread::sleep(delay);
+            let start = monotonic_ns();
+            let step = StepRequest {
+                image: ImageInput::Pixels(&job.pixels),
+                instruction: &job.instruction,
+                proprio: &job.proprio,
+                noise: Noise::Seed(job.seed),
+            };
+            let out = job.live.policy_step(&engine, &step);
+            let done = monotonic_ns();
+            if done_tx.send(out.map(|o| (o, start, done))).is_err() {
+                return;
+            }
+            if let Ok((_, _, n)) = &wake {
+                let _ = n.notify_with_custom_event_id(EventId::new(WAKE_INTERNAL));
+            }
+        }
+    })?;
+    Ok((job_tx, done_rx))
 }
 
 /// Rate-limited warnings, so that a peer that causes errors cannot flood the log: at most
@@ -157,6 +236,8 @@ pub fn run(a: Serve, stop: Arc<AtomicBool>) -> Result<()> {
         Models::new(engine, policy, a.checkpoint_dir.clone(), on_done).context("warm-up of the start-up checkpoint")?;
     models.load_pause = Duration::from_millis(a.test_load_pause_ms);
     let (ports, listener) = ServerPorts::open(peer)?;
+    let (jobs, results) =
+        spawn_inference(models.engine.clone(), &a.namespace, Duration::from_millis(a.test_step_delay_ms))?;
     for d in &ports.differences {
         tracing::warn!("adopted a service another process created: {d}");
     }
@@ -172,6 +253,11 @@ pub fn run(a: Serve, stop: Arc<AtomicBool>) -> Result<()> {
         noise_counter: 0,
         waiting: VecDeque::new(),
         logged: Logged::default(),
+        jobs,
+        results,
+        busy: None,
+        turns: HashMap::new(),
+        turn: 0,
     };
 
     let ws = WaitSetBuilder::new()
@@ -187,8 +273,10 @@ pub fn run(a: Serve, stop: Arc<AtomicBool>) -> Result<()> {
 
     while !stop.load(Ordering::SeqCst) {
         let mut ticked = false;
-        // With requests waiting, only look for ticks; else sleep until woken.
-        let timeout = if s.waiting.is_empty() { Duration::from_secs(3600) } else { Duration::ZERO };
+        // Requests waiting and the inference thread idle: only look for ticks; else sleep
+        // until woken (a frame, a request, control, a finished step or load, the tick).
+        let ready = s.busy.is_none() && !s.waiting.is_empty();
+        let timeout = if ready { Duration::ZERO } else { Duration::from_secs(3600) };
         let r = ws.wait_and_process_once_with_timeout(
             |id| {
                 if id.has_event_from(&tick) {
@@ -232,8 +320,8 @@ impl Server {
         }
     }
 
-    /// Handle everything that is ready: frames, finished loads, control, then one request
-    /// of each client that has one waiting (round robin, so no client can starve another).
+    /// Handle everything that is ready: frames, finished loads, control, new requests, a
+    /// finished step; then give the inference thread the next request.
     fn round(&mut self, ticked: bool) {
         self.drain_frames();
         for d in self.models.finished() {
@@ -241,24 +329,14 @@ impl Server {
         }
         self.take_control();
         self.take_acts();
-        let mut served = std::collections::HashSet::new();
-        let mut i = 0;
-        while i < self.waiting.len() {
-            let origin = self.waiting[i].origin();
-            if !served.insert(origin) {
-                i += 1;
-                continue;
+        while let Ok(done) = self.results.try_recv() {
+            if let Some(f) = self.busy.take() {
+                let outcome = done.and_then(|(out, start, end)| Filled::new(&f.header, out, start, end));
+                self.respond(&f.req, &f.live, f.received, outcome);
             }
-            let req = self.waiting.remove(i).expect("index in range");
-            // Take frames that arrived while the previous request was computed.
-            self.drain_frames();
-            self.act(&req);
-            drop(req);
-            // Status and swaps are answered between steps; new requests join the queue.
-            self.take_control();
-            self.take_acts();
         }
-        self.counters.requests_waiting = self.waiting.len() as u64;
+        self.dispatch();
+        self.counters.requests_waiting = self.waiting.len() as u64 + self.busy.is_some() as u64;
         if ticked {
             let n = self.ports.cleanup_dead_nodes();
             if n > 0 {
@@ -266,6 +344,45 @@ impl Server {
                 self.counters.dead_nodes_cleaned += n;
             }
             self.poll_watch();
+        }
+    }
+
+    /// While the inference thread is idle, take the waiting request of the client served
+    /// least recently (round robin, so no client can starve another), admit it and hand it
+    /// over; refused requests are answered at once.
+    fn dispatch(&mut self) {
+        while self.busy.is_none() {
+            let Some(i) = (0..self.waiting.len())
+                .min_by_key(|&i| (self.turns.get(&self.waiting[i].origin()).copied().unwrap_or(0), i))
+            else {
+                return;
+            };
+            let req = self.waiting.remove(i).expect("index in range");
+            self.turn += 1;
+            self.turns.insert(req.origin(), self.turn);
+            if self.turns.len() > 4 * lmoe_schema::services::ACT_MAX_CLIENTS {
+                let waiting: std::collections::HashSet<_> = self.waiting.iter().map(|r| r.origin()).collect();
+                self.turns.retain(|o, _| waiting.contains(o));
+            }
+            if !req.is_connected() {
+                self.counters.requests_abandoned += 1;
+                continue;
+            }
+            // Frames that arrived since: admission looks at the newest.
+            self.drain_frames();
+            let received = monotonic_ns();
+            let live = self.models.live();
+            match self.prepare(&req, received, &live) {
+                Ok((job, header)) => {
+                    if self.jobs.send(job).is_err() {
+                        let e = Err((Status::Internal, "the inference thread has stopped".into()));
+                        self.respond(&req, &live, received, e);
+                        continue;
+                    }
+                    self.busy = Some(InFlight { req, live, received, header });
+                }
+                Err(e) => self.respond(&req, &live, received, Err(e)),
+            }
         }
     }
 
@@ -317,14 +434,14 @@ impl Server {
         self.counters.requests_waiting = self.waiting.len() as u64;
     }
 
-    fn act(&mut self, req: &ActiveAct) {
-        let received = monotonic_ns();
-        if !req.is_connected() {
-            self.counters.requests_abandoned += 1;
-            return;
-        }
-        let live = self.models.live();
-        let outcome = self.compute(req, received, &live);
+    /// Answer a request with a computed chunk or a refusal, and count it.
+    fn respond(
+        &mut self,
+        req: &ActiveAct,
+        live: &live::Live,
+        received: u64,
+        outcome: Result<Filled, (Status, String)>,
+    ) {
         let status = match &outcome {
             Ok(_) => Status::Ok,
             Err((s, _)) => *s,
@@ -360,79 +477,43 @@ impl Server {
         }
     }
 
-    /// Validate a request and run the policy on the newest frame.
-    fn compute(&mut self, req: &ActiveAct, received: u64, live: &live::Live) -> Result<Filled, (Status, String)> {
-        let checked = req.payload().validate().map_err(|e| (e.status(), e.to_string()))?;
-        let frame = self
-            .ports
-            .latest_frame()
-            .ok_or((Status::NoFrame, "no frame has arrived from a camera since the server started".to_string()))?;
-        let h = *frame.user_header();
-        let info =
-            h.validate(frame.payload().len()).map_err(|e| (Status::BadFrame, format!("frame {}: {e}", h.sequence)))?;
-        // A frame stamped in the future would read as zero ms old for as long as the lie
-        // lasts, so a camera that then stopped would leave the server serving it.
-        h.check_stamps(received).map_err(|e| (Status::BadFrame, format!("frame {}: {e}", h.sequence)))?;
-        let age = received - h.capture_ns.min(received);
-        let bound = checked.max_frame_age_ns.unwrap_or(self.max_frame_age_ns).min(self.max_frame_age_ns);
-        if age > bound {
-            return Err((
-                Status::StaleFrame,
-                format!(
-                    "newest frame {} is {:.1} ms old, the bound is {:.1} ms (camera stopped?)",
-                    h.sequence,
-                    age as f64 / 1e6,
-                    bound as f64 / 1e6
-                ),
-            ));
-        }
-        if let FrameSelector::AtLeast(min) = checked.frame {
-            if h.sequence < min {
-                return Err((
-                    Status::StaleFrame,
-                    format!("newest frame is {}, the request wants at least {min}", h.sequence),
-                ));
-            }
-        }
-        let noise = match checked.noise_seed {
-            Some(s) => Noise::Seed(s),
-            None => {
-                self.noise_counter += 1;
-                Noise::Seed(received ^ self.noise_counter.wrapping_mul(0x9E37_79B9_7F4A_7C15))
-            }
+    /// Admit a request (see [`admission`]) and preprocess the newest frame for it, reading
+    /// the pixels in place from shared memory; returns the inference thread's job.
+    fn prepare(
+        &mut self,
+        req: &ActiveAct,
+        received: u64,
+        live: &Arc<live::Live>,
+    ) -> Result<(Job, lmoe_schema::FrameHeader), (Status, String)> {
+        let frame = self.ports.latest_frame();
+        let view = frame.map(|f| FrameView { header: *f.user_header(), payload_len: f.payload().len() });
+        self.noise_counter += 1;
+        let drawn = received ^ self.noise_counter.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+        let admitted = admit(req.payload(), view.as_ref(), received, self.max_frame_age_ns, drawn)
+            .map_err(|r| (r.status, r.message))?;
+        let (Some(frame), Some(view)) = (frame, view) else {
+            return Err((Status::Internal, "admitted without a frame".into()));
         };
+        let (info, act) = (admitted.frame, admitted.act);
+        let engine = &self.models.engine;
+        let noise = Noise::Seed(admitted.noise_seed);
+        // Cheap checks first: a bad proprio costs no preprocessing.
+        engine.check_inputs(&live.policy, act.proprio, &noise).map_err(|e| (status_of(&e), e.to_string()))?;
         let format = match info.format {
             PixelFormat::Rgb8 => lmoe_model::PixelFormat::Rgb8,
             PixelFormat::Bgr8 => lmoe_model::PixelFormat::Bgr8,
         };
-        // The pixels are read in place from the shared-memory sample: no copy of the frame.
         let image =
             FrameRef { data: frame.payload(), width: info.width, height: info.height, stride: info.stride, format };
-        let step = StepRequest {
-            image: ImageInput::Frame(image),
-            instruction: checked.instruction,
-            proprio: checked.proprio,
-            noise,
+        let pixels = engine.preprocess(&image).map_err(|e| (status_of(&e), e.to_string()))?;
+        let job = Job {
+            live: live.clone(),
+            pixels,
+            instruction: act.instruction.to_string(),
+            proprio: act.proprio.to_vec(),
+            seed: admitted.noise_seed,
         };
-        let start = monotonic_ns();
-        let out = self.models.engine.step(&live.policy, &step).map_err(|e| (status_of(&e), e.to_string()))?;
-        // Model done: measured, so "respond" is only filling and sending the response.
-        let done = monotonic_ns();
-        if out.actions.len() > MAX_ACTIONS || out.steps.len() > MAX_DDIM_STEPS {
-            return Err((Status::Internal, "the chunk does not fit the wire bounds".into()));
-        }
-        let t = out.timings;
-        let ns = |d: Duration| d.as_nanos() as u64;
-        let pre_done = start + ns(t.text) + ns(t.preprocess);
-        let vis_done = pre_done + ns(t.vision);
-        let lcvr_done = vis_done + ns(t.lcvr);
-        Ok(Filled {
-            frame_sequence: h.sequence,
-            capture_ns: h.capture_ns,
-            publish_ns: h.publish_ns,
-            stamps: [pre_done.min(done), vis_done.min(done), lcvr_done.min(done), done],
-            out,
-        })
+        Ok((job, view.header))
     }
 
     fn status_response(&self) -> ControlResponse {
@@ -562,7 +643,8 @@ impl Server {
             let _ = self.ports.respond_control(&req, r);
         }
         self.take_acts();
-        for req in std::mem::take(&mut self.waiting) {
+        let busy = self.busy.take().map(|f| f.req);
+        for req in std::mem::take(&mut self.waiting).into_iter().chain(busy) {
             let _ = self.ports.respond_act(&req, |c| c.set_error(Status::ShuttingDown, "the server is stopping"));
         }
     }
@@ -579,6 +661,30 @@ struct Filled {
 }
 
 impl Filled {
+    /// A finished step on the frame `h`, started and ended at `start` and `done`.
+    fn new(
+        h: &lmoe_schema::FrameHeader,
+        out: lmoe_model::StepOutput,
+        start: u64,
+        done: u64,
+    ) -> Result<Self, (Status, String)> {
+        if out.actions.len() > MAX_ACTIONS || out.steps.len() > MAX_DDIM_STEPS {
+            return Err((Status::Internal, "the chunk does not fit the wire bounds".into()));
+        }
+        let t = out.timings;
+        let ns = |d: Duration| d.as_nanos() as u64;
+        let pre_done = start + ns(t.text) + ns(t.preprocess);
+        let vis_done = pre_done + ns(t.vision);
+        let lcvr_done = vis_done + ns(t.lcvr);
+        Ok(Filled {
+            frame_sequence: h.sequence,
+            capture_ns: h.capture_ns,
+            publish_ns: h.publish_ns,
+            stamps: [pre_done.min(done), vis_done.min(done), lcvr_done.min(done), done],
+            out,
+        })
+    }
+
     fn write(self, c: &mut ActionChunk) {
         let o = &self.out;
         c.status = Status::Ok.code();
