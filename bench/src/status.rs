@@ -17,11 +17,14 @@ pub struct StatusArgs {
     /// Status calls per phase.
     #[arg(long, default_value_t = 50)]
     pub calls: usize,
+    /// Pause between calls: 50 calls 150 ms apart span about five default-size steps.
+    #[arg(long, default_value_t = 150)]
+    pub gap_ms: u64,
     #[arg(long, default_value = "bench/results/status.json")]
     pub out: std::path::PathBuf,
 }
 
-fn calls(ctl: &ControlClient, n: usize) -> Result<(Pct, u64), String> {
+fn calls(ctl: &ControlClient, n: usize, gap: Duration) -> Result<(Pct, u64), String> {
     let mut ns = Vec::with_capacity(n);
     let mut ok = 0;
     for _ in 0..n {
@@ -29,7 +32,7 @@ fn calls(ctl: &ControlClient, n: usize) -> Result<(Pct, u64), String> {
         let s = ctl.status(Duration::from_secs(10)).map_err(|e| e.to_string())?;
         ns.push(t.elapsed().as_nanos() as u64);
         ok = s.counters.responses_ok;
-        std::thread::sleep(Duration::from_millis(30));
+        std::thread::sleep(gap);
     }
     Ok((Pct::of(&ns), ok))
 }
@@ -39,7 +42,8 @@ pub fn status(a: &StatusArgs) -> Result<(), String> {
     let mut server = start_server(&ns, &a.size, &[])?;
     let peer = Peer::new(&ns, "bench-status").map_err(|e| e.to_string())?;
     let ctl = ControlClient::new(&peer).map_err(|e| e.to_string())?;
-    let (idle, _) = calls(&ctl, a.calls)?;
+    let gap = Duration::from_millis(a.gap_ms);
+    let (idle, _) = calls(&ctl, a.calls, gap)?;
     let mut camera = spawn_lmoe(&["camera", "--namespace", &ns, "--fps", "30"])?;
     let mut robot = spawn_lmoe(&["robot", "--namespace", &ns, "--timeout-ms", "60000"])?;
     // Wait for the first chunk: from then on the robot always has a request waiting.
@@ -52,7 +56,7 @@ pub fn status(a: &StatusArgs) -> Result<(), String> {
     }
     let ok0 = ctl.status(Duration::from_secs(10)).map_err(|e| e.to_string())?.counters.responses_ok;
     let t = Instant::now();
-    let (busy, ok1) = calls(&ctl, a.calls)?;
+    let (busy, ok1) = calls(&ctl, a.calls, gap)?;
     let steps = ok1 - ok0;
     let secs = t.elapsed().as_secs_f64();
     robot.terminate(Duration::from_secs(60));

@@ -259,7 +259,7 @@ pub struct Created {
 fn open_error(service: &str, namespace: &str, e: impl std::fmt::Debug) -> ClientError {
     let detail = format!("{e:?}");
     if detail == "DoesNotExist" {
-        ClientError::NoServer { what: "opening a service", namespace: namespace.to_string() }
+        ClientError::NoServer { what: "connecting", namespace: namespace.to_string() }
     } else {
         ClientError::Ipc { op: format!("opening {service}"), detail }
     }
