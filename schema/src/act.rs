@@ -1,0 +1,271 @@
+//! `NS/act`: a robot's request and the server's action chunk.
+
+use iceoryx2::prelude::*;
+
+use super::*;
+
+/// Which frame a request wants.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FrameSelector {
+    /// The newest frame, whatever its sequence number.
+    Latest,
+    /// The newest frame, which must have at least this sequence number.
+    AtLeast(u64),
+}
+
+/// `ActRequest::frame_selector` codes.
+pub const FRAME_LATEST: u32 = 0;
+pub const FRAME_AT_LEAST: u32 = 1;
+
+/// A robot's request for the next action chunk.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[type_name("lmoe::ActRequest")]
+pub struct ActRequest {
+    pub protocol: u32,
+    /// `FRAME_LATEST` or `FRAME_AT_LEAST` (then `min_frame_sequence` applies).
+    pub frame_selector: u32,
+    /// Chosen by the client; echoed in the response.
+    pub request_id: u64,
+    /// CLOCK_MONOTONIC ns when the client sent the request.
+    pub sent_ns: u64,
+    pub min_frame_sequence: u64,
+    /// Refuse a frame older than this (ns since capture); 0: the server's bound.
+    pub max_frame_age_ns: u64,
+    /// Seed of the initial DDIM noise when `has_noise_seed` is 1; else the server draws one.
+    pub noise_seed: u64,
+    pub has_noise_seed: u32,
+    pub proprio_len: u32,
+    pub instruction_len: u32,
+    pub _reserved: u32,
+    pub proprio: [f32; MAX_PROPRIO],
+    /// UTF-8, `instruction_len` bytes.
+    pub instruction: [u8; MAX_INSTRUCTION],
+}
+
+// SAFETY: repr(C), integers, floats and arrays of them.
+unsafe impl Pod for ActRequest {}
+
+/// A request whose fields passed the wire checks (the model checks the values).
+#[derive(Debug, Clone, PartialEq)]
+pub struct CheckedAct<'a> {
+    pub request_id: u64,
+    pub instruction: &'a str,
+    pub proprio: &'a [f32],
+    pub frame: FrameSelector,
+    pub max_frame_age_ns: Option<u64>,
+    pub noise_seed: Option<u64>,
+}
+
+impl ActRequest {
+    /// A request of this protocol version with every other field zero.
+    pub fn zeroed() -> Self {
+        let mut r = <Self as Pod>::zeroed();
+        r.protocol = PROTOCOL_VERSION;
+        r
+    }
+
+    pub fn set_instruction(&mut self, text: &str) -> Result<(), WireError> {
+        self.instruction_len = write_text(&mut self.instruction, text, "instruction")? as u32;
+        Ok(())
+    }
+
+    pub fn set_proprio(&mut self, values: &[f32]) -> Result<(), WireError> {
+        if values.len() > MAX_PROPRIO {
+            return Err(WireError::Length { field: "proprio_len", got: values.len() as u64, max: MAX_PROPRIO as u64 });
+        }
+        self.proprio[..values.len()].copy_from_slice(values);
+        self.proprio_len = values.len() as u32;
+        Ok(())
+    }
+
+    pub fn set_frame(&mut self, frame: FrameSelector) {
+        match frame {
+            FrameSelector::Latest => {
+                self.frame_selector = FRAME_LATEST;
+                self.min_frame_sequence = 0;
+            }
+            FrameSelector::AtLeast(s) => {
+                self.frame_selector = FRAME_AT_LEAST;
+                self.min_frame_sequence = s;
+            }
+        }
+    }
+
+    pub fn set_noise_seed(&mut self, seed: Option<u64>) {
+        self.has_noise_seed = seed.is_some() as u32;
+        self.noise_seed = seed.unwrap_or(0);
+    }
+
+    /// Check protocol, bounds, codes and UTF-8. Never panics, whatever the bytes.
+    pub fn validate(&self) -> Result<CheckedAct<'_>, WireError> {
+        if self.protocol != PROTOCOL_VERSION {
+            return Err(WireError::Protocol { got: self.protocol });
+        }
+        let frame = match self.frame_selector {
+            FRAME_LATEST => FrameSelector::Latest,
+            FRAME_AT_LEAST => FrameSelector::AtLeast(self.min_frame_sequence),
+            got => return Err(WireError::Code { field: "frame_selector", got }),
+        };
+        let noise_seed = match self.has_noise_seed {
+            0 => None,
+            1 => Some(self.noise_seed),
+            got => return Err(WireError::Code { field: "has_noise_seed", got }),
+        };
+        if self.proprio_len as usize > MAX_PROPRIO {
+            return Err(WireError::Length {
+                field: "proprio_len",
+                got: self.proprio_len as u64,
+                max: MAX_PROPRIO as u64,
+            });
+        }
+        let instruction = read_text(&self.instruction, self.instruction_len, "instruction")?;
+        Ok(CheckedAct {
+            request_id: self.request_id,
+            instruction,
+            proprio: &self.proprio[..self.proprio_len as usize],
+            frame,
+            max_frame_age_ns: (self.max_frame_age_ns != 0).then_some(self.max_frame_age_ns),
+            noise_seed,
+        })
+    }
+}
+
+/// CLOCK_MONOTONIC ns of each stage of one request, 0 where a stage did not run.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+#[type_name("lmoe::StageStamps")]
+pub struct StageStamps {
+    pub capture_ns: u64,
+    pub publish_ns: u64,
+    pub request_sent_ns: u64,
+    pub server_received_ns: u64,
+    pub preprocess_done_ns: u64,
+    pub vision_done_ns: u64,
+    pub lcvr_done_ns: u64,
+    pub denoise_done_ns: u64,
+    pub response_sent_ns: u64,
+}
+
+impl StageStamps {
+    /// Stage names in time order, as in reports and ledgers.
+    pub const NAMES: [&'static str; 9] = [
+        "capture",
+        "publish",
+        "request_sent",
+        "server_received",
+        "preprocess_done",
+        "vision_done",
+        "lcvr_done",
+        "denoise_done",
+        "response_sent",
+    ];
+
+    pub fn as_array(&self) -> [u64; 9] {
+        [
+            self.capture_ns,
+            self.publish_ns,
+            self.request_sent_ns,
+            self.server_received_ns,
+            self.preprocess_done_ns,
+            self.vision_done_ns,
+            self.lcvr_done_ns,
+            self.denoise_done_ns,
+            self.response_sent_ns,
+        ]
+    }
+}
+
+/// The server's answer to an [`ActRequest`].
+#[repr(C)]
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[type_name("lmoe::ActionChunk")]
+pub struct ActionChunk {
+    pub protocol: u32,
+    /// A [`Status`] code; on anything but `Ok` only `error`, ids and stamps are meaningful.
+    pub status: u32,
+    pub request_id: u64,
+    /// Sequence number of the frame the chunk was computed from.
+    pub frame_sequence: u64,
+    /// Monotonic per server; 1 is the checkpoint it started with.
+    pub checkpoint_version: u64,
+    /// xxh3-64 over the checkpoint's tensors.
+    pub checkpoint_hash: u64,
+    pub stamps: StageStamps,
+    pub horizon: u32,
+    pub action_dim: u32,
+    /// How many of the `horizon` actions the client should execute.
+    pub n_action_steps: u32,
+    /// DDIM steps run (`experts`, `timesteps` and `gate` rows are filled up to it).
+    pub n_steps: u32,
+    pub n_experts: u32,
+    pub error_len: u32,
+    pub experts: [u32; MAX_DDIM_STEPS],
+    pub timesteps: [u32; MAX_DDIM_STEPS],
+    /// Row `s` holds step `s`'s gate probabilities in its first `n_experts` values.
+    pub gate: [[f32; MAX_EXPERTS]; MAX_DDIM_STEPS],
+    /// `horizon` rows of `action_dim` values, row-major, in robot units.
+    pub actions: [f32; MAX_ACTIONS],
+    pub error: [u8; MAX_ERROR],
+}
+
+// SAFETY: repr(C), integers, floats and arrays of them.
+unsafe impl Pod for ActionChunk {}
+
+impl ActionChunk {
+    pub fn status(&self) -> Option<Status> {
+        Status::from_code(self.status)
+    }
+
+    /// Set status and error text (truncated at a character boundary to fit).
+    pub fn set_error(&mut self, status: Status, message: &str) {
+        self.status = status.code();
+        self.error_len = write_text_truncated(&mut self.error, message) as u32;
+    }
+
+    /// The error text ("" when none or not UTF-8).
+    pub fn error_text(&self) -> &str {
+        read_text(&self.error, self.error_len, "error").unwrap_or("")
+    }
+
+    /// The actions as `horizon` rows, after checking the bounds.
+    pub fn action_rows(&self) -> Result<Vec<&[f32]>, WireError> {
+        let (h, d) = (self.horizon as usize, self.action_dim as usize);
+        if h > MAX_HORIZON {
+            return Err(WireError::Length { field: "horizon", got: h as u64, max: MAX_HORIZON as u64 });
+        }
+        if d > MAX_ACTION_DIM {
+            return Err(WireError::Length { field: "action_dim", got: d as u64, max: MAX_ACTION_DIM as u64 });
+        }
+        if d == 0 {
+            return Ok(vec![&[][..]; h]);
+        }
+        Ok(self.actions[..h * d].chunks(d).collect())
+    }
+
+    /// Check protocol and bounds of a received chunk. Never panics, whatever the bytes.
+    pub fn validate(&self) -> Result<Status, WireError> {
+        if self.protocol != PROTOCOL_VERSION {
+            return Err(WireError::Protocol { got: self.protocol });
+        }
+        let status = Status::from_code(self.status).ok_or(WireError::Code { field: "status", got: self.status })?;
+        self.action_rows()?;
+        if self.n_action_steps > self.horizon {
+            return Err(WireError::Value {
+                field: "n_action_steps",
+                reason: format!("{} is over the horizon {}", self.n_action_steps, self.horizon),
+            });
+        }
+        for (field, v, max) in [
+            ("n_steps", self.n_steps, MAX_DDIM_STEPS),
+            ("n_experts", self.n_experts, MAX_EXPERTS),
+            ("error_len", self.error_len, MAX_ERROR),
+        ] {
+            if v as usize > max {
+                return Err(WireError::Length { field, got: v as u64, max: max as u64 });
+            }
+        }
+        read_text(&self.error, self.error_len, "error")?;
+        Ok(status)
+    }
+}

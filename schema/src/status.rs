@@ -1,0 +1,122 @@
+//! `NS/control` answers: the server's counters and its control response.
+
+use iceoryx2::prelude::*;
+
+use super::*;
+
+/// Server counters since start.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+#[type_name("lmoe::Counters")]
+pub struct Counters {
+    pub uptime_ns: u64,
+    pub frames_received: u64,
+    pub bad_frames: u64,
+    pub requests: u64,
+    pub responses_ok: u64,
+    pub responses_error: u64,
+    pub swaps_ok: u64,
+    pub swaps_failed: u64,
+    pub control_requests: u64,
+    pub dead_nodes_cleaned: u64,
+    /// Bytes the server's heap allocator has handed out and not taken back (0 when the
+    /// server does not count).
+    pub heap_live_bytes: u64,
+    /// Requests whose client had dropped its pending response (or vanished) by the time the
+    /// server got to them: not computed, or computed and not deliverable. Every received
+    /// request ends as exactly one of `responses_ok`, `responses_error`, this, or is still
+    /// waiting (`requests_waiting`).
+    pub requests_abandoned: u64,
+    /// Received requests not yet answered (a gauge, not a count).
+    pub requests_waiting: u64,
+    /// iceoryx2 errors on receiving frames, requests or events, and on sending responses
+    /// or wake-ups; each is counted and the server carries on.
+    pub ipc_errors: u64,
+    /// Times every client with queued requests was at its budget of requests held by the
+    /// server (`ACT_MAX_ACTIVE_PER_CLIENT`): the server answered before taking more.
+    pub budget_waits: u64,
+    /// Dead nodes the last clean-up could not remove (a gauge): iceoryx2 0.10 cannot remove
+    /// a node whose process was killed while creating it, and every scan pays for each.
+    pub dead_nodes_unremovable: u64,
+    /// How long the server's dead-node scan under way has been running (0: none). A scan
+    /// that never ends is an iceoryx2 hang confined to the server's janitor thread.
+    pub dead_node_scan_running_ms: u64,
+}
+
+/// The server's answer to a [`ControlRequest`]. A swap gets an `Accepted` response with
+/// its ticket at once and a final one (`final_response` = 1) when the load has ended.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[type_name("lmoe::ControlResponse")]
+pub struct ControlResponse {
+    pub protocol: u32,
+    pub status: u32,
+    pub request_id: u64,
+    /// The swap's ticket (0 for status).
+    pub ticket: u64,
+    pub live_version: u64,
+    pub live_hash: u64,
+    pub counters: Counters,
+    /// 1 on the last response to this request.
+    pub final_response: u32,
+    pub message_len: u32,
+    pub live_source_len: u32,
+    pub n_history: u32,
+    /// The live checkpoint's shapes: what a request's `proprio_len` must be, and what a
+    /// chunk holds (`live_horizon` rows of `live_action_dim`). 0 in a response to a request
+    /// that failed to decode.
+    pub live_proprio_dim: u32,
+    pub live_action_dim: u32,
+    pub live_horizon: u32,
+    /// Actions per chunk meant to be executed (`n_action_steps`).
+    pub live_action_steps: u32,
+    pub message: [u8; MAX_ERROR],
+    pub live_source: [u8; MAX_RECORD_TEXT],
+    /// Newest last; `n_history` are filled.
+    pub history: [LoadRecord; MAX_HISTORY],
+}
+
+// SAFETY: repr(C), integers, arrays of them and Pod records.
+unsafe impl Pod for ControlResponse {}
+
+impl ControlResponse {
+    pub fn zeroed() -> Self {
+        let mut r = <Self as Pod>::zeroed();
+        r.protocol = PROTOCOL_VERSION;
+        r
+    }
+    pub fn status(&self) -> Option<Status> {
+        Status::from_code(self.status)
+    }
+    pub fn set_message(&mut self, status: Status, message: &str) {
+        self.status = status.code();
+        self.message_len = write_text_truncated(&mut self.message, message) as u32;
+    }
+    pub fn message_text(&self) -> &str {
+        read_text(&self.message, self.message_len, "message").unwrap_or("")
+    }
+    pub fn live_source_text(&self) -> &str {
+        read_text(&self.live_source, self.live_source_len, "live_source").unwrap_or("")
+    }
+    pub fn set_live_source(&mut self, s: &str) {
+        self.live_source_len = write_text_truncated(&mut self.live_source, s) as u32;
+    }
+    /// The filled load records, newest last (bounded, whatever `n_history` says).
+    pub fn history(&self) -> &[LoadRecord] {
+        &self.history[..(self.n_history as usize).min(MAX_HISTORY)]
+    }
+
+    /// Check protocol, status and bounds of a received response. Never panics.
+    pub fn validate(&self) -> Result<Status, WireError> {
+        if self.protocol != PROTOCOL_VERSION {
+            return Err(WireError::Protocol { got: self.protocol });
+        }
+        let status = Status::from_code(self.status).ok_or(WireError::Code { field: "status", got: self.status })?;
+        if self.n_history as usize > MAX_HISTORY {
+            return Err(WireError::Length { field: "n_history", got: self.n_history as u64, max: MAX_HISTORY as u64 });
+        }
+        read_text(&self.message, self.message_len, "message")?;
+        read_text(&self.live_source, self.live_source_len, "live_source")?;
+        Ok(status)
+    }
+}
