@@ -32,11 +32,14 @@ fn status_answers_within_50_ms_while_slow_steps_run_back_to_back() {
     let ok0 = ctl.status(Duration::from_secs(5)).unwrap().counters.responses_ok;
     let t0 = Instant::now();
     let mut lat = Vec::new();
+    let mut computing = 0;
     for _ in 0..50 {
         let t = Instant::now();
         let s = ctl.status(Duration::from_secs(5)).expect("status answers");
         lat.push(t.elapsed());
         assert_eq!(s.status(), Some(Status::Ok));
+        // requests_waiting counts the request under computation.
+        computing += (s.counters.requests_waiting >= 1) as usize;
         std::thread::sleep(Duration::from_millis(40));
     }
     let window = t0.elapsed();
@@ -44,11 +47,11 @@ fn status_answers_within_50_ms_while_slow_steps_run_back_to_back() {
     lat.sort();
     let p99 = lat[(lat.len() * 99).div_ceil(100) - 1];
     assert!(p99 <= Duration::from_millis(50), "status p99 {p99:?} while steps run (all: {lat:?})");
-    // Steps did run meanwhile (so the calls above overlapped them), one 300 ms step at a
-    // time; how many depends on the machine's load, so only the bounds are checked.
+    // The calls were answered while a step was in progress, and steps ran one at a time.
+    assert!(computing >= 40, "only {computing} of 50 status answers saw a step in progress");
     let steps = ok1 - ok0;
     let most = (window.as_secs_f64() / 0.3).ceil() as u64 + 1;
-    assert!(steps >= 2 && steps <= most, "{steps} steps in {window:?} (at most {most})");
+    assert!(steps >= 1 && steps <= most, "{steps} steps in {window:?} (at most {most})");
 }
 
 #[test]
