@@ -29,7 +29,7 @@ impl Live {
         engine: &Engine,
         step: &lmoe_model::engine::StepRequest<'_>,
     ) -> Result<lmoe_model::StepOutput, (Status, String)> {
-        engine.step(&self.policy, step).map_err(|e| (super::status_of(&e), e.to_string()))
+        engine.step(&self.policy, step).map_err(super::refusal)
     }
 }
 

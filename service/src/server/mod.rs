@@ -73,6 +73,11 @@ pub struct Serve {
     pub test_step_delay_ms: u64,
 }
 
+/// A model error as the refusal a client sees: its status and its text.
+pub(crate) fn refusal(e: ModelError) -> (Status, String) {
+    (status_of(&e), e.to_string())
+}
+
 /// Map a model error to the status a client sees.
 fn status_of(e: &ModelError) -> Status {
     match e {
@@ -498,14 +503,14 @@ impl Server {
         let engine = &self.models.engine;
         let noise = Noise::Seed(admitted.noise_seed);
         // Cheap checks first: a bad proprio costs no preprocessing.
-        engine.check_inputs(&live.policy, act.proprio, &noise).map_err(|e| (status_of(&e), e.to_string()))?;
+        engine.check_inputs(&live.policy, act.proprio, &noise).map_err(refusal)?;
         let format = match info.format {
             PixelFormat::Rgb8 => lmoe_model::PixelFormat::Rgb8,
             PixelFormat::Bgr8 => lmoe_model::PixelFormat::Bgr8,
         };
         let image =
             FrameRef { data: frame.payload(), width: info.width, height: info.height, stride: info.stride, format };
-        let pixels = engine.preprocess(&image).map_err(|e| (status_of(&e), e.to_string()))?;
+        let pixels = engine.preprocess(&image).map_err(refusal)?;
         let job = Job {
             live: live.clone(),
             pixels,
