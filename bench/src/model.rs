@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 
 use candle_core::{Device, Tensor};
 use lmoe_model::engine::{ImageInput, Noise, StepRequest};
-use lmoe_model::{Backbone, Engine, FrameRef, Policy, PolicyConfig, Precision};
+use lmoe_model::{Backbone, Engine, FrameRef, Mode, Policy, PolicyConfig, Precision, Target};
 
 #[derive(clap::Args)]
 pub struct ModelArgs {
@@ -156,9 +156,15 @@ pub fn model(a: ModelArgs) -> Result<serde_json::Value, String> {
     let peak_rss = peak_rss_mib();
     // The same step on candle's ops alone (lmoe's CPU kernels off): what the kernels give,
     // and the path other devices take.
-    lmoe_model::cpu::set_kernels(false);
-    let (portable, _) = time(a.runs.min(2), || engine.step(&policy, &req).map(|o| o.actions.len()));
-    lmoe_model::cpu::set_kernels(true);
+    let portable = {
+        let target = Target::new(&dev, Mode::Portable);
+        let bb = std::sync::Arc::new(Backbone::synthetic(bsize, 0, &target).map_err(|e| e.to_string())?);
+        let p = Policy::synthetic(cfg.clone(), &a.size, 1, bb.tokenizer.max_tokens(), &target)
+            .map_err(|e| e.to_string())?;
+        let e = Engine::new(bb, 16);
+        e.step(&p, &req).map_err(|e| e.to_string())?;
+        time(a.runs.min(2), || e.step(&p, &req).map(|o| o.actions.len())).0
+    };
     println!(
         "lmoe model bench: size={} runs={} threads={} (candle CPU pool) backbone=SYNTHETIC seed 0; load {:.1} s",
         a.size,
@@ -201,7 +207,7 @@ pub fn model(a: ModelArgs) -> Result<serde_json::Value, String> {
             let cos = f
                 .chunks(per)
                 .zip(vision_f32.1.chunks(per))
-                .map(|(a, b)| lmoe_model::amx::cosine(a, b))
+                .map(|(a, b)| lmoe_model::kernels::amx::cosine(a, b))
                 .fold(f64::INFINITY, f64::min);
             let (vis, step) = (vis.as_secs_f64() * 1e3, step.as_secs_f64() * 1e3);
             println!("{:<48} {:>10.1}", "CLIP vision, bf16 backbone (AMX, opt-in)", vis);

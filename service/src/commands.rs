@@ -6,7 +6,7 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use lmoe_model::clip::ClipConfig;
 use lmoe_model::engine::{ImageInput, Noise, StepRequest};
-use lmoe_model::policy::{is_normalizer, policy_spec};
+use lmoe_model::policy::trainable_params;
 use lmoe_model::weights::{count_params, read_one_f32};
 use lmoe_model::{Engine, FrameRef};
 use serde_json::json;
@@ -25,12 +25,8 @@ pub struct MakeBackbone {
 }
 
 pub fn make_backbone(a: MakeBackbone) -> Result<()> {
-    let cfg = match a.size.as_str() {
-        "vit-b16" => ClipConfig::vit_b16(),
-        "tiny" => ClipConfig::tiny(),
-        other => bail!("--size {other}: expected vit-b16 or tiny"),
-    };
-    let n = lmoe_model::generate::write_backbone_dir(&cfg, &a.size, a.seed, &a.out)?;
+    let cfg = lmoe_model::backbone::synthetic_config(&a.size)?;
+    let n = lmoe_model::backbone::write_synthetic_dir(&a.size, a.seed, &a.out)?;
     println!(
         "wrote {}: SYNTHETIC {} backbone, seed {}, {n} parameters (model.safetensors, config.json, tokenizer.json)",
         a.out.display(),
@@ -54,7 +50,7 @@ pub struct MakeCheckpoint {
 
 pub fn make_checkpoint(a: MakeCheckpoint) -> Result<()> {
     let cfg = models::policy_config(&a.config)?;
-    let n = lmoe_model::generate::write_checkpoint(&cfg, a.seed, &a.out, &format!("config {}", a.config))?;
+    let n = lmoe_model::checkpoint::write_synthetic(&cfg, a.seed, &a.out, &format!("config {}", a.config))?;
     println!("wrote {}: SYNTHETIC checkpoint, seed {}, {n} trainable parameters", a.out.display(), a.seed);
     Ok(())
 }
@@ -198,8 +194,7 @@ pub fn info(a: Info) -> Result<()> {
         let wf = lmoe_model::weights::WeightFile::open(std::path::Path::new(&a.checkpoint))?;
         lmoe_model::checkpoint::read_config(&wf)?.0
     };
-    let spec = policy_spec(&cfg);
-    let trainable: usize = spec.iter().filter(|s| !is_normalizer(&s.name)).map(|s| s.numel()).sum();
+    let trainable = trainable_params(&cfg)?;
     // The frozen part is the CLIP the checkpoint's backbone block describes; ViT-B/16's
     // count is exact, other widths are counted from the tiny layout's depth.
     let clip = if cfg.backbone == ClipConfig::vit_b16().block() {
@@ -213,7 +208,7 @@ pub fn info(a: Info) -> Result<()> {
     println!("trainable parameters: {}", group(trainable));
     match clip {
         Some((name, c)) => {
-            let frozen = count_params(&c.spec());
+            let frozen = count_params(&c.spec()?);
             println!("frozen parameters:    {} ({name})", group(frozen));
             println!("total parameters:     {}", group(trainable + frozen));
         }

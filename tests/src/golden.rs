@@ -1,6 +1,7 @@
 //! Golden checks against fixtures written by the PyTorch reference
 //! (`tests/fixtures/make_fixtures.py`), shared by `tests/golden.rs` (the CPU kernels) and
-//! `tests/golden_portable.rs` (candle's portable ops, the path CUDA takes).
+//! `tests/golden_portable.rs` (candle's portable ops, the path CUDA takes, and the
+//! differentiable compositions training uses): each loads the model in its [`Mode`].
 //!
 //! Tolerance: every float stage must agree within 1e-4 of the golden tensor's scale
 //! (`max(1, max |value|)`). Both sides compute in f32 but sum in different orders
@@ -16,15 +17,15 @@ use crate::{assert_close, backbone_dir, fixture, Golden, TempDir};
 use candle_core::{Device, Tensor};
 use lmoe_model::engine::{ImageInput, Noise, StepRequest};
 use lmoe_model::preprocess::{FrameRef, Preprocessor};
-use lmoe_model::{Backbone, Engine, Policy};
+use lmoe_model::{Backbone, Engine, Mode, Policy, Target};
 
 pub const REL: f32 = 1e-4;
 
-pub fn load(name: &str, tmp: &TempDir) -> (Arc<Backbone>, Policy, Golden) {
-    let dev = Device::Cpu;
-    let bb = Backbone::load(backbone_dir(name, tmp.path()).to_str().unwrap(), &dev).expect("backbone loads");
+pub fn load(name: &str, tmp: &TempDir, mode: Mode) -> (Arc<Backbone>, Policy, Golden) {
+    let target = Target::new(&Device::Cpu, mode);
+    let bb = Backbone::load(backbone_dir(name, tmp.path()).to_str().unwrap(), &target).expect("backbone loads");
     let policy =
-        Policy::load(&fixture(name).join("policy.safetensors"), &bb.config.block(), bb.tokenizer.max_tokens(), &dev)
+        Policy::load(&fixture(name).join("policy.safetensors"), &bb.config.block(), bb.tokenizer.max_tokens(), &target)
             .expect("checkpoint loads");
     (Arc::new(bb), policy, Golden::load(&fixture(name).join("golden.safetensors")))
 }
@@ -35,10 +36,11 @@ pub fn decode_png(name: &str) -> (Vec<u8>, usize, usize) {
     (img.into_raw(), w as usize, h as usize)
 }
 
-/// Every stage of fixture `name`, each on the golden inputs of that stage.
-pub fn check_stages(name: &str) {
-    let tmp = TempDir::new(&format!("golden-{name}"));
-    let (bb, policy, g) = load(name, &tmp);
+/// Every stage of fixture `name`, each on the golden inputs of that stage, with the model
+/// in `mode`.
+pub fn check_stages(name: &str, mode: Mode) {
+    let tmp = TempDir::new(&format!("golden-{name}-{mode}"));
+    let (bb, policy, g) = load(name, &tmp, mode);
     let c = &policy.config;
     let dev = Device::Cpu;
 
@@ -119,9 +121,9 @@ pub fn check_stages(name: &str) {
 }
 
 /// One step from the fixture's PNG to unnormalised actions, then again from the text cache.
-pub fn check_end_to_end(name: &str) {
-    let tmp = TempDir::new(&format!("e2e-{name}"));
-    let (bb, policy, g) = load(name, &tmp);
+pub fn check_end_to_end(name: &str, mode: Mode) {
+    let tmp = TempDir::new(&format!("e2e-{name}-{mode}"));
+    let (bb, policy, g) = load(name, &tmp, mode);
     let (rgb, w, h) = decode_png(name);
     let engine = Engine::new(bb, 8);
     let req = StepRequest {

@@ -252,9 +252,9 @@ pub fn edited_tiny_checkpoint(
     meta_edit: impl Fn(&mut HashMap<String, String>),
 ) {
     let g = Golden::load(&fixture("tiny").join("policy.safetensors"));
-    let spec = lmoe_model::policy::policy_spec(&lmoe_model::PolicyConfig::tiny());
+    let spec = lmoe_model::policy::policy_spec(&lmoe_model::PolicyConfig::tiny()).expect("the tiny spec");
     let mut t: Vec<(String, Vec<usize>, Vec<f32>)> =
-        spec.iter().map(|s| (s.name.clone(), g.shape(&s.name).to_vec(), g.get(&s.name).to_vec())).collect();
+        spec.iter().map(|(s, _)| (s.name.clone(), g.shape(&s.name).to_vec(), g.get(&s.name).to_vec())).collect();
     for (n, s, d) in t.iter_mut() {
         edit(n, s, d);
     }

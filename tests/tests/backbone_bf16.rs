@@ -4,7 +4,8 @@
 //! supply it) and only the refusal is checked.
 
 use candle_core::{Device, Tensor};
-use lmoe_model::amx::{self, cosine};
+use lmoe_model::kernels::amx::{self, cosine};
+use lmoe_model::Mode;
 use lmoe_model::{Backbone, Precision};
 use lmoe_tests::golden::load;
 use lmoe_tests::{backbone_dir, TempDir};
@@ -14,7 +15,7 @@ fn bf16_features_stay_within_cosine_0999_of_f32() {
     assert!("fp8".parse::<Precision>().is_err());
     let tmp = TempDir::new("bf16");
     for name in ["tiny", "alt"] {
-        let (f32_bb, _, g) = load(name, &tmp);
+        let (f32_bb, _, g) = load(name, &tmp, Mode::Kernel);
         let mut bb = Backbone::load(backbone_dir(name, tmp.path()).to_str().unwrap(), &Device::Cpu).unwrap();
         let r = bb.set_precision(Precision::Bf16);
         if !amx::available() {

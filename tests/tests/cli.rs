@@ -176,7 +176,11 @@ fn generators_are_seeded_and_their_output_loads() {
     }
     let t = |dir: &str| Golden::load(&Path::new(&d(dir)).join("model.safetensors"));
     let (b1, b2, b3) = (t("bb1"), t("bb2"), t("bb3"));
-    assert_eq!(b1.tensors.len(), 2 + lmoe_model::clip::ClipConfig::tiny().spec().len(), "HF layout with position_ids");
+    assert_eq!(
+        b1.tensors.len(),
+        2 + lmoe_model::clip::ClipConfig::tiny().spec().expect("the tiny spec").len(),
+        "HF layout with position_ids"
+    );
     assert_eq!(b1.tensors, b2.tensors, "same seed, same tensors");
     assert_ne!(b1.get("vision_model.embeddings.class_embedding"), b3.get("vision_model.embeddings.class_embedding"));
     let cfg = tmp.path().join("cfg.json");
@@ -334,7 +338,7 @@ fn backbone_precision_bf16_is_opt_in_and_close_to_f32() {
     assert!(ok, "{err}");
     let f32_actions = actions(&json_of(&out));
     let (ok, out, err) = infer_tiny_fixture(bb, "5", &["--backbone-precision", "bf16"], &[]);
-    if lmoe_model::amx::available() {
+    if lmoe_model::kernels::amx::available() {
         assert!(ok, "{err}");
         let d = lmoe_tests::max_abs_diff(&f32_actions, &actions(&json_of(&out)));
         assert!(d > 0.0 && d < 0.05, "bf16 backbone actions differ from f32 by {d}");

@@ -50,8 +50,8 @@ type Tensors = Vec<(String, Vec<usize>, Vec<f32>)>;
 /// The tiny fixture checkpoint's tensors, in file order, and its metadata.
 fn tiny_checkpoint() -> (Tensors, HashMap<String, String>) {
     let g = Golden::load(&fixture("tiny").join("policy.safetensors"));
-    let spec = lmoe_model::policy::policy_spec(&PolicyConfig::tiny());
-    let t = spec.iter().map(|s| (s.name.clone(), g.shape(&s.name).to_vec(), g.get(&s.name).to_vec())).collect();
+    let spec = lmoe_model::policy::policy_spec(&PolicyConfig::tiny()).expect("the tiny spec");
+    let t = spec.iter().map(|(s, _)| (s.name.clone(), g.shape(&s.name).to_vec(), g.get(&s.name).to_vec())).collect();
     (t, g.metadata)
 }
 

@@ -4,12 +4,15 @@
 
 use std::path::{Path, PathBuf};
 
-use candle_core::{Device, Tensor};
-use candle_nn::VarBuilder;
+use std::collections::HashMap;
 
-use crate::clip::{ClipConfig, ClipText, ClipVision};
+use candle_core::{Device, Tensor};
+
+use crate::clip::{ClipConfig, ClipModel, ClipText, ClipVision};
 use crate::error::{CandleContext, ModelError, Result};
-use crate::weights::{HostTensors, WeightFile};
+use crate::nn::{Mode, Target};
+use crate::weights::synthetic::{self, Scheme};
+use crate::weights::{write_safetensors, WeightFile, Weights};
 
 /// CLIP's start and end tokens.
 pub const SOT: u32 = 49406;
@@ -130,6 +133,8 @@ pub struct Backbone {
     pub tokenizer: ClipTokenizer,
     pub source: BackboneSource,
     pub device: Device,
+    /// How the towers compute ([`Mode::Kernel`] unless asked otherwise).
+    pub mode: Mode,
     precision: Precision,
 }
 
@@ -185,49 +190,49 @@ fn hf_cache_dir() -> Option<PathBuf> {
     std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache").join("huggingface").join("hub"))
 }
 
+/// Hugging Face files carry the int64 `position_ids` buffers, which the towers do not read.
+fn is_position_ids(name: &str) -> bool {
+    name.ends_with(".position_ids")
+}
+
 impl Backbone {
-    /// Load from a Hugging Face directory or cached repo id.
-    pub fn load(arg: &str, device: &Device) -> Result<Self> {
+    /// Load from a Hugging Face directory or cached repo id. `target`: a device (kernel
+    /// mode) or a [`Target`] naming the mode.
+    pub fn load(arg: &str, target: impl Into<Target>) -> Result<Self> {
+        let target = target.into();
         let dir = resolve_backbone_dir(arg)?;
         let cfg_path = dir.join("config.json");
         let text = std::fs::read_to_string(&cfg_path).map_err(|e| ModelError::file(&cfg_path, e))?;
         let config = ClipConfig::from_json_str(&text)?;
-        let st = dir.join("model.safetensors");
-        let tensors = WeightFile::open(&st)?.load(&config.spec(), |n| n.ends_with(".position_ids"))?;
+        let vb = Weights::from_file(WeightFile::open(&dir.join("model.safetensors"))?, &target);
+        let model = ClipModel::new(&vb, &config)?;
+        vb.finish(is_position_ids)?;
         let tok_path = dir.join("tokenizer.json");
         let tok = std::fs::read(&tok_path).map_err(|e| ModelError::file(&tok_path, e))?;
-        Self::build(config, tensors, &tok, BackboneSource::Dir(dir), device)
+        Self::build(config, model, &tok, BackboneSource::Dir(dir), target)
     }
 
     /// The seeded synthetic backbone ("vit-b16" or "tiny"), generated in memory.
-    pub fn synthetic(size: &str, seed: u64, device: &Device) -> Result<Self> {
-        let config = match size {
-            "vit-b16" => ClipConfig::vit_b16(),
-            "tiny" => ClipConfig::tiny(),
-            other => return Err(ModelError::config("backbone size", format!("'{other}': expected vit-b16 or tiny"))),
-        };
-        let tensors = crate::generate::backbone_tensors(&config, seed);
+    pub fn synthetic(size: &str, seed: u64, target: impl Into<Target>) -> Result<Self> {
+        let target = target.into();
+        let config = synthetic_config(size)?;
+        let vb = Weights::from_host(synthetic::generate(&ClipModel::spec(&config)?, seed, Scheme::Backbone), &target);
+        let model = ClipModel::new(&vb, &config)?;
+        vb.finish(|_| false)?;
         let source = BackboneSource::Synthetic { size: size.into(), seed };
-        Self::build(config, tensors, CLIP_TOKENIZER_JSON, source, device)
+        Self::build(config, model, CLIP_TOKENIZER_JSON, source, target)
     }
 
-    fn build(
-        config: ClipConfig,
-        tensors: HostTensors,
-        tok: &[u8],
-        source: BackboneSource,
-        device: &Device,
-    ) -> Result<Self> {
+    fn build(config: ClipConfig, model: ClipModel, tok: &[u8], source: BackboneSource, target: Target) -> Result<Self> {
         let tokenizer = ClipTokenizer::from_bytes(tok, config.text_config.max_position_embeddings)?;
-        let map = tensors.into_device(device)?;
-        let vb = VarBuilder::from_tensors(map, candle_core::DType::F32, device);
         Ok(Self {
-            vision: ClipVision::load(&vb, &config.vision_config)?,
-            text: ClipText::load(&vb, &config.text_config)?,
+            vision: model.vision,
+            text: model.text,
             config,
             tokenizer,
             source,
-            device: device.clone(),
+            device: target.device,
+            mode: target.mode,
             precision: Precision::F32,
         })
     }
@@ -251,7 +256,13 @@ impl Backbone {
                 "bf16 runs on CPU AMX tiles only; use f32 on this device",
             ));
         }
-        if !crate::amx::available() {
+        if self.mode != Mode::Kernel {
+            return Err(ModelError::config(
+                "backbone precision",
+                format!("bf16 is a kernel of the serving mode; this backbone runs in {} mode", self.mode),
+            ));
+        }
+        if !crate::kernels::amx::available() {
             return Err(ModelError::config(
                 "backbone precision",
                 "bf16 needs AMX-BF16 (Intel Sapphire Rapids or newer, Linux 5.16+); this CPU or OS lacks it",
@@ -272,4 +283,48 @@ impl Backbone {
     pub fn text_hidden(&self, ids: &[u32]) -> Result<Tensor> {
         self.text.forward(ids).ctx("CLIP text forward")
     }
+}
+
+/// The configuration of a synthetic backbone size: `vit-b16` or `tiny`.
+pub fn synthetic_config(size: &str) -> Result<ClipConfig> {
+    match size {
+        "vit-b16" => Ok(ClipConfig::vit_b16()),
+        "tiny" => Ok(ClipConfig::tiny()),
+        other => Err(ModelError::config("backbone size", format!("'{other}': expected vit-b16 or tiny"))),
+    }
+}
+
+/// Write a synthetic backbone directory in the Hugging Face layout: `model.safetensors`
+/// (with the two int64 `position_ids`), `config.json` and the real CLIP `tokenizer.json`.
+/// Returns the number of f32 parameters.
+pub fn write_synthetic_dir(size: &str, seed: u64, out: &Path) -> Result<usize> {
+    let config = synthetic_config(size)?;
+    std::fs::create_dir_all(out).map_err(|e| ModelError::file(out, e))?;
+    let spec = ClipModel::spec(&config)?;
+    let tensors = synthetic::generate(&spec, seed, Scheme::Backbone).ordered(spec.iter().map(|(s, _)| s));
+    let n_params: usize = tensors.iter().map(|(_, _, d)| d.len()).sum();
+    let n_vis = config.tokens_per_view();
+    let n_txt = config.text_config.max_position_embeddings;
+    let ids = vec![
+        ("text_model.embeddings.position_ids".to_string(), vec![1, n_txt], (0..n_txt as i64).collect()),
+        ("vision_model.embeddings.position_ids".to_string(), vec![1, n_vis], (0..n_vis as i64).collect()),
+    ];
+    let meta = HashMap::from([("format".to_string(), "pt".to_string())]);
+    write_safetensors(&out.join("model.safetensors"), &tensors, &ids, meta)?;
+    let label = format!("SYNTHETIC: seeded random CLIP weights ({size}, seed {seed}) written by lmoe make-backbone; not a trained model");
+    let json = serde_json::json!({
+        "architectures": ["CLIPModel"],
+        "model_type": "clip",
+        "lmoe_synthetic": label,
+        "projection_dim": config.projection_dim,
+        "logit_scale_init_value": crate::clip::LOGIT_SCALE_INIT,
+        "text_config": config.text_config,
+        "vision_config": config.vision_config,
+    });
+    let cfg_path = out.join("config.json");
+    let text = serde_json::to_string_pretty(&json).map_err(|e| ModelError::file(&cfg_path, e))?;
+    std::fs::write(&cfg_path, text).map_err(|e| ModelError::file(&cfg_path, e))?;
+    let tok = out.join("tokenizer.json");
+    std::fs::write(&tok, CLIP_TOKENIZER_JSON).map_err(|e| ModelError::file(&tok, e))?;
+    Ok(n_params)
 }

@@ -6,14 +6,13 @@
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use candle_core::Device;
-use candle_nn::VarBuilder;
-
 use crate::config::{BackboneBlock, PolicyConfig};
 use crate::ddim::Ddim;
 use crate::error::{ModelError, Result};
-use crate::policy::{policy_spec, PolicyHeads};
-use crate::weights::{HostTensors, WeightFile};
+use crate::nn::Target;
+use crate::policy::{policy_spec, Normalizer, PolicyHeads};
+use crate::weights::synthetic::{self, Scheme};
+use crate::weights::{write_safetensors, HostTensors, Role, WeightFile, Weights};
 
 pub const FORMAT: &str = "1";
 
@@ -94,24 +93,29 @@ pub fn read_config(wf: &WeightFile) -> Result<(PolicyConfig, HashMap<String, Str
 
 impl Policy {
     /// Load a checkpoint file for the resident backbone described by `resident` and
-    /// `max_text_tokens`.
-    pub fn load(path: &Path, resident: &BackboneBlock, max_text_tokens: usize, device: &Device) -> Result<Self> {
-        Self::load_opened(&WeightFile::open(path)?, path, resident, max_text_tokens, device)
+    /// `max_text_tokens`. `target`: a device (kernel mode) or a [`Target`].
+    pub fn load(
+        path: &Path,
+        resident: &BackboneBlock,
+        max_text_tokens: usize,
+        target: impl Into<Target>,
+    ) -> Result<Self> {
+        Self::load_opened(WeightFile::open(path)?, path, resident, max_text_tokens, target)
     }
 
     /// [`load`](Self::load) from a file already opened (and checked to be a regular file).
     pub fn load_opened(
-        wf: &WeightFile,
+        wf: WeightFile,
         path: &Path,
         resident: &BackboneBlock,
         max_text_tokens: usize,
-        device: &Device,
+        target: impl Into<Target>,
     ) -> Result<Self> {
-        let (config, meta) = read_config(wf)?;
+        let (config, meta) = read_config(&wf)?;
         check_backbone(&config, resident)?;
-        let tensors = wf.load(&policy_spec(&config), |_| false)?;
         let source = CheckpointSource::File(path.to_path_buf());
-        Self::from_tensors(config, tensors, source, meta.get("lmoe.name").cloned(), max_text_tokens, device)
+        let vb = Weights::from_file(wf, target);
+        Self::build(config, vb, source, meta.get("lmoe.name").cloned(), max_text_tokens)
     }
 
     /// The seeded synthetic heads for `config` (the embedded default model).
@@ -120,58 +124,50 @@ impl Policy {
         label: &str,
         seed: u64,
         max_text_tokens: usize,
-        device: &Device,
+        target: impl Into<Target>,
     ) -> Result<Self> {
-        let tensors = crate::generate::policy_tensors(&config, seed);
+        let tensors = synthetic_tensors(&config, seed)?.0;
         let source = CheckpointSource::Synthetic { config: label.into(), seed };
-        Self::from_tensors(config, tensors, source, None, max_text_tokens, device)
+        Self::build(config, Weights::from_host(tensors, target), source, None, max_text_tokens)
     }
 
-    /// Build from tensors already checked against the spec of `config`.
-    pub fn from_tensors(
+    fn build(
         config: PolicyConfig,
-        tensors: HostTensors,
+        vb: Weights,
         source: CheckpointSource,
         name: Option<String>,
         max_text_tokens: usize,
-        device: &Device,
     ) -> Result<Self> {
-        let spec = policy_spec(&config);
-        let mut h = xxhash_rust::xxh3::Xxh3::new();
-        for s in &spec {
-            let (shape, data) = tensors.tensors.get(&s.name).ok_or_else(|| ModelError::tensor(&s.name, "missing"))?;
-            h.update(s.name.as_bytes());
-            for d in shape {
-                h.update(&(*d as u64).to_le_bytes());
-            }
-            for v in data {
-                h.update(&v.to_le_bytes());
-            }
-        }
-        let vec =
-            |n: &str| tensors.tensors.get(n).map(|(_, d)| d.clone()).ok_or_else(|| ModelError::tensor(n, "missing"));
-        let normalizer = crate::policy::Normalizer {
-            proprio_min: vec("normalizer.proprio_min")?,
-            proprio_max: vec("normalizer.proprio_max")?,
-            action_min: vec("normalizer.action_min")?,
-            action_max: vec("normalizer.action_max")?,
-        };
-        for (kind, lo, hi) in [
-            ("proprio", &normalizer.proprio_min, &normalizer.proprio_max),
-            ("action", &normalizer.action_min, &normalizer.action_max),
-        ] {
-            if let Some(i) = lo.iter().zip(hi.iter()).position(|(a, b)| a > b) {
-                return Err(ModelError::tensor(
-                    format!("normalizer.{kind}_min"),
-                    format!("min {} > max {} in dimension {i}", lo[i], hi[i]),
-                ));
-            }
-        }
-        let map = tensors.into_device(device)?;
-        let vb = VarBuilder::from_tensors(map, candle_core::DType::F32, device);
-        let heads = PolicyHeads::load(&vb, &config, max_text_tokens, normalizer)?;
+        let heads = PolicyHeads::new(&vb, &config, max_text_tokens)?;
+        let loaded = vb.finish(|_| false)?;
         let df = &config.diffusion;
         let ddim = Ddim::new(df.train_timesteps, df.inference_steps, df.clip_sample as f32);
-        Ok(Self { config, heads, ddim, source, name, content_hash: h.digest() })
+        Ok(Self { config, heads, ddim, source, name, content_hash: loaded.content_hash })
     }
+}
+
+/// Synthetic heads for `config` (the reference's init scheme) and their spec.
+fn synthetic_tensors(config: &PolicyConfig, seed: u64) -> Result<(HostTensors, Vec<crate::weights::TensorSpec>)> {
+    let spec = policy_spec(config)?;
+    let mut t = synthetic::generate(&spec, seed, Scheme::Policy);
+    let mut rng = synthetic::tensor_rng(seed, spec.len());
+    let buffers = spec.iter().filter(|(_, r)| *r == Role::Buffer);
+    for ((s, _), data) in buffers.zip(Normalizer::synthetic_buffers(config, &mut rng)) {
+        t.tensors.insert(s.name.clone(), (s.shape.clone(), data));
+    }
+    Ok((t, spec.into_iter().map(|(s, _)| s).collect()))
+}
+
+/// Write a synthetic policy checkpoint file; returns its trainable parameter count.
+pub fn write_synthetic(config: &PolicyConfig, seed: u64, out: &Path, backbone: &str) -> Result<usize> {
+    let (t, spec) = synthetic_tensors(config, seed)?;
+    let n = crate::policy::trainable_params(config)?;
+    let meta = HashMap::from([
+        ("lmoe.format".to_string(), FORMAT.to_string()),
+        ("lmoe.config".to_string(), config.to_json()),
+        ("lmoe.name".to_string(), format!("SYNTHETIC random-init seed {seed}")),
+        ("lmoe.backbone".to_string(), backbone.to_string()),
+    ]);
+    write_safetensors(out, &t.ordered(&spec), &[], meta)?;
+    Ok(n)
 }

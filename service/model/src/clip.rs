@@ -6,13 +6,11 @@
 //! random-initialises missing weights and returns only pooled vision output.
 
 use candle_core::{Tensor, D};
-use candle_nn::VarBuilder;
 use serde::Deserialize;
 
-use crate::cpu::{self, with_cpu_f32, Act};
 use crate::error::{CandleContext, ModelError, Result};
-use crate::layers::{attend, causal_mask, merge_heads, split_heads, LayerNorm, Linear};
-use crate::weights::TensorSpec;
+use crate::nn::{Act, Attention, Cols, LayerNorm, Linear};
+use crate::weights::{Role, TensorSpec, Weights};
 
 fn d_text_vocab() -> usize {
     49408
@@ -114,32 +112,11 @@ pub struct ClipConfig {
 }
 
 impl ClipConfig {
-    /// The `openai/clip-vit-base-patch16` configuration.
+    /// The `openai/clip-vit-base-patch16` configuration: Hugging Face's defaults with
+    /// 16-pixel patches.
     pub fn vit_b16() -> Self {
-        Self {
-            text_config: ClipTextConfig {
-                vocab_size: 49408,
-                hidden_size: 512,
-                intermediate_size: 2048,
-                num_hidden_layers: 12,
-                num_attention_heads: 8,
-                max_position_embeddings: 77,
-                hidden_act: "quick_gelu".into(),
-                layer_norm_eps: 1e-5,
-            },
-            vision_config: ClipVisionConfig {
-                hidden_size: 768,
-                intermediate_size: 3072,
-                num_hidden_layers: 12,
-                num_attention_heads: 12,
-                image_size: 224,
-                patch_size: 16,
-                num_channels: 3,
-                hidden_act: "quick_gelu".into(),
-                layer_norm_eps: 1e-5,
-            },
-            projection_dim: 512,
-        }
+        Self::from_json_str(r#"{"text_config": {}, "vision_config": {"patch_size": 16}}"#)
+            .expect("the built-in ViT-B/16 config is valid")
     }
 
     /// The reference's `tiny` backbone (2 layers, width 32).
@@ -210,50 +187,9 @@ impl ClipConfig {
     }
 
     /// Every F32 tensor of the Hugging Face file (the two int64 `position_ids` excluded),
-    /// in `CLIPModel.state_dict()` order.
-    pub fn spec(&self) -> Vec<TensorSpec> {
-        let (t, v, p) = (&self.text_config, &self.vision_config, self.projection_dim);
-        let mut s = vec![
-            TensorSpec::new("text_model.embeddings.token_embedding.weight", &[t.vocab_size, t.hidden_size]),
-            TensorSpec::new(
-                "text_model.embeddings.position_embedding.weight",
-                &[t.max_position_embeddings, t.hidden_size],
-            ),
-        ];
-        encoder_spec(&mut s, "text_model", t.num_hidden_layers, t.hidden_size, t.intermediate_size);
-        s.push(TensorSpec::new("text_model.final_layer_norm.weight", &[t.hidden_size]));
-        s.push(TensorSpec::new("text_model.final_layer_norm.bias", &[t.hidden_size]));
-        let (h, ps) = (v.hidden_size, v.patch_size);
-        s.push(TensorSpec::new("vision_model.embeddings.class_embedding", &[h]));
-        s.push(TensorSpec::new("vision_model.embeddings.patch_embedding.weight", &[h, v.num_channels, ps, ps]));
-        s.push(TensorSpec::new("vision_model.embeddings.position_embedding.weight", &[self.tokens_per_view(), h]));
-        s.push(TensorSpec::new("vision_model.pre_layrnorm.weight", &[h]));
-        s.push(TensorSpec::new("vision_model.pre_layrnorm.bias", &[h]));
-        encoder_spec(&mut s, "vision_model", v.num_hidden_layers, h, v.intermediate_size);
-        s.push(TensorSpec::new("vision_model.post_layernorm.weight", &[h]));
-        s.push(TensorSpec::new("vision_model.post_layernorm.bias", &[h]));
-        s.push(TensorSpec::new("visual_projection.weight", &[p, h]));
-        s.push(TensorSpec::new("text_projection.weight", &[p, t.hidden_size]));
-        s.push(TensorSpec::new("logit_scale", &[]));
-        s
-    }
-}
-
-fn encoder_spec(s: &mut Vec<TensorSpec>, tower: &str, layers: usize, h: usize, inter: usize) {
-    for i in 0..layers {
-        let p = format!("{tower}.encoder.layers.{i}");
-        for n in ["k_proj", "v_proj", "q_proj", "out_proj"] {
-            s.push(TensorSpec::new(format!("{p}.self_attn.{n}.weight"), &[h, h]));
-            s.push(TensorSpec::new(format!("{p}.self_attn.{n}.bias"), &[h]));
-        }
-        s.push(TensorSpec::new(format!("{p}.layer_norm1.weight"), &[h]));
-        s.push(TensorSpec::new(format!("{p}.layer_norm1.bias"), &[h]));
-        s.push(TensorSpec::new(format!("{p}.mlp.fc1.weight"), &[inter, h]));
-        s.push(TensorSpec::new(format!("{p}.mlp.fc1.bias"), &[inter]));
-        s.push(TensorSpec::new(format!("{p}.mlp.fc2.weight"), &[h, inter]));
-        s.push(TensorSpec::new(format!("{p}.mlp.fc2.bias"), &[h]));
-        s.push(TensorSpec::new(format!("{p}.layer_norm2.weight"), &[h]));
-        s.push(TensorSpec::new(format!("{p}.layer_norm2.bias"), &[h]));
+    /// in `CLIPModel.state_dict()` order, as [`ClipModel::new`] asks for them.
+    pub fn spec(&self) -> Result<Vec<TensorSpec>> {
+        Ok(ClipModel::spec(self)?.into_iter().map(|(s, _)| s).collect())
     }
 }
 
@@ -261,32 +197,34 @@ fn encoder_spec(s: &mut Vec<TensorSpec>, tower: &str, layers: usize, h: usize, i
 // CLIP encoder
 // ------------------------------------------------------------------------------------
 
+/// One pre-LN encoder block of either tower.
 #[derive(Debug, Clone)]
 struct ClipLayer {
     ln1: LayerNorm,
     qkv: Linear,
+    attn: Attention,
     out: Linear,
     ln2: LayerNorm,
     fc1: Linear,
     fc2: Linear,
-    heads: usize,
 }
 
 impl ClipLayer {
-    fn load(vb: &VarBuilder, p: &str, heads: usize, eps: f64) -> Result<Self> {
-        let get = |n: &str| vb.get_unchecked(&format!("{p}.self_attn.{n}")).ctx("loading CLIP attention");
-        // q, k and v read the same input: one matmul with the three weights stacked.
-        let w =
-            Tensor::cat(&[get("q_proj.weight")?, get("k_proj.weight")?, get("v_proj.weight")?], 0).ctx("fusing qkv")?;
-        let b = Tensor::cat(&[get("q_proj.bias")?, get("k_proj.bias")?, get("v_proj.bias")?], 0).ctx("fusing qkv")?;
+    fn new(vb: &Weights, h: usize, inter: usize, heads: usize, eps: f64) -> Result<Self> {
+        let sa = vb.pp("self_attn");
+        let k = Linear::new(&sa.pp("k_proj"), h, h, true)?;
+        let v = Linear::new(&sa.pp("v_proj"), h, h, true)?;
+        let q = Linear::new(&sa.pp("q_proj"), h, h, true)?;
+        let out = Linear::new(&sa.pp("out_proj"), h, h, true)?;
         Ok(Self {
-            ln1: LayerNorm::load(vb, &format!("{p}.layer_norm1"), eps)?,
-            qkv: Linear::new(w, Some(b)),
-            out: Linear::load(vb, &format!("{p}.self_attn.out_proj"), true)?,
-            ln2: LayerNorm::load(vb, &format!("{p}.layer_norm2"), eps)?,
-            fc1: Linear::load(vb, &format!("{p}.mlp.fc1"), true)?,
-            fc2: Linear::load(vb, &format!("{p}.mlp.fc2"), true)?,
-            heads,
+            ln1: LayerNorm::new(&vb.pp("layer_norm1"), h, eps)?,
+            // q, k and v read the same input: one product with the three weights stacked.
+            qkv: Linear::stack(&[q, k, v])?,
+            attn: Attention::new(heads, heads, h / heads, vb.mode()),
+            out,
+            fc1: Linear::new(&vb.pp("mlp.fc1"), inter, h, true)?,
+            fc2: Linear::new(&vb.pp("mlp.fc2"), h, inter, true)?,
+            ln2: LayerNorm::new(&vb.pp("layer_norm2"), h, eps)?,
         })
     }
 
@@ -297,33 +235,26 @@ impl ClipLayer {
         Ok(())
     }
 
-    /// One pre-LN block; `causal` masks future tokens (the text tower).
+    /// `causal` masks future tokens (the text tower).
     fn forward(&self, x: &Tensor, causal: bool) -> candle_core::Result<Tensor> {
-        let (b, s, d) = x.dims3()?;
+        let d = x.dim(D::Minus1)?;
         let qkv = self.qkv.forward(&self.ln1.forward(x)?)?;
-        if let Some(a) = with_cpu_f32(&qkv, |buf| cpu::packed_self_attention(buf, b, s, d, self.heads, causal)) {
-            let a = Tensor::from_vec(a, (b, s, d), qkv.device())?;
-            let x = (x + self.out.forward(&a)?)?;
-            let h = self.fc1.forward_act(&self.ln2.forward(&x)?, Act::QuickGelu)?;
-            return x + self.fc2.forward(&h)?;
-        }
-        let q = split_heads(&qkv.narrow(D::Minus1, 0, d)?, self.heads)?;
-        let k = split_heads(&qkv.narrow(D::Minus1, d, d)?, self.heads)?;
-        let v = split_heads(&qkv.narrow(D::Minus1, 2 * d, d)?, self.heads)?;
-        let scale = ((d / self.heads) as f64).powf(-0.5);
-        let mask = if causal { Some(causal_mask(s, x.device())?) } else { None };
-        let a = merge_heads(&attend(&q, &k, &v, scale, mask.as_ref())?, b)?;
+        let a = self.attn.forward(Cols::new(&qkv, 0), Cols::new(&qkv, d), Cols::new(&qkv, 2 * d), causal)?;
         let x = (x + self.out.forward(&a)?)?;
         let h = self.fc1.forward_act(&self.ln2.forward(&x)?, Act::QuickGelu)?;
         x + self.fc2.forward(&h)?
     }
 }
 
+fn encoder(vb: &Weights, layers: usize, h: usize, inter: usize, heads: usize, eps: f64) -> Result<Vec<ClipLayer>> {
+    (0..layers).map(|i| ClipLayer::new(&vb.pp(format!("encoder.layers.{i}")), h, inter, heads, eps)).collect()
+}
+
 /// The vision tower: `(B, 3, S, S)` pixel values to `last_hidden_state` `(B, N, Hv)`.
 #[derive(Debug, Clone)]
 pub struct ClipVision {
-    patch: Linear, // (Hv, 3 P P), no bias
     class: Tensor, // (1, 1, Hv)
+    patch: Linear, // (Hv, 3 P P), no bias
     pos: Tensor,   // (N, Hv)
     pre_ln: LayerNorm,
     layers: Vec<ClipLayer>,
@@ -332,33 +263,21 @@ pub struct ClipVision {
 }
 
 impl ClipVision {
-    pub fn load(vb: &VarBuilder, c: &ClipVisionConfig) -> Result<Self> {
-        let g = |n: &str| vb.get_unchecked(&format!("vision_model.{n}")).ctx("loading CLIP vision");
-        let h = c.hidden_size;
-        let layers = (0..c.num_hidden_layers)
-            .map(|i| {
-                ClipLayer::load(
-                    vb,
-                    &format!("vision_model.encoder.layers.{i}"),
-                    c.num_attention_heads,
-                    c.layer_norm_eps,
-                )
-            })
-            .collect::<Result<_>>()?;
-        Ok(Self {
-            patch: Linear::new(
-                g("embeddings.patch_embedding.weight")?
-                    .reshape((h, c.num_channels * c.patch_size * c.patch_size))
-                    .ctx("patch weight")?,
-                None,
-            ),
-            class: g("embeddings.class_embedding")?.reshape((1, 1, h)).ctx("class embedding")?,
-            pos: g("embeddings.position_embedding.weight")?,
-            pre_ln: LayerNorm::load(vb, "vision_model.pre_layrnorm", c.layer_norm_eps)?,
-            layers,
-            patch_size: c.patch_size,
-            hidden: h,
-        })
+    /// `vision_model.*`; `post_layernorm` is checked and dropped (MODEL.md takes the
+    /// hidden state before it).
+    pub fn new(vb: &Weights, c: &ClipVisionConfig) -> Result<Self> {
+        let (h, p, ch) = (c.hidden_size, c.patch_size, c.num_channels);
+        let e = vb.pp("embeddings");
+        let class = e.get(&[h], "class_embedding", Role::Weight)?.reshape((1, 1, h)).ctx("class embedding")?;
+        // The patch convolution (stride = kernel, no bias) as one product over unfolded patches.
+        let patch = e.get(&[h, ch, p, p], "patch_embedding.weight", Role::Weight)?;
+        let patch = Linear::from_tensors(patch.reshape((h, ch * p * p)).ctx("patch weight")?, None, vb.mode());
+        let g = c.image_size / p;
+        let pos = e.get(&[g * g + 1, h], "position_embedding.weight", Role::Weight)?;
+        let pre_ln = LayerNorm::new(&vb.pp("pre_layrnorm"), h, c.layer_norm_eps)?;
+        let layers = encoder(vb, c.num_hidden_layers, h, c.intermediate_size, c.num_attention_heads, c.layer_norm_eps)?;
+        LayerNorm::new(&vb.pp("post_layernorm"), h, c.layer_norm_eps)?;
+        Ok(Self { class, patch, pos, pre_ln, layers, patch_size: p, hidden: h })
     }
 
     /// Run the patch embedding and every block's linear layers in bf16 on AMX.
@@ -370,7 +289,6 @@ impl ClipVision {
     pub fn forward(&self, pixel_values: &Tensor) -> candle_core::Result<Tensor> {
         let (b, c, s, _) = pixel_values.dims4()?;
         let (p, g) = (self.patch_size, s / self.patch_size);
-        // The patch convolution (stride = kernel, no bias) as one matmul over unfolded patches.
         let patches = pixel_values
             .reshape((b, c, g, p, g, p))?
             .permute((0, 2, 4, 1, 3, 5))?
@@ -398,18 +316,15 @@ pub struct ClipText {
 }
 
 impl ClipText {
-    pub fn load(vb: &VarBuilder, c: &ClipTextConfig) -> Result<Self> {
-        let g = |n: &str| vb.get_unchecked(&format!("text_model.{n}")).ctx("loading CLIP text");
-        let layers = (0..c.num_hidden_layers)
-            .map(|i| {
-                ClipLayer::load(vb, &format!("text_model.encoder.layers.{i}"), c.num_attention_heads, c.layer_norm_eps)
-            })
-            .collect::<Result<_>>()?;
+    /// `text_model.*`.
+    pub fn new(vb: &Weights, c: &ClipTextConfig) -> Result<Self> {
+        let h = c.hidden_size;
+        let e = vb.pp("embeddings");
         Ok(Self {
-            tok: g("embeddings.token_embedding.weight")?,
-            pos: g("embeddings.position_embedding.weight")?,
-            layers,
-            final_ln: LayerNorm::load(vb, "text_model.final_layer_norm", c.layer_norm_eps)?,
+            tok: e.get(&[c.vocab_size, h], "token_embedding.weight", Role::Weight)?,
+            pos: e.get(&[c.max_position_embeddings, h], "position_embedding.weight", Role::Weight)?,
+            layers: encoder(vb, c.num_hidden_layers, h, c.intermediate_size, c.num_attention_heads, c.layer_norm_eps)?,
+            final_ln: LayerNorm::new(&vb.pp("final_layer_norm"), h, c.layer_norm_eps)?,
             max_pos: c.max_position_embeddings,
         })
     }
@@ -425,10 +340,8 @@ impl ClipText {
 
     pub fn forward(&self, ids: &[u32]) -> candle_core::Result<Tensor> {
         let t = ids.len();
-        let dev = self.tok.device();
-        let idx = Tensor::new(ids, dev)?;
-        let x = (self.tok.index_select(&idx, 0)? + self.pos.narrow(0, 0, t)?)?.unsqueeze(0)?;
-        let mut x = x;
+        let idx = Tensor::new(ids, self.tok.device())?;
+        let mut x = (self.tok.index_select(&idx, 0)? + self.pos.narrow(0, 0, t)?)?.unsqueeze(0)?;
         for l in &self.layers {
             x = l.forward(&x, true)?;
         }
@@ -436,21 +349,60 @@ impl ClipText {
     }
 }
 
+/// A Hugging Face `CLIPModel` file: both towers; the projections and `logit_scale`, which
+/// MODEL.md does not use, are checked and dropped.
+#[derive(Debug, Clone)]
+pub struct ClipModel {
+    pub text: ClipText,
+    pub vision: ClipVision,
+}
+
+impl ClipModel {
+    pub fn new(vb: &Weights, c: &ClipConfig) -> Result<Self> {
+        let text = ClipText::new(&vb.pp("text_model"), &c.text_config)?;
+        let vision = ClipVision::new(&vb.pp("vision_model"), &c.vision_config)?;
+        let p = c.projection_dim;
+        vb.claim(&[p, c.vision_config.hidden_size], "visual_projection.weight", Role::Weight)?;
+        vb.claim(&[p, c.text_config.hidden_size], "text_projection.weight", Role::Weight)?;
+        vb.claim(&[], "logit_scale", Role::Constant(LOGIT_SCALE_INIT))?;
+        Ok(Self { text, vision })
+    }
+
+    /// The tensors [`Self::new`] asks for, with their roles.
+    pub fn spec(c: &ClipConfig) -> Result<Vec<(TensorSpec, Role)>> {
+        let vb = Weights::recorder();
+        Self::new(&vb, c)?;
+        Ok(vb.finish(|_| false)?.spec)
+    }
+}
+
+/// CLIP's initial `logit_scale`, ln(1 / 0.07).
+pub const LOGIT_SCALE_INIT: f32 = 2.6592;
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
     #[test]
     fn vit_b16_has_the_frozen_parameter_count_of_model_md() {
-        let spec = ClipConfig::vit_b16().spec();
+        let spec = ClipConfig::vit_b16().spec().unwrap();
         assert_eq!(crate::weights::count_params(&spec), 149_620_737);
         assert_eq!(spec.len(), 398, "400 tensors in the hub file, less the two position_ids");
     }
 
     #[test]
     fn hf_config_json_defaults_and_checks() {
-        let c = ClipConfig::from_json_str(r#"{"text_config": {}, "vision_config": {"patch_size": 16}}"#).unwrap();
-        assert_eq!(c, ClipConfig::vit_b16());
+        // An empty block takes Hugging Face's defaults: ViT-B/32's, 32-pixel patches.
+        let c = ClipConfig::from_json_str(r#"{"text_config": {}, "vision_config": {}}"#).unwrap();
+        let (t, v) = (&c.text_config, &c.vision_config);
+        assert_eq!((t.vocab_size, t.hidden_size, t.intermediate_size, t.num_attention_heads), (49408, 512, 2048, 8));
+        assert_eq!((t.num_hidden_layers, t.max_position_embeddings, t.layer_norm_eps), (12, 77, 1e-5));
+        assert_eq!(
+            (v.hidden_size, v.intermediate_size, v.num_attention_heads, v.num_hidden_layers),
+            (768, 3072, 12, 12)
+        );
+        assert_eq!((v.image_size, v.patch_size, c.projection_dim, v.hidden_act.as_str()), (224, 32, 512, "quick_gelu"));
+        assert_eq!(ClipConfig::vit_b16().vision_config.patch_size, 16);
         let e = ClipConfig::from_json_str(r#"{"text_config": {"hidden_act": "gelu"}, "vision_config": {}}"#);
         assert!(matches!(e, Err(ModelError::Config { field, .. }) if field == "backbone text_config.hidden_act"));
     }

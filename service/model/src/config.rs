@@ -90,77 +90,41 @@ const TINY_JSON: &str = r#"{"action_dim": 7, "proprio_dim": 7, "horizon": 8, "n_
  "moe": {"experts": 3, "components": 2, "expert_hidden": 24, "sigma_min": 0.0001},
  "diffusion": {"train_timesteps": 100, "inference_steps": 10, "clip_sample": 1.0}}"#;
 
-#[derive(Clone, Copy)]
-enum Kind {
-    Int,
-    Float,
-}
-
-/// Field order and types of MODEL.md's default configuration (the reference walks this order).
-const SCHEMA: &[(&str, &[(&str, Kind)])] = &[
-    ("action_dim", &[]),
-    ("proprio_dim", &[]),
-    ("horizon", &[]),
-    ("n_action_steps", &[]),
-    (
-        "backbone",
-        &[
-            ("vision_hidden", Kind::Int),
-            ("text_hidden", Kind::Int),
-            ("image_size", Kind::Int),
-            ("patch_size", Kind::Int),
-        ],
-    ),
-    (
-        "lcvr",
-        &[
-            ("d_model", Kind::Int),
-            ("fusion_heads", Kind::Int),
-            ("fusion_ffn", Kind::Int),
-            ("layers", Kind::Int),
-            ("q_heads", Kind::Int),
-            ("kv_heads", Kind::Int),
-            ("ffn_hidden", Kind::Int),
-            ("rope_theta", Kind::Float),
-            ("rms_eps", Kind::Float),
-        ],
-    ),
-    (
-        "denoiser",
-        &[
-            ("d_model", Kind::Int),
-            ("heads", Kind::Int),
-            ("encoder_layers", Kind::Int),
-            ("decoder_layers", Kind::Int),
-            ("obs_steps", Kind::Int),
-        ],
-    ),
-    (
-        "moe",
-        &[("experts", Kind::Int), ("components", Kind::Int), ("expert_hidden", Kind::Int), ("sigma_min", Kind::Float)],
-    ),
-    ("diffusion", &[("train_timesteps", Kind::Int), ("inference_steps", Kind::Int), ("clip_sample", Kind::Float)]),
-];
-
-fn check_scalar(v: &Value, kind: Kind, path: &str) -> Result<()> {
-    let ok = match kind {
-        Kind::Int => v.as_u64().is_some_and(|x| x > 0) && !v.is_f64(),
-        Kind::Float => v.as_f64().is_some_and(|x| x.is_finite() && x > 0.0),
+/// A value of `got`'s field `path` must be of the same kind as the default's: a positive
+/// integer where the default has an integer, a positive finite float where it has a float.
+fn check_scalar(default: &Value, got: &Value, path: &str) -> Result<()> {
+    let (ok, what) = if default.is_f64() {
+        (got.as_f64().is_some_and(|x| x.is_finite() && x > 0.0), "float")
+    } else {
+        (got.as_u64().is_some_and(|x| x > 0) && !got.is_f64(), "int")
     };
     if ok {
         Ok(())
     } else {
-        let what = match kind {
-            Kind::Int => "int",
-            Kind::Float => "float",
-        };
-        Err(ModelError::config(path, format!("expected a positive {what}, got {v}")))
+        Err(ModelError::config(path, format!("expected a positive {what}, got {got}")))
     }
 }
 
 fn as_object<'a>(v: &'a Value, path: &str) -> Result<&'a serde_json::Map<String, Value>> {
     v.as_object()
         .ok_or_else(|| ModelError::config(if path.is_empty() { "<root>" } else { path }, "expected a JSON object"))
+}
+
+/// Check `got` against the shape of `default` (the default configuration, whose field
+/// order is the reference's): every field present and of the default's kind, in that
+/// order, then no unknown field.
+fn check_like(default: &Value, got: &Value, path: &str) -> Result<()> {
+    let Some(fields) = default.as_object() else { return check_scalar(default, got, path) };
+    let obj = as_object(got, path)?;
+    let join = |k: &str| if path.is_empty() { k.to_string() } else { format!("{path}.{k}") };
+    for (key, d) in fields {
+        let g = obj.get(key).ok_or_else(|| ModelError::config(join(key), "missing"))?;
+        check_like(d, g, &join(key))?;
+    }
+    match obj.keys().find(|k| !fields.contains_key(*k)) {
+        Some(extra) => Err(ModelError::config(join(extra), "unknown field")),
+        None => Ok(()),
+    }
 }
 
 impl PolicyConfig {
@@ -183,26 +147,8 @@ impl PolicyConfig {
 
     /// Validate a JSON value and convert it.
     pub fn from_value(v: &Value) -> Result<Self> {
-        let root = as_object(v, "")?;
-        for (key, fields) in SCHEMA {
-            let node = root.get(*key).ok_or_else(|| ModelError::config(*key, "missing"))?;
-            if fields.is_empty() {
-                check_scalar(node, Kind::Int, key)?;
-                continue;
-            }
-            let obj = as_object(node, key)?;
-            for (f, kind) in *fields {
-                let p = format!("{key}.{f}");
-                let x = obj.get(*f).ok_or_else(|| ModelError::config(&p, "missing"))?;
-                check_scalar(x, *kind, &p)?;
-            }
-            if let Some(extra) = obj.keys().find(|k| !fields.iter().any(|(f, _)| f == k)) {
-                return Err(ModelError::config(format!("{key}.{extra}"), "unknown field"));
-            }
-        }
-        if let Some(extra) = root.keys().find(|k| !SCHEMA.iter().any(|(f, _)| f == k)) {
-            return Err(ModelError::config(extra.as_str(), "unknown field"));
-        }
+        let default: Value = serde_json::from_str(DEFAULT_JSON).expect("the built-in default config is JSON");
+        check_like(&default, v, "")?;
         let cfg: Self = serde_json::from_value(v.clone()).map_err(|e| ModelError::config("<root>", e.to_string()))?;
         cfg.check_rules()?;
         Ok(cfg)

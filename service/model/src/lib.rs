@@ -8,6 +8,11 @@
 //! This crate knows nothing about transport: it takes borrowed pixels and plain slices and
 //! returns plain vectors.
 //!
+//! Layout, bottom up: [`kernels`] (CPU arithmetic on slices) <- [`nn`] (layers that pick
+//! kernel, portable or differentiable ops by [`Mode`]) <- [`clip`] and [`policy`] (the
+//! model files: config, `new(vb, cfg)`, `forward`) <- [`backbone`] and [`checkpoint`]
+//! (loading and writing, through [`weights::Weights`]) <- [`engine`] (one step end to end).
+//!
 //! ```no_run
 //! use std::sync::Arc;
 //! use lmoe_model::{Backbone, Engine, FrameRef, ImageInput, Noise, Policy, PolicyConfig, StepRequest};
@@ -28,17 +33,15 @@
 //! # Ok(()) }
 //! ```
 
-pub mod amx;
 pub mod backbone;
 pub mod checkpoint;
 pub mod clip;
 pub mod config;
-pub mod cpu;
 pub mod ddim;
 pub mod engine;
 pub mod error;
-pub mod generate;
-pub mod layers;
+pub mod kernels;
+pub mod nn;
 pub mod policy;
 pub mod preprocess;
 pub mod rng;
@@ -49,4 +52,5 @@ pub use checkpoint::{CheckpointSource, Policy};
 pub use config::{PolicyConfig, N_VIEWS};
 pub use engine::{Engine, ImageInput, Noise, StageTimings, StepInfo, StepOutput, StepRequest, Trace};
 pub use error::{ModelError, Result};
+pub use nn::{Mode, Target};
 pub use preprocess::{FrameRef, PixelFormat, Preprocessor};

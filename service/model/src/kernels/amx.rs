@@ -235,12 +235,20 @@ pub fn matmul(x: &[f32], rows: usize, k: usize, w: &PackedBf16) -> Vec<f32> {
     y
 }
 
+/// Load the tile configuration on this thread.
+///
+/// # Safety
+/// AMX is [`available`] (and its tile-data permission granted to this process).
 #[cfg(target_arch = "x86_64")]
 unsafe fn load_config(cfg: &TileConfig) {
     // SAFETY: the caller guarantees AMX; cfg is a valid 64-byte palette-1 configuration.
     unsafe { std::arch::asm!("ldtilecfg [{}]", in(reg) cfg.0.as_ptr(), options(nostack, readonly)) };
 }
 
+/// Release this thread's tile state.
+///
+/// # Safety
+/// AMX is [`available`].
 #[cfg(target_arch = "x86_64")]
 unsafe fn release() {
     // SAFETY: the caller guarantees AMX.
@@ -249,6 +257,11 @@ unsafe fn release() {
 
 /// C[0..32, 0..32] = A[0..32, 0..32 kb] * B for one column panel: tiles 0-3 accumulate the
 /// 2 x 2 C tiles, 4-5 hold A's two row halves, 6-7 B's two column halves.
+///
+/// # Safety
+/// AMX is available and configured on this thread ([`load_config`]); `a` covers 32 rows of
+/// `kb * 32` bf16 at `a_stride`, `b` covers `kb` pairs of 512-value B tiles, and `c` covers
+/// 32 rows of 32 f32 at `c_stride`, written by no other thread meanwhile.
 #[cfg(target_arch = "x86_64")]
 unsafe fn block(a: *const u16, a_stride: usize, b: *const u16, kb: usize, c: *mut f32, c_stride: usize) {
     // SAFETY: the caller guarantees the pointers cover 32 rows x kb*32 bf16 of A, kb pairs
@@ -291,10 +304,16 @@ unsafe fn block(a: *const u16, a_stride: usize, b: *const u16, kb: usize, c: *mu
     }
 }
 
+/// # Safety
+/// Never called: [`available`] is false off x86_64.
 #[cfg(not(target_arch = "x86_64"))]
 unsafe fn load_config(_: &TileConfig) {}
+/// # Safety
+/// Never called: [`available`] is false off x86_64.
 #[cfg(not(target_arch = "x86_64"))]
 unsafe fn release() {}
+/// # Safety
+/// Never called: [`available`] is false off x86_64.
 #[cfg(not(target_arch = "x86_64"))]
 unsafe fn block(_: *const u16, _: usize, _: *const u16, _: usize, _: *mut f32, _: usize) {
     unreachable!("AMX is x86_64 only; available() is false elsewhere")

@@ -1,56 +1,11 @@
-//! Weight files: the expected tensor list of a model ("spec"), strict validation against
-//! it, and loading of safetensors files tensor by tensor.
-//!
-//! A file is read tensor by tensor with positional reads straight into the tensor's own
-//! buffer, so loading a 600 MB backbone never holds the file and the copy at once, and a
-//! file changed under the reader is refused instead of crashing it (see [`WeightFile`]).
+//! A safetensors file read without a memory map.
 
 use std::collections::HashMap;
 use std::path::Path;
 
-use candle_core::{DType, Device, Tensor};
 use safetensors::Dtype;
 
-use crate::error::{CandleContext, ModelError, Result};
-
-/// One expected tensor: name and shape.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct TensorSpec {
-    pub name: String,
-    pub shape: Vec<usize>,
-}
-
-impl TensorSpec {
-    pub fn new(name: impl Into<String>, shape: &[usize]) -> Self {
-        Self { name: name.into(), shape: shape.to_vec() }
-    }
-    pub fn numel(&self) -> usize {
-        self.shape.iter().product()
-    }
-}
-
-/// Total number of values in a spec.
-pub fn count_params(spec: &[TensorSpec]) -> usize {
-    spec.iter().map(TensorSpec::numel).sum()
-}
-
-/// Host-side f32 tensors by name, validated against a spec.
-#[derive(Debug, Default, Clone)]
-pub struct HostTensors {
-    pub tensors: HashMap<String, (Vec<usize>, Vec<f32>)>,
-}
-
-impl HostTensors {
-    /// Move every tensor to `device` for a `VarBuilder`.
-    pub fn into_device(self, device: &Device) -> Result<HashMap<String, Tensor>> {
-        let mut out = HashMap::with_capacity(self.tensors.len());
-        for (name, (shape, data)) in self.tensors {
-            let t = Tensor::from_vec(data, shape, device).ctx("moving weights to the device")?;
-            out.insert(name, t);
-        }
-        Ok(out)
-    }
-}
+use crate::error::{ModelError, Result};
 
 /// A safetensors file opened for validation and loading.
 ///
@@ -149,7 +104,7 @@ impl WeightFile {
 
     /// Refuse the file if it changed since it was opened, or if its path now names another
     /// file (replaced, by a rename or by a FIFO, directory or device, while it was read).
-    fn check_unchanged(&self) -> Result<()> {
+    pub(crate) fn check_unchanged(&self) -> Result<()> {
         use std::os::unix::fs::MetadataExt;
         let named = std::fs::metadata(&self.path).map(|m| (m.dev(), m.ino()));
         if named.ok() != Some((self.before.dev, self.before.ino)) {
@@ -166,35 +121,21 @@ impl WeightFile {
         Ok(())
     }
 
-    /// Validate against `spec` and copy every tensor out. Tensors whose name satisfies
-    /// `ignore` are skipped (HF's int64 `position_ids`). The first offending tensor, in spec
-    /// order, then extras in sorted order, is named in the error.
-    pub fn load(&self, spec: &[TensorSpec], ignore: impl Fn(&str) -> bool) -> Result<HostTensors> {
-        let mut out = HostTensors::default();
-        let infos = self.header.tensors();
-        for s in spec {
-            let info = infos.get(&s.name).ok_or_else(|| ModelError::tensor(&s.name, "missing"))?;
-            if info.dtype != Dtype::F32 {
-                return Err(ModelError::tensor(&s.name, format!("dtype {:?}, expected F32", info.dtype)));
-            }
-            if info.shape != s.shape {
-                return Err(ModelError::tensor(&s.name, format!("shape {:?}, expected {:?}", info.shape, s.shape)));
-            }
-            let data = self.read_f32(&s.name, info.data_offsets)?;
-            if let Some(i) = data.iter().position(|v| !v.is_finite()) {
-                return Err(ModelError::tensor(&s.name, format!("non-finite value {} at index {i}", data[i])));
-            }
-            out.tensors.insert(s.name.clone(), (s.shape.clone(), data));
+    /// Names of every tensor in the file.
+    pub(crate) fn names(&self) -> Vec<String> {
+        self.header.tensors().into_keys().collect()
+    }
+
+    /// Tensor `name`, which must exist, be F32 and have `shape`.
+    pub(crate) fn read_checked(&self, name: &str, shape: &[usize]) -> Result<Vec<f32>> {
+        let info = self.header.info(name).ok_or_else(|| ModelError::tensor(name, "missing"))?;
+        if info.dtype != Dtype::F32 {
+            return Err(ModelError::tensor(name, format!("dtype {:?}, expected F32", info.dtype)));
         }
-        let known: std::collections::HashSet<&str> = spec.iter().map(|s| s.name.as_str()).collect();
-        let mut extra: Vec<&str> =
-            infos.keys().map(String::as_str).filter(|n| !known.contains(n) && !ignore(n)).collect();
-        extra.sort_unstable();
-        if let Some(name) = extra.first() {
-            return Err(ModelError::tensor(*name, "not part of the model"));
+        if info.shape != shape {
+            return Err(ModelError::tensor(name, format!("shape {:?}, expected {shape:?}", info.shape)));
         }
-        self.check_unchanged()?;
-        Ok(out)
+        self.read_f32(name, info.data_offsets)
     }
 
     /// Read one f32 tensor's bytes (offsets relative to the data section).
@@ -221,31 +162,6 @@ fn read_at(file: &std::fs::File, buf: &mut [u8], offset: u64) -> std::io::Result
     file.read_exact_at(buf, offset)
 }
 
-/// Write f32 tensors (in the given order) and metadata to a safetensors file.
-pub fn write_safetensors(
-    path: &Path,
-    tensors: &[(String, Vec<usize>, Vec<f32>)],
-    extra_i64: &[(String, Vec<usize>, Vec<i64>)],
-    metadata: HashMap<String, String>,
-) -> Result<()> {
-    let mut bytes: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = Vec::with_capacity(tensors.len() + extra_i64.len());
-    for (n, s, d) in tensors {
-        bytes.push((n.clone(), Dtype::F32, s.clone(), d.iter().flat_map(|v| v.to_le_bytes()).collect()));
-    }
-    for (n, s, d) in extra_i64 {
-        bytes.push((n.clone(), Dtype::I64, s.clone(), d.iter().flat_map(|v| v.to_le_bytes()).collect()));
-    }
-    let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = bytes
-        .iter()
-        .map(|(n, dt, s, b)| {
-            safetensors::tensor::TensorView::new(*dt, s.clone(), b)
-                .map(|v| (n.clone(), v))
-                .map_err(|e| ModelError::tensor(n, e.to_string()))
-        })
-        .collect::<Result<_>>()?;
-    safetensors::serialize_to_file(views, Some(metadata), path).map_err(|e| ModelError::file(path, e))
-}
-
 /// Read one f32 tensor (any shape) from a small file such as `--noise` or `--pixels`.
 pub fn read_one_f32(path: &Path, name: &str) -> Result<(Vec<usize>, Vec<f32>)> {
     let wf = WeightFile::open(path)?;
@@ -256,9 +172,4 @@ pub fn read_one_f32(path: &Path, name: &str) -> Result<(Vec<usize>, Vec<f32>)> {
     let data = wf.read_f32(name, info.data_offsets)?;
     wf.check_unchanged()?;
     Ok((info.shape.clone(), data))
-}
-
-/// Copy a device tensor into a host vector of f32.
-pub fn to_vec_f32(t: &Tensor) -> Result<Vec<f32>> {
-    t.to_dtype(DType::F32).and_then(|t| t.flatten_all()).and_then(|t| t.to_vec1::<f32>()).ctx("reading a tensor back")
 }

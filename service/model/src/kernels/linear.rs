@@ -1,0 +1,291 @@
+//! `y = act(x W^T + b)`: many rows through `gemm`, few rows (the denoiser's 16-token
+//! sequences, where `gemm` would repack the whole weight on every call) through
+//! register-blocked AVX-512 tiles that read each weight row once.
+
+use rayon::prelude::*;
+
+use super::amx::PackedBf16;
+use super::math::{dot, erf, exp_in_place};
+
+/// Element-wise activation fused after a linear layer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Act {
+    None,
+    /// `x * sigmoid(1.702 x)` (CLIP).
+    QuickGelu,
+    /// The exact erf GELU.
+    GeluErf,
+}
+
+/// Rows at or below this use the weight-streaming kernel.
+const SMALL_ROWS: usize = 32;
+
+/// `y = act(x W^T + b)` for `x` (rows, k), `w` (n, k) row-major, `b` (n).
+///
+/// # Panics
+/// If a slice's length does not match its shape.
+pub fn linear(x: &[f32], rows: usize, k: usize, w: &[f32], n: usize, b: Option<&[f32]>, act: Act) -> Vec<f32> {
+    assert_eq!(x.len(), rows * k, "x is rows x k");
+    assert_eq!(w.len(), n * k, "w is n x k");
+    assert!(b.is_none_or(|b| b.len() == n), "b has n values");
+    let mut y = if rows <= SMALL_ROWS { small_rows(x, rows, k, w, n) } else { gemm_rows(x, rows, k, w, n) };
+    bias_act(&mut y, n, b, act);
+    y
+}
+
+/// [`linear`] with bf16 inputs on AMX tiles (f32 sums): see [`super::amx`].
+///
+/// # Panics
+/// If a slice's length does not match its shape, or AMX is not available.
+pub fn linear_bf16(x: &[f32], rows: usize, k: usize, w: &PackedBf16, b: Option<&[f32]>, act: Act) -> Vec<f32> {
+    assert_eq!(k, w.k(), "x is as wide as the weight");
+    assert!(b.is_none_or(|b| b.len() == w.n()), "b has n values");
+    let mut y = super::amx::matmul(x, rows, k, w);
+    bias_act(&mut y, w.n(), b, act);
+    y
+}
+
+/// `y = act(y + b)` over rows of `n`, in one parallel pass.
+fn bias_act(y: &mut [f32], n: usize, b: Option<&[f32]>, act: Act) {
+    if b.is_none() && act == Act::None {
+        return;
+    }
+    let rows_per_task = (4096 / n).max(1);
+    y.par_chunks_mut(n * rows_per_task).for_each(|c| {
+        for row in c.chunks_exact_mut(n) {
+            if let Some(b) = b {
+                for (v, bb) in row.iter_mut().zip(b) {
+                    *v += bb;
+                }
+            }
+            match act {
+                Act::None => {}
+                Act::QuickGelu => {
+                    let mut t = [0f32; 256];
+                    for c in row.chunks_mut(256) {
+                        let t = &mut t[..c.len()];
+                        for (ti, &z) in t.iter_mut().zip(c.iter()) {
+                            *ti = -1.702 * z;
+                        }
+                        exp_in_place(t);
+                        for (z, &e) in c.iter_mut().zip(t.iter()) {
+                            *z /= 1.0 + e;
+                        }
+                    }
+                }
+                Act::GeluErf => row.iter_mut().for_each(|z| *z = 0.5 * *z * (1.0 + erf(*z / std::f32::consts::SQRT_2))),
+            }
+        }
+    });
+}
+
+fn gemm_rows(x: &[f32], rows: usize, k: usize, w: &[f32], n: usize) -> Vec<f32> {
+    let mut y: Vec<f32> = Vec::with_capacity(rows * n);
+    let threads = rayon::current_num_threads();
+    let par = if threads > 1 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
+    // SAFETY: dst has rows*n capacity and read_dst = false, so gemm only writes it; the
+    // strides describe x (rows x k, row-major), W^T (k x n) read from W (n x k) and y.
+    unsafe {
+        gemm::gemm(
+            rows,
+            n,
+            k,
+            y.as_mut_ptr(),
+            1,
+            n as isize,
+            false,
+            x.as_ptr(),
+            1,
+            k as isize,
+            w.as_ptr(),
+            k as isize,
+            1,
+            0.0f32,
+            1.0f32,
+            false,
+            false,
+            false,
+            par,
+        );
+        y.set_len(rows * n);
+    }
+    y
+}
+
+multiversion!(
+    /// Output features `n0..n0 + out.len() / rows` (stored transposed: feature-major),
+    /// one dot product at a time (CPUs without AVX-512).
+    fn block_fallback(x: &[f32], rows: usize, k: usize, w: &[f32], out: &mut [f32], n0: usize) => block_generic
+);
+
+#[inline(always)]
+fn block_generic(x: &[f32], rows: usize, k: usize, w: &[f32], out: &mut [f32], n0: usize) {
+    for (j, o) in out.chunks_exact_mut(rows).enumerate() {
+        let wr = &w[(n0 + j) * k..(n0 + j + 1) * k];
+        for (r, v) in o.iter_mut().enumerate() {
+            *v = dot(&x[r * k..(r + 1) * k], wr);
+        }
+    }
+}
+
+/// AVX-512 tiles of `F` features by `R` rows: `F * R` independent accumulators, so the
+/// FMA units are not left waiting on one dependency chain per dot product (a single
+/// 16-lane accumulator runs at a quarter of the FMA rate), and each loaded weight vector
+/// serves `R` rows.
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use std::arch::x86_64::*;
+
+    /// Dot products of weight rows `w[f]` with input rows `x[r]`, all `k` long.
+    ///
+    /// # Safety
+    /// The CPU has AVX-512F, and every pointer addresses at least `k` readable floats.
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn tile<const F: usize, const R: usize>(w: [*const f32; F], x: [*const f32; R], k: usize) -> [[f32; R]; F] {
+        let mut acc = [[_mm512_setzero_ps(); R]; F];
+        let mut i = 0;
+        // Every pointer addresses a row of at least `k` floats (the caller's contract): the
+        // full loads below stay under `k`, and the tail loads are masked to what is left.
+        while i + 16 <= k {
+            // SAFETY: i + 16 <= k floats of each row are readable.
+            let xv: [__m512; R] = std::array::from_fn(|r| unsafe { _mm512_loadu_ps(x[r].add(i)) });
+            for f in 0..F {
+                // SAFETY: as above, for the weight rows.
+                let wv = unsafe { _mm512_loadu_ps(w[f].add(i)) };
+                for r in 0..R {
+                    acc[f][r] = _mm512_fmadd_ps(wv, xv[r], acc[f][r]);
+                }
+            }
+            i += 16;
+        }
+        if i < k {
+            let m: __mmask16 = (1u32 << (k - i)) as u16 - 1;
+            // SAFETY: the mask enables only the k - i lanes that are inside each row.
+            let xv: [__m512; R] = std::array::from_fn(|r| unsafe { _mm512_maskz_loadu_ps(m, x[r].add(i)) });
+            for f in 0..F {
+                // SAFETY: as above, for the weight rows.
+                let wv = unsafe { _mm512_maskz_loadu_ps(m, w[f].add(i)) };
+                for r in 0..R {
+                    acc[f][r] = _mm512_fmadd_ps(wv, xv[r], acc[f][r]);
+                }
+            }
+        }
+        let mut out = [[0f32; R]; F];
+        for f in 0..F {
+            for r in 0..R {
+                out[f][r] = _mm512_reduce_add_ps(acc[f][r]);
+            }
+        }
+        out
+    }
+
+    /// Features `n0 .. n0 + out.len() / rows`, written feature-major into `out`.
+    ///
+    /// # Safety
+    /// The CPU has AVX-512F. (Slice lengths are checked here.)
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn block(x: &[f32], rows: usize, k: usize, w: &[f32], out: &mut [f32], n0: usize) {
+        const F: usize = 4;
+        const R: usize = 4;
+        let nf = out.len() / rows;
+        assert!(x.len() >= rows * k && w.len() >= (n0 + nf) * k, "operands shorter than their shapes");
+        let xr = |r: usize| x[r * k..].as_ptr();
+        let wr = |f: usize| w[(n0 + f) * k..].as_ptr();
+        let mut f = 0;
+        while f < nf {
+            let fw = (nf - f).min(F);
+            let mut r = 0;
+            while r < rows {
+                let rw = (rows - r).min(R);
+                // SAFETY: rows r..r+rw of x and features f..f+fw of w exist (checked above).
+                unsafe {
+                    if fw == F && rw == R {
+                        let t = tile::<F, R>(std::array::from_fn(|a| wr(f + a)), std::array::from_fn(|b| xr(r + b)), k);
+                        for a in 0..F {
+                            out[(f + a) * rows + r..][..R].copy_from_slice(&t[a]);
+                        }
+                    } else {
+                        for a in 0..fw {
+                            for b in 0..rw {
+                                out[(f + a) * rows + r + b] = tile::<1, 1>([wr(f + a)], [xr(r + b)], k)[0][0];
+                            }
+                        }
+                    }
+                }
+                r += rw;
+            }
+            f += fw;
+        }
+    }
+}
+
+fn small_rows(x: &[f32], rows: usize, k: usize, w: &[f32], n: usize) -> Vec<f32> {
+    // Feature-major scratch (n, rows) so each task owns a contiguous slice.
+    let mut t = vec![0f32; n * rows];
+    let per = 16usize;
+    #[cfg(target_arch = "x86_64")]
+    let v4 = is_x86_feature_detected!("avx512f");
+    t.par_chunks_mut(per * rows).enumerate().for_each(|(ci, out)| {
+        let n0 = ci * per;
+        #[cfg(target_arch = "x86_64")]
+        if v4 {
+            // SAFETY: the feature was detected at run time.
+            return unsafe { avx512::block(x, rows, k, w, out, n0) };
+        }
+        block_fallback(x, rows, k, w, out, n0)
+    });
+    let mut y = vec![0f32; rows * n];
+    for j in 0..n {
+        for r in 0..rows {
+            y[r * n + j] = t[j * rows + r];
+        }
+    }
+    y
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn naive(x: &[f32], rows: usize, k: usize, w: &[f32], n: usize, b: &[f32]) -> Vec<f32> {
+        let mut y = vec![0f32; rows * n];
+        for r in 0..rows {
+            for j in 0..n {
+                let mut s = 0f64;
+                for i in 0..k {
+                    s += x[r * k + i] as f64 * w[j * k + i] as f64;
+                }
+                y[r * n + j] = s as f32 + b[j];
+            }
+        }
+        y
+    }
+
+    #[test]
+    fn both_kernels_match_a_naive_product() {
+        let mut rng = crate::rng::SeededRng::new(3);
+        for (rows, k, n) in [(5, 37, 19), (16, 512, 70), (32, 100, 37), (33, 64, 130), (200, 96, 48)] {
+            let x = rng.normals(rows * k);
+            let w = rng.normals(n * k);
+            let b = rng.normals(n);
+            let want = naive(&x, rows, k, &w, n, &b);
+            let got = linear(&x, rows, k, &w, n, Some(&b), Act::None);
+            let d = want.iter().zip(&got).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
+            assert!(d < 1e-4, "{rows}x{k}x{n}: {d}");
+        }
+    }
+
+    #[test]
+    fn activations_match_their_definitions() {
+        let x = [-3.0f32, -0.5, 0.0, 0.7, 2.5];
+        let w = [1.0f32];
+        for (i, &v) in x.iter().enumerate() {
+            let qg = linear(&[v], 1, 1, &w, 1, None, Act::QuickGelu)[0];
+            assert!((qg - v / (1.0 + (-1.702 * v).exp())).abs() < 1e-7, "{i}");
+        }
+        // GELU(1) = 0.8413447460685429, GELU(-1) = -0.15865525393145707.
+        assert!((linear(&[1.0], 1, 1, &w, 1, None, Act::GeluErf)[0] - 0.841_344_7).abs() < 1e-6);
+        assert!((linear(&[-1.0], 1, 1, &w, 1, None, Act::GeluErf)[0] + 0.158_655_25).abs() < 1e-6);
+    }
+}

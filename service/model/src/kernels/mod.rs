@@ -1,0 +1,66 @@
+//! lmoe's CPU kernels: plain functions over f32 slices, knowing nothing of tensors or
+//! layers (the layers in [`crate::nn`] decide when to call them). Exact in what they
+//! compute: the same f32 products and sums as candle's ops, summed in another order.
+//!
+//! - [`linear`]: `act(x W^T + b)`, one `gemm` call for many rows and register-blocked
+//!   AVX-512 tiles for few rows, bias and activation in one parallel pass;
+//! - [`attention`]: softmax attention reading heads in place (grouped-query, causal);
+//! - [`norm`]: LayerNorm and RMSNorm over 16-lane reductions;
+//! - [`rope`]: rotary position embedding of rows of heads;
+//! - [`amx`]: the opt-in bf16 backbone's AMX tile products;
+//! - [`math`]: the vectorised `exp`, `erf` and lane reductions the others share.
+//!
+//! Every public function checks the lengths and layouts it is given (and panics on a
+//! mismatch, a bug in the caller) before any `unsafe` code reads the slices; every
+//! `unsafe` block says why it is sound.
+//!
+//! Adding a kernel: a file here with its own unit test against a naive definition, a
+//! `pub mod` line below, a micro-benchmark row in `bench/src/kernels.rs`, and the layer
+//! in `crate::nn` that calls it in [`Mode::Kernel`](crate::nn::Mode::Kernel).
+
+/// `$vis fn $name(args) -> R` that runs `$body(args)` compiled for AVX-512 or AVX2 + FMA
+/// when the CPU has them (detected at run time), and for the build's baseline otherwise.
+/// `$body` must be `#[inline(always)]` so each copy is vectorised for its own target.
+macro_rules! multiversion {
+    ($(#[$m:meta])* $vis:vis fn $name:ident($($a:ident: $t:ty),* $(,)?) $(-> $r:ty)? => $body:ident) => {
+        $(#[$m])*
+        $vis fn $name($($a: $t),*) $(-> $r)? {
+            #[cfg(target_arch = "x86_64")]
+            {
+                /// # Safety
+                /// The CPU has AVX-512F and FMA.
+                #[target_feature(enable = "avx512f,fma")]
+                unsafe fn v4($($a: $t),*) $(-> $r)? {
+                    $body($($a),*)
+                }
+                /// # Safety
+                /// The CPU has AVX2 and FMA.
+                #[target_feature(enable = "avx2,fma")]
+                unsafe fn v3($($a: $t),*) $(-> $r)? {
+                    $body($($a),*)
+                }
+                if is_x86_feature_detected!("avx512f") {
+                    // SAFETY: the features were detected at run time.
+                    return unsafe { v4($($a),*) };
+                }
+                if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+                    // SAFETY: the features were detected at run time.
+                    return unsafe { v3($($a),*) };
+                }
+            }
+            $body($($a),*)
+        }
+    };
+}
+
+pub mod amx;
+pub mod attention;
+pub mod linear;
+pub mod math;
+pub mod norm;
+pub mod rope;
+
+pub use attention::{attention, packed_self_attention, HeadLayout};
+pub use linear::{linear, linear_bf16, Act};
+pub use norm::{layer_norm, rms_norm};
+pub use rope::rope_rows;
