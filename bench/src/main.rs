@@ -10,6 +10,7 @@ static GLOBAL: heap::Counting = heap::Counting;
 
 mod all;
 mod chaos;
+mod kernels;
 mod model;
 mod plot;
 mod scaling;
@@ -33,6 +34,8 @@ enum Cmd {
     All(all::AllArgs),
     /// Per-stage latency of one policy step and peak RSS, next to the PyTorch reference.
     Model(model::ModelArgs),
+    /// Each CPU kernel through its layer, against the same layer on candle's ops.
+    Kernels(kernels::KernelArgs),
     /// Frame transport: iceoryx2 against a Unix-socket copy and a memcpy.
     Transport(transport::TransportArgs),
     /// Request-response overhead without model compute (robot ledger, tiny model).
@@ -57,6 +60,7 @@ fn main() {
     let r = match cli.command {
         Cmd::All(a) => all::all(a),
         Cmd::Model(a) => model::model(a).map(|_| ()),
+        Cmd::Kernels(a) => kernels::kernels(&a).map(|_| ()),
         Cmd::Transport(a) => transport::frames(&a).map(|_| ()),
         Cmd::Rr(a) => transport::rr(&a).map(|_| ()),
         Cmd::Idle(a) => transport::idle(&a).map(|_| ()),
