@@ -87,7 +87,7 @@ fn demo(size: &str, seconds: f64, out: &Path) -> Result<Value, String> {
     let ledger = out.join(format!("demo-{size}.jsonl"));
     let svg = out.join(format!("demo-{size}.svg"));
     let o = Command::new(lmoe_exe()?)
-        .args(["demo", "--size", size, "--duration-s", &seconds.to_string(), "--json", "--ledger"])
+        .args(["demo", "--size", size, "--duration", &format!("{seconds}s"), "--json", "--ledger"])
         .arg(&ledger)
         .arg("--plot")
         .arg(&svg)

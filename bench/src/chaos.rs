@@ -92,7 +92,7 @@ pub fn chaos(a: &ChaosArgs) -> Result<(), String> {
         let seed = a.seed.wrapping_mul(1000).wrapping_add(i);
         let t = Instant::now();
         let out = std::process::Command::new(&exe)
-            .args(["chaos", "--namespace", &ns, "--duration-s", &format!("{secs}"), "--seed", &seed.to_string()])
+            .args(["chaos", "--namespace", &ns, "--duration", &format!("{secs}s"), "--seed", &seed.to_string()])
             .env("RUST_LOG", "error")
             .output()
             .map_err(|e| format!("lmoe chaos: {e}"))?;

@@ -154,17 +154,6 @@ pub fn model(a: ModelArgs) -> Result<serde_json::Value, String> {
     let text_cached = engine.step(&policy, &req).map_err(|e| e.to_string())?.timings.text;
     // Peak RSS of the default path, before the comparisons below allocate their own.
     let peak_rss = peak_rss_mib();
-    // The same step on candle's ops alone (lmoe's CPU kernels off): what the kernels give,
-    // and the path other devices take.
-    let portable = {
-        let target = Target::new(&dev, Mode::Portable);
-        let bb = std::sync::Arc::new(Backbone::synthetic(bsize, 0, &target).map_err(|e| e.to_string())?);
-        let p = Policy::synthetic(cfg.clone(), &a.size, 1, bb.tokenizer.max_tokens(), &target)
-            .map_err(|e| e.to_string())?;
-        let e = Engine::new(bb, 16);
-        e.step(&p, &req).map_err(|e| e.to_string())?;
-        time(a.runs.min(2), || e.step(&p, &req).map(|o| o.actions.len())).0
-    };
     println!(
         "lmoe model bench: size={} runs={} threads={} (candle CPU pool) backbone=SYNTHETIC seed 0; load {:.1} s",
         a.size,
@@ -178,13 +167,6 @@ pub fn model(a: ModelArgs) -> Result<serde_json::Value, String> {
     }
     println!("{:<48} {:>10.3}", "CLIP text, cached (lookup)", text_cached.as_secs_f64() * 1e3);
     let whole = rows.last().map_or(f64::NAN, |r| r.median.as_secs_f64() * 1e3);
-    let portable_ms = portable.as_secs_f64() * 1e3;
-    println!(
-        "{:<48} {:>10.1}   (kernels: {:.2}x faster)",
-        "whole step, candle ops only (kernels off)",
-        portable_ms,
-        portable_ms / whole
-    );
     println!("peak RSS: {peak_rss:.0} MiB");
     // The opt-in bf16 backbone (AMX): the same backbone converted in place, so the f32
     // figures above are unaffected by its extra memory.
@@ -227,6 +209,25 @@ pub fn model(a: ModelArgs) -> Result<serde_json::Value, String> {
         }
         None => return Err("the backbone is still shared".into()),
     };
+    // The same step on candle's ops alone (a second model built in portable mode): what the
+    // kernels give, and the path other devices take. Last, so the peak RSS figures above
+    // do not include this second copy.
+    let portable = {
+        let target = Target::new(&dev, Mode::Portable);
+        let bb = std::sync::Arc::new(Backbone::synthetic(bsize, 0, &target).map_err(|e| e.to_string())?);
+        let p = Policy::synthetic(cfg.clone(), &a.size, 1, bb.tokenizer.max_tokens(), &target)
+            .map_err(|e| e.to_string())?;
+        let e = Engine::new(bb, 16);
+        e.step(&p, &req).map_err(|e| e.to_string())?;
+        time(a.runs.min(2), || e.step(&p, &req).map(|o| o.actions.len())).0
+    };
+    let portable_ms = portable.as_secs_f64() * 1e3;
+    println!(
+        "{:<48} {:>10.1}   (kernels: {:.2}x faster)",
+        "whole step, candle ops only (portable mode)",
+        portable_ms,
+        portable_ms / whole
+    );
     let theirs = reference(&a, whole);
     let v = serde_json::json!({
         "size": a.size,

@@ -129,7 +129,7 @@ pub fn robots(counts: &[usize], seconds: f64) -> Result<serde_json::Value, Strin
         let kids: Vec<_> = (0..n)
             .map(|_| {
                 Command::new(&exe)
-                    .args(["robot", "--namespace", &ns, "--json", "--duration-s", &seconds.to_string()])
+                    .args(["robot", "--namespace", &ns, "--json", "--duration", &format!("{seconds}s")])
                     .env("RUST_LOG", "error")
                     .stdout(Stdio::piped())
                     .spawn()

@@ -45,7 +45,7 @@ pub fn status(a: &StatusArgs) -> Result<(), String> {
     let gap = Duration::from_millis(a.gap_ms);
     let (idle, _) = calls(&ctl, a.calls, gap)?;
     let mut camera = spawn_lmoe(&["camera", "--namespace", &ns, "--fps", "30"])?;
-    let mut robot = spawn_lmoe(&["robot", "--namespace", &ns, "--timeout-ms", "60000"])?;
+    let mut robot = spawn_lmoe(&["robot", "--namespace", &ns, "--timeout", "60000ms"])?;
     // Wait for the first chunk: from then on the robot always has a request waiting.
     let end = Instant::now() + Duration::from_secs(120);
     while ctl.status(Duration::from_secs(10)).map_err(|e| e.to_string())?.counters.responses_ok == 0 {

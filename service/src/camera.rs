@@ -14,8 +14,8 @@ use lmoe_schema::PixelFormat;
 
 #[derive(Args, Debug, Clone)]
 pub struct Camera {
-    #[arg(long, default_value = lmoe_schema::DEFAULT_NAMESPACE)]
-    pub namespace: String,
+    #[command(flatten)]
+    pub ns: crate::args::NamespaceArgs,
     /// An image file, a directory of images (played in name order, looped) or
     /// `synthetic` (a moving scene drawn in place).
     #[arg(long, default_value = "synthetic")]
@@ -28,8 +28,8 @@ pub struct Camera {
     #[arg(long, default_value_t = 480)]
     pub height: u32,
     /// Channel order on the wire: rgb or bgr.
-    #[arg(long, default_value = "rgb")]
-    pub format: String,
+    #[arg(long, value_enum, default_value_t = WireFormat::Rgb)]
+    pub format: WireFormat,
     /// Stop after this many frames (0: until stopped).
     #[arg(long, default_value_t = 0)]
     pub frames: u64,
@@ -125,11 +125,19 @@ pub fn draw_synthetic(buf: &mut [MaybeUninit<u8>], width: u32, height: u32, t: u
     }
 }
 
-pub fn parse_format(s: &str) -> Result<PixelFormat> {
-    match s {
-        "rgb" => Ok(PixelFormat::Rgb8),
-        "bgr" => Ok(PixelFormat::Bgr8),
-        other => bail!("--format {other}: expected rgb or bgr"),
+/// `--format`: the channel order a camera publishes.
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+pub enum WireFormat {
+    Rgb,
+    Bgr,
+}
+
+impl From<WireFormat> for PixelFormat {
+    fn from(f: WireFormat) -> Self {
+        match f {
+            WireFormat::Rgb => PixelFormat::Rgb8,
+            WireFormat::Bgr => PixelFormat::Bgr8,
+        }
     }
 }
 
@@ -137,13 +145,13 @@ pub fn run(a: Camera, stop: Arc<AtomicBool>) -> Result<()> {
     if !(a.fps > 0.0 && a.fps <= 1000.0) {
         bail!("--fps {}: expected 0 < fps <= 1000", a.fps);
     }
-    let format = parse_format(&a.format)?;
+    let format = PixelFormat::from(a.format);
     let source = open_source(&a)?;
     let max_bytes = match &source {
         Source::Stills(s) => s.iter().map(|s| s.rgb.len()).max().unwrap_or(0),
         Source::Synthetic { width, height } => *width as usize * *height as usize * 3,
     };
-    let peer = Peer::new(&a.namespace, "camera")?;
+    let peer = Peer::new(&a.ns.namespace, "camera")?;
     peer.cleanup_dead_nodes();
     // The server creates the services; a camera started first waits for it.
     let mut waited = false;
@@ -153,7 +161,7 @@ pub fn run(a: Camera, stop: Arc<AtomicBool>) -> Result<()> {
             Err(lmoe_client::ClientError::NoServer { .. }) if stop.load(Ordering::SeqCst) => return Ok(()),
             Err(lmoe_client::ClientError::NoServer { .. }) => {
                 if !waited {
-                    tracing::info!(namespace = %a.namespace, "waiting for a policy server to create the services");
+                    tracing::info!(namespace = %a.ns.namespace, "waiting for a policy server to create the services");
                     waited = true;
                 }
                 std::thread::sleep(Duration::from_millis(100));

@@ -23,11 +23,11 @@ use lmoe_schema::{ActRequest, ActionChunk, ControlOp, ControlRequest, ControlRes
 
 #[derive(Args, Debug, Clone)]
 pub struct Chaos {
-    #[arg(long, default_value = lmoe_schema::DEFAULT_NAMESPACE)]
-    pub namespace: String,
+    #[command(flatten)]
+    pub ns: crate::args::NamespaceArgs,
     /// Stop after this long.
-    #[arg(long, default_value_t = 20.0)]
-    pub duration_s: f64,
+    #[arg(long, default_value = "20s", value_parser = crate::args::duration)]
+    pub duration: Duration,
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
     /// Run as a child that a parent kills at a random moment (no children of its own).
@@ -244,7 +244,7 @@ impl Peers<'_> {
         let Ok(exe) = std::env::current_exe() else { return };
         let seed = self.rng.next().to_string();
         let child = Command::new(exe)
-            .args(["chaos", "--child", "--namespace", ns, "--duration-s", "10", "--seed", &seed])
+            .args(["chaos", "--child", "--namespace", ns, "--duration", "10s", "--seed", &seed])
             .args(["--dof", &self.dof.to_string()])
             .env("RUST_LOG", "error")
             .stdout(std::process::Stdio::null())
@@ -271,7 +271,7 @@ impl Peers<'_> {
 
 pub fn run(a: Chaos, stop: Arc<AtomicBool>) -> Result<()> {
     let role = if a.child { "chaos-child" } else { "chaos" };
-    let peer = Peer::new(&a.namespace, role)?;
+    let peer = Peer::new(&a.ns.namespace, role)?;
     let mut p = Peers {
         peer: &peer,
         rng: Rng(a.seed),
@@ -282,7 +282,7 @@ pub fn run(a: Chaos, stop: Arc<AtomicBool>) -> Result<()> {
         children: Vec::new(),
         counts: BTreeMap::new(),
     };
-    let end = Instant::now() + Duration::from_secs_f64(a.duration_s.max(0.0));
+    let end = Instant::now() + a.duration;
     while Instant::now() < end && !stop.load(Ordering::SeqCst) {
         let action = p.rng.below(if a.child { 11 } else { 12 });
         let name = match action {
@@ -338,7 +338,7 @@ pub fn run(a: Chaos, stop: Arc<AtomicBool>) -> Result<()> {
                 "wake"
             }
             _ => {
-                p.spawn_child(&a.namespace);
+                p.spawn_child(&a.ns.namespace);
                 "spawn child to kill"
             }
         };

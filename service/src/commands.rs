@@ -57,13 +57,8 @@ pub fn make_checkpoint(a: MakeCheckpoint) -> Result<()> {
 
 #[derive(Args)]
 pub struct Infer {
-    /// Backbone directory, Hugging Face repo id (offline cache), `default` or `tiny`
-    /// (seeded synthetic backbones).
-    #[arg(long, default_value = "default")]
-    backbone: String,
-    /// Checkpoint file, or `default` (seeded synthetic heads).
-    #[arg(long, default_value = "default")]
-    checkpoint: String,
+    #[command(flatten)]
+    model: crate::args::ModelArgs,
     /// An RGB image (PNG, JPEG).
     #[arg(long, conflicts_with = "pixels", required_unless_present = "pixels")]
     image: Option<PathBuf>,
@@ -84,12 +79,6 @@ pub struct Infer {
     /// Print one JSON object instead of a table.
     #[arg(long)]
     json: bool,
-    #[arg(long, default_value = "cpu")]
-    device: String,
-    /// Backbone linear layers: `f32` (exact) or `bf16` (opt-in, Intel AMX; features within
-    /// cosine 0.999 of f32).
-    #[arg(long, default_value = "f32")]
-    backbone_precision: lmoe_model::Precision,
 }
 
 fn parse_proprio(s: &str) -> Result<Vec<f32>> {
@@ -101,9 +90,7 @@ fn ms(d: std::time::Duration) -> f64 {
 }
 
 pub fn infer(a: Infer) -> Result<()> {
-    let dev = models::device(&a.device)?;
-    let backbone = models::load_backbone(&a.backbone, &dev, a.backbone_precision)?;
-    let policy = models::load_policy(&a.checkpoint, &backbone)?;
+    let (backbone, policy) = a.model.load()?;
     let proprio = parse_proprio(&a.proprio)?;
     let c = policy.config.clone();
     let noise = match (&a.noise, a.noise_seed) {

@@ -14,24 +14,24 @@ pub struct Swap {
     /// --checkpoint-dir when it has one).
     #[arg(long)]
     pub checkpoint: String,
-    #[arg(long, default_value = lmoe_schema::DEFAULT_NAMESPACE)]
-    pub namespace: String,
+    #[command(flatten)]
+    pub ns: crate::args::NamespaceArgs,
     /// Wait until the load has ended and report whether it went live.
     #[arg(long)]
     pub wait: bool,
-    #[arg(long, default_value_t = 120.0)]
-    pub timeout_s: f64,
+    #[arg(long, default_value = "120s", value_parser = crate::args::duration)]
+    pub timeout: Duration,
 }
 
 #[derive(Args, Debug, Clone)]
 pub struct StatusArgs {
-    #[arg(long, default_value = lmoe_schema::DEFAULT_NAMESPACE)]
-    pub namespace: String,
+    #[command(flatten)]
+    pub ns: crate::args::NamespaceArgs,
     /// Print one JSON object.
     #[arg(long)]
     pub json: bool,
-    #[arg(long, default_value_t = 5.0)]
-    pub timeout_s: f64,
+    #[arg(long, default_value = "5s", value_parser = crate::args::duration)]
+    pub timeout: Duration,
 }
 
 fn status_name(code: u32) -> &'static str {
@@ -39,10 +39,10 @@ fn status_name(code: u32) -> &'static str {
 }
 
 pub fn swap(a: Swap) -> Result<()> {
-    let peer = Peer::new(&a.namespace, "swap")?;
+    let peer = Peer::new(&a.ns.namespace, "swap")?;
     let ctl = ControlClient::new(&peer)?;
     // The path is sent as given; the server resolves it (the CLI may run elsewhere).
-    let out = ctl.swap(&a.checkpoint, a.wait, Duration::from_secs_f64(a.timeout_s))?;
+    let out = ctl.swap(&a.checkpoint, a.wait, a.timeout)?;
     let first = &out.first;
     if first.status() != Some(Status::Accepted) {
         bail!("swap refused ({}): {}", status_name(first.status), first.message_text());
@@ -79,9 +79,9 @@ fn history_json(r: &ControlResponse) -> serde_json::Value {
 }
 
 pub fn status(a: StatusArgs) -> Result<()> {
-    let peer = Peer::new(&a.namespace, "status")?;
+    let peer = Peer::new(&a.ns.namespace, "status")?;
     let ctl = ControlClient::new(&peer)?;
-    let r = ctl.status(Duration::from_secs_f64(a.timeout_s))?;
+    let r = ctl.status(a.timeout)?;
     let c = r.counters;
     if a.json {
         println!(

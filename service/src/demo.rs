@@ -14,11 +14,11 @@ use clap::Args;
 pub struct Demo {
     /// default: the SYNTHETIC ViT-B/16 backbone with default heads (seconds per step on a
     /// small CPU); tiny: the SYNTHETIC tiny model (milliseconds per step).
-    #[arg(long, default_value = "default")]
-    pub size: String,
+    #[arg(long, value_enum, default_value_t = crate::args::Size::Default)]
+    pub size: crate::args::Size,
     /// How long the robot runs.
-    #[arg(long, default_value_t = 30.0)]
-    pub duration_s: f64,
+    #[arg(long, default_value = "30s", value_parser = crate::args::duration)]
+    pub duration: Duration,
     #[arg(long, default_value_t = 50.0)]
     pub rate_hz: f64,
     #[arg(long, default_value_t = 30.0)]
@@ -34,13 +34,13 @@ pub struct Demo {
     pub checkpoint: String,
     /// The server's backbone precision: `f32` or `bf16` (opt-in, Intel AMX).
     #[arg(long, default_value = "f32")]
-    pub backbone_precision: String,
+    pub backbone_precision: lmoe_model::Precision,
     /// The robot's report.
     #[command(flatten)]
     pub report: crate::report::ReportArgs,
     /// Seconds to wait for the server to load its models.
-    #[arg(long, default_value_t = 300)]
-    pub startup_timeout_s: u64,
+    #[arg(long, default_value = "300s", value_parser = crate::args::duration)]
+    pub startup_timeout: Duration,
 }
 
 struct Kid {
@@ -71,11 +71,7 @@ impl Kid {
 }
 
 pub fn run(a: Demo, stop: Arc<AtomicBool>) -> Result<()> {
-    let backbone = match a.size.as_str() {
-        "default" => "default",
-        "tiny" => "tiny",
-        other => bail!("--size {other}: expected default or tiny"),
-    };
+    let backbone = a.size.backbone();
     let exe = std::env::current_exe().context("finding this binary")?;
     let ns = a.namespace.clone().unwrap_or_else(|| format!("demo{}", std::process::id()));
     println!(
@@ -85,7 +81,7 @@ pub fn run(a: Demo, stop: Arc<AtomicBool>) -> Result<()> {
         name: "server",
         child: Command::new(&exe)
             .args(["serve", "--namespace", &ns, "--backbone", backbone, "--checkpoint", &a.checkpoint])
-            .args(["--backbone-precision", &a.backbone_precision])
+            .args(["--backbone-precision", a.backbone_precision.name()])
             .stdout(Stdio::piped())
             .spawn()
             .context("starting the server")?,
@@ -110,9 +106,9 @@ pub fn run(a: Demo, stop: Arc<AtomicBool>) -> Result<()> {
         if let Some(s) = server.child.try_wait()? {
             bail!("the server exited during start-up ({s})");
         }
-        if stop.load(Ordering::SeqCst) || t0.elapsed() > Duration::from_secs(a.startup_timeout_s) {
+        if stop.load(Ordering::SeqCst) || t0.elapsed() > a.startup_timeout {
             server.stop(Duration::from_secs(5))?;
-            bail!("the server was not ready within {} s", a.startup_timeout_s);
+            bail!("the server was not ready within {:?}", a.startup_timeout);
         }
     }
     println!("demo: server ready after {:.1} s", t0.elapsed().as_secs_f64());
@@ -131,8 +127,8 @@ pub fn run(a: Demo, stop: Arc<AtomicBool>) -> Result<()> {
         &ns,
         "--rate-hz",
         &a.rate_hz.to_string(),
-        "--duration-s",
-        &a.duration_s.to_string(),
+        "--duration",
+        &format!("{}s", a.duration.as_secs_f64()),
     ]);
     a.report.pass_to(&mut robot_cmd);
     let mut robot = Kid { name: "robot", child: robot_cmd.spawn().context("starting the robot")? };

@@ -1,6 +1,7 @@
 //! `lmoe`: the policy server and its tools. Every subcommand reports a failure in one line
 //! on stderr and exits with status 1.
 
+mod args;
 mod camera;
 mod chaos;
 mod commands;

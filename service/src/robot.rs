@@ -17,22 +17,22 @@ use crate::report::{self, LedgerRow};
 
 #[derive(Args, Debug, Clone)]
 pub struct Robot {
-    #[arg(long, default_value = lmoe_schema::DEFAULT_NAMESPACE)]
-    pub namespace: String,
+    #[command(flatten)]
+    pub ns: crate::args::NamespaceArgs,
     #[arg(long, default_value = "pick up the red block and place it in the bowl")]
     pub instruction: String,
     /// Control loop rate.
     #[arg(long, default_value_t = 50.0)]
     pub rate_hz: f64,
     /// Run for this long (0: until stopped or --requests is reached).
-    #[arg(long, default_value_t = 0.0)]
-    pub duration_s: f64,
+    #[arg(long, default_value = "0s", value_parser = crate::args::duration)]
+    pub duration: Duration,
     /// Stop after this many answered requests (0: no limit).
     #[arg(long, default_value_t = 0)]
     pub requests: u64,
     /// Deadline of one request.
-    #[arg(long, default_value_t = 10_000)]
-    pub timeout_ms: u64,
+    #[arg(long, default_value = "10s", value_parser = crate::args::duration)]
+    pub timeout: Duration,
     /// Degrees of freedom of the simulated arm (the policy's proprio_dim).
     #[arg(long, default_value_t = 7)]
     pub dof: usize,
@@ -40,8 +40,8 @@ pub struct Robot {
     #[arg(long)]
     pub noise_seed: Option<u64>,
     /// Refuse frames older than this (ms); default: the server's bound.
-    #[arg(long)]
-    pub max_frame_age_ms: Option<u64>,
+    #[arg(long, value_parser = crate::args::duration)]
+    pub max_frame_age: Option<Duration>,
     #[command(flatten)]
     pub report: report::ReportArgs,
 }
@@ -123,18 +123,18 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
     if !(a.rate_hz > 0.0 && a.rate_hz <= 2000.0) {
         bail!("--rate-hz {}: expected 0 < rate <= 2000", a.rate_hz);
     }
-    let peer = Peer::new(&a.namespace, "robot")?;
+    let peer = Peer::new(&a.ns.namespace, "robot")?;
     peer.cleanup_dead_nodes();
     let mut client = PolicyClient::new(&peer)?;
     let period = Duration::from_secs_f64(1.0 / a.rate_hz);
-    let deadline = Duration::from_millis(a.timeout_ms);
+    let deadline = a.timeout;
     let mut arm = Arm { q: vec![0.0; a.dof] };
     let mut book = Book::default();
     let mut ages = report::histogram();
     let mut sent = 0u64;
     let mut retry_at = Instant::now();
     let start = Instant::now();
-    let run_for = (a.duration_s > 0.0).then(|| Duration::from_secs_f64(a.duration_s));
+    let run_for = (!a.duration.is_zero()).then_some(a.duration);
     tracing::info!(rate_hz = a.rate_hz, instruction = %a.instruction, "robot running");
     let answered = |t: &Tally| t.ok + t.errors.values().sum::<u64>() + t.timeouts + t.server_gone;
     loop {
@@ -154,7 +154,10 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
                 Ok(None) => {}
                 Err(ClientError::Timeout { .. }) => {
                     book.tally.timeouts += 1;
-                    tracing::warn!(after_ms = a.timeout_ms, "request timed out (server busy, stopped or dead?)");
+                    tracing::warn!(
+                        after_ms = a.timeout.as_millis() as u64,
+                        "request timed out (server busy, stopped or dead?)"
+                    );
                 }
                 Err(ClientError::ServerGone { .. }) => {
                     book.tally.server_gone += 1;
@@ -188,7 +191,7 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
         {
             let mut q = ActQuery::new(&a.instruction, &arm.q);
             q.noise_seed = a.noise_seed.map(|s| s.wrapping_add(sent));
-            q.max_frame_age = a.max_frame_age_ms.map(Duration::from_millis);
+            q.max_frame_age = a.max_frame_age;
             match client.send(&q) {
                 Ok(id) => {
                     sent += 1;
@@ -198,7 +201,7 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
                     book.tally.no_server += 1;
                     retry_at = Instant::now() + Duration::from_millis(100);
                     if book.tally.no_server == 1 || book.tally.no_server % 50 == 0 {
-                        tracing::warn!("no policy server in namespace '{}'; retrying", a.namespace);
+                        tracing::warn!("no policy server in namespace '{}'; retrying", a.ns.namespace);
                     }
                 }
                 Err(e) => return Err(e.into()),
@@ -219,7 +222,7 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
         report::write_ledger(p, &book.rows)?;
     }
     if let Some(p) = &a.report.plot {
-        report::write_svg(p, &format!("lmoe robot, namespace {}, {:.0} Hz", a.namespace, a.rate_hz), &book.rows)?;
+        report::write_svg(p, &format!("lmoe robot, namespace {}, {:.0} Hz", a.ns.namespace, a.rate_hz), &book.rows)?;
     }
     let table = report::stage_table(&book.rows);
     let age = report::pcts(&ages);

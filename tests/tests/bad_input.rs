@@ -83,7 +83,7 @@ fn each_bad_input_class_gets_its_status_and_the_next_request_is_served() {
     let broken = broken_checkpoints(&ckdir, &tmp.path().join("outside.safetensors"));
     let ns = unique_namespace("bad");
     let _server =
-        tiny_server(&ns, &["--max-frame-age-ms", "3000", "--checkpoint-dir", ckdir.to_str().unwrap()], tmp.path());
+        tiny_server(&ns, &["--max-frame-age", "3000ms", "--checkpoint-dir", ckdir.to_str().unwrap()], tmp.path());
     let peer = Peer::new(&ns, "test-bad").unwrap();
     let img = image::open(fixture("tiny").join("frame.png")).unwrap().to_rgb8();
     let geom = FrameGeometry::packed(img.width(), img.height(), PixelFormat::Rgb8);

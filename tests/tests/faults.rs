@@ -15,7 +15,7 @@ fn ok_count(ledger: &std::path::Path) -> (usize, usize) {
 }
 
 fn server(ns: &str, logs: &std::path::Path, tag: &str) -> Proc {
-    Proc::lmoe(tag, &["serve", "--namespace", ns, "--backbone", "tiny", "--max-frame-age-ms", "300"], logs)
+    Proc::lmoe(tag, &["serve", "--namespace", ns, "--backbone", "tiny", "--max-frame-age", "300ms"], logs)
 }
 
 fn camera(ns: &str, logs: &std::path::Path, tag: &str) -> Proc {
@@ -26,7 +26,7 @@ fn robot(ns: &str, logs: &std::path::Path, tag: &str) -> Proc {
     let ledger = logs.join(format!("{tag}.jsonl"));
     Proc::lmoe(
         tag,
-        &["robot", "--namespace", ns, "--timeout-ms", "1500", "--json", "--ledger", ledger.to_str().unwrap()],
+        &["robot", "--namespace", ns, "--timeout", "1500ms", "--json", "--ledger", ledger.to_str().unwrap()],
         logs,
     )
 }

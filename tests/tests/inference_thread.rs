@@ -15,11 +15,11 @@ fn status_answers_within_50_ms_while_slow_steps_run_back_to_back() {
     let tmp = TempDir::new("inference-thread");
     let ns = unique_namespace("infthread");
     // Every step takes at least 300 ms: an artificially slow model.
-    let _srv = tiny_server(&ns, &["--test-step-delay-ms", "300"], tmp.path());
+    let _srv = tiny_server(&ns, &["--test-step-delay", "300ms"], tmp.path());
     let _cam = camera_on(&ns, &fixture("tiny").join("frame.png"), "30", tmp.path());
     // Two robots keep the inference thread busy without pause.
     let _robots: Vec<Proc> = (0..2)
-        .map(|i| Proc::lmoe(&format!("robot{i}"), &["robot", "--namespace", &ns, "--timeout-ms", "10000"], tmp.path()))
+        .map(|i| Proc::lmoe(&format!("robot{i}"), &["robot", "--namespace", &ns, "--timeout", "10000ms"], tmp.path()))
         .collect();
     let peer = Peer::new(&ns, "status-probe").unwrap();
     let ctl = ControlClient::new(&peer).unwrap();
@@ -59,7 +59,7 @@ fn chunks_from_the_inference_thread_equal_infer() {
     iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
     let tmp = TempDir::new("inference-thread-eq");
     let ns = unique_namespace("infeq");
-    let _srv = tiny_server(&ns, &["--max-frame-age-ms", "60000"], tmp.path());
+    let _srv = tiny_server(&ns, &["--max-frame-age", "60000ms"], tmp.path());
     let png = fixture("tiny").join("frame.png");
     let _cam = camera_on(&ns, &png, "30", tmp.path());
     wait_for_server(&ns, Duration::from_secs(10));

@@ -110,7 +110,7 @@ fn flooding_client_that_drops_responses_neither_stops_the_server_nor_starves_a_r
     // A robot at 50 Hz beside the flood gets every chunk it asks for.
     let mut robot = Proc::lmoe(
         "robot",
-        &["robot", "--namespace", &ns, "--rate-hz", "50", "--requests", "40", "--timeout-ms", "5000", "--json"],
+        &["robot", "--namespace", &ns, "--rate-hz", "50", "--requests", "40", "--timeout", "5000ms", "--json"],
         tmp.path(),
     );
     let st = robot.wait_timeout(Duration::from_secs(120)).expect("robot finishes");
@@ -168,7 +168,7 @@ fn checkpoint_rewritten_truncated_or_replaced_during_a_load_is_refused_and_the_l
     two_tiny_checkpoints(&cks, (5, 6));
     // The loader opens the file, then waits 1 s before reading it: the test changes the
     // file in that window.
-    let mut srv = tiny_server(&ns, &["--test-load-pause-ms", "1000"], tmp.path());
+    let mut srv = tiny_server(&ns, &["--test-load-pause", "1000ms"], tmp.path());
     let _cam = camera_on(&ns, &fixture("tiny").join("frame.png"), "30", tmp.path());
     let version = status(&ns).live_version;
     let live = cks.join("live.safetensors");
@@ -270,7 +270,7 @@ fn frame_stamped_in_the_future_is_refused_and_never_served_once_the_camera_stops
     quiet();
     let tmp = TempDir::new("future-frame");
     let ns = unique_namespace("future");
-    let mut srv = tiny_server(&ns, &["--max-frame-age-ms", "400"], tmp.path());
+    let mut srv = tiny_server(&ns, &["--max-frame-age", "400ms"], tmp.path());
     let peer = Peer::new(&ns, "liar-camera").unwrap();
     let g = FrameGeometry::packed(64, 48, PixelFormat::Rgb8);
     let mut cam = CameraPublisher::new(&peer, g.bytes()).unwrap();
@@ -331,11 +331,11 @@ fn swap_wait_ends_soon_when_the_server_dies_mid_swap() {
     let ns = unique_namespace("swapdies");
     let cks = tmp.path().join("cks");
     two_tiny_checkpoints(&cks, (9, 10));
-    let mut srv = tiny_server(&ns, &["--test-load-pause-ms", "60000"], tmp.path());
+    let mut srv = tiny_server(&ns, &["--test-load-pause", "60000ms"], tmp.path());
     let a = cks.join("a.safetensors");
     let mut swap = Proc::lmoe(
         "swap",
-        &["swap", "--namespace", &ns, "--checkpoint", a.to_str().unwrap(), "--wait", "--timeout-s", "120"],
+        &["swap", "--namespace", &ns, "--checkpoint", a.to_str().unwrap(), "--wait", "--timeout", "120s"],
         tmp.path(),
     );
     std::thread::sleep(Duration::from_millis(800));
@@ -393,8 +393,11 @@ fn random_peer_actions_never_end_the_server() {
     let ns = unique_namespace("chaos");
     let secs = std::env::var("LMOE_CHAOS_SECS").unwrap_or_else(|_| "20".into());
     let mut srv = tiny_server(&ns, &[], tmp.path());
-    let mut chaos =
-        Proc::lmoe("chaos", &["chaos", "--namespace", &ns, "--duration-s", &secs, "--seed", "11"], tmp.path());
+    let mut chaos = Proc::lmoe(
+        "chaos",
+        &["chaos", "--namespace", &ns, "--duration", &format!("{secs}s"), "--seed", "11"],
+        tmp.path(),
+    );
     let limit = Duration::from_secs_f64(secs.parse::<f64>().unwrap() + 60.0);
     let st = chaos.wait_timeout(limit).expect("chaos ends by itself");
     assert!(st.success(), "{}", std::fs::read_to_string(tmp.path().join("chaos.err")).unwrap());

@@ -29,7 +29,7 @@ fn python_camera_and_robot_get_the_chunks_infer_computes() {
     let tmp = TempDir::new("python-peer");
     let ns = unique_namespace("py");
     // One frame serves every request: allow it to age (debug builds are slow).
-    let _server = tiny_server(&ns, &["--max-frame-age-ms", "60000"], tmp.path());
+    let _server = tiny_server(&ns, &["--max-frame-age", "60000ms"], tmp.path());
     let png = fixture("tiny").join("frame.png");
     let img = image::open(&png).unwrap().to_rgb8();
     let (w, h) = img.dimensions();

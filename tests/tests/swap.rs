@@ -124,7 +124,7 @@ fn watch_swaps_to_new_valid_checkpoints_renamed_into_the_directory() {
     let watch = tmp.path().join("incoming");
     std::fs::create_dir_all(&watch).unwrap();
     let ns = unique_namespace("watch");
-    let _server = tiny_server(&ns, &["--watch", watch.to_str().unwrap(), "--tick-ms", "50"], tmp.path());
+    let _server = tiny_server(&ns, &["--watch", watch.to_str().unwrap(), "--tick", "50ms"], tmp.path());
     let live_after = |want: u64| {
         let end = std::time::Instant::now() + Duration::from_secs(20);
         loop {

@@ -48,6 +48,9 @@ pub struct MoeConfig {
     pub experts: usize,
     pub components: usize,
     pub expert_hidden: usize,
+    /// Floor added to every component's sigma (`exp(log_sigma) + sigma_min`, MODEL.md
+    /// section 6) in the training NLL. Inference never reads it: a step takes the most
+    /// likely component's mean, which sigma does not change, so here it is only validated.
     pub sigma_min: f64,
 }
 

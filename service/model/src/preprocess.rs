@@ -149,10 +149,6 @@ impl Preprocessor {
         Self { size, resizer: Resizer::new(), lut, scratch: TypedImage::new(size as u32, size as u32) }
     }
 
-    pub fn size(&self) -> usize {
-        self.size
-    }
-
     /// Resize the 10 views of `frame` and normalise them.
     pub fn run(&mut self, frame: &FrameRef<'_>) -> Result<Views> {
         frame.validate()?;

@@ -26,31 +26,18 @@ use lmoe_schema::{
     MAX_EXPERTS, MAX_HISTORY,
 };
 
-use crate::models;
 use admission::{admit, FrameView};
 use live::{LoadDone, Models};
 
 #[derive(Args, Debug, Clone)]
 pub struct Serve {
-    /// Namespace of the services (several robots can share a machine with different ones).
-    #[arg(long, default_value = lmoe_schema::DEFAULT_NAMESPACE)]
-    pub namespace: String,
-    /// Backbone directory, Hugging Face repo id (offline cache), `default` or `tiny`
-    /// (seeded SYNTHETIC backbones).
-    #[arg(long, default_value = "default")]
-    pub backbone: String,
-    /// Checkpoint file, or `default` (seeded SYNTHETIC heads).
-    #[arg(long, default_value = "default")]
-    pub checkpoint: String,
-    #[arg(long, default_value = "cpu")]
-    pub device: String,
-    /// Backbone linear layers: `f32` (exact) or `bf16` (opt-in, Intel AMX; features within
-    /// cosine 0.999 of f32).
-    #[arg(long, default_value = "f32")]
-    pub backbone_precision: lmoe_model::Precision,
+    #[command(flatten)]
+    pub ns: crate::args::NamespaceArgs,
+    #[command(flatten)]
+    pub model: crate::args::ModelArgs,
     /// Refuse frames captured longer ago than this (a request may ask for less).
-    #[arg(long, default_value_t = 500)]
-    pub max_frame_age_ms: u64,
+    #[arg(long, default_value = "500ms", value_parser = crate::args::duration)]
+    pub max_frame_age: Duration,
     /// Only swap to checkpoints inside this directory (relative paths resolve in it).
     #[arg(long)]
     pub checkpoint_dir: Option<PathBuf>,
@@ -62,15 +49,15 @@ pub struct Serve {
     #[arg(long, default_value_t = 64)]
     pub text_cache: usize,
     /// Housekeeping period (dead-node clean-up, watched directory, shutdown check).
-    #[arg(long, default_value_t = 250)]
-    pub tick_ms: u64,
+    #[arg(long, default_value = "250ms", value_parser = crate::args::duration)]
+    pub tick: Duration,
     /// Tests only: a checkpoint load waits this long between opening the file and reading
     /// it, so a test can change the file during the load.
-    #[arg(long, default_value_t = 0, hide = true)]
-    pub test_load_pause_ms: u64,
+    #[arg(long, default_value = "0s", value_parser = crate::args::duration, hide = true)]
+    pub test_load_pause: Duration,
     /// Tests only: the inference thread sleeps this long before each step (a slow model).
-    #[arg(long, default_value_t = 0, hide = true)]
-    pub test_step_delay_ms: u64,
+    #[arg(long, default_value = "0s", value_parser = crate::args::duration, hide = true)]
+    pub test_step_delay: Duration,
 }
 
 /// A model error as the refusal a client sees: its status and its text.
@@ -207,14 +194,12 @@ impl Logged {
 }
 
 pub fn run(a: Serve, stop: Arc<AtomicBool>) -> Result<()> {
-    let dev = models::device(&a.device)?;
-    let backbone = models::load_backbone(&a.backbone, &dev, a.backbone_precision)?;
+    let (backbone, policy) = a.model.load()?;
     tracing::info!(backbone = %backbone.source, precision = %backbone.precision(), "backbone resident");
-    let policy = models::load_policy(&a.checkpoint, &backbone)?;
     tracing::info!(checkpoint = %policy.source, hash = format!("{:016x}", policy.content_hash), "checkpoint v1");
     let engine = Arc::new(Engine::new(backbone, a.text_cache));
 
-    let peer = Peer::new(&a.namespace, "server")?;
+    let peer = Peer::new(&a.ns.namespace, "server")?;
     // The ports of a dead server must be gone before this one creates its own.
     let cleaned = peer.cleanup_dead_nodes_now(Duration::from_secs(5)).unwrap_or_else(|| {
         tracing::warn!("the dead-node clean-up did not finish in 5 s; starting without it");
@@ -224,7 +209,7 @@ pub fn run(a: Serve, stop: Arc<AtomicBool>) -> Result<()> {
         tracing::info!(cleaned, "removed resources of dead nodes");
     }
     // The loader wakes the loop through the server's own wake-up event.
-    let ns = a.namespace.clone();
+    let ns = a.ns.namespace.clone();
     let on_done: Arc<dyn Fn() + Send + Sync> = Arc::new(move || {
         if let Ok(p) = Peer::new(&ns, "loader") {
             if let Ok(n) = p.server_wake().and_then(|s| {
@@ -239,10 +224,9 @@ pub fn run(a: Serve, stop: Arc<AtomicBool>) -> Result<()> {
     });
     let mut models =
         Models::new(engine, policy, a.checkpoint_dir.clone(), on_done).context("warm-up of the start-up checkpoint")?;
-    models.load_pause = Duration::from_millis(a.test_load_pause_ms);
+    models.load_pause = a.test_load_pause;
     let (ports, listener) = ServerPorts::open(peer)?;
-    let (jobs, results) =
-        spawn_inference(models.engine.clone(), &a.namespace, Duration::from_millis(a.test_step_delay_ms))?;
+    let (jobs, results) = spawn_inference(models.engine.clone(), &a.ns.namespace, a.test_step_delay)?;
     for d in &ports.differences {
         tracing::warn!("adopted a service another process created: {d}");
     }
@@ -251,7 +235,7 @@ pub fn run(a: Serve, stop: Arc<AtomicBool>) -> Result<()> {
         models,
         counters: Counters { dead_nodes_cleaned: cleaned, ..Default::default() },
         started_ns: monotonic_ns(),
-        max_frame_age_ns: a.max_frame_age_ms * 1_000_000,
+        max_frame_age_ns: u64::try_from(a.max_frame_age.as_nanos()).unwrap_or(u64::MAX),
         pending_swaps: Vec::new(),
         watch: a.watch.clone(),
         watch_seen: None,
@@ -271,10 +255,10 @@ pub fn run(a: Serve, stop: Arc<AtomicBool>) -> Result<()> {
         .map_err(|e| anyhow::anyhow!("creating the WaitSet: {e:?}"))?;
     let _wake = ws.attach_notification(&listener).map_err(|e| anyhow::anyhow!("attaching to the WaitSet: {e:?}"))?;
     let tick = ws
-        .attach_interval(Duration::from_millis(a.tick_ms.max(10)))
+        .attach_interval(a.tick.max(Duration::from_millis(10)))
         .map_err(|e| anyhow::anyhow!("attaching the tick: {e:?}"))?;
-    tracing::info!(namespace = %a.namespace, "serving; SYNTHETIC models are random weights, not a trained policy");
-    println!("lmoe serve: ready (namespace {})", a.namespace);
+    tracing::info!(namespace = %a.ns.namespace, "serving; SYNTHETIC models are random weights, not a trained policy");
+    println!("lmoe serve: ready (namespace {})", a.ns.namespace);
 
     while !stop.load(Ordering::SeqCst) {
         let mut ticked = false;

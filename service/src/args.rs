@@ -1,0 +1,103 @@
+//! Flags that several subcommands share, declared once and flattened into each.
+
+use std::sync::Arc;
+
+use anyhow::Result;
+use clap::{Args, ValueEnum};
+use lmoe_model::{Backbone, Policy};
+
+use crate::models;
+
+/// `--namespace`: which services a process serves or uses.
+#[derive(Args, Debug, Clone)]
+pub struct NamespaceArgs {
+    /// Namespace of the services (several robots can share a machine with different ones).
+    #[arg(long, default_value = lmoe_schema::DEFAULT_NAMESPACE)]
+    pub namespace: String,
+}
+
+/// The model a process loads: backbone, checkpoint, device and backbone precision.
+#[derive(Args, Debug, Clone)]
+pub struct ModelArgs {
+    /// Backbone directory, Hugging Face repo id (offline cache), `default` or `tiny`
+    /// (seeded SYNTHETIC backbones).
+    #[arg(long, default_value = "default")]
+    pub backbone: String,
+    /// Checkpoint file, or `default` (seeded SYNTHETIC heads).
+    #[arg(long, default_value = "default")]
+    pub checkpoint: String,
+    /// `cpu`, `cuda` or `cuda:N`.
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    /// Backbone linear layers: `f32` (exact) or `bf16` (opt-in, Intel AMX; features within
+    /// cosine 0.999 of f32).
+    #[arg(long, default_value = "f32")]
+    pub backbone_precision: lmoe_model::Precision,
+}
+
+impl ModelArgs {
+    /// Load the backbone on the device, then the checkpoint for it.
+    pub fn load(&self) -> Result<(Arc<Backbone>, Policy)> {
+        let dev = models::device(&self.device)?;
+        let backbone = models::load_backbone(&self.backbone, &dev, self.backbone_precision)?;
+        let policy = models::load_policy(&self.checkpoint, &backbone)?;
+        Ok((backbone, policy))
+    }
+}
+
+/// The two sizes of the embedded SYNTHETIC model.
+#[derive(ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Size {
+    /// CLIP ViT-B/16 and the MODEL.md heads.
+    Default,
+    /// The tests' tiny configuration.
+    Tiny,
+}
+
+impl Size {
+    /// The `--backbone` value of this size.
+    pub fn backbone(self) -> &'static str {
+        match self {
+            Self::Default => "default",
+            Self::Tiny => "tiny",
+        }
+    }
+}
+
+/// The one parser of every duration flag: a number and a unit, `ns`, `us`, `ms`, `s`, `m`
+/// or `h` (`500ms`, `2.5s`, `10m`). A bare number is refused, so no flag's unit is a guess.
+pub fn duration(s: &str) -> std::result::Result<std::time::Duration, String> {
+    let t = s.trim();
+    let split =
+        t.find(|c: char| c.is_ascii_alphabetic()).ok_or_else(|| format!("'{s}': add a unit (ms, s, m, ...)"))?;
+    let (num, unit) = t.split_at(split);
+    let v: f64 = num.trim().parse().map_err(|_| format!("'{s}': '{num}' is not a number"))?;
+    let scale = match unit {
+        "ns" => 1e-9,
+        "us" => 1e-6,
+        "ms" => 1e-3,
+        "s" => 1.0,
+        "m" => 60.0,
+        "h" => 3600.0,
+        u => return Err(format!("'{s}': unknown unit '{u}' (ns, us, ms, s, m or h)")),
+    };
+    std::time::Duration::try_from_secs_f64(v * scale).map_err(|_| format!("'{s}': not a duration >= 0"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::time::Duration;
+
+    #[test]
+    fn durations_need_a_unit_and_take_fractions() {
+        assert_eq!(duration("500ms"), Ok(Duration::from_millis(500)));
+        assert_eq!(duration("2.5s"), Ok(Duration::from_millis(2500)));
+        assert_eq!(duration("10m"), Ok(Duration::from_secs(600)));
+        assert_eq!(duration("0s"), Ok(Duration::ZERO));
+        assert_eq!(duration(" 3 us"), Ok(Duration::from_micros(3)));
+        for bad in ["500", "5x", "-1s", "s", "nans", "1e400s"] {
+            assert!(duration(bad).is_err(), "{bad} was accepted");
+        }
+    }
+}
