@@ -8,8 +8,8 @@ use std::time::Instant;
 
 use serde_json::{json, Value};
 
-use crate::plot;
 use crate::util::lmoe_exe;
+use lmoe_tools::svg;
 
 #[derive(clap::Args)]
 pub struct AllArgs {
@@ -61,8 +61,8 @@ fn f(v: &Value) -> f64 {
     v.as_f64().unwrap_or(f64::NAN)
 }
 
-fn write(out: &Path, name: &str, text: &str) -> Result<(), String> {
-    std::fs::write(out.join(name), text).map_err(|e| format!("{name}: {e}"))
+fn write(out: &Path, name: &str, text: impl std::fmt::Display) -> Result<(), String> {
+    std::fs::write(out.join(name), text.to_string()).map_err(|e| format!("{name}: {e}"))
 }
 
 /// Run a model bench in a child process (its own peak RSS).
@@ -171,7 +171,7 @@ pub fn all(a: AllArgs) -> Result<(), String> {
     write(
         out,
         "transport.svg",
-        &plot::bars(
+        svg::bars(
             "frame transport p99 (µs, log scale)",
             "µs",
             &labels,
@@ -204,7 +204,7 @@ pub fn all(a: AllArgs) -> Result<(), String> {
     write(
         out,
         "request_response.svg",
-        &plot::bars("request-response overhead (µs)", "µs", &rl, &[("p50", r50), ("p99", r99)], true),
+        svg::bars("request-response overhead (µs)", "µs", &rl, &[("p50", r50), ("p99", r99)], true),
     )?;
     let _ = writeln!(md, "\n![request-response](request_response.svg)\n");
     all["request_response"] = rr;
@@ -280,7 +280,7 @@ pub fn all(a: AllArgs) -> Result<(), String> {
         write(
             out,
             &format!("model-{size}.svg"),
-            &plot::bars(
+            svg::bars(
                 &format!("lmoe model stages, {size} size (ms, log scale)"),
                 "ms",
                 &labels,
@@ -306,7 +306,7 @@ pub fn all(a: AllArgs) -> Result<(), String> {
         write(
             out,
             &format!("ddim_steps-{size}.svg"),
-            &plot::lines(
+            svg::lines(
                 &format!("DDIM loop vs steps, {size} size"),
                 "DDIM steps",
                 "ms",
@@ -317,7 +317,7 @@ pub fn all(a: AllArgs) -> Result<(), String> {
         write(
             out,
             &format!("experts-{size}.svg"),
-            &plot::lines(
+            svg::lines(
                 &format!("DDIM loop vs number of experts, {size} size"),
                 "experts",
                 "ms",
@@ -353,7 +353,7 @@ pub fn all(a: AllArgs) -> Result<(), String> {
     write(
         out,
         "frame_size.svg",
-        &plot::lines(
+        svg::lines(
             "preprocessing and transport vs frame size",
             "megapixels",
             "ms",
@@ -375,7 +375,7 @@ pub fn all(a: AllArgs) -> Result<(), String> {
     write(
         out,
         "robots.svg",
-        &plot::lines(
+        svg::lines(
             "robots sharing one server (tiny model)",
             "robots",
             "end-to-end ms",

@@ -80,7 +80,7 @@ fn probe(ns: &str) -> Result<(Status, f64), String> {
 pub fn chaos(a: &ChaosArgs) -> Result<(), String> {
     let ns = format!("bench-chaos-{}", std::process::id());
     let mut server = start_server(&ns, "tiny", &[])?;
-    let pid = server.0.id();
+    let pid = server.child.id();
     let exe = lmoe_exe()?;
     let start = Instant::now();
     let total = Duration::from_secs_f64(a.minutes * 60.0);
@@ -101,7 +101,7 @@ pub fn chaos(a: &ChaosArgs) -> Result<(), String> {
         }
         let actions: serde_json::Value =
             serde_json::from_slice(&out.stdout).map_err(|e| format!("chaos summary: {e}"))?;
-        let server_alive = matches!(server.0.try_wait(), Ok(None));
+        let server_alive = matches!(server.child.try_wait(), Ok(None));
         let (probe_status, probe_ms) = if server_alive { probe(&ns)? } else { (Status::Internal, f64::NAN) };
         let peer = Peer::new(&ns, "bench-status").map_err(|e| e.to_string())?;
         let s = ControlClient::new(&peer).and_then(|c| c.status(Duration::from_secs(10))).map_err(|e| e.to_string())?;
@@ -170,7 +170,7 @@ pub fn chaos(a: &ChaosArgs) -> Result<(), String> {
     let text = serde_json::to_string_pretty(&summary).map_err(|e| e.to_string())?;
     std::fs::write(&a.out, text).map_err(|e| format!("{}: {e}", a.out.display()))?;
     let exits = summary.server_exits;
-    server.terminate(Duration::from_secs(10));
+    server.stop(Duration::from_secs(10));
     if exits > 0 || summary.failed_probes > 0 {
         return Err(format!("the server did not survive: {exits} exits, {} failed probes", summary.failed_probes));
     }

@@ -12,7 +12,6 @@ mod all;
 mod chaos;
 mod kernels;
 mod model;
-mod plot;
 mod scaling;
 mod status;
 mod swap;

@@ -157,7 +157,7 @@ pub fn robots(counts: &[usize], seconds: f64) -> Result<serde_json::Value, Strin
         );
         out.push(json!({"robots": n, "e2e_p50_ms": m50, "e2e_p99_ms": m99, "chunks_per_s": ok as f64 / seconds, "starved_ticks": starved}));
     }
-    camera.terminate(Duration::from_secs(5));
-    server.terminate(Duration::from_secs(5));
+    camera.stop(Duration::from_secs(5));
+    server.stop(Duration::from_secs(5));
     Ok(json!(out))
 }

@@ -7,7 +7,7 @@ use clap::Args;
 use lmoe_client::{ControlClient, Peer};
 use serde_json::json;
 
-use crate::util::{spawn_lmoe, start_server, Pct};
+use crate::util::{pct_json, pct_us, spawn_lmoe, start_server, Pcts};
 
 #[derive(Args, Debug, Clone)]
 pub struct StatusArgs {
@@ -24,7 +24,7 @@ pub struct StatusArgs {
     pub out: std::path::PathBuf,
 }
 
-fn calls(ctl: &ControlClient, n: usize, gap: Duration) -> Result<(Pct, u64), String> {
+fn calls(ctl: &ControlClient, n: usize, gap: Duration) -> Result<(Pcts, u64), String> {
     let mut ns = Vec::with_capacity(n);
     let mut ok = 0;
     for _ in 0..n {
@@ -34,7 +34,7 @@ fn calls(ctl: &ControlClient, n: usize, gap: Duration) -> Result<(Pct, u64), Str
         ok = s.counters.responses_ok;
         std::thread::sleep(gap);
     }
-    Ok((Pct::of(&ns), ok))
+    Ok((pct_us(&ns), ok))
 }
 
 pub fn status(a: &StatusArgs) -> Result<(), String> {
@@ -59,14 +59,14 @@ pub fn status(a: &StatusArgs) -> Result<(), String> {
     let (busy, ok1) = calls(&ctl, a.calls, gap)?;
     let steps = ok1 - ok0;
     let secs = t.elapsed().as_secs_f64();
-    robot.terminate(Duration::from_secs(60));
-    camera.terminate(Duration::from_secs(5));
-    server.terminate(Duration::from_secs(10));
+    robot.stop(Duration::from_secs(60));
+    camera.stop(Duration::from_secs(5));
+    server.stop(Duration::from_secs(10));
     println!(
         "status latency, {} size: idle p50 {:.0} / p99 {:.0} us; computing p50 {:.0} / p99 {:.0} us ({} steps in {:.1} s meanwhile)",
         a.size, idle.p50, idle.p99, busy.p50, busy.p99, steps, secs
     );
-    let j = json!({"size": a.size, "idle": idle.json(), "computing": busy.json(), "steps_meanwhile": steps, "seconds": secs});
+    let j = json!({"size": a.size, "idle": pct_json(&idle), "computing": pct_json(&busy), "steps_meanwhile": steps, "seconds": secs});
     if let Some(d) = a.out.parent() {
         std::fs::create_dir_all(d).map_err(|e| e.to_string())?;
     }

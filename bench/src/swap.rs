@@ -11,7 +11,7 @@ use lmoe_client::{monotonic_ns, ControlClient, Peer};
 use lmoe_schema::Status;
 use serde_json::json;
 
-use crate::util::{lmoe_exe, rss_mib, spawn_lmoe, start_server, Kid, Pct};
+use crate::util::{lmoe_exe, pct_us, rss_mib, spawn_lmoe, start_server, Kid};
 
 #[derive(clap::Args, Clone)]
 pub struct SwapArgs {
@@ -51,7 +51,7 @@ pub fn swap(a: &SwapArgs) -> Result<serde_json::Value, String> {
     let heads_mib = std::fs::metadata(dir.join("a.safetensors")).map_err(|e| e.to_string())?.len() as f64 / 1048576.0;
     let ns = format!("benchswap{}", std::process::id());
     let mut server = start_server(&ns, backbone, &["--checkpoint-dir", dir.to_str().unwrap_or(".")])?;
-    let pid = server.0.id();
+    let pid = server.child.id();
     // RSS sampler.
     let samples: Arc<Mutex<Vec<(u64, f64)>>> = Arc::default();
     let done = Arc::new(AtomicBool::new(false));
@@ -74,7 +74,7 @@ pub fn swap(a: &SwapArgs) -> Result<serde_json::Value, String> {
         .stdout(Stdio::null())
         .spawn()
         .map_err(|e| e.to_string())?;
-    let mut robot = Kid(robot);
+    let mut robot = Kid::new("robot", robot);
     std::thread::sleep(Duration::from_secs_f64(a.steady_s));
     let before_end = monotonic_ns();
     let peer = Peer::new(&ns, "bench-swap").map_err(|e| e.to_string())?;
@@ -94,11 +94,11 @@ pub fn swap(a: &SwapArgs) -> Result<serde_json::Value, String> {
     }
     let after_start = monotonic_ns();
     std::thread::sleep(Duration::from_secs_f64(a.steady_s));
-    robot.terminate(Duration::from_secs(60));
-    camera.terminate(Duration::from_secs(5));
+    robot.stop(Duration::from_secs(60));
+    camera.stop(Duration::from_secs(5));
     done.store(true, Ordering::SeqCst);
     let _ = sampler.join();
-    server.terminate(Duration::from_secs(10));
+    server.stop(Duration::from_secs(10));
     let text = std::fs::read_to_string(&ledger).map_err(|e| format!("ledger: {e}"))?;
     let _ = std::fs::remove_dir_all(&dir);
 
@@ -126,10 +126,10 @@ pub fn swap(a: &SwapArgs) -> Result<serde_json::Value, String> {
             }
         }
     }
-    let (ps, pd) = (Pct::of(&steady), Pct::of(&during));
+    let (ps, pd) = (pct_us(&steady), pct_us(&during));
     let to_first: Vec<u64> = first_on.iter().flatten().copied().collect();
-    let pf = Pct::of(&to_first);
-    let pl = Pct::of(&windows.iter().map(|(t0, t1, _)| t1 - t0).collect::<Vec<_>>());
+    let pf = pct_us(&to_first);
+    let pl = pct_us(&windows.iter().map(|(t0, t1, _)| t1 - t0).collect::<Vec<_>>());
     let rss = samples.lock().unwrap_or_else(|p| p.into_inner()).clone();
     let max_in = |a: u64, b: u64| rss.iter().filter(|(t, _)| *t >= a && *t <= b).map(|(_, r)| *r).fold(0.0, f64::max);
     let first_swap = windows.first().map_or(before_end, |w| w.0);

@@ -12,7 +12,7 @@ use lmoe_client::{monotonic_ns, CameraPublisher, FrameGeometry, Peer};
 use lmoe_schema::PixelFormat;
 use serde_json::json;
 
-use crate::util::{cpu_seconds, spawn_lmoe, start_server, Kid, Pct};
+use crate::util::{cpu_seconds, pct_json, pct_us, spawn_lmoe, start_server, Kid};
 
 #[derive(clap::Args, Clone)]
 pub struct TransportArgs {
@@ -141,13 +141,13 @@ fn spawn_sink(
     if !line.contains("ready") {
         return Err(format!("sink did not start: {line}"));
     }
-    Ok((Kid(child), r))
+    Ok((Kid::new("sink", child), r))
 }
 
 fn collect(mut kid: Kid, mut r: BufReader<std::process::ChildStdout>) -> Result<Vec<u64>, String> {
     let mut line = String::new();
     r.read_line(&mut line).map_err(|e| e.to_string())?;
-    let _ = kid.0.wait();
+    let _ = kid.child.wait();
     serde_json::from_str(&line).map_err(|e| format!("sink output: {e}: {line}"))
 }
 
@@ -222,8 +222,8 @@ pub fn frames(a: &TransportArgs) -> Result<serde_json::Value, String> {
         let mut row = json!({"width": w, "height": h, "bytes": bytes});
         for spin in [false, true] {
             let wake = if spin { "spin" } else { "event" };
-            let iox = Pct::of(&iox_frames(w, h, a, spin)?);
-            let uds = Pct::of(&uds_frames(bytes, a, spin)?);
+            let iox = pct_us(&iox_frames(w, h, a, spin)?);
+            let uds = pct_us(&uds_frames(bytes, a, spin)?);
             for (name, p) in [("iceoryx2", iox), ("unix socket copy", uds)] {
                 println!(
                     "{:<12} {:<22} {:>10.1} {:>10.1} {:>10.1}",
@@ -240,10 +240,10 @@ pub fn frames(a: &TransportArgs) -> Result<serde_json::Value, String> {
                 uds.p50 / iox.p50.max(1e-3),
                 uds.p99 / iox.p99.max(1e-3)
             );
-            row[wake] = json!({"iceoryx2": iox.json(), "unix_socket": uds.json(),
+            row[wake] = json!({"iceoryx2": pct_json(&iox), "unix_socket": pct_json(&uds),
                 "socket_over_iceoryx2_p50": uds.p50 / iox.p50.max(1e-3), "socket_over_iceoryx2_p99": uds.p99 / iox.p99.max(1e-3)});
         }
-        let mem = Pct::of(&memcpy_frames(bytes, a.frames));
+        let mem = pct_us(&memcpy_frames(bytes, a.frames));
         println!(
             "{:<12} {:<22} {:>10.1} {:>10.1} {:>10.1}",
             format!("{w}x{h}x3"),
@@ -252,7 +252,7 @@ pub fn frames(a: &TransportArgs) -> Result<serde_json::Value, String> {
             mem.p99,
             mem.max
         );
-        row["memcpy"] = mem.json();
+        row["memcpy"] = pct_json(&mem);
         out.push(row);
     }
     Ok(json!(out))
@@ -279,8 +279,8 @@ pub fn rr(a: &RrArgs) -> Result<serde_json::Value, String> {
         .stdout(Stdio::null())
         .status()
         .map_err(|e| format!("robot: {e}"))?;
-    camera.terminate(Duration::from_secs(5));
-    server.terminate(Duration::from_secs(5));
+    camera.stop(Duration::from_secs(5));
+    server.stop(Duration::from_secs(5));
     if !st.success() {
         return Err("the robot failed".into());
     }
@@ -303,18 +303,18 @@ pub fn rr(a: &RrArgs) -> Result<serde_json::Value, String> {
         e2e.push(s[9] - s[2]);
     }
     let rows = [
-        ("request transport", Pct::of(&req)),
-        ("fill + send response", Pct::of(&fill)),
-        ("response transport", Pct::of(&resp)),
-        ("overhead (sum)", Pct::of(&total)),
-        ("end to end (tiny model)", Pct::of(&e2e)),
+        ("request transport", pct_us(&req)),
+        ("fill + send response", pct_us(&fill)),
+        ("response transport", pct_us(&resp)),
+        ("overhead (sum)", pct_us(&total)),
+        ("end to end (tiny model)", pct_us(&e2e)),
     ];
     println!("request-response overhead without model compute, {} requests ({not_ok} not ok)", a.requests);
     println!("{:<26} {:>10} {:>10} {:>10}", "stage", "p50 µs", "p99 µs", "max µs");
     for (n, p) in &rows {
         println!("{:<26} {:>10.1} {:>10.1} {:>10.1}", n, p.p50, p.p99, p.max);
     }
-    Ok(json!(rows.iter().map(|(n, p)| json!({"stage": n, "pct": p.json()})).collect::<Vec<_>>()))
+    Ok(json!(rows.iter().map(|(n, p)| json!({"stage": n, "pct": pct_json(p)})).collect::<Vec<_>>()))
 }
 
 #[derive(clap::Args, Clone)]
@@ -328,13 +328,13 @@ pub fn idle(a: &IdleArgs) -> Result<serde_json::Value, String> {
     let ns = format!("benchidle{}", std::process::id());
     let mut server = start_server(&ns, "tiny", &[])?;
     std::thread::sleep(Duration::from_millis(500));
-    let pid = server.0.id();
+    let pid = server.child.id();
     let c0 = cpu_seconds(pid)?;
     let t0 = Instant::now();
     std::thread::sleep(Duration::from_secs_f64(a.seconds));
     let c1 = cpu_seconds(pid)?;
     let wall = t0.elapsed().as_secs_f64();
-    server.terminate(Duration::from_secs(5));
+    server.stop(Duration::from_secs(5));
     let pct = 100.0 * (c1 - c0) / wall;
     println!("idle server: {:.3} s of CPU in {wall:.1} s = {pct:.2}% of one core", c1 - c0);
     Ok(json!({"seconds": wall, "cpu_seconds": c1 - c0, "percent_of_core": pct}))

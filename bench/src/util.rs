@@ -1,78 +1,22 @@
-//! Shared pieces of the benchmarks: percentiles, child processes, the lmoe binary.
+//! Shared pieces of the benchmarks: starting lmoe processes, /proc readings, and the
+//! percentile and child-process types of `lmoe_tools`.
 
 use std::io::{BufRead, BufReader};
-use std::path::PathBuf;
-use std::process::{Child, Command, Stdio};
-use std::time::{Duration, Instant};
+use std::process::{Command, Stdio};
 
-use hdrhistogram::Histogram;
 use serde_json::json;
 
-/// Percentiles of nanosecond samples, reported in µs.
-#[derive(Debug, Clone, Copy)]
-pub struct Pct {
-    pub n: u64,
-    pub p50: f64,
-    pub p99: f64,
-    pub max: f64,
+pub use lmoe_tools::child::{lmoe_exe, Kid};
+pub use lmoe_tools::pct::Pcts;
+
+/// Percentiles in µs of nanosecond samples.
+pub fn pct_us(ns: &[u64]) -> Pcts {
+    lmoe_tools::pct::Samples::of(ns.iter().copied()).us()
 }
 
-impl Pct {
-    pub fn of(ns: &[u64]) -> Self {
-        let mut h = Histogram::<u64>::new_with_bounds(1, 3_600_000_000_000, 3).expect("static bounds");
-        for &v in ns {
-            let _ = h.record(v.max(1));
-        }
-        let us = |v: u64| v as f64 / 1e3;
-        Self { n: h.len(), p50: us(h.value_at_quantile(0.5)), p99: us(h.value_at_quantile(0.99)), max: us(h.max()) }
-    }
-    pub fn json(&self) -> serde_json::Value {
-        json!({"n": self.n, "p50_us": self.p50, "p99_us": self.p99, "max_us": self.max})
-    }
-}
-
-/// The `lmoe` binary next to this benchmark (building it when missing).
-pub fn lmoe_exe() -> Result<PathBuf, String> {
-    let me = std::env::current_exe().map_err(|e| format!("current exe: {e}"))?;
-    let dir = me.parent().ok_or("exe has no directory")?;
-    let exe = dir.join("lmoe");
-    if !exe.exists() {
-        let release = dir.file_name().is_some_and(|n| n == "release");
-        let mut c = Command::new(env!("CARGO"));
-        c.args(["build", "-q", "-p", "lmoe", "--bin", "lmoe"]);
-        if release {
-            c.arg("--release");
-        }
-        let st = c.status().map_err(|e| format!("cargo build -p lmoe: {e}"))?;
-        if !st.success() {
-            return Err("building lmoe failed".into());
-        }
-    }
-    Ok(exe)
-}
-
-/// A child killed on drop.
-pub struct Kid(pub Child);
-
-impl Drop for Kid {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-impl Kid {
-    pub fn terminate(&mut self, grace: Duration) {
-        // SAFETY: kill(2) on our own child.
-        unsafe { libc::kill(self.0.id() as i32, libc::SIGTERM) };
-        let end = Instant::now() + grace;
-        while Instant::now() < end {
-            if let Ok(Some(_)) = self.0.try_wait() {
-                return;
-            }
-            std::thread::sleep(Duration::from_millis(20));
-        }
-    }
+/// The JSON the result files carry for percentiles in µs.
+pub fn pct_json(p: &Pcts) -> serde_json::Value {
+    json!({"n": p.n, "p50_us": p.p50, "p99_us": p.p99, "max_us": p.max})
 }
 
 /// Start `lmoe serve --backbone tiny` (or `size`) in `ns` and wait until it answers.
@@ -85,8 +29,8 @@ pub fn start_server(ns: &str, backbone: &str, extra: &[&str]) -> Result<Kid, Str
         .stdout(Stdio::piped())
         .spawn()
         .map_err(|e| format!("starting lmoe serve: {e}"))?;
-    let mut kid = Kid(child);
-    let out = kid.0.stdout.take().ok_or("server stdout")?;
+    let mut kid = Kid::new("server", child);
+    let out = kid.child.stdout.take().ok_or("server stdout")?;
     let mut lines = BufReader::new(out).lines();
     loop {
         match lines.next() {
@@ -107,7 +51,7 @@ pub fn spawn_lmoe(args: &[&str]) -> Result<Kid, String> {
         .stdout(Stdio::null())
         .spawn()
         .map_err(|e| format!("starting lmoe {}: {e}", args.first().unwrap_or(&"")))?;
-    Ok(Kid(child))
+    Ok(Kid::new(args.first().copied().unwrap_or("lmoe"), child))
 }
 
 /// utime + stime of a process in seconds (from /proc).

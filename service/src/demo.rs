@@ -2,13 +2,14 @@
 //! memory, for a bounded time; prints the robot's latency report and stops all three.
 
 use std::io::{BufRead, BufReader};
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{mpsc, Arc};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
+use lmoe_tools::child::Kid;
 
 #[derive(Args, Debug, Clone)]
 pub struct Demo {
@@ -43,33 +44,6 @@ pub struct Demo {
     pub startup_timeout: Duration,
 }
 
-struct Kid {
-    name: &'static str,
-    child: Child,
-}
-
-impl Kid {
-    /// SIGTERM, then SIGKILL after `grace`. Returns whether it exited with status 0.
-    fn stop(&mut self, grace: Duration) -> Result<bool> {
-        if let Some(s) = self.child.try_wait()? {
-            return Ok(s.success());
-        }
-        // SAFETY: plain kill(2) on our own child's pid.
-        unsafe { libc::kill(self.child.id() as i32, libc::SIGTERM) };
-        let end = Instant::now() + grace;
-        while Instant::now() < end {
-            if let Some(s) = self.child.try_wait()? {
-                return Ok(s.success());
-            }
-            std::thread::sleep(Duration::from_millis(20));
-        }
-        tracing::warn!(process = self.name, "did not stop on SIGTERM; killing");
-        let _ = self.child.kill();
-        self.child.wait()?;
-        Ok(false)
-    }
-}
-
 pub fn run(a: Demo, stop: Arc<AtomicBool>) -> Result<()> {
     let backbone = a.size.backbone();
     let exe = std::env::current_exe().context("finding this binary")?;
@@ -77,15 +51,15 @@ pub fn run(a: Demo, stop: Arc<AtomicBool>) -> Result<()> {
     println!(
         "demo: namespace {ns}; model: SYNTHETIC {backbone} (seeded random CLIP backbone and policy heads, not trained weights)"
     );
-    let mut server = Kid {
-        name: "server",
-        child: Command::new(&exe)
+    let mut server = Kid::new(
+        "server",
+        Command::new(&exe)
             .args(["serve", "--namespace", &ns, "--backbone", backbone, "--checkpoint", &a.checkpoint])
             .args(["--backbone-precision", a.backbone_precision.name()])
             .stdout(Stdio::piped())
             .spawn()
             .context("starting the server")?,
-    };
+    );
     // Wait for the server's ready line.
     let out = server.child.stdout.take().context("server stdout")?;
     let (tx, rx) = mpsc::channel();
@@ -107,18 +81,18 @@ pub fn run(a: Demo, stop: Arc<AtomicBool>) -> Result<()> {
             bail!("the server exited during start-up ({s})");
         }
         if stop.load(Ordering::SeqCst) || t0.elapsed() > a.startup_timeout {
-            server.stop(Duration::from_secs(5))?;
+            server.stop(Duration::from_secs(5));
             bail!("the server was not ready within {:?}", a.startup_timeout);
         }
     }
     println!("demo: server ready after {:.1} s", t0.elapsed().as_secs_f64());
-    let mut camera = Kid {
-        name: "camera",
-        child: Command::new(&exe)
+    let mut camera = Kid::new(
+        "camera",
+        Command::new(&exe)
             .args(["camera", "--namespace", &ns, "--source", &a.source, "--fps", &a.fps.to_string()])
             .spawn()
             .context("starting the camera")?,
-    };
+    );
     std::thread::sleep(Duration::from_millis(300));
     let mut robot_cmd = Command::new(&exe);
     robot_cmd.args([
@@ -131,18 +105,18 @@ pub fn run(a: Demo, stop: Arc<AtomicBool>) -> Result<()> {
         &format!("{}s", a.duration.as_secs_f64()),
     ]);
     a.report.pass_to(&mut robot_cmd);
-    let mut robot = Kid { name: "robot", child: robot_cmd.spawn().context("starting the robot")? };
+    let mut robot = Kid::new("robot", robot_cmd.spawn().context("starting the robot")?);
     let robot_ok = loop {
         if let Some(s) = robot.child.try_wait()? {
             break s.success();
         }
         if stop.load(Ordering::SeqCst) {
-            break robot.stop(Duration::from_secs(15))?;
+            break robot.stop(Duration::from_secs(15));
         }
         std::thread::sleep(Duration::from_millis(50));
     };
-    let camera_ok = camera.stop(Duration::from_secs(5))?;
-    let server_ok = server.stop(Duration::from_secs(15))?;
+    let camera_ok = camera.stop(Duration::from_secs(5));
+    let server_ok = server.stop(Duration::from_secs(15));
     println!(
         "demo: robot {}, camera {}, server {}",
         if robot_ok { "ok" } else { "FAILED" },

@@ -4,8 +4,9 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
-use hdrhistogram::Histogram;
 use lmoe_schema::{ActionChunk, StageStamps};
+use lmoe_tools::pct::{Pcts, Samples};
+use lmoe_tools::svg;
 use serde::Serialize;
 
 /// Where the robot's report goes (`lmoe robot` takes these; `lmoe demo` passes them on).
@@ -100,48 +101,15 @@ pub fn overhead_ns(r: &LedgerRow) -> u64 {
     (s[3].saturating_sub(s[2])) + (s[8].saturating_sub(s[7])) + (s[9].saturating_sub(s[8]))
 }
 
-pub fn histogram() -> Histogram<u64> {
-    Histogram::new_with_bounds(1, 3_600_000_000, 3).expect("static bounds are valid")
-}
-
-/// Percentiles in ms of a histogram of µs.
-#[derive(Debug, Clone, Copy, Serialize)]
-pub struct Pcts {
-    pub n: u64,
-    pub p50: f64,
-    pub p95: f64,
-    pub p99: f64,
-    pub max: f64,
-}
-
-pub fn pcts(h: &Histogram<u64>) -> Pcts {
-    let ms = |v: u64| v as f64 / 1e3;
-    Pcts {
-        n: h.len(),
-        p50: ms(h.value_at_quantile(0.5)),
-        p95: ms(h.value_at_quantile(0.95)),
-        p99: ms(h.value_at_quantile(0.99)),
-        max: ms(h.max()),
-    }
-}
-
 /// Per-stage percentiles over the OK rows, plus the overhead line.
 pub fn stage_table(rows: &[LedgerRow]) -> Vec<(String, Pcts)> {
     let ok: Vec<_> = rows.iter().filter(|r| r.is_ok()).collect();
     let mut out = Vec::new();
     for (name, a, b) in STAGES {
-        let mut h = histogram();
-        for r in &ok {
-            let us = r.stamps_ns[b].saturating_sub(r.stamps_ns[a]) / 1000;
-            let _ = h.record(us.max(1));
-        }
-        out.push((name.to_string(), pcts(&h)));
+        let s = Samples::of(ok.iter().map(|r| r.stamps_ns[b].saturating_sub(r.stamps_ns[a])));
+        out.push((name.to_string(), s.ms()));
     }
-    let mut h = histogram();
-    for r in &ok {
-        let _ = h.record((overhead_ns(r) / 1000).max(1));
-    }
-    out.push(("overhead (no model)".to_string(), pcts(&h)));
+    out.push(("overhead (no model)".to_string(), Samples::of(ok.iter().map(|r| overhead_ns(r))).ms()));
     out
 }
 
@@ -194,91 +162,17 @@ pub fn write_ledger(path: &Path, rows: &[LedgerRow]) -> Result<()> {
     Ok(())
 }
 
-fn esc(s: &str) -> String {
-    s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;")
-}
-
 /// An SVG with the end-to-end latency histogram and the per-stage p50 / p99 bars.
-///
-/// Written by hand: two bar charts need no plotting library, and SVG text needs no font
-/// metrics on the machine.
 pub fn write_svg(path: &Path, title: &str, rows: &[LedgerRow]) -> Result<()> {
     let ok: Vec<_> = rows.iter().filter(|r| r.is_ok()).collect();
     let e2e: Vec<f64> = ok.iter().map(|r| r.stamps_ns[9].saturating_sub(r.stamps_ns[2]) as f64 / 1e6).collect();
-    let (w, h) = (900.0, 620.0);
-    let mut s = format!(
-        "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w}\" height=\"{h}\" font-family=\"sans-serif\" font-size=\"12\">\n<rect width=\"100%\" height=\"100%\" fill=\"white\"/>\n<text x=\"20\" y=\"24\" font-size=\"15\">{}</text>\n",
-        esc(title)
-    );
-    // Panel 1: histogram of end-to-end latency.
-    let (x0, y0, pw, ph) = (60.0, 50.0, 800.0, 200.0);
-    s.push_str(&format!(
-        "<text x=\"{x0}\" y=\"{}\">end-to-end latency, {} OK requests (ms)</text>\n",
-        y0 - 6.0,
-        e2e.len()
-    ));
-    if !e2e.is_empty() {
-        let lo = e2e.iter().cloned().fold(f64::INFINITY, f64::min);
-        let hi = e2e.iter().cloned().fold(0.0, f64::max);
-        let bins = 40usize;
-        let span = (hi - lo).max(1e-6);
-        let mut counts = vec![0usize; bins];
-        for v in &e2e {
-            counts[(((v - lo) / span) * bins as f64).min(bins as f64 - 1.0) as usize] += 1;
-        }
-        let cmax = *counts.iter().max().unwrap_or(&1) as f64;
-        let bw = pw / bins as f64;
-        for (i, c) in counts.iter().enumerate() {
-            let bh = ph * *c as f64 / cmax;
-            s.push_str(&format!(
-                "<rect x=\"{:.1}\" y=\"{:.1}\" width=\"{:.1}\" height=\"{:.1}\" fill=\"#4477aa\"/>\n",
-                x0 + i as f64 * bw,
-                y0 + ph - bh,
-                (bw - 1.0).max(0.5),
-                bh
-            ));
-        }
-        s.push_str(&format!(
-            "<line x1=\"{x0}\" y1=\"{}\" x2=\"{}\" y2=\"{}\" stroke=\"black\"/>\n<text x=\"{x0}\" y=\"{}\">{lo:.3}</text>\n<text x=\"{}\" y=\"{}\" text-anchor=\"end\">{hi:.3}</text>\n<text x=\"{}\" y=\"{}\">count max {cmax}</text>\n",
-            y0 + ph, x0 + pw, y0 + ph, y0 + ph + 14.0, x0 + pw, y0 + ph + 14.0, x0 + pw - 120.0, y0 + 12.0
-        ));
-    }
-    // Panel 2: per-stage p50 and p99 (log scale, ms).
     let table = stage_table(rows);
-    let (x0, y0, pw) = (200.0, 320.0, 560.0);
-    s.push_str(&format!(
-        "<text x=\"20\" y=\"{}\">per-stage latency, p50 (dark) and p99 (light), log scale</text>\n",
-        y0 - 14.0
-    ));
-    let vmax = table.iter().map(|(_, p)| p.p99).fold(1e-3, f64::max);
-    let lmin = -3.0f64; // 1 µs
-    let lmax = vmax.log10().ceil().max(lmin + 1.0);
-    let scale = |v: f64| pw * ((v.max(1e-3).log10() - lmin) / (lmax - lmin)).clamp(0.0, 1.0);
-    for (i, (name, p)) in table.iter().enumerate() {
-        let y = y0 + i as f64 * 26.0;
-        s.push_str(&format!(
-            "<text x=\"{}\" y=\"{:.1}\" text-anchor=\"end\">{}</text>\n",
-            x0 - 8.0,
-            y + 14.0,
-            esc(name)
-        ));
-        s.push_str(&format!(
-            "<rect x=\"{x0}\" y=\"{y:.1}\" width=\"{:.1}\" height=\"9\" fill=\"#99bbdd\"/>\n",
-            scale(p.p99)
-        ));
-        s.push_str(&format!(
-            "<rect x=\"{x0}\" y=\"{:.1}\" width=\"{:.1}\" height=\"9\" fill=\"#224466\"/>\n",
-            y + 9.0,
-            scale(p.p50)
-        ));
-        s.push_str(&format!(
-            "<text x=\"{:.1}\" y=\"{:.1}\">{:.3} / {:.3}</text>\n",
-            x0 + scale(p.p99) + 6.0,
-            y + 14.0,
-            p.p50,
-            p.p99
-        ));
-    }
-    s.push_str("</svg>\n");
-    std::fs::write(path, s).with_context(|| format!("writing {}", path.display()))
+    let labels: Vec<String> = table.iter().map(|(n, _)| n.clone()).collect();
+    let p50 = table.iter().map(|(_, p)| p.p50).collect();
+    let p99 = table.iter().map(|(_, p)| p.p99).collect();
+    let charts = [
+        svg::histogram(&format!("{title}: end-to-end latency of {} OK requests", e2e.len()), "ms", &e2e, 40),
+        svg::bars("per-stage latency (ms, log scale)", "ms", &labels, &[("p50", p50), ("p99", p99)], true),
+    ];
+    std::fs::write(path, svg::stack(&charts)).with_context(|| format!("writing {}", path.display()))
 }

@@ -13,6 +13,8 @@ use clap::Args;
 use lmoe_client::{monotonic_ns, ActQuery, ClientError, Peer, PolicyClient, Reply};
 use lmoe_schema::Status;
 
+use lmoe_tools::pct::Samples;
+
 use crate::report::{self, LedgerRow};
 
 #[derive(Args, Debug, Clone)]
@@ -130,7 +132,7 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
     let deadline = a.timeout;
     let mut arm = Arm { q: vec![0.0; a.dof] };
     let mut book = Book::default();
-    let mut ages = report::histogram();
+    let mut ages = Samples::default();
     let mut sent = 0u64;
     let mut retry_at = Instant::now();
     let start = Instant::now();
@@ -176,7 +178,7 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
         if let Some((act, capture_ns)) = book.queue.pop_front() {
             arm.apply(&act);
             book.tally.executed += 1;
-            let _ = ages.record((monotonic_ns().saturating_sub(capture_ns) / 1000).max(1));
+            ages.record(monotonic_ns().saturating_sub(capture_ns));
         } else {
             book.tally.starved_ticks += 1;
         }
@@ -225,7 +227,7 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
         report::write_svg(p, &format!("lmoe robot, namespace {}, {:.0} Hz", a.ns.namespace, a.rate_hz), &book.rows)?;
     }
     let table = report::stage_table(&book.rows);
-    let age = report::pcts(&ages);
+    let age = ages.ms();
     if a.report.json {
         let stages: serde_json::Map<String, serde_json::Value> =
             table.iter().map(|(n, p)| (n.clone(), serde_json::to_value(p).unwrap_or_default())).collect();

@@ -107,26 +107,10 @@ pub fn assert_close(what: &str, ours: &[f32], golden: &[f32], rel: f32) {
     assert!(d <= rel * scale, "{what}: max abs diff {d:e} exceeds {rel:e} x scale {scale}");
 }
 
-/// Path of the `lmoe` binary of this build profile, built once on first use (the tests
-/// crate cannot depend on another package's binary directly).
+/// Path of the `lmoe` binary of this build profile, brought up to date once per test
+/// process (the tests crate cannot depend on another package's binary directly).
 pub fn lmoe_bin() -> PathBuf {
-    static BUILT: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
-    BUILT
-        .get_or_init(|| {
-            let exe = std::env::current_exe().expect("test exe path");
-            // target/<profile>/deps/<test> -> target/<profile>
-            let profile_dir = exe.parent().and_then(Path::parent).expect("target dir").to_path_buf();
-            let release = profile_dir.file_name().is_some_and(|n| n == "release");
-            let mut cmd = std::process::Command::new(env!("CARGO"));
-            cmd.args(["build", "-q", "-p", "lmoe", "--bin", "lmoe"]).current_dir(repo_root());
-            if release {
-                cmd.arg("--release");
-            }
-            let st = cmd.status().expect("cargo build -p lmoe");
-            assert!(st.success(), "building lmoe failed");
-            profile_dir.join("lmoe")
-        })
-        .clone()
+    lmoe_tools::child::lmoe_exe().unwrap_or_else(|e| panic!("{e}"))
 }
 
 /// Run `lmoe` with arguments; returns (status success, stdout, stderr).
@@ -152,55 +136,8 @@ pub fn write_f32(path: &Path, tensors: &[(&str, Vec<usize>, Vec<f32>)], meta: Ha
 }
 
 /// A child process killed (SIGKILL) and reaped on drop, so a failing test leaves nothing
-/// running.
-pub struct Proc {
-    pub child: std::process::Child,
-    pub name: String,
-}
-
-impl Proc {
-    /// Start `lmoe` with arguments; stdout and stderr go to files in `logs` named after
-    /// `name`.
-    pub fn lmoe(name: &str, args: &[&str], logs: &Path) -> Self {
-        let out = std::fs::File::create(logs.join(format!("{name}.out"))).expect("log file");
-        let err = std::fs::File::create(logs.join(format!("{name}.err"))).expect("log file");
-        let child = std::process::Command::new(lmoe_bin())
-            .args(args)
-            .env("RUST_LOG", "info")
-            .stdout(out)
-            .stderr(err)
-            .spawn()
-            .expect("spawn lmoe");
-        Self { child, name: name.to_string() }
-    }
-
-    /// Send a signal (SIGTERM, SIGKILL, ...).
-    pub fn signal(&self, sig: i32) {
-        // SAFETY: kill(2) on our own child.
-        unsafe { libc::kill(self.child.id() as i32, sig) };
-    }
-
-    /// Wait for exit up to `timeout`; None if still running.
-    pub fn wait_timeout(&mut self, timeout: std::time::Duration) -> Option<std::process::ExitStatus> {
-        let end = std::time::Instant::now() + timeout;
-        loop {
-            if let Ok(Some(s)) = self.child.try_wait() {
-                return Some(s);
-            }
-            if std::time::Instant::now() >= end {
-                return None;
-            }
-            std::thread::sleep(std::time::Duration::from_millis(20));
-        }
-    }
-}
-
-impl Drop for Proc {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
+/// running; `Proc::lmoe(name, args, logs)` starts `lmoe` with its output in `logs`.
+pub use lmoe_tools::child::Kid as Proc;
 
 /// A namespace no other test or run uses.
 pub fn unique_namespace(tag: &str) -> String {

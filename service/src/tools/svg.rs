@@ -1,6 +1,7 @@
-//! Small SVG charts for the benchmark report: grouped bars (linear or log scale) and
-//! lines with points. Hand-written: a few rectangles and polylines need no plotting crate,
-//! and SVG text needs no font metrics on the machine.
+//! The one SVG writer: grouped bars (linear or log scale), lines with points and a
+//! histogram, each a [`Chart`]; [`stack`] puts several in one file. Hand-written: a few
+//! rectangles and polylines need no plotting crate, and SVG text needs no font metrics on
+//! the machine.
 
 use std::fmt::Write;
 
@@ -10,20 +11,59 @@ fn esc(s: &str) -> String {
     s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;")
 }
 
-fn header(w: f64, h: f64, title: &str) -> String {
-    format!(
-        "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w}\" height=\"{h}\" font-family=\"sans-serif\" font-size=\"12\">\n<rect width=\"100%\" height=\"100%\" fill=\"white\"/>\n<text x=\"16\" y=\"22\" font-size=\"15\">{}</text>\n",
-        esc(title)
-    )
+/// One chart: its size and its SVG elements (without the document around them).
+#[derive(Debug, Clone)]
+pub struct Chart {
+    pub width: f64,
+    pub height: f64,
+    body: String,
+}
+
+impl Chart {
+    fn new(width: f64, height: f64, title: &str) -> Self {
+        let body = format!(
+            "<rect width=\"{width}\" height=\"{height}\" fill=\"white\"/>\n<text x=\"16\" y=\"22\" font-size=\"15\">{}</text>\n",
+            esc(title)
+        );
+        Self { width, height, body }
+    }
+
+    /// The chart as a whole SVG document.
+    pub fn svg(&self) -> String {
+        stack(std::slice::from_ref(self))
+    }
+}
+
+impl std::fmt::Display for Chart {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.svg())
+    }
+}
+
+/// Charts one above the other in one SVG document.
+pub fn stack(charts: &[Chart]) -> String {
+    let w = charts.iter().map(|c| c.width).fold(0.0, f64::max);
+    let h: f64 = charts.iter().map(|c| c.height).sum();
+    let mut s = format!(
+        "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w}\" height=\"{h}\" font-family=\"sans-serif\" font-size=\"12\">\n<rect width=\"100%\" height=\"100%\" fill=\"white\"/>\n"
+    );
+    let mut y = 0.0;
+    for c in charts {
+        let _ = writeln!(s, "<svg y=\"{y}\" width=\"{}\" height=\"{}\">\n{}</svg>", c.width, c.height, c.body);
+        y += c.height;
+    }
+    s.push_str("</svg>\n");
+    s
 }
 
 /// Grouped horizontal bars: one group per label, one bar per series.
-pub fn bars(title: &str, unit: &str, labels: &[String], series: &[(&str, Vec<f64>)], log: bool) -> String {
+pub fn bars(title: &str, unit: &str, labels: &[String], series: &[(&str, Vec<f64>)], log: bool) -> Chart {
     let bar_h = 12.0;
     let group_h = bar_h * series.len() as f64 + 10.0;
     let (x0, y0, pw) = (230.0, 56.0, 560.0);
     let h = y0 + group_h * labels.len() as f64 + 40.0;
-    let mut s = header(900.0, h, title);
+    let mut c = Chart::new(900.0, h, title);
+    let s = &mut c.body;
     let vmax = series.iter().flat_map(|(_, v)| v.iter().cloned()).filter(|v| v.is_finite()).fold(1e-9, f64::max);
     let vmin = series
         .iter()
@@ -77,15 +117,16 @@ pub fn bars(title: &str, unit: &str, labels: &[String], series: &[(&str, Vec<f64
         }
     }
     let axis = if log { format!("log scale, {unit}, 10^{lo} .. 10^{hi}") } else { format!("{unit}, 0 .. {hi:.3}") };
-    let _ = writeln!(s, "<text x=\"{x0}\" y=\"{:.1}\" fill=\"#555\">{}</text>\n</svg>", h - 12.0, esc(&axis));
-    s
+    let _ = writeln!(s, "<text x=\"{x0}\" y=\"{:.1}\" fill=\"#555\">{}</text>", h - 12.0, esc(&axis));
+    c
 }
 
 /// Lines with points: one polyline per series over shared x values.
-pub fn lines(title: &str, xlabel: &str, ylabel: &str, xs: &[f64], series: &[(&str, Vec<f64>)]) -> String {
+pub fn lines(title: &str, xlabel: &str, ylabel: &str, xs: &[f64], series: &[(&str, Vec<f64>)]) -> Chart {
     let (w, h) = (820.0, 460.0);
     let (x0, y0, pw, ph) = (80.0, 60.0, 680.0, 320.0);
-    let mut s = header(w, h, title);
+    let mut chart = Chart::new(w, h, title);
+    let s = &mut chart.body;
     let xmax = xs.iter().cloned().fold(1e-9, f64::max);
     let xmin = xs.iter().cloned().fold(f64::INFINITY, f64::min).min(0.0);
     let ymax = series.iter().flat_map(|(_, v)| v.iter().cloned()).filter(|v| v.is_finite()).fold(1e-9, f64::max) * 1.1;
@@ -146,6 +187,48 @@ pub fn lines(title: &str, xlabel: &str, ylabel: &str, xs: &[f64], series: &[(&st
             esc(name)
         );
     }
-    s.push_str("</svg>\n");
-    s
+    chart
+}
+
+/// A histogram of `values` in `bins` equal bins between their least and greatest value.
+pub fn histogram(title: &str, unit: &str, values: &[f64], bins: usize) -> Chart {
+    let (x0, y0, pw, ph) = (60.0, 50.0, 800.0, 200.0);
+    let mut chart = Chart::new(900.0, 290.0, title);
+    let s = &mut chart.body;
+    let vals: Vec<f64> = values.iter().copied().filter(|v| v.is_finite()).collect();
+    if vals.is_empty() || bins == 0 {
+        let _ = writeln!(s, "<text x=\"{x0}\" y=\"{}\">no values</text>", y0 + 20.0);
+        return chart;
+    }
+    let lo = vals.iter().copied().fold(f64::INFINITY, f64::min);
+    let hi = vals.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    let span = (hi - lo).max(1e-6);
+    let mut counts = vec![0usize; bins];
+    for v in &vals {
+        counts[(((v - lo) / span) * bins as f64).min(bins as f64 - 1.0) as usize] += 1;
+    }
+    let cmax = counts.iter().copied().max().unwrap_or(1).max(1) as f64;
+    let bw = pw / bins as f64;
+    for (i, n) in counts.iter().enumerate() {
+        let bh = ph * *n as f64 / cmax;
+        let _ = writeln!(
+            s,
+            "<rect x=\"{:.1}\" y=\"{:.1}\" width=\"{:.1}\" height=\"{bh:.1}\" fill=\"{}\"/>",
+            x0 + i as f64 * bw,
+            y0 + ph - bh,
+            (bw - 1.0).max(0.5),
+            COLORS[0]
+        );
+    }
+    let _ = writeln!(
+        s,
+        "<line x1=\"{x0}\" y1=\"{0}\" x2=\"{1}\" y2=\"{0}\" stroke=\"black\"/>\n<text x=\"{x0}\" y=\"{2}\">{lo:.3} {unit}</text>\n<text x=\"{1}\" y=\"{2}\" text-anchor=\"end\">{hi:.3} {unit}</text>\n<text x=\"{3}\" y=\"{4}\">{5} values, tallest bin {cmax}</text>",
+        y0 + ph,
+        x0 + pw,
+        y0 + ph + 14.0,
+        x0 + pw - 200.0,
+        y0 + 12.0,
+        vals.len()
+    );
+    chart
 }

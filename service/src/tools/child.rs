@@ -1,0 +1,109 @@
+//! Child processes that cannot outlive their owner, and the `lmoe` binary of this build.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::OnceLock;
+use std::time::{Duration, Instant};
+
+/// A child process, killed (SIGKILL) and reaped on drop, so a failing test or an
+/// interrupted benchmark leaves nothing running.
+pub struct Kid {
+    pub child: Child,
+    pub name: String,
+}
+
+impl Kid {
+    pub fn new(name: &str, child: Child) -> Self {
+        Self { child, name: name.to_string() }
+    }
+
+    /// Start `lmoe` of this build with `args`; stdout and stderr go to `logs/NAME.out` and
+    /// `logs/NAME.err`. Panics if it cannot start (for tests).
+    pub fn lmoe(name: &str, args: &[&str], logs: &Path) -> Self {
+        let file = |ext: &str| {
+            let p = logs.join(format!("{name}.{ext}"));
+            std::fs::File::create(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()))
+        };
+        let exe = lmoe_exe().unwrap_or_else(|e| panic!("{e}"));
+        let child = Command::new(exe)
+            .args(args)
+            .env("RUST_LOG", "info")
+            .stdout(file("out"))
+            .stderr(file("err"))
+            .spawn()
+            .unwrap_or_else(|e| panic!("starting lmoe {name}: {e}"));
+        Self::new(name, child)
+    }
+
+    /// Send a signal (SIGTERM, SIGKILL, ...) to the child.
+    pub fn signal(&self, sig: i32) {
+        // SAFETY: kill(2) on our own child's pid; no memory is passed.
+        unsafe { libc::kill(self.child.id() as i32, sig) };
+    }
+
+    /// Wait for the child's exit up to `timeout`; `None` if it still runs.
+    pub fn wait_timeout(&mut self, timeout: Duration) -> Option<ExitStatus> {
+        let end = Instant::now() + timeout;
+        loop {
+            if let Ok(Some(s)) = self.child.try_wait() {
+                return Some(s);
+            }
+            if Instant::now() >= end {
+                return None;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+
+    /// SIGTERM, then SIGKILL after `grace`; returns whether it exited with status 0 on its
+    /// own.
+    pub fn stop(&mut self, grace: Duration) -> bool {
+        if let Ok(Some(s)) = self.child.try_wait() {
+            return s.success();
+        }
+        self.signal(libc::SIGTERM);
+        match self.wait_timeout(grace) {
+            Some(s) => s.success(),
+            None => {
+                let _ = self.child.kill();
+                let _ = self.child.wait();
+                false
+            }
+        }
+    }
+}
+
+impl Drop for Kid {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// The `lmoe` binary of the build profile this process runs from (`target/<profile>/`),
+/// brought up to date once per process with `cargo build` (a test or benchmark must not
+/// run a stale server).
+pub fn lmoe_exe() -> Result<PathBuf, String> {
+    static BUILT: OnceLock<Result<PathBuf, String>> = OnceLock::new();
+    BUILT.get_or_init(build).clone()
+}
+
+fn build() -> Result<PathBuf, String> {
+    let me = std::env::current_exe().map_err(|e| format!("this executable's path: {e}"))?;
+    let mut dir = me.parent().ok_or("this executable has no directory")?;
+    // Tests run from target/<profile>/deps.
+    if dir.file_name().is_some_and(|n| n == "deps") {
+        dir = dir.parent().ok_or("deps has no parent")?;
+    }
+    let release = dir.file_name().is_some_and(|n| n == "release");
+    let mut c = Command::new(env!("CARGO"));
+    c.args(["build", "-q", "-p", "lmoe", "--bin", "lmoe"]).current_dir(env!("CARGO_MANIFEST_DIR"));
+    if release {
+        c.arg("--release");
+    }
+    let st = c.stdin(Stdio::null()).status().map_err(|e| format!("cargo build -p lmoe: {e}"))?;
+    if !st.success() {
+        return Err("building lmoe failed".into());
+    }
+    Ok(dir.join("lmoe"))
+}
