@@ -31,7 +31,8 @@ pub struct ChaosArgs {
 struct Round {
     seed: u64,
     seconds: f64,
-    actions: serde_json::Value,
+    /// What the chaos peer did, by kind, and how often.
+    actions: std::collections::BTreeMap<String, u64>,
     server_alive: bool,
     probe_ok: bool,
     probe_status: String,
@@ -99,7 +100,7 @@ pub fn chaos(a: &ChaosArgs) -> Result<(), String> {
         if !out.status.success() {
             return Err(format!("lmoe chaos failed: {}", String::from_utf8_lossy(&out.stderr)));
         }
-        let actions: serde_json::Value =
+        let actions: std::collections::BTreeMap<String, u64> =
             serde_json::from_slice(&out.stdout).map_err(|e| format!("chaos summary: {e}"))?;
         let server_alive = matches!(server.child.try_wait(), Ok(None));
         let (probe_status, probe_ms) = if server_alive { probe(&ns)? } else { (Status::Internal, f64::NAN) };

@@ -9,13 +9,16 @@ use std::time::{Duration, Instant};
 
 use candle_core::{Device, Tensor};
 use lmoe_model::engine::{ImageInput, Noise, StepRequest};
-use lmoe_model::{Backbone, Engine, FrameRef, Mode, Policy, PolicyConfig, Precision, Target};
+use lmoe_model::{Backbone, Engine, FrameRef, Mode, Policy, Precision, Target};
+
+use crate::results::{Bf16Figures, ModelResult, Reference, Stage};
+use crate::util::Size;
 
 #[derive(clap::Args)]
 pub struct ModelArgs {
     /// default (ViT-B/16 + the MODEL.md heads) or tiny.
-    #[arg(long, default_value = "default")]
-    pub size: String,
+    #[arg(long, value_enum, default_value_t = Size::Default)]
+    pub size: Size,
     /// Timed runs per stage (after one warm-up).
     #[arg(long, default_value_t = 3)]
     pub runs: usize,
@@ -85,17 +88,13 @@ fn synthetic_frame(h: usize, w: usize, seed: u64) -> Vec<u8> {
     img
 }
 
-pub fn model(a: ModelArgs) -> Result<serde_json::Value, String> {
+pub fn model(a: ModelArgs) -> Result<ModelResult, String> {
     let dev = Device::Cpu;
-    let (bsize, cfg) = match a.size.as_str() {
-        "default" => ("vit-b16", PolicyConfig::default_config()),
-        "tiny" => ("tiny", PolicyConfig::tiny()),
-        o => return Err(format!("--size {o}: expected default or tiny")),
-    };
+    let (bsize, cfg) = (a.size.backbone(), a.size.config());
     let t_load = Instant::now();
     let mut backbone = std::sync::Arc::new(Backbone::synthetic(bsize, 0, &dev).map_err(|e| e.to_string())?);
-    let policy =
-        Policy::synthetic(cfg.clone(), &a.size, 1, backbone.tokenizer.max_tokens(), &dev).map_err(|e| e.to_string())?;
+    let policy = Policy::synthetic(cfg.clone(), a.size.name(), 1, backbone.tokenizer.max_tokens(), &dev)
+        .map_err(|e| e.to_string())?;
     let load = t_load.elapsed();
     let engine = Engine::new(backbone.clone(), 16);
     let (h, w) = (480, 640);
@@ -201,11 +200,16 @@ pub fn model(a: ModelArgs) -> Result<serde_json::Value, String> {
             );
             println!("bf16 vision features: lowest cosine to f32 over the 10 views {cos:.6}");
             println!("peak RSS with both f32 and bf16 weights resident: {:.0} MiB", peak_rss_mib());
-            serde_json::json!({"vision_ms": vis, "whole_step_ms": step, "min_view_cosine": cos, "peak_rss_mib": peak_rss_mib()})
+            Some(Bf16Figures {
+                vision_ms: vis,
+                whole_step_ms: step,
+                min_view_cosine: cos,
+                peak_rss_mib: peak_rss_mib(),
+            })
         }
         Some(Err(e)) => {
             println!("bf16 backbone: not run ({e})");
-            serde_json::Value::Null
+            None
         }
         None => return Err("the backbone is still shared".into()),
     };
@@ -215,7 +219,7 @@ pub fn model(a: ModelArgs) -> Result<serde_json::Value, String> {
     let portable = {
         let target = Target::new(&dev, Mode::Portable);
         let bb = std::sync::Arc::new(Backbone::synthetic(bsize, 0, &target).map_err(|e| e.to_string())?);
-        let p = Policy::synthetic(cfg.clone(), &a.size, 1, bb.tokenizer.max_tokens(), &target)
+        let p = Policy::synthetic(cfg.clone(), a.size.name(), 1, bb.tokenizer.max_tokens(), &target)
             .map_err(|e| e.to_string())?;
         let e = Engine::new(bb, 16);
         e.step(&p, &req).map_err(|e| e.to_string())?;
@@ -229,21 +233,22 @@ pub fn model(a: ModelArgs) -> Result<serde_json::Value, String> {
         portable_ms / whole
     );
     let theirs = reference(&a, whole);
-    let v = serde_json::json!({
-        "size": a.size,
-        "runs": a.runs,
-        "threads": candle_core::utils::get_num_threads(),
-        "stages": rows.iter().map(|r| serde_json::json!({"name": r.name, "median_ms": r.median.as_secs_f64() * 1e3})).collect::<Vec<_>>(),
-        "text_cached_ms": text_cached.as_secs_f64() * 1e3,
-        "whole_step_ms": whole,
-        "whole_step_portable_ms": portable_ms,
-        "peak_rss_mib": peak_rss,
-        "bf16": bf16,
-        "reference": theirs.as_ref().map(|(t, text)| serde_json::json!({"whole_step_ms": t, "output": text})),
-        "ratio_lmoe_over_pytorch": theirs.as_ref().map(|(t, _)| whole / t),
-    });
+    let v = ModelResult {
+        size: a.size.to_string(),
+        runs: a.runs,
+        threads: candle_core::utils::get_num_threads(),
+        stages: rows.iter().map(|r| Stage { name: r.name.into(), median_ms: r.median.as_secs_f64() * 1e3 }).collect(),
+        text_cached_ms: text_cached.as_secs_f64() * 1e3,
+        whole_step_ms: whole,
+        whole_step_portable_ms: portable_ms,
+        peak_rss_mib: peak_rss,
+        bf16,
+        ratio_lmoe_over_pytorch: theirs.as_ref().map(|(t, _)| whole / t),
+        reference: theirs.map(|(whole_step_ms, output)| Reference { whole_step_ms, output }),
+    };
     if let Some(p) = &a.json_out {
-        std::fs::write(p, v.to_string()).map_err(|e| format!("{}: {e}", p.display()))?;
+        let text = serde_json::to_string(&v).map_err(|e| e.to_string())?;
+        std::fs::write(p, text).map_err(|e| format!("{}: {e}", p.display()))?;
     }
     Ok(v)
 }
@@ -268,7 +273,7 @@ fn reference(a: &ModelArgs, ours_ms: f64) -> Option<(f64, String)> {
         return None;
     }
     println!("\nPyTorch reference, same machine, same invocation:");
-    let args = ["bench", "--size", &a.size, "--dtype", "f32", "--threads", "2", "--runs", &a.runs.to_string()];
+    let args = ["bench", "--size", a.size.name(), "--dtype", "f32", "--threads", "2", "--runs", &a.runs.to_string()];
     match Command::new(&a.python).arg(&path).args(args).output() {
         Ok(o) => {
             let text = String::from_utf8_lossy(&o.stdout);

@@ -6,11 +6,11 @@ use std::process::{Command, Stdio};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use crate::results::{PreprocessRow, RobotReport, RobotsRow, Scaling};
 use candle_core::Device;
 use lmoe_model::{Backbone, Engine, FrameRef, Policy, PolicyConfig, Preprocessor};
-use serde_json::json;
 
-use crate::util::{lmoe_exe, spawn_lmoe, start_server};
+use crate::util::{lmoe_exe, spawn_lmoe, start_server, Size};
 
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));
@@ -41,12 +41,9 @@ fn fit(xs: &[f64], ys: &[f64]) -> (f64, f64) {
 }
 
 /// The DDIM loop at `size` for several step counts and expert counts.
-pub fn ddim_and_experts(size: &str, runs: usize) -> Result<serde_json::Value, String> {
+pub fn ddim_and_experts(size: Size, runs: usize) -> Result<Scaling, String> {
     let dev = Device::Cpu;
-    let (bsize, base) = match size {
-        "default" => ("vit-b16", PolicyConfig::default_config()),
-        _ => ("tiny", PolicyConfig::tiny()),
-    };
+    let (bsize, base) = (size.backbone(), size.config());
     let backbone = Arc::new(Backbone::synthetic(bsize, 0, &dev).map_err(|e| e.to_string())?);
     let engine = Engine::new(backbone.clone(), 4);
     let max = backbone.tokenizer.max_tokens();
@@ -54,7 +51,7 @@ pub fn ddim_and_experts(size: &str, runs: usize) -> Result<serde_json::Value, St
     let proprio = vec![0.0f32; base.proprio_dim];
     let noise = lmoe_model::engine::noise_from_seed(0, base.horizon * base.action_dim);
     let loop_ms = |cfg: PolicyConfig| -> Result<f64, String> {
-        let p = Policy::synthetic(cfg, size, 1, max, &dev).map_err(|e| e.to_string())?;
+        let p = Policy::synthetic(cfg, size.name(), 1, max, &dev).map_err(|e| e.to_string())?;
         let mut err = None;
         let t = dev.with_context(|| {
             time_ms(runs, || {
@@ -92,15 +89,21 @@ pub fn ddim_and_experts(size: &str, runs: usize) -> Result<serde_json::Value, St
     }
     let spread = exp_ms.iter().cloned().fold(0.0, f64::max) / exp_ms.iter().cloned().fold(f64::INFINITY, f64::min);
     println!("  max / min over expert counts: {spread:.2}x");
-    Ok(json!({
-        "size": size, "runs": runs,
-        "steps": steps, "loop_ms_by_steps": step_ms, "slope_ms_per_step": slope, "intercept_ms": icpt,
-        "experts": experts, "loop_ms_by_experts": exp_ms, "experts_max_over_min": spread,
-    }))
+    Ok(Scaling {
+        size: size.to_string(),
+        runs,
+        steps: steps.to_vec(),
+        loop_ms_by_steps: step_ms,
+        slope_ms_per_step: slope,
+        intercept_ms: icpt,
+        experts: experts.to_vec(),
+        loop_ms_by_experts: exp_ms,
+        experts_max_over_min: spread,
+    })
 }
 
 /// Preprocessing time by frame size (in process).
-pub fn preprocess_by_size(sizes: &[(u32, u32)], runs: usize) -> serde_json::Value {
+pub fn preprocess_by_size(sizes: &[(u32, u32)], runs: usize) -> Vec<PreprocessRow> {
     let mut pre = Preprocessor::new(224);
     let mut out = Vec::new();
     println!("preprocessing (10 views to 224 x 224) by frame size:");
@@ -111,13 +114,13 @@ pub fn preprocess_by_size(sizes: &[(u32, u32)], runs: usize) -> serde_json::Valu
             let _ = pre.run(&fr);
         });
         println!("  {w}x{h}: {t:.2} ms");
-        out.push(json!({"width": w, "height": h, "megapixels": (w * h) as f64 / 1e6, "preprocess_ms": t}));
+        out.push(PreprocessRow { width: w, height: h, megapixels: (w * h) as f64 / 1e6, preprocess_ms: t });
     }
-    json!(out)
+    out
 }
 
 /// Robots sharing one tiny-model server: per-robot end-to-end latency and throughput.
-pub fn robots(counts: &[usize], seconds: f64) -> Result<serde_json::Value, String> {
+pub fn robots(counts: &[usize], seconds: f64) -> Result<Vec<RobotsRow>, String> {
     let ns = format!("benchrobots{}", std::process::id());
     let mut server = start_server(&ns, "tiny", &[])?;
     let mut camera = spawn_lmoe(&["camera", "--namespace", &ns, "--fps", "30"])?;
@@ -143,21 +146,27 @@ pub fn robots(counts: &[usize], seconds: f64) -> Result<serde_json::Value, Strin
         for k in kids {
             let o = k.wait_with_output().map_err(|e| e.to_string())?;
             let text = String::from_utf8_lossy(&o.stdout);
-            let v: serde_json::Value =
-                serde_json::from_str(text.lines().last().unwrap_or("{}")).map_err(|e| format!("robot report: {e}"))?;
-            ok += v["ok"].as_u64().unwrap_or(0);
-            starved += v["starved_ticks"].as_u64().unwrap_or(0);
-            p50.push(v["stages_ms"]["end to end"]["p50"].as_f64().unwrap_or(f64::NAN));
-            p99.push(v["stages_ms"]["end to end"]["p99"].as_f64().unwrap_or(f64::NAN));
+            let r = RobotReport::from_output(&text)?;
+            ok += r.ok;
+            starved += r.starved_ticks;
+            let e2e = r.stage("end to end")?;
+            p50.push(e2e.p50);
+            p99.push(e2e.p99);
         }
         let (m50, m99) = (median(p50), p99.iter().cloned().fold(0.0, f64::max));
         println!(
             "  {n} robots: end-to-end p50 {m50:.2} ms (median over robots), p99 {m99:.2} ms (worst robot), {:.1} chunks/s in all, {starved} dry ticks",
             ok as f64 / seconds
         );
-        out.push(json!({"robots": n, "e2e_p50_ms": m50, "e2e_p99_ms": m99, "chunks_per_s": ok as f64 / seconds, "starved_ticks": starved}));
+        out.push(RobotsRow {
+            robots: n,
+            e2e_p50_ms: m50,
+            e2e_p99_ms: m99,
+            chunks_per_s: ok as f64 / seconds,
+            starved_ticks: starved,
+        });
     }
     camera.stop(Duration::from_secs(5));
     server.stop(Duration::from_secs(5));
-    Ok(json!(out))
+    Ok(out)
 }

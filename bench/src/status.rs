@@ -5,15 +5,15 @@ use std::time::{Duration, Instant};
 
 use clap::Args;
 use lmoe_client::{ControlClient, Peer};
-use serde_json::json;
 
-use crate::util::{pct_json, pct_us, spawn_lmoe, start_server, Pcts};
+use crate::results::StatusResult;
+use crate::util::{pct_us, spawn_lmoe, start_server, Pcts, Size};
 
 #[derive(Args, Debug, Clone)]
 pub struct StatusArgs {
     /// Model size: `default` (the ViT-B/16 shapes) or `tiny`.
-    #[arg(long, default_value = "default")]
-    pub size: String,
+    #[arg(long, value_enum, default_value_t = Size::Default)]
+    pub size: Size,
     /// Status calls per phase.
     #[arg(long, default_value_t = 50)]
     pub calls: usize,
@@ -39,7 +39,7 @@ fn calls(ctl: &ControlClient, n: usize, gap: Duration) -> Result<(Pcts, u64), St
 
 pub fn status(a: &StatusArgs) -> Result<(), String> {
     let ns = format!("bench-status-{}", std::process::id());
-    let mut server = start_server(&ns, &a.size, &[])?;
+    let mut server = start_server(&ns, a.size.name(), &[])?;
     let peer = Peer::new(&ns, "bench-status").map_err(|e| e.to_string())?;
     let ctl = ControlClient::new(&peer).map_err(|e| e.to_string())?;
     let gap = Duration::from_millis(a.gap_ms);
@@ -66,7 +66,13 @@ pub fn status(a: &StatusArgs) -> Result<(), String> {
         "status latency, {} size: idle p50 {:.0} / p99 {:.0} us; computing p50 {:.0} / p99 {:.0} us ({} steps in {:.1} s meanwhile)",
         a.size, idle.p50, idle.p99, busy.p50, busy.p99, steps, secs
     );
-    let j = json!({"size": a.size, "idle": pct_json(&idle), "computing": pct_json(&busy), "steps_meanwhile": steps, "seconds": secs});
+    let j = StatusResult {
+        size: a.size.to_string(),
+        idle: idle.into(),
+        computing: busy.into(),
+        steps_meanwhile: steps,
+        seconds: secs,
+    };
     if let Some(d) = a.out.parent() {
         std::fs::create_dir_all(d).map_err(|e| e.to_string())?;
     }

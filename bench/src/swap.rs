@@ -9,15 +9,15 @@ use std::time::Duration;
 
 use lmoe_client::{monotonic_ns, ControlClient, Peer};
 use lmoe_schema::Status;
-use serde_json::json;
 
-use crate::util::{lmoe_exe, pct_us, rss_mib, spawn_lmoe, start_server, Kid};
+use crate::results::{LedgerLine, PctMs, RssMib, SpanMs, SwapResult};
+use crate::util::{lmoe_exe, pct_us, rss_mib, spawn_lmoe, start_server, Kid, Size};
 
 #[derive(clap::Args, Clone)]
 pub struct SwapArgs {
     /// tiny (many requests: percentiles) or default (ViT-B/16: RSS of real-size heads).
-    #[arg(long, default_value = "tiny")]
-    pub size: String,
+    #[arg(long, value_enum, default_value_t = Size::Tiny)]
+    pub size: Size,
     #[arg(long, default_value_t = 6)]
     pub swaps: usize,
     /// Steady-state seconds before the swaps (and after them).
@@ -28,12 +28,9 @@ pub struct SwapArgs {
     pub gap_s: f64,
 }
 
-pub fn swap(a: &SwapArgs) -> Result<serde_json::Value, String> {
-    let (backbone, config) = match a.size.as_str() {
-        "tiny" => ("tiny", "tiny"),
-        "default" => ("default", "default"),
-        o => return Err(format!("--size {o}")),
-    };
+pub fn swap(a: &SwapArgs) -> Result<SwapResult, String> {
+    // The server's --backbone and make-checkpoint's --config both name the size.
+    let (backbone, config) = (a.size.name(), a.size.name());
     let dir = std::env::temp_dir().join(format!("lmoe-bench-swap-{}", std::process::id()));
     std::fs::create_dir_all(&dir).map_err(|e| e.to_string())?;
     let exe = lmoe_exe()?;
@@ -105,15 +102,15 @@ pub fn swap(a: &SwapArgs) -> Result<serde_json::Value, String> {
     let (mut steady, mut during, mut failed) = (vec![], vec![], 0);
     let mut first_on: Vec<Option<u64>> = vec![None; windows.len()];
     for l in text.lines() {
-        let v: serde_json::Value = serde_json::from_str(l).map_err(|e| e.to_string())?;
-        if v["status"] != "ok" {
+        let v = LedgerLine::parse(l)?;
+        if !v.is_ok() {
             failed += 1;
             continue;
         }
-        let s: Vec<u64> = v["stamps_ns"].as_array().ok_or("stamps")?.iter().filter_map(|x| x.as_u64()).collect();
+        let s = v.stamps_ns;
         let (recv, sent) = (s[3], s[8]);
         let step = s[7] - s[3];
-        let version = v["checkpoint_version"].as_u64().unwrap_or(0);
+        let version = v.checkpoint_version;
         // In a swap window when the step overlapped a load.
         if windows.iter().any(|(t0, t1, _)| recv <= *t1 && sent >= *t0) {
             during.push(step);
@@ -156,13 +153,18 @@ pub fn swap(a: &SwapArgs) -> Result<serde_json::Value, String> {
         "server RSS: before {rss_before:.0} MiB, peak during swaps {rss_during:.0} MiB (+{:.0}), after {rss_after:.0} MiB; {failed} failed responses",
         rss_during - rss_before
     );
-    Ok(json!({
-        "size": a.size, "swaps": a.swaps, "heads_mib": heads_mib, "failed_responses": failed,
-        "steady_ms": {"n": ps.n, "p50": ps.p50 / 1e3, "p99": ps.p99 / 1e3},
-        "during_swap_ms": {"n": pd.n, "p50": pd.p50 / 1e3, "p99": pd.p99 / 1e3},
-        "p99_ratio": pd.p99 / ps.p99.max(1e-9),
-        "swap_to_live_ms": {"n": pl.n, "p50": pl.p50 / 1e3, "max": pl.max / 1e3},
-        "swap_to_first_response_ms": {"n": pf.n, "p50": pf.p50 / 1e3, "max": pf.max / 1e3},
-        "rss_mib": {"before": rss_before, "during_peak": rss_during, "after": rss_after},
-    }))
+    let ms = |p: &lmoe_tools::pct::Pcts| PctMs { n: p.n, p50: p.p50 / 1e3, p99: p.p99 / 1e3 };
+    let span = |p: &lmoe_tools::pct::Pcts| SpanMs { n: p.n, p50: p.p50 / 1e3, max: p.max / 1e3 };
+    Ok(SwapResult {
+        size: a.size.to_string(),
+        swaps: a.swaps,
+        heads_mib,
+        failed_responses: failed,
+        steady_ms: ms(&ps),
+        during_swap_ms: ms(&pd),
+        p99_ratio: pd.p99 / ps.p99.max(1e-9),
+        swap_to_live_ms: span(&pl),
+        swap_to_first_response_ms: span(&pf),
+        rss_mib: RssMib { before: rss_before, during_peak: rss_during, after: rss_after },
+    })
 }

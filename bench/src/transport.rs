@@ -10,9 +10,9 @@ use std::time::{Duration, Instant};
 use lmoe_client::server::ServerPorts;
 use lmoe_client::{monotonic_ns, CameraPublisher, FrameGeometry, Peer};
 use lmoe_schema::PixelFormat;
-use serde_json::json;
 
-use crate::util::{cpu_seconds, pct_json, pct_us, spawn_lmoe, start_server, Kid};
+use crate::results::{FrameRow, Idle, LedgerLine, RrRow, WakePath};
+use crate::util::{cpu_seconds, pct_us, spawn_lmoe, start_server, Kid};
 
 #[derive(clap::Args, Clone)]
 pub struct TransportArgs {
@@ -27,12 +27,30 @@ pub struct TransportArgs {
     pub sizes: String,
 }
 
+/// What the sink receives on.
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SinkMode {
+    /// The server's own iceoryx2 frame port.
+    Iox,
+    /// A Unix-domain socket (the copy baseline).
+    Uds,
+}
+
+impl SinkMode {
+    fn name(self) -> &'static str {
+        match self {
+            Self::Iox => "iox",
+            Self::Uds => "uds",
+        }
+    }
+}
+
 /// The receiving side, run as a child process of the benchmark (`lmoe-bench sink`).
 #[derive(clap::Args)]
 pub struct SinkArgs {
-    /// iox (namespace) or uds (socket path).
-    #[arg(long)]
-    pub mode: String,
+    /// iox (target: a namespace) or uds (target: a socket path).
+    #[arg(long, value_enum)]
+    pub mode: SinkMode,
     #[arg(long)]
     pub target: String,
     #[arg(long)]
@@ -57,8 +75,8 @@ fn parse_sizes(s: &str) -> Result<Vec<(u32, u32)>, String> {
 pub fn sink(a: SinkArgs) -> Result<(), String> {
     let mut lat = Vec::with_capacity(a.count);
     let mut sum = 0u64;
-    match a.mode.as_str() {
-        "iox" => {
+    match a.mode {
+        SinkMode::Iox => {
             // The server's own ports: what "server-visible" means.
             let peer = Peer::new(&a.target, "bench-sink").map_err(|e| e.to_string())?;
             let (mut ports, listener) = ServerPorts::open(peer).map_err(|e| e.to_string())?;
@@ -80,7 +98,7 @@ pub fn sink(a: SinkArgs) -> Result<(), String> {
                 }
             }
         }
-        "uds" => {
+        SinkMode::Uds => {
             let listener = UnixListener::bind(&a.target).map_err(|e| format!("bind {}: {e}", a.target))?;
             println!("ready");
             std::io::stdout().flush().map_err(|e| e.to_string())?;
@@ -103,7 +121,6 @@ pub fn sink(a: SinkArgs) -> Result<(), String> {
                 lat.push(t.saturating_sub(sent));
             }
         }
-        other => return Err(format!("--mode {other}")),
     }
     std::hint::black_box(sum);
     println!("{}", serde_json::to_string(&lat).map_err(|e| e.to_string())?);
@@ -111,7 +128,7 @@ pub fn sink(a: SinkArgs) -> Result<(), String> {
 }
 
 fn spawn_sink(
-    mode: &str,
+    mode: SinkMode,
     target: &str,
     count: usize,
     bytes: usize,
@@ -122,7 +139,7 @@ fn spawn_sink(
     cmd.args([
         "sink",
         "--mode",
-        mode,
+        mode.name(),
         "--target",
         target,
         "--count",
@@ -162,7 +179,7 @@ fn pace(start: Instant, i: usize, rate: f64) {
 fn iox_frames(w: u32, h: u32, a: &TransportArgs, spin: bool) -> Result<Vec<u64>, String> {
     let ns = format!("bench{}x{}-{}-{}", w, h, spin as u8, std::process::id());
     let geom = FrameGeometry::packed(w, h, PixelFormat::Rgb8);
-    let (kid, r) = spawn_sink("iox", &ns, a.frames, geom.bytes(), spin)?;
+    let (kid, r) = spawn_sink(SinkMode::Iox, &ns, a.frames, geom.bytes(), spin)?;
     let peer = Peer::new(&ns, "bench-camera").map_err(|e| e.to_string())?;
     let mut cam = CameraPublisher::new(&peer, geom.bytes()).map_err(|e| e.to_string())?;
     std::thread::sleep(Duration::from_millis(200));
@@ -183,7 +200,7 @@ fn uds_frames(bytes: usize, a: &TransportArgs, spin: bool) -> Result<Vec<u64>, S
     let path = std::env::temp_dir().join(format!("lmoe-bench-{}-{bytes}-{}.sock", std::process::id(), spin as u8));
     let _ = std::fs::remove_file(&path);
     let p = path.to_string_lossy().to_string();
-    let (kid, r) = spawn_sink("uds", &p, a.frames, bytes, spin)?;
+    let (kid, r) = spawn_sink(SinkMode::Uds, &p, a.frames, bytes, spin)?;
     let mut conn = UnixStream::connect(&path).map_err(|e| format!("connect: {e}"))?;
     let mut frame = vec![7u8; bytes + 8];
     let start = Instant::now();
@@ -212,14 +229,14 @@ fn memcpy_frames(bytes: usize, n: usize) -> Vec<u64> {
         .collect()
 }
 
-pub fn frames(a: &TransportArgs) -> Result<serde_json::Value, String> {
+pub fn frames(a: &TransportArgs) -> Result<Vec<FrameRow>, String> {
     let mut out = Vec::new();
     println!("frame transport, publish -> visible to the server ({} frames at {} Hz each)", a.frames, a.rate);
     println!("receiver woken by an event (as the server is), or spinning on the port (transport alone)");
     println!("{:<12} {:<22} {:>10} {:>10} {:>10}", "frame", "path", "p50 µs", "p99 µs", "max µs");
     for (w, h) in parse_sizes(&a.sizes)? {
         let bytes = (w * h * 3) as usize;
-        let mut row = json!({"width": w, "height": h, "bytes": bytes});
+        let mut paths = Vec::with_capacity(2);
         for spin in [false, true] {
             let wake = if spin { "spin" } else { "event" };
             let iox = pct_us(&iox_frames(w, h, a, spin)?);
@@ -240,8 +257,12 @@ pub fn frames(a: &TransportArgs) -> Result<serde_json::Value, String> {
                 uds.p50 / iox.p50.max(1e-3),
                 uds.p99 / iox.p99.max(1e-3)
             );
-            row[wake] = json!({"iceoryx2": pct_json(&iox), "unix_socket": pct_json(&uds),
-                "socket_over_iceoryx2_p50": uds.p50 / iox.p50.max(1e-3), "socket_over_iceoryx2_p99": uds.p99 / iox.p99.max(1e-3)});
+            paths.push(WakePath {
+                iceoryx2: iox.into(),
+                unix_socket: uds.into(),
+                socket_over_iceoryx2_p50: uds.p50 / iox.p50.max(1e-3),
+                socket_over_iceoryx2_p99: uds.p99 / iox.p99.max(1e-3),
+            });
         }
         let mem = pct_us(&memcpy_frames(bytes, a.frames));
         println!(
@@ -252,10 +273,10 @@ pub fn frames(a: &TransportArgs) -> Result<serde_json::Value, String> {
             mem.p99,
             mem.max
         );
-        row["memcpy"] = pct_json(&mem);
-        out.push(row);
+        let (spin, event) = (paths.pop().ok_or("spin path")?, paths.pop().ok_or("event path")?);
+        out.push(FrameRow { width: w, height: h, bytes, event, spin, memcpy: mem.into() });
     }
-    Ok(json!(out))
+    Ok(out)
 }
 
 #[derive(clap::Args, Clone)]
@@ -266,7 +287,7 @@ pub struct RrArgs {
 }
 
 /// Request-response overhead without model compute, from a tiny-model robot run's ledger.
-pub fn rr(a: &RrArgs) -> Result<serde_json::Value, String> {
+pub fn rr(a: &RrArgs) -> Result<Vec<RrRow>, String> {
     let ns = format!("benchrr{}", std::process::id());
     let mut server = start_server(&ns, "tiny", &[])?;
     let mut camera = spawn_lmoe(&["camera", "--namespace", &ns, "--fps", "30"])?;
@@ -289,12 +310,12 @@ pub fn rr(a: &RrArgs) -> Result<serde_json::Value, String> {
     let (mut req, mut fill, mut resp, mut total, mut e2e) = (vec![], vec![], vec![], vec![], vec![]);
     let mut not_ok = 0;
     for l in text.lines() {
-        let v: serde_json::Value = serde_json::from_str(l).map_err(|e| e.to_string())?;
-        if v["status"] != "ok" {
+        let v = LedgerLine::parse(l)?;
+        if !v.is_ok() {
             not_ok += 1;
             continue;
         }
-        let s: Vec<u64> = v["stamps_ns"].as_array().ok_or("stamps")?.iter().filter_map(|x| x.as_u64()).collect();
+        let s = v.stamps_ns;
         let (a1, a2, a3) = (s[3] - s[2], s[8] - s[7], s[9] - s[8]);
         req.push(a1);
         fill.push(a2);
@@ -314,7 +335,7 @@ pub fn rr(a: &RrArgs) -> Result<serde_json::Value, String> {
     for (n, p) in &rows {
         println!("{:<26} {:>10.1} {:>10.1} {:>10.1}", n, p.p50, p.p99, p.max);
     }
-    Ok(json!(rows.iter().map(|(n, p)| json!({"stage": n, "pct": pct_json(p)})).collect::<Vec<_>>()))
+    Ok(rows.iter().map(|(n, p)| RrRow { stage: n.to_string(), pct: (*p).into() }).collect())
 }
 
 #[derive(clap::Args, Clone)]
@@ -324,7 +345,7 @@ pub struct IdleArgs {
 }
 
 /// CPU used by an idle server (no camera, no robot) over a window.
-pub fn idle(a: &IdleArgs) -> Result<serde_json::Value, String> {
+pub fn idle(a: &IdleArgs) -> Result<Idle, String> {
     let ns = format!("benchidle{}", std::process::id());
     let mut server = start_server(&ns, "tiny", &[])?;
     std::thread::sleep(Duration::from_millis(500));
@@ -337,5 +358,5 @@ pub fn idle(a: &IdleArgs) -> Result<serde_json::Value, String> {
     server.stop(Duration::from_secs(5));
     let pct = 100.0 * (c1 - c0) / wall;
     println!("idle server: {:.3} s of CPU in {wall:.1} s = {pct:.2}% of one core", c1 - c0);
-    Ok(json!({"seconds": wall, "cpu_seconds": c1 - c0, "percent_of_core": pct}))
+    Ok(Idle { seconds: wall, cpu_seconds: c1 - c0, percent_of_core: pct })
 }

@@ -4,19 +4,13 @@
 use std::io::{BufRead, BufReader};
 use std::process::{Command, Stdio};
 
-use serde_json::json;
-
+use lmoe_model::PolicyConfig;
 pub use lmoe_tools::child::{lmoe_exe, Kid};
 pub use lmoe_tools::pct::Pcts;
 
 /// Percentiles in µs of nanosecond samples.
 pub fn pct_us(ns: &[u64]) -> Pcts {
     lmoe_tools::pct::Samples::of(ns.iter().copied()).us()
-}
-
-/// The JSON the result files carry for percentiles in µs.
-pub fn pct_json(p: &Pcts) -> serde_json::Value {
-    json!({"n": p.n, "p50_us": p.p50, "p99_us": p.p99, "max_us": p.max})
 }
 
 /// Start `lmoe serve --backbone tiny` (or `size`) in `ns` and wait until it answers.
@@ -77,4 +71,45 @@ pub fn rss_mib(pid: u32) -> Result<f64, String> {
         .parse()
         .map_err(|e: std::num::ParseFloatError| e.to_string())?;
     Ok(kb / 1024.0)
+}
+
+/// The two sizes of the SYNTHETIC model a benchmark runs.
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Size {
+    /// CLIP ViT-B/16 and the MODEL.md heads.
+    Default,
+    /// The tests' tiny configuration.
+    Tiny,
+}
+
+impl Size {
+    /// The name on the command line and in result files.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Default => "default",
+            Self::Tiny => "tiny",
+        }
+    }
+
+    /// The synthetic backbone's size (`Backbone::synthetic`).
+    pub fn backbone(self) -> &'static str {
+        match self {
+            Self::Default => "vit-b16",
+            Self::Tiny => "tiny",
+        }
+    }
+
+    /// The policy configuration of this size.
+    pub fn config(self) -> PolicyConfig {
+        match self {
+            Self::Default => PolicyConfig::default_config(),
+            Self::Tiny => PolicyConfig::tiny(),
+        }
+    }
+}
+
+impl std::fmt::Display for Size {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
 }

@@ -14,6 +14,7 @@ use lmoe_client::{monotonic_ns, ActQuery, ClientError, Peer, PolicyClient, Reply
 use lmoe_schema::Status;
 
 use lmoe_tools::pct::Samples;
+use lmoe_tools::robot::RobotReport;
 
 use crate::report::{self, LedgerRow};
 
@@ -229,24 +230,22 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
     let table = report::stage_table(&book.rows);
     let age = ages.ms();
     if a.report.json {
-        let stages: serde_json::Map<String, serde_json::Value> =
-            table.iter().map(|(n, p)| (n.clone(), serde_json::to_value(p).unwrap_or_default())).collect();
-        let j = serde_json::json!({
-            "elapsed_s": elapsed.as_secs_f64(),
-            "requests_sent": sent,
-            "ok": book.tally.ok,
-            "errors": book.tally.errors,
-            "timeouts": book.tally.timeouts,
-            "server_gone": book.tally.server_gone,
-            "no_server": book.tally.no_server,
-            "ticks": book.tally.ticks,
-            "executed_actions": book.tally.executed,
-            "starved_ticks": book.tally.starved_ticks,
-            "versions_backwards": book.versions_backwards,
-            "stages_ms": stages,
-            "observation_age_at_execution_ms": age,
-        });
-        println!("{j}");
+        let r = RobotReport {
+            elapsed_s: elapsed.as_secs_f64(),
+            requests_sent: sent,
+            ok: book.tally.ok,
+            errors: book.tally.errors.clone(),
+            timeouts: book.tally.timeouts,
+            server_gone: book.tally.server_gone,
+            no_server: book.tally.no_server,
+            ticks: book.tally.ticks,
+            executed_actions: book.tally.executed,
+            starved_ticks: book.tally.starved_ticks,
+            versions_backwards: book.versions_backwards,
+            stages_ms: table.iter().cloned().collect(),
+            observation_age_at_execution_ms: age,
+        };
+        println!("{}", serde_json::to_string(&r)?);
     } else {
         println!(
             "robot: {:.1} s at {:.0} Hz: {} requests, {} ok, {} errors {:?}, {} timeouts, {} server gone, {} ticks without a server",

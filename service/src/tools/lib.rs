@@ -1,8 +1,10 @@
 //! `lmoe_tools`: what the `lmoe` binary, the benchmarks and the tests share around
 //! processes: child processes that cannot outlive their owner and the `lmoe` binary of
-//! this build ([`child`]), latency percentiles ([`pct`]) and SVG charts ([`svg`]). No model
+//! this build ([`child`]), latency percentiles ([`pct`]), SVG charts ([`svg`]) and the
+//! robot's JSON report ([`robot`]). No model
 //! and no transport.
 
 pub mod child;
 pub mod pct;
+pub mod robot;
 pub mod svg;

@@ -2,10 +2,10 @@
 //! significant digits), read out in the unit a report wants.
 
 use hdrhistogram::Histogram;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// Percentiles of a set of durations, in one unit (named by the field using it).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Pcts {
     pub n: u64,
     pub p50: f64,

@@ -1,0 +1,50 @@
+//! The robot's one-line JSON report (`lmoe robot --json`), typed, so the robot that writes
+//! it and the benchmarks and tests that read it agree on every field (a renamed field is
+//! a parse error, not a silent NaN).
+
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+
+use crate::pct::Pcts;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RobotReport {
+    pub elapsed_s: f64,
+    pub requests_sent: u64,
+    pub ok: u64,
+    /// Refusals by status name.
+    pub errors: BTreeMap<String, u64>,
+    pub timeouts: u64,
+    /// Requests whose server went away before answering.
+    pub server_gone: u64,
+    /// Ticks without a server to ask.
+    pub no_server: u64,
+    pub ticks: u64,
+    pub executed_actions: u64,
+    /// Ticks with no action left to execute.
+    pub starved_ticks: u64,
+    /// Chunks whose checkpoint version was older than one already seen.
+    pub versions_backwards: u64,
+    /// Per-stage latency percentiles (ms) over the OK requests, by stage name.
+    pub stages_ms: BTreeMap<String, Pcts>,
+    /// How old the frame behind an action was when the action executed (ms).
+    pub observation_age_at_execution_ms: Pcts,
+}
+
+impl RobotReport {
+    /// The report on the last line of a robot's standard output.
+    pub fn from_output(stdout: &str) -> Result<Self, String> {
+        let line = stdout.lines().rev().find(|l| l.trim_start().starts_with('{')).ok_or("no JSON report line")?;
+        serde_json::from_str(line).map_err(|e| format!("robot report: {e}"))
+    }
+
+    /// Percentiles of stage `name` (`"end to end"`, ...).
+    pub fn stage(&self, name: &str) -> Result<&Pcts, String> {
+        self.stages_ms.get(name).ok_or_else(|| format!("robot report has no stage '{name}'"))
+    }
+
+    pub fn error_count(&self) -> u64 {
+        self.errors.values().sum()
+    }
+}
