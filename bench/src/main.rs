@@ -8,10 +8,12 @@ mod heap;
 #[global_allocator]
 static GLOBAL: heap::Counting = heap::Counting;
 
+mod ab;
 mod all;
 mod chaos;
 mod kernels;
 mod model;
+mod results;
 mod scaling;
 mod status;
 mod swap;
@@ -33,6 +35,8 @@ enum Cmd {
     All(all::AllArgs),
     /// Per-stage latency of one policy step and peak RSS, next to the PyTorch reference.
     Model(model::ModelArgs),
+    /// The model benchmark of two builds, alternated, and the ratio of their whole steps.
+    Ab(ab::AbArgs),
     /// Each CPU kernel through its layer, against the same layer on candle's ops.
     Kernels(kernels::KernelArgs),
     /// Frame transport: iceoryx2 against a Unix-socket copy and a memcpy.
@@ -59,6 +63,7 @@ fn main() {
     let r = match cli.command {
         Cmd::All(a) => all::all(a),
         Cmd::Model(a) => model::model(a).map(|_| ()),
+        Cmd::Ab(a) => ab::ab(&a),
         Cmd::Kernels(a) => kernels::kernels(&a).map(|_| ()),
         Cmd::Transport(a) => transport::frames(&a).map(|_| ()),
         Cmd::Rr(a) => transport::rr(&a).map(|_| ()),

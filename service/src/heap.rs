@@ -20,25 +20,37 @@ pub struct Counting;
 // SAFETY: every call forwards to mimalloc with the same arguments; the counter does not
 // affect the memory handed out.
 unsafe impl GlobalAlloc for Counting {
+    /// # Safety
+    /// GlobalAlloc's contract, which the caller keeps and mimalloc needs.
     unsafe fn alloc(&self, l: Layout) -> *mut u8 {
+        // SAFETY: the caller keeps GlobalAlloc's contract for `l`, which is mimalloc's.
         let p = unsafe { mimalloc::MiMalloc.alloc(l) };
         if !p.is_null() {
             LIVE.fetch_add(l.size() as u64, Ordering::Relaxed);
         }
         p
     }
+    /// # Safety
+    /// GlobalAlloc's contract, which the caller keeps and mimalloc needs.
     unsafe fn alloc_zeroed(&self, l: Layout) -> *mut u8 {
+        // SAFETY: as for `alloc`.
         let p = unsafe { mimalloc::MiMalloc.alloc_zeroed(l) };
         if !p.is_null() {
             LIVE.fetch_add(l.size() as u64, Ordering::Relaxed);
         }
         p
     }
+    /// # Safety
+    /// GlobalAlloc's contract, which the caller keeps and mimalloc needs.
     unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
+        // SAFETY: `p` came from this allocator (so from mimalloc) with layout `l`.
         unsafe { mimalloc::MiMalloc.dealloc(p, l) };
         LIVE.fetch_sub(l.size() as u64, Ordering::Relaxed);
     }
+    /// # Safety
+    /// GlobalAlloc's contract, which the caller keeps and mimalloc needs.
     unsafe fn realloc(&self, p: *mut u8, l: Layout, new: usize) -> *mut u8 {
+        // SAFETY: `p` came from mimalloc with layout `l`; the caller keeps `new`'s contract.
         let q = unsafe { mimalloc::MiMalloc.realloc(p, l, new) };
         if !q.is_null() {
             LIVE.fetch_add(new as u64, Ordering::Relaxed);

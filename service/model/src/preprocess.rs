@@ -94,6 +94,9 @@ struct StridedView<'a> {
     frame: FrameRef<'a>,
 }
 
+// SAFETY: ImageView asks that `iter_rows` yield rows of exactly `width()` pixels for rows
+// `start_row..height()`: each row is `width * 3` bytes of the frame, which
+// `FrameRef::validate` (called before a view is made) checked lie inside `data`.
 unsafe impl ImageView for StridedView<'_> {
     type Pixel = U8x3;
 
