@@ -19,6 +19,7 @@ pub struct Swap {
     /// Wait until the load has ended and report whether it went live.
     #[arg(long)]
     pub wait: bool,
+    /// How long to wait for the server's answer (and, with --wait, for the load).
     #[arg(long, default_value = "120s", value_parser = crate::args::duration)]
     pub timeout: Duration,
 }
@@ -30,6 +31,7 @@ pub struct StatusArgs {
     /// Print one JSON object.
     #[arg(long)]
     pub json: bool,
+    /// How long to wait for the server's answer.
     #[arg(long, default_value = "5s", value_parser = crate::args::duration)]
     pub timeout: Duration,
 }

@@ -39,7 +39,7 @@ pub struct Demo {
     /// The robot's report.
     #[command(flatten)]
     pub report: crate::report::ReportArgs,
-    /// Seconds to wait for the server to load its models.
+    /// How long to wait for the server to load its models.
     #[arg(long, default_value = "300s", value_parser = crate::args::duration)]
     pub startup_timeout: Duration,
 }

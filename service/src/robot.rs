@@ -27,7 +27,7 @@ pub struct Robot {
     /// Control loop rate.
     #[arg(long, default_value_t = 50.0)]
     pub rate_hz: f64,
-    /// Run for this long (0: until stopped or --requests is reached).
+    /// Run for this long (0s: until stopped or --requests is reached).
     #[arg(long, default_value = "0s", value_parser = crate::args::duration)]
     pub duration: Duration,
     /// Stop after this many answered requests (0: no limit).
@@ -42,7 +42,7 @@ pub struct Robot {
     /// Seed request i's noise with SEED + i (reproducible chunks); else the server draws.
     #[arg(long)]
     pub noise_seed: Option<u64>,
-    /// Refuse frames older than this (ms); default: the server's bound.
+    /// Refuse frames older than this; default: the server's bound.
     #[arg(long, value_parser = crate::args::duration)]
     pub max_frame_age: Option<Duration>,
     #[command(flatten)]

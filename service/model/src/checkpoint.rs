@@ -146,8 +146,8 @@ impl Policy {
     }
 }
 
-/// Synthetic heads for `config` (the reference's init scheme) and their spec.
-fn synthetic_tensors(config: &PolicyConfig, seed: u64) -> Result<(HostTensors, Vec<crate::weights::TensorSpec>)> {
+/// Synthetic heads for `config` (the reference's init scheme) and their spec, in file order.
+pub fn synthetic_tensors(config: &PolicyConfig, seed: u64) -> Result<(HostTensors, Vec<crate::weights::TensorSpec>)> {
     let spec = policy_spec(config)?;
     let mut t = synthetic::generate(&spec, seed, Scheme::Policy);
     let mut rng = synthetic::tensor_rng(seed, spec.len());

@@ -45,6 +45,7 @@ pub mod nn;
 pub mod policy;
 pub mod preprocess;
 pub mod rng;
+pub mod train;
 pub mod weights;
 
 pub use backbone::{Backbone, BackboneSource, ClipTokenizer, Precision};

@@ -13,7 +13,7 @@
 use std::collections::HashSet;
 use std::sync::{Arc, Mutex, MutexGuard};
 
-use candle_core::{DType, Device, Tensor};
+use candle_core::{DType, Device, Tensor, Var};
 
 use super::{HostTensors, TensorSpec, WeightFile};
 use crate::error::{CandleContext, ModelError, Result};
@@ -45,6 +45,8 @@ struct Shared {
     backend: Backend,
     target: Target,
     asked: Mutex<Asked>,
+    /// Tensors other than buffers become trainable `Var`s ([`Weights::trainable`]).
+    trainable: std::sync::atomic::AtomicBool,
 }
 
 #[derive(Default)]
@@ -52,6 +54,7 @@ struct Asked {
     order: Vec<(TensorSpec, Role)>,
     names: HashSet<String>,
     hash: xxhash_rust::xxh3::Xxh3,
+    vars: Vec<(String, Var)>,
 }
 
 /// What a finished build asked for.
@@ -62,6 +65,9 @@ pub struct Loaded {
     pub spec: Vec<(TensorSpec, Role)>,
     /// xxh3-64 over names, shapes and values in that order.
     pub content_hash: u64,
+    /// The trainable variables, in the same order, when the build was
+    /// [`trainable`](Weights::trainable) (buffers excluded).
+    pub vars: Vec<(String, Var)>,
 }
 
 /// A handle on the tensors of one model under a name prefix. Cheap to clone; every
@@ -74,7 +80,8 @@ pub struct Weights {
 
 impl Weights {
     fn new(backend: Backend, target: Target) -> Self {
-        Self { shared: Arc::new(Shared { backend, target, asked: Mutex::default() }), prefix: String::new() }
+        let trainable = std::sync::atomic::AtomicBool::new(false);
+        Self { shared: Arc::new(Shared { backend, target, asked: Mutex::default(), trainable }), prefix: String::new() }
     }
 
     /// Tensors read from `file` as they are asked for.
@@ -92,6 +99,13 @@ impl Weights {
     pub fn recorder() -> Self {
         // Differentiable layers fuse nothing at construction, so recording copies nothing.
         Self::new(Backend::Record, Target::new(&Device::Cpu, Mode::Differentiable))
+    }
+
+    /// Hand out every tensor but the buffers as a trainable [`Var`] (for a trainer; the
+    /// model should be built in [`Mode::Differentiable`]); [`Loaded::vars`] lists them.
+    pub fn trainable(self) -> Self {
+        self.shared.trainable.store(true, std::sync::atomic::Ordering::Relaxed);
+        self
     }
 
     /// The same weights under `prefix.name`.
@@ -167,6 +181,12 @@ impl Weights {
             }
             a.order.push((TensorSpec::new(&full, shape), role));
         }
+        if role != Role::Buffer && self.shared.trainable.load(std::sync::atomic::Ordering::Relaxed) {
+            let v = Var::from_vec(data, shape, self.device()).ctx("a trainable variable")?;
+            let t = v.as_tensor().clone();
+            self.asked().vars.push((full, v));
+            return Ok(t);
+        }
         Tensor::from_vec(data, shape, self.device()).ctx("moving weights to the device")
     }
 
@@ -194,7 +214,7 @@ impl Weights {
         if let Backend::File(f) = &self.shared.backend {
             f.check_unchanged()?;
         }
-        Ok(Loaded { spec: asked.order, content_hash: asked.hash.digest() })
+        Ok(Loaded { spec: asked.order, content_hash: asked.hash.digest(), vars: asked.vars })
     }
 }
 
