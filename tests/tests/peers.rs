@@ -135,9 +135,10 @@ fn flooding_client_that_drops_responses_neither_stops_the_server_nor_starves_a_r
     assert!(c.requests >= 40 && c.requests <= flood_sent + 40, "{c:?} for {flood_sent} flooded + 40");
     assert!(c.requests_abandoned > 0, "dropped requests are skipped, not computed: {c:?}");
     assert!(c.responses_ok < c.requests / 2, "the server computed most of the dropped requests: {c:?}");
-    // Nothing accumulates: the live heap is exact, RSS loose (allocator caches).
+    // Nothing accumulates: the live heap is exact, RSS loose (allocator caches: measured
+    // right after the flood, up to +47 MiB on a 146 MiB server with the heap flat).
     assert!(heap1 <= heap0 + 4 * 1024 * 1024, "live heap grew from {heap0} to {heap1} bytes under the flood");
-    assert!(rss1 <= rss0 + rss0 / 5 + 16 * 1024, "RSS grew from {rss0} to {rss1} KiB under the flood");
+    assert!(rss1 <= rss0 + rss0 / 3 + 16 * 1024, "RSS grew from {rss0} to {rss1} KiB under the flood");
     normal_request(&ns);
 }
 
