@@ -61,9 +61,9 @@ fn a_minute_at_full_rate_and_100_swaps_lose_nothing_and_keep_rss_flat() {
         drift * 100.0
     );
     // The exact leak check: live heap bytes. RSS also includes pages the allocator keeps
-    // for reuse, which come and go with no leak: measured at rest after this minute, from
-    // -3.7% to +16.9% over five runs of one build (live heap +0.000% in each), so the
-    // loose bound is 25%; a leak that large still fails.
+    // for reuse, which come and go with no leak: measured at rest after this minute at
+    // -3.7%, +15.6% and +16.9% on one build (live heap +0.000% in each), so the loose bound
+    // is 25%; a leak that large still fails.
     assert!(
         heap_drift < 0.02,
         "server heap grew {:.2}% after warm-up ({heap_warm} -> {heap_last} bytes)",
