@@ -90,7 +90,7 @@ fn synthetic_frame(h: usize, w: usize, seed: u64) -> Vec<u8> {
 
 pub fn model(a: ModelArgs) -> Result<ModelResult, String> {
     let dev = Device::Cpu;
-    let (bsize, cfg) = (a.size.backbone(), a.size.config());
+    let (bsize, cfg) = (a.size.backbone(), crate::util::config(a.size));
     let t_load = Instant::now();
     let mut backbone = std::sync::Arc::new(Backbone::synthetic(bsize, 0, &dev).map_err(|e| e.to_string())?);
     let policy = Policy::synthetic(cfg.clone(), a.size.name(), 1, backbone.tokenizer.max_tokens(), &dev)

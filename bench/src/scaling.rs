@@ -43,7 +43,7 @@ fn fit(xs: &[f64], ys: &[f64]) -> (f64, f64) {
 /// The DDIM loop at `size` for several step counts and expert counts.
 pub fn ddim_and_experts(size: Size, runs: usize) -> Result<Scaling, String> {
     let dev = Device::Cpu;
-    let (bsize, base) = (size.backbone(), size.config());
+    let (bsize, base) = (size.backbone(), crate::util::config(size));
     let backbone = Arc::new(Backbone::synthetic(bsize, 0, &dev).map_err(|e| e.to_string())?);
     let engine = Engine::new(backbone.clone(), 4);
     let max = backbone.tokenizer.max_tokens();

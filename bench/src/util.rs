@@ -73,43 +73,12 @@ pub fn rss_mib(pid: u32) -> Result<f64, String> {
     Ok(kb / 1024.0)
 }
 
-/// The two sizes of the SYNTHETIC model a benchmark runs.
-#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Size {
-    /// CLIP ViT-B/16 and the MODEL.md heads.
-    Default,
-    /// The tests' tiny configuration.
-    Tiny,
-}
+pub use lmoe_tools::size::Size;
 
-impl Size {
-    /// The name on the command line and in result files.
-    pub fn name(self) -> &'static str {
-        match self {
-            Self::Default => "default",
-            Self::Tiny => "tiny",
-        }
-    }
-
-    /// The synthetic backbone's size (`Backbone::synthetic`).
-    pub fn backbone(self) -> &'static str {
-        match self {
-            Self::Default => "vit-b16",
-            Self::Tiny => "tiny",
-        }
-    }
-
-    /// The policy configuration of this size.
-    pub fn config(self) -> PolicyConfig {
-        match self {
-            Self::Default => PolicyConfig::default_config(),
-            Self::Tiny => PolicyConfig::tiny(),
-        }
-    }
-}
-
-impl std::fmt::Display for Size {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.name())
+/// The policy configuration of a size.
+pub fn config(size: Size) -> PolicyConfig {
+    match size {
+        Size::Default => PolicyConfig::default_config(),
+        Size::Tiny => PolicyConfig::tiny(),
     }
 }

@@ -3,7 +3,7 @@
 use std::sync::Arc;
 
 use anyhow::Result;
-use clap::{Args, ValueEnum};
+use clap::Args;
 use lmoe_model::{Backbone, Policy};
 
 use crate::models;
@@ -42,25 +42,6 @@ impl ModelArgs {
         let backbone = models::load_backbone(&self.backbone, &dev, self.backbone_precision)?;
         let policy = models::load_policy(&self.checkpoint, &backbone)?;
         Ok((backbone, policy))
-    }
-}
-
-/// The two sizes of the embedded SYNTHETIC model.
-#[derive(ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Size {
-    /// CLIP ViT-B/16 and the MODEL.md heads.
-    Default,
-    /// The tests' tiny configuration.
-    Tiny,
-}
-
-impl Size {
-    /// The `--backbone` value of this size.
-    pub fn backbone(self) -> &'static str {
-        match self {
-            Self::Default => "default",
-            Self::Tiny => "tiny",
-        }
     }
 }
 

@@ -10,13 +10,14 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use lmoe_tools::child::Kid;
+use lmoe_tools::size::Size;
 
 #[derive(Args, Debug, Clone)]
 pub struct Demo {
     /// default: the SYNTHETIC ViT-B/16 backbone with default heads (seconds per step on a
     /// small CPU); tiny: the SYNTHETIC tiny model (milliseconds per step).
-    #[arg(long, value_enum, default_value_t = crate::args::Size::Default)]
-    pub size: crate::args::Size,
+    #[arg(long, value_enum, default_value_t = Size::Default)]
+    pub size: Size,
     /// How long the robot runs.
     #[arg(long, default_value = "30s", value_parser = crate::args::duration)]
     pub duration: Duration,
@@ -45,7 +46,7 @@ pub struct Demo {
 }
 
 pub fn run(a: Demo, stop: Arc<AtomicBool>) -> Result<()> {
-    let backbone = a.size.backbone();
+    let backbone = a.size.name();
     let exe = std::env::current_exe().context("finding this binary")?;
     let ns = a.namespace.clone().unwrap_or_else(|| format!("demo{}", std::process::id()));
     println!(

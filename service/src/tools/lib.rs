@@ -7,4 +7,5 @@
 pub mod child;
 pub mod pct;
 pub mod robot;
+pub mod size;
 pub mod svg;
