@@ -12,7 +12,7 @@ use crate::error::{ModelError, Result};
 use crate::nn::Target;
 use crate::policy::{policy_spec, Normalizer, PolicyHeads};
 use crate::weights::synthetic::{self, Scheme};
-use crate::weights::{write_safetensors, HostTensors, Role, WeightFile, Weights};
+use crate::weights::{write_safetensors, HostTensors, Role, TensorSpec, WeightFile, Weights};
 
 pub const FORMAT: &str = "1";
 
@@ -147,7 +147,7 @@ impl Policy {
 }
 
 /// Synthetic heads for `config` (the reference's init scheme) and their spec, in file order.
-pub fn synthetic_tensors(config: &PolicyConfig, seed: u64) -> Result<(HostTensors, Vec<crate::weights::TensorSpec>)> {
+pub fn synthetic_tensors(config: &PolicyConfig, seed: u64) -> Result<(HostTensors, Vec<(TensorSpec, Role)>)> {
     let spec = policy_spec(config)?;
     let mut t = synthetic::generate(&spec, seed, Scheme::Policy);
     let mut rng = synthetic::tensor_rng(seed, spec.len());
@@ -155,19 +155,19 @@ pub fn synthetic_tensors(config: &PolicyConfig, seed: u64) -> Result<(HostTensor
     for ((s, _), data) in buffers.zip(Normalizer::synthetic_buffers(config, &mut rng)) {
         t.tensors.insert(s.name.clone(), (s.shape.clone(), data));
     }
-    Ok((t, spec.into_iter().map(|(s, _)| s).collect()))
+    Ok((t, spec))
 }
 
 /// Write a synthetic policy checkpoint file; returns its trainable parameter count.
 pub fn write_synthetic(config: &PolicyConfig, seed: u64, out: &Path, backbone: &str) -> Result<usize> {
     let (t, spec) = synthetic_tensors(config, seed)?;
-    let n = crate::policy::trainable_params(config)?;
+    let n = crate::policy::trainable_in(&spec);
     let meta = HashMap::from([
         ("lmoe.format".to_string(), FORMAT.to_string()),
         ("lmoe.config".to_string(), config.to_json()),
         ("lmoe.name".to_string(), format!("SYNTHETIC random-init seed {seed}")),
         ("lmoe.backbone".to_string(), backbone.to_string()),
     ]);
-    write_safetensors(out, &t.ordered(&spec), &[], meta)?;
+    write_safetensors(out, &t.ordered(spec.iter().map(|(s, _)| s)), &[], meta)?;
     Ok(n)
 }

@@ -24,7 +24,12 @@ pub fn policy_spec(c: &PolicyConfig) -> Result<Vec<(TensorSpec, Role)>> {
 
 /// Trainable parameters of a policy of `c` (the normaliser excluded).
 pub fn trainable_params(c: &PolicyConfig) -> Result<usize> {
-    Ok(policy_spec(c)?.iter().filter(|(_, r)| *r != Role::Buffer).map(|(s, _)| s.numel()).sum())
+    Ok(trainable_in(&policy_spec(c)?))
+}
+
+/// Trainable parameters in a recorded spec: every tensor but the buffers.
+pub fn trainable_in(spec: &[(TensorSpec, Role)]) -> usize {
+    spec.iter().filter(|(_, r)| *r != Role::Buffer).map(|(s, _)| s.numel()).sum()
 }
 
 /// `torch.nn.MultiheadAttention` with packed `in_proj` (q, k, v blocks) and `out_proj`.
