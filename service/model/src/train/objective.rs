@@ -42,6 +42,7 @@ pub fn top_k(g: &[f32], k: usize) -> Vec<usize> {
 #[derive(Debug, Clone)]
 pub struct SampleTerms {
     pub gate: Tensor,
+    /// [`top_k`]`(gate, 2)`: largest first, ties to the lowest index.
     pub top: Vec<usize>,
     pub log_p: BTreeMap<usize, Tensor>,
 }
@@ -87,8 +88,9 @@ pub fn losses(batch: &[SampleTerms], alpha: f64, beta: f64) -> candle_core::Resu
         }
         mix_terms.push(logsumexp_last(&Tensor::stack(&terms, 0)?)?.neg()?);
         gprime.push(gp);
-        let host: Vec<f32> = s.gate.detach().to_dtype(candle_core::DType::F32)?.to_vec1()?;
-        f[top_k(&host, 1)[0]] += 1.0 / b as f64;
+        // The set is largest first (`top_k`), so its head is the top-1 expert.
+        let top1 = *s.top.first().ok_or_else(|| candle_core::Error::Msg("a sample with no top set".into()))?;
+        f[top1] += 1.0 / b as f64;
     }
     let mix = Tensor::stack(&mix_terms, 0)?.mean_all()?;
     let gates = Tensor::stack(&batch.iter().map(|s| s.gate.clone()).collect::<Vec<_>>(), 0)?; // (B, Ne)
