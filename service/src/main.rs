@@ -11,6 +11,7 @@ mod models;
 mod report;
 mod robot;
 mod server;
+mod train;
 
 mod heap;
 
@@ -53,6 +54,9 @@ enum Command {
     Demo(demo::Demo),
     /// A hostile peer: random actions against a running server, for fuzzing it.
     Chaos(chaos::Chaos),
+    /// Recompute a `train-golden` file's training step and compare every loss, gradient
+    /// and MGDA term with the reference.
+    TrainCheck(train::TrainCheck),
 }
 
 /// A flag set by Ctrl-C or SIGTERM; the long-running subcommands stop cleanly on it.
@@ -86,6 +90,7 @@ fn main() {
         Command::Swap(a) => control::swap(a),
         Command::Status(a) => control::status(a),
         Command::Chaos(a) => chaos::run(a, stop_flag()),
+        Command::TrainCheck(a) => train::train_check(a),
     };
     if let Err(e) = r {
         eprintln!("lmoe: error: {}", one_line(&e));

@@ -25,6 +25,10 @@ pub enum CheckpointSource {
         config: String,
         seed: u64,
     },
+    /// A trainer's weights in memory (`lmoe_model::train`), after `step` optimiser steps.
+    Training {
+        step: usize,
+    },
 }
 
 impl std::fmt::Display for CheckpointSource {
@@ -34,6 +38,7 @@ impl std::fmt::Display for CheckpointSource {
             Self::Synthetic { config, seed } => {
                 write!(f, "SYNTHETIC {config} policy heads (seeded random, seed {seed})")
             }
+            Self::Training { step } => write!(f, "trainer weights after {step} steps (not saved)"),
         }
     }
 }
@@ -128,6 +133,17 @@ impl Policy {
     ) -> Result<Self> {
         let tensors = synthetic_tensors(&config, seed)?.0;
         let source = CheckpointSource::Synthetic { config: label.into(), seed };
+        Self::build(config, Weights::from_host(tensors, target), source, None, max_text_tokens)
+    }
+
+    /// Heads from tensors in memory (a trainer's snapshot), labelled by `source`.
+    pub fn from_tensors(
+        config: PolicyConfig,
+        tensors: HostTensors,
+        source: CheckpointSource,
+        max_text_tokens: usize,
+        target: impl Into<Target>,
+    ) -> Result<Self> {
         Self::build(config, Weights::from_host(tensors, target), source, None, max_text_tokens)
     }
 

@@ -30,6 +30,10 @@ pub enum ModelError {
     /// The initial noise sample is not usable.
     #[error("noise: {0}")]
     Noise(String),
+    /// Training data or a training step is not usable (a sample's shape, a timestep, a
+    /// data file's row or column).
+    #[error("training: {0}")]
+    Training(String),
     /// A model output was not finite (a poisoned checkpoint or input).
     #[error("non-finite output in {0}")]
     NonFinite(&'static str),

@@ -15,6 +15,21 @@ impl SeededRng {
         Self { state: seed ^ 0x6c6d_6f65_5f72_6e67, spare: None }
     }
 
+    /// The generator's whole state (for a trainer's `--resume`).
+    pub fn state(&self) -> (u64, Option<f32>) {
+        (self.state, self.spare)
+    }
+
+    /// A generator continuing from [`state`](Self::state).
+    pub fn from_state(state: u64, spare: Option<f32>) -> Self {
+        Self { state, spare }
+    }
+
+    /// Uniform integer in `0..n` (`n > 0`).
+    pub fn below(&mut self, n: usize) -> usize {
+        ((self.uniform() * n as f64) as usize).min(n.saturating_sub(1))
+    }
+
     fn next_u64(&mut self) -> u64 {
         self.state = self.state.wrapping_add(0x9E37_79B9_7F4A_7C15);
         let mut z = self.state;

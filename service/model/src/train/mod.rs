@@ -1,10 +1,22 @@
 //! Training (MODEL.md section 10), built on the layers' differentiable mode.
 //!
-//! So far: the objective (soft top-2 mixture NLL, load and importance losses, the per-expert
-//! losses MGDA balances) and the min-norm weights. The trainer itself (data, optimiser,
-//! checkpoints) is issue 13's remaining work.
+//! - [`objective`]: the soft top-2 mixture NLL, load and importance losses, the per-expert
+//!   losses MGDA balances, and the min-norm weights;
+//! - [`model`]: the heads as trainable variables, one step's gradients and MGDA update,
+//!   checkpoint export;
+//! - [`optim`]: AdamW, warm-up + cosine, clipping, EMA;
+//! - [`trainer`]: the loop's state, saved and resumed exactly;
+//! - [`check`]: comparison with the reference's `train-golden` files.
 
+pub mod check;
+pub mod model;
 pub mod objective;
+pub mod optim;
+pub mod trainer;
+
+pub use model::{Modulation, Sample, TrainModel};
+pub use optim::OptimConfig;
+pub use trainer::{data_ranges, init_model, Item, StepLog, TrainOptions, Trainer};
 
 #[cfg(test)]
 mod tests {

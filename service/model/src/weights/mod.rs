@@ -41,6 +41,9 @@ pub fn count_params(spec: &[TensorSpec]) -> usize {
     spec.iter().map(TensorSpec::numel).sum()
 }
 
+/// One named f32 tensor in file order: name, shape, values.
+pub type NamedTensor = (String, Vec<usize>, Vec<f32>);
+
 /// Host-side f32 tensors by name, validated against a spec.
 #[derive(Debug, Default, Clone)]
 pub struct HostTensors {
@@ -49,10 +52,7 @@ pub struct HostTensors {
 
 impl HostTensors {
     /// Take the tensors out in `order` (the file order a writer keeps).
-    pub fn ordered<'a>(
-        mut self,
-        order: impl IntoIterator<Item = &'a TensorSpec>,
-    ) -> Vec<(String, Vec<usize>, Vec<f32>)> {
+    pub fn ordered<'a>(mut self, order: impl IntoIterator<Item = &'a TensorSpec>) -> Vec<NamedTensor> {
         order
             .into_iter()
             .filter_map(|s| self.tensors.remove(&s.name).map(|(shape, data)| (s.name.clone(), shape, data)))
@@ -63,7 +63,7 @@ impl HostTensors {
 /// Write f32 tensors (in the given order) and metadata to a safetensors file.
 pub fn write_safetensors(
     path: &Path,
-    tensors: &[(String, Vec<usize>, Vec<f32>)],
+    tensors: &[NamedTensor],
     extra_i64: &[(String, Vec<usize>, Vec<i64>)],
     metadata: HashMap<String, String>,
 ) -> Result<()> {
