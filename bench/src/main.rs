@@ -17,6 +17,7 @@ mod results;
 mod scaling;
 mod status;
 mod swap;
+mod train;
 mod transport;
 mod util;
 
@@ -39,6 +40,8 @@ enum Cmd {
     Ab(ab::AbArgs),
     /// Each CPU kernel through its layer, against the same layer on candle's ops.
     Kernels(kernels::KernelArgs),
+    /// Samples per second of a training step, next to the PyTorch reference's `train-bench`.
+    Train(train::TrainArgs),
     /// Frame transport: iceoryx2 against a Unix-socket copy and a memcpy.
     Transport(transport::TransportArgs),
     /// Request-response overhead without model compute (robot ledger, tiny model).
@@ -65,6 +68,7 @@ fn main() {
         Cmd::Model(a) => model::model(a).map(|_| ()),
         Cmd::Ab(a) => ab::ab(&a),
         Cmd::Kernels(a) => kernels::kernels(&a).map(|_| ()),
+        Cmd::Train(a) => train::train(&a).map(|_| ()),
         Cmd::Transport(a) => transport::frames(&a).map(|_| ()),
         Cmd::Rr(a) => transport::rr(&a).map(|_| ()),
         Cmd::Idle(a) => transport::idle(&a).map(|_| ()),
