@@ -12,7 +12,7 @@ use lmoe_model::engine::{ImageInput, Noise, StepRequest};
 use lmoe_model::{Backbone, Engine, FrameRef, Mode, Policy, Precision, Target};
 
 use crate::results::{Bf16Figures, ModelResult, Reference, Stage};
-use crate::util::Size;
+use crate::util::{peak_rss_mib, ReferenceArgs, Size};
 
 #[derive(clap::Args)]
 pub struct ModelArgs {
@@ -22,13 +22,9 @@ pub struct ModelArgs {
     /// Timed runs per stage (after one warm-up).
     #[arg(long, default_value_t = 3)]
     pub runs: usize,
-    /// The PyTorch reference script (default: ../shared/reference/ beside the repo); its
-    /// `bench` runs in the same invocation when `--python` has torch. `none` skips it.
-    #[arg(long)]
-    pub reference: Option<String>,
-    /// Python interpreter with torch for the reference.
-    #[arg(long, default_value = "python3")]
-    pub python: String,
+    /// The reference's `bench` runs in the same invocation when `--python` has torch.
+    #[command(flatten)]
+    pub reference: ReferenceArgs,
     /// Also write the figures as JSON here.
     #[arg(long)]
     pub json_out: Option<PathBuf>,
@@ -51,16 +47,6 @@ fn time<T>(runs: usize, mut f: impl FnMut() -> T) -> (Duration, Duration) {
         .collect();
     v.sort();
     (v[v.len() / 2], v[0])
-}
-
-/// Peak resident set size of this process (VmHWM), in MiB.
-fn peak_rss_mib() -> f64 {
-    std::fs::read_to_string("/proc/self/status")
-        .ok()
-        .and_then(|s| {
-            s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
-        })
-        .map_or(f64::NAN, |kb| kb / 1024.0)
 }
 
 /// Deterministic test frame: colour gradients and rectangles (like the reference's).
@@ -256,25 +242,10 @@ pub fn model(a: ModelArgs) -> Result<ModelResult, String> {
 /// Run the PyTorch reference's f32 benchmark (2 threads) in this invocation; its whole
 /// step (ms) and output.
 fn reference(a: &ModelArgs, ours_ms: f64) -> Option<(f64, String)> {
-    let default = concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared/reference/lmoe_reference.py");
-    let reference = a.reference.clone().unwrap_or_else(|| default.to_string());
-    if reference == "none" {
-        println!("reference: skipped (--reference none)");
-        return None;
-    }
-    let path = PathBuf::from(&reference);
-    if !path.exists() {
-        println!("reference: {} not found; no PyTorch comparison in this run", path.display());
-        return None;
-    }
-    let has_torch = Command::new(&a.python).args(["-c", "import torch"]).output().is_ok_and(|o| o.status.success());
-    if !has_torch {
-        println!("reference: '{}' has no torch; no PyTorch comparison in this run", a.python);
-        return None;
-    }
+    let path = a.reference.script()?;
     println!("\nPyTorch reference, same machine, same invocation:");
     let args = ["bench", "--size", a.size.name(), "--dtype", "f32", "--threads", "2", "--runs", &a.runs.to_string()];
-    match Command::new(&a.python).arg(&path).args(args).output() {
+    match Command::new(&a.reference.python).arg(&path).args(args).output() {
         Ok(o) => {
             let text = String::from_utf8_lossy(&o.stdout);
             print!("{text}");

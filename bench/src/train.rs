@@ -12,7 +12,7 @@ use candle_core::{Device, Tensor};
 use lmoe_model::rng::SeededRng;
 use lmoe_model::train::{init_model, Item, Modulation, OptimConfig, Sample, TrainOptions, Trainer};
 
-use crate::util::{config, Size};
+use crate::util::{config, peak_rss_mib, ReferenceArgs, Size};
 
 #[derive(clap::Args)]
 pub struct TrainArgs {
@@ -24,13 +24,8 @@ pub struct TrainArgs {
     /// Timed steps per measurement (after one warm-up step); the median is reported.
     #[arg(long, default_value_t = 3)]
     pub runs: usize,
-    /// The PyTorch reference script (default: ../shared/reference/ beside the repo); `none`
-    /// skips it.
-    #[arg(long)]
-    pub reference: Option<String>,
-    /// Python interpreter with torch for the reference.
-    #[arg(long, default_value = "python3")]
-    pub python: String,
+    #[command(flatten)]
+    pub reference: ReferenceArgs,
     /// Also write the rows as JSON here.
     #[arg(long)]
     pub json_out: Option<PathBuf>,
@@ -52,15 +47,6 @@ pub struct TrainRow {
     pub speedup_vs_reference: Option<f64>,
     /// This process's peak RSS after this size's runs (MiB).
     pub peak_rss_mib: f64,
-}
-
-fn peak_rss_mib() -> f64 {
-    std::fs::read_to_string("/proc/self/status")
-        .ok()
-        .and_then(|s| {
-            s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
-        })
-        .map_or(f64::NAN, |kb| kb / 1024.0)
 }
 
 fn median_ms(runs: usize, mut f: impl FnMut() -> Result<(), String>) -> Result<f64, String> {
@@ -155,16 +141,7 @@ pub fn train(a: &TrainArgs) -> Result<Vec<TrainRow>, String> {
 
 /// `lmoe_reference.py train-bench` for `size` in this invocation: its median step (ms).
 fn reference(a: &TrainArgs, size: Size) -> Option<f64> {
-    let default = concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared/reference/lmoe_reference.py");
-    let reference = a.reference.clone().unwrap_or_else(|| default.to_string());
-    if reference == "none" {
-        return None;
-    }
-    let path = PathBuf::from(&reference);
-    if !path.exists() {
-        println!("reference: {} not found; no PyTorch comparison in this run", path.display());
-        return None;
-    }
+    let path = a.reference.script()?;
     let args = [
         "train-bench",
         "--config",
@@ -176,10 +153,10 @@ fn reference(a: &TrainArgs, size: Size) -> Option<f64> {
         "--runs",
         &a.runs.to_string(),
     ];
-    let o = match Command::new(&a.python).arg(&path).args(args).output() {
+    let o = match Command::new(&a.reference.python).arg(&path).args(args).output() {
         Ok(o) => o,
         Err(err) => {
-            println!("reference could not start ({}): {err}", a.python);
+            println!("reference could not start ({}): {err}", a.reference.python);
             return None;
         }
     };

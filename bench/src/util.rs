@@ -82,3 +82,52 @@ pub fn config(size: Size) -> PolicyConfig {
         Size::Tiny => PolicyConfig::tiny(),
     }
 }
+
+/// `--reference` and `--python`: the PyTorch reference a benchmark runs in the same
+/// invocation, so its figures and lmoe's share the machine's state.
+#[derive(clap::Args, Debug, Clone)]
+pub struct ReferenceArgs {
+    /// The PyTorch reference script (default: ../shared/reference/ beside the repo); `none`
+    /// skips it.
+    #[arg(long)]
+    pub reference: Option<String>,
+    /// Python interpreter with torch for the reference.
+    #[arg(long, default_value = "python3")]
+    pub python: String,
+}
+
+impl ReferenceArgs {
+    /// The script to run, or `None` after printing why there is no comparison this run.
+    pub fn script(&self) -> Option<std::path::PathBuf> {
+        let default = concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared/reference/lmoe_reference.py");
+        let reference = self.reference.clone().unwrap_or_else(|| default.to_string());
+        if reference == "none" {
+            println!("reference: skipped (--reference none)");
+            return None;
+        }
+        let path = std::path::PathBuf::from(&reference);
+        if !path.exists() {
+            println!("reference: {} not found; no PyTorch comparison in this run", path.display());
+            return None;
+        }
+        let has_torch = std::process::Command::new(&self.python)
+            .args(["-c", "import torch"])
+            .output()
+            .is_ok_and(|o| o.status.success());
+        if !has_torch {
+            println!("reference: '{}' has no torch; no PyTorch comparison in this run", self.python);
+            return None;
+        }
+        Some(path)
+    }
+}
+
+/// Peak resident set size of this process (VmHWM), in MiB.
+pub fn peak_rss_mib() -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
+        })
+        .map_or(f64::NAN, |kb| kb / 1024.0)
+}
