@@ -1,0 +1,563 @@
+//! Demonstrations in the LeRobotDataset v3 layout, the format robot-learning users already
+//! record with LeRobot:
+//!
+//! ```text
+//! meta/info.json         features (dtype, shape), fps, path templates, totals
+//! meta/stats.json        per-feature min / max / mean / std / count
+//! meta/tasks.parquet     task_index and the task's text
+//! meta/episodes/chunk-000/file-000.parquet   episode_index, tasks, length, row ranges
+//! data/chunk-000/file-000.parquet            one row per frame
+//! ```
+//!
+//! [`read`] loads a dataset's proprio (`observation.state`), actions (`action`), task text
+//! and one camera's frames (`observation.images.<camera>`, PNG bytes stored in the parquet);
+//! every defect is a [`DataError`] naming the file, row and column. [`write`] writes the
+//! same layout (the simulator records its demonstrations with it). Nothing here knows
+//! tensors or the policy.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+mod parquet_io;
+
+pub use parquet_io::{read_rows, Cell};
+
+/// A defect in a dataset, located as precisely as it is known.
+#[derive(Debug, thiserror::Error)]
+#[error("{}{}{}: {reason}", path.display(), row.map(|r| format!(" row {r}")).unwrap_or_default(), column.as_ref().map(|c| format!(" column '{c}'")).unwrap_or_default())]
+pub struct DataError {
+    pub path: PathBuf,
+    pub row: Option<usize>,
+    pub column: Option<String>,
+    pub reason: String,
+}
+
+impl DataError {
+    pub fn file(path: impl Into<PathBuf>, reason: impl std::fmt::Display) -> Self {
+        Self { path: path.into(), row: None, column: None, reason: reason.to_string() }
+    }
+    pub fn at(path: impl Into<PathBuf>, row: usize, column: &str, reason: impl std::fmt::Display) -> Self {
+        Self { path: path.into(), row: Some(row), column: Some(column.to_string()), reason: reason.to_string() }
+    }
+    pub fn column(path: impl Into<PathBuf>, column: &str, reason: impl std::fmt::Display) -> Self {
+        Self { path: path.into(), row: None, column: Some(column.to_string()), reason: reason.to_string() }
+    }
+}
+
+pub type Result<T, E = DataError> = std::result::Result<T, E>;
+
+/// The proprio feature.
+pub const STATE: &str = "observation.state";
+/// The action feature.
+pub const ACTION: &str = "action";
+/// Prefix of camera features.
+pub const IMAGES: &str = "observation.images.";
+pub const CODEBASE_VERSION: &str = "v3.0";
+const DATA_PATH: &str = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet";
+
+/// One feature of `meta/info.json`.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Feature {
+    pub dtype: String,
+    pub shape: Vec<usize>,
+    #[serde(default)]
+    pub names: serde_json::Value,
+}
+
+/// One frame of an episode.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Frame {
+    /// Raw proprio (`observation.state`).
+    pub state: Vec<f32>,
+    /// Raw action (`action`).
+    pub action: Vec<f32>,
+    /// The camera's frame as PNG bytes.
+    pub png: Vec<u8>,
+}
+
+/// One episode: its task's text and its frames in `frame_index` order.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Episode {
+    pub index: usize,
+    pub task: String,
+    pub frames: Vec<Frame>,
+}
+
+/// A dataset as lmoe trains on it: one camera, proprio, actions and task text.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Dataset {
+    pub fps: f64,
+    /// The camera (`observation.images.<camera>`).
+    pub camera: String,
+    /// Frame height and width of that camera.
+    pub image_hw: (usize, usize),
+    pub state_dim: usize,
+    pub action_dim: usize,
+    pub episodes: Vec<Episode>,
+}
+
+impl Dataset {
+    pub fn frames(&self) -> usize {
+        self.episodes.iter().map(|e| e.frames.len()).sum()
+    }
+}
+
+fn read_json(path: &Path) -> Result<serde_json::Value> {
+    let text = std::fs::read_to_string(path).map_err(|e| DataError::file(path, e))?;
+    serde_json::from_str(&text).map_err(|e| DataError::file(path, format!("not JSON: {e}")))
+}
+
+fn feature(info: &serde_json::Value, path: &Path, name: &str) -> Result<Option<Feature>> {
+    match info.get("features").and_then(|f| f.get(name)) {
+        None => Ok(None),
+        Some(v) => serde_json::from_value(v.clone())
+            .map(Some)
+            .map_err(|e| DataError::file(path, format!("feature '{name}': {e}"))),
+    }
+}
+
+/// The parquet files of `dir/<sub>/chunk-*/file-*.parquet`, in chunk then file order.
+fn shards(root: &Path, sub: &str) -> Result<Vec<PathBuf>> {
+    let base = root.join(sub);
+    let mut out = Vec::new();
+    let chunks = std::fs::read_dir(&base).map_err(|e| DataError::file(&base, e))?;
+    let mut chunk_dirs: Vec<PathBuf> = chunks.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.is_dir()).collect();
+    chunk_dirs.sort();
+    for c in chunk_dirs {
+        let mut files: Vec<PathBuf> = std::fs::read_dir(&c)
+            .map_err(|e| DataError::file(&c, e))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.extension().is_some_and(|x| x == "parquet"))
+            .collect();
+        files.sort();
+        out.extend(files);
+    }
+    if out.is_empty() {
+        return Err(DataError::file(&base, "no chunk-*/file-*.parquet files"));
+    }
+    Ok(out)
+}
+
+/// Which camera feature to read: `camera` if given, else the only image feature.
+fn pick_camera(info: &serde_json::Value, info_path: &Path, camera: Option<&str>) -> Result<(String, Feature)> {
+    let cams: Vec<String> = info
+        .get("features")
+        .and_then(|f| f.as_object())
+        .map(|f| f.keys().filter(|k| k.starts_with(IMAGES)).cloned().collect())
+        .unwrap_or_default();
+    let key = match camera {
+        Some(c) => {
+            let k = if c.starts_with(IMAGES) { c.to_string() } else { format!("{IMAGES}{c}") };
+            if !cams.contains(&k) {
+                return Err(DataError::file(info_path, format!("no camera feature '{k}' (the dataset has {cams:?})")));
+            }
+            k
+        }
+        None => match cams.as_slice() {
+            [one] => one.clone(),
+            [] => return Err(DataError::file(info_path, "no camera feature (observation.images.*)")),
+            many => {
+                return Err(DataError::file(info_path, format!("several cameras {many:?}: choose one with --camera")))
+            }
+        },
+    };
+    let f = feature(info, info_path, &key)?.ok_or_else(|| DataError::file(info_path, format!("no feature '{key}'")))?;
+    match f.dtype.as_str() {
+        "image" => {}
+        "video" => {
+            return Err(DataError::file(
+                info_path,
+                format!(
+                    "camera '{key}' is stored as video; lmoe reads image features (PNG bytes in the parquet) only: \
+                     convert the dataset with images (LeRobot's `video=False`), or decode the videos to images first"
+                ),
+            ))
+        }
+        other => {
+            return Err(DataError::file(info_path, format!("camera '{key}' has dtype '{other}', expected 'image'")))
+        }
+    }
+    if f.shape.len() != 3 || f.shape[2] != 3 {
+        return Err(DataError::file(
+            info_path,
+            format!("camera '{key}' shape {:?}, expected [height, width, 3]", f.shape),
+        ));
+    }
+    Ok((key, f))
+}
+
+fn vector_dim(f: Option<Feature>, info_path: &Path, name: &str) -> Result<usize> {
+    let f = f.ok_or_else(|| DataError::file(info_path, format!("no feature '{name}'")))?;
+    if f.dtype != "float32" && f.dtype != "float64" {
+        return Err(DataError::file(info_path, format!("feature '{name}' has dtype '{}', expected float32", f.dtype)));
+    }
+    match f.shape.as_slice() {
+        [d] if *d > 0 => Ok(*d),
+        s => Err(DataError::file(info_path, format!("feature '{name}' shape {s:?}, expected [dim]"))),
+    }
+}
+
+/// Width and height from a PNG's IHDR chunk, without decoding it.
+fn png_size(bytes: &[u8]) -> Option<(usize, usize)> {
+    if bytes.len() < 24 || &bytes[..8] != b"\x89PNG\r\n\x1a\n" || &bytes[12..16] != b"IHDR" {
+        return None;
+    }
+    let w = u32::from_be_bytes(bytes[16..20].try_into().ok()?) as usize;
+    let h = u32::from_be_bytes(bytes[20..24].try_into().ok()?) as usize;
+    Some((w, h))
+}
+
+/// Read the dataset at `root`, with camera `camera` (a name like `top`, or the whole key),
+/// or the only camera when `None`.
+pub fn read(root: &Path, camera: Option<&str>) -> Result<Dataset> {
+    let info_path = root.join("meta/info.json");
+    let info = read_json(&info_path)?;
+    let version = info.get("codebase_version").and_then(|v| v.as_str()).unwrap_or("");
+    if !version.starts_with("v3.") {
+        return Err(DataError::file(
+            &info_path,
+            format!("codebase_version '{version}': lmoe reads LeRobotDataset v3 (convert v2.1 with LeRobot's convert_dataset_v21_to_v30)"),
+        ));
+    }
+    let fps = info.get("fps").and_then(|v| v.as_f64()).unwrap_or(0.0);
+    let state_dim = vector_dim(feature(&info, &info_path, STATE)?, &info_path, STATE)?;
+    let action_dim = vector_dim(feature(&info, &info_path, ACTION)?, &info_path, ACTION)?;
+    let (cam_key, cam) = pick_camera(&info, &info_path, camera)?;
+    let image_hw = (cam.shape[0], cam.shape[1]);
+
+    // Tasks: text by task_index. pandas writes the text as the index column ("task", or
+    // "__index_level_0__" when the index has no name).
+    let tasks_path = root.join("meta/tasks.parquet");
+    let mut tasks: BTreeMap<i64, String> = BTreeMap::new();
+    for (r, row) in read_rows(&tasks_path)?.into_iter().enumerate() {
+        let idx = row
+            .get("task_index")
+            .and_then(Cell::as_i64)
+            .ok_or_else(|| DataError::at(&tasks_path, r, "task_index", "missing or not an integer"))?;
+        let text = row
+            .get("task")
+            .or_else(|| row.get("__index_level_0__"))
+            .and_then(Cell::as_str)
+            .ok_or_else(|| DataError::at(&tasks_path, r, "task", "missing or not text"))?;
+        tasks.insert(idx, text.to_string());
+    }
+
+    // Episodes: their lengths, to find empty ones and check the frame counts.
+    let mut lengths: BTreeMap<i64, (usize, PathBuf, usize)> = BTreeMap::new();
+    for p in shards(root, "meta/episodes")? {
+        for (r, row) in read_rows(&p)?.into_iter().enumerate() {
+            let ep = row
+                .get("episode_index")
+                .and_then(Cell::as_i64)
+                .ok_or_else(|| DataError::at(&p, r, "episode_index", "missing or not an integer"))?;
+            let len = row
+                .get("length")
+                .and_then(Cell::as_i64)
+                .ok_or_else(|| DataError::at(&p, r, "length", "missing or not an integer"))?;
+            if len <= 0 {
+                return Err(DataError::at(&p, r, "length", format!("episode {ep} is empty ({len} frames)")));
+            }
+            lengths.insert(ep, (len as usize, p.clone(), r));
+        }
+    }
+
+    // Frames.
+    let img_col = cam_key.as_str();
+    let mut by_episode: BTreeMap<i64, Vec<(i64, i64, Frame)>> = BTreeMap::new();
+    for p in shards(root, "data")? {
+        for (r, row) in read_rows(&p)?.into_iter().enumerate() {
+            let int = |c: &str| -> Result<i64> {
+                row.get(c).and_then(Cell::as_i64).ok_or_else(|| DataError::at(&p, r, c, "missing or not an integer"))
+            };
+            let vector = |c: &str, dim: usize| -> Result<Vec<f32>> {
+                let v = row
+                    .get(c)
+                    .and_then(Cell::as_f32s)
+                    .ok_or_else(|| DataError::at(&p, r, c, "missing or not a list of numbers"))?;
+                if v.len() != dim {
+                    return Err(DataError::at(&p, r, c, format!("{} values, expected {dim}", v.len())));
+                }
+                if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+                    return Err(DataError::at(&p, r, c, format!("non-finite value {} at index {i}", v[i])));
+                }
+                Ok(v)
+            };
+            let (ep, fi, ti) = (int("episode_index")?, int("frame_index")?, int("task_index")?);
+            let state = vector(STATE, state_dim)?;
+            let action = vector(ACTION, action_dim)?;
+            let png = row
+                .get(img_col)
+                .and_then(Cell::image_bytes)
+                .ok_or_else(|| DataError::at(&p, r, img_col, "missing, or not an image struct with PNG bytes"))?
+                .to_vec();
+            match png_size(&png) {
+                Some((w, h)) if (h, w) == image_hw => {}
+                Some((w, h)) => {
+                    return Err(DataError::at(
+                        &p,
+                        r,
+                        img_col,
+                        format!("frame is {h} x {w}, the feature says {} x {}", image_hw.0, image_hw.1),
+                    ))
+                }
+                None => return Err(DataError::at(&p, r, img_col, "not PNG bytes")),
+            }
+            if !tasks.contains_key(&ti) {
+                return Err(DataError::at(&p, r, "task_index", format!("task {ti} is not in meta/tasks.parquet")));
+            }
+            by_episode.entry(ep).or_default().push((fi, ti, Frame { state, action, png }));
+        }
+    }
+    let mut episodes = Vec::with_capacity(lengths.len());
+    for (ep, (len, p, r)) in &lengths {
+        let mut frames = by_episode.remove(ep).unwrap_or_default();
+        if frames.len() != *len {
+            return Err(DataError::at(
+                p,
+                *r,
+                "length",
+                format!("episode {ep}: {len} frames listed, {} in data/", frames.len()),
+            ));
+        }
+        frames.sort_by_key(|f| f.0);
+        let ti = frames[0].1;
+        let task = tasks.get(&ti).cloned().unwrap_or_default();
+        episodes.push(Episode { index: *ep as usize, task, frames: frames.into_iter().map(|f| f.2).collect() });
+    }
+    if let Some(ep) = by_episode.keys().next() {
+        return Err(DataError::file(
+            root.join("meta/episodes"),
+            format!("episode {ep} has frames in data/ but no entry"),
+        ));
+    }
+    if episodes.is_empty() {
+        return Err(DataError::file(root, "no episodes"));
+    }
+    Ok(Dataset { fps, camera: cam_key, image_hw, state_dim, action_dim, episodes })
+}
+
+fn stats(values: impl Iterator<Item = Vec<f32>> + Clone, dim: usize) -> serde_json::Value {
+    let mut n = 0f64;
+    let (mut lo, mut hi, mut sum, mut sq) =
+        (vec![f64::INFINITY; dim], vec![f64::NEG_INFINITY; dim], vec![0.0; dim], vec![0.0; dim]);
+    for v in values {
+        n += 1.0;
+        for (i, &x) in v.iter().enumerate() {
+            let x = x as f64;
+            lo[i] = lo[i].min(x);
+            hi[i] = hi[i].max(x);
+            sum[i] += x;
+            sq[i] += x * x;
+        }
+    }
+    let mean: Vec<f64> = sum.iter().map(|s| s / n).collect();
+    let std: Vec<f64> = sq.iter().zip(&mean).map(|(q, m)| (q / n - m * m).max(0.0).sqrt()).collect();
+    serde_json::json!({ "min": lo, "max": hi, "mean": mean, "std": std, "count": [n as u64] })
+}
+
+/// Write `ds` at `root` in the LeRobotDataset v3 layout: one data file, one episodes
+/// file, images as PNG bytes in the parquet (dtype `image`), timestamps `frame_index / fps`.
+pub fn write(root: &Path, ds: &Dataset) -> Result<()> {
+    for d in ["meta/episodes/chunk-000", "data/chunk-000"] {
+        std::fs::create_dir_all(root.join(d)).map_err(|e| DataError::file(root.join(d), e))?;
+    }
+    let mut task_text: Vec<String> = Vec::new();
+    for e in &ds.episodes {
+        if !task_text.contains(&e.task) {
+            task_text.push(e.task.clone());
+        }
+    }
+    let (h, w) = ds.image_hw;
+    let scalar = |dtype: &str| serde_json::json!({ "dtype": dtype, "shape": [1], "names": null });
+    let mut features = serde_json::Map::new();
+    features.insert(STATE.into(), serde_json::json!({ "dtype": "float32", "shape": [ds.state_dim], "names": null }));
+    features.insert(ACTION.into(), serde_json::json!({ "dtype": "float32", "shape": [ds.action_dim], "names": null }));
+    features.insert(
+        ds.camera.clone(),
+        serde_json::json!({ "dtype": "image", "shape": [h, w, 3], "names": ["height", "width", "channel"] }),
+    );
+    for (n, t) in [
+        ("timestamp", "float32"),
+        ("frame_index", "int64"),
+        ("episode_index", "int64"),
+        ("index", "int64"),
+        ("task_index", "int64"),
+    ] {
+        features.insert(n.into(), scalar(t));
+    }
+    let info = serde_json::json!({
+        "codebase_version": CODEBASE_VERSION,
+        "robot_type": null,
+        "total_episodes": ds.episodes.len(),
+        "total_frames": ds.frames(),
+        "total_tasks": task_text.len(),
+        "chunks_size": 1000,
+        "data_files_size_in_mb": 100,
+        "video_files_size_in_mb": 200,
+        "fps": ds.fps,
+        "splits": { "train": format!("0:{}", ds.episodes.len()) },
+        "data_path": DATA_PATH,
+        "video_path": null,
+        "features": features,
+    });
+    let write_json = |rel: &str, v: &serde_json::Value| -> Result<()> {
+        let p = root.join(rel);
+        let text = serde_json::to_string_pretty(v).map_err(|e| DataError::file(&p, e))?;
+        std::fs::write(&p, text + "\n").map_err(|e| DataError::file(&p, e))
+    };
+    write_json("meta/info.json", &info)?;
+    let all = || ds.episodes.iter().flat_map(|e| e.frames.iter());
+    let st = serde_json::json!({
+        STATE: stats(all().map(|f| f.state.clone()), ds.state_dim),
+        ACTION: stats(all().map(|f| f.action.clone()), ds.action_dim),
+    });
+    write_json("meta/stats.json", &st)?;
+    parquet_io::write_tasks(&root.join("meta/tasks.parquet"), &task_text)?;
+    parquet_io::write_episodes(&root.join("meta/episodes/chunk-000/file-000.parquet"), ds)?;
+    let task_index = |t: &str| task_text.iter().position(|x| x == t).unwrap_or(0) as i64;
+    parquet_io::write_data(&root.join("data/chunk-000/file-000.parquet"), ds, &task_index)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn png(w: u32, h: u32, seed: u8) -> Vec<u8> {
+        let img = image::RgbImage::from_fn(w, h, |x, y| image::Rgb([seed, x as u8 * 20, y as u8 * 30]));
+        let mut out = std::io::Cursor::new(Vec::new());
+        img.write_to(&mut out, image::ImageFormat::Png).expect("encode png");
+        out.into_inner()
+    }
+
+    fn sample() -> Dataset {
+        let frame = |e: usize, t: usize| Frame {
+            state: vec![e as f32, t as f32 * 0.5, -1.25],
+            action: vec![t as f32, 0.1 * e as f32],
+            png: png(6, 4, (10 * e + t) as u8),
+        };
+        Dataset {
+            fps: 10.0,
+            camera: "observation.images.top".into(),
+            image_hw: (4, 6),
+            state_dim: 3,
+            action_dim: 2,
+            episodes: vec![
+                Episode {
+                    index: 0,
+                    task: "push the red block left".into(),
+                    frames: (0..3).map(|t| frame(0, t)).collect(),
+                },
+                Episode {
+                    index: 1,
+                    task: "push the blue block right".into(),
+                    frames: (0..2).map(|t| frame(1, t)).collect(),
+                },
+                Episode {
+                    index: 2,
+                    task: "push the red block left".into(),
+                    frames: (0..4).map(|t| frame(2, t)).collect(),
+                },
+            ],
+        }
+    }
+
+    struct Tmp(PathBuf);
+    impl Tmp {
+        fn new(tag: &str) -> Self {
+            let p = std::env::temp_dir().join(format!("lmoe-data-{tag}-{}", std::process::id()));
+            let _ = std::fs::remove_dir_all(&p);
+            Self(p)
+        }
+    }
+    impl Drop for Tmp {
+        fn drop(&mut self) {
+            let _ = std::fs::remove_dir_all(&self.0);
+        }
+    }
+
+    fn edit_info(root: &Path, f: impl Fn(&mut serde_json::Value)) {
+        let p = root.join("meta/info.json");
+        let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+        f(&mut v);
+        std::fs::write(&p, v.to_string()).unwrap();
+    }
+
+    fn err_of(ds: &Dataset, tag: &str, edit: impl Fn(&Path)) -> String {
+        let t = Tmp::new(tag);
+        write(&t.0, ds).unwrap();
+        edit(&t.0);
+        read(&t.0, None).err().map(|e| e.to_string()).unwrap_or_else(|| panic!("{tag}: read accepted a defect"))
+    }
+
+    #[test]
+    fn written_datasets_read_back_exactly() {
+        let t = Tmp::new("roundtrip");
+        let ds = sample();
+        write(&t.0, &ds).unwrap();
+        assert_eq!(read(&t.0, None).unwrap(), ds);
+        assert_eq!(read(&t.0, Some("top")).unwrap(), ds);
+        let info: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(t.0.join("meta/info.json")).unwrap()).unwrap();
+        assert_eq!(info["codebase_version"], "v3.0");
+        assert_eq!(info["total_frames"], 9);
+        assert_eq!(info["total_tasks"], 2);
+        let stats: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(t.0.join("meta/stats.json")).unwrap()).unwrap();
+        assert_eq!(stats[STATE]["max"][1], 1.5);
+        let e = read(&t.0, Some("wrist")).unwrap_err().to_string();
+        assert!(e.contains("no camera feature 'observation.images.wrist'"), "{e}");
+    }
+
+    #[test]
+    fn each_class_of_bad_data_is_refused_by_name() {
+        let ds = sample();
+        // Wrong dimensions: the info says 3 state values, a row holds 2.
+        let mut bad = ds.clone();
+        bad.episodes[1].frames[1].state.pop();
+        let e = err_of(&bad, "dims", |_| {});
+        assert!(
+            e.contains("data/chunk-000/file-000.parquet row 4 column 'observation.state': 2 values, expected 3"),
+            "{e}"
+        );
+        // NaN.
+        let mut bad = ds.clone();
+        bad.episodes[0].frames[2].action[1] = f32::NAN;
+        let e = err_of(&bad, "nan", |_| {});
+        assert!(e.contains("row 2 column 'action': non-finite value NaN at index 1"), "{e}");
+        // Empty episode.
+        let mut bad = ds.clone();
+        bad.episodes[1].frames.clear();
+        let e = err_of(&bad, "empty", |_| {});
+        assert!(
+            e.contains("meta/episodes/chunk-000/file-000.parquet row 1 column 'length': episode 1 is empty"),
+            "{e}"
+        );
+        // Camera size: the feature says 4 x 6, a frame is 5 x 6.
+        let mut bad = ds.clone();
+        bad.episodes[2].frames[0].png = png(6, 5, 1);
+        let e = err_of(&bad, "camera", |_| {});
+        assert!(e.contains("row 5 column 'observation.images.top': frame is 5 x 6, the feature says 4 x 6"), "{e}");
+        // Missing column: a data file without `action`.
+        let e = err_of(&ds, "missing", |root| {
+            let p = root.join("data/chunk-000/file-000.parquet");
+            parquet_io::write_without(&p, &ds, crate::ACTION).unwrap();
+        });
+        assert!(e.contains("row 0 column 'action': missing"), "{e}");
+        // A feature the info lacks, a video camera, another format version.
+        let e = err_of(&ds, "nofeature", |r| {
+            edit_info(r, |v| {
+                v["features"].as_object_mut().unwrap().remove(STATE);
+            })
+        });
+        assert!(e.contains("meta/info.json: no feature 'observation.state'"), "{e}");
+        let e = err_of(&ds, "video", |r| {
+            edit_info(r, |v| v["features"]["observation.images.top"]["dtype"] = "video".into())
+        });
+        assert!(e.contains("camera 'observation.images.top' is stored as video") && e.contains("convert"), "{e}");
+        let e = err_of(&ds, "v21", |r| edit_info(r, |v| v["codebase_version"] = "v2.1".into()));
+        assert!(e.contains("codebase_version 'v2.1'"), "{e}");
+        // Not parquet at all.
+        let e = err_of(&ds, "garbage", |root| std::fs::write(root.join("meta/tasks.parquet"), b"not a table").unwrap());
+        assert!(e.contains("meta/tasks.parquet: not parquet"), "{e}");
+    }
+}
