@@ -54,6 +54,8 @@ enum Command {
     Demo(demo::Demo),
     /// A hostile peer: random actions against a running server, for fuzzing it.
     Chaos(chaos::Chaos),
+    /// Train policy heads on demonstrations (LeRobotDataset v3) into servable checkpoints.
+    Train(train::Train),
     /// Recompute a `train-golden` file's training step and compare every loss, gradient
     /// and MGDA term with the reference.
     TrainCheck(train::TrainCheck),
@@ -90,6 +92,7 @@ fn main() {
         Command::Swap(a) => control::swap(a),
         Command::Status(a) => control::status(a),
         Command::Chaos(a) => chaos::run(a, stop_flag()),
+        Command::Train(a) => train::train(a, stop_flag()),
         Command::TrainCheck(a) => train::train_check(a),
     };
     if let Err(e) = r {

@@ -1,15 +1,364 @@
-//! `lmoe train-check`: a trainer's numerics against the reference's `train-golden` files.
+//! `lmoe train` (demonstrations in, checkpoints out) and `lmoe train-check` (a trainer's
+//! numerics against the reference's `train-golden` files).
 
-use std::path::PathBuf;
+use std::collections::HashMap;
+use std::io::Write as _;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
+use candle_core::{Device, Tensor};
 use clap::Args;
 use lmoe_model::checkpoint::check_backbone;
 use lmoe_model::train::check::{check, Golden};
-use lmoe_model::train::TrainModel;
-use lmoe_model::Precision;
+use lmoe_model::train::{init_model, Item, OptimConfig, StepLog, TrainModel, TrainOptions, Trainer};
+use lmoe_model::{Backbone, Engine, FrameRef, PolicyConfig, Precision};
 
 use crate::models;
+
+/// `--modulation`: how the shared parameters' gradient is formed.
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ModulationArg {
+    /// The plain gradient of the objective.
+    None,
+    /// MGDA's min-norm combination of the active experts' gradients plus the mixture NLL's
+    /// (what the paper calls FAMO; MODEL.md section 10).
+    Mgda,
+}
+
+#[derive(Args)]
+pub struct Train {
+    /// A LeRobotDataset v3 directory (meta/info.json, meta/tasks.parquet, meta/episodes/,
+    /// data/), with its camera frames stored as images.
+    #[arg(long)]
+    data: PathBuf,
+    /// Camera to train on (`observation.images.<camera>`); default: the dataset's only one.
+    #[arg(long)]
+    camera: Option<String>,
+    /// Policy config: `tiny`, `default` or a JSON file (MODEL.md section 1).
+    #[arg(long, default_value = "tiny")]
+    config: String,
+    /// Frozen backbone: `tiny`, `default` (seeded SYNTHETIC) or a Hugging Face directory.
+    #[arg(long, default_value = "tiny")]
+    backbone: String,
+    /// Output directory: checkpoints, `policy.safetensors` (the last EMA export),
+    /// `state.safetensors` (for --resume), `log.jsonl`, `curves.svg`.
+    #[arg(long)]
+    out: PathBuf,
+    /// Optimiser steps of the whole run (the cosine schedule ends here).
+    #[arg(long, default_value_t = 1000)]
+    steps: usize,
+    /// Stop after this many steps (saving everything) of a run planned for --steps; a
+    /// later --resume continues it exactly.
+    #[arg(long)]
+    stop_after: Option<usize>,
+    #[arg(long, default_value_t = 8)]
+    batch: usize,
+    /// Peak learning rate.
+    #[arg(long, default_value_t = 1e-4)]
+    lr: f64,
+    /// Linear warm-up steps (default: 5% of --steps).
+    #[arg(long)]
+    warmup: Option<usize>,
+    /// AdamW's decoupled weight decay on matrices (not biases, norms or embeddings).
+    #[arg(long, default_value_t = 1e-3)]
+    weight_decay: f64,
+    /// Clip the global gradient norm to this (0: off).
+    #[arg(long, default_value_t = 1.0)]
+    clip: f64,
+    /// EMA decay of the exported weights.
+    #[arg(long, default_value_t = 0.999)]
+    ema: f64,
+    #[arg(long, value_enum, default_value = "mgda")]
+    modulation: ModulationArg,
+    /// Weight of the load-balancing loss.
+    #[arg(long, default_value_t = 0.01)]
+    alpha_load: f64,
+    /// Weight of the importance loss.
+    #[arg(long, default_value_t = 0.01)]
+    beta_importance: f64,
+    /// Seed of the initialisation and of every draw (batches, timesteps, noise).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Continue the run whose --out directory this is (its state.safetensors), with that
+    /// run's own settings; only --steps may change (a longer run).
+    #[arg(long)]
+    resume: Option<PathBuf>,
+    /// Fraction of episodes held out for Val-NLL (whole episodes, the last ones).
+    #[arg(long, default_value_t = 0.1)]
+    val_fraction: f64,
+    /// Export a checkpoint and save the state every this many steps.
+    #[arg(long, default_value_t = 500)]
+    save_every: usize,
+    /// Measure Val-NLL every this many steps (every step is logged).
+    #[arg(long, default_value_t = 50)]
+    val_every: usize,
+    /// Frozen-feature cache (default: DATA/.lmoe-cache).
+    #[arg(long)]
+    cache: Option<PathBuf>,
+}
+
+/// One frame's backbone features, cached on disk under the backbone's hash, the frame's
+/// hash and the view size, so later runs and sweeps skip the backbone.
+fn vision_features(engine: &Engine, bb: &Backbone, png: &[u8], cache: &Path) -> Result<Tensor> {
+    let key = xxhash_rust::xxh3::xxh3_64(png);
+    let size = bb.config.vision_config.image_size;
+    let path = cache.join(format!("{:016x}", bb.content_hash)).join(format!("{key:016x}-{size}.safetensors"));
+    if let Ok(t) = candle_core::safetensors::load(&path, &Device::Cpu) {
+        if let Some(v) = t.get("vision_hidden") {
+            return Ok(v.clone());
+        }
+    }
+    let img = image::load_from_memory(png).context("decoding a frame")?.to_rgb8();
+    let (w, h) = img.dimensions();
+    let pixels = engine.preprocess(&FrameRef::rgb(img.as_raw(), w as usize, h as usize))?;
+    let pv = Tensor::from_vec(pixels, (lmoe_model::N_VIEWS, 3, size, size), &bb.device)?;
+    let v = bb.vision_hidden(&pv)?.to_device(&Device::Cpu)?;
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating the feature cache {}", dir.display()))?;
+    }
+    let tmp = path.with_extension(format!("tmp-{}", std::process::id()));
+    candle_core::safetensors::save(&HashMap::from([("vision_hidden".to_string(), v.clone())]), &tmp)?;
+    std::fs::rename(&tmp, &path)?;
+    Ok(v)
+}
+
+/// Chunks of `horizon` actions from each frame of each episode (past the end, the last
+/// action repeated, as Diffusion Policy pads), with that frame's features and state.
+fn items(
+    ds: &lmoe_data::Dataset,
+    episodes: &[usize],
+    c: &PolicyConfig,
+    engine: &Engine,
+    bb: &Backbone,
+    cache: &Path,
+    bar: &indicatif::ProgressBar,
+) -> Result<Vec<Item>> {
+    let mut text: HashMap<String, Tensor> = HashMap::new();
+    let mut out = Vec::new();
+    for &e in episodes {
+        let ep = &ds.episodes[e];
+        let th = match text.get(&ep.task) {
+            Some(t) => t.clone(),
+            None => {
+                let ids = bb.tokenizer.encode(&ep.task).with_context(|| format!("episode {}'s task", ep.index))?;
+                let t = bb.text_hidden(&ids)?.to_device(&Device::Cpu)?;
+                text.insert(ep.task.clone(), t.clone());
+                t
+            }
+        };
+        let n = ep.frames.len();
+        for t in 0..n {
+            let vh = vision_features(engine, bb, &ep.frames[t].png, cache)
+                .with_context(|| format!("episode {} frame {t}", ep.index))?;
+            let actions = (0..c.horizon).flat_map(|k| ep.frames[(t + k).min(n - 1)].action.iter().copied()).collect();
+            out.push(Item { vision_hidden: vh, text_hidden: th.clone(), proprio: ep.frames[t].state.clone(), actions });
+            bar.inc(1);
+        }
+    }
+    Ok(out)
+}
+
+/// A progress bar on stderr (hidden when stderr is not a terminal).
+fn bar(len: usize, template: &str) -> indicatif::ProgressBar {
+    let b = indicatif::ProgressBar::new(len as u64);
+    if let Ok(style) = indicatif::ProgressStyle::with_template(template) {
+        b.set_style(style);
+    }
+    b
+}
+
+#[derive(serde::Serialize)]
+struct LogLine<'a> {
+    #[serde(flatten)]
+    step: &'a StepLog,
+    val_nll: Option<f64>,
+    elapsed_s: f64,
+}
+
+pub fn train(a: Train, stop: Arc<AtomicBool>) -> Result<()> {
+    let dev = Device::Cpu;
+    let bb = models::load_backbone(&a.backbone, &dev, Precision::F32)?;
+    let ds = lmoe_data::read(&a.data, a.camera.as_deref())?;
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let state_path = a.out.join("state.safetensors");
+    let max_text = bb.tokenizer.max_tokens();
+    let mut trainer = match &a.resume {
+        Some(dir) => {
+            let t = Trainer::resume(&dir.join("state.safetensors"), &dev, max_text, Some(a.steps))
+                .with_context(|| format!("--resume {}", dir.display()))?;
+            eprintln!("resuming at step {} of {}", t.steps_done(), a.steps);
+            Some(t)
+        }
+        None => None,
+    };
+    let config = match &trainer {
+        Some(t) => t.model.config.clone(),
+        None => models::policy_config(&a.config)?,
+    };
+    check_backbone(&config, &bb.config.block()).context("the policy config and the backbone disagree")?;
+    if ds.state_dim != config.proprio_dim || ds.action_dim != config.action_dim {
+        bail!(
+            "{}: observation.state has {} values and action {}, the config wants proprio_dim {} and action_dim {}",
+            a.data.display(),
+            ds.state_dim,
+            ds.action_dim,
+            config.proprio_dim,
+            config.action_dim
+        );
+    }
+    if !(0.0..1.0).contains(&a.val_fraction) {
+        bail!("--val-fraction {} must be in [0, 1)", a.val_fraction);
+    }
+    let n_ep = ds.episodes.len();
+    let n_val = if a.val_fraction > 0.0 && n_ep > 1 {
+        ((n_ep as f64 * a.val_fraction).ceil() as usize).min(n_ep - 1)
+    } else {
+        0
+    };
+    let train_eps: Vec<usize> = (0..n_ep - n_val).collect();
+    let val_eps: Vec<usize> = (n_ep - n_val..n_ep).collect();
+    let cache = a.cache.clone().unwrap_or_else(|| a.data.join(".lmoe-cache"));
+    let engine = Engine::new(bb.clone(), 1);
+    let fb = bar(ds.frames(), "features {bar:30} {pos}/{len} frames {elapsed} (ETA {eta})");
+    let train_items = items(&ds, &train_eps, &config, &engine, &bb, &cache, &fb)?;
+    let val_items = items(&ds, &val_eps, &config, &engine, &bb, &cache, &fb)?;
+    fb.finish_and_clear();
+    eprintln!(
+        "data: {} episodes ({} held out), {} training and {} validation samples, camera {} ({}x{}); backbone {}",
+        n_ep,
+        n_val,
+        train_items.len(),
+        val_items.len(),
+        ds.camera,
+        ds.image_hw.0,
+        ds.image_hw.1,
+        bb.source
+    );
+    let mut trainer = match trainer.take() {
+        Some(t) => t,
+        None => {
+            let optim = OptimConfig {
+                lr: a.lr,
+                warmup: a.warmup.unwrap_or(a.steps / 20),
+                total_steps: a.steps,
+                weight_decay: a.weight_decay,
+                clip_norm: a.clip,
+                ema_decay: a.ema,
+                ..OptimConfig::default()
+            };
+            let opts = TrainOptions {
+                batch: a.batch,
+                alpha: a.alpha_load,
+                beta: a.beta_importance,
+                mgda: a.modulation == ModulationArg::Mgda,
+                seed: a.seed,
+                optim,
+            };
+            let model = init_model(&config, a.seed, &train_items, &dev, max_text)?;
+            Trainer::new(model, opts)?
+        }
+    };
+    let backbone_label = format!("{} (content xxh3 {:016x})", bb.source, bb.content_hash);
+    let end = a.stop_after.unwrap_or(a.steps).min(a.steps);
+    let log_path = a.out.join("log.jsonl");
+    if a.resume.is_some() {
+        // Steps logged after the state was saved (a run killed between saves) are redone.
+        keep_logged_steps(&log_path, trainer.steps_done())?;
+    }
+    let mut log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&log_path)
+        .with_context(|| format!("opening {}", log_path.display()))?;
+    let pb = bar(a.steps, "{bar:30} {pos}/{len} steps {per_sec} ETA {eta} {msg}");
+    pb.set_position(trainer.steps_done() as u64);
+    let started = Instant::now();
+    let save = |t: &Trainer| -> Result<()> {
+        let step = t.steps_done();
+        let name = format!("lmoe train step {step}: {} (EMA weights)", a.data.display());
+        t.export(&a.out.join(format!("checkpoint-{step:06}.safetensors")), &name, &backbone_label)?;
+        t.export(&a.out.join("policy.safetensors"), &name, &backbone_label)?;
+        t.save_state(&state_path)?;
+        Ok(())
+    };
+    while trainer.steps_done() < end && !stop.load(Ordering::SeqCst) {
+        let s = trainer.step(&train_items)?;
+        let step = trainer.steps_done();
+        let val = if !val_items.is_empty() && (step % a.val_every.max(1) == 0 || step == end) {
+            Some(trainer.mix_nll(&val_items, trainer.options.seed ^ 0x5eed)?)
+        } else {
+            None
+        };
+        let line = LogLine { step: &s, val_nll: val, elapsed_s: started.elapsed().as_secs_f64() };
+        writeln!(log, "{}", serde_json::to_string(&line)?).context("writing log.jsonl")?;
+        pb.set_position(step as u64);
+        pb.set_message(format!(
+            "loss {:.3}{}",
+            s.loss_total,
+            val.map(|v| format!(" val-nll {v:.3}")).unwrap_or_default()
+        ));
+        if step % a.save_every.max(1) == 0 && step != end {
+            save(&trainer)?;
+        }
+    }
+    pb.finish_and_clear();
+    save(&trainer)?;
+    curves(&log_path, &a.out.join("curves.svg"))?;
+    let done = trainer.steps_done();
+    let why = if done < end { " (stopped by a signal; --resume continues)" } else { "" };
+    eprintln!(
+        "trained {done} of {} steps{why}: {} (EMA weights), state {}, log {}",
+        a.steps,
+        a.out.join("policy.safetensors").display(),
+        state_path.display(),
+        log_path.display()
+    );
+    Ok(())
+}
+
+/// Keep the log's lines of steps `<= done`.
+fn keep_logged_steps(log: &Path, done: usize) -> Result<()> {
+    let Ok(text) = std::fs::read_to_string(log) else { return Ok(()) };
+    let kept: Vec<&str> = text
+        .lines()
+        .filter(|l| {
+            serde_json::from_str::<serde_json::Value>(l)
+                .ok()
+                .and_then(|v| v["step"].as_u64())
+                .is_some_and(|s| s as usize <= done)
+        })
+        .collect();
+    let mut out = kept.join("\n");
+    if !out.is_empty() {
+        out.push('\n');
+    }
+    std::fs::write(log, out).with_context(|| format!("rewriting {}", log.display()))
+}
+
+/// Training loss and Val-NLL against steps, from the JSONL log.
+fn curves(log: &Path, out: &Path) -> Result<()> {
+    let text = std::fs::read_to_string(log)?;
+    let (mut xs, mut mix, mut vx, mut val) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for l in text.lines() {
+        let v: serde_json::Value = serde_json::from_str(l)?;
+        let step = v["step"].as_f64().unwrap_or(0.0);
+        xs.push(step);
+        mix.push(v["loss_mix"].as_f64().unwrap_or(f64::NAN));
+        if let Some(n) = v["val_nll"].as_f64() {
+            vx.push(step);
+            val.push(n);
+        }
+    }
+    let ylabel = "mixture NLL, nats per chunk";
+    let mut charts = vec![lmoe_tools::svg::lines("lmoe train: training loss", "step", ylabel, &xs, &[("L_mix", mix)])];
+    if !val.is_empty() {
+        charts.push(lmoe_tools::svg::lines("held-out episodes", "step", ylabel, &vx, &[("Val-NLL", val)]));
+    }
+    std::fs::write(out, lmoe_tools::svg::stack(&charts)).with_context(|| format!("writing {}", out.display()))
+}
 
 #[derive(Args)]
 pub struct TrainCheck {

@@ -145,6 +145,9 @@ pub struct Backbone {
     pub device: Device,
     /// How the towers compute ([`Mode::Kernel`] unless asked otherwise).
     pub mode: Mode,
+    /// xxh3-64 over the tensors' names, shapes and values (what a trainer's feature cache
+    /// and a trained checkpoint's `lmoe.backbone` name).
+    pub content_hash: u64,
     precision: Precision,
 }
 
@@ -216,10 +219,10 @@ impl Backbone {
         let config = ClipConfig::from_json_str(&text)?;
         let vb = Weights::from_file(WeightFile::open(&dir.join("model.safetensors"))?, &target);
         let model = ClipModel::new(&vb, &config)?;
-        vb.finish(is_position_ids)?;
+        let hash = vb.finish(is_position_ids)?.content_hash;
         let tok_path = dir.join("tokenizer.json");
         let tok = std::fs::read(&tok_path).map_err(|e| ModelError::file(&tok_path, e))?;
-        Self::build(config, model, &tok, BackboneSource::Dir(dir), target)
+        Self::build(config, model, &tok, BackboneSource::Dir(dir), target, hash)
     }
 
     /// The seeded synthetic backbone ("vit-b16" or "tiny"), generated in memory.
@@ -228,12 +231,19 @@ impl Backbone {
         let config = synthetic_config(size)?;
         let vb = Weights::from_host(synthetic::generate(&ClipModel::spec(&config)?, seed, Scheme::Backbone), &target);
         let model = ClipModel::new(&vb, &config)?;
-        vb.finish(|_| false)?;
+        let hash = vb.finish(|_| false)?.content_hash;
         let source = BackboneSource::Synthetic { size: size.into(), seed };
-        Self::build(config, model, CLIP_TOKENIZER_JSON, source, target)
+        Self::build(config, model, CLIP_TOKENIZER_JSON, source, target, hash)
     }
 
-    fn build(config: ClipConfig, model: ClipModel, tok: &[u8], source: BackboneSource, target: Target) -> Result<Self> {
+    fn build(
+        config: ClipConfig,
+        model: ClipModel,
+        tok: &[u8],
+        source: BackboneSource,
+        target: Target,
+        content_hash: u64,
+    ) -> Result<Self> {
         let tokenizer = ClipTokenizer::from_bytes(tok, config.text_config.max_position_embeddings)?;
         Ok(Self {
             vision: model.vision,
@@ -243,6 +253,7 @@ impl Backbone {
             source,
             device: target.device,
             mode: target.mode,
+            content_hash,
             precision: Precision::F32,
         })
     }

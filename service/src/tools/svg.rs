@@ -129,9 +129,12 @@ pub fn lines(title: &str, xlabel: &str, ylabel: &str, xs: &[f64], series: &[(&st
     let s = &mut chart.body;
     let xmax = xs.iter().cloned().fold(1e-9, f64::max);
     let xmin = xs.iter().cloned().fold(f64::INFINITY, f64::min).min(0.0);
-    let ymax = series.iter().flat_map(|(_, v)| v.iter().cloned()).filter(|v| v.is_finite()).fold(1e-9, f64::max) * 1.1;
+    let finite = || series.iter().flat_map(|(_, v)| v.iter().cloned()).filter(|v| v.is_finite());
+    let ymax = finite().fold(1e-9, f64::max) * 1.1;
+    // Zero stays on the axis unless the values go below it (a log-likelihood can).
+    let ymin = finite().fold(0.0, f64::min) * 1.1;
     let px = |x: f64| x0 + pw * (x - xmin) / (xmax - xmin).max(1e-12);
-    let py = |y: f64| y0 + ph - ph * (y / ymax);
+    let py = |y: f64| y0 + ph - ph * ((y - ymin) / (ymax - ymin));
     let _ = writeln!(
         s,
         "<line x1=\"{x0}\" y1=\"{}\" x2=\"{}\" y2=\"{}\" stroke=\"black\"/><line x1=\"{x0}\" y1=\"{y0}\" x2=\"{x0}\" y2=\"{}\" stroke=\"black\"/>",
@@ -141,7 +144,7 @@ pub fn lines(title: &str, xlabel: &str, ylabel: &str, xs: &[f64], series: &[(&st
         y0 + ph
     );
     for t in 0..=4 {
-        let yv = ymax * t as f64 / 4.0;
+        let yv = ymin + (ymax - ymin) * t as f64 / 4.0;
         let _ = writeln!(
             s,
             "<text x=\"{}\" y=\"{:.1}\" text-anchor=\"end\" font-size=\"10\">{yv:.2}</text>",
@@ -149,7 +152,9 @@ pub fn lines(title: &str, xlabel: &str, ylabel: &str, xs: &[f64], series: &[(&st
             py(yv) + 4.0
         );
     }
-    for x in xs {
+    // At most about a dozen x labels, however many points.
+    let every = xs.len().div_ceil(12).max(1);
+    for x in xs.iter().step_by(every) {
         let _ = writeln!(
             s,
             "<text x=\"{:.1}\" y=\"{}\" text-anchor=\"middle\" font-size=\"10\">{x}</text>",

@@ -1,0 +1,243 @@
+//! `lmoe train` end to end on a dataset written by the project's own LeRobotDataset v3
+//! writer: checkpoints, log and curves come out, `lmoe infer` serves the result, `--resume`
+//! after `--stop-after` equals an uninterrupted run bit for bit, bad data is refused in one
+//! line, and a freshly trained checkpoint swaps into a server under load with no failed
+//! request.
+
+use std::path::Path;
+use std::time::Duration;
+
+use lmoe_client::{ControlClient, Peer};
+use lmoe_data::{Dataset, Episode, Frame};
+use lmoe_model::rng::SeededRng;
+use lmoe_schema::Status;
+use lmoe_tests::{
+    actions_diff, camera_on, infer_tiny, proprio_text, read_jsonl, run_lmoe, tiny_server, unique_namespace, Proc,
+    TempDir,
+};
+
+fn png(w: u32, h: u32, seed: u64) -> Vec<u8> {
+    let mut rng = SeededRng::new(seed);
+    let (cx, cy) = ((rng.uniform() * w as f64) as u32, (rng.uniform() * h as f64) as u32);
+    let img = image::RgbImage::from_fn(w, h, |x, y| {
+        let near = x.abs_diff(cx) < 12 && y.abs_diff(cy) < 12;
+        if near {
+            image::Rgb([220, 40, 40])
+        } else {
+            image::Rgb([(x / 2) as u8, (y / 2) as u8, 90])
+        }
+    });
+    let mut out = std::io::Cursor::new(Vec::new());
+    img.write_to(&mut out, image::ImageFormat::Png).unwrap();
+    out.into_inner()
+}
+
+/// Three episodes of six frames on two tasks, tiny config dimensions (7 and 7).
+fn dataset(state_dim: usize) -> Dataset {
+    let tasks = ["push the red block to the left", "push the red block to the right"];
+    let episodes = (0..3)
+        .map(|e| Episode {
+            index: e,
+            task: tasks[e % 2].to_string(),
+            frames: (0..6)
+                .map(|t| {
+                    let dir = if e % 2 == 0 { -1.0 } else { 1.0 };
+                    Frame {
+                        state: (0..state_dim).map(|d| 0.1 * d as f32 + dir * 0.05 * t as f32).collect(),
+                        action: (0..7).map(|d| dir * (0.2 + 0.01 * d as f32) + 0.02 * t as f32).collect(),
+                        png: png(128, 96, (e * 10 + t) as u64),
+                    }
+                })
+                .collect(),
+        })
+        .collect();
+    Dataset {
+        fps: 10.0,
+        camera: "observation.images.top".into(),
+        image_hw: (96, 128),
+        state_dim,
+        action_dim: 7,
+        episodes,
+    }
+}
+
+fn train(data: &Path, out: &Path, extra: &[&str]) -> (bool, String, String) {
+    let mut args = vec![
+        "train",
+        "--data",
+        data.to_str().unwrap(),
+        "--config",
+        "tiny",
+        "--backbone",
+        "tiny",
+        "--out",
+        out.to_str().unwrap(),
+        "--batch",
+        "4",
+        "--lr",
+        "1e-3",
+        "--save-every",
+        "3",
+        "--val-every",
+        "2",
+        "--val-fraction",
+        "0.34",
+        "--seed",
+        "4",
+    ];
+    args.extend_from_slice(extra);
+    run_lmoe(&args, &[])
+}
+
+fn tensors(p: &Path) -> Vec<(String, Vec<u8>)> {
+    let bytes = std::fs::read(p).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let mut v: Vec<(String, Vec<u8>)> = st.tensors().into_iter().map(|(n, t)| (n, t.data().to_vec())).collect();
+    v.sort();
+    v
+}
+
+#[test]
+fn train_writes_servable_checkpoints_and_resume_equals_an_uninterrupted_run() {
+    let tmp = TempDir::new("train-cli");
+    let data = tmp.path().join("demos");
+    lmoe_data::write(&data, &dataset(7)).unwrap();
+    let a = tmp.path().join("run-a");
+    let (ok, _, err) = train(&data, &a, &["--steps", "6"]);
+    assert!(ok, "lmoe train: {err}");
+    for f in [
+        "checkpoint-000003.safetensors",
+        "checkpoint-000006.safetensors",
+        "policy.safetensors",
+        "state.safetensors",
+        "curves.svg",
+    ] {
+        assert!(a.join(f).is_file(), "{f} missing");
+    }
+    let log = read_jsonl(&a.join("log.jsonl"));
+    assert_eq!(log.len(), 6, "one log line per step");
+    for (i, l) in log.iter().enumerate() {
+        assert_eq!(l["step"], i as u64 + 1);
+        for k in [
+            "loss_mix",
+            "loss_load",
+            "loss_importance",
+            "loss_total",
+            "grad_cos",
+            "load_var",
+            "top1_mean",
+            "lr",
+            "grad_norm",
+        ] {
+            assert!(l[k].as_f64().is_some_and(f64::is_finite), "step {}: {k} = {}", i + 1, l[k]);
+        }
+        assert_eq!(l["val_nll"].is_f64(), (i + 1) % 2 == 0, "Val-NLL every 2 steps");
+    }
+    // The export serves: lmoe infer and lmoe info read it, and it names its backbone.
+    let frame = tmp.path().join("frame.png");
+    std::fs::write(&frame, png(128, 96, 99)).unwrap();
+    let policy = a.join("policy.safetensors");
+    let j = infer_tiny(Some(&policy), &frame, "push the red block to the left", "0,0.1,0.2,0.3,0.4,0.5,0.6", 3);
+    assert_eq!(j["actions"].as_array().unwrap().len(), 8);
+    let bytes = std::fs::read(&policy).unwrap();
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+    let m = meta.metadata().clone().unwrap();
+    assert!(m["lmoe.backbone"].contains("SYNTHETIC tiny backbone") && m["lmoe.backbone"].contains("xxh3"), "{m:?}");
+    assert!(m["lmoe.name"].contains("lmoe train step 6"), "{m:?}");
+
+    // Three steps of the same six-step plan, then --resume: the same export, bit for bit.
+    let b = tmp.path().join("run-b");
+    let (ok, _, err) = train(&data, &b, &["--steps", "6", "--stop-after", "3"]);
+    assert!(ok, "{err}");
+    assert!(!b.join("checkpoint-000006.safetensors").exists());
+    let (ok, _, err) = train(&data, &b, &["--steps", "6", "--resume", b.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    assert!(err.contains("resuming at step 3 of 6"), "{err}");
+    assert_eq!(tensors(&a.join("policy.safetensors")), tensors(&b.join("policy.safetensors")), "resumed export");
+    let (la, lb) = (read_jsonl(&a.join("log.jsonl")), read_jsonl(&b.join("log.jsonl")));
+    assert_eq!(lb.len(), 6);
+    for (x, y) in la.iter().zip(&lb) {
+        assert_eq!(x["loss_total"], y["loss_total"], "step {}", x["step"]);
+    }
+    // The second run read every frame's features from the cache.
+    let cached = std::fs::read_dir(data.join(".lmoe-cache")).unwrap().count();
+    assert_eq!(cached, 1, "one backbone's cache directory");
+}
+
+#[test]
+fn train_refuses_data_that_does_not_fit_the_config_in_one_line() {
+    let tmp = TempDir::new("train-bad");
+    let data = tmp.path().join("demos");
+    lmoe_data::write(&data, &dataset(5)).unwrap();
+    let (ok, _, err) = train(&data, &tmp.path().join("out"), &["--steps", "2"]);
+    assert!(!ok);
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
+    assert!(err.contains("observation.state has 5 values") && err.contains("proprio_dim 7"), "{err}");
+    // A defect inside the data is named by file, row and column.
+    let mut ds = dataset(7);
+    ds.episodes[1].frames[2].state[0] = f32::NAN;
+    let data2 = tmp.path().join("demos-nan");
+    lmoe_data::write(&data2, &ds).unwrap();
+    let (ok, _, err) = train(&data2, &tmp.path().join("out2"), &["--steps", "2"]);
+    assert!(
+        !ok && err.contains("data/chunk-000/file-000.parquet row 8 column 'observation.state': non-finite"),
+        "{err}"
+    );
+}
+
+/// A checkpoint `lmoe train` just wrote goes live in a server a robot is using at full
+/// rate: every response is OK, and after the swap the chunk is the trained policy's.
+#[test]
+fn a_freshly_trained_checkpoint_swaps_in_under_load() {
+    let tmp = TempDir::new("train-swap");
+    let data = tmp.path().join("demos");
+    lmoe_data::write(&data, &dataset(7)).unwrap();
+    let out = tmp.path().join("run");
+    let (ok, _, err) = train(&data, &out, &["--steps", "3"]);
+    assert!(ok, "{err}");
+    let ns = unique_namespace("trainswap");
+    let logs = tmp.path();
+    let _server = tiny_server(&ns, &["--checkpoint-dir", out.to_str().unwrap()], logs);
+    let frame = tmp.path().join("frame.png");
+    std::fs::write(&frame, png(128, 96, 7)).unwrap();
+    let _camera = camera_on(&ns, &frame, "60", logs);
+    let ledger = tmp.path().join("ledger.jsonl");
+    let instr = "push the red block to the right";
+    let mut robot = Proc::lmoe(
+        "robot",
+        &[
+            "robot",
+            "--namespace",
+            &ns,
+            "--instruction",
+            instr,
+            "--noise-seed",
+            "900",
+            "--ledger",
+            ledger.to_str().unwrap(),
+        ],
+        logs,
+    );
+    std::thread::sleep(Duration::from_millis(700));
+    let peer = Peer::new(&ns, "test-train-swap").unwrap();
+    let ctl = ControlClient::new(&peer).unwrap();
+    let r = ctl.swap("policy.safetensors", true, Duration::from_secs(60)).unwrap();
+    let last = r.last.expect("final answer");
+    assert_eq!(last.status(), Some(Status::Ok), "{}", last.message_text());
+    assert_eq!(last.live_version, 2);
+    std::thread::sleep(Duration::from_millis(700));
+    robot.signal(libc::SIGTERM);
+    assert!(robot.wait_timeout(Duration::from_secs(30)).expect("robot stopped").success());
+    let rows = read_jsonl(&ledger);
+    assert!(rows.iter().all(|r| r["status"] == "ok"), "a failed response during the swap");
+    let (i, r) = rows
+        .iter()
+        .enumerate()
+        .find(|(_, r)| r["checkpoint_version"] == 2)
+        .expect("responses from the trained checkpoint");
+    assert!(rows.iter().filter(|r| r["checkpoint_version"] == 1).count() > 0, "responses before the swap");
+    let j =
+        infer_tiny(Some(&out.join("policy.safetensors")), &frame, instr, &proprio_text(&r["proprio"]), 900 + i as u64);
+    let diff = actions_diff(&r["actions"], &j["actions"]);
+    assert!(diff < 1e-5, "the served chunk is the trained checkpoint's: differs by {diff}");
+}
