@@ -59,6 +59,7 @@ pub mod linear;
 pub mod math;
 pub mod norm;
 pub mod rope;
+pub mod softmax;
 
 pub use attention::{attention, packed_self_attention, HeadLayout};
 pub use linear::{linear, linear_bf16, Act};

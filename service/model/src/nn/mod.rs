@@ -5,7 +5,7 @@
 //! |---|---|---|---|
 //! | [`Mode::Kernel`] | lmoe's kernels ([`crate::kernels`]) | candle's fused ops | cut (kernels return fresh tensors) |
 //! | [`Mode::Portable`] | candle's fused ops | candle's fused ops | partly absent (fused ops have no backward) |
-//! | [`Mode::Differentiable`] | compositions of candle ops with a backward pass | the same | complete |
+//! | [`Mode::Differentiable`] | compositions of candle ops with a backward pass; softmax as one op with its own backward ([`crate::kernels::softmax`]) | compositions of candle ops | complete |
 //!
 //! The mode is fixed when a model is built (from [`Target`]), never process-wide, so a
 //! server and a trainer, or a kernel-mode and a differentiable-mode copy of one model,
@@ -16,7 +16,7 @@
 //! Adding a layer: a type here with `new(vb, ..)` taking its tensors from
 //! [`Weights`](crate::weights::Weights) and a `forward` with one arm per mode.
 
-use candle_core::{CpuStorage, Device, Storage, Tensor};
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Device, Layout, Shape, Storage, Tensor};
 
 mod attention;
 mod linear;
@@ -77,11 +77,64 @@ impl From<&Target> for Target {
     }
 }
 
-/// Softmax over the last dimension: candle's fused op, or its differentiable composition.
+/// Softmax over the last dimension: candle's fused op; in differentiable mode, lmoe's
+/// fused op with its own backward on CPU f32, candle's differentiable composition elsewhere.
 pub fn softmax_last_dim(x: &Tensor, mode: Mode) -> candle_core::Result<Tensor> {
     match mode {
+        Mode::Differentiable if x.device().is_cpu() && x.dtype() == DType::F32 => {
+            x.contiguous()?.apply_op1(SoftmaxRows)
+        }
         Mode::Differentiable => candle_nn::ops::softmax(x, candle_core::D::Minus1),
         Mode::Kernel | Mode::Portable => candle_nn::ops::softmax_last_dim(x),
+    }
+}
+
+/// The rows' contiguous f32 values and the row length, or an error naming the op.
+fn f32_rows<'a>(op: &str, s: &'a CpuStorage, l: &Layout) -> candle_core::Result<(&'a [f32], usize)> {
+    let CpuStorage::F32(v) = s else { candle_core::bail!("{op}: f32 only") };
+    let Some((a, b)) = l.contiguous_offsets() else { candle_core::bail!("{op}: contiguous input only") };
+    Ok((&v[a..b], l.dims().last().copied().unwrap_or(1)))
+}
+
+/// Softmax over the last dimension, one pass forward and one backward.
+struct SoftmaxRows;
+
+impl CustomOp1 for SoftmaxRows {
+    fn name(&self) -> &'static str {
+        "lmoe-softmax-rows"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (x, n) = f32_rows(self.name(), s, l)?;
+        Ok((CpuStorage::F32(crate::kernels::softmax::softmax_rows(x, n)), l.shape().clone()))
+    }
+
+    fn bwd(&self, _arg: &Tensor, res: &Tensor, grad_res: &Tensor) -> candle_core::Result<Option<Tensor>> {
+        Ok(Some(res.apply_op2_no_bwd(&grad_res.contiguous()?, &SoftmaxRowsBackward)?))
+    }
+}
+
+/// `dx = y * (g - sum(g * y))` from the softmax output `y` and its gradient `g`.
+struct SoftmaxRowsBackward;
+
+impl CustomOp2 for SoftmaxRowsBackward {
+    fn name(&self) -> &'static str {
+        "lmoe-softmax-rows-backward"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (y, n) = f32_rows(self.name(), s1, l1)?;
+        let (g, _) = f32_rows(self.name(), s2, l2)?;
+        if l1.shape() != l2.shape() {
+            candle_core::bail!("{}: output {:?} and gradient {:?} differ", self.name(), l1.shape(), l2.shape());
+        }
+        Ok((CpuStorage::F32(crate::kernels::softmax::softmax_rows_backward(y, g, n)), l1.shape().clone()))
     }
 }
 

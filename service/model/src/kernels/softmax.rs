@@ -1,0 +1,90 @@
+//! Softmax over rows, and its backward pass: the fused op of the differentiable mode
+//! (`crate::nn::softmax_last_dim`), where candle's composition (max, subtract, exp, sum,
+//! divide, each with its own backward) costs several passes over the scores. The same
+//! expression, `exp(x - max) / sum`, with the kernels' vectorised `exp` (relative error
+//! about 1e-7, as libm's) and lane-wise reductions.
+
+use rayon::prelude::*;
+
+use super::math::{expf_poly, max_lanes, sum_lanes};
+
+/// Rows per parallel task: about 32 K values each.
+fn rows_per_task(n: usize) -> usize {
+    (32 * 1024 / n.max(1)).max(1)
+}
+
+#[inline(always)]
+fn forward_body(x: &[f32], y: &mut [f32], n: usize) {
+    for (yr, xr) in y.chunks_exact_mut(n).zip(x.chunks_exact(n)) {
+        let m = max_lanes(xr);
+        for (o, &v) in yr.iter_mut().zip(xr) {
+            *o = expf_poly(v - m);
+        }
+        let inv = 1.0 / sum_lanes(yr);
+        for o in yr.iter_mut() {
+            *o *= inv;
+        }
+    }
+}
+
+multiversion!(fn forward_rows(x: &[f32], y: &mut [f32], n: usize) => forward_body);
+
+#[inline(always)]
+fn backward_body(y: &[f32], g: &[f32], dx: &mut [f32], n: usize) {
+    for ((dr, yr), gr) in dx.chunks_exact_mut(n).zip(y.chunks_exact(n)).zip(g.chunks_exact(n)) {
+        let dot = super::math::dot(yr, gr);
+        for ((d, &yv), &gv) in dr.iter_mut().zip(yr).zip(gr) {
+            *d = yv * (gv - dot);
+        }
+    }
+}
+
+multiversion!(fn backward_rows(y: &[f32], g: &[f32], dx: &mut [f32], n: usize) => backward_body);
+
+/// `softmax` of each `n`-long row of `x`.
+pub fn softmax_rows(x: &[f32], n: usize) -> Vec<f32> {
+    assert!(n > 0 && x.len().is_multiple_of(n), "softmax_rows: {} values are not rows of {n}", x.len());
+    let mut y = vec![0f32; x.len()];
+    let c = rows_per_task(n) * n;
+    y.par_chunks_mut(c).zip(x.par_chunks(c)).for_each(|(yo, xi)| forward_rows(xi, yo, n));
+    y
+}
+
+/// The gradient of the rows' softmax input from its output `y` and the output's gradient
+/// `g`: `dx = y * (g - sum(g * y))` per row.
+pub fn softmax_rows_backward(y: &[f32], g: &[f32], n: usize) -> Vec<f32> {
+    assert!(n > 0 && y.len().is_multiple_of(n) && g.len() == y.len(), "softmax_rows_backward: mismatched rows of {n}");
+    let mut dx = vec![0f32; y.len()];
+    let c = rows_per_task(n) * n;
+    dx.par_chunks_mut(c)
+        .zip(y.par_chunks(c).zip(g.par_chunks(c)))
+        .for_each(|(d, (yi, gi))| backward_rows(yi, gi, d, n));
+    dx
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn forward_and_backward_match_their_definitions() {
+        let n = 7;
+        let x: Vec<f32> = (0..5 * n).map(|i| ((i * 37 % 23) as f32 - 11.0) * 0.4).collect();
+        let g: Vec<f32> = (0..5 * n).map(|i| ((i * 13 % 17) as f32 - 8.0) * 0.1).collect();
+        let y = softmax_rows(&x, n);
+        let dx = softmax_rows_backward(&y, &g, n);
+        for r in 0..5 {
+            let row = &x[r * n..(r + 1) * n];
+            let m = row.iter().cloned().fold(f64::NEG_INFINITY, |a, b| a.max(b as f64));
+            let e: Vec<f64> = row.iter().map(|&v| (v as f64 - m).exp()).collect();
+            let s: f64 = e.iter().sum();
+            let p: Vec<f64> = e.iter().map(|v| v / s).collect();
+            // dL/dx_j = sum_i g_i dp_i/dx_j = p_j (g_j - sum_i g_i p_i).
+            let dot: f64 = (0..n).map(|i| g[r * n + i] as f64 * p[i]).sum();
+            for j in 0..n {
+                assert!((y[r * n + j] as f64 - p[j]).abs() < 1e-6);
+                assert!((dx[r * n + j] as f64 - p[j] * (g[r * n + j] as f64 - dot)).abs() < 1e-6);
+            }
+        }
+    }
+}
