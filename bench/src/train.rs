@@ -10,7 +10,7 @@ use std::time::Instant;
 
 use candle_core::{Device, Tensor};
 use lmoe_model::rng::SeededRng;
-use lmoe_model::train::{init_model, Item, Modulation, OptimConfig, Sample, TrainOptions, Trainer};
+use lmoe_model::train::{init_model, Item, Modulation, ModulationKind, OptimConfig, Sample, TrainOptions, Trainer};
 
 use crate::util::{config, peak_rss_mib, ReferenceArgs, Size};
 
@@ -108,7 +108,8 @@ pub fn train(a: &TrainArgs) -> Result<Vec<TrainRow>, String> {
             model.step_grads(&batch, 0.01, 0.01, Modulation::None).map(drop).map_err(|e| e.to_string())
         })?;
         let optim = OptimConfig { total_steps: 1000, ..Default::default() };
-        let opts = TrainOptions { batch: a.batch, alpha: 0.01, beta: 0.01, mgda: true, seed: 0, optim };
+        let opts =
+            TrainOptions { batch: a.batch, alpha: 0.01, beta: 0.01, modulation: ModulationKind::Mgda, seed: 0, optim };
         let mut trainer = Trainer::new(model, opts).map_err(e)?;
         let full = median_ms(a.runs, || trainer.step(&data).map(drop).map_err(|e| e.to_string()))?;
         let peak = peak_rss_mib();

@@ -13,7 +13,7 @@ use candle_core::{Device, Tensor};
 use clap::Args;
 use lmoe_model::checkpoint::check_backbone;
 use lmoe_model::train::check::{check, Golden};
-use lmoe_model::train::{init_model, Item, OptimConfig, StepLog, TrainModel, TrainOptions, Trainer};
+use lmoe_model::train::{init_model, Item, ModulationKind, OptimConfig, StepLog, TrainModel, TrainOptions, Trainer};
 use lmoe_model::{Backbone, Engine, FrameRef, PolicyConfig, Precision};
 
 use crate::models;
@@ -26,6 +26,19 @@ pub enum ModulationArg {
     /// MGDA's min-norm combination of the active experts' gradients plus the mixture NLL's
     /// (what the paper calls FAMO; MODEL.md section 10).
     Mgda,
+    /// The real FAMO (Liu et al. 2023): task weights from log-loss changes, one backward
+    /// pass for the shared parameters (TRAINING.md).
+    Famo,
+}
+
+impl From<ModulationArg> for ModulationKind {
+    fn from(m: ModulationArg) -> Self {
+        match m {
+            ModulationArg::None => Self::None,
+            ModulationArg::Mgda => Self::Mgda,
+            ModulationArg::Famo => Self::Famo,
+        }
+    }
 }
 
 #[derive(Args)]
@@ -253,7 +266,7 @@ pub fn train(a: Train, stop: Arc<AtomicBool>) -> Result<()> {
                 batch: a.batch,
                 alpha: a.alpha_load,
                 beta: a.beta_importance,
-                mgda: a.modulation == ModulationArg::Mgda,
+                modulation: a.modulation.into(),
                 seed: a.seed,
                 optim,
             };

@@ -11,7 +11,7 @@ use candle_core::{Device, Tensor};
 use lmoe_model::rng::SeededRng;
 use lmoe_model::train::check::{check, Golden};
 use lmoe_model::train::model::sample_terms;
-use lmoe_model::train::{init_model, Item, OptimConfig, Sample, TrainModel, TrainOptions, Trainer};
+use lmoe_model::train::{init_model, Item, ModulationKind, OptimConfig, Sample, TrainModel, TrainOptions, Trainer};
 use lmoe_model::{Backbone, Engine, FrameRef, ImageInput, Noise, Policy, PolicyConfig, StepRequest};
 use lmoe_tests::golden::decode_png;
 use lmoe_tests::{backbone_dir, fixture, run_lmoe, TempDir};
@@ -95,7 +95,7 @@ fn small_config() -> PolicyConfig {
     c
 }
 
-fn options(steps: usize, mgda: bool) -> TrainOptions {
+fn options(steps: usize, modulation: ModulationKind) -> TrainOptions {
     let optim = OptimConfig {
         lr: 3e-3,
         warmup: 5,
@@ -104,7 +104,7 @@ fn options(steps: usize, mgda: bool) -> TrainOptions {
         ema_decay: 0.99,
         ..Default::default()
     };
-    TrainOptions { batch: 8, alpha: 0.01, beta: 0.01, mgda, seed: 11, optim }
+    TrainOptions { batch: 8, alpha: 0.01, beta: 0.01, modulation, seed: 11, optim }
 }
 
 /// The training forward (differentiable mode, trainable variables) routes and scores a
@@ -146,19 +146,23 @@ fn tiny_policy_overfits_eight_samples() {
     let dev = Device::Cpu;
     let c = small_config();
     let data = items(&c, 8, 1);
-    for mgda in [false, true] {
+    for m in [ModulationKind::None, ModulationKind::Mgda, ModulationKind::Famo] {
         let steps = 200;
         let model = init_model(&c, 3, &data, &dev, 77).unwrap();
-        let mut t = Trainer::new(model, options(steps, mgda)).unwrap();
+        let mut t = Trainer::new(model, options(steps, m)).unwrap();
         let before = t.mix_nll(&data, 99).unwrap();
         for _ in 0..steps {
             let log = t.step(&data).unwrap();
             assert!(log.loss_total.is_finite() && log.optim.grad_norm.is_finite());
-            assert_eq!(log.min_norm_sq.is_some(), mgda);
+            assert_eq!(log.min_norm_sq.is_some(), m == ModulationKind::Mgda);
+            assert_eq!(log.famo_weights.is_some(), m == ModulationKind::Famo);
         }
         let after = t.mix_nll(&data, 99).unwrap();
-        eprintln!("mgda {mgda}: L_mix {before:.3} -> {after:.3}");
-        assert!(before > 0.0 && after <= before / 2.0, "mgda {mgda}: L_mix {before} -> {after}");
+        eprintln!("{m:?}: L_mix {before:.3} -> {after:.3}");
+        assert!(before > 0.0 && after <= before / 2.0, "{m:?}: L_mix {before} -> {after}");
+        if let Some(f) = &t.famo {
+            assert!(f.logits.iter().any(|x| x.abs() > 1e-6), "FAMO's task logits moved: {:?}", f.logits);
+        }
     }
 }
 
@@ -176,20 +180,27 @@ fn resume_continues_the_run_exactly() {
     let tmp = TempDir::new("train-resume");
     let state = tmp.path().join("state.safetensors");
     let run = |t: &mut Trainer, n: usize| -> Vec<f64> { (0..n).map(|_| t.step(&data).unwrap().loss_total).collect() };
-    let mut straight = Trainer::new(init_model(&c, 5, &data, &dev, 77).unwrap(), options(6, true)).unwrap();
-    let losses_a = run(&mut straight, 6);
-    let mut first = Trainer::new(init_model(&c, 5, &data, &dev, 77).unwrap(), options(6, true)).unwrap();
-    let mut losses_b = run(&mut first, 3);
-    first.save_state(&state).unwrap();
-    drop(first);
-    let mut resumed = Trainer::resume(&state, &dev, 77, None).unwrap();
-    assert_eq!(resumed.steps_done(), 3);
-    losses_b.extend(run(&mut resumed, 3));
-    assert_eq!(losses_a, losses_b, "per-step losses");
-    assert_eq!(flat(&straight.model.values().unwrap()), flat(&resumed.model.values().unwrap()), "parameters");
-    assert_eq!(flat(&straight.opt.m), flat(&resumed.opt.m), "first moments");
-    assert_eq!(flat(&straight.opt.v), flat(&resumed.opt.v), "second moments");
-    assert_eq!(flat(&straight.ema.values), flat(&resumed.ema.values), "EMA");
+    for m in [ModulationKind::Mgda, ModulationKind::Famo] {
+        let mut straight = Trainer::new(init_model(&c, 5, &data, &dev, 77).unwrap(), options(6, m)).unwrap();
+        let losses_a = run(&mut straight, 6);
+        let mut first = Trainer::new(init_model(&c, 5, &data, &dev, 77).unwrap(), options(6, m)).unwrap();
+        let mut losses_b = run(&mut first, 3);
+        first.save_state(&state).unwrap();
+        drop(first);
+        let mut resumed = Trainer::resume(&state, &dev, 77, None).unwrap();
+        assert_eq!(resumed.steps_done(), 3);
+        losses_b.extend(run(&mut resumed, 3));
+        assert_eq!(losses_a, losses_b, "{m:?}: per-step losses");
+        assert_eq!(
+            flat(&straight.model.values().unwrap()),
+            flat(&resumed.model.values().unwrap()),
+            "{m:?}: parameters"
+        );
+        assert_eq!(flat(&straight.opt.m), flat(&resumed.opt.m), "{m:?}: first moments");
+        assert_eq!(flat(&straight.opt.v), flat(&resumed.opt.v), "{m:?}: second moments");
+        assert_eq!(flat(&straight.ema.values), flat(&resumed.ema.values), "{m:?}: EMA");
+        assert_eq!(straight.famo, resumed.famo, "{m:?}: FAMO's logits and moments");
+    }
     // A state file is not a checkpoint, and a checkpoint is not a state file.
     let e = Trainer::resume(&fixture("tiny").join("policy.safetensors"), &dev, 77, None).err().unwrap().to_string();
     assert!(e.contains("lmoe.train_state"), "{e}");
@@ -206,7 +217,7 @@ fn exported_checkpoint_serves_the_trainers_actions() {
     let bb = Arc::new(Backbone::load(bb_dir.to_str().unwrap(), &dev).unwrap());
     let c = PolicyConfig::tiny();
     let data = items(&c, 4, 3);
-    let mut t = Trainer::new(init_model(&c, 7, &data, &dev, 77).unwrap(), options(4, true)).unwrap();
+    let mut t = Trainer::new(init_model(&c, 7, &data, &dev, 77).unwrap(), options(4, ModulationKind::Mgda)).unwrap();
     for _ in 0..4 {
         t.step(&data).unwrap();
     }
@@ -298,4 +309,59 @@ fn train_check_cli_reports_and_gates() {
     let alt = fixture("alt").join("policy.safetensors");
     let (ok, _, err) = with(&["--checkpoint", alt.to_str().unwrap()]);
     assert!(!ok && err.contains("vision_hidden"), "{err}");
+}
+
+/// Under FAMO the shared parameters step along `sum_i c_i grad L_i` with FAMO's
+/// coefficients, and the experts along the plain gradient of `L`.
+#[test]
+fn famo_update_is_the_coefficient_weighted_expert_gradients() {
+    use lmoe_model::train::famo::{likelihood_floor, Famo};
+    use lmoe_model::train::Modulation;
+    let dev = Device::Cpu;
+    let c = small_config();
+    let data = items(&c, 6, 8);
+    let model = init_model(&c, 2, &data, &dev, 77).unwrap();
+    let mut rng = SeededRng::new(4);
+    let batch: Vec<Sample> = data
+        .iter()
+        .map(|it| Sample {
+            vision_hidden: it.vision_hidden.clone(),
+            text_hidden: it.text_hidden.clone(),
+            proprio: it.proprio.clone(),
+            actions: it.actions.clone(),
+            k: rng.below(100),
+            eps: rng.normals(c.horizon * c.action_dim),
+        })
+        .collect();
+    let mut famo = Famo::new(c.moe.experts, likelihood_floor(&c));
+    famo.logits = vec![0.4, -0.3, 0.1];
+    let g = model.step_grads(&batch, 0.01, 0.01, Modulation::Famo(&famo)).unwrap();
+    let terms = g.famo.as_ref().expect("FAMO terms");
+    let l = model.losses(&batch, 0.01, 0.01).unwrap();
+    assert_eq!(l.active, terms.active);
+    let per: Vec<_> = l.active.iter().map(|i| l.per_expert[i].backward().unwrap()).collect();
+    let mut checked = 0;
+    for (k, p) in model.params.iter().enumerate() {
+        let got = g.update[k].flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let want: Vec<f32> = if p.shared {
+            let mut w = vec![0f32; got.len()];
+            for (store, coef) in per.iter().zip(&terms.coefficients) {
+                if let Some(gi) = store.get(p.var.as_tensor()) {
+                    for (a, b) in w.iter_mut().zip(gi.flatten_all().unwrap().to_vec1::<f32>().unwrap()) {
+                        *a += *coef as f32 * b;
+                    }
+                }
+            }
+            w
+        } else {
+            g.plain[k].flatten_all().unwrap().to_vec1::<f32>().unwrap()
+        };
+        let scale = want.iter().fold(0f32, |m, x| m.max(x.abs())).max(1e-12);
+        let diff = got.iter().zip(&want).fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+        assert!(diff <= 1e-4 * scale, "{}: FAMO update off by {diff} (scale {scale})", p.name);
+        checked += 1;
+    }
+    assert_eq!(checked, model.params.len());
+    let s: f64 = terms.coefficients.iter().sum();
+    assert!((s - 1.0).abs() < 1e-9 && terms.coefficients.iter().all(|&x| x > 0.0));
 }

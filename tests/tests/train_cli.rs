@@ -159,7 +159,17 @@ fn train_writes_servable_checkpoints_and_resume_equals_an_uninterrupted_run() {
     for (x, y) in la.iter().zip(&lb) {
         assert_eq!(x["loss_total"], y["loss_total"], "step {}", x["step"]);
     }
-    // The second run read every frame's features from the cache.
+    // FAMO through the CLI: its task weights are logged with every step.
+    let f = tmp.path().join("run-famo");
+    let (ok, _, err) = train(&data, &f, &["--steps", "2", "--modulation", "famo"]);
+    assert!(ok, "{err}");
+    for l in read_jsonl(&f.join("log.jsonl")) {
+        let w = l["famo_weights"].as_array().expect("famo_weights");
+        let s: f64 = w.iter().map(|x| x.as_f64().unwrap()).sum();
+        assert!(!w.is_empty() && (s - 1.0).abs() < 1e-9, "{l}");
+        assert!(l["min_norm_sq"].is_null());
+    }
+    // The later runs read every frame's features from the cache.
     let cached = std::fs::read_dir(data.join(".lmoe-cache")).unwrap().count();
     assert_eq!(cached, 1, "one backbone's cache directory");
 }

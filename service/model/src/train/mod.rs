@@ -6,9 +6,11 @@
 //!   checkpoint export;
 //! - [`optim`]: AdamW, warm-up + cosine, clipping, EMA;
 //! - [`trainer`]: the loop's state, saved and resumed exactly;
+//! - [`famo`]: the real FAMO (Liu et al. 2023), beside MGDA;
 //! - [`check`]: comparison with the reference's `train-golden` files.
 
 pub mod check;
+pub mod famo;
 pub mod model;
 pub mod objective;
 pub mod optim;
@@ -16,7 +18,7 @@ pub mod trainer;
 
 pub use model::{Modulation, Sample, TrainModel};
 pub use optim::OptimConfig;
-pub use trainer::{data_ranges, init_model, Item, StepLog, TrainOptions, Trainer};
+pub use trainer::{data_ranges, init_model, Item, ModulationKind, StepLog, TrainOptions, Trainer};
 
 #[cfg(test)]
 mod tests {

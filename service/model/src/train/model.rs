@@ -35,13 +35,28 @@ pub struct Sample {
 }
 
 /// How the shared parameters' gradient is formed.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Modulation {
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Modulation<'a> {
     /// The plain gradient of `L` everywhere.
     None,
     /// MGDA's min-norm combination of the active experts' gradients plus the mixture
     /// NLL's gradient (what the paper calls FAMO; section 10).
     Mgda,
+    /// The real FAMO (Liu et al. 2023; [`super::famo`]): `sum_i c_i grad L_i` with the
+    /// coefficients from its current task weights.
+    Famo(&'a super::famo::Famo),
+}
+
+/// The FAMO part of a step.
+#[derive(Debug, Clone)]
+pub struct FamoTerms {
+    /// Active experts, ascending.
+    pub active: Vec<usize>,
+    /// Their losses `L_i` before the step.
+    pub losses: Vec<f64>,
+    /// Their task weights `z` and loss coefficients `c`.
+    pub weights: Vec<f64>,
+    pub coefficients: Vec<f64>,
 }
 
 /// One trainable tensor.
@@ -92,6 +107,7 @@ pub struct StepGrads {
     /// modulation); for the shared parameters under MGDA `sum_i a_i g_i + grad L_mix`.
     pub update: Vec<Tensor>,
     pub mgda: Option<MgdaTerms>,
+    pub famo: Option<FamoTerms>,
     pub metrics: Metrics,
     /// Gate probabilities (B, Ne).
     pub gates: Vec<Vec<f32>>,
@@ -193,8 +209,32 @@ impl TrainModel {
         let top1_mean =
             gates.iter().map(|g| g.iter().cloned().fold(f32::MIN, f32::max) as f64).sum::<f64>() / gates.len() as f64;
         let mut metrics = Metrics { grad_cos: None, load_var, top1_mean };
-        if modulation == Modulation::None {
-            return Ok(StepGrads { update: plain.clone(), plain, losses: l, mgda: None, metrics, gates });
+        if matches!(modulation, Modulation::None) {
+            return Ok(StepGrads { update: plain.clone(), plain, losses: l, mgda: None, famo: None, metrics, gates });
+        }
+        if let Modulation::Famo(famo) = modulation {
+            let losses: Vec<f64> = l.active.iter().map(|i| scalar_f64(&l.per_expert[i])).collect::<Result<_>>()?;
+            let coefficients = famo.coefficients(&l.active, &losses);
+            let mut combined: Option<Tensor> = None;
+            for (i, c) in l.active.iter().zip(&coefficients) {
+                let t = (&l.per_expert[i] * *c).ctx("a FAMO-weighted loss")?;
+                combined = Some(match combined {
+                    Some(acc) => (acc + t).ctx("the FAMO loss")?,
+                    None => t,
+                });
+            }
+            let combined = combined.ok_or_else(|| ModelError::Training("no active expert".into()))?;
+            let shared = self.grads_of(&combined, |p| p.shared)?;
+            let update = self
+                .params
+                .iter()
+                .zip(shared)
+                .zip(&plain)
+                .map(|((p, s), pl)| if p.shared { s.unwrap_or_else(|| pl.clone()) } else { pl.clone() })
+                .collect();
+            let weights = famo.weights(&l.active);
+            let terms = FamoTerms { active: l.active.clone(), losses, weights, coefficients };
+            return Ok(StepGrads { plain, update, losses: l, mgda: None, famo: Some(terms), metrics, gates });
         }
         let mut per: Vec<Vec<Tensor>> = Vec::with_capacity(l.active.len());
         for i in &l.active {
@@ -239,7 +279,7 @@ impl TrainModel {
         }
         let min_norm_sq = quadratic(&gram, n, &a);
         let mgda = MgdaTerms { active: l.active.clone(), gram, alpha: a, min_norm_sq, norms };
-        Ok(StepGrads { plain, update, losses: l, mgda: Some(mgda), metrics, gates })
+        Ok(StepGrads { plain, update, losses: l, mgda: Some(mgda), famo: None, metrics, gates })
     }
 
     /// The current values of every tensor of the checkpoint (parameters, then the
@@ -349,6 +389,10 @@ pub fn sample_terms(heads: &PolicyHeads, c: &PolicyConfig, alphas: &[f32], s: &S
         log_p.insert(i, mdn_log_prob(&out, &eps, m, da, c.moe.sigma_min).ctx("MDN likelihood")?);
     }
     Ok(SampleTerms { gate, top, log_p })
+}
+
+fn scalar_f64(t: &Tensor) -> Result<f64> {
+    Ok(to_vec_f32(t)?.first().copied().unwrap_or(f32::NAN) as f64)
 }
 
 /// Run `write` on a temporary sibling of `path`, then rename it over `path`.

@@ -7,6 +7,7 @@ use std::path::Path;
 use candle_core::{Device, Tensor};
 use safetensors::SafeTensors;
 
+use super::famo::{likelihood_floor, Famo};
 use super::model::{write_atomically, Modulation, Sample, TrainModel};
 use super::optim::{AdamW, Ema, OptimConfig, OptimStep};
 use crate::error::{CandleContext, ModelError, Result};
@@ -32,19 +33,18 @@ pub struct TrainOptions {
     pub alpha: f64,
     /// Weight of `L_importance`.
     pub beta: f64,
-    pub mgda: bool,
+    pub modulation: ModulationKind,
     pub seed: u64,
     pub optim: OptimConfig,
 }
 
-impl TrainOptions {
-    pub fn modulation(&self) -> Modulation {
-        if self.mgda {
-            Modulation::Mgda
-        } else {
-            Modulation::None
-        }
-    }
+/// Which gradient modulation a run uses (MODEL.md section 10).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ModulationKind {
+    None,
+    Mgda,
+    Famo,
 }
 
 /// One step's record (a line of the JSONL log).
@@ -57,6 +57,8 @@ pub struct StepLog {
     pub loss_total: f64,
     pub active: Vec<usize>,
     pub min_norm_sq: Option<f64>,
+    /// FAMO's task weights over the active experts (under `--modulation famo`).
+    pub famo_weights: Option<Vec<f64>>,
     #[serde(flatten)]
     pub metrics: super::model::Metrics,
     #[serde(flatten)]
@@ -69,6 +71,8 @@ pub struct Trainer {
     pub opt: AdamW,
     pub ema: Ema,
     pub options: TrainOptions,
+    /// FAMO's task logits (under `--modulation famo`).
+    pub famo: Option<Famo>,
     rng: SeededRng,
 }
 
@@ -95,7 +99,9 @@ impl Trainer {
         }
         let opt = AdamW::new(options.optim, &model.params)?;
         let ema = Ema::new(options.optim.ema_decay, &model.params)?;
-        Ok(Self { model, opt, ema, rng: SeededRng::new(options.seed), options })
+        let famo = (options.modulation == ModulationKind::Famo)
+            .then(|| Famo::new(model.config.moe.experts, likelihood_floor(&model.config)));
+        Ok(Self { model, opt, ema, rng: SeededRng::new(options.seed), options, famo })
     }
 
     /// Optimiser steps taken.
@@ -116,7 +122,13 @@ impl Trainer {
             })
             .collect();
         let o = self.options;
-        let g = self.model.step_grads(&batch, o.alpha, o.beta, o.modulation())?;
+        let modulation = match (o.modulation, &self.famo) {
+            (ModulationKind::None, _) => Modulation::None,
+            (ModulationKind::Mgda, _) => Modulation::Mgda,
+            (ModulationKind::Famo, Some(f)) => Modulation::Famo(f),
+            (ModulationKind::Famo, None) => return Err(ModelError::Training("FAMO without its state".into())),
+        };
+        let g = self.model.step_grads(&batch, o.alpha, o.beta, modulation)?;
         let l = &g.losses;
         let total = scalar(&l.total)?;
         if !total.is_finite() {
@@ -124,6 +136,18 @@ impl Trainer {
         }
         let optim = self.opt.apply(&self.model.params, &g.update)?;
         self.ema.update(&self.model.params)?;
+        if let (Some(f), Some(terms)) = (self.famo.as_mut(), g.famo.as_ref()) {
+            // FAMO's second half: the same batch's losses after the step move the logits.
+            let after = self.model.losses(&batch, o.alpha, o.beta)?;
+            let mut now = Vec::with_capacity(terms.active.len());
+            for i in &terms.active {
+                now.push(match after.per_expert.get(i) {
+                    Some(t) => Some(scalar(t)?),
+                    None => None,
+                });
+            }
+            f.update(&terms.active, &terms.losses, &now);
+        }
         Ok(StepLog {
             step: self.opt.step,
             loss_mix: scalar(&l.mix)?,
@@ -132,6 +156,7 @@ impl Trainer {
             loss_total: total,
             active: l.active.clone(),
             min_norm_sq: g.mgda.as_ref().map(|m| m.min_norm_sq),
+            famo_weights: g.famo.as_ref().map(|f| f.weights.clone()),
             metrics: g.metrics,
             optim,
         })
@@ -179,6 +204,7 @@ impl Trainer {
             ("ema_updates".to_string(), self.ema.updates.to_string()),
             ("rng_state".to_string(), state.to_string()),
             ("rng_spare".to_string(), spare.map(|s| s.to_bits().to_string()).unwrap_or_default()),
+            ("famo".to_string(), serde_json::to_string(&self.famo).map_err(|e| ModelError::file(path, e))?),
         ]);
         write_atomically(path, |tmp| write_safetensors(tmp, &tensors, &[], meta))
     }
@@ -247,6 +273,7 @@ impl Trainer {
             )),
         };
         t.rng = SeededRng::from_state(num("rng_state")?, spare);
+        t.famo = serde_json::from_str(get("famo")?).map_err(|e| ModelError::file(path, e))?;
         Ok(t)
     }
 }
