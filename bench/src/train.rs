@@ -93,17 +93,7 @@ pub fn train(a: &TrainArgs) -> Result<Vec<TrainRow>, String> {
         let data = items(&c, a.batch)?;
         let model = init_model(&c, 0, &data, &Device::Cpu, 77).map_err(e)?;
         let mut rng = SeededRng::new(1);
-        let batch: Vec<Sample> = data
-            .iter()
-            .map(|it| Sample {
-                vision_hidden: it.vision_hidden.clone(),
-                text_hidden: it.text_hidden.clone(),
-                proprio: it.proprio.clone(),
-                actions: it.actions.clone(),
-                k: rng.below(c.diffusion.train_timesteps),
-                eps: rng.normals(c.horizon * c.action_dim),
-            })
-            .collect();
+        let batch: Vec<Sample> = data.iter().map(|it| it.noised(&c, &mut rng)).collect();
         let plain = median_ms(a.runs, || {
             model.step_grads(&batch, 0.01, 0.01, Modulation::None).map(drop).map_err(|e| e.to_string())
         })?;

@@ -334,6 +334,24 @@ pub fn tiny_server(ns: &str, extra: &[&str], logs: &Path) -> Proc {
 
 /// Start `lmoe camera` publishing `source` (an image or a directory) at `fps` in `ns`, and
 /// wait until the server has received a frame.
+/// `lmoe robot` in `ns` with `instruction`, noise seeds from `seed` (request `i` gets
+/// `seed + i`) and a JSONL ledger at `ledger` (logs in `logs`).
+pub fn robot_with_ledger(ns: &str, instruction: &str, seed: u64, ledger: &Path, logs: &Path) -> Proc {
+    let seed = seed.to_string();
+    let args = [
+        "robot",
+        "--namespace",
+        ns,
+        "--instruction",
+        instruction,
+        "--noise-seed",
+        &seed,
+        "--ledger",
+        ledger.to_str().expect("UTF-8 path"),
+    ];
+    Proc::lmoe("robot", &args, logs)
+}
+
 pub fn camera_on(ns: &str, source: &Path, fps: &str, logs: &Path) -> Proc {
     let src = source.to_str().expect("UTF-8 path");
     let p = Proc::lmoe("camera", &["camera", "--namespace", ns, "--source", src, "--fps", fps], logs);

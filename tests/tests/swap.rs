@@ -9,8 +9,8 @@ use std::time::Duration;
 use lmoe_client::{ControlClient, Peer};
 use lmoe_schema::Status;
 use lmoe_tests::{
-    actions_diff, broken_checkpoints, camera_on, fixture, infer_tiny, proprio_text, read_jsonl, tiny_server,
-    two_tiny_checkpoints, unique_namespace, wait_for_server, Proc, TempDir,
+    actions_diff, broken_checkpoints, camera_on, fixture, infer_tiny, proprio_text, read_jsonl, robot_with_ledger,
+    tiny_server, two_tiny_checkpoints, unique_namespace, wait_for_server, TempDir,
 };
 
 const INSTR: &str = "open the drawer";
@@ -28,21 +28,7 @@ fn twenty_swaps_under_load_lose_nothing_and_serve_the_live_version() {
     let frame = fixture("tiny").join("frame.png");
     let _camera = camera_on(&ns, &frame, "60", logs);
     let ledger = tmp.path().join("ledger.jsonl");
-    let mut robot = Proc::lmoe(
-        "robot",
-        &[
-            "robot",
-            "--namespace",
-            &ns,
-            "--instruction",
-            INSTR,
-            "--noise-seed",
-            "500",
-            "--ledger",
-            ledger.to_str().unwrap(),
-        ],
-        logs,
-    );
+    let mut robot = robot_with_ledger(&ns, INSTR, 500, &ledger, logs);
     std::thread::sleep(Duration::from_millis(500));
 
     let peer = Peer::new(&ns, "test-swap").unwrap();

@@ -322,17 +322,7 @@ fn famo_update_is_the_coefficient_weighted_expert_gradients() {
     let data = items(&c, 6, 8);
     let model = init_model(&c, 2, &data, &dev, 77).unwrap();
     let mut rng = SeededRng::new(4);
-    let batch: Vec<Sample> = data
-        .iter()
-        .map(|it| Sample {
-            vision_hidden: it.vision_hidden.clone(),
-            text_hidden: it.text_hidden.clone(),
-            proprio: it.proprio.clone(),
-            actions: it.actions.clone(),
-            k: rng.below(100),
-            eps: rng.normals(c.horizon * c.action_dim),
-        })
-        .collect();
+    let batch: Vec<Sample> = data.iter().map(|it| it.noised(&c, &mut rng)).collect();
     let mut famo = Famo::new(c.moe.experts, likelihood_floor(&c));
     famo.logits = vec![0.4, -0.3, 0.1];
     let g = model.step_grads(&batch, 0.01, 0.01, Modulation::Famo(&famo)).unwrap();

@@ -12,8 +12,8 @@ use lmoe_data::{Dataset, Episode, Frame};
 use lmoe_model::rng::SeededRng;
 use lmoe_schema::Status;
 use lmoe_tests::{
-    actions_diff, camera_on, infer_tiny, proprio_text, read_jsonl, run_lmoe, tiny_server, unique_namespace, Proc,
-    TempDir,
+    actions_diff, camera_on, infer_tiny, proprio_text, read_jsonl, robot_with_ledger, run_lmoe, tiny_server,
+    unique_namespace, TempDir,
 };
 
 fn png(w: u32, h: u32, seed: u64) -> Vec<u8> {
@@ -213,21 +213,7 @@ fn a_freshly_trained_checkpoint_swaps_in_under_load() {
     let _camera = camera_on(&ns, &frame, "60", logs);
     let ledger = tmp.path().join("ledger.jsonl");
     let instr = "push the red block to the right";
-    let mut robot = Proc::lmoe(
-        "robot",
-        &[
-            "robot",
-            "--namespace",
-            &ns,
-            "--instruction",
-            instr,
-            "--noise-seed",
-            "900",
-            "--ledger",
-            ledger.to_str().unwrap(),
-        ],
-        logs,
-    );
+    let mut robot = robot_with_ledger(&ns, instr, 900, &ledger, logs);
     std::thread::sleep(Duration::from_millis(700));
     let peer = Peer::new(&ns, "test-train-swap").unwrap();
     let ctl = ControlClient::new(&peer).unwrap();

@@ -80,15 +80,18 @@ fn scalar(t: &Tensor) -> Result<f64> {
     Ok(to_vec_f32(t)?.first().copied().unwrap_or(f32::NAN) as f64)
 }
 
-/// Draw a sample's timestep and noise for `item`.
-fn noised(item: &Item, c: &PolicyConfig, rng: &mut SeededRng) -> Sample {
-    Sample {
-        vision_hidden: item.vision_hidden.clone(),
-        text_hidden: item.text_hidden.clone(),
-        proprio: item.proprio.clone(),
-        actions: item.actions.clone(),
-        k: rng.below(c.diffusion.train_timesteps),
-        eps: rng.normals(c.horizon * c.action_dim),
+impl Item {
+    /// A training sample of this item: a timestep `k ~ U{0..T-1}` and noise `eps ~ N(0, I)`
+    /// drawn from `rng` (MODEL.md section 10).
+    pub fn noised(&self, c: &PolicyConfig, rng: &mut SeededRng) -> Sample {
+        Sample {
+            vision_hidden: self.vision_hidden.clone(),
+            text_hidden: self.text_hidden.clone(),
+            proprio: self.proprio.clone(),
+            actions: self.actions.clone(),
+            k: rng.below(c.diffusion.train_timesteps),
+            eps: rng.normals(c.horizon * c.action_dim),
+        }
     }
 }
 
@@ -118,7 +121,7 @@ impl Trainer {
         let batch: Vec<Sample> = (0..self.options.batch)
             .map(|_| {
                 let i = self.rng.below(items.len());
-                noised(&items[i], &c, &mut self.rng)
+                items[i].noised(&c, &mut self.rng)
             })
             .collect();
         let o = self.options;
@@ -169,7 +172,7 @@ impl Trainer {
         let mut rng = SeededRng::new(seed);
         let mut sum = 0.0;
         for chunk in items.chunks(self.options.batch.max(1)) {
-            let batch: Vec<Sample> = chunk.iter().map(|it| noised(it, c, &mut rng)).collect();
+            let batch: Vec<Sample> = chunk.iter().map(|it| it.noised(c, &mut rng)).collect();
             let l = self.model.losses(&batch, self.options.alpha, self.options.beta)?;
             sum += scalar(&l.mix)? * chunk.len() as f64;
         }
