@@ -60,9 +60,10 @@ pub struct Train {
     /// `state.safetensors` (for --resume), `log.jsonl`, `curves.svg`.
     #[arg(long)]
     out: PathBuf,
-    /// Optimiser steps of the whole run (the cosine schedule ends here).
-    #[arg(long, default_value_t = 1000)]
-    steps: usize,
+    /// Optimiser steps of the whole run (the cosine schedule ends here). Default: 1000 for a
+    /// new run; with --resume, the resumed run's own (a larger value lengthens it).
+    #[arg(long)]
+    steps: Option<usize>,
     /// Stop after this many steps (saving everything) of a run planned for --steps; a
     /// later --resume continues it exactly.
     #[arg(long)]
@@ -200,9 +201,9 @@ pub fn train(a: Train, stop: Arc<AtomicBool>) -> Result<()> {
     let max_text = bb.tokenizer.max_tokens();
     let mut trainer = match &a.resume {
         Some(dir) => {
-            let t = Trainer::resume(&dir.join("state.safetensors"), &dev, max_text, Some(a.steps))
+            let t = Trainer::resume(&dir.join("state.safetensors"), &dev, max_text, a.steps)
                 .with_context(|| format!("--resume {}", dir.display()))?;
-            eprintln!("resuming at step {} of {}", t.steps_done(), a.steps);
+            eprintln!("resuming at step {} of {}", t.steps_done(), t.options.optim.total_steps);
             Some(t)
         }
         None => None,
@@ -250,13 +251,19 @@ pub fn train(a: Train, stop: Arc<AtomicBool>) -> Result<()> {
         ds.image_hw.1,
         bb.source
     );
+    let steps = trainer.as_ref().map_or(a.steps.unwrap_or(1000), |t| t.options.optim.total_steps);
+    if let Some(t) = &trainer {
+        if steps < t.steps_done() {
+            bail!("--steps {steps} is fewer than the {} steps the resumed run has done", t.steps_done());
+        }
+    }
     let mut trainer = match trainer.take() {
         Some(t) => t,
         None => {
             let optim = OptimConfig {
                 lr: a.lr,
-                warmup: a.warmup.unwrap_or(a.steps / 20),
-                total_steps: a.steps,
+                warmup: a.warmup.unwrap_or(steps / 20),
+                total_steps: steps,
                 weight_decay: a.weight_decay,
                 clip_norm: a.clip,
                 ema_decay: a.ema,
@@ -275,7 +282,7 @@ pub fn train(a: Train, stop: Arc<AtomicBool>) -> Result<()> {
         }
     };
     let backbone_label = format!("{} (content xxh3 {:016x})", bb.source, bb.content_hash);
-    let end = a.stop_after.unwrap_or(a.steps).min(a.steps);
+    let end = a.stop_after.unwrap_or(steps).min(steps);
     let log_path = a.out.join("log.jsonl");
     if a.resume.is_some() {
         // Steps logged after the state was saved (a run killed between saves) are redone.
@@ -286,7 +293,7 @@ pub fn train(a: Train, stop: Arc<AtomicBool>) -> Result<()> {
         .append(true)
         .open(&log_path)
         .with_context(|| format!("opening {}", log_path.display()))?;
-    let pb = bar(a.steps, "{bar:30} {pos}/{len} steps {per_sec} ETA {eta} {msg}");
+    let pb = bar(steps, "{bar:30} {pos}/{len} steps {per_sec} ETA {eta} {msg}");
     pb.set_position(trainer.steps_done() as u64);
     let started = Instant::now();
     let save = |t: &Trainer| -> Result<()> {
@@ -323,8 +330,7 @@ pub fn train(a: Train, stop: Arc<AtomicBool>) -> Result<()> {
     let done = trainer.steps_done();
     let why = if done < end { " (stopped by a signal; --resume continues)" } else { "" };
     eprintln!(
-        "trained {done} of {} steps{why}: {} (EMA weights), state {}, log {}",
-        a.steps,
+        "trained {done} of {steps} steps{why}: {} (EMA weights), state {}, log {}",
         a.out.join("policy.safetensors").display(),
         state_path.display(),
         log_path.display()

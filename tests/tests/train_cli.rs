@@ -150,7 +150,8 @@ fn train_writes_servable_checkpoints_and_resume_equals_an_uninterrupted_run() {
     let (ok, _, err) = train(&data, &b, &["--steps", "6", "--stop-after", "3"]);
     assert!(ok, "{err}");
     assert!(!b.join("checkpoint-000006.safetensors").exists());
-    let (ok, _, err) = train(&data, &b, &["--steps", "6", "--resume", b.to_str().unwrap()]);
+    // Without --steps, a resumed run keeps its own plan (six steps).
+    let (ok, _, err) = train(&data, &b, &["--resume", b.to_str().unwrap()]);
     assert!(ok, "{err}");
     assert!(err.contains("resuming at step 3 of 6"), "{err}");
     assert_eq!(tensors(&a.join("policy.safetensors")), tensors(&b.join("policy.safetensors")), "resumed export");
@@ -159,6 +160,8 @@ fn train_writes_servable_checkpoints_and_resume_equals_an_uninterrupted_run() {
     for (x, y) in la.iter().zip(&lb) {
         assert_eq!(x["loss_total"], y["loss_total"], "step {}", x["step"]);
     }
+    let (ok, _, err) = train(&data, &b, &["--resume", b.to_str().unwrap(), "--steps", "4"]);
+    assert!(!ok && err.contains("--steps 4 is fewer than the 6 steps"), "{err}");
     // FAMO through the CLI: its task weights are logged with every step.
     let f = tmp.path().join("run-famo");
     let (ok, _, err) = train(&data, &f, &["--steps", "2", "--modulation", "famo"]);
