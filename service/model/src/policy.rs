@@ -439,6 +439,12 @@ impl Normalizer {
         Ok(Self { proprio_min, proprio_max, action_min, action_max })
     }
 
+    /// The four buffers' values in the order [`Self::new`] asks for them (the checkpoint's
+    /// `normalizer.*` tensors).
+    pub fn buffers(&self) -> [Vec<f32>; 4] {
+        [self.proprio_min.clone(), self.proprio_max.clone(), self.action_min.clone(), self.action_max.clone()]
+    }
+
     /// Synthetic ranges (the reference's scheme), in the order [`Self::new`] asks for the
     /// buffers: `min = 0.5 n - 0.5`, `max = min + 0.25 + 1.5 u`, proprio then action.
     pub fn synthetic_buffers(c: &PolicyConfig, rng: &mut SeededRng) -> [Vec<f32>; 4] {

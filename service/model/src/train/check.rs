@@ -8,7 +8,7 @@ use std::path::Path;
 use candle_core::{Device, Tensor};
 use safetensors::{Dtype, SafeTensors};
 
-use super::model::{Modulation, Sample, TrainModel};
+use super::model::{scalar_f64, Modulation, Sample, TrainModel};
 use crate::error::{CandleContext, ModelError, Result};
 use crate::weights::to_vec_f32;
 
@@ -169,10 +169,9 @@ pub fn check(model: &TrainModel, golden: &Golden, device: &Device) -> Result<Che
         }
         Ok(())
     };
-    let scalar = |t: &Tensor| -> Result<f64> { Ok(to_vec_f32(t)?[0] as f64) };
     let l = &step.losses;
     for (n, t) in [("mix", &l.mix), ("load", &l.load), ("importance", &l.importance), ("total", &l.total)] {
-        add("loss", &format!("loss.{n}"), &[scalar(t)?])?;
+        add("loss", &format!("loss.{n}"), &[scalar_f64(t)?])?;
     }
     let gates: Vec<f64> = step.gates.iter().flatten().map(|&x| x as f64).collect();
     add("gates", "gates", &gates)?;
@@ -186,7 +185,7 @@ pub fn check(model: &TrainModel, golden: &Golden, device: &Device) -> Result<Che
     let active_equal = reference_active == mgda.active;
     if active_equal {
         for (i, t) in &l.per_expert {
-            add("loss.per_expert", &format!("loss.per_expert.{i}"), &[scalar(t)?])?;
+            add("loss.per_expert", &format!("loss.per_expert.{i}"), &[scalar_f64(t)?])?;
         }
         add("mgda.gram", "mgda.gram", &mgda.gram)?;
         add("mgda.alpha", "mgda.alpha", &mgda.alpha)?;

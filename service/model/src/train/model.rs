@@ -290,15 +290,9 @@ impl TrainModel {
             let t = values.map(|v| &v[i]).unwrap_or(p.var.as_tensor());
             by_name.insert(&p.name, to_vec_f32(t)?);
         }
-        let nz = &self.heads.normalizer;
-        let bufs = [
-            ("normalizer.proprio_min", &nz.proprio_min),
-            ("normalizer.proprio_max", &nz.proprio_max),
-            ("normalizer.action_min", &nz.action_min),
-            ("normalizer.action_max", &nz.action_max),
-        ];
-        for (n, v) in bufs {
-            by_name.insert(n, v.clone());
+        let buffers = self.spec.iter().filter(|(_, r)| *r == Role::Buffer);
+        for ((s, _), v) in buffers.zip(self.heads.normalizer.buffers()) {
+            by_name.insert(&s.name, v);
         }
         self.spec
             .iter()
@@ -391,7 +385,8 @@ pub fn sample_terms(heads: &PolicyHeads, c: &PolicyConfig, alphas: &[f32], s: &S
     Ok(SampleTerms { gate, top, log_p })
 }
 
-fn scalar_f64(t: &Tensor) -> Result<f64> {
+/// The value of a one-element tensor (a loss) as f64.
+pub(crate) fn scalar_f64(t: &Tensor) -> Result<f64> {
     Ok(to_vec_f32(t)?.first().copied().unwrap_or(f32::NAN) as f64)
 }
 

@@ -5,14 +5,14 @@ use std::collections::HashMap;
 use std::path::Path;
 
 use candle_core::{Device, Tensor};
-use safetensors::SafeTensors;
 
 use super::famo::{likelihood_floor, Famo};
-use super::model::{write_atomically, Modulation, Sample, TrainModel};
+use super::model::{scalar_f64, write_atomically, Modulation, Sample, TrainModel};
 use super::optim::{AdamW, Ema, OptimConfig, OptimStep};
 use crate::error::{CandleContext, ModelError, Result};
+use crate::policy::policy_spec;
 use crate::rng::SeededRng;
-use crate::weights::{to_vec_f32, write_safetensors, HostTensors};
+use crate::weights::{to_vec_f32, write_safetensors, HostTensors, WeightFile};
 use crate::PolicyConfig;
 
 /// One frame's frozen features with its raw proprio and the raw action chunk that follows
@@ -76,10 +76,6 @@ pub struct Trainer {
     rng: SeededRng,
 }
 
-fn scalar(t: &Tensor) -> Result<f64> {
-    Ok(to_vec_f32(t)?.first().copied().unwrap_or(f32::NAN) as f64)
-}
-
 impl Item {
     /// A training sample of this item: a timestep `k ~ U{0..T-1}` and noise `eps ~ N(0, I)`
     /// drawn from `rng` (MODEL.md section 10).
@@ -133,7 +129,7 @@ impl Trainer {
         };
         let g = self.model.step_grads(&batch, o.alpha, o.beta, modulation)?;
         let l = &g.losses;
-        let total = scalar(&l.total)?;
+        let total = scalar_f64(&l.total)?;
         if !total.is_finite() {
             return Err(ModelError::NonFinite("the training loss"));
         }
@@ -145,7 +141,7 @@ impl Trainer {
             let mut now = Vec::with_capacity(terms.active.len());
             for i in &terms.active {
                 now.push(match after.per_expert.get(i) {
-                    Some(t) => Some(scalar(t)?),
+                    Some(t) => Some(scalar_f64(t)?),
                     None => None,
                 });
             }
@@ -153,9 +149,9 @@ impl Trainer {
         }
         Ok(StepLog {
             step: self.opt.step,
-            loss_mix: scalar(&l.mix)?,
-            loss_load: scalar(&l.load)?,
-            loss_importance: scalar(&l.importance)?,
+            loss_mix: scalar_f64(&l.mix)?,
+            loss_load: scalar_f64(&l.load)?,
+            loss_importance: scalar_f64(&l.importance)?,
             loss_total: total,
             active: l.active.clone(),
             min_norm_sq: g.mgda.as_ref().map(|m| m.min_norm_sq),
@@ -174,7 +170,7 @@ impl Trainer {
         for chunk in items.chunks(self.options.batch.max(1)) {
             let batch: Vec<Sample> = chunk.iter().map(|it| it.noised(c, &mut rng)).collect();
             let l = self.model.losses(&batch, self.options.alpha, self.options.beta)?;
-            sum += scalar(&l.mix)? * chunk.len() as f64;
+            sum += scalar_f64(&l.mix)? * chunk.len() as f64;
         }
         Ok(sum / items.len().max(1) as f64)
     }
@@ -216,10 +212,10 @@ impl Trainer {
     /// (a longer run); anything else differing is refused, since it would not continue the
     /// same run.
     pub fn resume(path: &Path, device: &Device, max_text_tokens: usize, total_steps: Option<usize>) -> Result<Self> {
-        let bytes = std::fs::read(path).map_err(|e| ModelError::file(path, e))?;
-        let st = SafeTensors::deserialize(&bytes).map_err(|e| ModelError::file(path, e))?;
-        let (_, header) = SafeTensors::read_metadata(&bytes).map_err(|e| ModelError::file(path, e))?;
-        let meta = header.metadata().clone().unwrap_or_default();
+        // The weight file reader's checks: a regular, untruncated file, each tensor by name
+        // with its dtype and shape.
+        let wf = WeightFile::open(path)?;
+        let meta = wf.metadata()?;
         let get = |k: &str| {
             meta.get(k)
                 .ok_or_else(|| ModelError::Metadata { key: k.into(), reason: "missing from the training state".into() })
@@ -238,33 +234,20 @@ impl Trainer {
             options.optim.total_steps = t;
         }
         let mut host = HostTensors::default();
-        let mut rest: HashMap<String, Vec<f32>> = HashMap::new();
-        for (name, view) in st.tensors() {
-            if view.dtype() != safetensors::Dtype::F32 {
-                return Err(ModelError::tensor(&name, "not f32 in a training state"));
-            }
-            let data: Vec<f32> =
-                view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
-            match name.strip_prefix("param.") {
-                Some(n) => {
-                    host.tensors.insert(n.to_string(), (view.shape().to_vec(), data));
-                }
-                None => {
-                    rest.insert(name, data);
-                }
-            }
+        for (s, _) in policy_spec(&config)? {
+            let data = wf.read_checked(&format!("param.{}", s.name), &s.shape)?;
+            host.tensors.insert(s.name, (s.shape, data));
         }
         let model = TrainModel::from_host(config, host, device, max_text_tokens)?;
         let mut t = Self::new(model, options)?;
-        let mut take = |key: String, like: &Tensor| -> Result<Tensor> {
-            let d = rest.remove(&key).ok_or_else(|| ModelError::tensor(&key, "missing from the training state"))?;
-            Tensor::from_vec(d, like.dims(), device).ctx("optimiser state")
+        let read = |key: String, like: &Tensor| -> Result<Tensor> {
+            Tensor::from_vec(wf.read_checked(&key, like.dims())?, like.dims(), device).ctx("optimiser state")
         };
         for (i, p) in t.model.params.iter().enumerate() {
             let like = p.var.as_tensor().clone();
-            t.opt.m[i] = take(format!("m.{}", p.name), &like)?;
-            t.opt.v[i] = take(format!("v.{}", p.name), &like)?;
-            t.ema.values[i] = take(format!("ema.{}", p.name), &like)?;
+            t.opt.m[i] = read(format!("m.{}", p.name), &like)?;
+            t.opt.v[i] = read(format!("v.{}", p.name), &like)?;
+            t.ema.values[i] = read(format!("ema.{}", p.name), &like)?;
         }
         t.opt.step = num("step")? as usize;
         t.ema.updates = num("ema_updates")? as usize;
@@ -321,10 +304,10 @@ pub fn init_model(
     device: &Device,
     max_text_tokens: usize,
 ) -> Result<TrainModel> {
-    let (mut t, _) = crate::checkpoint::synthetic_tensors(config, seed)?;
-    let names = ["proprio_min", "proprio_max", "action_min", "action_max"];
-    for (n, v) in names.iter().zip(data_ranges(items, config)?) {
-        t.tensors.insert(format!("normalizer.{n}"), (vec![v.len()], v));
+    let (mut t, spec) = crate::checkpoint::synthetic_tensors(config, seed)?;
+    let buffers = spec.iter().filter(|(_, r)| *r == crate::weights::Role::Buffer);
+    for ((s, _), v) in buffers.zip(data_ranges(items, config)?) {
+        t.tensors.insert(s.name.clone(), (s.shape.clone(), v));
     }
     TrainModel::from_host(config.clone(), t, device, max_text_tokens)
 }
