@@ -197,6 +197,11 @@ fn vector_dim(f: Option<Feature>, info_path: &Path, name: &str) -> Result<usize>
     }
 }
 
+/// Integer column `column` of row `r` of the table at `path`, or the error naming all three.
+fn int_at(row: &BTreeMap<String, Cell>, path: &Path, r: usize, column: &str) -> Result<i64> {
+    row.get(column).and_then(Cell::as_i64).ok_or_else(|| DataError::at(path, r, column, "missing or not an integer"))
+}
+
 /// Width and height from a PNG's IHDR chunk, without decoding it.
 fn png_size(bytes: &[u8]) -> Option<(usize, usize)> {
     if bytes.len() < 24 || &bytes[..8] != b"\x89PNG\r\n\x1a\n" || &bytes[12..16] != b"IHDR" {
@@ -230,10 +235,7 @@ pub fn read(root: &Path, camera: Option<&str>) -> Result<Dataset> {
     let tasks_path = root.join("meta/tasks.parquet");
     let mut tasks: BTreeMap<i64, String> = BTreeMap::new();
     for (r, row) in read_rows(&tasks_path)?.into_iter().enumerate() {
-        let idx = row
-            .get("task_index")
-            .and_then(Cell::as_i64)
-            .ok_or_else(|| DataError::at(&tasks_path, r, "task_index", "missing or not an integer"))?;
+        let idx = int_at(&row, &tasks_path, r, "task_index")?;
         let text = row
             .get("task")
             .or_else(|| row.get("__index_level_0__"))
@@ -246,14 +248,8 @@ pub fn read(root: &Path, camera: Option<&str>) -> Result<Dataset> {
     let mut lengths: BTreeMap<i64, (usize, PathBuf, usize)> = BTreeMap::new();
     for p in shards(root, "meta/episodes")? {
         for (r, row) in read_rows(&p)?.into_iter().enumerate() {
-            let ep = row
-                .get("episode_index")
-                .and_then(Cell::as_i64)
-                .ok_or_else(|| DataError::at(&p, r, "episode_index", "missing or not an integer"))?;
-            let len = row
-                .get("length")
-                .and_then(Cell::as_i64)
-                .ok_or_else(|| DataError::at(&p, r, "length", "missing or not an integer"))?;
+            let ep = int_at(&row, &p, r, "episode_index")?;
+            let len = int_at(&row, &p, r, "length")?;
             if len <= 0 {
                 return Err(DataError::at(&p, r, "length", format!("episode {ep} is empty ({len} frames)")));
             }
@@ -266,9 +262,6 @@ pub fn read(root: &Path, camera: Option<&str>) -> Result<Dataset> {
     let mut by_episode: BTreeMap<i64, Vec<(i64, i64, Frame)>> = BTreeMap::new();
     for p in shards(root, "data")? {
         for (r, row) in read_rows(&p)?.into_iter().enumerate() {
-            let int = |c: &str| -> Result<i64> {
-                row.get(c).and_then(Cell::as_i64).ok_or_else(|| DataError::at(&p, r, c, "missing or not an integer"))
-            };
             let vector = |c: &str, dim: usize| -> Result<Vec<f32>> {
                 let v = row
                     .get(c)
@@ -282,6 +275,7 @@ pub fn read(root: &Path, camera: Option<&str>) -> Result<Dataset> {
                 }
                 Ok(v)
             };
+            let int = |c: &str| int_at(&row, &p, r, c);
             let (ep, fi, ti) = (int("episode_index")?, int("frame_index")?, int("task_index")?);
             let state = vector(STATE, state_dim)?;
             let action = vector(ACTION, action_dim)?;

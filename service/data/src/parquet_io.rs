@@ -263,6 +263,12 @@ pub(crate) fn write_episodes(path: &Path, ds: &Dataset) -> Result<()> {
 
 /// `data/chunk-000/file-000.parquet`: one row per frame.
 pub(crate) fn write_data(path: &Path, ds: &Dataset, task_index: &dyn Fn(&str) -> i64) -> Result<()> {
+    let (fields, leaves): (Vec<_>, Vec<_>) = data_columns(path, ds, task_index)?.into_iter().unzip();
+    write_table(path, fields, leaves.into_iter().flatten().collect(), None)
+}
+
+/// The data table's top-level fields, each with its leaf columns' values.
+fn data_columns(path: &Path, ds: &Dataset, task_index: &dyn Fn(&str) -> i64) -> Result<Vec<(Arc<Type>, Vec<Leaf>)>> {
     let image = Type::group_type_builder(&ds.camera)
         .with_repetition(Repetition::OPTIONAL)
         .with_fields(vec![
@@ -271,16 +277,6 @@ pub(crate) fn write_data(path: &Path, ds: &Dataset, task_index: &dyn Fn(&str) ->
         ])
         .build()
         .map_err(|e| DataError::file(path, e))?;
-    let fields = vec![
-        list_of(crate::STATE, Physical::FLOAT, None)?,
-        list_of(crate::ACTION, Physical::FLOAT, None)?,
-        Arc::new(image),
-        optional("timestamp", Physical::FLOAT, None)?,
-        optional("frame_index", Physical::INT64, None)?,
-        optional("episode_index", Physical::INT64, None)?,
-        optional("index", Physical::INT64, None)?,
-        optional("task_index", Physical::INT64, None)?,
-    ];
     let frames: Vec<(usize, usize, i64, &crate::Frame)> = ds
         .episodes
         .iter()
@@ -291,57 +287,39 @@ pub(crate) fn write_data(path: &Path, ds: &Dataset, task_index: &dyn Fn(&str) ->
         let (def, rep) = list_levels(frames.iter().map(|f| get(f.3).len()));
         Leaf::Float(frames.iter().flat_map(|f| get(f.3).iter().copied()).collect(), def, Some(rep))
     };
-    let leaves = vec![
-        vectors(&|f| &f.state),
-        vectors(&|f| &f.action),
+    let int = |name: &str, v: Vec<i64>| -> Result<(Arc<Type>, Vec<Leaf>)> {
+        Ok((optional(name, Physical::INT64, None)?, vec![ints(v)]))
+    };
+    Ok(vec![
+        (list_of(crate::STATE, Physical::FLOAT, None)?, vec![vectors(&|f| &f.state)]),
+        (list_of(crate::ACTION, Physical::FLOAT, None)?, vec![vectors(&|f| &f.action)]),
         // Image struct present (def 1), bytes set (def 2), path null (def 1).
-        Leaf::Bytes(frames.iter().map(|f| ByteArray::from(f.3.png.clone())).collect(), vec![2; n]),
-        Leaf::Bytes(Vec::new(), vec![1; n]),
-        Leaf::Float(frames.iter().map(|f| (f.1 as f64 / ds.fps.max(1e-9)) as f32).collect(), vec![1; n], None),
-        ints(frames.iter().map(|f| f.1 as i64).collect()),
-        ints(frames.iter().map(|f| f.0 as i64).collect()),
-        ints((0..n as i64).collect()),
-        ints(frames.iter().map(|f| f.2).collect()),
-    ];
-    write_table(path, fields, leaves, None)
+        (
+            Arc::new(image),
+            vec![
+                Leaf::Bytes(frames.iter().map(|f| ByteArray::from(f.3.png.clone())).collect(), vec![2; n]),
+                Leaf::Bytes(Vec::new(), vec![1; n]),
+            ],
+        ),
+        (
+            optional("timestamp", Physical::FLOAT, None)?,
+            vec![Leaf::Float(
+                frames.iter().map(|f| (f.1 as f64 / ds.fps.max(1e-9)) as f32).collect(),
+                vec![1; n],
+                None,
+            )],
+        ),
+        int("frame_index", frames.iter().map(|f| f.1 as i64).collect())?,
+        int("episode_index", frames.iter().map(|f| f.0 as i64).collect())?,
+        int("index", (0..n as i64).collect())?,
+        int("task_index", frames.iter().map(|f| f.2).collect())?,
+    ])
 }
 
 /// The data table without column `skip` (tests of a missing column).
 #[cfg(test)]
 pub(crate) fn write_without(path: &Path, ds: &Dataset, skip: &str) -> Result<()> {
-    let n: usize = ds.frames();
-    let rows: Vec<(i64, i64)> =
-        ds.episodes.iter().flat_map(|e| (0..e.frames.len()).map(move |i| (e.index as i64, i as i64))).collect();
-    let mut fields = Vec::new();
-    let mut leaves = Vec::new();
-    for (name, get) in [(crate::STATE, 0usize), (crate::ACTION, 1)] {
-        if name == skip {
-            continue;
-        }
-        fields.push(list_of(name, Physical::FLOAT, None)?);
-        let vals: Vec<&Vec<f32>> = ds
-            .episodes
-            .iter()
-            .flat_map(|e| e.frames.iter().map(move |f| if get == 0 { &f.state } else { &f.action }))
-            .collect();
-        let (def, rep) = list_levels(vals.iter().map(|v| v.len()));
-        leaves.push(Leaf::Float(vals.iter().flat_map(|v| v.iter().copied()).collect(), def, Some(rep)));
-    }
-    let image = Type::group_type_builder(&ds.camera)
-        .with_repetition(Repetition::OPTIONAL)
-        .with_fields(vec![optional("bytes", Physical::BYTE_ARRAY, None)?])
-        .build()
-        .map_err(|e| DataError::file(path, e))?;
-    fields.push(Arc::new(image));
-    leaves.push(Leaf::Bytes(
-        ds.episodes.iter().flat_map(|e| e.frames.iter().map(|f| ByteArray::from(f.png.clone()))).collect(),
-        vec![2; n],
-    ));
-    for c in ["frame_index", "episode_index", "task_index"] {
-        fields.push(optional(c, Physical::INT64, None)?);
-    }
-    leaves.push(ints(rows.iter().map(|r| r.1).collect()));
-    leaves.push(ints(rows.iter().map(|r| r.0).collect()));
-    leaves.push(ints(vec![0; n]));
-    write_table(path, fields, leaves, None)
+    let (fields, leaves): (Vec<_>, Vec<_>) =
+        data_columns(path, ds, &|_| 0)?.into_iter().filter(|(f, _)| f.name() != skip).unzip();
+    write_table(path, fields, leaves.into_iter().flatten().collect(), None)
 }
