@@ -13,6 +13,7 @@ use candle_core::{Device, Tensor};
 use clap::Args;
 use lmoe_model::checkpoint::check_backbone;
 use lmoe_model::train::check::{check, Golden};
+use lmoe_model::train::model::write_atomically;
 use lmoe_model::train::{init_model, Item, ModulationKind, OptimConfig, StepLog, TrainModel, TrainOptions, Trainer};
 use lmoe_model::{Backbone, Engine, FrameRef, PolicyConfig, Precision};
 
@@ -133,9 +134,12 @@ fn vision_features(engine: &Engine, bb: &Backbone, png: &[u8], cache: &Path) -> 
     if let Some(dir) = path.parent() {
         std::fs::create_dir_all(dir).with_context(|| format!("creating the feature cache {}", dir.display()))?;
     }
-    let tmp = path.with_extension(format!("tmp-{}", std::process::id()));
-    candle_core::safetensors::save(&HashMap::from([("vision_hidden".to_string(), v.clone())]), &tmp)?;
-    std::fs::rename(&tmp, &path)?;
+    let tensors = HashMap::from([("vision_hidden".to_string(), v.clone())]);
+    write_atomically(&path, |tmp| {
+        candle_core::safetensors::save(&tensors, tmp)
+            .map_err(|e| lmoe_model::ModelError::File { path: tmp.to_path_buf(), reason: e.to_string() })
+    })
+    .context("writing the feature cache")?;
     Ok(v)
 }
 
