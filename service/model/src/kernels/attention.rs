@@ -2,27 +2,7 @@
 
 use rayon::prelude::*;
 
-use super::math::{expf_poly, max_lanes, sum_lanes};
-
-/// In-place softmax of the first `valid` entries of each `sk`-long row; the rest (masked)
-/// become 0. `causal` rows `i` keep `i + 1` entries.
-#[inline(always)]
-fn softmax_rows_body(scores: &mut [f32], sk: usize, causal: bool) {
-    for (i, row) in scores.chunks_exact_mut(sk).enumerate() {
-        let valid = if causal { (i + 1).min(sk) } else { sk };
-        let m = max_lanes(&row[..valid]);
-        for v in &mut row[..valid] {
-            *v = expf_poly(*v - m);
-        }
-        let inv = 1.0 / sum_lanes(&row[..valid]);
-        for v in &mut row[..valid] {
-            *v *= inv;
-        }
-        row[valid..].fill(0.0);
-    }
-}
-
-multiversion!(fn softmax_rows(scores: &mut [f32], sk: usize, causal: bool) => softmax_rows_body);
+use super::softmax::softmax_rows_in_place as softmax_rows;
 
 /// Where the heads of q, k or v live: element `(b, h, s, d)` is at
 /// `offset + b * batch_stride + h * head_stride + s * row_stride + d`.

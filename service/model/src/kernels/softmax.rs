@@ -13,21 +13,25 @@ fn rows_per_task(n: usize) -> usize {
     (32 * 1024 / n.max(1)).max(1)
 }
 
+/// In-place softmax of the first `valid` entries of each `sk`-long row; the rest (masked)
+/// become 0. `causal` rows `i` keep `i + 1` entries. (Also the kernel attention's.)
 #[inline(always)]
-fn forward_body(x: &[f32], y: &mut [f32], n: usize) {
-    for (yr, xr) in y.chunks_exact_mut(n).zip(x.chunks_exact(n)) {
-        let m = max_lanes(xr);
-        for (o, &v) in yr.iter_mut().zip(xr) {
-            *o = expf_poly(v - m);
+fn in_place_body(scores: &mut [f32], sk: usize, causal: bool) {
+    for (i, row) in scores.chunks_exact_mut(sk).enumerate() {
+        let valid = if causal { (i + 1).min(sk) } else { sk };
+        let m = max_lanes(&row[..valid]);
+        for v in &mut row[..valid] {
+            *v = expf_poly(*v - m);
         }
-        let inv = 1.0 / sum_lanes(yr);
-        for o in yr.iter_mut() {
-            *o *= inv;
+        let inv = 1.0 / sum_lanes(&row[..valid]);
+        for v in &mut row[..valid] {
+            *v *= inv;
         }
+        row[valid..].fill(0.0);
     }
 }
 
-multiversion!(fn forward_rows(x: &[f32], y: &mut [f32], n: usize) => forward_body);
+multiversion!(pub(super) fn softmax_rows_in_place(scores: &mut [f32], sk: usize, causal: bool) => in_place_body);
 
 #[inline(always)]
 fn backward_body(y: &[f32], g: &[f32], dx: &mut [f32], n: usize) {
@@ -44,9 +48,8 @@ multiversion!(fn backward_rows(y: &[f32], g: &[f32], dx: &mut [f32], n: usize) =
 /// `softmax` of each `n`-long row of `x`.
 pub fn softmax_rows(x: &[f32], n: usize) -> Vec<f32> {
     assert!(n > 0 && x.len().is_multiple_of(n), "softmax_rows: {} values are not rows of {n}", x.len());
-    let mut y = vec![0f32; x.len()];
-    let c = rows_per_task(n) * n;
-    y.par_chunks_mut(c).zip(x.par_chunks(c)).for_each(|(yo, xi)| forward_rows(xi, yo, n));
+    let mut y = x.to_vec();
+    y.par_chunks_mut(rows_per_task(n) * n).for_each(|rows| softmax_rows_in_place(rows, n, false));
     y
 }
 
