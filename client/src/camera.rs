@@ -4,6 +4,7 @@ use std::mem::MaybeUninit;
 
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::prelude::*;
+use iceoryx2::sample_mut_uninit::SampleMutUninit;
 use lmoe_schema::services::WAKE_FRAME;
 use lmoe_schema::{FrameHeader, PixelFormat, Pod, PROTOCOL_VERSION};
 
@@ -39,6 +40,23 @@ pub struct Published {
     pub sequence: u64,
     pub capture_ns: u64,
     pub publish_ns: u64,
+}
+
+/// A frame loaned from shared memory by [`CameraPublisher::loan`], not yet sent.
+pub struct FrameLoan {
+    sample: SampleMutUninit<ipc::Service, [MaybeUninit<u8>], FrameHeader>,
+    geom: FrameGeometry,
+}
+
+impl FrameLoan {
+    /// The frame's bytes, to be written in place.
+    pub fn payload_mut(&mut self) -> &mut [MaybeUninit<u8>] {
+        self.sample.payload_mut()
+    }
+
+    pub fn geometry(&self) -> FrameGeometry {
+        self.geom
+    }
 }
 
 /// A camera's publisher. Frames are loaned from shared memory, filled in place by the
@@ -105,12 +123,26 @@ impl CameraPublisher {
     where
         F: FnOnce(&mut [MaybeUninit<u8>]),
     {
+        let mut loan = self.loan(geom, len)?;
+        fill(loan.payload_mut());
+        self.send(loan, capture_ns)
+    }
+
+    /// Loan a frame of `len` bytes for `geom` from shared memory, to be filled in place and
+    /// sent with [`send`](Self::send): for drivers that fill buffers outside a closure (a
+    /// vendor's callback, the C ABI). One loan at a time; dropping it returns the memory.
+    pub fn loan(&mut self, geom: FrameGeometry, len: usize) -> Result<FrameLoan> {
         if len > self.max_bytes {
             return Err(ClientError::FrameTooLarge { got: len, max: self.max_bytes });
         }
+        let sample = self.publisher.loan_slice_uninit(len).ipc("loaning a frame")?;
+        Ok(FrameLoan { sample, geom })
+    }
+
+    /// Stamp and send a loaned frame. `capture_ns` defaults to now (CLOCK_MONOTONIC).
+    pub fn send(&mut self, loan: FrameLoan, capture_ns: Option<u64>) -> Result<Published> {
+        let FrameLoan { mut sample, geom } = loan;
         let capture_ns = capture_ns.unwrap_or_else(monotonic_ns);
-        let mut sample = self.publisher.loan_slice_uninit(len).ipc("loaning a frame")?;
-        fill(sample.payload_mut());
         self.sequence += 1;
         let mut h = FrameHeader::zeroed();
         h.protocol = PROTOCOL_VERSION;
@@ -122,7 +154,7 @@ impl CameraPublisher {
         h.stride = geom.stride;
         h.publish_ns = monotonic_ns();
         *sample.user_header_mut() = h;
-        // SAFETY: `fill` was given the whole payload to write. The payload lives in a
+        // SAFETY: the loan's payload was handed to the driver to write. It lives in a
         // shared-memory mapping, whose bytes are always initialised (zero or an earlier
         // frame), so bytes a driver leaves unwritten are stale pixels, never undefined.
         let sample = unsafe { sample.assume_init() };

@@ -18,7 +18,7 @@ pub mod policy;
 pub mod ports;
 pub mod server;
 
-pub use camera::{CameraPublisher, FrameGeometry, Published};
+pub use camera::{CameraPublisher, FrameGeometry, FrameLoan, Published};
 pub use clock::monotonic_ns;
 pub use control::{ControlClient, SwapOutcome};
 pub use error::{ClientError, Result};
