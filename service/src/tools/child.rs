@@ -88,7 +88,8 @@ pub fn lmoe_exe() -> Result<PathBuf, String> {
     BUILT.get_or_init(build).clone()
 }
 
-fn build() -> Result<PathBuf, String> {
+/// `target/<profile>/` of the build this process runs from, and whether it is release.
+fn profile_dir() -> Result<(PathBuf, bool), String> {
     let me = std::env::current_exe().map_err(|e| format!("this executable's path: {e}"))?;
     let mut dir = me.parent().ok_or("this executable has no directory")?;
     // Tests run from target/<profile>/deps.
@@ -96,14 +97,57 @@ fn build() -> Result<PathBuf, String> {
         dir = dir.parent().ok_or("deps has no parent")?;
     }
     let release = dir.file_name().is_some_and(|n| n == "release");
+    Ok((dir.to_path_buf(), release))
+}
+
+/// `cargo build -p PACKAGE [ARGS]` in this build's profile.
+fn cargo_build(package: &str, args: &[&str], release: bool) -> Result<(), String> {
     let mut c = Command::new(env!("CARGO"));
-    c.args(["build", "-q", "-p", "lmoe", "--bin", "lmoe"]).current_dir(env!("CARGO_MANIFEST_DIR"));
+    c.args(["build", "-q", "-p", package]).args(args).current_dir(env!("CARGO_MANIFEST_DIR"));
     if release {
         c.arg("--release");
     }
-    let st = c.stdin(Stdio::null()).status().map_err(|e| format!("cargo build -p lmoe: {e}"))?;
+    let st = c.stdin(Stdio::null()).status().map_err(|e| format!("cargo build -p {package}: {e}"))?;
     if !st.success() {
-        return Err("building lmoe failed".into());
+        return Err(format!("building {package} failed"));
     }
+    Ok(())
+}
+
+fn build() -> Result<PathBuf, String> {
+    let (dir, release) = profile_dir()?;
+    cargo_build("lmoe", &["--bin", "lmoe"], release)?;
     Ok(dir.join("lmoe"))
+}
+
+/// The C and C++ examples of `client/ffi/examples` (`camera`, `robot`, `camera_cpp`,
+/// `bad_input`), built once per process against this profile's `liblmoe_c.so` with the
+/// system compilers (`cc`, `c++`, `make`); returns their directory.
+pub fn c_examples() -> Result<PathBuf, String> {
+    static BUILT: OnceLock<Result<PathBuf, String>> = OnceLock::new();
+    BUILT
+        .get_or_init(|| {
+            let (dir, release) = profile_dir()?;
+            cargo_build("lmoe-client-ffi", &["--lib"], release)?;
+            let out = dir.join("c-examples");
+            let examples = Path::new(env!("CARGO_MANIFEST_DIR")).join("../client/ffi/examples");
+            let o = Command::new("make")
+                .arg("-s")
+                .arg("-C")
+                .arg(&examples)
+                .arg(format!("LIB_DIR={}", dir.display()))
+                .arg(format!("OUT={}", out.display()))
+                .stdin(Stdio::null())
+                .output()
+                .map_err(|e| format!("make (needed for the C examples): {e}"))?;
+            if !o.status.success() {
+                return Err(format!(
+                    "building the C examples failed:\n{}{}",
+                    String::from_utf8_lossy(&o.stdout),
+                    String::from_utf8_lossy(&o.stderr)
+                ));
+            }
+            Ok(out)
+        })
+        .clone()
 }

@@ -1,0 +1,150 @@
+/* Bad input through the C ABI, against a running server in namespace argv[1]: every case
+ * must come back as its documented code with a message, never a crash. Prints one line per
+ * case and exits 1 if any case got another answer. Built and run by tests/tests/c_abi.rs. */
+#include <math.h>
+#include <stdio.h>
+#include <string.h>
+
+#include "lmoe.h"
+
+static int failures = 0;
+
+static void expect(const char *name, lmoe_code got, lmoe_code want) {
+  const char *msg = lmoe_last_error();
+  int ok = got == want && (want == LMOE_OK || want == LMOE_NOT_YET ? msg[0] == '\0' : msg[0] != '\0');
+  printf("%s %s: %s (%s)\n", ok ? "ok" : "FAIL", name, lmoe_code_name(got), msg);
+  if (!ok) {
+    printf("  wanted %s\n", lmoe_code_name(want));
+    failures++;
+  }
+}
+
+static void expect_status(const char *name, uint32_t got, uint32_t want) {
+  int ok = got == want;
+  printf("%s %s: status %s\n", ok ? "ok" : "FAIL", name, lmoe_status_name(got));
+  if (!ok) {
+    printf("  wanted status %s\n", lmoe_status_name(want));
+    failures++;
+  }
+}
+
+int main(int argc, char **argv) {
+  if (argc < 2) return 2;
+  const char *ns = argv[1];
+  const unsigned W = 320, H = 240;
+  static uint8_t frame[320 * 240 * 3 + 64];
+  static lmoe_chunk chunk;
+  lmoe_camera *cam = NULL;
+  lmoe_policy *pol = NULL;
+  lmoe_control *ctl = NULL;
+  uint8_t *px = NULL;
+  size_t len = 0;
+
+  /* Opening. */
+  expect("camera_open ns NULL", lmoe_camera_open(NULL, 100, &cam), LMOE_ERR_NULL_POINTER);
+  expect("camera_open out NULL", lmoe_camera_open(ns, 100, NULL), LMOE_ERR_NULL_POINTER);
+  expect("camera_open ns not UTF-8", lmoe_camera_open("\xff\xfe", 100, &cam), LMOE_ERR_NOT_UTF8);
+  expect("camera_open max_frame_bytes 0", lmoe_camera_open(ns, 0, &cam), LMOE_ERR_INVALID_ARGUMENT);
+  expect("policy_open ns NULL", lmoe_policy_open(NULL, &pol), LMOE_ERR_NULL_POINTER);
+  expect("control_open out NULL", lmoe_control_open(ns, NULL), LMOE_ERR_NULL_POINTER);
+  expect("camera_open", lmoe_camera_open(ns, sizeof frame - 64, &cam), LMOE_OK);
+  expect("policy_open", lmoe_policy_open(ns, &pol), LMOE_OK);
+  expect("control_open", lmoe_control_open(ns, &ctl), LMOE_OK);
+
+  /* Frames. */
+  expect("loan camera NULL", lmoe_camera_loan(NULL, W, H, W * 3, LMOE_FORMAT_RGB8, &px, &len), LMOE_ERR_NULL_POINTER);
+  expect("loan pixels NULL", lmoe_camera_loan(cam, W, H, W * 3, LMOE_FORMAT_RGB8, NULL, &len), LMOE_ERR_NULL_POINTER);
+  expect("loan larger than the buffer", lmoe_camera_loan(cam, 640, 480, 640 * 3, LMOE_FORMAT_RGB8, &px, &len),
+         LMOE_ERR_TOO_LARGE);
+  expect("loan stride below a row", lmoe_camera_loan(cam, W, H, W * 3 - 1, LMOE_FORMAT_RGB8, &px, &len),
+         LMOE_ERR_INVALID_ARGUMENT);
+  expect("loan unknown pixel format", lmoe_camera_loan(cam, W, H, W * 3, 7, &px, &len), LMOE_ERR_INVALID_ARGUMENT);
+  expect("loan zero width", lmoe_camera_loan(cam, 0, H, W * 3, LMOE_FORMAT_RGB8, &px, &len), LMOE_ERR_INVALID_ARGUMENT);
+  expect("publish without a loan", lmoe_camera_publish(cam, 0, NULL), LMOE_ERR_STATE);
+  expect("publish_copy src NULL", lmoe_camera_publish_copy(cam, W, H, LMOE_FORMAT_RGB8, NULL, W * 3, 0, NULL),
+         LMOE_ERR_NULL_POINTER);
+  expect("publish_copy src_stride below a row",
+         lmoe_camera_publish_copy(cam, W, H, LMOE_FORMAT_RGB8, frame, W * 3 - 3, 0, NULL), LMOE_ERR_INVALID_ARGUMENT);
+  expect("publish_copy larger than the buffer",
+         lmoe_camera_publish_copy(cam, W, H + 1, LMOE_FORMAT_RGB8, frame, W * 3, 0, NULL), LMOE_ERR_TOO_LARGE);
+  expect("loan", lmoe_camera_loan(cam, W, H, W * 3, LMOE_FORMAT_RGB8, &px, &len), LMOE_OK);
+  expect("second loan", lmoe_camera_loan(cam, W, H, W * 3, LMOE_FORMAT_RGB8, &px, &len), LMOE_ERR_STATE);
+  expect("publish_copy while loaned", lmoe_camera_publish_copy(cam, W, H, LMOE_FORMAT_RGB8, frame, W * 3, 0, NULL),
+         LMOE_ERR_STATE);
+  memset(px, 90, len);
+  lmoe_published pub;
+  expect("publish", lmoe_camera_publish(cam, 0, &pub), LMOE_OK);
+
+  /* Requests refused before they leave the process. */
+  float proprio[LMOE_MAX_PROPRIO + 1] = {0};
+  lmoe_request req;
+  memset(&req, 0, sizeof req);
+  req.proprio = proprio;
+  req.proprio_len = 7;
+  req.instruction = "pick up the red block";
+  req.instruction_len = strlen(req.instruction);
+  expect("send policy NULL", lmoe_policy_send(NULL, &req, NULL), LMOE_ERR_NULL_POINTER);
+  expect("send request NULL", lmoe_policy_send(pol, NULL, NULL), LMOE_ERR_NULL_POINTER);
+  req.proprio = NULL;
+  expect("send proprio NULL with a length", lmoe_policy_send(pol, &req, NULL), LMOE_ERR_NULL_POINTER);
+  req.proprio = proprio;
+  req.proprio_len = LMOE_MAX_PROPRIO + 1;
+  expect("send proprio too long", lmoe_policy_send(pol, &req, NULL), LMOE_ERR_INVALID_ARGUMENT);
+  req.proprio_len = 7;
+  proprio[2] = NAN;
+  expect("send NaN proprio", lmoe_policy_send(pol, &req, NULL), LMOE_ERR_INVALID_ARGUMENT);
+  proprio[2] = 0;
+  req.instruction = "pick \xc3\x28 up";
+  req.instruction_len = 9;
+  expect("send instruction not UTF-8", lmoe_policy_send(pol, &req, NULL), LMOE_ERR_NOT_UTF8);
+  req.instruction_len = LMOE_MAX_INSTRUCTION + 1;
+  expect("send instruction too long", lmoe_policy_send(pol, &req, NULL), LMOE_ERR_INVALID_ARGUMENT);
+  req.instruction = "pick up the red block";
+  req.instruction_len = strlen(req.instruction);
+  expect("poll chunk NULL", lmoe_policy_poll(pol, 1000000000u, NULL), LMOE_ERR_NULL_POINTER);
+  expect("poll with nothing outstanding", lmoe_policy_poll(pol, 1000000000u, &chunk), LMOE_NOT_YET);
+
+  /* Requests the server refuses: the answer carries its status. */
+  const uint64_t T = 60000000000ull;
+  req.proprio_len = 3;
+  expect("request wrong proprio length", lmoe_policy_request(pol, &req, T, &chunk), LMOE_OK);
+  expect_status("  server's answer", chunk.status, LMOE_STATUS_BAD_PROPRIO);
+  printf("  message: %s\n", chunk.error);
+  if (chunk.error[0] == '\0') failures++;
+  req.proprio_len = 7;
+  req.instruction_len = 0;
+  expect("request empty instruction", lmoe_policy_request(pol, &req, T, &chunk), LMOE_OK);
+  expect_status("  server's answer", chunk.status, LMOE_STATUS_BAD_INSTRUCTION);
+  req.instruction_len = strlen(req.instruction);
+  expect("request valid", lmoe_policy_request(pol, &req, T, &chunk), LMOE_OK);
+  expect_status("  server's answer", chunk.status, LMOE_STATUS_OK);
+
+  /* Control. */
+  lmoe_server_status st;
+  lmoe_swap_result sw;
+  expect("status out NULL", lmoe_control_status(ctl, T, NULL), LMOE_ERR_NULL_POINTER);
+  expect("swap path NULL", lmoe_control_swap(ctl, NULL, 1, T, &sw), LMOE_ERR_NULL_POINTER);
+  expect("swap path not UTF-8", lmoe_control_swap(ctl, "/tmp/\xff.safetensors", 1, T, &sw), LMOE_ERR_NOT_UTF8);
+  expect("swap missing file", lmoe_control_swap(ctl, "/nonexistent/x.safetensors", 1, T, &sw), LMOE_OK);
+  printf("  first %s final %s: %s\n", lmoe_status_name(sw.first_status), lmoe_status_name(sw.final_status),
+         sw.message);
+  if (sw.first_status == LMOE_STATUS_OK || (sw.first_status == LMOE_STATUS_ACCEPTED && sw.final_status == LMOE_STATUS_OK))
+    failures++;
+  expect("status", lmoe_control_status(ctl, T, &st), LMOE_OK);
+  expect_status("  server's status", st.status, LMOE_STATUS_OK);
+  if (st.live_version != 1) {
+    printf("FAIL the refused swap changed the live version to %llu\n", (unsigned long long)st.live_version);
+    failures++;
+  }
+
+  /* Freeing NULL is a no-op; names of unknown codes are still strings. */
+  lmoe_camera_free(NULL);
+  lmoe_policy_free(NULL);
+  lmoe_control_free(NULL);
+  printf("unknown code name: %s; unknown status name: %s\n", lmoe_code_name(12345), lmoe_status_name(777));
+  lmoe_camera_free(cam);
+  lmoe_policy_free(pol);
+  lmoe_control_free(ctl);
+  printf("%d failures\n", failures);
+  return failures ? 1 : 0;
+}

@@ -1,0 +1,185 @@
+//! The C ABI (`client/ffi`, `liblmoe_c`) through its own examples, compiled with the system
+//! C and C++ compilers: a C camera (frames copied from a strided "vendor" buffer) and a C++
+//! camera (RAII wrappers) feed a real `lmoe serve`, a C robot loop gets chunks equal to
+//! `lmoe infer` on the same frame and seeds; bad input gets its documented codes; a C robot
+//! killed mid-request and a server killed under a C robot are both survived.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use lmoe_tests::{actions_diff, fixture, infer_tiny, tiny_server, unique_namespace, wait_for_server, Proc, TempDir};
+
+fn examples() -> PathBuf {
+    lmoe_tools::child::c_examples().unwrap_or_else(|e| panic!("{e}"))
+}
+
+/// Start a C example with its output in `logs/NAME.{out,err}`.
+fn c_program(name: &str, program: &str, args: &[&str], logs: &Path) -> Proc {
+    let file = |ext: &str| std::fs::File::create(logs.join(format!("{name}.{ext}"))).expect("log file");
+    let child = Command::new(examples().join(program))
+        .args(args)
+        .stdin(Stdio::null())
+        .stdout(file("out"))
+        .stderr(file("err"))
+        .spawn()
+        .unwrap_or_else(|e| panic!("starting {program}: {e}"));
+    Proc::new(name, child)
+}
+
+fn lines(logs: &Path, name: &str) -> Vec<serde_json::Value> {
+    let out = std::fs::read_to_string(logs.join(format!("{name}.out"))).unwrap_or_default();
+    out.lines().filter_map(|l| serde_json::from_str(l).ok()).collect()
+}
+
+fn wait_exit(p: &mut Proc, timeout: Duration, logs: &Path) {
+    let st = p.wait_timeout(timeout).unwrap_or_else(|| panic!("{} did not finish within {timeout:?}", p.name));
+    let err = std::fs::read_to_string(logs.join(format!("{}.err", p.name))).unwrap_or_default();
+    assert!(st.success(), "{} failed ({st}): {err}", p.name);
+}
+
+/// The tiny fixture frame as raw RGB bytes in `dir`, and its size.
+fn raw_frame(dir: &Path) -> (PathBuf, u32, u32) {
+    let img = image::open(fixture("tiny").join("frame.png")).expect("fixture frame").to_rgb8();
+    let raw = dir.join("frame.rgb");
+    std::fs::write(&raw, img.as_raw()).expect("write raw frame");
+    (raw, img.width(), img.height())
+}
+
+const INSTRUCTION: &str = "stack the green cube on the blue one";
+const PROPRIO: &str = "0.1,-0.2,0.3,0,0,0.5,-1";
+
+/// Run the C robot for `chunks` OK chunks from seed 40 and check each against `lmoe infer`.
+fn robot_chunks_equal_infer(ns: &str, chunks: usize, logs: &Path) {
+    let n = chunks.to_string();
+    let args = ["--namespace", ns, "--instruction", INSTRUCTION, "--proprio", PROPRIO, "--seed", "40", "--chunks", &n];
+    let mut robot = c_program("robot", "robot", &args, logs);
+    wait_exit(&mut robot, Duration::from_secs(120), logs);
+    let rows = lines(logs, "robot");
+    let ok: Vec<_> = rows.iter().filter(|r| r["status"] == "ok").collect();
+    assert_eq!(ok.len(), chunks, "{rows:?}");
+    let png = fixture("tiny").join("frame.png");
+    for r in ok {
+        assert!(r["frame_sequence"].as_u64().unwrap() >= 1, "{r}");
+        assert!(r["d"].as_i64().unwrap() >= 0, "{r}");
+        let seed = r["seed"].as_u64().unwrap();
+        let j = infer_tiny(None, &png, INSTRUCTION, PROPRIO, seed);
+        let diff = actions_diff(&r["actions"], &j["actions"]);
+        assert!(diff < 1e-5, "seed {seed}: the C robot's chunk differs from infer by {diff}");
+    }
+    let summary = rows.last().expect("a summary line");
+    assert_eq!(summary["summary"], true, "{summary}");
+    assert_eq!(summary["errors"], 0, "{summary}");
+}
+
+#[test]
+fn c_camera_and_c_robot_get_the_chunks_infer_computes() {
+    let tmp = TempDir::new("c-abi");
+    let logs = tmp.path();
+    let ns = unique_namespace("cabi");
+    let _server = tiny_server(&ns, &["--max-frame-age", "60000ms"], logs);
+    let (raw, w, h) = raw_frame(logs);
+    let (w, h) = (w.to_string(), h.to_string());
+    // Rows 2048 bytes apart in the driver's buffer: the copy must drop the padding.
+    let cam_args =
+        ["--namespace", &ns, "--raw", raw.to_str().unwrap(), "--width", &w, "--height", &h, "--src-stride", "2048"];
+    let _camera = c_program("camera", "camera", &[&cam_args[..], &["--fps", "20"]].concat(), logs);
+    robot_chunks_equal_infer(&ns, 3, logs);
+}
+
+#[test]
+fn cpp_camera_feeds_the_server_through_raii_handles() {
+    let tmp = TempDir::new("cpp-abi");
+    let logs = tmp.path();
+    let ns = unique_namespace("cppabi");
+    let _server = tiny_server(&ns, &["--max-frame-age", "60000ms"], logs);
+    let (raw, w, h) = raw_frame(logs);
+    let args = [ns.as_str(), &w.to_string(), &h.to_string(), "20", "0", raw.to_str().unwrap()];
+    let _camera = c_program("camera_cpp", "camera_cpp", &args, logs);
+    robot_chunks_equal_infer(&ns, 2, logs);
+}
+
+#[test]
+fn c_bad_input_gets_error_codes_never_a_crash() {
+    let tmp = TempDir::new("c-bad");
+    let logs = tmp.path();
+    let ns = unique_namespace("cbad");
+    let _server = tiny_server(&ns, &[], logs);
+    let out = Command::new(examples().join("bad_input")).arg(&ns).output().expect("run bad_input");
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "bad_input failed:\n{text}\n{}", String::from_utf8_lossy(&out.stderr));
+    assert!(text.contains("\n0 failures"), "{text}");
+    // Every class the issue names was exercised.
+    for case in [
+        "camera_open ns NULL: LMOE_ERR_NULL_POINTER",
+        "send proprio too long: LMOE_ERR_INVALID_ARGUMENT",
+        "loan larger than the buffer: LMOE_ERR_TOO_LARGE",
+        "send instruction not UTF-8: LMOE_ERR_NOT_UTF8",
+        "server's answer: status bad_proprio",
+    ] {
+        assert!(text.contains(case), "missing case '{case}':\n{text}");
+    }
+}
+
+fn alive(p: &mut Proc) -> bool {
+    matches!(p.child.try_wait(), Ok(None))
+}
+
+#[test]
+fn c_robot_killed_mid_request_and_server_killed_under_a_c_robot() {
+    let tmp = TempDir::new("c-faults");
+    let logs = tmp.path();
+    let ns = unique_namespace("cfault");
+    let mut server = tiny_server(&ns, &["--max-frame-age", "300ms"], logs);
+    let cam_args = ["--namespace", &ns, "--width", "320", "--height", "240", "--fps", "30"];
+    let mut camera = c_program("camera", "camera", &cam_args, logs);
+    // --request-at 100: a request is always outstanding, so a kill lands mid-request.
+    let robot_args = ["--namespace", &ns, "--period-ms", "5", "--request-at", "100", "--deadline-ms", "1500"];
+
+    // A C robot killed mid-request: the server keeps serving the next one.
+    let mut doomed = c_program("doomed", "robot", &robot_args, logs);
+    let end = Instant::now() + Duration::from_secs(60);
+    while lines(logs, "doomed").iter().filter(|r| r["status"] == "ok").count() < 3 {
+        assert!(Instant::now() < end && alive(&mut doomed), "the first C robot got no chunks");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    doomed.signal(libc::SIGKILL);
+    doomed.wait_timeout(Duration::from_secs(5)).expect("killed");
+    assert!(alive(&mut server) && alive(&mut camera), "server and C camera survive a killed C robot");
+    let ok_before = wait_for_server(&ns, Duration::from_secs(10)).counters.responses_ok;
+
+    let mut robot = c_program("robot", "robot", &robot_args, logs);
+    let oks = |logs: &Path| lines(logs, "robot").iter().filter(|r| r["status"] == "ok").count();
+    while oks(logs) < 3 {
+        assert!(Instant::now() < end && alive(&mut robot), "a new C robot got no chunks after the kill");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    assert!(wait_for_server(&ns, Duration::from_secs(10)).counters.responses_ok > ok_before);
+
+    // The server killed under the C robot: it reports the documented codes, keeps its loop
+    // running, and gets chunks from a restarted server.
+    server.signal(libc::SIGKILL);
+    server.wait_timeout(Duration::from_secs(5)).expect("killed");
+    std::thread::sleep(Duration::from_millis(2500));
+    assert!(alive(&mut robot) && alive(&mut camera), "the C robot and camera survive a killed server");
+    let ok_at_kill = oks(logs);
+    let _server = tiny_server(&ns, &["--max-frame-age", "300ms"], logs);
+    let end = Instant::now() + Duration::from_secs(60);
+    while oks(logs) < ok_at_kill + 3 {
+        assert!(Instant::now() < end && alive(&mut robot), "the C robot did not get chunks from the new server");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    robot.signal(libc::SIGTERM);
+    wait_exit(&mut robot, Duration::from_secs(10), logs);
+    let rows = lines(logs, "robot");
+    let errors: Vec<&str> = rows.iter().filter_map(|r| r["error"].as_str()).collect();
+    assert!(!errors.is_empty(), "the killed server was reported: {rows:?}");
+    let documented = ["LMOE_ERR_SERVER_GONE", "LMOE_ERR_TIMEOUT", "LMOE_ERR_NO_SERVER"];
+    assert!(errors.iter().all(|e| documented.contains(e)), "undocumented codes: {errors:?}");
+    assert!(
+        errors.iter().any(|e| *e == "LMOE_ERR_SERVER_GONE" || *e == "LMOE_ERR_TIMEOUT"),
+        "the in-flight request ended as server gone or timeout: {errors:?}"
+    );
+    let summary = rows.last().expect("summary");
+    assert_eq!(summary["summary"], true, "{summary}");
+}
