@@ -11,6 +11,7 @@ static GLOBAL: heap::Counting = heap::Counting;
 mod ab;
 mod all;
 mod chaos;
+mod ffi;
 mod kernels;
 mod model;
 mod results;
@@ -42,6 +43,8 @@ enum Cmd {
     Kernels(kernels::KernelArgs),
     /// Samples per second of a training step, next to the PyTorch reference's `train-bench`.
     Train(train::TrainArgs),
+    /// Frame latency from the C ABI's example camera next to the Rust camera.
+    CCamera(ffi::CCameraArgs),
     /// Frame transport: iceoryx2 against a Unix-socket copy and a memcpy.
     Transport(transport::TransportArgs),
     /// Request-response overhead without model compute (robot ledger, tiny model).
@@ -70,6 +73,7 @@ fn main() {
         Cmd::Kernels(a) => kernels::kernels(&a).map(|_| ()),
         Cmd::Train(a) => train::train(&a).map(|_| ()),
         Cmd::Transport(a) => transport::frames(&a).map(|_| ()),
+        Cmd::CCamera(a) => ffi::c_camera(&a).map(|_| ()),
         Cmd::Rr(a) => transport::rr(&a).map(|_| ()),
         Cmd::Idle(a) => transport::idle(&a).map(|_| ()),
         Cmd::Swap(a) => swap::swap(&a).map(|_| ()),

@@ -62,7 +62,7 @@ pub struct SinkArgs {
     pub spin: bool,
 }
 
-fn parse_sizes(s: &str) -> Result<Vec<(u32, u32)>, String> {
+pub(crate) fn parse_sizes(s: &str) -> Result<Vec<(u32, u32)>, String> {
     s.split(',')
         .map(|p| {
             let (w, h) = p.split_once('x').ok_or(format!("size '{p}': expected WxH"))?;
@@ -127,7 +127,7 @@ pub fn sink(a: SinkArgs) -> Result<(), String> {
     Ok(())
 }
 
-fn spawn_sink(
+pub(crate) fn spawn_sink(
     mode: SinkMode,
     target: &str,
     count: usize,
@@ -161,7 +161,7 @@ fn spawn_sink(
     Ok((Kid::new("sink", child), r))
 }
 
-fn collect(mut kid: Kid, mut r: BufReader<std::process::ChildStdout>) -> Result<Vec<u64>, String> {
+pub(crate) fn collect(mut kid: Kid, mut r: BufReader<std::process::ChildStdout>) -> Result<Vec<u64>, String> {
     let mut line = String::new();
     r.read_line(&mut line).map_err(|e| e.to_string())?;
     let _ = kid.child.wait();
