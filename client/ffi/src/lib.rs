@@ -20,7 +20,7 @@
 
 use std::cell::RefCell;
 use std::ffi::{c_char, CStr, CString};
-use std::mem::MaybeUninit;
+use std::mem::{ManuallyDrop, MaybeUninit};
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::time::Duration;
 
@@ -327,19 +327,18 @@ pub unsafe extern "C" fn lmoe_camera_open(
     max_frame_bytes: usize,
     out_camera: *mut *mut lmoe_camera,
 ) -> lmoe_code {
-    guard(|| {
-        // SAFETY: the caller's contract.
-        let out_camera = unsafe { out(out_camera, "out_camera") }?;
-        out_camera.write(std::ptr::null_mut());
-        let ns = unsafe { c_str(ns, "ns") }?;
-        if max_frame_bytes == 0 {
-            return Err(Fail::new(LMOE_ERR_INVALID_ARGUMENT, "max_frame_bytes is 0"));
-        }
-        let peer = Peer::new(ns, "c-camera")?;
-        let camera = CameraPublisher::new(&peer, max_frame_bytes)?;
-        out_camera.write(Box::into_raw(Box::new(lmoe_camera { loan: None, camera, _peer: peer })));
-        Ok(LMOE_OK)
-    })
+    // SAFETY: the caller's contract.
+    unsafe {
+        open_into(out_camera, "out_camera", || {
+            let ns = c_str(ns, "ns")?;
+            if max_frame_bytes == 0 {
+                return Err(Fail::new(LMOE_ERR_INVALID_ARGUMENT, "max_frame_bytes is 0"));
+            }
+            let peer = Peer::new(ns, "c-camera")?;
+            let camera = CameraPublisher::new(&peer, max_frame_bytes)?;
+            Ok(lmoe_camera { loan: None, camera, _peer: peer })
+        })
+    }
 }
 
 /// Loan a frame buffer of `stride * height` bytes in shared memory, to be filled in place
@@ -461,20 +460,75 @@ pub unsafe extern "C" fn lmoe_camera_publish_copy(
 /// `camera` is NULL or an open camera, not used afterwards.
 #[no_mangle]
 pub unsafe extern "C" fn lmoe_camera_free(camera: *mut lmoe_camera) {
-    if !camera.is_null() {
-        // SAFETY: the caller's contract: a pointer from lmoe_camera_open, freed once.
-        let _ = catch_unwind(AssertUnwindSafe(|| drop(unsafe { Box::from_raw(camera) })));
-    }
+    // SAFETY: the caller's contract.
+    unsafe { free_box(camera) }
 }
 
 // ------------------------------------------------------------------------------------------
 // Policy
 
+/// A client together with the node it borrows: the peer lives in a box of its own, never
+/// moved or borrowed mutably, and is freed after the client.
+struct WithPeer<C> {
+    client: ManuallyDrop<C>,
+    peer: *mut Peer,
+}
+
+impl<C> WithPeer<C> {
+    /// A node `role` in `ns` and the client `make` builds on it.
+    fn open(ns: &str, role: &str, make: impl FnOnce(&'static Peer) -> Result<C, ClientError>) -> Result<Self, Fail> {
+        let peer = Box::into_raw(Box::new(Peer::new(ns, role)?));
+        // SAFETY: the box stays allocated until `drop` below, after the client is gone; the
+        // `'static` borrow never escapes this struct.
+        match make(unsafe { &*peer }) {
+            Ok(c) => Ok(Self { client: ManuallyDrop::new(c), peer }),
+            Err(e) => {
+                // SAFETY: nothing borrows the peer any more.
+                drop(unsafe { Box::from_raw(peer) });
+                Err(e.into())
+            }
+        }
+    }
+}
+
+impl<C> Drop for WithPeer<C> {
+    fn drop(&mut self) {
+        // SAFETY: dropped once, here; the client that borrows the peer goes first.
+        unsafe {
+            ManuallyDrop::drop(&mut self.client);
+            drop(Box::from_raw(self.peer));
+        }
+    }
+}
+
+/// Box `value` into `*out` (NULL first, so a failed open leaves NULL).
+///
+/// # Safety
+/// `out` is NULL or valid for a write.
+unsafe fn open_into<T>(out_ptr: *mut *mut T, what: &str, make: impl FnOnce() -> Result<T, Fail>) -> lmoe_code {
+    guard(|| {
+        // SAFETY: the caller's contract.
+        let o = unsafe { out(out_ptr, what) }?;
+        o.write(std::ptr::null_mut());
+        o.write(Box::into_raw(Box::new(make()?)));
+        Ok(LMOE_OK)
+    })
+}
+
+/// Free a handle from [`open_into`]; NULL is ignored.
+///
+/// # Safety
+/// `p` is NULL or from `open_into`, freed once.
+unsafe fn free_box<T>(p: *mut T) {
+    if !p.is_null() {
+        // SAFETY: the caller's contract.
+        let _ = catch_unwind(AssertUnwindSafe(|| drop(unsafe { Box::from_raw(p) })));
+    }
+}
+
 /// A robot's client of the policy server (opaque).
 pub struct lmoe_policy {
-    // Field order is drop order: the client borrows the peer behind the box.
-    client: PolicyClient<'static>,
-    peer: *mut Peer,
+    inner: WithPeer<PolicyClient<'static>>,
 }
 
 /// A request for an action chunk.
@@ -575,25 +629,13 @@ fn chunk_of(r: &Reply) -> lmoe_chunk {
 /// `ns` is a NUL-terminated string; `out_policy` is valid for a write.
 #[no_mangle]
 pub unsafe extern "C" fn lmoe_policy_open(ns: *const c_char, out_policy: *mut *mut lmoe_policy) -> lmoe_code {
-    guard(|| {
-        // SAFETY: the caller's contract.
-        let out_policy = unsafe { out(out_policy, "out_policy") }?;
-        out_policy.write(std::ptr::null_mut());
-        let ns = unsafe { c_str(ns, "ns") }?;
-        let peer = Box::into_raw(Box::new(Peer::new(ns, "c-robot")?));
-        // SAFETY: `peer` stays allocated, unmoved and unaliased by `&mut` until
-        // lmoe_policy_free, which drops the client before the peer.
-        let client = match PolicyClient::new(unsafe { &*peer }) {
-            Ok(c) => c,
-            Err(e) => {
-                // SAFETY: just created above, nothing borrows it.
-                drop(unsafe { Box::from_raw(peer) });
-                return Err(e.into());
-            }
-        };
-        out_policy.write(Box::into_raw(Box::new(lmoe_policy { client, peer })));
-        Ok(LMOE_OK)
-    })
+    // SAFETY: the caller's contract.
+    unsafe {
+        open_into(out_policy, "out_policy", || {
+            let inner = WithPeer::open(c_str(ns, "ns")?, "c-robot", PolicyClient::new)?;
+            Ok(lmoe_policy { inner })
+        })
+    }
 }
 
 /// # Safety
@@ -645,7 +687,7 @@ pub unsafe extern "C" fn lmoe_policy_send(
         // SAFETY: the caller's contract.
         let p = unsafe { handle(policy, "policy") }?;
         let (q, _) = unsafe { query(req) }?;
-        let id = p.client.send(&q)?;
+        let id = p.inner.client.send(&q)?;
         // SAFETY: the caller's contract; NULL means "not wanted".
         if let Some(o) = unsafe { request_id.as_mut() } {
             *o = id;
@@ -680,7 +722,7 @@ pub unsafe extern "C" fn lmoe_policy_poll(
         // SAFETY: the caller's contract.
         let p = unsafe { handle(policy, "policy") }?;
         let chunk = unsafe { out(chunk, "chunk") }?;
-        Ok(deliver(p.client.poll(duration_ns(deadline_ns))?, chunk))
+        Ok(deliver(p.inner.client.poll(duration_ns(deadline_ns))?, chunk))
     })
 }
 
@@ -700,7 +742,7 @@ pub unsafe extern "C" fn lmoe_policy_wait(
         // SAFETY: the caller's contract.
         let p = unsafe { handle(policy, "policy") }?;
         let chunk = unsafe { out(chunk, "chunk") }?;
-        Ok(deliver(p.client.wait(duration_ns(timeout_ns), duration_ns(deadline_ns))?, chunk))
+        Ok(deliver(p.inner.client.wait(duration_ns(timeout_ns), duration_ns(deadline_ns))?, chunk))
     })
 }
 
@@ -721,7 +763,7 @@ pub unsafe extern "C" fn lmoe_policy_request(
         let p = unsafe { handle(policy, "policy") }?;
         let chunk = unsafe { out(chunk, "chunk") }?;
         let (q, _) = unsafe { query(req) }?;
-        let r = p.client.request(&q, duration_ns(timeout_ns))?;
+        let r = p.inner.client.request(&q, duration_ns(timeout_ns))?;
         chunk.write(chunk_of(&r));
         Ok(LMOE_OK)
     })
@@ -734,7 +776,7 @@ pub unsafe extern "C" fn lmoe_policy_request(
 #[no_mangle]
 pub unsafe extern "C" fn lmoe_policy_outstanding(policy: *const lmoe_policy) -> usize {
     // SAFETY: the caller's contract.
-    unsafe { policy.as_ref() }.map_or(0, |p| p.client.outstanding())
+    unsafe { policy.as_ref() }.map_or(0, |p| p.inner.client.outstanding())
 }
 
 /// Close a policy client; outstanding requests are abandoned. NULL is ignored.
@@ -743,17 +785,8 @@ pub unsafe extern "C" fn lmoe_policy_outstanding(policy: *const lmoe_policy) -> 
 /// `policy` is NULL or an open client, not used afterwards.
 #[no_mangle]
 pub unsafe extern "C" fn lmoe_policy_free(policy: *mut lmoe_policy) {
-    if policy.is_null() {
-        return;
-    }
-    let _ = catch_unwind(AssertUnwindSafe(|| {
-        // SAFETY: the caller's contract: a pointer from lmoe_policy_open, freed once.
-        let p = unsafe { Box::from_raw(policy) };
-        let peer = p.peer;
-        drop(p);
-        // SAFETY: the client that borrowed the peer is gone.
-        drop(unsafe { Box::from_raw(peer) });
-    }));
+    // SAFETY: the caller's contract.
+    unsafe { free_box(policy) }
 }
 
 // ------------------------------------------------------------------------------------------
@@ -761,8 +794,7 @@ pub unsafe extern "C" fn lmoe_policy_free(policy: *mut lmoe_policy) {
 
 /// A client of the server's control service (opaque).
 pub struct lmoe_control {
-    client: ControlClient<'static>,
-    peer: *mut Peer,
+    inner: WithPeer<ControlClient<'static>>,
 }
 
 /// The server's status.
@@ -805,24 +837,13 @@ pub struct lmoe_swap_result {
 /// `ns` is a NUL-terminated string; `out_control` is valid for a write.
 #[no_mangle]
 pub unsafe extern "C" fn lmoe_control_open(ns: *const c_char, out_control: *mut *mut lmoe_control) -> lmoe_code {
-    guard(|| {
-        // SAFETY: the caller's contract.
-        let out_control = unsafe { out(out_control, "out_control") }?;
-        out_control.write(std::ptr::null_mut());
-        let ns = unsafe { c_str(ns, "ns") }?;
-        let peer = Box::into_raw(Box::new(Peer::new(ns, "c-control")?));
-        // SAFETY: as in lmoe_policy_open: the peer outlives the client that borrows it.
-        let client = match ControlClient::new(unsafe { &*peer }) {
-            Ok(c) => c,
-            Err(e) => {
-                // SAFETY: just created above, nothing borrows it.
-                drop(unsafe { Box::from_raw(peer) });
-                return Err(e.into());
-            }
-        };
-        out_control.write(Box::into_raw(Box::new(lmoe_control { client, peer })));
-        Ok(LMOE_OK)
-    })
+    // SAFETY: the caller's contract.
+    unsafe {
+        open_into(out_control, "out_control", || {
+            let inner = WithPeer::open(c_str(ns, "ns")?, "c-control", ControlClient::new)?;
+            Ok(lmoe_control { inner })
+        })
+    }
 }
 
 /// Ask the server for its status, waiting up to `timeout_ns`.
@@ -839,7 +860,7 @@ pub unsafe extern "C" fn lmoe_control_status(
         // SAFETY: the caller's contract.
         let c = unsafe { handle(control, "control") }?;
         let status = unsafe { out(status, "status") }?;
-        let r = c.client.status(duration_ns(timeout_ns))?;
+        let r = c.inner.client.status(duration_ns(timeout_ns))?;
         status.write(lmoe_server_status {
             status: r.status,
             proprio_dim: r.live_proprio_dim,
@@ -875,7 +896,7 @@ pub unsafe extern "C" fn lmoe_control_swap(
         let c = unsafe { handle(control, "control") }?;
         let result = unsafe { out(result, "result") }?;
         let path = unsafe { c_str(path, "path") }?;
-        let o = c.client.swap(path, wait != 0, duration_ns(timeout_ns))?;
+        let o = c.inner.client.swap(path, wait != 0, duration_ns(timeout_ns))?;
         let last = o.last.as_ref().unwrap_or(&o.first);
         result.write(lmoe_swap_result {
             first_status: o.first.status,
@@ -894,17 +915,8 @@ pub unsafe extern "C" fn lmoe_control_swap(
 /// `control` is NULL or an open control client, not used afterwards.
 #[no_mangle]
 pub unsafe extern "C" fn lmoe_control_free(control: *mut lmoe_control) {
-    if control.is_null() {
-        return;
-    }
-    let _ = catch_unwind(AssertUnwindSafe(|| {
-        // SAFETY: the caller's contract: a pointer from lmoe_control_open, freed once.
-        let c = unsafe { Box::from_raw(control) };
-        let peer = c.peer;
-        drop(c);
-        // SAFETY: the client that borrowed the peer is gone.
-        drop(unsafe { Box::from_raw(peer) });
-    }));
+    // SAFETY: the caller's contract.
+    unsafe { free_box(control) }
 }
 
 #[cfg(test)]
