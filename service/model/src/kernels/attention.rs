@@ -129,6 +129,149 @@ pub fn attention(
     out
 }
 
+/// `dst (m x n) = alpha * dst + beta * lhs (m x k) * rhs (k x n)`, each matrix given by a
+/// pointer and its (column, row) strides: one single-threaded `gemm` call.
+///
+/// # Safety
+/// Every element the strides reach for these sizes lies inside its allocation; `dst` is
+/// not read or written by anyone else meanwhile.
+#[allow(clippy::too_many_arguments)]
+unsafe fn mm(
+    (m, n, k): (usize, usize, usize),
+    dst: (*mut f32, usize, usize),
+    lhs: (*const f32, usize, usize),
+    rhs: (*const f32, usize, usize),
+    alpha: f32,
+    beta: f32,
+) {
+    // SAFETY: the caller's contract.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.0,
+            dst.1 as isize,
+            dst.2 as isize,
+            alpha != 0.0,
+            lhs.0,
+            lhs.1 as isize,
+            lhs.2 as isize,
+            rhs.0,
+            rhs.1 as isize,
+            rhs.2 as isize,
+            alpha,
+            beta,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        )
+    }
+}
+
+/// The gradients of [`attention`] for contiguous `q (batch, sq, heads * hd)` and
+/// `k`, `v (batch, sk, kv_heads * hd)`, from `g`, the gradient of its output: `(dq, dk, dv)`
+/// in the same layouts. The probabilities are recomputed (not stored by the forward pass);
+/// with `P = softmax(S)`, `dP = g v^T`, `dS = P * (dP - rowsum(P * dP))`:
+/// `dq = scale dS k`, `dk = scale dS^T q`, `dv = P^T g`, summed over the query heads of a
+/// kv head. One parallel task per (batch, kv head), which owns its dk and dv blocks.
+///
+/// # Panics
+/// If `kv_heads` does not divide `heads` or a slice has the wrong length.
+#[allow(clippy::too_many_arguments)]
+pub fn attention_backward(
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    g: &[f32],
+    batch: usize,
+    heads: usize,
+    kv_heads: usize,
+    sq: usize,
+    sk: usize,
+    hd: usize,
+    scale: f32,
+    causal: bool,
+) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    assert!(kv_heads > 0 && heads.is_multiple_of(kv_heads), "kv_heads divides heads");
+    let (wq, wk) = (heads * hd, kv_heads * hd);
+    assert!(q.len() == batch * sq * wq && g.len() == q.len(), "q and g are (batch, sq, heads * hd)");
+    assert!(k.len() == batch * sk * wk && v.len() == k.len(), "k and v are (batch, sk, kv_heads * hd)");
+    let (mut dq, mut dk, mut dv) = (vec![0f32; q.len()], vec![0f32; k.len()], vec![0f32; v.len()]);
+    let (dqp, dkp, dvp) = (SendPtr(dq.as_mut_ptr()), SendPtr(dk.as_mut_ptr()), SendPtr(dv.as_mut_ptr()));
+    let rep = heads / kv_heads;
+    (0..batch * kv_heads).into_par_iter().for_each_init(
+        || (vec![0f32; sq * sk], vec![0f32; sq * sk]),
+        |(p, dp), task| {
+            let (b, kh) = (task / kv_heads, task % kv_heads);
+            let (ko, qb) = (b * sk * wk + kh * hd, b * sq * wq);
+            let (dqp, dkp, dvp) = (&dqp, &dkp, &dvp);
+            for h in kh * rep..(kh + 1) * rep {
+                let qo = qb + h * hd;
+                // SAFETY (every call below): the blocks addressed are inside q, k, v, g and
+                // the outputs by the length asserts (offsets + rows * strides stay below
+                // the lengths); dq's (b, h) block and dk's, dv's (b, kh) blocks belong to
+                // this task alone; p and dp are the task's own sq x sk buffers.
+                unsafe {
+                    mm(
+                        (sq, sk, hd),
+                        (p.as_mut_ptr(), 1, sk),
+                        (q.as_ptr().add(qo), 1, wq),
+                        (k.as_ptr().add(ko), wk, 1),
+                        0.0,
+                        scale,
+                    );
+                }
+                softmax_rows(p, sk, causal);
+                unsafe {
+                    mm(
+                        (sq, sk, hd),
+                        (dp.as_mut_ptr(), 1, sk),
+                        (g.as_ptr().add(qo), 1, wq),
+                        (v.as_ptr().add(ko), wk, 1),
+                        0.0,
+                        1.0,
+                    );
+                }
+                for (pr, dr) in p.chunks_exact(sk).zip(dp.chunks_exact_mut(sk)) {
+                    let d = super::math::dot(pr, dr);
+                    for (x, &pv) in dr.iter_mut().zip(pr) {
+                        *x = pv * (*x - d);
+                    }
+                }
+                unsafe {
+                    mm(
+                        (sq, hd, sk),
+                        (dqp.0.add(qo), 1, wq),
+                        (dp.as_ptr(), 1, sk),
+                        (k.as_ptr().add(ko), 1, wk),
+                        0.0,
+                        scale,
+                    );
+                    mm(
+                        (sk, hd, sq),
+                        (dkp.0.add(ko), 1, wk),
+                        (dp.as_ptr(), sk, 1),
+                        (q.as_ptr().add(qo), 1, wq),
+                        1.0,
+                        scale,
+                    );
+                    mm(
+                        (sk, hd, sq),
+                        (dvp.0.add(ko), 1, wk),
+                        (p.as_ptr(), sk, 1),
+                        (g.as_ptr().add(qo), 1, wq),
+                        1.0,
+                        1.0,
+                    );
+                }
+            }
+        },
+    );
+    (dq, dk, dv)
+}
+
 /// Self-attention over packed `[q | k | v]` rows, `(batch, s, 3 d)`, as produced by one
 /// fused projection; scale `1 / sqrt(head_dim)`.
 ///
@@ -223,6 +366,72 @@ mod attn_tests {
             let want = naive(&q, &k, &v, b, h, kvh, sq, sk, hd, causal);
             let d = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
             assert!(d < 1e-5, "{b} {h} {kvh} {sq} {sk} {hd} {causal}: {d}");
+        }
+    }
+
+    /// `sum g * attention(q, k, v)` in f64, for rows laid out `(batch, s, heads * hd)`.
+    #[allow(clippy::too_many_arguments)]
+    fn loss64(
+        q: &[f64],
+        k: &[f64],
+        v: &[f64],
+        g: &[f32],
+        dims: (usize, usize, usize, usize, usize, usize),
+        causal: bool,
+    ) -> f64 {
+        let (b, h, kvh, sq, sk, hd) = dims;
+        let (wq, wk, rep) = (h * hd, kvh * hd, h / kvh);
+        let mut l = 0.0;
+        for bi in 0..b {
+            for hi in 0..h {
+                let kh = hi / rep;
+                for i in 0..sq {
+                    let valid = if causal { (i + 1).min(sk) } else { sk };
+                    let s: Vec<f64> = (0..valid)
+                        .map(|j| {
+                            (0..hd)
+                                .map(|d| {
+                                    q[bi * sq * wq + i * wq + hi * hd + d] * k[bi * sk * wk + j * wk + kh * hd + d]
+                                })
+                                .sum::<f64>()
+                                / (hd as f64).sqrt()
+                        })
+                        .collect();
+                    let m = s.iter().cloned().fold(f64::MIN, f64::max);
+                    let z: f64 = s.iter().map(|x| (x - m).exp()).sum();
+                    for d in 0..hd {
+                        let o: f64 =
+                            (0..valid).map(|j| (s[j] - m).exp() / z * v[bi * sk * wk + j * wk + kh * hd + d]).sum();
+                        l += g[bi * sq * wq + i * wq + hi * hd + d] as f64 * o;
+                    }
+                }
+            }
+        }
+        l
+    }
+
+    #[test]
+    fn attention_backward_matches_finite_differences_with_gqa_and_causal_mask() {
+        let mut rng = crate::rng::SeededRng::new(21);
+        for (b, h, kvh, sq, sk, hd, causal) in [(2, 4, 2, 5, 5, 4, true), (1, 2, 1, 3, 7, 8, false)] {
+            let (q, k, v) =
+                (rng.normals(b * sq * h * hd), rng.normals(b * sk * kvh * hd), rng.normals(b * sk * kvh * hd));
+            let g = rng.normals(q.len());
+            let dims = (b, h, kvh, sq, sk, hd);
+            let (dq, dk, dv) =
+                attention_backward(&q, &k, &v, &g, b, h, kvh, sq, sk, hd, 1.0 / (hd as f32).sqrt(), causal);
+            let f64s = |x: &[f32]| x.iter().map(|&a| a as f64).collect::<Vec<f64>>();
+            let (q64, k64, v64) = (f64s(&q), f64s(&k), f64s(&v));
+            let base = loss64(&q64, &k64, &v64, &g, dims, causal);
+            let eps = 1e-6;
+            for (which, grad) in [(0, &dq), (1, &dk), (2, &dv)] {
+                for i in 0..grad.len() {
+                    let (mut qp, mut kp, mut vp) = (q64.clone(), k64.clone(), v64.clone());
+                    [&mut qp, &mut kp, &mut vp][which][i] += eps;
+                    let num = (loss64(&qp, &kp, &vp, &g, dims, causal) - base) / eps;
+                    assert!((num - grad[i] as f64).abs() < 1e-3, "input {which} index {i}: {num} vs {}", grad[i]);
+                }
+            }
         }
     }
 }
