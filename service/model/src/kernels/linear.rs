@@ -79,6 +79,135 @@ fn bias_act(y: &mut [f32], n: usize, b: Option<&[f32]>, act: Act) {
     });
 }
 
+/// `dst (m x n) = lhs (m x k) * rhs (k x n)` through `gemm` on every rayon thread, each
+/// operand given by its pointer and (column, row) strides.
+///
+/// # Safety
+/// Every element the strides reach for these sizes lies inside its slice; `dst` has room
+/// for `m * n` values and is written only.
+unsafe fn product(
+    (m, n, k): (usize, usize, usize),
+    dst: &mut Vec<f32>,
+    lhs: (&[f32], usize, usize),
+    rhs: (&[f32], usize, usize),
+) {
+    let threads = rayon::current_num_threads();
+    let par = if threads > 1 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
+    // SAFETY: the caller's contract; read_dst = false, so dst is only written.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            false,
+            lhs.0.as_ptr(),
+            lhs.1 as isize,
+            lhs.2 as isize,
+            rhs.0.as_ptr(),
+            rhs.1 as isize,
+            rhs.2 as isize,
+            0.0f32,
+            1.0f32,
+            false,
+            false,
+            false,
+            par,
+        );
+        dst.set_len(m * n);
+    }
+}
+
+/// The gradients of `z = x W^T (+ b)` for `x` (rows, k) and `w` (n, k), from `g` (rows,
+/// n), the gradient of `z`: `dx = g W` (rows, k), `dW = g^T x` (n, k) and, with `bias`,
+/// `db` = the column sums of `g`.
+///
+/// # Panics
+/// If a slice's length does not match its shape.
+pub fn linear_backward(
+    x: &[f32],
+    rows: usize,
+    k: usize,
+    w: &[f32],
+    n: usize,
+    g: &[f32],
+    bias: bool,
+) -> (Vec<f32>, Vec<f32>, Option<Vec<f32>>) {
+    assert!(x.len() == rows * k && w.len() == n * k && g.len() == rows * n, "x, w and g match (rows, k, n)");
+    let (mut dx, mut dw) = (Vec::with_capacity(rows * k), Vec::with_capacity(n * k));
+    // SAFETY: g is rows x n (row stride n), W is n x k (row stride k), x is rows x k: the
+    // strides below stay inside them, and dx, dw have the capacity of their products.
+    unsafe {
+        product((rows, k, n), &mut dx, (g, 1, n), (w, 1, k));
+        product((n, k, rows), &mut dw, (g, n, 1), (x, 1, k));
+    }
+    let db = bias.then(|| {
+        let mut db = vec![0f32; n];
+        for r in g.chunks_exact(n) {
+            for (d, v) in db.iter_mut().zip(r) {
+                *d += v;
+            }
+        }
+        db
+    });
+    (dx, dw, db)
+}
+
+/// One block of [`act_backward`].
+#[inline(always)]
+fn act_backward_body(z: &[f32], g: &[f32], d: &mut [f32], act: Act) {
+    match act {
+        Act::None => d.copy_from_slice(g),
+        Act::GeluErf => {
+            let k = 1.0 / (2.0 * std::f32::consts::PI).sqrt();
+            for ((d, &z), &g) in d.iter_mut().zip(z).zip(g) {
+                let cdf = 0.5 * (1.0 + erf(z / std::f32::consts::SQRT_2));
+                *d = g * (cdf + z * k * (-0.5 * z * z).exp());
+            }
+        }
+        Act::QuickGelu => {
+            for ((d, &z), &g) in d.iter_mut().zip(z).zip(g) {
+                let s = 1.0 / (1.0 + (-1.702 * z).exp());
+                *d = g * (s + 1.702 * z * s * (1.0 - s));
+            }
+        }
+    }
+}
+
+/// One block of [`act_forward`], in place.
+#[inline(always)]
+fn act_forward_body(y: &mut [f32], act: Act) {
+    match act {
+        Act::None => {}
+        Act::GeluErf => y.iter_mut().for_each(|z| *z = 0.5 * *z * (1.0 + erf(*z / std::f32::consts::SQRT_2))),
+        Act::QuickGelu => y.iter_mut().for_each(|z| *z /= 1.0 + (-1.702 * *z).exp()),
+    }
+}
+
+// erf's polynomial uses mul_add: compiled for FMA, not as calls to libm's fmaf.
+multiversion!(fn act_backward_block(z: &[f32], g: &[f32], d: &mut [f32], act: Act) => act_backward_body);
+multiversion!(fn act_forward_block(y: &mut [f32], act: Act) => act_forward_body);
+
+/// `dz = g * act'(z)`, the gradient through an activation from its input `z`.
+pub fn act_backward(z: &[f32], g: &[f32], act: Act) -> Vec<f32> {
+    assert_eq!(z.len(), g.len(), "z and g have one value each");
+    let c = 16 * 1024;
+    let mut dz = vec![0f32; z.len()];
+    dz.par_chunks_mut(c)
+        .zip(z.par_chunks(c).zip(g.par_chunks(c)))
+        .for_each(|(d, (z, g))| act_backward_block(z, g, d, act));
+    dz
+}
+
+/// `act(z)` element-wise (the activation of [`linear`], on its own).
+pub fn act_forward(z: &[f32], act: Act) -> Vec<f32> {
+    let mut y = z.to_vec();
+    y.par_chunks_mut(16 * 1024).for_each(|b| act_forward_block(b, act));
+    y
+}
+
 fn gemm_rows(x: &[f32], rows: usize, k: usize, w: &[f32], n: usize) -> Vec<f32> {
     let mut y: Vec<f32> = Vec::with_capacity(rows * n);
     let threads = rayon::current_num_threads();
@@ -287,5 +416,49 @@ mod tests {
         // GELU(1) = 0.8413447460685429, GELU(-1) = -0.15865525393145707.
         assert!((linear(&[1.0], 1, 1, &w, 1, None, Act::GeluErf)[0] - 0.841_344_7).abs() < 1e-6);
         assert!((linear(&[-1.0], 1, 1, &w, 1, None, Act::GeluErf)[0] + 0.158_655_25).abs() < 1e-6);
+    }
+
+    #[test]
+    fn linear_backward_matches_the_definitions() {
+        let mut rng = crate::rng::SeededRng::new(17);
+        let (rows, k, n) = (37, 19, 23);
+        let (x, w, g) = (rng.normals(rows * k), rng.normals(n * k), rng.normals(rows * n));
+        let (dx, dw, db) = linear_backward(&x, rows, k, &w, n, &g, true);
+        let db = db.expect("bias gradient");
+        for r in 0..rows {
+            for i in 0..k {
+                let want: f64 = (0..n).map(|o| g[r * n + o] as f64 * w[o * k + i] as f64).sum();
+                assert!((dx[r * k + i] as f64 - want).abs() < 1e-4, "dx {r} {i}");
+            }
+        }
+        for o in 0..n {
+            for i in 0..k {
+                let want: f64 = (0..rows).map(|r| g[r * n + o] as f64 * x[r * k + i] as f64).sum();
+                assert!((dw[o * k + i] as f64 - want).abs() < 1e-4, "dw {o} {i}");
+            }
+            let want: f64 = (0..rows).map(|r| g[r * n + o] as f64).sum();
+            assert!((db[o] as f64 - want).abs() < 1e-4, "db {o}");
+        }
+    }
+
+    #[test]
+    fn activation_gradients_match_finite_differences() {
+        let z: Vec<f32> = (-40..=40).map(|i| i as f32 * 0.1).collect();
+        let g = vec![1.0f32; z.len()];
+        for act in [Act::GeluErf, Act::QuickGelu, Act::None] {
+            let dz = act_backward(&z, &g, act);
+            let h = 1e-3f32;
+            let up: Vec<f32> = z.iter().map(|v| v + h).collect();
+            let down: Vec<f32> = z.iter().map(|v| v - h).collect();
+            let (yu, yd) = (act_forward(&up, act), act_forward(&down, act));
+            for i in 0..z.len() {
+                let num = (yu[i] - yd[i]) / (2.0 * h);
+                assert!((num - dz[i]).abs() < 2e-3, "{act:?} at {}: {num} vs {}", z[i], dz[i]);
+            }
+            // The standalone activation equals the one fused into `linear`.
+            let fused = linear(&z, z.len(), 1, &[1.0], 1, None, act);
+            let alone = act_forward(&z, act);
+            assert!(fused.iter().zip(&alone).all(|(a, b)| (a - b).abs() < 1e-6), "{act:?}");
+        }
     }
 }

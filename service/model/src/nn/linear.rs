@@ -2,9 +2,9 @@
 
 use std::sync::Arc;
 
-use candle_core::Tensor;
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Shape, Tensor};
 
-use super::{with_cpu_f32, Mode};
+use super::{f32_rows, with_cpu_f32, Mode};
 use crate::error::{CandleContext, Result};
 use crate::kernels::{self, amx::PackedBf16};
 use crate::weights::{Role, Weights};
@@ -128,6 +128,15 @@ impl Linear {
                 return Tensor::from_vec(y, out, x.device());
             }
         }
+        if self.mode == Mode::Differentiable && x.device().is_cpu() && x.dtype() == DType::F32 {
+            let x = x.contiguous()?.reshape((rows, k))?;
+            let z = match &b {
+                Some(b) => x.apply_op3(&w, b, LinearOp)?,
+                None => x.apply_op2(&w, LinearOp)?,
+            };
+            let y = if act == Act::None { z } else { z.apply_op1(ActOp(act))? };
+            return y.reshape(out);
+        }
         let y = x.reshape((rows, k))?.matmul(&w.t()?)?;
         let y = match &b {
             Some(b) => y.broadcast_add(b)?,
@@ -139,5 +148,125 @@ impl Linear {
             Act::GeluErf => y.gelu_erf()?,
         };
         y.reshape(out)
+    }
+}
+
+/// `x W^T (+ b)` for `x` (rows, k) in the differentiable mode on CPU f32: the serving
+/// kernel forward and one backward ([`kernels::linear::linear_backward`]: two `gemm`s and
+/// a column sum), where candle's composition (transpose, matmul, broadcast add) adds a
+/// node, a gradient and a zero-filled accumulator per step.
+struct LinearOp;
+
+impl LinearOp {
+    fn forward(
+        &self,
+        x: (&CpuStorage, &Layout),
+        w: (&CpuStorage, &Layout),
+        b: Option<&[f32]>,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (xs, k) = f32_rows("lmoe-linear", x.0, x.1)?;
+        let (ws, wk) = f32_rows("lmoe-linear", w.0, w.1)?;
+        let n = w.1.dims().first().copied().unwrap_or(0);
+        if wk != k || b.is_some_and(|b| b.len() != n) || x.1.dims().len() != 2 {
+            candle_core::bail!("lmoe-linear: x {:?}, w {:?} and bias do not fit", x.1.dims(), w.1.dims());
+        }
+        let rows = xs.len() / k.max(1);
+        Ok((CpuStorage::F32(kernels::linear(xs, rows, k, ws, n, b, Act::None)), Shape::from((rows, n))))
+    }
+
+    fn grads(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        g: &Tensor,
+        bias: bool,
+    ) -> candle_core::Result<(Tensor, Tensor, Option<Tensor>)> {
+        let ((rows, k), (n, _)) = (x.dims2()?, w.dims2()?);
+        let g = g.contiguous()?;
+        let (dx, dw, db) =
+            with_cpu_f32(&[x, w, &g], |s| kernels::linear::linear_backward(s[0], rows, k, s[1], n, s[2], bias))
+                .ok_or_else(|| candle_core::Error::Msg("lmoe-linear: CPU f32 contiguous tensors only".into()))?;
+        let dev = x.device();
+        let db = db.map(|d| Tensor::from_vec(d, n, dev)).transpose()?;
+        Ok((Tensor::from_vec(dx, (rows, k), dev)?, Tensor::from_vec(dw, (n, k), dev)?, db))
+    }
+}
+
+impl CustomOp2 for LinearOp {
+    fn name(&self) -> &'static str {
+        "lmoe-linear"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        self.forward((s1, l1), (s2, l2), None)
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _res: &Tensor,
+        g: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+        let (dx, dw, _) = self.grads(x, w, g, false)?;
+        Ok((Some(dx), Some(dw)))
+    }
+}
+
+impl CustomOp3 for LinearOp {
+    fn name(&self) -> &'static str {
+        "lmoe-linear"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (b, _) = f32_rows("lmoe-linear", s3, l3)?;
+        self.forward((s1, l1), (s2, l2), Some(b))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _b: &Tensor,
+        _res: &Tensor,
+        g: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (dx, dw, db) = self.grads(x, w, g, true)?;
+        Ok((Some(dx), Some(dw), db))
+    }
+}
+
+/// An activation as one op with a one-pass backward (`dz = g * act'(z)`).
+struct ActOp(Act);
+
+impl CustomOp1 for ActOp {
+    fn name(&self) -> &'static str {
+        "lmoe-activation"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (z, _) = f32_rows(self.name(), s, l)?;
+        Ok((CpuStorage::F32(kernels::linear::act_forward(z, self.0)), l.shape().clone()))
+    }
+
+    fn bwd(&self, z: &Tensor, _res: &Tensor, g: &Tensor) -> candle_core::Result<Option<Tensor>> {
+        let g = g.contiguous()?;
+        let dz = with_cpu_f32(&[z, &g], |s| kernels::linear::act_backward(s[0], s[1], self.0))
+            .ok_or_else(|| candle_core::Error::Msg("lmoe-activation: CPU f32 contiguous tensors only".into()))?;
+        Ok(Some(Tensor::from_vec(dz, z.shape(), z.device())?))
     }
 }

@@ -5,7 +5,7 @@
 //! |---|---|---|---|
 //! | [`Mode::Kernel`] | lmoe's kernels ([`crate::kernels`]) | candle's fused ops | cut (kernels return fresh tensors) |
 //! | [`Mode::Portable`] | candle's fused ops | candle's fused ops | partly absent (fused ops have no backward) |
-//! | [`Mode::Differentiable`] | compositions of candle ops with a backward pass; softmax as one op with its own backward ([`crate::kernels::softmax`]) | compositions of candle ops | complete |
+//! | [`Mode::Differentiable`] | lmoe's fused ops, each with its own one-pass backward: linear, activations, LayerNorm, RMSNorm, attention (probabilities recomputed in the backward), softmax; candle's differentiable ops for the rest | compositions of candle ops | complete |
 //!
 //! The mode is fixed when a model is built (from [`Target`]), never process-wide, so a
 //! server and a trainer, or a kernel-mode and a differentiable-mode copy of one model,
