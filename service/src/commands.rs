@@ -39,7 +39,7 @@ pub fn make_backbone(a: MakeBackbone) -> Result<()> {
 
 #[derive(Args)]
 pub struct MakeCheckpoint {
-    /// default, tiny or a JSON config file.
+    /// default, tiny, sim or a JSON config file.
     #[arg(long, default_value = "default")]
     config: String,
     #[arg(long, default_value_t = 0)]

@@ -65,14 +65,11 @@ pub fn load_policy(arg: &str, backbone: &Backbone) -> Result<Policy> {
         .with_context(|| format!("loading checkpoint '{arg}'"))
 }
 
-/// Read `--config default|tiny|FILE.json`.
+/// Read `--config default|tiny|sim|FILE.json`.
 pub fn policy_config(arg: &str) -> Result<PolicyConfig> {
-    Ok(match arg {
-        "default" => PolicyConfig::default_config(),
-        "tiny" => PolicyConfig::tiny(),
-        path => {
-            let text = std::fs::read_to_string(path).with_context(|| format!("reading {path}"))?;
-            PolicyConfig::from_json_str(&text).with_context(|| format!("config {path}"))?
-        }
-    })
+    if let Some(c) = PolicyConfig::named(arg) {
+        return Ok(c);
+    }
+    let text = std::fs::read_to_string(arg).with_context(|| format!("reading {arg}"))?;
+    PolicyConfig::from_json_str(&text).with_context(|| format!("config {arg}"))
 }

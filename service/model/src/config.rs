@@ -85,6 +85,17 @@ const DEFAULT_JSON: &str = r#"{"action_dim": 7, "proprio_dim": 7, "horizon": 16,
  "moe": {"experts": 4, "components": 5, "expert_hidden": 1008, "sigma_min": 0.0001},
  "diffusion": {"train_timesteps": 100, "inference_steps": 10, "clip_sample": 1.0}}"#;
 
+/// The simulated benchmark's heads (issue "A simulated multi-task benchmark"): a gripper's
+/// (x, y, grip) as proprio and action, on the tiny backbone's shapes, heads between tiny
+/// and default. Provisional until that benchmark's probe and sweep fix its sizes.
+const SIM_JSON: &str = r#"{"action_dim": 3, "proprio_dim": 3, "horizon": 16, "n_action_steps": 8,
+ "backbone": {"vision_hidden": 32, "text_hidden": 32, "image_size": 224, "patch_size": 16},
+ "lcvr": {"d_model": 128, "fusion_heads": 4, "fusion_ffn": 256, "layers": 2,
+          "q_heads": 4, "kv_heads": 2, "ffn_hidden": 256, "rope_theta": 10000.0, "rms_eps": 1e-6},
+ "denoiser": {"d_model": 128, "heads": 4, "encoder_layers": 1, "decoder_layers": 4, "obs_steps": 1},
+ "moe": {"experts": 4, "components": 3, "expert_hidden": 128, "sigma_min": 0.0001},
+ "diffusion": {"train_timesteps": 100, "inference_steps": 10, "clip_sample": 1.0}}"#;
+
 const TINY_JSON: &str = r#"{"action_dim": 7, "proprio_dim": 7, "horizon": 8, "n_action_steps": 4,
  "backbone": {"vision_hidden": 32, "text_hidden": 32, "image_size": 224, "patch_size": 16},
  "lcvr": {"d_model": 32, "fusion_heads": 4, "fusion_ffn": 64, "layers": 2,
@@ -139,6 +150,21 @@ impl PolicyConfig {
     /// The tiny configuration used by tests and the reference's fixtures.
     pub fn tiny() -> Self {
         Self::from_json_str(TINY_JSON).expect("the built-in tiny config is valid")
+    }
+
+    /// The simulated benchmark's configuration (provisional; see `SIM_JSON`).
+    pub fn sim() -> Self {
+        Self::from_json_str(SIM_JSON).expect("the built-in sim config is valid")
+    }
+
+    /// A built-in configuration by name: `default`, `tiny` or `sim`.
+    pub fn named(name: &str) -> Option<Self> {
+        match name {
+            "default" => Some(Self::default_config()),
+            "tiny" => Some(Self::tiny()),
+            "sim" => Some(Self::sim()),
+            _ => None,
+        }
     }
 
     /// Parse and validate; the error names the first offending field.
