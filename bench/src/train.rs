@@ -12,18 +12,51 @@ use candle_core::{Device, Tensor};
 use lmoe_model::rng::SeededRng;
 use lmoe_model::train::{init_model, Item, Modulation, ModulationKind, OptimConfig, Sample, TrainOptions, Trainer};
 
-use crate::util::{config, peak_rss_mib, ReferenceArgs, Size};
+use crate::util::{peak_rss_mib, ReferenceArgs};
+
+/// The configs a training step is timed at.
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TrainSize {
+    Tiny,
+    /// The simulated benchmark's heads on the tiny backbone's shapes.
+    Sim,
+    Default,
+}
+
+impl TrainSize {
+    fn name(self) -> &'static str {
+        match self {
+            Self::Tiny => "tiny",
+            Self::Sim => "sim",
+            Self::Default => "default",
+        }
+    }
+
+    fn config(self) -> lmoe_model::PolicyConfig {
+        lmoe_model::PolicyConfig::named(self.name()).expect("a built-in config")
+    }
+}
+
+impl std::fmt::Display for TrainSize {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
 
 #[derive(clap::Args)]
 pub struct TrainArgs {
     /// Sizes to time, in order.
-    #[arg(long, value_delimiter = ',', default_value = "tiny,default")]
-    pub sizes: Vec<Size>,
+    #[arg(long, value_delimiter = ',', default_value = "tiny,sim,default")]
+    pub sizes: Vec<TrainSize>,
     #[arg(long, default_value_t = 8)]
     pub batch: usize,
     /// Timed steps per measurement (after one warm-up step); the median is reported.
     #[arg(long, default_value_t = 3)]
     pub runs: usize,
+    /// Time only the forward + backward step (the reference's measurement), not the whole
+    /// MGDA + AdamW trainer step.
+    #[arg(long)]
+    pub plain_only: bool,
     #[command(flatten)]
     pub reference: ReferenceArgs,
     /// Also write the rows as JSON here.
@@ -39,14 +72,71 @@ pub struct TrainRow {
     /// Forward + backward of `L` (the reference's measurement), median ms.
     pub plain_step_ms: f64,
     pub plain_samples_per_s: f64,
-    /// A whole trainer step as `lmoe train` runs it: MGDA (|A| + 2 backward passes) and AdamW.
-    pub mgda_adamw_step_ms: f64,
+    /// A whole trainer step as `lmoe train` runs it: MGDA (|A| + 2 backward passes) and AdamW
+    /// (not timed with `--plain-only`).
+    pub mgda_adamw_step_ms: Option<f64>,
     /// `lmoe_reference.py train-bench` median ms in the same invocation, when it ran.
     pub reference_step_ms: Option<f64>,
     /// `reference_step_ms / plain_step_ms`: above 1, lmoe is faster.
     pub speedup_vs_reference: Option<f64>,
+    /// Matrix-product work of the step (forward and backward, counted from the config:
+    /// [`matmul_gflop_per_sample`] times the batch).
+    pub matmul_gflop: f64,
+    /// `matmul_gflop` over the step's wall time, as a fraction of the f32 peak measured in
+    /// this run ([`f32_peak_gflops`]).
+    pub matmul_fraction_of_peak: f64,
+    /// The f32 product peak measured in this run (GFLOP/s).
+    pub f32_peak_gflops: f64,
     /// This process's peak RSS after this size's runs (MiB).
     pub peak_rss_mib: f64,
+}
+
+/// GFLOP of the matrix products of one sample's training step: the forward products (2
+/// FLOP per multiply-add) of LCVR (view projection, fusion with its 9 x 197 key/value rows,
+/// language projection, the GQA layers), the denoiser (encoder on 2 tokens, decoder on L
+/// with self- and cross-attention), the gate and the two scored experts, times 3 (the
+/// backward pass computes two products per forward one). Elementwise work is not counted.
+pub fn matmul_gflop_per_sample(c: &lmoe_model::PolicyConfig, text_tokens: usize) -> f64 {
+    let f = |a: usize, b: usize, k: usize| 2.0 * a as f64 * b as f64 * k as f64;
+    let t = c.tokens_per_view();
+    let (l, d) = (&c.lcvr, c.lcvr.d_model);
+    let hd = d / l.q_heads;
+    let vis = f(10 * t, d, c.backbone.vision_hidden);
+    let fusion = f(t, d, d) + f(9 * t, 2 * d, d) + 2.0 * f(t, 9 * t, d) + f(t, d, d) + 2.0 * f(t, l.fusion_ffn, d);
+    let lang = f(text_tokens, d, c.backbone.text_hidden);
+    let s = 1 + t + text_tokens;
+    let layer = f(s, d, d) + f(s, 2 * l.kv_heads * hd, d) + 2.0 * f(s, s, d) + f(s, d, d) + 3.0 * f(s, l.ffn_hidden, d);
+    let (dn, h) = (c.denoiser.d_model, c.horizon);
+    let enc = f(2, 3 * dn, dn) + 2.0 * f(2, 2, dn) + f(2, dn, dn) + 2.0 * f(2, 4 * dn, dn);
+    let dec = f(h, 3 * dn, dn) + 2.0 * f(h, h, dn) + f(h, dn, dn) // self-attention
+        + f(h, dn, dn) + f(2, 2 * dn, dn) + 2.0 * f(h, 2, dn) + f(h, dn, dn) // cross-attention
+        + 2.0 * f(h, 4 * dn, dn);
+    let io = f(h, dn, c.action_dim) + f(1, dn, dn + c.proprio_dim) + f(1, c.moe.experts, dn);
+    let experts = 2.0 * (f(h, c.moe.expert_hidden, dn) + f(h, c.expert_out(), c.moe.expert_hidden));
+    let forward = vis
+        + fusion
+        + lang
+        + l.layers as f64 * layer
+        + c.denoiser.encoder_layers as f64 * enc
+        + c.denoiser.decoder_layers as f64 * dec
+        + io
+        + experts;
+    3.0 * forward / 1e9
+}
+
+/// The f32 product peak of this machine as lmoe reaches it: the best of five 2048^3
+/// products through the serving kernel (`gemm` on every rayon thread), in GFLOP/s.
+pub fn f32_peak_gflops() -> f64 {
+    let n = 2048;
+    let mut rng = SeededRng::new(3);
+    let (x, w) = (rng.normals(n * n), rng.normals(n * n));
+    (0..5)
+        .map(|_| {
+            let t = Instant::now();
+            std::hint::black_box(lmoe_model::kernels::linear(&x, n, n, &w, n, None, lmoe_model::kernels::Act::None));
+            2.0 * (n as f64).powi(3) / t.elapsed().as_secs_f64() / 1e9
+        })
+        .fold(0.0, f64::max)
 }
 
 fn median_ms(runs: usize, mut f: impl FnMut() -> Result<(), String>) -> Result<f64, String> {
@@ -88,8 +178,10 @@ fn items(c: &lmoe_model::PolicyConfig, n: usize) -> Result<Vec<Item>, String> {
 pub fn train(a: &TrainArgs) -> Result<Vec<TrainRow>, String> {
     let e = |e: lmoe_model::ModelError| e.to_string();
     let mut rows = Vec::new();
+    let peak = f32_peak_gflops();
+    println!("f32 product peak (2048^3 through lmoe's gemm kernel, best of 5, this run): {peak:.1} GFLOP/s");
     for &size in &a.sizes {
-        let c = config(size);
+        let c = size.config();
         let data = items(&c, a.batch)?;
         let model = init_model(&c, 0, &data, &Device::Cpu, 77).map_err(e)?;
         let mut rng = SeededRng::new(1);
@@ -97,17 +189,29 @@ pub fn train(a: &TrainArgs) -> Result<Vec<TrainRow>, String> {
         let plain = median_ms(a.runs, || {
             model.step_grads(&batch, 0.01, 0.01, Modulation::None).map(drop).map_err(|e| e.to_string())
         })?;
-        let optim = OptimConfig { total_steps: 1000, ..Default::default() };
-        let opts =
-            TrainOptions { batch: a.batch, alpha: 0.01, beta: 0.01, modulation: ModulationKind::Mgda, seed: 0, optim };
-        let mut trainer = Trainer::new(model, opts).map_err(e)?;
-        let full = median_ms(a.runs, || trainer.step(&data).map(drop).map_err(|e| e.to_string()))?;
-        let peak = peak_rss_mib();
+        let full = if a.plain_only {
+            None
+        } else {
+            let optim = OptimConfig { total_steps: 1000, ..Default::default() };
+            let modulation = ModulationKind::Mgda;
+            let opts = TrainOptions { batch: a.batch, alpha: 0.01, beta: 0.01, modulation, seed: 0, optim };
+            let mut trainer = Trainer::new(model, opts).map_err(e)?;
+            Some(median_ms(a.runs, || trainer.step(&data).map(drop).map_err(|e| e.to_string()))?)
+        };
+        let rss = peak_rss_mib();
         let theirs = reference(a, size);
+        let full_text = full.map_or(String::new(), |f| format!("; MGDA + AdamW step {f:.1} ms"));
         println!(
-            "{size:>8}: batch {}: forward+backward {plain:.1} ms ({:.1} samples/s); MGDA + AdamW step {full:.1} ms; peak RSS {peak:.0} MiB",
+            "{size:>8}: batch {}: forward+backward {plain:.1} ms ({:.1} samples/s){full_text}; peak RSS {rss:.0} MiB",
             a.batch,
             a.batch as f64 / (plain / 1e3)
+        );
+        let gflop = matmul_gflop_per_sample(&c, 12) * a.batch as f64;
+        let fraction = gflop / (plain / 1e3) / peak;
+        println!(
+            "          matrix products: {gflop:.1} GFLOP per step, {:.1} GFLOP/s over the step: {:.0}% of the measured peak",
+            gflop / (plain / 1e3),
+            100.0 * fraction
         );
         if let Some(t) = theirs {
             println!("          PyTorch reference (f32, same run): {t:.1} ms: lmoe is {:.2}x its speed", t / plain);
@@ -120,7 +224,10 @@ pub fn train(a: &TrainArgs) -> Result<Vec<TrainRow>, String> {
             mgda_adamw_step_ms: full,
             reference_step_ms: theirs,
             speedup_vs_reference: theirs.map(|t| t / plain),
-            peak_rss_mib: peak,
+            matmul_gflop: gflop,
+            matmul_fraction_of_peak: fraction,
+            f32_peak_gflops: peak,
+            peak_rss_mib: rss,
         });
     }
     if let Some(p) = &a.json_out {
@@ -131,12 +238,24 @@ pub fn train(a: &TrainArgs) -> Result<Vec<TrainRow>, String> {
 }
 
 /// `lmoe_reference.py train-bench` for `size` in this invocation: its median step (ms).
-fn reference(a: &TrainArgs, size: Size) -> Option<f64> {
+fn reference(a: &TrainArgs, size: TrainSize) -> Option<f64> {
     let path = a.reference.script()?;
+    // The reference knows tiny and default by name; other configs go as a JSON file.
+    let config = match size {
+        TrainSize::Sim => {
+            let p = std::env::temp_dir().join(format!("lmoe-bench-{}-{}.json", size.name(), std::process::id()));
+            if let Err(e) = std::fs::write(&p, size.config().to_json()) {
+                println!("reference: could not write {}: {e}", p.display());
+                return None;
+            }
+            p.to_string_lossy().into_owned()
+        }
+        _ => size.name().to_string(),
+    };
     let args = [
         "train-bench",
         "--config",
-        size.name(),
+        &config,
         "--batch",
         &a.batch.to_string(),
         "--threads",
@@ -165,4 +284,15 @@ fn reference(a: &TrainArgs, size: Size) -> Option<f64> {
     text.lines()
         .find(|l| l.starts_with("training step"))
         .and_then(|l| l.split("median").nth(1)?.split_whitespace().next()?.parse::<f64>().ok())
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn the_default_step_counts_the_issues_33_gflop_per_sample() {
+        // 11.61 GFLOP forward (by hand: view projection 1.55, fusion 3.61, four GQA layers
+        // 5.43, eight decoder layers 0.96, the rest 0.06), three times for the training step.
+        let g = super::matmul_gflop_per_sample(&lmoe_model::PolicyConfig::default_config(), 12);
+        assert!((g - 34.84).abs() < 0.01, "{g}");
+    }
 }
