@@ -51,12 +51,17 @@ pub struct Train {
     /// Camera to train on (`observation.images.<camera>`); default: the dataset's only one.
     #[arg(long)]
     camera: Option<String>,
-    /// Policy config: `tiny`, `default` or a JSON file (MODEL.md section 1).
+    /// Policy config: `tiny`, `sim`, `default` or a JSON file (MODEL.md section 1).
     #[arg(long, default_value = "tiny")]
     config: String,
     /// Frozen backbone: `tiny`, `default` (seeded SYNTHETIC) or a Hugging Face directory.
     #[arg(long, default_value = "tiny")]
     backbone: String,
+    /// `cpu`, `cuda` or `cuda:N` (a build with `--features cuda`): where the backbone
+    /// computes the features and the heads train. On a GPU the layers take candle's
+    /// differentiable compositions (lmoe's fused training ops are CPU-only).
+    #[arg(long, default_value = "cpu")]
+    device: String,
     /// Output directory: checkpoints, `policy.safetensors` (the last EMA export),
     /// `state.safetensors` (for --resume), `log.jsonl`, `curves.svg`.
     #[arg(long)]
@@ -197,7 +202,7 @@ struct LogLine<'a> {
 }
 
 pub fn train(a: Train, stop: Arc<AtomicBool>) -> Result<()> {
-    let dev = Device::Cpu;
+    let dev = models::device(&a.device)?;
     let bb = models::load_backbone(&a.backbone, &dev, Precision::F32)?;
     let ds = lmoe_data::read(&a.data, a.camera.as_deref())?;
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
@@ -241,8 +246,20 @@ pub fn train(a: Train, stop: Arc<AtomicBool>) -> Result<()> {
     let cache = a.cache.clone().unwrap_or_else(|| a.data.join(".lmoe-cache"));
     let engine = Engine::new(bb.clone(), 1);
     let fb = bar(ds.frames(), "features {bar:30} {pos}/{len} frames {elapsed} (ETA {eta})");
-    let train_items = items(&ds, &train_eps, &config, &engine, &bb, &cache, &fb)?;
-    let val_items = items(&ds, &val_eps, &config, &engine, &bb, &cache, &fb)?;
+    // Features are cached on the host; the heads train where --device says.
+    let on_device = |v: Vec<Item>| -> Result<Vec<Item>> {
+        v.into_iter()
+            .map(|it| {
+                Ok(Item {
+                    vision_hidden: it.vision_hidden.to_device(&dev)?,
+                    text_hidden: it.text_hidden.to_device(&dev)?,
+                    ..it
+                })
+            })
+            .collect()
+    };
+    let train_items = on_device(items(&ds, &train_eps, &config, &engine, &bb, &cache, &fb)?)?;
+    let val_items = on_device(items(&ds, &val_eps, &config, &engine, &bb, &cache, &fb)?)?;
     fb.finish_and_clear();
     eprintln!(
         "data: {} episodes ({} held out), {} training and {} validation samples, camera {} ({}x{}); backbone {}",

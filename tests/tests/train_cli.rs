@@ -186,6 +186,10 @@ fn train_refuses_data_that_does_not_fit_the_config_in_one_line() {
     assert!(!ok);
     assert_eq!(err.trim().lines().count(), 1, "{err}");
     assert!(err.contains("observation.state has 5 values") && err.contains("proprio_dim 7"), "{err}");
+    // Training on a GPU needs a CUDA build: said in one line, before any work.
+    let (ok, _, err) = train(&data, &tmp.path().join("out-cuda"), &["--steps", "2", "--device", "cuda"]);
+    assert!(!ok && err.trim().lines().count() == 1, "{err}");
+    assert!(err.contains("built without the `cuda` feature"), "{err}");
     // A defect inside the data is named by file, row and column.
     let mut ds = dataset(7);
     ds.episodes[1].frames[2].state[0] = f32::NAN;
