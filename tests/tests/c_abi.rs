@@ -105,19 +105,22 @@ fn c_bad_input_gets_error_codes_never_a_crash() {
     let logs = tmp.path();
     let ns = unique_namespace("cbad");
     let _server = tiny_server(&ns, &[], logs);
-    let out = Command::new(examples().join("bad_input")).arg(&ns).output().expect("run bad_input");
-    let text = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "bad_input failed:\n{text}\n{}", String::from_utf8_lossy(&out.stderr));
-    assert!(text.contains("\n0 failures"), "{text}");
-    // Every class the issue names was exercised.
-    for case in [
-        "camera_open ns NULL: LMOE_ERR_NULL_POINTER",
-        "send proprio too long: LMOE_ERR_INVALID_ARGUMENT",
-        "loan larger than the buffer: LMOE_ERR_TOO_LARGE",
-        "send instruction not UTF-8: LMOE_ERR_NOT_UTF8",
-        "server's answer: status bad_proprio",
-    ] {
-        assert!(text.contains(case), "missing case '{case}':\n{text}");
+    // Linked against liblmoe_c.so, and against liblmoe_c.a alone.
+    for program in ["bad_input", "bad_input_static"] {
+        let out = Command::new(examples().join(program)).arg(&ns).output().expect("run bad_input");
+        let text = String::from_utf8_lossy(&out.stdout);
+        assert!(out.status.success(), "{program} failed:\n{text}\n{}", String::from_utf8_lossy(&out.stderr));
+        assert!(text.contains("\n0 failures"), "{program}: {text}");
+        // Every class the issue names was exercised.
+        for case in [
+            "camera_open ns NULL: LMOE_ERR_NULL_POINTER",
+            "send proprio too long: LMOE_ERR_INVALID_ARGUMENT",
+            "loan larger than the buffer: LMOE_ERR_TOO_LARGE",
+            "send instruction not UTF-8: LMOE_ERR_NOT_UTF8",
+            "server's answer: status bad_proprio",
+        ] {
+            assert!(text.contains(case), "{program}: missing case '{case}':\n{text}");
+        }
     }
 }
 

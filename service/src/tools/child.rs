@@ -121,8 +121,9 @@ fn build() -> Result<PathBuf, String> {
 }
 
 /// The C and C++ examples of `client/ffi/examples` (`camera`, `robot`, `camera_cpp`,
-/// `bad_input`), built once per process against this profile's `liblmoe_c.so` with the
-/// system compilers (`cc`, `c++`, `make`); returns their directory.
+/// `bad_input` and `bad_input_static`, the last on `liblmoe_c.a`), built once per process
+/// against this profile's library with the system compilers (`cc`, `c++`, `make`);
+/// returns their directory.
 pub fn c_examples() -> Result<PathBuf, String> {
     static BUILT: OnceLock<Result<PathBuf, String>> = OnceLock::new();
     BUILT
