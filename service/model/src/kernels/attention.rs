@@ -172,10 +172,7 @@ unsafe fn mm(
 
 /// The gradients of [`attention`] for contiguous `q (batch, sq, heads * hd)` and
 /// `k`, `v (batch, sk, kv_heads * hd)`, from `g`, the gradient of its output: `(dq, dk, dv)`
-/// in the same layouts. The probabilities are recomputed (not stored by the forward pass);
-/// with `P = softmax(S)`, `dP = g v^T`, `dS = P * (dP - rowsum(P * dP))`:
-/// `dq = scale dS k`, `dk = scale dS^T q`, `dv = P^T g`, summed over the query heads of a
-/// kv head. One parallel task per (batch, kv head), which owns its dk and dv blocks.
+/// in the same layouts ([`attention_backward_into`] with one buffer per input).
 ///
 /// # Panics
 /// If `kv_heads` does not divide `heads` or a slice has the wrong length.
@@ -194,31 +191,106 @@ pub fn attention_backward(
     scale: f32,
     causal: bool,
 ) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
-    assert!(kv_heads > 0 && heads.is_multiple_of(kv_heads), "kv_heads divides heads");
     let (wq, wk) = (heads * hd, kv_heads * hd);
     assert!(q.len() == batch * sq * wq && g.len() == q.len(), "q and g are (batch, sq, heads * hd)");
     assert!(k.len() == batch * sk * wk && v.len() == k.len(), "k and v are (batch, sk, kv_heads * hd)");
-    let (mut dq, mut dk, mut dv) = (vec![0f32; q.len()], vec![0f32; k.len()], vec![0f32; v.len()]);
-    let (dqp, dkp, dvp) = (SendPtr(dq.as_mut_ptr()), SendPtr(dk.as_mut_ptr()), SendPtr(dv.as_mut_ptr()));
+    let lay = |rows: usize, w: usize| HeadLayout { offset: 0, batch_stride: rows * w, head_stride: hd, row_stride: w };
+    let (ql, kl) = (lay(sq, wq), lay(sk, wk));
+    let mut outs = [vec![0f32; q.len()], vec![0f32; k.len()], vec![0f32; v.len()]];
+    let targets = [GradOut { buf: 0, layout: ql }, GradOut { buf: 1, layout: kl }, GradOut { buf: 2, layout: kl }];
+    let dims = AttentionDims { batch, heads, kv_heads, sq, sk, hd, scale, causal };
+    attention_backward_into((q, ql), (k, kl), (v, kl), g, &mut outs, targets, dims);
+    let [dq, dk, dv] = outs;
+    (dq, dk, dv)
+}
+
+/// The shape of one attention call.
+#[derive(Debug, Clone, Copy)]
+pub struct AttentionDims {
+    pub batch: usize,
+    pub heads: usize,
+    pub kv_heads: usize,
+    pub sq: usize,
+    pub sk: usize,
+    pub hd: usize,
+    pub scale: f32,
+    pub causal: bool,
+}
+
+/// Where one input's gradient goes: buffer `buf` of the output list, in `layout`.
+#[derive(Debug, Clone, Copy)]
+pub struct GradOut {
+    pub buf: usize,
+    pub layout: HeadLayout,
+}
+
+/// The gradients of [`attention`] with q, k and v read in place (their layouts, as the
+/// forward reads them) and `(dq, dk, dv)` added into zero-initialised `outs` at `targets`:
+/// inputs that are column blocks of one packed projection (`[q | k | v]`, `[k | v]`) get
+/// their gradients in one packed buffer, with no copies in or out. `g` is contiguous
+/// `(batch, sq, heads * hd)`. The probabilities are recomputed (not stored by the forward
+/// pass); with `P = softmax(S)`, `dP = g v^T`, `dS = P * (dP - rowsum(P * dP))`:
+/// `dq = scale dS k`, `dk = scale dS^T q`, `dv = P^T g`, summed over the query heads of a
+/// kv head. One parallel task per (batch, kv head), which owns its dk and dv blocks (and
+/// its query heads' dq blocks).
+///
+/// # Panics
+/// If `kv_heads` does not divide `heads`, a layout does not fit its slice or buffer, or
+/// two targets overlap in one buffer.
+pub fn attention_backward_into(
+    q: (&[f32], HeadLayout),
+    k: (&[f32], HeadLayout),
+    v: (&[f32], HeadLayout),
+    g: &[f32],
+    outs: &mut [Vec<f32>],
+    targets: [GradOut; 3],
+    d: AttentionDims,
+) {
+    let AttentionDims { batch, heads, kv_heads, sq, sk, hd, scale, causal } = d;
+    assert!(kv_heads > 0 && heads.is_multiple_of(kv_heads), "kv_heads divides heads");
+    let wq = heads * hd;
+    assert!(g.len() == batch * sq * wq, "g is (batch, sq, heads * hd)");
+    assert!(q.1.fits(q.0.len(), batch, heads, sq, hd), "q layout inside q");
+    assert!(k.1.fits(k.0.len(), batch, kv_heads, sk, hd), "k layout inside k");
+    assert!(v.1.fits(v.0.len(), batch, kv_heads, sk, hd), "v layout inside v");
+    let shapes = [(heads, sq), (kv_heads, sk), (kv_heads, sk)];
+    for (t, (h, rows)) in targets.iter().zip(shapes) {
+        assert!(
+            t.buf < outs.len() && t.layout.fits(outs[t.buf].len(), batch, h, rows, hd),
+            "a target inside its buffer"
+        );
+    }
+    for i in 0..3 {
+        for j in i + 1..3 {
+            let (a, b) = (targets[i], targets[j]);
+            let disjoint = a.layout.offset + shapes[i].0 * hd <= b.layout.offset
+                || b.layout.offset + shapes[j].0 * hd <= a.layout.offset;
+            assert!(a.buf != b.buf || (a.layout.row_stride == b.layout.row_stride && disjoint), "targets overlap");
+        }
+    }
+    let ptrs: Vec<SendPtr> = outs.iter_mut().map(|o| SendPtr(o.as_mut_ptr())).collect();
     let rep = heads / kv_heads;
+    let [tq, tk, tv] = targets;
+    let at = |l: &HeadLayout, b: usize, h: usize| l.offset + b * l.batch_stride + h * l.head_stride;
     (0..batch * kv_heads).into_par_iter().for_each_init(
         || (vec![0f32; sq * sk], vec![0f32; sq * sk]),
         |(p, dp), task| {
             let (b, kh) = (task / kv_heads, task % kv_heads);
-            let (ko, qb) = (b * sk * wk + kh * hd, b * sq * wq);
-            let (dqp, dkp, dvp) = (&dqp, &dkp, &dvp);
+            let (ko, vo) = (at(&k.1, b, kh), at(&v.1, b, kh));
+            let (dko, dvo) = (at(&tk.layout, b, kh), at(&tv.layout, b, kh));
+            let (dq, dk, dv) = (&ptrs[tq.buf], &ptrs[tk.buf], &ptrs[tv.buf]);
             for h in kh * rep..(kh + 1) * rep {
-                let qo = qb + h * hd;
+                let (qo, dqo, go) = (at(&q.1, b, h), at(&tq.layout, b, h), b * sq * wq + h * hd);
                 // SAFETY (every call below): the blocks addressed are inside q, k, v, g and
-                // the outputs by the length asserts (offsets + rows * strides stay below
-                // the lengths); dq's (b, h) block and dk's, dv's (b, kh) blocks belong to
-                // this task alone; p and dp are the task's own sq x sk buffers.
+                // the output buffers (the layouts fit them, asserted above); dq's (b, h)
+                // block and dk's, dv's (b, kh) blocks belong to this task alone, and no two
+                // targets overlap; p and dp are the task's own sq x sk buffers.
                 unsafe {
                     mm(
                         (sq, sk, hd),
                         (p.as_mut_ptr(), 1, sk),
-                        (q.as_ptr().add(qo), 1, wq),
-                        (k.as_ptr().add(ko), wk, 1),
+                        (q.0.as_ptr().add(qo), 1, q.1.row_stride),
+                        (k.0.as_ptr().add(ko), k.1.row_stride, 1),
                         0.0,
                         scale,
                     );
@@ -228,40 +300,35 @@ pub fn attention_backward(
                     mm(
                         (sq, sk, hd),
                         (dp.as_mut_ptr(), 1, sk),
-                        (g.as_ptr().add(qo), 1, wq),
-                        (v.as_ptr().add(ko), wk, 1),
+                        (g.as_ptr().add(go), 1, wq),
+                        (v.0.as_ptr().add(vo), v.1.row_stride, 1),
                         0.0,
                         1.0,
                     );
                 }
-                for (pr, dr) in p.chunks_exact(sk).zip(dp.chunks_exact_mut(sk)) {
-                    let d = super::math::dot(pr, dr);
-                    for (x, &pv) in dr.iter_mut().zip(pr) {
-                        *x = pv * (*x - d);
-                    }
-                }
+                super::softmax::softmax_rows_backward_in_place(p, dp, sk);
                 unsafe {
                     mm(
                         (sq, hd, sk),
-                        (dqp.0.add(qo), 1, wq),
+                        (dq.0.add(dqo), 1, tq.layout.row_stride),
                         (dp.as_ptr(), 1, sk),
-                        (k.as_ptr().add(ko), 1, wk),
+                        (k.0.as_ptr().add(ko), 1, k.1.row_stride),
                         0.0,
                         scale,
                     );
                     mm(
                         (sk, hd, sq),
-                        (dkp.0.add(ko), 1, wk),
+                        (dk.0.add(dko), 1, tk.layout.row_stride),
                         (dp.as_ptr(), sk, 1),
-                        (q.as_ptr().add(qo), 1, wq),
+                        (q.0.as_ptr().add(qo), 1, q.1.row_stride),
                         1.0,
                         scale,
                     );
                     mm(
                         (sk, hd, sq),
-                        (dvp.0.add(ko), 1, wk),
+                        (dv.0.add(dvo), 1, tv.layout.row_stride),
                         (p.as_ptr(), sk, 1),
-                        (g.as_ptr().add(qo), 1, wq),
+                        (g.as_ptr().add(go), 1, wq),
                         1.0,
                         1.0,
                     );
@@ -269,7 +336,6 @@ pub fn attention_backward(
             }
         },
     );
-    (dq, dk, dv)
 }
 
 /// Self-attention over packed `[q | k | v]` rows, `(batch, s, 3 d)`, as produced by one

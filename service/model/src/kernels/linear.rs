@@ -122,35 +122,39 @@ unsafe fn product(
 
 /// The gradients of `z = x W^T (+ b)` for `x` (rows, k) and `w` (n, k), from `g` (rows,
 /// n), the gradient of `z`: `dx = g W` (rows, k), `dW = g^T x` (n, k) and, with `bias`,
-/// `db` = the column sums of `g`.
+/// `db` = the column sums of `g`. `dx` only `with_dx` (an input that is not trained and
+/// not computed from trained tensors, such as frozen features, needs none).
 ///
 /// # Panics
 /// If a slice's length does not match its shape.
 pub fn linear_backward(
     x: &[f32],
-    rows: usize,
-    k: usize,
+    (rows, k, n): (usize, usize, usize),
     w: &[f32],
-    n: usize,
     g: &[f32],
     bias: bool,
-) -> (Vec<f32>, Vec<f32>, Option<Vec<f32>>) {
+    with_dx: bool,
+) -> (Option<Vec<f32>>, Vec<f32>, Option<Vec<f32>>) {
     assert!(x.len() == rows * k && w.len() == n * k && g.len() == rows * n, "x, w and g match (rows, k, n)");
-    let (mut dx, mut dw) = (Vec::with_capacity(rows * k), Vec::with_capacity(n * k));
+    let mut dw = Vec::with_capacity(n * k);
     // SAFETY: g is rows x n (row stride n), W is n x k (row stride k), x is rows x k: the
     // strides below stay inside them, and dx, dw have the capacity of their products.
-    unsafe {
-        product((rows, k, n), &mut dx, (g, 1, n), (w, 1, k));
-        product((n, k, rows), &mut dw, (g, n, 1), (x, 1, k));
-    }
+    let dx = with_dx.then(|| {
+        let mut dx = Vec::with_capacity(rows * k);
+        unsafe { product((rows, k, n), &mut dx, (g, 1, n), (w, 1, k)) };
+        dx
+    });
+    unsafe { product((n, k, rows), &mut dw, (g, n, 1), (x, 1, k)) };
+    // Summed in f64: a batch puts thousands of rows into one column sum, and a bias
+    // gradient is often a small difference of large terms.
     let db = bias.then(|| {
-        let mut db = vec![0f32; n];
+        let mut db = vec![0f64; n];
         for r in g.chunks_exact(n) {
-            for (d, v) in db.iter_mut().zip(r) {
-                *d += v;
+            for (d, &v) in db.iter_mut().zip(r) {
+                *d += v as f64;
             }
         }
-        db
+        db.into_iter().map(|v| v as f32).collect()
     });
     (dx, dw, db)
 }
@@ -373,6 +377,55 @@ fn small_rows(x: &[f32], rows: usize, k: usize, w: &[f32], n: usize) -> Vec<f32>
     y
 }
 
+/// Rows per parallel task of the elementwise kernels below.
+const ROWS_PER_TASK: usize = 64;
+
+/// SwiGLU over rows of `[gate | up]`, each `hidden` wide: `silu(gate) * up`, (rows, hidden).
+///
+/// # Panics
+/// If `gu` is not rows of `2 * hidden`.
+pub fn swiglu(gu: &[f32], hidden: usize) -> Vec<f32> {
+    assert!(hidden > 0 && gu.len().is_multiple_of(2 * hidden), "gu is rows of 2 * hidden");
+    let mut y = vec![0f32; gu.len() / 2];
+    let rows = ROWS_PER_TASK;
+    y.par_chunks_mut(rows * hidden).zip(gu.par_chunks(rows * 2 * hidden)).for_each(|(y, gu)| {
+        for (yr, r) in y.chunks_exact_mut(hidden).zip(gu.chunks_exact(2 * hidden)) {
+            let (g, u) = r.split_at(hidden);
+            for ((y, &g), &u) in yr.iter_mut().zip(g).zip(u) {
+                *y = g / (1.0 + (-g).exp()) * u;
+            }
+        }
+    });
+    y
+}
+
+/// The gradient of [`swiglu`] from `dy` (rows, hidden): `[d gate | d up]` in `gu`'s layout,
+/// `d gate = dy u s (1 + g (1 - s))`, `d up = dy g s` with `s = sigmoid(g)`.
+///
+/// # Panics
+/// If the lengths do not match.
+pub fn swiglu_backward(gu: &[f32], dy: &[f32], hidden: usize) -> Vec<f32> {
+    assert!(hidden > 0 && gu.len() == 2 * dy.len() && dy.len().is_multiple_of(hidden), "gu and dy match");
+    let mut d = vec![0f32; gu.len()];
+    let rows = ROWS_PER_TASK;
+    d.par_chunks_mut(rows * 2 * hidden)
+        .zip(gu.par_chunks(rows * 2 * hidden).zip(dy.par_chunks(rows * hidden)))
+        .for_each(|(d, (gu, dy))| {
+            for ((dr, r), dyr) in
+                d.chunks_exact_mut(2 * hidden).zip(gu.chunks_exact(2 * hidden)).zip(dy.chunks_exact(hidden))
+            {
+                let (g, u) = r.split_at(hidden);
+                let (dg, du) = dr.split_at_mut(hidden);
+                for i in 0..hidden {
+                    let s = 1.0 / (1.0 + (-g[i]).exp());
+                    dg[i] = dyr[i] * u[i] * s * (1.0 + g[i] * (1.0 - s));
+                    du[i] = dyr[i] * g[i] * s;
+                }
+            }
+        });
+    d
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -423,8 +476,9 @@ mod tests {
         let mut rng = crate::rng::SeededRng::new(17);
         let (rows, k, n) = (37, 19, 23);
         let (x, w, g) = (rng.normals(rows * k), rng.normals(n * k), rng.normals(rows * n));
-        let (dx, dw, db) = linear_backward(&x, rows, k, &w, n, &g, true);
-        let db = db.expect("bias gradient");
+        let (dx, dw, db) = linear_backward(&x, (rows, k, n), &w, &g, true, true);
+        let (dx, db) = (dx.expect("input gradient"), db.expect("bias gradient"));
+        assert!(linear_backward(&x, (rows, k, n), &w, &g, false, false).0.is_none());
         for r in 0..rows {
             for i in 0..k {
                 let want: f64 = (0..n).map(|o| g[r * n + o] as f64 * w[o * k + i] as f64).sum();

@@ -85,9 +85,11 @@ fn row_stats(xr: &[f32], eps: f32, centred: bool) -> (f32, f32) {
 /// `h = g * w`: LayerNorm `dx = inv * (h - mean(h) - xhat * mean(h * xhat))`, RMSNorm
 /// (mean 0, no centring) `dx = inv * (h - xhat * mean(h * xhat))`.
 #[inline(always)]
-fn backward_body(x: &[f32], g: &[f32], dx: &mut [f32], w: &[f32], eps: f32, centred: bool) -> (Vec<f32>, Vec<f32>) {
+fn backward_body(x: &[f32], g: &[f32], dx: &mut [f32], w: &[f32], eps: f32, centred: bool) -> (Vec<f64>, Vec<f64>) {
     let d = w.len();
-    let (mut dw, mut db) = (vec![0f32; d], vec![0f32; d]);
+    // dw and db in f64: a batch sums thousands of rows into each, and a bias gradient is
+    // often a small difference of large terms.
+    let (mut dw, mut db) = (vec![0f64; d], vec![0f64; d]);
     for ((xr, gr), dr) in x.chunks_exact(d).zip(g.chunks_exact(d)).zip(dx.chunks_exact_mut(d)) {
         let (mean, inv) = row_stats(xr, eps, centred);
         let (mut sum_h, mut sum_hx) = (0f32, 0f32);
@@ -96,8 +98,8 @@ fn backward_body(x: &[f32], g: &[f32], dx: &mut [f32], w: &[f32], eps: f32, cent
             let h = gr[i] * w[i];
             sum_h += h;
             sum_hx += h * xhat;
-            dw[i] += gr[i] * xhat;
-            db[i] += gr[i];
+            dw[i] += (gr[i] * xhat) as f64;
+            db[i] += gr[i] as f64;
         }
         let (mh, mhx) = (if centred { sum_h / d as f32 } else { 0.0 }, sum_hx / d as f32);
         for i in 0..d {
@@ -108,7 +110,7 @@ fn backward_body(x: &[f32], g: &[f32], dx: &mut [f32], w: &[f32], eps: f32, cent
     (dw, db)
 }
 
-multiversion!(fn backward_rows(x: &[f32], g: &[f32], dx: &mut [f32], w: &[f32], eps: f32, centred: bool) -> (Vec<f32>, Vec<f32>) => backward_body);
+multiversion!(fn backward_rows(x: &[f32], g: &[f32], dx: &mut [f32], w: &[f32], eps: f32, centred: bool) -> (Vec<f64>, Vec<f64>) => backward_body);
 
 /// The gradients of [`layer_norm`] (`centred`) or [`rms_norm`] with respect to `x`, `w`
 /// and (LayerNorm) `b`, from `g`, the gradient of the output: `(dx, dw, db)`. The rows are
@@ -121,19 +123,20 @@ pub fn norm_backward(x: &[f32], g: &[f32], w: &[f32], eps: f32, centred: bool) -
     assert!(d > 0 && x.len().is_multiple_of(d) && g.len() == x.len(), "x and g are rows of d");
     let mut dx = vec![0f32; x.len()];
     let c = norm_chunk(d);
-    let parts: Vec<(Vec<f32>, Vec<f32>)> = dx
+    let parts: Vec<(Vec<f64>, Vec<f64>)> = dx
         .par_chunks_mut(c)
         .zip(x.par_chunks(c).zip(g.par_chunks(c)))
         .map(|(dx, (x, g))| backward_rows(x, g, dx, w, eps, centred))
         .collect();
-    let (mut dw, mut db) = (vec![0f32; d], vec![0f32; d]);
+    let (mut dw, mut db) = (vec![0f64; d], vec![0f64; d]);
     for (pw, pb) in parts {
         for i in 0..d {
             dw[i] += pw[i];
             db[i] += pb[i];
         }
     }
-    (dx, dw, db)
+    let f32s = |v: Vec<f64>| v.into_iter().map(|x| x as f32).collect();
+    (dx, f32s(dw), f32s(db))
 }
 
 #[cfg(test)]

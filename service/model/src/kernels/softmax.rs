@@ -45,6 +45,22 @@ fn backward_body(y: &[f32], g: &[f32], dx: &mut [f32], n: usize) {
 
 multiversion!(fn backward_rows(y: &[f32], g: &[f32], dx: &mut [f32], n: usize) => backward_body);
 
+#[inline(always)]
+fn backward_in_place_body(y: &[f32], g: &mut [f32], n: usize) {
+    for (gr, yr) in g.chunks_exact_mut(n).zip(y.chunks_exact(n)) {
+        let dot = super::math::dot(yr, gr);
+        for (d, &yv) in gr.iter_mut().zip(yr) {
+            *d = yv * (*d - dot);
+        }
+    }
+}
+
+multiversion!(
+    /// [`softmax_rows_backward`] of one block of rows, overwriting the gradient `g` (the
+    /// attention backward's `dP` becoming `dS`).
+    pub(super) fn softmax_rows_backward_in_place(y: &[f32], g: &mut [f32], n: usize) => backward_in_place_body
+);
+
 /// `softmax` of each `n`-long row of `x`.
 pub fn softmax_rows(x: &[f32], n: usize) -> Vec<f32> {
     assert!(n > 0 && x.len().is_multiple_of(n), "softmax_rows: {} values are not rows of {n}", x.len());

@@ -59,7 +59,7 @@ impl Attention {
 
     /// q `(.., Sq, heads * hd)`, k and v `(.., Sk, kv_heads * hd)` to `(.., Sq, heads * hd)`
     /// (the batch dimension, if any, as q's).
-    pub fn forward(&self, q: Cols, k: Cols, v: Cols, causal: bool) -> candle_core::Result<Tensor> {
+    pub fn forward<'a>(&self, q: Cols<'a>, k: Cols<'a>, v: Cols<'a>, causal: bool) -> candle_core::Result<Tensor> {
         let (b, sq, wq) = q.dims()?;
         let (_, sk, wk) = k.dims()?;
         let (_, _, wv) = v.dims()?;
@@ -77,11 +77,25 @@ impl Attention {
             }
         }
         if self.mode == Mode::Differentiable && q.t.device().is_cpu() && q.t.dtype() == DType::F32 {
-            let part = |c: Cols, heads: usize, rows: usize| {
-                c.t.narrow(D::Minus1, c.start, heads * hd)?.contiguous()?.reshape((b, rows, heads * hd))
+            let contiguous = |c: Cols<'a>| -> candle_core::Result<(Tensor, usize)> {
+                Ok((if c.t.is_contiguous() { c.t.clone() } else { c.t.contiguous()? }, c.start))
             };
-            let op = AttentionOp { heads: h, kv_heads: kvh, head_dim: hd, scale: scale as f32, causal };
-            return part(q, h, sq)?.apply_op3(&part(k, kvh, sk)?, &part(v, kvh, sk)?, op)?.reshape(out);
+            let op = AttentionOp {
+                dims: kernels::attention::AttentionDims {
+                    batch: b,
+                    heads: h,
+                    kv_heads: kvh,
+                    sq,
+                    sk,
+                    hd,
+                    scale: scale as f32,
+                    causal,
+                },
+                starts: [q.start, k.start, v.start],
+                widths: [wq, wk, wv],
+            };
+            let ((qt, _), (kt, _), (vt, _)) = (contiguous(q)?, contiguous(k)?, contiguous(v)?);
+            return qt.apply_op3(&kt, &vt, op)?.reshape(out);
         }
         // The `rep` query heads of one group are adjacent: (B, heads, Sq, hd) is
         // (B * kv_heads, rep * Sq, hd) without a copy, against (B * kv_heads, Sk, hd).
@@ -104,29 +118,48 @@ pub fn causal_mask(sq: usize, sk: usize, rep: usize, device: &Device) -> candle_
     Tensor::from_vec(m, (rep * sq, sk), device)
 }
 
-/// The differentiable mode's attention on CPU f32: contiguous `q (B, Sq, heads * hd)`,
-/// `k`, `v (B, Sk, kv_heads * hd)` through the serving kernel forward and one fused
-/// backward ([`kernels::attention::attention_backward`], which recomputes the
-/// probabilities), instead of candle's composition, whose score-sized intermediates
-/// (scores, scaled, masked, softmax, and a gradient and a zero-filled accumulator of each)
-/// dominate a training step's memory traffic at the default size.
+/// The differentiable mode's attention on CPU f32: q, k and v read in place from their
+/// projections (column blocks of contiguous `(B, S, W)` tensors, as [`Cols`] names them)
+/// through the serving kernel forward and one fused backward
+/// ([`kernels::attention::attention_backward_into`], which recomputes the probabilities and
+/// writes each projection's gradient whole, packed blocks together). candle's composition
+/// would add score-sized intermediates (scores, scaled, masked, softmax, and a gradient and
+/// a zero-filled accumulator of each), and slicing q, k and v out of a packed projection
+/// would add a zero-padded gradient and an accumulator per slice.
 struct AttentionOp {
-    heads: usize,
-    kv_heads: usize,
-    head_dim: usize,
-    scale: f32,
-    causal: bool,
+    dims: kernels::attention::AttentionDims,
+    /// First column of q, k and v in their tensors.
+    starts: [usize; 3],
+    /// Row widths of the tensors q, k and v are read from.
+    widths: [usize; 3],
 }
 
 impl AttentionOp {
-    /// `(batch, rows)` of a contiguous `(B, S, heads * hd)` argument.
-    fn dims(&self, l: &Layout, heads: usize, what: &str) -> candle_core::Result<(usize, usize)> {
-        match l.dims() {
-            [b, s, w] if *w == heads * self.head_dim && l.is_contiguous() => Ok((*b, *s)),
-            d => {
-                candle_core::bail!("lmoe-attention: {what} is {d:?}, not contiguous (B, S, {})", heads * self.head_dim)
-            }
+    fn layouts(&self) -> [HeadLayout; 3] {
+        let d = &self.dims;
+        let rows = [d.sq, d.sk, d.sk];
+        std::array::from_fn(|i| HeadLayout {
+            offset: self.starts[i],
+            batch_stride: rows[i] * self.widths[i],
+            head_stride: d.hd,
+            row_stride: self.widths[i],
+        })
+    }
+
+    fn check(&self, i: usize, l: &Layout) -> candle_core::Result<()> {
+        let d = &self.dims;
+        let (rows, heads) = if i == 0 { (d.sq, d.heads) } else { (d.sk, d.kv_heads) };
+        let n = d.batch * rows * self.widths[i];
+        if l.shape().elem_count() != n || self.starts[i] + heads * d.hd > self.widths[i] || !l.is_contiguous() {
+            candle_core::bail!(
+                "lmoe-attention: {} is {:?}, not contiguous rows {} wide holding {heads} heads from column {}",
+                ["q", "k", "v"][i],
+                l.dims(),
+                self.widths[i],
+                self.starts[i]
+            );
         }
+        Ok(())
     }
 }
 
@@ -144,42 +177,28 @@ impl CustomOp3 for AttentionOp {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let (b, sq) = self.dims(l1, self.heads, "q")?;
-        let (bk, sk) = self.dims(l2, self.kv_heads, "k")?;
-        let (bv, skv) = self.dims(l3, self.kv_heads, "v")?;
-        if bk != b || bv != b || skv != sk {
-            candle_core::bail!(
-                "lmoe-attention: q {:?}, k {:?} and v {:?} do not match",
-                l1.dims(),
-                l2.dims(),
-                l3.dims()
-            );
+        for (i, l) in [l1, l2, l3].into_iter().enumerate() {
+            self.check(i, l)?;
         }
         let (q, _) = super::f32_rows(self.name(), s1, l1)?;
         let (k, _) = super::f32_rows(self.name(), s2, l2)?;
         let (v, _) = super::f32_rows(self.name(), s3, l3)?;
-        let hd = self.head_dim;
-        let lay = |heads: usize, rows: usize| HeadLayout {
-            offset: 0,
-            batch_stride: rows * heads * hd,
-            head_stride: hd,
-            row_stride: heads * hd,
-        };
-        let (kl, ql) = (lay(self.kv_heads, sk), lay(self.heads, sq));
+        let [ql, kl, vl] = self.layouts();
+        let d = &self.dims;
         let y = kernels::attention(
             (q, ql),
             (k, kl),
-            (v, kl),
-            b,
-            self.heads,
-            self.kv_heads,
-            sq,
-            sk,
-            hd,
-            self.scale,
-            self.causal,
+            (v, vl),
+            d.batch,
+            d.heads,
+            d.kv_heads,
+            d.sq,
+            d.sk,
+            d.hd,
+            d.scale,
+            d.causal,
         );
-        Ok((CpuStorage::F32(y), l1.shape().clone()))
+        Ok((CpuStorage::F32(y), Shape::from((d.batch, d.sq, d.heads * d.hd))))
     }
 
     fn bwd(
@@ -190,31 +209,42 @@ impl CustomOp3 for AttentionOp {
         _res: &Tensor,
         grad_res: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let (b, sq, _) = q.dims3()?;
-        let (_, sk, _) = k.dims3()?;
         let g = grad_res.contiguous()?;
-        let (dq, dk, dv) = with_cpu_f32(&[q, k, v, &g], |s| {
-            kernels::attention::attention_backward(
-                s[0],
-                s[1],
-                s[2],
+        // One gradient buffer per distinct input tensor: blocks of one packed projection
+        // share it, and candle gets it once.
+        let inputs = [q, k, v];
+        let mut owner = [0usize; 3];
+        let mut distinct: Vec<usize> = Vec::new();
+        for i in 0..3 {
+            owner[i] = match distinct.iter().position(|&j| inputs[j].id() == inputs[i].id()) {
+                Some(p) => p,
+                None => {
+                    distinct.push(i);
+                    distinct.len() - 1
+                }
+            };
+        }
+        let mut outs: Vec<Vec<f32>> = distinct.iter().map(|&i| vec![0f32; inputs[i].elem_count()]).collect();
+        let layouts = self.layouts();
+        let targets = std::array::from_fn(|i| kernels::attention::GradOut { buf: owner[i], layout: layouts[i] });
+        with_cpu_f32(&[q, k, v, &g], |s| {
+            kernels::attention::attention_backward_into(
+                (s[0], layouts[0]),
+                (s[1], layouts[1]),
+                (s[2], layouts[2]),
                 s[3],
-                b,
-                self.heads,
-                self.kv_heads,
-                sq,
-                sk,
-                self.head_dim,
-                self.scale,
-                self.causal,
+                &mut outs,
+                targets,
+                self.dims,
             )
         })
         .ok_or_else(|| candle_core::Error::Msg("lmoe-attention: CPU f32 contiguous tensors only".into()))?;
-        let dev = q.device();
-        Ok((
-            Some(Tensor::from_vec(dq, q.shape(), dev)?),
-            Some(Tensor::from_vec(dk, k.shape(), dev)?),
-            Some(Tensor::from_vec(dv, v.shape(), dev)?),
-        ))
+        let mut grads: [Option<Tensor>; 3] = [None, None, None];
+        for (buf, (&i, data)) in distinct.iter().zip(outs).enumerate() {
+            debug_assert_eq!(owner[i], buf);
+            grads[i] = Some(Tensor::from_vec(data, inputs[i].shape(), inputs[i].device())?);
+        }
+        let [a, b, c] = grads;
+        Ok((a, b, c))
     }
 }

@@ -129,13 +129,14 @@ impl Linear {
             }
         }
         if self.mode == Mode::Differentiable && x.device().is_cpu() && x.dtype() == DType::F32 {
-            let x = x.contiguous()?.reshape((rows, k))?;
+            // Any rank straight into the op: reshapes would each add a node, a gradient
+            // and a zero-filled accumulator the size of the activations.
+            let x = x.contiguous()?;
             let z = match &b {
                 Some(b) => x.apply_op3(&w, b, LinearOp)?,
                 None => x.apply_op2(&w, LinearOp)?,
             };
-            let y = if act == Act::None { z } else { z.apply_op1(ActOp(act))? };
-            return y.reshape(out);
+            return if act == Act::None { Ok(z) } else { z.apply_op1(ActOp(act)) };
         }
         let y = x.reshape((rows, k))?.matmul(&w.t()?)?;
         let y = match &b {
@@ -151,7 +152,7 @@ impl Linear {
     }
 }
 
-/// `x W^T (+ b)` for `x` (rows, k) in the differentiable mode on CPU f32: the serving
+/// `x W^T (+ b)` for `x` (.., k) of any rank in the differentiable mode on CPU f32: the serving
 /// kernel forward and one backward ([`kernels::linear::linear_backward`]: two `gemm`s and
 /// a column sum), where candle's composition (transpose, matmul, broadcast add) adds a
 /// node, a gradient and a zero-filled accumulator per step.
@@ -167,11 +168,13 @@ impl LinearOp {
         let (xs, k) = f32_rows("lmoe-linear", x.0, x.1)?;
         let (ws, wk) = f32_rows("lmoe-linear", w.0, w.1)?;
         let n = w.1.dims().first().copied().unwrap_or(0);
-        if wk != k || b.is_some_and(|b| b.len() != n) || x.1.dims().len() != 2 {
+        if wk != k || b.is_some_and(|b| b.len() != n) || x.1.dims().is_empty() || w.1.dims().len() != 2 {
             candle_core::bail!("lmoe-linear: x {:?}, w {:?} and bias do not fit", x.1.dims(), w.1.dims());
         }
         let rows = xs.len() / k.max(1);
-        Ok((CpuStorage::F32(kernels::linear(xs, rows, k, ws, n, b, Act::None)), Shape::from((rows, n))))
+        let mut out = x.1.dims().to_vec();
+        *out.last_mut().expect("rank >= 1") = n;
+        Ok((CpuStorage::F32(kernels::linear(xs, rows, k, ws, n, b, Act::None)), Shape::from(out)))
     }
 
     fn grads(
@@ -180,15 +183,21 @@ impl LinearOp {
         w: &Tensor,
         g: &Tensor,
         bias: bool,
-    ) -> candle_core::Result<(Tensor, Tensor, Option<Tensor>)> {
-        let ((rows, k), (n, _)) = (x.dims2()?, w.dims2()?);
+    ) -> candle_core::Result<(Option<Tensor>, Tensor, Option<Tensor>)> {
+        let (n, k) = w.dims2()?;
+        let rows = x.elem_count() / k.max(1);
         let g = g.contiguous()?;
-        let (dx, dw, db) =
-            with_cpu_f32(&[x, w, &g], |s| kernels::linear::linear_backward(s[0], rows, k, s[1], n, s[2], bias))
-                .ok_or_else(|| candle_core::Error::Msg("lmoe-linear: CPU f32 contiguous tensors only".into()))?;
+        // An input outside the graph (frozen features) takes no gradient: no product, and
+        // no zero-filled accumulator for candle to add it into.
+        let with_dx = x.track_op();
+        let (dx, dw, db) = with_cpu_f32(&[x, w, &g], |s| {
+            kernels::linear::linear_backward(s[0], (rows, k, n), s[1], s[2], bias, with_dx)
+        })
+        .ok_or_else(|| candle_core::Error::Msg("lmoe-linear: CPU f32 contiguous tensors only".into()))?;
         let dev = x.device();
         let db = db.map(|d| Tensor::from_vec(d, n, dev)).transpose()?;
-        Ok((Tensor::from_vec(dx, (rows, k), dev)?, Tensor::from_vec(dw, (n, k), dev)?, db))
+        let dx = dx.map(|d| Tensor::from_vec(d, x.shape(), dev)).transpose()?;
+        Ok((dx, Tensor::from_vec(dw, (n, k), dev)?, db))
     }
 }
 
@@ -215,7 +224,7 @@ impl CustomOp2 for LinearOp {
         g: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
         let (dx, dw, _) = self.grads(x, w, g, false)?;
-        Ok((Some(dx), Some(dw)))
+        Ok((dx, Some(dw)))
     }
 }
 
@@ -246,7 +255,7 @@ impl CustomOp3 for LinearOp {
         g: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (dx, dw, db) = self.grads(x, w, g, true)?;
-        Ok((Some(dx), Some(dw), db))
+        Ok((dx, Some(dw), db))
     }
 }
 
@@ -268,5 +277,72 @@ impl CustomOp1 for ActOp {
         let dz = with_cpu_f32(&[z, &g], |s| kernels::linear::act_backward(s[0], s[1], self.0))
             .ok_or_else(|| candle_core::Error::Msg("lmoe-activation: CPU f32 contiguous tensors only".into()))?;
         Ok(Some(Tensor::from_vec(dz, z.shape(), z.device())?))
+    }
+}
+
+/// SwiGLU `silu(gate) * up` of rows `[gate | up]` (`.., 2 hidden`) to (`.., hidden`). In
+/// differentiable mode on CPU f32 one op with a one-pass backward that writes `[d gate |
+/// d up]` whole (slicing the two halves out would add two zero-padded gradients and
+/// their accumulators, and candle's silu and product four more passes); elsewhere candle's
+/// ops.
+pub fn swiglu(gu: &Tensor, hidden: usize, mode: Mode) -> candle_core::Result<Tensor> {
+    if mode == Mode::Differentiable && gu.device().is_cpu() && gu.dtype() == DType::F32 {
+        return gu.contiguous()?.apply_op1(SwigluOp(hidden));
+    }
+    let g = gu.narrow(candle_core::D::Minus1, 0, hidden)?.silu()?;
+    g * gu.narrow(candle_core::D::Minus1, hidden, hidden)?
+}
+
+struct SwigluOp(usize);
+
+impl CustomOp1 for SwigluOp {
+    fn name(&self) -> &'static str {
+        "lmoe-swiglu"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (gu, w) = f32_rows(self.name(), s, l)?;
+        if w != 2 * self.0 {
+            candle_core::bail!("lmoe-swiglu: rows of {w}, not 2 x {}", self.0);
+        }
+        let mut out = l.dims().to_vec();
+        *out.last_mut().expect("rank >= 1") = self.0;
+        Ok((CpuStorage::F32(kernels::linear::swiglu(gu, self.0)), Shape::from(out)))
+    }
+
+    fn bwd(&self, gu: &Tensor, _res: &Tensor, g: &Tensor) -> candle_core::Result<Option<Tensor>> {
+        let g = g.contiguous()?;
+        let d = with_cpu_f32(&[gu, &g], |s| kernels::linear::swiglu_backward(s[0], s[1], self.0))
+            .ok_or_else(|| candle_core::Error::Msg("lmoe-swiglu: CPU f32 contiguous tensors only".into()))?;
+        Ok(Some(Tensor::from_vec(d, gu.shape(), gu.device())?))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use candle_core::{Device, Tensor, Var};
+
+    use super::*;
+
+    /// The fused SwiGLU's value and gradient against candle's composition.
+    #[test]
+    fn fused_swiglu_equals_candles_composition_with_gradient() {
+        let dev = Device::Cpu;
+        let mut rng = crate::rng::SeededRng::new(9);
+        let (rows, hidden) = (70, 12);
+        let gu =
+            Var::from_vec(rng.normals(rows * 2 * hidden).iter().map(|v| v * 3.0).collect(), (2, 35, 2 * hidden), &dev)
+                .unwrap();
+        let w = Tensor::from_vec(rng.normals(rows * hidden), (2, 35, hidden), &dev).unwrap();
+        let fused = swiglu(&gu, hidden, Mode::Differentiable).unwrap();
+        let slow = swiglu(&gu, hidden, Mode::Portable).unwrap();
+        let diff = |a: &Tensor, b: &Tensor| -> f32 {
+            (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar().unwrap()
+        };
+        assert!(diff(&fused, &slow) < 1e-5, "forward {}", diff(&fused, &slow));
+        let gf = (&fused * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        let gs = (&slow * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        let (a, e) = (gf.get(gu.as_tensor()).unwrap(), gs.get(gu.as_tensor()).unwrap());
+        assert!(diff(a, e) < 1e-4, "gradient {}", diff(a, e));
     }
 }

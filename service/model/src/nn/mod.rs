@@ -24,7 +24,7 @@ mod norm;
 mod rope;
 
 pub use attention::{causal_mask, Attention, Cols};
-pub use linear::{Act, Linear};
+pub use linear::{swiglu, Act, Linear};
 pub use norm::{LayerNorm, RmsNorm};
 pub use rope::Rope;
 

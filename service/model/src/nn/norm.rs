@@ -98,7 +98,8 @@ impl NormOp {
     }
 
     /// `(dx, dw, db)` from the input, the weight and the output's gradient.
-    fn grads(&self, x: &Tensor, w: &Tensor, g: &Tensor) -> candle_core::Result<(Tensor, Tensor, Tensor)> {
+    /// No `dx` for an input outside the graph (frozen features).
+    fn grads(&self, x: &Tensor, w: &Tensor, g: &Tensor) -> candle_core::Result<(Option<Tensor>, Tensor, Tensor)> {
         let g = g.contiguous()?;
         let (dx, dw, db) =
             with_cpu_f32(&[x, w, &g], |s| kernels::norm::norm_backward(s[0], s[2], s[1], self.eps, self.centred))
@@ -107,7 +108,7 @@ impl NormOp {
                 })?;
         let dev = x.device();
         Ok((
-            Tensor::from_vec(dx, x.shape(), dev)?,
+            x.track_op().then(|| Tensor::from_vec(dx, x.shape(), dev)).transpose()?,
             Tensor::from_vec(dw, w.shape(), dev)?,
             Tensor::from_vec(db, w.shape(), dev)?,
         ))
@@ -146,7 +147,7 @@ impl CustomOp3 for NormOp {
         grad_res: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (dx, dw, db) = self.grads(x, w, grad_res)?;
-        Ok((Some(dx), Some(dw), Some(db)))
+        Ok((dx, Some(dw), Some(db)))
     }
 }
 
@@ -178,7 +179,7 @@ impl CustomOp2 for NormOp {
         grad_res: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
         let (dx, dw, _) = self.grads(x, w, grad_res)?;
-        Ok((Some(dx), Some(dw)))
+        Ok((dx, Some(dw)))
     }
 }
 

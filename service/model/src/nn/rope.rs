@@ -1,8 +1,8 @@
 //! Rotary position embedding of rows of heads (the "half" layout of MODEL.md's LCVR).
 
-use candle_core::Tensor;
+use candle_core::{CpuStorage, CustomOp1, DType, Layout, Shape, Tensor};
 
-use super::{with_cpu_f32, Mode, Target};
+use super::{f32_rows, with_cpu_f32, Mode, Target};
 use crate::error::{CandleContext, Result};
 use crate::kernels;
 
@@ -37,24 +37,134 @@ impl Rope {
         })
     }
 
-    /// Rotate rows `(S, heads * head_dim)`, row `r` at position `r`.
+    /// Rotate rows `(S, heads * head_dim)` or `(B, S, heads * head_dim)`, row `r` of each
+    /// sample at position `r`.
     pub fn forward(&self, x: &Tensor, heads: usize) -> candle_core::Result<Tensor> {
-        let (s, w) = x.dims2()?;
+        let (b, s, w) = match x.rank() {
+            2 => x.dims2().map(|(s, w)| (1, s, w))?,
+            _ => x.dims3()?,
+        };
         let hd = self.head_dim;
+        let cpu_f32 = x.device().is_cpu() && x.dtype() == DType::F32;
         if self.mode == Mode::Kernel {
             let x = x.contiguous()?;
             if let Some(y) =
-                with_cpu_f32(&[&x, &self.cos, &self.sin], |t| kernels::rope_rows(t[0], s, heads, hd, t[1], t[2]))
+                with_cpu_f32(&[&x, &self.cos, &self.sin], |t| rotate(t[0], s * w, s, heads, hd, t[1], t[2]))
             {
-                return Tensor::from_vec(y, (s, w), x.device());
+                return Tensor::from_vec(y, x.shape(), x.device());
             }
         }
+        if self.mode == Mode::Differentiable && cpu_f32 {
+            let op = RopeOp { cos: self.cos.clone(), sin: self.sin.clone(), heads, head_dim: hd, rows: s };
+            return x.contiguous()?.apply_op1(op);
+        }
         let (cos, sin) = (self.cos.narrow(0, 0, s)?, self.sin.narrow(0, 0, s)?);
-        let xh = x.reshape((1, s, heads, hd))?.transpose(1, 2)?.contiguous()?;
+        let xh = x.reshape((b, s, heads, hd))?.transpose(1, 2)?.contiguous()?;
         let y = match self.mode {
             Mode::Differentiable => candle_nn::rotary_emb::rope_slow(&xh, &cos, &sin)?,
             Mode::Kernel | Mode::Portable => candle_nn::rotary_emb::rope(&xh, &cos, &sin)?,
         };
-        y.transpose(1, 2)?.reshape((s, w))
+        y.transpose(1, 2)?.reshape(x.shape())
+    }
+}
+
+/// [`kernels::rope_rows`] over samples of `per` values (`rows` positions each).
+fn rotate(x: &[f32], per: usize, rows: usize, heads: usize, hd: usize, cos: &[f32], sin: &[f32]) -> Vec<f32> {
+    if x.len() == per {
+        return kernels::rope_rows(x, rows, heads, hd, cos, sin);
+    }
+    let mut y = Vec::with_capacity(x.len());
+    for xb in x.chunks_exact(per) {
+        y.extend(kernels::rope_rows(xb, rows, heads, hd, cos, sin));
+    }
+    y
+}
+
+/// The differentiable mode's RoPE on CPU f32: the serving kernel forward, and as backward
+/// the rotation by the opposite angles (a rotation's transpose), where candle's
+/// composition (halves, negation, concatenation, two products and a sum) adds a node, a
+/// gradient and an accumulator each.
+struct RopeOp {
+    cos: Tensor,
+    sin: Tensor,
+    heads: usize,
+    head_dim: usize,
+    /// Positions per sample.
+    rows: usize,
+}
+
+impl RopeOp {
+    fn apply(&self, x: &[f32], sign: f32) -> candle_core::Result<Vec<f32>> {
+        let per = self.rows * self.heads * self.head_dim;
+        if per == 0 || !x.len().is_multiple_of(per) {
+            candle_core::bail!(
+                "lmoe-rope: {} values are not samples of {} rows of {} heads",
+                x.len(),
+                self.rows,
+                self.heads
+            );
+        }
+        with_cpu_f32(&[&self.cos, &self.sin], |t| {
+            let sin: Vec<f32> = t[1].iter().map(|v| sign * v).collect();
+            rotate(x, per, self.rows, self.heads, self.head_dim, t[0], &sin)
+        })
+        .ok_or_else(|| candle_core::Error::Msg("lmoe-rope: CPU f32 tables only".into()))
+    }
+}
+
+impl CustomOp1 for RopeOp {
+    fn name(&self) -> &'static str {
+        "lmoe-rope"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (x, _) = f32_rows(self.name(), s, l)?;
+        Ok((CpuStorage::F32(self.apply(x, 1.0)?), l.shape().clone()))
+    }
+
+    fn bwd(&self, x: &Tensor, _res: &Tensor, g: &Tensor) -> candle_core::Result<Option<Tensor>> {
+        let g = g.contiguous()?;
+        let d = with_cpu_f32(&[&g], |t| self.apply(t[0], -1.0))
+            .ok_or_else(|| candle_core::Error::Msg("lmoe-rope: CPU f32 contiguous tensors only".into()))??;
+        Ok(Some(Tensor::from_vec(d, x.shape(), x.device())?))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use candle_core::{Device, Var};
+
+    use super::*;
+
+    /// The fused RoPE's value and gradient against candle's differentiable composition, on
+    /// a batch of two.
+    #[test]
+    fn fused_rope_equals_candles_composition_with_gradient() {
+        let dev = Device::Cpu;
+        let mut rng = crate::rng::SeededRng::new(4);
+        let (b, s, heads, hd) = (2, 7, 3, 8);
+        let x = Var::from_vec(rng.normals(b * s * heads * hd), (b, s, heads * hd), &dev).unwrap();
+        let w = Tensor::from_vec(rng.normals(b * s * heads * hd), (b, s, heads * hd), &dev).unwrap();
+        let rope = |mode| Rope::new(hd, 16, 10000.0, &Target::new(&dev, mode)).unwrap();
+        let fused = rope(Mode::Differentiable).forward(&x, heads).unwrap();
+        let slow = rope(Mode::Portable).forward(&x, heads).unwrap();
+        let diff = |a: &Tensor, b: &Tensor| -> f32 {
+            (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar().unwrap()
+        };
+        assert!(diff(&fused, &slow) < 1e-5, "forward {}", diff(&fused, &slow));
+        let kernel = rope(Mode::Kernel).forward(&x, heads).unwrap();
+        assert!(diff(&kernel, &slow) < 1e-5, "kernel forward");
+        let gf = (&fused * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        let slow_d = {
+            let xh = x.reshape((b, s, heads, hd)).unwrap().transpose(1, 2).unwrap().contiguous().unwrap();
+            let r = rope(Mode::Portable);
+            let y =
+                candle_nn::rotary_emb::rope_slow(&xh, &r.cos.narrow(0, 0, s).unwrap(), &r.sin.narrow(0, 0, s).unwrap())
+                    .unwrap();
+            y.transpose(1, 2).unwrap().reshape((b, s, heads * hd)).unwrap()
+        };
+        let gs = (&slow_d * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        let (a, e) = (gf.get(x.as_tensor()).unwrap(), gs.get(x.as_tensor()).unwrap());
+        assert!(diff(a, e) < 1e-5, "gradient {}", diff(a, e));
     }
 }
