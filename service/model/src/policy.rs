@@ -4,11 +4,11 @@
 //! Each constructor asks [`Weights`] for its tensors by their checkpoint names, in the
 //! reference model's `state_dict()` order; that is the only place the names are written.
 
-use candle_core::Tensor;
+use candle_core::{Tensor, D};
 
 use crate::config::{PolicyConfig, N_VIEWS};
 use crate::error::{CandleContext, ModelError, Result};
-use crate::nn::{softmax_last_dim, Act, Attention, Cols, LayerNorm, Linear, Mode, RmsNorm, Rope};
+use crate::nn::{softmax_last_dim, swiglu, Act, Attention, Cols, LayerNorm, Linear, Mode, RmsNorm, Rope};
 use crate::rng::SeededRng;
 use crate::weights::{Role, TensorSpec, Weights};
 
@@ -87,6 +87,7 @@ struct LcvrLayer {
     q_heads: usize,
     kv_heads: usize,
     hidden: usize,
+    mode: Mode,
 }
 
 impl LcvrLayer {
@@ -116,22 +117,22 @@ impl LcvrLayer {
             q_heads: lc.q_heads,
             kv_heads: lc.kv_heads,
             hidden: lc.ffn_hidden,
+            mode: vb.mode(),
         })
     }
 
+    /// `x` (B, S, d) or (S, d).
     fn forward(&self, x: &Tensor, rope: &Rope) -> candle_core::Result<Tensor> {
-        let d = x.dim(1)?;
+        let d = x.dim(D::Minus1)?;
         let kvd = self.kv_heads * (d / self.q_heads);
         let h = self.attn_norm.forward(x)?;
         let q = rope.forward(&self.q.forward(&h)?, self.q_heads)?;
         let kv = self.kv.forward(&h)?;
-        let k = rope.forward(&kv.narrow(1, 0, kvd)?, self.kv_heads)?;
+        let k = rope.forward(&kv.narrow(D::Minus1, 0, kvd)?, self.kv_heads)?;
         let merged = self.attn.forward(Cols::new(&q, 0), Cols::new(&k, 0), Cols::new(&kv, kvd), false)?;
         let x = (x + self.o.forward(&merged)?)?;
         let gu = self.gate_up.forward(&self.ffn_norm.forward(&x)?)?;
-        let g = gu.narrow(1, 0, self.hidden)?.silu()?;
-        let u = gu.narrow(1, self.hidden, self.hidden)?;
-        x + self.down.forward(&(g * u)?)?
+        x + self.down.forward(&swiglu(&gu, self.hidden, self.mode)?)?
     }
 }
 
@@ -190,30 +191,43 @@ impl Lcvr {
 
     /// `vision_hidden` (10, N, Hv), view 0 the whole frame; `text_hidden` (T, Ht) -> (D,).
     pub fn forward(&self, vision_hidden: &Tensor, text_hidden: &Tensor) -> candle_core::Result<(Tensor, LcvrTrace)> {
-        let (nv, n, _) = vision_hidden.dims3()?;
+        let (z, t) = self.forward_batch(&vision_hidden.unsqueeze(0)?, &text_hidden.unsqueeze(0)?)?;
+        Ok((z.squeeze(0)?, LcvrTrace { f_vision: t.f_vision.squeeze(0)?, tokens_out: t.tokens_out.squeeze(0)? }))
+    }
+
+    /// [`Self::forward`] of `B` samples at once (one product per layer for the whole batch,
+    /// which is what makes a training step's products large): `vision_hidden` (B, 10, N,
+    /// Hv), `text_hidden` (B, T, Ht), every sample with the same `T` -> (B, D); the trace
+    /// keeps the batch dimension.
+    pub fn forward_batch(
+        &self,
+        vision_hidden: &Tensor,
+        text_hidden: &Tensor,
+    ) -> candle_core::Result<(Tensor, LcvrTrace)> {
+        let (b, nv, n, _) = vision_hidden.dims4()?;
         let v = self
             .vis_proj
             .forward(&self.vis_norm.forward(vision_hidden)?)?
             .broadcast_add(&self.view_embed.unsqueeze(1)?)?;
-        let d = v.dim(2)?;
-        let g = v.get(0)?;
-        let l = v.narrow(0, 1, nv - 1)?.reshape(((nv - 1) * n, d))?;
+        let d = v.dim(3)?;
+        let g = v.narrow(1, 0, 1)?.squeeze(1)?;
+        let l = v.narrow(1, 1, nv - 1)?.reshape((b, (nv - 1) * n, d))?;
         let f = (&g + self.fusion.cross_attn(&self.norm_q.forward(&g)?, &self.norm_kv.forward(&l)?)?)?;
         let f_vision = (&f + self.ff2.forward(&self.ff1.forward_act(&self.norm_ff.forward(&f)?, Act::GeluErf)?)?)?;
         let f_lang = self.lang_proj.forward(text_hidden)?;
         let mut x = Tensor::cat(
             &[
-                self.summary.clone(),
+                self.summary.unsqueeze(0)?.broadcast_as((b, 1, d))?,
                 f_vision.broadcast_add(&self.type_embed.get(0)?)?,
                 f_lang.broadcast_add(&self.type_embed.get(1)?)?,
             ],
-            0,
+            1,
         )?;
         for layer in &self.layers {
             x = layer.forward(&x, &self.rope)?;
         }
         let tokens_out = self.final_norm.forward(&x)?;
-        Ok((tokens_out.get(0)?, LcvrTrace { f_vision, tokens_out }))
+        Ok((tokens_out.narrow(1, 0, 1)?.squeeze(1)?, LcvrTrace { f_vision, tokens_out }))
     }
 }
 
@@ -318,19 +332,32 @@ impl Denoiser {
     }
 
     /// The observation half of the conditioning, `cond_obs_emb(s)` (1, D): constant over a
-    /// request's DDIM steps, so computed once.
+    /// request's DDIM steps, so computed once. `s` (B, S) gives (B, 1, D).
     pub fn cond_obs(&self, s: &Tensor) -> candle_core::Result<Tensor> {
-        self.cond_obs_emb.forward(&s.unsqueeze(0)?)
+        self.cond_obs_emb.forward(&s.unsqueeze(s.rank() - 1)?)
     }
 
     /// Returns `(memory, X_feat)`.
     pub fn forward(&self, sample: &Tensor, k: usize, cond_obs: &Tensor) -> candle_core::Result<(Tensor, Tensor)> {
-        let t = Tensor::from_vec(self.time_embedding(k), (1, self.d_model), sample.device())?;
-        let mut m = (Tensor::cat(&[&t, cond_obs], 0)? + &self.cond_pos_emb)?;
+        let (m, x) = self.forward_batch(&sample.unsqueeze(0)?, &[k], &cond_obs.unsqueeze(0)?)?;
+        Ok((m.squeeze(0)?, x.squeeze(0)?))
+    }
+
+    /// [`Self::forward`] of `B` samples, each at its own timestep: `sample` (B, L, Da),
+    /// `ks` (B), `cond_obs` (B, 1, D) -> `memory` (B, 2, D), `X_feat` (B, L, D).
+    pub fn forward_batch(
+        &self,
+        sample: &Tensor,
+        ks: &[usize],
+        cond_obs: &Tensor,
+    ) -> candle_core::Result<(Tensor, Tensor)> {
+        let t: Vec<f32> = ks.iter().flat_map(|&k| self.time_embedding(k)).collect();
+        let t = Tensor::from_vec(t, (ks.len(), 1, self.d_model), sample.device())?;
+        let mut m = Tensor::cat(&[&t, cond_obs], 1)?.broadcast_add(&self.cond_pos_emb)?;
         for l in &self.encoder {
             m = l.forward(&m)?;
         }
-        let mut x = self.input_emb.forward(sample)?.add(&self.pos_emb)?;
+        let mut x = self.input_emb.forward(sample)?.broadcast_add(&self.pos_emb)?;
         for l in &self.decoder {
             x = l.forward(&x, &m)?;
         }
@@ -370,9 +397,11 @@ impl Moe {
         })
     }
 
-    /// Gate probabilities `softmax(gate(mean_t X_feat))` (Ne,).
+    /// Gate probabilities `softmax(gate(mean_t X_feat))`: (Ne,) of `X_feat` (L, D), (B, Ne)
+    /// of (B, L, D).
     pub fn gate_probs(&self, x_feat: &Tensor) -> candle_core::Result<Tensor> {
-        softmax_last_dim(&self.gate.forward(&x_feat.mean_keepdim(0)?)?, self.mode)?.squeeze(0)
+        let t = x_feat.rank() - 2;
+        softmax_last_dim(&self.gate.forward(&x_feat.mean_keepdim(t)?)?, self.mode)?.squeeze(t)
     }
 
     /// Expert `i` only: `fc2(mish(fc1(x)))`, (L, M(1+2Da)).

@@ -6,7 +6,7 @@ use std::path::Path;
 
 use candle_core::{Tensor, Var};
 
-use super::objective::{losses, mdn_log_prob, min_norm_weights, quadratic, top_k, Losses, SampleTerms};
+use super::objective::{losses, mdn_log_probs, min_norm_weights, quadratic, top_k, Losses, SampleTerms};
 use crate::checkpoint::{CheckpointSource, FORMAT};
 use crate::ddim::Ddim;
 use crate::error::{CandleContext, ModelError, Result};
@@ -176,7 +176,7 @@ impl TrainModel {
 
     /// The losses of a batch (no gradients taken).
     pub fn losses(&self, batch: &[Sample], alpha: f64, beta: f64) -> Result<Losses> {
-        let terms = batch.iter().map(|s| self.sample_terms(s)).collect::<Result<Vec<_>>>()?;
+        let terms = batch_terms(&self.heads, &self.config, &self.alphas, batch)?;
         losses(&terms, alpha, beta).ctx("section-10 losses")
     }
 
@@ -198,7 +198,7 @@ impl TrainModel {
 
     /// One step's losses, plain gradients and update direction.
     pub fn step_grads(&self, batch: &[Sample], alpha: f64, beta: f64, modulation: Modulation) -> Result<StepGrads> {
-        let terms = batch.iter().map(|s| self.sample_terms(s)).collect::<Result<Vec<_>>>()?;
+        let terms = batch_terms(&self.heads, &self.config, &self.alphas, batch)?;
         let gates: Vec<Vec<f32>> =
             terms.iter().map(|t| t.gate.to_vec1::<f32>()).collect::<candle_core::Result<_>>().ctx("gates")?;
         let l = losses(&terms, alpha, beta).ctx("section-10 losses")?;
@@ -341,48 +341,102 @@ impl TrainModel {
 /// Section 10's forward for one sample on any heads (a trainer's, or a loaded policy's in
 /// kernel mode, to check the two agree): routing and the top-2 experts' likelihoods.
 pub fn sample_terms(heads: &PolicyHeads, c: &PolicyConfig, alphas: &[f32], s: &Sample) -> Result<SampleTerms> {
-    let (l, da, m) = (c.horizon, c.action_dim, c.moe.components);
-    if s.actions.len() != l * da || s.eps.len() != l * da || s.proprio.len() != c.proprio_dim {
-        return Err(ModelError::Training(format!(
-            "a training sample needs {} proprio values and {l} x {da} actions and noise; got {}, {} and {}",
-            c.proprio_dim,
-            s.proprio.len(),
-            s.actions.len(),
-            s.eps.len()
-        )));
+    let mut terms = batch_terms(heads, c, alphas, std::slice::from_ref(s))?;
+    terms.pop().ok_or_else(|| ModelError::Training("no terms for one sample".into()))
+}
+
+/// [`sample_terms`] of a batch, in its order. Samples whose instructions have the same
+/// number of text tokens go through the heads together, so each layer runs one product
+/// for all of them and each weight gets one gradient product instead of one per sample.
+pub fn batch_terms(
+    heads: &PolicyHeads,
+    c: &PolicyConfig,
+    alphas: &[f32],
+    batch: &[Sample],
+) -> Result<Vec<SampleTerms>> {
+    let mut groups: Vec<(usize, Vec<usize>)> = Vec::new();
+    for (i, s) in batch.iter().enumerate() {
+        let t = s.text_hidden.dims().first().copied().unwrap_or(0);
+        match groups.iter_mut().find(|(n, _)| *n == t) {
+            Some((_, g)) => g.push(i),
+            None => groups.push((t, vec![i])),
+        }
     }
-    let k = s.k;
-    let ab: f32 =
-        *alphas.get(k).ok_or_else(|| ModelError::Training(format!("timestep {k} outside 0..{}", alphas.len())))?;
+    let mut out: Vec<Option<SampleTerms>> = vec![None; batch.len()];
+    for (_, idx) in groups {
+        let group: Vec<&Sample> = idx.iter().map(|&i| &batch[i]).collect();
+        for (i, t) in idx.into_iter().zip(group_terms(heads, c, alphas, &group)?) {
+            out[i] = Some(t);
+        }
+    }
+    out.into_iter().map(|t| t.ok_or_else(|| ModelError::Training("a sample lost its terms".into()))).collect()
+}
+
+/// One group of samples with equally long instructions, through the heads as one batch.
+fn group_terms(heads: &PolicyHeads, c: &PolicyConfig, alphas: &[f32], batch: &[&Sample]) -> Result<Vec<SampleTerms>> {
+    let (l, da, m) = (c.horizon, c.action_dim, c.moe.components);
     let nz = &heads.normalizer;
-    let (sa, sb) = (ab.sqrt(), (1.0 - ab).sqrt());
-    let x: Vec<f32> = s
-        .actions
-        .iter()
-        .zip(&s.eps)
-        .enumerate()
-        .map(|(i, (&a, &e))| {
+    let b = batch.len();
+    let (mut x, mut eps, mut proprio, mut ks) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for s in batch {
+        if s.actions.len() != l * da || s.eps.len() != l * da || s.proprio.len() != c.proprio_dim {
+            return Err(ModelError::Training(format!(
+                "a training sample needs {} proprio values and {l} x {da} actions and noise; got {}, {} and {}",
+                c.proprio_dim,
+                s.proprio.len(),
+                s.actions.len(),
+                s.eps.len()
+            )));
+        }
+        let k = s.k;
+        let ab: f32 =
+            *alphas.get(k).ok_or_else(|| ModelError::Training(format!("timestep {k} outside 0..{}", alphas.len())))?;
+        let (sa, sb) = (ab.sqrt(), (1.0 - ab).sqrt());
+        x.extend(s.actions.iter().zip(&s.eps).enumerate().map(|(i, (&a, &e))| {
             let (lo, hi) = (nz.action_min[i % da], nz.action_max[i % da]);
             let a = 2.0 * (a - lo) / (hi - lo).max(1e-4) - 1.0;
             sa * a + sb * e
-        })
-        .collect();
-    let dev = s.vision_hidden.device();
-    let x = Tensor::from_vec(x, (l, da), dev).ctx("noisy actions")?;
-    let eps = Tensor::from_vec(s.eps.clone(), (l, da), dev).ctx("target noise")?;
-    let (z, _) = heads.lcvr.forward(&s.vision_hidden, &s.text_hidden).ctx("LCVR")?;
-    let p = Tensor::from_vec(nz.normalize_proprio(&s.proprio), c.proprio_dim, dev).ctx("proprio")?;
-    let state = Tensor::cat(&[z, p], 0).ctx("state vector")?;
-    let cond = heads.denoiser.cond_obs(&state).ctx("condition")?;
-    let (_, x_feat) = heads.denoiser.forward(&x, k, &cond).ctx("denoiser")?;
-    let gate = heads.moe.gate_probs(&x_feat).ctx("gate")?;
-    let top = top_k(&gate.to_vec1::<f32>().ctx("gate values")?, 2);
-    let mut log_p = BTreeMap::new();
-    for &i in &top {
-        let out = heads.moe.expert(i, &x_feat).ctx("expert")?;
-        log_p.insert(i, mdn_log_prob(&out, &eps, m, da, c.moe.sigma_min).ctx("MDN likelihood")?);
+        }));
+        eps.extend_from_slice(&s.eps);
+        proprio.extend(nz.normalize_proprio(&s.proprio));
+        ks.push(k);
     }
-    Ok(SampleTerms { gate, top, log_p })
+    let Some(first) = batch.first() else { return Ok(Vec::new()) };
+    let dev = first.vision_hidden.device();
+    let x = Tensor::from_vec(x, (b, l, da), dev).ctx("noisy actions")?;
+    let eps = Tensor::from_vec(eps, (b, l, da), dev).ctx("target noise")?;
+    let stack = |f: fn(&Sample) -> &Tensor, what: &'static str| {
+        Tensor::stack(&batch.iter().map(|s| f(s)).collect::<Vec<_>>(), 0).ctx(what)
+    };
+    let vision = stack(|s| &s.vision_hidden, "a batch of vision features")?;
+    let text = stack(|s| &s.text_hidden, "a batch of text features")?;
+    let (z, _) = heads.lcvr.forward_batch(&vision, &text).ctx("LCVR")?;
+    let p = Tensor::from_vec(proprio, (b, c.proprio_dim), dev).ctx("proprio")?;
+    let state = Tensor::cat(&[z, p], 1).ctx("state vectors")?;
+    let cond = heads.denoiser.cond_obs(&state).ctx("condition")?;
+    let (_, x_feat) = heads.denoiser.forward_batch(&x, &ks, &cond).ctx("denoiser")?;
+    let gates = heads.moe.gate_probs(&x_feat).ctx("gate")?;
+    let gate_values = gates.to_vec2::<f32>().ctx("gate values")?;
+    let tops: Vec<Vec<usize>> = gate_values.iter().map(|g| top_k(g, 2)).collect();
+    let mut log_p: Vec<BTreeMap<usize, Tensor>> = vec![BTreeMap::new(); b];
+    for e in 0..c.moe.experts {
+        let routed: Vec<u32> = (0..b).filter(|&i| tops[i].contains(&e)).map(|i| i as u32).collect();
+        if routed.is_empty() {
+            continue;
+        }
+        let idx = Tensor::new(routed.as_slice(), dev).ctx("routing indices")?;
+        let out = heads.moe.expert(e, &x_feat.index_select(&idx, 0).ctx("routed features")?).ctx("expert")?;
+        let eps_e = eps.index_select(&idx, 0).ctx("routed noise")?;
+        let lp = mdn_log_probs(&out, &eps_e, m, da, c.moe.sigma_min).ctx("MDN likelihood")?;
+        for (j, &i) in routed.iter().enumerate() {
+            log_p[i as usize].insert(e, lp.get(j).ctx("a likelihood")?);
+        }
+    }
+    tops.into_iter()
+        .zip(log_p)
+        .enumerate()
+        .map(|(i, (top, log_p))| Ok(SampleTerms { gate: gates.get(i).ctx("a sample's gate")?, top, log_p }))
+        .collect()
 }
 
 /// The value of a one-element tensor (a loss) as f64.

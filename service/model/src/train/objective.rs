@@ -17,16 +17,24 @@ fn logsumexp_last(x: &Tensor) -> candle_core::Result<Tensor> {
 /// section 6): `sum_t logsumexp_m(log_softmax(alpha) + sum_d log N(eps; mu, sigma))` with
 /// `sigma = exp(log_sigma) + sigma_min`. A scalar tensor.
 pub fn mdn_log_prob(out: &Tensor, eps: &Tensor, m: usize, da: usize, sigma_min: f64) -> candle_core::Result<Tensor> {
-    let l = out.dim(0)?;
+    mdn_log_probs(&out.unsqueeze(0)?, &eps.unsqueeze(0)?, m, da, sigma_min)?.squeeze(0)
+}
+
+/// [`mdn_log_prob`] of `n` samples at once: `out` (n, L, M(1 + 2 Da)), `eps` (n, L, Da) ->
+/// (n,).
+pub fn mdn_log_probs(out: &Tensor, eps: &Tensor, m: usize, da: usize, sigma_min: f64) -> candle_core::Result<Tensor> {
+    let (n, l, w) = out.dims3()?;
+    let rows = n * l;
+    let out = out.reshape((rows, w))?;
     let alpha = out.narrow(1, 0, m)?;
-    let mu = out.narrow(1, m, m * da)?.reshape((l, m, da))?;
-    let log_sigma = out.narrow(1, m + m * da, m * da)?.reshape((l, m, da))?;
+    let mu = out.narrow(1, m, m * da)?.reshape((rows, m, da))?;
+    let log_sigma = out.narrow(1, m + m * da, m * da)?.reshape((rows, m, da))?;
     let sigma = (log_sigma.exp()? + sigma_min)?;
-    let z = eps.unsqueeze(1)?.broadcast_sub(&mu)?.div(&sigma)?;
+    let z = eps.reshape((rows, da))?.unsqueeze(1)?.broadcast_sub(&mu)?.div(&sigma)?;
     let half_log_2pi = 0.5 * (2.0 * std::f64::consts::PI).ln();
-    let log_n = (((z.sqr()? * -0.5)? - sigma.log()?)? - half_log_2pi)?.sum(D::Minus1)?; // (L, M)
+    let log_n = (((z.sqr()? * -0.5)? - sigma.log()?)? - half_log_2pi)?.sum(D::Minus1)?; // (nL, M)
     let log_pi = alpha.broadcast_sub(&logsumexp_last(&alpha)?.unsqueeze(1)?)?;
-    logsumexp_last(&(log_pi + log_n)?)?.sum_all()
+    logsumexp_last(&(log_pi + log_n)?)?.reshape((n, l))?.sum(1)
 }
 
 /// The `k` largest entries of `g`, largest first; ties go to the lowest index.
