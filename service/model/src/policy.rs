@@ -204,14 +204,21 @@ impl Lcvr {
         vision_hidden: &Tensor,
         text_hidden: &Tensor,
     ) -> candle_core::Result<(Tensor, LcvrTrace)> {
-        let (b, nv, n, _) = vision_hidden.dims4()?;
-        let v = self
-            .vis_proj
-            .forward(&self.vis_norm.forward(vision_hidden)?)?
-            .broadcast_add(&self.view_embed.unsqueeze(1)?)?;
-        let d = v.dim(3)?;
-        let g = v.narrow(1, 0, 1)?.squeeze(1)?;
-        let l = v.narrow(1, 1, nv - 1)?.reshape((b, (nv - 1) * n, d))?;
+        let (b, nv, n, hv) = vision_hidden.dims4()?;
+        // The global view and the locals are split while still frozen features (outside
+        // the graph), and each view's embedding rides in the projection's bias: no slice,
+        // reshape or broadcast of a trained activation, each of which would cost a
+        // zero-padded gradient and an accumulator in the backward pass.
+        let project = |x: Tensor, first: usize, views: usize| {
+            self.vis_proj.forward_grouped_bias(
+                &self.vis_norm.forward(&x)?,
+                &self.view_embed.narrow(0, first, views)?,
+                n,
+            )
+        };
+        let g = project(vision_hidden.narrow(1, 0, 1)?.reshape((b, n, hv))?, 0, 1)?;
+        let l = project(vision_hidden.narrow(1, 1, nv - 1)?.reshape((b, (nv - 1) * n, hv))?, 1, nv - 1)?;
+        let d = g.dim(2)?;
         let f = (&g + self.fusion.cross_attn(&self.norm_q.forward(&g)?, &self.norm_kv.forward(&l)?)?)?;
         let f_vision = (&f + self.ff2.forward(&self.ff1.forward_act(&self.norm_ff.forward(&f)?, Act::GeluErf)?)?)?;
         let f_lang = self.lang_proj.forward(text_hidden)?;

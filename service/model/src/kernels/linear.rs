@@ -159,6 +159,23 @@ pub fn linear_backward(
     (dx, dw, db)
 }
 
+/// Column sums of the rows of `g` (rows of `n`) by group: row `r` adds into group
+/// `(r / group_rows) % groups`; `(groups, n)`, summed in f64.
+///
+/// # Panics
+/// If `g` is not whole rows of `n`, or `group_rows` is 0.
+pub fn grouped_column_sums(g: &[f32], n: usize, group_rows: usize, groups: usize) -> Vec<f32> {
+    assert!(n > 0 && g.len().is_multiple_of(n) && group_rows > 0, "g is rows of n, groups of rows");
+    let mut s = vec![0f64; groups * n];
+    for (r, gr) in g.chunks_exact(n).enumerate() {
+        let o = (r / group_rows) % groups * n;
+        for (d, &v) in s[o..o + n].iter_mut().zip(gr) {
+            *d += v as f64;
+        }
+    }
+    s.into_iter().map(|v| v as f32).collect()
+}
+
 /// One block of [`act_backward`].
 #[inline(always)]
 fn act_backward_body(z: &[f32], g: &[f32], d: &mut [f32], act: Act) {

@@ -103,6 +103,31 @@ impl Linear {
         self.forward_act(x, Act::None)
     }
 
+    /// `x W^T + b + e[(r / group_rows) % G]` for row `r` of `x` (flattened over its leading
+    /// dimensions) and `e` (G, n): per-view embeddings added to a projection shared by the
+    /// views, with `group_rows` tokens per view. In differentiable mode on CPU f32 one op
+    /// (the embedding folded into the bias, its gradient the rows' sums per view), where a
+    /// broadcast add would add a node, a gradient and an accumulator the size of the output.
+    pub fn forward_grouped_bias(&self, x: &Tensor, e: &Tensor, group_rows: usize) -> candle_core::Result<Tensor> {
+        let (groups, n) = e.dims2()?;
+        if self.mode == Mode::Differentiable && x.device().is_cpu() && x.dtype() == DType::F32 && group_rows > 0 {
+            let w = self.w.get()?;
+            let bias = match self.b.as_ref().map(Param::get).transpose()? {
+                Some(b) => e.broadcast_add(&b)?,
+                None => e.clone(),
+            };
+            return x.contiguous()?.apply_op3(&w, &bias, LinearOp { group_rows });
+        }
+        let y = self.forward(x)?;
+        let dims = y.dims().to_vec();
+        let rows = y.elem_count() / n.max(1);
+        let per = groups * group_rows;
+        if group_rows == 0 || rows % per != 0 {
+            candle_core::bail!("linear: {rows} rows are not groups of {groups} x {group_rows}");
+        }
+        y.reshape((rows / per, groups, group_rows, n))?.broadcast_add(&e.unsqueeze(1)?)?.reshape(dims)
+    }
+
     /// `act(x W^T + b)`.
     pub fn forward_act(&self, x: &Tensor, act: Act) -> candle_core::Result<Tensor> {
         let w = self.w.get()?;
@@ -133,8 +158,8 @@ impl Linear {
             // and a zero-filled accumulator the size of the activations.
             let x = x.contiguous()?;
             let z = match &b {
-                Some(b) => x.apply_op3(&w, b, LinearOp)?,
-                None => x.apply_op2(&w, LinearOp)?,
+                Some(b) => x.apply_op3(&w, b, LinearOp { group_rows: 0 })?,
+                None => x.apply_op2(&w, LinearOp { group_rows: 0 })?,
             };
             return if act == Act::None { Ok(z) } else { z.apply_op1(ActOp(act)) };
         }
@@ -156,9 +181,22 @@ impl Linear {
 /// kernel forward and one backward ([`kernels::linear::linear_backward`]: two `gemm`s and
 /// a column sum), where candle's composition (transpose, matmul, broadcast add) adds a
 /// node, a gradient and a zero-filled accumulator per step.
-struct LinearOp;
+/// With `group_rows > 0` the bias is `(G, n)`: row `r` takes bias row `(r / group_rows) % G`
+/// (a per-view embedding folded into the projection's bias).
+struct LinearOp {
+    group_rows: usize,
+}
 
 impl LinearOp {
+    /// Bias rows a bias of `len` values holds for `n` outputs, or an error.
+    fn groups(&self, len: usize, n: usize) -> candle_core::Result<usize> {
+        let g = len / n.max(1);
+        if g == 0 || g * n != len || (g > 1 && self.group_rows == 0) {
+            candle_core::bail!("lmoe-linear: a bias of {len} values for {n} outputs");
+        }
+        Ok(g)
+    }
+
     fn forward(
         &self,
         x: (&CpuStorage, &Layout),
@@ -168,34 +206,59 @@ impl LinearOp {
         let (xs, k) = f32_rows("lmoe-linear", x.0, x.1)?;
         let (ws, wk) = f32_rows("lmoe-linear", w.0, w.1)?;
         let n = w.1.dims().first().copied().unwrap_or(0);
-        if wk != k || b.is_some_and(|b| b.len() != n) || x.1.dims().is_empty() || w.1.dims().len() != 2 {
+        if wk != k || x.1.dims().is_empty() || w.1.dims().len() != 2 {
             candle_core::bail!("lmoe-linear: x {:?}, w {:?} and bias do not fit", x.1.dims(), w.1.dims());
         }
+        let groups = b.map(|b| self.groups(b.len(), n)).transpose()?.unwrap_or(1);
         let rows = xs.len() / k.max(1);
         let mut out = x.1.dims().to_vec();
         *out.last_mut().expect("rank >= 1") = n;
-        Ok((CpuStorage::F32(kernels::linear(xs, rows, k, ws, n, b, Act::None)), Shape::from(out)))
+        let mut y = kernels::linear(xs, rows, k, ws, n, b.filter(|_| groups == 1), Act::None);
+        if let Some(b) = b.filter(|_| groups > 1) {
+            for (r, yr) in y.chunks_exact_mut(n).enumerate() {
+                let g = (r / self.group_rows) % groups;
+                yr.iter_mut().zip(&b[g * n..(g + 1) * n]).for_each(|(y, b)| *y += b);
+            }
+        }
+        Ok((CpuStorage::F32(y), Shape::from(out)))
     }
 
+    /// `bias`: the bias tensor, whose shape the bias gradient takes.
     fn grads(
         &self,
         x: &Tensor,
         w: &Tensor,
         g: &Tensor,
-        bias: bool,
+        bias: Option<&Tensor>,
     ) -> candle_core::Result<(Option<Tensor>, Tensor, Option<Tensor>)> {
         let (n, k) = w.dims2()?;
         let rows = x.elem_count() / k.max(1);
         let g = g.contiguous()?;
+        let groups = bias.map(|b| self.groups(b.elem_count(), n)).transpose()?.unwrap_or(1);
         // An input outside the graph (frozen features) takes no gradient: no product, and
         // no zero-filled accumulator for candle to add it into.
         let with_dx = x.track_op();
         let (dx, dw, db) = with_cpu_f32(&[x, w, &g], |s| {
-            kernels::linear::linear_backward(s[0], (rows, k, n), s[1], s[2], bias, with_dx)
+            let (dx, dw, db) = kernels::linear::linear_backward(
+                s[0],
+                (rows, k, n),
+                s[1],
+                s[2],
+                bias.is_some() && groups == 1,
+                with_dx,
+            );
+            let db = match bias {
+                Some(_) if groups > 1 => Some(kernels::linear::grouped_column_sums(s[2], n, self.group_rows, groups)),
+                _ => db,
+            };
+            (dx, dw, db)
         })
         .ok_or_else(|| candle_core::Error::Msg("lmoe-linear: CPU f32 contiguous tensors only".into()))?;
         let dev = x.device();
-        let db = db.map(|d| Tensor::from_vec(d, n, dev)).transpose()?;
+        let db = match (db, bias) {
+            (Some(d), Some(b)) => Some(Tensor::from_vec(d, b.shape(), dev)?),
+            _ => None,
+        };
         let dx = dx.map(|d| Tensor::from_vec(d, x.shape(), dev)).transpose()?;
         Ok((dx, Tensor::from_vec(dw, (n, k), dev)?, db))
     }
@@ -223,7 +286,7 @@ impl CustomOp2 for LinearOp {
         _res: &Tensor,
         g: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
-        let (dx, dw, _) = self.grads(x, w, g, false)?;
+        let (dx, dw, _) = self.grads(x, w, g, None)?;
         Ok((dx, Some(dw)))
     }
 }
@@ -250,11 +313,11 @@ impl CustomOp3 for LinearOp {
         &self,
         x: &Tensor,
         w: &Tensor,
-        _b: &Tensor,
+        b: &Tensor,
         _res: &Tensor,
         g: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let (dx, dw, db) = self.grads(x, w, g, true)?;
+        let (dx, dw, db) = self.grads(x, w, g, Some(b))?;
         Ok((dx, Some(dw), db))
     }
 }
@@ -344,5 +407,34 @@ mod tests {
         let gs = (&slow * &w).unwrap().sum_all().unwrap().backward().unwrap();
         let (a, e) = (gf.get(gu.as_tensor()).unwrap(), gs.get(gu.as_tensor()).unwrap());
         assert!(diff(a, e) < 1e-4, "gradient {}", diff(a, e));
+    }
+
+    /// A projection with per-view embeddings in its bias, fused (differentiable mode)
+    /// against the plain projection plus a broadcast add (portable mode): values and the
+    /// gradients of the input, the weight, the bias and the embeddings.
+    #[test]
+    fn grouped_bias_equals_a_broadcast_add_with_gradients() {
+        let dev = Device::Cpu;
+        let mut rng = crate::rng::SeededRng::new(21);
+        let (b, views, tokens, k, n) = (2, 3, 5, 7, 6);
+        let rows = b * views * tokens;
+        let x = Var::from_vec(rng.normals(rows * k), (b, views * tokens, k), &dev).unwrap();
+        let w = Var::from_vec(rng.normals(n * k), (n, k), &dev).unwrap();
+        let bias = Var::from_vec(rng.normals(n), n, &dev).unwrap();
+        let e = Var::from_vec(rng.normals(views * n), (views, n), &dev).unwrap();
+        let up = Tensor::from_vec(rng.normals(rows * n), (b, views * tokens, n), &dev).unwrap();
+        let lin = |mode| Linear::from_tensors(w.as_tensor().clone(), Some(bias.as_tensor().clone()), mode);
+        let fused = lin(Mode::Differentiable).forward_grouped_bias(&x, &e, tokens).unwrap();
+        let plain = lin(Mode::Portable).forward_grouped_bias(&x, &e, tokens).unwrap();
+        let diff = |a: &Tensor, b: &Tensor| -> f32 {
+            (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar().unwrap()
+        };
+        assert!(diff(&fused, &plain) < 1e-5, "forward {}", diff(&fused, &plain));
+        let gf = (&fused * &up).unwrap().sum_all().unwrap().backward().unwrap();
+        let gp = (&plain * &up).unwrap().sum_all().unwrap().backward().unwrap();
+        for (name, v) in [("x", &x), ("w", &w), ("bias", &bias), ("e", &e)] {
+            let (a, p) = (gf.get(v.as_tensor()).unwrap(), gp.get(v.as_tensor()).unwrap());
+            assert!(diff(a, p) < 1e-4, "gradient of {name}: {}", diff(a, p));
+        }
     }
 }
