@@ -122,18 +122,33 @@ pub struct Train {
 
 /// One frame's backbone features, cached on disk under the backbone's hash, the frame's
 /// hash and the view size, so later runs and sweeps skip the backbone.
-fn vision_features(engine: &Engine, bb: &Backbone, png: &[u8], cache: &Path) -> Result<Tensor> {
-    let key = xxhash_rust::xxh3::xxh3_64(png);
+fn vision_features(
+    engine: &Engine,
+    bb: &Backbone,
+    pixels: &lmoe_data::Pixels,
+    (h, w): (usize, usize),
+    cache: &Path,
+) -> Result<Tensor> {
+    let (bytes, kind) = match pixels {
+        lmoe_data::Pixels::Png(b) => (*b, ""),
+        lmoe_data::Pixels::Rgb(b) => (b.as_slice(), "-rgb"),
+    };
+    let key = xxhash_rust::xxh3::xxh3_64(bytes);
     let size = bb.config.vision_config.image_size;
-    let path = cache.join(format!("{:016x}", bb.content_hash)).join(format!("{key:016x}-{size}.safetensors"));
+    let path = cache.join(format!("{:016x}", bb.content_hash)).join(format!("{key:016x}{kind}-{size}.safetensors"));
     if let Ok(t) = candle_core::safetensors::load(&path, &Device::Cpu) {
         if let Some(v) = t.get("vision_hidden") {
             return Ok(v.clone());
         }
     }
-    let img = image::load_from_memory(png).context("decoding a frame")?.to_rgb8();
-    let (w, h) = img.dimensions();
-    let pixels = engine.preprocess(&FrameRef::rgb(img.as_raw(), w as usize, h as usize))?;
+    let pixels = match pixels {
+        lmoe_data::Pixels::Png(png) => {
+            let img = image::load_from_memory(png).context("decoding a frame")?.to_rgb8();
+            let (w, h) = img.dimensions();
+            engine.preprocess(&FrameRef::rgb(img.as_raw(), w as usize, h as usize))?
+        }
+        lmoe_data::Pixels::Rgb(rgb) => engine.preprocess(&FrameRef::rgb(rgb, w, h))?,
+    };
     let pv = Tensor::from_vec(pixels, (lmoe_model::N_VIEWS, 3, size, size), &bb.device)?;
     let v = bb.vision_hidden(&pv)?.to_device(&Device::Cpu)?;
     if let Some(dir) = path.parent() {
@@ -173,8 +188,9 @@ fn items(
             }
         };
         let n = ep.frames.len();
-        for t in 0..n {
-            let vh = vision_features(engine, bb, &ep.frames[t].png, cache)
+        let images = ds.episode_pixels(e).with_context(|| format!("episode {}'s frames", ep.index))?;
+        for (t, px) in images.iter().enumerate() {
+            let vh = vision_features(engine, bb, px, ds.image_hw, cache)
                 .with_context(|| format!("episode {} frame {t}", ep.index))?;
             let actions = (0..c.horizon).flat_map(|k| ep.frames[(t + k).min(n - 1)].action.iter().copied()).collect();
             out.push(Item { vision_hidden: vh, text_hidden: th.clone(), proprio: ep.frames[t].state.clone(), actions });

@@ -8,7 +8,7 @@ use std::path::Path;
 use std::time::Duration;
 
 use lmoe_client::{ControlClient, Peer};
-use lmoe_data::{Dataset, Episode, Frame};
+use lmoe_data::{Dataset, Episode, Frame, FrameImage};
 use lmoe_model::rng::SeededRng;
 use lmoe_schema::Status;
 use lmoe_tests::{
@@ -45,7 +45,7 @@ fn dataset(state_dim: usize) -> Dataset {
                     Frame {
                         state: (0..state_dim).map(|d| 0.1 * d as f32 + dir * 0.05 * t as f32).collect(),
                         action: (0..7).map(|d| dir * (0.2 + 0.01 * d as f32) + 0.02 * t as f32).collect(),
-                        png: png(128, 96, (e * 10 + t) as u64),
+                        image: FrameImage::Png(png(128, 96, (e * 10 + t) as u64)),
                     }
                 })
                 .collect(),
@@ -198,6 +198,53 @@ fn train_refuses_data_that_does_not_fit_the_config_in_one_line() {
     let (ok, _, err) = train(&data2, &tmp.path().join("out2"), &["--steps", "2"]);
     assert!(
         !ok && err.contains("data/chunk-000/file-000.parquet row 8 column 'observation.state': non-finite"),
+        "{err}"
+    );
+}
+
+/// A camera recorded as video trains exactly as the same frames stored as PNG (the
+/// writer's encoding is lossless, so the features and every step are the same), and
+/// without ffmpeg `lmoe train` says in one line which feature needs it and how to get it.
+/// Skips without ffmpeg (`LMOE_FFMPEG` or `ffmpeg` on the PATH) unless
+/// `LMOE_REQUIRE_FFMPEG` is set, as CI sets it.
+#[test]
+fn a_video_camera_trains_as_its_images_and_without_ffmpeg_says_how_to_get_it() {
+    if !lmoe_data::video::ffmpeg_available() {
+        assert!(
+            std::env::var_os("LMOE_REQUIRE_FFMPEG").is_none(),
+            "LMOE_REQUIRE_FFMPEG is set, but ffmpeg does not run"
+        );
+        eprintln!("skipped: no ffmpeg (set LMOE_FFMPEG)");
+        return;
+    }
+    let tmp = TempDir::new("train-video");
+    let ds = dataset(7);
+    let (img, vid) = (tmp.path().join("img"), tmp.path().join("vid"));
+    lmoe_data::write(&img, &ds).unwrap();
+    lmoe_data::write_video(&vid, &ds).unwrap();
+    let args = |data: &Path, out: &Path| {
+        let v = ["train", "--data", data.to_str().unwrap(), "--config", "tiny", "--backbone", "tiny", "--out"];
+        let mut v: Vec<String> = v.iter().map(|s| s.to_string()).collect();
+        v.push(out.to_str().unwrap().to_string());
+        v.extend(["--batch", "4", "--steps", "2", "--seed", "4", "--val-fraction", "0"].map(String::from));
+        v
+    };
+    let run = |data: &Path, out: &Path, env: &[(&str, &str)]| {
+        let a = args(data, out);
+        run_lmoe(&a.iter().map(String::as_str).collect::<Vec<_>>(), env)
+    };
+    let (ok, _, err) = run(&img, &tmp.path().join("out-img"), &[]);
+    assert!(ok, "images: {err}");
+    let (ok, _, err) = run(&vid, &tmp.path().join("out-vid"), &[]);
+    assert!(ok, "video: {err}");
+    let policy = |d: &str| tensors(&tmp.path().join(d).join("policy.safetensors"));
+    assert_eq!(policy("out-img"), policy("out-vid"), "video and PNG frames train to different weights");
+    let (ok, _, err) = run(&vid, &tmp.path().join("out-none"), &[("LMOE_FFMPEG", "/nonexistent/ffmpeg")]);
+    assert!(!ok && err.trim().lines().count() == 1, "{err}");
+    assert!(
+        err.contains("camera 'observation.images.top' is stored as video")
+            && err.contains("pip install imageio-ffmpeg")
+            && err.contains("LMOE_FFMPEG"),
         "{err}"
     );
 }

@@ -10,15 +10,18 @@
 //! ```
 //!
 //! [`read`] loads a dataset's proprio (`observation.state`), actions (`action`), task text
-//! and one camera's frames (`observation.images.<camera>`, PNG bytes stored in the parquet);
-//! every defect is a [`DataError`] naming the file, row and column. [`write`] writes the
-//! same layout (the simulator records its demonstrations with it). Nothing here knows
-//! tensors or the policy.
+//! and one camera's frames (`observation.images.<camera>`: PNG bytes stored in the parquet,
+//! or frames of `videos/<camera>/chunk-*/file-*.mp4` that [`Dataset::episode_pixels`]
+//! decodes through an `ffmpeg` subprocess, [`video`]); every defect is a [`DataError`]
+//! naming the file, row and column. [`write`] and [`write_video`] write the same layout
+//! (the simulator records its demonstrations with them). Nothing here knows tensors or the
+//! policy.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 mod parquet_io;
+pub mod video;
 
 pub use parquet_io::{read_rows, Cell};
 
@@ -54,6 +57,8 @@ pub const ACTION: &str = "action";
 pub const IMAGES: &str = "observation.images.";
 pub const CODEBASE_VERSION: &str = "v3.0";
 const DATA_PATH: &str = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet";
+/// LeRobot v3's video path template.
+pub const VIDEO_PATH: &str = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4";
 
 /// One feature of `meta/info.json`.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -64,6 +69,16 @@ pub struct Feature {
     pub names: serde_json::Value,
 }
 
+/// Where a frame's image is.
+#[derive(Debug, Clone, PartialEq)]
+pub enum FrameImage {
+    /// PNG bytes stored in the parquet (dtype `image`).
+    Png(Vec<u8>),
+    /// Frame `index` of a video file (dtype `video`), decoded when asked for
+    /// ([`Dataset::episode_pixels`]).
+    Video { file: PathBuf, index: usize },
+}
+
 /// One frame of an episode.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Frame {
@@ -71,8 +86,17 @@ pub struct Frame {
     pub state: Vec<f32>,
     /// Raw action (`action`).
     pub action: Vec<f32>,
-    /// The camera's frame as PNG bytes.
-    pub png: Vec<u8>,
+    /// The camera's frame.
+    pub image: FrameImage,
+}
+
+/// A frame's pixels as a trainer reads them.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Pixels<'a> {
+    /// PNG bytes, to decode.
+    Png(&'a [u8]),
+    /// Decoded RGB, `h x w x 3`, the dataset's `image_hw`.
+    Rgb(Vec<u8>),
 }
 
 /// One episode: its task's text and its frames in `frame_index` order.
@@ -99,6 +123,35 @@ pub struct Dataset {
 impl Dataset {
     pub fn frames(&self) -> usize {
         self.episodes.iter().map(|e| e.frames.len()).sum()
+    }
+
+    /// Episode `e`'s frames in order: PNG bytes as stored, video frames decoded (one
+    /// ffmpeg run per stretch of consecutive frames of one file).
+    pub fn episode_pixels(&self, e: usize) -> Result<Vec<Pixels<'_>>> {
+        let ep = self.episodes.get(e).ok_or_else(|| DataError::file("", format!("no episode {e}")))?;
+        let mut out = Vec::with_capacity(ep.frames.len());
+        let mut i = 0;
+        while i < ep.frames.len() {
+            match &ep.frames[i].image {
+                FrameImage::Png(b) => {
+                    out.push(Pixels::Png(b));
+                    i += 1;
+                }
+                FrameImage::Video { file, index } => {
+                    let run = ep.frames[i..]
+                        .iter()
+                        .enumerate()
+                        .take_while(|(j, f)| {
+                            matches!(&f.image, FrameImage::Video { file: g, index: k } if g == file && *k == index + j)
+                        })
+                        .count();
+                    let frames = video::decode(file, self.fps, *index, run, self.image_hw)?;
+                    out.extend(frames.into_iter().map(Pixels::Rgb));
+                    i += run;
+                }
+            }
+        }
+        Ok(out)
     }
 }
 
@@ -164,17 +217,13 @@ fn pick_camera(info: &serde_json::Value, info_path: &Path, camera: Option<&str>)
     let f = feature(info, info_path, &key)?.ok_or_else(|| DataError::file(info_path, format!("no feature '{key}'")))?;
     match f.dtype.as_str() {
         "image" => {}
-        "video" => {
+        "video" if video::ffmpeg_available() => {}
+        "video" => return Err(video::missing(info_path, &key)),
+        other => {
             return Err(DataError::file(
                 info_path,
-                format!(
-                    "camera '{key}' is stored as video; lmoe reads image features (PNG bytes in the parquet) only: \
-                     convert the dataset with images (LeRobot's `video=False`), or decode the videos to images first"
-                ),
+                format!("camera '{key}' has dtype '{other}', expected 'image' or 'video'"),
             ))
-        }
-        other => {
-            return Err(DataError::file(info_path, format!("camera '{key}' has dtype '{other}', expected 'image'")))
         }
     }
     if f.shape.len() != 3 || f.shape[2] != 3 {
@@ -229,6 +278,17 @@ pub fn read(root: &Path, camera: Option<&str>) -> Result<Dataset> {
     let action_dim = vector_dim(feature(&info, &info_path, ACTION)?, &info_path, ACTION)?;
     let (cam_key, cam) = pick_camera(&info, &info_path, camera)?;
     let image_hw = (cam.shape[0], cam.shape[1]);
+    let is_video = cam.dtype == "video";
+    let video_path = match info.get("video_path").and_then(|v| v.as_str()) {
+        Some(t) => t.to_string(),
+        None if is_video => {
+            return Err(DataError::file(&info_path, format!("camera '{cam_key}' is video, but there is no video_path")))
+        }
+        None => String::new(),
+    };
+    if is_video && fps <= 0.0 {
+        return Err(DataError::file(&info_path, "a video camera needs a positive fps"));
+    }
 
     // Tasks: text by task_index. pandas writes the text as the index column ("task", or
     // "__index_level_0__" when the index has no name).
@@ -244,8 +304,10 @@ pub fn read(root: &Path, camera: Option<&str>) -> Result<Dataset> {
         tasks.insert(idx, text.to_string());
     }
 
-    // Episodes: their lengths, to find empty ones and check the frame counts.
+    // Episodes: their lengths, to find empty ones and check the frame counts, and for a
+    // video camera where their frames are.
     let mut lengths: BTreeMap<i64, (usize, PathBuf, usize)> = BTreeMap::new();
+    let mut videos: BTreeMap<i64, (PathBuf, usize)> = BTreeMap::new();
     for p in shards(root, "meta/episodes")? {
         for (r, row) in read_rows(&p)?.into_iter().enumerate() {
             let ep = int_at(&row, &p, r, "episode_index")?;
@@ -254,6 +316,9 @@ pub fn read(root: &Path, camera: Option<&str>) -> Result<Dataset> {
                 return Err(DataError::at(&p, r, "length", format!("episode {ep} is empty ({len} frames)")));
             }
             lengths.insert(ep, (len as usize, p.clone(), r));
+            if is_video {
+                videos.insert(ep, video_location(root, &video_path, &cam_key, &row, &p, r, fps)?);
+            }
         }
     }
 
@@ -279,27 +344,39 @@ pub fn read(root: &Path, camera: Option<&str>) -> Result<Dataset> {
             let (ep, fi, ti) = (int("episode_index")?, int("frame_index")?, int("task_index")?);
             let state = vector(STATE, state_dim)?;
             let action = vector(ACTION, action_dim)?;
-            let png = row
-                .get(img_col)
-                .and_then(Cell::image_bytes)
-                .ok_or_else(|| DataError::at(&p, r, img_col, "missing, or not an image struct with PNG bytes"))?
-                .to_vec();
-            match png_size(&png) {
-                Some((w, h)) if (h, w) == image_hw => {}
-                Some((w, h)) => {
-                    return Err(DataError::at(
-                        &p,
-                        r,
-                        img_col,
-                        format!("frame is {h} x {w}, the feature says {} x {}", image_hw.0, image_hw.1),
-                    ))
+            let image = if is_video {
+                let (file, first) = videos.get(&ep).ok_or_else(|| {
+                    DataError::file(
+                        root.join("meta/episodes"),
+                        format!("episode {ep} has frames in data/ but no entry"),
+                    )
+                })?;
+                let fi = usize::try_from(fi).map_err(|_| DataError::at(&p, r, "frame_index", "negative"))?;
+                FrameImage::Video { file: file.clone(), index: first + fi }
+            } else {
+                let png = row
+                    .get(img_col)
+                    .and_then(Cell::image_bytes)
+                    .ok_or_else(|| DataError::at(&p, r, img_col, "missing, or not an image struct with PNG bytes"))?
+                    .to_vec();
+                match png_size(&png) {
+                    Some((w, h)) if (h, w) == image_hw => {}
+                    Some((w, h)) => {
+                        return Err(DataError::at(
+                            &p,
+                            r,
+                            img_col,
+                            format!("frame is {h} x {w}, the feature says {} x {}", image_hw.0, image_hw.1),
+                        ))
+                    }
+                    None => return Err(DataError::at(&p, r, img_col, "not PNG bytes")),
                 }
-                None => return Err(DataError::at(&p, r, img_col, "not PNG bytes")),
-            }
+                FrameImage::Png(png)
+            };
             if !tasks.contains_key(&ti) {
                 return Err(DataError::at(&p, r, "task_index", format!("task {ti} is not in meta/tasks.parquet")));
             }
-            by_episode.entry(ep).or_default().push((fi, ti, Frame { state, action, png }));
+            by_episode.entry(ep).or_default().push((fi, ti, Frame { state, action, image }));
         }
     }
     let mut episodes = Vec::with_capacity(lengths.len());
@@ -330,6 +407,39 @@ pub fn read(root: &Path, camera: Option<&str>) -> Result<Dataset> {
     Ok(Dataset { fps, camera: cam_key, image_hw, state_dim, action_dim, episodes })
 }
 
+/// An episode's video file and first frame in it, from its `videos/<camera>/*` columns.
+fn video_location(
+    root: &Path,
+    template: &str,
+    camera: &str,
+    row: &BTreeMap<String, Cell>,
+    p: &Path,
+    r: usize,
+    fps: f64,
+) -> Result<(PathBuf, usize)> {
+    let col = |c: &str| format!("videos/{camera}/{c}");
+    let chunk = int_at(row, p, r, &col("chunk_index"))?;
+    let file = int_at(row, p, r, &col("file_index"))?;
+    let from_col = col("from_timestamp");
+    let from = match row.get(&from_col) {
+        Some(Cell::Float(v)) => *v,
+        Some(Cell::Int(v)) => *v as f64,
+        _ => return Err(DataError::at(p, r, &from_col, "missing or not a number")),
+    };
+    if !from.is_finite() || from < 0.0 {
+        return Err(DataError::at(p, r, &from_col, format!("{from} is not a time in the file")));
+    }
+    let rel = template
+        .replace("{video_key}", camera)
+        .replace("{chunk_index:03d}", &format!("{chunk:03}"))
+        .replace("{file_index:03d}", &format!("{file:03}"));
+    let path = root.join(rel);
+    if !path.is_file() {
+        return Err(DataError::at(p, r, &col("file_index"), format!("video file {} not found", path.display())));
+    }
+    Ok((path, (from * fps).round() as usize))
+}
+
 fn stats(values: impl Iterator<Item = Vec<f32>> + Clone, dim: usize) -> serde_json::Value {
     let mut n = 0f64;
     let (mut lo, mut hi, mut sum, mut sq) =
@@ -351,9 +461,30 @@ fn stats(values: impl Iterator<Item = Vec<f32>> + Clone, dim: usize) -> serde_js
 
 /// Write `ds` at `root` in the LeRobotDataset v3 layout: one data file, one episodes
 /// file, images as PNG bytes in the parquet (dtype `image`), timestamps `frame_index / fps`.
+/// Every frame must be [`FrameImage::Png`].
 pub fn write(root: &Path, ds: &Dataset) -> Result<()> {
+    write_as(root, ds, false)
+}
+
+/// [`write`] with the camera as video (dtype `video`), as LeRobot records by default: the
+/// episodes back to back in `videos/<camera>/chunk-000/file-000.mp4`, encoded losslessly by
+/// ffmpeg ([`video::encode_pngs`]), and each episode's `videos/<camera>/*` columns.
+pub fn write_video(root: &Path, ds: &Dataset) -> Result<()> {
+    write_as(root, ds, true)
+}
+
+fn write_as(root: &Path, ds: &Dataset, as_video: bool) -> Result<()> {
     for d in ["meta/episodes/chunk-000", "data/chunk-000"] {
         std::fs::create_dir_all(root.join(d)).map_err(|e| DataError::file(root.join(d), e))?;
+    }
+    let mut pngs: Vec<&[u8]> = Vec::with_capacity(ds.frames());
+    for f in ds.episodes.iter().flat_map(|e| &e.frames) {
+        match &f.image {
+            FrameImage::Png(b) => pngs.push(b),
+            FrameImage::Video { file, .. } => {
+                return Err(DataError::file(file, "the writer takes PNG frames; decode video frames first"))
+            }
+        }
     }
     let mut task_text: Vec<String> = Vec::new();
     for e in &ds.episodes {
@@ -368,7 +499,11 @@ pub fn write(root: &Path, ds: &Dataset) -> Result<()> {
     features.insert(ACTION.into(), serde_json::json!({ "dtype": "float32", "shape": [ds.action_dim], "names": null }));
     features.insert(
         ds.camera.clone(),
-        serde_json::json!({ "dtype": "image", "shape": [h, w, 3], "names": ["height", "width", "channel"] }),
+        serde_json::json!({
+            "dtype": if as_video { "video" } else { "image" },
+            "shape": [h, w, 3],
+            "names": ["height", "width", "channel"],
+        }),
     );
     for (n, t) in [
         ("timestamp", "float32"),
@@ -391,7 +526,7 @@ pub fn write(root: &Path, ds: &Dataset) -> Result<()> {
         "fps": ds.fps,
         "splits": { "train": format!("0:{}", ds.episodes.len()) },
         "data_path": DATA_PATH,
-        "video_path": null,
+        "video_path": if as_video { serde_json::Value::from(VIDEO_PATH) } else { serde_json::Value::Null },
         "features": features,
     });
     let write_json = |rel: &str, v: &serde_json::Value| -> Result<()> {
@@ -407,9 +542,15 @@ pub fn write(root: &Path, ds: &Dataset) -> Result<()> {
     });
     write_json("meta/stats.json", &st)?;
     parquet_io::write_tasks(&root.join("meta/tasks.parquet"), &task_text)?;
-    parquet_io::write_episodes(&root.join("meta/episodes/chunk-000/file-000.parquet"), ds)?;
+    if as_video {
+        let dir = root.join(format!("videos/{}/chunk-000", ds.camera));
+        std::fs::create_dir_all(&dir).map_err(|e| DataError::file(&dir, e))?;
+        video::encode_pngs(&dir.join("file-000.mp4"), ds.fps, pngs.into_iter())?;
+    }
+    let video = as_video.then_some(ds.camera.as_str());
+    parquet_io::write_episodes(&root.join("meta/episodes/chunk-000/file-000.parquet"), ds, video)?;
     let task_index = |t: &str| task_text.iter().position(|x| x == t).unwrap_or(0) as i64;
-    parquet_io::write_data(&root.join("data/chunk-000/file-000.parquet"), ds, &task_index)
+    parquet_io::write_data(&root.join("data/chunk-000/file-000.parquet"), ds, &task_index, as_video)
 }
 
 #[cfg(test)]
@@ -427,7 +568,7 @@ mod tests {
         let frame = |e: usize, t: usize| Frame {
             state: vec![e as f32, t as f32 * 0.5, -1.25],
             action: vec![t as f32, 0.1 * e as f32],
-            png: png(6, 4, (10 * e + t) as u8),
+            image: FrameImage::Png(png(6, 4, (10 * e + t) as u8)),
         };
         Dataset {
             fps: 10.0,
@@ -528,7 +669,7 @@ mod tests {
         );
         // Camera size: the feature says 4 x 6, a frame is 5 x 6.
         let mut bad = ds.clone();
-        bad.episodes[2].frames[0].png = png(6, 5, 1);
+        bad.episodes[2].frames[0].image = FrameImage::Png(png(6, 5, 1));
         let e = err_of(&bad, "camera", |_| {});
         assert!(e.contains("row 5 column 'observation.images.top': frame is 5 x 6, the feature says 4 x 6"), "{e}");
         // Missing column: a data file without `action`.
@@ -537,21 +678,84 @@ mod tests {
             parquet_io::write_without(&p, &ds, crate::ACTION).unwrap();
         });
         assert!(e.contains("row 0 column 'action': missing"), "{e}");
-        // A feature the info lacks, a video camera, another format version.
+        // A feature the info lacks, another format version.
         let e = err_of(&ds, "nofeature", |r| {
             edit_info(r, |v| {
                 v["features"].as_object_mut().unwrap().remove(STATE);
             })
         });
         assert!(e.contains("meta/info.json: no feature 'observation.state'"), "{e}");
-        let e = err_of(&ds, "video", |r| {
-            edit_info(r, |v| v["features"]["observation.images.top"]["dtype"] = "video".into())
-        });
-        assert!(e.contains("camera 'observation.images.top' is stored as video") && e.contains("convert"), "{e}");
         let e = err_of(&ds, "v21", |r| edit_info(r, |v| v["codebase_version"] = "v2.1".into()));
         assert!(e.contains("codebase_version 'v2.1'"), "{e}");
         // Not parquet at all.
         let e = err_of(&ds, "garbage", |root| std::fs::write(root.join("meta/tasks.parquet"), b"not a table").unwrap());
         assert!(e.contains("meta/tasks.parquet: not parquet"), "{e}");
+    }
+
+    /// Whether ffmpeg runs; without it a video test skips, unless `LMOE_REQUIRE_FFMPEG` is
+    /// set (CI), where it fails.
+    fn have_ffmpeg(test: &str) -> bool {
+        if video::ffmpeg_available() {
+            return true;
+        }
+        let ffmpeg = video::ffmpeg();
+        assert!(
+            std::env::var_os("LMOE_REQUIRE_FFMPEG").is_none(),
+            "{test}: LMOE_REQUIRE_FFMPEG is set, but '{}' does not run",
+            ffmpeg.display()
+        );
+        eprintln!("{test}: skipped, '{}' does not run (set {} to an ffmpeg)", ffmpeg.display(), video::FFMPEG_ENV);
+        false
+    }
+
+    #[test]
+    fn video_datasets_read_back_exactly_and_bad_videos_are_refused_by_name() {
+        if !have_ffmpeg("video round trip") {
+            return;
+        }
+        let t = Tmp::new("video");
+        let ds = sample();
+        write_video(&t.0, &ds).unwrap();
+        let file = t.0.join("videos/observation.images.top/chunk-000/file-000.mp4");
+        assert!(file.is_file(), "the episodes' video file");
+        let info: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(t.0.join("meta/info.json")).unwrap()).unwrap();
+        assert_eq!(info["features"]["observation.images.top"]["dtype"], "video");
+        let got = read(&t.0, None).unwrap();
+        assert_eq!((got.fps, got.image_hw, got.state_dim, got.action_dim), (ds.fps, ds.image_hw, 3, 2));
+        // Episodes lie back to back in the one file; every frame decodes to the pixels it
+        // was recorded from (the writer's encoding is lossless).
+        let mut next = 0;
+        for (e, (g, want)) in got.episodes.iter().zip(&ds.episodes).enumerate() {
+            assert_eq!((g.index, &g.task, g.frames.len()), (want.index, &want.task, want.frames.len()));
+            let pixels = got.episode_pixels(e).unwrap();
+            for ((gf, wf), px) in g.frames.iter().zip(&want.frames).zip(&pixels) {
+                assert_eq!((&gf.state, &gf.action), (&wf.state, &wf.action));
+                assert_eq!(gf.image, FrameImage::Video { file: file.clone(), index: next });
+                next += 1;
+                let FrameImage::Png(png) = &wf.image else { unreachable!("the sample is PNG") };
+                let rgb = image::load_from_memory(png).unwrap().to_rgb8().into_raw();
+                assert_eq!(px, &Pixels::Rgb(rgb), "episode {e}: a decoded frame differs from the recorded one");
+            }
+        }
+        // The camera's size in the info differs from the video's: decoding refuses it,
+        // naming the file.
+        edit_info(&t.0, |v| v["features"]["observation.images.top"]["shape"] = serde_json::json!([4, 8, 3]));
+        let e = read(&t.0, None).unwrap().episode_pixels(1).unwrap_err().to_string();
+        assert!(e.contains("file-000.mp4") && e.contains("not 2 frames of 4 x 8 RGB"), "{e}");
+        edit_info(&t.0, |v| v["features"]["observation.images.top"]["shape"] = serde_json::json!([4, 6, 3]));
+        // The video file is gone: refused at read, naming the episode row and column.
+        std::fs::remove_file(&file).unwrap();
+        let e = read(&t.0, None).unwrap_err().to_string();
+        assert!(
+            e.contains(
+                "meta/episodes/chunk-000/file-000.parquet row 0 column 'videos/observation.images.top/file_index'"
+            ) && e.contains("not found"),
+            "{e}"
+        );
+        // Not a video: ffmpeg's own message, on one line, naming the file.
+        std::fs::write(&file, b"not a video").unwrap();
+        let e = read(&t.0, None).unwrap().episode_pixels(0).unwrap_err().to_string();
+        assert!(e.contains("file-000.mp4: ffmpeg could not decode it") && !e.contains('\n'), "{e}");
     }
 }

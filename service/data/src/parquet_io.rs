@@ -8,7 +8,7 @@ use std::path::Path;
 use std::sync::Arc;
 
 use parquet::basic::{Compression, LogicalType, Repetition, Type as Physical};
-use parquet::data_type::{ByteArray, ByteArrayType, FloatType, Int64Type};
+use parquet::data_type::{ByteArray, ByteArrayType, DoubleType, FloatType, Int64Type};
 use parquet::file::metadata::KeyValue;
 use parquet::file::properties::WriterProperties;
 use parquet::file::reader::{FileReader, SerializedFileReader};
@@ -166,6 +166,7 @@ enum Leaf {
     Float(Vec<f32>, Vec<i16>, Option<Vec<i16>>),
     ByteList(Vec<ByteArray>, Vec<i16>, Vec<i16>),
     Bytes(Vec<ByteArray>, Vec<i16>),
+    Double(Vec<f64>, Vec<i16>),
 }
 
 fn ints(v: Vec<i64>) -> Leaf {
@@ -189,6 +190,7 @@ fn write_table(path: &Path, fields: Vec<Arc<Type>>, leaves: Vec<Leaf>, meta: Opt
             Leaf::Float(v, d, r) => col.typed::<FloatType>().write_batch(&v, Some(&d), r.as_deref()),
             Leaf::ByteList(v, d, r) => col.typed::<ByteArrayType>().write_batch(&v, Some(&d), Some(&r)),
             Leaf::Bytes(v, d) => col.typed::<ByteArrayType>().write_batch(&v, Some(&d), None),
+            Leaf::Double(v, d) => col.typed::<DoubleType>().write_batch(&v, Some(&d), None),
         }
         .map_err(e)?;
         col.close().map_err(e)?;
@@ -220,8 +222,9 @@ pub(crate) fn write_tasks(path: &Path, tasks: &[String]) -> Result<()> {
     write_table(path, fields, leaves, Some(vec![KeyValue::new("pandas".into(), pandas.to_string())]))
 }
 
-/// `meta/episodes/chunk-000/file-000.parquet`: one row per episode, all in data file 0.
-pub(crate) fn write_episodes(path: &Path, ds: &Dataset) -> Result<()> {
+/// `meta/episodes/chunk-000/file-000.parquet`: one row per episode, all in data file 0
+/// (and with `video`, the camera's video file 0, episodes back to back).
+pub(crate) fn write_episodes(path: &Path, ds: &Dataset, video: Option<&str>) -> Result<()> {
     let int_cols = [
         "length",
         "data/chunk_index",
@@ -258,12 +261,33 @@ pub(crate) fn write_episodes(path: &Path, ds: &Dataset) -> Result<()> {
     leaves.push(ints(ends));
     leaves.push(ints(vec![0; n]));
     leaves.push(ints(vec![0; n]));
+    if let Some(cam) = video {
+        for c in ["chunk_index", "file_index"] {
+            fields.push(optional(&format!("videos/{cam}/{c}"), Physical::INT64, None)?);
+            leaves.push(ints(vec![0; n]));
+        }
+        let fps = ds.fps.max(1e-9);
+        let (mut from, mut t) = (Vec::with_capacity(n), 0usize);
+        for e in &ds.episodes {
+            from.push(t);
+            t += e.frames.len();
+        }
+        for (c, v) in [
+            ("from_timestamp", from.iter().map(|&f| f as f64 / fps).collect::<Vec<_>>()),
+            ("to_timestamp", from.iter().zip(&ds.episodes).map(|(&f, e)| (f + e.frames.len()) as f64 / fps).collect()),
+        ] {
+            fields.push(optional(&format!("videos/{cam}/{c}"), Physical::DOUBLE, None)?);
+            leaves.push(Leaf::Double(v, vec![1; n]));
+        }
+    }
     write_table(path, fields, leaves, None)
 }
 
-/// `data/chunk-000/file-000.parquet`: one row per frame.
-pub(crate) fn write_data(path: &Path, ds: &Dataset, task_index: &dyn Fn(&str) -> i64) -> Result<()> {
-    let (fields, leaves): (Vec<_>, Vec<_>) = data_columns(path, ds, task_index)?.into_iter().unzip();
+/// `data/chunk-000/file-000.parquet`: one row per frame (a video camera's frames are not
+/// in it).
+pub(crate) fn write_data(path: &Path, ds: &Dataset, task_index: &dyn Fn(&str) -> i64, video: bool) -> Result<()> {
+    let (fields, leaves): (Vec<_>, Vec<_>) =
+        data_columns(path, ds, task_index)?.into_iter().filter(|(f, _)| !video || f.name() != ds.camera).unzip();
     write_table(path, fields, leaves.into_iter().flatten().collect(), None)
 }
 
@@ -297,7 +321,16 @@ fn data_columns(path: &Path, ds: &Dataset, task_index: &dyn Fn(&str) -> i64) -> 
         (
             Arc::new(image),
             vec![
-                Leaf::Bytes(frames.iter().map(|f| ByteArray::from(f.3.png.clone())).collect(), vec![2; n]),
+                Leaf::Bytes(
+                    frames
+                        .iter()
+                        .map(|f| match &f.3.image {
+                            crate::FrameImage::Png(b) => ByteArray::from(b.clone()),
+                            crate::FrameImage::Video { .. } => ByteArray::from(Vec::new()),
+                        })
+                        .collect(),
+                    vec![2; n],
+                ),
                 Leaf::Bytes(Vec::new(), vec![1; n]),
             ],
         ),
