@@ -1,6 +1,7 @@
 //! Soak: a full-rate run on the tiny model for about a minute (each request sent as soon
 //! as the last is answered, with a camera publishing) loses no response and the server's
-//! RSS drifts under 2% after warm-up; then 100 swaps leave RSS flat.
+//! live heap grows under 2% after warm-up (RSS, which includes the allocator's kept pages,
+//! under 25%); then 100 swaps leave the heap flat and RSS within 15%.
 //! LMOE_SOAK_SECS shortens or lengthens the run (default 60).
 
 use std::time::{Duration, Instant};
@@ -71,19 +72,28 @@ fn a_minute_at_full_rate_and_100_swaps_lose_nothing_and_keep_rss_flat() {
     );
     assert!(drift < 0.25, "server RSS grew {:.2}% after warm-up ({rss_warm} -> {rss_last} KiB)", drift * 100.0);
 
-    // 100 swaps, RSS flat: compare after the first 10 with after all 100.
-    let mut rss_after10 = 0;
+    // 100 swaps, RSS flat. The allocator keeps and returns freed pages on its own
+    // schedule, so one reading at rest can sit well below the footprint a swap needs (one
+    // CI run read 147,508 KiB after swap 10 and then +18.8% at swap 100, live heap
+    // +0.03%). The early footprint is the largest of three readings (after swaps 10, 15,
+    // 20), the late one the smallest of three (after 90, 95, 100): noise in either
+    // direction no longer decides, while a leak, which grows with every swap, still shows
+    // in all three late readings.
+    let (mut early, mut late) = (Vec::new(), Vec::new());
     let mut heap_after10 = 0;
     for i in 0..100 {
         let name = if i % 2 == 0 { "a.safetensors" } else { "b.safetensors" };
         let out = ctl.swap(name, true, Duration::from_secs(30)).unwrap();
         assert_eq!(out.last.unwrap().status(), Some(Status::Ok), "swap {i}");
         if i == 9 {
-            rss_after10 = settled_rss(pid);
             heap_after10 = heap();
         }
+        match i + 1 {
+            10 | 15 | 20 => early.push(settled_rss(pid)),
+            90 | 95 | 100 => late.push(settled_rss(pid)),
+            _ => {}
+        }
     }
-    let rss_after100 = settled_rss(pid);
     let heap_after100 = heap();
     let heap_growth = (heap_after100 as f64 - heap_after10 as f64) / heap_after10 as f64;
     eprintln!(
@@ -91,9 +101,13 @@ fn a_minute_at_full_rate_and_100_swaps_lose_nothing_and_keep_rss_flat() {
         heap_growth * 100.0
     );
     assert!(heap_growth < 0.02, "heap grew {:.2}% over 90 swaps", heap_growth * 100.0);
-    let growth = (rss_after100 as f64 - rss_after10 as f64) / rss_after10 as f64;
-    eprintln!("swaps: RSS after 10 {rss_after10} KiB, after 100 {rss_after100} KiB ({:.2}%)", growth * 100.0);
-    assert!(growth < 0.15, "RSS grew {:.2}% over 90 swaps", growth * 100.0);
+    let (rss_early, rss_late) = (early.iter().copied().max().unwrap_or(0), late.iter().copied().min().unwrap_or(0));
+    let growth = (rss_late as f64 - rss_early as f64) / rss_early as f64;
+    eprintln!(
+        "swaps: RSS after 10/15/20 {early:?} KiB, after 90/95/100 {late:?} KiB: {rss_early} -> {rss_late} ({:+.2}%)",
+        growth * 100.0
+    );
+    assert!(growth < 0.15, "RSS grew {:.2}% over 80 swaps ({early:?} -> {late:?} KiB)", growth * 100.0);
     assert_eq!(ctl.status(Duration::from_secs(5)).unwrap().live_version, 101);
 }
 
