@@ -58,25 +58,32 @@ fn bias_act(y: &mut [f32], n: usize, b: Option<&[f32]>, act: Act) {
                     *v += bb;
                 }
             }
-            match act {
-                Act::None => {}
-                Act::QuickGelu => {
-                    let mut t = [0f32; 256];
-                    for c in row.chunks_mut(256) {
-                        let t = &mut t[..c.len()];
-                        for (ti, &z) in t.iter_mut().zip(c.iter()) {
-                            *ti = -1.702 * z;
-                        }
-                        exp_in_place(t);
-                        for (z, &e) in c.iter_mut().zip(t.iter()) {
-                            *z /= 1.0 + e;
-                        }
-                    }
-                }
-                Act::GeluErf => row.iter_mut().for_each(|z| *z = 0.5 * *z * (1.0 + erf(*z / std::f32::consts::SQRT_2))),
-            }
+            act_in_place(row, act);
         }
     });
+}
+
+/// `y = act(y)` in place: the epilogue of [`linear`] and the forward of [`act_forward`], so
+/// the fused and the separate activation compute the same values.
+#[inline(always)]
+fn act_in_place(y: &mut [f32], act: Act) {
+    match act {
+        Act::None => {}
+        Act::QuickGelu => {
+            let mut t = [0f32; 256];
+            for c in y.chunks_mut(256) {
+                let t = &mut t[..c.len()];
+                for (ti, &z) in t.iter_mut().zip(c.iter()) {
+                    *ti = -1.702 * z;
+                }
+                exp_in_place(t);
+                for (z, &e) in c.iter_mut().zip(t.iter()) {
+                    *z /= 1.0 + e;
+                }
+            }
+        }
+        Act::GeluErf => y.iter_mut().for_each(|z| *z = 0.5 * *z * (1.0 + erf(*z / std::f32::consts::SQRT_2))),
+    }
 }
 
 /// `dst (m x n) = lhs (m x k) * rhs (k x n)` through `gemm` on every rayon thread, each
@@ -200,11 +207,7 @@ fn act_backward_body(z: &[f32], g: &[f32], d: &mut [f32], act: Act) {
 /// One block of [`act_forward`], in place.
 #[inline(always)]
 fn act_forward_body(y: &mut [f32], act: Act) {
-    match act {
-        Act::None => {}
-        Act::GeluErf => y.iter_mut().for_each(|z| *z = 0.5 * *z * (1.0 + erf(*z / std::f32::consts::SQRT_2))),
-        Act::QuickGelu => y.iter_mut().for_each(|z| *z /= 1.0 + (-1.702 * *z).exp()),
-    }
+    act_in_place(y, act)
 }
 
 // erf's polynomial uses mul_add: compiled for FMA, not as calls to libm's fmaf.

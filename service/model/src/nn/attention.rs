@@ -2,7 +2,7 @@
 
 use candle_core::{CpuStorage, CustomOp3, DType, Device, Layout, Shape, Tensor, D};
 
-use super::{softmax_last_dim, with_cpu_f32, Mode};
+use super::{on_cpu_f32, softmax_last_dim, with_cpu_f32, Mode};
 use crate::kernels::{self, HeadLayout};
 
 /// Columns `start .. start + heads * head_dim` of a contiguous `(S, W)` or `(B, S, W)`
@@ -227,7 +227,7 @@ impl CustomOp3 for AttentionOp {
         let mut outs: Vec<Vec<f32>> = distinct.iter().map(|&i| vec![0f32; inputs[i].elem_count()]).collect();
         let layouts = self.layouts();
         let targets = std::array::from_fn(|i| kernels::attention::GradOut { buf: owner[i], layout: layouts[i] });
-        with_cpu_f32(&[q, k, v, &g], |s| {
+        on_cpu_f32(self.name(), &[q, k, v, &g], |s| {
             kernels::attention::attention_backward_into(
                 (s[0], layouts[0]),
                 (s[1], layouts[1]),
@@ -237,8 +237,7 @@ impl CustomOp3 for AttentionOp {
                 targets,
                 self.dims,
             )
-        })
-        .ok_or_else(|| candle_core::Error::Msg("lmoe-attention: CPU f32 contiguous tensors only".into()))?;
+        })?;
         let mut grads: [Option<Tensor>; 3] = [None, None, None];
         for (buf, (&i, data)) in distinct.iter().zip(outs).enumerate() {
             debug_assert_eq!(owner[i], buf);

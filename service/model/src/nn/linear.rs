@@ -4,7 +4,7 @@ use std::sync::Arc;
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Shape, Tensor};
 
-use super::{f32_rows, with_cpu_f32, Mode};
+use super::{f32_rows, on_cpu_f32, with_cpu_f32, Mode};
 use crate::error::{CandleContext, Result};
 use crate::kernels::{self, amx::PackedBf16};
 use crate::weights::{Role, Weights};
@@ -238,7 +238,7 @@ impl LinearOp {
         // An input outside the graph (frozen features) takes no gradient: no product, and
         // no zero-filled accumulator for candle to add it into.
         let with_dx = x.track_op();
-        let (dx, dw, db) = with_cpu_f32(&[x, w, &g], |s| {
+        let (dx, dw, db) = on_cpu_f32("lmoe-linear", &[x, w, &g], |s| {
             let (dx, dw, db) = kernels::linear::linear_backward(
                 s[0],
                 (rows, k, n),
@@ -252,8 +252,7 @@ impl LinearOp {
                 _ => db,
             };
             (dx, dw, db)
-        })
-        .ok_or_else(|| candle_core::Error::Msg("lmoe-linear: CPU f32 contiguous tensors only".into()))?;
+        })?;
         let dev = x.device();
         let db = match (db, bias) {
             (Some(d), Some(b)) => Some(Tensor::from_vec(d, b.shape(), dev)?),
@@ -337,8 +336,7 @@ impl CustomOp1 for ActOp {
 
     fn bwd(&self, z: &Tensor, _res: &Tensor, g: &Tensor) -> candle_core::Result<Option<Tensor>> {
         let g = g.contiguous()?;
-        let dz = with_cpu_f32(&[z, &g], |s| kernels::linear::act_backward(s[0], s[1], self.0))
-            .ok_or_else(|| candle_core::Error::Msg("lmoe-activation: CPU f32 contiguous tensors only".into()))?;
+        let dz = on_cpu_f32(self.name(), &[z, &g], |s| kernels::linear::act_backward(s[0], s[1], self.0))?;
         Ok(Some(Tensor::from_vec(dz, z.shape(), z.device())?))
     }
 }
@@ -375,8 +373,7 @@ impl CustomOp1 for SwigluOp {
 
     fn bwd(&self, gu: &Tensor, _res: &Tensor, g: &Tensor) -> candle_core::Result<Option<Tensor>> {
         let g = g.contiguous()?;
-        let d = with_cpu_f32(&[gu, &g], |s| kernels::linear::swiglu_backward(s[0], s[1], self.0))
-            .ok_or_else(|| candle_core::Error::Msg("lmoe-swiglu: CPU f32 contiguous tensors only".into()))?;
+        let d = on_cpu_f32(self.name(), &[gu, &g], |s| kernels::linear::swiglu_backward(s[0], s[1], self.0))?;
         Ok(Some(Tensor::from_vec(d, gu.shape(), gu.device())?))
     }
 }
@@ -399,9 +396,7 @@ mod tests {
         let w = Tensor::from_vec(rng.normals(rows * hidden), (2, 35, hidden), &dev).unwrap();
         let fused = swiglu(&gu, hidden, Mode::Differentiable).unwrap();
         let slow = swiglu(&gu, hidden, Mode::Portable).unwrap();
-        let diff = |a: &Tensor, b: &Tensor| -> f32 {
-            (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar().unwrap()
-        };
+        let diff = crate::nn::max_abs_diff;
         assert!(diff(&fused, &slow) < 1e-5, "forward {}", diff(&fused, &slow));
         let gf = (&fused * &w).unwrap().sum_all().unwrap().backward().unwrap();
         let gs = (&slow * &w).unwrap().sum_all().unwrap().backward().unwrap();
@@ -426,9 +421,7 @@ mod tests {
         let lin = |mode| Linear::from_tensors(w.as_tensor().clone(), Some(bias.as_tensor().clone()), mode);
         let fused = lin(Mode::Differentiable).forward_grouped_bias(&x, &e, tokens).unwrap();
         let plain = lin(Mode::Portable).forward_grouped_bias(&x, &e, tokens).unwrap();
-        let diff = |a: &Tensor, b: &Tensor| -> f32 {
-            (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar().unwrap()
-        };
+        let diff = crate::nn::max_abs_diff;
         assert!(diff(&fused, &plain) < 1e-5, "forward {}", diff(&fused, &plain));
         let gf = (&fused * &up).unwrap().sum_all().unwrap().backward().unwrap();
         let gp = (&plain * &up).unwrap().sum_all().unwrap().backward().unwrap();

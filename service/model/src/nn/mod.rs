@@ -138,6 +138,12 @@ impl CustomOp2 for SoftmaxRowsBackward {
     }
 }
 
+/// [`with_cpu_f32`] for a fused op's backward, where any other tensor is an error naming
+/// the op (its forward only ever made CPU f32 tensors).
+fn on_cpu_f32<R>(op: &str, ts: &[&Tensor], f: impl FnOnce(&[&[f32]]) -> R) -> candle_core::Result<R> {
+    with_cpu_f32(ts, f).ok_or_else(|| candle_core::Error::Msg(format!("{op}: CPU f32 contiguous tensors only")))
+}
+
 /// Run a kernel on the contiguous f32 values of CPU tensors; `None` unless every tensor is
 /// one (other devices, dtypes or layouts: the layer then uses candle's ops).
 fn with_cpu_f32<R>(ts: &[&Tensor], f: impl FnOnce(&[&[f32]]) -> R) -> Option<R> {
@@ -153,4 +159,11 @@ fn with_cpu_f32<R>(ts: &[&Tensor], f: impl FnOnce(&[&[f32]]) -> R) -> Option<R> 
         }
     }
     Some(f(&slices))
+}
+
+/// The largest absolute difference of two tensors of one shape (the fused ops' tests).
+#[cfg(test)]
+pub(crate) fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+    let d = (a - b).and_then(|d| d.abs()).and_then(|d| d.flatten_all()).and_then(|d| d.max(0));
+    d.and_then(|d| d.to_scalar()).expect("two f32 tensors of one shape")
 }

@@ -2,7 +2,7 @@
 
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, DType, Layout, Shape, Tensor, D};
 
-use super::{f32_rows, with_cpu_f32, Mode};
+use super::{f32_rows, on_cpu_f32, with_cpu_f32, Mode};
 use crate::error::Result;
 use crate::kernels;
 use crate::weights::{Role, Weights};
@@ -101,11 +101,9 @@ impl NormOp {
     /// No `dx` for an input outside the graph (frozen features).
     fn grads(&self, x: &Tensor, w: &Tensor, g: &Tensor) -> candle_core::Result<(Option<Tensor>, Tensor, Tensor)> {
         let g = g.contiguous()?;
-        let (dx, dw, db) =
-            with_cpu_f32(&[x, w, &g], |s| kernels::norm::norm_backward(s[0], s[2], s[1], self.eps, self.centred))
-                .ok_or_else(|| {
-                    candle_core::Error::Msg(format!("{}: CPU f32 contiguous tensors only", self.name_of()))
-                })?;
+        let (dx, dw, db) = on_cpu_f32(self.name_of(), &[x, w, &g], |s| {
+            kernels::norm::norm_backward(s[0], s[2], s[1], self.eps, self.centred)
+        })?;
         let dev = x.device();
         Ok((
             x.track_op().then(|| Tensor::from_vec(dx, x.shape(), dev)).transpose()?,
@@ -211,9 +209,7 @@ mod tests {
                     candle_nn::ops::rms_norm_slow(&x, &w, 1e-6).unwrap(),
                 )
             };
-            let diff = |a: &Tensor, b: &Tensor| -> f32 {
-                (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar().unwrap()
-            };
+            let diff = crate::nn::max_abs_diff;
             assert!(diff(&fused, &slow) < 1e-5, "forward, centred {centred}");
             let gf = (&fused * &g).unwrap().sum_all().unwrap().backward().unwrap();
             let gs = (&slow * &g).unwrap().sum_all().unwrap().backward().unwrap();

@@ -2,7 +2,7 @@
 
 use candle_core::{CpuStorage, CustomOp1, DType, Layout, Shape, Tensor};
 
-use super::{f32_rows, with_cpu_f32, Mode, Target};
+use super::{f32_rows, on_cpu_f32, with_cpu_f32, Mode, Target};
 use crate::error::{CandleContext, Result};
 use crate::kernels;
 
@@ -104,11 +104,10 @@ impl RopeOp {
                 self.heads
             );
         }
-        with_cpu_f32(&[&self.cos, &self.sin], |t| {
+        on_cpu_f32("lmoe-rope", &[&self.cos, &self.sin], |t| {
             let sin: Vec<f32> = t[1].iter().map(|v| sign * v).collect();
             rotate(x, per, self.rows, self.heads, self.head_dim, t[0], &sin)
         })
-        .ok_or_else(|| candle_core::Error::Msg("lmoe-rope: CPU f32 tables only".into()))
     }
 }
 
@@ -124,8 +123,7 @@ impl CustomOp1 for RopeOp {
 
     fn bwd(&self, x: &Tensor, _res: &Tensor, g: &Tensor) -> candle_core::Result<Option<Tensor>> {
         let g = g.contiguous()?;
-        let d = with_cpu_f32(&[&g], |t| self.apply(t[0], -1.0))
-            .ok_or_else(|| candle_core::Error::Msg("lmoe-rope: CPU f32 contiguous tensors only".into()))??;
+        let d = on_cpu_f32(self.name(), &[&g], |t| self.apply(t[0], -1.0))??;
         Ok(Some(Tensor::from_vec(d, x.shape(), x.device())?))
     }
 }
@@ -148,9 +146,7 @@ mod tests {
         let rope = |mode| Rope::new(hd, 16, 10000.0, &Target::new(&dev, mode)).unwrap();
         let fused = rope(Mode::Differentiable).forward(&x, heads).unwrap();
         let slow = rope(Mode::Portable).forward(&x, heads).unwrap();
-        let diff = |a: &Tensor, b: &Tensor| -> f32 {
-            (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar().unwrap()
-        };
+        let diff = crate::nn::max_abs_diff;
         assert!(diff(&fused, &slow) < 1e-5, "forward {}", diff(&fused, &slow));
         let kernel = rope(Mode::Kernel).forward(&x, heads).unwrap();
         assert!(diff(&kernel, &slow) < 1e-5, "kernel forward");
