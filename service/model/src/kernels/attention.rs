@@ -170,40 +170,6 @@ unsafe fn mm(
     }
 }
 
-/// The gradients of [`attention`] for contiguous `q (batch, sq, heads * hd)` and
-/// `k`, `v (batch, sk, kv_heads * hd)`, from `g`, the gradient of its output: `(dq, dk, dv)`
-/// in the same layouts ([`attention_backward_into`] with one buffer per input).
-///
-/// # Panics
-/// If `kv_heads` does not divide `heads` or a slice has the wrong length.
-#[allow(clippy::too_many_arguments)]
-pub fn attention_backward(
-    q: &[f32],
-    k: &[f32],
-    v: &[f32],
-    g: &[f32],
-    batch: usize,
-    heads: usize,
-    kv_heads: usize,
-    sq: usize,
-    sk: usize,
-    hd: usize,
-    scale: f32,
-    causal: bool,
-) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
-    let (wq, wk) = (heads * hd, kv_heads * hd);
-    assert!(q.len() == batch * sq * wq && g.len() == q.len(), "q and g are (batch, sq, heads * hd)");
-    assert!(k.len() == batch * sk * wk && v.len() == k.len(), "k and v are (batch, sk, kv_heads * hd)");
-    let lay = |rows: usize, w: usize| HeadLayout { offset: 0, batch_stride: rows * w, head_stride: hd, row_stride: w };
-    let (ql, kl) = (lay(sq, wq), lay(sk, wk));
-    let mut outs = [vec![0f32; q.len()], vec![0f32; k.len()], vec![0f32; v.len()]];
-    let targets = [GradOut { buf: 0, layout: ql }, GradOut { buf: 1, layout: kl }, GradOut { buf: 2, layout: kl }];
-    let dims = AttentionDims { batch, heads, kv_heads, sq, sk, hd, scale, causal };
-    attention_backward_into((q, ql), (k, kl), (v, kl), g, &mut outs, targets, dims);
-    let [dq, dk, dv] = outs;
-    (dq, dk, dv)
-}
-
 /// The shape of one attention call.
 #[derive(Debug, Clone, Copy)]
 pub struct AttentionDims {
@@ -355,6 +321,69 @@ pub fn packed_self_attention(qkv: &[f32], batch: usize, s: usize, d: usize, head
 #[cfg(test)]
 mod attn_tests {
     use super::*;
+
+    /// The gradients of [`attention`] for contiguous `q (batch, sq, heads * hd)` and
+    /// `k`, `v (batch, sk, kv_heads * hd)`, from `g`, the gradient of its output: `(dq, dk, dv)`
+    /// in the same layouts ([`attention_backward_into`] with one buffer per input).
+    ///
+    /// # Panics
+    /// If `kv_heads` does not divide `heads` or a slice has the wrong length.
+    #[allow(clippy::too_many_arguments)]
+    fn attention_backward(
+        q: &[f32],
+        k: &[f32],
+        v: &[f32],
+        g: &[f32],
+        batch: usize,
+        heads: usize,
+        kv_heads: usize,
+        sq: usize,
+        sk: usize,
+        hd: usize,
+        scale: f32,
+        causal: bool,
+    ) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+        let (wq, wk) = (heads * hd, kv_heads * hd);
+        assert!(q.len() == batch * sq * wq && g.len() == q.len(), "q and g are (batch, sq, heads * hd)");
+        assert!(k.len() == batch * sk * wk && v.len() == k.len(), "k and v are (batch, sk, kv_heads * hd)");
+        let lay =
+            |rows: usize, w: usize| HeadLayout { offset: 0, batch_stride: rows * w, head_stride: hd, row_stride: w };
+        let (ql, kl) = (lay(sq, wq), lay(sk, wk));
+        let mut outs = [vec![0f32; q.len()], vec![0f32; k.len()], vec![0f32; v.len()]];
+        let targets = [GradOut { buf: 0, layout: ql }, GradOut { buf: 1, layout: kl }, GradOut { buf: 2, layout: kl }];
+        let dims = AttentionDims { batch, heads, kv_heads, sq, sk, hd, scale, causal };
+        attention_backward_into((q, ql), (k, kl), (v, kl), g, &mut outs, targets, dims);
+        let [dq, dk, dv] = outs;
+        (dq, dk, dv)
+    }
+
+    /// The packed case the differentiable mode uses: q, k and v as column blocks of one
+    /// `[q | k | v]` buffer, their gradients into one packed buffer, equal the gradients
+    /// into separate buffers.
+    #[test]
+    fn packed_inputs_and_targets_equal_separate_buffers() {
+        let mut rng = crate::rng::SeededRng::new(8);
+        let (b, h, s, hd) = (2, 3, 5, 4);
+        let d = h * hd;
+        let qkv = rng.normals(b * s * 3 * d);
+        let g = rng.normals(b * s * d);
+        let part =
+            |c: usize| -> Vec<f32> { qkv.chunks_exact(3 * d).flat_map(|r| r[c * d..(c + 1) * d].to_vec()).collect() };
+        let (q, k, v) = (part(0), part(1), part(2));
+        let (dq, dk, dv) = attention_backward(&q, &k, &v, &g, b, h, h, s, s, hd, 0.5, true);
+        let lay = |offset| HeadLayout { offset, batch_stride: s * 3 * d, head_stride: hd, row_stride: 3 * d };
+        let mut outs = vec![vec![0f32; qkv.len()]];
+        let targets = [0, d, 2 * d].map(|o| GradOut { buf: 0, layout: lay(o) });
+        let dims = AttentionDims { batch: b, heads: h, kv_heads: h, sq: s, sk: s, hd, scale: 0.5, causal: true };
+        attention_backward_into((&qkv, lay(0)), (&qkv, lay(d)), (&qkv, lay(2 * d)), &g, &mut outs, targets, dims);
+        let packed: Vec<f32> = dq
+            .chunks_exact(d)
+            .zip(dk.chunks_exact(d))
+            .zip(dv.chunks_exact(d))
+            .flat_map(|((a, b), c)| [a, b, c].concat())
+            .collect();
+        assert_eq!(outs[0], packed, "packed gradients differ from separate ones");
+    }
 
     /// Naive attention over (b, h, s, d) contiguous q, k, v.
     #[allow(clippy::too_many_arguments)]

@@ -152,17 +152,9 @@ pub fn linear_backward(
         dx
     });
     unsafe { product((n, k, rows), &mut dw, (g, n, 1), (x, 1, k)) };
-    // Summed in f64: a batch puts thousands of rows into one column sum, and a bias
-    // gradient is often a small difference of large terms.
-    let db = bias.then(|| {
-        let mut db = vec![0f64; n];
-        for r in g.chunks_exact(n) {
-            for (d, &v) in db.iter_mut().zip(r) {
-                *d += v as f64;
-            }
-        }
-        db.into_iter().map(|v| v as f32).collect()
-    });
+    // Summed in f64 (grouped_column_sums): a batch puts thousands of rows into one column
+    // sum, and a bias gradient is often a small difference of large terms.
+    let db = bias.then(|| grouped_column_sums(g, n, 1, 1));
     (dx, dw, db)
 }
 

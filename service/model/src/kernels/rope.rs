@@ -1,20 +1,23 @@
 //! Rotary position embedding over rows of heads, in the "half" layout candle's `rope` and
 //! the reference use: dimensions `i` and `i + hd/2` of a head rotate together.
 
-/// `x` is `(rows, heads * hd)` row-major, row `r` at position `r`; `cos` and `sin` are
-/// `(positions, hd / 2)` with at least `rows` positions. The same f32 expressions as
-/// candle's CPU `rope`, so the two agree bit for bit.
+/// `x` is one or more samples of `(rows, heads * hd)` row-major, row `r` of each sample at
+/// position `r`; `cos` and `sin` are `(positions, hd / 2)` with at least `rows` positions.
+/// The same f32 expressions as candle's CPU `rope`, so the two agree bit for bit.
 ///
 /// # Panics
-/// If `hd` is odd, `x` is not `rows * heads * hd` long, or the tables are too short.
+/// If `hd` is odd, `x` is not whole samples of `rows * heads * hd`, or the tables are too
+/// short.
 pub fn rope_rows(x: &[f32], rows: usize, heads: usize, hd: usize, cos: &[f32], sin: &[f32]) -> Vec<f32> {
     assert!(hd.is_multiple_of(2), "head_dim is even");
-    assert_eq!(x.len(), rows * heads * hd, "x is rows x heads*hd");
+    let w = heads * hd;
+    assert!(rows > 0 && w > 0 && x.len().is_multiple_of(rows * w), "x is samples of rows x heads*hd");
     let half = hd / 2;
     assert!(cos.len() >= rows * half && sin.len() >= rows * half, "a table row per position");
     let mut y = vec![0f32; x.len()];
-    for (r, (xr, yr)) in x.chunks_exact(heads * hd).zip(y.chunks_exact_mut(heads * hd)).enumerate() {
-        let (c, s) = (&cos[r * half..(r + 1) * half], &sin[r * half..(r + 1) * half]);
+    for (r, (xr, yr)) in x.chunks_exact(w).zip(y.chunks_exact_mut(w)).enumerate() {
+        let p = r % rows;
+        let (c, s) = (&cos[p * half..(p + 1) * half], &sin[p * half..(p + 1) * half]);
         for (xh, yh) in xr.chunks_exact(hd).zip(yr.chunks_exact_mut(hd)) {
             for i in 0..half {
                 let (a, b) = (xh[i], xh[i + half]);

@@ -34,18 +34,6 @@ fn in_place_body(scores: &mut [f32], sk: usize, causal: bool) {
 multiversion!(pub(super) fn softmax_rows_in_place(scores: &mut [f32], sk: usize, causal: bool) => in_place_body);
 
 #[inline(always)]
-fn backward_body(y: &[f32], g: &[f32], dx: &mut [f32], n: usize) {
-    for ((dr, yr), gr) in dx.chunks_exact_mut(n).zip(y.chunks_exact(n)).zip(g.chunks_exact(n)) {
-        let dot = super::math::dot(yr, gr);
-        for ((d, &yv), &gv) in dr.iter_mut().zip(yr).zip(gr) {
-            *d = yv * (gv - dot);
-        }
-    }
-}
-
-multiversion!(fn backward_rows(y: &[f32], g: &[f32], dx: &mut [f32], n: usize) => backward_body);
-
-#[inline(always)]
 fn backward_in_place_body(y: &[f32], g: &mut [f32], n: usize) {
     for (gr, yr) in g.chunks_exact_mut(n).zip(y.chunks_exact(n)) {
         let dot = super::math::dot(yr, gr);
@@ -73,11 +61,9 @@ pub fn softmax_rows(x: &[f32], n: usize) -> Vec<f32> {
 /// `g`: `dx = y * (g - sum(g * y))` per row.
 pub fn softmax_rows_backward(y: &[f32], g: &[f32], n: usize) -> Vec<f32> {
     assert!(n > 0 && y.len().is_multiple_of(n) && g.len() == y.len(), "softmax_rows_backward: mismatched rows of {n}");
-    let mut dx = vec![0f32; y.len()];
+    let mut dx = g.to_vec();
     let c = rows_per_task(n) * n;
-    dx.par_chunks_mut(c)
-        .zip(y.par_chunks(c).zip(g.par_chunks(c)))
-        .for_each(|(d, (yi, gi))| backward_rows(yi, gi, d, n));
+    dx.par_chunks_mut(c).zip(y.par_chunks(c)).for_each(|(d, yi)| softmax_rows_backward_in_place(yi, d, n));
     dx
 }
 

@@ -77,9 +77,7 @@ impl Attention {
             }
         }
         if self.mode == Mode::Differentiable && q.t.device().is_cpu() && q.t.dtype() == DType::F32 {
-            let contiguous = |c: Cols<'a>| -> candle_core::Result<(Tensor, usize)> {
-                Ok((if c.t.is_contiguous() { c.t.clone() } else { c.t.contiguous()? }, c.start))
-            };
+            let contiguous = |c: Cols<'a>| c.t.contiguous();
             let op = AttentionOp {
                 dims: kernels::attention::AttentionDims {
                     batch: b,
@@ -94,7 +92,7 @@ impl Attention {
                 starts: [q.start, k.start, v.start],
                 widths: [wq, wk, wv],
             };
-            let ((qt, _), (kt, _), (vt, _)) = (contiguous(q)?, contiguous(k)?, contiguous(v)?);
+            let (qt, kt, vt) = (contiguous(q)?, contiguous(k)?, contiguous(v)?);
             return qt.apply_op3(&kt, &vt, op)?.reshape(out);
         }
         // The `rep` query heads of one group are adjacent: (B, heads, Sq, hd) is

@@ -11,6 +11,8 @@ use crate::kernels;
 pub struct Rope {
     cos: Tensor,
     sin: Tensor,
+    /// `-sin`: the inverse rotation, the differentiable mode's backward.
+    neg_sin: Tensor,
     head_dim: usize,
     mode: Mode,
 }
@@ -29,33 +31,30 @@ impl Rope {
                 sin.push(a.sin() as f32);
             }
         }
-        Ok(Self {
-            cos: Tensor::from_vec(cos, (positions, half), &target.device).ctx("rope table")?,
-            sin: Tensor::from_vec(sin, (positions, half), &target.device).ctx("rope table")?,
-            head_dim,
-            mode: target.mode,
-        })
+        let neg_sin: Vec<f32> = sin.iter().map(|v| -v).collect();
+        let table = |v: Vec<f32>| Tensor::from_vec(v, (positions, half), &target.device).ctx("rope table");
+        Ok(Self { cos: table(cos)?, sin: table(sin)?, neg_sin: table(neg_sin)?, head_dim, mode: target.mode })
     }
 
     /// Rotate rows `(S, heads * head_dim)` or `(B, S, heads * head_dim)`, row `r` of each
     /// sample at position `r`.
     pub fn forward(&self, x: &Tensor, heads: usize) -> candle_core::Result<Tensor> {
-        let (b, s, w) = match x.rank() {
-            2 => x.dims2().map(|(s, w)| (1, s, w))?,
-            _ => x.dims3()?,
+        let (b, s) = match x.rank() {
+            2 => (1, x.dims2()?.0),
+            _ => x.dims3().map(|(b, s, _)| (b, s))?,
         };
         let hd = self.head_dim;
         let cpu_f32 = x.device().is_cpu() && x.dtype() == DType::F32;
         if self.mode == Mode::Kernel {
             let x = x.contiguous()?;
             if let Some(y) =
-                with_cpu_f32(&[&x, &self.cos, &self.sin], |t| rotate(t[0], s * w, s, heads, hd, t[1], t[2]))
+                with_cpu_f32(&[&x, &self.cos, &self.sin], |t| kernels::rope_rows(t[0], s, heads, hd, t[1], t[2]))
             {
                 return Tensor::from_vec(y, x.shape(), x.device());
             }
         }
         if self.mode == Mode::Differentiable && cpu_f32 {
-            let op = RopeOp { cos: self.cos.clone(), sin: self.sin.clone(), heads, head_dim: hd, rows: s };
+            let op = RopeOp { rope: self.clone(), heads, rows: s };
             return x.contiguous()?.apply_op1(op);
         }
         let (cos, sin) = (self.cos.narrow(0, 0, s)?, self.sin.narrow(0, 0, s)?);
@@ -68,34 +67,22 @@ impl Rope {
     }
 }
 
-/// [`kernels::rope_rows`] over samples of `per` values (`rows` positions each).
-fn rotate(x: &[f32], per: usize, rows: usize, heads: usize, hd: usize, cos: &[f32], sin: &[f32]) -> Vec<f32> {
-    if x.len() == per {
-        return kernels::rope_rows(x, rows, heads, hd, cos, sin);
-    }
-    let mut y = Vec::with_capacity(x.len());
-    for xb in x.chunks_exact(per) {
-        y.extend(kernels::rope_rows(xb, rows, heads, hd, cos, sin));
-    }
-    y
-}
-
 /// The differentiable mode's RoPE on CPU f32: the serving kernel forward, and as backward
 /// the rotation by the opposite angles (a rotation's transpose), where candle's
 /// composition (halves, negation, concatenation, two products and a sum) adds a node, a
 /// gradient and an accumulator each.
 struct RopeOp {
-    cos: Tensor,
-    sin: Tensor,
+    rope: Rope,
     heads: usize,
-    head_dim: usize,
     /// Positions per sample.
     rows: usize,
 }
 
 impl RopeOp {
-    fn apply(&self, x: &[f32], sign: f32) -> candle_core::Result<Vec<f32>> {
-        let per = self.rows * self.heads * self.head_dim;
+    /// Rotate by the table's angles, or with `inverse` by their opposites.
+    fn apply(&self, x: &[f32], inverse: bool) -> candle_core::Result<Vec<f32>> {
+        let (rope, hd) = (&self.rope, self.rope.head_dim);
+        let per = self.rows * self.heads * hd;
         if per == 0 || !x.len().is_multiple_of(per) {
             candle_core::bail!(
                 "lmoe-rope: {} values are not samples of {} rows of {} heads",
@@ -104,10 +91,8 @@ impl RopeOp {
                 self.heads
             );
         }
-        on_cpu_f32("lmoe-rope", &[&self.cos, &self.sin], |t| {
-            let sin: Vec<f32> = t[1].iter().map(|v| sign * v).collect();
-            rotate(x, per, self.rows, self.heads, self.head_dim, t[0], &sin)
-        })
+        let sin = if inverse { &rope.neg_sin } else { &rope.sin };
+        on_cpu_f32("lmoe-rope", &[&rope.cos, sin], |t| kernels::rope_rows(x, self.rows, self.heads, hd, t[0], t[1]))
     }
 }
 
@@ -118,12 +103,12 @@ impl CustomOp1 for RopeOp {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
         let (x, _) = f32_rows(self.name(), s, l)?;
-        Ok((CpuStorage::F32(self.apply(x, 1.0)?), l.shape().clone()))
+        Ok((CpuStorage::F32(self.apply(x, false)?), l.shape().clone()))
     }
 
     fn bwd(&self, x: &Tensor, _res: &Tensor, g: &Tensor) -> candle_core::Result<Option<Tensor>> {
         let g = g.contiguous()?;
-        let d = on_cpu_f32(self.name(), &[&g], |t| self.apply(t[0], -1.0))??;
+        let d = on_cpu_f32(self.name(), &[&g], |t| self.apply(t[0], true))??;
         Ok(Some(Tensor::from_vec(d, x.shape(), x.device())?))
     }
 }
