@@ -1,0 +1,322 @@
+//! The table, its objects and their dynamics. Units: the table is `TABLE_W` x `TABLE_H`
+//! (1 x 0.75, the camera's 640 x 480 at 640 pixels a unit); x grows to the right, y grows
+//! down (towards the robot), as image rows do.
+
+use crate::rng::Rng;
+
+pub const TABLE_W: f64 = 1.0;
+pub const TABLE_H: f64 = 0.75;
+/// The wall's band across the table, between the blocks (below) and the bins (above).
+pub const WALL_Y: (f64, f64) = (0.35, 0.40);
+/// The two gaps in the wall, `(x_min, x_max)`: left and right.
+pub const GAPS: [(f64, f64); 2] = [(0.15, 0.30), (0.70, 0.85)];
+/// Collision radius of the gripper (with or without a block): it must keep this far from
+/// the wall.
+pub const GRIPPER_RADIUS: f64 = 0.035;
+/// Largest distance the gripper moves in one tick (the speed limit).
+pub const MAX_STEP: f64 = 0.03;
+/// A closing gripper takes the nearest free block whose centre is within this distance.
+pub const GRASP_RADIUS: f64 = 0.04;
+/// Half the side of a block.
+pub const BLOCK_HALF: f64 = 0.025;
+/// The bins, `(x_min, y_min, x_max, y_max)`: left and right.
+pub const BINS: [(f64, f64, f64, f64); 2] = [(0.13, 0.07, 0.37, 0.23), (0.63, 0.07, 0.87, 0.23)];
+/// Where blocks start: `(x_min, y_min, x_max, y_max)` of their centres.
+pub const BLOCK_AREA: (f64, f64, f64, f64) = (0.08, 0.48, 0.92, 0.68);
+/// Smallest distance between two blocks' centres at the start.
+pub const BLOCK_SPACING: f64 = 0.12;
+/// Episode length limit in ticks.
+pub const MAX_TICKS: usize = 150;
+
+/// The blocks, by colour.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Colour {
+    Red,
+    Green,
+    Blue,
+}
+
+impl Colour {
+    pub const ALL: [Colour; 3] = [Colour::Red, Colour::Green, Colour::Blue];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Colour::Red => "red",
+            Colour::Green => "green",
+            Colour::Blue => "blue",
+        }
+    }
+}
+
+/// One of the two bins.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Side {
+    Left,
+    Right,
+}
+
+impl Side {
+    pub fn name(self) -> &'static str {
+        match self {
+            Side::Left => "left",
+            Side::Right => "right",
+        }
+    }
+
+    pub fn index(self) -> usize {
+        match self {
+            Side::Left => 0,
+            Side::Right => 1,
+        }
+    }
+}
+
+/// A task: put one block in one bin. Every task starts from the same scene for a seed;
+/// only the instruction tells them apart.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct Task {
+    pub block: Colour,
+    pub bin: Side,
+}
+
+impl Task {
+    /// The six tasks, in a fixed order (their index is the task id everywhere).
+    pub fn all() -> Vec<Task> {
+        Colour::ALL.iter().flat_map(|&block| [Side::Left, Side::Right].map(|bin| Task { block, bin })).collect()
+    }
+
+    pub fn instruction(&self) -> String {
+        format!("put the {} block in the {} bin", self.block.name(), self.bin.name())
+    }
+
+    /// Parse a list like `all` or `0,3,5` (task indices) into tasks.
+    pub fn parse_list(s: &str) -> Result<Vec<Task>, String> {
+        let all = Task::all();
+        if s == "all" {
+            return Ok(all);
+        }
+        s.split(',')
+            .map(|p| {
+                p.trim()
+                    .parse::<usize>()
+                    .ok()
+                    .and_then(|i| all.get(i).copied())
+                    .ok_or_else(|| format!("task '{p}': expected 'all' or indices 0..{}", all.len() - 1))
+            })
+            .collect()
+    }
+}
+
+/// Where a block is.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum BlockState {
+    /// On the table, centre at `(x, y)`.
+    Table(f64, f64),
+    /// In the gripper.
+    Held,
+    /// Released inside a bin, centre at `(x, y)`.
+    InBin(Side, f64, f64),
+}
+
+/// The initial scene of a seed: block positions and the gripper's start. It does not
+/// depend on the task.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Scene {
+    pub blocks: [(f64, f64); 3],
+    pub gripper: (f64, f64),
+}
+
+impl Scene {
+    pub fn from_seed(seed: u64) -> Self {
+        let mut rng = Rng::new(seed);
+        let (x0, y0, x1, y1) = BLOCK_AREA;
+        let mut blocks = [(0.0, 0.0); 3];
+        let mut placed = 0;
+        while placed < 3 {
+            let p = (rng.range(x0, x1), rng.range(y0, y1));
+            if blocks[..placed].iter().all(|q| dist(p, *q) >= BLOCK_SPACING) {
+                blocks[placed] = p;
+                placed += 1;
+            }
+        }
+        let gripper = (rng.range(0.35, 0.65), 0.72);
+        Self { blocks, gripper }
+    }
+}
+
+/// How an episode ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Outcome {
+    /// The task's block is in the task's bin.
+    Success,
+    /// The gripper touched the wall.
+    Collision,
+    /// A block went into the wrong bin, or the wrong block into a bin.
+    WrongPlacement,
+    /// `MAX_TICKS` passed.
+    Timeout,
+}
+
+impl Outcome {
+    pub fn name(self) -> &'static str {
+        match self {
+            Outcome::Success => "success",
+            Outcome::Collision => "collision",
+            Outcome::WrongPlacement => "wrong_placement",
+            Outcome::Timeout => "timeout",
+        }
+    }
+}
+
+/// An action the world could not take: not three finite numbers.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("bad action {0:?}: expected three finite numbers (x, y, grip)")]
+pub struct BadAction(pub Vec<f32>);
+
+/// The world of one episode.
+#[derive(Debug, Clone)]
+pub struct World {
+    pub task: Task,
+    pub gripper: (f64, f64),
+    pub closed: bool,
+    pub blocks: [BlockState; 3],
+    pub tick: usize,
+    pub outcome: Option<Outcome>,
+}
+
+impl World {
+    pub fn new(scene: &Scene, task: Task) -> Self {
+        Self {
+            task,
+            gripper: scene.gripper,
+            closed: false,
+            blocks: scene.blocks.map(|(x, y)| BlockState::Table(x, y)),
+            tick: 0,
+            outcome: None,
+        }
+    }
+
+    /// The robot's proprio: gripper x, y and 1 when closed.
+    pub fn proprio(&self) -> [f32; 3] {
+        [self.gripper.0 as f32, self.gripper.1 as f32, if self.closed { 1.0 } else { 0.0 }]
+    }
+
+    pub fn held(&self) -> Option<usize> {
+        self.blocks.iter().position(|b| *b == BlockState::Held)
+    }
+
+    pub fn done(&self) -> bool {
+        self.outcome.is_some()
+    }
+
+    /// Take one action `(x, y, grip)`: move towards `(x, y)` by at most `MAX_STEP` (the
+    /// target clamped to the table), then close the gripper when `grip > 0.5` or open it.
+    /// Returns the outcome once the episode has ended; an ended world ignores actions.
+    pub fn step(&mut self, action: &[f32]) -> Result<Option<Outcome>, BadAction> {
+        if action.len() != 3 || action.iter().any(|v| !v.is_finite()) {
+            return Err(BadAction(action.to_vec()));
+        }
+        if self.outcome.is_some() {
+            return Ok(self.outcome);
+        }
+        let target = ((action[0] as f64).clamp(0.0, TABLE_W), (action[1] as f64).clamp(0.0, TABLE_H));
+        let (dx, dy) = (target.0 - self.gripper.0, target.1 - self.gripper.1);
+        let len = dx.hypot(dy);
+        let s = if len > MAX_STEP { MAX_STEP / len } else { 1.0 };
+        let next = (self.gripper.0 + dx * s, self.gripper.1 + dy * s);
+        if swept_hits_wall(self.gripper, next) {
+            self.gripper = next;
+            return Ok(self.end(Outcome::Collision));
+        }
+        self.gripper = next;
+        let close = action[2] > 0.5;
+        if close && !self.closed {
+            self.grasp();
+        } else if !close && self.closed {
+            if let Some(o) = self.release() {
+                return Ok(self.end(o));
+            }
+        }
+        self.closed = close;
+        self.tick += 1;
+        if self.tick >= MAX_TICKS {
+            return Ok(self.end(Outcome::Timeout));
+        }
+        Ok(None)
+    }
+
+    fn end(&mut self, o: Outcome) -> Option<Outcome> {
+        self.outcome = Some(o);
+        Some(o)
+    }
+
+    fn grasp(&mut self) {
+        let g = self.gripper;
+        let nearest = self
+            .blocks
+            .iter()
+            .enumerate()
+            .filter_map(|(i, b)| match *b {
+                BlockState::Table(x, y) => Some((i, dist(g, (x, y)))),
+                _ => None,
+            })
+            .filter(|&(_, d)| d <= GRASP_RADIUS)
+            .min_by(|a, b| a.1.total_cmp(&b.1));
+        if let Some((i, _)) = nearest {
+            self.blocks[i] = BlockState::Held;
+        }
+    }
+
+    /// Open the gripper: the held block lands where the gripper is, in a bin when its
+    /// centre is inside one. Returns the outcome that placement decides.
+    fn release(&mut self) -> Option<Outcome> {
+        let i = self.held()?;
+        let (x, y) = self.gripper;
+        let bin = [Side::Left, Side::Right].into_iter().find(|s| {
+            let (x0, y0, x1, y1) = BINS[s.index()];
+            (x0..=x1).contains(&x) && (y0..=y1).contains(&y)
+        });
+        match bin {
+            Some(side) => {
+                self.blocks[i] = BlockState::InBin(side, x, y);
+                if Colour::ALL[i] == self.task.block && side == self.task.bin {
+                    Some(Outcome::Success)
+                } else {
+                    Some(Outcome::WrongPlacement)
+                }
+            }
+            None => {
+                self.blocks[i] = BlockState::Table(x, y);
+                None
+            }
+        }
+    }
+}
+
+pub fn dist(a: (f64, f64), b: (f64, f64)) -> f64 {
+    (a.0 - b.0).hypot(a.1 - b.1)
+}
+
+/// The wall's solid parts, `(x_min, y_min, x_max, y_max)`.
+pub fn wall_segments() -> [(f64, f64, f64, f64); 3] {
+    let (y0, y1) = WALL_Y;
+    [(0.0, y0, GAPS[0].0, y1), (GAPS[0].1, y0, GAPS[1].0, y1), (GAPS[1].1, y0, TABLE_W, y1)]
+}
+
+fn point_hits_wall(p: (f64, f64)) -> bool {
+    wall_segments().iter().any(|&(x0, y0, x1, y1)| {
+        let cx = p.0.clamp(x0, x1);
+        let cy = p.1.clamp(y0, y1);
+        (p.0 - cx).hypot(p.1 - cy) < GRIPPER_RADIUS
+    })
+}
+
+/// Whether the gripper's disc touches the wall anywhere on the segment `a -> b` (checked
+/// every 2.5 mm, well under the wall's 5 cm thickness).
+pub fn swept_hits_wall(a: (f64, f64), b: (f64, f64)) -> bool {
+    let n = (dist(a, b) / 0.0025).ceil().max(1.0) as usize;
+    (0..=n).any(|k| {
+        let t = k as f64 / n as f64;
+        point_hits_wall((a.0 + (b.0 - a.0) * t, a.1 + (b.1 - a.1) * t))
+    })
+}
