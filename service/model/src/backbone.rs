@@ -225,7 +225,7 @@ impl Backbone {
         Self::build(config, model, &tok, BackboneSource::Dir(dir), target, hash)
     }
 
-    /// The seeded synthetic backbone ("vit-b16" or "tiny"), generated in memory.
+    /// The seeded synthetic backbone ("vit-b16", "tiny" or "sim"), generated in memory.
     pub fn synthetic(size: &str, seed: u64, target: impl Into<Target>) -> Result<Self> {
         let target = target.into();
         let config = synthetic_config(size)?;
@@ -311,7 +311,8 @@ pub fn synthetic_config(size: &str) -> Result<ClipConfig> {
     match size {
         "vit-b16" => Ok(ClipConfig::vit_b16()),
         "tiny" => Ok(ClipConfig::tiny()),
-        other => Err(ModelError::config("backbone size", format!("'{other}': expected vit-b16 or tiny"))),
+        "sim" => Ok(ClipConfig::sim()),
+        other => Err(ModelError::config("backbone size", format!("'{other}': expected vit-b16, tiny or sim"))),
     }
 }
 

@@ -134,6 +134,14 @@ impl ClipConfig {
         c
     }
 
+    /// The simulated benchmark's backbone: the tiny widths on 112-pixel views (7 x 7
+    /// patches, 50 tokens a view), so its heads train in minutes on a CPU.
+    pub fn sim() -> Self {
+        let mut c = Self::tiny();
+        c.vision_config.image_size = 112;
+        c
+    }
+
     pub fn from_json_str(text: &str) -> Result<Self> {
         let c: Self = serde_json::from_str(text)
             .map_err(|e| ModelError::config("backbone config.json", format!("not a CLIP config: {e}")))?;

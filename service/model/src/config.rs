@@ -85,11 +85,11 @@ const DEFAULT_JSON: &str = r#"{"action_dim": 7, "proprio_dim": 7, "horizon": 16,
  "moe": {"experts": 4, "components": 5, "expert_hidden": 1008, "sigma_min": 0.0001},
  "diffusion": {"train_timesteps": 100, "inference_steps": 10, "clip_sample": 1.0}}"#;
 
-/// The simulated benchmark's heads (issue "A simulated multi-task benchmark"): a gripper's
-/// (x, y, grip) as proprio and action, on the tiny backbone's shapes, heads between tiny
-/// and default. Provisional until that benchmark's probe and sweep fix its sizes.
+/// The simulated benchmark's heads (`lmoe sim`, TRAINING.md): a gripper's (x, y, grip) as
+/// proprio and action, on the `sim` backbone (the tiny widths on 112-pixel views), heads
+/// between tiny and default.
 const SIM_JSON: &str = r#"{"action_dim": 3, "proprio_dim": 3, "horizon": 16, "n_action_steps": 8,
- "backbone": {"vision_hidden": 32, "text_hidden": 32, "image_size": 224, "patch_size": 16},
+ "backbone": {"vision_hidden": 32, "text_hidden": 32, "image_size": 112, "patch_size": 16},
  "lcvr": {"d_model": 128, "fusion_heads": 4, "fusion_ffn": 256, "layers": 2,
           "q_heads": 4, "kv_heads": 2, "ffn_hidden": 256, "rope_theta": 10000.0, "rms_eps": 1e-6},
  "denoiser": {"d_model": 128, "heads": 4, "encoder_layers": 1, "decoder_layers": 4, "obs_steps": 1},
@@ -152,7 +152,7 @@ impl PolicyConfig {
         Self::from_json_str(TINY_JSON).expect("the built-in tiny config is valid")
     }
 
-    /// The simulated benchmark's configuration (provisional; see `SIM_JSON`).
+    /// The simulated benchmark's configuration (see `SIM_JSON`).
     pub fn sim() -> Self {
         Self::from_json_str(SIM_JSON).expect("the built-in sim config is valid")
     }
