@@ -229,7 +229,7 @@ impl Backbone {
     pub fn synthetic(size: &str, seed: u64, target: impl Into<Target>) -> Result<Self> {
         let target = target.into();
         let config = synthetic_config(size)?;
-        let vb = Weights::from_host(synthetic::generate(&ClipModel::spec(&config)?, seed, Scheme::Backbone), &target);
+        let vb = Weights::from_host(synthetic_tensors(size, &config, seed)?, &target);
         let model = ClipModel::new(&vb, &config)?;
         let hash = vb.finish(|_| false)?.content_hash;
         let source = BackboneSource::Synthetic { size: size.into(), seed };
@@ -316,6 +316,24 @@ pub fn synthetic_config(size: &str) -> Result<ClipConfig> {
     }
 }
 
+/// Standard deviation of the `sim` backbone's vision position embeddings (CLIP's synthetic
+/// 0.02 elsewhere). A random ViT's tokens are then told apart by where they are, as a
+/// trained CLIP's are: at 0.02 the position is about 3% of a token's norm and attention
+/// pooling over the blocks' tokens keeps their colour but hardly their place.
+pub const SIM_POSITION_STD: f32 = 0.5;
+
+/// The seeded tensors of a synthetic backbone: CLIP's synthetic scheme, and for `sim` its
+/// vision position embeddings scaled to [`SIM_POSITION_STD`].
+fn synthetic_tensors(size: &str, config: &ClipConfig, seed: u64) -> Result<crate::weights::HostTensors> {
+    let mut t = synthetic::generate(&ClipModel::spec(config)?, seed, Scheme::Backbone);
+    if size == "sim" {
+        let name = "vision_model.embeddings.position_embedding.weight";
+        let (_, data) = t.tensors.get_mut(name).ok_or_else(|| ModelError::config("backbone", format!("no {name}")))?;
+        data.iter_mut().for_each(|v| *v *= SIM_POSITION_STD / 0.02);
+    }
+    Ok(t)
+}
+
 /// Write a synthetic backbone directory in the Hugging Face layout: `model.safetensors`
 /// (with the two int64 `position_ids`), `config.json` and the real CLIP `tokenizer.json`.
 /// Returns the number of f32 parameters.
@@ -323,7 +341,7 @@ pub fn write_synthetic_dir(size: &str, seed: u64, out: &Path) -> Result<usize> {
     let config = synthetic_config(size)?;
     std::fs::create_dir_all(out).map_err(|e| ModelError::file(out, e))?;
     let spec = ClipModel::spec(&config)?;
-    let tensors = synthetic::generate(&spec, seed, Scheme::Backbone).ordered(spec.iter().map(|(s, _)| s));
+    let tensors = synthetic_tensors(size, &config, seed)?.ordered(spec.iter().map(|(s, _)| s));
     let n_params: usize = tensors.iter().map(|(_, _, d)| d.len()).sum();
     let n_vis = config.tokens_per_view();
     let n_txt = config.text_config.max_position_embeddings;
