@@ -18,13 +18,15 @@ pub const MAX_STEP: f64 = 0.03;
 /// A closing gripper takes the nearest free block whose centre is within this distance.
 pub const GRASP_RADIUS: f64 = 0.04;
 /// Half the side of a block.
-pub const BLOCK_HALF: f64 = 0.025;
+pub const BLOCK_HALF: f64 = 0.035;
 /// The bins, `(x_min, y_min, x_max, y_max)`: left and right.
 pub const BINS: [(f64, f64, f64, f64); 2] = [(0.13, 0.07, 0.37, 0.23), (0.63, 0.07, 0.87, 0.23)];
-/// Where blocks start: `(x_min, y_min, x_max, y_max)` of their centres.
-pub const BLOCK_AREA: (f64, f64, f64, f64) = (0.08, 0.48, 0.92, 0.68);
-/// Smallest distance between two blocks' centres at the start.
-pub const BLOCK_SPACING: f64 = 0.12;
+/// Where blocks start: three of these five slots (centres), in any order.
+pub const SLOTS: [(f64, f64); 5] = [(0.14, 0.58), (0.32, 0.58), (0.50, 0.58), (0.68, 0.58), (0.86, 0.58)];
+/// Each block's start is its slot's centre moved by up to this much in x and in y.
+pub const SLOT_JITTER: f64 = 0.02;
+/// Where the gripper starts, open: below the middle slot.
+pub const GRIPPER_START: (f64, f64) = (0.5, 0.72);
 /// Episode length limit in ticks.
 pub const MAX_TICKS: usize = 150;
 
@@ -118,8 +120,8 @@ pub enum BlockState {
     InBin(Side, f64, f64),
 }
 
-/// The initial scene of a seed: block positions and the gripper's start. It does not
-/// depend on the task.
+/// The initial scene of a seed: which slot each block starts in (60 arrangements), each
+/// jittered. The gripper starts at `GRIPPER_START`. It does not depend on the task.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Scene {
     pub blocks: [(f64, f64); 3],
@@ -129,18 +131,12 @@ pub struct Scene {
 impl Scene {
     pub fn from_seed(seed: u64) -> Self {
         let mut rng = Rng::new(seed);
-        let (x0, y0, x1, y1) = BLOCK_AREA;
-        let mut blocks = [(0.0, 0.0); 3];
-        let mut placed = 0;
-        while placed < 3 {
-            let p = (rng.range(x0, x1), rng.range(y0, y1));
-            if blocks[..placed].iter().all(|q| dist(p, *q) >= BLOCK_SPACING) {
-                blocks[placed] = p;
-                placed += 1;
-            }
-        }
-        let gripper = (rng.range(0.35, 0.65), 0.72);
-        Self { blocks, gripper }
+        let mut free: Vec<usize> = (0..SLOTS.len()).collect();
+        let blocks = [(); 3].map(|_| {
+            let (x, y) = SLOTS[free.remove((rng.next_u64() % free.len() as u64) as usize)];
+            (x + rng.range(-SLOT_JITTER, SLOT_JITTER), y + rng.range(-SLOT_JITTER, SLOT_JITTER))
+        });
+        Self { blocks, gripper: GRIPPER_START }
     }
 }
 
