@@ -19,11 +19,12 @@ pub struct NamespaceArgs {
 /// The model a process loads: backbone, checkpoint, device and backbone precision.
 #[derive(Args, Debug, Clone)]
 pub struct ModelArgs {
-    /// Backbone directory, Hugging Face repo id (offline cache), `default` or `tiny`
+    /// Backbone directory, Hugging Face repo id (offline cache), `default`, `tiny` or `sim`
     /// (seeded SYNTHETIC backbones).
     #[arg(long, default_value = "default")]
     pub backbone: String,
-    /// Checkpoint file, or `default` (seeded SYNTHETIC heads).
+    /// Checkpoint file, `default` (seeded SYNTHETIC heads) or `sim` (the trained simulator
+    /// policy shipped with lmoe; needs `--backbone sim`).
     #[arg(long, default_value = "default")]
     pub checkpoint: String,
     /// `cpu`, `cuda` or `cuda:N`.

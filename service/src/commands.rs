@@ -169,17 +169,18 @@ pub fn infer(a: Infer) -> Result<()> {
 
 #[derive(Args)]
 pub struct Info {
-    /// A checkpoint file, or `default`.
+    /// A checkpoint file, `default` or `sim` (the shipped trained sim policy).
     #[arg(long, default_value = "default")]
     checkpoint: String,
 }
 
 pub fn info(a: Info) -> Result<()> {
-    let cfg = if a.checkpoint == "default" {
-        lmoe_model::PolicyConfig::default_config()
+    let (cfg, meta) = if a.checkpoint == "default" {
+        (lmoe_model::PolicyConfig::default_config(), Default::default())
     } else {
-        let wf = lmoe_model::weights::WeightFile::open(std::path::Path::new(&a.checkpoint))?;
-        lmoe_model::checkpoint::read_config(&wf)?.0
+        let path = if a.checkpoint == "sim" { crate::models::sim_policy_file()? } else { a.checkpoint.clone().into() };
+        let wf = lmoe_model::weights::WeightFile::open(&path)?;
+        lmoe_model::checkpoint::read_config(&wf)?
     };
     let trainable = trainable_params(&cfg)?;
     // The frozen part is the CLIP the checkpoint's backbone block describes; ViT-B/16's
@@ -188,10 +189,17 @@ pub fn info(a: Info) -> Result<()> {
         Some(("CLIP ViT-B/16", ClipConfig::vit_b16()))
     } else if cfg.backbone == ClipConfig::tiny().block() {
         Some(("tiny CLIP", ClipConfig::tiny()))
+    } else if cfg.backbone == ClipConfig::sim().block() {
+        Some(("sim CLIP", ClipConfig::sim()))
     } else {
         None
     };
     println!("checkpoint: {}", a.checkpoint);
+    for key in ["lmoe.name", "lmoe.backbone"] {
+        if let Some(v) = meta.get(key) {
+            println!("{key}: {v}");
+        }
+    }
     println!("trainable parameters: {}", group(trainable));
     match clip {
         Some((name, c)) => {
@@ -200,7 +208,7 @@ pub fn info(a: Info) -> Result<()> {
             println!("total parameters:     {}", group(trainable + frozen));
         }
         None => {
-            println!("frozen parameters:    unknown (backbone block {:?} is neither ViT-B/16 nor tiny)", cfg.backbone)
+            println!("frozen parameters:    unknown (backbone block {:?} is not ViT-B/16, tiny or sim)", cfg.backbone)
         }
     }
     Ok(())

@@ -12,8 +12,28 @@ use clap::Args;
 use lmoe_tools::child::Kid;
 use lmoe_tools::size::Size;
 
+/// What the demo's robot runs.
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DemoPolicy {
+    /// Seeded SYNTHETIC heads (`--size`) on the synthetic camera scene and the simulated
+    /// arm: the real model's cost, meaningless actions.
+    Synthetic,
+    /// The trained simulator policy shipped with lmoe: `lmoe sim run` is camera and robot
+    /// of the simulated table, and the report adds the success rate.
+    Sim,
+}
+
 #[derive(Args, Debug, Clone)]
 pub struct Demo {
+    /// `synthetic` (the default model's cost) or `sim` (a trained policy in the simulator).
+    #[arg(long, value_enum, default_value_t = DemoPolicy::Synthetic)]
+    pub policy: DemoPolicy,
+    /// With `--policy sim`: episodes per task (six tasks), on evaluation scenes of --seed.
+    #[arg(long, default_value_t = 10)]
+    pub episodes: usize,
+    /// With `--policy sim`: the evaluation scenes' and noise seed.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
     /// default: the SYNTHETIC ViT-B/16 backbone with default heads (seconds per step on a
     /// small CPU); tiny: the SYNTHETIC tiny model (milliseconds per step).
     #[arg(long, value_enum, default_value_t = Size::Default)]
@@ -46,16 +66,23 @@ pub struct Demo {
 }
 
 pub fn run(a: Demo, stop: Arc<AtomicBool>) -> Result<()> {
-    let backbone = a.size.name();
+    let sim = a.policy == DemoPolicy::Sim;
+    let (backbone, checkpoint) = if sim { ("sim", "sim") } else { (a.size.name(), a.checkpoint.as_str()) };
     let exe = std::env::current_exe().context("finding this binary")?;
     let ns = a.namespace.clone().unwrap_or_else(|| format!("demo{}", std::process::id()));
-    println!(
-        "demo: namespace {ns}; model: SYNTHETIC {backbone} (seeded random CLIP backbone and policy heads, not trained weights)"
-    );
+    if sim {
+        println!(
+            "demo: namespace {ns}; model: the sim policy TRAINED on simulator demonstrations (assets/sim/policy.safetensors) on the SYNTHETIC sim backbone (seeded random CLIP weights, frozen)"
+        );
+    } else {
+        println!(
+            "demo: namespace {ns}; model: SYNTHETIC {backbone} (seeded random CLIP backbone and policy heads, not trained weights)"
+        );
+    }
     let mut server = Kid::new(
         "server",
         Command::new(&exe)
-            .args(["serve", "--namespace", &ns, "--backbone", backbone, "--checkpoint", &a.checkpoint])
+            .args(["serve", "--namespace", &ns, "--backbone", backbone, "--checkpoint", checkpoint])
             .args(["--backbone-precision", a.backbone_precision.name()])
             .stdout(Stdio::piped())
             .spawn()
@@ -87,6 +114,9 @@ pub fn run(a: Demo, stop: Arc<AtomicBool>) -> Result<()> {
         }
     }
     println!("demo: server ready after {:.1} s", t0.elapsed().as_secs_f64());
+    if sim {
+        return run_sim(&a, &exe, &ns, server, &stop);
+    }
     let mut camera = Kid::new(
         "camera",
         Command::new(&exe)
@@ -107,15 +137,7 @@ pub fn run(a: Demo, stop: Arc<AtomicBool>) -> Result<()> {
     ]);
     a.report.pass_to(&mut robot_cmd);
     let mut robot = Kid::new("robot", robot_cmd.spawn().context("starting the robot")?);
-    let robot_ok = loop {
-        if let Some(s) = robot.child.try_wait()? {
-            break s.success();
-        }
-        if stop.load(Ordering::SeqCst) {
-            break robot.stop(Duration::from_secs(15));
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    };
+    let robot_ok = finish(&mut robot, &stop)?;
     let camera_ok = camera.stop(Duration::from_secs(5));
     let server_ok = server.stop(Duration::from_secs(15));
     println!(
@@ -128,4 +150,37 @@ pub fn run(a: Demo, stop: Arc<AtomicBool>) -> Result<()> {
         bail!("a demo process failed");
     }
     Ok(())
+}
+
+/// `--policy sim`: the simulator is camera and robot; then stop the server.
+fn run_sim(a: &Demo, exe: &std::path::Path, ns: &str, mut server: Kid, stop: &AtomicBool) -> Result<()> {
+    let mut cmd = Command::new(exe);
+    cmd.args(["sim", "run", "--namespace", ns, "--episodes", &a.episodes.to_string(), "--seed", &a.seed.to_string()]);
+    a.report.pass_to(&mut cmd);
+    let mut sim = Kid::new("sim", cmd.spawn().context("starting lmoe sim run")?);
+    let sim_ok = finish(&mut sim, stop)?;
+    let server_ok = server.stop(Duration::from_secs(15));
+    println!(
+        "demo: sim run {}, server {}",
+        if sim_ok { "ok" } else { "FAILED" },
+        if server_ok { "stopped cleanly" } else { "FAILED" }
+    );
+    if !(sim_ok && server_ok) {
+        bail!("a demo process failed");
+    }
+    Ok(())
+}
+
+/// Wait for the process that ends the demo (robot or simulator), stopping it on Ctrl-C;
+/// whether it succeeded.
+fn finish(kid: &mut Kid, stop: &AtomicBool) -> Result<bool> {
+    loop {
+        if let Some(s) = kid.child.try_wait()? {
+            return Ok(s.success());
+        }
+        if stop.load(Ordering::SeqCst) {
+            return Ok(kid.stop(Duration::from_secs(15)));
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
 }

@@ -11,6 +11,7 @@ mod models;
 mod report;
 mod robot;
 mod server;
+mod sim;
 mod train;
 
 mod heap;
@@ -59,6 +60,9 @@ enum Command {
     /// Recompute a `train-golden` file's training step and compare every loss, gradient
     /// and MGDA term with the reference.
     TrainCheck(train::TrainCheck),
+    /// The simulated benchmark: record demonstrations, probe the backbone, evaluate a
+    /// policy in closed loop (in process, or through a running server).
+    Sim(sim::Sim),
 }
 
 /// A flag set by Ctrl-C or SIGTERM; the long-running subcommands stop cleanly on it.
@@ -92,6 +96,7 @@ fn main() {
         Command::Swap(a) => control::swap(a),
         Command::Status(a) => control::status(a),
         Command::Chaos(a) => chaos::run(a, stop_flag()),
+        Command::Sim(a) => sim::run(a, stop_flag()),
         Command::Train(a) => train::train(a, stop_flag()),
         Command::TrainCheck(a) => train::train_check(a),
     };

@@ -33,12 +33,14 @@ fn cuda(_ordinal: &str) -> Result<Device> {
     bail!("--device cuda: this binary was built without the `cuda` feature (cargo build --features cuda)")
 }
 
-/// `default` (synthetic ViT-B/16), `tiny` (synthetic tiny), a directory, or a Hugging
+/// `default` (synthetic ViT-B/16), `tiny` (synthetic tiny), `sim` (synthetic tiny at 112
+/// pixels), a directory, or a Hugging
 /// Face repo id in the offline cache.
 pub fn load_backbone(arg: &str, device: &Device, precision: Precision) -> Result<Arc<Backbone>> {
     let mut b = match arg {
         "default" => Backbone::synthetic("vit-b16", DEFAULT_BACKBONE_SEED, device),
         "tiny" => Backbone::synthetic("tiny", DEFAULT_BACKBONE_SEED, device),
+        "sim" => Backbone::synthetic("sim", DEFAULT_BACKBONE_SEED, device),
         path => Backbone::load(path, device),
     }
     .with_context(|| format!("loading backbone '{arg}'"))?;
@@ -46,11 +48,36 @@ pub fn load_backbone(arg: &str, device: &Device, precision: Precision) -> Result
     Ok(Arc::new(b))
 }
 
-/// `default` (synthetic heads of the config matching the backbone: default or tiny) or a
-/// checkpoint file.
+/// The trained simulator policy shipped with lmoe (`--checkpoint sim`, on `--backbone sim`):
+/// the `sim` config trained by `lmoe train` on `lmoe sim record` demonstrations (TRAINING.md).
+pub const SIM_POLICY: &[u8] = include_bytes!("../../assets/sim/policy.safetensors");
+
+/// The embedded sim checkpoint as a file (the loader's checks read files): written once
+/// per content to the temporary directory, through a temporary name and a rename.
+pub fn sim_policy_file() -> Result<std::path::PathBuf> {
+    let hash = xxhash_rust::xxh3::xxh3_64(SIM_POLICY);
+    let path = std::env::temp_dir().join(format!("lmoe-sim-policy-{hash:016x}.safetensors"));
+    if std::fs::read(&path).is_ok_and(|b| b == SIM_POLICY) {
+        return Ok(path);
+    }
+    let tmp = path.with_extension(format!("tmp{}", std::process::id()));
+    std::fs::write(&tmp, SIM_POLICY).with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, &path).with_context(|| format!("writing {}", path.display()))?;
+    Ok(path)
+}
+
+/// `default` (synthetic heads of the config matching the backbone: default or tiny), `sim`
+/// (the trained simulator policy shipped with lmoe) or a checkpoint file.
 pub fn load_policy(arg: &str, backbone: &Backbone) -> Result<Policy> {
     let dev = &backbone.device;
     let max = backbone.tokenizer.max_tokens();
+    if arg == "sim" {
+        let path = sim_policy_file()?;
+        let p = Policy::load(&path, &backbone.config.block(), max, dev)
+            .context("loading the embedded sim checkpoint (it needs --backbone sim)")?;
+        warn_other_backbone(&p, backbone);
+        return Ok(p);
+    }
     if arg == "default" {
         let (cfg, label) = if backbone.config.block() == PolicyConfig::tiny().backbone {
             (PolicyConfig::tiny(), "tiny")
@@ -61,8 +88,22 @@ pub fn load_policy(arg: &str, backbone: &Backbone) -> Result<Policy> {
             .context("the embedded default heads need the default or tiny backbone")?;
         return Policy::synthetic(cfg, label, DEFAULT_POLICY_SEED, max, dev).context("building the default heads");
     }
-    Policy::load(Path::new(arg), &backbone.config.block(), max, dev)
-        .with_context(|| format!("loading checkpoint '{arg}'"))
+    let p = Policy::load(Path::new(arg), &backbone.config.block(), max, dev)
+        .with_context(|| format!("loading checkpoint '{arg}'"))?;
+    warn_other_backbone(&p, backbone);
+    Ok(p)
+}
+
+/// Heads trained on other frozen features than the resident backbone's load (the shapes
+/// agree) but their actions mean little: say so.
+pub fn warn_other_backbone(p: &Policy, backbone: &Backbone) {
+    if let Some(h) = p.trained_backbone_hash().filter(|&h| h != backbone.content_hash) {
+        tracing::warn!(
+            trained_on = %format!("{h:016x}"),
+            resident = %format!("{:016x}", backbone.content_hash),
+            "the checkpoint was trained on another backbone than this one (its actions may be meaningless)"
+        );
+    }
 }
 
 /// Read `--config default|tiny|sim|FILE.json`.

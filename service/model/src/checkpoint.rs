@@ -52,6 +52,9 @@ pub struct Policy {
     pub source: CheckpointSource,
     /// `lmoe.name` metadata, when present.
     pub name: Option<String>,
+    /// `lmoe.backbone` metadata (the backbone the heads were trained or made for), when
+    /// present.
+    pub trained_on: Option<String>,
     /// xxh3-64 over tensor names, shapes and values in spec order (not the file bytes,
     /// whose metadata order is not deterministic).
     pub content_hash: u64,
@@ -120,7 +123,9 @@ impl Policy {
         check_backbone(&config, resident)?;
         let source = CheckpointSource::File(path.to_path_buf());
         let vb = Weights::from_file(wf, target);
-        Self::build(config, vb, source, meta.get("lmoe.name").cloned(), max_text_tokens)
+        let mut p = Self::build(config, vb, source, meta.get("lmoe.name").cloned(), max_text_tokens)?;
+        p.trained_on = meta.get("lmoe.backbone").cloned();
+        Ok(p)
     }
 
     /// The seeded synthetic heads for `config` (the embedded default model).
@@ -158,7 +163,15 @@ impl Policy {
         let loaded = vb.finish(|_| false)?;
         let df = &config.diffusion;
         let ddim = Ddim::new(df.train_timesteps, df.inference_steps, df.clip_sample as f32);
-        Ok(Self { config, heads, ddim, source, name, content_hash: loaded.content_hash })
+        Ok(Self { config, heads, ddim, source, name, trained_on: None, content_hash: loaded.content_hash })
+    }
+
+    /// The content hash of the backbone the heads were trained on, when their metadata
+    /// names one (`... (content xxh3 <16 hex digits>)`, as `lmoe train` writes it).
+    pub fn trained_backbone_hash(&self) -> Option<u64> {
+        let s = self.trained_on.as_deref()?;
+        let hex = s.split("content xxh3 ").nth(1)?.get(..16)?;
+        u64::from_str_radix(hex, 16).ok()
     }
 }
 
@@ -186,4 +199,19 @@ pub fn write_synthetic(config: &PolicyConfig, seed: u64, out: &Path, backbone: &
     ]);
     write_safetensors(out, &t.ordered(spec.iter().map(|(s, _)| s)), &[], meta)?;
     Ok(n)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_trained_backbone_hash_is_read_from_the_metadata() {
+        let mut p = Policy::synthetic(PolicyConfig::tiny(), "tiny", 1, 77, &candle_core::Device::Cpu).expect("heads");
+        assert_eq!(p.trained_backbone_hash(), None);
+        p.trained_on = Some("SYNTHETIC sim backbone (seeded) (content xxh3 dd83aaba0d3e7ffc)".into());
+        assert_eq!(p.trained_backbone_hash(), Some(0xdd83_aaba_0d3e_7ffc));
+        p.trained_on = Some("openai/clip-vit-base-patch16".into());
+        assert_eq!(p.trained_backbone_hash(), None);
+    }
 }

@@ -265,6 +265,7 @@ fn load_and_switch(
     let (block, tokens) = (backbone.config.block(), backbone.tokenizer.max_tokens());
     let policy = Policy::load_opened(wf, path, &block, tokens, engine.device()).map_err(|e| bad(&e))?;
     fits_wire(&policy.config).map_err(|e| (Status::BadCheckpoint, e))?;
+    crate::models::warn_other_backbone(&policy, backbone);
     engine.warm_up(&policy, warmup).map_err(|e| bad(&format!("warm-up step: {e}")))?;
     let version = next_version.fetch_add(1, Ordering::SeqCst);
     let hash = policy.content_hash;

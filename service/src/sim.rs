@@ -1,0 +1,579 @@
+//! `lmoe sim`: the simulated benchmark's world (crate `lmoe-sim`) joined to the model and
+//! the transport. `record` writes expert demonstrations; `probe` checks that the frozen
+//! backbone's features carry the blocks' positions; `eval` runs closed-loop episodes with
+//! the policy in this process; `run` runs the same episodes through a live `lmoe serve`,
+//! publishing each rendered frame as the camera and asking for chunks as the robot.
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use candle_core::{DType, Device, Tensor};
+use clap::{Args, Subcommand};
+use lmoe_client::{ActQuery, CameraPublisher, ClientError, FrameGeometry, Peer, PolicyClient};
+use lmoe_model::engine::{ImageInput, Noise, StepRequest};
+use lmoe_model::{Engine, FrameRef};
+use lmoe_schema::{FrameSelector, PixelFormat};
+use lmoe_sim::stats::wilson;
+use lmoe_sim::{run_episode, BadAction, EpisodeResult, Scene, Task, DIM, HEIGHT, WIDTH};
+
+use crate::args::NamespaceArgs;
+use crate::{models, report};
+
+#[derive(Args)]
+pub struct Sim {
+    #[command(subcommand)]
+    command: SimCommand,
+}
+
+#[derive(Subcommand)]
+enum SimCommand {
+    /// Record scripted-expert demonstrations as a LeRobotDataset v3.
+    Record(Record),
+    /// Ridge-regress the blocks' positions from the frozen backbone's tokens (the gate
+    /// before any claim): R^2 on held-out scenes.
+    Probe(Probe),
+    /// Closed-loop episodes with the policy in this process.
+    Eval(Eval),
+    /// Closed-loop episodes through a running `lmoe serve`: this process is the camera and
+    /// the robot.
+    Run(RunArgs),
+}
+
+pub fn run(a: Sim, stop: Arc<AtomicBool>) -> Result<()> {
+    match a.command {
+        SimCommand::Record(r) => record(r),
+        SimCommand::Probe(p) => probe(p),
+        SimCommand::Eval(e) => eval(e, stop),
+        SimCommand::Run(r) => run_served(r, stop),
+    }
+}
+
+fn tasks(s: &str) -> Result<Vec<Task>> {
+    Task::parse_list(s).map_err(anyhow::Error::msg)
+}
+
+#[derive(Args)]
+struct Record {
+    /// `all` or task indices (`0,3`): 0 red/left, 1 red/right, 2 green/left, 3 green/right,
+    /// 4 blue/left, 5 blue/right.
+    #[arg(long, default_value = "all")]
+    tasks: String,
+    /// Episodes per task.
+    #[arg(long, default_value_t = 20)]
+    episodes: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    #[arg(long)]
+    out: PathBuf,
+    /// Store the camera as lossless MP4 (LeRobot's default) instead of PNG in the parquet.
+    #[arg(long)]
+    video: bool,
+    /// Give every episode this instruction instead of its task's (a language-blind dataset
+    /// with the same frames and actions).
+    #[arg(long)]
+    instruction: Option<String>,
+}
+
+fn record(a: Record) -> Result<()> {
+    if a.episodes == 0 {
+        bail!("--episodes must be at least 1");
+    }
+    let tasks = tasks(&a.tasks)?;
+    let t0 = Instant::now();
+    let ds = lmoe_sim::record(&tasks, a.episodes, a.seed, a.instruction.as_deref())?;
+    if a.video {
+        lmoe_data::write_video(&a.out, &ds)?;
+    } else {
+        lmoe_data::write(&a.out, &ds)?;
+    }
+    let left =
+        (0..ds.episodes.len() as u64).filter(|&k| lmoe_sim::demo_route(a.seed, k) == lmoe_sim::Side::Left).count();
+    println!(
+        "recorded {} episodes ({} tasks x {}), {} frames, {} via the left gap, in {:.1} s: {}",
+        ds.episodes.len(),
+        tasks.len(),
+        a.episodes,
+        ds.frames(),
+        left,
+        t0.elapsed().as_secs_f64(),
+        a.out.display()
+    );
+    Ok(())
+}
+
+#[derive(Args)]
+struct Probe {
+    /// Backbone: `sim` (the benchmark's), `tiny`, `default` or a directory.
+    #[arg(long, default_value = "sim")]
+    backbone: String,
+    /// Training scenes of the regression (the last fifth chooses the ridge).
+    #[arg(long, default_value_t = 3000)]
+    scenes: usize,
+    /// Held-out scenes the R^2 is measured on.
+    #[arg(long, default_value_t = 300)]
+    held_out: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Exit 1 when the smallest R^2 of the six block coordinates is below this (the
+    /// gripper's position is in the proprio, so its R^2 is reported, not gated).
+    #[arg(long, default_value_t = 0.9)]
+    gate: f64,
+    #[arg(long)]
+    json: bool,
+}
+
+/// The probe's result.
+#[derive(Debug, serde::Serialize)]
+struct ProbeReport {
+    backbone: String,
+    features: usize,
+    train_scenes: usize,
+    held_out_scenes: usize,
+    ridge_lambda: f64,
+    /// R^2 on the held-out scenes per target: red x, red y, green x, green y, blue x, blue
+    /// y, gripper x, gripper y.
+    r2: Vec<f64>,
+    /// The smallest and the mean R^2 of the six block coordinates (what the gate reads).
+    r2_blocks_min: f64,
+    r2_blocks_mean: f64,
+    gate: f64,
+    passed: bool,
+}
+
+fn probe(a: Probe) -> Result<()> {
+    if a.scenes < 10 || a.held_out < 2 {
+        bail!("--scenes must be at least 10 and --held-out at least 2");
+    }
+    let backbone = models::load_backbone(&a.backbone, &Device::Cpu, lmoe_model::Precision::F32)?;
+    let engine = Engine::new(backbone.clone(), 4);
+    let size = backbone.config.vision_config.image_size;
+    let n = a.scenes + a.held_out;
+    let mut feats = Vec::new();
+    let mut targets = Vec::with_capacity(n * 8);
+    for i in 0..n {
+        let scene = Scene::from_seed(lmoe_sim::rng::derive(a.seed, "probe-scene", i as u64));
+        let mut world = lmoe_sim::World::new(&scene, Task::all()[0]);
+        // The gripper anywhere on the table's lower half, so it is a target too.
+        let mut r = lmoe_sim::rng::Rng::new(lmoe_sim::rng::derive(a.seed, "probe-gripper", i as u64));
+        world.gripper = (r.range(0.05, 0.95), r.range(0.45, 0.72));
+        let img = lmoe_sim::render(&world);
+        let px = engine.preprocess(&FrameRef::rgb(img.as_raw(), WIDTH as usize, HEIGHT as usize))?;
+        let pv = Tensor::from_vec(px, (lmoe_model::N_VIEWS, 3, size, size), &Device::Cpu)?;
+        let v = backbone.vision_hidden(&pv)?.flatten_all()?.to_dtype(DType::F64)?.to_vec1::<f64>()?;
+        feats.push(v);
+        for (x, y) in scene.blocks {
+            targets.extend([x, y]);
+        }
+        targets.extend([world.gripper.0, world.gripper.1]);
+    }
+    let p = feats[0].len();
+    let x = Tensor::from_vec(feats.concat(), (n, p), &Device::Cpu)?;
+    let y = Tensor::from_vec(targets, (n, 8), &Device::Cpu)?;
+    let (lambda, r2) = ridge_probe(&x, &y, a.scenes)?;
+    let r2_min = r2[..6].iter().copied().fold(f64::INFINITY, f64::min);
+    let r2_mean = r2[..6].iter().sum::<f64>() / 6.0;
+    let rep = ProbeReport {
+        backbone: backbone.source.to_string(),
+        features: p,
+        train_scenes: a.scenes,
+        held_out_scenes: a.held_out,
+        ridge_lambda: lambda,
+        r2,
+        r2_blocks_min: r2_min,
+        r2_blocks_mean: r2_mean,
+        gate: a.gate,
+        passed: r2_min >= a.gate,
+    };
+    if a.json {
+        println!("{}", serde_json::to_string(&rep)?);
+    } else {
+        let names = ["red x", "red y", "green x", "green y", "blue x", "blue y", "gripper x", "gripper y"];
+        println!(
+            "probe: ridge regression from the {} frozen features of {} ({} scenes, lambda {:.3e}) to positions; R^2 on {} held-out scenes:",
+            p, rep.backbone, a.scenes, lambda, a.held_out
+        );
+        for (name, r) in names.iter().zip(&rep.r2) {
+            println!("  {name:<10} {r:.4}");
+        }
+        println!(
+            "probe: blocks' R^2 min {:.4}, mean {:.4}: gate {} ({:.2})",
+            r2_min,
+            r2_mean,
+            if rep.passed { "passed" } else { "FAILED" },
+            a.gate
+        );
+    }
+    if !rep.passed {
+        bail!("the probe's smallest block R^2 {r2_min:.4} is below the gate {}", a.gate);
+    }
+    Ok(())
+}
+
+/// Ridge regression in its dual form (a linear kernel: 16,000 features, a few thousand
+/// scenes): fit on the first `n_train` rows, choose lambda on the last fifth of those,
+/// refit, and return lambda and each target's R^2 on the remaining rows. Features are
+/// centred on the fitting rows.
+fn ridge_probe(x: &Tensor, y: &Tensor, n_train: usize) -> Result<(f64, Vec<f64>)> {
+    let n_fit = n_train - n_train / 5;
+    let scale = {
+        let xt = x.narrow(0, 0, n_train)?;
+        let k = xt.matmul(&xt.t()?)?;
+        k.to_vec2::<f64>()?.iter().enumerate().map(|(i, r)| r[i]).sum::<f64>() / n_train as f64
+    };
+    let mut best = (f64::NEG_INFINITY, 0.0);
+    for e in -8..=1 {
+        let lambda = scale * 10f64.powi(e);
+        let r2 = ridge_r2(x, y, (0, n_fit), (n_fit, n_train - n_fit), lambda)?;
+        let mean = r2[..6].iter().sum::<f64>() / 6.0;
+        if mean > best.0 {
+            best = (mean, lambda);
+        }
+    }
+    let n = x.dim(0)?;
+    let r2 = ridge_r2(x, y, (0, n_train), (n_train, n - n_train), best.1)?;
+    Ok((best.1, r2))
+}
+
+fn ridge_r2(x: &Tensor, y: &Tensor, fit: (usize, usize), test: (usize, usize), lambda: f64) -> Result<Vec<f64>> {
+    let xf = x.narrow(0, fit.0, fit.1)?;
+    let mx = xf.mean_keepdim(0)?;
+    let xf = xf.broadcast_sub(&mx)?;
+    let xt = x.narrow(0, test.0, test.1)?.broadcast_sub(&mx)?;
+    let k_ff = xf.matmul(&xf.t()?)?.to_vec2::<f64>()?;
+    let k_tf = xt.matmul(&xf.t()?)?.to_vec2::<f64>()?;
+    let y_f = y.narrow(0, fit.0, fit.1)?.to_vec2::<f64>()?;
+    let y_t = y.narrow(0, test.0, test.1)?.to_vec2::<f64>()?;
+    lmoe_sim::stats::kernel_ridge_r2(&k_ff, &k_tf, &y_f, &y_t, lambda)
+        .context("the ridge system is not positive definite")
+}
+
+/// Which episodes to run and how to report them (shared by `eval` and `run`).
+#[derive(Args, Clone)]
+struct EpisodeArgs {
+    /// `all` or task indices.
+    #[arg(long, default_value = "all")]
+    tasks: String,
+    /// Episodes per task. Episode `j` of every task starts from evaluation scene `j`
+    /// (never a demonstration scene) with the same noise seeds for every method.
+    #[arg(long, default_value_t = 10)]
+    episodes: usize,
+    /// Seed of the evaluation scenes and the policy's noise.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Send this instruction instead of each task's (a language-blind policy's own).
+    #[arg(long)]
+    instruction: Option<String>,
+    /// Write every episode and the summary as JSON here.
+    #[arg(long)]
+    json_out: Option<PathBuf>,
+    /// Keep each episode's gripper path (x, y, grip per tick) in the JSON.
+    #[arg(long)]
+    paths: bool,
+}
+
+/// One episode's record.
+#[derive(Debug, Clone, serde::Serialize)]
+struct EpisodeRow {
+    task: usize,
+    instruction: String,
+    scene: usize,
+    #[serde(flatten)]
+    result: EpisodeResult,
+}
+
+/// Success per task and overall with Wilson 95% intervals.
+#[derive(Debug, Clone, serde::Serialize)]
+struct SuccessRow {
+    task: String,
+    successes: usize,
+    episodes: usize,
+    rate: f64,
+    wilson95: (f64, f64),
+}
+
+#[derive(Debug, serde::Serialize)]
+struct EvalReport {
+    checkpoint: String,
+    mode: &'static str,
+    seed: u64,
+    per_task: Vec<SuccessRow>,
+    overall: SuccessRow,
+    outcomes: std::collections::BTreeMap<&'static str, usize>,
+    wall_s: f64,
+    episodes: Vec<EpisodeRow>,
+}
+
+fn success_row(task: String, rows: &[&EpisodeRow]) -> SuccessRow {
+    let k = rows.iter().filter(|r| r.result.success).count();
+    let n = rows.len();
+    SuccessRow { task, successes: k, episodes: n, rate: k as f64 / n.max(1) as f64, wilson95: wilson(k, n, 1.959964) }
+}
+
+/// Summarise, print and write the episodes.
+fn report_episodes(
+    a: &EpisodeArgs,
+    checkpoint: String,
+    mode: &'static str,
+    rows: Vec<EpisodeRow>,
+    wall: Duration,
+    json: bool,
+) -> Result<()> {
+    let tasks = tasks(&a.tasks)?;
+    let all = Task::all();
+    let per_task: Vec<SuccessRow> = tasks
+        .iter()
+        .map(|t| {
+            let i = all.iter().position(|x| x == t).unwrap_or(0);
+            success_row(t.instruction(), &rows.iter().filter(|r| r.task == i).collect::<Vec<_>>())
+        })
+        .collect();
+    let overall = success_row("all tasks".into(), &rows.iter().collect::<Vec<_>>());
+    let mut outcomes = std::collections::BTreeMap::new();
+    for r in &rows {
+        *outcomes.entry(r.result.outcome).or_insert(0) += 1;
+    }
+    for s in per_task.iter().chain([&overall]).filter(|_| !json) {
+        println!(
+            "sim: {:<36} {:>3}/{:<3} success {:>5.1}%  (Wilson 95%: {:.1}-{:.1}%)",
+            s.task,
+            s.successes,
+            s.episodes,
+            100.0 * s.rate,
+            100.0 * s.wilson95.0,
+            100.0 * s.wilson95.1
+        );
+    }
+    if !json {
+        println!("sim: outcomes {outcomes:?}; {} episodes in {:.1} s ({mode})", rows.len(), wall.as_secs_f64());
+    }
+    let rep = EvalReport {
+        checkpoint,
+        mode,
+        seed: a.seed,
+        per_task,
+        overall,
+        outcomes,
+        wall_s: wall.as_secs_f64(),
+        episodes: rows,
+    };
+    if json {
+        println!("{}", serde_json::to_string(&rep)?);
+    }
+    if let Some(p) = &a.json_out {
+        std::fs::write(p, serde_json::to_string_pretty(&rep)?).with_context(|| format!("writing {}", p.display()))?;
+    }
+    Ok(())
+}
+
+/// Run every (task, scene) episode of `a` with `chunk(frame, proprio, instruction, noise
+/// seed)` as the policy.
+fn episodes(
+    a: &EpisodeArgs,
+    steps_per_chunk: usize,
+    stop: &AtomicBool,
+    mut chunk: impl FnMut(&image::RgbImage, [f32; DIM], &str, u64) -> Result<Vec<f32>>,
+) -> Result<Vec<EpisodeRow>> {
+    let all = Task::all();
+    let mut rows = Vec::new();
+    for task in tasks(&a.tasks)? {
+        let ti = all.iter().position(|x| *x == task).unwrap_or(0);
+        let instruction = a.instruction.clone().unwrap_or_else(|| task.instruction());
+        for j in 0..a.episodes {
+            if stop.load(Ordering::SeqCst) {
+                bail!("stopped");
+            }
+            let scene = Scene::from_seed(lmoe_sim::eval_scene_seed(a.seed, j as u64));
+            let ep = (ti * a.episodes.max(1) + j) as u64;
+            let result = run_episode(&scene, task, steps_per_chunk, a.paths, |frame, proprio, r| {
+                chunk(frame, proprio, &instruction, lmoe_sim::eval_noise_seed(a.seed, ep, r as u64))
+                    .map_err(EpisodeFail::Policy)
+            })
+            .map_err(|e| match e {
+                EpisodeFail::Policy(e) => e,
+                EpisodeFail::Action(b) => anyhow::Error::new(b).context("the policy's chunk"),
+            })
+            .with_context(|| format!("task {ti}, scene {j}"))?;
+            rows.push(EpisodeRow { task: ti, instruction: instruction.clone(), scene: j, result });
+        }
+    }
+    Ok(rows)
+}
+
+enum EpisodeFail {
+    Policy(anyhow::Error),
+    Action(BadAction),
+}
+
+impl From<BadAction> for EpisodeFail {
+    fn from(b: BadAction) -> Self {
+        Self::Action(b)
+    }
+}
+
+/// The reference rows of the benchmark, evaluated on the same scenes as a policy.
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+enum Reference {
+    /// The scripted expert, each episode along a route drawn from the noise seed.
+    Expert,
+    /// Uniform random actions anywhere on the table, random grip.
+    Random,
+}
+
+#[derive(Args)]
+struct Eval {
+    /// Backbone (`sim`, or a directory).
+    #[arg(long, default_value = "sim")]
+    backbone: String,
+    /// A checkpoint of the `sim` config (or one with the same proprio and action), or `sim`
+    /// (the trained policy shipped with lmoe).
+    #[arg(long, required_unless_present = "reference")]
+    checkpoint: Option<String>,
+    /// Evaluate a reference instead of a checkpoint.
+    #[arg(long, value_enum, conflicts_with = "checkpoint")]
+    reference: Option<Reference>,
+    #[command(flatten)]
+    episodes: EpisodeArgs,
+}
+
+/// The expert or the random policy on the evaluation scenes.
+fn eval_reference(a: &EpisodeArgs, r: Reference, stop: &AtomicBool) -> Result<()> {
+    let t0 = Instant::now();
+    let rows = match r {
+        Reference::Expert => {
+            let all = Task::all();
+            let mut rows = Vec::new();
+            for task in tasks(&a.tasks)? {
+                let ti = all.iter().position(|x| *x == task).unwrap_or(0);
+                for j in 0..a.episodes {
+                    let scene = Scene::from_seed(lmoe_sim::eval_scene_seed(a.seed, j as u64));
+                    let ep = (ti * a.episodes + j) as u64;
+                    let mut rng = lmoe_sim::rng::Rng::new(lmoe_sim::eval_noise_seed(a.seed, ep, 0));
+                    let route = if rng.coin() { lmoe_sim::Side::Left } else { lmoe_sim::Side::Right };
+                    let (steps, o) = lmoe_sim::expert_episode(&scene, task, route);
+                    let path = if a.paths { steps.iter().map(|s| s.proprio).collect() } else { Vec::new() };
+                    let result = EpisodeResult {
+                        outcome: o.name(),
+                        success: o == lmoe_sim::Outcome::Success,
+                        ticks: steps.len() - 1,
+                        chunks: 0,
+                        path,
+                    };
+                    rows.push(EpisodeRow { task: ti, instruction: task.instruction(), scene: j, result });
+                }
+            }
+            rows
+        }
+        Reference::Random => episodes(a, usize::MAX, stop, |_, _, _, seed| {
+            let mut rng = lmoe_sim::rng::Rng::new(seed);
+            Ok((0..8)
+                .flat_map(|_| {
+                    let (x, y) = (rng.range(0.0, lmoe_sim::world::TABLE_W), rng.range(0.0, lmoe_sim::world::TABLE_H));
+                    [x as f32, y as f32, if rng.coin() { 1.0 } else { 0.0 }]
+                })
+                .collect())
+        })?,
+    };
+    let name = match r {
+        Reference::Expert => "reference: scripted expert",
+        Reference::Random => "reference: random actions",
+    };
+    report_episodes(a, name.into(), "reference", rows, t0.elapsed(), false)
+}
+
+fn eval(a: Eval, stop: Arc<AtomicBool>) -> Result<()> {
+    if let Some(r) = a.reference {
+        return eval_reference(&a.episodes, r, &stop);
+    }
+    let checkpoint = a.checkpoint.clone().context("--checkpoint or --reference")?;
+    let backbone = models::load_backbone(&a.backbone, &Device::Cpu, lmoe_model::Precision::F32)?;
+    let policy = models::load_policy(&checkpoint, &backbone)?;
+    let c = &policy.config;
+    if c.proprio_dim != DIM || c.action_dim != DIM {
+        bail!(
+            "checkpoint '{checkpoint}': proprio/action dims {}/{}, the simulator's are {DIM}/{DIM}",
+            c.proprio_dim,
+            c.action_dim
+        );
+    }
+    let steps = c.n_action_steps;
+    let engine = Engine::new(backbone, 16);
+    let t0 = Instant::now();
+    let rows = episodes(&a.episodes, steps, &stop, |frame, proprio, instruction, seed| {
+        let out = engine.step(
+            &policy,
+            &StepRequest {
+                image: ImageInput::Frame(FrameRef::rgb(frame.as_raw(), WIDTH as usize, HEIGHT as usize)),
+                instruction,
+                proprio: &proprio,
+                noise: Noise::Seed(seed),
+            },
+        )?;
+        Ok(out.actions)
+    })?;
+    report_episodes(&a.episodes, checkpoint, "in process", rows, t0.elapsed(), false)
+}
+
+#[derive(Args)]
+struct RunArgs {
+    #[command(flatten)]
+    ns: NamespaceArgs,
+    /// How long to wait for each chunk (and for a server to appear at the start).
+    #[arg(long, value_parser = crate::args::duration, default_value = "30s")]
+    timeout: Duration,
+    #[command(flatten)]
+    episodes: EpisodeArgs,
+    #[command(flatten)]
+    report: crate::report::ReportArgs,
+}
+
+fn run_served(a: RunArgs, stop: Arc<AtomicBool>) -> Result<()> {
+    let peer = Peer::new(&a.ns.namespace, "sim")?;
+    let mut camera = CameraPublisher::new(&peer, (WIDTH * HEIGHT * 3) as usize)?;
+    let mut client = PolicyClient::new(&peer)?;
+    let geom = FrameGeometry::packed(WIDTH, HEIGHT, PixelFormat::Rgb8);
+    let mut ledger = Vec::new();
+    let mut steps_per_chunk = None;
+    let t0 = Instant::now();
+    // The server fixes n_action_steps; ask it once through the first chunk.
+    let rows = episodes(&a.episodes, usize::MAX, &stop, |frame, proprio, instruction, seed| {
+        let published = camera.publish(geom, None, |buf| {
+            for (d, s) in buf.iter_mut().zip(frame.as_raw()) {
+                d.write(*s);
+            }
+        })?;
+        let mut q = ActQuery::new(instruction, &proprio);
+        q.frame = FrameSelector::AtLeast(published.sequence);
+        q.noise_seed = Some(seed);
+        let started = Instant::now();
+        let reply = loop {
+            match client.request(&q, a.timeout) {
+                Err(ClientError::NoServer { .. }) if started.elapsed() < a.timeout && !stop.load(Ordering::SeqCst) => {
+                    std::thread::sleep(Duration::from_millis(100));
+                }
+                r => break r?,
+            }
+        };
+        let received = reply.received_ns;
+        let status = reply.status;
+        let chunk = reply.ok().with_context(|| "the server refused a chunk")?;
+        ledger.push(report::LedgerRow::from_chunk(&chunk, status.name(), received));
+        let n = chunk.n_action_steps as usize;
+        steps_per_chunk.get_or_insert(n);
+        let rows = chunk.action_rows().context("a malformed chunk")?;
+        Ok(rows.iter().take(n).flat_map(|r| r.iter().copied()).collect())
+    })?;
+    if let Some(p) = &a.report.ledger {
+        report::write_ledger(p, &ledger)?;
+    }
+    if let Some(p) = &a.report.plot {
+        report::write_svg(p, &format!("lmoe sim run, namespace {}", a.ns.namespace), &ledger)?;
+    }
+    if !a.report.json {
+        println!("{}", report::format_table(&report::stage_table(&ledger)));
+    }
+    let label = format!("served ({})", a.ns.namespace);
+    report_episodes(&a.episodes, label, "through lmoe serve", rows, t0.elapsed(), a.report.json)
+}

@@ -1,0 +1,170 @@
+//! The simulated benchmark end to end: record, train, serve, closed-loop episodes through
+//! the real processes; the two evaluators agree; the shipped sim policy runs.
+
+use std::time::{Duration, Instant};
+
+use lmoe_tests::{run_lmoe, unique_namespace, wait_for_server, Proc, TempDir};
+
+fn path(p: &std::path::Path) -> &str {
+    p.to_str().expect("UTF-8 path")
+}
+
+fn sim_server(ns: &str, checkpoint: &str, logs: &std::path::Path) -> Proc {
+    let p = Proc::lmoe("server", &["serve", "--namespace", ns, "--backbone", "sim", "--checkpoint", checkpoint], logs);
+    wait_for_server(ns, Duration::from_secs(60));
+    p
+}
+
+fn episodes(report: &std::path::Path) -> Vec<(u64, u64, String, u64, u64)> {
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(report).expect("report")).expect("JSON");
+    v["episodes"]
+        .as_array()
+        .expect("episodes")
+        .iter()
+        .map(|e| {
+            let n = |k: &str| e[k].as_u64().expect("a number");
+            (n("task"), n("scene"), e["outcome"].as_str().expect("outcome").to_string(), n("ticks"), n("chunks"))
+        })
+        .collect()
+}
+
+/// CI's smoke test: two recorded episodes, a few training steps, one episode through
+/// `lmoe serve` and `lmoe sim run`.
+#[test]
+fn record_train_serve_and_run_one_episode() {
+    let t0 = Instant::now();
+    let tmp = TempDir::new("sim-smoke");
+    let data = tmp.path().join("demos");
+    let (ok, out, e) =
+        run_lmoe(&["sim", "record", "--tasks", "0,3", "--episodes", "1", "--seed", "5", "--out", path(&data)], &[]);
+    assert!(ok, "record: {e}");
+    assert!(out.contains("recorded 2 episodes"), "{out}");
+    let run = tmp.path().join("run");
+    let (ok, _, e) = run_lmoe(
+        &[
+            "train",
+            "--data",
+            path(&data),
+            "--config",
+            "sim",
+            "--backbone",
+            "sim",
+            "--out",
+            path(&run),
+            "--steps",
+            "3",
+            "--batch",
+            "4",
+            "--val-fraction",
+            "0.5",
+        ],
+        &[],
+    );
+    assert!(ok, "train: {e}");
+    let ckpt = run.join("policy.safetensors");
+    let ns = unique_namespace("simsmoke");
+    let mut server = sim_server(&ns, path(&ckpt), tmp.path());
+    let report = tmp.path().join("run.json");
+    let (ok, out, e) = run_lmoe(
+        &["sim", "run", "--namespace", &ns, "--tasks", "0", "--episodes", "1", "--json-out", path(&report)],
+        &[],
+    );
+    assert!(ok, "sim run: {e}");
+    assert!(out.contains("end to end") && out.contains("Wilson 95%"), "{out}");
+    let eps = episodes(&report);
+    assert_eq!(eps.len(), 1);
+    assert!(eps[0].4 >= 1, "at least one chunk was served");
+    assert!(server.stop(Duration::from_secs(10)), "the server stops cleanly");
+    println!("smoke test: {:.1} s", t0.elapsed().as_secs_f64());
+}
+
+/// `lmoe sim eval` (policy in process) and `lmoe sim run` (through the server) give the
+/// same episodes on the same seeds: outcome, length and chunk count.
+#[test]
+fn the_in_process_and_served_evaluators_agree() {
+    let tmp = TempDir::new("sim-agree");
+    let ns = unique_namespace("simagree");
+    let mut server = sim_server(&ns, "sim", tmp.path());
+    let (a, b) = (tmp.path().join("eval.json"), tmp.path().join("run.json"));
+    let common = ["--tasks", "all", "--episodes", "2", "--seed", "3"];
+    let (ok, _, e) =
+        run_lmoe(&[&["sim", "eval", "--checkpoint", "sim", "--json-out", path(&a)][..], &common].concat(), &[]);
+    assert!(ok, "sim eval: {e}");
+    let (ok, _, e) =
+        run_lmoe(&[&["sim", "run", "--namespace", &ns, "--json-out", path(&b)][..], &common].concat(), &[]);
+    assert!(ok, "sim run: {e}");
+    let (ea, eb) = (episodes(&a), episodes(&b));
+    assert_eq!(ea.len(), 12);
+    assert_eq!(ea, eb, "the two evaluators disagree");
+    assert!(
+        ea.iter().map(|e| e.3).collect::<std::collections::HashSet<_>>().len() > 1,
+        "episodes differ from one another"
+    );
+    assert!(server.stop(Duration::from_secs(10)));
+}
+
+/// The shipped checkpoint is a trained sim policy that the evaluator and the demo run;
+/// the demo prints its success with an interval next to the latency table. (Its success
+/// rate is reported in TRAINING.md; the 80% bar is not met, see there.)
+#[test]
+fn the_shipped_sim_policy_runs_in_the_evaluator_and_the_demo() {
+    let tmp = TempDir::new("sim-shipped");
+    let report = tmp.path().join("eval.json");
+    let (ok, _, e) = run_lmoe(
+        &["sim", "eval", "--checkpoint", "sim", "--episodes", "2", "--seed", "11", "--json-out", path(&report)],
+        &[],
+    );
+    assert!(ok, "sim eval: {e}");
+    assert!(!e.contains("another backbone"), "the shipped policy was trained on the sim backbone: {e}");
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).expect("report")).expect("JSON");
+    assert_eq!(v["overall"]["episodes"].as_u64(), Some(12));
+    let (ok, out, e) = run_lmoe(
+        &["info", "--checkpoint", &lmoe_tests::repo_root().join("assets/sim/policy.safetensors").to_string_lossy()],
+        &[],
+    );
+    assert!(ok, "info: {e}");
+    assert!(out.contains("lmoe train step"), "the shipped checkpoint comes from lmoe train: {out}");
+
+    let (ok, out, e) = run_lmoe(&["demo", "--policy", "sim", "--episodes", "1"], &[]);
+    assert!(ok, "demo: {e}\n{out}");
+    assert!(out.contains("TRAINED") && out.contains("end to end"), "{out}");
+    assert!(out.contains("all tasks") && out.contains("Wilson 95%"), "{out}");
+}
+
+#[test]
+fn bad_simulator_arguments_are_refused_in_one_line() {
+    let tmp = TempDir::new("sim-bad");
+    let out = tmp.path().join("x");
+    for (args, want) in [
+        (vec!["sim", "record", "--episodes", "0", "--out", path(&out)], "--episodes must be at least 1"),
+        (vec!["sim", "record", "--tasks", "0,9", "--out", path(&out)], "task '9'"),
+        (vec!["sim", "eval", "--backbone", "tiny", "--checkpoint", "default"], "the simulator's are 3/3"),
+        (vec!["sim", "eval", "--checkpoint", "sim", "--backbone", "tiny"], "needs --backbone sim"),
+    ] {
+        let (ok, _, e) = run_lmoe(&args, &[]);
+        assert!(!ok, "{args:?} was accepted");
+        assert!(e.contains(want), "{args:?}: {e}");
+        assert_eq!(e.trim().lines().count(), 1, "{args:?}: {e}");
+    }
+}
+
+/// A server killed in the middle of an evaluation ends `lmoe sim run` with one line that
+/// says so, within its timeout; nothing hangs.
+#[test]
+fn a_server_killed_mid_run_ends_the_run_with_a_clear_error() {
+    let tmp = TempDir::new("sim-kill");
+    let ns = unique_namespace("simkill");
+    let server = sim_server(&ns, "sim", tmp.path());
+    let mut run =
+        Proc::lmoe("simrun", &["sim", "run", "--namespace", &ns, "--episodes", "200", "--timeout", "5s"], tmp.path());
+    // Let it get going, then kill the server under it.
+    std::thread::sleep(Duration::from_millis(1500));
+    assert!(run.child.try_wait().expect("wait").is_none(), "the run ended before the kill");
+    server.signal(libc::SIGKILL);
+    let status = run.wait_timeout(Duration::from_secs(30)).expect("sim run returns after the server dies");
+    assert!(!status.success());
+    let err = std::fs::read_to_string(tmp.path().join("simrun.err")).expect("stderr");
+    let last = err.trim().lines().last().unwrap_or_default();
+    assert!(last.starts_with("lmoe: error:"), "{err}");
+    assert!(last.contains("server") || last.contains("timed out"), "{last}");
+}
