@@ -16,6 +16,7 @@ mod kernels;
 mod model;
 mod results;
 mod scaling;
+mod sim;
 mod status;
 mod swap;
 mod train;
@@ -55,6 +56,9 @@ enum Cmd {
     Swap(swap::SwapArgs),
     /// `lmoe status` latency while the server computes steps back to back, against idle.
     Status(status::StatusArgs),
+    /// The simulated benchmark: train every method, evaluate in closed loop, decide the
+    /// paper's four claims.
+    Sim(sim::SimArgs),
     /// A tiny server under random hostile peers (`lmoe chaos`) for minutes: it must survive.
     Chaos(chaos::ChaosArgs),
     /// (internal) The receiving side of `transport`.
@@ -78,6 +82,7 @@ fn main() {
         Cmd::Idle(a) => transport::idle(&a).map(|_| ()),
         Cmd::Swap(a) => swap::swap(&a).map(|_| ()),
         Cmd::Chaos(a) => chaos::chaos(&a),
+        Cmd::Sim(a) => sim::sim(&a),
         Cmd::Status(a) => status::status(&a),
         Cmd::Sink(a) => transport::sink(a),
     };
