@@ -40,6 +40,9 @@ enum SimCommand {
     /// Closed-loop episodes through a running `lmoe serve`: this process is the camera and
     /// the robot.
     Run(RunArgs),
+    /// Whether a policy looks: how its first chunk's reach follows the task's block across
+    /// scenes, next to the expert's.
+    Sensitivity(Sensitivity),
 }
 
 pub fn run(a: Sim, stop: Arc<AtomicBool>) -> Result<()> {
@@ -48,6 +51,7 @@ pub fn run(a: Sim, stop: Arc<AtomicBool>) -> Result<()> {
         SimCommand::Probe(p) => probe(p),
         SimCommand::Eval(e) => eval(e, stop),
         SimCommand::Run(r) => run_served(r, stop),
+        SimCommand::Sensitivity(s) => sensitivity(s),
     }
 }
 
@@ -576,4 +580,123 @@ fn run_served(a: RunArgs, stop: Arc<AtomicBool>) -> Result<()> {
     }
     let label = format!("served ({})", a.ns.namespace);
     report_episodes(&a.episodes, label, "through lmoe serve", rows, t0.elapsed(), a.report.json)
+}
+
+#[derive(Args)]
+struct Sensitivity {
+    #[arg(long, default_value = "sim")]
+    backbone: String,
+    /// A sim checkpoint, or `sim`.
+    #[arg(long)]
+    checkpoint: String,
+    /// Evaluation scenes per task.
+    #[arg(long, default_value_t = 40)]
+    scenes: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Debug, serde::Serialize)]
+struct SensitivityRow {
+    task: String,
+    /// Pearson correlation over scenes between the task block's x and the gripper's x after
+    /// the first chunk's executed steps: the policy's (none when its reach does not vary by
+    /// 1e-4), and the expert's.
+    policy_r: Option<f64>,
+    expert_r: f64,
+    /// Standard deviation over scenes of that x.
+    policy_std: f64,
+    expert_std: f64,
+}
+
+fn pearson(a: &[f64], b: &[f64]) -> f64 {
+    let n = a.len() as f64;
+    let (ma, mb) = (a.iter().sum::<f64>() / n, b.iter().sum::<f64>() / n);
+    let cov: f64 = a.iter().zip(b).map(|(x, y)| (x - ma) * (y - mb)).sum();
+    let va: f64 = a.iter().map(|x| (x - ma).powi(2)).sum();
+    let vb: f64 = b.iter().map(|y| (y - mb).powi(2)).sum();
+    if va == 0.0 || vb == 0.0 {
+        0.0
+    } else {
+        cov / (va * vb).sqrt()
+    }
+}
+
+fn std_dev(a: &[f64]) -> f64 {
+    let n = a.len() as f64;
+    let m = a.iter().sum::<f64>() / n;
+    (a.iter().map(|x| (x - m).powi(2)).sum::<f64>() / n).sqrt()
+}
+
+/// From the first frame of each evaluation scene, for each task: the x the gripper reaches
+/// after the first chunk's executed steps (the same noise for every scene), against the
+/// x of the task's block; the same for the expert. A policy that ignores the frame has the
+/// same reach in every scene (correlation 0, spread 0).
+fn sensitivity(a: Sensitivity) -> Result<()> {
+    if a.scenes < 3 {
+        bail!("--scenes must be at least 3");
+    }
+    let backbone = models::load_backbone(&a.backbone, &Device::Cpu, lmoe_model::Precision::F32)?;
+    let policy = models::load_policy(&a.checkpoint, &backbone)?;
+    let c = &policy.config;
+    if c.proprio_dim != DIM || c.action_dim != DIM {
+        bail!(
+            "checkpoint '{}': proprio/action dims {}/{}, the simulator's are {DIM}/{DIM}",
+            a.checkpoint,
+            c.proprio_dim,
+            c.action_dim
+        );
+    }
+    let steps = c.n_action_steps;
+    let engine = Engine::new(backbone, 16);
+    let mut rows = Vec::new();
+    for task in Task::all() {
+        let bi = lmoe_sim::world::Colour::ALL.iter().position(|&b| b == task.block).unwrap_or(0);
+        let (mut target, mut pol, mut exp) = (Vec::new(), Vec::new(), Vec::new());
+        for j in 0..a.scenes {
+            let scene = Scene::from_seed(lmoe_sim::eval_scene_seed(a.seed, j as u64));
+            let mut w = lmoe_sim::World::new(&scene, task);
+            let frame = lmoe_sim::render(&w);
+            let out = engine.step(
+                &policy,
+                &StepRequest {
+                    image: ImageInput::Frame(FrameRef::rgb(frame.as_raw(), WIDTH as usize, HEIGHT as usize)),
+                    instruction: &task.instruction(),
+                    proprio: &w.proprio(),
+                    noise: Noise::Seed(a.seed),
+                },
+            )?;
+            for row in out.actions.chunks(DIM).take(steps) {
+                w.step(row).context("the policy's chunk")?;
+            }
+            pol.push(w.gripper.0);
+            let (demo, _) = lmoe_sim::expert_episode(&scene, task, lmoe_sim::Side::Left);
+            exp.push(demo.get(steps).map_or(demo[demo.len() - 1].proprio[0], |d| d.proprio[0]) as f64);
+            target.push(scene.blocks[bi].0);
+        }
+        let policy_std = std_dev(&pol);
+        rows.push(SensitivityRow {
+            task: task.instruction(),
+            policy_r: (policy_std >= 1e-4).then(|| pearson(&target, &pol)),
+            expert_r: pearson(&target, &exp),
+            policy_std,
+            expert_std: std_dev(&exp),
+        });
+    }
+    if a.json {
+        println!("{}", serde_json::to_string(&rows)?);
+        return Ok(());
+    }
+    println!(
+        "sensitivity: the gripper's x after the first chunk ({steps} steps) against the task block's x, {} scenes",
+        a.scenes
+    );
+    println!("{:<36} {:>9} {:>9} {:>10} {:>10}", "task", "policy r", "expert r", "policy sd", "expert sd");
+    for r in &rows {
+        let pr = r.policy_r.map_or("-".to_string(), |v| format!("{v:.3}"));
+        println!("{:<36} {:>9} {:>9.3} {:>10.4} {:>10.4}", r.task, pr, r.expert_r, r.policy_std, r.expert_std);
+    }
+    Ok(())
 }

@@ -168,3 +168,19 @@ fn a_server_killed_mid_run_ends_the_run_with_a_clear_error() {
     assert!(last.starts_with("lmoe: error:"), "{err}");
     assert!(last.contains("server") || last.contains("timed out"), "{last}");
 }
+
+/// `lmoe sim sensitivity` measures whether a policy's first chunk follows the task's block,
+/// beside the expert's, whose reach follows it (the shipped policy's does not: TRAINING.md).
+#[test]
+fn sensitivity_reports_the_policy_beside_the_expert() {
+    let (ok, out, e) = run_lmoe(&["sim", "sensitivity", "--checkpoint", "sim", "--scenes", "6", "--json"], &[]);
+    assert!(ok, "sensitivity: {e}");
+    let rows: Vec<serde_json::Value> = serde_json::from_str(out.trim()).expect("JSON");
+    assert_eq!(rows.len(), 6);
+    for r in &rows {
+        assert!(r["expert_r"].as_f64().expect("expert r") > 0.8, "{r}");
+        assert!(r["expert_std"].as_f64().expect("expert sd") > 0.05, "{r}");
+        assert!(r["policy_std"].as_f64().is_some_and(|v| v.is_finite() && v >= 0.0), "{r}");
+        assert!(r["policy_r"].is_null() || r["policy_r"].as_f64().is_some_and(|v| v.abs() <= 1.0), "{r}");
+    }
+}
