@@ -1,7 +1,7 @@
 //! The scripted expert: to the task's block, grasp, through one of the two gaps (chosen at
 //! random per episode: the demonstrations' two modes), to the bin's centre, release.
 
-use crate::world::{dist, BlockState, Colour, Side, World, BINS, GAPS, MAX_STEP, WALL_Y};
+use crate::world::{dist, BlockState, Side, World, BINS, GAPS, MAX_STEP, WALL_Y};
 
 /// Distance below and above the wall of the waypoints that line up with a gap.
 const GAP_APPROACH: f64 = 0.06;
@@ -51,7 +51,7 @@ impl Expert {
     /// The next action `(x, y, grip)` for the world as it is.
     pub fn act(&mut self, w: &World) -> [f32; 3] {
         let g = w.gripper;
-        let target_block = Colour::ALL.iter().position(|&c| c == w.task.block).unwrap_or(0);
+        let target_block = w.task.block.index();
         loop {
             match self.phase {
                 Phase::Approach => {

@@ -13,6 +13,7 @@ pub mod world;
 
 use image::RgbImage;
 use lmoe_data::{Dataset, Episode, Frame, FrameImage};
+use rayon::prelude::*;
 
 pub use expert::Expert;
 pub use render::{render, render_into, HEIGHT, WIDTH};
@@ -103,21 +104,8 @@ pub fn png(img: &RgbImage) -> Result<Vec<u8>, String> {
 /// `instruction` replaces every task's text when given (a language-blind baseline).
 pub fn record(tasks: &[Task], per_task: usize, seed: u64, instruction: Option<&str>) -> Result<Dataset, SimError> {
     let jobs: Vec<(usize, Task)> = tasks.iter().flat_map(|&t| std::iter::repeat_n(t, per_task)).enumerate().collect();
-    let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(jobs.len().max(1));
-    let mut episodes: Vec<Option<Result<Episode, SimError>>> = (0..jobs.len()).map(|_| None).collect();
-    std::thread::scope(|s| {
-        for (part, slots) in episodes.chunks_mut(jobs.len().div_ceil(threads).max(1)).enumerate() {
-            let jobs = &jobs;
-            let first = part * jobs.len().div_ceil(threads).max(1);
-            s.spawn(move || {
-                for (i, slot) in slots.iter_mut().enumerate() {
-                    let (k, task) = jobs[first + i];
-                    *slot = Some(record_one(k, task, seed, instruction));
-                }
-            });
-        }
-    });
-    let episodes = episodes.into_iter().map(|e| e.expect("every slot filled")).collect::<Result<_, _>>()?;
+    let episodes =
+        jobs.par_iter().map(|&(k, task)| record_one(k, task, seed, instruction)).collect::<Result<Vec<_>, _>>()?;
     Ok(Dataset {
         fps: FPS,
         camera: CAMERA.into(),
@@ -157,14 +145,11 @@ pub struct EpisodeResult {
     pub path: Vec<[f32; DIM]>,
 }
 
-/// Errors of a closed-loop episode: the policy's own, or an action the world refused.
-pub trait EpisodeError: From<BadAction> {}
-impl<E: From<BadAction>> EpisodeError for E {}
-
 /// Run one episode: render, ask `policy(frame, proprio, request_index)` for a chunk (rows
 /// of `DIM` values, row-major), execute its first `steps_per_chunk` rows, repeat until the
-/// world ends the episode. With `keep_path` the result holds the gripper's path.
-pub fn run_episode<E: EpisodeError>(
+/// world ends the episode. With `keep_path` the result holds the gripper's path. Errors
+/// are the policy's own, or an action the world refused (`E: From<BadAction>`).
+pub fn run_episode<E: From<BadAction>>(
     scene: &Scene,
     task: Task,
     steps_per_chunk: usize,

@@ -48,6 +48,15 @@ impl Colour {
             Colour::Blue => "blue",
         }
     }
+
+    /// Its place in `ALL`: the index of its block in a scene.
+    pub fn index(self) -> usize {
+        match self {
+            Colour::Red => 0,
+            Colour::Green => 1,
+            Colour::Blue => 2,
+        }
+    }
 }
 
 /// One of the two bins.
@@ -85,6 +94,11 @@ impl Task {
     /// The six tasks, in a fixed order (their index is the task id everywhere).
     pub fn all() -> Vec<Task> {
         Colour::ALL.iter().flat_map(|&block| [Side::Left, Side::Right].map(|bin| Task { block, bin })).collect()
+    }
+
+    /// Its place in [`Task::all`] (the task id).
+    pub fn index(&self) -> usize {
+        2 * self.block.index() + self.bin.index()
     }
 
     pub fn instruction(&self) -> String {
@@ -275,7 +289,7 @@ impl World {
         match bin {
             Some(side) => {
                 self.blocks[i] = BlockState::InBin(side, x, y);
-                if Colour::ALL[i] == self.task.block && side == self.task.bin {
+                if i == self.task.block.index() && side == self.task.bin {
                     Some(Outcome::Success)
                 } else {
                     Some(Outcome::WrongPlacement)

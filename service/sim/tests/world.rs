@@ -17,6 +17,8 @@ fn initial_frames_are_pixel_identical_across_tasks() {
         assert!(proprio.windows(2).all(|w| w[0] == w[1]));
     }
     assert_eq!(Task::all().len(), 6);
+    assert!(Task::all().iter().enumerate().all(|(i, t)| t.index() == i), "a task's index is its place in all()");
+    assert!(Colour::ALL.iter().enumerate().all(|(i, c)| c.index() == i));
 }
 
 #[test]
