@@ -219,39 +219,52 @@ fn probe(a: Probe) -> Result<()> {
 /// Ridge regression in its dual form (a linear kernel: 16,000 features, a few thousand
 /// scenes): fit on the first `n_train` rows, choose lambda on the last fifth of those,
 /// refit, and return lambda and each target's R^2 on the remaining rows. Features are
-/// centred on the fitting rows.
+/// centred on the fitting rows. Each split's kernels are computed once for every lambda.
 fn ridge_probe(x: &Tensor, y: &Tensor, n_train: usize) -> Result<(f64, Vec<f64>)> {
     let n_fit = n_train - n_train / 5;
-    let scale = {
-        let xt = x.narrow(0, 0, n_train)?;
-        let k = xt.matmul(&xt.t()?)?;
-        k.to_vec2::<f64>()?.iter().enumerate().map(|(i, r)| r[i]).sum::<f64>() / n_train as f64
-    };
+    // The mean squared norm of a training row: the trace of their kernel over n_train.
+    let scale = x.narrow(0, 0, n_train)?.sqr()?.sum_all()?.to_scalar::<f64>()? / n_train as f64;
+    let val = Split::new(x, y, (0, n_fit), (n_fit, n_train - n_fit))?;
     let mut best = (f64::NEG_INFINITY, 0.0);
     for e in -8..=1 {
         let lambda = scale * 10f64.powi(e);
-        let r2 = ridge_r2(x, y, (0, n_fit), (n_fit, n_train - n_fit), lambda)?;
+        let r2 = val.r2(lambda)?;
         let mean = r2[..6].iter().sum::<f64>() / 6.0;
         if mean > best.0 {
             best = (mean, lambda);
         }
     }
     let n = x.dim(0)?;
-    let r2 = ridge_r2(x, y, (0, n_train), (n_train, n - n_train), best.1)?;
+    let r2 = Split::new(x, y, (0, n_train), (n_train, n - n_train))?.r2(best.1)?;
     Ok((best.1, r2))
 }
 
-fn ridge_r2(x: &Tensor, y: &Tensor, fit: (usize, usize), test: (usize, usize), lambda: f64) -> Result<Vec<f64>> {
-    let xf = x.narrow(0, fit.0, fit.1)?;
-    let mx = xf.mean_keepdim(0)?;
-    let xf = xf.broadcast_sub(&mx)?;
-    let xt = x.narrow(0, test.0, test.1)?.broadcast_sub(&mx)?;
-    let k_ff = xf.matmul(&xf.t()?)?.to_vec2::<f64>()?;
-    let k_tf = xt.matmul(&xf.t()?)?.to_vec2::<f64>()?;
-    let y_f = y.narrow(0, fit.0, fit.1)?.to_vec2::<f64>()?;
-    let y_t = y.narrow(0, test.0, test.1)?.to_vec2::<f64>()?;
-    lmoe_sim::stats::kernel_ridge_r2(&k_ff, &k_tf, &y_f, &y_t, lambda)
-        .context("the ridge system is not positive definite")
+/// The kernels and targets of one fit / test split of the probe's rows, `(first, count)`.
+struct Split {
+    k_ff: Vec<Vec<f64>>,
+    k_tf: Vec<Vec<f64>>,
+    y_f: Vec<Vec<f64>>,
+    y_t: Vec<Vec<f64>>,
+}
+
+impl Split {
+    fn new(x: &Tensor, y: &Tensor, fit: (usize, usize), test: (usize, usize)) -> Result<Self> {
+        let xf = x.narrow(0, fit.0, fit.1)?;
+        let mx = xf.mean_keepdim(0)?;
+        let xf = xf.broadcast_sub(&mx)?;
+        let xt = x.narrow(0, test.0, test.1)?.broadcast_sub(&mx)?;
+        Ok(Self {
+            k_ff: xf.matmul(&xf.t()?)?.to_vec2::<f64>()?,
+            k_tf: xt.matmul(&xf.t()?)?.to_vec2::<f64>()?,
+            y_f: y.narrow(0, fit.0, fit.1)?.to_vec2::<f64>()?,
+            y_t: y.narrow(0, test.0, test.1)?.to_vec2::<f64>()?,
+        })
+    }
+
+    fn r2(&self, lambda: f64) -> Result<Vec<f64>> {
+        lmoe_sim::stats::kernel_ridge_r2(&self.k_ff, &self.k_tf, &self.y_f, &self.y_t, lambda)
+            .context("the ridge system is not positive definite")
+    }
 }
 
 /// Which episodes to run and how to report them (shared by `eval` and `run`).
@@ -325,14 +338,9 @@ fn report_episodes(
     wall: Duration,
     json: bool,
 ) -> Result<()> {
-    let tasks = tasks(&a.tasks)?;
-    let all = Task::all();
-    let per_task: Vec<SuccessRow> = tasks
+    let per_task: Vec<SuccessRow> = tasks(&a.tasks)?
         .iter()
-        .map(|t| {
-            let i = all.iter().position(|x| x == t).unwrap_or(0);
-            success_row(t.instruction(), &rows.iter().filter(|r| r.task == i).collect::<Vec<_>>())
-        })
+        .map(|t| success_row(t.instruction(), &rows.iter().filter(|r| r.task == t.index()).collect::<Vec<_>>()))
         .collect();
     let overall = success_row("all tasks".into(), &rows.iter().collect::<Vec<_>>());
     let mut outcomes = std::collections::BTreeMap::new();
@@ -372,6 +380,26 @@ fn report_episodes(
     Ok(())
 }
 
+/// One episode of `a`: episode `j` of every task starts from evaluation scene `j`; `ep`
+/// numbers the episode for its noise seeds.
+struct Planned {
+    task: Task,
+    scene_index: usize,
+    scene: Scene,
+    ep: u64,
+}
+
+fn planned(a: &EpisodeArgs) -> Result<Vec<Planned>> {
+    let mut v = Vec::new();
+    for task in tasks(&a.tasks)? {
+        for j in 0..a.episodes {
+            let scene = Scene::from_seed(lmoe_sim::eval_scene_seed(a.seed, j as u64));
+            v.push(Planned { task, scene_index: j, scene, ep: (task.index() * a.episodes + j) as u64 });
+        }
+    }
+    Ok(v)
+}
+
 /// Run every (task, scene) episode of `a` with `chunk(frame, proprio, instruction, noise
 /// seed)` as the policy.
 fn episodes(
@@ -380,41 +408,20 @@ fn episodes(
     stop: &AtomicBool,
     mut chunk: impl FnMut(&image::RgbImage, [f32; DIM], &str, u64) -> Result<Vec<f32>>,
 ) -> Result<Vec<EpisodeRow>> {
-    let all = Task::all();
     let mut rows = Vec::new();
-    for task in tasks(&a.tasks)? {
-        let ti = all.iter().position(|x| *x == task).unwrap_or(0);
-        let instruction = a.instruction.clone().unwrap_or_else(|| task.instruction());
-        for j in 0..a.episodes {
-            if stop.load(Ordering::SeqCst) {
-                bail!("stopped");
-            }
-            let scene = Scene::from_seed(lmoe_sim::eval_scene_seed(a.seed, j as u64));
-            let ep = (ti * a.episodes.max(1) + j) as u64;
-            let result = run_episode(&scene, task, steps_per_chunk, a.paths, |frame, proprio, r| {
-                chunk(frame, proprio, &instruction, lmoe_sim::eval_noise_seed(a.seed, ep, r as u64))
-                    .map_err(EpisodeFail::Policy)
-            })
-            .map_err(|e| match e {
-                EpisodeFail::Policy(e) => e,
-                EpisodeFail::Action(b) => anyhow::Error::new(b).context("the policy's chunk"),
-            })
-            .with_context(|| format!("task {ti}, scene {j}"))?;
-            rows.push(EpisodeRow { task: ti, instruction: instruction.clone(), scene: j, result });
+    for e in planned(a)? {
+        if stop.load(Ordering::SeqCst) {
+            bail!("stopped");
         }
+        let instruction = a.instruction.clone().unwrap_or_else(|| e.task.instruction());
+        let result = run_episode(&e.scene, e.task, steps_per_chunk, a.paths, |frame, proprio, r| {
+            chunk(frame, proprio, &instruction, lmoe_sim::eval_noise_seed(a.seed, e.ep, r as u64))
+        })
+        .map_err(|err| if err.is::<BadAction>() { err.context("the policy's chunk") } else { err })
+        .with_context(|| format!("task {}, scene {}", e.task.index(), e.scene_index))?;
+        rows.push(EpisodeRow { task: e.task.index(), instruction, scene: e.scene_index, result });
     }
     Ok(rows)
-}
-
-enum EpisodeFail {
-    Policy(anyhow::Error),
-    Action(BadAction),
-}
-
-impl From<BadAction> for EpisodeFail {
-    fn from(b: BadAction) -> Self {
-        Self::Action(b)
-    }
 }
 
 /// The reference rows of the benchmark, evaluated on the same scenes as a policy.
@@ -446,30 +453,23 @@ struct Eval {
 fn eval_reference(a: &EpisodeArgs, r: Reference, stop: &AtomicBool) -> Result<()> {
     let t0 = Instant::now();
     let rows = match r {
-        Reference::Expert => {
-            let all = Task::all();
-            let mut rows = Vec::new();
-            for task in tasks(&a.tasks)? {
-                let ti = all.iter().position(|x| *x == task).unwrap_or(0);
-                for j in 0..a.episodes {
-                    let scene = Scene::from_seed(lmoe_sim::eval_scene_seed(a.seed, j as u64));
-                    let ep = (ti * a.episodes + j) as u64;
-                    let mut rng = lmoe_sim::rng::Rng::new(lmoe_sim::eval_noise_seed(a.seed, ep, 0));
-                    let route = if rng.coin() { lmoe_sim::Side::Left } else { lmoe_sim::Side::Right };
-                    let (steps, o) = lmoe_sim::expert_episode(&scene, task, route);
-                    let path = if a.paths { steps.iter().map(|s| s.proprio).collect() } else { Vec::new() };
-                    let result = EpisodeResult {
-                        outcome: o.name(),
-                        success: o == lmoe_sim::Outcome::Success,
-                        ticks: steps.len() - 1,
-                        chunks: 0,
-                        path,
-                    };
-                    rows.push(EpisodeRow { task: ti, instruction: task.instruction(), scene: j, result });
-                }
-            }
-            rows
-        }
+        Reference::Expert => planned(a)?
+            .into_iter()
+            .map(|e| {
+                let mut rng = lmoe_sim::rng::Rng::new(lmoe_sim::eval_noise_seed(a.seed, e.ep, 0));
+                let route = if rng.coin() { lmoe_sim::Side::Left } else { lmoe_sim::Side::Right };
+                let (steps, o) = lmoe_sim::expert_episode(&e.scene, e.task, route);
+                let path = if a.paths { steps.iter().map(|s| s.proprio).collect() } else { Vec::new() };
+                let result = EpisodeResult {
+                    outcome: o.name(),
+                    success: o == lmoe_sim::Outcome::Success,
+                    ticks: steps.len() - 1,
+                    chunks: 0,
+                    path,
+                };
+                EpisodeRow { task: e.task.index(), instruction: e.task.instruction(), scene: e.scene_index, result }
+            })
+            .collect(),
         Reference::Random => episodes(a, usize::MAX, stop, |_, _, _, seed| {
             let mut rng = lmoe_sim::rng::Rng::new(seed);
             Ok((0..8)
@@ -487,13 +487,10 @@ fn eval_reference(a: &EpisodeArgs, r: Reference, stop: &AtomicBool) -> Result<()
     report_episodes(a, name.into(), "reference", rows, t0.elapsed(), false)
 }
 
-fn eval(a: Eval, stop: Arc<AtomicBool>) -> Result<()> {
-    if let Some(r) = a.reference {
-        return eval_reference(&a.episodes, r, &stop);
-    }
-    let checkpoint = a.checkpoint.clone().context("--checkpoint or --reference")?;
-    let backbone = models::load_backbone(&a.backbone, &Device::Cpu, lmoe_model::Precision::F32)?;
-    let policy = models::load_policy(&checkpoint, &backbone)?;
+/// The engine and a checkpoint of the simulator's dimensions, on the CPU.
+fn sim_policy(backbone: &str, checkpoint: &str) -> Result<(Engine, lmoe_model::Policy)> {
+    let backbone = models::load_backbone(backbone, &Device::Cpu, lmoe_model::Precision::F32)?;
+    let policy = models::load_policy(checkpoint, &backbone)?;
     let c = &policy.config;
     if c.proprio_dim != DIM || c.action_dim != DIM {
         bail!(
@@ -502,20 +499,36 @@ fn eval(a: Eval, stop: Arc<AtomicBool>) -> Result<()> {
             c.action_dim
         );
     }
-    let steps = c.n_action_steps;
-    let engine = Engine::new(backbone, 16);
+    Ok((Engine::new(backbone, 16), policy))
+}
+
+/// One chunk for a rendered frame, computed in this process.
+fn chunk_in_process(
+    engine: &Engine,
+    policy: &lmoe_model::Policy,
+    frame: &image::RgbImage,
+    instruction: &str,
+    proprio: [f32; DIM],
+    seed: u64,
+) -> Result<Vec<f32>> {
+    let req = StepRequest {
+        image: ImageInput::Frame(FrameRef::rgb(frame.as_raw(), WIDTH as usize, HEIGHT as usize)),
+        instruction,
+        proprio: &proprio,
+        noise: Noise::Seed(seed),
+    };
+    Ok(engine.step(policy, &req)?.actions)
+}
+
+fn eval(a: Eval, stop: Arc<AtomicBool>) -> Result<()> {
+    if let Some(r) = a.reference {
+        return eval_reference(&a.episodes, r, &stop);
+    }
+    let checkpoint = a.checkpoint.clone().context("--checkpoint or --reference")?;
+    let (engine, policy) = sim_policy(&a.backbone, &checkpoint)?;
     let t0 = Instant::now();
-    let rows = episodes(&a.episodes, steps, &stop, |frame, proprio, instruction, seed| {
-        let out = engine.step(
-            &policy,
-            &StepRequest {
-                image: ImageInput::Frame(FrameRef::rgb(frame.as_raw(), WIDTH as usize, HEIGHT as usize)),
-                instruction,
-                proprio: &proprio,
-                noise: Noise::Seed(seed),
-            },
-        )?;
-        Ok(out.actions)
+    let rows = episodes(&a.episodes, policy.config.n_action_steps, &stop, |frame, proprio, instruction, seed| {
+        chunk_in_process(&engine, &policy, frame, instruction, proprio, seed)
     })?;
     report_episodes(&a.episodes, checkpoint, "in process", rows, t0.elapsed(), false)
 }
@@ -539,9 +552,8 @@ fn run_served(a: RunArgs, stop: Arc<AtomicBool>) -> Result<()> {
     let mut client = PolicyClient::new(&peer)?;
     let geom = FrameGeometry::packed(WIDTH, HEIGHT, PixelFormat::Rgb8);
     let mut ledger = Vec::new();
-    let mut steps_per_chunk = None;
     let t0 = Instant::now();
-    // The server fixes n_action_steps; ask it once through the first chunk.
+    // Each chunk says how many of its rows to execute (the live checkpoint's n_action_steps).
     let rows = episodes(&a.episodes, usize::MAX, &stop, |frame, proprio, instruction, seed| {
         let published = camera.publish(geom, None, |buf| {
             for (d, s) in buf.iter_mut().zip(frame.as_raw()) {
@@ -565,7 +577,6 @@ fn run_served(a: RunArgs, stop: Arc<AtomicBool>) -> Result<()> {
         let chunk = reply.ok().with_context(|| "the server refused a chunk")?;
         ledger.push(report::LedgerRow::from_chunk(&chunk, status.name(), received));
         let n = chunk.n_action_steps as usize;
-        steps_per_chunk.get_or_insert(n);
         let rows = chunk.action_rows().context("a malformed chunk")?;
         Ok(rows.iter().take(n).flat_map(|r| r.iter().copied()).collect())
     })?;
@@ -638,37 +649,18 @@ fn sensitivity(a: Sensitivity) -> Result<()> {
     if a.scenes < 3 {
         bail!("--scenes must be at least 3");
     }
-    let backbone = models::load_backbone(&a.backbone, &Device::Cpu, lmoe_model::Precision::F32)?;
-    let policy = models::load_policy(&a.checkpoint, &backbone)?;
-    let c = &policy.config;
-    if c.proprio_dim != DIM || c.action_dim != DIM {
-        bail!(
-            "checkpoint '{}': proprio/action dims {}/{}, the simulator's are {DIM}/{DIM}",
-            a.checkpoint,
-            c.proprio_dim,
-            c.action_dim
-        );
-    }
-    let steps = c.n_action_steps;
-    let engine = Engine::new(backbone, 16);
+    let (engine, policy) = sim_policy(&a.backbone, &a.checkpoint)?;
+    let steps = policy.config.n_action_steps;
     let mut rows = Vec::new();
     for task in Task::all() {
-        let bi = lmoe_sim::world::Colour::ALL.iter().position(|&b| b == task.block).unwrap_or(0);
+        let bi = task.block.index();
         let (mut target, mut pol, mut exp) = (Vec::new(), Vec::new(), Vec::new());
         for j in 0..a.scenes {
             let scene = Scene::from_seed(lmoe_sim::eval_scene_seed(a.seed, j as u64));
             let mut w = lmoe_sim::World::new(&scene, task);
             let frame = lmoe_sim::render(&w);
-            let out = engine.step(
-                &policy,
-                &StepRequest {
-                    image: ImageInput::Frame(FrameRef::rgb(frame.as_raw(), WIDTH as usize, HEIGHT as usize)),
-                    instruction: &task.instruction(),
-                    proprio: &w.proprio(),
-                    noise: Noise::Seed(a.seed),
-                },
-            )?;
-            for row in out.actions.chunks(DIM).take(steps) {
+            let actions = chunk_in_process(&engine, &policy, &frame, &task.instruction(), w.proprio(), a.seed)?;
+            for row in actions.chunks(DIM).take(steps) {
                 w.step(row).context("the policy's chunk")?;
             }
             pol.push(w.gripper.0);
