@@ -178,8 +178,7 @@ pub fn info(a: Info) -> Result<()> {
     let (cfg, meta) = if a.checkpoint == "default" {
         (lmoe_model::PolicyConfig::default_config(), Default::default())
     } else {
-        let path = if a.checkpoint == "sim" { crate::models::sim_policy_file()? } else { a.checkpoint.clone().into() };
-        let wf = lmoe_model::weights::WeightFile::open(&path)?;
+        let wf = lmoe_model::weights::WeightFile::open(&crate::models::checkpoint_path(&a.checkpoint)?)?;
         lmoe_model::checkpoint::read_config(&wf)?
     };
     let trainable = trainable_params(&cfg)?;

@@ -71,13 +71,6 @@ pub fn sim_policy_file() -> Result<std::path::PathBuf> {
 pub fn load_policy(arg: &str, backbone: &Backbone) -> Result<Policy> {
     let dev = &backbone.device;
     let max = backbone.tokenizer.max_tokens();
-    if arg == "sim" {
-        let path = sim_policy_file()?;
-        let p = Policy::load(&path, &backbone.config.block(), max, dev)
-            .context("loading the embedded sim checkpoint (it needs --backbone sim)")?;
-        warn_other_backbone(&p, backbone);
-        return Ok(p);
-    }
     if arg == "default" {
         let (cfg, label) = if backbone.config.block() == PolicyConfig::tiny().backbone {
             (PolicyConfig::tiny(), "tiny")
@@ -88,10 +81,25 @@ pub fn load_policy(arg: &str, backbone: &Backbone) -> Result<Policy> {
             .context("the embedded default heads need the default or tiny backbone")?;
         return Policy::synthetic(cfg, label, DEFAULT_POLICY_SEED, max, dev).context("building the default heads");
     }
-    let p = Policy::load(Path::new(arg), &backbone.config.block(), max, dev)
-        .with_context(|| format!("loading checkpoint '{arg}'"))?;
+    let p = Policy::load(&checkpoint_path(arg)?, &backbone.config.block(), max, dev).with_context(|| {
+        if arg == "sim" {
+            "loading the embedded sim checkpoint (it needs --backbone sim)".to_string()
+        } else {
+            format!("loading checkpoint '{arg}'")
+        }
+    })?;
     warn_other_backbone(&p, backbone);
     Ok(p)
+}
+
+/// The file of a checkpoint argument: `sim` is the embedded sim checkpoint's
+/// ([`sim_policy_file`]), anything else a path.
+pub fn checkpoint_path(arg: &str) -> Result<std::path::PathBuf> {
+    if arg == "sim" {
+        sim_policy_file()
+    } else {
+        Ok(Path::new(arg).to_path_buf())
+    }
 }
 
 /// Heads trained on other frozen features than the resident backbone's load (the shapes
