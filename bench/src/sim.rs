@@ -156,6 +156,12 @@ fn outcomes(file: &Path) -> Result<BTreeMap<(u64, u64), bool>, String> {
         .collect())
 }
 
+/// The fraction of an evaluation file's episodes that succeeded.
+fn success_rate(file: &Path) -> Result<f64, String> {
+    let o = outcomes(file)?;
+    Ok(o.values().filter(|&&s| s).count() as f64 / o.len().max(1) as f64)
+}
+
 pub fn sim(a: &SimArgs) -> Result<(), String> {
     let t_all = Instant::now();
     let seeds = a.seeds.unwrap_or(if a.quick { 1 } else { 3 });
@@ -206,14 +212,15 @@ pub fn sim(a: &SimArgs) -> Result<(), String> {
     }
 
     // Train and evaluate every method and seed (skipping what is done).
-    let mut times = BTreeMap::new();
+    let evals = work.join("evals");
+    std::fs::create_dir_all(&evals).map_err(|e| format!("{}: {e}", evals.display()))?;
     for m in &chosen {
         let cfg = work.join(format!("config-{}.json", m.name));
         std::fs::write(&cfg, serde_json::to_string_pretty(&m.config).map_err(|e| e.to_string())?)
             .map_err(|e| e.to_string())?;
         for seed in 0..seeds {
             let run = work.join(format!("runs/{}-s{seed}", m.name));
-            let eval = work.join(format!("evals/{}-s{seed}.json", m.name));
+            let eval = evals.join(format!("{}-s{seed}.json", m.name));
             let t0 = Instant::now();
             let done = std::fs::read_to_string(run.join("log.jsonl"))
                 .is_ok_and(|l| l.lines().last().is_some_and(|x| x.contains(&format!("\"step\":{steps},"))));
@@ -232,7 +239,6 @@ pub fn sim(a: &SimArgs) -> Result<(), String> {
                 lmoe(&args)?;
             }
             if !eval.exists() {
-                std::fs::create_dir_all(eval.parent().expect("a parent")).map_err(|e| e.to_string())?;
                 let (n, ck) = (episodes.to_string(), run.join("policy.safetensors"));
                 let mut args = vec!["sim", "eval", "--checkpoint", p(&ck), "--episodes", &n, "--seed", "1000"];
                 args.extend(["--json-out", p(&eval)]);
@@ -241,27 +247,23 @@ pub fn sim(a: &SimArgs) -> Result<(), String> {
                 }
                 lmoe(&args)?;
             }
-            let o = outcomes(&eval)?;
-            let rate = o.values().filter(|&&s| s).count() as f64 / o.len().max(1) as f64;
             println!(
                 "  {:<12} seed {seed}: success {:>5.1}% ({:.0} s)",
                 m.name,
-                100.0 * rate,
+                100.0 * success_rate(&eval)?,
                 t0.elapsed().as_secs_f64()
             );
-            times.insert(format!("{}-s{seed}", m.name), t0.elapsed().as_secs_f64());
         }
     }
     // References on the same scenes.
     let mut refs = BTreeMap::new();
     for r in ["expert", "random"] {
-        let f = work.join(format!("evals/reference-{r}.json"));
+        let f = evals.join(format!("reference-{r}.json"));
         if !f.exists() {
             let n = episodes.to_string();
             lmoe(&["sim", "eval", "--reference", r, "--episodes", &n, "--seed", "1000", "--json-out", p(&f)])?;
         }
-        let o = outcomes(&f)?;
-        refs.insert(r, o.values().filter(|&&s| s).count() as f64 / o.len().max(1) as f64);
+        refs.insert(r, success_rate(&f)?);
     }
     let plan = Plan { seeds, steps, batch, demos, episodes };
     summarise(a, &work, &chosen, &plan, &probe, &refs, t_all.elapsed().as_secs_f64())
