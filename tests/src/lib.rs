@@ -325,7 +325,13 @@ pub fn two_tiny_checkpoints(dir: &Path, seeds: (u64, u64)) {
 /// Start `lmoe serve --backbone tiny` in `ns` with `extra` arguments (logs in `logs`) and
 /// wait until it answers.
 pub fn tiny_server(ns: &str, extra: &[&str], logs: &Path) -> Proc {
-    let mut args = vec!["serve", "--namespace", ns, "--backbone", "tiny"];
+    server_on(ns, "tiny", extra, logs)
+}
+
+/// Start `lmoe serve --backbone BACKBONE` in `ns` with `extra` arguments (logs in `logs`)
+/// and wait until it answers.
+pub fn server_on(ns: &str, backbone: &str, extra: &[&str], logs: &Path) -> Proc {
+    let mut args = vec!["serve", "--namespace", ns, "--backbone", backbone];
     args.extend_from_slice(extra);
     let p = Proc::lmoe("server", &args, logs);
     wait_for_server(ns, std::time::Duration::from_secs(60));

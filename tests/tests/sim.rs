@@ -3,16 +3,14 @@
 
 use std::time::{Duration, Instant};
 
-use lmoe_tests::{run_lmoe, unique_namespace, wait_for_server, Proc, TempDir};
+use lmoe_tests::{run_lmoe, server_on, unique_namespace, Proc, TempDir};
 
 fn path(p: &std::path::Path) -> &str {
     p.to_str().expect("UTF-8 path")
 }
 
 fn sim_server(ns: &str, checkpoint: &str, logs: &std::path::Path) -> Proc {
-    let p = Proc::lmoe("server", &["serve", "--namespace", ns, "--backbone", "sim", "--checkpoint", checkpoint], logs);
-    wait_for_server(ns, Duration::from_secs(60));
-    p
+    server_on(ns, "sim", &["--checkpoint", checkpoint], logs)
 }
 
 fn episodes(report: &std::path::Path) -> Vec<(u64, u64, String, u64, u64)> {
