@@ -79,15 +79,26 @@ struct Record {
     /// with the same frames and actions).
     #[arg(long)]
     instruction: Option<String>,
+    /// Keep only each demonstration's first N frames: the reach for the block, where the
+    /// instruction and proprio are the same in every episode of a task and only the frame
+    /// says where to go (a quick check that a config learns to look; TRAINING.md).
+    #[arg(long)]
+    first_frames: Option<usize>,
 }
 
 fn record(a: Record) -> Result<()> {
     if a.episodes == 0 {
         bail!("--episodes must be at least 1");
     }
+    if a.first_frames == Some(0) {
+        bail!("--first-frames must be at least 1");
+    }
     let tasks = tasks(&a.tasks)?;
     let t0 = Instant::now();
-    let ds = lmoe_sim::record(&tasks, a.episodes, a.seed, a.instruction.as_deref())?;
+    let mut ds = lmoe_sim::record(&tasks, a.episodes, a.seed, a.instruction.as_deref())?;
+    if let Some(n) = a.first_frames {
+        ds.episodes.iter_mut().for_each(|e| e.frames.truncate(n));
+    }
     if a.video {
         lmoe_data::write_video(&a.out, &ds)?;
     } else {

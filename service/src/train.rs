@@ -14,7 +14,9 @@ use clap::Args;
 use lmoe_model::checkpoint::check_backbone;
 use lmoe_model::train::check::{check, Golden};
 use lmoe_model::train::model::write_atomically;
-use lmoe_model::train::{init_model, Item, ModulationKind, OptimConfig, StepLog, TrainModel, TrainOptions, Trainer};
+use lmoe_model::train::{
+    init_from_checkpoint, init_model, Item, ModulationKind, OptimConfig, StepLog, TrainModel, TrainOptions, Trainer,
+};
 use lmoe_model::{Backbone, Engine, FrameRef, PolicyConfig, Precision};
 
 use crate::models;
@@ -106,6 +108,11 @@ pub struct Train {
     /// run's own settings; only --steps may change (a longer run).
     #[arg(long)]
     resume: Option<PathBuf>,
+    /// Start from this checkpoint's heads instead of a fresh initialisation (a curriculum's
+    /// next stage, or a fine-tune): same config, a new optimiser, schedule and EMA, and the
+    /// normaliser set from this run's data.
+    #[arg(long, conflicts_with = "resume")]
+    init: Option<PathBuf>,
     /// Fraction of episodes held out for Val-NLL (whole episodes, the last ones).
     #[arg(long, default_value_t = 0.1)]
     val_fraction: f64,
@@ -238,6 +245,13 @@ pub fn train(a: Train, stop: Arc<AtomicBool>) -> Result<()> {
         None => models::policy_config(&a.config)?,
     };
     check_backbone(&config, &bb.config.block()).context("the policy config and the backbone disagree")?;
+    if let Some(p) = &a.init {
+        // Before any work: a start point of another config is refused at once.
+        let wf = lmoe_model::weights::WeightFile::open(p).context("--init")?;
+        if lmoe_model::checkpoint::read_config(&wf).context("--init")?.0 != config {
+            bail!("--init {}: its config is not this run's (--config): a start point must have the same shapes and settings", p.display());
+        }
+    }
     if ds.state_dim != config.proprio_dim || ds.action_dim != config.action_dim {
         bail!(
             "{}: observation.state has {} values and action {}, the config wants proprio_dim {} and action_dim {}",
@@ -314,7 +328,10 @@ pub fn train(a: Train, stop: Arc<AtomicBool>) -> Result<()> {
                 seed: a.seed,
                 optim,
             };
-            let model = init_model(&config, a.seed, &train_items, &dev, max_text)?;
+            let model = match &a.init {
+                Some(p) => init_from_checkpoint(p, &config, &train_items, &dev, max_text).context("--init")?,
+                None => init_model(&config, a.seed, &train_items, &dev, max_text)?,
+            };
             Trainer::new(model, opts)?
         }
     };

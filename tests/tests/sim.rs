@@ -26,6 +26,26 @@ fn episodes(report: &std::path::Path) -> Vec<(u64, u64, String, u64, u64)> {
         .collect()
 }
 
+/// `--first-frames N` keeps each demonstration's first N frames (the reach alone), and the
+/// dataset reads back with exactly those frames.
+#[test]
+fn record_can_keep_only_the_first_frames() {
+    let tmp = TempDir::new("sim-first");
+    let data = tmp.path().join("demos");
+    let args = ["sim", "record", "--tasks", "0", "--episodes", "2", "--first-frames", "3", "--out", path(&data)];
+    let (ok, out, e) = run_lmoe(&args, &[]);
+    assert!(ok, "record: {e}");
+    assert!(out.contains("recorded 2 episodes (1 tasks x 2), 6 frames"), "{out}");
+    let ds = lmoe_data::read(&data, None).expect("read back");
+    assert_eq!(ds.episodes.iter().map(|e| e.frames.len()).collect::<Vec<_>>(), [3, 3]);
+    let first = lmoe_sim::record(&[lmoe_sim::Task::all()[0]], 2, 0, None).expect("record in process");
+    for (got, want) in ds.episodes.iter().zip(&first.episodes) {
+        for (g, w) in got.frames.iter().zip(&want.frames) {
+            assert_eq!((&g.state, &g.action), (&w.state, &w.action));
+        }
+    }
+}
+
 /// CI's smoke test: two recorded episodes, a few training steps, one episode through
 /// `lmoe serve` and `lmoe sim run`.
 #[test]
@@ -136,6 +156,7 @@ fn bad_simulator_arguments_are_refused_in_one_line() {
     for (args, want) in [
         (vec!["sim", "record", "--episodes", "0", "--out", path(&out)], "--episodes must be at least 1"),
         (vec!["sim", "record", "--tasks", "0,9", "--out", path(&out)], "task '9'"),
+        (vec!["sim", "record", "--first-frames", "0", "--out", path(&out)], "--first-frames must be at least 1"),
         (vec!["sim", "eval", "--backbone", "tiny", "--checkpoint", "default"], "the simulator's are 3/3"),
         (vec!["sim", "eval", "--checkpoint", "sim", "--backbone", "tiny"], "needs --backbone sim"),
     ] {

@@ -291,3 +291,58 @@ fn a_freshly_trained_checkpoint_swaps_in_under_load() {
     let diff = actions_diff(&r["actions"], &j["actions"]);
     assert!(diff < 1e-5, "the served chunk is the trained checkpoint's: differs by {diff}");
 }
+
+/// `--init` starts from a checkpoint's heads: at a vanishing learning rate the run's export
+/// is that checkpoint again. A checkpoint of another config is refused in one line.
+#[test]
+fn init_starts_from_a_checkpoint_of_the_same_config() {
+    let tmp = TempDir::new("train-init");
+    let data = tmp.path().join("demos");
+    lmoe_data::write(&data, &dataset(7)).unwrap();
+    let a = tmp.path().join("run-a");
+    let (ok, _, err) = train(&data, &a, &["--steps", "3"]);
+    assert!(ok, "lmoe train: {err}");
+    let start = a.join("policy.safetensors");
+    let b = tmp.path().join("run-b");
+    let init = |config: &str, out: &Path| {
+        run_lmoe(
+            &[
+                "train",
+                "--data",
+                data.to_str().unwrap(),
+                "--config",
+                config,
+                "--backbone",
+                "tiny",
+                "--out",
+                out.to_str().unwrap(),
+                "--steps",
+                "1",
+                "--lr",
+                "1e-30",
+                "--val-fraction",
+                "0.34",
+                "--init",
+                start.to_str().unwrap(),
+            ],
+            &[],
+        )
+    };
+    let (ok, _, err) = init("tiny", &b);
+    assert!(ok, "lmoe train --init: {err}");
+    let (want, got) = (tensors(&start), tensors(&b.join("policy.safetensors")));
+    assert_eq!(want.len(), got.len());
+    for ((n, w), (m, g)) in want.iter().zip(&got) {
+        assert_eq!(n, m);
+        let f = |b: &[u8]| b.chunks(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect::<Vec<_>>();
+        let worst = f(w).iter().zip(f(g)).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
+        assert!(worst < 1e-6, "{n} moved by {worst}: the run did not start from the checkpoint");
+    }
+    let mut other = lmoe_model::PolicyConfig::tiny();
+    other.moe.sigma_min = 0.5;
+    let cfg = tmp.path().join("other.json");
+    std::fs::write(&cfg, serde_json::to_string(&other).unwrap()).unwrap();
+    let (ok, _, err) = init(cfg.to_str().unwrap(), &tmp.path().join("run-c"));
+    assert!(!ok && err.trim().lines().count() == 1, "{err}");
+    assert!(err.contains("--init") && err.contains("its config is not this run's"), "{err}");
+}

@@ -87,13 +87,17 @@ const DEFAULT_JSON: &str = r#"{"action_dim": 7, "proprio_dim": 7, "horizon": 16,
 
 /// The simulated benchmark's heads (`lmoe sim`, TRAINING.md): a gripper's (x, y, grip) as
 /// proprio and action, on the `sim` backbone (the tiny widths on 112-pixel views), heads
-/// between tiny and default.
+/// between tiny and default. `sigma_min` is 0.1, not the default's 1e-4: at 1e-4 the mixture
+/// NLL is ruled by the high-noise timesteps, where `eps` is read off the noisy chunk and sigma
+/// shrinks towards the floor, and the heads never learn to look (TRAINING.md, "Why the first
+/// sim policies ignored vision"). Inference reads only the means, so the floor changes what
+/// training weighs, not what a step computes.
 const SIM_JSON: &str = r#"{"action_dim": 3, "proprio_dim": 3, "horizon": 16, "n_action_steps": 8,
  "backbone": {"vision_hidden": 32, "text_hidden": 32, "image_size": 112, "patch_size": 16},
  "lcvr": {"d_model": 128, "fusion_heads": 4, "fusion_ffn": 256, "layers": 2,
           "q_heads": 4, "kv_heads": 2, "ffn_hidden": 256, "rope_theta": 10000.0, "rms_eps": 1e-6},
  "denoiser": {"d_model": 128, "heads": 4, "encoder_layers": 1, "decoder_layers": 4, "obs_steps": 1},
- "moe": {"experts": 4, "components": 3, "expert_hidden": 128, "sigma_min": 0.0001},
+ "moe": {"experts": 4, "components": 3, "expert_hidden": 128, "sigma_min": 0.1},
  "diffusion": {"train_timesteps": 100, "inference_steps": 10, "clip_sample": 1.0}}"#;
 
 const TINY_JSON: &str = r#"{"action_dim": 7, "proprio_dim": 7, "horizon": 8, "n_action_steps": 4,

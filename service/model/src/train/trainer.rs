@@ -311,3 +311,39 @@ pub fn init_model(
     }
     TrainModel::from_host(config.clone(), t, device, max_text_tokens)
 }
+
+/// Trainable heads that start from a checkpoint's weights (a curriculum's next stage, or a
+/// fine-tune): every tensor from the file, except the normaliser, which is set from `items`'
+/// ranges as for a fresh run. The checkpoint's config must be `config`.
+pub fn init_from_checkpoint(
+    path: &Path,
+    config: &PolicyConfig,
+    items: &[Item],
+    device: &Device,
+    max_text_tokens: usize,
+) -> Result<TrainModel> {
+    let wf = WeightFile::open(path)?;
+    let (theirs, _) = crate::checkpoint::read_config(&wf)?;
+    if &theirs != config {
+        return Err(ModelError::file(
+            path,
+            "its config is not this run's (--config): a start point must have the same shapes and settings",
+        ));
+    }
+    let spec = policy_spec(config)?;
+    let mut host = HostTensors::default();
+    let mut buffers = spec
+        .iter()
+        .filter(|(_, r)| *r == crate::weights::Role::Buffer)
+        .map(|(s, _)| s.name.clone())
+        .zip(data_ranges(items, config)?)
+        .collect::<HashMap<_, _>>();
+    for (s, _) in spec {
+        let data = match buffers.remove(&s.name) {
+            Some(v) => v,
+            None => wf.read_checked(&s.name, &s.shape)?,
+        };
+        host.tensors.insert(s.name, (s.shape, data));
+    }
+    TrainModel::from_host(config.clone(), host, device, max_text_tokens)
+}
