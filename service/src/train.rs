@@ -113,9 +113,10 @@ pub struct Train {
     /// normaliser set from this run's data.
     #[arg(long, conflicts_with = "resume")]
     init: Option<PathBuf>,
-    /// Fraction of episodes held out for Val-NLL (whole episodes, the last ones).
-    #[arg(long, default_value_t = 0.1)]
-    val_fraction: f64,
+    /// Fraction of episodes held out for Val-NLL (whole episodes, the last ones); default 0.1,
+    /// and with --resume the resumed run's own (kept in OUT/split.json).
+    #[arg(long)]
+    val_fraction: Option<f64>,
     /// Export a checkpoint and save the state every this many steps.
     #[arg(long, default_value_t = 500)]
     save_every: usize,
@@ -216,6 +217,15 @@ fn bar(len: usize, template: &str) -> indicatif::ProgressBar {
     b
 }
 
+/// The run's episode split, kept beside its state so that `--resume` trains on the same
+/// episodes.
+#[derive(serde::Serialize, serde::Deserialize)]
+struct Split {
+    val_fraction: f64,
+    episodes: usize,
+    held_out: usize,
+}
+
 #[derive(serde::Serialize)]
 struct LogLine<'a> {
     #[serde(flatten)]
@@ -262,15 +272,35 @@ pub fn train(a: Train, stop: Arc<AtomicBool>) -> Result<()> {
             config.action_dim
         );
     }
-    if !(0.0..1.0).contains(&a.val_fraction) {
-        bail!("--val-fraction {} must be in [0, 1)", a.val_fraction);
-    }
     let n_ep = ds.episodes.len();
-    let n_val = if a.val_fraction > 0.0 && n_ep > 1 {
-        ((n_ep as f64 * a.val_fraction).ceil() as usize).min(n_ep - 1)
-    } else {
-        0
+    let split_path = a.out.join("split.json");
+    let recorded = match (&a.resume, std::fs::read(&split_path)) {
+        (Some(_), Ok(bytes)) => {
+            Some(serde_json::from_slice::<Split>(&bytes).with_context(|| format!("reading {}", split_path.display()))?)
+        }
+        _ => None,
     };
+    let val_fraction = match (&recorded, a.val_fraction) {
+        (Some(r), Some(f)) if f != r.val_fraction => {
+            bail!("--val-fraction {f}: the resumed run holds out {} and keeps it", r.val_fraction)
+        }
+        (Some(r), _) => r.val_fraction,
+        (None, f) => f.unwrap_or(0.1),
+    };
+    if !(0.0..1.0).contains(&val_fraction) {
+        bail!("--val-fraction {val_fraction} must be in [0, 1)");
+    }
+    if let Some(r) = recorded.as_ref().filter(|r| r.episodes != n_ep) {
+        bail!("{}: {n_ep} episodes, the resumed run trained on {}", a.data.display(), r.episodes);
+    }
+    let n_val =
+        if val_fraction > 0.0 && n_ep > 1 { ((n_ep as f64 * val_fraction).ceil() as usize).min(n_ep - 1) } else { 0 };
+    let split = Split { val_fraction, episodes: n_ep, held_out: n_val };
+    write_atomically(&split_path, |tmp| {
+        std::fs::write(tmp, serde_json::to_vec(&split).unwrap_or_default())
+            .map_err(|e| lmoe_model::ModelError::File { path: tmp.to_path_buf(), reason: e.to_string() })
+    })
+    .with_context(|| format!("writing {}", split_path.display()))?;
     let train_eps: Vec<usize> = (0..n_ep - n_val).collect();
     let val_eps: Vec<usize> = (n_ep - n_val..n_ep).collect();
     let cache = a.cache.clone().unwrap_or_else(|| a.data.join(".lmoe-cache"));

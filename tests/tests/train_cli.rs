@@ -162,6 +162,13 @@ fn train_writes_servable_checkpoints_and_resume_equals_an_uninterrupted_run() {
     }
     let (ok, _, err) = train(&data, &b, &["--resume", b.to_str().unwrap(), "--steps", "4"]);
     assert!(!ok && err.contains("--steps 4 is fewer than the 6 steps"), "{err}");
+    // A resumed run keeps its episode split: another --val-fraction is refused, and without
+    // the flag it holds out what it held out (2 of 3 episodes at 0.34; the default would be 1).
+    let own = ["train", "--data", data.to_str().unwrap(), "--out", b.to_str().unwrap(), "--backbone", "tiny"];
+    let (ok, _, err) = run_lmoe(&[&own[..], &["--resume", b.to_str().unwrap(), "--val-fraction", "0.5"]].concat(), &[]);
+    assert!(!ok && err.contains("the resumed run holds out 0.34"), "{err}");
+    let (ok, _, err) = run_lmoe(&[&own[..], &["--resume", b.to_str().unwrap(), "--steps", "7"]].concat(), &[]);
+    assert!(ok && err.contains("3 episodes (2 held out)"), "{err}");
     // FAMO through the CLI: its task weights are logged with every step.
     let f = tmp.path().join("run-famo");
     let (ok, _, err) = train(&data, &f, &["--steps", "2", "--modulation", "famo"]);
