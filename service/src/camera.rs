@@ -15,6 +15,8 @@ use lmoe_schema::PixelFormat;
 #[derive(Args, Debug, Clone)]
 pub struct Camera {
     #[command(flatten)]
+    pub file: crate::settings::ConfigFile,
+    #[command(flatten)]
     pub ns: crate::args::NamespaceArgs,
     /// An image file, a directory of images (played in name order, looped) or
     /// `synthetic` (a moving scene drawn in place).
@@ -142,6 +144,7 @@ impl From<WireFormat> for PixelFormat {
 }
 
 pub fn run(a: Camera, stop: Arc<AtomicBool>) -> Result<()> {
+    a.file.log();
     if !(a.fps > 0.0 && a.fps <= 1000.0) {
         bail!("--fps {}: expected 0 < fps <= 1000", a.fps);
     }

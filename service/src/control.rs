@@ -2,7 +2,7 @@
 
 use std::time::Duration;
 
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
 use clap::Args;
 use lmoe_client::{ControlClient, Peer};
 use lmoe_schema::{ControlResponse, Status};
@@ -34,6 +34,11 @@ pub struct StatusArgs {
     /// How long to wait for the server's answer.
     #[arg(long, default_value = "5s", value_parser = crate::args::duration)]
     pub timeout: Duration,
+    /// A health check for service managers and scripts: one line, and exit status 0 only
+    /// when a server answers within --timeout with a live checkpoint (a server still starting
+    /// is waited for until then).
+    #[arg(long, conflicts_with = "json")]
+    pub check: bool,
 }
 
 fn status_name(code: u32) -> &'static str {
@@ -64,6 +69,37 @@ pub fn swap(a: Swap) -> Result<()> {
     Ok(())
 }
 
+/// `status --check`: `serving ...` or an error that starts with `not serving`.
+fn check(a: &StatusArgs) -> Result<()> {
+    let ns = &a.ns.namespace;
+    // A server that is still starting (loading its model) counts until --timeout ends, so a
+    // service manager can wait on this for readiness.
+    let deadline = std::time::Instant::now() + a.timeout;
+    let answer = loop {
+        let left = deadline.saturating_duration_since(std::time::Instant::now());
+        match Peer::new(ns, "status").and_then(|peer| ControlClient::new(&peer).and_then(|ctl| ctl.status(left))) {
+            Ok(r) => break r,
+            Err(e) if left > Duration::from_millis(100) => {
+                tracing::debug!(error = %e, "not serving yet");
+                std::thread::sleep(Duration::from_millis(100));
+            }
+            Err(e) => return Err(e).with_context(|| format!("not serving in namespace '{ns}'")),
+        }
+    };
+    if answer.live_version == 0 {
+        bail!("not serving in namespace '{ns}': the server has no live checkpoint");
+    }
+    println!(
+        "serving in namespace '{ns}': checkpoint version {} ({}), up {:.1} s, {} requests ({} ok)",
+        answer.live_version,
+        answer.live_source_text(),
+        answer.counters.uptime_ns as f64 / 1e9,
+        answer.counters.requests,
+        answer.counters.responses_ok
+    );
+    Ok(())
+}
+
 fn history_json(r: &ControlResponse) -> serde_json::Value {
     json!(r
         .history()
@@ -81,6 +117,9 @@ fn history_json(r: &ControlResponse) -> serde_json::Value {
 }
 
 pub fn status(a: StatusArgs) -> Result<()> {
+    if a.check {
+        return check(&a);
+    }
     let peer = Peer::new(&a.ns.namespace, "status")?;
     let ctl = ControlClient::new(&peer)?;
     let r = ctl.status(a.timeout)?;

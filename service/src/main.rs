@@ -11,6 +11,7 @@ mod models;
 mod report;
 mod robot;
 mod server;
+mod settings;
 mod sim;
 mod train;
 
@@ -22,7 +23,7 @@ static GLOBAL: heap::Counting = heap::Counting;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
-use clap::{Parser, Subcommand};
+use clap::{CommandFactory, FromArgMatches, Parser, Subcommand};
 
 #[derive(Parser)]
 #[command(name = "lmoe", version, about = "LCVR + LMoE-DP robot policy: inference tools and server")]
@@ -83,7 +84,13 @@ fn main() {
         .init();
     // iceoryx2 warns on every start that it uses its built-in defaults; only errors matter.
     iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
-    let cli = Cli::parse();
+    let cli = match parse() {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("lmoe: error: {}", one_line(&e));
+            std::process::exit(1);
+        }
+    };
     let r = match cli.command {
         Command::MakeBackbone(a) => commands::make_backbone(a),
         Command::MakeCheckpoint(a) => commands::make_checkpoint(a),
@@ -104,6 +111,20 @@ fn main() {
         eprintln!("lmoe: error: {}", one_line(&e));
         std::process::exit(1);
     }
+}
+
+/// The command line, with a configurable subcommand's `--config` file expanded in front of
+/// its flags; there a flag may repeat, and its last value (the command line's) wins.
+fn parse() -> anyhow::Result<Cli> {
+    let args: Vec<std::ffi::OsString> = std::env::args_os().collect();
+    let mut cmd = Cli::command();
+    let sub = settings::configured(&args).map(|(s, _)| s.to_string());
+    let args = settings::expand(&cmd, args)?;
+    if let Some(sub) = sub {
+        cmd = cmd.mut_subcommand(sub, |c| c.args_override_self(true));
+    }
+    let matches = cmd.try_get_matches_from(args).unwrap_or_else(|e| e.exit());
+    Ok(Cli::from_arg_matches(&matches).unwrap_or_else(|e| e.exit()))
 }
 
 /// An error and its causes in one line: `a: b: c`, each cause cut at its first line break

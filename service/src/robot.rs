@@ -21,6 +21,8 @@ use crate::report::{self, LedgerRow};
 #[derive(Args, Debug, Clone)]
 pub struct Robot {
     #[command(flatten)]
+    pub file: crate::settings::ConfigFile,
+    #[command(flatten)]
     pub ns: crate::args::NamespaceArgs,
     #[arg(long, default_value = "pick up the red block and place it in the bowl")]
     pub instruction: String,
@@ -123,6 +125,7 @@ impl Book {
 }
 
 pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
+    a.file.log();
     if !(a.rate_hz > 0.0 && a.rate_hz <= 2000.0) {
         bail!("--rate-hz {}: expected 0 < rate <= 2000", a.rate_hz);
     }

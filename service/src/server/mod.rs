@@ -32,6 +32,8 @@ use live::{LoadDone, Models};
 #[derive(Args, Debug, Clone)]
 pub struct Serve {
     #[command(flatten)]
+    pub file: crate::settings::ConfigFile,
+    #[command(flatten)]
     pub ns: crate::args::NamespaceArgs,
     #[command(flatten)]
     pub model: crate::args::ModelArgs,
@@ -194,6 +196,7 @@ impl Logged {
 }
 
 pub fn run(a: Serve, stop: Arc<AtomicBool>) -> Result<()> {
+    a.file.log();
     let (backbone, policy) = a.model.load()?;
     tracing::info!(backbone = %backbone.source, precision = %backbone.precision(), "backbone resident");
     tracing::info!(checkpoint = %policy.source, hash = format!("{:016x}", policy.content_hash), "checkpoint v1");
