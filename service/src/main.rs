@@ -116,10 +116,8 @@ fn main() {
 /// The command line, with a configurable subcommand's `--config` file expanded in front of
 /// its flags; there a flag may repeat, and its last value (the command line's) wins.
 fn parse() -> anyhow::Result<Cli> {
-    let args: Vec<std::ffi::OsString> = std::env::args_os().collect();
     let mut cmd = Cli::command();
-    let sub = settings::configured(&args).map(|(s, _)| s.to_string());
-    let args = settings::expand(&cmd, args)?;
+    let (args, sub) = settings::expand(&cmd, std::env::args_os().collect())?;
     if let Some(sub) = sub {
         cmd = cmd.mut_subcommand(sub, |c| c.args_override_self(true));
     }

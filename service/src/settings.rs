@@ -33,20 +33,22 @@ impl ConfigFile {
 }
 
 /// The command line with the config file's flags put in front of the user's (after the
-/// subcommand), or unchanged when the subcommand is not configurable or has no `--config`.
-pub fn expand(cmd: &Command, args: Vec<OsString>) -> Result<Vec<OsString>> {
-    let Some((sub, path)) = configured(&args) else { return Ok(args) };
+/// subcommand), and that subcommand, whose flags may now repeat; the line unchanged and
+/// `None` when the subcommand is not configurable or has no `--config`.
+pub fn expand(cmd: &Command, args: Vec<OsString>) -> Result<(Vec<OsString>, Option<String>)> {
+    let Some((sub, path)) = configured(&args) else { return Ok((args, None)) };
     let sub_cmd = cmd.find_subcommand(sub).with_context(|| format!("no subcommand {sub}"))?;
     let text = std::fs::read_to_string(&path).with_context(|| format!("--config {}", path.display()))?;
     let from_file = flags(sub_cmd, sub, &path, &text)?;
+    let sub = sub.to_string();
     let mut out = args[..2].to_vec();
     out.extend(from_file);
     out.extend_from_slice(&args[2..]);
-    Ok(out)
+    Ok((out, Some(sub)))
 }
 
 /// The configurable subcommand of a command line and its `--config` file, if both.
-pub fn configured(args: &[OsString]) -> Option<(&str, std::path::PathBuf)> {
+fn configured(args: &[OsString]) -> Option<(&str, std::path::PathBuf)> {
     let sub = args.get(1).and_then(|s| s.to_str()).filter(|s| CONFIGURABLE.contains(s))?;
     Some((sub, config_path(args.get(2..)?)?))
 }
@@ -141,7 +143,9 @@ mod tests {
         args.extend(line.iter().map(OsString::from));
         let out = expand(&cmd(), args);
         std::fs::remove_file(&path).ok();
-        Ok(out?.into_iter().map(|s| s.into_string().unwrap()).skip(2).collect())
+        let (out, sub) = out?;
+        assert_eq!(sub.as_deref(), Some("robot"));
+        Ok(out.into_iter().map(|s| s.into_string().unwrap()).skip(2).collect())
     }
 
     #[test]

@@ -95,10 +95,7 @@ fn record(a: Record) -> Result<()> {
     }
     let tasks = tasks(&a.tasks)?;
     let t0 = Instant::now();
-    let mut ds = lmoe_sim::record(&tasks, a.episodes, a.seed, a.instruction.as_deref())?;
-    if let Some(n) = a.first_frames {
-        ds.episodes.iter_mut().for_each(|e| e.frames.truncate(n));
-    }
+    let ds = lmoe_sim::record(&tasks, a.episodes, a.seed, a.instruction.as_deref(), a.first_frames)?;
     if a.video {
         lmoe_data::write_video(&a.out, &ds)?;
     } else {

@@ -15,7 +15,7 @@ use lmoe_model::checkpoint::check_backbone;
 use lmoe_model::train::check::{check, Golden};
 use lmoe_model::train::model::write_atomically;
 use lmoe_model::train::{
-    init_from_checkpoint, init_model, Item, ModulationKind, OptimConfig, StepLog, TrainModel, TrainOptions, Trainer,
+    init_model, Item, ModulationKind, OptimConfig, StartPoint, StepLog, TrainModel, TrainOptions, Trainer,
 };
 use lmoe_model::{Backbone, Engine, FrameRef, PolicyConfig, Precision};
 
@@ -223,7 +223,6 @@ fn bar(len: usize, template: &str) -> indicatif::ProgressBar {
 struct Split {
     val_fraction: f64,
     episodes: usize,
-    held_out: usize,
 }
 
 #[derive(serde::Serialize)]
@@ -255,13 +254,8 @@ pub fn train(a: Train, stop: Arc<AtomicBool>) -> Result<()> {
         None => models::policy_config(&a.config)?,
     };
     check_backbone(&config, &bb.config.block()).context("the policy config and the backbone disagree")?;
-    if let Some(p) = &a.init {
-        // Before any work: a start point of another config is refused at once.
-        let wf = lmoe_model::weights::WeightFile::open(p).context("--init")?;
-        if lmoe_model::checkpoint::read_config(&wf).context("--init")?.0 != config {
-            bail!("--init {}: its config is not this run's (--config): a start point must have the same shapes and settings", p.display());
-        }
-    }
+    // Before any work: a start point of another config is refused at once.
+    let start = a.init.as_deref().map(|p| StartPoint::open(p, &config)).transpose().context("--init")?;
     if ds.state_dim != config.proprio_dim || ds.action_dim != config.action_dim {
         bail!(
             "{}: observation.state has {} values and action {}, the config wants proprio_dim {} and action_dim {}",
@@ -295,7 +289,7 @@ pub fn train(a: Train, stop: Arc<AtomicBool>) -> Result<()> {
     }
     let n_val =
         if val_fraction > 0.0 && n_ep > 1 { ((n_ep as f64 * val_fraction).ceil() as usize).min(n_ep - 1) } else { 0 };
-    let split = Split { val_fraction, episodes: n_ep, held_out: n_val };
+    let split = Split { val_fraction, episodes: n_ep };
     write_atomically(&split_path, |tmp| {
         std::fs::write(tmp, serde_json::to_vec(&split).unwrap_or_default())
             .map_err(|e| lmoe_model::ModelError::File { path: tmp.to_path_buf(), reason: e.to_string() })
@@ -358,8 +352,8 @@ pub fn train(a: Train, stop: Arc<AtomicBool>) -> Result<()> {
                 seed: a.seed,
                 optim,
             };
-            let model = match &a.init {
-                Some(p) => init_from_checkpoint(p, &config, &train_items, &dev, max_text).context("--init")?,
+            let model = match &start {
+                Some(s) => s.model(&train_items, &dev, max_text).context("--init")?,
                 None => init_model(&config, a.seed, &train_items, &dev, max_text)?,
             };
             Trainer::new(model, opts)?

@@ -38,7 +38,7 @@ fn record_can_keep_only_the_first_frames() {
     assert!(out.contains("recorded 2 episodes (1 tasks x 2), 6 frames"), "{out}");
     let ds = lmoe_data::read(&data, None).expect("read back");
     assert_eq!(ds.episodes.iter().map(|e| e.frames.len()).collect::<Vec<_>>(), [3, 3]);
-    let first = lmoe_sim::record(&[lmoe_sim::Task::all()[0]], 2, 0, None).expect("record in process");
+    let first = lmoe_sim::record(&[lmoe_sim::Task::all()[0]], 2, 0, None, None).expect("record in process");
     for (got, want) in ds.episodes.iter().zip(&first.episodes) {
         for (g, w) in got.frames.iter().zip(&want.frames) {
             assert_eq!((&g.state, &g.action), (&w.state, &w.action));

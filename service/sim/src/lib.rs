@@ -101,11 +101,20 @@ pub fn png(img: &RgbImage) -> Result<Vec<u8>, String> {
 
 /// `per_task` expert demonstrations of each task, episode `k` (task-major order) on scene
 /// `demo_scene_seed(seed, k)` along `demo_route(seed, k)`, as a dataset with PNG frames.
-/// `instruction` replaces every task's text when given (a language-blind baseline).
-pub fn record(tasks: &[Task], per_task: usize, seed: u64, instruction: Option<&str>) -> Result<Dataset, SimError> {
+/// `instruction` replaces every task's text when given (a language-blind baseline);
+/// `first_frames` keeps only each episode's first frames (the reach for the block).
+pub fn record(
+    tasks: &[Task],
+    per_task: usize,
+    seed: u64,
+    instruction: Option<&str>,
+    first_frames: Option<usize>,
+) -> Result<Dataset, SimError> {
     let jobs: Vec<(usize, Task)> = tasks.iter().flat_map(|&t| std::iter::repeat_n(t, per_task)).enumerate().collect();
-    let episodes =
-        jobs.par_iter().map(|&(k, task)| record_one(k, task, seed, instruction)).collect::<Result<Vec<_>, _>>()?;
+    let episodes = jobs
+        .par_iter()
+        .map(|&(k, task)| record_one(k, task, seed, instruction, first_frames))
+        .collect::<Result<Vec<_>, _>>()?;
     Ok(Dataset {
         fps: FPS,
         camera: CAMERA.into(),
@@ -116,14 +125,22 @@ pub fn record(tasks: &[Task], per_task: usize, seed: u64, instruction: Option<&s
     })
 }
 
-fn record_one(k: usize, task: Task, seed: u64, instruction: Option<&str>) -> Result<Episode, SimError> {
+fn record_one(
+    k: usize,
+    task: Task,
+    seed: u64,
+    instruction: Option<&str>,
+    first_frames: Option<usize>,
+) -> Result<Episode, SimError> {
     let scene = Scene::from_seed(demo_scene_seed(seed, k as u64));
     let (steps, outcome) = expert_episode(&scene, task, demo_route(seed, k as u64));
     if outcome != Outcome::Success {
         return Err(SimError::ExpertFailed { episode: k, outcome });
     }
+    // Cut before rendering and encoding: the dropped frames cost nothing.
     let frames = steps
         .iter()
+        .take(first_frames.unwrap_or(usize::MAX))
         .enumerate()
         .map(|(f, s)| {
             let bytes = png(&s.frame()).map_err(|reason| SimError::Png { episode: k, frame: f, reason })?;

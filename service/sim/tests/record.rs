@@ -13,7 +13,7 @@ fn tmpdir(name: &str) -> std::path::PathBuf {
 #[test]
 fn a_recorded_dataset_reads_back_exactly() {
     let tasks = Task::parse_list("0,5").expect("valid");
-    let ds = lmoe_sim::record(&tasks, 2, 7, None).expect("records");
+    let ds = lmoe_sim::record(&tasks, 2, 7, None, None).expect("records");
     assert_eq!(ds.episodes.len(), 4);
     let dir = tmpdir("record");
     lmoe_data::write(&dir, &ds).expect("writes");
@@ -39,8 +39,8 @@ fn a_recorded_dataset_reads_back_exactly() {
 #[test]
 fn a_language_blind_recording_differs_only_in_its_text() {
     let tasks = Task::parse_list("1,2").expect("valid");
-    let a = lmoe_sim::record(&tasks, 1, 3, None).expect("records");
-    let b = lmoe_sim::record(&tasks, 1, 3, Some("do the task")).expect("records");
+    let a = lmoe_sim::record(&tasks, 1, 3, None, None).expect("records");
+    let b = lmoe_sim::record(&tasks, 1, 3, Some("do the task"), None).expect("records");
     for (x, y) in a.episodes.iter().zip(&b.episodes) {
         assert_eq!(x.frames, y.frames);
         assert_eq!(y.task, "do the task");

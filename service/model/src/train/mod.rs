@@ -18,9 +18,7 @@ pub mod trainer;
 
 pub use model::{Modulation, Sample, TrainModel};
 pub use optim::OptimConfig;
-pub use trainer::{
-    data_ranges, init_from_checkpoint, init_model, Item, ModulationKind, StepLog, TrainOptions, Trainer,
-};
+pub use trainer::{data_ranges, init_model, Item, ModulationKind, StartPoint, StepLog, TrainOptions, Trainer};
 
 #[cfg(test)]
 mod tests {

@@ -304,46 +304,51 @@ pub fn init_model(
     device: &Device,
     max_text_tokens: usize,
 ) -> Result<TrainModel> {
-    let (mut t, spec) = crate::checkpoint::synthetic_tensors(config, seed)?;
+    let (mut t, _) = crate::checkpoint::synthetic_tensors(config, seed)?;
+    set_normaliser(&mut t, config, items)?;
+    TrainModel::from_host(config.clone(), t, device, max_text_tokens)
+}
+
+/// Replace the normaliser buffers of `t` with `items`' ranges (how every run sets them).
+fn set_normaliser(t: &mut HostTensors, config: &PolicyConfig, items: &[Item]) -> Result<()> {
+    let spec = policy_spec(config)?;
     let buffers = spec.iter().filter(|(_, r)| *r == crate::weights::Role::Buffer);
     for ((s, _), v) in buffers.zip(data_ranges(items, config)?) {
         t.tensors.insert(s.name.clone(), (s.shape.clone(), v));
     }
-    TrainModel::from_host(config.clone(), t, device, max_text_tokens)
+    Ok(())
 }
 
-/// Trainable heads that start from a checkpoint's weights (a curriculum's next stage, or a
-/// fine-tune): every tensor from the file, except the normaliser, which is set from `items`'
-/// ranges as for a fresh run. The checkpoint's config must be `config`.
-pub fn init_from_checkpoint(
-    path: &Path,
-    config: &PolicyConfig,
-    items: &[Item],
-    device: &Device,
-    max_text_tokens: usize,
-) -> Result<TrainModel> {
-    let wf = WeightFile::open(path)?;
-    let (theirs, _) = crate::checkpoint::read_config(&wf)?;
-    if &theirs != config {
-        return Err(ModelError::file(
-            path,
-            "its config is not this run's (--config): a start point must have the same shapes and settings",
-        ));
+/// A checkpoint to start a run from (a curriculum's next stage, or a fine-tune), opened and
+/// checked to have the run's config before any work.
+pub struct StartPoint {
+    file: WeightFile,
+    config: PolicyConfig,
+}
+
+impl StartPoint {
+    /// Open `path` and require its config to be `config`.
+    pub fn open(path: &Path, config: &PolicyConfig) -> Result<Self> {
+        let file = WeightFile::open(path)?;
+        let (theirs, _) = crate::checkpoint::read_config(&file)?;
+        if &theirs != config {
+            return Err(ModelError::file(
+                path,
+                "its config is not this run's (--config): a start point must have the same shapes and settings",
+            ));
+        }
+        Ok(Self { file, config: theirs })
     }
-    let spec = policy_spec(config)?;
-    let mut host = HostTensors::default();
-    let mut buffers = spec
-        .iter()
-        .filter(|(_, r)| *r == crate::weights::Role::Buffer)
-        .map(|(s, _)| s.name.clone())
-        .zip(data_ranges(items, config)?)
-        .collect::<HashMap<_, _>>();
-    for (s, _) in spec {
-        let data = match buffers.remove(&s.name) {
-            Some(v) => v,
-            None => wf.read_checked(&s.name, &s.shape)?,
-        };
-        host.tensors.insert(s.name, (s.shape, data));
+
+    /// Trainable heads with every tensor from the file except the normaliser, which is set
+    /// from `items`' ranges as for a fresh run.
+    pub fn model(&self, items: &[Item], device: &Device, max_text_tokens: usize) -> Result<TrainModel> {
+        let mut host = HostTensors::default();
+        for (s, _) in policy_spec(&self.config)? {
+            let data = self.file.read_checked(&s.name, &s.shape)?;
+            host.tensors.insert(s.name, (s.shape, data));
+        }
+        set_normaliser(&mut host, &self.config, items)?;
+        TrainModel::from_host(self.config.clone(), host, device, max_text_tokens)
     }
-    TrainModel::from_host(config.clone(), host, device, max_text_tokens)
 }
