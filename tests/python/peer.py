@@ -1,6 +1,7 @@
 """A Python camera and robot for the Rust policy server, on the official iceoryx2 package,
 written from the README's "Writing a client" section alone (and the ctypes mirror of the
-layouts, schema/python/lmoe_wire.py).
+layouts, the wire module of the Python package: client/python/src/lmoe/wire.py, loaded
+here by path so this peer needs nothing of the package but that file).
 
 Opens the server's services (never creates them), learns proprio_dim from a status request,
 publishes one frame (raw packed RGB8 bytes from a file) and sends act requests; prints one
@@ -10,6 +11,7 @@ usage: peer.py NAMESPACE RAW_RGB WIDTH HEIGHT INSTRUCTION PROPRIO_CSV SEED N
 """
 
 import ctypes
+import importlib.util
 import json
 import pathlib
 import sys
@@ -17,8 +19,10 @@ import time
 
 import iceoryx2 as iox2
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[2] / "schema" / "python"))
-import lmoe_wire as w  # noqa: E402
+_wire = pathlib.Path(__file__).resolve().parents[2] / "client" / "python" / "src" / "lmoe" / "wire.py"
+_spec = importlib.util.spec_from_file_location("lmoe_wire", _wire)
+w = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(w)
 
 
 def main():

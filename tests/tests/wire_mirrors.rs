@@ -20,7 +20,7 @@ fn python() -> Option<String> {
 #[test]
 fn python_ctypes_mirror_matches_the_rust_layout() {
     let Some(py) = python() else { return };
-    let out = Command::new(py).arg(repo_root().join("schema/python/lmoe_wire.py")).output().expect("run python");
+    let out = Command::new(py).arg(repo_root().join("client/python/src/lmoe/wire.py")).output().expect("run python");
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert_eq!(String::from_utf8(out.stdout).unwrap(), lmoe_schema::layout::render());
 }
@@ -67,7 +67,7 @@ fn c_header_matches_the_rust_layout() {
 #[test]
 fn c_header_and_python_constants_match_rust() {
     let h = std::fs::read_to_string(repo_root().join("schema/include/lmoe_wire.h")).unwrap();
-    let py = std::fs::read_to_string(repo_root().join("schema/python/lmoe_wire.py")).unwrap();
+    let py = std::fs::read_to_string(repo_root().join("client/python/src/lmoe/wire.py")).unwrap();
     use lmoe_schema::*;
     for (name, v) in [
         ("PROTOCOL_VERSION", PROTOCOL_VERSION as usize),

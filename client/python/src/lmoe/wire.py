@@ -1,9 +1,9 @@
-"""lmoe wire contract, protocol version 1: a ctypes mirror of the Rust crate lmoe-schema.
+"""The lmoe wire contract: a ctypes mirror of the Rust crate lmoe-schema.
 
 Use these classes as iceoryx2 payload and header types (each has the `type_name()`
 staticmethod the iceoryx2 Python package asks for). The layout is checked against the Rust
-definitions by tests/tests/wire_mirrors.rs; edit both together. Run this file to print the
-layout table.
+definitions by tests/tests/wire_mirrors.rs; edit both together. Run this module
+(`python -m lmoe.wire`, or the file) to print the layout table.
 """
 
 import ctypes

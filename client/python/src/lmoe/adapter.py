@@ -1,0 +1,167 @@
+"""A LeRobot-style policy over an lmoe server: `select_action(observation)` once per tick.
+
+It keeps a queue of actions from the latest chunk and asks for the next chunk early, without
+blocking the tick, with the alignment rule of lmoe's robots (the Rust robot and the C
+example `client/ffi/examples/robot.c`):
+
+- a chunk's row 0 belongs to the tick whose observation its request carried;
+- when it arrives, the ticks consumed since then (`d`) are counted and execution starts at
+  row `d`; a chunk that arrives after its last row (`d >= horizon`) is dropped and counted;
+- a new request goes out when at most `request_at` rows are left (default: half of the
+  checkpoint's `n_action_steps`), so the next chunk is usually there before the queue runs dry.
+
+Only when the queue is empty does `select_action` block, until the outstanding chunk comes
+(or `timeout`): a synchronous LeRobot loop then behaves as it does with a local policy.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any, Deque, List, Mapping, Optional
+
+import numpy as np
+
+from .client import CameraPublisher, Chunk, LmoeError, PolicyClient, Rejected, ServerGone, Timeout
+
+
+@dataclass
+class AdapterStats:
+    chunks: int = 0
+    #: Chunks that arrived after their last row and were not executed.
+    dropped: int = 0
+    #: `d` of every executed chunk, in arrival order.
+    delays: List[int] = field(default_factory=list)
+    #: Ticks at which select_action had to wait for a chunk.
+    blocked_ticks: int = 0
+    #: Requests lost to a timeout or a vanished server while the queue still had rows.
+    lost_requests: int = 0
+
+
+def _array(v: Any) -> np.ndarray:
+    """A numpy array from a numpy array, a list or a torch tensor (without importing torch)."""
+    if hasattr(v, "detach"):
+        v = v.detach().cpu().numpy()
+    return np.asarray(v)
+
+
+class LmoePolicy:
+    """`select_action(observation) -> action` over a chunk queue, as LeRobot policies offer.
+
+    observation: `"observation.state"` (proprio, with or without a batch dimension of 1),
+    optionally `"task"` (the instruction; else the one given here) and, when a `camera` is
+    given, the image under `image_key` ([H, W, 3] uint8, or LeRobot's [3, H, W] float in
+    0..1): it is published with each request, and the request waits for that very frame.
+    Returns one action row (float32 numpy array, robot units).
+    """
+
+    def __init__(self, client: PolicyClient, instruction: Optional[str] = None, *,
+                 camera: Optional[CameraPublisher] = None,
+                 image_key: str = "observation.images.front", request_at: Optional[int] = None,
+                 timeout: float = 5.0, noise_seed: Optional[int] = None,
+                 max_frame_age: Optional[float] = None):
+        self.client = client
+        self.instruction = instruction
+        self.camera = camera
+        self.image_key = image_key
+        self.request_at = request_at
+        self.timeout = timeout
+        self.noise_seed = noise_seed
+        self.max_frame_age = max_frame_age
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the queue and any outstanding request (a new episode)."""
+        if getattr(self, "_outstanding", None) is not None:
+            self.client.cancel(self._outstanding)
+        self._queue: Deque[np.ndarray] = deque()
+        self._outstanding: Optional[int] = None
+        self._request_tick = 0
+        self._tick = 0
+        self._sent = 0
+        self.last_chunk: Optional[Chunk] = None
+        self.stats = AdapterStats()
+
+    @property
+    def tick(self) -> int:
+        """Calls of select_action so far (control ticks)."""
+        return self._tick
+
+    def _send(self, observation: Mapping[str, Any]) -> None:
+        instruction = observation.get("task", self.instruction)
+        if isinstance(instruction, (list, tuple)):
+            instruction = instruction[0]
+        if not isinstance(instruction, str):
+            raise LmoeError("no instruction: pass one to LmoePolicy or as observation['task']")
+        state = _array(observation["observation.state"]).astype(np.float32).reshape(-1)
+        frame = None
+        if self.camera is not None:
+            frame = self._publish(observation)
+        seed = None if self.noise_seed is None else self.noise_seed + self._sent
+        self._outstanding = self.client.send(state, instruction, noise_seed=seed,
+                                             min_frame_sequence=frame,
+                                             max_frame_age=self.max_frame_age)
+        self._request_tick = self._tick
+        self._sent += 1
+
+    def _publish(self, observation: Mapping[str, Any]) -> int:
+        img = _array(observation[self.image_key])
+        if img.ndim == 4 and img.shape[0] == 1:
+            img = img[0]
+        if img.ndim == 3 and img.shape[0] == 3 and img.shape[2] != 3:  # LeRobot's CHW float
+            img = np.transpose(img, (1, 2, 0))
+        if img.dtype != np.uint8:
+            img = np.clip(np.rint(img * 255.0), 0, 255).astype(np.uint8)
+        assert self.camera is not None
+        return self.camera.publish(np.ascontiguousarray(img)).sequence
+
+    def _take(self, chunk: Chunk) -> None:
+        """Replace the queue with `chunk` from row d (or drop it when it is too late)."""
+        self._outstanding = None
+        if not chunk.ok:
+            raise Rejected(chunk.status, chunk.error)
+        self.stats.chunks += 1
+        d = self._tick - self._request_tick
+        if d >= chunk.actions.shape[0]:
+            self.stats.dropped += 1
+            return
+        self.stats.delays.append(d)
+        self.last_chunk = chunk
+        self._queue = deque(chunk.actions[d:])
+
+    def _threshold(self) -> int:
+        if self.request_at is not None:
+            return self.request_at
+        steps = self.last_chunk.n_action_steps if self.last_chunk is not None else 0
+        return steps // 2
+
+    def select_action(self, observation: Mapping[str, Any]) -> np.ndarray:
+        # Collect a chunk that has come.
+        if self._outstanding is not None:
+            try:
+                chunk = self.client.poll(self._outstanding, deadline=self.timeout)
+            except (ServerGone, Timeout):
+                self._outstanding = None
+                self.stats.lost_requests += 1
+                if not self._queue:
+                    raise
+                chunk = None
+            if chunk is not None:
+                self._take(chunk)
+        # Ask early for the next one.
+        if self._outstanding is None and len(self._queue) <= self._threshold():
+            self._send(observation)
+        # Only an empty queue waits.
+        if not self._queue:
+            self.stats.blocked_ticks += 1
+        while not self._queue:
+            if self._outstanding is None:
+                self._send(observation)
+            try:
+                chunk = self.client.wait(self._outstanding, self.timeout)
+            except (Timeout, ServerGone):
+                self._outstanding = None
+                raise
+            self._take(chunk)
+        self._tick += 1
+        return self._queue.popleft()

@@ -1,0 +1,503 @@
+"""Camera, robot and control clients of an lmoe policy server, on the official iceoryx2 wheel.
+
+The same behaviour as the Rust crate lmoe-client: services are opened (never created) on
+first use, so a client may start before the server; a request that gets no answer within
+its timeout raises `Timeout`; a server killed while a request waits is noticed within about
+200 ms (`ServerGone`); the next request finds a restarted server without a new client.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import time
+from dataclasses import dataclass, field
+from typing import Dict, List, Optional, Sequence, Union
+
+import iceoryx2 as iox2
+import numpy as np
+
+from . import wire as w
+
+#: How often a waiting client removes dead nodes, so a killed server is noticed (iceoryx2
+#: reports a dead peer's connection as alive until someone cleans up). As the Rust client.
+DEAD_SERVER_CHECK_S = 0.2
+
+STAGES = tuple(name for name, _ in w.StageStamps._fields_)
+COUNTERS = tuple(name for name, _ in w.Counters._fields_)
+
+
+class LmoeError(Exception):
+    """Every error this package raises."""
+
+
+class NoServer(LmoeError):
+    """No policy server is running in the namespace (yet)."""
+
+
+class ServerGone(LmoeError):
+    """The server went away (stopped, or killed and cleaned up) before answering."""
+
+
+class Timeout(LmoeError):
+    """No answer within the timeout (the server may be busy, stopped or dead)."""
+
+
+class BadInput(LmoeError, ValueError):
+    """An argument does not fit the wire contract (too many proprio values, ...)."""
+
+
+class Rejected(LmoeError):
+    """The server answered with an error status."""
+
+    def __init__(self, status: str, message: str):
+        super().__init__(f"server answered {status}: {message}")
+        self.status = status
+        self.message = message
+
+
+@dataclass(frozen=True)
+class Chunk:
+    """An answered act request, copied out of shared memory."""
+
+    request_id: int
+    #: Status name ("ok", "no_frame", "bad_proprio", ... as `lmoe_schema::Status`).
+    status: str
+    error: str
+    #: [horizon, action_dim] float32, in robot units; empty unless the status is "ok".
+    actions: np.ndarray
+    #: Rows the policy means to be executed before the next chunk (the checkpoint's).
+    n_action_steps: int
+    frame_sequence: int
+    checkpoint_version: int
+    checkpoint_hash: int
+    #: The expert chosen at each DDIM step, the step's timestep and the gate's weights.
+    experts: np.ndarray
+    timesteps: np.ndarray
+    gate: np.ndarray
+    #: CLOCK_MONOTONIC ns of every stage (capture_ns ... response_sent_ns).
+    stamps: Dict[str, int]
+    #: CLOCK_MONOTONIC ns when this client took the response.
+    received_ns: int
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "ok"
+
+
+@dataclass(frozen=True)
+class LoadRecord:
+    ticket: int
+    version: int
+    hash: int
+    requested_ns: int
+    finished_ns: int
+    status: str
+    source: str
+    reason: str
+
+
+@dataclass(frozen=True)
+class ServerStatus:
+    """The answer to a status request: the live checkpoint, its shapes and the counters."""
+
+    status: str
+    live_version: int
+    live_hash: int
+    live_source: str
+    proprio_dim: int
+    action_dim: int
+    horizon: int
+    action_steps: int
+    counters: Dict[str, int]
+    history: List[LoadRecord] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class SwapResult:
+    """A swap's final answer (or the acceptance, when not waited for)."""
+
+    status: str
+    ticket: int
+    live_version: int
+    live_hash: int
+    message: str
+
+
+@dataclass(frozen=True)
+class Published:
+    sequence: int
+    capture_ns: int
+    publish_ns: int
+
+
+def _text(buf, n: int, cap: int) -> str:
+    return bytes(buf[: min(n, cap)]).decode("utf-8", "replace")
+
+
+def _status_name(code: int) -> str:
+    return w.STATUS.get(code, f"unknown({code})")
+
+
+class Peer:
+    """An iceoryx2 node of this process in a namespace, shared by the clients built on it.
+
+    Signal handling is left to the application, and iceoryx2's implicit dead-node clean-ups
+    are off (as in the Rust peers): the clients clean up explicitly while they wait.
+    """
+
+    def __init__(self, namespace: str = "lmoe", role: str = "python"):
+        iox2.set_log_level(iox2.LogLevel.Error)
+        cfg = iox2.config.default()
+        cfg.global_cfg.node.cleanup_dead_nodes_on_creation = False
+        cfg.global_cfg.node.cleanup_dead_nodes_on_destruction = False
+        cfg.global_cfg.service.cleanup_dead_nodes_on_open = False
+        self.namespace = namespace
+        self.names = w.service_names(namespace)
+        try:
+            name = iox2.NodeName.new(f"{namespace}:{role}")
+        except Exception as e:
+            raise BadInput(f"namespace '{namespace}': {e}") from e
+        self.node = (iox2.NodeBuilder.new().name(name).config(cfg)
+                     .signal_handling_mode(iox2.SignalHandlingMode.Disabled)
+                     .create(iox2.ServiceType.Ipc))
+        self._last_cleanup = 0.0
+
+    def service(self, key: str):
+        return self.node.service_builder(iox2.ServiceName.new(self.names[key]))
+
+    def cleanup_dead_nodes(self, force: bool = False) -> None:
+        """Remove dead nodes' resources, at most every DEAD_SERVER_CHECK_S unless forced."""
+        now = time.monotonic()
+        if force or now - self._last_cleanup >= DEAD_SERVER_CHECK_S:
+            self._last_cleanup = now
+            try:
+                self.node.try_cleanup_dead_nodes()
+            except Exception:  # permissions: another user's dead node; nothing to do here
+                pass
+
+    def _open(self, what: str, opener):
+        try:
+            return opener()
+        except Exception as e:
+            raise NoServer(f"{what}: no policy server is running in namespace '{self.namespace}' "
+                           f"({type(e).__name__})") from e
+
+
+class _Wakeups:
+    """The server's wake-up notifier and the clients' wake-up listener."""
+
+    def __init__(self, peer: Peer, what: str):
+        self.notifier = peer._open(what, lambda: peer.service("server_wake").event().open()
+                                   .notifier_builder().create())
+        self.listener = peer._open(what, lambda: peer.service("client_wake").event().open()
+                                   .listener_builder().create())
+
+    def wake_server(self, event_id: int) -> None:
+        self.notifier.notify_with_custom_event_id(iox2.EventId.new(event_id))
+
+    def nap(self, seconds: float) -> None:
+        self.listener.timed_wait(iox2.Duration.from_secs_f64(max(seconds, 50e-6)))
+
+
+def _wait(peer: Peer, wakeups: _Wakeups, pending, what: str, timeout: float):
+    """The response to `pending`, or Timeout / ServerGone."""
+    end = time.monotonic() + timeout
+    while True:
+        # Connection state first: a server answers, then lets go of the request.
+        connected = pending.is_connected
+        resp = pending.receive()
+        if resp is not None:
+            return resp
+        if not connected:
+            raise ServerGone(f"{what}: the policy server in namespace '{peer.namespace}' went away "
+                             "before answering")
+        now = time.monotonic()
+        if now >= end:
+            peer.cleanup_dead_nodes(force=True)
+            raise Timeout(f"{what}: no response within {timeout:g} s")
+        peer.cleanup_dead_nodes()
+        wakeups.nap(min(end - now, DEAD_SERVER_CHECK_S))
+
+
+class PolicyClient:
+    """Ask the policy server for action chunks.
+
+    `act` sends and waits; `send` and `poll` never block, for control loops. Request ids
+    start from the clock, so a restarted robot never reuses one.
+    """
+
+    def __init__(self, namespace: str = "lmoe", *, peer: Optional[Peer] = None):
+        self.peer = peer or Peer(namespace, "robot")
+        self._conn = None
+        self._next_id = time.monotonic_ns()
+        self._pending: Dict[int, object] = {}
+        self._sent: Dict[int, float] = {}
+
+    def _connect(self):
+        if self._conn is None:
+            p = self.peer
+            service = p._open("act", lambda: p.service("act")
+                              .request_response(w.ActRequest, w.ActionChunk).open())
+            client = service.client_builder().create()
+            self._conn = (service, client, _Wakeups(p, "act"))
+        return self._conn
+
+    @property
+    def outstanding(self) -> int:
+        """Requests sent and not yet answered, timed out or failed."""
+        return len(self._pending)
+
+    def send(self, proprio: Sequence[float], instruction: str, *, noise_seed: Optional[int] = None,
+             min_frame_sequence: Optional[int] = None, max_frame_age: Optional[float] = None) -> int:
+        """Send a request without waiting; returns its id.
+
+        `min_frame_sequence`: use a frame at least this new (waiting for it); default: the
+        latest. `max_frame_age` (s): refuse older frames; default: the server's bound.
+        """
+        req = w.ActRequest()
+        req.protocol = w.PROTOCOL_VERSION
+        p = np.asarray(proprio, dtype=np.float32).reshape(-1)
+        if p.size > w.MAX_PROPRIO:
+            raise BadInput(f"proprio: {p.size} values, at most {w.MAX_PROPRIO} fit a request")
+        req.proprio_len = p.size
+        ctypes.memmove(req.proprio, p.ctypes.data, p.nbytes)
+        text = instruction.encode("utf-8")
+        if len(text) > w.MAX_INSTRUCTION:
+            raise BadInput(f"instruction: {len(text)} bytes of UTF-8, at most {w.MAX_INSTRUCTION}")
+        req.instruction_len = len(text)
+        ctypes.memmove(req.instruction, text, len(text))
+        if min_frame_sequence is not None:
+            req.frame_selector = w.FRAME_AT_LEAST
+            req.min_frame_sequence = int(min_frame_sequence)
+        if max_frame_age is not None:
+            req.max_frame_age_ns = int(max_frame_age * 1e9)
+        if noise_seed is not None:
+            req.has_noise_seed = 1
+            req.noise_seed = int(noise_seed) & 0xFFFF_FFFF_FFFF_FFFF
+        return self.send_raw(req)
+
+    def send_raw(self, req: w.ActRequest) -> int:
+        """Send a request as given (a `request_id` of 0 is replaced; `sent_ns` is stamped)."""
+        _, client, wakeups = self._connect()
+        if req.request_id == 0:
+            self._next_id += 1
+            req.request_id = self._next_id
+        req.sent_ns = w.monotonic_ns()
+        pending = client.send_copy(req)
+        if pending.number_of_server_connections == 0:
+            self.peer.cleanup_dead_nodes(force=True)
+            raise NoServer(f"act request: no policy server is running in namespace "
+                           f"'{self.peer.namespace}'")
+        wakeups.wake_server(w.WAKE_ACT)
+        self._pending[req.request_id] = pending
+        self._sent[req.request_id] = time.monotonic()
+        return req.request_id
+
+    def poll(self, request_id: int, deadline: Optional[float] = None) -> Optional[Chunk]:
+        """The answer to `request_id` if it has arrived, else None; never blocks.
+
+        Raises ServerGone when the server let go of the request without answering, and
+        Timeout when it was sent more than `deadline` seconds ago (it is then forgotten)."""
+        pending = self._pending.get(request_id)
+        if pending is None:
+            raise LmoeError(f"request {request_id} is not outstanding")
+        _, _, wakeups = self._connect()
+        wakeups.listener.try_wait()
+        connected = pending.is_connected
+        resp = pending.receive()
+        if resp is not None:
+            self._forget(request_id)
+            return _chunk(resp.payload().contents)
+        if not connected:
+            self._forget(request_id)
+            raise ServerGone(f"act request: the policy server in namespace '{self.peer.namespace}' "
+                             "went away before answering")
+        age = time.monotonic() - self._sent[request_id]
+        if deadline is not None and age > deadline:
+            self._forget(request_id)
+            self.peer.cleanup_dead_nodes(force=True)
+            raise Timeout(f"act request {request_id}: no response within {deadline:g} s")
+        if age >= DEAD_SERVER_CHECK_S:
+            self.peer.cleanup_dead_nodes()
+        return None
+
+    def wait(self, request_id: int, timeout: float = 5.0) -> Chunk:
+        """Wait for the answer to `request_id`, at most `timeout` seconds."""
+        pending = self._pending.get(request_id)
+        if pending is None:
+            raise LmoeError(f"request {request_id} is not outstanding")
+        _, _, wakeups = self._connect()
+        try:
+            resp = _wait(self.peer, wakeups, pending, f"act request {request_id}", timeout)
+        finally:
+            self._forget(request_id)
+        return _chunk(resp.payload().contents)
+
+    def cancel(self, request_id: int) -> None:
+        """Stop waiting for `request_id` (its answer, if any, is dropped)."""
+        self._forget(request_id)
+
+    def _forget(self, request_id: int) -> None:
+        self._pending.pop(request_id, None)
+        self._sent.pop(request_id, None)
+
+    def act(self, proprio: Sequence[float], instruction: str, *, timeout: float = 5.0,
+            check: bool = True, **kw) -> Chunk:
+        """Send a request and wait for its chunk. With `check`, a non-ok answer raises
+        Rejected; otherwise it is returned with its status and error text."""
+        chunk = self.wait(self.send(proprio, instruction, **kw), timeout)
+        if check and not chunk.ok:
+            raise Rejected(chunk.status, chunk.error)
+        return chunk
+
+
+def _chunk(c: w.ActionChunk) -> Chunk:
+    received = w.monotonic_ns()
+    status = _status_name(c.status)
+    if c.horizon > w.MAX_HORIZON or c.action_dim > w.MAX_ACTION_DIM or c.n_steps > w.MAX_DDIM_STEPS \
+            or c.n_experts > w.MAX_EXPERTS or c.horizon * c.action_dim > w.MAX_ACTIONS:
+        raise LmoeError(f"action chunk breaks the wire contract: horizon {c.horizon}, action_dim "
+                        f"{c.action_dim}, n_steps {c.n_steps}, n_experts {c.n_experts}")
+    n = c.horizon * c.action_dim
+    actions = np.ctypeslib.as_array(c.actions)[:n].astype(np.float32).reshape(c.horizon, c.action_dim)
+    if status == "ok" and not np.isfinite(actions).all():
+        raise LmoeError("action chunk with status ok holds non-finite values")
+    gate = np.ctypeslib.as_array(c.gate)[: c.n_steps, : c.n_experts].astype(np.float32)
+    return Chunk(
+        request_id=c.request_id, status=status, error=c.error_text(), actions=actions,
+        n_action_steps=c.n_action_steps, frame_sequence=c.frame_sequence,
+        checkpoint_version=c.checkpoint_version, checkpoint_hash=c.checkpoint_hash,
+        experts=np.array(c.experts[: c.n_steps], dtype=np.uint32),
+        timesteps=np.array(c.timesteps[: c.n_steps], dtype=np.uint32), gate=gate,
+        stamps={s: getattr(c.stamps, s) for s in STAGES}, received_ns=received)
+
+
+class CameraPublisher:
+    """Publish camera frames: the pixels are written straight into the loaned shared-memory
+    slice (one copy, from your array), the header stamped, the server woken."""
+
+    def __init__(self, namespace: str = "lmoe", max_bytes: int = 640 * 480 * 3, *,
+                 peer: Optional[Peer] = None):
+        self.peer = peer or Peer(namespace, "camera")
+        p = self.peer
+        service = p._open("frames", lambda: p.service("frames")
+                          .publish_subscribe(iox2.Slice[ctypes.c_uint8])
+                          .user_header(w.FrameHeader).open())
+        self._publisher = (service.publisher_builder().initial_max_slice_len(max_bytes)
+                           .allocation_strategy(iox2.AllocationStrategy.Static)
+                           .max_loaned_samples(1).create())
+        self._service = service
+        self._wake = p._open("frames", lambda: p.service("server_wake").event().open()
+                             .notifier_builder().create())
+        self.max_bytes = max_bytes
+        self.sequence = 0
+
+    def publish(self, frame: np.ndarray, *, capture_ns: Optional[int] = None,
+                format: str = "rgb") -> Published:
+        """Publish an [height, width, 3] uint8 frame (RGB, or BGR with format="bgr");
+        `capture_ns` (CLOCK_MONOTONIC) defaults to now."""
+        frame = np.asarray(frame)
+        if frame.dtype != np.uint8 or frame.ndim != 3 or frame.shape[2] != 3:
+            raise BadInput(f"frame: want an [height, width, 3] uint8 array, got {frame.dtype} "
+                           f"{list(frame.shape)}")
+        fmt = {"rgb": w.PIXEL_RGB8, "bgr": w.PIXEL_BGR8}.get(format)
+        if fmt is None:
+            raise BadInput(f"frame format '{format}': want 'rgb' or 'bgr'")
+        h, wd, _ = frame.shape
+        n = h * wd * 3
+        if n > self.max_bytes:
+            raise BadInput(f"frame of {n} bytes is larger than the camera's buffer of "
+                           f"{self.max_bytes} bytes")
+        capture = w.monotonic_ns() if capture_ns is None else int(capture_ns)
+        sample = self._publisher.loan_slice_uninit(n)
+        dst = np.ctypeslib.as_array((ctypes.c_uint8 * n).from_address(sample.payload_ptr))
+        np.copyto(dst.reshape(h, wd, 3), frame)
+        self.sequence += 1
+        hd = sample.user_header().contents
+        hd.protocol = w.PROTOCOL_VERSION
+        hd.format = fmt
+        hd.sequence = self.sequence
+        hd.capture_ns = capture
+        hd.width, hd.height, hd.stride = wd, h, wd * 3
+        hd.publish_ns = w.monotonic_ns()
+        publish_ns = hd.publish_ns
+        sample.assume_init().send()
+        self._wake.notify_with_custom_event_id(iox2.EventId.new(w.WAKE_FRAME))
+        return Published(self.sequence, capture, publish_ns)
+
+
+class ControlClient:
+    """The server's control service: status and live checkpoint swaps."""
+
+    def __init__(self, namespace: str = "lmoe", *, peer: Optional[Peer] = None):
+        self.peer = peer or Peer(namespace, "control")
+        self._conn = None
+
+    def _connect(self):
+        if self._conn is None:
+            p = self.peer
+            service = p._open("control", lambda: p.service("control")
+                              .request_response(w.ControlRequest, w.ControlResponse).open())
+            self._conn = (service, service.client_builder().create(), _Wakeups(p, "control"))
+        return self._conn
+
+    def _call(self, op: int, path: str, want: int, timeout: float) -> List[w.ControlResponse]:
+        _, client, wakeups = self._connect()
+        req = w.ControlRequest()
+        req.protocol = w.PROTOCOL_VERSION
+        req.op = op
+        req.request_id = w.monotonic_ns()
+        raw = path.encode("utf-8")
+        if len(raw) > w.MAX_PATH:
+            raise BadInput(f"path: {len(raw)} bytes, at most {w.MAX_PATH}")
+        req.path_len = len(raw)
+        ctypes.memmove(req.path, raw, len(raw))
+        pending = client.send_copy(req)
+        if pending.number_of_server_connections == 0:
+            self.peer.cleanup_dead_nodes(force=True)
+            raise NoServer(f"control request: no policy server is running in namespace "
+                           f"'{self.peer.namespace}'")
+        wakeups.wake_server(w.WAKE_CONTROL)
+        end = time.monotonic() + timeout
+        out: List[w.ControlResponse] = []
+        while len(out) < want:
+            left = end - time.monotonic()
+            if left <= 0:
+                raise Timeout(f"control request: no response within {timeout:g} s")
+            r = _wait(self.peer, wakeups, pending, "control request", left)
+            resp = w.ControlResponse.from_buffer_copy(r.payload().contents)
+            out.append(resp)
+            if resp.final_response == 1:
+                break
+        return out
+
+    def status(self, timeout: float = 5.0) -> ServerStatus:
+        """The live checkpoint, its shapes, the load history and the counters."""
+        r = self._call(w.OP_STATUS, "", 1, timeout)[0]
+        hist = [LoadRecord(h.ticket, h.version, h.hash, h.requested_ns, h.finished_ns,
+                           _status_name(h.status), _text(h.source, h.source_len, w.MAX_RECORD_TEXT),
+                           _text(h.reason, h.reason_len, w.MAX_RECORD_TEXT))
+                for h in r.history[: min(r.n_history, w.MAX_HISTORY)]]
+        return ServerStatus(
+            status=_status_name(r.status), live_version=r.live_version, live_hash=r.live_hash,
+            live_source=_text(r.live_source, r.live_source_len, w.MAX_RECORD_TEXT),
+            proprio_dim=r.live_proprio_dim, action_dim=r.live_action_dim, horizon=r.live_horizon,
+            action_steps=r.live_action_steps,
+            counters={c: getattr(r.counters, c) for c in COUNTERS}, history=hist)
+
+    def swap(self, path: Union[str, "os.PathLike[str]"], *, wait: bool = True,
+             timeout: float = 60.0) -> SwapResult:
+        """Ask the server to load `path` and switch to it. With `wait`, return the load's
+        final answer; a refusal or a failed load raises Rejected."""
+        rs = self._call(w.OP_SWAP, str(path), 2 if wait else 1, timeout)
+        first, last = rs[0], rs[-1]
+        if _status_name(first.status) != "accepted":
+            raise Rejected(_status_name(first.status), _text(first.message, first.message_len, w.MAX_ERROR))
+        if wait and len(rs) < 2:
+            raise Timeout(f"swap: no final answer within {timeout:g} s")
+        if wait and _status_name(last.status) != "ok":
+            raise Rejected(_status_name(last.status), _text(last.message, last.message_len, w.MAX_ERROR))
+        return SwapResult(_status_name(last.status), last.ticket, last.live_version, last.live_hash,
+                          _text(last.message, last.message_len, w.MAX_ERROR))
+

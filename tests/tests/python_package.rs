@@ -1,0 +1,98 @@
+//! The Python package (`client/python`): installed by pip (from a copy of its source, so
+//! the tree stays clean) into a scratch directory, then its own tests
+//! (`client/python/tests/test_lmoe.py`) run against the Rust server of this build: act,
+//! camera publish, status, swap, bad input, the LeRobot-style adapter, a killed server, the
+//! README example.
+//!
+//! Needs Python with `iceoryx2`, `numpy` and `setuptools` (the build backend, used without
+//! build isolation so no network is needed); skips without them unless LMOE_REQUIRE_PYTHON
+//! is set (as `.ci/run` does), where it fails instead.
+
+use std::path::Path;
+use std::process::Command;
+
+use lmoe_tests::{fixture, lmoe_bin, repo_root, TempDir};
+
+fn python_with_the_packages() -> Option<String> {
+    let py = std::env::var("LMOE_PYTHON").unwrap_or_else(|_| "python3".into());
+    let probe = Command::new(&py).args(["-c", "import iceoryx2, numpy, setuptools"]).output();
+    if probe.is_ok_and(|o| o.status.success()) {
+        return Some(py);
+    }
+    assert!(
+        std::env::var("LMOE_REQUIRE_PYTHON").is_err(),
+        "LMOE_REQUIRE_PYTHON is set but '{py}' cannot import iceoryx2, numpy and setuptools"
+    );
+    eprintln!("SKIPPED: '{py}' cannot import iceoryx2, numpy and setuptools");
+    None
+}
+
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        let name = e.file_name();
+        if name == "__pycache__" || name.to_string_lossy().ends_with(".egg-info") || name == "build" {
+            continue;
+        }
+        if e.file_type().unwrap().is_dir() {
+            copy_dir(&e.path(), &to.join(&name));
+        } else {
+            std::fs::copy(e.path(), to.join(&name)).unwrap();
+        }
+    }
+}
+
+#[test]
+fn the_pip_installed_package_passes_its_tests_against_the_rust_server() {
+    let Some(py) = python_with_the_packages() else { return };
+    let tmp = TempDir::new("python-package");
+    let src = tmp.path().join("src");
+    copy_dir(&repo_root().join("client/python"), &src);
+    let site = tmp.path().join("site");
+    let out = Command::new(&py)
+        .args(["-m", "pip", "install", "--quiet", "--no-deps", "--no-build-isolation", "--target"])
+        .arg(&site)
+        .arg(&src)
+        .output()
+        .expect("run pip");
+    assert!(out.status.success(), "pip install ./client/python failed:\n{}", String::from_utf8_lossy(&out.stderr));
+
+    let png = fixture("tiny").join("frame.png");
+    let raw = tmp.path().join("frame.rgb");
+    std::fs::write(&raw, image::open(&png).unwrap().to_rgb8().as_raw()).unwrap();
+    let out = Command::new(&py)
+        .args(["-m", "unittest", "-v", "test_lmoe"])
+        .current_dir(repo_root().join("client/python/tests"))
+        .env("PYTHONPATH", &site)
+        .env("PYTHONDONTWRITEBYTECODE", "1")
+        .env("LMOE_BIN", lmoe_bin())
+        .env("LMOE_FRAME_PNG", &png)
+        .env("LMOE_FRAME_RAW", &raw)
+        .env("LMOE_PACKAGE_DIR", site.join("lmoe"))
+        .output()
+        .expect("run the Python tests");
+    let report = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "the Python package's tests failed:\n{report}");
+    // Nothing may skip: every test named here ran and passed (`unittest -v` prints one
+    // "NAME (module.Class.NAME) ... ok" line per test).
+    assert!(!report.contains("skipped"), "a Python test skipped:\n{report}");
+    for name in [
+        "test_is_the_one_imported",
+        "test_camera_publish_then_act_equals_infer",
+        "test_status_reports_the_live_checkpoint_and_counters",
+        "test_bad_input_is_refused_clearly",
+        "test_swap_waits_for_the_load_and_the_next_chunk_uses_it",
+        "test_a_bad_swap_raises_and_keeps_the_live_checkpoint",
+        "test_starts_at_the_row_of_the_ticks_consumed",
+        "test_an_early_chunk_replaces_the_queue_at_row_d",
+        "test_a_chunk_after_its_last_row_is_dropped",
+        "test_needs_an_instruction",
+        "test_rows_skip_the_ticks_that_passed",
+        "test_timeout_or_gone_then_the_same_client_reconnects",
+        "test_the_readme_example_runs_verbatim",
+    ] {
+        let line = report.lines().find(|l| l.starts_with(name)).unwrap_or_else(|| panic!("{name} missing:\n{report}"));
+        assert!(line.ends_with("... ok"), "{line}");
+    }
+}
