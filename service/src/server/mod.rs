@@ -4,6 +4,7 @@
 
 pub mod admission;
 pub mod live;
+pub mod metrics;
 
 use std::collections::{HashMap, VecDeque};
 use std::path::PathBuf;
@@ -53,6 +54,11 @@ pub struct Serve {
     /// Housekeeping period (dead-node clean-up, watched directory, shutdown check).
     #[arg(long, default_value = "250ms", value_parser = crate::args::duration)]
     pub tick: Duration,
+    /// Serve Prometheus metrics (per-stage latency histograms, responses by status, frames,
+    /// swaps, checkpoint version, heap bytes) on http://ADDR/metrics. A bare PORT listens on
+    /// 127.0.0.1; off by default.
+    #[arg(long, value_name = "ADDR", value_parser = metrics::address)]
+    pub metrics: Option<std::net::SocketAddr>,
     /// Tests only: a checkpoint load waits this long between opening the file and reading
     /// it, so a test can change the file during the load.
     #[arg(long, default_value = "0s", value_parser = crate::args::duration, hide = true)]
@@ -103,6 +109,8 @@ struct Server {
     /// When each client was last given a step, for round robin.
     turns: HashMap<UniqueClientId, u64>,
     turn: u64,
+    /// `--metrics`: the Prometheus series this loop keeps up to date.
+    metrics: Option<metrics::Metrics>,
 }
 
 /// One step for the inference thread: everything it needs, owned.
@@ -230,6 +238,17 @@ pub fn run(a: Serve, stop: Arc<AtomicBool>) -> Result<()> {
     models.load_pause = a.test_load_pause;
     let (ports, listener) = ServerPorts::open(peer)?;
     let (jobs, results) = spawn_inference(models.engine.clone(), &a.ns.namespace, a.test_step_delay)?;
+    let metrics = match a.metrics {
+        Some(addr) => {
+            let (m, bound) = metrics::Metrics::serve(addr)?;
+            if !bound.ip().is_loopback() {
+                tracing::warn!(%bound, "metrics listen beyond this machine (no authentication)");
+            }
+            println!("lmoe serve: metrics on http://{bound}/metrics");
+            Some(m)
+        }
+        None => None,
+    };
     for d in &ports.differences {
         tracing::warn!("adopted a service another process created: {d}");
     }
@@ -250,6 +269,7 @@ pub fn run(a: Serve, stop: Arc<AtomicBool>) -> Result<()> {
         busy: None,
         turns: HashMap::new(),
         turn: 0,
+        metrics,
     };
 
     let ws = WaitSetBuilder::new()
@@ -290,6 +310,9 @@ pub fn run(a: Serve, stop: Arc<AtomicBool>) -> Result<()> {
             s.logged.warn("draining wake-up events", &e);
         }
         s.round(ticked);
+        if let Some(m) = &s.metrics {
+            m.counters(&s.counters_now(), s.models.live().version);
+        }
     }
     s.shutdown();
     tracing::info!(
@@ -438,6 +461,10 @@ impl Server {
             Ok(_) => Status::Ok,
             Err((s, _)) => *s,
         };
+        let mut stamps = lmoe_schema::StageStamps::default();
+        // Whether anyone waits, read before sending: a client that takes the response at
+        // once and lets go of the request has had it delivered.
+        let connected = req.is_connected();
         let sent = self.ports.respond_act(req, |c| {
             c.checkpoint_version = live.version;
             c.checkpoint_hash = live.hash;
@@ -452,14 +479,22 @@ impl Server {
                     c.set_error(s, &msg)
                 }
             }
+            stamps = c.stamps;
         });
         match sent {
             // A response to a client that let go meanwhile is delivered to nobody.
-            Ok(_) if !req.is_connected() => self.counters.requests_abandoned += 1,
-            Ok(_) if status == Status::Ok => self.counters.responses_ok += 1,
-            Ok(_) => {
-                self.counters.responses_error += 1;
-                tracing::debug!(status = status.name(), "request refused");
+            Ok(_) if !connected => self.counters.requests_abandoned += 1,
+            Ok(at) => {
+                if status == Status::Ok {
+                    self.counters.responses_ok += 1;
+                } else {
+                    self.counters.responses_error += 1;
+                    tracing::debug!(status = status.name(), "request refused");
+                }
+                if let Some(m) = &self.metrics {
+                    stamps.response_sent_ns = at;
+                    m.response(status, &stamps);
+                }
             }
             Err(e) => {
                 self.counters.requests_abandoned += 1;
@@ -517,12 +552,7 @@ impl Server {
         let c = &live.policy.config;
         (r.live_proprio_dim, r.live_action_dim, r.live_horizon, r.live_action_steps) =
             (c.proprio_dim as u32, c.action_dim as u32, c.horizon as u32, c.n_action_steps as u32);
-        let mut c = self.counters;
-        c.uptime_ns = monotonic_ns() - self.started_ns;
-        c.heap_live_bytes = crate::heap::live_bytes();
-        c.dead_nodes_unremovable = self.ports.unremovable_dead_nodes();
-        c.dead_node_scan_running_ms = lmoe_client::janitor::running_for().as_millis() as u64;
-        r.counters = c;
+        r.counters = self.counters_now();
         let h = self.models.history();
         let skip = h.len().saturating_sub(MAX_HISTORY);
         for (i, rec) in h.iter().skip(skip).enumerate() {
@@ -530,6 +560,16 @@ impl Server {
         }
         r.n_history = (h.len() - skip) as u32;
         r
+    }
+
+    /// The counters with the live values filled in (uptime, heap, dead-node scans).
+    fn counters_now(&self) -> Counters {
+        let mut c = self.counters;
+        c.uptime_ns = monotonic_ns() - self.started_ns;
+        c.heap_live_bytes = crate::heap::live_bytes();
+        c.dead_nodes_unremovable = self.ports.unremovable_dead_nodes();
+        c.dead_node_scan_running_ms = lmoe_client::janitor::running_for().as_millis() as u64;
+        c
     }
 
     fn control(&mut self, req: ActiveControl) {
