@@ -46,6 +46,7 @@ fn dataset(state_dim: usize) -> Dataset {
                         state: (0..state_dim).map(|d| 0.1 * d as f32 + dir * 0.05 * t as f32).collect(),
                         action: (0..7).map(|d| dir * (0.2 + 0.01 * d as f32) + 0.02 * t as f32).collect(),
                         image: FrameImage::Png(png(128, 96, (e * 10 + t) as u64)),
+                        extra: Vec::new(),
                     }
                 })
                 .collect(),
@@ -57,6 +58,7 @@ fn dataset(state_dim: usize) -> Dataset {
         image_hw: (96, 128),
         state_dim,
         action_dim: 7,
+        extras: Vec::new(),
         episodes,
     }
 }

@@ -22,8 +22,10 @@ use std::path::{Path, PathBuf};
 
 mod parquet_io;
 pub mod video;
+mod write;
 
 pub use parquet_io::{read_rows, Cell};
+pub use write::{write, write_video, Writer, CODEBASE_VERSION, VIDEO_PATH};
 
 /// A defect in a dataset, located as precisely as it is known.
 #[derive(Debug, thiserror::Error)]
@@ -55,10 +57,6 @@ pub const STATE: &str = "observation.state";
 pub const ACTION: &str = "action";
 /// Prefix of camera features.
 pub const IMAGES: &str = "observation.images.";
-pub const CODEBASE_VERSION: &str = "v3.0";
-const DATA_PATH: &str = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet";
-/// LeRobot v3's video path template.
-pub const VIDEO_PATH: &str = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4";
 
 /// One feature of `meta/info.json`.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -88,6 +86,31 @@ pub struct Frame {
     pub action: Vec<f32>,
     /// The camera's frame.
     pub image: FrameImage,
+    /// The values of the dataset's [`Dataset::extras`], in their order.
+    pub extra: Vec<ExtraValue>,
+}
+
+/// A per-frame feature beyond state, action and the camera, such as a recording's
+/// (`lmoe.chunk`, `lmoe.noise_seed`): `dim` values of one kind per frame, stored as a
+/// scalar column when `dim` is 1 and a list otherwise (as pyarrow writes LeRobot's).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ExtraFeature {
+    pub name: String,
+    pub kind: ExtraKind,
+    pub dim: usize,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ExtraKind {
+    F32,
+    I64,
+}
+
+/// One frame's values of an [`ExtraFeature`].
+#[derive(Debug, Clone, PartialEq)]
+pub enum ExtraValue {
+    F32(Vec<f32>),
+    I64(Vec<i64>),
 }
 
 /// A frame's pixels as a trainer reads them.
@@ -117,6 +140,8 @@ pub struct Dataset {
     pub image_hw: (usize, usize),
     pub state_dim: usize,
     pub action_dim: usize,
+    /// Extra per-frame features: written by [`write`] and [`Writer`], read by [`read_with`].
+    pub extras: Vec<ExtraFeature>,
     pub episodes: Vec<Episode>,
 }
 
@@ -264,6 +289,12 @@ fn png_size(bytes: &[u8]) -> Option<(usize, usize)> {
 /// Read the dataset at `root`, with camera `camera` (a name like `top`, or the whole key),
 /// or the only camera when `None`.
 pub fn read(root: &Path, camera: Option<&str>) -> Result<Dataset> {
+    read_with(root, camera, &[])
+}
+
+/// [`read`], and the extra features named in `extras` (float32 or int64, as `meta/info.json`
+/// declares them; each must be there, in every row).
+pub fn read_with(root: &Path, camera: Option<&str>, extras: &[&str]) -> Result<Dataset> {
     let info_path = root.join("meta/info.json");
     let info = read_json(&info_path)?;
     let version = info.get("codebase_version").and_then(|v| v.as_str()).unwrap_or("");
@@ -279,6 +310,19 @@ pub fn read(root: &Path, camera: Option<&str>) -> Result<Dataset> {
     let (cam_key, cam) = pick_camera(&info, &info_path, camera)?;
     let image_hw = (cam.shape[0], cam.shape[1]);
     let is_video = cam.dtype == "video";
+    let extras = extras
+        .iter()
+        .map(|&name| {
+            let f = feature(&info, &info_path, name)?
+                .ok_or_else(|| DataError::file(&info_path, format!("no feature '{name}'")))?;
+            let kind = match f.dtype.as_str() {
+                "float32" => ExtraKind::F32,
+                "int64" => ExtraKind::I64,
+                d => return Err(DataError::file(&info_path, format!("feature '{name}' is {d}, not float32 or int64"))),
+            };
+            Ok(ExtraFeature { name: name.to_string(), kind, dim: f.shape.iter().product() })
+        })
+        .collect::<Result<Vec<_>>>()?;
     let video_path = match info.get("video_path").and_then(|v| v.as_str()) {
         Some(t) => t.to_string(),
         None if is_video => {
@@ -376,7 +420,28 @@ pub fn read(root: &Path, camera: Option<&str>) -> Result<Dataset> {
             if !tasks.contains_key(&ti) {
                 return Err(DataError::at(&p, r, "task_index", format!("task {ti} is not in meta/tasks.parquet")));
             }
-            by_episode.entry(ep).or_default().push((fi, ti, Frame { state, action, image }));
+            let extra = extras
+                .iter()
+                .map(|x| {
+                    let cell = row.get(&x.name).ok_or_else(|| DataError::at(&p, r, &x.name, "missing"))?;
+                    let v = match x.kind {
+                        ExtraKind::F32 => {
+                            cell.as_f32s().or_else(|| cell.as_f64().map(|v| vec![v as f32])).map(ExtraValue::F32)
+                        }
+                        ExtraKind::I64 => cell.as_i64s().map(ExtraValue::I64),
+                    };
+                    let n = match &v {
+                        Some(ExtraValue::F32(v)) => v.len(),
+                        Some(ExtraValue::I64(v)) => v.len(),
+                        None => return Err(DataError::at(&p, r, &x.name, format!("not {:?} values", x.kind))),
+                    };
+                    if n != x.dim {
+                        return Err(DataError::at(&p, r, &x.name, format!("{n} values, expected {}", x.dim)));
+                    }
+                    Ok(v.expect("matched above"))
+                })
+                .collect::<Result<Vec<_>>>()?;
+            by_episode.entry(ep).or_default().push((fi, ti, Frame { state, action, image, extra }));
         }
     }
     let mut episodes = Vec::with_capacity(lengths.len());
@@ -404,7 +469,7 @@ pub fn read(root: &Path, camera: Option<&str>) -> Result<Dataset> {
     if episodes.is_empty() {
         return Err(DataError::file(root, "no episodes"));
     }
-    Ok(Dataset { fps, camera: cam_key, image_hw, state_dim, action_dim, episodes })
+    Ok(Dataset { fps, camera: cam_key, image_hw, state_dim, action_dim, extras, episodes })
 }
 
 /// An episode's video file and first frame in it, from its `videos/<camera>/*` columns.
@@ -440,119 +505,6 @@ fn video_location(
     Ok((path, (from * fps).round() as usize))
 }
 
-fn stats(values: impl Iterator<Item = Vec<f32>> + Clone, dim: usize) -> serde_json::Value {
-    let mut n = 0f64;
-    let (mut lo, mut hi, mut sum, mut sq) =
-        (vec![f64::INFINITY; dim], vec![f64::NEG_INFINITY; dim], vec![0.0; dim], vec![0.0; dim]);
-    for v in values {
-        n += 1.0;
-        for (i, &x) in v.iter().enumerate() {
-            let x = x as f64;
-            lo[i] = lo[i].min(x);
-            hi[i] = hi[i].max(x);
-            sum[i] += x;
-            sq[i] += x * x;
-        }
-    }
-    let mean: Vec<f64> = sum.iter().map(|s| s / n).collect();
-    let std: Vec<f64> = sq.iter().zip(&mean).map(|(q, m)| (q / n - m * m).max(0.0).sqrt()).collect();
-    serde_json::json!({ "min": lo, "max": hi, "mean": mean, "std": std, "count": [n as u64] })
-}
-
-/// Write `ds` at `root` in the LeRobotDataset v3 layout: one data file, one episodes
-/// file, images as PNG bytes in the parquet (dtype `image`), timestamps `frame_index / fps`.
-/// Every frame must be [`FrameImage::Png`].
-pub fn write(root: &Path, ds: &Dataset) -> Result<()> {
-    write_as(root, ds, false)
-}
-
-/// [`write`] with the camera as video (dtype `video`), as LeRobot records by default: the
-/// episodes back to back in `videos/<camera>/chunk-000/file-000.mp4`, encoded losslessly by
-/// ffmpeg ([`video::encode_pngs`]), and each episode's `videos/<camera>/*` columns.
-pub fn write_video(root: &Path, ds: &Dataset) -> Result<()> {
-    write_as(root, ds, true)
-}
-
-fn write_as(root: &Path, ds: &Dataset, as_video: bool) -> Result<()> {
-    for d in ["meta/episodes/chunk-000", "data/chunk-000"] {
-        std::fs::create_dir_all(root.join(d)).map_err(|e| DataError::file(root.join(d), e))?;
-    }
-    let mut pngs: Vec<&[u8]> = Vec::with_capacity(ds.frames());
-    for f in ds.episodes.iter().flat_map(|e| &e.frames) {
-        match &f.image {
-            FrameImage::Png(b) => pngs.push(b),
-            FrameImage::Video { file, .. } => {
-                return Err(DataError::file(file, "the writer takes PNG frames; decode video frames first"))
-            }
-        }
-    }
-    let mut task_text: Vec<String> = Vec::new();
-    for e in &ds.episodes {
-        if !task_text.contains(&e.task) {
-            task_text.push(e.task.clone());
-        }
-    }
-    let (h, w) = ds.image_hw;
-    let scalar = |dtype: &str| serde_json::json!({ "dtype": dtype, "shape": [1], "names": null });
-    let mut features = serde_json::Map::new();
-    features.insert(STATE.into(), serde_json::json!({ "dtype": "float32", "shape": [ds.state_dim], "names": null }));
-    features.insert(ACTION.into(), serde_json::json!({ "dtype": "float32", "shape": [ds.action_dim], "names": null }));
-    features.insert(
-        ds.camera.clone(),
-        serde_json::json!({
-            "dtype": if as_video { "video" } else { "image" },
-            "shape": [h, w, 3],
-            "names": ["height", "width", "channel"],
-        }),
-    );
-    for (n, t) in [
-        ("timestamp", "float32"),
-        ("frame_index", "int64"),
-        ("episode_index", "int64"),
-        ("index", "int64"),
-        ("task_index", "int64"),
-    ] {
-        features.insert(n.into(), scalar(t));
-    }
-    let info = serde_json::json!({
-        "codebase_version": CODEBASE_VERSION,
-        "robot_type": null,
-        "total_episodes": ds.episodes.len(),
-        "total_frames": ds.frames(),
-        "total_tasks": task_text.len(),
-        "chunks_size": 1000,
-        "data_files_size_in_mb": 100,
-        "video_files_size_in_mb": 200,
-        "fps": ds.fps,
-        "splits": { "train": format!("0:{}", ds.episodes.len()) },
-        "data_path": DATA_PATH,
-        "video_path": if as_video { serde_json::Value::from(VIDEO_PATH) } else { serde_json::Value::Null },
-        "features": features,
-    });
-    let write_json = |rel: &str, v: &serde_json::Value| -> Result<()> {
-        let p = root.join(rel);
-        let text = serde_json::to_string_pretty(v).map_err(|e| DataError::file(&p, e))?;
-        std::fs::write(&p, text + "\n").map_err(|e| DataError::file(&p, e))
-    };
-    write_json("meta/info.json", &info)?;
-    let all = || ds.episodes.iter().flat_map(|e| e.frames.iter());
-    let st = serde_json::json!({
-        STATE: stats(all().map(|f| f.state.clone()), ds.state_dim),
-        ACTION: stats(all().map(|f| f.action.clone()), ds.action_dim),
-    });
-    write_json("meta/stats.json", &st)?;
-    parquet_io::write_tasks(&root.join("meta/tasks.parquet"), &task_text)?;
-    if as_video {
-        let dir = root.join(format!("videos/{}/chunk-000", ds.camera));
-        std::fs::create_dir_all(&dir).map_err(|e| DataError::file(&dir, e))?;
-        video::encode_pngs(&dir.join("file-000.mp4"), ds.fps, pngs.into_iter())?;
-    }
-    let video = as_video.then_some(ds.camera.as_str());
-    parquet_io::write_episodes(&root.join("meta/episodes/chunk-000/file-000.parquet"), ds, video)?;
-    let task_index = |t: &str| task_text.iter().position(|x| x == t).unwrap_or(0) as i64;
-    parquet_io::write_data(&root.join("data/chunk-000/file-000.parquet"), ds, &task_index, as_video)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -569,6 +521,7 @@ mod tests {
             state: vec![e as f32, t as f32 * 0.5, -1.25],
             action: vec![t as f32, 0.1 * e as f32],
             image: FrameImage::Png(png(6, 4, (10 * e + t) as u8)),
+            extra: Vec::new(),
         };
         Dataset {
             fps: 10.0,
@@ -576,6 +529,7 @@ mod tests {
             image_hw: (4, 6),
             state_dim: 3,
             action_dim: 2,
+            extras: Vec::new(),
             episodes: vec![
                 Episode {
                     index: 0,
@@ -619,7 +573,7 @@ mod tests {
 
     fn err_of(ds: &Dataset, tag: &str, edit: impl Fn(&Path)) -> String {
         let t = Tmp::new(tag);
-        write(&t.0, ds).unwrap();
+        write::write_unchecked(&t.0, ds).unwrap();
         edit(&t.0);
         read(&t.0, None).err().map(|e| e.to_string()).unwrap_or_else(|| panic!("{tag}: read accepted a defect"))
     }
@@ -757,5 +711,79 @@ mod tests {
         std::fs::write(&file, b"not a video").unwrap();
         let e = read(&t.0, None).unwrap().episode_pixels(0).unwrap_err().to_string();
         assert!(e.contains("file-000.mp4: ffmpeg could not decode it") && !e.contains('\n'), "{e}");
+    }
+
+    /// The sample with two extra features: a float32 vector and an int64 scalar.
+    fn with_extras() -> Dataset {
+        let mut ds = sample();
+        ds.extras = vec![
+            ExtraFeature { name: "lmoe.chunk".into(), kind: ExtraKind::F32, dim: 4 },
+            ExtraFeature { name: "lmoe.noise_seed".into(), kind: ExtraKind::I64, dim: 1 },
+            ExtraFeature { name: "lmoe.experts".into(), kind: ExtraKind::I64, dim: 2 },
+        ];
+        for (e, ep) in ds.episodes.iter_mut().enumerate() {
+            for (t, f) in ep.frames.iter_mut().enumerate() {
+                f.extra = vec![
+                    ExtraValue::F32(vec![e as f32, t as f32, -0.5, 1e-7]),
+                    ExtraValue::I64(vec![u64::MAX as i64 - (e * 10 + t) as i64]),
+                    ExtraValue::I64(vec![e as i64, t as i64]),
+                ];
+            }
+        }
+        ds
+    }
+
+    #[test]
+    fn appends_and_extra_features_read_back_exactly() {
+        let t = Tmp::new("append");
+        let ds = with_extras();
+        let mut w = Writer::create(&t.0, &ds, false).unwrap();
+        let names = ["lmoe.chunk", "lmoe.noise_seed", "lmoe.experts"];
+        // After each append the dataset on disk is complete: it reads back as the
+        // episodes appended so far, in three data files.
+        for k in 0..ds.episodes.len() {
+            w.append(&ds.episodes[k..k + 1]).unwrap();
+            let got = read_with(&t.0, None, &names).unwrap();
+            assert_eq!(got.episodes, ds.episodes[..=k].to_vec(), "after append {k}");
+            assert_eq!(got.extras, ds.extras);
+        }
+        assert_eq!((w.episodes(), w.frames()), (3, 9));
+        assert!(t.0.join("data/chunk-000/file-002.parquet").is_file());
+        // Without asking for them, the extras are not read; the rest is the same.
+        let plain = read(&t.0, None).unwrap();
+        assert!(plain.extras.is_empty() && plain.episodes[1].frames[0].extra.is_empty());
+        // The global index runs on across files.
+        let rows = read_rows(&t.0.join("data/chunk-000/file-002.parquet")).unwrap();
+        assert_eq!(rows[0]["index"], Cell::Int(5));
+        // A frame whose extras do not fit the dataset is refused before anything is written.
+        let mut bad = ds.episodes[0].clone();
+        bad.index = 7;
+        bad.frames[1].extra[0] = ExtraValue::F32(vec![1.0]);
+        let e = w.append(&[bad]).unwrap_err().to_string();
+        assert!(e.contains("episode 7: frame 1: 'lmoe.chunk' is not 4 F32 values"), "{e}");
+        let e = w.append(&ds.episodes[..1]).unwrap_err().to_string();
+        assert!(e.contains("episode 0: its index is already in the dataset"), "{e}");
+        assert!(!t.0.join("data/chunk-000/file-003.parquet").exists());
+        let e = read_with(&t.0, None, &["lmoe.missing"]).unwrap_err().to_string();
+        assert!(e.contains("no feature 'lmoe.missing'"), "{e}");
+    }
+
+    #[test]
+    fn video_appends_write_one_video_file_each() {
+        if !have_ffmpeg("video appends") {
+            return;
+        }
+        let t = Tmp::new("video-append");
+        let ds = sample();
+        let mut w = Writer::create(&t.0, &ds, true).unwrap();
+        w.append(&ds.episodes[..2]).unwrap();
+        w.append(&ds.episodes[2..]).unwrap();
+        let got = read(&t.0, None).unwrap();
+        let file = |k: usize| t.0.join(format!("videos/observation.images.top/chunk-000/file-{k:03}.mp4"));
+        assert_eq!(got.episodes[1].frames[0].image, FrameImage::Video { file: file(0), index: 3 });
+        assert_eq!(got.episodes[2].frames[1].image, FrameImage::Video { file: file(1), index: 1 });
+        let pixels = got.episode_pixels(2).unwrap();
+        let FrameImage::Png(png) = &ds.episodes[2].frames[3].image else { unreachable!() };
+        assert_eq!(pixels[3], Pixels::Rgb(image::load_from_memory(png).unwrap().to_rgb8().into_raw()));
     }
 }

@@ -16,7 +16,21 @@ use parquet::file::writer::SerializedFileWriter;
 use parquet::record::Field;
 use parquet::schema::types::Type;
 
-use crate::{DataError, Dataset, Result};
+use crate::{DataError, Dataset, Episode, ExtraKind, ExtraValue, Result};
+
+/// One row of the episodes table: where an episode's frames are.
+#[derive(Debug, Clone)]
+pub(crate) struct EpisodeRow {
+    pub index: usize,
+    pub task: String,
+    pub length: usize,
+    /// Its data file (and video file) number.
+    pub file: usize,
+    /// Its first frame's global `index`.
+    pub from: usize,
+    /// Its first frame's position in its file (for a video file: the frame number).
+    pub first_in_file: usize,
+}
 
 /// One value of a row, converted from parquet's record API.
 #[derive(Debug, Clone, PartialEq)]
@@ -69,6 +83,24 @@ impl Cell {
     pub fn as_str(&self) -> Option<&str> {
         match self {
             Self::Str(s) => Some(s),
+            _ => None,
+        }
+    }
+
+    /// A scalar number.
+    pub fn as_f64(&self) -> Option<f64> {
+        match self {
+            Self::Float(x) => Some(*x),
+            Self::Int(x) => Some(*x as f64),
+            _ => None,
+        }
+    }
+
+    /// A list of integers, or one integer (nulls refused).
+    pub fn as_i64s(&self) -> Option<Vec<i64>> {
+        match self {
+            Self::Int(v) => Some(vec![*v]),
+            Self::List(v) => v.iter().map(|c| if let Self::Int(x) = c { Some(*x) } else { None }).collect(),
             _ => None,
         }
     }
@@ -163,6 +195,7 @@ fn list_levels(lens: impl Iterator<Item = usize>) -> (Vec<i16>, Vec<i16>) {
 /// The values of one leaf column, with their levels.
 enum Leaf {
     Int(Vec<i64>, Vec<i16>),
+    IntList(Vec<i64>, Vec<i16>, Vec<i16>),
     Float(Vec<f32>, Vec<i16>, Option<Vec<i16>>),
     ByteList(Vec<ByteArray>, Vec<i16>, Vec<i16>),
     Bytes(Vec<ByteArray>, Vec<i16>),
@@ -179,7 +212,9 @@ fn write_table(path: &Path, fields: Vec<Arc<Type>>, leaves: Vec<Leaf>, meta: Opt
     let e = |e: parquet::errors::ParquetError| DataError::file(path, e);
     let schema = Type::group_type_builder("schema").with_fields(fields).build().map_err(e)?;
     let props = WriterProperties::builder().set_compression(Compression::SNAPPY).set_key_value_metadata(meta).build();
-    let file = File::create(path).map_err(|err| DataError::file(path, err))?;
+    // Through a temporary name: a table rewritten by an append is never seen half written.
+    let tmp = path.with_extension("parquet.tmp");
+    let file = File::create(&tmp).map_err(|err| DataError::file(&tmp, err))?;
     let mut w = SerializedFileWriter::new(file, Arc::new(schema), Arc::new(props)).map_err(e)?;
     let mut rg = w.next_row_group().map_err(e)?;
     let mut leaves = leaves.into_iter();
@@ -187,6 +222,7 @@ fn write_table(path: &Path, fields: Vec<Arc<Type>>, leaves: Vec<Leaf>, meta: Opt
         let leaf = leaves.next().ok_or_else(|| DataError::file(path, "more columns than values (a writer bug)"))?;
         match leaf {
             Leaf::Int(v, d) => col.typed::<Int64Type>().write_batch(&v, Some(&d), None),
+            Leaf::IntList(v, d, r) => col.typed::<Int64Type>().write_batch(&v, Some(&d), Some(&r)),
             Leaf::Float(v, d, r) => col.typed::<FloatType>().write_batch(&v, Some(&d), r.as_deref()),
             Leaf::ByteList(v, d, r) => col.typed::<ByteArrayType>().write_batch(&v, Some(&d), Some(&r)),
             Leaf::Bytes(v, d) => col.typed::<ByteArrayType>().write_batch(&v, Some(&d), None),
@@ -197,7 +233,7 @@ fn write_table(path: &Path, fields: Vec<Arc<Type>>, leaves: Vec<Leaf>, meta: Opt
     }
     rg.close().map_err(e)?;
     w.close().map_err(e)?;
-    Ok(())
+    std::fs::rename(&tmp, path).map_err(|err| DataError::file(path, err))
 }
 
 /// `meta/tasks.parquet`: `task_index` and `task`, with pandas metadata naming `task` the
@@ -222,9 +258,9 @@ pub(crate) fn write_tasks(path: &Path, tasks: &[String]) -> Result<()> {
     write_table(path, fields, leaves, Some(vec![KeyValue::new("pandas".into(), pandas.to_string())]))
 }
 
-/// `meta/episodes/chunk-000/file-000.parquet`: one row per episode, all in data file 0
-/// (and with `video`, the camera's video file 0, episodes back to back).
-pub(crate) fn write_episodes(path: &Path, ds: &Dataset, video: Option<&str>) -> Result<()> {
+/// `meta/episodes/chunk-000/file-000.parquet`: one row per episode, naming its data file
+/// (and with `video`, the camera's video file of the same number and its time span there).
+pub(crate) fn write_episodes(path: &Path, rows: &[EpisodeRow], fps: f64, video: Option<&str>) -> Result<()> {
     let int_cols = [
         "length",
         "data/chunk_index",
@@ -239,60 +275,61 @@ pub(crate) fn write_episodes(path: &Path, ds: &Dataset, video: Option<&str>) -> 
     for c in int_cols {
         fields.push(optional(c, Physical::INT64, None)?);
     }
-    let n = ds.episodes.len();
+    let n = rows.len();
+    let col = |f: &dyn Fn(&EpisodeRow) -> usize| ints(rows.iter().map(|r| f(r) as i64).collect());
     let (def, rep) = list_levels(std::iter::repeat_n(1, n));
     let mut leaves = vec![
-        ints(ds.episodes.iter().map(|e| e.index as i64).collect()),
-        Leaf::ByteList(ds.episodes.iter().map(|e| ByteArray::from(e.task.as_bytes().to_vec())).collect(), def, rep),
+        col(&|r| r.index),
+        Leaf::ByteList(rows.iter().map(|r| ByteArray::from(r.task.as_bytes().to_vec())).collect(), def, rep),
+        col(&|r| r.length),
+        ints(vec![0; n]),
+        col(&|r| r.file),
+        col(&|r| r.from),
+        col(&|r| r.from + r.length),
+        ints(vec![0; n]),
+        ints(vec![0; n]),
     ];
-    let mut from = 0i64;
-    let (mut lens, mut starts, mut ends) = (Vec::new(), Vec::new(), Vec::new());
-    for e in &ds.episodes {
-        let len = e.frames.len() as i64;
-        lens.push(len);
-        starts.push(from);
-        ends.push(from + len);
-        from += len;
-    }
-    leaves.push(ints(lens));
-    leaves.push(ints(vec![0; n]));
-    leaves.push(ints(vec![0; n]));
-    leaves.push(ints(starts));
-    leaves.push(ints(ends));
-    leaves.push(ints(vec![0; n]));
-    leaves.push(ints(vec![0; n]));
     if let Some(cam) = video {
-        for c in ["chunk_index", "file_index"] {
+        for (c, get) in [("chunk_index", (|_: &EpisodeRow| 0) as fn(&EpisodeRow) -> usize), ("file_index", |r| r.file)]
+        {
             fields.push(optional(&format!("videos/{cam}/{c}"), Physical::INT64, None)?);
-            leaves.push(ints(vec![0; n]));
+            leaves.push(col(&get));
         }
-        let fps = ds.fps.max(1e-9);
-        let (mut from, mut t) = (Vec::with_capacity(n), 0usize);
-        for e in &ds.episodes {
-            from.push(t);
-            t += e.frames.len();
-        }
-        for (c, v) in [
-            ("from_timestamp", from.iter().map(|&f| f as f64 / fps).collect::<Vec<_>>()),
-            ("to_timestamp", from.iter().zip(&ds.episodes).map(|(&f, e)| (f + e.frames.len()) as f64 / fps).collect()),
-        ] {
+        let fps = fps.max(1e-9);
+        for (c, end) in [("from_timestamp", false), ("to_timestamp", true)] {
+            let t = rows.iter().map(|r| (r.first_in_file + if end { r.length } else { 0 }) as f64 / fps).collect();
             fields.push(optional(&format!("videos/{cam}/{c}"), Physical::DOUBLE, None)?);
-            leaves.push(Leaf::Double(v, vec![1; n]));
+            leaves.push(Leaf::Double(t, vec![1; n]));
         }
     }
     write_table(path, fields, leaves, None)
 }
 
-/// `data/chunk-000/file-000.parquet`: one row per frame (a video camera's frames are not
-/// in it).
-pub(crate) fn write_data(path: &Path, ds: &Dataset, task_index: &dyn Fn(&str) -> i64, video: bool) -> Result<()> {
-    let (fields, leaves): (Vec<_>, Vec<_>) =
-        data_columns(path, ds, task_index)?.into_iter().filter(|(f, _)| !video || f.name() != ds.camera).unzip();
+/// A data file: one row per frame of `episodes`, whose first frame has the global index
+/// `first` (a video camera's frames are not in it).
+pub(crate) fn write_data(
+    path: &Path,
+    shape: &Dataset,
+    episodes: &[Episode],
+    first: usize,
+    task_index: &dyn Fn(&str) -> i64,
+    video: bool,
+) -> Result<()> {
+    let (fields, leaves): (Vec<_>, Vec<_>) = data_columns(path, shape, episodes, first, task_index)?
+        .into_iter()
+        .filter(|(f, _)| !video || f.name() != shape.camera)
+        .unzip();
     write_table(path, fields, leaves.into_iter().flatten().collect(), None)
 }
 
 /// The data table's top-level fields, each with its leaf columns' values.
-fn data_columns(path: &Path, ds: &Dataset, task_index: &dyn Fn(&str) -> i64) -> Result<Vec<(Arc<Type>, Vec<Leaf>)>> {
+fn data_columns(
+    path: &Path,
+    ds: &Dataset,
+    episodes: &[Episode],
+    first: usize,
+    task_index: &dyn Fn(&str) -> i64,
+) -> Result<Vec<(Arc<Type>, Vec<Leaf>)>> {
     let image = Type::group_type_builder(&ds.camera)
         .with_repetition(Repetition::OPTIONAL)
         .with_fields(vec![
@@ -301,8 +338,7 @@ fn data_columns(path: &Path, ds: &Dataset, task_index: &dyn Fn(&str) -> i64) -> 
         ])
         .build()
         .map_err(|e| DataError::file(path, e))?;
-    let frames: Vec<(usize, usize, i64, &crate::Frame)> = ds
-        .episodes
+    let frames: Vec<(usize, usize, i64, &crate::Frame)> = episodes
         .iter()
         .flat_map(|e| e.frames.iter().enumerate().map(move |(i, f)| (e.index, i, task_index(&e.task), f)))
         .collect();
@@ -314,7 +350,34 @@ fn data_columns(path: &Path, ds: &Dataset, task_index: &dyn Fn(&str) -> i64) -> 
     let int = |name: &str, v: Vec<i64>| -> Result<(Arc<Type>, Vec<Leaf>)> {
         Ok((optional(name, Physical::INT64, None)?, vec![ints(v)]))
     };
-    Ok(vec![
+    let mut extra = Vec::new();
+    for (k, x) in ds.extras.iter().enumerate() {
+        let values = frames.iter().map(|f| &f.3.extra[k]);
+        let col = match x.kind {
+            ExtraKind::F32 => {
+                let v: Vec<f32> =
+                    values.flat_map(|v| if let ExtraValue::F32(v) = v { v.clone() } else { Vec::new() }).collect();
+                if x.dim == 1 {
+                    (optional(&x.name, Physical::FLOAT, None)?, Leaf::Float(v, vec![1; n], None))
+                } else {
+                    let (def, rep) = list_levels(std::iter::repeat_n(x.dim, n));
+                    (list_of(&x.name, Physical::FLOAT, None)?, Leaf::Float(v, def, Some(rep)))
+                }
+            }
+            ExtraKind::I64 => {
+                let v: Vec<i64> =
+                    values.flat_map(|v| if let ExtraValue::I64(v) = v { v.clone() } else { Vec::new() }).collect();
+                if x.dim == 1 {
+                    (optional(&x.name, Physical::INT64, None)?, ints(v))
+                } else {
+                    let (def, rep) = list_levels(std::iter::repeat_n(x.dim, n));
+                    (list_of(&x.name, Physical::INT64, None)?, Leaf::IntList(v, def, rep))
+                }
+            }
+        };
+        extra.push((col.0, vec![col.1]));
+    }
+    let mut cols = vec![
         (list_of(crate::STATE, Physical::FLOAT, None)?, vec![vectors(&|f| &f.state)]),
         (list_of(crate::ACTION, Physical::FLOAT, None)?, vec![vectors(&|f| &f.action)]),
         // Image struct present (def 1), bytes set (def 2), path null (def 1).
@@ -344,15 +407,17 @@ fn data_columns(path: &Path, ds: &Dataset, task_index: &dyn Fn(&str) -> i64) -> 
         ),
         int("frame_index", frames.iter().map(|f| f.1 as i64).collect())?,
         int("episode_index", frames.iter().map(|f| f.0 as i64).collect())?,
-        int("index", (0..n as i64).collect())?,
+        int("index", (first as i64..(first + n) as i64).collect())?,
         int("task_index", frames.iter().map(|f| f.2).collect())?,
-    ])
+    ];
+    cols.extend(extra);
+    Ok(cols)
 }
 
 /// The data table without column `skip` (tests of a missing column).
 #[cfg(test)]
 pub(crate) fn write_without(path: &Path, ds: &Dataset, skip: &str) -> Result<()> {
     let (fields, leaves): (Vec<_>, Vec<_>) =
-        data_columns(path, ds, &|_| 0)?.into_iter().filter(|(f, _)| f.name() != skip).unzip();
+        data_columns(path, ds, &ds.episodes, 0, &|_| 0)?.into_iter().filter(|(f, _)| f.name() != skip).unzip();
     write_table(path, fields, leaves.into_iter().flatten().collect(), None)
 }

@@ -121,6 +121,7 @@ pub fn record(
         image_hw: (HEIGHT as usize, WIDTH as usize),
         state_dim: DIM,
         action_dim: DIM,
+        extras: Vec::new(),
         episodes,
     })
 }
@@ -144,7 +145,12 @@ fn record_one(
         .enumerate()
         .map(|(f, s)| {
             let bytes = png(&s.frame()).map_err(|reason| SimError::Png { episode: k, frame: f, reason })?;
-            Ok(Frame { state: s.proprio.to_vec(), action: s.action.to_vec(), image: FrameImage::Png(bytes) })
+            Ok(Frame {
+                state: s.proprio.to_vec(),
+                action: s.action.to_vec(),
+                image: FrameImage::Png(bytes),
+                extra: Vec::new(),
+            })
         })
         .collect::<Result<_, SimError>>()?;
     Ok(Episode { index: k, task: instruction.map_or_else(|| task.instruction(), str::to_string), frames })
