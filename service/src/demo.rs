@@ -60,6 +60,10 @@ pub struct Demo {
     /// The robot's report.
     #[command(flatten)]
     pub report: crate::report::ReportArgs,
+    /// The server records every OK chunk and its observation into this directory
+    /// (`lmoe serve --record`; replay it with `lmoe replay DIR`).
+    #[arg(long, value_name = "DIR")]
+    pub record: Option<std::path::PathBuf>,
     /// How long to wait for the server to load its models.
     #[arg(long, default_value = "300s", value_parser = crate::args::duration)]
     pub startup_timeout: Duration,
@@ -79,15 +83,14 @@ pub fn run(a: Demo, stop: Arc<AtomicBool>) -> Result<()> {
             "demo: namespace {ns}; model: SYNTHETIC {backbone} (seeded random CLIP backbone and policy heads, not trained weights)"
         );
     }
-    let mut server = Kid::new(
-        "server",
-        Command::new(&exe)
-            .args(["serve", "--namespace", &ns, "--backbone", backbone, "--checkpoint", checkpoint])
-            .args(["--backbone-precision", a.backbone_precision.name()])
-            .stdout(Stdio::piped())
-            .spawn()
-            .context("starting the server")?,
-    );
+    let mut serve = Command::new(&exe);
+    serve
+        .args(["serve", "--namespace", &ns, "--backbone", backbone, "--checkpoint", checkpoint])
+        .args(["--backbone-precision", a.backbone_precision.name()]);
+    if let Some(dir) = &a.record {
+        serve.arg("--record").arg(dir);
+    }
+    let mut server = Kid::new("server", serve.stdout(Stdio::piped()).spawn().context("starting the server")?);
     // Wait for the server's ready line.
     let out = server.child.stdout.take().context("server stdout")?;
     let (tx, rx) = mpsc::channel();

@@ -8,6 +8,7 @@ mod commands;
 mod control;
 mod demo;
 mod models;
+mod replay;
 mod report;
 mod robot;
 mod server;
@@ -61,6 +62,9 @@ enum Command {
     /// Recompute a `train-golden` file's training step and compare every loss, gradient
     /// and MGDA term with the reference.
     TrainCheck(train::TrainCheck),
+    /// Re-run the requests of a `serve --record` recording: bit for bit on the checkpoints
+    /// that served them, or against another checkpoint (an offline A/B).
+    Replay(replay::Replay),
     /// The simulated benchmark: record demonstrations, probe the backbone, evaluate a
     /// policy in closed loop (in process, or through a running server).
     Sim(sim::Sim),
@@ -104,6 +108,7 @@ fn main() {
         Command::Status(a) => control::status(a),
         Command::Chaos(a) => chaos::run(a, stop_flag()),
         Command::Sim(a) => sim::run(a, stop_flag()),
+        Command::Replay(a) => replay::run(a),
         Command::Train(a) => train::train(a, stop_flag()),
         Command::TrainCheck(a) => train::train_check(a),
     };

@@ -55,8 +55,7 @@ pub const SIM_POLICY: &[u8] = include_bytes!("../../assets/sim/policy.safetensor
 /// The embedded sim checkpoint as a file (the loader's checks read files): written once
 /// per content to the temporary directory, through a temporary name and a rename.
 pub fn sim_policy_file() -> Result<std::path::PathBuf> {
-    let hash = xxhash_rust::xxh3::xxh3_64(SIM_POLICY);
-    let path = std::env::temp_dir().join(format!("lmoe-sim-policy-{hash:016x}.safetensors"));
+    let path = sim_policy_path();
     if std::fs::read(&path).is_ok_and(|b| b == SIM_POLICY) {
         return Ok(path);
     }
@@ -64,6 +63,28 @@ pub fn sim_policy_file() -> Result<std::path::PathBuf> {
     std::fs::write(&tmp, SIM_POLICY).with_context(|| format!("writing {}", tmp.display()))?;
     std::fs::rename(&tmp, &path).with_context(|| format!("writing {}", path.display()))?;
     Ok(path)
+}
+
+/// Where [`sim_policy_file`] puts the embedded sim checkpoint.
+fn sim_policy_path() -> std::path::PathBuf {
+    let hash = xxhash_rust::xxh3::xxh3_64(SIM_POLICY);
+    std::env::temp_dir().join(format!("lmoe-sim-policy-{hash:016x}.safetensors"))
+}
+
+/// The `--checkpoint` argument that loads `policy` again: `default` for the synthetic heads,
+/// `sim` for the embedded sim checkpoint, else its file (`fallback` when it has none).
+pub fn checkpoint_arg(policy: &Policy, fallback: &str) -> String {
+    match &policy.source {
+        lmoe_model::checkpoint::CheckpointSource::Synthetic { .. } => "default".into(),
+        lmoe_model::checkpoint::CheckpointSource::File(p) => {
+            if *p == sim_policy_path() {
+                "sim".into()
+            } else {
+                p.display().to_string()
+            }
+        }
+        lmoe_model::checkpoint::CheckpointSource::Training { .. } => fallback.into(),
+    }
 }
 
 /// `default` (synthetic heads of the config matching the backbone: default or tiny), `sim`

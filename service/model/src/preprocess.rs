@@ -71,6 +71,21 @@ impl<'a> FrameRef<'a> {
         }
         Ok(())
     }
+
+    /// The pixels as packed RGB8 (`width * height * 3` bytes): rows without their padding,
+    /// BGR swapped. For a frame that passed [`validate`](Self::validate).
+    pub fn packed_rgb(&self) -> Vec<u8> {
+        let row = self.width * 3;
+        let mut out = Vec::with_capacity(row * self.height);
+        for y in 0..self.height {
+            let r = &self.data[y * self.stride..y * self.stride + row];
+            match self.format {
+                PixelFormat::Rgb8 => out.extend_from_slice(r),
+                PixelFormat::Bgr8 => out.extend(r.chunks_exact(3).flat_map(|p| [p[2], p[1], p[0]])),
+            }
+        }
+        out
+    }
 }
 
 /// `(left, top, width, height)` of the 10 views: whole frame, then the 3 x 3 grid row-major

@@ -5,6 +5,7 @@
 pub mod admission;
 pub mod live;
 pub mod metrics;
+pub mod record;
 
 use std::collections::{HashMap, VecDeque};
 use std::path::PathBuf;
@@ -59,6 +60,8 @@ pub struct Serve {
     /// 127.0.0.1; off by default.
     #[arg(long, value_name = "ADDR", value_parser = metrics::address)]
     pub metrics: Option<std::net::SocketAddr>,
+    #[command(flatten)]
+    pub record: record::RecordArgs,
     /// Tests only: a checkpoint load waits this long between opening the file and reading
     /// it, so a test can change the file during the load.
     #[arg(long, default_value = "0s", value_parser = crate::args::duration, hide = true)]
@@ -111,6 +114,8 @@ struct Server {
     turn: u64,
     /// `--metrics`: the Prometheus series this loop keeps up to date.
     metrics: Option<metrics::Metrics>,
+    /// `--record`: the recording thread's handle.
+    recorder: Option<record::Recorder>,
 }
 
 /// One step for the inference thread: everything it needs, owned.
@@ -131,6 +136,18 @@ struct InFlight {
     live: Arc<live::Live>,
     received: u64,
     header: lmoe_schema::FrameHeader,
+    /// With `--record`: the observation, copied before the frame could be replaced.
+    observed: Option<Observed>,
+}
+
+/// A request's inputs as the recorder keeps them.
+struct Observed {
+    rgb: Vec<u8>,
+    width: usize,
+    height: usize,
+    proprio: Vec<f32>,
+    instruction: String,
+    noise_seed: u64,
 }
 
 /// The inference thread: runs each job's step on the engine and wakes the server loop
@@ -205,6 +222,29 @@ impl Logged {
 
 pub fn run(a: Serve, stop: Arc<AtomicBool>) -> Result<()> {
     a.file.log();
+    // A recording directory in use is refused before anything is loaded or created.
+    let recorder = match &a.record.record {
+        Some(dir) => {
+            let base = record::Sidecar {
+                namespace: a.ns.namespace.clone(),
+                backbone: a.model.backbone.clone(),
+                backbone_precision: a.model.backbone_precision.name().into(),
+                device: a.model.device.clone(),
+                checkpoints: Vec::new(),
+                rows: 0,
+                dropped: 0,
+                stopped: None,
+                horizon: 0,
+                action_dim: 0,
+                proprio_dim: 0,
+                ddim_steps: 0,
+            };
+            let r = record::Recorder::start(&a.record, dir, base)?;
+            tracing::info!(dir = %dir.display(), "recording every OK chunk and its observation");
+            Some(r)
+        }
+        None => None,
+    };
     let (backbone, policy) = a.model.load()?;
     tracing::info!(backbone = %backbone.source, precision = %backbone.precision(), "backbone resident");
     tracing::info!(checkpoint = %policy.source, hash = format!("{:016x}", policy.content_hash), "checkpoint v1");
@@ -270,7 +310,13 @@ pub fn run(a: Serve, stop: Arc<AtomicBool>) -> Result<()> {
         turns: HashMap::new(),
         turn: 0,
         metrics,
+        recorder: None,
     };
+    if let Some(r) = recorder {
+        let live = s.models.live();
+        r.checkpoint(live.version, live.hash, crate::models::checkpoint_arg(&live.policy, &a.model.checkpoint));
+        s.recorder = Some(r);
+    }
 
     let ws = WaitSetBuilder::new()
         .signal_handling_mode(SignalHandlingMode::Disabled)
@@ -315,6 +361,12 @@ pub fn run(a: Serve, stop: Arc<AtomicBool>) -> Result<()> {
         }
     }
     s.shutdown();
+    if let Some(r) = s.recorder.take() {
+        match r.finish() {
+            Ok(sc) => tracing::info!(rows = sc.rows, dropped = sc.dropped, stopped = ?sc.stopped, "recording closed"),
+            Err(e) => tracing::warn!("the recording could not be closed: {e:#}"),
+        }
+    }
     tracing::info!(
         requests = s.counters.requests,
         ok = s.counters.responses_ok,
@@ -347,7 +399,16 @@ impl Server {
         while let Ok(done) = self.results.try_recv() {
             if let Some(f) = self.busy.take() {
                 let outcome = done.and_then(|(out, start, end)| Filled::new(&f.header, out, start, end));
-                self.respond(&f.req, &f.live, f.received, outcome);
+                let observation = match (&outcome, f.observed) {
+                    (Ok(filled), Some(o)) => Some(filled.observation(o, &f.live)),
+                    _ => None,
+                };
+                let delivered = self.respond(&f.req, &f.live, f.received, outcome);
+                if let (Some(r), Some(mut obs), Some(stamps)) = (&self.recorder, observation, delivered) {
+                    obs.request_id = f.req.payload().request_id;
+                    obs.stamps = stamps.as_array();
+                    r.record(obs);
+                }
             }
         }
         self.dispatch();
@@ -388,15 +449,17 @@ impl Server {
             let received = monotonic_ns();
             let live = self.models.live();
             match self.prepare(&req, received, &live) {
-                Ok((job, header)) => {
+                Ok((job, header, observed)) => {
                     if self.jobs.send(job).is_err() {
                         let e = Err((Status::Internal, "the inference thread has stopped".into()));
                         self.respond(&req, &live, received, e);
                         continue;
                     }
-                    self.busy = Some(InFlight { req, live, received, header });
+                    self.busy = Some(InFlight { req, live, received, header, observed });
                 }
-                Err(e) => self.respond(&req, &live, received, Err(e)),
+                Err(e) => {
+                    self.respond(&req, &live, received, Err(e));
+                }
             }
         }
     }
@@ -449,14 +512,15 @@ impl Server {
         self.counters.requests_waiting = self.waiting.len() as u64;
     }
 
-    /// Answer a request with a computed chunk or a refusal, and count it.
+    /// Answer a request with a computed chunk or a refusal, and count it; an OK chunk's
+    /// stamps as sent when it was delivered.
     fn respond(
         &mut self,
         req: &ActiveAct,
         live: &live::Live,
         received: u64,
         outcome: Result<Filled, (Status, String)>,
-    ) {
+    ) -> Option<lmoe_schema::StageStamps> {
         let status = match &outcome {
             Ok(_) => Status::Ok,
             Err((s, _)) => *s,
@@ -483,23 +547,29 @@ impl Server {
         });
         match sent {
             // A response to a client that let go meanwhile is delivered to nobody.
-            Ok(_) if !connected => self.counters.requests_abandoned += 1,
+            Ok(_) if !connected => {
+                self.counters.requests_abandoned += 1;
+                None
+            }
             Ok(at) => {
+                stamps.response_sent_ns = at;
+                if let Some(m) = &self.metrics {
+                    m.response(status, &stamps);
+                }
                 if status == Status::Ok {
                     self.counters.responses_ok += 1;
+                    Some(stamps)
                 } else {
                     self.counters.responses_error += 1;
                     tracing::debug!(status = status.name(), "request refused");
-                }
-                if let Some(m) = &self.metrics {
-                    stamps.response_sent_ns = at;
-                    m.response(status, &stamps);
+                    None
                 }
             }
             Err(e) => {
                 self.counters.requests_abandoned += 1;
                 self.counters.ipc_errors += 1;
                 self.logged.warn("answering a request (client gone?)", &e);
+                None
             }
         }
     }
@@ -511,7 +581,7 @@ impl Server {
         req: &ActiveAct,
         received: u64,
         live: &Arc<live::Live>,
-    ) -> Result<(Job, lmoe_schema::FrameHeader), (Status, String)> {
+    ) -> Result<(Job, lmoe_schema::FrameHeader, Option<Observed>), (Status, String)> {
         let frame = self.ports.latest_frame();
         let view = frame.map(|f| FrameView { header: *f.user_header(), payload_len: f.payload().len() });
         self.noise_counter += 1;
@@ -533,6 +603,14 @@ impl Server {
         let image =
             FrameRef { data: frame.payload(), width: info.width, height: info.height, stride: info.stride, format };
         let pixels = engine.preprocess(&image).map_err(refusal)?;
+        let observed = self.recorder.as_ref().filter(|r| r.wants()).map(|_| Observed {
+            rgb: image.packed_rgb(),
+            width: info.width,
+            height: info.height,
+            proprio: act.proprio.to_vec(),
+            instruction: act.instruction.to_string(),
+            noise_seed: admitted.noise_seed,
+        });
         let job = Job {
             live: live.clone(),
             pixels,
@@ -540,7 +618,7 @@ impl Server {
             proprio: act.proprio.to_vec(),
             seed: admitted.noise_seed,
         };
-        Ok((job, view.header))
+        Ok((job, view.header, observed))
     }
 
     fn status_response(&self) -> ControlResponse {
@@ -617,6 +695,11 @@ impl Server {
             Ok(v) => {
                 self.counters.swaps_ok += 1;
                 tracing::info!(ticket = d.ticket, version = v, "swap: live");
+                if let Some(r) = &self.recorder {
+                    let live = self.models.live();
+                    let arg = crate::models::checkpoint_arg(&live.policy, &live.source);
+                    r.checkpoint(live.version, live.hash, arg);
+                }
             }
             Err((s, why)) => {
                 self.counters.swaps_failed += 1;
@@ -715,6 +798,29 @@ impl Filled {
             stamps: [pre_done.min(done), vis_done.min(done), lcvr_done.min(done), done],
             out,
         })
+    }
+
+    /// The recorder's record of this chunk and its inputs (request id and stamps are
+    /// filled in once it is sent).
+    fn observation(&self, o: Observed, live: &live::Live) -> record::Observation {
+        let out = &self.out;
+        record::Observation {
+            rgb: o.rgb,
+            width: o.width,
+            height: o.height,
+            proprio: o.proprio,
+            instruction: o.instruction,
+            noise_seed: o.noise_seed,
+            actions: out.actions.clone(),
+            horizon: out.horizon,
+            action_dim: out.action_dim,
+            experts: out.steps.iter().map(|s| s.expert as u32).collect(),
+            version: live.version,
+            hash: live.hash,
+            request_id: 0,
+            frame_sequence: self.frame_sequence,
+            stamps: [0; 9],
+        }
     }
 
     fn write(self, c: &mut ActionChunk) {
