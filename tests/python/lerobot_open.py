@@ -1,10 +1,15 @@
-"""Open an lmoe recording with the LeRobot library and print what it sees (one JSON line).
+"""Open an lmoe recording with the LeRobot library (0.4, LeRobotDataset v3) and print what it
+sees (one JSON line).
 
 usage: lerobot_open.py DIR
 """
 
 import json
+import os
 import sys
+
+# A local dataset: never ask the Hugging Face hub (offline machines, CI).
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 

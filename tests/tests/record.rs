@@ -12,9 +12,10 @@ use lmoe_tests::{
     TempDir,
 };
 
-/// Python with pyarrow; optional on a user's machine, required where LMOE_REQUIRE_PYTHON is set.
-fn python_with(module: &str, required: bool) -> Option<String> {
-    let py = std::env::var("LMOE_PYTHON").unwrap_or_else(|_| "python3".into());
+/// A Python (`$var`, else LMOE_PYTHON, else python3) that imports `module`; optional on a
+/// user's machine, a failure where `required`.
+fn python_with(var: &str, module: &str, required: bool) -> Option<String> {
+    let py = std::env::var(var).or_else(|_| std::env::var("LMOE_PYTHON")).unwrap_or_else(|_| "python3".into());
     let ok = Command::new(&py).args(["-c", &format!("import {module}")]).output().is_ok_and(|o| o.status.success());
     if ok {
         return Some(py);
@@ -63,7 +64,7 @@ fn thirty_seconds_of_the_tiny_demo_replay_bit_for_bit() {
     assert!(sidecar["stopped"].is_null());
 
     // The recording holds exactly what the robot received (read back with pyarrow).
-    if let Some(py) = python_with("pyarrow", std::env::var("LMOE_REQUIRE_PYTHON").is_ok()) {
+    if let Some(py) = python_with("LMOE_PYTHON", "pyarrow", std::env::var("LMOE_REQUIRE_PYTHON").is_ok()) {
         let o = Command::new(py).arg(repo_root().join("tests/python/recording_check.py")).arg(&rec).output().unwrap();
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
         let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
@@ -105,13 +106,17 @@ fn thirty_seconds_of_the_tiny_demo_replay_bit_for_bit() {
     let (ok, out, _) = run_lmoe(&["replay", rec.to_str().unwrap(), "--checkpoint", other.to_str().unwrap()], &[]);
     assert!(ok && out.contains("0 bit-identical") && out.contains("mean |diff|"), "the table:\n{out}");
 
-    // The LeRobot library, where it is installed.
-    if let Some(py) = python_with("lerobot", std::env::var("LMOE_REQUIRE_LEROBOT").is_ok()) {
+    // The LeRobot library, where it is installed (it needs torch, so CI has none;
+    // LMOE_LEROBOT_PYTHON names an interpreter that has it, LMOE_REQUIRE_LEROBOT=1 requires it).
+    if let Some(py) = python_with("LMOE_LEROBOT_PYTHON", "lerobot", std::env::var("LMOE_REQUIRE_LEROBOT").is_ok()) {
         let o = Command::new(py).arg(repo_root().join("tests/python/lerobot_open.py")).arg(&rec).output().unwrap();
         assert!(o.status.success(), "LeRobot cannot open the recording: {}", String::from_utf8_lossy(&o.stderr));
         let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
         assert_eq!(v["len"], rows);
         assert_eq!(v["image_shape"], serde_json::json!([3, 480, 640]));
+        assert_eq!(v["task"], "pick up the red block and place it in the bowl");
+        let feats = v["features"].as_array().unwrap();
+        assert!(feats.iter().any(|f| f == "lmoe.chunk") && feats.iter().any(|f| f == "observation.state"), "{v}");
     }
 }
 
