@@ -50,6 +50,7 @@
 #define LMOE_STATUS_SWAP_BUSY 43u
 #define LMOE_STATUS_SHUTTING_DOWN 50u
 #define LMOE_STATUS_INTERNAL 51u
+#define LMOE_STATUS_UNREACHABLE 52u
 
 /* Services of namespace NS (1 to 64 characters of [A-Za-z0-9_-], parts joined by '/').
  * The policy server CREATES all five with the settings below; every other peer only OPENS

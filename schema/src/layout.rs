@@ -126,6 +126,27 @@ mod tests {
         }
     }
 
+    /// A message crosses a byte link as its bytes and comes back equal; any other length
+    /// is refused.
+    #[test]
+    fn pod_bytes_round_trip_and_wrong_lengths_are_refused() {
+        use crate::{ActRequest, ActionChunk, Pod};
+        let mut r = ActRequest::zeroed();
+        r.request_id = 0x0123_4567_89ab_cdef;
+        r.set_instruction("stack the cubes").unwrap();
+        let b = r.as_bytes().to_vec();
+        assert_eq!(b.len(), 704);
+        let back = ActRequest::from_bytes(&b).unwrap();
+        assert_eq!(back.as_bytes(), r.as_bytes());
+        assert_eq!(back.request_id, r.request_id);
+        assert!(ActRequest::from_bytes(&b[1..]).is_none());
+        assert!(ActionChunk::from_bytes(&b).is_none());
+        // Unaligned input is fine.
+        let mut shifted = vec![0u8];
+        shifted.extend_from_slice(&b);
+        assert_eq!(ActRequest::from_bytes(&shifted[1..]).unwrap().request_id, r.request_id);
+    }
+
     #[test]
     fn some_offsets_are_pinned() {
         let off = |t: &str, f: &str| {

@@ -62,16 +62,33 @@ pub const MAX_RECORD_TEXT: usize = 192;
 /// Load records returned by a status request (newest last).
 pub const MAX_HISTORY: usize = 16;
 
-/// Types for which all-zero bytes are a valid value, so a loaned, uninitialised sample can
-/// be zeroed in place instead of built on the stack and copied.
+/// Types for which all-zero bytes (indeed any bytes) are a valid value, so a loaned,
+/// uninitialised sample can be zeroed in place instead of built on the stack and copied,
+/// and a message can cross a byte link (`lmoe bridge`) as its bytes.
 ///
 /// # Safety
-/// Implement only for `#[repr(C)]` types made of integers, floats and arrays of them.
+/// Implement only for `#[repr(C)]` types made of integers, floats and arrays of them, with
+/// no padding (the layout tests check every field's offset).
 pub unsafe trait Pod: Sized + Copy {
     /// The all-zero value.
     fn zeroed() -> Self {
         // SAFETY: the trait's contract says all-zero bytes are a valid value.
         unsafe { core::mem::zeroed() }
+    }
+
+    /// The value's bytes, as they lie in shared memory.
+    fn as_bytes(&self) -> &[u8] {
+        // SAFETY: a Pod type has no padding, so all its size_of bytes are initialised.
+        unsafe { core::slice::from_raw_parts((self as *const Self).cast::<u8>(), core::mem::size_of::<Self>()) }
+    }
+
+    /// A value from exactly `size_of::<Self>()` bytes; `None` for any other length. The
+    /// value still has to be validated like any message.
+    fn from_bytes(b: &[u8]) -> Option<Self> {
+        // SAFETY: the length is checked, any bytes are a valid value (the contract), and
+        // the read tolerates any alignment.
+        (b.len() == core::mem::size_of::<Self>())
+            .then(|| unsafe { core::ptr::read_unaligned(b.as_ptr().cast::<Self>()) })
     }
 }
 
@@ -154,10 +171,13 @@ pub enum Status {
     ShuttingDown = 50,
     /// A bug or resource failure inside the server.
     Internal = 51,
+    /// A bridge (`lmoe bridge`) could not reach the policy server's host in time: the link is
+    /// down, or the other bridge or its server is not running.
+    Unreachable = 52,
 }
 
 impl Status {
-    pub const ALL: [Status; 16] = [
+    pub const ALL: [Status; 17] = [
         Status::Ok,
         Status::Accepted,
         Status::NoFrame,
@@ -174,6 +194,7 @@ impl Status {
         Status::SwapBusy,
         Status::ShuttingDown,
         Status::Internal,
+        Status::Unreachable,
     ];
 
     pub fn code(self) -> u32 {
@@ -203,6 +224,7 @@ impl Status {
             Status::SwapBusy => "swap_busy",
             Status::ShuttingDown => "shutting_down",
             Status::Internal => "internal",
+            Status::Unreachable => "unreachable",
         }
     }
 }

@@ -2,6 +2,7 @@
 //! on stderr and exits with status 1.
 
 mod args;
+mod bridge;
 mod camera;
 mod chaos;
 mod commands;
@@ -62,6 +63,8 @@ enum Command {
     /// Recompute a `train-golden` file's training step and compare every loss, gradient
     /// and MGDA term with the reference.
     TrainCheck(train::TrainCheck),
+    /// Join a robot's host and a server's host over Zenoh: run one on each side.
+    Bridge(bridge::Bridge),
     /// Re-run the requests of a `serve --record` recording: bit for bit on the checkpoints
     /// that served them, or against another checkpoint (an offline A/B).
     Replay(replay::Replay),
@@ -109,6 +112,7 @@ fn main() {
         Command::Chaos(a) => chaos::run(a, stop_flag()),
         Command::Sim(a) => sim::run(a, stop_flag()),
         Command::Replay(a) => replay::run(a),
+        Command::Bridge(a) => bridge::run(a, stop_flag()),
         Command::Train(a) => train::train(a, stop_flag()),
         Command::TrainCheck(a) => train::train_check(a),
     };

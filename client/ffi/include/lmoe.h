@@ -83,6 +83,8 @@
 
 #define LMOE_STATUS_SHUTTING_DOWN 50
 
+#define LMOE_STATUS_UNREACHABLE 52
+
 /**
  * `lmoe_swap_result.final_status` when the final answer was not waited for.
  */

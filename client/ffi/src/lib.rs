@@ -94,6 +94,7 @@ pub const LMOE_STATUS_BAD_CHECKPOINT: u32 = 41;
 pub const LMOE_STATUS_PATH_NOT_ALLOWED: u32 = 42;
 pub const LMOE_STATUS_SWAP_BUSY: u32 = 43;
 pub const LMOE_STATUS_SHUTTING_DOWN: u32 = 50;
+pub const LMOE_STATUS_UNREACHABLE: u32 = 52;
 /// `lmoe_swap_result.final_status` when the final answer was not waited for.
 pub const LMOE_STATUS_NONE: u32 = 0xFFFF_FFFF;
 
@@ -954,6 +955,7 @@ mod tests {
             (LMOE_STATUS_PATH_NOT_ALLOWED, Status::PathNotAllowed),
             (LMOE_STATUS_SWAP_BUSY, Status::SwapBusy),
             (LMOE_STATUS_SHUTTING_DOWN, Status::ShuttingDown),
+            (LMOE_STATUS_UNREACHABLE, Status::Unreachable),
         ] {
             assert_eq!(c, s.code(), "{}", s.name());
         }

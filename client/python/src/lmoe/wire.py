@@ -34,6 +34,7 @@ STATUS = {
     20: "bad_proprio", 21: "bad_instruction", 22: "bad_request", 23: "protocol_mismatch",
     30: "model_failure", 40: "unknown_operation", 41: "bad_checkpoint",
     42: "path_not_allowed", 43: "swap_busy", 50: "shutting_down", 51: "internal",
+    52: "unreachable",
 }
 
 WAKE_FRAME = 1

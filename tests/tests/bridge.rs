@@ -1,0 +1,200 @@
+//! `lmoe bridge`: two bridges on this machine (two namespaces, Zenoh over loopback TCP)
+//! stand between an unchanged camera and robot and a server. The robot's chunks equal
+//! `lmoe infer` on the camera's image; status and swap cross too; killing and restarting
+//! each bridge, and the server, gives `unreachable` answers or transport errors within the
+//! deadline, never a hang, and OK chunks again once the process is back.
+
+use std::net::TcpListener;
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use lmoe_client::{ActQuery, ClientError, ControlClient, Peer, PolicyClient};
+use lmoe_schema::Status;
+use lmoe_tests::{
+    actions_diff, camera_on, fixture, infer_tiny, proprio_text, read_jsonl, run_lmoe, tiny_server,
+    two_tiny_checkpoints, unique_namespace, wait_for_server, Proc, TempDir,
+};
+
+const INSTR: &str = "pick up the red block and place it in the bowl";
+
+fn free_port() -> u16 {
+    TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+struct Link {
+    server_ns: String,
+    robot_ns: String,
+    endpoint: String,
+    key: String,
+}
+
+impl Link {
+    fn new(tag: &str) -> Self {
+        let port = free_port();
+        Self {
+            server_ns: unique_namespace(&format!("{tag}-srv")),
+            robot_ns: unique_namespace(&format!("{tag}-rob")),
+            endpoint: format!("tcp/127.0.0.1:{port}"),
+            key: format!("lmoe/test/{port}"),
+        }
+    }
+
+    fn server_bridge(&self, logs: &Path, name: &str) -> Proc {
+        let args = [
+            "bridge",
+            "--side",
+            "server",
+            "--namespace",
+            &self.server_ns,
+            "--listen",
+            &self.endpoint,
+            "--key",
+            &self.key,
+        ];
+        Proc::lmoe(name, &[&args[..], &["--timeout", "3s"]].concat(), logs)
+    }
+
+    fn robot_bridge(&self, logs: &Path, name: &str) -> Proc {
+        let args = [
+            "bridge",
+            "--side",
+            "robot",
+            "--namespace",
+            &self.robot_ns,
+            "--connect",
+            &self.endpoint,
+            "--key",
+            &self.key,
+        ];
+        let p = Proc::lmoe(name, &[&args[..], &["--timeout", "3s"]].concat(), logs);
+        // Status crosses both bridges once the link is up.
+        wait_for_server(&self.robot_ns, Duration::from_secs(60));
+        p
+    }
+}
+
+/// One request through the link: its status, or the client error's kind.
+fn ask(policy: &mut PolicyClient<'_>) -> Result<(Status, String), String> {
+    let proprio = [0.1f32, -0.2, 0.3, 0.0, 0.0, 0.5, -1.0];
+    let mut q = ActQuery::new(INSTR, &proprio);
+    q.noise_seed = Some(9);
+    match policy.request(&q, Duration::from_secs(6)) {
+        Ok(r) => Ok((r.status, r.chunk.error_text().to_string())),
+        Err(ClientError::Timeout { .. }) => Err("timeout".into()),
+        Err(ClientError::ServerGone { .. }) => Err("server_gone".into()),
+        Err(ClientError::NoServer { .. }) => Err("no_server".into()),
+        Err(e) => Err(e.to_string()),
+    }
+}
+
+fn until_ok(policy: &mut PolicyClient<'_>, what: &str) {
+    let end = Instant::now() + Duration::from_secs(60);
+    loop {
+        if let Ok((Status::Ok, _)) = ask(policy) {
+            return;
+        }
+        assert!(Instant::now() < end, "{what}: no OK chunk within 60 s");
+        std::thread::sleep(Duration::from_millis(200));
+    }
+}
+
+#[test]
+fn an_unchanged_camera_and_robot_across_two_bridges_get_what_infer_computes() {
+    let tmp = TempDir::new("bridge");
+    let logs = tmp.path();
+    let link = Link::new("br");
+    let ck = tmp.path().join("ck");
+    two_tiny_checkpoints(&ck, (41, 42));
+    let _server = tiny_server(&link.server_ns, &["--checkpoint-dir", ck.to_str().unwrap()], logs);
+    let _sb = link.server_bridge(logs, "bridge-server");
+    let _rb = link.robot_bridge(logs, "bridge-robot");
+    let frame = fixture("tiny").join("frame.png");
+    // camera_on waits until the server, across the link, has counted a frame.
+    let _camera = camera_on(&link.robot_ns, &frame, "30", logs);
+    let ledger = tmp.path().join("ledger.jsonl");
+    let args =
+        ["robot", "--namespace", &link.robot_ns, "--requests", "5", "--noise-seed", "100", "--instruction", INSTR];
+    let mut robot = Proc::lmoe("robot", &[&args[..], &["--ledger", ledger.to_str().unwrap()]].concat(), logs);
+    assert!(robot.wait_timeout(Duration::from_secs(120)).expect("robot finished").success());
+    let rows = read_jsonl(&ledger);
+    assert_eq!(rows.len(), 5);
+    for (i, r) in rows.iter().enumerate() {
+        assert_eq!(r["status"], "ok", "{r}");
+        let want = infer_tiny(None, &frame, INSTR, &proprio_text(&r["proprio"]), 100 + i as u64);
+        let d = actions_diff(&r["actions"], &want["actions"]);
+        assert!(d < 1e-5, "chunk {i} differs from infer by {d}");
+        // The stamps are in the robot host's clock: the request went out before the chunk
+        // came back, and the frame was captured before the request was answered.
+        let s: Vec<u64> = r["stamps_ns"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap()).collect();
+        assert!(s[2] < s[9] && s[0] < s[8], "{s:?}");
+    }
+    // Control crosses too: a swap on the server's host, by the name it has there.
+    let peer = Peer::new(&link.robot_ns, "bridge-test").unwrap();
+    let ctl = ControlClient::new(&peer).unwrap();
+    let out = ctl.swap("a.safetensors", true, Duration::from_secs(60)).unwrap();
+    let last = out.last.as_ref().unwrap_or_else(|| panic!("only one answer: {}", out.first.message_text()));
+    assert_eq!(last.status(), Some(Status::Ok), "{}", last.message_text());
+    assert_eq!(ctl.status(Duration::from_secs(10)).unwrap().live_version, 2);
+    let (ok, out, err) = run_lmoe(&["status", "--check", "--namespace", &link.robot_ns], &[]);
+    assert!(ok && out.contains("checkpoint version 2"), "{out}{err}");
+}
+
+#[test]
+fn killed_bridges_and_server_give_unreachable_or_errors_in_time_then_ok_again() {
+    let tmp = TempDir::new("bridge-faults");
+    let logs = tmp.path();
+    let link = Link::new("brf");
+    let mut server = tiny_server(&link.server_ns, &["--max-frame-age", "60000ms"], logs);
+    let mut sb = link.server_bridge(logs, "bridge-server-1");
+    let mut rb = link.robot_bridge(logs, "bridge-robot-1");
+    let _camera = camera_on(&link.robot_ns, &fixture("tiny").join("frame.png"), "30", logs);
+    let peer = Peer::new(&link.robot_ns, "bridge-faults").unwrap();
+    let mut policy = PolicyClient::new(&peer).unwrap();
+    until_ok(&mut policy, "at start");
+
+    // 1. The server host's bridge dies: the robot side answers `unreachable` at its deadline.
+    sb.signal(libc::SIGKILL);
+    let _ = sb.wait_timeout(Duration::from_secs(10));
+    let t = Instant::now();
+    let got = ask(&mut policy);
+    assert!(t.elapsed() < Duration::from_secs(6), "answered in {:?}", t.elapsed());
+    match got {
+        Ok((Status::Unreachable, msg)) => assert!(msg.contains("no answer from the server's host"), "{msg}"),
+        other => panic!("with the server's bridge dead: {other:?}"),
+    }
+    let _sb2 = link.server_bridge(logs, "bridge-server-2");
+    until_ok(&mut policy, "after the server's bridge restarted");
+
+    // 2. The robot host's bridge dies: the robot's own client notices (server gone or a
+    // timeout), and finds the restarted bridge by itself.
+    rb.signal(libc::SIGKILL);
+    let _ = rb.wait_timeout(Duration::from_secs(10));
+    let t = Instant::now();
+    let got = ask(&mut policy);
+    assert!(t.elapsed() < Duration::from_secs(8), "answered in {:?}", t.elapsed());
+    assert!(matches!(got.as_ref().map_err(|e| e.as_str()), Err("server_gone" | "timeout" | "no_server")), "{got:?}");
+    let _rb2 = link.robot_bridge(logs, "bridge-robot-2");
+    until_ok(&mut policy, "after the robot's bridge restarted");
+
+    // 3. The server dies: the server host's bridge answers for it.
+    server.signal(libc::SIGKILL);
+    let _ = server.wait_timeout(Duration::from_secs(10));
+    let t = Instant::now();
+    let got = ask(&mut policy);
+    assert!(t.elapsed() < Duration::from_secs(8), "answered in {:?}", t.elapsed());
+    match got {
+        Ok((Status::Unreachable, msg)) => assert!(msg.contains("bridge (server host"), "{msg}"),
+        other => panic!("with the server dead: {other:?}"),
+    }
+    let _server2 = tiny_server(&link.server_ns, &["--max-frame-age", "60000ms"], logs);
+    until_ok(&mut policy, "after the server restarted");
+}
+
+#[test]
+fn a_plain_tcp_endpoint_beyond_loopback_is_refused() {
+    let (ok, _, err) = run_lmoe(&["bridge", "--side", "server", "--listen", "tcp/0.0.0.0:7447"], &[]);
+    assert!(!ok && err.contains("not loopback") && err.contains("tls/"), "{err}");
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
+    let (ok, _, err) = run_lmoe(&["bridge", "--side", "robot"], &[]);
+    assert!(!ok && err.contains("give --listen or --connect"), "{err}");
+}
