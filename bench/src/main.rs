@@ -10,6 +10,7 @@ static GLOBAL: heap::Counting = heap::Counting;
 
 mod ab;
 mod all;
+mod bridge;
 mod chaos;
 mod ffi;
 mod kernels;
@@ -61,6 +62,9 @@ enum Cmd {
     Sim(sim::SimArgs),
     /// A tiny server under random hostile peers (`lmoe chaos`) for minutes: it must survive.
     Chaos(chaos::ChaosArgs),
+    /// Two `lmoe bridge`s over loopback: frame delivery and request overhead next to the
+    /// local iceoryx2 path and a plain TCP copy.
+    Bridge(bridge::BridgeArgs),
     /// (internal) The receiving side of `transport`.
     #[command(hide = true)]
     Sink(transport::SinkArgs),
@@ -85,6 +89,7 @@ fn main() {
         Cmd::Sim(a) => sim::sim(&a),
         Cmd::Status(a) => status::status(&a),
         Cmd::Sink(a) => transport::sink(a),
+        Cmd::Bridge(a) => bridge::bridge(&a).map(|_| ()),
     };
     if let Err(e) = r {
         eprintln!("lmoe-bench: error: {e}");

@@ -1,0 +1,273 @@
+//! `lmoe-bench bridge`: what two `lmoe bridge`s over loopback TCP cost, next to the local
+//! iceoryx2 path and a plain TCP copy of the same bytes, in one run.
+//!
+//! - Frames: publish on the robot's host (a camera in namespace R) to visible in the
+//!   server's namespace S (the `sink` child holds S's server ports), through the two
+//!   bridges; against the same publish to visible within one namespace, and against the
+//!   same bytes sent over one loopback TCP connection.
+//! - Requests: a tiny server, a camera and a robot (`--requests N`), locally and through the
+//!   bridges; the overhead is the robot's end-to-end latency minus the server's own time
+//!   (received to sent), from the robot's ledger.
+//!
+//! On one host the true clock offset is 0, so the bridged frame latencies include the
+//! offset estimate's error (the bridges print it; microseconds here).
+
+use std::io::{Read, Write};
+use std::net::{TcpListener, TcpStream};
+use std::process::{Command, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use lmoe_client::{monotonic_ns, CameraPublisher, FrameGeometry, Peer};
+use lmoe_schema::PixelFormat;
+use serde::Serialize;
+
+use crate::results::{LedgerLine, PctUs};
+use crate::transport::{collect, parse_sizes, spawn_sink, SinkMode};
+use crate::util::{pct_us, spawn_lmoe, start_server, Kid};
+
+#[derive(clap::Args, Clone)]
+pub struct BridgeArgs {
+    /// Frames per size and path.
+    #[arg(long, default_value_t = 300)]
+    pub frames: usize,
+    /// Camera rate (frames per second).
+    #[arg(long, default_value_t = 30.0)]
+    pub rate: f64,
+    #[arg(long, default_value = "640x480,1920x1080")]
+    pub sizes: String,
+    /// Requests per path.
+    #[arg(long, default_value_t = 300)]
+    pub requests: u64,
+    /// Also write the result as JSON here.
+    #[arg(long)]
+    pub json: Option<std::path::PathBuf>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct BridgeFrameRow {
+    pub width: u32,
+    pub height: u32,
+    pub iceoryx2: PctUs,
+    pub tcp_copy: PctUs,
+    pub bridged: PctUs,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct BridgeRrRow {
+    pub path: String,
+    pub overhead: PctUs,
+    pub end_to_end: PctUs,
+    pub not_ok: u64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct BridgeResult {
+    pub frames: Vec<BridgeFrameRow>,
+    pub requests: Vec<BridgeRrRow>,
+}
+
+fn free_port() -> Result<u16, String> {
+    Ok(TcpListener::bind("127.0.0.1:0").map_err(|e| e.to_string())?.local_addr().map_err(|e| e.to_string())?.port())
+}
+
+/// The two bridges of one link: (server side in `server_ns`, robot side in `robot_ns`).
+fn bridges(server_ns: &str, robot_ns: &str) -> Result<(Kid, Kid), String> {
+    let port = free_port()?;
+    let ep = format!("tcp/127.0.0.1:{port}");
+    let key = format!("lmoe/bench/{port}");
+    let s = spawn_lmoe(&["bridge", "--side", "server", "--namespace", server_ns, "--listen", &ep, "--key", &key])?;
+    let r = spawn_lmoe(&["bridge", "--side", "robot", "--namespace", robot_ns, "--connect", &ep, "--key", &key])?;
+    Ok((s, r))
+}
+
+fn pace(start: Instant, i: usize, rate: f64) {
+    let next = start + Duration::from_secs_f64(i as f64 / rate);
+    if let Some(d) = next.checked_duration_since(Instant::now()) {
+        std::thread::sleep(d);
+    }
+}
+
+/// Publish frames into `ns` at `rate` until `done` (at most `max`).
+fn publish_until(ns: &str, w: u32, h: u32, rate: f64, max: usize, done: &AtomicBool) -> Result<(), String> {
+    let geom = FrameGeometry::packed(w, h, PixelFormat::Rgb8);
+    let peer = Peer::new(ns, "bench-camera").map_err(|e| e.to_string())?;
+    let end = Instant::now() + Duration::from_secs(30);
+    let mut cam = loop {
+        match CameraPublisher::new(&peer, geom.bytes()) {
+            Ok(c) => break c,
+            Err(_) if Instant::now() < end => std::thread::sleep(Duration::from_millis(100)),
+            Err(e) => return Err(format!("camera in {ns}: {e}")),
+        }
+    };
+    let start = Instant::now();
+    for i in 0..max {
+        if done.load(Ordering::SeqCst) {
+            break;
+        }
+        pace(start, i, rate);
+        cam.publish(geom, None, |buf| {
+            buf[0].write(i as u8);
+        })
+        .map_err(|e| e.to_string())?;
+    }
+    Ok(())
+}
+
+/// Frames from a camera in one namespace to the sink in another (or the same).
+fn frames_via(sink_ns: &str, camera_ns: &str, w: u32, h: u32, a: &BridgeArgs) -> Result<Vec<u64>, String> {
+    let bytes = (w * h * 3) as usize;
+    let (kid, r) = spawn_sink(SinkMode::Iox, sink_ns, a.frames, bytes, false)?;
+    let done = Arc::new(AtomicBool::new(false));
+    let (d, ns, rate, max) = (done.clone(), camera_ns.to_string(), a.rate, a.frames * 3 + 60);
+    let publisher = std::thread::spawn(move || publish_until(&ns, w, h, rate, max, &d));
+    let out = collect(kid, r);
+    done.store(true, Ordering::SeqCst);
+    publisher.join().map_err(|_| "publisher panicked")??;
+    out
+}
+
+/// The same bytes over one loopback TCP connection (sender here, receiver a thread).
+fn tcp_frames(bytes: usize, a: &BridgeArgs) -> Result<Vec<u64>, String> {
+    let listener = TcpListener::bind("127.0.0.1:0").map_err(|e| e.to_string())?;
+    let addr = listener.local_addr().map_err(|e| e.to_string())?;
+    let n = a.frames;
+    let rx = std::thread::spawn(move || -> Result<Vec<u64>, String> {
+        let (mut c, _) = listener.accept().map_err(|e| e.to_string())?;
+        c.set_nodelay(true).map_err(|e| e.to_string())?;
+        let mut buf = vec![0u8; bytes + 8];
+        let mut lat = Vec::with_capacity(n);
+        for _ in 0..n {
+            c.read_exact(&mut buf).map_err(|e| e.to_string())?;
+            let sent = u64::from_le_bytes(buf[..8].try_into().expect("8 bytes"));
+            lat.push(monotonic_ns().saturating_sub(sent));
+        }
+        Ok(lat)
+    });
+    let mut c = TcpStream::connect(addr).map_err(|e| e.to_string())?;
+    c.set_nodelay(true).map_err(|e| e.to_string())?;
+    let mut frame = vec![7u8; bytes + 8];
+    let start = Instant::now();
+    for i in 0..n {
+        pace(start, i, a.rate);
+        frame[8] = i as u8;
+        frame[..8].copy_from_slice(&monotonic_ns().to_le_bytes());
+        c.write_all(&frame).map_err(|e| e.to_string())?;
+    }
+    rx.join().map_err(|_| "tcp receiver panicked")?
+}
+
+/// A tiny-model robot run in `robot_ns` (a camera there too): its ledger's overhead and
+/// end-to-end latency.
+fn requests_via(robot_ns: &str, a: &BridgeArgs, path: &str) -> Result<BridgeRrRow, String> {
+    let mut camera = spawn_lmoe(&["camera", "--namespace", robot_ns, "--fps", "30"])?;
+    std::thread::sleep(Duration::from_millis(800));
+    let ledger = std::env::temp_dir().join(format!("lmoe-bench-bridge-{}-{path}.jsonl", std::process::id()));
+    let st = Command::new(crate::util::lmoe_exe()?)
+        .args(["robot", "--namespace", robot_ns, "--requests", &a.requests.to_string(), "--ledger"])
+        .arg(&ledger)
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::null())
+        .status()
+        .map_err(|e| format!("robot: {e}"))?;
+    camera.stop(Duration::from_secs(5));
+    if !st.success() {
+        return Err(format!("the robot failed ({path})"));
+    }
+    let text = std::fs::read_to_string(&ledger).map_err(|e| format!("ledger: {e}"))?;
+    let _ = std::fs::remove_file(&ledger);
+    let (mut over, mut e2e, mut not_ok) = (vec![], vec![], 0);
+    for l in text.lines() {
+        let v = LedgerLine::parse(l)?;
+        if !v.is_ok() {
+            not_ok += 1;
+            continue;
+        }
+        let s = v.stamps_ns;
+        let total = s[9].saturating_sub(s[2]);
+        over.push(total.saturating_sub(s[8].saturating_sub(s[3])));
+        e2e.push(total);
+    }
+    Ok(BridgeRrRow { path: path.into(), overhead: pct_us(&over).into(), end_to_end: pct_us(&e2e).into(), not_ok })
+}
+
+pub fn bridge(a: &BridgeArgs) -> Result<BridgeResult, String> {
+    let pid = std::process::id();
+    let mut frames = Vec::new();
+    println!("frames, publish -> visible to the server, {} per path at {} Hz", a.frames, a.rate);
+    println!("{:<12} {:<34} {:>10} {:>10} {:>10}", "frame", "path", "p50 µs", "p99 µs", "max µs");
+    for (w, h) in parse_sizes(&a.sizes)? {
+        let local_ns = format!("benchbrl{w}-{pid}");
+        let iox = pct_us(&frames_via(&local_ns, &local_ns, w, h, a)?);
+        let tcp = pct_us(&tcp_frames((w * h * 3) as usize, a)?);
+        let (s_ns, r_ns) = (format!("benchbrs{w}-{pid}"), format!("benchbrr{w}-{pid}"));
+        let (mut sb, mut rb) = bridges(&s_ns, &r_ns)?;
+        let bridged = frames_via(&s_ns, &r_ns, w, h, a);
+        rb.stop(Duration::from_secs(5));
+        sb.stop(Duration::from_secs(5));
+        let bridged = pct_us(&bridged?);
+        for (name, p) in [
+            ("iceoryx2, one namespace", iox),
+            ("TCP copy, loopback", tcp),
+            ("two bridges (Zenoh, loopback TCP)", bridged),
+        ] {
+            println!("{:<12} {:<34} {:>10.1} {:>10.1} {:>10.1}", format!("{w}x{h}x3"), name, p.p50, p.p99, p.max);
+        }
+        println!(
+            "{:<12} bridged / TCP copy: p50 {:.1}x, p99 {:.1}x; bridged / iceoryx2: p50 {:.1}x",
+            "",
+            bridged.p50 / tcp.p50.max(1e-3),
+            bridged.p99 / tcp.p99.max(1e-3),
+            bridged.p50 / iox.p50.max(1e-3)
+        );
+        frames.push(BridgeFrameRow {
+            width: w,
+            height: h,
+            iceoryx2: iox.into(),
+            tcp_copy: tcp.into(),
+            bridged: bridged.into(),
+        });
+    }
+
+    let mut requests = Vec::new();
+    let local = format!("benchbrq-{pid}");
+    let mut server = start_server(&local, "tiny", &[])?;
+    requests.push(requests_via(&local, a, "local iceoryx2")?);
+    server.stop(Duration::from_secs(5));
+    let (s_ns, r_ns) = (format!("benchbrqs-{pid}"), format!("benchbrqr-{pid}"));
+    let mut server = start_server(&s_ns, "tiny", &[])?;
+    let (mut sb, mut rb) = bridges(&s_ns, &r_ns)?;
+    // The link is up once a status request crosses it.
+    let peer = Peer::new(&r_ns, "bench-bridge").map_err(|e| e.to_string())?;
+    let ctl = lmoe_client::ControlClient::new(&peer).map_err(|e| e.to_string())?;
+    let end = Instant::now() + Duration::from_secs(60);
+    while ctl.status(Duration::from_secs(2)).is_err() {
+        if Instant::now() > end {
+            return Err("the bridged link did not come up in 60 s".into());
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let bridged = requests_via(&r_ns, a, "two bridges");
+    rb.stop(Duration::from_secs(5));
+    sb.stop(Duration::from_secs(5));
+    server.stop(Duration::from_secs(5));
+    requests.push(bridged?);
+    println!("\nrequest-response, tiny model, {} requests per path: overhead = end to end - server time", a.requests);
+    println!(
+        "{:<18} {:>14} {:>14} {:>14} {:>14} {:>7}",
+        "path", "overhead p50", "overhead p99", "e2e p50", "e2e p99", "not ok"
+    );
+    for r in &requests {
+        println!(
+            "{:<18} {:>11.1} µs {:>11.1} µs {:>11.1} µs {:>11.1} µs {:>7}",
+            r.path, r.overhead.p50_us, r.overhead.p99_us, r.end_to_end.p50_us, r.end_to_end.p99_us, r.not_ok
+        );
+    }
+    let res = BridgeResult { frames, requests };
+    if let Some(p) = &a.json {
+        let j = serde_json::to_string_pretty(&res).map_err(|e| e.to_string())?;
+        std::fs::write(p, j + "\n").map_err(|e| format!("{}: {e}", p.display()))?;
+    }
+    Ok(res)
+}
