@@ -14,7 +14,6 @@
 
 use std::io::{Read, Write};
 use std::net::{TcpListener, TcpStream};
-use std::process::{Command, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -23,8 +22,8 @@ use lmoe_client::{monotonic_ns, CameraPublisher, FrameGeometry, Peer};
 use lmoe_schema::PixelFormat;
 use serde::Serialize;
 
-use crate::results::{LedgerLine, PctUs};
-use crate::transport::{collect, parse_sizes, spawn_sink, SinkMode};
+use crate::results::PctUs;
+use crate::transport::{collect, parse_sizes, robot_run, spawn_sink, SinkMode};
 use crate::util::{pct_us, spawn_lmoe, start_server, Kid};
 
 #[derive(clap::Args, Clone)]
@@ -161,30 +160,9 @@ fn tcp_frames(bytes: usize, a: &BridgeArgs) -> Result<Vec<u64>, String> {
 /// A tiny-model robot run in `robot_ns` (a camera there too): its ledger's overhead and
 /// end-to-end latency.
 fn requests_via(robot_ns: &str, a: &BridgeArgs, path: &str) -> Result<BridgeRrRow, String> {
-    let mut camera = spawn_lmoe(&["camera", "--namespace", robot_ns, "--fps", "30"])?;
-    std::thread::sleep(Duration::from_millis(800));
-    let ledger = std::env::temp_dir().join(format!("lmoe-bench-bridge-{}-{path}.jsonl", std::process::id()));
-    let st = Command::new(crate::util::lmoe_exe()?)
-        .args(["robot", "--namespace", robot_ns, "--requests", &a.requests.to_string(), "--ledger"])
-        .arg(&ledger)
-        .env("RUST_LOG", "warn")
-        .stdout(Stdio::null())
-        .status()
-        .map_err(|e| format!("robot: {e}"))?;
-    camera.stop(Duration::from_secs(5));
-    if !st.success() {
-        return Err(format!("the robot failed ({path})"));
-    }
-    let text = std::fs::read_to_string(&ledger).map_err(|e| format!("ledger: {e}"))?;
-    let _ = std::fs::remove_file(&ledger);
-    let (mut over, mut e2e, mut not_ok) = (vec![], vec![], 0);
-    for l in text.lines() {
-        let v = LedgerLine::parse(l)?;
-        if !v.is_ok() {
-            not_ok += 1;
-            continue;
-        }
-        let s = v.stamps_ns;
+    let (stamps, not_ok) = robot_run(robot_ns, a.requests)?;
+    let (mut over, mut e2e) = (vec![], vec![]);
+    for s in stamps {
         let total = s[9].saturating_sub(s[2]);
         over.push(total.saturating_sub(s[8].saturating_sub(s[3])));
         e2e.push(total);

@@ -286,36 +286,46 @@ pub struct RrArgs {
     pub requests: u64,
 }
 
-/// Request-response overhead without model compute, from a tiny-model robot run's ledger.
-pub fn rr(a: &RrArgs) -> Result<Vec<RrRow>, String> {
-    let ns = format!("benchrr{}", std::process::id());
-    let mut server = start_server(&ns, "tiny", &[])?;
-    let mut camera = spawn_lmoe(&["camera", "--namespace", &ns, "--fps", "30"])?;
+/// A camera and a robot (`--requests N`) in `ns`, whose server is already up: the stamps of
+/// the robot's OK chunks (`LedgerLine::stamps_ns`) and how many were not OK.
+pub(crate) fn robot_run(ns: &str, requests: u64) -> Result<(Vec<[u64; 10]>, u64), String> {
+    let mut camera = spawn_lmoe(&["camera", "--namespace", ns, "--fps", "30"])?;
     std::thread::sleep(Duration::from_millis(500));
-    let ledger = std::env::temp_dir().join(format!("lmoe-bench-rr-{}.jsonl", std::process::id()));
+    let ledger = std::env::temp_dir().join(format!("lmoe-bench-{ns}.jsonl").replace('/', "_"));
     let st = Command::new(crate::util::lmoe_exe()?)
-        .args(["robot", "--namespace", &ns, "--requests", &a.requests.to_string(), "--ledger"])
+        .args(["robot", "--namespace", ns, "--requests", &requests.to_string(), "--ledger"])
         .arg(&ledger)
         .env("RUST_LOG", "warn")
         .stdout(Stdio::null())
         .status()
         .map_err(|e| format!("robot: {e}"))?;
     camera.stop(Duration::from_secs(5));
-    server.stop(Duration::from_secs(5));
     if !st.success() {
-        return Err("the robot failed".into());
+        return Err(format!("the robot in {ns} failed"));
     }
     let text = std::fs::read_to_string(&ledger).map_err(|e| format!("ledger: {e}"))?;
     let _ = std::fs::remove_file(&ledger);
-    let (mut req, mut fill, mut resp, mut total, mut e2e) = (vec![], vec![], vec![], vec![], vec![]);
-    let mut not_ok = 0;
+    let (mut ok, mut not_ok) = (Vec::new(), 0);
     for l in text.lines() {
         let v = LedgerLine::parse(l)?;
-        if !v.is_ok() {
+        if v.is_ok() {
+            ok.push(v.stamps_ns);
+        } else {
             not_ok += 1;
-            continue;
         }
-        let s = v.stamps_ns;
+    }
+    Ok((ok, not_ok))
+}
+
+/// Request-response overhead without model compute, from a tiny-model robot run's ledger.
+pub fn rr(a: &RrArgs) -> Result<Vec<RrRow>, String> {
+    let ns = format!("benchrr{}", std::process::id());
+    let mut server = start_server(&ns, "tiny", &[])?;
+    let run = robot_run(&ns, a.requests);
+    server.stop(Duration::from_secs(5));
+    let (stamps, not_ok) = run?;
+    let (mut req, mut fill, mut resp, mut total, mut e2e) = (vec![], vec![], vec![], vec![], vec![]);
+    for s in stamps {
         let (a1, a2, a3) = (s[3] - s[2], s[8] - s[7], s[9] - s[8]);
         req.push(a1);
         fill.push(a2);
