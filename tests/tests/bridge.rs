@@ -198,3 +198,131 @@ fn a_plain_tcp_endpoint_beyond_loopback_is_refused() {
     let (ok, _, err) = run_lmoe(&["bridge", "--side", "robot"], &[]);
     assert!(!ok && err.contains("give --listen or --connect"), "{err}");
 }
+
+/// A CA, and a server and a client certificate it signed (for `localhost` and 127.0.0.1),
+/// made with the `openssl` command; `None` (the test skips, saying so) without it.
+fn certificates(dir: &Path) -> Option<()> {
+    let run = |args: &[&str]| {
+        std::process::Command::new("openssl").args(args).current_dir(dir).output().is_ok_and(|o| o.status.success())
+    };
+    if !run(&["version"]) {
+        eprintln!("SKIPPED: no openssl command to make test certificates");
+        return None;
+    }
+    let subj = |cn: &str| format!("/CN={cn}");
+    assert!(run(&[
+        "req",
+        "-x509",
+        "-newkey",
+        "rsa:2048",
+        "-nodes",
+        "-keyout",
+        "ca.key",
+        "-out",
+        "ca.pem",
+        "-days",
+        "2",
+        "-subj",
+        &subj("lmoe-test-ca")
+    ]));
+    std::fs::write(dir.join("san.ext"), "subjectAltName=DNS:localhost,IP:127.0.0.1\nbasicConstraints=CA:FALSE\n")
+        .unwrap();
+    for n in ["server", "client"] {
+        let (key, csr, pem) = (format!("{n}.key"), format!("{n}.csr"), format!("{n}.pem"));
+        assert!(run(&[
+            "req",
+            "-newkey",
+            "rsa:2048",
+            "-nodes",
+            "-keyout",
+            &key,
+            "-out",
+            &csr,
+            "-subj",
+            &subj("localhost")
+        ]));
+        assert!(run(&[
+            "x509",
+            "-req",
+            "-in",
+            &csr,
+            "-CA",
+            "ca.pem",
+            "-CAkey",
+            "ca.key",
+            "-CAcreateserial",
+            "-out",
+            &pem,
+            "-days",
+            "2",
+            "-extfile",
+            "san.ext",
+        ]));
+    }
+    Some(())
+}
+
+#[test]
+fn a_mutual_tls_link_serves_and_a_bridge_without_a_certificate_gets_nothing() {
+    let tmp = TempDir::new("bridge-tls");
+    let logs = tmp.path();
+    if certificates(logs).is_none() {
+        return;
+    }
+    let p = |f: &str| logs.join(f).to_str().unwrap().to_string();
+    let tls = |extra: &str| {
+        format!("{{ transport: {{ link: {{ tls: {{ root_ca_certificate: \"{}\", {extra} }} }} }} }}", p("ca.pem"))
+    };
+    let server_cfg = logs.join("server.json5");
+    std::fs::write(
+        &server_cfg,
+        tls(&format!(
+            "listen_private_key: \"{}\", listen_certificate: \"{}\", enable_mtls: true",
+            p("server.key"),
+            p("server.pem")
+        )),
+    )
+    .unwrap();
+    let robot_cfg = logs.join("robot.json5");
+    std::fs::write(
+        &robot_cfg,
+        tls(&format!(
+            "connect_private_key: \"{}\", connect_certificate: \"{}\", enable_mtls: true",
+            p("client.key"),
+            p("client.pem")
+        )),
+    )
+    .unwrap();
+    let stranger_cfg = logs.join("stranger.json5");
+    std::fs::write(&stranger_cfg, tls("enable_mtls: true")).unwrap();
+
+    let port = free_port();
+    let ep = format!("tls/localhost:{port}");
+    let key = format!("lmoe/test/tls/{port}");
+    let (server_ns, robot_ns, stranger_ns) =
+        (unique_namespace("tls-srv"), unique_namespace("tls-rob"), unique_namespace("tls-str"));
+    let _server = tiny_server(&server_ns, &[], logs);
+    let bridge = |name: &str, side: &str, ns: &str, flag: &str, cfg: &Path| {
+        let args = ["bridge", "--side", side, "--namespace", ns, flag, &ep, "--key", &key, "--zenoh-config"];
+        Proc::lmoe(name, &[&args[..], &[cfg.to_str().unwrap()]].concat(), logs)
+    };
+    let _sb = bridge("bridge-server", "server", &server_ns, "--listen", &server_cfg);
+    let _rb = bridge("bridge-robot", "robot", &robot_ns, "--connect", &robot_cfg);
+    // The robot's bridge holds a certificate the server's trusts: status crosses (once the
+    // link is up; Zenoh retries the connection every few seconds).
+    let end = Instant::now() + Duration::from_secs(60);
+    loop {
+        let (ok, out, err) = run_lmoe(&["status", "--check", "--namespace", &robot_ns, "--timeout", "3s"], &[]);
+        if ok {
+            assert!(out.contains("checkpoint version 1"), "{out}");
+            break;
+        }
+        assert!(Instant::now() < end, "no status across the TLS link in 60 s: {err}");
+        std::thread::sleep(Duration::from_millis(500));
+    }
+    // A bridge without a client certificate is not let in: nothing crosses.
+    let _stranger = bridge("bridge-stranger", "robot", &stranger_ns, "--connect", &stranger_cfg);
+    std::thread::sleep(Duration::from_secs(3));
+    let (ok, _, err) = run_lmoe(&["status", "--check", "--namespace", &stranger_ns, "--timeout", "5s"], &[]);
+    assert!(!ok && err.contains("not serving"), "{err}");
+}
