@@ -101,12 +101,18 @@ fn camera_loops_a_directory_of_images_of_different_sizes() {
     let peer = lmoe_client::Peer::new(&ns, "test-camdir").unwrap();
     let mut policy = lmoe_client::PolicyClient::new(&peer).unwrap();
     let proprio = [0.0f32; 7];
+    // Request until both parities were seen: a fixed number of requests at a fixed pace can
+    // phase-lock to the camera's period on a loaded machine and see one image only.
     let mut sizes = std::collections::BTreeSet::new();
-    for _ in 0..12 {
+    let deadline = std::time::Instant::now() + Duration::from_secs(30);
+    let mut i = 0u64;
+    while (i < 12 || sizes.len() < 2) && std::time::Instant::now() < deadline {
         let r = policy.request(&lmoe_client::ActQuery::new(INSTR, &proprio), Duration::from_secs(30)).unwrap();
         assert_eq!(r.status, lmoe_schema::Status::Ok, "{}", r.chunk.error_text());
         sizes.insert(r.chunk.frame_sequence % 2);
-        std::thread::sleep(Duration::from_millis(30));
+        // 13, 30, 47, 64, 81 ms: irregular relative to the 20 ms camera period.
+        std::thread::sleep(Duration::from_millis(13 + 17 * (i % 5)));
+        i += 1;
     }
     let s = wait_for_server(&ns, Duration::from_secs(5));
     assert!(s.counters.frames_received >= 4, "frames keep coming: {}", s.counters.frames_received);
