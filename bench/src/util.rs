@@ -41,7 +41,8 @@ pub fn start_server(ns: &str, backbone: &str, extra: &[&str]) -> Result<Kid, Str
 pub fn spawn_lmoe(args: &[&str]) -> Result<Kid, String> {
     let child = Command::new(lmoe_exe()?)
         .args(args)
-        .env("RUST_LOG", "warn")
+        // Zenoh warns about the bridges' chosen configuration (no gossip, no scouting).
+        .env("RUST_LOG", "warn,zenoh=error")
         .stdout(Stdio::null())
         .spawn()
         .map_err(|e| format!("starting lmoe {}: {e}", args.first().unwrap_or(&"")))?;

@@ -326,3 +326,123 @@ fn a_mutual_tls_link_serves_and_a_bridge_without_a_certificate_gets_nothing() {
     let (ok, _, err) = run_lmoe(&["status", "--check", "--namespace", &stranger_ns, "--timeout", "5s"], &[]);
     assert!(!ok && err.contains("not serving"), "{err}");
 }
+
+/// The script run as the root of a new user, network, PID and mount namespace (its own
+/// /proc, so that nsenter finds its children by pid): it joins this
+/// namespace to a second network namespace by a veth pair (10.213.0.1 here, 10.213.0.2
+/// there), starts the server and the server's bridge there and the robot's bridge here, and
+/// waits. Killing `unshare` kills everything it started (the PID namespace goes with it).
+const NETNS_SCRIPT: &str = r#"
+set -e
+ip link set lo up
+unshare -n sleep 600 & HOLD=$!
+sleep 0.3
+ip link add lmoe0 type veth peer name lmoe1
+ip link set lmoe1 netns "$HOLD"
+ip addr add 10.213.0.1/24 dev lmoe0
+ip link set lmoe0 up
+nsenter -t "$HOLD" -n sh -c 'ip link set lo up; ip addr add 10.213.0.2/24 dev lmoe1; ip link set lmoe1 up'
+THERE="nsenter -t $HOLD -n"
+EP="tcp/10.213.0.2:7447"
+$THERE "$LMOE" serve --namespace "$SNS" --backbone tiny >"$LOGS/ns-server.out" 2>"$LOGS/ns-server.err" &
+$THERE "$LMOE" bridge --side server --namespace "$SNS" --listen "$EP" --allow-insecure-remote --key lmoe/netns \
+    >"$LOGS/ns-bridge-server.out" 2>"$LOGS/ns-bridge-server.err" &
+# Without --allow-insecure-remote a plain tcp endpoint off loopback is refused.
+if "$LMOE" bridge --side robot --namespace "$RNS" --connect "$EP" 2>"$LOGS/ns-refused.err"; then exit 7; fi
+"$LMOE" bridge --side robot --namespace "$RNS" --connect "$EP" --allow-insecure-remote --key lmoe/netns \
+    --compress png >"$LOGS/ns-bridge-robot.out" 2>"$LOGS/ns-bridge-robot.err" &
+echo "namespaces ready"
+wait
+"#;
+
+/// Whether this machine lets an unprivileged test make user, network and PID namespaces
+/// and a veth pair (containers often do not).
+fn netns_allowed() -> Result<(), String> {
+    let out = std::process::Command::new("unshare")
+        .args([
+            "-r",
+            "-n",
+            "-p",
+            "-f",
+            "--mount-proc",
+            "sh",
+            "-c",
+            "ip link add t0 type veth peer name t1 && nsenter --help",
+        ])
+        .output()
+        .map_err(|e| format!("no unshare command: {e}"))?;
+    if out.status.success() {
+        Ok(())
+    } else {
+        Err(String::from_utf8_lossy(&out.stderr).trim().to_string())
+    }
+}
+
+#[test]
+fn a_link_between_two_network_namespaces_over_a_veth_pair_serves_the_unchanged_robot() {
+    if let Err(why) = netns_allowed() {
+        eprintln!("SKIPPED: this machine does not allow network namespaces for this user: {why}");
+        return;
+    }
+    let tmp = TempDir::new("bridge-netns");
+    let logs = tmp.path();
+    let (sns, rns) = (unique_namespace("netns-srv"), unique_namespace("netns-rob"));
+    let exe = lmoe_tools::child::lmoe_exe().unwrap();
+    let err = std::fs::File::create(logs.join("netns.err")).unwrap();
+    let out = std::fs::File::create(logs.join("netns.out")).unwrap();
+    let child = std::process::Command::new("unshare")
+        .args(["-r", "-n", "-p", "-f", "--mount-proc", "--kill-child", "sh", "-c", NETNS_SCRIPT])
+        .env("LMOE", &exe)
+        .env("SNS", &sns)
+        .env("RNS", &rns)
+        .env("LOGS", logs)
+        .env("RUST_LOG", "info")
+        .stdout(out)
+        .stderr(err)
+        .spawn()
+        .unwrap();
+    let mut ns = Proc::new("netns", child);
+    // Status crosses from this network namespace (the camera's and robot's) once the
+    // robot's bridge, in the first new namespace, reaches the server's, in the second.
+    let end = Instant::now() + Duration::from_secs(90);
+    loop {
+        let (ok, out, _) = run_lmoe(&["status", "--check", "--namespace", &rns, "--timeout", "2s"], &[]);
+        if ok {
+            assert!(out.contains("checkpoint version 1"), "{out}");
+            break;
+        }
+        let gone = ns.child.try_wait().unwrap();
+        let log = |f: &str| std::fs::read_to_string(logs.join(f)).unwrap_or_default();
+        assert!(
+            gone.is_none() && Instant::now() < end,
+            "no status across the namespaces ({gone:?}): {}{}{}",
+            log("netns.err"),
+            log("ns-bridge-robot.err"),
+            log("ns-bridge-server.err")
+        );
+        std::thread::sleep(Duration::from_millis(500));
+    }
+    let refused = std::fs::read_to_string(logs.join("ns-refused.err")).unwrap();
+    assert!(refused.contains("not loopback"), "{refused}");
+    let frame = fixture("tiny").join("frame.png");
+    let _camera = camera_on(&rns, &frame, "30", logs);
+    let ledger = logs.join("ledger.jsonl");
+    let args = ["robot", "--namespace", &rns, "--requests", "3", "--noise-seed", "100", "--instruction", INSTR];
+    let mut robot = Proc::lmoe("robot", &[&args[..], &["--ledger", ledger.to_str().unwrap()]].concat(), logs);
+    assert!(robot.wait_timeout(Duration::from_secs(120)).expect("robot finished").success());
+    let rows = read_jsonl(&ledger);
+    assert_eq!(rows.len(), 3);
+    for (i, r) in rows.iter().enumerate() {
+        assert_eq!(r["status"], "ok", "{r}");
+        // PNG is lossless: the chunk is what infer computes on the camera's image.
+        let want = infer_tiny(None, &frame, INSTR, &proprio_text(&r["proprio"]), 100 + i as u64);
+        let d = actions_diff(&r["actions"], &want["actions"]);
+        assert!(d < 1e-5, "chunk {i} differs from infer by {d}");
+    }
+    ns.signal(libc::SIGKILL);
+    assert!(ns.wait_timeout(Duration::from_secs(10)).is_some(), "unshare did not exit");
+    // Everything in the namespaces went with it: the status no longer crosses.
+    std::thread::sleep(Duration::from_secs(1));
+    let (ok, _, _) = run_lmoe(&["status", "--check", "--namespace", &rns, "--timeout", "2s"], &[]);
+    assert!(!ok, "a bridge outlived its namespace");
+}

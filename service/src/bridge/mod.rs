@@ -15,11 +15,13 @@
 //! report (`--ledger`). Messages cross as their wire bytes (`lmoe_schema::Pod`), checked for
 //! length and validated like any message; nothing received is run or loaded.
 
+pub mod codec;
+
 use std::collections::{HashMap, VecDeque};
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{self, Sender};
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
@@ -75,6 +77,11 @@ pub struct Bridge {
     /// Robot side: write each request's legs (JSON lines) here when stopping.
     #[arg(long)]
     pub ledger: Option<PathBuf>,
+    /// Robot side: how frames cross, `raw`, `png`, `jpeg:Q` (Q 1-100, lossy) or `lz4`. The
+    /// server side reads whichever comes. Coding runs on its own thread; a frame that arrives
+    /// while the last is still being coded or sent replaces it.
+    #[arg(long, default_value = "raw", value_parser = str::parse::<codec::Compress>)]
+    pub compress: codec::Compress,
 }
 
 /// The endpoints' hosts must be loopback unless TLS is used or insecure remote links are
@@ -263,6 +270,104 @@ fn spawn_waker(ns: &str) -> Sender<()> {
     tx
 }
 
+/// What the frame sender did, for the report at the end.
+#[derive(Debug, Default, Clone, Copy)]
+struct FrameStats {
+    sent: u64,
+    failed: u64,
+    replaced: u64,
+    bytes: u64,
+    raw_bytes: u64,
+    encode_ns: u64,
+}
+
+#[derive(Default)]
+struct Slot {
+    next: Option<(FrameHeader, Vec<u8>)>,
+    stats: FrameStats,
+    closed: bool,
+}
+
+/// Codes and publishes frames on its own thread, so a slow codec or link never delays a
+/// request; a slot of one holds the newest frame not yet taken.
+struct FrameSender {
+    slot: Arc<(Mutex<Slot>, Condvar)>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl FrameSender {
+    fn start(publisher: zenoh::pubsub::Publisher<'static>, c: codec::Compress, stop: Arc<AtomicBool>) -> Self {
+        let slot = Arc::new((Mutex::new(Slot::default()), Condvar::new()));
+        let s = slot.clone();
+        let thread = std::thread::Builder::new()
+            .name("bridge-frames".into())
+            .spawn(move || {
+                let (m, cv) = &*s;
+                loop {
+                    let (h, payload) = {
+                        let mut g = m.lock().unwrap_or_else(|p| p.into_inner());
+                        loop {
+                            if g.closed || stop.load(Ordering::SeqCst) {
+                                return;
+                            }
+                            if let Some(f) = g.next.take() {
+                                break f;
+                            }
+                            g = cv.wait_timeout(g, Duration::from_millis(200)).unwrap_or_else(|p| p.into_inner()).0;
+                        }
+                    };
+                    let t = monotonic_ns();
+                    let coded = codec::encode(c, h, &payload).map_err(|e| e.to_string());
+                    let took = monotonic_ns() - t;
+                    let r = coded.and_then(|b| {
+                        let n = b.len() as u64;
+                        publisher.put(b).wait().map(|()| n).map_err(|e| e.to_string())
+                    });
+                    let mut g = m.lock().unwrap_or_else(|p| p.into_inner());
+                    match r {
+                        Ok(n) => {
+                            g.stats.sent += 1;
+                            g.stats.bytes += n;
+                            g.stats.encode_ns += took;
+                            g.stats.raw_bytes += (std::mem::size_of::<FrameHeader>() + payload.len()) as u64;
+                        }
+                        Err(e) => {
+                            g.stats.failed += 1;
+                            tracing::warn!(error = %e, "frame not sent");
+                        }
+                    }
+                }
+            })
+            .expect("spawning the frame sender");
+        Self { slot, thread: Some(thread) }
+    }
+
+    /// Hand over a frame (copied: the sample goes back to the camera now).
+    fn offer(&self, h: FrameHeader, payload: &[u8]) {
+        let (m, cv) = &*self.slot;
+        let mut g = m.lock().unwrap_or_else(|p| p.into_inner());
+        if g.next.is_some() {
+            g.stats.replaced += 1;
+        }
+        // Reuse the replaced frame's buffer when there is one.
+        let mut buf = g.next.take().map(|(_, b)| b).unwrap_or_default();
+        buf.clear();
+        buf.extend_from_slice(payload);
+        g.next = Some((h, buf));
+        cv.notify_one();
+    }
+
+    fn finish(mut self) -> FrameStats {
+        let (m, cv) = &*self.slot;
+        m.lock().unwrap_or_else(|p| p.into_inner()).closed = true;
+        cv.notify_one();
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+        m.lock().unwrap_or_else(|p| p.into_inner()).stats
+    }
+}
+
 struct PendingAct {
     req: ActiveAct,
     sent_ns: u64,
@@ -295,8 +400,10 @@ fn robot_side(a: &Bridge, session: &zenoh::Session, stop: &Arc<AtomicBool>) -> R
     let frames = session
         .declare_publisher(k_frames)
         .congestion_control(zenoh::qos::CongestionControl::Drop)
+        .encoding(a.compress.encoding())
         .wait()
         .map_err(zerr("declaring the frame publisher"))?;
+    let sender = FrameSender::start(frames, a.compress, stop.clone());
     let (tx, rx) = mpsc::channel::<Back>();
     let mut acts: HashMap<u64, PendingAct> = HashMap::new();
     let mut controls: HashMap<u64, (ActiveControl, bool)> = HashMap::new();
@@ -305,7 +412,6 @@ fn robot_side(a: &Bridge, session: &zenoh::Session, stop: &Arc<AtomicBool>) -> R
     // Original stamps of recently forwarded frames, to put back on chunks exactly.
     let mut frame_stamps: VecDeque<(u64, u64, u64)> = VecDeque::new();
     let mut legs: Vec<LegRow> = Vec::new();
-    let (mut frames_sent, mut frames_failed) = (0u64, 0u64);
     println!("lmoe bridge: ready (namespace {})", a.ns.namespace);
     while !stop.load(Ordering::SeqCst) {
         let _ = listener.timed_wait(|_| {}, Duration::from_millis(100));
@@ -323,13 +429,7 @@ fn robot_side(a: &Bridge, session: &zenoh::Session, stop: &Arc<AtomicBool>) -> R
                 }
                 h.capture_ns = off.to_server(h.capture_ns);
                 h.publish_ns = off.to_server(h.publish_ns);
-                let mut b = Vec::with_capacity(std::mem::size_of::<FrameHeader>() + f.payload().len());
-                b.extend_from_slice(h.as_bytes());
-                b.extend_from_slice(f.payload());
-                match frames.put(b).wait() {
-                    Ok(()) => frames_sent += 1,
-                    Err(_) => frames_failed += 1,
-                }
+                sender.offer(h, f.payload());
             }
         }
         // New act requests: forward each as a query.
@@ -477,8 +577,20 @@ fn robot_side(a: &Bridge, session: &zenoh::Session, stop: &Arc<AtomicBool>) -> R
         ports.cleanup_dead_nodes();
     }
     let off = *clock.lock().unwrap_or_else(|p| p.into_inner());
+    let f = sender.finish();
     println!(
-        "lmoe bridge: stopped; {} requests forwarded, {frames_sent} frames sent ({frames_failed} failed); clock offset {} ns +- {} ns ({} pings)",
+        "lmoe bridge: frames: {} sent as {}, {} bytes on the wire of {} raw ({:.1}%), {} us to code one (mean), {} replaced before sending, {} failed",
+        f.sent,
+        a.compress,
+        f.bytes,
+        f.raw_bytes,
+        100.0 * f.bytes as f64 / f.raw_bytes.max(1) as f64,
+        f.encode_ns / f.sent.max(1) / 1000,
+        f.replaced,
+        f.failed
+    );
+    println!(
+        "lmoe bridge: stopped; {} requests forwarded; clock offset {} ns +- {} ns ({} pings)",
         legs.len(),
         off.offset_ns,
         off.uncertainty_ns,
@@ -542,12 +654,13 @@ fn server_side(a: &Bridge, session: &zenoh::Session, stop: &Arc<AtomicBool>) -> 
         while !s1.load(Ordering::SeqCst) {
             let Ok(Some(sample)) = frames.recv_timeout(Duration::from_millis(200)) else { continue };
             let b = sample.payload().to_bytes();
-            let n = std::mem::size_of::<FrameHeader>();
-            let Some(mut h) = (b.len() >= n).then(|| FrameHeader::from_bytes(&b[..n])).flatten() else { continue };
-            let payload = &b[n..];
-            if h.validate(payload.len()).is_err() {
-                continue;
-            }
+            let (mut h, payload) = match codec::decode(sample.encoding(), &b, max_bytes) {
+                Ok(f) => f,
+                Err(e) => {
+                    tracing::warn!(error = %e, "frame from the link dropped");
+                    continue;
+                }
+            };
             // The offset's error must not put a frame in this clock's future.
             let now = monotonic_ns();
             h.capture_ns = h.capture_ns.min(now);
@@ -559,7 +672,7 @@ fn server_side(a: &Bridge, session: &zenoh::Session, stop: &Arc<AtomicBool>) -> 
                 }
             }
             if let Some(c) = &mut camera {
-                if let Err(ClientError::FrameTooLarge { got, max }) = c.publish_with_header(h, payload) {
+                if let Err(ClientError::FrameTooLarge { got, max }) = c.publish_with_header(h, &payload) {
                     tracing::warn!(got, max, "frame larger than --max-frame-bytes: dropped");
                 }
             }
