@@ -364,3 +364,36 @@ pub fn camera_on(ns: &str, source: &Path, fps: &str, logs: &Path) -> Proc {
     wait_for_frames(ns, std::time::Duration::from_secs(60));
     p
 }
+
+/// Which optional interpreter a test wants, and whether this run must have it.
+pub struct PythonNeed<'a> {
+    /// The variable naming the interpreter; LMOE_PYTHON, then `python3`, when it is unset.
+    pub var: &'a str,
+    /// The variable that, when set, turns a missing interpreter or module into a failure
+    /// (`.ci/run` sets LMOE_REQUIRE_PYTHON=1).
+    pub require_var: &'a str,
+    /// Modules it must import (none: it must only run).
+    pub modules: &'a [&'a str],
+}
+
+impl PythonNeed<'_> {
+    /// The usual need: LMOE_PYTHON, required by LMOE_REQUIRE_PYTHON.
+    pub const fn of(modules: &'static [&'static str]) -> PythonNeed<'static> {
+        PythonNeed { var: "LMOE_PYTHON", require_var: "LMOE_REQUIRE_PYTHON", modules }
+    }
+}
+
+/// A Python that imports `need.modules`; `None`, saying SKIPPED, when there is none and the
+/// run does not require it; a panic when it does.
+pub fn python_with(need: &PythonNeed<'_>) -> Option<String> {
+    let py = std::env::var(need.var).or_else(|_| std::env::var("LMOE_PYTHON")).unwrap_or_else(|_| "python3".into());
+    let code = if need.modules.is_empty() { "pass".to_string() } else { format!("import {}", need.modules.join(", ")) };
+    let ok = std::process::Command::new(&py).args(["-c", &code]).output().is_ok_and(|o| o.status.success());
+    if ok {
+        return Some(py);
+    }
+    let what = if need.modules.is_empty() { "run".to_string() } else { format!("import {}", need.modules.join(", ")) };
+    assert!(std::env::var(need.require_var).is_err(), "{} is set but '{py}' cannot {what}", need.require_var);
+    eprintln!("SKIPPED: '{py}' cannot {what}");
+    None
+}

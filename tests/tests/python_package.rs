@@ -11,21 +11,7 @@
 use std::path::Path;
 use std::process::Command;
 
-use lmoe_tests::{fixture, lmoe_bin, repo_root, TempDir};
-
-fn python_with_the_packages() -> Option<String> {
-    let py = std::env::var("LMOE_PYTHON").unwrap_or_else(|_| "python3".into());
-    let probe = Command::new(&py).args(["-c", "import iceoryx2, numpy, setuptools"]).output();
-    if probe.is_ok_and(|o| o.status.success()) {
-        return Some(py);
-    }
-    assert!(
-        std::env::var("LMOE_REQUIRE_PYTHON").is_err(),
-        "LMOE_REQUIRE_PYTHON is set but '{py}' cannot import iceoryx2, numpy and setuptools"
-    );
-    eprintln!("SKIPPED: '{py}' cannot import iceoryx2, numpy and setuptools");
-    None
-}
+use lmoe_tests::{fixture, lmoe_bin, python_with, repo_root, PythonNeed, TempDir};
 
 fn copy_dir(from: &Path, to: &Path) {
     std::fs::create_dir_all(to).unwrap();
@@ -45,7 +31,7 @@ fn copy_dir(from: &Path, to: &Path) {
 
 #[test]
 fn the_pip_installed_package_passes_its_tests_against_the_rust_server() {
-    let Some(py) = python_with_the_packages() else { return };
+    let Some(py) = python_with(&PythonNeed::of(&["iceoryx2", "numpy", "setuptools"])) else { return };
     let tmp = TempDir::new("python-package");
     let src = tmp.path().join("src");
     copy_dir(&repo_root().join("client/python"), &src);

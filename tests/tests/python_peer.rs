@@ -7,25 +7,13 @@
 
 use std::process::Command;
 
-use lmoe_tests::{actions_diff, fixture, infer_tiny, repo_root, tiny_server, unique_namespace, TempDir};
-
-fn python_with_iceoryx2() -> Option<String> {
-    let py = std::env::var("LMOE_PYTHON").unwrap_or_else(|_| "python3".into());
-    let probe = Command::new(&py).args(["-c", "import iceoryx2, sys; print(iceoryx2.__name__)"]).output();
-    if probe.is_ok_and(|o| o.status.success()) {
-        return Some(py);
-    }
-    assert!(
-        std::env::var("LMOE_REQUIRE_PYTHON").is_err(),
-        "LMOE_REQUIRE_PYTHON is set but '{py}' cannot import iceoryx2 (pip install iceoryx2==0.10.0)"
-    );
-    eprintln!("SKIPPED: '{py}' cannot import iceoryx2");
-    None
-}
+use lmoe_tests::{
+    actions_diff, fixture, infer_tiny, python_with, repo_root, tiny_server, unique_namespace, PythonNeed, TempDir,
+};
 
 #[test]
 fn python_camera_and_robot_get_the_chunks_infer_computes() {
-    let Some(py) = python_with_iceoryx2() else { return };
+    let Some(py) = python_with(&PythonNeed::of(&["iceoryx2"])) else { return };
     let tmp = TempDir::new("python-peer");
     let ns = unique_namespace("py");
     // One frame serves every request: allow it to age (debug builds are slow).

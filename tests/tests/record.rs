@@ -8,22 +8,9 @@ use std::process::Command;
 use std::time::Duration;
 
 use lmoe_tests::{
-    camera_on, fixture, read_jsonl, repo_root, run_lmoe, tiny_server, two_tiny_checkpoints, unique_namespace, Proc,
-    TempDir,
+    camera_on, fixture, python_with, read_jsonl, repo_root, run_lmoe, tiny_server, two_tiny_checkpoints,
+    unique_namespace, Proc, PythonNeed, TempDir,
 };
-
-/// A Python (`$var`, else LMOE_PYTHON, else python3) that imports `module`; optional on a
-/// user's machine, a failure where `required`.
-fn python_with(var: &str, module: &str, required: bool) -> Option<String> {
-    let py = std::env::var(var).or_else(|_| std::env::var("LMOE_PYTHON")).unwrap_or_else(|_| "python3".into());
-    let ok = Command::new(&py).args(["-c", &format!("import {module}")]).output().is_ok_and(|o| o.status.success());
-    if ok {
-        return Some(py);
-    }
-    assert!(!required, "'{py}' cannot import {module}, which this test requires here");
-    eprintln!("SKIPPED: '{py}' cannot import {module}");
-    None
-}
 
 fn replay(args: &[&str]) -> (bool, serde_json::Value, String) {
     let mut all = vec!["replay", "--json"];
@@ -64,7 +51,7 @@ fn thirty_seconds_of_the_tiny_demo_replay_bit_for_bit() {
     assert!(sidecar["stopped"].is_null());
 
     // The recording holds exactly what the robot received (read back with pyarrow).
-    if let Some(py) = python_with("LMOE_PYTHON", "pyarrow", std::env::var("LMOE_REQUIRE_PYTHON").is_ok()) {
+    if let Some(py) = python_with(&PythonNeed::of(&["pyarrow"])) {
         let o = Command::new(py).arg(repo_root().join("tests/python/recording_check.py")).arg(&rec).output().unwrap();
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
         let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
@@ -108,7 +95,11 @@ fn thirty_seconds_of_the_tiny_demo_replay_bit_for_bit() {
 
     // The LeRobot library, where it is installed (it needs torch, so CI has none;
     // LMOE_LEROBOT_PYTHON names an interpreter that has it, LMOE_REQUIRE_LEROBOT=1 requires it).
-    if let Some(py) = python_with("LMOE_LEROBOT_PYTHON", "lerobot", std::env::var("LMOE_REQUIRE_LEROBOT").is_ok()) {
+    if let Some(py) = python_with(&PythonNeed {
+        var: "LMOE_LEROBOT_PYTHON",
+        require_var: "LMOE_REQUIRE_LEROBOT",
+        modules: &["lerobot"],
+    }) {
         let o = Command::new(py).arg(repo_root().join("tests/python/lerobot_open.py")).arg(&rec).output().unwrap();
         assert!(o.status.success(), "LeRobot cannot open the recording: {}", String::from_utf8_lossy(&o.stderr));
         let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();

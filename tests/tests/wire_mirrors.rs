@@ -3,23 +3,11 @@
 
 use std::process::Command;
 
-use lmoe_tests::{repo_root, TempDir};
-
-/// Python is optional on a user's machine; `.ci/run` sets LMOE_REQUIRE_PYTHON=1.
-fn python() -> Option<String> {
-    let py = std::env::var("LMOE_PYTHON").unwrap_or_else(|_| "python3".into());
-    let ok = Command::new(&py).arg("--version").output().is_ok_and(|o| o.status.success());
-    if ok {
-        return Some(py);
-    }
-    assert!(std::env::var("LMOE_REQUIRE_PYTHON").is_err(), "LMOE_REQUIRE_PYTHON is set but {py} does not run");
-    eprintln!("SKIPPED: no {py}");
-    None
-}
+use lmoe_tests::{python_with, repo_root, PythonNeed, TempDir};
 
 #[test]
 fn python_ctypes_mirror_matches_the_rust_layout() {
-    let Some(py) = python() else { return };
+    let Some(py) = python_with(&PythonNeed::of(&[])) else { return };
     let out = Command::new(py).arg(repo_root().join("client/python/src/lmoe/wire.py")).output().expect("run python");
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert_eq!(String::from_utf8(out.stdout).unwrap(), lmoe_schema::layout::render());
