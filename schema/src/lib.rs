@@ -205,6 +205,30 @@ impl Status {
         Self::ALL.into_iter().find(|s| s.code() == code)
     }
 
+    /// Whether a policy server answers act requests with this status (the others answer
+    /// control requests, or come from a bridge standing in for an unreachable server).
+    pub fn is_server_act(self) -> bool {
+        match self {
+            Status::Ok
+            | Status::NoFrame
+            | Status::StaleFrame
+            | Status::BadFrame
+            | Status::BadProprio
+            | Status::BadInstruction
+            | Status::BadRequest
+            | Status::ProtocolMismatch
+            | Status::ModelFailure
+            | Status::ShuttingDown
+            | Status::Internal => true,
+            Status::Accepted
+            | Status::UnknownOperation
+            | Status::BadCheckpoint
+            | Status::PathNotAllowed
+            | Status::SwapBusy
+            | Status::Unreachable => false,
+        }
+    }
+
     /// A short name for logs and reports.
     pub fn name(self) -> &'static str {
         match self {

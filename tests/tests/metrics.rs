@@ -71,11 +71,20 @@ fn a_scrape_agrees_with_the_robots_ledger_and_the_status_counters() {
     let rows = read_jsonl(&ledger);
     assert_eq!(rows.len(), 12);
 
-    // The server updates its series at the end of each round; a status request is one.
+    // The server copies its counters into the series on its housekeeping tick (250 ms):
+    // scrape until the request count has caught up with what status says.
     let status = ctl.status(Duration::from_secs(10)).unwrap();
-    let (code, body) = http(addr, "GET", "/metrics");
-    assert_eq!(code, 200);
-    let m = samples(&body);
+    let end = std::time::Instant::now() + Duration::from_secs(10);
+    let (m, body) = loop {
+        let (code, body) = http(addr, "GET", "/metrics");
+        assert_eq!(code, 200);
+        let m = samples(&body);
+        if m.get("lmoe_requests_total") == Some(&(status.counters.requests as f64)) {
+            break (m, body);
+        }
+        assert!(std::time::Instant::now() < end, "the series did not catch up within 10 s:\n{body}");
+        std::thread::sleep(Duration::from_millis(100));
+    };
     let get = |k: &str| *m.get(k).unwrap_or_else(|| panic!("no sample {k} in:\n{body}"));
 
     let mut by_status: HashMap<String, f64> = HashMap::new();

@@ -37,21 +37,6 @@ const STAGES: [(&str, usize, usize); 8] = [
     ("server", 3, 8),
 ];
 
-/// The statuses an act response can carry (the others answer control requests).
-const ACT_STATUSES: [Status; 11] = [
-    Status::Ok,
-    Status::NoFrame,
-    Status::StaleFrame,
-    Status::BadFrame,
-    Status::BadProprio,
-    Status::BadInstruction,
-    Status::BadRequest,
-    Status::ProtocolMismatch,
-    Status::ModelFailure,
-    Status::ShuttingDown,
-    Status::Internal,
-];
-
 /// Histogram buckets (s): 1-2-5 steps from 50 us to 20 s.
 fn buckets() -> Vec<f64> {
     (-5..=1)
@@ -104,8 +89,9 @@ impl Metrics {
     fn register() -> Self {
         let stages =
             STAGES.iter().map(|(name, _, _)| metrics::histogram!("lmoe_stage_seconds", "stage" => *name)).collect();
-        let responses = ACT_STATUSES
+        let responses = Status::ALL
             .iter()
+            .filter(|s| s.is_server_act())
             .map(|s| (*s, metrics::counter!("lmoe_responses_total", "status" => s.name())))
             .collect();
         Self {

@@ -356,7 +356,9 @@ pub fn run(a: Serve, stop: Arc<AtomicBool>) -> Result<()> {
             s.logged.warn("draining wake-up events", &e);
         }
         s.round(ticked);
-        if let Some(m) = &s.metrics {
+        // The counters series follow the housekeeping tick (reading them walks the heap and
+        // janitor state); responses and stages are recorded as they are sent.
+        if let (true, Some(m)) = (ticked, &s.metrics) {
             m.counters(&s.counters_now(), s.models.live().version);
         }
     }
