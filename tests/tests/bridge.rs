@@ -107,7 +107,7 @@ fn an_unchanged_camera_and_robot_across_two_bridges_get_what_infer_computes() {
     two_tiny_checkpoints(&ck, (41, 42));
     let _server = tiny_server(&link.server_ns, &["--checkpoint-dir", ck.to_str().unwrap()], logs);
     let _sb = link.server_bridge(logs, "bridge-server");
-    let _rb = link.robot_bridge(logs, "bridge-robot");
+    let mut rb = link.robot_bridge(logs, "bridge-robot");
     let frame = fixture("tiny").join("frame.png");
     // camera_on waits until the server, across the link, has counted a frame.
     let _camera = camera_on(&link.robot_ns, &frame, "30", logs);
@@ -137,6 +137,17 @@ fn an_unchanged_camera_and_robot_across_two_bridges_get_what_infer_computes() {
     assert_eq!(ctl.status(Duration::from_secs(10)).unwrap().live_version, 2);
     let (ok, out, err) = run_lmoe(&["status", "--check", "--namespace", &link.robot_ns], &[]);
     assert!(ok && out.contains("checkpoint version 2"), "{out}{err}");
+    // The robot side's stop report: frames, the clock offset with its uncertainty, and the
+    // five requests' network legs.
+    assert!(rb.stop(Duration::from_secs(10)), "the robot's bridge did not stop cleanly");
+    let report = std::fs::read_to_string(logs.join("bridge-robot.out")).unwrap();
+    assert!(report.contains("sent as raw"), "{report}");
+    assert!(report.contains("5 requests forwarded; clock offset") && report.contains(" ns +- "), "{report}");
+    assert!(report.contains("network legs of 5 OK requests"), "{report}");
+    for leg in ["robot -> bridge", "bridge -> server +-", "server -> bridge +-"] {
+        let row = report.lines().find(|l| l.starts_with(leg)).unwrap_or_else(|| panic!("no {leg} row: {report}"));
+        assert_eq!(row.split_whitespace().rev().nth(4), Some("5"), "{row}");
+    }
 }
 
 #[test]

@@ -412,6 +412,7 @@ fn robot_side(a: &Bridge, session: &zenoh::Session, stop: &Arc<AtomicBool>) -> R
     // Original stamps of recently forwarded frames, to put back on chunks exactly.
     let mut frame_stamps: VecDeque<(u64, u64, u64)> = VecDeque::new();
     let mut legs: Vec<LegRow> = Vec::new();
+    let mut last_cleanup = Instant::now();
     println!("lmoe bridge: ready (namespace {})", a.ns.namespace);
     while !stop.load(Ordering::SeqCst) {
         let _ = listener.timed_wait(|_| {}, Duration::from_millis(100));
@@ -574,7 +575,12 @@ fn robot_side(a: &Bridge, session: &zenoh::Session, stop: &Arc<AtomicBool>) -> R
                 }
             }
         }
-        ports.cleanup_dead_nodes();
+        // Dead robots' and cameras' nodes, once a second (as the server does on its tick),
+        // not on every frame.
+        if last_cleanup.elapsed() >= Duration::from_secs(1) {
+            ports.cleanup_dead_nodes();
+            last_cleanup = Instant::now();
+        }
     }
     let off = *clock.lock().unwrap_or_else(|p| p.into_inner());
     let f = sender.finish();
@@ -596,6 +602,9 @@ fn robot_side(a: &Bridge, session: &zenoh::Session, stop: &Arc<AtomicBool>) -> R
         off.uncertainty_ns,
         off.samples
     );
+    if !legs.is_empty() {
+        print!("{}", legs_table(&legs, off));
+    }
     if let Some(p) = &a.ledger {
         let mut text = String::new();
         for l in &legs {
@@ -605,6 +614,24 @@ fn robot_side(a: &Bridge, session: &zenoh::Session, stop: &Arc<AtomicBool>) -> R
         std::fs::write(p, text).with_context(|| format!("--ledger {}", p.display()))?;
     }
     Ok(())
+}
+
+/// The network legs of the OK requests (robot host's clock) as the robot's report prints its
+/// stages; the two legs that cross hosts hold the offset's error, named in their rows.
+fn legs_table(legs: &[LegRow], off: Offset) -> String {
+    use lmoe_tools::pct::Samples;
+    let ok: Vec<&LegRow> = legs.iter().filter(|l| l.status == "ok").collect();
+    let pm = format!("+-{:.3}", off.uncertainty_ns as f64 / 1e6);
+    let rows = vec![
+        ("robot -> bridge".to_string(), Samples::of(ok.iter().map(|l| l.robot_to_bridge_ns)).ms()),
+        (format!("bridge -> server {pm}"), Samples::of(ok.iter().map(|l| l.bridge_to_server_ns)).ms()),
+        (format!("server -> bridge {pm}"), Samples::of(ok.iter().map(|l| l.server_to_bridge_ns)).ms()),
+    ];
+    format!(
+        "network legs of {} OK requests; the cross-host legs carry the clock offset's uncertainty ({pm} ms):\n{}",
+        ok.len(),
+        crate::report::format_table(&rows)
+    )
 }
 
 fn answer_unreachable(ports: &ServerPorts, req: &ActiveAct, msg: &str) {
