@@ -104,6 +104,21 @@ fn profile_dir() -> Result<(PathBuf, bool), String> {
 fn cargo_build(package: &str, args: &[&str], release: bool) -> Result<(), String> {
     let mut c = Command::new(env!("CARGO"));
     c.args(["build", "-q", "-p", package]).args(args).current_dir(env!("CARGO_MANIFEST_DIR"));
+    // What cargo sets for a running test or benchmark must not reach this build: ring's build
+    // script reruns when CARGO_MANIFEST_DIR changes, so an inherited one rebuilt ring, rustls
+    // and zenoh (~100 s on two cores) whenever this build and the workspace's alternated.
+    for (k, _) in std::env::vars_os() {
+        let k = k.to_string_lossy();
+        let set_by_cargo =
+            ["CARGO_MANIFEST_", "CARGO_PKG_", "CARGO_BIN_", "CARGO_CRATE_", "CARGO_PRIMARY_", "CARGO_TARGET_TMPDIR"]
+                .iter()
+                .any(|p| k.starts_with(p))
+                || k == "OUT_DIR"
+                || k == "CARGO_RUSTC_CURRENT_DIR";
+        if set_by_cargo {
+            c.env_remove(&*k);
+        }
+    }
     if release {
         c.arg("--release");
     }
