@@ -361,9 +361,13 @@ $THERE "$LMOE" bridge --side server --namespace "$SNS" --listen "$EP" --allow-in
 # Without --allow-insecure-remote a plain tcp endpoint off loopback is refused.
 if "$LMOE" bridge --side robot --namespace "$RNS" --connect "$EP" 2>"$LOGS/ns-refused.err"; then exit 7; fi
 "$LMOE" bridge --side robot --namespace "$RNS" --connect "$EP" --allow-insecure-remote --key lmoe/netns \
-    --compress png >"$LOGS/ns-bridge-robot.out" 2>"$LOGS/ns-bridge-robot.err" &
+    --compress png --timeout 3s >"$LOGS/ns-bridge-robot.out" 2>"$LOGS/ns-bridge-robot.err" &
+# The test drops and restores the link by writing `down` or `up` into this pipe.
+mkfifo "$LOGS/link"
 echo "namespaces ready"
-wait
+while true; do
+    while read -r state; do ip link set lmoe0 "$state"; echo "link $state"; done <"$LOGS/link"
+done
 "#;
 
 /// Whether this machine lets an unprivileged test make user, network and PID namespaces
@@ -450,6 +454,23 @@ fn a_link_between_two_network_namespaces_over_a_veth_pair_serves_the_unchanged_r
         let d = actions_diff(&r["actions"], &want["actions"]);
         assert!(d < 1e-5, "chunk {i} differs from infer by {d}");
     }
+
+    // The link drops (the veth goes down; no process dies): requests get `unreachable` at
+    // the robot side's deadline, then OK again once it is back.
+    let link = |state: &str| std::fs::write(logs.join("link"), format!("{state}\n")).unwrap();
+    let peer = Peer::new(&rns, "netns-test").unwrap();
+    let mut policy = PolicyClient::new(&peer).unwrap();
+    until_ok(&mut policy, "before the link dropped");
+    link("down");
+    let t = Instant::now();
+    match ask(&mut policy) {
+        Ok((Status::Unreachable, msg)) => assert!(msg.contains("no answer from the server's host"), "{msg}"),
+        other => panic!("with the link down: {other:?}"),
+    }
+    assert!(t.elapsed() < Duration::from_secs(6), "answered in {:?}", t.elapsed());
+    link("up");
+    until_ok(&mut policy, "after the link came back");
+
     ns.signal(libc::SIGKILL);
     assert!(ns.wait_timeout(Duration::from_secs(10)).is_some(), "unshare did not exit");
     // Everything in the namespaces went with it: the status no longer crosses.
