@@ -98,6 +98,25 @@ fn until_ok(policy: &mut PolicyClient<'_>, what: &str) {
     }
 }
 
+/// `lmoe robot` in `ns` for `n` requests (noise seeds from 100): every chunk OK and equal
+/// to `lmoe infer` on `frame` within 1e-5; the ledger's rows.
+fn robot_gets_what_infer_computes(ns: &str, n: usize, frame: &Path, logs: &Path) -> Vec<serde_json::Value> {
+    let ledger = logs.join(format!("ledger-{ns}.jsonl"));
+    let count = n.to_string();
+    let args = ["robot", "--namespace", ns, "--requests", &count, "--noise-seed", "100", "--instruction", INSTR];
+    let mut robot = Proc::lmoe("robot", &[&args[..], &["--ledger", ledger.to_str().unwrap()]].concat(), logs);
+    assert!(robot.wait_timeout(Duration::from_secs(120)).expect("robot finished").success());
+    let rows = read_jsonl(&ledger);
+    assert_eq!(rows.len(), n);
+    for (i, r) in rows.iter().enumerate() {
+        assert_eq!(r["status"], "ok", "{r}");
+        let want = infer_tiny(None, frame, INSTR, &proprio_text(&r["proprio"]), 100 + i as u64);
+        let d = actions_diff(&r["actions"], &want["actions"]);
+        assert!(d < 1e-5, "chunk {i} differs from infer by {d}");
+    }
+    rows
+}
+
 #[test]
 fn an_unchanged_camera_and_robot_across_two_bridges_get_what_infer_computes() {
     let tmp = TempDir::new("bridge");
@@ -111,18 +130,7 @@ fn an_unchanged_camera_and_robot_across_two_bridges_get_what_infer_computes() {
     let frame = fixture("tiny").join("frame.png");
     // camera_on waits until the server, across the link, has counted a frame.
     let _camera = camera_on(&link.robot_ns, &frame, "30", logs);
-    let ledger = tmp.path().join("ledger.jsonl");
-    let args =
-        ["robot", "--namespace", &link.robot_ns, "--requests", "5", "--noise-seed", "100", "--instruction", INSTR];
-    let mut robot = Proc::lmoe("robot", &[&args[..], &["--ledger", ledger.to_str().unwrap()]].concat(), logs);
-    assert!(robot.wait_timeout(Duration::from_secs(120)).expect("robot finished").success());
-    let rows = read_jsonl(&ledger);
-    assert_eq!(rows.len(), 5);
-    for (i, r) in rows.iter().enumerate() {
-        assert_eq!(r["status"], "ok", "{r}");
-        let want = infer_tiny(None, &frame, INSTR, &proprio_text(&r["proprio"]), 100 + i as u64);
-        let d = actions_diff(&r["actions"], &want["actions"]);
-        assert!(d < 1e-5, "chunk {i} differs from infer by {d}");
+    for r in robot_gets_what_infer_computes(&link.robot_ns, 5, &frame, logs) {
         // The stamps are in the robot host's clock: the request went out before the chunk
         // came back, and the frame was captured before the request was answered.
         let s: Vec<u64> = r["stamps_ns"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap()).collect();
@@ -441,19 +449,8 @@ fn a_link_between_two_network_namespaces_over_a_veth_pair_serves_the_unchanged_r
     assert!(refused.contains("not loopback"), "{refused}");
     let frame = fixture("tiny").join("frame.png");
     let _camera = camera_on(&rns, &frame, "30", logs);
-    let ledger = logs.join("ledger.jsonl");
-    let args = ["robot", "--namespace", &rns, "--requests", "3", "--noise-seed", "100", "--instruction", INSTR];
-    let mut robot = Proc::lmoe("robot", &[&args[..], &["--ledger", ledger.to_str().unwrap()]].concat(), logs);
-    assert!(robot.wait_timeout(Duration::from_secs(120)).expect("robot finished").success());
-    let rows = read_jsonl(&ledger);
-    assert_eq!(rows.len(), 3);
-    for (i, r) in rows.iter().enumerate() {
-        assert_eq!(r["status"], "ok", "{r}");
-        // PNG is lossless: the chunk is what infer computes on the camera's image.
-        let want = infer_tiny(None, &frame, INSTR, &proprio_text(&r["proprio"]), 100 + i as u64);
-        let d = actions_diff(&r["actions"], &want["actions"]);
-        assert!(d < 1e-5, "chunk {i} differs from infer by {d}");
-    }
+    // PNG is lossless: the chunks are what infer computes on the camera's image.
+    robot_gets_what_infer_computes(&rns, 3, &frame, logs);
 
     // The link drops (the veth goes down; no process dies): requests get `unreachable` at
     // the robot side's deadline, then OK again once it is back.

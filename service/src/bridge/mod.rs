@@ -250,6 +250,38 @@ impl Drop for OnDrop {
     }
 }
 
+/// Where a forwarded query's replies go: each one as `reply(bytes)`, then `done` once the
+/// query ends (all replies in, or its deadline), both with a wake-up of the loop.
+struct Forward<'a, F> {
+    tx: &'a Sender<Back>,
+    wake: &'a Sender<()>,
+    reply: F,
+    done: Back,
+}
+
+impl<F: Fn(Vec<u8>) -> Back + Send + Sync + 'static> Forward<'_, F> {
+    /// Send `payload` as a query on `key`. Every reply is kept (no consolidation: a swap
+    /// answers twice on one key), and the query is never dropped for congestion.
+    fn query(self, session: &zenoh::Session, key: &str, payload: &[u8], timeout: Duration) -> zenoh::Result<()> {
+        let (t, w, reply) = (self.tx.clone(), self.wake.clone(), self.reply);
+        let guard = OnDrop { tx: self.tx.clone(), done: Some(self.done), wake: self.wake.clone() };
+        session
+            .get(key)
+            .payload(payload.to_vec())
+            .timeout(timeout)
+            .consolidation(zenoh::query::ConsolidationMode::None)
+            .congestion_control(zenoh::qos::CongestionControl::Block)
+            .callback(move |r| {
+                let _keep = &guard;
+                if let Ok(s) = r.result() {
+                    let _ = t.send(reply(s.payload().to_bytes().to_vec()));
+                    let _ = w.send(());
+                }
+            })
+            .wait()
+    }
+}
+
 /// A thread that wakes the loop through the namespace's server wake-up event (iceoryx2
 /// ports stay on the thread that made them).
 fn spawn_waker(ns: &str) -> Sender<()> {
@@ -440,22 +472,13 @@ fn robot_side(a: &Bridge, session: &zenoh::Session, stop: &Arc<AtomicBool>) -> R
             let mut r = *req.payload();
             let sent_ns = r.sent_ns;
             r.sent_ns = off.to_server(r.sent_ns);
-            let (t, w) = (tx.clone(), wake.clone());
-            let guard = OnDrop { tx: tx.clone(), done: Some(Back::ActDone { id }), wake: wake.clone() };
-            let sent = session
-                .get(&k_act)
-                .payload(r.as_bytes().to_vec())
-                .timeout(a.timeout)
-                .consolidation(zenoh::query::ConsolidationMode::None)
-                .congestion_control(zenoh::qos::CongestionControl::Block)
-                .callback(move |reply| {
-                    let _keep = &guard;
-                    if let Ok(s) = reply.result() {
-                        let _ = t.send(Back::Act { id, bytes: s.payload().to_bytes().to_vec() });
-                        let _ = w.send(());
-                    }
-                })
-                .wait();
+            let back = Forward {
+                tx: &tx,
+                wake: &wake,
+                reply: move |bytes| Back::Act { id, bytes },
+                done: Back::ActDone { id },
+            };
+            let sent = back.query(session, &k_act, r.as_bytes(), a.timeout);
             let pending = PendingAct { req, sent_ns, bridge_in_ns: monotonic_ns(), answered: false };
             if let Err(e) = sent {
                 answer_unreachable(&ports, &pending.req, &format!("bridge: the query could not be sent: {e}"));
@@ -468,23 +491,14 @@ fn robot_side(a: &Bridge, session: &zenoh::Session, stop: &Arc<AtomicBool>) -> R
             let id = next_id;
             let r = *req.payload();
             let swap = r.op == ControlOp::Swap as u32;
-            let (t, w) = (tx.clone(), wake.clone());
-            let guard = OnDrop { tx: tx.clone(), done: Some(Back::ControlDone { id }), wake: wake.clone() };
             let timeout = if swap { a.timeout + Duration::from_secs(60) } else { a.timeout };
-            let sent = session
-                .get(&k_control)
-                .payload(r.as_bytes().to_vec())
-                .timeout(timeout)
-                // Every reply: a swap's acceptance, then its final answer, on one key.
-                .consolidation(zenoh::query::ConsolidationMode::None)
-                .callback(move |reply| {
-                    let _keep = &guard;
-                    if let Ok(s) = reply.result() {
-                        let _ = t.send(Back::Control { id, bytes: s.payload().to_bytes().to_vec() });
-                        let _ = w.send(());
-                    }
-                })
-                .wait();
+            let back = Forward {
+                tx: &tx,
+                wake: &wake,
+                reply: move |bytes| Back::Control { id, bytes },
+                done: Back::ControlDone { id },
+            };
+            let sent = back.query(session, &k_control, r.as_bytes(), timeout);
             if sent.is_err() {
                 answer_control_unreachable(&ports, &req, "bridge: the query could not be sent");
                 continue;
