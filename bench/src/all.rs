@@ -86,6 +86,8 @@ fn model_child(a: &AllArgs, size: Size, runs: usize, out: &Path) -> Result<Model
     let j = out.join(format!("model-{size}.json"));
     let mut c = Command::new(me);
     c.args(["model", "--size", size.name(), "--runs", &runs.to_string(), "--python", &a.python, "--json-out"]).arg(&j);
+    // The summary compares with PyTorch f32 only; `lmoe-bench model` alone times the others.
+    c.args(["--reference-modes", "f32"]);
     if let Some(r) = &a.reference {
         c.args(["--reference", r]);
     }

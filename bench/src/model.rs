@@ -11,7 +11,7 @@ use candle_core::{Device, Tensor};
 use lmoe_model::engine::{ImageInput, Noise, StepRequest};
 use lmoe_model::{Backbone, Engine, FrameRef, Mode, Policy, Precision, Target};
 
-use crate::results::{Bf16Figures, ModelResult, Reference, Stage};
+use crate::results::{Bf16Figures, ModelResult, Reference, ReferenceMode, Stage};
 use crate::util::{peak_rss_mib, ReferenceArgs, Size};
 
 #[derive(clap::Args)]
@@ -25,6 +25,10 @@ pub struct ModelArgs {
     /// The reference's `bench` runs in the same invocation when `--python` has torch.
     #[command(flatten)]
     pub reference: ReferenceArgs,
+    /// The reference's modes to time, each `f32`, `bf16` or `bf16w` (bf16 weights), with
+    /// `-compile` for `torch.compile`; the fastest is PyTorch's best mode on this machine.
+    #[arg(long, value_delimiter = ',', default_value = "f32,bf16,bf16w-compile")]
+    pub reference_modes: Vec<String>,
     /// Also write the figures as JSON here.
     #[arg(long)]
     pub json_out: Option<PathBuf>,
@@ -218,7 +222,9 @@ pub fn model(a: ModelArgs) -> Result<ModelResult, String> {
         portable_ms,
         portable_ms / whole
     );
-    let theirs = reference(&a, whole);
+    let modes = reference_modes(&a, whole, bf16.as_ref().map(|b| b.whole_step_ms))?;
+    let theirs = modes.iter().find(|(m, _)| m.mode == "f32").map(|(m, out)| (m.whole_step_ms, out.clone()));
+    let theirs = theirs.and_then(|(t, out)| Some((t?, out)));
     let v = ModelResult {
         size: a.size.to_string(),
         runs: a.runs,
@@ -231,6 +237,7 @@ pub fn model(a: ModelArgs) -> Result<ModelResult, String> {
         bf16,
         ratio_lmoe_over_pytorch: theirs.as_ref().map(|(t, _)| whole / t),
         reference: theirs.map(|(whole_step_ms, output)| Reference { whole_step_ms, output }),
+        reference_modes: modes.into_iter().map(|(m, _)| m).collect(),
     };
     if let Some(p) = &a.json_out {
         let text = serde_json::to_string(&v).map_err(|e| e.to_string())?;
@@ -239,34 +246,64 @@ pub fn model(a: ModelArgs) -> Result<ModelResult, String> {
     Ok(v)
 }
 
-/// Run the PyTorch reference's f32 benchmark (2 threads) in this invocation; its whole
-/// step (ms) and output.
-fn reference(a: &ModelArgs, ours_ms: f64) -> Option<(f64, String)> {
-    let path = a.reference.script()?;
-    println!("\nPyTorch reference, same machine, same invocation:");
-    let args = ["bench", "--size", a.size.name(), "--dtype", "f32", "--threads", "2", "--runs", &a.runs.to_string()];
-    match Command::new(&a.reference.python).arg(&path).args(args).output() {
-        Ok(o) => {
-            let text = String::from_utf8_lossy(&o.stdout);
-            print!("{text}");
-            let theirs = text
-                .lines()
-                .find(|l| l.starts_with("end-to-end step"))
-                .and_then(|l| l.split_whitespace().rev().nth(2)?.parse::<f64>().ok());
-            if let Some(t) = theirs {
-                println!(
-                    "\nwhole step: lmoe {ours_ms:.1} ms vs PyTorch f32 {t:.1} ms: ratio lmoe/PyTorch = {:.2}",
-                    ours_ms / t
-                );
-            }
-            if !o.status.success() {
-                println!("reference exited with {}: {}", o.status, String::from_utf8_lossy(&o.stderr));
-            }
-            theirs.map(|t| (t, text.to_string()))
+/// Each of `--reference-modes` as the reference's own `bench` (2 threads) in this
+/// invocation: its whole step (absent when it did not run) and output, then a table of
+/// lmoe's f32 (and bf16, when it ran) against each, and against the fastest.
+fn reference_modes(
+    a: &ModelArgs,
+    ours_ms: f64,
+    ours_bf16_ms: Option<f64>,
+) -> Result<Vec<(ReferenceMode, String)>, String> {
+    let Some(path) = a.reference.script() else { return Ok(vec![]) };
+    let mut out = Vec::new();
+    for mode in &a.reference_modes {
+        let (dtype, compile) = match mode.strip_suffix("-compile") {
+            Some(d) => (d, true),
+            None => (mode.as_str(), false),
+        };
+        if !["f32", "bf16", "bf16w"].contains(&dtype) {
+            return Err(format!("--reference-modes: '{mode}' is not f32, bf16 or bf16w, with or without -compile"));
         }
-        Err(e) => {
-            println!("reference could not start: {e}");
-            None
+        println!("\nPyTorch reference, mode {mode}, same machine, same invocation:");
+        let runs = a.runs.to_string();
+        let mut args = vec!["bench", "--size", a.size.name(), "--dtype", dtype, "--threads", "2", "--runs", &runs];
+        if compile {
+            args.push("--compile");
         }
+        let (ms, text) = match Command::new(&a.reference.python).arg(&path).args(&args).output() {
+            Ok(o) => {
+                let text = String::from_utf8_lossy(&o.stdout).to_string();
+                print!("{text}");
+                if !o.status.success() {
+                    println!("reference exited with {}: {}", o.status, String::from_utf8_lossy(&o.stderr));
+                }
+                let ms = text
+                    .lines()
+                    .find(|l| l.starts_with("end-to-end step"))
+                    .and_then(|l| l.split_whitespace().rev().nth(2)?.parse::<f64>().ok());
+                (ms, text)
+            }
+            Err(e) => {
+                println!("reference could not start: {e}");
+                (None, String::new())
+            }
+        };
+        out.push((ReferenceMode { mode: mode.clone(), whole_step_ms: ms }, text));
     }
+    println!("\nwhole step, lmoe against each PyTorch mode (same invocation):");
+    println!("{:<20} {:>12} {:>16} {:>16}", "PyTorch mode", "PyTorch ms", "lmoe f32 / it", "lmoe bf16 / it");
+    for (m, _) in &out {
+        let Some(t) = m.whole_step_ms else {
+            println!("{:<20} {:>12}", m.mode, "did not run");
+            continue;
+        };
+        let b = ours_bf16_ms.map_or("not run".to_string(), |b| format!("{:.2}", b / t));
+        println!("{:<20} {:>12.1} {:>16.2} {:>16}", m.mode, t, ours_ms / t, b);
+    }
+    let best =
+        out.iter().filter_map(|(m, _)| Some((m.mode.as_str(), m.whole_step_ms?))).min_by(|x, y| x.1.total_cmp(&y.1));
+    if let Some((mode, t)) = best {
+        println!("PyTorch's best mode here: {mode}, {t:.1} ms; lmoe f32 / best = {:.2}", ours_ms / t);
+    }
+    Ok(out)
 }

@@ -93,6 +93,16 @@ pub struct ModelResult {
     /// Absent where no Python with torch or no reference script was found.
     pub reference: Option<Reference>,
     pub ratio_lmoe_over_pytorch: Option<f64>,
+    /// Every reference mode timed (`--reference-modes`), f32 included.
+    #[serde(default)]
+    pub reference_modes: Vec<ReferenceMode>,
+}
+
+/// One PyTorch mode's whole step (absent when it did not run).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ReferenceMode {
+    pub mode: String,
+    pub whole_step_ms: Option<f64>,
 }
 
 /// The DDIM loop by step count and by expert count.
