@@ -193,7 +193,7 @@ fn frames_via(
     a: &BridgeArgs,
 ) -> Result<Vec<u64>, String> {
     let bytes = (w * h * 3) as usize;
-    let (kid, r) = spawn_sink(SinkMode::Iox, sink_ns, a.frames, bytes, false)?;
+    let (kid, r) = spawn_sink(SinkMode::Iox, sink_ns, a.frames, bytes, lmoe_client::WaitMode::Sleep)?;
     let done = Arc::new(AtomicBool::new(false));
     let (d, ns, rate, px) = (done.clone(), camera_ns.to_string(), a.rate, pixels.clone());
     let limit = (a.frames * 10 + 60, kid.child.id());

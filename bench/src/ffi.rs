@@ -82,7 +82,7 @@ fn camera(which: &str, ns: &str, w: u32, h: u32, rate: f64, s: &Still) -> Result
 
 fn run_one(which: &'static str, w: u32, h: u32, round: usize, a: &CCameraArgs, s: &Still) -> Result<Pcts, String> {
     let ns = format!("bench-ccam-{which}-{w}x{h}-{round}-{}", std::process::id());
-    let (sink, out) = spawn_sink(SinkMode::Iox, &ns, a.frames, (w * h * 3) as usize, false)?;
+    let (sink, out) = spawn_sink(SinkMode::Iox, &ns, a.frames, (w * h * 3) as usize, lmoe_client::WaitMode::Sleep)?;
     // The camera runs until the sink has all its frames, then is stopped.
     let mut cam = camera(which, &ns, w, h, a.rate, s)?;
     let lat = collect(sink, out);

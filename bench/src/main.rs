@@ -23,6 +23,7 @@ mod swap;
 mod train;
 mod transport;
 mod util;
+mod wait;
 
 use clap::{Parser, Subcommand};
 
@@ -65,6 +66,9 @@ enum Cmd {
     /// Two `lmoe bridge`s over loopback: frame delivery and request overhead next to the
     /// local iceoryx2 path and a plain TCP copy.
     Bridge(bridge::BridgeArgs),
+    /// The transport under each `--wait` mode: frame delivery, request-response overhead and
+    /// the CPU of server and robot at 50 Hz.
+    Wait(wait::WaitArgs),
     /// (internal) The receiving side of `transport`.
     #[command(hide = true)]
     Sink(transport::SinkArgs),
@@ -89,6 +93,7 @@ fn main() {
         Cmd::Sim(a) => sim::sim(&a),
         Cmd::Status(a) => status::status(&a),
         Cmd::Sink(a) => transport::sink(a),
+        Cmd::Wait(a) => wait::wait(&a).map(|_| ()),
         Cmd::Bridge(a) => bridge::bridge(&a).map(|_| ()),
     };
     if let Err(e) = r {

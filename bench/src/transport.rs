@@ -8,7 +8,8 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use lmoe_client::server::ServerPorts;
-use lmoe_client::{monotonic_ns, CameraPublisher, FrameGeometry, Peer};
+use lmoe_client::wait::Step;
+use lmoe_client::{monotonic_ns, CameraPublisher, FrameGeometry, Peer, WaitMode};
 use lmoe_schema::PixelFormat;
 
 use crate::results::{FrameRow, Idle, LedgerLine, RrRow, WakePath};
@@ -57,9 +58,10 @@ pub struct SinkArgs {
     pub count: usize,
     #[arg(long)]
     pub bytes: usize,
-    /// Spin on the port instead of sleeping until woken.
-    #[arg(long)]
-    pub spin: bool,
+    /// How to wait for the next frame: sleep until woken, spin on the port, or hybrid
+    /// (sleep until a frame is due by the last gap, spin the budget around it).
+    #[arg(long, default_value = "sleep")]
+    pub wait: WaitMode,
 }
 
 pub(crate) fn parse_sizes(s: &str) -> Result<Vec<(u32, u32)>, String> {
@@ -82,14 +84,24 @@ pub fn sink(a: SinkArgs) -> Result<(), String> {
             let (mut ports, listener) = ServerPorts::open(peer).map_err(|e| e.to_string())?;
             println!("ready");
             std::io::stdout().flush().map_err(|e| e.to_string())?;
+            // The last frame's arrival and the gap before it: when the next is due.
+            let (mut last, mut gap): (Option<Instant>, Option<Duration>) = (None, None);
             while lat.len() < a.count {
-                if !a.spin {
-                    listener.timed_wait(|_| {}, Duration::from_secs(5)).map_err(|e| format!("{e:?}"))?;
+                let now = Instant::now();
+                match a.wait.step(now, last.zip(gap).map(|(t, g)| t + g)) {
+                    Step::Spin => std::hint::spin_loop(),
+                    Step::Sleep(d) => {
+                        let d = d.unwrap_or(Duration::from_secs(5)).min(Duration::from_secs(5));
+                        listener.timed_wait(|_| {}, d).map_err(|e| format!("{e:?}"))?;
+                    }
                 }
                 let n = ports.drain_frames(monotonic_ns()).received;
                 if n == 0 {
                     continue;
                 }
+                let now = Instant::now();
+                gap = last.map(|t| now - t);
+                last = Some(now);
                 if let Some(s) = ports.latest_frame() {
                     let p = s.payload();
                     // Visible: the header and pixels are readable in place.
@@ -103,7 +115,7 @@ pub fn sink(a: SinkArgs) -> Result<(), String> {
             println!("ready");
             std::io::stdout().flush().map_err(|e| e.to_string())?;
             let (mut conn, _) = listener.accept().map_err(|e| e.to_string())?;
-            conn.set_nonblocking(a.spin).map_err(|e| e.to_string())?;
+            conn.set_nonblocking(a.wait == WaitMode::Spin).map_err(|e| e.to_string())?;
             let mut buf = vec![0u8; a.bytes + 8];
             while lat.len() < a.count {
                 let mut got = 0;
@@ -132,7 +144,7 @@ pub(crate) fn spawn_sink(
     target: &str,
     count: usize,
     bytes: usize,
-    spin: bool,
+    wait: WaitMode,
 ) -> Result<(Kid, BufReader<std::process::ChildStdout>), String> {
     let me = std::env::current_exe().map_err(|e| e.to_string())?;
     let mut cmd = Command::new(me);
@@ -146,10 +158,9 @@ pub(crate) fn spawn_sink(
         &count.to_string(),
         "--bytes",
         &bytes.to_string(),
+        "--wait",
+        &wait.to_string(),
     ]);
-    if spin {
-        cmd.arg("--spin");
-    }
     let mut child = cmd.stdout(Stdio::piped()).spawn().map_err(|e| format!("spawning the sink: {e}"))?;
     let out = child.stdout.take().ok_or("sink stdout")?;
     let mut r = BufReader::new(out);
@@ -161,11 +172,20 @@ pub(crate) fn spawn_sink(
     Ok((Kid::new("sink", child), r))
 }
 
-pub(crate) fn collect(mut kid: Kid, mut r: BufReader<std::process::ChildStdout>) -> Result<Vec<u64>, String> {
+pub(crate) fn collect(kid: Kid, r: BufReader<std::process::ChildStdout>) -> Result<Vec<u64>, String> {
+    collect_with_cpu(kid, r).map(|(lat, _)| lat)
+}
+
+/// The sink's latencies and the CPU seconds it used, all its life.
+pub(crate) fn collect_with_cpu(
+    mut kid: Kid,
+    mut r: BufReader<std::process::ChildStdout>,
+) -> Result<(Vec<u64>, f64), String> {
     let mut line = String::new();
     r.read_line(&mut line).map_err(|e| e.to_string())?;
-    let _ = kid.child.wait();
-    serde_json::from_str(&line).map_err(|e| format!("sink output: {e}: {line}"))
+    let cpu = crate::util::reap_cpu_seconds(&mut kid.child)?;
+    let lat = serde_json::from_str(&line).map_err(|e| format!("sink output: {e}: {line}"))?;
+    Ok((lat, cpu))
 }
 
 fn pace(start: Instant, i: usize, rate: f64) {
@@ -175,11 +195,11 @@ fn pace(start: Instant, i: usize, rate: f64) {
     }
 }
 
-/// Publish -> server-visible over iceoryx2, for one frame size.
-fn iox_frames(w: u32, h: u32, a: &TransportArgs, spin: bool) -> Result<Vec<u64>, String> {
-    let ns = format!("bench{}x{}-{}-{}", w, h, spin as u8, std::process::id());
+/// Publish -> server-visible over iceoryx2, for one frame size; the sink's CPU seconds.
+pub(crate) fn iox_frames(w: u32, h: u32, a: &TransportArgs, wait: WaitMode) -> Result<(Vec<u64>, f64), String> {
+    let ns = format!("bench{}x{}-{}-{}", w, h, wait.name(), std::process::id());
     let geom = FrameGeometry::packed(w, h, PixelFormat::Rgb8);
-    let (kid, r) = spawn_sink(SinkMode::Iox, &ns, a.frames, geom.bytes(), spin)?;
+    let (kid, r) = spawn_sink(SinkMode::Iox, &ns, a.frames, geom.bytes(), wait)?;
     let peer = Peer::new(&ns, "bench-camera").map_err(|e| e.to_string())?;
     let mut cam = CameraPublisher::new(&peer, geom.bytes()).map_err(|e| e.to_string())?;
     std::thread::sleep(Duration::from_millis(200));
@@ -192,15 +212,15 @@ fn iox_frames(w: u32, h: u32, a: &TransportArgs, spin: bool) -> Result<Vec<u64>,
         })
         .map_err(|e| e.to_string())?;
     }
-    collect(kid, r)
+    collect_with_cpu(kid, r)
 }
 
 /// The same bytes copied through a Unix-domain stream socket.
-fn uds_frames(bytes: usize, a: &TransportArgs, spin: bool) -> Result<Vec<u64>, String> {
-    let path = std::env::temp_dir().join(format!("lmoe-bench-{}-{bytes}-{}.sock", std::process::id(), spin as u8));
+fn uds_frames(bytes: usize, a: &TransportArgs, wait: WaitMode) -> Result<Vec<u64>, String> {
+    let path = std::env::temp_dir().join(format!("lmoe-bench-{}-{bytes}-{}.sock", std::process::id(), wait.name()));
     let _ = std::fs::remove_file(&path);
     let p = path.to_string_lossy().to_string();
-    let (kid, r) = spawn_sink(SinkMode::Uds, &p, a.frames, bytes, spin)?;
+    let (kid, r) = spawn_sink(SinkMode::Uds, &p, a.frames, bytes, wait)?;
     let mut conn = UnixStream::connect(&path).map_err(|e| format!("connect: {e}"))?;
     let mut frame = vec![7u8; bytes + 8];
     let start = Instant::now();
@@ -239,8 +259,9 @@ pub fn frames(a: &TransportArgs) -> Result<Vec<FrameRow>, String> {
         let mut paths = Vec::with_capacity(2);
         for spin in [false, true] {
             let wake = if spin { "spin" } else { "event" };
-            let iox = pct_us(&iox_frames(w, h, a, spin)?);
-            let uds = pct_us(&uds_frames(bytes, a, spin)?);
+            let wait = if spin { WaitMode::Spin } else { WaitMode::Sleep };
+            let iox = pct_us(&iox_frames(w, h, a, wait)?.0);
+            let uds = pct_us(&uds_frames(bytes, a, wait)?);
             for (name, p) in [("iceoryx2", iox), ("unix socket copy", uds)] {
                 println!(
                     "{:<12} {:<22} {:>10.1} {:>10.1} {:>10.1}",
@@ -289,17 +310,37 @@ pub struct RrArgs {
 /// A camera and a robot (`--requests N`) in `ns`, whose server is already up: the stamps of
 /// the robot's OK chunks (`LedgerLine::stamps_ns`) and how many were not OK.
 pub(crate) fn robot_run(ns: &str, requests: u64) -> Result<(Vec<[u64; 10]>, u64), String> {
-    let mut camera = spawn_lmoe(&["camera", "--namespace", ns, "--fps", "30"])?;
+    robot_run_with(ns, requests, 30.0, &[]).map(|r| (r.ok, r.not_ok))
+}
+
+/// What one robot run gave.
+pub(crate) struct RobotRun {
+    pub ok: Vec<[u64; 10]>,
+    pub not_ok: u64,
+    /// The robot's CPU seconds and its wall time.
+    pub cpu_s: f64,
+    pub wall_s: f64,
+}
+
+/// As [`robot_run`], with the camera at `fps` and more robot flags (`--wait`, `--pin-cpu`).
+pub(crate) fn robot_run_with(ns: &str, requests: u64, fps: f64, robot_args: &[&str]) -> Result<RobotRun, String> {
+    let mut camera = spawn_lmoe(&["camera", "--namespace", ns, "--fps", &fps.to_string()])?;
     std::thread::sleep(Duration::from_millis(500));
     let ledger = std::env::temp_dir().join(format!("lmoe-bench-{ns}.jsonl").replace('/', "_"));
-    let st = Command::new(crate::util::lmoe_exe()?)
+    let t0 = Instant::now();
+    let mut robot = Command::new(crate::util::lmoe_exe()?)
         .args(["robot", "--namespace", ns, "--requests", &requests.to_string(), "--ledger"])
         .arg(&ledger)
+        .args(robot_args)
         .env("RUST_LOG", "warn")
         .stdout(Stdio::null())
-        .status()
+        .spawn()
         .map_err(|e| format!("robot: {e}"))?;
+    let cpu_s = crate::util::reap_cpu_seconds(&mut robot);
+    let wall_s = t0.elapsed().as_secs_f64();
+    let st = robot.wait().map_err(|e| format!("robot: {e}"));
     camera.stop(Duration::from_secs(5));
+    let (cpu_s, st) = (cpu_s?, st?);
     if !st.success() {
         return Err(format!("the robot in {ns} failed"));
     }
@@ -314,7 +355,7 @@ pub(crate) fn robot_run(ns: &str, requests: u64) -> Result<(Vec<[u64; 10]>, u64)
             not_ok += 1;
         }
     }
-    Ok((ok, not_ok))
+    Ok(RobotRun { ok, not_ok, cpu_s, wall_s })
 }
 
 /// Request-response overhead without model compute, from a tiny-model robot run's ledger.

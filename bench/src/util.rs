@@ -61,6 +61,22 @@ pub fn cpu_seconds(pid: u32) -> Result<f64, String> {
     Ok(ticks / hz)
 }
 
+/// Wait for a child to exit and return the CPU seconds (user + system) it used: the growth
+/// of this process's reaped-children accounting across the wait (a process's /proc entry is
+/// gone once it exits). The benchmark reaps one child at a time.
+pub fn reap_cpu_seconds(child: &mut std::process::Child) -> Result<f64, String> {
+    fn children() -> f64 {
+        // SAFETY: a zeroed rusage is valid; getrusage only writes it.
+        let mut ru: libc::rusage = unsafe { std::mem::zeroed() };
+        unsafe { libc::getrusage(libc::RUSAGE_CHILDREN, &mut ru) };
+        let secs = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
+        secs(ru.ru_utime) + secs(ru.ru_stime)
+    }
+    let before = children();
+    child.wait().map_err(|e| format!("waiting for child {}: {e}", child.id()))?;
+    Ok(children() - before)
+}
+
 /// Resident set size of a process in MiB (from /proc).
 pub fn rss_mib(pid: u32) -> Result<f64, String> {
     let s = std::fs::read_to_string(format!("/proc/{pid}/status")).map_err(|e| format!("/proc/{pid}/status: {e}"))?;

@@ -17,6 +17,7 @@ pub mod janitor;
 pub mod policy;
 pub mod ports;
 pub mod server;
+pub mod wait;
 
 pub use camera::{CameraPublisher, FrameGeometry, FrameLoan, Published};
 pub use clock::monotonic_ns;
@@ -24,3 +25,4 @@ pub use control::{ControlClient, SwapOutcome};
 pub use error::{ClientError, Result};
 pub use policy::{ActQuery, PolicyClient, Reply};
 pub use ports::Peer;
+pub use wait::WaitMode;

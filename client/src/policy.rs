@@ -13,6 +13,7 @@ use lmoe_schema::{ActRequest, ActionChunk, FrameSelector, Status};
 use crate::clock::monotonic_ns;
 use crate::error::{ClientError, IpcContext, Result};
 use crate::ports::{create_port, ActService, ClientWakeups, Peer};
+use crate::wait::{Recent, Step, WaitMode};
 
 /// What a robot asks for.
 #[derive(Debug, Clone, PartialEq)]
@@ -82,6 +83,9 @@ pub struct PolicyClient<'p> {
     outstanding: VecDeque<Outstanding>,
     next_id: u64,
     last_cleanup: Instant,
+    wait_mode: WaitMode,
+    /// Recent round trips (send to receive), for the hybrid's predicted arrival.
+    round_trips: Recent,
 }
 
 struct Conn {
@@ -100,7 +104,15 @@ impl<'p> PolicyClient<'p> {
     pub fn new(peer: &'p Peer) -> Result<Self> {
         // Request ids start from the clock so that a restarted robot never reuses an id.
         let next_id = monotonic_ns();
-        let mut c = Self { peer, conn: None, outstanding: VecDeque::new(), next_id, last_cleanup: Instant::now() };
+        let mut c = Self {
+            peer,
+            conn: None,
+            outstanding: VecDeque::new(),
+            next_id,
+            last_cleanup: Instant::now(),
+            wait_mode: WaitMode::Sleep,
+            round_trips: Recent::default(),
+        };
         match c.connect() {
             Ok(_) | Err(ClientError::NoServer { .. }) => Ok(c),
             Err(e) => Err(e),
@@ -115,6 +127,17 @@ impl<'p> PolicyClient<'p> {
             self.conn = Some(Conn { _service: service, client, wakeups });
         }
         Ok(self.conn.as_ref().expect("connected above"))
+    }
+
+    /// How [`wait`](Self::wait) waits: asleep until the server's wake-up event (the default),
+    /// spinning, or (hybrid) asleep until the answer is due by the recent round trips, then
+    /// spinning the budget either side of that moment.
+    pub fn set_wait_mode(&mut self, mode: WaitMode) {
+        self.wait_mode = mode;
+    }
+
+    pub fn wait_mode(&self) -> WaitMode {
+        self.wait_mode
     }
 
     /// Whether the act service has been opened (a server created it at some point).
@@ -188,7 +211,9 @@ impl<'p> PolicyClient<'p> {
                 let received_ns = monotonic_ns();
                 let chunk = Box::new(*resp.payload());
                 drop(resp);
-                self.outstanding.remove(i);
+                if let Some(o) = self.outstanding.remove(i) {
+                    self.round_trips.record(o.sent.elapsed());
+                }
                 let status = chunk.validate().map_err(|source| ClientError::Wire { what: "action chunk", source })?;
                 return Ok(Some(Reply { chunk, status, received_ns }));
             }
@@ -221,7 +246,16 @@ impl<'p> PolicyClient<'p> {
             }
             let oldest = self.outstanding.iter().map(|o| o.sent).min().expect("not empty");
             let until_deadline = (oldest + deadline).saturating_duration_since(now);
-            let nap = (end - now).min(until_deadline).min(DEAD_SERVER_CHECK).max(Duration::from_micros(50));
+            let mut nap = (end - now).min(until_deadline).min(DEAD_SERVER_CHECK).max(Duration::from_micros(50));
+            let due = self.round_trips.low().map(|rt| oldest + rt);
+            match self.wait_mode.step(now, due) {
+                Step::Spin => {
+                    std::hint::spin_loop();
+                    continue;
+                }
+                Step::Sleep(Some(until_window)) => nap = nap.min(until_window),
+                Step::Sleep(None) => {}
+            }
             let Some(conn) = &self.conn else { return Ok(None) };
             match conn.wakeups.listener.timed_wait(|_| {}, nap) {
                 Ok(_) => {}

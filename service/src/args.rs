@@ -2,7 +2,7 @@
 
 use std::sync::Arc;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use clap::Args;
 use lmoe_model::{Backbone, Policy};
 
@@ -14,6 +14,32 @@ pub struct NamespaceArgs {
     /// Namespace of the services (several robots can share a machine with different ones).
     #[arg(long, default_value = lmoe_schema::DEFAULT_NAMESPACE)]
     pub namespace: String,
+}
+
+/// `--wait` and `--pin-cpu`: how a process waits for its next message, and on which core.
+#[derive(Args, Debug, Clone)]
+pub struct WaitArgs {
+    /// How to wait for messages: `sleep` (until woken by an event; no CPU while idle, pays the
+    /// OS wake-up), `spin` (poll without sleeping; one core busy), or `hybrid[:BUDGETus]`
+    /// (sleep until a message is due, spin BUDGET either side of that moment; 500us
+    /// by default).
+    #[arg(long, default_value = "sleep")]
+    pub wait: lmoe_client::WaitMode,
+    /// Pin the waiting thread to this CPU (a spinning waiter should own its core).
+    #[arg(long, value_name = "CPU")]
+    pub pin_cpu: Option<usize>,
+}
+
+impl WaitArgs {
+    /// Pin the calling thread when asked; say the mode in the log.
+    pub fn apply(&self, who: &str) -> Result<()> {
+        if let Some(cpu) = self.pin_cpu {
+            lmoe_client::wait::pin_current_thread(cpu)
+                .with_context(|| format!("--pin-cpu {cpu}: pinning the {who} thread"))?;
+        }
+        tracing::info!(wait = %self.wait, pin_cpu = ?self.pin_cpu, "{who} waiting");
+        Ok(())
+    }
 }
 
 /// The model a process loads: backbone, checkpoint, device and backbone precision.

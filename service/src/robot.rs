@@ -48,6 +48,8 @@ pub struct Robot {
     #[arg(long, value_parser = crate::args::duration)]
     pub max_frame_age: Option<Duration>,
     #[command(flatten)]
+    pub wait: crate::args::WaitArgs,
+    #[command(flatten)]
     pub report: report::ReportArgs,
 }
 
@@ -132,6 +134,8 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
     let peer = Peer::new(&a.ns.namespace, "robot")?;
     peer.cleanup_dead_nodes();
     let mut client = PolicyClient::new(&peer)?;
+    a.wait.apply("robot")?;
+    client.set_wait_mode(a.wait.wait);
     let period = Duration::from_secs_f64(1.0 / a.rate_hz);
     let deadline = a.timeout;
     let mut arm = Arm { q: vec![0.0; a.dof] };

@@ -348,3 +348,15 @@ fn backbone_precision_bf16_is_opt_in_and_close_to_f32() {
     let (ok, _, err) = infer_tiny_fixture(bb, "5", &["--backbone-precision", "fp8"], &[]);
     assert!(!ok && err.contains("expected f32 or bf16"), "{err}");
 }
+
+#[test]
+fn a_bad_wait_mode_or_cpu_is_refused_in_one_line() {
+    let (ok, _, err) = run_lmoe(&["serve", "--backbone", "tiny", "--wait", "busy"], &[]);
+    assert!(!ok && err.contains("wait mode 'busy'"), "{err}");
+    let (ok, _, err) = run_lmoe(&["robot", "--wait", "hybrid:0us"], &[]);
+    assert!(!ok && err.contains("wait mode 'hybrid:0us'"), "{err}");
+    let ns = lmoe_tests::unique_namespace("pin");
+    let (ok, _, err) = run_lmoe(&["robot", "--namespace", &ns, "--pin-cpu", "100000", "--requests", "1"], &[]);
+    assert!(!ok && err.contains("--pin-cpu 100000"), "{err}");
+    assert_eq!(err.trim().lines().filter(|l| l.contains("error")).count(), 1, "one line: {err}");
+}

@@ -13,31 +13,41 @@ const INSTR: &str = "pick up the red block and place it in the bowl";
 
 #[test]
 fn n_requests_give_n_ok_chunks_equal_to_infer_on_the_camera_image() {
-    let tmp = TempDir::new("procs");
-    let ns = unique_namespace("procs");
+    n_ok_chunks_equal_to_infer("procs", &[], &[], 12);
+}
+
+/// The wait modes change how the server and the robot wait, not what they answer: the same
+/// checks with the server spinning and the robot hybrid, then the other way round.
+#[test]
+fn spinning_and_hybrid_waiters_answer_every_request_with_the_same_chunks() {
+    n_ok_chunks_equal_to_infer("spin-srv", &["--wait", "spin"], &["--wait", "hybrid:300us"], 6);
+    n_ok_chunks_equal_to_infer("hybrid-srv", &["--wait", "hybrid"], &["--wait", "spin"], 6);
+}
+
+fn n_ok_chunks_equal_to_infer(name: &str, server_args: &[&str], robot_args: &[&str], n: usize) {
+    let tmp = TempDir::new(name);
+    let ns = unique_namespace(name);
     let logs = tmp.path();
-    let _server = tiny_server(&ns, &[], logs);
+    let _server = tiny_server(&ns, server_args, logs);
     let frame = fixture("tiny").join("frame.png");
     let _camera = camera_on(&ns, &frame, "60", logs);
     let ledger = tmp.path().join("ledger.jsonl");
-    let n = 12;
-    let mut robot = Proc::lmoe(
+    let n_text = n.to_string();
+    let mut args = vec![
         "robot",
-        &[
-            "robot",
-            "--namespace",
-            &ns,
-            "--requests",
-            &n.to_string(),
-            "--noise-seed",
-            "100",
-            "--instruction",
-            INSTR,
-            "--ledger",
-            ledger.to_str().unwrap(),
-        ],
-        logs,
-    );
+        "--namespace",
+        &ns,
+        "--requests",
+        &n_text,
+        "--noise-seed",
+        "100",
+        "--instruction",
+        INSTR,
+        "--ledger",
+        ledger.to_str().unwrap(),
+    ];
+    args.extend_from_slice(robot_args);
+    let mut robot = Proc::lmoe("robot", &args, logs);
     let st = robot.wait_timeout(Duration::from_secs(120)).expect("robot finished");
     let err = std::fs::read_to_string(logs.join("robot.err")).unwrap_or_default();
     assert!(st.success(), "robot failed: {err}");

@@ -3,6 +3,7 @@
 //! one with a status. Checkpoints are swapped by a background loader (see [`live`]).
 
 pub mod admission;
+mod due;
 pub mod live;
 pub mod metrics;
 pub mod record;
@@ -12,13 +13,14 @@ use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc;
 use std::sync::Arc;
-use std::time::{Duration, SystemTime};
+use std::time::{Duration, Instant, SystemTime};
 
 use anyhow::{Context, Result};
 use clap::Args;
 use iceoryx2::identifiers::UniqueClientId;
 use iceoryx2::prelude::*;
 use lmoe_client::server::{drain_wake, ActiveAct, ActiveControl, Intake, ServerPorts};
+use lmoe_client::wait::Step;
 use lmoe_client::{monotonic_ns, Peer};
 use lmoe_model::engine::{ImageInput, Noise, StepRequest};
 use lmoe_model::{Engine, FrameRef, ModelError};
@@ -60,6 +62,8 @@ pub struct Serve {
     /// 127.0.0.1; off by default.
     #[arg(long, value_name = "ADDR", value_parser = metrics::address)]
     pub metrics: Option<std::net::SocketAddr>,
+    #[command(flatten)]
+    pub wait: crate::args::WaitArgs,
     #[command(flatten)]
     pub record: record::RecordArgs,
     /// Tests only: a checkpoint load waits this long between opening the file and reading
@@ -116,6 +120,8 @@ struct Server {
     metrics: Option<metrics::Metrics>,
     /// `--record`: the recording thread's handle.
     recorder: Option<record::Recorder>,
+    /// `--wait hybrid`: when the next request or finished step is due.
+    due: due::Due<UniqueClientId>,
 }
 
 /// One step for the inference thread: everything it needs, owned.
@@ -311,6 +317,7 @@ pub fn run(a: Serve, stop: Arc<AtomicBool>) -> Result<()> {
         turn: 0,
         metrics,
         recorder: None,
+        due: due::Due::default(),
     };
     if let Some(r) = recorder {
         let live = s.models.live();
@@ -326,15 +333,29 @@ pub fn run(a: Serve, stop: Arc<AtomicBool>) -> Result<()> {
     let tick = ws
         .attach_interval(a.tick.max(Duration::from_millis(10)))
         .map_err(|e| anyhow::anyhow!("attaching the tick: {e:?}"))?;
+    a.wait.apply("server")?;
+    let mode = a.wait.wait;
+    let budget = match mode {
+        lmoe_client::WaitMode::Hybrid { budget } => budget,
+        _ => Duration::ZERO,
+    };
     tracing::info!(namespace = %a.ns.namespace, "serving; SYNTHETIC models are random weights, not a trained policy");
     println!("lmoe serve: ready (namespace {})", a.ns.namespace);
 
     while !stop.load(Ordering::SeqCst) {
         let mut ticked = false;
-        // Requests waiting and the inference thread idle: only look for ticks; else sleep
-        // until woken (a frame, a request, control, a finished step or load, the tick).
+        // Requests waiting and the inference thread idle: only look for ticks; else wait as
+        // `--wait` says: asleep until woken (a frame, a request, control, a finished step or
+        // load, the tick), spinning, or asleep until the next message is due.
         let ready = s.busy.is_none() && !s.waiting.is_empty();
-        let timeout = if ready { Duration::ZERO } else { Duration::from_secs(3600) };
+        let now = Instant::now();
+        let step = mode.step(now, s.due.next(now, budget));
+        let spin = !ready && step == Step::Spin;
+        let timeout = match step {
+            _ if ready => Duration::ZERO,
+            Step::Spin => Duration::ZERO,
+            Step::Sleep(until_window) => until_window.unwrap_or(Duration::from_secs(3600)),
+        };
         let r = ws.wait_and_process_once_with_timeout(
             |id| {
                 if id.has_event_from(&tick) {
@@ -356,6 +377,9 @@ pub fn run(a: Serve, stop: Arc<AtomicBool>) -> Result<()> {
             s.logged.warn("draining wake-up events", &e);
         }
         s.round(ticked);
+        if spin {
+            std::hint::spin_loop();
+        }
         // The counters series follow the housekeeping tick (reading them walks the heap and
         // janitor state); responses and stages are recorded as they are sent.
         if let (true, Some(m)) = (ticked, &s.metrics) {
@@ -399,6 +423,7 @@ impl Server {
         self.take_control();
         self.take_acts();
         while let Ok(done) = self.results.try_recv() {
+            self.due.step_done(Instant::now());
             if let Some(f) = self.busy.take() {
                 let outcome = done.and_then(|(out, start, end)| Filled::new(&f.header, out, start, end));
                 let observation = match (&outcome, f.observed) {
@@ -457,6 +482,7 @@ impl Server {
                         self.respond(&req, &live, received, e);
                         continue;
                     }
+                    self.due.step_started(Instant::now());
                     self.busy = Some(InFlight { req, live, received, header, observed });
                 }
                 Err(e) => {
@@ -489,6 +515,7 @@ impl Server {
             match self.ports.receive_act() {
                 Ok(Intake::Request(req)) => {
                     self.counters.requests += 1;
+                    self.due.request(&req.origin(), Instant::now());
                     if req.is_connected() {
                         self.waiting.push_back(req);
                     } else {
