@@ -13,6 +13,7 @@ mod all;
 mod bridge;
 mod chaos;
 mod ffi;
+mod flops;
 mod kernels;
 mod model;
 mod results;

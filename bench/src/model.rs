@@ -38,6 +38,8 @@ struct Row {
     name: &'static str,
     median: Duration,
     min: Duration,
+    /// The stage's matrix-product GFLOP, where it has products.
+    gflop: Option<f64>,
 }
 
 fn time<T>(runs: usize, mut f: impl FnMut() -> T) -> (Duration, Duration) {
@@ -98,6 +100,8 @@ pub fn model(a: ModelArgs) -> Result<ModelResult, String> {
     let px = pre.run(&fr).map_err(|e| e.to_string())?.pixel_values;
     let ids = backbone.tokenizer.encode(instruction).map_err(|e| e.to_string())?;
     let mut rows = Vec::new();
+    let g = crate::flops::StageGflop::of(&cfg, Some(&backbone.config), ids.len(), 1);
+    let ddim_gflop = g.denoiser_step * cfg.diffusion.inference_steps as f64;
     let req = StepRequest {
         image: ImageInput::Frame(fr),
         instruction,
@@ -107,18 +111,23 @@ pub fn model(a: ModelArgs) -> Result<ModelResult, String> {
     engine.step(&policy, &req).map_err(|e| e.to_string())?; // warms the text cache
     dev.with_context(|| -> Result<(), String> {
         let (m, n) = time(a.runs, || pre.run(&fr).map(|v| v.pixel_values.len()));
-        rows.push(Row { name: "preprocess (10 views, 480x640)", median: m, min: n });
+        rows.push(Row { name: "preprocess (10 views, 480x640)", median: m, min: n, gflop: None });
         let pxt = Tensor::from_slice(&px, (10, 3, s, s), &dev).map_err(|e| e.to_string())?;
         let (m, n) = time(a.runs, || backbone.vision_hidden(&pxt).map(|t| t.dims().to_vec()));
-        rows.push(Row { name: "CLIP vision, 10 views batched", median: m, min: n });
+        rows.push(Row { name: "CLIP vision, 10 views batched", median: m, min: n, gflop: Some(g.clip_vision) });
         let (m, n) = time(a.runs, || {
             backbone.tokenizer.encode(instruction).and_then(|i| backbone.text_hidden(&i)).map(|t| t.dims().to_vec())
         });
-        rows.push(Row { name: "CLIP text (tokenize + forward), uncached", median: m, min: n });
+        rows.push(Row {
+            name: "CLIP text (tokenize + forward), uncached",
+            median: m,
+            min: n,
+            gflop: Some(g.clip_text),
+        });
         let vh = backbone.vision_hidden(&pxt).map_err(|e| e.to_string())?;
         let th = backbone.text_hidden(&ids).map_err(|e| e.to_string())?;
         let (m, n) = time(a.runs, || policy.heads.lcvr.forward(&vh, &th).map(|(z, _)| z.dims().to_vec()));
-        rows.push(Row { name: "LCVR", median: m, min: n });
+        rows.push(Row { name: "LCVR", median: m, min: n, gflop: Some(g.lcvr) });
         let (z, _) = policy.heads.lcvr.forward(&vh, &th).map_err(|e| e.to_string())?;
         let z = lmoe_model::weights::to_vec_f32(&z).map_err(|e| e.to_string())?;
         let mut sv = z.clone();
@@ -133,13 +142,23 @@ pub fn model(a: ModelArgs) -> Result<ModelResult, String> {
             let i = lmoe_model::engine::argmax(&g);
             policy.heads.moe.expert(i, &xf)?.flatten_all()?.to_vec1::<f32>()
         });
-        rows.push(Row { name: "one denoiser step (denoiser + gate + 1 expert)", median: m, min: n });
+        rows.push(Row {
+            name: "one denoiser step (denoiser + gate + 1 expert)",
+            median: m,
+            min: n,
+            gflop: Some(g.denoiser_step),
+        });
         let (m, n) = time(a.runs, || engine.sample(&policy, &z, &proprio, noise.clone(), None).map(|r| r.0.len()));
-        rows.push(Row { name: "DDIM loop (all steps)", median: m, min: n });
+        rows.push(Row { name: "DDIM loop (all steps)", median: m, min: n, gflop: Some(ddim_gflop) });
         Ok(())
     })?;
     let (m, n) = time(a.runs, || engine.step(&policy, &req).map(|o| o.actions.len()));
-    rows.push(Row { name: "whole step, text cached", median: m, min: n });
+    rows.push(Row {
+        name: "whole step, text cached",
+        median: m,
+        min: n,
+        gflop: Some(g.clip_vision + g.lcvr + ddim_gflop),
+    });
     let text_cached = engine.step(&policy, &req).map_err(|e| e.to_string())?.timings.text;
     // Peak RSS of the default path, before the comparisons below allocate their own.
     let peak_rss = peak_rss_mib();
@@ -150,10 +169,30 @@ pub fn model(a: ModelArgs) -> Result<ModelResult, String> {
         candle_core::utils::get_num_threads(),
         load.as_secs_f64()
     );
-    println!("{:<48} {:>10} {:>9}", "stage", "median ms", "min ms");
+    // The f32 product peak in this run, for each stage's fraction of it.
+    let peak = crate::train::f32_peak_gflops();
+    let fraction = |r: &Row| r.gflop.map(|g| g / r.median.as_secs_f64() / peak);
+    println!("{:<48} {:>10} {:>9} {:>9} {:>9}", "stage", "median ms", "min ms", "GFLOP", "% peak");
     for r in &rows {
-        println!("{:<48} {:>10.1} {:>9.1}", r.name, r.median.as_secs_f64() * 1e3, r.min.as_secs_f64() * 1e3);
+        let (gf, pc) = match (r.gflop, fraction(r)) {
+            (Some(g), Some(p)) => (format!("{g:.3}"), format!("{:.0}%", 100.0 * p)),
+            _ => ("-".into(), "-".into()),
+        };
+        println!(
+            "{:<48} {:>10.1} {:>9.1} {:>9} {:>9}",
+            r.name,
+            r.median.as_secs_f64() * 1e3,
+            r.min.as_secs_f64() * 1e3,
+            gf,
+            pc
+        );
     }
+    println!(
+        "% peak: the stage's matrix products (counted from the configs) over its median time, against the f32 \
+         product peak measured in this run: {peak:.1} GFLOP/s (2048^3 through lmoe's gemm kernel, both threads); \
+         the rest of a stage's time is its elementwise work (norms, softmax, GELU, RoPE, residuals), small \
+         products below the kernel's efficient size, and thread hand-offs"
+    );
     println!("{:<48} {:>10.3}", "CLIP text, cached (lookup)", text_cached.as_secs_f64() * 1e3);
     let whole = rows.last().map_or(f64::NAN, |r| r.median.as_secs_f64() * 1e3);
     println!("peak RSS: {peak_rss:.0} MiB");
@@ -229,7 +268,16 @@ pub fn model(a: ModelArgs) -> Result<ModelResult, String> {
         size: a.size.to_string(),
         runs: a.runs,
         threads: candle_core::utils::get_num_threads(),
-        stages: rows.iter().map(|r| Stage { name: r.name.into(), median_ms: r.median.as_secs_f64() * 1e3 }).collect(),
+        stages: rows
+            .iter()
+            .map(|r| Stage {
+                name: r.name.into(),
+                median_ms: r.median.as_secs_f64() * 1e3,
+                gflop: r.gflop,
+                fraction_of_peak: fraction(r),
+            })
+            .collect(),
+        f32_peak_gflops: Some(peak),
         text_cached_ms: text_cached.as_secs_f64() * 1e3,
         whole_step_ms: whole,
         whole_step_portable_ms: portable_ms,

@@ -61,6 +61,13 @@ pub struct Idle {
 pub struct Stage {
     pub name: String,
     pub median_ms: f64,
+    /// Its matrix products' GFLOP (counted from the configs; absent for stages without).
+    #[serde(default)]
+    pub gflop: Option<f64>,
+    /// Those GFLOP over the median time, as a fraction of the f32 product peak measured in
+    /// the same run.
+    #[serde(default)]
+    pub fraction_of_peak: Option<f64>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -96,6 +103,9 @@ pub struct ModelResult {
     /// Every reference mode timed (`--reference-modes`), f32 included.
     #[serde(default)]
     pub reference_modes: Vec<ReferenceMode>,
+    /// The f32 product peak measured in this run (GFLOP/s; 2048^3 through lmoe's kernel).
+    #[serde(default)]
+    pub f32_peak_gflops: Option<f64>,
 }
 
 /// One PyTorch mode's whole step (absent when it did not run).

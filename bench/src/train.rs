@@ -97,31 +97,8 @@ pub struct TrainRow {
 /// with self- and cross-attention), the gate and the two scored experts, times 3 (the
 /// backward pass computes two products per forward one). Elementwise work is not counted.
 pub fn matmul_gflop_per_sample(c: &lmoe_model::PolicyConfig, text_tokens: usize) -> f64 {
-    let f = |a: usize, b: usize, k: usize| 2.0 * a as f64 * b as f64 * k as f64;
-    let t = c.tokens_per_view();
-    let (l, d) = (&c.lcvr, c.lcvr.d_model);
-    let hd = d / l.q_heads;
-    let vis = f(10 * t, d, c.backbone.vision_hidden);
-    let fusion = f(t, d, d) + f(9 * t, 2 * d, d) + 2.0 * f(t, 9 * t, d) + f(t, d, d) + 2.0 * f(t, l.fusion_ffn, d);
-    let lang = f(text_tokens, d, c.backbone.text_hidden);
-    let s = 1 + t + text_tokens;
-    let layer = f(s, d, d) + f(s, 2 * l.kv_heads * hd, d) + 2.0 * f(s, s, d) + f(s, d, d) + 3.0 * f(s, l.ffn_hidden, d);
-    let (dn, h) = (c.denoiser.d_model, c.horizon);
-    let enc = f(2, 3 * dn, dn) + 2.0 * f(2, 2, dn) + f(2, dn, dn) + 2.0 * f(2, 4 * dn, dn);
-    let dec = f(h, 3 * dn, dn) + 2.0 * f(h, h, dn) + f(h, dn, dn) // self-attention
-        + f(h, dn, dn) + f(2, 2 * dn, dn) + 2.0 * f(h, 2, dn) + f(h, dn, dn) // cross-attention
-        + 2.0 * f(h, 4 * dn, dn);
-    let io = f(h, dn, c.action_dim) + f(1, dn, dn + c.proprio_dim) + f(1, c.moe.experts, dn);
-    let experts = 2.0 * (f(h, c.moe.expert_hidden, dn) + f(h, c.expert_out(), c.moe.expert_hidden));
-    let forward = vis
-        + fusion
-        + lang
-        + l.layers as f64 * layer
-        + c.denoiser.encoder_layers as f64 * enc
-        + c.denoiser.decoder_layers as f64 * dec
-        + io
-        + experts;
-    3.0 * forward / 1e9
+    let g = crate::flops::StageGflop::of(c, None, text_tokens, 2);
+    3.0 * (g.lcvr + g.denoiser_step)
 }
 
 /// The f32 product peak of this machine as lmoe reaches it: the best of five 2048^3
