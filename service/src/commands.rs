@@ -79,6 +79,10 @@ pub struct Infer {
     /// Print one JSON object instead of a table.
     #[arg(long)]
     json: bool,
+    /// After the first step, time this many more of the same step (warm: caches filled,
+    /// kernels loaded) and report their median and minimum.
+    #[arg(long, default_value_t = 0)]
+    repeat: usize,
 }
 
 fn parse_proprio(s: &str) -> Result<Vec<f32>> {
@@ -125,11 +129,19 @@ pub fn infer(a: Infer) -> Result<()> {
         (None, None) => bail!("give --image or --pixels"),
     };
     let engine = Engine::new(backbone.clone(), 16);
-    let out = engine.step(&policy, &StepRequest { image, instruction: &a.instruction, proprio: &proprio, noise })?;
+    let req = StepRequest { image, instruction: &a.instruction, proprio: &proprio, noise };
+    let out = engine.step(&policy, &req)?;
+    let mut warm: Vec<f64> = (0..a.repeat)
+        .map(|_| engine.step(&policy, &req).map(|o| ms(o.timings.total)))
+        .collect::<std::result::Result<_, _>>()?;
+    warm.sort_by(f64::total_cmp);
+    let repeat = (!warm.is_empty())
+        .then(|| json!({"n": warm.len(), "median_total_ms": warm[warm.len() / 2], "min_total_ms": warm[0]}));
     let rows: Vec<Vec<f32>> = out.actions.chunks(out.action_dim).map(<[f32]>::to_vec).collect();
     let t = &out.timings;
     if a.json {
         let v = json!({
+            "repeat": repeat,
             "actions": rows,
             "n_action_steps": out.n_action_steps,
             "steps": out.steps.iter().map(|s| json!({"timestep": s.timestep, "expert": s.expert, "gate": s.gate})).collect::<Vec<_>>(),
@@ -143,6 +155,9 @@ pub fn infer(a: Infer) -> Result<()> {
         });
         println!("{v}");
     } else {
+        if !warm.is_empty() {
+            println!("warm steps: {}, median {:.2} ms, min {:.2} ms", warm.len(), warm[warm.len() / 2], warm[0]);
+        }
         println!("backbone:   {}", backbone.source);
         println!("checkpoint: {} (hash {:016x})", policy.source, policy.content_hash);
         for s in &out.steps {

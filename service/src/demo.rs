@@ -57,6 +57,9 @@ pub struct Demo {
     /// The server's backbone precision: `f32` or `bf16` (opt-in, Intel AMX).
     #[arg(long, default_value = "f32")]
     pub backbone_precision: lmoe_model::Precision,
+    /// The server's device: `cpu`, `cuda` or `cuda:N` (a build with `--features cuda`).
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
     /// The robot's report.
     #[command(flatten)]
     pub report: crate::report::ReportArgs,
@@ -86,7 +89,8 @@ pub fn run(a: Demo, stop: Arc<AtomicBool>) -> Result<()> {
     let mut serve = Command::new(&exe);
     serve
         .args(["serve", "--namespace", &ns, "--backbone", backbone, "--checkpoint", checkpoint])
-        .args(["--backbone-precision", a.backbone_precision.name()]);
+        .args(["--backbone-precision", a.backbone_precision.name()])
+        .args(["--device", &a.device]);
     if let Some(dir) = &a.record {
         serve.arg("--record").arg(dir);
     }
