@@ -61,8 +61,8 @@ fn tasks(s: &str) -> Result<Vec<Task>> {
 
 #[derive(Args)]
 struct Record {
-    /// `all` or task indices (`0,3`): 0 red/left, 1 red/right, 2 green/left, 3 green/right,
-    /// 4 blue/left, 5 blue/right.
+    /// `all` or task indices (`0,3`): the red block into the 0 yellow, 1 orange, 2 purple,
+    /// 3 cyan, 4 pink or 5 brown bin.
     #[arg(long, default_value = "all")]
     tasks: String,
     /// Episodes per task.
@@ -84,6 +84,13 @@ struct Record {
     /// says where to go (a quick check that a config learns to look; TRAINING.md).
     #[arg(long)]
     first_frames: Option<usize>,
+    /// Add this many more demonstrations per task cut to their first `--reach-frames` frames
+    /// (on scenes of their own): the reach for the block, the part only the camera can
+    /// solve, weighted up in the recording (TRAINING.md).
+    #[arg(long, default_value_t = 0)]
+    reach_extra: usize,
+    #[arg(long, default_value_t = 12)]
+    reach_frames: usize,
 }
 
 fn record(a: Record) -> Result<()> {
@@ -95,7 +102,16 @@ fn record(a: Record) -> Result<()> {
     }
     let tasks = tasks(&a.tasks)?;
     let t0 = Instant::now();
-    let ds = lmoe_sim::record(&tasks, a.episodes, a.seed, a.instruction.as_deref(), a.first_frames)?;
+    let mut ds = lmoe_sim::record(&tasks, a.episodes, a.seed, a.instruction.as_deref(), a.first_frames)?;
+    if a.reach_extra > 0 {
+        if a.reach_frames == 0 {
+            bail!("--reach-frames must be at least 1");
+        }
+        let first = ds.episodes.len();
+        let extra =
+            lmoe_sim::record_reaches(&tasks, a.reach_extra, a.seed, a.instruction.as_deref(), a.reach_frames, first)?;
+        ds.episodes.extend(extra);
+    }
     if a.video {
         lmoe_data::write_video(&a.out, &ds)?;
     } else {
@@ -104,10 +120,15 @@ fn record(a: Record) -> Result<()> {
     let left =
         (0..ds.episodes.len() as u64).filter(|&k| lmoe_sim::demo_route(a.seed, k) == lmoe_sim::Side::Left).count();
     println!(
-        "recorded {} episodes ({} tasks x {}), {} frames, {} via the left gap, in {:.1} s: {}",
+        "recorded {} episodes ({} tasks x {}{}), {} frames, {} via the left gap, in {:.1} s: {}",
         ds.episodes.len(),
         tasks.len(),
         a.episodes,
+        if a.reach_extra > 0 {
+            format!(" + {} reaches of {} frames", a.reach_extra, a.reach_frames)
+        } else {
+            String::new()
+        },
         ds.frames(),
         left,
         t0.elapsed().as_secs_f64(),
@@ -661,7 +682,7 @@ fn sensitivity(a: Sensitivity) -> Result<()> {
     let steps = policy.config.n_action_steps;
     let mut rows = Vec::new();
     for task in Task::all() {
-        let bi = task.block.index();
+        let bi = task.block().index();
         let (mut target, mut pol, mut exp) = (Vec::new(), Vec::new(), Vec::new());
         for j in 0..a.scenes {
             let scene = Scene::from_seed(lmoe_sim::eval_scene_seed(a.seed, j as u64));

@@ -1,7 +1,7 @@
 //! The scripted expert: to the task's block, grasp, through one of the two gaps (chosen at
 //! random per episode: the demonstrations' two modes), to the bin's centre, release.
 
-use crate::world::{dist, BlockState, Side, World, BINS, GAPS, MAX_STEP, WALL_Y};
+use crate::world::{dist, Bin, BlockState, Side, World, GAPS, MAX_STEP, WALL_Y};
 
 /// Distance below and above the wall of the waypoints that line up with a gap.
 const GAP_APPROACH: f64 = 0.06;
@@ -26,10 +26,10 @@ pub struct Expert {
 }
 
 /// The waypoints from the gap `route` to `bin`: below the gap, above it, the bin's centre.
-pub fn carry_waypoints(route: Side, bin: Side) -> [(f64, f64); 3] {
+pub fn carry_waypoints(route: Side, bin: Bin) -> [(f64, f64); 3] {
     let (g0, g1) = GAPS[route.index()];
     let gx = 0.5 * (g0 + g1);
-    let (x0, y0, x1, y1) = BINS[bin.index()];
+    let (x0, y0, x1, y1) = bin.rect();
     [(gx, WALL_Y.1 + GAP_APPROACH), (gx, WALL_Y.0 - GAP_APPROACH), (0.5 * (x0 + x1), 0.5 * (y0 + y1))]
 }
 
@@ -51,7 +51,7 @@ impl Expert {
     /// The next action `(x, y, grip)` for the world as it is.
     pub fn act(&mut self, w: &World) -> [f32; 3] {
         let g = w.gripper;
-        let target_block = w.task.block.index();
+        let target_block = w.task.block().index();
         loop {
             match self.phase {
                 Phase::Approach => {

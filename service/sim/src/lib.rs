@@ -1,6 +1,6 @@
 //! The simulated benchmark's world (issue 14): a top-down table with a gripper, three
-//! coloured blocks, two bins and a wall with two gaps; six tasks told apart only by their
-//! instruction (every task of a seed starts from the same pixels); a scripted expert whose
+//! coloured blocks, six coloured bins and a wall with two gaps; six tasks (the red block into
+//! one of the bins) told apart only by their instruction (every task of a seed starts from the same pixels); a scripted expert whose
 //! demonstrations take either gap at random; the renderer; recording as a LeRobotDataset
 //! v3; an episode loop over any chunk source; success statistics. It knows nothing of
 //! tensors or transport: the policy is a closure.
@@ -17,7 +17,7 @@ use rayon::prelude::*;
 
 pub use expert::Expert;
 pub use render::{render, render_into, HEIGHT, WIDTH};
-pub use world::{BadAction, Outcome, Scene, Side, Task, World};
+pub use world::{BadAction, Bin, Outcome, Scene, Side, Task, World};
 
 /// Proprio and action: gripper x, y, grip.
 pub const DIM: usize = 3;
@@ -124,6 +124,27 @@ pub fn record(
         extras: Vec::new(),
         episodes,
     })
+}
+
+/// `per_task` more demonstrations of each task cut to their first `frames` frames (the reach
+/// for the block), numbered from `first_index` on (their scenes are those of episodes
+/// `first_index..`, so none repeats a full demonstration's scene): appended to a recording,
+/// they weight up the part of the task only the camera can solve.
+pub fn record_reaches(
+    tasks: &[Task],
+    per_task: usize,
+    seed: u64,
+    instruction: Option<&str>,
+    frames: usize,
+    first_index: usize,
+) -> Result<Vec<Episode>, SimError> {
+    let jobs: Vec<(usize, Task)> = tasks
+        .iter()
+        .flat_map(|&t| std::iter::repeat_n(t, per_task))
+        .enumerate()
+        .map(|(i, t)| (first_index + i, t))
+        .collect();
+    jobs.par_iter().map(|&(k, task)| record_one(k, task, seed, instruction, Some(frames))).collect()
 }
 
 fn record_one(

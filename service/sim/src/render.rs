@@ -2,7 +2,7 @@
 
 use image::{Rgb, RgbImage};
 
-use crate::world::{wall_segments, BlockState, Colour, World, BINS, BLOCK_HALF, TABLE_H, TABLE_W};
+use crate::world::{wall_segments, Bin, BlockState, Colour, World, BLOCK_HALF, TABLE_H, TABLE_W};
 
 /// The camera's frame size (the camera process's default).
 pub const WIDTH: u32 = 640;
@@ -11,9 +11,19 @@ const PX: f64 = WIDTH as f64 / TABLE_W;
 
 const TABLE: [u8; 3] = [214, 205, 186];
 const WALL: [u8; 3] = [70, 70, 78];
-const BIN_RIM: [u8; 3] = [120, 88, 56];
 const BIN_FLOOR: [u8; 3] = [236, 230, 214];
 const GRIPPER: [u8; 3] = [25, 25, 30];
+
+fn rim_rgb(b: Bin) -> [u8; 3] {
+    match b {
+        Bin::Yellow => [225, 195, 40],
+        Bin::Orange => [235, 125, 30],
+        Bin::Purple => [125, 55, 165],
+        Bin::Cyan => [40, 180, 200],
+        Bin::Pink => [235, 120, 175],
+        Bin::Brown => [120, 80, 45],
+    }
+}
 
 fn block_rgb(c: Colour) -> [u8; 3] {
     match c {
@@ -65,8 +75,9 @@ pub fn render_into(w: &World, img: &mut RgbImage) {
     for p in img.pixels_mut() {
         *p = Rgb(TABLE);
     }
-    for &(x0, y0, x1, y1) in &BINS {
-        rect(img, (x0, y0, x1, y1), BIN_RIM);
+    for bin in Bin::ALL {
+        let (x0, y0, x1, y1) = bin.rect();
+        rect(img, (x0, y0, x1, y1), rim_rgb(bin));
         let t = 0.012;
         rect(img, (x0 + t, y0 + t, x1 - t, y1 - t), BIN_FLOOR);
     }

@@ -19,8 +19,16 @@ pub const MAX_STEP: f64 = 0.03;
 pub const GRASP_RADIUS: f64 = 0.04;
 /// Half the side of a block.
 pub const BLOCK_HALF: f64 = 0.035;
-/// The bins, `(x_min, y_min, x_max, y_max)`: left and right.
-pub const BINS: [(f64, f64, f64, f64); 2] = [(0.13, 0.07, 0.37, 0.23), (0.63, 0.07, 0.87, 0.23)];
+/// The six bins in a row along the far edge, `(x_min, y_min, x_max, y_max)`, in the order of
+/// [`Bin::ALL`]: 0.13 wide, 0.03 apart.
+pub const BINS: [(f64, f64, f64, f64); 6] = [
+    (0.025, 0.07, 0.155, 0.23),
+    (0.185, 0.07, 0.315, 0.23),
+    (0.345, 0.07, 0.475, 0.23),
+    (0.505, 0.07, 0.635, 0.23),
+    (0.665, 0.07, 0.795, 0.23),
+    (0.825, 0.07, 0.955, 0.23),
+];
 /// Where blocks start: three of these five slots (centres), in any order.
 pub const SLOTS: [(f64, f64); 5] = [(0.14, 0.58), (0.32, 0.58), (0.50, 0.58), (0.68, 0.58), (0.86, 0.58)];
 /// Each block's start is its slot's centre moved by up to this much in x and in y.
@@ -59,7 +67,7 @@ impl Colour {
     }
 }
 
-/// One of the two bins.
+/// One of the two gaps in the wall (an expert's route), or a side of the table.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Side {
     Left,
@@ -82,27 +90,78 @@ impl Side {
     }
 }
 
-/// A task: put one block in one bin. Every task starts from the same scene for a seed;
-/// only the instruction tells them apart.
+/// The bins, named by the colour of their rims, left to right.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Bin {
+    Yellow,
+    Orange,
+    Purple,
+    Cyan,
+    Pink,
+    Brown,
+}
+
+impl Bin {
+    pub const ALL: [Bin; 6] = [Bin::Yellow, Bin::Orange, Bin::Purple, Bin::Cyan, Bin::Pink, Bin::Brown];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Bin::Yellow => "yellow",
+            Bin::Orange => "orange",
+            Bin::Purple => "purple",
+            Bin::Cyan => "cyan",
+            Bin::Pink => "pink",
+            Bin::Brown => "brown",
+        }
+    }
+
+    /// Its place in `ALL` and in `BINS`.
+    pub fn index(self) -> usize {
+        match self {
+            Bin::Yellow => 0,
+            Bin::Orange => 1,
+            Bin::Purple => 2,
+            Bin::Cyan => 3,
+            Bin::Pink => 4,
+            Bin::Brown => 5,
+        }
+    }
+
+    /// `(x_min, y_min, x_max, y_max)`.
+    pub fn rect(self) -> (f64, f64, f64, f64) {
+        BINS[self.index()]
+    }
+}
+
+/// The block every task moves. The green and blue blocks are distractors: the camera must
+/// tell the red one from them.
+pub const TARGET: Colour = Colour::Red;
+
+/// A task: put the red block in one of the six bins. Every task starts from the same scene
+/// for a seed; only the instruction tells them apart.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub struct Task {
-    pub block: Colour,
-    pub bin: Side,
+    pub bin: Bin,
 }
 
 impl Task {
     /// The six tasks, in a fixed order (their index is the task id everywhere).
     pub fn all() -> Vec<Task> {
-        Colour::ALL.iter().flat_map(|&block| [Side::Left, Side::Right].map(|bin| Task { block, bin })).collect()
+        Bin::ALL.map(|bin| Task { bin }).to_vec()
     }
 
     /// Its place in [`Task::all`] (the task id).
     pub fn index(&self) -> usize {
-        2 * self.block.index() + self.bin.index()
+        self.bin.index()
+    }
+
+    /// The block it moves.
+    pub fn block(&self) -> Colour {
+        TARGET
     }
 
     pub fn instruction(&self) -> String {
-        format!("put the {} block in the {} bin", self.block.name(), self.bin.name())
+        format!("put the {} block in the {} bin", self.block().name(), self.bin.name())
     }
 
     /// Parse a list like `all` or `0,3,5` (task indices) into tasks.
@@ -131,7 +190,7 @@ pub enum BlockState {
     /// In the gripper.
     Held,
     /// Released inside a bin, centre at `(x, y)`.
-    InBin(Side, f64, f64),
+    InBin(Bin, f64, f64),
 }
 
 /// The initial scene of a seed: which slot each block starts in (60 arrangements), each
@@ -282,14 +341,14 @@ impl World {
     fn release(&mut self) -> Option<Outcome> {
         let i = self.held()?;
         let (x, y) = self.gripper;
-        let bin = [Side::Left, Side::Right].into_iter().find(|s| {
-            let (x0, y0, x1, y1) = BINS[s.index()];
+        let bin = Bin::ALL.into_iter().find(|b| {
+            let (x0, y0, x1, y1) = b.rect();
             (x0..=x1).contains(&x) && (y0..=y1).contains(&y)
         });
         match bin {
-            Some(side) => {
-                self.blocks[i] = BlockState::InBin(side, x, y);
-                if i == self.task.block.index() && side == self.task.bin {
+            Some(bin) => {
+                self.blocks[i] = BlockState::InBin(bin, x, y);
+                if i == self.task.block().index() && bin == self.task.bin {
                     Some(Outcome::Success)
                 } else {
                     Some(Outcome::WrongPlacement)

@@ -47,3 +47,22 @@ fn a_language_blind_recording_differs_only_in_its_text() {
         assert_ne!(x.task, y.task);
     }
 }
+
+#[test]
+fn extra_reaches_are_the_first_frames_of_demonstrations_on_scenes_of_their_own() {
+    let tasks = Task::parse_list("0,3").expect("valid");
+    let full = lmoe_sim::record(&tasks, 2, 5, None, None).expect("records");
+    let extra = lmoe_sim::record_reaches(&tasks, 3, 5, None, 4, full.episodes.len()).expect("records");
+    assert_eq!(extra.len(), 6);
+    for (i, e) in extra.iter().enumerate() {
+        let k = full.episodes.len() + i;
+        assert_eq!(e.index, k, "indices go on from the full demonstrations'");
+        assert_eq!(e.task, tasks[i / 3].instruction(), "task by task");
+        assert_eq!(e.frames.len(), 4);
+        let (steps, _) =
+            expert_episode(&Scene::from_seed(demo_scene_seed(5, k as u64)), tasks[i / 3], demo_route(5, k as u64));
+        assert!(e.frames.iter().zip(&steps).all(|(f, s)| f.action == s.action.to_vec()), "the expert's first actions");
+    }
+    let first = |e: &lmoe_data::Episode| e.frames[0].image.clone();
+    assert!(extra.iter().all(|x| full.episodes.iter().all(|f| first(f) != first(x))), "no scene repeats");
+}

@@ -2,6 +2,7 @@
 //! succeeds along both routes, determinism, and the failure modes a policy can hit.
 
 use lmoe_sim::world::{BlockState, Colour, GAPS, MAX_STEP, WALL_Y};
+use lmoe_sim::Bin;
 use lmoe_sim::{
     demo_route, demo_scene_seed, eval_scene_seed, expert_episode, render, run_episode, BadAction, Outcome, Scene, Side,
     Task, World,
@@ -88,13 +89,13 @@ fn the_wall_stops_a_gripper_that_drives_into_it() {
 #[test]
 fn a_wrong_block_or_bin_fails_and_a_timeout_ends_the_episode() {
     let scene = Scene::from_seed(demo_scene_seed(2, 0));
-    let task = Task { block: Colour::Red, bin: Side::Left };
+    let task = Task { bin: Bin::Yellow };
     // The expert of another task, judged by this one.
-    let (steps, _) = expert_episode(&scene, Task { block: Colour::Red, bin: Side::Right }, Side::Left);
+    let (steps, _) = expert_episode(&scene, Task { bin: Bin::Pink }, Side::Left);
     let mut w = World::new(&scene, task);
     let last = steps.iter().map(|s| w.step(&s.action).expect("finite")).last().flatten();
     assert_eq!(last, Some(Outcome::WrongPlacement));
-    assert!(matches!(w.blocks[0], BlockState::InBin(Side::Right, ..)));
+    assert!(matches!(w.blocks[0], BlockState::InBin(Bin::Pink, ..)));
     let mut w = World::new(&scene, task);
     let p = w.proprio();
     let o = (0..200).find_map(|_| w.step(&p).expect("finite"));
