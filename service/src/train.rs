@@ -223,6 +223,19 @@ fn bar(len: usize, template: &str) -> indicatif::ProgressBar {
 struct Split {
     val_fraction: f64,
     episodes: usize,
+    /// Validation episodes evenly spaced through the dataset (runs since this field); a run
+    /// without it held out the last episodes, and keeps doing so when resumed.
+    #[serde(default)]
+    spread: bool,
+}
+
+/// The validation episodes of `n_ep`: `n_val` of them evenly spaced (`spread`), so a dataset
+/// recorded task by task keeps every task in both parts; else the last `n_val`.
+fn validation_episodes(n_ep: usize, n_val: usize, spread: bool) -> Vec<usize> {
+    if !spread {
+        return (n_ep - n_val..n_ep).collect();
+    }
+    (0..n_val).map(|j| ((2 * j + 1) * n_ep) / (2 * n_val)).collect()
 }
 
 #[derive(serde::Serialize)]
@@ -289,14 +302,15 @@ pub fn train(a: Train, stop: Arc<AtomicBool>) -> Result<()> {
     }
     let n_val =
         if val_fraction > 0.0 && n_ep > 1 { ((n_ep as f64 * val_fraction).ceil() as usize).min(n_ep - 1) } else { 0 };
-    let split = Split { val_fraction, episodes: n_ep };
+    let spread = recorded.as_ref().is_none_or(|r| r.spread);
+    let split = Split { val_fraction, episodes: n_ep, spread };
     write_atomically(&split_path, |tmp| {
         std::fs::write(tmp, serde_json::to_vec(&split).unwrap_or_default())
             .map_err(|e| lmoe_model::ModelError::File { path: tmp.to_path_buf(), reason: e.to_string() })
     })
     .with_context(|| format!("writing {}", split_path.display()))?;
-    let train_eps: Vec<usize> = (0..n_ep - n_val).collect();
-    let val_eps: Vec<usize> = (n_ep - n_val..n_ep).collect();
+    let val_eps = validation_episodes(n_ep, n_val, spread);
+    let train_eps: Vec<usize> = (0..n_ep).filter(|e| val_eps.binary_search(e).is_err()).collect();
     let cache = a.cache.clone().unwrap_or_else(|| a.data.join(".lmoe-cache"));
     let engine = Engine::new(bb.clone(), 1);
     let fb = bar(ds.frames(), "features {bar:30} {pos}/{len} frames {elapsed} (ETA {eta})");
@@ -504,4 +518,30 @@ pub fn train_check(a: TrainCheck) -> Result<()> {
     }
     eprintln!("train-check passed: worst relative error {:.3e} <= {:.1e}", report.worst(), a.tolerance);
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::validation_episodes;
+
+    #[test]
+    fn validation_episodes_are_spread_through_a_task_by_task_recording() {
+        // 6 tasks x 100 episodes, recorded task by task; 60 held out.
+        let v = validation_episodes(600, 60, true);
+        assert_eq!(v.len(), 60);
+        assert!(v.windows(2).all(|w| w[0] < w[1]), "distinct and sorted");
+        for task in 0..6 {
+            let n = v.iter().filter(|&&e| e / 100 == task).count();
+            assert_eq!(n, 10, "task {task} keeps a tenth of its episodes for validation");
+        }
+        // Every count the trainer can ask for gives distinct episodes in range.
+        for n_ep in 2..60 {
+            for n_val in 1..n_ep {
+                let v = validation_episodes(n_ep, n_val, true);
+                assert!(v.windows(2).all(|w| w[0] < w[1]) && v.iter().all(|&e| e < n_ep), "{n_ep} {n_val}");
+            }
+        }
+        // A run recorded before the spread keeps its last-episodes split when resumed.
+        assert_eq!(validation_episodes(10, 2, false), vec![8, 9]);
+    }
 }
