@@ -89,10 +89,13 @@ pub fn sink(a: SinkArgs) -> Result<(), String> {
             while lat.len() < a.count {
                 let now = Instant::now();
                 match a.wait.step(now, last.zip(gap).map(|(t, g)| t + g)) {
-                    Step::Spin => std::hint::spin_loop(),
+                    Step::Spin => lmoe_client::wait::spin_pause(),
                     Step::Sleep(d) => {
+                        // As the robot's client waits: on the listener's descriptor, to the
+                        // microsecond, then drain its events.
                         let d = d.unwrap_or(Duration::from_secs(5)).min(Duration::from_secs(5));
-                        listener.timed_wait(|_| {}, d).map_err(|e| format!("{e:?}"))?;
+                        lmoe_client::wait::wait_listener(&listener, d).map_err(|e| format!("waiting: {e}"))?;
+                        listener.try_wait(|_| {}).map_err(|e| format!("{e:?}"))?;
                     }
                 }
                 let n = ports.drain_frames(monotonic_ns()).received;

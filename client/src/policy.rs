@@ -5,7 +5,6 @@ use std::time::{Duration, Instant};
 
 use iceoryx2::pending_response::PendingResponse;
 use iceoryx2::port::client::Client;
-use iceoryx2::port::listener::ListenerWaitError;
 use iceoryx2::prelude::*;
 use lmoe_schema::services::WAKE_ACT;
 use lmoe_schema::{ActRequest, ActionChunk, FrameSelector, Status};
@@ -250,17 +249,19 @@ impl<'p> PolicyClient<'p> {
             let due = self.round_trips.low().map(|rt| oldest + rt);
             match self.wait_mode.step(now, due) {
                 Step::Spin => {
-                    std::hint::spin_loop();
+                    crate::wait::spin_pause();
                     continue;
                 }
                 Step::Sleep(Some(until_window)) => nap = nap.min(until_window),
                 Step::Sleep(None) => {}
             }
             let Some(conn) = &self.conn else { return Ok(None) };
-            match conn.wakeups.listener.timed_wait(|_| {}, nap) {
+            // Woken by the server's event (drained by the next poll), to the microsecond:
+            // the listener's own timed wait rounds its timeout up to a kernel tick.
+            match crate::wait::wait_listener(&conn.wakeups.listener, nap) {
                 Ok(_) => {}
                 // A signal (Ctrl-C, SIGTERM) ends the wait early; the caller decides.
-                Err(ListenerWaitError::InterruptSignal) => return Ok(None),
+                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => return Ok(None),
                 Err(e) => return Err(ClientError::ipc("waiting for a response", e)),
             }
         }

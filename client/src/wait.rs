@@ -22,6 +22,9 @@
 //! ```
 
 use std::fmt;
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::prelude::{ipc, FileDescriptorBased};
 use std::str::FromStr;
 use std::time::{Duration, Instant};
 
@@ -133,6 +136,41 @@ impl Recent {
     }
 }
 
+/// Wait until `fd` is readable or `timeout` has passed, to the microsecond (`ppoll`); `Ok(true)`
+/// when readable. An iceoryx2 listener's own `timed_wait` sets the timeout on its socket,
+/// and Linux counts socket timeouts in kernel ticks (1 to 4 ms), so a 19.5 ms wait measured
+/// 20.0 ms here: too coarse to wake for a hybrid window of hundreds of microseconds. A signal
+/// ends the wait with `ErrorKind::Interrupted`.
+pub fn wait_readable(fd: i32, timeout: Duration) -> std::io::Result<bool> {
+    let mut p = libc::pollfd { fd, events: libc::POLLIN, revents: 0 };
+    let ts = libc::timespec {
+        tv_sec: timeout.as_secs().min(i32::MAX as u64) as libc::time_t,
+        tv_nsec: timeout.subsec_nanos() as libc::c_long,
+    };
+    // SAFETY: one valid pollfd and a valid timespec for the call's duration; no signal mask.
+    let rc = unsafe { libc::ppoll(&mut p, 1, &ts, std::ptr::null()) };
+    match rc {
+        0 => Ok(false),
+        n if n > 0 => Ok(true),
+        _ => Err(std::io::Error::last_os_error()),
+    }
+}
+
+/// One turn of a spinning waiter: yield the core (`sched_yield`), so a thread it waits for (the
+/// inference thread, on a machine with fewer cores than busy threads) runs first; with nothing
+/// else runnable it returns at once, about a microsecond.
+pub fn spin_pause() {
+    std::thread::yield_now();
+}
+
+/// [`wait_readable`] on an iceoryx2 listener's descriptor: woken by an event or after
+/// `timeout`, to the microsecond. The events stay queued for the caller to drain.
+pub fn wait_listener(listener: &Listener<ipc::Service>, timeout: Duration) -> std::io::Result<bool> {
+    // SAFETY: the descriptor is polled for this call only, while the listener that owns it is
+    // borrowed; it is neither kept nor closed.
+    wait_readable(unsafe { listener.file_descriptor().native_handle() }, timeout)
+}
+
 /// Pin the calling thread to one CPU (`--pin-cpu`), so a spinning waiter does not migrate and
 /// a co-located driver keeps its own core.
 pub fn pin_current_thread(cpu: usize) -> std::io::Result<()> {
@@ -197,6 +235,36 @@ mod tests {
             r.record(Duration::from_millis(5));
         }
         assert_eq!(r.low(), Some(Duration::from_millis(5)), "the 3 ms fell out of the window");
+    }
+
+    #[test]
+    fn waiting_for_a_descriptor_times_out_to_the_microsecond_and_sees_data() {
+        let mut fds = [0; 2];
+        // SAFETY: a two-element array for pipe(2) to fill.
+        assert_eq!(unsafe { libc::pipe(fds.as_mut_ptr()) }, 0);
+        for us in [300u64, 1500] {
+            // The best of five: a loaded machine may run the thread late once or twice, but a
+            // timeout rounded up to a kernel tick (1 to 4 ms) would be late every time.
+            let over = (0..5)
+                .map(|_| {
+                    let t = Instant::now();
+                    assert!(!wait_readable(fds[0], Duration::from_micros(us)).expect("waits"));
+                    let slept = t.elapsed();
+                    assert!(slept >= Duration::from_micros(us), "{slept:?}");
+                    slept - Duration::from_micros(us)
+                })
+                .min()
+                .expect("five");
+            assert!(over < Duration::from_micros(700), "{us} us overslept by at least {over:?}");
+        }
+        // SAFETY: writing one byte from a valid buffer into our own pipe.
+        assert_eq!(unsafe { libc::write(fds[1], [1u8].as_ptr().cast(), 1) }, 1);
+        assert!(wait_readable(fds[0], Duration::from_secs(5)).expect("waits"));
+        // SAFETY: closing our own descriptors.
+        unsafe {
+            libc::close(fds[0]);
+            libc::close(fds[1]);
+        }
     }
 
     #[test]

@@ -378,7 +378,7 @@ pub fn run(a: Serve, stop: Arc<AtomicBool>) -> Result<()> {
         }
         s.round(ticked);
         if spin {
-            std::hint::spin_loop();
+            lmoe_client::wait::spin_pause();
         }
         // The counters series follow the housekeeping tick (reading them walks the heap and
         // janitor state); responses and stages are recorded as they are sent.
