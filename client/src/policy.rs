@@ -210,10 +210,12 @@ impl<'p> PolicyClient<'p> {
                 let received_ns = monotonic_ns();
                 let chunk = Box::new(*resp.payload());
                 drop(resp);
-                if let Some(o) = self.outstanding.remove(i) {
-                    self.round_trips.record(o.sent.elapsed());
-                }
+                let sent = self.outstanding.remove(i).map(|o| o.sent);
                 let status = chunk.validate().map_err(|source| ClientError::Wire { what: "action chunk", source })?;
+                // Only computed chunks predict the next: a refusal comes back at once.
+                if let (Some(t), Status::Ok) = (sent, status) {
+                    self.round_trips.record(t.elapsed());
+                }
                 return Ok(Some(Reply { chunk, status, received_ns }));
             }
             if !connected {
