@@ -73,6 +73,23 @@ enum Command {
     Sim(sim::Sim),
 }
 
+impl Command {
+    /// Commands that print a result and exit (not the long-running services).
+    fn prints_and_exits(&self) -> bool {
+        matches!(
+            self,
+            Command::MakeBackbone(_)
+                | Command::MakeCheckpoint(_)
+                | Command::Infer(_)
+                | Command::Info(_)
+                | Command::Swap(_)
+                | Command::Status(_)
+                | Command::Replay(_)
+                | Command::TrainCheck(_)
+        )
+    }
+}
+
 /// A flag set by Ctrl-C or SIGTERM; the long-running subcommands stop cleanly on it.
 fn stop_flag() -> Arc<AtomicBool> {
     let stop = Arc::new(AtomicBool::new(false));
@@ -98,6 +115,14 @@ fn main() {
             std::process::exit(1);
         }
     };
+    // A one-shot command whose output goes into a pipe (`lmoe info | head -1`) ends quietly
+    // when the reader closes it, as Unix tools do; without this, Rust ignores SIGPIPE and
+    // `println!` panics with a backtrace. The services keep ignoring it: a closed log pipe
+    // must not kill a server.
+    if cli.command.prints_and_exits() {
+        // SAFETY: restoring the default disposition of one signal; no handler runs in Rust.
+        unsafe { libc::signal(libc::SIGPIPE, libc::SIG_DFL) };
+    }
     let r = match cli.command {
         Command::MakeBackbone(a) => commands::make_backbone(a),
         Command::MakeCheckpoint(a) => commands::make_checkpoint(a),

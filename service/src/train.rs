@@ -390,7 +390,8 @@ pub fn train(a: Train, stop: Arc<AtomicBool>) -> Result<()> {
     let started = Instant::now();
     let save = |t: &Trainer| -> Result<()> {
         let step = t.steps_done();
-        let name = format!("lmoe train step {step}: {} (EMA weights)", a.data.display());
+        let weights = if t.options.optim.ema_decay > 0.0 { "EMA weights" } else { "raw weights, --ema 0" };
+        let name = format!("lmoe train step {step}: {} ({weights})", a.data.display());
         t.export(&a.out.join(format!("checkpoint-{step:06}.safetensors")), &name, &backbone_label)?;
         t.export(&a.out.join("policy.safetensors"), &name, &backbone_label)?;
         t.save_state(&state_path)?;

@@ -360,3 +360,26 @@ fn a_bad_wait_mode_or_cpu_is_refused_in_one_line() {
     assert!(!ok && err.contains("--pin-cpu 100000"), "{err}");
     assert_eq!(err.trim().lines().filter(|l| l.contains("error")).count(), 1, "one line: {err}");
 }
+
+#[test]
+fn a_printing_command_whose_reader_has_gone_ends_quietly() {
+    use std::os::unix::process::ExitStatusExt;
+    use std::process::{Command, Stdio};
+    // `lmoe info | head -0`: the pipe's reader is closed before lmoe starts, so its first
+    // line meets a pipe nobody reads.
+    let mut fds = [0; 2];
+    // SAFETY: a two-element array for pipe(2) to fill.
+    assert_eq!(unsafe { libc::pipe(fds.as_mut_ptr()) }, 0);
+    // SAFETY: both descriptors were just created and are owned here alone.
+    let (reader, writer) = unsafe {
+        use std::os::fd::FromRawFd;
+        (std::os::fd::OwnedFd::from_raw_fd(fds[0]), std::os::fd::OwnedFd::from_raw_fd(fds[1]))
+    };
+    drop(reader);
+    let exe = lmoe_tests::lmoe_bin();
+    let child = Command::new(exe).arg("info").stdout(Stdio::from(writer)).stderr(Stdio::piped()).spawn().expect("runs");
+    let out = child.wait_with_output().expect("waits");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!err.contains("panicked"), "a closed pipe made lmoe panic: {err}");
+    assert_eq!(out.status.signal(), Some(libc::SIGPIPE), "ended by SIGPIPE, as Unix tools are: {err}");
+}
