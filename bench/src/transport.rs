@@ -361,6 +361,30 @@ pub(crate) fn robot_run_with(ns: &str, requests: u64, fps: f64, robot_args: &[&s
     Ok(RobotRun { ok, not_ok, cpu_s, wall_s })
 }
 
+/// The transport parts of OK chunks' ledger stamps (ns): request transport (sent to
+/// received), fill and send (denoised to sent), response transport (sent to the robot's
+/// receive), and their sum, the overhead without model compute.
+pub(crate) struct Overhead {
+    pub req: Vec<u64>,
+    pub fill: Vec<u64>,
+    pub resp: Vec<u64>,
+    pub total: Vec<u64>,
+}
+
+impl Overhead {
+    pub(crate) fn of(stamps: &[[u64; 10]]) -> Self {
+        let mut o = Overhead { req: vec![], fill: vec![], resp: vec![], total: vec![] };
+        for s in stamps {
+            let (a1, a2, a3) = (s[3] - s[2], s[8] - s[7], s[9] - s[8]);
+            o.req.push(a1);
+            o.fill.push(a2);
+            o.resp.push(a3);
+            o.total.push(a1 + a2 + a3);
+        }
+        o
+    }
+}
+
 /// Request-response overhead without model compute, from a tiny-model robot run's ledger.
 pub fn rr(a: &RrArgs) -> Result<Vec<RrRow>, String> {
     let ns = format!("benchrr{}", std::process::id());
@@ -368,15 +392,8 @@ pub fn rr(a: &RrArgs) -> Result<Vec<RrRow>, String> {
     let run = robot_run(&ns, a.requests);
     server.stop(Duration::from_secs(5));
     let (stamps, not_ok) = run?;
-    let (mut req, mut fill, mut resp, mut total, mut e2e) = (vec![], vec![], vec![], vec![], vec![]);
-    for s in stamps {
-        let (a1, a2, a3) = (s[3] - s[2], s[8] - s[7], s[9] - s[8]);
-        req.push(a1);
-        fill.push(a2);
-        resp.push(a3);
-        total.push(a1 + a2 + a3);
-        e2e.push(s[9] - s[2]);
-    }
+    let Overhead { req, fill, resp, total } = Overhead::of(&stamps);
+    let e2e: Vec<u64> = stamps.iter().map(|s| s[9] - s[2]).collect();
     let rows = [
         ("request transport", pct_us(&req)),
         ("fill + send response", pct_us(&fill)),

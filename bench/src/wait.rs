@@ -16,7 +16,7 @@ use lmoe_client::WaitMode;
 use serde::Serialize;
 
 use crate::results::PctUs;
-use crate::transport::{iox_frames, robot_run_with, TransportArgs};
+use crate::transport::{iox_frames, robot_run_with, Overhead, TransportArgs};
 use crate::util::{cpu_seconds, pct_us, start_server};
 
 #[derive(clap::Args, Clone)]
@@ -81,14 +81,7 @@ fn one(mode: WaitMode, a: &WaitArgs) -> Result<WaitRow, String> {
     let run = run?;
     // The server's CPU over the robot's run (which includes the camera's 0.5 s head start).
     let server_wall = run.wall_s + 0.5;
-    let (mut req, mut fill, mut resp, mut total) = (vec![], vec![], vec![], vec![]);
-    for s in &run.ok {
-        let (a1, a2, a3) = (s[3] - s[2], s[8] - s[7], s[9] - s[8]);
-        req.push(a1);
-        fill.push(a2);
-        resp.push(a3);
-        total.push(a1 + a2 + a3);
-    }
+    let Overhead { req, fill, resp, total } = Overhead::of(&run.ok);
     Ok(WaitRow {
         mode: m.clone(),
         frame: pct_us(&lat).into(),
