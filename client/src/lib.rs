@@ -13,6 +13,7 @@ pub mod camera;
 pub mod clock;
 pub mod control;
 pub mod error;
+pub mod exec;
 pub mod janitor;
 pub mod policy;
 pub mod ports;
