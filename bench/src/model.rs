@@ -107,6 +107,7 @@ pub fn model(a: ModelArgs) -> Result<ModelResult, String> {
         instruction,
         proprio: &proprio,
         noise: Noise::Given(noise.clone()),
+        prefix: None,
     };
     engine.step(&policy, &req).map_err(|e| e.to_string())?; // warms the text cache
     dev.with_context(|| -> Result<(), String> {

@@ -129,7 +129,7 @@ pub fn infer(a: Infer) -> Result<()> {
         (None, None) => bail!("give --image or --pixels"),
     };
     let engine = Engine::new(backbone.clone(), 16);
-    let req = StepRequest { image, instruction: &a.instruction, proprio: &proprio, noise };
+    let req = StepRequest { image, instruction: &a.instruction, proprio: &proprio, noise, prefix: None };
     let out = engine.step(&policy, &req)?;
     let mut warm: Vec<f64> = (0..a.repeat)
         .map(|_| engine.step(&policy, &req).map(|o| ms(o.timings.total)))

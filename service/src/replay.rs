@@ -151,6 +151,7 @@ pub fn run(a: Replay) -> Result<()> {
                 instruction: &ep.task,
                 proprio: &f.state,
                 noise: Noise::Seed(seed),
+                prefix: None,
             };
             let out = engine.step(policy, &step).with_context(|| format!("row {}", rep.rows))?;
             if out.actions.len() != recorded.len() {

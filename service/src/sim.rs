@@ -545,6 +545,7 @@ fn chunk_in_process(
         instruction,
         proprio: &proprio,
         noise: Noise::Seed(seed),
+        prefix: None,
     };
     Ok(engine.step(policy, &req)?.actions)
 }

@@ -131,6 +131,7 @@ pub fn check_end_to_end(name: &str, mode: Mode) {
         instruction: &g.metadata["instruction"],
         proprio: g.get("proprio"),
         noise: Noise::Given(g.get("noise").to_vec()),
+        prefix: None,
     };
     let out = engine.step(&policy, &req).expect("step");
     assert_eq!((out.horizon, out.action_dim), (g.shape("actions")[0], g.shape("actions")[1]));

@@ -28,6 +28,7 @@ fn kernel_and_differentiable_copies_agree_while_running_in_parallel_threads() {
                                 instruction: &g.metadata["instruction"],
                                 proprio: g.get("proprio"),
                                 noise: Noise::Seed(seed),
+                                prefix: None,
                             };
                             engine.step(&policy, &req).expect("step").actions
                         })
@@ -62,4 +63,49 @@ fn only_the_differentiable_mode_carries_gradients_to_the_inputs() {
     }
     assert_eq!(grads[0], None, "kernel mode cuts the graph (kernels return fresh tensors)");
     assert!(grads[1].is_some_and(|n| n > 0.0 && n.is_finite()), "differentiable mode: {:?}", grads[1]);
+}
+
+/// Real-time chunking's prefix (MODEL.md's DDIM loop with the gradient-free inpainting):
+/// the rows that run before the chunk arrives come out as the prefix gave them, and a
+/// malformed prefix is refused before any compute.
+#[test]
+fn a_prefix_holds_its_delayed_rows_and_a_bad_prefix_is_refused() {
+    use lmoe_model::{ModelError, Prefix};
+    let (rgb, w, h) = decode_png("tiny");
+    let (bb, policy, g) = load("tiny", &TempDir::new("modes-prefix"), Mode::Kernel);
+    let engine = Engine::new(bb, 8);
+    let (hz, da) = (policy.config.horizon, policy.config.action_dim);
+    let step = |prefix: Option<Prefix>| {
+        let req = StepRequest {
+            image: ImageInput::Frame(FrameRef::rgb(&rgb, w, h)),
+            instruction: &g.metadata["instruction"],
+            proprio: g.get("proprio"),
+            noise: Noise::Seed(3),
+            prefix,
+        };
+        engine.step(&policy, &req)
+    };
+    let free = step(None).expect("free step").actions;
+    // The previous chunk's leftover: another seed's chunk, its last 6 rows.
+    let rows = hz - 2;
+    let old: Vec<f32> = (0..rows * da).map(|i| free[i] + 0.05 * ((i % 7) as f32 - 3.0)).collect();
+    let held = step(Some(Prefix { actions: old.clone(), delay: 3 })).expect("held step").actions;
+    assert_close("held rows", &held[..3 * da], &old[..3 * da], 1e-4);
+    assert_ne!(&held[3 * da..4 * da], &old[3 * da..4 * da], "row d is blended, not held");
+    assert_ne!(held, free);
+    // The soft mask: 1 for the delay, then decaying to near 0 at the prefix's end.
+    let wts = Prefix { actions: old.clone(), delay: 3 }.weights(rows);
+    assert_eq!(&wts[..3], &[1.0, 1.0, 1.0]);
+    assert!(wts.windows(2).all(|p| p[1] <= p[0]) && wts[rows - 1] > 0.0 && wts[rows - 1] < 0.2, "{wts:?}");
+    for (bad, why) in [
+        (Prefix { actions: vec![0.0; da + 1], delay: 0 }, "whole rows"),
+        (Prefix { actions: vec![0.0; (hz + 1) * da], delay: 0 }, "rows, the chunk has"),
+        (Prefix { actions: vec![0.0; 2 * da], delay: 3 }, "delay 3"),
+        (Prefix { actions: vec![f32::NAN; 2 * da], delay: 1 }, "non-finite"),
+    ] {
+        match step(Some(bad)) {
+            Err(ModelError::Prefix(m)) => assert!(m.contains(why), "{m}"),
+            other => panic!("a bad prefix ({why}) was not refused: {:?}", other.map(|o| o.actions.len())),
+        }
+    }
 }

@@ -240,6 +240,7 @@ fn exported_checkpoint_serves_the_trainers_actions() {
         instruction: "stack the cups",
         proprio: &proprio,
         noise: Noise::Seed(9),
+        prefix: None,
     };
     let ours = engine.step(&own, &req).unwrap();
     let ptxt = proprio.iter().map(|v| v.to_string()).collect::<Vec<_>>().join(",");

@@ -41,14 +41,27 @@ impl Ddim {
     /// One eta = 0 step from timestep `k`: updates `x` in place to `x_prev` and returns the
     /// clipped `x0`. `eps` is not recomputed from the clipped `x0` (diffusers' behaviour).
     pub fn step(&self, eps: &[f32], k: usize, x: &mut [f32]) -> Vec<f32> {
+        self.step_inpainted(eps, k, x, &[], &[])
+    }
+
+    /// [`step`](Self::step) with a known prefix (real-time chunking, the gradient-free form):
+    /// the clipped `x0` estimate is pulled towards `known` before `x_prev` is formed,
+    /// `x0 <- w x0_known + (1 - w) x0`, with `weights[i]` for every value of row `i`.
+    /// `known` holds `weights.len()` rows of `x.len() / rows` values (fewer rows than the
+    /// sample: the rest are free). At `k = 0` the rows of weight 1 come out exactly `known`.
+    pub fn step_inpainted(&self, eps: &[f32], k: usize, x: &mut [f32], known: &[f32], weights: &[f32]) -> Vec<f32> {
         let ab = self.alphas_cumprod[k];
         let ab_prev = if k >= self.stride { self.alphas_cumprod[k - self.stride] } else { 1.0 };
         let (sqrt_ab, sqrt_1m_ab) = (ab.sqrt(), (1.0 - ab).sqrt());
         let (sqrt_abp, sqrt_1m_abp) = (ab_prev.sqrt(), (1.0 - ab_prev).sqrt());
         let c = self.clip_sample;
+        let width = if weights.is_empty() { 1 } else { known.len() / weights.len() };
         let mut x0 = Vec::with_capacity(x.len());
-        for (xi, &e) in x.iter_mut().zip(eps) {
-            let v = ((*xi - sqrt_1m_ab * e) / sqrt_ab).clamp(-c, c);
+        for (i, (xi, &e)) in x.iter_mut().zip(eps).enumerate() {
+            let mut v = ((*xi - sqrt_1m_ab * e) / sqrt_ab).clamp(-c, c);
+            if let (Some(&w), Some(&y)) = (weights.get(i / width), known.get(i)) {
+                v = w * y + (1.0 - w) * v;
+            }
             x0.push(v);
             *xi = sqrt_abp * v + sqrt_1m_abp * e;
         }
@@ -74,6 +87,26 @@ mod tests {
             let rel = (d.alphas_cumprod()[i] as f64 / v - 1.0).abs();
             assert!(rel < 1e-6, "alpha_bar[{i}] = {} vs {v} (rel {rel:e})", d.alphas_cumprod()[i]);
         }
+    }
+
+    #[test]
+    fn an_inpainted_step_pulls_the_known_rows_and_leaves_the_rest() {
+        let d = Ddim::new(100, 10, 1.0);
+        let x = vec![0.3f32, -0.2, 0.5, 0.1, -0.4, 0.2];
+        let eps = vec![0.1f32, 0.2, -0.1, 0.0, 0.3, -0.2];
+        let (mut free, mut held) = (x.clone(), x.clone());
+        let x0 = d.step(&eps, 0, &mut free);
+        // Three rows of two; row 0 held (w 1), row 1 half way, row 2 free.
+        let known = [0.9f32, -0.9, 0.0, 0.0];
+        let x0h = d.step_inpainted(&eps, 0, &mut held, &known, &[1.0, 0.5]);
+        assert_eq!(&held[..2], &[0.9, -0.9], "k = 0: a held row comes out as given");
+        assert_eq!(x0h[2], 0.5 * x0[2]);
+        assert_eq!(&held[4..], &free[4..]);
+        // At a noisy step the held row's x_prev is the known x0 noised by eps.
+        let mut h = x.clone();
+        d.step_inpainted(&eps, 50, &mut h, &known, &[1.0, 0.0]);
+        let ab_prev = d.alphas_cumprod()[40];
+        assert!((h[0] - (ab_prev.sqrt() * 0.9 + (1.0 - ab_prev).sqrt() * 0.1)).abs() < 1e-6);
     }
 
     #[test]

@@ -41,6 +41,58 @@ pub fn noise_from_seed(seed: u64, len: usize) -> Vec<f32> {
     SeededRng::new(seed).normals(len)
 }
 
+/// Real-time chunking's known prefix (Black et al. 2025, the gradient-free form): the rows
+/// of the previous chunk that will still be queued when this observation's chunk could
+/// start, in robot units. The new chunk's row `i` is meant for the same tick as the prefix's
+/// row `i`; its first `delay` rows run before the new chunk arrives, so they are held to the
+/// prefix, the rest of the overlap is blended by a decaying soft mask, and rows past the
+/// prefix are free.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Prefix {
+    /// Rows of `action_dim` values, row-major.
+    pub actions: Vec<f32>,
+    /// `d`: rows that execute before the new chunk arrives (held exactly).
+    pub delay: usize,
+}
+
+impl Prefix {
+    /// The soft mask over the prefix's `rows` rows: 1 for the first `delay`, then
+    /// `c (e^c - 1) / (e - 1)` with `c = (rows - i) / (rows - delay + 1)`, as in the paper
+    /// with its overlap `H - s` equal to the prefix's length.
+    pub fn weights(&self, rows: usize) -> Vec<f32> {
+        let e = std::f64::consts::E;
+        (0..rows)
+            .map(|i| {
+                if i < self.delay {
+                    1.0
+                } else {
+                    let c = (rows - i) as f64 / (rows - self.delay + 1) as f64;
+                    (c * (c.exp() - 1.0) / (e - 1.0)) as f32
+                }
+            })
+            .collect()
+    }
+
+    /// Check the prefix against a policy's shapes.
+    pub fn check(&self, horizon: usize, action_dim: usize) -> Result<()> {
+        let bad = |m: String| Err(ModelError::Prefix(m));
+        if action_dim == 0 || !self.actions.len().is_multiple_of(action_dim) {
+            return bad(format!("{} values are not whole rows of {action_dim}", self.actions.len()));
+        }
+        let rows = self.actions.len() / action_dim;
+        if rows > horizon {
+            return bad(format!("{rows} rows, the chunk has {horizon}"));
+        }
+        if self.delay > rows {
+            return bad(format!("delay {} is over its {rows} rows", self.delay));
+        }
+        if self.actions.iter().any(|v| !v.is_finite()) {
+            return bad("non-finite value".into());
+        }
+        Ok(())
+    }
+}
+
 /// One DDIM step's routing decision.
 #[derive(Debug, Clone, PartialEq)]
 pub struct StepInfo {
@@ -112,6 +164,8 @@ pub struct StepRequest<'a> {
     pub instruction: &'a str,
     pub proprio: &'a [f32],
     pub noise: Noise,
+    /// Real-time chunking's known prefix, when the caller has one.
+    pub prefix: Option<Prefix>,
 }
 
 /// Fixed backbone features for warm-up steps (see [`Engine::warm_up`]).
@@ -211,6 +265,9 @@ impl Engine {
         let t0 = Instant::now();
         let c = &policy.config;
         self.check_inputs(policy, req.proprio, &req.noise)?;
+        if let Some(p) = &req.prefix {
+            p.check(c.horizon, c.action_dim)?;
+        }
         let dev = self.device().clone();
         let s = self.backbone.config.vision_config.image_size;
         // Tokenize first: a bad instruction costs no vision compute.
@@ -271,7 +328,12 @@ impl Engine {
                 Noise::Given(n) => n.clone(),
                 Noise::Seed(seed) => noise_from_seed(*seed, c.horizon * c.action_dim),
             };
-            let (actions_norm, steps) = self.sample(policy, &z_host, req.proprio, noise, trace)?;
+            let known = req.prefix.as_ref().map(|p| {
+                let rows = p.actions.len() / c.action_dim;
+                (policy.heads.normalizer.normalize_action(&p.actions), p.weights(rows))
+            });
+            let known = known.as_ref().map(|(y, w)| (y.as_slice(), w.as_slice()));
+            let (actions_norm, steps) = self.sample_inpainted(policy, &z_host, req.proprio, noise, known, trace)?;
             let t_den = t4.elapsed();
             Ok((actions_norm, steps, t_vis, t_lcvr, t_den))
         })?;
@@ -333,8 +395,23 @@ impl Engine {
         z: &[f32],
         proprio: &[f32],
         noise: Vec<f32>,
+        trace: Option<&mut Trace>,
+    ) -> Result<(Vec<f32>, Vec<StepInfo>)> {
+        self.sample_inpainted(policy, z, proprio, noise, None, trace)
+    }
+
+    /// [`sample`](Self::sample) with a known prefix: normalised rows and their soft mask
+    /// (see [`Prefix`]), applied to every step's `x0` estimate.
+    pub fn sample_inpainted(
+        &self,
+        policy: &Policy,
+        z: &[f32],
+        proprio: &[f32],
+        noise: Vec<f32>,
+        known: Option<(&[f32], &[f32])>,
         mut trace: Option<&mut Trace>,
     ) -> Result<(Vec<f32>, Vec<StepInfo>)> {
+        let (known, weights) = known.unwrap_or((&[], &[]));
         let c = &policy.config;
         let (l, da, m) = (c.horizon, c.action_dim, c.moe.components);
         let e_w = c.expert_out();
@@ -370,7 +447,7 @@ impl Engine {
             if eps.iter().any(|v| !v.is_finite()) {
                 return Err(ModelError::NonFinite("MDN expert"));
             }
-            let x0 = policy.ddim.step(&eps, k, &mut x);
+            let x0 = policy.ddim.step_inpainted(&eps, k, &mut x, known, weights);
             if let Some(t) = trace.as_deref_mut() {
                 t.steps.push(StepTrace {
                     time_emb: h.denoiser.time_embedding(k),

@@ -30,6 +30,9 @@ pub enum ModelError {
     /// The initial noise sample is not usable.
     #[error("noise: {0}")]
     Noise(String),
+    /// A real-time-chunking prefix is not usable (its width, length, delay or values).
+    #[error("prefix: {0}")]
+    Prefix(String),
     /// Training data or a training step is not usable (a sample's shape, a timestep, a
     /// data file's row or column).
     #[error("training: {0}")]

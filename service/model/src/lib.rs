@@ -28,6 +28,7 @@
 //!     instruction: "pick up the red cup",
 //!     proprio: &[0.0; 7],
 //!     noise: Noise::Seed(7),
+//!     prefix: None,
 //! })?;
 //! assert_eq!(out.actions.len(), out.horizon * out.action_dim);
 //! # Ok(()) }
@@ -51,7 +52,7 @@ pub mod weights;
 pub use backbone::{Backbone, BackboneSource, ClipTokenizer, Precision};
 pub use checkpoint::{CheckpointSource, Policy};
 pub use config::{PolicyConfig, N_VIEWS};
-pub use engine::{Engine, ImageInput, Noise, StageTimings, StepInfo, StepOutput, StepRequest, Trace};
+pub use engine::{Engine, ImageInput, Noise, Prefix, StageTimings, StepInfo, StepOutput, StepRequest, Trace};
 pub use error::{ModelError, Result};
 pub use nn::{Mode, Target};
 pub use preprocess::{FrameRef, PixelFormat, Preprocessor};

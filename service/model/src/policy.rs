@@ -438,6 +438,19 @@ impl Normalizer {
             .collect()
     }
 
+    /// Actions in robot units to [-1, 1], row-major rows of `action_dim` (the inverse of
+    /// [`unnormalize_action`](Self::unnormalize_action)).
+    pub fn normalize_action(&self, a: &[f32]) -> Vec<f32> {
+        let da = self.action_min.len();
+        a.iter()
+            .enumerate()
+            .map(|(i, &v)| {
+                let (lo, hi) = (self.action_min[i % da], self.action_max[i % da]);
+                2.0 * (v - lo) / (hi - lo).max(1e-4) - 1.0
+            })
+            .collect()
+    }
+
     /// `n` is (L, Da) row-major.
     pub fn unnormalize_action(&self, n: &[f32]) -> Vec<f32> {
         let da = self.action_min.len();

@@ -86,7 +86,7 @@ fn status_of(e: &ModelError) -> Status {
         ModelError::Instruction(_) => Status::BadInstruction,
         ModelError::Proprio(_) => Status::BadProprio,
         ModelError::Frame(_) => Status::BadFrame,
-        ModelError::Noise(_) => Status::BadRequest,
+        ModelError::Noise(_) | ModelError::Prefix(_) => Status::BadRequest,
         ModelError::NonFinite(_) => Status::ModelFailure,
         _ => Status::Internal,
     }
@@ -186,6 +186,7 @@ fn spawn_inference(
                 instruction: &job.instruction,
                 proprio: &job.proprio,
                 noise: Noise::Seed(job.seed),
+                prefix: None,
             };
             let out = job.live.policy_step(&engine, &step);
             let done = monotonic_ns();
