@@ -42,6 +42,36 @@ impl WaitArgs {
     }
 }
 
+/// `--no-align` and `--aggregate`: how a robot runs the chunks it receives (issue 15).
+#[derive(Args, Debug, Clone)]
+pub struct ExecArgs {
+    /// Start every chunk at its row 0 when it arrives, however many ticks inference took
+    /// (lmoe's behaviour before alignment, kept for comparison). By default a chunk starts at
+    /// row d, d the ticks consumed since its observation, and one that arrives after its last
+    /// row is dropped.
+    #[arg(long)]
+    pub no_align: bool,
+    /// How a new chunk joins the old chunk's rows meant for the same ticks: `latest`
+    /// (replace), `average`, `conservative` (0.3 new, 0.7 old) or `weighted:W` (W new).
+    #[arg(long, default_value = "latest")]
+    pub aggregate: lmoe_client::exec::Aggregate,
+}
+
+impl ExecArgs {
+    pub fn executor(&self) -> lmoe_client::exec::Executor {
+        lmoe_client::exec::Executor::new(!self.no_align, self.aggregate)
+    }
+
+    /// A short name for reports: `unaligned`, or `aligned, latest` and so on.
+    pub fn label(&self) -> String {
+        if self.no_align {
+            "unaligned (before issue 15)".into()
+        } else {
+            format!("aligned, {}", self.aggregate)
+        }
+    }
+}
+
 /// The model a process loads: backbone, checkpoint, device and backbone precision.
 #[derive(Args, Debug, Clone)]
 pub struct ModelArgs {

@@ -143,3 +143,23 @@ pub fn policy_config(arg: &str) -> Result<PolicyConfig> {
     let text = std::fs::read_to_string(arg).with_context(|| format!("reading {arg}"))?;
     PolicyConfig::from_json_str(&text).with_context(|| format!("config {arg}"))
 }
+
+/// A checkpoint's action range (its normaliser's `action_min` and `action_max`, robot units),
+/// or the built-in sim policy's for `sim`: the robot's default bounds.
+pub fn action_range(path: &std::path::Path) -> Result<(Vec<f32>, Vec<f32>)> {
+    let file = if path.as_os_str() == "sim" { sim_policy_file()? } else { path.to_path_buf() };
+    let t = candle_core::safetensors::load(&file, &Device::Cpu)
+        .with_context(|| format!("reading the checkpoint {}", file.display()))?;
+    let get = |name: &str| -> Result<Vec<f32>> {
+        let v = t.get(name).with_context(|| format!("{}: no tensor {name}", file.display()))?;
+        v.to_dtype(candle_core::DType::F32)
+            .and_then(|v| v.flatten_all())
+            .and_then(|v| v.to_vec1::<f32>())
+            .with_context(|| format!("{}: {name}", file.display()))
+    };
+    let (lo, hi) = (get("normalizer.action_min")?, get("normalizer.action_max")?);
+    if lo.len() != hi.len() || lo.iter().zip(&hi).any(|(l, h)| l.partial_cmp(h).is_none_or(|o| o.is_gt())) {
+        bail!("{}: the action normaliser's min and max do not form a range", file.display());
+    }
+    Ok((lo, hi))
+}

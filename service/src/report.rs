@@ -53,6 +53,12 @@ pub struct LedgerRow {
     pub actions: Vec<Vec<f32>>,
     /// The proprioception the robot sent with the request.
     pub proprio: Vec<f32>,
+    /// `d`: control ticks consumed between the frame's capture and the chunk's arrival (OK
+    /// chunks of a robot that executes them).
+    pub delay_ticks: Option<u64>,
+    /// Why the robot did not execute an OK chunk: `late` (after its last row) or
+    /// `non_finite`; empty when it did.
+    pub dropped: String,
 }
 
 impl LedgerRow {
@@ -73,6 +79,8 @@ impl LedgerRow {
             experts: c.experts[..n].to_vec(),
             actions: c.action_rows().unwrap_or_default().into_iter().map(|r| r.to_vec()).collect(),
             proprio: Vec::new(),
+            delay_ticks: None,
+            dropped: String::new(),
         }
     }
 
@@ -133,7 +141,7 @@ pub fn write_ledger(path: &Path, rows: &[LedgerRow]) -> Result<()> {
             StageStamps::NAMES.iter().map(|n| format!("{n}_ns")).chain(["client_received_ns".to_string()]).collect();
         writeln!(
             f,
-            "request_id,status,checkpoint_version,checkpoint_hash,frame_sequence,{},experts,error",
+            "request_id,status,checkpoint_version,checkpoint_hash,frame_sequence,{},delay_ticks,dropped,experts,error",
             names.join(",")
         )?;
         for r in rows {
@@ -141,13 +149,15 @@ pub fn write_ledger(path: &Path, rows: &[LedgerRow]) -> Result<()> {
             let experts: Vec<String> = r.experts.iter().map(|v| v.to_string()).collect();
             writeln!(
                 f,
-                "{},{},{},{},{},{},{},\"{}\"",
+                "{},{},{},{},{},{},{},{},{},\"{}\"",
                 r.request_id,
                 r.status,
                 r.checkpoint_version,
                 r.checkpoint_hash,
                 r.frame_sequence,
                 stamps.join(","),
+                r.delay_ticks.map_or(String::new(), |d| d.to_string()),
+                r.dropped,
                 experts.join(" "),
                 r.error.replace('"', "'")
             )?;

@@ -1,20 +1,24 @@
 //! `lmoe robot`: a simulated arm with a fixed-rate control loop. It sends proprioception
-//! and the instruction, executes each chunk step by step, asks for the next chunk early
-//! enough not to run dry given the measured latency, and reports latency per stage, the
-//! age of the observation behind each executed action, errors and timeouts.
+//! and the instruction, executes each chunk step by step on the ticks its rows were meant
+//! for (row `d` first, `d` the ticks consumed since the chunk's frame was captured), asks
+//! for the next chunk early enough that it lands as the current one runs out, passes every
+//! action through its limits, and reports latency per stage, the age of the observation
+//! behind each executed action, `d`, the action timing error, dropped chunks, clamped
+//! rows, errors and timeouts.
 
 use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
 use clap::Args;
+use lmoe_client::exec::{Executor, Limits, Offer};
 use lmoe_client::{monotonic_ns, ActQuery, ClientError, Peer, PolicyClient, Reply};
 use lmoe_schema::Status;
 
-use lmoe_tools::pct::Samples;
-use lmoe_tools::robot::RobotReport;
+use lmoe_tools::pct::{Samples, TickPcts};
+use lmoe_tools::robot::{Execution, RobotReport};
 
 use crate::report::{self, LedgerRow};
 
@@ -48,9 +52,68 @@ pub struct Robot {
     #[arg(long, value_parser = crate::args::duration)]
     pub max_frame_age: Option<Duration>,
     #[command(flatten)]
+    pub exec: crate::args::ExecArgs,
+    /// Ask for the next chunk when the queued actions are at most this fraction of a chunk's
+    /// horizon (LeRobot's `chunk_size_threshold`), instead of when the measured delay says the
+    /// answer will land as the current chunk's executed part runs out.
+    #[arg(long, value_name = "FRACTION")]
+    pub request_threshold: Option<f64>,
+    /// Per-dimension action bounds: a JSON file `{"lo": [..], "hi": [..]}` (an optional
+    /// `"max_step": [..]`), or a checkpoint, whose action normaliser's range widened by
+    /// --limits-margin on each side is the bound.
+    #[arg(long)]
+    pub limits: Option<std::path::PathBuf>,
+    /// With a checkpoint as --limits: widen its action range by this fraction on each side.
+    #[arg(long, default_value_t = 0.05)]
+    pub limits_margin: f32,
+    /// Largest change of any action value from one tick to the next (robot units; as
+    /// LeRobot's `max_relative_target`).
+    #[arg(long)]
+    pub max_step: Option<f32>,
+    #[command(flatten)]
     pub wait: crate::args::WaitArgs,
     #[command(flatten)]
     pub report: report::ReportArgs,
+}
+
+/// The robot's action limits from its flags.
+fn limits(a: &Robot) -> Result<Option<Limits>> {
+    let mut lim = match &a.limits {
+        None => None,
+        Some(p) if p.extension().is_some_and(|e| e == "safetensors") || p.as_os_str() == "sim" => {
+            let (lo, hi) = crate::models::action_range(p)?;
+            Some(Limits::around(&lo, &hi, a.limits_margin))
+        }
+        Some(p) => {
+            #[derive(serde::Deserialize)]
+            #[serde(deny_unknown_fields)]
+            struct File {
+                lo: Vec<f32>,
+                hi: Vec<f32>,
+                max_step: Option<Vec<f32>>,
+            }
+            let text = std::fs::read_to_string(p).with_context(|| format!("--limits {}", p.display()))?;
+            let f: File = serde_json::from_str(&text).with_context(|| format!("--limits {}", p.display()))?;
+            if f.lo.len() != f.hi.len() || f.lo.iter().zip(&f.hi).any(|(l, h)| l.partial_cmp(h).is_none_or(|o| o.is_gt())) {
+                bail!("--limits {}: lo and hi must have the same length with lo <= hi", p.display());
+            }
+            let max_step = f.max_step.unwrap_or_else(|| vec![f32::INFINITY; f.lo.len()]);
+            Some(Limits { lo: f.lo, hi: f.hi, max_step })
+        }
+    };
+    if let Some(m) = a.max_step {
+        if !(m > 0.0 && m.is_finite()) {
+            bail!("--max-step {m}: expected a positive number");
+        }
+        let l = lim.get_or_insert_with(|| Limits { lo: vec![], hi: vec![], max_step: vec![] });
+        l.max_step = vec![m; a.dof.max(l.lo.len())];
+    }
+    if let Some(r) = a.request_threshold {
+        if !(0.0..=1.0).contains(&r) {
+            bail!("--request-threshold {r}: expected a fraction in [0, 1]");
+        }
+    }
+    Ok(lim)
 }
 
 /// The simulated arm: each joint tracks its commanded position with a first-order lag.
@@ -83,22 +146,71 @@ struct Tally {
 
 /// Everything the robot learns from answers: the ledger, the tally, the actions to execute
 /// and the recent latencies that decide when to ask again.
-#[derive(Default)]
 struct Book {
     tally: Tally,
     rows: Vec<LedgerRow>,
     /// The proprioception sent with each outstanding request, for the ledger.
     sent_proprio: HashMap<u64, Vec<f32>>,
     recent: VecDeque<Duration>,
-    /// Actions left to execute, with the capture time of the frame they came from.
-    queue: VecDeque<(Vec<f32>, u64)>,
+    /// `d` of the recent chunks, the delay the next request should expect.
+    recent_delays: VecDeque<u64>,
+    delays: Vec<i64>,
+    timing_errors: Vec<i64>,
+    /// The queue of planned actions.
+    exec: Executor,
+    /// The capture time of each queued chunk, by its observation tick.
+    captures: HashMap<u64, u64>,
+    /// The recent ticks and when each ran (CLOCK_MONOTONIC ns), oldest first.
+    tick_log: VecDeque<(u64, u64)>,
+    /// Rows of the last chunk (its horizon), for --request-threshold.
+    horizon: usize,
+    /// Rows of a chunk the robot means to execute (the chunk's n_action_steps).
+    steps: usize,
     last_version: u64,
     versions_backwards: u64,
 }
 
 impl Book {
-    /// Record an answer; an OK chunk replaces what is left of the old one.
-    fn take(&mut self, reply: Reply) {
+    fn new(exec: Executor) -> Self {
+        Self {
+            tally: Tally::default(),
+            rows: Vec::new(),
+            sent_proprio: HashMap::new(),
+            recent: VecDeque::new(),
+            recent_delays: VecDeque::new(),
+            delays: Vec::new(),
+            timing_errors: Vec::new(),
+            exec,
+            captures: HashMap::new(),
+            tick_log: VecDeque::new(),
+            horizon: 0,
+            steps: 0,
+            last_version: 0,
+            versions_backwards: 0,
+        }
+    }
+
+    /// The first tick that ran after `ns` (the tick a chunk's row 0 is meant for), from the
+    /// ticks that actually ran; `next` when none has since.
+    fn tick_after(&self, ns: u64, next: u64) -> u64 {
+        match self.tick_log.iter().rev().find(|(_, at)| *at <= ns) {
+            Some((t, _)) => t + 1,
+            // Older than the log: as old as its oldest tick (the chunk is late anyway).
+            None => self.tick_log.front().map_or(next, |(t, _)| *t),
+        }
+    }
+
+    /// Record that tick `t` ran now.
+    fn ran(&mut self, t: u64, now_ns: u64) {
+        self.tick_log.push_back((t, now_ns));
+        if self.tick_log.len() > 512 {
+            self.tick_log.pop_front();
+        }
+    }
+
+    /// Record an answer; an OK chunk joins the queue from row `d` (aligned) or replaces it
+    /// (unaligned). `next_tick` is the tick that runs next.
+    fn take(&mut self, reply: Reply, next_tick: u64) {
         let c = &reply.chunk;
         let mut row = LedgerRow::from_chunk(c, reply.status.name(), reply.received_ns);
         row.proprio = self.sent_proprio.remove(&c.request_id).unwrap_or_default();
@@ -113,10 +225,31 @@ impl Book {
             if self.recent.len() > 16 {
                 self.recent.pop_front();
             }
-            // A fresh observation supersedes what is left of the old chunk.
-            self.queue.clear();
-            for r in c.action_rows().unwrap_or_default().iter().take(c.n_action_steps as usize) {
-                self.queue.push_back((r.to_vec(), c.stamps.capture_ns));
+            let rows = c.action_rows().unwrap_or_default();
+            let capture = c.stamps.capture_ns;
+            let obs_tick = self.tick_after(capture, next_tick);
+            self.horizon = rows.len();
+            self.steps = c.n_action_steps as usize;
+            match self.exec.offer(&rows, self.steps, obs_tick, next_tick) {
+                Offer::Taken { delay } => {
+                    row.delay_ticks = Some(delay);
+                    self.delays.push(delay as i64);
+                    self.recent_delays.push_back(delay);
+                    if self.recent_delays.len() > 8 {
+                        self.recent_delays.pop_front();
+                    }
+                    self.captures.retain(|t, _| *t + MAX_HORIZON_TICKS >= obs_tick);
+                    self.captures.insert(obs_tick, capture);
+                }
+                Offer::Late { delay } => {
+                    row.delay_ticks = Some(delay);
+                    row.dropped = "late".into();
+                    tracing::warn!(delay, horizon = rows.len(), "a chunk arrived after its last row: dropped");
+                }
+                Offer::NonFinite => {
+                    row.dropped = "non_finite".into();
+                    tracing::warn!("a chunk with a non-finite value: never executed");
+                }
             }
         } else {
             *self.tally.errors.entry(reply.status.name().to_string()).or_default() += 1;
@@ -125,6 +258,9 @@ impl Book {
         self.rows.push(row);
     }
 }
+
+/// Chunks older than this many ticks are forgotten (no chunk has more rows).
+const MAX_HORIZON_TICKS: u64 = lmoe_schema::MAX_HORIZON as u64;
 
 pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
     a.file.log();
@@ -139,7 +275,7 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
     let period = Duration::from_secs_f64(1.0 / a.rate_hz);
     let deadline = a.timeout;
     let mut arm = Arm { q: vec![0.0; a.dof] };
-    let mut book = Book::default();
+    let mut book = Book::new(a.exec.executor().with_limits(limits(&a)?));
     let mut ages = Samples::default();
     let mut sent = 0u64;
     let mut retry_at = Instant::now();
@@ -160,7 +296,7 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
                 break;
             }
             match client.wait(left, deadline) {
-                Ok(Some(reply)) => book.take(reply),
+                Ok(Some(reply)) => book.take(reply, book.tally.ticks),
                 Ok(None) => {}
                 Err(ClientError::Timeout { .. }) => {
                     book.tally.timeouts += 1;
@@ -182,21 +318,27 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
         if finished {
             break;
         }
-        // Execute one action per tick.
-        if let Some((act, capture_ns)) = book.queue.pop_front() {
-            arm.apply(&act);
+        // Execute this tick's action.
+        let tick = book.tally.ticks;
+        let now_ns = monotonic_ns();
+        if let Some(due) = book.exec.next(tick) {
+            arm.apply(&due.action);
             book.tally.executed += 1;
-            ages.record(monotonic_ns().saturating_sub(capture_ns));
+            let obs_tick = due.meant_tick - due.row as u64;
+            if let Some(&capture) = book.captures.get(&obs_tick) {
+                ages.record(now_ns.saturating_sub(capture));
+                let ticks_since = (now_ns.saturating_sub(capture) as f64 / period.as_nanos() as f64).floor() as i64;
+                book.timing_errors.push(ticks_since - due.row as i64);
+            }
         } else {
             book.tally.starved_ticks += 1;
         }
-        // Ask early enough that the next chunk lands before the queue runs dry.
-        let lat = book.recent.iter().max().copied().unwrap_or(Duration::ZERO);
-        let left = period.mul_f64(book.queue.len() as f64);
+        book.ran(tick, now_ns);
+        let next = tick + 1;
         let limit_reached = a.requests > 0 && sent >= a.requests;
         if client.outstanding() == 0
             && !limit_reached
-            && left <= lat.mul_f64(1.2) + period
+            && wants_chunk(&a, &book, period, next)
             && Instant::now() >= retry_at
         {
             let mut q = ActQuery::new(&a.instruction, &arm.q);
@@ -210,7 +352,7 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
                 Err(ClientError::NoServer { .. }) => {
                     book.tally.no_server += 1;
                     retry_at = Instant::now() + Duration::from_millis(100);
-                    if book.tally.no_server == 1 || book.tally.no_server % 50 == 0 {
+                    if book.tally.no_server == 1 || book.tally.no_server.is_multiple_of(50) {
                         tracing::warn!("no policy server in namespace '{}'; retrying", a.ns.namespace);
                     }
                 }
@@ -221,7 +363,7 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
     // Do not lose an answer that is on its way.
     if client.outstanding() > 0 {
         match client.wait(deadline, deadline) {
-            Ok(Some(reply)) => book.take(reply),
+            Ok(Some(reply)) => book.take(reply, book.tally.ticks + 1),
             Ok(None) | Err(ClientError::Timeout { .. }) => book.tally.timeouts += client.outstanding().max(1) as u64,
             Err(ClientError::ServerGone { .. }) => book.tally.server_gone += 1,
             Err(e) => return Err(e.into()),
@@ -236,6 +378,15 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
     }
     let table = report::stage_table(&book.rows);
     let age = ages.ms();
+    let st = book.exec.stats().clone();
+    let execution = Execution {
+        mode: a.exec.label(),
+        delay_ticks: TickPcts::of(&book.delays),
+        timing_error_ticks: TickPcts::of(&book.timing_errors),
+        chunks_late: st.late,
+        chunks_non_finite: st.non_finite,
+        clamped_rows: st.clamped,
+    };
     if a.report.json {
         let r = RobotReport {
             elapsed_s: elapsed.as_secs_f64(),
@@ -251,6 +402,7 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
             versions_backwards: book.versions_backwards,
             stages_ms: table.iter().cloned().collect(),
             observation_age_at_execution_ms: age,
+            execution,
         };
         println!("{}", serde_json::to_string(&r)?);
     } else {
@@ -275,6 +427,29 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
             "{:<24} {:>6} {:>10.3} {:>10.3} {:>10.3} {:>10.3}",
             "obs age at execution", age.n, age.p50, age.p95, age.p99, age.max
         );
+        let (d, e) = (&execution.delay_ticks, &execution.timing_error_ticks);
+        println!(
+            "robot: {}: d (ticks consumed before a chunk arrived) p50 {} p99 {} max {}; action timing error p50 {} p99 {} ticks; {} chunks dropped late, {} non-finite, {} rows clamped",
+            execution.mode, d.p50, d.p99, d.max, e.p50, e.p99, execution.chunks_late, execution.chunks_non_finite, execution.clamped_rows
+        );
     }
     Ok(())
+}
+
+/// Whether to ask for the next chunk before tick `next`. With --request-threshold: when the
+/// queue holds at most that fraction of a horizon. Aligned: when the row due plus the delay
+/// the recent chunks met reaches the chunk's n_action_steps, so the answer lands as that
+/// part has run. Unaligned (lmoe before alignment): when the queue lasts no longer than the
+/// slowest recent round trip, with a fifth and a tick to spare.
+fn wants_chunk(a: &Robot, book: &Book, period: Duration, next: u64) -> bool {
+    let queued = book.exec.remaining(next);
+    if let Some(f) = a.request_threshold {
+        return queued as f64 <= f * book.horizon.max(1) as f64;
+    }
+    if book.exec.aligned() {
+        let d = book.recent_delays.iter().max().copied().unwrap_or(0);
+        return book.exec.next_row(next).is_none_or(|r| r as u64 + d >= book.steps as u64);
+    }
+    let lat = book.recent.iter().max().copied().unwrap_or(Duration::ZERO);
+    period.mul_f64(queued as f64) <= lat.mul_f64(1.2) + period
 }

@@ -129,3 +129,130 @@ fn camera_loops_a_directory_of_images_of_different_sizes() {
     assert_eq!(s.counters.bad_frames, 0, "both sizes are valid frames");
     assert_eq!(sizes.len(), 2, "chunks were computed from both images (odd and even sequence numbers)");
 }
+
+/// Run a 50 Hz robot for `n` requests against `ns` and return its JSON report and ledger.
+fn robot_run(
+    ns: &str,
+    name: &str,
+    n: u64,
+    extra: &[&str],
+    logs: &std::path::Path,
+) -> (serde_json::Value, Vec<serde_json::Value>) {
+    let ledger = logs.join(format!("{name}.jsonl"));
+    let n_text = n.to_string();
+    let mut args = vec![
+        "robot",
+        "--namespace",
+        ns,
+        "--requests",
+        &n_text,
+        "--instruction",
+        INSTR,
+        "--json",
+        "--ledger",
+        ledger.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    let mut robot = Proc::lmoe(name, &args, logs);
+    let st = robot.wait_timeout(Duration::from_secs(120)).expect("robot finished");
+    let err = std::fs::read_to_string(logs.join(format!("{name}.err"))).unwrap_or_default();
+    assert!(st.success(), "robot failed: {err}");
+    let out = std::fs::read_to_string(logs.join(format!("{name}.out"))).unwrap();
+    let report = serde_json::from_str(out.lines().last().expect("a report")).expect("JSON report");
+    (report, read_jsonl(&ledger))
+}
+
+/// Issue 15 against an artificially slow server (60 ms per step at 50 Hz, three ticks): each
+/// chunk's `d` is the ticks that passed between its frame's capture and its arrival (checked
+/// against the wall-clock stamps), the aligned robot's actions run on the ticks they were
+/// meant for (timing error p99 at most one tick) while the unaligned one runs them `d` late,
+/// and a server slower than a whole chunk (200 ms, ten ticks, over the tiny horizon of 8)
+/// gets every chunk dropped as late, none executed.
+#[test]
+fn a_slow_servers_chunks_start_at_row_d_and_late_ones_are_dropped() {
+    let tmp = TempDir::new("align");
+    let logs = tmp.path();
+    let frame = fixture("tiny").join("frame.png");
+    let ns = unique_namespace("align");
+    let server = tiny_server(&ns, &["--test-step-delay", "60ms"], logs);
+    let _camera = camera_on(&ns, &frame, "50", logs);
+    let (rep, rows) = robot_run(&ns, "aligned", 12, &[], logs);
+    let period_ns = 20e6;
+    let mut ds = Vec::new();
+    for r in rows.iter().filter(|r| r["status"] == "ok") {
+        let d = r["delay_ticks"].as_u64().expect("an OK chunk records d") as f64;
+        let s = &r["stamps_ns"];
+        let waited = (s[9].as_u64().unwrap() - s[0].as_u64().unwrap()) as f64 / period_ns;
+        // d counts ticks that ran after the capture: within a tick of the time that passed.
+        assert!((d - waited).abs() <= 1.0 + 1e-9, "d {d} against {waited:.2} ticks of wall time: {r}");
+        assert!(d >= 3.0, "a 60 ms step is at least three 20 ms ticks: d {d}");
+        // The tiny horizon is 8 rows: a chunk 8 ticks late (a slow first step, a loaded
+        // machine) has nothing left to run.
+        assert_eq!(r["dropped"], if d >= 8.0 { "late" } else { "" }, "{r}");
+        ds.push(d);
+    }
+    let taken = ds.iter().filter(|&&d| d < 8.0).count() as u64;
+    assert!(taken >= 8, "{taken} of {} OK chunks taken: {ds:?}", ds.len());
+    let x = &rep["execution"];
+    assert_eq!(x["delay_ticks"]["n"].as_u64(), Some(taken));
+    assert_eq!(x["chunks_late"].as_u64(), Some(ds.len() as u64 - taken));
+    assert!(x["timing_error_ticks"]["p99"].as_i64().unwrap() <= 1, "aligned: {x}");
+    assert!(x["timing_error_ticks"]["n"].as_u64().unwrap() > 0 && rep["executed_actions"].as_u64().unwrap() > 0);
+    let (rep, _) = robot_run(&ns, "unaligned", 8, &["--no-align"], logs);
+    let e = &rep["execution"]["timing_error_ticks"];
+    assert!(e["p50"].as_i64().unwrap() >= 3, "unaligned actions run d late: {e}");
+    drop(server);
+
+    let ns = unique_namespace("late");
+    let _server = tiny_server(&ns, &["--test-step-delay", "200ms"], logs);
+    let _camera = camera_on(&ns, &frame, "50", logs);
+    let (rep, rows) = robot_run(&ns, "late", 4, &[], logs);
+    let ok = rows.iter().filter(|r| r["status"] == "ok").count() as u64;
+    assert!(ok >= 3);
+    assert!(rows.iter().filter(|r| r["status"] == "ok").all(|r| r["dropped"] == "late"), "every chunk late");
+    assert_eq!(rep["execution"]["chunks_late"].as_u64(), Some(ok));
+    assert_eq!(rep["executed_actions"].as_u64(), Some(0), "a late chunk is never executed");
+}
+
+/// Limits (issue 15): with bounds of +-0.1 the tiny policy's actions (of order 1) are
+/// clamped, every clamped row is counted, and the arm, which tracks what it executes, never
+/// leaves the bounds (the proprio it sends stays inside them). Malformed limits are refused
+/// in one line.
+#[test]
+fn limits_bound_what_the_arm_executes_and_count_the_clamped_rows() {
+    let tmp = TempDir::new("limits");
+    let logs = tmp.path();
+    let ns = unique_namespace("limits");
+    let _server = tiny_server(&ns, &[], logs);
+    let _camera = camera_on(&ns, &fixture("tiny").join("frame.png"), "50", logs);
+    let file = logs.join("limits.json");
+    std::fs::write(
+        &file,
+        r#"{"lo": [-0.1, -0.1, -0.1, -0.1, -0.1, -0.1, -0.1], "hi": [0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1]}"#,
+    )
+    .unwrap();
+    let (rep, rows) = robot_run(&ns, "limited", 10, &["--limits", file.to_str().unwrap()], logs);
+    let executed = rep["executed_actions"].as_u64().unwrap();
+    let clamped = rep["execution"]["clamped_rows"].as_u64().unwrap();
+    assert!(executed > 0 && clamped > 0 && clamped <= executed, "{clamped} of {executed} clamped");
+    let q: Vec<f64> =
+        rows.iter().flat_map(|r| r["proprio"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap())).collect();
+    assert!(q.iter().all(|v| v.abs() <= 0.1 + 1e-6), "the arm left its bounds: {q:?}");
+    assert!(q.iter().any(|v| v.abs() > 0.01), "the arm moved");
+
+    std::fs::write(&file, r#"{"lo": [1.0], "hi": [0.0]}"#).unwrap();
+    for (bad, why) in [
+        (vec!["--limits", file.to_str().unwrap()], "lo <= hi"),
+        (vec!["--aggregate", "weighted:2"], "weighted:W"),
+        (vec!["--max-step=-1"], "--max-step"),
+        (vec!["--request-threshold", "1.5"], "--request-threshold"),
+    ] {
+        let mut args = vec!["robot", "--namespace", &ns, "--requests", "1"];
+        args.extend_from_slice(&bad);
+        let mut p = Proc::lmoe("bad-limits", &args, logs);
+        let st = p.wait_timeout(Duration::from_secs(30)).expect("refused quickly");
+        let err = std::fs::read_to_string(logs.join("bad-limits.err")).unwrap_or_default();
+        assert!(!st.success() && err.contains(why), "{bad:?}: {err}");
+        assert!(!err.contains("panicked"), "{err}");
+    }
+}

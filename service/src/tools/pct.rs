@@ -60,9 +60,39 @@ impl Samples {
     }
 }
 
+/// Percentiles of a set of whole ticks (signed: an action can run early), by nearest rank.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct TickPcts {
+    pub n: u64,
+    pub min: i64,
+    pub p50: i64,
+    pub p99: i64,
+    pub max: i64,
+}
+
+impl TickPcts {
+    pub fn of(values: &[i64]) -> Self {
+        let mut v = values.to_vec();
+        v.sort_unstable();
+        let at = |q: f64| v[((q * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1];
+        if v.is_empty() {
+            return Self::default();
+        }
+        Self { n: v.len() as u64, min: v[0], p50: at(0.5), p99: at(0.99), max: v[v.len() - 1] }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn tick_percentiles_by_nearest_rank() {
+        let v: Vec<i64> = (0..100).map(|i| if i < 98 { 0 } else { 3 }).collect();
+        assert_eq!(TickPcts::of(&v), TickPcts { n: 100, min: 0, p50: 0, p99: 3, max: 3 });
+        assert_eq!(TickPcts::of(&[-1, 2]), TickPcts { n: 2, min: -1, p50: -1, p99: 2, max: 2 });
+        assert_eq!(TickPcts::of(&[]).n, 0);
+    }
 
     #[test]
     fn percentiles_of_a_known_set() {

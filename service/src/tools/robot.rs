@@ -6,7 +6,7 @@ use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 
-use crate::pct::Pcts;
+use crate::pct::{Pcts, TickPcts};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RobotReport {
@@ -30,6 +30,26 @@ pub struct RobotReport {
     pub stages_ms: BTreeMap<String, Pcts>,
     /// How old the frame behind an action was when the action executed (ms).
     pub observation_age_at_execution_ms: Pcts,
+    /// How the chunks ran on the control ticks.
+    pub execution: Execution,
+}
+
+/// The robot's execution of its chunks (issue 15).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Execution {
+    /// `aligned, latest`, `unaligned`, ...
+    pub mode: String,
+    /// `d` of every chunk: control ticks consumed between its frame's capture and its arrival.
+    pub delay_ticks: TickPcts,
+    /// The tick an action ran minus the tick it was meant for (from its frame's capture
+    /// time, its row and the control period).
+    pub timing_error_ticks: TickPcts,
+    /// Chunks that arrived after their last row (aligned only): dropped.
+    pub chunks_late: u64,
+    /// Chunks with a non-finite value: never executed.
+    pub chunks_non_finite: u64,
+    /// Actions the limits changed.
+    pub clamped_rows: u64,
 }
 
 impl RobotReport {
