@@ -17,6 +17,7 @@ mod flops;
 mod kernels;
 mod model;
 mod results;
+mod rtc;
 mod scaling;
 mod sim;
 mod status;
@@ -70,6 +71,9 @@ enum Cmd {
     /// The transport under each `--wait` mode: frame delivery, request-response overhead and
     /// the CPU of server and robot at 50 Hz.
     Wait(wait::WaitArgs),
+    /// The simulated benchmark under an injected inference delay: success and boundary
+    /// jumps of unaligned, aligned (each aggregation) and real-time-chunked execution.
+    Rtc(rtc::RtcArgs),
     /// (internal) The receiving side of `transport`.
     #[command(hide = true)]
     Sink(transport::SinkArgs),
@@ -96,6 +100,7 @@ fn main() {
         Cmd::Sink(a) => transport::sink(a),
         Cmd::Wait(a) => wait::wait(&a).map(|_| ()),
         Cmd::Bridge(a) => bridge::bridge(&a).map(|_| ()),
+        Cmd::Rtc(a) => rtc::rtc(&a),
     };
     if let Err(e) = r {
         eprintln!("lmoe-bench: error: {e}");

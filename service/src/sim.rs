@@ -22,6 +22,8 @@ use lmoe_sim::{run_episode, BadAction, EpisodeResult, Scene, Task, DIM, HEIGHT, 
 use crate::args::NamespaceArgs;
 use crate::{models, report};
 
+mod exec;
+
 #[derive(Args)]
 pub struct Sim {
     #[command(subcommand)]
@@ -348,6 +350,9 @@ struct EvalReport {
     per_task: Vec<SuccessRow>,
     overall: SuccessRow,
     outcomes: std::collections::BTreeMap<&'static str, usize>,
+    /// How the chunks ran (in-process runs: the delay and the executor).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    execution: Option<exec::ExecSummary>,
     wall_s: f64,
     episodes: Vec<EpisodeRow>,
 }
@@ -364,6 +369,7 @@ fn report_episodes(
     checkpoint: String,
     mode: &'static str,
     rows: Vec<EpisodeRow>,
+    execution: Option<exec::ExecSummary>,
     wall: Duration,
     json: bool,
 ) -> Result<()> {
@@ -389,6 +395,23 @@ fn report_episodes(
     }
     if !json {
         println!("sim: outcomes {outcomes:?}; {} episodes in {:.1} s ({mode})", rows.len(), wall.as_secs_f64());
+        if let Some(x) = &execution {
+            println!(
+                "sim: {}, delay {} ticks: boundary jump p50 {:.4} (p95 {:.4}, max {:.4}) against a within-chunk step p50 {:.4} ({:.2}x); timing error p50/p99 {}/{} ticks; {} chunks, {} late, {} ticks held",
+                x.mode,
+                x.delay_ticks,
+                x.boundary_jump_p50,
+                x.boundary_jump_p95,
+                x.boundary_jump_max,
+                x.within_step_p50,
+                x.jump_ratio_p50,
+                x.timing_error_p50,
+                x.timing_error_p99,
+                x.chunks_taken,
+                x.chunks_late,
+                x.starved_ticks
+            );
+        }
     }
     let rep = EvalReport {
         checkpoint,
@@ -397,6 +420,7 @@ fn report_episodes(
         per_task,
         overall,
         outcomes,
+        execution,
         wall_s: wall.as_secs_f64(),
         episodes: rows,
     };
@@ -476,6 +500,8 @@ struct Eval {
     reference: Option<Reference>,
     #[command(flatten)]
     episodes: EpisodeArgs,
+    #[command(flatten)]
+    delay: exec::DelayArgs,
 }
 
 /// The expert or the random policy on the evaluation scenes.
@@ -513,7 +539,7 @@ fn eval_reference(a: &EpisodeArgs, r: Reference, stop: &AtomicBool) -> Result<()
         Reference::Expert => "reference: scripted expert",
         Reference::Random => "reference: random actions",
     };
-    report_episodes(a, name.into(), "reference", rows, t0.elapsed(), false)
+    report_episodes(a, name.into(), "reference", rows, None, t0.elapsed(), false)
 }
 
 /// The engine and a checkpoint of the simulator's dimensions, on the CPU.
@@ -539,13 +565,14 @@ fn chunk_in_process(
     instruction: &str,
     proprio: [f32; DIM],
     seed: u64,
+    prefix: Option<lmoe_model::Prefix>,
 ) -> Result<Vec<f32>> {
     let req = StepRequest {
         image: ImageInput::Frame(FrameRef::rgb(frame.as_raw(), WIDTH as usize, HEIGHT as usize)),
         instruction,
         proprio: &proprio,
         noise: Noise::Seed(seed),
-        prefix: None,
+        prefix,
     };
     Ok(engine.step(policy, &req)?.actions)
 }
@@ -557,10 +584,26 @@ fn eval(a: Eval, stop: Arc<AtomicBool>) -> Result<()> {
     let checkpoint = a.checkpoint.clone().context("--checkpoint or --reference")?;
     let (engine, policy) = sim_policy(&a.backbone, &checkpoint)?;
     let t0 = Instant::now();
-    let rows = episodes(&a.episodes, policy.config.n_action_steps, &stop, |frame, proprio, instruction, seed| {
-        chunk_in_process(&engine, &policy, frame, instruction, proprio, seed)
-    })?;
-    report_episodes(&a.episodes, checkpoint, "in process", rows, t0.elapsed(), false)
+    let e = &a.episodes;
+    let mut rows = Vec::new();
+    let mut recs = Vec::new();
+    for p in planned(e)? {
+        if stop.load(Ordering::SeqCst) {
+            bail!("stopped");
+        }
+        let instruction = e.instruction.clone().unwrap_or_else(|| p.task.instruction());
+        let steps = policy.config.n_action_steps;
+        let (result, rec) = exec::episode(&p.scene, p.task, steps, &a.delay, e.paths, |frame, proprio, r, prefix| {
+            let seed = lmoe_sim::eval_noise_seed(e.seed, p.ep, r as u64);
+            chunk_in_process(&engine, &policy, frame, &instruction, proprio, seed, prefix)
+        })
+        .map_err(|err| if err.is::<BadAction>() { err.context("the policy's chunk") } else { err })
+        .with_context(|| format!("task {}, scene {}", p.task.index(), p.scene_index))?;
+        rows.push(EpisodeRow { task: p.task.index(), instruction, scene: p.scene_index, result });
+        recs.push(rec);
+    }
+    let x = exec::ExecSummary::of(&a.delay, &recs);
+    report_episodes(e, checkpoint, "in process", rows, Some(x), t0.elapsed(), false)
 }
 
 #[derive(Args)]
@@ -620,7 +663,7 @@ fn run_served(a: RunArgs, stop: Arc<AtomicBool>) -> Result<()> {
         println!("{}", report::format_table(&report::stage_table(&ledger)));
     }
     let label = format!("served ({})", a.ns.namespace);
-    report_episodes(&a.episodes, label, "through lmoe serve", rows, t0.elapsed(), a.report.json)
+    report_episodes(&a.episodes, label, "through lmoe serve", rows, None, t0.elapsed(), a.report.json)
 }
 
 #[derive(Args)]
@@ -689,7 +732,7 @@ fn sensitivity(a: Sensitivity) -> Result<()> {
             let scene = Scene::from_seed(lmoe_sim::eval_scene_seed(a.seed, j as u64));
             let mut w = lmoe_sim::World::new(&scene, task);
             let frame = lmoe_sim::render(&w);
-            let actions = chunk_in_process(&engine, &policy, &frame, &task.instruction(), w.proprio(), a.seed)?;
+            let actions = chunk_in_process(&engine, &policy, &frame, &task.instruction(), w.proprio(), a.seed, None)?;
             for row in actions.chunks(DIM).take(steps) {
                 w.step(row).context("the policy's chunk")?;
             }

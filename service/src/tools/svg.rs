@@ -171,6 +171,8 @@ pub fn lines(title: &str, xlabel: &str, ylabel: &str, xs: &[f64], series: &[(&st
         y0 - 10.0,
         esc(ylabel)
     );
+    // Legend entries 200 px apart, three to a row beyond four series.
+    let per_row = if series.len() > 4 { 3 } else { 4 };
     for (k, (name, ys)) in series.iter().enumerate() {
         let c = COLORS[k % COLORS.len()];
         let pts: Vec<String> = xs
@@ -186,9 +188,11 @@ pub fn lines(title: &str, xlabel: &str, ylabel: &str, xs: &[f64], series: &[(&st
         }
         let _ = writeln!(
             s,
-            "<rect x=\"{}\" y=\"32\" width=\"10\" height=\"10\" fill=\"{c}\"/><text x=\"{}\" y=\"41\">{}</text>",
-            x0 + 200.0 * k as f64,
-            x0 + 14.0 + 200.0 * k as f64,
+            "<rect x=\"{}\" y=\"{}\" width=\"10\" height=\"10\" fill=\"{c}\"/><text x=\"{}\" y=\"{}\">{}</text>",
+            x0 + 200.0 * (k % per_row) as f64,
+            28 + 14 * (k / per_row),
+            x0 + 14.0 + 200.0 * (k % per_row) as f64,
+            37 + 14 * (k / per_row),
             esc(name)
         );
     }

@@ -1,0 +1,260 @@
+//! Closed-loop episodes with an inference delay counted in control ticks: the policy's
+//! chunk for an observation before tick `t` arrives for tick `t + delay`, while the arm
+//! runs what it has queued (issue 15). The robot's own [`Executor`] decides which rows run.
+
+use clap::Args;
+use image::RgbImage;
+use lmoe_client::exec::{Executor, Offer};
+use lmoe_model::Prefix;
+use lmoe_sim::{render_into, BadAction, EpisodeResult, Outcome, Scene, Task, World, DIM, HEIGHT, WIDTH};
+use serde::Serialize;
+
+use crate::args::ExecArgs;
+
+/// `lmoe sim eval`'s execution flags.
+#[derive(Args, Debug, Clone)]
+pub struct DelayArgs {
+    /// Inference takes this many control ticks: a chunk asked for before tick t is there
+    /// for tick t + DELAY, and the arm runs its queue (or holds still) meanwhile.
+    #[arg(long, default_value_t = 0)]
+    pub delay: u64,
+    /// Real-time chunking: each request carries the queued rows as the new chunk's known
+    /// prefix (its first DELAY rows held to them, the overlap blended); implies aligned,
+    /// latest.
+    #[arg(long, conflicts_with_all = ["no_align", "aggregate"])]
+    pub rtc: bool,
+    #[command(flatten)]
+    pub exec: ExecArgs,
+}
+
+impl DelayArgs {
+    pub fn label(&self) -> String {
+        if self.rtc {
+            "real-time chunking (aligned, latest)".into()
+        } else {
+            self.exec.label()
+        }
+    }
+}
+
+/// What one episode's execution looked like.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct ExecRecord {
+    /// `|a_first_new - a_last_old|` in (x, y) at every switch from one chunk to the next.
+    pub boundary_jumps: Vec<f32>,
+    /// `|a_t - a_t-1|` in (x, y) between two rows of the same chunk.
+    pub within_steps: Vec<f32>,
+    /// The tick each action ran minus the tick it was meant for.
+    pub timing_errors: Vec<i64>,
+    /// `d` of every chunk taken.
+    pub delays: Vec<u64>,
+    pub late: u64,
+    /// Ticks with nothing queued (the arm held still).
+    pub starved: u64,
+}
+
+/// The (x, y) distance between two actions.
+fn planar(a: &[f32], b: &[f32]) -> f32 {
+    (a[0] - b[0]).hypot(a[1] - b[1])
+}
+
+/// Whether the robot asks for a chunk before `tick`: aligned, when the row due plus the
+/// delay reaches the chunk's `steps` (its answer then lands as row `steps` would run);
+/// unaligned, when what is queued lasts no longer than the delay (lmoe's latency rule).
+fn wants_chunk(ex: &Executor, tick: u64, delay: u64, steps: usize) -> bool {
+    if ex.aligned() {
+        ex.next_row(tick).is_none_or(|r| r as u64 + delay >= steps as u64)
+    } else {
+        ex.remaining(tick) as u64 <= delay
+    }
+}
+
+/// Run one episode: `policy(frame, proprio, request_index, prefix)` gives a chunk (rows of
+/// `DIM`, row-major), which arrives `a.delay` ticks after its observation.
+pub fn episode<E: From<BadAction>>(
+    scene: &Scene,
+    task: Task,
+    steps: usize,
+    a: &DelayArgs,
+    keep_path: bool,
+    mut policy: impl FnMut(&RgbImage, [f32; DIM], usize, Option<Prefix>) -> Result<Vec<f32>, E>,
+) -> Result<(EpisodeResult, ExecRecord), E> {
+    let mut w = World::new(scene, task);
+    let mut frame = RgbImage::new(WIDTH, HEIGHT);
+    let mut ex = a.exec.executor();
+    if a.rtc {
+        ex = Executor::new(true, lmoe_client::exec::Aggregate::Latest);
+    }
+    let mut rec = ExecRecord::default();
+    let mut pending: Option<(u64, u64, Vec<f32>)> = None;
+    let (mut chunks, mut path) = (0, Vec::new());
+    // The last executed action and the observation tick of its chunk.
+    let mut last: Option<(Vec<f32>, u64)> = None;
+    let mut tick = 0u64;
+    loop {
+        if pending.is_none() && wants_chunk(&ex, tick, a.delay, steps) {
+            render_into(&w, &mut frame);
+            let prefix = a
+                .rtc
+                .then(|| ex.leftover(tick))
+                .filter(|l| !l.is_empty())
+                .map(|l| Prefix { delay: (a.delay as usize).min(l.len()), actions: l.concat() });
+            let c = policy(&frame, w.proprio(), chunks, prefix)?;
+            chunks += 1;
+            if c.is_empty() || !c.len().is_multiple_of(DIM) {
+                return Err(BadAction(c).into());
+            }
+            pending = Some((tick + a.delay, tick, c));
+        }
+        if let Some((_, obs, c)) = pending.take_if(|p| p.0 <= tick) {
+            let rows: Vec<&[f32]> = c.chunks(DIM).collect();
+            match ex.offer(&rows, steps, obs, tick) {
+                Offer::Taken { delay } => rec.delays.push(delay),
+                Offer::Late { .. } => rec.late += 1,
+                Offer::NonFinite => return Err(BadAction(c).into()),
+            }
+        }
+        let action = match ex.next(tick) {
+            Some(due) => {
+                rec.timing_errors.push(tick as i64 - due.meant_tick as i64);
+                let chunk_id = due.meant_tick - due.row as u64;
+                if let Some((prev, prev_id)) = &last {
+                    let step = planar(prev, &due.action);
+                    if *prev_id == chunk_id {
+                        rec.within_steps.push(step);
+                    } else {
+                        rec.boundary_jumps.push(step);
+                    }
+                }
+                last = Some((due.action.clone(), chunk_id));
+                due.action
+            }
+            None => {
+                rec.starved += 1;
+                last = None;
+                w.proprio().to_vec()
+            }
+        };
+        if keep_path {
+            path.push(w.proprio());
+        }
+        if let Some(o) = w.step(&action)? {
+            if keep_path {
+                path.push(w.proprio());
+            }
+            let result =
+                EpisodeResult { outcome: o.name(), success: o == Outcome::Success, ticks: w.tick, chunks, path };
+            return Ok((result, rec));
+        }
+        tick += 1;
+    }
+}
+
+/// Quantile `q` of `v` (nearest rank); 0 for none.
+fn quantile<T: Copy + PartialOrd + Default>(v: &[T], q: f64) -> T {
+    let mut s = v.to_vec();
+    s.sort_by(|a, b| a.partial_cmp(b).unwrap_or(std::cmp::Ordering::Equal));
+    if s.is_empty() {
+        return T::default();
+    }
+    s[((q * s.len() as f64).ceil() as usize).clamp(1, s.len()) - 1]
+}
+
+/// The execution figures of a set of episodes.
+#[derive(Debug, Clone, Serialize)]
+pub struct ExecSummary {
+    pub mode: String,
+    pub delay_ticks: u64,
+    pub boundary_jump_p50: f32,
+    pub boundary_jump_p95: f32,
+    pub boundary_jump_max: f32,
+    pub within_step_p50: f32,
+    /// `boundary_jump_p50 / within_step_p50`: 1 is a switch no larger than a usual step.
+    pub jump_ratio_p50: f32,
+    pub timing_error_p50: i64,
+    pub timing_error_p99: i64,
+    pub chunks_taken: usize,
+    pub chunks_late: u64,
+    pub starved_ticks: u64,
+}
+
+impl ExecSummary {
+    pub fn of(a: &DelayArgs, recs: &[ExecRecord]) -> Self {
+        let cat = |f: fn(&ExecRecord) -> &Vec<f32>| recs.iter().flat_map(|r| f(r).iter().copied()).collect::<Vec<_>>();
+        let jumps = cat(|r| &r.boundary_jumps);
+        let within = cat(|r| &r.within_steps);
+        let errors: Vec<i64> = recs.iter().flat_map(|r| r.timing_errors.iter().copied()).collect();
+        let (j50, w50) = (quantile(&jumps, 0.5), quantile(&within, 0.5));
+        Self {
+            mode: a.label(),
+            delay_ticks: a.delay,
+            boundary_jump_p50: j50,
+            boundary_jump_p95: quantile(&jumps, 0.95),
+            boundary_jump_max: quantile(&jumps, 1.0),
+            within_step_p50: w50,
+            jump_ratio_p50: if w50 > 0.0 { j50 / w50 } else { f32::NAN },
+            timing_error_p50: quantile(&errors, 0.5),
+            timing_error_p99: quantile(&errors, 0.99),
+            chunks_taken: recs.iter().map(|r| r.delays.len()).sum(),
+            chunks_late: recs.iter().map(|r| r.late).sum(),
+            starved_ticks: recs.iter().map(|r| r.starved).sum(),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn args(delay: u64, no_align: bool, rtc: bool) -> DelayArgs {
+        let exec = ExecArgs { no_align, aggregate: lmoe_client::exec::Aggregate::Latest };
+        DelayArgs { delay, rtc, exec }
+    }
+
+    /// A policy whose chunk walks from the observed position in rows of +0.01 in x, and
+    /// remembers each request's prefix.
+    fn walker(
+        prefixes: &mut Vec<Option<Prefix>>,
+    ) -> impl FnMut(&RgbImage, [f32; DIM], usize, Option<Prefix>) -> Result<Vec<f32>, BadAction> + '_ {
+        move |_, p, _, prefix| {
+            prefixes.push(prefix);
+            Ok((0..16).flat_map(|i| [p[0] + 0.01 * (i + 1) as f32, p[1], 0.0]).collect())
+        }
+    }
+
+    #[test]
+    fn aligned_rows_run_on_their_ticks_and_unaligned_ones_replay_the_past() {
+        let scene = Scene::from_seed(lmoe_sim::eval_scene_seed(0, 0));
+        let task = Task::all()[0];
+        for (no_align, want_err) in [(false, 0), (true, 4)] {
+            let mut pre = Vec::new();
+            let (_, rec) = episode(&scene, task, 8, &args(4, no_align, false), false, walker(&mut pre)).unwrap();
+            assert!(rec.delays.iter().all(|&d| d == 4), "{:?}", rec.delays);
+            assert_eq!(rec.starved, 4, "the first chunk arrives at tick 4");
+            let errs: std::collections::BTreeSet<i64> = rec.timing_errors.iter().copied().collect();
+            assert_eq!(errs.into_iter().collect::<Vec<_>>(), vec![want_err], "no_align {no_align}");
+            assert!(pre.iter().all(Option::is_none));
+        }
+    }
+
+    #[test]
+    fn rtc_requests_carry_the_queued_rows_and_hold_the_delay() {
+        let scene = Scene::from_seed(lmoe_sim::eval_scene_seed(0, 1));
+        let mut pre = Vec::new();
+        let (_, rec) = episode(&scene, Task::all()[1], 8, &args(3, false, true), false, walker(&mut pre)).unwrap();
+        assert!(pre[0].is_none(), "nothing is queued before the first chunk");
+        let p = pre[1].as_ref().expect("the second request has a prefix");
+        assert_eq!(p.delay, 3);
+        // Asked when row 5 (8 - 3) was due: rows 5..16 of the first chunk are queued.
+        assert_eq!(p.actions.len(), 11 * DIM);
+        assert!(rec.timing_errors.iter().all(|&e| e == 0));
+        assert_eq!(rec.late, 0);
+    }
+
+    #[test]
+    fn quantiles_take_the_nearest_rank() {
+        let v = [5.0f32, 1.0, 3.0, 2.0, 4.0];
+        assert_eq!((quantile(&v, 0.5), quantile(&v, 1.0), quantile(&v, 0.0)), (3.0, 5.0, 1.0));
+        assert_eq!(quantile::<f32>(&[], 0.5), 0.0);
+    }
+}
