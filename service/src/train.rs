@@ -422,8 +422,9 @@ pub fn train(a: Train, stop: Arc<AtomicBool>) -> Result<()> {
     curves(&log_path, &a.out.join("curves.svg"))?;
     let done = trainer.steps_done();
     let why = if done < end { " (stopped by a signal; --resume continues)" } else { "" };
+    let weights = if trainer.options.optim.ema_decay > 0.0 { "EMA weights" } else { "raw weights, --ema 0" };
     eprintln!(
-        "trained {done} of {steps} steps{why}: {} (EMA weights), state {}, log {}",
+        "trained {done} of {steps} steps{why}: {} ({weights}), state {}, log {}",
         a.out.join("policy.safetensors").display(),
         state_path.display(),
         log_path.display()
