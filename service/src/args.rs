@@ -58,6 +58,14 @@ pub struct ExecArgs {
 }
 
 impl ExecArgs {
+    /// The same flags, for a `lmoe robot` child process.
+    pub fn pass_to(&self, cmd: &mut std::process::Command) {
+        if self.no_align {
+            cmd.arg("--no-align");
+        }
+        cmd.arg("--aggregate").arg(self.aggregate.to_string());
+    }
+
     pub fn executor(&self) -> lmoe_client::exec::Executor {
         lmoe_client::exec::Executor::new(!self.no_align, self.aggregate)
     }

@@ -60,6 +60,9 @@ pub struct Demo {
     /// The server's device: `cpu`, `cuda` or `cuda:N` (a build with `--features cuda`).
     #[arg(long, default_value = "cpu")]
     pub device: String,
+    /// How the robot runs its chunks (`lmoe robot`'s flags).
+    #[command(flatten)]
+    pub exec: crate::args::ExecArgs,
     /// The robot's report.
     #[command(flatten)]
     pub report: crate::report::ReportArgs,
@@ -142,6 +145,7 @@ pub fn run(a: Demo, stop: Arc<AtomicBool>) -> Result<()> {
         "--duration",
         &format!("{}s", a.duration.as_secs_f64()),
     ]);
+    a.exec.pass_to(&mut robot_cmd);
     a.report.pass_to(&mut robot_cmd);
     let mut robot = Kid::new("robot", robot_cmd.spawn().context("starting the robot")?);
     let robot_ok = finish(&mut robot, &stop)?;

@@ -94,7 +94,9 @@ fn limits(a: &Robot) -> Result<Option<Limits>> {
             }
             let text = std::fs::read_to_string(p).with_context(|| format!("--limits {}", p.display()))?;
             let f: File = serde_json::from_str(&text).with_context(|| format!("--limits {}", p.display()))?;
-            if f.lo.len() != f.hi.len() || f.lo.iter().zip(&f.hi).any(|(l, h)| l.partial_cmp(h).is_none_or(|o| o.is_gt())) {
+            if f.lo.len() != f.hi.len()
+                || f.lo.iter().zip(&f.hi).any(|(l, h)| l.partial_cmp(h).is_none_or(|o| o.is_gt()))
+            {
                 bail!("--limits {}: lo and hi must have the same length with lo <= hi", p.display());
             }
             let max_step = f.max_step.unwrap_or_else(|| vec![f32::INFINITY; f.lo.len()]);
@@ -152,8 +154,9 @@ struct Book {
     /// The proprioception sent with each outstanding request, for the ledger.
     sent_proprio: HashMap<u64, Vec<f32>>,
     recent: VecDeque<Duration>,
-    /// `d` of the recent chunks, the delay the next request should expect.
+    /// `d` of the recent chunks taken, the delay the next request should expect.
     recent_delays: VecDeque<u64>,
+    /// `d` of every OK chunk, taken or late.
     delays: Vec<i64>,
     timing_errors: Vec<i64>,
     /// The queue of planned actions.
@@ -243,6 +246,7 @@ impl Book {
                 }
                 Offer::Late { delay } => {
                     row.delay_ticks = Some(delay);
+                    self.delays.push(delay as i64);
                     row.dropped = "late".into();
                     tracing::warn!(delay, horizon = rows.len(), "a chunk arrived after its last row: dropped");
                 }
@@ -432,6 +436,12 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
             "robot: {}: d (ticks consumed before a chunk arrived) p50 {} p99 {} max {}; action timing error p50 {} p99 {} ticks; {} chunks dropped late, {} non-finite, {} rows clamped",
             execution.mode, d.p50, d.p99, d.max, e.p50, e.p99, execution.chunks_late, execution.chunks_non_finite, execution.clamped_rows
         );
+        if execution.chunks_late > 0 {
+            println!(
+                "robot: {} chunks arrived after their last row ({} rows at {:.0} Hz): the policy is slower than a chunk lasts; a lower --rate-hz, a faster model, or --no-align (run them late, as before)",
+                execution.chunks_late, book.horizon, a.rate_hz
+            );
+        }
     }
     Ok(())
 }

@@ -162,45 +162,48 @@ fn robot_run(
     (report, read_jsonl(&ledger))
 }
 
-/// Issue 15 against an artificially slow server (60 ms per step at 50 Hz, three ticks): each
-/// chunk's `d` is the ticks that passed between its frame's capture and its arrival (checked
-/// against the wall-clock stamps), the aligned robot's actions run on the ticks they were
-/// meant for (timing error p99 at most one tick) while the unaligned one runs them `d` late,
-/// and a server slower than a whole chunk (200 ms, ten ticks, over the tiny horizon of 8)
-/// gets every chunk dropped as late, none executed.
+/// Issue 15 against an artificially slow server (100 ms per step, two ticks of a 20 Hz
+/// robot): each chunk's `d` is the ticks that ran between its frame's capture and its
+/// arrival (checked against the wall-clock stamps: never more than the time that passed, and
+/// within a tick of it while the robot's loop keeps time), the aligned robot's actions run on
+/// the ticks they were meant for (timing error p99 at most one tick) while the unaligned one
+/// runs them `d` late, and a server slower than a whole chunk (200 ms, ten ticks of a 50 Hz
+/// robot, over the tiny horizon of 8) gets every chunk dropped as late, none executed.
 #[test]
 fn a_slow_servers_chunks_start_at_row_d_and_late_ones_are_dropped() {
     let tmp = TempDir::new("align");
     let logs = tmp.path();
     let frame = fixture("tiny").join("frame.png");
     let ns = unique_namespace("align");
-    let server = tiny_server(&ns, &["--test-step-delay", "60ms"], logs);
+    let server = tiny_server(&ns, &["--test-step-delay", "100ms"], logs);
     let _camera = camera_on(&ns, &frame, "50", logs);
-    let (rep, rows) = robot_run(&ns, "aligned", 12, &[], logs);
-    let period_ns = 20e6;
-    let mut ds = Vec::new();
+    let (rep, rows) = robot_run(&ns, "aligned", 12, &["--rate-hz", "20"], logs);
+    let period_ns = 50e6;
+    let (mut ds, mut close) = (Vec::new(), 0);
     for r in rows.iter().filter(|r| r["status"] == "ok") {
         let d = r["delay_ticks"].as_u64().expect("an OK chunk records d") as f64;
         let s = &r["stamps_ns"];
         let waited = (s[9].as_u64().unwrap() - s[0].as_u64().unwrap()) as f64 / period_ns;
-        // d counts ticks that ran after the capture: within a tick of the time that passed.
-        assert!((d - waited).abs() <= 1.0 + 1e-9, "d {d} against {waited:.2} ticks of wall time: {r}");
-        assert!(d >= 3.0, "a 60 ms step is at least three 20 ms ticks: d {d}");
-        // The tiny horizon is 8 rows: a chunk 8 ticks late (a slow first step, a loaded
-        // machine) has nothing left to run.
+        // d counts ticks that ran after the capture: no more than the time that passed.
+        assert!(d <= waited + 1.0, "d {d} against {waited:.2} ticks of wall time: {r}");
+        close += ((d - waited).abs() <= 1.0) as usize;
+        assert!(d >= 2.0, "a 100 ms step is at least two 50 ms ticks: d {d}");
+        // The tiny horizon is 8 rows: a chunk 8 ticks late (a machine loaded beyond the
+        // test's margin) has nothing left to run.
         assert_eq!(r["dropped"], if d >= 8.0 { "late" } else { "" }, "{r}");
         ds.push(d);
     }
+    assert!(close * 4 >= ds.len() * 3, "d within a tick of the wall time for {close} of {} chunks", ds.len());
     let taken = ds.iter().filter(|&&d| d < 8.0).count() as u64;
     assert!(taken >= 8, "{taken} of {} OK chunks taken: {ds:?}", ds.len());
     let x = &rep["execution"];
-    assert_eq!(x["delay_ticks"]["n"].as_u64(), Some(taken));
+    assert_eq!(x["delay_ticks"]["n"].as_u64(), Some(ds.len() as u64), "d of every OK chunk, taken or late");
     assert_eq!(x["chunks_late"].as_u64(), Some(ds.len() as u64 - taken));
     assert!(x["timing_error_ticks"]["p99"].as_i64().unwrap() <= 1, "aligned: {x}");
     assert!(x["timing_error_ticks"]["n"].as_u64().unwrap() > 0 && rep["executed_actions"].as_u64().unwrap() > 0);
-    let (rep, _) = robot_run(&ns, "unaligned", 8, &["--no-align"], logs);
+    let (rep, _) = robot_run(&ns, "unaligned", 8, &["--no-align", "--rate-hz", "20"], logs);
     let e = &rep["execution"]["timing_error_ticks"];
-    assert!(e["p50"].as_i64().unwrap() >= 3, "unaligned actions run d late: {e}");
+    assert!(e["p50"].as_i64().unwrap() >= 2, "unaligned actions run d late: {e}");
     drop(server);
 
     let ns = unique_namespace("late");

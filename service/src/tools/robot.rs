@@ -39,7 +39,8 @@ pub struct RobotReport {
 pub struct Execution {
     /// `aligned, latest`, `unaligned`, ...
     pub mode: String,
-    /// `d` of every chunk: control ticks consumed between its frame's capture and its arrival.
+    /// `d` of every OK chunk (taken or late): control ticks consumed between its frame's
+    /// capture and its arrival.
     pub delay_ticks: TickPcts,
     /// The tick an action ran minus the tick it was meant for (from its frame's capture
     /// time, its row and the control period).
