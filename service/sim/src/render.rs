@@ -14,7 +14,21 @@ const WALL: [u8; 3] = [70, 70, 78];
 const BIN_FLOOR: [u8; 3] = [236, 230, 214];
 const GRIPPER: [u8; 3] = [25, 25, 30];
 
-fn rim_rgb(b: Bin) -> [u8; 3] {
+/// Every bin's rim. Rims in the bins' own colours (a first version of the six-bin world) kept
+/// the sim policy from learning the reach at all (TRAINING.md, "The bins' colours hid the
+/// block"), so the colour that names a bin is a small tag beyond its far edge.
+pub const BIN_RIM: [u8; 3] = [120, 88, 56];
+
+/// Where a bin's name tag is drawn, `(x_min, y_min, x_max, y_max)`: centred above the bin,
+/// between it and the table's far edge.
+pub fn tag_rect(b: Bin) -> (f64, f64, f64, f64) {
+    let (x0, y0, x1, _) = b.rect();
+    let cx = 0.5 * (x0 + x1);
+    (cx - 0.02, y0 - 0.045, cx + 0.02, y0 - 0.015)
+}
+
+/// The colour of the tag that names a bin.
+pub fn tag_rgb(b: Bin) -> [u8; 3] {
     match b {
         Bin::Yellow => [225, 195, 40],
         Bin::Orange => [235, 125, 30],
@@ -77,9 +91,10 @@ pub fn render_into(w: &World, img: &mut RgbImage) {
     }
     for bin in Bin::ALL {
         let (x0, y0, x1, y1) = bin.rect();
-        rect(img, (x0, y0, x1, y1), rim_rgb(bin));
+        rect(img, (x0, y0, x1, y1), BIN_RIM);
         let t = 0.012;
         rect(img, (x0 + t, y0 + t, x1 - t, y1 - t), BIN_FLOOR);
+        rect(img, tag_rect(bin), tag_rgb(bin));
     }
     for seg in wall_segments() {
         rect(img, seg, WALL);

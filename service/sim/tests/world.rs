@@ -23,6 +23,23 @@ fn initial_frames_are_pixel_identical_across_tasks() {
 }
 
 #[test]
+fn each_bin_shows_its_name_on_a_tag_and_every_rim_is_brown() {
+    use lmoe_sim::render::{tag_rect, tag_rgb, BIN_RIM};
+    let img = render(&World::new(&Scene::from_seed(demo_scene_seed(0, 0)), Task::all()[0]));
+    let px = |x: f64, y: f64| img.get_pixel((x * 640.0) as u32, (y * 640.0) as u32).0;
+    for bin in Bin::ALL {
+        let (x0, y0, x1, y1) = tag_rect(bin);
+        assert_eq!(px(0.5 * (x0 + x1), 0.5 * (y0 + y1)), tag_rgb(bin), "{bin:?}: its tag");
+        let (x0, y0, _, y1) = bin.rect();
+        assert_eq!(px(x0 + 0.006, 0.5 * (y0 + y1)), BIN_RIM, "{bin:?}: its rim");
+    }
+    let mut tags: Vec<_> = Bin::ALL.iter().map(|&b| tag_rgb(b)).collect();
+    tags.sort();
+    tags.dedup();
+    assert_eq!(tags.len(), 6, "six tags, six colours");
+}
+
+#[test]
 fn the_expert_succeeds_on_100_seeds_for_every_task_and_both_routes() {
     for k in 0..100 {
         let scene = Scene::from_seed(eval_scene_seed(11, k));
