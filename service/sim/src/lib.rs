@@ -1,5 +1,5 @@
 //! The simulated benchmark's world (issue 14): a top-down table with a gripper, three
-//! coloured blocks, six coloured bins and a wall with two gaps; six tasks (the red block into
+//! coloured blocks, six bins (brown rims, named by colour tags) and a wall with two gaps; six tasks (the red block into
 //! one of the bins) told apart only by their instruction (every task of a seed starts from the same pixels); a scripted expert whose
 //! demonstrations take either gap at random; the renderer; recording as a LeRobotDataset
 //! v3; an episode loop over any chunk source; success statistics. It knows nothing of
