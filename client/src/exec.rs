@@ -90,6 +90,11 @@ pub struct Limits {
 }
 
 impl Limits {
+    /// Whether `lo` and `hi` are bounds: the same length and `lo <= hi` everywhere (no NaN).
+    pub fn is_range(lo: &[f32], hi: &[f32]) -> bool {
+        lo.len() == hi.len() && lo.iter().zip(hi).all(|(l, h)| l <= h)
+    }
+
     /// Bounds `[lo - m (hi - lo), hi + m (hi - lo)]` around a range (a checkpoint's action
     /// normaliser), and no step limit.
     pub fn around(lo: &[f32], hi: &[f32], margin: f32) -> Self {

@@ -158,7 +158,7 @@ pub fn action_range(path: &std::path::Path) -> Result<(Vec<f32>, Vec<f32>)> {
             .with_context(|| format!("{}: {name}", file.display()))
     };
     let (lo, hi) = (get("normalizer.action_min")?, get("normalizer.action_max")?);
-    if lo.len() != hi.len() || lo.iter().zip(&hi).any(|(l, h)| l.partial_cmp(h).is_none_or(|o| o.is_gt())) {
+    if !lmoe_client::exec::Limits::is_range(&lo, &hi) {
         bail!("{}: the action normaliser's min and max do not form a range", file.display());
     }
     Ok((lo, hi))

@@ -94,9 +94,7 @@ fn limits(a: &Robot) -> Result<Option<Limits>> {
             }
             let text = std::fs::read_to_string(p).with_context(|| format!("--limits {}", p.display()))?;
             let f: File = serde_json::from_str(&text).with_context(|| format!("--limits {}", p.display()))?;
-            if f.lo.len() != f.hi.len()
-                || f.lo.iter().zip(&f.hi).any(|(l, h)| l.partial_cmp(h).is_none_or(|o| o.is_gt()))
-            {
+            if !Limits::is_range(&f.lo, &f.hi) {
                 bail!("--limits {}: lo and hi must have the same length with lo <= hi", p.display());
             }
             let max_step = f.max_step.unwrap_or_else(|| vec![f32::INFINITY; f.lo.len()]);
@@ -109,11 +107,6 @@ fn limits(a: &Robot) -> Result<Option<Limits>> {
         }
         let l = lim.get_or_insert_with(|| Limits { lo: vec![], hi: vec![], max_step: vec![] });
         l.max_step = vec![m; a.dof.max(l.lo.len())];
-    }
-    if let Some(r) = a.request_threshold {
-        if !(0.0..=1.0).contains(&r) {
-            bail!("--request-threshold {r}: expected a fraction in [0, 1]");
-        }
     }
     Ok(lim)
 }
@@ -270,6 +263,11 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
     a.file.log();
     if !(a.rate_hz > 0.0 && a.rate_hz <= 2000.0) {
         bail!("--rate-hz {}: expected 0 < rate <= 2000", a.rate_hz);
+    }
+    if let Some(r) = a.request_threshold {
+        if !(0.0..=1.0).contains(&r) {
+            bail!("--request-threshold {r}: expected a fraction in [0, 1]");
+        }
     }
     let peer = Peer::new(&a.ns.namespace, "robot")?;
     peer.cleanup_dead_nodes();

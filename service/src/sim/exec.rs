@@ -7,6 +7,7 @@ use image::RgbImage;
 use lmoe_client::exec::{Executor, Offer};
 use lmoe_model::Prefix;
 use lmoe_sim::{render_into, BadAction, EpisodeResult, Outcome, Scene, Task, World, DIM, HEIGHT, WIDTH};
+use lmoe_tools::pct::{nearest_rank, sorted};
 use serde::Serialize;
 
 use crate::args::ExecArgs;
@@ -150,16 +151,6 @@ pub fn episode<E: From<BadAction>>(
     }
 }
 
-/// Quantile `q` of `v` (nearest rank); 0 for none.
-fn quantile<T: Copy + PartialOrd + Default>(v: &[T], q: f64) -> T {
-    let mut s = v.to_vec();
-    s.sort_by(|a, b| a.partial_cmp(b).unwrap_or(std::cmp::Ordering::Equal));
-    if s.is_empty() {
-        return T::default();
-    }
-    s[((q * s.len() as f64).ceil() as usize).clamp(1, s.len()) - 1]
-}
-
 /// The execution figures of a set of episodes.
 #[derive(Debug, Clone, Serialize)]
 pub struct ExecSummary {
@@ -181,20 +172,20 @@ pub struct ExecSummary {
 impl ExecSummary {
     pub fn of(a: &DelayArgs, recs: &[ExecRecord]) -> Self {
         let cat = |f: fn(&ExecRecord) -> &Vec<f32>| recs.iter().flat_map(|r| f(r).iter().copied()).collect::<Vec<_>>();
-        let jumps = cat(|r| &r.boundary_jumps);
-        let within = cat(|r| &r.within_steps);
-        let errors: Vec<i64> = recs.iter().flat_map(|r| r.timing_errors.iter().copied()).collect();
-        let (j50, w50) = (quantile(&jumps, 0.5), quantile(&within, 0.5));
+        let jumps = sorted(&cat(|r| &r.boundary_jumps));
+        let within = sorted(&cat(|r| &r.within_steps));
+        let errors: Vec<i64> = sorted(&recs.iter().flat_map(|r| r.timing_errors.iter().copied()).collect::<Vec<_>>());
+        let (j50, w50) = (nearest_rank(&jumps, 0.5), nearest_rank(&within, 0.5));
         Self {
             mode: a.label(),
             delay_ticks: a.delay,
             boundary_jump_p50: j50,
-            boundary_jump_p95: quantile(&jumps, 0.95),
-            boundary_jump_max: quantile(&jumps, 1.0),
+            boundary_jump_p95: nearest_rank(&jumps, 0.95),
+            boundary_jump_max: nearest_rank(&jumps, 1.0),
             within_step_p50: w50,
             jump_ratio_p50: if w50 > 0.0 { j50 / w50 } else { f32::NAN },
-            timing_error_p50: quantile(&errors, 0.5),
-            timing_error_p99: quantile(&errors, 0.99),
+            timing_error_p50: nearest_rank(&errors, 0.5),
+            timing_error_p99: nearest_rank(&errors, 0.99),
             chunks_taken: recs.iter().map(|r| r.delays.len()).sum(),
             chunks_late: recs.iter().map(|r| r.late).sum(),
             starved_ticks: recs.iter().map(|r| r.starved).sum(),
@@ -253,8 +244,8 @@ mod tests {
 
     #[test]
     fn quantiles_take_the_nearest_rank() {
-        let v = [5.0f32, 1.0, 3.0, 2.0, 4.0];
-        assert_eq!((quantile(&v, 0.5), quantile(&v, 1.0), quantile(&v, 0.0)), (3.0, 5.0, 1.0));
-        assert_eq!(quantile::<f32>(&[], 0.5), 0.0);
+        let v = sorted(&[5.0f32, 1.0, 3.0, 2.0, 4.0]);
+        assert_eq!((nearest_rank(&v, 0.5), nearest_rank(&v, 1.0), nearest_rank(&v, 0.0)), (3.0, 5.0, 1.0));
+        assert_eq!(nearest_rank::<f32>(&[], 0.5), 0.0);
     }
 }

@@ -72,14 +72,34 @@ pub struct TickPcts {
 
 impl TickPcts {
     pub fn of(values: &[i64]) -> Self {
-        let mut v = values.to_vec();
-        v.sort_unstable();
-        let at = |q: f64| v[((q * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1];
+        let v = sorted(values);
         if v.is_empty() {
             return Self::default();
         }
-        Self { n: v.len() as u64, min: v[0], p50: at(0.5), p99: at(0.99), max: v[v.len() - 1] }
+        Self {
+            n: v.len() as u64,
+            min: v[0],
+            p50: nearest_rank(&v, 0.5),
+            p99: nearest_rank(&v, 0.99),
+            max: v[v.len() - 1],
+        }
     }
+}
+
+/// `v` in ascending order, for [`nearest_rank`] (incomparable values, NaN, count as equal).
+pub fn sorted<T: Copy + PartialOrd>(v: &[T]) -> Vec<T> {
+    let mut s = v.to_vec();
+    s.sort_by(|a, b| a.partial_cmp(b).unwrap_or(std::cmp::Ordering::Equal));
+    s
+}
+
+/// Quantile `q` of an ascending set by nearest rank: the smallest value with at least a
+/// fraction `q` of the set at or below it; `T::default()` for an empty set.
+pub fn nearest_rank<T: Copy + Default>(sorted: &[T], q: f64) -> T {
+    if sorted.is_empty() {
+        return T::default();
+    }
+    sorted[((q * sorted.len() as f64).ceil() as usize).clamp(1, sorted.len()) - 1]
 }
 
 #[cfg(test)]
