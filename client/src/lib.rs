@@ -24,6 +24,6 @@ pub use camera::{CameraPublisher, FrameGeometry, FrameLoan, Published};
 pub use clock::monotonic_ns;
 pub use control::{ControlClient, SwapOutcome};
 pub use error::{ClientError, Result};
-pub use policy::{ActQuery, PolicyClient, Reply};
+pub use policy::{ActQuery, PolicyClient, Reply, RtcQuery};
 pub use ports::Peer;
 pub use wait::WaitMode;

@@ -7,11 +7,11 @@ use iceoryx2::pending_response::PendingResponse;
 use iceoryx2::port::client::Client;
 use iceoryx2::prelude::*;
 use lmoe_schema::services::WAKE_ACT;
-use lmoe_schema::{ActRequest, ActionChunk, FrameSelector, Status};
+use lmoe_schema::{ActRequest, ActRequestRtc, ActionChunk, ActionChunkRtc, FrameSelector, RtcInfo, Status};
 
 use crate::clock::monotonic_ns;
 use crate::error::{ClientError, IpcContext, Result};
-use crate::ports::{create_port, ActService, ClientWakeups, Peer};
+use crate::ports::{create_port, ActRtcService, ActService, ClientWakeups, Peer};
 use crate::wait::{Recent, Step, WaitMode};
 
 /// What a robot asks for.
@@ -23,12 +23,33 @@ pub struct ActQuery<'a> {
     /// Refuse frames older than this; `None`: the server's bound.
     pub max_frame_age: Option<Duration>,
     pub noise_seed: Option<u64>,
+    /// Real-time chunking's inputs: the request goes to `NS/act_rtc` instead of `NS/act`.
+    pub rtc: Option<RtcQuery<'a>>,
 }
 
 impl<'a> ActQuery<'a> {
     pub fn new(instruction: &'a str, proprio: &'a [f32]) -> Self {
-        Self { instruction, proprio, frame: FrameSelector::Latest, max_frame_age: None, noise_seed: None }
+        Self { instruction, proprio, frame: FrameSelector::Latest, max_frame_age: None, noise_seed: None, rtc: None }
     }
+}
+
+/// What real-time chunking needs from the robot (see [`ActRequestRtc`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct RtcQuery<'a> {
+    /// The previous chunk's rows not yet executed, robot units, row-major: row `i` is meant
+    /// for the tick `i` ticks after this request's observation.
+    pub prefix: &'a [f32],
+    /// Values per row.
+    pub prefix_dim: usize,
+    /// `d`: ticks expected to pass before the chunk arrives (at most the prefix's rows).
+    pub delay: usize,
+    /// `s`: rows executed before the robot asks again; `None`: the whole prefix overlaps.
+    pub execution_horizon: Option<usize>,
+    /// The robot's control period, echoed in the chunk.
+    pub action_period: Option<Duration>,
+    /// CLOCK_MONOTONIC ns of the tick the prefix's row 0 is meant for; with the period, the
+    /// server places the prefix on the chunk's rows (see [`ActRequestRtc::prefix_start_ns`]).
+    pub prefix_start_ns: Option<u64>,
 }
 
 /// A received chunk (copied out of shared memory: 6.8 KB) and when it arrived.
@@ -38,6 +59,8 @@ pub struct Reply {
     pub status: Status,
     /// CLOCK_MONOTONIC ns when the client took it.
     pub received_ns: u64,
+    /// What the server inpainted, for a request sent with [`ActQuery::rtc`].
+    pub rtc: Option<RtcInfo>,
 }
 
 impl Reply {
@@ -54,7 +77,39 @@ impl Reply {
 struct Outstanding {
     request_id: u64,
     sent: Instant,
-    pending: PendingResponse<ipc::Service, ActRequest, (), ActionChunk, ()>,
+    pending: Pending,
+}
+
+enum Pending {
+    Plain(PendingResponse<ipc::Service, ActRequest, (), ActionChunk, ()>),
+    Rtc(PendingResponse<ipc::Service, ActRequestRtc, (), ActionChunkRtc, ()>),
+}
+
+impl Pending {
+    fn is_connected(&self) -> bool {
+        match self {
+            Self::Plain(p) => p.is_connected(),
+            Self::Rtc(p) => p.is_connected(),
+        }
+    }
+
+    fn server_connections(&self) -> usize {
+        match self {
+            Self::Plain(p) => p.number_of_server_connections(),
+            Self::Rtc(p) => p.number_of_server_connections(),
+        }
+    }
+
+    /// A response copied out of shared memory, if one has arrived.
+    fn receive(&self) -> Result<Option<(Box<ActionChunk>, Option<RtcInfo>)>> {
+        Ok(match self {
+            Self::Plain(p) => p.receive().ipc("receiving a response")?.map(|r| (Box::new(*r.payload()), None)),
+            Self::Rtc(p) => p.receive().ipc("receiving a response")?.map(|r| {
+                let out = r.payload();
+                (Box::new(out.chunk), Some(out.rtc))
+            }),
+        })
+    }
 }
 
 /// Request-response with the policy server for one robot.
@@ -87,9 +142,13 @@ pub struct PolicyClient<'p> {
     round_trips: Recent,
 }
 
+type RtcClient = Client<ipc::Service, ActRequestRtc, (), ActionChunkRtc, ()>;
+
 struct Conn {
     _service: ActService,
     client: Client<ipc::Service, ActRequest, (), ActionChunk, ()>,
+    /// `NS/act_rtc`, opened on the first real-time chunking request.
+    rtc: Option<(ActRtcService, RtcClient)>,
     wakeups: ClientWakeups,
 }
 
@@ -123,9 +182,21 @@ impl<'p> PolicyClient<'p> {
             let service = self.peer.act()?;
             let client = create_port(self.peer, "creating the act client", || service.client_builder().create())?;
             let wakeups = ClientWakeups::open(self.peer, "act", WAKE_ACT)?;
-            self.conn = Some(Conn { _service: service, client, wakeups });
+            self.conn = Some(Conn { _service: service, client, rtc: None, wakeups });
         }
         Ok(self.conn.as_ref().expect("connected above"))
+    }
+
+    fn connect_rtc(&mut self) -> Result<&Conn> {
+        self.connect()?;
+        let peer = self.peer;
+        let conn = self.conn.as_mut().expect("connected above");
+        if conn.rtc.is_none() {
+            let service = peer.act_rtc()?;
+            let client = create_port(peer, "creating the act_rtc client", || service.client_builder().create())?;
+            conn.rtc = Some((service, client));
+        }
+        Ok(conn)
     }
 
     /// How [`wait`](Self::wait) waits: asleep until the server's wake-up event (the default),
@@ -149,7 +220,8 @@ impl<'p> PolicyClient<'p> {
         self.outstanding.len()
     }
 
-    /// Send a request; returns its id. Fails at once when no server is connected.
+    /// Send a request (to `NS/act_rtc` when it has [`ActQuery::rtc`]); returns its id. Fails
+    /// at once when no server is connected.
     pub fn send(&mut self, q: &ActQuery<'_>) -> Result<u64> {
         let mut req = ActRequest::zeroed();
         self.next_id += 1;
@@ -158,8 +230,40 @@ impl<'p> PolicyClient<'p> {
         req.set_proprio(q.proprio).map_err(|source| ClientError::Wire { what: "proprio", source })?;
         req.set_frame(q.frame);
         req.set_noise_seed(q.noise_seed);
-        req.max_frame_age_ns = q.max_frame_age.map_or(0, |d| d.as_nanos().min(u64::MAX as u128) as u64);
-        self.send_raw(req)
+        req.max_frame_age_ns = q.max_frame_age.map_or(0, saturating_ns);
+        let Some(rtc) = &q.rtc else { return self.send_raw(req) };
+        let mut full = ActRequestRtc::zeroed();
+        full.request = req;
+        let wire = |source| ClientError::Wire { what: "rtc prefix", source };
+        let dim = rtc.prefix_dim.max(1);
+        let rows: Vec<&[f32]> = rtc.prefix.chunks(dim).collect();
+        if !rtc.prefix.len().is_multiple_of(dim) {
+            let reason = format!("{} values are not whole rows of {dim}", rtc.prefix.len());
+            return Err(wire(lmoe_schema::WireError::Value { field: "prefix", reason }));
+        }
+        full.set_prefix(&rows, rtc.prefix_dim).map_err(wire)?;
+        full.delay = u32::try_from(rtc.delay).unwrap_or(u32::MAX);
+        full.execution_horizon = rtc.execution_horizon.map_or(0, |s| u32::try_from(s).unwrap_or(u32::MAX));
+        full.action_period_ns = rtc.action_period.map_or(0, saturating_ns);
+        full.prefix_start_ns = rtc.prefix_start_ns.unwrap_or(0);
+        full.validate().map_err(wire)?;
+        self.send_raw_rtc(full)
+    }
+
+    /// Send a real-time chunking request as given (ids and stamps as [`send_raw`](Self::send_raw)).
+    pub fn send_raw_rtc(&mut self, mut req: ActRequestRtc) -> Result<u64> {
+        if req.request.request_id == 0 {
+            self.next_id += 1;
+            req.request.request_id = self.next_id;
+        }
+        let conn = self.connect_rtc()?;
+        let (_, client) = conn.rtc.as_ref().expect("connected above");
+        let mut loan = client.loan_uninit().ipc("loaning a request")?;
+        req.request.sent_ns = monotonic_ns();
+        loan.payload_mut().write(req);
+        // SAFETY: the payload was just written whole.
+        let pending = unsafe { loan.assume_init() }.send().ipc("sending a request")?;
+        self.sent(req.request.request_id, Pending::Rtc(pending))
     }
 
     /// Send a request as given (only `request_id` of 0 is replaced, and `sent_ns` stamped):
@@ -175,13 +279,17 @@ impl<'p> PolicyClient<'p> {
         loan.payload_mut().write(req);
         // SAFETY: the payload was just written whole.
         let pending = unsafe { loan.assume_init() }.send().ipc("sending a request")?;
-        if pending.number_of_server_connections() == 0 {
+        self.sent(req.request_id, Pending::Plain(pending))
+    }
+
+    fn sent(&mut self, request_id: u64, pending: Pending) -> Result<u64> {
+        if pending.server_connections() == 0 {
             self.peer.cleanup_dead_nodes();
             return Err(ClientError::NoServer { what: "act request", namespace: self.peer.namespace.clone() });
         }
-        conn.wakeups.wake_server()?;
-        self.outstanding.push_back(Outstanding { request_id: req.request_id, sent: Instant::now(), pending });
-        Ok(req.request_id)
+        self.conn.as_ref().expect("sent on a connection").wakeups.wake_server()?;
+        self.outstanding.push_back(Outstanding { request_id, sent: Instant::now(), pending });
+        Ok(request_id)
     }
 
     /// Remove dead nodes at most every [`DEAD_SERVER_CHECK`] while a request has waited
@@ -206,17 +314,19 @@ impl<'p> PolicyClient<'p> {
             // Read the connection state first: a server answers, then lets go of the
             // request, so a response sent before it let go is already here.
             let connected = o.pending.is_connected();
-            if let Some(resp) = o.pending.receive().ipc("receiving a response")? {
+            if let Some((chunk, rtc)) = o.pending.receive()? {
                 let received_ns = monotonic_ns();
-                let chunk = Box::new(*resp.payload());
-                drop(resp);
                 let sent = self.outstanding.remove(i).map(|o| o.sent);
-                let status = chunk.validate().map_err(|source| ClientError::Wire { what: "action chunk", source })?;
+                let wire = |source| ClientError::Wire { what: "action chunk", source };
+                let status = chunk.validate().map_err(wire)?;
+                if let Some(info) = &rtc {
+                    info.validate(&chunk, status).map_err(wire)?;
+                }
                 // Only computed chunks predict the next: a refusal comes back at once.
                 if let (Some(t), Status::Ok) = (sent, status) {
                     self.round_trips.record(t.elapsed());
                 }
-                return Ok(Some(Reply { chunk, status, received_ns }));
+                return Ok(Some(Reply { chunk, status, received_ns, rtc }));
             }
             if !connected {
                 self.outstanding.remove(i);
@@ -294,4 +404,8 @@ impl<'p> PolicyClient<'p> {
             }
         }
     }
+}
+
+fn saturating_ns(d: Duration) -> u64 {
+    d.as_nanos().min(u64::MAX as u128) as u64
 }

@@ -7,12 +7,17 @@ use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::{event, publish_subscribe, request_response};
 use lmoe_schema::services as svc;
-use lmoe_schema::{ActRequest, ActionChunk, ControlRequest, ControlResponse, FrameHeader, ServiceNames};
+use lmoe_schema::{
+    ActRequest, ActRequestRtc, ActionChunk, ActionChunkRtc, ControlRequest, ControlResponse, FrameHeader, ServiceNames,
+};
+
+use std::fmt::Debug;
 
 use crate::error::{ClientError, IpcContext, Result};
 
 pub type FrameService = publish_subscribe::PortFactory<ipc::Service, [u8], FrameHeader>;
 pub type ActService = request_response::PortFactory<ipc::Service, ActRequest, (), ActionChunk, ()>;
+pub type ActRtcService = request_response::PortFactory<ipc::Service, ActRequestRtc, (), ActionChunkRtc, ()>;
 pub type ControlService = request_response::PortFactory<ipc::Service, ControlRequest, (), ControlResponse, ()>;
 pub type EventService = event::PortFactory<ipc::Service>;
 pub type IpcNode = Node<ipc::Service>;
@@ -62,8 +67,56 @@ impl Peer {
     }
 
     pub fn act(&self) -> Result<ActService> {
-        let b = self.builder(&self.names.act)?.request_response::<ActRequest, ActionChunk>();
-        b.open().map_err(|e| open_error(&self.names.act, &self.namespace, e))
+        self.open_act(&self.names.act)
+    }
+
+    /// `NS/act_rtc`: act requests with real-time chunking's prefix.
+    pub fn act_rtc(&self) -> Result<ActRtcService> {
+        self.open_act(&self.names.act_rtc)
+    }
+
+    fn open_act<Req: Debug + ZeroCopySend, Resp: Debug + ZeroCopySend>(
+        &self,
+        name: &str,
+    ) -> Result<request_response::PortFactory<ipc::Service, Req, (), Resp, ()>> {
+        let b = self.builder(name)?.request_response::<Req, Resp>();
+        b.open().map_err(|e| open_error(name, &self.namespace, e))
+    }
+
+    /// Create (or adopt) an act-like service with the contract's `NS/act` settings.
+    fn create_act<Req: Debug + ZeroCopySend, Resp: Debug + ZeroCopySend>(
+        &self,
+        name: &str,
+        differences: &mut Vec<String>,
+    ) -> Result<request_response::PortFactory<ipc::Service, Req, (), Resp, ()>> {
+        create_or_adopt(
+            name,
+            || {
+                Ok(self
+                    .builder(name)?
+                    .request_response::<Req, Resp>()
+                    .max_clients(svc::ACT_MAX_CLIENTS)
+                    .max_servers(svc::MAX_SERVERS)
+                    .max_active_requests_per_client(svc::ACT_MAX_ACTIVE_PER_CLIENT)
+                    .max_nodes(svc::MAX_NODES)
+                    .create())
+            },
+            || self.open_act(name),
+            |s: &request_response::PortFactory<ipc::Service, Req, (), Resp, ()>| {
+                let c = s.static_config();
+                vec![
+                    ("max_clients", c.max_clients(), svc::ACT_MAX_CLIENTS),
+                    ("max_servers", c.max_servers(), svc::MAX_SERVERS),
+                    (
+                        "max_active_requests_per_client",
+                        c.max_active_requests_per_client(),
+                        svc::ACT_MAX_ACTIVE_PER_CLIENT,
+                    ),
+                    ("max_nodes", c.max_nodes(), svc::MAX_NODES),
+                ]
+            },
+            differences,
+        )
     }
 
     pub fn control(&self) -> Result<ControlService> {
@@ -127,34 +180,8 @@ impl Peer {
             },
             &mut differences,
         )?;
-        let act = create_or_adopt(
-            &n.act,
-            || {
-                Ok(self
-                    .builder(&n.act)?
-                    .request_response::<ActRequest, ActionChunk>()
-                    .max_clients(svc::ACT_MAX_CLIENTS)
-                    .max_servers(svc::MAX_SERVERS)
-                    .max_active_requests_per_client(svc::ACT_MAX_ACTIVE_PER_CLIENT)
-                    .max_nodes(svc::MAX_NODES)
-                    .create())
-            },
-            || self.act(),
-            |s: &ActService| {
-                let c = s.static_config();
-                vec![
-                    ("max_clients", c.max_clients(), svc::ACT_MAX_CLIENTS),
-                    ("max_servers", c.max_servers(), svc::MAX_SERVERS),
-                    (
-                        "max_active_requests_per_client",
-                        c.max_active_requests_per_client(),
-                        svc::ACT_MAX_ACTIVE_PER_CLIENT,
-                    ),
-                    ("max_nodes", c.max_nodes(), svc::MAX_NODES),
-                ]
-            },
-            &mut differences,
-        )?;
+        let act = self.create_act(&n.act, &mut differences)?;
+        let act_rtc = self.create_act(&n.act_rtc, &mut differences)?;
         let control = create_or_adopt(
             &n.control,
             || {
@@ -213,7 +240,7 @@ impl Peer {
         };
         let server_wake = event(&n.server_wake, &mut differences)?;
         let client_wake = event(&n.client_wake, &mut differences)?;
-        Ok(Created { frames, act, control, server_wake, client_wake, differences })
+        Ok(Created { frames, act, act_rtc, control, server_wake, client_wake, differences })
     }
 
     /// Ask this process's janitor thread to remove the resources of dead nodes (processes
@@ -248,6 +275,7 @@ impl Peer {
 pub struct Created {
     pub frames: FrameService,
     pub act: ActService,
+    pub act_rtc: ActRtcService,
     pub control: ControlService,
     pub server_wake: EventService,
     pub client_wake: EventService,

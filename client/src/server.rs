@@ -4,31 +4,80 @@
 //! responses are filled in place; what is computed from them is the caller's business.
 
 use iceoryx2::active_request::ActiveRequest;
+use iceoryx2::identifiers::UniqueClientId;
 use iceoryx2::port::server::Server;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::ReceiveError;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
 use lmoe_schema::services::WAKE_ACT;
-use lmoe_schema::{ActRequest, ActionChunk, ControlRequest, ControlResponse, FrameHeader, PROTOCOL_VERSION};
+use lmoe_schema::{
+    ActRequest, ActRequestRtc, ActionChunk, ActionChunkRtc, ControlRequest, ControlResponse, FrameHeader, RtcInfo,
+    PROTOCOL_VERSION,
+};
 
 use crate::clock::monotonic_ns;
 use crate::error::{ClientError, IpcContext, Result};
 use crate::ports::{
-    create_port, notify, ActService, ControlService, EventService, FrameService, IpcListener, IpcNotifier, Peer,
+    create_port, notify, ActRtcService, ActService, ControlService, EventService, FrameService, IpcListener,
+    IpcNotifier, Peer,
 };
 
 pub type FrameSample = Sample<ipc::Service, [u8], FrameHeader>;
-pub type ActiveAct = ActiveRequest<ipc::Service, ActRequest, (), ActionChunk, ()>;
+pub type ActivePlain = ActiveRequest<ipc::Service, ActRequest, (), ActionChunk, ()>;
+pub type ActiveRtc = ActiveRequest<ipc::Service, ActRequestRtc, (), ActionChunkRtc, ()>;
+
+/// A received act request, from `NS/act` or from `NS/act_rtc`.
+pub enum ActiveAct {
+    Plain(ActivePlain),
+    Rtc(ActiveRtc),
+}
+
+impl ActiveAct {
+    /// The plain request (an RTC request's first field).
+    pub fn payload(&self) -> &ActRequest {
+        match self {
+            Self::Plain(r) => r.payload(),
+            Self::Rtc(r) => &r.payload().request,
+        }
+    }
+
+    /// The whole RTC request, when it came from `NS/act_rtc`.
+    pub fn rtc(&self) -> Option<&ActRequestRtc> {
+        match self {
+            Self::Plain(_) => None,
+            Self::Rtc(r) => Some(r.payload()),
+        }
+    }
+
+    /// Whether the client still waits for the response.
+    pub fn is_connected(&self) -> bool {
+        match self {
+            Self::Plain(r) => r.is_connected(),
+            Self::Rtc(r) => r.is_connected(),
+        }
+    }
+
+    /// The client that sent it.
+    pub fn origin(&self) -> UniqueClientId {
+        match self {
+            Self::Plain(r) => r.origin(),
+            Self::Rtc(r) => r.origin(),
+        }
+    }
+}
 pub type ActiveControl = ActiveRequest<ipc::Service, ControlRequest, (), ControlResponse, ()>;
 
 /// Every port a policy server needs, except its wake-up listener (returned beside it so
 /// that a WaitSet can borrow it while the ports are used).
 pub struct ServerPorts {
     pub peer: Peer,
-    _services: (FrameService, ActService, ControlService, EventService, EventService),
+    _services: (FrameService, ActService, ActRtcService, ControlService, EventService, EventService),
     frames: Subscriber<ipc::Service, [u8], FrameHeader>,
     act: Server<ipc::Service, ActRequest, (), ActionChunk, ()>,
+    act_rtc: Server<ipc::Service, ActRequestRtc, (), ActionChunkRtc, ()>,
+    /// Which act service the next receive looks at first (they take turns).
+    rtc_first: std::cell::Cell<bool>,
     control: Server<ipc::Service, ControlRequest, (), ControlResponse, ()>,
     wake_clients: IpcNotifier,
     latest: Option<FrameSample>,
@@ -58,6 +107,16 @@ pub enum Intake<T> {
     AtBudget,
 }
 
+impl<T> Intake<T> {
+    fn map<U>(self, f: impl FnOnce(T) -> U) -> Intake<U> {
+        match self {
+            Intake::Request(t) => Intake::Request(f(t)),
+            Intake::Empty => Intake::Empty,
+            Intake::AtBudget => Intake::AtBudget,
+        }
+    }
+}
+
 impl ServerPorts {
     /// Create (or adopt) every service of the peer's namespace and the server's ports.
     pub fn open(peer: Peer) -> Result<(Self, IpcListener)> {
@@ -66,16 +125,26 @@ impl ServerPorts {
         let frames = create_port(p, "creating the frame subscriber", || c.frames.subscriber_builder().create())?;
         let act =
             create_port(p, "creating the act server (is another server running?)", || c.act.server_builder().create())?;
+        let act_rtc = create_port(p, "creating the act_rtc server", || c.act_rtc.server_builder().create())?;
         let control = create_port(p, "creating the control server", || c.control.server_builder().create())?;
         let listener = create_port(p, "creating the wake-up listener", || c.server_wake.listener_builder().create())?;
         let wake_clients =
             create_port(p, "creating the response notifier", || c.client_wake.notifier_builder().create())?;
-        let services = (c.frames, c.act, c.control, c.server_wake, c.client_wake);
+        let services = (c.frames, c.act, c.act_rtc, c.control, c.server_wake, c.client_wake);
         let differences = c.differences;
-        Ok((
-            Self { peer, _services: services, frames, act, control, wake_clients, latest: None, differences },
-            listener,
-        ))
+        let ports = Self {
+            peer,
+            _services: services,
+            frames,
+            act,
+            act_rtc,
+            rtc_first: std::cell::Cell::new(false),
+            control,
+            wake_clients,
+            latest: None,
+            differences,
+        };
+        Ok((ports, listener))
     }
 
     /// Take every frame that has arrived and keep the newest (older ones are released at
@@ -110,8 +179,25 @@ impl ServerPorts {
 
     /// Take the next act request. Every iceoryx2 error is a condition of one client's
     /// connection, never of the server: callers count it and carry on.
+    ///
+    /// `NS/act` and `NS/act_rtc` take turns, so neither starves the other; `AtBudget` only
+    /// when neither has a request that can be taken.
     pub fn receive_act(&self) -> Result<Intake<ActiveAct>> {
-        intake(self.act.receive(), "receiving an act request")
+        let rtc_first = self.rtc_first.replace(!self.rtc_first.get());
+        let mut budget = false;
+        for rtc in [rtc_first, !rtc_first] {
+            let got = if rtc {
+                intake(self.act_rtc.receive(), "receiving an act_rtc request")?.map(ActiveAct::Rtc)
+            } else {
+                intake(self.act.receive(), "receiving an act request")?.map(ActiveAct::Plain)
+            };
+            match got {
+                Intake::Request(r) => return Ok(Intake::Request(r)),
+                Intake::AtBudget => budget = true,
+                Intake::Empty => {}
+            }
+        }
+        Ok(if budget { Intake::AtBudget } else { Intake::Empty })
     }
 
     pub fn receive_control(&self) -> Result<Intake<ActiveControl>> {
@@ -121,21 +207,46 @@ impl ServerPorts {
     /// Answer an act request: the response is loaned, zeroed in place, given the protocol
     /// and request id, filled by `fill`, stamped `response_sent_ns` and sent; clients are
     /// woken. Returns the send stamp.
-    pub fn respond_act<F: FnOnce(&mut ActionChunk)>(&self, req: &ActiveAct, fill: F) -> Result<u64> {
-        let mut loan = req.loan_uninit().ipc("loaning a response")?;
-        let chunk = loan.payload_mut();
-        // SAFETY: ActionChunk is Pod (all-zero is valid), so zeroing initialises it.
-        let chunk = unsafe {
-            chunk.as_mut_ptr().write_bytes(0, 1);
-            chunk.assume_init_mut()
+    ///
+    /// An RTC request's response also carries `rtc` (ignored for a plain request).
+    pub fn respond_act<F: FnOnce(&mut ActionChunk)>(&self, req: &ActiveAct, rtc: RtcInfo, fill: F) -> Result<u64> {
+        let start = |chunk: &mut ActionChunk| {
+            chunk.protocol = PROTOCOL_VERSION;
+            chunk.request_id = req.payload().request_id;
+            fill(chunk);
+            let sent = monotonic_ns();
+            chunk.stamps.response_sent_ns = sent;
+            sent
         };
-        chunk.protocol = PROTOCOL_VERSION;
-        chunk.request_id = req.payload().request_id;
-        fill(chunk);
-        let sent = monotonic_ns();
-        chunk.stamps.response_sent_ns = sent;
-        // SAFETY: initialised above.
-        unsafe { loan.assume_init() }.send().ipc("sending a response")?;
+        let sent = match req {
+            ActiveAct::Plain(r) => {
+                let mut loan = r.loan_uninit().ipc("loaning a response")?;
+                let chunk = loan.payload_mut();
+                // SAFETY: ActionChunk is Pod (all-zero is valid), so zeroing initialises it.
+                let chunk = unsafe {
+                    chunk.as_mut_ptr().write_bytes(0, 1);
+                    chunk.assume_init_mut()
+                };
+                let sent = start(chunk);
+                // SAFETY: initialised above.
+                unsafe { loan.assume_init() }.send().ipc("sending a response")?;
+                sent
+            }
+            ActiveAct::Rtc(r) => {
+                let mut loan = r.loan_uninit().ipc("loaning a response")?;
+                let out = loan.payload_mut();
+                // SAFETY: ActionChunkRtc is Pod (all-zero is valid), so zeroing initialises it.
+                let out = unsafe {
+                    out.as_mut_ptr().write_bytes(0, 1);
+                    out.assume_init_mut()
+                };
+                out.rtc = rtc;
+                let sent = start(&mut out.chunk);
+                // SAFETY: initialised above.
+                unsafe { loan.assume_init() }.send().ipc("sending a response")?;
+                sent
+            }
+        };
         notify(&self.wake_clients, WAKE_ACT)?;
         Ok(sent)
     }

@@ -167,6 +167,41 @@ typedef struct ActionChunk {
     uint8_t error[LMOE_MAX_ERROR];
 } ActionChunk;
 
+/* Real-time chunking, on the service NS/act_rtc (beside NS/act, which is unchanged).
+ * prefix holds prefix_rows rows of prefix_dim values (the previous chunk's rows not yet
+ * executed, robot units; row i is meant for the tick i ticks after prefix_start_ns). The
+ * server places row 0 at the chunk's row `offset` (the ticks between the frame's capture and
+ * prefix_start_ns, by action_period_ns), holds the next `delay` rows to the prefix, blends
+ * the rest of the overlap (at most horizon - execution_horizon rows; 0: the whole prefix)
+ * and leaves later rows free. delay > prefix_rows is BAD_REQUEST. */
+
+/* iceoryx2 type name "lmoe::ActRequestRtc" */
+typedef struct ActRequestRtc {
+    ActRequest request;
+    uint64_t action_period_ns;
+    uint64_t prefix_start_ns;
+    uint32_t delay;
+    uint32_t execution_horizon;
+    uint32_t prefix_rows;
+    uint32_t prefix_dim;
+    float prefix[LMOE_MAX_ACTIONS];
+} ActRequestRtc;
+
+/* iceoryx2 type name "lmoe::RtcInfo" */
+typedef struct RtcInfo {
+    uint64_t action_period_ns;
+    uint32_t offset;
+    uint32_t delay;
+    uint32_t prefix_rows;
+    uint32_t _reserved;
+} RtcInfo;
+
+/* iceoryx2 type name "lmoe::ActionChunkRtc" */
+typedef struct ActionChunkRtc {
+    ActionChunk chunk;
+    RtcInfo rtc;
+} ActionChunkRtc;
+
 /* iceoryx2 type name "lmoe::ControlRequest" */
 typedef struct ControlRequest {
     uint32_t protocol;

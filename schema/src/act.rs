@@ -269,3 +269,189 @@ impl ActionChunk {
         Ok(status)
     }
 }
+
+/// `NS/act_rtc`: an [`ActRequest`] with real-time chunking's inputs (Black et al. 2025):
+/// the rows of the previous chunk the robot has not executed yet (robot units, row `i` meant
+/// for the tick `i` ticks after `prefix_start_ns`), the delay `d` and the execution horizon
+/// `s`. The server holds the new chunk's first `delay` rows to the prefix, blends the
+/// rest of the overlap by a decaying soft mask and leaves the remaining rows free.
+///
+/// A service of its own beside `NS/act` (not a new version of it), so that clients of
+/// `NS/act` keep working unchanged and a client picks real-time chunking by the service it
+/// opens.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[type_name("lmoe::ActRequestRtc")]
+pub struct ActRequestRtc {
+    /// Everything a plain request says; its `protocol` is [`PROTOCOL_VERSION`].
+    pub request: ActRequest,
+    /// The robot's control period (ns per row), echoed in the chunk; 0: not said.
+    pub action_period_ns: u64,
+    /// CLOCK_MONOTONIC ns of the tick the prefix's row 0 is meant for. The chunk's row 0 is
+    /// meant for the first tick after its frame's capture; with the period, the server shifts
+    /// the prefix by the ticks between the two. 0 (or no period): no shift.
+    pub prefix_start_ns: u64,
+    /// `d`: rows of the prefix that run before the new chunk can arrive (held exactly).
+    pub delay: u32,
+    /// `s`: rows of a chunk the robot executes before it asks again; the overlap is at most
+    /// `horizon - s` rows of the prefix (rows past it are ignored). 0: the whole prefix.
+    pub execution_horizon: u32,
+    pub prefix_rows: u32,
+    /// Values per prefix row (the checkpoint's action dimension).
+    pub prefix_dim: u32,
+    /// `prefix_rows` rows of `prefix_dim` values, row-major, in robot units.
+    pub prefix: [f32; MAX_ACTIONS],
+}
+
+// SAFETY: repr(C), integers, floats, arrays of them and a Pod struct, without padding.
+unsafe impl Pod for ActRequestRtc {}
+
+/// An [`ActRequestRtc`] whose fields passed the wire checks (the model checks the values
+/// against the live checkpoint).
+#[derive(Debug, Clone, PartialEq)]
+pub struct CheckedRtc<'a> {
+    pub act: CheckedAct<'a>,
+    pub action_period_ns: Option<u64>,
+    pub prefix_start_ns: Option<u64>,
+    pub delay: usize,
+    /// `None`: the whole prefix overlaps.
+    pub execution_horizon: Option<usize>,
+    pub prefix_dim: usize,
+    /// `rows * prefix_dim` values.
+    pub prefix: &'a [f32],
+}
+
+impl CheckedRtc<'_> {
+    pub fn prefix_rows(&self) -> usize {
+        self.prefix.len().checked_div(self.prefix_dim).unwrap_or(0)
+    }
+}
+
+impl ActRequestRtc {
+    /// A request of this protocol version with every other field zero (no prefix).
+    pub fn zeroed() -> Self {
+        let mut r = <Self as Pod>::zeroed();
+        r.request.protocol = PROTOCOL_VERSION;
+        r
+    }
+
+    /// Set the prefix from rows of `dim` values.
+    pub fn set_prefix(&mut self, rows: &[&[f32]], dim: usize) -> Result<(), WireError> {
+        if dim > MAX_ACTION_DIM {
+            return Err(WireError::Length { field: "prefix_dim", got: dim as u64, max: MAX_ACTION_DIM as u64 });
+        }
+        if rows.len() > MAX_HORIZON {
+            return Err(WireError::Length { field: "prefix_rows", got: rows.len() as u64, max: MAX_HORIZON as u64 });
+        }
+        for (i, r) in rows.iter().enumerate() {
+            if r.len() != dim {
+                return Err(WireError::Value {
+                    field: "prefix",
+                    reason: format!("row {i} has {} values, the rows have {dim}", r.len()),
+                });
+            }
+            self.prefix[i * dim..(i + 1) * dim].copy_from_slice(r);
+        }
+        self.prefix_rows = rows.len() as u32;
+        self.prefix_dim = dim as u32;
+        Ok(())
+    }
+
+    /// Check the plain request, then the prefix's bounds and the delay. Never panics,
+    /// whatever the bytes.
+    pub fn validate(&self) -> Result<CheckedRtc<'_>, WireError> {
+        let act = self.request.validate()?;
+        let (rows, dim) = (self.prefix_rows as usize, self.prefix_dim as usize);
+        if dim > MAX_ACTION_DIM {
+            return Err(WireError::Length { field: "prefix_dim", got: dim as u64, max: MAX_ACTION_DIM as u64 });
+        }
+        if rows > MAX_HORIZON {
+            return Err(WireError::Length { field: "prefix_rows", got: rows as u64, max: MAX_HORIZON as u64 });
+        }
+        if rows > 0 && dim == 0 {
+            return Err(WireError::Value { field: "prefix_dim", reason: format!("0 with {rows} prefix rows") });
+        }
+        if self.delay as usize > rows {
+            return Err(WireError::Value {
+                field: "delay",
+                reason: format!("{} is over the prefix's {rows} rows", self.delay),
+            });
+        }
+        if self.execution_horizon as usize > MAX_HORIZON {
+            return Err(WireError::Length {
+                field: "execution_horizon",
+                got: self.execution_horizon as u64,
+                max: MAX_HORIZON as u64,
+            });
+        }
+        Ok(CheckedRtc {
+            act,
+            action_period_ns: (self.action_period_ns != 0).then_some(self.action_period_ns),
+            prefix_start_ns: (self.prefix_start_ns != 0).then_some(self.prefix_start_ns),
+            delay: self.delay as usize,
+            execution_horizon: (self.execution_horizon != 0).then_some(self.execution_horizon as usize),
+            prefix_dim: dim,
+            prefix: &self.prefix[..rows * dim],
+        })
+    }
+}
+
+/// What the server did with a real-time chunking request.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+#[type_name("lmoe::RtcInfo")]
+pub struct RtcInfo {
+    /// The action period the chunk's rows are meant for (ns; the request's), 0: not said.
+    pub action_period_ns: u64,
+    /// The chunk's row of the prefix's row 0 (ticks between the frame's capture and
+    /// `prefix_start_ns`); the rows before it are free.
+    pub offset: u32,
+    /// Rows held to the prefix (from `offset`).
+    pub delay: u32,
+    /// Rows of the prefix used (held or blended, from `offset`); rows past them are free.
+    pub prefix_rows: u32,
+    pub _reserved: u32,
+}
+
+/// The server's answer to an [`ActRequestRtc`]: a plain chunk and what was inpainted.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[type_name("lmoe::ActionChunkRtc")]
+pub struct ActionChunkRtc {
+    pub chunk: ActionChunk,
+    pub rtc: RtcInfo,
+}
+
+// SAFETY: repr(C), Pod structs without padding.
+unsafe impl Pod for ActionChunkRtc {}
+// SAFETY: repr(C), integers.
+unsafe impl Pod for RtcInfo {}
+
+impl RtcInfo {
+    /// Check that the inpainted rows fit in `chunk` (whose status is `status`).
+    pub fn validate(&self, chunk: &ActionChunk, status: Status) -> Result<(), WireError> {
+        let end = self.offset as u64 + self.prefix_rows as u64;
+        if end > chunk.horizon as u64 && status == Status::Ok {
+            return Err(WireError::Value {
+                field: "prefix_rows",
+                reason: format!("{} from row {} is over the horizon {}", self.prefix_rows, self.offset, chunk.horizon),
+            });
+        }
+        if self.delay > self.prefix_rows {
+            return Err(WireError::Value {
+                field: "delay",
+                reason: format!("{} is over the {} prefix rows", self.delay, self.prefix_rows),
+            });
+        }
+        Ok(())
+    }
+}
+
+impl ActionChunkRtc {
+    /// Check the chunk and that the inpainted rows fit in it.
+    pub fn validate(&self) -> Result<Status, WireError> {
+        let status = self.chunk.validate()?;
+        self.rtc.validate(&self.chunk, status)?;
+        Ok(status)
+    }
+}

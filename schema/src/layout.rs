@@ -3,7 +3,10 @@
 
 use core::mem::{align_of, offset_of, size_of};
 
-use crate::{ActRequest, ActionChunk, ControlRequest, ControlResponse, Counters, FrameHeader, LoadRecord, StageStamps};
+use crate::{
+    ActRequest, ActRequestRtc, ActionChunk, ActionChunkRtc, ControlRequest, ControlResponse, Counters, FrameHeader,
+    LoadRecord, RtcInfo, StageStamps,
+};
 
 /// One field: name, byte offset and size.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -59,6 +62,10 @@ pub fn all() -> Vec<TypeLayout> {
         layout!(ActionChunk, "lmoe::ActionChunk";
             protocol, status, request_id, frame_sequence, checkpoint_version, checkpoint_hash, stamps, horizon,
             action_dim, n_action_steps, n_steps, n_experts, error_len, experts, timesteps, gate, actions, error),
+        layout!(ActRequestRtc, "lmoe::ActRequestRtc";
+            request, action_period_ns, prefix_start_ns, delay, execution_horizon, prefix_rows, prefix_dim, prefix),
+        layout!(RtcInfo, "lmoe::RtcInfo"; action_period_ns, offset, delay, prefix_rows, _reserved),
+        layout!(ActionChunkRtc, "lmoe::ActionChunkRtc"; chunk, rtc),
         layout!(ControlRequest, "lmoe::ControlRequest"; protocol, op, request_id, path_len, _reserved, path),
         layout!(LoadRecord, "lmoe::LoadRecord";
             ticket, version, hash, requested_ns, finished_ns, status, source_len, reason_len, _reserved, source,
@@ -104,6 +111,9 @@ mod tests {
                 ("ActRequest", 704, 8),
                 ("StageStamps", 72, 8),
                 ("ActionChunk", 6792, 8),
+                ("ActRequestRtc", 4832, 8),
+                ("RtcInfo", 24, 8),
+                ("ActionChunkRtc", 6816, 8),
                 ("ControlRequest", 1048, 8),
                 ("LoadRecord", 440, 8),
                 ("Counters", 136, 8),
@@ -159,6 +169,9 @@ mod tests {
         assert_eq!(off("ActionChunk", "stamps"), 40);
         assert_eq!(off("ActionChunk", "actions"), 2440);
         assert_eq!(off("ControlResponse", "history"), 656);
+        assert_eq!(off("ActRequestRtc", "action_period_ns"), 704);
+        assert_eq!(off("ActRequestRtc", "prefix"), 736);
+        assert_eq!(off("ActionChunkRtc", "rtc"), 6792);
     }
 
     #[test]

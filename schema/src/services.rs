@@ -3,7 +3,7 @@
 //!
 //! # Who creates what
 //!
-//! The policy server creates all five services of its namespace, with exactly the settings
+//! The policy server creates all six services of its namespace, with exactly the settings
 //! below. Every other peer (camera, robot, control tool, a third party's client) only
 //! *opens* them, requesting no settings (iceoryx2 then checks the types alone), and retries
 //! while they do not exist yet. A server that finds a service already created by someone
@@ -38,7 +38,7 @@ pub const FRAME_MAX_SUBSCRIBERS: usize = 4;
 pub const FRAME_MAX_PUBLISHERS: usize = 2;
 /// `NS/frames`: samples replayed to a late subscriber (none: only live frames count).
 pub const FRAME_HISTORY: usize = 0;
-/// `NS/act`: robots (act clients) per namespace.
+/// `NS/act` (and `NS/act_rtc`, each): robots (act clients) per namespace.
 pub const ACT_MAX_CLIENTS: usize = 16;
 /// `NS/act` and `NS/control`: servers (one policy server per namespace).
 pub const MAX_SERVERS: usize = 1;
@@ -64,6 +64,9 @@ pub struct ServiceNames {
     pub server_wake: String,
     /// Request-response `ActRequest` -> `ActionChunk`.
     pub act: String,
+    /// Request-response `ActRequestRtc` -> `ActionChunkRtc` (real-time chunking), with the
+    /// settings of `act`.
+    pub act_rtc: String,
     /// Request-response `ControlRequest` -> `ControlResponse`.
     pub control: String,
     /// Event: the server has sent responses.
@@ -78,6 +81,7 @@ impl ServiceNames {
             frames: n("frames"),
             server_wake: n("server_wake"),
             act: n("act"),
+            act_rtc: n("act_rtc"),
             control: n("control"),
             client_wake: n("client_wake"),
         })

@@ -60,6 +60,49 @@ proptest! {
     }
 
     #[test]
+    fn rtc_messages_never_panic((b, p, len, small) in raw(7000)) {
+        let mut r: ActRequestRtc = from_bytes(&b);
+        let mut c: ActionChunkRtc = from_bytes(&b);
+        if p {
+            r.request.protocol = PROTOCOL_VERSION; r.request.instruction_len = len % 600; r.request.proprio_len = small;
+            r.request.frame_selector = small % 2; r.request.has_noise_seed = small % 2;
+            r.prefix_rows = small * 2; r.prefix_dim = small % 20; r.delay = len % 80; r.execution_horizon = small * 2;
+            c.chunk.protocol = PROTOCOL_VERSION; c.chunk.status = 0; c.chunk.horizon = small; c.chunk.action_dim = small % 20;
+            c.chunk.n_steps = 0; c.chunk.n_experts = 0; c.chunk.error_len = 0; c.chunk.n_action_steps = 0;
+            c.rtc.delay = len % 40; c.rtc.prefix_rows = small; c.rtc.offset = small % 8;
+        }
+        if let Ok(k) = r.validate() {
+            prop_assert!(k.prefix.len() <= MAX_ACTIONS);
+            prop_assert!(k.delay <= k.prefix_rows());
+            prop_assert_eq!(k.prefix_rows(), r.prefix_rows as usize);
+        }
+        if c.validate() == Ok(Status::Ok) {
+            prop_assert!(c.rtc.delay <= c.rtc.prefix_rows);
+            prop_assert!(c.rtc.offset + c.rtc.prefix_rows <= c.chunk.horizon);
+        }
+    }
+
+    #[test]
+    fn good_rtc_requests_round_trip(rows in proptest::collection::vec(proptest::collection::vec(-1e3f32..1e3, 3), 0..=MAX_HORIZON), delay in 0usize..8) {
+        let mut r = ActRequestRtc::zeroed();
+        r.request.set_instruction("sort").unwrap();
+        let refs: Vec<&[f32]> = rows.iter().map(|v| v.as_slice()).collect();
+        r.set_prefix(&refs, 3).unwrap();
+        r.delay = delay as u32;
+        match r.validate() {
+            Ok(c) => {
+                prop_assert!(delay <= rows.len());
+                prop_assert_eq!(c.prefix, &rows.concat()[..]);
+                prop_assert_eq!(c.delay, delay);
+            }
+            Err(e) => {
+                prop_assert!(delay > rows.len());
+                prop_assert_eq!(e.status(), Status::BadRequest);
+            }
+        }
+    }
+
+    #[test]
     fn control_messages_never_panic((b, p, len, small) in raw(8000)) {
         let mut q: ControlRequest = from_bytes(&b);
         let mut r: ControlResponse = from_bytes(&b);

@@ -14,7 +14,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use lmoe_client::exec::{Executor, Limits, Offer};
-use lmoe_client::{monotonic_ns, ActQuery, ClientError, Peer, PolicyClient, Reply};
+use lmoe_client::{monotonic_ns, ActQuery, ClientError, Peer, PolicyClient, Reply, RtcQuery};
 use lmoe_schema::Status;
 
 use lmoe_tools::pct::{Samples, TickPcts};
@@ -70,6 +70,12 @@ pub struct Robot {
     /// LeRobot's `max_relative_target`).
     #[arg(long)]
     pub max_step: Option<f32>,
+    /// Real-time chunking (Black et al. 2025): send each request on `NS/act_rtc` with the
+    /// queued rows not yet executed, the delay expected from the recent round trips and the
+    /// tick the rows start at; the server holds the rows that will run before the answer
+    /// lands and blends the rest of the overlap. Needs alignment and `--aggregate latest`.
+    #[arg(long)]
+    pub rtc: bool,
     #[command(flatten)]
     pub wait: crate::args::WaitArgs,
     #[command(flatten)]
@@ -137,6 +143,9 @@ struct Tally {
     starved_ticks: u64,
     executed: u64,
     ticks: u64,
+    /// OK chunks inpainted with a prefix (`--rtc`), and their held rows.
+    inpainted: u64,
+    held_rows: u64,
 }
 
 /// Everything the robot learns from answers: the ledger, the tally, the actions to execute
@@ -212,6 +221,10 @@ impl Book {
         row.proprio = self.sent_proprio.remove(&c.request_id).unwrap_or_default();
         if reply.status == Status::Ok {
             self.tally.ok += 1;
+            if let Some(info) = reply.rtc.filter(|i| i.prefix_rows > 0) {
+                self.tally.inpainted += 1;
+                self.tally.held_rows += info.delay as u64;
+            }
             if c.checkpoint_version < self.last_version {
                 self.versions_backwards += 1;
             }
@@ -269,6 +282,9 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
             bail!("--request-threshold {r}: expected a fraction in [0, 1]");
         }
     }
+    if a.rtc && (a.exec.no_align || a.exec.aggregate != lmoe_client::exec::Aggregate::Latest) {
+        bail!("--rtc blends chunks in the model: it needs alignment (no --no-align) and --aggregate latest");
+    }
     let peer = Peer::new(&a.ns.namespace, "robot")?;
     peer.cleanup_dead_nodes();
     let mut client = PolicyClient::new(&peer)?;
@@ -282,6 +298,7 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
     let mut sent = 0u64;
     let mut retry_at = Instant::now();
     let start = Instant::now();
+    let start_ns = monotonic_ns();
     let run_for = (!a.duration.is_zero()).then_some(a.duration);
     tracing::info!(rate_hz = a.rate_hz, instruction = %a.instruction, "robot running");
     let answered = |t: &Tally| t.ok + t.errors.values().sum::<u64>() + t.timeouts + t.server_gone;
@@ -346,6 +363,21 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
             let mut q = ActQuery::new(&a.instruction, &arm.q);
             q.noise_seed = a.noise_seed.map(|s| s.wrapping_add(sent));
             q.max_frame_age = a.max_frame_age;
+            let leftover = book.exec.leftover(next);
+            let prefix: Vec<f32> = leftover.concat();
+            if a.rtc {
+                // The ticks the answer takes, from the slowest recent round trip.
+                let rt = book.recent.iter().max().copied().unwrap_or(Duration::ZERO);
+                let delay = (rt.as_nanos().div_ceil(period.as_nanos().max(1)) as usize).min(leftover.len());
+                q.rtc = Some(RtcQuery {
+                    prefix: &prefix,
+                    prefix_dim: leftover.first().map_or(0, |r| r.len()),
+                    delay,
+                    execution_horizon: None,
+                    action_period: Some(period),
+                    prefix_start_ns: Some(start_ns + (period.as_nanos() as u64) * next),
+                });
+            }
             match client.send(&q) {
                 Ok(id) => {
                     sent += 1;
@@ -388,6 +420,8 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
         chunks_late: st.late,
         chunks_non_finite: st.non_finite,
         clamped_rows: st.clamped,
+        rtc_inpainted_chunks: book.tally.inpainted,
+        rtc_held_rows: book.tally.held_rows,
     };
     if a.report.json {
         let r = RobotReport {
@@ -434,6 +468,12 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
             "robot: {}: d (ticks consumed before a chunk arrived) p50 {} p99 {} max {}; action timing error p50 {} p99 {} ticks; {} chunks dropped late, {} non-finite, {} rows clamped",
             execution.mode, d.p50, d.p99, d.max, e.p50, e.p99, execution.chunks_late, execution.chunks_non_finite, execution.clamped_rows
         );
+        if a.rtc {
+            println!(
+                "robot: real-time chunking: {} chunks inpainted with the queued rows, {} rows held",
+                execution.rtc_inpainted_chunks, execution.rtc_held_rows
+            );
+        }
         if execution.chunks_late > 0 {
             println!(
                 "robot: {} chunks arrived after their last row ({} rows at {:.0} Hz): the policy is slower than a chunk lasts; a lower --rate-hz, a faster model, or --no-align (run them late, as before)",

@@ -171,6 +171,24 @@ fn killed_bridges_and_server_give_unreachable_or_errors_in_time_then_ok_again() 
     let mut policy = PolicyClient::new(&peer).unwrap();
     until_ok(&mut policy, "at start");
 
+    // 0. A real-time chunking request (NS/act_rtc) is not forwarded: the bridge says so at
+    // once, and plain requests are served after it.
+    let proprio = [0.0f32; 7];
+    let prefix = [0.0f32; 7];
+    let mut q = ActQuery::new("pick up the red block", &proprio);
+    q.rtc = Some(lmoe_client::RtcQuery {
+        prefix: &prefix,
+        prefix_dim: 7,
+        delay: 1,
+        execution_horizon: None,
+        action_period: None,
+        prefix_start_ns: None,
+    });
+    let r = policy.request(&q, Duration::from_secs(6)).expect("the bridge answers");
+    assert_eq!(r.status, Status::BadRequest);
+    assert!(r.chunk.error_text().contains("not forwarded"), "{}", r.chunk.error_text());
+    until_ok(&mut policy, "after an act_rtc request");
+
     // 1. The server host's bridge dies: the robot side answers `unreachable` at its deadline.
     sb.signal(libc::SIGKILL);
     let _ = sb.wait_timeout(Duration::from_secs(10));

@@ -89,19 +89,26 @@ fn a_prefix_holds_its_delayed_rows_and_a_bad_prefix_is_refused() {
     // The previous chunk's leftover: another seed's chunk, its last 6 rows.
     let rows = hz - 2;
     let old: Vec<f32> = (0..rows * da).map(|i| free[i] + 0.05 * ((i % 7) as f32 - 3.0)).collect();
-    let held = step(Some(Prefix { actions: old.clone(), delay: 3 })).expect("held step").actions;
+    let held = step(Some(Prefix { actions: old.clone(), delay: 3, offset: 0 })).expect("held step").actions;
     assert_close("held rows", &held[..3 * da], &old[..3 * da], 1e-4);
     assert_ne!(&held[3 * da..4 * da], &old[3 * da..4 * da], "row d is blended, not held");
     assert_ne!(held, free);
+    // Shifted by two rows (ticks between the observation and the prefix's first tick): the
+    // held rows move with it, the rows before it are free.
+    let shifted = Prefix { actions: old[..4 * da].to_vec(), delay: 2, offset: 2 };
+    let moved = step(Some(shifted)).expect("shifted step").actions;
+    assert_close("held rows from the offset", &moved[2 * da..4 * da], &old[..2 * da], 1e-4);
+    assert_ne!(&moved[..2 * da], &old[..2 * da], "rows before the offset are free");
     // The soft mask: 1 for the delay, then decaying to near 0 at the prefix's end.
-    let wts = Prefix { actions: old.clone(), delay: 3 }.weights(rows);
+    let wts = Prefix { actions: old.clone(), delay: 3, offset: 0 }.weights(rows);
     assert_eq!(&wts[..3], &[1.0, 1.0, 1.0]);
     assert!(wts.windows(2).all(|p| p[1] <= p[0]) && wts[rows - 1] > 0.0 && wts[rows - 1] < 0.2, "{wts:?}");
     for (bad, why) in [
-        (Prefix { actions: vec![0.0; da + 1], delay: 0 }, "whole rows"),
-        (Prefix { actions: vec![0.0; (hz + 1) * da], delay: 0 }, "rows, the chunk has"),
-        (Prefix { actions: vec![0.0; 2 * da], delay: 3 }, "delay 3"),
-        (Prefix { actions: vec![f32::NAN; 2 * da], delay: 1 }, "non-finite"),
+        (Prefix { actions: vec![0.0; da + 1], delay: 0, offset: 0 }, "whole rows"),
+        (Prefix { actions: vec![0.0; (hz + 1) * da], delay: 0, offset: 0 }, "rows from row 0, the chunk has"),
+        (Prefix { actions: vec![0.0; 2 * da], delay: 3, offset: 0 }, "delay 3"),
+        (Prefix { actions: vec![0.0; 2 * da], delay: 1, offset: hz - 1 }, "from row"),
+        (Prefix { actions: vec![f32::NAN; 2 * da], delay: 1, offset: 0 }, "non-finite"),
     ] {
         match step(Some(bad)) {
             Err(ModelError::Prefix(m)) => assert!(m.contains(why), "{m}"),

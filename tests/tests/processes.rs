@@ -259,3 +259,114 @@ fn limits_bound_what_the_arm_executes_and_count_the_clamped_rows() {
         assert!(!err.contains("panicked"), "{err}");
     }
 }
+
+/// Protocol `NS/act_rtc` (issue 15) beside `NS/act`: one server answers a plain client and a
+/// real-time chunking client alike. The RTC chunk's first `d` rows are the prefix sent (robot
+/// units, through the checkpoint's normaliser and back), the rows after them are not; a
+/// prefix placed two ticks into the chunk moves its held rows with it; a prefix of the wrong
+/// width or an over-long delay is a BadRequest with the reason; and the plain client is still
+/// served afterwards. A robot with `--rtc` runs on it, its chunks inpainted.
+#[test]
+fn plain_and_rtc_clients_are_both_served_and_rtc_holds_its_delayed_rows() {
+    use lmoe_client::{ActQuery, Peer, PolicyClient, RtcQuery};
+    use lmoe_schema::{ActRequestRtc, Status};
+    let tmp = TempDir::new("rtc-wire");
+    let logs = tmp.path();
+    let ns = unique_namespace("rtc");
+    let _server = tiny_server(&ns, &[], logs);
+    let _camera = camera_on(&ns, &fixture("tiny").join("frame.png"), "50", logs);
+    let peer = Peer::new(&ns, "rtc-test").unwrap();
+    let mut client = PolicyClient::new(&peer).unwrap();
+    let t = Duration::from_secs(30);
+    let proprio = [0.0f32; 7];
+    let mut q = ActQuery::new(INSTR, &proprio);
+    q.noise_seed = Some(5);
+    let plain = client.request(&q, t).expect("plain reply");
+    assert_eq!(plain.status, Status::Ok, "{}", plain.chunk.error_text());
+    assert!(plain.rtc.is_none());
+    let rows: Vec<Vec<f32>> = plain.chunk.action_rows().unwrap().iter().map(|r| r.to_vec()).collect();
+    let (h, d) = (rows.len(), rows[0].len());
+    // The leftover of a previous chunk: rows unlike what this observation gives.
+    let prefix: Vec<f32> = rows[2..].concat().iter().enumerate().map(|(i, v)| v + 0.3 + 0.01 * i as f32).collect();
+    let rtc = |delay, start: Option<u64>| RtcQuery {
+        prefix: &prefix,
+        prefix_dim: d,
+        delay,
+        execution_horizon: None,
+        action_period: start.map(|_| Duration::from_millis(20)),
+        prefix_start_ns: start,
+    };
+    let mut q = ActQuery::new(INSTR, &proprio);
+    q.noise_seed = Some(5);
+    q.rtc = Some(rtc(3, None));
+    let r = client.request(&q, t).expect("rtc reply");
+    assert_eq!(r.status, Status::Ok, "{}", r.chunk.error_text());
+    let info = r.rtc.expect("an act_rtc reply says what was inpainted");
+    assert_eq!((info.offset, info.delay, info.prefix_rows), (0, 3, (h - 2) as u32));
+    let got = r.chunk.actions[..h * d].to_vec();
+    lmoe_tests::assert_close("held rows", &got[..3 * d], &prefix[..3 * d], 1e-4);
+    assert!(lmoe_tests::max_abs_diff(&got[3 * d..4 * d], &prefix[3 * d..4 * d]) > 1e-4, "row d is blended, not held");
+    assert!(lmoe_tests::max_abs_diff(&got, &rows.concat()) > 1e-3, "the prefix changed the chunk");
+
+    // Row 0 of the prefix meant for the tick two periods after the first tick after the
+    // capture: the server places it at row 2 (the stamps are the server's clock).
+    let capture = r.chunk.stamps.capture_ns;
+    let mut q = ActQuery::new(INSTR, &proprio);
+    q.frame = lmoe_schema::FrameSelector::AtLeast(r.chunk.frame_sequence);
+    q.rtc = Some(rtc(2, Some(capture + 45_000_000)));
+    let s = client.request(&q, t).expect("shifted reply");
+    assert_eq!(s.status, Status::Ok, "{}", s.chunk.error_text());
+    let info = s.rtc.unwrap();
+    let lag = (s.chunk.stamps.capture_ns as i128 - capture as i128 - 45_000_000).div_euclid(20_000_000) + 1;
+    assert_eq!(info.offset as i128, (-lag).max(0), "offset from the frame's capture: {info:?}");
+    let o = info.offset as usize;
+    if o < h && info.delay > 0 {
+        let got = &s.chunk.actions[o * d..(o + info.delay as usize) * d];
+        let skip = lag.max(0) as usize;
+        lmoe_tests::assert_close(
+            "held rows at the offset",
+            got,
+            &prefix[skip * d..(skip + info.delay as usize) * d],
+            1e-4,
+        );
+    }
+
+    let wrong = vec![0.0f32; 2 * (d + 1)];
+    let mut q = ActQuery::new(INSTR, &proprio);
+    q.rtc = Some(RtcQuery {
+        prefix: &wrong,
+        prefix_dim: d + 1,
+        delay: 1,
+        execution_horizon: None,
+        action_period: None,
+        prefix_start_ns: None,
+    });
+    let bad = client.request(&q, t).expect("an answer");
+    assert_eq!(bad.status, Status::BadRequest);
+    assert!(bad.chunk.error_text().contains("the checkpoint's actions have"), "{}", bad.chunk.error_text());
+    let mut raw = ActRequestRtc::zeroed();
+    raw.request.set_instruction(INSTR).unwrap();
+    raw.request.set_proprio(&proprio).unwrap();
+    raw.set_prefix(&[&prefix[..d]], d).unwrap();
+    raw.delay = 2;
+    let id = client.send_raw_rtc(raw).unwrap();
+    let bad = client.wait_for(id, t).expect("an answer");
+    assert_eq!(bad.status, Status::BadRequest);
+    assert!(bad.chunk.error_text().contains("delay: 2 is over the prefix's 1 rows"), "{}", bad.chunk.error_text());
+    let mut q = ActQuery::new(INSTR, &proprio);
+    q.noise_seed = Some(5);
+    let again = client.request(&q, t).expect("plain reply");
+    assert_eq!(again.status, Status::Ok);
+    assert!(again.rtc.is_none());
+
+    let (rep, ledger) = robot_run(&ns, "rtc-robot", 6, &["--rtc"], logs);
+    assert_eq!(rep["ok"].as_u64(), Some(6), "{rep}");
+    assert!(ledger.iter().all(|r| r["status"] == "ok"));
+    let x = &rep["execution"];
+    assert!(x["rtc_inpainted_chunks"].as_u64().unwrap() >= 4, "chunks after the first carry a prefix: {x}");
+    assert!(rep["executed_actions"].as_u64().unwrap() > 0);
+    let mut p = Proc::lmoe("rtc-unaligned", &["robot", "--namespace", &ns, "--rtc", "--no-align"], logs);
+    let st = p.wait_timeout(Duration::from_secs(30)).expect("refused quickly");
+    let err = std::fs::read_to_string(logs.join("rtc-unaligned.err")).unwrap_or_default();
+    assert!(!st.success() && err.contains("--rtc"), "{err}");
+}

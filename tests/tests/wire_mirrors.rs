@@ -122,7 +122,7 @@ fn readme_writing_a_client_states_every_service_setting() {
     }
     let proto = format!("`PROTOCOL_VERSION` ({})", lmoe_schema::PROTOCOL_VERSION);
     assert!(section.contains(&proto), "README 'Writing a client' lacks '{proto}'");
-    for svc_name in ["NS/frames", "NS/act", "NS/control", "NS/server_wake", "NS/client_wake"] {
+    for svc_name in ["NS/frames", "NS/act", "NS/act_rtc", "NS/control", "NS/server_wake", "NS/client_wake"] {
         assert!(section.contains(&format!("`{svc_name}`")), "README 'Writing a client' lacks {svc_name}");
     }
 }

@@ -53,6 +53,9 @@ pub struct Prefix {
     pub actions: Vec<f32>,
     /// `d`: rows that execute before the new chunk arrives (held exactly).
     pub delay: usize,
+    /// The chunk's row of the prefix's row 0 (ticks between the observation and the
+    /// prefix's first tick); the rows before it are free (already run when it arrives).
+    pub offset: usize,
 }
 
 impl Prefix {
@@ -80,8 +83,8 @@ impl Prefix {
             return bad(format!("{} values are not whole rows of {action_dim}", self.actions.len()));
         }
         let rows = self.actions.len() / action_dim;
-        if rows > horizon {
-            return bad(format!("{rows} rows, the chunk has {horizon}"));
+        if rows + self.offset > horizon {
+            return bad(format!("{rows} rows from row {}, the chunk has {horizon}", self.offset));
         }
         if self.delay > rows {
             return bad(format!("delay {} is over its {rows} rows", self.delay));
@@ -330,7 +333,11 @@ impl Engine {
             };
             let known = req.prefix.as_ref().map(|p| {
                 let rows = p.actions.len() / c.action_dim;
-                (policy.heads.normalizer.normalize_action(&p.actions), p.weights(rows))
+                let mut y = vec![0.0; p.offset * c.action_dim];
+                y.extend(policy.heads.normalizer.normalize_action(&p.actions));
+                let mut w = vec![0.0; p.offset];
+                w.extend(p.weights(rows));
+                (y, w)
             });
             let known = known.as_ref().map(|(y, w)| (y.as_slice(), w.as_slice()));
             let (actions_norm, steps) = self.sample_inpainted(policy, &z_host, req.proprio, noise, known, trace)?;

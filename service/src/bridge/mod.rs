@@ -31,7 +31,8 @@ use lmoe_client::server::{drain_wake, ActiveAct, ActiveControl, Intake, ServerPo
 use lmoe_client::{monotonic_ns, CameraPublisher, ClientError, ControlClient, Peer, PolicyClient};
 use lmoe_schema::services::WAKE_INTERNAL;
 use lmoe_schema::{
-    ActRequest, ActionChunk, ControlOp, ControlRequest, ControlResponse, FrameHeader, Pod, Status, PROTOCOL_VERSION,
+    ActRequest, ActionChunk, ControlOp, ControlRequest, ControlResponse, FrameHeader, Pod, RtcInfo, Status,
+    PROTOCOL_VERSION,
 };
 use zenoh::Wait;
 
@@ -467,6 +468,11 @@ fn robot_side(a: &Bridge, session: &zenoh::Session, stop: &Arc<AtomicBool>) -> R
         }
         // New act requests: forward each as a query.
         while let Ok(Intake::Request(req)) = ports.receive_act() {
+            if req.rtc().is_some() {
+                let msg = "bridge: NS/act_rtc (real-time chunking) is not forwarded yet; send to NS/act";
+                let _ = ports.respond_act(&req, RtcInfo::default(), |c| c.set_error(Status::BadRequest, msg));
+                continue;
+            }
             next_id += 1;
             let id = next_id;
             let mut r = *req.payload();
@@ -519,7 +525,7 @@ fn robot_side(a: &Bridge, session: &zenoh::Session, stop: &Arc<AtomicBool>) -> R
                     let original = frame_stamps.iter().find(|s| s.0 == chunk.frame_sequence).map(|s| (s.1, s.2));
                     let (sent_ns, bridge_in) = (p.sent_ns, p.bridge_in_ns);
                     let mut local = chunk.stamps;
-                    let sent = ports.respond_act(&p.req, |c| {
+                    let sent = ports.respond_act(&p.req, RtcInfo::default(), |c| {
                         let id = c.request_id;
                         *c = chunk;
                         c.request_id = id;
@@ -649,7 +655,7 @@ fn legs_table(legs: &[LegRow], off: Offset) -> String {
 }
 
 fn answer_unreachable(ports: &ServerPorts, req: &ActiveAct, msg: &str) {
-    let _ = ports.respond_act(req, |c| c.set_error(Status::Unreachable, msg));
+    let _ = ports.respond_act(req, RtcInfo::default(), |c| c.set_error(Status::Unreachable, msg));
 }
 
 fn answer_control_unreachable(ports: &ServerPorts, req: &ActiveControl, msg: &str) {

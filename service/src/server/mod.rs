@@ -22,11 +22,11 @@ use iceoryx2::prelude::*;
 use lmoe_client::server::{drain_wake, ActiveAct, ActiveControl, Intake, ServerPorts};
 use lmoe_client::wait::Step;
 use lmoe_client::{monotonic_ns, Peer};
-use lmoe_model::engine::{ImageInput, Noise, StepRequest};
+use lmoe_model::engine::{ImageInput, Noise, Prefix, StepRequest};
 use lmoe_model::{Engine, FrameRef, ModelError};
 use lmoe_schema::services::WAKE_INTERNAL;
 use lmoe_schema::{
-    ActionChunk, CheckedControl, ControlResponse, Counters, PixelFormat, Status, MAX_ACTIONS, MAX_DDIM_STEPS,
+    ActionChunk, CheckedControl, ControlResponse, Counters, PixelFormat, RtcInfo, Status, MAX_ACTIONS, MAX_DDIM_STEPS,
     MAX_EXPERTS, MAX_HISTORY,
 };
 
@@ -131,6 +131,16 @@ struct Job {
     instruction: String,
     proprio: Vec<f32>,
     seed: u64,
+    /// Real-time chunking's known prefix (an `NS/act_rtc` request with rows).
+    prefix: Option<Prefix>,
+}
+
+/// An admitted request's job and what answering it will need.
+struct Prepared {
+    job: Job,
+    header: lmoe_schema::FrameHeader,
+    observed: Option<Observed>,
+    rtc: RtcInfo,
 }
 
 /// A finished step: (output, start and end stamps), or why it failed.
@@ -144,6 +154,8 @@ struct InFlight {
     header: lmoe_schema::FrameHeader,
     /// With `--record`: the observation, copied before the frame could be replaced.
     observed: Option<Observed>,
+    /// What an `NS/act_rtc` response says was inpainted.
+    rtc: RtcInfo,
 }
 
 /// A request's inputs as the recorder keeps them.
@@ -186,7 +198,7 @@ fn spawn_inference(
                 instruction: &job.instruction,
                 proprio: &job.proprio,
                 noise: Noise::Seed(job.seed),
-                prefix: None,
+                prefix: job.prefix,
             };
             let out = job.live.policy_step(&engine, &step);
             let done = monotonic_ns();
@@ -431,7 +443,7 @@ impl Server {
                     (Ok(filled), Some(o)) => Some(filled.observation(o, &f.live)),
                     _ => None,
                 };
-                let delivered = self.respond(&f.req, &f.live, f.received, outcome);
+                let delivered = self.respond(&f.req, &f.live, f.received, f.rtc, outcome);
                 if let (Some(r), Some(mut obs), Some(stamps)) = (&self.recorder, observation, delivered) {
                     obs.request_id = f.req.payload().request_id;
                     obs.stamps = stamps.as_array();
@@ -477,17 +489,18 @@ impl Server {
             let received = monotonic_ns();
             let live = self.models.live();
             match self.prepare(&req, received, &live) {
-                Ok((job, header, observed)) => {
+                Ok(Prepared { job, header, observed, rtc }) => {
                     if self.jobs.send(job).is_err() {
                         let e = Err((Status::Internal, "the inference thread has stopped".into()));
-                        self.respond(&req, &live, received, e);
+                        self.respond(&req, &live, received, rtc, e);
                         continue;
                     }
                     self.due.step_started(Instant::now());
-                    self.busy = Some(InFlight { req, live, received, header, observed });
+                    self.busy = Some(InFlight { req, live, received, header, observed, rtc });
                 }
                 Err(e) => {
-                    self.respond(&req, &live, received, Err(e));
+                    let rtc = echo(&req);
+                    self.respond(&req, &live, received, rtc, Err(e));
                 }
             }
         }
@@ -549,6 +562,7 @@ impl Server {
         req: &ActiveAct,
         live: &live::Live,
         received: u64,
+        rtc: RtcInfo,
         outcome: Result<Filled, (Status, String)>,
     ) -> Option<lmoe_schema::StageStamps> {
         let status = match &outcome {
@@ -559,7 +573,7 @@ impl Server {
         // Whether anyone waits, read before sending: a client that takes the response at
         // once and lets go of the request has had it delivered.
         let connected = req.is_connected();
-        let sent = self.ports.respond_act(req, |c| {
+        let sent = self.ports.respond_act(req, rtc, |c| {
             c.checkpoint_version = live.version;
             c.checkpoint_hash = live.hash;
             c.stamps.request_sent_ns = req.payload().sent_ns;
@@ -611,7 +625,9 @@ impl Server {
         req: &ActiveAct,
         received: u64,
         live: &Arc<live::Live>,
-    ) -> Result<(Job, lmoe_schema::FrameHeader, Option<Observed>), (Status, String)> {
+    ) -> Result<Prepared, (Status, String)> {
+        // The prefix's wire checks come before the frame is looked at, like the request's.
+        let rtc = req.rtc().map(|r| r.validate()).transpose().map_err(|e| (e.status(), e.to_string()))?;
         let frame = self.ports.latest_frame();
         let view = frame.map(|f| FrameView { header: *f.user_header(), payload_len: f.payload().len() });
         self.noise_counter += 1;
@@ -626,6 +642,10 @@ impl Server {
         let noise = Noise::Seed(admitted.noise_seed);
         // Cheap checks first: a bad proprio costs no preprocessing.
         engine.check_inputs(&live.policy, act.proprio, &noise).map_err(refusal)?;
+        let (prefix, inpainted) = match &rtc {
+            Some(r) => rtc_prefix(r, &live.policy.config, view.header.capture_ns)?,
+            None => (None, RtcInfo::default()),
+        };
         let format = match info.format {
             PixelFormat::Rgb8 => lmoe_model::PixelFormat::Rgb8,
             PixelFormat::Bgr8 => lmoe_model::PixelFormat::Bgr8,
@@ -647,8 +667,9 @@ impl Server {
             instruction: act.instruction.to_string(),
             proprio: act.proprio.to_vec(),
             seed: admitted.noise_seed,
+            prefix,
         };
-        Ok((job, view.header, observed))
+        Ok(Prepared { job, header: view.header, observed, rtc: inpainted })
     }
 
     fn status_response(&self) -> ControlResponse {
@@ -790,9 +811,69 @@ impl Server {
         self.take_acts();
         let busy = self.busy.take().map(|f| f.req);
         for req in std::mem::take(&mut self.waiting).into_iter().chain(busy) {
-            let _ = self.ports.respond_act(&req, |c| c.set_error(Status::ShuttingDown, "the server is stopping"));
+            let rtc = echo(&req);
+            let _ = self.ports.respond_act(&req, rtc, |c| c.set_error(Status::ShuttingDown, "the server is stopping"));
         }
     }
+}
+
+/// The `RtcInfo` of a refusal: the request's action period, nothing inpainted.
+fn echo(req: &ActiveAct) -> RtcInfo {
+    RtcInfo { action_period_ns: req.rtc().map_or(0, |r| r.action_period_ns), ..RtcInfo::default() }
+}
+
+/// The known prefix of an `NS/act_rtc` request for the live checkpoint and the frame
+/// captured at `capture_ns`: placed at the chunk's rows by the ticks between the capture and
+/// the prefix's first tick, cut to the overlap `horizon - s`, and checked against the
+/// checkpoint's shapes (robot units; the engine normalises them with the same checkpoint
+/// that computes the chunk).
+fn rtc_prefix(
+    r: &lmoe_schema::CheckedRtc<'_>,
+    c: &lmoe_model::PolicyConfig,
+    capture_ns: u64,
+) -> Result<(Option<Prefix>, RtcInfo), (Status, String)> {
+    let bad = |m: String| Err((Status::BadRequest, m));
+    let mut info = RtcInfo { action_period_ns: r.action_period_ns.unwrap_or(0), ..RtcInfo::default() };
+    if r.prefix_rows() == 0 {
+        return Ok((None, info));
+    }
+    if r.prefix_dim != c.action_dim {
+        return bad(format!(
+            "prefix rows have {} values; the checkpoint's actions have {}",
+            r.prefix_dim, c.action_dim
+        ));
+    }
+    let overlap = match r.execution_horizon {
+        Some(s) if s > c.horizon => return bad(format!("execution_horizon {s} is over the horizon {}", c.horizon)),
+        Some(s) => c.horizon - s,
+        None => c.horizon,
+    };
+    if r.delay > overlap {
+        return bad(format!("delay {} is over the overlap horizon - s = {overlap}", r.delay));
+    }
+    // The chunk's row 0 is meant for the first tick after the capture: tick j0 of the
+    // prefix's grid (j0 <= 0: the prefix starts -j0 rows into the chunk; j0 > 0: its first
+    // j0 rows are for ticks before the chunk's row 0, and are dropped).
+    let j0 = match (r.action_period_ns, r.prefix_start_ns) {
+        (Some(p), Some(start)) => (capture_ns as i128 - start as i128).div_euclid(p as i128) + 1,
+        _ => 0,
+    };
+    let (offset, skip) = if j0 <= 0 { ((-j0) as usize, 0) } else { (0, j0 as usize) };
+    if offset >= overlap {
+        // The frame is older than the whole overlap: nothing of the prefix lands on the chunk.
+        info.offset = overlap as u32;
+        return Ok((None, info));
+    }
+    let rows = r.prefix_rows().saturating_sub(skip).min(overlap - offset);
+    let delay = r.delay.saturating_sub(skip).min(rows);
+    if rows == 0 {
+        return Ok((None, info));
+    }
+    let d = c.action_dim;
+    let prefix = Prefix { actions: r.prefix[skip * d..(skip + rows) * d].to_vec(), delay, offset };
+    prefix.check(c.horizon, d).map_err(refusal)?;
+    (info.offset, info.delay, info.prefix_rows) = (offset as u32, delay as u32, rows as u32);
+    Ok((Some(prefix), info))
 }
 
 /// A computed chunk, ready to be written into a response.
@@ -875,5 +956,73 @@ impl Filled {
             c.timesteps[i] = s.timestep as u32;
             c.gate[i][..n_exp].copy_from_slice(&s.gate[..n_exp]);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use lmoe_schema::ActRequestRtc;
+
+    /// A request with `rows` prefix rows (row i all i) whose row 0 is meant for the tick at
+    /// `start` ns, at 10 ms a tick.
+    fn request(rows: usize, dim: usize, delay: u32, start: u64) -> ActRequestRtc {
+        let mut r = ActRequestRtc::zeroed();
+        r.request.set_instruction("sort").unwrap();
+        let v: Vec<Vec<f32>> = (0..rows).map(|i| vec![i as f32; dim]).collect();
+        let refs: Vec<&[f32]> = v.iter().map(|x| x.as_slice()).collect();
+        r.set_prefix(&refs, dim).unwrap();
+        (r.delay, r.action_period_ns, r.prefix_start_ns) = (delay, 10_000_000, start);
+        r
+    }
+
+    #[test]
+    fn the_prefix_lands_on_the_chunk_rows_of_its_ticks() {
+        let c = lmoe_model::PolicyConfig::tiny();
+        let (h, d) = (c.horizon, c.action_dim);
+        let ms = 1_000_000u64;
+        let start = 1_000 * ms;
+        let place = |r: &ActRequestRtc, capture: u64| rtc_prefix(&r.validate().unwrap(), &c, capture);
+        // Captured 5 ms before the prefix's first tick: that tick is the chunk's row 0.
+        let (p, info) = place(&request(4, d, 2, start), start - 5 * ms).unwrap();
+        let p = p.unwrap();
+        assert_eq!((p.offset, p.delay, info.offset, info.delay, info.prefix_rows), (0, 2, 0, 2, 4));
+        // Captured 25 ms before: two ticks ran between, so the prefix starts at row 2.
+        let (p, info) = place(&request(4, d, 2, start), start - 25 * ms).unwrap();
+        assert_eq!((p.unwrap().offset, info.offset, info.prefix_rows), (2, 2, 4.min(h as u32 - 2)));
+        // Captured 15 ms after: the chunk's row 0 is the prefix's row 2; rows 0 and 1 are dropped.
+        let (p, info) = place(&request(4, d, 3, start), start + 15 * ms).unwrap();
+        let p = p.unwrap();
+        assert_eq!((p.offset, p.delay, info.prefix_rows), (0, 1, 2));
+        assert_eq!(p.actions, [vec![2.0; d], vec![3.0; d]].concat());
+        // No period: no shift.
+        let mut r = request(4, d, 2, start);
+        r.action_period_ns = 0;
+        assert_eq!(place(&r, start + 99 * ms).unwrap().0.unwrap().offset, 0);
+        // The execution horizon cuts the overlap to horizon - s rows.
+        let mut r = request(h, d, 1, start);
+        r.execution_horizon = (h - 3) as u32;
+        assert_eq!(place(&r, start - ms).unwrap().1.prefix_rows, 3);
+    }
+
+    #[test]
+    fn a_prefix_that_does_not_fit_the_checkpoint_is_a_bad_request() {
+        let c = lmoe_model::PolicyConfig::tiny();
+        let (h, d) = (c.horizon, c.action_dim);
+        let refused = |r: ActRequestRtc| {
+            let (s, m) = rtc_prefix(&r.validate().unwrap(), &c, 0).unwrap_err();
+            assert_eq!(s, Status::BadRequest);
+            m
+        };
+        assert!(refused(request(2, d + 1, 0, 0)).contains("the checkpoint's actions have"));
+        let mut r = request(2, d, 0, 0);
+        r.execution_horizon = h as u32 + 1;
+        assert!(refused(r).contains("execution_horizon"));
+        let mut r = request(4, d, 3, 0);
+        r.execution_horizon = (h - 2) as u32;
+        assert!(refused(r).contains("overlap"));
+        let mut r = request(2, d, 0, 0);
+        r.prefix[0] = f32::NAN;
+        assert!(refused(r).contains("non-finite"));
     }
 }

@@ -95,11 +95,11 @@ pub fn episode<E: From<BadAction>>(
     loop {
         if pending.is_none() && wants_chunk(&ex, tick, a.delay, steps) {
             render_into(&w, &mut frame);
-            let prefix = a
-                .rtc
-                .then(|| ex.leftover(tick))
-                .filter(|l| !l.is_empty())
-                .map(|l| Prefix { delay: (a.delay as usize).min(l.len()), actions: l.concat() });
+            let prefix = a.rtc.then(|| ex.leftover(tick)).filter(|l| !l.is_empty()).map(|l| Prefix {
+                delay: (a.delay as usize).min(l.len()),
+                actions: l.concat(),
+                offset: 0,
+            });
             let c = policy(&frame, w.proprio(), chunks, prefix)?;
             chunks += 1;
             if c.is_empty() || !c.len().is_multiple_of(DIM) {

@@ -51,6 +51,13 @@ pub struct Execution {
     pub chunks_non_finite: u64,
     /// Actions the limits changed.
     pub clamped_rows: u64,
+    /// With `--rtc`: OK chunks the server inpainted with the robot's queued rows.
+    #[serde(default)]
+    pub rtc_inpainted_chunks: u64,
+    /// With `--rtc`: rows of those chunks held to the queued rows (the delay the robot
+    /// expected), in all.
+    #[serde(default)]
+    pub rtc_held_rows: u64,
 }
 
 impl RobotReport {

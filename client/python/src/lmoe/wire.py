@@ -158,6 +158,46 @@ class ActionChunk(ctypes.Structure):
         return [list(self.actions[r * d:(r + 1) * d]) for r in range(self.horizon)]
 
 
+class ActRequestRtc(ctypes.Structure):
+    """Real-time chunking's request, on NS/act_rtc (see the C header for the fields)."""
+    _fields_ = [
+        ("request", ActRequest),
+        ("action_period_ns", ctypes.c_uint64),
+        ("prefix_start_ns", ctypes.c_uint64),
+        ("delay", ctypes.c_uint32),
+        ("execution_horizon", ctypes.c_uint32),
+        ("prefix_rows", ctypes.c_uint32),
+        ("prefix_dim", ctypes.c_uint32),
+        ("prefix", ctypes.c_float * MAX_ACTIONS),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "lmoe::ActRequestRtc"
+
+
+class RtcInfo(ctypes.Structure):
+    _fields_ = [
+        ("action_period_ns", ctypes.c_uint64),
+        ("offset", ctypes.c_uint32),
+        ("delay", ctypes.c_uint32),
+        ("prefix_rows", ctypes.c_uint32),
+        ("_reserved", ctypes.c_uint32),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "lmoe::RtcInfo"
+
+
+class ActionChunkRtc(ctypes.Structure):
+    _fields_ = [("chunk", ActionChunk), ("rtc", RtcInfo)]
+
+    @staticmethod
+    def type_name() -> str:
+        return "lmoe::ActionChunkRtc"
+
+
 class ControlRequest(ctypes.Structure):
     _fields_ = [
         ("protocol", ctypes.c_uint32),
@@ -232,8 +272,8 @@ class ControlResponse(ctypes.Structure):
         return "lmoe::ControlResponse"
 
 
-ALL = [FrameHeader, ActRequest, StageStamps, ActionChunk, ControlRequest, LoadRecord, Counters,
-       ControlResponse]
+ALL = [FrameHeader, ActRequest, StageStamps, ActionChunk, ActRequestRtc, RtcInfo, ActionChunkRtc,
+       ControlRequest, LoadRecord, Counters, ControlResponse]
 
 
 def render_layout() -> str:
