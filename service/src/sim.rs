@@ -12,7 +12,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device, Tensor};
 use clap::{Args, Subcommand};
-use lmoe_client::{ActQuery, CameraPublisher, ClientError, FrameGeometry, Peer, PolicyClient};
+use lmoe_client::{ActQuery, CameraPublisher, ClientError, FrameGeometry, Peer, PolicyClient, RtcQuery};
 use lmoe_model::engine::{ImageInput, Noise, StepRequest};
 use lmoe_model::{Engine, FrameRef};
 use lmoe_schema::{FrameSelector, PixelFormat};
@@ -615,6 +615,10 @@ struct RunArgs {
     timeout: Duration,
     #[command(flatten)]
     episodes: EpisodeArgs,
+    /// `--delay`, `--rtc` (sent on `NS/act_rtc`), `--no-align`, `--aggregate`: executed as the
+    /// in-process evaluator does, on simulated ticks.
+    #[command(flatten)]
+    delay: exec::DelayArgs,
     #[command(flatten)]
     report: crate::report::ReportArgs,
 }
@@ -626,33 +630,61 @@ fn run_served(a: RunArgs, stop: Arc<AtomicBool>) -> Result<()> {
     let geom = FrameGeometry::packed(WIDTH, HEIGHT, PixelFormat::Rgb8);
     let mut ledger = Vec::new();
     let t0 = Instant::now();
-    // Each chunk says how many of its rows to execute (the live checkpoint's n_action_steps).
-    let rows = episodes(&a.episodes, usize::MAX, &stop, |frame, proprio, instruction, seed| {
-        let published = camera.publish(geom, None, |buf| {
-            for (d, s) in buf.iter_mut().zip(frame.as_raw()) {
-                d.write(*s);
-            }
-        })?;
-        let mut q = ActQuery::new(instruction, &proprio);
-        q.frame = FrameSelector::AtLeast(published.sequence);
-        q.noise_seed = Some(seed);
-        let started = Instant::now();
-        let reply = loop {
-            match client.request(&q, a.timeout) {
-                Err(ClientError::NoServer { .. }) if started.elapsed() < a.timeout && !stop.load(Ordering::SeqCst) => {
-                    std::thread::sleep(Duration::from_millis(100));
+    let e = &a.episodes;
+    let (mut rows, mut recs) = (Vec::new(), Vec::new());
+    // Rows of a chunk to execute: the live checkpoint's n_action_steps.
+    let steps = served_action_steps(&peer, a.timeout, &stop)?;
+    for p in planned(e)? {
+        if stop.load(Ordering::SeqCst) {
+            bail!("stopped");
+        }
+        let instruction = e.instruction.clone().unwrap_or_else(|| p.task.instruction());
+        let mut request =
+            |frame: &image::RgbImage, proprio: [f32; DIM], r: usize, prefix: Option<lmoe_model::Prefix>| {
+                let published = camera.publish(geom, None, |buf| {
+                    for (d, s) in buf.iter_mut().zip(frame.as_raw()) {
+                        d.write(*s);
+                    }
+                })?;
+                let mut q = ActQuery::new(&instruction, &proprio);
+                q.frame = FrameSelector::AtLeast(published.sequence);
+                q.noise_seed = Some(lmoe_sim::eval_noise_seed(e.seed, p.ep, r as u64));
+                // The prefix's row 0 is meant for the observation's tick: no shift.
+                q.rtc = prefix.as_ref().map(|x| RtcQuery {
+                    prefix: &x.actions,
+                    prefix_dim: DIM,
+                    delay: x.delay,
+                    execution_horizon: None,
+                    action_period: None,
+                    prefix_start_ns: None,
+                });
+                let started = Instant::now();
+                let reply = loop {
+                    match client.request(&q, a.timeout) {
+                        Err(ClientError::NoServer { .. })
+                            if started.elapsed() < a.timeout && !stop.load(Ordering::SeqCst) =>
+                        {
+                            std::thread::sleep(Duration::from_millis(100));
+                        }
+                        r => break r?,
+                    }
+                };
+                let received = reply.received_ns;
+                let status = reply.status;
+                let chunk = reply.ok().with_context(|| "the server refused a chunk")?;
+                ledger.push(report::LedgerRow::from_chunk(&chunk, status.name(), received));
+                if chunk.n_action_steps as usize != steps {
+                    bail!("the server's checkpoint changed its n_action_steps during the run (a swap?)");
                 }
-                r => break r?,
-            }
-        };
-        let received = reply.received_ns;
-        let status = reply.status;
-        let chunk = reply.ok().with_context(|| "the server refused a chunk")?;
-        ledger.push(report::LedgerRow::from_chunk(&chunk, status.name(), received));
-        let n = chunk.n_action_steps as usize;
-        let rows = chunk.action_rows().context("a malformed chunk")?;
-        Ok(rows.iter().take(n).flat_map(|r| r.iter().copied()).collect())
-    })?;
+                let rows = chunk.action_rows().context("a malformed chunk")?;
+                anyhow::Ok(rows.iter().flat_map(|r| r.iter().copied()).collect::<Vec<f32>>())
+            };
+        let (result, rec) = exec::episode(&p.scene, p.task, steps, &a.delay, e.paths, &mut request)
+            .map_err(|err| if err.is::<BadAction>() { err.context("the policy's chunk") } else { err })
+            .with_context(|| format!("task {}, scene {}", p.task.index(), p.scene_index))?;
+        rows.push(EpisodeRow { task: p.task.index(), instruction: instruction.clone(), scene: p.scene_index, result });
+        recs.push(rec);
+    }
     if let Some(p) = &a.report.ledger {
         report::write_ledger(p, &ledger)?;
     }
@@ -663,7 +695,25 @@ fn run_served(a: RunArgs, stop: Arc<AtomicBool>) -> Result<()> {
         println!("{}", report::format_table(&report::stage_table(&ledger)));
     }
     let label = format!("served ({})", a.ns.namespace);
-    report_episodes(&a.episodes, label, "through lmoe serve", rows, None, t0.elapsed(), a.report.json)
+    let x = exec::ExecSummary::of(&a.delay, &recs);
+    report_episodes(e, label, "through lmoe serve", rows, Some(x), t0.elapsed(), a.report.json)
+}
+
+/// The live checkpoint's `n_action_steps`, from the server's status (waiting for a server up
+/// to `timeout`).
+fn served_action_steps(peer: &Peer, timeout: Duration, stop: &AtomicBool) -> Result<usize> {
+    let started = Instant::now();
+    loop {
+        let status = lmoe_client::ControlClient::new(peer).and_then(|c| c.status(timeout));
+        match status {
+            Ok(r) if r.live_action_steps > 0 => return Ok(r.live_action_steps as usize),
+            Ok(_) => bail!("the server reports a checkpoint with no action steps"),
+            Err(ClientError::NoServer { .. }) if started.elapsed() < timeout && !stop.load(Ordering::SeqCst) => {
+                std::thread::sleep(Duration::from_millis(100));
+            }
+            Err(e) => return Err(e).context("asking the server for its checkpoint"),
+        }
+    }
 }
 
 #[derive(Args)]

@@ -118,6 +118,31 @@ fn the_in_process_and_served_evaluators_agree() {
         ea.iter().map(|e| e.3).collect::<std::collections::HashSet<_>>().len() > 1,
         "episodes differ from one another"
     );
+    // With a delay of 2 ticks and real-time chunking, the served run sends every prefix on
+    // NS/act_rtc; the server's inpainting is the evaluator's: the same episodes again, the
+    // same chunks taken and the same boundary jumps.
+    let rtc = ["--tasks", "all", "--episodes", "1", "--seed", "4", "--delay", "2", "--rtc"];
+    let (ok, _, e) =
+        run_lmoe(&[&["sim", "eval", "--checkpoint", "sim", "--json-out", path(&a)][..], &rtc].concat(), &[]);
+    assert!(ok, "sim eval --rtc: {e}");
+    let (ok, _, e) = run_lmoe(&[&["sim", "run", "--namespace", &ns, "--json-out", path(&b)][..], &rtc].concat(), &[]);
+    assert!(ok, "sim run --rtc: {e}");
+    let (ea, eb) = (episodes(&a), episodes(&b));
+    assert_eq!(ea.len(), 6);
+    assert_eq!(ea, eb, "the two evaluators disagree with real-time chunking");
+    let jump = |p: &std::path::Path| {
+        let v: serde_json::Value = serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap();
+        v["execution"].clone()
+    };
+    let (xa, xb) = (jump(&a), jump(&b));
+    assert!(xa["mode"].as_str().unwrap().contains("real-time chunking"), "{xa}");
+    for k in ["mode", "delay_ticks", "chunks_taken", "chunks_late", "starved_ticks", "timing_error_p99"] {
+        assert_eq!(xa[k], xb[k], "{k}: {xa} against {xb}");
+    }
+    for k in ["boundary_jump_p50", "within_step_p50"] {
+        let (va, vb) = (xa[k].as_f64().unwrap(), xb[k].as_f64().unwrap());
+        assert!((va - vb).abs() <= 1e-4 + 1e-3 * va.abs(), "{k}: {va} against {vb}");
+    }
     assert!(server.stop(Duration::from_secs(10)));
 }
 
