@@ -4,6 +4,8 @@
 //! success with its Wilson interval, and the jump at chunk boundaries against the median
 //! step within a chunk. Every cell runs the same scenes and noise seeds (`lmoe sim eval`,
 //! in process; the delay is counted in ticks, so the numbers do not depend on this CPU).
+//! With `--served`, every cell runs through a real `lmoe serve` instead (`lmoe sim run`;
+//! RTC's prefixes go over `NS/act_rtc`), written to `rtc-served.*`.
 
 use std::path::PathBuf;
 use std::process::Command;
@@ -32,6 +34,10 @@ pub struct RtcArgs {
     /// Write rtc.txt, rtc.json and rtc.svg here.
     #[arg(long, default_value = "bench/results")]
     pub out: PathBuf,
+    /// Run every cell through `lmoe serve` and `lmoe sim run` (the chunks and RTC prefixes
+    /// on the wire) instead of in process; writes rtc-served.{txt,json,svg}.
+    #[arg(long)]
+    pub served: bool,
 }
 
 /// The modes compared, with their `lmoe sim eval` flags.
@@ -68,9 +74,20 @@ struct Report {
     rtc_goal: Vec<String>,
 }
 
-fn eval(a: &RtcArgs, flags: &[&str], delay: u64, file: &std::path::Path) -> Result<Value, String> {
+/// One cell: in process (`sim eval`), or through the server in `served` (`sim run`).
+fn eval(
+    a: &RtcArgs,
+    served: Option<&str>,
+    flags: &[&str],
+    delay: u64,
+    file: &std::path::Path,
+) -> Result<Value, String> {
     let (n, seed, d) = (a.episodes.to_string(), a.seed.to_string(), delay.to_string());
-    let mut args = vec!["sim", "eval", "--checkpoint", &a.checkpoint, "--episodes", &n, "--seed", &seed, "--delay", &d];
+    let mut args = match served {
+        Some(ns) => vec!["sim", "run", "--namespace", ns],
+        None => vec!["sim", "eval", "--checkpoint", &a.checkpoint],
+    };
+    args.extend_from_slice(&["--episodes", &n, "--seed", &seed, "--delay", &d]);
     args.extend_from_slice(flags);
     let file_s = file.to_str().ok_or("a UTF-8 path")?;
     args.extend_from_slice(&["--json-out", file_s]);
@@ -94,11 +111,17 @@ pub fn rtc(a: &RtcArgs) -> Result<(), String> {
     let t0 = Instant::now();
     let work = std::env::temp_dir().join(format!("lmoe-bench-rtc-{}", std::process::id()));
     std::fs::create_dir_all(&work).map_err(|e| format!("{}: {e}", work.display()))?;
+    let ns = format!("lmoebenchrtc{}", std::process::id());
+    let server = match a.served {
+        true => Some(crate::util::start_server(&ns, "sim", &["--checkpoint", &a.checkpoint])?),
+        false => None,
+    };
+    let served = server.as_ref().map(|_| ns.as_str());
     let mut cells = Vec::new();
     for (mode, flags) in MODES {
         for &d in &a.delays {
             let file = work.join(format!("{}-{d}.json", cells.len()));
-            let v = eval(a, flags, d, &file)?;
+            let v = eval(a, served, flags, d, &file)?;
             let o = &v["overall"];
             let w = &o["wilson95"];
             let cell = Cell {
@@ -119,13 +142,17 @@ pub fn rtc(a: &RtcArgs) -> Result<(), String> {
             cells.push(cell);
         }
     }
+    drop(server);
     let _ = std::fs::remove_dir_all(&work);
     let mut txt = format!(
-        "lmoe-bench rtc: checkpoint {}, {} episodes per task (6 tasks), seed {}, delays in control ticks\n\
+        "lmoe-bench rtc{}: checkpoint {}, {} episodes per task (6 tasks), seed {}, delays in control ticks\n\
          success: episodes succeeded [Wilson 95%]; jump: median |a_first_new - a_last_old| in (x, y) over chunk\n\
          switches, as a multiple of the median step within a chunk (p95 in brackets); timing: the tick an\n\
          action ran minus the tick it was meant for, p50/p99; late: chunks dropped for arriving after their last row\n\n",
-        a.checkpoint, a.episodes, a.seed
+        if a.served { " --served (every chunk from lmoe serve; RTC prefixes on NS/act_rtc)" } else { "" },
+        a.checkpoint,
+        a.episodes,
+        a.seed
     );
     txt.push_str(&format!(
         "{:<24} {:>5} {:>20} {:>14} {:>8} {:>6} {:>7}\n",
@@ -204,8 +231,9 @@ pub fn rtc(a: &RtcArgs) -> Result<(), String> {
         let p = a.out.join(name);
         std::fs::write(&p, body).map_err(|e| format!("{}: {e}", p.display()))
     };
-    write("rtc.txt", &txt)?;
-    write("rtc.svg", &svg)?;
-    write("rtc.json", &serde_json::to_string_pretty(&rep).map_err(|e| e.to_string())?)?;
+    let stem = if a.served { "rtc-served" } else { "rtc" };
+    write(&format!("{stem}.txt"), &txt)?;
+    write(&format!("{stem}.svg"), &svg)?;
+    write(&format!("{stem}.json"), &serde_json::to_string_pretty(&rep).map_err(|e| e.to_string())?)?;
     Ok(())
 }

@@ -146,6 +146,9 @@ struct Tally {
     /// OK chunks inpainted with a prefix (`--rtc`), and their held rows.
     inpainted: u64,
     held_rows: u64,
+    /// Steps between consecutive executed actions: at a switch of chunk, and within one.
+    boundary_jumps: Vec<f32>,
+    within_steps: Vec<f32>,
 }
 
 /// Everything the robot learns from answers: the ledger, the tally, the actions to execute
@@ -295,6 +298,8 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
     let mut arm = Arm { q: vec![0.0; a.dof] };
     let mut book = Book::new(a.exec.executor().with_limits(limits(&a)?));
     let mut ages = Samples::default();
+    // The last executed action and its chunk (observation tick), while ticks keep executing.
+    let mut last: Option<(Vec<f32>, u64)> = None;
     let mut sent = 0u64;
     let mut retry_at = Instant::now();
     let start = Instant::now();
@@ -344,6 +349,12 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
             arm.apply(&due.action);
             book.tally.executed += 1;
             let obs_tick = due.meant_tick - due.row as u64;
+            if let Some((prev, prev_chunk)) = &last {
+                let step = prev.iter().zip(&due.action).map(|(a, b)| (a - b) * (a - b)).sum::<f32>().sqrt();
+                let t = &mut book.tally;
+                if *prev_chunk == obs_tick { &mut t.within_steps } else { &mut t.boundary_jumps }.push(step);
+            }
+            last = Some((due.action.clone(), obs_tick));
             if let Some(&capture) = book.captures.get(&obs_tick) {
                 ages.record(now_ns.saturating_sub(capture));
                 let ticks_since = (now_ns.saturating_sub(capture) as f64 / period.as_nanos() as f64).floor() as i64;
@@ -351,6 +362,7 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
             }
         } else {
             book.tally.starved_ticks += 1;
+            last = None;
         }
         book.ran(tick, now_ns);
         let next = tick + 1;
@@ -414,7 +426,7 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
     let age = ages.ms();
     let st = book.exec.stats().clone();
     let execution = Execution {
-        mode: a.exec.label(),
+        mode: if a.rtc { "real-time chunking (aligned, latest)".into() } else { a.exec.label() },
         delay_ticks: TickPcts::of(&book.delays),
         timing_error_ticks: TickPcts::of(&book.timing_errors),
         chunks_late: st.late,
@@ -422,6 +434,8 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
         clamped_rows: st.clamped,
         rtc_inpainted_chunks: book.tally.inpainted,
         rtc_held_rows: book.tally.held_rows,
+        boundary_jump_p50: median(&book.tally.boundary_jumps),
+        within_step_p50: median(&book.tally.within_steps),
     };
     if a.report.json {
         let r = RobotReport {
@@ -468,6 +482,12 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
             "robot: {}: d (ticks consumed before a chunk arrived) p50 {} p99 {} max {}; action timing error p50 {} p99 {} ticks; {} chunks dropped late, {} non-finite, {} rows clamped",
             execution.mode, d.p50, d.p99, d.max, e.p50, e.p99, execution.chunks_late, execution.chunks_non_finite, execution.clamped_rows
         );
+        println!(
+            "robot: chunk boundaries: jump p50 {:.4} against a within-chunk step p50 {:.4} ({} switches)",
+            execution.boundary_jump_p50,
+            execution.within_step_p50,
+            book.tally.boundary_jumps.len()
+        );
         if a.rtc {
             println!(
                 "robot: real-time chunking: {} chunks inpainted with the queued rows, {} rows held",
@@ -482,6 +502,10 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
         }
     }
     Ok(())
+}
+
+fn median(v: &[f32]) -> f32 {
+    lmoe_tools::pct::nearest_rank(&lmoe_tools::pct::sorted(v), 0.5)
 }
 
 /// Whether to ask for the next chunk before tick `next`. With --request-threshold: when the

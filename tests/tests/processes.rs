@@ -359,7 +359,9 @@ fn plain_and_rtc_clients_are_both_served_and_rtc_holds_its_delayed_rows() {
     assert_eq!(again.status, Status::Ok);
     assert!(again.rtc.is_none());
 
-    let (rep, ledger) = robot_run(&ns, "rtc-robot", 6, &["--rtc"], logs);
+    // At 10 Hz the queue does not run dry between chunks (a request finds rows to send) even
+    // on a loaded machine.
+    let (rep, ledger) = robot_run(&ns, "rtc-robot", 6, &["--rtc", "--rate-hz", "10"], logs);
     assert_eq!(rep["ok"].as_u64(), Some(6), "{rep}");
     assert!(ledger.iter().all(|r| r["status"] == "ok"));
     let x = &rep["execution"];

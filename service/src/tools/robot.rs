@@ -58,6 +58,13 @@ pub struct Execution {
     /// expected), in all.
     #[serde(default)]
     pub rtc_held_rows: u64,
+    /// Median `|a_first_new - a_last_old|` (all action dimensions, Euclidean) where the arm
+    /// switched from one chunk to the next on consecutive ticks.
+    #[serde(default)]
+    pub boundary_jump_p50: f32,
+    /// Median step between consecutive actions of the same chunk.
+    #[serde(default)]
+    pub within_step_p50: f32,
 }
 
 impl RobotReport {
