@@ -56,9 +56,10 @@ pub struct Train {
     /// Policy config: `tiny`, `sim`, `default` or a JSON file (MODEL.md section 1).
     #[arg(long, default_value = "tiny")]
     config: String,
-    /// Frozen backbone: `tiny`, `default` (seeded SYNTHETIC) or a Hugging Face directory.
-    #[arg(long, default_value = "tiny")]
-    backbone: String,
+    /// Frozen backbone: `tiny`, `sim`, `default` (seeded SYNTHETIC) or a Hugging Face
+    /// directory. Default: `tiny` for a new run; with --resume, the resumed run's own.
+    #[arg(long)]
+    backbone: Option<String>,
     /// `cpu`, `cuda` or `cuda:N` (a build with `--features cuda`): where the backbone
     /// computes the features and the heads train. On a GPU the layers take candle's
     /// differentiable compositions (lmoe's fused training ops are CPU-only).
@@ -227,6 +228,9 @@ struct Split {
     /// without it held out the last episodes, and keeps doing so when resumed.
     #[serde(default)]
     spread: bool,
+    /// The `--backbone` the run trains on (runs since this field), so `--resume` needs none.
+    #[serde(default)]
+    backbone: Option<String>,
 }
 
 /// The validation episodes of `n_ep`: `n_val` of them evenly spaced (`spread`), so a dataset
@@ -248,7 +252,25 @@ struct LogLine<'a> {
 
 pub fn train(a: Train, stop: Arc<AtomicBool>) -> Result<()> {
     let dev = models::device(&a.device)?;
-    let bb = models::load_backbone(&a.backbone, &dev, Precision::F32)?;
+    // The resumed run's split and backbone, kept beside its state.
+    let recorded = match &a.resume {
+        Some(dir) => match std::fs::read(dir.join("split.json")) {
+            Ok(bytes) => Some(
+                serde_json::from_slice::<Split>(&bytes)
+                    .with_context(|| format!("reading {}", dir.join("split.json").display()))?,
+            ),
+            Err(_) => None,
+        },
+        None => None,
+    };
+    let backbone = match (a.backbone.as_deref(), recorded.as_ref().and_then(|r| r.backbone.as_deref())) {
+        (Some(given), Some(run)) if given != run => {
+            bail!("--backbone {given}: the resumed run trains on --backbone {run} and keeps it")
+        }
+        (Some(b), _) | (None, Some(b)) => b.to_string(),
+        (None, None) => "tiny".to_string(),
+    };
+    let bb = models::load_backbone(&backbone, &dev, Precision::F32)?;
     let ds = lmoe_data::read(&a.data, a.camera.as_deref())?;
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let state_path = a.out.join("state.safetensors");
@@ -281,12 +303,6 @@ pub fn train(a: Train, stop: Arc<AtomicBool>) -> Result<()> {
     }
     let n_ep = ds.episodes.len();
     let split_path = a.out.join("split.json");
-    let recorded = match (&a.resume, std::fs::read(&split_path)) {
-        (Some(_), Ok(bytes)) => {
-            Some(serde_json::from_slice::<Split>(&bytes).with_context(|| format!("reading {}", split_path.display()))?)
-        }
-        _ => None,
-    };
     let val_fraction = match (&recorded, a.val_fraction) {
         (Some(r), Some(f)) if f != r.val_fraction => {
             bail!("--val-fraction {f}: the resumed run holds out {} and keeps it", r.val_fraction)
@@ -303,7 +319,7 @@ pub fn train(a: Train, stop: Arc<AtomicBool>) -> Result<()> {
     let n_val =
         if val_fraction > 0.0 && n_ep > 1 { ((n_ep as f64 * val_fraction).ceil() as usize).min(n_ep - 1) } else { 0 };
     let spread = recorded.as_ref().is_none_or(|r| r.spread);
-    let split = Split { val_fraction, episodes: n_ep, spread };
+    let split = Split { val_fraction, episodes: n_ep, spread, backbone: Some(backbone.clone()) };
     write_atomically(&split_path, |tmp| {
         std::fs::write(tmp, serde_json::to_vec(&split).unwrap_or_default())
             .map_err(|e| lmoe_model::ModelError::File { path: tmp.to_path_buf(), reason: e.to_string() })

@@ -171,6 +171,13 @@ fn train_writes_servable_checkpoints_and_resume_equals_an_uninterrupted_run() {
     assert!(!ok && err.contains("the resumed run holds out 0.34"), "{err}");
     let (ok, _, err) = run_lmoe(&[&own[..], &["--resume", b.to_str().unwrap(), "--steps", "7"]].concat(), &[]);
     assert!(ok && err.contains("3 episodes (2 held out)"), "{err}");
+    // ... and its backbone: none need be given, another is refused.
+    let bare =
+        ["train", "--data", data.to_str().unwrap(), "--out", b.to_str().unwrap(), "--resume", b.to_str().unwrap()];
+    let (ok, _, err) = run_lmoe(&[&bare[..], &["--steps", "8"]].concat(), &[]);
+    assert!(ok, "resumed without --backbone: {err}");
+    let (ok, _, err) = run_lmoe(&[&bare[..], &["--steps", "9", "--backbone", "sim"]].concat(), &[]);
+    assert!(!ok && err.contains("trains on --backbone tiny and keeps it"), "{err}");
     // FAMO through the CLI: its task weights are logged with every step.
     let f = tmp.path().join("run-famo");
     let (ok, _, err) = train(&data, &f, &["--steps", "2", "--modulation", "famo"]);
