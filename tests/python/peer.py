@@ -5,7 +5,9 @@ here by path so this peer needs nothing of the package but that file).
 
 Opens the server's services (never creates them), learns proprio_dim from a status request,
 publishes one frame (raw packed RGB8 bytes from a file) and sends act requests; prints one
-JSON object for the status and one per answer.
+JSON object for the status and one per answer. Last, one real-time chunking request on
+NS/act_rtc: the first chunk's rows 2.. (shifted by 0.25) as the prefix, delay 2, printed with
+what the server says it inpainted.
 
 usage: peer.py NAMESPACE RAW_RGB WIDTH HEIGHT INSTRUCTION PROPRIO_CSV SEED N
 """
@@ -92,7 +94,9 @@ def main():
     sample.assume_init().send()
     wake.notify_with_custom_event_id(iox2.EventId.new(w.WAKE_FRAME))
 
-    for i in range(n):
+    first_rows = None
+
+    def plain(i):
         req = w.ActRequest()
         req.protocol = w.PROTOCOL_VERSION
         req.request_id = 1000 + i
@@ -107,10 +111,16 @@ def main():
         text = instruction.encode("utf-8")
         req.instruction_len = len(text)
         ctypes.memmove(req.instruction, text, len(text))
+        return req
+
+    for i in range(n):
+        req = plain(i)
         req.sent_ns = w.monotonic_ns()
         pending = client.send_copy(req)
         wake.notify_with_custom_event_id(iox2.EventId.new(w.WAKE_ACT))
         c = wait_for(pending, f"request {req.request_id}").payload().contents
+        if first_rows is None:
+            first_rows = c.action_rows()
         print(json.dumps({
             "request_id": c.request_id,
             "status": w.STATUS.get(c.status, str(c.status)),
@@ -120,6 +130,31 @@ def main():
             "experts": list(c.experts[: c.n_steps]),
             "actions": c.action_rows(),
         }), flush=True)
+
+    # Real-time chunking: NS/act_rtc, an ActRequest and the prefix.
+    act_rtc = svc("act_rtc").request_response(w.ActRequestRtc, w.ActionChunkRtc).open()
+    rtc_client = act_rtc.client_builder().create()
+    r = w.ActRequestRtc()
+    r.request = plain(n)
+    prefix = [[v + 0.25 for v in row] for row in first_rows[2:]]
+    dim = len(prefix[0])
+    for i, row in enumerate(prefix):
+        for j, v in enumerate(row):
+            r.prefix[i * dim + j] = v
+    r.prefix_rows, r.prefix_dim, r.delay = len(prefix), dim, 2
+    r.request.sent_ns = w.monotonic_ns()
+    pending = rtc_client.send_copy(r)
+    wake.notify_with_custom_event_id(iox2.EventId.new(w.WAKE_ACT))
+    out = wait_for(pending, "rtc request").payload().contents
+    c = out.chunk
+    print(json.dumps({
+        "request_id": c.request_id,
+        "status": w.STATUS.get(c.status, str(c.status)),
+        "error": c.error_text(),
+        "rtc": {"offset": out.rtc.offset, "delay": out.rtc.delay, "prefix_rows": out.rtc.prefix_rows},
+        "prefix": prefix,
+        "actions": c.action_rows(),
+    }), flush=True)
     return 0
 
 

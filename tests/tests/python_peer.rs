@@ -33,7 +33,26 @@ fn python_camera_and_robot_get_the_chunks_infer_computes() {
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "python peer failed:\n{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
     let mut replies: Vec<serde_json::Value> = stdout.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
-    assert_eq!(replies.len(), 4);
+    assert_eq!(replies.len(), 5);
+    // The real-time chunking request on NS/act_rtc: its first two rows are the prefix's.
+    let rtc = replies.pop().unwrap();
+    assert_eq!(rtc["status"], "ok", "{rtc}");
+    assert_eq!(rtc["request_id"], 1003);
+    let held = rtc["prefix"].as_array().unwrap().len();
+    assert_eq!(rtc["rtc"], serde_json::json!({"offset": 0, "delay": 2, "prefix_rows": held}), "{rtc}");
+    let rows = |v: &serde_json::Value| -> Vec<f64> {
+        v.as_array().unwrap().iter().flat_map(|r| r.as_array().unwrap().iter().map(|x| x.as_f64().unwrap())).collect()
+    };
+    let (got, want) = (rows(&rtc["actions"]), rows(&rtc["prefix"]));
+    let d = want.len() / held;
+    for i in 0..2 * d {
+        assert!(
+            (got[i] - want[i]).abs() <= 1e-4 * (1.0 + want[i].abs()),
+            "held value {i}: {} against {}",
+            got[i],
+            want[i]
+        );
+    }
     // The status request the README prescribes tells the peer what to send.
     let status = replies.remove(0);
     assert_eq!(status["status"], "ok", "{status}");

@@ -64,6 +64,7 @@ def service_names(namespace="lmoe"):
         "frames": f"{namespace}/frames",
         "server_wake": f"{namespace}/server_wake",
         "act": f"{namespace}/act",
+        "act_rtc": f"{namespace}/act_rtc",
         "control": f"{namespace}/control",
         "client_wake": f"{namespace}/client_wake",
     }
