@@ -219,33 +219,11 @@ impl ServerPorts {
             sent
         };
         let sent = match req {
-            ActiveAct::Plain(r) => {
-                let mut loan = r.loan_uninit().ipc("loaning a response")?;
-                let chunk = loan.payload_mut();
-                // SAFETY: ActionChunk is Pod (all-zero is valid), so zeroing initialises it.
-                let chunk = unsafe {
-                    chunk.as_mut_ptr().write_bytes(0, 1);
-                    chunk.assume_init_mut()
-                };
-                let sent = start(chunk);
-                // SAFETY: initialised above.
-                unsafe { loan.assume_init() }.send().ipc("sending a response")?;
-                sent
-            }
-            ActiveAct::Rtc(r) => {
-                let mut loan = r.loan_uninit().ipc("loaning a response")?;
-                let out = loan.payload_mut();
-                // SAFETY: ActionChunkRtc is Pod (all-zero is valid), so zeroing initialises it.
-                let out = unsafe {
-                    out.as_mut_ptr().write_bytes(0, 1);
-                    out.assume_init_mut()
-                };
+            ActiveAct::Plain(r) => send_zeroed(r, start)?,
+            ActiveAct::Rtc(r) => send_zeroed(r, |out: &mut ActionChunkRtc| {
                 out.rtc = rtc;
-                let sent = start(&mut out.chunk);
-                // SAFETY: initialised above.
-                unsafe { loan.assume_init() }.send().ipc("sending a response")?;
-                sent
-            }
+                start(&mut out.chunk)
+            })?,
         };
         notify(&self.wake_clients, WAKE_ACT)?;
         Ok(sent)
@@ -268,6 +246,29 @@ impl ServerPorts {
     pub fn unremovable_dead_nodes(&self) -> u64 {
         self.peer.unremovable_dead_nodes()
     }
+}
+
+/// Loan a response, zero it in place (a Pod type: all-zero is a valid value), let `fill`
+/// write it and send it; returns what `fill` returned.
+fn send_zeroed<Req, Resp, R>(
+    req: &ActiveRequest<ipc::Service, Req, (), Resp, ()>,
+    fill: impl FnOnce(&mut Resp) -> R,
+) -> Result<R>
+where
+    Req: std::fmt::Debug + ZeroCopySend,
+    Resp: std::fmt::Debug + ZeroCopySend + lmoe_schema::Pod,
+{
+    let mut loan = req.loan_uninit().ipc("loaning a response")?;
+    let out = loan.payload_mut();
+    // SAFETY: Resp is Pod (all-zero is valid), so zeroing initialises it.
+    let out = unsafe {
+        out.as_mut_ptr().write_bytes(0, 1);
+        out.assume_init_mut()
+    };
+    let r = fill(out);
+    // SAFETY: initialised above.
+    unsafe { loan.assume_init() }.send().ipc("sending a response")?;
+    Ok(r)
 }
 
 fn intake<T>(r: std::result::Result<Option<T>, ReceiveError>, op: &str) -> Result<Intake<T>> {
