@@ -375,9 +375,10 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
             let mut q = ActQuery::new(&a.instruction, &arm.q);
             q.noise_seed = a.noise_seed.map(|s| s.wrapping_add(sent));
             q.max_frame_age = a.max_frame_age;
-            let leftover = book.exec.leftover(next);
-            let prefix: Vec<f32> = leftover.concat();
+            let prefix: Vec<f32>;
             if a.rtc {
+                let leftover = book.exec.leftover(next);
+                prefix = leftover.concat();
                 // The ticks the answer takes, from the slowest recent round trip.
                 let rt = book.recent.iter().max().copied().unwrap_or(Duration::ZERO);
                 let delay = (rt.as_nanos().div_ceil(period.as_nanos().max(1)) as usize).min(leftover.len());
