@@ -235,13 +235,7 @@ impl<'p> PolicyClient<'p> {
         let mut full = ActRequestRtc::zeroed();
         full.request = req;
         let wire = |source| ClientError::Wire { what: "rtc prefix", source };
-        let dim = rtc.prefix_dim.max(1);
-        let rows: Vec<&[f32]> = rtc.prefix.chunks(dim).collect();
-        if !rtc.prefix.len().is_multiple_of(dim) {
-            let reason = format!("{} values are not whole rows of {dim}", rtc.prefix.len());
-            return Err(wire(lmoe_schema::WireError::Value { field: "prefix", reason }));
-        }
-        full.set_prefix(&rows, rtc.prefix_dim).map_err(wire)?;
+        full.set_prefix(rtc.prefix, rtc.prefix_dim).map_err(wire)?;
         full.delay = u32::try_from(rtc.delay).unwrap_or(u32::MAX);
         full.execution_horizon = rtc.execution_horizon.map_or(0, |s| u32::try_from(s).unwrap_or(u32::MAX));
         full.action_period_ns = rtc.action_period.map_or(0, saturating_ns);

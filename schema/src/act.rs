@@ -335,24 +335,21 @@ impl ActRequestRtc {
         r
     }
 
-    /// Set the prefix from rows of `dim` values.
-    pub fn set_prefix(&mut self, rows: &[&[f32]], dim: usize) -> Result<(), WireError> {
+    /// Set the prefix from whole rows of `dim` values, row-major.
+    pub fn set_prefix(&mut self, values: &[f32], dim: usize) -> Result<(), WireError> {
         if dim > MAX_ACTION_DIM {
             return Err(WireError::Length { field: "prefix_dim", got: dim as u64, max: MAX_ACTION_DIM as u64 });
         }
-        if rows.len() > MAX_HORIZON {
-            return Err(WireError::Length { field: "prefix_rows", got: rows.len() as u64, max: MAX_HORIZON as u64 });
+        if (dim == 0 && !values.is_empty()) || (dim > 0 && !values.len().is_multiple_of(dim)) {
+            let reason = format!("{} values are not whole rows of {dim}", values.len());
+            return Err(WireError::Value { field: "prefix", reason });
         }
-        for (i, r) in rows.iter().enumerate() {
-            if r.len() != dim {
-                return Err(WireError::Value {
-                    field: "prefix",
-                    reason: format!("row {i} has {} values, the rows have {dim}", r.len()),
-                });
-            }
-            self.prefix[i * dim..(i + 1) * dim].copy_from_slice(r);
+        let rows = values.len().checked_div(dim).unwrap_or(0);
+        if rows > MAX_HORIZON {
+            return Err(WireError::Length { field: "prefix_rows", got: rows as u64, max: MAX_HORIZON as u64 });
         }
-        self.prefix_rows = rows.len() as u32;
+        self.prefix[..values.len()].copy_from_slice(values);
+        self.prefix_rows = rows as u32;
         self.prefix_dim = dim as u32;
         Ok(())
     }

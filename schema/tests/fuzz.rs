@@ -86,8 +86,7 @@ proptest! {
     fn good_rtc_requests_round_trip(rows in proptest::collection::vec(proptest::collection::vec(-1e3f32..1e3, 3), 0..=MAX_HORIZON), delay in 0usize..8) {
         let mut r = ActRequestRtc::zeroed();
         r.request.set_instruction("sort").unwrap();
-        let refs: Vec<&[f32]> = rows.iter().map(|v| v.as_slice()).collect();
-        r.set_prefix(&refs, 3).unwrap();
+        r.set_prefix(&rows.concat(), 3).unwrap();
         r.delay = delay as u32;
         match r.validate() {
             Ok(c) => {

@@ -347,7 +347,7 @@ fn plain_and_rtc_clients_are_both_served_and_rtc_holds_its_delayed_rows() {
     let mut raw = ActRequestRtc::zeroed();
     raw.request.set_instruction(INSTR).unwrap();
     raw.request.set_proprio(&proprio).unwrap();
-    raw.set_prefix(&[&prefix[..d]], d).unwrap();
+    raw.set_prefix(&prefix[..d], d).unwrap();
     raw.delay = 2;
     let id = client.send_raw_rtc(raw).unwrap();
     let bad = client.wait_for(id, t).expect("an answer");

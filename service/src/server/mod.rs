@@ -969,9 +969,8 @@ mod tests {
     fn request(rows: usize, dim: usize, delay: u32, start: u64) -> ActRequestRtc {
         let mut r = ActRequestRtc::zeroed();
         r.request.set_instruction("sort").unwrap();
-        let v: Vec<Vec<f32>> = (0..rows).map(|i| vec![i as f32; dim]).collect();
-        let refs: Vec<&[f32]> = v.iter().map(|x| x.as_slice()).collect();
-        r.set_prefix(&refs, dim).unwrap();
+        let v: Vec<f32> = (0..rows).flat_map(|i| vec![i as f32; dim]).collect();
+        r.set_prefix(&v, dim).unwrap();
         (r.delay, r.action_period_ns, r.prefix_start_ns) = (delay, 10_000_000, start);
         r
     }
