@@ -98,6 +98,50 @@ fn until_ok(policy: &mut PolicyClient<'_>, what: &str) {
     }
 }
 
+/// Two `NS/act_rtc` requests through the bridges: one holding its first 3 rows, one whose
+/// prefix starts 2.5 periods (of 1 s) after the frame's capture, held from row 2. The
+/// robot-side bridge puts the start in the server's clock; a 1 s period keeps the ping's
+/// microseconds of error from moving a row.
+fn rtc_crosses(policy: &mut PolicyClient<'_>) {
+    let proprio = [0.1f32, -0.2, 0.3, 0.0, 0.0, 0.5, -1.0];
+    let t = Duration::from_secs(6);
+    let mut q = ActQuery::new(INSTR, &proprio);
+    q.noise_seed = Some(5);
+    let plain = policy.request(&q, t).expect("a plain reply through the bridges");
+    assert_eq!(plain.status, Status::Ok, "{}", plain.chunk.error_text());
+    let rows: Vec<Vec<f32>> = plain.chunk.action_rows().unwrap().iter().map(|r| r.to_vec()).collect();
+    let (h, d) = (rows.len(), rows[0].len());
+    let prefix: Vec<f32> = rows[2..].concat().iter().enumerate().map(|(i, v)| v + 0.3 + 0.01 * i as f32).collect();
+    let rtc = |delay, start: Option<u64>| lmoe_client::RtcQuery {
+        prefix: &prefix,
+        prefix_dim: d,
+        delay,
+        execution_horizon: None,
+        action_period: start.map(|_| Duration::from_secs(1)),
+        prefix_start_ns: start,
+    };
+    q.rtc = Some(rtc(3, None));
+    let r = policy.request(&q, t).expect("an act_rtc reply through the bridges");
+    assert_eq!(r.status, Status::Ok, "{}", r.chunk.error_text());
+    let info = r.rtc.expect("the bridge passes on what was inpainted");
+    assert_eq!((info.offset, info.delay, info.prefix_rows), (0, 3, (h - 2) as u32));
+    lmoe_tests::assert_close("held rows", &r.chunk.actions[..3 * d], &prefix[..3 * d], 1e-4);
+    let moved = lmoe_tests::max_abs_diff(&r.chunk.actions[..h * d], &rows.concat());
+    assert!(moved > 1e-3, "the prefix changed the chunk");
+
+    // The chunk's stamps are back in this host's clock, as the start is.
+    let capture = r.chunk.stamps.capture_ns;
+    q.frame = lmoe_schema::FrameSelector::AtLeast(r.chunk.frame_sequence);
+    q.rtc = Some(rtc(2, Some(capture + 2_500_000_000)));
+    let s = policy.request(&q, t).expect("a shifted act_rtc reply");
+    assert_eq!(s.status, Status::Ok, "{}", s.chunk.error_text());
+    let info = s.rtc.unwrap();
+    let lag = (s.chunk.stamps.capture_ns as i128 - capture as i128 - 2_500_000_000).div_euclid(1_000_000_000) + 1;
+    assert_eq!(lag, -2, "the frame is well under a second newer");
+    assert_eq!((info.offset, info.delay), (2, 2), "{info:?}");
+    lmoe_tests::assert_close("held rows at the offset", &s.chunk.actions[2 * d..4 * d], &prefix[..2 * d], 1e-4);
+}
+
 /// `lmoe robot` in `ns` for `n` requests (noise seeds from 100): every chunk OK and equal
 /// to `lmoe infer` on `frame` within 1e-5; the ledger's rows.
 fn robot_gets_what_infer_computes(ns: &str, n: usize, frame: &Path, logs: &Path) -> Vec<serde_json::Value> {
@@ -171,23 +215,10 @@ fn killed_bridges_and_server_give_unreachable_or_errors_in_time_then_ok_again() 
     let mut policy = PolicyClient::new(&peer).unwrap();
     until_ok(&mut policy, "at start");
 
-    // 0. A real-time chunking request (NS/act_rtc) is not forwarded: the bridge says so at
-    // once, and plain requests are served after it.
-    let proprio = [0.0f32; 7];
-    let prefix = [0.0f32; 7];
-    let mut q = ActQuery::new("pick up the red block", &proprio);
-    q.rtc = Some(lmoe_client::RtcQuery {
-        prefix: &prefix,
-        prefix_dim: 7,
-        delay: 1,
-        execution_horizon: None,
-        action_period: None,
-        prefix_start_ns: None,
-    });
-    let r = policy.request(&q, Duration::from_secs(6)).expect("the bridge answers");
-    assert_eq!(r.status, Status::BadRequest);
-    assert!(r.chunk.error_text().contains("not forwarded"), "{}", r.chunk.error_text());
-    until_ok(&mut policy, "after an act_rtc request");
+    // 0. A real-time chunking request (NS/act_rtc) crosses too: its held rows come back
+    // equal to its prefix, at the row its start tick names, and plain requests go on.
+    rtc_crosses(&mut policy);
+    until_ok(&mut policy, "after act_rtc requests");
 
     // 1. The server host's bridge dies: the robot side answers `unreachable` at its deadline.
     sb.signal(libc::SIGKILL);

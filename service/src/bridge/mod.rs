@@ -3,16 +3,17 @@
 //!
 //! - `--side robot` stands in for the server on the robot's host: it creates the namespace's
 //!   services, forwards each new frame as a Zenoh publication (dropped, never queued, when
-//!   the link is congested: only the newest frame matters) and each act and control request
-//!   as a Zenoh query, and answers with what comes back, or `unreachable` at the deadline.
+//!   the link is congested: only the newest frame matters) and each act (`NS/act` and
+//!   `NS/act_rtc`) and control request as a Zenoh query, and answers with what comes back,
+//!   or `unreachable` at the deadline.
 //! - `--side server` stands in for the camera and robot on the server's host: it publishes
 //!   the frames into its namespace and sends the requests to the local server.
 //!
 //! Clocks: CLOCK_MONOTONIC differs between hosts. The robot side pings the server side
 //! (NTP-style: the offset of the exchange with the smallest round trip of the last 16, its
-//! uncertainty half that round trip), writes frame and request stamps in the server's clock
-//! and the chunk's stamps back in its own; the network legs of each request go into its own
-//! report (`--ledger`). Messages cross as their wire bytes (`lmoe_schema::Pod`), checked for
+//! uncertainty half that round trip), writes frame and request stamps (and an RTC request's
+//! prefix start) in the server's clock and the chunk's stamps back in its own; the network
+//! legs of each request go into its own report (`--ledger`). Messages cross as their wire bytes (`lmoe_schema::Pod`), checked for
 //! length and validated like any message; nothing received is run or loaded.
 
 pub mod codec;
@@ -31,8 +32,8 @@ use lmoe_client::server::{drain_wake, ActiveAct, ActiveControl, Intake, ServerPo
 use lmoe_client::{monotonic_ns, CameraPublisher, ClientError, ControlClient, Peer, PolicyClient};
 use lmoe_schema::services::WAKE_INTERNAL;
 use lmoe_schema::{
-    ActRequest, ActionChunk, ControlOp, ControlRequest, ControlResponse, FrameHeader, Pod, RtcInfo, Status,
-    PROTOCOL_VERSION,
+    ActRequest, ActRequestRtc, ActionChunk, ActionChunkRtc, ControlOp, ControlRequest, ControlResponse, FrameHeader,
+    Pod, RtcInfo, Status, PROTOCOL_VERSION,
 };
 use zenoh::Wait;
 
@@ -135,8 +136,8 @@ fn open_session(a: &Bridge) -> Result<zenoh::Session> {
     zenoh::open(c).wait().map_err(zerr("opening the Zenoh session"))
 }
 
-fn keys(prefix: &str) -> [String; 4] {
-    ["frames", "act", "control", "clock"].map(|k| format!("{prefix}/{k}"))
+fn keys(prefix: &str) -> [String; 5] {
+    ["frames", "act", "act_rtc", "control", "clock"].map(|k| format!("{prefix}/{k}"))
 }
 
 pub fn run(a: Bridge, stop: Arc<AtomicBool>) -> Result<()> {
@@ -424,7 +425,7 @@ pub struct LegRow {
 }
 
 fn robot_side(a: &Bridge, session: &zenoh::Session, stop: &Arc<AtomicBool>) -> Result<()> {
-    let [k_frames, k_act, k_control, k_clock] = keys(&a.key);
+    let [k_frames, k_act, k_act_rtc, k_control, k_clock] = keys(&a.key);
     let peer = Peer::new(&a.ns.namespace, "bridge")?;
     let _ = peer.cleanup_dead_nodes_now(Duration::from_secs(5));
     let (mut ports, listener) = ServerPorts::open(peer)?;
@@ -468,23 +469,30 @@ fn robot_side(a: &Bridge, session: &zenoh::Session, stop: &Arc<AtomicBool>) -> R
         }
         // New act requests: forward each as a query.
         while let Ok(Intake::Request(req)) = ports.receive_act() {
-            if req.rtc().is_some() {
-                let msg = "bridge: NS/act_rtc (real-time chunking) is not forwarded yet; send to NS/act";
-                let _ = ports.respond_act(&req, RtcInfo::default(), |c| c.set_error(Status::BadRequest, msg));
-                continue;
-            }
             next_id += 1;
             let id = next_id;
-            let mut r = *req.payload();
-            let sent_ns = r.sent_ns;
-            r.sent_ns = off.to_server(r.sent_ns);
+            let sent_ns = req.payload().sent_ns;
             let back = Forward {
                 tx: &tx,
                 wake: &wake,
                 reply: move |bytes| Back::Act { id, bytes },
                 done: Back::ActDone { id },
             };
-            let sent = back.query(session, &k_act, r.as_bytes(), a.timeout);
+            // Both request types cross in the server's clock; an RTC request's prefix start
+            // too, so the server counts the ticks from its frame's (converted) capture.
+            let sent = match req.rtc() {
+                Some(full) => {
+                    let mut r = *full;
+                    r.request.sent_ns = off.to_server(r.request.sent_ns);
+                    r.prefix_start_ns = off.to_server(r.prefix_start_ns);
+                    back.query(session, &k_act_rtc, r.as_bytes(), a.timeout)
+                }
+                None => {
+                    let mut r = *req.payload();
+                    r.sent_ns = off.to_server(r.sent_ns);
+                    back.query(session, &k_act, r.as_bytes(), a.timeout)
+                }
+            };
             let pending = PendingAct { req, sent_ns, bridge_in_ns: monotonic_ns(), answered: false };
             if let Err(e) = sent {
                 answer_unreachable(&ports, &pending.req, &format!("bridge: the query could not be sent: {e}"));
@@ -516,8 +524,14 @@ fn robot_side(a: &Bridge, session: &zenoh::Session, stop: &Arc<AtomicBool>) -> R
             match b {
                 Back::Act { id, bytes } => {
                     let Some(p) = acts.get_mut(&id) else { continue };
-                    let got = ActionChunk::from_bytes(&bytes).filter(|c| c.validate().is_ok());
-                    let Some(chunk) = got else {
+                    let got = if p.req.rtc().is_some() {
+                        ActionChunkRtc::from_bytes(&bytes).filter(|c| c.validate().is_ok()).map(|c| (c.chunk, c.rtc))
+                    } else {
+                        ActionChunk::from_bytes(&bytes)
+                            .filter(|c| c.validate().is_ok())
+                            .map(|c| (c, RtcInfo::default()))
+                    };
+                    let Some((chunk, rtc)) = got else {
                         p.answered = true;
                         answer_unreachable(&ports, &p.req, "bridge: the server side sent a malformed chunk");
                         continue;
@@ -525,7 +539,7 @@ fn robot_side(a: &Bridge, session: &zenoh::Session, stop: &Arc<AtomicBool>) -> R
                     let original = frame_stamps.iter().find(|s| s.0 == chunk.frame_sequence).map(|s| (s.1, s.2));
                     let (sent_ns, bridge_in) = (p.sent_ns, p.bridge_in_ns);
                     let mut local = chunk.stamps;
-                    let sent = ports.respond_act(&p.req, RtcInfo::default(), |c| {
+                    let sent = ports.respond_act(&p.req, rtc, |c| {
                         let id = c.request_id;
                         *c = chunk;
                         c.request_id = id;
@@ -668,7 +682,7 @@ fn answer_control_unreachable(ports: &ServerPorts, req: &ActiveControl, msg: &st
 // ---------------------------------------------------------------- server side
 
 fn server_side(a: &Bridge, session: &zenoh::Session, stop: &Arc<AtomicBool>) -> Result<()> {
-    let [k_frames, k_act, k_control, k_clock] = keys(&a.key);
+    let [k_frames, k_act, k_act_rtc, k_control, k_clock] = keys(&a.key);
     // The clock: answered on Zenoh's own threads, no iceoryx2 involved.
     let _clock = session
         .declare_queryable(&k_clock)
@@ -688,6 +702,7 @@ fn server_side(a: &Bridge, session: &zenoh::Session, stop: &Arc<AtomicBool>) -> 
         .wait()
         .map_err(zerr("declaring the frame subscriber"))?;
     let acts = session.declare_queryable(&k_act).wait().map_err(zerr("declaring the act queryable"))?;
+    let rtc_acts = session.declare_queryable(&k_act_rtc).wait().map_err(zerr("declaring the act_rtc queryable"))?;
     let controls = session.declare_queryable(&k_control).wait().map_err(zerr("declaring the control queryable"))?;
     let ns = a.ns.namespace.clone();
     let (max_bytes, timeout) = (a.max_frame_bytes, a.timeout);
@@ -745,6 +760,27 @@ fn server_side(a: &Bridge, session: &zenoh::Session, stop: &Arc<AtomicBool>) -> 
         Ok(())
     })?;
 
+    let s4 = stop.clone();
+    let ns4 = ns.clone();
+    let rtc_thread = std::thread::Builder::new().name("bridge-act-rtc".into()).spawn(move || -> Result<()> {
+        let peer = Peer::new(&ns4, "bridge-robot-rtc")?;
+        let mut policy = PolicyClient::new(&peer)?;
+        while !s4.load(Ordering::SeqCst) {
+            let Ok(Some(q)) = rtc_acts.recv_timeout(Duration::from_millis(200)) else { continue };
+            let key = q.key_expr().clone();
+            let bytes = q.payload().map(|p| p.to_bytes().to_vec()).unwrap_or_default();
+            let out = match ActRequestRtc::from_bytes(&bytes) {
+                None => ActionChunkRtc {
+                    chunk: error_chunk(0, Status::BadRequest, "bridge: not an ActRequestRtc"),
+                    rtc: RtcInfo::default(),
+                },
+                Some(req) => forward_act_rtc(&mut policy, req, timeout, &ns4),
+            };
+            let _ = q.reply(key, out.as_bytes().to_vec()).wait();
+        }
+        Ok(())
+    })?;
+
     let s3 = stop.clone();
     let control_thread = std::thread::Builder::new().name("bridge-control".into()).spawn(move || -> Result<()> {
         let peer = Peer::new(&ns, "bridge-control")?;
@@ -775,7 +811,8 @@ fn server_side(a: &Bridge, session: &zenoh::Session, stop: &Arc<AtomicBool>) -> 
         Ok(())
     })?;
     println!("lmoe bridge: ready (namespace {})", a.ns.namespace);
-    for (name, t) in [("frames", frame_thread), ("act", act_thread), ("control", control_thread)] {
+    let threads = [("frames", frame_thread), ("act", act_thread), ("act_rtc", rtc_thread), ("control", control_thread)];
+    for (name, t) in threads {
         match t.join() {
             Ok(Ok(())) => {}
             Ok(Err(e)) => bail!("bridge {name} thread: {e:#}"),
@@ -801,6 +838,20 @@ fn forward_act(policy: &mut PolicyClient<'_>, req: ActRequest, timeout: Duration
     match r {
         Ok(reply) => *reply.chunk,
         Err(e) => error_chunk(id, Status::Unreachable, &format!("bridge (server host, namespace {ns}): {e}")),
+    }
+}
+
+/// [`forward_act`] for a real-time chunking request: the server's `RtcInfo` comes back with
+/// the chunk.
+fn forward_act_rtc(policy: &mut PolicyClient<'_>, req: ActRequestRtc, timeout: Duration, ns: &str) -> ActionChunkRtc {
+    let id = req.request.request_id;
+    let r = policy.send_raw_rtc(req).and_then(|id| policy.wait_for(id, timeout));
+    match r {
+        Ok(reply) => ActionChunkRtc { chunk: *reply.chunk, rtc: reply.rtc.unwrap_or_default() },
+        Err(e) => ActionChunkRtc {
+            chunk: error_chunk(id, Status::Unreachable, &format!("bridge (server host, namespace {ns}): {e}")),
+            rtc: RtcInfo::default(),
+        },
     }
 }
 
