@@ -1,8 +1,8 @@
 //! The Python package (`client/python`): installed by pip (from a copy of its source, so
 //! the tree stays clean) into a scratch directory, then its own tests
 //! (`client/python/tests/test_lmoe.py`) run against the Rust server of this build: act,
-//! camera publish, status, swap, bad input, the LeRobot-style adapter, a killed server, the
-//! README example.
+//! camera publish, status, swap, bad input, real-time chunking, the LeRobot-style adapter, a
+//! killed server, the README example.
 //!
 //! Needs Python with `iceoryx2`, `numpy` and `setuptools` (the build backend, used without
 //! build isolation so no network is needed); skips without them unless LMOE_REQUIRE_PYTHON
@@ -68,6 +68,8 @@ fn the_pip_installed_package_passes_its_tests_against_the_rust_server() {
         "test_camera_publish_then_act_equals_infer",
         "test_status_reports_the_live_checkpoint_and_counters",
         "test_bad_input_is_refused_clearly",
+        "test_an_rtc_request_holds_its_delayed_rows",
+        "test_bad_rtc_input_is_refused_clearly",
         "test_swap_waits_for_the_load_and_the_next_chunk_uses_it",
         "test_a_bad_swap_raises_and_keeps_the_live_checkpoint",
         "test_starts_at_the_row_of_the_ticks_consumed",

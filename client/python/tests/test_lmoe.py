@@ -158,6 +158,49 @@ class ActCameraStatus(WithServer):
         self.assertIn("7", c.error)
 
 
+class RealTimeChunking(WithServer):
+    def test_an_rtc_request_holds_its_delayed_rows(self):
+        camera = lmoe.CameraPublisher(self.ns)
+        seq = camera.publish(FRAME).sequence
+        policy = lmoe.PolicyClient(self.ns)
+        plain = policy.act(PROPRIO, INSTR, noise_seed=5, min_frame_sequence=seq)
+        self.assertIsNone(plain.rtc)
+        # The leftover of a previous chunk: rows unlike what this observation gives.
+        prefix = plain.actions[2:] + 0.3 + 0.01 * np.arange(6 * 7, dtype=np.float32).reshape(6, 7)
+        c = policy.act(PROPRIO, INSTR, noise_seed=5, min_frame_sequence=seq, rtc=lmoe.Rtc(prefix, delay=3))
+        self.assertEqual(c.rtc, lmoe.RtcResult(action_period_ns=0, offset=0, delay=3, prefix_rows=6))
+        np.testing.assert_allclose(c.actions[:3], prefix[:3], atol=1e-4)
+        self.assertGreater(np.abs(c.actions[3] - prefix[3]).max(), 1e-4, "row d is blended, not held")
+        self.assertGreater(np.abs(c.actions - plain.actions).max(), 1e-3, "the prefix changed the chunk")
+        # With a period and a start two and a half periods after the capture: held from row 2.
+        start = c.stamps["capture_ns"] + 2_500_000_000
+        s = policy.act(PROPRIO, INSTR, noise_seed=5, min_frame_sequence=seq,
+                       rtc=lmoe.Rtc(prefix, delay=2, action_period=1.0, prefix_start_ns=start))
+        self.assertEqual((s.rtc.offset, s.rtc.delay, s.rtc.action_period_ns), (2, 2, 1_000_000_000))
+        np.testing.assert_allclose(s.actions[2:4], prefix[:2], atol=1e-4)
+        # Plain requests are still served on the same client.
+        again = policy.act(PROPRIO, INSTR, noise_seed=5, min_frame_sequence=seq)
+        np.testing.assert_array_equal(again.actions, plain.actions)
+
+    def test_bad_rtc_input_is_refused_clearly(self):
+        camera = lmoe.CameraPublisher(self.ns)
+        camera.publish(FRAME)
+        policy = lmoe.PolicyClient(self.ns)
+        rows = np.zeros((4, 7), np.float32)
+        with self.assertRaisesRegex(lmoe.BadInput, "not within the prefix's 4 rows"):
+            policy.send(PROPRIO, INSTR, rtc=lmoe.Rtc(rows, delay=5))
+        with self.assertRaisesRegex(lmoe.BadInput, r"\[rows, dim\]"):
+            policy.send(PROPRIO, INSTR, rtc=lmoe.Rtc(np.zeros(7), delay=0))
+        with self.assertRaises(lmoe.Rejected) as e:
+            policy.act(PROPRIO, INSTR, rtc=lmoe.Rtc(np.zeros((4, 5), np.float32), delay=1))
+        self.assertEqual(e.exception.status, "bad_request")
+        bad = rows.copy()
+        bad[0, 0] = float("nan")
+        with self.assertRaises(lmoe.Rejected) as e:
+            policy.act(PROPRIO, INSTR, rtc=lmoe.Rtc(bad, delay=1))
+        self.assertEqual(e.exception.status, "bad_request")
+
+
 class Swap(WithServer):
     @classmethod
     def setUpClass(cls):

@@ -28,6 +28,8 @@ from .client import (
     PolicyClient,
     Published,
     Rejected,
+    Rtc,
+    RtcResult,
     ServerGone,
     ServerStatus,
     SwapResult,
@@ -37,6 +39,6 @@ from .client import (
 __all__ = [
     "AdapterStats", "BadInput", "CameraPublisher", "Chunk", "ControlClient", "LmoeError",
     "LmoePolicy", "LoadRecord", "NoServer", "Peer", "PolicyClient", "Published", "Rejected",
-    "ServerGone", "ServerStatus", "SwapResult", "Timeout", "wire",
+    "Rtc", "RtcResult", "ServerGone", "ServerStatus", "SwapResult", "Timeout", "wire",
 ]
 __version__ = "0.1.0"

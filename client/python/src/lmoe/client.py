@@ -9,6 +9,7 @@ its timeout raises `Timeout`; a server killed while a request waits is noticed w
 from __future__ import annotations
 
 import ctypes
+import dataclasses
 import os
 import time
 from dataclasses import dataclass, field
@@ -79,10 +80,45 @@ class Chunk:
     stamps: Dict[str, int]
     #: CLOCK_MONOTONIC ns when this client took the response.
     received_ns: int
+    #: What the server inpainted, for a request sent with `rtc=`; None for a plain one.
+    rtc: Optional["RtcResult"] = None
 
     @property
     def ok(self) -> bool:
         return self.status == "ok"
+
+
+@dataclass(frozen=True)
+class Rtc:
+    """Real-time chunking's inputs: the request goes to NS/act_rtc instead of NS/act.
+
+    `prefix`: the previous chunk's rows not yet executed, [rows, action_dim] in robot units;
+    `delay`: how many of them run before the new chunk can arrive (held exactly);
+    `execution_horizon`: rows a chunk runs before the next request (None: the whole prefix
+    overlaps); `action_period` (s) with `prefix_start_ns` (CLOCK_MONOTONIC ns of the tick the
+    prefix's row 0 is meant for) let the server place the prefix by the ticks between the
+    frame's capture and that tick; without them it starts at the chunk's row 0.
+    """
+
+    prefix: np.ndarray
+    delay: int
+    execution_horizon: Optional[int] = None
+    action_period: Optional[float] = None
+    prefix_start_ns: Optional[int] = None
+
+
+@dataclass(frozen=True)
+class RtcResult:
+    """What the server did with an `Rtc` request (`lmoe::RtcInfo`)."""
+
+    #: The action period the rows are meant for (ns; the request's), 0: not said.
+    action_period_ns: int
+    #: The chunk's row of the prefix's row 0; rows before it are free.
+    offset: int
+    #: Rows held to the prefix, from `offset`.
+    delay: int
+    #: Prefix rows used (held or blended), from `offset`.
+    prefix_rows: int
 
 
 @dataclass(frozen=True)
@@ -230,9 +266,11 @@ class PolicyClient:
     def __init__(self, namespace: str = "lmoe", *, peer: Optional[Peer] = None):
         self.peer = peer or Peer(namespace, "robot")
         self._conn = None
+        self._rtc_conn = None
         self._next_id = time.monotonic_ns()
         self._pending: Dict[int, object] = {}
         self._sent: Dict[int, float] = {}
+        self._rtc_ids: set = set()
 
     def _connect(self):
         if self._conn is None:
@@ -243,17 +281,29 @@ class PolicyClient:
             self._conn = (service, client, _Wakeups(p, "act"))
         return self._conn
 
+    def _connect_rtc(self):
+        """NS/act_rtc, opened on the first real-time chunking request."""
+        _, _, wakeups = self._connect()
+        if self._rtc_conn is None:
+            p = self.peer
+            service = p._open("act_rtc", lambda: p.service("act_rtc")
+                              .request_response(w.ActRequestRtc, w.ActionChunkRtc).open())
+            self._rtc_conn = (service, service.client_builder().create())
+        return self._rtc_conn[1], wakeups
+
     @property
     def outstanding(self) -> int:
         """Requests sent and not yet answered, timed out or failed."""
         return len(self._pending)
 
     def send(self, proprio: Sequence[float], instruction: str, *, noise_seed: Optional[int] = None,
-             min_frame_sequence: Optional[int] = None, max_frame_age: Optional[float] = None) -> int:
+             min_frame_sequence: Optional[int] = None, max_frame_age: Optional[float] = None,
+             rtc: Optional[Rtc] = None) -> int:
         """Send a request without waiting; returns its id.
 
         `min_frame_sequence`: use a frame at least this new (waiting for it); default: the
         latest. `max_frame_age` (s): refuse older frames; default: the server's bound.
+        `rtc`: real-time chunking's prefix (see `Rtc`); the chunk's `rtc` says what was held.
         """
         req = w.ActRequest()
         req.protocol = w.PROTOCOL_VERSION
@@ -275,7 +325,39 @@ class PolicyClient:
         if noise_seed is not None:
             req.has_noise_seed = 1
             req.noise_seed = int(noise_seed) & 0xFFFF_FFFF_FFFF_FFFF
-        return self.send_raw(req)
+        if rtc is None:
+            return self.send_raw(req)
+        full = w.ActRequestRtc()
+        full.request = req
+        prefix = np.ascontiguousarray(rtc.prefix, dtype=np.float32)
+        if prefix.ndim != 2:
+            raise BadInput(f"rtc prefix: rows of action values ([rows, dim]), not shape {prefix.shape}")
+        rows, dim = prefix.shape
+        if dim > w.MAX_ACTION_DIM or rows > w.MAX_HORIZON:
+            raise BadInput(f"rtc prefix: {rows} rows of {dim}; at most {w.MAX_HORIZON} rows of "
+                           f"{w.MAX_ACTION_DIM} fit a request")
+        if not 0 <= rtc.delay <= rows:
+            raise BadInput(f"rtc delay: {rtc.delay} is not within the prefix's {rows} rows")
+        horizon = rtc.execution_horizon or 0
+        if not 0 <= horizon <= w.MAX_HORIZON:
+            raise BadInput(f"rtc execution_horizon: {horizon}, at most {w.MAX_HORIZON}")
+        ctypes.memmove(full.prefix, prefix.ctypes.data, prefix.nbytes)
+        full.prefix_rows, full.prefix_dim = rows, dim
+        full.delay, full.execution_horizon = rtc.delay, horizon
+        full.action_period_ns = int(rtc.action_period * 1e9) if rtc.action_period else 0
+        full.prefix_start_ns = int(rtc.prefix_start_ns or 0)
+        return self.send_raw_rtc(full)
+
+    def send_raw_rtc(self, req: w.ActRequestRtc) -> int:
+        """Send a real-time chunking request as given (ids and stamps as `send_raw`)."""
+        client, wakeups = self._connect_rtc()
+        if req.request.request_id == 0:
+            self._next_id += 1
+            req.request.request_id = self._next_id
+        req.request.sent_ns = w.monotonic_ns()
+        rid = self._sent_on(client.send_copy(req), req.request.request_id, wakeups)
+        self._rtc_ids.add(rid)
+        return rid
 
     def send_raw(self, req: w.ActRequest) -> int:
         """Send a request as given (a `request_id` of 0 is replaced; `sent_ns` is stamped)."""
@@ -284,15 +366,30 @@ class PolicyClient:
             self._next_id += 1
             req.request_id = self._next_id
         req.sent_ns = w.monotonic_ns()
-        pending = client.send_copy(req)
+        return self._sent_on(client.send_copy(req), req.request_id, wakeups)
+
+    def _sent_on(self, pending, request_id: int, wakeups: _Wakeups) -> int:
         if pending.number_of_server_connections == 0:
             self.peer.cleanup_dead_nodes(force=True)
             raise NoServer(f"act request: no policy server is running in namespace "
                            f"'{self.peer.namespace}'")
         wakeups.wake_server(w.WAKE_ACT)
-        self._pending[req.request_id] = pending
-        self._sent[req.request_id] = time.monotonic()
-        return req.request_id
+        self._pending[request_id] = pending
+        self._sent[request_id] = time.monotonic()
+        return request_id
+
+    def _taken(self, request_id: int, resp) -> Chunk:
+        c = resp.payload().contents
+        if request_id in self._rtc_ids:
+            r = c.rtc
+            chunk = _chunk(c.chunk)
+            if r.delay > r.prefix_rows or (chunk.ok and r.offset + r.prefix_rows > chunk.actions.shape[0]):
+                raise LmoeError(f"rtc info breaks the wire contract: {r.delay} held of {r.prefix_rows} "
+                                f"rows from row {r.offset}")
+            info = RtcResult(action_period_ns=r.action_period_ns, offset=r.offset, delay=r.delay,
+                             prefix_rows=r.prefix_rows)
+            return dataclasses.replace(chunk, rtc=info)
+        return _chunk(c)
 
     def poll(self, request_id: int, deadline: Optional[float] = None) -> Optional[Chunk]:
         """The answer to `request_id` if it has arrived, else None; never blocks.
@@ -307,8 +404,9 @@ class PolicyClient:
         connected = pending.is_connected
         resp = pending.receive()
         if resp is not None:
+            out = self._taken(request_id, resp)
             self._forget(request_id)
-            return _chunk(resp.payload().contents)
+            return out
         if not connected:
             self._forget(request_id)
             raise ServerGone(f"act request: the policy server in namespace '{self.peer.namespace}' "
@@ -330,9 +428,9 @@ class PolicyClient:
         _, _, wakeups = self._connect()
         try:
             resp = _wait(self.peer, wakeups, pending, f"act request {request_id}", timeout)
+            return self._taken(request_id, resp)
         finally:
             self._forget(request_id)
-        return _chunk(resp.payload().contents)
 
     def cancel(self, request_id: int) -> None:
         """Stop waiting for `request_id` (its answer, if any, is dropped)."""
@@ -341,6 +439,7 @@ class PolicyClient:
     def _forget(self, request_id: int) -> None:
         self._pending.pop(request_id, None)
         self._sent.pop(request_id, None)
+        self._rtc_ids.discard(request_id)
 
     def act(self, proprio: Sequence[float], instruction: str, *, timeout: float = 5.0,
             check: bool = True, **kw) -> Chunk:
