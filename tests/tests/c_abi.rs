@@ -118,10 +118,39 @@ fn c_bad_input_gets_error_codes_never_a_crash() {
             "loan larger than the buffer: LMOE_ERR_TOO_LARGE",
             "send instruction not UTF-8: LMOE_ERR_NOT_UTF8",
             "server's answer: status bad_proprio",
+            "send_rtc delay over the prefix: LMOE_ERR_INVALID_ARGUMENT",
+            "ok rtc held 2 rows from row 0 of 4",
         ] {
             assert!(text.contains(case), "{program}: missing case '{case}':\n{text}");
         }
     }
+}
+
+/// The C robot with `--rtc` against a server slowed to several ticks a chunk: every chunk
+/// after the first holds `d` rows (the last chunk's), equal to the rows it sent.
+#[test]
+fn c_robot_with_rtc_gets_its_sent_rows_held() {
+    let tmp = TempDir::new("c-rtc");
+    let logs = tmp.path();
+    let ns = unique_namespace("crtc");
+    let _server = tiny_server(&ns, &["--max-frame-age", "60000ms", "--test-step-delay", "10ms"], logs);
+    let (raw, w, h) = raw_frame(logs);
+    let (w, h) = (w.to_string(), h.to_string());
+    let cam_args = ["--namespace", &ns, "--raw", raw.to_str().unwrap(), "--width", &w, "--height", &h, "--fps", "20"];
+    let _camera = c_program("camera", "camera", &cam_args, logs);
+    let args = ["--namespace", &ns, "--instruction", INSTRUCTION, "--proprio", PROPRIO, "--period-ms", "10"];
+    let mut robot = c_program("robot", "robot", &[&args[..], &["--chunks", "8", "--rtc"]].concat(), logs);
+    wait_exit(&mut robot, Duration::from_secs(120), logs);
+    let rows = lines(logs, "robot");
+    let ok: Vec<_> = rows.iter().filter(|r| r["status"] == "ok").collect();
+    assert_eq!(ok.len(), 8, "{rows:?}");
+    let held: Vec<_> = ok.iter().filter(|r| r["rtc_delay"].as_u64().is_some_and(|d| d > 0)).collect();
+    assert!(held.len() >= 5, "chunks after the first carry their delay's rows: {ok:?}");
+    for r in &held {
+        assert!(r["held_max_diff"].as_f64().unwrap() < 1e-4, "held rows differ from those sent: {r}");
+        assert_eq!(r["rtc_offset"], 0, "{r}");
+    }
+    assert_eq!(rows.last().unwrap()["inpainted"].as_u64(), Some(held.len() as u64));
 }
 
 fn alive(p: &mut Proc) -> bool {

@@ -119,6 +119,48 @@ int main(int argc, char **argv) {
   expect("request valid", lmoe_policy_request(pol, &req, T, &chunk), LMOE_OK);
   expect_status("  server's answer", chunk.status, LMOE_STATUS_OK);
 
+  /* Real-time chunking: refused before sending, refused by the server, then held rows. */
+  lmoe_rtc_info info;
+  expect("last_rtc after a plain chunk", lmoe_policy_last_rtc(pol, &info), LMOE_NOT_YET);
+  expect("last_rtc info NULL", lmoe_policy_last_rtc(pol, NULL), LMOE_ERR_NULL_POINTER);
+  float prefix[4 * 7];
+  for (int i = 0; i < 4 * 7; i++) prefix[i] = 0.05f * (float)(i % 7) - 0.1f;
+  lmoe_rtc rtc;
+  memset(&rtc, 0, sizeof rtc);
+  rtc.prefix = prefix;
+  rtc.prefix_rows = 4;
+  rtc.prefix_dim = 7;
+  rtc.delay = 5;
+  expect("send_rtc rtc NULL", lmoe_policy_send_rtc(pol, &req, NULL, NULL), LMOE_ERR_NULL_POINTER);
+  expect("send_rtc delay over the prefix", lmoe_policy_send_rtc(pol, &req, &rtc, NULL), LMOE_ERR_INVALID_ARGUMENT);
+  rtc.delay = 2;
+  rtc.prefix_dim = LMOE_MAX_ACTION_DIM + 1;
+  expect("send_rtc prefix too wide", lmoe_policy_send_rtc(pol, &req, &rtc, NULL), LMOE_ERR_INVALID_ARGUMENT);
+  rtc.prefix_dim = 7;
+  rtc.prefix = NULL;
+  expect("send_rtc prefix NULL with rows", lmoe_policy_send_rtc(pol, &req, &rtc, NULL), LMOE_ERR_NULL_POINTER);
+  rtc.prefix = prefix;
+  prefix[3] = NAN;
+  expect("send_rtc NaN prefix", lmoe_policy_send_rtc(pol, &req, &rtc, NULL), LMOE_ERR_INVALID_ARGUMENT);
+  prefix[3] = 0;
+  rtc.prefix_dim = 5; /* whole rows, but not the server's action_dim */
+  expect("send_rtc wrong width", lmoe_policy_send_rtc(pol, &req, &rtc, NULL), LMOE_OK);
+  expect("wait for it", lmoe_policy_wait(pol, T, T, &chunk), LMOE_OK);
+  expect_status("  server's answer", chunk.status, LMOE_STATUS_BAD_REQUEST);
+  printf("  message: %s\n", chunk.error);
+  rtc.prefix_dim = 7;
+  expect("send_rtc valid", lmoe_policy_send_rtc(pol, &req, &rtc, NULL), LMOE_OK);
+  expect("wait for it", lmoe_policy_wait(pol, T, T, &chunk), LMOE_OK);
+  expect_status("  server's answer", chunk.status, LMOE_STATUS_OK);
+  expect("last_rtc after an RTC chunk", lmoe_policy_last_rtc(pol, &info), LMOE_OK);
+  double held = 0;
+  for (int i = 0; i < 2 * 7; i++) held = fmax(held, fabs((double)chunk.actions[i] - prefix[i]));
+  printf("%s rtc held %u rows from row %u of %u, max diff %g\n", info.delay == 2 && info.offset == 0 && held < 1e-4 ?
+         "ok" : "FAIL", info.delay, info.offset, info.prefix_rows, held);
+  if (info.delay != 2 || info.offset != 0 || info.prefix_rows != 4 || held >= 1e-4) failures++;
+  expect("request valid again", lmoe_policy_request(pol, &req, T, &chunk), LMOE_OK);
+  expect("last_rtc after a plain chunk again", lmoe_policy_last_rtc(pol, &info), LMOE_NOT_YET);
+
   /* Control. */
   lmoe_server_status st;
   lmoe_swap_result sw;

@@ -3,13 +3,18 @@
  * ticks that passed during inference.
  *
  *   robot --namespace NS --instruction TEXT [--proprio a,b,...] [--period-ms P]
- *         [--chunks N] [--seed S] [--deadline-ms D] [--request-at R]
+ *         [--chunks N] [--seed S] [--deadline-ms D] [--request-at R] [--rtc]
  *
  * Alignment (the real-time issue's rule): a chunk's row 0 belongs to the tick at which its
  * request was sent. The loop counts the ticks actually consumed until the chunk arrives
  * (d) and starts executing at row d; a chunk that arrives after its last row (d >= horizon)
  * is dropped and counted. A new request goes out when at most R rows are left (default:
  * half of n_action_steps), so the next chunk is usually there before the queue runs dry.
+ *
+ * --rtc: real-time chunking. Each request carries the live chunk's rows not yet executed
+ * (row 0 is this tick's) and the last chunk's d as the delay; the server holds that many
+ * rows of the new chunk to them, so the arm runs the same rows whichever chunk it is on.
+ * Each OK line then says what was held and how far the held rows are from those sent.
  *
  * Every answer is one JSON line on stdout: OK chunks with all their rows (so a test can
  * compare them with `lmoe infer`), refusals with the server's status, and transport errors
@@ -53,8 +58,10 @@ int main(int argc, char **argv) {
   double period_ms = 20.0;
   long want_chunks = 0, request_at = -1;
   uint64_t seed = 0, deadline_ms = 2000;
-  int has_seed = 0;
-  for (int i = 1; i + 1 < argc; i += 2) {
+  int has_seed = 0, rtc = 0;
+  for (int i = 1; i < argc; i += 2) {
+    if (!strcmp(argv[i], "--rtc")) { rtc = 1; i--; continue; }
+    if (i + 1 >= argc) { fprintf(stderr, "robot: %s needs a value\n", argv[i]); return 2; }
     if (!strcmp(argv[i], "--namespace")) ns = argv[i + 1];
     else if (!strcmp(argv[i], "--instruction")) instruction = argv[i + 1];
     else if (!strcmp(argv[i], "--proprio")) proprio_text = argv[i + 1];
@@ -101,6 +108,9 @@ int main(int argc, char **argv) {
   req.instruction_len = strlen(instruction);
 
   static lmoe_chunk chunk, live; /* 4 KB of actions each: not on the stack */
+  static float sent_prefix[LMOE_MAX_ACTIONS]; /* the prefix of the outstanding RTC request */
+  lmoe_rtc_info held;
+  long last_d = 0, inpainted = 0;
   long tick = 0, request_tick = -1, row = 0, rows = 0, ok = 0, dropped = 0, refused = 0, errors = 0;
   long executed = 0, idle_ticks = 0, next_try = 0;
   uint64_t n_sent = 0, period = (uint64_t)(period_ms * 1e6), start = lmoe_monotonic_ns();
@@ -122,10 +132,26 @@ int main(int argc, char **argv) {
         printf("{\"request_id\":%llu,\"status\":\"dropped\",\"d\":%ld}\n", (unsigned long long)chunk.request_id, d);
       } else {
         ok++;
+        if (lmoe_policy_last_rtc(policy, &held) == LMOE_OK) {
+          /* The held rows against the prefix sent: equal up to the normaliser's rounding. */
+          double diff = 0;
+          for (uint32_t r = 0; r < held.delay; r++)
+            for (uint32_t j = 0; j < chunk.action_dim; j++) {
+              double e = chunk.actions[(held.offset + r) * chunk.action_dim + j] - sent_prefix[r * chunk.action_dim + j];
+              if (e < 0) e = -e;
+              if (e > diff) diff = e;
+            }
+          inpainted += held.delay > 0;
+          printf("{\"rtc_offset\":%u,\"rtc_delay\":%u,\"rtc_prefix_rows\":%u,\"held_max_diff\":%.9g,", held.offset,
+                 held.delay, held.prefix_rows, diff);
+        } else {
+          printf("{");
+        }
         live = chunk;
         row = d;
         rows = chunk.horizon;
-        printf("{\"request_id\":%llu,\"status\":\"ok\",\"seed\":%llu,\"frame_sequence\":%llu,"
+        last_d = d;
+        printf("\"request_id\":%llu,\"status\":\"ok\",\"seed\":%llu,\"frame_sequence\":%llu,"
                "\"checkpoint_version\":%llu,\"d\":%ld,\"latency_us\":%llu,\"actions\":[",
                (unsigned long long)chunk.request_id, (unsigned long long)(seed + n_sent - 1),
                (unsigned long long)chunk.frame_sequence, (unsigned long long)chunk.checkpoint_version, d,
@@ -149,7 +175,19 @@ int main(int argc, char **argv) {
     if (request_tick < 0 && rows - row <= request_at && tick >= next_try) {
       req.has_noise_seed = (uint32_t)has_seed;
       req.noise_seed = seed + n_sent;
-      c = lmoe_policy_send(policy, &req, NULL);
+      if (rtc && row < rows) {
+        lmoe_rtc pre;
+        memset(&pre, 0, sizeof pre);
+        pre.prefix_dim = live.action_dim;
+        pre.prefix_rows = (size_t)(rows - row);
+        memcpy(sent_prefix, &live.actions[row * live.action_dim], pre.prefix_rows * pre.prefix_dim * sizeof(float));
+        pre.prefix = sent_prefix;
+        pre.delay = (uint32_t)(last_d < (long)pre.prefix_rows ? last_d : (long)pre.prefix_rows);
+        pre.action_period_ns = period;
+        c = lmoe_policy_send_rtc(policy, &req, &pre, NULL);
+      } else {
+        c = lmoe_policy_send(policy, &req, NULL);
+      }
       if (c == LMOE_OK) {
         request_tick = tick;
         n_sent++;
@@ -170,7 +208,8 @@ int main(int argc, char **argv) {
     tick++;
   }
   printf("{\"summary\":true,\"ok\":%ld,\"dropped\":%ld,\"refused\":%ld,\"errors\":%ld,\"executed\":%ld,"
-         "\"idle_ticks\":%ld,\"ticks\":%ld}\n", ok, dropped, refused, errors, executed, idle_ticks, tick);
+         "\"idle_ticks\":%ld,\"ticks\":%ld,\"inpainted\":%ld}\n", ok, dropped, refused, errors, executed, idle_ticks,
+         tick, inpainted);
   lmoe_policy_free(policy);
   lmoe_control_free(control);
   return 0;

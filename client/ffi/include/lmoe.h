@@ -29,12 +29,22 @@
 /**
  * The version of this C ABI; it changes when a declaration in `lmoe.h` does.
  */
-#define LMOE_ABI_VERSION 1
+#define LMOE_ABI_VERSION 2
 
 /**
  * Largest `horizon * action_dim` of a chunk.
  */
 #define LMOE_MAX_ACTIONS 1024
+
+/**
+ * Most rows of a chunk, and of a real-time chunking prefix.
+ */
+#define LMOE_MAX_HORIZON 64
+
+/**
+ * Most values per action row.
+ */
+#define LMOE_MAX_ACTION_DIM 16
 
 /**
  * Largest proprioception vector a request carries.
@@ -211,6 +221,64 @@ typedef struct lmoe_chunk {
    */
   char error[LMOE_TEXT];
 } lmoe_chunk;
+
+/**
+ * Real-time chunking's inputs for [`lmoe_policy_send_rtc`]: the request goes to the
+ * server's `NS/act_rtc` service, which holds the first `delay` rows of the new chunk to the
+ * prefix, blends the overlap and leaves the rest free.
+ */
+typedef struct lmoe_rtc {
+  /**
+   * `prefix_rows` rows of `prefix_dim` values (the server's `action_dim`), row-major, robot
+   * units: the previous chunk's rows not yet executed, row 0 meant for the tick of this
+   * request's observation (or for `prefix_start_ns`).
+   */
+  const float *prefix;
+  size_t prefix_rows;
+  size_t prefix_dim;
+  /**
+   * `d`: rows of the prefix that run before the new chunk can arrive (held exactly); at
+   * most `prefix_rows`.
+   */
+  uint32_t delay;
+  /**
+   * `s`: rows a chunk runs before the next request; the overlap is at most `horizon - s`
+   * rows. 0: the whole prefix.
+   */
+  uint32_t execution_horizon;
+  /**
+   * The control period (ns per row), echoed in [`lmoe_rtc_info`]; 0: not said.
+   */
+  uint64_t action_period_ns;
+  /**
+   * CLOCK_MONOTONIC ns of the tick the prefix's row 0 is meant for; with the period, the
+   * server places the prefix by the ticks between the frame's capture and it. 0: row 0 of
+   * the prefix is row 0 of the chunk.
+   */
+  uint64_t prefix_start_ns;
+} lmoe_rtc;
+
+/**
+ * What the server inpainted for a real-time chunking request (`lmoe_wire.h`'s `RtcInfo`).
+ */
+typedef struct lmoe_rtc_info {
+  /**
+   * The action period the rows are meant for (the request's), 0: not said.
+   */
+  uint64_t action_period_ns;
+  /**
+   * The chunk's row of the prefix's row 0; rows before it are free.
+   */
+  uint32_t offset;
+  /**
+   * Rows held to the prefix, from `offset`.
+   */
+  uint32_t delay;
+  /**
+   * Rows of the prefix used (held or blended), from `offset`.
+   */
+  uint32_t prefix_rows;
+} lmoe_rtc_info;
 
 /**
  * The server's status.
@@ -475,6 +543,30 @@ lmoe_code lmoe_policy_request(struct lmoe_policy *policy,
                               const struct lmoe_request *req,
                               uint64_t timeout_ns,
                               struct lmoe_chunk *chunk);
+
+/**
+ * [`lmoe_policy_send`] with real-time chunking's prefix: the answer, collected with
+ * [`lmoe_policy_poll`] or [`lmoe_policy_wait`] as any other, has its held rows equal to the
+ * prefix's; [`lmoe_policy_last_rtc`] then says where they are.
+ *
+ * # Safety
+ * `policy` is an open client; `req` as [`lmoe_request`] says; `rtc` as [`lmoe_rtc`] says;
+ * `request_id` is NULL or valid for a write.
+ */
+lmoe_code lmoe_policy_send_rtc(struct lmoe_policy *policy,
+                               const struct lmoe_request *req,
+                               const struct lmoe_rtc *rtc,
+                               uint64_t *request_id);
+
+/**
+ * What the server inpainted for the chunk that the last successful poll, wait or request on
+ * this client delivered: `LMOE_OK` and `*info` filled when it answered a real-time chunking
+ * request, `LMOE_NOT_YET` when it answered a plain one (or none was delivered yet).
+ *
+ * # Safety
+ * `policy` is an open client; `info` is valid for a write.
+ */
+lmoe_code lmoe_policy_last_rtc(const struct lmoe_policy *policy, struct lmoe_rtc_info *info);
 
 /**
  * Requests sent and not yet answered or timed out (0 for NULL).

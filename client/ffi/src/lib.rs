@@ -30,10 +30,14 @@ use lmoe_client::{
 use lmoe_schema::{FrameSelector, PixelFormat, Status};
 
 /// The version of this C ABI; it changes when a declaration in `lmoe.h` does.
-pub const LMOE_ABI_VERSION: u32 = 1;
+pub const LMOE_ABI_VERSION: u32 = 2;
 
 /// Largest `horizon * action_dim` of a chunk.
 pub const LMOE_MAX_ACTIONS: usize = 1024;
+/// Most rows of a chunk, and of a real-time chunking prefix.
+pub const LMOE_MAX_HORIZON: usize = 64;
+/// Most values per action row.
+pub const LMOE_MAX_ACTION_DIM: usize = 16;
 /// Largest proprioception vector a request carries.
 pub const LMOE_MAX_PROPRIO: usize = 32;
 /// Largest instruction in bytes (UTF-8).
@@ -43,6 +47,8 @@ pub const LMOE_TEXT: usize = 257;
 
 const _: () = {
     assert!(LMOE_MAX_ACTIONS == lmoe_schema::MAX_ACTIONS);
+    assert!(LMOE_MAX_HORIZON == lmoe_schema::MAX_HORIZON);
+    assert!(LMOE_MAX_ACTION_DIM == lmoe_schema::MAX_ACTION_DIM);
     assert!(LMOE_MAX_PROPRIO == lmoe_schema::MAX_PROPRIO);
     assert!(LMOE_MAX_INSTRUCTION == lmoe_schema::MAX_INSTRUCTION);
     assert!(LMOE_TEXT > lmoe_schema::MAX_ERROR && LMOE_TEXT > lmoe_schema::MAX_RECORD_TEXT);
@@ -530,6 +536,8 @@ unsafe fn free_box<T>(p: *mut T) {
 /// A robot's client of the policy server (opaque).
 pub struct lmoe_policy {
     inner: WithPeer<PolicyClient<'static>>,
+    /// What the server inpainted for the chunk last delivered (`None`: a plain request's).
+    last_rtc: Option<lmoe_rtc_info>,
 }
 
 /// A request for an action chunk.
@@ -634,7 +642,7 @@ pub unsafe extern "C" fn lmoe_policy_open(ns: *const c_char, out_policy: *mut *m
     unsafe {
         open_into(out_policy, "out_policy", || {
             let inner = WithPeer::open(c_str(ns, "ns")?, "c-robot", PolicyClient::new)?;
-            Ok(lmoe_policy { inner })
+            Ok(lmoe_policy { inner, last_rtc: None })
         })
     }
 }
@@ -697,10 +705,11 @@ pub unsafe extern "C" fn lmoe_policy_send(
     })
 }
 
-fn deliver(reply: Option<Reply>, out_chunk: &mut MaybeUninit<lmoe_chunk>) -> lmoe_code {
+fn deliver(p: &mut lmoe_policy, reply: Option<Reply>, out_chunk: &mut MaybeUninit<lmoe_chunk>) -> lmoe_code {
     match reply {
         Some(r) => {
             out_chunk.write(chunk_of(&r));
+            p.last_rtc = r.rtc.map(rtc_info_of);
             LMOE_OK
         }
         None => LMOE_NOT_YET,
@@ -723,7 +732,8 @@ pub unsafe extern "C" fn lmoe_policy_poll(
         // SAFETY: the caller's contract.
         let p = unsafe { handle(policy, "policy") }?;
         let chunk = unsafe { out(chunk, "chunk") }?;
-        Ok(deliver(p.inner.client.poll(duration_ns(deadline_ns))?, chunk))
+        let reply = p.inner.client.poll(duration_ns(deadline_ns))?;
+        Ok(deliver(p, reply, chunk))
     })
 }
 
@@ -743,7 +753,8 @@ pub unsafe extern "C" fn lmoe_policy_wait(
         // SAFETY: the caller's contract.
         let p = unsafe { handle(policy, "policy") }?;
         let chunk = unsafe { out(chunk, "chunk") }?;
-        Ok(deliver(p.inner.client.wait(duration_ns(timeout_ns), duration_ns(deadline_ns))?, chunk))
+        let reply = p.inner.client.wait(duration_ns(timeout_ns), duration_ns(deadline_ns))?;
+        Ok(deliver(p, reply, chunk))
     })
 }
 
@@ -765,8 +776,136 @@ pub unsafe extern "C" fn lmoe_policy_request(
         let chunk = unsafe { out(chunk, "chunk") }?;
         let (q, _) = unsafe { query(req) }?;
         let r = p.inner.client.request(&q, duration_ns(timeout_ns))?;
-        chunk.write(chunk_of(&r));
+        Ok(deliver(p, Some(r), chunk))
+    })
+}
+
+/// Real-time chunking's inputs for [`lmoe_policy_send_rtc`]: the request goes to the
+/// server's `NS/act_rtc` service, which holds the first `delay` rows of the new chunk to the
+/// prefix, blends the overlap and leaves the rest free.
+#[repr(C)]
+#[derive(Debug, Clone, Copy)]
+pub struct lmoe_rtc {
+    /// `prefix_rows` rows of `prefix_dim` values (the server's `action_dim`), row-major, robot
+    /// units: the previous chunk's rows not yet executed, row 0 meant for the tick of this
+    /// request's observation (or for `prefix_start_ns`).
+    pub prefix: *const f32,
+    pub prefix_rows: usize,
+    pub prefix_dim: usize,
+    /// `d`: rows of the prefix that run before the new chunk can arrive (held exactly); at
+    /// most `prefix_rows`.
+    pub delay: u32,
+    /// `s`: rows a chunk runs before the next request; the overlap is at most `horizon - s`
+    /// rows. 0: the whole prefix.
+    pub execution_horizon: u32,
+    /// The control period (ns per row), echoed in [`lmoe_rtc_info`]; 0: not said.
+    pub action_period_ns: u64,
+    /// CLOCK_MONOTONIC ns of the tick the prefix's row 0 is meant for; with the period, the
+    /// server places the prefix by the ticks between the frame's capture and it. 0: row 0 of
+    /// the prefix is row 0 of the chunk.
+    pub prefix_start_ns: u64,
+}
+
+/// What the server inpainted for a real-time chunking request (`lmoe_wire.h`'s `RtcInfo`).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default)]
+pub struct lmoe_rtc_info {
+    /// The action period the rows are meant for (the request's), 0: not said.
+    pub action_period_ns: u64,
+    /// The chunk's row of the prefix's row 0; rows before it are free.
+    pub offset: u32,
+    /// Rows held to the prefix, from `offset`.
+    pub delay: u32,
+    /// Rows of the prefix used (held or blended), from `offset`.
+    pub prefix_rows: u32,
+}
+
+fn rtc_info_of(r: lmoe_schema::RtcInfo) -> lmoe_rtc_info {
+    lmoe_rtc_info { action_period_ns: r.action_period_ns, offset: r.offset, delay: r.delay, prefix_rows: r.prefix_rows }
+}
+
+/// # Safety
+/// `rtc` is valid for a read and its prefix for `prefix_rows * prefix_dim` values.
+unsafe fn rtc_query<'a>(rtc: *const lmoe_rtc) -> Result<lmoe_client::RtcQuery<'a>, Fail> {
+    // SAFETY: the caller's contract.
+    let r = unsafe { rtc.as_ref() }.ok_or_else(|| null("rtc"))?;
+    let invalid = |m: String| Fail::new(LMOE_ERR_INVALID_ARGUMENT, m);
+    if r.prefix_dim > LMOE_MAX_ACTION_DIM || r.prefix_rows > LMOE_MAX_HORIZON {
+        return Err(invalid(format!(
+            "rtc prefix: {} rows of {}; at most {LMOE_MAX_HORIZON} rows of {LMOE_MAX_ACTION_DIM} fit a request",
+            r.prefix_rows, r.prefix_dim
+        )));
+    }
+    if r.prefix_rows > 0 && r.prefix_dim == 0 {
+        return Err(invalid(format!("rtc prefix_dim is 0 with {} rows", r.prefix_rows)));
+    }
+    if r.delay as usize > r.prefix_rows {
+        return Err(invalid(format!("rtc delay {} is over the prefix's {} rows", r.delay, r.prefix_rows)));
+    }
+    if r.execution_horizon as usize > LMOE_MAX_HORIZON {
+        return Err(invalid(format!("rtc execution_horizon {} is over {LMOE_MAX_HORIZON}", r.execution_horizon)));
+    }
+    let prefix = unsafe { slice(r.prefix, r.prefix_rows * r.prefix_dim, "rtc.prefix") }?;
+    if let Some(i) = prefix.iter().position(|v| !v.is_finite()) {
+        return Err(invalid(format!("rtc prefix[{i}] is {}", prefix[i])));
+    }
+    Ok(lmoe_client::RtcQuery {
+        prefix,
+        prefix_dim: r.prefix_dim,
+        delay: r.delay as usize,
+        execution_horizon: (r.execution_horizon != 0).then_some(r.execution_horizon as usize),
+        action_period: (r.action_period_ns != 0).then(|| duration_ns(r.action_period_ns)),
+        prefix_start_ns: (r.prefix_start_ns != 0).then_some(r.prefix_start_ns),
+    })
+}
+
+/// [`lmoe_policy_send`] with real-time chunking's prefix: the answer, collected with
+/// [`lmoe_policy_poll`] or [`lmoe_policy_wait`] as any other, has its held rows equal to the
+/// prefix's; [`lmoe_policy_last_rtc`] then says where they are.
+///
+/// # Safety
+/// `policy` is an open client; `req` as [`lmoe_request`] says; `rtc` as [`lmoe_rtc`] says;
+/// `request_id` is NULL or valid for a write.
+#[no_mangle]
+pub unsafe extern "C" fn lmoe_policy_send_rtc(
+    policy: *mut lmoe_policy,
+    req: *const lmoe_request,
+    rtc: *const lmoe_rtc,
+    request_id: *mut u64,
+) -> lmoe_code {
+    guard(|| {
+        // SAFETY: the caller's contract.
+        let p = unsafe { handle(policy, "policy") }?;
+        let (mut q, _) = unsafe { query(req) }?;
+        q.rtc = Some(unsafe { rtc_query(rtc) }?);
+        let id = p.inner.client.send(&q)?;
+        // SAFETY: the caller's contract; NULL means "not wanted".
+        if let Some(o) = unsafe { request_id.as_mut() } {
+            *o = id;
+        }
         Ok(LMOE_OK)
+    })
+}
+
+/// What the server inpainted for the chunk that the last successful poll, wait or request on
+/// this client delivered: `LMOE_OK` and `*info` filled when it answered a real-time chunking
+/// request, `LMOE_NOT_YET` when it answered a plain one (or none was delivered yet).
+///
+/// # Safety
+/// `policy` is an open client; `info` is valid for a write.
+#[no_mangle]
+pub unsafe extern "C" fn lmoe_policy_last_rtc(policy: *const lmoe_policy, info: *mut lmoe_rtc_info) -> lmoe_code {
+    guard(|| {
+        // SAFETY: the caller's contract.
+        let p = unsafe { policy.as_ref() }.ok_or_else(|| null("policy"))?;
+        let info = unsafe { out(info, "info") }?;
+        Ok(match p.last_rtc {
+            Some(r) => {
+                info.write(r);
+                LMOE_OK
+            }
+            None => LMOE_NOT_YET,
+        })
     })
 }
 
