@@ -1,6 +1,7 @@
 //! `lmoe-bench rtc`: the simulated benchmark with an injected inference delay of D control
 //! ticks, for each way the robot can run chunks (issue 15): lmoe's old unaligned execution,
-//! aligned execution with each aggregation, and real-time chunking. Per (mode, delay):
+//! aligned execution with each aggregation, and real-time chunking in its two forms
+//! (gradient-free inpainting, and guidance at two clips). Per (mode, delay):
 //! success with its Wilson interval, and the jump at chunk boundaries against the median
 //! step within a chunk. Every cell runs the same scenes and noise seeds (`lmoe sim eval`,
 //! in process; the delay is counted in ticks, so the numbers do not depend on this CPU).
@@ -40,15 +41,22 @@ pub struct RtcArgs {
     pub served: bool,
 }
 
-/// The modes compared, with their `lmoe sim eval` flags.
-const MODES: [(&str, &[&str]); 6] = [
+/// The modes compared, with their `lmoe sim eval` flags. The guidance rows run in process
+/// only (the server answers `NS/act_rtc` with the gradient-free form).
+const MODES: [(&str, &[&str]); 8] = [
     ("unaligned (before)", &["--no-align"]),
     ("aligned, latest", &[]),
     ("aligned, average", &["--aggregate", "average"]),
     ("aligned, weighted:0.7", &["--aggregate", "weighted:0.7"]),
     ("aligned, conservative", &["--aggregate", "conservative"]),
     ("RTC", &["--rtc"]),
+    ("RTC guidance, beta 5", &["--rtc", "--rtc-guidance", "5"]),
+    ("RTC guidance, beta 100", &["--rtc", "--rtc-guidance", "100"]),
 ];
+
+fn in_process_only(flags: &[&str]) -> bool {
+    flags.contains(&"--rtc-guidance")
+}
 
 #[derive(Debug, Clone, Serialize)]
 pub struct Cell {
@@ -118,7 +126,8 @@ pub fn rtc(a: &RtcArgs) -> Result<(), String> {
     };
     let served = server.as_ref().map(|_| ns.as_str());
     let mut cells = Vec::new();
-    for (mode, flags) in MODES {
+    let modes: Vec<(&str, &[&str])> = MODES.into_iter().filter(|(_, f)| !(a.served && in_process_only(f))).collect();
+    for &(mode, flags) in &modes {
         for &d in &a.delays {
             let file = work.join(format!("{}-{d}.json", cells.len()));
             let v = eval(a, served, flags, d, &file)?;
@@ -176,15 +185,16 @@ pub fn rtc(a: &RtcArgs) -> Result<(), String> {
             x["chunks_taken"].as_u64().unwrap_or(0),
         ));
     }
-    // The goal, checked as stated.
-    let rtc: Vec<&Cell> = cells.iter().filter(|c| c.mode == "RTC").collect();
+    // The goal, checked as stated, for each form of RTC.
     let mut goal = Vec::new();
-    if let Some(zero) = rtc.iter().find(|c| c.delay_ticks == 0) {
+    for &(mode, _) in modes.iter().filter(|(m, _)| m.starts_with("RTC")) {
+        let rtc: Vec<&Cell> = cells.iter().filter(|c| c.mode == mode).collect();
+        let Some(zero) = rtc.iter().find(|c| c.delay_ticks == 0) else { continue };
         for c in rtc.iter().filter(|c| c.delay_ticks > 0 && c.delay_ticks <= 4) {
             let inside = c.success_rate >= zero.wilson95.0 && c.success_rate <= zero.wilson95.1;
             let ratio = f(&c.execution, "jump_ratio_p50");
             goal.push(format!(
-                "RTC at {} ticks: success {:.1}% {} the zero-delay interval [{:.1}-{:.1}%]; jump {:.2}x the within-chunk step ({})",
+                "{mode} at {} ticks: success {:.1}% {} the zero-delay interval [{:.1}-{:.1}%]; jump {:.2}x the within-chunk step ({})",
                 c.delay_ticks,
                 100.0 * c.success_rate,
                 if inside { "inside" } else { "OUTSIDE" },
@@ -204,7 +214,7 @@ pub fn rtc(a: &RtcArgs) -> Result<(), String> {
     print!("{txt}");
     let xs: Vec<f64> = a.delays.iter().map(|&d| d as f64).collect();
     let series = |key: fn(&Cell) -> f64| -> Vec<(&str, Vec<f64>)> {
-        MODES.iter().map(|(m, _)| (*m, cells.iter().filter(|c| c.mode == *m).map(key).collect())).collect()
+        modes.iter().map(|(m, _)| (*m, cells.iter().filter(|c| c.mode == *m).map(key).collect())).collect()
     };
     let success = series(|c| 100.0 * c.success_rate);
     let jumps = series(|c| f(&c.execution, "jump_ratio_p50"));

@@ -90,7 +90,13 @@ pub fn checkpoint_arg(policy: &Policy, fallback: &str) -> String {
 /// `default` (synthetic heads of the config matching the backbone: default or tiny), `sim`
 /// (the trained simulator policy shipped with lmoe) or a checkpoint file.
 pub fn load_policy(arg: &str, backbone: &Backbone) -> Result<Policy> {
-    let dev = &backbone.device;
+    load_policy_in(arg, backbone, lmoe_model::Mode::Kernel)
+}
+
+/// [`load_policy`] in another mode: [`Mode::Differentiable`](lmoe_model::Mode) gives the
+/// heads that real-time chunking's guidance form differentiates through.
+pub fn load_policy_in(arg: &str, backbone: &Backbone, mode: lmoe_model::Mode) -> Result<Policy> {
+    let dev = &lmoe_model::Target::new(&backbone.device, mode);
     let max = backbone.tokenizer.max_tokens();
     if arg == "default" {
         let (cfg, label) = if backbone.config.block() == PolicyConfig::tiny().backbone {

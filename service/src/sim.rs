@@ -557,24 +557,36 @@ fn sim_policy(backbone: &str, checkpoint: &str) -> Result<(Engine, lmoe_model::P
     Ok((Engine::new(backbone, 16), policy))
 }
 
-/// One chunk for a rendered frame, computed in this process.
-fn chunk_in_process(
-    engine: &Engine,
-    policy: &lmoe_model::Policy,
-    frame: &image::RgbImage,
-    instruction: &str,
-    proprio: [f32; DIM],
-    seed: u64,
-    prefix: Option<lmoe_model::Prefix>,
-) -> Result<Vec<f32>> {
-    let req = StepRequest {
-        image: ImageInput::Frame(FrameRef::rgb(frame.as_raw(), WIDTH as usize, HEIGHT as usize)),
-        instruction,
-        proprio: &proprio,
-        noise: Noise::Seed(seed),
-        prefix,
-    };
-    Ok(engine.step(policy, &req)?.actions)
+/// The policy run in this process: its engine and heads, and for the guidance form of RTC
+/// the same heads in differentiable mode.
+struct InProcess<'a> {
+    engine: &'a Engine,
+    policy: &'a lmoe_model::Policy,
+    guide: Option<&'a lmoe_model::Policy>,
+}
+
+impl InProcess<'_> {
+    /// One chunk for a rendered frame.
+    fn chunk(
+        &self,
+        frame: &image::RgbImage,
+        instruction: &str,
+        proprio: [f32; DIM],
+        seed: u64,
+        prefix: Option<lmoe_model::Prefix>,
+    ) -> Result<Vec<f32>> {
+        let req = StepRequest {
+            image: ImageInput::Frame(FrameRef::rgb(frame.as_raw(), WIDTH as usize, HEIGHT as usize)),
+            instruction,
+            proprio: &proprio,
+            noise: Noise::Seed(seed),
+            prefix,
+        };
+        Ok(match self.guide {
+            Some(g) => self.engine.step_guided(self.policy, g, &req)?.actions,
+            None => self.engine.step(self.policy, &req)?.actions,
+        })
+    }
 }
 
 fn eval(a: Eval, stop: Arc<AtomicBool>) -> Result<()> {
@@ -583,6 +595,12 @@ fn eval(a: Eval, stop: Arc<AtomicBool>) -> Result<()> {
     }
     let checkpoint = a.checkpoint.clone().context("--checkpoint or --reference")?;
     let (engine, policy) = sim_policy(&a.backbone, &checkpoint)?;
+    // The guidance form differentiates through a second copy of the heads.
+    let guide = match a.delay.rtc_guidance {
+        Some(_) => Some(models::load_policy_in(&checkpoint, engine.backbone(), lmoe_model::Mode::Differentiable)?),
+        None => None,
+    };
+    let model = InProcess { engine: &engine, policy: &policy, guide: guide.as_ref() };
     let t0 = Instant::now();
     let e = &a.episodes;
     let mut rows = Vec::new();
@@ -595,7 +613,7 @@ fn eval(a: Eval, stop: Arc<AtomicBool>) -> Result<()> {
         let steps = policy.config.n_action_steps;
         let (result, rec) = exec::episode(&p.scene, p.task, steps, &a.delay, e.paths, |frame, proprio, r, prefix| {
             let seed = lmoe_sim::eval_noise_seed(e.seed, p.ep, r as u64);
-            chunk_in_process(&engine, &policy, frame, &instruction, proprio, seed, prefix)
+            model.chunk(frame, &instruction, proprio, seed, prefix)
         })
         .map_err(|err| if err.is::<BadAction>() { err.context("the policy's chunk") } else { err })
         .with_context(|| format!("task {}, scene {}", p.task.index(), p.scene_index))?;
@@ -624,6 +642,9 @@ struct RunArgs {
 }
 
 fn run_served(a: RunArgs, stop: Arc<AtomicBool>) -> Result<()> {
+    if a.delay.rtc_guidance.is_some() {
+        bail!("--rtc-guidance is the server's choice here (lmoe serve --rtc-guidance BETA); sim run sends the prefixes with --rtc");
+    }
     let peer = Peer::new(&a.ns.namespace, "sim")?;
     let mut camera = CameraPublisher::new(&peer, (WIDTH * HEIGHT * 3) as usize)?;
     let mut client = PolicyClient::new(&peer)?;
@@ -773,6 +794,7 @@ fn sensitivity(a: Sensitivity) -> Result<()> {
         bail!("--scenes must be at least 3");
     }
     let (engine, policy) = sim_policy(&a.backbone, &a.checkpoint)?;
+    let model = InProcess { engine: &engine, policy: &policy, guide: None };
     let steps = policy.config.n_action_steps;
     let mut rows = Vec::new();
     for task in Task::all() {
@@ -782,7 +804,7 @@ fn sensitivity(a: Sensitivity) -> Result<()> {
             let scene = Scene::from_seed(lmoe_sim::eval_scene_seed(a.seed, j as u64));
             let mut w = lmoe_sim::World::new(&scene, task);
             let frame = lmoe_sim::render(&w);
-            let actions = chunk_in_process(&engine, &policy, &frame, &task.instruction(), w.proprio(), a.seed, None)?;
+            let actions = model.chunk(&frame, &task.instruction(), w.proprio(), a.seed, None)?;
             for row in actions.chunks(DIM).take(steps) {
                 w.step(row).context("the policy's chunk")?;
             }

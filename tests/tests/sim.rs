@@ -146,9 +146,54 @@ fn the_in_process_and_served_evaluators_agree() {
     assert!(server.stop(Duration::from_secs(10)));
 }
 
+/// RTC's guidance form through the server: `lmoe serve --rtc-guidance 5` answers every
+/// `NS/act_rtc` request with it (a differentiable copy of the heads loaded beside them), and
+/// `lmoe sim run --rtc` against it gives the in-process `sim eval --rtc --rtc-guidance 5`
+/// episodes, chunks and jumps. The client cannot ask for the form: the server decides.
+#[test]
+fn the_served_guidance_form_is_the_evaluators() {
+    let tmp = TempDir::new("sim-guidance");
+    let ns = unique_namespace("simguide");
+    let mut server = server_on(&ns, "sim", &["--checkpoint", "sim", "--rtc-guidance", "5"], tmp.path());
+    let (a, b) = (tmp.path().join("eval.json"), tmp.path().join("run.json"));
+    let rtc = ["--tasks", "all", "--episodes", "1", "--seed", "4", "--delay", "2", "--rtc"];
+    let eval = [&["sim", "eval", "--checkpoint", "sim", "--json-out", path(&a)][..], &rtc, &["--rtc-guidance", "5"]];
+    let (ok, _, e) = run_lmoe(&eval.concat(), &[]);
+    assert!(ok, "sim eval --rtc-guidance: {e}");
+    let (ok, _, e) = run_lmoe(&[&["sim", "run", "--namespace", &ns, "--json-out", path(&b)][..], &rtc].concat(), &[]);
+    assert!(ok, "sim run --rtc: {e}");
+    let (ea, eb) = (episodes(&a), episodes(&b));
+    assert_eq!(ea.len(), 6);
+    assert_eq!(ea, eb, "the served guidance form is not the evaluator's");
+    let exec = |p: &std::path::Path| {
+        let v: serde_json::Value = serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap();
+        v["execution"].clone()
+    };
+    let (xa, xb) = (exec(&a), exec(&b));
+    assert!(xa["mode"].as_str().unwrap().contains("guidance beta 5"), "{xa}");
+    for k in ["delay_ticks", "chunks_taken", "chunks_late", "starved_ticks"] {
+        assert_eq!(xa[k], xb[k], "{k}: {xa} against {xb}");
+    }
+    for k in ["boundary_jump_p50", "within_step_p50"] {
+        let (va, vb) = (xa[k].as_f64().unwrap(), xb[k].as_f64().unwrap());
+        assert!((va - vb).abs() <= 1e-4 + 1e-3 * va.abs(), "{k}: {va} against {vb}");
+    }
+    let (ok, _, e) = run_lmoe(&[&["sim", "run", "--namespace", &ns, "--rtc-guidance", "5"][..], &rtc].concat(), &[]);
+    assert!(!ok && e.contains("server's choice"), "{e}");
+    // A swap loads the differentiable copy too, and the same episodes follow.
+    let file = lmoe_tests::repo_root().join("assets/sim/policy.safetensors");
+    let swap = ["swap", "--namespace", &ns, "--checkpoint", path(&file), "--wait", "--timeout", "120s"];
+    let (ok, out, e) = run_lmoe(&swap, &[]);
+    assert!(ok, "swap under --rtc-guidance: {out} {e}");
+    let (ok, _, e) = run_lmoe(&[&["sim", "run", "--namespace", &ns, "--json-out", path(&b)][..], &rtc].concat(), &[]);
+    assert!(ok, "sim run --rtc after the swap: {e}");
+    assert_eq!(episodes(&b), ea, "after the swap");
+    assert!(server.stop(Duration::from_secs(10)));
+}
+
 /// The shipped checkpoint is a trained sim policy that the evaluator and the demo run;
-/// the demo prints its success with an interval next to the latency table. (Its success
-/// rate is reported in TRAINING.md; the 80% bar is not met, see there.)
+/// the demo prints its success with an interval next to the latency table (its success
+/// rate is in TRAINING.md).
 #[test]
 fn the_shipped_sim_policy_runs_in_the_evaluator_and_the_demo() {
     let tmp = TempDir::new("sim-shipped");

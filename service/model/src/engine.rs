@@ -47,7 +47,7 @@ pub fn noise_from_seed(seed: u64, len: usize) -> Vec<f32> {
 /// row `i`; its first `delay` rows run before the new chunk arrives, so they are held to the
 /// prefix, the rest of the overlap is blended by a decaying soft mask, and rows past the
 /// prefix are free.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Default)]
 pub struct Prefix {
     /// Rows of `action_dim` values, row-major.
     pub actions: Vec<f32>,
@@ -56,6 +56,22 @@ pub struct Prefix {
     /// The chunk's row of the prefix's row 0 (ticks between the observation and the
     /// prefix's first tick); the rows before it are free (already run when it arrives).
     pub offset: usize,
+    /// How the chunk is made to agree with the prefix.
+    pub form: RtcForm,
+}
+
+/// The two forms of real-time chunking.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub enum RtcForm {
+    /// Gradient-free (RePaint-style): every step's `x0` estimate is pulled to the prefix by
+    /// the soft mask, so held rows come out exactly. Runs on the serving kernels at no extra
+    /// cost: the default.
+    #[default]
+    Inpaint,
+    /// Guidance (the paper's form, see [`crate::guidance`]): a vector-Jacobian product
+    /// through the denoiser and the top-1 expert at every step, clipped at `beta`. Needs the
+    /// heads in differentiable mode ([`Engine::step_guided`]).
+    Guidance { beta: f32 },
 }
 
 impl Prefix {
@@ -210,13 +226,25 @@ impl Engine {
 
     /// Run a step.
     pub fn step(&self, policy: &Policy, req: &StepRequest<'_>) -> Result<StepOutput> {
-        self.run(policy, req, None)
+        self.run(policy, None, req, None)
+    }
+
+    /// Run a step whose prefix may use [`RtcForm::Guidance`]: `guide` is the same
+    /// checkpoint in [`Mode::Differentiable`](crate::Mode) (its content hash must match).
+    pub fn step_guided(&self, policy: &Policy, guide: &Policy, req: &StepRequest<'_>) -> Result<StepOutput> {
+        if guide.content_hash != policy.content_hash {
+            return Err(ModelError::Prefix(format!(
+                "the guidance heads (content {:016x}) are not the policy's ({:016x})",
+                guide.content_hash, policy.content_hash
+            )));
+        }
+        self.run(policy, Some(guide), req, None)
     }
 
     /// Run a step and record every intermediate.
     pub fn step_traced(&self, policy: &Policy, req: &StepRequest<'_>) -> Result<(StepOutput, Trace)> {
         let mut trace = Trace::default();
-        let out = self.run(policy, req, Some(&mut trace))?;
+        let out = self.run(policy, None, req, Some(&mut trace))?;
         Ok((out, trace))
     }
 
@@ -264,12 +292,28 @@ impl Engine {
         Ok((e, false))
     }
 
-    fn run(&self, policy: &Policy, req: &StepRequest<'_>, mut trace: Option<&mut Trace>) -> Result<StepOutput> {
+    fn run(
+        &self,
+        policy: &Policy,
+        guide: Option<&Policy>,
+        req: &StepRequest<'_>,
+        mut trace: Option<&mut Trace>,
+    ) -> Result<StepOutput> {
         let t0 = Instant::now();
         let c = &policy.config;
         self.check_inputs(policy, req.proprio, &req.noise)?;
+        let mut guided = None;
         if let Some(p) = &req.prefix {
             p.check(c.horizon, c.action_dim)?;
+            if let RtcForm::Guidance { beta } = p.form {
+                if !(beta.is_finite() && beta >= 0.0) {
+                    return Err(ModelError::Prefix(format!("guidance beta {beta} is not a finite value >= 0")));
+                }
+                let g = guide.ok_or_else(|| {
+                    ModelError::Prefix("the guidance form needs the differentiable heads (Engine::step_guided)".into())
+                })?;
+                guided = Some((g, beta));
+            }
         }
         let dev = self.device().clone();
         let s = self.backbone.config.vision_config.image_size;
@@ -340,7 +384,12 @@ impl Engine {
                 (y, w)
             });
             let known = known.as_ref().map(|(y, w)| (y.as_slice(), w.as_slice()));
-            let (actions_norm, steps) = self.sample_inpainted(policy, &z_host, req.proprio, noise, known, trace)?;
+            let (actions_norm, steps) = match (guided, known) {
+                (Some((g, beta)), Some((y, w))) => {
+                    crate::guidance::sample(g, &dev, &z_host, req.proprio, noise, y, w, beta)?
+                }
+                _ => self.sample_inpainted(policy, &z_host, req.proprio, noise, known, trace)?,
+            };
             let t_den = t4.elapsed();
             Ok((actions_norm, steps, t_vis, t_lcvr, t_den))
         })?;

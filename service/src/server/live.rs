@@ -16,6 +16,8 @@ use lmoe_schema::{LoadRecord, Pod, Status, MAX_HISTORY};
 /// A checkpoint that serves: its heads, version and where it came from.
 pub struct Live {
     pub policy: Policy,
+    /// The same heads in differentiable mode, for RTC's guidance form (`--rtc-guidance`).
+    pub guide: Option<Policy>,
     /// Monotonic per server, from 1.
     pub version: u64,
     pub hash: u64,
@@ -29,7 +31,11 @@ impl Live {
         engine: &Engine,
         step: &lmoe_model::engine::StepRequest<'_>,
     ) -> Result<lmoe_model::StepOutput, (Status, String)> {
-        engine.step(&self.policy, step).map_err(super::refusal)
+        match &self.guide {
+            Some(g) => engine.step_guided(&self.policy, g, step),
+            None => engine.step(&self.policy, step),
+        }
+        .map_err(super::refusal)
     }
 }
 
@@ -57,6 +63,8 @@ pub struct Models {
     on_done: Arc<dyn Fn() + Send + Sync>,
     /// Tests only: how long a load waits between opening the file and reading it.
     pub load_pause: std::time::Duration,
+    /// RTC's guidance clip when every checkpoint also loads in differentiable mode.
+    guidance: Option<f32>,
 }
 
 fn record(ticket: u64, source: &str) -> LoadRecord {
@@ -77,9 +85,12 @@ fn update(history: &Mutex<VecDeque<LoadRecord>>, ticket: u64, f: impl FnOnce(&mu
 
 impl Models {
     /// Start serving `policy` as version 1.
+    /// `guide`: the same checkpoint in differentiable mode, to answer RTC requests with the
+    /// guidance form; every later swap then loads one too.
     pub fn new(
         engine: Arc<Engine>,
         policy: Policy,
+        guide: Option<(Policy, f32)>,
         allow_dir: Option<PathBuf>,
         on_done: Arc<dyn Fn() + Send + Sync>,
     ) -> anyhow::Result<Self> {
@@ -93,7 +104,11 @@ impl Models {
         rec.status = Status::Ok.code();
         rec.finished_ns = monotonic_ns();
         rec.set_reason("start-up checkpoint");
-        let live = Live { hash: policy.content_hash, policy, version: 1, source };
+        if let Some((g, _)) = &guide {
+            check_guide(&policy, g).map_err(|(_, e)| anyhow::anyhow!(e))?;
+        }
+        let guidance = guide.as_ref().map(|(_, b)| *b);
+        let live = Live { hash: policy.content_hash, policy, guide: guide.map(|(g, _)| g), version: 1, source };
         let (done_tx, done_rx) = mpsc::channel();
         let allow_dir = match allow_dir {
             Some(d) => Some(d.canonicalize().map_err(|e| anyhow::anyhow!("--checkpoint-dir {}: {e}", d.display()))?),
@@ -112,7 +127,13 @@ impl Models {
             done_rx,
             on_done,
             load_pause: std::time::Duration::ZERO,
+            guidance,
         })
+    }
+
+    /// How RTC requests are answered: guidance when the differentiable heads are loaded.
+    pub fn rtc_form(&self) -> lmoe_model::RtcForm {
+        self.guidance.map_or(lmoe_model::RtcForm::Inpaint, |beta| lmoe_model::RtcForm::Guidance { beta })
     }
 
     /// The checkpoint to use for the next request (an in-flight request keeps its own).
@@ -192,10 +213,10 @@ impl Models {
         let (engine, warmup, live, history) =
             (self.engine.clone(), self.warmup.clone(), self.live.clone(), self.history.clone());
         let (next_version, tx, on_done) = (self.next_version.clone(), self.done_tx.clone(), self.on_done.clone());
-        let pause = self.load_pause;
+        let (pause, guided) = (self.load_pause, self.guidance.is_some());
         let spawned = std::thread::Builder::new().name(format!("load-{ticket}")).spawn(move || {
             lower_this_threads_priority();
-            let outcome = load_and_switch(&engine, &warmup, &live, &next_version, &resolved, pause);
+            let outcome = load_and_switch(&engine, &warmup, &live, &next_version, &resolved, pause, guided);
             update(&history, ticket, |r| {
                 r.finished_ns = monotonic_ns();
                 match &outcome {
@@ -257,6 +278,7 @@ fn load_and_switch(
     next_version: &AtomicU64,
     path: &Path,
     pause: std::time::Duration,
+    guided: bool,
 ) -> Result<(u64, u64), (Status, String)> {
     let backbone = engine.backbone();
     let bad = |e: &dyn std::fmt::Display| (Status::BadCheckpoint, e.to_string());
@@ -267,9 +289,35 @@ fn load_and_switch(
     fits_wire(&policy.config).map_err(|e| (Status::BadCheckpoint, e))?;
     crate::models::warn_other_backbone(&policy, backbone);
     engine.warm_up(&policy, warmup).map_err(|e| bad(&format!("warm-up step: {e}")))?;
+    // RTC's guidance form: the same file again, in differentiable mode.
+    let guide = match guided {
+        true => {
+            let target = lmoe_model::Target::new(engine.device(), lmoe_model::Mode::Differentiable);
+            let g =
+                Policy::load(path, &block, tokens, target).map_err(|e| bad(&format!("differentiable copy: {e}")))?;
+            check_guide(&policy, &g)?;
+            Some(g)
+        }
+        false => None,
+    };
     let version = next_version.fetch_add(1, Ordering::SeqCst);
     let hash = policy.content_hash;
     let source = policy.source.to_string();
-    live.store(Arc::new(Live { policy, version, hash, source }));
+    live.store(Arc::new(Live { policy, guide, version, hash, source }));
     Ok((version, hash))
+}
+
+/// The differentiable copy must hold the same tensors (a file replaced between the two reads
+/// gives another content hash).
+fn check_guide(policy: &Policy, guide: &Policy) -> Result<(), (Status, String)> {
+    if guide.content_hash == policy.content_hash {
+        return Ok(());
+    }
+    Err((
+        Status::BadCheckpoint,
+        format!(
+            "the differentiable copy (content {:016x}) is not the checkpoint's ({:016x}): the file changed while loading",
+            guide.content_hash, policy.content_hash
+        ),
+    ))
 }

@@ -66,6 +66,12 @@ pub struct Serve {
     pub wait: crate::args::WaitArgs,
     #[command(flatten)]
     pub record: record::RecordArgs,
+    /// Answer `NS/act_rtc` with real-time chunking's guidance form, its weight clipped at
+    /// BETA (the paper's 5), instead of the gradient-free inpainting: every checkpoint's
+    /// heads are loaded a second time in differentiable mode (twice their memory) and each
+    /// RTC step runs a backward pass through the denoiser and the top-1 expert per DDIM step.
+    #[arg(long, value_name = "BETA")]
+    pub rtc_guidance: Option<f32>,
     /// Tests only: a checkpoint load waits this long between opening the file and reading
     /// it, so a test can change the file during the load.
     #[arg(long, default_value = "0s", value_parser = crate::args::duration, hide = true)]
@@ -264,7 +270,17 @@ pub fn run(a: Serve, stop: Arc<AtomicBool>) -> Result<()> {
         }
         None => None,
     };
+    if let Some(b) = a.rtc_guidance.filter(|b| !(b.is_finite() && *b >= 0.0)) {
+        anyhow::bail!("--rtc-guidance {b}: a finite value >= 0");
+    }
     let (backbone, policy) = a.model.load()?;
+    let guide = match a.rtc_guidance {
+        Some(beta) => {
+            let mode = lmoe_model::Mode::Differentiable;
+            Some((crate::models::load_policy_in(&a.model.checkpoint, &backbone, mode)?, beta))
+        }
+        None => None,
+    };
     tracing::info!(backbone = %backbone.source, precision = %backbone.precision(), "backbone resident");
     tracing::info!(checkpoint = %policy.source, hash = format!("{:016x}", policy.content_hash), "checkpoint v1");
     let engine = Arc::new(Engine::new(backbone, a.text_cache));
@@ -292,8 +308,8 @@ pub fn run(a: Serve, stop: Arc<AtomicBool>) -> Result<()> {
             }
         }
     });
-    let mut models =
-        Models::new(engine, policy, a.checkpoint_dir.clone(), on_done).context("warm-up of the start-up checkpoint")?;
+    let mut models = Models::new(engine, policy, guide, a.checkpoint_dir.clone(), on_done)
+        .context("warm-up of the start-up checkpoint")?;
     models.load_pause = a.test_load_pause;
     let (ports, listener) = ServerPorts::open(peer)?;
     let (jobs, results) = spawn_inference(models.engine.clone(), &a.ns.namespace, a.test_step_delay)?;
@@ -643,7 +659,7 @@ impl Server {
         // Cheap checks first: a bad proprio costs no preprocessing.
         engine.check_inputs(&live.policy, act.proprio, &noise).map_err(refusal)?;
         let (prefix, inpainted) = match &rtc {
-            Some(r) => rtc_prefix(r, &live.policy.config, view.header.capture_ns)?,
+            Some(r) => rtc_prefix(r, &live.policy.config, view.header.capture_ns, self.models.rtc_form())?,
             None => (None, RtcInfo::default()),
         };
         let format = match info.format {
@@ -831,6 +847,7 @@ fn rtc_prefix(
     r: &lmoe_schema::CheckedRtc<'_>,
     c: &lmoe_model::PolicyConfig,
     capture_ns: u64,
+    form: lmoe_model::RtcForm,
 ) -> Result<(Option<Prefix>, RtcInfo), (Status, String)> {
     let bad = |m: String| Err((Status::BadRequest, m));
     let mut info = RtcInfo { action_period_ns: r.action_period_ns.unwrap_or(0), ..RtcInfo::default() };
@@ -870,7 +887,7 @@ fn rtc_prefix(
         return Ok((None, info));
     }
     let d = c.action_dim;
-    let prefix = Prefix { actions: r.prefix[skip * d..(skip + rows) * d].to_vec(), delay, offset };
+    let prefix = Prefix { actions: r.prefix[skip * d..(skip + rows) * d].to_vec(), delay, offset, form };
     prefix.check(c.horizon, d).map_err(refusal)?;
     (info.offset, info.delay, info.prefix_rows) = (offset as u32, delay as u32, rows as u32);
     Ok((Some(prefix), info))
@@ -981,7 +998,8 @@ mod tests {
         let (h, d) = (c.horizon, c.action_dim);
         let ms = 1_000_000u64;
         let start = 1_000 * ms;
-        let place = |r: &ActRequestRtc, capture: u64| rtc_prefix(&r.validate().unwrap(), &c, capture);
+        let place =
+            |r: &ActRequestRtc, capture: u64| rtc_prefix(&r.validate().unwrap(), &c, capture, Default::default());
         // Captured 5 ms before the prefix's first tick: that tick is the chunk's row 0.
         let (p, info) = place(&request(4, d, 2, start), start - 5 * ms).unwrap();
         let p = p.unwrap();
@@ -1009,7 +1027,7 @@ mod tests {
         let c = lmoe_model::PolicyConfig::tiny();
         let (h, d) = (c.horizon, c.action_dim);
         let refused = |r: ActRequestRtc| {
-            let (s, m) = rtc_prefix(&r.validate().unwrap(), &c, 0).unwrap_err();
+            let (s, m) = rtc_prefix(&r.validate().unwrap(), &c, 0, Default::default()).unwrap_err();
             assert_eq!(s, Status::BadRequest);
             m
         };

@@ -5,7 +5,7 @@
 use clap::Args;
 use image::RgbImage;
 use lmoe_client::exec::{Executor, Offer};
-use lmoe_model::Prefix;
+use lmoe_model::{Prefix, RtcForm};
 use lmoe_sim::{render_into, BadAction, EpisodeResult, Outcome, Scene, Task, World, DIM, HEIGHT, WIDTH};
 use lmoe_tools::pct::{nearest_rank, sorted};
 use serde::Serialize;
@@ -24,13 +24,25 @@ pub struct DelayArgs {
     /// latest.
     #[arg(long, conflicts_with_all = ["no_align", "aggregate"])]
     pub rtc: bool,
+    /// With --rtc: the guidance form (a backward pass through the denoiser and the expert at
+    /// every DDIM step, weight clipped at BETA; the paper's 5) instead of the gradient-free
+    /// inpainting. In process only.
+    #[arg(long, value_name = "BETA", requires = "rtc")]
+    pub rtc_guidance: Option<f32>,
     #[command(flatten)]
     pub exec: ExecArgs,
 }
 
 impl DelayArgs {
+    /// How the prefix is enforced.
+    pub fn rtc_form(&self) -> RtcForm {
+        self.rtc_guidance.map_or(RtcForm::Inpaint, |beta| RtcForm::Guidance { beta })
+    }
+
     pub fn label(&self) -> String {
-        if self.rtc {
+        if let Some(b) = self.rtc_guidance {
+            format!("real-time chunking, guidance beta {b} (aligned, latest)")
+        } else if self.rtc {
             "real-time chunking (aligned, latest)".into()
         } else {
             self.exec.label()
@@ -99,6 +111,7 @@ pub fn episode<E: From<BadAction>>(
                 delay: (a.delay as usize).min(l.len()),
                 actions: l.concat(),
                 offset: 0,
+                form: a.rtc_form(),
             });
             let c = policy(&frame, w.proprio(), chunks, prefix)?;
             chunks += 1;
@@ -199,7 +212,7 @@ mod tests {
 
     fn args(delay: u64, no_align: bool, rtc: bool) -> DelayArgs {
         let exec = ExecArgs { no_align, aggregate: lmoe_client::exec::Aggregate::Latest };
-        DelayArgs { delay, rtc, exec }
+        DelayArgs { delay, rtc, rtc_guidance: None, exec }
     }
 
     /// A policy whose chunk walks from the observed position in rows of +0.01 in x, and
