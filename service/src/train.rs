@@ -250,6 +250,28 @@ struct LogLine<'a> {
     elapsed_s: f64,
 }
 
+/// The built-in synthetic backbone a run that predates split.json's `backbone` trained on:
+/// the one whose shapes its config names (the three have different shapes).
+fn backbone_of_old_run(state: &std::path::Path) -> Result<String> {
+    let meta = lmoe_model::weights::WeightFile::open(state)
+        .and_then(|wf| wf.metadata())
+        .with_context(|| format!("--resume: reading {}", state.display()))?;
+    let text = meta.get("lmoe.config").with_context(|| format!("{}: no lmoe.config", state.display()))?;
+    let config = lmoe_model::PolicyConfig::from_value(&serde_json::from_str(text)?)?;
+    let fits = |size: &str| {
+        lmoe_model::backbone::synthetic_config(size).is_ok_and(|c| check_backbone(&config, &c.block()).is_ok())
+    };
+    match [("tiny", "tiny"), ("sim", "sim"), ("default", "vit-b16")].into_iter().find(|(_, size)| fits(size)) {
+        Some((name, _)) => {
+            eprintln!("resuming on --backbone {name}: the run records none (it predates that), and its config fits it");
+            Ok(name.to_string())
+        }
+        None => bail!(
+            "--resume: the run records no backbone (it predates that) and its config fits no built-in one: pass the --backbone it trained on"
+        ),
+    }
+}
+
 pub fn train(a: Train, stop: Arc<AtomicBool>) -> Result<()> {
     let dev = models::device(&a.device)?;
     // The resumed run's split and backbone, kept beside its state.
@@ -268,7 +290,10 @@ pub fn train(a: Train, stop: Arc<AtomicBool>) -> Result<()> {
             bail!("--backbone {given}: the resumed run trains on --backbone {run} and keeps it")
         }
         (Some(b), _) | (None, Some(b)) => b.to_string(),
-        (None, None) => "tiny".to_string(),
+        (None, None) => match &a.resume {
+            Some(dir) => backbone_of_old_run(&dir.join("state.safetensors"))?,
+            None => "tiny".to_string(),
+        },
     };
     let bb = models::load_backbone(&backbone, &dev, Precision::F32)?;
     let ds = lmoe_data::read(&a.data, a.camera.as_deref())?;

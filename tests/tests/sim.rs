@@ -79,6 +79,15 @@ fn record_train_serve_and_run_one_episode() {
         &[],
     );
     assert!(ok, "train: {e}");
+    // A run from before split.json recorded its backbone resumes on the one its config fits.
+    let split = run.join("split.json");
+    let mut v: serde_json::Value = serde_json::from_slice(&std::fs::read(&split).unwrap()).unwrap();
+    assert_eq!(v["backbone"], "sim");
+    v.as_object_mut().unwrap().remove("backbone");
+    std::fs::write(&split, serde_json::to_vec(&v).unwrap()).unwrap();
+    let resume = ["train", "--data", path(&data), "--out", path(&run), "--resume", path(&run), "--steps", "4"];
+    let (ok, _, e) = run_lmoe(&resume, &[]);
+    assert!(ok && e.contains("resuming on --backbone sim"), "resume of an old run: {e}");
     let ckpt = run.join("policy.safetensors");
     let ns = unique_namespace("simsmoke");
     let mut server = sim_server(&ns, path(&ckpt), tmp.path());
