@@ -28,6 +28,24 @@ fn episodes(report: &std::path::Path) -> Vec<(u64, u64, String, u64, u64)> {
 
 /// `--first-frames N` keeps each demonstration's first N frames (the reach alone), and the
 /// dataset reads back with exactly those frames.
+/// The execution summaries of two reports: `exact` keys equal, the jumps within 1e-3;
+/// returns the first.
+fn same_execution(a: &std::path::Path, b: &std::path::Path, exact: &[&str]) -> serde_json::Value {
+    let exec = |p: &std::path::Path| {
+        let v: serde_json::Value = serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap();
+        v["execution"].clone()
+    };
+    let (xa, xb) = (exec(a), exec(b));
+    for &k in exact {
+        assert_eq!(xa[k], xb[k], "{k}: {xa} against {xb}");
+    }
+    for k in ["boundary_jump_p50", "within_step_p50"] {
+        let (va, vb) = (xa[k].as_f64().unwrap(), xb[k].as_f64().unwrap());
+        assert!((va - vb).abs() <= 1e-4 + 1e-3 * va.abs(), "{k}: {va} against {vb}");
+    }
+    xa
+}
+
 #[test]
 fn record_can_keep_only_the_first_frames() {
     let tmp = TempDir::new("sim-first");
@@ -139,19 +157,9 @@ fn the_in_process_and_served_evaluators_agree() {
     let (ea, eb) = (episodes(&a), episodes(&b));
     assert_eq!(ea.len(), 6);
     assert_eq!(ea, eb, "the two evaluators disagree with real-time chunking");
-    let jump = |p: &std::path::Path| {
-        let v: serde_json::Value = serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap();
-        v["execution"].clone()
-    };
-    let (xa, xb) = (jump(&a), jump(&b));
+    let exact = ["mode", "delay_ticks", "chunks_taken", "chunks_late", "starved_ticks", "timing_error_p99"];
+    let xa = same_execution(&a, &b, &exact);
     assert!(xa["mode"].as_str().unwrap().contains("real-time chunking"), "{xa}");
-    for k in ["mode", "delay_ticks", "chunks_taken", "chunks_late", "starved_ticks", "timing_error_p99"] {
-        assert_eq!(xa[k], xb[k], "{k}: {xa} against {xb}");
-    }
-    for k in ["boundary_jump_p50", "within_step_p50"] {
-        let (va, vb) = (xa[k].as_f64().unwrap(), xb[k].as_f64().unwrap());
-        assert!((va - vb).abs() <= 1e-4 + 1e-3 * va.abs(), "{k}: {va} against {vb}");
-    }
     assert!(server.stop(Duration::from_secs(10)));
 }
 
@@ -174,19 +182,9 @@ fn the_served_guidance_form_is_the_evaluators() {
     let (ea, eb) = (episodes(&a), episodes(&b));
     assert_eq!(ea.len(), 6);
     assert_eq!(ea, eb, "the served guidance form is not the evaluator's");
-    let exec = |p: &std::path::Path| {
-        let v: serde_json::Value = serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap();
-        v["execution"].clone()
-    };
-    let (xa, xb) = (exec(&a), exec(&b));
+    // The mode's label differs: only this process knows the server's form.
+    let xa = same_execution(&a, &b, &["delay_ticks", "chunks_taken", "chunks_late", "starved_ticks"]);
     assert!(xa["mode"].as_str().unwrap().contains("guidance beta 5"), "{xa}");
-    for k in ["delay_ticks", "chunks_taken", "chunks_late", "starved_ticks"] {
-        assert_eq!(xa[k], xb[k], "{k}: {xa} against {xb}");
-    }
-    for k in ["boundary_jump_p50", "within_step_p50"] {
-        let (va, vb) = (xa[k].as_f64().unwrap(), xb[k].as_f64().unwrap());
-        assert!((va - vb).abs() <= 1e-4 + 1e-3 * va.abs(), "{k}: {va} against {vb}");
-    }
     let (ok, _, e) = run_lmoe(&[&["sim", "run", "--namespace", &ns, "--rtc-guidance", "5"][..], &rtc].concat(), &[]);
     assert!(!ok && e.contains("server's choice"), "{e}");
     // A swap loads the differentiable copy too, and the same episodes follow.

@@ -742,44 +742,24 @@ fn server_side(a: &Bridge, session: &zenoh::Session, stop: &Arc<AtomicBool>) -> 
         Ok(())
     })?;
 
-    let s2 = stop.clone();
-    let ns2 = ns.clone();
-    let act_thread = std::thread::Builder::new().name("bridge-act".into()).spawn(move || -> Result<()> {
-        let peer = Peer::new(&ns2, "bridge-robot")?;
-        let mut policy = PolicyClient::new(&peer)?;
-        while !s2.load(Ordering::SeqCst) {
-            let Ok(Some(q)) = acts.recv_timeout(Duration::from_millis(200)) else { continue };
-            let key = q.key_expr().clone();
-            let bytes = q.payload().map(|p| p.to_bytes().to_vec()).unwrap_or_default();
-            let chunk = match ActRequest::from_bytes(&bytes) {
-                None => error_chunk(0, Status::BadRequest, "bridge: not an ActRequest"),
-                Some(req) => forward_act(&mut policy, req, timeout, &ns2),
-            };
-            let _ = q.reply(key, chunk.as_bytes().to_vec()).wait();
-        }
-        Ok(())
+    let act_thread = spawn_act_thread("bridge-act", &ns, "bridge-robot", acts, stop.clone(), move |policy, ns, b| {
+        let chunk = match ActRequest::from_bytes(b) {
+            None => error_chunk(0, Status::BadRequest, "bridge: not an ActRequest"),
+            Some(req) => forward_act(policy, req, timeout, ns),
+        };
+        chunk.as_bytes().to_vec()
     })?;
-
-    let s4 = stop.clone();
-    let ns4 = ns.clone();
-    let rtc_thread = std::thread::Builder::new().name("bridge-act-rtc".into()).spawn(move || -> Result<()> {
-        let peer = Peer::new(&ns4, "bridge-robot-rtc")?;
-        let mut policy = PolicyClient::new(&peer)?;
-        while !s4.load(Ordering::SeqCst) {
-            let Ok(Some(q)) = rtc_acts.recv_timeout(Duration::from_millis(200)) else { continue };
-            let key = q.key_expr().clone();
-            let bytes = q.payload().map(|p| p.to_bytes().to_vec()).unwrap_or_default();
-            let out = match ActRequestRtc::from_bytes(&bytes) {
+    let rtc_thread =
+        spawn_act_thread("bridge-act-rtc", &ns, "bridge-robot-rtc", rtc_acts, stop.clone(), move |policy, ns, b| {
+            let out = match ActRequestRtc::from_bytes(b) {
                 None => ActionChunkRtc {
                     chunk: error_chunk(0, Status::BadRequest, "bridge: not an ActRequestRtc"),
                     rtc: RtcInfo::default(),
                 },
-                Some(req) => forward_act_rtc(&mut policy, req, timeout, &ns4),
+                Some(req) => forward_act_rtc(policy, req, timeout, ns),
             };
-            let _ = q.reply(key, out.as_bytes().to_vec()).wait();
-        }
-        Ok(())
-    })?;
+            out.as_bytes().to_vec()
+        })?;
 
     let s3 = stop.clone();
     let control_thread = std::thread::Builder::new().name("bridge-control".into()).spawn(move || -> Result<()> {
@@ -820,6 +800,32 @@ fn server_side(a: &Bridge, session: &zenoh::Session, stop: &Arc<AtomicBool>) -> 
         }
     }
     Ok(())
+}
+
+type Queries = zenoh::query::Queryable<zenoh::handlers::FifoChannelHandler<zenoh::query::Query>>;
+
+/// A thread that answers every query on `queries` with `answer(policy, ns, request bytes)`,
+/// from a [`PolicyClient`] of its own (iceoryx2 ports stay on the thread that made them).
+fn spawn_act_thread(
+    name: &str,
+    ns: &str,
+    role: &'static str,
+    queries: Queries,
+    stop: Arc<AtomicBool>,
+    answer: impl Fn(&mut PolicyClient<'_>, &str, &[u8]) -> Vec<u8> + Send + 'static,
+) -> std::io::Result<std::thread::JoinHandle<Result<()>>> {
+    let ns = ns.to_string();
+    std::thread::Builder::new().name(name.into()).spawn(move || -> Result<()> {
+        let peer = Peer::new(&ns, role)?;
+        let mut policy = PolicyClient::new(&peer)?;
+        while !stop.load(Ordering::SeqCst) {
+            let Ok(Some(q)) = queries.recv_timeout(Duration::from_millis(200)) else { continue };
+            let key = q.key_expr().clone();
+            let bytes = q.payload().map(|p| p.to_bytes().to_vec()).unwrap_or_default();
+            let _ = q.reply(key, answer(&mut policy, &ns, &bytes)).wait();
+        }
+        Ok(())
+    })
 }
 
 fn error_chunk(request_id: u64, status: Status, msg: &str) -> ActionChunk {
