@@ -77,6 +77,7 @@ fn the_pip_installed_package_passes_its_tests_against_the_rust_server() {
         "test_a_chunk_after_its_last_row_is_dropped",
         "test_needs_an_instruction",
         "test_rows_skip_the_ticks_that_passed",
+        "test_rtc_holds_the_rows_that_ran_while_the_chunk_was_computed",
         "test_timeout_or_gone_then_the_same_client_reconnects",
         "test_the_readme_example_runs_verbatim",
     ] {

@@ -342,6 +342,29 @@ class AdapterOnASlowServer(WithServer):
         self.assertEqual(p.last_chunk.frame_sequence, newest)
 
 
+    def test_rtc_holds_the_rows_that_ran_while_the_chunk_was_computed(self):
+        camera = lmoe.CameraPublisher(self.ns)
+        p = lmoe.LmoePolicy(lmoe.PolicyClient(self.ns), INSTR, camera=camera,
+                            image_key="observation.images.front", noise_seed=100, rtc=True)
+        obs = {"observation.state": np.array(PROPRIO, np.float32),
+               "observation.images.front": FRAME}
+        seen, held = 0, 0
+        start = time.monotonic()
+        for t in range(80):
+            time.sleep(max(0.0, start + 0.02 * t - time.monotonic()))
+            p.select_action(obs)
+            if p.stats.chunks > seen:
+                seen = p.stats.chunks
+                r = p.last_chunk.rtc
+                if r is not None and r.delay > 0:
+                    # The chunk's first rows are the queued ones the request carried.
+                    held += 1
+                    self.assertEqual(r.offset, 0)
+                    np.testing.assert_allclose(p.last_chunk.actions[:r.delay], p.last_prefix[:r.delay], atol=1e-4)
+        self.assertGreaterEqual(held, 4, p.stats)
+        self.assertEqual(p.stats.inpainted, held)
+
+
 class KilledServer(unittest.TestCase):
     def test_timeout_or_gone_then_the_same_client_reconnects(self):
         with tempfile.TemporaryDirectory() as tmp:

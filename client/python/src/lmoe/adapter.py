@@ -12,6 +12,11 @@ example `client/ffi/examples/robot.c`):
 
 Only when the queue is empty does `select_action` block, until the outstanding chunk comes
 (or `timeout`): a synchronous LeRobot loop then behaves as it does with a local policy.
+
+With `rtc=True` (real-time chunking), each request carries the rows still queued (row 0 is
+the request's tick) and the last chunk's `d` as the delay; the server holds that many rows of
+the new chunk to them and blends the overlap, so the arm runs the same rows whichever chunk
+it is on, and the plan does not jump at the switch.
 """
 
 from __future__ import annotations
@@ -22,7 +27,7 @@ from typing import Any, Deque, List, Mapping, Optional
 
 import numpy as np
 
-from .client import CameraPublisher, Chunk, LmoeError, PolicyClient, Rejected, ServerGone, Timeout
+from .client import CameraPublisher, Chunk, LmoeError, PolicyClient, Rejected, Rtc, ServerGone, Timeout
 
 
 @dataclass
@@ -36,6 +41,8 @@ class AdapterStats:
     blocked_ticks: int = 0
     #: Requests lost to a timeout or a vanished server while the queue still had rows.
     lost_requests: int = 0
+    #: With rtc: chunks that came back with rows held to the queued ones.
+    inpainted: int = 0
 
 
 def _array(v: Any) -> np.ndarray:
@@ -59,7 +66,7 @@ class LmoePolicy:
                  camera: Optional[CameraPublisher] = None,
                  image_key: str = "observation.images.front", request_at: Optional[int] = None,
                  timeout: float = 5.0, noise_seed: Optional[int] = None,
-                 max_frame_age: Optional[float] = None):
+                 max_frame_age: Optional[float] = None, rtc: bool = False):
         self.client = client
         self.instruction = instruction
         self.camera = camera
@@ -68,6 +75,7 @@ class LmoePolicy:
         self.timeout = timeout
         self.noise_seed = noise_seed
         self.max_frame_age = max_frame_age
+        self.rtc = rtc
         self.reset()
 
     def reset(self) -> None:
@@ -80,6 +88,8 @@ class LmoePolicy:
         self._tick = 0
         self._sent = 0
         self.last_chunk: Optional[Chunk] = None
+        #: With rtc: the rows the outstanding (or last answered) request carried.
+        self.last_prefix: Optional[np.ndarray] = None
         self.stats = AdapterStats()
 
     @property
@@ -98,9 +108,14 @@ class LmoePolicy:
         if self.camera is not None:
             frame = self._publish(observation)
         seed = None if self.noise_seed is None else self.noise_seed + self._sent
+        extra = {}
+        if self.rtc and self._queue:
+            self.last_prefix = np.stack(list(self._queue))
+            d = self.stats.delays[-1] if self.stats.delays else 0
+            extra["rtc"] = Rtc(self.last_prefix, delay=min(d, len(self._queue)))
         self._outstanding = self.client.send(state, instruction, noise_seed=seed,
                                              min_frame_sequence=frame,
-                                             max_frame_age=self.max_frame_age)
+                                             max_frame_age=self.max_frame_age, **extra)
         self._request_tick = self._tick
         self._sent += 1
 
@@ -126,6 +141,8 @@ class LmoePolicy:
             self.stats.dropped += 1
             return
         self.stats.delays.append(d)
+        if chunk.rtc is not None and chunk.rtc.delay > 0:
+            self.stats.inpainted += 1
         self.last_chunk = chunk
         self._queue = deque(chunk.actions[d:])
 
