@@ -41,12 +41,12 @@ pub fn noise_from_seed(seed: u64, len: usize) -> Vec<f32> {
     SeededRng::new(seed).normals(len)
 }
 
-/// Real-time chunking's known prefix (Black et al. 2025, the gradient-free form): the rows
-/// of the previous chunk that will still be queued when this observation's chunk could
-/// start, in robot units. The new chunk's row `i` is meant for the same tick as the prefix's
-/// row `i`; its first `delay` rows run before the new chunk arrives, so they are held to the
-/// prefix, the rest of the overlap is blended by a decaying soft mask, and rows past the
-/// prefix are free.
+/// Real-time chunking's known prefix (Black et al. 2025): the rows of the previous chunk
+/// that will still be queued when this observation's chunk could start, in robot units. The
+/// new chunk's row `i` is meant for the same tick as the prefix's row `i`; its first `delay`
+/// rows run before the new chunk arrives, so they are held to the prefix (weight 1), the rest
+/// of the overlap is weighted by a decaying soft mask, and rows past the prefix are free;
+/// `form` says how the weights are applied.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct Prefix {
     /// Rows of `action_dim` values, row-major.
