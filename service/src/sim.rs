@@ -675,7 +675,9 @@ fn run_served(a: RunArgs, stop: Arc<AtomicBool>) -> Result<()> {
                     prefix: &x.actions,
                     prefix_dim: DIM,
                     delay: x.delay,
-                    execution_horizon: None,
+                    // The evaluator has cut the prefix to `horizon - s` rows already; the
+                    // server cuts the same (a no-op then), and says so in its RtcInfo.
+                    execution_horizon: a.delay.rtc_execution_horizon,
                     action_period: None,
                     prefix_start_ns: None,
                 });

@@ -160,6 +160,18 @@ fn the_in_process_and_served_evaluators_agree() {
     let exact = ["mode", "delay_ticks", "chunks_taken", "chunks_late", "starved_ticks", "timing_error_p99"];
     let xa = same_execution(&a, &b, &exact);
     assert!(xa["mode"].as_str().unwrap().contains("real-time chunking"), "{xa}");
+    // With the paper's execution horizon s: the evaluator cuts the prefix to horizon - s
+    // rows, the served run sends s and the server cuts the same.
+    let with_s = [&rtc[..], &["--rtc-execution-horizon", "10"]].concat();
+    let (ok, _, e) =
+        run_lmoe(&[&["sim", "eval", "--checkpoint", "sim", "--json-out", path(&a)][..], &with_s].concat(), &[]);
+    assert!(ok, "sim eval --rtc-execution-horizon: {e}");
+    let (ok, _, e) =
+        run_lmoe(&[&["sim", "run", "--namespace", &ns, "--json-out", path(&b)][..], &with_s].concat(), &[]);
+    assert!(ok, "sim run --rtc-execution-horizon: {e}");
+    assert_eq!(episodes(&a), episodes(&b), "with an execution horizon");
+    let xs = same_execution(&a, &b, &exact);
+    assert!(xs["mode"].as_str().unwrap().contains("execution horizon 10"), "{xs}");
     assert!(server.stop(Duration::from_secs(10)));
 }
 

@@ -29,6 +29,11 @@ pub struct DelayArgs {
     /// inpainting. In process only.
     #[arg(long, value_name = "BETA", requires = "rtc")]
     pub rtc_guidance: Option<f32>,
+    /// With --rtc: the execution horizon s of the paper; only the prefix's first
+    /// `horizon - s` rows overlap the new chunk (the rest of it is free). Default: the whole
+    /// queue overlaps.
+    #[arg(long, value_name = "S", requires = "rtc")]
+    pub rtc_execution_horizon: Option<usize>,
     #[command(flatten)]
     pub exec: ExecArgs,
 }
@@ -40,10 +45,11 @@ impl DelayArgs {
     }
 
     pub fn label(&self) -> String {
+        let s = self.rtc_execution_horizon.map_or(String::new(), |s| format!(", execution horizon {s}"));
         if let Some(b) = self.rtc_guidance {
-            format!("real-time chunking, guidance beta {b} (aligned, latest)")
+            format!("real-time chunking, guidance beta {b}{s} (aligned, latest)")
         } else if self.rtc {
-            "real-time chunking (aligned, latest)".into()
+            format!("real-time chunking{s} (aligned, latest)")
         } else {
             self.exec.label()
         }
@@ -103,11 +109,18 @@ pub fn episode<E: From<BadAction>>(
     let (mut chunks, mut path) = (0, Vec::new());
     // The last executed action and the observation tick of its chunk.
     let mut last: Option<(Vec<f32>, u64)> = None;
+    // Rows of the last chunk that came (the policy's horizon).
+    let mut horizon = usize::MAX;
     let mut tick = 0u64;
     loop {
         if pending.is_none() && wants_chunk(&ex, tick, a.delay, steps) {
             render_into(&w, &mut frame);
-            let prefix = a.rtc.then(|| ex.leftover(tick)).filter(|l| !l.is_empty()).map(|l| Prefix {
+            let overlap = a.rtc_execution_horizon.map_or(usize::MAX, |s| horizon.saturating_sub(s));
+            let prefix = a.rtc.then(|| ex.leftover(tick)).map(|mut l| {
+                l.truncate(overlap);
+                l
+            });
+            let prefix = prefix.filter(|l| !l.is_empty()).map(|l| Prefix {
                 delay: (a.delay as usize).min(l.len()),
                 actions: l.concat(),
                 offset: 0,
@@ -122,6 +135,7 @@ pub fn episode<E: From<BadAction>>(
         }
         if let Some((_, obs, c)) = pending.take_if(|p| p.0 <= tick) {
             let rows: Vec<&[f32]> = c.chunks(DIM).collect();
+            horizon = rows.len();
             match ex.offer(&rows, steps, obs, tick) {
                 Offer::Taken { delay } => rec.delays.push(delay),
                 Offer::Late { .. } => rec.late += 1,
@@ -212,7 +226,7 @@ mod tests {
 
     fn args(delay: u64, no_align: bool, rtc: bool) -> DelayArgs {
         let exec = ExecArgs { no_align, aggregate: lmoe_client::exec::Aggregate::Latest };
-        DelayArgs { delay, rtc, rtc_guidance: None, exec }
+        DelayArgs { delay, rtc, rtc_guidance: None, rtc_execution_horizon: None, exec }
     }
 
     /// A policy whose chunk walks from the observed position in rows of +0.01 in x, and
