@@ -26,7 +26,8 @@ pub struct DelayArgs {
     pub rtc: bool,
     /// With --rtc: the guidance form (a backward pass through the denoiser and the expert at
     /// every DDIM step, weight clipped at BETA; the paper's 5) instead of the gradient-free
-    /// inpainting. In process only.
+    /// inpainting. `sim eval` only: a server answers with the form it was started with
+    /// (`lmoe serve --rtc-guidance`).
     #[arg(long, value_name = "BETA", requires = "rtc")]
     pub rtc_guidance: Option<f32>,
     /// With --rtc: the execution horizon s of the paper; only the prefix's first
