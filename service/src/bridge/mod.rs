@@ -13,8 +13,9 @@
 //! (NTP-style: the offset of the exchange with the smallest round trip of the last 16, its
 //! uncertainty half that round trip), writes frame and request stamps (and an RTC request's
 //! prefix start) in the server's clock and the chunk's stamps back in its own; the network
-//! legs of each request go into its own report (`--ledger`). Messages cross as their wire bytes (`lmoe_schema::Pod`), checked for
-//! length and validated like any message; nothing received is run or loaded.
+//! legs of each request go into its own report (`--ledger`). Messages cross as their wire
+//! bytes (`lmoe_schema::Pod`), checked for length and validated like any message; nothing
+//! received is run or loaded.
 
 pub mod codec;
 
