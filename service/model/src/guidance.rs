@@ -26,9 +26,6 @@ use crate::engine::{argmax, StepInfo};
 use crate::error::{CandleContext, ModelError, Result};
 use crate::weights::to_vec_f32;
 
-/// The paper's guidance weight clip (its `beta`).
-pub const DEFAULT_BETA: f32 = 5.0;
-
 /// The guidance factor at a step of `alpha_bar` `ab`, and `s` (see the module docs).
 pub fn factor(ab: f32, beta: f32) -> (f32, f32) {
     let s = ab.sqrt() + (1.0 - ab).sqrt();
