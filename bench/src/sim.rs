@@ -15,8 +15,13 @@
 //!   Ne = 4 vs a parameter-matched Ne = 1 (Ne = 1 and 2 at the base's expert width
 //!   reported). D4: MGDA vs no modulation (FAMO reported).
 //!
-//! Everything lands in `--work` (datasets, runs, evaluations), so an interrupted sweep
-//! resumes where it stopped; the summary goes to `--out`.
+//! Datasets, runs and full evaluations land in `--work`; every finished run also leaves a
+//! small record in `--keep` (its plan, outcome per episode, times and training curves),
+//! which is what the summary reads. The records are meant to be committed: the full sweep
+//! takes longer than one sitting, so it runs across invocations (and machines), each
+//! training what no record covers yet, seed by seed so that a partial sweep already holds
+//! every method at the seeds done. `--budget-min` stops it before a run that would not
+//! finish in time; a killed run resumes from its last saved state while `--work` survives.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -60,6 +65,13 @@ pub struct SimArgs {
     /// Summary, JSON and plots.
     #[arg(long, default_value = "bench/results")]
     pub out: PathBuf,
+    /// One record per finished run, read by the summary (default: OUT/sim-{quick,full}-runs).
+    #[arg(long)]
+    pub keep: Option<PathBuf>,
+    /// Start no run expected to end after this many minutes from now (its estimate: the
+    /// longest recorded run of that method, else of any); what is done stays recorded.
+    #[arg(long)]
+    pub budget_min: Option<f64>,
 }
 
 /// The instruction every episode of the language-blind method gets, in training and
@@ -143,23 +155,82 @@ fn p(path: &Path) -> &str {
     path.to_str().expect("UTF-8 paths")
 }
 
-/// Per-episode success of one evaluation file, keyed by (task, scene).
-fn outcomes(file: &Path) -> Result<BTreeMap<(u64, u64), bool>, String> {
-    let v: Value = serde_json::from_slice(&std::fs::read(file).map_err(|e| format!("{}: {e}", file.display()))?)
-        .map_err(|e| format!("{}: {e}", file.display()))?;
-    let eps = v["episodes"].as_array().ok_or_else(|| format!("{}: no episodes", file.display()))?;
-    Ok(eps
-        .iter()
+fn read_json(file: &Path) -> Result<Value, String> {
+    serde_json::from_slice(&std::fs::read(file).map_err(|e| format!("{}: {e}", file.display()))?)
+        .map_err(|e| format!("{}: {e}", file.display()))
+}
+
+/// Per-episode success of an evaluation report (`lmoe sim eval --json-out`) or a run
+/// record, keyed by (task, scene).
+fn outcomes(v: &Value, what: &Path) -> Result<BTreeMap<(u64, u64), bool>, String> {
+    let eps = v["episodes"].as_array().ok_or_else(|| format!("{}: no episodes", what.display()))?;
+    eps.iter()
         .map(|e| {
-            ((e["task"].as_u64().unwrap_or(0), e["scene"].as_u64().unwrap_or(0)), e["success"].as_bool() == Some(true))
+            let (t, j, ok) = match e.as_array() {
+                // A record's compact row: [task, scene, success].
+                Some(r) => (r.first(), r.get(1), r.get(2)),
+                None => (e.get("task"), e.get("scene"), e.get("success")),
+            };
+            match (t.and_then(Value::as_u64), j.and_then(Value::as_u64), ok.and_then(Value::as_bool)) {
+                (Some(t), Some(j), Some(ok)) => Ok(((t, j), ok)),
+                _ => Err(format!("{}: an episode without task, scene or success: {e}", what.display())),
+            }
         })
-        .collect())
+        .collect()
 }
 
 /// The fraction of an evaluation file's episodes that succeeded.
 fn success_rate(file: &Path) -> Result<f64, String> {
-    let o = outcomes(file)?;
+    let o = outcomes(&read_json(file)?, file)?;
     Ok(o.values().filter(|&&s| s).count() as f64 / o.len().max(1) as f64)
+}
+
+/// The training metrics the summary plots, averaged over windows of 1% of the run so the
+/// curves are readable (and the record small).
+const CURVES: [&str; 4] = ["loss_mix", "val_nll", "grad_cos", "load_var"];
+
+fn curves(log: &str) -> Value {
+    let lines: Vec<Value> = log.lines().filter_map(|l| serde_json::from_str(l).ok()).collect();
+    let mut out = serde_json::Map::new();
+    for key in CURVES {
+        let pts: Vec<(f64, f64)> = lines.iter().filter_map(|v| Some((v["step"].as_f64()?, v[key].as_f64()?))).collect();
+        let w = (pts.len() / 100).max(1);
+        let avg: Vec<[f64; 2]> = pts
+            .chunks(w)
+            .map(|c| [c.last().map_or(0.0, |x| x.0), c.iter().map(|x| x.1).sum::<f64>() / c.len() as f64])
+            .collect();
+        out.insert(key.to_string(), json!(avg));
+    }
+    Value::Object(out)
+}
+
+/// What a run's record must match to stand for a run of this sweep.
+fn plan_of(m: &Method, plan: &Plan, lr: f64) -> Value {
+    json!({"steps": plan.steps, "batch": plan.batch, "lr": lr, "demos_per_task": plan.demos,
+        "episodes_per_task": plan.episodes, "eval_seed": 1000, "modulation": m.modulation, "blind": m.blind,
+        "config": m.config})
+}
+
+fn record_path(keep: &Path, method: &str, seed: u64) -> PathBuf {
+    keep.join(format!("{method}-s{seed}.json"))
+}
+
+/// A run's record, when there is one for this plan; an error when there is one for another
+/// (a changed sweep must not mix with the old one's results).
+fn recorded(keep: &Path, m: &Method, seed: u64, plan: &Value) -> Result<Option<Value>, String> {
+    let f = record_path(keep, m.name, seed);
+    if !f.exists() {
+        return Ok(None);
+    }
+    let r = read_json(&f)?;
+    if r["plan"] != *plan {
+        return Err(format!(
+            "{} records a run of another plan than this sweep's (steps, batch, lr, data, evaluation or config \
+             differ): move it away or choose another --keep",
+            f.display()
+        ));
+    }
+    Ok(Some(r))
 }
 
 pub fn sim(a: &SimArgs) -> Result<(), String> {
@@ -211,49 +282,61 @@ pub fn sim(a: &SimArgs) -> Result<(), String> {
         }
     }
 
-    // Train and evaluate every method and seed (skipping what is done).
+    // Train and evaluate every method and seed (skipping what a record covers), seed by
+    // seed, so that a partial sweep has every method at the seeds it reached.
+    let plan = Plan { seeds, steps, batch, demos, episodes };
+    let keep = a.keep.clone().unwrap_or_else(|| a.out.join(format!("sim-{tag}-runs")));
     let evals = work.join("evals");
-    std::fs::create_dir_all(&evals).map_err(|e| format!("{}: {e}", evals.display()))?;
+    for dir in [&evals, &keep] {
+        std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    }
     for m in &chosen {
         let cfg = work.join(format!("config-{}.json", m.name));
         std::fs::write(&cfg, serde_json::to_string_pretty(&m.config).map_err(|e| e.to_string())?)
             .map_err(|e| e.to_string())?;
-        for seed in 0..seeds {
-            let run = work.join(format!("runs/{}-s{seed}", m.name));
-            let eval = evals.join(format!("{}-s{seed}.json", m.name));
-            let t0 = Instant::now();
-            let done = std::fs::read_to_string(run.join("log.jsonl"))
-                .is_ok_and(|l| l.lines().last().is_some_and(|x| x.contains(&format!("\"step\":{steps},"))));
-            if !done {
-                let (st, b, lr, sd) = (steps.to_string(), batch.to_string(), a.lr.to_string(), seed.to_string());
-                let ve = (steps / 10).max(1).to_string();
-                let dataset = if m.blind { &blind_data } else { &data };
-                let mut args = vec!["train", "--data", p(dataset), "--config", p(&cfg), "--backbone", "sim"];
-                args.extend(["--steps", &st, "--batch", &b, "--lr", &lr, "--modulation", m.modulation, "--seed", &sd]);
-                args.extend(["--val-every", &ve, "--save-every", &st]);
-                if run.join("state.safetensors").exists() {
-                    args.extend(["--resume", p(&run)]);
-                } else {
-                    args.extend(["--out", p(&run)]);
-                }
-                lmoe(&args)?;
+    }
+    let mut missing = Vec::new();
+    for seed in 0..seeds {
+        for m in &chosen {
+            let plan_v = plan_of(m, &plan, a.lr);
+            if let Some(r) = recorded(&keep, m, seed, &plan_v)? {
+                println!(
+                    "  {:<12} seed {seed}: success {:>5.1}% (recorded, {:.0} s)",
+                    m.name,
+                    100.0 * r["rate"].as_f64().unwrap_or(f64::NAN),
+                    r["train_s"].as_f64().unwrap_or(0.0) + r["eval_s"].as_f64().unwrap_or(0.0)
+                );
+                continue;
             }
-            if !eval.exists() {
-                let (n, ck) = (episodes.to_string(), run.join("policy.safetensors"));
-                let mut args = vec!["sim", "eval", "--checkpoint", p(&ck), "--episodes", &n, "--seed", "1000"];
-                args.extend(["--json-out", p(&eval)]);
-                if m.blind {
-                    args.extend(["--instruction", BLIND]);
+            if let Some(budget) = a.budget_min {
+                let estimate = expected_run_s(&keep, m.name);
+                if t_all.elapsed().as_secs_f64() + estimate > 60.0 * budget {
+                    missing.push(format!("{}-s{seed}", m.name));
+                    continue;
                 }
-                lmoe(&args)?;
             }
+            let record = run_one(a, &work, m, seed, &plan, plan_v)?;
+            let f = record_path(&keep, m.name, seed);
+            std::fs::write(&f, serde_json::to_string(&record).map_err(|e| e.to_string())?)
+                .map_err(|e| format!("{}: {e}", f.display()))?;
             println!(
-                "  {:<12} seed {seed}: success {:>5.1}% ({:.0} s)",
+                "  {:<12} seed {seed}: success {:>5.1}% ({:.0} s train, {:.0} s eval)",
                 m.name,
-                100.0 * success_rate(&eval)?,
-                t0.elapsed().as_secs_f64()
+                100.0 * record["rate"].as_f64().unwrap_or(f64::NAN),
+                record["train_s"].as_f64().unwrap_or(0.0),
+                record["eval_s"].as_f64().unwrap_or(0.0)
             );
         }
+    }
+    if !missing.is_empty() {
+        progress(&a.out.join(format!("sim-{tag}-progress.md")), &keep, &chosen, seeds, &missing)?;
+        println!(
+            "stopped by --budget-min {:.0}: {} run(s) left ({}); the same command resumes",
+            a.budget_min.unwrap_or(0.0),
+            missing.len(),
+            missing.join(", ")
+        );
+        return Ok(());
     }
     // References on the same scenes.
     let mut refs = BTreeMap::new();
@@ -265,18 +348,131 @@ pub fn sim(a: &SimArgs) -> Result<(), String> {
         }
         refs.insert(r, success_rate(&f)?);
     }
-    let plan = Plan { seeds, steps, batch, demos, episodes };
-    summarise(a, &work, &chosen, &plan, &probe, &refs, t_all.elapsed().as_secs_f64())
+    summarise(a, &keep, &chosen, &plan, &probe, &refs, t_all.elapsed().as_secs_f64())
+}
+
+/// The runs a partial sweep has recorded, for the reader before the summary exists.
+fn progress(file: &Path, keep: &Path, chosen: &[&Method], seeds: u64, missing: &[String]) -> Result<(), String> {
+    let mut md = format!(
+        "# Simulated benchmark, full sweep: progress\n\nNot the summary: {} of {} runs are recorded (in `{}`); no verdict is drawn before all are. Left: {}.\n\n| run | what | success | Wilson 95% | train min | eval min |\n|---|---|---|---|---|---|\n",
+        chosen.len() * seeds as usize - missing.len(),
+        chosen.len() * seeds as usize,
+        keep.display(),
+        missing.join(", ")
+    );
+    for seed in 0..seeds {
+        for m in chosen {
+            let f = record_path(keep, m.name, seed);
+            if !f.exists() {
+                continue;
+            }
+            let r = read_json(&f)?;
+            let (k, n) =
+                (r["successes"].as_u64().unwrap_or(0) as usize, r["episodes_total"].as_u64().unwrap_or(0) as usize);
+            let (lo, hi) = lmoe_sim::stats::wilson(k, n, 1.959964);
+            md.push_str(&format!(
+                "| {}-s{seed} | {} | {:.1}% ({k}/{n}) | {:.1}-{:.1}% | {:.1} | {:.1} |\n",
+                m.name,
+                m.what,
+                100.0 * k as f64 / n.max(1) as f64,
+                100.0 * lo,
+                100.0 * hi,
+                r["train_s"].as_f64().unwrap_or(0.0) / 60.0,
+                r["eval_s"].as_f64().unwrap_or(0.0) / 60.0
+            ));
+        }
+    }
+    std::fs::write(file, md).map_err(|e| format!("{}: {e}", file.display()))
+}
+
+/// The time a run of `method` is expected to take: the longest recorded run of that
+/// method, else of any, else nothing known (0).
+fn expected_run_s(keep: &Path, method: &str) -> f64 {
+    let mut any: f64 = 0.0;
+    let mut mine: Option<f64> = None;
+    for e in std::fs::read_dir(keep).into_iter().flatten().flatten() {
+        let Ok(r) = read_json(&e.path()) else { continue };
+        let t = r["train_s"].as_f64().unwrap_or(0.0) + r["eval_s"].as_f64().unwrap_or(0.0);
+        any = any.max(t);
+        if r["method"].as_str() == Some(method) {
+            mine = Some(mine.unwrap_or(0.0).max(t));
+        }
+    }
+    mine.unwrap_or(any)
+}
+
+/// Train (or resume) and evaluate one method at one seed; its record.
+fn run_one(a: &SimArgs, work: &Path, m: &Method, seed: u64, plan: &Plan, plan_v: Value) -> Result<Value, String> {
+    let run = work.join(format!("runs/{}-s{seed}", m.name));
+    let eval = work.join(format!("evals/{}-s{seed}.json", m.name));
+    let steps = plan.steps;
+    let log_file = run.join("log.jsonl");
+    let done = std::fs::read_to_string(&log_file)
+        .is_ok_and(|l| l.lines().last().is_some_and(|x| x.contains(&format!("\"step\":{steps},"))));
+    if !done {
+        let (st, b, lr, sd) = (steps.to_string(), plan.batch.to_string(), a.lr.to_string(), seed.to_string());
+        let ve = (steps / 10).max(1).to_string();
+        // Saved six times a run, so an interrupted run loses at most a sixth of it.
+        let se = (steps / 6).max(1).to_string();
+        let dataset = work.join(if m.blind { "demos-blind" } else { "demos" });
+        let cfg = work.join(format!("config-{}.json", m.name));
+        let mut args = vec!["train", "--data", p(&dataset), "--config", p(&cfg), "--backbone", "sim"];
+        args.extend(["--steps", &st, "--batch", &b, "--lr", &lr, "--modulation", m.modulation, "--seed", &sd]);
+        args.extend(["--val-every", &ve, "--save-every", &se]);
+        if run.join("state.safetensors").exists() {
+            args.extend(["--resume", p(&run)]);
+        } else {
+            args.extend(["--out", p(&run)]);
+        }
+        lmoe(&args)?;
+    }
+    // The training time the log measured (across resumes: each part's last elapsed_s).
+    let log = std::fs::read_to_string(&log_file).map_err(|e| format!("{}: {e}", log_file.display()))?;
+    let train_s = train_seconds(&log);
+    let t_eval = Instant::now();
+    if !eval.exists() {
+        let (n, ck) = (plan.episodes.to_string(), run.join("policy.safetensors"));
+        let mut args = vec!["sim", "eval", "--checkpoint", p(&ck), "--episodes", &n, "--seed", "1000"];
+        args.extend(["--json-out", p(&eval)]);
+        if m.blind {
+            args.extend(["--instruction", BLIND]);
+        }
+        lmoe(&args)?;
+    }
+    let report = read_json(&eval)?;
+    let eval_s = report["wall_s"].as_f64().unwrap_or_else(|| t_eval.elapsed().as_secs_f64());
+    let o = outcomes(&report, &eval)?;
+    let k = o.values().filter(|&&s| s).count();
+    let rows: Vec<Value> = o.iter().map(|((t, j), ok)| json!([t, j, ok])).collect();
+    Ok(json!({"method": m.name, "seed": seed, "plan": plan_v, "train_s": train_s, "eval_s": eval_s,
+        "successes": k, "episodes_total": o.len(), "rate": k as f64 / o.len().max(1) as f64,
+        "outcomes": report["outcomes"], "episodes": rows, "curves": curves(&log)}))
+}
+
+/// Training seconds from a run's log: `elapsed_s` restarts at every resume, so the sum of
+/// each stretch's last value.
+fn train_seconds(log: &str) -> f64 {
+    let mut total = 0.0;
+    let mut last = 0.0;
+    for v in log.lines().filter_map(|l| serde_json::from_str::<Value>(l).ok()) {
+        let e = v["elapsed_s"].as_f64().unwrap_or(0.0);
+        if e < last {
+            total += last;
+        }
+        last = e;
+    }
+    total + last
 }
 
 /// One episode of a method: (seed, task, scene) and whether it succeeded.
 type Pair = ((u64, u64, u64), bool);
 
 /// Every (seed, task, scene) outcome of a method, in a fixed order.
-fn pooled(work: &Path, method: &str, seeds: u64) -> Result<Vec<Pair>, String> {
+fn pooled(keep: &Path, method: &str, seeds: u64) -> Result<Vec<Pair>, String> {
     let mut v = Vec::new();
     for s in 0..seeds {
-        for ((t, j), ok) in outcomes(&work.join(format!("evals/{method}-s{s}.json")))? {
+        let f = record_path(keep, method, s);
+        for ((t, j), ok) in outcomes(&read_json(&f)?, &f)? {
             v.push(((s, t, j), ok));
         }
     }
@@ -295,7 +491,7 @@ struct Plan {
 
 fn summarise(
     a: &SimArgs,
-    work: &Path,
+    keep: &Path,
     chosen: &[&Method],
     plan: &Plan,
     probe: &Value,
@@ -305,19 +501,28 @@ fn summarise(
     use lmoe_sim::stats::{paired_bootstrap, wilson};
     let Plan { seeds, steps, batch, demos, episodes } = *plan;
     let tag = if a.quick { "quick" } else { "full" };
+    let mut runs_s = 0.0;
+    for m in chosen {
+        for s in 0..seeds {
+            let r = read_json(&record_path(keep, m.name, s))?;
+            runs_s += r["train_s"].as_f64().unwrap_or(0.0) + r["eval_s"].as_f64().unwrap_or(0.0);
+        }
+    }
     let mut rows = Vec::new();
     let mut md = format!(
-        "# Simulated benchmark: the paper's four claims ({tag} sweep)\n\n`lmoe-bench sim{}`: {seeds} seed(s), {steps} steps at batch {}, lr {}, {demos} demonstrations per task, {episodes} evaluation episodes per task per seed (held-out scenes, the same scenes and noise for every method). Wall time {:.1} min.\n\nProbe gate (ridge from the frozen sim backbone's tokens to block positions, held-out scenes): min R^2 {:.4}, mean {:.4} (gate 0.9).\n\n| method | what | trainable params | success | Wilson 95% | per seed |\n|---|---|---|---|---|---|\n",
+        "# Simulated benchmark: the paper's four claims ({tag} sweep)\n\n`lmoe-bench sim{}`: {seeds} seed(s), {steps} steps at batch {}, lr {}, {demos} demonstrations per task, {episodes} evaluation episodes per task per seed (held-out scenes, the same scenes and noise for every method). Run time {:.1} h: the runs' recorded training and evaluation times summed (the sweep runs across invocations, resuming from the records in `{}`; this last invocation took {:.1} min).\n\nProbe gate (ridge from the frozen sim backbone's tokens to block positions, held-out scenes): min R^2 {:.4}, mean {:.4} (gate 0.9).\n\n| method | what | trainable params | success | Wilson 95% | per seed |\n|---|---|---|---|---|---|\n",
         if a.quick { " --quick" } else { "" },
         batch,
         a.lr,
+        runs_s / 3600.0,
+        keep.display(),
         wall_s / 60.0,
         probe["r2_blocks_min"].as_f64().unwrap_or(f64::NAN),
         probe["r2_blocks_mean"].as_f64().unwrap_or(f64::NAN),
     );
     let mut rate_of = BTreeMap::new();
     for m in chosen {
-        let v = pooled(work, m.name, seeds)?;
+        let v = pooled(keep, m.name, seeds)?;
         let k = v.iter().filter(|x| x.1).count();
         let (lo, hi) = wilson(k, v.len(), 1.959964);
         let per_seed: Vec<f64> = (0..seeds)
@@ -351,7 +556,7 @@ fn summarise(
     let have = |n: &str| chosen.iter().any(|m| m.name == n);
     let mut verdicts = Vec::new();
     let diff = |x: &str, y: &str| -> Result<(f64, f64, f64), String> {
-        let (vx, vy) = (pooled(work, x, seeds)?, pooled(work, y, seeds)?);
+        let (vx, vy) = (pooled(keep, x, seeds)?, pooled(keep, y, seeds)?);
         if vx.iter().map(|e| e.0).ne(vy.iter().map(|e| e.0)) {
             return Err(format!("{x} and {y} were evaluated on different episodes"));
         }
@@ -405,18 +610,11 @@ fn summarise(
         let mut series = Vec::new();
         let mut xs = Vec::new();
         for m in ["base", "mgda", "famo"].into_iter().filter(|m| have(m)) {
-            let log = std::fs::read_to_string(work.join(format!("runs/{m}-s0/log.jsonl"))).unwrap_or_default();
-            let pts: Vec<(f64, f64)> = log
-                .lines()
-                .filter_map(|l| serde_json::from_str::<Value>(l).ok())
-                .filter_map(|v| Some((v["step"].as_f64()?, v[key].as_f64()?)))
-                .collect();
-            // Averaged over windows of 1% of the run, so the curves are readable.
-            let w = (pts.len() / 100).max(1);
-            let avg: Vec<(f64, f64)> = pts
-                .chunks(w)
-                .map(|c| (c.last().map_or(0.0, |x| x.0), c.iter().map(|x| x.1).sum::<f64>() / c.len() as f64))
-                .collect();
+            let r = read_json(&record_path(keep, m, 0))?;
+            let avg: Vec<(f64, f64)> = r["curves"][key]
+                .as_array()
+                .map(|a| a.iter().filter_map(|p| Some((p.get(0)?.as_f64()?, p.get(1)?.as_f64()?))).collect())
+                .unwrap_or_default();
             if xs.is_empty() {
                 xs = avg.iter().map(|x| x.0).collect();
             }
@@ -447,7 +645,7 @@ fn summarise(
     ));
     std::fs::write(a.out.join(format!("sim-{tag}.md")), &md).map_err(|e| e.to_string())?;
     let j = json!({"sweep": tag, "seeds": seeds, "steps": steps, "batch": batch, "lr": a.lr, "demos_per_task": demos,
-        "episodes_per_task_per_seed": episodes, "wall_s": wall_s, "probe": probe, "methods": rows, "references": refs,
+        "episodes_per_task_per_seed": episodes, "runs_s": runs_s, "last_invocation_s": wall_s, "probe": probe, "methods": rows, "references": refs,
         "verdicts": verdicts, "secondary": secondary});
     std::fs::write(a.out.join(format!("sim-{tag}.json")), serde_json::to_string_pretty(&j).map_err(|e| e.to_string())?)
         .map_err(|e| e.to_string())?;
