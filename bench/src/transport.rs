@@ -81,7 +81,7 @@ pub fn sink(a: SinkArgs) -> Result<(), String> {
         SinkMode::Iox => {
             // The server's own ports: what "server-visible" means.
             let peer = Peer::new(&a.target, "bench-sink").map_err(|e| e.to_string())?;
-            let (mut ports, listener) = ServerPorts::open(peer).map_err(|e| e.to_string())?;
+            let (mut ports, listener) = ServerPorts::open(peer, &[]).map_err(|e| e.to_string())?;
             println!("ready");
             std::io::stdout().flush().map_err(|e| e.to_string())?;
             // The last frame's arrival and the gap before it: when the next is due.
@@ -105,7 +105,7 @@ pub fn sink(a: SinkArgs) -> Result<(), String> {
                 let now = Instant::now();
                 gap = last.map(|t| now - t);
                 last = Some(now);
-                if let Some(s) = ports.latest_frame() {
+                if let Some(s) = ports.latest_frame("") {
                     let p = s.payload();
                     // Visible: the header and pixels are readable in place.
                     sum = sum.wrapping_add(p[0] as u64 + p[p.len() - 1] as u64);

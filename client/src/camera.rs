@@ -80,9 +80,16 @@ pub struct CameraPublisher {
 }
 
 impl CameraPublisher {
-    /// A publisher for frames of at most `max_bytes` (shared memory is reserved for that).
+    /// A publisher on the default camera stream for frames of at most `max_bytes` (shared
+    /// memory is reserved for that).
     pub fn new(peer: &Peer, max_bytes: usize) -> Result<Self> {
-        let service = peer.frames()?;
+        Self::for_camera(peer, "", max_bytes)
+    }
+
+    /// A publisher on `camera`'s stream (`NS/frames/<camera>`; `""`: the default one). The
+    /// server creates the streams it follows (`lmoe serve --cameras`): until then, `NoServer`.
+    pub fn for_camera(peer: &Peer, camera: &str, max_bytes: usize) -> Result<Self> {
+        let service = peer.camera_frames(camera)?;
         let publisher = create_port(peer, "creating the frame publisher", || {
             service
                 .publisher_builder()

@@ -23,13 +23,24 @@ pub struct ActQuery<'a> {
     /// Refuse frames older than this; `None`: the server's bound.
     pub max_frame_age: Option<Duration>,
     pub noise_seed: Option<u64>,
+    /// The camera whose frames the model sees (`NS/frames/<camera>`); `""`: the default
+    /// stream. The server must follow it (`lmoe serve --cameras`).
+    pub camera: &'a str,
     /// Real-time chunking's inputs: the request goes to `NS/act_rtc` instead of `NS/act`.
     pub rtc: Option<RtcQuery<'a>>,
 }
 
 impl<'a> ActQuery<'a> {
     pub fn new(instruction: &'a str, proprio: &'a [f32]) -> Self {
-        Self { instruction, proprio, frame: FrameSelector::Latest, max_frame_age: None, noise_seed: None, rtc: None }
+        Self {
+            instruction,
+            proprio,
+            frame: FrameSelector::Latest,
+            max_frame_age: None,
+            noise_seed: None,
+            camera: "",
+            rtc: None,
+        }
     }
 }
 
@@ -52,7 +63,7 @@ pub struct RtcQuery<'a> {
     pub prefix_start_ns: Option<u64>,
 }
 
-/// A received chunk (copied out of shared memory: 6.8 KB) and when it arrived.
+/// A received chunk (copied out of shared memory: 7.0 KB) and when it arrived.
 #[derive(Debug, Clone)]
 pub struct Reply {
     pub chunk: Box<ActionChunk>,
@@ -230,6 +241,7 @@ impl<'p> PolicyClient<'p> {
         req.set_proprio(q.proprio).map_err(|source| ClientError::Wire { what: "proprio", source })?;
         req.set_frame(q.frame);
         req.set_noise_seed(q.noise_seed);
+        req.set_camera(q.camera).map_err(|source| ClientError::Wire { what: "camera", source })?;
         req.max_frame_age_ns = q.max_frame_age.map_or(0, saturating_ns);
         let Some(rtc) = &q.rtc else { return self.send_raw(req) };
         let mut full = ActRequestRtc::zeroed();

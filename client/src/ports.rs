@@ -59,11 +59,59 @@ impl Peer {
         Ok(self.node.service_builder(&self.service_name(name)?))
     }
 
-    /// The frame stream (`[u8]` payloads under a `FrameHeader`), opened as a client: no
-    /// settings are requested, only the types must match.
+    /// The default camera's frame stream (`[u8]` payloads under a `FrameHeader`), opened
+    /// as a client: no settings are requested, only the types must match.
     pub fn frames(&self) -> Result<FrameService> {
-        let b = self.builder(&self.names.frames)?.publish_subscribe::<[u8]>().user_header::<FrameHeader>();
-        b.open().map_err(|e| open_error(&self.names.frames, &self.namespace, e))
+        self.camera_frames("")
+    }
+
+    /// The frame stream of `camera` (`NS/frames/<camera>`; `""`: the default one), opened as
+    /// a client. A camera the server does not follow has no stream: `NoServer`.
+    pub fn camera_frames(&self, camera: &str) -> Result<FrameService> {
+        let name = self.names.camera_frames(camera).map_err(|source| ClientError::Wire { what: "camera", source })?;
+        let b = self.builder(&name)?.publish_subscribe::<[u8]>().user_header::<FrameHeader>();
+        b.open().map_err(|e| open_error(&name, &self.namespace, e))
+    }
+
+    /// Create (or adopt) the frame stream of `camera` with the contract's settings, as the
+    /// server does for each camera it follows; differing settings go to `differences`.
+    pub fn create_camera_frames(&self, camera: &str, differences: &mut Vec<String>) -> Result<FrameService> {
+        let name = self.names.camera_frames(camera).map_err(|source| ClientError::Wire { what: "camera", source })?;
+        create_or_adopt(
+            &name,
+            || {
+                Ok(self
+                    .builder(&name)?
+                    .publish_subscribe::<[u8]>()
+                    .user_header::<FrameHeader>()
+                    .enable_safe_overflow(true)
+                    .subscriber_max_buffer_size(svc::FRAME_SUBSCRIBER_BUFFER)
+                    .subscriber_max_borrowed_samples(svc::FRAME_SUBSCRIBER_BORROWED)
+                    .history_size(svc::FRAME_HISTORY)
+                    .max_subscribers(svc::FRAME_MAX_SUBSCRIBERS)
+                    .max_publishers(svc::FRAME_MAX_PUBLISHERS)
+                    .max_nodes(svc::MAX_NODES)
+                    .create())
+            },
+            || self.camera_frames(camera),
+            |s: &FrameService| {
+                let c = s.static_config();
+                vec![
+                    ("safe overflow", c.has_safe_overflow() as usize, 1),
+                    ("subscriber_max_buffer_size", c.subscriber_max_buffer_size(), svc::FRAME_SUBSCRIBER_BUFFER),
+                    (
+                        "subscriber_max_borrowed_samples",
+                        c.subscriber_max_borrowed_samples(),
+                        svc::FRAME_SUBSCRIBER_BORROWED,
+                    ),
+                    ("history_size", c.history_size(), svc::FRAME_HISTORY),
+                    ("max_subscribers", c.max_subscribers(), svc::FRAME_MAX_SUBSCRIBERS),
+                    ("max_publishers", c.max_publishers(), svc::FRAME_MAX_PUBLISHERS),
+                    ("max_nodes", c.max_nodes(), svc::MAX_NODES),
+                ]
+            },
+            differences,
+        )
     }
 
     pub fn act(&self) -> Result<ActService> {
@@ -145,41 +193,7 @@ impl Peer {
     pub fn create_services(&self) -> Result<Created> {
         let mut differences = Vec::new();
         let n = &self.names;
-        let frames = create_or_adopt(
-            &n.frames,
-            || {
-                Ok(self
-                    .builder(&n.frames)?
-                    .publish_subscribe::<[u8]>()
-                    .user_header::<FrameHeader>()
-                    .enable_safe_overflow(true)
-                    .subscriber_max_buffer_size(svc::FRAME_SUBSCRIBER_BUFFER)
-                    .subscriber_max_borrowed_samples(svc::FRAME_SUBSCRIBER_BORROWED)
-                    .history_size(svc::FRAME_HISTORY)
-                    .max_subscribers(svc::FRAME_MAX_SUBSCRIBERS)
-                    .max_publishers(svc::FRAME_MAX_PUBLISHERS)
-                    .max_nodes(svc::MAX_NODES)
-                    .create())
-            },
-            || self.frames(),
-            |s: &FrameService| {
-                let c = s.static_config();
-                vec![
-                    ("safe overflow", c.has_safe_overflow() as usize, 1),
-                    ("subscriber_max_buffer_size", c.subscriber_max_buffer_size(), svc::FRAME_SUBSCRIBER_BUFFER),
-                    (
-                        "subscriber_max_borrowed_samples",
-                        c.subscriber_max_borrowed_samples(),
-                        svc::FRAME_SUBSCRIBER_BORROWED,
-                    ),
-                    ("history_size", c.history_size(), svc::FRAME_HISTORY),
-                    ("max_subscribers", c.max_subscribers(), svc::FRAME_MAX_SUBSCRIBERS),
-                    ("max_publishers", c.max_publishers(), svc::FRAME_MAX_PUBLISHERS),
-                    ("max_nodes", c.max_nodes(), svc::MAX_NODES),
-                ]
-            },
-            &mut differences,
-        )?;
+        let frames = self.create_camera_frames("", &mut differences)?;
         let act = self.create_act(&n.act, &mut differences)?;
         let act_rtc = self.create_act(&n.act_rtc, &mut differences)?;
         let control = create_or_adopt(

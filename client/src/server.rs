@@ -12,8 +12,8 @@ use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
 use lmoe_schema::services::WAKE_ACT;
 use lmoe_schema::{
-    ActRequest, ActRequestRtc, ActionChunk, ActionChunkRtc, ControlRequest, ControlResponse, FrameHeader, RtcInfo,
-    PROTOCOL_VERSION,
+    validate_camera, ActRequest, ActRequestRtc, ActionChunk, ActionChunkRtc, ControlRequest, ControlResponse,
+    FrameHeader, RtcInfo, WireError, MAX_CAMERAS, PROTOCOL_VERSION,
 };
 
 use crate::clock::monotonic_ns;
@@ -68,19 +68,27 @@ impl ActiveAct {
 }
 pub type ActiveControl = ActiveRequest<ipc::Service, ControlRequest, (), ControlResponse, ()>;
 
+/// One camera's frame stream as the server follows it: the newest frame is held.
+struct Stream {
+    camera: String,
+    _service: FrameService,
+    subscriber: Subscriber<ipc::Service, [u8], FrameHeader>,
+    latest: Option<FrameSample>,
+}
+
 /// Every port a policy server needs, except its wake-up listener (returned beside it so
 /// that a WaitSet can borrow it while the ports are used).
 pub struct ServerPorts {
     pub peer: Peer,
-    _services: (FrameService, ActService, ActRtcService, ControlService, EventService, EventService),
-    frames: Subscriber<ipc::Service, [u8], FrameHeader>,
+    _services: (ActService, ActRtcService, ControlService, EventService, EventService),
+    /// The default stream first, then the named cameras.
+    streams: Vec<Stream>,
     act: Server<ipc::Service, ActRequest, (), ActionChunk, ()>,
     act_rtc: Server<ipc::Service, ActRequestRtc, (), ActionChunkRtc, ()>,
     /// Which act service the next receive looks at first (they take turns).
     rtc_first: std::cell::Cell<bool>,
     control: Server<ipc::Service, ControlRequest, (), ControlResponse, ()>,
     wake_clients: IpcNotifier,
-    latest: Option<FrameSample>,
     /// Settings of adopted services that differ from the contract (see [`Peer::create_services`]).
     pub differences: Vec<String>,
 }
@@ -118,11 +126,40 @@ impl<T> Intake<T> {
 }
 
 impl ServerPorts {
-    /// Create (or adopt) every service of the peer's namespace and the server's ports.
-    pub fn open(peer: Peer) -> Result<(Self, IpcListener)> {
-        let c = peer.create_services()?;
+    /// Create (or adopt) every service of the peer's namespace and the server's ports,
+    /// following the default camera stream and `NS/frames/<camera>` of each of `cameras`
+    /// (at most [`MAX_CAMERAS`] in all, names unique).
+    pub fn open(peer: Peer, cameras: &[String]) -> Result<(Self, IpcListener)> {
+        if cameras.len() + 1 > MAX_CAMERAS {
+            let reason = format!("{} named cameras and the default stream are over {MAX_CAMERAS}", cameras.len());
+            return Err(ClientError::Wire { what: "cameras", source: WireError::Value { field: "cameras", reason } });
+        }
+        for (i, c) in cameras.iter().enumerate() {
+            validate_camera(c).map_err(|source| ClientError::Wire { what: "camera", source })?;
+            if cameras[..i].contains(c) {
+                let reason = format!("'{c}' is named twice");
+                return Err(ClientError::Wire {
+                    what: "cameras",
+                    source: WireError::Value { field: "cameras", reason },
+                });
+            }
+        }
+        let mut c = peer.create_services()?;
         let p = &peer;
-        let frames = create_port(p, "creating the frame subscriber", || c.frames.subscriber_builder().create())?;
+        let subscribe = |camera: &str, service: FrameService| -> Result<Stream> {
+            let what = if camera.is_empty() {
+                "creating the frame subscriber".to_string()
+            } else {
+                format!("creating the frame subscriber of camera '{camera}'")
+            };
+            let subscriber = create_port(p, &what, || service.subscriber_builder().create())?;
+            Ok(Stream { camera: camera.to_string(), _service: service, subscriber, latest: None })
+        };
+        let mut streams = vec![subscribe("", c.frames)?];
+        for cam in cameras {
+            let service = p.create_camera_frames(cam, &mut c.differences)?;
+            streams.push(subscribe(cam, service)?);
+        }
         let act =
             create_port(p, "creating the act server (is another server running?)", || c.act.server_builder().create())?;
         let act_rtc = create_port(p, "creating the act_rtc server", || c.act_rtc.server_builder().create())?;
@@ -130,51 +167,74 @@ impl ServerPorts {
         let listener = create_port(p, "creating the wake-up listener", || c.server_wake.listener_builder().create())?;
         let wake_clients =
             create_port(p, "creating the response notifier", || c.client_wake.notifier_builder().create())?;
-        let services = (c.frames, c.act, c.act_rtc, c.control, c.server_wake, c.client_wake);
+        let services = (c.act, c.act_rtc, c.control, c.server_wake, c.client_wake);
         let differences = c.differences;
         let ports = Self {
             peer,
             _services: services,
-            frames,
+            streams,
             act,
             act_rtc,
             rtc_first: std::cell::Cell::new(false),
             control,
             wake_clients,
-            latest: None,
             differences,
         };
         Ok((ports, listener))
     }
 
-    /// Take every frame that has arrived and keep the newest (older ones are released at
-    /// once), checking each header against its payload and the clock `now_ns`.
+    /// Take every frame that has arrived on every followed stream and keep each stream's
+    /// newest (older ones are released at once), checking each header against its payload and the clock `now_ns`.
     pub fn drain_frames(&mut self, now_ns: u64) -> FrameIntake {
         let mut n = FrameIntake::default();
-        loop {
-            match self.frames.receive() {
-                Ok(Some(s)) => {
-                    let h = s.user_header();
-                    if h.validate(s.payload().len()).is_err() || h.check_stamps(now_ns).is_err() {
-                        n.bad += 1;
+        for stream in &mut self.streams {
+            loop {
+                match stream.subscriber.receive() {
+                    Ok(Some(s)) => {
+                        let h = s.user_header();
+                        if h.validate(s.payload().len()).is_err() || h.check_stamps(now_ns).is_err() {
+                            n.bad += 1;
+                        }
+                        // Drop the previous sample before holding the next: at most two are borrowed.
+                        stream.latest = None;
+                        stream.latest = Some(s);
+                        n.received += 1;
                     }
-                    // Drop the previous sample before holding the next: at most two are borrowed.
-                    self.latest = None;
-                    self.latest = Some(s);
-                    n.received += 1;
-                }
-                Ok(None) => return n,
-                Err(_) => {
-                    n.errors += 1;
-                    return n;
+                    Ok(None) => break,
+                    Err(_) => {
+                        n.errors += 1;
+                        break;
+                    }
                 }
             }
         }
+        n
     }
 
-    /// The newest frame received, if any: header and pixels in shared memory.
-    pub fn latest_frame(&self) -> Option<&FrameSample> {
-        self.latest.as_ref()
+    /// The newest frame of `camera` (`""`: the default stream), if any: header and pixels in
+    /// shared memory. `None` also for a camera this server does not follow ([`Self::follows`]).
+    pub fn latest_frame(&self, camera: &str) -> Option<&FrameSample> {
+        self.streams.iter().find(|s| s.camera == camera)?.latest.as_ref()
+    }
+
+    /// Whether this server follows `camera`'s stream (`""`, the default one, always).
+    pub fn follows(&self, camera: &str) -> bool {
+        self.streams.iter().any(|s| s.camera == camera)
+    }
+
+    /// The cameras followed, the default stream (`""`) first.
+    pub fn cameras(&self) -> impl Iterator<Item = &str> {
+        self.streams.iter().map(|s| s.camera.as_str())
+    }
+
+    /// Every followed camera with the sequence of its newest frame (0: none yet), `first`
+    /// first (as a chunk reports them).
+    pub fn camera_sequences(&self, first: &str) -> Vec<(&str, u64)> {
+        let seq = |s: &Stream| s.latest.as_ref().map_or(0, |f| f.user_header().sequence);
+        let mut v: Vec<(&str, u64)> =
+            self.streams.iter().filter(|s| s.camera == first).map(|s| (s.camera.as_str(), seq(s))).collect();
+        v.extend(self.streams.iter().filter(|s| s.camera != first).map(|s| (s.camera.as_str(), seq(s))));
+        v
     }
 
     /// Take the next act request. Every iceoryx2 error is a condition of one client's

@@ -8,7 +8,7 @@
 
 #include <stdint.h>
 
-#define LMOE_PROTOCOL_VERSION 2
+#define LMOE_PROTOCOL_VERSION 3
 #define LMOE_MAX_PROPRIO 32
 #define LMOE_MAX_INSTRUCTION 512
 #define LMOE_MAX_HORIZON 64
@@ -20,6 +20,8 @@
 #define LMOE_MAX_PATH 1024
 #define LMOE_MAX_RECORD_TEXT 192
 #define LMOE_MAX_HISTORY 16
+#define LMOE_MAX_CAMERAS 4
+#define LMOE_MAX_CAMERA_NAME 32
 
 /* Pixel formats. */
 #define LMOE_PIXEL_RGB8 1u
@@ -60,6 +62,9 @@
  *
  *   "NS/frames"       publish-subscribe; payload: slice of uint8_t (iceoryx2 type name
  *                     "u8"), user header FrameHeader; stride * height bytes, row-major.
+ *                     The default camera's stream; a named camera publishes on
+ *                     "NS/frames/<camera>" (1 to LMOE_MAX_CAMERA_NAME of [A-Za-z0-9_-]),
+ *                     with the same types and settings, where the server follows it.
  *   "NS/act"          request-response ActRequest -> ActionChunk; request and response
  *                     headers are iceoryx2's unit type "()".
  *   "NS/control"      request-response ControlRequest -> ControlResponse (headers "()").
@@ -127,9 +132,10 @@ typedef struct ActRequest {
     uint32_t has_noise_seed;
     uint32_t proprio_len;
     uint32_t instruction_len;
-    uint32_t _reserved;
+    uint32_t camera_len;
     float proprio[LMOE_MAX_PROPRIO];
     uint8_t instruction[LMOE_MAX_INSTRUCTION];
+    uint8_t camera[LMOE_MAX_CAMERA_NAME]; /* camera_len bytes; empty: the default stream */
 } ActRequest;
 
 /* iceoryx2 type name "lmoe::StageStamps" (CLOCK_MONOTONIC ns) */
@@ -165,6 +171,14 @@ typedef struct ActionChunk {
     float gate[LMOE_MAX_DDIM_STEPS][LMOE_MAX_EXPERTS];
     float actions[LMOE_MAX_ACTIONS];
     uint8_t error[LMOE_MAX_ERROR];
+    /* The camera streams the server follows: entry 0 is the one the chunk's frame came
+     * from (its sequence is frame_sequence), then the others with the newest sequence each
+     * had delivered at that moment (0: none yet). A zero-length name is the default stream. */
+    uint32_t n_cameras;
+    uint32_t _reserved;
+    uint64_t camera_sequences[LMOE_MAX_CAMERAS];
+    uint32_t camera_name_lens[LMOE_MAX_CAMERAS];
+    uint8_t camera_names[LMOE_MAX_CAMERAS][LMOE_MAX_CAMERA_NAME];
 } ActionChunk;
 
 /* Real-time chunking, on the service NS/act_rtc (beside NS/act, which is unchanged).

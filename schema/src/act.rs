@@ -37,10 +37,14 @@ pub struct ActRequest {
     pub has_noise_seed: u32,
     pub proprio_len: u32,
     pub instruction_len: u32,
-    pub _reserved: u32,
+    /// Bytes of `camera`.
+    pub camera_len: u32,
     pub proprio: [f32; MAX_PROPRIO],
     /// UTF-8, `instruction_len` bytes.
     pub instruction: [u8; MAX_INSTRUCTION],
+    /// The camera whose frames the model sees ([`validate_camera`]), `camera_len` bytes;
+    /// empty: the default stream `NS/frames`.
+    pub camera: [u8; MAX_CAMERA_NAME],
 }
 
 // SAFETY: repr(C), integers, floats and arrays of them.
@@ -55,6 +59,8 @@ pub struct CheckedAct<'a> {
     pub frame: FrameSelector,
     pub max_frame_age_ns: Option<u64>,
     pub noise_seed: Option<u64>,
+    /// `""`: the default stream.
+    pub camera: &'a str,
 }
 
 impl ActRequest {
@@ -92,6 +98,15 @@ impl ActRequest {
         }
     }
 
+    /// The camera whose frames the model should see; `""`: the default stream.
+    pub fn set_camera(&mut self, camera: &str) -> Result<(), WireError> {
+        if !camera.is_empty() {
+            validate_camera(camera)?;
+        }
+        self.camera_len = write_text(&mut self.camera, camera, "camera")? as u32;
+        Ok(())
+    }
+
     pub fn set_noise_seed(&mut self, seed: Option<u64>) {
         self.has_noise_seed = seed.is_some() as u32;
         self.noise_seed = seed.unwrap_or(0);
@@ -120,6 +135,10 @@ impl ActRequest {
             });
         }
         let instruction = read_text(&self.instruction, self.instruction_len, "instruction")?;
+        let camera = read_text(&self.camera, self.camera_len, "camera")?;
+        if !camera.is_empty() {
+            validate_camera(camera)?;
+        }
         Ok(CheckedAct {
             request_id: self.request_id,
             instruction,
@@ -127,6 +146,7 @@ impl ActRequest {
             frame,
             max_frame_age_ns: (self.max_frame_age_ns != 0).then_some(self.max_frame_age_ns),
             noise_seed,
+            camera,
         })
     }
 }
@@ -207,6 +227,16 @@ pub struct ActionChunk {
     /// `horizon` rows of `action_dim` values, row-major, in robot units.
     pub actions: [f32; MAX_ACTIONS],
     pub error: [u8; MAX_ERROR],
+    /// The camera streams the server follows, `n_cameras` of them: entry 0 is the one the
+    /// chunk's frame came from (its sequence is `frame_sequence`), the others follow with
+    /// the newest sequence each had delivered when that frame was taken (0: none yet), so
+    /// a recorder can pair the chunk with every view. Names as in
+    /// [`ActRequest::camera`] (`""`: the default stream).
+    pub n_cameras: u32,
+    pub _reserved: u32,
+    pub camera_sequences: [u64; MAX_CAMERAS],
+    pub camera_name_lens: [u32; MAX_CAMERAS],
+    pub camera_names: [[u8; MAX_CAMERA_NAME]; MAX_CAMERAS],
 }
 
 // SAFETY: repr(C), integers, floats and arrays of them.
@@ -226,6 +256,42 @@ impl ActionChunk {
     /// The error text ("" when none or not UTF-8).
     pub fn error_text(&self) -> &str {
         read_text(&self.error, self.error_len, "error").unwrap_or("")
+    }
+
+    /// Set the camera streams and their sequences (the chunk's own camera first); names
+    /// that are not valid camera names, or more than [`MAX_CAMERAS`], are refused.
+    pub fn set_cameras<'a>(&mut self, cameras: impl IntoIterator<Item = (&'a str, u64)>) -> Result<(), WireError> {
+        let mut n = 0;
+        for (name, sequence) in cameras {
+            if n == MAX_CAMERAS {
+                return Err(WireError::Length { field: "n_cameras", got: n as u64 + 1, max: MAX_CAMERAS as u64 });
+            }
+            if !name.is_empty() {
+                validate_camera(name)?;
+            }
+            self.camera_name_lens[n] = write_text(&mut self.camera_names[n], name, "camera_names")? as u32;
+            self.camera_sequences[n] = sequence;
+            n += 1;
+        }
+        self.n_cameras = n as u32;
+        Ok(())
+    }
+
+    /// The camera streams and their frame sequences, after checking the bounds and names.
+    pub fn cameras(&self) -> Result<Vec<(&str, u64)>, WireError> {
+        let n = self.n_cameras as usize;
+        if n > MAX_CAMERAS {
+            return Err(WireError::Length { field: "n_cameras", got: n as u64, max: MAX_CAMERAS as u64 });
+        }
+        (0..n)
+            .map(|i| {
+                let name = read_text(&self.camera_names[i], self.camera_name_lens[i], "camera_names")?;
+                if !name.is_empty() {
+                    validate_camera(name)?;
+                }
+                Ok((name, self.camera_sequences[i]))
+            })
+            .collect()
     }
 
     /// The actions as `horizon` rows, after checking the bounds.
@@ -266,6 +332,7 @@ impl ActionChunk {
             }
         }
         read_text(&self.error, self.error_len, "error")?;
+        self.cameras()?;
         Ok(status)
     }
 }
@@ -450,5 +517,50 @@ impl ActionChunkRtc {
         let status = self.chunk.validate()?;
         self.rtc.validate(&self.chunk, status)?;
         Ok(status)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_request_names_its_camera_and_bad_names_are_refused() {
+        let mut r = ActRequest::zeroed();
+        assert_eq!(r.validate().unwrap().camera, "", "no camera: the default stream");
+        r.set_camera("wrist_left-2").unwrap();
+        assert_eq!(r.validate().unwrap().camera, "wrist_left-2");
+        for bad in ["a/b", "x y", &"c".repeat(MAX_CAMERA_NAME + 1)] {
+            assert!(r.set_camera(bad).is_err(), "{bad:?} accepted");
+        }
+        // Bytes written past the setter are checked on receipt.
+        r.camera[..3].copy_from_slice(b"a/b");
+        r.camera_len = 3;
+        assert!(matches!(r.validate(), Err(WireError::Value { field: "camera", .. })));
+        r.camera_len = MAX_CAMERA_NAME as u32 + 1;
+        assert!(matches!(r.validate(), Err(WireError::Length { field: "camera_len", .. })));
+    }
+
+    #[test]
+    fn a_chunk_names_the_frame_sequence_of_each_camera() {
+        let mut c = <ActionChunk as Pod>::zeroed();
+        c.protocol = PROTOCOL_VERSION;
+        assert_eq!(c.cameras().unwrap(), vec![]);
+        c.set_cameras([("wrist", 7), ("", 12), ("top", 0)]).unwrap();
+        assert_eq!(c.cameras().unwrap(), vec![("wrist", 7), ("", 12), ("top", 0)]);
+        assert!(c.validate().is_ok());
+        let five = [("a", 1), ("b", 2), ("c", 3), ("d", 4), ("e", 5)];
+        assert!(matches!(c.set_cameras(five), Err(WireError::Length { field: "n_cameras", .. })));
+        assert!(c.set_cameras([("no/slash", 1)]).is_err());
+        c.n_cameras = MAX_CAMERAS as u32 + 1;
+        assert!(matches!(c.validate(), Err(WireError::Length { field: "n_cameras", .. })));
+    }
+
+    #[test]
+    fn named_streams_live_under_the_default_one() {
+        let n = ServiceNames::new("lab/cell1").unwrap();
+        assert_eq!(n.camera_frames("").unwrap(), "lab/cell1/frames");
+        assert_eq!(n.camera_frames("wrist").unwrap(), "lab/cell1/frames/wrist");
+        assert!(n.camera_frames("../act").is_err());
     }
 }

@@ -33,12 +33,12 @@ pub use control::*;
 pub use frame::*;
 pub use status::*;
 
-pub use services::{validate_namespace, ServiceNames, DEFAULT_NAMESPACE};
+pub use services::{validate_camera, validate_namespace, ServiceNames, DEFAULT_NAMESPACE};
 pub use text::{read_text, write_text};
 
 /// Version of every layout and code in this crate. A peer that sends another version gets
 /// [`Status::ProtocolMismatch`].
-pub const PROTOCOL_VERSION: u32 = 2;
+pub const PROTOCOL_VERSION: u32 = 3;
 /// Most proprioception values in a request.
 pub const MAX_PROPRIO: usize = 32;
 /// Most bytes of UTF-8 instruction in a request (CLIP's 77 tokens fit easily).
@@ -61,6 +61,10 @@ pub const MAX_PATH: usize = 1024;
 pub const MAX_RECORD_TEXT: usize = 192;
 /// Load records returned by a status request (newest last).
 pub const MAX_HISTORY: usize = 16;
+/// Most camera streams a chunk reports the frame sequence of (the default one included).
+pub const MAX_CAMERAS: usize = 4;
+/// Most bytes of a camera's name (`NS/frames/<camera>`).
+pub const MAX_CAMERA_NAME: usize = 32;
 
 /// Types for which all-zero bytes (indeed any bytes) are a valid value, so a loaned,
 /// uninitialised sample can be zeroed in place instead of built on the stack and copied,

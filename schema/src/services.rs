@@ -58,7 +58,8 @@ pub const MAX_NODES: usize = 32;
 /// The service names of one namespace.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ServiceNames {
-    /// Publish-subscribe `[u8]` with a `FrameHeader` user header.
+    /// Publish-subscribe `[u8]` with a `FrameHeader` user header: the default camera's
+    /// stream; named cameras publish on `NS/frames/<camera>` ([`Self::camera_frames`]).
     pub frames: String,
     /// Event: anyone who has something for the server (see `WAKE_*` ids).
     pub server_wake: String,
@@ -86,6 +87,32 @@ impl ServiceNames {
             client_wake: n("client_wake"),
         })
     }
+}
+
+impl ServiceNames {
+    /// The frame stream of `camera`: `NS/frames/<camera>`, or the default stream `NS/frames`
+    /// for `""`. Every stream has the settings of the default one.
+    pub fn camera_frames(&self, camera: &str) -> Result<String, WireError> {
+        if camera.is_empty() {
+            return Ok(self.frames.clone());
+        }
+        validate_camera(camera)?;
+        Ok(format!("{}/{camera}", self.frames))
+    }
+}
+
+/// A camera's name is 1 to [`MAX_CAMERA_NAME`](crate::MAX_CAMERA_NAME) characters of
+/// `[A-Za-z0-9_-]` (one part of a service name; `""` names the default stream, where
+/// that is allowed).
+pub fn validate_camera(camera: &str) -> Result<(), WireError> {
+    let bad = |reason: &str| Err(WireError::Value { field: "camera", reason: format!("'{camera}' {reason}") });
+    if camera.is_empty() || camera.len() > crate::MAX_CAMERA_NAME {
+        return bad(&format!("must have 1 to {} characters", crate::MAX_CAMERA_NAME));
+    }
+    if !camera.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-') {
+        return bad("may only use letters, digits, '_' and '-'");
+    }
+    Ok(())
 }
 
 /// A namespace is 1 to 64 characters of `[A-Za-z0-9_-]`, with `/` between parts.

@@ -7,6 +7,8 @@ fn length_field(field: &'static str) -> &'static str {
     match field {
         "instruction" => "instruction_len",
         "path" => "path_len",
+        "camera" => "camera_len",
+        "camera_names" => "camera_name_lens",
         f => f,
     }
 }

@@ -35,6 +35,10 @@ pub struct Camera {
     /// Stop after this many frames (0: until stopped).
     #[arg(long, default_value_t = 0)]
     pub frames: u64,
+    /// Publish as this named camera, on `NS/frames/<camera>` (the server must follow it:
+    /// `lmoe serve --cameras NAME`); default: the default stream `NS/frames`.
+    #[arg(long, value_name = "NAME", default_value = "")]
+    pub camera: String,
 }
 
 /// Decoded images, tightly packed RGB8.
@@ -159,12 +163,12 @@ pub fn run(a: Camera, stop: Arc<AtomicBool>) -> Result<()> {
     // The server creates the services; a camera started first waits for it.
     let mut waited = false;
     let mut cam = loop {
-        match CameraPublisher::new(&peer, max_bytes) {
+        match CameraPublisher::for_camera(&peer, &a.camera, max_bytes) {
             Ok(c) => break c,
             Err(lmoe_client::ClientError::NoServer { .. }) if stop.load(Ordering::SeqCst) => return Ok(()),
             Err(lmoe_client::ClientError::NoServer { .. }) => {
                 if !waited {
-                    tracing::info!(namespace = %a.ns.namespace, "waiting for a policy server to create the services");
+                    tracing::info!(namespace = %a.ns.namespace, camera = %a.camera, "waiting for a policy server to create the services (and follow this camera)");
                     waited = true;
                 }
                 std::thread::sleep(Duration::from_millis(100));

@@ -47,6 +47,9 @@ pub struct LedgerRow {
     pub checkpoint_version: u64,
     pub checkpoint_hash: String,
     pub frame_sequence: u64,
+    /// Every camera stream the server follows and its frame sequence when the chunk's frame
+    /// was taken, the chunk's own camera first (`""`: the default stream).
+    pub cameras: Vec<(String, u64)>,
     /// The nine wire stamps (`StageStamps::NAMES`), then the client's receive time (ns).
     pub stamps_ns: [u64; 10],
     pub experts: Vec<u32>,
@@ -75,6 +78,7 @@ impl LedgerRow {
             checkpoint_version: c.checkpoint_version,
             checkpoint_hash: format!("{:016x}", c.checkpoint_hash),
             frame_sequence: c.frame_sequence,
+            cameras: c.cameras().unwrap_or_default().into_iter().map(|(n, s)| (n.to_string(), s)).collect(),
             stamps_ns,
             experts: c.experts[..n].to_vec(),
             actions: c.action_rows().unwrap_or_default().into_iter().map(|r| r.to_vec()).collect(),

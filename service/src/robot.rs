@@ -51,6 +51,10 @@ pub struct Robot {
     /// Refuse frames older than this; default: the server's bound.
     #[arg(long, value_parser = crate::args::duration)]
     pub max_frame_age: Option<Duration>,
+    /// The camera whose frames the model sees (`NS/frames/<camera>`, one the server
+    /// follows); default: the default stream.
+    #[arg(long, value_name = "NAME", default_value = "")]
+    pub camera: String,
     #[command(flatten)]
     pub exec: crate::args::ExecArgs,
     /// Ask for the next chunk when the queued actions are at most this fraction of a chunk's
@@ -375,6 +379,7 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
             let mut q = ActQuery::new(&a.instruction, &arm.q);
             q.noise_seed = a.noise_seed.map(|s| s.wrapping_add(sent));
             q.max_frame_age = a.max_frame_age;
+            q.camera = &a.camera;
             let prefix: Vec<f32>;
             if a.rtc {
                 let leftover = book.exec.leftover(next);

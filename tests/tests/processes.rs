@@ -372,3 +372,96 @@ fn plain_and_rtc_clients_are_both_served_and_rtc_holds_its_delayed_rows() {
     let err = std::fs::read_to_string(logs.join("rtc-unaligned.err")).unwrap_or_default();
     assert!(!st.success() && err.contains("--rtc"), "{err}");
 }
+
+/// Named camera streams: a server following `wrist` and `top` besides the default stream
+/// computes each request's chunk from the camera it names (equal to `lmoe infer` on that
+/// camera's image with the same noise) and reports every stream's frame sequence, its own
+/// first; a followed camera with no frames yet is NoFrame, one it does not follow a
+/// BadRequest naming those it does; a robot process names its camera the same way.
+#[test]
+fn a_request_names_its_camera_and_the_chunk_reports_every_streams_sequence() {
+    use lmoe_client::{ActQuery, CameraPublisher, ClientError, Peer, PolicyClient};
+    use lmoe_schema::Status;
+    let tmp = TempDir::new("cameras");
+    let logs = tmp.path();
+    let ns = unique_namespace("cameras");
+    let _server = tiny_server(&ns, &["--cameras", "wrist,top"], logs);
+    let front = fixture("tiny").join("frame.png");
+    let _front = camera_on(&ns, &front, "50", logs);
+    // The wrist sees another picture of the same size: the front one mirrored.
+    let wrist = tmp.path().join("wrist.png");
+    image::imageops::flip_horizontal(&image::open(&front).unwrap().to_rgb8()).save(&wrist).unwrap();
+    let wrist_src = wrist.to_str().unwrap();
+    let _wrist = Proc::lmoe(
+        "camera-wrist",
+        &["camera", "--namespace", &ns, "--source", wrist_src, "--fps", "50", "--camera", "wrist"],
+        logs,
+    );
+
+    let peer = Peer::new(&ns, "cameras-test").unwrap();
+    let mut client = PolicyClient::new(&peer).unwrap();
+    let t = Duration::from_secs(30);
+    let proprio = [0.0f32; 7];
+    let ask = |client: &mut PolicyClient, camera: &str| {
+        let mut q = ActQuery::new(INSTR, &proprio);
+        q.noise_seed = Some(5);
+        q.camera = camera;
+        client.request(&q, t).expect("a reply")
+    };
+    let zeros = proprio_text(&serde_json::json!(proprio));
+
+    let plain = ask(&mut client, "");
+    assert_eq!(plain.status, Status::Ok, "{}", plain.chunk.error_text());
+    let cams = plain.chunk.cameras().unwrap();
+    assert_eq!(cams[0], ("", plain.chunk.frame_sequence), "the chunk's own camera first: {cams:?}");
+    let names: Vec<&str> = cams.iter().map(|c| c.0).collect();
+    assert_eq!(names, ["", "wrist", "top"]);
+    assert_eq!(cams[2].1, 0, "nothing published on top yet");
+    let j = infer_tiny(None, &front, INSTR, &zeros, 5);
+    let rows = serde_json::json!(plain.chunk.action_rows().unwrap());
+    assert!(actions_diff(&rows, &j["actions"]) < 1e-5, "the default request used the default stream");
+
+    // The wrist camera may need a moment to publish its first frame.
+    let deadline = std::time::Instant::now() + Duration::from_secs(60);
+    let from_wrist = loop {
+        let r = ask(&mut client, "wrist");
+        if r.status == Status::Ok {
+            break r;
+        }
+        assert_eq!(r.status, Status::NoFrame, "{}", r.chunk.error_text());
+        assert!(std::time::Instant::now() < deadline, "no wrist frame in 60 s");
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let cams = from_wrist.chunk.cameras().unwrap();
+    assert_eq!(cams[0], ("wrist", from_wrist.chunk.frame_sequence), "{cams:?}");
+    assert!(cams.iter().any(|c| c.0.is_empty() && c.1 > 0), "the default stream's sequence is reported: {cams:?}");
+    let j = infer_tiny(None, &wrist, INSTR, &zeros, 5);
+    let rows = serde_json::json!(from_wrist.chunk.action_rows().unwrap());
+    assert!(actions_diff(&rows, &j["actions"]) < 1e-5, "the wrist request used the wrist's pixels");
+    assert!(actions_diff(&rows, &serde_json::json!(plain.chunk.action_rows().unwrap())) > 1e-4);
+
+    let top = ask(&mut client, "top");
+    assert_eq!(top.status, Status::NoFrame, "{}", top.chunk.error_text());
+    let side = ask(&mut client, "side");
+    assert_eq!(side.status, Status::BadRequest);
+    let msg = side.chunk.error_text();
+    assert!(msg.contains("'side' is not followed") && msg.contains("'wrist'"), "{msg}");
+    // A name that cannot be a service part never leaves the client.
+    let mut q = ActQuery::new(INSTR, &proprio);
+    q.camera = "../act";
+    assert!(matches!(client.request(&q, t), Err(ClientError::Wire { what: "camera", .. })));
+    // A camera the server does not follow has no stream to publish on.
+    assert!(matches!(CameraPublisher::for_camera(&peer, "side", 64), Err(ClientError::NoServer { .. })));
+
+    // The robot process: its ledger says which camera each chunk came from.
+    let ledger = tmp.path().join("ledger.jsonl");
+    let args = ["robot", "--namespace", &ns, "--requests", "2", "--camera", "wrist", "--instruction", INSTR];
+    let mut robot = Proc::lmoe("robot", &[&args[..], &["--ledger", ledger.to_str().unwrap()]].concat(), logs);
+    let st = robot.wait_timeout(Duration::from_secs(120)).expect("robot finished");
+    assert!(st.success(), "robot failed: {}", std::fs::read_to_string(logs.join("robot.err")).unwrap_or_default());
+    for r in read_jsonl(&ledger) {
+        assert_eq!(r["status"], "ok", "{r}");
+        assert_eq!(r["cameras"][0][0], "wrist", "{r}");
+        assert_eq!(r["cameras"][0][1], r["frame_sequence"], "{r}");
+    }
+}

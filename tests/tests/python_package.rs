@@ -68,6 +68,7 @@ fn the_pip_installed_package_passes_its_tests_against_the_rust_server() {
         "test_camera_publish_then_act_equals_infer",
         "test_status_reports_the_live_checkpoint_and_counters",
         "test_bad_input_is_refused_clearly",
+        "test_a_request_names_its_camera_and_the_chunk_every_streams_sequence",
         "test_an_rtc_request_holds_its_delayed_rows",
         "test_bad_rtc_input_is_refused_clearly",
         "test_swap_waits_for_the_load_and_the_next_chunk_uses_it",

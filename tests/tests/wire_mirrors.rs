@@ -69,6 +69,8 @@ fn c_header_and_python_constants_match_rust() {
         ("MAX_PATH", MAX_PATH),
         ("MAX_RECORD_TEXT", MAX_RECORD_TEXT),
         ("MAX_HISTORY", MAX_HISTORY),
+        ("MAX_CAMERAS", MAX_CAMERAS),
+        ("MAX_CAMERA_NAME", MAX_CAMERA_NAME),
     ] {
         let c_line = format!("#define LMOE_{name} {v}");
         assert!(h.contains(&c_line), "C header lacks '{c_line}'");

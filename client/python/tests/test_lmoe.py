@@ -158,6 +158,34 @@ class ActCameraStatus(WithServer):
         self.assertIn("7", c.error)
 
 
+class NamedCameras(WithServer):
+    extra = ("--cameras", "wrist")
+
+    def test_a_request_names_its_camera_and_the_chunk_every_streams_sequence(self):
+        default = lmoe.CameraPublisher(self.ns)
+        wrist = lmoe.CameraPublisher(self.ns, camera="wrist")
+        d = default.publish(FRAME[:, ::-1].copy())  # another picture on the default stream
+        for _ in range(3):
+            f = wrist.publish(FRAME)
+        policy = lmoe.PolicyClient(self.ns)
+        c = policy.act(PROPRIO, INSTR, noise_seed=41, camera="wrist", min_frame_sequence=f.sequence)
+        self.assertEqual(c.frame_sequence, f.sequence)
+        self.assertEqual(c.cameras, (("wrist", f.sequence), ("", d.sequence)))
+        self.assertLess(np.abs(c.actions - infer(41)).max(), 1e-5, "the wrist's pixels were used")
+        c = policy.act(PROPRIO, INSTR, noise_seed=41)
+        self.assertEqual(c.cameras, (("", d.sequence), ("wrist", f.sequence)))
+        self.assertGreater(np.abs(c.actions - infer(41)).max(), 1e-4, "the default stream's picture differs")
+        r = policy.act(PROPRIO, INSTR, camera="top", check=False)
+        self.assertEqual(r.status, "bad_request")
+        self.assertIn("'top' is not followed", r.error)
+        with self.assertRaises(lmoe.BadInput):
+            policy.send(PROPRIO, INSTR, camera="a/b")
+        with self.assertRaises(lmoe.BadInput):
+            lmoe.CameraPublisher(self.ns, camera="x" * 33)
+        with self.assertRaises(lmoe.NoServer):
+            lmoe.CameraPublisher(self.ns, camera="top")
+
+
 class RealTimeChunking(WithServer):
     def test_an_rtc_request_holds_its_delayed_rows(self):
         camera = lmoe.CameraPublisher(self.ns)

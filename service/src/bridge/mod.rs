@@ -429,7 +429,7 @@ fn robot_side(a: &Bridge, session: &zenoh::Session, stop: &Arc<AtomicBool>) -> R
     let [k_frames, k_act, k_act_rtc, k_control, k_clock] = keys(&a.key);
     let peer = Peer::new(&a.ns.namespace, "bridge")?;
     let _ = peer.cleanup_dead_nodes_now(Duration::from_secs(5));
-    let (mut ports, listener) = ServerPorts::open(peer)?;
+    let (mut ports, listener) = ServerPorts::open(peer, &[])?;
     let wake = spawn_waker(&a.ns.namespace);
     let clock = start_clock(session.clone(), k_clock, stop.clone());
     let frames = session
@@ -455,7 +455,7 @@ fn robot_side(a: &Bridge, session: &zenoh::Session, stop: &Arc<AtomicBool>) -> R
         let off = *clock.lock().unwrap_or_else(|p| p.into_inner());
         // The newest frame, once.
         ports.drain_frames(monotonic_ns());
-        if let Some(f) = ports.latest_frame() {
+        if let Some(f) = ports.latest_frame("") {
             let mut h = *f.user_header();
             if h.sequence != last_frame && h.validate(f.payload().len()).is_ok() {
                 last_frame = h.sequence;

@@ -44,6 +44,11 @@ pub struct Serve {
     /// Refuse frames captured longer ago than this (a request may ask for less).
     #[arg(long, default_value = "500ms", value_parser = crate::args::duration)]
     pub max_frame_age: Duration,
+    /// Named cameras to follow besides the default stream `NS/frames`: each publishes on
+    /// `NS/frames/<camera>` (`lmoe camera --camera NAME`), a request may name the one the
+    /// model sees, and every chunk reports each stream's frame sequence (at most 3 here).
+    #[arg(long, value_delimiter = ',', value_name = "NAME,...")]
+    pub cameras: Vec<String>,
     /// Only swap to checkpoints inside this directory (relative paths resolve in it).
     #[arg(long)]
     pub checkpoint_dir: Option<PathBuf>,
@@ -147,7 +152,11 @@ struct Prepared {
     header: lmoe_schema::FrameHeader,
     observed: Option<Observed>,
     rtc: RtcInfo,
+    cameras: Cameras,
 }
+
+/// Every followed camera and its newest frame's sequence, the request's camera first.
+type Cameras = Vec<(String, u64)>;
 
 /// A finished step: (output, start and end stamps), or why it failed.
 type Done = Result<(lmoe_model::StepOutput, u64, u64), (Status, String)>;
@@ -162,6 +171,8 @@ struct InFlight {
     observed: Option<Observed>,
     /// What an `NS/act_rtc` response says was inpainted.
     rtc: RtcInfo,
+    /// The camera streams' sequences when the frame was taken.
+    cameras: Cameras,
 }
 
 /// A request's inputs as the recorder keeps them.
@@ -311,7 +322,7 @@ pub fn run(a: Serve, stop: Arc<AtomicBool>) -> Result<()> {
     let mut models = Models::new(engine, policy, guide, a.checkpoint_dir.clone(), on_done)
         .context("warm-up of the start-up checkpoint")?;
     models.load_pause = a.test_load_pause;
-    let (ports, listener) = ServerPorts::open(peer)?;
+    let (ports, listener) = ServerPorts::open(peer, &a.cameras)?;
     let (jobs, results) = spawn_inference(models.engine.clone(), &a.ns.namespace, a.test_step_delay)?;
     let metrics = match a.metrics {
         Some(addr) => {
@@ -459,7 +470,7 @@ impl Server {
                     (Ok(filled), Some(o)) => Some(filled.observation(o, &f.live)),
                     _ => None,
                 };
-                let delivered = self.respond(&f.req, &f.live, f.received, f.rtc, outcome);
+                let delivered = self.respond(&f.req, &f.live, f.received, f.rtc, &f.cameras, outcome);
                 if let (Some(r), Some(mut obs), Some(stamps)) = (&self.recorder, observation, delivered) {
                     obs.request_id = f.req.payload().request_id;
                     obs.stamps = stamps.as_array();
@@ -505,18 +516,19 @@ impl Server {
             let received = monotonic_ns();
             let live = self.models.live();
             match self.prepare(&req, received, &live) {
-                Ok(Prepared { job, header, observed, rtc }) => {
+                Ok(Prepared { job, header, observed, rtc, cameras }) => {
                     if self.jobs.send(job).is_err() {
                         let e = Err((Status::Internal, "the inference thread has stopped".into()));
-                        self.respond(&req, &live, received, rtc, e);
+                        self.respond(&req, &live, received, rtc, &cameras, e);
                         continue;
                     }
                     self.due.step_started(Instant::now());
-                    self.busy = Some(InFlight { req, live, received, header, observed, rtc });
+                    self.busy = Some(InFlight { req, live, received, header, observed, rtc, cameras });
                 }
                 Err(e) => {
                     let rtc = echo(&req);
-                    self.respond(&req, &live, received, rtc, Err(e));
+                    let cameras = self.cameras_for(&req);
+                    self.respond(&req, &live, received, rtc, &cameras, Err(e));
                 }
             }
         }
@@ -579,6 +591,7 @@ impl Server {
         live: &live::Live,
         received: u64,
         rtc: RtcInfo,
+        cameras: &[(String, u64)],
         outcome: Result<Filled, (Status, String)>,
     ) -> Option<lmoe_schema::StageStamps> {
         let status = match &outcome {
@@ -594,12 +607,12 @@ impl Server {
             c.checkpoint_hash = live.hash;
             c.stamps.request_sent_ns = req.payload().sent_ns;
             c.stamps.server_received_ns = received;
+            // The server's own stream names: valid, and at most MAX_CAMERAS (checked at start).
+            let _ = c.set_cameras(cameras.iter().map(|(n, s)| (n.as_str(), *s)));
             match outcome {
                 Ok(filled) => filled.write(c),
                 Err((s, msg)) => {
-                    if let Some(f) = self.ports.latest_frame() {
-                        c.frame_sequence = f.user_header().sequence;
-                    }
+                    c.frame_sequence = cameras.first().map_or(0, |c| c.1);
                     c.set_error(s, &msg)
                 }
             }
@@ -644,7 +657,12 @@ impl Server {
     ) -> Result<Prepared, (Status, String)> {
         // The prefix's wire checks come before the frame is looked at, like the request's.
         let rtc = req.rtc().map(|r| r.validate()).transpose().map_err(|e| (e.status(), e.to_string()))?;
-        let frame = self.ports.latest_frame();
+        let camera = req.payload().validate().map_err(|e| (e.status(), e.to_string()))?.camera;
+        if !self.ports.follows(camera) {
+            return Err((Status::BadRequest, format!("{}: start it with --cameras", self.unknown_camera(camera))));
+        }
+        let cameras = self.cameras_of(camera);
+        let frame = self.ports.latest_frame(camera);
         let view = frame.map(|f| FrameView { header: *f.user_header(), payload_len: f.payload().len() });
         self.noise_counter += 1;
         let drawn = received ^ self.noise_counter.wrapping_mul(0x9E37_79B9_7F4A_7C15);
@@ -685,7 +703,29 @@ impl Server {
             seed: admitted.noise_seed,
             prefix,
         };
-        Ok(Prepared { job, header: view.header, observed, rtc: inpainted })
+        Ok(Prepared { job, header: view.header, observed, rtc: inpainted, cameras })
+    }
+
+    /// The followed cameras' sequences, `first` first.
+    fn cameras_of(&self, first: &str) -> Cameras {
+        self.ports.camera_sequences(first).into_iter().map(|(n, s)| (n.to_string(), s)).collect()
+    }
+
+    /// The sequences a refusal reports: the request's camera first when it names one this
+    /// server follows, else the default stream.
+    fn cameras_for(&self, req: &ActiveAct) -> Cameras {
+        let camera = req.payload().validate().map_or("", |a| a.camera);
+        self.cameras_of(if self.ports.follows(camera) { camera } else { "" })
+    }
+
+    /// Why a request's camera cannot be served, naming the ones that can.
+    fn unknown_camera(&self, camera: &str) -> String {
+        let names: Vec<String> = self
+            .ports
+            .cameras()
+            .map(|c| if c.is_empty() { "the default stream".into() } else { format!("'{c}'") })
+            .collect();
+        format!("camera '{camera}' is not followed by this server (it follows {})", names.join(", "))
     }
 
     fn status_response(&self) -> ControlResponse {

@@ -13,7 +13,7 @@ import dataclasses
 import os
 import time
 from dataclasses import dataclass, field
-from typing import Dict, List, Optional, Sequence, Union
+from typing import Dict, List, Optional, Sequence, Tuple, Union
 
 import iceoryx2 as iox2
 import numpy as np
@@ -82,6 +82,9 @@ class Chunk:
     received_ns: int
     #: What the server inpainted, for a request sent with `rtc=`; None for a plain one.
     rtc: Optional["RtcResult"] = None
+    #: Every camera stream the server follows and its frame sequence when the chunk's
+    #: frame was taken, the chunk's own camera first ("" is the default stream).
+    cameras: Tuple[Tuple[str, int], ...] = ()
 
     @property
     def ok(self) -> bool:
@@ -298,11 +301,13 @@ class PolicyClient:
 
     def send(self, proprio: Sequence[float], instruction: str, *, noise_seed: Optional[int] = None,
              min_frame_sequence: Optional[int] = None, max_frame_age: Optional[float] = None,
-             rtc: Optional[Rtc] = None) -> int:
+             rtc: Optional[Rtc] = None, camera: str = "") -> int:
         """Send a request without waiting; returns its id.
 
         `min_frame_sequence`: use a frame at least this new (waiting for it); default: the
         latest. `max_frame_age` (s): refuse older frames; default: the server's bound.
+        `camera`: the named camera whose frames the model sees (one the server follows,
+        `lmoe serve --cameras`); default: the default stream.
         `rtc`: real-time chunking's prefix (see `Rtc`); the chunk's `rtc` says what was held.
         """
         req = w.ActRequest()
@@ -317,6 +322,14 @@ class PolicyClient:
             raise BadInput(f"instruction: {len(text)} bytes of UTF-8, at most {w.MAX_INSTRUCTION}")
         req.instruction_len = len(text)
         ctypes.memmove(req.instruction, text, len(text))
+        if camera:
+            try:
+                w.check_camera(camera)
+            except ValueError as e:
+                raise BadInput(str(e)) from None
+            name = camera.encode("ascii")
+            req.camera_len = len(name)
+            ctypes.memmove(req.camera, name, len(name))
         if min_frame_sequence is not None:
             req.frame_selector = w.FRAME_AT_LEAST
             req.min_frame_sequence = int(min_frame_sequence)
@@ -455,9 +468,11 @@ def _chunk(c: w.ActionChunk) -> Chunk:
     received = w.monotonic_ns()
     status = _status_name(c.status)
     if c.horizon > w.MAX_HORIZON or c.action_dim > w.MAX_ACTION_DIM or c.n_steps > w.MAX_DDIM_STEPS \
-            or c.n_experts > w.MAX_EXPERTS or c.horizon * c.action_dim > w.MAX_ACTIONS:
+            or c.n_experts > w.MAX_EXPERTS or c.horizon * c.action_dim > w.MAX_ACTIONS \
+            or c.n_cameras > w.MAX_CAMERAS:
         raise LmoeError(f"action chunk breaks the wire contract: horizon {c.horizon}, action_dim "
-                        f"{c.action_dim}, n_steps {c.n_steps}, n_experts {c.n_experts}")
+                        f"{c.action_dim}, n_steps {c.n_steps}, n_experts {c.n_experts}, "
+                        f"n_cameras {c.n_cameras}")
     n = c.horizon * c.action_dim
     actions = np.ctypeslib.as_array(c.actions)[:n].astype(np.float32).reshape(c.horizon, c.action_dim)
     if status == "ok" and not np.isfinite(actions).all():
@@ -469,7 +484,8 @@ def _chunk(c: w.ActionChunk) -> Chunk:
         checkpoint_version=c.checkpoint_version, checkpoint_hash=c.checkpoint_hash,
         experts=np.array(c.experts[: c.n_steps], dtype=np.uint32),
         timesteps=np.array(c.timesteps[: c.n_steps], dtype=np.uint32), gate=gate,
-        stamps={s: getattr(c.stamps, s) for s in STAGES}, received_ns=received)
+        stamps={s: getattr(c.stamps, s) for s in STAGES}, received_ns=received,
+        cameras=tuple(c.cameras()))
 
 
 class CameraPublisher:
@@ -477,10 +493,16 @@ class CameraPublisher:
     slice (one copy, from your array), the header stamped, the server woken."""
 
     def __init__(self, namespace: str = "lmoe", max_bytes: int = 640 * 480 * 3, *,
-                 peer: Optional[Peer] = None):
+                 peer: Optional[Peer] = None, camera: str = ""):
+        """`camera`: publish as this named camera, on NS/frames/<camera> (a stream the
+        server follows, `lmoe serve --cameras`); default: the default stream NS/frames."""
         self.peer = peer or Peer(namespace, "camera")
         p = self.peer
-        service = p._open("frames", lambda: p.service("frames")
+        try:
+            stream = w.camera_frames(p.namespace, camera)
+        except ValueError as e:
+            raise BadInput(str(e)) from None
+        service = p._open("frames", lambda: p.node.service_builder(iox2.ServiceName.new(stream))
                           .publish_subscribe(iox2.Slice[ctypes.c_uint8])
                           .user_header(w.FrameHeader).open())
         self._publisher = (service.publisher_builder().initial_max_slice_len(max_bytes)

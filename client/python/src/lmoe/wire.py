@@ -9,7 +9,7 @@ definitions by tests/tests/wire_mirrors.rs; edit both together. Run this module
 import ctypes
 import time
 
-PROTOCOL_VERSION = 2
+PROTOCOL_VERSION = 3
 MAX_PROPRIO = 32
 MAX_INSTRUCTION = 512
 MAX_HORIZON = 64
@@ -21,6 +21,8 @@ MAX_ERROR = 256
 MAX_PATH = 1024
 MAX_RECORD_TEXT = 192
 MAX_HISTORY = 16
+MAX_CAMERAS = 4
+MAX_CAMERA_NAME = 32
 
 PIXEL_RGB8 = 1
 PIXEL_BGR8 = 2
@@ -70,6 +72,22 @@ def service_names(namespace="lmoe"):
     }
 
 
+def camera_frames(namespace="lmoe", camera=""):
+    """The frame stream of a camera, as the Rust ServiceNames::camera_frames gives it:
+    NS/frames for the default camera (""), NS/frames/<camera> for a named one."""
+    if camera == "":
+        return f"{namespace}/frames"
+    check_camera(camera)
+    return f"{namespace}/frames/{camera}"
+
+
+def check_camera(camera):
+    """Raise ValueError unless `camera` is 1 to MAX_CAMERA_NAME characters of [A-Za-z0-9_-]."""
+    ok = 0 < len(camera) <= MAX_CAMERA_NAME and all(c.isascii() and (c.isalnum() or c in "_-") for c in camera)
+    if not ok:
+        raise ValueError(f"camera '{camera}': 1 to {MAX_CAMERA_NAME} characters of letters, digits, '_' and '-'")
+
+
 def monotonic_ns():
     """CLOCK_MONOTONIC in ns, the clock of every timestamp on the wire."""
     return time.clock_gettime_ns(time.CLOCK_MONOTONIC)
@@ -105,9 +123,11 @@ class ActRequest(ctypes.Structure):
         ("has_noise_seed", ctypes.c_uint32),
         ("proprio_len", ctypes.c_uint32),
         ("instruction_len", ctypes.c_uint32),
-        ("_reserved", ctypes.c_uint32),
+        ("camera_len", ctypes.c_uint32),
         ("proprio", ctypes.c_float * MAX_PROPRIO),
         ("instruction", ctypes.c_uint8 * MAX_INSTRUCTION),
+        # The camera whose frames the model sees; empty: the default stream NS/frames.
+        ("camera", ctypes.c_uint8 * MAX_CAMERA_NAME),
     ]
 
     @staticmethod
@@ -145,11 +165,27 @@ class ActionChunk(ctypes.Structure):
         ("gate", (ctypes.c_float * MAX_EXPERTS) * MAX_DDIM_STEPS),
         ("actions", ctypes.c_float * MAX_ACTIONS),
         ("error", ctypes.c_uint8 * MAX_ERROR),
+        # The streams the server follows: the chunk's own camera first, then the others
+        # with their newest sequence at that moment ("" is the default stream).
+        ("n_cameras", ctypes.c_uint32),
+        ("_reserved", ctypes.c_uint32),
+        ("camera_sequences", ctypes.c_uint64 * MAX_CAMERAS),
+        ("camera_name_lens", ctypes.c_uint32 * MAX_CAMERAS),
+        ("camera_names", (ctypes.c_uint8 * MAX_CAMERA_NAME) * MAX_CAMERAS),
     ]
 
     @staticmethod
     def type_name() -> str:
         return "lmoe::ActionChunk"
+
+    def cameras(self):
+        """[(camera name, frame sequence)], the chunk's own camera first."""
+        n = min(self.n_cameras, MAX_CAMERAS)
+        return [
+            (bytes(self.camera_names[i][: min(self.camera_name_lens[i], MAX_CAMERA_NAME)]).decode("utf-8", "replace"),
+             self.camera_sequences[i])
+            for i in range(n)
+        ]
 
     def error_text(self) -> str:
         return bytes(self.error[: min(self.error_len, MAX_ERROR)]).decode("utf-8", "replace")
