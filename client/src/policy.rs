@@ -26,6 +26,9 @@ pub struct ActQuery<'a> {
     /// The camera whose frames the model sees (`NS/frames/<camera>`); `""`: the default
     /// stream. The server must follow it (`lmoe serve --cameras`).
     pub camera: &'a str,
+    /// The robot's control period, echoed in the chunk's `action_period_ns` (an
+    /// [`RtcQuery::action_period`], when given, is the one sent).
+    pub action_period: Option<Duration>,
     /// Real-time chunking's inputs: the request goes to `NS/act_rtc` instead of `NS/act`.
     pub rtc: Option<RtcQuery<'a>>,
 }
@@ -39,6 +42,7 @@ impl<'a> ActQuery<'a> {
             max_frame_age: None,
             noise_seed: None,
             camera: "",
+            action_period: None,
             rtc: None,
         }
     }
@@ -56,7 +60,8 @@ pub struct RtcQuery<'a> {
     pub delay: usize,
     /// `s`: rows executed before the robot asks again; `None`: the whole prefix overlaps.
     pub execution_horizon: Option<usize>,
-    /// The robot's control period, echoed in the chunk.
+    /// The robot's control period, by which the server places the prefix (sent as the
+    /// request's `action_period_ns`, in place of [`ActQuery::action_period`]).
     pub action_period: Option<Duration>,
     /// CLOCK_MONOTONIC ns of the tick the prefix's row 0 is meant for; with the period, the
     /// server places the prefix on the chunk's rows (see [`ActRequestRtc::prefix_start_ns`]).
@@ -243,6 +248,8 @@ impl<'p> PolicyClient<'p> {
         req.set_noise_seed(q.noise_seed);
         req.set_camera(q.camera).map_err(|source| ClientError::Wire { what: "camera", source })?;
         req.max_frame_age_ns = q.max_frame_age.map_or(0, saturating_ns);
+        req.action_period_ns =
+            q.rtc.as_ref().and_then(|r| r.action_period).or(q.action_period).map_or(0, saturating_ns);
         let Some(rtc) = &q.rtc else { return self.send_raw(req) };
         let mut full = ActRequestRtc::zeroed();
         full.request = req;
@@ -250,7 +257,6 @@ impl<'p> PolicyClient<'p> {
         full.set_prefix(rtc.prefix, rtc.prefix_dim).map_err(wire)?;
         full.delay = u32::try_from(rtc.delay).unwrap_or(u32::MAX);
         full.execution_horizon = rtc.execution_horizon.map_or(0, |s| u32::try_from(s).unwrap_or(u32::MAX));
-        full.action_period_ns = rtc.action_period.map_or(0, saturating_ns);
         full.prefix_start_ns = rtc.prefix_start_ns.unwrap_or(0);
         full.validate().map_err(wire)?;
         self.send_raw_rtc(full)

@@ -136,6 +136,7 @@ typedef struct ActRequest {
     float proprio[LMOE_MAX_PROPRIO];
     uint8_t instruction[LMOE_MAX_INSTRUCTION];
     uint8_t camera[LMOE_MAX_CAMERA_NAME]; /* camera_len bytes; empty: the default stream */
+    uint64_t action_period_ns; /* the robot's control period, echoed in the chunk; 0: not said */
 } ActRequest;
 
 /* iceoryx2 type name "lmoe::StageStamps" (CLOCK_MONOTONIC ns) */
@@ -179,20 +180,22 @@ typedef struct ActionChunk {
     uint64_t camera_sequences[LMOE_MAX_CAMERAS];
     uint32_t camera_name_lens[LMOE_MAX_CAMERAS];
     uint8_t camera_names[LMOE_MAX_CAMERAS][LMOE_MAX_CAMERA_NAME];
+    /* The request's action_period_ns, echoed: row i is meant for the i-th tick after the
+     * frame's capture. 0: not said. */
+    uint64_t action_period_ns;
 } ActionChunk;
 
 /* Real-time chunking, on the service NS/act_rtc (beside NS/act, which is unchanged).
  * prefix holds prefix_rows rows of prefix_dim values (the previous chunk's rows not yet
  * executed, robot units; row i is meant for the tick i ticks after prefix_start_ns). The
  * server places row 0 at the chunk's row `offset` (the ticks between the frame's capture and
- * prefix_start_ns, by action_period_ns), holds the next `delay` rows to the prefix, blends
+ * prefix_start_ns, by request.action_period_ns), holds the next `delay` rows to the prefix, blends
  * the rest of the overlap (at most horizon - execution_horizon rows; 0: the whole prefix)
  * and leaves later rows free. delay > prefix_rows is BAD_REQUEST. */
 
 /* iceoryx2 type name "lmoe::ActRequestRtc" */
 typedef struct ActRequestRtc {
     ActRequest request;
-    uint64_t action_period_ns;
     uint64_t prefix_start_ns;
     uint32_t delay;
     uint32_t execution_horizon;
@@ -203,7 +206,6 @@ typedef struct ActRequestRtc {
 
 /* iceoryx2 type name "lmoe::RtcInfo" */
 typedef struct RtcInfo {
-    uint64_t action_period_ns;
     uint32_t offset;
     uint32_t delay;
     uint32_t prefix_rows;

@@ -45,6 +45,9 @@ pub struct ActRequest {
     /// The camera whose frames the model sees ([`validate_camera`]), `camera_len` bytes;
     /// empty: the default stream `NS/frames`.
     pub camera: [u8; MAX_CAMERA_NAME],
+    /// The robot's control period (ns per chunk row), echoed in the chunk; real-time
+    /// chunking places its prefix by it. 0: not said.
+    pub action_period_ns: u64,
 }
 
 // SAFETY: repr(C), integers, floats and arrays of them.
@@ -61,6 +64,7 @@ pub struct CheckedAct<'a> {
     pub noise_seed: Option<u64>,
     /// `""`: the default stream.
     pub camera: &'a str,
+    pub action_period_ns: Option<u64>,
 }
 
 impl ActRequest {
@@ -147,6 +151,7 @@ impl ActRequest {
             max_frame_age_ns: (self.max_frame_age_ns != 0).then_some(self.max_frame_age_ns),
             noise_seed,
             camera,
+            action_period_ns: (self.action_period_ns != 0).then_some(self.action_period_ns),
         })
     }
 }
@@ -237,6 +242,10 @@ pub struct ActionChunk {
     pub camera_sequences: [u64; MAX_CAMERAS],
     pub camera_name_lens: [u32; MAX_CAMERAS],
     pub camera_names: [[u8; MAX_CAMERA_NAME]; MAX_CAMERAS],
+    /// The action period the rows are meant for (ns per row; the request's
+    /// `action_period_ns`, echoed), 0: not said. Row `i` is meant for the `i`-th tick after
+    /// the frame's capture.
+    pub action_period_ns: u64,
 }
 
 // SAFETY: repr(C), integers, floats and arrays of them.
@@ -350,13 +359,12 @@ impl ActionChunk {
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
 #[type_name("lmoe::ActRequestRtc")]
 pub struct ActRequestRtc {
-    /// Everything a plain request says; its `protocol` is [`PROTOCOL_VERSION`].
+    /// Everything a plain request says (its `action_period_ns` is the robot's control
+    /// period); its `protocol` is [`PROTOCOL_VERSION`].
     pub request: ActRequest,
-    /// The robot's control period (ns per row), echoed in the chunk; 0: not said.
-    pub action_period_ns: u64,
     /// CLOCK_MONOTONIC ns of the tick the prefix's row 0 is meant for. The chunk's row 0 is
-    /// meant for the first tick after its frame's capture; with the period, the server shifts
-    /// the prefix by the ticks between the two. 0 (or no period): no shift.
+    /// meant for the first tick after its frame's capture; with the request's period, the
+    /// server shifts the prefix by the ticks between the two. 0 (or no period): no shift.
     pub prefix_start_ns: u64,
     /// `d`: rows of the prefix that run before the new chunk can arrive (held exactly).
     pub delay: u32,
@@ -378,7 +386,6 @@ unsafe impl Pod for ActRequestRtc {}
 #[derive(Debug, Clone, PartialEq)]
 pub struct CheckedRtc<'a> {
     pub act: CheckedAct<'a>,
-    pub action_period_ns: Option<u64>,
     pub prefix_start_ns: Option<u64>,
     pub delay: usize,
     /// `None`: the whole prefix overlaps.
@@ -450,7 +457,6 @@ impl ActRequestRtc {
         }
         Ok(CheckedRtc {
             act,
-            action_period_ns: (self.action_period_ns != 0).then_some(self.action_period_ns),
             prefix_start_ns: (self.prefix_start_ns != 0).then_some(self.prefix_start_ns),
             delay: self.delay as usize,
             execution_horizon: (self.execution_horizon != 0).then_some(self.execution_horizon as usize),
@@ -465,8 +471,6 @@ impl ActRequestRtc {
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
 #[type_name("lmoe::RtcInfo")]
 pub struct RtcInfo {
-    /// The action period the chunk's rows are meant for (ns; the request's), 0: not said.
-    pub action_period_ns: u64,
     /// The chunk's row of the prefix's row 0 (ticks between the frame's capture and
     /// `prefix_start_ns`); the rows before it are free.
     pub offset: u32,

@@ -55,17 +55,17 @@ pub fn all() -> Vec<TypeLayout> {
             protocol, format, sequence, capture_ns, publish_ns, width, height, stride, _reserved),
         layout!(ActRequest, "lmoe::ActRequest";
             protocol, frame_selector, request_id, sent_ns, min_frame_sequence, max_frame_age_ns, noise_seed,
-            has_noise_seed, proprio_len, instruction_len, camera_len, proprio, instruction, camera),
+            has_noise_seed, proprio_len, instruction_len, camera_len, proprio, instruction, camera, action_period_ns),
         layout!(StageStamps, "lmoe::StageStamps";
             capture_ns, publish_ns, request_sent_ns, server_received_ns, preprocess_done_ns, vision_done_ns,
             lcvr_done_ns, denoise_done_ns, response_sent_ns),
         layout!(ActionChunk, "lmoe::ActionChunk";
             protocol, status, request_id, frame_sequence, checkpoint_version, checkpoint_hash, stamps, horizon,
             action_dim, n_action_steps, n_steps, n_experts, error_len, experts, timesteps, gate, actions, error,
-            n_cameras, _reserved, camera_sequences, camera_name_lens, camera_names),
+            n_cameras, _reserved, camera_sequences, camera_name_lens, camera_names, action_period_ns),
         layout!(ActRequestRtc, "lmoe::ActRequestRtc";
-            request, action_period_ns, prefix_start_ns, delay, execution_horizon, prefix_rows, prefix_dim, prefix),
-        layout!(RtcInfo, "lmoe::RtcInfo"; action_period_ns, offset, delay, prefix_rows, _reserved),
+            request, prefix_start_ns, delay, execution_horizon, prefix_rows, prefix_dim, prefix),
+        layout!(RtcInfo, "lmoe::RtcInfo"; offset, delay, prefix_rows, _reserved),
         layout!(ActionChunkRtc, "lmoe::ActionChunkRtc"; chunk, rtc),
         layout!(ControlRequest, "lmoe::ControlRequest"; protocol, op, request_id, path_len, _reserved, path),
         layout!(LoadRecord, "lmoe::LoadRecord";
@@ -109,11 +109,11 @@ mod tests {
             got,
             vec![
                 ("FrameHeader", 48, 8),
-                ("ActRequest", 736, 8),
+                ("ActRequest", 744, 8),
                 ("StageStamps", 72, 8),
-                ("ActionChunk", 6976, 8),
+                ("ActionChunk", 6984, 8),
                 ("ActRequestRtc", 4864, 8),
-                ("RtcInfo", 24, 8),
+                ("RtcInfo", 16, 4),
                 ("ActionChunkRtc", 7000, 8),
                 ("ControlRequest", 1048, 8),
                 ("LoadRecord", 440, 8),
@@ -146,7 +146,7 @@ mod tests {
         r.request_id = 0x0123_4567_89ab_cdef;
         r.set_instruction("stack the cubes").unwrap();
         let b = r.as_bytes().to_vec();
-        assert_eq!(b.len(), 736);
+        assert_eq!(b.len(), 744);
         let back = ActRequest::from_bytes(&b).unwrap();
         assert_eq!(back.as_bytes(), r.as_bytes());
         assert_eq!(back.request_id, r.request_id);
@@ -172,9 +172,11 @@ mod tests {
         assert_eq!(off("ControlResponse", "history"), 656);
         assert_eq!(off("ActRequest", "camera"), 704);
         assert_eq!(off("ActionChunk", "camera_sequences"), 6800);
-        assert_eq!(off("ActRequestRtc", "action_period_ns"), 736);
+        assert_eq!(off("ActRequest", "action_period_ns"), 736);
+        assert_eq!(off("ActionChunk", "action_period_ns"), 6976);
+        assert_eq!(off("ActRequestRtc", "prefix_start_ns"), 744);
         assert_eq!(off("ActRequestRtc", "prefix"), 768);
-        assert_eq!(off("ActionChunkRtc", "rtc"), 6976);
+        assert_eq!(off("ActionChunkRtc", "rtc"), 6984);
     }
 
     #[test]

@@ -50,6 +50,8 @@ pub struct LedgerRow {
     /// Every camera stream the server follows and its frame sequence when the chunk's frame
     /// was taken, the chunk's own camera first (`""`: the default stream).
     pub cameras: Vec<(String, u64)>,
+    /// The action period the chunk's rows are meant for (ns; the robot's, echoed), 0: not said.
+    pub action_period_ns: u64,
     /// The nine wire stamps (`StageStamps::NAMES`), then the client's receive time (ns).
     pub stamps_ns: [u64; 10],
     pub experts: Vec<u32>,
@@ -79,6 +81,7 @@ impl LedgerRow {
             checkpoint_hash: format!("{:016x}", c.checkpoint_hash),
             frame_sequence: c.frame_sequence,
             cameras: c.cameras().unwrap_or_default().into_iter().map(|(n, s)| (n.to_string(), s)).collect(),
+            action_period_ns: c.action_period_ns,
             stamps_ns,
             experts: c.experts[..n].to_vec(),
             actions: c.action_rows().unwrap_or_default().into_iter().map(|r| r.to_vec()).collect(),

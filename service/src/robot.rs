@@ -380,6 +380,7 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
             q.noise_seed = a.noise_seed.map(|s| s.wrapping_add(sent));
             q.max_frame_age = a.max_frame_age;
             q.camera = &a.camera;
+            q.action_period = Some(period);
             let prefix: Vec<f32>;
             if a.rtc {
                 let leftover = book.exec.leftover(next);

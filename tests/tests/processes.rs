@@ -463,5 +463,7 @@ fn a_request_names_its_camera_and_the_chunk_reports_every_streams_sequence() {
         assert_eq!(r["status"], "ok", "{r}");
         assert_eq!(r["cameras"][0][0], "wrist", "{r}");
         assert_eq!(r["cameras"][0][1], r["frame_sequence"], "{r}");
+        // Each chunk says the period its rows are meant for: the robot's (50 Hz by default).
+        assert_eq!(r["action_period_ns"], 20_000_000, "{r}");
     }
 }

@@ -709,7 +709,7 @@ fn deliver(p: &mut lmoe_policy, reply: Option<Reply>, out_chunk: &mut MaybeUnini
     match reply {
         Some(r) => {
             out_chunk.write(chunk_of(&r));
-            p.last_rtc = r.rtc.map(rtc_info_of);
+            p.last_rtc = r.rtc.map(|i| rtc_info_of(i, r.chunk.action_period_ns));
             LMOE_OK
         }
         None => LMOE_NOT_YET,
@@ -820,8 +820,9 @@ pub struct lmoe_rtc_info {
     pub prefix_rows: u32,
 }
 
-fn rtc_info_of(r: lmoe_schema::RtcInfo) -> lmoe_rtc_info {
-    lmoe_rtc_info { action_period_ns: r.action_period_ns, offset: r.offset, delay: r.delay, prefix_rows: r.prefix_rows }
+/// The chunk's echoed period and what its `RtcInfo` says was inpainted.
+fn rtc_info_of(r: lmoe_schema::RtcInfo, action_period_ns: u64) -> lmoe_rtc_info {
+    lmoe_rtc_info { action_period_ns, offset: r.offset, delay: r.delay, prefix_rows: r.prefix_rows }
 }
 
 /// # Safety

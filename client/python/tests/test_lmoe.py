@@ -162,6 +162,7 @@ class NamedCameras(WithServer):
     extra = ("--cameras", "wrist")
 
     def test_a_request_names_its_camera_and_the_chunk_every_streams_sequence(self):
+        # Also: a plain request's action period comes back in its chunk.
         default = lmoe.CameraPublisher(self.ns)
         wrist = lmoe.CameraPublisher(self.ns, camera="wrist")
         d = default.publish(FRAME[:, ::-1].copy())  # another picture on the default stream
@@ -172,8 +173,12 @@ class NamedCameras(WithServer):
         self.assertEqual(c.frame_sequence, f.sequence)
         self.assertEqual(c.cameras, (("wrist", f.sequence), ("", d.sequence)))
         self.assertLess(np.abs(c.actions - infer(41)).max(), 1e-5, "the wrist's pixels were used")
-        c = policy.act(PROPRIO, INSTR, noise_seed=41)
+        self.assertEqual(c.action_period_ns, 0, "no period sent, none echoed")
+        c = policy.act(PROPRIO, INSTR, noise_seed=41, action_period=0.02)
         self.assertEqual(c.cameras, (("", d.sequence), ("wrist", f.sequence)))
+        self.assertEqual(c.action_period_ns, 20_000_000, "the chunk says the period its rows are for")
+        with self.assertRaises(lmoe.BadInput):
+            policy.send(PROPRIO, INSTR, action_period=0)
         self.assertGreater(np.abs(c.actions - infer(41)).max(), 1e-4, "the default stream's picture differs")
         r = policy.act(PROPRIO, INSTR, camera="top", check=False)
         self.assertEqual(r.status, "bad_request")

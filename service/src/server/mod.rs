@@ -526,7 +526,7 @@ impl Server {
                     self.busy = Some(InFlight { req, live, received, header, observed, rtc, cameras });
                 }
                 Err(e) => {
-                    let rtc = echo(&req);
+                    let rtc = RtcInfo::default();
                     let cameras = self.cameras_for(&req);
                     self.respond(&req, &live, received, rtc, &cameras, Err(e));
                 }
@@ -607,6 +607,7 @@ impl Server {
             c.checkpoint_hash = live.hash;
             c.stamps.request_sent_ns = req.payload().sent_ns;
             c.stamps.server_received_ns = received;
+            c.action_period_ns = req.payload().action_period_ns;
             // The server's own stream names: valid, and at most MAX_CAMERAS (checked at start).
             let _ = c.set_cameras(cameras.iter().map(|(n, s)| (n.as_str(), *s)));
             match outcome {
@@ -867,15 +868,10 @@ impl Server {
         self.take_acts();
         let busy = self.busy.take().map(|f| f.req);
         for req in std::mem::take(&mut self.waiting).into_iter().chain(busy) {
-            let rtc = echo(&req);
+            let rtc = RtcInfo::default();
             let _ = self.ports.respond_act(&req, rtc, |c| c.set_error(Status::ShuttingDown, "the server is stopping"));
         }
     }
-}
-
-/// The `RtcInfo` of a refusal: the request's action period, nothing inpainted.
-fn echo(req: &ActiveAct) -> RtcInfo {
-    RtcInfo { action_period_ns: req.rtc().map_or(0, |r| r.action_period_ns), ..RtcInfo::default() }
 }
 
 /// The known prefix of an `NS/act_rtc` request for the live checkpoint and the frame
@@ -890,7 +886,7 @@ fn rtc_prefix(
     form: lmoe_model::RtcForm,
 ) -> Result<(Option<Prefix>, RtcInfo), (Status, String)> {
     let bad = |m: String| Err((Status::BadRequest, m));
-    let mut info = RtcInfo { action_period_ns: r.action_period_ns.unwrap_or(0), ..RtcInfo::default() };
+    let mut info = RtcInfo::default();
     if r.prefix_rows() == 0 {
         return Ok((None, info));
     }
@@ -911,7 +907,7 @@ fn rtc_prefix(
     // The chunk's row 0 is meant for the first tick after the capture: tick j0 of the
     // prefix's grid (j0 <= 0: the prefix starts -j0 rows into the chunk; j0 > 0: its first
     // j0 rows are for ticks before the chunk's row 0, and are dropped).
-    let j0 = match (r.action_period_ns, r.prefix_start_ns) {
+    let j0 = match (r.act.action_period_ns, r.prefix_start_ns) {
         (Some(p), Some(start)) => (capture_ns as i128 - start as i128).div_euclid(p as i128) + 1,
         _ => 0,
     };
@@ -1028,7 +1024,7 @@ mod tests {
         r.request.set_instruction("sort").unwrap();
         let v: Vec<f32> = (0..rows).flat_map(|i| vec![i as f32; dim]).collect();
         r.set_prefix(&v, dim).unwrap();
-        (r.delay, r.action_period_ns, r.prefix_start_ns) = (delay, 10_000_000, start);
+        (r.delay, r.request.action_period_ns, r.prefix_start_ns) = (delay, 10_000_000, start);
         r
     }
 
@@ -1054,7 +1050,7 @@ mod tests {
         assert_eq!(p.actions, [vec![2.0; d], vec![3.0; d]].concat());
         // No period: no shift.
         let mut r = request(4, d, 2, start);
-        r.action_period_ns = 0;
+        r.request.action_period_ns = 0;
         assert_eq!(place(&r, start + 99 * ms).unwrap().0.unwrap().offset, 0);
         // The execution horizon cuts the overlap to horizon - s rows.
         let mut r = request(h, d, 1, start);

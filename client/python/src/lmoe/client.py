@@ -85,6 +85,9 @@ class Chunk:
     #: Every camera stream the server follows and its frame sequence when the chunk's
     #: frame was taken, the chunk's own camera first ("" is the default stream).
     cameras: Tuple[Tuple[str, int], ...] = ()
+    #: The request's action period, echoed (ns per row; row i is meant for the i-th tick
+    #: after the frame's capture); 0: not said.
+    action_period_ns: int = 0
 
     @property
     def ok(self) -> bool:
@@ -301,13 +304,15 @@ class PolicyClient:
 
     def send(self, proprio: Sequence[float], instruction: str, *, noise_seed: Optional[int] = None,
              min_frame_sequence: Optional[int] = None, max_frame_age: Optional[float] = None,
-             rtc: Optional[Rtc] = None, camera: str = "") -> int:
+             rtc: Optional[Rtc] = None, camera: str = "", action_period: Optional[float] = None) -> int:
         """Send a request without waiting; returns its id.
 
         `min_frame_sequence`: use a frame at least this new (waiting for it); default: the
         latest. `max_frame_age` (s): refuse older frames; default: the server's bound.
         `camera`: the named camera whose frames the model sees (one the server follows,
-        `lmoe serve --cameras`); default: the default stream.
+        `lmoe serve --cameras`); default: the default stream. `action_period` (s): your
+        control period, echoed in the chunk's `action_period_ns` (an `rtc`'s own
+        `action_period`, when given, is the one sent).
         `rtc`: real-time chunking's prefix (see `Rtc`); the chunk's `rtc` says what was held.
         """
         req = w.ActRequest()
@@ -330,6 +335,10 @@ class PolicyClient:
             name = camera.encode("ascii")
             req.camera_len = len(name)
             ctypes.memmove(req.camera, name, len(name))
+        if action_period is not None:
+            if not action_period > 0:
+                raise BadInput(f"action_period: {action_period} s, want a positive period")
+            req.action_period_ns = int(action_period * 1e9)
         if min_frame_sequence is not None:
             req.frame_selector = w.FRAME_AT_LEAST
             req.min_frame_sequence = int(min_frame_sequence)
@@ -357,7 +366,8 @@ class PolicyClient:
         ctypes.memmove(full.prefix, prefix.ctypes.data, prefix.nbytes)
         full.prefix_rows, full.prefix_dim = rows, dim
         full.delay, full.execution_horizon = rtc.delay, horizon
-        full.action_period_ns = int(rtc.action_period * 1e9) if rtc.action_period else 0
+        if rtc.action_period:
+            full.request.action_period_ns = int(rtc.action_period * 1e9)
         full.prefix_start_ns = int(rtc.prefix_start_ns or 0)
         return self.send_raw_rtc(full)
 
@@ -399,7 +409,7 @@ class PolicyClient:
             if r.delay > r.prefix_rows or (chunk.ok and r.offset + r.prefix_rows > chunk.actions.shape[0]):
                 raise LmoeError(f"rtc info breaks the wire contract: {r.delay} held of {r.prefix_rows} "
                                 f"rows from row {r.offset}")
-            info = RtcResult(action_period_ns=r.action_period_ns, offset=r.offset, delay=r.delay,
+            info = RtcResult(action_period_ns=c.chunk.action_period_ns, offset=r.offset, delay=r.delay,
                              prefix_rows=r.prefix_rows)
             return dataclasses.replace(chunk, rtc=info)
         return _chunk(c)
@@ -485,7 +495,7 @@ def _chunk(c: w.ActionChunk) -> Chunk:
         experts=np.array(c.experts[: c.n_steps], dtype=np.uint32),
         timesteps=np.array(c.timesteps[: c.n_steps], dtype=np.uint32), gate=gate,
         stamps={s: getattr(c.stamps, s) for s in STAGES}, received_ns=received,
-        cameras=tuple(c.cameras()))
+        cameras=tuple(c.cameras()), action_period_ns=c.action_period_ns)
 
 
 class CameraPublisher:

@@ -128,6 +128,8 @@ class ActRequest(ctypes.Structure):
         ("instruction", ctypes.c_uint8 * MAX_INSTRUCTION),
         # The camera whose frames the model sees; empty: the default stream NS/frames.
         ("camera", ctypes.c_uint8 * MAX_CAMERA_NAME),
+        # The robot's control period (ns per row), echoed in the chunk; 0: not said.
+        ("action_period_ns", ctypes.c_uint64),
     ]
 
     @staticmethod
@@ -172,6 +174,8 @@ class ActionChunk(ctypes.Structure):
         ("camera_sequences", ctypes.c_uint64 * MAX_CAMERAS),
         ("camera_name_lens", ctypes.c_uint32 * MAX_CAMERAS),
         ("camera_names", (ctypes.c_uint8 * MAX_CAMERA_NAME) * MAX_CAMERAS),
+        # The request's action period, echoed (ns per row; 0: not said).
+        ("action_period_ns", ctypes.c_uint64),
     ]
 
     @staticmethod
@@ -199,7 +203,6 @@ class ActRequestRtc(ctypes.Structure):
     """Real-time chunking's request, on NS/act_rtc (see the C header for the fields)."""
     _fields_ = [
         ("request", ActRequest),
-        ("action_period_ns", ctypes.c_uint64),
         ("prefix_start_ns", ctypes.c_uint64),
         ("delay", ctypes.c_uint32),
         ("execution_horizon", ctypes.c_uint32),
@@ -215,7 +218,6 @@ class ActRequestRtc(ctypes.Structure):
 
 class RtcInfo(ctypes.Structure):
     _fields_ = [
-        ("action_period_ns", ctypes.c_uint64),
         ("offset", ctypes.c_uint32),
         ("delay", ctypes.c_uint32),
         ("prefix_rows", ctypes.c_uint32),
