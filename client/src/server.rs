@@ -130,20 +130,7 @@ impl ServerPorts {
     /// following the default camera stream and `NS/frames/<camera>` of each of `cameras`
     /// (at most [`MAX_CAMERAS`] in all, names unique).
     pub fn open(peer: Peer, cameras: &[String]) -> Result<(Self, IpcListener)> {
-        if cameras.len() + 1 > MAX_CAMERAS {
-            let reason = format!("{} named cameras and the default stream are over {MAX_CAMERAS}", cameras.len());
-            return Err(ClientError::Wire { what: "cameras", source: WireError::Value { field: "cameras", reason } });
-        }
-        for (i, c) in cameras.iter().enumerate() {
-            validate_camera(c).map_err(|source| ClientError::Wire { what: "camera", source })?;
-            if cameras[..i].contains(c) {
-                let reason = format!("'{c}' is named twice");
-                return Err(ClientError::Wire {
-                    what: "cameras",
-                    source: WireError::Value { field: "cameras", reason },
-                });
-            }
-        }
+        check_cameras(cameras)?;
         let mut c = peer.create_services()?;
         let p = &peer;
         let subscribe = |camera: &str, service: FrameService| -> Result<Stream> {
@@ -306,6 +293,23 @@ impl ServerPorts {
     pub fn unremovable_dead_nodes(&self) -> u64 {
         self.peer.unremovable_dead_nodes()
     }
+}
+
+/// Check a server's named cameras: valid names, none twice, at most [`MAX_CAMERAS`] with
+/// the default stream.
+pub fn check_cameras(cameras: &[String]) -> Result<()> {
+    let bad =
+        |reason: String| ClientError::Wire { what: "cameras", source: WireError::Value { field: "cameras", reason } };
+    if cameras.len() + 1 > MAX_CAMERAS {
+        return Err(bad(format!("{} named cameras and the default stream are over {MAX_CAMERAS}", cameras.len())));
+    }
+    for (i, c) in cameras.iter().enumerate() {
+        validate_camera(c).map_err(|source| ClientError::Wire { what: "camera", source })?;
+        if cameras[..i].contains(c) {
+            return Err(bad(format!("'{c}' is named twice")));
+        }
+    }
+    Ok(())
 }
 
 /// Loan a response, zero it in place (a Pod type: all-zero is a valid value), let `fill`

@@ -158,6 +158,9 @@ pub fn run(a: Camera, stop: Arc<AtomicBool>) -> Result<()> {
         Source::Stills(s) => s.iter().map(|s| s.rgb.len()).max().unwrap_or(0),
         Source::Synthetic { width, height } => *width as usize * *height as usize * 3,
     };
+    if !a.camera.is_empty() {
+        lmoe_schema::validate_camera(&a.camera).context("--camera")?;
+    }
     let peer = Peer::new(&a.ns.namespace, "camera")?;
     peer.cleanup_dead_nodes();
     // The server creates the services; a camera started first waits for it.

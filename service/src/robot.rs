@@ -292,6 +292,9 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
     if a.rtc && (a.exec.no_align || a.exec.aggregate != lmoe_client::exec::Aggregate::Latest) {
         bail!("--rtc blends chunks in the model: it needs alignment (no --no-align) and --aggregate latest");
     }
+    if !a.camera.is_empty() {
+        lmoe_schema::validate_camera(&a.camera).context("--camera")?;
+    }
     let peer = Peer::new(&a.ns.namespace, "robot")?;
     peer.cleanup_dead_nodes();
     let mut client = PolicyClient::new(&peer)?;

@@ -362,6 +362,23 @@ fn a_bad_wait_mode_or_cpu_is_refused_in_one_line() {
 }
 
 #[test]
+fn bad_camera_names_are_refused_in_one_line_before_anything_starts() {
+    for (args, want) in [
+        (&["serve", "--backbone", "tiny", "--cameras", "wrist,a/b"][..], "'a/b' may only use"),
+        (&["serve", "--backbone", "tiny", "--cameras", "wrist,wrist"][..], "'wrist' is named twice"),
+        (&["serve", "--backbone", "tiny", "--cameras", "a,b,c,d"][..], "over 4"),
+        (&["camera", "--camera", "x y", "--frames", "1"][..], "'x y' may only use"),
+        (&["robot", "--camera", "../act", "--requests", "1"][..], "'../act' may only use"),
+    ] {
+        let ns = lmoe_tests::unique_namespace("cam-names");
+        let args: Vec<&str> = [args, &["--namespace", &ns]].concat();
+        let (ok, _, err) = run_lmoe(&args, &[]);
+        assert!(!ok && err.contains(want), "{args:?}: {err}");
+        assert_eq!(err.trim().lines().filter(|l| l.contains("error")).count(), 1, "one line: {err}");
+    }
+}
+
+#[test]
 fn a_printing_command_whose_reader_has_gone_ends_quietly() {
     use std::os::unix::process::ExitStatusExt;
     use std::process::{Command, Stdio};

@@ -258,6 +258,8 @@ impl Logged {
 
 pub fn run(a: Serve, stop: Arc<AtomicBool>) -> Result<()> {
     a.file.log();
+    // Bad camera names are refused before anything is loaded or created.
+    lmoe_client::server::check_cameras(&a.cameras).context("--cameras")?;
     // A recording directory in use is refused before anything is loaded or created.
     let recorder = match &a.record.record {
         Some(dir) => {
