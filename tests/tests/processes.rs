@@ -442,6 +442,8 @@ fn a_request_names_its_camera_and_the_chunk_reports_every_streams_sequence() {
 
     let top = ask(&mut client, "top");
     assert_eq!(top.status, Status::NoFrame, "{}", top.chunk.error_text());
+    assert!(top.chunk.error_text().contains("from camera 'top'"), "{}", top.chunk.error_text());
+    assert_eq!(top.chunk.cameras().unwrap()[0], ("top", 0), "a refusal names the streams too");
     let side = ask(&mut client, "side");
     assert_eq!(side.status, Status::BadRequest);
     let msg = side.chunk.error_text();

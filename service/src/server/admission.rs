@@ -45,7 +45,8 @@ pub fn admit<'a>(
 ) -> Result<Admitted<'a>, Refusal> {
     let act = req.validate().map_err(|e| Refusal::new(e.status(), e.to_string()))?;
     let f = frame.ok_or_else(|| {
-        Refusal::new(Status::NoFrame, "no frame has arrived from a camera since the server started".into())
+        let from = if act.camera.is_empty() { "a camera".to_string() } else { format!("camera '{}'", act.camera) };
+        Refusal::new(Status::NoFrame, format!("no frame has arrived from {from} since the server started"))
     })?;
     let h = &f.header;
     let bad = |e: lmoe_schema::WireError| Refusal::new(Status::BadFrame, format!("frame {}: {e}", h.sequence));
