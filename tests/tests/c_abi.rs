@@ -51,9 +51,13 @@ const PROPRIO: &str = "0.1,-0.2,0.3,0,0,0.5,-1";
 
 /// Run the C robot for `chunks` OK chunks from seed 40 and check each against `lmoe infer`.
 fn robot_chunks_equal_infer(ns: &str, chunks: usize, logs: &Path) {
+    robot_chunks_equal_infer_with(ns, chunks, &[], logs);
+}
+
+fn robot_chunks_equal_infer_with(ns: &str, chunks: usize, extra: &[&str], logs: &Path) -> Vec<serde_json::Value> {
     let n = chunks.to_string();
     let args = ["--namespace", ns, "--instruction", INSTRUCTION, "--proprio", PROPRIO, "--seed", "40", "--chunks", &n];
-    let mut robot = c_program("robot", "robot", &args, logs);
+    let mut robot = c_program("robot", "robot", &[&args[..], extra].concat(), logs);
     wait_exit(&mut robot, Duration::from_secs(120), logs);
     let rows = lines(logs, "robot");
     let ok: Vec<_> = rows.iter().filter(|r| r["status"] == "ok").collect();
@@ -70,6 +74,25 @@ fn robot_chunks_equal_infer(ns: &str, chunks: usize, logs: &Path) {
     let summary = rows.last().expect("a summary line");
     assert_eq!(summary["summary"], true, "{summary}");
     assert_eq!(summary["errors"], 0, "{summary}");
+    rows
+}
+
+/// A C robot naming a camera gets chunks of that camera's frames (only it publishes: the
+/// default stream has none), each naming its camera and echoing the robot's period.
+#[test]
+fn c_robot_naming_a_camera_gets_chunks_of_its_frames() {
+    let tmp = TempDir::new("c-camera-named");
+    let logs = tmp.path();
+    let ns = unique_namespace("cnamed");
+    let _server = tiny_server(&ns, &["--max-frame-age", "60000ms", "--cameras", "wrist"], logs);
+    let png = fixture("tiny").join("frame.png");
+    let args = ["camera", "--namespace", &ns, "--source", png.to_str().unwrap(), "--fps", "20", "--camera", "wrist"];
+    let _camera = Proc::lmoe("camera", &args, logs);
+    let rows = robot_chunks_equal_infer_with(&ns, 2, &["--camera", "wrist", "--deadline-ms", "30000"], logs);
+    for r in rows.iter().filter(|r| r["status"] == "ok") {
+        assert_eq!(r["camera"], "wrist", "{r}");
+        assert_eq!(r["action_period_ns"], 20_000_000, "{r}");
+    }
 }
 
 #[test]

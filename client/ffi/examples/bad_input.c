@@ -45,6 +45,10 @@ int main(int argc, char **argv) {
   expect("camera_open out NULL", lmoe_camera_open(ns, 100, NULL), LMOE_ERR_NULL_POINTER);
   expect("camera_open ns not UTF-8", lmoe_camera_open("\xff\xfe", 100, &cam), LMOE_ERR_NOT_UTF8);
   expect("camera_open max_frame_bytes 0", lmoe_camera_open(ns, 0, &cam), LMOE_ERR_INVALID_ARGUMENT);
+  expect("camera_open_named camera NULL", lmoe_camera_open_named(ns, NULL, 100, &cam), LMOE_ERR_NULL_POINTER);
+  expect("camera_open_named not a camera name", lmoe_camera_open_named(ns, "a/b", 100, &cam),
+         LMOE_ERR_INVALID_ARGUMENT);
+  expect("camera_open_named not followed", lmoe_camera_open_named(ns, "side", 100, &cam), LMOE_ERR_NO_SERVER);
   expect("policy_open ns NULL", lmoe_policy_open(NULL, &pol), LMOE_ERR_NULL_POINTER);
   expect("control_open out NULL", lmoe_control_open(ns, NULL), LMOE_ERR_NULL_POINTER);
   expect("camera_open", lmoe_camera_open(ns, sizeof frame - 64, &cam), LMOE_OK);
@@ -116,8 +120,23 @@ int main(int argc, char **argv) {
   expect("request empty instruction", lmoe_policy_request(pol, &req, T, &chunk), LMOE_OK);
   expect_status("  server's answer", chunk.status, LMOE_STATUS_BAD_INSTRUCTION);
   req.instruction_len = strlen(req.instruction);
+  req.camera = "../act";
+  expect("send camera not a name", lmoe_policy_send(pol, &req, NULL), LMOE_ERR_INVALID_ARGUMENT);
+  req.camera = "side";
+  expect("request camera not followed", lmoe_policy_request(pol, &req, T, &chunk), LMOE_OK);
+  expect_status("  server's answer", chunk.status, LMOE_STATUS_BAD_REQUEST);
+  req.camera = NULL;
+  req.action_period_ns = 20000000u;
   expect("request valid", lmoe_policy_request(pol, &req, T, &chunk), LMOE_OK);
   expect_status("  server's answer", chunk.status, LMOE_STATUS_OK);
+  if (chunk.action_period_ns != 20000000u || chunk.n_cameras != 1 || chunk.camera_names[0][0] != '\0' ||
+      chunk.camera_sequences[0] != chunk.frame_sequence) {
+    printf("FAIL chunk's period %llu and cameras %u\n", (unsigned long long)chunk.action_period_ns, chunk.n_cameras);
+    failures++;
+  } else {
+    printf("ok chunk echoes the period and names the default stream\n");
+  }
+  req.action_period_ns = 0;
 
   /* Real-time chunking: refused before sending, refused by the server, then held rows. */
   lmoe_rtc_info info;

@@ -54,7 +54,7 @@ static void print_error(const char *op, lmoe_code c) {
 }
 
 int main(int argc, char **argv) {
-  const char *ns = "lmoe", *instruction = "pick up the red block", *proprio_text = NULL;
+  const char *ns = "lmoe", *instruction = "pick up the red block", *proprio_text = NULL, *camera = NULL;
   double period_ms = 20.0;
   long want_chunks = 0, request_at = -1;
   uint64_t seed = 0, deadline_ms = 2000;
@@ -64,6 +64,7 @@ int main(int argc, char **argv) {
     if (i + 1 >= argc) { fprintf(stderr, "robot: %s needs a value\n", argv[i]); return 2; }
     if (!strcmp(argv[i], "--namespace")) ns = argv[i + 1];
     else if (!strcmp(argv[i], "--instruction")) instruction = argv[i + 1];
+    else if (!strcmp(argv[i], "--camera")) camera = argv[i + 1];
     else if (!strcmp(argv[i], "--proprio")) proprio_text = argv[i + 1];
     else if (!strcmp(argv[i], "--period-ms")) period_ms = atof(argv[i + 1]);
     else if (!strcmp(argv[i], "--chunks")) want_chunks = atol(argv[i + 1]);
@@ -106,6 +107,7 @@ int main(int argc, char **argv) {
   req.proprio_len = proprio_len;
   req.instruction = instruction;
   req.instruction_len = strlen(instruction);
+  req.camera = camera;
 
   static lmoe_chunk chunk, live; /* 4 KB of actions each: not on the stack */
   static float sent_prefix[LMOE_MAX_ACTIONS]; /* the prefix of the outstanding RTC request */
@@ -151,10 +153,11 @@ int main(int argc, char **argv) {
         row = d;
         rows = chunk.horizon;
         last_d = d;
-        printf("\"request_id\":%llu,\"status\":\"ok\",\"seed\":%llu,\"frame_sequence\":%llu,"
-               "\"checkpoint_version\":%llu,\"d\":%ld,\"latency_us\":%llu,\"actions\":[",
+        printf("\"request_id\":%llu,\"status\":\"ok\",\"seed\":%llu,\"frame_sequence\":%llu,\"camera\":\"%s\","
+               "\"action_period_ns\":%llu,\"checkpoint_version\":%llu,\"d\":%ld,\"latency_us\":%llu,\"actions\":[",
                (unsigned long long)chunk.request_id, (unsigned long long)(seed + n_sent - 1),
-               (unsigned long long)chunk.frame_sequence, (unsigned long long)chunk.checkpoint_version, d,
+               (unsigned long long)chunk.frame_sequence, chunk.n_cameras ? chunk.camera_names[0] : "",
+               (unsigned long long)chunk.action_period_ns, (unsigned long long)chunk.checkpoint_version, d,
                (unsigned long long)((chunk.received_ns - chunk.stamps.request_sent_ns) / 1000));
         for (uint32_t r = 0; r < chunk.horizon; r++) {
           printf(r ? ",[" : "[");
@@ -174,6 +177,7 @@ int main(int argc, char **argv) {
     /* Ask for the next chunk early enough. */
     if (request_tick < 0 && rows - row <= request_at && tick >= next_try) {
       req.has_noise_seed = (uint32_t)has_seed;
+      req.action_period_ns = period;
       req.noise_seed = seed + n_sent;
       if (rtc && row < rows) {
         lmoe_rtc pre;

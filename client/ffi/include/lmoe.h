@@ -29,7 +29,7 @@
 /**
  * The version of this C ABI; it changes when a declaration in `lmoe.h` does.
  */
-#define LMOE_ABI_VERSION 2
+#define LMOE_ABI_VERSION 3
 
 /**
  * Largest `horizon * action_dim` of a chunk.
@@ -60,6 +60,16 @@
  * Size of the NUL-terminated text fields (server messages, checkpoint source).
  */
 #define LMOE_TEXT 257
+
+/**
+ * Most camera streams a chunk names (the default one included).
+ */
+#define LMOE_MAX_CAMERAS 4
+
+/**
+ * Bytes of a camera name field of [`lmoe_chunk`], its NUL included.
+ */
+#define LMOE_CAMERA_TEXT 33
 
 /**
  * Wire status codes of `lmoe_chunk.status` and the control results (`lmoe_wire.h`'s
@@ -165,6 +175,16 @@ typedef struct lmoe_request {
    * Refuse a frame older than this (ns since capture); 0: the server's bound.
    */
   uint64_t max_frame_age_ns;
+  /**
+   * NULL or "": the default camera stream; else the NUL-terminated name of a camera the
+   * server follows (`lmoe serve --cameras`), whose frame the model sees.
+   */
+  const char *camera;
+  /**
+   * The robot's control period (ns per row), echoed in [`lmoe_chunk`]; 0: not said. With
+   * [`lmoe_policy_send_rtc`], a non-zero `lmoe_rtc.action_period_ns` is sent instead.
+   */
+  uint64_t action_period_ns;
 } lmoe_request;
 
 /**
@@ -220,6 +240,19 @@ typedef struct lmoe_chunk {
    * NUL-terminated; "" when OK.
    */
   char error[LMOE_TEXT];
+  /**
+   * The request's action period, echoed (ns per row; row `i` is meant for the `i`-th tick
+   * after `stamps.capture_ns`); 0: not said.
+   */
+  uint64_t action_period_ns;
+  /**
+   * The camera streams the server follows, `n_cameras` of them, the chunk's own first:
+   * each NUL-terminated name ("" is the default stream) and the sequence of its newest
+   * frame when the chunk's frame was taken (0: none yet).
+   */
+  uint32_t n_cameras;
+  uint64_t camera_sequences[LMOE_MAX_CAMERAS];
+  char camera_names[LMOE_MAX_CAMERAS][LMOE_CAMERA_TEXT];
 } lmoe_chunk;
 
 /**
@@ -432,6 +465,19 @@ uint64_t lmoe_monotonic_ns(void);
  * `ns` is a NUL-terminated string; `out` is valid for a write.
  */
 lmoe_code lmoe_camera_open(const char *ns, size_t max_frame_bytes, struct lmoe_camera **out_camera);
+
+/**
+ * [`lmoe_camera_open`] for a named camera: frames go to `NS/frames/<camera>`, a stream the
+ * server creates when it follows the camera (`lmoe serve --cameras`; until then
+ * `LMOE_ERR_NO_SERVER`). `camera` "" is the default stream.
+ *
+ * # Safety
+ * `ns` and `camera` are NUL-terminated strings; `out_camera` is valid for a write.
+ */
+lmoe_code lmoe_camera_open_named(const char *ns,
+                                 const char *camera,
+                                 size_t max_frame_bytes,
+                                 struct lmoe_camera **out_camera);
 
 /**
  * Loan a frame buffer of `stride * height` bytes in shared memory, to be filled in place

@@ -30,7 +30,7 @@ use lmoe_client::{
 use lmoe_schema::{FrameSelector, PixelFormat, Status};
 
 /// The version of this C ABI; it changes when a declaration in `lmoe.h` does.
-pub const LMOE_ABI_VERSION: u32 = 2;
+pub const LMOE_ABI_VERSION: u32 = 3;
 
 /// Largest `horizon * action_dim` of a chunk.
 pub const LMOE_MAX_ACTIONS: usize = 1024;
@@ -44,6 +44,10 @@ pub const LMOE_MAX_PROPRIO: usize = 32;
 pub const LMOE_MAX_INSTRUCTION: usize = 512;
 /// Size of the NUL-terminated text fields (server messages, checkpoint source).
 pub const LMOE_TEXT: usize = 257;
+/// Most camera streams a chunk names (the default one included).
+pub const LMOE_MAX_CAMERAS: usize = 4;
+/// Bytes of a camera name field of [`lmoe_chunk`], its NUL included.
+pub const LMOE_CAMERA_TEXT: usize = 33;
 
 const _: () = {
     assert!(LMOE_MAX_ACTIONS == lmoe_schema::MAX_ACTIONS);
@@ -52,6 +56,8 @@ const _: () = {
     assert!(LMOE_MAX_PROPRIO == lmoe_schema::MAX_PROPRIO);
     assert!(LMOE_MAX_INSTRUCTION == lmoe_schema::MAX_INSTRUCTION);
     assert!(LMOE_TEXT > lmoe_schema::MAX_ERROR && LMOE_TEXT > lmoe_schema::MAX_RECORD_TEXT);
+    assert!(LMOE_MAX_CAMERAS == lmoe_schema::MAX_CAMERAS);
+    assert!(LMOE_CAMERA_TEXT == lmoe_schema::MAX_CAMERA_NAME + 1);
 };
 
 /// Result of every fallible call.
@@ -348,6 +354,37 @@ pub unsafe extern "C" fn lmoe_camera_open(
     }
 }
 
+/// [`lmoe_camera_open`] for a named camera: frames go to `NS/frames/<camera>`, a stream the
+/// server creates when it follows the camera (`lmoe serve --cameras`; until then
+/// `LMOE_ERR_NO_SERVER`). `camera` "" is the default stream.
+///
+/// # Safety
+/// `ns` and `camera` are NUL-terminated strings; `out_camera` is valid for a write.
+#[no_mangle]
+pub unsafe extern "C" fn lmoe_camera_open_named(
+    ns: *const c_char,
+    camera: *const c_char,
+    max_frame_bytes: usize,
+    out_camera: *mut *mut lmoe_camera,
+) -> lmoe_code {
+    // SAFETY: the caller's contract.
+    unsafe {
+        open_into(out_camera, "out_camera", || {
+            let ns = c_str(ns, "ns")?;
+            let name = c_str(camera, "camera")?;
+            if max_frame_bytes == 0 {
+                return Err(Fail::new(LMOE_ERR_INVALID_ARGUMENT, "max_frame_bytes is 0"));
+            }
+            if !name.is_empty() {
+                lmoe_schema::validate_camera(name).map_err(|e| Fail::new(LMOE_ERR_INVALID_ARGUMENT, e.to_string()))?;
+            }
+            let peer = Peer::new(ns, "c-camera")?;
+            let camera = CameraPublisher::for_camera(&peer, name, max_frame_bytes)?;
+            Ok(lmoe_camera { loan: None, camera, _peer: peer })
+        })
+    }
+}
+
 /// Loan a frame buffer of `stride * height` bytes in shared memory, to be filled in place
 /// and sent with [`lmoe_camera_publish`]; `*pixels` and `*len` say where. One loan at a
 /// time (`LMOE_ERR_STATE` otherwise). The buffer's old bytes are stale pixels.
@@ -559,6 +596,12 @@ pub struct lmoe_request {
     pub min_frame_sequence: u64,
     /// Refuse a frame older than this (ns since capture); 0: the server's bound.
     pub max_frame_age_ns: u64,
+    /// NULL or "": the default camera stream; else the NUL-terminated name of a camera the
+    /// server follows (`lmoe serve --cameras`), whose frame the model sees.
+    pub camera: *const c_char,
+    /// The robot's control period (ns per row), echoed in [`lmoe_chunk`]; 0: not said. With
+    /// [`lmoe_policy_send_rtc`], a non-zero `lmoe_rtc.action_period_ns` is sent instead.
+    pub action_period_ns: u64,
 }
 
 /// The stamps of one request's stages (CLOCK_MONOTONIC ns; 0 where a stage did not run).
@@ -600,12 +643,21 @@ pub struct lmoe_chunk {
     pub actions: [f32; LMOE_MAX_ACTIONS],
     /// NUL-terminated; "" when OK.
     pub error: [c_char; LMOE_TEXT],
+    /// The request's action period, echoed (ns per row; row `i` is meant for the `i`-th tick
+    /// after `stamps.capture_ns`); 0: not said.
+    pub action_period_ns: u64,
+    /// The camera streams the server follows, `n_cameras` of them, the chunk's own first:
+    /// each NUL-terminated name ("" is the default stream) and the sequence of its newest
+    /// frame when the chunk's frame was taken (0: none yet).
+    pub n_cameras: u32,
+    pub camera_sequences: [u64; LMOE_MAX_CAMERAS],
+    pub camera_names: [[c_char; LMOE_CAMERA_TEXT]; LMOE_MAX_CAMERAS],
 }
 
 fn chunk_of(r: &Reply) -> lmoe_chunk {
     let c = &r.chunk;
     let s = &c.stamps;
-    lmoe_chunk {
+    let mut out = lmoe_chunk {
         request_id: c.request_id,
         status: c.status,
         horizon: c.horizon,
@@ -628,7 +680,20 @@ fn chunk_of(r: &Reply) -> lmoe_chunk {
         },
         actions: c.actions,
         error: text_field(c.error_text()),
+        action_period_ns: c.action_period_ns,
+        n_cameras: 0,
+        camera_sequences: [0; LMOE_MAX_CAMERAS],
+        camera_names: [[0; LMOE_CAMERA_TEXT]; LMOE_MAX_CAMERAS],
+    };
+    // A received chunk passed its wire checks: at most LMOE_MAX_CAMERAS valid names.
+    for (i, (name, seq)) in c.cameras().unwrap_or_default().into_iter().enumerate() {
+        for (d, b) in out.camera_names[i].iter_mut().zip(name.bytes()) {
+            *d = b as c_char;
+        }
+        out.camera_sequences[i] = seq;
+        out.n_cameras = i as u32 + 1;
     }
+    out
 }
 
 /// Open a policy client on namespace `ns`. It connects when a server has created the
@@ -676,6 +741,15 @@ unsafe fn query<'a>(req: *const lmoe_request) -> Result<(ActQuery<'a>, &'a lmoe_
         if r.min_frame_sequence == 0 { FrameSelector::Latest } else { FrameSelector::AtLeast(r.min_frame_sequence) };
     q.max_frame_age = (r.max_frame_age_ns != 0).then(|| duration_ns(r.max_frame_age_ns));
     q.noise_seed = (r.has_noise_seed != 0).then_some(r.noise_seed);
+    q.action_period = (r.action_period_ns != 0).then(|| duration_ns(r.action_period_ns));
+    if !r.camera.is_null() {
+        let camera = unsafe { c_str(r.camera, "request.camera") }?;
+        if !camera.is_empty() {
+            lmoe_schema::validate_camera(camera)
+                .map_err(|e| Fail::new(LMOE_ERR_INVALID_ARGUMENT, format!("request.{e}")))?;
+        }
+        q.camera = camera;
+    }
     Ok((q, r))
 }
 
