@@ -72,14 +72,17 @@ fn a_scrape_agrees_with_the_robots_ledger_and_the_status_counters() {
     assert_eq!(rows.len(), 12);
 
     // The server copies its counters into the series on its housekeeping tick (250 ms):
-    // scrape until the request count has caught up with what status says.
+    // scrape until the request and frame counts have caught up with what status says (a
+    // tick between the last request and the last frame leaves the frames behind).
     let status = ctl.status(Duration::from_secs(10)).unwrap();
     let end = std::time::Instant::now() + Duration::from_secs(10);
     let (m, body) = loop {
         let (code, body) = http(addr, "GET", "/metrics");
         assert_eq!(code, 200);
         let m = samples(&body);
-        if m.get("lmoe_requests_total") == Some(&(status.counters.requests as f64)) {
+        if m.get("lmoe_requests_total") == Some(&(status.counters.requests as f64))
+            && m.get("lmoe_frames_received_total") == Some(&(status.counters.frames_received as f64))
+        {
             break (m, body);
         }
         assert!(std::time::Instant::now() < end, "the series did not catch up within 10 s:\n{body}");
