@@ -340,18 +340,8 @@ pub unsafe extern "C" fn lmoe_camera_open(
     max_frame_bytes: usize,
     out_camera: *mut *mut lmoe_camera,
 ) -> lmoe_code {
-    // SAFETY: the caller's contract.
-    unsafe {
-        open_into(out_camera, "out_camera", || {
-            let ns = c_str(ns, "ns")?;
-            if max_frame_bytes == 0 {
-                return Err(Fail::new(LMOE_ERR_INVALID_ARGUMENT, "max_frame_bytes is 0"));
-            }
-            let peer = Peer::new(ns, "c-camera")?;
-            let camera = CameraPublisher::new(&peer, max_frame_bytes)?;
-            Ok(lmoe_camera { loan: None, camera, _peer: peer })
-        })
-    }
+    // SAFETY: the caller's contract; "" is a NUL-terminated string (the default stream).
+    unsafe { lmoe_camera_open_named(ns, c"".as_ptr(), max_frame_bytes, out_camera) }
 }
 
 /// [`lmoe_camera_open`] for a named camera: frames go to `NS/frames/<camera>`, a stream the
