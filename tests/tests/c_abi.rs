@@ -162,7 +162,10 @@ fn c_robot_with_rtc_gets_its_sent_rows_held() {
     let cam_args = ["--namespace", &ns, "--raw", raw.to_str().unwrap(), "--width", &w, "--height", &h, "--fps", "20"];
     let _camera = c_program("camera", "camera", &cam_args, logs);
     let args = ["--namespace", &ns, "--instruction", INSTRUCTION, "--proprio", PROPRIO, "--period-ms", "10"];
-    let mut robot = c_program("robot", "robot", &[&args[..], &["--chunks", "8", "--rtc"]].concat(), logs);
+    // --request-at 7: ask again as soon as a chunk lands, so the prefix is never used up
+    // before the answer, even on a loaded machine where a chunk takes several ticks more.
+    let rtc = ["--chunks", "8", "--rtc", "--request-at", "7"];
+    let mut robot = c_program("robot", "robot", &[&args[..], &rtc[..]].concat(), logs);
     wait_exit(&mut robot, Duration::from_secs(120), logs);
     let rows = lines(logs, "robot");
     let ok: Vec<_> = rows.iter().filter(|r| r["status"] == "ok").collect();
