@@ -156,14 +156,16 @@ fn c_robot_with_rtc_gets_its_sent_rows_held() {
     let tmp = TempDir::new("c-rtc");
     let logs = tmp.path();
     let ns = unique_namespace("crtc");
-    let _server = tiny_server(&ns, &["--max-frame-age", "60000ms", "--test-step-delay", "10ms"], logs);
+    let _server = tiny_server(&ns, &["--max-frame-age", "60000ms", "--test-step-delay", "30ms"], logs);
     let (raw, w, h) = raw_frame(logs);
     let (w, h) = (w.to_string(), h.to_string());
     let cam_args = ["--namespace", &ns, "--raw", raw.to_str().unwrap(), "--width", &w, "--height", &h, "--fps", "20"];
     let _camera = c_program("camera", "camera", &cam_args, logs);
-    let args = ["--namespace", &ns, "--instruction", INSTRUCTION, "--proprio", PROPRIO, "--period-ms", "10"];
+    // Ticks of 30 ms against 40 ms and more a chunk: d is 2 or more, and a chunk is dropped
+    // only past 8 ticks (240 ms), which a loaded CI machine (70 ms seen) stays well under.
+    let args = ["--namespace", &ns, "--instruction", INSTRUCTION, "--proprio", PROPRIO, "--period-ms", "30"];
     // --request-at 7: ask again as soon as a chunk lands, so the prefix is never used up
-    // before the answer, even on a loaded machine where a chunk takes several ticks more.
+    // before the answer.
     let rtc = ["--chunks", "8", "--rtc", "--request-at", "7"];
     let mut robot = c_program("robot", "robot", &[&args[..], &rtc[..]].concat(), logs);
     wait_exit(&mut robot, Duration::from_secs(120), logs);
