@@ -55,6 +55,10 @@ impl Link {
     }
 
     fn robot_bridge(&self, logs: &Path, name: &str) -> Proc {
+        self.robot_bridge_with(logs, name, &[])
+    }
+
+    fn robot_bridge_with(&self, logs: &Path, name: &str, extra: &[&str]) -> Proc {
         let args = [
             "bridge",
             "--side",
@@ -66,7 +70,7 @@ impl Link {
             "--key",
             &self.key,
         ];
-        let p = Proc::lmoe(name, &[&args[..], &["--timeout", "3s"]].concat(), logs);
+        let p = Proc::lmoe(name, &[&args[..], &["--timeout", "3s"], extra].concat(), logs);
         // Status crosses both bridges once the link is up.
         wait_for_server(&self.robot_ns, Duration::from_secs(60));
         p
@@ -200,6 +204,59 @@ fn an_unchanged_camera_and_robot_across_two_bridges_get_what_infer_computes() {
         let row = report.lines().find(|l| l.starts_with(leg)).unwrap_or_else(|| panic!("no {leg} row: {report}"));
         assert_eq!(row.split_whitespace().rev().nth(4), Some("5"), "{row}");
     }
+}
+
+/// A named camera on the robot's host reaches a server that follows it on the other host:
+/// a request naming it gets the chunk `lmoe infer` computes on that camera's pixels, and
+/// every stream's sequence comes back as the server saw it.
+#[test]
+fn a_named_camera_crosses_the_bridges_to_the_stream_the_server_follows() {
+    use lmoe_client::ActQuery;
+    let tmp = TempDir::new("bridge-cameras");
+    let logs = tmp.path();
+    let link = Link::new("brcam");
+    let _server = tiny_server(&link.server_ns, &["--cameras", "wrist"], logs);
+    let _sb = link.server_bridge(logs, "bridge-server");
+    let mut rb = link.robot_bridge_with(logs, "bridge-robot", &["--cameras", "wrist"]);
+    let front = fixture("tiny").join("frame.png");
+    let _front = camera_on(&link.robot_ns, &front, "30", logs);
+    let wrist = tmp.path().join("wrist.png");
+    image::imageops::flip_horizontal(&image::open(&front).unwrap().to_rgb8()).save(&wrist).unwrap();
+    let camera_args = ["camera", "--namespace", &link.robot_ns, "--source", wrist.to_str().unwrap()];
+    let _wrist = Proc::lmoe("camera-wrist", &[&camera_args[..], &["--fps", "30", "--camera", "wrist"]].concat(), logs);
+
+    let peer = Peer::new(&link.robot_ns, "bridge-cameras-test").unwrap();
+    let mut policy = PolicyClient::new(&peer).unwrap();
+    let proprio = [0.0f32; 7];
+    let zeros = proprio_text(&serde_json::json!(proprio));
+    let end = Instant::now() + Duration::from_secs(60);
+    let r = loop {
+        let mut q = ActQuery::new(INSTR, &proprio);
+        q.noise_seed = Some(7);
+        q.camera = "wrist";
+        let r = policy.request(&q, Duration::from_secs(6)).expect("a reply through the bridges");
+        if r.status == Status::Ok {
+            break r;
+        }
+        assert_eq!(r.status, Status::NoFrame, "{}", r.chunk.error_text());
+        assert!(Instant::now() < end, "no wrist frame crossed in 60 s: {}", r.chunk.error_text());
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    let cams = r.chunk.cameras().unwrap();
+    assert_eq!(cams[0], ("wrist", r.chunk.frame_sequence), "{cams:?}");
+    assert!(cams.iter().any(|c| c.0.is_empty() && c.1 > 0), "the default stream crossed too: {cams:?}");
+    let want = infer_tiny(None, &wrist, INSTR, &zeros, 7);
+    let got = serde_json::json!(r.chunk.action_rows().unwrap());
+    assert!(actions_diff(&got, &want["actions"]) < 1e-5, "the chunk used the wrist's pixels");
+    let s = r.chunk.stamps;
+    assert!(s.capture_ns > 0 && s.capture_ns < s.response_sent_ns, "the wrist frame's stamp, in this host's clock");
+
+    assert!(rb.stop(Duration::from_secs(10)), "the robot's bridge did not stop cleanly");
+    let report = std::fs::read_to_string(logs.join("bridge-robot.out")).unwrap();
+    assert!(report.contains("frames of camera 'wrist': "), "{report}");
+    // A camera name that cannot be a stream is refused before the link opens.
+    let (ok, _, err) = run_lmoe(&["bridge", "--side", "robot", "--connect", &link.endpoint, "--cameras", "a.b"], &[]);
+    assert!(!ok && err.contains("--cameras"), "{err}");
 }
 
 #[test]

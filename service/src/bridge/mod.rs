@@ -2,12 +2,13 @@
 //! Zenoh. One bridge runs on each host; camera, robot, `swap` and `status` are unchanged.
 //!
 //! - `--side robot` stands in for the server on the robot's host: it creates the namespace's
-//!   services, forwards each new frame as a Zenoh publication (dropped, never queued, when
-//!   the link is congested: only the newest frame matters) and each act (`NS/act` and
-//!   `NS/act_rtc`) and control request as a Zenoh query, and answers with what comes back,
-//!   or `unreachable` at the deadline.
-//! - `--side server` stands in for the camera and robot on the server's host: it publishes
-//!   the frames into its namespace and sends the requests to the local server.
+//!   services (the named camera streams of `--cameras` too), forwards each stream's new
+//!   frames as Zenoh publications (dropped, never queued, when the link is congested: only
+//!   the newest frame matters) and each act (`NS/act` and `NS/act_rtc`) and control request
+//!   as a Zenoh query, and answers with what comes back, or `unreachable` at the deadline.
+//! - `--side server` stands in for the cameras and robot on the server's host: it publishes
+//!   each stream's frames into its namespace (a named camera once the local server follows
+//!   it) and sends the requests to the local server.
 //!
 //! Clocks: CLOCK_MONOTONIC differs between hosts. The robot side pings the server side
 //! (NTP-style: the offset of the exchange with the smallest round trip of the last 16, its
@@ -77,6 +78,11 @@ pub struct Bridge {
     /// Server side: the largest frame it republishes (shared memory is reserved for it).
     #[arg(long, default_value_t = 1920 * 1080 * 3)]
     pub max_frame_bytes: usize,
+    /// Robot side: named cameras to carry besides the default stream, as `lmoe serve
+    /// --cameras` (the robot host's cameras publish on `NS/frames/<camera>`). The server side
+    /// carries whichever arrive into the streams its server follows.
+    #[arg(long, value_delimiter = ',', value_name = "NAME,...")]
+    pub cameras: Vec<String>,
     /// Robot side: write each request's legs (JSON lines) here when stopping.
     #[arg(long)]
     pub ledger: Option<PathBuf>,
@@ -141,9 +147,31 @@ fn keys(prefix: &str) -> [String; 5] {
     ["frames", "act", "act_rtc", "control", "clock"].map(|k| format!("{prefix}/{k}"))
 }
 
+/// The Zenoh key of a camera's frames: `PREFIX/frames` for the default stream,
+/// `PREFIX/frames/<camera>` for a named one.
+fn frame_key(frames: &str, camera: &str) -> String {
+    if camera.is_empty() {
+        frames.to_string()
+    } else {
+        format!("{frames}/{camera}")
+    }
+}
+
+/// The camera a frame key names (`""`: the default stream), if it is one of `frames`' keys
+/// and a valid camera name.
+fn camera_of_key<'k>(frames: &str, key: &'k str) -> Option<&'k str> {
+    let rest = key.strip_prefix(frames)?;
+    if rest.is_empty() {
+        return Some("");
+    }
+    let camera = rest.strip_prefix('/')?;
+    lmoe_schema::services::validate_camera(camera).ok().map(|()| camera)
+}
+
 pub fn run(a: Bridge, stop: Arc<AtomicBool>) -> Result<()> {
     lmoe_schema::services::validate_namespace(&a.key.replace('/', "_"))
         .map_err(|_| anyhow::anyhow!("--key '{}': letters, digits, '_', '-' and '/' only", a.key))?;
+    lmoe_client::server::check_cameras(&a.cameras).context("--cameras")?;
     let session = open_session(&a)?;
     println!("lmoe bridge: {:?} side of namespace {} on Zenoh key {}", a.side, a.ns.namespace, a.key);
     let r = match a.side {
@@ -429,23 +457,28 @@ fn robot_side(a: &Bridge, session: &zenoh::Session, stop: &Arc<AtomicBool>) -> R
     let [k_frames, k_act, k_act_rtc, k_control, k_clock] = keys(&a.key);
     let peer = Peer::new(&a.ns.namespace, "bridge")?;
     let _ = peer.cleanup_dead_nodes_now(Duration::from_secs(5));
-    let (mut ports, listener) = ServerPorts::open(peer, &[])?;
+    let (mut ports, listener) = ServerPorts::open(peer, &a.cameras)?;
     let wake = spawn_waker(&a.ns.namespace);
     let clock = start_clock(session.clone(), k_clock, stop.clone());
-    let frames = session
-        .declare_publisher(k_frames)
-        .congestion_control(zenoh::qos::CongestionControl::Drop)
-        .encoding(a.compress.encoding())
-        .wait()
-        .map_err(zerr("declaring the frame publisher"))?;
-    let sender = FrameSender::start(frames, a.compress, stop.clone());
+    // One sender per followed stream (the default one first), each on its own key, so a busy
+    // camera never replaces another's frame.
+    let mut streams: Vec<(String, FrameSender, u64)> = Vec::new();
+    for camera in ports.cameras() {
+        let frames = session
+            .declare_publisher(frame_key(&k_frames, camera))
+            .congestion_control(zenoh::qos::CongestionControl::Drop)
+            .encoding(a.compress.encoding())
+            .wait()
+            .map_err(zerr("declaring a frame publisher"))?;
+        streams.push((camera.to_string(), FrameSender::start(frames, a.compress, stop.clone()), 0));
+    }
     let (tx, rx) = mpsc::channel::<Back>();
     let mut acts: HashMap<u64, PendingAct> = HashMap::new();
     let mut controls: HashMap<u64, (ActiveControl, bool)> = HashMap::new();
     let mut next_id = 0u64;
-    let mut last_frame = 0u64;
-    // Original stamps of recently forwarded frames, to put back on chunks exactly.
-    let mut frame_stamps: VecDeque<(u64, u64, u64)> = VecDeque::new();
+    // Original stamps (camera, sequence, capture, publish) of recently forwarded frames, to
+    // put back on chunks exactly.
+    let mut frame_stamps: VecDeque<(String, u64, u64, u64)> = VecDeque::new();
     let mut legs: Vec<LegRow> = Vec::new();
     let mut last_cleanup = Instant::now();
     println!("lmoe bridge: ready (namespace {})", a.ns.namespace);
@@ -453,14 +486,15 @@ fn robot_side(a: &Bridge, session: &zenoh::Session, stop: &Arc<AtomicBool>) -> R
         let _ = listener.timed_wait(|_| {}, Duration::from_millis(100));
         let _ = drain_wake(&listener);
         let off = *clock.lock().unwrap_or_else(|p| p.into_inner());
-        // The newest frame, once.
+        // Each stream's newest frame, once.
         ports.drain_frames(monotonic_ns());
-        if let Some(f) = ports.latest_frame("") {
+        for (camera, sender, last) in &mut streams {
+            let Some(f) = ports.latest_frame(camera) else { continue };
             let mut h = *f.user_header();
-            if h.sequence != last_frame && h.validate(f.payload().len()).is_ok() {
-                last_frame = h.sequence;
-                frame_stamps.push_back((h.sequence, h.capture_ns, h.publish_ns));
-                if frame_stamps.len() > 64 {
+            if h.sequence != *last && h.validate(f.payload().len()).is_ok() {
+                *last = h.sequence;
+                frame_stamps.push_back((camera.clone(), h.sequence, h.capture_ns, h.publish_ns));
+                if frame_stamps.len() > 64 * lmoe_schema::MAX_CAMERAS {
                     frame_stamps.pop_front();
                 }
                 h.capture_ns = off.to_server(h.capture_ns);
@@ -537,7 +571,12 @@ fn robot_side(a: &Bridge, session: &zenoh::Session, stop: &Arc<AtomicBool>) -> R
                         answer_unreachable(&ports, &p.req, "bridge: the server side sent a malformed chunk");
                         continue;
                     };
-                    let original = frame_stamps.iter().find(|s| s.0 == chunk.frame_sequence).map(|s| (s.1, s.2));
+                    // The chunk's own camera is the first it lists.
+                    let camera = chunk.cameras().ok().and_then(|c| c.first().map(|c| c.0.to_string()));
+                    let original = frame_stamps
+                        .iter()
+                        .find(|s| Some(&s.0) == camera.as_ref() && s.1 == chunk.frame_sequence)
+                        .map(|s| (s.2, s.3));
                     let (sent_ns, bridge_in) = (p.sent_ns, p.bridge_in_ns);
                     let mut local = chunk.stamps;
                     let sent = ports.respond_act(&p.req, rtc, |c| {
@@ -618,18 +657,21 @@ fn robot_side(a: &Bridge, session: &zenoh::Session, stop: &Arc<AtomicBool>) -> R
         }
     }
     let off = *clock.lock().unwrap_or_else(|p| p.into_inner());
-    let f = sender.finish();
-    println!(
-        "lmoe bridge: frames: {} sent as {}, {} bytes on the wire of {} raw ({:.1}%), {} us to code one (mean), {} replaced before sending, {} failed",
-        f.sent,
-        a.compress,
-        f.bytes,
-        f.raw_bytes,
-        100.0 * f.bytes as f64 / f.raw_bytes.max(1) as f64,
-        f.encode_ns / f.sent.max(1) / 1000,
-        f.replaced,
-        f.failed
-    );
+    for (camera, sender, _) in streams {
+        let f = sender.finish();
+        let which = if camera.is_empty() { String::new() } else { format!(" of camera '{camera}'") };
+        println!(
+            "lmoe bridge: frames{which}: {} sent as {}, {} bytes on the wire of {} raw ({:.1}%), {} us to code one (mean), {} replaced before sending, {} failed",
+            f.sent,
+            a.compress,
+            f.bytes,
+            f.raw_bytes,
+            100.0 * f.bytes as f64 / f.raw_bytes.max(1) as f64,
+            f.encode_ns / f.sent.max(1) / 1000,
+            f.replaced,
+            f.failed
+        );
+    }
     println!(
         "lmoe bridge: stopped; {} requests forwarded; clock offset {} ns +- {} ns ({} pings)",
         legs.len(),
@@ -696,12 +738,24 @@ fn server_side(a: &Bridge, session: &zenoh::Session, stop: &Arc<AtomicBool>) -> 
         })
         .wait()
         .map_err(zerr("declaring the clock queryable"))?;
-    // Frames: only the newest one waits (a ring of one).
-    let frames = session
-        .declare_subscriber(&k_frames)
-        .with(zenoh::handlers::RingChannel::new(1))
-        .wait()
-        .map_err(zerr("declaring the frame subscriber"))?;
+    // Frames: only each stream's newest one waits.
+    let latest: Arc<(Mutex<HashMap<String, zenoh::sample::Sample>>, Condvar)> = Arc::default();
+    let mut frame_subscribers = Vec::new();
+    for key in [k_frames.clone(), format!("{k_frames}/*")] {
+        let (l, prefix) = (latest.clone(), k_frames.clone());
+        let subscriber = session
+            .declare_subscriber(&key)
+            .callback(move |sample| {
+                let Some(camera) = camera_of_key(&prefix, sample.key_expr().as_str()) else { return };
+                let (m, cv) = &*l;
+                m.lock().unwrap_or_else(|p| p.into_inner()).insert(camera.to_string(), sample);
+                cv.notify_one();
+            })
+            .wait()
+            .map_err(zerr("declaring a frame subscriber"))?;
+        frame_subscribers.push(subscriber);
+    }
+    let _frame_subscribers = frame_subscribers;
     let acts = session.declare_queryable(&k_act).wait().map_err(zerr("declaring the act queryable"))?;
     let rtc_acts = session.declare_queryable(&k_act_rtc).wait().map_err(zerr("declaring the act_rtc queryable"))?;
     let controls = session.declare_queryable(&k_control).wait().map_err(zerr("declaring the control queryable"))?;
@@ -712,31 +766,46 @@ fn server_side(a: &Bridge, session: &zenoh::Session, stop: &Arc<AtomicBool>) -> 
     let ns1 = ns.clone();
     let frame_thread = std::thread::Builder::new().name("bridge-frames".into()).spawn(move || -> Result<()> {
         let peer = Peer::new(&ns1, "bridge-camera")?;
-        let mut camera: Option<CameraPublisher> = None;
-        let mut retry = Instant::now();
+        // Each stream's publisher, made once the local server follows that camera (until
+        // then its frames are dropped), retried every 500 ms.
+        let mut cameras: HashMap<String, (Option<CameraPublisher>, Instant)> = HashMap::new();
+        let (m, cv) = &*latest;
         while !s1.load(Ordering::SeqCst) {
-            let Ok(Some(sample)) = frames.recv_timeout(Duration::from_millis(200)) else { continue };
-            let b = sample.payload().to_bytes();
-            let (mut h, payload) = match codec::decode(sample.encoding(), &b, max_bytes) {
-                Ok(f) => f,
-                Err(e) => {
-                    tracing::warn!(error = %e, "frame from the link dropped");
-                    continue;
-                }
+            let ready: Vec<(String, zenoh::sample::Sample)> = {
+                let g = m.lock().unwrap_or_else(|p| p.into_inner());
+                let mut g = cv
+                    .wait_timeout_while(g, Duration::from_millis(200), |g| g.is_empty())
+                    .unwrap_or_else(|p| p.into_inner())
+                    .0;
+                g.drain().collect()
             };
-            // The offset's error must not put a frame in this clock's future.
-            let now = monotonic_ns();
-            h.capture_ns = h.capture_ns.min(now);
-            h.publish_ns = h.publish_ns.min(now);
-            if camera.is_none() && Instant::now() >= retry {
-                match CameraPublisher::new(&peer, max_bytes) {
-                    Ok(c) => camera = Some(c),
-                    Err(_) => retry = Instant::now() + Duration::from_millis(500),
+            for (name, sample) in ready {
+                let b = sample.payload().to_bytes();
+                let (mut h, payload) = match codec::decode(sample.encoding(), &b, max_bytes) {
+                    Ok(f) => f,
+                    Err(e) => {
+                        tracing::warn!(camera = %name, error = %e, "frame from the link dropped");
+                        continue;
+                    }
+                };
+                // The offset's error must not put a frame in this clock's future.
+                let now = monotonic_ns();
+                h.capture_ns = h.capture_ns.min(now);
+                h.publish_ns = h.publish_ns.min(now);
+                if !cameras.contains_key(&name) && cameras.len() >= lmoe_schema::MAX_CAMERAS {
+                    continue; // no server follows more streams than that
                 }
-            }
-            if let Some(c) = &mut camera {
-                if let Err(ClientError::FrameTooLarge { got, max }) = c.publish_with_header(h, &payload) {
-                    tracing::warn!(got, max, "frame larger than --max-frame-bytes: dropped");
+                let (camera, retry) = cameras.entry(name.clone()).or_insert((None, Instant::now()));
+                if camera.is_none() && Instant::now() >= *retry {
+                    match CameraPublisher::for_camera(&peer, &name, max_bytes) {
+                        Ok(c) => *camera = Some(c),
+                        Err(_) => *retry = Instant::now() + Duration::from_millis(500),
+                    }
+                }
+                if let Some(c) = camera {
+                    if let Err(ClientError::FrameTooLarge { got, max }) = c.publish_with_header(h, &payload) {
+                        tracing::warn!(camera = %name, got, max, "frame larger than --max-frame-bytes: dropped");
+                    }
                 }
             }
         }
@@ -877,6 +946,20 @@ mod tests {
         let e = check_endpoints(&["udp/127.0.0.1:1".into()], true).unwrap_err().to_string();
         assert!(e.contains("not built in"), "{e}");
         assert!(check_endpoints(&["127.0.0.1:7447".into()], false).is_err());
+    }
+
+    #[test]
+    fn each_camera_has_its_own_frame_key_and_only_valid_names_are_taken() {
+        let f = "lmoe/bridge/frames";
+        assert_eq!(frame_key(f, ""), f);
+        assert_eq!(frame_key(f, "wrist"), "lmoe/bridge/frames/wrist");
+        for camera in ["", "wrist", "top-2"] {
+            assert_eq!(camera_of_key(f, &frame_key(f, camera)), Some(camera));
+        }
+        for other in ["lmoe/bridge/framesx", "lmoe/bridge/act", "lmoe/bridge/frames/", "lmoe/bridge/frames/a.b"] {
+            assert_eq!(camera_of_key(f, other), None, "{other}");
+        }
+        assert_eq!(camera_of_key(f, &format!("{f}/{}", "x".repeat(33))), None, "over 32 characters");
     }
 
     #[test]
