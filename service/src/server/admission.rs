@@ -2,7 +2,7 @@
 //! request, the frame's header and the clock alone (no model, no transport), so that every
 //! rule has a unit test.
 
-use lmoe_schema::{ActRequest, CheckedAct, FrameHeader, FrameInfo, FrameSelector, Status};
+use lmoe_schema::{CheckedAct, FrameHeader, FrameInfo, FrameSelector, Status};
 
 /// The newest frame as admission sees it: its header and how many payload bytes came.
 #[derive(Debug, Clone, Copy)]
@@ -33,17 +33,18 @@ impl Refusal {
     }
 }
 
-/// Decide one request: `frame` is the newest frame (if any), `now_ns` the server's
-/// CLOCK_MONOTONIC receipt time, `max_age_ns` the server's staleness bound (a request may
-/// ask for less, never more), `drawn` the seed used when the request lets the server draw.
-pub fn admit<'a>(
-    req: &'a ActRequest,
+/// Decide one request whose wire checks have passed (the server validates once, to learn
+/// which camera's frame to look at): `frame` is that camera's newest frame (if any), `now_ns`
+/// the server's CLOCK_MONOTONIC receipt time, `max_age_ns` the server's staleness bound (a
+/// request may ask for less, never more), `drawn` the seed used when the request lets the
+/// server draw.
+pub fn admit_checked<'a>(
+    act: CheckedAct<'a>,
     frame: Option<&FrameView>,
     now_ns: u64,
     max_age_ns: u64,
     drawn: u64,
 ) -> Result<Admitted<'a>, Refusal> {
-    let act = req.validate().map_err(|e| Refusal::new(e.status(), e.to_string()))?;
     let f = frame.ok_or_else(|| {
         let from = if act.camera.is_empty() { "a camera".to_string() } else { format!("camera '{}'", act.camera) };
         Refusal::new(Status::NoFrame, format!("no frame has arrived from {from} since the server started"))
@@ -82,7 +83,19 @@ pub fn admit<'a>(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use lmoe_schema::{PixelFormat, Pod, FUTURE_TOLERANCE_NS, PROTOCOL_VERSION};
+    use lmoe_schema::{ActRequest, PixelFormat, Pod, FUTURE_TOLERANCE_NS, PROTOCOL_VERSION};
+
+    /// What the server does with a request off the wire: its wire checks, then admission.
+    fn admit<'a>(
+        req: &'a ActRequest,
+        frame: Option<&FrameView>,
+        now: u64,
+        bound: u64,
+        drawn: u64,
+    ) -> Result<Admitted<'a>, Refusal> {
+        let act = req.validate().map_err(|e| Refusal::new(e.status(), e.to_string()))?;
+        admit_checked(act, frame, now, bound, drawn)
+    }
 
     const NOW: u64 = 1_000_000_000_000;
     const BOUND: u64 = 500_000_000;

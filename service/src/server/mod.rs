@@ -30,7 +30,7 @@ use lmoe_schema::{
     MAX_EXPERTS, MAX_HISTORY,
 };
 
-use admission::{admit, FrameView};
+use admission::{admit_checked, FrameView};
 use live::{LoadDone, Models};
 
 #[derive(Args, Debug, Clone)]
@@ -660,7 +660,8 @@ impl Server {
     ) -> Result<Prepared, (Status, String)> {
         // The prefix's wire checks come before the frame is looked at, like the request's.
         let rtc = req.rtc().map(|r| r.validate()).transpose().map_err(|e| (e.status(), e.to_string()))?;
-        let camera = req.payload().validate().map_err(|e| (e.status(), e.to_string()))?.camera;
+        let checked = req.payload().validate().map_err(|e| (e.status(), e.to_string()))?;
+        let camera = checked.camera;
         if !self.ports.follows(camera) {
             return Err((Status::BadRequest, format!("{}: start it with --cameras", self.unknown_camera(camera))));
         }
@@ -669,7 +670,7 @@ impl Server {
         let view = frame.map(|f| FrameView { header: *f.user_header(), payload_len: f.payload().len() });
         self.noise_counter += 1;
         let drawn = received ^ self.noise_counter.wrapping_mul(0x9E37_79B9_7F4A_7C15);
-        let admitted = admit(req.payload(), view.as_ref(), received, self.max_frame_age_ns, drawn)
+        let admitted = admit_checked(checked, view.as_ref(), received, self.max_frame_age_ns, drawn)
             .map_err(|r| (r.status, r.message))?;
         let (Some(frame), Some(view)) = (frame, view) else {
             return Err((Status::Internal, "admitted without a frame".into()));
