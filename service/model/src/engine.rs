@@ -473,14 +473,11 @@ impl Engine {
         let e_w = c.expert_out();
         let h = &policy.heads;
         let dev = self.device();
-        let mut s = z.to_vec();
-        s.extend(h.normalizer.normalize_proprio(proprio));
-        let s_len = s.len();
+        let (s, cond_obs) = h.conditioning(z, proprio, dev)?;
         if let Some(t) = trace.as_deref_mut() {
-            t.cond_s = s.clone();
+            t.cond_s = s;
             t.noise = noise.clone();
         }
-        let cond_obs = Tensor::from_vec(s, s_len, dev).and_then(|s| h.denoiser.cond_obs(&s)).ctx("conditioning")?;
         let mut x = noise;
         let mut steps = Vec::with_capacity(policy.ddim.timesteps().len());
         for &k in policy.ddim.timesteps() {

@@ -54,10 +54,7 @@ pub fn sample(
     let c = &guide.config;
     let (l, da, m) = (c.horizon, c.action_dim, c.moe.components);
     let h = &guide.heads;
-    let mut s = z.to_vec();
-    s.extend(h.normalizer.normalize_proprio(proprio));
-    let s_len = s.len();
-    let cond_obs = Tensor::from_vec(s, s_len, dev).and_then(|s| h.denoiser.cond_obs(&s)).ctx("conditioning")?;
+    let (_, cond_obs) = h.conditioning(z, proprio, dev)?;
     // The target and the mask over the whole chunk (zero past the prefix).
     let mut y = vec![0.0f32; l * da];
     let mut w = vec![0.0f32; l * da];

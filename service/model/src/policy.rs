@@ -527,6 +527,17 @@ impl PolicyHeads {
             normalizer: Normalizer::new(&vb.pp("normalizer"), c)?,
         })
     }
+
+    /// The denoiser's conditioning input `s = [z_LCVR, normalised proprio]` and its
+    /// observation embedding (constant over a request's DDIM steps): the prologue of every
+    /// sampling loop.
+    pub fn conditioning(&self, z: &[f32], proprio: &[f32], dev: &candle_core::Device) -> Result<(Vec<f32>, Tensor)> {
+        let mut s = z.to_vec();
+        s.extend(self.normalizer.normalize_proprio(proprio));
+        let cond_obs =
+            Tensor::from_slice(&s, s.len(), dev).and_then(|t| self.denoiser.cond_obs(&t)).ctx("conditioning")?;
+        Ok((s, cond_obs))
+    }
 }
 
 #[cfg(test)]
