@@ -144,7 +144,10 @@ pub fn c_examples() -> Result<PathBuf, String> {
     BUILT
         .get_or_init(|| {
             let (dir, release) = profile_dir()?;
-            cargo_build("lmoe-client-ffi", &["--lib"], release)?;
+            // With `-p lmoe` beside it, the library's dependencies resolve the features the
+            // workspace's test build gave them (alone, serde, iceoryx2 and the rest would be
+            // compiled again with fewer: cargo resolves features per selection of packages).
+            cargo_build("lmoe-client-ffi", &["-p", "lmoe", "--lib"], release)?;
             let out = dir.join("c-examples");
             let examples = Path::new(env!("CARGO_MANIFEST_DIR")).join("../client/ffi/examples");
             let o = Command::new("make")
