@@ -35,6 +35,12 @@ pub struct DelayArgs {
     /// queue overlaps.
     #[arg(long, value_name = "S", requires = "rtc")]
     pub rtc_execution_horizon: Option<usize>,
+    /// Aligned modes: ask for the next chunk once row n_action_steps is due, so each chunk
+    /// runs n_action_steps rows (rows DELAY..DELAY+n_action_steps) at any delay, as at zero
+    /// delay, rather than n_action_steps - DELAY rows from an earlier request (the default:
+    /// the next chunk lands as row n_action_steps would run). The horizon must hold them.
+    #[arg(long, conflicts_with = "no_align")]
+    pub keep_cadence: bool,
     #[command(flatten)]
     pub exec: ExecArgs,
 }
@@ -47,12 +53,17 @@ impl DelayArgs {
 
     pub fn label(&self) -> String {
         let s = self.rtc_execution_horizon.map_or(String::new(), |s| format!(", execution horizon {s}"));
-        if let Some(b) = self.rtc_guidance {
+        let base = if let Some(b) = self.rtc_guidance {
             format!("real-time chunking, guidance beta {b}{s} (aligned, latest)")
         } else if self.rtc {
             format!("real-time chunking{s} (aligned, latest)")
         } else {
             self.exec.label()
+        };
+        if self.keep_cadence {
+            format!("{base}, n_action_steps rows a chunk")
+        } else {
+            base
         }
     }
 }
@@ -79,11 +90,13 @@ fn planar(a: &[f32], b: &[f32]) -> f32 {
 }
 
 /// Whether the robot asks for a chunk before `tick`: aligned, when the row due plus the
-/// delay reaches the chunk's `steps` (its answer then lands as row `steps` would run);
+/// delay reaches the chunk's `steps` (its answer then lands as row `steps` would run), or
+/// with `keep_cadence` when row `steps` itself is due (each chunk then runs `steps` rows);
 /// unaligned, when what is queued lasts no longer than the delay (lmoe's latency rule).
-fn wants_chunk(ex: &Executor, tick: u64, delay: u64, steps: usize) -> bool {
+fn wants_chunk(ex: &Executor, tick: u64, delay: u64, steps: usize, keep_cadence: bool) -> bool {
     if ex.aligned() {
-        ex.next_row(tick).is_none_or(|r| r as u64 + delay >= steps as u64)
+        let lead = if keep_cadence { 0 } else { delay };
+        ex.next_row(tick).is_none_or(|r| r as u64 + lead >= steps as u64)
     } else {
         ex.remaining(tick) as u64 <= delay
     }
@@ -114,7 +127,7 @@ pub fn episode<E: From<BadAction>>(
     let mut horizon = usize::MAX;
     let mut tick = 0u64;
     loop {
-        if pending.is_none() && wants_chunk(&ex, tick, a.delay, steps) {
+        if pending.is_none() && wants_chunk(&ex, tick, a.delay, steps, a.keep_cadence) {
             render_into(&w, &mut frame);
             let overlap = a.rtc_execution_horizon.map_or(usize::MAX, |s| horizon.saturating_sub(s));
             let prefix = a.rtc.then(|| ex.leftover(tick)).map(|mut l| {
@@ -227,7 +240,7 @@ mod tests {
 
     fn args(delay: u64, no_align: bool, rtc: bool) -> DelayArgs {
         let exec = ExecArgs { no_align, aggregate: lmoe_client::exec::Aggregate::Latest };
-        DelayArgs { delay, rtc, rtc_guidance: None, rtc_execution_horizon: None, exec }
+        DelayArgs { delay, rtc, rtc_guidance: None, rtc_execution_horizon: None, keep_cadence: false, exec }
     }
 
     /// A policy whose chunk walks from the observed position in rows of +0.01 in x, and
@@ -268,6 +281,28 @@ mod tests {
         assert_eq!(p.actions.len(), 11 * DIM);
         assert!(rec.timing_errors.iter().all(|&e| e == 0));
         assert_eq!(rec.late, 0);
+    }
+
+    #[test]
+    fn keeping_the_cadence_runs_n_action_steps_rows_a_chunk_at_any_delay() {
+        let scene = Scene::from_seed(lmoe_sim::eval_scene_seed(0, 2));
+        let task = Task::all()[2];
+        let mut per_chunk = Vec::new();
+        for keep in [false, true] {
+            let a = DelayArgs { keep_cadence: keep, ..args(4, false, true) };
+            let mut pre = Vec::new();
+            let (res, rec) = episode(&scene, task, 8, &a, false, walker(&mut pre)).unwrap();
+            assert!(rec.timing_errors.iter().all(|&e| e == 0) && rec.late == 0);
+            assert!(rec.delays.iter().all(|&d| d == 4), "{:?}", rec.delays);
+            // Every tick but the first chunk's four ran a row: rows per chunk taken.
+            per_chunk.push((res.ticks - 4) as f64 / rec.delays.len() as f64);
+            if keep {
+                // Asked when row 8 was due: rows 8..16 of the first chunk are the prefix.
+                assert_eq!(pre[1].as_ref().expect("a prefix").actions.len(), 8 * DIM);
+            }
+        }
+        assert!((per_chunk[0] - 4.0).abs() < 1.0, "default: 8 - 4 rows a chunk, {per_chunk:?}");
+        assert!((per_chunk[1] - 8.0).abs() < 1.0, "kept cadence: 8 rows a chunk, {per_chunk:?}");
     }
 
     #[test]
