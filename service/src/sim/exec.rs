@@ -287,22 +287,25 @@ mod tests {
     fn keeping_the_cadence_runs_n_action_steps_rows_a_chunk_at_any_delay() {
         let scene = Scene::from_seed(lmoe_sim::eval_scene_seed(0, 2));
         let task = Task::all()[2];
-        let mut per_chunk = Vec::new();
-        for keep in [false, true] {
-            let a = DelayArgs { keep_cadence: keep, ..args(4, false, true) };
-            let mut pre = Vec::new();
-            let (res, rec) = episode(&scene, task, 8, &a, false, walker(&mut pre)).unwrap();
-            assert!(rec.timing_errors.iter().all(|&e| e == 0) && rec.late == 0);
-            assert!(rec.delays.iter().all(|&d| d == 4), "{:?}", rec.delays);
-            // Every tick but the first chunk's four ran a row: rows per chunk taken.
-            per_chunk.push((res.ticks - 4) as f64 / rec.delays.len() as f64);
-            if keep {
-                // Asked when row 8 was due: rows 8..16 of the first chunk are the prefix.
-                assert_eq!(pre[1].as_ref().expect("a prefix").actions.len(), 8 * DIM);
+        for delay in [2u64, 4] {
+            let mut per_chunk = Vec::new();
+            for keep in [false, true] {
+                let a = DelayArgs { keep_cadence: keep, ..args(delay, false, true) };
+                let mut pre = Vec::new();
+                let (res, rec) = episode(&scene, task, 8, &a, false, walker(&mut pre)).unwrap();
+                assert!(rec.timing_errors.iter().all(|&e| e == 0) && rec.late == 0);
+                assert!(rec.delays.iter().all(|&d| d == delay), "{:?}", rec.delays);
+                // Every tick but the first chunk's `delay` ran a row: rows per chunk taken.
+                per_chunk.push((res.ticks - delay as usize) as f64 / rec.delays.len() as f64);
+                if keep {
+                    // Asked when row 8 was due: rows 8..16 of the first chunk are the prefix.
+                    assert_eq!(pre[1].as_ref().expect("a prefix").actions.len(), 8 * DIM);
+                }
             }
+            let default = 8.0 - delay as f64;
+            assert!((per_chunk[0] - default).abs() < 1.0, "default: 8 - {delay} rows a chunk, {per_chunk:?}");
+            assert!((per_chunk[1] - 8.0).abs() < 1.0, "kept cadence at {delay}: 8 rows a chunk, {per_chunk:?}");
         }
-        assert!((per_chunk[0] - 4.0).abs() < 1.0, "default: 8 - 4 rows a chunk, {per_chunk:?}");
-        assert!((per_chunk[1] - 8.0).abs() < 1.0, "kept cadence: 8 rows a chunk, {per_chunk:?}");
     }
 
     #[test]
