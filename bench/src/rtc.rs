@@ -43,13 +43,16 @@ pub struct RtcArgs {
 
 /// The modes compared, with their `lmoe sim eval` flags. The guidance rows run in process
 /// only (the server answers `NS/act_rtc` with the gradient-free form).
-const MODES: [(&str, &[&str]); 8] = [
+/// RTC's default overlap is the delay's rows (held); "blend s = 8" adds the soft-masked
+/// overlap of the paper's execution horizon (s = n_action_steps: the queue's rows up to 16 - 8).
+const MODES: [(&str, &[&str]); 9] = [
     ("unaligned (before)", &["--no-align"]),
     ("aligned, latest", &[]),
     ("aligned, average", &["--aggregate", "average"]),
     ("aligned, weighted:0.7", &["--aggregate", "weighted:0.7"]),
     ("aligned, conservative", &["--aggregate", "conservative"]),
     ("RTC", &["--rtc"]),
+    ("RTC, blend s = 8", &["--rtc", "--rtc-execution-horizon", "8"]),
     ("RTC guidance, beta 5", &["--rtc", "--rtc-guidance", "5"]),
     ("RTC guidance, beta 100", &["--rtc", "--rtc-guidance", "100"]),
 ];
@@ -157,21 +160,22 @@ pub fn rtc(a: &RtcArgs) -> Result<(), String> {
         "lmoe-bench rtc{}: checkpoint {}, {} episodes per task (6 tasks), seed {}, delays in control ticks\n\
          success: episodes succeeded [Wilson 95%]; jump: median |a_first_new - a_last_old| in (x, y) over chunk\n\
          switches, as a multiple of the median step within a chunk (p95 in brackets); timing: the tick an\n\
-         action ran minus the tick it was meant for, p50/p99; late: chunks dropped for arriving after their last row\n\n",
+         action ran minus the tick it was meant for, p50/p99; late: chunks dropped for arriving after their last row;\n\
+         step: the median within-chunk step of the rows that ran (the arm's speed)\n\n",
         if a.served { " --served (every chunk from lmoe serve; RTC prefixes on NS/act_rtc)" } else { "" },
         a.checkpoint,
         a.episodes,
         a.seed
     );
     txt.push_str(&format!(
-        "{:<24} {:>5} {:>20} {:>14} {:>8} {:>6} {:>7}\n",
-        "mode", "delay", "success", "jump", "timing", "late", "chunks"
+        "{:<24} {:>5} {:>20} {:>14} {:>8} {:>6} {:>7} {:>7}\n",
+        "mode", "delay", "success", "jump", "timing", "late", "chunks", "step"
     ));
     for c in &cells {
         let x = &c.execution;
         let within = f(x, "within_step_p50");
         txt.push_str(&format!(
-            "{:<24} {:>5} {:>5.1}% [{:>4.1}-{:>4.1}%] {:>5.2}x [{:>5.2}x] {:>3}/{:<4} {:>6} {:>7}\n",
+            "{:<24} {:>5} {:>5.1}% [{:>4.1}-{:>4.1}%] {:>5.2}x [{:>5.2}x] {:>3}/{:<4} {:>6} {:>7} {:>7.4}\n",
             c.mode,
             c.delay_ticks,
             100.0 * c.success_rate,
@@ -183,6 +187,7 @@ pub fn rtc(a: &RtcArgs) -> Result<(), String> {
             x["timing_error_p99"].as_i64().unwrap_or(0),
             x["chunks_late"].as_u64().unwrap_or(0),
             x["chunks_taken"].as_u64().unwrap_or(0),
+            within,
         ));
     }
     // The goal, checked as stated, for each form of RTC.

@@ -58,7 +58,8 @@ pub struct RtcQuery<'a> {
     pub prefix_dim: usize,
     /// `d`: ticks expected to pass before the chunk arrives (at most the prefix's rows).
     pub delay: usize,
-    /// `s`: rows executed before the robot asks again; `None`: the whole prefix overlaps.
+    /// `s`: rows executed before the robot asks again; the overlap is `horizon - s` rows (the
+    /// delay's held, the rest blended). `None`: the delay's rows alone, held, none blended.
     pub execution_horizon: Option<usize>,
     /// The robot's control period, by which the server places the prefix (sent as the
     /// request's `action_period_ns`, in place of [`ActQuery::action_period`]).

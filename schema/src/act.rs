@@ -369,7 +369,8 @@ pub struct ActRequestRtc {
     /// `d`: rows of the prefix that run before the new chunk can arrive (held exactly).
     pub delay: u32,
     /// `s`: rows of a chunk the robot executes before it asks again; the overlap is at most
-    /// `horizon - s` rows of the prefix (rows past it are ignored). 0: the whole prefix.
+    /// `horizon - s` rows of the prefix, the delay's held and the rest blended (rows past it
+    /// are ignored). 0: the overlap is the `delay` rows alone, held, none blended.
     pub execution_horizon: u32,
     pub prefix_rows: u32,
     /// Values per prefix row (the checkpoint's action dimension).
@@ -388,7 +389,7 @@ pub struct CheckedRtc<'a> {
     pub act: CheckedAct<'a>,
     pub prefix_start_ns: Option<u64>,
     pub delay: usize,
-    /// `None`: the whole prefix overlaps.
+    /// `None`: only the `delay` rows overlap (held, none blended).
     pub execution_horizon: Option<usize>,
     pub prefix_dim: usize,
     /// `rows * prefix_dim` values.

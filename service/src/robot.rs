@@ -77,9 +77,14 @@ pub struct Robot {
     /// Real-time chunking (Black et al. 2025): send each request on `NS/act_rtc` with the
     /// queued rows not yet executed, the delay expected from the recent round trips and the
     /// tick the rows start at; the server holds the rows that will run before the answer
-    /// lands and blends the rest of the overlap. Needs alignment and `--aggregate latest`.
+    /// lands. Needs alignment and `--aggregate latest`.
     #[arg(long)]
     pub rtc: bool,
+    /// With --rtc: the execution horizon s; the overlap becomes the chunk's first
+    /// `horizon - s` rows, the delay's held and the rest blended by RTC's soft mask. Default:
+    /// the delay's rows alone (on the sim benchmark blending the queue's tail slows the arm).
+    #[arg(long, value_name = "S", requires = "rtc")]
+    pub rtc_execution_horizon: Option<usize>,
     #[command(flatten)]
     pub wait: crate::args::WaitArgs,
     #[command(flatten)]
@@ -292,6 +297,9 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
     if a.rtc && (a.exec.no_align || a.exec.aggregate != lmoe_client::exec::Aggregate::Latest) {
         bail!("--rtc blends chunks in the model: it needs alignment (no --no-align) and --aggregate latest");
     }
+    if let Some(s) = a.rtc_execution_horizon.filter(|&s| s == 0 || s > lmoe_schema::MAX_HORIZON) {
+        bail!("--rtc-execution-horizon {s}: give 1..={} rows (leave it out for the default)", lmoe_schema::MAX_HORIZON);
+    }
     if !a.camera.is_empty() {
         lmoe_schema::validate_camera(&a.camera).context("--camera")?;
     }
@@ -395,7 +403,7 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
                     prefix: &prefix,
                     prefix_dim: leftover.first().map_or(0, |r| r.len()),
                     delay,
-                    execution_horizon: None,
+                    execution_horizon: a.rtc_execution_horizon,
                     action_period: Some(period),
                     prefix_start_ns: Some(start_ns + (period.as_nanos() as u64) * next),
                 });

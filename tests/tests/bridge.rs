@@ -128,7 +128,8 @@ fn rtc_crosses(policy: &mut PolicyClient<'_>) {
     let r = policy.request(&q, t).expect("an act_rtc reply through the bridges");
     assert_eq!(r.status, Status::Ok, "{}", r.chunk.error_text());
     let info = r.rtc.expect("the bridge passes on what was inpainted");
-    assert_eq!((info.offset, info.delay, info.prefix_rows), (0, 3, (h - 2) as u32));
+    // Without an execution horizon the overlap is the delay's rows, all held.
+    assert_eq!((info.offset, info.delay, info.prefix_rows), (0, 3, 3));
     lmoe_tests::assert_close("held rows", &r.chunk.actions[..3 * d], &prefix[..3 * d], 1e-4);
     let moved = lmoe_tests::max_abs_diff(&r.chunk.actions[..h * d], &rows.concat());
     assert!(moved > 1e-3, "the prefix changed the chunk");

@@ -142,7 +142,7 @@ fn c_bad_input_gets_error_codes_never_a_crash() {
             "send instruction not UTF-8: LMOE_ERR_NOT_UTF8",
             "server's answer: status bad_proprio",
             "send_rtc delay over the prefix: LMOE_ERR_INVALID_ARGUMENT",
-            "ok rtc held 2 rows from row 0 of 4",
+            "ok rtc held 2 rows from row 0 of 2",
         ] {
             assert!(text.contains(case), "{program}: missing case '{case}':\n{text}");
         }

@@ -288,17 +288,25 @@ fn plain_and_rtc_clients_are_both_served_and_rtc_holds_its_delayed_rows() {
     let (h, d) = (rows.len(), rows[0].len());
     // The leftover of a previous chunk: rows unlike what this observation gives.
     let prefix: Vec<f32> = rows[2..].concat().iter().enumerate().map(|(i, v)| v + 0.3 + 0.01 * i as f32).collect();
-    let rtc = |delay, start: Option<u64>| RtcQuery {
+    let rtc = |delay, start: Option<u64>, s: Option<usize>| RtcQuery {
         prefix: &prefix,
         prefix_dim: d,
         delay,
-        execution_horizon: None,
+        execution_horizon: s,
         action_period: start.map(|_| Duration::from_millis(20)),
         prefix_start_ns: start,
     };
+    // By default only the delay's rows overlap, held.
     let mut q = ActQuery::new(INSTR, &proprio);
     q.noise_seed = Some(5);
-    q.rtc = Some(rtc(3, None));
+    q.rtc = Some(rtc(3, None, None));
+    let r = client.request(&q, t).expect("rtc reply");
+    assert_eq!(r.status, Status::Ok, "{}", r.chunk.error_text());
+    let info = r.rtc.expect("an act_rtc reply says what was inpainted");
+    assert_eq!((info.offset, info.delay, info.prefix_rows), (0, 3, 3));
+    lmoe_tests::assert_close("held rows", &r.chunk.actions[..3 * d], &prefix[..3 * d], 1e-4);
+    // With an execution horizon of 2 the overlap is h - 2 rows: 3 held, the rest blended.
+    q.rtc = Some(rtc(3, None, Some(2)));
     let r = client.request(&q, t).expect("rtc reply");
     assert_eq!(r.status, Status::Ok, "{}", r.chunk.error_text());
     let info = r.rtc.expect("an act_rtc reply says what was inpainted");
@@ -313,7 +321,7 @@ fn plain_and_rtc_clients_are_both_served_and_rtc_holds_its_delayed_rows() {
     let capture = r.chunk.stamps.capture_ns;
     let mut q = ActQuery::new(INSTR, &proprio);
     q.frame = lmoe_schema::FrameSelector::AtLeast(r.chunk.frame_sequence);
-    q.rtc = Some(rtc(2, Some(capture + 45_000_000)));
+    q.rtc = Some(rtc(2, Some(capture + 45_000_000), None));
     let s = client.request(&q, t).expect("shifted reply");
     assert_eq!(s.status, Status::Ok, "{}", s.chunk.error_text());
     let info = s.rtc.unwrap();
@@ -371,6 +379,10 @@ fn plain_and_rtc_clients_are_both_served_and_rtc_holds_its_delayed_rows() {
     let st = p.wait_timeout(Duration::from_secs(30)).expect("refused quickly");
     let err = std::fs::read_to_string(logs.join("rtc-unaligned.err")).unwrap_or_default();
     assert!(!st.success() && err.contains("--rtc"), "{err}");
+    let mut p = Proc::lmoe("rtc-s0", &["robot", "--namespace", &ns, "--rtc", "--rtc-execution-horizon", "0"], logs);
+    let st = p.wait_timeout(Duration::from_secs(30)).expect("refused quickly");
+    let err = std::fs::read_to_string(logs.join("rtc-s0.err")).unwrap_or_default();
+    assert!(!st.success() && err.contains("--rtc-execution-horizon 0: give 1..=64 rows"), "{err}");
 }
 
 /// Named camera streams: a server following `wrist` and `top` besides the default stream

@@ -39,7 +39,8 @@ fn python_camera_and_robot_get_the_chunks_infer_computes() {
     assert_eq!(rtc["status"], "ok", "{rtc}");
     assert_eq!(rtc["request_id"], 1003);
     let held = rtc["prefix"].as_array().unwrap().len();
-    assert_eq!(rtc["rtc"], serde_json::json!({"offset": 0, "delay": 2, "prefix_rows": held}), "{rtc}");
+    // No execution horizon: the overlap is the delay's 2 rows.
+    assert_eq!(rtc["rtc"], serde_json::json!({"offset": 0, "delay": 2, "prefix_rows": 2}), "{rtc}");
     let rows = |v: &serde_json::Value| -> Vec<f64> {
         v.as_array().unwrap().iter().flat_map(|r| r.as_array().unwrap().iter().map(|x| x.as_f64().unwrap())).collect()
     };

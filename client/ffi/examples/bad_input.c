@@ -176,7 +176,8 @@ int main(int argc, char **argv) {
   for (int i = 0; i < 2 * 7; i++) held = fmax(held, fabs((double)chunk.actions[i] - prefix[i]));
   printf("%s rtc held %u rows from row %u of %u, max diff %g\n", info.delay == 2 && info.offset == 0 && held < 1e-4 ?
          "ok" : "FAIL", info.delay, info.offset, info.prefix_rows, held);
-  if (info.delay != 2 || info.offset != 0 || info.prefix_rows != 4 || held >= 1e-4) failures++;
+  /* No execution horizon: the overlap is the delay's rows, so 2 of the 4 sent are used. */
+  if (info.delay != 2 || info.offset != 0 || info.prefix_rows != 2 || held >= 1e-4) failures++;
   expect("request valid again", lmoe_policy_request(pol, &req, T, &chunk), LMOE_OK);
   expect("last_rtc after a plain chunk again", lmoe_policy_last_rtc(pol, &info), LMOE_NOT_YET);
 

@@ -276,7 +276,7 @@ typedef struct lmoe_rtc {
   uint32_t delay;
   /**
    * `s`: rows a chunk runs before the next request; the overlap is at most `horizon - s`
-   * rows. 0: the whole prefix.
+   * rows, the delay's held and the rest blended. 0: the delay's rows alone, none blended.
    */
   uint32_t execution_horizon;
   /**

@@ -860,7 +860,7 @@ pub struct lmoe_rtc {
     /// most `prefix_rows`.
     pub delay: u32,
     /// `s`: rows a chunk runs before the next request; the overlap is at most `horizon - s`
-    /// rows. 0: the whole prefix.
+    /// rows, the delay's held and the rest blended. 0: the delay's rows alone, none blended.
     pub execution_horizon: u32,
     /// The control period (ns per row), echoed in [`lmoe_rtc_info`]; 0: not said.
     pub action_period_ns: u64,

@@ -200,7 +200,13 @@ class RealTimeChunking(WithServer):
         self.assertIsNone(plain.rtc)
         # The leftover of a previous chunk: rows unlike what this observation gives.
         prefix = plain.actions[2:] + 0.3 + 0.01 * np.arange(6 * 7, dtype=np.float32).reshape(6, 7)
+        # By default only the delay's rows overlap, held.
         c = policy.act(PROPRIO, INSTR, noise_seed=5, min_frame_sequence=seq, rtc=lmoe.Rtc(prefix, delay=3))
+        self.assertEqual(c.rtc, lmoe.RtcResult(action_period_ns=0, offset=0, delay=3, prefix_rows=3))
+        np.testing.assert_allclose(c.actions[:3], prefix[:3], atol=1e-4)
+        # An execution horizon of 2 makes the overlap 8 - 2 rows: 3 held, the rest blended.
+        c = policy.act(PROPRIO, INSTR, noise_seed=5, min_frame_sequence=seq,
+                       rtc=lmoe.Rtc(prefix, delay=3, execution_horizon=2))
         self.assertEqual(c.rtc, lmoe.RtcResult(action_period_ns=0, offset=0, delay=3, prefix_rows=6))
         np.testing.assert_allclose(c.actions[:3], prefix[:3], atol=1e-4)
         self.assertGreater(np.abs(c.actions[3] - prefix[3]).max(), 1e-4, "row d is blended, not held")

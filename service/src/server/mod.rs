@@ -879,9 +879,12 @@ impl Server {
 
 /// The known prefix of an `NS/act_rtc` request for the live checkpoint and the frame
 /// captured at `capture_ns`: placed at the chunk's rows by the ticks between the capture and
-/// the prefix's first tick, cut to the overlap `horizon - s`, and checked against the
-/// checkpoint's shapes (robot units; the engine normalises them with the same checkpoint
-/// that computes the chunk).
+/// the prefix's first tick, cut to the overlap, and checked against the checkpoint's shapes
+/// (robot units; the engine normalises them with the same checkpoint that computes the
+/// chunk). The overlap is `horizon - s` rows with an execution horizon `s`; without one it is
+/// the rows the delay runs, all held and none blended (the default: on the sim benchmark a
+/// soft-masked tail holds each chunk's head to the previous chunk's slowest rows; README,
+/// "Delay benchmark").
 fn rtc_prefix(
     r: &lmoe_schema::CheckedRtc<'_>,
     c: &lmoe_model::PolicyConfig,
@@ -899,14 +902,18 @@ fn rtc_prefix(
             r.prefix_dim, c.action_dim
         ));
     }
-    let overlap = match r.execution_horizon {
-        Some(s) if s > c.horizon => return bad(format!("execution_horizon {s} is over the horizon {}", c.horizon)),
-        Some(s) => c.horizon - s,
-        None => c.horizon,
-    };
-    if r.delay > overlap {
-        return bad(format!("delay {} is over the overlap horizon - s = {overlap}", r.delay));
+    // Every row, used or not: a robot that queues a non-finite action has a fault to hear of.
+    if let Some(i) = r.prefix.iter().position(|v| !v.is_finite()) {
+        return bad(format!("prefix row {} holds a non-finite value", i / c.action_dim.max(1)));
     }
+    let explicit = match r.execution_horizon {
+        Some(s) if s > c.horizon => return bad(format!("execution_horizon {s} is over the horizon {}", c.horizon)),
+        Some(s) if r.delay > c.horizon - s => {
+            return bad(format!("delay {} is over the overlap horizon - s = {}", r.delay, c.horizon - s));
+        }
+        Some(s) => Some(c.horizon - s),
+        None => None,
+    };
     // The chunk's row 0 is meant for the first tick after the capture: tick j0 of the
     // prefix's grid (j0 <= 0: the prefix starts -j0 rows into the chunk; j0 > 0: its first
     // j0 rows are for ticks before the chunk's row 0, and are dropped).
@@ -915,13 +922,16 @@ fn rtc_prefix(
         _ => 0,
     };
     let (offset, skip) = if j0 <= 0 { ((-j0) as usize, 0) } else { (0, j0 as usize) };
+    let delay = r.delay.saturating_sub(skip);
+    // In chunk rows: the delay's rows end at offset + delay.
+    let overlap = explicit.unwrap_or(offset.saturating_add(delay)).min(c.horizon);
     if offset >= overlap {
         // The frame is older than the whole overlap: nothing of the prefix lands on the chunk.
         info.offset = overlap as u32;
         return Ok((None, info));
     }
     let rows = r.prefix_rows().saturating_sub(skip).min(overlap - offset);
-    let delay = r.delay.saturating_sub(skip).min(rows);
+    let delay = delay.min(rows);
     if rows == 0 {
         return Ok((None, info));
     }
@@ -1039,26 +1049,38 @@ mod tests {
         let start = 1_000 * ms;
         let place =
             |r: &ActRequestRtc, capture: u64| rtc_prefix(&r.validate().unwrap(), &c, capture, Default::default());
+        // Without an execution horizon the overlap is the delay's rows, all held.
         // Captured 5 ms before the prefix's first tick: that tick is the chunk's row 0.
         let (p, info) = place(&request(4, d, 2, start), start - 5 * ms).unwrap();
         let p = p.unwrap();
-        assert_eq!((p.offset, p.delay, info.offset, info.delay, info.prefix_rows), (0, 2, 0, 2, 4));
+        assert_eq!((p.offset, p.delay, info.offset, info.delay, info.prefix_rows), (0, 2, 0, 2, 2));
+        assert_eq!(p.actions, [vec![0.0; d], vec![1.0; d]].concat());
         // Captured 25 ms before: two ticks ran between, so the prefix starts at row 2.
         let (p, info) = place(&request(4, d, 2, start), start - 25 * ms).unwrap();
-        assert_eq!((p.unwrap().offset, info.offset, info.prefix_rows), (2, 2, 4.min(h as u32 - 2)));
-        // Captured 15 ms after: the chunk's row 0 is the prefix's row 2; rows 0 and 1 are dropped.
+        assert_eq!((p.unwrap().offset, info.offset, info.delay, info.prefix_rows), (2, 2, 2, 2));
+        // Captured 15 ms after: the chunk's row 0 is the prefix's row 2; rows 0 and 1 are
+        // dropped, and one row of the delay is left.
         let (p, info) = place(&request(4, d, 3, start), start + 15 * ms).unwrap();
         let p = p.unwrap();
-        assert_eq!((p.offset, p.delay, info.prefix_rows), (0, 1, 2));
-        assert_eq!(p.actions, [vec![2.0; d], vec![3.0; d]].concat());
+        assert_eq!((p.offset, p.delay, info.prefix_rows), (0, 1, 1));
+        assert_eq!(p.actions, vec![2.0; d]);
+        // No delay and no execution horizon: nothing is held.
+        let (p, info) = place(&request(4, d, 0, start), start - 5 * ms).unwrap();
+        assert!(p.is_none() && info.prefix_rows == 0);
         // No period: no shift.
         let mut r = request(4, d, 2, start);
         r.request.action_period_ns = 0;
         assert_eq!(place(&r, start + 99 * ms).unwrap().0.unwrap().offset, 0);
-        // The execution horizon cuts the overlap to horizon - s rows.
+        // An execution horizon s makes the overlap horizon - s rows: the delay's rows held,
+        // the rest of the overlap blended.
         let mut r = request(h, d, 1, start);
         r.execution_horizon = (h - 3) as u32;
-        assert_eq!(place(&r, start - ms).unwrap().1.prefix_rows, 3);
+        let (p, info) = place(&r, start - ms).unwrap();
+        assert_eq!((p.unwrap().delay, info.delay, info.prefix_rows), (1, 1, 3));
+        let mut r = request(4, d, 3, start);
+        r.execution_horizon = 1;
+        let (p, info) = place(&r, start + 15 * ms).unwrap();
+        assert_eq!((p.unwrap().offset, info.delay, info.prefix_rows), (0, 1, 2));
     }
 
     #[test]

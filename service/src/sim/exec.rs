@@ -30,9 +30,10 @@ pub struct DelayArgs {
     /// (`lmoe serve --rtc-guidance`).
     #[arg(long, value_name = "BETA", requires = "rtc")]
     pub rtc_guidance: Option<f32>,
-    /// With --rtc: the execution horizon s of the paper; only the prefix's first
-    /// `horizon - s` rows overlap the new chunk (the rest of it is free). Default: the whole
-    /// queue overlaps.
+    /// With --rtc: the execution horizon s of the paper; the prefix's first `horizon - s` rows
+    /// overlap the new chunk (the delay's rows held, the rest blended by the soft mask; the
+    /// rest of the chunk is free). Default: the overlap is the DELAY rows that run during
+    /// inference, all held, none blended (as `lmoe serve` without one).
     #[arg(long, value_name = "S", requires = "rtc")]
     pub rtc_execution_horizon: Option<usize>,
     /// Aligned modes: ask for the next chunk once row n_action_steps is due, so each chunk
@@ -129,7 +130,7 @@ pub fn episode<E: From<BadAction>>(
     loop {
         if pending.is_none() && wants_chunk(&ex, tick, a.delay, steps, a.keep_cadence) {
             render_into(&w, &mut frame);
-            let overlap = a.rtc_execution_horizon.map_or(usize::MAX, |s| horizon.saturating_sub(s));
+            let overlap = a.rtc_execution_horizon.map_or(a.delay as usize, |s| horizon.saturating_sub(s));
             let prefix = a.rtc.then(|| ex.leftover(tick)).map(|mut l| {
                 l.truncate(overlap);
                 l
@@ -276,11 +277,17 @@ mod tests {
         let (_, rec) = episode(&scene, Task::all()[1], 8, &args(3, false, true), false, walker(&mut pre)).unwrap();
         assert!(pre[0].is_none(), "nothing is queued before the first chunk");
         let p = pre[1].as_ref().expect("the second request has a prefix");
-        assert_eq!(p.delay, 3);
-        // Asked when row 5 (8 - 3) was due: rows 5..16 of the first chunk are queued.
-        assert_eq!(p.actions.len(), 11 * DIM);
+        // Asked when row 5 (8 - 3) was due: rows 5..8 of the first chunk run during inference
+        // and are all the prefix holds.
+        assert_eq!((p.delay, p.actions.len()), (3, 3 * DIM));
         assert!(rec.timing_errors.iter().all(|&e| e == 0));
         assert_eq!(rec.late, 0);
+        // With an execution horizon of 5 the overlap is 16 - 5 rows of the queue (rows 5..16).
+        let mut pre = Vec::new();
+        let a = DelayArgs { rtc_execution_horizon: Some(5), ..args(3, false, true) };
+        episode(&scene, Task::all()[1], 8, &a, false, walker(&mut pre)).unwrap();
+        let p = pre[1].as_ref().expect("the second request has a prefix");
+        assert_eq!((p.delay, p.actions.len()), (3, 11 * DIM));
     }
 
     #[test]
@@ -298,8 +305,9 @@ mod tests {
                 // Every tick but the first chunk's `delay` ran a row: rows per chunk taken.
                 per_chunk.push((res.ticks - delay as usize) as f64 / rec.delays.len() as f64);
                 if keep {
-                    // Asked when row 8 was due: rows 8..16 of the first chunk are the prefix.
-                    assert_eq!(pre[1].as_ref().expect("a prefix").actions.len(), 8 * DIM);
+                    // Asked when row 8 was due: rows 8..8+delay of the first chunk run
+                    // during inference and are the prefix.
+                    assert_eq!(pre[1].as_ref().expect("a prefix").actions.len(), delay as usize * DIM);
                 }
             }
             let default = 8.0 - delay as f64;

@@ -100,8 +100,9 @@ class Rtc:
 
     `prefix`: the previous chunk's rows not yet executed, [rows, action_dim] in robot units;
     `delay`: how many of them run before the new chunk can arrive (held exactly);
-    `execution_horizon`: rows a chunk runs before the next request (None: the whole prefix
-    overlaps); `action_period` (s) with `prefix_start_ns` (CLOCK_MONOTONIC ns of the tick the
+    `execution_horizon`: rows a chunk runs before the next request; the overlap is
+    horizon - execution_horizon rows, the delay's held and the rest blended (None: the delay's
+    rows alone, held, none blended); `action_period` (s) with `prefix_start_ns` (CLOCK_MONOTONIC ns of the tick the
     prefix's row 0 is meant for) let the server place the prefix by the ticks between the
     frame's capture and that tick; without them it starts at the chunk's row 0.
     """
