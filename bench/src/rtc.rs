@@ -43,14 +43,16 @@ pub struct RtcArgs {
 
 /// The modes compared, with their `lmoe sim eval` flags. The guidance rows run in process
 /// only (the server answers `NS/act_rtc` with the gradient-free form).
-/// RTC's default overlap is the delay's rows (held); "blend s = 8" adds the soft-masked
-/// overlap of the paper's execution horizon (s = n_action_steps: the queue's rows up to 16 - 8).
-const MODES: [(&str, &[&str]); 9] = [
+/// "forecast proprio" conditions each request on the arm's state when the chunk lands and
+/// runs the chunk from row 0 then. RTC's default overlap is the delay's rows (held); "blend
+/// s = 8" adds the soft-masked overlap of the paper's execution horizon (s = n_action_steps).
+const MODES: [(&str, &[&str]); 10] = [
     ("unaligned (before)", &["--no-align"]),
     ("aligned, latest", &[]),
     ("aligned, average", &["--aggregate", "average"]),
     ("aligned, weighted:0.7", &["--aggregate", "weighted:0.7"]),
     ("aligned, conservative", &["--aggregate", "conservative"]),
+    ("aligned, forecast proprio", &["--forecast"]),
     ("RTC", &["--rtc"]),
     ("RTC, blend s = 8", &["--rtc", "--rtc-execution-horizon", "8"]),
     ("RTC guidance, beta 5", &["--rtc", "--rtc-guidance", "5"]),
@@ -80,8 +82,9 @@ struct Report {
     seed: u64,
     wall_s: f64,
     cells: Vec<Cell>,
-    /// Issue 15's goal, as measured: RTC's success within the interval of its zero-delay
-    /// rate up to 4 ticks, and its boundary jump within 2x the within-chunk step.
+    /// Issue 15's goal, as measured: RTC's (and the forecast's) success within the interval
+    /// of its zero-delay rate up to 4 ticks, and its boundary jump within 2x the within-chunk
+    /// step.
     rtc_goal: Vec<String>,
 }
 
@@ -146,7 +149,7 @@ pub fn rtc(a: &RtcArgs) -> Result<(), String> {
                 execution: v["execution"].clone(),
             };
             eprintln!(
-                "rtc: {mode:<24} delay {d}: {}/{} success, jump {:.2}x",
+                "rtc: {mode:<26} delay {d}: {}/{} success, jump {:.2}x",
                 cell.successes,
                 cell.episodes,
                 f(&cell.execution, "jump_ratio_p50")
@@ -168,14 +171,14 @@ pub fn rtc(a: &RtcArgs) -> Result<(), String> {
         a.seed
     );
     txt.push_str(&format!(
-        "{:<24} {:>5} {:>20} {:>14} {:>8} {:>6} {:>7} {:>7}\n",
+        "{:<26} {:>5} {:>20} {:>14} {:>8} {:>6} {:>7} {:>7}\n",
         "mode", "delay", "success", "jump", "timing", "late", "chunks", "step"
     ));
     for c in &cells {
         let x = &c.execution;
         let within = f(x, "within_step_p50");
         txt.push_str(&format!(
-            "{:<24} {:>5} {:>5.1}% [{:>4.1}-{:>4.1}%] {:>5.2}x [{:>5.2}x] {:>3}/{:<4} {:>6} {:>7} {:>7.4}\n",
+            "{:<26} {:>5} {:>5.1}% [{:>4.1}-{:>4.1}%] {:>5.2}x [{:>5.2}x] {:>3}/{:<4} {:>6} {:>7} {:>7.4}\n",
             c.mode,
             c.delay_ticks,
             100.0 * c.success_rate,
@@ -190,9 +193,9 @@ pub fn rtc(a: &RtcArgs) -> Result<(), String> {
             within,
         ));
     }
-    // The goal, checked as stated, for each form of RTC.
+    // The goal, checked as stated, for each form of RTC and for the forecast.
     let mut goal = Vec::new();
-    for &(mode, _) in modes.iter().filter(|(m, _)| m.starts_with("RTC")) {
+    for &(mode, _) in modes.iter().filter(|(m, _)| m.starts_with("RTC") || m.contains("forecast")) {
         let rtc: Vec<&Cell> = cells.iter().filter(|c| c.mode == mode).collect();
         let Some(zero) = rtc.iter().find(|c| c.delay_ticks == 0) else { continue };
         for c in rtc.iter().filter(|c| c.delay_ticks > 0 && c.delay_ticks <= 4) {

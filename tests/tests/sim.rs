@@ -172,6 +172,17 @@ fn the_in_process_and_served_evaluators_agree() {
     assert_eq!(episodes(&a), episodes(&b), "with an execution horizon");
     let xs = same_execution(&a, &b, &exact);
     assert!(xs["mode"].as_str().unwrap().contains("execution horizon 10"), "{xs}");
+    // With the proprio forecast the served requests carry the arm's state at the chunk's
+    // landing, as in process.
+    let fc = ["--tasks", "all", "--episodes", "1", "--seed", "4", "--delay", "2", "--forecast"];
+    let (ok, _, e) =
+        run_lmoe(&[&["sim", "eval", "--checkpoint", "sim", "--json-out", path(&a)][..], &fc].concat(), &[]);
+    assert!(ok, "sim eval --forecast: {e}");
+    let (ok, _, e) = run_lmoe(&[&["sim", "run", "--namespace", &ns, "--json-out", path(&b)][..], &fc].concat(), &[]);
+    assert!(ok, "sim run --forecast: {e}");
+    assert_eq!(episodes(&a), episodes(&b), "with the proprio forecast");
+    let xf = same_execution(&a, &b, &exact);
+    assert!(xf["mode"].as_str().unwrap().contains("forecast proprio"), "{xf}");
     assert!(server.stop(Duration::from_secs(10)));
 }
 

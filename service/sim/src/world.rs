@@ -242,6 +242,29 @@ impl Outcome {
 #[error("bad action {0:?}: expected three finite numbers (x, y, grip)")]
 pub struct BadAction(pub Vec<f32>);
 
+/// Where the arm's controller takes the gripper at `from` in one tick of `action`: towards
+/// `(x, y)` (clamped to the table) by at most `MAX_STEP`.
+fn reach(from: (f64, f64), action: &[f32]) -> (f64, f64) {
+    let target = ((action[0] as f64).clamp(0.0, TABLE_W), (action[1] as f64).clamp(0.0, TABLE_H));
+    let (dx, dy) = (target.0 - from.0, target.1 - from.1);
+    let len = dx.hypot(dy);
+    let s = if len > MAX_STEP { MAX_STEP / len } else { 1.0 };
+    (from.0 + dx * s, from.1 + dy * s)
+}
+
+/// The proprio the robot will read after running `rows` (actions of three values) from
+/// `proprio`, by the arm's own controller alone: what a robot can forecast of itself without
+/// the world (walls and blocks do not enter; a wall ends the episode anyway).
+pub fn forecast_proprio(proprio: [f32; 3], rows: &[&[f32]]) -> [f32; 3] {
+    let mut at = (proprio[0] as f64, proprio[1] as f64);
+    let mut closed = proprio[2];
+    for r in rows.iter().filter(|r| r.len() == 3 && r.iter().all(|v| v.is_finite())) {
+        at = reach(at, r);
+        closed = if r[2] > 0.5 { 1.0 } else { 0.0 };
+    }
+    [at.0 as f32, at.1 as f32, closed]
+}
+
 /// The world of one episode.
 #[derive(Debug, Clone)]
 pub struct World {
@@ -288,11 +311,7 @@ impl World {
         if self.outcome.is_some() {
             return Ok(self.outcome);
         }
-        let target = ((action[0] as f64).clamp(0.0, TABLE_W), (action[1] as f64).clamp(0.0, TABLE_H));
-        let (dx, dy) = (target.0 - self.gripper.0, target.1 - self.gripper.1);
-        let len = dx.hypot(dy);
-        let s = if len > MAX_STEP { MAX_STEP / len } else { 1.0 };
-        let next = (self.gripper.0 + dx * s, self.gripper.1 + dy * s);
+        let next = reach(self.gripper, action);
         if swept_hits_wall(self.gripper, next) {
             self.gripper = next;
             return Ok(self.end(Outcome::Collision));

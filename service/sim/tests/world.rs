@@ -160,3 +160,21 @@ fn the_expert_replayed_as_chunks_through_the_episode_loop_succeeds() {
     assert_eq!(r.path.len(), steps.len() + 1);
     assert!(r.path.iter().zip(&steps).all(|(p, s)| *p == s.proprio), "the kept path is the expert's");
 }
+
+#[test]
+fn the_arms_own_forecast_is_where_the_world_takes_the_gripper() {
+    use lmoe_sim::world::forecast_proprio;
+    let scene = Scene::from_seed(demo_scene_seed(1, 4));
+    let (steps, outcome) = expert_episode(&scene, Task::all()[3], Side::Left);
+    assert_eq!(outcome, Outcome::Success);
+    for (i, s) in steps.iter().enumerate().step_by(5) {
+        for k in [1usize, 4, 8] {
+            let ahead: Vec<&[f32]> = steps[i..].iter().take(k).map(|s| &s.action[..]).collect();
+            let Some(after) = steps.get(i + ahead.len()) else { continue };
+            assert_eq!(forecast_proprio(s.proprio, &ahead), after.proprio, "step {i}, {k} ahead");
+        }
+    }
+    // Targets beyond the table and a long way off: clamped, and at most MAX_STEP a tick.
+    let f = forecast_proprio([0.5, 0.5, 0.0], &[&[9.0, 0.5, 1.0][..], &[9.0, 0.5, 0.0][..]]);
+    assert!((f[0] - (0.5 + 2.0 * MAX_STEP) as f32).abs() < 1e-6 && f[1] == 0.5 && f[2] == 0.0, "{f:?}");
+}

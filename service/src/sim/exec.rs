@@ -42,6 +42,11 @@ pub struct DelayArgs {
     /// the next chunk lands as row n_action_steps would run). The horizon must hold them.
     #[arg(long, conflicts_with = "no_align")]
     pub keep_cadence: bool,
+    /// Aligned modes: condition each request on the proprio the arm will have when the chunk
+    /// lands (the arm's own controller run through the DELAY queued rows), and run the chunk
+    /// from its row 0 then: the rows of a chunk are meant for the ticks after the delay.
+    #[arg(long, conflicts_with_all = ["no_align", "rtc"])]
+    pub forecast: bool,
     #[command(flatten)]
     pub exec: ExecArgs,
 }
@@ -61,6 +66,7 @@ impl DelayArgs {
         } else {
             self.exec.label()
         };
+        let base = if self.forecast { format!("{base}, forecast proprio") } else { base };
         if self.keep_cadence {
             format!("{base}, n_action_steps rows a chunk")
         } else {
@@ -141,12 +147,22 @@ pub fn episode<E: From<BadAction>>(
                 offset: 0,
                 form: a.rtc_form(),
             });
-            let c = policy(&frame, w.proprio(), chunks, prefix)?;
+            // With a forecast the observation is the arm as the chunk will find it, DELAY
+            // ticks on: the rows queued until then run first.
+            let (proprio, obs) = match a.forecast {
+                true => {
+                    let queued = ex.leftover(tick);
+                    let ahead = &queued[..queued.len().min(a.delay as usize)];
+                    (lmoe_sim::world::forecast_proprio(w.proprio(), ahead), tick + a.delay)
+                }
+                false => (w.proprio(), tick),
+            };
+            let c = policy(&frame, proprio, chunks, prefix)?;
             chunks += 1;
             if c.is_empty() || !c.len().is_multiple_of(DIM) {
                 return Err(BadAction(c).into());
             }
-            pending = Some((tick + a.delay, tick, c));
+            pending = Some((tick + a.delay, obs, c));
         }
         if let Some((_, obs, c)) = pending.take_if(|p| p.0 <= tick) {
             let rows: Vec<&[f32]> = c.chunks(DIM).collect();
@@ -241,7 +257,15 @@ mod tests {
 
     fn args(delay: u64, no_align: bool, rtc: bool) -> DelayArgs {
         let exec = ExecArgs { no_align, aggregate: lmoe_client::exec::Aggregate::Latest };
-        DelayArgs { delay, rtc, rtc_guidance: None, rtc_execution_horizon: None, keep_cadence: false, exec }
+        DelayArgs {
+            delay,
+            rtc,
+            rtc_guidance: None,
+            rtc_execution_horizon: None,
+            keep_cadence: false,
+            forecast: false,
+            exec,
+        }
     }
 
     /// A policy whose chunk walks from the observed position in rows of +0.01 in x, and
@@ -268,6 +292,29 @@ mod tests {
             assert_eq!(errs.into_iter().collect::<Vec<_>>(), vec![want_err], "no_align {no_align}");
             assert!(pre.iter().all(Option::is_none));
         }
+    }
+
+    #[test]
+    fn a_forecast_request_sees_the_arm_as_its_chunk_will_find_it() {
+        let scene = Scene::from_seed(lmoe_sim::eval_scene_seed(0, 3));
+        let a = DelayArgs { forecast: true, ..args(4, false, false) };
+        let mut seen = Vec::new();
+        let policy = |_: &RgbImage, p: [f32; DIM], _: usize, _: Option<Prefix>| -> Result<Vec<f32>, BadAction> {
+            seen.push(p);
+            Ok((0..16).flat_map(|i| [p[0] + 0.01 * (i + 1) as f32, p[1], 0.0]).collect())
+        };
+        let (res, rec) = episode(&scene, Task::all()[0], 8, &a, true, policy).unwrap();
+        // Every chunk runs from its row 0, on the ticks it was meant for, 8 rows each.
+        assert!(rec.delays.iter().all(|&d| d == 0), "{:?}", rec.delays);
+        assert!(rec.timing_errors.iter().all(|&e| e == 0));
+        assert_eq!((rec.starved, rec.late), (4, 0), "only the first chunk's delay is idle");
+        // Request k lands at tick 4 + 8k; what it saw is the proprio read then.
+        let landed: Vec<_> = seen.iter().zip(res.path.iter().skip(4).step_by(8)).collect();
+        assert!(landed.len() > 3, "{} requests landed", landed.len());
+        for (k, (p, then)) in landed.into_iter().enumerate() {
+            assert!(p.iter().zip(then).all(|(a, b)| (a - b).abs() < 1e-5), "request {k}: {p:?} against {then:?}");
+        }
+        assert!(a.label().contains("forecast proprio"));
     }
 
     #[test]
