@@ -166,7 +166,9 @@ pub struct ExecStats {
 
 #[derive(Debug, Clone)]
 struct Slot {
-    action: Vec<f32>,
+    /// `None`: a tick before an early chunk's row 0 that the old queue does not reach (the
+    /// arm holds, as when nothing is queued).
+    action: Option<Vec<f32>>,
     meant_tick: u64,
     row: usize,
 }
@@ -213,7 +215,9 @@ impl Executor {
     /// Offer a chunk observed before tick `obs_tick` (its row 0 is meant for that tick),
     /// arriving when `now_tick` is the next tick to execute. Unaligned, it replaces the queue
     /// with its first `keep` rows from `now_tick` on; aligned, its rows from `now_tick -
-    /// obs_tick` to its end join the queue by the aggregation.
+    /// obs_tick` to its end join the queue by the aggregation. An `obs_tick` after `now_tick`
+    /// (a chunk asked for the arm's forecast state at that tick) keeps the queue until then
+    /// (holding where it ends) and starts at row 0 on `obs_tick`.
     pub fn offer(&mut self, rows: &[&[f32]], keep: usize, obs_tick: u64, now_tick: u64) -> Offer {
         let delay = now_tick.saturating_sub(obs_tick);
         if rows.iter().any(|r| r.iter().any(|v| !v.is_finite())) {
@@ -226,7 +230,7 @@ impl Executor {
             self.queue.clear();
             self.base = now_tick;
             for (row, r) in rows.iter().take(keep.max(1)).enumerate() {
-                self.queue.push_back(Slot { action: r.to_vec(), meant_tick: obs_tick + row as u64, row });
+                self.queue.push_back(Slot { action: Some(r.to_vec()), meant_tick: obs_tick + row as u64, row });
             }
             self.stats.taken += 1;
             return Offer::Taken { delay };
@@ -236,16 +240,23 @@ impl Executor {
             return Offer::Late { delay };
         }
         let start = delay as usize;
-        let mut queue = VecDeque::with_capacity(rows.len() - start);
+        // A chunk meant for a later tick (its observation a forecast): the queue runs on
+        // until then, holding where it ends first.
+        let lead = obs_tick.saturating_sub(now_tick) as usize;
+        let mut queue = VecDeque::with_capacity(lead + rows.len() - start);
+        for i in 0..lead {
+            let kept = self.queue.get(i).filter(|s| s.action.is_some()).cloned();
+            queue.push_back(kept.unwrap_or(Slot { action: None, meant_tick: now_tick + i as u64, row: 0 }));
+        }
         for (row, r) in rows.iter().enumerate().skip(start) {
-            let old = self.queue.get(row - start).map(|s| &s.action);
+            let old = self.queue.get(lead + row - start).and_then(|s| s.action.as_ref());
             let action = match (self.aggregate, old) {
                 (Aggregate::Weighted(w), Some(old)) if old.len() == r.len() => {
                     r.iter().zip(old).map(|(&n, &o)| w * n + (1.0 - w) * o).collect()
                 }
                 _ => r.to_vec(),
             };
-            queue.push_back(Slot { action, meant_tick: obs_tick + row as u64, row });
+            queue.push_back(Slot { action: Some(action), meant_tick: obs_tick + row as u64, row });
         }
         self.queue = queue;
         self.base = now_tick;
@@ -270,7 +281,10 @@ impl Executor {
             return None;
         };
         self.base += 1;
-        let mut action = slot.action;
+        let Some(mut action) = slot.action else {
+            self.stats.starved += 1;
+            return None;
+        };
         let clamped = self.limits.as_ref().is_some_and(|l| l.apply(&mut action, self.last.as_deref()));
         self.stats.clamped += clamped as u64;
         self.stats.executed += 1;
@@ -281,7 +295,7 @@ impl Executor {
     /// Actions queued for `tick` and after.
     pub fn remaining(&self, tick: u64) -> usize {
         let skipped = tick.saturating_sub(self.base) as usize;
-        self.queue.len().saturating_sub(skipped)
+        self.queue.iter().skip(skipped).filter(|s| s.action.is_some()).count()
     }
 
     /// The row, in its chunk, of the action queued for `tick` (how far the current chunk
@@ -295,7 +309,7 @@ impl Executor {
     /// the new chunk's known prefix).
     pub fn leftover(&self, tick: u64) -> Vec<&[f32]> {
         let skipped = tick.saturating_sub(self.base) as usize;
-        self.queue.iter().skip(skipped).map(|s| s.action.as_slice()).collect()
+        self.queue.iter().skip(skipped).map_while(|s| s.action.as_deref()).collect()
     }
 }
 
@@ -331,6 +345,27 @@ mod tests {
         assert_eq!(ex.stats().late, 1);
         // The dropped chunk left the queue as it was: tick 4 runs c2's row 2.
         assert_eq!(ex.next(4).unwrap().action, vec![102.0]);
+    }
+
+    #[test]
+    fn a_chunk_meant_for_a_later_tick_waits_for_it() {
+        let mut ex = Executor::new(true, Aggregate::Latest);
+        ex.offer(&rows(&chunk(6, 0.0)), 4, 0, 0);
+        ex.next(0).unwrap();
+        // Arrived when tick 1 is next, meant for tick 3: rows 1 and 2 of the old chunk run
+        // first, then the new one from its row 0.
+        assert_eq!(ex.offer(&rows(&chunk(4, 100.0)), 4, 3, 1), Offer::Taken { delay: 0 });
+        let ran: Vec<(f32, u64)> = (1..7).map(|t| ex.next(t).map(|d| (d.action[0], d.meant_tick)).unwrap()).collect();
+        assert_eq!(ran, [(1.0, 1), (2.0, 2), (100.0, 3), (101.0, 4), (102.0, 5), (103.0, 6)]);
+        // Meant for tick 11 when the old queue's last row is for tick 8: ticks 9 and 10 hold.
+        ex.offer(&rows(&chunk(4, 0.0)), 4, 5, 5);
+        assert_eq!(ex.offer(&rows(&chunk(2, 50.0)), 2, 11, 5), Offer::Taken { delay: 0 });
+        assert_eq!(ex.remaining(5), 6, "four old rows and two new ones are queued");
+        assert_eq!(ex.leftover(5).len(), 4, "the rows that run without a break");
+        assert_eq!(ex.next_row(9), Some(0), "a held tick is not a row past the chunk's end");
+        let ran: Vec<Option<f32>> = (5..13).map(|t| ex.next(t).map(|d| d.action[0])).collect();
+        assert_eq!(ran, [Some(0.0), Some(1.0), Some(2.0), Some(3.0), None, None, Some(50.0), Some(51.0)]);
+        assert_eq!(ex.stats().starved, 2);
     }
 
     #[test]

@@ -6,7 +6,7 @@
 //! behind each executed action, `d`, the action timing error, dropped chunks, clamped
 //! rows, errors and timeouts.
 
-use std::collections::{BTreeMap, HashMap, VecDeque};
+use std::collections::{BTreeMap, HashMap, HashSet, VecDeque};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -85,6 +85,13 @@ pub struct Robot {
     /// the delay's rows alone (on the sim benchmark blending the queue's tail slows the arm).
     #[arg(long, value_name = "S", requires = "rtc")]
     pub rtc_execution_horizon: Option<usize>,
+    /// Ask for each chunk from the arm as the chunk will find it: run the arm's own model
+    /// through the rows queued for the expected delay (the slowest recent round trip, in
+    /// ticks) and send that state as the proprio; the chunk's row 0 is meant for the tick the
+    /// forecast is for, and runs then (an early chunk waits for it; `d` is how late it came).
+    /// Needs alignment; not with --rtc.
+    #[arg(long, conflicts_with_all = ["rtc", "no_align"])]
+    pub forecast: bool,
     #[command(flatten)]
     pub wait: crate::args::WaitArgs,
     #[command(flatten)]
@@ -132,6 +139,13 @@ struct Arm {
 }
 
 impl Arm {
+    /// Where `rows` take the arm from here.
+    fn after(&self, rows: &[&[f32]]) -> Vec<f32> {
+        let mut a = Arm { q: self.q.clone() };
+        rows.iter().for_each(|r| a.apply(r));
+        a.q
+    }
+
     fn apply(&mut self, action: &[f32]) {
         for (q, a) in self.q.iter_mut().zip(action) {
             if a.is_finite() {
@@ -177,6 +191,10 @@ struct Book {
     exec: Executor,
     /// The capture time of each queued chunk, by its observation tick.
     captures: HashMap<u64, u64>,
+    /// `--forecast`: the tick each outstanding request's forecast is for, by request id.
+    forecast_for: HashMap<u64, u64>,
+    /// The observation ticks of queued chunks asked from a forecast.
+    forecast_chunks: HashSet<u64>,
     /// The recent ticks and when each ran (CLOCK_MONOTONIC ns), oldest first.
     tick_log: VecDeque<(u64, u64)>,
     /// Rows of the last chunk (its horizon), for --request-threshold.
@@ -199,12 +217,25 @@ impl Book {
             timing_errors: Vec::new(),
             exec,
             captures: HashMap::new(),
+            forecast_for: HashMap::new(),
+            forecast_chunks: HashSet::new(),
             tick_log: VecDeque::new(),
             horizon: 0,
             steps: 0,
             last_version: 0,
             versions_backwards: 0,
         }
+    }
+
+    /// The ticks the next answer is expected to take: the slowest recent round trip.
+    fn lead_ticks(&self, period: Duration) -> usize {
+        let rt = self.recent.iter().max().copied().unwrap_or(Duration::ZERO);
+        rt.as_nanos().div_ceil(period.as_nanos().max(1)) as usize
+    }
+
+    /// When tick `t` ran, if it is still in the log.
+    fn ran_at(&self, t: u64) -> Option<u64> {
+        self.tick_log.iter().rev().find(|(k, _)| *k == t).map(|(_, at)| *at)
     }
 
     /// The first tick that ran after `ns` (the tick a chunk's row 0 is meant for), from the
@@ -248,7 +279,8 @@ impl Book {
             }
             let rows = c.action_rows().unwrap_or_default();
             let capture = c.stamps.capture_ns;
-            let obs_tick = self.tick_after(capture, next_tick);
+            let forecast = self.forecast_for.remove(&c.request_id);
+            let obs_tick = forecast.unwrap_or_else(|| self.tick_after(capture, next_tick));
             self.horizon = rows.len();
             self.steps = c.n_action_steps as usize;
             match self.exec.offer(&rows, self.steps, obs_tick, next_tick) {
@@ -261,6 +293,10 @@ impl Book {
                     }
                     self.captures.retain(|t, _| *t + MAX_HORIZON_TICKS >= obs_tick);
                     self.captures.insert(obs_tick, capture);
+                    self.forecast_chunks.retain(|t| *t + MAX_HORIZON_TICKS >= obs_tick);
+                    if forecast.is_some() {
+                        self.forecast_chunks.insert(obs_tick);
+                    }
                 }
                 Offer::Late { delay } => {
                     row.delay_ticks = Some(delay);
@@ -372,8 +408,18 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
             last = Some((due.action.clone(), obs_tick));
             if let Some(&capture) = book.captures.get(&obs_tick) {
                 ages.record(now_ns.saturating_sub(capture));
-                let ticks_since = (now_ns.saturating_sub(capture) as f64 / period.as_nanos() as f64).floor() as i64;
-                book.timing_errors.push(ticks_since - due.row as i64);
+                // Row r is meant for the r-th tick after the capture; a forecast's row 0 for
+                // its tick, whose observation instant is taken mid-way through the tick before.
+                let reference = match book.forecast_chunks.contains(&obs_tick) {
+                    true => {
+                        obs_tick.checked_sub(1).and_then(|t| book.ran_at(t)).map(|at| at + period.as_nanos() as u64 / 2)
+                    }
+                    false => Some(capture),
+                };
+                if let Some(r) = reference {
+                    let ticks_since = (now_ns.saturating_sub(r) as f64 / period.as_nanos() as f64).floor() as i64;
+                    book.timing_errors.push(ticks_since - due.row as i64);
+                }
             }
         } else {
             book.tally.starved_ticks += 1;
@@ -387,7 +433,13 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
             && wants_chunk(&a, &book, period, next)
             && Instant::now() >= retry_at
         {
-            let mut q = ActQuery::new(&a.instruction, &arm.q);
+            // --forecast: the arm after the rows queued until the answer is expected.
+            let lead = book.lead_ticks(period);
+            let proprio = match a.forecast {
+                true => arm.after(&book.exec.leftover(next).into_iter().take(lead).collect::<Vec<_>>()),
+                false => arm.q.clone(),
+            };
+            let mut q = ActQuery::new(&a.instruction, &proprio);
             q.noise_seed = a.noise_seed.map(|s| s.wrapping_add(sent));
             q.max_frame_age = a.max_frame_age;
             q.camera = &a.camera;
@@ -397,8 +449,7 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
                 let leftover = book.exec.leftover(next);
                 prefix = leftover.concat();
                 // The ticks the answer takes, from the slowest recent round trip.
-                let rt = book.recent.iter().max().copied().unwrap_or(Duration::ZERO);
-                let delay = (rt.as_nanos().div_ceil(period.as_nanos().max(1)) as usize).min(leftover.len());
+                let delay = book.lead_ticks(period).min(leftover.len());
                 q.rtc = Some(RtcQuery {
                     prefix: &prefix,
                     prefix_dim: leftover.first().map_or(0, |r| r.len()),
@@ -411,7 +462,10 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
             match client.send(&q) {
                 Ok(id) => {
                     sent += 1;
-                    book.sent_proprio.insert(id, arm.q.clone());
+                    book.sent_proprio.insert(id, proprio);
+                    if a.forecast {
+                        book.forecast_for.insert(id, next + lead as u64);
+                    }
                 }
                 Err(ClientError::NoServer { .. }) => {
                     book.tally.no_server += 1;
@@ -444,7 +498,11 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
     let age = ages.ms();
     let st = book.exec.stats().clone();
     let execution = Execution {
-        mode: if a.rtc { "real-time chunking (aligned, latest)".into() } else { a.exec.label() },
+        mode: match (a.rtc, a.forecast) {
+            (true, _) => "real-time chunking (aligned, latest)".into(),
+            (false, true) => format!("{}, forecast proprio", a.exec.label()),
+            (false, false) => a.exec.label(),
+        },
         delay_ticks: TickPcts::of(&book.delays),
         timing_error_ticks: TickPcts::of(&book.timing_errors),
         chunks_late: st.late,
@@ -537,7 +595,11 @@ fn wants_chunk(a: &Robot, book: &Book, period: Duration, next: u64) -> bool {
         return queued as f64 <= f * book.horizon.max(1) as f64;
     }
     if book.exec.aligned() {
-        let d = book.recent_delays.iter().max().copied().unwrap_or(0);
+        // With a forecast the chunk lands on its own row 0: ask the expected round trip early.
+        let d = match a.forecast {
+            true => book.lead_ticks(period) as u64,
+            false => book.recent_delays.iter().max().copied().unwrap_or(0),
+        };
         return book.exec.next_row(next).is_none_or(|r| r as u64 + d >= book.steps as u64);
     }
     let lat = book.recent.iter().max().copied().unwrap_or(Duration::ZERO);

@@ -167,7 +167,8 @@ fn robot_run(
 /// arrival (checked against the wall-clock stamps: never more than the time that passed, and
 /// within a tick of it while the robot's loop keeps time), the aligned robot's actions run on
 /// the ticks they were meant for (timing error p99 at most one tick) while the unaligned one
-/// runs them `d` late, and a server slower than a whole chunk (200 ms, ten ticks of a 50 Hz
+/// runs them `d` late, a robot with `--forecast` gets its chunks on their row 0, and a
+/// server slower than a whole chunk (200 ms, ten ticks of a 50 Hz
 /// robot, over the tiny horizon of 8) gets every chunk dropped as late, none executed.
 #[test]
 fn a_slow_servers_chunks_start_at_row_d_and_late_ones_are_dropped() {
@@ -201,6 +202,18 @@ fn a_slow_servers_chunks_start_at_row_d_and_late_ones_are_dropped() {
     assert_eq!(x["chunks_late"].as_u64(), Some(ds.len() as u64 - taken));
     assert!(x["timing_error_ticks"]["p99"].as_i64().unwrap() <= 1, "aligned: {x}");
     assert!(x["timing_error_ticks"]["n"].as_u64().unwrap() > 0 && rep["executed_actions"].as_u64().unwrap() > 0);
+    // --forecast: each request (after the first) asks for the arm at the expected landing
+    // tick, from the slowest recent round trip, so chunks land on their row 0 (d = 0; an early
+    // one waits for its tick) rather than two or more rows in.
+    let (rep, rows) = robot_run(&ns, "forecast", 10, &["--forecast", "--rate-hz", "20"], logs);
+    let ds: Vec<u64> = rows.iter().filter(|r| r["status"] == "ok").filter_map(|r| r["delay_ticks"].as_u64()).collect();
+    assert_eq!(ds.len(), 10, "{rows:?}");
+    let on_time = ds[1..].iter().filter(|&&d| d == 0).count();
+    assert!(on_time * 2 >= ds.len() - 1, "forecast chunks landing on their row 0: {ds:?}");
+    let x = &rep["execution"];
+    assert!(x["mode"].as_str().unwrap().contains("forecast proprio"), "{x}");
+    assert!(x["timing_error_ticks"]["p99"].as_i64().unwrap() <= 1, "forecast: {x}");
+    assert!(x["timing_error_ticks"]["n"].as_u64().unwrap() > 0);
     let (rep, _) = robot_run(&ns, "unaligned", 8, &["--no-align", "--rate-hz", "20"], logs);
     let e = &rep["execution"]["timing_error_ticks"];
     assert!(e["p50"].as_i64().unwrap() >= 2, "unaligned actions run d late: {e}");
