@@ -347,6 +347,28 @@ class AdapterAlignment(unittest.TestCase):
         self.assertEqual(got[4:6], [(0, 4), (2, 1)])
         self.assertEqual(p.stats.delays, [0, 1])
 
+    def test_a_forecast_request_starts_its_chunk_after_the_queued_rows(self):
+        # Chunk 1 is asked for at tick 6 (no delay known yet: no rows ahead) and starts at row
+        # 2 on tick 8. Chunk 2 is asked for at tick 12 with d = 2: the forecast sees the two
+        # queued rows and its row 0 is meant for tick 14; it comes at tick 13, so row 7 of
+        # chunk 1 runs first and chunk 2's row 0 on tick 14.
+        seen = []
+
+        def f(state, rows):
+            seen.append(rows.copy())
+            return np.full(7, 10.0 * len(rows) + (rows[-1][1] if len(rows) else -1), np.float32)
+
+        fake = FakeClient(lags=[0, 3, 0, 0, 0])
+        p = lmoe.LmoePolicy(fake, forecast=f)
+        got = [tuple(p.select_action(self.obs)) for _ in range(16)]
+        self.assertEqual(got[12:16], [(1, 6), (1, 7), (2, 0), (2, 1)])
+        self.assertEqual(p.stats.delays[:3], [0, 2, -1])
+        self.assertEqual(fake.sent[1][1], [-1.0] * 7)
+        self.assertEqual(fake.sent[2][1], [27.0] * 7, "two rows ahead, the last row 7 of chunk 1")
+        np.testing.assert_array_equal(seen[2], [[1, 6], [1, 7]])
+        with self.assertRaisesRegex(lmoe.LmoeError, "give one"):
+            lmoe.LmoePolicy(fake, rtc=True, forecast=f)
+
     def test_needs_an_instruction(self):
         p = lmoe.LmoePolicy(FakeClient(lags=[0]))
         with self.assertRaisesRegex(lmoe.LmoeError, "no instruction"):

@@ -15,15 +15,23 @@ Only when the queue is empty does `select_action` block, until the outstanding c
 
 With `rtc=True` (real-time chunking), each request carries the rows still queued (row 0 is
 the request's tick) and the last chunk's `d` as the delay; the server holds that many rows of
-the new chunk to them and blends the overlap, so the arm runs the same rows whichever chunk
-it is on, and the plan does not jump at the switch.
+the new chunk to them (and, with an execution horizon, blends the rest of the overlap), so the
+arm runs the same rows whichever chunk it is on, and the plan does not jump at the switch.
+
+With `forecast=f` the request carries `f(state, rows)` instead of the state: the state the arm
+will have after `rows`, the queued rows expected to run before the answer lands (as many as
+the last chunk's `d`). `f` is the robot's own model (for an arm that reaches each commanded
+position within a tick, the last row). The chunk's row 0 is then meant for the tick after
+those rows; an early chunk waits for it behind the queued rows, a late one starts at row `d`
+as before. On lmoe's simulated benchmark this keeps most of the zero-delay success at 4 and 6
+ticks of delay, where alignment alone and RTC lose two thirds of it (README, "Delay benchmark").
 """
 
 from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Any, Deque, List, Mapping, Optional
+from typing import Any, Callable, Deque, List, Mapping, Optional
 
 import numpy as np
 
@@ -35,7 +43,8 @@ class AdapterStats:
     chunks: int = 0
     #: Chunks that arrived after their last row and were not executed.
     dropped: int = 0
-    #: `d` of every executed chunk, in arrival order.
+    #: `d` of every executed chunk, in arrival order (with a forecast, negative for a chunk
+    #: that came before its row 0's tick and waited).
     delays: List[int] = field(default_factory=list)
     #: Ticks at which select_action had to wait for a chunk.
     blocked_ticks: int = 0
@@ -66,7 +75,10 @@ class LmoePolicy:
                  camera: Optional[CameraPublisher] = None,
                  image_key: str = "observation.images.front", request_at: Optional[int] = None,
                  timeout: float = 5.0, noise_seed: Optional[int] = None,
-                 max_frame_age: Optional[float] = None, rtc: bool = False):
+                 max_frame_age: Optional[float] = None, rtc: bool = False,
+                 forecast: Optional[Callable[[np.ndarray, np.ndarray], Any]] = None):
+        if rtc and forecast is not None:
+            raise LmoeError("rtc and forecast are two ways to start a chunk: give one")
         self.client = client
         self.instruction = instruction
         self.camera = camera
@@ -76,6 +88,7 @@ class LmoePolicy:
         self.noise_seed = noise_seed
         self.max_frame_age = max_frame_age
         self.rtc = rtc
+        self.forecast = forecast
         self.reset()
 
     def reset(self) -> None:
@@ -104,6 +117,12 @@ class LmoePolicy:
         if not isinstance(instruction, str):
             raise LmoeError("no instruction: pass one to LmoePolicy or as observation['task']")
         state = _array(observation["observation.state"]).astype(np.float32).reshape(-1)
+        lead = 0
+        if self.forecast is not None:
+            lead = min(max(self.stats.delays[-1], 0) if self.stats.delays else 0, len(self._queue))
+            width = len(self._queue[0]) if self._queue else 0
+            rows = np.array(list(self._queue)[:lead], np.float32).reshape(lead, width)
+            state = _array(self.forecast(state, rows)).astype(np.float32).reshape(-1)
         frame = None
         if self.camera is not None:
             frame = self._publish(observation)
@@ -116,7 +135,7 @@ class LmoePolicy:
         self._outstanding = self.client.send(state, instruction, noise_seed=seed,
                                              min_frame_sequence=frame,
                                              max_frame_age=self.max_frame_age, **extra)
-        self._request_tick = self._tick
+        self._request_tick = self._tick + lead
         self._sent += 1
 
     def _publish(self, observation: Mapping[str, Any]) -> int:
@@ -144,7 +163,10 @@ class LmoePolicy:
         if chunk.rtc is not None and chunk.rtc.delay > 0:
             self.stats.inpainted += 1
         self.last_chunk = chunk
-        self._queue = deque(chunk.actions[d:])
+        if d < 0:  # meant for a later tick: the queued rows until then run first
+            self._queue = deque(list(self._queue)[:-d] + list(chunk.actions))
+        else:
+            self._queue = deque(chunk.actions[d:])
 
     def _threshold(self) -> int:
         if self.request_at is not None:
