@@ -476,9 +476,9 @@ fn robot_side(a: &Bridge, session: &zenoh::Session, stop: &Arc<AtomicBool>) -> R
     let mut acts: HashMap<u64, PendingAct> = HashMap::new();
     let mut controls: HashMap<u64, (ActiveControl, bool)> = HashMap::new();
     let mut next_id = 0u64;
-    // Original stamps (camera, sequence, capture, publish) of recently forwarded frames, to
-    // put back on chunks exactly.
-    let mut frame_stamps: VecDeque<(String, u64, u64, u64)> = VecDeque::new();
+    // Original stamps (stream index, sequence, capture, publish) of recently forwarded
+    // frames, to put back on chunks exactly.
+    let mut frame_stamps: VecDeque<(usize, u64, u64, u64)> = VecDeque::new();
     let mut legs: Vec<LegRow> = Vec::new();
     let mut last_cleanup = Instant::now();
     println!("lmoe bridge: ready (namespace {})", a.ns.namespace);
@@ -488,12 +488,12 @@ fn robot_side(a: &Bridge, session: &zenoh::Session, stop: &Arc<AtomicBool>) -> R
         let off = *clock.lock().unwrap_or_else(|p| p.into_inner());
         // Each stream's newest frame, once.
         ports.drain_frames(monotonic_ns());
-        for (camera, sender, last) in &mut streams {
+        for (i, (camera, sender, last)) in streams.iter_mut().enumerate() {
             let Some(f) = ports.latest_frame(camera) else { continue };
             let mut h = *f.user_header();
             if h.sequence != *last && h.validate(f.payload().len()).is_ok() {
                 *last = h.sequence;
-                frame_stamps.push_back((camera.clone(), h.sequence, h.capture_ns, h.publish_ns));
+                frame_stamps.push_back((i, h.sequence, h.capture_ns, h.publish_ns));
                 if frame_stamps.len() > 64 * lmoe_schema::MAX_CAMERAS {
                     frame_stamps.pop_front();
                 }
@@ -572,10 +572,13 @@ fn robot_side(a: &Bridge, session: &zenoh::Session, stop: &Arc<AtomicBool>) -> R
                         continue;
                     };
                     // The chunk's own camera is the first it lists.
-                    let camera = chunk.cameras().ok().and_then(|c| c.first().map(|c| c.0.to_string()));
+                    let stream = chunk
+                        .cameras()
+                        .ok()
+                        .and_then(|c| c.first().and_then(|c| streams.iter().position(|s| s.0 == c.0)));
                     let original = frame_stamps
                         .iter()
-                        .find(|s| Some(&s.0) == camera.as_ref() && s.1 == chunk.frame_sequence)
+                        .find(|s| Some(s.0) == stream && s.1 == chunk.frame_sequence)
                         .map(|s| (s.2, s.3));
                     let (sent_ns, bridge_in) = (p.sent_ns, p.bridge_in_ns);
                     let mut local = chunk.stamps;
