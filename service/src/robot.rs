@@ -462,6 +462,10 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
             match client.send(&q) {
                 Ok(id) => {
                     sent += 1;
+                    // Requests never answered (timed out, server gone) leave entries: keep
+                    // those of the last 64 requests (one is outstanding at a time).
+                    book.sent_proprio.retain(|k, _| k + 64 > id);
+                    book.forecast_for.retain(|k, _| k + 64 > id);
                     book.sent_proprio.insert(id, proprio);
                     if a.forecast {
                         book.forecast_for.insert(id, next + lead as u64);
