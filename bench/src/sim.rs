@@ -419,10 +419,10 @@ fn run_one(a: &SimArgs, work: &Path, m: &Method, seed: u64, plan: &Plan, plan_v:
         let mut args = vec!["train", "--data", p(&dataset), "--config", p(&cfg), "--backbone", "sim"];
         args.extend(["--steps", &st, "--batch", &b, "--lr", &lr, "--modulation", m.modulation, "--seed", &sd]);
         args.extend(["--val-every", &ve, "--save-every", &se]);
+        // `lmoe train` writes to --out, and --resume names the run to continue (here the same).
+        args.extend(["--out", p(&run)]);
         if run.join("state.safetensors").exists() {
             args.extend(["--resume", p(&run)]);
-        } else {
-            args.extend(["--out", p(&run)]);
         }
         lmoe(&args)?;
     }
