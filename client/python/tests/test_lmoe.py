@@ -366,6 +366,10 @@ class AdapterAlignment(unittest.TestCase):
         self.assertEqual(fake.sent[1][1], [-1.0] * 7)
         self.assertEqual(fake.sent[2][1], [27.0] * 7, "two rows ahead, the last row 7 of chunk 1")
         np.testing.assert_array_equal(seen[2], [[1, 6], [1, 7]])
+        # The lead is the ticks the last answer took (chunk 2: asked at 12, taken at 13), not
+        # its lateness against the forecast (-1): chunk 3's request at tick 20 sees one row.
+        got += [tuple(p.select_action(self.obs)) for _ in range(6)]
+        np.testing.assert_array_equal(seen[3], [[2, 6]])
         with self.assertRaisesRegex(lmoe.LmoeError, "give one"):
             lmoe.LmoePolicy(fake, rtc=True, forecast=f)
 

@@ -20,7 +20,7 @@ arm runs the same rows whichever chunk it is on, and the plan does not jump at t
 
 With `forecast=f` the request carries `f(state, rows)` instead of the state: the state the arm
 will have after `rows`, the queued rows expected to run before the answer lands (as many as
-the last chunk's `d`). `f` is the robot's own model (for an arm that reaches each commanded
+the ticks the last answer took). `f` is the robot's own model (for an arm that reaches each commanded
 position within a tick, the last row). The chunk's row 0 is then meant for the tick after
 those rows; an early chunk waits for it behind the queued rows, a late one starts at row `d`
 as before. On lmoe's simulated benchmark this keeps most of the zero-delay success at 4 and 6
@@ -98,6 +98,9 @@ class LmoePolicy:
         self._queue: Deque[np.ndarray] = deque()
         self._outstanding: Optional[int] = None
         self._request_tick = 0
+        self._sent_tick = 0
+        #: Ticks between the last answered request and its answer (the forecast's lead).
+        self._round_trip = 0
         self._tick = 0
         self._sent = 0
         self.last_chunk: Optional[Chunk] = None
@@ -119,7 +122,7 @@ class LmoePolicy:
         state = _array(observation["observation.state"]).astype(np.float32).reshape(-1)
         lead = 0
         if self.forecast is not None:
-            lead = min(max(self.stats.delays[-1], 0) if self.stats.delays else 0, len(self._queue))
+            lead = min(self._round_trip, len(self._queue))
             width = len(self._queue[0]) if self._queue else 0
             rows = np.array(list(self._queue)[:lead], np.float32).reshape(lead, width)
             state = _array(self.forecast(state, rows)).astype(np.float32).reshape(-1)
@@ -135,6 +138,7 @@ class LmoePolicy:
         self._outstanding = self.client.send(state, instruction, noise_seed=seed,
                                              min_frame_sequence=frame,
                                              max_frame_age=self.max_frame_age, **extra)
+        self._sent_tick = self._tick
         self._request_tick = self._tick + lead
         self._sent += 1
 
@@ -156,6 +160,7 @@ class LmoePolicy:
             raise Rejected(chunk.status, chunk.error)
         self.stats.chunks += 1
         d = self._tick - self._request_tick
+        self._round_trip = self._tick - self._sent_tick
         if d >= chunk.actions.shape[0]:
             self.stats.dropped += 1
             return
