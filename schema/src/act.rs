@@ -429,8 +429,8 @@ impl ActRequestRtc {
         Ok(())
     }
 
-    /// Check the plain request, then the prefix's bounds and the delay. Never panics,
-    /// whatever the bytes.
+    /// Check the plain request, then the prefix's bounds, its values (all finite) and the
+    /// delay. Never panics, whatever the bytes.
     pub fn validate(&self) -> Result<CheckedRtc<'_>, WireError> {
         let act = self.request.validate()?;
         let (rows, dim) = (self.prefix_rows as usize, self.prefix_dim as usize);
@@ -456,13 +456,22 @@ impl ActRequestRtc {
                 max: MAX_HORIZON as u64,
             });
         }
+        let prefix = &self.prefix[..rows * dim];
+        // Every row, used by the server or not: a robot that queued a non-finite action has a
+        // fault to hear of before any of it is inpainted.
+        if let Some(i) = prefix.iter().position(|v| !v.is_finite()) {
+            return Err(WireError::Value {
+                field: "prefix",
+                reason: format!("row {} holds a non-finite value", i / dim),
+            });
+        }
         Ok(CheckedRtc {
             act,
             prefix_start_ns: (self.prefix_start_ns != 0).then_some(self.prefix_start_ns),
             delay: self.delay as usize,
             execution_horizon: (self.execution_horizon != 0).then_some(self.execution_horizon as usize),
             prefix_dim: dim,
-            prefix: &self.prefix[..rows * dim],
+            prefix,
         })
     }
 }
@@ -544,6 +553,29 @@ mod tests {
         assert!(matches!(r.validate(), Err(WireError::Value { field: "camera", .. })));
         r.camera_len = MAX_CAMERA_NAME as u32 + 1;
         assert!(matches!(r.validate(), Err(WireError::Length { field: "camera_len", .. })));
+    }
+
+    #[test]
+    fn a_prefix_with_a_non_finite_value_is_refused_in_any_row() {
+        let mut r = ActRequestRtc::zeroed();
+        r.set_prefix(&[0.5; 12], 3).unwrap();
+        r.delay = 1;
+        assert!(r.validate().is_ok());
+        // Row 3 is past the delay: a server would only blend or ignore it, but still hears of it.
+        for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+            r.prefix[10] = bad;
+            match r.validate() {
+                Err(e @ WireError::Value { field: "prefix", .. }) => {
+                    assert!(e.to_string().contains("row 3"), "{e}");
+                    assert_eq!(e.status(), Status::BadRequest);
+                }
+                other => panic!("{bad} accepted: {other:?}"),
+            }
+        }
+        // Values past prefix_rows are not part of the prefix.
+        r.prefix[10] = 0.5;
+        r.prefix[12] = f32::NAN;
+        assert!(r.validate().is_ok());
     }
 
     #[test]

@@ -75,6 +75,7 @@ proptest! {
             prop_assert!(k.prefix.len() <= MAX_ACTIONS);
             prop_assert!(k.delay <= k.prefix_rows());
             prop_assert_eq!(k.prefix_rows(), r.prefix_rows as usize);
+            prop_assert!(k.prefix.iter().all(|v| v.is_finite()));
         }
         if c.validate() == Ok(Status::Ok) {
             prop_assert!(c.rtc.delay <= c.rtc.prefix_rows);

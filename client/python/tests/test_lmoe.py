@@ -234,10 +234,21 @@ class RealTimeChunking(WithServer):
             policy.act(PROPRIO, INSTR, rtc=lmoe.Rtc(np.zeros((4, 5), np.float32), delay=1))
         self.assertEqual(e.exception.status, "bad_request")
         bad = rows.copy()
-        bad[0, 0] = float("nan")
-        with self.assertRaises(lmoe.Rejected) as e:
-            policy.act(PROPRIO, INSTR, rtc=lmoe.Rtc(bad, delay=1))
-        self.assertEqual(e.exception.status, "bad_request")
+        bad[3, 0] = float("nan")
+        with self.assertRaisesRegex(lmoe.BadInput, "row 3 holds a non-finite value"):
+            policy.send(PROPRIO, INSTR, rtc=lmoe.Rtc(bad, delay=1))
+        # Past the client's check, the server refuses it too (a row it would not even use).
+        raw = lmoe.wire.ActRequestRtc()
+        raw.request.protocol = lmoe.wire.PROTOCOL_VERSION
+        raw.request.instruction_len = len(INSTR)
+        raw.request.instruction[:len(INSTR)] = list(INSTR.encode())
+        raw.request.proprio_len = len(PROPRIO)
+        raw.request.proprio[:len(PROPRIO)] = PROPRIO
+        raw.prefix_rows, raw.prefix_dim, raw.delay = 4, 7, 1
+        raw.prefix[:28] = [float(v) for v in bad.ravel()]
+        chunk = policy.wait(policy.send_raw_rtc(raw))
+        self.assertEqual(chunk.status, "bad_request")
+        self.assertIn("row 3 holds a non-finite value", chunk.error)
 
 
 class Swap(WithServer):

@@ -902,10 +902,6 @@ fn rtc_prefix(
             r.prefix_dim, c.action_dim
         ));
     }
-    // Every row, used or not: a robot that queues a non-finite action has a fault to hear of.
-    if let Some(i) = r.prefix.iter().position(|v| !v.is_finite()) {
-        return bad(format!("prefix row {} holds a non-finite value", i / c.action_dim.max(1)));
-    }
     let explicit = match r.execution_horizon {
         Some(s) if s > c.horizon => return bad(format!("execution_horizon {s} is over the horizon {}", c.horizon)),
         Some(s) if r.delay > c.horizon - s => {
@@ -1099,8 +1095,5 @@ mod tests {
         let mut r = request(4, d, 3, 0);
         r.execution_horizon = (h - 2) as u32;
         assert!(refused(r).contains("overlap"));
-        let mut r = request(2, d, 0, 0);
-        r.prefix[0] = f32::NAN;
-        assert!(refused(r).contains("non-finite"));
     }
 }

@@ -359,6 +359,9 @@ class PolicyClient:
         if dim > w.MAX_ACTION_DIM or rows > w.MAX_HORIZON:
             raise BadInput(f"rtc prefix: {rows} rows of {dim}; at most {w.MAX_HORIZON} rows of "
                            f"{w.MAX_ACTION_DIM} fit a request")
+        if not np.isfinite(prefix).all():
+            row = int(np.argwhere(~np.isfinite(prefix))[0][0])
+            raise BadInput(f"rtc prefix: row {row} holds a non-finite value")
         if not 0 <= rtc.delay <= rows:
             raise BadInput(f"rtc delay: {rtc.delay} is not within the prefix's {rows} rows")
         horizon = rtc.execution_horizon or 0
