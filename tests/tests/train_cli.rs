@@ -47,6 +47,7 @@ fn dataset(state_dim: usize) -> Dataset {
                         action: (0..7).map(|d| dir * (0.2 + 0.01 * d as f32) + 0.02 * t as f32).collect(),
                         image: FrameImage::Png(png(128, 96, (e * 10 + t) as u64)),
                         extra: Vec::new(),
+                        other_images: Vec::new(),
                     }
                 })
                 .collect(),
@@ -59,6 +60,7 @@ fn dataset(state_dim: usize) -> Dataset {
         state_dim,
         action_dim: 7,
         extras: Vec::new(),
+        other_cameras: Vec::new(),
         episodes,
     }
 }

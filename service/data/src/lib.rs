@@ -88,6 +88,19 @@ pub struct Frame {
     pub image: FrameImage,
     /// The values of the dataset's [`Dataset::extras`], in their order.
     pub extra: Vec<ExtraValue>,
+    /// PNG bytes of each of the dataset's [`Dataset::other_cameras`], in their order; `None`
+    /// where that camera had no frame for this row (a null image in the parquet).
+    pub other_images: Vec<Option<Vec<u8>>>,
+}
+
+/// A camera feature besides the dataset's own camera, kept as PNG bytes (dtype `image`) and
+/// never decoded by lmoe: a recording's other camera streams, for other models.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct OtherCamera {
+    /// The whole feature key (`observation.images.<name>`).
+    pub key: String,
+    /// Its frames' height and width.
+    pub image_hw: (usize, usize),
 }
 
 /// A per-frame feature beyond state, action and the camera, such as a recording's
@@ -142,6 +155,9 @@ pub struct Dataset {
     pub action_dim: usize,
     /// Extra per-frame features: written by [`write`] and [`Writer`], read by [`read_with`].
     pub extras: Vec<ExtraFeature>,
+    /// Camera features beyond `camera`: written by [`write`] and [`Writer`], read by
+    /// [`read_cameras`].
+    pub other_cameras: Vec<OtherCamera>,
     pub episodes: Vec<Episode>,
 }
 
@@ -277,7 +293,7 @@ fn int_at(row: &BTreeMap<String, Cell>, path: &Path, r: usize, column: &str) -> 
 }
 
 /// Width and height from a PNG's IHDR chunk, without decoding it.
-fn png_size(bytes: &[u8]) -> Option<(usize, usize)> {
+pub(crate) fn png_size(bytes: &[u8]) -> Option<(usize, usize)> {
     if bytes.len() < 24 || &bytes[..8] != b"\x89PNG\r\n\x1a\n" || &bytes[12..16] != b"IHDR" {
         return None;
     }
@@ -295,6 +311,13 @@ pub fn read(root: &Path, camera: Option<&str>) -> Result<Dataset> {
 /// [`read`], and the extra features named in `extras` (float32 or int64, as `meta/info.json`
 /// declares them; each must be there, in every row).
 pub fn read_with(root: &Path, camera: Option<&str>, extras: &[&str]) -> Result<Dataset> {
+    read_cameras(root, camera, extras, &[])
+}
+
+/// [`read_with`], and the PNG bytes of the image features `others` (names like `camera`, or
+/// whole keys): each must be an `image` feature of `[height, width, 3]`; a row may hold a
+/// null image there ([`Frame::other_images`] `None`), never one of another size.
+pub fn read_cameras(root: &Path, camera: Option<&str>, extras: &[&str], others: &[&str]) -> Result<Dataset> {
     let info_path = root.join("meta/info.json");
     let info = read_json(&info_path)?;
     let version = info.get("codebase_version").and_then(|v| v.as_str()).unwrap_or("");
@@ -321,6 +344,23 @@ pub fn read_with(root: &Path, camera: Option<&str>, extras: &[&str]) -> Result<D
                 d => return Err(DataError::file(&info_path, format!("feature '{name}' is {d}, not float32 or int64"))),
             };
             Ok(ExtraFeature { name: name.to_string(), kind, dim: f.shape.iter().product() })
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let other_cameras = others
+        .iter()
+        .map(|&name| {
+            let key = if name.starts_with(IMAGES) { name.to_string() } else { format!("{IMAGES}{name}") };
+            let f = feature(&info, &info_path, &key)?
+                .ok_or_else(|| DataError::file(&info_path, format!("no camera feature '{key}'")))?;
+            match (f.dtype.as_str(), f.shape.as_slice()) {
+                ("image", [h, w, 3]) => Ok(OtherCamera { key, image_hw: (*h, *w) }),
+                (d, s) => Err(DataError::file(
+                    &info_path,
+                    format!(
+                        "camera '{key}' is {d} of shape {s:?}; lmoe reads other cameras as image [height, width, 3]"
+                    ),
+                )),
+            }
         })
         .collect::<Result<Vec<_>>>()?;
     let video_path = match info.get("video_path").and_then(|v| v.as_str()) {
@@ -441,7 +481,29 @@ pub fn read_with(root: &Path, camera: Option<&str>, extras: &[&str]) -> Result<D
                     Ok(v.expect("matched above"))
                 })
                 .collect::<Result<Vec<_>>>()?;
-            by_episode.entry(ep).or_default().push((fi, ti, Frame { state, action, image, extra }));
+            let other_images = other_cameras
+                .iter()
+                .map(|c| match row.get(&c.key) {
+                    None => Err(DataError::at(&p, r, &c.key, "missing")),
+                    Some(Cell::Null) => Ok(None),
+                    Some(cell) => {
+                        let png = cell.image_bytes().ok_or_else(|| {
+                            DataError::at(&p, r, &c.key, "not a null or an image struct with PNG bytes")
+                        })?;
+                        match png_size(png) {
+                            Some((w, h)) if (h, w) == c.image_hw => Ok(Some(png.to_vec())),
+                            Some((w, h)) => Err(DataError::at(
+                                &p,
+                                r,
+                                &c.key,
+                                format!("frame is {h} x {w}, the feature says {} x {}", c.image_hw.0, c.image_hw.1),
+                            )),
+                            None => Err(DataError::at(&p, r, &c.key, "not PNG bytes")),
+                        }
+                    }
+                })
+                .collect::<Result<Vec<_>>>()?;
+            by_episode.entry(ep).or_default().push((fi, ti, Frame { state, action, image, extra, other_images }));
         }
     }
     let mut episodes = Vec::with_capacity(lengths.len());
@@ -469,7 +531,7 @@ pub fn read_with(root: &Path, camera: Option<&str>, extras: &[&str]) -> Result<D
     if episodes.is_empty() {
         return Err(DataError::file(root, "no episodes"));
     }
-    Ok(Dataset { fps, camera: cam_key, image_hw, state_dim, action_dim, extras, episodes })
+    Ok(Dataset { fps, camera: cam_key, image_hw, state_dim, action_dim, extras, other_cameras, episodes })
 }
 
 /// An episode's video file and first frame in it, from its `videos/<camera>/*` columns.
@@ -522,6 +584,7 @@ mod tests {
             action: vec![t as f32, 0.1 * e as f32],
             image: FrameImage::Png(png(6, 4, (10 * e + t) as u8)),
             extra: Vec::new(),
+            other_images: Vec::new(),
         };
         Dataset {
             fps: 10.0,
@@ -530,6 +593,7 @@ mod tests {
             state_dim: 3,
             action_dim: 2,
             extras: Vec::new(),
+            other_cameras: Vec::new(),
             episodes: vec![
                 Episode {
                     index: 0,
@@ -766,6 +830,55 @@ mod tests {
         assert!(!t.0.join("data/chunk-000/file-003.parquet").exists());
         let e = read_with(&t.0, None, &["lmoe.missing"]).unwrap_err().to_string();
         assert!(e.contains("no feature 'lmoe.missing'"), "{e}");
+    }
+
+    #[test]
+    fn other_cameras_read_back_exactly_with_their_nulls() {
+        let t = Tmp::new("others");
+        let mut ds = sample();
+        ds.other_cameras = vec![
+            OtherCamera { key: "observation.images.frames.wrist".into(), image_hw: (3, 5) },
+            OtherCamera { key: "observation.images.frames".into(), image_hw: (4, 6) },
+        ];
+        for (e, ep) in ds.episodes.iter_mut().enumerate() {
+            for (k, f) in ep.frames.iter_mut().enumerate() {
+                // The wrist has no frame for the first row of each episode.
+                let wrist = (k > 0).then(|| png(5, 3, (e * 7 + k) as u8));
+                f.other_images = vec![wrist, Some(png(6, 4, 200 - k as u8))];
+            }
+        }
+        write(&t.0, &ds).unwrap();
+        let both = ["frames.wrist", "observation.images.frames"];
+        assert_eq!(read_cameras(&t.0, Some("top"), &[], &both).unwrap(), ds);
+        // Not asked for, they are not read; the dataset's own camera must then be named.
+        let plain = read(&t.0, Some("top")).unwrap();
+        assert!(plain.other_cameras.is_empty() && plain.episodes[0].frames[1].other_images.is_empty());
+        let e = read(&t.0, None).unwrap_err().to_string();
+        assert!(e.contains("several cameras"), "{e}");
+        let info: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(t.0.join("meta/info.json")).unwrap()).unwrap();
+        assert_eq!(info["features"]["observation.images.frames.wrist"]["shape"], serde_json::json!([3, 5, 3]));
+        // A camera read as the dataset's own may not hold nulls.
+        let e = read(&t.0, Some("frames.wrist")).unwrap_err().to_string();
+        assert!(e.contains("observation.images.frames.wrist") && e.contains("missing"), "{e}");
+        // An image of another size than its camera's, or a row without every camera, is
+        // refused before anything is written.
+        let mut w = Writer::create(&t.0.join("more"), &ds, false).unwrap();
+        let mut bad = ds.episodes[0].clone();
+        bad.frames[2].other_images[0] = Some(png(6, 4, 1));
+        let e = w.append(&[bad]).unwrap_err().to_string();
+        assert!(e.contains("frame 2: 'observation.images.frames.wrist' is 4 x 6, the dataset's 3 x 5"), "{e}");
+        let mut bad = ds.episodes[0].clone();
+        bad.frames[1].other_images.pop();
+        let e = w.append(&[bad]).unwrap_err().to_string();
+        assert!(e.contains("frame 1: 1 other camera images, the dataset has 2"), "{e}");
+        let mut bad = ds.episodes[0].clone();
+        bad.frames[0].image = FrameImage::Png(png(5, 3, 1));
+        let e = w.append(&[bad]).unwrap_err().to_string();
+        assert!(e.contains("frame 0: the image is 3 x 5, the dataset's 4 x 6"), "{e}");
+        assert_eq!(w.frames(), 0);
+        let e = read_cameras(&t.0, Some("top"), &[], &["side"]).unwrap_err().to_string();
+        assert!(e.contains("no camera feature 'observation.images.side'"), "{e}");
     }
 
     #[test]

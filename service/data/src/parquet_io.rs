@@ -330,14 +330,18 @@ fn data_columns(
     first: usize,
     task_index: &dyn Fn(&str) -> i64,
 ) -> Result<Vec<(Arc<Type>, Vec<Leaf>)>> {
-    let image = Type::group_type_builder(&ds.camera)
-        .with_repetition(Repetition::OPTIONAL)
-        .with_fields(vec![
-            optional("bytes", Physical::BYTE_ARRAY, None)?,
-            optional("path", Physical::BYTE_ARRAY, string())?,
-        ])
-        .build()
-        .map_err(|e| DataError::file(path, e))?;
+    // Hugging Face's image struct `{bytes, path}`.
+    let image_struct = |name: &str| -> Result<Arc<Type>> {
+        Type::group_type_builder(name)
+            .with_repetition(Repetition::OPTIONAL)
+            .with_fields(vec![
+                optional("bytes", Physical::BYTE_ARRAY, None)?,
+                optional("path", Physical::BYTE_ARRAY, string())?,
+            ])
+            .build()
+            .map(Arc::new)
+            .map_err(|e| DataError::file(path, e))
+    };
     let frames: Vec<(usize, usize, i64, &crate::Frame)> = episodes
         .iter()
         .flat_map(|e| e.frames.iter().enumerate().map(move |(i, f)| (e.index, i, task_index(&e.task), f)))
@@ -382,7 +386,7 @@ fn data_columns(
         (list_of(crate::ACTION, Physical::FLOAT, None)?, vec![vectors(&|f| &f.action)]),
         // Image struct present (def 1), bytes set (def 2), path null (def 1).
         (
-            Arc::new(image),
+            image_struct(&ds.camera)?,
             vec![
                 Leaf::Bytes(
                     frames
@@ -410,6 +414,15 @@ fn data_columns(
         int("index", (first as i64..(first + n) as i64).collect())?,
         int("task_index", frames.iter().map(|f| f.2).collect())?,
     ];
+    // Other cameras: a struct with bytes (def 2, path null at def 1), or a null struct (def 0).
+    for (k, c) in ds.other_cameras.iter().enumerate() {
+        let pngs: Vec<Option<&Vec<u8>>> =
+            frames.iter().map(|f| f.3.other_images.get(k).and_then(|o| o.as_ref())).collect();
+        let bytes = pngs.iter().flatten().map(|b| ByteArray::from(b.to_vec())).collect();
+        let def_bytes = pngs.iter().map(|b| if b.is_some() { 2 } else { 0 }).collect();
+        let def_path = pngs.iter().map(|b| if b.is_some() { 1 } else { 0 }).collect();
+        cols.push((image_struct(&c.key)?, vec![Leaf::Bytes(bytes, def_bytes), Leaf::Bytes(Vec::new(), def_path)]));
+    }
     cols.extend(extra);
     Ok(cols)
 }

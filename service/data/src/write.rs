@@ -196,8 +196,36 @@ impl Writer {
                         s.action_dim
                     )));
                 }
-                if let FrameImage::Video { file, .. } = &f.image {
-                    return Err(DataError::file(file, "the writer takes PNG frames; decode video frames first"));
+                let (h, w) = s.image_hw;
+                match &f.image {
+                    FrameImage::Video { file, .. } => {
+                        return Err(DataError::file(file, "the writer takes PNG frames; decode video frames first"));
+                    }
+                    FrameImage::Png(b) => match crate::png_size(b) {
+                        Some(wh) if wh == (w, h) => {}
+                        Some((fw, fh)) => {
+                            return Err(here(format!("frame {i}: the image is {fh} x {fw}, the dataset's {h} x {w}")))
+                        }
+                        None => return Err(here(format!("frame {i}: the image is not PNG bytes"))),
+                    },
+                }
+                if f.other_images.len() != s.other_cameras.len() {
+                    return Err(here(format!(
+                        "frame {i}: {} other camera images, the dataset has {} other cameras",
+                        f.other_images.len(),
+                        s.other_cameras.len()
+                    )));
+                }
+                for (c, png) in s.other_cameras.iter().zip(&f.other_images) {
+                    let Some(png) = png else { continue };
+                    let (h, w) = c.image_hw;
+                    match crate::png_size(png) {
+                        Some(wh) if wh == (w, h) => {}
+                        Some((fw, fh)) => {
+                            return Err(here(format!("frame {i}: '{}' is {fh} x {fw}, the dataset's {h} x {w}", c.key)))
+                        }
+                        None => return Err(here(format!("frame {i}: '{}' is not PNG bytes", c.key))),
+                    }
                 }
                 if f.extra.len() != s.extras.len() {
                     return Err(here(format!(
@@ -237,6 +265,13 @@ impl Writer {
                 "names": ["height", "width", "channel"],
             }),
         );
+        for c in &s.other_cameras {
+            let (h, w) = c.image_hw;
+            features.insert(
+                c.key.clone(),
+                serde_json::json!({ "dtype": "image", "shape": [h, w, 3], "names": ["height", "width", "channel"] }),
+            );
+        }
         for x in &s.extras {
             let dtype = match x.kind {
                 ExtraKind::F32 => "float32",

@@ -122,6 +122,7 @@ pub fn record(
         state_dim: DIM,
         action_dim: DIM,
         extras: Vec::new(),
+        other_cameras: Vec::new(),
         episodes,
     })
 }
@@ -171,6 +172,7 @@ fn record_one(
                 action: s.action.to_vec(),
                 image: FrameImage::Png(bytes),
                 extra: Vec::new(),
+                other_images: Vec::new(),
             })
         })
         .collect::<Result<_, SimError>>()?;

@@ -183,6 +183,9 @@ struct Observed {
     proprio: Vec<f32>,
     instruction: String,
     noise_seed: u64,
+    /// The newest frame of each followed camera stream, in the recording's stream order
+    /// (empty when the server follows only the default stream).
+    streams: Vec<Option<record::StreamFrame>>,
 }
 
 /// The inference thread: runs each job's step on the engine and wakes the server loop
@@ -276,8 +279,15 @@ pub fn run(a: Serve, stop: Arc<AtomicBool>) -> Result<()> {
                 action_dim: 0,
                 proprio_dim: 0,
                 ddim_steps: 0,
+                streams: Vec::new(),
+                streams_left_out: Vec::new(),
             };
-            let r = record::Recorder::start(&a.record, dir, base)?;
+            // With named cameras, every followed stream is recorded beside the model's view.
+            let streams = match a.cameras.is_empty() {
+                true => Vec::new(),
+                false => std::iter::once(String::new()).chain(a.cameras.iter().cloned()).collect(),
+            };
+            let r = record::Recorder::start(&a.record, dir, base, streams)?;
             tracing::info!(dir = %dir.display(), "recording every OK chunk and its observation");
             Some(r)
         }
@@ -691,13 +701,14 @@ impl Server {
         let image =
             FrameRef { data: frame.payload(), width: info.width, height: info.height, stride: info.stride, format };
         let pixels = engine.preprocess(&image).map_err(refusal)?;
-        let observed = self.recorder.as_ref().filter(|r| r.wants()).map(|_| Observed {
+        let observed = self.recorder.as_ref().filter(|r| r.wants()).map(|r| Observed {
             rgb: image.packed_rgb(),
             width: info.width,
             height: info.height,
             proprio: act.proprio.to_vec(),
             instruction: act.instruction.to_string(),
             noise_seed: admitted.noise_seed,
+            streams: r.streams().iter().map(|c| self.stream_frame(c)).collect(),
         });
         let job = Job {
             live: live.clone(),
@@ -708,6 +719,24 @@ impl Server {
             prefix,
         };
         Ok(Prepared { job, header: view.header, observed, rtc: inpainted, cameras })
+    }
+
+    /// A copy of `camera`'s newest frame as packed RGB, for the recording.
+    fn stream_frame(&self, camera: &str) -> Option<record::StreamFrame> {
+        let f = self.ports.latest_frame(camera)?;
+        let h = f.user_header();
+        let info = h.validate(f.payload().len()).ok()?;
+        let format = match info.format {
+            PixelFormat::Rgb8 => lmoe_model::PixelFormat::Rgb8,
+            PixelFormat::Bgr8 => lmoe_model::PixelFormat::Bgr8,
+        };
+        let image = FrameRef { data: f.payload(), width: info.width, height: info.height, stride: info.stride, format };
+        Some(record::StreamFrame {
+            rgb: image.packed_rgb(),
+            width: info.width,
+            height: info.height,
+            sequence: h.sequence,
+        })
     }
 
     /// The followed cameras' sequences, `first` first.
@@ -984,6 +1013,7 @@ impl Filled {
             proprio: o.proprio,
             instruction: o.instruction,
             noise_seed: o.noise_seed,
+            streams: o.streams,
             actions: out.actions.clone(),
             horizon: out.horizon,
             action_dim: out.action_dim,

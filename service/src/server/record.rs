@@ -12,6 +12,13 @@
 //! loses at most that much. The rest is in extra features (below) and in
 //! `meta/lmoe_recording.json`: the backbone, each checkpoint version's hash and how to load
 //! it, what was dropped and why the recording stopped.
+//!
+//! A server that follows named cameras (`--cameras`) records every followed stream too, for
+//! models that see more than one: one image column per stream ([`stream_feature`]) holding
+//! its newest frame when the request was taken (null while that stream has sent none), and
+//! their frame sequences in [`STREAM_SEQUENCES`]. Each stream's size is fixed by its first
+//! frame; a stream with no frame before the first episode is written is left out (and named
+//! in the sidecar); a frame of another size later stops the recording, as a shape change does.
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -41,6 +48,19 @@ pub const FRAME_SEQUENCE: &str = "lmoe.frame_sequence";
 pub const STAMPS: &str = "lmoe.stamps_ns";
 pub const EXPERTS: &str = "lmoe.experts";
 pub const EXTRAS: [&str; 8] = [CHUNK, NOISE_SEED, VERSION, HASH, REQUEST_ID, FRAME_SEQUENCE, STAMPS, EXPERTS];
+/// With several camera streams: each recorded stream's frame sequence (0: none yet), in the
+/// sidecar's `streams` order.
+pub const STREAM_SEQUENCES: &str = "lmoe.stream_sequences";
+
+/// The image feature of camera stream `camera` (`""`: the default stream `NS/frames`):
+/// `observation.images.frames` and `observation.images.frames.<camera>`, after the streams'
+/// service names, so no camera name can collide with the model's `camera` column.
+pub fn stream_feature(camera: &str) -> String {
+    match camera {
+        "" => "observation.images.frames".into(),
+        c => format!("observation.images.frames.{c}"),
+    }
+}
 
 /// Rows per episode at most, and the longest time an episode stays in memory.
 const EPISODE_ROWS: usize = 200;
@@ -66,6 +86,15 @@ pub struct RecordArgs {
     pub record_fps: f64,
 }
 
+/// One camera stream's newest frame when a request was taken.
+pub struct StreamFrame {
+    /// Packed RGB8, `width * height * 3` bytes.
+    pub rgb: Vec<u8>,
+    pub width: usize,
+    pub height: usize,
+    pub sequence: u64,
+}
+
 /// What the server knows of one answered request.
 pub struct Observation {
     /// Packed RGB8, `width * height * 3` bytes.
@@ -75,6 +104,9 @@ pub struct Observation {
     pub proprio: Vec<f32>,
     pub instruction: String,
     pub noise_seed: u64,
+    /// Each followed stream's newest frame, in [`Recorder::streams`] order (empty when only
+    /// the default stream is followed).
+    pub streams: Vec<Option<StreamFrame>>,
     pub actions: Vec<f32>,
     pub horizon: usize,
     pub action_dim: usize,
@@ -115,6 +147,23 @@ pub struct Sidecar {
     pub action_dim: usize,
     pub proprio_dim: usize,
     pub ddim_steps: usize,
+    /// The camera streams recorded beside the model's view, in column order.
+    #[serde(default)]
+    pub streams: Vec<StreamColumn>,
+    /// Followed streams that are not in the recording, and why.
+    #[serde(default)]
+    pub streams_left_out: Vec<String>,
+}
+
+/// A recorded camera stream.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct StreamColumn {
+    /// The camera's name (`""`: the default stream).
+    pub camera: String,
+    /// Its image feature ([`stream_feature`]).
+    pub feature: String,
+    pub height: usize,
+    pub width: usize,
 }
 
 enum Msg {
@@ -129,11 +178,13 @@ pub struct Recorder {
     dropped: Arc<AtomicU64>,
     /// Set by the thread when a bound is reached: the loop stops copying frames.
     stopped: Arc<AtomicBool>,
+    streams: Vec<String>,
 }
 
 impl Recorder {
-    /// Start recording into `args.record` (which must be new or empty).
-    pub fn start(args: &RecordArgs, dir: &Path, base: Sidecar) -> Result<Self> {
+    /// Start recording into `args.record` (which must be new or empty); `streams`: the
+    /// followed camera streams to record beside the model's view (none: only that).
+    pub fn start(args: &RecordArgs, dir: &Path, base: Sidecar, streams: Vec<String>) -> Result<Self> {
         if dir.exists()
             && std::fs::read_dir(dir).with_context(|| format!("--record {}", dir.display()))?.next().is_some()
         {
@@ -157,9 +208,18 @@ impl Recorder {
             sidecar: base,
             dropped: dropped.clone(),
             stopped: stopped.clone(),
+            streams: streams.iter().map(|c| Stream { camera: c.clone(), hw: None }).collect(),
+            kept: None,
+            image_hw: None,
         };
         let thread = std::thread::Builder::new().name("recorder".into()).spawn(move || t.run(rx))?;
-        Ok(Self { tx: Some(tx), thread: Some(thread), dropped, stopped })
+        Ok(Self { tx: Some(tx), thread: Some(thread), dropped, stopped, streams })
+    }
+
+    /// The camera streams recorded beside the model's view: an [`Observation`] holds their
+    /// frames in this order.
+    pub fn streams(&self) -> &[String] {
+        &self.streams
     }
 
     /// Whether records are still wanted (no bound reached): copy the frame only then.
@@ -211,6 +271,17 @@ struct Thread {
     sidecar: Sidecar,
     dropped: Arc<AtomicU64>,
     stopped: Arc<AtomicBool>,
+    streams: Vec<Stream>,
+    /// Which streams are columns, fixed when the dataset is created (at the first flush).
+    kept: Option<Vec<bool>>,
+    /// The model's view's (height, width), fixed by the first record.
+    image_hw: Option<(usize, usize)>,
+}
+
+struct Stream {
+    camera: String,
+    /// Its frames' (height, width), fixed by its first frame.
+    hw: Option<(usize, usize)>,
 }
 
 impl Thread {
@@ -237,32 +308,26 @@ impl Thread {
                     self.write_sidecar()?;
                 }
                 Some(Msg::Obs(obs)) if self.sidecar.stopped.is_none() => {
-                    let w = match &mut writer {
-                        Some(w) => w,
-                        None => writer.insert(self.create(&obs)?),
-                    };
-                    let shape = (obs.horizon, obs.action_dim, obs.proprio.len(), obs.experts.len());
-                    let want = (
-                        self.sidecar.horizon,
-                        self.sidecar.action_dim,
-                        self.sidecar.proprio_dim,
-                        self.sidecar.ddim_steps,
-                    );
-                    if shape != want {
-                        self.stop(format!(
-                            "checkpoint version {} has other shapes (horizon, action_dim, proprio_dim, DDIM steps) {shape:?} than the recording's {want:?}",
-                            obs.version
-                        ));
+                    if self.image_hw.is_none() {
+                        self.fix_shapes(&obs);
+                    }
+                    if let Some(why) = self.changed(&obs) {
+                        self.stop(why);
                     } else {
                         if episode.as_ref().is_some_and(|e| e.task != obs.instruction) {
-                            self.flush(w, &mut episode)?;
+                            self.flush(&mut writer, &mut episode)?;
                             since_flush = Instant::now();
                         }
                         let frame = frame(&obs)?;
                         if let FrameImage::Png(b) = &frame.image {
                             png_bytes += b.len() as u64;
                         }
-                        let index = w.episodes();
+                        png_bytes += frame.other_images.iter().flatten().map(|b| b.len() as u64).sum::<u64>();
+                        let index = writer.as_ref().map_or(0, Writer::episodes);
+                        if episode.is_none() {
+                            // An episode is held at most FLUSH_EVERY from its first row.
+                            since_flush = Instant::now();
+                        }
                         let e = episode.get_or_insert_with(|| Episode {
                             index,
                             task: obs.instruction.clone(),
@@ -280,14 +345,12 @@ impl Thread {
             }
             let full = episode.as_ref().is_some_and(|e| e.frames.len() >= EPISODE_ROWS);
             let stale = episode.is_some() && since_flush.elapsed() >= FLUSH_EVERY;
-            if let Some(w) = writer.as_mut().filter(|_| full || stale || self.sidecar.stopped.is_some()) {
-                self.flush(w, &mut episode)?;
+            if episode.is_some() && (full || stale || self.sidecar.stopped.is_some()) {
+                self.flush(&mut writer, &mut episode)?;
                 since_flush = Instant::now();
             }
         }
-        if let Some(w) = &mut writer {
-            self.flush(w, &mut episode)?;
-        }
+        self.flush(&mut writer, &mut episode)?;
         self.sidecar.dropped = self.dropped.load(Ordering::Relaxed);
         self.write_sidecar()?;
         Ok(self.sidecar.clone())
@@ -299,26 +362,114 @@ impl Thread {
         self.stopped.store(true, Ordering::Relaxed);
     }
 
-    /// The dataset, shaped by the first record.
-    fn create(&mut self, first: &Observation) -> Result<Writer> {
+    /// The recording's shapes, from its first record.
+    fn fix_shapes(&mut self, first: &Observation) {
         self.sidecar.horizon = first.horizon;
         self.sidecar.action_dim = first.action_dim;
         self.sidecar.proprio_dim = first.proprio.len();
         self.sidecar.ddim_steps = first.experts.len();
+        self.image_hw = Some((first.height, first.width));
+    }
+
+    /// Why `obs` cannot join the recording, if it cannot (a shape other than the first
+    /// record's, or a recorded stream's frame of another size than its first); a stream's
+    /// first frame before the dataset is created fixes its size here.
+    fn changed(&mut self, obs: &Observation) -> Option<String> {
+        let shape = (obs.horizon, obs.action_dim, obs.proprio.len(), obs.experts.len());
+        let want = (self.sidecar.horizon, self.sidecar.action_dim, self.sidecar.proprio_dim, self.sidecar.ddim_steps);
+        if shape != want {
+            return Some(format!(
+                "checkpoint version {} has other shapes (horizon, action_dim, proprio_dim, DDIM steps) {shape:?} than the recording's {want:?}",
+                obs.version
+            ));
+        }
+        let hw = (obs.height, obs.width);
+        if let Some(first) = self.image_hw.filter(|f| *f != hw) {
+            return Some(format!(
+                "the model's frames are now {} x {}, the recording's {} x {}",
+                hw.0, hw.1, first.0, first.1
+            ));
+        }
+        if obs.streams.len() != self.streams.len() {
+            return Some(format!(
+                "{} camera streams in a record, {} in the recording",
+                obs.streams.len(),
+                self.streams.len()
+            ));
+        }
+        for (i, (s, f)) in self.streams.iter_mut().zip(&obs.streams).enumerate() {
+            let Some(f) = f else { continue };
+            let hw = (f.height, f.width);
+            match s.hw {
+                None if self.kept.is_none() => s.hw = Some(hw),
+                Some(first) if first != hw && self.kept.as_ref().is_none_or(|k| k[i]) => {
+                    return Some(format!(
+                        "camera stream {} is now {} x {}, the recording's {} x {}",
+                        stream_name(&s.camera),
+                        hw.0,
+                        hw.1,
+                        first.0,
+                        first.1
+                    ));
+                }
+                _ => {}
+            }
+        }
+        None
+    }
+
+    /// The dataset, shaped by the records so far: the streams that have sent a frame are its
+    /// other cameras, those that have not are left out for good.
+    fn create(&mut self) -> Result<Writer> {
+        let (h, w) = self.image_hw.context("a recording is created after its first record")?;
+        let mut other_cameras = Vec::new();
+        let mut kept = Vec::new();
+        for s in &self.streams {
+            kept.push(s.hw.is_some());
+            match s.hw {
+                Some((height, width)) => {
+                    let feature = stream_feature(&s.camera);
+                    other_cameras.push(lmoe_data::OtherCamera { key: feature.clone(), image_hw: (height, width) });
+                    self.sidecar.streams.push(StreamColumn { camera: s.camera.clone(), feature, height, width });
+                }
+                None => self.sidecar.streams_left_out.push(format!(
+                    "camera stream {}: no frame before the first episode was written",
+                    stream_name(&s.camera)
+                )),
+            }
+        }
+        for why in &self.sidecar.streams_left_out {
+            tracing::warn!("recording without {why}");
+        }
+        let mut extras = extras(&self.sidecar);
+        if !other_cameras.is_empty() {
+            extras.push(ExtraFeature { name: STREAM_SEQUENCES.into(), kind: ExtraKind::I64, dim: other_cameras.len() });
+        }
         let shape = Dataset {
             fps: self.limits.fps,
             camera: CAMERA.into(),
-            image_hw: (first.height, first.width),
-            state_dim: first.proprio.len(),
-            action_dim: first.action_dim,
-            extras: extras(first),
+            image_hw: (h, w),
+            state_dim: self.sidecar.proprio_dim,
+            action_dim: self.sidecar.action_dim,
+            extras,
+            other_cameras,
             episodes: Vec::new(),
         };
+        self.kept = Some(kept);
         Ok(Writer::create(&self.dir, &shape, false)?)
     }
 
-    fn flush(&mut self, w: &mut Writer, episode: &mut Option<Episode>) -> Result<()> {
-        if let Some(e) = episode.take() {
+    /// Write the episode held, if any (creating the dataset for the first), and the sidecar.
+    fn flush(&mut self, writer: &mut Option<Writer>, episode: &mut Option<Episode>) -> Result<()> {
+        if let Some(mut e) = episode.take() {
+            let w = match writer {
+                Some(w) => w,
+                None => writer.insert(self.create()?),
+            };
+            let kept = self.kept.as_deref().unwrap_or(&[]);
+            for f in &mut e.frames {
+                keep_streams(f, kept);
+            }
             w.append(std::slice::from_ref(&e)).context("writing the recording")?;
         }
         self.sidecar.dropped = self.dropped.load(Ordering::Relaxed);
@@ -334,47 +485,87 @@ impl Thread {
     }
 }
 
-/// The extra features of a recording whose rows are shaped like `first`.
-fn extras(first: &Observation) -> Vec<ExtraFeature> {
+/// A stream's name in messages.
+fn stream_name(camera: &str) -> String {
+    if camera.is_empty() {
+        "the default stream".into()
+    } else {
+        format!("'{camera}'")
+    }
+}
+
+/// Drop a row's images and sequences of the streams that are not columns (a row of a
+/// recording with streams ends its extras with their sequences).
+fn keep_streams(f: &mut Frame, kept: &[bool]) {
+    if kept.is_empty() {
+        return;
+    }
+    let mut k = kept.iter();
+    f.other_images.retain(|_| k.next().copied().unwrap_or(false));
+    if f.other_images.is_empty() {
+        f.extra.pop();
+    } else if let Some(ExtraValue::I64(seq)) = f.extra.last_mut() {
+        let mut k = kept.iter();
+        seq.retain(|_| k.next().copied().unwrap_or(false));
+    }
+}
+
+/// The extra features of a recording of these shapes (the streams' sequences apart).
+fn extras(s: &Sidecar) -> Vec<ExtraFeature> {
     let f = |name: &str, kind, dim| ExtraFeature { name: name.into(), kind, dim };
     vec![
-        f(CHUNK, ExtraKind::F32, first.horizon * first.action_dim),
+        f(CHUNK, ExtraKind::F32, s.horizon * s.action_dim),
         f(NOISE_SEED, ExtraKind::I64, 1),
         f(VERSION, ExtraKind::I64, 1),
         f(HASH, ExtraKind::I64, 1),
         f(REQUEST_ID, ExtraKind::I64, 1),
         f(FRAME_SEQUENCE, ExtraKind::I64, 1),
         f(STAMPS, ExtraKind::I64, 9),
-        f(EXPERTS, ExtraKind::I64, first.experts.len()),
+        f(EXPERTS, ExtraKind::I64, s.ddim_steps),
     ]
 }
 
 /// A record as a dataset row (the PNG encoded here, on the recorder's thread).
 fn frame(o: &Observation) -> Result<Frame> {
+    let bits = |v: u64| ExtraValue::I64(vec![v as i64]);
+    let other_images = o
+        .streams
+        .iter()
+        .map(|s| s.as_ref().map(|s| encode(&s.rgb, s.width, s.height)).transpose())
+        .collect::<Result<Vec<_>>>()?;
+    let mut extra = vec![
+        ExtraValue::F32(o.actions.clone()),
+        bits(o.noise_seed),
+        bits(o.version),
+        bits(o.hash),
+        bits(o.request_id),
+        bits(o.frame_sequence),
+        ExtraValue::I64(o.stamps.iter().map(|&v| v as i64).collect()),
+        ExtraValue::I64(o.experts.iter().map(|&v| v as i64).collect()),
+    ];
+    if !o.streams.is_empty() {
+        extra.push(ExtraValue::I64(o.streams.iter().map(|s| s.as_ref().map_or(0, |s| s.sequence as i64)).collect()));
+    }
+    Ok(Frame {
+        state: o.proprio.clone(),
+        action: o.actions[..o.action_dim].to_vec(),
+        image: FrameImage::Png(encode(&o.rgb, o.width, o.height)?),
+        extra,
+        other_images,
+    })
+}
+
+/// Packed RGB8 as PNG (fast compression: the recorder must keep up with the server).
+fn encode(rgb: &[u8], width: usize, height: usize) -> Result<Vec<u8>> {
     let mut png = Vec::new();
     let enc = image::codecs::png::PngEncoder::new_with_quality(
         &mut png,
         image::codecs::png::CompressionType::Fast,
         image::codecs::png::FilterType::Adaptive,
     );
-    image::ImageEncoder::write_image(enc, &o.rgb, o.width as u32, o.height as u32, image::ExtendedColorType::Rgb8)
+    image::ImageEncoder::write_image(enc, rgb, width as u32, height as u32, image::ExtendedColorType::Rgb8)
         .context("encoding a recorded frame")?;
-    let bits = |v: u64| ExtraValue::I64(vec![v as i64]);
-    Ok(Frame {
-        state: o.proprio.clone(),
-        action: o.actions[..o.action_dim].to_vec(),
-        image: FrameImage::Png(png),
-        extra: vec![
-            ExtraValue::F32(o.actions.clone()),
-            bits(o.noise_seed),
-            bits(o.version),
-            bits(o.hash),
-            bits(o.request_id),
-            bits(o.frame_sequence),
-            ExtraValue::I64(o.stamps.iter().map(|&v| v as i64).collect()),
-            ExtraValue::I64(o.experts.iter().map(|&v| v as i64).collect()),
-        ],
-    })
+    Ok(png)
 }
 
 /// Read a recording's sidecar.
