@@ -181,6 +181,54 @@ fn c_robot_with_rtc_gets_its_sent_rows_held() {
     assert_eq!(rows.last().unwrap()["inpainted"].as_u64(), Some(held.len() as u64));
 }
 
+/// The C robot with `--forecast` against a server slowed to several ticks a chunk: each
+/// request after the first carries, as its proprio, the queued row its arm reaches just
+/// before the answer lands (the lead: the last round trip); the chunk is the one `lmoe infer`
+/// computes from that proprio, and it starts at row d - lead (or waits, when early).
+#[test]
+fn c_robot_with_forecast_asks_from_where_the_arm_will_be() {
+    let tmp = TempDir::new("c-forecast");
+    let logs = tmp.path();
+    let ns = unique_namespace("cforecast");
+    let _server = tiny_server(&ns, &["--max-frame-age", "60000ms", "--test-step-delay", "30ms"], logs);
+    let (raw, w, h) = raw_frame(logs);
+    let (w, h) = (w.to_string(), h.to_string());
+    let cam_args = ["--namespace", &ns, "--raw", raw.to_str().unwrap(), "--width", &w, "--height", &h, "--fps", "20"];
+    let _camera = c_program("camera", "camera", &cam_args, logs);
+    let args = ["--namespace", &ns, "--instruction", INSTRUCTION, "--proprio", PROPRIO, "--period-ms", "30"];
+    let fc = ["--chunks", "6", "--forecast", "--seed", "70", "--request-at", "4"];
+    let mut robot = c_program("robot", "robot", &[&args[..], &fc[..]].concat(), logs);
+    wait_exit(&mut robot, Duration::from_secs(120), logs);
+    let rows = lines(logs, "robot");
+    let ok: Vec<_> = rows.iter().filter(|r| r["status"] == "ok").collect();
+    assert_eq!(ok.len(), 6, "{rows:?}");
+    let png = fixture("tiny").join("frame.png");
+    let row_of = |r: &serde_json::Value| r.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect::<Vec<_>>();
+    for (k, r) in ok.iter().enumerate() {
+        let (d, lead) = (r["d"].as_i64().unwrap(), r["lead"].as_i64().unwrap());
+        assert_eq!(r["start_row"].as_i64().unwrap(), (d - lead).max(0), "{r}");
+        assert_eq!(r["waits"].as_i64().unwrap(), (lead - d).max(0), "{r}");
+        let proprio = row_of(&r["proprio"]);
+        let text = proprio.iter().map(|v| format!("{v}")).collect::<Vec<_>>().join(",");
+        let j = infer_tiny(None, &png, INSTRUCTION, &text, r["seed"].as_u64().unwrap());
+        let diff = actions_diff(&r["actions"], &j["actions"]);
+        assert!(diff < 1e-5, "chunk {k}: not the chunk of the proprio sent ({diff})");
+        if k == 0 {
+            assert_eq!(lead, 0, "nothing is queued before the first chunk: {r}");
+            continue;
+        }
+        // The lead is the previous round trip, and the proprio a row of the previous chunk.
+        assert_eq!(lead, ok[k - 1]["d"].as_i64().unwrap(), "{r}");
+        if lead > 0 {
+            let prev: Vec<Vec<f64>> = ok[k - 1]["actions"].as_array().unwrap().iter().map(row_of).collect();
+            let close = |a: &[f64]| a.iter().zip(&proprio).all(|(x, y)| (x - y).abs() < 1e-6);
+            assert!(prev.iter().any(|p| close(p)), "chunk {k}: the proprio sent is no queued row: {r}");
+        }
+    }
+    assert!(ok.iter().skip(1).any(|r| r["lead"].as_i64().unwrap() >= 2), "the server is slow enough: {ok:?}");
+    assert_eq!(rows.last().unwrap()["errors"], 0);
+}
+
 fn alive(p: &mut Proc) -> bool {
     matches!(p.child.try_wait(), Ok(None))
 }

@@ -3,7 +3,7 @@
  * ticks that passed during inference.
  *
  *   robot --namespace NS --instruction TEXT [--proprio a,b,...] [--period-ms P]
- *         [--chunks N] [--seed S] [--deadline-ms D] [--request-at R] [--rtc]
+ *         [--chunks N] [--seed S] [--deadline-ms D] [--request-at R] [--rtc | --forecast]
  *
  * Alignment (the real-time issue's rule): a chunk's row 0 belongs to the tick at which its
  * request was sent. The loop counts the ticks actually consumed until the chunk arrives
@@ -15,6 +15,15 @@
  * (row 0 is this tick's) and the last chunk's d as the delay; the server holds that many
  * rows of the new chunk to them, so the arm runs the same rows whichever chunk it is on.
  * Each OK line then says what was held and how far the held rows are from those sent.
+ *
+ * --forecast: ask for each chunk from where the arm will be when the chunk lands. The arm
+ * here is a position-controlled one that reaches each commanded row within the tick (its
+ * state is the last row executed; --proprio before the first), so when proprio and action
+ * have the same size the forecast is the last queued row that runs before the answer: the
+ * lead is the last round trip in ticks. The new chunk's row 0 is meant for the landing tick
+ * (request tick + lead): an answer that comes early waits while the queue runs on, a late
+ * one starts at row d - lead. Each OK line then says the lead, the row it started at and
+ * the proprio sent.
  *
  * Every answer is one JSON line on stdout: OK chunks with all their rows (so a test can
  * compare them with `lmoe infer`), refusals with the server's status, and transport errors
@@ -58,9 +67,10 @@ int main(int argc, char **argv) {
   double period_ms = 20.0;
   long want_chunks = 0, request_at = -1;
   uint64_t seed = 0, deadline_ms = 2000;
-  int has_seed = 0, rtc = 0;
+  int has_seed = 0, rtc = 0, forecast = 0;
   for (int i = 1; i < argc; i += 2) {
     if (!strcmp(argv[i], "--rtc")) { rtc = 1; i--; continue; }
+    if (!strcmp(argv[i], "--forecast")) { forecast = 1; i--; continue; }
     if (i + 1 >= argc) { fprintf(stderr, "robot: %s needs a value\n", argv[i]); return 2; }
     if (!strcmp(argv[i], "--namespace")) ns = argv[i + 1];
     else if (!strcmp(argv[i], "--instruction")) instruction = argv[i + 1];
@@ -73,6 +83,7 @@ int main(int argc, char **argv) {
     else if (!strcmp(argv[i], "--request-at")) request_at = atol(argv[i + 1]);
     else { fprintf(stderr, "robot: unknown option %s\n", argv[i]); return 2; }
   }
+  if (rtc && forecast) { fprintf(stderr, "robot: --rtc and --forecast are two ways to ask; choose one\n"); return 2; }
   signal(SIGINT, on_signal);
   signal(SIGTERM, on_signal);
 
@@ -111,6 +122,11 @@ int main(int argc, char **argv) {
 
   static lmoe_chunk chunk, live; /* 4 KB of actions each: not on the stack */
   static float sent_prefix[LMOE_MAX_ACTIONS]; /* the prefix of the outstanding RTC request */
+  static lmoe_chunk next;                     /* --forecast: an answer waiting for its tick */
+  float arm[LMOE_MAX_PROPRIO], sent_proprio[LMOE_MAX_PROPRIO];
+  long lead = 0, sent_lead = 0, next_at = -1; /* --forecast: ticks ahead; next's start tick */
+  memcpy(arm, proprio, sizeof arm);
+  memcpy(sent_proprio, proprio, sizeof sent_proprio);
   lmoe_rtc_info held;
   long last_d = 0, inpainted = 0;
   long tick = 0, request_tick = -1, row = 0, rows = 0, ok = 0, dropped = 0, refused = 0, errors = 0;
@@ -129,7 +145,7 @@ int main(int argc, char **argv) {
                lmoe_status_name(chunk.status));
         print_text(chunk.error);
         printf("\"}\n");
-      } else if (d >= (long)chunk.horizon) {
+      } else if (d - (forecast ? sent_lead : 0) >= (long)chunk.horizon) {
         dropped++;
         printf("{\"request_id\":%llu,\"status\":\"dropped\",\"d\":%ld}\n", (unsigned long long)chunk.request_id, d);
       } else {
@@ -149,9 +165,24 @@ int main(int argc, char **argv) {
         } else {
           printf("{");
         }
-        live = chunk;
-        row = d;
-        rows = chunk.horizon;
+        long start_row = d;
+        if (forecast) {
+          /* Row 0 is for tick request + lead: late by d - lead, or early and waiting. */
+          start_row = d > sent_lead ? d - sent_lead : 0;
+          printf("\"lead\":%ld,\"start_row\":%ld,\"waits\":%ld,\"proprio\":[", sent_lead, start_row,
+                 d < sent_lead ? sent_lead - d : 0);
+          for (size_t j = 0; j < proprio_len; j++) printf(j ? ",%.9g" : "%.9g", sent_proprio[j]);
+          printf("],");
+        }
+        if (forecast && d < sent_lead) {
+          next = chunk;
+          next_at = tick + (sent_lead - d);
+        } else {
+          live = chunk;
+          row = start_row;
+          rows = chunk.horizon;
+          next_at = -1;
+        }
         last_d = d;
         printf("\"request_id\":%llu,\"status\":\"ok\",\"seed\":%llu,\"frame_sequence\":%llu,\"camera\":\"%s\","
                "\"action_period_ns\":%llu,\"checkpoint_version\":%llu,\"d\":%ld,\"latency_us\":%llu,\"actions\":[",
@@ -175,10 +206,20 @@ int main(int argc, char **argv) {
       print_error("poll", c);
     }
     /* Ask for the next chunk early enough. */
-    if (request_tick < 0 && rows - row <= request_at && tick >= next_try) {
+    if (request_tick < 0 && next_at < 0 && rows - row <= request_at && tick >= next_try) {
       req.has_noise_seed = (uint32_t)has_seed;
       req.action_period_ns = period;
       req.noise_seed = seed + n_sent;
+      if (forecast) {
+        /* The arm after the queued rows that run before the answer (the last round trip). */
+        lead = last_d;
+        memcpy(sent_proprio, arm, sizeof sent_proprio);
+        long ahead = rows - row < lead ? rows - row : lead;
+        if (ahead > 0 && (size_t)live.action_dim == proprio_len)
+          memcpy(sent_proprio, &live.actions[(row + ahead - 1) * live.action_dim], proprio_len * sizeof(float));
+        req.proprio = sent_proprio;
+        sent_lead = lead;
+      }
       if (rtc && row < rows) {
         lmoe_rtc pre;
         memset(&pre, 0, sizeof pre);
@@ -201,10 +242,18 @@ int main(int argc, char **argv) {
         next_try = tick + (long)(100.0 / period_ms) + 1; /* back off ~100 ms */
       }
     }
-    /* Execute this tick's row (a real driver sends it to the arm here). */
+    /* An early answer's tick has come: switch to its row 0. */
+    if (next_at >= 0 && tick >= next_at) {
+      live = next;
+      row = 0;
+      rows = next.horizon;
+      next_at = -1;
+    }
+    /* Execute this tick's row (a real driver sends it to the arm here; this arm reaches it). */
     if (row < rows) {
       executed++;
-      (void)live.actions[row * live.action_dim];
+      if ((size_t)live.action_dim == proprio_len)
+        memcpy(arm, &live.actions[row * live.action_dim], proprio_len * sizeof(float));
       row++;
     } else {
       idle_ticks++;
