@@ -149,27 +149,32 @@ fn c_bad_input_gets_error_codes_never_a_crash() {
     }
 }
 
-/// The C robot with `--rtc` against a server slowed to several ticks a chunk: every chunk
-/// after the first holds `d` rows (the last chunk's), equal to the rows it sent.
-#[test]
-fn c_robot_with_rtc_gets_its_sent_rows_held() {
-    let tmp = TempDir::new("c-rtc");
+/// The C robot's lines with `extra` arguments at 30 ms ticks, against a tiny server slowed
+/// to 30 ms a step and fed by the C camera. Ticks of 30 ms against 40 ms and more a chunk: d
+/// is 2 or more, and a chunk is dropped only past 8 ticks (240 ms), which a loaded CI
+/// machine (70 ms seen) stays well under.
+fn slowed_c_robot(tmp: &TempDir, tag: &str, extra: &[&str]) -> Vec<serde_json::Value> {
     let logs = tmp.path();
-    let ns = unique_namespace("crtc");
+    let ns = unique_namespace(tag);
     let _server = tiny_server(&ns, &["--max-frame-age", "60000ms", "--test-step-delay", "30ms"], logs);
     let (raw, w, h) = raw_frame(logs);
     let (w, h) = (w.to_string(), h.to_string());
     let cam_args = ["--namespace", &ns, "--raw", raw.to_str().unwrap(), "--width", &w, "--height", &h, "--fps", "20"];
     let _camera = c_program("camera", "camera", &cam_args, logs);
-    // Ticks of 30 ms against 40 ms and more a chunk: d is 2 or more, and a chunk is dropped
-    // only past 8 ticks (240 ms), which a loaded CI machine (70 ms seen) stays well under.
     let args = ["--namespace", &ns, "--instruction", INSTRUCTION, "--proprio", PROPRIO, "--period-ms", "30"];
+    let mut robot = c_program("robot", "robot", &[&args[..], extra].concat(), logs);
+    wait_exit(&mut robot, Duration::from_secs(120), logs);
+    lines(logs, "robot")
+}
+
+/// The C robot with `--rtc` against a server slowed to several ticks a chunk: every chunk
+/// after the first holds `d` rows (the last chunk's), equal to the rows it sent.
+#[test]
+fn c_robot_with_rtc_gets_its_sent_rows_held() {
+    let tmp = TempDir::new("c-rtc");
     // --request-at 7: ask again as soon as a chunk lands, so the prefix is never used up
     // before the answer.
-    let rtc = ["--chunks", "8", "--rtc", "--request-at", "7"];
-    let mut robot = c_program("robot", "robot", &[&args[..], &rtc[..]].concat(), logs);
-    wait_exit(&mut robot, Duration::from_secs(120), logs);
-    let rows = lines(logs, "robot");
+    let rows = slowed_c_robot(&tmp, "crtc", &["--chunks", "8", "--rtc", "--request-at", "7"]);
     let ok: Vec<_> = rows.iter().filter(|r| r["status"] == "ok").collect();
     assert_eq!(ok.len(), 8, "{rows:?}");
     let held: Vec<_> = ok.iter().filter(|r| r["rtc_delay"].as_u64().is_some_and(|d| d > 0)).collect();
@@ -188,18 +193,7 @@ fn c_robot_with_rtc_gets_its_sent_rows_held() {
 #[test]
 fn c_robot_with_forecast_asks_from_where_the_arm_will_be() {
     let tmp = TempDir::new("c-forecast");
-    let logs = tmp.path();
-    let ns = unique_namespace("cforecast");
-    let _server = tiny_server(&ns, &["--max-frame-age", "60000ms", "--test-step-delay", "30ms"], logs);
-    let (raw, w, h) = raw_frame(logs);
-    let (w, h) = (w.to_string(), h.to_string());
-    let cam_args = ["--namespace", &ns, "--raw", raw.to_str().unwrap(), "--width", &w, "--height", &h, "--fps", "20"];
-    let _camera = c_program("camera", "camera", &cam_args, logs);
-    let args = ["--namespace", &ns, "--instruction", INSTRUCTION, "--proprio", PROPRIO, "--period-ms", "30"];
-    let fc = ["--chunks", "6", "--forecast", "--seed", "70", "--request-at", "4"];
-    let mut robot = c_program("robot", "robot", &[&args[..], &fc[..]].concat(), logs);
-    wait_exit(&mut robot, Duration::from_secs(120), logs);
-    let rows = lines(logs, "robot");
+    let rows = slowed_c_robot(&tmp, "cforecast", &["--chunks", "6", "--forecast", "--seed", "70", "--request-at", "4"]);
     let ok: Vec<_> = rows.iter().filter(|r| r["status"] == "ok").collect();
     assert_eq!(ok.len(), 6, "{rows:?}");
     let png = fixture("tiny").join("frame.png");

@@ -196,18 +196,13 @@ impl Writer {
                         s.action_dim
                     )));
                 }
-                let (h, w) = s.image_hw;
                 match &f.image {
                     FrameImage::Video { file, .. } => {
                         return Err(DataError::file(file, "the writer takes PNG frames; decode video frames first"));
                     }
-                    FrameImage::Png(b) => match crate::png_size(b) {
-                        Some(wh) if wh == (w, h) => {}
-                        Some((fw, fh)) => {
-                            return Err(here(format!("frame {i}: the image is {fh} x {fw}, the dataset's {h} x {w}")))
-                        }
-                        None => return Err(here(format!("frame {i}: the image is not PNG bytes"))),
-                    },
+                    FrameImage::Png(b) => {
+                        png_of_size(b, s.image_hw).map_err(|e| here(format!("frame {i}: the image {e}")))?
+                    }
                 }
                 if f.other_images.len() != s.other_cameras.len() {
                     return Err(here(format!(
@@ -217,14 +212,8 @@ impl Writer {
                     )));
                 }
                 for (c, png) in s.other_cameras.iter().zip(&f.other_images) {
-                    let Some(png) = png else { continue };
-                    let (h, w) = c.image_hw;
-                    match crate::png_size(png) {
-                        Some(wh) if wh == (w, h) => {}
-                        Some((fw, fh)) => {
-                            return Err(here(format!("frame {i}: '{}' is {fh} x {fw}, the dataset's {h} x {w}", c.key)))
-                        }
-                        None => return Err(here(format!("frame {i}: '{}' is not PNG bytes", c.key))),
+                    if let Some(png) = png {
+                        png_of_size(png, c.image_hw).map_err(|e| here(format!("frame {i}: '{}' {e}", c.key)))?;
                     }
                 }
                 if f.extra.len() != s.extras.len() {
@@ -315,6 +304,15 @@ impl Writer {
         )?;
         write_json(&self.root.join("meta/stats.json"), &st)?;
         write_json(&self.root.join("meta/info.json"), &info)
+    }
+}
+
+/// Whether `png` is PNG bytes of `(height, width)`; else what it is.
+fn png_of_size(png: &[u8], (h, w): (usize, usize)) -> std::result::Result<(), String> {
+    match crate::png_size(png) {
+        Some(wh) if wh == (w, h) => Ok(()),
+        Some((fw, fh)) => Err(format!("is {fh} x {fw}, the dataset's {h} x {w}")),
+        None => Err("is not PNG bytes".into()),
     }
 }
 
