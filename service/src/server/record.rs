@@ -65,7 +65,8 @@ pub fn stream_feature(camera: &str) -> String {
 /// Rows per episode at most, and the longest time an episode stays in memory.
 const EPISODE_ROWS: usize = 200;
 const FLUSH_EVERY: Duration = Duration::from_secs(5);
-/// Records waiting for the encoder before new ones are dropped (about 1 MB each).
+/// Records waiting for the encoder before new ones are dropped (about 1 MB each at 640 x 480,
+/// once more for each recorded camera stream).
 const QUEUE: usize = 32;
 
 #[derive(Args, Debug, Clone)]
