@@ -575,3 +575,136 @@ pub fn read_sidecar(dir: &Path) -> Result<Sidecar> {
     let text = std::fs::read_to_string(&p).with_context(|| format!("{}: not an lmoe recording", p.display()))?;
     serde_json::from_str(&text).with_context(|| format!("{}", p.display()))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn base() -> Sidecar {
+        Sidecar {
+            namespace: "test".into(),
+            backbone: "tiny".into(),
+            backbone_precision: "f32".into(),
+            device: "cpu".into(),
+            checkpoints: Vec::new(),
+            rows: 0,
+            dropped: 0,
+            stopped: None,
+            horizon: 0,
+            action_dim: 0,
+            proprio_dim: 0,
+            ddim_steps: 0,
+            streams: Vec::new(),
+            streams_left_out: Vec::new(),
+        }
+    }
+
+    fn stream(w: usize, h: usize, sequence: u64) -> Option<StreamFrame> {
+        Some(StreamFrame { rgb: vec![sequence as u8; w * h * 3], width: w, height: h, sequence })
+    }
+
+    fn obs(id: u64, task: &str, streams: Vec<Option<StreamFrame>>) -> Observation {
+        Observation {
+            rgb: vec![7; 8 * 6 * 3],
+            width: 8,
+            height: 6,
+            proprio: vec![0.5; 3],
+            instruction: task.into(),
+            noise_seed: id,
+            streams,
+            actions: vec![0.25; 4 * 3],
+            horizon: 4,
+            action_dim: 3,
+            experts: vec![1, 2],
+            version: 1,
+            hash: 9,
+            request_id: id,
+            frame_sequence: id,
+            stamps: [0; 9],
+        }
+    }
+
+    fn args(dir: &Path) -> RecordArgs {
+        RecordArgs {
+            record: Some(dir.to_path_buf()),
+            record_max_mib: 1024,
+            record_duration: Duration::ZERO,
+            record_fps: 10.0,
+        }
+    }
+
+    fn tmp(tag: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("lmoe-record-{tag}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        d
+    }
+
+    /// Records handed over in order, and every one of them kept (blocking, unlike the
+    /// server's try_send, so a slow test machine drops nothing).
+    fn record_all(r: &Recorder, records: Vec<Observation>) {
+        for o in records {
+            r.tx.as_ref().unwrap().send(Msg::Obs(Box::new(o))).unwrap();
+        }
+    }
+
+    #[test]
+    fn a_stream_is_a_column_once_it_sends_a_frame_and_null_before() {
+        let dir = tmp("streams");
+        let r = Recorder::start(&args(&dir), &dir, base(), vec!["".into(), "wrist".into()]).unwrap();
+        assert_eq!(r.streams(), ["", "wrist"]);
+        record_all(
+            &r,
+            vec![
+                obs(1, "a", vec![stream(8, 6, 3), None]),
+                obs(2, "a", vec![stream(8, 6, 4), stream(4, 2, 11)]),
+                obs(3, "a", vec![stream(8, 6, 5), stream(4, 2, 12)]),
+            ],
+        );
+        let sc = r.finish().unwrap();
+        assert_eq!((sc.rows, sc.stopped.as_deref(), sc.streams_left_out.len()), (3, None, 0));
+        let cols: Vec<_> = sc.streams.iter().map(|s| (s.feature.as_str(), s.height, s.width)).collect();
+        assert_eq!(cols, [("observation.images.frames", 6, 8), ("observation.images.frames.wrist", 2, 4)]);
+        let keys = ["frames", "frames.wrist"];
+        let ds = lmoe_data::read_cameras(&dir, Some("camera"), &[REQUEST_ID, STREAM_SEQUENCES], &keys).unwrap();
+        let f = &ds.episodes[0].frames;
+        assert_eq!(f[0].other_images[1], None, "no wrist frame yet");
+        assert!(f[1].other_images.iter().all(Option::is_some));
+        let seqs: Vec<_> = f.iter().map(|f| f.extra[1].clone()).collect();
+        assert_eq!(seqs, [ExtraValue::I64(vec![3, 0]), ExtraValue::I64(vec![4, 11]), ExtraValue::I64(vec![5, 12])]);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn a_stream_silent_until_the_dataset_exists_is_left_out_and_a_resized_one_stops_it() {
+        let dir = tmp("left-out");
+        let r = Recorder::start(&args(&dir), &dir, base(), vec!["".into(), "wrist".into()]).unwrap();
+        record_all(
+            &r,
+            vec![
+                obs(1, "a", vec![stream(8, 6, 3), None]),
+                // A new instruction writes the first episode: the dataset exists without the wrist.
+                obs(2, "b", vec![stream(8, 6, 4), None]),
+                obs(3, "b", vec![stream(8, 6, 5), stream(4, 2, 12)]),
+                // The default stream at another size: the recording stops here.
+                obs(4, "b", vec![stream(16, 12, 6), stream(4, 2, 13)]),
+                obs(5, "b", vec![stream(8, 6, 7), stream(4, 2, 14)]),
+            ],
+        );
+        let sc = r.finish().unwrap();
+        assert_eq!(sc.rows, 3, "{sc:?}");
+        assert_eq!(sc.streams.iter().map(|s| s.camera.as_str()).collect::<Vec<_>>(), [""]);
+        assert_eq!(sc.streams_left_out, ["camera stream 'wrist': no frame before the first episode was written"]);
+        assert_eq!(
+            sc.stopped.as_deref(),
+            Some("camera stream the default stream is now 12 x 16, the recording's 6 x 8")
+        );
+        let ds = lmoe_data::read_cameras(&dir, Some("camera"), &[STREAM_SEQUENCES], &["frames"]).unwrap();
+        assert_eq!(ds.frames(), 3);
+        let seqs: Vec<_> = ds.episodes.iter().flat_map(|e| &e.frames).map(|f| f.extra[0].clone()).collect();
+        assert_eq!(seqs, [ExtraValue::I64(vec![3]), ExtraValue::I64(vec![4]), ExtraValue::I64(vec![5])]);
+        assert!(ds.episodes.iter().flat_map(|e| &e.frames).all(|f| f.other_images.len() == 1));
+        let e = lmoe_data::read_cameras(&dir, Some("camera"), &[], &["frames.wrist"]).unwrap_err().to_string();
+        assert!(e.contains("no camera feature"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}
