@@ -191,7 +191,8 @@ typedef struct ActionChunk {
  * server places row 0 at the chunk's row `offset` (the ticks between the frame's capture and
  * prefix_start_ns, by request.action_period_ns), holds the next `delay` rows to the prefix, blends
  * the rest of the overlap (at most horizon - execution_horizon rows; 0: no blended rows,
- * the overlap is the delay's rows) and leaves later rows free. delay > prefix_rows is BAD_REQUEST. */
+ * the overlap is the delay's rows) and leaves later rows free. delay > prefix_rows, or a
+ * non-finite value in any of the prefix's rows, is BAD_REQUEST. */
 
 /* iceoryx2 type name "lmoe::ActRequestRtc" */
 typedef struct ActRequestRtc {

@@ -375,7 +375,7 @@ pub struct ActRequestRtc {
     pub prefix_rows: u32,
     /// Values per prefix row (the checkpoint's action dimension).
     pub prefix_dim: u32,
-    /// `prefix_rows` rows of `prefix_dim` values, row-major, in robot units.
+    /// `prefix_rows` rows of `prefix_dim` values, row-major, in robot units; all finite.
     pub prefix: [f32; MAX_ACTIONS],
 }
 
