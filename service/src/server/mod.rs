@@ -266,22 +266,12 @@ pub fn run(a: Serve, stop: Arc<AtomicBool>) -> Result<()> {
     // A recording directory in use is refused before anything is loaded or created.
     let recorder = match &a.record.record {
         Some(dir) => {
-            let base = record::Sidecar {
-                namespace: a.ns.namespace.clone(),
-                backbone: a.model.backbone.clone(),
-                backbone_precision: a.model.backbone_precision.name().into(),
-                device: a.model.device.clone(),
-                checkpoints: Vec::new(),
-                rows: 0,
-                dropped: 0,
-                stopped: None,
-                horizon: 0,
-                action_dim: 0,
-                proprio_dim: 0,
-                ddim_steps: 0,
-                streams: Vec::new(),
-                streams_left_out: Vec::new(),
-            };
+            let base = record::Sidecar::new(
+                &a.ns.namespace,
+                &a.model.backbone,
+                a.model.backbone_precision.name(),
+                &a.model.device,
+            );
             // With named cameras, every followed stream is recorded beside the model's view.
             let streams = match a.cameras.is_empty() {
                 true => Vec::new(),

@@ -156,6 +156,28 @@ pub struct Sidecar {
     pub streams_left_out: Vec<String>,
 }
 
+impl Sidecar {
+    /// The sidecar of a recording not yet started: what the server is, nothing recorded.
+    pub fn new(namespace: &str, backbone: &str, backbone_precision: &str, device: &str) -> Self {
+        Self {
+            namespace: namespace.into(),
+            backbone: backbone.into(),
+            backbone_precision: backbone_precision.into(),
+            device: device.into(),
+            checkpoints: Vec::new(),
+            rows: 0,
+            dropped: 0,
+            stopped: None,
+            horizon: 0,
+            action_dim: 0,
+            proprio_dim: 0,
+            ddim_steps: 0,
+            streams: Vec::new(),
+            streams_left_out: Vec::new(),
+        }
+    }
+}
+
 /// A recorded camera stream.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct StreamColumn {
@@ -581,22 +603,7 @@ mod tests {
     use super::*;
 
     fn base() -> Sidecar {
-        Sidecar {
-            namespace: "test".into(),
-            backbone: "tiny".into(),
-            backbone_precision: "f32".into(),
-            device: "cpu".into(),
-            checkpoints: Vec::new(),
-            rows: 0,
-            dropped: 0,
-            stopped: None,
-            horizon: 0,
-            action_dim: 0,
-            proprio_dim: 0,
-            ddim_steps: 0,
-            streams: Vec::new(),
-            streams_left_out: Vec::new(),
-        }
+        Sidecar::new("test", "tiny", "f32", "cpu")
     }
 
     fn stream(w: usize, h: usize, sequence: u64) -> Option<StreamFrame> {
