@@ -223,6 +223,27 @@ fn c_robot_with_forecast_asks_from_where_the_arm_will_be() {
     assert_eq!(rows.last().unwrap()["errors"], 0);
 }
 
+/// The last lines a C program printed (its statuses without the actions) and its stderr,
+/// for a failure message.
+fn tail(logs: &Path, name: &str) -> String {
+    let rows: Vec<String> = lines(logs, name)
+        .iter()
+        .rev()
+        .take(8)
+        .map(|r| {
+            let mut r = r.clone();
+            if let Some(o) = r.as_object_mut() {
+                o.remove("actions");
+            }
+            r.to_string()
+        })
+        .collect();
+    let err = std::fs::read_to_string(logs.join(format!("{name}.err"))).unwrap_or_default();
+    let server = std::fs::read_to_string(logs.join("server.err")).unwrap_or_default();
+    let server: Vec<&str> = server.lines().rev().take(5).collect();
+    format!("last rows (newest first) {rows:?}; stderr {err:?}; server stderr (newest first) {server:?}")
+}
+
 fn alive(p: &mut Proc) -> bool {
     matches!(p.child.try_wait(), Ok(None))
 }
@@ -235,14 +256,24 @@ fn c_robot_killed_mid_request_and_server_killed_under_a_c_robot() {
     let mut server = tiny_server(&ns, &["--max-frame-age", "300ms"], logs);
     let cam_args = ["--namespace", &ns, "--width", "320", "--height", "240", "--fps", "30"];
     let mut camera = c_program("camera", "camera", &cam_args, logs);
-    // --request-at 100: a request is always outstanding, so a kill lands mid-request.
-    let robot_args = ["--namespace", &ns, "--period-ms", "5", "--request-at", "100", "--deadline-ms", "1500"];
+    // --request-at 100: a request is always outstanding, so a kill lands mid-request. A chunk
+    // counts as answered whether the robot ran it ("ok") or found it later than its horizon
+    // ("dropped"): both are the server's answers, and how late one lands depends on the host
+    // (a loaded 2-core CI host answers the tiny model in 60-90 ms, more than 5 ms ticks cover).
+    let robot_args = ["--namespace", &ns, "--period-ms", "20", "--request-at", "100", "--deadline-ms", "1500"];
+    let answered = |logs: &Path, name: &str| {
+        lines(logs, name).iter().filter(|r| r["status"] == "ok" || r["status"] == "dropped").count()
+    };
 
     // A C robot killed mid-request: the server keeps serving the next one.
     let mut doomed = c_program("doomed", "robot", &robot_args, logs);
     let end = Instant::now() + Duration::from_secs(60);
-    while lines(logs, "doomed").iter().filter(|r| r["status"] == "ok").count() < 3 {
-        assert!(Instant::now() < end && alive(&mut doomed), "the first C robot got no chunks");
+    while answered(logs, "doomed") < 3 {
+        assert!(
+            Instant::now() < end && alive(&mut doomed),
+            "the first C robot got no answers: {}",
+            tail(logs, "doomed")
+        );
         std::thread::sleep(Duration::from_millis(50));
     }
     doomed.signal(libc::SIGKILL);
@@ -251,9 +282,13 @@ fn c_robot_killed_mid_request_and_server_killed_under_a_c_robot() {
     let ok_before = wait_for_server(&ns, Duration::from_secs(10)).counters.responses_ok;
 
     let mut robot = c_program("robot", "robot", &robot_args, logs);
-    let oks = |logs: &Path| lines(logs, "robot").iter().filter(|r| r["status"] == "ok").count();
-    while oks(logs) < 3 {
-        assert!(Instant::now() < end && alive(&mut robot), "a new C robot got no chunks after the kill");
+    let robot_answers = |logs: &Path| answered(logs, "robot");
+    while robot_answers(logs) < 3 {
+        assert!(
+            Instant::now() < end && alive(&mut robot),
+            "a new C robot got no answers after the kill: {}",
+            tail(logs, "robot")
+        );
         std::thread::sleep(Duration::from_millis(50));
     }
     assert!(wait_for_server(&ns, Duration::from_secs(10)).counters.responses_ok > ok_before);
@@ -264,11 +299,15 @@ fn c_robot_killed_mid_request_and_server_killed_under_a_c_robot() {
     server.wait_timeout(Duration::from_secs(5)).expect("killed");
     std::thread::sleep(Duration::from_millis(2500));
     assert!(alive(&mut robot) && alive(&mut camera), "the C robot and camera survive a killed server");
-    let ok_at_kill = oks(logs);
+    let ok_at_kill = robot_answers(logs);
     let _server = tiny_server(&ns, &["--max-frame-age", "300ms"], logs);
     let end = Instant::now() + Duration::from_secs(60);
-    while oks(logs) < ok_at_kill + 3 {
-        assert!(Instant::now() < end && alive(&mut robot), "the C robot did not get chunks from the new server");
+    while robot_answers(logs) < ok_at_kill + 3 {
+        assert!(
+            Instant::now() < end && alive(&mut robot),
+            "the C robot got no answers from the new server: {}",
+            tail(logs, "robot")
+        );
         std::thread::sleep(Duration::from_millis(50));
     }
     robot.signal(libc::SIGTERM);
