@@ -259,7 +259,7 @@ fn c_robot_killed_mid_request_and_server_killed_under_a_c_robot() {
     // --request-at 100: a request is always outstanding, so a kill lands mid-request. A chunk
     // counts as answered whether the robot ran it ("ok") or found it later than its horizon
     // ("dropped"): both are the server's answers, and how late one lands depends on the host
-    // (a loaded 2-core CI host answers the tiny model in 60-90 ms, more than 5 ms ticks cover).
+    // (a loaded 2-core host answered the tiny model in 60-90 ms, more than 5 ms ticks cover).
     let robot_args = ["--namespace", &ns, "--period-ms", "20", "--request-at", "100", "--deadline-ms", "1500"];
     let answered = |logs: &Path, name: &str| {
         lines(logs, name).iter().filter(|r| r["status"] == "ok" || r["status"] == "dropped").count()
@@ -282,8 +282,7 @@ fn c_robot_killed_mid_request_and_server_killed_under_a_c_robot() {
     let ok_before = wait_for_server(&ns, Duration::from_secs(10)).counters.responses_ok;
 
     let mut robot = c_program("robot", "robot", &robot_args, logs);
-    let robot_answers = |logs: &Path| answered(logs, "robot");
-    while robot_answers(logs) < 3 {
+    while answered(logs, "robot") < 3 {
         assert!(
             Instant::now() < end && alive(&mut robot),
             "a new C robot got no answers after the kill: {}",
@@ -299,10 +298,10 @@ fn c_robot_killed_mid_request_and_server_killed_under_a_c_robot() {
     server.wait_timeout(Duration::from_secs(5)).expect("killed");
     std::thread::sleep(Duration::from_millis(2500));
     assert!(alive(&mut robot) && alive(&mut camera), "the C robot and camera survive a killed server");
-    let ok_at_kill = robot_answers(logs);
+    let answered_at_kill = answered(logs, "robot");
     let _server = tiny_server(&ns, &["--max-frame-age", "300ms"], logs);
     let end = Instant::now() + Duration::from_secs(60);
-    while robot_answers(logs) < ok_at_kill + 3 {
+    while answered(logs, "robot") < answered_at_kill + 3 {
         assert!(
             Instant::now() < end && alive(&mut robot),
             "the C robot got no answers from the new server: {}",
