@@ -262,14 +262,15 @@ fn a_recording_keeps_every_followed_camera_stream() {
         }
     }
     assert_eq!(seen, asked.len(), "every answered request is recorded");
-    // pyarrow reads the columns, nulls and all.
+    // pyarrow reads the columns, nulls and all (a column's first cells may be null: the rows of the
+    // wait above can come before a stream's first frame, so its bytes are the first non-null cell's).
     if let Some(py) = python_with(&PythonNeed::of(&["pyarrow"])) {
         let code = "import glob, json, sys, pyarrow.parquet as pq\n\
             t = [pq.read_table(f) for f in sorted(glob.glob(sys.argv[1] + '/data/*/*.parquet'))]\n\
             cols = sys.argv[2:]\n\
             print(json.dumps({'rows': sum(x.num_rows for x in t), 'have': [all(c in x.column_names for x in t) for c in cols], \
             'nulls': [sum(x.column(c).null_count for x in t) for c in cols], \
-            'bytes': [len(t[-1].column(c)[0].as_py()['bytes']) for c in cols]}))";
+            'bytes': [len(next(v for x in t for v in x.column(c).to_pylist() if v is not None)['bytes']) for c in cols]}))";
         let mut cmd = Command::new(py);
         cmd.args(["-c", code, rec.to_str().unwrap()]).args(&streams);
         let o = cmd.output().unwrap();
