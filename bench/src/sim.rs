@@ -56,7 +56,8 @@ pub struct SimArgs {
     pub batch: Option<usize>,
     #[arg(long, default_value_t = 5e-4)]
     pub lr: f64,
-    /// Only these methods (default: all).
+    /// Train only these methods (default: all); the summary waits until every method's runs
+    /// are recorded, and an unknown name is refused before anything is written.
     #[arg(long, value_delimiter = ',')]
     pub methods: Vec<String>,
     /// Datasets, runs and evaluations (kept between invocations: the sweep resumes).
@@ -241,10 +242,15 @@ pub fn sim(a: &SimArgs) -> Result<(), String> {
     let demos = a.demos.unwrap_or(if a.quick { 10 } else { 100 });
     let episodes = a.episodes.unwrap_or(if a.quick { 10 } else { 50 });
     let tag = if a.quick { "quick" } else { "full" };
+    let all = methods();
+    // A misspelt name would otherwise train nothing and leave an empty sweep behind.
+    if let Some(bad) = a.methods.iter().find(|n| !all.iter().any(|m| m.name == n.as_str())) {
+        let known: Vec<&str> = all.iter().map(|m| m.name).collect();
+        return Err(format!("--methods: no method is called {bad:?} (the methods: {})", known.join(", ")));
+    }
     let work = a.work.join(tag);
     std::fs::create_dir_all(&work).map_err(|e| format!("{}: {e}", work.display()))?;
     std::fs::create_dir_all(&a.out).map_err(|e| format!("{}: {e}", a.out.display()))?;
-    let all = methods();
     let chosen: Vec<&Method> =
         all.iter().filter(|m| a.methods.is_empty() || a.methods.iter().any(|n| n == m.name)).collect();
     println!(
@@ -295,7 +301,7 @@ pub fn sim(a: &SimArgs) -> Result<(), String> {
         std::fs::write(&cfg, serde_json::to_string_pretty(&m.config).map_err(|e| e.to_string())?)
             .map_err(|e| e.to_string())?;
     }
-    let mut missing = Vec::new();
+    let mut over_budget = false;
     for seed in 0..seeds {
         for m in &chosen {
             let plan_v = plan_of(m, &plan, a.lr);
@@ -311,7 +317,7 @@ pub fn sim(a: &SimArgs) -> Result<(), String> {
             if let Some(budget) = a.budget_min {
                 let estimate = expected_run_s(&keep, m.name);
                 if t_all.elapsed().as_secs_f64() + estimate > 60.0 * budget {
-                    missing.push(format!("{}-s{seed}", m.name));
+                    over_budget = true;
                     continue;
                 }
             }
@@ -328,13 +334,20 @@ pub fn sim(a: &SimArgs) -> Result<(), String> {
             );
         }
     }
-    if !missing.is_empty() {
-        progress(&a.out.join(format!("sim-{tag}-progress.md")), &keep, &chosen, seeds, &missing)?;
+    // The summary and its verdicts cover every method, so they wait for every method's runs,
+    // whichever methods this invocation trained.
+    let every: Vec<&Method> = all.iter().collect();
+    let left = unrecorded(&keep, &all, &plan, a.lr)?;
+    if !left.is_empty() {
+        progress(&a.out.join(format!("sim-{tag}-progress.md")), &keep, &every, seeds, &left)?;
+        let why = match a.budget_min {
+            Some(b) if over_budget => format!("stopped by --budget-min {b:.0}"),
+            _ => "--methods left other methods out".to_string(),
+        };
         println!(
-            "stopped by --budget-min {:.0}: {} run(s) left ({}); the same command resumes",
-            a.budget_min.unwrap_or(0.0),
-            missing.len(),
-            missing.join(", ")
+            "{why}: {} run(s) left ({}), so no summary yet; the same command without --methods resumes",
+            left.len(),
+            left.join(", ")
         );
         return Ok(());
     }
@@ -348,20 +361,40 @@ pub fn sim(a: &SimArgs) -> Result<(), String> {
         }
         refs.insert(r, success_rate(&f)?);
     }
-    summarise(a, &keep, &chosen, &plan, &probe, &refs, t_all.elapsed().as_secs_f64())
+    summarise(a, &keep, &every, &plan, &probe, &refs, t_all.elapsed().as_secs_f64())?;
+    // The progress file stood in for the summary until now.
+    let stale = a.out.join(format!("sim-{tag}-progress.md"));
+    if stale.exists() {
+        std::fs::remove_file(&stale).map_err(|e| format!("{}: {e}", stale.display()))?;
+    }
+    Ok(())
+}
+
+/// The runs of the sweep that no record of its plan covers yet (`method-sSEED`), over
+/// `methods` and the plan's seeds; an error when a record of another plan is in the way.
+fn unrecorded(keep: &Path, methods: &[Method], plan: &Plan, lr: f64) -> Result<Vec<String>, String> {
+    let mut left = Vec::new();
+    for seed in 0..plan.seeds {
+        for m in methods {
+            if recorded(keep, m, seed, &plan_of(m, plan, lr))?.is_none() {
+                left.push(format!("{}-s{seed}", m.name));
+            }
+        }
+    }
+    Ok(left)
 }
 
 /// The runs a partial sweep has recorded, for the reader before the summary exists.
-fn progress(file: &Path, keep: &Path, chosen: &[&Method], seeds: u64, missing: &[String]) -> Result<(), String> {
+fn progress(file: &Path, keep: &Path, every: &[&Method], seeds: u64, left: &[String]) -> Result<(), String> {
     let mut md = format!(
         "# Simulated benchmark, full sweep: progress\n\nNot the summary: {} of {} runs are recorded (in `{}`); no verdict is drawn before all are. Left: {}.\n\n| run | what | success | Wilson 95% | train min | eval min |\n|---|---|---|---|---|---|\n",
-        chosen.len() * seeds as usize - missing.len(),
-        chosen.len() * seeds as usize,
+        every.len() * seeds as usize - left.len(),
+        every.len() * seeds as usize,
         keep.display(),
-        missing.join(", ")
+        left.join(", ")
     );
     for seed in 0..seeds {
-        for m in chosen {
+        for m in every {
             let f = record_path(keep, m.name, seed);
             if !f.exists() {
                 continue;
@@ -492,7 +525,7 @@ struct Plan {
 fn summarise(
     a: &SimArgs,
     keep: &Path,
-    chosen: &[&Method],
+    every: &[&Method],
     plan: &Plan,
     probe: &Value,
     refs: &BTreeMap<&str, f64>,
@@ -502,7 +535,7 @@ fn summarise(
     let Plan { seeds, steps, batch, demos, episodes } = *plan;
     let tag = if a.quick { "quick" } else { "full" };
     let mut runs_s = 0.0;
-    for m in chosen {
+    for m in every {
         for s in 0..seeds {
             let r = read_json(&record_path(keep, m.name, s))?;
             runs_s += r["train_s"].as_f64().unwrap_or(0.0) + r["eval_s"].as_f64().unwrap_or(0.0);
@@ -521,7 +554,7 @@ fn summarise(
         probe["r2_blocks_mean"].as_f64().unwrap_or(f64::NAN),
     );
     let mut rate_of = BTreeMap::new();
-    for m in chosen {
+    for m in every {
         let v = pooled(keep, m.name, seeds)?;
         let k = v.iter().filter(|x| x.1).count();
         let (lo, hi) = wilson(k, v.len(), 1.959964);
@@ -553,7 +586,6 @@ fn summarise(
         100.0 * refs.get("random").copied().unwrap_or(f64::NAN)
     ));
     md.push_str("## Verdicts\n\nRule, fixed before the runs (bench/src/sim.rs): the paired difference of success rates (method minus ablation) over every (seed, task, scene), 95% percentile bootstrap over the pairs (10,000 resamples): reproduced when the interval is above 0, contradicted when below 0, inconclusive otherwise.\n\n| claim | comparison | difference | 95% interval | verdict |\n|---|---|---|---|---|\n");
-    let have = |n: &str| chosen.iter().any(|m| m.name == n);
     let mut verdicts = Vec::new();
     let diff = |x: &str, y: &str| -> Result<(f64, f64, f64), String> {
         let (vx, vy) = (pooled(keep, x, seeds)?, pooled(keep, y, seeds)?);
@@ -564,9 +596,6 @@ fn summarise(
         Ok(paired_bootstrap(&bx, &by, 10_000, 0.05, 17))
     };
     for (claim, x, y, words) in CLAIMS {
-        if !(have(x) && have(y)) {
-            continue;
-        }
         let (d, lo, hi) = diff(x, y)?;
         let verdict = if lo > 0.0 {
             "reproduced"
@@ -586,9 +615,6 @@ fn summarise(
     md.push_str("\nReported beside them (not deciding a claim):\n\n| | comparison | difference | 95% interval |\n|---|---|---|---|\n");
     let mut secondary = Vec::new();
     for (claim, x, y) in SECONDARY {
-        if !(have(x) && have(y)) {
-            continue;
-        }
         let (d, lo, hi) = diff(x, y)?;
         md.push_str(&format!(
             "| {claim} | {x} vs {y} | {:+.1} pts | {:+.1} to {:+.1} |\n",
@@ -609,7 +635,7 @@ fn summarise(
     ] {
         let mut series = Vec::new();
         let mut xs = Vec::new();
-        for m in ["base", "mgda", "famo"].into_iter().filter(|m| have(m)) {
+        for m in ["base", "mgda", "famo"] {
             let r = read_json(&record_path(keep, m, 0))?;
             let avg: Vec<(f64, f64)> = r["curves"][key]
                 .as_array()
@@ -626,8 +652,8 @@ fn summarise(
             charts.push(svg::lines(title, "step", key, &xs, &series));
         }
     }
-    let labels: Vec<String> = chosen.iter().map(|m| m.name.to_string()).collect();
-    let success: Vec<f64> = chosen.iter().map(|m| 100.0 * rate_of[m.name]).collect();
+    let labels: Vec<String> = every.iter().map(|m| m.name.to_string()).collect();
+    let success: Vec<f64> = every.iter().map(|m| 100.0 * rate_of[m.name]).collect();
     charts.insert(
         0,
         svg::bars(
@@ -651,4 +677,60 @@ fn summarise(
         .map_err(|e| e.to_string())?;
     println!("{md}");
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A fresh scratch path (not created) for one test.
+    fn scratch(name: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("lmoe-bench-sim-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        d
+    }
+
+    /// The full sweep's plan at its default lr, as the committed records were run.
+    const FULL: Plan = Plan { seeds: 3, steps: 6000, batch: 32, demos: 100, episodes: 50 };
+
+    #[test]
+    fn only_a_record_of_the_same_plan_counts_as_done_over_every_method() {
+        let keep = scratch("keep");
+        std::fs::create_dir_all(&keep).unwrap();
+        let committed = Path::new(env!("CARGO_MANIFEST_DIR")).join("results/sim-full-runs/base-s0.json");
+        std::fs::copy(&committed, keep.join("base-s0.json")).unwrap();
+        let all = methods();
+        let left = unrecorded(&keep, &all, &FULL, 5e-4).unwrap();
+        assert_eq!(left.len(), all.len() * 3 - 1, "{left:?}");
+        assert!(!left.iter().any(|r| r == "base-s0"), "{left:?}");
+        for r in ["base-s1", "blind-s0", "mgda-s2", "famo-s0"] {
+            assert!(left.iter().any(|x| x == r), "{r} missing from {left:?}");
+        }
+        // The same record read by a sweep of another lr is refused, not counted or skipped.
+        let err = unrecorded(&keep, &all, &FULL, 1e-3).unwrap_err();
+        assert!(err.contains("another plan") && err.contains("base-s0.json"), "{err}");
+        std::fs::remove_dir_all(&keep).unwrap();
+    }
+
+    #[test]
+    fn an_unknown_method_is_refused_before_anything_is_written() {
+        let root = scratch("unknown");
+        let a = SimArgs {
+            quick: true,
+            seeds: None,
+            steps: None,
+            demos: None,
+            episodes: None,
+            batch: None,
+            lr: 5e-4,
+            methods: vec!["base".into(), "mgdaa".into()],
+            work: root.join("work"),
+            out: root.join("out"),
+            keep: None,
+            budget_min: None,
+        };
+        let err = sim(&a).unwrap_err();
+        assert!(err.contains("\"mgdaa\"") && err.contains("mgda"), "{err}");
+        assert!(!root.exists(), "{} was created", root.display());
+    }
 }
