@@ -585,18 +585,37 @@ fn summarise(
         100.0 * refs.get("expert").copied().unwrap_or(f64::NAN),
         100.0 * refs.get("random").copied().unwrap_or(f64::NAN)
     ));
-    md.push_str("## Verdicts\n\nRule, fixed before the runs (bench/src/sim.rs): the paired difference of success rates (method minus ablation) over every (seed, task, scene), 95% percentile bootstrap over the pairs (10,000 resamples): reproduced when the interval is above 0, contradicted when below 0, inconclusive otherwise.\n\n| claim | comparison | difference | 95% interval | verdict |\n|---|---|---|---|---|\n");
+    md.push_str("## Verdicts\n\nRule, fixed before the runs (bench/src/sim.rs): the paired difference of success rates (method minus ablation) over every (seed, task, scene), 95% percentile bootstrap over the pairs (10,000 resamples): reproduced when the interval is above 0, contradicted when below 0, inconclusive otherwise. That interval covers the spread of scenes, not of training seeds: the last column gives each seed's difference with its own interval (the same bootstrap over that seed's pairs), to show which seeds carry a verdict.\n\n| claim | comparison | difference | 95% interval | verdict | per seed (95% interval) |\n|---|---|---|---|---|---|\n");
     let mut verdicts = Vec::new();
-    let diff = |x: &str, y: &str| -> Result<(f64, f64, f64), String> {
+    // The pooled difference with its interval, and the same for each seed's pairs.
+    type Diff = ((f64, f64, f64), Vec<(f64, f64, f64)>);
+    let diff = |x: &str, y: &str| -> Result<Diff, String> {
         let (vx, vy) = (pooled(keep, x, seeds)?, pooled(keep, y, seeds)?);
         if vx.iter().map(|e| e.0).ne(vy.iter().map(|e| e.0)) {
             return Err(format!("{x} and {y} were evaluated on different episodes"));
         }
-        let (bx, by): (Vec<bool>, Vec<bool>) = vx.iter().zip(&vy).map(|(p, q)| (p.1, q.1)).unzip();
-        Ok(paired_bootstrap(&bx, &by, 10_000, 0.05, 17))
+        let pairs = |seed: Option<u64>| -> (Vec<bool>, Vec<bool>) {
+            vx.iter().zip(&vy).filter(|(p, _)| seed.is_none_or(|s| p.0 .0 == s)).map(|(p, q)| (p.1, q.1)).unzip()
+        };
+        let (bx, by) = pairs(None);
+        let per_seed = (0..seeds)
+            .map(|s| {
+                let (sx, sy) = pairs(Some(s));
+                paired_bootstrap(&sx, &sy, 10_000, 0.05, 17)
+            })
+            .collect();
+        Ok((paired_bootstrap(&bx, &by, 10_000, 0.05, 17), per_seed))
+    };
+    let seed_cells = |per_seed: &[(f64, f64, f64)]| -> String {
+        let cell =
+            |&(d, lo, hi): &(f64, f64, f64)| format!("{:+.1} ({:+.1} to {:+.1})", 100.0 * d, 100.0 * lo, 100.0 * hi);
+        per_seed.iter().map(cell).collect::<Vec<_>>().join("; ")
+    };
+    let seed_json = |per_seed: &[(f64, f64, f64)]| -> Vec<Value> {
+        per_seed.iter().map(|&(d, lo, hi)| json!({"difference": d, "ci95": [lo, hi]})).collect()
     };
     for (claim, x, y, words) in CLAIMS {
-        let (d, lo, hi) = diff(x, y)?;
+        let ((d, lo, hi), per_seed) = diff(x, y)?;
         let verdict = if lo > 0.0 {
             "reproduced"
         } else if hi < 0.0 {
@@ -605,24 +624,26 @@ fn summarise(
             "inconclusive"
         };
         md.push_str(&format!(
-            "| {claim}: {words} | {x} vs {y} | {:+.1} pts | {:+.1} to {:+.1} | **{verdict}** |\n",
+            "| {claim}: {words} | {x} vs {y} | {:+.1} pts | {:+.1} to {:+.1} | **{verdict}** | {} |\n",
             100.0 * d,
             100.0 * lo,
-            100.0 * hi
+            100.0 * hi,
+            seed_cells(&per_seed)
         ));
-        verdicts.push(json!({"claim": claim, "words": words, "a": x, "b": y, "difference": d, "ci95": [lo, hi], "verdict": verdict}));
+        verdicts.push(json!({"claim": claim, "words": words, "a": x, "b": y, "difference": d, "ci95": [lo, hi], "verdict": verdict, "per_seed": seed_json(&per_seed)}));
     }
-    md.push_str("\nReported beside them (not deciding a claim):\n\n| | comparison | difference | 95% interval |\n|---|---|---|---|\n");
+    md.push_str("\nReported beside them (not deciding a claim):\n\n| | comparison | difference | 95% interval | per seed (95% interval) |\n|---|---|---|---|---|\n");
     let mut secondary = Vec::new();
     for (claim, x, y) in SECONDARY {
-        let (d, lo, hi) = diff(x, y)?;
+        let ((d, lo, hi), per_seed) = diff(x, y)?;
         md.push_str(&format!(
-            "| {claim} | {x} vs {y} | {:+.1} pts | {:+.1} to {:+.1} |\n",
+            "| {claim} | {x} vs {y} | {:+.1} pts | {:+.1} to {:+.1} | {} |\n",
             100.0 * d,
             100.0 * lo,
-            100.0 * hi
+            100.0 * hi,
+            seed_cells(&per_seed)
         ));
-        secondary.push(json!({"claim": claim, "a": x, "b": y, "difference": d, "ci95": [lo, hi]}));
+        secondary.push(json!({"claim": claim, "a": x, "b": y, "difference": d, "ci95": [lo, hi], "per_seed": seed_json(&per_seed)}));
     }
 
     // D4's training metrics, seed 0.
