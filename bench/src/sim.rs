@@ -336,10 +336,10 @@ pub fn sim(a: &SimArgs) -> Result<(), String> {
     }
     // The summary and its verdicts cover every method, so they wait for every method's runs,
     // whichever methods this invocation trained.
-    let every: Vec<&Method> = all.iter().collect();
+    let progress_file = a.out.join(format!("sim-{tag}-progress.md"));
     let left = unrecorded(&keep, &all, &plan, a.lr)?;
     if !left.is_empty() {
-        progress(&a.out.join(format!("sim-{tag}-progress.md")), &keep, &every, seeds, &left)?;
+        progress(&progress_file, &keep, &all, seeds, &left)?;
         let why = match a.budget_min {
             Some(b) if over_budget => format!("stopped by --budget-min {b:.0}"),
             _ => "--methods left other methods out".to_string(),
@@ -361,11 +361,10 @@ pub fn sim(a: &SimArgs) -> Result<(), String> {
         }
         refs.insert(r, success_rate(&f)?);
     }
-    summarise(a, &keep, &every, &plan, &probe, &refs, t_all.elapsed().as_secs_f64())?;
+    summarise(a, &keep, &all, &plan, &probe, &refs, t_all.elapsed().as_secs_f64())?;
     // The progress file stood in for the summary until now.
-    let stale = a.out.join(format!("sim-{tag}-progress.md"));
-    if stale.exists() {
-        std::fs::remove_file(&stale).map_err(|e| format!("{}: {e}", stale.display()))?;
+    if progress_file.exists() {
+        std::fs::remove_file(&progress_file).map_err(|e| format!("{}: {e}", progress_file.display()))?;
     }
     Ok(())
 }
@@ -385,7 +384,7 @@ fn unrecorded(keep: &Path, methods: &[Method], plan: &Plan, lr: f64) -> Result<V
 }
 
 /// The runs a partial sweep has recorded, for the reader before the summary exists.
-fn progress(file: &Path, keep: &Path, every: &[&Method], seeds: u64, left: &[String]) -> Result<(), String> {
+fn progress(file: &Path, keep: &Path, every: &[Method], seeds: u64, left: &[String]) -> Result<(), String> {
     let mut md = format!(
         "# Simulated benchmark, full sweep: progress\n\nNot the summary: {} of {} runs are recorded (in `{}`); no verdict is drawn before all are. Left: {}.\n\n| run | what | success | Wilson 95% | train min | eval min |\n|---|---|---|---|---|---|\n",
         every.len() * seeds as usize - left.len(),
@@ -525,7 +524,7 @@ struct Plan {
 fn summarise(
     a: &SimArgs,
     keep: &Path,
-    every: &[&Method],
+    every: &[Method],
     plan: &Plan,
     probe: &Value,
     refs: &BTreeMap<&str, f64>,
