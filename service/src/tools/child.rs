@@ -100,6 +100,23 @@ fn profile_dir() -> Result<(PathBuf, bool), String> {
     Ok((dir.to_path_buf(), release))
 }
 
+/// Run a build with umask 022, whatever the calling process's umask is at that moment.
+/// iceoryx2 narrows the process-wide umask while it creates a socket (iceoryx2-bb-posix,
+/// `unix_datagram_socket.rs`), so a build forked from a test thread in that window inherited
+/// it and wrote the C examples without execute bits ("Permission denied" starting all of
+/// `tests/c_abi.rs`'s programs in one clean-clone CI run).
+fn with_build_umask(c: &mut Command) -> &mut Command {
+    use std::os::unix::process::CommandExt;
+    // SAFETY: the hook runs in the forked child before exec; umask is async-signal-safe and
+    // changes only the child's own mask.
+    unsafe {
+        c.pre_exec(|| {
+            libc::umask(0o022);
+            Ok(())
+        })
+    }
+}
+
 /// `cargo build -p PACKAGE [ARGS]` in this build's profile.
 fn cargo_build(package: &str, args: &[&str], release: bool) -> Result<(), String> {
     let mut c = Command::new(env!("CARGO"));
@@ -122,7 +139,8 @@ fn cargo_build(package: &str, args: &[&str], release: bool) -> Result<(), String
     if release {
         c.arg("--release");
     }
-    let st = c.stdin(Stdio::null()).status().map_err(|e| format!("cargo build -p {package}: {e}"))?;
+    let st =
+        with_build_umask(&mut c).stdin(Stdio::null()).status().map_err(|e| format!("cargo build -p {package}: {e}"))?;
     if !st.success() {
         return Err(format!("building {package} failed"));
     }
@@ -150,7 +168,7 @@ pub fn c_examples() -> Result<PathBuf, String> {
             cargo_build("lmoe-client-ffi", &["-p", "lmoe", "--lib"], release)?;
             let out = dir.join("c-examples");
             let examples = Path::new(env!("CARGO_MANIFEST_DIR")).join("../client/ffi/examples");
-            let o = Command::new("make")
+            let o = with_build_umask(&mut Command::new("make"))
                 .arg("-s")
                 .arg("-C")
                 .arg(&examples)
@@ -169,4 +187,22 @@ pub fn c_examples() -> Result<PathBuf, String> {
             Ok(out)
         })
         .clone()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_build_gets_umask_022_while_the_process_has_a_narrower_one() {
+        // As iceoryx2 does for a moment while it creates a socket (this test binary has no
+        // other test that creates files, so the narrowed mask reaches nothing else).
+        let before = unsafe { libc::umask(0o177) };
+        let out = with_build_umask(Command::new("sh").args(["-c", "umask"])).output();
+        let plain = Command::new("sh").args(["-c", "umask"]).output();
+        unsafe { libc::umask(before) };
+        let read = |o: std::io::Result<std::process::Output>| String::from_utf8(o.expect("sh runs").stdout).unwrap();
+        assert_eq!(read(plain).trim(), "0177", "a plain child inherits the narrowed mask");
+        assert_eq!(read(out).trim(), "0022");
+    }
 }
