@@ -24,8 +24,9 @@ pub struct AllArgs {
     /// Python with torch for the PyTorch reference (skipped when it has none).
     #[arg(long, default_value = "python3")]
     pub python: String,
-    /// The reference script (default: ../shared/reference/lmoe_reference.py); `none` skips.
-    #[arg(long)]
+    /// A PyTorch implementation of docs/model.md to time beside lmoe (default:
+    /// `$LMOE_REFERENCE`); none given, or `none`: no PyTorch comparison.
+    #[arg(long, env = "LMOE_REFERENCE")]
     pub reference: Option<String>,
 }
 
@@ -105,7 +106,8 @@ fn demo(size: Size, seconds: f64, out: &Path) -> Result<RobotReport, String> {
     let ledger = out.join(format!("demo-{size}.jsonl"));
     let svg = out.join(format!("demo-{size}.svg"));
     let o = Command::new(lmoe_exe()?)
-        .args(["demo", "--size", size.name(), "--duration", &format!("{seconds}s"), "--json", "--ledger"])
+        .args(["demo", "--size", size.name(), "--rate-hz", "50", "--duration", &format!("{seconds}s"), "--json"])
+        .arg("--ledger")
         .arg(&ledger)
         .arg("--plot")
         .arg(&svg)

@@ -110,6 +110,37 @@ impl ModelArgs {
     }
 }
 
+/// `--rate-hz`: a fixed control rate in Hz, or `auto`: the robot times warm-up steps through
+/// the server and runs at the highest rate whose chunks outlast the step (`lmoe robot`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Rate {
+    Auto,
+    Hz(f64),
+}
+
+impl std::str::FromStr for Rate {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        if s.trim() == "auto" {
+            return Ok(Rate::Auto);
+        }
+        let hz: f64 = s.trim().parse().map_err(|_| format!("'{s}': a rate in Hz or `auto`"))?;
+        if !(hz > 0.0 && hz <= 2000.0) {
+            return Err(format!("'{s}': expected 0 < rate <= 2000 Hz"));
+        }
+        Ok(Rate::Hz(hz))
+    }
+}
+
+impl std::fmt::Display for Rate {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Rate::Auto => f.write_str("auto"),
+            Rate::Hz(hz) => write!(f, "{hz}"),
+        }
+    }
+}
+
 /// The one parser of every duration flag: a number and a unit, `ns`, `us`, `ms`, `s`, `m`
 /// or `h` (`500ms`, `2.5s`, `10m`). A bare number is refused, so no flag's unit is a guess.
 pub fn duration(s: &str) -> std::result::Result<std::time::Duration, String> {
@@ -145,5 +176,16 @@ mod tests {
         for bad in ["500", "5x", "-1s", "s", "nans", "1e400s"] {
             assert!(duration(bad).is_err(), "{bad} was accepted");
         }
+    }
+
+    #[test]
+    fn a_rate_is_auto_or_a_positive_number_of_hz() {
+        assert_eq!("auto".parse::<Rate>(), Ok(Rate::Auto));
+        assert_eq!("50".parse::<Rate>(), Ok(Rate::Hz(50.0)));
+        assert_eq!("2.5".parse::<Rate>(), Ok(Rate::Hz(2.5)));
+        for bad in ["0", "-3", "nan", "inf", "3000", "fast", ""] {
+            assert!(bad.parse::<Rate>().is_err(), "{bad} was accepted");
+        }
+        assert_eq!(Rate::Hz(20.0).to_string().parse::<Rate>(), Ok(Rate::Hz(20.0)));
     }
 }

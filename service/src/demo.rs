@@ -41,8 +41,11 @@ pub struct Demo {
     /// How long the robot runs.
     #[arg(long, default_value = "30s", value_parser = crate::args::duration)]
     pub duration: Duration,
-    #[arg(long, default_value_t = 50.0)]
-    pub rate_hz: f64,
+    /// The robot's control rate in Hz, or `auto`: the highest rate (at most 50 Hz) whose
+    /// chunks outlast a warm-up step timed through the server, so the arm keeps moving on a
+    /// slow CPU.
+    #[arg(long, default_value = "auto")]
+    pub rate_hz: crate::args::Rate,
     #[arg(long, default_value_t = 30.0)]
     pub fps: f64,
     /// Camera source: `synthetic`, an image or a directory of images.
@@ -89,7 +92,7 @@ pub fn run(a: Demo, stop: Arc<AtomicBool>) -> Result<()> {
             "demo: namespace {ns}; model: SYNTHETIC {backbone} (seeded random CLIP backbone and policy heads, not trained weights)"
         );
     }
-    let mut serve = Command::new(&exe);
+    let mut serve = child(&exe);
     serve
         .args(["serve", "--namespace", &ns, "--backbone", backbone, "--checkpoint", checkpoint])
         .args(["--backbone-precision", a.backbone_precision.name()])
@@ -129,13 +132,13 @@ pub fn run(a: Demo, stop: Arc<AtomicBool>) -> Result<()> {
     }
     let mut camera = Kid::new(
         "camera",
-        Command::new(&exe)
+        child(&exe)
             .args(["camera", "--namespace", &ns, "--source", &a.source, "--fps", &a.fps.to_string()])
             .spawn()
             .context("starting the camera")?,
     );
     std::thread::sleep(Duration::from_millis(300));
-    let mut robot_cmd = Command::new(&exe);
+    let mut robot_cmd = child(&exe);
     robot_cmd.args([
         "robot",
         "--namespace",
@@ -160,12 +163,20 @@ pub fn run(a: Demo, stop: Arc<AtomicBool>) -> Result<()> {
     if !(robot_ok && camera_ok && server_ok) {
         bail!("a demo process failed");
     }
+    if !a.report.json {
+        println!("{GPU_NOTE}");
+    }
     Ok(())
 }
 
+/// What a GPU changes, printed under the report: the rate is the CPU's, not the model's.
+const GPU_NOTE: &str = "demo: on a GPU (a `--features cuda` build, `--device cuda`) the vision stage, most of a \
+default step here, runs many times faster (the paper reports 96 ms a chunk on an RTX 4060 Ti), so `--rate-hz auto` \
+picks a higher rate, up to 50 Hz; lmoe's CUDA path has not yet been timed on a GPU.";
+
 /// `--policy sim`: the simulator is camera and robot; then stop the server.
 fn run_sim(a: &Demo, exe: &std::path::Path, ns: &str, mut server: Kid, stop: &AtomicBool) -> Result<()> {
-    let mut cmd = Command::new(exe);
+    let mut cmd = child(exe);
     cmd.args(["sim", "run", "--namespace", ns, "--episodes", &a.episodes.to_string(), "--seed", &a.seed.to_string()]);
     a.report.pass_to(&mut cmd);
     let mut sim = Kid::new("sim", cmd.spawn().context("starting lmoe sim run")?);
@@ -180,6 +191,16 @@ fn run_sim(a: &Demo, exe: &std::path::Path, ns: &str, mut server: Kid, stop: &At
         bail!("a demo process failed");
     }
     Ok(())
+}
+
+/// A demo process of this binary. Its log shows warnings and errors only unless `RUST_LOG`
+/// says otherwise, so the first screen is the robot's progress and report.
+fn child(exe: &std::path::Path) -> Command {
+    let mut cmd = Command::new(exe);
+    if std::env::var_os("RUST_LOG").is_none() {
+        cmd.env("RUST_LOG", "warn");
+    }
+    cmd
 }
 
 /// Wait for the process that ends the demo (robot or simulator), stopping it on Ctrl-C;

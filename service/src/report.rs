@@ -61,10 +61,15 @@ pub struct LedgerRow {
     /// `d`: control ticks consumed between the frame's capture and the chunk's arrival (OK
     /// chunks of a robot that executes them).
     pub delay_ticks: Option<u64>,
-    /// Why the robot did not execute an OK chunk: `late` (after its last row) or
-    /// `non_finite`; empty when it did.
+    /// Why the robot did not execute an OK chunk: `late` (after its last row),
+    /// `non_finite`, or [`WARM_UP`] (timed by `--rate-hz auto` before the loop); empty when
+    /// it did.
     pub dropped: String,
 }
+
+/// `dropped` of a warm-up chunk: served and recorded, not executed, and left out of the
+/// latency table (the first one pays one-off costs).
+pub const WARM_UP: &str = "warm-up";
 
 impl LedgerRow {
     pub fn from_chunk(c: &ActionChunk, status: &str, received_ns: u64) -> Self {
@@ -118,7 +123,7 @@ pub fn overhead_ns(r: &LedgerRow) -> u64 {
 
 /// Per-stage percentiles over the OK rows, plus the overhead line.
 pub fn stage_table(rows: &[LedgerRow]) -> Vec<(String, Pcts)> {
-    let ok: Vec<_> = rows.iter().filter(|r| r.is_ok()).collect();
+    let ok: Vec<_> = rows.iter().filter(|r| r.is_ok() && r.dropped != WARM_UP).collect();
     let mut out = Vec::new();
     for (name, a, b) in STAGES {
         let s = Samples::of(ok.iter().map(|r| r.stamps_ns[b].saturating_sub(r.stamps_ns[a])));
@@ -181,7 +186,7 @@ pub fn write_ledger(path: &Path, rows: &[LedgerRow]) -> Result<()> {
 
 /// An SVG with the end-to-end latency histogram and the per-stage p50 / p99 bars.
 pub fn write_svg(path: &Path, title: &str, rows: &[LedgerRow]) -> Result<()> {
-    let ok: Vec<_> = rows.iter().filter(|r| r.is_ok()).collect();
+    let ok: Vec<_> = rows.iter().filter(|r| r.is_ok() && r.dropped != WARM_UP).collect();
     let e2e: Vec<f64> = ok.iter().map(|r| r.stamps_ns[9].saturating_sub(r.stamps_ns[2]) as f64 / 1e6).collect();
     let table = stage_table(rows);
     let labels: Vec<String> = table.iter().map(|(n, _)| n.clone()).collect();

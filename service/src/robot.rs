@@ -20,7 +20,25 @@ use lmoe_schema::Status;
 use lmoe_tools::pct::{Samples, TickPcts};
 use lmoe_tools::robot::{Execution, RobotReport};
 
+use crate::args::Rate;
 use crate::report::{self, LedgerRow};
+
+/// `--rate-hz auto`: the fastest rate it picks, the headroom a chunk's executed rows keep over
+/// the warm-up step, and how many warm-up steps it times (the first pays one-off costs).
+const AUTO_MAX_HZ: f64 = 50.0;
+const AUTO_MARGIN: f64 = 1.25;
+const AUTO_WARMUP_STEPS: usize = 2;
+
+/// Warnings that would repeat once per chunk: each kind is logged the first time, then only
+/// counted (the report prints the counts).
+#[derive(Default)]
+struct Once(HashSet<String>);
+
+impl Once {
+    fn first(&mut self, kind: &str) -> bool {
+        self.0.insert(kind.to_string())
+    }
+}
 
 #[derive(Args, Debug, Clone)]
 pub struct Robot {
@@ -30,9 +48,10 @@ pub struct Robot {
     pub ns: crate::args::NamespaceArgs,
     #[arg(long, default_value = "pick up the red block and place it in the bowl")]
     pub instruction: String,
-    /// Control loop rate.
-    #[arg(long, default_value_t = 50.0)]
-    pub rate_hz: f64,
+    /// Control loop rate in Hz, or `auto`: time warm-up steps through the server and run at
+    /// the highest rate (at most 50 Hz) whose chunks' executed rows last 1.25x the step.
+    #[arg(long, default_value = "50")]
+    pub rate_hz: crate::args::Rate,
     /// Run for this long (0s: until stopped or --requests is reached).
     #[arg(long, default_value = "0s", value_parser = crate::args::duration)]
     pub duration: Duration,
@@ -203,6 +222,7 @@ struct Book {
     steps: usize,
     last_version: u64,
     versions_backwards: u64,
+    warned: Once,
 }
 
 impl Book {
@@ -224,6 +244,7 @@ impl Book {
             steps: 0,
             last_version: 0,
             versions_backwards: 0,
+            warned: Once::default(),
         }
     }
 
@@ -302,16 +323,30 @@ impl Book {
                     row.delay_ticks = Some(delay);
                     self.delays.push(delay as i64);
                     row.dropped = "late".into();
-                    tracing::warn!(delay, horizon = rows.len(), "a chunk arrived after its last row: dropped");
+                    if self.warned.first("late") {
+                        tracing::warn!(
+                            delay,
+                            horizon = rows.len(),
+                            "a chunk arrived after its last row: dropped (later ones are counted in the report)"
+                        );
+                    }
                 }
                 Offer::NonFinite => {
                     row.dropped = "non_finite".into();
-                    tracing::warn!("a chunk with a non-finite value: never executed");
+                    if self.warned.first("non_finite") {
+                        tracing::warn!("a chunk with a non-finite value: never executed (later ones are counted)");
+                    }
                 }
             }
         } else {
             *self.tally.errors.entry(reply.status.name().to_string()).or_default() += 1;
-            tracing::warn!(status = reply.status.name(), error = c.error_text(), "request refused");
+            if self.warned.first(reply.status.name()) {
+                tracing::warn!(
+                    status = reply.status.name(),
+                    error = c.error_text(),
+                    "request refused (later refusals are counted in the report)"
+                );
+            }
         }
         self.rows.push(row);
     }
@@ -322,9 +357,6 @@ const MAX_HORIZON_TICKS: u64 = lmoe_schema::MAX_HORIZON as u64;
 
 pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
     a.file.log();
-    if !(a.rate_hz > 0.0 && a.rate_hz <= 2000.0) {
-        bail!("--rate-hz {}: expected 0 < rate <= 2000", a.rate_hz);
-    }
     if let Some(r) = a.request_threshold {
         if !(0.0..=1.0).contains(&r) {
             bail!("--request-threshold {r}: expected a fraction in [0, 1]");
@@ -344,10 +376,22 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
     let mut client = PolicyClient::new(&peer)?;
     a.wait.apply("robot")?;
     client.set_wait_mode(a.wait.wait);
-    let period = Duration::from_secs_f64(1.0 / a.rate_hz);
+    let (rate_hz, warm_up) = match a.rate_hz {
+        Rate::Hz(hz) => (hz, Vec::new()),
+        Rate::Auto => {
+            let (hz, why, rows) = auto_rate(&mut client, &a, &stop)?;
+            if !a.report.json {
+                println!("robot: --rate-hz auto: {hz} Hz, {why}");
+            }
+            (hz, rows)
+        }
+    };
+    let period = Duration::from_secs_f64(1.0 / rate_hz);
     let deadline = a.timeout;
     let mut arm = Arm { q: vec![0.0; a.dof] };
     let mut book = Book::new(a.exec.executor().with_limits(limits(&a)?));
+    // The warm-up chunks are in the ledger (the server served them), never executed.
+    book.rows = warm_up;
     let mut ages = Samples::default();
     // The last executed action and its chunk (observation tick), while ticks keep executing.
     let mut last: Option<(Vec<f32>, u64)> = None;
@@ -356,7 +400,8 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
     let start = Instant::now();
     let start_ns = monotonic_ns();
     let run_for = (!a.duration.is_zero()).then_some(a.duration);
-    tracing::info!(rate_hz = a.rate_hz, instruction = %a.instruction, "robot running");
+    tracing::info!(rate_hz, instruction = %a.instruction, "robot running");
+    let mut next_progress = start + PROGRESS_EVERY;
     let answered = |t: &Tally| t.ok + t.errors.values().sum::<u64>() + t.timeouts + t.server_gone;
     loop {
         book.tally.ticks += 1;
@@ -375,14 +420,20 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
                 Ok(None) => {}
                 Err(ClientError::Timeout { .. }) => {
                     book.tally.timeouts += 1;
-                    tracing::warn!(
-                        after_ms = a.timeout.as_millis() as u64,
-                        "request timed out (server busy, stopped or dead?)"
-                    );
+                    if book.warned.first("timeout") {
+                        tracing::warn!(
+                            after_ms = a.timeout.as_millis() as u64,
+                            "request timed out (server busy, stopped or dead?); later ones are counted"
+                        );
+                    }
                 }
                 Err(ClientError::ServerGone { .. }) => {
                     book.tally.server_gone += 1;
-                    tracing::warn!("the policy server went away before answering; retrying");
+                    if book.warned.first("server_gone") {
+                        tracing::warn!(
+                            "the policy server went away before answering; retrying (later ones are counted)"
+                        );
+                    }
                 }
                 Err(e) => return Err(e.into()),
             }
@@ -426,6 +477,17 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
             last = None;
         }
         book.ran(tick, now_ns);
+        if !a.report.json && Instant::now() >= next_progress {
+            next_progress += PROGRESS_EVERY;
+            let q: Vec<String> = arm.q.iter().map(|v| format!("{v:+.3}")).collect();
+            println!(
+                "robot: {:>4.0} s: {} actions executed from {} chunks, arm at [{}]",
+                start.elapsed().as_secs_f64(),
+                book.tally.executed,
+                book.tally.ok,
+                q.join(", ")
+            );
+        }
         let next = tick + 1;
         let limit_reached = a.requests > 0 && sent >= a.requests;
         if client.outstanding() == 0
@@ -496,7 +558,7 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
         report::write_ledger(p, &book.rows)?;
     }
     if let Some(p) = &a.report.plot {
-        report::write_svg(p, &format!("lmoe robot, namespace {}, {:.0} Hz", a.ns.namespace, a.rate_hz), &book.rows)?;
+        report::write_svg(p, &format!("lmoe robot, namespace {}, {rate_hz} Hz", a.ns.namespace), &book.rows)?;
     }
     let table = report::stage_table(&book.rows);
     let age = ages.ms();
@@ -520,6 +582,7 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
     if a.report.json {
         let r = RobotReport {
             elapsed_s: elapsed.as_secs_f64(),
+            rate_hz,
             requests_sent: sent,
             ok: book.tally.ok,
             errors: book.tally.errors.clone(),
@@ -537,9 +600,9 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
         println!("{}", serde_json::to_string(&r)?);
     } else {
         println!(
-            "robot: {:.1} s at {:.0} Hz: {} requests, {} ok, {} errors {:?}, {} timeouts, {} server gone, {} ticks without a server",
+            "robot: {:.1} s at {} Hz: {} requests, {} ok, {} errors {:?}, {} timeouts, {} server gone, {} ticks without a server",
             elapsed.as_secs_f64(),
-            a.rate_hz,
+            rate_hz,
             sent,
             book.tally.ok,
             book.tally.errors.values().sum::<u64>(),
@@ -549,7 +612,7 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
             book.tally.no_server
         );
         println!(
-            "robot: executed {} actions in {} ticks; {} ticks ran dry (no action left: the policy is slower than the chunk lasts)",
+            "robot: executed {} actions in {} ticks; {} ticks ran dry (no action queued: before the first chunk, or while the policy was slower than a chunk lasts)",
             book.tally.executed, book.tally.ticks, book.tally.starved_ticks
         );
         print!("{}", report::format_table(&table));
@@ -576,12 +639,82 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
         }
         if execution.chunks_late > 0 {
             println!(
-                "robot: {} chunks arrived after their last row ({} rows at {:.0} Hz): the policy is slower than a chunk lasts; a lower --rate-hz, a faster model, or --no-align (run them late, as before)",
-                execution.chunks_late, book.horizon, a.rate_hz
+                "robot: {} chunks arrived after their last row ({} rows at {} Hz): the policy is slower than a chunk lasts; a lower --rate-hz, a faster model, or --no-align (run them late, as before)",
+                execution.chunks_late, book.horizon, rate_hz
             );
         }
     }
     Ok(())
+}
+
+/// How often the robot prints its progress (without `--json`).
+const PROGRESS_EVERY: Duration = Duration::from_secs(5);
+
+/// `--rate-hz auto`: time [`AUTO_WARMUP_STEPS`] steps through the server end to end and take
+/// the highest rate, at most [`AUTO_MAX_HZ`], at which a chunk's executed rows
+/// (`n_action_steps`) last [`AUTO_MARGIN`] times the last (warm) one. Refusals while the camera
+/// starts (`no_frame`) are retried; the rate and the reason in words.
+fn auto_rate(client: &mut PolicyClient, a: &Robot, stop: &AtomicBool) -> Result<(f64, String, Vec<LedgerRow>)> {
+    let proprio = vec![0.0f32; a.dof];
+    let give_up = Instant::now() + a.timeout.max(Duration::from_secs(60));
+    let mut warm: Option<(Duration, usize)> = None;
+    let mut timed = 0;
+    let mut rows = Vec::new();
+    let mut last_refusal = String::from("no answer");
+    while timed < AUTO_WARMUP_STEPS {
+        if stop.load(Ordering::SeqCst) {
+            bail!("stopped during the warm-up of --rate-hz auto");
+        }
+        if Instant::now() > give_up {
+            bail!(
+                "--rate-hz auto: no warm-up step was answered in time (last: {last_refusal}); give a fixed --rate-hz"
+            );
+        }
+        let mut q = ActQuery::new(&a.instruction, &proprio);
+        q.camera = &a.camera;
+        q.max_frame_age = a.max_frame_age;
+        q.noise_seed = a.noise_seed;
+        let id = match client.send(&q) {
+            Ok(id) => id,
+            Err(ClientError::NoServer { .. }) => {
+                std::thread::sleep(Duration::from_millis(100));
+                continue;
+            }
+            Err(e) => return Err(e.into()),
+        };
+        match client.wait_for(id, a.timeout) {
+            Ok(r) if r.status == Status::Ok => {
+                let e2e = Duration::from_nanos(r.received_ns.saturating_sub(r.chunk.stamps.request_sent_ns));
+                warm = Some((e2e, (r.chunk.n_action_steps as usize).max(1)));
+                timed += 1;
+                let mut row = LedgerRow::from_chunk(&r.chunk, r.status.name(), r.received_ns);
+                row.proprio = proprio.clone();
+                row.dropped = report::WARM_UP.into();
+                rows.push(row);
+            }
+            Ok(r) => {
+                last_refusal = format!("{}: {}", r.status.name(), r.chunk.error_text());
+                std::thread::sleep(Duration::from_millis(100));
+            }
+            Err(e @ (ClientError::Timeout { .. } | ClientError::ServerGone { .. })) => last_refusal = e.to_string(),
+            Err(e) => return Err(e.into()),
+        }
+    }
+    let (step, steps) = warm.context("no warm-up step")?;
+    let fit = steps as f64 / (AUTO_MARGIN * step.as_secs_f64().max(1e-6));
+    let hz = (fit.min(AUTO_MAX_HZ) * 10.0).floor().max(1.0) / 10.0;
+    let why = match fit >= AUTO_MAX_HZ {
+        true => format!(
+            "the most it picks: a warm-up step took {:.1} ms end to end, far less than {steps} rows last",
+            step.as_secs_f64() * 1e3
+        ),
+        false => format!(
+            "the fastest at which a chunk's {steps} executed rows ({:.2} s) last {AUTO_MARGIN}x the warm-up step of {:.0} ms end to end (a fixed --rate-hz overrides)",
+            steps as f64 / hz,
+            step.as_secs_f64() * 1e3
+        ),
+    };
+    Ok((hz, why, rows))
 }
 
 fn median(v: &[f32]) -> f32 {

@@ -169,7 +169,8 @@ fn robot_run(
 /// the ticks they were meant for (timing error p99 at most one tick) while the unaligned one
 /// runs them `d` late, a robot with `--forecast` gets its chunks on their row 0, and a
 /// server slower than a whole chunk (200 ms, ten ticks of a 50 Hz
-/// robot, over the tiny horizon of 8) gets every chunk dropped as late, none executed.
+/// robot, over the tiny horizon of 8) gets every chunk dropped as late, none executed,
+/// until the robot picks its rate with `--rate-hz auto`.
 #[test]
 fn a_slow_servers_chunks_start_at_row_d_and_late_ones_are_dropped() {
     let tmp = TempDir::new("align");
@@ -228,6 +229,20 @@ fn a_slow_servers_chunks_start_at_row_d_and_late_ones_are_dropped() {
     assert!(rows.iter().filter(|r| r["status"] == "ok").all(|r| r["dropped"] == "late"), "every chunk late");
     assert_eq!(rep["execution"]["chunks_late"].as_u64(), Some(ok));
     assert_eq!(rep["executed_actions"].as_u64(), Some(0), "a late chunk is never executed");
+    // Late chunks are warned about once, then counted in the report.
+    let err = std::fs::read_to_string(logs.join("late.err")).unwrap();
+    assert_eq!(err.matches("a chunk arrived after its last row").count(), 1, "{err}");
+    // `--rate-hz auto` against the same server picks a rate its 200 ms step sustains (the tiny
+    // chunk's 4 executed rows last 1.25 steps: about 16 Hz), and every chunk runs.
+    let (rep, rows) = robot_run(&ns, "auto", 6, &["--rate-hz", "auto"], logs);
+    let hz = rep["rate_hz"].as_f64().unwrap();
+    assert!(hz > 5.0 && hz < 20.0, "{rep}");
+    assert_eq!(rep["execution"]["chunks_late"].as_u64(), Some(0), "{rep}");
+    // The two warm-up chunks are in the ledger, marked and not executed; every other runs.
+    let (warm, run): (Vec<_>, Vec<_>) = rows.iter().partition(|r| r["dropped"] == "warm-up");
+    assert_eq!(warm.len(), 2, "{rows:?}");
+    assert!(run.iter().all(|r| r["status"] == "ok" && r["dropped"] == ""), "{rows:?}");
+    assert!(rep["executed_actions"].as_u64().unwrap() >= 6, "{rep}");
 }
 
 /// Limits (issue 15): with bounds of +-0.1 the tiny policy's actions (of order 1) are

@@ -11,6 +11,9 @@ use crate::pct::{Pcts, TickPcts};
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RobotReport {
     pub elapsed_s: f64,
+    /// The control rate the loop ran at (chosen by `--rate-hz auto`, or as given).
+    #[serde(default)]
+    pub rate_hz: f64,
     pub requests_sent: u64,
     pub ok: u64,
     /// Refusals by status name.
