@@ -27,10 +27,10 @@ pub enum ModulationArg {
     /// The plain gradient of the objective.
     None,
     /// MGDA's min-norm combination of the active experts' gradients plus the mixture NLL's
-    /// (what the paper calls FAMO; MODEL.md section 10).
+    /// (what the paper calls FAMO; docs/model.md section 10).
     Mgda,
     /// The real FAMO (Liu et al. 2023): task weights from log-loss changes, one backward
-    /// pass for the shared parameters (TRAINING.md).
+    /// pass for the shared parameters (docs/training.md).
     Famo,
 }
 
@@ -53,7 +53,7 @@ pub struct Train {
     /// Camera to train on (`observation.images.<camera>`); default: the dataset's only one.
     #[arg(long)]
     camera: Option<String>,
-    /// Policy config: `tiny`, `sim`, `default` or a JSON file (MODEL.md section 1).
+    /// Policy config: `tiny`, `sim`, `default` or a JSON file (docs/model.md section 1).
     #[arg(long, default_value = "tiny")]
     config: String,
     /// Frozen backbone: `tiny`, `sim`, `default` (seeded SYNTHETIC) or a Hugging Face
@@ -124,9 +124,22 @@ pub struct Train {
     /// Measure Val-NLL every this many steps (every step is logged).
     #[arg(long, default_value_t = 50)]
     val_every: usize,
-    /// Frozen-feature cache (default: DATA/.lmoe-cache).
-    #[arg(long)]
+    /// Frozen-feature cache. Default: `$XDG_CACHE_HOME/lmoe/features` (or
+    /// `~/.cache/lmoe/features`), never inside the dataset, which may be read-only or shared.
+    /// Entries are keyed by the backbone's and the frame's content hashes, so datasets and runs
+    /// can share one cache.
+    #[arg(long, value_name = "DIR")]
     cache: Option<PathBuf>,
+}
+
+/// The user's feature cache: `$XDG_CACHE_HOME/lmoe/features`, else `$HOME/.cache/lmoe/features`
+/// (the XDG base-directory rule; a relative `XDG_CACHE_HOME` is ignored, as the rule says).
+fn default_cache() -> Result<PathBuf> {
+    let xdg = std::env::var_os("XDG_CACHE_HOME").map(PathBuf::from).filter(|p| p.is_absolute());
+    let home = || std::env::var_os("HOME").map(PathBuf::from).filter(|p| p.is_absolute()).map(|h| h.join(".cache"));
+    let base =
+        xdg.or_else(home).context("no cache directory: neither XDG_CACHE_HOME nor HOME is set; give --cache DIR")?;
+    Ok(base.join("lmoe").join("features"))
 }
 
 /// One frame's backbone features, cached on disk under the backbone's hash, the frame's
@@ -352,7 +365,10 @@ pub fn train(a: Train, stop: Arc<AtomicBool>) -> Result<()> {
     .with_context(|| format!("writing {}", split_path.display()))?;
     let val_eps = validation_episodes(n_ep, n_val, spread);
     let train_eps: Vec<usize> = (0..n_ep).filter(|e| val_eps.binary_search(e).is_err()).collect();
-    let cache = a.cache.clone().unwrap_or_else(|| a.data.join(".lmoe-cache"));
+    let cache = match &a.cache {
+        Some(dir) => dir.clone(),
+        None => default_cache()?,
+    };
     let engine = Engine::new(bb.clone(), 1);
     let fb = bar(ds.frames(), "features {bar:30} {pos}/{len} frames {elapsed} (ETA {eta})");
     // Features are cached on the host; the heads train where --device says.

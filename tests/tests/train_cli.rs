@@ -90,7 +90,32 @@ fn train(data: &Path, out: &Path, extra: &[&str]) -> (bool, String, String) {
         "4",
     ];
     args.extend_from_slice(extra);
-    run_lmoe(&args, &[])
+    let cache = xdg_cache(out);
+    run_lmoe(&args, &[("XDG_CACHE_HOME", cache.to_str().unwrap())])
+}
+
+/// The user cache directory a test's runs use: beside their output, inside the test's own
+/// temporary directory.
+fn xdg_cache(out: &Path) -> std::path::PathBuf {
+    out.parent().unwrap().join("xdg-cache")
+}
+
+/// Every path under `dir` with its size, sorted.
+fn listing(dir: &Path) -> Vec<(std::path::PathBuf, u64)> {
+    let mut v = Vec::new();
+    let mut todo = vec![dir.to_path_buf()];
+    while let Some(d) = todo.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let e = e.unwrap();
+            let m = e.metadata().unwrap();
+            if m.is_dir() {
+                todo.push(e.path());
+            }
+            v.push((e.path(), m.len()));
+        }
+    }
+    v.sort();
+    v
 }
 
 fn tensors(p: &Path) -> Vec<(String, Vec<u8>)> {
@@ -106,6 +131,7 @@ fn train_writes_servable_checkpoints_and_resume_equals_an_uninterrupted_run() {
     let tmp = TempDir::new("train-cli");
     let data = tmp.path().join("demos");
     lmoe_data::write(&data, &dataset(7)).unwrap();
+    let data_before = listing(&data);
     let a = tmp.path().join("run-a");
     let (ok, _, err) = train(&data, &a, &["--steps", "6"]);
     assert!(ok, "lmoe train: {err}");
@@ -168,17 +194,20 @@ fn train_writes_servable_checkpoints_and_resume_equals_an_uninterrupted_run() {
     assert!(!ok && err.contains("--steps 4 is fewer than the 6 steps"), "{err}");
     // A resumed run keeps its episode split: another --val-fraction is refused, and without
     // the flag it holds out what it held out (2 of 3 episodes at 0.34; the default would be 1).
+    let cache = xdg_cache(&b);
+    let env = [("XDG_CACHE_HOME", cache.to_str().unwrap())];
     let own = ["train", "--data", data.to_str().unwrap(), "--out", b.to_str().unwrap(), "--backbone", "tiny"];
-    let (ok, _, err) = run_lmoe(&[&own[..], &["--resume", b.to_str().unwrap(), "--val-fraction", "0.5"]].concat(), &[]);
+    let (ok, _, err) =
+        run_lmoe(&[&own[..], &["--resume", b.to_str().unwrap(), "--val-fraction", "0.5"]].concat(), &env);
     assert!(!ok && err.contains("the resumed run holds out 0.34"), "{err}");
-    let (ok, _, err) = run_lmoe(&[&own[..], &["--resume", b.to_str().unwrap(), "--steps", "7"]].concat(), &[]);
+    let (ok, _, err) = run_lmoe(&[&own[..], &["--resume", b.to_str().unwrap(), "--steps", "7"]].concat(), &env);
     assert!(ok && err.contains("3 episodes (2 held out)"), "{err}");
     // ... and its backbone: none need be given, another is refused.
     let bare =
         ["train", "--data", data.to_str().unwrap(), "--out", b.to_str().unwrap(), "--resume", b.to_str().unwrap()];
-    let (ok, _, err) = run_lmoe(&[&bare[..], &["--steps", "8"]].concat(), &[]);
+    let (ok, _, err) = run_lmoe(&[&bare[..], &["--steps", "8"]].concat(), &env);
     assert!(ok, "resumed without --backbone: {err}");
-    let (ok, _, err) = run_lmoe(&[&bare[..], &["--steps", "9", "--backbone", "sim"]].concat(), &[]);
+    let (ok, _, err) = run_lmoe(&[&bare[..], &["--steps", "9", "--backbone", "sim"]].concat(), &env);
     assert!(!ok && err.contains("trains on --backbone tiny and keeps it"), "{err}");
     // FAMO through the CLI: its task weights are logged with every step.
     let f = tmp.path().join("run-famo");
@@ -190,9 +219,11 @@ fn train_writes_servable_checkpoints_and_resume_equals_an_uninterrupted_run() {
         assert!(!w.is_empty() && (s - 1.0).abs() < 1e-9, "{l}");
         assert!(l["min_norm_sq"].is_null());
     }
-    // The later runs read every frame's features from the cache.
-    let cached = std::fs::read_dir(data.join(".lmoe-cache")).unwrap().count();
+    // The later runs read every frame's features from the user's cache, and nothing is
+    // written into the dataset (it may be read-only or shared).
+    let cached = std::fs::read_dir(tmp.path().join("xdg-cache/lmoe/features")).unwrap().count();
     assert_eq!(cached, 1, "one backbone's cache directory");
+    assert_eq!(listing(&data), data_before, "the dataset directory changed");
 }
 
 #[test]
