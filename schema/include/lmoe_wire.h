@@ -1,8 +1,12 @@
-/* lmoe wire contract, protocol version 2: a C mirror of the Rust crate lmoe-schema.
+/* lmoe wire contract, protocol version 3 (LMOE_PROTOCOL_VERSION): a C mirror of the Rust
+ * crate lmoe-schema.
  *
- * Every struct is plain old data with no implicit padding. The iceoryx2 type names a C
- * peer must register are given next to each struct. The layout is checked against the
- * Rust definitions by tests/tests/wire_mirrors.rs; edit both together. */
+ * Every struct is plain old data with no implicit padding, little-endian. The iceoryx2 type
+ * names a C peer must register are given next to each struct; every struct's size, alignment
+ * and field offsets are published in docs/wire-layout.md (generated from the Rust types).
+ * The layout is checked against the Rust definitions by tests/tests/wire_mirrors.rs; edit
+ * both together. docs/wire.md is the prose contract: who creates what, each status, the
+ * real-time chunking placement. */
 #ifndef LMOE_WIRE_H
 #define LMOE_WIRE_H
 
@@ -10,6 +14,9 @@
 
 #define LMOE_PROTOCOL_VERSION 3
 #define LMOE_MAX_PROPRIO 32
+/* The largest |value| of proprio the server accepts (robot units); beyond it, or non-finite:
+ * BAD_PROPRIO. */
+#define LMOE_PROPRIO_ABS_MAX 1.0e6f
 #define LMOE_MAX_INSTRUCTION 512
 #define LMOE_MAX_HORIZON 64
 #define LMOE_MAX_ACTION_DIM 16
@@ -22,6 +29,7 @@
 #define LMOE_MAX_HISTORY 16
 #define LMOE_MAX_CAMERAS 4
 #define LMOE_MAX_CAMERA_NAME 32
+#define LMOE_MAX_FRAME_SIDE 16384
 
 /* Pixel formats. */
 #define LMOE_PIXEL_RGB8 1u
@@ -35,7 +43,8 @@
 #define LMOE_OP_STATUS 1u
 #define LMOE_OP_SWAP 2u
 
-/* Status codes. */
+/* Status codes (ActionChunk.status, ControlResponse.status, LoadRecord.status). Which
+ * request gets which is listed in docs/wire.md; error[] (error_len bytes) says why. */
 #define LMOE_STATUS_OK 0u
 #define LMOE_STATUS_ACCEPTED 1u
 #define LMOE_STATUS_NO_FRAME 10u
@@ -52,21 +61,31 @@
 #define LMOE_STATUS_SWAP_BUSY 43u
 #define LMOE_STATUS_SHUTTING_DOWN 50u
 #define LMOE_STATUS_INTERNAL 51u
-#define LMOE_STATUS_UNREACHABLE 52u
+#define LMOE_STATUS_UNREACHABLE 52u /* set by a bridge: no server reached within the timeout */
 
 /* Services of namespace NS (1 to 64 characters of [A-Za-z0-9_-], parts joined by '/').
- * The policy server CREATES all five with the settings below; every other peer only OPENS
- * them, requesting no settings (iceoryx2 then checks the type names alone), and retries
- * while they do not exist (no server yet). Never create them yourself: the creator's
- * settings bind everyone.
+ * The policy server CREATES all six (and "NS/frames/<camera>" for each camera it follows)
+ * with the settings below; every other peer only OPENS them, requesting no settings
+ * (iceoryx2 then checks each type's name, size and alignment, and the messaging pattern),
+ * and retries while they do not exist (no server yet). Never create them yourself: the
+ * creator's settings bind everyone.
  *
  *   "NS/frames"       publish-subscribe; payload: slice of uint8_t (iceoryx2 type name
  *                     "u8"), user header FrameHeader; stride * height bytes, row-major.
  *                     The default camera's stream; a named camera publishes on
  *                     "NS/frames/<camera>" (1 to LMOE_MAX_CAMERA_NAME of [A-Za-z0-9_-]),
  *                     with the same types and settings, where the server follows it.
+ *                     A camera publisher sets initial_max_slice_len to its largest frame
+ *                     in bytes; with iceoryx2's static allocation strategy (what lmoe's
+ *                     cameras use) a larger loan fails: publish smaller frames freely,
+ *                     recreate the publisher for a larger one. The server accepts frames
+ *                     of any size up to LMOE_MAX_FRAME_SIDE a side, changing per frame.
  *   "NS/act"          request-response ActRequest -> ActionChunk; request and response
  *                     headers are iceoryx2's unit type "()".
+ *   "NS/act_rtc"      request-response ActRequestRtc -> ActionChunkRtc (headers "()"),
+ *                     real-time chunking, with the settings of "NS/act" (LMOE_ACT_*),
+ *                     counted separately; notify LMOE_WAKE_ACT after sending, and the
+ *                     server notifies LMOE_WAKE_ACT after answering, as on "NS/act".
  *   "NS/control"      request-response ControlRequest -> ControlResponse (headers "()").
  *                     A swap gets two responses: ACCEPTED with a ticket at once, then a
  *                     final one (final_response = 1); status gets one final response.
@@ -86,8 +105,8 @@
 #define LMOE_FRAME_MAX_SUBSCRIBERS 4u
 #define LMOE_FRAME_MAX_PUBLISHERS 2u
 #define LMOE_FRAME_HISTORY 0u
-#define LMOE_ACT_MAX_CLIENTS 16u
-#define LMOE_MAX_SERVERS 1u                /* act and control */
+#define LMOE_ACT_MAX_CLIENTS 16u           /* on act and on act_rtc, each */
+#define LMOE_MAX_SERVERS 1u                /* act, act_rtc and control */
 #define LMOE_ACT_MAX_ACTIVE_PER_CLIENT 4u  /* also the server's per-client budget */
 #define LMOE_CONTROL_MAX_CLIENTS 8u
 #define LMOE_CONTROL_MAX_ACTIVE_PER_CLIENT 2u
@@ -99,12 +118,15 @@
  * CLOCK_MONOTONIC ns, the same clock in every process of a host, and a frame stamped more
  * than LMOE_FUTURE_TOLERANCE_NS after the server's clock is refused (BAD_FRAME);
  * max_frame_age_ns = 0 means the server's bound; has_noise_seed = 0 lets the server draw
- * the noise. ActionChunk.actions holds horizon rows of action_dim values, row-major;
+ * the noise, 1 seeds it with noise_seed, and any other value is BAD_REQUEST. ActionChunk.actions holds horizon rows of action_dim values, row-major;
  * gate[step][expert] holds n_steps rows of n_experts gate probabilities; experts[step] is
  * the top-1 expert of each DDIM step. An instruction is UTF-8, at most LMOE_MAX_INSTRUCTION
  * bytes, and at most 77 CLIP tokens with start and end (BAD_INSTRUCTION beyond). The
  * checkpoint's proprio_dim is what proprio_len must be: a request with another length is
- * answered BAD_PROPRIO with the expected length in the error text. */
+ * answered BAD_PROPRIO with the expected length in the error text, and so is a value that
+ * is not finite or whose magnitude is over LMOE_PROPRIO_ABS_MAX. camera (camera_len bytes)
+ * names a stream the server follows: 1 to LMOE_MAX_CAMERA_NAME of [A-Za-z0-9_-]; another
+ * spelling, or a camera the server does not follow, is BAD_REQUEST naming those it does. */
 #define LMOE_FUTURE_TOLERANCE_NS 1000000u
 
 /* iceoryx2 type name "lmoe::FrameHeader" */
@@ -188,11 +210,16 @@ typedef struct ActionChunk {
 /* Real-time chunking, on the service NS/act_rtc (beside NS/act, which is unchanged).
  * prefix holds prefix_rows rows of prefix_dim values (the previous chunk's rows not yet
  * executed, robot units; row i is meant for the tick i ticks after prefix_start_ns). The
- * server places row 0 at the chunk's row `offset` (the ticks between the frame's capture and
- * prefix_start_ns, by request.action_period_ns), holds the next `delay` rows to the prefix, blends
- * the rest of the overlap (at most horizon - execution_horizon rows; 0: no blended rows,
- * the overlap is the delay's rows) and leaves later rows free. delay > prefix_rows, or a
- * non-finite value in any of the prefix's rows, is BAD_REQUEST. */
+ * server places the prefix on the chunk's rows: with P = request.action_period_ns and both P
+ * and prefix_start_ns non-zero, j0 = floor((capture_ns - prefix_start_ns) / P) + 1 (floor
+ * towards minus infinity); j0 <= 0 puts prefix row 0 at chunk row offset = -j0, and j0 > 0
+ * drops the prefix's first j0 rows (ticks before the chunk's row 0) with offset 0; either
+ * stamp 0: j0 = 0. It holds the next `delay` rows to the prefix, blends the rest of the
+ * overlap (at most horizon - execution_horizon rows; 0: no blended rows, the overlap is the
+ * delay's rows) and leaves later rows free. BAD_REQUEST: delay > prefix_rows, prefix_dim
+ * other than the checkpoint's action_dim, prefix_rows over LMOE_MAX_HORIZON,
+ * execution_horizon over the horizon or delay over horizon - execution_horizon, or a
+ * non-finite value in any of the prefix's rows. */
 
 /* iceoryx2 type name "lmoe::ActRequestRtc" */
 typedef struct ActRequestRtc {
@@ -205,11 +232,12 @@ typedef struct ActRequestRtc {
     float prefix[LMOE_MAX_ACTIONS];
 } ActRequestRtc;
 
-/* iceoryx2 type name "lmoe::RtcInfo" */
+/* iceoryx2 type name "lmoe::RtcInfo": what the server did with the prefix (all zero for a
+ * request without one). */
 typedef struct RtcInfo {
-    uint32_t offset;
-    uint32_t delay;
-    uint32_t prefix_rows;
+    uint32_t offset;      /* chunk row where prefix row 0 (after dropped rows) landed */
+    uint32_t delay;       /* rows held to the prefix, from offset */
+    uint32_t prefix_rows; /* prefix rows used, held or blended, from offset */
     uint32_t _reserved;
 } RtcInfo;
 

@@ -97,9 +97,45 @@ pub fn render() -> String {
     s
 }
 
+/// The layout table as Markdown, the page `docs/wire-layout.md`: each type's iceoryx2 type
+/// name, size and alignment, then every field's byte offset and size. A test keeps the
+/// committed page equal to this, so a client author never computes an offset by hand.
+pub fn markdown() -> String {
+    let mut s = format!(
+        "# Wire layouts (protocol {})\n\nGenerated from `lmoe_schema::layout::all()` (the Rust `#[repr(C)]` types); a test fails when \
+         this page is not what the code generates. Little-endian, as every host iceoryx2 runs on; every byte \
+         belongs to a named field (no implicit padding; `_reserved` fields are written as zero and ignored). \
+         Array fields give their whole size: `proprio` is 32 `f32`, `gate` is 32 x 16 `f32` row-major, and so on \
+         (bounds in `schema/include/lmoe_wire.h`).\n",
+        crate::PROTOCOL_VERSION
+    );
+    for t in all() {
+        s.push_str(&format!(
+            "\n## `{}`\n\niceoryx2 type name `{}`, size {} bytes, alignment {}.\n\n| field | offset | size |\n|---|---:|---:|\n",
+            t.name, t.type_name, t.size, t.align
+        ));
+        for f in &t.fields {
+            s.push_str(&format!("| `{}` | {} | {} |\n", f.name, f.offset, f.size));
+        }
+    }
+    s
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// `docs/wire-layout.md` is what [`markdown`] generates; `LMOE_BLESS=1` rewrites it.
+    #[test]
+    fn the_published_layout_page_is_the_generated_one() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/wire-layout.md");
+        let want = markdown();
+        if std::env::var_os("LMOE_BLESS").is_some() {
+            std::fs::write(&path, &want).unwrap();
+        }
+        let got = std::fs::read_to_string(&path).unwrap_or_default();
+        assert!(got == want, "docs/wire-layout.md is stale: run `LMOE_BLESS=1 cargo test -p lmoe-schema layout_page`");
+    }
 
     /// Sizes and alignments pinned: a change here is a protocol change.
     #[test]

@@ -41,6 +41,9 @@ pub use text::{read_text, write_text};
 pub const PROTOCOL_VERSION: u32 = 3;
 /// Most proprioception values in a request.
 pub const MAX_PROPRIO: usize = 32;
+/// The largest magnitude of a proprio value the server accepts (robot units); a value beyond
+/// it, like a non-finite one, is answered [`Status::BadProprio`].
+pub const PROPRIO_ABS_MAX: f32 = 1e6;
 /// Most bytes of UTF-8 instruction in a request (CLIP's 77 tokens fit easily).
 pub const MAX_INSTRUCTION: usize = 512;
 /// Most rows (future actions) in a chunk.
@@ -153,7 +156,8 @@ pub enum Status {
     StaleFrame = 11,
     /// The frame's size, stride, format or payload length is unusable.
     BadFrame = 12,
-    /// Proprioception has the wrong length or a non-finite value.
+    /// Proprioception has the wrong length, a non-finite value, or a magnitude over
+    /// [`PROPRIO_ABS_MAX`].
     BadProprio = 20,
     /// The instruction is empty, too long for CLIP, or not UTF-8.
     BadInstruction = 21,

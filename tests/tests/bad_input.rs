@@ -62,8 +62,12 @@ impl Rig<'_> {
     }
 
     fn expect_ok(&mut self, after: &str) {
+        self.expect_ok_with(&P7, after);
+    }
+
+    fn expect_ok_with(&mut self, proprio: &[f32], after: &str) {
         self.good_frame();
-        let (s, m) = self.ask(&ActQuery::new(GOOD, &P7));
+        let (s, m) = self.ask(&ActQuery::new(GOOD, proprio));
         assert_eq!(s, Status::Ok, "the good request after '{after}' failed: {m}");
     }
 }
@@ -138,6 +142,10 @@ fn each_bad_input_class_gets_its_status_and_the_next_request_is_served() {
     for (what, p) in [
         ("NaN proprio", vec![0.0, f32::NAN, 0.0, 0.0, 0.0, 0.0, 0.0]),
         ("infinite proprio", vec![0.0, 0.0, f32::INFINITY, 0.0, 0.0, 0.0, 0.0]),
+        // Finite but beyond the accepted magnitude: normalisation would overflow inside
+        // the model, so it is refused up front rather than answered as a model failure.
+        ("huge proprio", vec![0.0, 3e38, 0.0, 0.0, 0.0, 0.0, 0.0]),
+        ("proprio just over the bound", vec![0.0, 0.0, 0.0, -1.5 * lmoe_schema::PROPRIO_ABS_MAX, 0.0, 0.0, 0.0]),
         ("wrong proprio length", vec![0.0; 6]),
     ] {
         let (s, m) = rig.ask(&ActQuery::new(GOOD, &p));
@@ -145,6 +153,7 @@ fn each_bad_input_class_gets_its_status_and_the_next_request_is_served() {
         assert!(m.contains("proprio"), "{what}: {m}");
         rig.expect_ok(what);
     }
+    rig.expect_ok_with(&[0.0, 0.0, lmoe_schema::PROPRIO_ABS_MAX, 0.0, 0.0, 0.0, 0.0], "proprio at the bound");
     let mut r = good_req();
     r.proprio_len = 40;
     let (s, m) = rig.ask_raw(r);
@@ -203,4 +212,9 @@ fn each_bad_input_class_gets_its_status_and_the_next_request_is_served() {
         assert_eq!(r.live_version, 1, "{what}: the start-up checkpoint keeps serving");
         rig.expect_ok(what);
     }
+}
+
+#[test]
+fn the_wire_bound_on_proprio_is_the_models() {
+    assert_eq!(lmoe_schema::PROPRIO_ABS_MAX, lmoe_model::PROPRIO_ABS_MAX);
 }

@@ -71,12 +71,16 @@ fn c_header_and_python_constants_match_rust() {
         ("MAX_HISTORY", MAX_HISTORY),
         ("MAX_CAMERAS", MAX_CAMERAS),
         ("MAX_CAMERA_NAME", MAX_CAMERA_NAME),
+        ("MAX_FRAME_SIDE", MAX_FRAME_SIDE as usize),
     ] {
         let c_line = format!("#define LMOE_{name} {v}");
         assert!(h.contains(&c_line), "C header lacks '{c_line}'");
         let py_line = format!("{name} = {v}\n");
         assert!(py.contains(&py_line), "Python mirror lacks '{py_line}'");
     }
+    assert_eq!(PROPRIO_ABS_MAX, 1e6, "update the C and Python spellings below");
+    assert!(h.contains("#define LMOE_PROPRIO_ABS_MAX 1.0e6f"), "C header lacks LMOE_PROPRIO_ABS_MAX");
+    assert!(py.contains("PROPRIO_ABS_MAX = 1e6\n"), "Python mirror lacks PROPRIO_ABS_MAX");
     // The service contract a third party must match (lmoe_schema::services).
     use lmoe_schema::services as svc;
     let mut contract = service_settings();
@@ -104,28 +108,30 @@ fn c_header_and_python_constants_match_rust() {
     }
 }
 
-/// The README's "Writing a client" section states every service setting a third party
-/// must match, with the value the server uses.
+/// docs/wire.md, the page a third party writes a client from, states every service setting
+/// with the value the server uses, every event id, the protocol version, every service and
+/// every status with its code.
 #[test]
-fn readme_writing_a_client_states_every_service_setting() {
-    let readme = std::fs::read_to_string(repo_root().join("README.md")).unwrap();
-    let start = readme.find("## Writing a client").expect("README has a 'Writing a client' section");
-    let section = &readme[start..];
-    let section = &section[..section[3..].find("\n## ").map_or(section.len(), |i| i + 3)];
+fn the_wire_page_states_every_setting_event_service_and_status() {
+    let page = std::fs::read_to_string(repo_root().join("docs/wire.md")).unwrap();
     use lmoe_schema::services as svc;
     for (name, v) in service_settings() {
         let row = format!("| `{name}` | {v} |");
-        assert!(section.contains(&row), "README 'Writing a client' lacks the row '{row}'");
+        assert!(page.contains(&row), "docs/wire.md lacks the row '{row}'");
     }
     for (name, v) in [("WAKE_FRAME", svc::WAKE_FRAME), ("WAKE_ACT", svc::WAKE_ACT), ("WAKE_CONTROL", svc::WAKE_CONTROL)]
     {
         let text = format!("`{name}` ({v})");
-        assert!(section.contains(&text), "README 'Writing a client' lacks '{text}'");
+        assert!(page.contains(&text), "docs/wire.md lacks '{text}'");
     }
     let proto = format!("`PROTOCOL_VERSION` ({})", lmoe_schema::PROTOCOL_VERSION);
-    assert!(section.contains(&proto), "README 'Writing a client' lacks '{proto}'");
+    assert!(page.contains(&proto), "docs/wire.md lacks '{proto}'");
     for svc_name in ["NS/frames", "NS/act", "NS/act_rtc", "NS/control", "NS/server_wake", "NS/client_wake"] {
-        assert!(section.contains(&format!("`{svc_name}`")), "README 'Writing a client' lacks {svc_name}");
+        assert!(page.contains(&format!("`{svc_name}`")), "docs/wire.md lacks {svc_name}");
+    }
+    for s in lmoe_schema::Status::ALL {
+        let row = format!("| `{}` | {} |", s.name(), s.code());
+        assert!(page.contains(&row), "docs/wire.md's status table lacks '{row}'");
     }
 }
 

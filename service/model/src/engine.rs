@@ -19,6 +19,11 @@ use crate::preprocess::{FrameRef, Preprocessor, Views};
 use crate::rng::SeededRng;
 use crate::weights::to_vec_f32;
 
+/// The largest proprio magnitude a step accepts (robot units). Min-max normalisation divides
+/// by a range as small as 1e-4, so a finite value near f32's limit would normalise to infinity;
+/// values beyond this bound are refused as bad proprio instead of failing inside the model.
+pub const PROPRIO_ABS_MAX: f32 = 1e6;
+
 /// The picture of one step: a camera frame, or preprocessed `pixel_values` (10, 3, S, S).
 #[derive(Debug, Clone, Copy)]
 pub enum ImageInput<'a> {
@@ -254,7 +259,8 @@ impl Engine {
         Ok(self.pre.lock().unwrap_or_else(|p| p.into_inner()).run(frame)?.pixel_values)
     }
 
-    /// Validate the non-image inputs against a policy (cheap; before any compute).
+    /// Validate the non-image inputs against a policy (cheap; before any compute): proprio
+    /// of the policy's length, finite and within [`PROPRIO_ABS_MAX`]; noise of its shape.
     pub fn check_inputs(&self, policy: &Policy, proprio: &[f32], noise: &Noise) -> Result<()> {
         let c = &policy.config;
         if proprio.len() != c.proprio_dim {
@@ -262,6 +268,12 @@ impl Engine {
         }
         if let Some(i) = proprio.iter().position(|v| !v.is_finite()) {
             return Err(ModelError::Proprio(format!("value {i} is {}", proprio[i])));
+        }
+        if let Some(i) = proprio.iter().position(|v| v.abs() > PROPRIO_ABS_MAX) {
+            return Err(ModelError::Proprio(format!(
+                "value {i} is {}, beyond the accepted magnitude {PROPRIO_ABS_MAX:e}",
+                proprio[i]
+            )));
         }
         if let Noise::Given(n) = noise {
             let want = c.horizon * c.action_dim;

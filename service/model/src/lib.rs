@@ -1,6 +1,6 @@
 //! # lmoe-model
 //!
-//! The numerics of the LCVR + LMoE-DP policy, exactly as `MODEL.md` specifies them:
+//! The numerics of the LCVR + LMoE-DP policy, exactly as docs/model.md specifies them:
 //! preprocessing of a camera frame into 10 CLIP views, the frozen CLIP ViT-B/16 backbone
 //! in the Hugging Face layout, LCVR, the transformer denoiser, the sequence-level gate
 //! with MDN experts (only the top-1 expert runs), and DDIM sampling.
@@ -53,7 +53,9 @@ pub mod weights;
 pub use backbone::{Backbone, BackboneSource, ClipTokenizer, Precision};
 pub use checkpoint::{CheckpointSource, Policy};
 pub use config::{PolicyConfig, N_VIEWS};
-pub use engine::{Engine, ImageInput, Noise, Prefix, RtcForm, StageTimings, StepInfo, StepOutput, StepRequest, Trace};
+pub use engine::{
+    Engine, ImageInput, Noise, Prefix, RtcForm, StageTimings, StepInfo, StepOutput, StepRequest, Trace, PROPRIO_ABS_MAX,
+};
 pub use error::{ModelError, Result};
 pub use nn::{Mode, Target};
 pub use preprocess::{FrameRef, PixelFormat, Preprocessor};

@@ -11,6 +11,8 @@ import time
 
 PROTOCOL_VERSION = 3
 MAX_PROPRIO = 32
+# The largest |value| of proprio the server accepts (robot units); beyond it: bad_proprio.
+PROPRIO_ABS_MAX = 1e6
 MAX_INSTRUCTION = 512
 MAX_HORIZON = 64
 MAX_ACTION_DIM = 16
@@ -23,6 +25,8 @@ MAX_RECORD_TEXT = 192
 MAX_HISTORY = 16
 MAX_CAMERAS = 4
 MAX_CAMERA_NAME = 32
+# Largest frame side the server accepts.
+MAX_FRAME_SIDE = 16384
 
 PIXEL_RGB8 = 1
 PIXEL_BGR8 = 2
