@@ -16,7 +16,7 @@ use crate::util::{peak_rss_mib, ReferenceArgs, Size};
 
 #[derive(clap::Args)]
 pub struct ModelArgs {
-    /// default (ViT-B/16 + the MODEL.md heads) or tiny.
+    /// default (ViT-B/16 + the docs/model.md heads) or tiny.
     #[arg(long, value_enum, default_value_t = Size::Default)]
     pub size: Size,
     /// Timed runs per stage (after one warm-up).

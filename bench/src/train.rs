@@ -1,4 +1,4 @@
-//! `lmoe-bench train`: samples per second of one MODEL.md section-10 training step
+//! `lmoe-bench train`: samples per second of one docs/model.md section-10 training step
 //! (forward and backward of `L`, plain gradients, no optimiser: what the reference's
 //! `train-bench` times) at a batch size, per config, next to `lmoe_reference.py train-bench`
 //! run in the same invocation (float32, 2 threads). Also times the step lmoe actually takes

@@ -104,9 +104,9 @@ pub fn config(size: Size) -> PolicyConfig {
 /// invocation, so its figures and lmoe's share the machine's state.
 #[derive(clap::Args, Debug, Clone)]
 pub struct ReferenceArgs {
-    /// The PyTorch reference script (default: ../shared/reference/ beside the repo); `none`
-    /// skips it.
-    #[arg(long)]
+    /// A PyTorch implementation of docs/model.md to time beside lmoe (default:
+    /// `$LMOE_REFERENCE`; none given, or `none`: no PyTorch comparison in this run).
+    #[arg(long, env = "LMOE_REFERENCE")]
     pub reference: Option<String>,
     /// Python interpreter with torch for the reference.
     #[arg(long, default_value = "python3")]
@@ -116,8 +116,10 @@ pub struct ReferenceArgs {
 impl ReferenceArgs {
     /// The script to run, or `None` after printing why there is no comparison this run.
     pub fn script(&self) -> Option<std::path::PathBuf> {
-        let default = concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared/reference/lmoe_reference.py");
-        let reference = self.reference.clone().unwrap_or_else(|| default.to_string());
+        let Some(reference) = self.reference.clone() else {
+            println!("reference: none given (--reference or $LMOE_REFERENCE); no PyTorch comparison in this run");
+            return None;
+        };
         if reference == "none" {
             println!("reference: skipped (--reference none)");
             return None;

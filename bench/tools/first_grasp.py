@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Where a policy first closes its gripper, against where the scripted expert does.
 
-A diagnostic for the simulated benchmark (TRAINING.md, "Full"): it tells a policy that
+A diagnostic for the simulated benchmark (docs/training.md, "Full"): it tells a policy that
 reaches for the wrong block apart from one that reaches the right block and fails later.
 Both inputs are `lmoe sim eval ... --paths --json-out FILE` reports on the same scenes:
 

@@ -9,6 +9,7 @@ mod commands;
 mod control;
 mod demo;
 mod models;
+mod reference;
 mod replay;
 mod report;
 mod robot;
@@ -71,6 +72,8 @@ enum Command {
     /// The simulated benchmark: record demonstrations, probe the backbone, evaluate a
     /// policy in closed loop (in process, or through a running server).
     Sim(sim::Sim),
+    /// Print a shell completion script, or this command line's Markdown reference.
+    Completions(reference::Completions),
 }
 
 impl Command {
@@ -86,6 +89,7 @@ impl Command {
                 | Command::Status(_)
                 | Command::Replay(_)
                 | Command::TrainCheck(_)
+                | Command::Completions(_)
         )
     }
 }
@@ -140,6 +144,10 @@ fn main() {
         Command::Bridge(a) => bridge::run(a, stop_flag()),
         Command::Train(a) => train::train(a, stop_flag()),
         Command::TrainCheck(a) => train::train_check(a),
+        Command::Completions(a) => {
+            reference::run(a, Cli::command());
+            Ok(())
+        }
     };
     if let Err(e) = r {
         eprintln!("lmoe: error: {}", one_line(&e));
@@ -167,6 +175,37 @@ fn one_line(e: &anyhow::Error) -> String {
 
 #[cfg(test)]
 mod tests {
+    use clap::CommandFactory;
+
+    /// `docs/cli.md` is what the code generates; `LMOE_BLESS=1` rewrites it.
+    #[test]
+    fn the_committed_cli_reference_is_the_generated_one() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/cli.md");
+        let want = super::reference::markdown(&super::Cli::command());
+        if std::env::var_os("LMOE_BLESS").is_some() {
+            std::fs::write(&path, &want).unwrap();
+        }
+        let got = std::fs::read_to_string(&path).unwrap_or_default();
+        assert!(
+            got == want,
+            "docs/cli.md is not the reference the code generates: run `LMOE_BLESS=1 cargo test -p lmoe --bin lmoe cli_reference` \
+             (or `lmoe completions markdown > docs/cli.md`)"
+        );
+    }
+
+    #[test]
+    fn every_shell_gets_a_completion_script_naming_the_commands() {
+        use clap_complete::Shell;
+        for shell in [Shell::Bash, Shell::Zsh, Shell::Fish, Shell::Elvish, Shell::PowerShell] {
+            let mut out = Vec::new();
+            clap_complete::generate(shell, &mut super::Cli::command(), "lmoe", &mut out);
+            let text = String::from_utf8(out).unwrap();
+            for name in ["serve", "demo", "robot", "rate-hz"] {
+                assert!(text.contains(name), "{shell}: no '{name}'");
+            }
+        }
+    }
+
     #[test]
     fn errors_print_in_one_line() {
         let e = anyhow::anyhow!("backend failed\n   0: frame\n   1: frame").context("opening CUDA device 0");

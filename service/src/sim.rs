@@ -83,12 +83,12 @@ struct Record {
     instruction: Option<String>,
     /// Keep only each demonstration's first N frames: the reach for the block, where the
     /// instruction and proprio are the same in every episode of a task and only the frame
-    /// says where to go (a quick check that a config learns to look; TRAINING.md).
+    /// says where to go (a quick check that a config learns to look; docs/training.md).
     #[arg(long)]
     first_frames: Option<usize>,
     /// Add this many more demonstrations per task cut to their first `--reach-frames` frames
     /// (on scenes of their own): the reach for the block, the part only the camera can
-    /// solve, weighted up in the recording (TRAINING.md).
+    /// solve, weighted up in the recording (docs/training.md).
     #[arg(long, default_value_t = 0)]
     reach_extra: usize,
     #[arg(long, default_value_t = 12)]

@@ -1,5 +1,5 @@
 """A Python camera and robot for the Rust policy server, on the official iceoryx2 package,
-written from the README's "Writing a client" section alone (and the ctypes mirror of the
+written from docs/wire.md alone (and the ctypes mirror of the
 layouts, the wire module of the Python package: client/python/src/lmoe/wire.py, loaded
 here by path so this peer needs nothing of the package but that file).
 

@@ -65,7 +65,7 @@ fn only_the_differentiable_mode_carries_gradients_to_the_inputs() {
     assert!(grads[1].is_some_and(|n| n > 0.0 && n.is_finite()), "differentiable mode: {:?}", grads[1]);
 }
 
-/// Real-time chunking's prefix (MODEL.md's DDIM loop with the gradient-free inpainting):
+/// Real-time chunking's prefix (docs/model.md's DDIM loop with the gradient-free inpainting):
 /// the rows that run before the chunk arrives come out as the prefix gave them, and a
 /// malformed prefix is refused before any compute.
 #[test]

@@ -54,7 +54,7 @@ fn python_camera_and_robot_get_the_chunks_infer_computes() {
             want[i]
         );
     }
-    // The status request the README prescribes tells the peer what to send.
+    // The status request docs/wire.md prescribes tells the peer what to send.
     let status = replies.remove(0);
     assert_eq!(status["status"], "ok", "{status}");
     assert_eq!(status["proprio_dim"], 7, "{status}");

@@ -223,7 +223,7 @@ fn the_served_guidance_form_is_the_evaluators() {
 
 /// The shipped checkpoint is a trained sim policy that the evaluator and the demo run;
 /// the demo prints its success with an interval next to the latency table (its success
-/// rate is in TRAINING.md).
+/// rate is in docs/training.md).
 #[test]
 fn the_shipped_sim_policy_runs_in_the_evaluator_and_the_demo() {
     let tmp = TempDir::new("sim-shipped");
@@ -289,7 +289,7 @@ fn a_server_killed_mid_run_ends_the_run_with_a_clear_error() {
 }
 
 /// `lmoe sim sensitivity` measures whether a policy's first chunk follows the task's block,
-/// beside the expert's, whose reach follows it (the shipped policy's does not: TRAINING.md).
+/// beside the expert's, whose reach follows it (the shipped policy's does not: docs/training.md).
 #[test]
 fn sensitivity_reports_the_policy_beside_the_expert() {
     let (ok, out, e) = run_lmoe(&["sim", "sensitivity", "--checkpoint", "sim", "--scenes", "6", "--json"], &[]);

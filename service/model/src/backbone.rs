@@ -42,7 +42,7 @@ impl std::fmt::Display for BackboneSource {
     }
 }
 
-/// CLIP tokenizer with MODEL.md's rules: start and end tokens, at most the context length,
+/// CLIP tokenizer with docs/model.md's rules: start and end tokens, at most the context length,
 /// no empty text and no truncation.
 pub struct ClipTokenizer {
     inner: tokenizers::Tokenizer,
@@ -96,7 +96,7 @@ impl ClipTokenizer {
 /// Arithmetic of the frozen backbone's linear layers.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Precision {
-    /// f32 throughout: exact to MODEL.md within the golden tolerance. The default.
+    /// f32 throughout: exact to docs/model.md within the golden tolerance. The default.
     #[default]
     F32,
     /// Opt-in: linear layers (patch embedding, qkv, out, fc1, fc2 of both towers) with

@@ -1,4 +1,4 @@
-//! Policy checkpoints (MODEL.md section 9): one safetensors file of the policy heads with
+//! Policy checkpoints (docs/model.md section 9): one safetensors file of the policy heads with
 //! `lmoe.format` and `lmoe.config` metadata. Loading refuses a wrong format, an invalid
 //! config, a backbone mismatch and missing, extra, mis-shaped or non-finite tensors, naming
 //! the first offending field or tensor.

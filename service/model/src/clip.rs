@@ -1,5 +1,5 @@
 //! The frozen CLIP backbone in the Hugging Face `openai/clip-vit-base-patch16` layout
-//! (MODEL.md section 3): vision `last_hidden_state` (before `post_layernorm`) and text
+//! (docs/model.md section 3): vision `last_hidden_state` (before `post_layernorm`) and text
 //! `last_hidden_state` (after `final_layer_norm`, causal).
 //!
 //! Written out here instead of using candle-transformers' CLIP, which silently
@@ -271,7 +271,7 @@ pub struct ClipVision {
 }
 
 impl ClipVision {
-    /// `vision_model.*`; `post_layernorm` is checked and dropped (MODEL.md takes the
+    /// `vision_model.*`; `post_layernorm` is checked and dropped (docs/model.md takes the
     /// hidden state before it).
     pub fn new(vb: &Weights, c: &ClipVisionConfig) -> Result<Self> {
         let (h, p, ch) = (c.hidden_size, c.patch_size, c.num_channels);
@@ -358,7 +358,7 @@ impl ClipText {
 }
 
 /// A Hugging Face `CLIPModel` file: both towers; the projections and `logit_scale`, which
-/// MODEL.md does not use, are checked and dropped.
+/// docs/model.md does not use, are checked and dropped.
 #[derive(Debug, Clone)]
 pub struct ClipModel {
     pub text: ClipText,

@@ -1,4 +1,4 @@
-//! The policy configuration (MODEL.md section 9): parsed from JSON, validated field by
+//! The policy configuration (docs/model.md section 9): parsed from JSON, validated field by
 //! field so that an error names the first offending field, in the reference's order.
 
 use serde::{Deserialize, Serialize};
@@ -6,7 +6,7 @@ use serde_json::Value;
 
 use crate::error::{ModelError, Result};
 
-/// Number of camera views: the whole frame and a 3 x 3 grid (MODEL.md section 2).
+/// Number of camera views: the whole frame and a 3 x 3 grid (docs/model.md section 2).
 pub const N_VIEWS: usize = 10;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -48,7 +48,7 @@ pub struct MoeConfig {
     pub experts: usize,
     pub components: usize,
     pub expert_hidden: usize,
-    /// Floor added to every component's sigma (`exp(log_sigma) + sigma_min`, MODEL.md
+    /// Floor added to every component's sigma (`exp(log_sigma) + sigma_min`, docs/model.md
     /// section 6) in the training NLL. Inference never reads it: a step takes the most
     /// likely component's mean, which sigma does not change, so here it is only validated.
     pub sigma_min: f64,
@@ -62,7 +62,7 @@ pub struct DiffusionConfig {
     pub clip_sample: f64,
 }
 
-/// The whole policy configuration, exactly the JSON of MODEL.md section 9.
+/// The whole policy configuration, exactly the JSON of docs/model.md section 9.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PolicyConfig {
@@ -85,11 +85,11 @@ const DEFAULT_JSON: &str = r#"{"action_dim": 7, "proprio_dim": 7, "horizon": 16,
  "moe": {"experts": 4, "components": 5, "expert_hidden": 1008, "sigma_min": 0.0001},
  "diffusion": {"train_timesteps": 100, "inference_steps": 10, "clip_sample": 1.0}}"#;
 
-/// The simulated benchmark's heads (`lmoe sim`, TRAINING.md): a gripper's (x, y, grip) as
+/// The simulated benchmark's heads (`lmoe sim`, docs/training.md): a gripper's (x, y, grip) as
 /// proprio and action, on the `sim` backbone (the tiny widths on 112-pixel views), heads
 /// between tiny and default. `sigma_min` is 0.1, not the default's 1e-4: at 1e-4 the mixture
 /// NLL is ruled by the high-noise timesteps, where `eps` is read off the noisy chunk and sigma
-/// shrinks towards the floor, and the heads never learn to look (TRAINING.md, "Why the first
+/// shrinks towards the floor, and the heads never learn to look (docs/training.md, "Why the first
 /// sim policies ignored vision"). Inference reads only the means, so the floor changes what
 /// training weighs, not what a step computes.
 const SIM_JSON: &str = r#"{"action_dim": 3, "proprio_dim": 3, "horizon": 16, "n_action_steps": 8,
@@ -146,7 +146,7 @@ fn check_like(default: &Value, got: &Value, path: &str) -> Result<()> {
 }
 
 impl PolicyConfig {
-    /// MODEL.md's default configuration (58,471,980 trainable parameters).
+    /// docs/model.md's default configuration (58,471,980 trainable parameters).
     pub fn default_config() -> Self {
         Self::from_json_str(DEFAULT_JSON).expect("the built-in default config is valid")
     }
@@ -197,7 +197,7 @@ impl PolicyConfig {
             ("lcvr.kv_heads", lc.q_heads % lc.kv_heads == 0, "must divide lcvr.q_heads"),
             ("denoiser.heads", dn.d_model % dn.heads == 0, "must divide denoiser.d_model"),
             ("denoiser.d_model", dn.d_model % 2 == 0 && dn.d_model >= 4, "must be even and >= 4 (time embedding)"),
-            ("denoiser.obs_steps", dn.obs_steps == 1, "only 1 is defined by MODEL.md"),
+            ("denoiser.obs_steps", dn.obs_steps == 1, "only 1 is defined by docs/model.md"),
             ("n_action_steps", self.n_action_steps <= self.horizon, "must be <= horizon"),
             ("diffusion.inference_steps", df.inference_steps <= df.train_timesteps, "must be <= train_timesteps"),
         ];

@@ -1,4 +1,4 @@
-//! DDIM sampling with epsilon prediction (MODEL.md section 7), f32 tables built in the
+//! DDIM sampling with epsilon prediction (docs/model.md section 7), f32 tables built in the
 //! same order of operations as diffusers' `DDIMScheduler` (`squaredcos_cap_v2`,
 //! "leading" spacing, `set_alpha_to_one`, eta = 0).
 

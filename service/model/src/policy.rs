@@ -1,4 +1,4 @@
-//! The trainable policy heads: LCVR (MODEL.md section 4), the LMoE-DP denoiser (section
+//! The trainable policy heads: LCVR (docs/model.md section 4), the LMoE-DP denoiser (section
 //! 5), the gate and MDN experts (section 6) and the normaliser (section 8).
 //!
 //! Each constructor asks [`Weights`] for its tensors by their checkpoint names, in the
@@ -421,7 +421,7 @@ impl Moe {
     }
 }
 
-/// Per-dimension min-max normaliser (MODEL.md section 8).
+/// Per-dimension min-max normaliser (docs/model.md section 8).
 #[derive(Debug, Clone)]
 pub struct Normalizer {
     pub proprio_min: Vec<f32>,

@@ -1,4 +1,4 @@
-//! Views and preprocessing (MODEL.md section 2): the whole frame plus a 3 x 3 grid, each
+//! Views and preprocessing (docs/model.md section 2): the whole frame plus a 3 x 3 grid, each
 //! cropped first and then resized to `S x S` with Pillow's antialiased BILINEAR
 //! convolution (fast_image_resize's SIMD implementation of the same filter), then scaled
 //! to [0, 1] and normalised with CLIP's mean and std into `(10, 3, S, S)` f32.
@@ -13,7 +13,7 @@ use fast_image_resize::{FilterType, ImageView, ResizeAlg, ResizeOptions, Resizer
 use crate::config::N_VIEWS;
 use crate::error::{ModelError, Result};
 
-// The digits of MODEL.md, rounded to f32 exactly as the reference does.
+// The digits of docs/model.md, rounded to f32 exactly as the reference does.
 #[allow(clippy::excessive_precision)]
 pub const CLIP_MEAN: [f32; 3] = [0.481_454_66, 0.457_827_5, 0.408_210_73];
 #[allow(clippy::excessive_precision)]

@@ -15,7 +15,7 @@ const BIN_FLOOR: [u8; 3] = [236, 230, 214];
 const GRIPPER: [u8; 3] = [25, 25, 30];
 
 /// Every bin's rim. Rims in the bins' own colours (a first version of the six-bin world) kept
-/// the sim policy from learning the reach at all (TRAINING.md, "The bins' colours hid the
+/// the sim policy from learning the reach at all (docs/training.md, "The bins' colours hid the
 /// block"), so the colour that names a bin is a small tag beyond its far edge.
 pub const BIN_RIM: [u8; 3] = [120, 88, 56];
 

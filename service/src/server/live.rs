@@ -1,5 +1,5 @@
 //! The live checkpoint and how it is replaced: loads run on a background thread, are
-//! validated (every MODEL.md check plus a warm-up step), and switch in atomically between
+//! validated (every docs/model.md check plus a warm-up step), and switch in atomically between
 //! two requests. The frozen backbone is shared by every checkpoint; only heads load.
 
 use std::collections::VecDeque;

@@ -902,7 +902,7 @@ impl Server {
 /// (robot units; the engine normalises them with the same checkpoint that computes the
 /// chunk). The overlap is `horizon - s` rows with an execution horizon `s`; without one it is
 /// the rows the delay runs, all held and none blended (the default: on the sim benchmark a
-/// soft-masked tail holds each chunk's head to the previous chunk's slowest rows; README,
+/// soft-masked tail holds each chunk's head to the previous chunk's slowest rows; docs/execution.md,
 /// "Delay benchmark").
 fn rtc_prefix(
     r: &lmoe_schema::CheckedRtc<'_>,

@@ -153,6 +153,20 @@ fn build() -> Result<PathBuf, String> {
     Ok(dir.join("lmoe"))
 }
 
+/// The Rust examples of `client/examples` (`camera_driver`, `robot_loop`), built once per
+/// process in this profile; returns their directory.
+pub fn rust_examples() -> Result<PathBuf, String> {
+    static BUILT: OnceLock<Result<PathBuf, String>> = OnceLock::new();
+    BUILT
+        .get_or_init(|| {
+            let (dir, release) = profile_dir()?;
+            // With `-p lmoe` beside it, for the same feature resolution as the test build.
+            cargo_build("lmoe-client", &["-p", "lmoe", "--examples", "--bin", "lmoe"], release)?;
+            Ok(dir.join("examples"))
+        })
+        .clone()
+}
+
 /// The C and C++ examples of `client/ffi/examples` (`camera`, `robot`, `camera_cpp`,
 /// `bad_input` and `bad_input_static`, the last on `liblmoe_c.a`), built once per process
 /// against this profile's library with the system compilers (`cc`, `c++`, `make`);

@@ -4,7 +4,7 @@
 /// `--size default|tiny`.
 #[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Size {
-    /// CLIP ViT-B/16 and the MODEL.md heads.
+    /// CLIP ViT-B/16 and the docs/model.md heads.
     Default,
     /// The tests' tiny configuration.
     Tiny,

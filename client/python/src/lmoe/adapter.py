@@ -24,7 +24,7 @@ the ticks the last answer took). `f` is the robot's own model (for an arm that r
 position within a tick, the last row). The chunk's row 0 is then meant for the tick after
 those rows; an early chunk waits for it behind the queued rows, a late one starts at row `d`
 as before. On lmoe's simulated benchmark this keeps most of the zero-delay success at 4 and 6
-ticks of delay, where alignment alone and RTC lose two thirds of it (README, "Delay benchmark").
+ticks of delay, where alignment alone and RTC lose two thirds of it (docs/execution.md, "Delay benchmark").
 """
 
 from __future__ import annotations

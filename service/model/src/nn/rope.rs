@@ -1,4 +1,4 @@
-//! Rotary position embedding of rows of heads (the "half" layout of MODEL.md's LCVR).
+//! Rotary position embedding of rows of heads (the "half" layout of docs/model.md's LCVR).
 
 use candle_core::{CpuStorage, CustomOp1, DType, Layout, Shape, Tensor};
 

@@ -1,6 +1,6 @@
 //! FAMO (Liu et al. 2023, "FAMO: Fast Adaptive Multitask Optimization"), offered beside
 //! MGDA and named as such. The paper this project implements calls its modulation FAMO,
-//! but what it describes is MGDA's min-norm (MODEL.md section 10); this is the real FAMO.
+//! but what it describes is MGDA's min-norm (docs/model.md section 10); this is the real FAMO.
 //!
 //! Tasks are the active experts' losses `L_i` (section 10). FAMO keeps task logits `xi`,
 //! weights `z = softmax(xi)`, and steps the shared parameters along

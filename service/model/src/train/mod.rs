@@ -1,4 +1,4 @@
-//! Training (MODEL.md section 10), built on the layers' differentiable mode.
+//! Training (docs/model.md section 10), built on the layers' differentiable mode.
 //!
 //! - [`objective`]: the soft top-2 mixture NLL, load and importance losses, the per-expert
 //!   losses MGDA balances, and the min-norm weights;

@@ -1,5 +1,5 @@
 //! The policy heads as trainable variables, and one training step's losses, gradients and
-//! MGDA-modulated update (MODEL.md section 10).
+//! MGDA-modulated update (docs/model.md section 10).
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
@@ -16,7 +16,7 @@ use crate::weights::{to_vec_f32, write_safetensors, HostTensors, NamedTensor, Ro
 use crate::Policy;
 use crate::PolicyConfig;
 
-/// One training sample (MODEL.md section 10): the frozen backbone's hidden states, raw
+/// One training sample (docs/model.md section 10): the frozen backbone's hidden states, raw
 /// proprio, a raw action chunk, the diffusion timestep and the target noise.
 #[derive(Debug, Clone)]
 pub struct Sample {
@@ -143,7 +143,7 @@ impl TrainModel {
         Self::build(config, vb, max_text_tokens)
     }
 
-    /// Trainable heads from a checkpoint file (MODEL.md section 9), with its config.
+    /// Trainable heads from a checkpoint file (docs/model.md section 9), with its config.
     pub fn from_file(path: &Path, device: &candle_core::Device, max_text_tokens: usize) -> Result<Self> {
         let wf = WeightFile::open(path)?;
         let (config, _) = crate::checkpoint::read_config(&wf)?;
@@ -305,7 +305,7 @@ impl TrainModel {
             .collect()
     }
 
-    /// Write a checkpoint (MODEL.md section 9) to `path` atomically: a temporary file in the
+    /// Write a checkpoint (docs/model.md section 9) to `path` atomically: a temporary file in the
     /// same directory, renamed over `path`, so a watcher never reads half a file.
     pub fn export(&self, path: &Path, values: Option<&[Tensor]>, name: &str, backbone: &str) -> Result<()> {
         let tensors = self.host_tensors(values)?;

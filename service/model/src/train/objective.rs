@@ -1,4 +1,4 @@
-//! The training objective of MODEL.md section 10 on differentiable tensors, and the MGDA
+//! The training objective of docs/model.md section 10 on differentiable tensors, and the MGDA
 //! min-norm weights of the gradient modulation. The same arithmetic as the reference's
 //! `train_losses` and `min_norm_weights` (`lmoe_reference.py`), term by term.
 
@@ -13,7 +13,7 @@ fn logsumexp_last(x: &Tensor) -> candle_core::Result<Tensor> {
 }
 
 /// `log p` of the target noise `eps` (L, Da) under one expert's MDN output `out`
-/// (L, M(1 + 2 Da), laid out `[alpha | mu (M x Da) | log_sigma (M x Da)]`, MODEL.md
+/// (L, M(1 + 2 Da), laid out `[alpha | mu (M x Da) | log_sigma (M x Da)]`, docs/model.md
 /// section 6): `sum_t logsumexp_m(log_softmax(alpha) + sum_d log N(eps; mu, sigma))` with
 /// `sigma = exp(log_sigma) + sigma_min`. A scalar tensor.
 pub fn mdn_log_prob(out: &Tensor, eps: &Tensor, m: usize, da: usize, sigma_min: f64) -> candle_core::Result<Tensor> {

@@ -38,7 +38,7 @@ pub struct TrainOptions {
     pub optim: OptimConfig,
 }
 
-/// Which gradient modulation a run uses (MODEL.md section 10).
+/// Which gradient modulation a run uses (docs/model.md section 10).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum ModulationKind {
@@ -78,7 +78,7 @@ pub struct Trainer {
 
 impl Item {
     /// A training sample of this item: a timestep `k ~ U{0..T-1}` and noise `eps ~ N(0, I)`
-    /// drawn from `rng` (MODEL.md section 10).
+    /// drawn from `rng` (docs/model.md section 10).
     pub fn noised(&self, c: &PolicyConfig, rng: &mut SeededRng) -> Sample {
         Sample {
             vision_hidden: self.vision_hidden.clone(),
@@ -265,7 +265,7 @@ impl Trainer {
 }
 
 /// Per-dimension minimum and maximum of the items' proprio and actions, in the order of the
-/// normaliser's buffers (`proprio_min`, `proprio_max`, `action_min`, `action_max`): MODEL.md
+/// normaliser's buffers (`proprio_min`, `proprio_max`, `action_min`, `action_max`): docs/model.md
 /// section 10 sets the normaliser from the training data.
 pub fn data_ranges(items: &[Item], c: &PolicyConfig) -> Result<[Vec<f32>; 4]> {
     if items.is_empty() {
