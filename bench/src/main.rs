@@ -15,6 +15,7 @@ mod chaos;
 mod ffi;
 mod flops;
 mod kernels;
+mod metaworld;
 mod model;
 mod results;
 mod rtc;
@@ -74,6 +75,9 @@ enum Cmd {
     /// The simulated benchmark under an injected inference delay: success and boundary
     /// jumps of unaligned, aligned (each aggregation) and real-time-chunked execution.
     Rtc(rtc::RtcArgs),
+    /// Meta-World MT10 through the served processes: record expert demonstrations, train,
+    /// serve and evaluate with the Python harness as camera and robot.
+    Metaworld(metaworld::MetaworldArgs),
     /// (internal) The receiving side of `transport`.
     #[command(hide = true)]
     Sink(transport::SinkArgs),
@@ -101,6 +105,7 @@ fn main() {
         Cmd::Wait(a) => wait::wait(&a).map(|_| ()),
         Cmd::Bridge(a) => bridge::bridge(&a).map(|_| ()),
         Cmd::Rtc(a) => rtc::rtc(&a),
+        Cmd::Metaworld(a) => metaworld::metaworld(&a),
     };
     if let Err(e) = r {
         eprintln!("lmoe-bench: error: {e}");

@@ -4,7 +4,7 @@
 //! the policy in this process; `run` runs the same episodes through a live `lmoe serve`,
 //! publishing each rendered frame as the camera and asking for chunks as the robot.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -158,6 +158,131 @@ struct Probe {
     gate: f64,
     #[arg(long)]
     json: bool,
+    /// Probe frames from this file instead of the simulated table: JSON lines as
+    /// `bench/metaworld/lmoe_metaworld.py probe` writes them (a header naming the targets and
+    /// how many of the first are gated, then one frame a line: split, PNG, target values).
+    #[arg(long, value_name = "FILE")]
+    frames: Option<PathBuf>,
+}
+
+/// The probe's result on frames from a file (`--frames`).
+#[derive(Debug, serde::Serialize)]
+struct FramesProbeReport {
+    backbone: String,
+    features: usize,
+    train_frames: usize,
+    held_out_frames: usize,
+    ridge_lambda: f64,
+    targets: Vec<String>,
+    /// R^2 on the held-out frames per target.
+    r2: Vec<f64>,
+    /// The smallest R^2 of the gated targets.
+    r2_gated_min: f64,
+    gate: f64,
+    passed: bool,
+}
+
+/// `--frames`: the probe on another world's renders.
+fn probe_frames(a: &Probe, file: &Path) -> Result<()> {
+    use base64::Engine as _;
+    #[derive(serde::Deserialize)]
+    struct Header {
+        targets: Vec<String>,
+        gated: usize,
+    }
+    #[derive(serde::Deserialize)]
+    struct Line {
+        split: String,
+        png: String,
+        target: Vec<f64>,
+    }
+    let text = std::fs::read_to_string(file).with_context(|| format!("--frames {}", file.display()))?;
+    let mut lines = text.lines().filter(|l| !l.trim().is_empty());
+    let header: Header = serde_json::from_str(lines.next().context("--frames: an empty file")?)
+        .context("--frames: the first line names the targets")?;
+    if header.gated == 0 || header.gated > header.targets.len() {
+        bail!("--frames: gated {} of {} targets", header.gated, header.targets.len());
+    }
+    let backbone = models::load_backbone(&a.backbone, &Device::Cpu, lmoe_model::Precision::F32)?;
+    let engine = Engine::new(backbone.clone(), 4);
+    let (mut train, mut held) = (Vec::new(), Vec::new());
+    for (i, l) in lines.enumerate() {
+        let l: Line = serde_json::from_str(l).with_context(|| format!("--frames line {}", i + 2))?;
+        if l.target.len() != header.targets.len() {
+            bail!(
+                "--frames line {}: {} target values, the header names {}",
+                i + 2,
+                l.target.len(),
+                header.targets.len()
+            );
+        }
+        let png = base64::engine::general_purpose::STANDARD
+            .decode(&l.png)
+            .with_context(|| format!("--frames line {}", i + 2))?;
+        let img = image::load_from_memory(&png).with_context(|| format!("--frames line {}: the PNG", i + 2))?.to_rgb8();
+        let (w, h) = img.dimensions();
+        let v = frame_features(&engine, &backbone, &FrameRef::rgb(img.as_raw(), w as usize, h as usize))?;
+        match l.split.as_str() {
+            "train" => train.push((v, l.target)),
+            "held_out" => held.push((v, l.target)),
+            other => bail!("--frames line {}: split '{other}' (train or held_out)", i + 2),
+        }
+    }
+    if train.len() < 10 || held.len() < 2 {
+        bail!("--frames: {} training and {} held-out frames; at least 10 and 2", train.len(), held.len());
+    }
+    let (n_train, n) = (train.len(), train.len() + held.len());
+    let p = train[0].0.len();
+    let k = header.targets.len();
+    let (feats, targets): (Vec<_>, Vec<_>) = train.into_iter().chain(held).unzip();
+    let x = Tensor::from_vec(feats.concat(), (n, p), &Device::Cpu)?;
+    let y = Tensor::from_vec(targets.concat(), (n, k), &Device::Cpu)?;
+    let (lambda, r2) = ridge_probe(&x, &y, n_train, header.gated)?;
+    let r2_min = r2[..header.gated].iter().copied().fold(f64::INFINITY, f64::min);
+    let rep = FramesProbeReport {
+        backbone: backbone.source.to_string(),
+        features: p,
+        train_frames: n_train,
+        held_out_frames: n - n_train,
+        ridge_lambda: lambda,
+        targets: header.targets,
+        r2,
+        r2_gated_min: r2_min,
+        gate: a.gate,
+        passed: r2_min >= a.gate,
+    };
+    if a.json {
+        println!("{}", serde_json::to_string(&rep)?);
+    } else {
+        println!(
+            "probe: ridge regression from the {p} frozen features of {} ({n_train} frames of {}, lambda {lambda:.3e}); R^2 on {} held-out frames:",
+            rep.backbone,
+            file.display(),
+            n - n_train
+        );
+        for (i, (name, r)) in rep.targets.iter().zip(&rep.r2).enumerate() {
+            let tag = if i < header.gated { "gated" } else { "reported" };
+            println!("  {name:<12} {r:.4} ({tag})");
+        }
+        println!(
+            "probe: gated R^2 min {r2_min:.4}: gate {} ({:.2})",
+            if rep.passed { "passed" } else { "FAILED" },
+            a.gate
+        );
+    }
+    if !rep.passed {
+        bail!("the probe's smallest gated R^2 {r2_min:.4} is below the gate {}", a.gate);
+    }
+    Ok(())
+}
+
+/// The frozen backbone's vision tokens of one frame (every view), flattened: the probe's
+/// features.
+fn frame_features(engine: &Engine, backbone: &lmoe_model::Backbone, frame: &FrameRef<'_>) -> Result<Vec<f64>> {
+    let size = backbone.config.vision_config.image_size;
+    let px = engine.preprocess(frame)?;
+    let pv = Tensor::from_vec(px, (lmoe_model::N_VIEWS, 3, size, size), &Device::Cpu)?;
+    Ok(backbone.vision_hidden(&pv)?.flatten_all()?.to_dtype(DType::F64)?.to_vec1::<f64>()?)
 }
 
 /// The probe's result.
@@ -179,12 +304,14 @@ struct ProbeReport {
 }
 
 fn probe(a: Probe) -> Result<()> {
+    if let Some(file) = &a.frames {
+        return probe_frames(&a, file);
+    }
     if a.scenes < 10 || a.held_out < 2 {
         bail!("--scenes must be at least 10 and --held-out at least 2");
     }
     let backbone = models::load_backbone(&a.backbone, &Device::Cpu, lmoe_model::Precision::F32)?;
     let engine = Engine::new(backbone.clone(), 4);
-    let size = backbone.config.vision_config.image_size;
     let n = a.scenes + a.held_out;
     let mut feats = Vec::new();
     let mut targets = Vec::with_capacity(n * 8);
@@ -195,10 +322,7 @@ fn probe(a: Probe) -> Result<()> {
         let mut r = lmoe_sim::rng::Rng::new(lmoe_sim::rng::derive(a.seed, "probe-gripper", i as u64));
         world.gripper = (r.range(0.05, 0.95), r.range(0.45, 0.72));
         let img = lmoe_sim::render(&world);
-        let px = engine.preprocess(&FrameRef::rgb(img.as_raw(), WIDTH as usize, HEIGHT as usize))?;
-        let pv = Tensor::from_vec(px, (lmoe_model::N_VIEWS, 3, size, size), &Device::Cpu)?;
-        let v = backbone.vision_hidden(&pv)?.flatten_all()?.to_dtype(DType::F64)?.to_vec1::<f64>()?;
-        feats.push(v);
+        feats.push(frame_features(&engine, &backbone, &FrameRef::rgb(img.as_raw(), WIDTH as usize, HEIGHT as usize))?);
         for (x, y) in scene.blocks {
             targets.extend([x, y]);
         }
@@ -207,7 +331,7 @@ fn probe(a: Probe) -> Result<()> {
     let p = feats[0].len();
     let x = Tensor::from_vec(feats.concat(), (n, p), &Device::Cpu)?;
     let y = Tensor::from_vec(targets, (n, 8), &Device::Cpu)?;
-    let (lambda, r2) = ridge_probe(&x, &y, a.scenes)?;
+    let (lambda, r2) = ridge_probe(&x, &y, a.scenes, 6)?;
     let r2_min = r2[..6].iter().copied().fold(f64::INFINITY, f64::min);
     let r2_mean = r2[..6].iter().sum::<f64>() / 6.0;
     let rep = ProbeReport {
@@ -249,9 +373,10 @@ fn probe(a: Probe) -> Result<()> {
 
 /// Ridge regression in its dual form (a linear kernel: 16,000 features, a few thousand
 /// scenes): fit on the first `n_train` rows, choose lambda on the last fifth of those,
-/// refit, and return lambda and each target's R^2 on the remaining rows. Features are
-/// centred on the fitting rows. Each split's kernels are computed once for every lambda.
-fn ridge_probe(x: &Tensor, y: &Tensor, n_train: usize) -> Result<(f64, Vec<f64>)> {
+/// refit, and return lambda and each target's R^2 on the remaining rows. Lambda maximises the
+/// mean R^2 of the first `gated` targets. Features are centred on the fitting rows. Each
+/// split's kernels are computed once for every lambda.
+fn ridge_probe(x: &Tensor, y: &Tensor, n_train: usize, gated: usize) -> Result<(f64, Vec<f64>)> {
     let n_fit = n_train - n_train / 5;
     // The mean squared norm of a training row: the trace of their kernel over n_train.
     let scale = x.narrow(0, 0, n_train)?.sqr()?.sum_all()?.to_scalar::<f64>()? / n_train as f64;
@@ -260,7 +385,7 @@ fn ridge_probe(x: &Tensor, y: &Tensor, n_train: usize) -> Result<(f64, Vec<f64>)
     for e in -8..=1 {
         let lambda = scale * 10f64.powi(e);
         let r2 = val.r2(lambda)?;
-        let mean = r2[..6].iter().sum::<f64>() / 6.0;
+        let mean = r2[..gated].iter().sum::<f64>() / gated as f64;
         if mean > best.0 {
             best = (mean, lambda);
         }

@@ -39,18 +39,22 @@ fn slug(heading: &str) -> String {
         .collect()
 }
 
+/// The lines of a page outside its fenced code blocks.
+fn prose(text: &str) -> impl Iterator<Item = &str> {
+    let mut fenced = false;
+    text.lines().filter(move |line| {
+        if line.trim_start().starts_with("```") {
+            fenced = !fenced;
+            return false;
+        }
+        !fenced
+    })
+}
+
 /// The anchors a page defines: its headings' slugs (outside code blocks) and `<a id="...">`.
 fn anchors(text: &str) -> BTreeSet<String> {
     let mut out = BTreeSet::new();
-    let mut fenced = false;
-    for line in text.lines() {
-        if line.trim_start().starts_with("```") {
-            fenced = !fenced;
-            continue;
-        }
-        if fenced {
-            continue;
-        }
+    for line in prose(text) {
         if let Some(h) = line.strip_prefix('#') {
             let base = slug(h.trim_start_matches('#'));
             let mut s = base.clone();
@@ -75,22 +79,9 @@ fn anchors(text: &str) -> BTreeSet<String> {
 /// The targets of a page's inline links `[text](target)`, outside code blocks and spans.
 fn links(text: &str) -> Vec<String> {
     let mut out = Vec::new();
-    let mut fenced = false;
-    for line in text.lines() {
-        if line.trim_start().starts_with("```") {
-            fenced = !fenced;
-            continue;
-        }
-        if fenced {
-            continue;
-        }
+    for line in prose(text) {
         // Drop code spans: a `[x](y)` inside backticks is not a link.
-        let mut plain = String::new();
-        for (i, part) in line.split('`').enumerate() {
-            if i % 2 == 0 {
-                plain.push_str(part);
-            }
-        }
+        let plain: String = line.split('`').step_by(2).collect();
         let mut rest = plain.as_str();
         while let Some(i) = rest.find("](") {
             rest = &rest[i + 2..];

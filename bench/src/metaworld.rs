@@ -1,0 +1,423 @@
+//! `lmoe-bench metaworld`: Meta-World MT10 through the served processes. For each
+//! observation setting it records scripted-expert demonstrations with the Python harness
+//! (`bench/metaworld/lmoe_metaworld.py record`, written as a LeRobotDataset v3), trains the
+//! heads with `lmoe train` on the frozen synthetic `sim` backbone, serves the result with
+//! `lmoe serve`, and evaluates it with the harness as camera and robot (`serve`: every
+//! action from the server) on held-out task variants, next to the scripted expert and
+//! uniform random actions measured in the same harness. Every run leaves a record (its plan,
+//! the commit and world version, each episode's outcome, the render, train and evaluation
+//! times) in `--keep`; the summary (Markdown, JSON, a per-task bar chart) is written from
+//! the records.
+//!
+//! This is the base method only (language, M = 3, Ne = 4, no modulation): the paper's claims
+//! on MT10 need the ablations and seeds of `bench/metaworld/PROTOCOL.md`, not run yet.
+
+use std::collections::BTreeMap;
+use std::io::BufReader;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::Instant;
+
+use lmoe_tools::metaworld::{harness, write_dataset};
+use lmoe_tools::svg;
+use serde_json::{json, Value};
+
+use crate::util::{lmoe_exe, start_server};
+
+#[derive(clap::Args)]
+pub struct MetaworldArgs {
+    /// Checks the pipeline: 3 demonstrations and 2 evaluation episodes per task, 100 training
+    /// steps, 112-pixel frames (minutes, not a result).
+    #[arg(long)]
+    pub quick: bool,
+    /// Training seed; the demonstration and evaluation variants are drawn from it.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Demonstrations per task (default 20; 3 with --quick).
+    #[arg(long)]
+    pub demos: Option<usize>,
+    /// Evaluation episodes per task (default 50; 2 with --quick).
+    #[arg(long)]
+    pub episodes: Option<usize>,
+    /// Training steps (default 3000; 100 with --quick).
+    #[arg(long)]
+    pub steps: Option<usize>,
+    /// Batch size (default 32; 16 with --quick).
+    #[arg(long)]
+    pub batch: Option<usize>,
+    #[arg(long, default_value_t = 5e-4)]
+    pub lr: f64,
+    /// Camera frame side in pixels (default 224; 112 with --quick).
+    #[arg(long)]
+    pub size: Option<usize>,
+    /// Observation settings: `pixels` (the arm's own state as proprio, objects only through
+    /// the camera) and `state` (Meta-World's observation as proprio, the control).
+    #[arg(long, value_delimiter = ',', default_value = "pixels,state")]
+    pub obs: Vec<String>,
+    /// Datasets and runs.
+    #[arg(long, default_value = "target/metaworld")]
+    pub work: PathBuf,
+    /// Summary, JSON and chart.
+    #[arg(long, default_value = "bench/results")]
+    pub out: PathBuf,
+    /// One record per run (default: OUT/metaworld-{quick,full}-runs).
+    #[arg(long)]
+    pub keep: Option<PathBuf>,
+    /// Python with metaworld, mujoco, iceoryx2, numpy and pillow.
+    #[arg(long, env = "LMOE_PYTHON", default_value = "python3")]
+    pub python: String,
+}
+
+struct Plan {
+    tag: &'static str,
+    demos: usize,
+    episodes: usize,
+    steps: usize,
+    batch: usize,
+    size: usize,
+}
+
+fn p(path: &Path) -> &str {
+    path.to_str().expect("UTF-8 paths")
+}
+
+fn git(args: &[&str]) -> String {
+    Command::new("git")
+        .args(args)
+        .output()
+        .ok()
+        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+        .unwrap_or_default()
+}
+
+/// The harness's JSON lines from a finished run of `args`.
+fn harness_run(py: &str, args: &[&str]) -> Result<Vec<Value>, String> {
+    let o = Command::new(py)
+        .arg(harness())
+        .args(args)
+        .stderr(Stdio::inherit())
+        .output()
+        .map_err(|e| format!("running the Meta-World harness with {py}: {e}"))?;
+    if !o.status.success() {
+        return Err(format!("lmoe_metaworld.py {} failed", args.join(" ")));
+    }
+    String::from_utf8_lossy(&o.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).map_err(|e| format!("harness output: {e}: {l}")))
+        .collect()
+}
+
+fn summary_of(lines: &[Value]) -> Result<&Value, String> {
+    lines.last().filter(|s| s["summary"] == true).ok_or_else(|| "the harness printed no summary".to_string())
+}
+
+fn config_path(obs: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("metaworld/mt10-{obs}.json"))
+}
+
+pub fn metaworld(a: &MetaworldArgs) -> Result<(), String> {
+    let plan = match a.quick {
+        true => Plan {
+            tag: "quick",
+            demos: a.demos.unwrap_or(3),
+            episodes: a.episodes.unwrap_or(2),
+            steps: a.steps.unwrap_or(100),
+            batch: a.batch.unwrap_or(16),
+            size: a.size.unwrap_or(112),
+        },
+        false => Plan {
+            tag: "full",
+            demos: a.demos.unwrap_or(20),
+            episodes: a.episodes.unwrap_or(50),
+            steps: a.steps.unwrap_or(3000),
+            batch: a.batch.unwrap_or(32),
+            size: a.size.unwrap_or(224),
+        },
+    };
+    for o in &a.obs {
+        if o != "pixels" && o != "state" {
+            return Err(format!("--obs {o}: `pixels` or `state`"));
+        }
+    }
+    let keep = a.keep.clone().unwrap_or_else(|| a.out.join(format!("metaworld-{}-runs", plan.tag)));
+    for d in [&a.work, &a.out, &keep] {
+        std::fs::create_dir_all(d).map_err(|e| format!("{}: {e}", d.display()))?;
+    }
+    let t0 = Instant::now();
+    let seed = a.seed.to_string();
+    let episodes = plan.episodes.to_string();
+    // The references, in the same harness and on the same evaluation variants.
+    for policy in ["expert", "random"] {
+        let lines =
+            harness_run(&a.python, &["reference", "--policy", policy, "--episodes", &episodes, "--seed", &seed])?;
+        let record = json!({"run": policy, "plan": plan_json(&plan, a), "commit": git(&["rev-parse", "--short", "HEAD"]),
+            "episodes": &lines[..lines.len() - 1], "summary": summary_of(&lines)?});
+        write_record(&keep, &format!("{policy}-s{}", a.seed), &record)?;
+        println!(
+            "metaworld: {policy}: {} of {} episodes",
+            summary_of(&lines)?["successes"],
+            summary_of(&lines)?["episodes"]
+        );
+    }
+    let probe = probe(a, &plan)?;
+    write_record(&keep, &format!("probe-s{}", a.seed), &probe)?;
+    for obs in &a.obs {
+        let record = run_one(a, &plan, obs)?;
+        write_record(&keep, &format!("{obs}-s{}", a.seed), &record)?;
+    }
+    summarise(a, &plan, &keep, t0.elapsed().as_secs_f64())
+}
+
+/// The gate before any pixel claim: ridge regression from the frozen `sim` backbone's tokens
+/// of MuJoCo renders to the task object's position (`lmoe sim probe --frames`), training
+/// frames from demonstration variants, held-out frames from evaluation variants.
+fn probe(a: &MetaworldArgs, plan: &Plan) -> Result<Value, String> {
+    let (train, held) = if a.quick { (300, 100) } else { (3000, 300) };
+    let file = a.work.join(format!("probe-{}-s{}.jsonl", plan.size, a.seed));
+    let out = std::fs::File::create(&file).map_err(|e| format!("{}: {e}", file.display()))?;
+    let t = Instant::now();
+    let st = Command::new(&a.python)
+        .arg(harness())
+        .args(["probe", "--frames", &train.to_string(), "--held-out", &held.to_string()])
+        .args(["--seed", &a.seed.to_string(), "--size", &plan.size.to_string()])
+        .stdout(out)
+        .status()
+        .map_err(|e| format!("the harness's probe: {e}"))?;
+    if !st.success() {
+        return Err("the harness's probe failed".into());
+    }
+    let render_s = t.elapsed().as_secs_f64();
+    // `lmoe sim probe` exits 1 below the gate, after printing its report: both are results.
+    let o = Command::new(lmoe_exe()?)
+        .args(["sim", "probe", "--backbone", "sim", "--json", "--frames", p(&file)])
+        .env("RUST_LOG", "warn")
+        .output()
+        .map_err(|e| format!("lmoe sim probe: {e}"))?;
+    let report: Value = String::from_utf8_lossy(&o.stdout)
+        .lines()
+        .find_map(|l| serde_json::from_str(l).ok())
+        .ok_or_else(|| format!("lmoe sim probe printed no report: {}", String::from_utf8_lossy(&o.stderr).trim()))?;
+    println!(
+        "metaworld: probe on {train} + {held} renders: gated R^2 min {:.4}, {}",
+        report["r2_gated_min"].as_f64().unwrap_or(f64::NAN),
+        if report["passed"] == true { "passed" } else { "FAILED" }
+    );
+    Ok(json!({"run": "probe", "plan": plan_json(plan, a), "commit": git(&["rev-parse", "--short", "HEAD"]),
+        "frames_s": render_s, "report": report}))
+}
+
+fn plan_json(plan: &Plan, a: &MetaworldArgs) -> Value {
+    json!({"sweep": plan.tag, "seed": a.seed, "demos_per_task": plan.demos, "episodes_per_task": plan.episodes,
+        "steps": plan.steps, "batch": plan.batch, "lr": a.lr, "size": plan.size, "method": "base",
+        "backbone": "sim (SYNTHETIC: seeded random CLIP, frozen)"})
+}
+
+fn write_record(keep: &Path, name: &str, v: &Value) -> Result<(), String> {
+    let f = keep.join(format!("{name}.json"));
+    let text = serde_json::to_string_pretty(v).map_err(|e| e.to_string())?;
+    std::fs::write(&f, text + "\n").map_err(|e| format!("{}: {e}", f.display()))
+}
+
+/// Record, train, serve and evaluate one observation setting.
+fn run_one(a: &MetaworldArgs, plan: &Plan, obs: &str) -> Result<Value, String> {
+    let dir = a.work.join(format!("{}-{obs}-s{}", plan.tag, a.seed));
+    if dir.exists() {
+        std::fs::remove_dir_all(&dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    }
+    let data = dir.join("demos");
+    let (seed, demos, size) = (a.seed.to_string(), plan.demos.to_string(), plan.size.to_string());
+    // Record: the harness's episodes stream straight into the dataset writer.
+    let t = Instant::now();
+    let mut child = Command::new(&a.python)
+        .arg(harness())
+        .args(["record", "--episodes", &demos, "--seed", &seed, "--obs", obs, "--size", &size])
+        .stdout(Stdio::piped())
+        .spawn()
+        .map_err(|e| format!("starting the harness: {e}"))?;
+    let out = child.stdout.take().ok_or("the harness's stdout")?;
+    let written = write_dataset(BufReader::new(out), &data);
+    let status = child.wait().map_err(|e| e.to_string())?;
+    let written = written?;
+    if !status.success() {
+        return Err("the harness failed while recording".into());
+    }
+    let record_s = t.elapsed().as_secs_f64();
+    println!(
+        "metaworld: {obs}: {} demonstrations, {} frames in {record_s:.0} s ({:.0} s rendering)",
+        written.summary.episodes, written.frames, written.summary.render_s
+    );
+    // Train.
+    let run = dir.join("run");
+    let t = Instant::now();
+    let (steps, batch, lr) = (plan.steps.to_string(), plan.batch.to_string(), a.lr.to_string());
+    let cache = dir.join("cache");
+    let train = Command::new(lmoe_exe()?)
+        .args(["train", "--data", p(&data), "--config", p(&config_path(obs)), "--backbone", "sim"])
+        .args(["--steps", &steps, "--batch", &batch, "--lr", &lr, "--seed", &seed, "--modulation", "none"])
+        .args(["--out", p(&run), "--cache", p(&cache)])
+        .env("RUST_LOG", "warn")
+        .output()
+        .map_err(|e| format!("lmoe train: {e}"))?;
+    if !train.status.success() {
+        return Err(format!("lmoe train failed: {}", String::from_utf8_lossy(&train.stderr).trim()));
+    }
+    let train_s = t.elapsed().as_secs_f64();
+    println!("metaworld: {obs}: trained {} steps in {train_s:.0} s", plan.steps);
+    // Serve and evaluate on held-out variants.
+    let ns = format!("mw{}{obs}", std::process::id());
+    let ckpt = run.join("policy.safetensors");
+    let mut server = start_server(&ns, "sim", &["--checkpoint", p(&ckpt)])?;
+    let t = Instant::now();
+    let lines = harness_run(
+        &a.python,
+        &[
+            "serve",
+            "--namespace",
+            &ns,
+            "--obs",
+            obs,
+            "--episodes",
+            &plan.episodes.to_string(),
+            "--seed",
+            &seed,
+            "--size",
+            &size,
+        ],
+    );
+    server.stop(std::time::Duration::from_secs(10));
+    let lines = lines?;
+    let eval_s = t.elapsed().as_secs_f64();
+    let s = summary_of(&lines)?;
+    println!("metaworld: {obs}: served {} of {} episodes in {eval_s:.0} s", s["successes"], s["episodes"]);
+    Ok(json!({
+        "run": obs, "plan": plan_json(plan, a), "commit": git(&["rev-parse", "--short", "HEAD"]),
+        "dirty": !git(&["status", "--porcelain", "--untracked-files=no"]).is_empty(),
+        "world": s["world"], "demonstrations": written.summary.episodes, "frames": written.frames,
+        "record_s": record_s, "render_s": written.summary.render_s, "train_s": train_s, "eval_s": eval_s,
+        "eval_render_s": s["render_s"], "eval_wait_s": s["wait_s"], "chunks": s["chunks"],
+        "episodes": &lines[..lines.len() - 1], "summary": s,
+    }))
+}
+
+/// Success per task of each run in `keep` of this plan's seed, with Wilson intervals.
+/// The probe's verdict in one sentence for the summary.
+fn probe_line(probe: &Value) -> String {
+    let r = &probe["report"];
+    let Some(min) = r["r2_gated_min"].as_f64() else {
+        return "Probe: not run for this seed.".into();
+    };
+    let r2: Vec<String> = r["r2"]
+        .as_array()
+        .map(|v| v.iter().map(|x| format!("{:.3}", x.as_f64().unwrap_or(f64::NAN))).collect())
+        .unwrap_or_default();
+    format!(
+        "Probe (ridge from the frozen backbone's tokens of {} renders to the task object's position, {} held-out renders of evaluation variants): object x, y, z and hand x, y, z R^2 {}; gated minimum {min:.4} against 0.9: **{}**{}",
+        r["train_frames"],
+        r["held_out_frames"],
+        r2.join(", "),
+        if r["passed"] == true { "passed" } else { "failed" },
+        if r["passed"] == true { "." } else { ", so no pixel claim rests on this backbone." }
+    )
+}
+
+fn summarise(a: &MetaworldArgs, plan: &Plan, keep: &Path, wall_s: f64) -> Result<(), String> {
+    use lmoe_sim::stats::wilson;
+    let probe = std::fs::read(keep.join(format!("probe-s{}.json", a.seed)))
+        .ok()
+        .and_then(|b| serde_json::from_slice::<Value>(&b).ok())
+        .unwrap_or(Value::Null);
+    let mut runs: Vec<(String, Value)> = Vec::new();
+    for name in ["pixels", "state", "expert", "random"] {
+        let f = keep.join(format!("{name}-s{}.json", a.seed));
+        if let Ok(bytes) = std::fs::read(&f) {
+            runs.push((name.to_string(), serde_json::from_slice(&bytes).map_err(|e| format!("{}: {e}", f.display()))?));
+        }
+    }
+    let tasks: Vec<String> = runs
+        .first()
+        .and_then(|(_, r)| r["summary"]["per_task"].as_object().map(|o| o.keys().cloned().collect()))
+        .unwrap_or_default();
+    let label = |n: &str| match n {
+        "pixels" => "lmoe served, pixels",
+        "state" => "lmoe served, state (control)",
+        "expert" => "scripted expert (noise 0.1)",
+        _ => "uniform random actions",
+    };
+    let mut md = format!(
+        "# Meta-World MT10 through the served processes ({} run)\n\n`cargo run --release -p lmoe-bench -- metaworld{}` at commit {}: seed {}, {} demonstrations per task, {} training steps at batch {}, lr {}, {}x{} `corner` frames, {} evaluation episodes per task on held-out variants (Meta-World's own `info[\"success\"]` within 500 steps). Base method only (language, M = 3, Ne = 4, no modulation) on the frozen SYNTHETIC `sim` backbone: not the paper's protocol (bench/metaworld/PROTOCOL.md). This invocation took {:.1} min.\n\n{}\n\n",
+        plan.tag,
+        if a.quick { " --quick" } else { "" },
+        git(&["rev-parse", "--short", "HEAD"]),
+        a.seed,
+        plan.demos,
+        plan.steps,
+        plan.batch,
+        a.lr,
+        plan.size,
+        plan.size,
+        plan.episodes,
+        wall_s / 60.0,
+        probe_line(&probe)
+    );
+    md.push_str("| task |");
+    for (n, _) in &runs {
+        md.push_str(&format!(" {} |", label(n)));
+    }
+    md.push_str("\n|---|");
+    md.push_str(&"---|".repeat(runs.len()));
+    md.push('\n');
+    let mut bars: BTreeMap<String, Vec<f64>> = BTreeMap::new();
+    for task in tasks.iter().map(String::as_str).chain(["mean"]) {
+        md.push_str(&format!("| {task} |"));
+        for (n, r) in &runs {
+            let s = &r["summary"];
+            let (k, e) = match task {
+                "mean" => (s["successes"].as_u64().unwrap_or(0), s["episodes"].as_u64().unwrap_or(0)),
+                t => (
+                    s["per_task"][t]["successes"].as_u64().unwrap_or(0),
+                    s["per_task"][t]["episodes"].as_u64().unwrap_or(0),
+                ),
+            };
+            let (lo, hi) = wilson(k as usize, e as usize, 1.959964);
+            let rate = if e > 0 { k as f64 / e as f64 } else { 0.0 };
+            md.push_str(&format!(" {k}/{e} ({:.0}%, {:.0}-{:.0}%) |", 100.0 * rate, 100.0 * lo, 100.0 * hi));
+            bars.entry(n.clone()).or_default().push(100.0 * rate);
+        }
+        md.push('\n');
+    }
+    md.push_str("\n| run | demonstrations | frames | record s (render s) | train s | evaluation s (render, wait) | chunks |\n|---|---|---|---|---|---|---|\n");
+    for (n, r) in runs.iter().filter(|(n, _)| n == "pixels" || n == "state") {
+        md.push_str(&format!(
+            "| {} | {} | {} | {:.0} ({:.0}) | {:.0} | {:.0} ({:.0}, {:.0}) | {} |\n",
+            label(n),
+            r["demonstrations"],
+            r["frames"],
+            r["record_s"].as_f64().unwrap_or(0.0),
+            r["render_s"].as_f64().unwrap_or(0.0),
+            r["train_s"].as_f64().unwrap_or(0.0),
+            r["eval_s"].as_f64().unwrap_or(0.0),
+            r["eval_render_s"].as_f64().unwrap_or(0.0),
+            r["eval_wait_s"].as_f64().unwrap_or(0.0),
+            r["chunks"]
+        ));
+    }
+    let labels: Vec<String> = tasks.iter().cloned().chain(["mean".to_string()]).collect();
+    let series: Vec<(&str, Vec<f64>)> = runs.iter().map(|(n, _)| (label(n), bars[n].clone())).collect();
+    let chart = svg::bars("Meta-World MT10: success per task (%)", "%", &labels, &series, false);
+    let stem = a.out.join(format!("metaworld-{}", plan.tag));
+    let files = [
+        (stem.with_extension("md"), md),
+        (stem.with_extension("svg"), svg::stack(&[chart])),
+        (
+            stem.with_extension("json"),
+            serde_json::to_string_pretty(&json!({"plan": plan_json(plan, a),
+                "runs": runs.iter().map(|(n, r)| (n.clone(), r["summary"].clone())).collect::<BTreeMap<_, _>>()}))
+            .map_err(|e| e.to_string())?,
+        ),
+    ];
+    for (f, text) in files {
+        std::fs::write(&f, text).map_err(|e| format!("{}: {e}", f.display()))?;
+        println!("metaworld: wrote {}", f.display());
+    }
+    Ok(())
+}
