@@ -177,7 +177,8 @@ fn nothing_in_the_repository_points_outside_it() {
     assert!(hits.is_empty(), "files that point outside the repository: {hits:?}");
 }
 
-/// bench/results/README.md lists every file and folder of bench/results, with its command.
+/// bench/results/README.md lists every file and folder of bench/results, with the lmoe or
+/// lmoe-bench command that writes it.
 #[test]
 fn the_results_index_lists_every_results_file() {
     let dir = repo_root().join("bench/results");
@@ -186,7 +187,7 @@ fn the_results_index_lists_every_results_file() {
     for e in std::fs::read_dir(&dir).unwrap().flatten() {
         let name = e.file_name().to_string_lossy().into_owned();
         let shown = if e.path().is_dir() { format!("{name}/") } else { name.clone() };
-        if name != "README.md" && !index.contains(&format!("| [`{shown}`]({shown}) | `lmoe-bench ")) {
+        if name != "README.md" && !index.contains(&format!("| [`{shown}`]({shown}) | `lmoe")) {
             missing.push(shown);
         }
     }
