@@ -87,9 +87,10 @@ def split_seed(seed, split):
 class World:
     """The MT10 environments of one split, created once, rendering at `size` x `size`."""
 
-    def __init__(self, seed, split, size=224, render=True):
+    def __init__(self, seed, split, size=224, render=True, camera=CAMERA):
         self.mt10 = metaworld.MT10(seed=split_seed(seed, split))
         self.size = size
+        self.camera = camera
         self.render = render
         self.envs = {}
         self.plain = set()
@@ -99,7 +100,7 @@ class World:
         if name not in self.envs:
             cls = self.mt10.train_classes[name]
             if self.render:
-                e = cls(render_mode="rgb_array", camera_name=CAMERA, width=self.size, height=self.size)
+                e = cls(render_mode="rgb_array", camera_name=self.camera, width=self.size, height=self.size)
             else:
                 e = cls()
             self.envs[name] = e
@@ -359,9 +360,9 @@ def probe(a):
     frames come from demonstration variants, held-out frames from evaluation variants."""
     experts = {n: cls() for n, cls, _ in TASKS}
     emit({"targets": ["object x", "object y", "object z", "hand x", "hand y", "hand z"], "gated": 3,
-          "world": WORLD_VERSION, "size": a.size})
+          "world": WORLD_VERSION, "size": a.size, "camera": a.camera})
     for split, count, name in (("train", a.frames, "demo"), ("held_out", a.held_out, "eval")):
-        world = World(a.seed, name, size=a.size)
+        world = World(a.seed, name, size=a.size, camera=a.camera)
         for i in range(count):
             task = NAMES[i % len(NAMES)]
             env, obs, _, rng = world.reset(task, 1_000_000 + i, a.seed)
@@ -427,6 +428,7 @@ def main():
     p.add_argument("--held-out", type=int, default=300, help="held-out frames (evaluation variants)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--size", type=int, default=224)
+    p.add_argument("--camera", default=CAMERA, help="a Meta-World camera (the world's is corner)")
     p.set_defaults(run=probe)
     p = sub.add_parser("variants")
     p.add_argument("--seed", type=int, default=0)
