@@ -10,7 +10,7 @@ use serde::Serialize;
 use serde_json::Value;
 
 use crate::results::{ModelResult, RobotReport};
-use crate::util::{lmoe_exe, Size};
+use crate::util::{lmoe_exe, sh, Size};
 use lmoe_tools::svg;
 
 #[derive(clap::Args)]
@@ -28,15 +28,6 @@ pub struct AllArgs {
     /// `$LMOE_REFERENCE`); none given, or `none`: no PyTorch comparison.
     #[arg(long, env = "LMOE_REFERENCE")]
     pub reference: Option<String>,
-}
-
-fn sh(cmd: &str, args: &[&str]) -> String {
-    Command::new(cmd)
-        .args(args)
-        .output()
-        .ok()
-        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
-        .unwrap_or_default()
 }
 
 /// The machine and build a run was made on.

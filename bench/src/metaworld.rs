@@ -18,11 +18,11 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::Instant;
 
-use lmoe_tools::metaworld::{harness, write_dataset};
+use lmoe_tools::metaworld::{harness, run_harness, summary_line, write_dataset};
 use lmoe_tools::svg;
 use serde_json::{json, Value};
 
-use crate::util::{lmoe_exe, start_server};
+use crate::util::{lmoe_exe, p, sh, start_server};
 
 #[derive(clap::Args)]
 pub struct MetaworldArgs {
@@ -77,40 +77,6 @@ struct Plan {
     size: usize,
 }
 
-fn p(path: &Path) -> &str {
-    path.to_str().expect("UTF-8 paths")
-}
-
-fn git(args: &[&str]) -> String {
-    Command::new("git")
-        .args(args)
-        .output()
-        .ok()
-        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
-        .unwrap_or_default()
-}
-
-/// The harness's JSON lines from a finished run of `args`.
-fn harness_run(py: &str, args: &[&str]) -> Result<Vec<Value>, String> {
-    let o = Command::new(py)
-        .arg(harness())
-        .args(args)
-        .stderr(Stdio::inherit())
-        .output()
-        .map_err(|e| format!("running the Meta-World harness with {py}: {e}"))?;
-    if !o.status.success() {
-        return Err(format!("lmoe_metaworld.py {} failed", args.join(" ")));
-    }
-    String::from_utf8_lossy(&o.stdout)
-        .lines()
-        .map(|l| serde_json::from_str(l).map_err(|e| format!("harness output: {e}: {l}")))
-        .collect()
-}
-
-fn summary_of(lines: &[Value]) -> Result<&Value, String> {
-    lines.last().filter(|s| s["summary"] == true).ok_or_else(|| "the harness printed no summary".to_string())
-}
-
 fn config_path(obs: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("metaworld/mt10-{obs}.json"))
 }
@@ -149,15 +115,12 @@ pub fn metaworld(a: &MetaworldArgs) -> Result<(), String> {
     // The references, in the same harness and on the same evaluation variants.
     for policy in ["expert", "random"] {
         let lines =
-            harness_run(&a.python, &["reference", "--policy", policy, "--episodes", &episodes, "--seed", &seed])?;
-        let record = json!({"run": policy, "plan": plan_json(&plan, a), "commit": git(&["rev-parse", "--short", "HEAD"]),
-            "episodes": &lines[..lines.len() - 1], "summary": summary_of(&lines)?});
+            run_harness(&a.python, &["reference", "--policy", policy, "--episodes", &episodes, "--seed", &seed])?;
+        let s = summary_line(&lines)?;
+        println!("metaworld: {policy}: {} of {} episodes", s["successes"], s["episodes"]);
+        let record = json!({"run": policy, "plan": plan_json(&plan, a), "commit": sh("git", &["rev-parse", "--short", "HEAD"]),
+            "episodes": &lines[..lines.len() - 1], "summary": s});
         write_record(&keep, &format!("{policy}-s{}", a.seed), &record)?;
-        println!(
-            "metaworld: {policy}: {} of {} episodes",
-            summary_of(&lines)?["successes"],
-            summary_of(&lines)?["episodes"]
-        );
     }
     let probe = probe(a, &plan)?;
     write_record(&keep, &format!("probe-s{}", a.seed), &probe)?;
@@ -202,7 +165,7 @@ fn probe(a: &MetaworldArgs, plan: &Plan) -> Result<Value, String> {
         report["r2_gated_min"].as_f64().unwrap_or(f64::NAN),
         if report["passed"] == true { "passed" } else { "FAILED" }
     );
-    Ok(json!({"run": "probe", "plan": plan_json(plan, a), "commit": git(&["rev-parse", "--short", "HEAD"]),
+    Ok(json!({"run": "probe", "plan": plan_json(plan, a), "commit": sh("git", &["rev-parse", "--short", "HEAD"]),
         "frames_s": render_s, "report": report}))
 }
 
@@ -268,7 +231,7 @@ fn run_one(a: &MetaworldArgs, plan: &Plan, obs: &str) -> Result<Value, String> {
     let ckpt = run.join("policy.safetensors");
     let mut server = start_server(&ns, "sim", &["--checkpoint", p(&ckpt)])?;
     let t = Instant::now();
-    let lines = harness_run(
+    let lines = run_harness(
         &a.python,
         &[
             "serve",
@@ -287,11 +250,11 @@ fn run_one(a: &MetaworldArgs, plan: &Plan, obs: &str) -> Result<Value, String> {
     server.stop(std::time::Duration::from_secs(10));
     let lines = lines?;
     let eval_s = t.elapsed().as_secs_f64();
-    let s = summary_of(&lines)?;
+    let s = summary_line(&lines)?;
     println!("metaworld: {obs}: served {} of {} episodes in {eval_s:.0} s", s["successes"], s["episodes"]);
     Ok(json!({
-        "run": obs, "plan": plan_json(plan, a), "commit": git(&["rev-parse", "--short", "HEAD"]),
-        "dirty": !git(&["status", "--porcelain", "--untracked-files=no"]).is_empty(),
+        "run": obs, "plan": plan_json(plan, a), "commit": sh("git", &["rev-parse", "--short", "HEAD"]),
+        "dirty": !sh("git", &["status", "--porcelain", "--untracked-files=no"]).is_empty(),
         "world": s["world"], "demonstrations": written.summary.episodes, "frames": written.frames,
         "record_s": record_s, "render_s": written.summary.render_s, "train_s": train_s, "eval_s": eval_s,
         "eval_render_s": s["render_s"], "eval_wait_s": s["wait_s"], "chunks": s["chunks"],
@@ -347,7 +310,7 @@ fn summarise(a: &MetaworldArgs, plan: &Plan, keep: &Path, wall_s: f64) -> Result
         "# Meta-World MT10 through the served processes ({} run)\n\n`cargo run --release -p lmoe-bench -- metaworld{}` at commit {}: seed {}, {} demonstrations per task, {} training steps at batch {}, lr {}, {}x{} `corner` frames, {} evaluation episodes per task on held-out variants (Meta-World's own `info[\"success\"]` within 500 steps). Base method only (language, M = 3, Ne = 4, no modulation) on the frozen SYNTHETIC `sim` backbone: not the paper's protocol (bench/metaworld/PROTOCOL.md). This invocation took {:.1} min.\n\n{}\n\n",
         plan.tag,
         if a.quick { " --quick" } else { "" },
-        git(&["rev-parse", "--short", "HEAD"]),
+        sh("git", &["rev-parse", "--short", "HEAD"]),
         a.seed,
         plan.demos,
         plan.steps,

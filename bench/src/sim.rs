@@ -32,7 +32,7 @@ use lmoe_model::PolicyConfig;
 use lmoe_tools::svg;
 use serde_json::{json, Value};
 
-use crate::util::lmoe_exe;
+use crate::util::{lmoe_exe, p};
 
 #[derive(clap::Args)]
 pub struct SimArgs {
@@ -150,10 +150,6 @@ fn lmoe(args: &[&str]) -> Result<String, String> {
         return Err(format!("lmoe {} failed: {}", args.join(" "), String::from_utf8_lossy(&out.stderr).trim()));
     }
     Ok(String::from_utf8_lossy(&out.stdout).into_owned())
-}
-
-fn p(path: &Path) -> &str {
-    path.to_str().expect("UTF-8 paths")
 }
 
 fn read_json(file: &Path) -> Result<Value, String> {

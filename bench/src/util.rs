@@ -8,6 +8,22 @@ use lmoe_model::PolicyConfig;
 pub use lmoe_tools::child::{lmoe_exe, Kid};
 pub use lmoe_tools::pct::Pcts;
 
+/// A command's trimmed standard output, empty when it cannot run (for labels such as the
+/// commit, never for results).
+pub fn sh(cmd: &str, args: &[&str]) -> String {
+    Command::new(cmd)
+        .args(args)
+        .output()
+        .ok()
+        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+        .unwrap_or_default()
+}
+
+/// A path as a command-line argument (the benchmarks' paths are UTF-8).
+pub fn p(path: &std::path::Path) -> &str {
+    path.to_str().expect("UTF-8 paths")
+}
+
 /// Percentiles in µs of nanosecond samples.
 pub fn pct_us(ns: &[u64]) -> Pcts {
     lmoe_tools::pct::Samples::of(ns.iter().copied()).us()

@@ -81,6 +81,11 @@ pub struct Reply {
 }
 
 impl Reply {
+    /// The round trip as the client saw it: the request's send stamp to this reply's receipt.
+    pub fn round_trip(&self) -> Duration {
+        Duration::from_nanos(self.received_ns.saturating_sub(self.chunk.stamps.request_sent_ns))
+    }
+
     /// The chunk when its status is `Ok`, else the server's reason.
     pub fn ok(self) -> Result<Box<ActionChunk>> {
         if self.status == Status::Ok {

@@ -96,6 +96,11 @@ impl LedgerRow {
         }
     }
 
+    /// Whether the row counts in the latency table: an OK chunk that is not a warm-up.
+    pub fn is_timed(&self) -> bool {
+        self.is_ok() && self.dropped != WARM_UP
+    }
+
     pub fn is_ok(&self) -> bool {
         self.status == "ok"
     }
@@ -121,9 +126,10 @@ pub fn overhead_ns(r: &LedgerRow) -> u64 {
     (s[3].saturating_sub(s[2])) + (s[8].saturating_sub(s[7])) + (s[9].saturating_sub(s[8]))
 }
 
-/// Per-stage percentiles over the OK rows, plus the overhead line.
+/// Per-stage percentiles over the timed rows (OK, warm-up chunks left out), plus the overhead
+/// line.
 pub fn stage_table(rows: &[LedgerRow]) -> Vec<(String, Pcts)> {
-    let ok: Vec<_> = rows.iter().filter(|r| r.is_ok() && r.dropped != WARM_UP).collect();
+    let ok: Vec<_> = rows.iter().filter(|r| r.is_timed()).collect();
     let mut out = Vec::new();
     for (name, a, b) in STAGES {
         let s = Samples::of(ok.iter().map(|r| r.stamps_ns[b].saturating_sub(r.stamps_ns[a])));
@@ -186,7 +192,7 @@ pub fn write_ledger(path: &Path, rows: &[LedgerRow]) -> Result<()> {
 
 /// An SVG with the end-to-end latency histogram and the per-stage p50 / p99 bars.
 pub fn write_svg(path: &Path, title: &str, rows: &[LedgerRow]) -> Result<()> {
-    let ok: Vec<_> = rows.iter().filter(|r| r.is_ok() && r.dropped != WARM_UP).collect();
+    let ok: Vec<_> = rows.iter().filter(|r| r.is_timed()).collect();
     let e2e: Vec<f64> = ok.iter().map(|r| r.stamps_ns[9].saturating_sub(r.stamps_ns[2]) as f64 / 1e6).collect();
     let table = stage_table(rows);
     let labels: Vec<String> = table.iter().map(|(n, _)| n.clone()).collect();

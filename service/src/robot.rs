@@ -293,8 +293,7 @@ impl Book {
                 self.versions_backwards += 1;
             }
             self.last_version = c.checkpoint_version;
-            let e2e = Duration::from_nanos(reply.received_ns.saturating_sub(c.stamps.request_sent_ns));
-            self.recent.push_back(e2e);
+            self.recent.push_back(reply.round_trip());
             if self.recent.len() > 16 {
                 self.recent.pop_front();
             }
@@ -657,11 +656,11 @@ const PROGRESS_EVERY: Duration = Duration::from_secs(5);
 fn auto_rate(client: &mut PolicyClient, a: &Robot, stop: &AtomicBool) -> Result<(f64, String, Vec<LedgerRow>)> {
     let proprio = vec![0.0f32; a.dof];
     let give_up = Instant::now() + a.timeout.max(Duration::from_secs(60));
-    let mut warm: Option<(Duration, usize)> = None;
-    let mut timed = 0;
     let mut rows = Vec::new();
+    // The last warm-up step: its round trip and the chunk's n_action_steps.
+    let mut warm = (Duration::ZERO, 1);
     let mut last_refusal = String::from("no answer");
-    while timed < AUTO_WARMUP_STEPS {
+    while rows.len() < AUTO_WARMUP_STEPS {
         if stop.load(Ordering::SeqCst) {
             bail!("stopped during the warm-up of --rate-hz auto");
         }
@@ -684,9 +683,7 @@ fn auto_rate(client: &mut PolicyClient, a: &Robot, stop: &AtomicBool) -> Result<
         };
         match client.wait_for(id, a.timeout) {
             Ok(r) if r.status == Status::Ok => {
-                let e2e = Duration::from_nanos(r.received_ns.saturating_sub(r.chunk.stamps.request_sent_ns));
-                warm = Some((e2e, (r.chunk.n_action_steps as usize).max(1)));
-                timed += 1;
+                warm = (r.round_trip(), (r.chunk.n_action_steps as usize).max(1));
                 let mut row = LedgerRow::from_chunk(&r.chunk, r.status.name(), r.received_ns);
                 row.proprio = proprio.clone();
                 row.dropped = report::WARM_UP.into();
@@ -700,7 +697,7 @@ fn auto_rate(client: &mut PolicyClient, a: &Robot, stop: &AtomicBool) -> Result<
             Err(e) => return Err(e.into()),
         }
     }
-    let (step, steps) = warm.context("no warm-up step")?;
+    let (step, steps) = warm;
     let fit = steps as f64 / (AUTO_MARGIN * step.as_secs_f64().max(1e-6));
     let hz = (fit.min(AUTO_MAX_HZ) * 10.0).floor().max(1.0) / 10.0;
     let why = match fit >= AUTO_MAX_HZ {

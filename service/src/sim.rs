@@ -196,10 +196,12 @@ fn probe_frames(a: &Probe, file: &Path) -> Result<()> {
         png: String,
         target: Vec<f64>,
     }
-    let text = std::fs::read_to_string(file).with_context(|| format!("--frames {}", file.display()))?;
-    let mut lines = text.lines().filter(|l| !l.trim().is_empty());
-    let header: Header = serde_json::from_str(lines.next().context("--frames: an empty file")?)
-        .context("--frames: the first line names the targets")?;
+    use std::io::BufRead as _;
+    let f = std::fs::File::open(file).with_context(|| format!("--frames {}", file.display()))?;
+    // Line by line: a probe's frames are PNGs in base64, about 150 MB for 3,300 at 224 x 224.
+    let mut lines = std::io::BufReader::new(f).lines().filter(|l| l.as_ref().map_or(true, |l| !l.trim().is_empty()));
+    let first = lines.next().context("--frames: an empty file")?.context("--frames: reading")?;
+    let header: Header = serde_json::from_str(&first).context("--frames: the first line names the targets")?;
     if header.gated == 0 || header.gated > header.targets.len() {
         bail!("--frames: gated {} of {} targets", header.gated, header.targets.len());
     }
@@ -207,7 +209,8 @@ fn probe_frames(a: &Probe, file: &Path) -> Result<()> {
     let engine = Engine::new(backbone.clone(), 4);
     let (mut train, mut held) = (Vec::new(), Vec::new());
     for (i, l) in lines.enumerate() {
-        let l: Line = serde_json::from_str(l).with_context(|| format!("--frames line {}", i + 2))?;
+        let l = l.with_context(|| format!("--frames: reading line {}", i + 2))?;
+        let l: Line = serde_json::from_str(&l).with_context(|| format!("--frames line {}", i + 2))?;
         if l.target.len() != header.targets.len() {
             bail!(
                 "--frames line {}: {} target values, the header names {}",
@@ -233,11 +236,8 @@ fn probe_frames(a: &Probe, file: &Path) -> Result<()> {
     }
     let (n_train, n) = (train.len(), train.len() + held.len());
     let p = train[0].0.len();
-    let k = header.targets.len();
     let (feats, targets): (Vec<_>, Vec<_>) = train.into_iter().chain(held).unzip();
-    let x = Tensor::from_vec(feats.concat(), (n, p), &Device::Cpu)?;
-    let y = Tensor::from_vec(targets.concat(), (n, k), &Device::Cpu)?;
-    let (lambda, r2) = ridge_probe(&x, &y, n_train, header.gated)?;
+    let (lambda, r2) = ridge_probe(&feats, &targets.concat(), n_train, header.gated)?;
     let r2_min = r2[..header.gated].iter().copied().fold(f64::INFINITY, f64::min);
     let rep = FramesProbeReport {
         backbone: backbone.source.to_string(),
@@ -329,9 +329,7 @@ fn probe(a: Probe) -> Result<()> {
         targets.extend([world.gripper.0, world.gripper.1]);
     }
     let p = feats[0].len();
-    let x = Tensor::from_vec(feats.concat(), (n, p), &Device::Cpu)?;
-    let y = Tensor::from_vec(targets, (n, 8), &Device::Cpu)?;
-    let (lambda, r2) = ridge_probe(&x, &y, a.scenes, 6)?;
+    let (lambda, r2) = ridge_probe(&feats, &targets, a.scenes, 6)?;
     let r2_min = r2[..6].iter().copied().fold(f64::INFINITY, f64::min);
     let r2_mean = r2[..6].iter().sum::<f64>() / 6.0;
     let rep = ProbeReport {
@@ -372,15 +370,19 @@ fn probe(a: Probe) -> Result<()> {
 }
 
 /// Ridge regression in its dual form (a linear kernel: 16,000 features, a few thousand
-/// scenes): fit on the first `n_train` rows, choose lambda on the last fifth of those,
+/// scenes) from one row of features per frame to `targets` (the frames' target values, row
+/// after row): fit on the first `n_train` rows, choose lambda on the last fifth of those,
 /// refit, and return lambda and each target's R^2 on the remaining rows. Lambda maximises the
 /// mean R^2 of the first `gated` targets. Features are centred on the fitting rows. Each
 /// split's kernels are computed once for every lambda.
-fn ridge_probe(x: &Tensor, y: &Tensor, n_train: usize, gated: usize) -> Result<(f64, Vec<f64>)> {
+fn ridge_probe(feats: &[Vec<f64>], targets: &[f64], n_train: usize, gated: usize) -> Result<(f64, Vec<f64>)> {
+    let (n, p) = (feats.len(), feats.first().map_or(0, Vec::len));
+    let x = Tensor::from_vec(feats.concat(), (n, p), &Device::Cpu)?;
+    let y = Tensor::from_vec(targets.to_vec(), (n, targets.len() / n.max(1)), &Device::Cpu)?;
     let n_fit = n_train - n_train / 5;
     // The mean squared norm of a training row: the trace of their kernel over n_train.
     let scale = x.narrow(0, 0, n_train)?.sqr()?.sum_all()?.to_scalar::<f64>()? / n_train as f64;
-    let val = Split::new(x, y, (0, n_fit), (n_fit, n_train - n_fit))?;
+    let val = Split::new(&x, &y, (0, n_fit), (n_fit, n_train - n_fit))?;
     let mut best = (f64::NEG_INFINITY, 0.0);
     for e in -8..=1 {
         let lambda = scale * 10f64.powi(e);
@@ -390,8 +392,7 @@ fn ridge_probe(x: &Tensor, y: &Tensor, n_train: usize, gated: usize) -> Result<(
             best = (mean, lambda);
         }
     }
-    let n = x.dim(0)?;
-    let r2 = Split::new(x, y, (0, n_train), (n_train, n - n_train))?.r2(best.1)?;
+    let r2 = Split::new(&x, &y, (0, n_train), (n_train, n - n_train))?.r2(best.1)?;
     Ok((best.1, r2))
 }
 

@@ -12,7 +12,7 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use lmoe_tests::{python_with, run_lmoe, server_on, unique_namespace, PythonNeed, TempDir};
-use lmoe_tools::metaworld::{harness, write_dataset, RecordedEpisode};
+use lmoe_tools::metaworld::{harness, run_harness, summary_line, write_dataset, RecordedEpisode};
 
 const NEED: PythonNeed<'static> = PythonNeed {
     var: "LMOE_PYTHON",
@@ -27,15 +27,11 @@ fn config(name: &str) -> String {
 
 /// Run the harness to completion: its stdout's JSON lines (episodes, then the summary).
 fn harness_lines(py: &str, args: &[&str]) -> Vec<serde_json::Value> {
-    let o = Command::new(py).arg(harness()).args(args).output().expect("run the harness");
-    assert!(o.status.success(), "lmoe_metaworld.py {args:?} failed: {}", String::from_utf8_lossy(&o.stderr));
-    String::from_utf8_lossy(&o.stdout).lines().map(|l| serde_json::from_str(l).expect("a JSON line")).collect()
+    run_harness(py, args).unwrap_or_else(|e| panic!("{e}"))
 }
 
 fn summary(lines: &[serde_json::Value]) -> &serde_json::Value {
-    let s = lines.last().expect("a summary line");
-    assert_eq!(s["summary"], true, "{s}");
-    s
+    summary_line(lines).unwrap_or_else(|e| panic!("{e}: {lines:?}"))
 }
 
 #[test]

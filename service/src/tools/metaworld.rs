@@ -16,6 +16,32 @@ pub fn harness() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../bench/metaworld/lmoe_metaworld.py")
 }
 
+/// Run the harness with the interpreter `py` to completion: its stdout's JSON lines (episodes,
+/// then a summary); a failure carries the harness's stderr.
+pub fn run_harness(py: &str, args: &[&str]) -> Result<Vec<serde_json::Value>, String> {
+    let o = std::process::Command::new(py)
+        .arg(harness())
+        .args(args)
+        .output()
+        .map_err(|e| format!("running the Meta-World harness with {py}: {e}"))?;
+    if !o.status.success() {
+        return Err(format!(
+            "lmoe_metaworld.py {} failed: {}",
+            args.join(" "),
+            String::from_utf8_lossy(&o.stderr).trim()
+        ));
+    }
+    String::from_utf8_lossy(&o.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).map_err(|e| format!("harness output: {e}: {l}")))
+        .collect()
+}
+
+/// The summary line a harness run ends with.
+pub fn summary_line(lines: &[serde_json::Value]) -> Result<&serde_json::Value, String> {
+    lines.last().filter(|s| s["summary"] == true).ok_or_else(|| "the harness printed no summary".to_string())
+}
+
 /// The camera feature the demonstrations are written under (`lmoe train --camera camera`).
 pub const CAMERA: &str = "observation.images.camera";
 
@@ -74,9 +100,8 @@ pub struct Written {
 /// dimensions and frame size of the first) before it is written; a malformed line is an
 /// error naming it.
 pub fn write_dataset(lines: impl BufRead, out: &Path) -> Result<Written, String> {
-    let mut writer: Option<(Writer, Dataset)> = None;
+    let mut writer: Option<Writer> = None;
     let mut batch: Vec<Episode> = Vec::new();
-    let mut index = 0;
     let mut summary = None;
     for (n, line) in lines.lines().enumerate() {
         let line = line.map_err(|e| format!("reading the recording: {e}"))?;
@@ -86,47 +111,46 @@ pub fn write_dataset(lines: impl BufRead, out: &Path) -> Result<Written, String>
         let value: serde_json::Value =
             serde_json::from_str(&line).map_err(|e| format!("recording line {}: not JSON: {e}", n + 1))?;
         if value.get("summary").is_some() {
-            let mut v = value;
-            v.as_object_mut().map(|o| o.remove("summary"));
             summary = Some(
-                serde_json::from_value::<RecordSummary>(v)
+                serde_json::from_value::<RecordSummary>(value)
                     .map_err(|e| format!("recording line {}: summary: {e}", n + 1))?,
             );
             continue;
         }
         let ep: RecordedEpisode =
             serde_json::from_value(value).map_err(|e| format!("recording line {}: episode: {e}", n + 1))?;
+        let index = writer.as_ref().map_or(0, Writer::episodes) + batch.len();
         let episode = episode(&ep, index)
             .map_err(|e| format!("recording line {} ({} episode {}): {e}", n + 1, ep.task, ep.episode))?;
-        if writer.is_none() {
-            let first = &episode.frames[0];
-            let (w, h) = match &first.image {
-                FrameImage::Png(b) => png_size(b)?,
-                FrameImage::Video { .. } => return Err("a recorded frame is not a PNG".into()),
-            };
-            let shape = Dataset {
-                fps: ep.fps,
-                camera: CAMERA.into(),
-                image_hw: (h, w),
-                state_dim: first.state.len(),
-                action_dim: first.action.len(),
-                extras: Vec::new(),
-                other_cameras: Vec::new(),
-                episodes: Vec::new(),
-            };
-            let w = Writer::create(out, &shape, false).map_err(|e| e.to_string())?;
-            writer = Some((w, shape));
-        }
+        let w = match &mut writer {
+            Some(w) => w,
+            None => {
+                let first = &episode.frames[0];
+                let (width, height) = match &first.image {
+                    FrameImage::Png(b) => png_size(b)?,
+                    FrameImage::Video { .. } => return Err("a recorded frame is not a PNG".into()),
+                };
+                let shape = Dataset {
+                    fps: ep.fps,
+                    camera: CAMERA.into(),
+                    image_hw: (height, width),
+                    state_dim: first.state.len(),
+                    action_dim: first.action.len(),
+                    extras: Vec::new(),
+                    other_cameras: Vec::new(),
+                    episodes: Vec::new(),
+                };
+                writer.insert(Writer::create(out, &shape, false).map_err(|e| e.to_string())?)
+            }
+        };
         batch.push(episode);
-        index += 1;
         if batch.len() == EPISODES_PER_FILE {
-            let (w, _) = writer.as_mut().expect("created above");
             w.append(&batch).map_err(|e| e.to_string())?;
             batch.clear();
         }
     }
     let summary = summary.ok_or("the recording has no summary line: the harness stopped early")?;
-    let (mut w, _) = writer.ok_or("the recording holds no episode")?;
+    let mut w = writer.ok_or("the recording holds no episode")?;
     if !batch.is_empty() {
         w.append(&batch).map_err(|e| e.to_string())?;
     }
