@@ -88,10 +88,10 @@ fn command(toc: &mut String, body: &mut String, cmd: &Command, parent: &str, dep
         .get_arguments()
         .filter(|a| !a.is_hide_set() && !matches!(a.get_id().as_str(), "help" | "version"))
         .collect();
-    for a in args {
+    for a in &args {
         let _ = writeln!(body, "- {}", argument(a));
     }
-    if cmd.get_arguments().any(|a| !a.is_hide_set() && !matches!(a.get_id().as_str(), "help" | "version")) {
+    if !args.is_empty() {
         body.push('\n');
     }
     for sub in visible(cmd) {
