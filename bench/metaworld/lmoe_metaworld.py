@@ -87,23 +87,17 @@ def split_seed(seed, split):
 class World:
     """The MT10 environments of one split, created once, rendering at `size` x `size`."""
 
-    def __init__(self, seed, split, size=224, render=True, camera=CAMERA):
+    def __init__(self, seed, split, size=224, camera=CAMERA):
         self.mt10 = metaworld.MT10(seed=split_seed(seed, split))
         self.size = size
         self.camera = camera
-        self.render = render
         self.envs = {}
-        self.plain = set()
+        self.renderers = {}
         self.variants = {n: [t for t in self.mt10.train_tasks if t.env_name == n] for n in NAMES}
 
     def env(self, name):
         if name not in self.envs:
-            cls = self.mt10.train_classes[name]
-            if self.render:
-                e = cls(render_mode="rgb_array", camera_name=self.camera, width=self.size, height=self.size)
-            else:
-                e = cls()
-            self.envs[name] = e
+            self.envs[name] = self.mt10.train_classes[name]()
         return self.envs[name]
 
     def reset(self, name, episode, seed):
@@ -117,21 +111,29 @@ class World:
         return env, obs, variant, rng
 
     def frame(self, env):
-        """The camera's RGB frame, upright (MuJoCo's offscreen buffer is bottom-up), drawn
-        without shadows, reflections or skybox: in software OpenGL they cost about 3.5x the
-        rest of the frame (112 ms against 32 ms at 112 x 112 on two loaded cores)."""
-        if id(env) not in self.plain:
-            import mujoco
+        """The camera's RGB frame, upright, drawn without shadows, reflections or skybox: in software
+        OpenGL they cost about 3.5x the rest of the frame (112 ms against 32 ms at 112 x 112
+        on two loaded cores). One `mujoco.Renderer` per environment, which makes its own GL
+        context current on every call: gymnasium's `render()` does not when several
+        environments render in one process, and then draws one environment's scene from a
+        wrong viewpoint (seen: a reach frame from under the table after a window-open one)."""
+        import mujoco
 
-            # gymnasium's offscreen viewer, created on first use; its scene's render flags.
-            scene = env.mujoco_renderer._get_viewer("rgb_array").scn
-            for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION,
-                         mujoco.mjtRndFlag.mjRND_SKYBOX):
-                scene.flags[flag] = 0
-            self.plain.add(id(env))
-        return np.ascontiguousarray(env.render()[::-1])
+        r = self.renderers.get(id(env))
+        if r is None:
+            r = mujoco.Renderer(env.model, height=self.size, width=self.size)
+            self.renderers[id(env)] = r
+        r.update_scene(env.data, camera=self.camera)
+        for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION,
+                     mujoco.mjtRndFlag.mjRND_SKYBOX):
+            r.scene.flags[flag] = 0
+        # Upright: MuJoCo's image of Meta-World's cameras is bottom-up.
+        return np.ascontiguousarray(r.render()[::-1])
 
     def close(self):
+        for r in self.renderers.values():
+            r.close()
+        self.renderers.clear()
         for e in self.envs.values():
             e.close()
         self.envs.clear()
@@ -211,7 +213,7 @@ def summary(results, extra):
 
 def reference(a):
     """The scripted expert (with --noise) or uniform random actions, in this harness."""
-    world = World(a.seed, a.split, render=False)
+    world = World(a.seed, a.split)
     experts = {n: cls() for n, cls, _ in TASKS}
     results = []
     t0 = time.monotonic()
@@ -357,13 +359,15 @@ def probe(a):
     """Frames for `lmoe sim probe --frames`: the camera at a random point of an expert
     episode of a random task, with the task object's position (gated: it is seen only
     through the camera in the pixels setting) and the hand's (reported) as targets. Training
-    frames come from demonstration variants, held-out frames from evaluation variants."""
+    frames come from demonstration variants, held-out frames from evaluation variants. Frame
+    `i` of a split depends on the seed and `i` alone (`--start` picks the first), whatever
+    was rendered before it."""
     experts = {n: cls() for n, cls, _ in TASKS}
     emit({"targets": ["object x", "object y", "object z", "hand x", "hand y", "hand z"], "gated": 3,
           "world": WORLD_VERSION, "size": a.size, "camera": a.camera})
     for split, count, name in (("train", a.frames, "demo"), ("held_out", a.held_out, "eval")):
         world = World(a.seed, name, size=a.size, camera=a.camera)
-        for i in range(count):
+        for i in range(a.start, a.start + count):
             task = NAMES[i % len(NAMES)]
             env, obs, _, rng = world.reset(task, 1_000_000 + i, a.seed)
             for _ in range(int(rng.integers(0, 80))):
@@ -380,7 +384,7 @@ def variants(a):
     """The variants (object and goal positions) of each split, to check they are disjoint."""
     out = {}
     for split in ("demo", "eval"):
-        world = World(a.seed, split, render=False)
+        world = World(a.seed, split)
         vecs = {}
         for name in NAMES:
             env = world.env(name)
@@ -429,6 +433,7 @@ def main():
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--size", type=int, default=224)
     p.add_argument("--camera", default=CAMERA, help="a Meta-World camera (the world's is corner)")
+    p.add_argument("--start", type=int, default=0, help="index of the first frame of each split")
     p.set_defaults(run=probe)
     p = sub.add_parser("variants")
     p.add_argument("--seed", type=int, default=0)

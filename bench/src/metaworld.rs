@@ -54,6 +54,11 @@ pub struct MetaworldArgs {
     /// the camera) and `state` (Meta-World's observation as proprio, the control).
     #[arg(long, value_delimiter = ',', default_value = "pixels,state")]
     pub obs: Vec<String>,
+    /// Keep every run whose record in `--keep` has this plan and seed, and run only the
+    /// others: a full run resumed after an interruption. The plan, not the commit, decides:
+    /// do not resume across a change of the harness or the model.
+    #[arg(long)]
+    pub resume: bool,
     /// Datasets and runs.
     #[arg(long, default_value = "target/metaworld")]
     pub work: PathBuf,
@@ -114,6 +119,9 @@ pub fn metaworld(a: &MetaworldArgs) -> Result<(), String> {
     let episodes = plan.episodes.to_string();
     // The references, in the same harness and on the same evaluation variants.
     for policy in ["expert", "random"] {
+        if kept(a, &plan, &keep, &format!("{policy}-s{}", a.seed)) {
+            continue;
+        }
         let lines =
             run_harness(&a.python, &["reference", "--policy", policy, "--episodes", &episodes, "--seed", &seed])?;
         let s = summary_line(&lines)?;
@@ -122,9 +130,14 @@ pub fn metaworld(a: &MetaworldArgs) -> Result<(), String> {
             "episodes": &lines[..lines.len() - 1], "summary": s});
         write_record(&keep, &format!("{policy}-s{}", a.seed), &record)?;
     }
-    let probe = probe(a, &plan)?;
-    write_record(&keep, &format!("probe-s{}", a.seed), &probe)?;
+    if !kept(a, &plan, &keep, &format!("probe-s{}", a.seed)) {
+        let probe = probe(a, &plan)?;
+        write_record(&keep, &format!("probe-s{}", a.seed), &probe)?;
+    }
     for obs in &a.obs {
+        if kept(a, &plan, &keep, &format!("{obs}-s{}", a.seed)) {
+            continue;
+        }
         let record = run_one(a, &plan, obs)?;
         write_record(&keep, &format!("{obs}-s{}", a.seed), &record)?;
     }
@@ -173,6 +186,21 @@ fn plan_json(plan: &Plan, a: &MetaworldArgs) -> Value {
     json!({"sweep": plan.tag, "seed": a.seed, "demos_per_task": plan.demos, "episodes_per_task": plan.episodes,
         "steps": plan.steps, "batch": plan.batch, "lr": a.lr, "size": plan.size, "method": "base",
         "backbone": "sim (SYNTHETIC: seeded random CLIP, frozen)"})
+}
+
+/// With `--resume`: whether `keep` holds the record `name` of this very plan (then it is
+/// kept and not run again).
+fn kept(a: &MetaworldArgs, plan: &Plan, keep: &Path, name: &str) -> bool {
+    let f = keep.join(format!("{name}.json"));
+    let same = a.resume
+        && std::fs::read(&f)
+            .ok()
+            .and_then(|b| serde_json::from_slice::<Value>(&b).ok())
+            .is_some_and(|r| r["plan"] == plan_json(plan, a));
+    if same {
+        println!("metaworld: {} kept (--resume: the same plan)", f.display());
+    }
+    same
 }
 
 fn write_record(keep: &Path, name: &str, v: &Value) -> Result<(), String> {

@@ -106,6 +106,29 @@ fn a_recorded_dataset_reads_back_exactly() {
     }
 }
 
+/// A frame depends on its environment's state alone, not on which environments rendered
+/// before it: frame 12 of a probe run (task 2, whose environment rendered frame 2 and then
+/// stood idle while others rendered) is the frame a fresh process renders for it alone.
+/// gymnasium's own `render()` fails this with several environments in one process: it drew
+/// that frame from a viewpoint under the table.
+#[test]
+fn a_frame_does_not_depend_on_what_was_rendered_before_it() {
+    let Some(py) = python_with(&NEED) else { return };
+    let frames = |start: &str, count: &str| -> Vec<serde_json::Value> {
+        let args = ["probe", "--start", start, "--frames", count, "--held-out", "0", "--size", "64"];
+        harness_lines(&py, &args).into_iter().skip(1).collect()
+    };
+    let interleaved = frames("0", "13");
+    let alone = frames("12", "1");
+    assert_eq!(interleaved.len(), 13);
+    assert_eq!(interleaved[12]["task"], interleaved[2]["task"]);
+    assert_eq!(interleaved[12]["target"], alone[0]["target"], "the same state");
+    assert!(
+        interleaved[12]["png"] == alone[0]["png"],
+        "the same state drew another frame after other environments rendered"
+    );
+}
+
 /// CI's smoke run: 2 demonstrations of one task, 3 training steps on the sim backbone, the
 /// result served, and one Meta-World episode whose every action came from the server.
 #[test]
