@@ -293,7 +293,9 @@ def serve(a):
     """Episodes through a running `lmoe serve`: the frame is rendered only when a request
     needs it. The simulation waits for each answer; with --delay D the next request is sent
     D ticks before the queue runs dry and its chunk starts at row D, the rows the arm ran in
-    the meantime (a chunk with no row left is dropped, as the Rust executor does)."""
+    the meantime (a chunk with no row left is dropped, as the Rust executor does). With
+    --video the first episodes of each task are also drawn every VIDEO_STRIDE steps, frames
+    that no request sees, into a GIF."""
     lmoe = load_lmoe()
     world = World(a.seed, a.split, size=a.size)
     instruction = {n: text for n, _, text in TASKS}
@@ -302,6 +304,7 @@ def serve(a):
     results = []
     t0 = time.monotonic()
     render_s = 0.0
+    video_s = 0.0  # the frames only a video needs
     wait_s = 0.0
     chunks = 0
     for name in a.tasks:
@@ -310,9 +313,15 @@ def serve(a):
             queue = []  # rows still to run, in order
             pending = None  # (request id, tick it was sent)
             success, steps, late, dropped_ticks = False, 0, 0, 0
-            experts_used = []
+            experts_used = []  # the first DDIM step's expert of each chunk
+            expert_steps = []  # DDIM steps routed to each expert
             noise_base = int(rng.integers(2**62))
+            film = [] if a.video and ep < a.video_episodes else None
             for steps in range(1, MAX_STEPS + 1):
+                if film is not None and (steps - 1) % VIDEO_STRIDE == 0:
+                    t = time.monotonic()
+                    film.append(world.frame(env))
+                    video_s += time.monotonic() - t
                 if pending is None and len(queue) <= a.delay:
                     t = time.monotonic()
                     frame = world.frame(env)
@@ -329,6 +338,10 @@ def serve(a):
                         raise SystemExit(f"lmoe_metaworld: the server refused a request: {chunk.status}: {chunk.error}")
                     chunks += 1
                     experts_used.append(int(chunk.experts[0]))
+                    for e in chunk.experts:  # every DDIM step's top-1 expert
+                        if int(e) >= len(expert_steps):
+                            expert_steps.extend([0] * (int(e) + 1 - len(expert_steps)))
+                        expert_steps[int(e)] += 1
                     d = steps - pending[1]
                     rows = chunk.actions[d:chunk.n_action_steps]
                     if len(rows) == 0:
@@ -347,12 +360,45 @@ def serve(a):
             if pending is not None:
                 policy.cancel(pending[0])
             r = {"task": name, "episode": ep, "variant": variant, "success": success, "steps": steps,
-                 "late_chunks": late, "idle_ticks": dropped_ticks, "experts": experts_used}
+                 "late_chunks": late, "idle_ticks": dropped_ticks, "experts": experts_used,
+                 "expert_steps": expert_steps}
+            if film is not None:
+                film.append(world.frame(env))
+                r["video"] = write_gif(pathlib.Path(a.video) / f"{name}-ep{ep}.gif", film,
+                                       f"{name} ({a.obs})", success, steps)
             results.append(r)
             emit(r)
     world.close()
     summary(results, {"policy": "served", "obs": a.obs, "split": a.split, "seed": a.seed, "delay": a.delay,
-                      "chunks": chunks, "render_s": render_s, "wait_s": wait_s, "wall_s": time.monotonic() - t0})
+                      "chunks": chunks, "render_s": render_s, "video_render_s": video_s, "wait_s": wait_s,
+                      "wall_s": time.monotonic() - t0})
+
+
+VIDEO_STRIDE = 4  # control steps per video frame: 20 frames a second at Meta-World's 80 Hz
+VIDEO_SIDE = 160
+
+
+def write_gif(path, frames, title, success, steps):
+    """A served episode as an animated GIF at real time (one frame every VIDEO_STRIDE
+    steps), VIDEO_SIDE pixels a side, captioned with the task, the step and, on the last
+    frame, the outcome. Returns the file's name."""
+    from PIL import Image, ImageDraw
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    images = []
+    for i, f in enumerate(frames):
+        im = Image.fromarray(f).resize((VIDEO_SIDE, VIDEO_SIDE), Image.BILINEAR)
+        draw = ImageDraw.Draw(im)
+        last = i == len(frames) - 1
+        step = steps if last else i * VIDEO_STRIDE
+        draw.text((3, 2), title, fill=(255, 255, 255))
+        outcome = ("success" if success else "failed") if last else ""
+        draw.text((3, VIDEO_SIDE - 12), f"step {step} {outcome}", fill=(255, 255, 255))
+        images.append(im.quantize(colors=64, method=Image.Quantize.MEDIANCUT))
+    ms = int(round(1000 * VIDEO_STRIDE / FPS))
+    durations = [ms] * (len(images) - 1) + [1500]  # hold the outcome
+    images[0].save(path, save_all=True, append_images=images[1:], duration=durations, loop=0, optimize=True)
+    return path.name
 
 
 def probe(a):
@@ -426,6 +472,8 @@ def main():
     p.add_argument("--size", type=int, default=224)
     p.add_argument("--delay", type=int, default=0, help="ticks a request is in flight")
     p.add_argument("--timeout", type=float, default=30.0, help="seconds to wait for one chunk")
+    p.add_argument("--video", metavar="DIR", help="write the first episodes of each task as GIFs here")
+    p.add_argument("--video-episodes", type=int, default=1, help="episodes per task filmed with --video")
     p.set_defaults(run=serve)
     p = sub.add_parser("probe")
     p.add_argument("--frames", type=int, default=3000, help="training frames (demonstration variants)")

@@ -171,7 +171,21 @@ fn record_train_serve_and_run_one_served_episode() {
     let _server = server_on(&ns, "sim", &["--checkpoint", ckpt.to_str().unwrap()], tmp.path());
     let lines = harness_lines(
         &py,
-        &["serve", "--namespace", &ns, "--tasks", "reach-v3", "--episodes", "1", "--size", "112", "--timeout", "20"],
+        &[
+            "serve",
+            "--namespace",
+            &ns,
+            "--tasks",
+            "reach-v3",
+            "--episodes",
+            "1",
+            "--size",
+            "112",
+            "--timeout",
+            "20",
+            "--video",
+            tmp.path().join("videos").to_str().unwrap(),
+        ],
     );
     let s = summary(&lines);
     assert_eq!(s["episodes"], 1, "{s}");
@@ -182,6 +196,20 @@ fn record_train_serve_and_run_one_served_episode() {
     assert!(s["chunks"].as_u64().unwrap() * 8 >= steps, "{s} {ep}");
     assert_eq!(ep["late_chunks"], 0, "{ep}");
     assert_eq!(ep["idle_ticks"], 0, "no tick without an action when the simulation waits: {ep}");
+    // The routing: every DDIM step of every chunk (10 with the MT10 configs) counted once.
+    let routed: u64 = ep["expert_steps"].as_array().unwrap().iter().map(|n| n.as_u64().unwrap()).sum();
+    assert_eq!(routed, s["chunks"].as_u64().unwrap() * 10, "{ep}");
+    // The episode's film: an animated GIF at real time, one frame every 4 steps of 12.5 ms
+    // (Pillow merges identical neighbours, adding their durations), the outcome held 1.5 s.
+    let gif = tmp.path().join("videos").join(ep["video"].as_str().unwrap());
+    let read = "import sys; from PIL import Image, ImageSequence as S; im = Image.open(sys.argv[1]); \
+                print(im.format, im.n_frames, sum(f.info['duration'] for f in S.Iterator(im)))";
+    let o = Command::new(&py).args(["-c", read, gif.to_str().unwrap()]).output().unwrap();
+    let text = String::from_utf8_lossy(&o.stdout);
+    let f: Vec<&str> = text.split_whitespace().collect();
+    assert_eq!(f.first(), Some(&"GIF"), "{text} {}", String::from_utf8_lossy(&o.stderr));
+    assert!(f[1].parse::<u64>().unwrap() >= 2, "{text}");
+    assert_eq!(f[2].parse::<u64>().unwrap(), 50 * steps.div_ceil(4) + 1500, "{steps} steps: {text}");
 }
 
 /// A server killed while the harness waits on it: the harness ends within its timeout with
