@@ -54,6 +54,10 @@ pub struct MetaworldArgs {
     /// the camera) and `state` (Meta-World's observation as proprio, the control).
     #[arg(long, value_delimiter = ',', default_value = "pixels,state")]
     pub obs: Vec<String>,
+    /// Served episodes per task filmed as GIFs in the pixels setting, from the trained
+    /// checkpoint (default 1; 0 with --quick). They are the evaluation's first episodes again.
+    #[arg(long)]
+    pub videos: Option<usize>,
     /// Keep every run whose record in `--keep` has this plan and seed, and run only the
     /// others: a full run resumed after an interruption. The plan, not the commit, decides:
     /// do not resume across a change of the harness or the model.
@@ -140,6 +144,12 @@ pub fn metaworld(a: &MetaworldArgs) -> Result<(), String> {
         }
         let record = run_one(a, &plan, obs)?;
         write_record(&keep, &format!("{obs}-s{}", a.seed), &record)?;
+    }
+    let videos = a.videos.unwrap_or(if a.quick { 0 } else { 1 });
+    let name = format!("videos-pixels-s{}", a.seed);
+    if videos > 0 && a.obs.iter().any(|o| o == "pixels") && !kept(a, &plan, &keep, &name) {
+        let record = film(a, &plan, &keep, "pixels", videos)?;
+        write_record(&keep, &name, &record)?;
     }
     summarise(a, &plan, &keep, t0.elapsed().as_secs_f64())
 }
@@ -290,6 +300,43 @@ fn run_one(a: &MetaworldArgs, plan: &Plan, obs: &str) -> Result<Value, String> {
     }))
 }
 
+/// Serve the trained checkpoint of one setting again for the first `episodes` evaluation
+/// episodes of every task, filmed (`serve --video`) into `OUT/metaworld-{tag}-videos`. The
+/// server and the simulation are deterministic, so each filmed episode must end as the same
+/// episode of the evaluation did: the record says whether it does.
+fn film(a: &MetaworldArgs, plan: &Plan, keep: &Path, obs: &str, episodes: usize) -> Result<Value, String> {
+    let ckpt = a.work.join(format!("{}-{obs}-s{}", plan.tag, a.seed)).join("run/policy.safetensors");
+    if !ckpt.exists() {
+        return Err(format!("videos: no trained checkpoint {}", ckpt.display()));
+    }
+    let dir = a.out.join(format!("metaworld-{}-videos", plan.tag));
+    std::fs::create_dir_all(&dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    let ns = format!("mwv{}{obs}", std::process::id());
+    let mut server = start_server(&ns, "sim", &["--checkpoint", p(&ckpt)])?;
+    let (seed, size, n) = (a.seed.to_string(), plan.size.to_string(), episodes.to_string());
+    let args = ["serve", "--namespace", &ns, "--obs", obs, "--episodes", &n, "--seed", &seed, "--size", &size];
+    let lines = run_harness(&a.python, &[&args[..], &["--video", p(&dir)]].concat());
+    server.stop(std::time::Duration::from_secs(10));
+    let lines = lines?;
+    let eval = std::fs::read(keep.join(format!("{obs}-s{}.json", a.seed)))
+        .ok()
+        .and_then(|b| serde_json::from_slice::<Value>(&b).ok())
+        .unwrap_or(Value::Null);
+    let outcome = |e: &Value| (e["task"].clone(), e["episode"].clone(), e["success"].clone(), e["steps"].clone());
+    let evaluated: Vec<_> = eval["episodes"].as_array().map(|v| v.iter().map(outcome).collect()).unwrap_or_default();
+    let filmed = &lines[..lines.len() - 1];
+    let same = !evaluated.is_empty() && filmed.iter().all(|e| evaluated.contains(&outcome(e)));
+    println!(
+        "metaworld: {obs}: filmed {} episodes into {}; {} the evaluation's outcomes",
+        filmed.len(),
+        dir.display(),
+        if same { "the same as" } else { "NOT the same as" }
+    );
+    Ok(json!({"run": "videos", "plan": plan_json(plan, a), "commit": sh("git", &["rev-parse", "--short", "HEAD"]),
+        "obs": obs, "dir": dir.file_name().map(|d| d.to_string_lossy().to_string()),
+        "episodes": filmed, "same_as_evaluation": same}))
+}
+
 /// Success per task of each run in `keep` of this plan's seed, with Wilson intervals.
 /// The probe's verdict in one sentence for the summary.
 fn probe_line(probe: &Value) -> String {
@@ -394,11 +441,22 @@ fn summarise(a: &MetaworldArgs, plan: &Plan, keep: &Path, wall_s: f64) -> Result
     }
     let labels: Vec<String> = tasks.iter().cloned().chain(["mean".to_string()]).collect();
     let series: Vec<(&str, Vec<f64>)> = runs.iter().map(|(n, _)| (label(n), bars[n].clone())).collect();
-    let chart = svg::bars("Meta-World MT10: success per task (%)", "%", &labels, &series, false);
+    let mut charts = vec![svg::bars("Meta-World MT10: success per task (%)", "%", &labels, &series, false)];
+    for (n, r) in runs.iter().filter(|(n, _)| n == "pixels" || n == "state") {
+        let Some(routing) = Routing::of(r, &tasks) else { continue };
+        md.push_str(&routing.markdown(label(n)));
+        charts.push(routing.chart(&format!("Meta-World MT10, {}: DDIM steps per expert and task", label(n))));
+    }
+    let videos = std::fs::read(keep.join(format!("videos-pixels-s{}.json", a.seed)))
+        .ok()
+        .and_then(|b| serde_json::from_slice::<Value>(&b).ok());
+    if let Some(v) = videos {
+        md.push_str(&videos_md(&v));
+    }
     let stem = a.out.join(format!("metaworld-{}", plan.tag));
     let files = [
         (stem.with_extension("md"), md),
-        (stem.with_extension("svg"), svg::stack(&[chart])),
+        (stem.with_extension("svg"), svg::stack(&charts)),
         (
             stem.with_extension("json"),
             serde_json::to_string_pretty(&json!({"plan": plan_json(plan, a),
@@ -411,4 +469,109 @@ fn summarise(a: &MetaworldArgs, plan: &Plan, keep: &Path, wall_s: f64) -> Result
         println!("metaworld: wrote {}", f.display());
     }
     Ok(())
+}
+
+/// Above this share of all evaluation steps on one expert, the gate is named collapsed
+/// (bench/metaworld/PROTOCOL.md).
+const COLLAPSED: f64 = 0.95;
+
+/// Where a served run's DDIM steps went: per task, the steps routed to each expert (the
+/// episodes' `expert_steps`).
+struct Routing {
+    tasks: Vec<String>,
+    steps: Vec<Vec<u64>>,
+}
+
+impl Routing {
+    fn of(record: &Value, tasks: &[String]) -> Option<Self> {
+        let episodes = record["episodes"].as_array()?;
+        let width = episodes.iter().filter_map(|e| e["expert_steps"].as_array().map(Vec::len)).max()?;
+        let mut steps = vec![vec![0u64; width]; tasks.len()];
+        for e in episodes {
+            let Some(t) = tasks.iter().position(|t| e["task"] == t.as_str()) else { continue };
+            for (k, n) in e["expert_steps"].as_array().into_iter().flatten().enumerate() {
+                steps[t][k] += n.as_u64().unwrap_or(0);
+            }
+        }
+        Some(Self { tasks: tasks.to_vec(), steps })
+    }
+
+    /// Each task's fractions, then all tasks together.
+    fn shares(&self) -> Vec<Vec<f64>> {
+        let width = self.steps.first().map_or(0, Vec::len);
+        let all: Vec<u64> = (0..width).map(|k| self.steps.iter().map(|r| r[k]).sum()).collect();
+        self.steps
+            .iter()
+            .chain(std::iter::once(&all))
+            .map(|r| {
+                let n = r.iter().sum::<u64>().max(1) as f64;
+                r.iter().map(|&x| x as f64 / n).collect()
+            })
+            .collect()
+    }
+
+    /// The largest share of all steps on one expert, and that expert.
+    fn top(&self) -> (usize, f64) {
+        let all = self.shares().pop().unwrap_or_default();
+        all.iter().copied().enumerate().fold((0, 0.0), |b, (k, v)| if v > b.1 { (k, v) } else { b })
+    }
+
+    fn rows(&self) -> Vec<String> {
+        self.tasks.iter().cloned().chain(["all tasks".to_string()]).collect()
+    }
+
+    fn cols(&self) -> Vec<String> {
+        (0..self.steps.first().map_or(0, Vec::len)).map(|k| format!("expert {k}")).collect()
+    }
+
+    fn markdown(&self, run: &str) -> String {
+        let (k, top) = self.top();
+        let verdict = if top > COLLAPSED {
+            format!("**collapsed**: expert {k} takes {:.1}% of all steps (over {:.0}%)", 100.0 * top, 100.0 * COLLAPSED)
+        } else {
+            format!("not collapsed: the busiest expert, {k}, takes {:.1}% of all steps", 100.0 * top)
+        };
+        let mut md = format!(
+            "\n## Routing, {run}\n\nThe share of each task's evaluation DDIM steps that the gate sent to each expert; {verdict}.\n\n| task |"
+        );
+        for c in self.cols() {
+            md.push_str(&format!(" {c} |"));
+        }
+        md.push_str(&format!("\n|---|{}\n", "---|".repeat(self.cols().len())));
+        for (r, row) in self.rows().iter().zip(self.shares()) {
+            md.push_str(&format!("| {r} |"));
+            for v in row {
+                md.push_str(&format!(" {:.1}% |", 100.0 * v));
+            }
+            md.push('\n');
+        }
+        md
+    }
+
+    fn chart(&self, title: &str) -> svg::Chart {
+        svg::heatmap(title, &self.rows(), &self.cols(), &self.shares())
+    }
+}
+
+/// The filmed episodes, linked, for the summary.
+fn videos_md(v: &Value) -> String {
+    let dir = v["dir"].as_str().unwrap_or("videos");
+    let mut md = format!(
+        "\n## Served episodes, filmed\n\nThe first evaluation episode of each task in the pixels setting, served again from the same checkpoint and filmed at real time (`{dir}/`); {}.\n\n",
+        if v["same_as_evaluation"] == true {
+            "each ended exactly as in the evaluation (same outcome and step)"
+        } else {
+            "**they did not all end as in the evaluation**"
+        }
+    );
+    for e in v["episodes"].as_array().into_iter().flatten() {
+        let outcome = if e["success"] == true { "success" } else { "failed" };
+        md.push_str(&format!(
+            "- [{}]({dir}/{}): {outcome} at step {}\n",
+            e["task"].as_str().unwrap_or("?"),
+            e["video"].as_str().unwrap_or("?"),
+            e["steps"]
+        ));
+    }
+    md
 }

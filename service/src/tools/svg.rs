@@ -241,3 +241,64 @@ pub fn histogram(title: &str, unit: &str, values: &[f64], bins: usize) -> Chart 
     );
     chart
 }
+
+/// A heat map: one row per label, one column per label, each cell shaded by its value in
+/// [0, 1] (white to the first colour) and printed as a percentage.
+pub fn heatmap(title: &str, rows: &[String], cols: &[String], values: &[Vec<f64>]) -> Chart {
+    let (x0, y0, cw, ch) = (230.0, 56.0, 64.0, 22.0);
+    let mut chart =
+        Chart::new((x0 + cw * cols.len() as f64 + 20.0).max(420.0), y0 + ch * rows.len() as f64 + 20.0, title);
+    let s = &mut chart.body;
+    for (j, c) in cols.iter().enumerate() {
+        let _ = writeln!(
+            s,
+            "<text x=\"{:.1}\" y=\"{}\" text-anchor=\"middle\">{}</text>",
+            x0 + cw * (j as f64 + 0.5),
+            y0 - 8.0,
+            esc(c)
+        );
+    }
+    for (i, r) in rows.iter().enumerate() {
+        let y = y0 + ch * i as f64;
+        let _ = writeln!(s, "<text x=\"{}\" y=\"{:.1}\" text-anchor=\"end\">{}</text>", x0 - 8.0, y + ch - 7.0, esc(r));
+        for j in 0..cols.len() {
+            let v = values.get(i).and_then(|row| row.get(j)).copied().unwrap_or(f64::NAN);
+            let (fill, text) = if v.is_finite() {
+                let v = v.clamp(0.0, 1.0);
+                // From white to #4477aa (68, 119, 170).
+                let mix = |c: f64| (255.0 - (255.0 - c) * v).round() as u8;
+                (format!("#{:02x}{:02x}{:02x}", mix(68.0), mix(119.0), mix(170.0)), format!("{:.0}%", 100.0 * v))
+            } else {
+                ("#eeeeee".to_string(), "n/a".to_string())
+            };
+            let x = x0 + cw * j as f64;
+            let ink = if v.is_finite() && v > 0.55 { "white" } else { "black" };
+            let _ = writeln!(
+                s,
+                "<rect x=\"{x:.1}\" y=\"{y:.1}\" width=\"{:.1}\" height=\"{:.1}\" fill=\"{fill}\" stroke=\"white\"/><text x=\"{:.1}\" y=\"{:.1}\" text-anchor=\"middle\" fill=\"{ink}\">{text}</text>",
+                cw,
+                ch,
+                x + cw / 2.0,
+                y + ch - 7.0
+            );
+        }
+    }
+    chart
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_heat_map_has_a_cell_per_value_shaded_by_it() {
+        let rows = vec!["a<b".to_string(), "c".to_string()];
+        let cols = vec!["e0".to_string(), "e1".to_string()];
+        let svg = heatmap("t", &rows, &cols, &[vec![1.0, 0.0], vec![0.25, f64::NAN]]).svg();
+        assert_eq!(svg.matches("<rect x=").count(), 4);
+        assert!(svg.contains("a&lt;b"));
+        assert!(svg.contains("fill=\"#4477aa\"") && svg.contains(">100%<"), "1 is the full colour");
+        assert!(svg.contains("fill=\"#ffffff\"") && svg.contains(">0%<"), "0 is white");
+        assert!(svg.contains(">25%<") && svg.contains(">n/a<"));
+    }
+}
