@@ -526,7 +526,7 @@ fn summarise(
     refs: &BTreeMap<&str, f64>,
     wall_s: f64,
 ) -> Result<(), String> {
-    use lmoe_sim::stats::{paired_bootstrap, wilson};
+    use lmoe_sim::stats::{paired_bootstrap, seed_bootstrap, wilson};
     let Plan { seeds, steps, batch, demos, episodes } = *plan;
     let tag = if a.quick { "quick" } else { "full" };
     let mut runs_s = 0.0;
@@ -580,10 +580,10 @@ fn summarise(
         100.0 * refs.get("expert").copied().unwrap_or(f64::NAN),
         100.0 * refs.get("random").copied().unwrap_or(f64::NAN)
     ));
-    md.push_str("## Verdicts\n\nRule, fixed before the runs (bench/src/sim.rs): the paired difference of success rates (method minus ablation) over every (seed, task, scene), 95% percentile bootstrap over the pairs (10,000 resamples): reproduced when the interval is above 0, contradicted when below 0, inconclusive otherwise. That interval covers the spread of scenes, not of training seeds: the last column gives each seed's difference with its own interval (the same bootstrap over that seed's pairs), to show which seeds carry a verdict.\n\n| claim | comparison | difference | 95% interval | verdict | per seed (95% interval) |\n|---|---|---|---|---|---|\n");
+    md.push_str("## Verdicts\n\nRule, fixed before the runs (bench/src/sim.rs): the paired difference of success rates (method minus ablation) over every (seed, task, scene), 95% percentile bootstrap over the pairs (10,000 resamples): reproduced when the interval is above 0, contradicted when below 0, inconclusive otherwise. That interval covers the spread of scenes, not of training seeds. Beside it, added after the runs and so not the rule that decides: the difference as the mean of the seeds' differences, with a two-level bootstrap that resamples the seeds and then each resampled seed's pairs (10,000 resamples), and the verdict that interval would give; the last column gives each seed's difference with its own interval (the pairs bootstrap over that seed's pairs), to show which seeds carry a verdict.\n\n| claim | comparison | difference | 95% interval | verdict | seeds resampled too: difference, 95% interval | verdict, seeds resampled | per seed (95% interval) |\n|---|---|---|---|---|---|---|---|\n");
     let mut verdicts = Vec::new();
-    // The pooled difference with its interval, and the same for each seed's pairs.
-    type Diff = ((f64, f64, f64), Vec<(f64, f64, f64)>);
+    // The pooled difference with its interval, the seed-level one, and each seed's own.
+    type Diff = ((f64, f64, f64), (f64, f64, f64), Vec<(f64, f64, f64)>);
     let diff = |x: &str, y: &str| -> Result<Diff, String> {
         let (vx, vy) = (pooled(keep, x, seeds)?, pooled(keep, y, seeds)?);
         if vx.iter().map(|e| e.0).ne(vy.iter().map(|e| e.0)) {
@@ -593,13 +593,29 @@ fn summarise(
             vx.iter().zip(&vy).filter(|(p, _)| seed.is_none_or(|s| p.0 .0 == s)).map(|(p, q)| (p.1, q.1)).unzip()
         };
         let (bx, by) = pairs(None);
-        let per_seed = (0..seeds)
+        let by_seed: Vec<Vec<(bool, bool)>> = (0..seeds)
             .map(|s| {
                 let (sx, sy) = pairs(Some(s));
+                sx.into_iter().zip(sy).collect()
+            })
+            .collect();
+        let per_seed = by_seed
+            .iter()
+            .map(|v| {
+                let (sx, sy): (Vec<bool>, Vec<bool>) = v.iter().copied().unzip();
                 paired_bootstrap(&sx, &sy, 10_000, 0.05, 17)
             })
             .collect();
-        Ok((paired_bootstrap(&bx, &by, 10_000, 0.05, 17), per_seed))
+        Ok((paired_bootstrap(&bx, &by, 10_000, 0.05, 17), seed_bootstrap(&by_seed, 10_000, 0.05, 17), per_seed))
+    };
+    let verdict_of = |lo: f64, hi: f64| {
+        if lo > 0.0 {
+            "reproduced"
+        } else if hi < 0.0 {
+            "contradicted"
+        } else {
+            "inconclusive"
+        }
     };
     let seed_cells = |per_seed: &[(f64, f64, f64)]| -> String {
         let cell =
@@ -610,35 +626,37 @@ fn summarise(
         per_seed.iter().map(|&(d, lo, hi)| json!({"difference": d, "ci95": [lo, hi]})).collect()
     };
     for (claim, x, y, words) in CLAIMS {
-        let ((d, lo, hi), per_seed) = diff(x, y)?;
-        let verdict = if lo > 0.0 {
-            "reproduced"
-        } else if hi < 0.0 {
-            "contradicted"
-        } else {
-            "inconclusive"
-        };
+        let ((d, lo, hi), (sd, slo, shi), per_seed) = diff(x, y)?;
+        let (verdict, seed_verdict) = (verdict_of(lo, hi), verdict_of(slo, shi));
         md.push_str(&format!(
-            "| {claim}: {words} | {x} vs {y} | {:+.1} pts | {:+.1} to {:+.1} | **{verdict}** | {} |\n",
+            "| {claim}: {words} | {x} vs {y} | {:+.1} pts | {:+.1} to {:+.1} | **{verdict}** | {:+.1} pts, {:+.1} to {:+.1} | {seed_verdict} | {} |\n",
             100.0 * d,
             100.0 * lo,
             100.0 * hi,
+            100.0 * sd,
+            100.0 * slo,
+            100.0 * shi,
             seed_cells(&per_seed)
         ));
-        verdicts.push(json!({"claim": claim, "words": words, "a": x, "b": y, "difference": d, "ci95": [lo, hi], "verdict": verdict, "per_seed": seed_json(&per_seed)}));
+        verdicts.push(json!({"claim": claim, "words": words, "a": x, "b": y, "difference": d, "ci95": [lo, hi], "verdict": verdict,
+            "seed_level": {"difference": sd, "ci95": [slo, shi], "verdict": seed_verdict}, "per_seed": seed_json(&per_seed)}));
     }
-    md.push_str("\nReported beside them (not deciding a claim):\n\n| | comparison | difference | 95% interval | per seed (95% interval) |\n|---|---|---|---|---|\n");
+    md.push_str("\nReported beside them (not deciding a claim):\n\n| | comparison | difference | 95% interval | seeds resampled too: difference, 95% interval | per seed (95% interval) |\n|---|---|---|---|---|---|\n");
     let mut secondary = Vec::new();
     for (claim, x, y) in SECONDARY {
-        let ((d, lo, hi), per_seed) = diff(x, y)?;
+        let ((d, lo, hi), (sd, slo, shi), per_seed) = diff(x, y)?;
         md.push_str(&format!(
-            "| {claim} | {x} vs {y} | {:+.1} pts | {:+.1} to {:+.1} | {} |\n",
+            "| {claim} | {x} vs {y} | {:+.1} pts | {:+.1} to {:+.1} | {:+.1} pts, {:+.1} to {:+.1} | {} |\n",
             100.0 * d,
             100.0 * lo,
             100.0 * hi,
+            100.0 * sd,
+            100.0 * slo,
+            100.0 * shi,
             seed_cells(&per_seed)
         ));
-        secondary.push(json!({"claim": claim, "a": x, "b": y, "difference": d, "ci95": [lo, hi], "per_seed": seed_json(&per_seed)}));
+        secondary.push(json!({"claim": claim, "a": x, "b": y, "difference": d, "ci95": [lo, hi],
+            "seed_level": {"difference": sd, "ci95": [slo, shi]}, "per_seed": seed_json(&per_seed)}));
     }
 
     // D4's training metrics, seed 0.

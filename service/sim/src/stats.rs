@@ -1,5 +1,6 @@
-//! Success rates with their uncertainty: Wilson score intervals, and a paired bootstrap for
-//! the difference of two methods evaluated on the same scenes and noise.
+//! Success rates with their uncertainty: Wilson score intervals, a paired bootstrap for the
+//! difference of two methods evaluated on the same scenes and noise, and a two-level one
+//! that also resamples the training seeds.
 
 use crate::rng::Rng;
 
@@ -29,6 +30,42 @@ pub fn paired_bootstrap(a: &[bool], b: &[bool], resamples: usize, alpha: f64, se
     let mut rng = Rng::new(seed);
     let mut means: Vec<f64> = (0..resamples)
         .map(|_| (0..n).map(|_| d[(rng.next_u64() % n as u64) as usize]).sum::<f64>() / n as f64)
+        .collect();
+    means.sort_by(f64::total_cmp);
+    let at = |q: f64| means[((q * (resamples - 1) as f64).round() as usize).min(resamples - 1)];
+    (mean, at(alpha / 2.0), at(1.0 - alpha / 2.0))
+}
+
+/// The difference of two methods over several training seeds, each seed with its own
+/// paired trials (`seeds[s]` holds seed `s`'s `(a, b)` outcomes): the mean over seeds of
+/// each seed's mean `a - b`, and its two-level percentile bootstrap interval. Each of the
+/// `resamples` draws picks as many seeds as there are, with replacement, then within each
+/// picked seed as many of its pairs, with replacement; so the interval covers how much a
+/// result changes with the training seed as well as with the episodes. Seeded; coverage
+/// `1 - alpha`.
+pub fn seed_bootstrap(seeds: &[Vec<(bool, bool)>], resamples: usize, alpha: f64, seed: u64) -> (f64, f64, f64) {
+    let d: Vec<Vec<f64>> = seeds
+        .iter()
+        .filter(|s| !s.is_empty())
+        .map(|s| s.iter().map(|&(x, y)| x as u8 as f64 - y as u8 as f64).collect())
+        .collect();
+    if d.is_empty() {
+        return (0.0, 0.0, 0.0);
+    }
+    let mean_of = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    let mean = d.iter().map(|s| mean_of(s)).sum::<f64>() / d.len() as f64;
+    let mut rng = Rng::new(seed);
+    let mut pick = |n: usize| (rng.next_u64() % n as u64) as usize;
+    let mut means: Vec<f64> = (0..resamples)
+        .map(|_| {
+            let total: f64 = (0..d.len())
+                .map(|_| {
+                    let s = &d[pick(d.len())];
+                    (0..s.len()).map(|_| s[pick(s.len())]).sum::<f64>() / s.len() as f64
+                })
+                .sum();
+            total / d.len() as f64
+        })
         .collect();
     means.sort_by(f64::total_cmp);
     let at = |q: f64| means[((q * (resamples - 1) as f64).round() as usize).min(resamples - 1)];
@@ -160,5 +197,37 @@ mod tests {
         let (m, lo, hi) = paired_bootstrap(&a, &b, 2000, 0.05, 7);
         assert!(lo < m && m < hi, "{lo} {m} {hi}");
         assert_eq!(paired_bootstrap(&a, &a, 500, 0.05, 7), (0.0, 0.0, 0.0));
+    }
+
+    /// `n` pairs of which the first `wins` have a succeed where b fails, the rest tie.
+    fn seed_of(n: usize, wins: usize) -> Vec<(bool, bool)> {
+        (0..n).map(|i| (i < wins, false)).collect()
+    }
+
+    #[test]
+    fn the_seed_bootstrap_widens_the_interval_when_seeds_disagree() {
+        // Three seeds: +60, +50 and -10 points (a loses on seed 2's first 10 pairs).
+        let mut third = seed_of(100, 0);
+        third[..10].iter_mut().for_each(|p| *p = (false, true));
+        let seeds = vec![seed_of(100, 60), seed_of(100, 50), third];
+        let (m, lo, hi) = seed_bootstrap(&seeds, 4000, 0.05, 7);
+        assert!((m - 0.333333).abs() < 1e-5, "{m}");
+        // Over the pooled pairs alone the difference looks certain...
+        let (a, b): (Vec<bool>, Vec<bool>) = seeds.concat().into_iter().unzip();
+        let (_, plo, phi) = paired_bootstrap(&a, &b, 4000, 0.05, 7);
+        assert!(plo > 0.2, "{plo}");
+        // ...resampling the seeds as well, it is not: one seed in three went the other way.
+        assert!(lo < 0.0 && hi > 0.5 && hi - lo > 2.0 * (phi - plo), "{lo} {hi} against {plo} {phi}");
+    }
+
+    #[test]
+    fn the_seed_bootstrap_is_exact_when_every_seed_agrees_on_every_pair() {
+        let seeds = vec![seed_of(40, 40); 5];
+        assert_eq!(seed_bootstrap(&seeds, 1000, 0.05, 1), (1.0, 1.0, 1.0));
+        assert_eq!(seed_bootstrap(&[], 1000, 0.05, 1), (0.0, 0.0, 0.0));
+        // Seeds that agree only on average keep an interval around their mean.
+        let seeds = vec![seed_of(50, 20), seed_of(50, 25), seed_of(50, 30)];
+        let (m, lo, hi) = seed_bootstrap(&seeds, 4000, 0.05, 3);
+        assert!((m - 0.5).abs() < 1e-9 && lo > 0.3 && hi < 0.7 && lo < m && m < hi, "{lo} {m} {hi}");
     }
 }
