@@ -56,6 +56,10 @@ pub struct Train {
     /// Policy config: `tiny`, `sim`, `default` or a JSON file (docs/model.md section 1).
     #[arg(long, default_value = "tiny")]
     config: String,
+    /// Train every episode on this instruction instead of its own task (a language-blind
+    /// policy, the ablation of claim D1). With --resume, the resumed run's own.
+    #[arg(long)]
+    instruction: Option<String>,
     /// Frozen backbone: `tiny`, `sim`, `default` (seeded SYNTHETIC) or a Hugging Face
     /// directory. Default: `tiny` for a new run; with --resume, the resumed run's own.
     #[arg(long)]
@@ -186,10 +190,13 @@ fn vision_features(
 }
 
 /// Chunks of `horizon` actions from each frame of each episode (past the end, the last
-/// action repeated, as Diffusion Policy pads), with that frame's features and state.
+/// action repeated, as Diffusion Policy pads), with that frame's features and state, and
+/// the features of the episode's task or of `instruction` for every episode.
+#[allow(clippy::too_many_arguments)]
 fn items(
     ds: &lmoe_data::Dataset,
     episodes: &[usize],
+    instruction: Option<&str>,
     c: &PolicyConfig,
     engine: &Engine,
     bb: &Backbone,
@@ -200,12 +207,13 @@ fn items(
     let mut out = Vec::new();
     for &e in episodes {
         let ep = &ds.episodes[e];
-        let th = match text.get(&ep.task) {
+        let task = instruction.unwrap_or(&ep.task);
+        let th = match text.get(task) {
             Some(t) => t.clone(),
             None => {
-                let ids = bb.tokenizer.encode(&ep.task).with_context(|| format!("episode {}'s task", ep.index))?;
+                let ids = bb.tokenizer.encode(task).with_context(|| format!("episode {}'s instruction", ep.index))?;
                 let t = bb.text_hidden(&ids)?.to_device(&Device::Cpu)?;
-                text.insert(ep.task.clone(), t.clone());
+                text.insert(task.to_string(), t.clone());
                 t
             }
         };
@@ -244,6 +252,9 @@ struct Split {
     /// The `--backbone` the run trains on (runs since this field), so `--resume` needs none.
     #[serde(default)]
     backbone: Option<String>,
+    /// The `--instruction` every episode trains on, if one was given.
+    #[serde(default)]
+    instruction: Option<String>,
 }
 
 /// The validation episodes of `n_ep`: `n_val` of them evenly spaced (`spread`), so a dataset
@@ -308,6 +319,14 @@ pub fn train(a: Train, stop: Arc<AtomicBool>) -> Result<()> {
             None => "tiny".to_string(),
         },
     };
+    let instruction = match (&recorded, &a.instruction) {
+        (Some(r), Some(i)) if r.instruction.as_ref() != Some(i) => match &r.instruction {
+            Some(run) => bail!("--instruction {i:?}: the resumed run trains on {run:?} and keeps it"),
+            None => bail!("--instruction {i:?}: the resumed run trains on each episode's own task and keeps it"),
+        },
+        (Some(r), _) => r.instruction.clone(),
+        (None, i) => i.clone(),
+    };
     let bb = models::load_backbone(&backbone, &dev, Precision::F32)?;
     let ds = lmoe_data::read(&a.data, a.camera.as_deref())?;
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
@@ -357,7 +376,13 @@ pub fn train(a: Train, stop: Arc<AtomicBool>) -> Result<()> {
     let n_val =
         if val_fraction > 0.0 && n_ep > 1 { ((n_ep as f64 * val_fraction).ceil() as usize).min(n_ep - 1) } else { 0 };
     let spread = recorded.as_ref().is_none_or(|r| r.spread);
-    let split = Split { val_fraction, episodes: n_ep, spread, backbone: Some(backbone.clone()) };
+    let split = Split {
+        val_fraction,
+        episodes: n_ep,
+        spread,
+        backbone: Some(backbone.clone()),
+        instruction: instruction.clone(),
+    };
     write_atomically(&split_path, |tmp| {
         std::fs::write(tmp, serde_json::to_vec(&split).unwrap_or_default())
             .map_err(|e| lmoe_model::ModelError::File { path: tmp.to_path_buf(), reason: e.to_string() })
@@ -383,8 +408,9 @@ pub fn train(a: Train, stop: Arc<AtomicBool>) -> Result<()> {
             })
             .collect()
     };
-    let train_items = on_device(items(&ds, &train_eps, &config, &engine, &bb, &cache, &fb)?)?;
-    let val_items = on_device(items(&ds, &val_eps, &config, &engine, &bb, &cache, &fb)?)?;
+    let text = instruction.as_deref();
+    let train_items = on_device(items(&ds, &train_eps, text, &config, &engine, &bb, &cache, &fb)?)?;
+    let val_items = on_device(items(&ds, &val_eps, text, &config, &engine, &bb, &cache, &fb)?)?;
     fb.finish_and_clear();
     eprintln!(
         "data: {} episodes ({} held out), {} training and {} validation samples, camera {} ({}x{}); backbone {}",

@@ -395,3 +395,37 @@ fn init_starts_from_a_checkpoint_of_the_same_config() {
     assert!(!ok && err.trim().lines().count() == 1, "{err}");
     assert!(err.contains("--init") && err.contains("its config is not this run's"), "{err}");
 }
+
+/// `--instruction` trains every episode on one text: the same checkpoint, byte for byte, as
+/// the same data recorded with that text as every episode's task (the language-blind
+/// ablation needs no second dataset). A resumed run keeps it; an instruction longer than the
+/// text tower's context is refused in one line.
+#[test]
+fn one_instruction_for_every_episode_trains_as_data_recorded_with_it() {
+    let tmp = TempDir::new("train-instruction");
+    let blind = "do the task";
+    let data = tmp.path().join("demos");
+    lmoe_data::write(&data, &dataset(7)).unwrap();
+    let mut same = dataset(7);
+    same.episodes.iter_mut().for_each(|e| e.task = blind.to_string());
+    let data_same = tmp.path().join("demos-same");
+    lmoe_data::write(&data_same, &same).unwrap();
+    let (a, b) = (tmp.path().join("a"), tmp.path().join("b"));
+    let (ok, _, err) = train(&data, &a, &["--steps", "4", "--instruction", blind]);
+    assert!(ok, "{err}");
+    let (ok, _, err) = train(&data_same, &b, &["--steps", "4"]);
+    assert!(ok, "{err}");
+    assert_eq!(tensors(&a.join("policy.safetensors")), tensors(&b.join("policy.safetensors")));
+    // Without it, the two datasets train differently: the instruction reaches the heads.
+    let c = tmp.path().join("c");
+    let (ok, _, err) = train(&data, &c, &["--steps", "4"]);
+    assert!(ok, "{err}");
+    assert_ne!(tensors(&a.join("policy.safetensors")), tensors(&c.join("policy.safetensors")));
+    // The resumed run keeps its instruction.
+    let (ok, _, err) = train(&data, &a, &["--steps", "6", "--resume", a.to_str().unwrap(), "--instruction", "other"]);
+    assert!(!ok && err.trim().lines().count() == 1, "{err}");
+    assert!(err.contains("the resumed run trains on \"do the task\" and keeps it"), "{err}");
+    let long = "push ".repeat(100);
+    let (ok, _, err) = train(&data, &tmp.path().join("d"), &["--steps", "2", "--instruction", &long]);
+    assert!(!ok && err.trim().lines().count() == 1, "{err}");
+}
