@@ -327,7 +327,7 @@ def serve(a):
                     frame = world.frame(env)
                     render_s += time.monotonic() - t
                     camera.publish(frame)
-                    rid = policy.send(proprio(obs, a.obs), instruction[name], noise_seed=noise_base + steps,
+                    rid = policy.send(proprio(obs, a.obs), a.instruction or instruction[name], noise_seed=noise_base + steps,
                                       min_frame_sequence=camera.sequence, action_period=1.0 / FPS)
                     pending = (rid, steps)
                 if pending is not None and steps - pending[1] >= a.delay:
@@ -472,6 +472,7 @@ def main():
     p.add_argument("--size", type=int, default=224)
     p.add_argument("--delay", type=int, default=0, help="ticks a request is in flight")
     p.add_argument("--timeout", type=float, default=30.0, help="seconds to wait for one chunk")
+    p.add_argument("--instruction", help="send this instead of each task's (a language-blind policy's own)")
     p.add_argument("--video", metavar="DIR", help="write the first episodes of each task as GIFs here")
     p.add_argument("--video-episodes", type=int, default=1, help="episodes per task filmed with --video")
     p.set_defaults(run=serve)

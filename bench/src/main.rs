@@ -9,6 +9,7 @@ mod heap;
 static GLOBAL: heap::Counting = heap::Counting;
 
 mod ab;
+mod ablation;
 mod all;
 mod bridge;
 mod chaos;

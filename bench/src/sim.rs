@@ -32,6 +32,7 @@ use lmoe_model::PolicyConfig;
 use lmoe_tools::svg;
 use serde_json::{json, Value};
 
+use crate::ablation::{param_matched_single_expert, trainable, with};
 use crate::util::{lmoe_exe, p};
 
 #[derive(clap::Args)]
@@ -86,31 +87,6 @@ struct Method {
     config: PolicyConfig,
     modulation: &'static str,
     blind: bool,
-}
-
-fn with(base: &PolicyConfig, f: impl FnOnce(&mut Value)) -> PolicyConfig {
-    let mut v = serde_json::to_value(base).expect("a config serialises");
-    f(&mut v);
-    PolicyConfig::from_json_str(&v.to_string()).expect("a valid variant of the sim config")
-}
-
-fn trainable(c: &PolicyConfig) -> usize {
-    lmoe_model::policy::trainable_params(c).expect("a valid config")
-}
-
-/// Ne = 1 with its expert widened until the policy has as many trainable parameters as
-/// the base's Ne = 4 (within one hidden unit's worth).
-fn param_matched_single_expert(base: &PolicyConfig) -> PolicyConfig {
-    let target = trainable(base) as i64;
-    (1..=64 * base.moe.expert_hidden)
-        .map(|h| {
-            with(base, |v| {
-                v["moe"]["experts"] = json!(1);
-                v["moe"]["expert_hidden"] = json!(h);
-            })
-        })
-        .min_by_key(|c| (trainable(c) as i64 - target).abs())
-        .expect("some width")
 }
 
 fn methods() -> Vec<Method> {
