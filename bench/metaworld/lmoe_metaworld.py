@@ -293,7 +293,9 @@ def serve(a):
     """Episodes through a running `lmoe serve`: the frame is rendered only when a request
     needs it. The simulation waits for each answer; with --delay D the next request is sent
     D ticks before the queue runs dry and its chunk starts at row D, the rows the arm ran in
-    the meantime (a chunk with no row left is dropped, as the Rust executor does). With
+    the meantime (a chunk with no row left is dropped, as the Rust executor does); --rtc
+    sends those rows as real-time chunking's prefix, which the server holds, and --forecast
+    sends the hand as they will leave it and runs the chunk from its row 0. With
     --video the first episodes of each task are also drawn every VIDEO_STRIDE steps, frames
     that no request sees, into a GIF."""
     lmoe = load_lmoe()
@@ -327,9 +329,14 @@ def serve(a):
                     frame = world.frame(env)
                     render_s += time.monotonic() - t
                     camera.publish(frame)
-                    rid = policy.send(proprio(obs, a.obs), a.instruction or instruction[name], noise_seed=noise_base + steps,
-                                      min_frame_sequence=camera.sequence, action_period=1.0 / FPS)
-                    pending = (rid, steps)
+                    state, rtc = proprio(obs, a.obs), None
+                    if a.forecast:
+                        state = forecast(state, queue, env.action_scale)
+                    elif a.rtc and queue:
+                        rtc = lmoe.Rtc(prefix=np.stack(queue).astype(np.float32), delay=len(queue))
+                    rid = policy.send(state, a.instruction or instruction[name], noise_seed=noise_base + steps,
+                                      min_frame_sequence=camera.sequence, action_period=1.0 / FPS, rtc=rtc)
+                    pending = (rid, steps, rtc)
                 if pending is not None and steps - pending[1] >= a.delay:
                     t = time.monotonic()
                     chunk = policy.wait(pending[0], timeout=a.timeout)
@@ -342,7 +349,11 @@ def serve(a):
                         if int(e) >= len(expert_steps):
                             expert_steps.extend([0] * (int(e) + 1 - len(expert_steps)))
                         expert_steps[int(e)] += 1
-                    d = steps - pending[1]
+                    if pending[2] is not None and (chunk.rtc is None or chunk.rtc.delay != pending[2].delay):
+                        raise SystemExit(f"lmoe_metaworld: the server held {chunk.rtc} of a {pending[2].delay}-row prefix")
+                    # The chunk's row 0 is the request's tick, or with --forecast the tick the
+                    # forecast was for: now (the simulation waited for it).
+                    d = 0 if a.forecast else steps - pending[1]
                     rows = chunk.actions[d:chunk.n_action_steps]
                     if len(rows) == 0:
                         late += 1
@@ -370,8 +381,19 @@ def serve(a):
             emit(r)
     world.close()
     summary(results, {"policy": "served", "obs": a.obs, "split": a.split, "seed": a.seed, "delay": a.delay,
+                      "rtc": a.rtc, "forecast": a.forecast,
                       "chunks": chunks, "render_s": render_s, "video_render_s": video_s, "wait_s": wait_s,
                       "wall_s": time.monotonic() - t0})
+
+
+def forecast(state, queue, action_scale):
+    """The proprio as the arm will have it when the queued rows have run: the hand moves by
+    each row's first three values times the action scale (Meta-World's mocap target step),
+    the rest as now. A model, not the physics: the hand lags its target."""
+    state = state.copy()
+    for row in queue:
+        state[:3] += np.clip(row[:3], -1.0, 1.0) * action_scale
+    return state
 
 
 VIDEO_STRIDE = 4  # control steps per video frame: 20 frames a second at Meta-World's 80 Hz
@@ -472,6 +494,10 @@ def main():
     p.add_argument("--size", type=int, default=224)
     p.add_argument("--delay", type=int, default=0, help="ticks a request is in flight")
     p.add_argument("--timeout", type=float, default=30.0, help="seconds to wait for one chunk")
+    p.add_argument("--rtc", action="store_true",
+                   help="with --delay: send the queued rows as real-time chunking's prefix (NS/act_rtc), held by the server")
+    p.add_argument("--forecast", action="store_true",
+                   help="with --delay: send the hand as the queued rows will leave it; the chunk's row 0 runs on arrival")
     p.add_argument("--instruction", help="send this instead of each task's (a language-blind policy's own)")
     p.add_argument("--video", metavar="DIR", help="write the first episodes of each task as GIFs here")
     p.add_argument("--video-episodes", type=int, default=1, help="episodes per task filmed with --video")
@@ -488,6 +514,8 @@ def main():
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(run=variants)
     a = ap.parse_args()
+    if getattr(a, "rtc", False) and getattr(a, "forecast", False):
+        ap.error("--rtc and --forecast: one or the other (as lmoe robot)")
     for k in ("episodes",):
         if getattr(a, k, 1) < 1:
             ap.error(f"--{k} must be at least 1")

@@ -196,6 +196,20 @@ fn record_train_serve_and_run_one_served_episode() {
     assert!(s["chunks"].as_u64().unwrap() * 8 >= steps, "{s} {ep}");
     assert_eq!(ep["late_chunks"], 0, "{ep}");
     assert_eq!(ep["idle_ticks"], 0, "no tick without an action when the simulation waits: {ep}");
+    // With requests in flight for 2 ticks: real-time chunking's prefix held by the server
+    // (the harness checks every chunk's held rows), and the forecast proprio.
+    for mode in ["--rtc", "--forecast"] {
+        let args = ["serve", "--namespace", &ns, "--tasks", "reach-v3", "--episodes", "1", "--size", "112"];
+        let lines = harness_lines(&py, &[&args[..], &["--delay", "2", mode]].concat());
+        let s = summary(&lines);
+        assert_eq!((s["episodes"].as_u64(), s[&mode[2..]].as_bool()), (Some(1), Some(true)), "{mode}: {s}");
+        // The arm idles only for the first chunk's two ticks; then each chunk runs rows 2 to
+        // 7 (RTC: rows 0 and 1 are the prefix the arm ran meanwhile), or rows 0 to 7 (the
+        // forecast: row 0 is the tick the chunk arrives at).
+        assert_eq!(lines[0]["idle_ticks"], 2, "{mode}: {}", lines[0]);
+        let rows = if mode == "--rtc" { 6 } else { 8 };
+        assert!(s["chunks"].as_u64().unwrap() * rows + 2 >= lines[0]["steps"].as_u64().unwrap(), "{mode}: {s}");
+    }
     // The routing: every DDIM step of every chunk (10 with the MT10 configs) counted once.
     let routed: u64 = ep["expert_steps"].as_array().unwrap().iter().map(|n| n.as_u64().unwrap()).sum();
     assert_eq!(routed, s["chunks"].as_u64().unwrap() * 10, "{ep}");
