@@ -1,5 +1,5 @@
-//! Policy config variants for the ablations of the paper's claims, shared by the simulated
-//! sweep (`sim`) and Meta-World (`metaworld`).
+//! What the simulated sweep (`sim`) and Meta-World (`metaworld`) share to test the paper's
+//! claims: the policy config variants of the ablations, and the verdict rule.
 
 use lmoe_model::PolicyConfig;
 use serde_json::{json, Value};
@@ -29,4 +29,16 @@ pub fn param_matched_single_expert(base: &PolicyConfig) -> PolicyConfig {
         })
         .min_by_key(|c| (trainable(c) as i64 - target).abs())
         .expect("some width")
+}
+
+/// The verdict rule both benchmarks fixed before their runs, on the 95% interval of a
+/// method's success rate minus its comparison's.
+pub fn verdict(lo: f64, hi: f64) -> &'static str {
+    if lo > 0.0 {
+        "reproduced"
+    } else if hi < 0.0 {
+        "contradicted"
+    } else {
+        "inconclusive"
+    }
 }

@@ -32,7 +32,7 @@ use lmoe_model::PolicyConfig;
 use lmoe_tools::svg;
 use serde_json::{json, Value};
 
-use crate::ablation::{param_matched_single_expert, trainable, with};
+use crate::ablation::{param_matched_single_expert, trainable, verdict, with};
 use crate::util::{lmoe_exe, p};
 
 #[derive(clap::Args)]
@@ -584,15 +584,6 @@ fn summarise(
             .collect();
         Ok((paired_bootstrap(&bx, &by, 10_000, 0.05, 17), seed_bootstrap(&by_seed, 10_000, 0.05, 17), per_seed))
     };
-    let verdict_of = |lo: f64, hi: f64| {
-        if lo > 0.0 {
-            "reproduced"
-        } else if hi < 0.0 {
-            "contradicted"
-        } else {
-            "inconclusive"
-        }
-    };
     let seed_cells = |per_seed: &[(f64, f64, f64)]| -> String {
         let cell =
             |&(d, lo, hi): &(f64, f64, f64)| format!("{:+.1} ({:+.1} to {:+.1})", 100.0 * d, 100.0 * lo, 100.0 * hi);
@@ -603,7 +594,7 @@ fn summarise(
     };
     for (claim, x, y, words) in CLAIMS {
         let ((d, lo, hi), (sd, slo, shi), per_seed) = diff(x, y)?;
-        let (verdict, seed_verdict) = (verdict_of(lo, hi), verdict_of(slo, shi));
+        let (verdict, seed_verdict) = (verdict(lo, hi), verdict(slo, shi));
         md.push_str(&format!(
             "| {claim}: {words} | {x} vs {y} | {:+.1} pts | {:+.1} to {:+.1} | **{verdict}** | {:+.1} pts, {:+.1} to {:+.1} | {seed_verdict} | {} |\n",
             100.0 * d,

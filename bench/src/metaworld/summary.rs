@@ -7,6 +7,8 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
 
 use lmoe_sim::stats::{seed_bootstrap, wilson};
+
+use crate::ablation::verdict;
 use lmoe_tools::svg;
 use serde_json::{json, Value};
 
@@ -83,17 +85,6 @@ fn cell(k: usize, n: usize) -> String {
     let (lo, hi) = wilson(k, n, 1.959964);
     let rate = if n > 0 { k as f64 / n as f64 } else { 0.0 };
     format!("{k}/{n} ({:.0}%, {:.0}-{:.0}%)", 100.0 * rate, 100.0 * lo, 100.0 * hi)
-}
-
-/// The verdict rule of the protocol: on the 95% interval of method minus comparison.
-pub fn verdict(lo: f64, hi: f64) -> &'static str {
-    if lo > 0.0 {
-        "reproduced"
-    } else if hi < 0.0 {
-        "contradicted"
-    } else {
-        "inconclusive"
-    }
 }
 
 /// Write `metaworld-{tag}.md`, `.json` and `.svg` into `out` from the records in `keep`.
