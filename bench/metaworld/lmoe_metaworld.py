@@ -396,8 +396,8 @@ def forecast(state, queue, action_scale):
     return state
 
 
-VIDEO_STRIDE = 4  # control steps per video frame: 20 frames a second at Meta-World's 80 Hz
-VIDEO_SIDE = 160
+VIDEO_STRIDE = 8  # control steps per video frame: 10 frames a second at Meta-World's 80 Hz
+VIDEO_SIDE = 128
 
 
 def write_gif(path, frames, title, success, steps):
@@ -416,7 +416,7 @@ def write_gif(path, frames, title, success, steps):
         draw.text((3, 2), title, fill=(255, 255, 255))
         outcome = ("success" if success else "failed") if last else ""
         draw.text((3, VIDEO_SIDE - 12), f"step {step} {outcome}", fill=(255, 255, 255))
-        images.append(im.quantize(colors=64, method=Image.Quantize.MEDIANCUT))
+        images.append(im.quantize(colors=48, method=Image.Quantize.MEDIANCUT))
     ms = int(round(1000 * VIDEO_STRIDE / FPS))
     durations = [ms] * (len(images) - 1) + [1500]  # hold the outcome
     images[0].save(path, save_all=True, append_images=images[1:], duration=durations, loop=0, optimize=True)

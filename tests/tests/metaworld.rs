@@ -213,7 +213,7 @@ fn record_train_serve_and_run_one_served_episode() {
     // The routing: every DDIM step of every chunk (10 with the MT10 configs) counted once.
     let routed: u64 = ep["expert_steps"].as_array().unwrap().iter().map(|n| n.as_u64().unwrap()).sum();
     assert_eq!(routed, s["chunks"].as_u64().unwrap() * 10, "{ep}");
-    // The episode's film: an animated GIF at real time, one frame every 4 steps of 12.5 ms
+    // The episode's film: an animated GIF at real time, one frame every 8 steps of 12.5 ms
     // (Pillow merges identical neighbours, adding their durations), the outcome held 1.5 s.
     let gif = tmp.path().join("videos").join(ep["video"].as_str().unwrap());
     let read = "import sys; from PIL import Image, ImageSequence as S; im = Image.open(sys.argv[1]); \
@@ -223,7 +223,7 @@ fn record_train_serve_and_run_one_served_episode() {
     let f: Vec<&str> = text.split_whitespace().collect();
     assert_eq!(f.first(), Some(&"GIF"), "{text} {}", String::from_utf8_lossy(&o.stderr));
     assert!(f[1].parse::<u64>().unwrap() >= 2, "{text}");
-    assert_eq!(f[2].parse::<u64>().unwrap(), 50 * steps.div_ceil(4) + 1500, "{steps} steps: {text}");
+    assert_eq!(f[2].parse::<u64>().unwrap(), 100 * steps.div_ceil(8) + 1500, "{steps} steps: {text}");
 }
 
 /// A server killed while the harness waits on it: the harness ends within its timeout with
