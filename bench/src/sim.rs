@@ -569,19 +569,13 @@ fn summarise(
             vx.iter().zip(&vy).filter(|(p, _)| seed.is_none_or(|s| p.0 .0 == s)).map(|(p, q)| (p.1, q.1)).unzip()
         };
         let (bx, by) = pairs(None);
-        let by_seed: Vec<Vec<(bool, bool)>> = (0..seeds)
+        let (by_seed, per_seed): (Vec<Vec<(bool, bool)>>, Vec<_>) = (0..seeds)
             .map(|s| {
                 let (sx, sy) = pairs(Some(s));
-                sx.into_iter().zip(sy).collect()
+                let own = paired_bootstrap(&sx, &sy, 10_000, 0.05, 17);
+                (sx.into_iter().zip(sy).collect(), own)
             })
-            .collect();
-        let per_seed = by_seed
-            .iter()
-            .map(|v| {
-                let (sx, sy): (Vec<bool>, Vec<bool>) = v.iter().copied().unzip();
-                paired_bootstrap(&sx, &sy, 10_000, 0.05, 17)
-            })
-            .collect();
+            .unzip();
         Ok((paired_bootstrap(&bx, &by, 10_000, 0.05, 17), seed_bootstrap(&by_seed, 10_000, 0.05, 17), per_seed))
     };
     let seed_cells = |per_seed: &[(f64, f64, f64)]| -> String {
@@ -594,9 +588,9 @@ fn summarise(
     };
     for (claim, x, y, words) in CLAIMS {
         let ((d, lo, hi), (sd, slo, shi), per_seed) = diff(x, y)?;
-        let (verdict, seed_verdict) = (verdict(lo, hi), verdict(slo, shi));
+        let (rule, seeds_too) = (verdict(lo, hi), verdict(slo, shi));
         md.push_str(&format!(
-            "| {claim}: {words} | {x} vs {y} | {:+.1} pts | {:+.1} to {:+.1} | **{verdict}** | {:+.1} pts, {:+.1} to {:+.1} | {seed_verdict} | {} |\n",
+            "| {claim}: {words} | {x} vs {y} | {:+.1} pts | {:+.1} to {:+.1} | **{rule}** | {:+.1} pts, {:+.1} to {:+.1} | {seeds_too} | {} |\n",
             100.0 * d,
             100.0 * lo,
             100.0 * hi,
@@ -605,8 +599,8 @@ fn summarise(
             100.0 * shi,
             seed_cells(&per_seed)
         ));
-        verdicts.push(json!({"claim": claim, "words": words, "a": x, "b": y, "difference": d, "ci95": [lo, hi], "verdict": verdict,
-            "seed_level": {"difference": sd, "ci95": [slo, shi], "verdict": seed_verdict}, "per_seed": seed_json(&per_seed)}));
+        verdicts.push(json!({"claim": claim, "words": words, "a": x, "b": y, "difference": d, "ci95": [lo, hi], "verdict": rule,
+            "seed_level": {"difference": sd, "ci95": [slo, shi], "verdict": seeds_too}, "per_seed": seed_json(&per_seed)}));
     }
     md.push_str("\nReported beside them (not deciding a claim):\n\n| | comparison | difference | 95% interval | seeds resampled too: difference, 95% interval | per seed (95% interval) |\n|---|---|---|---|---|---|\n");
     let mut secondary = Vec::new();

@@ -28,12 +28,19 @@ pub fn paired_bootstrap(a: &[bool], b: &[bool], resamples: usize, alpha: f64, se
     let d: Vec<f64> = a.iter().zip(b).map(|(&x, &y)| x as u8 as f64 - y as u8 as f64).collect();
     let mean = d.iter().sum::<f64>() / n as f64;
     let mut rng = Rng::new(seed);
-    let mut means: Vec<f64> = (0..resamples)
+    let means: Vec<f64> = (0..resamples)
         .map(|_| (0..n).map(|_| d[(rng.next_u64() % n as u64) as usize]).sum::<f64>() / n as f64)
         .collect();
-    means.sort_by(f64::total_cmp);
-    let at = |q: f64| means[((q * (resamples - 1) as f64).round() as usize).min(resamples - 1)];
-    (mean, at(alpha / 2.0), at(1.0 - alpha / 2.0))
+    let (lo, hi) = percentile_interval(means, alpha);
+    (mean, lo, hi)
+}
+
+/// The `alpha / 2` and `1 - alpha / 2` percentiles of bootstrap draws.
+fn percentile_interval(mut draws: Vec<f64>, alpha: f64) -> (f64, f64) {
+    draws.sort_by(f64::total_cmp);
+    let last = draws.len() - 1;
+    let at = |q: f64| draws[((q * last as f64).round() as usize).min(last)];
+    (at(alpha / 2.0), at(1.0 - alpha / 2.0))
 }
 
 /// The difference of two methods over several training seeds, each seed with its own
@@ -56,7 +63,7 @@ pub fn seed_bootstrap(seeds: &[Vec<(bool, bool)>], resamples: usize, alpha: f64,
     let mean = d.iter().map(|s| mean_of(s)).sum::<f64>() / d.len() as f64;
     let mut rng = Rng::new(seed);
     let mut pick = |n: usize| (rng.next_u64() % n as u64) as usize;
-    let mut means: Vec<f64> = (0..resamples)
+    let means: Vec<f64> = (0..resamples)
         .map(|_| {
             let total: f64 = (0..d.len())
                 .map(|_| {
@@ -67,9 +74,8 @@ pub fn seed_bootstrap(seeds: &[Vec<(bool, bool)>], resamples: usize, alpha: f64,
             total / d.len() as f64
         })
         .collect();
-    means.sort_by(f64::total_cmp);
-    let at = |q: f64| means[((q * (resamples - 1) as f64).round() as usize).min(resamples - 1)];
-    (mean, at(alpha / 2.0), at(1.0 - alpha / 2.0))
+    let (lo, hi) = percentile_interval(means, alpha);
+    (mean, lo, hi)
 }
 
 /// Kernel ridge regression's held-out R^2 per target. `k_ff` is the (n x n) kernel of the
