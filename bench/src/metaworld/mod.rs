@@ -297,14 +297,9 @@ fn probe(a: &MetaworldArgs, plan: &Plan, seed: u64) -> Result<Value, String> {
 /// With `--resume`: whether `keep` holds the record `name` of this very plan (then it is
 /// kept and not run again).
 fn kept(a: &MetaworldArgs, plan: &Value, keep: &Path, name: &str) -> bool {
-    let f = keep.join(format!("{name}.json"));
-    let same = a.resume
-        && std::fs::read(&f)
-            .ok()
-            .and_then(|b| serde_json::from_slice::<Value>(&b).ok())
-            .is_some_and(|r| r["plan"] == *plan);
+    let same = a.resume && read_record(keep, name).is_some_and(|r| r["plan"] == *plan);
     if same {
-        println!("metaworld: {} kept (--resume: the same plan)", f.display());
+        println!("metaworld: {} kept (--resume: the same plan)", keep.join(format!("{name}.json")).display());
     }
     same
 }

@@ -44,22 +44,24 @@ fn label(n: &str) -> String {
     }
 }
 
-/// One run's record: its name, seed and the whole JSON.
+/// One run's record: its name, seed, the whole JSON, and its episodes' outcomes.
 struct Record {
     run: String,
     seed: u64,
     v: Value,
+    /// (task, episode) -> success.
+    outcomes: BTreeMap<(String, u64), bool>,
 }
 
 impl Record {
-    /// (task, episode) -> success.
-    fn outcomes(&self) -> BTreeMap<(String, u64), bool> {
-        self.v["episodes"]
+    fn new(run: String, seed: u64, v: Value) -> Self {
+        let outcomes = v["episodes"]
             .as_array()
             .into_iter()
             .flatten()
             .filter_map(|e| Some(((e["task"].as_str()?.to_string(), e["episode"].as_u64()?), e["success"].as_bool()?)))
-            .collect()
+            .collect();
+        Self { run, seed, v, outcomes }
     }
 }
 
@@ -75,7 +77,7 @@ fn load(keep: &Path) -> Result<Vec<Record>, String> {
         let (Some(run), Some(seed)) = (v["run"].as_str().map(str::to_string), v["plan"]["seed"].as_u64()) else {
             return Err(format!("{}: a record names its run and its plan's seed", f.display()));
         };
-        out.push(Record { run, seed, v });
+        out.push(Record::new(run, seed, v));
     }
     Ok(out)
 }
@@ -158,7 +160,7 @@ fn summarise(records: &[Record], tag: &str) -> Result<(String, Value, Vec<svg::C
         let o: Vec<bool> = records
             .iter()
             .filter(|r| r.run == m)
-            .flat_map(|r| r.outcomes().into_iter().filter(|((t, _), _)| task.is_none_or(|x| x == t)).map(|(_, s)| s))
+            .flat_map(|r| r.outcomes.iter().filter(|((t, _), _)| task.is_none_or(|x| x == t)).map(|(_, &s)| s))
             .collect();
         (o.iter().filter(|&&s| s).count(), o.len())
     };
@@ -168,11 +170,14 @@ fn summarise(records: &[Record], tag: &str) -> Result<(String, Value, Vec<svg::C
     }
     md.push_str(&format!("\n|---|{}\n", "---|".repeat(present.len())));
     let mut bars: BTreeMap<&str, Vec<f64>> = BTreeMap::new();
+    // (method, task or None for all) -> (successes, episodes), counted once.
+    let mut counts: BTreeMap<(&str, Option<&str>), (usize, usize)> = BTreeMap::new();
     let mut methods_json = serde_json::Map::new();
     for task in tasks.iter().map(|t| Some(t.as_str())).chain([None]) {
         md.push_str(&format!("| {} |", task.unwrap_or("**mean**")));
         for m in &present {
             let (k, n) = pooled(m, task);
+            counts.insert((m, task), (k, n));
             md.push_str(&format!(" {} |", cell(k, n)));
             bars.entry(m).or_default().push(100.0 * k as f64 / n.max(1) as f64);
         }
@@ -184,7 +189,7 @@ fn summarise(records: &[Record], tag: &str) -> Result<(String, Value, Vec<svg::C
             .iter()
             .filter_map(|&s| get(m, s))
             .map(|r| {
-                let o = r.outcomes();
+                let o = &r.outcomes;
                 format!(
                     "s{}: {:.0}%",
                     r.seed,
@@ -193,12 +198,12 @@ fn summarise(records: &[Record], tag: &str) -> Result<(String, Value, Vec<svg::C
             })
             .collect();
         md.push_str(&format!(" {} |", per.join(", ")));
-        let (k, n) = pooled(m, None);
+        let (k, n) = counts[&(*m, None)];
         let (lo, hi) = wilson(k, n, 1.959964);
         let per_task: BTreeMap<&str, Value> = tasks
             .iter()
             .map(|t| {
-                let (k, n) = pooled(m, Some(t));
+                let (k, n) = counts[&(*m, Some(t.as_str()))];
                 (t.as_str(), json!({"successes": k, "episodes": n}))
             })
             .collect();
@@ -219,10 +224,8 @@ fn summarise(records: &[Record], tag: &str) -> Result<(String, Value, Vec<svg::C
         }
         let mut by_seed = Vec::new();
         for &s in &common {
-            let (ox, oy) = (
-                get(x, s).map(Record::outcomes).unwrap_or_default(),
-                get(y, s).map(Record::outcomes).unwrap_or_default(),
-            );
+            let (Some(rx), Some(ry)) = (get(x, s), get(y, s)) else { continue };
+            let (ox, oy) = (&rx.outcomes, &ry.outcomes);
             if ox.keys().ne(oy.keys()) {
                 return Err(format!("{x} and {y} at seed {s} were evaluated on different episodes"));
             }
@@ -469,7 +472,7 @@ mod tests {
         let v = json!({"run": name, "plan": {"seed": seed, "method": name, "steps": 10, "demos_per_task": 1,
             "episodes_per_task": 10, "batch": 2, "lr": 0.001, "size": 64}, "commit": "abc", "world": "mt10-v1",
             "episodes": episodes});
-        Record { run: name.to_string(), seed, v }
+        Record::new(name.to_string(), seed, v)
     }
 
     fn verdict_of<'a>(j: &'a Value, a: &str, b: &str) -> &'a str {
@@ -510,10 +513,11 @@ mod tests {
         // Episodes that do not pair up are refused, not compared.
         let mut bad = r;
         bad.push(run("blind", 9, |_, _| true, |_| 0));
-        bad.push(run("base", 9, |_, _| true, |_| 0));
-        if let Some(e) = bad.last_mut().unwrap().v["episodes"].as_array_mut() {
+        let mut short = run("base", 9, |_, _| true, |_| 0).v;
+        if let Some(e) = short["episodes"].as_array_mut() {
             e.pop();
         }
+        bad.push(Record::new("base".into(), 9, short));
         assert!(summarise(&bad, "test").unwrap_err().contains("different episodes"));
     }
 
