@@ -316,7 +316,7 @@ def serve(a):
             pending = None  # (request id, tick it was sent)
             success, steps, late, dropped_ticks = False, 0, 0, 0
             experts_used = []  # the first DDIM step's expert of each chunk
-            expert_steps = []  # DDIM steps routed to each expert
+            expert_steps = None  # DDIM steps routed to each expert
             noise_base = int(rng.integers(2**62))
             film = [] if a.video and ep < a.video_episodes else None
             for steps in range(1, MAX_STEPS + 1):
@@ -345,10 +345,9 @@ def serve(a):
                         raise SystemExit(f"lmoe_metaworld: the server refused a request: {chunk.status}: {chunk.error}")
                     chunks += 1
                     experts_used.append(int(chunk.experts[0]))
-                    for e in chunk.experts:  # every DDIM step's top-1 expert
-                        if int(e) >= len(expert_steps):
-                            expert_steps.extend([0] * (int(e) + 1 - len(expert_steps)))
-                        expert_steps[int(e)] += 1
+                    # Every DDIM step's top-1 expert, counted per expert of the gate.
+                    routed = np.bincount(chunk.experts, minlength=chunk.gate.shape[1])
+                    expert_steps = routed if expert_steps is None else expert_steps + routed
                     if pending[2] is not None and (chunk.rtc is None or chunk.rtc.delay != pending[2].delay):
                         raise SystemExit(f"lmoe_metaworld: the server held {chunk.rtc} of a {pending[2].delay}-row prefix")
                     # The chunk's row 0 is the request's tick, or with --forecast the tick the
@@ -372,7 +371,7 @@ def serve(a):
                 policy.cancel(pending[0])
             r = {"task": name, "episode": ep, "variant": variant, "success": success, "steps": steps,
                  "late_chunks": late, "idle_ticks": dropped_ticks, "experts": experts_used,
-                 "expert_steps": expert_steps}
+                 "expert_steps": [] if expert_steps is None else expert_steps.tolist()}
             if film is not None:
                 film.append(world.frame(env))
                 r["video"] = write_gif(pathlib.Path(a.video) / f"{name}-ep{ep}.gif", film,
