@@ -2,9 +2,7 @@
 //! or a percentile with its count; see `lmoe-bench --help`.
 
 // The server's own allocator and its tuning, so in-process model figures are the server's.
-#[path = "../../service/src/heap.rs"]
-#[allow(dead_code)]
-mod heap;
+use lmoe_tools::heap;
 #[global_allocator]
 static GLOBAL: heap::Counting = heap::Counting;
 

@@ -13,7 +13,7 @@ use serde::Deserialize;
 
 /// The harness script of this checkout.
 pub fn harness() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../bench/metaworld/lmoe_metaworld.py")
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../bench/metaworld/lmoe_metaworld.py")
 }
 
 /// Run the harness with the interpreter `py` to completion: its stdout's JSON lines (episodes,

@@ -50,7 +50,7 @@ pub fn load_backbone(arg: &str, device: &Device, precision: Precision) -> Result
 
 /// The trained simulator policy shipped with lmoe (`--checkpoint sim`, on `--backbone sim`):
 /// the `sim` config trained by `lmoe train` on `lmoe sim record` demonstrations (docs/training.md).
-pub const SIM_POLICY: &[u8] = include_bytes!("../../assets/sim/policy.safetensors");
+pub const SIM_POLICY: &[u8] = include_bytes!("../../../assets/sim/policy.safetensors");
 
 /// The embedded sim checkpoint as a file (the loader's checks read files): written once
 /// per content to the temporary directory, through a temporary name and a rename.

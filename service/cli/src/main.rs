@@ -18,7 +18,7 @@ mod settings;
 mod sim;
 mod train;
 
-mod heap;
+use lmoe_tools::heap;
 
 #[global_allocator]
 static GLOBAL: heap::Counting = heap::Counting;
@@ -180,7 +180,7 @@ mod tests {
     /// `docs/cli.md` is what the code generates; `LMOE_BLESS=1` rewrites it.
     #[test]
     fn the_committed_cli_reference_is_the_generated_one() {
-        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/cli.md");
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../docs/cli.md");
         let want = super::reference::markdown(&super::Cli::command());
         if std::env::var_os("LMOE_BLESS").is_some() {
             std::fs::write(&path, &want).unwrap();

@@ -181,7 +181,7 @@ pub fn c_examples() -> Result<PathBuf, String> {
             // compiled again with fewer: cargo resolves features per selection of packages).
             cargo_build("lmoe-client-ffi", &["-p", "lmoe", "--lib"], release)?;
             let out = dir.join("c-examples");
-            let examples = Path::new(env!("CARGO_MANIFEST_DIR")).join("../client/ffi/examples");
+            let examples = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../client/ffi/examples");
             let o = with_build_umask(&mut Command::new("make"))
                 .arg("-s")
                 .arg("-C")

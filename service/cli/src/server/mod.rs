@@ -774,7 +774,7 @@ impl Server {
     fn counters_now(&self) -> Counters {
         let mut c = self.counters;
         c.uptime_ns = monotonic_ns() - self.started_ns;
-        c.heap_live_bytes = crate::heap::live_bytes();
+        c.heap_live_bytes = lmoe_tools::heap::live_bytes();
         c.dead_nodes_unremovable = self.ports.unremovable_dead_nodes();
         c.dead_node_scan_running_ms = lmoe_client::janitor::running_for().as_millis() as u64;
         c

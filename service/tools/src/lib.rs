@@ -1,10 +1,11 @@
 //! `lmoe_tools`: what the `lmoe` binary, the benchmarks and the tests share around
 //! processes: child processes that cannot outlive their owner and the `lmoe` binary of
-//! this build ([`child`]), latency percentiles ([`pct`]), SVG charts ([`svg`]) and the
+//! this build ([`child`]), the counting global allocator ([`heap`]), latency percentiles ([`pct`]), SVG charts ([`svg`]) and the
 //! robot's JSON report ([`robot`]), and the Meta-World harness's location and dataset
 //! writer ([`metaworld`]). No model and no transport.
 
 pub mod child;
+pub mod heap;
 pub mod metaworld;
 pub mod pct;
 pub mod robot;
