@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use std::process::Command;
 
 use crate::results::ModelResult;
-use crate::util::Size;
+use crate::util::ModelSize;
 
 #[derive(clap::Args)]
 pub struct AbArgs {
@@ -17,8 +17,8 @@ pub struct AbArgs {
     #[arg(long)]
     pub candidate: Option<PathBuf>,
     /// default or tiny.
-    #[arg(long, value_enum, default_value_t = Size::Default)]
-    pub size: Size,
+    #[arg(long, value_parser = crate::util::served_size(), default_value_t = ModelSize::Default)]
+    pub size: ModelSize,
     /// Timed runs per stage inside each model benchmark.
     #[arg(long, default_value_t = 3)]
     pub runs: usize,

@@ -10,7 +10,7 @@ use serde::Serialize;
 use serde_json::Value;
 
 use crate::results::{ModelResult, RobotReport};
-use crate::util::{lmoe_exe, sh, Size};
+use crate::util::{lmoe_exe, sh, ModelSize};
 use lmoe_tools::svg;
 
 #[derive(clap::Args)]
@@ -73,7 +73,7 @@ fn to_value(v: &impl Serialize) -> Result<Value, String> {
 }
 
 /// Run a model bench in a child process (its own peak RSS).
-fn model_child(a: &AllArgs, size: Size, runs: usize, out: &Path) -> Result<ModelResult, String> {
+fn model_child(a: &AllArgs, size: ModelSize, runs: usize, out: &Path) -> Result<ModelResult, String> {
     let me = std::env::current_exe().map_err(|e| e.to_string())?;
     let j = out.join(format!("model-{size}.json"));
     let mut c = Command::new(me);
@@ -93,7 +93,7 @@ fn model_child(a: &AllArgs, size: Size, runs: usize, out: &Path) -> Result<Model
 }
 
 /// The three-process demo with a ledger and the robot's JSON report.
-fn demo(size: Size, seconds: f64, out: &Path) -> Result<RobotReport, String> {
+fn demo(size: ModelSize, seconds: f64, out: &Path) -> Result<RobotReport, String> {
     let ledger = out.join(format!("demo-{size}.jsonl"));
     let svg = out.join(format!("demo-{size}.svg"));
     let o = Command::new(lmoe_exe()?)
@@ -224,9 +224,9 @@ pub fn all(a: AllArgs) -> Result<(), String> {
     all.insert("idle".into(), to_value(&idle)?);
 
     // 3. Model stages next to PyTorch.
-    let mut sizes = vec![Size::Tiny];
+    let mut sizes = vec![ModelSize::Tiny];
     if !a.quick {
-        sizes.push(Size::Default);
+        sizes.push(ModelSize::Default);
     }
     let _ = writeln!(md, "## Model, per stage (median), next to the PyTorch reference run in the same invocation\n");
     for size in &sizes {
@@ -297,7 +297,7 @@ pub fn all(a: AllArgs) -> Result<(), String> {
     // 4. Scaling.
     let _ = writeln!(md, "## How the cost grows\n");
     for size in &sizes {
-        let runs = if *size == Size::Default { 3 } else { 7 };
+        let runs = if *size == ModelSize::Default { 3 } else { 7 };
         let sc = crate::scaling::ddim_and_experts(*size, runs)?;
         let steps: Vec<f64> = sc.steps.iter().map(|&k| k as f64).collect();
         let experts: Vec<f64> = sc.experts.iter().map(|&e| e as f64).collect();
@@ -384,7 +384,7 @@ pub fn all(a: AllArgs) -> Result<(), String> {
     // 5. End-to-end demo and live swaps.
     let _ = writeln!(md, "## Three-process demo, end to end\n");
     for size in &sizes {
-        let secs = if *size == Size::Default { 30.0 } else { 15.0 };
+        let secs = if *size == ModelSize::Default { 30.0 } else { 15.0 };
         let d = demo(*size, secs, out)?;
         let e2e = d.stage("end to end")?;
         let age = &d.observation_age_at_execution_ms;
@@ -394,10 +394,10 @@ pub fn all(a: AllArgs) -> Result<(), String> {
     }
     let _ = writeln!(md, "## Live checkpoint swap\n");
     for size in &sizes {
-        let sa = if *size == Size::Default {
-            crate::swap::SwapArgs { size: Size::Default, swaps: 4, steady_s: 20.0, gap_s: 2.0 }
+        let sa = if *size == ModelSize::Default {
+            crate::swap::SwapArgs { size: ModelSize::Default, swaps: 4, steady_s: 20.0, gap_s: 2.0 }
         } else {
-            crate::swap::SwapArgs { size: Size::Tiny, swaps: 6, steady_s: 8.0, gap_s: 1.0 }
+            crate::swap::SwapArgs { size: ModelSize::Tiny, swaps: 6, steady_s: 8.0, gap_s: 1.0 }
         };
         let s = crate::swap::swap(&sa)?;
         let _ = writeln!(md, "**{size}** ({} swaps, {:.1} MiB of heads): server step p50/p99 steady {:.1} / {:.1} ms (n = {}), overlapping a swap {:.1} / {:.1} ms (n = {}): **p99 ratio {:.2}x**; load + checks + warm-up (swap request to live) p50 {:.0} ms; swap request to first response on the new version p50 {:.0} ms, max {:.0} ms; RSS before {:.0} MiB, peak during {:.0} MiB, after {:.0} MiB; {} failed responses.\n",

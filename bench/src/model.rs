@@ -12,13 +12,13 @@ use lmoe_model::engine::{ImageInput, Noise, StepRequest};
 use lmoe_model::{Backbone, Engine, FrameRef, Mode, Policy, Precision, Target};
 
 use crate::results::{Bf16Figures, ModelResult, Reference, ReferenceMode, Stage};
-use crate::util::{peak_rss_mib, ReferenceArgs, Size};
+use crate::util::{peak_rss_mib, ModelSize, ReferenceArgs};
 
 #[derive(clap::Args)]
 pub struct ModelArgs {
     /// default (ViT-B/16 + the docs/model.md heads) or tiny.
-    #[arg(long, value_enum, default_value_t = Size::Default)]
-    pub size: Size,
+    #[arg(long, value_parser = crate::util::served_size(), default_value_t = ModelSize::Default)]
+    pub size: ModelSize,
     /// Timed runs per stage (after one warm-up).
     #[arg(long, default_value_t = 3)]
     pub runs: usize,
@@ -82,7 +82,7 @@ fn synthetic_frame(h: usize, w: usize, seed: u64) -> Vec<u8> {
 
 pub fn model(a: ModelArgs) -> Result<ModelResult, String> {
     let dev = Device::Cpu;
-    let (bsize, cfg) = (a.size.backbone(), crate::util::config(a.size));
+    let (bsize, cfg) = (a.size, a.size.policy());
     let t_load = Instant::now();
     let mut backbone = std::sync::Arc::new(Backbone::synthetic(bsize, 0, &dev).map_err(|e| e.to_string())?);
     let policy = Policy::synthetic(cfg.clone(), a.size.name(), 1, backbone.tokenizer.max_tokens(), &dev)

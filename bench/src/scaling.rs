@@ -10,7 +10,7 @@ use crate::results::{PreprocessRow, RobotReport, RobotsRow, Scaling};
 use candle_core::Device;
 use lmoe_model::{Backbone, Engine, FrameRef, Policy, PolicyConfig, Preprocessor};
 
-use crate::util::{lmoe_exe, spawn_lmoe, start_server, Size};
+use crate::util::{lmoe_exe, spawn_lmoe, start_server, ModelSize};
 
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));
@@ -41,9 +41,9 @@ fn fit(xs: &[f64], ys: &[f64]) -> (f64, f64) {
 }
 
 /// The DDIM loop at `size` for several step counts and expert counts.
-pub fn ddim_and_experts(size: Size, runs: usize) -> Result<Scaling, String> {
+pub fn ddim_and_experts(size: ModelSize, runs: usize) -> Result<Scaling, String> {
     let dev = Device::Cpu;
-    let (bsize, base) = (size.backbone(), crate::util::config(size));
+    let (bsize, base) = (size, size.policy());
     let backbone = Arc::new(Backbone::synthetic(bsize, 0, &dev).map_err(|e| e.to_string())?);
     let engine = Engine::new(backbone.clone(), 4);
     let max = backbone.tokenizer.max_tokens();

@@ -7,13 +7,13 @@ use clap::Args;
 use lmoe_client::{ControlClient, Peer};
 
 use crate::results::StatusResult;
-use crate::util::{pct_us, spawn_lmoe, start_server, Pcts, Size};
+use crate::util::{pct_us, spawn_lmoe, start_server, ModelSize, Pcts};
 
 #[derive(Args, Debug, Clone)]
 pub struct StatusArgs {
     /// Model size: `default` (the ViT-B/16 shapes) or `tiny`.
-    #[arg(long, value_enum, default_value_t = Size::Default)]
-    pub size: Size,
+    #[arg(long, value_parser = crate::util::served_size(), default_value_t = ModelSize::Default)]
+    pub size: ModelSize,
     /// Status calls per phase.
     #[arg(long, default_value_t = 50)]
     pub calls: usize,

@@ -11,13 +11,13 @@ use lmoe_client::{monotonic_ns, ControlClient, Peer};
 use lmoe_schema::Status;
 
 use crate::results::{LedgerLine, PctMs, RssMib, SpanMs, SwapResult};
-use crate::util::{lmoe_exe, pct_us, rss_mib, spawn_lmoe, start_server, Kid, Size};
+use crate::util::{lmoe_exe, pct_us, rss_mib, spawn_lmoe, start_server, Kid, ModelSize};
 
 #[derive(clap::Args, Clone)]
 pub struct SwapArgs {
     /// tiny (many requests: percentiles) or default (ViT-B/16: RSS of real-size heads).
-    #[arg(long, value_enum, default_value_t = Size::Tiny)]
-    pub size: Size,
+    #[arg(long, value_parser = crate::util::served_size(), default_value_t = ModelSize::Tiny)]
+    pub size: ModelSize,
     #[arg(long, default_value_t = 6)]
     pub swaps: usize,
     /// Steady-state seconds before the swaps (and after them).

@@ -12,42 +12,14 @@ use candle_core::{Device, Tensor};
 use lmoe_model::rng::SeededRng;
 use lmoe_model::train::{init_model, Item, Modulation, ModulationKind, OptimConfig, Sample, TrainOptions, Trainer};
 
-use crate::util::{peak_rss_mib, ReferenceArgs};
-
-/// The configs a training step is timed at.
-#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
-pub enum TrainSize {
-    Tiny,
-    /// The simulated benchmark's heads on the tiny backbone's shapes.
-    Sim,
-    Default,
-}
-
-impl TrainSize {
-    fn name(self) -> &'static str {
-        match self {
-            Self::Tiny => "tiny",
-            Self::Sim => "sim",
-            Self::Default => "default",
-        }
-    }
-
-    fn config(self) -> lmoe_model::PolicyConfig {
-        lmoe_model::PolicyConfig::named(self.name()).expect("a built-in config")
-    }
-}
-
-impl std::fmt::Display for TrainSize {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.name())
-    }
-}
+use crate::util::{peak_rss_mib, ModelSize, ReferenceArgs};
 
 #[derive(clap::Args)]
 pub struct TrainArgs {
     /// Sizes to time, in order.
-    #[arg(long, value_delimiter = ',', default_value = "tiny,sim,default")]
-    pub sizes: Vec<TrainSize>,
+    #[arg(long, value_delimiter = ',', default_value = "tiny,sim,default",
+        value_parser = lmoe_tools::flags::one_of(&ModelSize::ALL, ModelSize::name))]
+    pub sizes: Vec<ModelSize>,
     #[arg(long, default_value_t = 8)]
     pub batch: usize,
     /// Timed steps per measurement (after one warm-up step); the median is reported.
@@ -158,7 +130,7 @@ pub fn train(a: &TrainArgs) -> Result<Vec<TrainRow>, String> {
     let peak = f32_peak_gflops();
     println!("f32 product peak (2048^3 through lmoe's gemm kernel, best of 5, this run): {peak:.1} GFLOP/s");
     for &size in &a.sizes {
-        let c = size.config();
+        let c = size.policy();
         let data = items(&c, a.batch)?;
         let model = init_model(&c, 0, &data, &Device::Cpu, 77).map_err(e)?;
         let mut rng = SeededRng::new(1);
@@ -215,13 +187,13 @@ pub fn train(a: &TrainArgs) -> Result<Vec<TrainRow>, String> {
 }
 
 /// `lmoe_reference.py train-bench` for `size` in this invocation: its median step (ms).
-fn reference(a: &TrainArgs, size: TrainSize) -> Option<f64> {
+fn reference(a: &TrainArgs, size: ModelSize) -> Option<f64> {
     let path = a.reference.script()?;
     // The reference knows tiny and default by name; other configs go as a JSON file.
     let config = match size {
-        TrainSize::Sim => {
+        ModelSize::Sim => {
             let p = std::env::temp_dir().join(format!("lmoe-bench-{}-{}.json", size.name(), std::process::id()));
-            if let Err(e) = std::fs::write(&p, size.config().to_json()) {
+            if let Err(e) = std::fs::write(&p, size.policy().to_json()) {
                 println!("reference: could not write {}: {e}", p.display());
                 return None;
             }

@@ -4,7 +4,6 @@
 use std::io::{BufRead, BufReader};
 use std::process::{Command, Stdio};
 
-use lmoe_model::PolicyConfig;
 pub use lmoe_tools::child::{lmoe_exe, Kid};
 pub use lmoe_tools::pct::Pcts;
 
@@ -106,14 +105,15 @@ pub fn rss_mib(pid: u32) -> Result<f64, String> {
     Ok(kb / 1024.0)
 }
 
-pub use lmoe_tools::size::Size;
+pub use lmoe_model::ModelSize;
 
-/// The policy configuration of a size.
-pub fn config(size: Size) -> PolicyConfig {
-    match size {
-        Size::Default => PolicyConfig::default_config(),
-        Size::Tiny => PolicyConfig::tiny(),
-    }
+/// The sizes a `--size` flag of the serving benchmarks takes: `default` (the ViT-B/16 shapes)
+/// and `tiny`.
+pub const SERVED_SIZES: &[ModelSize] = &[ModelSize::Default, ModelSize::Tiny];
+
+/// The value parser of those flags.
+pub fn served_size() -> impl clap::builder::TypedValueParser<Value = ModelSize> {
+    lmoe_tools::flags::one_of(SERVED_SIZES, ModelSize::name)
 }
 
 /// `--reference` and `--python`: the PyTorch reference a benchmark runs in the same

@@ -133,7 +133,8 @@ fn guidance_pulls_the_chunk_to_the_prefix_and_needs_the_differentiable_heads() {
     use lmoe_model::{Backbone, ModelError, Policy, Prefix, RtcForm, Target};
     use lmoe_sim::{expert_episode, Scene, Side, Task};
     // `--backbone sim` (seed 0) and `--checkpoint sim`.
-    let bb = std::sync::Arc::new(Backbone::synthetic("sim", 0, &Device::Cpu).expect("sim backbone"));
+    let bb =
+        std::sync::Arc::new(Backbone::synthetic(lmoe_model::ModelSize::Sim, 0, &Device::Cpu).expect("sim backbone"));
     let file = lmoe_tests::repo_root().join("assets/sim/policy.safetensors");
     let load = |mode| {
         Policy::load(&file, &bb.config.block(), bb.tokenizer.max_tokens(), Target::new(&Device::Cpu, mode))

@@ -86,11 +86,11 @@ pub struct ModelArgs {
     /// Backbone directory, Hugging Face repo id (offline cache), `default`, `tiny` or `sim`
     /// (seeded SYNTHETIC backbones).
     #[arg(long, default_value = "default")]
-    pub backbone: String,
+    pub backbone: models::BackboneArg,
     /// Checkpoint file, `default` (seeded SYNTHETIC heads) or `sim` (the trained simulator
     /// policy shipped with lmoe; needs `--backbone sim`).
     #[arg(long, default_value = "default")]
-    pub checkpoint: String,
+    pub checkpoint: models::CheckpointArg,
     /// `cpu`, `cuda` or `cuda:N`.
     #[arg(long, default_value = "cpu")]
     pub device: String,

@@ -4,7 +4,6 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use lmoe_model::clip::ClipConfig;
 use lmoe_model::engine::{ImageInput, Noise, StepRequest};
 use lmoe_model::policy::trainable_params;
 use lmoe_model::weights::{count_params, read_one_f32};
@@ -15,9 +14,9 @@ use crate::models;
 
 #[derive(Args)]
 pub struct MakeBackbone {
-    /// vit-b16 (openai/clip-vit-base-patch16 shapes, 600 MB) or tiny.
+    /// `default` (openai/clip-vit-base-patch16 shapes, 600 MB), `tiny` or `sim`.
     #[arg(long)]
-    size: String,
+    size: lmoe_model::ModelSize,
     #[arg(long, default_value_t = 0)]
     seed: u64,
     #[arg(long)]
@@ -25,8 +24,8 @@ pub struct MakeBackbone {
 }
 
 pub fn make_backbone(a: MakeBackbone) -> Result<()> {
-    let cfg = lmoe_model::backbone::synthetic_config(&a.size)?;
-    let n = lmoe_model::backbone::write_synthetic_dir(&a.size, a.seed, &a.out)?;
+    let cfg = a.size.clip();
+    let n = lmoe_model::backbone::write_synthetic_dir(a.size, a.seed, &a.out)?;
     println!(
         "wrote {}: SYNTHETIC {} backbone, seed {}, {n} parameters (model.safetensors, config.json, tokenizer.json)",
         a.out.display(),
@@ -186,11 +185,11 @@ pub fn infer(a: Infer) -> Result<()> {
 pub struct Info {
     /// A checkpoint file, `default` or `sim` (the shipped trained sim policy).
     #[arg(long, default_value = "default")]
-    checkpoint: String,
+    checkpoint: crate::models::CheckpointArg,
 }
 
 pub fn info(a: Info) -> Result<()> {
-    let (cfg, meta) = if a.checkpoint == "default" {
+    let (cfg, meta) = if a.checkpoint == crate::models::CheckpointArg::Default {
         (lmoe_model::PolicyConfig::default_config(), Default::default())
     } else {
         let wf = lmoe_model::weights::WeightFile::open(&crate::models::checkpoint_path(&a.checkpoint)?)?;
@@ -199,15 +198,7 @@ pub fn info(a: Info) -> Result<()> {
     let trainable = trainable_params(&cfg)?;
     // The frozen part is the CLIP the checkpoint's backbone block describes; ViT-B/16's
     // count is exact, other widths are counted from the tiny layout's depth.
-    let clip = if cfg.backbone == ClipConfig::vit_b16().block() {
-        Some(("CLIP ViT-B/16", ClipConfig::vit_b16()))
-    } else if cfg.backbone == ClipConfig::tiny().block() {
-        Some(("tiny CLIP", ClipConfig::tiny()))
-    } else if cfg.backbone == ClipConfig::sim().block() {
-        Some(("sim CLIP", ClipConfig::sim()))
-    } else {
-        None
-    };
+    let clip = lmoe_model::ModelSize::of_block(&cfg.backbone);
     println!("checkpoint: {}", a.checkpoint);
     for key in ["lmoe.name", "lmoe.backbone"] {
         if let Some(v) = meta.get(key) {
@@ -216,13 +207,13 @@ pub fn info(a: Info) -> Result<()> {
     }
     println!("trainable parameters: {}", group(trainable));
     match clip {
-        Some((name, c)) => {
-            let frozen = count_params(&c.spec()?);
-            println!("frozen parameters:    {} ({name})", group(frozen));
+        Some(size) => {
+            let frozen = count_params(&size.clip().spec()?);
+            println!("frozen parameters:    {} ({size} CLIP, {})", group(frozen), size.shapes());
             println!("total parameters:     {}", group(trainable + frozen));
         }
         None => {
-            println!("frozen parameters:    unknown (backbone block {:?} is not ViT-B/16, tiny or sim)", cfg.backbone)
+            println!("frozen parameters:    unknown (backbone block {:?} is none of the built-in sizes)", cfg.backbone)
         }
     }
     Ok(())

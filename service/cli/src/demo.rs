@@ -9,8 +9,8 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
+use lmoe_model::ModelSize;
 use lmoe_tools::child::Kid;
-use lmoe_tools::size::Size;
 
 /// What the demo's robot runs.
 #[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
@@ -36,8 +36,9 @@ pub struct Demo {
     pub seed: u64,
     /// default: the SYNTHETIC ViT-B/16 backbone with default heads (seconds per step on a
     /// small CPU); tiny: the SYNTHETIC tiny model (milliseconds per step).
-    #[arg(long, value_enum, default_value_t = Size::Default)]
-    pub size: Size,
+    #[arg(long, default_value_t = ModelSize::Default,
+        value_parser = lmoe_tools::flags::one_of(&[ModelSize::Default, ModelSize::Tiny], ModelSize::name))]
+    pub size: ModelSize,
     /// How long the robot runs.
     #[arg(long, default_value = "30s", value_parser = crate::args::duration)]
     pub duration: Duration,

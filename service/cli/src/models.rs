@@ -1,12 +1,80 @@
 //! Choosing and loading models for the command line: a backbone directory or the embedded
 //! synthetic default, a checkpoint file or the embedded synthetic heads, and the device.
 
-use std::path::Path;
+use std::path::PathBuf;
 use std::sync::Arc;
 
 use anyhow::{bail, Context, Result};
 use candle_core::Device;
-use lmoe_model::{Backbone, Policy, PolicyConfig, Precision};
+use lmoe_model::{Backbone, ModelSize, Policy, PolicyConfig, Precision};
+
+/// `--backbone`: a built-in size's seeded SYNTHETIC backbone (`default`, `tiny`, `sim`), or a
+/// directory in the Hugging Face layout (or a repo id in the offline cache).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum BackboneArg {
+    Synthetic(ModelSize),
+    Dir(String),
+}
+
+impl From<&str> for BackboneArg {
+    fn from(s: &str) -> Self {
+        s.parse().map(Self::Synthetic).unwrap_or_else(|_| Self::Dir(s.to_string()))
+    }
+}
+
+impl std::str::FromStr for BackboneArg {
+    type Err = std::convert::Infallible;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Ok(Self::from(s))
+    }
+}
+
+impl std::fmt::Display for BackboneArg {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Synthetic(s) => write!(f, "{s}"),
+            Self::Dir(d) => f.write_str(d),
+        }
+    }
+}
+
+/// `--checkpoint`: `default` (the seeded SYNTHETIC heads that fit the backbone), `sim` (the
+/// trained simulator policy embedded in the binary) or a checkpoint file.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum CheckpointArg {
+    Default,
+    Sim,
+    File(PathBuf),
+}
+
+impl From<&str> for CheckpointArg {
+    fn from(s: &str) -> Self {
+        match s {
+            "default" => Self::Default,
+            "sim" => Self::Sim,
+            path => Self::File(PathBuf::from(path)),
+        }
+    }
+}
+
+impl std::str::FromStr for CheckpointArg {
+    type Err = std::convert::Infallible;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Ok(Self::from(s))
+    }
+}
+
+impl std::fmt::Display for CheckpointArg {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Default => f.write_str("default"),
+            Self::Sim => f.write_str("sim"),
+            Self::File(p) => write!(f, "{}", p.display()),
+        }
+    }
+}
 
 /// Seed of the embedded synthetic backbone.
 pub const DEFAULT_BACKBONE_SEED: u64 = 0;
@@ -33,15 +101,11 @@ fn cuda(_ordinal: &str) -> Result<Device> {
     bail!("--device cuda: this binary was built without the `cuda` feature (cargo build --features cuda)")
 }
 
-/// `default` (synthetic ViT-B/16), `tiny` (synthetic tiny), `sim` (synthetic tiny at 112
-/// pixels), a directory, or a Hugging
-/// Face repo id in the offline cache.
-pub fn load_backbone(arg: &str, device: &Device, precision: Precision) -> Result<Arc<Backbone>> {
+/// The backbone `arg` names, on `device` at `precision`.
+pub fn load_backbone(arg: &BackboneArg, device: &Device, precision: Precision) -> Result<Arc<Backbone>> {
     let mut b = match arg {
-        "default" => Backbone::synthetic("vit-b16", DEFAULT_BACKBONE_SEED, device),
-        "tiny" => Backbone::synthetic("tiny", DEFAULT_BACKBONE_SEED, device),
-        "sim" => Backbone::synthetic("sim", DEFAULT_BACKBONE_SEED, device),
-        path => Backbone::load(path, device),
+        BackboneArg::Synthetic(size) => Backbone::synthetic(*size, DEFAULT_BACKBONE_SEED, device),
+        BackboneArg::Dir(path) => Backbone::load(path, device),
     }
     .with_context(|| format!("loading backbone '{arg}'"))?;
     b.set_precision(precision).context("--backbone-precision")?;
@@ -75,57 +139,48 @@ fn sim_policy_path() -> std::path::PathBuf {
 /// `sim` for the embedded sim checkpoint, else its file (`fallback` when it has none).
 pub fn checkpoint_arg(policy: &Policy, fallback: &str) -> String {
     match &policy.source {
-        lmoe_model::checkpoint::CheckpointSource::Synthetic { .. } => "default".into(),
-        lmoe_model::checkpoint::CheckpointSource::File(p) => {
-            if *p == sim_policy_path() {
-                "sim".into()
-            } else {
-                p.display().to_string()
-            }
-        }
+        lmoe_model::checkpoint::CheckpointSource::Synthetic { .. } => CheckpointArg::Default.to_string(),
+        lmoe_model::checkpoint::CheckpointSource::File(p) if *p == sim_policy_path() => CheckpointArg::Sim.to_string(),
+        lmoe_model::checkpoint::CheckpointSource::File(p) => p.display().to_string(),
         lmoe_model::checkpoint::CheckpointSource::Training { .. } => fallback.into(),
     }
 }
 
-/// `default` (synthetic heads of the config matching the backbone: default or tiny), `sim`
-/// (the trained simulator policy shipped with lmoe) or a checkpoint file.
-pub fn load_policy(arg: &str, backbone: &Backbone) -> Result<Policy> {
+/// The heads `arg` names, for `backbone`: `default` builds the synthetic heads of the
+/// built-in size whose backbone it is (default or tiny).
+pub fn load_policy(arg: &CheckpointArg, backbone: &Backbone) -> Result<Policy> {
     load_policy_in(arg, backbone, lmoe_model::Mode::Kernel)
 }
 
 /// [`load_policy`] in another mode: [`Mode::Differentiable`](lmoe_model::Mode) gives the
 /// heads that real-time chunking's guidance form differentiates through.
-pub fn load_policy_in(arg: &str, backbone: &Backbone, mode: lmoe_model::Mode) -> Result<Policy> {
+pub fn load_policy_in(arg: &CheckpointArg, backbone: &Backbone, mode: lmoe_model::Mode) -> Result<Policy> {
     let dev = &lmoe_model::Target::new(&backbone.device, mode);
     let max = backbone.tokenizer.max_tokens();
-    if arg == "default" {
-        let (cfg, label) = if backbone.config.block() == PolicyConfig::tiny().backbone {
-            (PolicyConfig::tiny(), "tiny")
-        } else {
-            (PolicyConfig::default_config(), "default")
+    if *arg == CheckpointArg::Default {
+        let size = match ModelSize::of_block(&backbone.config.block()) {
+            Some(s @ (ModelSize::Default | ModelSize::Tiny)) => s,
+            _ => bail!("the embedded default heads need the default or tiny backbone"),
         };
-        lmoe_model::checkpoint::check_backbone(&cfg, &backbone.config.block())
-            .context("the embedded default heads need the default or tiny backbone")?;
-        return Policy::synthetic(cfg, label, DEFAULT_POLICY_SEED, max, dev).context("building the default heads");
+        let cfg = size.policy();
+        return Policy::synthetic(cfg, size.name(), DEFAULT_POLICY_SEED, max, dev)
+            .context("building the default heads");
     }
-    let p = Policy::load(&checkpoint_path(arg)?, &backbone.config.block(), max, dev).with_context(|| {
-        if arg == "sim" {
-            "loading the embedded sim checkpoint (it needs --backbone sim)".to_string()
-        } else {
-            format!("loading checkpoint '{arg}'")
-        }
+    let p = Policy::load(&checkpoint_path(arg)?, &backbone.config.block(), max, dev).with_context(|| match arg {
+        CheckpointArg::Sim => "loading the embedded sim checkpoint (it needs --backbone sim)".to_string(),
+        other => format!("loading checkpoint '{other}'"),
     })?;
     warn_other_backbone(&p, backbone);
     Ok(p)
 }
 
-/// The file of a checkpoint argument: `sim` is the embedded sim checkpoint's
-/// ([`sim_policy_file`]), anything else a path.
-pub fn checkpoint_path(arg: &str) -> Result<std::path::PathBuf> {
-    if arg == "sim" {
-        sim_policy_file()
-    } else {
-        Ok(Path::new(arg).to_path_buf())
+/// The file of a checkpoint argument: for `sim` the embedded sim checkpoint's
+/// ([`sim_policy_file`]); `default` has none.
+pub fn checkpoint_path(arg: &CheckpointArg) -> Result<PathBuf> {
+    match arg {
+        CheckpointArg::Sim => sim_policy_file(),
+        CheckpointArg::File(p) => Ok(p.clone()),
+        CheckpointArg::Default => bail!("the default checkpoint is built in memory and has no file"),
     }
 }
 
@@ -143,8 +198,8 @@ pub fn warn_other_backbone(p: &Policy, backbone: &Backbone) {
 
 /// Read `--config default|tiny|sim|FILE.json`.
 pub fn policy_config(arg: &str) -> Result<PolicyConfig> {
-    if let Some(c) = PolicyConfig::named(arg) {
-        return Ok(c);
+    if let Ok(size) = arg.parse::<ModelSize>() {
+        return Ok(size.policy());
     }
     let text = std::fs::read_to_string(arg).with_context(|| format!("reading {arg}"))?;
     PolicyConfig::from_json_str(&text).with_context(|| format!("config {arg}"))
@@ -152,8 +207,8 @@ pub fn policy_config(arg: &str) -> Result<PolicyConfig> {
 
 /// A checkpoint's action range (its normaliser's `action_min` and `action_max`, robot units),
 /// or the built-in sim policy's for `sim`: the robot's default bounds.
-pub fn action_range(path: &std::path::Path) -> Result<(Vec<f32>, Vec<f32>)> {
-    let file = if path.as_os_str() == "sim" { sim_policy_file()? } else { path.to_path_buf() };
+pub fn action_range(arg: &CheckpointArg) -> Result<(Vec<f32>, Vec<f32>)> {
+    let file = checkpoint_path(arg)?;
     let t = candle_core::safetensors::load(&file, &Device::Cpu)
         .with_context(|| format!("reading the checkpoint {}", file.display()))?;
     let get = |name: &str| -> Result<Vec<f32>> {

@@ -25,10 +25,10 @@ pub struct Replay {
     /// Run every row on this checkpoint (file, `default` or `sim`) instead of the one that
     /// served it: an A/B against the recording.
     #[arg(long)]
-    pub checkpoint: Option<String>,
+    pub checkpoint: Option<crate::models::CheckpointArg>,
     /// The backbone; default: the recording server's.
     #[arg(long)]
-    pub backbone: Option<String>,
+    pub backbone: Option<crate::models::BackboneArg>,
     /// Replay only the first N rows (0: all).
     #[arg(long, default_value_t = 0)]
     pub limit: usize,
@@ -78,7 +78,7 @@ pub fn run(a: Replay) -> Result<()> {
         (col(CHUNK), col(NOISE_SEED), col(VERSION), col(HASH), col(EXPERTS));
     let dev = crate::models::device(&sidecar.device)?;
     let precision = sidecar.backbone_precision.parse().context("the recording's backbone precision")?;
-    let backbone_arg = a.backbone.clone().unwrap_or_else(|| sidecar.backbone.clone());
+    let backbone_arg = a.backbone.clone().unwrap_or_else(|| sidecar.backbone.as_str().into());
     let backbone = crate::models::load_backbone(&backbone_arg, &dev, precision)?;
     let engine = Engine::new(backbone.clone(), 64);
 
@@ -88,7 +88,7 @@ pub fn run(a: Replay) -> Result<()> {
         Some(c) => Some(crate::models::load_policy(c, &backbone)?),
         None => {
             for c in &sidecar.checkpoints {
-                let p = crate::models::load_policy(&c.checkpoint, &backbone)
+                let p = crate::models::load_policy(&c.checkpoint.as_str().into(), &backbone)
                     .with_context(|| format!("checkpoint version {} ('{}')", c.version, c.checkpoint))?;
                 let hash = format!("{:016x}", p.content_hash);
                 if hash != c.hash {

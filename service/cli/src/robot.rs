@@ -122,7 +122,11 @@ fn limits(a: &Robot) -> Result<Option<Limits>> {
     let mut lim = match &a.limits {
         None => None,
         Some(p) if p.extension().is_some_and(|e| e == "safetensors") || p.as_os_str() == "sim" => {
-            let (lo, hi) = crate::models::action_range(p)?;
+            let arg = match p.as_os_str() == "sim" {
+                true => crate::models::CheckpointArg::Sim,
+                false => crate::models::CheckpointArg::File(p.clone()),
+            };
+            let (lo, hi) = crate::models::action_range(&arg)?;
             Some(Limits::around(&lo, &hi, a.limits_margin))
         }
         Some(p) => {

@@ -143,7 +143,7 @@ fn record(a: Record) -> Result<()> {
 struct Probe {
     /// Backbone: `sim` (the benchmark's), `tiny`, `default` or a directory.
     #[arg(long, default_value = "sim")]
-    backbone: String,
+    backbone: models::BackboneArg,
     /// Training scenes of the regression (the last fifth chooses the ridge).
     #[arg(long, default_value_t = 3000)]
     scenes: usize,
@@ -616,11 +616,11 @@ enum Reference {
 struct Eval {
     /// Backbone (`sim`, or a directory).
     #[arg(long, default_value = "sim")]
-    backbone: String,
+    backbone: models::BackboneArg,
     /// A checkpoint of the `sim` config (or one with the same proprio and action), or `sim`
     /// (the trained policy shipped with lmoe).
     #[arg(long, required_unless_present = "reference")]
-    checkpoint: Option<String>,
+    checkpoint: Option<models::CheckpointArg>,
     /// Evaluate a reference instead of a checkpoint.
     #[arg(long, value_enum, conflicts_with = "checkpoint")]
     reference: Option<Reference>,
@@ -669,7 +669,10 @@ fn eval_reference(a: &EpisodeArgs, r: Reference, stop: &AtomicBool) -> Result<()
 }
 
 /// The engine and a checkpoint of the simulator's dimensions, on the CPU.
-fn sim_policy(backbone: &str, checkpoint: &str) -> Result<(Engine, lmoe_model::Policy)> {
+fn sim_policy(
+    backbone: &models::BackboneArg,
+    checkpoint: &models::CheckpointArg,
+) -> Result<(Engine, lmoe_model::Policy)> {
     let backbone = models::load_backbone(backbone, &Device::Cpu, lmoe_model::Precision::F32)?;
     let policy = models::load_policy(checkpoint, &backbone)?;
     let c = &policy.config;
@@ -747,7 +750,7 @@ fn eval(a: Eval, stop: Arc<AtomicBool>) -> Result<()> {
         recs.push(rec);
     }
     let x = exec::ExecSummary::of(&a.delay, &recs);
-    report_episodes(e, checkpoint, "in process", rows, Some(x), t0.elapsed(), false)
+    report_episodes(e, checkpoint.to_string(), "in process", rows, Some(x), t0.elapsed(), false)
 }
 
 #[derive(Args)]
@@ -868,10 +871,10 @@ fn served_action_steps(peer: &Peer, timeout: Duration, stop: &AtomicBool) -> Res
 #[derive(Args)]
 struct Sensitivity {
     #[arg(long, default_value = "sim")]
-    backbone: String,
+    backbone: models::BackboneArg,
     /// A sim checkpoint, or `sim`.
     #[arg(long)]
-    checkpoint: String,
+    checkpoint: models::CheckpointArg,
     /// Evaluation scenes per task.
     #[arg(long, default_value_t = 40)]
     scenes: usize,

@@ -63,7 +63,7 @@ pub struct Train {
     /// Frozen backbone: `tiny`, `sim`, `default` (seeded SYNTHETIC) or a Hugging Face
     /// directory. Default: `tiny` for a new run; with --resume, the resumed run's own.
     #[arg(long)]
-    backbone: Option<String>,
+    backbone: Option<models::BackboneArg>,
     /// `cpu`, `cuda` or `cuda:N` (a build with `--features cuda`): where the backbone
     /// computes the features and the heads train. On a GPU the layers take candle's
     /// differentiable compositions (lmoe's fused training ops are CPU-only).
@@ -276,19 +276,16 @@ struct LogLine<'a> {
 
 /// The built-in synthetic backbone a run that predates split.json's `backbone` trained on:
 /// the one whose shapes its config names (the three have different shapes).
-fn backbone_of_old_run(state: &std::path::Path) -> Result<String> {
+fn backbone_of_old_run(state: &std::path::Path) -> Result<models::BackboneArg> {
     let meta = lmoe_model::weights::WeightFile::open(state)
         .and_then(|wf| wf.metadata())
         .with_context(|| format!("--resume: reading {}", state.display()))?;
     let text = meta.get("lmoe.config").with_context(|| format!("{}: no lmoe.config", state.display()))?;
     let config = lmoe_model::PolicyConfig::from_value(&serde_json::from_str(text)?)?;
-    let fits = |size: &str| {
-        lmoe_model::backbone::synthetic_config(size).is_ok_and(|c| check_backbone(&config, &c.block()).is_ok())
-    };
-    match [("tiny", "tiny"), ("sim", "sim"), ("default", "vit-b16")].into_iter().find(|(_, size)| fits(size)) {
-        Some((name, _)) => {
-            eprintln!("resuming on --backbone {name}: the run records none (it predates that), and its config fits it");
-            Ok(name.to_string())
+    match lmoe_model::ModelSize::of_block(&config.backbone) {
+        Some(size) => {
+            eprintln!("resuming on --backbone {size}: the run records none (it predates that), and its config fits it");
+            Ok(models::BackboneArg::Synthetic(size))
         }
         None => bail!(
             "--resume: the run records no backbone (it predates that) and its config fits no built-in one: pass the --backbone it trained on"
@@ -309,14 +306,15 @@ pub fn train(a: Train, stop: Arc<AtomicBool>) -> Result<()> {
         },
         None => None,
     };
-    let backbone = match (a.backbone.as_deref(), recorded.as_ref().and_then(|r| r.backbone.as_deref())) {
+    let run = recorded.as_ref().and_then(|r| r.backbone.as_deref()).map(models::BackboneArg::from);
+    let backbone = match (a.backbone.clone(), run) {
         (Some(given), Some(run)) if given != run => {
             bail!("--backbone {given}: the resumed run trains on --backbone {run} and keeps it")
         }
-        (Some(b), _) | (None, Some(b)) => b.to_string(),
+        (Some(b), _) | (None, Some(b)) => b,
         (None, None) => match &a.resume {
             Some(dir) => backbone_of_old_run(&dir.join("state.safetensors"))?,
-            None => "tiny".to_string(),
+            None => models::BackboneArg::Synthetic(lmoe_model::ModelSize::Tiny),
         },
     };
     let instruction = match (&recorded, &a.instruction) {
@@ -380,7 +378,7 @@ pub fn train(a: Train, stop: Arc<AtomicBool>) -> Result<()> {
         val_fraction,
         episodes: n_ep,
         spread,
-        backbone: Some(backbone.clone()),
+        backbone: Some(backbone.to_string()),
         instruction: instruction.clone(),
     };
     write_atomically(&split_path, |tmp| {
@@ -561,7 +559,7 @@ pub struct TrainCheck {
     /// Backbone the golden's features came from (directory, `tiny` or `default`): its
     /// block must match the checkpoint's, and its text context sizes the RoPE table.
     #[arg(long, default_value = "tiny")]
-    backbone: String,
+    backbone: models::BackboneArg,
     /// The checkpoint the golden step started from.
     #[arg(long)]
     checkpoint: PathBuf,

@@ -11,6 +11,7 @@ use candle_core::{Device, Tensor};
 use crate::clip::{ClipConfig, ClipModel, ClipText, ClipVision};
 use crate::error::{CandleContext, ModelError, Result};
 use crate::nn::{Mode, Target};
+use crate::size::ModelSize;
 use crate::weights::synthetic::{self, Scheme};
 use crate::weights::{write_safetensors, WeightFile, Weights};
 
@@ -28,7 +29,7 @@ pub enum BackboneSource {
     /// A directory in the Hugging Face layout.
     Dir(PathBuf),
     /// Random weights from a seed: not a trained model.
-    Synthetic { size: String, seed: u64 },
+    Synthetic { size: ModelSize, seed: u64 },
 }
 
 impl std::fmt::Display for BackboneSource {
@@ -36,7 +37,8 @@ impl std::fmt::Display for BackboneSource {
         match self {
             Self::Dir(p) => write!(f, "{}", p.display()),
             Self::Synthetic { size, seed } => {
-                write!(f, "SYNTHETIC {size} backbone (seeded random CLIP weights, seed {seed}; not a trained model)")
+                let shapes = size.shapes();
+                write!(f, "SYNTHETIC {size} backbone ({shapes}, seeded random CLIP weights, seed {seed}; not a trained model)")
             }
         }
     }
@@ -225,14 +227,14 @@ impl Backbone {
         Self::build(config, model, &tok, BackboneSource::Dir(dir), target, hash)
     }
 
-    /// The seeded synthetic backbone ("vit-b16", "tiny" or "sim"), generated in memory.
-    pub fn synthetic(size: &str, seed: u64, target: impl Into<Target>) -> Result<Self> {
+    /// The seeded synthetic backbone of a built-in size, generated in memory.
+    pub fn synthetic(size: ModelSize, seed: u64, target: impl Into<Target>) -> Result<Self> {
         let target = target.into();
-        let config = synthetic_config(size)?;
+        let config = size.clip();
         let vb = Weights::from_host(synthetic_tensors(size, &config, seed)?, &target);
         let model = ClipModel::new(&vb, &config)?;
         let hash = vb.finish(|_| false)?.content_hash;
-        let source = BackboneSource::Synthetic { size: size.into(), seed };
+        let source = BackboneSource::Synthetic { size, seed };
         Self::build(config, model, CLIP_TOKENIZER_JSON, source, target, hash)
     }
 
@@ -306,16 +308,6 @@ impl Backbone {
     }
 }
 
-/// The configuration of a synthetic backbone size: `vit-b16` or `tiny`.
-pub fn synthetic_config(size: &str) -> Result<ClipConfig> {
-    match size {
-        "vit-b16" => Ok(ClipConfig::vit_b16()),
-        "tiny" => Ok(ClipConfig::tiny()),
-        "sim" => Ok(ClipConfig::sim()),
-        other => Err(ModelError::config("backbone size", format!("'{other}': expected vit-b16, tiny or sim"))),
-    }
-}
-
 /// Standard deviation of the `sim` backbone's vision position embeddings (CLIP's synthetic
 /// 0.02 elsewhere). A random ViT's tokens are then told apart by where they are, as a
 /// trained CLIP's are: at 0.02 the position is about 3% of a token's norm and attention
@@ -324,9 +316,9 @@ pub const SIM_POSITION_STD: f32 = 0.5;
 
 /// The seeded tensors of a synthetic backbone: CLIP's synthetic scheme, and for `sim` its
 /// vision position embeddings scaled to [`SIM_POSITION_STD`].
-fn synthetic_tensors(size: &str, config: &ClipConfig, seed: u64) -> Result<crate::weights::HostTensors> {
+fn synthetic_tensors(size: ModelSize, config: &ClipConfig, seed: u64) -> Result<crate::weights::HostTensors> {
     let mut t = synthetic::generate(&ClipModel::spec(config)?, seed, Scheme::Backbone);
-    if size == "sim" {
+    if size == ModelSize::Sim {
         let name = "vision_model.embeddings.position_embedding.weight";
         let (_, data) = t.tensors.get_mut(name).ok_or_else(|| ModelError::config("backbone", format!("no {name}")))?;
         data.iter_mut().for_each(|v| *v *= SIM_POSITION_STD / 0.02);
@@ -337,8 +329,8 @@ fn synthetic_tensors(size: &str, config: &ClipConfig, seed: u64) -> Result<crate
 /// Write a synthetic backbone directory in the Hugging Face layout: `model.safetensors`
 /// (with the two int64 `position_ids`), `config.json` and the real CLIP `tokenizer.json`.
 /// Returns the number of f32 parameters.
-pub fn write_synthetic_dir(size: &str, seed: u64, out: &Path) -> Result<usize> {
-    let config = synthetic_config(size)?;
+pub fn write_synthetic_dir(size: ModelSize, seed: u64, out: &Path) -> Result<usize> {
+    let config = size.clip();
     std::fs::create_dir_all(out).map_err(|e| ModelError::file(out, e))?;
     let spec = ClipModel::spec(&config)?;
     let tensors = synthetic_tensors(size, &config, seed)?.ordered(spec.iter().map(|(s, _)| s));

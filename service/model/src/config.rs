@@ -161,16 +161,6 @@ impl PolicyConfig {
         Self::from_json_str(SIM_JSON).expect("the built-in sim config is valid")
     }
 
-    /// A built-in configuration by name: `default`, `tiny` or `sim`.
-    pub fn named(name: &str) -> Option<Self> {
-        match name {
-            "default" => Some(Self::default_config()),
-            "tiny" => Some(Self::tiny()),
-            "sim" => Some(Self::sim()),
-            _ => None,
-        }
-    }
-
     /// Parse and validate; the error names the first offending field.
     pub fn from_json_str(text: &str) -> Result<Self> {
         let v: Value =

@@ -15,12 +15,12 @@
 //!
 //! ```no_run
 //! use std::sync::Arc;
-//! use lmoe_model::{Backbone, Engine, FrameRef, ImageInput, Noise, Policy, PolicyConfig, StepRequest};
+//! use lmoe_model::{Backbone, Engine, FrameRef, ImageInput, ModelSize, Noise, Policy, StepRequest};
 //!
 //! # fn main() -> lmoe_model::Result<()> {
 //! let dev = candle_core::Device::Cpu;
-//! let backbone = Arc::new(Backbone::synthetic("tiny", 0, &dev)?);
-//! let policy = Policy::synthetic(PolicyConfig::tiny(), "tiny", 1, backbone.tokenizer.max_tokens(), &dev)?;
+//! let backbone = Arc::new(Backbone::synthetic(ModelSize::Tiny, 0, &dev)?);
+//! let policy = Policy::synthetic(ModelSize::Tiny.policy(), "tiny", 1, backbone.tokenizer.max_tokens(), &dev)?;
 //! let engine = Engine::new(backbone, 64);
 //! let pixels = vec![128u8; 480 * 640 * 3];
 //! let out = engine.step(&policy, &StepRequest {
@@ -47,6 +47,7 @@ pub mod nn;
 pub mod policy;
 pub mod preprocess;
 pub mod rng;
+pub mod size;
 pub mod train;
 pub mod weights;
 
@@ -59,3 +60,4 @@ pub use engine::{
 pub use error::{ModelError, Result};
 pub use nn::{Mode, Target};
 pub use preprocess::{FrameRef, PixelFormat, Preprocessor};
+pub use size::ModelSize;

@@ -5,9 +5,9 @@
 //! writer ([`metaworld`]). No model and no transport.
 
 pub mod child;
+pub mod flags;
 pub mod heap;
 pub mod metaworld;
 pub mod pct;
 pub mod robot;
-pub mod size;
 pub mod svg;

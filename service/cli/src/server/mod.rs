@@ -268,7 +268,7 @@ pub fn run(a: Serve, stop: Arc<AtomicBool>) -> Result<()> {
         Some(dir) => {
             let base = record::Sidecar::new(
                 &a.ns.namespace,
-                &a.model.backbone,
+                &a.model.backbone.to_string(),
                 a.model.backbone_precision.name(),
                 &a.model.device,
             );
@@ -363,7 +363,11 @@ pub fn run(a: Serve, stop: Arc<AtomicBool>) -> Result<()> {
     };
     if let Some(r) = recorder {
         let live = s.models.live();
-        r.checkpoint(live.version, live.hash, crate::models::checkpoint_arg(&live.policy, &a.model.checkpoint));
+        r.checkpoint(
+            live.version,
+            live.hash,
+            crate::models::checkpoint_arg(&live.policy, &a.model.checkpoint.to_string()),
+        );
         s.recorder = Some(r);
     }
 
