@@ -139,9 +139,8 @@ pub fn model(a: ModelArgs) -> Result<ModelResult, String> {
         let k0 = policy.ddim.timesteps()[0];
         let (m, n) = time(a.runs, || -> candle_core::Result<Vec<f32>> {
             let (_, xf) = policy.heads.denoiser.forward(&sample, k0, &cond)?;
-            let g = policy.heads.moe.gate_probs(&xf)?.to_vec1::<f32>()?;
-            let i = lmoe_model::engine::argmax(&g);
-            policy.heads.moe.expert(i, &xf)?.flatten_all()?.to_vec1::<f32>()
+            let routed = policy.heads.moe.route(&xf).map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+            routed.out.flatten_all()?.to_vec1::<f32>()
         });
         rows.push(Row {
             name: "one denoiser step (denoiser + gate + 1 expert)",

@@ -15,7 +15,8 @@ use crate::backbone::Backbone;
 use crate::checkpoint::Policy;
 use crate::config::N_VIEWS;
 use crate::error::{CandleContext, ModelError, Result};
-use crate::preprocess::{FrameRef, Preprocessor, Views};
+use crate::policy::{most_likely_components, StepInfo};
+use crate::preprocess::{FrameRef, Preprocessor};
 use crate::rng::SeededRng;
 use crate::weights::to_vec_f32;
 
@@ -117,14 +118,6 @@ impl Prefix {
     }
 }
 
-/// One DDIM step's routing decision.
-#[derive(Debug, Clone, PartialEq)]
-pub struct StepInfo {
-    pub timestep: usize,
-    pub expert: usize,
-    pub gate: Vec<f32>,
-}
-
 /// Intermediates of one DDIM step, kept when tracing.
 #[derive(Debug, Clone, Default)]
 pub struct StepTrace {
@@ -168,14 +161,6 @@ pub struct StepOutput {
 /// Everything a golden test compares, stage by stage.
 #[derive(Debug, Clone, Default)]
 pub struct Trace {
-    pub views: Option<Views>,
-    pub pixel_values: Vec<f32>,
-    pub input_ids: Vec<u32>,
-    pub vision_hidden: Vec<f32>,
-    pub text_hidden: Vec<f32>,
-    pub f_vision: Vec<f32>,
-    pub tokens_out: Vec<f32>,
-    pub z_lcvr: Vec<f32>,
     pub cond_s: Vec<f32>,
     pub noise: Vec<f32>,
     pub steps: Vec<StepTrace>,
@@ -202,7 +187,6 @@ pub struct WarmupFeatures {
 /// Text features of one instruction.
 #[derive(Debug, Clone)]
 struct TextEntry {
-    ids: Vec<u32>,
     hidden: Tensor,
 }
 
@@ -231,7 +215,7 @@ impl Engine {
 
     /// Run a step.
     pub fn step(&self, policy: &Policy, req: &StepRequest<'_>) -> Result<StepOutput> {
-        self.run(policy, None, req, None)
+        self.run(policy, None, req)
     }
 
     /// Run a step whose prefix may use [`RtcForm::Guidance`]: `guide` is the same
@@ -243,14 +227,7 @@ impl Engine {
                 guide.content_hash, policy.content_hash
             )));
         }
-        self.run(policy, Some(guide), req, None)
-    }
-
-    /// Run a step and record every intermediate.
-    pub fn step_traced(&self, policy: &Policy, req: &StepRequest<'_>) -> Result<(StepOutput, Trace)> {
-        let mut trace = Trace::default();
-        let out = self.run(policy, None, req, Some(&mut trace))?;
-        Ok((out, trace))
+        self.run(policy, Some(guide), req)
     }
 
     /// Preprocess a frame into `pixel_values` (10, 3, S, S), reading its pixels in place: a
@@ -299,18 +276,12 @@ impl Engine {
         }
         let ids = self.backbone.tokenizer.encode(instruction)?;
         let hidden = self.backbone.text_hidden(&ids)?;
-        let e = TextEntry { ids, hidden };
+        let e = TextEntry { hidden };
         self.text_cache.lock().unwrap_or_else(|p| p.into_inner()).put(instruction.to_string(), e.clone());
         Ok((e, false))
     }
 
-    fn run(
-        &self,
-        policy: &Policy,
-        guide: Option<&Policy>,
-        req: &StepRequest<'_>,
-        mut trace: Option<&mut Trace>,
-    ) -> Result<StepOutput> {
+    fn run(&self, policy: &Policy, guide: Option<&Policy>, req: &StepRequest<'_>) -> Result<StepOutput> {
         let t0 = Instant::now();
         let c = &policy.config;
         self.check_inputs(policy, req.proprio, &req.noise)?;
@@ -334,14 +305,7 @@ impl Engine {
         let t_text = t0.elapsed();
         let t1 = Instant::now();
         let pixel_values: Vec<f32> = match req.image {
-            ImageInput::Frame(f) => {
-                let v = self.pre.lock().unwrap_or_else(|p| p.into_inner()).run(&f)?;
-                let px = v.pixel_values.clone();
-                if let Some(t) = trace.as_deref_mut() {
-                    t.views = Some(v);
-                }
-                px
-            }
+            ImageInput::Frame(f) => self.pre.lock().unwrap_or_else(|p| p.into_inner()).run(&f)?.pixel_values,
             ImageInput::Pixels(p) => {
                 if p.len() != N_VIEWS * 3 * s * s {
                     return Err(ModelError::Frame(format!(
@@ -367,21 +331,12 @@ impl Engine {
             }
             let t_vis = t2.elapsed();
             let t3 = Instant::now();
-            let (z, lt) = policy.heads.lcvr.forward(&vh, &text.hidden).ctx("LCVR forward")?;
+            let (z, _) = policy.heads.lcvr.forward(&vh, &text.hidden).ctx("LCVR forward")?;
             let z_host = to_vec_f32(&z)?;
             if z_host.iter().any(|v| !v.is_finite()) {
                 return Err(ModelError::NonFinite("LCVR"));
             }
             let t_lcvr = t3.elapsed();
-            if let Some(t) = trace.as_deref_mut() {
-                t.pixel_values = to_vec_f32(&px)?;
-                t.input_ids = text.ids.clone();
-                t.vision_hidden = to_vec_f32(&vh)?;
-                t.text_hidden = to_vec_f32(&text.hidden)?;
-                t.f_vision = to_vec_f32(&lt.f_vision)?;
-                t.tokens_out = to_vec_f32(&lt.tokens_out)?;
-                t.z_lcvr = z_host.clone();
-            }
             let t4 = Instant::now();
             let noise = match &req.noise {
                 Noise::Given(n) => n.clone(),
@@ -400,7 +355,7 @@ impl Engine {
                 (Some((g, beta)), Some((y, w))) => {
                     crate::guidance::sample(g, &dev, &z_host, req.proprio, noise, y, w, beta)?
                 }
-                _ => self.sample_inpainted(policy, &z_host, req.proprio, noise, known, trace)?,
+                _ => self.sample_inpainted(policy, &z_host, req.proprio, noise, known, None)?,
             };
             let t_den = t4.elapsed();
             Ok((actions_norm, steps, t_vis, t_lcvr, t_den))
@@ -495,18 +450,11 @@ impl Engine {
         for &k in policy.ddim.timesteps() {
             let sample = Tensor::from_slice(&x, (l, da), dev).ctx("sample")?;
             let (memory, x_feat) = h.denoiser.forward(&sample, k, &cond_obs).ctx("denoiser forward")?;
-            let gate = to_vec_f32(&h.moe.gate_probs(&x_feat).ctx("gate")?)?;
-            if gate.iter().any(|v| !v.is_finite()) {
-                return Err(ModelError::NonFinite("gate"));
-            }
-            let expert = argmax(&gate);
-            let out = to_vec_f32(&h.moe.expert(expert, &x_feat).ctx("expert")?)?;
+            let routed = h.moe.route(&x_feat)?;
+            let out = to_vec_f32(&routed.out)?;
+            let comps = most_likely_components(&out, m, e_w);
             let mut eps = Vec::with_capacity(l * da);
-            let mut comps = Vec::with_capacity(l);
-            for t in 0..l {
-                let row = &out[t * e_w..(t + 1) * e_w];
-                let comp = argmax(&row[..m]);
-                comps.push(comp);
+            for (row, &comp) in out.chunks_exact(e_w).zip(&comps) {
                 eps.extend_from_slice(&row[m + comp * da..m + (comp + 1) * da]);
             }
             if eps.iter().any(|v| !v.is_finite()) {
@@ -525,30 +473,8 @@ impl Engine {
                     sample: x.clone(),
                 });
             }
-            steps.push(StepInfo { timestep: k, expert, gate });
+            steps.push(routed.info(k));
         }
         Ok((x, steps))
-    }
-}
-
-/// Index of the largest value; ties go to the lowest index.
-pub fn argmax(v: &[f32]) -> usize {
-    let mut best = 0;
-    for (i, &x) in v.iter().enumerate() {
-        if x > v[best] {
-            best = i;
-        }
-    }
-    best
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn argmax_ties_go_to_the_lowest_index() {
-        assert_eq!(argmax(&[0.2, 0.5, 0.5, 0.1]), 1);
-        assert_eq!(argmax(&[1.0]), 0);
     }
 }

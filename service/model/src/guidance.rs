@@ -22,8 +22,8 @@
 use candle_core::{Device, Tensor, Var};
 
 use crate::checkpoint::Policy;
-use crate::engine::{argmax, StepInfo};
 use crate::error::{CandleContext, ModelError, Result};
+use crate::policy::{most_likely_components, StepInfo};
 use crate::weights::to_vec_f32;
 
 /// The guidance factor at a step of `alpha_bar` `ab`, and `s` (see the module docs).
@@ -70,22 +70,12 @@ pub fn sample(
     for &k in guide.ddim.timesteps() {
         let xv = Var::from_slice(&x, (l, da), dev).ctx("sample")?;
         let (_, x_feat) = h.denoiser.forward(xv.as_tensor(), k, &cond_obs).ctx("denoiser forward")?;
-        let gate = to_vec_f32(&h.moe.gate_probs(&x_feat).ctx("gate")?)?;
-        if gate.iter().any(|v| !v.is_finite()) {
-            return Err(ModelError::NonFinite("gate"));
-        }
-        let expert = argmax(&gate);
-        let out = h.moe.expert(expert, &x_feat).ctx("expert")?;
-        let host = to_vec_f32(&out)?;
-        let e_w = c.expert_out();
+        let routed = h.moe.route(&x_feat)?;
         // Each row's most likely component's mean, gathered so the backward reaches it.
-        let mut idx = Vec::with_capacity(l * da);
-        for t in 0..l {
-            let comp = argmax(&host[t * e_w..t * e_w + m]);
-            idx.extend((0..da).map(|j| (m + comp * da + j) as u32));
-        }
+        let comps = most_likely_components(&to_vec_f32(&routed.out)?, m, c.expert_out());
+        let idx: Vec<u32> = comps.iter().flat_map(|&comp| (0..da).map(move |j| (m + comp * da + j) as u32)).collect();
         let idx = Tensor::from_vec(idx, (l, da), dev).ctx("component index")?;
-        let eps = out.gather(&idx, 1).ctx("component means")?;
+        let eps = routed.out.gather(&idx, 1).ctx("component means")?;
         let ab = alphas[k];
         let terms = || -> candle_core::Result<(Tensor, Tensor)> {
             let x0 = ((xv.as_tensor() - (&eps * (1.0 - ab as f64).sqrt())?)? / (ab as f64).sqrt())?;
@@ -113,7 +103,7 @@ pub fn sample(
             })
             .collect();
         guide.ddim.step(&guided, k, &mut x);
-        steps.push(StepInfo { timestep: k, expert, gate });
+        steps.push(routed.info(k));
     }
     Ok((x, steps))
 }

@@ -48,6 +48,7 @@ pub mod policy;
 pub mod preprocess;
 pub mod rng;
 pub mod size;
+pub mod target;
 pub mod train;
 pub mod weights;
 
@@ -55,9 +56,10 @@ pub use backbone::{Backbone, BackboneSource, ClipTokenizer, Precision};
 pub use checkpoint::{CheckpointSource, Policy};
 pub use config::{PolicyConfig, N_VIEWS};
 pub use engine::{
-    Engine, ImageInput, Noise, Prefix, RtcForm, StageTimings, StepInfo, StepOutput, StepRequest, Trace, PROPRIO_ABS_MAX,
+    Engine, ImageInput, Noise, Prefix, RtcForm, StageTimings, StepOutput, StepRequest, Trace, PROPRIO_ABS_MAX,
 };
 pub use error::{ModelError, Result};
-pub use nn::{Mode, Target};
+pub use policy::StepInfo;
 pub use preprocess::{FrameRef, PixelFormat, Preprocessor};
 pub use size::ModelSize;
+pub use target::{Mode, Target};

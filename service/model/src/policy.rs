@@ -10,7 +10,7 @@ use crate::config::{PolicyConfig, N_VIEWS};
 use crate::error::{CandleContext, ModelError, Result};
 use crate::nn::{softmax_last_dim, swiglu, Act, Attention, Cols, LayerNorm, Linear, Mode, RmsNorm, Rope};
 use crate::rng::SeededRng;
-use crate::weights::{Role, TensorSpec, Weights};
+use crate::weights::{to_vec_f32, Role, TensorSpec, Weights};
 
 const LN_EPS: f64 = 1e-5;
 
@@ -419,6 +419,58 @@ impl Moe {
         let sp = (h.relu()? + ((h.abs()?.neg()?.exp()? + 1.0)?.log()?))?;
         e.fc2.forward(&(&h * sp.tanh()?)?)
     }
+
+    /// Inference routing of one DDIM step's `X_feat` (L, D): the gate, its top-1 expert
+    /// (ties to the lowest index) and that expert's output (L, M(1+2Da)); no other expert runs.
+    pub fn route(&self, x_feat: &Tensor) -> Result<Routed> {
+        let gate = to_vec_f32(&self.gate_probs(x_feat).ctx("gate")?)?;
+        if gate.iter().any(|v| !v.is_finite()) {
+            return Err(ModelError::NonFinite("gate"));
+        }
+        let expert = argmax(&gate);
+        let out = self.expert(expert, x_feat).ctx("expert")?;
+        Ok(Routed { expert, gate, out })
+    }
+}
+
+/// One DDIM step's routing: the gate's probabilities, the expert it chose, and (in
+/// [`Routed`]) that expert's output.
+pub struct Routed {
+    pub expert: usize,
+    pub gate: Vec<f32>,
+    pub out: Tensor,
+}
+
+impl Routed {
+    /// The step's routing decision at timestep `k`.
+    pub fn info(&self, timestep: usize) -> StepInfo {
+        StepInfo { timestep, expert: self.expert, gate: self.gate.clone() }
+    }
+}
+
+/// One DDIM step's routing decision.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepInfo {
+    pub timestep: usize,
+    pub expert: usize,
+    pub gate: Vec<f32>,
+}
+
+/// Each row's most likely component of an expert output: `out` is (L, M(1+2Da)) row-major,
+/// each row's first `m` values the mixture logits.
+pub fn most_likely_components(out: &[f32], m: usize, width: usize) -> Vec<usize> {
+    out.chunks_exact(width).map(|row| argmax(&row[..m])).collect()
+}
+
+/// Index of the largest value; ties go to the lowest index.
+pub fn argmax(v: &[f32]) -> usize {
+    let mut best = 0;
+    for (i, &x) in v.iter().enumerate() {
+        if x > v[best] {
+            best = i;
+        }
+    }
+    best
 }
 
 /// Per-dimension min-max normaliser (docs/model.md section 8).
@@ -549,5 +601,18 @@ mod tests {
         let trainable = trainable_params(&PolicyConfig::default_config()).unwrap();
         assert_eq!(trainable, 58_471_980);
         assert_eq!(trainable + 149_620_737, 208_092_717);
+    }
+
+    #[test]
+    fn argmax_ties_go_to_the_lowest_index() {
+        assert_eq!(argmax(&[0.2, 0.5, 0.5, 0.1]), 1);
+        assert_eq!(argmax(&[1.0]), 0);
+    }
+
+    #[test]
+    fn each_row_takes_its_largest_mixture_logit() {
+        // Two rows of width 5, the m = 2 mixture logits first.
+        let out = [0.1, 0.9, 7.0, 7.0, 7.0, 0.8, 0.2, -7.0, -7.0, -7.0];
+        assert_eq!(most_likely_components(&out, 2, 5), vec![1, 0]);
     }
 }

@@ -17,7 +17,7 @@ use candle_core::{DType, Device, Tensor, Var};
 
 use super::{HostTensors, TensorSpec, WeightFile};
 use crate::error::{CandleContext, ModelError, Result};
-use crate::nn::{Mode, Target};
+use crate::target::{Mode, Target};
 
 /// What a tensor is to an initialiser (the synthetic weights, a trainer starting from
 /// scratch). Loading from a file ignores it.
