@@ -4,6 +4,8 @@
 
 use lmoe_schema::{CheckedAct, FrameHeader, FrameInfo, FrameSelector, Status};
 
+use super::Refusal;
+
 /// The newest frame as admission sees it: its header and how many payload bytes came.
 #[derive(Debug, Clone, Copy)]
 pub struct FrameView {
@@ -18,19 +20,6 @@ pub struct Admitted<'a> {
     pub frame: FrameInfo,
     /// The noise seed: the request's, or `drawn` when it asked the server to draw.
     pub noise_seed: u64,
-}
-
-/// Why a request is answered without computing.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct Refusal {
-    pub status: Status,
-    pub message: String,
-}
-
-impl Refusal {
-    fn new(status: Status, message: String) -> Self {
-        Self { status, message }
-    }
 }
 
 /// Decide one request whose wire checks have passed (the server validates once, to learn
@@ -93,7 +82,7 @@ mod tests {
         bound: u64,
         drawn: u64,
     ) -> Result<Admitted<'a>, Refusal> {
-        let act = req.validate().map_err(|e| Refusal::new(e.status(), e.to_string()))?;
+        let act = req.validate()?;
         admit_checked(act, frame, now, bound, drawn)
     }
 

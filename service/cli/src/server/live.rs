@@ -13,6 +13,8 @@ use lmoe_model::engine::WarmupFeatures;
 use lmoe_model::{Engine, Policy};
 use lmoe_schema::{LoadRecord, Pod, Status, MAX_HISTORY};
 
+use super::Refusal;
+
 /// A checkpoint that serves: its heads, version and where it came from.
 pub struct Live {
     pub policy: Policy,
@@ -30,12 +32,12 @@ impl Live {
         &self,
         engine: &Engine,
         step: &lmoe_model::engine::StepRequest<'_>,
-    ) -> Result<lmoe_model::StepOutput, (Status, String)> {
+    ) -> Result<lmoe_model::StepOutput, Refusal> {
         match &self.guide {
             Some(g) => engine.step_guided(&self.policy, g, step),
             None => engine.step(&self.policy, step),
         }
-        .map_err(super::refusal)
+        .map_err(Refusal::from)
     }
 }
 
@@ -44,7 +46,7 @@ impl Live {
 pub struct LoadDone {
     pub ticket: u64,
     /// The version it went live as, or why it did not.
-    pub outcome: Result<u64, (Status, String)>,
+    pub outcome: Result<u64, Refusal>,
 }
 
 /// The live checkpoint, the load history and the loader.
@@ -105,7 +107,7 @@ impl Models {
         rec.finished_ns = monotonic_ns();
         rec.set_reason("start-up checkpoint");
         if let Some((g, _)) = &guide {
-            check_guide(&policy, g).map_err(|(_, e)| anyhow::anyhow!(e))?;
+            check_guide(&policy, g).map_err(|r| anyhow::anyhow!(r.message))?;
         }
         let guidance = guide.as_ref().map(|(_, b)| *b);
         let live = Live { hash: policy.content_hash, policy, guide: guide.map(|(g, _)| g), version: 1, source };
@@ -160,14 +162,15 @@ impl Models {
     }
 
     /// Resolve a requested path against the allow-directory, if one is set.
-    fn resolve(&self, path: &str) -> Result<PathBuf, (Status, String)> {
+    fn resolve(&self, path: &str) -> Result<PathBuf, Refusal> {
         let p = Path::new(path);
         let Some(dir) = &self.allow_dir else {
             return Ok(p.to_path_buf());
         };
         let p = if p.is_relative() { dir.join(p) } else { p.to_path_buf() };
-        let outside =
-            || (Status::PathNotAllowed, format!("{path}: outside the checkpoint directory {}", dir.display()));
+        let outside = || {
+            Refusal::new(Status::PathNotAllowed, format!("{path}: outside the checkpoint directory {}", dir.display()))
+        };
         // Resolve symlinks and `..`: of the file when it exists, else of its parent.
         let resolved = match p.canonicalize() {
             Ok(c) => c,
@@ -184,9 +187,9 @@ impl Models {
     }
 
     /// Start loading `path` on a background thread. Returns the ticket, or why not.
-    pub fn start_swap(&mut self, path: &str) -> Result<u64, (Status, String)> {
+    pub fn start_swap(&mut self, path: &str) -> Result<u64, Refusal> {
         if let Some(t) = self.loading {
-            return Err((Status::SwapBusy, format!("load {t} is still running")));
+            return Err(Refusal::new(Status::SwapBusy, format!("load {t} is still running")));
         }
         let ticket = self.next_ticket;
         self.next_ticket += 1;
@@ -200,13 +203,13 @@ impl Models {
         }
         let resolved = match resolved {
             Ok(p) => p,
-            Err((status, reason)) => {
+            Err(refused) => {
                 update(&self.history, ticket, |r| {
-                    r.status = status.code();
+                    r.status = refused.status.code();
                     r.finished_ns = monotonic_ns();
-                    r.set_reason(&reason);
+                    r.set_reason(&refused.message);
                 });
-                return Err((status, reason));
+                return Err(refused);
             }
         };
         self.loading = Some(ticket);
@@ -226,9 +229,9 @@ impl Models {
                         r.hash = *hash;
                         r.set_reason("live");
                     }
-                    Err((s, why)) => {
-                        r.status = s.code();
-                        r.set_reason(why);
+                    Err(refused) => {
+                        r.status = refused.status.code();
+                        r.set_reason(&refused.message);
                     }
                 }
             });
@@ -237,7 +240,7 @@ impl Models {
         });
         if let Err(e) = spawned {
             self.loading = None;
-            return Err((Status::Internal, format!("starting the loader thread: {e}")));
+            return Err(Refusal::new(Status::Internal, format!("starting the loader thread: {e}")));
         }
         Ok(ticket)
     }
@@ -279,14 +282,14 @@ fn load_and_switch(
     path: &Path,
     pause: std::time::Duration,
     guided: bool,
-) -> Result<(u64, u64), (Status, String)> {
+) -> Result<(u64, u64), Refusal> {
     let backbone = engine.backbone();
-    let bad = |e: &dyn std::fmt::Display| (Status::BadCheckpoint, e.to_string());
+    let bad = |e: &dyn std::fmt::Display| Refusal::new(Status::BadCheckpoint, e.to_string());
     let wf = lmoe_model::weights::WeightFile::open(path).map_err(|e| bad(&e))?;
     std::thread::sleep(pause);
     let (block, tokens) = (backbone.config.block(), backbone.tokenizer.max_tokens());
     let policy = Policy::load_opened(wf, path, &block, tokens, engine.device()).map_err(|e| bad(&e))?;
-    fits_wire(&policy.config).map_err(|e| (Status::BadCheckpoint, e))?;
+    fits_wire(&policy.config).map_err(|e| Refusal::new(Status::BadCheckpoint, e))?;
     crate::models::warn_other_backbone(&policy, backbone);
     engine.warm_up(&policy, warmup).map_err(|e| bad(&format!("warm-up step: {e}")))?;
     // RTC's guidance form: the same file again, in differentiable mode.
@@ -309,11 +312,11 @@ fn load_and_switch(
 
 /// The differentiable copy must hold the same tensors (a file replaced between the two reads
 /// gives another content hash).
-fn check_guide(policy: &Policy, guide: &Policy) -> Result<(), (Status, String)> {
+fn check_guide(policy: &Policy, guide: &Policy) -> Result<(), Refusal> {
     if guide.content_hash == policy.content_hash {
         return Ok(());
     }
-    Err((
+    Err(Refusal::new(
         Status::BadCheckpoint,
         format!(
             "the differentiable copy (content {:016x}) is not the checkpoint's ({:016x}): the file changed while loading",
