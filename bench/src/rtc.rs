@@ -1,5 +1,5 @@
 //! `lmoe-bench rtc`: the simulated benchmark with an injected inference delay of D control
-//! ticks, for each way the robot can run chunks (issue 15): lmoe's old unaligned execution,
+//! ticks, for each way the robot can run chunks: unaligned execution (row 0 on arrival),
 //! aligned execution with each aggregation, and real-time chunking in its two forms
 //! (gradient-free inpainting, and guidance at two clips). Per (mode, delay):
 //! success with its Wilson interval, and the jump at chunk boundaries against the median

@@ -334,7 +334,7 @@ pub fn sim(a: &SimArgs) -> Result<(), String> {
         refs.insert(r, success_rate(&f)?);
     }
     summarise(a, &keep, &all, &plan, &probe, &refs, t_all.elapsed().as_secs_f64())?;
-    // The progress file stood in for the summary until now.
+    // The summary is written: the progress file it replaces goes.
     if progress_file.exists() {
         std::fs::remove_file(&progress_file).map_err(|e| format!("{}: {e}", progress_file.display()))?;
     }

@@ -5,15 +5,15 @@
 //! computes, the arm keeps running the old chunk, so when the new one arrives `d` ticks
 //! have been consumed and its rows `0..d` are in the past. An aligned [`Executor`] starts the
 //! new chunk at row `d` (`d` counted from the ticks that actually ran, never estimated from
-//! latency) and drops a chunk that arrives after its last row. Unaligned, it behaves as lmoe
-//! did before: the new chunk replaces the queue from its row 0, however late it is.
+//! latency) and drops a chunk that arrives after its last row. Started on arrival, the new
+//! chunk replaces the queue from its row 0, however late it is.
 //!
 //! Pure bookkeeping on `f32` rows and tick numbers: no transport, no clock, no model, so the
 //! robot process and the simulator's in-process evaluator run the same code.
 //!
 //! ```
-//! use lmoe_client::exec::{Aggregate, Executor, Offer};
-//! let mut ex = Executor::new(true, Aggregate::Latest);
+//! use lmoe_client::exec::{Aggregate, Executor, Offer, Start};
+//! let mut ex = Executor::new(Start::Aligned, Aggregate::Latest);
 //! let chunk: Vec<Vec<f32>> = (0..8).map(|i| vec![i as f32]).collect();
 //! let rows: Vec<&[f32]> = chunk.iter().map(|r| r.as_slice()).collect();
 //! // Observed before tick 10, arrived when tick 13 is next: 3 ticks consumed.
@@ -173,10 +173,20 @@ struct Slot {
     row: usize,
 }
 
+/// Where a new chunk starts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Start {
+    /// At row `d`, `d` the ticks consumed since its observation; a chunk that arrives after
+    /// its last row is dropped.
+    Aligned,
+    /// At row 0 when it arrives, however late (kept for comparison).
+    OnArrival,
+}
+
 /// The queue of planned actions, one per future tick.
 #[derive(Debug, Clone)]
 pub struct Executor {
-    align: bool,
+    start: Start,
     aggregate: Aggregate,
     limits: Option<Limits>,
     /// `queue[i]` is for tick `base + i`.
@@ -187,9 +197,9 @@ pub struct Executor {
 }
 
 impl Executor {
-    pub fn new(align: bool, aggregate: Aggregate) -> Self {
+    pub fn new(start: Start, aggregate: Aggregate) -> Self {
         Self {
-            align,
+            start,
             aggregate,
             limits: None,
             base: 0,
@@ -205,7 +215,7 @@ impl Executor {
     }
 
     pub fn aligned(&self) -> bool {
-        self.align
+        self.start == Start::Aligned
     }
 
     pub fn stats(&self) -> &ExecStats {
@@ -213,7 +223,7 @@ impl Executor {
     }
 
     /// Offer a chunk observed before tick `obs_tick` (its row 0 is meant for that tick),
-    /// arriving when `now_tick` is the next tick to execute. Unaligned, it replaces the queue
+    /// arriving when `now_tick` is the next tick to execute. Started on arrival, it replaces the queue
     /// with its first `keep` rows from `now_tick` on; aligned, its rows from `now_tick -
     /// obs_tick` to its end join the queue by the aggregation. An `obs_tick` after `now_tick`
     /// (a chunk asked for the arm's forecast state at that tick) keeps the queue until then
@@ -226,7 +236,7 @@ impl Executor {
         }
         // Ticks before `now_tick` have run: their queued actions are gone either way.
         self.drop_before(now_tick);
-        if !self.align {
+        if self.start == Start::OnArrival {
             self.queue.clear();
             self.base = now_tick;
             for (row, r) in rows.iter().take(keep.max(1)).enumerate() {
@@ -327,7 +337,7 @@ mod tests {
 
     #[test]
     fn aligned_chunks_start_at_the_ticks_consumed_and_late_ones_are_dropped() {
-        let mut ex = Executor::new(true, Aggregate::Latest);
+        let mut ex = Executor::new(Start::Aligned, Aggregate::Latest);
         let c = chunk(8, 0.0);
         assert_eq!(ex.offer(&rows(&c), 4, 0, 0), Offer::Taken { delay: 0 });
         for t in 0..3 {
@@ -349,7 +359,7 @@ mod tests {
 
     #[test]
     fn a_chunk_meant_for_a_later_tick_waits_for_it() {
-        let mut ex = Executor::new(true, Aggregate::Latest);
+        let mut ex = Executor::new(Start::Aligned, Aggregate::Latest);
         ex.offer(&rows(&chunk(6, 0.0)), 4, 0, 0);
         ex.next(0).unwrap();
         // Arrived when tick 1 is next, meant for tick 3: rows 1 and 2 of the old chunk run
@@ -370,7 +380,7 @@ mod tests {
 
     #[test]
     fn unaligned_chunks_replay_from_row_zero_as_before() {
-        let mut ex = Executor::new(false, Aggregate::Latest);
+        let mut ex = Executor::new(Start::OnArrival, Aggregate::Latest);
         ex.offer(&rows(&chunk(8, 0.0)), 4, 0, 5);
         let d = ex.next(5).unwrap();
         assert_eq!((d.row, d.meant_tick), (0, 0));
@@ -384,7 +394,7 @@ mod tests {
 
     #[test]
     fn weighted_aggregation_blends_the_overlap_only() {
-        let mut ex = Executor::new(true, Aggregate::Weighted(0.25));
+        let mut ex = Executor::new(Start::Aligned, Aggregate::Weighted(0.25));
         ex.offer(&rows(&chunk(4, 0.0)), 4, 0, 0);
         ex.next(0);
         // Observed before tick 1, arrived at tick 1: its rows 0..3 meet the old rows 1..4.
@@ -397,7 +407,7 @@ mod tests {
     #[test]
     fn limits_clamp_bounds_and_steps_and_count_them() {
         let lim = Limits { lo: vec![-1.0, -1.0], hi: vec![1.0, 1.0], max_step: vec![0.1, f32::INFINITY] };
-        let mut ex = Executor::new(true, Aggregate::Latest).with_limits(Some(lim));
+        let mut ex = Executor::new(Start::Aligned, Aggregate::Latest).with_limits(Some(lim));
         let c = vec![vec![0.0, 0.0], vec![5.0, 0.5], vec![0.15, -3.0]];
         ex.offer(&rows(&c), 3, 0, 0);
         let a: Vec<Due> = (0..3).map(|t| ex.next(t).unwrap()).collect();
@@ -410,7 +420,7 @@ mod tests {
 
     #[test]
     fn a_chunk_with_a_non_finite_value_is_never_executed() {
-        let mut ex = Executor::new(true, Aggregate::Latest);
+        let mut ex = Executor::new(Start::Aligned, Aggregate::Latest);
         ex.offer(&rows(&chunk(4, 0.0)), 4, 0, 0);
         let bad = vec![vec![1.0], vec![f32::NAN], vec![2.0], vec![3.0]];
         assert_eq!(ex.offer(&rows(&bad), 4, 0, 1), Offer::NonFinite);
@@ -431,7 +441,7 @@ mod tests {
 
     #[test]
     fn leftover_and_next_row_follow_the_queue() {
-        let mut ex = Executor::new(true, Aggregate::Latest);
+        let mut ex = Executor::new(Start::Aligned, Aggregate::Latest);
         ex.offer(&rows(&chunk(6, 0.0)), 3, 0, 0);
         ex.next(0);
         ex.next(1);

@@ -245,7 +245,7 @@ fn a_slow_servers_chunks_start_at_row_d_and_late_ones_are_dropped() {
     assert!(rep["executed_actions"].as_u64().unwrap() >= 6, "{rep}");
 }
 
-/// Limits (issue 15): with bounds of +-0.1 the tiny policy's actions (of order 1) are
+/// Limits: with bounds of +-0.1 the tiny policy's actions (of order 1) are
 /// clamped, every clamped row is counted, and the arm, which tracks what it executes, never
 /// leaves the bounds (the proprio it sends stays inside them). Malformed limits are refused
 /// in one line.
@@ -288,7 +288,7 @@ fn limits_bound_what_the_arm_executes_and_count_the_clamped_rows() {
     }
 }
 
-/// Protocol `NS/act_rtc` (issue 15) beside `NS/act`: one server answers a plain client and a
+/// Protocol `NS/act_rtc` beside `NS/act`: one server answers a plain client and a
 /// real-time chunking client alike. The RTC chunk's first `d` rows are the prefix sent (robot
 /// units, through the checkpoint's normaliser and back), the rows after them are not; a
 /// prefix placed two ticks into the chunk moves its held rows with it; a prefix of the wrong

@@ -42,11 +42,11 @@ impl WaitArgs {
     }
 }
 
-/// `--no-align` and `--aggregate`: how a robot runs the chunks it receives (issue 15).
+/// `--no-align` and `--aggregate`: how a robot runs the chunks it receives.
 #[derive(Args, Debug, Clone)]
 pub struct ExecArgs {
     /// Start every chunk at its row 0 when it arrives, however many ticks inference took
-    /// (lmoe's behaviour before alignment, kept for comparison). By default a chunk starts at
+    /// (kept for comparison). By default a chunk starts at
     /// row d, d the ticks consumed since its observation, and one that arrives after its last
     /// row is dropped.
     #[arg(long)]
@@ -67,13 +67,14 @@ impl ExecArgs {
     }
 
     pub fn executor(&self) -> lmoe_client::exec::Executor {
-        lmoe_client::exec::Executor::new(!self.no_align, self.aggregate)
+        let start = if self.no_align { lmoe_client::exec::Start::OnArrival } else { lmoe_client::exec::Start::Aligned };
+        lmoe_client::exec::Executor::new(start, self.aggregate)
     }
 
     /// A short name for reports: `unaligned`, or `aligned, latest` and so on.
     pub fn label(&self) -> String {
         if self.no_align {
-            "unaligned (before issue 15)".into()
+            "unaligned (row 0 on arrival)".into()
         } else {
             format!("aligned, {}", self.aggregate)
         }

@@ -1,4 +1,4 @@
-//! The simulated benchmark's world (issue 14): a top-down table with a gripper, three
+//! The simulated benchmark's world: a top-down table with a gripper, three
 //! coloured blocks, six bins (brown rims, named by colour tags) and a wall with two gaps; six tasks (the red block into
 //! one of the bins) told apart only by their instruction (every task of a seed starts from the same pixels); a scripted expert whose
 //! demonstrations take either gap at random; the renderer; recording as a LeRobotDataset

@@ -37,7 +37,7 @@ pub struct RobotReport {
     pub execution: Execution,
 }
 
-/// The robot's execution of its chunks (issue 15).
+/// The robot's execution of its chunks.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Execution {
     /// `aligned, latest`, `unaligned`, ...

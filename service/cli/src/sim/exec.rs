@@ -1,6 +1,6 @@
 //! Closed-loop episodes with an inference delay counted in control ticks: the policy's
 //! chunk for an observation before tick `t` arrives for tick `t + delay`, while the arm
-//! runs what it has queued (issue 15). The robot's own [`Executor`] decides which rows run.
+//! runs what it has queued. The robot's own [`Executor`] decides which rows run.
 
 use clap::Args;
 use image::RgbImage;
@@ -123,7 +123,7 @@ pub fn episode<E: From<BadAction>>(
     let mut frame = RgbImage::new(WIDTH, HEIGHT);
     let mut ex = a.exec.executor();
     if a.rtc {
-        ex = Executor::new(true, lmoe_client::exec::Aggregate::Latest);
+        ex = Executor::new(lmoe_client::exec::Start::Aligned, lmoe_client::exec::Aggregate::Latest);
     }
     let mut rec = ExecRecord::default();
     let mut pending: Option<(u64, u64, Vec<f32>)> = None;
