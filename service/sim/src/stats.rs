@@ -78,6 +78,27 @@ pub fn seed_bootstrap(seeds: &[Vec<(bool, bool)>], resamples: usize, alpha: f64,
     (mean, lo, hi)
 }
 
+/// Pearson's correlation of two equally long series; 0 when either is constant.
+pub fn pearson(a: &[f64], b: &[f64]) -> f64 {
+    let n = a.len() as f64;
+    let (ma, mb) = (a.iter().sum::<f64>() / n, b.iter().sum::<f64>() / n);
+    let cov: f64 = a.iter().zip(b).map(|(x, y)| (x - ma) * (y - mb)).sum();
+    let va: f64 = a.iter().map(|x| (x - ma).powi(2)).sum();
+    let vb: f64 = b.iter().map(|y| (y - mb).powi(2)).sum();
+    if va == 0.0 || vb == 0.0 {
+        0.0
+    } else {
+        cov / (va * vb).sqrt()
+    }
+}
+
+/// The population standard deviation.
+pub fn std_dev(a: &[f64]) -> f64 {
+    let n = a.len() as f64;
+    let m = a.iter().sum::<f64>() / n;
+    (a.iter().map(|x| (x - m).powi(2)).sum::<f64>() / n).sqrt()
+}
+
 /// Kernel ridge regression's held-out R^2 per target. `k_ff` is the (n x n) kernel of the
 /// fitting rows, `k_tf` the (m x n) kernel of the test rows against them (both of centred
 /// features), `y_f` (n x t) and `y_t` (m x t) the targets. Solves `(K + lambda I) alpha =
@@ -152,6 +173,15 @@ fn cho_solve(l: &[Vec<f64>], b: &[f64]) -> Vec<f64> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn pearson_is_one_for_a_line_minus_one_reversed_and_zero_for_a_constant() {
+        let a = [1.0, 2.0, 3.0, 4.0];
+        assert!((pearson(&a, &[3.0, 5.0, 7.0, 9.0]) - 1.0).abs() < 1e-12);
+        assert!((pearson(&a, &[4.0, 3.0, 2.0, 1.0]) + 1.0).abs() < 1e-12);
+        assert_eq!(pearson(&a, &[2.0; 4]), 0.0);
+        assert!((std_dev(&a) - 1.25f64.sqrt()).abs() < 1e-12);
+    }
 
     #[test]
     fn wilson_matches_known_values() {
