@@ -309,7 +309,7 @@ impl Writer {
 
 /// Whether `png` is PNG bytes of `(height, width)`; else what it is.
 fn png_of_size(png: &[u8], (h, w): (usize, usize)) -> std::result::Result<(), String> {
-    match crate::png_size(png) {
+    match crate::read::png_size(png) {
         Some(wh) if wh == (w, h) => Ok(()),
         Some((fw, fh)) => Err(format!("is {fh} x {fw}, the dataset's {h} x {w}")),
         None => Err("is not PNG bytes".into()),
