@@ -6,22 +6,29 @@
 //! behind each executed action, `d`, the action timing error, dropped chunks, clamped
 //! rows, errors and timeouts.
 
-use std::collections::{BTreeMap, HashMap, HashSet, VecDeque};
+use std::collections::HashSet;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use lmoe_client::exec::{Executor, Limits, Offer};
-use lmoe_client::{monotonic_ns, ActQuery, ClientError, Peer, PolicyClient, Reply, RtcQuery};
-use lmoe_schema::Status;
+use lmoe_client::exec::Limits;
+use lmoe_client::{monotonic_ns, ActQuery, ClientError, Peer, PolicyClient, RtcQuery};
 
 use lmoe_tools::pct::{Samples, TickPcts};
 use lmoe_tools::robot::{Execution, RobotReport};
 
 use crate::args::Rate;
-use crate::report::{self, LedgerRow};
+use crate::report::{self};
+
+mod book;
+mod rate;
+mod schedule;
+
+use book::{Arm, Book, Tally};
+use rate::{auto_rate, median};
+use schedule::wants_chunk;
 
 /// `--rate-hz auto`: the fastest rate it picks, the headroom a chunk's executed rows keep over
 /// the warm-up step, and how many warm-up steps it times (the first pays one-off costs).
@@ -154,205 +161,6 @@ fn limits(a: &Robot) -> Result<Option<Limits>> {
         l.max_step = vec![m; a.dof.max(l.lo.len())];
     }
     Ok(lim)
-}
-
-/// The simulated arm: each joint tracks its commanded position with a first-order lag.
-struct Arm {
-    q: Vec<f32>,
-}
-
-impl Arm {
-    /// Where `rows` take the arm from here.
-    fn after(&self, rows: &[&[f32]]) -> Vec<f32> {
-        let mut a = Arm { q: self.q.clone() };
-        rows.iter().for_each(|r| a.apply(r));
-        a.q
-    }
-
-    fn apply(&mut self, action: &[f32]) {
-        for (q, a) in self.q.iter_mut().zip(action) {
-            if a.is_finite() {
-                *q += 0.2 * (a.clamp(-10.0, 10.0) - *q);
-            }
-        }
-    }
-}
-
-#[derive(Default)]
-struct Tally {
-    ok: u64,
-    errors: BTreeMap<String, u64>,
-    timeouts: u64,
-    /// Requests whose server went away (killed, stopped) before answering.
-    server_gone: u64,
-    no_server: u64,
-    starved_ticks: u64,
-    executed: u64,
-    ticks: u64,
-    /// OK chunks inpainted with a prefix (`--rtc`), and their held rows.
-    inpainted: u64,
-    held_rows: u64,
-    /// Steps between consecutive executed actions: at a switch of chunk, and within one.
-    boundary_jumps: Vec<f32>,
-    within_steps: Vec<f32>,
-}
-
-/// Everything the robot learns from answers: the ledger, the tally, the actions to execute
-/// and the recent latencies that decide when to ask again.
-struct Book {
-    tally: Tally,
-    rows: Vec<LedgerRow>,
-    /// The proprioception sent with each outstanding request, for the ledger.
-    sent_proprio: HashMap<u64, Vec<f32>>,
-    recent: VecDeque<Duration>,
-    /// `d` of the recent chunks taken, the delay the next request should expect.
-    recent_delays: VecDeque<u64>,
-    /// `d` of every OK chunk, taken or late.
-    delays: Vec<i64>,
-    timing_errors: Vec<i64>,
-    /// The queue of planned actions.
-    exec: Executor,
-    /// The capture time of each queued chunk, by its observation tick.
-    captures: HashMap<u64, u64>,
-    /// `--forecast`: the tick each outstanding request's forecast is for, by request id.
-    forecast_for: HashMap<u64, u64>,
-    /// The observation ticks of queued chunks asked from a forecast.
-    forecast_chunks: HashSet<u64>,
-    /// The recent ticks and when each ran (CLOCK_MONOTONIC ns), oldest first.
-    tick_log: VecDeque<(u64, u64)>,
-    /// Rows of the last chunk (its horizon), for --request-threshold.
-    horizon: usize,
-    /// Rows of a chunk the robot means to execute (the chunk's n_action_steps).
-    steps: usize,
-    last_version: u64,
-    versions_backwards: u64,
-    warned: Once,
-}
-
-impl Book {
-    fn new(exec: Executor) -> Self {
-        Self {
-            tally: Tally::default(),
-            rows: Vec::new(),
-            sent_proprio: HashMap::new(),
-            recent: VecDeque::new(),
-            recent_delays: VecDeque::new(),
-            delays: Vec::new(),
-            timing_errors: Vec::new(),
-            exec,
-            captures: HashMap::new(),
-            forecast_for: HashMap::new(),
-            forecast_chunks: HashSet::new(),
-            tick_log: VecDeque::new(),
-            horizon: 0,
-            steps: 0,
-            last_version: 0,
-            versions_backwards: 0,
-            warned: Once::default(),
-        }
-    }
-
-    /// The ticks the next answer is expected to take: the slowest recent round trip.
-    fn lead_ticks(&self, period: Duration) -> usize {
-        let rt = self.recent.iter().max().copied().unwrap_or(Duration::ZERO);
-        rt.as_nanos().div_ceil(period.as_nanos().max(1)) as usize
-    }
-
-    /// When tick `t` ran, if it is still in the log.
-    fn ran_at(&self, t: u64) -> Option<u64> {
-        self.tick_log.iter().rev().find(|(k, _)| *k == t).map(|(_, at)| *at)
-    }
-
-    /// The first tick that ran after `ns` (the tick a chunk's row 0 is meant for), from the
-    /// ticks that actually ran; `next` when none has since.
-    fn tick_after(&self, ns: u64, next: u64) -> u64 {
-        match self.tick_log.iter().rev().find(|(_, at)| *at <= ns) {
-            Some((t, _)) => t + 1,
-            // Older than the log: as old as its oldest tick (the chunk is late anyway).
-            None => self.tick_log.front().map_or(next, |(t, _)| *t),
-        }
-    }
-
-    /// Record that tick `t` ran now.
-    fn ran(&mut self, t: u64, now_ns: u64) {
-        self.tick_log.push_back((t, now_ns));
-        if self.tick_log.len() > 512 {
-            self.tick_log.pop_front();
-        }
-    }
-
-    /// Record an answer; an OK chunk joins the queue from row `d` (aligned) or replaces it
-    /// (unaligned). `next_tick` is the tick that runs next.
-    fn take(&mut self, reply: Reply, next_tick: u64) {
-        let c = &reply.chunk;
-        let mut row = LedgerRow::from_chunk(c, reply.status.name(), reply.received_ns);
-        row.proprio = self.sent_proprio.remove(&c.request_id).unwrap_or_default();
-        if reply.status == Status::Ok {
-            self.tally.ok += 1;
-            if let Some(info) = reply.rtc.filter(|i| i.prefix_rows > 0) {
-                self.tally.inpainted += 1;
-                self.tally.held_rows += info.delay as u64;
-            }
-            if c.checkpoint_version < self.last_version {
-                self.versions_backwards += 1;
-            }
-            self.last_version = c.checkpoint_version;
-            self.recent.push_back(reply.round_trip());
-            if self.recent.len() > 16 {
-                self.recent.pop_front();
-            }
-            let rows = c.action_rows().unwrap_or_default();
-            let capture = c.stamps.capture_ns;
-            let forecast = self.forecast_for.remove(&c.request_id);
-            let obs_tick = forecast.unwrap_or_else(|| self.tick_after(capture, next_tick));
-            self.horizon = rows.len();
-            self.steps = c.n_action_steps as usize;
-            match self.exec.offer(&rows, self.steps, obs_tick, next_tick) {
-                Offer::Taken { delay } => {
-                    row.delay_ticks = Some(delay);
-                    self.delays.push(delay as i64);
-                    self.recent_delays.push_back(delay);
-                    if self.recent_delays.len() > 8 {
-                        self.recent_delays.pop_front();
-                    }
-                    self.captures.retain(|t, _| *t + MAX_HORIZON_TICKS >= obs_tick);
-                    self.captures.insert(obs_tick, capture);
-                    self.forecast_chunks.retain(|t| *t + MAX_HORIZON_TICKS >= obs_tick);
-                    if forecast.is_some() {
-                        self.forecast_chunks.insert(obs_tick);
-                    }
-                }
-                Offer::Late { delay } => {
-                    row.delay_ticks = Some(delay);
-                    self.delays.push(delay as i64);
-                    row.dropped = "late".into();
-                    if self.warned.first("late") {
-                        tracing::warn!(
-                            delay,
-                            horizon = rows.len(),
-                            "a chunk arrived after its last row: dropped (later ones are counted in the report)"
-                        );
-                    }
-                }
-                Offer::NonFinite => {
-                    row.dropped = "non_finite".into();
-                    if self.warned.first("non_finite") {
-                        tracing::warn!("a chunk with a non-finite value: never executed (later ones are counted)");
-                    }
-                }
-            }
-        } else {
-            *self.tally.errors.entry(reply.status.name().to_string()).or_default() += 1;
-            if self.warned.first(reply.status.name()) {
-                tracing::warn!(
-                    status = reply.status.name(),
-                    error = c.error_text(),
-                    "request refused (later refusals are counted in the report)"
-                );
-            }
-        }
-        self.rows.push(row);
-    }
 }
 
 /// Chunks older than this many ticks are forgotten (no chunk has more rows).
@@ -652,94 +460,3 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
 
 /// How often the robot prints its progress (without `--json`).
 const PROGRESS_EVERY: Duration = Duration::from_secs(5);
-
-/// `--rate-hz auto`: time [`AUTO_WARMUP_STEPS`] steps through the server end to end and take
-/// the highest rate, at most [`AUTO_MAX_HZ`], at which a chunk's executed rows
-/// (`n_action_steps`) last [`AUTO_MARGIN`] times the last (warm) one. Refusals while the camera
-/// starts (`no_frame`) are retried; the rate and the reason in words.
-fn auto_rate(client: &mut PolicyClient, a: &Robot, stop: &AtomicBool) -> Result<(f64, String, Vec<LedgerRow>)> {
-    let proprio = vec![0.0f32; a.dof];
-    let give_up = Instant::now() + a.timeout.max(Duration::from_secs(60));
-    let mut rows = Vec::new();
-    // The last warm-up step: its round trip and the chunk's n_action_steps.
-    let mut warm = (Duration::ZERO, 1);
-    let mut last_refusal = String::from("no answer");
-    while rows.len() < AUTO_WARMUP_STEPS {
-        if stop.load(Ordering::SeqCst) {
-            bail!("stopped during the warm-up of --rate-hz auto");
-        }
-        if Instant::now() > give_up {
-            bail!(
-                "--rate-hz auto: no warm-up step was answered in time (last: {last_refusal}); give a fixed --rate-hz"
-            );
-        }
-        let mut q = ActQuery::new(&a.instruction, &proprio);
-        q.camera = &a.camera;
-        q.max_frame_age = a.max_frame_age;
-        q.noise_seed = a.noise_seed;
-        let id = match client.send(&q) {
-            Ok(id) => id,
-            Err(ClientError::NoServer { .. }) => {
-                std::thread::sleep(Duration::from_millis(100));
-                continue;
-            }
-            Err(e) => return Err(e.into()),
-        };
-        match client.wait_for(id, a.timeout) {
-            Ok(r) if r.status == Status::Ok => {
-                warm = (r.round_trip(), (r.chunk.n_action_steps as usize).max(1));
-                let mut row = LedgerRow::from_chunk(&r.chunk, r.status.name(), r.received_ns);
-                row.proprio = proprio.clone();
-                row.dropped = report::WARM_UP.into();
-                rows.push(row);
-            }
-            Ok(r) => {
-                last_refusal = format!("{}: {}", r.status.name(), r.chunk.error_text());
-                std::thread::sleep(Duration::from_millis(100));
-            }
-            Err(e @ (ClientError::Timeout { .. } | ClientError::ServerGone { .. })) => last_refusal = e.to_string(),
-            Err(e) => return Err(e.into()),
-        }
-    }
-    let (step, steps) = warm;
-    let fit = steps as f64 / (AUTO_MARGIN * step.as_secs_f64().max(1e-6));
-    let hz = (fit.min(AUTO_MAX_HZ) * 10.0).floor().max(1.0) / 10.0;
-    let why = match fit >= AUTO_MAX_HZ {
-        true => format!(
-            "the most it picks: a warm-up step took {:.1} ms end to end, far less than {steps} rows last",
-            step.as_secs_f64() * 1e3
-        ),
-        false => format!(
-            "the fastest at which a chunk's {steps} executed rows ({:.2} s) last {AUTO_MARGIN}x the warm-up step of {:.0} ms end to end (a fixed --rate-hz overrides)",
-            steps as f64 / hz,
-            step.as_secs_f64() * 1e3
-        ),
-    };
-    Ok((hz, why, rows))
-}
-
-fn median(v: &[f32]) -> f32 {
-    lmoe_tools::pct::nearest_rank(&lmoe_tools::pct::sorted(v), 0.5)
-}
-
-/// Whether to ask for the next chunk before tick `next`. With --request-threshold: when the
-/// queue holds at most that fraction of a horizon. Aligned: when the row due plus the delay
-/// the recent chunks met reaches the chunk's n_action_steps, so the answer lands as that
-/// part has run. Unaligned (lmoe before alignment): when the queue lasts no longer than the
-/// slowest recent round trip, with a fifth and a tick to spare.
-fn wants_chunk(a: &Robot, book: &Book, period: Duration, next: u64) -> bool {
-    let queued = book.exec.remaining(next);
-    if let Some(f) = a.request_threshold {
-        return queued as f64 <= f * book.horizon.max(1) as f64;
-    }
-    if book.exec.aligned() {
-        // With a forecast the chunk lands on its own row 0: ask the expected round trip early.
-        let d = match a.forecast {
-            true => book.lead_ticks(period) as u64,
-            false => book.recent_delays.iter().max().copied().unwrap_or(0),
-        };
-        return book.exec.next_row(next).is_none_or(|r| r as u64 + d >= book.steps as u64);
-    }
-    let lat = book.recent.iter().max().copied().unwrap_or(Duration::ZERO);
-    period.mul_f64(queued as f64) <= lat.mul_f64(1.2) + period
-}
