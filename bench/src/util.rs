@@ -81,8 +81,9 @@ pub fn cpu_seconds(pid: u32) -> Result<f64, String> {
 /// gone once it exits). The benchmark reaps one child at a time.
 pub fn reap_cpu_seconds(child: &mut std::process::Child) -> Result<f64, String> {
     fn children() -> f64 {
-        // SAFETY: a zeroed rusage is valid; getrusage only writes it.
+        // SAFETY: all-zero bytes are a valid rusage (integers and timevals).
         let mut ru: libc::rusage = unsafe { std::mem::zeroed() };
+        // SAFETY: getrusage only writes the rusage it is given, which lives on this stack.
         unsafe { libc::getrusage(libc::RUSAGE_CHILDREN, &mut ru) };
         let secs = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
         secs(ru.ru_utime) + secs(ru.ru_stime)

@@ -108,7 +108,9 @@ pub unsafe extern "C" fn lmoe_camera_loan(
     guard(|| {
         // SAFETY: the caller's contract.
         let cam = unsafe { handle(camera, "camera") }?;
+        // SAFETY: the caller's contract.
         let pixels = unsafe { out(pixels, "pixels") }?;
+        // SAFETY: the caller's contract.
         let len = unsafe { out(len, "len") }?;
         if cam.loan.is_some() {
             return Err(Fail::new(LMOE_ERR_STATE, "a frame is already loaned: publish it first"));

@@ -75,6 +75,7 @@ pub unsafe extern "C" fn lmoe_control_status(
     guard(|| {
         // SAFETY: the caller's contract.
         let c = unsafe { handle(control, "control") }?;
+        // SAFETY: the caller's contract.
         let status = unsafe { out(status, "status") }?;
         let r = c.inner.client.status(duration_ns(timeout_ns))?;
         status.write(lmoe_server_status {
@@ -110,7 +111,9 @@ pub unsafe extern "C" fn lmoe_control_swap(
     guard(|| {
         // SAFETY: the caller's contract.
         let c = unsafe { handle(control, "control") }?;
+        // SAFETY: the caller's contract.
         let result = unsafe { out(result, "result") }?;
+        // SAFETY: the caller's contract.
         let path = unsafe { c_str(path, "path") }?;
         let o = c.inner.client.swap(path, wait != 0, duration_ns(timeout_ns))?;
         let last = o.last.as_ref().unwrap_or(&o.first);

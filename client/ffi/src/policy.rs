@@ -148,10 +148,12 @@ pub(crate) unsafe fn query<'a>(req: *const lmoe_request) -> Result<(ActQuery<'a>
             format!("instruction_len {} is over {LMOE_MAX_INSTRUCTION} bytes", r.instruction_len),
         ));
     }
+    // SAFETY: the caller's contract.
     let proprio = unsafe { slice(r.proprio, r.proprio_len, "request.proprio") }?;
     if let Some(i) = proprio.iter().position(|v| !v.is_finite()) {
         return Err(Fail::new(LMOE_ERR_INVALID_ARGUMENT, format!("proprio[{i}] is {}", proprio[i])));
     }
+    // SAFETY: the caller's contract.
     let bytes = unsafe { slice(r.instruction.cast::<u8>(), r.instruction_len, "request.instruction") }?;
     let instruction = std::str::from_utf8(bytes)
         .map_err(|e| Fail::new(LMOE_ERR_NOT_UTF8, format!("request.instruction is not UTF-8: {e}")))?;
@@ -162,6 +164,7 @@ pub(crate) unsafe fn query<'a>(req: *const lmoe_request) -> Result<(ActQuery<'a>
     q.noise_seed = (r.has_noise_seed != 0).then_some(r.noise_seed);
     q.action_period = (r.action_period_ns != 0).then(|| duration_ns(r.action_period_ns));
     if !r.camera.is_null() {
+        // SAFETY: the caller's contract.
         let camera = unsafe { c_str(r.camera, "request.camera") }?;
         if !camera.is_empty() {
             lmoe_schema::validate_camera(camera)
@@ -188,6 +191,7 @@ pub unsafe extern "C" fn lmoe_policy_send(
     guard(|| {
         // SAFETY: the caller's contract.
         let p = unsafe { handle(policy, "policy") }?;
+        // SAFETY: the caller's contract.
         let (q, _) = unsafe { query(req) }?;
         let id = p.inner.client.send(&q)?;
         // SAFETY: the caller's contract; NULL means "not wanted".
@@ -224,6 +228,7 @@ pub unsafe extern "C" fn lmoe_policy_poll(
     guard(|| {
         // SAFETY: the caller's contract.
         let p = unsafe { handle(policy, "policy") }?;
+        // SAFETY: the caller's contract.
         let chunk = unsafe { out(chunk, "chunk") }?;
         let reply = p.inner.client.poll(duration_ns(deadline_ns))?;
         Ok(deliver(p, reply, chunk))
@@ -245,6 +250,7 @@ pub unsafe extern "C" fn lmoe_policy_wait(
     guard(|| {
         // SAFETY: the caller's contract.
         let p = unsafe { handle(policy, "policy") }?;
+        // SAFETY: the caller's contract.
         let chunk = unsafe { out(chunk, "chunk") }?;
         let reply = p.inner.client.wait(duration_ns(timeout_ns), duration_ns(deadline_ns))?;
         Ok(deliver(p, reply, chunk))
@@ -266,7 +272,9 @@ pub unsafe extern "C" fn lmoe_policy_request(
     guard(|| {
         // SAFETY: the caller's contract.
         let p = unsafe { handle(policy, "policy") }?;
+        // SAFETY: the caller's contract.
         let chunk = unsafe { out(chunk, "chunk") }?;
+        // SAFETY: the caller's contract.
         let (q, _) = unsafe { query(req) }?;
         let r = p.inner.client.request(&q, duration_ns(timeout_ns))?;
         Ok(deliver(p, Some(r), chunk))

@@ -71,6 +71,7 @@ pub(crate) unsafe fn rtc_query<'a>(rtc: *const lmoe_rtc) -> Result<lmoe_client::
     if r.execution_horizon as usize > LMOE_MAX_HORIZON {
         return Err(invalid(format!("rtc execution_horizon {} is over {LMOE_MAX_HORIZON}", r.execution_horizon)));
     }
+    // SAFETY: the caller's contract.
     let prefix = unsafe { slice(r.prefix, r.prefix_rows * r.prefix_dim, "rtc.prefix") }?;
     if let Some(i) = prefix.iter().position(|v| !v.is_finite()) {
         return Err(invalid(format!("rtc prefix[{i}] is {}", prefix[i])));
@@ -102,7 +103,9 @@ pub unsafe extern "C" fn lmoe_policy_send_rtc(
     guard(|| {
         // SAFETY: the caller's contract.
         let p = unsafe { handle(policy, "policy") }?;
+        // SAFETY: the caller's contract.
         let (mut q, _) = unsafe { query(req) }?;
+        // SAFETY: the caller's contract.
         q.rtc = Some(unsafe { rtc_query(rtc) }?);
         let id = p.inner.client.send(&q)?;
         // SAFETY: the caller's contract; NULL means "not wanted".
@@ -124,6 +127,7 @@ pub unsafe extern "C" fn lmoe_policy_last_rtc(policy: *const lmoe_policy, info: 
     guard(|| {
         // SAFETY: the caller's contract.
         let p = unsafe { policy.as_ref() }.ok_or_else(|| null("policy"))?;
+        // SAFETY: the caller's contract.
         let info = unsafe { out(info, "info") }?;
         Ok(match p.last_rtc {
             Some(r) => {

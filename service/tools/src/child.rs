@@ -211,9 +211,11 @@ mod tests {
     fn a_build_gets_umask_022_while_the_process_has_a_narrower_one() {
         // As iceoryx2 does for a moment while it creates a socket (this test binary has no
         // other test that creates files, so the narrowed mask reaches nothing else).
+        // SAFETY: umask only swaps the process's file-mode mask.
         let before = unsafe { libc::umask(0o177) };
         let out = with_build_umask(Command::new("sh").args(["-c", "umask"])).output();
         let plain = Command::new("sh").args(["-c", "umask"]).output();
+        // SAFETY: as above; the mask goes back to what it was.
         unsafe { libc::umask(before) };
         let read = |o: std::io::Result<std::process::Output>| String::from_utf8(o.expect("sh runs").stdout).unwrap();
         assert_eq!(read(plain).trim(), "0177", "a plain child inherits the narrowed mask");

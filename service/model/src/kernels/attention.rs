@@ -251,6 +251,7 @@ pub fn attention_backward_into(
                 // the output buffers (the layouts fit them, asserted above); dq's (b, h)
                 // block and dk's, dv's (b, kh) blocks belong to this task alone, and no two
                 // targets overlap; p and dp are the task's own sq x sk buffers.
+                // SAFETY: as for the first block of this group: the same buffers and layouts.
                 unsafe {
                     mm(
                         (sq, sk, hd),
@@ -262,6 +263,7 @@ pub fn attention_backward_into(
                     );
                 }
                 softmax_rows(p, sk, causal);
+                // SAFETY: as for the first block of this group: the same buffers and layouts.
                 unsafe {
                     mm(
                         (sq, sk, hd),
@@ -273,6 +275,7 @@ pub fn attention_backward_into(
                     );
                 }
                 super::softmax::softmax_rows_backward_in_place(p, dp, sk);
+                // SAFETY: as for the first block of this group: the same buffers and layouts.
                 unsafe {
                     mm(
                         (sq, hd, sk),

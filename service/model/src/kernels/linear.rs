@@ -148,9 +148,11 @@ pub fn linear_backward(
     // strides below stay inside them, and dx, dw have the capacity of their products.
     let dx = with_dx.then(|| {
         let mut dx = Vec::with_capacity(rows * k);
+        // SAFETY: as for the first block of this group: the same buffers and layouts.
         unsafe { product((rows, k, n), &mut dx, (g, 1, n), (w, 1, k)) };
         dx
     });
+    // SAFETY: as for the first block of this group: the same buffers and layouts.
     unsafe { product((n, k, rows), &mut dw, (g, n, 1), (x, 1, k)) };
     // Summed in f64 (grouped_column_sums): a batch puts thousands of rows into one column
     // sum, and a bias gradient is often a small difference of large terms.
