@@ -276,11 +276,9 @@ impl<'p> PolicyClient<'p> {
         }
         let conn = self.connect_rtc()?;
         let (_, client) = conn.rtc.as_ref().expect("connected above");
-        let mut loan = client.loan_uninit().ipc("loaning a request")?;
+        let loan = client.loan_uninit().ipc("loaning a request")?;
         req.request.sent_ns = monotonic_ns();
-        loan.payload_mut().write(req);
-        // SAFETY: the payload was just written whole.
-        let pending = unsafe { loan.assume_init() }.send().ipc("sending a request")?;
+        let pending = loan.write_payload(req).send().ipc("sending a request")?;
         self.sent(req.request.request_id, Pending::Rtc(pending))
     }
 
@@ -292,11 +290,9 @@ impl<'p> PolicyClient<'p> {
             req.request_id = self.next_id;
         }
         let conn = self.connect()?;
-        let mut loan = conn.client.loan_uninit().ipc("loaning a request")?;
+        let loan = conn.client.loan_uninit().ipc("loaning a request")?;
         req.sent_ns = monotonic_ns();
-        loan.payload_mut().write(req);
-        // SAFETY: the payload was just written whole.
-        let pending = unsafe { loan.assume_init() }.send().ipc("sending a request")?;
+        let pending = loan.write_payload(req).send().ipc("sending a request")?;
         self.sent(req.request_id, Pending::Plain(pending))
     }
 

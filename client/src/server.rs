@@ -312,8 +312,8 @@ pub fn check_cameras(cameras: &[String]) -> Result<()> {
     Ok(())
 }
 
-/// Loan a response, zero it in place (a Pod type: all-zero is a valid value), let `fill`
-/// write it and send it; returns what `fill` returned.
+/// Loan a response, write a zeroed value into it (a Pod type: all-zero is a valid value),
+/// let `fill` write it and send it; returns what `fill` returned.
 fn send_zeroed<Req, Resp, R>(
     req: &ActiveRequest<ipc::Service, Req, (), Resp, ()>,
     fill: impl FnOnce(&mut Resp) -> R,
@@ -322,16 +322,10 @@ where
     Req: std::fmt::Debug + ZeroCopySend,
     Resp: std::fmt::Debug + ZeroCopySend + lmoe_schema::Pod,
 {
-    let mut loan = req.loan_uninit().ipc("loaning a response")?;
-    let out = loan.payload_mut();
-    // SAFETY: Resp is Pod (all-zero is valid), so zeroing initialises it.
-    let out = unsafe {
-        out.as_mut_ptr().write_bytes(0, 1);
-        out.assume_init_mut()
-    };
-    let r = fill(out);
-    // SAFETY: initialised above.
-    unsafe { loan.assume_init() }.send().ipc("sending a response")?;
+    let loan = req.loan_uninit().ipc("loaning a response")?;
+    let mut resp = loan.write_payload(Resp::zeroed());
+    let r = fill(resp.payload_mut());
+    resp.send().ipc("sending a response")?;
     Ok(r)
 }
 
