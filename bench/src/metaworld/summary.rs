@@ -6,7 +6,7 @@
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
 
-use lmoe_sim::stats::{seed_bootstrap, wilson};
+use lmoe_sim::stats::{paired_bootstrap, seed_bootstrap, wilson};
 
 use crate::ablation::verdict;
 use lmoe_tools::svg;
@@ -91,8 +91,7 @@ fn cell(k: usize, n: usize) -> String {
 
 /// Write `metaworld-{tag}.md`, `.json` and `.svg` into `out` from the records in `keep`.
 pub fn write(keep: &Path, out: &Path, tag: &str) -> Result<(), String> {
-    let records = load(keep)?;
-    let (md, j, charts) = summarise(&records, tag)?;
+    let (md, j, charts) = from_records(keep, out, tag)?;
     std::fs::create_dir_all(out).map_err(|e| format!("{}: {e}", out.display()))?;
     let stem = out.join(format!("metaworld-{tag}"));
     let files = [
@@ -105,6 +104,58 @@ pub fn write(keep: &Path, out: &Path, tag: &str) -> Result<(), String> {
         println!("metaworld: wrote {}", f.display());
     }
     Ok(())
+}
+
+/// The summary of the records in `keep`, with the convergence pilot's from
+/// `results/metaworld-pilot-runs` when the full sweep has them beside its own.
+fn from_records(keep: &Path, results: &Path, tag: &str) -> Result<(String, Value, Vec<svg::Chart>), String> {
+    let records = load(keep)?;
+    let (mut md, mut j, charts) = summarise(&records, tag)?;
+    let pilot_dir = results.join("metaworld-pilot-runs");
+    if tag == "full" && pilot_dir.join("base-s0.json").exists() {
+        let (text, v) = pilot(&records, &load(&pilot_dir)?)?;
+        md.push_str(&text);
+        j["pilot"] = v;
+    }
+    Ok((md, j, charts))
+}
+
+/// The convergence pilot (bench/metaworld/PROTOCOL.md, "The pilot"): base at seed 0 trained
+/// for the pilot's steps against base at the plan's, paired over the (task, episode)
+/// outcomes; base has not converged when the interval of the difference is above 0.
+fn pilot(records: &[Record], pilot: &[Record]) -> Result<(String, Value), String> {
+    let find = |rs: &[Record]| {
+        rs.iter().find(|r| r.run == "base" && r.seed == 0).map(|r| (r.outcomes.clone(), r.v["plan"]["steps"].clone()))
+    };
+    let (Some((long, long_steps)), Some((short, short_steps))) = (find(pilot), find(records)) else {
+        return Err("the pilot needs base at seed 0 in both the pilot's and the sweep's records".into());
+    };
+    let keys: Vec<_> = short.keys().filter(|k| long.contains_key(*k)).cloned().collect();
+    if keys.len() != short.len() || keys.len() != long.len() {
+        return Err(format!("the pilot's episodes ({}) are not the sweep's ({})", long.len(), short.len()));
+    }
+    let a: Vec<bool> = keys.iter().map(|k| long[k]).collect();
+    let b: Vec<bool> = keys.iter().map(|k| short[k]).collect();
+    let (diff, lo, hi) = paired_bootstrap(&a, &b, RESAMPLES, 0.05, BOOT_SEED);
+    let (ka, kb) = (a.iter().filter(|&&x| x).count(), b.iter().filter(|&&x| x).count());
+    let converged = lo <= 0.0;
+    let text = format!(
+        "\n## Convergence pilot\n\nThe rule, fixed before the pilot ran (bench/metaworld/PROTOCOL.md): base at seed 0 trained for {long_steps} steps against {short_steps}, paired over the same {} held-out episodes, 95% percentile interval of {RESAMPLES} bootstrap resamples; base has not converged at {short_steps} steps when the interval is above 0.\n\n| base | successes |\n|---|---|\n| {long_steps} steps (`metaworld-pilot-runs/base-s0.json`) | {} |\n| {short_steps} steps | {} |\n\nDifference {:+.1} points, interval {:+.1} to {:+.1}: {}.\n",
+        keys.len(),
+        cell(ka, a.len()),
+        cell(kb, b.len()),
+        100.0 * diff,
+        100.0 * lo,
+        100.0 * hi,
+        if converged {
+            format!("the interval is not above 0, so {short_steps} steps stand for every method")
+        } else {
+            format!("**not converged** at {short_steps} steps: every method of every seed trains for {long_steps}")
+        }
+    );
+    let v = json!({"steps": long_steps, "against_steps": short_steps, "episodes": keys.len(), "successes": ka,
+        "against_successes": kb, "difference": diff, "interval": [lo, hi], "converged": converged});
+    Ok((text, v))
 }
 
 fn summarise(records: &[Record], tag: &str) -> Result<(String, Value, Vec<svg::Chart>), String> {
@@ -521,6 +572,19 @@ mod tests {
         assert!(summarise(&bad, "test").unwrap_err().contains("different episodes"));
     }
 
+    #[test]
+    fn the_pilot_rule_on_made_up_records() {
+        // Longer training wins on 2 more tasks of 10 (+20 points): not converged. One more
+        // episode of 100 is within noise: the plan's steps stand.
+        let base = vec![run("base", 0, |t, _| t < 5, |_| 0)];
+        let (md, v) = pilot(&base, &[run("base", 0, |t, _| t < 7, |_| 0)]).unwrap();
+        assert_eq!(v["converged"], false, "{v}");
+        assert!(md.contains("**not converged**"), "{md}");
+        let (_, v) = pilot(&base, &[run("base", 0, |t, e| t < 5 || (t == 5 && e == 0), |_| 0)]).unwrap();
+        assert_eq!(v["converged"], true, "{v}");
+        assert!(pilot(&base, &[run("m1", 0, |_, _| true, |_| 0)]).is_err(), "no pilot base, no verdict");
+    }
+
     /// The committed summaries are what their committed records say.
     #[test]
     fn the_committed_summaries_are_regenerated_from_their_records() {
@@ -530,7 +594,7 @@ mod tests {
             if !keep.exists() {
                 continue;
             }
-            let (md, j, charts) = summarise(&load(&keep).unwrap(), tag).unwrap();
+            let (md, j, charts) = from_records(&keep, &results, tag).unwrap();
             let read = |ext: &str| std::fs::read_to_string(results.join(format!("metaworld-{tag}.{ext}"))).unwrap();
             assert_eq!(read("md"), md, "metaworld-{tag}.md: rerun lmoe-bench metaworld --summary-only");
             assert_eq!(read("json"), serde_json::to_string_pretty(&j).unwrap() + "\n");
