@@ -48,7 +48,7 @@ pub struct MetaworldArgs {
     /// Evaluation episodes per task (default 50; 2 with --quick).
     #[arg(long)]
     pub episodes: Option<usize>,
-    /// Training steps (default 3000; 100 with --quick).
+    /// Training steps (default 6000, the convergence pilot's outcome; 100 with --quick).
     #[arg(long)]
     pub steps: Option<usize>,
     /// Batch size (default 32; 16 with --quick).
@@ -102,7 +102,7 @@ impl Plan {
             tag: if q { "quick" } else { "full" },
             demos: a.demos.unwrap_or(if q { 3 } else { 20 }),
             episodes: a.episodes.unwrap_or(if q { 2 } else { 50 }),
-            steps: a.steps.unwrap_or(if q { 100 } else { 3000 }),
+            steps: a.steps.unwrap_or(if q { 100 } else { 6000 }),
             batch: a.batch.unwrap_or(if q { 16 } else { 32 }),
             size: a.size.unwrap_or(if q { 112 } else { 224 }),
             lr: a.lr,

@@ -112,7 +112,7 @@ fn from_records(keep: &Path, results: &Path, tag: &str) -> Result<(String, Value
     let records = load(keep)?;
     let (mut md, mut j, charts) = summarise(&records, tag)?;
     let pilot_dir = results.join("metaworld-pilot-runs");
-    if tag == "full" && pilot_dir.join("base-s0.json").exists() {
+    if tag == "full" && pilot_dir.exists() {
         let (text, v) = pilot(&records, &load(&pilot_dir)?)?;
         md.push_str(&text);
         j["pilot"] = v;
@@ -120,16 +120,22 @@ fn from_records(keep: &Path, results: &Path, tag: &str) -> Result<(String, Value
     Ok((md, j, charts))
 }
 
-/// The convergence pilot (bench/metaworld/PROTOCOL.md, "The pilot"): base at seed 0 trained
-/// for the pilot's steps against base at the plan's, paired over the (task, episode)
-/// outcomes; base has not converged when the interval of the difference is above 0.
+/// The convergence pilot (bench/metaworld/PROTOCOL.md, "The pilot"): base at seed 0 at two
+/// step counts, paired over the (task, episode) outcomes; base has not converged at the
+/// fewer steps when the interval of the difference is above 0. The longer run is the
+/// sweep's base once the pilot changed the plan, the pilot's own before.
 fn pilot(records: &[Record], pilot: &[Record]) -> Result<(String, Value), String> {
-    let find = |rs: &[Record]| {
-        rs.iter().find(|r| r.run == "base" && r.seed == 0).map(|r| (r.outcomes.clone(), r.v["plan"]["steps"].clone()))
+    let steps = |r: &Record| r.v["plan"]["steps"].as_u64().unwrap_or(0);
+    let mut runs: Vec<&Record> = pilot.iter().chain(records).filter(|r| r.run == "base" && r.seed == 0).collect();
+    runs.sort_by_key(|r| steps(r));
+    let (Some(&short), Some(&long)) = (runs.first(), runs.last()) else {
+        return Err("the pilot needs base at seed 0 at two step counts".into());
     };
-    let (Some((long, long_steps)), Some((short, short_steps))) = (find(pilot), find(records)) else {
-        return Err("the pilot needs base at seed 0 in both the pilot's and the sweep's records".into());
-    };
+    let (long_steps, short_steps) = (steps(long), steps(short));
+    if long_steps == short_steps {
+        return Err("the pilot needs base at seed 0 at two step counts".into());
+    }
+    let (long, short) = (&long.outcomes, &short.outcomes);
     let keys: Vec<_> = short.keys().filter(|k| long.contains_key(*k)).cloned().collect();
     if keys.len() != short.len() || keys.len() != long.len() {
         return Err(format!("the pilot's episodes ({}) are not the sweep's ({})", long.len(), short.len()));
@@ -140,7 +146,7 @@ fn pilot(records: &[Record], pilot: &[Record]) -> Result<(String, Value), String
     let (ka, kb) = (a.iter().filter(|&&x| x).count(), b.iter().filter(|&&x| x).count());
     let converged = lo <= 0.0;
     let text = format!(
-        "\n## Convergence pilot\n\nThe rule, fixed before the pilot ran (bench/metaworld/PROTOCOL.md): base at seed 0 trained for {long_steps} steps against {short_steps}, paired over the same {} held-out episodes, 95% percentile interval of {RESAMPLES} bootstrap resamples; base has not converged at {short_steps} steps when the interval is above 0.\n\n| base | successes |\n|---|---|\n| {long_steps} steps (`metaworld-pilot-runs/base-s0.json`) | {} |\n| {short_steps} steps | {} |\n\nDifference {:+.1} points, interval {:+.1} to {:+.1}: {}.\n",
+        "\n## Convergence pilot\n\nThe rule, fixed before the pilot ran (bench/metaworld/PROTOCOL.md): base at seed 0 trained for {long_steps} steps against {short_steps}, paired over the same {} held-out episodes, 95% percentile interval of {RESAMPLES} bootstrap resamples; base has not converged at {short_steps} steps when the interval is above 0.\n\n| base | successes |\n|---|---|\n| {long_steps} steps | {} |\n| {short_steps} steps (`metaworld-pilot-runs/`) | {} |\n\nDifference {:+.1} points, interval {:+.1} to {:+.1}: {}.\n",
         keys.len(),
         cell(ka, a.len()),
         cell(kb, b.len()),
@@ -574,15 +580,23 @@ mod tests {
 
     #[test]
     fn the_pilot_rule_on_made_up_records() {
-        // Longer training wins on 2 more tasks of 10 (+20 points): not converged. One more
-        // episode of 100 is within noise: the plan's steps stand.
+        // Longer training (20 steps against 10) wins on 2 more tasks of 10 (+20 points): not
+        // converged. One more episode of 100 is within noise: the steps stand.
+        let longer = |ok: fn(usize, u64) -> bool| {
+            let mut r = run("base", 0, ok, |_| 0);
+            r.v["plan"]["steps"] = json!(20);
+            r
+        };
         let base = vec![run("base", 0, |t, _| t < 5, |_| 0)];
-        let (md, v) = pilot(&base, &[run("base", 0, |t, _| t < 7, |_| 0)]).unwrap();
-        assert_eq!(v["converged"], false, "{v}");
+        let (md, v) = pilot(&base, &[longer(|t, _| t < 7)]).unwrap();
+        assert_eq!((v["converged"].clone(), v["steps"].clone()), (json!(false), json!(20)), "{v}");
         assert!(md.contains("**not converged**"), "{md}");
-        let (_, v) = pilot(&base, &[run("base", 0, |t, e| t < 5 || (t == 5 && e == 0), |_| 0)]).unwrap();
+        let (_, v) = pilot(&base, &[longer(|t, e| t < 5 || (t == 5 && e == 0))]).unwrap();
         assert_eq!(v["converged"], true, "{v}");
-        assert!(pilot(&base, &[run("m1", 0, |_, _| true, |_| 0)]).is_err(), "no pilot base, no verdict");
+        // Either side may hold the longer run.
+        let (_, v) = pilot(&[longer(|t, _| t < 7)], &base).unwrap();
+        assert_eq!(v["converged"], false, "{v}");
+        assert!(pilot(&base, &[run("m1", 0, |_, _| true, |_| 0)]).is_err(), "one step count, no verdict");
     }
 
     /// The committed summaries are what their committed records say.
