@@ -8,12 +8,45 @@ use crate::{
     LoadRecord, RtcInfo, StageStamps,
 };
 
-/// One field: name, byte offset and size.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+/// One field: name, byte offset, size, and its type as the Python mirror writes it.
+#[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Field {
     pub name: &'static str,
     pub offset: usize,
     pub size: usize,
+    /// The ctypes expression of the field's type (`ctypes.c_uint32`, `ctypes.c_float * 32`,
+    /// `StageStamps`).
+    pub ctype: String,
+}
+
+/// How a wire field's type is written in the Python mirror.
+pub trait CType {
+    fn ctype() -> String;
+}
+
+macro_rules! ctype {
+    ($($t:ty => $e:expr),* $(,)?) => {
+        $(impl CType for $t {
+            fn ctype() -> String {
+                $e.to_string()
+            }
+        })*
+    };
+}
+
+ctype!(u8 => "ctypes.c_uint8", u32 => "ctypes.c_uint32", u64 => "ctypes.c_uint64", f32 => "ctypes.c_float",
+    StageStamps => "StageStamps", RtcInfo => "RtcInfo", ActRequest => "ActRequest", ActionChunk => "ActionChunk",
+    Counters => "Counters", LoadRecord => "LoadRecord");
+
+impl<T: CType, const N: usize> CType for [T; N] {
+    fn ctype() -> String {
+        let t = T::ctype();
+        if t.contains(" * ") {
+            format!("({t}) * {N}")
+        } else {
+            format!("{t} * {N}")
+        }
+    }
 }
 
 /// One wire type: its iceoryx2 type name, size, alignment and fields in order.
@@ -32,6 +65,10 @@ fn field_size<T, F>(_: fn(&T) -> &F) -> usize {
     size_of::<F>()
 }
 
+fn field_ctype<T, F: CType>(_: fn(&T) -> &F) -> String {
+    F::ctype()
+}
+
 macro_rules! layout {
     ($t:ident, $tn:literal; $($f:ident),* $(,)?) => {
         TypeLayout {
@@ -43,6 +80,7 @@ macro_rules! layout {
                 name: stringify!($f),
                 offset: offset_of!($t, $f),
                 size: field_size::<$t, _>(|x| &x.$f),
+                ctype: field_ctype::<$t, _>(|x| &x.$f),
             }),*],
         }
     };
@@ -121,9 +159,59 @@ pub fn markdown() -> String {
     s
 }
 
+/// The lines of `client/python/src/lmoe/wire.py` between these two are [`python`]'s.
+pub const PYTHON_BEGIN: &str =
+    "# --- generated from lmoe_schema::layout::all(): `LMOE_BLESS=1 cargo test -p lmoe-schema python_mirror` rewrites it ---";
+pub const PYTHON_END: &str = "# --- end of the generated layouts ---";
+
+/// The Python mirror's struct classes: one ctypes `Structure` per wire type, in
+/// [`all`]'s order, with its iceoryx2 type name; a class takes the extra methods that
+/// `_METHODS` in `wire.py` gives it by name.
+pub fn python() -> String {
+    let mut s = String::new();
+    for t in all() {
+        s.push_str(&format!(
+            "\n\nclass {n}(ctypes.Structure, *_METHODS.get(\"{n}\", ())):\n    _fields_ = [\n",
+            n = t.name
+        ));
+        for f in &t.fields {
+            s.push_str(&format!("        (\"{}\", {}),\n", f.name, f.ctype));
+        }
+        s.push_str(&format!(
+            "    ]\n\n    @staticmethod\n    def type_name() -> str:\n        return \"{}\"\n",
+            t.type_name
+        ));
+    }
+    let names: Vec<&str> = all().iter().map(|t| t.name).collect();
+    s.push_str(&format!("\n\nALL = [{}]\n", names.join(", ")));
+    s
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The struct classes of `client/python/src/lmoe/wire.py` are what [`python`]
+    /// generates; `LMOE_BLESS=1` rewrites them.
+    #[test]
+    fn the_python_mirror_is_the_generated_one() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../client/python/src/lmoe/wire.py");
+        let text = std::fs::read_to_string(&path).unwrap();
+        let (Some(b), Some(e)) = (text.find(PYTHON_BEGIN), text.find(PYTHON_END)) else {
+            panic!("wire.py has no generated region (the lines {PYTHON_BEGIN:?} and {PYTHON_END:?})");
+        };
+        let start = b + PYTHON_BEGIN.len();
+        let want = python() + "\n";
+        if std::env::var_os("LMOE_BLESS").is_some() {
+            let new = format!("{}{}{}", &text[..start], want, &text[e..]);
+            std::fs::write(&path, new).unwrap();
+            return;
+        }
+        assert!(
+            text[start..e] == want,
+            "wire.py's layouts are stale: run `LMOE_BLESS=1 cargo test -p lmoe-schema python_mirror`"
+        );
+    }
 
     /// `docs/wire-layout.md` is what [`markdown`] generates; `LMOE_BLESS=1` rewrites it.
     #[test]

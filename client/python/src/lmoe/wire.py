@@ -1,8 +1,9 @@
 """The lmoe wire contract: a ctypes mirror of the Rust crate lmoe-schema.
 
 Use these classes as iceoryx2 payload and header types (each has the `type_name()`
-staticmethod the iceoryx2 Python package asks for). The layout is checked against the Rust
-definitions by tests/tests/wire_mirrors.rs; edit both together. Run this module
+staticmethod the iceoryx2 Python package asks for). The struct classes are generated from
+the Rust definitions (lmoe_schema::layout, between the two marked lines below); the
+constants are checked against them by tests/tests/wire_mirrors.rs. Run this module
 (`python -m lmoe.wire`, or the file) to print the layout table.
 """
 
@@ -97,94 +98,8 @@ def monotonic_ns():
     return time.clock_gettime_ns(time.CLOCK_MONOTONIC)
 
 
-class FrameHeader(ctypes.Structure):
-    _fields_ = [
-        ("protocol", ctypes.c_uint32),
-        ("format", ctypes.c_uint32),
-        ("sequence", ctypes.c_uint64),
-        ("capture_ns", ctypes.c_uint64),
-        ("publish_ns", ctypes.c_uint64),
-        ("width", ctypes.c_uint32),
-        ("height", ctypes.c_uint32),
-        ("stride", ctypes.c_uint32),
-        ("_reserved", ctypes.c_uint32),
-    ]
-
-    @staticmethod
-    def type_name() -> str:
-        return "lmoe::FrameHeader"
-
-
-class ActRequest(ctypes.Structure):
-    _fields_ = [
-        ("protocol", ctypes.c_uint32),
-        ("frame_selector", ctypes.c_uint32),
-        ("request_id", ctypes.c_uint64),
-        ("sent_ns", ctypes.c_uint64),
-        ("min_frame_sequence", ctypes.c_uint64),
-        ("max_frame_age_ns", ctypes.c_uint64),
-        ("noise_seed", ctypes.c_uint64),
-        ("has_noise_seed", ctypes.c_uint32),
-        ("proprio_len", ctypes.c_uint32),
-        ("instruction_len", ctypes.c_uint32),
-        ("camera_len", ctypes.c_uint32),
-        ("proprio", ctypes.c_float * MAX_PROPRIO),
-        ("instruction", ctypes.c_uint8 * MAX_INSTRUCTION),
-        # The camera whose frames the model sees; empty: the default stream NS/frames.
-        ("camera", ctypes.c_uint8 * MAX_CAMERA_NAME),
-        # The robot's control period (ns per row), echoed in the chunk; 0: not said.
-        ("action_period_ns", ctypes.c_uint64),
-    ]
-
-    @staticmethod
-    def type_name() -> str:
-        return "lmoe::ActRequest"
-
-
-class StageStamps(ctypes.Structure):
-    _fields_ = [(n, ctypes.c_uint64) for n in (
-        "capture_ns", "publish_ns", "request_sent_ns", "server_received_ns", "preprocess_done_ns",
-        "vision_done_ns", "lcvr_done_ns", "denoise_done_ns", "response_sent_ns")]
-
-    @staticmethod
-    def type_name() -> str:
-        return "lmoe::StageStamps"
-
-
-class ActionChunk(ctypes.Structure):
-    _fields_ = [
-        ("protocol", ctypes.c_uint32),
-        ("status", ctypes.c_uint32),
-        ("request_id", ctypes.c_uint64),
-        ("frame_sequence", ctypes.c_uint64),
-        ("checkpoint_version", ctypes.c_uint64),
-        ("checkpoint_hash", ctypes.c_uint64),
-        ("stamps", StageStamps),
-        ("horizon", ctypes.c_uint32),
-        ("action_dim", ctypes.c_uint32),
-        ("n_action_steps", ctypes.c_uint32),
-        ("n_steps", ctypes.c_uint32),
-        ("n_experts", ctypes.c_uint32),
-        ("error_len", ctypes.c_uint32),
-        ("experts", ctypes.c_uint32 * MAX_DDIM_STEPS),
-        ("timesteps", ctypes.c_uint32 * MAX_DDIM_STEPS),
-        ("gate", (ctypes.c_float * MAX_EXPERTS) * MAX_DDIM_STEPS),
-        ("actions", ctypes.c_float * MAX_ACTIONS),
-        ("error", ctypes.c_uint8 * MAX_ERROR),
-        # The streams the server follows: the chunk's own camera first, then the others
-        # with their newest sequence at that moment ("" is the default stream).
-        ("n_cameras", ctypes.c_uint32),
-        ("_reserved", ctypes.c_uint32),
-        ("camera_sequences", ctypes.c_uint64 * MAX_CAMERAS),
-        ("camera_name_lens", ctypes.c_uint32 * MAX_CAMERAS),
-        ("camera_names", (ctypes.c_uint8 * MAX_CAMERA_NAME) * MAX_CAMERAS),
-        # The request's action period, echoed (ns per row; 0: not said).
-        ("action_period_ns", ctypes.c_uint64),
-    ]
-
-    @staticmethod
-    def type_name() -> str:
-        return "lmoe::ActionChunk"
+class _ActionChunkMethods:
+    """What an ActionChunk offers beyond its fields."""
 
     def cameras(self):
         """[(camera name, frame sequence)], the chunk's own camera first."""
@@ -203,8 +118,106 @@ class ActionChunk(ctypes.Structure):
         return [list(self.actions[r * d:(r + 1) * d]) for r in range(self.horizon)]
 
 
-class ActRequestRtc(ctypes.Structure):
-    """Real-time chunking's request, on NS/act_rtc (see the C header for the fields)."""
+# Methods a generated class takes, by its name. The fields' meanings are docs/wire.md's, and
+# the C header's comments.
+_METHODS = {"ActionChunk": (_ActionChunkMethods,)}
+
+# --- generated from lmoe_schema::layout::all(): `LMOE_BLESS=1 cargo test -p lmoe-schema python_mirror` rewrites it ---
+
+class FrameHeader(ctypes.Structure, *_METHODS.get("FrameHeader", ())):
+    _fields_ = [
+        ("protocol", ctypes.c_uint32),
+        ("format", ctypes.c_uint32),
+        ("sequence", ctypes.c_uint64),
+        ("capture_ns", ctypes.c_uint64),
+        ("publish_ns", ctypes.c_uint64),
+        ("width", ctypes.c_uint32),
+        ("height", ctypes.c_uint32),
+        ("stride", ctypes.c_uint32),
+        ("_reserved", ctypes.c_uint32),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "lmoe::FrameHeader"
+
+
+class ActRequest(ctypes.Structure, *_METHODS.get("ActRequest", ())):
+    _fields_ = [
+        ("protocol", ctypes.c_uint32),
+        ("frame_selector", ctypes.c_uint32),
+        ("request_id", ctypes.c_uint64),
+        ("sent_ns", ctypes.c_uint64),
+        ("min_frame_sequence", ctypes.c_uint64),
+        ("max_frame_age_ns", ctypes.c_uint64),
+        ("noise_seed", ctypes.c_uint64),
+        ("has_noise_seed", ctypes.c_uint32),
+        ("proprio_len", ctypes.c_uint32),
+        ("instruction_len", ctypes.c_uint32),
+        ("camera_len", ctypes.c_uint32),
+        ("proprio", ctypes.c_float * 32),
+        ("instruction", ctypes.c_uint8 * 512),
+        ("camera", ctypes.c_uint8 * 32),
+        ("action_period_ns", ctypes.c_uint64),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "lmoe::ActRequest"
+
+
+class StageStamps(ctypes.Structure, *_METHODS.get("StageStamps", ())):
+    _fields_ = [
+        ("capture_ns", ctypes.c_uint64),
+        ("publish_ns", ctypes.c_uint64),
+        ("request_sent_ns", ctypes.c_uint64),
+        ("server_received_ns", ctypes.c_uint64),
+        ("preprocess_done_ns", ctypes.c_uint64),
+        ("vision_done_ns", ctypes.c_uint64),
+        ("lcvr_done_ns", ctypes.c_uint64),
+        ("denoise_done_ns", ctypes.c_uint64),
+        ("response_sent_ns", ctypes.c_uint64),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "lmoe::StageStamps"
+
+
+class ActionChunk(ctypes.Structure, *_METHODS.get("ActionChunk", ())):
+    _fields_ = [
+        ("protocol", ctypes.c_uint32),
+        ("status", ctypes.c_uint32),
+        ("request_id", ctypes.c_uint64),
+        ("frame_sequence", ctypes.c_uint64),
+        ("checkpoint_version", ctypes.c_uint64),
+        ("checkpoint_hash", ctypes.c_uint64),
+        ("stamps", StageStamps),
+        ("horizon", ctypes.c_uint32),
+        ("action_dim", ctypes.c_uint32),
+        ("n_action_steps", ctypes.c_uint32),
+        ("n_steps", ctypes.c_uint32),
+        ("n_experts", ctypes.c_uint32),
+        ("error_len", ctypes.c_uint32),
+        ("experts", ctypes.c_uint32 * 32),
+        ("timesteps", ctypes.c_uint32 * 32),
+        ("gate", (ctypes.c_float * 16) * 32),
+        ("actions", ctypes.c_float * 1024),
+        ("error", ctypes.c_uint8 * 256),
+        ("n_cameras", ctypes.c_uint32),
+        ("_reserved", ctypes.c_uint32),
+        ("camera_sequences", ctypes.c_uint64 * 4),
+        ("camera_name_lens", ctypes.c_uint32 * 4),
+        ("camera_names", (ctypes.c_uint8 * 32) * 4),
+        ("action_period_ns", ctypes.c_uint64),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "lmoe::ActionChunk"
+
+
+class ActRequestRtc(ctypes.Structure, *_METHODS.get("ActRequestRtc", ())):
     _fields_ = [
         ("request", ActRequest),
         ("prefix_start_ns", ctypes.c_uint64),
@@ -212,7 +225,7 @@ class ActRequestRtc(ctypes.Structure):
         ("execution_horizon", ctypes.c_uint32),
         ("prefix_rows", ctypes.c_uint32),
         ("prefix_dim", ctypes.c_uint32),
-        ("prefix", ctypes.c_float * MAX_ACTIONS),
+        ("prefix", ctypes.c_float * 1024),
     ]
 
     @staticmethod
@@ -220,7 +233,7 @@ class ActRequestRtc(ctypes.Structure):
         return "lmoe::ActRequestRtc"
 
 
-class RtcInfo(ctypes.Structure):
+class RtcInfo(ctypes.Structure, *_METHODS.get("RtcInfo", ())):
     _fields_ = [
         ("offset", ctypes.c_uint32),
         ("delay", ctypes.c_uint32),
@@ -233,22 +246,25 @@ class RtcInfo(ctypes.Structure):
         return "lmoe::RtcInfo"
 
 
-class ActionChunkRtc(ctypes.Structure):
-    _fields_ = [("chunk", ActionChunk), ("rtc", RtcInfo)]
+class ActionChunkRtc(ctypes.Structure, *_METHODS.get("ActionChunkRtc", ())):
+    _fields_ = [
+        ("chunk", ActionChunk),
+        ("rtc", RtcInfo),
+    ]
 
     @staticmethod
     def type_name() -> str:
         return "lmoe::ActionChunkRtc"
 
 
-class ControlRequest(ctypes.Structure):
+class ControlRequest(ctypes.Structure, *_METHODS.get("ControlRequest", ())):
     _fields_ = [
         ("protocol", ctypes.c_uint32),
         ("op", ctypes.c_uint32),
         ("request_id", ctypes.c_uint64),
         ("path_len", ctypes.c_uint32),
         ("_reserved", ctypes.c_uint32),
-        ("path", ctypes.c_uint8 * MAX_PATH),
+        ("path", ctypes.c_uint8 * 1024),
     ]
 
     @staticmethod
@@ -256,7 +272,7 @@ class ControlRequest(ctypes.Structure):
         return "lmoe::ControlRequest"
 
 
-class LoadRecord(ctypes.Structure):
+class LoadRecord(ctypes.Structure, *_METHODS.get("LoadRecord", ())):
     _fields_ = [
         ("ticket", ctypes.c_uint64),
         ("version", ctypes.c_uint64),
@@ -267,8 +283,8 @@ class LoadRecord(ctypes.Structure):
         ("source_len", ctypes.c_uint32),
         ("reason_len", ctypes.c_uint32),
         ("_reserved", ctypes.c_uint32),
-        ("source", ctypes.c_uint8 * MAX_RECORD_TEXT),
-        ("reason", ctypes.c_uint8 * MAX_RECORD_TEXT),
+        ("source", ctypes.c_uint8 * 192),
+        ("reason", ctypes.c_uint8 * 192),
     ]
 
     @staticmethod
@@ -276,19 +292,33 @@ class LoadRecord(ctypes.Structure):
         return "lmoe::LoadRecord"
 
 
-class Counters(ctypes.Structure):
-    _fields_ = [(n, ctypes.c_uint64) for n in (
-        "uptime_ns", "frames_received", "bad_frames", "requests", "responses_ok", "responses_error",
-        "swaps_ok", "swaps_failed", "control_requests", "dead_nodes_cleaned", "heap_live_bytes",
-        "requests_abandoned", "requests_waiting", "ipc_errors", "budget_waits",
-        "dead_nodes_unremovable", "dead_node_scan_running_ms")]
+class Counters(ctypes.Structure, *_METHODS.get("Counters", ())):
+    _fields_ = [
+        ("uptime_ns", ctypes.c_uint64),
+        ("frames_received", ctypes.c_uint64),
+        ("bad_frames", ctypes.c_uint64),
+        ("requests", ctypes.c_uint64),
+        ("responses_ok", ctypes.c_uint64),
+        ("responses_error", ctypes.c_uint64),
+        ("swaps_ok", ctypes.c_uint64),
+        ("swaps_failed", ctypes.c_uint64),
+        ("control_requests", ctypes.c_uint64),
+        ("dead_nodes_cleaned", ctypes.c_uint64),
+        ("heap_live_bytes", ctypes.c_uint64),
+        ("requests_abandoned", ctypes.c_uint64),
+        ("requests_waiting", ctypes.c_uint64),
+        ("ipc_errors", ctypes.c_uint64),
+        ("budget_waits", ctypes.c_uint64),
+        ("dead_nodes_unremovable", ctypes.c_uint64),
+        ("dead_node_scan_running_ms", ctypes.c_uint64),
+    ]
 
     @staticmethod
     def type_name() -> str:
         return "lmoe::Counters"
 
 
-class ControlResponse(ctypes.Structure):
+class ControlResponse(ctypes.Structure, *_METHODS.get("ControlResponse", ())):
     _fields_ = [
         ("protocol", ctypes.c_uint32),
         ("status", ctypes.c_uint32),
@@ -305,9 +335,9 @@ class ControlResponse(ctypes.Structure):
         ("live_action_dim", ctypes.c_uint32),
         ("live_horizon", ctypes.c_uint32),
         ("live_action_steps", ctypes.c_uint32),
-        ("message", ctypes.c_uint8 * MAX_ERROR),
-        ("live_source", ctypes.c_uint8 * MAX_RECORD_TEXT),
-        ("history", LoadRecord * MAX_HISTORY),
+        ("message", ctypes.c_uint8 * 256),
+        ("live_source", ctypes.c_uint8 * 192),
+        ("history", LoadRecord * 16),
     ]
 
     @staticmethod
@@ -315,8 +345,9 @@ class ControlResponse(ctypes.Structure):
         return "lmoe::ControlResponse"
 
 
-ALL = [FrameHeader, ActRequest, StageStamps, ActionChunk, ActRequestRtc, RtcInfo, ActionChunkRtc,
-       ControlRequest, LoadRecord, Counters, ControlResponse]
+ALL = [FrameHeader, ActRequest, StageStamps, ActionChunk, ActRequestRtc, RtcInfo, ActionChunkRtc, ControlRequest, LoadRecord, Counters, ControlResponse]
+
+# --- end of the generated layouts ---
 
 
 def render_layout() -> str:
