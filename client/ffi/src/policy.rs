@@ -8,7 +8,6 @@ use lmoe_schema::{FrameSelector, StageStamps};
 
 use crate::error::{c_str, duration_ns, guard, handle, null, out, slice, text_field, Fail};
 use crate::handle::{free_box, open_into, WithPeer};
-use crate::rtc::{lmoe_rtc_info, rtc_info_of};
 use crate::{
     lmoe_code, LMOE_CAMERA_TEXT, LMOE_ERR_INVALID_ARGUMENT, LMOE_ERR_NOT_UTF8, LMOE_MAX_ACTIONS, LMOE_MAX_CAMERAS,
     LMOE_MAX_INSTRUCTION, LMOE_MAX_PROPRIO, LMOE_NOT_YET, LMOE_OK, LMOE_TEXT,
@@ -299,4 +298,23 @@ pub unsafe extern "C" fn lmoe_policy_outstanding(policy: *const lmoe_policy) -> 
 pub unsafe extern "C" fn lmoe_policy_free(policy: *mut lmoe_policy) {
     // SAFETY: the caller's contract.
     unsafe { free_box(policy) }
+}
+
+/// What the server inpainted for a real-time chunking request (`lmoe_wire.h`'s `RtcInfo`).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default)]
+pub struct lmoe_rtc_info {
+    /// The action period the rows are meant for (the request's), 0: not said.
+    pub action_period_ns: u64,
+    /// The chunk's row of the prefix's row 0; rows before it are free.
+    pub offset: u32,
+    /// Rows held to the prefix, from `offset`.
+    pub delay: u32,
+    /// Rows of the prefix used (held or blended), from `offset`.
+    pub prefix_rows: u32,
+}
+
+/// The chunk's echoed period and what its `RtcInfo` says was inpainted.
+pub(crate) fn rtc_info_of(r: lmoe_schema::RtcInfo, action_period_ns: u64) -> lmoe_rtc_info {
+    lmoe_rtc_info { action_period_ns, offset: r.offset, delay: r.delay, prefix_rows: r.prefix_rows }
 }

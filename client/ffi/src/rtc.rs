@@ -2,7 +2,7 @@
 //! server says it inpainted.
 
 use crate::error::{duration_ns, guard, handle, null, out, slice, Fail};
-use crate::policy::{lmoe_policy, lmoe_request, query};
+use crate::policy::{lmoe_policy, lmoe_request, lmoe_rtc_info, query};
 use crate::{lmoe_code, LMOE_ERR_INVALID_ARGUMENT, LMOE_MAX_ACTION_DIM, LMOE_MAX_HORIZON, LMOE_NOT_YET, LMOE_OK};
 
 /// Real-time chunking's inputs for [`lmoe_policy_send_rtc`]: the request goes to the
@@ -29,25 +29,6 @@ pub struct lmoe_rtc {
     /// server places the prefix by the ticks between the frame's capture and it. 0: row 0 of
     /// the prefix is row 0 of the chunk.
     pub prefix_start_ns: u64,
-}
-
-/// What the server inpainted for a real-time chunking request (`lmoe_wire.h`'s `RtcInfo`).
-#[repr(C)]
-#[derive(Debug, Clone, Copy, Default)]
-pub struct lmoe_rtc_info {
-    /// The action period the rows are meant for (the request's), 0: not said.
-    pub action_period_ns: u64,
-    /// The chunk's row of the prefix's row 0; rows before it are free.
-    pub offset: u32,
-    /// Rows held to the prefix, from `offset`.
-    pub delay: u32,
-    /// Rows of the prefix used (held or blended), from `offset`.
-    pub prefix_rows: u32,
-}
-
-/// The chunk's echoed period and what its `RtcInfo` says was inpainted.
-pub(crate) fn rtc_info_of(r: lmoe_schema::RtcInfo, action_period_ns: u64) -> lmoe_rtc_info {
-    lmoe_rtc_info { action_period_ns, offset: r.offset, delay: r.delay, prefix_rows: r.prefix_rows }
 }
 
 /// # Safety
