@@ -132,13 +132,11 @@ impl ActRequest {
             got => return Err(WireError::Code { field: "has_noise_seed", got }),
         };
         if self.proprio_len as usize > MAX_PROPRIO {
-            return Err(WireError::Length {
-                field: "proprio_len",
-                got: self.proprio_len as u64,
-                max: MAX_PROPRIO as u64,
-            });
+            let e = WireError::Length { field: "proprio_len", got: self.proprio_len as u64, max: MAX_PROPRIO as u64 };
+            return Err(e.answered_with(Status::BadProprio));
         }
-        let instruction = read_text(&self.instruction, self.instruction_len, "instruction")?;
+        let instruction = read_text(&self.instruction, self.instruction_len, "instruction")
+            .map_err(|e| e.answered_with(Status::BadInstruction))?;
         let camera = read_text(&self.camera, self.camera_len, "camera")?;
         if !camera.is_empty() {
             validate_camera(camera)?;
@@ -553,6 +551,30 @@ mod tests {
         assert!(matches!(r.validate(), Err(WireError::Value { field: "camera", .. })));
         r.camera_len = MAX_CAMERA_NAME as u32 + 1;
         assert!(matches!(r.validate(), Err(WireError::Length { field: "camera_len", .. })));
+    }
+
+    #[test]
+    fn each_check_answers_with_its_own_status() {
+        let mut r = ActRequest::zeroed();
+        r.instruction_len = MAX_INSTRUCTION as u32 + 1;
+        assert_eq!(r.validate().unwrap_err().status(), Status::BadInstruction);
+        r.instruction_len = 2;
+        r.instruction[..2].copy_from_slice(&[0xff, 0xfe]);
+        let e = r.validate().unwrap_err();
+        assert_eq!((e.status(), e.to_string()), (Status::BadInstruction, "instruction is not valid UTF-8".into()));
+        r.instruction_len = 0;
+        r.proprio_len = MAX_PROPRIO as u32 + 1;
+        assert_eq!(r.validate().unwrap_err().status(), Status::BadProprio);
+        r.proprio_len = 0;
+        r.camera_len = MAX_CAMERA_NAME as u32 + 1;
+        assert_eq!(r.validate().unwrap_err().status(), Status::BadRequest);
+        r.camera_len = 0;
+        r.protocol = PROTOCOL_VERSION + 1;
+        assert_eq!(r.validate().unwrap_err().status(), Status::ProtocolMismatch);
+        let mut c = crate::ControlRequest::zeroed();
+        c.protocol = PROTOCOL_VERSION;
+        c.op = 99;
+        assert_eq!(c.validate().unwrap_err().status(), Status::UnknownOperation);
     }
 
     #[test]

@@ -64,7 +64,8 @@ impl ControlRequest {
         if self.protocol != PROTOCOL_VERSION {
             return Err(WireError::Protocol { got: self.protocol });
         }
-        let op = ControlOp::from_code(self.op).ok_or(WireError::Code { field: "op", got: self.op })?;
+        let op = ControlOp::from_code(self.op)
+            .ok_or(WireError::Code { field: "op", got: self.op }.answered_with(Status::UnknownOperation))?;
         let path = read_text(&self.path, self.path_len, "path")?;
         Ok(match op {
             ControlOp::Status => CheckedControl::Status,

@@ -112,18 +112,23 @@ pub enum WireError {
     Code { field: &'static str, got: u32 },
     /// A value cannot be used as given.
     Value { field: &'static str, reason: String },
+    /// An error the check that found it answers with its own status (a bad instruction or
+    /// proprio, an unknown operation), not `bad_request`.
+    Refused { status: Status, error: Box<WireError> },
 }
 
 impl WireError {
-    /// The status a server answers this error with.
+    /// The same error, answered with `status`.
+    pub fn answered_with(self, status: Status) -> Self {
+        Self::Refused { status, error: Box::new(self) }
+    }
+
+    /// The status a server answers this error with: the one its check chose, a protocol
+    /// mismatch, or `bad_request`.
     pub fn status(&self) -> Status {
         match self {
+            Self::Refused { status, .. } => *status,
             Self::Protocol { .. } => Status::ProtocolMismatch,
-            Self::Length { field: "instruction_len", .. } | Self::Utf8 { field: "instruction" } => {
-                Status::BadInstruction
-            }
-            Self::Length { field: "proprio_len", .. } => Status::BadProprio,
-            Self::Code { field: "op", .. } => Status::UnknownOperation,
             _ => Status::BadRequest,
         }
     }
@@ -137,6 +142,7 @@ impl core::fmt::Display for WireError {
             Self::Utf8 { field } => write!(f, "{field} is not valid UTF-8"),
             Self::Code { field, got } => write!(f, "{field}: unknown code {got}"),
             Self::Value { field, reason } => write!(f, "{field}: {reason}"),
+            Self::Refused { error, .. } => error.fmt(f),
         }
     }
 }
