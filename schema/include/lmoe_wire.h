@@ -12,24 +12,12 @@
 
 #include <stdint.h>
 
-#define LMOE_PROTOCOL_VERSION 3
-#define LMOE_MAX_PROPRIO 32
+/* The protocol version, every bound (LMOE_MAX_*) and every status code (LMOE_STATUS_*). */
+#include "lmoe_limits.h"
+
 /* The largest |value| of proprio the server accepts (robot units); beyond it, or non-finite:
  * BAD_PROPRIO. */
 #define LMOE_PROPRIO_ABS_MAX 1.0e6f
-#define LMOE_MAX_INSTRUCTION 512
-#define LMOE_MAX_HORIZON 64
-#define LMOE_MAX_ACTION_DIM 16
-#define LMOE_MAX_ACTIONS (LMOE_MAX_HORIZON * LMOE_MAX_ACTION_DIM)
-#define LMOE_MAX_DDIM_STEPS 32
-#define LMOE_MAX_EXPERTS 16
-#define LMOE_MAX_ERROR 256
-#define LMOE_MAX_PATH 1024
-#define LMOE_MAX_RECORD_TEXT 192
-#define LMOE_MAX_HISTORY 16
-#define LMOE_MAX_CAMERAS 4
-#define LMOE_MAX_CAMERA_NAME 32
-#define LMOE_MAX_FRAME_SIDE 16384
 
 /* Pixel formats. */
 #define LMOE_PIXEL_RGB8 1u
@@ -43,25 +31,8 @@
 #define LMOE_OP_STATUS 1u
 #define LMOE_OP_SWAP 2u
 
-/* Status codes (ActionChunk.status, ControlResponse.status, LoadRecord.status). Which
- * request gets which is listed in docs/wire.md; error[] (error_len bytes) says why. */
-#define LMOE_STATUS_OK 0u
-#define LMOE_STATUS_ACCEPTED 1u
-#define LMOE_STATUS_NO_FRAME 10u
-#define LMOE_STATUS_STALE_FRAME 11u
-#define LMOE_STATUS_BAD_FRAME 12u
-#define LMOE_STATUS_BAD_PROPRIO 20u
-#define LMOE_STATUS_BAD_INSTRUCTION 21u
-#define LMOE_STATUS_BAD_REQUEST 22u
-#define LMOE_STATUS_PROTOCOL_MISMATCH 23u
-#define LMOE_STATUS_MODEL_FAILURE 30u
-#define LMOE_STATUS_UNKNOWN_OPERATION 40u
-#define LMOE_STATUS_BAD_CHECKPOINT 41u
-#define LMOE_STATUS_PATH_NOT_ALLOWED 42u
-#define LMOE_STATUS_SWAP_BUSY 43u
-#define LMOE_STATUS_SHUTTING_DOWN 50u
-#define LMOE_STATUS_INTERNAL 51u
-#define LMOE_STATUS_UNREACHABLE 52u /* set by a bridge: no server reached within the timeout */
+/* Status codes (ActionChunk.status, ControlResponse.status, LoadRecord.status): LMOE_STATUS_*
+ * in lmoe_limits.h; UNREACHABLE is set by a bridge when no server answered in time. */
 
 /* Services of namespace NS (1 to 64 characters of [A-Za-z0-9_-], parts joined by '/').
  * The policy server CREATES all six (and "NS/frames/<camera>" for each camera it follows)

@@ -159,6 +159,50 @@ pub fn markdown() -> String {
     s
 }
 
+/// `schema/include/lmoe_limits.h`: the protocol version, every bound and every status code,
+/// the constants both C headers (`lmoe_wire.h` and the C ABI's `lmoe.h`) include instead of
+/// defining them each.
+pub fn c_limits() -> String {
+    use crate::*;
+    let mut s = format!(
+        "/* The lmoe wire's protocol version, bounds and status codes, included by lmoe_wire.h and\n \
+         * the C ABI's lmoe.h. Generated from lmoe-schema; do not edit:\n \
+         * `LMOE_BLESS=1 cargo test -p lmoe-schema c_limits` rewrites it. */\n\
+         #ifndef LMOE_LIMITS_H\n#define LMOE_LIMITS_H\n\n#define LMOE_PROTOCOL_VERSION {PROTOCOL_VERSION}\n"
+    );
+    for (name, v) in [
+        ("PROPRIO", MAX_PROPRIO),
+        ("INSTRUCTION", MAX_INSTRUCTION),
+        ("HORIZON", MAX_HORIZON),
+        ("ACTION_DIM", MAX_ACTION_DIM),
+    ] {
+        s.push_str(&format!("#define LMOE_MAX_{name} {v}\n"));
+    }
+    s.push_str("#define LMOE_MAX_ACTIONS (LMOE_MAX_HORIZON * LMOE_MAX_ACTION_DIM)\n");
+    for (name, v) in [
+        ("DDIM_STEPS", MAX_DDIM_STEPS),
+        ("EXPERTS", MAX_EXPERTS),
+        ("ERROR", MAX_ERROR),
+        ("PATH", MAX_PATH),
+        ("RECORD_TEXT", MAX_RECORD_TEXT),
+        ("HISTORY", MAX_HISTORY),
+        ("CAMERAS", MAX_CAMERAS),
+        ("CAMERA_NAME", MAX_CAMERA_NAME),
+        ("FRAME_SIDE", MAX_FRAME_SIDE as usize),
+    ] {
+        s.push_str(&format!("#define LMOE_MAX_{name} {v}\n"));
+    }
+    s.push_str(
+        "\n/* Status codes (ActionChunk.status, ControlResponse.status, LoadRecord.status). Which\n \
+         * request gets which is listed in docs/wire.md; the error text says why. */\n",
+    );
+    for st in Status::ALL {
+        s.push_str(&format!("#define LMOE_STATUS_{} {}u\n", st.name().to_uppercase(), st.code()));
+    }
+    s.push_str("\n#endif\n");
+    s
+}
+
 /// The lines of `client/python/src/lmoe/wire.py` between these two are [`python`]'s.
 pub const PYTHON_BEGIN: &str =
     "# --- generated from lmoe_schema::layout::all(): `LMOE_BLESS=1 cargo test -p lmoe-schema python_mirror` rewrites it ---";
@@ -211,6 +255,19 @@ mod tests {
             text[start..e] == want,
             "wire.py's layouts are stale: run `LMOE_BLESS=1 cargo test -p lmoe-schema python_mirror`"
         );
+    }
+
+    /// `schema/include/lmoe_limits.h` is what [`c_limits`] generates; `LMOE_BLESS=1`
+    /// rewrites it.
+    #[test]
+    fn the_c_limits_header_is_the_generated_one() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("include/lmoe_limits.h");
+        let want = c_limits();
+        if std::env::var_os("LMOE_BLESS").is_some() {
+            std::fs::write(&path, &want).unwrap();
+        }
+        let got = std::fs::read_to_string(&path).unwrap_or_default();
+        assert!(got == want, "lmoe_limits.h is stale: run `LMOE_BLESS=1 cargo test -p lmoe-schema c_limits`");
     }
 
     /// `docs/wire-layout.md` is what [`markdown`] generates; `LMOE_BLESS=1` rewrites it.

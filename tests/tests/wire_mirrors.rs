@@ -52,9 +52,35 @@ fn c_header_matches_the_rust_layout() {
     assert_eq!(String::from_utf8(out.stdout).unwrap(), lmoe_schema::layout::render());
 }
 
+/// A C file may include both headers (the wire's and the C ABI's): the constants they share
+/// are defined once, in lmoe_limits.h, so nothing is defined twice with other text.
+#[test]
+fn the_wire_header_and_the_c_abi_header_compile_together() {
+    let tmp = TempDir::new("c-both");
+    let src = tmp.path().join("both.c");
+    let text = "#include \"lmoe.h\"\n#include \"lmoe_wire.h\"\n\
+                int main(void) { return LMOE_MAX_ACTIONS == 1024 && LMOE_STATUS_OK == 0 ? 0 : 1; }\n";
+    std::fs::write(&src, text).unwrap();
+    let cc = std::env::var("CC").unwrap_or_else(|_| "cc".into());
+    let out = Command::new(&cc)
+        .args(["-std=c11", "-Wall", "-Wextra", "-Werror", "-c", "-o"])
+        .arg(tmp.path().join("both.o"))
+        .arg("-I")
+        .arg(repo_root().join("client/ffi/include"))
+        .arg("-I")
+        .arg(repo_root().join("schema/include"))
+        .arg(&src)
+        .output()
+        .expect("a C compiler (cc) is needed for this test");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+}
+
 #[test]
 fn c_header_and_python_constants_match_rust() {
-    let h = std::fs::read_to_string(repo_root().join("schema/include/lmoe_wire.h")).unwrap();
+    // The header and the limits it includes.
+    let h = ["lmoe_wire.h", "lmoe_limits.h"]
+        .map(|f| std::fs::read_to_string(repo_root().join("schema/include").join(f)).unwrap())
+        .concat();
     let py = std::fs::read_to_string(repo_root().join("client/python/src/lmoe/wire.py")).unwrap();
     use lmoe_schema::*;
     for (name, v) in [

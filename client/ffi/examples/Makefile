@@ -12,11 +12,11 @@ CC      ?= cc
 CXX     ?= c++
 CFLAGS  ?= -O2 -Wall -Wextra -Werror -std=c11
 CXXFLAGS ?= -O2 -Wall -Wextra -Werror -std=c++17
-INC     := -I$(ROOT)/client/ffi/include
+INC     := -I$(ROOT)/client/ffi/include -I$(ROOT)/schema/include
 LINK    := -L$(LIB_DIR) -llmoe_c -Wl,-rpath,$(abspath $(LIB_DIR))
 STATIC_LIBS ?= -lgcc_s -lutil -lrt -lpthread -lm -ldl -lc
 PROGS   := $(OUT)/camera $(OUT)/robot $(OUT)/bad_input $(OUT)/camera_cpp $(OUT)/bad_input_static
-HEADER  := $(ROOT)/client/ffi/include/lmoe.h
+HEADER  := $(ROOT)/client/ffi/include/lmoe.h $(ROOT)/schema/include/lmoe_limits.h
 
 all: $(PROGS)
 

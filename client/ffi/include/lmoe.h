@@ -26,6 +26,7 @@
 
 #include <stddef.h>
 #include <stdint.h>
+#include "lmoe_limits.h"
 
 /**
  * The version of this C ABI; it changes when a declaration in `lmoe.h` does.
@@ -33,78 +34,14 @@
 #define LMOE_ABI_VERSION 3
 
 /**
- * Largest `horizon * action_dim` of a chunk.
- */
-#define LMOE_MAX_ACTIONS 1024
-
-/**
- * Most rows of a chunk, and of a real-time chunking prefix.
- */
-#define LMOE_MAX_HORIZON 64
-
-/**
- * Most values per action row.
- */
-#define LMOE_MAX_ACTION_DIM 16
-
-/**
- * Largest proprioception vector a request carries.
- */
-#define LMOE_MAX_PROPRIO 32
-
-/**
- * Largest instruction in bytes (UTF-8).
- */
-#define LMOE_MAX_INSTRUCTION 512
-
-/**
  * Size of the NUL-terminated text fields (server messages, checkpoint source).
  */
 #define LMOE_TEXT 257
 
 /**
- * Most camera streams a chunk names (the default one included).
- */
-#define LMOE_MAX_CAMERAS 4
-
-/**
  * Bytes of a camera name field of [`lmoe_chunk`], its NUL included.
  */
 #define LMOE_CAMERA_TEXT 33
-
-/**
- * Wire status codes of `lmoe_chunk.status` and the control results (`lmoe_wire.h`'s
- * `Status`): 0 is OK; the rest say why the server refused.
- */
-#define LMOE_STATUS_OK 0
-
-#define LMOE_STATUS_ACCEPTED 1
-
-#define LMOE_STATUS_NO_FRAME 10
-
-#define LMOE_STATUS_STALE_FRAME 11
-
-#define LMOE_STATUS_BAD_FRAME 12
-
-#define LMOE_STATUS_BAD_PROPRIO 20
-
-#define LMOE_STATUS_BAD_INSTRUCTION 21
-
-#define LMOE_STATUS_BAD_REQUEST 22
-
-#define LMOE_STATUS_PROTOCOL_MISMATCH 23
-
-#define LMOE_STATUS_MODEL_FAILURE 30
-
-#define LMOE_STATUS_BAD_CHECKPOINT 41
-
-#define LMOE_STATUS_PATH_NOT_ALLOWED 42
-
-#define LMOE_STATUS_SWAP_BUSY 43
-
-#define LMOE_STATUS_SHUTTING_DOWN 50
-
-#define LMOE_STATUS_UNREACHABLE 52
 
 /**
  * `lmoe_swap_result.final_status` when the final answer was not waited for.

@@ -5,6 +5,32 @@
 
 use std::path::Path;
 
+/// The constants lmoe_limits.h defines for both headers: the ABI's copies stay in Rust (the
+/// structs' array bounds, the status test) but are not written into lmoe.h again.
+const LIMITS: [&str; 21] = [
+    "LMOE_MAX_ACTIONS",
+    "LMOE_MAX_HORIZON",
+    "LMOE_MAX_ACTION_DIM",
+    "LMOE_MAX_PROPRIO",
+    "LMOE_MAX_INSTRUCTION",
+    "LMOE_MAX_CAMERAS",
+    "LMOE_STATUS_OK",
+    "LMOE_STATUS_ACCEPTED",
+    "LMOE_STATUS_NO_FRAME",
+    "LMOE_STATUS_STALE_FRAME",
+    "LMOE_STATUS_BAD_FRAME",
+    "LMOE_STATUS_BAD_PROPRIO",
+    "LMOE_STATUS_BAD_INSTRUCTION",
+    "LMOE_STATUS_BAD_REQUEST",
+    "LMOE_STATUS_PROTOCOL_MISMATCH",
+    "LMOE_STATUS_MODEL_FAILURE",
+    "LMOE_STATUS_BAD_CHECKPOINT",
+    "LMOE_STATUS_PATH_NOT_ALLOWED",
+    "LMOE_STATUS_SWAP_BUSY",
+    "LMOE_STATUS_SHUTTING_DOWN",
+    "LMOE_STATUS_UNREACHABLE",
+];
+
 fn generate() -> String {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     // The crate's own docs (its `//!` lines) open the header: conventions in one place.
@@ -27,11 +53,13 @@ fn generate() -> String {
         documentation: true,
         usize_is_size_t: true,
         sys_includes: vec!["stddef.h".into(), "stdint.h".into()],
+        // The wire's bounds and status codes, defined once (schema/include/lmoe_limits.h).
+        includes: vec!["lmoe_limits.h".into()],
         no_includes: true,
         export: cbindgen::ExportConfig {
             rename: [("StageStamps".to_string(), "lmoe_stamps".to_string())].into(),
             // act.rs's own constants are the wire's; the ABI names its own (LMOE_*).
-            exclude: vec!["FRAME_LATEST".into(), "FRAME_AT_LEAST".into()],
+            exclude: ["FRAME_LATEST", "FRAME_AT_LEAST"].into_iter().chain(LIMITS).map(String::from).collect(),
             ..Default::default()
         },
         ..Default::default()
