@@ -473,7 +473,7 @@ impl Engine {
                     sample: x.clone(),
                 });
             }
-            steps.push(routed.info(k));
+            steps.push(routed.into_info(k));
         }
         Ok((x, steps))
     }

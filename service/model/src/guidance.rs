@@ -103,7 +103,7 @@ pub fn sample(
             })
             .collect();
         guide.ddim.step(&guided, k, &mut x);
-        steps.push(routed.info(k));
+        steps.push(routed.into_info(k));
     }
     Ok((x, steps))
 }

@@ -442,9 +442,9 @@ pub struct Routed {
 }
 
 impl Routed {
-    /// The step's routing decision at timestep `k`.
-    pub fn info(&self, timestep: usize) -> StepInfo {
-        StepInfo { timestep, expert: self.expert, gate: self.gate.clone() }
+    /// The step's routing decision at `timestep` (the gate moves into it).
+    pub fn into_info(self, timestep: usize) -> StepInfo {
+        StepInfo { timestep, expert: self.expert, gate: self.gate }
     }
 }
 
