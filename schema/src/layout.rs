@@ -170,25 +170,22 @@ pub fn c_limits() -> String {
          * `LMOE_BLESS=1 cargo test -p lmoe-schema c_limits` rewrites it. */\n\
          #ifndef LMOE_LIMITS_H\n#define LMOE_LIMITS_H\n\n#define LMOE_PROTOCOL_VERSION {PROTOCOL_VERSION}\n"
     );
+    let actions = "(LMOE_MAX_HORIZON * LMOE_MAX_ACTION_DIM)";
     for (name, v) in [
-        ("PROPRIO", MAX_PROPRIO),
-        ("INSTRUCTION", MAX_INSTRUCTION),
-        ("HORIZON", MAX_HORIZON),
-        ("ACTION_DIM", MAX_ACTION_DIM),
-    ] {
-        s.push_str(&format!("#define LMOE_MAX_{name} {v}\n"));
-    }
-    s.push_str("#define LMOE_MAX_ACTIONS (LMOE_MAX_HORIZON * LMOE_MAX_ACTION_DIM)\n");
-    for (name, v) in [
-        ("DDIM_STEPS", MAX_DDIM_STEPS),
-        ("EXPERTS", MAX_EXPERTS),
-        ("ERROR", MAX_ERROR),
-        ("PATH", MAX_PATH),
-        ("RECORD_TEXT", MAX_RECORD_TEXT),
-        ("HISTORY", MAX_HISTORY),
-        ("CAMERAS", MAX_CAMERAS),
-        ("CAMERA_NAME", MAX_CAMERA_NAME),
-        ("FRAME_SIDE", MAX_FRAME_SIDE as usize),
+        ("PROPRIO", MAX_PROPRIO.to_string()),
+        ("INSTRUCTION", MAX_INSTRUCTION.to_string()),
+        ("HORIZON", MAX_HORIZON.to_string()),
+        ("ACTION_DIM", MAX_ACTION_DIM.to_string()),
+        ("ACTIONS", actions.to_string()),
+        ("DDIM_STEPS", MAX_DDIM_STEPS.to_string()),
+        ("EXPERTS", MAX_EXPERTS.to_string()),
+        ("ERROR", MAX_ERROR.to_string()),
+        ("PATH", MAX_PATH.to_string()),
+        ("RECORD_TEXT", MAX_RECORD_TEXT.to_string()),
+        ("HISTORY", MAX_HISTORY.to_string()),
+        ("CAMERAS", MAX_CAMERAS.to_string()),
+        ("CAMERA_NAME", MAX_CAMERA_NAME.to_string()),
+        ("FRAME_SIDE", MAX_FRAME_SIDE.to_string()),
     ] {
         s.push_str(&format!("#define LMOE_MAX_{name} {v}\n"));
     }
@@ -257,29 +254,27 @@ mod tests {
         );
     }
 
-    /// `schema/include/lmoe_limits.h` is what [`c_limits`] generates; `LMOE_BLESS=1`
-    /// rewrites it.
-    #[test]
-    fn the_c_limits_header_is_the_generated_one() {
-        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("include/lmoe_limits.h");
-        let want = c_limits();
+    /// The committed file `rel` (from this crate) is `want`; with `LMOE_BLESS=1` it is
+    /// rewritten first. `test` names the test that blesses it.
+    fn generated(rel: &str, want: &str, test: &str) {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(rel);
         if std::env::var_os("LMOE_BLESS").is_some() {
-            std::fs::write(&path, &want).unwrap();
+            std::fs::write(&path, want).unwrap();
         }
         let got = std::fs::read_to_string(&path).unwrap_or_default();
-        assert!(got == want, "lmoe_limits.h is stale: run `LMOE_BLESS=1 cargo test -p lmoe-schema c_limits`");
+        assert!(got == want, "{rel} is stale: run `LMOE_BLESS=1 cargo test -p lmoe-schema {test}`");
     }
 
-    /// `docs/wire-layout.md` is what [`markdown`] generates; `LMOE_BLESS=1` rewrites it.
+    /// `schema/include/lmoe_limits.h` is what [`c_limits`] generates.
+    #[test]
+    fn the_c_limits_header_is_the_generated_one() {
+        generated("include/lmoe_limits.h", &c_limits(), "c_limits");
+    }
+
+    /// `docs/wire-layout.md` is what [`markdown`] generates.
     #[test]
     fn the_published_layout_page_is_the_generated_one() {
-        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/wire-layout.md");
-        let want = markdown();
-        if std::env::var_os("LMOE_BLESS").is_some() {
-            std::fs::write(&path, &want).unwrap();
-        }
-        let got = std::fs::read_to_string(&path).unwrap_or_default();
-        assert!(got == want, "docs/wire-layout.md is stale: run `LMOE_BLESS=1 cargo test -p lmoe-schema layout_page`");
+        generated("../docs/wire-layout.md", &markdown(), "layout_page");
     }
 
     /// Sizes and alignments pinned: a change here is a protocol change.
