@@ -135,7 +135,10 @@ fn watch_swaps_to_new_valid_checkpoints_renamed_into_the_directory() {
     assert!(s.live_source_text().ends_with("a.safetensors"), "{}", s.live_source_text());
     // A broken newest file is refused and the live one keeps serving.
     std::thread::sleep(Duration::from_millis(20));
-    std::fs::write(watch.join("z.safetensors"), b"not a checkpoint").unwrap();
+    // Renamed in like the others: written in place, the watcher could see the empty file and
+    // then the written one, two different files and two failed loads.
+    std::fs::write(watch.join("z.part"), b"not a checkpoint").unwrap();
+    std::fs::rename(watch.join("z.part"), watch.join("z.safetensors")).unwrap();
     std::thread::sleep(Duration::from_millis(600));
     let s = wait_for_server(&ns, Duration::from_secs(5));
     assert_eq!(s.live_version, 2, "a broken file does not go live");
