@@ -16,6 +16,7 @@ mod flops;
 mod kernels;
 mod metaworld;
 mod model;
+mod openpi;
 mod results;
 mod rtc;
 mod scaling;
@@ -77,6 +78,9 @@ enum Cmd {
     /// Meta-World MT10 through the served processes: record expert demonstrations, train,
     /// serve and evaluate with the Python harness as camera and robot.
     Metaworld(metaworld::MetaworldArgs),
+    /// openpi's WebSocket protocol through `lmoe bridge --side openpi`: overhead against
+    /// the shared-memory path and a Python websockets server, same run.
+    Openpi(openpi::OpenpiArgs),
     /// (internal) The receiving side of `transport`.
     #[command(hide = true)]
     Sink(transport::SinkArgs),
@@ -105,6 +109,7 @@ fn main() {
         Cmd::Bridge(a) => bridge::bridge(&a).map(|_| ()),
         Cmd::Rtc(a) => rtc::rtc(&a),
         Cmd::Metaworld(a) => metaworld::metaworld(&a),
+        Cmd::Openpi(a) => openpi::openpi(&a).map(|_| ()),
     };
     if let Err(e) = r {
         eprintln!("lmoe-bench: error: {e}");

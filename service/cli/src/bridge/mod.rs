@@ -10,6 +10,9 @@
 //!   each stream's frames into its namespace (a named camera once the local server follows
 //!   it) and sends the requests to the local server.
 //!
+//! - `--side openpi` is no Zenoh link: it serves openpi's WebSocket protocol to robot code
+//!   written for `openpi-client`, beside the local server ([`openpi`]).
+//!
 //! Clocks: CLOCK_MONOTONIC differs between hosts. The robot side pings the server side
 //! (NTP-style: the offset of the exchange with the smallest round trip of the last 16, its
 //! uncertainty half that round trip), writes frame and request stamps (and an RTC request's
@@ -19,6 +22,7 @@
 //! received is run or loaded.
 
 pub mod codec;
+pub mod openpi;
 
 use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
@@ -42,6 +46,8 @@ pub enum Side {
     Robot,
     /// On the server's host: stands in for the camera and robot.
     Server,
+    /// Beside the server: openpi's WebSocket policy protocol for `openpi-client` robots.
+    Openpi,
 }
 
 #[derive(Args, Debug, Clone)]
@@ -51,7 +57,8 @@ pub struct Bridge {
     pub side: Side,
     #[command(flatten)]
     pub ns: crate::args::NamespaceArgs,
-    /// Zenoh endpoints to listen on, e.g. `tcp/127.0.0.1:7447` (repeatable).
+    /// Zenoh endpoints to listen on, e.g. `tcp/127.0.0.1:7447` (repeatable); the openpi side:
+    /// one `HOST:PORT`, e.g. `127.0.0.1:8000`.
     #[arg(long)]
     pub listen: Vec<String>,
     /// Zenoh endpoints of the other bridge, e.g. `tcp/127.0.0.1:7447` (repeatable); the link
@@ -77,7 +84,10 @@ pub struct Bridge {
     pub max_frame_bytes: usize,
     /// Robot side: named cameras to carry besides the default stream, as `lmoe serve
     /// --cameras` (the robot host's cameras publish on `NS/frames/<camera>`). The server side
-    /// carries whichever arrive into the streams its server follows.
+    /// carries whichever arrive into the streams its server follows. The openpi side: named
+    /// streams it publishes observations on besides the default one, one request at a time
+    /// each (the server must follow them; several let several robots' requests reach the
+    /// server at once).
     #[arg(long, value_delimiter = ',', value_name = "NAME,...")]
     pub cameras: Vec<String>,
     /// Robot side: write each request's legs (JSON lines) here when stopping.
@@ -88,6 +98,8 @@ pub struct Bridge {
     /// while the last is still being coded or sent replaces it.
     #[arg(long, default_value = "raw", value_parser = str::parse::<codec::Compress>)]
     pub compress: codec::Compress,
+    #[command(flatten)]
+    pub openpi: openpi::OpenpiArgs,
 }
 
 /// The endpoints' hosts must be loopback unless TLS is used or insecure remote links are
@@ -169,12 +181,15 @@ pub fn run(a: Bridge, stop: Arc<AtomicBool>) -> Result<()> {
     lmoe_schema::services::validate_namespace(&a.key.replace('/', "_"))
         .map_err(|_| anyhow::anyhow!("--key '{}': letters, digits, '_', '-' and '/' only", a.key))?;
     lmoe_client::server::check_cameras(&a.cameras).context("--cameras")?;
+    type Zenoh = fn(&Bridge, &zenoh::Session, &Arc<AtomicBool>) -> Result<()>;
+    let side: Zenoh = match a.side {
+        Side::Robot => robot_side,
+        Side::Server => server_side,
+        Side::Openpi => return openpi::run(&a, &stop),
+    };
     let session = open_session(&a)?;
     println!("lmoe bridge: {:?} side of namespace {} on Zenoh key {}", a.side, a.ns.namespace, a.key);
-    let r = match a.side {
-        Side::Robot => robot_side(&a, &session, &stop),
-        Side::Server => server_side(&a, &session, &stop),
-    };
+    let r = side(&a, &session, &stop);
     let _ = session.close().wait();
     r
 }
