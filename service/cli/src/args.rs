@@ -42,6 +42,89 @@ impl WaitArgs {
     }
 }
 
+/// `serve`'s placement: where and at which priority the inference and control threads run,
+/// so that a robot driver on the same machine keeps its timing (docs/operations.md, "Running
+/// beside a driver").
+#[derive(Args, Debug, Clone)]
+pub struct PlacementArgs {
+    /// CPUs of the inference thread and its compute workers (the model's matrix products),
+    /// e.g. `1` or `2-7`; default: any CPU of the process.
+    #[arg(long, value_name = "LIST")]
+    pub compute_cpus: Option<crate::placement::CpuList>,
+    /// Scheduling of the inference thread and its workers: `normal`, `nice:N` (-20..19;
+    /// below 0 needs CAP_SYS_NICE), `batch` (SCHED_BATCH) or `idle` (SCHED_IDLE: only CPU
+    /// time nothing else wants).
+    #[arg(long, default_value = "normal", value_name = "POLICY")]
+    pub compute_priority: crate::placement::Priority,
+    /// CPUs of the control thread (the WaitSet loop: admission, responses, swaps).
+    #[arg(long, value_name = "LIST")]
+    pub control_cpus: Option<crate::placement::CpuList>,
+    /// Run the control thread SCHED_FIFO at this priority (1-99; needs CAP_SYS_NICE or
+    /// RLIMIT_RTPRIO), so answers and frames are taken on time while the model computes.
+    #[arg(long, value_name = "N")]
+    pub control_rt_priority: Option<i32>,
+}
+
+impl PlacementArgs {
+    /// Refuse CPUs outside the process's cpuset, and placements this process may not take
+    /// (a missing capability or rlimit), before anything is loaded.
+    pub fn check(&self, allowed: &crate::placement::CpuList) -> Result<()> {
+        for (flag, cpus) in [("--compute-cpus", &self.compute_cpus), ("--control-cpus", &self.control_cpus)] {
+            if let Some(c) = cpus {
+                crate::placement::check_cpuset(c, allowed, flag)?;
+            }
+        }
+        if let Some(p) = self.control_rt_priority.filter(|p| !(1..=99).contains(p)) {
+            anyhow::bail!("--control-rt-priority {p}: SCHED_FIFO priorities are 1 to 99");
+        }
+        // The permissions: each placement tried on a thread of its own, which then ends.
+        let (me, allowed) = (self.clone(), allowed.clone());
+        let tried = std::thread::spawn(move || me.enter_compute(&allowed).and_then(|()| me.enter_control(&allowed)));
+        tried.join().map_err(|_| anyhow::anyhow!("the placement check panicked"))?
+    }
+
+    /// Give the calling thread the compute placement (`--compute-cpus`, `--compute-priority`).
+    pub fn enter_compute(&self, allowed: &crate::placement::CpuList) -> Result<()> {
+        if let Some(c) = &self.compute_cpus {
+            crate::placement::set_affinity(c, allowed, "--compute-cpus")?;
+        }
+        crate::placement::set_priority(self.compute_priority, "--compute-priority")
+    }
+
+    /// Give the calling thread the control placement (`--control-cpus`,
+    /// `--control-rt-priority`).
+    pub fn enter_control(&self, allowed: &crate::placement::CpuList) -> Result<()> {
+        if let Some(c) = &self.control_cpus {
+            crate::placement::set_affinity(c, allowed, "--control-cpus")?;
+        }
+        if let Some(p) = self.control_rt_priority {
+            crate::placement::set_fifo(p, "--control-rt-priority")?;
+        }
+        Ok(())
+    }
+}
+
+/// `--rt-priority` of `robot` and `camera`: the loop at SCHED_FIFO, its memory locked.
+#[derive(Args, Debug, Clone)]
+pub struct RtArgs {
+    /// Run this process SCHED_FIFO at this priority (1-99) with its memory locked
+    /// (mlockall); needs CAP_SYS_NICE or RLIMIT_RTPRIO, and CAP_IPC_LOCK or RLIMIT_MEMLOCK.
+    #[arg(long, value_name = "N")]
+    pub rt_priority: Option<i32>,
+}
+
+impl RtArgs {
+    /// Apply to the calling thread (and so to threads it starts later).
+    pub fn apply(&self, who: &str) -> Result<()> {
+        if let Some(p) = self.rt_priority {
+            crate::placement::set_fifo(p, "--rt-priority")?;
+            crate::placement::lock_memory("--rt-priority")?;
+            tracing::info!(priority = p, "{who}: SCHED_FIFO, memory locked");
+        }
+        Ok(())
+    }
+}
+
 /// `--no-align` and `--aggregate`: how a robot runs the chunks it receives.
 #[derive(Args, Debug, Clone)]
 pub struct ExecArgs {

@@ -18,6 +18,8 @@ pub struct Camera {
     pub file: crate::settings::ConfigFile,
     #[command(flatten)]
     pub ns: crate::args::NamespaceArgs,
+    #[command(flatten)]
+    pub rt: crate::args::RtArgs,
     /// An image file, a directory of images (played in name order, looped) or
     /// `synthetic` (a moving scene drawn in place).
     #[arg(long, default_value = "synthetic")]
@@ -161,6 +163,7 @@ pub fn run(a: Camera, stop: Arc<AtomicBool>) -> Result<()> {
     if !a.camera.is_empty() {
         lmoe_schema::validate_camera(&a.camera).context("--camera")?;
     }
+    a.rt.apply("camera")?;
     let peer = Peer::new(&a.ns.namespace, "camera")?;
     peer.cleanup_dead_nodes();
     // The server creates the services; a camera started first waits for it.

@@ -134,6 +134,7 @@ pub fn status(a: StatusArgs) -> Result<()> {
                     "action_steps": r.live_action_steps,
                 },
                 "history": history_json(&r),
+                "threads": r.message_text().strip_prefix("threads: ").unwrap_or(""),
                 "counters": {
                     "uptime_s": c.uptime_ns as f64 / 1e9, "frames_received": c.frames_received, "bad_frames": c.bad_frames,
                     "requests": c.requests, "responses_ok": c.responses_ok, "responses_error": c.responses_error,
@@ -153,6 +154,9 @@ pub fn status(a: StatusArgs) -> Result<()> {
         "shapes: proprio_dim {}, action_dim {}, horizon {} ({} executed per chunk)",
         r.live_proprio_dim, r.live_action_dim, r.live_horizon, r.live_action_steps
     );
+    if let Some(t) = r.message_text().strip_prefix("threads: ") {
+        println!("threads: {t}");
+    }
     println!("load history (oldest first):");
     for h in r.history() {
         println!(

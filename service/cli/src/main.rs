@@ -9,6 +9,7 @@ mod commands;
 mod control;
 mod demo;
 mod models;
+mod placement;
 mod reference;
 mod replay;
 mod report;

@@ -53,6 +53,8 @@ pub struct Robot {
     pub file: crate::settings::ConfigFile,
     #[command(flatten)]
     pub ns: crate::args::NamespaceArgs,
+    #[command(flatten)]
+    pub rt: crate::args::RtArgs,
     #[arg(long, default_value = "pick up the red block and place it in the bowl")]
     pub instruction: String,
     /// Control loop rate in Hz, or `auto`: time warm-up steps through the server and run at
@@ -182,6 +184,7 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
     if !a.camera.is_empty() {
         lmoe_schema::validate_camera(&a.camera).context("--camera")?;
     }
+    a.rt.apply("robot")?;
     let peer = Peer::new(&a.ns.namespace, "robot")?;
     peer.cleanup_dead_nodes();
     let mut client = PolicyClient::new(&peer)?;

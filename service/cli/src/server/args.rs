@@ -44,6 +44,8 @@ pub struct Serve {
     #[command(flatten)]
     pub wait: crate::args::WaitArgs,
     #[command(flatten)]
+    pub placement: crate::args::PlacementArgs,
+    #[command(flatten)]
     pub record: record::RecordArgs,
     /// Answer `NS/act_rtc` with real-time chunking's guidance form, its weight clipped at
     /// BETA (the paper's 5), instead of the gradient-free inpainting: every checkpoint's

@@ -47,7 +47,8 @@ impl Server {
             }
             Ok(CheckedControl::Status) => {
                 r.final_response = 1;
-                r.set_message(Status::Ok, "status");
+                // What each thread got (policy, nice, CPUs), for `lmoe status`.
+                r.set_message(Status::Ok, &format!("threads: {}", crate::placement::summary(std::process::id())));
             }
             Ok(CheckedControl::Swap { path }) => {
                 let path = path.to_string();

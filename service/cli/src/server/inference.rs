@@ -75,11 +75,16 @@ pub(super) fn spawn_inference(
     engine: Arc<Engine>,
     namespace: &str,
     delay: Duration,
+    (placement, allowed): (crate::args::PlacementArgs, crate::placement::CpuList),
 ) -> Result<(mpsc::Sender<Job>, mpsc::Receiver<Done>)> {
     let (job_tx, job_rx) = mpsc::channel::<Job>();
     let (done_tx, done_rx) = mpsc::channel::<Done>();
     let ns = namespace.to_string();
     std::thread::Builder::new().name("inference".into()).spawn(move || {
+        // The compute workers took the same placement already, so this cannot be refused.
+        if let Err(e) = placement.enter_compute(&allowed) {
+            tracing::warn!(error = %e, "the inference thread kept its inherited placement");
+        }
         let wake = Peer::new(&ns, "inference").and_then(|p| {
             let sw = p.server_wake()?;
             let n = sw.notifier_builder().create().map_err(|e| lmoe_client::ClientError::Ipc {

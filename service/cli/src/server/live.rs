@@ -65,6 +65,8 @@ pub struct Models {
     on_done: Arc<dyn Fn() + Send + Sync>,
     /// Tests only: how long a load waits between opening the file and reading it.
     pub load_pause: std::time::Duration,
+    /// The loader's CPUs (`--compute-cpus`) and the process's, when placed.
+    pub loader_cpus: Option<(crate::placement::CpuList, crate::placement::CpuList)>,
     /// RTC's guidance clip when every checkpoint also loads in differentiable mode.
     guidance: Option<f32>,
 }
@@ -129,6 +131,7 @@ impl Models {
             done_rx,
             on_done,
             load_pause: std::time::Duration::ZERO,
+            loader_cpus: None,
             guidance,
         })
     }
@@ -217,8 +220,9 @@ impl Models {
             (self.engine.clone(), self.warmup.clone(), self.live.clone(), self.history.clone());
         let (next_version, tx, on_done) = (self.next_version.clone(), self.done_tx.clone(), self.on_done.clone());
         let (pause, guided) = (self.load_pause, self.guidance.is_some());
+        let loader_cpus = self.loader_cpus.clone();
         let spawned = std::thread::Builder::new().name(format!("load-{ticket}")).spawn(move || {
-            lower_this_threads_priority();
+            lower_this_threads_priority(loader_cpus.as_ref());
             let outcome = load_and_switch(&engine, &warmup, &live, &next_version, &resolved, pause, guided);
             update(&history, ticket, |r| {
                 r.finished_ns = monotonic_ns();
@@ -246,13 +250,15 @@ impl Models {
     }
 }
 
-/// Run the loader at nice 10, so that reading, hashing and checking a checkpoint yields
-/// the CPU to the inference thread on a small machine.
-fn lower_this_threads_priority() {
-    // SAFETY: gettid and setpriority have no memory preconditions; failure is harmless.
-    unsafe {
-        let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
-        libc::setpriority(libc::PRIO_PROCESS, tid, 10);
+/// Run the loader at SCHED_OTHER nice 10 (leaving the control thread's SCHED_FIFO, which it
+/// inherits) on the compute CPUs, so that reading, hashing and checking a checkpoint yields
+/// the CPU to the inference thread and never to a driver's loop.
+fn lower_this_threads_priority(cpus: Option<&(crate::placement::CpuList, crate::placement::CpuList)>) {
+    let nice = crate::placement::current_nice().max(10);
+    let placed = crate::placement::set_priority(crate::placement::Priority::Nice(nice), "the loader")
+        .and_then(|()| cpus.map_or(Ok(()), |(c, allowed)| crate::placement::set_affinity(c, allowed, "the loader")));
+    if let Err(e) = placed {
+        tracing::warn!(error = %e, "the loader keeps its inherited placement");
     }
 }
 

@@ -83,8 +83,10 @@ pub fn run(a: Serve, stop: Arc<AtomicBool>) -> Result<()> {
 /// up, the services created, the inference thread, metrics and recorder started.
 fn start(a: &Serve) -> Result<(Server, lmoe_client::ports::IpcListener)> {
     a.file.log();
-    // Bad camera names are refused before anything is loaded or created.
+    // Bad camera names and placements are refused before anything is loaded or created.
     lmoe_client::server::check_cameras(&a.cameras).context("--cameras")?;
+    let allowed = crate::placement::allowed_cpus();
+    a.placement.check(&allowed)?;
     // A recording directory in use is refused before anything is loaded or created.
     let recorder = match &a.record.record {
         Some(dir) => {
@@ -146,8 +148,17 @@ fn start(a: &Serve) -> Result<(Server, lmoe_client::ports::IpcListener)> {
     let mut models = Models::new(engine, policy, guide, a.checkpoint_dir.clone(), on_done)
         .context("warm-up of the start-up checkpoint")?;
     models.load_pause = a.test_load_pause;
+    models.loader_cpus = a.placement.compute_cpus.clone().map(|c| (c, allowed.clone()));
+    // The warm-up has started the compute workers (rayon's pool, which candle's matrix
+    // products use): each takes the compute placement itself.
+    let placed: Vec<Result<()>> = rayon::broadcast(|_| {
+        crate::placement::name_thread("lmoe-compute");
+        a.placement.enter_compute(&allowed)
+    });
+    placed.into_iter().collect::<Result<Vec<()>>>()?;
     let (ports, listener) = ServerPorts::open(peer, &a.cameras)?;
-    let (jobs, results) = spawn_inference(models.engine.clone(), &a.ns.namespace, a.test_step_delay)?;
+    let inference = (a.placement.clone(), allowed.clone());
+    let (jobs, results) = spawn_inference(models.engine.clone(), &a.ns.namespace, a.test_step_delay, inference)?;
     let metrics = match a.metrics {
         Some(addr) => {
             let (m, bound) = metrics::Metrics::serve(addr)?;
@@ -206,7 +217,10 @@ impl Server {
         let tick = ws
             .attach_interval(a.tick.max(Duration::from_millis(10)))
             .map_err(|e| anyhow::anyhow!("attaching the tick: {e:?}"))?;
+        let allowed = crate::placement::allowed_cpus();
         a.wait.apply("server")?;
+        a.placement.enter_control(&allowed)?;
+        tracing::info!(threads = %crate::placement::summary(std::process::id()), "placement");
         let mode = a.wait.wait;
         let budget = match mode {
             lmoe_client::WaitMode::Hybrid { budget } => budget,
