@@ -18,8 +18,6 @@ pub struct Camera {
     pub file: crate::settings::ConfigFile,
     #[command(flatten)]
     pub ns: crate::args::NamespaceArgs,
-    #[command(flatten)]
-    pub rt: crate::args::RtArgs,
     /// An image file, a directory of images (played in name order, looped) or
     /// `synthetic` (a moving scene drawn in place).
     #[arg(long, default_value = "synthetic")]
@@ -41,6 +39,8 @@ pub struct Camera {
     /// `lmoe serve --cameras NAME`); default: the default stream `NS/frames`.
     #[arg(long, value_name = "NAME", default_value = "")]
     pub camera: String,
+    #[command(flatten)]
+    pub rt: crate::args::RtArgs,
 }
 
 /// Decoded images, tightly packed RGB8.

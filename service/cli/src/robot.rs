@@ -53,8 +53,6 @@ pub struct Robot {
     pub file: crate::settings::ConfigFile,
     #[command(flatten)]
     pub ns: crate::args::NamespaceArgs,
-    #[command(flatten)]
-    pub rt: crate::args::RtArgs,
     #[arg(long, default_value = "pick up the red block and place it in the bowl")]
     pub instruction: String,
     /// Control loop rate in Hz, or `auto`: time warm-up steps through the server and run at
@@ -124,6 +122,8 @@ pub struct Robot {
     pub wait: crate::args::WaitArgs,
     #[command(flatten)]
     pub report: report::ReportArgs,
+    #[command(flatten)]
+    pub rt: crate::args::RtArgs,
 }
 
 /// The robot's action limits from its flags.
