@@ -383,37 +383,33 @@ fn wall_matched_steps(keep: &Path, plan: &Plan, seed: u64) -> Result<usize, Stri
 fn run_method(a: &MetaworldArgs, plan: &Plan, keep: &Path, seed: u64, m: &Method) -> Result<Value, String> {
     let (data, recorded) = demonstrations(a, plan, seed, m.obs)?;
     let dir = a.work.join(format!("{}-s{seed}-run-{}", plan.tag, m.name));
-    if dir.exists() {
-        std::fs::remove_dir_all(&dir).map_err(|e| format!("{}: {e}", dir.display()))?;
-    }
-    std::fs::create_dir_all(&dir).map_err(|e| format!("{}: {e}", dir.display()))?;
-    let config = dir.join("config.json");
-    std::fs::write(&config, serde_json::to_string_pretty(&m.config).map_err(|e| e.to_string())?)
-        .map_err(|e| format!("{}: {e}", config.display()))?;
     let steps = if m.wall_matched { wall_matched_steps(keep, plan, seed)? } else { plan.steps };
-    let (run, cache) = (dir.join("run"), a.work.join("feature-cache"));
-    let (s, st, b, lr) = (seed.to_string(), steps.to_string(), plan.batch.to_string(), plan.lr.to_string());
-    let mut train = Command::new(lmoe_exe()?);
-    train
-        .args(["train", "--data", p(&data), "--config", p(&config), "--backbone", "sim"])
-        .args(["--steps", &st, "--batch", &b, "--lr", &lr, "--seed", &s, "--modulation", m.modulation])
-        .args(["--out", p(&run), "--cache", p(&cache)])
-        .env("RUST_LOG", "warn");
-    if m.blind {
-        train.args(["--instruction", BLIND]);
-    }
-    let t = Instant::now();
-    let out = train.output().map_err(|e| format!("lmoe train: {e}"))?;
-    if !out.status.success() {
-        return Err(format!("lmoe train ({}): {}", m.name, String::from_utf8_lossy(&out.stderr).trim()));
-    }
-    let train_s = t.elapsed().as_secs_f64();
+    let run = dir.join("run");
+    // A finished training of this very run (method, config, seed, steps, batch, rate, data)
+    // is reused: an evaluation that failed reruns without training for half an hour again.
+    let key = json!({"method": m.name, "config": m.config, "seed": seed, "steps": steps, "batch": plan.batch,
+        "lr": plan.lr, "modulation": m.modulation, "blind": m.blind, "data": p(&data)});
+    let reused = std::fs::read_to_string(dir.join("trained.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str::<Value>(&t).ok())
+        .filter(|t| t["key"] == key && run.join("policy.safetensors").exists())
+        .and_then(|t| t["train_s"].as_f64());
+    let train_s = match reused {
+        Some(train_s) => {
+            println!("metaworld: seed {seed}: {}: reusing its finished training", m.name);
+            train_s
+        }
+        None => train_run(a, plan, m, &dir, &data, (seed, steps), &key)?,
+    };
     let training = training_log(&run.join("log.jsonl"))?;
     println!("metaworld: seed {seed}: {}: trained {steps} steps in {train_s:.0} s", m.name);
-    // Serve and evaluate on held-out variants.
+    // Serve and evaluate on held-out variants. The simulation waits for each chunk, so a frame
+    // cannot age in simulated time: the server's bound would only turn a busy host into a
+    // failed run.
     let ns = format!("mw{}{}", std::process::id(), m.name.replace('-', ""));
-    let mut server = start_server(&ns, "sim", &["--checkpoint", p(&run.join("policy.safetensors"))])?;
-    let (n, size) = (plan.episodes.to_string(), plan.size.to_string());
+    let ckpt = run.join("policy.safetensors");
+    let mut server = start_server(&ns, "sim", &["--checkpoint", p(&ckpt), "--max-frame-age", "60s"])?;
+    let (s, n, size) = (seed.to_string(), plan.episodes.to_string(), plan.size.to_string());
     let mut args = vec!["serve", "--namespace", &ns, "--obs", m.obs, "--episodes", &n, "--seed", &s, "--size", &size];
     if m.blind {
         args.extend(["--instruction", BLIND]);
@@ -437,6 +433,46 @@ fn run_method(a: &MetaworldArgs, plan: &Plan, keep: &Path, seed: u64, m: &Method
         "eval_s": eval_s, "eval_render_s": sum["render_s"], "eval_wait_s": sum["wait_s"], "chunks": sum["chunks"],
         "episodes": &lines[..lines.len() - 1], "summary": sum,
     }))
+}
+
+/// Train `m` afresh into `dir` (removed first); returns the wall time and leaves
+/// `trained.json` (`key` and that time) for a rerun to reuse.
+fn train_run(
+    a: &MetaworldArgs,
+    plan: &Plan,
+    m: &Method,
+    dir: &Path,
+    data: &Path,
+    (seed, steps): (u64, usize),
+    key: &Value,
+) -> Result<f64, String> {
+    if dir.exists() {
+        std::fs::remove_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    }
+    std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    let config = dir.join("config.json");
+    std::fs::write(&config, serde_json::to_string_pretty(&m.config).map_err(|e| e.to_string())?)
+        .map_err(|e| format!("{}: {e}", config.display()))?;
+    let (run, cache) = (dir.join("run"), a.work.join("feature-cache"));
+    let (s, st, b, lr) = (seed.to_string(), steps.to_string(), plan.batch.to_string(), plan.lr.to_string());
+    let mut train = Command::new(lmoe_exe()?);
+    train
+        .args(["train", "--data", p(data), "--config", p(&config), "--backbone", "sim"])
+        .args(["--steps", &st, "--batch", &b, "--lr", &lr, "--seed", &s, "--modulation", m.modulation])
+        .args(["--out", p(&run), "--cache", p(&cache)])
+        .env("RUST_LOG", "warn");
+    if m.blind {
+        train.args(["--instruction", BLIND]);
+    }
+    let t = Instant::now();
+    let out = train.output().map_err(|e| format!("lmoe train: {e}"))?;
+    if !out.status.success() {
+        return Err(format!("lmoe train ({}): {}", m.name, String::from_utf8_lossy(&out.stderr).trim()));
+    }
+    let train_s = t.elapsed().as_secs_f64();
+    let done = serde_json::to_string_pretty(&json!({"key": key, "train_s": train_s})).map_err(|e| e.to_string())?;
+    std::fs::write(dir.join("trained.json"), done).map_err(|e| format!("{}: {e}", dir.display()))?;
+    Ok(train_s)
 }
 
 /// Serve base's trained checkpoint again for the first `episodes` evaluation episodes of
