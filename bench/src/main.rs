@@ -11,6 +11,7 @@ mod ablation;
 mod all;
 mod bridge;
 mod chaos;
+mod colocate;
 mod ffi;
 mod flops;
 mod kernels;
@@ -81,6 +82,9 @@ enum Cmd {
     /// openpi's WebSocket protocol through `lmoe bridge --side openpi`: overhead against
     /// the shared-memory path and a Python websockets server, same run.
     Openpi(openpi::OpenpiArgs),
+    /// A robot driver's 1 kHz loop (cyclictest) alone and beside a computing server, under
+    /// each placement setting, with what each costs lmoe's step, same run.
+    Colocate(colocate::ColocateArgs),
     /// (internal) The receiving side of `transport`.
     #[command(hide = true)]
     Sink(transport::SinkArgs),
@@ -110,6 +114,7 @@ fn main() {
         Cmd::Rtc(a) => rtc::rtc(&a),
         Cmd::Metaworld(a) => metaworld::metaworld(&a),
         Cmd::Openpi(a) => openpi::openpi(&a).map(|_| ()),
+        Cmd::Colocate(a) => colocate::colocate(&a).map(|_| ()),
     };
     if let Err(e) = r {
         eprintln!("lmoe-bench: error: {e}");

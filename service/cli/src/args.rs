@@ -85,10 +85,16 @@ impl PlacementArgs {
 
     /// Give the calling thread the compute placement (`--compute-cpus`, `--compute-priority`).
     pub fn enter_compute(&self, allowed: &crate::placement::CpuList) -> Result<()> {
+        self.place_compute(0, allowed)
+    }
+
+    /// Give thread `tid` of this process (0: the calling one) the compute placement.
+    pub fn place_compute(&self, tid: libc::pid_t, allowed: &crate::placement::CpuList) -> Result<()> {
         if let Some(c) = &self.compute_cpus {
-            crate::placement::set_affinity(c, allowed, "--compute-cpus")?;
+            crate::placement::set_affinity_of(tid, c, allowed, "--compute-cpus")?;
         }
-        crate::placement::set_priority(self.compute_priority, "--compute-priority")
+        let t = if tid == 0 { this_tid() } else { tid };
+        crate::placement::set_priority_of(t, self.compute_priority, "--compute-priority")
     }
 
     /// Give the calling thread the control placement (`--control-cpus`,
@@ -102,6 +108,12 @@ impl PlacementArgs {
         }
         Ok(())
     }
+}
+
+/// The calling thread's id.
+fn this_tid() -> libc::pid_t {
+    // SAFETY: gettid has no preconditions.
+    unsafe { libc::syscall(libc::SYS_gettid) as libc::pid_t }
 }
 
 /// `--rt-priority` of `robot` and `camera`: the loop at SCHED_FIFO, its memory locked.

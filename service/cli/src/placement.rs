@@ -122,6 +122,11 @@ pub fn check_cpuset(cpus: &CpuList, allowed: &CpuList, flag: &str) -> Result<()>
 /// Pin the calling thread to `cpus`, which must be in `allowed` (the process's CPUs at
 /// start); `flag` names the option in the refusal.
 pub fn set_affinity(cpus: &CpuList, allowed: &CpuList, flag: &str) -> Result<()> {
+    set_affinity_of(0, cpus, allowed, flag)
+}
+
+/// [`set_affinity`] for thread `tid` of this process (0: the calling thread).
+pub fn set_affinity_of(tid: libc::pid_t, cpus: &CpuList, allowed: &CpuList, flag: &str) -> Result<()> {
     check_cpuset(cpus, allowed, flag)?;
     // SAFETY: a zeroed cpu_set_t is an empty set; CPU_SET writes bits below CPU_SETSIZE
     // (CpuList's parser bounds every entry).
@@ -130,8 +135,8 @@ pub fn set_affinity(cpus: &CpuList, allowed: &CpuList, flag: &str) -> Result<()>
         // SAFETY: see above.
         unsafe { libc::CPU_SET(c, &mut set) };
     }
-    // SAFETY: pid 0 is this thread; the pointer and size describe `set`.
-    if unsafe { libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) } != 0 {
+    // SAFETY: a thread id (0: this thread); the pointer and size describe `set`.
+    if unsafe { libc::sched_setaffinity(tid, std::mem::size_of::<libc::cpu_set_t>(), &set) } != 0 {
         bail!("{flag} {cpus}: sched_setaffinity failed: {}", errno());
     }
     Ok(())
@@ -139,29 +144,38 @@ pub fn set_affinity(cpus: &CpuList, allowed: &CpuList, flag: &str) -> Result<()>
 
 /// The calling thread's nice level.
 pub fn current_nice() -> i32 {
-    // SAFETY: getpriority on this thread's id; no memory is passed (-1 is also a valid
-    // level, so an error reads as -1: harmless for the callers' "at least" use).
-    unsafe { libc::getpriority(libc::PRIO_PROCESS, tid() as libc::id_t) }
+    nice_of(tid())
+}
+
+fn nice_of(t: libc::pid_t) -> i32 {
+    // SAFETY: getpriority on a thread id; no memory is passed (-1 is also a valid level, so
+    // an error reads as -1: harmless for the callers' "at least" use).
+    unsafe { libc::getpriority(libc::PRIO_PROCESS, t as libc::id_t) }
 }
 
 /// Give the calling thread `p`, leaving SCHED_FIFO if it had inherited it. `Normal` keeps
 /// the nice level the process was started with (under `nice 10`, say), so that it never
 /// asks for a privilege.
 pub fn set_priority(p: Priority, flag: &str) -> Result<()> {
+    set_priority_of(tid(), p, flag)
+}
+
+/// [`set_priority`] for thread `t` of this process.
+pub fn set_priority_of(t: libc::pid_t, p: Priority, flag: &str) -> Result<()> {
     let (policy, nice) = match p {
-        Priority::Normal => (libc::SCHED_OTHER, current_nice()),
+        Priority::Normal => (libc::SCHED_OTHER, nice_of(t)),
         Priority::Nice(n) => (libc::SCHED_OTHER, n),
         Priority::Batch => (libc::SCHED_BATCH, 0),
         Priority::Idle => (libc::SCHED_IDLE, 0),
     };
     let param = libc::sched_param { sched_priority: 0 };
-    // SAFETY: this thread's id and a valid sched_param.
-    if unsafe { libc::sched_setscheduler(tid(), policy, &param) } != 0 {
+    // SAFETY: a thread id of this process and a valid sched_param.
+    if unsafe { libc::sched_setscheduler(t, policy, &param) } != 0 {
         bail!("{flag} {p}: sched_setscheduler failed: {}", errno());
     }
-    if policy != libc::SCHED_IDLE && nice != current_nice() {
-        // SAFETY: setpriority on this thread's id; no memory is passed.
-        if unsafe { libc::setpriority(libc::PRIO_PROCESS, tid() as libc::id_t, nice) } != 0 {
+    if policy != libc::SCHED_IDLE && nice != nice_of(t) {
+        // SAFETY: setpriority on a thread id; no memory is passed.
+        if unsafe { libc::setpriority(libc::PRIO_PROCESS, t as libc::id_t, nice) } != 0 {
             let e = errno();
             if e.raw_os_error() == Some(libc::EACCES) || e.raw_os_error() == Some(libc::EPERM) {
                 bail!(
@@ -226,13 +240,18 @@ pub fn lock_memory(flag: &str) -> Result<()> {
     Ok(())
 }
 
-/// Name the calling thread (its `comm`, at most 15 bytes), so /proc and `top -H` tell the
-/// threads apart.
-pub fn name_thread(name: &str) {
-    let mut b: Vec<u8> = name.bytes().take(15).collect();
-    b.push(0);
-    // SAFETY: PR_SET_NAME reads a NUL-terminated string of at most 16 bytes.
-    unsafe { libc::prctl(libc::PR_SET_NAME, b.as_ptr() as libc::c_ulong, 0, 0, 0) };
+/// The threads of this process nobody named: the workers of the thread pools that the
+/// model's matrix products run on (rayon's, and any a dependency builds), which inherit the
+/// program's name. Each is renamed `lmoe-compute` and handed to `place`.
+pub fn place_unnamed_threads(program: &str, place: impl Fn(libc::pid_t) -> Result<()>) -> Result<usize> {
+    let me = std::process::id();
+    let mut n = 0;
+    for t in threads(me).into_iter().filter(|t| t.tid != me && t.name == program) {
+        place(t.tid as libc::pid_t)?;
+        let _ = std::fs::write(format!("/proc/self/task/{}/comm", t.tid), "lmoe-compute");
+        n += 1;
+    }
+    Ok(n)
 }
 
 /// One thread as /proc tells it.
@@ -313,6 +332,15 @@ pub fn summary(pid: u32) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Name the calling thread (its `comm`, at most 15 bytes), so /proc and `top -H` tell the
+    /// threads apart.
+    fn name_thread(name: &str) {
+        let mut b: Vec<u8> = name.bytes().take(15).collect();
+        b.push(0);
+        // SAFETY: PR_SET_NAME reads a NUL-terminated string of at most 16 bytes.
+        unsafe { libc::prctl(libc::PR_SET_NAME, b.as_ptr() as libc::c_ulong, 0, 0, 0) };
+    }
 
     #[test]
     fn cpu_lists_parse_and_print_as_taskset_writes_them() {

@@ -149,13 +149,11 @@ fn start(a: &Serve) -> Result<(Server, lmoe_client::ports::IpcListener)> {
         .context("warm-up of the start-up checkpoint")?;
     models.load_pause = a.test_load_pause;
     models.loader_cpus = a.placement.compute_cpus.clone().map(|c| (c, allowed.clone()));
-    // The warm-up has started the compute workers (rayon's pool, which candle's matrix
-    // products use): each takes the compute placement itself.
-    let placed: Vec<Result<()>> = rayon::broadcast(|_| {
-        crate::placement::name_thread("lmoe-compute");
-        a.placement.enter_compute(&allowed)
-    });
-    placed.into_iter().collect::<Result<Vec<()>>>()?;
+    // The warm-up has started the compute workers (the pools the matrix products run on):
+    // each takes the compute placement; a pool made later inherits it from the inference
+    // thread.
+    let workers = crate::placement::place_unnamed_threads("lmoe", |t| a.placement.place_compute(t, &allowed))?;
+    tracing::debug!(workers, "compute workers placed");
     let (ports, listener) = ServerPorts::open(peer, &a.cameras)?;
     let inference = (a.placement.clone(), allowed.clone());
     let (jobs, results) = spawn_inference(models.engine.clone(), &a.ns.namespace, a.test_step_delay, inference)?;
