@@ -27,12 +27,11 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
-use lmoe_client::{monotonic_ns, ActQuery, CameraPublisher, FrameGeometry, Peer, PolicyClient};
-use lmoe_schema::{FrameSelector, PixelFormat, Status};
+use lmoe_client::{monotonic_ns, Peer};
 use serde::Serialize;
 
 use crate::results::PctUs;
-use crate::util::{host_label, pct_us, start_server};
+use crate::util::{host_label, pct_us, start_server, FrameAsker};
 
 #[derive(clap::Args, Clone)]
 pub struct ColocateArgs {
@@ -215,33 +214,17 @@ fn driver(a: &ColocateArgs, fifo: Option<i32>, cpu: Option<usize>) -> Result<(Dr
 
 /// Requests back to back until `stop`: (server time, end to end) ns of each.
 fn load(ns: String, stop: Arc<AtomicBool>) -> Result<(Vec<u64>, Vec<u64>), String> {
-    let geom = FrameGeometry::packed(640, 480, PixelFormat::Rgb8);
     let peer = Peer::new(&ns, "bench-colocate").map_err(|e| e.to_string())?;
-    let mut cam = CameraPublisher::new(&peer, geom.bytes()).map_err(|e| e.to_string())?;
-    let mut client = PolicyClient::new(&peer).map_err(|e| e.to_string())?;
-    let pixels: Vec<u8> = (0..geom.bytes()).map(|i| (i * 7 % 253) as u8).collect();
-    let proprio = [0.0f32; 7];
+    let mut asker = FrameAsker::new(&peer, (640, 480))?;
     let (mut own, mut e2e) = (Vec::new(), Vec::new());
-    let mut i = 0u64;
+    let mut seed = 0u64;
     while !stop.load(Ordering::SeqCst) {
-        let t0 = monotonic_ns();
-        let p = cam
-            .publish(geom, None, |buf| {
-                for (d, s) in buf.iter_mut().zip(&pixels) {
-                    d.write(*s);
-                }
-            })
-            .map_err(|e| e.to_string())?;
-        let mut q = ActQuery::new("pick up the red block and place it in the bowl", &proprio);
-        q.frame = FrameSelector::AtLeast(p.sequence);
-        q.noise_seed = Some(i);
-        i += 1;
-        let r = client.request(&q, Duration::from_secs(60)).map_err(|e| e.to_string())?;
-        if r.status != Status::Ok {
-            return Err(format!("load: {}: {}", r.status.name(), r.chunk.error_text()));
-        }
-        own.push(r.chunk.stamps.response_sent_ns.saturating_sub(r.chunk.stamps.server_received_ns));
-        e2e.push(r.received_ns.saturating_sub(t0));
+        let (o, e) = asker
+            .ask("pick up the red block and place it in the bowl", &[0.0; 7], seed)
+            .map_err(|e| format!("load: {e}"))?;
+        own.push(o);
+        e2e.push(e);
+        seed += 1;
     }
     Ok((own, e2e))
 }

@@ -23,13 +23,12 @@ use std::io::{BufRead, BufReader};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use lmoe_client::{monotonic_ns, ActQuery, CameraPublisher, FrameGeometry, Peer, PolicyClient};
-use lmoe_schema::{FrameSelector, PixelFormat, Status};
+use lmoe_client::Peer;
 use serde::Serialize;
 
 use crate::results::PctUs;
 use crate::transport::parse_sizes;
-use crate::util::{host_label, pct_us, spawn_lmoe, start_server, Kid};
+use crate::util::{host_label, pct_us, spawn_lmoe, start_server, FrameAsker, Kid};
 
 #[derive(clap::Args, Clone)]
 pub struct OpenpiArgs {
@@ -87,32 +86,15 @@ fn script() -> String {
 }
 
 /// (end to end, server's own) ns per request through shared memory.
-fn shared_memory(ns: &str, (w, h): (u32, u32), n: usize) -> Result<(Vec<u64>, Vec<u64>), String> {
-    let geom = FrameGeometry::packed(w, h, PixelFormat::Rgb8);
+fn shared_memory(ns: &str, size: (u32, u32), n: usize) -> Result<(Vec<u64>, Vec<u64>), String> {
     let peer = Peer::new(ns, "bench-openpi").map_err(|e| e.to_string())?;
-    let mut cam = CameraPublisher::new(&peer, geom.bytes()).map_err(|e| e.to_string())?;
-    let mut client = PolicyClient::new(&peer).map_err(|e| e.to_string())?;
-    let pixels: Vec<u8> = (0..geom.bytes()).map(|i| (i * 31 % 251) as u8).collect();
+    let mut asker = FrameAsker::new(&peer, size)?;
     let (mut e2e, mut own) = (Vec::with_capacity(n), Vec::with_capacity(n));
     for i in 0..n + 10 {
-        let t0 = monotonic_ns();
-        let p = cam
-            .publish(geom, None, |buf| {
-                for (d, s) in buf.iter_mut().zip(&pixels) {
-                    d.write(*s);
-                }
-            })
-            .map_err(|e| e.to_string())?;
-        let mut q = ActQuery::new(INSTRUCTION, &PROPRIO);
-        q.frame = FrameSelector::AtLeast(p.sequence);
-        q.noise_seed = Some(i as u64);
-        let r = client.request(&q, Duration::from_secs(30)).map_err(|e| e.to_string())?;
-        if r.status != Status::Ok {
-            return Err(format!("shared memory: {}: {}", r.status.name(), r.chunk.error_text()));
-        }
+        let (o, e) = asker.ask(INSTRUCTION, &PROPRIO, i as u64).map_err(|e| format!("shared memory: {e}"))?;
         if i >= 10 {
-            e2e.push(r.received_ns.saturating_sub(t0));
-            own.push(r.chunk.stamps.response_sent_ns.saturating_sub(r.chunk.stamps.server_received_ns));
+            e2e.push(e);
+            own.push(o);
         }
     }
     Ok((e2e, own))

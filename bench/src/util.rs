@@ -186,3 +186,46 @@ pub fn host_label() -> String {
     let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
     format!("{model}, {cores} cores, {}", if wide.is_empty() { "no AVX2".to_string() } else { wide.join(" ") })
 }
+
+/// A camera and a robot in one process: publish a frame, ask for a chunk on exactly that
+/// frame (the shared-memory path the openpi and colocate benches measure against).
+pub struct FrameAsker<'p> {
+    cam: lmoe_client::CameraPublisher,
+    client: lmoe_client::PolicyClient<'p>,
+    geom: lmoe_client::FrameGeometry,
+    pixels: Vec<u8>,
+}
+
+impl<'p> FrameAsker<'p> {
+    /// Ports in `peer`'s namespace for `w` x `h` RGB frames of a fixed pattern.
+    pub fn new(peer: &'p lmoe_client::Peer, (w, h): (u32, u32)) -> Result<Self, String> {
+        let geom = lmoe_client::FrameGeometry::packed(w, h, lmoe_schema::PixelFormat::Rgb8);
+        let cam = lmoe_client::CameraPublisher::new(peer, geom.bytes()).map_err(|e| e.to_string())?;
+        let client = lmoe_client::PolicyClient::new(peer).map_err(|e| e.to_string())?;
+        let pixels = (0..geom.bytes()).map(|i| (i * 31 % 251) as u8).collect();
+        Ok(Self { cam, client, geom, pixels })
+    }
+
+    /// One request: (the server's own time, end to end from before the publish), ns.
+    pub fn ask(&mut self, instruction: &str, proprio: &[f32], seed: u64) -> Result<(u64, u64), String> {
+        let t0 = lmoe_client::monotonic_ns();
+        let pixels = &self.pixels;
+        let p = self
+            .cam
+            .publish(self.geom, None, |buf| {
+                for (d, s) in buf.iter_mut().zip(pixels) {
+                    d.write(*s);
+                }
+            })
+            .map_err(|e| e.to_string())?;
+        let mut q = lmoe_client::ActQuery::new(instruction, proprio);
+        q.frame = lmoe_schema::FrameSelector::AtLeast(p.sequence);
+        q.noise_seed = Some(seed);
+        let r = self.client.request(&q, std::time::Duration::from_secs(60)).map_err(|e| e.to_string())?;
+        if r.status != lmoe_schema::Status::Ok {
+            return Err(format!("{}: {}", r.status.name(), r.chunk.error_text()));
+        }
+        let s = &r.chunk.stamps;
+        Ok((s.response_sent_ns.saturating_sub(s.server_received_ns), r.received_ns.saturating_sub(t0)))
+    }
+}
