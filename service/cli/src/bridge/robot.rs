@@ -219,16 +219,38 @@ pub struct LegRow {
     pub offset_uncertainty_ns: u64,
 }
 
+/// The robot side's state between rounds of its loop.
+struct RobotSide<'s> {
+    a: &'s Bridge,
+    session: &'s zenoh::Session,
+    ports: ServerPorts,
+    /// The Zenoh keys of the act, act_rtc and control queries.
+    k_act: String,
+    k_act_rtc: String,
+    k_control: String,
+    /// One sender per followed stream (the default one first), each on its own key, so a
+    /// busy camera never replaces another's frame: (camera, sender, last sequence sent).
+    streams: Vec<(String, FrameSender, u64)>,
+    tx: Sender<Back>,
+    rx: mpsc::Receiver<Back>,
+    wake: Sender<()>,
+    acts: HashMap<u64, PendingAct>,
+    controls: HashMap<u64, (ActiveControl, bool)>,
+    next_id: u64,
+    /// Original stamps (stream index, sequence, capture, publish) of recently forwarded
+    /// frames, to put back on chunks exactly.
+    frame_stamps: VecDeque<(usize, u64, u64, u64)>,
+    legs: Vec<LegRow>,
+}
+
 pub(super) fn robot_side(a: &Bridge, session: &zenoh::Session, stop: &Arc<AtomicBool>) -> Result<()> {
     let [k_frames, k_act, k_act_rtc, k_control, k_clock] = keys(&a.key);
     let peer = Peer::new(&a.ns.namespace, "bridge")?;
     let _ = peer.cleanup_dead_nodes_now(Duration::from_secs(5));
-    let (mut ports, listener) = ServerPorts::open(peer, &a.cameras)?;
+    let (ports, listener) = ServerPorts::open(peer, &a.cameras)?;
     let wake = spawn_waker(&a.ns.namespace);
     let clock = start_clock(session.clone(), k_clock, stop.clone());
-    // One sender per followed stream (the default one first), each on its own key, so a busy
-    // camera never replaces another's frame.
-    let mut streams: Vec<(String, FrameSender, u64)> = Vec::new();
+    let mut streams = Vec::new();
     for camera in ports.cameras() {
         let frames = session
             .declare_publisher(frame_key(&k_frames, camera))
@@ -239,43 +261,73 @@ pub(super) fn robot_side(a: &Bridge, session: &zenoh::Session, stop: &Arc<Atomic
         streams.push((camera.to_string(), FrameSender::start(frames, a.compress, stop.clone()), 0));
     }
     let (tx, rx) = mpsc::channel::<Back>();
-    let mut acts: HashMap<u64, PendingAct> = HashMap::new();
-    let mut controls: HashMap<u64, (ActiveControl, bool)> = HashMap::new();
-    let mut next_id = 0u64;
-    // Original stamps (stream index, sequence, capture, publish) of recently forwarded
-    // frames, to put back on chunks exactly.
-    let mut frame_stamps: VecDeque<(usize, u64, u64, u64)> = VecDeque::new();
-    let mut legs: Vec<LegRow> = Vec::new();
+    let mut side = RobotSide {
+        a,
+        session,
+        ports,
+        k_act,
+        k_act_rtc,
+        k_control,
+        streams,
+        tx,
+        rx,
+        wake,
+        acts: HashMap::new(),
+        controls: HashMap::new(),
+        next_id: 0,
+        frame_stamps: VecDeque::new(),
+        legs: Vec::new(),
+    };
     let mut last_cleanup = Instant::now();
     println!("lmoe bridge: ready (namespace {})", a.ns.namespace);
     while !stop.load(Ordering::SeqCst) {
         let _ = listener.timed_wait(|_| {}, Duration::from_millis(100));
         let _ = drain_wake(&listener);
         let off = *clock.lock().unwrap_or_else(|p| p.into_inner());
-        // Each stream's newest frame, once.
-        ports.drain_frames(monotonic_ns());
-        for (i, (camera, sender, last)) in streams.iter_mut().enumerate() {
-            let Some(f) = ports.latest_frame(camera) else { continue };
+        side.forward_frames(off);
+        side.forward_acts(off);
+        side.forward_controls();
+        side.answer(off);
+        // Dead robots' and cameras' nodes, once a second (as the server does on its tick),
+        // not on every frame.
+        if last_cleanup.elapsed() >= Duration::from_secs(1) {
+            side.ports.cleanup_dead_nodes();
+            last_cleanup = Instant::now();
+        }
+    }
+    let off = *clock.lock().unwrap_or_else(|p| p.into_inner());
+    side.finish(off)
+}
+
+impl RobotSide<'_> {
+    /// Each stream's newest frame, once, its stamps in the server's clock.
+    fn forward_frames(&mut self, off: Offset) {
+        self.ports.drain_frames(monotonic_ns());
+        for (i, (camera, sender, last)) in self.streams.iter_mut().enumerate() {
+            let Some(f) = self.ports.latest_frame(camera) else { continue };
             let mut h = *f.user_header();
             if h.sequence != *last && h.validate(f.payload().len()).is_ok() {
                 *last = h.sequence;
-                frame_stamps.push_back((i, h.sequence, h.capture_ns, h.publish_ns));
-                if frame_stamps.len() > 64 * lmoe_schema::MAX_CAMERAS {
-                    frame_stamps.pop_front();
+                self.frame_stamps.push_back((i, h.sequence, h.capture_ns, h.publish_ns));
+                if self.frame_stamps.len() > 64 * lmoe_schema::MAX_CAMERAS {
+                    self.frame_stamps.pop_front();
                 }
                 h.capture_ns = off.to_server(h.capture_ns);
                 h.publish_ns = off.to_server(h.publish_ns);
                 sender.offer(h, f.payload());
             }
         }
-        // New act requests: forward each as a query.
-        while let Ok(Intake::Request(req)) = ports.receive_act() {
-            next_id += 1;
-            let id = next_id;
+    }
+
+    /// New act requests: each forwarded as a query, in the server's clock.
+    fn forward_acts(&mut self, off: Offset) {
+        while let Ok(Intake::Request(req)) = self.ports.receive_act() {
+            self.next_id += 1;
+            let id = self.next_id;
             let sent_ns = req.payload().sent_ns;
             let back = Forward {
-                tx: &tx,
-                wake: &wake,
+                tx: &self.tx,
+                wake: &self.wake,
                 reply: move |bytes| Back::Act { id, bytes },
                 done: Back::ActDone { id },
             };
@@ -286,180 +338,183 @@ pub(super) fn robot_side(a: &Bridge, session: &zenoh::Session, stop: &Arc<Atomic
                     let mut r = *full;
                     r.request.sent_ns = off.to_server(r.request.sent_ns);
                     r.prefix_start_ns = off.to_server(r.prefix_start_ns);
-                    back.query(session, &k_act_rtc, r.as_bytes(), a.timeout)
+                    back.query(self.session, &self.k_act_rtc, r.as_bytes(), self.a.timeout)
                 }
                 None => {
                     let mut r = *req.payload();
                     r.sent_ns = off.to_server(r.sent_ns);
-                    back.query(session, &k_act, r.as_bytes(), a.timeout)
+                    back.query(self.session, &self.k_act, r.as_bytes(), self.a.timeout)
                 }
             };
             let pending = PendingAct { req, sent_ns, bridge_in_ns: monotonic_ns(), answered: false };
             if let Err(e) = sent {
-                answer_unreachable(&ports, &pending.req, &format!("bridge: the query could not be sent: {e}"));
+                answer_unreachable(&self.ports, &pending.req, &format!("bridge: the query could not be sent: {e}"));
                 continue;
             }
-            acts.insert(id, pending);
+            self.acts.insert(id, pending);
         }
-        while let Ok(Intake::Request(req)) = ports.receive_control() {
-            next_id += 1;
-            let id = next_id;
+    }
+
+    /// New control requests (status, swap): each forwarded as a query; a swap waits 60 s more.
+    fn forward_controls(&mut self) {
+        while let Ok(Intake::Request(req)) = self.ports.receive_control() {
+            self.next_id += 1;
+            let id = self.next_id;
             let r = *req.payload();
             let swap = r.op == ControlOp::Swap as u32;
-            let timeout = if swap { a.timeout + Duration::from_secs(60) } else { a.timeout };
+            let timeout = if swap { self.a.timeout + Duration::from_secs(60) } else { self.a.timeout };
             let back = Forward {
-                tx: &tx,
-                wake: &wake,
+                tx: &self.tx,
+                wake: &self.wake,
                 reply: move |bytes| Back::Control { id, bytes },
                 done: Back::ControlDone { id },
             };
-            let sent = back.query(session, &k_control, r.as_bytes(), timeout);
-            if sent.is_err() {
-                answer_control_unreachable(&ports, &req, "bridge: the query could not be sent");
+            if back.query(self.session, &self.k_control, r.as_bytes(), timeout).is_err() {
+                answer_control_unreachable(&self.ports, &req, "bridge: the query could not be sent");
                 continue;
             }
-            controls.insert(id, (req, false));
+            self.controls.insert(id, (req, false));
         }
-        // Answers.
-        while let Ok(b) = rx.try_recv() {
+    }
+
+    /// Every answer that came back: to its robot or `swap`/`status`; a query that ended
+    /// without one is answered `unreachable`.
+    fn answer(&mut self, off: Offset) {
+        while let Ok(b) = self.rx.try_recv() {
             match b {
-                Back::Act { id, bytes } => {
-                    let Some(p) = acts.get_mut(&id) else { continue };
-                    let got = if p.req.rtc().is_some() {
-                        ActionChunkRtc::from_bytes(&bytes).filter(|c| c.validate().is_ok()).map(|c| (c.chunk, c.rtc))
-                    } else {
-                        ActionChunk::from_bytes(&bytes)
-                            .filter(|c| c.validate().is_ok())
-                            .map(|c| (c, RtcInfo::default()))
-                    };
-                    let Some((chunk, rtc)) = got else {
-                        p.answered = true;
-                        answer_unreachable(&ports, &p.req, "bridge: the server side sent a malformed chunk");
-                        continue;
-                    };
-                    // The chunk's own camera is the first it lists.
-                    let stream = chunk
-                        .cameras()
-                        .ok()
-                        .and_then(|c| c.first().and_then(|c| streams.iter().position(|s| s.0 == c.0)));
-                    let original = frame_stamps
-                        .iter()
-                        .find(|s| Some(s.0) == stream && s.1 == chunk.frame_sequence)
-                        .map(|s| (s.2, s.3));
-                    let (sent_ns, bridge_in) = (p.sent_ns, p.bridge_in_ns);
-                    let mut local = chunk.stamps;
-                    let sent = ports.respond_act(&p.req, rtc, |c| {
-                        let id = c.request_id;
-                        *c = chunk;
-                        c.request_id = id;
-                        c.protocol = PROTOCOL_VERSION;
-                        let s = &mut c.stamps;
-                        (s.capture_ns, s.publish_ns) =
-                            original.unwrap_or((off.to_local(s.capture_ns), off.to_local(s.publish_ns)));
-                        s.request_sent_ns = sent_ns;
-                        for t in [
-                            &mut s.server_received_ns,
-                            &mut s.preprocess_done_ns,
-                            &mut s.vision_done_ns,
-                            &mut s.lcvr_done_ns,
-                            &mut s.denoise_done_ns,
-                            &mut s.response_sent_ns,
-                        ] {
-                            *t = off.to_local(*t);
-                        }
-                        local = *s;
-                    });
-                    p.answered = true;
-                    let now = sent.unwrap_or_else(|_| monotonic_ns());
-                    legs.push(LegRow {
-                        request_id: p.req.payload().request_id,
-                        status: Status::from_code(chunk.status).map_or("unknown", |s| s.name()).into(),
-                        robot_to_bridge_ns: bridge_in.saturating_sub(sent_ns),
-                        bridge_to_server_ns: local.server_received_ns.saturating_sub(bridge_in),
-                        server_to_bridge_ns: now.saturating_sub(local.response_sent_ns),
-                        offset_ns: off.offset_ns,
-                        offset_uncertainty_ns: off.uncertainty_ns,
-                    });
-                }
+                Back::Act { id, bytes } => self.answer_act(id, &bytes, off),
                 Back::ActDone { id } => {
-                    if let Some(p) = acts.remove(&id) {
+                    if let Some(p) = self.acts.remove(&id) {
                         if !p.answered {
                             let msg = format!(
                                 "bridge: no answer from the server's host within {:?} (link down, or the other bridge or the server not running)",
-                                a.timeout
+                                self.a.timeout
                             );
-                            answer_unreachable(&ports, &p.req, &msg);
+                            answer_unreachable(&self.ports, &p.req, &msg);
                         }
                     }
                 }
                 Back::Control { id, bytes } => {
-                    let Some((req, answered)) = controls.get_mut(&id) else { continue };
+                    let Some((req, answered)) = self.controls.get_mut(&id) else { continue };
                     match ControlResponse::from_bytes(&bytes).filter(|r| r.validate().is_ok()) {
                         Some(r) => {
                             *answered |= r.final_response == 1;
-                            let _ = ports.respond_control(req, r);
+                            let _ = self.ports.respond_control(req, r);
                         }
                         None => {
                             *answered = true;
-                            answer_control_unreachable(
-                                &ports,
-                                req,
-                                "bridge: the server side sent a malformed response",
-                            );
+                            let msg = "bridge: the server side sent a malformed response";
+                            answer_control_unreachable(&self.ports, req, msg);
                         }
                     }
                 }
                 Back::ControlDone { id } => {
-                    if let Some((req, answered)) = controls.remove(&id) {
+                    if let Some((req, answered)) = self.controls.remove(&id) {
                         if !answered {
-                            answer_control_unreachable(&ports, &req, "bridge: no final answer from the server's host");
+                            answer_control_unreachable(
+                                &self.ports,
+                                &req,
+                                "bridge: no final answer from the server's host",
+                            );
                         }
                     }
                 }
             }
         }
-        // Dead robots' and cameras' nodes, once a second (as the server does on its tick),
-        // not on every frame.
-        if last_cleanup.elapsed() >= Duration::from_secs(1) {
-            ports.cleanup_dead_nodes();
-            last_cleanup = Instant::now();
-        }
     }
-    let off = *clock.lock().unwrap_or_else(|p| p.into_inner());
-    for (camera, sender, _) in streams {
-        let f = sender.finish();
-        let which = if camera.is_empty() { String::new() } else { format!(" of camera '{camera}'") };
+
+    /// A chunk for request `id`: its stamps back in this host's clock (the frame's own,
+    /// exactly, when it is still known), and its legs recorded.
+    fn answer_act(&mut self, id: u64, bytes: &[u8], off: Offset) {
+        let Some(p) = self.acts.get_mut(&id) else { return };
+        let got = if p.req.rtc().is_some() {
+            ActionChunkRtc::from_bytes(bytes).filter(|c| c.validate().is_ok()).map(|c| (c.chunk, c.rtc))
+        } else {
+            ActionChunk::from_bytes(bytes).filter(|c| c.validate().is_ok()).map(|c| (c, RtcInfo::default()))
+        };
+        let Some((chunk, rtc)) = got else {
+            p.answered = true;
+            answer_unreachable(&self.ports, &p.req, "bridge: the server side sent a malformed chunk");
+            return;
+        };
+        // The chunk's own camera is the first it lists.
+        let stream =
+            chunk.cameras().ok().and_then(|c| c.first().and_then(|c| self.streams.iter().position(|s| s.0 == c.0)));
+        let original =
+            self.frame_stamps.iter().find(|s| Some(s.0) == stream && s.1 == chunk.frame_sequence).map(|s| (s.2, s.3));
+        let (sent_ns, bridge_in) = (p.sent_ns, p.bridge_in_ns);
+        let mut local = chunk.stamps;
+        let sent = self.ports.respond_act(&p.req, rtc, |c| {
+            let id = c.request_id;
+            *c = chunk;
+            c.request_id = id;
+            c.protocol = PROTOCOL_VERSION;
+            let s = &mut c.stamps;
+            (s.capture_ns, s.publish_ns) = original.unwrap_or((off.to_local(s.capture_ns), off.to_local(s.publish_ns)));
+            s.request_sent_ns = sent_ns;
+            for t in [
+                &mut s.server_received_ns,
+                &mut s.preprocess_done_ns,
+                &mut s.vision_done_ns,
+                &mut s.lcvr_done_ns,
+                &mut s.denoise_done_ns,
+                &mut s.response_sent_ns,
+            ] {
+                *t = off.to_local(*t);
+            }
+            local = *s;
+        });
+        p.answered = true;
+        let now = sent.unwrap_or_else(|_| monotonic_ns());
+        self.legs.push(LegRow {
+            request_id: p.req.payload().request_id,
+            status: Status::from_code(chunk.status).map_or("unknown", |s| s.name()).into(),
+            robot_to_bridge_ns: bridge_in.saturating_sub(sent_ns),
+            bridge_to_server_ns: local.server_received_ns.saturating_sub(bridge_in),
+            server_to_bridge_ns: now.saturating_sub(local.response_sent_ns),
+            offset_ns: off.offset_ns,
+            offset_uncertainty_ns: off.uncertainty_ns,
+        });
+    }
+
+    /// The stop report: each stream's frames, the requests' legs, and `--ledger`.
+    fn finish(self, off: Offset) -> Result<()> {
+        let a = self.a;
+        for (camera, sender, _) in self.streams {
+            let f = sender.finish();
+            let which = if camera.is_empty() { String::new() } else { format!(" of camera '{camera}'") };
+            println!(
+                "lmoe bridge: frames{which}: {} sent as {}, {} bytes on the wire of {} raw ({:.1}%), {} us to code one (mean), {} replaced before sending, {} failed",
+                f.sent,
+                a.compress,
+                f.bytes,
+                f.raw_bytes,
+                100.0 * f.bytes as f64 / f.raw_bytes.max(1) as f64,
+                f.encode_ns / f.sent.max(1) / 1000,
+                f.replaced,
+                f.failed
+            );
+        }
         println!(
-            "lmoe bridge: frames{which}: {} sent as {}, {} bytes on the wire of {} raw ({:.1}%), {} us to code one (mean), {} replaced before sending, {} failed",
-            f.sent,
-            a.compress,
-            f.bytes,
-            f.raw_bytes,
-            100.0 * f.bytes as f64 / f.raw_bytes.max(1) as f64,
-            f.encode_ns / f.sent.max(1) / 1000,
-            f.replaced,
-            f.failed
+            "lmoe bridge: stopped; {} requests forwarded; clock offset {} ns +- {} ns ({} pings)",
+            self.legs.len(),
+            off.offset_ns,
+            off.uncertainty_ns,
+            off.samples
         );
-    }
-    println!(
-        "lmoe bridge: stopped; {} requests forwarded; clock offset {} ns +- {} ns ({} pings)",
-        legs.len(),
-        off.offset_ns,
-        off.uncertainty_ns,
-        off.samples
-    );
-    if !legs.is_empty() {
-        print!("{}", legs_table(&legs, off));
-    }
-    if let Some(p) = &a.ledger {
-        let mut text = String::new();
-        for l in &legs {
-            text.push_str(&serde_json::to_string(l)?);
-            text.push('\n');
+        if !self.legs.is_empty() {
+            print!("{}", legs_table(&self.legs, off));
         }
-        std::fs::write(p, text).with_context(|| format!("--ledger {}", p.display()))?;
+        if let Some(p) = &a.ledger {
+            let mut text = String::new();
+            for l in &self.legs {
+                text.push_str(&serde_json::to_string(l)?);
+                text.push('\n');
+            }
+            std::fs::write(p, text).with_context(|| format!("--ledger {}", p.display()))?;
+        }
+        Ok(())
     }
-    Ok(())
 }
 
 /// The network legs of the OK requests (robot host's clock) as the robot's report prints its
