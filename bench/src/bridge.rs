@@ -29,7 +29,7 @@ use serde::Serialize;
 
 use crate::results::PctUs;
 use crate::transport::{collect, parse_sizes, robot_run, spawn_sink, SinkMode};
-use crate::util::{pct_us, spawn_lmoe, start_server, Kid};
+use crate::util::{free_port, pct_us, spawn_lmoe, start_server, Kid};
 
 #[derive(clap::Args, Clone)]
 pub struct BridgeArgs {
@@ -88,10 +88,6 @@ pub struct BridgeRrRow {
 pub struct BridgeResult {
     pub frames: Vec<BridgeFrameRow>,
     pub requests: Vec<BridgeRrRow>,
-}
-
-fn free_port() -> Result<u16, String> {
-    Ok(TcpListener::bind("127.0.0.1:0").map_err(|e| e.to_string())?.local_addr().map_err(|e| e.to_string())?.port())
 }
 
 /// The two bridges of one link: (server side in `server_ns`, robot side in `robot_ns`,

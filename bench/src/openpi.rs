@@ -28,7 +28,7 @@ use serde::Serialize;
 
 use crate::results::PctUs;
 use crate::transport::parse_sizes;
-use crate::util::{host_label, pct_us, spawn_lmoe, start_server, FrameAsker, Kid};
+use crate::util::{free_port, host_label, pct_us, spawn_lmoe, start_server, FrameAsker, Kid};
 
 #[derive(clap::Args, Clone)]
 pub struct OpenpiArgs {
@@ -146,11 +146,6 @@ fn python_client(a: &OpenpiArgs, port: u16, (w, h): (u32, u32), delay_ms: f64) -
         })
         .unwrap_or_default();
     Ok(Measured { end_to_end: list("end_to_end_ns")?, server: list("server_ns")?, legs })
-}
-
-fn free_port() -> Result<u16, String> {
-    let l = std::net::TcpListener::bind("127.0.0.1:0").map_err(|e| e.to_string())?;
-    Ok(l.local_addr().map_err(|e| e.to_string())?.port())
 }
 
 /// The gateway for `ns` on a free port, once its `/healthz` says OK.

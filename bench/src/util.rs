@@ -229,3 +229,9 @@ impl<'p> FrameAsker<'p> {
         Ok((s.response_sent_ns.saturating_sub(s.server_received_ns), r.received_ns.saturating_sub(t0)))
     }
 }
+
+/// A TCP port on loopback that was free a moment ago.
+pub fn free_port() -> Result<u16, String> {
+    let l = std::net::TcpListener::bind("127.0.0.1:0").map_err(|e| e.to_string())?;
+    Ok(l.local_addr().map_err(|e| e.to_string())?.port())
+}

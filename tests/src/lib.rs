@@ -397,3 +397,9 @@ pub fn python_with(need: &PythonNeed<'_>) -> Option<String> {
     eprintln!("SKIPPED: '{py}' cannot {what}");
     None
 }
+
+/// A TCP port on loopback that was free a moment ago.
+pub fn free_port() -> u16 {
+    let l = std::net::TcpListener::bind("127.0.0.1:0").expect("a free port");
+    l.local_addr().expect("its address").port()
+}

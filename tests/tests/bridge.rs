@@ -4,22 +4,17 @@
 //! each bridge, and the server, gives `unreachable` answers or transport errors within the
 //! deadline, never a hang, and OK chunks again once the process is back.
 
-use std::net::TcpListener;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
 use lmoe_client::{ActQuery, ClientError, ControlClient, Peer, PolicyClient};
 use lmoe_schema::Status;
 use lmoe_tests::{
-    actions_diff, camera_on, fixture, infer_tiny, proprio_text, read_jsonl, run_lmoe, tiny_server,
+    actions_diff, camera_on, fixture, free_port, infer_tiny, proprio_text, read_jsonl, run_lmoe, tiny_server,
     two_tiny_checkpoints, unique_namespace, wait_for_server, Proc, TempDir,
 };
 
 const INSTR: &str = "pick up the red block and place it in the bowl";
-
-fn free_port() -> u16 {
-    TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
-}
 
 struct Link {
     server_ns: String,

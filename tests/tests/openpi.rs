@@ -11,15 +11,11 @@ use std::process::Command;
 use std::time::{Duration, Instant};
 
 use lmoe_tests::{
-    actions_diff, infer_tiny, python_with, repo_root, tiny_server, unique_namespace, Proc, PythonNeed, TempDir,
+    actions_diff, free_port, infer_tiny, python_with, repo_root, tiny_server, unique_namespace, Proc, PythonNeed,
+    TempDir,
 };
 
 const NEED: PythonNeed<'static> = PythonNeed::of(&["openpi_client", "websockets", "tree", "PIL"]);
-
-fn free_port() -> u16 {
-    let l = std::net::TcpListener::bind("127.0.0.1:0").expect("a free port");
-    l.local_addr().expect("its address").port()
-}
 
 /// Start the gateway on `port` for `ns` with `extra` flags; wait until `/healthz` says OK
 /// (the gateway is up and its server answers), or with TLS until it says ready.

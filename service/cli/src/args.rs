@@ -69,15 +69,8 @@ impl PlacementArgs {
     /// Refuse CPUs outside the process's cpuset, and placements this process may not take
     /// (a missing capability or rlimit), before anything is loaded.
     pub fn check(&self, allowed: &crate::placement::CpuList) -> Result<()> {
-        for (flag, cpus) in [("--compute-cpus", &self.compute_cpus), ("--control-cpus", &self.control_cpus)] {
-            if let Some(c) = cpus {
-                crate::placement::check_cpuset(c, allowed, flag)?;
-            }
-        }
-        if let Some(p) = self.control_rt_priority.filter(|p| !(1..=99).contains(p)) {
-            anyhow::bail!("--control-rt-priority {p}: SCHED_FIFO priorities are 1 to 99");
-        }
-        // The permissions: each placement tried on a thread of its own, which then ends.
+        // Each placement tried on a thread of its own, which then ends: the cpuset, the
+        // priority range and the permissions are refused there, with the flag named.
         let (me, allowed) = (self.clone(), allowed.clone());
         let tried = std::thread::spawn(move || me.enter_compute(&allowed).and_then(|()| me.enter_control(&allowed)));
         tried.join().map_err(|_| anyhow::anyhow!("the placement check panicked"))?
@@ -93,8 +86,7 @@ impl PlacementArgs {
         if let Some(c) = &self.compute_cpus {
             crate::placement::set_affinity_of(tid, c, allowed, "--compute-cpus")?;
         }
-        let t = if tid == 0 { this_tid() } else { tid };
-        crate::placement::set_priority_of(t, self.compute_priority, "--compute-priority")
+        crate::placement::set_priority_of(tid, self.compute_priority, "--compute-priority")
     }
 
     /// Give the calling thread the control placement (`--control-cpus`,
@@ -108,12 +100,6 @@ impl PlacementArgs {
         }
         Ok(())
     }
-}
-
-/// The calling thread's id.
-fn this_tid() -> libc::pid_t {
-    // SAFETY: gettid has no preconditions.
-    unsafe { libc::syscall(libc::SYS_gettid) as libc::pid_t }
 }
 
 /// `--rt-priority` of `robot` and `camera`: the loop at SCHED_FIFO, its memory locked.

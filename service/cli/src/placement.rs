@@ -109,7 +109,7 @@ pub fn allowed_cpus() -> CpuList {
 }
 
 /// Refuse `cpus` unless every one is in `allowed`; `flag` names the option.
-pub fn check_cpuset(cpus: &CpuList, allowed: &CpuList, flag: &str) -> Result<()> {
+fn check_cpuset(cpus: &CpuList, allowed: &CpuList, flag: &str) -> Result<()> {
     if let Some(c) = cpus.0.iter().find(|c| !allowed.0.contains(c)) {
         bail!(
             "{flag} {cpus}: CPU {c} is not in this process's cpuset (allowed: {allowed}); pick CPUs from \
@@ -160,8 +160,10 @@ pub fn set_priority(p: Priority, flag: &str) -> Result<()> {
     set_priority_of(tid(), p, flag)
 }
 
-/// [`set_priority`] for thread `t` of this process.
+/// [`set_priority`] for thread `t` of this process (0: the calling thread).
 pub fn set_priority_of(t: libc::pid_t, p: Priority, flag: &str) -> Result<()> {
+    // One id for the scheduler, the nice level read back and the one set.
+    let t = if t == 0 { tid() } else { t };
     let (policy, nice) = match p {
         Priority::Normal => (libc::SCHED_OTHER, nice_of(t)),
         Priority::Nice(n) => (libc::SCHED_OTHER, n),
@@ -242,11 +244,13 @@ pub fn lock_memory(flag: &str) -> Result<()> {
 
 /// The threads of this process nobody named: the workers of the thread pools that the
 /// model's matrix products run on (rayon's, and any a dependency builds), which inherit the
-/// program's name. Each is renamed `lmoe-compute` and handed to `place`.
-pub fn place_unnamed_threads(program: &str, place: impl Fn(libc::pid_t) -> Result<()>) -> Result<usize> {
+/// main thread's name. Each is renamed `lmoe-compute` and handed to `place`.
+pub fn place_unnamed_threads(place: impl Fn(libc::pid_t) -> Result<()>) -> Result<usize> {
     let me = std::process::id();
+    let all = threads(me);
+    let Some(program) = all.iter().find(|t| t.tid == me).map(|t| t.name.clone()) else { return Ok(0) };
     let mut n = 0;
-    for t in threads(me).into_iter().filter(|t| t.tid != me && t.name == program) {
+    for t in all.into_iter().filter(|t| t.tid != me && t.name == program) {
         place(t.tid as libc::pid_t)?;
         let _ = std::fs::write(format!("/proc/self/task/{}/comm", t.tid), "lmoe-compute");
         n += 1;

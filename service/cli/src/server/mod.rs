@@ -152,7 +152,7 @@ fn start(a: &Serve) -> Result<(Server, lmoe_client::ports::IpcListener)> {
     // The warm-up has started the compute workers (the pools the matrix products run on):
     // each takes the compute placement; a pool made later inherits it from the inference
     // thread.
-    let workers = crate::placement::place_unnamed_threads("lmoe", |t| a.placement.place_compute(t, &allowed))?;
+    let workers = crate::placement::place_unnamed_threads(|t| a.placement.place_compute(t, &allowed))?;
     tracing::debug!(workers, "compute workers placed");
     let (ports, listener) = ServerPorts::open(peer, &a.cameras)?;
     let inference = (a.placement.clone(), allowed.clone());
