@@ -1,12 +1,14 @@
 /* lmoe wire contract, protocol version 3 (LMOE_PROTOCOL_VERSION): a C mirror of the Rust
  * crate lmoe-schema.
  *
- * Every struct is plain old data with no implicit padding, little-endian. The iceoryx2 type
- * names a C peer must register are given next to each struct; every struct's size, alignment
- * and field offsets are published in docs/wire-layout.md (generated from the Rust types).
- * The layout is checked against the Rust definitions by tests/tests/wire_mirrors.rs; edit
- * both together. docs/wire.md is the prose contract: who creates what, each status, the
- * real-time chunking placement. */
+ * Every struct is plain old data with no implicit padding, little-endian. The structs are in
+ * lmoe_wire_types.h, generated from the Rust types (with their docs); the iceoryx2 type name
+ * a C peer must register for a struct is "lmoe::" and its name (struct ActRequest:
+ * "lmoe::ActRequest"). Every struct's size, alignment and field offsets are published in
+ * docs/wire-layout.md. This file holds what the structs do not: the services, their
+ * settings and the conventions, each constant checked against the Rust crate by
+ * tests/tests/wire_mirrors.rs. docs/wire.md is the prose contract: who creates what, each
+ * status, the real-time chunking placement. */
 #ifndef LMOE_WIRE_H
 #define LMOE_WIRE_H
 
@@ -100,84 +102,6 @@
  * spelling, or a camera the server does not follow, is BAD_REQUEST naming those it does. */
 #define LMOE_FUTURE_TOLERANCE_NS 1000000u
 
-/* iceoryx2 type name "lmoe::FrameHeader" */
-typedef struct FrameHeader {
-    uint32_t protocol;
-    uint32_t format;
-    uint64_t sequence;
-    uint64_t capture_ns;
-    uint64_t publish_ns;
-    uint32_t width;
-    uint32_t height;
-    uint32_t stride;
-    uint32_t _reserved;
-} FrameHeader;
-
-/* iceoryx2 type name "lmoe::ActRequest" */
-typedef struct ActRequest {
-    uint32_t protocol;
-    uint32_t frame_selector;
-    uint64_t request_id;
-    uint64_t sent_ns;
-    uint64_t min_frame_sequence;
-    uint64_t max_frame_age_ns;
-    uint64_t noise_seed;
-    uint32_t has_noise_seed;
-    uint32_t proprio_len;
-    uint32_t instruction_len;
-    uint32_t camera_len;
-    float proprio[LMOE_MAX_PROPRIO];
-    uint8_t instruction[LMOE_MAX_INSTRUCTION];
-    uint8_t camera[LMOE_MAX_CAMERA_NAME]; /* camera_len bytes; empty: the default stream */
-    uint64_t action_period_ns; /* the robot's control period, echoed in the chunk; 0: not said */
-} ActRequest;
-
-/* iceoryx2 type name "lmoe::StageStamps" (CLOCK_MONOTONIC ns) */
-typedef struct StageStamps {
-    uint64_t capture_ns;
-    uint64_t publish_ns;
-    uint64_t request_sent_ns;
-    uint64_t server_received_ns;
-    uint64_t preprocess_done_ns;
-    uint64_t vision_done_ns;
-    uint64_t lcvr_done_ns;
-    uint64_t denoise_done_ns;
-    uint64_t response_sent_ns;
-} StageStamps;
-
-/* iceoryx2 type name "lmoe::ActionChunk" */
-typedef struct ActionChunk {
-    uint32_t protocol;
-    uint32_t status;
-    uint64_t request_id;
-    uint64_t frame_sequence;
-    uint64_t checkpoint_version;
-    uint64_t checkpoint_hash;
-    StageStamps stamps;
-    uint32_t horizon;
-    uint32_t action_dim;
-    uint32_t n_action_steps;
-    uint32_t n_steps;
-    uint32_t n_experts;
-    uint32_t error_len;
-    uint32_t experts[LMOE_MAX_DDIM_STEPS];
-    uint32_t timesteps[LMOE_MAX_DDIM_STEPS];
-    float gate[LMOE_MAX_DDIM_STEPS][LMOE_MAX_EXPERTS];
-    float actions[LMOE_MAX_ACTIONS];
-    uint8_t error[LMOE_MAX_ERROR];
-    /* The camera streams the server follows: entry 0 is the one the chunk's frame came
-     * from (its sequence is frame_sequence), then the others with the newest sequence each
-     * had delivered at that moment (0: none yet). A zero-length name is the default stream. */
-    uint32_t n_cameras;
-    uint32_t _reserved;
-    uint64_t camera_sequences[LMOE_MAX_CAMERAS];
-    uint32_t camera_name_lens[LMOE_MAX_CAMERAS];
-    uint8_t camera_names[LMOE_MAX_CAMERAS][LMOE_MAX_CAMERA_NAME];
-    /* The request's action_period_ns, echoed: row i is meant for the i-th tick after the
-     * frame's capture. 0: not said. */
-    uint64_t action_period_ns;
-} ActionChunk;
-
 /* Real-time chunking, on the service NS/act_rtc (beside NS/act, which is unchanged).
  * prefix holds prefix_rows rows of prefix_dim values (the previous chunk's rows not yet
  * executed, robot units; row i is meant for the tick i ticks after prefix_start_ns). The
@@ -192,98 +116,7 @@ typedef struct ActionChunk {
  * execution_horizon over the horizon or delay over horizon - execution_horizon, or a
  * non-finite value in any of the prefix's rows. */
 
-/* iceoryx2 type name "lmoe::ActRequestRtc" */
-typedef struct ActRequestRtc {
-    ActRequest request;
-    uint64_t prefix_start_ns;
-    uint32_t delay;
-    uint32_t execution_horizon;
-    uint32_t prefix_rows;
-    uint32_t prefix_dim;
-    float prefix[LMOE_MAX_ACTIONS];
-} ActRequestRtc;
-
-/* iceoryx2 type name "lmoe::RtcInfo": what the server did with the prefix (all zero for a
- * request without one). */
-typedef struct RtcInfo {
-    uint32_t offset;      /* chunk row where prefix row 0 (after dropped rows) landed */
-    uint32_t delay;       /* rows held to the prefix, from offset */
-    uint32_t prefix_rows; /* prefix rows used, held or blended, from offset */
-    uint32_t _reserved;
-} RtcInfo;
-
-/* iceoryx2 type name "lmoe::ActionChunkRtc" */
-typedef struct ActionChunkRtc {
-    ActionChunk chunk;
-    RtcInfo rtc;
-} ActionChunkRtc;
-
-/* iceoryx2 type name "lmoe::ControlRequest" */
-typedef struct ControlRequest {
-    uint32_t protocol;
-    uint32_t op;
-    uint64_t request_id;
-    uint32_t path_len;
-    uint32_t _reserved;
-    uint8_t path[LMOE_MAX_PATH];
-} ControlRequest;
-
-/* iceoryx2 type name "lmoe::LoadRecord" */
-typedef struct LoadRecord {
-    uint64_t ticket;
-    uint64_t version;
-    uint64_t hash;
-    uint64_t requested_ns;
-    uint64_t finished_ns;
-    uint32_t status;
-    uint32_t source_len;
-    uint32_t reason_len;
-    uint32_t _reserved;
-    uint8_t source[LMOE_MAX_RECORD_TEXT];
-    uint8_t reason[LMOE_MAX_RECORD_TEXT];
-} LoadRecord;
-
-/* iceoryx2 type name "lmoe::Counters" */
-typedef struct Counters {
-    uint64_t uptime_ns;
-    uint64_t frames_received;
-    uint64_t bad_frames;
-    uint64_t requests;
-    uint64_t responses_ok;
-    uint64_t responses_error;
-    uint64_t swaps_ok;
-    uint64_t swaps_failed;
-    uint64_t control_requests;
-    uint64_t dead_nodes_cleaned;
-    uint64_t heap_live_bytes;
-    uint64_t requests_abandoned;
-    uint64_t requests_waiting;
-    uint64_t ipc_errors;
-    uint64_t budget_waits;
-    uint64_t dead_nodes_unremovable;
-    uint64_t dead_node_scan_running_ms;
-} Counters;
-
-/* iceoryx2 type name "lmoe::ControlResponse" */
-typedef struct ControlResponse {
-    uint32_t protocol;
-    uint32_t status;
-    uint64_t request_id;
-    uint64_t ticket;
-    uint64_t live_version;
-    uint64_t live_hash;
-    Counters counters;
-    uint32_t final_response;
-    uint32_t message_len;
-    uint32_t live_source_len;
-    uint32_t n_history;
-    uint32_t live_proprio_dim;
-    uint32_t live_action_dim;
-    uint32_t live_horizon;
-    uint32_t live_action_steps;
-    uint8_t message[LMOE_MAX_ERROR];
-    uint8_t live_source[LMOE_MAX_RECORD_TEXT];
-    LoadRecord history[LMOE_MAX_HISTORY];
-} ControlResponse;
+/* The wire's structs. */
+#include "lmoe_wire_types.h"
 
 #endif /* LMOE_WIRE_H */

@@ -3,8 +3,10 @@
 //!
 //! Every type is `#[repr(C)]`, plain old data (all-zero bytes are a valid value), and has
 //! an explicit iceoryx2 type name, so Rust, C (`include/lmoe_wire.h`) and Python
-//! (`client/python/src/lmoe/wire.py`) peers see the same service types. Layout tests pin every size,
-//! alignment and field offset, and check the C and Python mirrors against them.
+//! (`client/python/src/lmoe/wire.py`) peers see the same service types. Both mirrors are
+//! generated from these definitions (the C structs by cbindgen, the Python classes from
+//! [`layout::all`]); layout tests pin every size, alignment and field offset, and check the
+//! mirrors against them.
 //!
 //! Bump [`PROTOCOL_VERSION`] on any change to a layout or to the meaning of a field.
 //!

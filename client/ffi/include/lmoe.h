@@ -31,7 +31,7 @@
 /**
  * The version of this C ABI; it changes when a declaration in `lmoe.h` does.
  */
-#define LMOE_ABI_VERSION 3
+#define LMOE_ABI_VERSION 4
 
 /**
  * Size of the NUL-terminated text fields (server messages, checkpoint source).
@@ -267,7 +267,7 @@ typedef struct lmoe_rtc {
    */
   uint32_t execution_horizon;
   /**
-   * The control period (ns per row), echoed in [`lmoe_rtc_info`]; 0: not said.
+   * The control period (ns per row), echoed in the chunk's `action_period_ns`; 0: not said.
    */
   uint64_t action_period_ns;
   /**
@@ -279,25 +279,23 @@ typedef struct lmoe_rtc {
 } lmoe_rtc;
 
 /**
- * What the server inpainted for a real-time chunking request (`lmoe_wire.h`'s `RtcInfo`).
+ * What the server did with a real-time chunking request.
  */
 typedef struct lmoe_rtc_info {
   /**
-   * The action period the rows are meant for (the request's), 0: not said.
-   */
-  uint64_t action_period_ns;
-  /**
-   * The chunk's row of the prefix's row 0; rows before it are free.
+   * The chunk's row of the prefix's row 0 (ticks between the frame's capture and
+   * `prefix_start_ns`); the rows before it are free.
    */
   uint32_t offset;
   /**
-   * Rows held to the prefix, from `offset`.
+   * Rows held to the prefix (from `offset`).
    */
   uint32_t delay;
   /**
-   * Rows of the prefix used (held or blended), from `offset`.
+   * Rows of the prefix used (held or blended, from `offset`); rows past them are free.
    */
   uint32_t prefix_rows;
+  uint32_t _reserved;
 } lmoe_rtc_info;
 
 /**

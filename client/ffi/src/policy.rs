@@ -4,7 +4,7 @@ use std::ffi::c_char;
 use std::mem::MaybeUninit;
 
 use lmoe_client::{ActQuery, PolicyClient, Reply};
-use lmoe_schema::{FrameSelector, StageStamps};
+use lmoe_schema::{FrameSelector, RtcInfo, StageStamps};
 
 use crate::error::{c_str, duration_ns, guard, handle, null, out, slice, text_field, Fail};
 use crate::handle::{free_box, open_into, WithPeer};
@@ -17,7 +17,7 @@ use crate::{
 pub struct lmoe_policy {
     pub(crate) inner: WithPeer<PolicyClient<'static>>,
     /// What the server inpainted for the chunk last delivered (`None`: a plain request's).
-    pub(crate) last_rtc: Option<lmoe_rtc_info>,
+    pub(crate) last_rtc: Option<RtcInfo>,
 }
 
 /// A request for an action chunk.
@@ -205,7 +205,7 @@ pub(crate) fn deliver(p: &mut lmoe_policy, reply: Option<Reply>, out_chunk: &mut
     match reply {
         Some(r) => {
             out_chunk.write(chunk_of(&r));
-            p.last_rtc = r.rtc.map(|i| rtc_info_of(i, r.chunk.action_period_ns));
+            p.last_rtc = r.rtc;
             LMOE_OK
         }
         None => LMOE_NOT_YET,
@@ -298,23 +298,4 @@ pub unsafe extern "C" fn lmoe_policy_outstanding(policy: *const lmoe_policy) -> 
 pub unsafe extern "C" fn lmoe_policy_free(policy: *mut lmoe_policy) {
     // SAFETY: the caller's contract.
     unsafe { free_box(policy) }
-}
-
-/// What the server inpainted for a real-time chunking request (`lmoe_wire.h`'s `RtcInfo`).
-#[repr(C)]
-#[derive(Debug, Clone, Copy, Default)]
-pub struct lmoe_rtc_info {
-    /// The action period the rows are meant for (the request's), 0: not said.
-    pub action_period_ns: u64,
-    /// The chunk's row of the prefix's row 0; rows before it are free.
-    pub offset: u32,
-    /// Rows held to the prefix, from `offset`.
-    pub delay: u32,
-    /// Rows of the prefix used (held or blended), from `offset`.
-    pub prefix_rows: u32,
-}
-
-/// The chunk's echoed period and what its `RtcInfo` says was inpainted.
-pub(crate) fn rtc_info_of(r: lmoe_schema::RtcInfo, action_period_ns: u64) -> lmoe_rtc_info {
-    lmoe_rtc_info { action_period_ns, offset: r.offset, delay: r.delay, prefix_rows: r.prefix_rows }
 }

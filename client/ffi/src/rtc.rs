@@ -1,8 +1,10 @@
 //! Real-time chunking on `lmoe_policy`: a request with the executing prefix, and what the
 //! server says it inpainted.
 
+use lmoe_schema::RtcInfo;
+
 use crate::error::{duration_ns, guard, handle, null, out, slice, Fail};
-use crate::policy::{lmoe_policy, lmoe_request, lmoe_rtc_info, query};
+use crate::policy::{lmoe_policy, lmoe_request, query};
 use crate::{lmoe_code, LMOE_ERR_INVALID_ARGUMENT, LMOE_MAX_ACTION_DIM, LMOE_MAX_HORIZON, LMOE_NOT_YET, LMOE_OK};
 
 /// Real-time chunking's inputs for [`lmoe_policy_send_rtc`]: the request goes to the
@@ -23,7 +25,7 @@ pub struct lmoe_rtc {
     /// `s`: rows a chunk runs before the next request; the overlap is at most `horizon - s`
     /// rows, the delay's held and the rest blended. 0: the delay's rows alone, none blended.
     pub execution_horizon: u32,
-    /// The control period (ns per row), echoed in [`lmoe_rtc_info`]; 0: not said.
+    /// The control period (ns per row), echoed in the chunk's `action_period_ns`; 0: not said.
     pub action_period_ns: u64,
     /// CLOCK_MONOTONIC ns of the tick the prefix's row 0 is meant for; with the period, the
     /// server places the prefix by the ticks between the frame's capture and it. 0: row 0 of
@@ -104,7 +106,7 @@ pub unsafe extern "C" fn lmoe_policy_send_rtc(
 /// # Safety
 /// `policy` is an open client; `info` is valid for a write.
 #[no_mangle]
-pub unsafe extern "C" fn lmoe_policy_last_rtc(policy: *const lmoe_policy, info: *mut lmoe_rtc_info) -> lmoe_code {
+pub unsafe extern "C" fn lmoe_policy_last_rtc(policy: *const lmoe_policy, info: *mut RtcInfo) -> lmoe_code {
     guard(|| {
         // SAFETY: the caller's contract.
         let p = unsafe { policy.as_ref() }.ok_or_else(|| null("policy"))?;

@@ -57,7 +57,9 @@ fn generate() -> String {
         includes: vec!["lmoe_limits.h".into()],
         no_includes: true,
         export: cbindgen::ExportConfig {
-            rename: [("StageStamps".to_string(), "lmoe_stamps".to_string())].into(),
+            rename: [("StageStamps", "lmoe_stamps"), ("RtcInfo", "lmoe_rtc_info")]
+                .map(|(a, b)| (a.to_string(), b.to_string()))
+                .into(),
             // act.rs's own constants are the wire's; the ABI names its own (LMOE_*).
             exclude: ["FRAME_LATEST", "FRAME_AT_LEAST"].into_iter().chain(LIMITS).map(String::from).collect(),
             ..Default::default()
@@ -67,7 +69,8 @@ fn generate() -> String {
     let mut out = Vec::new();
     cbindgen::Builder::new()
         .with_src(root.join("src/lib.rs"))
-        // The wire's own types that the ABI passes as they are (StageStamps as lmoe_stamps).
+        // The wire's own types that the ABI passes as they are (StageStamps as lmoe_stamps,
+        // RtcInfo as lmoe_rtc_info).
         .with_src(root.join("../../schema/src/act.rs"))
         .with_config(config)
         .generate()
