@@ -18,6 +18,7 @@ mod server;
 mod settings;
 mod sim;
 mod train;
+mod train_check;
 
 use lmoe_tools::heap;
 
@@ -64,7 +65,7 @@ enum Command {
     Train(train::Train),
     /// Recompute a `train-golden` file's training step and compare every loss, gradient
     /// and MGDA term with the reference.
-    TrainCheck(train::TrainCheck),
+    TrainCheck(train_check::TrainCheck),
     /// Join a robot's host and a server's host over Zenoh: run one on each side.
     Bridge(bridge::Bridge),
     /// Re-run the requests of a `serve --record` recording: bit for bit on the checkpoints
@@ -144,7 +145,7 @@ fn main() {
         Command::Replay(a) => replay::run(a),
         Command::Bridge(a) => bridge::run(a, stop_flag()),
         Command::Train(a) => train::train(a, stop_flag()),
-        Command::TrainCheck(a) => train::train_check(a),
+        Command::TrainCheck(a) => train_check::train_check(a),
         Command::Completions(a) => {
             reference::run(a, Cli::command());
             Ok(())
