@@ -1,6 +1,20 @@
 //! DDIM sampling with epsilon prediction (docs/model.md section 7), f32 tables built in the
 //! same order of operations as diffusers' `DDIMScheduler` (`squaredcos_cap_v2`,
 //! "leading" spacing, `set_alpha_to_one`, eta = 0).
+//!
+//! [`Ddim::sample`] is the one DDIM loop; what differs between serving, tracing and
+//! real-time chunking's guidance is how a step estimates the noise ([`NoiseEstimate`]) and
+//! which rows are known.
+
+use crate::error::Result;
+
+/// How each step of [`Ddim::sample`] estimates the noise in its sample.
+pub trait NoiseEstimate {
+    /// The noise estimate (the sample's shape) for sample `x` at timestep `k`.
+    fn estimate(&mut self, x: &[f32], k: usize) -> Result<Vec<f32>>;
+    /// Told after each step its clipped `x0` and the new sample (a trace keeps them).
+    fn stepped(&mut self, _x0: Vec<f32>, _x: &[f32]) {}
+}
 
 /// The DDIM schedule of one configuration.
 #[derive(Debug, Clone)]
@@ -66,6 +80,25 @@ impl Ddim {
             *xi = sqrt_abp * v + sqrt_1m_abp * e;
         }
         x0
+    }
+
+    /// The DDIM loop from `noise` to `A^0`: every step's noise from `est`, its `x0` pulled
+    /// towards the `known` rows by `weights` (both empty: no rows known; see
+    /// [`step_inpainted`](Self::step_inpainted)).
+    pub fn sample(
+        &self,
+        noise: Vec<f32>,
+        known: &[f32],
+        weights: &[f32],
+        est: &mut impl NoiseEstimate,
+    ) -> Result<Vec<f32>> {
+        let mut x = noise;
+        for &k in &self.timesteps {
+            let eps = est.estimate(&x, k)?;
+            let x0 = self.step_inpainted(&eps, k, &mut x, known, weights);
+            est.stepped(x0, &x);
+        }
+        Ok(x)
     }
 }
 

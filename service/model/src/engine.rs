@@ -14,8 +14,9 @@ use candle_core::{Device, Tensor};
 use crate::backbone::Backbone;
 use crate::checkpoint::Policy;
 use crate::config::N_VIEWS;
+use crate::ddim::NoiseEstimate;
 use crate::error::{CandleContext, ModelError, Result};
-use crate::policy::{most_likely_components, StepInfo};
+use crate::policy::{Routed, StepInfo};
 use crate::preprocess::{FrameRef, Preprocessor};
 use crate::rng::SeededRng;
 use crate::weights::to_vec_f32;
@@ -436,8 +437,6 @@ impl Engine {
     ) -> Result<(Vec<f32>, Vec<StepInfo>)> {
         let (known, weights) = known.unwrap_or((&[], &[]));
         let c = &policy.config;
-        let (l, da, m) = (c.horizon, c.action_dim, c.moe.components);
-        let e_w = c.expert_out();
         let h = &policy.heads;
         let dev = self.device();
         let (s, cond_obs) = h.conditioning(z, proprio, dev)?;
@@ -445,36 +444,60 @@ impl Engine {
             t.cond_s = s;
             t.noise = noise.clone();
         }
-        let mut x = noise;
-        let mut steps = Vec::with_capacity(policy.ddim.timesteps().len());
-        for &k in policy.ddim.timesteps() {
-            let sample = Tensor::from_slice(&x, (l, da), dev).ctx("sample")?;
-            let (memory, x_feat) = h.denoiser.forward(&sample, k, &cond_obs).ctx("denoiser forward")?;
-            let routed = h.moe.route(&x_feat)?;
-            let out = to_vec_f32(&routed.out)?;
-            let comps = most_likely_components(&out, m, e_w);
-            let mut eps = Vec::with_capacity(l * da);
-            for (row, &comp) in out.chunks_exact(e_w).zip(&comps) {
-                eps.extend_from_slice(&row[m + comp * da..m + (comp + 1) * da]);
-            }
-            if eps.iter().any(|v| !v.is_finite()) {
-                return Err(ModelError::NonFinite("MDN expert"));
-            }
-            let x0 = policy.ddim.step_inpainted(&eps, k, &mut x, known, weights);
-            if let Some(t) = trace.as_deref_mut() {
-                t.steps.push(StepTrace {
-                    time_emb: h.denoiser.time_embedding(k),
-                    memory: to_vec_f32(&memory)?,
-                    x_feat: to_vec_f32(&x_feat)?,
-                    expert_out: out.clone(),
-                    components: comps,
-                    eps_pred: eps,
-                    x0,
-                    sample: x.clone(),
-                });
-            }
-            steps.push(routed.into_info(k));
+        let mut est = TopExpert {
+            heads: h,
+            cond_obs: &cond_obs,
+            dev,
+            shape: (c.horizon, c.action_dim, c.moe.components),
+            steps: Vec::with_capacity(policy.ddim.timesteps().len()),
+            trace,
+        };
+        let x = policy.ddim.sample(noise, known, weights, &mut est)?;
+        Ok((x, est.steps))
+    }
+}
+
+/// The served noise estimate: the denoiser, the gate's top-1 expert, and each row's most
+/// likely component's mean; every intermediate kept when tracing.
+struct TopExpert<'a> {
+    heads: &'a crate::policy::PolicyHeads,
+    cond_obs: &'a Tensor,
+    dev: &'a Device,
+    /// Horizon, action dimension, mixture components.
+    shape: (usize, usize, usize),
+    steps: Vec<StepInfo>,
+    trace: Option<&'a mut Trace>,
+}
+
+impl NoiseEstimate for TopExpert<'_> {
+    fn estimate(&mut self, x: &[f32], k: usize) -> Result<Vec<f32>> {
+        let (l, da, m) = self.shape;
+        let h = self.heads;
+        let sample = Tensor::from_slice(x, (l, da), self.dev).ctx("sample")?;
+        let (memory, x_feat) = h.denoiser.forward(&sample, k, self.cond_obs).ctx("denoiser forward")?;
+        let routed = h.moe.route(&x_feat)?;
+        let out = to_vec_f32(&routed.out)?;
+        let (eps, components) = Routed::most_likely_eps(&out, m, da)?;
+        if let Some(t) = self.trace.as_deref_mut() {
+            t.steps.push(StepTrace {
+                time_emb: h.denoiser.time_embedding(k),
+                memory: to_vec_f32(&memory)?,
+                x_feat: to_vec_f32(&x_feat)?,
+                expert_out: out,
+                components,
+                eps_pred: eps.clone(),
+                x0: Vec::new(),
+                sample: Vec::new(),
+            });
         }
-        Ok((x, steps))
+        self.steps.push(routed.into_info(k));
+        Ok(eps)
+    }
+
+    fn stepped(&mut self, x0: Vec<f32>, x: &[f32]) {
+        if let Some(step) = self.trace.as_deref_mut().and_then(|t| t.steps.last_mut()) {
+            step.x0 = x0;
+            step.sample = x.to_vec();
+        }
     }
 }

@@ -22,8 +22,9 @@
 use candle_core::{Device, Tensor, Var};
 
 use crate::checkpoint::Policy;
+use crate::ddim::NoiseEstimate;
 use crate::error::{CandleContext, ModelError, Result};
-use crate::policy::{most_likely_components, StepInfo};
+use crate::policy::{most_likely_components, PolicyHeads, StepInfo};
 use crate::weights::to_vec_f32;
 
 /// The guidance factor at a step of `alpha_bar` `ab`, and `s` (see the module docs).
@@ -64,22 +65,53 @@ pub fn sample(
     }
     let y_t = Tensor::from_vec(y, (l, da), dev).ctx("guidance target")?;
     let w_t = Tensor::from_vec(w, (l, da), dev).ctx("guidance mask")?;
-    let alphas = guide.ddim.alphas_cumprod();
-    let mut x = noise;
-    let mut steps = Vec::with_capacity(guide.ddim.timesteps().len());
-    for &k in guide.ddim.timesteps() {
-        let xv = Var::from_slice(&x, (l, da), dev).ctx("sample")?;
-        let (_, x_feat) = h.denoiser.forward(xv.as_tensor(), k, &cond_obs).ctx("denoiser forward")?;
+    let mut est = Guided {
+        heads: h,
+        cond_obs: &cond_obs,
+        dev,
+        alphas: guide.ddim.alphas_cumprod(),
+        shape: (l, da, m),
+        target: (y_t, w_t),
+        beta,
+        steps: Vec::with_capacity(guide.ddim.timesteps().len()),
+    };
+    // Nothing is replaced: the prefix enters through the guided noise alone.
+    let x = guide.ddim.sample(noise, &[], &[], &mut est)?;
+    Ok((x, est.steps))
+}
+
+/// The guided noise estimate: the served one (top-1 expert, most likely component), then
+/// moved by the prefix's weighted disagreement differentiated through them.
+struct Guided<'a> {
+    heads: &'a PolicyHeads,
+    cond_obs: &'a Tensor,
+    dev: &'a Device,
+    alphas: &'a [f32],
+    /// Horizon, action dimension, mixture components.
+    shape: (usize, usize, usize),
+    /// The prefix over the whole chunk and its mask (zero past the prefix).
+    target: (Tensor, Tensor),
+    beta: f32,
+    steps: Vec<StepInfo>,
+}
+
+impl NoiseEstimate for Guided<'_> {
+    fn estimate(&mut self, x: &[f32], k: usize) -> Result<Vec<f32>> {
+        let (l, da, m) = self.shape;
+        let (dev, h) = (self.dev, self.heads);
+        let (y_t, w_t) = &self.target;
+        let xv = Var::from_slice(x, (l, da), dev).ctx("sample")?;
+        let (_, x_feat) = h.denoiser.forward(xv.as_tensor(), k, self.cond_obs).ctx("denoiser forward")?;
         let routed = h.moe.route(&x_feat)?;
         // Each row's most likely component's mean, gathered so the backward reaches it.
-        let comps = most_likely_components(&to_vec_f32(&routed.out)?, m, c.expert_out());
+        let comps = most_likely_components(&to_vec_f32(&routed.out)?, m, m * (1 + 2 * da));
         let idx: Vec<u32> = comps.iter().flat_map(|&comp| (0..da).map(move |j| (m + comp * da + j) as u32)).collect();
         let idx = Tensor::from_vec(idx, (l, da), dev).ctx("component index")?;
         let eps = routed.out.gather(&idx, 1).ctx("component means")?;
-        let ab = alphas[k];
+        let ab = self.alphas[k];
         let terms = || -> candle_core::Result<(Tensor, Tensor)> {
             let x0 = ((xv.as_tensor() - (&eps * (1.0 - ab as f64).sqrt())?)? / (ab as f64).sqrt())?;
-            let loss = ((&y_t - &x0)?.sqr()?.mul(&w_t)?.sum_all()? * 0.5)?;
+            let loss = ((y_t - &x0)?.sqr()?.mul(w_t)?.sum_all()? * 0.5)?;
             Ok((x0, loss))
         };
         let (x0, loss) = terms().ctx("guidance loss")?;
@@ -91,10 +123,10 @@ pub fn sample(
         if dx.iter().chain(&eps).any(|v| !v.is_finite()) {
             return Err(ModelError::NonFinite("guidance"));
         }
-        let (f, sc) = factor(ab, beta);
+        let (f, sc) = factor(ab, self.beta);
         let (sqrt_ab, sqrt_1m_ab) = (ab.sqrt(), (1.0 - ab).sqrt());
         // g = -dL/dx; x0' = x0 + f s g; eps' from x0'.
-        let guided: Vec<f32> = x
+        let guided = x
             .iter()
             .zip(x0.iter().zip(&dx))
             .map(|(&xt, (&x0i, &d))| {
@@ -102,10 +134,9 @@ pub fn sample(
                 (xt - sqrt_ab * x0g) / sqrt_1m_ab
             })
             .collect();
-        guide.ddim.step(&guided, k, &mut x);
-        steps.push(routed.into_info(k));
+        self.steps.push(routed.into_info(k));
+        Ok(guided)
     }
-    Ok((x, steps))
 }
 
 #[cfg(test)]

@@ -446,6 +446,22 @@ impl Routed {
     pub fn into_info(self, timestep: usize) -> StepInfo {
         StepInfo { timestep, expert: self.expert, gate: self.gate }
     }
+
+    /// The noise estimate: each row's most likely component's mean, from `out` (this
+    /// routing's expert output on the host), with those components; `m` components of
+    /// `da` values each.
+    pub fn most_likely_eps(out: &[f32], m: usize, da: usize) -> Result<(Vec<f32>, Vec<usize>)> {
+        let width = m * (1 + 2 * da);
+        let comps = most_likely_components(out, m, width);
+        let mut eps = Vec::with_capacity(comps.len() * da);
+        for (row, &comp) in out.chunks_exact(width).zip(&comps) {
+            eps.extend_from_slice(&row[m + comp * da..m + (comp + 1) * da]);
+        }
+        if eps.iter().any(|v| !v.is_finite()) {
+            return Err(ModelError::NonFinite("MDN expert"));
+        }
+        Ok((eps, comps))
+    }
 }
 
 /// One DDIM step's routing decision.

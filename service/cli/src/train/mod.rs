@@ -148,11 +148,12 @@ fn bar(len: usize, template: &str) -> indicatif::ProgressBar {
 struct Split {
     val_fraction: f64,
     episodes: usize,
-    /// Validation episodes evenly spaced through the dataset (runs since this field); a run
-    /// without it held out the last episodes, and keeps doing so when resumed.
+    /// Validation episodes evenly spaced through the dataset; false (also when a split.json
+    /// lacks the field) holds out the last episodes, so a resumed run keeps its split.
     #[serde(default)]
     spread: bool,
-    /// The `--backbone` the run trains on (runs since this field), so `--resume` needs none.
+    /// The `--backbone` the run trains on, so `--resume` needs none (absent: inferred from
+    /// the checkpoint's shapes).
     #[serde(default)]
     backbone: Option<String>,
     /// The `--instruction` every episode trains on, if one was given.
