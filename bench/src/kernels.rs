@@ -1,7 +1,8 @@
 //! `lmoe-bench kernels`: each of lmoe's CPU kernels at the model's own shapes, through its
 //! layer in [`Mode::Kernel`], against the same layer in [`Mode::Portable`] (candle's ops)
 //! on the same weights and input, in the same run. A kernel that stops paying for itself
-//! shows up here as a ratio below 1, long before it moves the whole step.
+//! shows up here as a ratio below 1, long before it moves the whole step. The bf16
+//! products follow, each kernel this CPU runs against the f32 kernel on the same shapes.
 
 use std::time::{Duration, Instant};
 
@@ -23,12 +24,16 @@ pub struct KernelArgs {
 /// One kernel's figures.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct KernelRow {
-    pub kernel: &'static str,
+    pub kernel: String,
     pub shape: String,
     pub kernel_ms: f64,
+    /// The baseline's time: the same layer in portable mode, or for a bf16 product the f32
+    /// kernel ([`KernelRow::baseline`]).
     pub portable_ms: f64,
     /// `portable_ms / kernel_ms`: how many times faster the kernel is.
     pub speedup: f64,
+    /// What `portable_ms` timed: `portable` or `f32 kernel`.
+    pub baseline: &'static str,
 }
 
 fn median(runs: usize, mut f: impl FnMut() -> candle_core::Result<Tensor>) -> Result<Duration, String> {
@@ -56,7 +61,7 @@ fn weights(seed: u64, tensors: &[(&str, Vec<usize>)], mode: Mode) -> Weights {
 
 /// Time `build(mode)`'s forward in both modes on input `x`.
 fn row<L: Sync>(
-    kernel: &'static str,
+    kernel: &str,
     shape: String,
     runs: usize,
     build: impl Fn(Mode) -> Result<L, String>,
@@ -67,7 +72,14 @@ fn row<L: Sync>(
     let (tk, tp) =
         Device::Cpu.with_context(|| Ok::<_, String>((median(runs, || forward(&k))?, median(runs, || forward(&p))?)))?;
     let (kernel_ms, portable_ms) = (tk.as_secs_f64() * 1e3, tp.as_secs_f64() * 1e3);
-    Ok(KernelRow { kernel, shape, kernel_ms, portable_ms, speedup: portable_ms / kernel_ms })
+    Ok(KernelRow {
+        kernel: kernel.to_string(),
+        shape,
+        kernel_ms,
+        portable_ms,
+        speedup: portable_ms / kernel_ms,
+        baseline: "portable",
+    })
 }
 
 fn input(seed: u64, shape: &[usize]) -> Result<Tensor, String> {
@@ -140,8 +152,10 @@ pub fn kernels(a: &KernelArgs) -> Result<Vec<KernelRow>, String> {
         |m| Rope::new(64, 300, 10_000.0, &Target::new(&Device::Cpu, m)).map_err(e),
         |r: &Rope| r.forward(&q, 8),
     )?);
+    rows.extend(bf16_rows(a.runs)?);
+    println!("host: {}", crate::util::host_label());
     println!("lmoe kernel bench: each kernel's layer in kernel mode against the same layer on candle's ops");
-    println!("(portable mode), same weights and input, median of {} runs", a.runs);
+    println!("(portable mode), same weights and input, median of {} runs; bf16 rows against the f32 kernel", a.runs);
     println!("{:<38} {:<28} {:>10} {:>12} {:>8}", "kernel", "shape", "kernel ms", "portable ms", "speedup");
     for r in &rows {
         println!("{:<38} {:<28} {:>10.3} {:>12.3} {:>7.2}x", r.kernel, r.shape, r.kernel_ms, r.portable_ms, r.speedup);
@@ -151,4 +165,41 @@ pub fn kernels(a: &KernelArgs) -> Result<Vec<KernelRow>, String> {
         std::fs::write(p, text).map_err(|e| format!("{}: {e}", p.display()))?;
     }
     Ok(rows)
+}
+
+/// Each bf16 kernel this CPU runs on CLIP's two widest products (10 views), against the f32
+/// kernel on the same input and weight (`x W^T`, no bias or activation).
+fn bf16_rows(runs: usize) -> Result<Vec<KernelRow>, String> {
+    use lmoe_model::kernels::bf16::{matmul_with, Bf16Kernel, PackedBf16};
+    let time = |f: &mut dyn FnMut() -> Vec<f32>| {
+        std::hint::black_box(f());
+        let mut v: Vec<Duration> = (0..runs.max(1))
+            .map(|_| {
+                let t = Instant::now();
+                std::hint::black_box(f());
+                t.elapsed()
+            })
+            .collect();
+        v.sort();
+        v[v.len() / 2].as_secs_f64() * 1e3
+    };
+    let mut out = Vec::new();
+    for (what, r, k, n) in [("CLIP fc1", 10 * 197, 768, 3072), ("CLIP qkv", 10 * 197, 768, 2304)] {
+        let mut rng = SeededRng::new(11);
+        let (x, w) = (rng.normals(r * k), rng.normals(n * k));
+        let f32_ms = time(&mut || lmoe_model::kernels::linear(&x, r, k, &w, n, None, Act::None));
+        let packed = PackedBf16::pack(&w, n, k);
+        for kernel in Bf16Kernel::ALL.into_iter().filter(|k| k.available()) {
+            let ms = time(&mut || matmul_with(kernel, &x, r, k, &packed));
+            out.push(KernelRow {
+                kernel: format!("bf16 x W^T, {} ({what})", kernel.name()),
+                shape: format!("{r}x{k} -> {n}"),
+                kernel_ms: ms,
+                portable_ms: f32_ms,
+                speedup: f32_ms / ms,
+                baseline: "f32 kernel",
+            });
+        }
+    }
+    Ok(out)
 }

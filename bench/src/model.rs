@@ -196,7 +196,7 @@ pub fn model(a: ModelArgs) -> Result<ModelResult, String> {
     println!("{:<48} {:>10.3}", "CLIP text, cached (lookup)", text_cached.as_secs_f64() * 1e3);
     let whole = rows.last().map_or(f64::NAN, |r| r.median.as_secs_f64() * 1e3);
     println!("peak RSS: {peak_rss:.0} MiB");
-    // The opt-in bf16 backbone (AMX): the same backbone converted in place, so the f32
+    // The opt-in bf16 backbone (its best kernel on this CPU): the same backbone converted in place, so the f32
     // figures above are unaffected by its extra memory.
     let vision_f32 = {
         let pxt = Tensor::from_slice(&px, (10, 3, s, s), &dev).map_err(|e| e.to_string())?;
@@ -217,13 +217,14 @@ pub fn model(a: ModelArgs) -> Result<ModelResult, String> {
             let cos = f
                 .chunks(per)
                 .zip(vision_f32.1.chunks(per))
-                .map(|(a, b)| lmoe_model::kernels::amx::cosine(a, b))
+                .map(|(a, b)| lmoe_model::kernels::bf16::cosine(a, b))
                 .fold(f64::INFINITY, f64::min);
             let (vis, step) = (vis.as_secs_f64() * 1e3, step.as_secs_f64() * 1e3);
-            println!("{:<48} {:>10.1}", "CLIP vision, bf16 backbone (AMX, opt-in)", vis);
+            let kernel = lmoe_model::kernels::bf16::Bf16Kernel::best().name();
+            println!("{:<48} {:>10.1}", format!("CLIP vision, bf16 backbone ({kernel})"), vis);
             println!(
                 "{:<48} {:>10.1}   ({:.2}x of f32)",
-                "whole step, bf16 backbone (AMX, opt-in)",
+                format!("whole step, bf16 backbone ({kernel})"),
                 step,
                 step / whole
             );

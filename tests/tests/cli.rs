@@ -338,13 +338,10 @@ fn backbone_precision_bf16_is_opt_in_and_close_to_f32() {
     assert!(ok, "{err}");
     let f32_actions = actions(&json_of(&out));
     let (ok, out, err) = infer_tiny_fixture(bb, "5", &["--backbone-precision", "bf16"], &[]);
-    if lmoe_model::kernels::amx::available() {
-        assert!(ok, "{err}");
-        let d = lmoe_tests::max_abs_diff(&f32_actions, &actions(&json_of(&out)));
-        assert!(d > 0.0 && d < 0.05, "bf16 backbone actions differ from f32 by {d}");
-    } else {
-        assert!(!ok && err.lines().count() == 1 && err.contains("AMX"), "{err}");
-    }
+    // Every CPU runs it (on AMX, AVX512-BF16 or the FMA fallback).
+    assert!(ok, "{err}");
+    let d = lmoe_tests::max_abs_diff(&f32_actions, &actions(&json_of(&out)));
+    assert!(d > 0.0 && d < 0.05, "bf16 backbone actions differ from f32 by {d}");
     let (ok, _, err) = infer_tiny_fixture(bb, "5", &["--backbone-precision", "fp8"], &[]);
     assert!(!ok && err.contains("expected f32 or bf16"), "{err}");
 }

@@ -176,8 +176,8 @@ pub struct ModelArgs {
     /// `cpu`, `cuda` or `cuda:N`.
     #[arg(long, default_value = "cpu")]
     pub device: String,
-    /// Backbone linear layers: `f32` (exact) or `bf16` (opt-in, Intel AMX; features within
-    /// cosine 0.999 of f32).
+    /// Backbone linear layers: `f32` (exact) or `bf16` (opt-in: bf16 products on AMX,
+    /// AVX512-BF16 or widened f32, the best this CPU runs; features within cosine 0.9999 of f32).
     #[arg(long, default_value = "f32")]
     pub backbone_precision: lmoe_model::Precision,
 }

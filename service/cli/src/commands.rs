@@ -216,7 +216,21 @@ pub fn info(a: Info) -> Result<()> {
             println!("frozen parameters:    unknown (backbone block {:?} is none of the built-in sizes)", cfg.backbone)
         }
     }
+    print_cpu_kernels();
     Ok(())
+}
+
+/// What this CPU runs each precision on.
+fn print_cpu_kernels() {
+    use lmoe_model::kernels::bf16::Bf16Kernel;
+    let runs: Vec<&str> = Bf16Kernel::ALL.into_iter().filter(|k| k.available()).map(|k| k.name()).collect();
+    println!("this CPU: {}", lmoe_tools::host::label());
+    println!("--backbone-precision f32: f32 kernels (the default, exact to docs/model.md)");
+    println!(
+        "--backbone-precision bf16: the {} kernel (this CPU runs: {})",
+        Bf16Kernel::best().name(),
+        runs.join(", ")
+    );
 }
 
 /// `208092717` -> `208,092,717`.

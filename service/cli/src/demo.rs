@@ -58,7 +58,7 @@ pub struct Demo {
     /// Checkpoint for the server (default: the embedded SYNTHETIC heads).
     #[arg(long, default_value = "default")]
     pub checkpoint: String,
-    /// The server's backbone precision: `f32` or `bf16` (opt-in, Intel AMX).
+    /// The server's backbone precision: `f32` or `bf16` (opt-in; see `infer --backbone-precision`).
     #[arg(long, default_value = "f32")]
     pub backbone_precision: lmoe_model::Precision,
     /// The server's device: `cpu`, `cuda` or `cuda:N` (a build with `--features cuda`).

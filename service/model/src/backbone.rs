@@ -102,8 +102,9 @@ pub enum Precision {
     #[default]
     F32,
     /// Opt-in: linear layers (patch embedding, qkv, out, fc1, fc2 of both towers) with
-    /// bf16 inputs and f32 sums on Intel AMX; attention and norms stay f32. Features stay
-    /// within cosine 0.999 of f32 (tested on the golden inputs).
+    /// bf16 inputs and f32 sums, on the CPU's best bf16 kernel (AMX, AVX512-BF16, or FMA on
+    /// the widened values: [`crate::kernels::bf16`]); attention and norms stay f32. Features
+    /// stay within cosine 0.9999 of f32 (tested on the golden inputs).
     Bf16,
 }
 
@@ -130,10 +131,10 @@ impl Precision {
 
 impl std::fmt::Display for Precision {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
-            Self::F32 => "f32",
-            Self::Bf16 => "bf16 (AMX, opt-in)",
-        })
+        match self {
+            Self::F32 => f.write_str("f32"),
+            Self::Bf16 => write!(f, "bf16 ({}, opt-in)", crate::kernels::bf16::Bf16Kernel::best().name()),
+        }
     }
 }
 
@@ -264,8 +265,8 @@ impl Backbone {
         self.precision
     }
 
-    /// Switch the backbone's linear layers to `p`. bf16 needs a CPU device with AMX-BF16
-    /// (Intel Sapphire Rapids or newer, Linux 5.16 or newer); anything else is an error.
+    /// Switch the backbone's linear layers to `p`. bf16 needs a CPU device and the serving
+    /// mode; it runs on every CPU, fastest with AMX or AVX512-BF16.
     pub fn set_precision(&mut self, p: Precision) -> Result<()> {
         if p == self.precision {
             return Ok(());
@@ -276,19 +277,13 @@ impl Backbone {
         if !self.device.is_cpu() {
             return Err(ModelError::config(
                 "backbone precision",
-                "bf16 runs on CPU AMX tiles only; use f32 on this device",
+                "bf16 runs on the CPU's bf16 kernels only; use f32 on this device",
             ));
         }
         if self.mode != Mode::Kernel {
             return Err(ModelError::config(
                 "backbone precision",
                 format!("bf16 is a kernel of the serving mode; this backbone runs in {} mode", self.mode),
-            ));
-        }
-        if !crate::kernels::amx::available() {
-            return Err(ModelError::config(
-                "backbone precision",
-                "bf16 needs AMX-BF16 (Intel Sapphire Rapids or newer, Linux 5.16+); this CPU or OS lacks it",
             ));
         }
         self.vision.use_bf16()?;

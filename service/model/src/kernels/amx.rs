@@ -1,10 +1,6 @@
-//! The opt-in bf16 backbone: CLIP's linear layers as Intel AMX tile products (bf16 inputs,
-//! f32 accumulation), about ten times the f32 FMA rate of the same cores.
-//!
-//! Weights are rounded to bf16 once, at load, and stored in the tiles' pair-interleaved
-//! layout; activations are rounded to bf16 (nearest, ties to even) on every call. The sums
-//! stay f32. Only the frozen backbone uses this, and only when asked for
-//! ([`crate::Backbone::set_precision`]); attention, norms and the policy heads stay f32.
+//! The bf16 products on Intel AMX tiles (bf16 inputs, f32 accumulation), about ten times
+//! the f32 FMA rate of the same cores: the fastest of [`super::bf16`]'s kernels, reading its
+//! [`PackedBf16`] layout (which is the tiles' own).
 //!
 //! The AMX instructions are written as inline assembly: Rust's AMX intrinsics and feature
 //! detection are not stable. Detection reads CPUID and asks Linux for the tile-data
@@ -12,9 +8,9 @@
 
 use rayon::prelude::*;
 
-/// Tiles are 16 rows of 64 bytes: 16 x 32 bf16 (A, B) or 16 x 16 f32 (C).
-const TK: usize = 32;
-/// One kernel call computes a 32 x 32 block of C (2 x 2 tiles).
+use super::bf16::{activations_bf16, PackedBf16, TK};
+
+/// One kernel call computes a 32 x 32 block of C (2 x 2 tiles of 16 x 16 f32).
 const BLOCK: usize = 32;
 /// Rows of A per parallel task: its bf16 rows stay in L2 while every column panel passes.
 const TASK_ROWS: usize = 128;
@@ -56,109 +52,6 @@ fn linux_tile_permission() -> bool {
     false
 }
 
-/// Cosine similarity, summed in f64: the measure the bf16 backbone's features are held to
-/// against f32's (at least 0.999).
-pub fn cosine(a: &[f32], b: &[f32]) -> f64 {
-    let dot: f64 = a.iter().zip(b).map(|(x, y)| *x as f64 * *y as f64).sum();
-    let norm = |v: &[f32]| v.iter().map(|x| (*x as f64).powi(2)).sum::<f64>().sqrt();
-    dot / (norm(a) * norm(b))
-}
-
-/// f32 to bf16, round to nearest, ties to even (finite inputs).
-#[inline(always)]
-pub fn to_bf16(x: f32) -> u16 {
-    let b = x.to_bits();
-    ((b + 0x7FFF + ((b >> 16) & 1)) >> 16) as u16
-}
-
-/// bf16 to f32 (exact).
-#[inline(always)]
-pub fn from_bf16(h: u16) -> f32 {
-    f32::from_bits((h as u32) << 16)
-}
-
-/// A weight `W` (n x k) rounded to bf16 and laid out as AMX B tiles of `W^T`: for each
-/// 32-column panel and each 32-deep slice of k, two 1 KiB tiles (columns 0-15, 16-31),
-/// row `r` of a tile holding the pairs `W[col][2r], W[col][2r + 1]`. Zero-padded to
-/// multiples of 32 in n and k.
-#[derive(Debug, Clone)]
-pub struct PackedBf16 {
-    n: usize,
-    k: usize,
-    n_pad: usize,
-    k_pad: usize,
-    tiles: Vec<u16>,
-}
-
-impl PackedBf16 {
-    pub fn pack(w: &[f32], n: usize, k: usize) -> Self {
-        assert_eq!(w.len(), n * k, "weight is n x k");
-        let (n_pad, k_pad) = (n.next_multiple_of(BLOCK), k.next_multiple_of(TK));
-        let kb = k_pad / TK;
-        let mut tiles = vec![0u16; n_pad * k_pad];
-        tiles.par_chunks_mut(kb * 2 * 512).enumerate().for_each(|(p, panel)| {
-            for b in 0..kb {
-                for h in 0..2 {
-                    let tile = &mut panel[(b * 2 + h) * 512..][..512];
-                    for c in 0..16 {
-                        let col = p * BLOCK + h * 16 + c;
-                        if col >= n {
-                            continue;
-                        }
-                        for r in 0..16 {
-                            for j in 0..2 {
-                                let kk = b * TK + 2 * r + j;
-                                if kk < k {
-                                    tile[r * 32 + c * 2 + j] = to_bf16(w[col * k + kk]);
-                                }
-                            }
-                        }
-                    }
-                }
-            }
-        });
-        Self { n, k, n_pad, k_pad, tiles }
-    }
-
-    pub fn n(&self) -> usize {
-        self.n
-    }
-
-    pub fn k(&self) -> usize {
-        self.k
-    }
-
-    /// The bf16-rounded weight back as f32 (n x k): what the tiles multiply by.
-    pub fn unpack(&self) -> Vec<f32> {
-        let kb = self.k_pad / TK;
-        let mut w = vec![0f32; self.n * self.k];
-        for col in 0..self.n {
-            let (p, h, c) = (col / BLOCK, col % BLOCK / 16, col % 16);
-            for kk in 0..self.k {
-                let (b, r, j) = (kk / TK, kk % TK / 2, kk % 2);
-                w[col * self.k + kk] = from_bf16(self.tiles[((p * kb + b) * 2 + h) * 512 + r * 32 + c * 2 + j]);
-            }
-        }
-        w
-    }
-}
-
-/// Rows of `x` (rows x k) rounded to bf16, zero-padded to `rows_pad x k_pad`.
-fn activations_bf16(x: &[f32], rows: usize, k: usize, rows_pad: usize, k_pad: usize) -> Vec<u16> {
-    let mut a = vec![0u16; rows_pad * k_pad];
-    a.par_chunks_mut(k_pad * 16).enumerate().for_each(|(i, chunk)| {
-        for (r, dst) in chunk.chunks_exact_mut(k_pad).enumerate() {
-            let row = i * 16 + r;
-            if row < rows {
-                for (d, &v) in dst.iter_mut().zip(&x[row * k..(row + 1) * k]) {
-                    *d = to_bf16(v);
-                }
-            }
-        }
-    });
-    a
-}
-
 /// Tile configuration: palette 1, tiles 0-7 all 16 rows x 64 bytes.
 #[repr(C, align(64))]
 struct TileConfig([u8; 64]);
@@ -176,8 +69,8 @@ impl TileConfig {
 }
 
 /// `x W^T` (rows x n) with bf16 inputs and f32 sums. Panics if AMX is not
-/// [`available`]: callers check first.
-pub fn matmul(x: &[f32], rows: usize, k: usize, w: &PackedBf16) -> Vec<f32> {
+/// [`available`]: callers check first ([`super::bf16::matmul_with`] does).
+pub(super) fn matmul(x: &[f32], rows: usize, k: usize, w: &PackedBf16) -> Vec<f32> {
     assert!(available(), "AMX-BF16 is not available");
     assert_eq!(k, w.k, "activation width matches the weight");
     assert_eq!(x.len(), rows * k, "activations are rows x k");
@@ -317,55 +210,4 @@ unsafe fn release() {}
 #[cfg(not(target_arch = "x86_64"))]
 unsafe fn block(_: *const u16, _: usize, _: *const u16, _: usize, _: *mut f32, _: usize) {
     unreachable!("AMX is x86_64 only; available() is false elsewhere")
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn bf16_rounds_to_nearest_even() {
-        assert_eq!(to_bf16(1.0), 0x3F80);
-        // 1 + 2^-8 is halfway between two bf16 values: ties go to the even one (1.0).
-        assert_eq!(to_bf16(1.0 + 2f32.powi(-8)), 0x3F80);
-        assert_eq!(to_bf16(1.0 + 3.0 * 2f32.powi(-8)), 0x3F82);
-        assert_eq!(from_bf16(to_bf16(-2.5)), -2.5);
-    }
-
-    #[test]
-    fn packing_round_trips_the_rounded_weight() {
-        let mut rng = crate::rng::SeededRng::new(9);
-        let (n, k) = (45, 70);
-        let w = rng.normals(n * k);
-        let p = PackedBf16::pack(&w, n, k);
-        let back = p.unpack();
-        for (a, b) in w.iter().zip(&back) {
-            assert_eq!(from_bf16(to_bf16(*a)), *b);
-        }
-    }
-
-    #[test]
-    fn tile_products_equal_f32_sums_of_the_rounded_inputs() {
-        if !available() {
-            eprintln!("SKIP: this CPU or OS has no AMX-BF16");
-            return;
-        }
-        let mut rng = crate::rng::SeededRng::new(4);
-        for (rows, k, n) in [(1, 32, 32), (37, 70, 45), (200, 96, 64), (130, 768, 96)] {
-            let x = rng.normals(rows * k);
-            let w = rng.normals(n * k);
-            let p = PackedBf16::pack(&w, n, k);
-            let wr = p.unpack();
-            let xr: Vec<f32> = x.iter().map(|&v| from_bf16(to_bf16(v))).collect();
-            let got = matmul(&x, rows, k, &p);
-            assert_eq!(got.len(), rows * n);
-            for r in 0..rows {
-                for j in 0..n {
-                    let want: f64 = (0..k).map(|i| xr[r * k + i] as f64 * wr[j * k + i] as f64).sum();
-                    let d = (got[r * n + j] as f64 - want).abs();
-                    assert!(d < 1e-3 * (1.0 + want.abs()), "{rows}x{k}x{n} at ({r},{j}): {} vs {want}", got[r * n + j]);
-                }
-            }
-        }
-    }
 }

@@ -4,7 +4,7 @@
 
 use rayon::prelude::*;
 
-use super::amx::PackedBf16;
+use super::bf16::PackedBf16;
 use super::math::{dot, erf, exp_in_place};
 
 /// Element-wise activation fused after a linear layer.
@@ -33,14 +33,14 @@ pub fn linear(x: &[f32], rows: usize, k: usize, w: &[f32], n: usize, b: Option<&
     y
 }
 
-/// [`linear`] with bf16 inputs on AMX tiles (f32 sums): see [`super::amx`].
+/// [`linear`] with bf16 inputs and f32 sums on this CPU's best bf16 kernel: see [`super::bf16`].
 ///
 /// # Panics
 /// If a slice's length does not match its shape, or AMX is not available.
 pub fn linear_bf16(x: &[f32], rows: usize, k: usize, w: &PackedBf16, b: Option<&[f32]>, act: Act) -> Vec<f32> {
     assert_eq!(k, w.k(), "x is as wide as the weight");
     assert!(b.is_none_or(|b| b.len() == w.n()), "b has n values");
-    let mut y = super::amx::matmul(x, rows, k, w);
+    let mut y = super::bf16::matmul(x, rows, k, w);
     bias_act(&mut y, w.n(), b, act);
     y
 }

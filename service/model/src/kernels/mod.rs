@@ -7,7 +7,8 @@
 //! - [`attention`]: softmax attention reading heads in place (grouped-query, causal);
 //! - [`norm`]: LayerNorm and RMSNorm over 16-lane reductions;
 //! - [`rope`]: rotary position embedding of rows of heads;
-//! - [`amx`]: the opt-in bf16 backbone's AMX tile products;
+//! - [`bf16`]: the opt-in bf16 backbone's products (AMX, AVX512-BF16 or FMA, chosen at
+//!   run time; [`amx`] holds the tile code);
 //! - [`math`]: the vectorised `exp`, `erf` and lane reductions the others share.
 //!
 //! Every public function checks the lengths and layouts it is given (and panics on a
@@ -55,6 +56,7 @@ macro_rules! multiversion {
 
 pub mod amx;
 pub mod attention;
+pub mod bf16;
 pub mod linear;
 pub mod math;
 pub mod norm;

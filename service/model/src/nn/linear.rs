@@ -6,7 +6,7 @@ use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Sh
 
 use super::{f32_rows, on_cpu_f32, with_cpu_f32, Mode};
 use crate::error::{CandleContext, Result};
-use crate::kernels::{self, amx::PackedBf16};
+use crate::kernels::{self, bf16::PackedBf16};
 use crate::weights::{Role, Weights};
 
 pub use crate::kernels::Act;
@@ -89,8 +89,8 @@ impl Linear {
         Ok(Self::from_tensors(w, b, self.mode))
     }
 
-    /// Run this layer's product in bf16 on AMX from now on (CPU only; the caller checks
-    /// [`crate::kernels::amx::available`]). The f32 weight stays for other devices.
+    /// Run this layer's product in bf16 from now on, on the CPU's best bf16 kernel
+    /// ([`crate::kernels::bf16`]; CPU only). The f32 weight stays for other devices.
     pub fn use_bf16(&mut self) -> Result<()> {
         let w = self.w.get().ctx("linear weight")?;
         let (n, k) = w.dims2().ctx("linear weight shape")?;
