@@ -338,10 +338,22 @@ fn backbone_precision_bf16_is_opt_in_and_close_to_f32() {
     assert!(ok, "{err}");
     let f32_actions = actions(&json_of(&out));
     let (ok, out, err) = infer_tiny_fixture(bb, "5", &["--backbone-precision", "bf16"], &[]);
-    // Every CPU runs it (on AMX, AVX512-BF16 or the FMA fallback).
+    // Every CPU runs it (on AMX, AVX512-BF16 or the widened fallback).
     assert!(ok, "{err}");
-    let d = lmoe_tests::max_abs_diff(&f32_actions, &actions(&json_of(&out)));
+    let best = actions(&json_of(&out));
+    let d = lmoe_tests::max_abs_diff(&f32_actions, &best);
     assert!(d > 0.0 && d < 0.05, "bf16 backbone actions differ from f32 by {d}");
+    // The widened fallback, forced on whatever CPU this is: the same products in another
+    // order, so close to the best kernel's actions and as close to f32's.
+    let bf16 = ["--backbone-precision", "bf16"];
+    let (ok, out, err) = infer_tiny_fixture(bb, "5", &bf16, &[("LMOE_BF16_KERNEL", "widened")]);
+    assert!(ok, "{err}");
+    let widened = actions(&json_of(&out));
+    let d = lmoe_tests::max_abs_diff(&f32_actions, &widened);
+    assert!(d > 0.0 && d < 0.05, "widened bf16 actions differ from f32 by {d}");
+    assert!(lmoe_tests::max_abs_diff(&best, &widened) < 1e-3, "the kernels disagree beyond rounding");
+    let (ok, _, err) = infer_tiny_fixture(bb, "5", &bf16, &[("LMOE_BF16_KERNEL", "fp8")]);
+    assert!(!ok && err.lines().count() == 1 && err.contains("LMOE_BF16_KERNEL=fp8: not a bf16 kernel"), "{err}");
     let (ok, _, err) = infer_tiny_fixture(bb, "5", &["--backbone-precision", "fp8"], &[]);
     assert!(!ok && err.contains("expected f32 or bf16"), "{err}");
 }

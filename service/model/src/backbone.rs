@@ -286,6 +286,7 @@ impl Backbone {
                 format!("bf16 is a kernel of the serving mode; this backbone runs in {} mode", self.mode),
             ));
         }
+        crate::kernels::bf16::Bf16Kernel::forced().map_err(|e| ModelError::config("backbone precision", e))?;
         self.vision.use_bf16()?;
         self.text.use_bf16()?;
         self.precision = p;

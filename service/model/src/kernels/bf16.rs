@@ -26,6 +26,10 @@ pub(super) const TK: usize = 32;
 /// Weight columns per panel: two tiles of 16.
 pub(super) const PANEL: usize = 32;
 
+/// Names a kernel the bf16 mode must use (`amx`, `avx512-bf16` or `widened`) instead of the
+/// fastest: how a test or a comparison runs a slower kernel on a CPU that has a faster one.
+pub const FORCE_ENV: &str = "LMOE_BF16_KERNEL";
+
 /// The bf16 product kernels, fastest first.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Bf16Kernel {
@@ -47,10 +51,29 @@ impl Bf16Kernel {
         }
     }
 
-    /// The fastest kernel this CPU runs (checked once per process).
+    /// The kernel the bf16 mode runs on (chosen once per process): the one
+    /// [`FORCE_ENV`] names when this CPU runs it, else the fastest this CPU runs.
     pub fn best() -> Self {
         static BEST: OnceLock<Bf16Kernel> = OnceLock::new();
-        *BEST.get_or_init(|| Self::ALL.into_iter().find(|k| k.available()).unwrap_or(Self::Widened))
+        *BEST.get_or_init(|| match Self::forced() {
+            Ok(Some(k)) if k.available() => k,
+            _ => Self::ALL.into_iter().find(|k| k.available()).unwrap_or(Self::Widened),
+        })
+    }
+
+    /// The kernel [`FORCE_ENV`] names, if it is set: an error names an unknown kernel or one
+    /// this CPU does not run (what [`crate::Backbone::set_precision`] refuses).
+    pub fn forced() -> Result<Option<Self>, String> {
+        let Some(v) = std::env::var_os(FORCE_ENV) else { return Ok(None) };
+        let v = v.to_string_lossy();
+        let k = Self::ALL
+            .into_iter()
+            .find(|k| k.name() == v)
+            .ok_or_else(|| format!("{FORCE_ENV}={v}: not a bf16 kernel (amx, avx512-bf16 or widened)"))?;
+        if !k.available() {
+            return Err(format!("{FORCE_ENV}={v}: this CPU does not run that kernel"));
+        }
+        Ok(Some(k))
     }
 
     /// The kernel's name in labels (`lmoe info`, `status`, benchmarks).
@@ -58,7 +81,7 @@ impl Bf16Kernel {
         match self {
             Self::Amx => "amx",
             Self::Avx512Bf16 => "avx512-bf16",
-            Self::Widened => "widened to f32",
+            Self::Widened => "widened",
         }
     }
 }
