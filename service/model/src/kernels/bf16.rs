@@ -317,13 +317,24 @@ pub(super) fn activations_bf16(x: &[f32], rows: usize, k: usize, rows_pad: usize
         for (r, dst) in chunk.chunks_exact_mut(k_pad).enumerate() {
             let row = i * 16 + r;
             if row < rows {
-                for (d, &v) in dst.iter_mut().zip(&x[row * k..(row + 1) * k]) {
-                    *d = to_bf16(v);
-                }
+                round_row(&mut dst[..k], &x[row * k..(row + 1) * k]);
             }
         }
     });
     a
+}
+
+multiversion! {
+    /// `dst[i] = to_bf16(src[i])`, compiled for the widest vectors this CPU has (the same
+    /// integer rounding in every lane).
+    fn round_row(dst: &mut [u16], src: &[f32]) => round_row_body
+}
+
+#[inline(always)]
+fn round_row_body(dst: &mut [u16], src: &[f32]) {
+    for (d, &v) in dst.iter_mut().zip(src) {
+        *d = to_bf16(v);
+    }
 }
 
 #[cfg(test)]
@@ -337,6 +348,25 @@ mod tests {
         assert_eq!(to_bf16(1.0 + 2f32.powi(-8)), 0x3F80);
         assert_eq!(to_bf16(1.0 + 3.0 * 2f32.powi(-8)), 0x3F82);
         assert_eq!(from_bf16(to_bf16(-2.5)), -2.5);
+    }
+
+    #[test]
+    fn activation_rows_round_each_value_as_to_bf16_does_and_pad_with_zeros() {
+        let mut rng = crate::rng::SeededRng::new(5);
+        let (rows, k) = (21, 37);
+        let mut x = rng.normals(rows * k);
+        // Ties at both parities, and magnitudes far from 1.
+        x[0] = 1.0 + 2f32.powi(-8);
+        x[1] = 1.0 + 3.0 * 2f32.powi(-8);
+        x[2] = 3.0e38;
+        x[3] = -1.0e-30;
+        let a = activations_bf16(&x, rows, k, 24, 64);
+        for r in 0..24 {
+            for c in 0..64 {
+                let want = if r < rows && c < k { to_bf16(x[r * k + c]) } else { 0 };
+                assert_eq!(a[r * 64 + c], want, "({r},{c})");
+            }
+        }
     }
 
     #[test]
