@@ -171,18 +171,7 @@ pub fn kernels(a: &KernelArgs) -> Result<Vec<KernelRow>, String> {
 /// kernel on the same input and weight (`x W^T`, no bias or activation).
 fn bf16_rows(runs: usize) -> Result<Vec<KernelRow>, String> {
     use lmoe_model::kernels::bf16::{matmul_with, Bf16Kernel, PackedBf16};
-    let time = |f: &mut dyn FnMut() -> Vec<f32>| {
-        std::hint::black_box(f());
-        let mut v: Vec<Duration> = (0..runs.max(1))
-            .map(|_| {
-                let t = Instant::now();
-                std::hint::black_box(f());
-                t.elapsed()
-            })
-            .collect();
-        v.sort();
-        v[v.len() / 2].as_secs_f64() * 1e3
-    };
+    let time = |f: &mut dyn FnMut() -> Vec<f32>| crate::util::time(runs, f).0.as_secs_f64() * 1e3;
     let mut out = Vec::new();
     for (what, r, k, n) in [("CLIP fc1", 10 * 197, 768, 3072), ("CLIP qkv", 10 * 197, 768, 2304)] {
         let mut rng = SeededRng::new(11);

@@ -12,7 +12,7 @@ use lmoe_model::engine::{ImageInput, Noise, StepRequest};
 use lmoe_model::{Backbone, Engine, FrameRef, Mode, Policy, Precision, Target};
 
 use crate::results::{Bf16Figures, ModelResult, Reference, ReferenceMode, Stage};
-use crate::util::{peak_rss_mib, ModelSize, ReferenceArgs};
+use crate::util::{peak_rss_mib, time, ModelSize, ReferenceArgs};
 
 #[derive(clap::Args)]
 pub struct ModelArgs {
@@ -40,19 +40,6 @@ struct Row {
     min: Duration,
     /// The stage's matrix-product GFLOP, where it has products.
     gflop: Option<f64>,
-}
-
-fn time<T>(runs: usize, mut f: impl FnMut() -> T) -> (Duration, Duration) {
-    f();
-    let mut v: Vec<Duration> = (0..runs.max(1))
-        .map(|_| {
-            let t = Instant::now();
-            std::hint::black_box(f());
-            t.elapsed()
-        })
-        .collect();
-    v.sort();
-    (v[v.len() / 2], v[0])
 }
 
 /// Deterministic test frame: colour gradients and rectangles (like the reference's).
