@@ -352,9 +352,12 @@ fn summarise(records: &[Record], tag: &str) -> Result<(String, Value, Vec<svg::C
         let runs: Vec<&Record> = records.iter().filter(|r| r.run == *m).collect();
         let Some(routing) = Routing::of(&runs, &tasks) else { continue };
         let (k, top) = routing.top();
+        // A gate over one expert has nothing to collapse onto: named as one expert instead.
+        let experts = routing.steps.first().map_or(0, Vec::len);
         routing_json.insert(
             m.to_string(),
-            json!({"shares": routing.shares(), "busiest": k, "busiest_share": top, "collapsed": top > COLLAPSED}),
+            json!({"shares": routing.shares(), "busiest": k, "busiest_share": top, "experts": experts,
+                "collapsed": experts > 1 && top > COLLAPSED}),
         );
         if *m == "base" || *m == "state" {
             md.push_str(&routing.markdown(&label(m)));
@@ -366,6 +369,9 @@ fn summarise(records: &[Record], tag: &str) -> Result<(String, Value, Vec<svg::C
         .filter(|m| **m != "base" && **m != "state")
         .filter_map(|m| {
             let r = routing_json.get(*m)?;
+            if r["experts"] == 1 {
+                return Some(format!("{m}: one expert (no gate choice)"));
+            }
             Some(format!(
                 "{m}: expert {} takes {:.1}%{}",
                 r["busiest"],
@@ -550,7 +556,12 @@ mod tests {
             r.push(run("blind", s, |t, _| t < 2, |_| 0));
             r.push(run("m1", s, |t, _| t < 8, |_| 1));
             r.push(run("mgda-steps", s, |t, _| t < 5, |t| t % 2));
-            r.push(run("ne1-total", s, move |t, _| if s == 0 { t < 10 } else { t < 7 }, |_| 0));
+            let mut ne1 = run("ne1-total", s, move |t, _| if s == 0 { t < 10 } else { t < 7 }, |_| 0);
+            // One expert: each episode's steps on it alone.
+            for e in ne1.v["episodes"].as_array_mut().into_iter().flatten() {
+                e["expert_steps"] = json!([100]);
+            }
+            r.push(ne1);
         }
         let (md, j, _) = summarise(&r, "test").unwrap();
         assert_eq!(verdict_of(&j, "base", "blind"), "reproduced");
@@ -566,6 +577,9 @@ mod tests {
         assert_eq!(j["routing"]["base"]["collapsed"], false);
         assert_eq!(j["routing"]["blind"]["collapsed"], true);
         assert!(md.contains("blind: expert 0 takes 100.0% (**collapsed**)"), "{md}");
+        // A one-expert method is not a collapsed gate.
+        assert_eq!(j["routing"]["ne1-total"]["collapsed"], false);
+        assert!(md.contains("ne1-total: one expert (no gate choice)"), "{md}");
         assert!(md.contains("| **mean** | 400/500 (80%"), "{md}");
         // Episodes that do not pair up are refused, not compared.
         let mut bad = r;
