@@ -102,8 +102,8 @@ pub enum Precision {
     #[default]
     F32,
     /// Opt-in: linear layers (patch embedding, qkv, out, fc1, fc2 of both towers) with
-    /// bf16 inputs and f32 sums, on the CPU's best bf16 kernel (AMX, AVX512-BF16, or FMA on
-    /// the widened values: [`crate::kernels::bf16`]); attention and norms stay f32. Features
+    /// bf16 inputs and f32 sums, on the CPU's best bf16 kernel (AMX, AVX512-BF16, or the f32
+    /// kernels on the widened values: [`crate::kernels::bf16`]); attention and norms stay f32. Features
     /// stay within cosine 0.9999 of f32 (tested on the golden inputs).
     Bf16,
 }

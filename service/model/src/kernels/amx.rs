@@ -8,10 +8,12 @@
 
 use rayon::prelude::*;
 
-use super::bf16::{activations_bf16, PackedBf16, TK};
+use super::bf16::{activations_bf16, PackedBf16, PANEL, TK};
 
-/// One kernel call computes a 32 x 32 block of C (2 x 2 tiles of 16 x 16 f32).
+/// One kernel call computes a 32 x 32 block of C (2 x 2 tiles of 16 x 16 f32): 32 rows of A
+/// against one 32-column panel of the packed weight.
 const BLOCK: usize = 32;
+const _: () = assert!(BLOCK == PANEL, "a block's columns are one packed panel");
 /// Rows of A per parallel task: its bf16 rows stay in L2 while every column panel passes.
 const TASK_ROWS: usize = 128;
 
@@ -79,7 +81,7 @@ pub(super) fn matmul(x: &[f32], rows: usize, k: usize, w: &PackedBf16) -> Vec<f3
     let a = activations_bf16(x, rows, k, rows_pad, k_pad);
     let mut c: Vec<f32> = Vec::with_capacity(rows_pad * n_pad);
     let kb = k_pad / TK;
-    let panels = n_pad / BLOCK;
+    let panels = n_pad / PANEL;
     {
         // SAFETY: every element of the rows_pad x n_pad block is written by exactly one
         // tile store below before the vector is read (32 x 32 blocks tile it exactly).
@@ -104,7 +106,7 @@ pub(super) fn matmul(x: &[f32], rows: usize, k: usize, w: &PackedBf16) -> Vec<f3
                             k_pad * 2,
                             b,
                             kb,
-                            (c_ptr as *mut f32).add(r0 * n_pad + p * BLOCK),
+                            (c_ptr as *mut f32).add(r0 * n_pad + p * PANEL),
                             n_pad * 4,
                         )
                     };
