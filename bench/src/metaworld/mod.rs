@@ -435,8 +435,12 @@ fn run_method(a: &MetaworldArgs, plan: &Plan, keep: &Path, seed: u64, m: &Method
     }))
 }
 
-/// Train `m` afresh into `dir` (removed first); returns the wall time and leaves
-/// `trained.json` (`key` and that time) for a rerun to reuse.
+/// Train `m` into `dir`; returns the training's wall time and leaves `trained.json` (`key`
+/// and that time) for a rerun to reuse. A training of this very `key` that was interrupted
+/// (its `training.json` written at the start, the trainer's state saved every 500 steps)
+/// resumes from its last saved state, so a killed sitting loses at most 500 steps; any other
+/// directory is removed and trained afresh. The time counts every sitting (the log's clock
+/// goes on across resumes) plus this sitting's feature and start-up time.
 fn train_run(
     a: &MetaworldArgs,
     plan: &Plan,
@@ -446,30 +450,56 @@ fn train_run(
     (seed, steps): (u64, usize),
     key: &Value,
 ) -> Result<f64, String> {
-    if dir.exists() {
-        std::fs::remove_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
-    }
-    std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
-    let config = dir.join("config.json");
-    std::fs::write(&config, serde_json::to_string_pretty(&m.config).map_err(|e| e.to_string())?)
-        .map_err(|e| format!("{}: {e}", config.display()))?;
     let (run, cache) = (dir.join("run"), a.work.join("feature-cache"));
-    let (s, st, b, lr) = (seed.to_string(), steps.to_string(), plan.batch.to_string(), plan.lr.to_string());
+    let started = dir.join("training.json");
+    let resumable = std::fs::read_to_string(&started)
+        .ok()
+        .and_then(|t| serde_json::from_str::<Value>(&t).ok())
+        .is_some_and(|t| t["key"] == *key)
+        && run.join("state.safetensors").exists();
+    let st = steps.to_string();
     let mut train = Command::new(lmoe_exe()?);
-    train
-        .args(["train", "--data", p(data), "--config", p(&config), "--backbone", "sim"])
-        .args(["--steps", &st, "--batch", &b, "--lr", &lr, "--seed", &s, "--modulation", m.modulation])
-        .args(["--out", p(&run), "--cache", p(&cache)])
-        .env("RUST_LOG", "warn");
-    if m.blind {
-        train.args(["--instruction", BLIND]);
-    }
+    let before = if resumable {
+        let before = training_log(&run.join("log.jsonl")).ok().and_then(|t| t["loop_s"].as_f64()).unwrap_or(0.0);
+        println!("metaworld: seed {seed}: {}: resuming its interrupted training", m.name);
+        // The resumed run keeps its own config, seed, batch, rate, modulation and instruction.
+        train.args(["train", "--data", p(data), "--resume", p(&run), "--steps", &st]);
+        before
+    } else {
+        if dir.exists() {
+            std::fs::remove_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+        }
+        std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+        let config = dir.join("config.json");
+        std::fs::write(&config, serde_json::to_string_pretty(&m.config).map_err(|e| e.to_string())?)
+            .map_err(|e| format!("{}: {e}", config.display()))?;
+        let begun = serde_json::to_string_pretty(&json!({"key": key})).map_err(|e| e.to_string())?;
+        std::fs::write(&started, begun).map_err(|e| format!("{}: {e}", started.display()))?;
+        let (s, b, lr) = (seed.to_string(), plan.batch.to_string(), plan.lr.to_string());
+        train.args(["train", "--data", p(data), "--config", p(&config), "--backbone", "sim"]).args([
+            "--steps",
+            &st,
+            "--batch",
+            &b,
+            "--lr",
+            &lr,
+            "--seed",
+            &s,
+            "--modulation",
+            m.modulation,
+        ]);
+        if m.blind {
+            train.args(["--instruction", BLIND]);
+        }
+        0.0
+    };
+    train.args(["--out", p(&run), "--cache", p(&cache)]).env("RUST_LOG", "warn");
     let t = Instant::now();
     let out = train.output().map_err(|e| format!("lmoe train: {e}"))?;
     if !out.status.success() {
         return Err(format!("lmoe train ({}): {}", m.name, String::from_utf8_lossy(&out.stderr).trim()));
     }
-    let train_s = t.elapsed().as_secs_f64();
+    let train_s = before + t.elapsed().as_secs_f64();
     let done = serde_json::to_string_pretty(&json!({"key": key, "train_s": train_s})).map_err(|e| e.to_string())?;
     std::fs::write(dir.join("trained.json"), done).map_err(|e| format!("{}: {e}", dir.display()))?;
     Ok(train_s)

@@ -361,10 +361,10 @@ pub fn train(a: Train, stop: Arc<AtomicBool>) -> Result<()> {
     let backbone_label = format!("{} (content xxh3 {:016x})", bb.source, bb.content_hash);
     let end = a.stop_after.unwrap_or(steps).min(steps);
     let log_path = a.out.join("log.jsonl");
-    if a.resume.is_some() {
-        // Steps logged after the state was saved (a run killed between saves) are redone.
-        keep_logged_steps(&log_path, trainer.steps_done())?;
-    }
+    // Steps logged after the state was saved (a run killed between saves) are redone, and
+    // the log's clock goes on from the last kept step: `elapsed_s` is the run's training time
+    // over all its sittings.
+    let elapsed_before = if a.resume.is_some() { keep_logged_steps(&log_path, trainer.steps_done())? } else { 0.0 };
     let mut log = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
@@ -390,7 +390,7 @@ pub fn train(a: Train, stop: Arc<AtomicBool>) -> Result<()> {
         } else {
             None
         };
-        let line = LogLine { step: &s, val_nll: val, elapsed_s: started.elapsed().as_secs_f64() };
+        let line = LogLine { step: &s, val_nll: val, elapsed_s: elapsed_before + started.elapsed().as_secs_f64() };
         writeln!(log, "{}", serde_json::to_string(&line)?).context("writing log.jsonl")?;
         pb.set_position(step as u64);
         pb.set_message(format!(
@@ -417,23 +417,27 @@ pub fn train(a: Train, stop: Arc<AtomicBool>) -> Result<()> {
     Ok(())
 }
 
-/// Keep the log's lines of steps `<= done`.
-fn keep_logged_steps(log: &Path, done: usize) -> Result<()> {
-    let Ok(text) = std::fs::read_to_string(log) else { return Ok(()) };
+/// Keep the log's lines of steps `<= done`; returns the last kept line's `elapsed_s`.
+fn keep_logged_steps(log: &Path, done: usize) -> Result<f64> {
+    let Ok(text) = std::fs::read_to_string(log) else { return Ok(0.0) };
+    let mut elapsed = 0.0;
     let kept: Vec<&str> = text
         .lines()
         .filter(|l| {
-            serde_json::from_str::<serde_json::Value>(l)
-                .ok()
-                .and_then(|v| v["step"].as_u64())
-                .is_some_and(|s| s as usize <= done)
+            let Ok(v) = serde_json::from_str::<serde_json::Value>(l) else { return false };
+            let keep = v["step"].as_u64().is_some_and(|s| s as usize <= done);
+            if keep {
+                elapsed = v["elapsed_s"].as_f64().unwrap_or(elapsed);
+            }
+            keep
         })
         .collect();
     let mut out = kept.join("\n");
     if !out.is_empty() {
         out.push('\n');
     }
-    std::fs::write(log, out).with_context(|| format!("rewriting {}", log.display()))
+    std::fs::write(log, out).with_context(|| format!("rewriting {}", log.display()))?;
+    Ok(elapsed)
 }
 
 /// Training loss and Val-NLL against steps, from the JSONL log.
@@ -460,7 +464,24 @@ fn curves(log: &Path, out: &Path) -> Result<()> {
 
 #[cfg(test)]
 mod tests {
-    use super::validation_episodes;
+    use super::{keep_logged_steps, validation_episodes};
+
+    #[test]
+    fn a_resumed_log_drops_the_unsaved_steps_and_its_clock_goes_on() {
+        let dir = std::env::temp_dir().join(format!("lmoe-keep-log-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let log = dir.join("log.jsonl");
+        let lines: String = (1..=5).map(|s| format!("{{\"step\":{s},\"elapsed_s\":{}.5}}\n", s * 10)).collect();
+        std::fs::write(&log, lines).unwrap();
+        // Saved at step 3, killed after step 5: steps 4 and 5 are redone from 30.5 s on.
+        assert_eq!(keep_logged_steps(&log, 3).unwrap(), 30.5);
+        let kept = std::fs::read_to_string(&log).unwrap();
+        assert_eq!(kept.lines().count(), 3, "{kept}");
+        assert!(kept.ends_with("{\"step\":3,\"elapsed_s\":30.5}\n"), "{kept}");
+        // No log yet: the clock starts at zero.
+        assert_eq!(keep_logged_steps(&dir.join("none.jsonl"), 3).unwrap(), 0.0);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 
     #[test]
     fn validation_episodes_are_spread_through_a_task_by_task_recording() {
