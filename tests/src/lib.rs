@@ -2,6 +2,7 @@
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
+use std::sync::Mutex;
 
 pub mod golden;
 
@@ -398,8 +399,36 @@ pub fn python_with(need: &PythonNeed<'_>) -> Option<String> {
     None
 }
 
-/// A TCP port on loopback that was free a moment ago.
+/// A TCP port on loopback that was free a moment ago and that no other test of this process
+/// was given. The probe socket is closed before the test's own process binds the port, so
+/// the kernel may hand the same port to a second test running in parallel in that moment (a
+/// gateway of one test then answered another's client): the ports given out are remembered
+/// and never given twice.
 pub fn free_port() -> u16 {
-    let l = std::net::TcpListener::bind("127.0.0.1:0").expect("a free port");
-    l.local_addr().expect("its address").port()
+    static GIVEN: Mutex<Vec<u16>> = Mutex::new(Vec::new());
+    let mut given = GIVEN.lock().unwrap_or_else(|e| e.into_inner());
+    loop {
+        let l = std::net::TcpListener::bind("127.0.0.1:0").expect("a free port");
+        let port = l.local_addr().expect("its address").port();
+        if !given.contains(&port) {
+            given.push(port);
+            return port;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::free_port;
+
+    #[test]
+    fn free_port_never_gives_one_port_twice() {
+        // A thousand probes of the kernel's ~28,000 ephemeral ports repeat one with a
+        // probability near 1 (the birthday bound); the ports given out must not.
+        let mut ports: Vec<u16> = (0..1000).map(|_| free_port()).collect();
+        ports.sort_unstable();
+        let before = ports.len();
+        ports.dedup();
+        assert_eq!(ports.len(), before, "a port was given twice");
+    }
 }

@@ -11,34 +11,41 @@ use std::process::Command;
 use std::time::{Duration, Instant};
 
 use lmoe_tests::{
-    actions_diff, free_port, infer_tiny, python_with, repo_root, tiny_server, unique_namespace, Proc, PythonNeed,
-    TempDir,
+    actions_diff, infer_tiny, python_with, repo_root, tiny_server, unique_namespace, Proc, PythonNeed, TempDir,
 };
 
 const NEED: PythonNeed<'static> = PythonNeed::of(&["openpi_client", "websockets", "tree", "PIL"]);
 
-/// Start the gateway on `port` for `ns` with `extra` flags; wait until `/healthz` says OK
-/// (the gateway is up and its server answers), or with TLS until it says ready.
-fn gateway(ns: &str, port: u16, extra: &[&str], logs: &Path, name: &str) -> Proc {
-    let listen = format!("127.0.0.1:{port}");
-    let mut args = vec!["bridge", "--side", "openpi", "--namespace", ns, "--listen", &listen];
+/// Start the gateway for `ns` with `extra` flags on a port the kernel chooses (`--listen
+/// 127.0.0.1:0`, so no other test's gateway can hold it); wait until it says it is ready,
+/// then (without TLS) until `/healthz` on the port it announced says OK (its server
+/// answers). Returns it and that port.
+fn gateway(ns: &str, extra: &[&str], logs: &Path, name: &str) -> (Proc, u16) {
+    let mut args = vec!["bridge", "--side", "openpi", "--namespace", ns, "--listen", "127.0.0.1:0"];
     args.extend_from_slice(extra);
     let p = Proc::lmoe(name, &args, logs);
     let tls = extra.contains(&"--tls-cert");
+    let scheme = if tls { "wss://127.0.0.1:" } else { "ws://127.0.0.1:" };
     let end = Instant::now() + Duration::from_secs(60);
+    let mut port = None;
     while Instant::now() < end {
-        let ready = if tls {
-            std::fs::read_to_string(logs.join(format!("{name}.out"))).is_ok_and(|o| o.contains("lmoe bridge: ready"))
-        } else {
-            healthz(port).is_some_and(|r| r.starts_with("HTTP/1.1 200"))
-        };
-        if ready {
-            return p;
+        let out = std::fs::read_to_string(logs.join(format!("{name}.out"))).unwrap_or_default();
+        if port.is_none() && out.contains("lmoe bridge: ready") {
+            let announced = out.split_once(scheme).and_then(|(_, rest)| rest.split(' ').next());
+            let n = announced.and_then(|p| p.parse::<u16>().ok());
+            let n = n.unwrap_or_else(|| panic!("the gateway announced no {scheme}PORT:\n{out}"));
+            assert_ne!(n, 0, "the gateway announced port 0, not the one it bound");
+            port = Some(n);
+        }
+        if let Some(n) = port {
+            if tls || healthz(n).is_some_and(|r| r.starts_with("HTTP/1.1 200")) {
+                return (p, n);
+            }
         }
         std::thread::sleep(Duration::from_millis(100));
     }
     let err = std::fs::read_to_string(logs.join(format!("{name}.err"))).unwrap_or_default();
-    panic!("the gateway did not become healthy in 60 s:\n{err}");
+    panic!("the gateway did not become healthy in 60 s (port {port:?}):\n{err}");
 }
 
 fn healthz(port: u16) -> Option<String> {
@@ -81,10 +88,9 @@ fn openpi_clients_get_the_chunks_infer_computes_and_every_bad_input_its_reason()
     let tmp = TempDir::new("openpi");
     let ns = unique_namespace("openpi");
     let _server = tiny_server(&ns, &["--cameras", "a,b,c"], tmp.path());
-    let port = free_port();
     let extra =
         ["--cameras", "a,b,c", "--max-message-bytes", "1000000", "--handshake-timeout", "1s", "--idle-timeout", "2s"];
-    let _gw = gateway(&ns, port, &extra, tmp.path(), "gateway");
+    let (_gw, port) = gateway(&ns, &extra, tmp.path(), "gateway");
     let work = tmp.path().to_str().expect("UTF-8");
     let r = check(&py, &["main", "127.0.0.1", &port.to_string(), work]);
 
@@ -168,8 +174,7 @@ fn the_api_key_and_the_rate_limit_are_enforced() {
     let tmp = TempDir::new("openpi-guarded");
     let ns = unique_namespace("openpi-key");
     let _server = tiny_server(&ns, &[], tmp.path());
-    let port = free_port();
-    let _gw = gateway(&ns, port, &["--api-key", "s3cret-key", "--max-rate", "2"], tmp.path(), "gateway");
+    let (_gw, port) = gateway(&ns, &["--api-key", "s3cret-key", "--max-rate", "2"], tmp.path(), "gateway");
     let r = check(&py, &["guarded", "127.0.0.1", &port.to_string()]);
     assert_eq!(r["no_key"], 401, "{r}");
     assert_eq!(r["wrong_key"], 401, "{r}");
@@ -201,9 +206,8 @@ fn tls_serves_wss_with_the_given_certificate() {
     assert!(made.status.success(), "openssl: {}", String::from_utf8_lossy(&made.stderr));
     let ns = unique_namespace("openpi-tls");
     let _server = tiny_server(&ns, &[], tmp.path());
-    let port = free_port();
     let (c, k) = (cert.to_str().unwrap(), key.to_str().unwrap());
-    let _gw = gateway(&ns, port, &["--tls-cert", c, "--tls-key", k], tmp.path(), "gateway");
+    let (_gw, port) = gateway(&ns, &["--tls-cert", c, "--tls-key", k], tmp.path(), "gateway");
     let r = check_with(&py, &["tls", "127.0.0.1", &port.to_string()], &[("SSL_CERT_FILE", c)]);
     assert!(r["shape"].is_array(), "{r}");
     assert_ne!(r["plain"], "connected", "a plain WebSocket on the TLS port: {r}");
@@ -214,7 +218,7 @@ fn tls_serves_wss_with_the_given_certificate() {
         .output()
         .expect("openssl");
     assert!(made.status.success());
-    let listen = format!("127.0.0.1:{}", free_port());
+    let listen = "127.0.0.1:0".to_string();
     let (ok, _, err) = lmoe_tests::run_lmoe(
         &[
             "bridge",
@@ -240,8 +244,7 @@ fn a_killed_server_is_an_error_within_the_timeout_and_the_gateway_recovers() {
     let tmp = TempDir::new("openpi-kill");
     let ns = unique_namespace("openpi-kill");
     let mut server = tiny_server(&ns, &[], tmp.path());
-    let port = free_port();
-    let _gw = gateway(&ns, port, &["--timeout", "3s"], tmp.path(), "gateway");
+    let (_gw, port) = gateway(&ns, &["--timeout", "3s"], tmp.path(), "gateway");
     let p = port.to_string();
     assert!(check(&py, &["until-ok", "127.0.0.1", &p])["shape"].is_array());
     server.signal(libc::SIGKILL);

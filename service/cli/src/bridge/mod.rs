@@ -58,7 +58,7 @@ pub struct Bridge {
     #[command(flatten)]
     pub ns: crate::args::NamespaceArgs,
     /// Zenoh endpoints to listen on, e.g. `tcp/127.0.0.1:7447` (repeatable); the openpi side:
-    /// one `HOST:PORT`, e.g. `127.0.0.1:8000`.
+    /// one `HOST:PORT`, e.g. `127.0.0.1:8000` (port 0: one the kernel picks, announced on stdout).
     #[arg(long)]
     pub listen: Vec<String>,
     /// Zenoh endpoints of the other bridge, e.g. `tcp/127.0.0.1:7447` (repeatable); the link

@@ -173,6 +173,8 @@ pub fn run(a: &super::Bridge, stop: &Arc<AtomicBool>) -> Result<()> {
     let lanes: Vec<String> = std::iter::once(String::new()).chain(a.cameras.iter().cloned()).collect();
     let listener = TcpListener::bind(addr).with_context(|| format!("--listen {addr}"))?;
     listener.set_nonblocking(true).context("the listening socket")?;
+    // The address bound, so that `--listen 127.0.0.1:0` announces the port the kernel chose.
+    let bound = listener.local_addr().context("the listening socket's address")?;
     let (jobs, queue) = mpsc::sync_channel::<Job>(o.max_connections.max(1));
     let queue = Arc::new(Mutex::new(queue));
     let gw = Arc::new(Gateway {
@@ -217,7 +219,7 @@ pub fn run(a: &super::Bridge, stop: &Arc<AtomicBool>) -> Result<()> {
     let scheme = if gw.tls.is_some() { "wss" } else { "ws" };
     let named = lanes.iter().map(|c| if c.is_empty() { "(default)" } else { c.as_str() }).collect::<Vec<_>>();
     println!(
-        "lmoe bridge: openpi protocol on {scheme}://{addr} for namespace {} (streams: {}; keys: image '{}', state '{}', prompt '{}')",
+        "lmoe bridge: openpi protocol on {scheme}://{bound} for namespace {} (streams: {}; keys: image '{}', state '{}', prompt '{}')",
         a.ns.namespace,
         named.join(", "),
         o.image_key,
