@@ -8,12 +8,29 @@
 
 use crate::error::Result;
 
-/// How each step of [`Ddim::sample`] estimates the noise in its sample.
+/// How each step of [`Ddim::sample`] estimates the noise in its samples (a batch: several
+/// requests' samples go through one denoiser pass per step).
 pub trait NoiseEstimate {
-    /// The noise estimate (the sample's shape) for sample `x` at timestep `k`.
-    fn estimate(&mut self, x: &[f32], k: usize) -> Result<Vec<f32>>;
-    /// Told after each step its clipped `x0` and the new sample (a trace keeps them).
-    fn stepped(&mut self, _x0: Vec<f32>, _x: &[f32]) {}
+    /// The noise estimates (each its sample's shape) of samples `xs` at timestep `k`.
+    fn estimate(&mut self, xs: &[Vec<f32>], k: usize) -> Result<Vec<Vec<f32>>>;
+    /// Told after each step sample `i`'s clipped `x0` and its new value (a trace keeps them).
+    fn stepped(&mut self, _i: usize, _x0: Vec<f32>, _x: &[f32]) {}
+}
+
+/// One sample of a [`Ddim::sample`] batch: its initial noise `A^K` and the rows it knows
+/// (real-time chunking's prefix, normalised, and their weights; both empty: none known).
+#[derive(Debug, Clone)]
+pub struct Start<'a> {
+    pub noise: Vec<f32>,
+    pub known: &'a [f32],
+    pub weights: &'a [f32],
+}
+
+impl Start<'_> {
+    /// A sample that knows no rows.
+    pub fn free(noise: Vec<f32>) -> Start<'static> {
+        Start { noise, known: &[], weights: &[] }
+    }
 }
 
 /// The DDIM schedule of one configuration.
@@ -82,23 +99,22 @@ impl Ddim {
         x0
     }
 
-    /// The DDIM loop from `noise` to `A^0`: every step's noise from `est`, its `x0` pulled
-    /// towards the `known` rows by `weights` (both empty: no rows known; see
-    /// [`step_inpainted`](Self::step_inpainted)).
-    pub fn sample(
-        &self,
-        noise: Vec<f32>,
-        known: &[f32],
-        weights: &[f32],
-        est: &mut impl NoiseEstimate,
-    ) -> Result<Vec<f32>> {
-        let mut x = noise;
+    /// The DDIM loop from each start's noise to its `A^0`: every step's noise for all the
+    /// samples from one call of `est`, each sample's `x0` pulled towards its own known rows
+    /// (see [`step_inpainted`](Self::step_inpainted)). The update is element by element, so
+    /// a sample's result is the same in any batch when its estimates are.
+    pub fn sample(&self, starts: Vec<Start<'_>>, est: &mut impl NoiseEstimate) -> Result<Vec<Vec<f32>>> {
+        let masks: Vec<(&[f32], &[f32])> = starts.iter().map(|s| (s.known, s.weights)).collect();
+        let mut xs: Vec<Vec<f32>> = starts.iter().map(|s| s.noise.clone()).collect();
         for &k in &self.timesteps {
-            let eps = est.estimate(&x, k)?;
-            let x0 = self.step_inpainted(&eps, k, &mut x, known, weights);
-            est.stepped(x0, &x);
+            let eps = est.estimate(&xs, k)?;
+            assert_eq!(eps.len(), xs.len(), "one noise estimate per sample");
+            for (i, ((x, e), (known, weights))) in xs.iter_mut().zip(&eps).zip(&masks).enumerate() {
+                let x0 = self.step_inpainted(e, k, x, known, weights);
+                est.stepped(i, x0, x);
+            }
         }
-        Ok(x)
+        Ok(xs)
     }
 }
 

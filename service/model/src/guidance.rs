@@ -22,7 +22,7 @@
 use candle_core::{Device, Tensor, Var};
 
 use crate::checkpoint::Policy;
-use crate::ddim::NoiseEstimate;
+use crate::ddim::{NoiseEstimate, Start};
 use crate::error::{CandleContext, ModelError, Result};
 use crate::policy::{most_likely_components, PolicyHeads, StepInfo};
 use crate::weights::to_vec_f32;
@@ -76,8 +76,8 @@ pub fn sample(
         steps: Vec::with_capacity(guide.ddim.timesteps().len()),
     };
     // Nothing is replaced: the prefix enters through the guided noise alone.
-    let x = guide.ddim.sample(noise, &[], &[], &mut est)?;
-    Ok((x, est.steps))
+    let x = guide.ddim.sample(vec![Start::free(noise)], &mut est)?;
+    Ok((x.into_iter().next().unwrap_or_default(), est.steps))
 }
 
 /// The guided noise estimate: the served one (top-1 expert, most likely component), then
@@ -96,7 +96,15 @@ struct Guided<'a> {
 }
 
 impl NoiseEstimate for Guided<'_> {
-    fn estimate(&mut self, x: &[f32], k: usize) -> Result<Vec<f32>> {
+    /// One request's sample: its prefix and conditioning are the estimate's own.
+    fn estimate(&mut self, xs: &[Vec<f32>], k: usize) -> Result<Vec<Vec<f32>>> {
+        assert_eq!(xs.len(), 1, "guidance estimates one request's sample");
+        Ok(vec![self.one(&xs[0], k)?])
+    }
+}
+
+impl Guided<'_> {
+    fn one(&mut self, x: &[f32], k: usize) -> Result<Vec<f32>> {
         let (l, da, m) = self.shape;
         let (dev, h) = (self.dev, self.heads);
         let (y_t, w_t) = &self.target;

@@ -433,6 +433,46 @@ impl Moe {
     }
 }
 
+impl Moe {
+    /// [`route`](Self::route) of a batch, `X_feat` (B, L, D): each sample's gate and top-1
+    /// expert, every expert run once on the samples routed to it (rows gathered, never
+    /// computed for a sample that did not choose it); outputs (L, M(1+2Da)) on the host, in
+    /// the batch's order. The linear kernels pick their path by a sample's rows, so each
+    /// sample's routing and output equal its [`route`](Self::route) alone.
+    pub fn route_batch(&self, x_feat: &Tensor) -> Result<Vec<RoutedRows>> {
+        let b = x_feat.dim(0).ctx("routing batch")?;
+        let ne = self.experts.len();
+        let gates = to_vec_f32(&self.gate_probs(x_feat).ctx("gate")?)?;
+        if gates.iter().any(|v| !v.is_finite()) {
+            return Err(ModelError::NonFinite("gate"));
+        }
+        let mut rows: Vec<RoutedRows> = gates
+            .chunks_exact(ne)
+            .map(|g| RoutedRows { expert: argmax(g), gate: g.to_vec(), out: Vec::new() })
+            .collect();
+        for e in 0..ne {
+            let picked: Vec<u32> = (0..b as u32).filter(|&i| rows[i as usize].expert == e).collect();
+            if picked.is_empty() {
+                continue;
+            }
+            let idx = Tensor::new(picked.as_slice(), x_feat.device()).ctx("routed rows")?;
+            let out = to_vec_f32(&self.expert(e, &x_feat.index_select(&idx, 0).ctx("routed rows")?).ctx("expert")?)?;
+            for (&i, o) in picked.iter().zip(out.chunks_exact(out.len() / picked.len())) {
+                rows[i as usize].out = o.to_vec();
+            }
+        }
+        Ok(rows)
+    }
+}
+
+/// One sample's routing in a batch ([`Moe::route_batch`]): its gate, its expert and that
+/// expert's output on the host.
+pub struct RoutedRows {
+    pub expert: usize,
+    pub gate: Vec<f32>,
+    pub out: Vec<f32>,
+}
+
 /// One DDIM step's routing: the gate's probabilities, the expert it chose, and (in
 /// [`Routed`]) that expert's output.
 pub struct Routed {

@@ -103,6 +103,20 @@ pub fn matmul(x: &[f32], rows: usize, k: usize, w: &PackedBf16) -> Vec<f32> {
 /// [`matmul`] on a given kernel. Panics if this CPU does not run it
 /// ([`Bf16Kernel::available`]): callers check first.
 pub fn matmul_with(kernel: Bf16Kernel, x: &[f32], rows: usize, k: usize, w: &PackedBf16) -> Vec<f32> {
+    matmul_in_samples(kernel, x, (rows, rows), k, w)
+}
+
+/// [`matmul_with`] of a batch of samples, `rows = (total, per_sample)`: every kernel sums
+/// each output over k in an order that does not depend on the rows, and the widened one
+/// picks its f32 kernel by the rows of one sample, so a sample's outputs do not depend on
+/// its batch (see [`super::linear::linear_in_samples`]).
+pub fn matmul_in_samples(
+    kernel: Bf16Kernel,
+    x: &[f32],
+    (rows, per_sample): (usize, usize),
+    k: usize,
+    w: &PackedBf16,
+) -> Vec<f32> {
     assert!(kernel.available(), "the {} kernel does not run on this CPU", kernel.name());
     assert_eq!(k, w.k, "activation width matches the weight");
     assert_eq!(x.len(), rows * k, "activations are rows x k");
@@ -111,7 +125,7 @@ pub fn matmul_with(kernel: Bf16Kernel, x: &[f32], rows: usize, k: usize, w: &Pac
         Bf16Kernel::Avx512Bf16 => dot_pairs(x, rows, k, w),
         Bf16Kernel::Widened => {
             let xr: Vec<f32> = x.iter().map(|&v| from_bf16(to_bf16(v))).collect();
-            super::linear::linear(&xr, rows, k, w.widened(), w.n, None, super::Act::None)
+            super::linear::linear_in_samples(&xr, (rows, per_sample), k, w.widened(), w.n, None, super::Act::None)
         }
     }
 }

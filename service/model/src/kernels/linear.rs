@@ -25,22 +25,45 @@ const SMALL_ROWS: usize = 32;
 /// # Panics
 /// If a slice's length does not match its shape.
 pub fn linear(x: &[f32], rows: usize, k: usize, w: &[f32], n: usize, b: Option<&[f32]>, act: Act) -> Vec<f32> {
+    linear_in_samples(x, (rows, rows), k, w, n, b, act)
+}
+
+/// [`linear`] of a batch: `rows = (total, per_sample)`, `x` being `total / per_sample`
+/// samples of `per_sample` rows each. The kernel is chosen by the rows of one sample, never
+/// by the batch, and both kernels sum each output in an order that depends on `k` alone
+/// (the weight-streaming tiles and `gemm`'s blocks over k alike), so a sample's outputs are
+/// bit-identical whatever else is in its batch and wherever it sits (batch invariance:
+/// what lets a served chunk be replayed exactly under any load).
+///
+/// # Panics
+/// If a slice's length does not match its shape.
+pub fn linear_in_samples(
+    x: &[f32],
+    (rows, per_sample): (usize, usize),
+    k: usize,
+    w: &[f32],
+    n: usize,
+    b: Option<&[f32]>,
+    act: Act,
+) -> Vec<f32> {
     assert_eq!(x.len(), rows * k, "x is rows x k");
     assert_eq!(w.len(), n * k, "w is n x k");
     assert!(b.is_none_or(|b| b.len() == n), "b has n values");
-    let mut y = if rows <= SMALL_ROWS { small_rows(x, rows, k, w, n) } else { gemm_rows(x, rows, k, w, n) };
+    let small = per_sample.min(rows) <= SMALL_ROWS;
+    let mut y = if small { small_rows(x, rows, k, w, n) } else { gemm_rows(x, rows, k, w, n) };
     bias_act(&mut y, n, b, act);
     y
 }
 
-/// [`linear`] with bf16 inputs and f32 sums on this CPU's best bf16 kernel: see [`super::bf16`].
+/// [`linear_in_samples`] with bf16 inputs and f32 sums on this CPU's best bf16 kernel: see
+/// [`super::bf16`].
 ///
 /// # Panics
-/// If a slice's length does not match its shape, or AMX is not available.
-pub fn linear_bf16(x: &[f32], rows: usize, k: usize, w: &PackedBf16, b: Option<&[f32]>, act: Act) -> Vec<f32> {
+/// If a slice's length does not match its shape.
+pub fn linear_bf16(x: &[f32], rows: (usize, usize), k: usize, w: &PackedBf16, b: Option<&[f32]>, act: Act) -> Vec<f32> {
     assert_eq!(k, w.k(), "x is as wide as the weight");
     assert!(b.is_none_or(|b| b.len() == w.n()), "b has n values");
-    let mut y = super::bf16::matmul(x, rows, k, w);
+    let mut y = super::bf16::matmul_in_samples(super::bf16::Bf16Kernel::best(), x, rows, k, w);
     bias_act(&mut y, w.n(), b, act);
     y
 }
@@ -456,6 +479,31 @@ mod tests {
             }
         }
         y
+    }
+
+    #[test]
+    fn a_samples_outputs_do_not_depend_on_its_batch() {
+        // Sizes on both sides of SMALL_ROWS per sample (the denoiser's 16 tokens, a ViT's
+        // 197), batches that cross it in total, the sample at every position.
+        let mut rng = crate::rng::SeededRng::new(5);
+        for (per, k, n) in [(16usize, 128usize, 128usize), (2, 64, 96), (50, 32, 40), (197, 96, 64)] {
+            let w = rng.normals(n * k);
+            let b = rng.normals(n);
+            let x1 = rng.normals(per * k);
+            let alone = linear(&x1, per, k, &w, n, Some(&b), Act::GeluErf);
+            for batch in [2usize, 3, 8] {
+                for pos in 0..batch {
+                    let mut xs = Vec::new();
+                    for i in 0..batch {
+                        xs.extend(if i == pos { x1.clone() } else { rng.normals(per * k) });
+                    }
+                    let y = linear_in_samples(&xs, (per * batch, per), k, &w, n, Some(&b), Act::GeluErf);
+                    let got = &y[pos * per * n..(pos + 1) * per * n];
+                    let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
+                    assert_eq!(bits(got), bits(&alone), "{per} rows x {k} -> {n}, batch {batch}, at {pos}");
+                }
+            }
+        }
     }
 
     #[test]

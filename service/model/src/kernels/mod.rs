@@ -64,6 +64,6 @@ pub mod rope;
 pub mod softmax;
 
 pub use attention::{attention, packed_self_attention, HeadLayout};
-pub use linear::{linear, linear_bf16, Act};
+pub use linear::{linear, linear_bf16, linear_in_samples, Act};
 pub use norm::{layer_norm, rms_norm};
 pub use rope::rope_rows;

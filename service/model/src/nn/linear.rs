@@ -135,6 +135,9 @@ impl Linear {
         let dims = x.dims();
         let k = dims[dims.len() - 1];
         let rows = x.elem_count() / k;
+        // A batch of samples (B, L, k): the kernel is chosen by one sample's L rows, so a
+        // sample's outputs do not depend on its batch (kernels::linear_in_samples).
+        let per_sample = if dims.len() >= 3 { dims[dims.len() - 2] } else { rows };
         let n = w.dim(0)?;
         let mut out = dims.to_vec();
         *out.last_mut().expect("rank >= 1") = n;
@@ -145,8 +148,8 @@ impl Linear {
             let fast = with_cpu_f32(&ts, |s| {
                 let bias = b.as_ref().map(|_| s[2]);
                 match &self.bf16 {
-                    Some(p) => kernels::linear_bf16(s[0], rows, k, p, bias, act),
-                    None => kernels::linear(s[0], rows, k, s[1], n, bias, act),
+                    Some(p) => kernels::linear_bf16(s[0], (rows, per_sample), k, p, bias, act),
+                    None => kernels::linear_in_samples(s[0], (rows, per_sample), k, s[1], n, bias, act),
                 }
             });
             if let Some(y) = fast {

@@ -9,14 +9,15 @@ use std::num::NonZeroUsize;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+mod batch;
+
 use candle_core::{Device, Tensor};
 
 use crate::backbone::Backbone;
 use crate::checkpoint::Policy;
 use crate::config::N_VIEWS;
-use crate::ddim::NoiseEstimate;
 use crate::error::{CandleContext, ModelError, Result};
-use crate::policy::{Routed, StepInfo};
+use crate::policy::StepInfo;
 use crate::preprocess::{FrameRef, Preprocessor};
 use crate::rng::SeededRng;
 use crate::weights::to_vec_f32;
@@ -283,56 +284,22 @@ impl Engine {
     }
 
     fn run(&self, policy: &Policy, guide: Option<&Policy>, req: &StepRequest<'_>) -> Result<StepOutput> {
-        let t0 = Instant::now();
-        let c = &policy.config;
-        self.check_inputs(policy, req.proprio, &req.noise)?;
-        let mut guided = None;
-        if let Some(p) = &req.prefix {
-            p.check(c.horizon, c.action_dim)?;
-            if let RtcForm::Guidance { beta } = p.form {
-                if !(beta.is_finite() && beta >= 0.0) {
-                    return Err(ModelError::Prefix(format!("guidance beta {beta} is not a finite value >= 0")));
-                }
-                let g = guide.ok_or_else(|| {
-                    ModelError::Prefix("the guidance form needs the differentiable heads (Engine::step_guided)".into())
-                })?;
-                guided = Some((g, beta));
-            }
-        }
-        let dev = self.device().clone();
-        let s = self.backbone.config.vision_config.image_size;
-        // Tokenize first: a bad instruction costs no vision compute.
-        let (text, text_cached) = self.text(req.instruction)?;
-        let t_text = t0.elapsed();
-        let t1 = Instant::now();
-        let pixel_values: Vec<f32> = match req.image {
-            ImageInput::Frame(f) => self.pre.lock().unwrap_or_else(|p| p.into_inner()).run(&f)?.pixel_values,
-            ImageInput::Pixels(p) => {
-                if p.len() != N_VIEWS * 3 * s * s {
-                    return Err(ModelError::Frame(format!(
-                        "pixel_values has {} values, expected 10 x 3 x {s} x {s}",
-                        p.len()
-                    )));
-                }
-                if p.iter().any(|v| !v.is_finite()) {
-                    return Err(ModelError::Frame("pixel_values has non-finite values".into()));
-                }
-                p.to_vec()
+        let beta = match req.prefix.as_ref().map(|p| p.form) {
+            Some(RtcForm::Guidance { beta }) if guide.is_some() => beta,
+            // Everything else is the served step: a batch of one.
+            _ => {
+                let mut out = self.step_batch(&[(policy, req.clone())]);
+                return out.remove(0);
             }
         };
-        let t_pre = t1.elapsed();
-        let out = dev.with_context(|| -> Result<_> {
-            let t2 = Instant::now();
-            let px = Tensor::from_vec(pixel_values, (N_VIEWS, 3, s, s), &dev).ctx("pixel values")?;
-            let vh = self.backbone.vision_hidden(&px)?;
-            // Force completion so the stage time is honest on asynchronous devices.
-            let vh_sync = vh.sum_all().and_then(|t| t.to_scalar::<f32>()).ctx("vision sync")?;
-            if !vh_sync.is_finite() {
-                return Err(ModelError::NonFinite("CLIP vision"));
-            }
-            let t_vis = t2.elapsed();
+        let t0 = Instant::now();
+        let checked = self.check(policy, guide, req)?;
+        let (c, dev) = (&policy.config, self.device().clone());
+        let ready = [(0, checked)];
+        let (actions_norm, steps, vision, lcvr, denoise) = dev.with_context(|| -> Result<_> {
+            let (vh, t_vis) = self.vision(&ready)?;
             let t3 = Instant::now();
-            let (z, _) = policy.heads.lcvr.forward(&vh, &text.hidden).ctx("LCVR forward")?;
+            let (z, _) = policy.heads.lcvr.forward(&vh, &ready[0].1.text).ctx("LCVR forward")?;
             let z_host = to_vec_f32(&z)?;
             if z_host.iter().any(|v| !v.is_finite()) {
                 return Err(ModelError::NonFinite("LCVR"));
@@ -343,30 +310,24 @@ impl Engine {
                 Noise::Given(n) => n.clone(),
                 Noise::Seed(seed) => noise_from_seed(*seed, c.horizon * c.action_dim),
             };
-            let known = req.prefix.as_ref().map(|p| {
-                let rows = p.actions.len() / c.action_dim;
-                let mut y = vec![0.0; p.offset * c.action_dim];
-                y.extend(policy.heads.normalizer.normalize_action(&p.actions));
-                let mut w = vec![0.0; p.offset];
-                w.extend(p.weights(rows));
-                (y, w)
-            });
-            let known = known.as_ref().map(|(y, w)| (y.as_slice(), w.as_slice()));
-            let (actions_norm, steps) = match (guided, known) {
-                (Some((g, beta)), Some((y, w))) => {
-                    crate::guidance::sample(g, &dev, &z_host, req.proprio, noise, y, w, beta)?
-                }
-                _ => self.sample_inpainted(policy, &z_host, req.proprio, noise, known, None)?,
-            };
-            let t_den = t4.elapsed();
-            Ok((actions_norm, steps, t_vis, t_lcvr, t_den))
+            let (y, w) = batch::known_rows(&policy.heads, req, c.action_dim).unwrap_or_default();
+            let g =
+                guide.ok_or_else(|| ModelError::Prefix("the guidance form needs the differentiable heads".into()))?;
+            let (a, steps) = crate::guidance::sample(g, &dev, &z_host, req.proprio, noise, &y, &w, beta)?;
+            Ok((a, steps, t_vis, t_lcvr, t4.elapsed()))
         })?;
-        let (actions_norm, steps, vision, lcvr, denoise) = out;
-        let actions = policy.heads.normalizer.unnormalize_action(&actions_norm);
-        let timings =
-            StageTimings { preprocess: t_pre, text: t_text, vision, lcvr, denoise, total: t0.elapsed(), text_cached };
+        let chk = &ready[0].1;
+        let timings = StageTimings {
+            preprocess: chk.t_pre,
+            text: chk.t_text,
+            vision,
+            lcvr,
+            denoise,
+            total: t0.elapsed(),
+            text_cached: chk.text_cached,
+        };
         Ok(StepOutput {
-            actions,
+            actions: policy.heads.normalizer.unnormalize_action(&actions_norm),
             actions_norm,
             horizon: c.horizon,
             action_dim: c.action_dim,
@@ -436,68 +397,14 @@ impl Engine {
         mut trace: Option<&mut Trace>,
     ) -> Result<(Vec<f32>, Vec<StepInfo>)> {
         let (known, weights) = known.unwrap_or((&[], &[]));
-        let c = &policy.config;
-        let h = &policy.heads;
-        let dev = self.device();
-        let (s, cond_obs) = h.conditioning(z, proprio, dev)?;
+        let (s, cond_obs) = policy.heads.conditioning(z, proprio, self.device())?;
         if let Some(t) = trace.as_deref_mut() {
             t.cond_s = s;
             t.noise = noise.clone();
         }
-        let mut est = TopExpert {
-            heads: h,
-            cond_obs: &cond_obs,
-            dev,
-            shape: (c.horizon, c.action_dim, c.moe.components),
-            steps: Vec::with_capacity(policy.ddim.timesteps().len()),
-            trace,
-        };
-        let x = policy.ddim.sample(noise, known, weights, &mut est)?;
-        Ok((x, est.steps))
-    }
-}
-
-/// The served noise estimate: the denoiser, the gate's top-1 expert, and each row's most
-/// likely component's mean; every intermediate kept when tracing.
-struct TopExpert<'a> {
-    heads: &'a crate::policy::PolicyHeads,
-    cond_obs: &'a Tensor,
-    dev: &'a Device,
-    /// Horizon, action dimension, mixture components.
-    shape: (usize, usize, usize),
-    steps: Vec<StepInfo>,
-    trace: Option<&'a mut Trace>,
-}
-
-impl NoiseEstimate for TopExpert<'_> {
-    fn estimate(&mut self, x: &[f32], k: usize) -> Result<Vec<f32>> {
-        let (l, da, m) = self.shape;
-        let h = self.heads;
-        let sample = Tensor::from_slice(x, (l, da), self.dev).ctx("sample")?;
-        let (memory, x_feat) = h.denoiser.forward(&sample, k, self.cond_obs).ctx("denoiser forward")?;
-        let routed = h.moe.route(&x_feat)?;
-        let out = to_vec_f32(&routed.out)?;
-        let (eps, components) = Routed::most_likely_eps(&out, m, da)?;
-        if let Some(t) = self.trace.as_deref_mut() {
-            t.steps.push(StepTrace {
-                time_emb: h.denoiser.time_embedding(k),
-                memory: to_vec_f32(&memory)?,
-                x_feat: to_vec_f32(&x_feat)?,
-                expert_out: out,
-                components,
-                eps_pred: eps.clone(),
-                x0: Vec::new(),
-                sample: Vec::new(),
-            });
-        }
-        self.steps.push(routed.into_info(k));
-        Ok(eps)
-    }
-
-    fn stepped(&mut self, x0: Vec<f32>, x: &[f32]) {
-        if let Some(step) = self.trace.as_deref_mut().and_then(|t| t.steps.last_mut()) {
-            step.x0 = x0;
-            step.sample = x.to_vec();
-        }
+        let cond_obs = cond_obs.unsqueeze(0).ctx("conditioning")?;
+        let start = crate::ddim::Start { noise, known, weights };
+        let (mut xs, mut steps) = batch::top_expert_sample(policy, &cond_obs, self.device(), vec![start], trace)?;
+        Ok((xs.remove(0), steps.remove(0)))
     }
 }
