@@ -295,17 +295,26 @@ impl ClipVision {
     }
 
     pub fn forward(&self, pixel_values: &Tensor) -> candle_core::Result<Tensor> {
-        let (b, c, s, _) = pixel_values.dims4()?;
+        self.encode(&self.embed(pixel_values)?)
+    }
+
+    /// The embeddings before the first block: patches, class token, positions and the
+    /// pre-norm, `(B, 3, S, S)` -> `(B, N, Hv)`. Far smaller than the pixels (a 16-pixel
+    /// patch of 768 values becomes `Hv`), so a batch joins its requests' embeddings, not
+    /// their pixels.
+    pub fn embed(&self, pixel_values: &Tensor) -> candle_core::Result<Tensor> {
+        let (b, _, s, _) = pixel_values.dims4()?;
         let (p, g) = (self.patch_size, s / self.patch_size);
-        let patches = pixel_values
-            .reshape((b, c, g, p, g, p))?
-            .permute((0, 2, 4, 1, 3, 5))?
-            .contiguous()?
-            .reshape((b * g * g, c * p * p))?;
+        let patches = crate::nn::patchify(pixel_values, p)?;
         let emb = self.patch.forward(&patches)?.reshape((b, g * g, self.hidden))?;
         let cls = self.class.broadcast_as((b, 1, self.hidden))?;
         let x = Tensor::cat(&[&cls, &emb], 1)?.broadcast_add(&self.pos)?;
-        let mut x = self.pre_ln.forward(&x)?;
+        self.pre_ln.forward(&x)
+    }
+
+    /// The encoder blocks over [`embed`](Self::embed)'s output: `last_hidden_state`.
+    pub fn encode(&self, embedded: &Tensor) -> candle_core::Result<Tensor> {
+        let mut x = embedded.clone();
         for l in &self.layers {
             x = l.forward(&x, false)?;
         }

@@ -5,6 +5,7 @@
 //! - [`linear`]: `act(x W^T + b)`, one `gemm` call for many rows and register-blocked
 //!   AVX-512 tiles for few rows, bias and activation in one parallel pass;
 //! - [`attention`]: softmax attention reading heads in place (grouped-query, causal);
+//! - [`patch`]: the ViT's patch unfolding, a contiguous copy per patch row;
 //! - [`norm`]: LayerNorm and RMSNorm over 16-lane reductions;
 //! - [`rope`]: rotary position embedding of rows of heads;
 //! - [`bf16`]: the opt-in bf16 backbone's products (AMX, AVX512-BF16 or FMA, chosen at
@@ -60,6 +61,7 @@ pub mod bf16;
 pub mod linear;
 pub mod math;
 pub mod norm;
+pub mod patch;
 pub mod rope;
 pub mod softmax;
 

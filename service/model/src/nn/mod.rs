@@ -114,6 +114,18 @@ fn with_cpu_f32<R>(ts: &[&Tensor], f: impl FnOnce(&[&[f32]]) -> R) -> Option<R> 
     Some(f(&slices))
 }
 
+/// A ViT's patches of `x` (B, C, S, S): (B G G, C P P) rows, `G = S / P`. On CPU f32 one
+/// contiguous copy per patch row ([`crate::kernels::patch::patchify`]); elsewhere candle's
+/// permute. Both give the same values (a copy).
+pub fn patchify(x: &Tensor, p: usize) -> candle_core::Result<Tensor> {
+    let (b, c, s, _) = x.dims4()?;
+    let g = s / p;
+    if let Some(v) = with_cpu_f32(&[x], |v| crate::kernels::patch::patchify(v[0], (b, c, s), p)) {
+        return Tensor::from_vec(v, (b * g * g, c * p * p), x.device());
+    }
+    x.reshape((b, c, g, p, g, p))?.permute((0, 2, 4, 1, 3, 5))?.contiguous()?.reshape((b * g * g, c * p * p))
+}
+
 /// The largest absolute difference of two tensors of one shape (the fused ops' tests).
 #[cfg(test)]
 pub(crate) fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
