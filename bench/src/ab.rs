@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use std::process::Command;
 
 use crate::results::ModelResult;
-use crate::util::ModelSize;
+use crate::util::{median, ModelSize};
 
 #[derive(clap::Args)]
 pub struct AbArgs {
@@ -40,11 +40,6 @@ fn run(bin: &PathBuf, a: &AbArgs, tag: &str) -> Result<ModelResult, String> {
     let text = std::fs::read_to_string(&out).map_err(|e| format!("{}: {e}", out.display()))?;
     let _ = std::fs::remove_file(&out);
     serde_json::from_str(&text).map_err(|e| format!("{}: {e}", out.display()))
-}
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
 }
 
 pub fn ab(a: &AbArgs) -> Result<(), String> {

@@ -13,6 +13,7 @@ mod bridge;
 mod chaos;
 mod colocate;
 mod ffi;
+mod fleet;
 mod flops;
 mod kernels;
 mod metaworld;
@@ -85,6 +86,8 @@ enum Cmd {
     /// A robot driver's 1 kHz loop (cyclictest) alone and beside a computing server, under
     /// each placement setting, with what each costs lmoe's step, same run.
     Colocate(colocate::ColocateArgs),
+    /// Many robots on one server, computed one request at a time and in batches, same run.
+    Fleet(fleet::FleetArgs),
     /// (internal) The receiving side of `transport`.
     #[command(hide = true)]
     Sink(transport::SinkArgs),
@@ -105,6 +108,7 @@ fn main() {
         Cmd::Rr(a) => transport::rr(&a).map(|_| ()),
         Cmd::Idle(a) => transport::idle(&a).map(|_| ()),
         Cmd::Swap(a) => swap::swap(&a).map(|_| ()),
+        Cmd::Fleet(a) => fleet::fleet(&a),
         Cmd::Chaos(a) => chaos::chaos(&a),
         Cmd::Sim(a) => sim::sim(&a),
         Cmd::Status(a) => status::status(&a),

@@ -10,12 +10,7 @@ use crate::results::{PreprocessRow, RobotReport, RobotsRow, Scaling};
 use candle_core::Device;
 use lmoe_model::{Backbone, Engine, FrameRef, Policy, PolicyConfig, Preprocessor};
 
-use crate::util::{lmoe_exe, spawn_lmoe, start_server, ModelSize};
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(|a, b| a.total_cmp(b));
-    v[v.len() / 2]
-}
+use crate::util::{lmoe_exe, median, spawn_lmoe, start_server, ModelSize};
 
 fn time_ms(runs: usize, mut f: impl FnMut()) -> f64 {
     f();

@@ -170,6 +170,12 @@ pub fn peak_rss_mib() -> f64 {
 
 pub use lmoe_tools::host::label as host_label;
 
+/// The median of `v` (the upper one of an even count); 0 for none.
+pub fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v.get(v.len() / 2).copied().unwrap_or(0.0)
+}
+
 /// A camera and a robot in one process: publish a frame, ask for a chunk on exactly that
 /// frame (the shared-memory path the openpi and colocate benches measure against).
 pub struct FrameAsker<'p> {

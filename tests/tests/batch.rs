@@ -107,3 +107,81 @@ fn every_request_of_a_mixed_batch_gets_its_chunk_alone_bit_for_bit() {
         assert_eq!(bits(out[i].as_ref().expect("a good request beside a bad one")), alone[i]);
     }
 }
+
+/// `lmoe serve --max-batch 4`: four robots asking at once are computed together (the
+/// batch-size histogram says so), and every chunk equals `lmoe infer` on the same inputs,
+/// bit for bit.
+#[test]
+fn a_batching_server_answers_each_robot_with_the_chunk_infer_computes() {
+    use std::io::{Read, Write};
+    use std::time::Duration;
+
+    use lmoe_client::{ActQuery, Peer, PolicyClient};
+    use lmoe_tests::{camera_on, fixture, infer_tiny, tiny_server, unique_namespace, wait_for_server, TempDir};
+
+    iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
+    let tmp = TempDir::new("batch-server");
+    let ns = unique_namespace("batch");
+    let flags = ["--max-batch", "4", "--batch-window", "500ms", "--max-frame-age", "60000ms", "--metrics", "0"];
+    let _srv = tiny_server(&ns, &flags, tmp.path());
+    let png = fixture("tiny").join("frame.png");
+    let _cam = camera_on(&ns, &png, "30", tmp.path());
+    wait_for_server(&ns, Duration::from_secs(10));
+    let instructions = ["stack the green cube on the blue one", "open the drawer", "push the red block left", "wipe"];
+    let proprio = |i: usize| -> Vec<f32> { (0..7).map(|j| 0.1 * (i as f32 + 1.0) - 0.05 * j as f32).collect() };
+    let barrier = std::sync::Barrier::new(4);
+    let served: Vec<Vec<(u64, Vec<f32>)>> = std::thread::scope(|s| {
+        let robots: Vec<_> = (0..4)
+            .map(|i| {
+                let (ns, barrier) = (&ns, &barrier);
+                s.spawn(move || {
+                    let peer = Peer::new(ns, &format!("robot{i}")).unwrap();
+                    let mut c = PolicyClient::new(&peer).unwrap();
+                    (0..2u64)
+                        .map(|round| {
+                            barrier.wait();
+                            let p = proprio(i);
+                            let mut q = ActQuery::new(instructions[i], &p);
+                            let seed = 10 * i as u64 + round;
+                            q.noise_seed = Some(seed);
+                            let r = c.request(&q, Duration::from_secs(60)).unwrap();
+                            assert_eq!(r.status, lmoe_schema::Status::Ok, "{}", r.chunk.error_text());
+                            (seed, r.chunk.action_rows().unwrap().iter().flat_map(|r| r.iter().copied()).collect())
+                        })
+                        .collect()
+                })
+            })
+            .collect();
+        robots.into_iter().map(|r| r.join().expect("robot thread")).collect()
+    });
+    for (i, chunks) in served.iter().enumerate() {
+        let p = proprio(i).iter().map(|v| v.to_string()).collect::<Vec<_>>().join(",");
+        for (seed, got) in chunks {
+            let want = infer_tiny(None, &png, instructions[i], &p, *seed);
+            let want: Vec<u32> = want["actions"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .flat_map(|r| r.as_array().unwrap().iter().map(|v| (v.as_f64().unwrap() as f32).to_bits()))
+                .collect();
+            let got: Vec<u32> = got.iter().map(|v| v.to_bits()).collect();
+            assert_eq!(got, want, "robot {i}, seed {seed}: the served chunk is not infer's, bit for bit");
+        }
+    }
+    // The batch-size histogram: some batch held more than one request.
+    let out = std::fs::read_to_string(tmp.path().join("server.out")).unwrap();
+    let addr =
+        out.lines().find_map(|l| l.split_once("metrics on http://")).map(|(_, a)| a.trim_end_matches("/metrics"));
+    let mut s = std::net::TcpStream::connect(addr.expect("the metrics address")).unwrap();
+    write!(s, "GET /metrics HTTP/1.0\r\nHost: test\r\n\r\n").unwrap();
+    let mut text = String::new();
+    s.read_to_string(&mut text).unwrap();
+    let value = |key: &str| -> f64 {
+        let line = text.lines().find(|l| l.starts_with(key)).unwrap_or_else(|| panic!("no {key} in:\n{text}"));
+        line.rsplit_once(' ').unwrap().1.parse().unwrap()
+    };
+    let (ones, batches, requests) =
+        (value("lmoe_batch_size_bucket{le=\"1\"}"), value("lmoe_batch_size_count"), value("lmoe_batch_size_sum"));
+    assert_eq!(requests, 8.0, "eight requests in all batches");
+    assert!(ones < batches && batches < 8.0, "no batch held several requests: {batches} batches, {ones} of one");
+}

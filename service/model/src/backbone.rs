@@ -298,6 +298,22 @@ impl Backbone {
         self.vision.forward(pixel_values).ctx("CLIP vision forward")
     }
 
+    /// [`vision_hidden`](Self::vision_hidden) of several requests' pixel values, each
+    /// `(10, 3, S, S)`: each embedded on its own, the blocks over all of them at once
+    /// (`(10 per request, N, Hv)`, in their order).
+    pub fn vision_hidden_of(&self, pixel_values: &[Tensor]) -> Result<Tensor> {
+        let embedded: Vec<Tensor> = pixel_values
+            .iter()
+            .map(|p| self.vision.embed(p))
+            .collect::<candle_core::Result<_>>()
+            .ctx("CLIP patches")?;
+        let x = match embedded.len() {
+            1 => embedded[0].clone(),
+            _ => Tensor::cat(&embedded, 0).ctx("CLIP patches")?,
+        };
+        self.vision.encode(&x).ctx("CLIP vision forward")
+    }
+
     /// Text `last_hidden_state` of token ids.
     pub fn text_hidden(&self, ids: &[u32]) -> Result<Tensor> {
         self.text.forward(ids).ctx("CLIP text forward")

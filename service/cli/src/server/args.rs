@@ -33,6 +33,16 @@ pub struct Serve {
     /// Distinct instructions whose text features are cached.
     #[arg(long, default_value_t = 64)]
     pub text_cache: usize,
+    /// Compute up to N waiting act requests as one batch (one vision pass over all their
+    /// views, one denoiser pass per DDIM step for each head set). Each chunk is bit-identical
+    /// to its request computed alone; 1 computes one request at a time.
+    #[arg(long, default_value_t = 1, value_name = "N", value_parser = clap::value_parser!(u16).range(1..=64))]
+    pub max_batch: u16,
+    /// With --max-batch above 1: when fewer than N requests wait, wait at most this long
+    /// after the oldest arrived for more before computing (0: compute what waits at once;
+    /// requests that arrive during a step join the next batch either way).
+    #[arg(long, default_value = "0s", value_parser = crate::args::duration)]
+    pub batch_window: Duration,
     /// Housekeeping period (dead-node clean-up, watched directory, shutdown check).
     #[arg(long, default_value = "250ms", value_parser = crate::args::duration)]
     pub tick: Duration,

@@ -9,7 +9,7 @@ use anyhow::Result;
 use iceoryx2::prelude::EventId;
 use lmoe_client::server::ActiveAct;
 use lmoe_client::{monotonic_ns, Peer};
-use lmoe_model::engine::{ImageInput, Noise, Prefix, StepRequest};
+use lmoe_model::engine::{ImageInput, Noise, Prefix, RtcForm, StepRequest};
 use lmoe_model::Engine;
 use lmoe_schema::services::WAKE_INTERNAL;
 use lmoe_schema::RtcInfo;
@@ -42,6 +42,9 @@ pub(super) type Cameras = Vec<(String, u64)>;
 /// A finished step: (output, start and end stamps), or why it failed.
 pub(super) type Done = Result<(lmoe_model::StepOutput, u64, u64), Refusal>;
 
+/// A batch's finished steps, in its jobs' order.
+pub(super) type DoneBatch = Vec<Done>;
+
 /// What answering the request under computation needs.
 pub(super) struct InFlight {
     pub(super) req: ActiveAct,
@@ -69,16 +72,17 @@ pub(super) struct Observed {
     pub(super) streams: Vec<Option<record::StreamFrame>>,
 }
 
-/// The inference thread: runs each job's step on the engine and wakes the server loop
-/// (through its own node, so nothing of the loop's is shared across threads).
+/// The inference thread: runs each batch of jobs on the engine (one batch of steps; a
+/// guidance-form RTC job alone) and wakes the server loop (through its own node, so nothing
+/// of the loop's is shared across threads).
 pub(super) fn spawn_inference(
     engine: Arc<Engine>,
     namespace: &str,
     delay: Duration,
     (placement, allowed): (crate::args::PlacementArgs, crate::placement::CpuList),
-) -> Result<(mpsc::Sender<Job>, mpsc::Receiver<Done>)> {
-    let (job_tx, job_rx) = mpsc::channel::<Job>();
-    let (done_tx, done_rx) = mpsc::channel::<Done>();
+) -> Result<(mpsc::Sender<Vec<Job>>, mpsc::Receiver<DoneBatch>)> {
+    let (job_tx, job_rx) = mpsc::channel::<Vec<Job>>();
+    let (done_tx, done_rx) = mpsc::channel::<DoneBatch>();
     let ns = namespace.to_string();
     std::thread::Builder::new().name("inference".into()).spawn(move || {
         // The compute workers took the same placement already, so this cannot be refused.
@@ -96,19 +100,12 @@ pub(super) fn spawn_inference(
         if let Err(e) = &wake {
             tracing::warn!(error = %e, "the inference thread cannot wake the server; answers wait for its tick");
         }
-        for job in job_rx {
+        for batch in job_rx {
             std::thread::sleep(delay);
             let start = monotonic_ns();
-            let step = StepRequest {
-                image: ImageInput::Pixels(&job.pixels),
-                instruction: &job.instruction,
-                proprio: &job.proprio,
-                noise: Noise::Seed(job.seed),
-                prefix: job.prefix,
-            };
-            let out = job.live.policy_step(&engine, &step);
+            let out = run_batch(&engine, &batch);
             let done = monotonic_ns();
-            if done_tx.send(out.map(|o| (o, start, done))).is_err() {
+            if done_tx.send(out.into_iter().map(|o| o.map(|o| (o, start, done))).collect()).is_err() {
                 return;
             }
             if let Ok((_, _, n)) = &wake {
@@ -117,4 +114,35 @@ pub(super) fn spawn_inference(
         }
     })?;
     Ok((job_tx, done_rx))
+}
+
+/// A job's step request.
+fn request(job: &Job) -> StepRequest<'_> {
+    StepRequest {
+        image: ImageInput::Pixels(&job.pixels),
+        instruction: &job.instruction,
+        proprio: &job.proprio,
+        noise: Noise::Seed(job.seed),
+        prefix: job.prefix.clone(),
+    }
+}
+
+/// One batch's steps, in its order: the guidance form of RTC alone (a backward pass per
+/// DDIM step through its own heads), every other job in one [`Engine::step_batch`].
+fn run_batch(engine: &Engine, batch: &[Job]) -> Vec<Result<lmoe_model::StepOutput, Refusal>> {
+    let guided = |job: &Job| {
+        job.live.guide.is_some() && job.prefix.as_ref().is_some_and(|p| matches!(p.form, RtcForm::Guidance { .. }))
+    };
+    let mut out: Vec<Option<Result<lmoe_model::StepOutput, Refusal>>> = batch.iter().map(|_| None).collect();
+    let together: Vec<usize> = (0..batch.len()).filter(|&i| !guided(&batch[i])).collect();
+    let items: Vec<_> = together.iter().map(|&i| (&batch[i].live.policy, request(&batch[i]))).collect();
+    for (&i, r) in together.iter().zip(engine.step_batch(&items)) {
+        out[i] = Some(r.map_err(Refusal::from));
+    }
+    for (i, job) in batch.iter().enumerate().filter(|(_, j)| guided(j)) {
+        out[i] = Some(job.live.policy_step(engine, &request(job)));
+    }
+    out.into_iter()
+        .map(|o| o.unwrap_or_else(|| Err(Refusal::new(lmoe_schema::Status::Internal, "a step the batch did not run"))))
+        .collect()
 }

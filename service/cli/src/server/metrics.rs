@@ -48,6 +48,7 @@ fn buckets() -> Vec<f64> {
 /// Handles of every series, registered once at start-up.
 pub struct Metrics {
     stages: Vec<Histogram>,
+    batch: Histogram,
     responses: Vec<(Status, Counter)>,
     requests: Counter,
     abandoned: Counter,
@@ -72,6 +73,8 @@ impl Metrics {
         let handle = PrometheusBuilder::new()
             .set_buckets_for_metric(Matcher::Full("lmoe_stage_seconds".into()), &buckets())
             .context("metrics buckets")?
+            .set_buckets_for_metric(Matcher::Full("lmoe_batch_size".into()), &[1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0])
+            .context("batch size buckets")?
             .install_recorder()
             .context("installing the metrics recorder")?;
         let http = tiny_http::Server::http(addr).map_err(|e| anyhow::anyhow!("--metrics {addr}: {e}"))?;
@@ -83,6 +86,7 @@ impl Metrics {
             "Server-side stages of each OK chunk, from its wire stamps"
         );
         metrics::describe_counter!("lmoe_responses_total", "Act responses sent, by status");
+        metrics::describe_histogram!("lmoe_batch_size", "Act requests computed together in one batch (--max-batch)");
         Ok((Self::register(), bound))
     }
 
@@ -96,6 +100,7 @@ impl Metrics {
             .collect();
         Self {
             stages,
+            batch: metrics::histogram!("lmoe_batch_size"),
             responses,
             requests: metrics::counter!("lmoe_requests_total"),
             abandoned: metrics::counter!("lmoe_requests_abandoned_total"),
@@ -125,6 +130,11 @@ impl Metrics {
                 h.record(Duration::from_nanos(s[*b].saturating_sub(s[*a])).as_secs_f64());
             }
         }
+    }
+
+    /// A batch of `size` admitted requests went to the inference thread.
+    pub fn batch(&self, size: usize) {
+        self.batch.record(size as f64);
     }
 
     /// The server's counters as they are now (the same numbers `lmoe status` reports).

@@ -16,7 +16,7 @@ mod respond;
 mod rtc;
 
 pub use args::Serve;
-use inference::{spawn_inference, Done, InFlight, Job, Prepared};
+use inference::{spawn_inference, DoneBatch, InFlight, Job, Prepared};
 use logged::Logged;
 pub use refusal::Refusal;
 use respond::Filled;
@@ -57,10 +57,14 @@ struct Server {
     /// Peer-caused warnings, rate-limited.
     logged: Logged,
     /// The inference thread: steps go in, finished steps come back (it wakes the loop).
-    jobs: mpsc::Sender<Job>,
-    results: mpsc::Receiver<Done>,
-    /// The request the inference thread is computing.
-    busy: Option<InFlight>,
+    jobs: mpsc::Sender<Vec<Job>>,
+    results: mpsc::Receiver<DoneBatch>,
+    /// The batch the inference thread is computing (empty: it is idle), in its order.
+    busy: Vec<InFlight>,
+    /// `--max-batch` and `--batch-window`.
+    batching: (usize, Duration),
+    /// When the oldest waiting request arrived (the batch window counts from it).
+    oldest_waiting: Option<Instant>,
     /// When each client was last given a step, for round robin.
     turns: HashMap<UniqueClientId, u64>,
     turn: u64,
@@ -185,7 +189,9 @@ fn start(a: &Serve) -> Result<(Server, lmoe_client::ports::IpcListener)> {
         logged: Logged::default(),
         jobs,
         results,
-        busy: None,
+        busy: Vec::new(),
+        batching: (usize::from(a.max_batch), a.batch_window),
+        oldest_waiting: None,
         turns: HashMap::new(),
         turn: 0,
         metrics,
@@ -232,14 +238,20 @@ impl Server {
             // Requests waiting and the inference thread idle: only look for ticks; else wait as
             // `--wait` says: asleep until woken (a frame, a request, control, a finished step or
             // load, the tick), spinning, or asleep until the next message is due.
-            let ready = self.busy.is_none() && !self.waiting.is_empty();
             let now = Instant::now();
+            let (ready, window) = match self.batch_due(now) {
+                Some(d) if d.is_zero() => (true, None),
+                d => (false, d),
+            };
             let step = mode.step(now, self.due.next(now, budget));
             let spin = !ready && step == Step::Spin;
             let timeout = match step {
                 _ if ready => Duration::ZERO,
                 Step::Spin => Duration::ZERO,
-                Step::Sleep(until_window) => until_window.unwrap_or(Duration::from_secs(3600)),
+                Step::Sleep(until) => match (until, window) {
+                    (Some(u), Some(w)) => u.min(w),
+                    (u, w) => u.or(w).unwrap_or(Duration::from_secs(3600)),
+                },
             };
             let r = ws.wait_and_process_once_with_timeout(
                 |id| {
@@ -314,9 +326,9 @@ impl Server {
         }
         self.take_control();
         self.take_acts();
-        while let Ok(done) = self.results.try_recv() {
+        while let Ok(batch) = self.results.try_recv() {
             self.due.step_done(Instant::now());
-            if let Some(f) = self.busy.take() {
+            for (f, done) in std::mem::take(&mut self.busy).into_iter().zip(batch) {
                 let outcome = done.and_then(|(out, start, end)| Filled::new(&f.header, out, start, end));
                 let observation = match (&outcome, f.observed) {
                     (Ok(filled), Some(o)) => Some(filled.observation(o, &f.live)),
@@ -331,7 +343,7 @@ impl Server {
             }
         }
         self.dispatch();
-        self.counters.requests_waiting = self.waiting.len() as u64 + self.busy.is_some() as u64;
+        self.counters.requests_waiting = (self.waiting.len() + self.busy.len()) as u64;
         if ticked {
             let n = self.ports.cleanup_dead_nodes();
             if n > 0 {
@@ -342,15 +354,36 @@ impl Server {
         }
     }
 
-    /// While the inference thread is idle, take the waiting request of the client served
-    /// least recently (round robin, so no client can starve another), admit it and hand it
-    /// over; refused requests are answered at once.
+    /// How long until the next batch should go to the inference thread: `Some(0)` now,
+    /// `None` when nothing waits or it is busy. With `--max-batch` N above 1 and a batch
+    /// window, fewer than N waiting requests wait for more until the window since the oldest
+    /// has passed.
+    fn batch_due(&self, now: Instant) -> Option<Duration> {
+        if !self.busy.is_empty() || self.waiting.is_empty() {
+            return None;
+        }
+        let (max, window) = self.batching;
+        if max <= 1 || window.is_zero() || self.waiting.len() >= max {
+            return Some(Duration::ZERO);
+        }
+        let since = self.oldest_waiting.map_or(window, |t| now.saturating_duration_since(t));
+        Some(window.saturating_sub(since))
+    }
+
+    /// While the inference thread is idle (and the batch is due), take up to `--max-batch`
+    /// waiting requests, each time that of the client served least recently (round robin, so
+    /// no client can starve another), admit them and hand them over as one batch; refused
+    /// requests are answered at once.
     fn dispatch(&mut self) {
-        while self.busy.is_none() {
+        if self.batch_due(Instant::now()).is_none_or(|d| !d.is_zero()) {
+            return;
+        }
+        let mut batch = Vec::new();
+        while batch.len() < self.batching.0 {
             let Some(i) = (0..self.waiting.len())
                 .min_by_key(|&i| (self.turns.get(&self.waiting[i].origin()).copied().unwrap_or(0), i))
             else {
-                return;
+                break;
             };
             let req = self.waiting.remove(i).expect("index in range");
             self.turn += 1;
@@ -369,13 +402,7 @@ impl Server {
             let live = self.models.live();
             match self.prepare(&req, received, &live) {
                 Ok(Prepared { job, header, observed, rtc, cameras }) => {
-                    if self.jobs.send(job).is_err() {
-                        let e = Err(Refusal::new(Status::Internal, "the inference thread has stopped"));
-                        self.respond(&req, &live, received, rtc, &cameras, e);
-                        continue;
-                    }
-                    self.due.step_started(Instant::now());
-                    self.busy = Some(InFlight { req, live, received, header, observed, rtc, cameras });
+                    batch.push((job, InFlight { req, live, received, header, observed, rtc, cameras }));
                 }
                 Err(e) => {
                     let rtc = RtcInfo::default();
@@ -384,6 +411,25 @@ impl Server {
                 }
             }
         }
+        // Requests left over (more than a batch waited) have waited a step already: due at once.
+        let now = Instant::now();
+        self.oldest_waiting = (!self.waiting.is_empty()).then(|| now.checked_sub(self.batching.1).unwrap_or(now));
+        if batch.is_empty() {
+            return;
+        }
+        let (jobs, flights): (Vec<Job>, Vec<InFlight>) = batch.into_iter().unzip();
+        if self.jobs.send(jobs).is_err() {
+            for f in flights {
+                let e = Err(Refusal::new(Status::Internal, "the inference thread has stopped"));
+                self.respond(&f.req, &f.live, f.received, f.rtc, &f.cameras, e);
+            }
+            return;
+        }
+        self.due.step_started(Instant::now());
+        if let Some(m) = &self.metrics {
+            m.batch(flights.len());
+        }
+        self.busy = flights;
     }
 
     fn take_control(&mut self) {
@@ -411,6 +457,9 @@ impl Server {
                     self.counters.requests += 1;
                     self.due.request(&req.origin(), Instant::now());
                     if req.is_connected() {
+                        if self.waiting.is_empty() {
+                            self.oldest_waiting = Some(Instant::now());
+                        }
                         self.waiting.push_back(req);
                     } else {
                         self.counters.requests_abandoned += 1;
@@ -472,7 +521,7 @@ impl Server {
             let _ = self.ports.respond_control(&req, r);
         }
         self.take_acts();
-        let busy = self.busy.take().map(|f| f.req);
+        let busy = std::mem::take(&mut self.busy).into_iter().map(|f| f.req);
         for req in std::mem::take(&mut self.waiting).into_iter().chain(busy) {
             let rtc = RtcInfo::default();
             let _ = self.ports.respond_act(&req, rtc, |c| c.set_error(Status::ShuttingDown, "the server is stopping"));

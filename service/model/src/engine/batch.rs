@@ -48,26 +48,36 @@ impl Engine {
     pub fn step_batch(&self, items: &[(&Policy, StepRequest<'_>)]) -> Vec<Result<StepOutput>> {
         let t0 = Instant::now();
         let mut out: Vec<Option<Result<StepOutput>>> = items.iter().map(|_| None).collect();
-        let mut ready = Vec::with_capacity(items.len());
+        let mut ready: Vec<(usize, Checked)> = Vec::with_capacity(items.len());
         for (i, (policy, req)) in items.iter().enumerate() {
             match self.check(policy, None, req) {
                 Ok(c) => ready.push((i, c)),
                 Err(e) => out[i] = Some(Err(e)),
             }
         }
+        let dev = self.device().clone();
         if ready.len() > 1 {
-            let dev = self.device().clone();
-            // On an error each request is computed alone below: only the one at fault fails.
-            if let Ok(done) = dev.with_context(|| self.compute(items, &ready, t0)) {
-                for ((i, _), o) in ready.iter().zip(done) {
-                    out[*i] = Some(Ok(o));
+            let indices: Vec<usize> = ready.iter().map(|(i, _)| *i).collect();
+            match dev.with_context(|| self.compute(items, &mut ready, t0)) {
+                Ok(done) => {
+                    for (i, o) in indices.iter().zip(done) {
+                        out[*i] = Some(Ok(o));
+                    }
                 }
-                ready.clear();
+                // Each request computed alone (its inputs checked again: the batch took
+                // their pixels), so that only the one at fault fails.
+                Err(_) => {
+                    for i in indices {
+                        let (policy, req) = &items[i];
+                        let one = self.check(policy, None, req).and_then(|c| {
+                            dev.with_context(|| self.compute(&items[i..=i], &mut [(0, c)], Instant::now()))
+                        });
+                        out[i] = Some(one.map(|mut v| v.remove(0)));
+                    }
+                }
             }
-        }
-        for (i, c) in ready {
-            let dev = self.device().clone();
-            let one = dev.with_context(|| self.compute(&items[i..=i], &[(0, c)], Instant::now()));
+        } else if let Some((i, c)) = ready.pop() {
+            let one = dev.with_context(|| self.compute(&items[i..=i], &mut [(0, c)], t0));
             out[i] = Some(one.map(|mut v| v.remove(0)));
         }
         out.into_iter().map(|o| o.unwrap_or(Err(ModelError::NonFinite("a request the batch did not answer")))).collect()
@@ -116,12 +126,16 @@ impl Engine {
     }
 
     /// CLIP vision over every view of `ready` at once: (10 per request, N, Hv), synced.
-    pub(super) fn vision(&self, ready: &[(usize, Checked)]) -> Result<(Tensor, Duration)> {
+    /// Each request's pixel values move into its tensor (taken from `ready`, not copied).
+    pub(super) fn vision(&self, ready: &mut [(usize, Checked)]) -> Result<(Tensor, Duration)> {
         let t = Instant::now();
         let s = self.backbone.config.vision_config.image_size;
-        let px: Vec<f32> = ready.iter().flat_map(|(_, c)| c.pixels.iter().copied()).collect();
-        let px = Tensor::from_vec(px, (N_VIEWS * ready.len(), 3, s, s), self.device()).ctx("pixel values")?;
-        let vh = self.backbone.vision_hidden(&px)?;
+        let px = ready
+            .iter_mut()
+            .map(|(_, c)| Tensor::from_vec(std::mem::take(&mut c.pixels), (N_VIEWS, 3, s, s), self.device()))
+            .collect::<candle_core::Result<Vec<_>>>()
+            .ctx("pixel values")?;
+        let vh = self.backbone.vision_hidden_of(&px)?;
         // Force completion so the stage time is honest on asynchronous devices.
         let sync = vh.sum_all().and_then(|t| t.to_scalar::<f32>()).ctx("vision sync")?;
         if !sync.is_finite() {
@@ -134,7 +148,7 @@ impl Engine {
     fn compute(
         &self,
         items: &[(&Policy, StepRequest<'_>)],
-        ready: &[(usize, Checked)],
+        ready: &mut [(usize, Checked)],
         t0: Instant,
     ) -> Result<Vec<StepOutput>> {
         let dev = self.device();

@@ -295,9 +295,9 @@ impl Engine {
         let t0 = Instant::now();
         let checked = self.check(policy, guide, req)?;
         let (c, dev) = (&policy.config, self.device().clone());
-        let ready = [(0, checked)];
+        let mut ready = [(0, checked)];
         let (actions_norm, steps, vision, lcvr, denoise) = dev.with_context(|| -> Result<_> {
-            let (vh, t_vis) = self.vision(&ready)?;
+            let (vh, t_vis) = self.vision(&mut ready)?;
             let t3 = Instant::now();
             let (z, _) = policy.heads.lcvr.forward(&vh, &ready[0].1.text).ctx("LCVR forward")?;
             let z_host = to_vec_f32(&z)?;
