@@ -1,5 +1,5 @@
 //! Steps of several requests computed together: one CLIP vision pass over every view of
-//! every request, each request's LCVR on its own text, and one denoiser pass per DDIM step
+//! every request, one LCVR pass per head set and instruction length, and one denoiser pass per DDIM step
 //! for all the requests of one head set, each routed to its own top-1 expert (the rows of
 //! the requests that chose an expert go through it together).
 //!
@@ -144,7 +144,8 @@ impl Engine {
         Ok((vh, t.elapsed()))
     }
 
-    /// The batch's compute: `ready` are indices into `items` and their checked inputs.
+    /// The batch's compute: `ready` are indices into `items` and their checked inputs. The
+    /// stage times of a shared pass are that pass's.
     fn compute(
         &self,
         items: &[(&Policy, StepRequest<'_>)],
@@ -153,17 +154,33 @@ impl Engine {
     ) -> Result<Vec<StepOutput>> {
         let dev = self.device();
         let (vh, vision) = self.vision(ready)?;
-        // Each request's LCVR on its own views and text (instructions differ in length).
-        let mut zs = Vec::with_capacity(ready.len());
-        for (j, (i, c)) in ready.iter().enumerate() {
+        // LCVR once per head set and instruction length (the text tokens join the visual
+        // ones in its blocks), over those requests' views and texts.
+        let mut zs: Vec<(Vec<f32>, Duration)> = ready.iter().map(|_| (Vec::new(), Duration::ZERO)).collect();
+        let mut left: Vec<usize> = (0..ready.len()).collect();
+        while let Some(&first) = left.first() {
+            let (policy, tokens) = (items[ready[first].0].0, ready[first].1.text.dim(0).ctx("text")?);
+            let (group, rest): (Vec<usize>, Vec<usize>) = left.iter().partition(|&&j| {
+                std::ptr::eq(items[ready[j].0].0, policy) && ready[j].1.text.dim(0).is_ok_and(|t| t == tokens)
+            });
+            left = rest;
             let t = Instant::now();
-            let views = vh.narrow(0, N_VIEWS * j, N_VIEWS).ctx("a request's views")?;
-            let (z, _) = items[*i].0.heads.lcvr.forward(&views, &c.text).ctx("LCVR forward")?;
+            let views = group
+                .iter()
+                .map(|&j| vh.narrow(0, N_VIEWS * j, N_VIEWS))
+                .collect::<candle_core::Result<Vec<_>>>()
+                .and_then(|v| Tensor::stack(&v, 0))
+                .ctx("the group's views")?;
+            let texts = Tensor::stack(&group.iter().map(|&j| &ready[j].1.text).collect::<Vec<_>>(), 0).ctx("texts")?;
+            let (z, _) = policy.heads.lcvr.forward_batch(&views, &texts).ctx("LCVR forward")?;
             let z = to_vec_f32(&z)?;
             if z.iter().any(|v| !v.is_finite()) {
                 return Err(ModelError::NonFinite("LCVR"));
             }
-            zs.push((z, t.elapsed()));
+            let (per, took) = (z.len() / group.len(), t.elapsed());
+            for (&j, zj) in group.iter().zip(z.chunks_exact(per)) {
+                zs[j] = (zj.to_vec(), took);
+            }
         }
         // One DDIM loop per head set, over all of its requests.
         let mut sampled: Vec<Option<Sampled>> = ready.iter().map(|_| None).collect();
