@@ -205,8 +205,10 @@ fn in_process(a: &FleetArgs) -> Result<Vec<EngineRow>, String> {
             let whole = t.elapsed().as_secs_f64() * 1e3;
             let o = out.into_iter().next().ok_or("no output")?.map_err(|e| e.to_string())?;
             let s = stages(&o);
-            // The shared stages are the batch's; LCVR runs per request.
-            batched.push([whole / b as f64, s[1] / b as f64, s[2], s[3] / b as f64]);
+            // Vision and denoise are the batch's passes over all B; LCVR is the pass of the
+            // requests with request 0's instruction (every INSTRUCTIONS.len()-th request).
+            let group = b.div_ceil(INSTRUCTIONS.len()) as f64;
+            batched.push([whole / b as f64, s[1] / b as f64, s[2] / group, s[3] / b as f64]);
         }
         let med =
             |v: &[[f64; 4]]| -> [f64; 4] { std::array::from_fn(|k| median(v[1..].iter().map(|x| x[k]).collect())) };
