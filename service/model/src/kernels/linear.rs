@@ -282,18 +282,46 @@ fn gemm_rows(x: &[f32], rows: usize, k: usize, w: &[f32], n: usize) -> Vec<f32> 
     y
 }
 
+/// A row-major `(rows, n)` output that parallel tasks write into, each its own columns.
+#[derive(Clone, Copy)]
+struct Columns {
+    ptr: *mut f32,
+    rows: usize,
+    n: usize,
+}
+
+// SAFETY: tasks write disjoint columns (see `Columns::set`), and the buffer outlives them.
+unsafe impl Send for Columns {}
+// SAFETY: as above.
+unsafe impl Sync for Columns {}
+
+impl Columns {
+    /// Write `v` at `(r, j)`.
+    ///
+    /// # Safety
+    /// `r < rows`, `j < n`, the buffer is alive, and no other task writes column `j`.
+    #[inline(always)]
+    unsafe fn set(self, r: usize, j: usize, v: f32) {
+        debug_assert!(r < self.rows && j < self.n);
+        // SAFETY: in bounds by the caller's contract; the column is this task's alone.
+        unsafe { *self.ptr.add(r * self.n + j) = v };
+    }
+}
+
 multiversion!(
-    /// Output features `n0..n0 + out.len() / rows` (stored transposed: feature-major),
-    /// one dot product at a time (CPUs without AVX-512).
-    fn block_fallback(x: &[f32], rows: usize, k: usize, w: &[f32], out: &mut [f32], n0: usize) => block_generic
+    /// Output features `cols.0..cols.1` of every row, one dot product at a time (CPUs
+    /// without AVX-512).
+    fn block_fallback(x: &[f32], k: usize, w: &[f32], out: Columns, cols: (usize, usize)) => block_generic
 );
 
 #[inline(always)]
-fn block_generic(x: &[f32], rows: usize, k: usize, w: &[f32], out: &mut [f32], n0: usize) {
-    for (j, o) in out.chunks_exact_mut(rows).enumerate() {
-        let wr = &w[(n0 + j) * k..(n0 + j + 1) * k];
-        for (r, v) in o.iter_mut().enumerate() {
-            *v = dot(&x[r * k..(r + 1) * k], wr);
+fn block_generic(x: &[f32], k: usize, w: &[f32], out: Columns, (n0, n1): (usize, usize)) {
+    assert!(x.len() >= out.rows * k && w.len() >= n1 * k && n1 <= out.n, "operands shorter than their shapes");
+    for j in n0..n1 {
+        let wr = &w[j * k..(j + 1) * k];
+        for r in 0..out.rows {
+            // SAFETY: r < rows and j < n (asserted); the caller gives this task columns n0..n1.
+            unsafe { out.set(r, j, dot(&x[r * k..(r + 1) * k], wr)) };
         }
     }
 }
@@ -301,10 +329,14 @@ fn block_generic(x: &[f32], rows: usize, k: usize, w: &[f32], out: &mut [f32], n
 /// AVX-512 tiles of `F` features by `R` rows: `F * R` independent accumulators, so the
 /// FMA units are not left waiting on one dependency chain per dot product (a single
 /// 16-lane accumulator runs at a quarter of the FMA rate), and each loaded weight vector
-/// serves `R` rows.
+/// serves `R` rows. Every output is summed in one order whatever the tile (16-lane partial
+/// sums over k, then one lane reduction), so a row's outputs do not depend on how many
+/// rows there are.
 #[cfg(target_arch = "x86_64")]
 mod avx512 {
     use std::arch::x86_64::*;
+
+    use super::Columns;
 
     /// Dot products of weight rows `w[f]` with input rows `x[r]`, all `k` long.
     ///
@@ -350,67 +382,96 @@ mod avx512 {
         out
     }
 
-    /// Features `n0 .. n0 + out.len() / rows`, written feature-major into `out`.
+    /// Features `f..f + F` of rows `r..r + R` into `out`.
     ///
     /// # Safety
-    /// The CPU has AVX-512F. (Slice lengths are checked here.)
+    /// The CPU has AVX-512F; the rows and features exist in `x`, `w` and `out` (each `k`
+    /// wide), and these columns are this task's.
+    #[inline]
     #[target_feature(enable = "avx512f")]
-    pub(super) unsafe fn block(x: &[f32], rows: usize, k: usize, w: &[f32], out: &mut [f32], n0: usize) {
-        const F: usize = 4;
-        const R: usize = 4;
-        let nf = out.len() / rows;
-        assert!(x.len() >= rows * k && w.len() >= (n0 + nf) * k, "operands shorter than their shapes");
-        let xr = |r: usize| x[r * k..].as_ptr();
-        let wr = |f: usize| w[(n0 + f) * k..].as_ptr();
-        let mut f = 0;
-        while f < nf {
-            let fw = (nf - f).min(F);
-            let mut r = 0;
-            while r < rows {
-                let rw = (rows - r).min(R);
-                // SAFETY: rows r..r+rw of x and features f..f+fw of w exist (checked above).
-                unsafe {
-                    if fw == F && rw == R {
-                        let t = tile::<F, R>(std::array::from_fn(|a| wr(f + a)), std::array::from_fn(|b| xr(r + b)), k);
-                        for a in 0..F {
-                            out[(f + a) * rows + r..][..R].copy_from_slice(&t[a]);
-                        }
-                    } else {
-                        for a in 0..fw {
-                            for b in 0..rw {
-                                out[(f + a) * rows + r + b] = tile::<1, 1>([wr(f + a)], [xr(r + b)], k)[0][0];
-                            }
-                        }
-                    }
-                }
-                r += rw;
+    unsafe fn put<const F: usize, const R: usize>(x: &[f32], k: usize, w: &[f32], out: Columns, f: usize, r: usize) {
+        let (wr, xr): ([*const f32; F], [*const f32; R]) = (
+            std::array::from_fn(|a| w[(f + a) * k..(f + a + 1) * k].as_ptr()),
+            std::array::from_fn(|b| x[(r + b) * k..(r + b + 1) * k].as_ptr()),
+        );
+        // SAFETY: AVX-512F is enabled; each pointer starts a slice of k floats (bounds
+        // checked just above).
+        let t = unsafe { tile::<F, R>(wr, xr, k) };
+        for (a, col) in t.iter().enumerate() {
+            for (b, &v) in col.iter().enumerate() {
+                // SAFETY: row r + b and feature f + a exist; the columns are this task's.
+                unsafe { out.set(r + b, f + a, v) };
             }
-            f += fw;
+        }
+    }
+
+    /// Features `f..f + F` of every row: tiles of 6 rows (4 x 6 accumulators, six input
+    /// vectors and one weight vector fill 31 of the 32 registers), then the rows left.
+    ///
+    /// # Safety
+    /// As for [`put`].
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn features<const F: usize>(x: &[f32], k: usize, w: &[f32], out: Columns, f: usize) {
+        let mut r = 0;
+        while r < out.rows {
+            // SAFETY: rows r..r + the tile's exist (r + R <= rows in each arm).
+            unsafe {
+                match out.rows - r {
+                    1 => put::<F, 1>(x, k, w, out, f, r),
+                    2 => put::<F, 2>(x, k, w, out, f, r),
+                    3 => put::<F, 3>(x, k, w, out, f, r),
+                    4 => put::<F, 4>(x, k, w, out, f, r),
+                    5 => put::<F, 5>(x, k, w, out, f, r),
+                    _ => put::<F, 6>(x, k, w, out, f, r),
+                }
+            }
+            r += (out.rows - r).min(6);
+        }
+    }
+
+    /// Features `n0..n1` of every row, written into `out`.
+    ///
+    /// # Safety
+    /// The CPU has AVX-512F, and columns `n0..n1` of `out` are this task's. (Slice lengths
+    /// are checked here.)
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn block(x: &[f32], k: usize, w: &[f32], out: Columns, (n0, n1): (usize, usize)) {
+        assert!(x.len() >= out.rows * k && w.len() >= n1 * k && n1 <= out.n, "operands shorter than their shapes");
+        let mut f = n0;
+        while f < n1 {
+            // SAFETY: features f..f + F exist (f + F <= n1 in each arm); the columns are ours.
+            unsafe {
+                match n1 - f {
+                    1 => features::<1>(x, k, w, out, f),
+                    2 => features::<2>(x, k, w, out, f),
+                    3 => features::<3>(x, k, w, out, f),
+                    _ => features::<4>(x, k, w, out, f),
+                }
+            }
+            f += (n1 - f).min(4);
         }
     }
 }
 
+/// The weight-streaming product: tasks of 16 output features, each reading its weight
+/// rows once per tile of rows and writing its columns of the row-major output in place.
 fn small_rows(x: &[f32], rows: usize, k: usize, w: &[f32], n: usize) -> Vec<f32> {
-    // Feature-major scratch (n, rows) so each task owns a contiguous slice.
-    let mut t = vec![0f32; n * rows];
+    let mut y = vec![0f32; rows * n];
+    let out = Columns { ptr: y.as_mut_ptr(), rows, n };
     let per = 16usize;
     #[cfg(target_arch = "x86_64")]
     let v4 = is_x86_feature_detected!("avx512f");
-    t.par_chunks_mut(per * rows).enumerate().for_each(|(ci, out)| {
-        let n0 = ci * per;
+    (0..n.div_ceil(per)).into_par_iter().for_each(|ci| {
+        let cols = (ci * per, ((ci + 1) * per).min(n));
         #[cfg(target_arch = "x86_64")]
         if v4 {
-            // SAFETY: the feature was detected at run time.
-            return unsafe { avx512::block(x, rows, k, w, out, n0) };
+            // SAFETY: the feature was detected at run time; each task writes its own columns
+            // of `y`, which outlives the iteration.
+            return unsafe { avx512::block(x, k, w, out, cols) };
         }
-        block_fallback(x, rows, k, w, out, n0)
+        block_fallback(x, k, w, out, cols)
     });
-    let mut y = vec![0f32; rows * n];
-    for j in 0..n {
-        for r in 0..rows {
-            y[r * n + j] = t[j * rows + r];
-        }
-    }
     y
 }
 
@@ -504,6 +565,21 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn the_portable_weight_streaming_block_matches_a_naive_product() {
+        // What CPUs without AVX-512 run (this host may take the AVX-512 tiles instead).
+        let mut rng = crate::rng::SeededRng::new(11);
+        let (rows, k, n) = (7usize, 37usize, 21usize);
+        let (x, w) = (rng.normals(rows * k), rng.normals(n * k));
+        let mut y = vec![0f32; rows * n];
+        let out = Columns { ptr: y.as_mut_ptr(), rows, n };
+        block_fallback(&x, k, &w, out, (0, 16));
+        block_fallback(&x, k, &w, out, (16, n));
+        let want = naive(&x, rows, k, &w, n, &vec![0.0; n]);
+        let d = want.iter().zip(&y).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
+        assert!(d < 1e-4, "{d}");
     }
 
     #[test]
