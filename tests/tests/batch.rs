@@ -1,7 +1,7 @@
 //! Batched steps: every request of a mixed batch (instructions of different lengths,
 //! scenes, proprio, noise seeds, a real-time-chunking prefix, two head sets, several top-1
 //! experts) gets the chunk its step alone gives, bit for bit, at any position; a request
-//! with bad input fails alone.
+//! with bad input, or whose compute fails, fails alone.
 
 use std::sync::Arc;
 
@@ -105,6 +105,18 @@ fn every_request_of_a_mixed_batch_gets_its_chunk_alone_bit_for_bit() {
     assert!(matches!(&out[1], Err(ModelError::Proprio(_))), "NaN proprio: {:?}", out[1].as_ref().err());
     for i in [0, 2] {
         assert_eq!(bits(out[i].as_ref().expect("a good request beside a bad one")), alone[i]);
+    }
+
+    // A request that passes every input check but whose compute fails (finite noise so large
+    // that the denoiser's sums overflow) fails the batch's pass: each request is then
+    // computed alone, and only that one fails.
+    let mut items: Vec<(&Policy, StepRequest<'_>)> =
+        (0..3).map(|i| (heads[cases[i].heads], cases[i].request())).collect();
+    items[2].1.noise = Noise::Given(vec![f32::MAX; hz * da]);
+    let out = engine.step_batch(&items);
+    assert!(matches!(&out[2], Err(ModelError::NonFinite(_))), "overflowing noise: {:?}", out[2].as_ref().err());
+    for i in [0, 1] {
+        assert_eq!(bits(out[i].as_ref().expect("a good request beside a failing one")), alone[i]);
     }
 }
 
