@@ -104,8 +104,11 @@ impl Ddim {
     /// (see [`step_inpainted`](Self::step_inpainted)). The update is element by element, so
     /// a sample's result is the same in any batch when its estimates are.
     pub fn sample(&self, starts: Vec<Start<'_>>, est: &mut impl NoiseEstimate) -> Result<Vec<Vec<f32>>> {
-        let masks: Vec<(&[f32], &[f32])> = starts.iter().map(|s| (s.known, s.weights)).collect();
-        let mut xs: Vec<Vec<f32>> = starts.iter().map(|s| s.noise.clone()).collect();
+        let (mut xs, mut masks) = (Vec::with_capacity(starts.len()), Vec::with_capacity(starts.len()));
+        for s in starts {
+            xs.push(s.noise);
+            masks.push((s.known, s.weights));
+        }
         for &k in &self.timesteps {
             let eps = est.estimate(&xs, k)?;
             assert_eq!(eps.len(), xs.len(), "one noise estimate per sample");

@@ -431,9 +431,7 @@ impl Moe {
         let out = self.expert(expert, x_feat).ctx("expert")?;
         Ok(Routed { expert, gate, out })
     }
-}
 
-impl Moe {
     /// [`route`](Self::route) of a batch, `X_feat` (B, L, D): each sample's gate and top-1
     /// expert, every expert run once on the samples routed to it (rows gathered, never
     /// computed for a sample that did not choose it); outputs (L, M(1+2Da)) on the host, in

@@ -14,7 +14,7 @@ use std::time::{Duration, Instant};
 
 use candle_core::{Device, Tensor};
 
-use super::{noise_from_seed, Engine, ImageInput, Noise, StageTimings, StepOutput, StepRequest, StepTrace, Trace};
+use super::{Engine, ImageInput, StageTimings, StepOutput, StepRequest, StepTrace, Trace};
 use crate::checkpoint::Policy;
 use crate::config::N_VIEWS;
 use crate::ddim::{NoiseEstimate, Start};
@@ -56,6 +56,9 @@ impl Engine {
             }
         }
         let dev = self.device().clone();
+        let alone = |i: usize, c: Checked, t0: Instant| {
+            dev.with_context(|| self.compute(&items[i..=i], &mut [(0, c)], t0)).map(|mut v| v.remove(0))
+        };
         if ready.len() > 1 {
             let indices: Vec<usize> = ready.iter().map(|(i, _)| *i).collect();
             match dev.with_context(|| self.compute(items, &mut ready, t0)) {
@@ -69,16 +72,12 @@ impl Engine {
                 Err(_) => {
                     for i in indices {
                         let (policy, req) = &items[i];
-                        let one = self.check(policy, None, req).and_then(|c| {
-                            dev.with_context(|| self.compute(&items[i..=i], &mut [(0, c)], Instant::now()))
-                        });
-                        out[i] = Some(one.map(|mut v| v.remove(0)));
+                        out[i] = Some(self.check(policy, None, req).and_then(|c| alone(i, c, Instant::now())));
                     }
                 }
             }
         } else if let Some((i, c)) = ready.pop() {
-            let one = dev.with_context(|| self.compute(&items[i..=i], &mut [(0, c)], t0));
-            out[i] = Some(one.map(|mut v| v.remove(0)));
+            out[i] = Some(alone(i, c, t0));
         }
         out.into_iter().map(|o| o.unwrap_or(Err(ModelError::NonFinite("a request the batch did not answer")))).collect()
     }
@@ -156,14 +155,13 @@ impl Engine {
         let (vh, vision) = self.vision(ready)?;
         // LCVR once per head set and instruction length (the text tokens join the visual
         // ones in its blocks), over those requests' views and texts.
+        let heads_of = |j: usize| items[ready[j].0].0;
         let mut zs: Vec<(Vec<f32>, Duration)> = ready.iter().map(|_| (Vec::new(), Duration::ZERO)).collect();
-        let mut left: Vec<usize> = (0..ready.len()).collect();
-        while let Some(&first) = left.first() {
-            let (policy, tokens) = (items[ready[first].0].0, ready[first].1.text.dim(0).ctx("text")?);
-            let (group, rest): (Vec<usize>, Vec<usize>) = left.iter().partition(|&&j| {
-                std::ptr::eq(items[ready[j].0].0, policy) && ready[j].1.text.dim(0).is_ok_and(|t| t == tokens)
-            });
-            left = rest;
+        let lcvr_groups = groups(ready.len(), |a, b| {
+            std::ptr::eq(heads_of(a), heads_of(b)) && ready[a].1.text.dims() == ready[b].1.text.dims()
+        });
+        for group in lcvr_groups {
+            let policy = heads_of(group[0]);
             let t = Instant::now();
             let views = group
                 .iter()
@@ -184,32 +182,25 @@ impl Engine {
         }
         // One DDIM loop per head set, over all of its requests.
         let mut sampled: Vec<Option<Sampled>> = ready.iter().map(|_| None).collect();
-        let mut left: Vec<usize> = (0..ready.len()).collect();
-        while let Some(&first) = left.first() {
-            let policy = items[ready[first].0].0;
-            let (group, rest): (Vec<usize>, Vec<usize>) =
-                left.iter().partition(|&&j| std::ptr::eq(items[ready[j].0].0, policy));
-            left = rest;
+        for group in groups(ready.len(), |a, b| std::ptr::eq(heads_of(a), heads_of(b))) {
+            let policy = heads_of(group[0]);
             let t = Instant::now();
             let c = &policy.config;
-            let mut knowns = Vec::with_capacity(group.len());
-            let mut conds = Vec::with_capacity(group.len());
-            let mut noises = Vec::with_capacity(group.len());
-            for &j in &group {
-                let req = &items[ready[j].0].1;
-                knowns.push(known_rows(&policy.heads, req, c.action_dim));
-                conds.push(policy.heads.conditioning(&zs[j].0, req.proprio, dev)?.1);
-                noises.push(match &req.noise {
-                    Noise::Given(n) => n.clone(),
-                    Noise::Seed(seed) => noise_from_seed(*seed, c.horizon * c.action_dim),
-                });
-            }
-            let starts = noises
-                .into_iter()
+            let req = |j: usize| &items[ready[j].0].1;
+            let knowns: Vec<_> = group.iter().map(|&j| known_rows(&policy.heads, req(j), c.action_dim)).collect();
+            let conds = group
+                .iter()
+                .map(|&j| Ok(policy.heads.conditioning(&zs[j].0, req(j).proprio, dev)?.1))
+                .collect::<Result<Vec<_>>>()?;
+            let starts = group
+                .iter()
                 .zip(&knowns)
-                .map(|(noise, k)| match k {
-                    Some((y, w)) => Start { noise, known: y, weights: w },
-                    None => Start::free(noise),
+                .map(|(&j, k)| {
+                    let noise = req(j).noise.initial(c.horizon * c.action_dim);
+                    match k {
+                        Some((y, w)) => Start { noise, known: y, weights: w },
+                        None => Start::free(noise),
+                    }
                 })
                 .collect();
             let cond_obs = Tensor::stack(&conds, 0).ctx("conditioning")?;
@@ -236,18 +227,23 @@ impl Engine {
                     total,
                     text_cached: c.text_cached,
                 };
-                Ok(StepOutput {
-                    actions: policy.heads.normalizer.unnormalize_action(&actions_norm),
-                    actions_norm,
-                    horizon: policy.config.horizon,
-                    action_dim: policy.config.action_dim,
-                    n_action_steps: policy.config.n_action_steps,
-                    steps,
-                    timings,
-                })
+                Ok(StepOutput::new(policy, actions_norm, steps, timings))
             })
             .collect()
     }
+}
+
+/// Indices `0..n` in groups of those `same` says belong together (an equivalence), each
+/// group in ascending order, groups in the order of their first member.
+fn groups(n: usize, same: impl Fn(usize, usize) -> bool) -> Vec<Vec<usize>> {
+    let mut out: Vec<Vec<usize>> = Vec::new();
+    for j in 0..n {
+        match out.iter_mut().find(|g| same(g[0], j)) {
+            Some(g) => g.push(j),
+            None => out.push(vec![j]),
+        }
+    }
+    out
 }
 
 /// A request's known prefix over the chunk's rows, normalised, with its weights (zero

@@ -43,6 +43,16 @@ pub enum Noise {
     Seed(u64),
 }
 
+impl Noise {
+    /// The initial sample itself, `len` values (a seed's drawn with [`noise_from_seed`]).
+    pub fn initial(&self, len: usize) -> Vec<f32> {
+        match self {
+            Noise::Given(n) => n.clone(),
+            Noise::Seed(seed) => noise_from_seed(*seed, len),
+        }
+    }
+}
+
 /// Draw the initial sample of a step from a seed (what `--noise-seed` and a request's
 /// noise seed mean).
 pub fn noise_from_seed(seed: u64, len: usize) -> Vec<f32> {
@@ -158,6 +168,23 @@ pub struct StepOutput {
     pub n_action_steps: usize,
     pub steps: Vec<StepInfo>,
     pub timings: StageTimings,
+}
+
+impl StepOutput {
+    /// `A^0` of `policy`'s step with its routing and stage times, and the actions it gives
+    /// in robot units.
+    pub(crate) fn new(policy: &Policy, actions_norm: Vec<f32>, steps: Vec<StepInfo>, timings: StageTimings) -> Self {
+        let c = &policy.config;
+        Self {
+            actions: policy.heads.normalizer.unnormalize_action(&actions_norm),
+            actions_norm,
+            horizon: c.horizon,
+            action_dim: c.action_dim,
+            n_action_steps: c.n_action_steps,
+            steps,
+            timings,
+        }
+    }
 }
 
 /// Everything a golden test compares, stage by stage.
@@ -284,8 +311,8 @@ impl Engine {
     }
 
     fn run(&self, policy: &Policy, guide: Option<&Policy>, req: &StepRequest<'_>) -> Result<StepOutput> {
-        let beta = match req.prefix.as_ref().map(|p| p.form) {
-            Some(RtcForm::Guidance { beta }) if guide.is_some() => beta,
+        let (beta, g) = match (req.prefix.as_ref().map(|p| p.form), guide) {
+            (Some(RtcForm::Guidance { beta }), Some(g)) => (beta, g),
             // Everything else is the served step: a batch of one.
             _ => {
                 let mut out = self.step_batch(&[(policy, req.clone())]);
@@ -306,13 +333,8 @@ impl Engine {
             }
             let t_lcvr = t3.elapsed();
             let t4 = Instant::now();
-            let noise = match &req.noise {
-                Noise::Given(n) => n.clone(),
-                Noise::Seed(seed) => noise_from_seed(*seed, c.horizon * c.action_dim),
-            };
+            let noise = req.noise.initial(c.horizon * c.action_dim);
             let (y, w) = batch::known_rows(&policy.heads, req, c.action_dim).unwrap_or_default();
-            let g =
-                guide.ok_or_else(|| ModelError::Prefix("the guidance form needs the differentiable heads".into()))?;
             let (a, steps) = crate::guidance::sample(g, &dev, &z_host, req.proprio, noise, &y, &w, beta)?;
             Ok((a, steps, t_vis, t_lcvr, t4.elapsed()))
         })?;
@@ -326,15 +348,7 @@ impl Engine {
             total: t0.elapsed(),
             text_cached: chk.text_cached,
         };
-        Ok(StepOutput {
-            actions: policy.heads.normalizer.unnormalize_action(&actions_norm),
-            actions_norm,
-            horizon: c.horizon,
-            action_dim: c.action_dim,
-            n_action_steps: c.n_action_steps,
-            steps,
-            timings,
-        })
+        Ok(StepOutput::new(policy, actions_norm, steps, timings))
     }
 
     /// Backbone features of a mid-grey frame and a fixed instruction: the inputs of
