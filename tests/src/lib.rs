@@ -5,6 +5,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
 pub mod golden;
+pub mod metrics;
 
 /// The repository root.
 pub fn repo_root() -> PathBuf {

@@ -125,10 +125,10 @@ fn every_request_of_a_mixed_batch_gets_its_chunk_alone_bit_for_bit() {
 /// bit for bit.
 #[test]
 fn a_batching_server_answers_each_robot_with_the_chunk_infer_computes() {
-    use std::io::{Read, Write};
     use std::time::Duration;
 
     use lmoe_client::{ActQuery, Peer, PolicyClient};
+    use lmoe_tests::metrics::{http, metrics_addr, samples};
     use lmoe_tests::{camera_on, fixture, infer_tiny, tiny_server, unique_namespace, wait_for_server, TempDir};
 
     iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
@@ -181,17 +181,10 @@ fn a_batching_server_answers_each_robot_with_the_chunk_infer_computes() {
         }
     }
     // The batch-size histogram: some batch held more than one request.
-    let out = std::fs::read_to_string(tmp.path().join("server.out")).unwrap();
-    let addr =
-        out.lines().find_map(|l| l.split_once("metrics on http://")).map(|(_, a)| a.trim_end_matches("/metrics"));
-    let mut s = std::net::TcpStream::connect(addr.expect("the metrics address")).unwrap();
-    write!(s, "GET /metrics HTTP/1.0\r\nHost: test\r\n\r\n").unwrap();
-    let mut text = String::new();
-    s.read_to_string(&mut text).unwrap();
-    let value = |key: &str| -> f64 {
-        let line = text.lines().find(|l| l.starts_with(key)).unwrap_or_else(|| panic!("no {key} in:\n{text}"));
-        line.rsplit_once(' ').unwrap().1.parse().unwrap()
-    };
+    let (code, text) = http(metrics_addr(tmp.path()), "GET", "/metrics");
+    assert_eq!(code, 200, "{text}");
+    let m = samples(&text);
+    let value = |key: &str| -> f64 { *m.get(key).unwrap_or_else(|| panic!("no {key} in:\n{text}")) };
     let (ones, batches, requests) =
         (value("lmoe_batch_size_bucket{le=\"1\"}"), value("lmoe_batch_size_count"), value("lmoe_batch_size_sum"));
     assert_eq!(requests, 8.0, "eight requests in all batches");
