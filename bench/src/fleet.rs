@@ -8,14 +8,12 @@
 
 use std::io::Write;
 use std::path::PathBuf;
-use std::process::{Command, Stdio};
 use std::time::Duration;
 
 use clap::Args;
-use lmoe_tools::robot::RobotReport;
 use serde::Serialize;
 
-use crate::util::{host_label, lmoe_exe, median, spawn_lmoe, start_server};
+use crate::util::{host_label, median, run_robots, spawn_lmoe, start_server};
 
 #[derive(Args)]
 pub struct FleetArgs {
@@ -233,23 +231,13 @@ fn in_process(a: &FleetArgs) -> Result<Vec<EngineRow>, String> {
 
 /// `n` robot processes for `seconds` on `ns`; their reports summed up.
 fn run_count(ns: &str, mode: &str, n: usize, seconds: f64, (dof, rate): (&str, &str)) -> Result<FleetRow, String> {
-    let exe = lmoe_exe()?;
-    let kids: Vec<_> = (0..n)
-        .map(|i| {
-            Command::new(&exe)
-                .args(["robot", "--namespace", ns, "--json", "--duration", &format!("{seconds}s")])
-                .args(["--instruction", INSTRUCTIONS[i % INSTRUCTIONS.len()], "--dof", dof, "--rate-hz", rate])
-                .env("RUST_LOG", "error")
-                .stdout(Stdio::piped())
-                .spawn()
-        })
-        .collect::<Result<_, _>>()
-        .map_err(|e| e.to_string())?;
+    let extra = |i: usize| {
+        let instruction = INSTRUCTIONS[i % INSTRUCTIONS.len()];
+        ["--instruction", instruction, "--dof", dof, "--rate-hz", rate].map(String::from).to_vec()
+    };
     let (mut p50, mut p99, mut vision, mut lcvr, mut denoise) = (vec![], vec![], vec![], vec![], vec![]);
     let (mut ok, mut dry, mut errors) = (0, 0, 0);
-    for k in kids {
-        let o = k.wait_with_output().map_err(|e| e.to_string())?;
-        let r = RobotReport::from_output(&String::from_utf8_lossy(&o.stdout))?;
+    for r in run_robots(ns, n, seconds, extra)? {
         ok += r.ok;
         dry += r.starved_ticks;
         errors += r.error_count() + r.timeouts;

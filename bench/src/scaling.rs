@@ -2,15 +2,14 @@
 //! with the number of experts (expected flat: only the top-1 expert runs), with frame size
 //! (transport flat, preprocessing linear in pixels) and with robots sharing one server.
 
-use std::process::{Command, Stdio};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use crate::results::{PreprocessRow, RobotReport, RobotsRow, Scaling};
+use crate::results::{PreprocessRow, RobotsRow, Scaling};
 use candle_core::Device;
 use lmoe_model::{Backbone, Engine, FrameRef, Policy, PolicyConfig, Preprocessor};
 
-use crate::util::{lmoe_exe, median, spawn_lmoe, start_server, ModelSize};
+use crate::util::{median, run_robots, spawn_lmoe, start_server, ModelSize};
 
 fn time_ms(runs: usize, mut f: impl FnMut()) -> f64 {
     f();
@@ -120,28 +119,14 @@ pub fn robots(counts: &[usize], seconds: f64) -> Result<Vec<RobotsRow>, String> 
     let mut server = start_server(&ns, "tiny", &[])?;
     let mut camera = spawn_lmoe(&["camera", "--namespace", &ns, "--fps", "30"])?;
     std::thread::sleep(Duration::from_millis(500));
-    let exe = lmoe_exe()?;
     let mut out = Vec::new();
     println!("robots sharing one server (tiny model, {seconds} s each):");
     for &n in counts {
-        let kids: Vec<_> = (0..n)
-            .map(|_| {
-                Command::new(&exe)
-                    .args(["robot", "--namespace", &ns, "--json", "--duration", &format!("{seconds}s")])
-                    .env("RUST_LOG", "error")
-                    .stdout(Stdio::piped())
-                    .spawn()
-            })
-            .collect::<Result<_, _>>()
-            .map_err(|e| e.to_string())?;
         let mut p50 = Vec::new();
         let mut p99 = Vec::new();
         let mut ok = 0;
         let mut starved = 0;
-        for k in kids {
-            let o = k.wait_with_output().map_err(|e| e.to_string())?;
-            let text = String::from_utf8_lossy(&o.stdout);
-            let r = RobotReport::from_output(&text)?;
+        for r in run_robots(&ns, n, seconds, |_| Vec::new())? {
             ok += r.ok;
             starved += r.starved_ticks;
             let e2e = r.stage("end to end")?;

@@ -170,6 +170,34 @@ pub fn peak_rss_mib() -> f64 {
 
 pub use lmoe_tools::host::label as host_label;
 
+/// `n` `lmoe robot` processes on `ns` for `seconds`, robot `i` with `extra(i)` flags
+/// besides `--json --duration`; their reports, in order.
+pub fn run_robots(
+    ns: &str,
+    n: usize,
+    seconds: f64,
+    extra: impl Fn(usize) -> Vec<String>,
+) -> Result<Vec<lmoe_tools::robot::RobotReport>, String> {
+    let exe = lmoe_exe()?;
+    let kids: Vec<_> = (0..n)
+        .map(|i| {
+            Command::new(&exe)
+                .args(["robot", "--namespace", ns, "--json", "--duration", &format!("{seconds}s")])
+                .args(extra(i))
+                .env("RUST_LOG", "error")
+                .stdout(Stdio::piped())
+                .spawn()
+        })
+        .collect::<Result<_, _>>()
+        .map_err(|e| e.to_string())?;
+    kids.into_iter()
+        .map(|k| {
+            let o = k.wait_with_output().map_err(|e| e.to_string())?;
+            lmoe_tools::robot::RobotReport::from_output(&String::from_utf8_lossy(&o.stdout))
+        })
+        .collect()
+}
+
 /// The median of `v` (the upper one of an even count); 0 for none.
 pub fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
