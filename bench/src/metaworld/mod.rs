@@ -129,8 +129,8 @@ struct Method {
     config: PolicyConfig,
     modulation: &'static str,
     blind: bool,
-    /// Train for as many steps as fit base's measured training time (from base's and
-    /// mgda-steps' records of the same seed).
+    /// Train for as many steps as fit base's training time at this method's time per step
+    /// (both measured alternately in one sitting: `wall_matched_steps`).
     wall_matched: bool,
 }
 
@@ -140,7 +140,7 @@ fn mt10_config(obs: &str) -> Result<PolicyConfig, String> {
     PolicyConfig::from_json_str(&text).map_err(|e| format!("{}: {e}", f.display()))
 }
 
-/// The protocol's methods, in the order they must run (mgda-wall reads base and mgda-steps).
+/// The protocol's methods, in the order they are run.
 fn methods() -> Result<Vec<Method>, String> {
     let (pixels, state) = (mt10_config("pixels")?, mt10_config("state")?);
     let m = |name, what, obs, config, modulation, blind, wall_matched| Method {
@@ -219,7 +219,7 @@ pub fn metaworld(a: &MetaworldArgs) -> Result<(), String> {
             if kept(a, &plan.json(m.name, seed), &keep, &name) {
                 continue;
             }
-            let record = run_method(a, &plan, &keep, seed, m)?;
+            let record = run_method(a, &plan, seed, m)?;
             write_record(&keep, &name, &record)?;
         }
     }
@@ -367,23 +367,100 @@ fn training_log(log: &Path) -> Result<Value, String> {
         "top1_mean": mean("top1_mean"), "loss_mix": mean("loss_mix")}))
 }
 
-/// mgda-wall's steps: as many as fit base's training loop time at mgda-steps' time per step.
-fn wall_matched_steps(keep: &Path, plan: &Plan, seed: u64) -> Result<usize, String> {
-    let loop_s = |m: &str| -> Result<f64, String> {
-        let r = read_record(keep, &format!("{m}-s{seed}"))
-            .filter(|r| r["plan"] == plan.json(m, seed))
-            .ok_or_else(|| format!("mgda-wall at seed {seed} needs {m}'s record of this plan first"))?;
-        r["training"]["loop_s"].as_f64().ok_or_else(|| format!("{m}-s{seed}: no training loop time"))
+/// Steps of each timing trial of mgda-wall's step match, and the first steps each leaves out
+/// (feature loading, allocation).
+const MATCH_STEPS: usize = 60;
+const MATCH_SKIP: usize = 10;
+/// Trials of each modulation, alternating, in one sitting.
+const MATCH_ROUNDS: usize = 3;
+
+/// mgda-wall's steps: as many as fit base's training time at MGDA's time per step. Both times
+/// per step are measured here, in one sitting, by short trainings of base's very run with and
+/// without MGDA taken in turn (the median trial of each), so a host that was busier during one
+/// method's long training cannot move the ratio. The result is kept in the work directory: a
+/// resumed sitting trains the same number of steps.
+fn wall_matched_steps(a: &MetaworldArgs, plan: &Plan, seed: u64, m: &Method, data: &Path) -> Result<Value, String> {
+    let file = a.work.join(format!("{}-s{seed}-wall-match.json", plan.tag));
+    let want = json!({"seed": seed, "steps": plan.steps, "batch": plan.batch, "lr": plan.lr, "config": m.config,
+        "data": p(data), "trial_steps": MATCH_STEPS, "skipped": MATCH_SKIP, "rounds": MATCH_ROUNDS});
+    if let Some(r) = std::fs::read(&file).ok().and_then(|b| serde_json::from_slice::<Value>(&b).ok()) {
+        if r["plan"] == want {
+            return Ok(r);
+        }
+    }
+    let config = a.work.join(format!("{}-s{seed}-wall-match-config.json", plan.tag));
+    std::fs::write(&config, serde_json::to_string_pretty(&m.config).map_err(|e| e.to_string())?)
+        .map_err(|e| format!("{}: {e}", config.display()))?;
+    let (mut none, mut mgda) = (Vec::new(), Vec::new());
+    for round in 0..MATCH_ROUNDS {
+        for modulation in ["none", "mgda"] {
+            let s = step_time(a, plan, seed, &config, data, modulation)?;
+            println!("metaworld: seed {seed}: mgda-wall step match, round {round}: {modulation}: {:.3} s/step", s);
+            if modulation == "none" {
+                none.push(s)
+            } else {
+                mgda.push(s)
+            }
+        }
+    }
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
     };
-    let (base, mgda) = (loop_s("base")?, loop_s("mgda-steps")?);
-    Ok(((plan.steps as f64 * base / mgda).round() as usize).max(1))
+    let (base_s, mgda_s) = (median(&mut none.clone()), median(&mut mgda.clone()));
+    let steps = ((plan.steps as f64 * base_s / mgda_s).round() as usize).clamp(1, plan.steps);
+    let r = json!({"plan": want, "base_s_per_step": none, "mgda_s_per_step": mgda,
+        "base_median_s": base_s, "mgda_median_s": mgda_s, "steps": steps});
+    std::fs::write(&file, r.to_string()).map_err(|e| format!("{}: {e}", file.display()))?;
+    println!(
+        "metaworld: seed {seed}: mgda-wall trains {steps} steps ({base_s:.3} s/step without MGDA, {mgda_s:.3} with)"
+    );
+    Ok(r)
+}
+
+/// Seconds per optimiser step of a short training (`--stop-after`) of the given modulation,
+/// from the training log's clock, after its first `MATCH_SKIP` steps.
+fn step_time(
+    a: &MetaworldArgs,
+    plan: &Plan,
+    seed: u64,
+    config: &Path,
+    data: &Path,
+    modulation: &str,
+) -> Result<f64, String> {
+    let out = a.work.join(format!("{}-s{seed}-wall-match-run", plan.tag));
+    if out.exists() {
+        std::fs::remove_dir_all(&out).map_err(|e| format!("{}: {e}", out.display()))?;
+    }
+    let (st, stop) = (plan.steps.to_string(), MATCH_STEPS.to_string());
+    let (s, b, lr) = (seed.to_string(), plan.batch.to_string(), plan.lr.to_string());
+    let o = Command::new(lmoe_exe()?)
+        .args(["train", "--data", p(data), "--config", p(config), "--backbone", "sim", "--steps", &st])
+        .args(["--stop-after", &stop, "--batch", &b, "--lr", &lr, "--seed", &s, "--modulation", modulation])
+        .args(["--out", p(&out), "--cache", p(&a.work.join("feature-cache"))])
+        .env("RUST_LOG", "warn")
+        .output()
+        .map_err(|e| format!("lmoe train: {e}"))?;
+    if !o.status.success() {
+        return Err(format!("lmoe train (step match, {modulation}): {}", String::from_utf8_lossy(&o.stderr).trim()));
+    }
+    let text = std::fs::read_to_string(out.join("log.jsonl")).map_err(|e| format!("{}: {e}", out.display()))?;
+    let clock = |step: usize| {
+        text.lines()
+            .filter_map(|l| serde_json::from_str::<Value>(l).ok())
+            .find(|l| l["step"].as_u64() == Some(step as u64))
+            .and_then(|l| l["elapsed_s"].as_f64())
+            .ok_or_else(|| format!("step match: the log has no clock at step {step}"))
+    };
+    Ok((clock(MATCH_STEPS)? - clock(MATCH_SKIP)?) / (MATCH_STEPS - MATCH_SKIP) as f64)
 }
 
 /// Train, serve and evaluate one method at one seed.
-fn run_method(a: &MetaworldArgs, plan: &Plan, keep: &Path, seed: u64, m: &Method) -> Result<Value, String> {
+fn run_method(a: &MetaworldArgs, plan: &Plan, seed: u64, m: &Method) -> Result<Value, String> {
     let (data, recorded) = demonstrations(a, plan, seed, m.obs)?;
     let dir = a.work.join(format!("{}-s{seed}-run-{}", plan.tag, m.name));
-    let steps = if m.wall_matched { wall_matched_steps(keep, plan, seed)? } else { plan.steps };
+    let matched = if m.wall_matched { wall_matched_steps(a, plan, seed, m, &data)? } else { Value::Null };
+    let steps = matched["steps"].as_u64().map_or(plan.steps, |s| s as usize);
     let run = dir.join("run");
     // A finished training of this very run (method, config, seed, steps, batch, rate, data)
     // is reused: an evaluation that failed reruns without training for half an hour again.
@@ -428,7 +505,7 @@ fn run_method(a: &MetaworldArgs, plan: &Plan, keep: &Path, seed: u64, m: &Method
         "run": m.name, "what": m.what, "obs": m.obs, "plan": plan.json(m.name, seed), "commit": commit(),
         "dirty": !sh("git", &["status", "--porcelain", "--untracked-files=no"]).is_empty(),
         "world": sum["world"], "trainable_params": trainable(&m.config), "modulation": m.modulation, "blind": m.blind,
-        "steps_trained": steps, "demonstrations": recorded["demonstrations"], "frames": recorded["frames"],
+        "steps_trained": steps, "step_match": matched, "demonstrations": recorded["demonstrations"], "frames": recorded["frames"],
         "record_s": recorded["record_s"], "render_s": recorded["render_s"], "train_s": train_s, "training": training,
         "eval_s": eval_s, "eval_render_s": sum["render_s"], "eval_wait_s": sum["wait_s"], "chunks": sum["chunks"],
         "episodes": &lines[..lines.len() - 1], "summary": sum,
