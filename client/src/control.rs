@@ -108,11 +108,18 @@ impl<'p> ControlClient<'p> {
         Ok(r.remove(0))
     }
 
-    /// Ask the server to load `path` and switch to it. With `wait`, also wait (up to
-    /// `timeout` in all) for the load's final answer.
+    /// Ask the server to load `path` and switch its default head set to it. With `wait`,
+    /// also wait (up to `timeout` in all) for the load's final answer.
     pub fn swap(&self, path: &str, wait: bool, timeout: Duration) -> Result<SwapOutcome> {
-        let req = ControlRequest::new(ControlOp::Swap, monotonic_ns(), path)
-            .map_err(|source| ClientError::Wire { what: "swap request", source })?;
+        self.swap_heads("", path, wait, timeout)
+    }
+
+    /// [`swap`](Self::swap) for the head set `heads` (`""`: the default one); the other
+    /// head sets keep serving throughout.
+    pub fn swap_heads(&self, heads: &str, path: &str, wait: bool, timeout: Duration) -> Result<SwapOutcome> {
+        let wire = |source| ClientError::Wire { what: "swap request", source };
+        let mut req = ControlRequest::new(ControlOp::Swap, monotonic_ns(), path).map_err(wire)?;
+        req.set_heads(heads).map_err(wire)?;
         let mut r = self.call_raw(req, if wait { 2 } else { 1 }, timeout)?;
         let first = r.remove(0);
         let last = r.pop();

@@ -31,6 +31,13 @@ pub struct ActQuery<'a> {
     pub action_period: Option<Duration>,
     /// Real-time chunking's inputs: the request goes to `NS/act_rtc` instead of `NS/act`.
     pub rtc: Option<RtcQuery<'a>>,
+    /// The head set to compute with (`lmoe serve --checkpoint NAME=FILE`); `""`: the
+    /// server's default.
+    pub heads: &'a str,
+    /// CLOCK_MONOTONIC ns by which the robot needs the chunk (when its queued actions run
+    /// out): the server orders each round of requests by it and counts misses. `None`: not
+    /// said (an RTC request's deadline is then its prefix's end, when it says its timing).
+    pub deadline_ns: Option<u64>,
 }
 
 impl<'a> ActQuery<'a> {
@@ -44,6 +51,8 @@ impl<'a> ActQuery<'a> {
             camera: "",
             action_period: None,
             rtc: None,
+            heads: "",
+            deadline_ns: None,
         }
     }
 }
@@ -253,6 +262,8 @@ impl<'p> PolicyClient<'p> {
         req.set_frame(q.frame);
         req.set_noise_seed(q.noise_seed);
         req.set_camera(q.camera).map_err(|source| ClientError::Wire { what: "camera", source })?;
+        req.set_heads(q.heads).map_err(|source| ClientError::Wire { what: "heads", source })?;
+        req.deadline_ns = q.deadline_ns.unwrap_or(0);
         req.max_frame_age_ns = q.max_frame_age.map_or(0, saturating_ns);
         req.action_period_ns =
             q.rtc.as_ref().and_then(|r| r.action_period).or(q.action_period).map_or(0, saturating_ns);

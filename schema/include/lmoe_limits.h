@@ -4,7 +4,7 @@
 #ifndef LMOE_LIMITS_H
 #define LMOE_LIMITS_H
 
-#define LMOE_PROTOCOL_VERSION 3
+#define LMOE_PROTOCOL_VERSION 4
 #define LMOE_MAX_PROPRIO 32
 #define LMOE_MAX_INSTRUCTION 512
 #define LMOE_MAX_HORIZON 64
@@ -18,6 +18,8 @@
 #define LMOE_MAX_HISTORY 16
 #define LMOE_MAX_CAMERAS 4
 #define LMOE_MAX_CAMERA_NAME 32
+#define LMOE_MAX_HEADS_NAME 32
+#define LMOE_MAX_HEAD_SETS 8
 #define LMOE_MAX_FRAME_SIDE 16384
 
 /* Status codes (ActionChunk.status, ControlResponse.status, LoadRecord.status). Which

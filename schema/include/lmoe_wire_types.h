@@ -86,6 +86,22 @@ typedef struct ActRequest {
    * chunking places its prefix by it. 0: not said.
    */
   uint64_t action_period_ns;
+  /**
+   * Bytes of `heads`.
+   */
+  uint32_t heads_len;
+  uint32_t _reserved;
+  /**
+   * The head set (policy) to compute with ([`validate_heads`]), `heads_len` bytes; empty:
+   * the server's default.
+   */
+  uint8_t heads[LMOE_MAX_HEADS_NAME];
+  /**
+   * CLOCK_MONOTONIC ns by which the robot needs this chunk (when its queued actions run
+   * out); the server orders each round of requests by it and counts the chunks that miss
+   * it. 0: not said.
+   */
+  uint64_t deadline_ns;
 } ActRequest;
 
 /**
@@ -167,6 +183,18 @@ typedef struct ActionChunk {
    * the frame's capture.
    */
   uint64_t action_period_ns;
+  /**
+   * Bytes of `heads`.
+   */
+  uint32_t heads_len;
+  /**
+   * 1 when the chunk was sent after the request's `deadline_ns`, else 0.
+   */
+  uint32_t deadline_missed;
+  /**
+   * The head set that computed the chunk (the request's, or the default's name).
+   */
+  uint8_t heads[LMOE_MAX_HEADS_NAME];
 } ActionChunk;
 
 /**
@@ -252,11 +280,18 @@ typedef struct ControlRequest {
   uint32_t op;
   uint64_t request_id;
   uint32_t path_len;
-  uint32_t _reserved;
+  /**
+   * Bytes of `heads`.
+   */
+  uint32_t heads_len;
   /**
    * UTF-8 checkpoint path for `Swap`.
    */
   uint8_t path[LMOE_MAX_PATH];
+  /**
+   * For `Swap`: the head set to replace ([`validate_heads`]); empty: the default one.
+   */
+  uint8_t heads[LMOE_MAX_HEADS_NAME];
 } ControlRequest;
 
 /**
@@ -283,9 +318,16 @@ typedef struct LoadRecord {
   uint32_t status;
   uint32_t source_len;
   uint32_t reason_len;
-  uint32_t _reserved;
+  /**
+   * Bytes of `heads`.
+   */
+  uint32_t heads_len;
   uint8_t source[LMOE_MAX_RECORD_TEXT];
   uint8_t reason[LMOE_MAX_RECORD_TEXT];
+  /**
+   * The head set the load was for.
+   */
+  uint8_t heads[LMOE_MAX_HEADS_NAME];
 } LoadRecord;
 
 /**
@@ -338,7 +380,41 @@ typedef struct Counters {
    * that never ends is an iceoryx2 hang confined to the server's janitor thread.
    */
   uint64_t dead_node_scan_running_ms;
+  /**
+   * Answered requests that said a deadline (`ActRequest::deadline_ns`).
+   */
+  uint64_t deadline_requests;
+  /**
+   * Of those, the ones answered after their deadline.
+   */
+  uint64_t deadline_misses;
 } Counters;
+
+/**
+ * One head set a server serves: a policy's heads on the server's one frozen backbone.
+ */
+typedef struct HeadSetInfo {
+  /**
+   * Its live checkpoint's version (monotonic per server, shared by every head set) and
+   * content hash.
+   */
+  uint64_t version;
+  uint64_t hash;
+  /**
+   * Requests answered by this head set, and of those that said a deadline, the ones
+   * answered after it.
+   */
+  uint64_t requests;
+  uint64_t deadline_misses;
+  uint32_t proprio_dim;
+  uint32_t action_dim;
+  uint32_t horizon;
+  uint32_t action_steps;
+  uint32_t name_len;
+  uint32_t source_len;
+  uint8_t name[LMOE_MAX_HEADS_NAME];
+  uint8_t source[LMOE_MAX_RECORD_TEXT];
+} HeadSetInfo;
 
 /**
  * The server's answer to a [`ControlRequest`]. A swap gets an `Accepted` response with
@@ -352,6 +428,10 @@ typedef struct ControlResponse {
    * The swap's ticket (0 for status).
    */
   uint64_t ticket;
+  /**
+   * The default head set's live checkpoint (`head_sets[0]`); every head set is in
+   * `head_sets`.
+   */
   uint64_t live_version;
   uint64_t live_hash;
   struct Counters counters;
@@ -380,6 +460,12 @@ typedef struct ControlResponse {
    * Newest last; `n_history` are filled.
    */
   struct LoadRecord history[LMOE_MAX_HISTORY];
+  /**
+   * The head sets served, `n_head_sets` of them, the default first.
+   */
+  uint32_t n_head_sets;
+  uint32_t _reserved;
+  struct HeadSetInfo head_sets[LMOE_MAX_HEAD_SETS];
 } ControlResponse;
 
 #endif  /* LMOE_WIRE_TYPES_H */

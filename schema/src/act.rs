@@ -48,6 +48,16 @@ pub struct ActRequest {
     /// The robot's control period (ns per chunk row), echoed in the chunk; real-time
     /// chunking places its prefix by it. 0: not said.
     pub action_period_ns: u64,
+    /// Bytes of `heads`.
+    pub heads_len: u32,
+    pub _reserved: u32,
+    /// The head set (policy) to compute with ([`validate_heads`]), `heads_len` bytes; empty:
+    /// the server's default.
+    pub heads: [u8; MAX_HEADS_NAME],
+    /// CLOCK_MONOTONIC ns by which the robot needs this chunk (when its queued actions run
+    /// out); the server orders each round of requests by it and counts the chunks that miss
+    /// it. 0: not said.
+    pub deadline_ns: u64,
 }
 
 // SAFETY: repr(C), integers, floats and arrays of them.
@@ -65,6 +75,9 @@ pub struct CheckedAct<'a> {
     /// `""`: the default stream.
     pub camera: &'a str,
     pub action_period_ns: Option<u64>,
+    /// `""`: the server's default head set.
+    pub heads: &'a str,
+    pub deadline_ns: Option<u64>,
 }
 
 impl ActRequest {
@@ -111,6 +124,15 @@ impl ActRequest {
         Ok(())
     }
 
+    /// The head set to compute with; `""`: the server's default.
+    pub fn set_heads(&mut self, heads: &str) -> Result<(), WireError> {
+        if !heads.is_empty() {
+            validate_heads(heads)?;
+        }
+        self.heads_len = write_text(&mut self.heads, heads, "heads")? as u32;
+        Ok(())
+    }
+
     pub fn set_noise_seed(&mut self, seed: Option<u64>) {
         self.has_noise_seed = seed.is_some() as u32;
         self.noise_seed = seed.unwrap_or(0);
@@ -141,6 +163,10 @@ impl ActRequest {
         if !camera.is_empty() {
             validate_camera(camera)?;
         }
+        let heads = read_text(&self.heads, self.heads_len, "heads")?;
+        if !heads.is_empty() {
+            validate_heads(heads)?;
+        }
         Ok(CheckedAct {
             request_id: self.request_id,
             instruction,
@@ -150,6 +176,8 @@ impl ActRequest {
             noise_seed,
             camera,
             action_period_ns: (self.action_period_ns != 0).then_some(self.action_period_ns),
+            heads,
+            deadline_ns: (self.deadline_ns != 0).then_some(self.deadline_ns),
         })
     }
 }
@@ -244,6 +272,12 @@ pub struct ActionChunk {
     /// `action_period_ns`, echoed), 0: not said. Row `i` is meant for the `i`-th tick after
     /// the frame's capture.
     pub action_period_ns: u64,
+    /// Bytes of `heads`.
+    pub heads_len: u32,
+    /// 1 when the chunk was sent after the request's `deadline_ns`, else 0.
+    pub deadline_missed: u32,
+    /// The head set that computed the chunk (the request's, or the default's name).
+    pub heads: [u8; MAX_HEADS_NAME],
 }
 
 // SAFETY: repr(C), integers, floats and arrays of them.
@@ -263,6 +297,16 @@ impl ActionChunk {
     /// The error text ("" when none or not UTF-8).
     pub fn error_text(&self) -> &str {
         read_text(&self.error, self.error_len, "error").unwrap_or("")
+    }
+
+    /// The head set that computed the chunk ("" when not said or not UTF-8).
+    pub fn heads_text(&self) -> &str {
+        read_text(&self.heads, self.heads_len, "heads").unwrap_or("")
+    }
+
+    /// Name the head set that computed the chunk (a served name: valid and short).
+    pub fn set_heads(&mut self, heads: &str) {
+        self.heads_len = write_text_truncated(&mut self.heads, heads) as u32;
     }
 
     /// Set the camera streams and their sequences (the chunk's own camera first); names
@@ -339,6 +383,10 @@ impl ActionChunk {
             }
         }
         read_text(&self.error, self.error_len, "error")?;
+        read_text(&self.heads, self.heads_len, "heads")?;
+        if self.deadline_missed > 1 {
+            return Err(WireError::Code { field: "deadline_missed", got: self.deadline_missed });
+        }
         self.cameras()?;
         Ok(status)
     }

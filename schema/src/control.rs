@@ -34,9 +34,12 @@ pub struct ControlRequest {
     pub op: u32,
     pub request_id: u64,
     pub path_len: u32,
-    pub _reserved: u32,
+    /// Bytes of `heads`.
+    pub heads_len: u32,
     /// UTF-8 checkpoint path for `Swap`.
     pub path: [u8; MAX_PATH],
+    /// For `Swap`: the head set to replace ([`validate_heads`]); empty: the default one.
+    pub heads: [u8; MAX_HEADS_NAME],
 }
 
 // SAFETY: repr(C), integers and arrays of them.
@@ -46,7 +49,11 @@ unsafe impl Pod for ControlRequest {}
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum CheckedControl<'a> {
     Status,
-    Swap { path: &'a str },
+    /// `heads`: `""` for the server's default head set.
+    Swap {
+        path: &'a str,
+        heads: &'a str,
+    },
 }
 
 impl ControlRequest {
@@ -60,6 +67,15 @@ impl ControlRequest {
     }
 
     /// Check protocol, operation, bounds and UTF-8. Never panics, whatever the bytes.
+    /// For `Swap`: name the head set to replace (`""`: the default one).
+    pub fn set_heads(&mut self, heads: &str) -> Result<(), WireError> {
+        if !heads.is_empty() {
+            validate_heads(heads)?;
+        }
+        self.heads_len = write_text(&mut self.heads, heads, "heads")? as u32;
+        Ok(())
+    }
+
     pub fn validate(&self) -> Result<CheckedControl<'_>, WireError> {
         if self.protocol != PROTOCOL_VERSION {
             return Err(WireError::Protocol { got: self.protocol });
@@ -73,7 +89,11 @@ impl ControlRequest {
                 if path.is_empty() {
                     return Err(WireError::Value { field: "path", reason: "is empty".into() });
                 }
-                CheckedControl::Swap { path }
+                let heads = read_text(&self.heads, self.heads_len, "heads")?;
+                if !heads.is_empty() {
+                    validate_heads(heads)?;
+                }
+                CheckedControl::Swap { path, heads }
             }
         })
     }
@@ -96,9 +116,12 @@ pub struct LoadRecord {
     pub status: u32,
     pub source_len: u32,
     pub reason_len: u32,
-    pub _reserved: u32,
+    /// Bytes of `heads`.
+    pub heads_len: u32,
     pub source: [u8; MAX_RECORD_TEXT],
     pub reason: [u8; MAX_RECORD_TEXT],
+    /// The head set the load was for.
+    pub heads: [u8; MAX_HEADS_NAME],
 }
 
 // SAFETY: repr(C), integers and arrays of them.
@@ -116,5 +139,11 @@ impl LoadRecord {
     }
     pub fn set_reason(&mut self, s: &str) {
         self.reason_len = write_text_truncated(&mut self.reason, s) as u32;
+    }
+    pub fn heads_text(&self) -> &str {
+        read_text(&self.heads, self.heads_len, "heads").unwrap_or("")
+    }
+    pub fn set_heads(&mut self, s: &str) {
+        self.heads_len = write_text_truncated(&mut self.heads, s) as u32;
     }
 }

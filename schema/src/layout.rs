@@ -5,7 +5,7 @@ use core::mem::{align_of, offset_of, size_of};
 
 use crate::{
     ActRequest, ActRequestRtc, ActionChunk, ActionChunkRtc, ControlRequest, ControlResponse, Counters, FrameHeader,
-    LoadRecord, RtcInfo, StageStamps,
+    HeadSetInfo, LoadRecord, RtcInfo, StageStamps,
 };
 
 /// One field: name, byte offset, size, and its type as the Python mirror writes it.
@@ -36,7 +36,7 @@ macro_rules! ctype {
 
 ctype!(u8 => "ctypes.c_uint8", u32 => "ctypes.c_uint32", u64 => "ctypes.c_uint64", f32 => "ctypes.c_float",
     StageStamps => "StageStamps", RtcInfo => "RtcInfo", ActRequest => "ActRequest", ActionChunk => "ActionChunk",
-    Counters => "Counters", LoadRecord => "LoadRecord");
+    Counters => "Counters", LoadRecord => "LoadRecord", HeadSetInfo => "HeadSetInfo");
 
 impl<T: CType, const N: usize> CType for [T; N] {
     fn ctype() -> String {
@@ -93,31 +93,36 @@ pub fn all() -> Vec<TypeLayout> {
             protocol, format, sequence, capture_ns, publish_ns, width, height, stride, _reserved),
         layout!(ActRequest, "lmoe::ActRequest";
             protocol, frame_selector, request_id, sent_ns, min_frame_sequence, max_frame_age_ns, noise_seed,
-            has_noise_seed, proprio_len, instruction_len, camera_len, proprio, instruction, camera, action_period_ns),
+            has_noise_seed, proprio_len, instruction_len, camera_len, proprio, instruction, camera, action_period_ns,
+            heads_len, _reserved, heads, deadline_ns),
         layout!(StageStamps, "lmoe::StageStamps";
             capture_ns, publish_ns, request_sent_ns, server_received_ns, preprocess_done_ns, vision_done_ns,
             lcvr_done_ns, denoise_done_ns, response_sent_ns),
         layout!(ActionChunk, "lmoe::ActionChunk";
             protocol, status, request_id, frame_sequence, checkpoint_version, checkpoint_hash, stamps, horizon,
             action_dim, n_action_steps, n_steps, n_experts, error_len, experts, timesteps, gate, actions, error,
-            n_cameras, _reserved, camera_sequences, camera_name_lens, camera_names, action_period_ns),
+            n_cameras, _reserved, camera_sequences, camera_name_lens, camera_names, action_period_ns, heads_len,
+            deadline_missed, heads),
         layout!(ActRequestRtc, "lmoe::ActRequestRtc";
             request, prefix_start_ns, delay, execution_horizon, prefix_rows, prefix_dim, prefix),
         layout!(RtcInfo, "lmoe::RtcInfo"; offset, delay, prefix_rows, _reserved),
         layout!(ActionChunkRtc, "lmoe::ActionChunkRtc"; chunk, rtc),
-        layout!(ControlRequest, "lmoe::ControlRequest"; protocol, op, request_id, path_len, _reserved, path),
+        layout!(ControlRequest, "lmoe::ControlRequest"; protocol, op, request_id, path_len, heads_len, path, heads),
         layout!(LoadRecord, "lmoe::LoadRecord";
-            ticket, version, hash, requested_ns, finished_ns, status, source_len, reason_len, _reserved, source,
-            reason),
+            ticket, version, hash, requested_ns, finished_ns, status, source_len, reason_len, heads_len, source,
+            reason, heads),
         layout!(Counters, "lmoe::Counters";
             uptime_ns, frames_received, bad_frames, requests, responses_ok, responses_error, swaps_ok,
             swaps_failed, control_requests, dead_nodes_cleaned, heap_live_bytes, requests_abandoned,
             requests_waiting, ipc_errors, budget_waits, dead_nodes_unremovable,
-            dead_node_scan_running_ms),
+            dead_node_scan_running_ms, deadline_requests, deadline_misses),
+        layout!(HeadSetInfo, "lmoe::HeadSetInfo";
+            version, hash, requests, deadline_misses, proprio_dim, action_dim, horizon, action_steps, name_len,
+            source_len, name, source),
         layout!(ControlResponse, "lmoe::ControlResponse";
             protocol, status, request_id, ticket, live_version, live_hash, counters, final_response, message_len,
             live_source_len, n_history, live_proprio_dim, live_action_dim, live_horizon, live_action_steps,
-            message, live_source, history),
+            message, live_source, history, n_head_sets, _reserved, head_sets),
     ]
 }
 
@@ -185,6 +190,8 @@ pub fn c_limits() -> String {
         ("HISTORY", MAX_HISTORY.to_string()),
         ("CAMERAS", MAX_CAMERAS.to_string()),
         ("CAMERA_NAME", MAX_CAMERA_NAME.to_string()),
+        ("HEADS_NAME", MAX_HEADS_NAME.to_string()),
+        ("HEAD_SETS", MAX_HEAD_SETS.to_string()),
         ("FRAME_SIDE", MAX_FRAME_SIDE.to_string()),
     ] {
         s.push_str(&format!("#define LMOE_MAX_{name} {v}\n"));
@@ -290,6 +297,8 @@ mod tests {
             "MAX_HISTORY",
             "MAX_CAMERAS",
             "MAX_CAMERA_NAME",
+            "MAX_HEADS_NAME",
+            "MAX_HEAD_SETS",
         ];
         let config = cbindgen::Config {
             language: cbindgen::Language::C,
@@ -344,16 +353,17 @@ mod tests {
             got,
             vec![
                 ("FrameHeader", 48, 8),
-                ("ActRequest", 744, 8),
+                ("ActRequest", 792, 8),
                 ("StageStamps", 72, 8),
-                ("ActionChunk", 6984, 8),
-                ("ActRequestRtc", 4864, 8),
+                ("ActionChunk", 7024, 8),
+                ("ActRequestRtc", 4912, 8),
                 ("RtcInfo", 16, 4),
-                ("ActionChunkRtc", 7000, 8),
-                ("ControlRequest", 1048, 8),
-                ("LoadRecord", 440, 8),
-                ("Counters", 136, 8),
-                ("ControlResponse", 7696, 8),
+                ("ActionChunkRtc", 7040, 8),
+                ("ControlRequest", 1080, 8),
+                ("LoadRecord", 472, 8),
+                ("Counters", 152, 8),
+                ("HeadSetInfo", 280, 8),
+                ("ControlResponse", 10472, 8),
             ]
         );
     }
@@ -381,7 +391,7 @@ mod tests {
         r.request_id = 0x0123_4567_89ab_cdef;
         r.set_instruction("stack the cubes").unwrap();
         let b = r.as_bytes().to_vec();
-        assert_eq!(b.len(), 744);
+        assert_eq!(b.len(), 792);
         let back = ActRequest::from_bytes(&b).unwrap();
         assert_eq!(back.as_bytes(), r.as_bytes());
         assert_eq!(back.request_id, r.request_id);
@@ -404,14 +414,18 @@ mod tests {
         assert_eq!(off("ActRequest", "instruction"), 192);
         assert_eq!(off("ActionChunk", "stamps"), 40);
         assert_eq!(off("ActionChunk", "actions"), 2440);
-        assert_eq!(off("ControlResponse", "history"), 656);
+        assert_eq!(off("ControlResponse", "history"), 672);
+        assert_eq!(off("ActRequest", "heads"), 752);
+        assert_eq!(off("ActRequest", "deadline_ns"), 784);
+        assert_eq!(off("ActionChunk", "heads"), 6992);
+        assert_eq!(off("ControlRequest", "heads"), 1048);
         assert_eq!(off("ActRequest", "camera"), 704);
         assert_eq!(off("ActionChunk", "camera_sequences"), 6800);
         assert_eq!(off("ActRequest", "action_period_ns"), 736);
         assert_eq!(off("ActionChunk", "action_period_ns"), 6976);
-        assert_eq!(off("ActRequestRtc", "prefix_start_ns"), 744);
-        assert_eq!(off("ActRequestRtc", "prefix"), 768);
-        assert_eq!(off("ActionChunkRtc", "rtc"), 6984);
+        assert_eq!(off("ActRequestRtc", "prefix_start_ns"), 792);
+        assert_eq!(off("ActRequestRtc", "prefix"), 816);
+        assert_eq!(off("ActionChunkRtc", "rtc"), 7024);
     }
 
     #[test]

@@ -35,12 +35,12 @@ pub use control::*;
 pub use frame::*;
 pub use status::*;
 
-pub use services::{validate_camera, validate_namespace, ServiceNames, DEFAULT_NAMESPACE};
+pub use services::{validate_camera, validate_heads, validate_namespace, ServiceNames, DEFAULT_NAMESPACE};
 pub use text::{read_text, write_text};
 
 /// Version of every layout and code in this crate. A peer that sends another version gets
 /// [`Status::ProtocolMismatch`].
-pub const PROTOCOL_VERSION: u32 = 3;
+pub const PROTOCOL_VERSION: u32 = 4;
 /// Most proprioception values in a request.
 pub const MAX_PROPRIO: usize = 32;
 /// The largest magnitude of a proprio value the server accepts (robot units); a value beyond
@@ -70,6 +70,10 @@ pub const MAX_HISTORY: usize = 16;
 pub const MAX_CAMERAS: usize = 4;
 /// Most bytes of a camera's name (`NS/frames/<camera>`).
 pub const MAX_CAMERA_NAME: usize = 32;
+/// Most bytes of a head set's name ([`validate_heads`]).
+pub const MAX_HEADS_NAME: usize = 32;
+/// Most head sets (policies on the one frozen backbone) a server serves and reports.
+pub const MAX_HEAD_SETS: usize = 8;
 
 /// Types for which all-zero bytes (indeed any bytes) are a valid value, so a loaned,
 /// uninitialised sample can be zeroed in place instead of built on the stack and copied,

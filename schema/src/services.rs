@@ -115,6 +115,19 @@ pub fn validate_camera(camera: &str) -> Result<(), WireError> {
     Ok(())
 }
 
+/// A head set's name (`lmoe serve --checkpoint NAME=FILE`) is 1 to [`MAX_HEADS_NAME`](crate::MAX_HEADS_NAME)
+/// characters of `[A-Za-z0-9_-]`.
+pub fn validate_heads(name: &str) -> Result<(), WireError> {
+    let bad = |reason: &str| Err(WireError::Value { field: "heads", reason: format!("'{name}' {reason}") });
+    if name.is_empty() || name.len() > crate::MAX_HEADS_NAME {
+        return bad(&format!("must have 1 to {} characters", crate::MAX_HEADS_NAME));
+    }
+    if !name.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-') {
+        return bad("may only use letters, digits, '_' and '-'");
+    }
+    Ok(())
+}
+
 /// A namespace is 1 to 64 characters of `[A-Za-z0-9_-]`, with `/` between parts.
 pub fn validate_namespace(ns: &str) -> Result<(), WireError> {
     let bad = |reason: &str| Err(WireError::Value { field: "namespace", reason: format!("'{ns}' {reason}") });

@@ -41,6 +41,51 @@ pub struct Counters {
     /// How long the server's dead-node scan under way has been running (0: none). A scan
     /// that never ends is an iceoryx2 hang confined to the server's janitor thread.
     pub dead_node_scan_running_ms: u64,
+    /// Answered requests that said a deadline (`ActRequest::deadline_ns`).
+    pub deadline_requests: u64,
+    /// Of those, the ones answered after their deadline.
+    pub deadline_misses: u64,
+}
+
+/// One head set a server serves: a policy's heads on the server's one frozen backbone.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[type_name("lmoe::HeadSetInfo")]
+pub struct HeadSetInfo {
+    /// Its live checkpoint's version (monotonic per server, shared by every head set) and
+    /// content hash.
+    pub version: u64,
+    pub hash: u64,
+    /// Requests answered by this head set, and of those that said a deadline, the ones
+    /// answered after it.
+    pub requests: u64,
+    pub deadline_misses: u64,
+    pub proprio_dim: u32,
+    pub action_dim: u32,
+    pub horizon: u32,
+    pub action_steps: u32,
+    pub name_len: u32,
+    pub source_len: u32,
+    pub name: [u8; MAX_HEADS_NAME],
+    pub source: [u8; MAX_RECORD_TEXT],
+}
+
+// SAFETY: repr(C), integers and arrays of them.
+unsafe impl Pod for HeadSetInfo {}
+
+impl HeadSetInfo {
+    pub fn name_text(&self) -> &str {
+        read_text(&self.name, self.name_len, "name").unwrap_or("")
+    }
+    pub fn source_text(&self) -> &str {
+        read_text(&self.source, self.source_len, "source").unwrap_or("")
+    }
+    pub fn set_name(&mut self, s: &str) {
+        self.name_len = write_text_truncated(&mut self.name, s) as u32;
+    }
+    pub fn set_source(&mut self, s: &str) {
+        self.source_len = write_text_truncated(&mut self.source, s) as u32;
+    }
 }
 
 /// The server's answer to a [`ControlRequest`]. A swap gets an `Accepted` response with
@@ -54,6 +99,8 @@ pub struct ControlResponse {
     pub request_id: u64,
     /// The swap's ticket (0 for status).
     pub ticket: u64,
+    /// The default head set's live checkpoint (`head_sets[0]`); every head set is in
+    /// `head_sets`.
     pub live_version: u64,
     pub live_hash: u64,
     pub counters: Counters,
@@ -74,6 +121,10 @@ pub struct ControlResponse {
     pub live_source: [u8; MAX_RECORD_TEXT],
     /// Newest last; `n_history` are filled.
     pub history: [LoadRecord; MAX_HISTORY],
+    /// The head sets served, `n_head_sets` of them, the default first.
+    pub n_head_sets: u32,
+    pub _reserved: u32,
+    pub head_sets: [HeadSetInfo; MAX_HEAD_SETS],
 }
 
 // SAFETY: repr(C), integers, arrays of them and Pod records.
@@ -105,6 +156,10 @@ impl ControlResponse {
     pub fn history(&self) -> &[LoadRecord] {
         &self.history[..(self.n_history as usize).min(MAX_HISTORY)]
     }
+    /// The head sets served, the default first.
+    pub fn head_sets(&self) -> &[HeadSetInfo] {
+        &self.head_sets[..(self.n_head_sets as usize).min(MAX_HEAD_SETS)]
+    }
 
     /// Check protocol, status and bounds of a received response. Never panics.
     pub fn validate(&self) -> Result<Status, WireError> {
@@ -114,6 +169,14 @@ impl ControlResponse {
         let status = Status::from_code(self.status).ok_or(WireError::Code { field: "status", got: self.status })?;
         if self.n_history as usize > MAX_HISTORY {
             return Err(WireError::Length { field: "n_history", got: self.n_history as u64, max: MAX_HISTORY as u64 });
+        }
+        if self.n_head_sets as usize > MAX_HEAD_SETS {
+            let n = self.n_head_sets as u64;
+            return Err(WireError::Length { field: "n_head_sets", got: n, max: MAX_HEAD_SETS as u64 });
+        }
+        for h in self.head_sets() {
+            read_text(&h.name, h.name_len, "head_sets.name")?;
+            read_text(&h.source, h.source_len, "head_sets.source")?;
         }
         read_text(&self.message, self.message_len, "message")?;
         read_text(&self.live_source, self.live_source_len, "live_source")?;

@@ -37,10 +37,11 @@ proptest! {
     }
 
     #[test]
-    fn act_request_never_panics((b, p, len, small) in raw(800)) {
+    fn act_request_never_panics((b, p, len, small) in raw(900)) {
         let mut r: ActRequest = from_bytes(&b);
-        if p { r.protocol = PROTOCOL_VERSION; r.instruction_len = len % 600; r.proprio_len = small; r.frame_selector = small % 3; r.has_noise_seed = small % 3; }
+        if p { r.protocol = PROTOCOL_VERSION; r.instruction_len = len % 600; r.proprio_len = small; r.frame_selector = small % 3; r.has_noise_seed = small % 3; r.heads_len = small; }
         if let Ok(c) = r.validate() {
+            prop_assert!(c.heads.is_empty() || validate_heads(c.heads).is_ok());
             prop_assert!(c.proprio.len() <= MAX_PROPRIO);
             prop_assert!(c.instruction.len() <= MAX_INSTRUCTION);
             prop_assert_eq!(c.request_id, r.request_id);
@@ -48,10 +49,10 @@ proptest! {
     }
 
     #[test]
-    fn action_chunk_never_panics((b, p, len, small) in raw(7000)) {
+    fn action_chunk_never_panics((b, p, len, small) in raw(7100)) {
         let mut c: ActionChunk = from_bytes(&b);
-        if p { c.protocol = PROTOCOL_VERSION; c.status = small; c.horizon = small * 2; c.action_dim = small % 20; c.n_steps = small; c.n_experts = small % 20; c.error_len = len % 300; c.n_action_steps = small; }
-        let _ = c.error_text();
+        if p { c.protocol = PROTOCOL_VERSION; c.status = small; c.horizon = small * 2; c.action_dim = small % 20; c.n_steps = small; c.n_experts = small % 20; c.error_len = len % 300; c.n_action_steps = small; c.heads_len = small; c.deadline_missed = small % 3; }
+        let _ = (c.error_text(), c.heads_text());
         let _ = c.status();
         if c.validate().is_ok() {
             let rows = c.action_rows().expect("validated");
@@ -103,16 +104,19 @@ proptest! {
     }
 
     #[test]
-    fn control_messages_never_panic((b, p, len, small) in raw(8000)) {
+    fn control_messages_never_panic((b, p, len, small) in raw(11000)) {
         let mut q: ControlRequest = from_bytes(&b);
         let mut r: ControlResponse = from_bytes(&b);
-        if p { q.protocol = PROTOCOL_VERSION; q.op = small % 4; q.path_len = len; r.protocol = PROTOCOL_VERSION; r.n_history = small; r.message_len = len % 300; r.live_source_len = len % 200; r.status = small; }
-        if let Ok(CheckedControl::Swap { path }) = q.validate() {
+        if p { q.protocol = PROTOCOL_VERSION; q.op = small % 4; q.path_len = len; r.protocol = PROTOCOL_VERSION; r.n_history = small; r.message_len = len % 300; r.live_source_len = len % 200; r.status = small; q.heads_len = len % 40; r.n_head_sets = small % 10; }
+        if let Ok(CheckedControl::Swap { path, heads }) = q.validate() {
             prop_assert!(!path.is_empty() && path.len() <= MAX_PATH);
+            prop_assert!(heads.is_empty() || lmoe_schema::validate_heads(heads).is_ok());
         }
         let _ = r.validate();
         prop_assert!(r.history().len() <= MAX_HISTORY);
-        for h in r.history() { let _ = (h.source_text(), h.reason_text()); }
+        for h in r.history() { let _ = (h.source_text(), h.reason_text(), h.heads_text()); }
+        prop_assert!(r.head_sets().len() <= MAX_HEAD_SETS);
+        for h in r.head_sets() { let _ = (h.name_text(), h.source_text()); }
         let _ = (r.message_text(), r.live_source_text());
     }
 

@@ -95,6 +95,27 @@ fn c_robot_naming_a_camera_gets_chunks_of_its_frames() {
     }
 }
 
+/// A C robot naming a head set (`req.heads`) gets that head set's chunks: here the second of
+/// two, the embedded default heads, whose chunks `lmoe infer` computes alone.
+#[test]
+fn c_robot_naming_a_head_set_gets_its_chunks() {
+    let tmp = TempDir::new("c-heads");
+    let logs = tmp.path();
+    lmoe_tests::two_tiny_checkpoints(logs, (5, 6));
+    let other = format!("other={}", logs.join("a.safetensors").display());
+    let ns = unique_namespace("cheads");
+    let flags = ["--max-frame-age", "60000ms", "--checkpoint", &other, "--checkpoint", "arm=default"];
+    let _server = tiny_server(&ns, &flags, logs);
+    let png = fixture("tiny").join("frame.png");
+    let args = ["camera", "--namespace", &ns, "--source", png.to_str().unwrap(), "--fps", "20"];
+    let _camera = Proc::lmoe("camera", &args, logs);
+    let rows = robot_chunks_equal_infer_with(&ns, 2, &["--heads", "arm", "--deadline-ms", "30000"], logs);
+    for r in rows.iter().filter(|r| r["status"] == "ok") {
+        assert_eq!(r["heads"], "arm", "{r}");
+        assert_eq!(r["checkpoint_version"], 2, "{r}");
+    }
+}
+
 #[test]
 fn c_camera_and_c_robot_get_the_chunks_infer_computes() {
     let tmp = TempDir::new("c-abi");

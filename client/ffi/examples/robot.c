@@ -4,6 +4,7 @@
  *
  *   robot --namespace NS --instruction TEXT [--proprio a,b,...] [--period-ms P]
  *         [--chunks N] [--seed S] [--deadline-ms D] [--request-at R] [--rtc | --forecast]
+ *         [--camera NAME] [--heads NAME]
  *
  * Alignment (the real-time issue's rule): a chunk's row 0 belongs to the tick at which its
  * request was sent. The loop counts the ticks actually consumed until the chunk arrives
@@ -63,7 +64,8 @@ static void print_error(const char *op, lmoe_code c) {
 }
 
 int main(int argc, char **argv) {
-  const char *ns = "lmoe", *instruction = "pick up the red block", *proprio_text = NULL, *camera = NULL;
+  const char *ns = "lmoe", *instruction = "pick up the red block", *proprio_text = NULL, *camera = NULL,
+             *heads = NULL;
   double period_ms = 20.0;
   long want_chunks = 0, request_at = -1;
   uint64_t seed = 0, deadline_ms = 2000;
@@ -75,6 +77,7 @@ int main(int argc, char **argv) {
     if (!strcmp(argv[i], "--namespace")) ns = argv[i + 1];
     else if (!strcmp(argv[i], "--instruction")) instruction = argv[i + 1];
     else if (!strcmp(argv[i], "--camera")) camera = argv[i + 1];
+    else if (!strcmp(argv[i], "--heads")) heads = argv[i + 1];
     else if (!strcmp(argv[i], "--proprio")) proprio_text = argv[i + 1];
     else if (!strcmp(argv[i], "--period-ms")) period_ms = atof(argv[i + 1]);
     else if (!strcmp(argv[i], "--chunks")) want_chunks = atol(argv[i + 1]);
@@ -119,6 +122,7 @@ int main(int argc, char **argv) {
   req.instruction = instruction;
   req.instruction_len = strlen(instruction);
   req.camera = camera;
+  req.heads = heads;
 
   static lmoe_chunk chunk, live; /* 4 KB of actions each: not on the stack */
   static float sent_prefix[LMOE_MAX_ACTIONS]; /* the prefix of the outstanding RTC request */
@@ -185,9 +189,9 @@ int main(int argc, char **argv) {
         }
         last_d = d;
         printf("\"request_id\":%llu,\"status\":\"ok\",\"seed\":%llu,\"frame_sequence\":%llu,\"camera\":\"%s\","
-               "\"action_period_ns\":%llu,\"checkpoint_version\":%llu,\"d\":%ld,\"latency_us\":%llu,\"actions\":[",
+               "\"heads\":\"%s\",\"action_period_ns\":%llu,\"checkpoint_version\":%llu,\"d\":%ld,\"latency_us\":%llu,\"actions\":[",
                (unsigned long long)chunk.request_id, (unsigned long long)(seed + n_sent - 1),
-               (unsigned long long)chunk.frame_sequence, chunk.n_cameras ? chunk.camera_names[0] : "",
+               (unsigned long long)chunk.frame_sequence, chunk.n_cameras ? chunk.camera_names[0] : "", chunk.heads,
                (unsigned long long)chunk.action_period_ns, (unsigned long long)chunk.checkpoint_version, d,
                (unsigned long long)((chunk.received_ns - chunk.stamps.request_sent_ns) / 1000));
         for (uint32_t r = 0; r < chunk.horizon; r++) {

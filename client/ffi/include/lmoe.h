@@ -31,7 +31,7 @@
 /**
  * The version of this C ABI; it changes when a declaration in `lmoe.h` does.
  */
-#define LMOE_ABI_VERSION 4
+#define LMOE_ABI_VERSION 5
 
 /**
  * Size of the NUL-terminated text fields (server messages, checkpoint source).
@@ -42,6 +42,11 @@
  * Bytes of a camera name field of [`lmoe_chunk`], its NUL included.
  */
 #define LMOE_CAMERA_TEXT 33
+
+/**
+ * Bytes of the head-set name field of [`lmoe_chunk`], its NUL included.
+ */
+#define LMOE_HEADS_TEXT 33
 
 /**
  * `lmoe_swap_result.final_status` when the final answer was not waited for.
@@ -169,6 +174,16 @@ typedef struct lmoe_request {
    * [`lmoe_policy_send_rtc`], a non-zero `lmoe_rtc.action_period_ns` is sent instead.
    */
   uint64_t action_period_ns;
+  /**
+   * NULL or "": the server's default head set; else the NUL-terminated name of a head set
+   * it serves (`lmoe serve --checkpoint NAME=FILE`).
+   */
+  const char *heads;
+  /**
+   * CLOCK_MONOTONIC ns by which the robot needs the chunk (when its queued actions run
+   * out): the server orders each round of requests by it and counts misses. 0: not said.
+   */
+  uint64_t deadline_ns;
 } lmoe_request;
 
 /**
@@ -240,6 +255,14 @@ typedef struct lmoe_chunk {
   uint32_t n_cameras;
   uint64_t camera_sequences[LMOE_MAX_CAMERAS];
   char camera_names[LMOE_MAX_CAMERAS][LMOE_CAMERA_TEXT];
+  /**
+   * The head set that computed the chunk, NUL-terminated.
+   */
+  char heads[LMOE_HEADS_TEXT];
+  /**
+   * 1 when the server sent the chunk after the request's `deadline_ns`, else 0.
+   */
+  uint32_t deadline_missed;
 } lmoe_chunk;
 
 /**
@@ -491,8 +514,8 @@ lmoe_code lmoe_control_status(struct lmoe_control *control,
 
 /**
  * Ask the server to load the checkpoint at `path` (a path the server can read, inside its
- * allowed directory) and switch to it without stopping. With `wait` non-zero, also wait
- * for the load's final answer; `timeout_ns` bounds the whole call.
+ * allowed directory) and switch its default head set to it without stopping. With `wait`
+ * non-zero, also wait for the load's final answer; `timeout_ns` bounds the whole call.
  *
  * # Safety
  * `control` is an open control client; `path` is a NUL-terminated string; `result` is
@@ -503,6 +526,20 @@ lmoe_code lmoe_control_swap(struct lmoe_control *control,
                             uint32_t wait,
                             uint64_t timeout_ns,
                             struct lmoe_swap_result *result);
+
+/**
+ * [`lmoe_control_swap`] for the head set `heads` (NULL or "": the default one; else the
+ * NUL-terminated name of a head set the server serves); the others keep serving.
+ *
+ * # Safety
+ * As [`lmoe_control_swap`]; `heads` is NULL or a NUL-terminated string.
+ */
+lmoe_code lmoe_control_swap_heads(struct lmoe_control *control,
+                                  const char *heads,
+                                  const char *path,
+                                  uint32_t wait,
+                                  uint64_t timeout_ns,
+                                  struct lmoe_swap_result *result);
 
 /**
  * Close a control client. NULL is ignored.

@@ -94,8 +94,8 @@ pub unsafe extern "C" fn lmoe_control_status(
 }
 
 /// Ask the server to load the checkpoint at `path` (a path the server can read, inside its
-/// allowed directory) and switch to it without stopping. With `wait` non-zero, also wait
-/// for the load's final answer; `timeout_ns` bounds the whole call.
+/// allowed directory) and switch its default head set to it without stopping. With `wait`
+/// non-zero, also wait for the load's final answer; `timeout_ns` bounds the whole call.
 ///
 /// # Safety
 /// `control` is an open control client; `path` is a NUL-terminated string; `result` is
@@ -108,6 +108,24 @@ pub unsafe extern "C" fn lmoe_control_swap(
     timeout_ns: u64,
     result: *mut lmoe_swap_result,
 ) -> lmoe_code {
+    // SAFETY: the caller's contract; a NULL name is the default head set.
+    unsafe { lmoe_control_swap_heads(control, std::ptr::null(), path, wait, timeout_ns, result) }
+}
+
+/// [`lmoe_control_swap`] for the head set `heads` (NULL or "": the default one; else the
+/// NUL-terminated name of a head set the server serves); the others keep serving.
+///
+/// # Safety
+/// As [`lmoe_control_swap`]; `heads` is NULL or a NUL-terminated string.
+#[no_mangle]
+pub unsafe extern "C" fn lmoe_control_swap_heads(
+    control: *mut lmoe_control,
+    heads: *const c_char,
+    path: *const c_char,
+    wait: u32,
+    timeout_ns: u64,
+    result: *mut lmoe_swap_result,
+) -> lmoe_code {
     guard(|| {
         // SAFETY: the caller's contract.
         let c = unsafe { handle(control, "control") }?;
@@ -115,7 +133,12 @@ pub unsafe extern "C" fn lmoe_control_swap(
         let result = unsafe { out(result, "result") }?;
         // SAFETY: the caller's contract.
         let path = unsafe { c_str(path, "path") }?;
-        let o = c.inner.client.swap(path, wait != 0, duration_ns(timeout_ns))?;
+        let heads = match heads.is_null() {
+            true => "",
+            // SAFETY: the caller's contract.
+            false => unsafe { c_str(heads, "heads") }?,
+        };
+        let o = c.inner.client.swap_heads(heads, path, wait != 0, duration_ns(timeout_ns))?;
         let last = o.last.as_ref().unwrap_or(&o.first);
         result.write(lmoe_swap_result {
             first_status: o.first.status,

@@ -36,7 +36,7 @@ use std::ffi::{c_char, CStr, CString};
 use lmoe_schema::Status;
 
 /// The version of this C ABI; it changes when a declaration in `lmoe.h` does.
-pub const LMOE_ABI_VERSION: u32 = 4;
+pub const LMOE_ABI_VERSION: u32 = 5;
 
 /// Largest `horizon * action_dim` of a chunk.
 pub const LMOE_MAX_ACTIONS: usize = 1024;
@@ -54,6 +54,8 @@ pub const LMOE_TEXT: usize = 257;
 pub const LMOE_MAX_CAMERAS: usize = 4;
 /// Bytes of a camera name field of [`lmoe_chunk`], its NUL included.
 pub const LMOE_CAMERA_TEXT: usize = 33;
+/// Bytes of the head-set name field of [`lmoe_chunk`], its NUL included.
+pub const LMOE_HEADS_TEXT: usize = 33;
 
 const _: () = {
     assert!(LMOE_MAX_ACTIONS == lmoe_schema::MAX_ACTIONS);
@@ -64,6 +66,7 @@ const _: () = {
     assert!(LMOE_TEXT > lmoe_schema::MAX_ERROR && LMOE_TEXT > lmoe_schema::MAX_RECORD_TEXT);
     assert!(LMOE_MAX_CAMERAS == lmoe_schema::MAX_CAMERAS);
     assert!(LMOE_CAMERA_TEXT == lmoe_schema::MAX_CAMERA_NAME + 1);
+    assert!(LMOE_HEADS_TEXT == lmoe_schema::MAX_HEADS_NAME + 1);
 };
 
 /// Result of every fallible call.

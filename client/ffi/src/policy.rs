@@ -9,8 +9,8 @@ use lmoe_schema::{FrameSelector, RtcInfo, StageStamps};
 use crate::error::{c_str, duration_ns, guard, handle, null, out, slice, text_field, Fail};
 use crate::handle::{free_box, open_into, WithPeer};
 use crate::{
-    lmoe_code, LMOE_CAMERA_TEXT, LMOE_ERR_INVALID_ARGUMENT, LMOE_ERR_NOT_UTF8, LMOE_MAX_ACTIONS, LMOE_MAX_CAMERAS,
-    LMOE_MAX_INSTRUCTION, LMOE_MAX_PROPRIO, LMOE_NOT_YET, LMOE_OK, LMOE_TEXT,
+    lmoe_code, LMOE_CAMERA_TEXT, LMOE_ERR_INVALID_ARGUMENT, LMOE_ERR_NOT_UTF8, LMOE_HEADS_TEXT, LMOE_MAX_ACTIONS,
+    LMOE_MAX_CAMERAS, LMOE_MAX_INSTRUCTION, LMOE_MAX_PROPRIO, LMOE_NOT_YET, LMOE_OK, LMOE_TEXT,
 };
 
 /// A robot's client of the policy server (opaque).
@@ -45,6 +45,12 @@ pub struct lmoe_request {
     /// The robot's control period (ns per row), echoed in [`lmoe_chunk`]; 0: not said. With
     /// [`lmoe_policy_send_rtc`], a non-zero `lmoe_rtc.action_period_ns` is sent instead.
     pub action_period_ns: u64,
+    /// NULL or "": the server's default head set; else the NUL-terminated name of a head set
+    /// it serves (`lmoe serve --checkpoint NAME=FILE`).
+    pub heads: *const c_char,
+    /// CLOCK_MONOTONIC ns by which the robot needs the chunk (when its queued actions run
+    /// out): the server orders each round of requests by it and counts misses. 0: not said.
+    pub deadline_ns: u64,
 }
 
 /// The server's answer to a request, copied out of shared memory.
@@ -81,6 +87,10 @@ pub struct lmoe_chunk {
     pub n_cameras: u32,
     pub camera_sequences: [u64; LMOE_MAX_CAMERAS],
     pub camera_names: [[c_char; LMOE_CAMERA_TEXT]; LMOE_MAX_CAMERAS],
+    /// The head set that computed the chunk, NUL-terminated.
+    pub heads: [c_char; LMOE_HEADS_TEXT],
+    /// 1 when the server sent the chunk after the request's `deadline_ns`, else 0.
+    pub deadline_missed: u32,
 }
 
 pub(crate) fn chunk_of(r: &Reply) -> lmoe_chunk {
@@ -102,7 +112,12 @@ pub(crate) fn chunk_of(r: &Reply) -> lmoe_chunk {
         n_cameras: 0,
         camera_sequences: [0; LMOE_MAX_CAMERAS],
         camera_names: [[0; LMOE_CAMERA_TEXT]; LMOE_MAX_CAMERAS],
+        heads: [0; LMOE_HEADS_TEXT],
+        deadline_missed: c.deadline_missed,
     };
+    for (d, b) in out.heads.iter_mut().zip(c.heads_text().bytes().take(LMOE_HEADS_TEXT - 1)) {
+        *d = b as c_char;
+    }
     // A received chunk passed its wire checks: at most LMOE_MAX_CAMERAS valid names.
     for (i, (name, seq)) in c.cameras().unwrap_or_default().into_iter().enumerate() {
         for (d, b) in out.camera_names[i].iter_mut().zip(name.bytes()) {
@@ -171,6 +186,16 @@ pub(crate) unsafe fn query<'a>(req: *const lmoe_request) -> Result<(ActQuery<'a>
         }
         q.camera = camera;
     }
+    if !r.heads.is_null() {
+        // SAFETY: the caller's contract.
+        let heads = unsafe { c_str(r.heads, "request.heads") }?;
+        if !heads.is_empty() {
+            lmoe_schema::validate_heads(heads)
+                .map_err(|e| Fail::new(LMOE_ERR_INVALID_ARGUMENT, format!("request.{e}")))?;
+        }
+        q.heads = heads;
+    }
+    q.deadline_ns = (r.deadline_ns != 0).then_some(r.deadline_ns);
     Ok((q, r))
 }
 

@@ -288,6 +288,46 @@ class Swap(WithServer):
         self.assertEqual(ctl.status().live_hash, live)
 
 
+class HeadSets(WithServer):
+    """Two head sets on one backbone: requests and swaps name theirs."""
+
+    @classmethod
+    def setUpClass(cls):
+        cls.ckdir = tempfile.TemporaryDirectory()
+        for name, seed in (("a", "11"), ("b", "12")):
+            subprocess.run([BIN, "make-checkpoint", "--config", "tiny", "--seed", seed, "--out",
+                            os.path.join(cls.ckdir.name, f"{name}.safetensors")], check=True, capture_output=True)
+        a, b = (os.path.join(cls.ckdir.name, f"{n}.safetensors") for n in "ab")
+        cls.extra = ("--checkpoint", f"arm-a={a}", "--checkpoint", f"arm-b={a}")
+        super().setUpClass()
+
+    def test_requests_and_swaps_name_their_head_set_and_deadlines_are_reported(self):
+        a, b = (os.path.join(self.ckdir.name, f"{n}.safetensors") for n in "ab")
+        ctl = lmoe.ControlClient(self.ns)
+        self.assertEqual([(h.name, h.version) for h in ctl.status().head_sets], [("arm-a", 1), ("arm-b", 2)])
+        r = ctl.swap(b, wait=True, heads="arm-b")
+        self.assertEqual(r.status, "ok")
+        camera = lmoe.CameraPublisher(self.ns)
+        camera.publish(FRAME)
+        client = lmoe.PolicyClient(self.ns)
+        ca = client.act(PROPRIO, INSTR, noise_seed=5, heads="arm-a", deadline_ns=lmoe.wire.monotonic_ns() + 60 * 10**9)
+        cb = client.act(PROPRIO, INSTR, noise_seed=5, heads="arm-b", deadline_ns=1)
+        self.assertEqual((ca.heads, ca.checkpoint_version, ca.deadline_missed), ("arm-a", 1, False))
+        self.assertEqual((cb.heads, cb.checkpoint_version, cb.deadline_missed), ("arm-b", 3, True))
+        self.assertLess(np.abs(ca.actions - infer(5, a)).max(), 1e-5)
+        self.assertLess(np.abs(cb.actions - infer(5, b)).max(), 1e-5)
+        st = ctl.status()
+        self.assertEqual([(h.name, h.version, h.deadline_misses) for h in st.head_sets],
+                         [("arm-a", 1, 0), ("arm-b", 3, 1)])
+        self.assertEqual((st.counters["deadline_requests"], st.counters["deadline_misses"]), (2, 1))
+        self.assertEqual(st.history[-1].heads, "arm-b")
+        c = client.act(PROPRIO, INSTR, heads="arm-c", check=False)
+        self.assertEqual(c.status, "bad_request")
+        self.assertIn("arm-a, arm-b", c.error)
+        with self.assertRaises(lmoe.BadInput):
+            client.send(PROPRIO, INSTR, heads="not a name")
+
+
 class FakeClient:
     """Answers request k after `lags[k]` polls (a wait always answers) with a chunk of
     `horizons[k]` rows whose row r is [k, r]."""

@@ -170,9 +170,11 @@ pub struct ModelArgs {
     #[arg(long, default_value = "default")]
     pub backbone: models::BackboneArg,
     /// Checkpoint file, `default` (seeded SYNTHETIC heads) or `sim` (the trained simulator
-    /// policy shipped with lmoe; needs `--backbone sim`).
-    #[arg(long, default_value = "default")]
-    pub checkpoint: models::CheckpointArg,
+    /// policy shipped with lmoe; needs `--backbone sim`). `lmoe serve` takes several as
+    /// `NAME=CHECKPOINT` (repeated): head sets side by side on the one frozen backbone, the
+    /// first the default; a request names the heads it wants.
+    #[arg(long = "checkpoint", default_value = "default", value_name = "[NAME=]CHECKPOINT", action = clap::ArgAction::Append)]
+    pub checkpoints: Vec<models::NamedCheckpoint>,
     /// `cpu`, `cuda` or `cuda:N`.
     #[arg(long, default_value = "cpu")]
     pub device: String,
@@ -183,12 +185,26 @@ pub struct ModelArgs {
 }
 
 impl ModelArgs {
+    /// The one checkpoint of a command that computes with one head set.
+    pub fn checkpoint(&self) -> Result<&models::CheckpointArg> {
+        match self.checkpoints.as_slice() {
+            [one] => Ok(&one.checkpoint),
+            _ => anyhow::bail!("--checkpoint: this command takes one (only `lmoe serve` serves several head sets)"),
+        }
+    }
+
     /// Load the backbone on the device, then the checkpoint for it.
     pub fn load(&self) -> Result<(Arc<Backbone>, Policy)> {
-        let dev = models::device(&self.device)?;
-        let backbone = models::load_backbone(&self.backbone, &dev, self.backbone_precision)?;
-        let policy = models::load_policy(&self.checkpoint, &backbone)?;
+        let checkpoint = self.checkpoint()?;
+        let backbone = self.load_backbone()?;
+        let policy = models::load_policy(checkpoint, &backbone)?;
         Ok((backbone, policy))
+    }
+
+    /// Load the backbone on the device.
+    pub fn load_backbone(&self) -> Result<Arc<Backbone>> {
+        let dev = models::device(&self.device)?;
+        models::load_backbone(&self.backbone, &dev, self.backbone_precision)
     }
 }
 

@@ -14,6 +14,10 @@ pub struct Swap {
     /// --checkpoint-dir when it has one).
     #[arg(long)]
     pub checkpoint: String,
+    /// The head set to replace (`lmoe serve --checkpoint NAME=FILE`); the others keep
+    /// serving. Default: the server's default head set.
+    #[arg(long, value_name = "NAME")]
+    pub name: Option<String>,
     #[command(flatten)]
     pub ns: crate::args::NamespaceArgs,
     /// Wait until the load has ended and report whether it went live.
@@ -49,7 +53,7 @@ pub fn swap(a: Swap) -> Result<()> {
     let peer = Peer::new(&a.ns.namespace, "swap")?;
     let ctl = ControlClient::new(&peer)?;
     // The path is sent as given; the server resolves it (the CLI may run elsewhere).
-    let out = ctl.swap(&a.checkpoint, a.wait, a.timeout)?;
+    let out = ctl.swap_heads(a.name.as_deref().unwrap_or(""), &a.checkpoint, a.wait, a.timeout)?;
     let first = &out.first;
     if first.status() != Some(Status::Accepted) {
         bail!("swap refused ({}): {}", status_name(first.status), first.message_text());
@@ -64,7 +68,9 @@ pub fn swap(a: Swap) -> Result<()> {
                 last.live_version
             );
         }
-        println!("swap done: {} (hash {:016x})", last.message_text(), last.live_hash);
+        let heads = a.name.as_deref().unwrap_or("");
+        let set = last.head_sets().iter().find(|h| heads.is_empty() || h.name_text() == heads).copied();
+        println!("swap done: {} (hash {:016x})", last.message_text(), set.map_or(last.live_hash, |s| s.hash));
     }
     Ok(())
 }
@@ -111,6 +117,7 @@ fn history_json(r: &ControlResponse) -> serde_json::Value {
             "status": status_name(h.status),
             "source": h.source_text(),
             "reason": h.reason_text(),
+            "heads": h.heads_text(),
             "load_ms": if h.finished_ns > 0 { (h.finished_ns - h.requested_ns) as f64 / 1e6 } else { -1.0 },
         }))
         .collect::<Vec<_>>())
@@ -133,6 +140,12 @@ pub fn status(a: StatusArgs) -> Result<()> {
                     "proprio_dim": r.live_proprio_dim, "action_dim": r.live_action_dim, "horizon": r.live_horizon,
                     "action_steps": r.live_action_steps,
                 },
+                "head_sets": r.head_sets().iter().map(|h| json!({
+                    "name": h.name_text(), "version": h.version, "hash": format!("{:016x}", h.hash),
+                    "source": h.source_text(), "proprio_dim": h.proprio_dim, "action_dim": h.action_dim,
+                    "horizon": h.horizon, "action_steps": h.action_steps, "requests": h.requests,
+                    "deadline_misses": h.deadline_misses,
+                })).collect::<Vec<_>>(),
                 "history": history_json(&r),
                 "threads": r.message_text().strip_prefix("threads: ").unwrap_or(""),
                 "counters": {
@@ -144,6 +157,7 @@ pub fn status(a: StatusArgs) -> Result<()> {
                     "ipc_errors": c.ipc_errors, "budget_waits": c.budget_waits,
                     "dead_nodes_unremovable": c.dead_nodes_unremovable,
                     "dead_node_scan_running_ms": c.dead_node_scan_running_ms,
+                    "deadline_requests": c.deadline_requests, "deadline_misses": c.deadline_misses,
                 },
             })
         );
@@ -157,12 +171,25 @@ pub fn status(a: StatusArgs) -> Result<()> {
     if let Some(t) = r.message_text().strip_prefix("threads: ") {
         println!("threads: {t}");
     }
+    println!("head sets (the default first):");
+    for h in r.head_sets() {
+        println!(
+            "  {:<16} version {:>3} hash {:016x}  {} requests, {} deadline misses  {}",
+            h.name_text(),
+            h.version,
+            h.hash,
+            h.requests,
+            h.deadline_misses,
+            h.source_text()
+        );
+    }
     println!("load history (oldest first):");
     for h in r.history() {
         println!(
-            "  ticket {:>3}  {:<16} version {:>3}  {}  ({})",
+            "  ticket {:>3}  {:<16} {:<12} version {:>3}  {}  ({})",
             h.ticket,
             status_name(h.status),
+            h.heads_text(),
             h.version,
             h.source_text(),
             h.reason_text()
@@ -170,7 +197,8 @@ pub fn status(a: StatusArgs) -> Result<()> {
     }
     println!(
         "counters: uptime {:.1} s, frames {}, bad frames {}, requests {} ({} ok, {} errors, {} abandoned, {} waiting), \
-         swaps {} ok / {} failed, dead nodes cleaned {} ({} unremovable), ipc errors {}, budget waits {}, heap {:.1} MiB",
+         deadlines {} ({} missed), swaps {} ok / {} failed, dead nodes cleaned {} ({} unremovable), ipc errors {}, \
+         budget waits {}, heap {:.1} MiB",
         c.uptime_ns as f64 / 1e9,
         c.frames_received,
         c.bad_frames,
@@ -179,6 +207,8 @@ pub fn status(a: StatusArgs) -> Result<()> {
         c.responses_error,
         c.requests_abandoned,
         c.requests_waiting,
+        c.deadline_requests,
+        c.deadline_misses,
         c.swaps_ok,
         c.swaps_failed,
         c.dead_nodes_cleaned,

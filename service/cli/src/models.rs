@@ -76,6 +76,55 @@ impl std::fmt::Display for CheckpointArg {
     }
 }
 
+/// `--checkpoint [NAME=]CHECKPOINT`: a head set's name and its checkpoint. Without a name
+/// (or when the text before `=` is not a head-set name, as in a path holding `=`) the name is
+/// [`DEFAULT_HEADS`].
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct NamedCheckpoint {
+    pub name: String,
+    pub checkpoint: CheckpointArg,
+}
+
+/// The name of a head set given without one.
+pub const DEFAULT_HEADS: &str = "default";
+
+impl std::str::FromStr for NamedCheckpoint {
+    type Err = std::convert::Infallible;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Ok(match s.split_once('=') {
+            Some((name, file)) if lmoe_schema::validate_heads(name).is_ok() && !file.is_empty() => {
+                Self { name: name.to_string(), checkpoint: CheckpointArg::from(file) }
+            }
+            _ => Self { name: DEFAULT_HEADS.to_string(), checkpoint: CheckpointArg::from(s) },
+        })
+    }
+}
+
+impl std::fmt::Display for NamedCheckpoint {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self.name == DEFAULT_HEADS {
+            true => write!(f, "{}", self.checkpoint),
+            false => write!(f, "{}={}", self.name, self.checkpoint),
+        }
+    }
+}
+
+/// Check a server's head sets: 1 to [`MAX_HEAD_SETS`](lmoe_schema::MAX_HEAD_SETS), each name
+/// once.
+pub fn check_head_sets(sets: &[NamedCheckpoint]) -> Result<()> {
+    let max = lmoe_schema::MAX_HEAD_SETS;
+    if sets.is_empty() || sets.len() > max {
+        bail!("--checkpoint: {} head sets; a server serves 1 to {max}", sets.len());
+    }
+    for (i, s) in sets.iter().enumerate() {
+        if sets[..i].iter().any(|o| o.name == s.name) {
+            bail!("--checkpoint: the head set '{}' is named twice (name each one: --checkpoint NAME=FILE)", s.name);
+        }
+    }
+    Ok(())
+}
+
 /// Seed of the embedded synthetic backbone.
 pub const DEFAULT_BACKBONE_SEED: u64 = 0;
 /// Seed of the embedded synthetic policy heads.

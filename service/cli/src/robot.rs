@@ -81,6 +81,10 @@ pub struct Robot {
     /// follows); default: the default stream.
     #[arg(long, value_name = "NAME", default_value = "")]
     pub camera: String,
+    /// The head set to ask (`lmoe serve --checkpoint NAME=FILE`); default: the server's
+    /// default one.
+    #[arg(long, value_name = "NAME", default_value = "")]
+    pub heads: String,
     #[command(flatten)]
     pub exec: crate::args::ExecArgs,
     /// Ask for the next chunk when the queued actions are at most this fraction of a chunk's
@@ -319,7 +323,11 @@ pub fn run(a: Robot, stop: Arc<AtomicBool>) -> Result<()> {
             q.noise_seed = a.noise_seed.map(|s| s.wrapping_add(sent));
             q.max_frame_age = a.max_frame_age;
             q.camera = &a.camera;
+            q.heads = &a.heads;
             q.action_period = Some(period);
+            // The tick at which the queued rows run out: the chunk is needed by then.
+            let dry = next + book.exec.leftover(next).len() as u64;
+            q.deadline_ns = Some(start_ns + (period.as_nanos() as u64) * dry);
             let prefix: Vec<f32>;
             if a.rtc {
                 let leftover = book.exec.leftover(next);

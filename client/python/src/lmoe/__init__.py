@@ -21,6 +21,7 @@ from .client import (
     CameraPublisher,
     Chunk,
     ControlClient,
+    HeadSet,
     LmoeError,
     LoadRecord,
     NoServer,
@@ -37,7 +38,7 @@ from .client import (
 )
 
 __all__ = [
-    "AdapterStats", "BadInput", "CameraPublisher", "Chunk", "ControlClient", "LmoeError",
+    "AdapterStats", "BadInput", "CameraPublisher", "Chunk", "ControlClient", "HeadSet", "LmoeError",
     "LmoePolicy", "LoadRecord", "NoServer", "Peer", "PolicyClient", "Published", "Rejected",
     "Rtc", "RtcResult", "ServerGone", "ServerStatus", "SwapResult", "Timeout", "wire",
 ]

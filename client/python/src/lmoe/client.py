@@ -88,6 +88,10 @@ class Chunk:
     #: The request's action period, echoed (ns per row; row i is meant for the i-th tick
     #: after the frame's capture); 0: not said.
     action_period_ns: int = 0
+    #: The head set that computed the chunk (the request's, or the server's default).
+    heads: str = ""
+    #: Whether the server sent the chunk after the request's `deadline_ns`.
+    deadline_missed: bool = False
 
     @property
     def ok(self) -> bool:
@@ -138,6 +142,24 @@ class LoadRecord:
     status: str
     source: str
     reason: str
+    #: The head set the load was for.
+    heads: str = ""
+
+
+@dataclass(frozen=True)
+class HeadSet:
+    """One head set the server serves (`lmoe serve --checkpoint NAME=FILE`)."""
+
+    name: str
+    version: int
+    hash: int
+    source: str
+    proprio_dim: int
+    action_dim: int
+    horizon: int
+    action_steps: int
+    requests: int
+    deadline_misses: int
 
 
 @dataclass(frozen=True)
@@ -154,6 +176,8 @@ class ServerStatus:
     action_steps: int
     counters: Dict[str, int]
     history: List[LoadRecord] = field(default_factory=list)
+    #: Every head set served, the default first.
+    head_sets: List[HeadSet] = field(default_factory=list)
 
 
 @dataclass(frozen=True)
@@ -305,7 +329,8 @@ class PolicyClient:
 
     def send(self, proprio: Sequence[float], instruction: str, *, noise_seed: Optional[int] = None,
              min_frame_sequence: Optional[int] = None, max_frame_age: Optional[float] = None,
-             rtc: Optional[Rtc] = None, camera: str = "", action_period: Optional[float] = None) -> int:
+             rtc: Optional[Rtc] = None, camera: str = "", action_period: Optional[float] = None,
+             heads: str = "", deadline_ns: Optional[int] = None) -> int:
         """Send a request without waiting; returns its id.
 
         `min_frame_sequence`: use a frame at least this new (waiting for it); default: the
@@ -315,6 +340,10 @@ class PolicyClient:
         control period, echoed in the chunk's `action_period_ns` (an `rtc`'s own
         `action_period`, when given, is the one sent).
         `rtc`: real-time chunking's prefix (see `Rtc`); the chunk's `rtc` says what was held.
+        `heads`: the head set to compute with (`lmoe serve --checkpoint NAME=FILE`); default:
+        the server's default one. `deadline_ns`: CLOCK_MONOTONIC ns by which you need the chunk
+        (when your queued actions run out); the server orders each round of requests by it
+        and the chunk's `deadline_missed` says whether it came late.
         """
         req = w.ActRequest()
         req.protocol = w.PROTOCOL_VERSION
@@ -336,6 +365,18 @@ class PolicyClient:
             name = camera.encode("ascii")
             req.camera_len = len(name)
             ctypes.memmove(req.camera, name, len(name))
+        if heads:
+            try:
+                w.check_heads(heads)
+            except ValueError as e:
+                raise BadInput(str(e)) from None
+            name = heads.encode("ascii")
+            req.heads_len = len(name)
+            ctypes.memmove(req.heads, name, len(name))
+        if deadline_ns is not None:
+            if not 0 < int(deadline_ns) < 2 ** 64:
+                raise BadInput(f"deadline_ns: {deadline_ns}, want a CLOCK_MONOTONIC time in ns")
+            req.deadline_ns = int(deadline_ns)
         if action_period is not None:
             if not action_period > 0:
                 raise BadInput(f"action_period: {action_period} s, want a positive period")
@@ -499,7 +540,8 @@ def _chunk(c: w.ActionChunk) -> Chunk:
         experts=np.array(c.experts[: c.n_steps], dtype=np.uint32),
         timesteps=np.array(c.timesteps[: c.n_steps], dtype=np.uint32), gate=gate,
         stamps={s: getattr(c.stamps, s) for s in STAGES}, received_ns=received,
-        cameras=tuple(c.cameras()), action_period_ns=c.action_period_ns)
+        cameras=tuple(c.cameras()), action_period_ns=c.action_period_ns,
+        heads=_text(c.heads, c.heads_len, w.MAX_HEADS_NAME), deadline_missed=c.deadline_missed == 1)
 
 
 class CameraPublisher:
@@ -577,7 +619,7 @@ class ControlClient:
             self._conn = (service, service.client_builder().create(), _Wakeups(p, "control"))
         return self._conn
 
-    def _call(self, op: int, path: str, want: int, timeout: float) -> List[w.ControlResponse]:
+    def _call(self, op: int, path: str, want: int, timeout: float, heads: str = "") -> List[w.ControlResponse]:
         _, client, wakeups = self._connect()
         req = w.ControlRequest()
         req.protocol = w.PROTOCOL_VERSION
@@ -588,6 +630,13 @@ class ControlClient:
             raise BadInput(f"path: {len(raw)} bytes, at most {w.MAX_PATH}")
         req.path_len = len(raw)
         ctypes.memmove(req.path, raw, len(raw))
+        if heads:
+            try:
+                w.check_heads(heads)
+            except ValueError as e:
+                raise BadInput(str(e)) from None
+            req.heads_len = len(heads)
+            ctypes.memmove(req.heads, heads.encode("ascii"), len(heads))
         pending = client.send_copy(req)
         if pending.number_of_server_connections == 0:
             self.peer.cleanup_dead_nodes(force=True)
@@ -612,20 +661,26 @@ class ControlClient:
         r = self._call(w.OP_STATUS, "", 1, timeout)[0]
         hist = [LoadRecord(h.ticket, h.version, h.hash, h.requested_ns, h.finished_ns,
                            _status_name(h.status), _text(h.source, h.source_len, w.MAX_RECORD_TEXT),
-                           _text(h.reason, h.reason_len, w.MAX_RECORD_TEXT))
+                           _text(h.reason, h.reason_len, w.MAX_RECORD_TEXT),
+                           _text(h.heads, h.heads_len, w.MAX_HEADS_NAME))
                 for h in r.history[: min(r.n_history, w.MAX_HISTORY)]]
+        sets = [HeadSet(_text(h.name, h.name_len, w.MAX_HEADS_NAME), h.version, h.hash,
+                        _text(h.source, h.source_len, w.MAX_RECORD_TEXT), h.proprio_dim, h.action_dim,
+                        h.horizon, h.action_steps, h.requests, h.deadline_misses)
+                for h in r.head_sets[: min(r.n_head_sets, w.MAX_HEAD_SETS)]]
         return ServerStatus(
             status=_status_name(r.status), live_version=r.live_version, live_hash=r.live_hash,
             live_source=_text(r.live_source, r.live_source_len, w.MAX_RECORD_TEXT),
             proprio_dim=r.live_proprio_dim, action_dim=r.live_action_dim, horizon=r.live_horizon,
             action_steps=r.live_action_steps,
-            counters={c: getattr(r.counters, c) for c in COUNTERS}, history=hist)
+            counters={c: getattr(r.counters, c) for c in COUNTERS}, history=hist, head_sets=sets)
 
     def swap(self, path: Union[str, "os.PathLike[str]"], *, wait: bool = True,
-             timeout: float = 60.0) -> SwapResult:
-        """Ask the server to load `path` and switch to it. With `wait`, return the load's
-        final answer; a refusal or a failed load raises Rejected."""
-        rs = self._call(w.OP_SWAP, str(path), 2 if wait else 1, timeout)
+             timeout: float = 60.0, heads: str = "") -> SwapResult:
+        """Ask the server to load `path` and switch the head set `heads` (default: the
+        server's default one) to it; the other head sets keep serving. With `wait`, return
+        the load's final answer; a refusal or a failed load raises Rejected."""
+        rs = self._call(w.OP_SWAP, str(path), 2 if wait else 1, timeout, heads)
         first, last = rs[0], rs[-1]
         if _status_name(first.status) != "accepted":
             raise Rejected(_status_name(first.status), _text(first.message, first.message_len, w.MAX_ERROR))

@@ -10,7 +10,7 @@ constants are checked against them by tests/tests/wire_mirrors.rs. Run this modu
 import ctypes
 import time
 
-PROTOCOL_VERSION = 3
+PROTOCOL_VERSION = 4
 MAX_PROPRIO = 32
 # The largest |value| of proprio the server accepts (robot units); beyond it: bad_proprio.
 PROPRIO_ABS_MAX = 1e6
@@ -26,6 +26,8 @@ MAX_RECORD_TEXT = 192
 MAX_HISTORY = 16
 MAX_CAMERAS = 4
 MAX_CAMERA_NAME = 32
+MAX_HEADS_NAME = 32
+MAX_HEAD_SETS = 8
 # Largest frame side the server accepts.
 MAX_FRAME_SIDE = 16384
 
@@ -91,6 +93,13 @@ def check_camera(camera):
     ok = 0 < len(camera) <= MAX_CAMERA_NAME and all(c.isascii() and (c.isalnum() or c in "_-") for c in camera)
     if not ok:
         raise ValueError(f"camera '{camera}': 1 to {MAX_CAMERA_NAME} characters of letters, digits, '_' and '-'")
+
+
+def check_heads(heads):
+    """Raise ValueError unless `heads` is 1 to MAX_HEADS_NAME characters of [A-Za-z0-9_-]."""
+    ok = 0 < len(heads) <= MAX_HEADS_NAME and all(c.isascii() and (c.isalnum() or c in "_-") for c in heads)
+    if not ok:
+        raise ValueError(f"heads '{heads}': 1 to {MAX_HEADS_NAME} characters of letters, digits, '_' and '-'")
 
 
 def monotonic_ns():
@@ -159,6 +168,10 @@ class ActRequest(ctypes.Structure, *_METHODS.get("ActRequest", ())):
         ("instruction", ctypes.c_uint8 * 512),
         ("camera", ctypes.c_uint8 * 32),
         ("action_period_ns", ctypes.c_uint64),
+        ("heads_len", ctypes.c_uint32),
+        ("_reserved", ctypes.c_uint32),
+        ("heads", ctypes.c_uint8 * 32),
+        ("deadline_ns", ctypes.c_uint64),
     ]
 
     @staticmethod
@@ -210,6 +223,9 @@ class ActionChunk(ctypes.Structure, *_METHODS.get("ActionChunk", ())):
         ("camera_name_lens", ctypes.c_uint32 * 4),
         ("camera_names", (ctypes.c_uint8 * 32) * 4),
         ("action_period_ns", ctypes.c_uint64),
+        ("heads_len", ctypes.c_uint32),
+        ("deadline_missed", ctypes.c_uint32),
+        ("heads", ctypes.c_uint8 * 32),
     ]
 
     @staticmethod
@@ -263,8 +279,9 @@ class ControlRequest(ctypes.Structure, *_METHODS.get("ControlRequest", ())):
         ("op", ctypes.c_uint32),
         ("request_id", ctypes.c_uint64),
         ("path_len", ctypes.c_uint32),
-        ("_reserved", ctypes.c_uint32),
+        ("heads_len", ctypes.c_uint32),
         ("path", ctypes.c_uint8 * 1024),
+        ("heads", ctypes.c_uint8 * 32),
     ]
 
     @staticmethod
@@ -282,9 +299,10 @@ class LoadRecord(ctypes.Structure, *_METHODS.get("LoadRecord", ())):
         ("status", ctypes.c_uint32),
         ("source_len", ctypes.c_uint32),
         ("reason_len", ctypes.c_uint32),
-        ("_reserved", ctypes.c_uint32),
+        ("heads_len", ctypes.c_uint32),
         ("source", ctypes.c_uint8 * 192),
         ("reason", ctypes.c_uint8 * 192),
+        ("heads", ctypes.c_uint8 * 32),
     ]
 
     @staticmethod
@@ -311,11 +329,34 @@ class Counters(ctypes.Structure, *_METHODS.get("Counters", ())):
         ("budget_waits", ctypes.c_uint64),
         ("dead_nodes_unremovable", ctypes.c_uint64),
         ("dead_node_scan_running_ms", ctypes.c_uint64),
+        ("deadline_requests", ctypes.c_uint64),
+        ("deadline_misses", ctypes.c_uint64),
     ]
 
     @staticmethod
     def type_name() -> str:
         return "lmoe::Counters"
+
+
+class HeadSetInfo(ctypes.Structure, *_METHODS.get("HeadSetInfo", ())):
+    _fields_ = [
+        ("version", ctypes.c_uint64),
+        ("hash", ctypes.c_uint64),
+        ("requests", ctypes.c_uint64),
+        ("deadline_misses", ctypes.c_uint64),
+        ("proprio_dim", ctypes.c_uint32),
+        ("action_dim", ctypes.c_uint32),
+        ("horizon", ctypes.c_uint32),
+        ("action_steps", ctypes.c_uint32),
+        ("name_len", ctypes.c_uint32),
+        ("source_len", ctypes.c_uint32),
+        ("name", ctypes.c_uint8 * 32),
+        ("source", ctypes.c_uint8 * 192),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        return "lmoe::HeadSetInfo"
 
 
 class ControlResponse(ctypes.Structure, *_METHODS.get("ControlResponse", ())):
@@ -338,6 +379,9 @@ class ControlResponse(ctypes.Structure, *_METHODS.get("ControlResponse", ())):
         ("message", ctypes.c_uint8 * 256),
         ("live_source", ctypes.c_uint8 * 192),
         ("history", LoadRecord * 16),
+        ("n_head_sets", ctypes.c_uint32),
+        ("_reserved", ctypes.c_uint32),
+        ("head_sets", HeadSetInfo * 8),
     ]
 
     @staticmethod
@@ -345,7 +389,7 @@ class ControlResponse(ctypes.Structure, *_METHODS.get("ControlResponse", ())):
         return "lmoe::ControlResponse"
 
 
-ALL = [FrameHeader, ActRequest, StageStamps, ActionChunk, ActRequestRtc, RtcInfo, ActionChunkRtc, ControlRequest, LoadRecord, Counters, ControlResponse]
+ALL = [FrameHeader, ActRequest, StageStamps, ActionChunk, ActRequestRtc, RtcInfo, ActionChunkRtc, ControlRequest, LoadRecord, Counters, HeadSetInfo, ControlResponse]
 
 # --- end of the generated layouts ---
 

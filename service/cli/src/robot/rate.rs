@@ -37,6 +37,7 @@ pub(super) fn auto_rate(
         }
         let mut q = ActQuery::new(&a.instruction, &proprio);
         q.camera = &a.camera;
+        q.heads = &a.heads;
         q.max_frame_age = a.max_frame_age;
         q.noise_seed = a.noise_seed;
         let id = match client.send(&q) {

@@ -2,7 +2,7 @@
 
 use lmoe_client::monotonic_ns;
 use lmoe_client::server::ActiveControl;
-use lmoe_schema::{CheckedControl, ControlResponse, Counters, Status, MAX_HISTORY};
+use lmoe_schema::{CheckedControl, ControlResponse, Counters, HeadSetInfo, Pod, Status, MAX_HEAD_SETS, MAX_HISTORY};
 
 use super::live::LoadDone;
 use super::Server;
@@ -24,6 +24,19 @@ impl Server {
             r.history[i] = *rec;
         }
         r.n_history = (h.len() - skip) as u32;
+        let sets = self.models.all_live();
+        for (i, l) in sets.iter().take(MAX_HEAD_SETS).enumerate() {
+            let mut info = HeadSetInfo::zeroed();
+            (info.version, info.hash) = (l.version, l.hash);
+            (info.requests, info.deadline_misses) = self.head_stats.get(&l.heads).copied().unwrap_or_default();
+            let c = &l.policy.config;
+            (info.proprio_dim, info.action_dim, info.horizon, info.action_steps) =
+                (c.proprio_dim as u32, c.action_dim as u32, c.horizon as u32, c.n_action_steps as u32);
+            info.set_name(&l.heads);
+            info.set_source(&l.source);
+            r.head_sets[i] = info;
+        }
+        r.n_head_sets = sets.len().min(MAX_HEAD_SETS) as u32;
         r
     }
 
@@ -50,13 +63,17 @@ impl Server {
                 // What each thread got (policy, nice, CPUs), for `lmoe status`.
                 r.set_message(Status::Ok, &format!("threads: {}", crate::placement::summary(std::process::id())));
             }
-            Ok(CheckedControl::Swap { path }) => {
-                let path = path.to_string();
-                match self.models.start_swap(&path) {
+            Ok(CheckedControl::Swap { path, heads }) => {
+                let (path, heads) = (path.to_string(), heads.to_string());
+                match self.models.start_swap(&heads, &path) {
                     Ok(ticket) => {
-                        tracing::info!(ticket, path = %path, "swap: loading");
+                        let name = if heads.is_empty() { self.models.live().heads.clone() } else { heads };
+                        tracing::info!(ticket, path = %path, heads = %name, "swap: loading");
                         r.ticket = ticket;
-                        r.set_message(Status::Accepted, &format!("loading {path} as ticket {ticket}"));
+                        r.set_message(
+                            Status::Accepted,
+                            &format!("loading {path} as ticket {ticket} for head set '{name}'"),
+                        );
                         if let Err(e) = self.ports.respond_control(&req, r) {
                             tracing::warn!(error = %e, "could not answer a swap request");
                         }
@@ -82,9 +99,8 @@ impl Server {
         match &d.outcome {
             Ok(v) => {
                 self.counters.swaps_ok += 1;
-                tracing::info!(ticket = d.ticket, version = v, "swap: live");
-                if let Some(r) = &self.recorder {
-                    let live = self.models.live();
+                tracing::info!(ticket = d.ticket, version = v, heads = %d.heads, "swap: live");
+                if let (Some(r), Ok(live)) = (&self.recorder, self.models.live_named(&d.heads)) {
                     let arg = crate::models::checkpoint_arg(&live.policy, &live.source);
                     r.checkpoint(live.version, live.hash, arg);
                 }
@@ -101,7 +117,10 @@ impl Server {
         r.ticket = d.ticket;
         r.final_response = 1;
         match d.outcome {
-            Ok(v) => r.set_message(Status::Ok, &format!("ticket {} is live as version {v}", d.ticket)),
+            Ok(v) => r.set_message(
+                Status::Ok,
+                &format!("ticket {} is live as version {v} of head set '{}'", d.ticket, d.heads),
+            ),
             Err(refused) => r.set_message(refused.status, &refused.message),
         }
         if let Err(e) = self.ports.respond_control(&req, r) {

@@ -1,6 +1,7 @@
-//! The live checkpoint and how it is replaced: loads run on a background thread, are
-//! validated (every docs/model.md check plus a warm-up step), and switch in atomically between
-//! two requests. The frozen backbone is shared by every checkpoint; only heads load.
+//! The live head sets and how each is replaced: a server serves one or more named head sets
+//! (a policy's heads each) on its one frozen backbone; loads run on a background thread, are
+//! validated (every docs/model.md check plus a warm-up step), and switch one head set in
+//! atomically between two requests while the others keep serving. Only heads load.
 
 use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
@@ -15,8 +16,10 @@ use lmoe_schema::{LoadRecord, Pod, Status, MAX_HISTORY};
 
 use super::Refusal;
 
-/// A checkpoint that serves: its heads, version and where it came from.
+/// A checkpoint that serves: its head set's name, its heads, version and where it came from.
 pub struct Live {
+    /// The head set it serves as (`lmoe serve --checkpoint NAME=FILE`).
+    pub heads: String,
     pub policy: Policy,
     /// The same heads in differentiable mode, for RTC's guidance form (`--rtc-guidance`).
     pub guide: Option<Policy>,
@@ -45,14 +48,30 @@ impl Live {
 #[derive(Debug)]
 pub struct LoadDone {
     pub ticket: u64,
+    /// The head set it was for.
+    pub heads: String,
     /// The version it went live as, or why it did not.
     pub outcome: Result<u64, Refusal>,
 }
 
-/// The live checkpoint, the load history and the loader.
+/// A head set to serve from the start: its name, heads, and (with `--rtc-guidance`) the
+/// same heads in differentiable mode.
+pub struct HeadSet {
+    pub name: String,
+    pub policy: Policy,
+    pub guide: Option<Policy>,
+}
+
+/// One served head set: its name and its live checkpoint, swapped on its own.
+struct Slot {
+    name: String,
+    live: Arc<ArcSwap<Live>>,
+}
+
+/// The live head sets (the default first), the load history and the loader.
 pub struct Models {
     pub engine: Arc<Engine>,
-    live: Arc<ArcSwap<Live>>,
+    slots: Vec<Slot>,
     history: Arc<Mutex<VecDeque<LoadRecord>>>,
     next_version: Arc<AtomicU64>,
     next_ticket: u64,
@@ -71,12 +90,13 @@ pub struct Models {
     guidance: Option<f32>,
 }
 
-fn record(ticket: u64, source: &str) -> LoadRecord {
+fn record(ticket: u64, source: &str, heads: &str) -> LoadRecord {
     let mut r = LoadRecord::zeroed();
     r.ticket = ticket;
     r.requested_ns = monotonic_ns();
     r.status = Status::Accepted.code();
     r.set_source(source);
+    r.set_heads(heads);
     r
 }
 
@@ -88,31 +108,46 @@ fn update(history: &Mutex<VecDeque<LoadRecord>>, ticket: u64, f: impl FnOnce(&mu
 }
 
 impl Models {
-    /// Start serving `policy` as version 1.
-    /// `guide`: the same checkpoint in differentiable mode, to answer RTC requests with the
-    /// guidance form; every later swap then loads one too.
+    /// Start serving `sets` (the first is the default), versions 1, 2, ... in their order.
+    /// `guidance`: RTC's guidance clip, when every set comes with its differentiable heads
+    /// (every later swap then loads them too).
     pub fn new(
         engine: Arc<Engine>,
-        policy: Policy,
-        guide: Option<(Policy, f32)>,
+        sets: Vec<HeadSet>,
+        guidance: Option<f32>,
         allow_dir: Option<PathBuf>,
         on_done: Arc<dyn Fn() + Send + Sync>,
     ) -> anyhow::Result<Self> {
-        fits_wire(&policy.config).map_err(|e| anyhow::anyhow!("{}: {e}", policy.source))?;
         let warmup = Arc::new(engine.warmup_features()?);
-        engine.warm_up(&policy, &warmup)?;
-        let source = policy.source.to_string();
-        let mut rec = record(1, &source);
-        rec.version = 1;
-        rec.hash = policy.content_hash;
-        rec.status = Status::Ok.code();
-        rec.finished_ns = monotonic_ns();
-        rec.set_reason("start-up checkpoint");
-        if let Some((g, _)) = &guide {
-            check_guide(&policy, g).map_err(|r| anyhow::anyhow!(r.message))?;
+        let (mut slots, mut history) = (Vec::new(), VecDeque::new());
+        for (i, set) in sets.into_iter().enumerate() {
+            let HeadSet { name, policy, guide } = set;
+            fits_wire(&policy.config).map_err(|e| anyhow::anyhow!("{}: {e}", policy.source))?;
+            engine.warm_up(&policy, &warmup)?;
+            if guidance.is_some() != guide.is_some() {
+                anyhow::bail!("head set '{name}': the differentiable heads go with --rtc-guidance");
+            }
+            if let Some(g) = &guide {
+                check_guide(&policy, g).map_err(|r| anyhow::anyhow!(r.message))?;
+            }
+            let (version, source) = (i as u64 + 1, policy.source.to_string());
+            let mut rec = record(version, &source, &name);
+            rec.version = version;
+            rec.hash = policy.content_hash;
+            rec.status = Status::Ok.code();
+            rec.finished_ns = monotonic_ns();
+            rec.set_reason("start-up checkpoint");
+            history.push_back(rec);
+            let live = Live { heads: name.clone(), hash: policy.content_hash, policy, guide, version, source };
+            slots.push(Slot { name, live: Arc::new(ArcSwap::from_pointee(live)) });
         }
-        let guidance = guide.as_ref().map(|(_, b)| *b);
-        let live = Live { hash: policy.content_hash, policy, guide: guide.map(|(g, _)| g), version: 1, source };
+        if slots.is_empty() || slots.len() > lmoe_schema::MAX_HEAD_SETS {
+            anyhow::bail!("{} head sets; a server serves 1 to {}", slots.len(), lmoe_schema::MAX_HEAD_SETS);
+        }
+        while history.len() > MAX_HISTORY {
+            history.pop_front();
+        }
+        let next = slots.len() as u64 + 1;
         let (done_tx, done_rx) = mpsc::channel();
         let allow_dir = match allow_dir {
             Some(d) => Some(d.canonicalize().map_err(|e| anyhow::anyhow!("--checkpoint-dir {}: {e}", d.display()))?),
@@ -120,10 +155,10 @@ impl Models {
         };
         Ok(Self {
             engine,
-            live: Arc::new(ArcSwap::from_pointee(live)),
-            history: Arc::new(Mutex::new(VecDeque::from([rec]))),
-            next_version: Arc::new(AtomicU64::new(2)),
-            next_ticket: 2,
+            slots,
+            history: Arc::new(Mutex::new(history)),
+            next_version: Arc::new(AtomicU64::new(next)),
+            next_ticket: next,
             loading: None,
             warmup,
             allow_dir,
@@ -141,9 +176,34 @@ impl Models {
         self.guidance.map_or(lmoe_model::RtcForm::Inpaint, |beta| lmoe_model::RtcForm::Guidance { beta })
     }
 
-    /// The checkpoint to use for the next request (an in-flight request keeps its own).
+    /// The default head set's checkpoint for the next request (an in-flight request keeps
+    /// its own).
     pub fn live(&self) -> Arc<Live> {
-        self.live.load_full()
+        self.slots[0].live.load_full()
+    }
+
+    /// Every head set's live checkpoint, the default first.
+    pub fn all_live(&self) -> Vec<Arc<Live>> {
+        self.slots.iter().map(|s| s.live.load_full()).collect()
+    }
+
+    fn slot(&self, heads: &str) -> Result<&Slot, Refusal> {
+        if heads.is_empty() {
+            return Ok(&self.slots[0]);
+        }
+        self.slots.iter().find(|s| s.name == heads).ok_or_else(|| {
+            let served: Vec<&str> = self.slots.iter().map(|s| s.name.as_str()).collect();
+            Refusal::new(
+                Status::BadRequest,
+                format!("no head set is called '{heads}' (this server serves {})", served.join(", ")),
+            )
+        })
+    }
+
+    /// The checkpoint of the head set `heads` names (`""`: the default one), or a
+    /// `bad_request` naming the head sets served.
+    pub fn live_named(&self, heads: &str) -> Result<Arc<Live>, Refusal> {
+        Ok(self.slot(heads)?.live.load_full())
     }
 
     /// Load records, oldest first.
@@ -189,17 +249,22 @@ impl Models {
         }
     }
 
-    /// Start loading `path` on a background thread. Returns the ticket, or why not.
-    pub fn start_swap(&mut self, path: &str) -> Result<u64, Refusal> {
+    /// Start loading `path` for the head set `heads` (`""`: the default one) on a background
+    /// thread. Returns the ticket, or why not.
+    pub fn start_swap(&mut self, heads: &str, path: &str) -> Result<u64, Refusal> {
         if let Some(t) = self.loading {
             return Err(Refusal::new(Status::SwapBusy, format!("load {t} is still running")));
         }
+        let (name, live) = {
+            let slot = self.slot(heads)?;
+            (slot.name.clone(), slot.live.clone())
+        };
         let ticket = self.next_ticket;
         self.next_ticket += 1;
         let resolved = self.resolve(path);
         {
             let mut h = self.history.lock().unwrap_or_else(|p| p.into_inner());
-            h.push_back(record(ticket, path));
+            h.push_back(record(ticket, path, &name));
             while h.len() > MAX_HISTORY {
                 h.pop_front();
             }
@@ -216,14 +281,13 @@ impl Models {
             }
         };
         self.loading = Some(ticket);
-        let (engine, warmup, live, history) =
-            (self.engine.clone(), self.warmup.clone(), self.live.clone(), self.history.clone());
+        let (engine, warmup, history) = (self.engine.clone(), self.warmup.clone(), self.history.clone());
         let (next_version, tx, on_done) = (self.next_version.clone(), self.done_tx.clone(), self.on_done.clone());
         let (pause, guided) = (self.load_pause, self.guidance.is_some());
         let loader_cpus = self.loader_cpus.clone();
         let spawned = std::thread::Builder::new().name(format!("load-{ticket}")).spawn(move || {
             lower_this_threads_priority(loader_cpus.as_ref());
-            let outcome = load_and_switch(&engine, &warmup, &live, &next_version, &resolved, pause, guided);
+            let outcome = load_and_switch(&engine, &warmup, (&live, &name), &next_version, &resolved, pause, guided);
             update(&history, ticket, |r| {
                 r.finished_ns = monotonic_ns();
                 match &outcome {
@@ -239,7 +303,7 @@ impl Models {
                     }
                 }
             });
-            let _ = tx.send(LoadDone { ticket, outcome: outcome.map(|(v, _)| v) });
+            let _ = tx.send(LoadDone { ticket, heads: name, outcome: outcome.map(|(v, _)| v) });
             on_done();
         });
         if let Err(e) = spawned {
@@ -283,7 +347,7 @@ pub fn fits_wire(c: &lmoe_model::PolicyConfig) -> Result<(), String> {
 fn load_and_switch(
     engine: &Engine,
     warmup: &WarmupFeatures,
-    live: &ArcSwap<Live>,
+    (live, heads): (&ArcSwap<Live>, &str),
     next_version: &AtomicU64,
     path: &Path,
     pause: std::time::Duration,
@@ -312,7 +376,7 @@ fn load_and_switch(
     let version = next_version.fetch_add(1, Ordering::SeqCst);
     let hash = policy.content_hash;
     let source = policy.source.to_string();
-    live.store(Arc::new(Live { policy, guide, version, hash, source }));
+    live.store(Arc::new(Live { heads: heads.to_string(), policy, guide, version, hash, source }));
     Ok((version, hash))
 }
 

@@ -87,6 +87,13 @@ impl Metrics {
         );
         metrics::describe_counter!("lmoe_responses_total", "Act responses sent, by status");
         metrics::describe_histogram!("lmoe_batch_size", "Act requests computed together in one batch (--max-batch)");
+        metrics::describe_counter!("lmoe_head_set_responses_total", "Act responses sent, by head set and outcome");
+        metrics::describe_counter!(
+            "lmoe_deadline_requests_total",
+            "OK chunks whose request said a deadline, by head set"
+        );
+        metrics::describe_counter!("lmoe_deadline_misses_total", "OK chunks sent after their deadline, by head set");
+        metrics::describe_gauge!("lmoe_head_set_version", "Each head set's live checkpoint version");
         Ok((Self::register(), bound))
     }
 
@@ -129,6 +136,27 @@ impl Metrics {
             for ((_, a, b), h) in STAGES.iter().zip(&self.stages) {
                 h.record(Duration::from_nanos(s[*b].saturating_sub(s[*a])).as_secs_f64());
             }
+        }
+    }
+
+    /// A response of head set `heads`: OK or not, whether it had a deadline, and whether an
+    /// OK chunk missed it.
+    pub fn head_set(&self, heads: &str, ok: bool, with_deadline: bool, missed: bool) {
+        let outcome = if ok { "ok" } else { "error" };
+        metrics::counter!("lmoe_head_set_responses_total", "heads" => heads.to_string(), "outcome" => outcome)
+            .increment(1);
+        if with_deadline {
+            metrics::counter!("lmoe_deadline_requests_total", "heads" => heads.to_string()).increment(1);
+        }
+        if missed {
+            metrics::counter!("lmoe_deadline_misses_total", "heads" => heads.to_string()).increment(1);
+        }
+    }
+
+    /// Each head set's live checkpoint version.
+    pub fn versions<'a>(&self, sets: impl IntoIterator<Item = (&'a str, u64)>) {
+        for (heads, version) in sets {
+            metrics::gauge!("lmoe_head_set_version", "heads" => heads.to_string()).set(version as f64);
         }
     }
 

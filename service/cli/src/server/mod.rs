@@ -68,6 +68,11 @@ struct Server {
     /// When each client was last given a step, for round robin.
     turns: HashMap<UniqueClientId, u64>,
     turn: u64,
+    /// The clients given a step in this round: a client waits for the others' turns before
+    /// its next step, whatever deadlines they say.
+    round: std::collections::HashSet<UniqueClientId>,
+    /// Per head set: answered requests and, of those with a deadline, the misses.
+    head_stats: HashMap<String, (u64, u64)>,
     /// `--metrics`: the Prometheus series this loop keeps up to date.
     metrics: Option<metrics::Metrics>,
     /// `--record`: the recording thread's handle.
@@ -114,16 +119,21 @@ fn start(a: &Serve) -> Result<(Server, lmoe_client::ports::IpcListener)> {
     if let Some(b) = a.rtc_guidance.filter(|b| !(b.is_finite() && *b >= 0.0)) {
         anyhow::bail!("--rtc-guidance {b}: a finite value >= 0");
     }
-    let (backbone, policy) = a.model.load()?;
-    let guide = match a.rtc_guidance {
-        Some(beta) => {
-            let mode = lmoe_model::Mode::Differentiable;
-            Some((crate::models::load_policy_in(&a.model.checkpoint, &backbone, mode)?, beta))
-        }
-        None => None,
-    };
+    crate::models::check_head_sets(&a.model.checkpoints)?;
+    let backbone = a.model.load_backbone()?;
     tracing::info!(backbone = %backbone.source, precision = %backbone.precision(), "backbone resident");
-    tracing::info!(checkpoint = %policy.source, hash = format!("{:016x}", policy.content_hash), "checkpoint v1");
+    let mut sets = Vec::new();
+    for (i, c) in a.model.checkpoints.iter().enumerate() {
+        let policy =
+            crate::models::load_policy(&c.checkpoint, &backbone).with_context(|| format!("head set '{}'", c.name))?;
+        let guide = match a.rtc_guidance {
+            Some(_) => Some(crate::models::load_policy_in(&c.checkpoint, &backbone, lmoe_model::Mode::Differentiable)?),
+            None => None,
+        };
+        let hash = format!("{:016x}", policy.content_hash);
+        tracing::info!(heads = %c.name, checkpoint = %policy.source, hash, version = i + 1, "head set");
+        sets.push(live::HeadSet { name: c.name.clone(), policy, guide });
+    }
     let engine = Arc::new(Engine::new(backbone, a.text_cache));
 
     let peer = Peer::new(&a.ns.namespace, "server")?;
@@ -149,8 +159,8 @@ fn start(a: &Serve) -> Result<(Server, lmoe_client::ports::IpcListener)> {
             }
         }
     });
-    let mut models = Models::new(engine, policy, guide, a.checkpoint_dir.clone(), on_done)
-        .context("warm-up of the start-up checkpoint")?;
+    let mut models = Models::new(engine, sets, a.rtc_guidance, a.checkpoint_dir.clone(), on_done)
+        .context("warm-up of the start-up checkpoints")?;
     models.load_pause = a.test_load_pause;
     models.loader_cpus = a.placement.compute_cpus.clone().map(|c| (c, allowed.clone()));
     // The warm-up has started the compute workers (the pools the matrix products run on):
@@ -194,17 +204,20 @@ fn start(a: &Serve) -> Result<(Server, lmoe_client::ports::IpcListener)> {
         oldest_waiting: None,
         turns: HashMap::new(),
         turn: 0,
+        round: Default::default(),
+        head_stats: HashMap::new(),
         metrics,
         recorder: None,
         due: due::Due::default(),
     };
     if let Some(r) = recorder {
-        let live = s.models.live();
-        r.checkpoint(
-            live.version,
-            live.hash,
-            crate::models::checkpoint_arg(&live.policy, &a.model.checkpoint.to_string()),
-        );
+        for (live, c) in s.models.all_live().iter().zip(&a.model.checkpoints) {
+            r.checkpoint(
+                live.version,
+                live.hash,
+                crate::models::checkpoint_arg(&live.policy, &c.checkpoint.to_string()),
+            );
+        }
         s.recorder = Some(r);
     }
     Ok((s, listener))
@@ -281,6 +294,7 @@ impl Server {
             // janitor state); responses and stages are recorded as they are sent.
             if let (true, Some(m)) = (ticked, &self.metrics) {
                 m.counters(&self.counters_now(), self.models.live().version);
+                m.versions(self.models.all_live().iter().map(|l| (l.heads.as_str(), l.version)));
             }
         }
         Ok(())
@@ -370,27 +384,50 @@ impl Server {
         Some(window.saturating_sub(since))
     }
 
+    /// The next request to compute: in rounds, each client with waiting requests is given one
+    /// step per round (its oldest request), so no client, however many requests it sends or
+    /// however early its deadlines, can delay another by more than one step of its own per
+    /// round; within a round the earliest deadline goes first (requests without one last),
+    /// then the client served least recently.
+    fn next_waiting(&mut self) -> Option<usize> {
+        let pick = |s: &Self| {
+            let mut seen = std::collections::HashSet::new();
+            (0..s.waiting.len())
+                .filter(|&i| seen.insert(s.waiting[i].origin()))
+                .filter(|&i| !s.round.contains(&s.waiting[i].origin()))
+                .min_by_key(|&i| {
+                    let r = &s.waiting[i];
+                    (deadline_of(r).unwrap_or(u64::MAX), s.turns.get(&r.origin()).copied().unwrap_or(0), i)
+                })
+        };
+        if let Some(i) = pick(self) {
+            return Some(i);
+        }
+        // Every waiting client has had its step in this round: the next round begins.
+        self.round.clear();
+        pick(self)
+    }
+
     /// While the inference thread is idle (and the batch is due), take up to `--max-batch`
-    /// waiting requests, each time that of the client served least recently (round robin, so
-    /// no client can starve another), admit them and hand them over as one batch; refused
-    /// requests are answered at once.
+    /// waiting requests in the order [`next_waiting`](Self::next_waiting) gives, admit them
+    /// and hand them over as one batch; refused requests are answered at once.
     fn dispatch(&mut self) {
         if self.batch_due(Instant::now()).is_none_or(|d| !d.is_zero()) {
             return;
         }
         let mut batch = Vec::new();
         while batch.len() < self.batching.0 {
-            let Some(i) = (0..self.waiting.len())
-                .min_by_key(|&i| (self.turns.get(&self.waiting[i].origin()).copied().unwrap_or(0), i))
-            else {
+            let Some(i) = self.next_waiting() else {
                 break;
             };
             let req = self.waiting.remove(i).expect("index in range");
             self.turn += 1;
             self.turns.insert(req.origin(), self.turn);
+            self.round.insert(req.origin());
             if self.turns.len() > 4 * lmoe_schema::services::ACT_MAX_CLIENTS {
                 let waiting: std::collections::HashSet<_> = self.waiting.iter().map(|r| r.origin()).collect();
                 self.turns.retain(|o, _| waiting.contains(o));
+                self.round.retain(|o| waiting.contains(o));
             }
             if !req.is_connected() {
                 self.counters.requests_abandoned += 1;
@@ -399,8 +436,16 @@ impl Server {
             // Frames that arrived since: admission looks at the newest.
             self.drain_frames();
             let received = monotonic_ns();
-            let live = self.models.live();
-            match self.prepare(&req, received, &live) {
+            // The head set the request names (a name that breaks the wire's rule is refused by
+            // `prepare`'s checks, computing nothing).
+            let p = req.payload();
+            let heads = lmoe_schema::read_text(&p.heads, p.heads_len, "heads").unwrap_or("");
+            let heads = if lmoe_schema::validate_heads(heads).is_ok() { heads } else { "" };
+            let (live, named) = match self.models.live_named(heads) {
+                Ok(l) => (l, Ok(())),
+                Err(e) => (self.models.live(), Err(e)),
+            };
+            match named.and_then(|()| self.prepare(&req, received, &live)) {
                 Ok(Prepared { job, header, observed, rtc, cameras }) => {
                     batch.push((job, InFlight { req, live, received, header, observed, rtc, cameras }));
                 }
@@ -506,7 +551,7 @@ impl Server {
         }
         self.watch_seen = Some((path.clone(), mtime));
         let p = path.to_string_lossy().to_string();
-        match self.models.start_swap(&p) {
+        match self.models.start_swap("", &p) {
             Ok(ticket) => tracing::info!(ticket, path = %p, "watch: loading"),
             Err(r) => tracing::warn!(path = %p, status = r.status.name(), reason = %r.message, "watch: not loaded"),
         }
@@ -527,4 +572,18 @@ impl Server {
             let _ = self.ports.respond_act(&req, rtc, |c| c.set_error(Status::ShuttingDown, "the server is stopping"));
         }
     }
+}
+
+/// When the robot needs the chunk (CLOCK_MONOTONIC ns): the request's deadline, or for a
+/// real-time chunking request that says none, when its queued rows run out (the prefix's
+/// first row's tick plus its rows at the robot's period).
+fn deadline_of(req: &lmoe_client::server::ActiveAct) -> Option<u64> {
+    let p = req.payload();
+    if p.deadline_ns != 0 {
+        return Some(p.deadline_ns);
+    }
+    let r = req.rtc()?;
+    let rows = u64::from(r.prefix_rows);
+    (r.prefix_start_ns != 0 && p.action_period_ns != 0 && rows > 0)
+        .then(|| r.prefix_start_ns.saturating_add(rows.saturating_mul(p.action_period_ns)))
 }

@@ -4,6 +4,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::Result;
+use lmoe_client::monotonic_ns;
 use lmoe_client::server::ActiveAct;
 use lmoe_model::engine::Noise;
 use lmoe_model::FrameRef;
@@ -16,7 +17,8 @@ use super::{live, record, Refusal, Server};
 
 impl Server {
     /// Answer a request with a computed chunk or a refusal, and count it; an OK chunk's
-    /// stamps as sent when it was delivered.
+    /// stamps as sent when it was delivered. An OK chunk sent after the request's deadline
+    /// says so (`deadline_missed`) and is counted as a miss, server-wide and for its head set.
     pub(super) fn respond(
         &mut self,
         req: &ActiveAct,
@@ -34,16 +36,23 @@ impl Server {
         // Whether anyone waits, read before sending: a client that takes the response at
         // once and lets go of the request has had it delivered.
         let connected = req.is_connected();
+        let deadline = super::deadline_of(req);
+        let mut missed = false;
         let sent = self.ports.respond_act(req, rtc, |c| {
             c.checkpoint_version = live.version;
             c.checkpoint_hash = live.hash;
+            c.set_heads(&live.heads);
             c.stamps.request_sent_ns = req.payload().sent_ns;
             c.stamps.server_received_ns = received;
             c.action_period_ns = req.payload().action_period_ns;
             // The server's own stream names: valid, and at most MAX_CAMERAS (checked at start).
             let _ = c.set_cameras(cameras.iter().map(|(n, s)| (n.as_str(), *s)));
             match outcome {
-                Ok(filled) => filled.write(c),
+                Ok(filled) => {
+                    filled.write(c);
+                    missed = deadline.is_some_and(|d| monotonic_ns() > d);
+                    c.deadline_missed = missed as u32;
+                }
                 Err(Refusal { status: s, message: msg }) => {
                     c.frame_sequence = cameras.first().map_or(0, |c| c.1);
                     c.set_error(s, &msg)
@@ -59,10 +68,19 @@ impl Server {
             }
             Ok(at) => {
                 stamps.response_sent_ns = at;
+                let ok = status == Status::Ok;
                 if let Some(m) = &self.metrics {
                     m.response(status, &stamps);
+                    m.head_set(&live.heads, ok, ok && deadline.is_some(), missed);
                 }
-                if status == Status::Ok {
+                if ok {
+                    let h = self.head_stats.entry(live.heads.clone()).or_default();
+                    h.0 += 1;
+                    if deadline.is_some() {
+                        self.counters.deadline_requests += 1;
+                        self.counters.deadline_misses += missed as u64;
+                        h.1 += missed as u64;
+                    }
                     self.counters.responses_ok += 1;
                     Some(stamps)
                 } else {

@@ -35,6 +35,8 @@ pub type Queue = Arc<Mutex<Receiver<Job>>>;
 pub struct LaneConfig {
     pub namespace: String,
     pub camera: String,
+    /// The head set every request asks (`""`: the server's default).
+    pub heads: String,
     pub max_frame_bytes: usize,
     pub timeout: Duration,
 }
@@ -142,6 +144,7 @@ fn compute(
     q.frame = FrameSelector::AtLeast(published.sequence);
     q.noise_seed = obs.noise_seed;
     q.camera = &cfg.camera;
+    q.heads = &cfg.heads;
     let reply = client.request(&q, cfg.timeout).map_err(|e| match e {
         ClientError::Wire { .. } | ClientError::Rejected { .. } => Failure::Refused(format!("lmoe gateway: {e}")),
         e => Failure::Transport(e),

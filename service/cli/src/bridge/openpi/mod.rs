@@ -39,6 +39,14 @@ use codec::{encode, map, Keys, Limits};
 use lanes::{Computed, Job, LaneConfig};
 
 /// The openpi side's own flags.
+/// `--heads`: empty, or a head-set name.
+fn heads_name(s: &str) -> Result<String, String> {
+    match s.is_empty() {
+        true => Ok(String::new()),
+        false => lmoe_schema::validate_heads(s).map(|()| s.to_string()).map_err(|e| e.to_string()),
+    }
+}
+
 #[derive(Args, Debug, Clone)]
 #[command(next_help_heading = "openpi side")]
 pub struct OpenpiArgs {
@@ -59,6 +67,10 @@ pub struct OpenpiArgs {
     /// The instruction of observations that carry none (as openpi's `default_prompt`).
     #[arg(long)]
     pub default_prompt: Option<String>,
+    /// The server's head set every observation asks (`lmoe serve --checkpoint NAME=FILE`);
+    /// default: the server's default one. Run one gateway per head set to serve several.
+    #[arg(long, value_name = "NAME", default_value = "", value_parser = heads_name)]
+    pub heads: String,
     /// TLS certificate chain (PEM) for `wss://`; with `--tls-key`.
     #[arg(long, value_name = "PEM", requires = "tls_key")]
     pub tls_cert: Option<PathBuf>,
@@ -90,6 +102,8 @@ pub struct OpenpiArgs {
 /// Everything a connection thread shares.
 struct Gateway {
     keys: Keys,
+    /// `--heads`: the head set every request asks (`""`: the server's default).
+    heads: String,
     default_prompt: Option<String>,
     limits: Limits,
     api_key: Option<String>,
@@ -178,6 +192,7 @@ pub fn run(a: &super::Bridge, stop: &Arc<AtomicBool>) -> Result<()> {
     let (jobs, queue) = mpsc::sync_channel::<Job>(o.max_connections.max(1));
     let queue = Arc::new(Mutex::new(queue));
     let gw = Arc::new(Gateway {
+        heads: o.heads.clone(),
         keys: Keys {
             image: o.image_key.clone(),
             state: o.state_key.clone(),
@@ -208,6 +223,7 @@ pub fn run(a: &super::Bridge, stop: &Arc<AtomicBool>) -> Result<()> {
         let cfg = LaneConfig {
             namespace: a.ns.namespace.clone(),
             camera: camera.clone(),
+            heads: a.openpi.heads.clone(),
             max_frame_bytes: a.max_frame_bytes,
             timeout: a.timeout,
         };
@@ -301,18 +317,32 @@ impl Gateway {
             ("namespace", Value::from(self.namespace.as_str())),
             ("keys", keys),
         ];
-        match self.live_status() {
-            Some(s) => m.extend([
+        let status = self.live_status();
+        // The head set this gateway asks: the named one, or the server's default (the first).
+        let set = status.as_ref().and_then(|s| {
+            s.head_sets()
+                .iter()
+                .find(|h| if self.heads.is_empty() { true } else { h.name_text() == self.heads })
+                .copied()
+        });
+        match (&status, set) {
+            (Some(_), Some(h)) => m.extend([
                 ("reachable", Value::Boolean(true)),
-                ("checkpoint", Value::from(s.live_source_text())),
-                ("checkpoint_version", Value::from(s.live_version)),
-                ("checkpoint_hash", Value::from(s.live_hash)),
-                ("action_dim", Value::from(s.live_action_dim)),
-                ("action_horizon", Value::from(s.live_horizon)),
-                ("n_action_steps", Value::from(s.live_action_steps)),
-                ("state_dim", Value::from(s.live_proprio_dim)),
+                ("heads", Value::from(h.name_text())),
+                ("checkpoint", Value::from(h.source_text())),
+                ("checkpoint_version", Value::from(h.version)),
+                ("checkpoint_hash", Value::from(h.hash)),
+                ("action_dim", Value::from(h.action_dim)),
+                ("action_horizon", Value::from(h.horizon)),
+                ("n_action_steps", Value::from(h.action_steps)),
+                ("state_dim", Value::from(h.proprio_dim)),
             ]),
-            None => m.push(("reachable", Value::Boolean(false))),
+            (Some(_), None) => m.extend([
+                ("reachable", Value::Boolean(true)),
+                ("heads", Value::from(self.heads.as_str())),
+                ("error", Value::from(format!("the server serves no head set '{}'", self.heads))),
+            ]),
+            (None, _) => m.push(("reachable", Value::Boolean(false))),
         }
         map(m)
     }
