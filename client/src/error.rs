@@ -23,6 +23,13 @@ pub enum ClientError {
     /// No server is connected to the service.
     #[error("{what}: no policy server is running in namespace '{namespace}'")]
     NoServer { what: &'static str, namespace: String },
+    /// The service exists with other message types: its server speaks another protocol
+    /// version (every version changes a type's size).
+    #[error(
+        "{what}: the server in namespace '{namespace}' speaks another protocol version than this client's {} ({detail})",
+        lmoe_schema::PROTOCOL_VERSION
+    )]
+    OtherProtocol { what: String, namespace: String, detail: String },
     /// The server went away (stopped, or killed and cleaned up) before answering.
     #[error("{what}: the policy server in namespace '{namespace}' went away before answering")]
     ServerGone { what: &'static str, namespace: String },

@@ -302,6 +302,8 @@ fn open_error(service: &str, namespace: &str, e: impl std::fmt::Debug) -> Client
     let detail = format!("{e:?}");
     if detail == "DoesNotExist" {
         ClientError::NoServer { what: "connecting", namespace: namespace.to_string() }
+    } else if detail.contains("Incompatible") {
+        ClientError::OtherProtocol { what: format!("opening {service}"), namespace: namespace.to_string(), detail }
     } else {
         ClientError::Ipc { op: format!("opening {service}"), detail }
     }

@@ -422,3 +422,29 @@ fn random_peer_actions_never_end_the_server() {
     assert_accounted(&s);
     assert!(s.counters.requests > 100, "{:?}", s.counters);
 }
+
+/// A protocol-3 request (744 bytes, before head sets and deadlines) under its type name.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, iceoryx2::prelude::ZeroCopySend)]
+#[type_name("lmoe::ActRequest")]
+struct OldActRequest {
+    bytes: [u64; 93],
+}
+
+/// A client meeting services created by a server of another protocol version is told so,
+/// not that no server runs.
+#[test]
+fn a_client_meeting_a_server_of_another_protocol_version_is_told_so() {
+    quiet();
+    let ns = unique_namespace("oldproto");
+    let names = lmoe_schema::ServiceNames::new(&ns).unwrap();
+    let node = NodeBuilder::new().create::<ipc::Service>().unwrap();
+    let sb = |n: &str| node.service_builder(&ServiceName::new(n).unwrap());
+    let _act = sb(&names.act).request_response::<OldActRequest, lmoe_schema::ActionChunk>().create().unwrap();
+    let _sw = sb(&names.server_wake).event().create().unwrap();
+    let _cw = sb(&names.client_wake).event().create().unwrap();
+    let peer = Peer::new(&ns, "new-client").unwrap();
+    let e = PolicyClient::new(&peer).and_then(|mut c| c.send(&ActQuery::new("wipe", &[0.0; 7]))).expect_err("refused");
+    assert!(matches!(e, lmoe_client::ClientError::OtherProtocol { .. }), "{e:?}");
+    assert!(e.to_string().contains("another protocol version"), "{e}");
+}

@@ -74,6 +74,7 @@ fn the_pip_installed_package_passes_its_tests_against_the_rust_server() {
         "test_swap_waits_for_the_load_and_the_next_chunk_uses_it",
         "test_a_bad_swap_raises_and_keeps_the_live_checkpoint",
         "test_requests_and_swaps_name_their_head_set_and_deadlines_are_reported",
+        "test_a_server_of_another_protocol_version_is_named_as_such",
         "test_starts_at_the_row_of_the_ticks_consumed",
         "test_an_early_chunk_replaces_the_queue_at_row_d",
         "test_a_chunk_after_its_last_row_is_dropped",

@@ -30,7 +30,9 @@ impl From<ClientError> for Fail {
     fn from(e: ClientError) -> Self {
         let code = match &e {
             ClientError::Ipc { .. } => LMOE_ERR_IPC,
-            ClientError::Wire { .. } | ClientError::Rejected { .. } => LMOE_ERR_WIRE,
+            ClientError::Wire { .. } | ClientError::Rejected { .. } | ClientError::OtherProtocol { .. } => {
+                LMOE_ERR_WIRE
+            }
             ClientError::Timeout { .. } => LMOE_ERR_TIMEOUT,
             ClientError::NoServer { .. } => LMOE_ERR_NO_SERVER,
             ClientError::ServerGone { .. } => LMOE_ERR_SERVER_GONE,

@@ -7,6 +7,7 @@ directory, and these variables:
   LMOE_PACKAGE_DIR  where the installed package must be imported from
 """
 
+import ctypes
 import json
 import os
 import pathlib
@@ -326,6 +327,25 @@ class HeadSets(WithServer):
         self.assertIn("arm-a, arm-b", c.error)
         with self.assertRaises(lmoe.BadInput):
             client.send(PROPRIO, INSTR, heads="not a name")
+
+
+class OtherProtocol(unittest.TestCase):
+    def test_a_server_of_another_protocol_version_is_named_as_such(self):
+        class OldActRequest(ctypes.Structure):  # protocol 3's 744 bytes
+            _fields_ = [("bytes", ctypes.c_uint64 * 93)]
+
+            @staticmethod
+            def type_name():
+                return "lmoe::ActRequest"
+
+        ns = namespace("oldproto")
+        peer = lmoe.Peer(ns, "old-server")
+        held = peer.service("act").request_response(OldActRequest, lmoe.wire.ActionChunk).create()
+        with self.assertRaises(lmoe.LmoeError) as e:
+            lmoe.PolicyClient(ns).send(PROPRIO, INSTR)
+        self.assertNotIsInstance(e.exception, lmoe.NoServer)
+        self.assertIn("another protocol version", str(e.exception))
+        del held
 
 
 class FakeClient:

@@ -247,6 +247,12 @@ class Peer:
         try:
             return opener()
         except Exception as e:
+            if "Incompatible" in str(e):
+                # The service exists with other message types: a server of another protocol
+                # version (every version changes a type's size).
+                raise LmoeError(f"{what}: the server in namespace '{self.namespace}' speaks another protocol "
+                                f"version than this package's {w.PROTOCOL_VERSION} ({e}); use the lmoe "
+                                f"package of the server's build") from e
             raise NoServer(f"{what}: no policy server is running in namespace '{self.namespace}' "
                            f"({type(e).__name__})") from e
 
