@@ -1,7 +1,8 @@
 //! `lmoe-bench fleet`: many robots on one server, computed one request at a time
 //! (`--max-batch 1`) and in batches (`--max-batch N`), in the same run: per-robot end-to-end
 //! p50/p99, chunks per second in all, dry ticks (a robot's queue ran out before its next
-//! chunk came: a missed deadline), and the server's stage times per request.
+//! chunk came), the chunks the server sent after the deadline each robot said (when its
+//! queued rows would run out), and the server's stage times per request.
 //!
 //! Each robot is its own `lmoe robot` process at 50 Hz (tiny, sim) or at the rate
 //! `--rate-hz auto` finds sustainable (default size), each with its own instruction.
@@ -55,6 +56,9 @@ struct FleetRow {
     e2e_p99_ms: f64,
     chunks_per_s: f64,
     dry_ticks: u64,
+    /// OK chunks whose request said a deadline, and those the server sent after it.
+    deadline_requests: u64,
+    deadline_misses: u64,
     errors: u64,
     /// Medians over robots of each stage's p50 (ms).
     vision_ms: f64,
@@ -96,21 +100,22 @@ pub fn fleet(a: &FleetArgs) -> Result<(), String> {
         for &n in &a.robots {
             let row = run_count(&ns, mode, n, a.seconds, (dof, rate))?;
             println!(
-                "  {mode:7} {n:2} robots: e2e p50 {:.2} ms, p99 {:.2} ms, {:.1} chunks/s, {} dry ticks, {} errors; vision {:.2} ms, LCVR {:.2} ms, denoise {:.2} ms",
-                row.e2e_p50_ms, row.e2e_p99_ms, row.chunks_per_s, row.dry_ticks, row.errors, row.vision_ms, row.lcvr_ms, row.denoise_ms
+                "  {mode:7} {n:2} robots: e2e p50 {:.2} ms, p99 {:.2} ms, {:.1} chunks/s, {} dry ticks, {} of {} deadlines missed, {} errors; vision {:.2} ms, LCVR {:.2} ms, denoise {:.2} ms",
+                row.e2e_p50_ms, row.e2e_p99_ms, row.chunks_per_s, row.dry_ticks, row.deadline_misses, row.deadline_requests,
+                row.errors, row.vision_ms, row.lcvr_ms, row.denoise_ms
             );
             rows.push(row);
         }
         camera.stop(Duration::from_secs(5));
         server.stop(Duration::from_secs(5));
     }
-    println!("\n| robots | serial p50 / p99 (ms) | batched p50 / p99 (ms) | serial chunks/s | batched chunks/s | throughput batched/serial | dry ticks serial / batched |");
-    println!("|---|---|---|---|---|---|---|");
+    println!("\n| robots | serial p50 / p99 (ms) | batched p50 / p99 (ms) | serial chunks/s | batched chunks/s | throughput batched/serial | dry ticks serial / batched | deadline misses serial / batched |");
+    println!("|---|---|---|---|---|---|---|---|");
     for &n in &a.robots {
         let get = |m: &str| rows.iter().find(|r| r.mode == m && r.robots == n);
         if let (Some(s), Some(b)) = (get("serial"), get("batched")) {
             println!(
-                "| {n} | {:.2} / {:.2} | {:.2} / {:.2} | {:.1} | {:.1} | {:.2}x | {} / {} |",
+                "| {n} | {:.2} / {:.2} | {:.2} / {:.2} | {:.1} | {:.1} | {:.2}x | {} / {} | {} of {} / {} of {} |",
                 s.e2e_p50_ms,
                 s.e2e_p99_ms,
                 b.e2e_p50_ms,
@@ -119,7 +124,11 @@ pub fn fleet(a: &FleetArgs) -> Result<(), String> {
                 b.chunks_per_s,
                 b.chunks_per_s / s.chunks_per_s.max(1e-9),
                 s.dry_ticks,
-                b.dry_ticks
+                b.dry_ticks,
+                s.deadline_misses,
+                s.deadline_requests,
+                b.deadline_misses,
+                b.deadline_requests
             );
         }
     }
@@ -237,7 +246,10 @@ fn run_count(ns: &str, mode: &str, n: usize, seconds: f64, (dof, rate): (&str, &
     };
     let (mut p50, mut p99, mut vision, mut lcvr, mut denoise) = (vec![], vec![], vec![], vec![], vec![]);
     let (mut ok, mut dry, mut errors) = (0, 0, 0);
-    for r in run_robots(ns, n, seconds, extra)? {
+    let before = deadline_counts(ns)?;
+    let robots = run_robots(ns, n, seconds, extra)?;
+    let after = deadline_counts(ns)?;
+    for r in robots {
         ok += r.ok;
         dry += r.starved_ticks;
         errors += r.error_count() + r.timeouts;
@@ -255,9 +267,19 @@ fn run_count(ns: &str, mode: &str, n: usize, seconds: f64, (dof, rate): (&str, &
         e2e_p99_ms: p99.iter().copied().fold(0.0, f64::max),
         chunks_per_s: ok as f64 / seconds,
         dry_ticks: dry,
+        deadline_requests: after.0 - before.0,
+        deadline_misses: after.1 - before.1,
         errors,
         vision_ms: median(vision),
         lcvr_ms: median(lcvr),
         denoise_ms: median(denoise),
     })
+}
+
+/// The server's (deadline requests, deadline misses) counters.
+fn deadline_counts(ns: &str) -> Result<(u64, u64), String> {
+    let peer = lmoe_client::Peer::new(ns, "bench-fleet-status").map_err(|e| e.to_string())?;
+    let ctl = lmoe_client::ControlClient::new(&peer).map_err(|e| e.to_string())?;
+    let c = ctl.status(Duration::from_secs(10)).map_err(|e| e.to_string())?.counters;
+    Ok((c.deadline_requests, c.deadline_misses))
 }
