@@ -39,7 +39,7 @@ pub fn expand(cmd: &Command, args: Vec<OsString>) -> Result<(Vec<OsString>, Opti
     let Some((sub, path)) = configured(&args) else { return Ok((args, None)) };
     let sub_cmd = cmd.find_subcommand(sub).with_context(|| format!("no subcommand {sub}"))?;
     let text = std::fs::read_to_string(&path).with_context(|| format!("--config {}", path.display()))?;
-    let from_file = flags(sub_cmd, sub, &path, &text)?;
+    let from_file = flags(sub_cmd, sub, &path, &text, &args[2..])?;
     let sub = sub.to_string();
     let mut out = args[..2].to_vec();
     out.extend(from_file);
@@ -71,8 +71,10 @@ fn config_path(args: &[OsString]) -> Option<std::path::PathBuf> {
     None
 }
 
-/// The flags a TOML text sets for `sub` (`--key value`, a switch as `--key` when true).
-fn flags(cmd: &Command, sub: &str, path: &Path, text: &str) -> Result<Vec<OsString>> {
+/// The flags a TOML text sets for `sub` (`--key value`, a switch as `--key` when true), less
+/// those the command line `given` sets itself: it wins whole, so a repeatable flag there (say
+/// `serve --checkpoint`) replaces the file's values rather than adding to them.
+fn flags(cmd: &Command, sub: &str, path: &Path, text: &str, given: &[OsString]) -> Result<Vec<OsString>> {
     let file = path.display();
     let table: toml::Table = text.parse().map_err(|e: toml::de::Error| {
         anyhow::anyhow!("{file}: not TOML: {}", e.message().lines().next().unwrap_or("").trim())
@@ -93,6 +95,14 @@ fn flags(cmd: &Command, sub: &str, path: &Path, text: &str) -> Result<Vec<OsStri
                 anyhow::anyhow!("{file}: unknown key '{key}' for `lmoe {sub}` (its keys: {})", known.join(", "))
             })?;
         let flag = OsString::from(format!("--{long}"));
+        let on_the_line = given
+            .iter()
+            .filter_map(|g| g.to_str())
+            .take_while(|g| *g != "--")
+            .any(|g| g == format!("--{long}") || g.starts_with(&format!("--{long}=")));
+        if on_the_line {
+            continue;
+        }
         if !arg.get_action().takes_values() {
             match value {
                 toml::Value::Boolean(true) => out.push(flag),
@@ -130,6 +140,7 @@ mod tests {
                 .arg(clap::Arg::new("namespace").long("namespace"))
                 .arg(clap::Arg::new("max-age").long("max-age"))
                 .arg(clap::Arg::new("json").long("json").action(clap::ArgAction::SetTrue))
+                .arg(clap::Arg::new("checkpoint").long("checkpoint").action(clap::ArgAction::Append))
                 .arg(clap::Arg::new("config").long("config")),
         )
     }
@@ -149,17 +160,29 @@ mod tests {
     }
 
     #[test]
-    fn the_files_flags_come_first_so_the_command_line_wins() {
+    fn the_files_flags_come_first_and_the_command_line_wins() {
         let got = expanded("namespace = \"lab\"\nmax_age = \"200ms\"\njson = true\n", &["--namespace", "b"]).unwrap();
-        let (file, line) = got.split_at(5);
+        let (file, line) = got.split_at(3);
         let mut pairs: Vec<&str> = file.iter().map(String::as_str).collect();
         pairs.sort();
-        assert_eq!(pairs, ["--json", "--max-age", "--namespace", "200ms", "lab"]);
+        assert_eq!(pairs, ["--json", "--max-age", "200ms"], "the file's namespace gives way to the line's");
         assert_eq!(&line[line.len() - 2..], ["--namespace", "b"]);
         assert_eq!(
             expanded("json = false\n", &[]).unwrap().len(),
             2,
             "only --config FILE: a false switch adds nothing"
+        );
+    }
+
+    #[test]
+    fn a_repeatable_flag_on_the_command_line_replaces_the_files_values() {
+        let got = expanded("checkpoint = [\"a=x\", \"b=y\"]\n", &[]).unwrap();
+        assert_eq!(&got[..4], ["--checkpoint", "a=x", "--checkpoint", "b=y"]);
+        let got = expanded("checkpoint = [\"a=x\", \"b=y\"]\nnamespace = \"lab\"\n", &["--checkpoint=c=z"]).unwrap();
+        assert!(!got.iter().any(|g| g == "a=x" || g == "b=y"), "{got:?}");
+        assert!(
+            got.iter().any(|g| g == "lab") && got.last().map(String::as_str) == Some("--checkpoint=c=z"),
+            "{got:?}"
         );
     }
 
