@@ -105,22 +105,20 @@ impl ServiceNames {
 /// `[A-Za-z0-9_-]` (one part of a service name; `""` names the default stream, where
 /// that is allowed).
 pub fn validate_camera(camera: &str) -> Result<(), WireError> {
-    let bad = |reason: &str| Err(WireError::Value { field: "camera", reason: format!("'{camera}' {reason}") });
-    if camera.is_empty() || camera.len() > crate::MAX_CAMERA_NAME {
-        return bad(&format!("must have 1 to {} characters", crate::MAX_CAMERA_NAME));
-    }
-    if !camera.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-') {
-        return bad("may only use letters, digits, '_' and '-'");
-    }
-    Ok(())
+    validate_name("camera", camera, crate::MAX_CAMERA_NAME)
 }
 
 /// A head set's name (`lmoe serve --checkpoint NAME=FILE`) is 1 to [`MAX_HEADS_NAME`](crate::MAX_HEADS_NAME)
 /// characters of `[A-Za-z0-9_-]`.
 pub fn validate_heads(name: &str) -> Result<(), WireError> {
-    let bad = |reason: &str| Err(WireError::Value { field: "heads", reason: format!("'{name}' {reason}") });
-    if name.is_empty() || name.len() > crate::MAX_HEADS_NAME {
-        return bad(&format!("must have 1 to {} characters", crate::MAX_HEADS_NAME));
+    validate_name("heads", name, crate::MAX_HEADS_NAME)
+}
+
+/// A camera's or head set's name: 1 to `max` characters of `[A-Za-z0-9_-]`.
+fn validate_name(field: &'static str, name: &str, max: usize) -> Result<(), WireError> {
+    let bad = |reason: &str| Err(WireError::Value { field, reason: format!("'{name}' {reason}") });
+    if name.is_empty() || name.len() > max {
+        return bad(&format!("must have 1 to {max} characters"));
     }
     if !name.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-') {
         return bad("may only use letters, digits, '_' and '-'");

@@ -177,26 +177,33 @@ pub(crate) unsafe fn query<'a>(req: *const lmoe_request) -> Result<(ActQuery<'a>
     q.max_frame_age = (r.max_frame_age_ns != 0).then(|| duration_ns(r.max_frame_age_ns));
     q.noise_seed = (r.has_noise_seed != 0).then_some(r.noise_seed);
     q.action_period = (r.action_period_ns != 0).then(|| duration_ns(r.action_period_ns));
-    if !r.camera.is_null() {
-        // SAFETY: the caller's contract.
-        let camera = unsafe { c_str(r.camera, "request.camera") }?;
-        if !camera.is_empty() {
-            lmoe_schema::validate_camera(camera)
-                .map_err(|e| Fail::new(LMOE_ERR_INVALID_ARGUMENT, format!("request.{e}")))?;
-        }
-        q.camera = camera;
-    }
-    if !r.heads.is_null() {
-        // SAFETY: the caller's contract.
-        let heads = unsafe { c_str(r.heads, "request.heads") }?;
-        if !heads.is_empty() {
-            lmoe_schema::validate_heads(heads)
-                .map_err(|e| Fail::new(LMOE_ERR_INVALID_ARGUMENT, format!("request.{e}")))?;
-        }
-        q.heads = heads;
-    }
+    // SAFETY: the caller's contract (each NULL or a NUL-terminated string).
+    q.camera = unsafe { name_field(r.camera, "request.camera", lmoe_schema::validate_camera) }?;
+    // SAFETY: as above.
+    q.heads = unsafe { name_field(r.heads, "request.heads", lmoe_schema::validate_heads) }?;
     q.deadline_ns = (r.deadline_ns != 0).then_some(r.deadline_ns);
     Ok((q, r))
+}
+
+/// A camera or head-set name field: NULL or "" is the default (""), else a name `check`
+/// accepts.
+///
+/// # Safety
+/// `p` is NULL or a NUL-terminated string that outlives the result.
+unsafe fn name_field<'a>(
+    p: *const c_char,
+    what: &'static str,
+    check: fn(&str) -> Result<(), lmoe_schema::WireError>,
+) -> Result<&'a str, Fail> {
+    if p.is_null() {
+        return Ok("");
+    }
+    // SAFETY: the caller's contract.
+    let name = unsafe { c_str(p, what) }?;
+    if !name.is_empty() {
+        check(name).map_err(|e| Fail::new(LMOE_ERR_INVALID_ARGUMENT, format!("request.{e}")))?;
+    }
+    Ok(name)
 }
 
 /// Send a request without waiting; `*request_id` (may be NULL) gets its id. Collect the

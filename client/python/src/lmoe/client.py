@@ -202,6 +202,20 @@ def _text(buf, n: int, cap: int) -> str:
     return bytes(buf[: min(n, cap)]).decode("utf-8", "replace")
 
 
+def _set_name(msg, field: str, name: str, check) -> None:
+    """Write a camera or head-set `name` (checked by `check`) into `msg.<field>` and its
+    `<field>_len`; an empty name leaves both zero (the default)."""
+    if not name:
+        return
+    try:
+        check(name)
+    except ValueError as e:
+        raise BadInput(str(e)) from None
+    raw = name.encode("ascii")
+    setattr(msg, f"{field}_len", len(raw))
+    ctypes.memmove(getattr(msg, field), raw, len(raw))
+
+
 def _status_name(code: int) -> str:
     return w.STATUS.get(code, f"unknown({code})")
 
@@ -363,22 +377,8 @@ class PolicyClient:
             raise BadInput(f"instruction: {len(text)} bytes of UTF-8, at most {w.MAX_INSTRUCTION}")
         req.instruction_len = len(text)
         ctypes.memmove(req.instruction, text, len(text))
-        if camera:
-            try:
-                w.check_camera(camera)
-            except ValueError as e:
-                raise BadInput(str(e)) from None
-            name = camera.encode("ascii")
-            req.camera_len = len(name)
-            ctypes.memmove(req.camera, name, len(name))
-        if heads:
-            try:
-                w.check_heads(heads)
-            except ValueError as e:
-                raise BadInput(str(e)) from None
-            name = heads.encode("ascii")
-            req.heads_len = len(name)
-            ctypes.memmove(req.heads, name, len(name))
+        _set_name(req, "camera", camera, w.check_camera)
+        _set_name(req, "heads", heads, w.check_heads)
         if deadline_ns is not None:
             if not 0 < int(deadline_ns) < 2 ** 64:
                 raise BadInput(f"deadline_ns: {deadline_ns}, want a CLOCK_MONOTONIC time in ns")
@@ -636,13 +636,7 @@ class ControlClient:
             raise BadInput(f"path: {len(raw)} bytes, at most {w.MAX_PATH}")
         req.path_len = len(raw)
         ctypes.memmove(req.path, raw, len(raw))
-        if heads:
-            try:
-                w.check_heads(heads)
-            except ValueError as e:
-                raise BadInput(str(e)) from None
-            req.heads_len = len(heads)
-            ctypes.memmove(req.heads, heads.encode("ascii"), len(heads))
+        _set_name(req, "heads", heads, w.check_heads)
         pending = client.send_copy(req)
         if pending.number_of_server_connections == 0:
             self.peer.cleanup_dead_nodes(force=True)
