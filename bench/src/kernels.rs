@@ -153,6 +153,7 @@ pub fn kernels(a: &KernelArgs) -> Result<Vec<KernelRow>, String> {
         |r: &Rope| r.forward(&q, 8),
     )?);
     rows.extend(bf16_rows(a.runs)?);
+    rows.extend(int8_rows(a.runs)?);
     println!("host: {}", crate::util::host_label());
     println!("lmoe kernel bench: each kernel's layer in kernel mode against the same layer on candle's ops");
     println!("(portable mode), same weights and input, median of {} runs; bf16 rows against the f32 kernel", a.runs);
@@ -182,6 +183,32 @@ fn bf16_rows(runs: usize) -> Result<Vec<KernelRow>, String> {
             let ms = time(&mut || matmul_with(kernel, &x, r, k, &packed));
             out.push(KernelRow {
                 kernel: format!("bf16 x W^T, {} ({what})", kernel.name()),
+                shape: format!("{r}x{k} -> {n}"),
+                kernel_ms: ms,
+                portable_ms: f32_ms,
+                speedup: f32_ms / ms,
+                baseline: "f32 kernel",
+            });
+        }
+    }
+    Ok(out)
+}
+
+/// Each int8 kernel this CPU runs on the same two products, quantizing the activations
+/// included, against the f32 kernel on the same input and weight.
+fn int8_rows(runs: usize) -> Result<Vec<KernelRow>, String> {
+    use lmoe_model::kernels::int8::{matmul_with, Int8Kernel, PackedInt8};
+    let time = |f: &mut dyn FnMut() -> Vec<f32>| crate::util::time(runs, f).0.as_secs_f64() * 1e3;
+    let mut out = Vec::new();
+    for (what, r, k, n) in [("CLIP fc1", 10 * 197, 768, 3072), ("CLIP qkv", 10 * 197, 768, 2304)] {
+        let mut rng = SeededRng::new(11);
+        let (x, w) = (rng.normals(r * k), rng.normals(n * k));
+        let f32_ms = time(&mut || lmoe_model::kernels::linear(&x, r, k, &w, n, None, Act::None));
+        let packed = PackedInt8::pack(&w, n, k);
+        for kernel in Int8Kernel::ALL.into_iter().filter(|k| k.available() && *k != Int8Kernel::Scalar) {
+            let ms = time(&mut || matmul_with(kernel, &x, r, k, &packed));
+            out.push(KernelRow {
+                kernel: format!("int8 x W^T, {} ({what})", kernel.name()),
                 shape: format!("{r}x{k} -> {n}"),
                 kernel_ms: ms,
                 portable_ms: f32_ms,

@@ -191,45 +191,8 @@ pub fn model(a: ModelArgs) -> Result<ModelResult, String> {
         (pxt, lmoe_model::weights::to_vec_f32(&f).map_err(|e| e.to_string())?)
     };
     drop(engine);
-    let bf16 = match std::sync::Arc::get_mut(&mut backbone).map(|b| b.set_precision(Precision::Bf16)) {
-        Some(Ok(())) => {
-            let engine = Engine::new(backbone.clone(), 16);
-            engine.step(&policy, &req).map_err(|e| e.to_string())?;
-            let (vis, _) =
-                dev.with_context(|| time(a.runs, || backbone.vision_hidden(&vision_f32.0).map(|t| t.dims().to_vec())));
-            let (step, _) = time(a.runs, || engine.step(&policy, &req).map(|o| o.actions.len()));
-            let f = backbone.vision_hidden(&vision_f32.0).map_err(|e| e.to_string())?;
-            let f = lmoe_model::weights::to_vec_f32(&f).map_err(|e| e.to_string())?;
-            let per = f.len() / 10;
-            let cos = f
-                .chunks(per)
-                .zip(vision_f32.1.chunks(per))
-                .map(|(a, b)| lmoe_model::kernels::bf16::cosine(a, b))
-                .fold(f64::INFINITY, f64::min);
-            let (vis, step) = (vis.as_secs_f64() * 1e3, step.as_secs_f64() * 1e3);
-            let kernel = lmoe_model::kernels::bf16::Bf16Kernel::best().name();
-            println!("{:<48} {:>10.1}", format!("CLIP vision, bf16 backbone ({kernel})"), vis);
-            println!(
-                "{:<48} {:>10.1}   ({:.2}x of f32)",
-                format!("whole step, bf16 backbone ({kernel})"),
-                step,
-                step / whole
-            );
-            println!("bf16 vision features: lowest cosine to f32 over the 10 views {cos:.6}");
-            println!("peak RSS with both f32 and bf16 weights resident: {:.0} MiB", peak_rss_mib());
-            Some(Bf16Figures {
-                vision_ms: vis,
-                whole_step_ms: step,
-                min_view_cosine: cos,
-                peak_rss_mib: peak_rss_mib(),
-            })
-        }
-        Some(Err(e)) => {
-            println!("bf16 backbone: not run ({e})");
-            None
-        }
-        None => return Err("the backbone is still shared".into()),
-    };
+    let bf16 = reduced(&mut backbone, Precision::Bf16, (&policy, &req), &vision_f32, (a.runs, whole))?;
+    let int8 = reduced(&mut backbone, Precision::Int8, (&policy, &req), &vision_f32, (a.runs, whole))?;
     // The same step on candle's ops alone (a second model built in portable mode): what the
     // kernels give, and the path other devices take. Last, so the peak RSS figures above
     // do not include this second copy.
@@ -249,7 +212,12 @@ pub fn model(a: ModelArgs) -> Result<ModelResult, String> {
         portable_ms,
         portable_ms / whole
     );
-    let modes = reference_modes(&a, whole, bf16.as_ref().map(|b| b.whole_step_ms))?;
+    let ours = [
+        ("f32", Some(whole)),
+        ("bf16", bf16.as_ref().map(|b| b.whole_step_ms)),
+        ("int8", int8.as_ref().map(|b| b.whole_step_ms)),
+    ];
+    let modes = reference_modes(&a, &ours)?;
     let theirs = modes.iter().find(|(m, _)| m.mode == "f32").map(|(m, out)| (m.whole_step_ms, out.clone()));
     let theirs = theirs.and_then(|(t, out)| Some((t?, out)));
     let v = ModelResult {
@@ -271,6 +239,7 @@ pub fn model(a: ModelArgs) -> Result<ModelResult, String> {
         whole_step_portable_ms: portable_ms,
         peak_rss_mib: peak_rss,
         bf16,
+        int8,
         ratio_lmoe_over_pytorch: theirs.as_ref().map(|(t, _)| whole / t),
         reference: theirs.map(|(whole_step_ms, output)| Reference { whole_step_ms, output }),
         reference_modes: modes.into_iter().map(|(m, _)| m).collect(),
@@ -282,14 +251,52 @@ pub fn model(a: ModelArgs) -> Result<ModelResult, String> {
     Ok(v)
 }
 
+/// The backbone converted in place to `p` (on this CPU's best kernel for it): its vision
+/// time, whole step, lowest per-view feature cosine to f32 and peak RSS; `None` (said)
+/// where the conversion is refused. In place, so the f32 figures before it are unaffected
+/// by the extra packed weights.
+fn reduced(
+    backbone: &mut std::sync::Arc<Backbone>,
+    p: Precision,
+    (policy, req): (&Policy, &StepRequest<'_>),
+    vision_f32: &(Tensor, Vec<f32>),
+    (runs, whole): (usize, f64),
+) -> Result<Option<Bf16Figures>, String> {
+    let dev = backbone.device.clone();
+    match std::sync::Arc::get_mut(backbone).map(|b| b.set_precision(p)) {
+        Some(Ok(())) => {}
+        Some(Err(e)) => {
+            println!("{p} backbone: not run ({e})");
+            return Ok(None);
+        }
+        None => return Err("the backbone is still shared".into()),
+    }
+    let engine = Engine::new(backbone.clone(), 16);
+    engine.step(policy, req).map_err(|e| e.to_string())?;
+    let (vis, _) = dev.with_context(|| time(runs, || backbone.vision_hidden(&vision_f32.0).map(|t| t.dims().to_vec())));
+    let (step, _) = time(runs, || engine.step(policy, req).map(|o| o.actions.len()));
+    let f = backbone.vision_hidden(&vision_f32.0).map_err(|e| e.to_string())?;
+    let f = lmoe_model::weights::to_vec_f32(&f).map_err(|e| e.to_string())?;
+    let per = f.len() / 10;
+    let cos = f
+        .chunks(per)
+        .zip(vision_f32.1.chunks(per))
+        .map(|(a, b)| lmoe_model::kernels::bf16::cosine(a, b))
+        .fold(f64::INFINITY, f64::min);
+    let (vis, step) = (vis.as_secs_f64() * 1e3, step.as_secs_f64() * 1e3);
+    let label = p.to_string();
+    println!("{:<48} {:>10.1}", format!("CLIP vision, {label} backbone"), vis);
+    println!("{:<48} {:>10.1}   ({:.2}x of f32)", format!("whole step, {label} backbone"), step, step / whole);
+    println!("{} vision features: lowest cosine to f32 over the 10 views {cos:.6}", p.name());
+    println!("peak RSS with the f32 and {} weights resident: {:.0} MiB", p.name(), peak_rss_mib());
+    Ok(Some(Bf16Figures { vision_ms: vis, whole_step_ms: step, min_view_cosine: cos, peak_rss_mib: peak_rss_mib() }))
+}
+
 /// Each of `--reference-modes` as the reference's own `bench` (2 threads) in this
 /// invocation: its whole step (absent when it did not run) and output, then a table of
-/// lmoe's f32 (and bf16, when it ran) against each, and against the fastest.
-fn reference_modes(
-    a: &ModelArgs,
-    ours_ms: f64,
-    ours_bf16_ms: Option<f64>,
-) -> Result<Vec<(ReferenceMode, String)>, String> {
+/// each lmoe mode that ran (`ours`: name and whole step) against each, and against the
+/// fastest.
+fn reference_modes(a: &ModelArgs, ours: &[(&str, Option<f64>)]) -> Result<Vec<(ReferenceMode, String)>, String> {
     let Some(path) = a.reference.script() else { return Ok(vec![]) };
     let mut out = Vec::new();
     for mode in &a.reference_modes {
@@ -327,19 +334,25 @@ fn reference_modes(
         out.push((ReferenceMode { mode: mode.clone(), whole_step_ms: ms }, text));
     }
     println!("\nwhole step, lmoe against each PyTorch mode (same invocation):");
-    println!("{:<20} {:>12} {:>16} {:>16}", "PyTorch mode", "PyTorch ms", "lmoe f32 / it", "lmoe bf16 / it");
+    let head: Vec<String> = ours.iter().map(|(n, _)| format!("{:>16}", format!("lmoe {n} / it"))).collect();
+    println!("{:<20} {:>12} {}", "PyTorch mode", "PyTorch ms", head.join(""));
     for (m, _) in &out {
         let Some(t) = m.whole_step_ms else {
             println!("{:<20} {:>12}", m.mode, "did not run");
             continue;
         };
-        let b = ours_bf16_ms.map_or("not run".to_string(), |b| format!("{:.2}", b / t));
-        println!("{:<20} {:>12.1} {:>16.2} {:>16}", m.mode, t, ours_ms / t, b);
+        let cells: Vec<String> = ours
+            .iter()
+            .map(|(_, ms)| format!("{:>16}", ms.map_or("not run".to_string(), |v| format!("{:.2}", v / t))))
+            .collect();
+        println!("{:<20} {:>12.1} {}", m.mode, t, cells.join(""));
     }
     let best =
         out.iter().filter_map(|(m, _)| Some((m.mode.as_str(), m.whole_step_ms?))).min_by(|x, y| x.1.total_cmp(&y.1));
     if let Some((mode, t)) = best {
-        println!("PyTorch's best mode here: {mode}, {t:.1} ms; lmoe f32 / best = {:.2}", ours_ms / t);
+        let ratios: Vec<String> =
+            ours.iter().filter_map(|(n, ms)| Some(format!("lmoe {n} / best = {:.2}", (*ms)? / t))).collect();
+        println!("PyTorch's best mode here: {mode}, {t:.1} ms; {}", ratios.join(", "));
     }
     Ok(out)
 }

@@ -97,6 +97,9 @@ pub struct ModelResult {
     pub peak_rss_mib: f64,
     /// Absent where the CPU or OS has no AMX-BF16.
     pub bf16: Option<Bf16Figures>,
+    /// The int8 backbone's figures (absent in records from before it existed).
+    #[serde(default)]
+    pub int8: Option<Bf16Figures>,
     /// Absent where no Python with torch or no reference script was found.
     pub reference: Option<Reference>,
     pub ratio_lmoe_over_pytorch: Option<f64>,

@@ -355,7 +355,34 @@ fn backbone_precision_bf16_is_opt_in_and_close_to_f32() {
     let (ok, _, err) = infer_tiny_fixture(bb, "5", &bf16, &[("LMOE_BF16_KERNEL", "fp8")]);
     assert!(!ok && err.lines().count() == 1 && err.contains("LMOE_BF16_KERNEL=fp8: not a bf16 kernel"), "{err}");
     let (ok, _, err) = infer_tiny_fixture(bb, "5", &["--backbone-precision", "fp8"], &[]);
-    assert!(!ok && err.contains("expected f32 or bf16"), "{err}");
+    assert!(!ok && err.contains("expected f32, bf16 or int8"), "{err}");
+}
+
+#[test]
+fn backbone_precision_int8_is_opt_in_close_to_f32_and_the_same_on_every_kernel() {
+    let tmp = TempDir::new("cli-int8");
+    let bb = backbone_dir("tiny", tmp.path());
+    let bb = bb.to_str().unwrap();
+    let (ok, out, err) = infer_tiny_fixture(bb, "5", &[], &[]);
+    assert!(ok, "{err}");
+    let f32_actions = actions(&json_of(&out));
+    let int8 = ["--backbone-precision", "int8"];
+    let (ok, out, err) = infer_tiny_fixture(bb, "5", &int8, &[]);
+    assert!(ok, "{err}");
+    let best = actions(&json_of(&out));
+    let d = lmoe_tests::max_abs_diff(&f32_actions, &best);
+    assert!(d < 0.05, "int8 backbone actions differ from f32 by {d}");
+    // Each fallback, forced: integer sums are exact, so the actions are the best kernel's.
+    for kernel in ["avx2", "scalar"] {
+        if kernel == "avx2" && !lmoe_model::kernels::int8::Int8Kernel::Avx2.available() {
+            continue;
+        }
+        let (ok, out, err) = infer_tiny_fixture(bb, "5", &int8, &[("LMOE_INT8_KERNEL", kernel)]);
+        assert!(ok, "{kernel}: {err}");
+        assert_eq!(actions(&json_of(&out)), best, "the {kernel} kernel's actions are not the best kernel's");
+    }
+    let (ok, _, err) = infer_tiny_fixture(bb, "5", &int8, &[("LMOE_INT8_KERNEL", "int4")]);
+    assert!(!ok && err.lines().count() == 1 && err.contains("LMOE_INT8_KERNEL=int4: not an int8 kernel"), "{err}");
 }
 
 #[test]

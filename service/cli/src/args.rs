@@ -178,8 +178,10 @@ pub struct ModelArgs {
     /// `cpu`, `cuda` or `cuda:N`.
     #[arg(long, default_value = "cpu")]
     pub device: String,
-    /// Backbone linear layers: `f32` (exact) or `bf16` (opt-in: bf16 products on AMX,
-    /// AVX512-BF16 or widened f32, the best this CPU runs; features within cosine 0.9999 of f32).
+    /// Backbone linear layers: `f32` (exact), `bf16` (opt-in: bf16 products on AMX,
+    /// AVX512-BF16 or widened f32, the best this CPU runs; features within cosine 0.9999 of
+    /// f32) or `int8` (opt-in: per-channel int8 weights, per-token int8 activations, exact
+    /// integer sums on AVX512-VNNI, AVX2 or scalar code; features within cosine 0.999).
     #[arg(long, default_value = "f32")]
     pub backbone_precision: lmoe_model::Precision,
 }

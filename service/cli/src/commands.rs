@@ -223,13 +223,20 @@ pub fn info(a: Info) -> Result<()> {
 /// What this CPU runs each precision on.
 fn print_cpu_kernels() {
     use lmoe_model::kernels::bf16::Bf16Kernel;
+    use lmoe_model::kernels::int8::Int8Kernel;
     let runs: Vec<&str> = Bf16Kernel::ALL.into_iter().filter(|k| k.available()).map(|k| k.name()).collect();
+    let runs8: Vec<&str> = Int8Kernel::ALL.into_iter().filter(|k| k.available()).map(|k| k.name()).collect();
     println!("this CPU: {}", lmoe_tools::host::label());
     println!("--backbone-precision f32: f32 kernels (the default, exact to docs/model.md)");
     println!(
         "--backbone-precision bf16: the {} kernel (this CPU runs: {})",
         Bf16Kernel::best().name(),
         runs.join(", ")
+    );
+    println!(
+        "--backbone-precision int8: the {} kernel (this CPU runs: {}; all give the same outputs)",
+        Int8Kernel::best().name(),
+        runs8.join(", ")
     );
 }
 

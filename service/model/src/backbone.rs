@@ -106,6 +106,12 @@ pub enum Precision {
     /// kernels on the widened values: [`crate::kernels::bf16`]); attention and norms stay f32. Features
     /// stay within cosine 0.9999 of f32 (tested on the golden inputs).
     Bf16,
+    /// Opt-in: the same linear layers with int8 products: weights quantized per output
+    /// channel, activations per token on every call, exact i32 sums, on the CPU's best int8
+    /// kernel (AVX512-VNNI, AVX2 or scalar: [`crate::kernels::int8`], bit-identical to each
+    /// other); attention and norms stay f32. Features stay within cosine 0.999 of f32
+    /// (tested on the golden inputs).
+    Int8,
 }
 
 impl std::str::FromStr for Precision {
@@ -114,7 +120,8 @@ impl std::str::FromStr for Precision {
         match s {
             "f32" => Ok(Self::F32),
             "bf16" => Ok(Self::Bf16),
-            o => Err(ModelError::config("backbone precision", format!("'{o}': expected f32 or bf16"))),
+            "int8" => Ok(Self::Int8),
+            o => Err(ModelError::config("backbone precision", format!("'{o}': expected f32, bf16 or int8"))),
         }
     }
 }
@@ -125,6 +132,7 @@ impl Precision {
         match self {
             Self::F32 => "f32",
             Self::Bf16 => "bf16",
+            Self::Int8 => "int8",
         }
     }
 }
@@ -134,6 +142,7 @@ impl std::fmt::Display for Precision {
         match self {
             Self::F32 => f.write_str("f32"),
             Self::Bf16 => write!(f, "bf16 ({}, opt-in)", crate::kernels::bf16::Bf16Kernel::best().name()),
+            Self::Int8 => write!(f, "int8 ({}, opt-in)", crate::kernels::int8::Int8Kernel::best().name()),
         }
     }
 }
@@ -265,30 +274,40 @@ impl Backbone {
         self.precision
     }
 
-    /// Switch the backbone's linear layers to `p`. bf16 needs a CPU device and the serving
-    /// mode; it runs on every CPU, fastest with AMX or AVX512-BF16.
+    /// Switch the backbone's linear layers to `p`. bf16 and int8 need a CPU device and the
+    /// serving mode; each runs on every CPU, bf16 fastest with AMX or AVX512-BF16, int8 with
+    /// AVX512-VNNI.
     pub fn set_precision(&mut self, p: Precision) -> Result<()> {
         if p == self.precision {
             return Ok(());
         }
+        let (now, name) = (self.precision.name(), p.name());
         if p == Precision::F32 {
-            return Err(ModelError::config("backbone precision", "a bf16 backbone cannot go back to f32: reload it"));
+            return Err(ModelError::config(
+                "backbone precision",
+                format!("a {now} backbone cannot go back to f32: reload it"),
+            ));
         }
         if !self.device.is_cpu() {
             return Err(ModelError::config(
                 "backbone precision",
-                "bf16 runs on the CPU's bf16 kernels only; use f32 on this device",
+                format!("{name} runs on the CPU's {name} kernels only; use f32 on this device"),
             ));
         }
         if self.mode != Mode::Kernel {
             return Err(ModelError::config(
                 "backbone precision",
-                format!("bf16 is a kernel of the serving mode; this backbone runs in {} mode", self.mode),
+                format!("{name} is a kernel of the serving mode; this backbone runs in {} mode", self.mode),
             ));
         }
-        crate::kernels::bf16::Bf16Kernel::forced().map_err(|e| ModelError::config("backbone precision", e))?;
-        self.vision.use_bf16()?;
-        self.text.use_bf16()?;
+        match p {
+            Precision::Bf16 => crate::kernels::bf16::Bf16Kernel::forced().map(|_| ()),
+            Precision::Int8 => crate::kernels::int8::Int8Kernel::forced().map(|_| ()),
+            Precision::F32 => Ok(()),
+        }
+        .map_err(|e| ModelError::config("backbone precision", e))?;
+        self.vision.use_precision(p)?;
+        self.text.use_precision(p)?;
         self.precision = p;
         Ok(())
     }

@@ -236,9 +236,9 @@ impl ClipLayer {
         })
     }
 
-    fn use_bf16(&mut self) -> Result<()> {
+    fn use_precision(&mut self, p: crate::Precision) -> Result<()> {
         for l in [&mut self.qkv, &mut self.out, &mut self.fc1, &mut self.fc2] {
-            l.use_bf16()?;
+            l.use_precision(p)?;
         }
         Ok(())
     }
@@ -288,10 +288,10 @@ impl ClipVision {
         Ok(Self { class, patch, pos, pre_ln, layers, patch_size: p, hidden: h })
     }
 
-    /// Run the patch embedding and every block's linear layers in bf16 on AMX.
-    pub fn use_bf16(&mut self) -> Result<()> {
-        self.patch.use_bf16()?;
-        self.layers.iter_mut().try_for_each(ClipLayer::use_bf16)
+    /// Run the patch embedding and every block's linear layers at `p`.
+    pub fn use_precision(&mut self, p: crate::Precision) -> Result<()> {
+        self.patch.use_precision(p)?;
+        self.layers.iter_mut().try_for_each(|l| l.use_precision(p))
     }
 
     pub fn forward(&self, pixel_values: &Tensor) -> candle_core::Result<Tensor> {
@@ -350,9 +350,9 @@ impl ClipText {
         self.max_pos
     }
 
-    /// Run every block's linear layers in bf16 on AMX.
-    pub fn use_bf16(&mut self) -> Result<()> {
-        self.layers.iter_mut().try_for_each(ClipLayer::use_bf16)
+    /// Run every block's linear layers at `p`.
+    pub fn use_precision(&mut self, p: crate::Precision) -> Result<()> {
+        self.layers.iter_mut().try_for_each(|l| l.use_precision(p))
     }
 
     pub fn forward(&self, ids: &[u32]) -> candle_core::Result<Tensor> {

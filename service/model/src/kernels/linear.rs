@@ -5,6 +5,7 @@
 use rayon::prelude::*;
 
 use super::bf16::PackedBf16;
+use super::int8::PackedInt8;
 use super::math::{dot, erf, exp_in_place};
 
 /// Element-wise activation fused after a linear layer.
@@ -64,6 +65,19 @@ pub fn linear_bf16(x: &[f32], rows: (usize, usize), k: usize, w: &PackedBf16, b:
     assert_eq!(k, w.k(), "x is as wide as the weight");
     assert!(b.is_none_or(|b| b.len() == w.n()), "b has n values");
     let mut y = super::bf16::matmul_in_samples(super::bf16::Bf16Kernel::best(), x, rows, k, w);
+    bias_act(&mut y, w.n(), b, act);
+    y
+}
+
+/// `act(x W^T + b)` with int8 products on this CPU's best int8 kernel: see [`super::int8`].
+/// Each row is quantized on its own, so a row's outputs do not depend on its batch.
+///
+/// # Panics
+/// If a slice's length does not match its shape.
+pub fn linear_int8(x: &[f32], k: usize, w: &PackedInt8, b: Option<&[f32]>, act: Act) -> Vec<f32> {
+    assert_eq!(k, w.k(), "x is as wide as the weight");
+    assert!(b.is_none_or(|b| b.len() == w.n()), "b has n values");
+    let mut y = super::int8::matmul(x, x.len() / k.max(1), k, w);
     bias_act(&mut y, w.n(), b, act);
     y
 }

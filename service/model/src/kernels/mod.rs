@@ -10,6 +10,8 @@
 //! - [`rope`]: rotary position embedding of rows of heads;
 //! - [`bf16`]: the opt-in bf16 backbone's products (AMX, AVX512-BF16 or FMA, chosen at
 //!   run time; [`amx`] holds the tile code);
+//! - [`int8`]: the opt-in int8 backbone's products (AVX512-VNNI, AVX2 or scalar, chosen at
+//!   run time, bit-identical to each other);
 //! - [`math`]: the vectorised `exp`, `erf` and lane reductions the others share.
 //!
 //! Every public function checks the lengths and layouts it is given (and panics on a
@@ -58,6 +60,7 @@ macro_rules! multiversion {
 pub mod amx;
 pub mod attention;
 pub mod bf16;
+pub mod int8;
 pub mod linear;
 pub mod math;
 pub mod norm;
@@ -66,6 +69,6 @@ pub mod rope;
 pub mod softmax;
 
 pub use attention::{attention, packed_self_attention, HeadLayout};
-pub use linear::{linear, linear_bf16, linear_in_samples, Act};
+pub use linear::{linear, linear_bf16, linear_in_samples, linear_int8, Act};
 pub use norm::{layer_norm, rms_norm};
 pub use rope::rope_rows;

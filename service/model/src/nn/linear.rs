@@ -6,7 +6,7 @@ use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Sh
 
 use super::{f32_rows, on_cpu_f32, with_cpu_f32, Mode};
 use crate::error::{CandleContext, Result};
-use crate::kernels::{self, bf16::PackedBf16};
+use crate::kernels::{self, bf16::PackedBf16, int8::PackedInt8};
 use crate::weights::{Role, Weights};
 
 pub use crate::kernels::Act;
@@ -43,13 +43,20 @@ impl Param {
     }
 }
 
+/// A weight packed for a reduced-precision kernel.
+#[derive(Debug, Clone)]
+enum Reduced {
+    Bf16(Arc<PackedBf16>),
+    Int8(Arc<PackedInt8>),
+}
+
 /// `y = act(x W^T + b)`, `W` (out, in).
 #[derive(Debug, Clone)]
 pub struct Linear {
     w: Param,
     b: Option<Param>,
-    /// The weight as bf16 AMX tiles, when the layer runs in bf16 ([`Self::use_bf16`]).
-    bf16: Option<Arc<PackedBf16>>,
+    /// The weight packed for a reduced-precision kernel ([`Self::use_precision`]).
+    reduced: Option<Reduced>,
     mode: Mode,
 }
 
@@ -63,7 +70,7 @@ impl Linear {
 
     /// A layer over tensors the caller already has (reshaped or packed weights).
     pub fn from_tensors(w: Tensor, b: Option<Tensor>, mode: Mode) -> Self {
-        Self { w: Param::One(w), b: b.map(Param::One), bf16: None, mode }
+        Self { w: Param::One(w), b: b.map(Param::One), reduced: None, mode }
     }
 
     /// One layer computing `parts` side by side (their outputs concatenated), for inputs
@@ -75,7 +82,7 @@ impl Linear {
             Some(bs) => Some(Param::stack(bs.concat(), mode)?),
             None => None,
         };
-        Ok(Self { w, b, bf16: None, mode })
+        Ok(Self { w, b, reduced: None, mode })
     }
 
     /// Output features `start .. start + len` only: a view of the same weights (the q or
@@ -89,13 +96,18 @@ impl Linear {
         Ok(Self::from_tensors(w, b, self.mode))
     }
 
-    /// Run this layer's product in bf16 from now on, on the CPU's best bf16 kernel
-    /// ([`crate::kernels::bf16`]; CPU only). The f32 weight stays for other devices.
-    pub fn use_bf16(&mut self) -> Result<()> {
+    /// Run this layer's product at `p` from now on: bf16 or int8 on the CPU's best kernel
+    /// for it ([`crate::kernels::bf16`], [`crate::kernels::int8`]; CPU only), f32 as
+    /// built. The f32 weight stays for other devices.
+    pub fn use_precision(&mut self, p: crate::Precision) -> Result<()> {
         let w = self.w.get().ctx("linear weight")?;
         let (n, k) = w.dims2().ctx("linear weight shape")?;
         let w = crate::weights::to_vec_f32(&w)?;
-        self.bf16 = Some(Arc::new(PackedBf16::pack(&w, n, k)));
+        self.reduced = match p {
+            crate::Precision::F32 => None,
+            crate::Precision::Bf16 => Some(Reduced::Bf16(Arc::new(PackedBf16::pack(&w, n, k)))),
+            crate::Precision::Int8 => Some(Reduced::Int8(Arc::new(PackedInt8::pack(&w, n, k)))),
+        };
         Ok(())
     }
 
@@ -147,8 +159,9 @@ impl Linear {
             ts.extend(b.as_ref());
             let fast = with_cpu_f32(&ts, |s| {
                 let bias = b.as_ref().map(|_| s[2]);
-                match &self.bf16 {
-                    Some(p) => kernels::linear_bf16(s[0], (rows, per_sample), k, p, bias, act),
+                match &self.reduced {
+                    Some(Reduced::Bf16(p)) => kernels::linear_bf16(s[0], (rows, per_sample), k, p, bias, act),
+                    Some(Reduced::Int8(p)) => kernels::linear_int8(s[0], k, p, bias, act),
                     None => kernels::linear_in_samples(s[0], (rows, per_sample), k, s[1], n, bias, act),
                 }
             });
