@@ -168,13 +168,22 @@ pub fn kernels(a: &KernelArgs) -> Result<Vec<KernelRow>, String> {
     Ok(rows)
 }
 
+/// The products of one CLIP ViT-B/16 block over 10 views (rows, k, n): the reduced
+/// kernels are timed on each.
+const CLIP_PRODUCTS: [(&str, usize, usize, usize); 4] = [
+    ("CLIP qkv", 10 * 197, 768, 2304),
+    ("CLIP out", 10 * 197, 768, 768),
+    ("CLIP fc1", 10 * 197, 768, 3072),
+    ("CLIP fc2", 10 * 197, 3072, 768),
+];
+
 /// Each bf16 kernel this CPU runs on CLIP's two widest products (10 views), against the f32
 /// kernel on the same input and weight (`x W^T`, no bias or activation).
 fn bf16_rows(runs: usize) -> Result<Vec<KernelRow>, String> {
     use lmoe_model::kernels::bf16::{matmul_with, Bf16Kernel, PackedBf16};
     let time = |f: &mut dyn FnMut() -> Vec<f32>| crate::util::time(runs, f).0.as_secs_f64() * 1e3;
     let mut out = Vec::new();
-    for (what, r, k, n) in [("CLIP fc1", 10 * 197, 768, 3072), ("CLIP qkv", 10 * 197, 768, 2304)] {
+    for (what, r, k, n) in CLIP_PRODUCTS {
         let mut rng = SeededRng::new(11);
         let (x, w) = (rng.normals(r * k), rng.normals(n * k));
         let f32_ms = time(&mut || lmoe_model::kernels::linear(&x, r, k, &w, n, None, Act::None));
@@ -200,7 +209,7 @@ fn int8_rows(runs: usize) -> Result<Vec<KernelRow>, String> {
     use lmoe_model::kernels::int8::{matmul_with, Int8Kernel, PackedInt8};
     let time = |f: &mut dyn FnMut() -> Vec<f32>| crate::util::time(runs, f).0.as_secs_f64() * 1e3;
     let mut out = Vec::new();
-    for (what, r, k, n) in [("CLIP fc1", 10 * 197, 768, 3072), ("CLIP qkv", 10 * 197, 768, 2304)] {
+    for (what, r, k, n) in CLIP_PRODUCTS {
         let mut rng = SeededRng::new(11);
         let (x, w) = (rng.normals(r * k), rng.normals(n * k));
         let f32_ms = time(&mut || lmoe_model::kernels::linear(&x, r, k, &w, n, None, Act::None));

@@ -185,18 +185,33 @@ fn quantize_rows(x: &[f32], rows: usize, k: usize, rows_pad: usize, k_pad: usize
     let mut a = vec![ZERO as u8; rows_pad * k_pad];
     let mut scales = vec![1f32; rows_pad];
     a.par_chunks_mut(k_pad).zip(scales.par_iter_mut()).enumerate().for_each(|(r, (dst, s))| {
-        if r >= rows {
-            return;
-        }
-        let row = &x[r * k..(r + 1) * k];
-        let m = row.iter().fold(0f32, |m, v| m.max(v.abs()));
-        *s = if m > 0.0 { m / 127.0 } else { 1.0 };
-        let inv = 1.0 / *s;
-        for (d, &v) in dst.iter_mut().zip(row) {
-            *d = ((v * inv).round().clamp(-127.0, 127.0) as i32 + ZERO) as u8;
+        if r < rows {
+            *s = quantize_row(&mut dst[..k], &x[r * k..(r + 1) * k]);
         }
     });
     (a, scales)
+}
+
+multiversion! {
+    /// Quantize one row into `dst`; returns its scale. Compiled for the widest vectors this
+    /// CPU has (the same IEEE operations in every lane, so every build quantizes alike).
+    fn quantize_row(dst: &mut [u8], src: &[f32]) -> f32 => quantize_row_body
+}
+
+/// 1.5 x 2^23: adding and subtracting it rounds an f32 below 2^22 to the nearest integer
+/// (ties to even) in plain arithmetic, which vectorizes where `f32::round` is a call.
+const ROUND: f32 = 12_582_912.0;
+
+#[inline(always)]
+fn quantize_row_body(dst: &mut [u8], src: &[f32]) -> f32 {
+    let m = src.iter().fold(0f32, |m, v| m.max(v.abs()));
+    let s = if m > 0.0 { m / 127.0 } else { 1.0 };
+    let inv = 1.0 / s;
+    for (d, &v) in dst.iter_mut().zip(src) {
+        let q = ((v * inv).clamp(-127.0, 127.0) + ROUND) - ROUND;
+        *d = (q as i32 + ZERO) as u8;
+    }
+    s
 }
 
 /// The quantized activations of [`quantize_rows`] back as f32: what the products multiply.
