@@ -29,6 +29,11 @@
 #define LMOE_FRAME_LATEST 0u
 #define LMOE_FRAME_AT_LEAST 1u
 
+/* ActionChunk.backbone_precision, ControlResponse.backbone_precision */
+#define LMOE_PRECISION_F32 0u
+#define LMOE_PRECISION_BF16 1u
+#define LMOE_PRECISION_INT8 2u
+
 /* Control operations. */
 #define LMOE_OP_STATUS 1u
 #define LMOE_OP_SWAP 2u

@@ -173,7 +173,11 @@ typedef struct ActionChunk {
    * [`ActRequest::camera`] (`""`: the default stream).
    */
   uint32_t n_cameras;
-  uint32_t _reserved;
+  /**
+   * The arithmetic of the backbone that computed the chunk: [`PRECISION_F32`] (exact),
+   * [`PRECISION_BF16`] or [`PRECISION_INT8`] (opt-in reduced modes).
+   */
+  uint32_t backbone_precision;
   uint64_t camera_sequences[LMOE_MAX_CAMERAS];
   uint32_t camera_name_lens[LMOE_MAX_CAMERAS];
   uint8_t camera_names[LMOE_MAX_CAMERAS][LMOE_MAX_CAMERA_NAME];
@@ -464,7 +468,10 @@ typedef struct ControlResponse {
    * The head sets served, `n_head_sets` of them, the default first.
    */
   uint32_t n_head_sets;
-  uint32_t _reserved;
+  /**
+   * The backbone's arithmetic ([`PRECISION_F32`], [`PRECISION_BF16`], [`PRECISION_INT8`]).
+   */
+  uint32_t backbone_precision;
   struct HeadSetInfo head_sets[LMOE_MAX_HEAD_SETS];
 } ControlResponse;
 

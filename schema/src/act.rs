@@ -264,7 +264,9 @@ pub struct ActionChunk {
     /// a recorder can pair the chunk with every view. Names as in
     /// [`ActRequest::camera`] (`""`: the default stream).
     pub n_cameras: u32,
-    pub _reserved: u32,
+    /// The arithmetic of the backbone that computed the chunk: [`PRECISION_F32`] (exact),
+    /// [`PRECISION_BF16`] or [`PRECISION_INT8`] (opt-in reduced modes).
+    pub backbone_precision: u32,
     pub camera_sequences: [u64; MAX_CAMERAS],
     pub camera_name_lens: [u32; MAX_CAMERAS],
     pub camera_names: [[u8; MAX_CAMERA_NAME]; MAX_CAMERAS],
@@ -384,6 +386,9 @@ impl ActionChunk {
         }
         read_text(&self.error, self.error_len, "error")?;
         read_text(&self.heads, self.heads_len, "heads")?;
+        if self.backbone_precision > PRECISION_INT8 {
+            return Err(WireError::Code { field: "backbone_precision", got: self.backbone_precision });
+        }
         if self.deadline_missed > 1 {
             return Err(WireError::Code { field: "deadline_missed", got: self.deadline_missed });
         }

@@ -101,7 +101,7 @@ pub fn all() -> Vec<TypeLayout> {
         layout!(ActionChunk, "lmoe::ActionChunk";
             protocol, status, request_id, frame_sequence, checkpoint_version, checkpoint_hash, stamps, horizon,
             action_dim, n_action_steps, n_steps, n_experts, error_len, experts, timesteps, gate, actions, error,
-            n_cameras, _reserved, camera_sequences, camera_name_lens, camera_names, action_period_ns, heads_len,
+            n_cameras, backbone_precision, camera_sequences, camera_name_lens, camera_names, action_period_ns, heads_len,
             deadline_missed, heads),
         layout!(ActRequestRtc, "lmoe::ActRequestRtc";
             request, prefix_start_ns, delay, execution_horizon, prefix_rows, prefix_dim, prefix),
@@ -122,7 +122,7 @@ pub fn all() -> Vec<TypeLayout> {
         layout!(ControlResponse, "lmoe::ControlResponse";
             protocol, status, request_id, ticket, live_version, live_hash, counters, final_response, message_len,
             live_source_len, n_history, live_proprio_dim, live_action_dim, live_horizon, live_action_steps,
-            message, live_source, history, n_head_sets, _reserved, head_sets),
+            message, live_source, history, n_head_sets, backbone_precision, head_sets),
     ]
 }
 

@@ -75,6 +75,12 @@ pub const MAX_HEADS_NAME: usize = 32;
 /// Most head sets (policies on the one frozen backbone) a server serves and reports.
 pub const MAX_HEAD_SETS: usize = 8;
 
+/// `ActionChunk::backbone_precision` and `ControlResponse::backbone_precision` codes: f32
+/// (the default, exact), or the opt-in bf16 and int8 backbones.
+pub const PRECISION_F32: u32 = 0;
+pub const PRECISION_BF16: u32 = 1;
+pub const PRECISION_INT8: u32 = 2;
+
 /// Types for which all-zero bytes (indeed any bytes) are a valid value, so a loaned,
 /// uninitialised sample can be zeroed in place instead of built on the stack and copied,
 /// and a message can cross a byte link (`lmoe bridge`) as its bytes.

@@ -123,7 +123,8 @@ pub struct ControlResponse {
     pub history: [LoadRecord; MAX_HISTORY],
     /// The head sets served, `n_head_sets` of them, the default first.
     pub n_head_sets: u32,
-    pub _reserved: u32,
+    /// The backbone's arithmetic ([`PRECISION_F32`], [`PRECISION_BF16`], [`PRECISION_INT8`]).
+    pub backbone_precision: u32,
     pub head_sets: [HeadSetInfo; MAX_HEAD_SETS],
 }
 

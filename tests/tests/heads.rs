@@ -271,3 +271,28 @@ fn the_earliest_deadline_goes_first_and_misses_are_counted() {
     let set = status.head_sets()[0];
     assert_eq!((set.name_text(), set.requests, set.deadline_misses), ("default", 4, 1));
 }
+
+/// A reduced-precision backbone is labelled on every chunk and in `status`; f32 (the default)
+/// is labelled too.
+#[test]
+fn the_backbones_precision_is_on_every_chunk_and_in_status() {
+    iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
+    let tmp = TempDir::new("heads-precision");
+    let png = fixture("tiny").join("frame.png");
+    for (flags, code) in
+        [(&[][..], lmoe_schema::PRECISION_F32), (&["--backbone-precision", "int8"][..], lmoe_schema::PRECISION_INT8)]
+    {
+        let ns = unique_namespace("precision");
+        let _srv = tiny_server(&ns, &[flags, &["--max-frame-age", "60000ms"]].concat(), tmp.path());
+        let _cam = camera_on(&ns, &png, "30", tmp.path());
+        let peer = Peer::new(&ns, "labelled").unwrap();
+        let r = PolicyClient::new(&peer)
+            .unwrap()
+            .request(&ActQuery::new("wipe", &PROPRIO), Duration::from_secs(30))
+            .unwrap();
+        assert_eq!(r.status, Status::Ok, "{}", r.chunk.error_text());
+        assert_eq!(r.chunk.backbone_precision, code, "{flags:?}");
+        let s = ControlClient::new(&peer).unwrap().status(Duration::from_secs(10)).unwrap();
+        assert_eq!(s.backbone_precision, code, "{flags:?}");
+    }
+}

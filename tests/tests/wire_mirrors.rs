@@ -97,9 +97,23 @@ fn c_header_and_python_constants_match_rust() {
         ("MAX_HISTORY", MAX_HISTORY),
         ("MAX_CAMERAS", MAX_CAMERAS),
         ("MAX_CAMERA_NAME", MAX_CAMERA_NAME),
+        ("MAX_HEADS_NAME", MAX_HEADS_NAME),
+        ("MAX_HEAD_SETS", MAX_HEAD_SETS),
         ("MAX_FRAME_SIDE", MAX_FRAME_SIDE as usize),
     ] {
         let c_line = format!("#define LMOE_{name} {v}");
+        assert!(h.contains(&c_line), "C header lacks '{c_line}'");
+        let py_line = format!("{name} = {v}\n");
+        assert!(py.contains(&py_line), "Python mirror lacks '{py_line}'");
+    }
+    for (name, v) in [
+        ("FRAME_LATEST", FRAME_LATEST),
+        ("FRAME_AT_LEAST", FRAME_AT_LEAST),
+        ("PRECISION_F32", PRECISION_F32),
+        ("PRECISION_BF16", PRECISION_BF16),
+        ("PRECISION_INT8", PRECISION_INT8),
+    ] {
+        let c_line = format!("#define LMOE_{name} {v}u\n");
         assert!(h.contains(&c_line), "C header lacks '{c_line}'");
         let py_line = format!("{name} = {v}\n");
         assert!(py.contains(&py_line), "Python mirror lacks '{py_line}'");

@@ -263,6 +263,10 @@ typedef struct lmoe_chunk {
    * 1 when the server sent the chunk after the request's `deadline_ns`, else 0.
    */
   uint32_t deadline_missed;
+  /**
+   * The backbone's arithmetic: `LMOE_PRECISION_F32` (exact), `_BF16` or `_INT8` (opt-in).
+   */
+  uint32_t backbone_precision;
 } lmoe_chunk;
 
 /**

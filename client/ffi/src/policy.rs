@@ -91,6 +91,8 @@ pub struct lmoe_chunk {
     pub heads: [c_char; LMOE_HEADS_TEXT],
     /// 1 when the server sent the chunk after the request's `deadline_ns`, else 0.
     pub deadline_missed: u32,
+    /// The backbone's arithmetic: `LMOE_PRECISION_F32` (exact), `_BF16` or `_INT8` (opt-in).
+    pub backbone_precision: u32,
 }
 
 pub(crate) fn chunk_of(r: &Reply) -> lmoe_chunk {
@@ -114,6 +116,7 @@ pub(crate) fn chunk_of(r: &Reply) -> lmoe_chunk {
         camera_names: [[0; LMOE_CAMERA_TEXT]; LMOE_MAX_CAMERAS],
         heads: [0; LMOE_HEADS_TEXT],
         deadline_missed: c.deadline_missed,
+        backbone_precision: c.backbone_precision,
     };
     for (d, b) in out.heads.iter_mut().zip(c.heads_text().bytes().take(LMOE_HEADS_TEXT - 1)) {
         *d = b as c_char;

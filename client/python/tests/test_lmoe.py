@@ -314,6 +314,7 @@ class HeadSets(WithServer):
         ca = client.act(PROPRIO, INSTR, noise_seed=5, heads="arm-a", deadline_ns=lmoe.wire.monotonic_ns() + 60 * 10**9)
         cb = client.act(PROPRIO, INSTR, noise_seed=5, heads="arm-b", deadline_ns=1)
         self.assertEqual((ca.heads, ca.checkpoint_version, ca.deadline_missed), ("arm-a", 1, False))
+        self.assertEqual(ca.backbone_precision, "f32")
         self.assertEqual((cb.heads, cb.checkpoint_version, cb.deadline_missed), ("arm-b", 3, True))
         self.assertLess(np.abs(ca.actions - infer(5, a)).max(), 1e-5)
         self.assertLess(np.abs(cb.actions - infer(5, b)).max(), 1e-5)
@@ -321,6 +322,7 @@ class HeadSets(WithServer):
         self.assertEqual([(h.name, h.version, h.deadline_misses) for h in st.head_sets],
                          [("arm-a", 1, 0), ("arm-b", 3, 1)])
         self.assertEqual((st.counters["deadline_requests"], st.counters["deadline_misses"]), (2, 1))
+        self.assertEqual(st.backbone_precision, "f32")
         self.assertEqual(st.history[-1].heads, "arm-b")
         c = client.act(PROPRIO, INSTR, heads="arm-c", check=False)
         self.assertEqual(c.status, "bad_request")

@@ -45,6 +45,16 @@ pub struct StatusArgs {
     pub check: bool,
 }
 
+/// A backbone precision code's name (`f32`, `bf16`, `int8`).
+fn precision_name(code: u32) -> &'static str {
+    match code {
+        lmoe_schema::PRECISION_F32 => "f32",
+        lmoe_schema::PRECISION_BF16 => "bf16 (opt-in)",
+        lmoe_schema::PRECISION_INT8 => "int8 (opt-in)",
+        _ => "unknown",
+    }
+}
+
 fn status_name(code: u32) -> &'static str {
     Status::from_code(code).map_or("unknown", |s| s.name())
 }
@@ -140,6 +150,7 @@ pub fn status(a: StatusArgs) -> Result<()> {
                     "proprio_dim": r.live_proprio_dim, "action_dim": r.live_action_dim, "horizon": r.live_horizon,
                     "action_steps": r.live_action_steps,
                 },
+                "backbone_precision": precision_name(r.backbone_precision),
                 "head_sets": r.head_sets().iter().map(|h| json!({
                     "name": h.name_text(), "version": h.version, "hash": format!("{:016x}", h.hash),
                     "source": h.source_text(), "proprio_dim": h.proprio_dim, "action_dim": h.action_dim,
@@ -168,6 +179,7 @@ pub fn status(a: StatusArgs) -> Result<()> {
         "shapes: proprio_dim {}, action_dim {}, horizon {} ({} executed per chunk)",
         r.live_proprio_dim, r.live_action_dim, r.live_horizon, r.live_action_steps
     );
+    println!("backbone precision: {}", precision_name(r.backbone_precision));
     if let Some(t) = r.message_text().strip_prefix("threads: ") {
         println!("threads: {t}");
     }

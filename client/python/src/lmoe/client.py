@@ -92,6 +92,8 @@ class Chunk:
     heads: str = ""
     #: Whether the server sent the chunk after the request's `deadline_ns`.
     deadline_missed: bool = False
+    #: The backbone's arithmetic: "f32" (exact), or the opt-in "bf16" or "int8".
+    backbone_precision: str = "f32"
 
     @property
     def ok(self) -> bool:
@@ -178,6 +180,8 @@ class ServerStatus:
     history: List[LoadRecord] = field(default_factory=list)
     #: Every head set served, the default first.
     head_sets: List[HeadSet] = field(default_factory=list)
+    #: The backbone's arithmetic: "f32" (exact), or the opt-in "bf16" or "int8".
+    backbone_precision: str = "f32"
 
 
 @dataclass(frozen=True)
@@ -547,7 +551,8 @@ def _chunk(c: w.ActionChunk) -> Chunk:
         timesteps=np.array(c.timesteps[: c.n_steps], dtype=np.uint32), gate=gate,
         stamps={s: getattr(c.stamps, s) for s in STAGES}, received_ns=received,
         cameras=tuple(c.cameras()), action_period_ns=c.action_period_ns,
-        heads=_text(c.heads, c.heads_len, w.MAX_HEADS_NAME), deadline_missed=c.deadline_missed == 1)
+        heads=_text(c.heads, c.heads_len, w.MAX_HEADS_NAME), deadline_missed=c.deadline_missed == 1,
+        backbone_precision=w.PRECISION.get(c.backbone_precision, f"unknown({c.backbone_precision})"))
 
 
 class CameraPublisher:
@@ -673,7 +678,8 @@ class ControlClient:
             live_source=_text(r.live_source, r.live_source_len, w.MAX_RECORD_TEXT),
             proprio_dim=r.live_proprio_dim, action_dim=r.live_action_dim, horizon=r.live_horizon,
             action_steps=r.live_action_steps,
-            counters={c: getattr(r.counters, c) for c in COUNTERS}, history=hist, head_sets=sets)
+            counters={c: getattr(r.counters, c) for c in COUNTERS}, history=hist, head_sets=sets,
+            backbone_precision=w.PRECISION.get(r.backbone_precision, f"unknown({r.backbone_precision})"))
 
     def swap(self, path: Union[str, "os.PathLike[str]"], *, wait: bool = True,
              timeout: float = 60.0, heads: str = "") -> SwapResult:

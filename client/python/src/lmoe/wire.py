@@ -35,6 +35,10 @@ PIXEL_RGB8 = 1
 PIXEL_BGR8 = 2
 FRAME_LATEST = 0
 FRAME_AT_LEAST = 1
+PRECISION_F32 = 0
+PRECISION_BF16 = 1
+PRECISION_INT8 = 2
+PRECISION = {PRECISION_F32: "f32", PRECISION_BF16: "bf16", PRECISION_INT8: "int8"}
 OP_STATUS = 1
 OP_SWAP = 2
 
@@ -218,7 +222,7 @@ class ActionChunk(ctypes.Structure, *_METHODS.get("ActionChunk", ())):
         ("actions", ctypes.c_float * 1024),
         ("error", ctypes.c_uint8 * 256),
         ("n_cameras", ctypes.c_uint32),
-        ("_reserved", ctypes.c_uint32),
+        ("backbone_precision", ctypes.c_uint32),
         ("camera_sequences", ctypes.c_uint64 * 4),
         ("camera_name_lens", ctypes.c_uint32 * 4),
         ("camera_names", (ctypes.c_uint8 * 32) * 4),
@@ -380,7 +384,7 @@ class ControlResponse(ctypes.Structure, *_METHODS.get("ControlResponse", ())):
         ("live_source", ctypes.c_uint8 * 192),
         ("history", LoadRecord * 16),
         ("n_head_sets", ctypes.c_uint32),
-        ("_reserved", ctypes.c_uint32),
+        ("backbone_precision", ctypes.c_uint32),
         ("head_sets", HeadSetInfo * 8),
     ]
 

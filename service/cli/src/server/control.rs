@@ -37,6 +37,7 @@ impl Server {
             r.head_sets[i] = info;
         }
         r.n_head_sets = sets.len().min(MAX_HEAD_SETS) as u32;
+        r.backbone_precision = super::precision_code(self.models.engine.backbone().precision());
         r
     }
 

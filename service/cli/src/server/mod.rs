@@ -587,3 +587,12 @@ fn deadline_of(req: &lmoe_client::server::ActiveAct) -> Option<u64> {
     (r.prefix_start_ns != 0 && p.action_period_ns != 0 && rows > 0)
         .then(|| r.prefix_start_ns.saturating_add(rows.saturating_mul(p.action_period_ns)))
 }
+
+/// The wire's code for the backbone's arithmetic (`ActionChunk::backbone_precision`).
+fn precision_code(p: lmoe_model::Precision) -> u32 {
+    match p {
+        lmoe_model::Precision::F32 => lmoe_schema::PRECISION_F32,
+        lmoe_model::Precision::Bf16 => lmoe_schema::PRECISION_BF16,
+        lmoe_model::Precision::Int8 => lmoe_schema::PRECISION_INT8,
+    }
+}
