@@ -219,6 +219,10 @@ pub(super) struct Eval {
     /// Evaluate a reference instead of a checkpoint.
     #[arg(long, value_enum, conflicts_with = "checkpoint")]
     pub(super) reference: Option<Reference>,
+    /// The backbone's linear layers: `f32` (exact), or the opt-in `bf16` or `int8` (as `lmoe
+    /// serve --backbone-precision`), to measure a reduced mode's closed-loop success.
+    #[arg(long, default_value = "f32")]
+    pub(super) backbone_precision: lmoe_model::Precision,
     #[command(flatten)]
     pub(super) episodes: EpisodeArgs,
     #[command(flatten)]
@@ -263,12 +267,14 @@ pub(super) fn eval_reference(a: &EpisodeArgs, r: Reference, stop: &AtomicBool) -
     report_episodes(a, name.into(), "reference", rows, None, t0.elapsed(), false)
 }
 
-/// The engine and a checkpoint of the simulator's dimensions, on the CPU.
+/// The engine and a checkpoint of the simulator's dimensions, on the CPU, the backbone at
+/// `precision`.
 pub(super) fn sim_policy(
     backbone: &models::BackboneArg,
     checkpoint: &models::CheckpointArg,
+    precision: lmoe_model::Precision,
 ) -> Result<(Engine, lmoe_model::Policy)> {
-    let backbone = models::load_backbone(backbone, &Device::Cpu, lmoe_model::Precision::F32)?;
+    let backbone = models::load_backbone(backbone, &Device::Cpu, precision)?;
     let policy = models::load_policy(checkpoint, &backbone)?;
     let c = &policy.config;
     if c.proprio_dim != DIM || c.action_dim != DIM {
@@ -318,7 +324,7 @@ pub(super) fn eval(a: Eval, stop: Arc<AtomicBool>) -> Result<()> {
         return eval_reference(&a.episodes, r, &stop);
     }
     let checkpoint = a.checkpoint.clone().context("--checkpoint or --reference")?;
-    let (engine, policy) = sim_policy(&a.backbone, &checkpoint)?;
+    let (engine, policy) = sim_policy(&a.backbone, &checkpoint, a.backbone_precision)?;
     // The guidance form differentiates through a second copy of the heads.
     let guide = match a.delay.rtc_guidance {
         Some(_) => Some(models::load_policy_in(&checkpoint, engine.backbone(), lmoe_model::Mode::Differentiable)?),
@@ -345,5 +351,9 @@ pub(super) fn eval(a: Eval, stop: Arc<AtomicBool>) -> Result<()> {
         recs.push(rec);
     }
     let x = exec::ExecSummary::of(&a.delay, &recs);
-    report_episodes(e, checkpoint.to_string(), "in process", rows, Some(x), t0.elapsed(), false)
+    let label = match a.backbone_precision {
+        lmoe_model::Precision::F32 => checkpoint.to_string(),
+        _ => format!("{checkpoint}, {} backbone", engine.backbone().precision()),
+    };
+    report_episodes(e, label, "in process", rows, Some(x), t0.elapsed(), false)
 }
