@@ -177,47 +177,57 @@ const CLIP_PRODUCTS: [(&str, usize, usize, usize); 4] = [
     ("CLIP fc2", 10 * 197, 3072, 768),
 ];
 
-/// Each bf16 kernel this CPU runs on CLIP's two widest products (10 views), against the f32
+/// Each bf16 kernel this CPU runs on a CLIP block's products (10 views), against the f32
 /// kernel on the same input and weight (`x W^T`, no bias or activation).
 fn bf16_rows(runs: usize) -> Result<Vec<KernelRow>, String> {
     use lmoe_model::kernels::bf16::{matmul_with, Bf16Kernel, PackedBf16};
-    let time = |f: &mut dyn FnMut() -> Vec<f32>| crate::util::time(runs, f).0.as_secs_f64() * 1e3;
-    let mut out = Vec::new();
-    for (what, r, k, n) in CLIP_PRODUCTS {
-        let mut rng = SeededRng::new(11);
-        let (x, w) = (rng.normals(r * k), rng.normals(n * k));
-        let f32_ms = time(&mut || lmoe_model::kernels::linear(&x, r, k, &w, n, None, Act::None));
-        let packed = PackedBf16::pack(&w, n, k);
-        for kernel in Bf16Kernel::ALL.into_iter().filter(|k| k.available()) {
-            let ms = time(&mut || matmul_with(kernel, &x, r, k, &packed));
-            out.push(KernelRow {
-                kernel: format!("bf16 x W^T, {} ({what})", kernel.name()),
-                shape: format!("{r}x{k} -> {n}"),
-                kernel_ms: ms,
-                portable_ms: f32_ms,
-                speedup: f32_ms / ms,
-                baseline: "f32 kernel",
-            });
-        }
-    }
-    Ok(out)
+    let kernels = Bf16Kernel::ALL.into_iter().filter(|k| k.available()).collect::<Vec<_>>();
+    reduced_rows(
+        runs,
+        "bf16",
+        &kernels,
+        PackedBf16::pack,
+        |k| k.name(),
+        |kernel, x, r, k, p| matmul_with(*kernel, x, r, k, p),
+    )
 }
 
-/// Each int8 kernel this CPU runs on the same two products, quantizing the activations
-/// included, against the f32 kernel on the same input and weight.
+/// Each int8 kernel this CPU runs (but the scalar one) on the same products, quantizing the
+/// activations included, against the f32 kernel.
 fn int8_rows(runs: usize) -> Result<Vec<KernelRow>, String> {
     use lmoe_model::kernels::int8::{matmul_with, Int8Kernel, PackedInt8};
+    let kernels = Int8Kernel::ALL.into_iter().filter(|k| k.available() && *k != Int8Kernel::Scalar).collect::<Vec<_>>();
+    reduced_rows(
+        runs,
+        "int8",
+        &kernels,
+        PackedInt8::pack,
+        |k| k.name(),
+        |kernel, x, r, k, p| matmul_with(*kernel, x, r, k, p),
+    )
+}
+
+/// For each of [`CLIP_PRODUCTS`]: the f32 kernel's time, then each of `kernels` on the weight
+/// as `pack` packs it, run by `run`.
+fn reduced_rows<K, P>(
+    runs: usize,
+    what_kind: &str,
+    kernels: &[K],
+    pack: impl Fn(&[f32], usize, usize) -> P,
+    name: impl Fn(&K) -> &'static str,
+    run: impl Fn(&K, &[f32], usize, usize, &P) -> Vec<f32>,
+) -> Result<Vec<KernelRow>, String> {
     let time = |f: &mut dyn FnMut() -> Vec<f32>| crate::util::time(runs, f).0.as_secs_f64() * 1e3;
     let mut out = Vec::new();
     for (what, r, k, n) in CLIP_PRODUCTS {
         let mut rng = SeededRng::new(11);
         let (x, w) = (rng.normals(r * k), rng.normals(n * k));
         let f32_ms = time(&mut || lmoe_model::kernels::linear(&x, r, k, &w, n, None, Act::None));
-        let packed = PackedInt8::pack(&w, n, k);
-        for kernel in Int8Kernel::ALL.into_iter().filter(|k| k.available() && *k != Int8Kernel::Scalar) {
-            let ms = time(&mut || matmul_with(kernel, &x, r, k, &packed));
+        let packed = pack(&w, n, k);
+        for kernel in kernels {
+            let ms = time(&mut || run(kernel, &x, r, k, &packed));
             out.push(KernelRow {
-                kernel: format!("int8 x W^T, {} ({what})", kernel.name()),
+                kernel: format!("{what_kind} x W^T, {} ({what})", name(kernel)),
                 shape: format!("{r}x{k} -> {n}"),
                 kernel_ms: ms,
                 portable_ms: f32_ms,

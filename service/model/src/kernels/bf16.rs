@@ -21,6 +21,8 @@ use std::sync::OnceLock;
 
 use rayon::prelude::*;
 
+use super::KernelFamily;
+
 /// One 32-deep slice of k per tile: 16 rows of pairs.
 pub(super) const TK: usize = 32;
 /// Weight columns per panel: two tiles of 16.
@@ -55,25 +57,13 @@ impl Bf16Kernel {
     /// [`FORCE_ENV`] names when this CPU runs it, else the fastest this CPU runs.
     pub fn best() -> Self {
         static BEST: OnceLock<Bf16Kernel> = OnceLock::new();
-        *BEST.get_or_init(|| match Self::forced() {
-            Ok(Some(k)) if k.available() => k,
-            _ => Self::ALL.into_iter().find(|k| k.available()).unwrap_or(Self::Widened),
-        })
+        *BEST.get_or_init(<Self as KernelFamily>::choose)
     }
 
     /// The kernel [`FORCE_ENV`] names, if it is set: an error names an unknown kernel or one
     /// this CPU does not run (what [`crate::Backbone::set_precision`] refuses).
     pub fn forced() -> Result<Option<Self>, String> {
-        let Some(v) = std::env::var_os(FORCE_ENV) else { return Ok(None) };
-        let v = v.to_string_lossy();
-        let k = Self::ALL
-            .into_iter()
-            .find(|k| k.name() == v)
-            .ok_or_else(|| format!("{FORCE_ENV}={v}: not a bf16 kernel (amx, avx512-bf16 or widened)"))?;
-        if !k.available() {
-            return Err(format!("{FORCE_ENV}={v}: this CPU does not run that kernel"));
-        }
-        Ok(Some(k))
+        Self::forced_kernel()
     }
 
     /// The kernel's name in labels (`lmoe info`, `status`, benchmarks).
@@ -83,6 +73,18 @@ impl Bf16Kernel {
             Self::Avx512Bf16 => "avx512-bf16",
             Self::Widened => "widened",
         }
+    }
+}
+
+impl KernelFamily for Bf16Kernel {
+    const ALL: &'static [Self] = &Self::ALL;
+    const FORCE_ENV: &'static str = FORCE_ENV;
+    const WHAT: &'static str = "a bf16 kernel";
+    fn available(self) -> bool {
+        Bf16Kernel::available(self)
+    }
+    fn name(self) -> &'static str {
+        Bf16Kernel::name(self)
     }
 }
 

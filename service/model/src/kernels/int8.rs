@@ -19,6 +19,8 @@ use std::sync::OnceLock;
 
 use rayon::prelude::*;
 
+use super::KernelFamily;
+
 /// Weight columns per panel: one AVX-512 vector of 16 i32 sums.
 const PANEL: usize = 16;
 /// Columns per task: two panels, so that each broadcast activation feeds two products.
@@ -59,25 +61,13 @@ impl Int8Kernel {
     /// names when this CPU runs it, else the fastest this CPU runs.
     pub fn best() -> Self {
         static BEST: OnceLock<Int8Kernel> = OnceLock::new();
-        *BEST.get_or_init(|| match Self::forced() {
-            Ok(Some(k)) if k.available() => k,
-            _ => Self::ALL.into_iter().find(|k| k.available()).unwrap_or(Self::Scalar),
-        })
+        *BEST.get_or_init(<Self as KernelFamily>::choose)
     }
 
     /// The kernel [`FORCE_ENV`] names, if set: an error names an unknown kernel or one this
     /// CPU does not run (what [`crate::Backbone::set_precision`] refuses).
     pub fn forced() -> Result<Option<Self>, String> {
-        let Some(v) = std::env::var_os(FORCE_ENV) else { return Ok(None) };
-        let v = v.to_string_lossy();
-        let k = Self::ALL
-            .into_iter()
-            .find(|k| k.name() == v)
-            .ok_or_else(|| format!("{FORCE_ENV}={v}: not an int8 kernel (avx512-vnni, avx2 or scalar)"))?;
-        if !k.available() {
-            return Err(format!("{FORCE_ENV}={v}: this CPU does not run that kernel"));
-        }
-        Ok(Some(k))
+        Self::forced_kernel()
     }
 
     /// The kernel's name in labels (`lmoe info`, `status`, benchmarks).
@@ -87,6 +77,18 @@ impl Int8Kernel {
             Self::Avx2 => "avx2",
             Self::Scalar => "scalar",
         }
+    }
+}
+
+impl KernelFamily for Int8Kernel {
+    const ALL: &'static [Self] = &Self::ALL;
+    const FORCE_ENV: &'static str = FORCE_ENV;
+    const WHAT: &'static str = "an int8 kernel";
+    fn available(self) -> bool {
+        Int8Kernel::available(self)
+    }
+    fn name(self) -> &'static str {
+        Int8Kernel::name(self)
     }
 }
 

@@ -57,6 +57,46 @@ macro_rules! multiversion {
     };
 }
 
+/// A family of kernels for one product, fastest first, of which a CPU runs some: how the
+/// reduced-precision modes choose theirs at run time and let a test or a comparison force one.
+pub trait KernelFamily: Copy + PartialEq + 'static {
+    /// Every kernel, fastest first; the last runs everywhere.
+    const ALL: &'static [Self];
+    /// The environment variable that names a kernel to use instead of the fastest.
+    const FORCE_ENV: &'static str;
+    /// What the family is, in errors (`a bf16 kernel`).
+    const WHAT: &'static str;
+    /// Whether this CPU (and OS) runs the kernel.
+    fn available(self) -> bool;
+    /// The kernel's name in labels and in [`Self::FORCE_ENV`].
+    fn name(self) -> &'static str;
+
+    /// The kernel [`Self::FORCE_ENV`] names, if it is set: an error names an unknown kernel
+    /// or one this CPU does not run.
+    fn forced_kernel() -> Result<Option<Self>, String> {
+        let Some(v) = std::env::var_os(Self::FORCE_ENV) else { return Ok(None) };
+        let v = v.to_string_lossy();
+        let names: Vec<&str> = Self::ALL.iter().map(|k| k.name()).collect();
+        let k = Self::ALL
+            .iter()
+            .copied()
+            .find(|k| k.name() == v)
+            .ok_or_else(|| format!("{}={v}: not {} ({})", Self::FORCE_ENV, Self::WHAT, names.join(", ")))?;
+        if !k.available() {
+            return Err(format!("{}={v}: this CPU does not run that kernel", Self::FORCE_ENV));
+        }
+        Ok(Some(k))
+    }
+
+    /// The forced kernel when this CPU runs it, else the fastest this CPU runs.
+    fn choose() -> Self {
+        match Self::forced_kernel() {
+            Ok(Some(k)) => k,
+            _ => Self::ALL.iter().copied().find(|k| k.available()).unwrap_or(Self::ALL[Self::ALL.len() - 1]),
+        }
+    }
+}
+
 pub mod amx;
 pub mod attention;
 pub mod bf16;
