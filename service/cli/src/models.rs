@@ -101,15 +101,6 @@ impl std::str::FromStr for NamedCheckpoint {
     }
 }
 
-impl std::fmt::Display for NamedCheckpoint {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match self.name == DEFAULT_HEADS {
-            true => write!(f, "{}", self.checkpoint),
-            false => write!(f, "{}={}", self.name, self.checkpoint),
-        }
-    }
-}
-
 /// Check a server's head sets: 1 to [`MAX_HEAD_SETS`](lmoe_schema::MAX_HEAD_SETS), each name
 /// once.
 pub fn check_head_sets(sets: &[NamedCheckpoint]) -> Result<()> {

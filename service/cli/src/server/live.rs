@@ -62,16 +62,11 @@ pub struct HeadSet {
     pub guide: Option<Policy>,
 }
 
-/// One served head set: its name and its live checkpoint, swapped on its own.
-struct Slot {
-    name: String,
-    live: Arc<ArcSwap<Live>>,
-}
-
 /// The live head sets (the default first), the load history and the loader.
 pub struct Models {
     pub engine: Arc<Engine>,
-    slots: Vec<Slot>,
+    /// Each head set's live checkpoint (which names it), swapped on its own; the default first.
+    slots: Vec<Arc<ArcSwap<Live>>>,
     history: Arc<Mutex<VecDeque<LoadRecord>>>,
     next_version: Arc<AtomicU64>,
     next_ticket: u64,
@@ -138,8 +133,8 @@ impl Models {
             rec.finished_ns = monotonic_ns();
             rec.set_reason("start-up checkpoint");
             history.push_back(rec);
-            let live = Live { heads: name.clone(), hash: policy.content_hash, policy, guide, version, source };
-            slots.push(Slot { name, live: Arc::new(ArcSwap::from_pointee(live)) });
+            let live = Live { heads: name, hash: policy.content_hash, policy, guide, version, source };
+            slots.push(Arc::new(ArcSwap::from_pointee(live)));
         }
         if slots.is_empty() || slots.len() > lmoe_schema::MAX_HEAD_SETS {
             anyhow::bail!("{} head sets; a server serves 1 to {}", slots.len(), lmoe_schema::MAX_HEAD_SETS);
@@ -179,20 +174,20 @@ impl Models {
     /// The default head set's checkpoint for the next request (an in-flight request keeps
     /// its own).
     pub fn live(&self) -> Arc<Live> {
-        self.slots[0].live.load_full()
+        self.slots[0].load_full()
     }
 
     /// Every head set's live checkpoint, the default first.
     pub fn all_live(&self) -> Vec<Arc<Live>> {
-        self.slots.iter().map(|s| s.live.load_full()).collect()
+        self.slots.iter().map(|s| s.load_full()).collect()
     }
 
-    fn slot(&self, heads: &str) -> Result<&Slot, Refusal> {
+    fn slot(&self, heads: &str) -> Result<&Arc<ArcSwap<Live>>, Refusal> {
         if heads.is_empty() {
             return Ok(&self.slots[0]);
         }
-        self.slots.iter().find(|s| s.name == heads).ok_or_else(|| {
-            let served: Vec<&str> = self.slots.iter().map(|s| s.name.as_str()).collect();
+        self.slots.iter().find(|s| s.load().heads == heads).ok_or_else(|| {
+            let served: Vec<String> = self.slots.iter().map(|s| s.load().heads.clone()).collect();
             Refusal::new(
                 Status::BadRequest,
                 format!("no head set is called '{heads}' (this server serves {})", served.join(", ")),
@@ -203,7 +198,7 @@ impl Models {
     /// The checkpoint of the head set `heads` names (`""`: the default one), or a
     /// `bad_request` naming the head sets served.
     pub fn live_named(&self, heads: &str) -> Result<Arc<Live>, Refusal> {
-        Ok(self.slot(heads)?.live.load_full())
+        Ok(self.slot(heads)?.load_full())
     }
 
     /// Load records, oldest first.
@@ -255,10 +250,8 @@ impl Models {
         if let Some(t) = self.loading {
             return Err(Refusal::new(Status::SwapBusy, format!("load {t} is still running")));
         }
-        let (name, live) = {
-            let slot = self.slot(heads)?;
-            (slot.name.clone(), slot.live.clone())
-        };
+        let live = self.slot(heads)?.clone();
+        let name = live.load().heads.clone();
         let ticket = self.next_ticket;
         self.next_ticket += 1;
         let resolved = self.resolve(path);
