@@ -117,19 +117,13 @@ impl ActRequest {
 
     /// The camera whose frames the model should see; `""`: the default stream.
     pub fn set_camera(&mut self, camera: &str) -> Result<(), WireError> {
-        if !camera.is_empty() {
-            validate_camera(camera)?;
-        }
-        self.camera_len = write_text(&mut self.camera, camera, "camera")? as u32;
+        self.camera_len = write_name(&mut self.camera, camera, "camera", validate_camera)?;
         Ok(())
     }
 
     /// The head set to compute with; `""`: the server's default.
     pub fn set_heads(&mut self, heads: &str) -> Result<(), WireError> {
-        if !heads.is_empty() {
-            validate_heads(heads)?;
-        }
-        self.heads_len = write_text(&mut self.heads, heads, "heads")? as u32;
+        self.heads_len = write_name(&mut self.heads, heads, "heads", validate_heads)?;
         Ok(())
     }
 
@@ -159,14 +153,8 @@ impl ActRequest {
         }
         let instruction = read_text(&self.instruction, self.instruction_len, "instruction")
             .map_err(|e| e.answered_with(Status::BadInstruction))?;
-        let camera = read_text(&self.camera, self.camera_len, "camera")?;
-        if !camera.is_empty() {
-            validate_camera(camera)?;
-        }
-        let heads = read_text(&self.heads, self.heads_len, "heads")?;
-        if !heads.is_empty() {
-            validate_heads(heads)?;
-        }
+        let camera = read_name(&self.camera, self.camera_len, "camera", validate_camera)?;
+        let heads = read_name(&self.heads, self.heads_len, "heads", validate_heads)?;
         Ok(CheckedAct {
             request_id: self.request_id,
             instruction,
@@ -319,10 +307,7 @@ impl ActionChunk {
             if n == MAX_CAMERAS {
                 return Err(WireError::Length { field: "n_cameras", got: n as u64 + 1, max: MAX_CAMERAS as u64 });
             }
-            if !name.is_empty() {
-                validate_camera(name)?;
-            }
-            self.camera_name_lens[n] = write_text(&mut self.camera_names[n], name, "camera_names")? as u32;
+            self.camera_name_lens[n] = write_name(&mut self.camera_names[n], name, "camera_names", validate_camera)?;
             self.camera_sequences[n] = sequence;
             n += 1;
         }
@@ -338,10 +323,7 @@ impl ActionChunk {
         }
         (0..n)
             .map(|i| {
-                let name = read_text(&self.camera_names[i], self.camera_name_lens[i], "camera_names")?;
-                if !name.is_empty() {
-                    validate_camera(name)?;
-                }
+                let name = read_name(&self.camera_names[i], self.camera_name_lens[i], "camera_names", validate_camera)?;
                 Ok((name, self.camera_sequences[i]))
             })
             .collect()

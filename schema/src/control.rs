@@ -66,16 +66,13 @@ impl ControlRequest {
         Ok(r)
     }
 
-    /// Check protocol, operation, bounds and UTF-8. Never panics, whatever the bytes.
     /// For `Swap`: name the head set to replace (`""`: the default one).
     pub fn set_heads(&mut self, heads: &str) -> Result<(), WireError> {
-        if !heads.is_empty() {
-            validate_heads(heads)?;
-        }
-        self.heads_len = write_text(&mut self.heads, heads, "heads")? as u32;
+        self.heads_len = write_name(&mut self.heads, heads, "heads", validate_heads)?;
         Ok(())
     }
 
+    /// Check protocol, operation, bounds and UTF-8. Never panics, whatever the bytes.
     pub fn validate(&self) -> Result<CheckedControl<'_>, WireError> {
         if self.protocol != PROTOCOL_VERSION {
             return Err(WireError::Protocol { got: self.protocol });
@@ -89,10 +86,7 @@ impl ControlRequest {
                 if path.is_empty() {
                     return Err(WireError::Value { field: "path", reason: "is empty".into() });
                 }
-                let heads = read_text(&self.heads, self.heads_len, "heads")?;
-                if !heads.is_empty() {
-                    validate_heads(heads)?;
-                }
+                let heads = read_name(&self.heads, self.heads_len, "heads", validate_heads)?;
                 CheckedControl::Swap { path, heads }
             }
         })

@@ -279,4 +279,4 @@ impl Status {
     }
 }
 
-pub(crate) use text::write_text_truncated;
+pub(crate) use text::{read_name, write_name, write_text_truncated};

@@ -43,3 +43,32 @@ pub fn read_text<'a>(buf: &'a [u8], len: u32, field: &'static str) -> Result<&'a
     }
     std::str::from_utf8(&buf[..n]).map_err(|_| WireError::Utf8 { field })
 }
+
+/// Write a name field (a camera's or a head set's): `""` (the default), or a name `check`
+/// accepts. Returns the length.
+pub(crate) fn write_name(
+    buf: &mut [u8],
+    name: &str,
+    field: &'static str,
+    check: fn(&str) -> Result<(), WireError>,
+) -> Result<u32, WireError> {
+    if !name.is_empty() {
+        check(name)?;
+    }
+    Ok(write_text(buf, name, field)? as u32)
+}
+
+/// Read a name field written by [`write_name`], checking its bound, UTF-8 and, unless empty,
+/// `check`.
+pub(crate) fn read_name<'a>(
+    buf: &'a [u8],
+    len: u32,
+    field: &'static str,
+    check: fn(&str) -> Result<(), WireError>,
+) -> Result<&'a str, WireError> {
+    let name = read_text(buf, len, field)?;
+    if !name.is_empty() {
+        check(name)?;
+    }
+    Ok(name)
+}
