@@ -589,6 +589,22 @@ mod tests {
     }
 
     #[test]
+    fn a_request_names_its_head_set_and_bad_names_are_refused() {
+        let mut r = ActRequest::zeroed();
+        assert_eq!(r.validate().unwrap().heads, "", "no name: the default head set");
+        r.set_heads("arm-b_2").unwrap();
+        assert_eq!(r.validate().unwrap().heads, "arm-b_2");
+        for bad in ["a/b", "x y", &"h".repeat(MAX_HEADS_NAME + 1)] {
+            assert!(r.set_heads(bad).is_err(), "{bad:?} accepted");
+        }
+        r.heads[..3].copy_from_slice(b"a/b");
+        r.heads_len = 3;
+        assert!(matches!(r.validate(), Err(WireError::Value { field: "heads", .. })));
+        r.heads_len = MAX_HEADS_NAME as u32 + 1;
+        assert!(matches!(r.validate(), Err(WireError::Length { field: "heads_len", .. })));
+    }
+
+    #[test]
     fn each_check_answers_with_its_own_status() {
         let mut r = ActRequest::zeroed();
         r.instruction_len = MAX_INSTRUCTION as u32 + 1;

@@ -8,6 +8,7 @@ fn length_field(field: &'static str) -> &'static str {
         "instruction" => "instruction_len",
         "path" => "path_len",
         "camera" => "camera_len",
+        "heads" => "heads_len",
         "camera_names" => "camera_name_lens",
         f => f,
     }
