@@ -11,7 +11,7 @@ use candle_core::{Device, Tensor};
 use lmoe_model::engine::{ImageInput, Noise, StepRequest};
 use lmoe_model::{Backbone, Engine, FrameRef, Mode, Policy, Precision, Target};
 
-use crate::results::{Bf16Figures, ModelResult, Reference, ReferenceMode, Stage};
+use crate::results::{Bf16Figures, HeadsFigures, ModelResult, Reference, ReferenceMode, Stage};
 use crate::util::{peak_rss_mib, time, ModelSize, ReferenceArgs};
 
 #[derive(clap::Args)]
@@ -193,6 +193,7 @@ pub fn model(a: ModelArgs) -> Result<ModelResult, String> {
     drop(engine);
     let bf16 = reduced(&mut backbone, Precision::Bf16, (&policy, &req), &vision_f32, (a.runs, whole))?;
     let int8 = reduced(&mut backbone, Precision::Int8, (&policy, &req), &vision_f32, (a.runs, whole))?;
+    let heads = reduced_heads(&backbone, &policy, &req, (&vision_f32.0, &ids, &proprio, &noise), (a.runs, whole))?;
     // The same step on candle's ops alone (a second model built in portable mode): what the
     // kernels give, and the path other devices take. Last, so the peak RSS figures above
     // do not include this second copy.
@@ -217,6 +218,10 @@ pub fn model(a: ModelArgs) -> Result<ModelResult, String> {
         ("bf16", bf16.as_ref().map(|b| b.whole_step_ms)),
         ("int8", int8.as_ref().map(|b| b.whole_step_ms)),
     ];
+    let with_heads: Vec<(String, Option<f64>)> =
+        heads.iter().map(|h| (format!("{}+{}h", h.backbone, h.heads), Some(h.whole_step_ms))).collect();
+    let ours: Vec<(&str, Option<f64>)> =
+        ours.into_iter().chain(with_heads.iter().map(|(n, ms)| (n.as_str(), *ms))).collect();
     let modes = reference_modes(&a, &ours)?;
     let theirs = modes.iter().find(|(m, _)| m.mode == "f32").map(|(m, out)| (m.whole_step_ms, out.clone()));
     let theirs = theirs.and_then(|(t, out)| Some((t?, out)));
@@ -240,6 +245,7 @@ pub fn model(a: ModelArgs) -> Result<ModelResult, String> {
         peak_rss_mib: peak_rss,
         bf16,
         int8,
+        heads,
         ratio_lmoe_over_pytorch: theirs.as_ref().map(|(t, _)| whole / t),
         reference: theirs.map(|(whole_step_ms, output)| Reference { whole_step_ms, output }),
         reference_modes: modes.into_iter().map(|(m, _)| m).collect(),
@@ -292,6 +298,71 @@ fn reduced(
     Ok(Some(Bf16Figures { vision_ms: vis, whole_step_ms: step, min_view_cosine: cos, peak_rss_mib: peak_rss_mib() }))
 }
 
+/// The heads at bf16 and at int8 (copies of `policy`) on `backbone` as it now is (the last
+/// reduced mode that ran): LCVR, the DDIM loop and the whole step, and the actions' largest
+/// deviation from f32 heads on the same backbone, noise and input, in units of each action
+/// dimension's range.
+fn reduced_heads(
+    backbone: &std::sync::Arc<Backbone>,
+    policy: &Policy,
+    req: &StepRequest<'_>,
+    (pxt, ids, proprio, noise): (&Tensor, &[u32], &[f32], &[f32]),
+    (runs, whole): (usize, f64),
+) -> Result<Vec<HeadsFigures>, String> {
+    let engine = Engine::new(backbone.clone(), 16);
+    let f32_actions = engine.step(policy, req).map_err(|e| e.to_string())?.actions;
+    let range: Vec<f32> = {
+        let n = &policy.heads.normalizer;
+        let [_, _, lo, hi] = n.buffers();
+        lo.iter().zip(&hi).map(|(l, h)| (h - l).max(1e-4)).collect()
+    };
+    let vh = backbone.vision_hidden(pxt).map_err(|e| e.to_string())?;
+    let th = backbone.text_hidden(ids).map_err(|e| e.to_string())?;
+    let mut out = Vec::new();
+    for p in [Precision::Bf16, Precision::Int8] {
+        let mut heads = policy.clone();
+        if let Err(e) = heads.set_heads_precision(p) {
+            println!("{p} heads: not run ({e})");
+            continue;
+        }
+        let actions = engine.step(&heads, req).map_err(|e| e.to_string())?.actions;
+        let dev = actions
+            .iter()
+            .zip(&f32_actions)
+            .enumerate()
+            .map(|(i, (a, b))| f64::from((a - b).abs() / range[i % range.len()]))
+            .fold(0.0, f64::max);
+        let (lcvr, _) = time(runs, || heads.heads.lcvr.forward(&vh, &th).map(|(z, _)| z.dims().to_vec()));
+        let (z, _) = heads.heads.lcvr.forward(&vh, &th).map_err(|e| e.to_string())?;
+        let z = lmoe_model::weights::to_vec_f32(&z).map_err(|e| e.to_string())?;
+        let (ddim, _) = time(runs, || engine.sample(&heads, &z, proprio, noise.to_vec(), None).map(|r| r.0.len()));
+        let (step, _) = time(runs, || engine.step(&heads, req).map(|o| o.actions.len()));
+        let (lcvr, ddim, step) = (lcvr.as_secs_f64() * 1e3, ddim.as_secs_f64() * 1e3, step.as_secs_f64() * 1e3);
+        let b = backbone.precision().name();
+        println!("{:<48} {:>10.1}", format!("LCVR, {} heads", p.name()), lcvr);
+        println!("{:<48} {:>10.1}", format!("DDIM loop, {} heads", p.name()), ddim);
+        println!(
+            "{:<48} {:>10.1}   ({:.2}x of f32)",
+            format!("whole step, {b} backbone + {} heads", p.name()),
+            step,
+            step / whole
+        );
+        println!(
+            "{} heads: largest action deviation from f32 heads (same backbone, noise) {dev:.2e} of the range",
+            p.name()
+        );
+        out.push(HeadsFigures {
+            backbone: b.into(),
+            heads: p.name().into(),
+            lcvr_ms: lcvr,
+            ddim_ms: ddim,
+            whole_step_ms: step,
+            max_action_deviation: dev,
+        });
+    }
+    Ok(out)
+}
+
 /// Each of `--reference-modes` as the reference's own `bench` (2 threads) in this
 /// invocation: its whole step (absent when it did not run) and output, then a table of
 /// each lmoe mode that ran (`ours`: name and whole step) against each, and against the
@@ -334,7 +405,7 @@ fn reference_modes(a: &ModelArgs, ours: &[(&str, Option<f64>)]) -> Result<Vec<(R
         out.push((ReferenceMode { mode: mode.clone(), whole_step_ms: ms }, text));
     }
     println!("\nwhole step, lmoe against each PyTorch mode (same invocation):");
-    let head: Vec<String> = ours.iter().map(|(n, _)| format!("{:>16}", format!("lmoe {n} / it"))).collect();
+    let head: Vec<String> = ours.iter().map(|(n, _)| format!("{:>22}", format!("lmoe {n} / it"))).collect();
     println!("{:<20} {:>12} {}", "PyTorch mode", "PyTorch ms", head.join(""));
     for (m, _) in &out {
         let Some(t) = m.whole_step_ms else {
@@ -343,7 +414,7 @@ fn reference_modes(a: &ModelArgs, ours: &[(&str, Option<f64>)]) -> Result<Vec<(R
         };
         let cells: Vec<String> = ours
             .iter()
-            .map(|(_, ms)| format!("{:>16}", ms.map_or("not run".to_string(), |v| format!("{:.2}", v / t))))
+            .map(|(_, ms)| format!("{:>22}", ms.map_or("not run".to_string(), |v| format!("{:.2}", v / t))))
             .collect();
         println!("{:<20} {:>12.1} {}", m.mode, t, cells.join(""));
     }

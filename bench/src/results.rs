@@ -78,6 +78,20 @@ pub struct Bf16Figures {
     pub peak_rss_mib: f64,
 }
 
+/// One heads precision on a reduced backbone: the heads' stages, the whole step and how
+/// far its actions move from f32 heads' on the same backbone, noise and input.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct HeadsFigures {
+    pub backbone: String,
+    pub heads: String,
+    pub lcvr_ms: f64,
+    pub ddim_ms: f64,
+    pub whole_step_ms: f64,
+    /// The largest |action - f32 heads' action| over the chunk, in units of each action
+    /// dimension's range (the checkpoint's normaliser).
+    pub max_action_deviation: f64,
+}
+
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Reference {
     pub whole_step_ms: f64,
@@ -100,6 +114,10 @@ pub struct ModelResult {
     /// The int8 backbone's figures (absent in records from before it existed).
     #[serde(default)]
     pub int8: Option<Bf16Figures>,
+    /// Reduced-precision heads on the last reduced backbone (absent in records from before
+    /// `--heads-precision` existed).
+    #[serde(default)]
+    pub heads: Vec<HeadsFigures>,
     /// Absent where no Python with torch or no reference script was found.
     pub reference: Option<Reference>,
     pub ratio_lmoe_over_pytorch: Option<f64>,

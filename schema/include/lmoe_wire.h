@@ -29,7 +29,7 @@
 #define LMOE_FRAME_LATEST 0u
 #define LMOE_FRAME_AT_LEAST 1u
 
-/* ActionChunk.backbone_precision, ControlResponse.backbone_precision */
+/* ActionChunk.backbone_precision and .heads_precision, ControlResponse.backbone_precision, HeadSetInfo.precision */
 #define LMOE_PRECISION_F32 0u
 #define LMOE_PRECISION_BF16 1u
 #define LMOE_PRECISION_INT8 2u

@@ -196,6 +196,12 @@ typedef struct ActionChunk {
    */
   uint32_t deadline_missed;
   /**
+   * The arithmetic of the policy heads that computed the chunk (LCVR, denoiser, gate,
+   * expert): [`PRECISION_F32`] (exact), [`PRECISION_BF16`] or [`PRECISION_INT8`].
+   */
+  uint32_t heads_precision;
+  uint32_t _reserved;
+  /**
    * The head set that computed the chunk (the request's, or the default's name).
    */
   uint8_t heads[LMOE_MAX_HEADS_NAME];
@@ -416,6 +422,12 @@ typedef struct HeadSetInfo {
   uint32_t action_steps;
   uint32_t name_len;
   uint32_t source_len;
+  /**
+   * The arithmetic of its heads' linear layers ([`PRECISION_F32`], [`PRECISION_BF16`],
+   * [`PRECISION_INT8`]).
+   */
+  uint32_t precision;
+  uint32_t _reserved;
   uint8_t name[LMOE_MAX_HEADS_NAME];
   uint8_t source[LMOE_MAX_RECORD_TEXT];
 } HeadSetInfo;

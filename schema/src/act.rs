@@ -266,6 +266,10 @@ pub struct ActionChunk {
     pub heads_len: u32,
     /// 1 when the chunk was sent after the request's `deadline_ns`, else 0.
     pub deadline_missed: u32,
+    /// The arithmetic of the policy heads that computed the chunk (LCVR, denoiser, gate,
+    /// expert): [`PRECISION_F32`] (exact), [`PRECISION_BF16`] or [`PRECISION_INT8`].
+    pub heads_precision: u32,
+    pub _reserved: u32,
     /// The head set that computed the chunk (the request's, or the default's name).
     pub heads: [u8; MAX_HEADS_NAME],
 }
@@ -370,6 +374,9 @@ impl ActionChunk {
         read_text(&self.heads, self.heads_len, "heads")?;
         if self.backbone_precision > PRECISION_INT8 {
             return Err(WireError::Code { field: "backbone_precision", got: self.backbone_precision });
+        }
+        if self.heads_precision > PRECISION_INT8 {
+            return Err(WireError::Code { field: "heads_precision", got: self.heads_precision });
         }
         if self.deadline_missed > 1 {
             return Err(WireError::Code { field: "deadline_missed", got: self.deadline_missed });

@@ -102,7 +102,7 @@ pub fn all() -> Vec<TypeLayout> {
             protocol, status, request_id, frame_sequence, checkpoint_version, checkpoint_hash, stamps, horizon,
             action_dim, n_action_steps, n_steps, n_experts, error_len, experts, timesteps, gate, actions, error,
             n_cameras, backbone_precision, camera_sequences, camera_name_lens, camera_names, action_period_ns, heads_len,
-            deadline_missed, heads),
+            deadline_missed, heads_precision, _reserved, heads),
         layout!(ActRequestRtc, "lmoe::ActRequestRtc";
             request, prefix_start_ns, delay, execution_horizon, prefix_rows, prefix_dim, prefix),
         layout!(RtcInfo, "lmoe::RtcInfo"; offset, delay, prefix_rows, _reserved),
@@ -118,7 +118,7 @@ pub fn all() -> Vec<TypeLayout> {
             dead_node_scan_running_ms, deadline_requests, deadline_misses),
         layout!(HeadSetInfo, "lmoe::HeadSetInfo";
             version, hash, requests, deadline_misses, proprio_dim, action_dim, horizon, action_steps, name_len,
-            source_len, name, source),
+            source_len, precision, _reserved, name, source),
         layout!(ControlResponse, "lmoe::ControlResponse";
             protocol, status, request_id, ticket, live_version, live_hash, counters, final_response, message_len,
             live_source_len, n_history, live_proprio_dim, live_action_dim, live_horizon, live_action_steps,
@@ -355,15 +355,15 @@ mod tests {
                 ("FrameHeader", 48, 8),
                 ("ActRequest", 792, 8),
                 ("StageStamps", 72, 8),
-                ("ActionChunk", 7024, 8),
+                ("ActionChunk", 7032, 8),
                 ("ActRequestRtc", 4912, 8),
                 ("RtcInfo", 16, 4),
-                ("ActionChunkRtc", 7040, 8),
+                ("ActionChunkRtc", 7048, 8),
                 ("ControlRequest", 1080, 8),
                 ("LoadRecord", 472, 8),
                 ("Counters", 152, 8),
-                ("HeadSetInfo", 280, 8),
-                ("ControlResponse", 10472, 8),
+                ("HeadSetInfo", 288, 8),
+                ("ControlResponse", 10536, 8),
             ]
         );
     }
@@ -417,7 +417,8 @@ mod tests {
         assert_eq!(off("ControlResponse", "history"), 672);
         assert_eq!(off("ActRequest", "heads"), 752);
         assert_eq!(off("ActRequest", "deadline_ns"), 784);
-        assert_eq!(off("ActionChunk", "heads"), 6992);
+        assert_eq!(off("ActionChunk", "heads"), 7000);
+        assert_eq!(off("ActionChunk", "heads_precision"), 6992);
         assert_eq!(off("ControlRequest", "heads"), 1048);
         assert_eq!(off("ActRequest", "camera"), 704);
         assert_eq!(off("ActionChunk", "camera_sequences"), 6800);
@@ -425,7 +426,7 @@ mod tests {
         assert_eq!(off("ActionChunk", "action_period_ns"), 6976);
         assert_eq!(off("ActRequestRtc", "prefix_start_ns"), 792);
         assert_eq!(off("ActRequestRtc", "prefix"), 816);
-        assert_eq!(off("ActionChunkRtc", "rtc"), 7024);
+        assert_eq!(off("ActionChunkRtc", "rtc"), 7032);
     }
 
     #[test]

@@ -40,7 +40,7 @@ pub use text::{read_text, write_text};
 
 /// Version of every layout and code in this crate. A peer that sends another version gets
 /// [`Status::ProtocolMismatch`].
-pub const PROTOCOL_VERSION: u32 = 4;
+pub const PROTOCOL_VERSION: u32 = 5;
 /// Most proprioception values in a request.
 pub const MAX_PROPRIO: usize = 32;
 /// The largest magnitude of a proprio value the server accepts (robot units); a value beyond
@@ -75,8 +75,9 @@ pub const MAX_HEADS_NAME: usize = 32;
 /// Most head sets (policies on the one frozen backbone) a server serves and reports.
 pub const MAX_HEAD_SETS: usize = 8;
 
-/// `ActionChunk::backbone_precision` and `ControlResponse::backbone_precision` codes: f32
-/// (the default, exact), or the opt-in bf16 and int8 backbones.
+/// Arithmetic codes of `ActionChunk::backbone_precision`, `ActionChunk::heads_precision`,
+/// `ControlResponse::backbone_precision` and `HeadSetInfo::precision`: f32 (the default,
+/// exact), or the opt-in bf16 and int8 modes.
 pub const PRECISION_F32: u32 = 0;
 pub const PRECISION_BF16: u32 = 1;
 pub const PRECISION_INT8: u32 = 2;

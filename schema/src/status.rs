@@ -66,6 +66,10 @@ pub struct HeadSetInfo {
     pub action_steps: u32,
     pub name_len: u32,
     pub source_len: u32,
+    /// The arithmetic of its heads' linear layers ([`PRECISION_F32`], [`PRECISION_BF16`],
+    /// [`PRECISION_INT8`]).
+    pub precision: u32,
+    pub _reserved: u32,
     pub name: [u8; MAX_HEADS_NAME],
     pub source: [u8; MAX_RECORD_TEXT],
 }
@@ -178,6 +182,9 @@ impl ControlResponse {
         for h in self.head_sets() {
             read_text(&h.name, h.name_len, "head_sets.name")?;
             read_text(&h.source, h.source_len, "head_sets.source")?;
+            if h.precision > PRECISION_INT8 {
+                return Err(WireError::Code { field: "head_sets.precision", got: h.precision });
+            }
         }
         read_text(&self.message, self.message_len, "message")?;
         read_text(&self.live_source, self.live_source_len, "live_source")?;

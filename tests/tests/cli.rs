@@ -385,6 +385,57 @@ fn backbone_precision_int8_is_opt_in_close_to_f32_and_the_same_on_every_kernel()
     assert!(!ok && err.lines().count() == 1 && err.contains("LMOE_INT8_KERNEL=int4: not an int8 kernel"), "{err}");
 }
 
+/// `--heads-precision`: opt-in, labelled in infer's output, close to f32 heads on the tiny
+/// fixture (the trained sim policy's closed loop is `lmoe sim eval --heads-precision`), int8
+/// the same on every kernel, bf16's widened fallback close to the best kernel, and refused
+/// with `--rtc-guidance` in one line.
+#[test]
+fn heads_precision_is_opt_in_labelled_close_to_f32_and_refused_with_guidance() {
+    let tmp = TempDir::new("cli-heads-precision");
+    let bb = backbone_dir("tiny", tmp.path());
+    let bb = bb.to_str().unwrap();
+    let (ok, out, err) = infer_tiny_fixture(bb, "5", &[], &[]);
+    assert!(ok, "{err}");
+    let f32_out = json_of(&out);
+    assert_eq!(
+        (f32_out["backbone_precision"].as_str(), f32_out["heads_precision"].as_str()),
+        (Some("f32"), Some("f32"))
+    );
+    let f32_actions = actions(&f32_out);
+    let mut best = std::collections::HashMap::new();
+    for (p, bound) in [("bf16", 0.01), ("int8", 0.05)] {
+        let (ok, out, err) = infer_tiny_fixture(bb, "5", &["--heads-precision", p], &[]);
+        assert!(ok, "{p}: {err}");
+        let v = json_of(&out);
+        assert_eq!((v["backbone_precision"].as_str(), v["heads_precision"].as_str()), (Some("f32"), Some(p)));
+        let a = actions(&v);
+        let d = lmoe_tests::max_abs_diff(&f32_actions, &a);
+        assert!(d > 0.0 && d < bound, "{p} heads' actions differ from f32 heads' by {d}");
+        best.insert(p, a);
+    }
+    for kernel in ["avx2", "scalar"] {
+        if kernel == "avx2" && !lmoe_model::kernels::int8::Int8Kernel::Avx2.available() {
+            continue;
+        }
+        let (ok, out, err) =
+            infer_tiny_fixture(bb, "5", &["--heads-precision", "int8"], &[("LMOE_INT8_KERNEL", kernel)]);
+        assert!(ok, "{kernel}: {err}");
+        assert_eq!(actions(&json_of(&out)), best["int8"], "int8 heads on the {kernel} kernel");
+    }
+    let (ok, out, err) =
+        infer_tiny_fixture(bb, "5", &["--heads-precision", "bf16"], &[("LMOE_BF16_KERNEL", "widened")]);
+    assert!(ok, "{err}");
+    assert!(lmoe_tests::max_abs_diff(&best["bf16"], &actions(&json_of(&out))) < 1e-3, "bf16 kernels disagree");
+    let (ok, _, err) = infer_tiny_fixture(bb, "5", &["--heads-precision", "fp4"], &[]);
+    assert!(!ok && err.contains("expected f32, bf16 or int8"), "{err}");
+    let ns = lmoe_tests::unique_namespace("heads-guided");
+    let args = ["serve", "--namespace", &ns, "--backbone", "tiny", "--rtc-guidance", "1", "--heads-precision", "int8"];
+    let (ok, _, err) = run_lmoe(&args, &[]);
+    assert!(!ok, "{err}");
+    let lines: Vec<&str> = err.lines().filter(|l| !l.trim().is_empty()).collect();
+    assert!(lines.len() == 1 && lines[0].contains("--heads-precision int8 with --rtc-guidance"), "{err}");
+}
+
 #[test]
 fn a_bad_wait_mode_or_cpu_is_refused_in_one_line() {
     let (ok, _, err) = run_lmoe(&["serve", "--backbone", "tiny", "--wait", "busy"], &[]);

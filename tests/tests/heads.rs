@@ -272,18 +272,22 @@ fn the_earliest_deadline_goes_first_and_misses_are_counted() {
     assert_eq!((set.name_text(), set.requests, set.deadline_misses), ("default", 4, 1));
 }
 
-/// A reduced-precision backbone is labelled on every chunk and in `status` (f32, the default,
-/// too), and a live swap serves the new heads on it.
+/// A reduced-precision backbone or heads are labelled on every chunk and in `status` (f32,
+/// the default, too), and a live swap serves the new heads on the same backbone, converted
+/// to the server's heads precision.
 #[test]
-fn the_backbones_precision_is_on_every_chunk_and_in_status() {
+fn the_backbones_and_heads_precisions_are_on_every_chunk_and_in_status() {
     iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
     let tmp = TempDir::new("heads-precision");
     let png = fixture("tiny").join("frame.png");
     two_tiny_checkpoints(tmp.path(), (5, 6));
     let ck = tmp.path().join("a.safetensors");
-    for (flags, code) in
-        [(&[][..], lmoe_schema::PRECISION_F32), (&["--backbone-precision", "int8"][..], lmoe_schema::PRECISION_INT8)]
-    {
+    use lmoe_schema::{PRECISION_F32, PRECISION_INT8};
+    for (flags, code, heads) in [
+        (&[][..], PRECISION_F32, PRECISION_F32),
+        (&["--backbone-precision", "int8"][..], PRECISION_INT8, PRECISION_F32),
+        (&["--heads-precision", "int8"][..], PRECISION_F32, PRECISION_INT8),
+    ] {
         let ns = unique_namespace("precision");
         let _srv = tiny_server(&ns, &[flags, &["--max-frame-age", "60000ms"]].concat(), tmp.path());
         let _cam = camera_on(&ns, &png, "30", tmp.path());
@@ -293,18 +297,21 @@ fn the_backbones_precision_is_on_every_chunk_and_in_status() {
             .request(&ActQuery::new("wipe", &PROPRIO), Duration::from_secs(30))
             .unwrap();
         assert_eq!(r.status, Status::Ok, "{}", r.chunk.error_text());
-        assert_eq!(r.chunk.backbone_precision, code, "{flags:?}");
+        assert_eq!((r.chunk.backbone_precision, r.chunk.heads_precision), (code, heads), "{flags:?}");
         let ctl = ControlClient::new(&peer).unwrap();
         let s = ctl.status(Duration::from_secs(10)).unwrap();
-        assert_eq!(s.backbone_precision, code, "{flags:?}");
+        assert_eq!((s.backbone_precision, s.head_sets()[0].precision), (code, heads), "{flags:?}");
         // A live swap with the mode on: the new heads serve on the same reduced backbone.
         let swapped = ctl.swap(ck.to_str().unwrap(), true, Duration::from_secs(60)).unwrap();
         assert_eq!(swapped.last.map(|l| l.status()), Some(Some(Status::Ok)), "{flags:?}");
         let mut q = ActQuery::new("wipe", &PROPRIO);
         q.noise_seed = Some(4);
         let r = PolicyClient::new(&peer).unwrap().request(&q, Duration::from_secs(30)).unwrap();
-        assert_eq!((r.status, r.chunk.checkpoint_version, r.chunk.backbone_precision), (Status::Ok, 2, code));
-        if code == lmoe_schema::PRECISION_F32 {
+        let labels = (r.chunk.backbone_precision, r.chunk.heads_precision);
+        assert_eq!((r.status, r.chunk.checkpoint_version, labels), (Status::Ok, 2, (code, heads)), "{flags:?}");
+        let s = ctl.status(Duration::from_secs(10)).unwrap();
+        assert_eq!(s.head_sets()[0].precision, heads, "the swapped heads, {flags:?}");
+        if (code, heads) == (PRECISION_F32, PRECISION_F32) {
             assert_eq!(flat(&r.chunk), infer_bits(&ck, &png, "wipe", 4), "f32: the swapped heads' chunk is infer's");
         }
     }

@@ -31,7 +31,7 @@
 /**
  * The version of this C ABI; it changes when a declaration in `lmoe.h` does.
  */
-#define LMOE_ABI_VERSION 5
+#define LMOE_ABI_VERSION 6
 
 /**
  * Size of the NUL-terminated text fields (server messages, checkpoint source).
@@ -267,6 +267,10 @@ typedef struct lmoe_chunk {
    * The backbone's arithmetic: `LMOE_PRECISION_F32` (exact), `_BF16` or `_INT8` (opt-in).
    */
   uint32_t backbone_precision;
+  /**
+   * The policy heads' arithmetic, the same codes.
+   */
+  uint32_t heads_precision;
 } lmoe_chunk;
 
 /**

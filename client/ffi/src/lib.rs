@@ -36,7 +36,7 @@ use std::ffi::{c_char, CStr, CString};
 use lmoe_schema::Status;
 
 /// The version of this C ABI; it changes when a declaration in `lmoe.h` does.
-pub const LMOE_ABI_VERSION: u32 = 5;
+pub const LMOE_ABI_VERSION: u32 = 6;
 
 /// Largest `horizon * action_dim` of a chunk.
 pub const LMOE_MAX_ACTIONS: usize = 1024;

@@ -93,6 +93,8 @@ pub struct lmoe_chunk {
     pub deadline_missed: u32,
     /// The backbone's arithmetic: `LMOE_PRECISION_F32` (exact), `_BF16` or `_INT8` (opt-in).
     pub backbone_precision: u32,
+    /// The policy heads' arithmetic, the same codes.
+    pub heads_precision: u32,
 }
 
 pub(crate) fn chunk_of(r: &Reply) -> lmoe_chunk {
@@ -117,6 +119,7 @@ pub(crate) fn chunk_of(r: &Reply) -> lmoe_chunk {
         heads: [0; LMOE_HEADS_TEXT],
         deadline_missed: c.deadline_missed,
         backbone_precision: c.backbone_precision,
+        heads_precision: c.heads_precision,
     };
     for (d, b) in out.heads.iter_mut().zip(c.heads_text().bytes().take(LMOE_HEADS_TEXT - 1)) {
         *d = b as c_char;

@@ -184,6 +184,13 @@ pub struct ModelArgs {
     /// integer sums on AVX512-VNNI, AVX2 or scalar code; features within cosine 0.999).
     #[arg(long, default_value = "f32")]
     pub backbone_precision: lmoe_model::Precision,
+    /// The policy heads' linear layers (LCVR, the denoiser's blocks, gate, experts; every
+    /// head set, and every checkpoint swapped in later): `f32` (exact), `bf16` or `int8`
+    /// (opt-in, on the same kernels as `--backbone-precision`; the denoiser's two embeddings
+    /// of raw actions and proprio, norms, attention and the DDIM arithmetic stay f32). Not
+    /// with `--rtc-guidance`, whose guidance form differentiates f32 heads.
+    #[arg(long, default_value = "f32")]
+    pub heads_precision: lmoe_model::Precision,
 }
 
 impl ModelArgs {
@@ -195,11 +202,12 @@ impl ModelArgs {
         }
     }
 
-    /// Load the backbone on the device, then the checkpoint for it.
+    /// Load the backbone on the device, then the checkpoint for it at `--heads-precision`.
     pub fn load(&self) -> Result<(Arc<Backbone>, Policy)> {
         let checkpoint = self.checkpoint()?;
         let backbone = self.load_backbone()?;
-        let policy = models::load_policy(checkpoint, &backbone)?;
+        let mut policy = models::load_policy(checkpoint, &backbone)?;
+        models::set_heads_precision(&mut policy, self.heads_precision)?;
         Ok((backbone, policy))
     }
 

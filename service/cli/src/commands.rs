@@ -151,14 +151,21 @@ pub fn infer(a: Infer) -> Result<()> {
             "backbone": backbone.source.to_string(),
             "checkpoint": policy.source.to_string(),
             "content_hash": format!("{:016x}", policy.content_hash),
+            "backbone_precision": backbone.precision().name(),
+            "heads_precision": policy.heads_precision().name(),
         });
         println!("{v}");
     } else {
         if !warm.is_empty() {
             println!("warm steps: {}, median {:.2} ms, min {:.2} ms", warm.len(), warm[warm.len() / 2], warm[0]);
         }
-        println!("backbone:   {}", backbone.source);
-        println!("checkpoint: {} (hash {:016x})", policy.source, policy.content_hash);
+        println!("backbone:   {} ({})", backbone.source, backbone.precision());
+        println!(
+            "checkpoint: {} (hash {:016x}; {} heads)",
+            policy.source,
+            policy.content_hash,
+            policy.heads_precision()
+        );
         for s in &out.steps {
             let g: Vec<String> = s.gate.iter().map(|v| format!("{v:.4}")).collect();
             println!("  k={:3}  expert {}  gate [{}]", s.timestep, s.expert, g.join(", "));
@@ -238,6 +245,7 @@ fn print_cpu_kernels() {
         Int8Kernel::best().name(),
         runs8.join(", ")
     );
+    println!("--heads-precision f32, bf16, int8: the same kernels for the policy heads' linear layers");
 }
 
 /// `208092717` -> `208,092,717`.

@@ -155,7 +155,7 @@ pub fn status(a: StatusArgs) -> Result<()> {
                     "name": h.name_text(), "version": h.version, "hash": format!("{:016x}", h.hash),
                     "source": h.source_text(), "proprio_dim": h.proprio_dim, "action_dim": h.action_dim,
                     "horizon": h.horizon, "action_steps": h.action_steps, "requests": h.requests,
-                    "deadline_misses": h.deadline_misses,
+                    "deadline_misses": h.deadline_misses, "precision": precision_name(h.precision),
                 })).collect::<Vec<_>>(),
                 "history": history_json(&r),
                 "threads": r.message_text().strip_prefix("threads: ").unwrap_or(""),
@@ -186,10 +186,11 @@ pub fn status(a: StatusArgs) -> Result<()> {
     println!("head sets (the default first):");
     for h in r.head_sets() {
         println!(
-            "  {:<16} version {:>3} hash {:016x}  {} requests, {} deadline misses  {}",
+            "  {:<16} version {:>3} hash {:016x}  {} heads  {} requests, {} deadline misses  {}",
             h.name_text(),
             h.version,
             h.hash,
+            precision_name(h.precision),
             h.requests,
             h.deadline_misses,
             h.source_text()

@@ -58,9 +58,14 @@ pub struct Demo {
     /// Checkpoint for the server (default: the embedded SYNTHETIC heads).
     #[arg(long, default_value = "default")]
     pub checkpoint: String,
-    /// The server's backbone precision: `f32` or `bf16` (opt-in; see `infer --backbone-precision`).
+    /// The server's backbone precision: `f32`, `bf16` or `int8` (opt-in; see `infer
+    /// --backbone-precision`).
     #[arg(long, default_value = "f32")]
     pub backbone_precision: lmoe_model::Precision,
+    /// The server's heads precision: `f32`, `bf16` or `int8` (opt-in; see `infer
+    /// --heads-precision`).
+    #[arg(long, default_value = "f32")]
+    pub heads_precision: lmoe_model::Precision,
     /// The server's device: `cpu`, `cuda` or `cuda:N` (a build with `--features cuda`).
     #[arg(long, default_value = "cpu")]
     pub device: String,
@@ -97,6 +102,7 @@ pub fn run(a: Demo, stop: Arc<AtomicBool>) -> Result<()> {
     serve
         .args(["serve", "--namespace", &ns, "--backbone", backbone, "--checkpoint", checkpoint])
         .args(["--backbone-precision", a.backbone_precision.name()])
+        .args(["--heads-precision", a.heads_precision.name()])
         .args(["--device", &a.device]);
     if let Some(dir) = &a.record {
         serve.arg("--record").arg(dir);

@@ -152,6 +152,11 @@ pub fn load_backbone(arg: &BackboneArg, device: &Device, precision: Precision) -
     Ok(Arc::new(b))
 }
 
+/// `policy`'s heads at `precision` (`--heads-precision`).
+pub fn set_heads_precision(policy: &mut Policy, precision: Precision) -> Result<()> {
+    policy.set_heads_precision(precision).context("--heads-precision")
+}
+
 /// The trained simulator policy shipped with lmoe (`--checkpoint sim`, on `--backbone sim`):
 /// the `sim` config trained by `lmoe train` on `lmoe sim record` demonstrations (docs/training.md).
 pub const SIM_POLICY: &[u8] = include_bytes!("../../../assets/sim/policy.safetensors");

@@ -78,6 +78,7 @@ pub fn run(a: Replay) -> Result<()> {
         (col(CHUNK), col(NOISE_SEED), col(VERSION), col(HASH), col(EXPERTS));
     let dev = crate::models::device(&sidecar.device)?;
     let precision = sidecar.backbone_precision.parse().context("the recording's backbone precision")?;
+    let heads_precision = sidecar.heads_precision.parse().context("the recording's heads precision")?;
     let backbone_arg = a.backbone.clone().unwrap_or_else(|| sidecar.backbone.as_str().into());
     let backbone = crate::models::load_backbone(&backbone_arg, &dev, precision)?;
     let engine = Engine::new(backbone.clone(), 64);
@@ -85,11 +86,16 @@ pub fn run(a: Replay) -> Result<()> {
     // The policies: the A/B checkpoint for every row, or each recorded version's own.
     let mut by_version: BTreeMap<u64, Policy> = BTreeMap::new();
     let ab = match &a.checkpoint {
-        Some(c) => Some(crate::models::load_policy(c, &backbone)?),
+        Some(c) => {
+            let mut p = crate::models::load_policy(c, &backbone)?;
+            crate::models::set_heads_precision(&mut p, heads_precision)?;
+            Some(p)
+        }
         None => {
             for c in &sidecar.checkpoints {
-                let p = crate::models::load_policy(&c.checkpoint.as_str().into(), &backbone)
+                let mut p = crate::models::load_policy(&c.checkpoint.as_str().into(), &backbone)
                     .with_context(|| format!("checkpoint version {} ('{}')", c.version, c.checkpoint))?;
+                crate::models::set_heads_precision(&mut p, heads_precision)?;
                 let hash = format!("{:016x}", p.content_hash);
                 if hash != c.hash {
                     bail!(

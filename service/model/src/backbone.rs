@@ -95,22 +95,23 @@ impl ClipTokenizer {
     }
 }
 
-/// Arithmetic of the frozen backbone's linear layers.
+/// Arithmetic of linear layers: the frozen backbone's (`--backbone-precision`) or the
+/// policy heads' (`--heads-precision`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Precision {
     /// f32 throughout: exact to docs/model.md within the golden tolerance. The default.
     #[default]
     F32,
-    /// Opt-in: linear layers (patch embedding, qkv, out, fc1, fc2 of both towers) with
-    /// bf16 inputs and f32 sums, on the CPU's best bf16 kernel (AMX, AVX512-BF16, or the f32
-    /// kernels on the widened values: [`crate::kernels::bf16`]); attention and norms stay f32. Features
-    /// stay within cosine 0.9999 of f32 (tested on the golden inputs).
+    /// Opt-in: linear layers (the backbone's patch embedding, qkv, out, fc1, fc2 of both
+    /// towers; the heads' every projection) with bf16 inputs and f32 sums, on the CPU's best bf16 kernel (AMX, AVX512-BF16, or the f32
+    /// kernels on the widened values: [`crate::kernels::bf16`]); attention and norms stay f32. Backbone
+    /// features stay within cosine 0.9999 of f32 (tested on the golden inputs).
     Bf16,
     /// Opt-in: the same linear layers with int8 products: weights quantized per output
     /// channel, activations per token on every call, exact i32 sums, on the CPU's best int8
     /// kernel (AVX512-VNNI, AVX2 or scalar: [`crate::kernels::int8`], bit-identical to each
-    /// other); attention and norms stay f32. Features stay within cosine 0.999 of f32
-    /// (tested on the golden inputs).
+    /// other); attention and norms stay f32. Backbone features stay within cosine 0.999 of
+    /// f32 (tested on the golden inputs).
     Int8,
 }
 
@@ -121,19 +122,50 @@ impl std::str::FromStr for Precision {
             "f32" => Ok(Self::F32),
             "bf16" => Ok(Self::Bf16),
             "int8" => Ok(Self::Int8),
-            o => Err(ModelError::config("backbone precision", format!("'{o}': expected f32, bf16 or int8"))),
+            o => Err(ModelError::config("precision", format!("'{o}': expected f32, bf16 or int8"))),
         }
     }
 }
 
 impl Precision {
-    /// The name `--backbone-precision` takes.
+    /// The name `--backbone-precision` and `--heads-precision` take.
     pub fn name(self) -> &'static str {
         match self {
             Self::F32 => "f32",
             Self::Bf16 => "bf16",
             Self::Int8 => "int8",
         }
+    }
+
+    /// Whether layers of `what` (`backbone`, `heads`) now at `now`, on `device` in `mode`,
+    /// can switch to `self`: reduced modes need a CPU device and the serving mode (their
+    /// kernels are CPU kernels of the serving mode), and there is no way back to f32 (the
+    /// packed weights replace the f32 path; reload instead). Each reduced mode runs on
+    /// every CPU, bf16 fastest with AMX or AVX512-BF16, int8 with AVX512-VNNI, unless
+    /// `LMOE_BF16_KERNEL` or `LMOE_INT8_KERNEL` forces a kernel this CPU lacks.
+    pub(crate) fn check_switch(self, what: &str, now: Precision, device: &Device, mode: Mode) -> Result<()> {
+        let (field, name) = (format!("{what} precision"), self.name());
+        if self == Precision::F32 {
+            return Err(ModelError::config(field, format!("a {} {what} cannot go back to f32: reload it", now.name())));
+        }
+        if !device.is_cpu() {
+            return Err(ModelError::config(
+                field,
+                format!("{name} runs on the CPU's {name} kernels only; use f32 on this device"),
+            ));
+        }
+        if mode != Mode::Kernel {
+            return Err(ModelError::config(
+                field,
+                format!("{name} is a kernel of the serving mode; the {what} run in {mode} mode"),
+            ));
+        }
+        match self {
+            Precision::Bf16 => crate::kernels::bf16::Bf16Kernel::forced().map(|_| ()),
+            Precision::Int8 => crate::kernels::int8::Int8Kernel::forced().map(|_| ()),
+            Precision::F32 => Ok(()),
+        }
+        .map_err(|e| ModelError::config(field, e))
     }
 }
 
@@ -281,31 +313,7 @@ impl Backbone {
         if p == self.precision {
             return Ok(());
         }
-        let (now, name) = (self.precision.name(), p.name());
-        if p == Precision::F32 {
-            return Err(ModelError::config(
-                "backbone precision",
-                format!("a {now} backbone cannot go back to f32: reload it"),
-            ));
-        }
-        if !self.device.is_cpu() {
-            return Err(ModelError::config(
-                "backbone precision",
-                format!("{name} runs on the CPU's {name} kernels only; use f32 on this device"),
-            ));
-        }
-        if self.mode != Mode::Kernel {
-            return Err(ModelError::config(
-                "backbone precision",
-                format!("{name} is a kernel of the serving mode; this backbone runs in {} mode", self.mode),
-            ));
-        }
-        match p {
-            Precision::Bf16 => crate::kernels::bf16::Bf16Kernel::forced().map(|_| ()),
-            Precision::Int8 => crate::kernels::int8::Int8Kernel::forced().map(|_| ()),
-            Precision::F32 => Ok(()),
-        }
-        .map_err(|e| ModelError::config("backbone precision", e))?;
+        p.check_switch("backbone", self.precision, &self.device, self.mode)?;
         self.vision.use_precision(p)?;
         self.text.use_precision(p)?;
         self.precision = p;

@@ -6,6 +6,7 @@
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
+use crate::backbone::Precision;
 use crate::config::{BackboneBlock, PolicyConfig};
 use crate::ddim::Ddim;
 use crate::error::{ModelError, Result};
@@ -58,6 +59,9 @@ pub struct Policy {
     /// xxh3-64 over tensor names, shapes and values in spec order (not the file bytes,
     /// whose metadata order is not deterministic).
     pub content_hash: u64,
+    /// The arithmetic of the heads' linear layers ([`Self::set_heads_precision`]; f32 as
+    /// loaded).
+    heads_precision: Precision,
 }
 
 /// Check the `backbone` block of a policy config against the resident backbone.
@@ -163,7 +167,39 @@ impl Policy {
         let loaded = vb.finish(|_| false)?;
         let df = &config.diffusion;
         let ddim = Ddim::new(df.train_timesteps, df.inference_steps, df.clip_sample as f32);
-        Ok(Self { config, heads, ddim, source, name, trained_on: None, content_hash: loaded.content_hash })
+        Ok(Self {
+            config,
+            heads,
+            ddim,
+            source,
+            name,
+            trained_on: None,
+            content_hash: loaded.content_hash,
+            heads_precision: Precision::F32,
+        })
+    }
+
+    /// The arithmetic of the heads' linear layers.
+    pub fn heads_precision(&self) -> Precision {
+        self.heads_precision
+    }
+
+    /// Run the heads' linear layers (LCVR, the denoiser's blocks, gate, experts) at `p` from
+    /// now on, on this CPU's best kernel for it (the backbone's kernels,
+    /// [`Backbone::set_precision`](crate::Backbone::set_precision)); the denoiser's two
+    /// embeddings of raw signals (noisy actions; `[z_LCVR, proprio]`), norms, attention, the
+    /// DDIM arithmetic and the MDN selection stay f32. Needs heads on the CPU in the
+    /// serving mode; f32 heads are docs/model.md's, a reduced mode is opt-in and its
+    /// chunks say so.
+    pub fn set_heads_precision(&mut self, p: Precision) -> Result<()> {
+        if p == self.heads_precision {
+            return Ok(());
+        }
+        let device = self.heads.device();
+        p.check_switch("heads", self.heads_precision, &device, self.heads.mode())?;
+        self.heads.use_precision(p)?;
+        self.heads_precision = p;
+        Ok(())
     }
 
     /// The content hash of the backbone the heads were trained on, when their metadata

@@ -6,6 +6,7 @@
 
 use candle_core::{Tensor, D};
 
+use crate::backbone::Precision;
 use crate::config::{PolicyConfig, N_VIEWS};
 use crate::error::{CandleContext, ModelError, Result};
 use crate::nn::{softmax_last_dim, swiglu, Act, Attention, Cols, LayerNorm, Linear, Mode, RmsNorm, Rope};
@@ -56,6 +57,13 @@ impl PackedMha {
             attn: Attention::new(heads, heads, d / heads, vb.mode()),
             d,
         })
+    }
+
+    fn use_precision(&mut self, p: Precision) -> Result<()> {
+        for l in [&mut self.q, &mut self.kv, &mut self.qkv, &mut self.out] {
+            l.use_precision(p)?;
+        }
+        Ok(())
     }
 
     /// Self-attention: one matmul for q, k and v; `causal` masks future tokens.
@@ -119,6 +127,13 @@ impl LcvrLayer {
             hidden: lc.ffn_hidden,
             mode: vb.mode(),
         })
+    }
+
+    fn use_precision(&mut self, p: Precision) -> Result<()> {
+        for l in [&mut self.q, &mut self.kv, &mut self.o, &mut self.gate_up, &mut self.down] {
+            l.use_precision(p)?;
+        }
+        Ok(())
     }
 
     /// `x` (B, S, d) or (S, d).
@@ -187,6 +202,14 @@ impl Lcvr {
             final_norm: RmsNorm::new(&vb.pp("final_norm"), d, lc.rms_eps)?,
             rope: Rope::new(d / lc.q_heads, n_pos, lc.rope_theta, vb.target())?,
         })
+    }
+
+    fn use_precision(&mut self, p: Precision) -> Result<()> {
+        for l in [&mut self.vis_proj, &mut self.ff1, &mut self.ff2, &mut self.lang_proj] {
+            l.use_precision(p)?;
+        }
+        self.fusion.use_precision(p)?;
+        self.layers.iter_mut().try_for_each(|l| l.use_precision(p))
     }
 
     /// `vision_hidden` (10, N, Hv), view 0 the whole frame; `text_hidden` (T, Ht) -> (D,).
@@ -258,6 +281,12 @@ impl EncoderLayer {
         })
     }
 
+    fn use_precision(&mut self, p: Precision) -> Result<()> {
+        self.attn.use_precision(p)?;
+        self.l1.use_precision(p)?;
+        self.l2.use_precision(p)
+    }
+
     fn forward(&self, m: &Tensor) -> candle_core::Result<Tensor> {
         let m = (m + self.attn.self_attn(&self.n1.forward(m)?, false)?)?;
         &m + self.l2.forward(&self.l1.forward_act(&self.n2.forward(&m)?, Act::GeluErf)?)?
@@ -286,6 +315,13 @@ impl DecoderLayer {
             n2: LayerNorm::new(&vb.pp("norm2"), dd, LN_EPS)?,
             n3: LayerNorm::new(&vb.pp("norm3"), dd, LN_EPS)?,
         })
+    }
+
+    fn use_precision(&mut self, p: Precision) -> Result<()> {
+        self.sa.use_precision(p)?;
+        self.ca.use_precision(p)?;
+        self.l1.use_precision(p)?;
+        self.l2.use_precision(p)
     }
 
     /// Causal self-attention over the action tokens, cross-attention to `memory`, FFN.
@@ -327,6 +363,16 @@ impl Denoiser {
             ln_f: LayerNorm::new(&vb.pp("ln_f"), dd, LN_EPS)?,
             d_model: dd,
         })
+    }
+
+    /// Every block's linear layers at `p`. The two embeddings stay f32: they read raw
+    /// signals, not normalised hidden states (`input_emb` the noisy actions; `cond_obs_emb`
+    /// `[z_LCVR, proprio]`, whose few proprio values a per-token int8 scale set by `z`'s
+    /// largest would crush), and they are a negligible share of the work. Measured: int8
+    /// embeddings took the sim policy's closed-loop success from 227 to 205 of 300.
+    fn use_precision(&mut self, p: Precision) -> Result<()> {
+        self.encoder.iter_mut().try_for_each(|l| l.use_precision(p))?;
+        self.decoder.iter_mut().try_for_each(|l| l.use_precision(p))
     }
 
     /// Sinusoidal time embedding `[sin(k f), cos(k f)]`, computed in f64.
@@ -402,6 +448,15 @@ impl Moe {
             experts: (0..m.experts).map(expert).collect::<Result<_>>()?,
             mode: vb.mode(),
         })
+    }
+
+    fn use_precision(&mut self, p: Precision) -> Result<()> {
+        self.gate.use_precision(p)?;
+        for e in &mut self.experts {
+            e.fc1.use_precision(p)?;
+            e.fc2.use_precision(p)?;
+        }
+        Ok(())
     }
 
     /// Gate probabilities `softmax(gate(mean_t X_feat))`: (Ne,) of `X_feat` (L, D), (B, Ne)
@@ -632,6 +687,26 @@ impl PolicyHeads {
             moe: Moe::new(&vb.pp("moe"), c)?,
             normalizer: Normalizer::new(&vb.pp("normalizer"), c)?,
         })
+    }
+
+    /// Run the heads' linear layers (LCVR, the denoiser's blocks, gate, experts) at `p` from
+    /// now on; the denoiser's two embeddings, norms, attention, the time embedding and the
+    /// MDN selection stay f32. The checks (CPU, serving mode) are
+    /// [`Policy::set_heads_precision`]'s.
+    pub(crate) fn use_precision(&mut self, p: Precision) -> Result<()> {
+        self.lcvr.use_precision(p)?;
+        self.denoiser.use_precision(p)?;
+        self.moe.use_precision(p)
+    }
+
+    /// The mode the heads were built in.
+    pub fn mode(&self) -> Mode {
+        self.moe.mode
+    }
+
+    /// The device the heads' tensors are on.
+    pub fn device(&self) -> candle_core::Device {
+        self.lcvr.summary.device().clone()
     }
 
     /// The denoiser's conditioning input `s = [z_LCVR, normalised proprio]` and its

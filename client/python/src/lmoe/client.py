@@ -94,6 +94,8 @@ class Chunk:
     deadline_missed: bool = False
     #: The backbone's arithmetic: "f32" (exact), or the opt-in "bf16" or "int8".
     backbone_precision: str = "f32"
+    #: The policy heads' arithmetic, the same names.
+    heads_precision: str = "f32"
 
     @property
     def ok(self) -> bool:
@@ -162,6 +164,8 @@ class HeadSet:
     action_steps: int
     requests: int
     deadline_misses: int
+    #: Its heads' arithmetic: "f32" (exact), or the opt-in "bf16" or "int8".
+    precision: str = "f32"
 
 
 @dataclass(frozen=True)
@@ -552,7 +556,11 @@ def _chunk(c: w.ActionChunk) -> Chunk:
         stamps={s: getattr(c.stamps, s) for s in STAGES}, received_ns=received,
         cameras=tuple(c.cameras()), action_period_ns=c.action_period_ns,
         heads=_text(c.heads, c.heads_len, w.MAX_HEADS_NAME), deadline_missed=c.deadline_missed == 1,
-        backbone_precision=w.PRECISION.get(c.backbone_precision, f"unknown({c.backbone_precision})"))
+        backbone_precision=_precision(c.backbone_precision), heads_precision=_precision(c.heads_precision))
+
+
+def _precision(code: int) -> str:
+    return w.PRECISION.get(code, f"unknown({code})")
 
 
 class CameraPublisher:
@@ -671,7 +679,7 @@ class ControlClient:
                 for h in r.history[: min(r.n_history, w.MAX_HISTORY)]]
         sets = [HeadSet(_text(h.name, h.name_len, w.MAX_HEADS_NAME), h.version, h.hash,
                         _text(h.source, h.source_len, w.MAX_RECORD_TEXT), h.proprio_dim, h.action_dim,
-                        h.horizon, h.action_steps, h.requests, h.deadline_misses)
+                        h.horizon, h.action_steps, h.requests, h.deadline_misses, _precision(h.precision))
                 for h in r.head_sets[: min(r.n_head_sets, w.MAX_HEAD_SETS)]]
         return ServerStatus(
             status=_status_name(r.status), live_version=r.live_version, live_hash=r.live_hash,
@@ -679,7 +687,7 @@ class ControlClient:
             proprio_dim=r.live_proprio_dim, action_dim=r.live_action_dim, horizon=r.live_horizon,
             action_steps=r.live_action_steps,
             counters={c: getattr(r.counters, c) for c in COUNTERS}, history=hist, head_sets=sets,
-            backbone_precision=w.PRECISION.get(r.backbone_precision, f"unknown({r.backbone_precision})"))
+            backbone_precision=_precision(r.backbone_precision))
 
     def swap(self, path: Union[str, "os.PathLike[str]"], *, wait: bool = True,
              timeout: float = 60.0, heads: str = "") -> SwapResult:

@@ -10,7 +10,7 @@ constants are checked against them by tests/tests/wire_mirrors.rs. Run this modu
 import ctypes
 import time
 
-PROTOCOL_VERSION = 4
+PROTOCOL_VERSION = 5
 MAX_PROPRIO = 32
 # The largest |value| of proprio the server accepts (robot units); beyond it: bad_proprio.
 PROPRIO_ABS_MAX = 1e6
@@ -229,6 +229,8 @@ class ActionChunk(ctypes.Structure, *_METHODS.get("ActionChunk", ())):
         ("action_period_ns", ctypes.c_uint64),
         ("heads_len", ctypes.c_uint32),
         ("deadline_missed", ctypes.c_uint32),
+        ("heads_precision", ctypes.c_uint32),
+        ("_reserved", ctypes.c_uint32),
         ("heads", ctypes.c_uint8 * 32),
     ]
 
@@ -354,6 +356,8 @@ class HeadSetInfo(ctypes.Structure, *_METHODS.get("HeadSetInfo", ())):
         ("action_steps", ctypes.c_uint32),
         ("name_len", ctypes.c_uint32),
         ("source_len", ctypes.c_uint32),
+        ("precision", ctypes.c_uint32),
+        ("_reserved", ctypes.c_uint32),
         ("name", ctypes.c_uint8 * 32),
         ("source", ctypes.c_uint8 * 192),
     ]

@@ -32,6 +32,7 @@ impl Server {
             let c = &l.policy.config;
             (info.proprio_dim, info.action_dim, info.horizon, info.action_steps) =
                 (c.proprio_dim as u32, c.action_dim as u32, c.horizon as u32, c.n_action_steps as u32);
+            info.precision = super::precision_code(l.policy.heads_precision());
             info.set_name(&l.heads);
             info.set_source(&l.source);
             r.head_sets[i] = info;

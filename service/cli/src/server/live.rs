@@ -79,6 +79,8 @@ pub struct Models {
     on_done: Arc<dyn Fn() + Send + Sync>,
     /// Tests only: how long a load waits between opening the file and reading it.
     pub load_pause: std::time::Duration,
+    /// The heads' arithmetic (`--heads-precision`): every checkpoint swapped in runs at it.
+    pub heads_precision: lmoe_model::Precision,
     /// The loader's CPUs (`--compute-cpus`) and the process's, when placed.
     pub loader_cpus: Option<(crate::placement::CpuList, crate::placement::CpuList)>,
     /// RTC's guidance clip when every checkpoint also loads in differentiable mode.
@@ -161,6 +163,7 @@ impl Models {
             done_rx,
             on_done,
             load_pause: std::time::Duration::ZERO,
+            heads_precision: lmoe_model::Precision::F32,
             loader_cpus: None,
             guidance,
         })
@@ -276,11 +279,11 @@ impl Models {
         self.loading = Some(ticket);
         let (engine, warmup, history) = (self.engine.clone(), self.warmup.clone(), self.history.clone());
         let (next_version, tx, on_done) = (self.next_version.clone(), self.done_tx.clone(), self.on_done.clone());
-        let (pause, guided) = (self.load_pause, self.guidance.is_some());
+        let how = LoadHow { pause: self.load_pause, guided: self.guidance.is_some(), precision: self.heads_precision };
         let loader_cpus = self.loader_cpus.clone();
         let spawned = std::thread::Builder::new().name(format!("load-{ticket}")).spawn(move || {
             lower_this_threads_priority(loader_cpus.as_ref());
-            let outcome = load_and_switch(&engine, &warmup, (&live, &name), &next_version, &resolved, pause, guided);
+            let outcome = load_and_switch(&engine, &warmup, (&live, &name), &next_version, &resolved, how);
             update(&history, ticket, |r| {
                 r.finished_ns = monotonic_ns();
                 match &outcome {
@@ -336,23 +339,33 @@ pub fn fits_wire(c: &lmoe_model::PolicyConfig) -> Result<(), String> {
     Ok(())
 }
 
-/// Load, validate, warm up; then switch. Returns (version, hash).
+/// How a swap loads: the test pause, whether the differentiable copy loads too, and the heads'
+/// arithmetic.
+#[derive(Clone, Copy)]
+struct LoadHow {
+    pause: std::time::Duration,
+    guided: bool,
+    precision: lmoe_model::Precision,
+}
+
+/// Load, validate, convert to the server's heads precision, warm up; then switch. Returns
+/// (version, hash).
 fn load_and_switch(
     engine: &Engine,
     warmup: &WarmupFeatures,
     (live, heads): (&ArcSwap<Live>, &str),
     next_version: &AtomicU64,
     path: &Path,
-    pause: std::time::Duration,
-    guided: bool,
+    LoadHow { pause, guided, precision }: LoadHow,
 ) -> Result<(u64, u64), Refusal> {
     let backbone = engine.backbone();
     let bad = |e: &dyn std::fmt::Display| Refusal::new(Status::BadCheckpoint, e.to_string());
     let wf = lmoe_model::weights::WeightFile::open(path).map_err(|e| bad(&e))?;
     std::thread::sleep(pause);
     let (block, tokens) = (backbone.config.block(), backbone.tokenizer.max_tokens());
-    let policy = Policy::load_opened(wf, path, &block, tokens, engine.device()).map_err(|e| bad(&e))?;
+    let mut policy = Policy::load_opened(wf, path, &block, tokens, engine.device()).map_err(|e| bad(&e))?;
     fits_wire(&policy.config).map_err(|e| Refusal::new(Status::BadCheckpoint, e))?;
+    policy.set_heads_precision(precision).map_err(|e| bad(&format!("--heads-precision: {e}")))?;
     crate::models::warn_other_backbone(&policy, backbone);
     engine.warm_up(&policy, warmup).map_err(|e| bad(&format!("warm-up step: {e}")))?;
     // RTC's guidance form: the same file again, in differentiable mode.

@@ -102,7 +102,7 @@ fn start(a: &Serve) -> Result<(Server, lmoe_client::ports::IpcListener)> {
             let base = record::Sidecar::new(
                 &a.ns.namespace,
                 &a.model.backbone.to_string(),
-                a.model.backbone_precision.name(),
+                (a.model.backbone_precision.name(), a.model.heads_precision.name()),
                 &a.model.device,
             );
             // With named cameras, every followed stream is recorded beside the model's view.
@@ -120,18 +120,27 @@ fn start(a: &Serve) -> Result<(Server, lmoe_client::ports::IpcListener)> {
         anyhow::bail!("--rtc-guidance {b}: a finite value >= 0");
     }
     crate::models::check_head_sets(&a.model.checkpoints)?;
+    let heads_precision = a.model.heads_precision;
+    if a.rtc_guidance.is_some() && heads_precision != lmoe_model::Precision::F32 {
+        anyhow::bail!(
+            "--heads-precision {} with --rtc-guidance: the guidance form differentiates f32 heads; use f32 heads with it",
+            heads_precision.name()
+        );
+    }
     let backbone = a.model.load_backbone()?;
     tracing::info!(backbone = %backbone.source, precision = %backbone.precision(), "backbone resident");
     let mut sets = Vec::new();
     for (i, c) in a.model.checkpoints.iter().enumerate() {
-        let policy =
+        let mut policy =
             crate::models::load_policy(&c.checkpoint, &backbone).with_context(|| format!("head set '{}'", c.name))?;
+        crate::models::set_heads_precision(&mut policy, heads_precision)?;
         let guide = match a.rtc_guidance {
             Some(_) => Some(crate::models::load_policy_in(&c.checkpoint, &backbone, lmoe_model::Mode::Differentiable)?),
             None => None,
         };
         let hash = format!("{:016x}", policy.content_hash);
-        tracing::info!(heads = %c.name, checkpoint = %policy.source, hash, version = i + 1, "head set");
+        let precision = policy.heads_precision();
+        tracing::info!(heads = %c.name, checkpoint = %policy.source, hash, version = i + 1, %precision, "head set");
         sets.push(live::HeadSet { name: c.name.clone(), policy, guide });
     }
     let engine = Arc::new(Engine::new(backbone, a.text_cache));
@@ -162,6 +171,7 @@ fn start(a: &Serve) -> Result<(Server, lmoe_client::ports::IpcListener)> {
     let mut models = Models::new(engine, sets, a.rtc_guidance, a.checkpoint_dir.clone(), on_done)
         .context("warm-up of the start-up checkpoints")?;
     models.load_pause = a.test_load_pause;
+    models.heads_precision = heads_precision;
     models.loader_cpus = a.placement.compute_cpus.clone().map(|c| (c, allowed.clone()));
     // The warm-up has started the compute workers (the pools the matrix products run on):
     // each takes the compute placement; a pool made later inherits it from the inference
@@ -588,7 +598,7 @@ fn deadline_of(req: &lmoe_client::server::ActiveAct) -> Option<u64> {
         .then(|| r.prefix_start_ns.saturating_add(rows.saturating_mul(p.action_period_ns)))
 }
 
-/// The wire's code for the backbone's arithmetic (`ActionChunk::backbone_precision`).
+/// The wire's code for an arithmetic (`ActionChunk::backbone_precision`, `heads_precision`).
 fn precision_code(p: lmoe_model::Precision) -> u32 {
     match p {
         lmoe_model::Precision::F32 => lmoe_schema::PRECISION_F32,

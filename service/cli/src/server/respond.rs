@@ -43,6 +43,7 @@ impl Server {
             c.checkpoint_hash = live.hash;
             c.set_heads(&live.heads);
             c.backbone_precision = super::precision_code(self.models.engine.backbone().precision());
+            c.heads_precision = super::precision_code(live.policy.heads_precision());
             c.stamps.request_sent_ns = req.payload().sent_ns;
             c.stamps.server_received_ns = received;
             c.action_period_ns = req.payload().action_period_ns;

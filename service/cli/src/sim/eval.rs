@@ -223,6 +223,10 @@ pub(super) struct Eval {
     /// serve --backbone-precision`), to measure a reduced mode's closed-loop success.
     #[arg(long, default_value = "f32")]
     pub(super) backbone_precision: lmoe_model::Precision,
+    /// The heads' linear layers: `f32` (exact), or the opt-in `bf16` or `int8` (as `lmoe
+    /// serve --heads-precision`). Not with `--rtc-guidance`.
+    #[arg(long, default_value = "f32")]
+    pub(super) heads_precision: lmoe_model::Precision,
     #[command(flatten)]
     pub(super) episodes: EpisodeArgs,
     #[command(flatten)]
@@ -267,15 +271,16 @@ pub(super) fn eval_reference(a: &EpisodeArgs, r: Reference, stop: &AtomicBool) -
     report_episodes(a, name.into(), "reference", rows, None, t0.elapsed(), false)
 }
 
-/// The engine and a checkpoint of the simulator's dimensions, on the CPU, the backbone at
-/// `precision`.
+/// The engine and a checkpoint of the simulator's dimensions, on the CPU, the backbone and
+/// the heads at their precisions.
 pub(super) fn sim_policy(
     backbone: &models::BackboneArg,
     checkpoint: &models::CheckpointArg,
-    precision: lmoe_model::Precision,
+    (backbone_precision, heads_precision): (lmoe_model::Precision, lmoe_model::Precision),
 ) -> Result<(Engine, lmoe_model::Policy)> {
-    let backbone = models::load_backbone(backbone, &Device::Cpu, precision)?;
-    let policy = models::load_policy(checkpoint, &backbone)?;
+    let backbone = models::load_backbone(backbone, &Device::Cpu, backbone_precision)?;
+    let mut policy = models::load_policy(checkpoint, &backbone)?;
+    models::set_heads_precision(&mut policy, heads_precision)?;
     let c = &policy.config;
     if c.proprio_dim != DIM || c.action_dim != DIM {
         bail!(
@@ -324,7 +329,13 @@ pub(super) fn eval(a: Eval, stop: Arc<AtomicBool>) -> Result<()> {
         return eval_reference(&a.episodes, r, &stop);
     }
     let checkpoint = a.checkpoint.clone().context("--checkpoint or --reference")?;
-    let (engine, policy) = sim_policy(&a.backbone, &checkpoint, a.backbone_precision)?;
+    if a.delay.rtc_guidance.is_some() && a.heads_precision != lmoe_model::Precision::F32 {
+        bail!(
+            "--heads-precision {} with --rtc-guidance: the guidance form differentiates f32 heads",
+            a.heads_precision.name()
+        );
+    }
+    let (engine, policy) = sim_policy(&a.backbone, &checkpoint, (a.backbone_precision, a.heads_precision))?;
     // The guidance form differentiates through a second copy of the heads.
     let guide = match a.delay.rtc_guidance {
         Some(_) => Some(models::load_policy_in(&checkpoint, engine.backbone(), lmoe_model::Mode::Differentiable)?),
@@ -351,9 +362,12 @@ pub(super) fn eval(a: Eval, stop: Arc<AtomicBool>) -> Result<()> {
         recs.push(rec);
     }
     let x = exec::ExecSummary::of(&a.delay, &recs);
-    let label = match a.backbone_precision {
-        lmoe_model::Precision::F32 => checkpoint.to_string(),
-        _ => format!("{checkpoint}, {} backbone", engine.backbone().precision()),
-    };
+    let mut label = checkpoint.to_string();
+    if a.backbone_precision != lmoe_model::Precision::F32 {
+        label += &format!(", {} backbone", engine.backbone().precision());
+    }
+    if a.heads_precision != lmoe_model::Precision::F32 {
+        label += &format!(", {} heads", policy.heads_precision());
+    }
     report_episodes(e, label, "in process", rows, Some(x), t0.elapsed(), false)
 }

@@ -46,7 +46,8 @@ pub(super) fn sensitivity(a: Sensitivity) -> Result<()> {
     if a.scenes < 3 {
         bail!("--scenes must be at least 3");
     }
-    let (engine, policy) = sim_policy(&a.backbone, &a.checkpoint, lmoe_model::Precision::F32)?;
+    let (engine, policy) =
+        sim_policy(&a.backbone, &a.checkpoint, (lmoe_model::Precision::F32, lmoe_model::Precision::F32))?;
     let model = InProcess { engine: &engine, policy: &policy, guide: None };
     let steps = policy.config.n_action_steps;
     let mut rows = Vec::new();

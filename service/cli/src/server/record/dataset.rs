@@ -84,9 +84,13 @@ pub struct CheckpointEntry {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Sidecar {
     pub namespace: String,
-    /// `--backbone`, `--backbone-precision` and `--device` of the recording server.
+    /// `--backbone`, `--backbone-precision`, `--heads-precision` and `--device` of the
+    /// recording server.
     pub backbone: String,
     pub backbone_precision: String,
+    /// `f32` in recordings from before `--heads-precision` existed.
+    #[serde(default = "f32_name")]
+    pub heads_precision: String,
     pub device: String,
     pub checkpoints: Vec<CheckpointEntry>,
     pub rows: u64,
@@ -107,13 +111,23 @@ pub struct Sidecar {
     pub streams_left_out: Vec<String>,
 }
 
+fn f32_name() -> String {
+    "f32".into()
+}
+
 impl Sidecar {
     /// The sidecar of a recording not yet started: what the server is, nothing recorded.
-    pub fn new(namespace: &str, backbone: &str, backbone_precision: &str, device: &str) -> Self {
+    pub fn new(
+        namespace: &str,
+        backbone: &str,
+        (backbone_precision, heads_precision): (&str, &str),
+        device: &str,
+    ) -> Self {
         Self {
             namespace: namespace.into(),
             backbone: backbone.into(),
             backbone_precision: backbone_precision.into(),
+            heads_precision: heads_precision.into(),
             device: device.into(),
             checkpoints: Vec::new(),
             rows: 0,

@@ -395,7 +395,7 @@ mod tests {
     use lmoe_data::ExtraValue;
 
     fn base() -> Sidecar {
-        Sidecar::new("test", "tiny", "f32", "cpu")
+        Sidecar::new("test", "tiny", ("f32", "f32"), "cpu")
     }
 
     fn stream(w: usize, h: usize, sequence: u64) -> Option<StreamFrame> {
