@@ -11,7 +11,7 @@ use candle_core::{Device, Tensor};
 use lmoe_model::engine::{ImageInput, Noise, StepRequest};
 use lmoe_model::{Backbone, Engine, FrameRef, Mode, Policy, Precision, Target};
 
-use crate::results::{Bf16Figures, HeadsFigures, ModelResult, Reference, ReferenceMode, Stage};
+use crate::results::{Bf16Figures, HeadsFigures, ModelResult, Reference, ReferenceMode, Round, Stage};
 use crate::util::{peak_rss_mib, time, ModelSize, ReferenceArgs};
 
 #[derive(clap::Args)]
@@ -32,6 +32,12 @@ pub struct ModelArgs {
     /// Also write the figures as JSON here.
     #[arg(long)]
     pub json_out: Option<PathBuf>,
+    /// After the full pass, this many more rounds of only the two whole steps that decide the
+    /// goal, alternated: lmoe's fastest mode (the reduced backbone with its fastest heads) and
+    /// PyTorch's best mode, one ratio per round, so a drift of this machine's speed shows
+    /// as a spread instead of a bias (needs the reference).
+    #[arg(long, default_value_t = 0)]
+    pub rounds: usize,
 }
 
 struct Row {
@@ -223,6 +229,12 @@ pub fn model(a: ModelArgs) -> Result<ModelResult, String> {
     let ours: Vec<(&str, Option<f64>)> =
         ours.into_iter().chain(with_heads.iter().map(|(n, ms)| (n.as_str(), *ms))).collect();
     let modes = reference_modes(&a, &ours)?;
+    let fastest_heads = {
+        let mut c: Vec<(&str, f64)> = int8.iter().map(|b| ("f32", b.whole_step_ms)).collect();
+        c.extend(heads.iter().map(|h| (h.heads.as_str(), h.whole_step_ms)));
+        c.into_iter().min_by(|x, y| x.1.total_cmp(&y.1)).map(|(n, _)| n.to_string())
+    };
+    let rounds = alternated_rounds(&a, &modes, (&backbone, &policy, &req), fastest_heads.as_deref())?;
     let theirs = modes.iter().find(|(m, _)| m.mode == "f32").map(|(m, out)| (m.whole_step_ms, out.clone()));
     let theirs = theirs.and_then(|(t, out)| Some((t?, out)));
     let v = ModelResult {
@@ -249,6 +261,7 @@ pub fn model(a: ModelArgs) -> Result<ModelResult, String> {
         ratio_lmoe_over_pytorch: theirs.as_ref().map(|(t, _)| whole / t),
         reference: theirs.map(|(whole_step_ms, output)| Reference { whole_step_ms, output }),
         reference_modes: modes.into_iter().map(|(m, _)| m).collect(),
+        rounds,
     };
     if let Some(p) = &a.json_out {
         let text = serde_json::to_string(&v).map_err(|e| e.to_string())?;
@@ -371,37 +384,9 @@ fn reference_modes(a: &ModelArgs, ours: &[(&str, Option<f64>)]) -> Result<Vec<(R
     let Some(path) = a.reference.script() else { return Ok(vec![]) };
     let mut out = Vec::new();
     for mode in &a.reference_modes {
-        let (dtype, compile) = match mode.strip_suffix("-compile") {
-            Some(d) => (d, true),
-            None => (mode.as_str(), false),
-        };
-        if !["f32", "bf16", "bf16w"].contains(&dtype) {
-            return Err(format!("--reference-modes: '{mode}' is not f32, bf16 or bf16w, with or without -compile"));
-        }
+        let (dtype, compile) = reference_mode(mode)?;
         println!("\nPyTorch reference, mode {mode}, same machine, same invocation:");
-        let runs = a.runs.to_string();
-        let mut args = vec!["bench", "--size", a.size.name(), "--dtype", dtype, "--threads", "2", "--runs", &runs];
-        if compile {
-            args.push("--compile");
-        }
-        let (ms, text) = match Command::new(&a.reference.python).arg(&path).args(&args).output() {
-            Ok(o) => {
-                let text = String::from_utf8_lossy(&o.stdout).to_string();
-                print!("{text}");
-                if !o.status.success() {
-                    println!("reference exited with {}: {}", o.status, String::from_utf8_lossy(&o.stderr));
-                }
-                let ms = text
-                    .lines()
-                    .find(|l| l.starts_with("end-to-end step"))
-                    .and_then(|l| l.split_whitespace().rev().nth(2)?.parse::<f64>().ok());
-                (ms, text)
-            }
-            Err(e) => {
-                println!("reference could not start: {e}");
-                (None, String::new())
-            }
-        };
+        let (ms, text) = reference_step(a, &path, dtype, compile);
         out.push((ReferenceMode { mode: mode.clone(), whole_step_ms: ms }, text));
     }
     println!("\nwhole step, lmoe against each PyTorch mode (same invocation):");
@@ -424,6 +409,98 @@ fn reference_modes(a: &ModelArgs, ours: &[(&str, Option<f64>)]) -> Result<Vec<(R
         let ratios: Vec<String> =
             ours.iter().filter_map(|(n, ms)| Some(format!("lmoe {n} / best = {:.2}", (*ms)? / t))).collect();
         println!("PyTorch's best mode here: {mode}, {t:.1} ms; {}", ratios.join(", "));
+    }
+    Ok(out)
+}
+
+/// One run of the reference's own `bench` at `dtype` (with `torch.compile` when `compile`),
+/// its output printed: its whole step (absent when it did not run) and its output.
+fn reference_step(a: &ModelArgs, path: &std::path::Path, dtype: &str, compile: bool) -> (Option<f64>, String) {
+    let runs = a.runs.to_string();
+    let mut args = vec!["bench", "--size", a.size.name(), "--dtype", dtype, "--threads", "2", "--runs", &runs];
+    if compile {
+        args.push("--compile");
+    }
+    let (ms, text) = match Command::new(&a.reference.python).arg(path).args(&args).output() {
+        Ok(o) => {
+            let text = String::from_utf8_lossy(&o.stdout).to_string();
+            print!("{text}");
+            if !o.status.success() {
+                println!("reference exited with {}: {}", o.status, String::from_utf8_lossy(&o.stderr));
+            }
+            let ms = text
+                .lines()
+                .find(|l| l.starts_with("end-to-end step"))
+                .and_then(|l| l.split_whitespace().rev().nth(2)?.parse::<f64>().ok());
+            (ms, text)
+        }
+        Err(e) => {
+            println!("reference could not start: {e}");
+            (None, String::new())
+        }
+    };
+    (ms, text)
+}
+
+/// A `--reference-modes` entry as the reference's `--dtype` and whether it compiles.
+fn reference_mode(mode: &str) -> Result<(&str, bool), String> {
+    let (dtype, compile) = match mode.strip_suffix("-compile") {
+        Some(d) => (d, true),
+        None => (mode, false),
+    };
+    if !["f32", "bf16", "bf16w"].contains(&dtype) {
+        return Err(format!("--reference-modes: '{mode}' is not f32, bf16 or bf16w, with or without -compile"));
+    }
+    Ok((dtype, compile))
+}
+
+/// `--rounds`: lmoe's fastest mode (the backbone as it now is, the last reduced one, with
+/// `heads`, the fastest heads precision on it) and PyTorch's best mode of `modes`, timed
+/// alternately, one ratio per round.
+fn alternated_rounds(
+    a: &ModelArgs,
+    modes: &[(ReferenceMode, String)],
+    (backbone, policy, req): (&std::sync::Arc<Backbone>, &Policy, &StepRequest<'_>),
+    heads: Option<&str>,
+) -> Result<Vec<Round>, String> {
+    if a.rounds == 0 {
+        return Ok(vec![]);
+    }
+    let (Some(path), Some(heads)) = (a.reference.script(), heads) else {
+        println!("--rounds: no reference or no reduced mode ran; no rounds");
+        return Ok(vec![]);
+    };
+    let best =
+        modes.iter().filter_map(|(m, _)| Some((m.mode.as_str(), m.whole_step_ms?))).min_by(|x, y| x.1.total_cmp(&y.1));
+    let Some((best, _)) = best else {
+        println!("--rounds: no reference mode ran; no rounds");
+        return Ok(vec![]);
+    };
+    let (dtype, compile) = reference_mode(best)?;
+    let mut ours = policy.clone();
+    ours.set_heads_precision(heads.parse().map_err(|e: lmoe_model::ModelError| e.to_string())?)
+        .map_err(|e| e.to_string())?;
+    let lmoe_mode = format!("{} backbone + {heads} heads", backbone.precision().name());
+    let engine = Engine::new(backbone.clone(), 16);
+    engine.step(&ours, req).map_err(|e| e.to_string())?;
+    println!("\nAlternated rounds: lmoe {lmoe_mode} against PyTorch {best}, {} rounds, {} runs each", a.rounds, a.runs);
+    let mut out = Vec::new();
+    for r in 1..=a.rounds {
+        let (lmoe, _) = time(a.runs, || engine.step(&ours, req).map(|o| o.actions.len()));
+        let lmoe_ms = lmoe.as_secs_f64() * 1e3;
+        let (pytorch_ms, _) = reference_step(a, &path, dtype, compile);
+        let ratio = pytorch_ms.map(|t| lmoe_ms / t);
+        println!(
+            "round {r}: lmoe {lmoe_ms:.1} ms, PyTorch {} ms, ratio {}",
+            pytorch_ms.map_or("-".into(), |t| format!("{t:.1}")),
+            ratio.map_or("-".into(), |x| format!("{x:.2}"))
+        );
+        out.push(Round { lmoe_mode: lmoe_mode.clone(), pytorch_mode: best.into(), lmoe_ms, pytorch_ms, ratio });
+    }
+    let mut r: Vec<f64> = out.iter().filter_map(|x| x.ratio).collect();
+    r.sort_by(f64::total_cmp);
+    if let (Some(lo), Some(hi)) = (r.first(), r.last()) {
+        println!("rounds: lmoe {lmoe_mode} / PyTorch {best}: median {:.2}, range {lo:.2}-{hi:.2}", r[r.len() / 2]);
     }
     Ok(out)
 }

@@ -78,6 +78,17 @@ pub struct Bf16Figures {
     pub peak_rss_mib: f64,
 }
 
+/// One alternated round of `lmoe-bench model --rounds`: lmoe's fastest mode and PyTorch's
+/// best, timed back to back.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Round {
+    pub lmoe_mode: String,
+    pub pytorch_mode: String,
+    pub lmoe_ms: f64,
+    pub pytorch_ms: Option<f64>,
+    pub ratio: Option<f64>,
+}
+
 /// One heads precision on a reduced backbone: the heads' stages, the whole step and how
 /// far its actions move from f32 heads' on the same backbone, noise and input.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -118,6 +129,9 @@ pub struct ModelResult {
     /// `--heads-precision` existed).
     #[serde(default)]
     pub heads: Vec<HeadsFigures>,
+    /// `--rounds` (absent in records from before it existed).
+    #[serde(default)]
+    pub rounds: Vec<Round>,
     /// Absent where no Python with torch or no reference script was found.
     pub reference: Option<Reference>,
     pub ratio_lmoe_over_pytorch: Option<f64>,
