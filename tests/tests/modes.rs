@@ -188,4 +188,20 @@ fn guidance_pulls_the_chunk_to_the_prefix_and_needs_the_differentiable_heads() {
         Err(ModelError::Prefix(m)) => assert!(m.contains("beta"), "{m}"),
         other => panic!("a NaN beta: {:?}", other.map(|o| o.actions.len())),
     }
+
+    // In a batch (Engine::step_batch_guided, what the server runs): the guided request is
+    // computed alone through its differentiable heads, the others together, each the chunk
+    // its step alone gives; without the differentiable heads the guided request fails alone.
+    let items = [
+        (&policy, Some(&guide), req(3, None)),
+        (&policy, Some(&guide), req(3, Some(prefix(5.0)))),
+        (&policy, None, req(11, None)),
+    ];
+    let out = engine.step_batch_guided(&items);
+    assert_eq!(out[0].as_ref().expect("a free request beside a guided one").actions, free);
+    assert_eq!(out[1].as_ref().expect("the guided request").actions, guided);
+    assert_eq!(out[2].as_ref().expect("a request without guide heads").actions, other);
+    let out = engine.step_batch_guided(&[(&policy, None, req(3, Some(prefix(5.0)))), (&policy, None, req(3, None))]);
+    assert!(matches!(&out[0], Err(ModelError::Prefix(_))), "guidance without its heads in a batch");
+    assert_eq!(out[1].as_ref().expect("a free request beside it").actions, free);
 }

@@ -9,7 +9,7 @@ use anyhow::Result;
 use iceoryx2::prelude::EventId;
 use lmoe_client::server::ActiveAct;
 use lmoe_client::{monotonic_ns, Peer};
-use lmoe_model::engine::{ImageInput, Noise, Prefix, RtcForm, StepRequest};
+use lmoe_model::engine::{ImageInput, Noise, Prefix, StepRequest};
 use lmoe_model::Engine;
 use lmoe_schema::services::WAKE_INTERNAL;
 use lmoe_schema::RtcInfo;
@@ -127,22 +127,9 @@ fn request(job: &Job) -> StepRequest<'_> {
     }
 }
 
-/// One batch's steps, in its order: the guidance form of RTC alone (a backward pass per
-/// DDIM step through its own heads), every other job in one [`Engine::step_batch`].
+/// One batch's steps, in its order ([`Engine::step_batch_guided`]: the guidance form of RTC
+/// alone, every other job in one batch).
 fn run_batch(engine: &Engine, batch: &[Job]) -> Vec<Result<lmoe_model::StepOutput, Refusal>> {
-    let guided = |job: &Job| {
-        job.live.guide.is_some() && job.prefix.as_ref().is_some_and(|p| matches!(p.form, RtcForm::Guidance { .. }))
-    };
-    let mut out: Vec<Option<Result<lmoe_model::StepOutput, Refusal>>> = batch.iter().map(|_| None).collect();
-    let together: Vec<usize> = (0..batch.len()).filter(|&i| !guided(&batch[i])).collect();
-    let items: Vec<_> = together.iter().map(|&i| (&batch[i].live.policy, request(&batch[i]))).collect();
-    for (&i, r) in together.iter().zip(engine.step_batch(&items)) {
-        out[i] = Some(r.map_err(Refusal::from));
-    }
-    for (i, job) in batch.iter().enumerate().filter(|(_, j)| guided(j)) {
-        out[i] = Some(job.live.policy_step(engine, &request(job)));
-    }
-    out.into_iter()
-        .map(|o| o.unwrap_or_else(|| Err(Refusal::new(lmoe_schema::Status::Internal, "a step the batch did not run"))))
-        .collect()
+    let items: Vec<_> = batch.iter().map(|j| (&j.live.policy, j.live.guide.as_ref(), request(j))).collect();
+    engine.step_batch_guided(&items).into_iter().map(|r| r.map_err(Refusal::from)).collect()
 }

@@ -29,21 +29,6 @@ pub struct Live {
     pub source: String,
 }
 
-impl Live {
-    /// Run one step of these heads, the error mapped to the status a client sees.
-    pub fn policy_step(
-        &self,
-        engine: &Engine,
-        step: &lmoe_model::engine::StepRequest<'_>,
-    ) -> Result<lmoe_model::StepOutput, Refusal> {
-        match &self.guide {
-            Some(g) => engine.step_guided(&self.policy, g, step),
-            None => engine.step(&self.policy, step),
-        }
-        .map_err(Refusal::from)
-    }
-}
-
 /// What a finished load reports to the server loop.
 #[derive(Debug)]
 pub struct LoadDone {

@@ -82,6 +82,31 @@ impl Engine {
         out.into_iter().map(|o| o.unwrap_or(Err(ModelError::NonFinite("a request the batch did not answer")))).collect()
     }
 
+    /// [`step_batch`](Self::step_batch) where each request may come with its heads'
+    /// differentiable copy (`lmoe serve --rtc-guidance`): a request whose prefix is of the
+    /// guidance form and that has one is computed alone by
+    /// [`step_guided`](Self::step_guided) (a backward pass per DDIM step through its own
+    /// heads); every other request goes into the one batch. Results in the requests' order,
+    /// each equal bit for bit to its step alone.
+    pub fn step_batch_guided(&self, items: &[(&Policy, Option<&Policy>, StepRequest<'_>)]) -> Vec<Result<StepOutput>> {
+        let guided = |(_, guide, req): &(&Policy, Option<&Policy>, StepRequest<'_>)| {
+            guide.is_some() && req.prefix.as_ref().is_some_and(|p| matches!(p.form, super::RtcForm::Guidance { .. }))
+        };
+        let together: Vec<usize> = (0..items.len()).filter(|&i| !guided(&items[i])).collect();
+        let batch: Vec<(&Policy, StepRequest<'_>)> =
+            together.iter().map(|&i| (items[i].0, items[i].2.clone())).collect();
+        let mut out: Vec<Option<Result<StepOutput>>> = items.iter().map(|_| None).collect();
+        for (&i, r) in together.iter().zip(self.step_batch(&batch)) {
+            out[i] = Some(r);
+        }
+        for (i, item) in items.iter().enumerate() {
+            if let (true, (policy, Some(guide), req)) = (guided(item), item) {
+                out[i] = Some(self.step_guided(policy, guide, req));
+            }
+        }
+        out.into_iter().map(|o| o.unwrap_or(Err(ModelError::NonFinite("a request the batch did not answer")))).collect()
+    }
+
     /// Check a request's inputs against its heads (the cheap checks first: a bad
     /// instruction costs no vision compute) and fetch its text features and pixel values.
     /// `guide`: the differentiable heads, for a prefix of the guidance form.
