@@ -59,11 +59,15 @@ impl PackedMha {
         })
     }
 
-    fn use_precision(&mut self, p: Precision) -> Result<()> {
-        for l in [&mut self.q, &mut self.kv, &mut self.qkv, &mut self.out] {
-            l.use_precision(p)?;
+    /// Pack the projections the block's one use reads at `p`: `qkv` for self-attention, `q`
+    /// and `kv` for cross-attention (views of the same rows, so packing both would hold
+    /// the attention's weights twice), and `out`.
+    fn use_precision(&mut self, p: Precision, cross: bool) -> Result<()> {
+        match cross {
+            true => [&mut self.q, &mut self.kv].into_iter().try_for_each(|l| l.use_precision(p))?,
+            false => self.qkv.use_precision(p)?,
         }
-        Ok(())
+        self.out.use_precision(p)
     }
 
     /// Self-attention: one matmul for q, k and v; `causal` masks future tokens.
@@ -208,7 +212,7 @@ impl Lcvr {
         for l in [&mut self.vis_proj, &mut self.ff1, &mut self.ff2, &mut self.lang_proj] {
             l.use_precision(p)?;
         }
-        self.fusion.use_precision(p)?;
+        self.fusion.use_precision(p, true)?;
         self.layers.iter_mut().try_for_each(|l| l.use_precision(p))
     }
 
@@ -282,7 +286,7 @@ impl EncoderLayer {
     }
 
     fn use_precision(&mut self, p: Precision) -> Result<()> {
-        self.attn.use_precision(p)?;
+        self.attn.use_precision(p, false)?;
         self.l1.use_precision(p)?;
         self.l2.use_precision(p)
     }
@@ -318,8 +322,8 @@ impl DecoderLayer {
     }
 
     fn use_precision(&mut self, p: Precision) -> Result<()> {
-        self.sa.use_precision(p)?;
-        self.ca.use_precision(p)?;
+        self.sa.use_precision(p, false)?;
+        self.ca.use_precision(p, true)?;
         self.l1.use_precision(p)?;
         self.l2.use_precision(p)
     }
