@@ -6,8 +6,9 @@
 //!
 //! - [`Int8Kernel::Avx512Vnni`]: AVX512-VNNI's `vpdpbusd`, four u8 x i8 products summed into
 //!   each i32 lane per instruction (AMD Zen 4 and later, Intel Ice Lake and later);
-//! - [`Int8Kernel::Avx2`]: AVX2's `vpmovsxbw` and `vpmaddwd`, two 16-bit products per i32
-//!   lane (every x86-64 CPU lmoe supports; exact, where `vpmaddubsw` would saturate);
+//! - [`Int8Kernel::Avx2`]: AVX2's `vpsignb`, `vpmaddubsw` and `vpmaddwd` on re-centred
+//!   activations, four products per i32 lane as with VNNI and exact (the sign trick keeps
+//!   `vpmaddubsw`'s pair sums from saturating), for CPUs without AVX-512;
 //! - [`Int8Kernel::Scalar`]: plain integer loops, for any other CPU.
 //!
 //! Integer sums are exact in any order, so the three give **bit-identical** outputs, and a
@@ -235,6 +236,7 @@ pub fn matmul_with(kernel: Int8Kernel, x: &[f32], rows: usize, k: usize, w: &Pac
     let (n, k_pad) = (w.n, w.k_pad);
     let rows_pad = rows.next_multiple_of(MR);
     let (a, row_scales) = quantize_rows(x, rows, k, rows_pad, k_pad);
+    let signed = if kernel == Int8Kernel::Avx2 { signed_rows(&a) } else { Default::default() };
     let n_pairs = w.n_pad / PAIR;
     let row_tasks = rows_pad.div_ceil(TASK_ROWS);
     // Per padded column: the zero point's share of its sums, and its scale (0 and 1 past n).
@@ -253,14 +255,17 @@ pub fn matmul_with(kernel: Int8Kernel, x: &[f32], rows: usize, k: usize, w: &Pac
         let r_end = ((rt + 1) * TASK_ROWS).min(rows_pad);
         let mut block = [0f32; MR * PAIR];
         for r0 in (rt * TASK_ROWS..r_end).step_by(MR) {
-            let a = &a[r0 * k_pad..(r0 + MR) * k_pad];
+            let span = r0 * k_pad..(r0 + MR) * k_pad;
+            let a = &a[span.clone()];
             let s = &row_scales[r0..r0 + MR];
             match kernel {
                 // SAFETY: the kernel is available (asserted above); the operands are MR rows
                 // of k_pad bytes and two panels of k_pad / 4 groups of 64 bytes.
                 Int8Kernel::Avx512Vnni => unsafe { block_vnni(a, k_pad, pair, (zs, cs, s), &mut block) },
                 // SAFETY: as above, AVX2.
-                Int8Kernel::Avx2 => unsafe { block_avx2(a, k_pad, pair, (zs, cs, s), &mut block) },
+                Int8Kernel::Avx2 => unsafe {
+                    block_avx2((&signed.0[span.clone()], &signed.1[span]), k_pad, pair, (zs, cs, s), &mut block)
+                },
                 Int8Kernel::Scalar => block_scalar(a, k_pad, pair, (zs, cs, s), &mut block),
             }
             for i in 0..MR.min(rows.saturating_sub(r0)) {
@@ -356,53 +361,71 @@ unsafe fn block_vnni(_: &[u8], _: usize, _: &[i8], _: Epilogue<'_>, _: &mut [f32
     unreachable!("AVX512-VNNI is x86_64 only")
 }
 
-/// MR rows by a pair of panels with AVX2: per group of four k, each quarter of a panel
-/// (four columns' four weights, widened to 16 bits) against the row's four activations
-/// (widened and repeated), `vpmaddwd` summing pairs into i32 lanes; a column's two lanes are
-/// added at the end.
+/// MR rows by a pair of panels with AVX2, on the VNNI layout as it is: per group of four k,
+/// each 32-byte half of a panel holds eight columns' four weights, so lane `j` of a vector is
+/// column `j`'s dot product over the group, as with `vpdpbusd`. The activations arrive
+/// re-centred (`s = u8 - 128`, in `[-127, 127]`) with their magnitudes beside them
+/// ([`signed_rows`]); `vpsignb` moves each activation's sign onto the weights and
+/// `vpmaddubsw` multiplies `|s|` by them, `|s| * sign(s) * w = s * w`. Its pair sums stay
+/// within `2 * 127 * 127 < 2^15`, so it never saturates; `vpmaddwd` by ones widens them
+/// to the group's four-product i32 sums. The result is `sum(s * w)`, which is VNNI's
+/// `sum(u8 * w) - 128 * sum(w)` exactly: the same integers, the same epilogue.
 ///
 /// # Safety
 /// The CPU has AVX2.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-unsafe fn block_avx2(a: &[u8], k_pad: usize, pair: &[i8], (zs, cs, rs): Epilogue<'_>, out: &mut [f32; MR * PAIR]) {
+unsafe fn block_avx2(
+    (s, mag): (&[i8], &[u8]),
+    k_pad: usize,
+    pair: &[i8],
+    (_, cs, rs): Epilogue<'_>,
+    out: &mut [f32; MR * PAIR],
+) {
     use std::arch::x86_64::*;
-    assert!(a.len() >= MR * k_pad && pair.len() >= k_pad * PAIR && k_pad.is_multiple_of(4), "block operands");
-    // AVX2 has 16 vector registers: two rows at a time (eight accumulators, four weight
-    // vectors, one activation vector).
-    const R: usize = 2;
+    assert!(s.len() >= MR * k_pad && mag.len() >= MR * k_pad, "activation operands");
+    assert!(pair.len() >= k_pad * PAIR && k_pad.is_multiple_of(4), "weight operands");
+    assert!(cs.len() >= PAIR && rs.len() >= MR, "epilogue operands");
+    // AVX2 has 16 vector registers: four rows by one panel (eight accumulators, two weight
+    // vectors, two broadcasts, the ones and a product).
+    const R: usize = 4;
+    let ones = _mm256_set1_epi16(1);
     for h in 0..2 {
         let panel = &pair[h * PANEL * k_pad..(h + 1) * PANEL * k_pad];
         for i0 in (0..MR).step_by(R) {
-            // Per row, four accumulators of 8 lanes: columns 4q .. 4q + 4, two lanes each.
-            let mut acc = [[_mm256_setzero_si256(); 4]; R];
+            let mut acc = [[_mm256_setzero_si256(); 2]; R];
             for g in 0..k_pad / 4 {
-                let mut wq = [_mm256_setzero_si256(); 4];
-                for (q, wq) in wq.iter_mut().enumerate() {
-                    // SAFETY: bytes 16q .. 16q + 16 of group g lie inside the panel.
-                    let b = unsafe { _mm_loadu_si128(panel.as_ptr().add(g * 64 + q * 16).cast()) };
-                    *wq = _mm256_cvtepi8_epi16(b);
-                }
+                // SAFETY: group g's 64 bytes lie inside the panel (asserted above).
+                let w = unsafe {
+                    [
+                        _mm256_loadu_si256(panel.as_ptr().add(g * 64).cast()),
+                        _mm256_loadu_si256(panel.as_ptr().add(g * 64 + 32).cast()),
+                    ]
+                };
                 for (r, acc) in acc.iter_mut().enumerate() {
-                    // SAFETY: row i0 + r's bytes 4g .. 4g + 4 lie inside `a`.
-                    let quad = unsafe { a.as_ptr().add((i0 + r) * k_pad + g * 4).cast::<i32>().read_unaligned() };
-                    // The four u8 widened to 16 bits, repeated for the four columns of a quarter.
-                    let av = _mm256_cvtepu8_epi16(_mm_set1_epi32(quad));
-                    for q in 0..4 {
-                        acc[q] = _mm256_add_epi32(acc[q], _mm256_madd_epi16(av, wq[q]));
+                    let at = (i0 + r) * k_pad + g * 4;
+                    // SAFETY: row i0 + r's bytes 4g .. 4g + 4 lie inside both arrays.
+                    let (sv, mv) = unsafe {
+                        (
+                            _mm256_set1_epi32(s.as_ptr().add(at).cast::<i32>().read_unaligned()),
+                            _mm256_set1_epi32(mag.as_ptr().add(at).cast::<i32>().read_unaligned()),
+                        )
+                    };
+                    for (acc, w) in acc.iter_mut().zip(w) {
+                        let prod = _mm256_maddubs_epi16(mv, _mm256_sign_epi8(w, sv));
+                        *acc = _mm256_add_epi32(*acc, _mm256_madd_epi16(prod, ones));
                     }
                 }
             }
             for (r, acc) in acc.iter().enumerate() {
                 let i = i0 + r;
-                for (q, v) in acc.iter().enumerate() {
-                    let mut lanes = [0i32; 8];
-                    // SAFETY: 8 i32 into an array of 8.
-                    unsafe { _mm256_storeu_si256(lanes.as_mut_ptr().cast(), *v) };
-                    for c in 0..4 {
-                        let col = h * PANEL + q * 4 + c;
-                        let dot = lanes[2 * c] + lanes[2 * c + 1];
-                        out[i * PAIR + col] = (dot - zs[col]) as f32 * (rs[i] * cs[col]);
+                for (half, v) in acc.iter().enumerate() {
+                    let c0 = h * PANEL + half * 8;
+                    // SAFETY: 8 values at c0 of the 32-long scale slice and of row i of `out`.
+                    unsafe {
+                        let scale = _mm256_mul_ps(_mm256_set1_ps(rs[i]), _mm256_loadu_ps(cs.as_ptr().add(c0)));
+                        let y = _mm256_mul_ps(_mm256_cvtepi32_ps(*v), scale);
+                        _mm256_storeu_ps(out.as_mut_ptr().add(i * PAIR + c0), y);
                     }
                 }
             }
@@ -410,10 +433,18 @@ unsafe fn block_avx2(a: &[u8], k_pad: usize, pair: &[i8], (zs, cs, rs): Epilogue
     }
 }
 
+/// The AVX2 kernel's activations: each quantized byte re-centred (`u8 - 128`, an i8 in
+/// `[-127, 127]`; padding becomes 0) and its magnitude.
+fn signed_rows(a: &[u8]) -> (Vec<i8>, Vec<u8>) {
+    let s: Vec<i8> = a.iter().map(|&v| (v as i32 - ZERO) as i8).collect();
+    let mag = s.iter().map(|v| v.unsigned_abs()).collect();
+    (s, mag)
+}
+
 /// # Safety
 /// Never called: [`Int8Kernel::Avx2`] is unavailable off x86_64.
 #[cfg(not(target_arch = "x86_64"))]
-unsafe fn block_avx2(_: &[u8], _: usize, _: &[i8], _: Epilogue<'_>, _: &mut [f32; MR * PAIR]) {
+unsafe fn block_avx2(_: (&[i8], &[u8]), _: usize, _: &[i8], _: Epilogue<'_>, _: &mut [f32; MR * PAIR]) {
     unreachable!("AVX2 is x86_64 only")
 }
 
@@ -450,6 +481,25 @@ mod tests {
             }
         }
         assert!(ran.contains(&"scalar"), "the fallback always runs");
+    }
+
+    /// The products' extremes: every activation at +-127 against every weight at +-127, in
+    /// all four sign combinations, so each pair sum of the AVX2 kernel's `vpmaddubsw` is
+    /// `+-2 * 127 * 127`, its largest. Every kernel gives the exact integer `k * 127 * 127`
+    /// (with its sign) times the scales, bit for bit alike.
+    #[test]
+    fn the_largest_products_do_not_saturate() {
+        let (rows, k, n) = (12, 64, 32);
+        for (xs, ws) in [(1.0f32, 1.0f32), (-1.0, 1.0), (1.0, -1.0), (-1.0, -1.0)] {
+            let x = vec![xs; rows * k];
+            let p = PackedInt8::pack(&vec![ws; n * k], n, k);
+            let want = (xs * ws) * (k as f32 * 127.0 * 127.0) * ((1.0f32 / 127.0) * (1.0 / 127.0));
+            for kernel in Int8Kernel::ALL.into_iter().filter(|k| k.available()) {
+                let got = matmul_with(kernel, &x, rows, k, &p);
+                assert!(got.iter().all(|v| (v - want).abs() <= 1e-4 * want.abs()), "{}: {xs} x {ws}", kernel.name());
+                assert_eq!(got, matmul_with(Int8Kernel::Scalar, &x, rows, k, &p), "{}", kernel.name());
+            }
+        }
     }
 
     /// The scalar kernel against f64 sums of the dequantized inputs: the integer path
