@@ -16,8 +16,11 @@
 //!   waits 10 ms between requests runs its next few hundred microseconds slower (cold
 //!   caches, a descheduled vCPU), which the client pays on any server that computes.
 //!
+//! The gateway runs twice, with `--wait sleep` (its default) and `--wait hybrid` (it spins
+//! around the chunk's predicted arrival instead of paying two OS wake-ups), same run.
+//!
 //! The policy server is the tiny model, so the figures are transport, not compute. The
-//! gateway path also reports its legs (p50 of each, from the response's stamps).
+//! gateway paths also report their legs (p50 of each, from the response's stamps).
 
 use std::io::{BufRead, BufReader};
 use std::process::{Command, Stdio};
@@ -65,6 +68,11 @@ pub struct SizeRow {
     pub gateway_over_python_matched_p50: f64,
     pub gateway_over_python_matched_p99: f64,
     pub matched_delay_ms: f64,
+    /// The `--wait hybrid` gateway's overhead over the Python server's with the matched sleep.
+    pub hybrid_over_python_matched_p50: f64,
+    pub hybrid_over_python_matched_p99: f64,
+    /// p50 of the `--wait hybrid` gateway's legs (µs), as below.
+    pub hybrid_legs_p50_us: Vec<(String, f64)>,
     /// p50 of the gateway path's legs (µs): client to gateway (packing included), gateway to
     /// frame published, published to server received, server sent to gateway replying,
     /// gateway replying to client done (unpacking included).
@@ -148,12 +156,13 @@ fn python_client(a: &OpenpiArgs, port: u16, (w, h): (u32, u32), delay_ms: f64) -
     Ok(Measured { end_to_end: list("end_to_end_ns")?, server: list("server_ns")?, legs })
 }
 
-/// The gateway for `ns` on a free port, once its `/healthz` says OK.
-fn start_gateway(ns: &str) -> Result<(Kid, u16), String> {
+/// The gateway for `ns` on a free port, waiting as `wait` says, once its `/healthz` says OK.
+/// One runs at a time: both would publish on the server's default stream.
+fn start_gateway(ns: &str, wait: &str) -> Result<(Kid, u16), String> {
     use std::io::{Read, Write};
     let port = free_port()?;
     let listen = format!("127.0.0.1:{port}");
-    let kid = spawn_lmoe(&["bridge", "--side", "openpi", "--namespace", ns, "--listen", &listen])?;
+    let kid = spawn_lmoe(&["bridge", "--side", "openpi", "--namespace", ns, "--listen", &listen, "--wait", wait])?;
     let end = Instant::now() + Duration::from_secs(60);
     while Instant::now() < end {
         if let Ok(mut s) = std::net::TcpStream::connect(("127.0.0.1", port)) {
@@ -203,7 +212,6 @@ pub fn openpi(a: &OpenpiArgs) -> Result<OpenpiResult, String> {
     println!("openpi protocol, tiny model, {} requests per size and path; host: {flags}", a.requests);
     println!("overhead = end to end - the server's own time");
     let mut server = start_server(&ns, "tiny", &[])?;
-    let (mut gw, gw_port) = start_gateway(&ns)?;
     let (mut py, py_port) = start_python_server(a)?;
     let mut sizes = Vec::new();
     println!(
@@ -213,25 +221,35 @@ pub fn openpi(a: &OpenpiArgs) -> Result<OpenpiResult, String> {
     let r = (|| -> Result<(), String> {
         for (w, h) in parse_sizes(&a.sizes)? {
             let (e, o) = shared_memory(&ns, (w, h), a.requests)?;
-            let gw = python_client(a, gw_port, (w, h), 0.0)?;
+            let through_gateway = |wait: &str| -> Result<Measured, String> {
+                let (mut kid, port) = start_gateway(&ns, wait)?;
+                let m = python_client(a, port, (w, h), 0.0);
+                kid.stop(Duration::from_secs(5));
+                m
+            };
+            let gw = through_gateway("sleep")?;
+            let hy = through_gateway("hybrid")?;
             let mut own = gw.server.clone();
             own.sort_unstable();
             let matched_ms = own.get(own.len() / 2).copied().unwrap_or(0) as f64 / 1e6;
             let py = python_client(a, py_port, (w, h), 0.0)?;
             let slept = python_client(a, py_port, (w, h), matched_ms)?;
-            let legs: Vec<(String, f64)> = LEGS
-                .iter()
-                .enumerate()
-                .map(|(i, name)| {
-                    let leg: Vec<u64> = gw.legs.iter().filter_map(|l| l.get(i).copied()).collect();
-                    (name.to_string(), pct_us(&leg).p50)
-                })
-                .collect();
+            let legs_of = |m: &Measured| -> Vec<(String, f64)> {
+                LEGS.iter()
+                    .enumerate()
+                    .map(|(i, name)| {
+                        let leg: Vec<u64> = m.legs.iter().filter_map(|l| l.get(i).copied()).collect();
+                        (name.to_string(), pct_us(&leg).p50)
+                    })
+                    .collect()
+            };
+            let (legs, hybrid_legs) = (legs_of(&gw), legs_of(&hy));
             let paths = vec![
                 row("lmoe shared memory (Rust client)", e, o),
                 row("lmoe openpi gateway (openpi-client)", gw.end_to_end, gw.server),
                 row("Python websockets, constant policy", py.end_to_end, py.server),
                 row(&format!("Python, constant policy + {matched_ms:.1} ms sleep"), slept.end_to_end, slept.server),
+                row("lmoe openpi gateway, --wait hybrid", hy.end_to_end, hy.server),
             ];
             for p in &paths {
                 println!(
@@ -244,15 +262,17 @@ pub fn openpi(a: &OpenpiArgs) -> Result<OpenpiResult, String> {
                     p.end_to_end.p99_us
                 );
             }
-            let ratio = |b: &PctUs| {
-                let g = &paths[1].overhead;
-                (g.p50_us / b.p50_us.max(1e-3), g.p99_us / b.p99_us.max(1e-3))
-            };
-            let ((r50, r99), (m50, m99)) = (ratio(&paths[2].overhead), ratio(&paths[3].overhead));
+            let ratio = |g: &PctUs, b: &PctUs| (g.p50_us / b.p50_us.max(1e-3), g.p99_us / b.p99_us.max(1e-3));
+            let (r50, r99) = ratio(&paths[1].overhead, &paths[2].overhead);
+            let (m50, m99) = ratio(&paths[1].overhead, &paths[3].overhead);
+            let (h50, h99) = ratio(&paths[4].overhead, &paths[3].overhead);
             println!("{:<10} gateway / Python server overhead: p50 {r50:.2}x, p99 {r99:.2}x", "");
             println!("{:<10} gateway / Python server with the matched sleep: p50 {m50:.2}x, p99 {m99:.2}x", "");
-            let shown: Vec<String> = legs.iter().map(|(n, v)| format!("{n} {v:.0}")).collect();
-            println!("{:<10} gateway legs, p50 µs: {}", "", shown.join(", "));
+            println!("{:<10} gateway --wait hybrid / the same: p50 {h50:.2}x, p99 {h99:.2}x", "");
+            for (what, l) in [("gateway", &legs), ("gateway --wait hybrid", &hybrid_legs)] {
+                let shown: Vec<String> = l.iter().map(|(n, v)| format!("{n} {v:.0}")).collect();
+                println!("{:<10} {what} legs, p50 µs: {}", "", shown.join(", "));
+            }
             sizes.push(SizeRow {
                 width: w,
                 height: h,
@@ -262,13 +282,15 @@ pub fn openpi(a: &OpenpiArgs) -> Result<OpenpiResult, String> {
                 gateway_over_python_matched_p50: m50,
                 gateway_over_python_matched_p99: m99,
                 matched_delay_ms: matched_ms,
+                hybrid_over_python_matched_p50: h50,
+                hybrid_over_python_matched_p99: h99,
+                hybrid_legs_p50_us: hybrid_legs,
                 gateway_legs_p50_us: legs,
             });
         }
         Ok(())
     })();
     py.stop(Duration::from_secs(2));
-    gw.stop(Duration::from_secs(5));
     server.stop(Duration::from_secs(5));
     r?;
     let res = OpenpiResult { requests: a.requests, cpu_flags: flags, sizes };

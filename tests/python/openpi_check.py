@@ -75,12 +75,8 @@ def raw(host, port, payload):
         return ws.recv(timeout=30)
 
 
-def main(host, port, work):
-    out = {}
-    c = WebsocketClientPolicy(host, port)
-    md = c.get_server_metadata()
-    out["metadata"] = md
-    # Chunks to compare with `lmoe infer`: HWC and CHW images, float32 and float64 states.
+def cases(c, work):
+    """Chunks to compare with `lmoe infer`: HWC and CHW images, float32 and float64 states."""
     cases = []
     for i, (chw, dtype) in enumerate([(False, np.float32), (True, np.float64), (False, np.float64)]):
         img = image(100 + i)
@@ -104,7 +100,16 @@ def main(host, port, work):
             "server_timing": r["server_timing"],
             "lmoe": r["lmoe"],
         })
-    out["cases"] = cases
+    return cases
+
+
+def main(host, port, work):
+    out = {}
+    c = WebsocketClientPolicy(host, port)
+    md = c.get_server_metadata()
+    out["metadata"] = md
+    out["cases"] = cases(c, work)
+
     # Eight clients at once, each its own image, prompt and seed; then the same observations
     # one by one on one client: every concurrent chunk must be its own.
     def conc(i, into):
@@ -257,6 +262,11 @@ def fails(host, port):
         return {"error": str(e), "after_s": time.monotonic() - t}
 
 
+def only_cases(host, port, work):
+    """The chunks to compare with `lmoe infer`, and nothing else."""
+    return {"cases": cases(WebsocketClientPolicy(host, port), work)}
+
+
 def until_ok(host, port):
     t, last = time.monotonic(), None
     while time.monotonic() - t < 90:
@@ -272,5 +282,6 @@ def until_ok(host, port):
 if __name__ == "__main__":
     mode, host, port = sys.argv[1], sys.argv[2], int(sys.argv[3])
     r = {"main": lambda: main(host, port, sys.argv[4]), "guarded": lambda: guarded(host, port), "tls": lambda: tls(host, port),
-         "fails": lambda: fails(host, port), "until-ok": lambda: until_ok(host, port)}[mode]()
+         "fails": lambda: fails(host, port), "until-ok": lambda: until_ok(host, port),
+         "cases": lambda: only_cases(host, port, sys.argv[4])}[mode]()
     print(json.dumps(r, default=lambda x: list(x) if isinstance(x, tuple) else str(x)))

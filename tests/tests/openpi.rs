@@ -168,6 +168,37 @@ fn openpi_clients_get_the_chunks_infer_computes_and_every_bad_input_its_reason()
     assert_eq!(r["still_serving"], serde_json::json!([horizon, dim]));
 }
 
+/// `--wait spin` and `--wait hybrid`: the gateway waits otherwise, and computes the same:
+/// chunks equal to `lmoe infer`, through a gateway in each mode.
+#[test]
+fn every_wait_mode_serves_the_chunks_infer_computes() {
+    let Some(py) = python_with(&NEED) else { return };
+    let tmp = TempDir::new("openpi-wait");
+    let ns = unique_namespace("openpi-wait");
+    let _server = tiny_server(&ns, &[], tmp.path());
+    for mode in ["spin", "hybrid:200us"] {
+        let (mut gw, port) = gateway(&ns, &["--wait", mode], tmp.path(), "gateway-wait");
+        let work = tmp.path().to_str().expect("UTF-8");
+        let r = check(&py, &["cases", "127.0.0.1", &port.to_string(), work]);
+        let cases = r["cases"].as_array().expect("cases");
+        assert_eq!(cases.len(), 3, "{mode}");
+        for c in cases {
+            let proprio = c["state"].as_array().unwrap().iter().map(|x| format!("{}", x.as_f64().unwrap() as f32));
+            let proprio = proprio.collect::<Vec<_>>().join(",");
+            let png = tmp.path().join(c["png"].as_str().unwrap());
+            let want = infer_tiny(None, &png, c["prompt"].as_str().unwrap(), &proprio, c["seed"].as_u64().unwrap());
+            let diff = actions_diff(&c["actions"], &want["actions"]);
+            assert!(diff < 1e-5, "--wait {mode}, case {}: differs from infer by {diff}", c["png"]);
+        }
+        gw.stop(Duration::from_secs(5));
+    }
+    let (ok, _, err) = lmoe_tests::run_lmoe(
+        &["bridge", "--side", "openpi", "--namespace", &ns, "--listen", "127.0.0.1:0", "--wait", "busy"],
+        &[],
+    );
+    assert!(!ok && err.contains("expected sleep, spin, hybrid"), "{err}");
+}
+
 #[test]
 fn the_api_key_and_the_rate_limit_are_enforced() {
     let Some(py) = python_with(&NEED) else { return };

@@ -39,6 +39,8 @@ pub struct LaneConfig {
     pub heads: String,
     pub max_frame_bytes: usize,
     pub timeout: Duration,
+    /// `--wait`: how the lane waits for the server's chunk.
+    pub wait: lmoe_client::WaitMode,
 }
 
 /// Take jobs until `stop`. Ports are made on the first job and again after a transport
@@ -76,7 +78,10 @@ fn serve_with(cfg: &LaneConfig, peer: &Peer, first: Job, queue: &Queue, stop: &A
     let ports = CameraPublisher::for_camera(peer, &cfg.camera, cfg.max_frame_bytes)
         .and_then(|camera| Ok((camera, PolicyClient::new(peer)?)));
     let (mut camera, mut client) = match ports {
-        Ok(p) => p,
+        Ok((camera, mut client)) => {
+            client.set_wait_mode(cfg.wait);
+            (camera, client)
+        }
         Err(e) => {
             let _ = first.answer.send(Err(unreachable(cfg, &e)));
             return None;

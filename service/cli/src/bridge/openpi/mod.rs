@@ -97,6 +97,13 @@ pub struct OpenpiArgs {
     /// The opening request (HTTP head and TLS handshake) must arrive within this.
     #[arg(long, default_value = "5s", value_parser = crate::args::duration)]
     pub handshake_timeout: Duration,
+    /// How a request waits for its chunk: `sleep` (woken by the server's event, then by the
+    /// lane's hand-off: no CPU while the server computes, two OS wake-ups per request),
+    /// `spin` (polls both: two threads busy while a request is out), or `hybrid[:BUDGETus]`
+    /// (sleeps until the chunk is due by the recent round trips and spins BUDGET either side
+    /// of that moment; 500us by default).
+    #[arg(long, default_value = "sleep")]
+    pub wait: lmoe_client::WaitMode,
 }
 
 /// Everything a connection thread shares.
@@ -114,6 +121,8 @@ struct Gateway {
     handshake_timeout: Duration,
     /// A request's wait for its lane, beyond the server's own timeout.
     answer_timeout: Duration,
+    /// `--wait`: how a connection waits for its lane's answer (the lanes wait alike).
+    wait: lmoe_client::WaitMode,
     namespace: String,
     jobs: mpsc::SyncSender<Job>,
     status: Mutex<Option<(Instant, Box<ControlResponse>)>>,
@@ -210,6 +219,7 @@ pub fn run(a: &super::Bridge, stop: &Arc<AtomicBool>) -> Result<()> {
         idle_timeout: o.idle_timeout,
         handshake_timeout: o.handshake_timeout,
         answer_timeout: a.timeout + Duration::from_secs(5),
+        wait: o.wait,
         namespace: a.ns.namespace.clone(),
         jobs,
         status: Mutex::new(None),
@@ -226,6 +236,7 @@ pub fn run(a: &super::Bridge, stop: &Arc<AtomicBool>) -> Result<()> {
             heads: a.openpi.heads.clone(),
             max_frame_bytes: a.max_frame_bytes,
             timeout: a.timeout,
+            wait: o.wait,
         };
         let (q, s) = (queue.clone(), stop.clone());
         threads.push(std::thread::Builder::new().name("openpi-lane".into()).spawn(move || lanes::run_lane(cfg, q, s))?);
@@ -430,6 +441,8 @@ fn fail<S: Read + Write>(ws: &mut WebSocket<S>, code: CloseCode, msg: &str) -> R
 
 fn serve<S: Read + Write>(gw: &Gateway, ws: &mut WebSocket<S>) -> Result<()> {
     let mut prev_total: Option<Duration> = None;
+    // How long this connection's recent requests took from hand-off to answer, for `--wait hybrid`.
+    let mut answered = lmoe_client::wait::Recent::default();
     // Token bucket of the rate limit: one second's worth of burst.
     let (mut tokens, mut refilled) = (gw.max_rate, Instant::now());
     loop {
@@ -479,14 +492,51 @@ fn serve<S: Read + Write>(gw: &Gateway, ws: &mut WebSocket<S>) -> Result<()> {
         if gw.jobs.send(Job { obs, answer: tx }).is_err() {
             return fail(ws, CloseCode::Away, "lmoe gateway: stopping");
         }
-        let computed = match rx.recv_timeout(gw.answer_timeout) {
-            Ok(Ok(c)) => c,
-            Ok(Err(msg)) => return fail(ws, CloseCode::Error, &msg),
-            Err(_) => return fail(ws, CloseCode::Error, "lmoe gateway: no answer from the policy server in time"),
+        let handed = Instant::now();
+        let computed = match await_answer(&rx, gw.wait, answered.low().map(|d| handed + d), gw.answer_timeout) {
+            Some(Ok(c)) => c,
+            Some(Err(msg)) => return fail(ws, CloseCode::Error, &msg),
+            None => return fail(ws, CloseCode::Error, "lmoe gateway: no answer from the policy server in time"),
         };
+        answered.record(handed.elapsed());
         let reply = response(&computed, prev_total, (received_ns, lmoe_client::monotonic_ns()));
         ws.send(Message::binary(encode(&reply)))?;
         prev_total = Some(started.elapsed());
+    }
+}
+
+/// The lane's answer, waited for as `mode` says (`due`: when it is expected), at most
+/// `timeout`; `None` if none came (or the lane went away).
+fn await_answer<T>(
+    rx: &mpsc::Receiver<T>,
+    mode: lmoe_client::WaitMode,
+    due: Option<Instant>,
+    timeout: Duration,
+) -> Option<T> {
+    use lmoe_client::wait::Step;
+    let end = Instant::now() + timeout;
+    loop {
+        let now = Instant::now();
+        if now >= end {
+            return None;
+        }
+        let nap = match mode.step(now, due) {
+            Step::Spin => match rx.try_recv() {
+                Ok(v) => return Some(v),
+                Err(mpsc::TryRecvError::Empty) => {
+                    lmoe_client::wait::spin_pause();
+                    continue;
+                }
+                Err(mpsc::TryRecvError::Disconnected) => return None,
+            },
+            Step::Sleep(Some(until_window)) => until_window.min(end - now),
+            Step::Sleep(None) => end - now,
+        };
+        match rx.recv_timeout(nap) {
+            Ok(v) => return Some(v),
+            Err(mpsc::RecvTimeoutError::Timeout) => continue,
+            Err(mpsc::RecvTimeoutError::Disconnected) => return None,
+        }
     }
 }
 
@@ -523,6 +573,36 @@ fn response(c: &Computed, prev_total: Option<Duration>, gateway_ns: (u64, u64)) 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Each wait mode returns the answer a lane sends, none after the timeout, none when the
+    /// lane is gone; the hybrid also when the answer comes before or long after its window.
+    #[test]
+    fn every_wait_mode_takes_the_answer_and_times_out_without_one() {
+        use lmoe_client::WaitMode;
+        let modes = [WaitMode::Sleep, WaitMode::Spin, WaitMode::Hybrid { budget: Duration::from_micros(300) }];
+        for mode in modes {
+            for (delay_ms, due_ms) in [(0, None), (5, Some(5)), (1, Some(20)), (30, Some(2))] {
+                let (tx, rx) = mpsc::sync_channel(1);
+                let t = std::thread::spawn(move || {
+                    std::thread::sleep(Duration::from_millis(delay_ms));
+                    tx.send(7u32).unwrap();
+                });
+                let due = due_ms.map(|ms| Instant::now() + Duration::from_millis(ms));
+                assert_eq!(
+                    await_answer(&rx, mode, due, Duration::from_secs(5)),
+                    Some(7),
+                    "{mode} {delay_ms} {due_ms:?}"
+                );
+                t.join().unwrap();
+            }
+            let (tx, rx) = mpsc::sync_channel::<u32>(1);
+            let started = Instant::now();
+            assert_eq!(await_answer(&rx, mode, Some(started), Duration::from_millis(50)), None, "{mode}");
+            assert!(started.elapsed() >= Duration::from_millis(50), "{mode}: returned before the timeout");
+            drop(tx);
+            assert_eq!(await_answer(&rx, mode, None, Duration::from_secs(5)), None, "{mode}: the lane is gone");
+        }
+    }
 
     #[test]
     fn only_loopback_listens_without_tls_unless_allowed() {
