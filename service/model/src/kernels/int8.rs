@@ -211,8 +211,14 @@ fn quantize_row_body(dst: &mut [u8], src: &[f32]) -> f32 {
     let s = if m > 0.0 { m / 127.0 } else { 1.0 };
     let inv = 1.0 / s;
     for (d, &v) in dst.iter_mut().zip(src) {
-        let q = ((v * inv).clamp(-127.0, 127.0) + ROUND) - ROUND;
-        *d = (q as i32 + ZERO) as u8;
+        let x = (v * inv).clamp(-127.0, 127.0);
+        // `x + ROUND` lies in [2^23, 2^24), where consecutive floats are one apart: its bits
+        // minus ROUND's are the rounded integer. The same value as `(x + ROUND - ROUND) as
+        // i32`, in integer lanes, where `as i32` (saturating, NaN to 0) is scalar code.
+        let q = ((x + ROUND).to_bits() as i32).wrapping_sub(ROUND.to_bits() as i32);
+        // NaN (a bug upstream, not a value) quantizes to zero, as the cast did.
+        let q = if x.is_nan() { 0 } else { q };
+        *d = (q + ZERO) as u8;
     }
     s
 }
@@ -500,6 +506,24 @@ mod tests {
                 assert_eq!(got, matmul_with(Int8Kernel::Scalar, &x, rows, k, &p), "{}", kernel.name());
             }
         }
+    }
+
+    /// The row quantizer gives `round_ties_even(x / scale)` clamped to +-127, plus 128, on
+    /// ties, the extremes, zero and NaN (which quantizes to zero).
+    #[test]
+    fn quantizing_rounds_half_to_even_and_clamps() {
+        let mut src: Vec<f32> = (-300..=300).map(|i| i as f32 * 0.5).collect(); // every tie
+        src.extend([127.0, -127.0, 0.0, -0.0, 126.5, -126.5, 0.49999997, f32::NAN]);
+        let mut dst = vec![0u8; src.len()];
+        let scale = quantize_row(&mut dst, &src);
+        assert_eq!(scale, 150.0 / 127.0, "max |x| / 127");
+        for (&v, &d) in src.iter().zip(&dst) {
+            let want = if v.is_nan() { 0 } else { (v * (1.0 / scale)).clamp(-127.0, 127.0).round_ties_even() as i32 };
+            assert_eq!(d as i32 - ZERO, want, "{v}");
+        }
+        let mut one = [0u8; 3];
+        quantize_row(&mut one, &[1.0, -1.0, 0.5]);
+        assert_eq!(one, [255, 1, 192], "the largest value maps to 127, half of it to 64 (63.5, to even)");
     }
 
     /// The scalar kernel against f64 sums of the dequantized inputs: the integer path
