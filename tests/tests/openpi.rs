@@ -82,6 +82,22 @@ fn error_of(v: &serde_json::Value) -> &str {
     v["error"].as_str().unwrap_or_else(|| panic!("no error in {v}"))
 }
 
+/// The three chunks of openpi_check.py's `cases` (in `r`, their images in `work`) each equal
+/// `lmoe infer` on the same image, instruction, state and seed; returns them.
+fn assert_cases_equal_infer<'a>(r: &'a serde_json::Value, work: &Path, what: &str) -> &'a Vec<serde_json::Value> {
+    let cases = r["cases"].as_array().expect("cases");
+    assert_eq!(cases.len(), 3, "{what}");
+    for c in cases {
+        let proprio = c["state"].as_array().unwrap().iter().map(|x| format!("{}", x.as_f64().unwrap() as f32));
+        let proprio = proprio.collect::<Vec<_>>().join(",");
+        let png = work.join(c["png"].as_str().unwrap());
+        let want = infer_tiny(None, &png, c["prompt"].as_str().unwrap(), &proprio, c["seed"].as_u64().unwrap());
+        let diff = actions_diff(&c["actions"], &want["actions"]);
+        assert!(diff < 1e-5, "{what}, case {}: the openpi chunk differs from infer by {diff}", c["png"]);
+    }
+    cases
+}
+
 #[test]
 fn openpi_clients_get_the_chunks_infer_computes_and_every_bad_input_its_reason() {
     let Some(py) = python_with(&NEED) else { return };
@@ -102,18 +118,11 @@ fn openpi_clients_get_the_chunks_infer_computes_and_every_bad_input_its_reason()
     let (horizon, dim) = (md["action_horizon"].as_u64().unwrap(), md["action_dim"].as_u64().unwrap());
 
     // Each chunk equals `lmoe infer` on the same image, instruction, state and seed.
-    let cases = r["cases"].as_array().expect("cases");
-    assert_eq!(cases.len(), 3);
+    let cases = assert_cases_equal_infer(&r, tmp.path(), "--wait sleep");
     for c in cases {
         assert_eq!(c["dtype"], "float32");
         let rows = c["actions"].as_array().unwrap();
         assert_eq!((rows.len() as u64, rows[0].as_array().unwrap().len() as u64), (horizon, dim));
-        let proprio = c["state"].as_array().unwrap().iter().map(|x| format!("{}", x.as_f64().unwrap() as f32));
-        let proprio = proprio.collect::<Vec<_>>().join(",");
-        let png = tmp.path().join(c["png"].as_str().unwrap());
-        let want = infer_tiny(None, &png, c["prompt"].as_str().unwrap(), &proprio, c["seed"].as_u64().unwrap());
-        let diff = actions_diff(&c["actions"], &want["actions"]);
-        assert!(diff < 1e-5, "case {}: openpi chunk differs from infer by {diff}", c["png"]);
         assert!(c["server_timing"]["infer_ms"].as_f64().unwrap() > 0.0, "{c}");
         assert_eq!(c["lmoe"]["checkpoint_version"], 1, "{c}");
         assert!(!c["lmoe"]["experts"].as_array().unwrap().is_empty(), "{c}");
@@ -180,16 +189,7 @@ fn every_wait_mode_serves_the_chunks_infer_computes() {
         let (mut gw, port) = gateway(&ns, &["--wait", mode], tmp.path(), "gateway-wait");
         let work = tmp.path().to_str().expect("UTF-8");
         let r = check(&py, &["cases", "127.0.0.1", &port.to_string(), work]);
-        let cases = r["cases"].as_array().expect("cases");
-        assert_eq!(cases.len(), 3, "{mode}");
-        for c in cases {
-            let proprio = c["state"].as_array().unwrap().iter().map(|x| format!("{}", x.as_f64().unwrap() as f32));
-            let proprio = proprio.collect::<Vec<_>>().join(",");
-            let png = tmp.path().join(c["png"].as_str().unwrap());
-            let want = infer_tiny(None, &png, c["prompt"].as_str().unwrap(), &proprio, c["seed"].as_u64().unwrap());
-            let diff = actions_diff(&c["actions"], &want["actions"]);
-            assert!(diff < 1e-5, "--wait {mode}, case {}: differs from infer by {diff}", c["png"]);
-        }
+        assert_cases_equal_infer(&r, tmp.path(), &format!("--wait {mode}"));
         gw.stop(Duration::from_secs(5));
     }
     let (ok, _, err) = lmoe_tests::run_lmoe(
