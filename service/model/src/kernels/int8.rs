@@ -291,7 +291,8 @@ pub fn matmul_with(kernel: Int8Kernel, x: &[f32], rows: usize, k: usize, w: &Pac
 
 /// What turns a block's integer sums into outputs: per column of the pair its zero-point
 /// term (`128 * sum of its weights`) and scale, per row its scale. Every kernel computes
-/// `(dot - zero) as f32 * (row_scale * column_scale)`, the same IEEE operations.
+/// `(dot - zero) as f32 * (row_scale * column_scale)`, the same IEEE operations (the AVX2
+/// kernel sums `dot - zero` directly from re-centred activations and ignores the term).
 type Epilogue<'a> = (&'a [i32], &'a [f32], &'a [f32]);
 
 /// MR rows by a pair of panels in plain integers.
